@@ -1,0 +1,101 @@
+"""The ``sewerdrone`` command line.
+
+Each subcommand lives in its own module, which defines ``configure(parser)`` and ``run(args) -> int``;
+this file only lists them. Benchmarks are ``sewerdrone bench <name>``, each a module of the same shape.
+A subcommand whose module is not installed is not listed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import importlib.util
+import logging
+import sys
+
+#: subcommand → (module, one-line help)
+COMMANDS: dict[str, tuple[str, str]] = {
+    "demo": ("sewerdrone.demo", "run the whole demo mission on this machine: simulator, onboard, ground station"),
+    "sim": ("sim.cli", "run the simulator (world, cameras, MAVLink vehicle)"),
+    "onboard": ("onboard.cli", "run the onboard processes (MAVLink bridge, detection, descent, mission)"),
+    "groundstation": ("groundstation.cli", "serve the operator's ground station in the browser"),
+    "replay": ("groundstation.replay_cli", "replay a mission log in the ground station"),
+    "logs": ("groundstation.logs_cli", "mission log tools (recover an unfinished log)"),
+    "import-bag": ("groundstation.importbag_cli", "convert a ROS 1 bag into a mission log (MCAP)"),
+    "report": ("groundstation.report_cli", "write the HTML report of a mission log"),
+    "evaluate": ("sim.evaluate", "Monte Carlo evaluation of missions in the simulator"),
+    "router": ("sewerdrone.router_cli", "run a Zenoh router for deployments across machines"),
+}
+
+#: benchmark → (module, one-line help)
+BENCHES: dict[str, tuple[str, str]] = {
+    "sim": ("sim.bench", "simulator real-time factor in headless mode"),
+    "detect": ("onboard.detection.bench", "detection speed and accuracy (contour vs AAMED)"),
+    "descent": ("onboard.descent.bench", "descent planner speed"),
+    "latency": ("groundstation.bench", "camera→browser and click→reply latency"),
+    "replay": ("groundstation.replay_bench", "log replay seek time"),
+    "soak": ("sewerdrone.soak", "full system soak: memory growth and lost commands"),
+}
+
+
+def _available(table: dict[str, tuple[str, str]]) -> dict[str, tuple[str, str]]:
+    out = {}
+    for name, (module, help_) in table.items():
+        try:
+            if importlib.util.find_spec(module) is not None:
+                out[name] = (module, help_)
+        except ModuleNotFoundError:
+            continue
+    return out
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="sewerdrone",
+        description="Autonomous sewer-manhole inspection drone: onboard, ground station and simulator.",
+    )
+    parser.add_argument("-v", "--verbose", action="store_true", help="log at DEBUG level")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name, (module, help_) in _available(COMMANDS).items():
+        p = sub.add_parser(name, help=help_, description=help_)
+        p.set_defaults(_module=module)
+        _configure(module, p)
+    benches = _available(BENCHES)
+    if benches:
+        bp = sub.add_parser("bench", help="benchmarks (speed, latency, accuracy)", description="benchmarks")
+        bsub = bp.add_subparsers(dest="bench", metavar="BENCH")
+        for name, (module, help_) in benches.items():
+            p = bsub.add_parser(name, help=help_, description=help_)
+            p.add_argument("--json", action="store_true", help="print one JSON object with the figures")
+            p.set_defaults(_module=module)
+            _configure(module, p)
+    return parser
+
+
+def _configure(module: str, parser: argparse.ArgumentParser) -> None:
+    mod = importlib.import_module(module)
+    configure = getattr(mod, "configure", None)
+    if configure is not None:
+        configure(parser)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    logging.basicConfig(
+        level=logging.DEBUG if args.verbose else logging.INFO,
+        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
+    )
+    module = getattr(args, "_module", None)
+    if module is None:
+        parser.print_help()
+        return 0 if args.command is None else 2
+    mod = importlib.import_module(module)
+    try:
+        return int(mod.run(args) or 0)
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
