@@ -23,6 +23,7 @@ import numpy as np
 __all__ = [
     "PlaneHit",
     "T_CAMERA_LINK_OPTICAL",
+    "T_map_base",
     "back_project",
     "back_project_many",
     "camera_mount_transform",
@@ -150,6 +151,11 @@ def yaw_from_quat_wxyz(wxyz: np.ndarray | tuple[float, float, float, float]) -> 
     """Heading (rad, counter-clockwise from +x of ``map``) of a body quaternion ``wxyz``."""
     w, x, y, z = np.asarray(wxyz, dtype=float)
     return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+
+
+def T_map_base(position_m, orientation_wxyz) -> np.ndarray:
+    """``T_map_base`` (4, 4) of a body at ``position_m`` (map ENU) with body-FLU orientation ``wxyz``."""
+    return make_transform(quat_wxyz_to_matrix(orientation_wxyz), np.asarray(position_m, dtype=float))
 
 
 def _check_transform(T: np.ndarray, name: str) -> np.ndarray:

@@ -318,6 +318,7 @@ def key_matches(pattern: str, key_expr: str) -> bool:
 class _Bus:
     lock: threading.RLock = field(default_factory=threading.RLock)
     subs: list[tuple[str, Any, Any]] = field(default_factory=list)
+    raw_subs: list[tuple[str, Any, Any]] = field(default_factory=list)
     queryables: list[tuple[str, Any, Any]] = field(default_factory=list)
     tokens: dict[int, tuple[str, Any]] = field(default_factory=dict)
     watchers: list[tuple[str, Any, Any]] = field(default_factory=list)
@@ -345,6 +346,9 @@ class InMemoryLink:
     def publish_raw(self, key_expr: str, payload: bytes) -> None:
         with self._bus.lock:
             subs = [(cb, owner) for pat, cb, owner in self._bus.subs if key_matches(pat, key_expr)]
+            raws = [cb for pat, cb, _ in self._bus.raw_subs if key_matches(pat, key_expr)]
+        for cb in raws:
+            _safe_call(cb, key_expr, payload)
         for cb, owner in subs:
             msg = _decode_or_log(owner, key_expr, payload)
             if msg is not None:
@@ -352,6 +356,10 @@ class InMemoryLink:
 
     def subscribe(self, key_expr: str, callback: MessageCallback) -> Handle:
         return self._add(self._bus.subs, (key_expr, callback, self))
+
+    def subscribe_raw(self, key_expr: str, callback: Callable[[str, bytes], None]) -> Handle:
+        """Payload bytes without decoding (as :meth:`ZenohLink.subscribe_raw`)."""
+        return self._add(self._bus.raw_subs, (key_expr, callback, self))
 
     def declare_queryable(self, key_expr: str, handler: QueryHandler) -> Handle:
         return self._add(self._bus.queryables, (key_expr, handler, self))
