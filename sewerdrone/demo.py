@@ -1,0 +1,115 @@
+"""``sewerdrone demo``: the whole system on this machine.
+
+Starts three processes, exactly as they would run in the field but on one machine: the simulator
+(world, cameras, a PX4-like MAVLink vehicle), the onboard processes (MAVLink bridge, detection,
+descent, mission) and the ground station (page + 3D view on one port). They meet over Zenoh in peer
+mode on loopback and over MAVLink/UDP on a private port. The URL with the operator's token is printed.
+
+With ``--auto`` a scripted operator flies the mission through the ground station's HTTP API (take
+off, pick the first confirmed manhole, start the descent, climb out, land) and the demo exits with the
+mission's outcome: what a person would do in the browser, done by a script.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import secrets
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+
+log = logging.getLogger(__name__)
+
+
+def configure(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--port", type=int, default=8080, help="ground station port (default 8080)")
+    parser.add_argument("--host", default="127.0.0.1", help="ground station address (default 127.0.0.1)")
+    parser.add_argument("--scenario", default=None, help="simulator scenario file (TOML); default: the built-in street")
+    parser.add_argument("--seed", type=int, default=None, help="random scenario from this seed instead")
+    parser.add_argument("--algorithm", choices=("aamed", "contour"), default="aamed", help="ellipse detector")
+    parser.add_argument("--auto", action="store_true", help="fly the mission with a scripted operator and exit")
+    parser.add_argument("--timeout", type=float, default=600.0, help="--auto: give up after this many seconds")
+    parser.add_argument("--token", default=None, help="operator token (default: generated and printed)")
+    parser.add_argument("--drone-id", default="drone1")
+
+
+def _free_port(kind: int) -> int:
+    with socket.socket(socket.AF_INET, kind) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _pump(proc: subprocess.Popen, name: str) -> None:
+    assert proc.stdout is not None
+    for line in proc.stdout:
+        sys.stderr.write(f"[{name}] {line}")
+
+
+def start_processes(args: argparse.Namespace, token: str) -> tuple[list[tuple[str, subprocess.Popen]], str]:
+    """Start sim, onboard and ground station; returns the processes and the page URL."""
+    zenoh_ep = f"tcp/127.0.0.1:{_free_port(socket.SOCK_STREAM)}"
+    mav_port = _free_port(socket.SOCK_DGRAM)
+    exe = [sys.executable, "-m", "sewerdrone.cli"]
+    zenoh = ["--drone-id", args.drone_id, "--zenoh-listen", zenoh_ep, "--zenoh-connect", zenoh_ep]
+    scenario = ["--scenario", args.scenario] if args.scenario else (["--seed", str(args.seed)] if args.seed is not None else [])
+    cmds = [
+        ("groundstation", exe + ["groundstation", "--host", args.host, "--port", str(args.port), "--token", token] + zenoh),
+        ("sim", exe + ["sim", "--mavlink", f"udpout:127.0.0.1:{mav_port}"] + scenario + zenoh),
+        ("onboard", exe + ["onboard", "--mavlink", f"udpin:127.0.0.1:{mav_port}", "--algorithm", args.algorithm] + zenoh),
+    ]
+    procs = []
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    for name, cmd in cmds:
+        p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
+        threading.Thread(target=_pump, args=(p, name), daemon=True).start()
+        procs.append((name, p))
+        time.sleep(0.3)
+    url = f"http://{args.host}:{args.port}/?token={token}"
+    return procs, url
+
+
+def stop_processes(procs: list[tuple[str, subprocess.Popen]]) -> None:
+    for _, p in reversed(procs):
+        if p.poll() is None:
+            p.send_signal(signal.SIGTERM)
+    deadline = time.monotonic() + 10
+    for name, p in procs:
+        try:
+            p.wait(timeout=max(0.1, deadline - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            log.warning("%s did not stop; killing it", name)
+            p.kill()
+
+
+def run(args: argparse.Namespace) -> int:
+    token = args.token or secrets.token_urlsafe(24)
+    procs, url = start_processes(args, token)
+    print(f"sewerdrone demo: open {url}", flush=True)
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    rc = 0
+    try:
+        if args.auto:
+            from sewerdrone.operator_script import fly_mission
+
+            outcome = fly_mission(f"http://{args.host}:{args.port}", token, args.drone_id, timeout_s=args.timeout, stop=stop)
+            print(outcome.summary(), flush=True)
+            rc = 0 if outcome.ok else 1
+        else:
+            while not stop.is_set():
+                for name, p in procs:
+                    if p.poll() is not None:
+                        log.error("%s exited with %s; stopping the demo", name, p.returncode)
+                        stop.set()
+                        rc = 1
+                stop.wait(0.5)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        stop_processes(procs)
+    return rc
