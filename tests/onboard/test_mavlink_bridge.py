@@ -1,0 +1,334 @@
+"""The MAVLink bridge: frame conversions, PX4 mode decoding, and the bridge over real UDP against
+(a) a tiny scripted pymavlink peer (chunked STATUSTEXT, doubled acks, bytewise parameters) and
+(b) the simulator's PX4-like vehicle (``sim.autopilot.SimAutopilot``) when it is installed."""
+
+from __future__ import annotations
+
+import math
+import os
+import socket
+import struct
+import threading
+import time
+
+import numpy as np
+import pytest
+from hypothesis import given, settings as hsettings, strategies as st
+
+from onboard import mavlink_bridge as mb
+from onboard.geometry import matrix_to_quat_wxyz, quat_wxyz_to_matrix, rot_z, yaw_from_quat_wxyz
+from sewerdrone.errors import CommandDenied, VehicleTimeout
+from sewerdrone.link import wait_for
+
+finite = st.floats(-1e4, 1e4, allow_nan=False)
+
+
+def free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+# ---------------------------------------------------------------------------------------------
+# Frames (pure)
+# ---------------------------------------------------------------------------------------------
+
+
+@given(st.tuples(finite, finite, finite))
+def test_enu_ned_round_trip(v):
+    assert mb.ned_to_enu(mb.enu_to_ned(v)) == pytest.approx(v)
+    assert mb.enu_to_ned(mb.ned_to_enu(v)) == pytest.approx(v)
+
+
+def test_enu_ned_axes():
+    # north 1, east 2, down 3  →  east 2, north 1, up −3
+    assert mb.ned_to_enu((1.0, 2.0, 3.0)) == (2.0, 1.0, -3.0)
+    assert mb.enu_to_ned((2.0, 1.0, -3.0)) == (1.0, 2.0, 3.0)
+
+
+@given(st.floats(-10, 10, allow_nan=False))
+def test_yaw_round_trip(yaw):
+    back = mb.yaw_ned_to_enu(mb.yaw_enu_to_ned(yaw))
+    assert math.cos(back - yaw) == pytest.approx(1.0)
+
+
+@pytest.mark.parametrize(
+    "yaw_enu, yaw_ned",
+    [(0.0, math.pi / 2), (math.pi / 2, 0.0), (math.pi, -math.pi / 2), (-math.pi / 2, math.pi)],
+)
+def test_yaw_axes(yaw_enu, yaw_ned):
+    # facing east is NED heading 90°, facing north is 0°
+    assert math.cos(mb.yaw_enu_to_ned(yaw_enu) - yaw_ned) == pytest.approx(1.0)
+
+
+@given(st.tuples(*[st.floats(-1, 1, allow_nan=False)] * 4).filter(lambda q: sum(c * c for c in q) > 0.1))
+@hsettings(max_examples=60)
+def test_quaternion_round_trip(q):
+    back = mb.quat_enu_flu_to_ned_frd(mb.quat_ned_frd_to_enu_flu(q))
+    R0 = quat_wxyz_to_matrix(q)
+    R1 = quat_wxyz_to_matrix(back)
+    np.testing.assert_allclose(R1, R0, atol=1e-9)
+
+
+@pytest.mark.parametrize("yaw_ned", [0.0, 0.3, math.pi / 2, 2.5, -1.0])
+def test_quaternion_heading_matches_yaw_conversion(yaw_ned):
+    q_ned = matrix_to_quat_wxyz(rot_z(yaw_ned))  # a level FRD body with heading yaw_ned in NED
+    q_enu = mb.quat_ned_frd_to_enu_flu(q_ned)
+    R = quat_wxyz_to_matrix(q_enu)
+    assert R[2, 2] == pytest.approx(1.0)  # level: FLU z stays up
+    assert math.cos(yaw_from_quat_wxyz(q_enu) - mb.yaw_ned_to_enu(yaw_ned)) == pytest.approx(1.0)
+
+
+def test_identity_attitude_is_north_facing():
+    # PX4 identity = nose north; in map that is heading +π/2 (facing +y)
+    q = mb.quat_ned_frd_to_enu_flu((1.0, 0.0, 0.0, 0.0))
+    assert yaw_from_quat_wxyz(q) == pytest.approx(math.pi / 2)
+
+
+@pytest.mark.parametrize(
+    "main, sub, name",
+    [(6, 0, "OFFBOARD"), (4, 6, "AUTO.LAND"), (4, 3, "AUTO.LOITER"), (4, 2, "AUTO.TAKEOFF"), (3, 0, "POSCTL"), (2, 0, "ALTCTL"), (1, 0, "MANUAL")],
+)
+def test_px4_mode_names(main, sub, name):
+    assert mb.px4_mode_name(mb.px4_custom_mode(main, sub)) == name
+    assert mb.px4_mode_name(main << 16 | sub << 24) == name
+
+
+def test_unknown_mode_is_named():
+    assert mb.px4_mode_name(99 << 16).startswith("UNKNOWN")
+
+
+def test_param_bytewise_decoding():
+    bytewise = struct.unpack("<f", struct.pack("<i", 5))[0]
+    assert mb.decode_param_value(bytewise, 6) == 5.0
+    assert mb.decode_param_value(5.0, 6) == 5.0  # a peer that sends ints as floats
+    assert mb.decode_param_value(1.5, 9) == 1.5
+
+
+def test_settings_refuse_slow_setpoint_stream():
+    from sewerdrone.errors import SettingsError
+
+    with pytest.raises(SettingsError, match="setpoint_rate_hz"):
+        mb.BridgeSettings(setpoint_rate_hz=5.0)
+
+
+def test_bad_url_is_a_value_error():
+    with pytest.raises(ValueError, match="url"):
+        mb.MavlinkBridge("nonsense")
+
+
+def test_connect_times_out_without_autopilot():
+    port = free_udp_port()
+    bridge = mb.MavlinkBridge(f"udpin:127.0.0.1:{port}")
+    with pytest.raises(VehicleTimeout, match="heartbeat"):
+        bridge.connect(timeout_s=0.3)
+    bridge.close()
+
+
+# ---------------------------------------------------------------------------------------------
+# A scripted PX4-ish peer (only what the bridge's own behaviour needs; the real sim vehicle below)
+# ---------------------------------------------------------------------------------------------
+
+
+class FakePX4:
+    """Heartbeats, LOCAL_POSITION_NED that jumps to the setpoint, arming refused until ``ready``,
+    OFFBOARD acknowledged twice and only while setpoints stream, bytewise INT32 parameters."""
+
+    def __init__(self, port: int) -> None:
+        from pymavlink import mavutil
+
+        self.m = mavutil
+        self.conn = mavutil.mavlink_connection(f"udpout:127.0.0.1:{port}", source_system=1, source_component=1, dialect="common")
+        self.ready = False
+        self.armed = False
+        self.custom_mode = mb.px4_custom_mode(4, 3)
+        self.pos_ned = [0.0, 0.0, 0.0]
+        self.last_setpoint = 0.0
+        self.setpoints = 0
+        self.last_sp = None
+        self.params = {"COM_OF_LOSS_T": (1.0, 9), "COM_OBL_RC_ACT": (0, 6)}
+        self.heartbeats_from_gcs = 0
+        self.stop = threading.Event()
+        self.t = threading.Thread(target=self._run, daemon=True)
+        self.t.start()
+
+    def _param_raw(self, name):
+        v, t = self.params[name]
+        return struct.unpack("<f", struct.pack("<i", int(v)))[0] if t == 6 else float(v)
+
+    def _run(self):
+        mav = self.conn.mav
+        next_hb = 0.0
+        while not self.stop.is_set():
+            now = time.monotonic()
+            if now >= next_hb:
+                base = 1 | (128 if self.armed else 0)
+                mav.heartbeat_send(2, 12, base, self.custom_mode, 4)
+                mav.local_position_ned_send(0, *self.pos_ned, 0.0, 0.0, 0.0)
+                mav.attitude_quaternion_send(0, 1.0, 0.0, 0.0, 0.0, 0, 0, 0)
+                mav.extended_sys_state_send(0, 1 if not self.armed else 2)
+                next_hb = now + 0.05
+            msg = self.conn.recv_match(blocking=True, timeout=0.02)
+            if msg is None:
+                continue
+            t = msg.get_type()
+            if t == "HEARTBEAT" and msg.type == 6:
+                self.heartbeats_from_gcs += 1
+            elif t == "SET_POSITION_TARGET_LOCAL_NED":
+                self.last_setpoint = time.monotonic()
+                self.setpoints += 1
+                self.last_sp = msg
+                if self.armed and not (msg.type_mask & 7):
+                    self.pos_ned = [msg.x, msg.y, msg.z]
+            elif t == "PARAM_REQUEST_READ":
+                name = msg.param_id
+                mav.param_value_send(name.encode(), self._param_raw(name), self.params[name][1], len(self.params), 0)
+            elif t == "PARAM_SET":
+                name = msg.param_id
+                v = struct.unpack("<i", struct.pack("<f", msg.param_value))[0] if msg.param_type == 6 else msg.param_value
+                self.params[name] = (v, self.params[name][1])
+                mav.param_value_send(name.encode(), self._param_raw(name), self.params[name][1], len(self.params), 0)
+            elif t == "COMMAND_LONG":
+                self._command(msg)
+
+    def _command(self, msg):
+        mav = self.conn.mav
+        if msg.command == 400:
+            if msg.param1 == 1 and not self.ready:
+                text = "Arming denied: Resolve system health failures first, the estimator has no position"
+                for i in range(0, len(text), 50):
+                    mav.statustext_send(3, text[i : i + 50].encode(), 7, i // 50)
+                mav.command_ack_send(400, 1)
+                return
+            self.armed = msg.param1 == 1
+            mav.command_ack_send(400, 0)
+        elif msg.command == 176:
+            streaming = time.monotonic() - self.last_setpoint < 0.5
+            if not streaming:
+                mav.command_ack_send(176, 2)
+                return
+            self.custom_mode = mb.px4_custom_mode(int(msg.param2), int(msg.param3))
+            mav.command_ack_send(176, 0)
+            mav.command_ack_send(176, 0)  # PX4 may acknowledge a mode change twice
+        elif msg.command == 21:
+            self.custom_mode = mb.px4_custom_mode(4, 6)
+            mav.command_ack_send(21, 0)
+
+    def close(self):
+        self.stop.set()
+        self.t.join(2)
+        self.conn.close()
+
+
+@pytest.fixture
+def fake():
+    port = free_udp_port()
+    peer = FakePX4(port)
+    bridge = mb.MavlinkBridge(f"udpin:127.0.0.1:{port}", settings=mb.BridgeSettings(command_timeout_s=0.5))
+    try:
+        bridge.connect(timeout_s=5.0)
+        yield peer, bridge
+    finally:
+        bridge.close()
+        peer.close()
+
+
+def test_connect_reads_and_sets_offboard_loss_action(fake):
+    peer, bridge = fake
+    assert bridge.offboard_loss.timeout_s == pytest.approx(1.0)
+    assert bridge.offboard_loss.action == mb.COM_OBL_RC_ACT_HOLD
+    assert bridge.offboard_loss.changed_to_hold
+    assert peer.params["COM_OBL_RC_ACT"][0] == 5  # bytewise decoded by the peer
+
+
+def test_gcs_heartbeat_and_setpoint_stream_before_arming(fake):
+    peer, bridge = fake
+    assert wait_for(lambda: peer.heartbeats_from_gcs >= 1 and peer.setpoints >= 10, 3.0)
+    assert not bridge.armed  # streaming happened with the vehicle disarmed
+
+
+def test_arm_refused_with_reassembled_reason(fake):
+    peer, bridge = fake
+    with pytest.raises(CommandDenied) as ei:
+        bridge.arm()
+    assert ei.value.command == "arm"
+    assert ei.value.result == "TEMPORARILY_REJECTED"
+    assert ei.value.reason == "Arming denied: Resolve system health failures first, the estimator has no position"
+    assert "estimator" in bridge.state().status_text
+
+
+def test_offboard_refused_without_stream_then_accepted_with_doubled_ack(fake):
+    peer, bridge = fake
+    bridge.set_streaming(False)
+    time.sleep(0.6)
+    with pytest.raises(CommandDenied) as ei:
+        bridge.set_offboard()
+    assert ei.value.command == "set_offboard"
+    bridge.set_streaming(True)
+    time.sleep(0.2)
+    bridge.set_offboard()
+    assert bridge.mode() == "OFFBOARD"
+    peer.ready = True
+    bridge.arm()  # the second, late ack of the mode change must not be taken for this one
+    assert bridge.armed
+
+
+def test_position_setpoint_in_ned_and_state_in_enu(fake):
+    peer, bridge = fake
+    peer.ready = True
+    bridge.set_offboard()
+    bridge.arm()
+    bridge.set_position_target((1.0, 2.0, 3.0), math.pi / 2)  # map: east 1, north 2, up 3, facing north
+    assert wait_for(lambda: peer.last_sp is not None and peer.last_sp.x == pytest.approx(2.0), 2.0)
+    sp = peer.last_sp
+    assert (sp.x, sp.y, sp.z) == pytest.approx((2.0, 1.0, -3.0))
+    assert sp.yaw == pytest.approx(0.0, abs=1e-6)
+    assert wait_for(lambda: bridge.state().position_m == pytest.approx((1.0, 2.0, 3.0)), 2.0)
+    s = bridge.state()
+    assert s.armed and s.connected and s.mode == "OFFBOARD" and not s.landed
+
+
+def test_max_speed_limits_the_streamed_carrot(fake):
+    peer, bridge = fake
+    peer.ready = True
+    bridge.set_offboard()
+    bridge.arm()
+    bridge.set_position_target((0.0, 0.0, 2.0), 0.0, max_speed_m_s=0.5)
+    time.sleep(0.4)
+    sp = peer.last_sp
+    up = -sp.z
+    assert 0.0 < up < 1.0  # moving towards 2 m, not jumped there
+    assert sp.vz == pytest.approx(-0.5)  # velocity feed-forward, NED
+
+
+def test_velocity_setpoint(fake):
+    peer, bridge = fake
+    bridge.set_velocity_target((0.0, 0.0, -0.3), None)
+    assert wait_for(lambda: peer.last_sp is not None and peer.last_sp.vz == pytest.approx(0.3), 2.0)
+    assert peer.last_sp.type_mask & 7 == 7  # position ignored
+    assert peer.last_sp.type_mask & 1024  # yaw ignored
+
+
+def test_land_switches_mode(fake):
+    peer, bridge = fake
+    bridge.land()
+    assert wait_for(lambda: bridge.mode() == "AUTO.LAND", 2.0)
+
+
+def test_heartbeat_loss_is_reported(fake):
+    peer, bridge = fake
+    peer.close()
+    assert wait_for(lambda: bridge.heartbeat_age_s() > 0.5, 2.0)
+    assert bridge.state().heartbeat_age_s > 0.5
+
+
+def test_command_without_ack_times_out(fake):
+    peer, bridge = fake
+    peer.close()
+    with pytest.raises(VehicleTimeout, match="arm"):
+        bridge.arm()
+
+
+# ---------------------------------------------------------------------------------------------
+# Against the simulator's PX4-like vehicle over real UDP
+# ---------------------------------------------------------------------------------------------
