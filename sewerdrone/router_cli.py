@@ -16,7 +16,12 @@ def configure(parser: argparse.ArgumentParser) -> None:
         "--listen", action="append", default=None, metavar="ENDPOINT",
         help="endpoint to listen on (repeatable; default tcp/0.0.0.0:7447)",
     )
-    parser.add_argument("--config", default=None, help="a Zenoh JSON5 config file (TLS, access control)")
+    parser.add_argument("--config", default=None, help="a Zenoh JSON5 config file of your own")
+    parser.add_argument("--tls-dir", default=None, metavar="DIR",
+                        help="mutual TLS + access control with the certificates in DIR (ca.pem, router.pem/.key)")
+    parser.add_argument("--make-certs", default=None, metavar="DIR",
+                        help="write a private CA and router/groundstation/drone certificates into DIR and exit")
+    parser.add_argument("--host", action="append", default=None, help="--make-certs: host names/IPs for the certificates")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -24,8 +29,25 @@ def run(args: argparse.Namespace) -> int:
 
     from sewerdrone.link import run_router
 
-    listen = args.listen or ["tcp/0.0.0.0:7447"]
-    if args.config:
+    from sewerdrone.errors import SewerdroneError
+
+    if args.make_certs:
+        from sewerdrone.secure import make_dev_certificates
+
+        hosts = tuple(args.host or ("localhost", "127.0.0.1"))
+        out = make_dev_certificates(args.make_certs, hosts=hosts)
+        log.info("wrote a CA and router/groundstation/drone certificates for %s into %s", ", ".join(hosts), out)
+        return 0
+    listen = args.listen or (["tls/0.0.0.0:7447"] if args.tls_dir else ["tcp/0.0.0.0:7447"])
+    if args.tls_dir:
+        from sewerdrone.secure import open_secure_router
+
+        try:
+            session = open_secure_router(args.tls_dir, listen)
+        except SewerdroneError as exc:
+            log.error("%s", exc)
+            return 2
+    elif args.config:
         try:
             cfg = zenoh.Config.from_file(args.config)
         except zenoh.ZError as exc:

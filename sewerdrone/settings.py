@@ -77,7 +77,8 @@ class LinkSettings:
     @classmethod
     def from_env(cls, **overrides: Any) -> "LinkSettings":
         """Defaults, then ``SEWERDRONE_DRONE_ID``, ``SEWERDRONE_ZENOH_MODE``, ``SEWERDRONE_ZENOH_CONNECT``,
-        ``SEWERDRONE_ZENOH_LISTEN`` (comma-separated), then ``overrides`` (None values are skipped)."""
+        ``SEWERDRONE_ZENOH_LISTEN`` (comma-separated), ``SEWERDRONE_TLS_DIR`` + ``SEWERDRONE_TLS_NAME`` (mutual
+        TLS with that role's certificate, docs/deployment.md), then ``overrides`` (None values are skipped)."""
         values: dict[str, Any] = {}
         env = os.environ
         if env.get("SEWERDRONE_DRONE_ID"):
@@ -87,6 +88,10 @@ class LinkSettings:
         for var, name in (("SEWERDRONE_ZENOH_CONNECT", "connect"), ("SEWERDRONE_ZENOH_LISTEN", "listen")):
             if var in env:
                 values[name] = tuple(e.strip() for e in env[var].split(",") if e.strip())
+        if env.get("SEWERDRONE_TLS_DIR"):
+            from sewerdrone.secure import client_tls_config
+
+            values["extra_config"] = client_tls_config(env["SEWERDRONE_TLS_DIR"], env.get("SEWERDRONE_TLS_NAME", "drone"))
         values.update({k: v for k, v in overrides.items() if v is not None})
         for name in ("listen", "connect"):
             if name in values and not isinstance(values[name], tuple):
