@@ -290,6 +290,7 @@ class IntervalCenter:
     accepted: bool
     reason: str
     point_m: Vec3 | None = None
+    free_fraction: float = 0.0  # fraction of the image free in the accumulated, dilated mask
 
 
 @dataclass(frozen=True)
@@ -306,6 +307,7 @@ class DescentPlan:
     invalid_fraction: float
     floor_distance_m: float | None = None
     processing_ms: float = 0.0
+    at_bottom: bool = False  # within the set height above the floor: hover (AT_BOTTOM)
 
 
 @dataclass(frozen=True)
