@@ -1,0 +1,777 @@
+"""AAMED: arc adjacency matrix-based fast ellipse detection (Meng, Li et al., IEEE TIP 2020), our own
+numpy implementation (thesis §4.2.2.2 steps 1–5).
+
+Stages (the paper's section in brackets):
+
+1. Arc extraction [III-A]: Gaussian blur, Canny with adaptive thresholds, non-branching edge chains
+   (OpenCV's ``findContours`` split into runs of first-visited pixels), Douglas–Peucker polygons, and arc
+   segmentation by convexity and curvature: a DP vertex continues an arc when the next segment turns the
+   same way as the arc by at most θ_fsa and their lengths differ by at most a factor λ.
+2. Arc adjacency matrix [III-B]: every arc is oriented so that it turns counter-clockwise (in the image's
+   x-right/y-down frame, positive cross product); arc ``j`` is adjacent after arc ``i`` when ``j``'s start
+   is within ``gap_px`` of ``i``'s end (scipy ``cKDTree`` over arc ends), the pair meets the region
+   constraint (each arc lies on the inner side of the other's chord and of its end tangents) and the
+   curvature constraint (the turn across the junction is convex and bounded).
+3. Candidates [III-C]: posterior/anterior arc search walks the adjacency from every arc in both
+   directions; bidirectional combination verification checks every new arc against every arc of the
+   combination (not only its neighbour) before the combination is kept.
+4. Fitting [III-D]: each edge pixel carries prefix sums of the 15 moments ``x^p y^q`` (p + q ≤ 4) of the
+   conic design vector ``[x², xy, y², x, y, 1]``, so the 6×6 scatter matrix of any arc or combination is
+   a sum of differences of two prefix rows; all candidates are then fitted at once by the direct
+   least-squares ellipse fit (Fitzgibbon et al., in the numerically stable form of Halíř and Flusser).
+5. Validation [III-E]: up to 360 samples on each fitted ellipse; a sample scores 0.5 when no edge pixel
+   is within 1 px (location index), else ``|1 − (2/π)·acos|cos ∠(gradient, ellipse normal)||`` (gradient
+   index); samples are weighted by ``m/(m² cos²φ + sin²φ)``, ``m = max(b/a, 0.4)`` (weight index);
+   ellipses with too small a minor axis or axis ratio are refused first (shape index). Accept when the
+   weighted mean over the samples inside the image exceeds ``T_val`` = 0.77.
+6. Clustering: near-identical ellipses (centre, axes, angle) are merged; the higher score stays.
+
+Coordinates: ``x`` = column (right), ``y`` = row (down), pixels; angles in radians from +x towards +y.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, fields, replace
+
+import numpy as np
+
+from onboard.detection.result import EllipseResult, check_gray, normalize_ellipse
+from sewerdrone.messages import Ellipse
+
+__all__ = ["AamedParams", "detect_ellipses"]
+
+
+@dataclass(frozen=True)
+class AamedParams:
+    """Tunables of AAMED; the first three are the paper's defaults used by all its demos.
+
+    Attributes
+    ----------
+    theta_fsa_rad : float
+        Largest turn between two consecutive DP segments of one arc (θ_fsa).
+    length_ratio : float
+        Largest length ratio of two consecutive DP segments of one arc (λ).
+    t_val : float
+        Validation threshold on the score.
+    blur_ksize, blur_sigma : int, float
+        Gaussian smoothing.
+    canny_percentile, canny_low_ratio, canny_min_high : float
+        Adaptive Canny: high threshold at this percentile of the |dx|+|dy| histogram (64 bins on a
+        1/10-size copy), low = ratio × high; the high threshold never goes below ``canny_min_high``.
+    dp_epsilon_px : float
+        Douglas–Peucker tolerance.
+    min_chain_px : float
+        Edge chains with fewer pixels are noise (2·θ_fsa / (1 − cos(θ_fsa/2)) ≈ 15.6 with the defaults).
+    gap_px : float
+        Largest gap between the end of one arc and the start of the next in one combination.
+    tangent_tol_rad : float
+        Slack of the region and curvature constraints (DP segment directions are not tangents).
+    max_join_turn_rad : float
+        Largest turn from one arc's end direction to the next arc's start direction.
+    max_arcs : int
+        Most arcs in one combination.
+    min_single_turn_rad : float
+        A single arc is a candidate by itself when it turns at least this much.
+    max_candidates : int
+        Bound on the combinations fitted per image (keeps the worst case bounded).
+    fit_tol_px : float
+        Largest mean distance of a combination's DP vertices from its fitted ellipse.
+    min_semi_minor_px, max_semi_major_px, min_axis_ratio : float
+        Shape index: plausible sizes and b/a.
+    max_samples : int
+        Validation samples per ellipse (fewer on small ellipses: about one per pixel of perimeter).
+    cluster_center_frac, cluster_axis_frac, cluster_angle_rad : float
+        Two ellipses are duplicates when centres and axes differ by less than these fractions of the
+        axes (at least 2 px) and the angles by less than ``cluster_angle_rad`` (ignored for near circles).
+    """
+
+    theta_fsa_rad: float = math.pi / 3
+    length_ratio: float = 3.4
+    t_val: float = 0.77
+    blur_ksize: int = 7
+    blur_sigma: float = 0.75
+    canny_percentile: float = 0.7
+    canny_low_ratio: float = 0.4
+    canny_min_high: float = 30.0
+    dp_epsilon_px: float = 1.0
+    min_chain_px: float = 2 * (math.pi / 3) / (1 - math.cos(math.pi / 6))
+    gap_px: float = 30.0
+    tangent_tol_rad: float = 0.35
+    max_join_turn_rad: float = 2.0
+    max_arcs: int = 6
+    min_single_turn_rad: float = math.pi / 2  # also the least total turn of a combination
+    max_candidates: int = 3000
+    fit_tol_px: float = 1.5
+    min_semi_minor_px: float = 4.0
+    max_semi_major_px: float = 2000.0
+    min_axis_ratio: float = 0.1
+    max_samples: int = 360
+    cluster_center_frac: float = 0.1
+    cluster_axis_frac: float = 0.1
+    cluster_angle_rad: float = 0.2
+
+    def __post_init__(self) -> None:
+        if not (0 < self.theta_fsa_rad < math.pi / 2 + 1e-9):
+            raise ValueError(f"theta_fsa_rad must be in (0, π/2], got {self.theta_fsa_rad}")
+        if self.length_ratio < 1:
+            raise ValueError(f"length_ratio must be ≥ 1, got {self.length_ratio}")
+        if not (0 < self.t_val < 1):
+            raise ValueError(f"t_val must be in (0, 1), got {self.t_val}")
+        if self.blur_ksize < 1 or self.blur_ksize % 2 == 0:
+            raise ValueError(f"blur_ksize must be odd and ≥ 1, got {self.blur_ksize}")
+        if not (0 < self.canny_percentile < 1):
+            raise ValueError(f"canny_percentile must be in (0, 1), got {self.canny_percentile}")
+        if self.dp_epsilon_px <= 0:
+            raise ValueError(f"dp_epsilon_px must be positive, got {self.dp_epsilon_px}")
+        if self.max_arcs < 1:
+            raise ValueError(f"max_arcs must be ≥ 1, got {self.max_arcs}")
+        if self.max_samples < 8:
+            raise ValueError(f"max_samples must be ≥ 8, got {self.max_samples}")
+
+
+# Monomials x^p y^q with p + q ≤ 4, and where each entry of the 6×6 scatter matrix of
+# D = [x², xy, y², x, y, 1] finds its moment.
+_D_POW = ((2, 0), (1, 1), (0, 2), (1, 0), (0, 1), (0, 0))
+_MONO = [(p, q) for p in range(5) for q in range(5) if p + q <= 4]
+_MONO_INDEX = {m: i for i, m in enumerate(_MONO)}
+_S_INDEX = np.array(
+    [[_MONO_INDEX[(a[0] + b[0], a[1] + b[1])] for b in _D_POW] for a in _D_POW], dtype=np.intp
+)
+_CHORD_TOL_PX = 2.0  # slack of the chord-side test (pixel quantisation of arc ends)
+_C1_INV = np.array([[0.0, 0.0, 0.5], [0.0, -1.0, 0.0], [0.5, 0.0, 0.0]])
+
+
+def detect_ellipses(gray: np.ndarray, params: AamedParams | None = None, **overrides) -> EllipseResult:
+    """Detect ellipses in a grayscale image with AAMED.
+
+    Parameters
+    ----------
+    gray : (H, W) uint8
+        Grayscale (undistorted) image.
+    params : AamedParams, optional
+        Tunables; keyword ``overrides`` replace single fields (``detect_ellipses(g, t_val=0.8)``).
+
+    Returns
+    -------
+    EllipseResult
+        Ellipses (``sewerdrone.messages.Ellipse``: centre x right / y down in px, semi-axes a ≥ b,
+        angle in radians, score in [0, 1]) by decreasing score; falsy with the reason when none.
+    """
+    gray = check_gray(gray)
+    p = params if params is not None else AamedParams()
+    if overrides:
+        names = {f.name for f in fields(AamedParams)}
+        unknown = sorted(set(overrides) - names)
+        if unknown:
+            raise ValueError(f"unknown AAMED parameter(s) {unknown}; known: {sorted(names)}")
+        p = replace(p, **overrides)
+    return _Detector(gray, p).run()
+
+
+class _Detector:
+    """One run of AAMED on one image (the stages share the image's arrays)."""
+
+    def __init__(self, gray: np.ndarray, p: AamedParams) -> None:
+        self.gray = gray
+        self.p = p
+        self.h, self.w = gray.shape
+        self.timings: dict[str, float] = {}
+
+    # -- 1. arc extraction -------------------------------------------------------------------
+
+    def _edges(self) -> None:
+        import cv2
+
+        p = self.p
+        blur = cv2.GaussianBlur(self.gray, (p.blur_ksize, p.blur_ksize), p.blur_sigma)
+        small = cv2.resize(blur, (max(self.w // 10, 8), max(self.h // 10, 8)), interpolation=cv2.INTER_AREA)
+        dx = cv2.Sobel(small, cv2.CV_16S, 1, 0)
+        dy = cv2.Sobel(small, cv2.CV_16S, 0, 1)
+        mag = np.abs(dx.astype(np.int32)) + np.abs(dy.astype(np.int32))
+        top = int(mag.max())
+        if top <= 0:
+            high = float(p.canny_min_high)
+        else:
+            # 64-bin histogram of |dx|+|dy| scaled to 0–255; high threshold at the percentile bin.
+            hist = np.bincount(np.minimum(mag.ravel() * 64 // (top + 1), 63), minlength=64)
+            cdf = np.cumsum(hist) / hist.sum()
+            k = int(np.searchsorted(cdf, p.canny_percentile))
+            high = max((k + 1) / 64.0 * top, float(p.canny_min_high))
+        low = p.canny_low_ratio * high
+        self.canny_high = high
+        self.blur = blur
+        self.edges = cv2.Canny(blur, low, high, L2gradient=False)
+
+    def _chains(self) -> bool:
+        import cv2
+
+        contours, _ = cv2.findContours(self.edges, cv2.RETR_LIST, cv2.CHAIN_APPROX_NONE)
+        contours = [c for c in contours if len(c) >= self.p.min_chain_px]
+        if not contours:
+            return False
+        lens = np.fromiter((len(c) for c in contours), dtype=np.intp, count=len(contours))
+        pts = np.concatenate(contours).reshape(-1, 2)
+        cid = np.repeat(np.arange(len(contours)), lens)
+        # findContours walks an open chain out and back: keep each pixel at its first visit only, and
+        # cut the walk wherever it revisits pixels, so every run is a non-branching chain.
+        lin = pts[:, 1].astype(np.int64) * self.w + pts[:, 0]
+        order = np.arange(len(lin), dtype=np.int32)
+        first_img = np.empty(self.h * self.w, dtype=np.int32)
+        # Assigning in reverse order leaves each pixel's first visit (numpy writes repeated indices in
+        # order, the last one staying).
+        first_img[lin[::-1]] = order[::-1]
+        keep = first_img[lin] == order
+        start = keep.copy()
+        start[1:] &= ~keep[:-1] | (cid[1:] != cid[:-1])
+        run = np.cumsum(start) - 1
+        run_kept = run[keep]
+        pts_k = pts[keep]
+        n_run = int(run_kept[-1]) + 1 if len(run_kept) else 0
+        run_len = np.bincount(run_kept, minlength=n_run)
+        good_run = run_len >= self.p.min_chain_px
+        sel = good_run[run_kept]
+        if not sel.any():
+            return False
+        self.P = pts_k[sel].astype(np.int32)
+        run_sel = run_kept[sel]
+        bounds = np.flatnonzero(np.r_[True, run_sel[1:] != run_sel[:-1]])
+        self.chain_lo = bounds
+        self.chain_hi = np.r_[bounds[1:], len(run_sel)]  # exclusive
+        return True
+
+    def _polygons(self) -> None:
+        import cv2
+
+        P = self.P
+        idx_img = np.full((self.h, self.w), -1, dtype=np.int32)
+        idx_img[P[:, 1], P[:, 0]] = np.arange(len(P), dtype=np.int32)
+        eps = self.p.dp_epsilon_px
+        P3 = P.reshape(-1, 1, 2)
+        verts = [
+            cv2.approxPolyDP(P3[lo:hi], eps, False)
+            for lo, hi in zip(self.chain_lo.tolist(), self.chain_hi.tolist())
+        ]
+        nv = np.fromiter((len(v) for v in verts), dtype=np.intp, count=len(verts))
+        V = np.concatenate(verts).reshape(-1, 2)
+        self.V_idx = idx_img[V[:, 1], V[:, 0]].astype(np.intp)
+        self.V_chain = np.repeat(np.arange(len(verts), dtype=np.int32), nv)
+
+    def _arcs(self) -> bool:
+        p = self.p
+        P = self.P.astype(np.float64)
+        vi, vc = self.V_idx, self.V_chain
+        # Segments between consecutive DP vertices of the same chain.
+        seg_ok = vc[1:] == vc[:-1]
+        seg_from = np.flatnonzero(seg_ok)
+        if len(seg_from) < 2:
+            return False
+        a = P[vi[seg_from]]
+        b = P[vi[seg_from + 1]]
+        vec = b - a
+        length = np.hypot(vec[:, 0], vec[:, 1])
+        sch = vc[seg_from]
+        # Junction j joins segment j and segment j + 1 (same chain, sharing a vertex).
+        jn_ok = (sch[1:] == sch[:-1]) & (seg_from[1:] == seg_from[:-1] + 1)
+        v0, v1 = vec[:-1], vec[1:]
+        cross = v0[:, 0] * v1[:, 1] - v0[:, 1] * v1[:, 0]
+        dot = (v0 * v1).sum(axis=1)
+        phi = np.arctan2(cross, dot)
+        l0, l1 = length[:-1], length[1:]
+        ratio = np.maximum(l0, l1) / np.maximum(np.minimum(l0, l1), 1e-9)
+        hard = ~jn_ok | (np.abs(phi) > p.theta_fsa_rad) | (ratio > p.length_ratio)
+        # Convexity: a turn against the arc's running sign (the last clear turn since the last hard
+        # break) ends the arc. Tiny turns (DP noise on nearly straight runs) carry no sign.
+        sgn = np.where(np.abs(phi) >= 0.02, np.sign(phi), 0.0)
+        sgn[hard] = 0.0
+        nj = len(phi)
+        hard_run = np.cumsum(hard) - hard  # junctions after the k-th hard break share a run id
+        pos = np.where(sgn != 0, np.arange(nj), -1)
+        last = np.maximum.accumulate(np.r_[-1, pos[:-1]]) if nj else pos
+        prev_sgn = np.where(last >= 0, sgn[np.maximum(last, 0)], 0.0)
+        same_run = (last >= 0) & (hard_run[np.maximum(last, 0)] == hard_run)
+        conflict = same_run & (sgn != 0) & (prev_sgn != 0) & (sgn != prev_sgn)
+        brk = hard | conflict
+        # Arcs are runs of segments between breaks.
+        start = np.r_[True, brk]
+        arc_first = np.flatnonzero(start)
+        arc_last = np.r_[arc_first[1:] - 1, len(seg_from) - 1]
+        nseg = arc_last - arc_first + 1
+        good = nseg >= 2
+        arc_first, arc_last = arc_first[good], arc_last[good]
+        if len(arc_first) == 0:
+            return False
+        cphi = np.r_[0.0, np.cumsum(np.where(jn_ok, phi, 0.0))]
+        turn = cphi[arc_last] - cphi[arc_first]  # sum of φ over junctions first..last-1
+        keep = np.abs(turn) > 0.05
+        arc_first, arc_last, turn = arc_first[keep], arc_last[keep], turn[keep]
+        if len(arc_first) == 0:
+            return False
+        # Point ranges [lo, hi] of each arc in P, and its DP vertices [vlo, vhi] in V.
+        vlo = seg_from[arc_first]
+        vhi = seg_from[arc_last] + 1
+        self.arc_lo = vi[vlo]
+        self.arc_hi = vi[vhi]
+        self.arc_vlo, self.arc_vhi = vlo, vhi
+        ds = vec[arc_first] / np.maximum(length[arc_first], 1e-9)[:, None]
+        de = vec[arc_last] / np.maximum(length[arc_last], 1e-9)[:, None]
+        S = P[self.arc_lo]
+        E = P[self.arc_hi]
+        neg = turn < 0
+        # Orient every arc to turn with a positive cross product.
+        S2 = np.where(neg[:, None], E, S)
+        E2 = np.where(neg[:, None], S, E)
+        ds2 = np.where(neg[:, None], -de, ds)
+        de2 = np.where(neg[:, None], -ds, de)
+        self.S, self.E, self.ds, self.de = S2, E2, ds2, de2
+        self.turn = np.abs(turn)
+        return True
+
+    # -- 2. arc adjacency matrix -------------------------------------------------------------
+
+    def _adjacency(self) -> None:
+        from scipy.spatial import cKDTree
+
+        p = self.p
+        n = len(self.S)
+        S, E, ds, de = self.S, self.E, self.ds, self.de
+        tree_s = cKDTree(S)
+        tree_e = cKDTree(E)
+        pairs = tree_e.sparse_distance_matrix(tree_s, p.gap_px, output_type="ndarray")
+        i = pairs["i"].astype(np.intp)
+        j = pairs["j"].astype(np.intp)
+        gap = pairs["v"]
+        ok = i != j
+        i, j, gap = i[ok], j[ok], gap[ok]
+        # Pairs found with distance 0 are missing from sparse_distance_matrix: add touching ends.
+        if n:
+            key_e = {}
+            for k, (x, y) in enumerate(map(tuple, E.tolist())):
+                key_e.setdefault((x, y), []).append(k)
+            extra_i, extra_j = [], []
+            for k, xy in enumerate(map(tuple, S.tolist())):
+                for m in key_e.get(xy, ()):
+                    if m != k:
+                        extra_i.append(m)
+                        extra_j.append(k)
+            if extra_i:
+                i = np.r_[i, extra_i].astype(np.intp)
+                j = np.r_[j, extra_j].astype(np.intp)
+                gap = np.r_[gap, np.zeros(len(extra_i))]
+                _, u = np.unique(i * n + j, return_index=True)
+                i, j, gap = i[u], j[u], gap[u]
+        ok = self._pair_ok(i, j, gap)
+        i, j, gap = i[ok], j[ok], gap[ok]
+        order = np.lexsort((gap, i))
+        i, j = i[order], j[order]
+        succ: list[list[int]] = [[] for _ in range(n)]
+        pred: list[list[int]] = [[] for _ in range(n)]
+        for a, b in zip(i.tolist(), j.tolist()):
+            succ[a].append(b)
+            pred[b].append(a)
+        self.succ, self.pred = succ, pred
+        self.n_adjacent = len(i)
+
+    def _pair_ok(self, i: np.ndarray, j: np.ndarray, gap: np.ndarray) -> np.ndarray:
+        """Region and curvature constraints for ``j`` following ``i`` (vectorised over pairs)."""
+        p = self.p
+        S, E, ds, de = self.S, self.E, self.ds, self.de
+        sin_tol = math.sin(p.tangent_tol_rad)
+        ok = self._region_ok(i, j) & self._region_ok(j, i)
+        # Curvature: the junction turns the arcs' way (convex) and by a bounded angle.
+        c = de[i, 0] * ds[j, 1] - de[i, 1] * ds[j, 0]
+        d = (de[i] * ds[j]).sum(axis=1)
+        psi = np.arctan2(c, d)
+        ok &= (psi >= -p.tangent_tol_rad) & (psi <= p.max_join_turn_rad)
+        g = S[j] - E[i]
+        gn = np.maximum(np.hypot(g[:, 0], g[:, 1]), 1e-9)
+        cg = (de[i, 0] * g[:, 1] - de[i, 1] * g[:, 0]) / gn
+        ok &= (gap < 3.0) | (cg >= -sin_tol)
+        ok &= self.turn[i] + self.turn[j] + np.maximum(psi, 0) <= 2 * math.pi + p.tangent_tol_rad
+        return ok
+
+    def _region_ok(self, i: np.ndarray, j: np.ndarray) -> np.ndarray:
+        """Arc ``j``'s ends lie on the inner side of arc ``i``'s chord and of its two end tangents."""
+        p = self.p
+        S, E, ds, de = self.S, self.E, self.ds, self.de
+        tol_px = _CHORD_TOL_PX
+        sin_tol = math.sin(p.tangent_tol_rad)
+        ch = E[i] - S[i]
+        chn = np.maximum(np.hypot(ch[:, 0], ch[:, 1]), 1e-9)
+        ok = np.ones(len(i), dtype=bool)
+        for X in (S[j], E[j]):
+            r = X - S[i]
+            ok &= (ch[:, 0] * r[:, 1] - ch[:, 1] * r[:, 0]) / chn >= -tol_px
+            for T, Q in ((de[i], E[i]), (ds[i], S[i])):
+                r = X - Q
+                rn = np.hypot(r[:, 0], r[:, 1])
+                cr = T[:, 0] * r[:, 1] - T[:, 1] * r[:, 0]
+                ok &= (rn < 3.0) | (cr >= -sin_tol * rn)
+        return ok
+
+    # -- 3. candidates: posterior/anterior arc search with bidirectional verification ------
+
+    def _candidates(self) -> list[tuple[int, ...]]:
+        p = self.p
+        n = len(self.S)
+        memo: dict[tuple[int, int], bool] = {}
+        Sx, Sy = self.S[:, 0].tolist(), self.S[:, 1].tolist()
+        Ex, Ey = self.E[:, 0].tolist(), self.E[:, 1].tolist()
+        dsx, dsy = self.ds[:, 0].tolist(), self.ds[:, 1].tolist()
+        dex, dey = self.de[:, 0].tolist(), self.de[:, 1].tolist()
+        sin_tol = math.sin(p.tangent_tol_rad)
+        hypot = math.hypot
+
+        def region(i: int, j: int) -> bool:
+            # Scalar twin of _region_ok (pure Python is faster than numpy on one pair).
+            cx, cy = Ex[i] - Sx[i], Ey[i] - Sy[i]
+            cn = hypot(cx, cy) or 1e-9
+            for X, Y in ((Sx[j], Sy[j]), (Ex[j], Ey[j])):
+                if (cx * (Y - Sy[i]) - cy * (X - Sx[i])) / cn < -_CHORD_TOL_PX:
+                    return False
+                rx, ry = X - Ex[i], Y - Ey[i]
+                rn = hypot(rx, ry)
+                if rn >= 3.0 and dex[i] * ry - dey[i] * rx < -sin_tol * rn:
+                    return False
+                rx, ry = X - Sx[i], Y - Sy[i]
+                rn = hypot(rx, ry)
+                if rn >= 3.0 and dsx[i] * ry - dsy[i] * rx < -sin_tol * rn:
+                    return False
+            return True
+
+        def compat(a: int, b: int) -> bool:
+            k = (a, b) if a < b else (b, a)
+            v = memo.get(k)
+            if v is None:
+                v = region(a, b) and region(b, a)
+                memo[k] = v
+            return v
+
+        turn = self.turn.tolist()
+        seen: set[frozenset] = set()
+        out: list[tuple[int, ...]] = []
+        limit = p.max_candidates
+        max_turn = 2 * math.pi + p.tangent_tol_rad
+
+        def emit(group: list[int], total: float) -> None:
+            if total < p.min_single_turn_rad:
+                return  # too flat a combination to pin down an ellipse
+            key = frozenset(group)
+            if key not in seen:
+                seen.add(key)
+                out.append(tuple(group))
+
+        def grow(group: list[int], total: float, forward: bool) -> None:
+            if len(out) >= limit:
+                return
+            if len(group) >= 2:
+                emit(group, total)
+            if len(group) >= p.max_arcs:
+                return
+            end = group[-1] if forward else group[0]
+            nxt = self.succ[end] if forward else self.pred[end]
+            for c in nxt:
+                if c in group:
+                    continue
+                t = total + turn[c]
+                if t > max_turn:
+                    continue
+                # Bidirectional verification: the new arc against every arc already in the group.
+                if not all(compat(c, g) for g in group):
+                    continue
+                grow(group + [c] if forward else [c] + group, t, forward)
+                if len(out) >= limit:
+                    return
+            # Anterior search continues from the posterior search's result (paths through the root).
+            if forward and len(group) >= 1 and group[0] == root[0]:
+                for c in self.pred[group[0]]:
+                    if c in group:
+                        continue
+                    t = total + turn[c]
+                    if t > max_turn or not all(compat(c, g) for g in group):
+                        continue
+                    grow([c] + group, t, False)
+
+        root = [0]
+        for a in range(n):
+            if len(out) >= limit:
+                break
+            emit([a], turn[a])
+            if self.succ[a] or self.pred[a]:
+                root[0] = a
+                grow([a], turn[a], True)
+        return out
+
+    # -- 4. fitting with the cumulative matrices ----------------------------------------------
+
+    def _prefix_moments(self) -> None:
+        s = max(self.w, self.h) / 2.0
+        self.norm = (self.w / 2.0, self.h / 2.0, s)
+        x = (self.P[:, 0] - self.norm[0]) / s
+        y = (self.P[:, 1] - self.norm[1]) / s
+        xp = [np.ones_like(x), x, x * x, x * x * x, (x * x) * (x * x)]
+        yp = [np.ones_like(y), y, y * y, y * y * y, (y * y) * (y * y)]
+        m = np.empty((len(x) + 1, len(_MONO)))
+        m[0] = 0.0
+        for k, (pp, qq) in enumerate(_MONO):
+            np.cumsum(xp[pp] * yp[qq], out=m[1:, k])
+        self.cum = m
+
+    def _fit(self, groups: list[tuple[int, ...]]) -> dict[str, np.ndarray]:
+        lens = np.fromiter((len(g) for g in groups), dtype=np.intp, count=len(groups))
+        flat = np.fromiter((a for g in groups for a in g), dtype=np.intp, count=int(lens.sum()))
+        lo, hi = self.arc_lo[flat], self.arc_hi[flat]
+        mom_arc = self.cum[hi + 1] - self.cum[lo]  # prefix-sum difference: the arc's moments
+        starts = np.r_[0, np.cumsum(lens)[:-1]]
+        mom = np.add.reduceat(mom_arc, starts, axis=0)
+        Smat = mom[:, _S_INDEX]  # (K, 6, 6) scatter matrices
+        S1, S2, S3 = Smat[:, :3, :3], Smat[:, :3, 3:], Smat[:, 3:, 3:]
+        reg = 1e-12 * np.trace(S3, axis1=1, axis2=2)[:, None, None] * np.eye(3)
+        T = -np.linalg.solve(S3 + reg, np.transpose(S2, (0, 2, 1)))
+        M = S1 + S2 @ T
+        M = _C1_INV @ M
+        with np.errstate(all="ignore"):
+            w, v = np.linalg.eig(M)
+        v = np.real(v)
+        cond = 4 * v[:, 0, :] * v[:, 2, :] - v[:, 1, :] ** 2  # (K, 3): per eigenvector
+        cond = np.where(np.abs(np.imag(w)) > 1e-9, -np.inf, cond)
+        best = np.argmax(cond, axis=1)
+        ok = cond[np.arange(len(best)), best] > 0
+        a1 = v[np.arange(len(best)), :, best]
+        a2 = np.einsum("kij,kj->ki", T, a1)
+        conic = np.concatenate([a1, a2], axis=1)  # A, B, C, D, E, F in normalised coordinates
+        ell = _conic_to_params(conic, self.norm)
+        ell["ok"] = ok & ell["ok"]
+        ell["group_len"] = lens
+        ell["flat"] = flat
+        ell["starts"] = starts
+        return ell
+
+    def _fit_error(self, ell: dict[str, np.ndarray]) -> np.ndarray:
+        """Mean distance (px) of each combination's DP vertices from its fitted ellipse."""
+        flat, lens = ell["flat"], ell["group_len"]
+        cand_of_arc = np.repeat(np.arange(len(lens)), lens)
+        nv = self.arc_vhi[flat] - self.arc_vlo[flat] + 1
+        cand_of_v = np.repeat(cand_of_arc, nv)
+        offs = np.arange(int(nv.sum())) - np.repeat(np.cumsum(nv) - nv, nv)
+        v_idx = self.V_idx[np.repeat(self.arc_vlo[flat], nv) + offs]
+        pts = self.P[v_idx].astype(np.float64)
+        d = _ellipse_distance(pts, ell, cand_of_v)
+        tot = np.bincount(cand_of_v, weights=d, minlength=len(lens))
+        cnt = np.bincount(cand_of_v, minlength=len(lens))
+        return tot / np.maximum(cnt, 1)
+
+    # -- 5. validation --------------------------------------------------------------------------
+
+    def _validate(self, ell: dict[str, np.ndarray], sel: np.ndarray) -> np.ndarray:
+        import cv2
+
+        p = self.p
+        cx, cy, a, b, th = (ell[k][sel] for k in ("cx", "cy", "a", "b", "angle"))
+        perim = np.pi * (3 * (a + b) - np.sqrt((3 * a + b) * (a + 3 * b)))  # Ramanujan
+        ns = np.clip(np.round(perim), 16, p.max_samples).astype(np.intp)
+        cand = np.repeat(np.arange(len(sel)), ns)
+        k = np.arange(int(ns.sum())) - np.repeat(np.cumsum(ns) - ns, ns)
+        t = 2 * np.pi * k / ns[cand]
+        ct, st = np.cos(t), np.sin(t)
+        c, s = np.cos(th)[cand], np.sin(th)[cand]
+        A, B = a[cand], b[cand]
+        ex, ey = A * ct, B * st
+        x = cx[cand] + c * ex - s * ey
+        y = cy[cand] + s * ex + c * ey
+        # Ellipse normal (gradient of the implicit function): R · (cos t / a, sin t / b).
+        nx0, ny0 = ct / A, st / B
+        nx = c * nx0 - s * ny0
+        ny = s * nx0 + c * ny0
+        m = np.maximum(B / A, 0.4)
+        wgt = m / (m * m * ct * ct + st * st)  # weight index
+        xi = np.rint(x).astype(np.intp)
+        yi = np.rint(y).astype(np.intp)
+        inside = (xi >= 1) & (xi < self.w - 1) & (yi >= 1) & (yi < self.h - 1)
+        if not hasattr(self, "_edge_dil"):
+            self._edge_dil = cv2.dilate(self.edges, np.ones((3, 3), np.uint8))
+            self._blur_f = self.blur.astype(np.float32)
+        xi_c = np.where(inside, xi, 1)
+        yi_c = np.where(inside, yi, 1)
+        near_edge = self._edge_dil[yi_c, xi_c] > 0  # location index
+        bf = self._blur_f
+        gx = bf[yi_c, xi_c + 1] - bf[yi_c, xi_c - 1]
+        gy = bf[yi_c + 1, xi_c] - bf[yi_c - 1, xi_c]
+        gn = np.hypot(gx, gy) * np.hypot(nx, ny)
+        cosang = np.abs(gx * nx + gy * ny) / np.maximum(gn, 1e-9)
+        gi = np.abs(1 - (2 / np.pi) * np.arccos(np.clip(cosang, 0, 1)))  # gradient index
+        score_s = np.where(near_edge, gi, 0.5)
+        w_in = np.where(inside, wgt, 0.0)
+        num = np.bincount(cand, weights=w_in * score_s, minlength=len(sel))
+        den = np.bincount(cand, weights=w_in, minlength=len(sel))
+        frac_in = np.bincount(cand, weights=inside.astype(float), minlength=len(sel)) / ns
+        score = num / np.maximum(den, 1e-9)
+        # An ellipse mostly outside the image cannot be verified.
+        return np.where(frac_in >= 0.25, score, 0.0)
+
+    # -- the pipeline ------------------------------------------------------------------------------
+
+    def run(self) -> EllipseResult:
+        p = self.p
+        tm = self.timings
+        t0 = time.perf_counter()
+        self._edges()
+        t1 = time.perf_counter()
+        tm["edges"] = (t1 - t0) * 1e3
+        if not self._chains():
+            return self._empty("no edge chains in the image (flat or too smooth)")
+        self._polygons()
+        t2 = time.perf_counter()
+        tm["chains"] = (t2 - t1) * 1e3
+        if not self._arcs():
+            return self._empty("no curved arcs among the edges")
+        t3 = time.perf_counter()
+        tm["arcs"] = (t3 - t2) * 1e3
+        self._adjacency()
+        groups = self._candidates()
+        t4 = time.perf_counter()
+        tm["grouping"] = (t4 - t3) * 1e3
+        if not groups:
+            return self._empty(f"no arc combination among {len(self.S)} arcs")
+        self._prefix_moments()
+        ell = self._fit(groups)
+        ok = ell["ok"]
+        ok &= (ell["b"] >= p.min_semi_minor_px) & (ell["a"] <= p.max_semi_major_px)
+        ok &= ell["b"] >= p.min_axis_ratio * ell["a"]  # shape index
+        ok &= (ell["cx"] > -ell["a"]) & (ell["cx"] < self.w + ell["a"])
+        ok &= (ell["cy"] > -ell["a"]) & (ell["cy"] < self.h + ell["a"])
+        idx = np.flatnonzero(ok)
+        if len(idx):
+            err = self._fit_error(_subset(ell, idx))
+            good_fit = err <= p.fit_tol_px
+            idx, err = idx[good_fit], err[good_fit]
+            idx = _dedupe_fits(ell, idx, err)
+        t5 = time.perf_counter()
+        tm["fitting"] = (t5 - t4) * 1e3
+        if len(idx) == 0:
+            return self._empty(f"none of {len(groups)} arc combinations fits an ellipse")
+        score = self._validate(ell, idx)
+        good = score > p.t_val
+        t6 = time.perf_counter()
+        tm["validation"] = (t6 - t5) * 1e3
+        if not good.any():
+            return self._empty(
+                f"no ellipse passed validation (best score {score.max():.2f} ≤ T_val {p.t_val:.2f}, "
+                f"{len(idx)} candidates)"
+            )
+        idx, score = idx[good], score[good]
+        found = _cluster(ell, idx, score, p)
+        tm["clustering"] = (time.perf_counter() - t6) * 1e3
+        tm["total"] = (time.perf_counter() - t0) * 1e3
+        return EllipseResult(tuple(found), "", dict(tm))
+
+    def _empty(self, reason: str) -> EllipseResult:
+        return EllipseResult((), reason, dict(self.timings))
+
+
+def _dedupe_fits(ell: dict[str, np.ndarray], idx: np.ndarray, err: np.ndarray) -> np.ndarray:
+    """Keep one fit per cell of (centre, axes, angle) space, the one with the most arcs and least
+    error: the sub-combinations of one ellipse's arcs fit nearly the same ellipse, and validating each
+    of them would only cost time (the final clustering still merges neighbours across cells)."""
+    if len(idx) <= 1:
+        return idx
+    q = 3.0  # px
+    cell = np.stack(
+        [
+            np.floor(ell["cx"][idx] / q),
+            np.floor(ell["cy"][idx] / q),
+            np.floor(ell["a"][idx] / q),
+            np.floor(ell["b"][idx] / q),
+            np.where(ell["b"][idx] < 0.9 * ell["a"][idx], np.floor(ell["angle"][idx] / 0.15), 0.0),
+        ],
+        axis=1,
+    )
+    order = np.lexsort((err, -ell["group_len"][idx]))
+    _, first = np.unique(cell[order], axis=0, return_index=True)
+    return idx[np.sort(order[first])]
+
+
+def _subset(ell: dict[str, np.ndarray], idx: np.ndarray) -> dict[str, np.ndarray]:
+    """The fitted ellipses ``idx`` with their arcs (re-indexed ``flat``/``group_len``)."""
+    lens = ell["group_len"]
+    starts = ell["starts"]
+    out = {k: ell[k][idx] for k in ("cx", "cy", "a", "b", "angle")}
+    sub_lens = lens[idx]
+    pos = np.repeat(starts[idx], sub_lens) + (np.arange(int(sub_lens.sum())) - np.repeat(np.cumsum(sub_lens) - sub_lens, sub_lens))
+    out["flat"] = ell["flat"][pos]
+    out["group_len"] = sub_lens
+    out["starts"] = np.r_[0, np.cumsum(sub_lens)[:-1]]
+    return out
+
+
+def _conic_to_params(conic: np.ndarray, norm: tuple[float, float, float]) -> dict[str, np.ndarray]:
+    """Centre, semi-axes and angle (pixels) of conics (K, 6) fitted in normalised coordinates."""
+    A, B, C, D, E, F = conic.T
+    det = 4 * A * C - B * B
+    with np.errstate(all="ignore"):
+        xc = (B * E - 2 * C * D) / det
+        yc = (B * D - 2 * A * E) / det
+        F0 = F + 0.5 * (D * xc + E * yc)
+        root = np.sqrt(((A - C) / 2) ** 2 + (B / 2) ** 2)
+        lam_big = (A + C) / 2 + root
+        lam_small = (A + C) / 2 - root
+        # Direction θ = ½ atan2(B, A − C) carries the eigenvalue lam_big (see the docstring maths).
+        theta = 0.5 * np.arctan2(B, A - C)
+        ax_theta = np.sqrt(-F0 / lam_big)
+        ax_perp = np.sqrt(-F0 / lam_small)
+    ok = (det > 0) & np.isfinite(ax_theta) & np.isfinite(ax_perp) & (ax_theta > 0) & (ax_perp > 0)
+    # Make a the major semi-axis.
+    swap = ax_theta < ax_perp
+    a = np.where(swap, ax_perp, ax_theta)
+    b = np.where(swap, ax_theta, ax_perp)
+    ang = np.where(swap, theta + np.pi / 2, theta)
+    ang = (ang + np.pi / 2) % np.pi - np.pi / 2
+    x0, y0, s = norm
+    return {
+        "cx": xc * s + x0,
+        "cy": yc * s + y0,
+        "a": np.nan_to_num(a * s, nan=0.0),
+        "b": np.nan_to_num(b * s, nan=0.0),
+        "angle": np.nan_to_num(ang),
+        "ok": ok,
+    }
+
+
+def _ellipse_distance(pts: np.ndarray, ell: dict[str, np.ndarray], cand: np.ndarray) -> np.ndarray:
+    """Approximate distance (px) of points (N, 2) from ellipse ``cand[n]`` (radial approximation)."""
+    c, s = np.cos(ell["angle"][cand]), np.sin(ell["angle"][cand])
+    dx = pts[:, 0] - ell["cx"][cand]
+    dy = pts[:, 1] - ell["cy"][cand]
+    u = c * dx + s * dy
+    v = -s * dx + c * dy
+    a, b = ell["a"][cand], ell["b"][cand]
+    rho = np.sqrt((u / a) ** 2 + (v / b) ** 2)
+    r = np.hypot(u, v)
+    return np.abs(rho - 1) * r / np.maximum(rho, 1e-9)
+
+
+def _cluster(ell: dict[str, np.ndarray], idx: np.ndarray, score: np.ndarray, p: AamedParams) -> list[Ellipse]:
+    """Merge near-identical ellipses; the higher score stays (best first)."""
+    order = np.argsort(-score, kind="stable")
+    kept: list[tuple[float, float, float, float, float, float]] = []
+    for o in order.tolist():
+        i = int(idx[o])
+        e = (float(ell["cx"][i]), float(ell["cy"][i]), float(ell["a"][i]), float(ell["b"][i]), float(ell["angle"][i]), float(score[o]))
+        dup = False
+        for k in kept:
+            tol_c = max(2.0, p.cluster_center_frac * min(e[3], k[3]))
+            if math.hypot(e[0] - k[0], e[1] - k[1]) > tol_c:
+                continue
+            if abs(e[2] - k[2]) > max(2.0, p.cluster_axis_frac * k[2]):
+                continue
+            if abs(e[3] - k[3]) > max(2.0, p.cluster_axis_frac * k[3]):
+                continue
+            dang = abs((e[4] - k[4] + np.pi / 2) % np.pi - np.pi / 2)
+            if dang > p.cluster_angle_rad and min(e[3] / e[2], k[3] / k[2]) < 0.9:
+                continue
+            dup = True
+            break
+        if not dup:
+            kept.append(e)
+    return [normalize_ellipse(*k) for k in kept]
