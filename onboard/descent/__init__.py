@@ -1,1 +1,10 @@
-"""onboard/descent"""
+"""Phase 2: the descent through the shaft (thesis §4.3) and shaft-relative localization.
+
+``plan_descent`` (depth intervals, accumulated masks, free-area centres, a path), ``estimate_shaft``
+(the wall's circle, the drone's offset from the axis, the ladder's bearing), ``ShaftFusion``,
+``DescentController`` and the ``DescentNode`` that runs them on every ToF frame.
+"""
+
+from onboard.descent.planner import DescentParams, DescentResult, IntervalResult, plan_descent
+
+__all__ = ["DescentParams", "DescentResult", "IntervalResult", "plan_descent"]

@@ -1,0 +1,713 @@
+"""The descent planner of thesis §4.3: depth intervals, accumulated masks, free-area centres, a path.
+
+One depth frame of the downward ToF camera in, one descent plan out (a pure function):
+
+1. The valid depths are cut into ``n_intervals`` **equal-count** intervals (quantiles, thesis §4.3
+   step 1), so that near obstacles, which fill many pixels, get finer z steps.
+2. Each interval's occupancy (pixels whose depth falls in it) is dilated by the drone's radius plus a
+   margin converted to pixels at that interval's near edge, ``r_px = fx · r_m / depth`` (a fixed
+   metric clearance covers fewer pixels farther down), and **accumulated** with every nearer
+   interval's (step 3; accumulation is also what handles occlusion: what hides behind a near
+   obstacle is unknown, so the near obstacle blocks its whole pixel column).
+3. Free area = the complement; connected regions, a distance transform (the image border counts as
+   an obstacle), and each region's point farthest from any obstacle is its centre. Centres farther
+   than ``gate_px`` from the image centre are discarded (the thesis's gate, against partial views as
+   in its figure 4.10); the region with the largest clearance among the rest wins.
+4. Each accepted centre is back-projected (eqs. 4.1–4.6) onto the horizontal plane of eq. 4.7.
+5. The path runs from the drone to each accepted centre in steps of at most ``z_step_m`` in height;
+   every step is checked against the frame's seen surfaces, so a centre never pulls the drone across
+   a near surface.
+6. Floor detection: a level patch around the image centre gives the camera's height above the floor;
+   within ``bottom_height_m`` the plan says AT_BOTTOM (hover). Failures are explicit and falsy.
+
+Eq. 4.7 and our frames: the thesis writes ``Z = [Z]_B^M + (start + end) / 2`` with the drone's
+z counted as a depth (positive downwards). In our ``map`` (ENU, z up) the ToF camera looks down, so
+the plane of an interval lies *below* the camera: ``Z = z_camera − (depth_lo + depth_hi) / 2``,
+where ``z_camera`` is the optical centre's height in ``map`` (``T_map_optical[2, 3]``) and the
+interval's depths are optical z (= vertical distance for a level camera).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from onboard.geometry import invert_transform
+from sewerdrone import messages
+
+__all__ = ["DescentParams", "DescentResult", "IntervalResult", "plan_descent"]
+
+DRONE_WIDTH_M = 0.2578
+
+
+@dataclass(frozen=True)
+class DescentParams:
+    """Tunables of :func:`plan_descent` (all keyword-only, frozen).
+
+    Attributes
+    ----------
+    n_intervals : int
+        Equal-count depth intervals per frame (the thesis used 5).
+    drone_radius_m, margin_m : float
+        Half the drone's width and the extra clearance; together the dilation radius.
+    gate_px : float
+        Maximum distance of an accepted centre from the gate reference pixel (thesis's gate).
+    gate_reference : {"image_center", "nadir"}
+        ``"image_center"`` is the thesis's principal point; ``"nadir"`` is the pixel straight below
+        the camera (differs when the drone tilts).
+    min_region_px : int
+        Free regions smaller than this are ignored.
+    z_step_m : float
+        Largest height step between path waypoints.
+    path_clearance_m : float
+        The path's steps must keep at least this much (metric, in pixels at their depth) from any
+        surface seen in the frame. Smaller than the dilation so a drone that is already too close
+        to a wall can still be led away from it.
+    max_invalid_fraction : float
+        More invalid pixels than this fail the plan.
+    min_valid_px : int
+        Fewer valid pixels than this fail the plan.
+    near_invalid_m : float
+        An invalid region whose valid border is nearer than this on average is treated as too near
+        to measure (occupied); otherwise as too far (free).
+    floor_window_px : int
+        Radius of the patch around the image centre used to find the floor.
+    floor_flatness_m : float
+        The floor patch's heights must spread (MAD) less than this.
+    bottom_height_m : float
+        AT_BOTTOM when the camera is at most this high above the floor.
+    hover_height_m : float
+        Waypoints never go lower than this above the floor (must be below ``bottom_height_m``).
+    max_age_s : float
+        A frame older than this (when ``now_ns`` is given) is stale.
+    downsample : {1, 2, 4}
+        Masks are built on a grid min-pooled by this factor (nearest depth per block, so obstacles
+        are kept); centres are refined to sub-pixel and reported in full-resolution pixels.
+    dilation_bin_ratio : float
+        Pixels are dilated in depth bins no wider than this ratio, each at its near edge.
+    """
+
+    n_intervals: int = 5
+    drone_radius_m: float = DRONE_WIDTH_M / 2
+    margin_m: float = 0.03
+    gate_px: float = 35.0
+    gate_reference: str = "image_center"
+    min_region_px: int = 4
+    z_step_m: float = 0.1
+    path_clearance_m: float = 0.05
+    max_invalid_fraction: float = 0.85
+    min_valid_px: int = 300
+    near_invalid_m: float = 1.0
+    floor_window_px: int = 10
+    floor_flatness_m: float = 0.05
+    bottom_height_m: float = 0.9
+    hover_height_m: float = 0.75
+    max_age_s: float = 0.5
+    downsample: int = 2
+    dilation_bin_ratio: float = 1.4
+
+    def __post_init__(self) -> None:
+        if not (1 <= self.n_intervals <= 32):
+            raise ValueError(f"n_intervals must be in [1, 32], got {self.n_intervals}")
+        for name in ("drone_radius_m", "gate_px", "z_step_m", "max_age_s", "bottom_height_m", "hover_height_m"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"{name} must be positive and finite, got {v}")
+        for name in ("margin_m", "path_clearance_m"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0):
+                raise ValueError(f"{name} must be ≥ 0, got {v}")
+        if self.downsample not in (1, 2, 4):
+            raise ValueError(f"downsample must be 1, 2 or 4, got {self.downsample}")
+        if not (1.0 < self.dilation_bin_ratio <= 4.0):
+            raise ValueError(f"dilation_bin_ratio must be in (1, 4], got {self.dilation_bin_ratio}")
+        if not (0.0 < self.max_invalid_fraction <= 1.0):
+            raise ValueError(f"max_invalid_fraction must be in (0, 1], got {self.max_invalid_fraction}")
+        if self.gate_reference not in ("image_center", "nadir"):
+            raise ValueError(f"gate_reference must be 'image_center' or 'nadir', got {self.gate_reference!r}")
+        if self.hover_height_m >= self.bottom_height_m:
+            raise ValueError(
+                f"hover_height_m ({self.hover_height_m}) must be below bottom_height_m ({self.bottom_height_m})"
+            )
+
+    @property
+    def clearance_radius_m(self) -> float:
+        """The dilation radius: drone radius plus margin."""
+        return self.drone_radius_m + self.margin_m
+
+
+@dataclass(frozen=True)
+class IntervalResult:
+    """One depth interval of a plan.
+
+    Attributes
+    ----------
+    depth_lo_m, depth_hi_m : float
+        The interval's optical depths below the camera.
+    dilation_px : float
+        Dilation radius used for this interval's own obstacles.
+    free_fraction : float
+        Fraction of the image left free in the accumulated, dilated mask.
+    center_px : (2,) float
+        Free-area centre (u, v); NaN when there is none.
+    clearance_px : float
+        Distance transform at the centre (beyond the dilation), pixels.
+    clearance_m : float
+        ``clearance_px`` in metres at the interval's midpoint, plus the margin: the estimated gap
+        between the drone's side and the nearest obstacle at this interval.
+    accepted : bool
+    reason : str
+        Why not accepted (empty when accepted).
+    point_m : (3,) float or None
+        The centre in ``map`` (eq. 4.7 plane) when accepted.
+    """
+
+    depth_lo_m: float
+    depth_hi_m: float
+    dilation_px: float
+    free_fraction: float
+    center_px: tuple[float, float]
+    clearance_px: float
+    clearance_m: float
+    accepted: bool
+    reason: str
+    point_m: tuple[float, float, float] | None = None
+
+    @property
+    def depth_mid_m(self) -> float:
+        return 0.5 * (self.depth_lo_m + self.depth_hi_m)
+
+    def to_message(self) -> messages.IntervalCenter:
+        return messages.IntervalCenter(
+            depth_lo_m=float(self.depth_lo_m),
+            depth_hi_m=float(self.depth_hi_m),
+            center_px=(float(self.center_px[0]), float(self.center_px[1])),
+            clearance_px=float(self.clearance_px),
+            clearance_m=float(self.clearance_m),
+            accepted=bool(self.accepted),
+            reason=self.reason,
+            point_m=None if self.point_m is None else tuple(float(v) for v in self.point_m),
+            free_fraction=float(self.free_fraction),
+        )
+
+
+@dataclass(frozen=True)
+class DescentResult:
+    """A descent plan from one depth frame; falsy (``ok`` False) with ``reason`` when the drone must hold.
+
+    Attributes
+    ----------
+    ok : bool
+    reason : str
+        Why the plan failed, or a short summary when it did not.
+    waypoints_m : (N, 3) float
+        The path in ``map``, starting at the drone's position (N ≥ 1 when ``ok``).
+    intervals : tuple of IntervalResult
+    drone_position_m : (3,) float
+        ``base_link`` origin in ``map`` at the frame's time.
+    invalid_fraction : float
+    floor_distance_m : float or None
+        The camera's height above the floor when the floor was seen.
+    at_bottom : bool
+        Within ``bottom_height_m`` of the floor: hover (AT_BOTTOM).
+    stamp_ns : int
+        The depth frame's capture time.
+    processing_ms : float
+    edges_m : (n_intervals + 1,) float
+        The quantile edges.
+    free_masks : (n_intervals, H / downsample, W / downsample) bool or None
+        Accumulated, dilated free masks (for plots); None when planning stopped early.
+    """
+
+    ok: bool
+    reason: str
+    waypoints_m: np.ndarray
+    intervals: tuple[IntervalResult, ...]
+    drone_position_m: np.ndarray
+    invalid_fraction: float
+    floor_distance_m: float | None = None
+    at_bottom: bool = False
+    stamp_ns: int = 0
+    processing_ms: float = 0.0
+    edges_m: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    free_masks: np.ndarray | None = field(default=None, repr=False)
+
+    def __bool__(self) -> bool:
+        return bool(self.ok)
+
+    @property
+    def accepted(self) -> tuple[IntervalResult, ...]:
+        return tuple(iv for iv in self.intervals if iv.accepted)
+
+    def to_message(self, header: messages.Header, drone_position_m=None) -> messages.DescentPlan:
+        """The wire message; ``drone_position_m`` defaults to the position the plan was made from."""
+        pos = self.drone_position_m if drone_position_m is None else np.asarray(drone_position_m, dtype=float)
+        return messages.DescentPlan(
+            header=header,
+            ok=bool(self.ok),
+            reason=self.reason,
+            waypoints_m=tuple(tuple(float(c) for c in w) for w in np.asarray(self.waypoints_m).reshape(-1, 3)),
+            intervals=tuple(iv.to_message() for iv in self.intervals),
+            drone_position_m=tuple(float(c) for c in np.asarray(pos).reshape(3)),
+            invalid_fraction=float(self.invalid_fraction),
+            floor_distance_m=None if self.floor_distance_m is None else float(self.floor_distance_m),
+            processing_ms=float(self.processing_ms),
+            at_bottom=bool(self.at_bottom),
+        )
+
+
+# ---------------------------------------------------------------------------------------------
+# Input checks
+# ---------------------------------------------------------------------------------------------
+
+
+def _check_inputs(depth_m, camera_info, T_map_optical) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    if not isinstance(depth_m, np.ndarray):
+        raise ValueError(f"depth_m must be a numpy array (H, W) of float metres, got {type(depth_m).__name__}")
+    if depth_m.ndim != 2:
+        raise ValueError(f"depth_m must be 2-D (H, W), got shape {depth_m.shape}")
+    if not np.issubdtype(depth_m.dtype, np.floating):
+        raise ValueError(
+            f"depth_m must be float metres (NaN or 0 = invalid), got dtype {depth_m.dtype}; "
+            "convert 16UC1 millimetres with messages.image_to_array"
+        )
+    if not isinstance(camera_info, messages.CameraInfo):
+        raise ValueError(f"camera_info must be a messages.CameraInfo, got {type(camera_info).__name__}")
+    if depth_m.shape != (camera_info.height, camera_info.width):
+        raise ValueError(
+            f"depth_m has shape {depth_m.shape} but camera_info says {camera_info.height}×{camera_info.width} (H×W)"
+        )
+    if camera_info.D_array() is not None:
+        raise ValueError("camera_info must describe a pinhole depth camera (distortion_model none)")
+    K = camera_info.K_matrix()
+    if not (np.all(np.isfinite(K)) and K[0, 0] > 0 and K[1, 1] > 0):
+        raise ValueError("camera_info.K must be finite with positive focal lengths")
+    T = np.asarray(T_map_optical, dtype=float)
+    if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+        raise ValueError(f"T_map_optical must be a finite (4, 4) transform, got shape {T.shape}")
+    T_base_optical = camera_info.T_base_optical_matrix()
+    T_map_base = T @ invert_transform(T_base_optical)
+    return depth_m.astype(np.float32, copy=False), K, T, T_map_base
+
+
+def _gate_reference(K: np.ndarray, T: np.ndarray, params: DescentParams) -> np.ndarray:
+    if params.gate_reference == "nadir":
+        down_opt = T[:3, :3].T @ np.array([0.0, 0.0, -1.0])
+        if down_opt[2] > 1e-6:
+            return np.array([K[0, 0] * down_opt[0] / down_opt[2] + K[0, 2], K[1, 1] * down_opt[1] / down_opt[2] + K[1, 2]])
+    return np.array([K[0, 2], K[1, 2]])
+
+
+# ---------------------------------------------------------------------------------------------
+# Steps
+# ---------------------------------------------------------------------------------------------
+
+
+def _classify_invalid(depth: np.ndarray, valid: np.ndarray, params: DescentParams) -> np.ndarray:
+    """Invalid pixels that are too near to measure (occupied), by the mean depth of their valid border.
+
+    A ToF camera returns no depth both for surfaces nearer than its minimum range and for those
+    beyond its maximum. Far ones are free space for the planner; near ones are the most dangerous
+    obstacles there are.
+    """
+    import cv2
+
+    invalid = (~valid).astype(np.uint8)
+    n, labels = cv2.connectedComponents(invalid, connectivity=8)
+    if n <= 1:
+        return np.zeros_like(valid)
+    lab_f = labels.astype(np.float32)
+    lab_d = cv2.dilate(lab_f, np.ones((3, 3), np.uint8))
+    ring = valid & (lab_d > 0)
+    lab_ring = lab_d[ring].astype(np.int64)
+    sums = np.bincount(lab_ring, weights=depth[ring], minlength=n)
+    counts = np.bincount(lab_ring, minlength=n)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        mean_border = np.where(counts > 0, sums / np.maximum(counts, 1), np.inf)
+    near_label = mean_border < params.near_invalid_m
+    near_label[0] = False
+    return near_label[labels]
+
+
+def _floor_distance(
+    depth: np.ndarray, valid: np.ndarray, K: np.ndarray, T: np.ndarray, ref_px: np.ndarray, params: DescentParams
+) -> float | None:
+    """Camera height above a level surface seen around the image centre, or None."""
+    h, w = depth.shape
+    r = params.floor_window_px
+    u0, v0 = int(round(ref_px[0])), int(round(ref_px[1]))
+    ul, ur, vt, vb = max(0, u0 - r), min(w, u0 + r + 1), max(0, v0 - r), min(h, v0 + r + 1)
+    if ul >= ur or vt >= vb:
+        return None
+    patch_valid = valid[vt:vb, ul:ur]
+    if patch_valid.mean() < 0.6:
+        return None
+    vv, uu = np.nonzero(patch_valid)
+    d = depth[vt:vb, ul:ur][patch_valid].astype(float)
+    xy = np.column_stack(((uu + ul - K[0, 2]) / K[0, 0], (vv + vt - K[1, 2]) / K[1, 1]))
+    p_opt = np.column_stack((xy * d[:, None], d))
+    z_map = p_opt @ T[2, :3] + T[2, 3]
+    z_med = float(np.median(z_map))
+    mad = float(np.median(np.abs(z_map - z_med)))
+    if mad > params.floor_flatness_m:
+        return None  # a wall or the ladder, not a level floor
+    # The floor must be the farthest thing in view, not a ledge or the ladder's top.
+    far = depth[valid][::7]
+    if np.percentile(far, 95) > float(np.median(d)) + 0.3:
+        return None
+    return float(T[2, 3] - z_med)
+
+
+def _region_centre(free: np.ndarray, ref_px: np.ndarray, gate_px: float, params: DescentParams):
+    """Per connected free region, the point farthest from any obstacle or the image border.
+
+    Returns ``(center_uv, clearance_px, reason)``: the best centre within the gate, or NaN and why.
+    """
+    import cv2
+
+    h, w = free.shape
+    padded = np.zeros((h + 2, w + 2), np.uint8)
+    padded[1:-1, 1:-1] = free
+    dt = cv2.distanceTransform(padded, cv2.DIST_L2, 5)[1:-1, 1:-1]
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(free.view(np.uint8), connectivity=8)
+    areas = stats[1:, cv2.CC_STAT_AREA]
+    order = np.argsort(-areas)[:8] + 1
+    order = [k for k in order if stats[k, cv2.CC_STAT_AREA] >= params.min_region_px]
+    if not order:
+        return (math.nan, math.nan), 0.0, f"no free region of at least {params.min_region_px} px"
+    best = None
+    rejected = []
+    for k in order:
+        x, y, bw, bh = stats[k, 0], stats[k, 1], stats[k, 2], stats[k, 3]
+        sub = np.where(labels[y : y + bh, x : x + bw] == k, dt[y : y + bh, x : x + bw], -1.0)
+        idx = int(np.argmax(sub))
+        cv_, cu = divmod(idx, bw)
+        uv = np.array([cu + x, cv_ + y], dtype=float) + _subpixel_peak(dt, cu + x, cv_ + y)
+        clear = float(sub.flat[idx])
+        dist = float(np.hypot(*(uv - ref_px)))
+        if dist > gate_px:
+            rejected.append((dist, uv, clear))
+            continue
+        if best is None or clear > best[1]:
+            best = (uv, clear)
+    if best is not None:
+        return (float(best[0][0]), float(best[0][1])), best[1], ""
+    dist, uv, clear = min(rejected, key=lambda r: r[0])
+    s = params.downsample
+    return (
+        (float(uv[0]), float(uv[1])),
+        clear,
+        f"centre ({uv[0] * s + (s - 1) / 2:.0f}, {uv[1] * s + (s - 1) / 2:.0f}) is {dist * s:.0f} px from the "
+        f"image centre, beyond the {params.gate_px:.0f} px gate",
+    )
+
+
+def _subpixel_peak(dt: np.ndarray, u: int, v: int) -> np.ndarray:
+    """Sub-pixel offset (du, dv) of a distance-transform maximum by a parabola through each axis."""
+    h, w = dt.shape
+    out = np.zeros(2)
+    for k, (a, c) in enumerate((((v, u - 1), (v, u + 1)), ((v - 1, u), (v + 1, u)))):
+        if not (0 <= a[0] < h and 0 <= a[1] < w and 0 <= c[0] < h and 0 <= c[1] < w):
+            continue
+        fm, f0, fp = float(dt[a]), float(dt[v, u]), float(dt[c])
+        den = fm - 2 * f0 + fp
+        if den < -1e-9:
+            out[k] = float(np.clip(0.5 * (fm - fp) / den, -0.5, 0.5))
+    return out
+
+
+def _fail(reason, *, drone_pos, invalid_fraction, stamp_ns, t0, intervals=(), floor=None, edges=None):
+    return DescentResult(
+        ok=False,
+        reason=reason,
+        waypoints_m=np.zeros((0, 3)),
+        intervals=tuple(intervals),
+        drone_position_m=drone_pos,
+        invalid_fraction=float(invalid_fraction),
+        floor_distance_m=floor,
+        stamp_ns=int(stamp_ns),
+        processing_ms=(time.perf_counter() - t0) * 1e3,
+        edges_m=np.zeros(0) if edges is None else edges,
+    )
+
+
+# ---------------------------------------------------------------------------------------------
+# The planner
+# ---------------------------------------------------------------------------------------------
+
+
+def plan_descent(
+    depth_m: np.ndarray,
+    camera_info: messages.CameraInfo,
+    T_map_optical: np.ndarray,
+    *,
+    params: DescentParams = DescentParams(),
+    stamp_ns: int = 0,
+    now_ns: int | None = None,
+) -> DescentResult:
+    """Plan a descent path from one downward ToF depth frame (thesis §4.3).
+
+    Parameters
+    ----------
+    depth_m : (H, W) float
+        Depth (optical z) in metres; NaN, 0 and values outside the camera's range are invalid.
+    camera_info : messages.CameraInfo
+        The ToF camera (pinhole ``K``, ``T_base_optical``, ``depth_min_m``/``depth_max_m``).
+    T_map_optical : (4, 4) float
+        The optical frame's pose in ``map`` at the frame's capture time.
+    params : DescentParams
+    stamp_ns : int
+        The frame's capture time.
+    now_ns : int, optional
+        The current time; with it a frame older than ``params.max_age_s`` fails as stale.
+
+    Returns
+    -------
+    DescentResult
+        Falsy with a reason when there is no valid centre, too many invalid pixels, or the frame is
+        stale: the drone must then hold.
+
+    Raises
+    ------
+    ValueError
+        When an argument breaks the contract (shape, dtype, camera model), naming it.
+    """
+    t0 = time.perf_counter()
+    import cv2
+
+    depth, K, T, T_map_base = _check_inputs(depth_m, camera_info, T_map_optical)
+    drone_pos = T_map_base[:3, 3].copy()
+    h, w = depth.shape
+    fx = float(K[0, 0])
+    dmin = float(camera_info.depth_min_m) if camera_info.depth_min_m > 0 else 0.0
+    dmax = float(camera_info.depth_max_m) if camera_info.depth_max_m > 0 else np.inf
+
+    if now_ns is not None and (now_ns - stamp_ns) > params.max_age_s * 1e9:
+        return _fail(
+            f"stale depth: frame is {(now_ns - stamp_ns) / 1e6:.0f} ms old (limit {params.max_age_s * 1e3:.0f} ms)",
+            drone_pos=drone_pos, invalid_fraction=math.nan, stamp_ns=stamp_ns, t0=t0,
+        )
+
+    with np.errstate(invalid="ignore"):
+        finite = np.isfinite(depth) & (depth > 0)
+        valid = finite & (depth >= dmin) & (depth <= dmax)
+        too_near = finite & (depth < dmin)
+    n_valid = int(valid.sum())
+    invalid_fraction = 1.0 - n_valid / depth.size
+    if n_valid == 0:
+        return _fail("no valid depth pixels in the frame", drone_pos=drone_pos, invalid_fraction=1.0, stamp_ns=stamp_ns, t0=t0)
+    if invalid_fraction > params.max_invalid_fraction or n_valid < params.min_valid_px:
+        return _fail(
+            f"too many invalid pixels: {invalid_fraction:.0%} invalid ({n_valid} valid; limits "
+            f"{params.max_invalid_fraction:.0%} and {params.min_valid_px} px)",
+            drone_pos=drone_pos, invalid_fraction=invalid_fraction, stamp_ns=stamp_ns, t0=t0,
+        )
+
+    ref_px = _gate_reference(K, T, params)
+    floor = _floor_distance(depth, valid, K, T, ref_px, params)
+    if floor is not None and floor <= params.bottom_height_m:
+        return DescentResult(
+            ok=True,
+            reason=f"at bottom: {floor:.2f} m above the floor (limit {params.bottom_height_m:.2f} m); hover",
+            waypoints_m=drone_pos[None, :].copy(),
+            intervals=(),
+            drone_position_m=drone_pos,
+            invalid_fraction=invalid_fraction,
+            floor_distance_m=floor,
+            at_bottom=True,
+            stamp_ns=int(stamp_ns),
+            processing_ms=(time.perf_counter() - t0) * 1e3,
+        )
+
+    # Work on a min-pooled grid (nearest depth of each block, so no obstacle is lost): the distance
+    # transforms dominate the cost and a 2× grid makes them 4× cheaper.
+    ds = params.downsample
+    near_occ_full = too_near | _classify_invalid(depth, valid, params)
+    depth_v_full = np.where(valid, depth, np.inf)
+    if ds > 1:
+        hp, wp = h // ds, w // ds
+        depth_v = _pool(depth_v_full[: hp * ds, : wp * ds], ds, np.minimum)
+        near_occ = _pool(near_occ_full[: hp * ds, : wp * ds], ds, np.logical_or)
+        Kp = K.copy()
+        Kp[0, 0], Kp[1, 1] = K[0, 0] / ds, K[1, 1] / ds
+        Kp[0, 2], Kp[1, 2] = (K[0, 2] - (ds - 1) / 2) / ds, (K[1, 2] - (ds - 1) / 2) / ds
+    else:
+        hp, wp, depth_v, near_occ, Kp = h, w, depth_v_full, near_occ_full, K
+    fxp = float(Kp[0, 0])
+    ref_p = (ref_px - (ds - 1) / 2) / ds
+    gate_p = params.gate_px / ds
+
+    # Step 1: equal-count depth intervals (quantiles of the valid depths; a subsample is plenty).
+    vals = depth[valid]
+    sub = vals[:: max(1, len(vals) // 4096)]
+    edges = np.quantile(sub.astype(np.float64), np.linspace(0.0, 1.0, params.n_intervals + 1))
+    edges[0] = float(vals.min())
+    edges[-1] = float(vals.max())
+    edges = np.maximum.accumulate(edges)
+
+    # Step 2–3: dilate each depth's obstacles by the clearance in pixels *at that depth*; the
+    # interval's own pixels are binned finer (depth ratio ≤ dilation_bin_ratio), each bin dilated at
+    # its near edge (conservative within the ratio), and accumulated with everything nearer.
+    r_m = params.clearance_radius_m
+    d_floor = max(dmin, 0.05)
+    geo = [max(float(edges[0]), d_floor)]
+    while geo[-1] * params.dilation_bin_ratio < edges[-1]:
+        geo.append(geo[-1] * params.dilation_bin_ratio)
+    acc = np.zeros((hp, wp), dtype=bool)  # accumulated dilated occupancy
+    acc_path = np.zeros((hp, wp), dtype=bool)  # accumulated occupancy dilated by path_clearance_m
+    free_masks = np.zeros((params.n_intervals, hp, wp), dtype=bool)
+    path_masks = np.zeros((params.n_intervals, hp, wp), dtype=bool)
+    intervals: list[IntervalResult] = []
+    lo_prev = -np.inf
+    for i in range(params.n_intervals):
+        lo, hi = float(edges[i]), float(edges[i + 1])
+        cuts = [c for c in geo if lo < c < hi] + [hi]
+        b_lo = lo_prev
+        for c in cuts:
+            own = (depth_v > b_lo) & (depth_v <= c)
+            if b_lo == -np.inf:
+                own |= near_occ
+            d_near = max(b_lo if math.isfinite(b_lo) else lo, d_floor)
+            b_lo = c
+            if not own.any():
+                continue
+            dt_own = cv2.distanceTransform((~own).view(np.uint8), cv2.DIST_L2, 5)
+            acc |= dt_own < fxp * r_m / d_near
+            acc_path |= dt_own < fxp * params.path_clearance_m / d_near + 0.5
+        lo_prev = hi
+        r_px = fx * r_m / max(lo, d_floor)
+        free = ~acc
+        free_masks[i] = free
+        path_masks[i] = ~acc_path
+        free_fraction = float(free.mean())
+        d_mid = 0.5 * (lo + hi)
+        if hi <= lo and i > 0:
+            intervals.append(IntervalResult(lo, hi, r_px, free_fraction, (math.nan, math.nan), 0.0, 0.0, False,
+                                            "interval is empty (repeated depth values)"))
+            continue
+        if free_fraction == 0.0:
+            intervals.append(IntervalResult(lo, hi, r_px, 0.0, (math.nan, math.nan), 0.0, 0.0, False,
+                                            f"no free area left after dilating obstacles by {r_px:.0f} px"))
+            continue
+        uv_p, clear_p, why = _region_centre(free, ref_p, gate_p, params)
+        uv = (uv_p[0] * ds + (ds - 1) / 2, uv_p[1] * ds + (ds - 1) / 2)
+        clear_px = clear_p * ds
+        clear_m = clear_px * d_mid / fx + params.margin_m if math.isfinite(clear_px) else 0.0
+        if why:
+            intervals.append(IntervalResult(lo, hi, r_px, free_fraction, uv, clear_px, clear_m, False, why))
+            continue
+        # Step 4: back-project onto the plane of eq. 4.7 (ENU: below the camera).
+        point, why = _back_project_plane(uv, K, T, float(T[2, 3] - d_mid))
+        if why:
+            intervals.append(IntervalResult(lo, hi, r_px, free_fraction, uv, clear_px, clear_m, False,
+                                            f"back-projection failed: {why}"))
+            continue
+        intervals.append(IntervalResult(lo, hi, r_px, free_fraction, uv, clear_px, clear_m, True, "", point))
+
+    # Step 5: the path, in small z steps, each checked against the frame's seen surfaces.
+    floor_z = None if floor is None else float(T[2, 3] - floor)
+    T_opt_map = invert_transform(T)
+    waypoints = [drone_pos.copy()]
+    final: list[IntervalResult] = []
+    for iv in intervals:
+        if not iv.accepted:
+            final.append(iv)
+            continue
+        target = np.asarray(iv.point_m, dtype=float)
+        if floor_z is not None:
+            target[2] = max(target[2], floor_z + params.hover_height_m)
+        prev = waypoints[-1]
+        dz = prev[2] - target[2]
+        if dz <= 1e-6:
+            final.append(_replace(iv, accepted=False, reason="centre is not below the path's last waypoint (floor guard)"))
+            continue
+        steps = max(1, int(math.ceil(dz / params.z_step_m)))
+        seg = prev[None, :] + (target - prev)[None, :] * (np.arange(1, steps + 1)[:, None] / steps)
+        why = _check_segment(seg, T_opt_map, Kp, edges, path_masks)
+        if why:
+            final.append(_replace(iv, accepted=False, reason=why))
+            continue
+        waypoints.extend(seg)
+        final.append(iv)
+
+    n_acc = sum(iv.accepted for iv in final)
+    processing_ms = (time.perf_counter() - t0) * 1e3
+    if n_acc == 0:
+        reasons = "; ".join(f"[{iv.depth_lo_m:.2f}–{iv.depth_hi_m:.2f} m] {iv.reason}" for iv in final)
+        return DescentResult(
+            ok=False,
+            reason=f"no valid centre in any depth interval: {reasons}",
+            waypoints_m=np.zeros((0, 3)),
+            intervals=tuple(final),
+            drone_position_m=drone_pos,
+            invalid_fraction=invalid_fraction,
+            floor_distance_m=floor,
+            stamp_ns=int(stamp_ns),
+            processing_ms=processing_ms,
+            edges_m=edges,
+            free_masks=free_masks,
+        )
+    return DescentResult(
+        ok=True,
+        reason=f"{n_acc} of {len(final)} interval centres accepted, path of {len(waypoints)} waypoints",
+        waypoints_m=np.asarray(waypoints),
+        intervals=tuple(final),
+        drone_position_m=drone_pos,
+        invalid_fraction=invalid_fraction,
+        floor_distance_m=floor,
+        stamp_ns=int(stamp_ns),
+        processing_ms=processing_ms,
+        edges_m=edges,
+        free_masks=free_masks,
+    )
+
+
+def _back_project_plane(uv, K: np.ndarray, T: np.ndarray, plane_z_m: float):
+    """Thesis eqs. 4.1–4.6 for one pinhole pixel onto ``z = plane_z_m`` (as
+    :func:`onboard.geometry.back_project`, without its per-call checks: this runs per interval)."""
+    ray = np.array([(uv[0] - K[0, 2]) / K[0, 0], (uv[1] - K[1, 2]) / K[1, 1], 1.0])  # eqs. 4.1–4.2
+    dir_map = T[:3, :3] @ ray
+    if abs(dir_map[2]) < 1e-12:
+        return None, "ray is parallel to the plane"
+    lam = (plane_z_m - T[2, 3]) / dir_map[2]  # eq. 4.4
+    if lam <= 0:
+        return None, "plane is behind the camera along this ray"
+    p = T[:3, 3] + lam * dir_map  # eqs. 4.5–4.6
+    return (float(p[0]), float(p[1]), float(p[2])), ""
+
+
+def _pool(a: np.ndarray, ds: int, op) -> np.ndarray:
+    """Block-reduce (H, W) by ``ds`` with a binary ufunc (strided slices: much faster than reshape+min)."""
+    out = a[0::ds, 0::ds].copy()
+    for i in range(ds):
+        for j in range(ds):
+            if i or j:
+                op(out, a[i::ds, j::ds], out=out)
+    return out
+
+
+def _replace(iv: IntervalResult, **changes) -> IntervalResult:
+    import dataclasses
+
+    return dataclasses.replace(iv, **changes)
+
+
+def _check_segment(seg: np.ndarray, T_opt_map: np.ndarray, K: np.ndarray, edges: np.ndarray, path_masks: np.ndarray) -> str:
+    """Why a path segment (M, 3) in ``map`` is unsafe, or "" when every step is clear in the frame."""
+    h, w = path_masks.shape[1:]
+    p = seg @ T_opt_map[:3, :3].T + T_opt_map[:3, 3]
+    for q in p:
+        if q[2] <= 1e-3:
+            continue  # at or above the camera: not seen by a downward camera
+        u = K[0, 0] * q[0] / q[2] + K[0, 2]
+        v = K[1, 1] * q[1] / q[2] + K[1, 2]
+        ui, vi = int(round(u)), int(round(v))
+        if not (0 <= ui < w and 0 <= vi < h):
+            return f"path leaves the field of view at {q[2]:.2f} m depth"
+        k = min(max(int(np.searchsorted(edges, q[2])) - 1, 0), len(path_masks) - 1)
+        if not path_masks[k, vi, ui]:
+            return f"path to the centre crosses a surface seen at {q[2]:.2f} m depth"
+    return ""
