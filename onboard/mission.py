@@ -1,0 +1,951 @@
+"""The onboard mission state machine: take off, find a manhole, fly over it, descend, come back, land.
+
+::
+
+    IDLE → ARMING → TAKEOFF → SEARCH → AWAIT_TARGET → APPROACH → ALIGN → DESCEND → AT_BOTTOM
+         → ASCEND → RETURN → LAND → LANDED
+    HOLD   from any airborne state (hover where it is; ``resume`` goes back)
+    ABORT  from any airborne state: climb out of the shaft along the flown path, then RETURN and LAND
+    FAILSAFE  the autopilot's heartbeat is lost (hover setpoints keep streaming; HOLD when it is back)
+
+Every transition is published as :class:`~sewerdrone.messages.MissionState` on ``Keys.MISSION_STATE``
+(and again at 2 Hz) and as a :class:`~sewerdrone.messages.LogEvent` on ``Keys.LOG``, always with a
+reason. Operator commands arrive on the ``Keys.COMMAND`` queryable and are answered with a
+:class:`~sewerdrone.messages.CommandAck`; target selections on ``Keys.TARGET`` with a
+:class:`~sewerdrone.messages.TargetReply`.
+
+:meth:`Mission.tick` does one step; the onboard process calls it at 20 Hz with the wall clock, tests
+call it with their own clock. Queryable handlers (on the link's threads) only validate and record a
+transition under the lock; everything that blocks (arming, mode changes, landing) runs on one worker
+thread, never on the link's threads and never in :meth:`tick`.
+
+Failsafes (state → reaction, with the reason): autopilot heartbeat lost → FAILSAFE; ground station's
+liveliness token lost → HOLD, and ABORT if it stays lost for ``gs_loss_abort_s``; descent plan stale in
+DESCEND → HOLD, then ABORT after ``tof_stale_abort_s``; battery below ``battery_reserve_pct`` → ABORT.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import threading
+from dataclasses import dataclass, field
+from typing import Any, Callable, Protocol, Sequence
+
+import numpy as np
+
+from onboard.geometry import yaw_from_quat_wxyz
+from sewerdrone import messages
+from sewerdrone.errors import SettingsError, VehicleError
+from sewerdrone.messages import (
+    Command,
+    CommandAck,
+    CommandName,
+    Header,
+    Health,
+    Keys,
+    LogEvent,
+    LogLevel,
+    MissionState,
+    MissionStateName as S,
+    StreamStat,
+    TargetReply,
+    TargetRequest,
+    VehicleState,
+    key,
+)
+from sewerdrone.settings import check_name, check_range
+
+log = logging.getLogger(__name__)
+
+NODE = "mission"
+
+#: States in which the drone is (or may be) in the air.
+AIRBORNE = frozenset(
+    {S.TAKEOFF, S.SEARCH, S.AWAIT_TARGET, S.APPROACH, S.ALIGN, S.DESCEND, S.AT_BOTTOM, S.ASCEND, S.RETURN, S.HOLD, S.ABORT, S.FAILSAFE, S.LAND}
+)
+#: States from which HOLD and ABORT are accepted.
+INTERRUPTIBLE = frozenset(AIRBORNE - {S.LAND, S.FAILSAFE})
+#: States in which a target may be chosen.
+TARGET_STATES = frozenset({S.SEARCH, S.AWAIT_TARGET, S.HOLD})
+
+
+class Bridge(Protocol):
+    """What the mission needs from :class:`onboard.mavlink_bridge.MavlinkBridge`."""
+
+    def state(self) -> VehicleState: ...
+    def arm(self) -> None: ...
+    def set_offboard(self) -> None: ...
+    def land(self) -> None: ...
+    def set_position_target(self, position_map_m: Sequence[float], yaw_rad: float | None = None, *, max_speed_m_s: float | None = None) -> None: ...
+
+
+@dataclass(frozen=True)
+class MissionSettings:
+    """Tunables of the mission (metres, seconds, m/s; positions in ``map``).
+
+    ``auto_descend`` starts the descent once aligned without the operator's ``start_descent``;
+    ``auto_ascend`` leaves the bottom after ``bottom_dwell_s`` (else ``resume`` does).
+    ``fixed_goal_xy`` flies to that goal when SEARCH is reached (no detection needed).
+    ``fallback_depth_m`` is how far below the street the descent goes when there is no descent node
+    (straight down the target's vertical axis).
+    """
+
+    takeoff_altitude_m: float = 2.0
+    cruise_speed_m_s: float = 0.8
+    climb_speed_m_s: float = 0.5
+    descent_speed_m_s: float = 0.3
+    arrive_tolerance_m: float = 0.15
+    align_tolerance_m: float = 0.08
+    align_dwell_s: float = 2.0
+    settle_speed_m_s: float = 0.15
+    bottom_dwell_s: float = 5.0
+    auto_descend: bool = False
+    auto_ascend: bool = True
+    fixed_goal_xy: tuple[float, float] | None = None
+    fallback_depth_m: float = 3.5
+    geofence_radius_m: float = 30.0
+    max_target_distance_m: float = 8.0
+    shaft_correction_gain: float = 0.2
+    max_shaft_correction_m: float = 0.4
+    track_update_max_m: float = 0.5
+    path_spacing_m: float = 0.1
+    takeoff_timeout_s: float = 30.0
+    tof_stale_s: float = 1.0
+    tof_stale_abort_s: float = 3.0
+    gs_loss_abort_s: float = 30.0
+    battery_reserve_pct: float = 20.0
+    state_rate_hz: float = 2.0
+    health_rate_hz: float = 1.0
+
+    def __post_init__(self) -> None:
+        for name, lo, hi in (
+            ("takeoff_altitude_m", 0.5, 20.0),
+            ("cruise_speed_m_s", 0.05, 5.0),
+            ("climb_speed_m_s", 0.05, 3.0),
+            ("descent_speed_m_s", 0.05, 2.0),
+            ("arrive_tolerance_m", 0.01, 2.0),
+            ("align_tolerance_m", 0.01, 1.0),
+            ("align_dwell_s", 0.0, 60.0),
+            ("settle_speed_m_s", 0.01, 2.0),
+            ("bottom_dwell_s", 0.0, 600.0),
+            ("fallback_depth_m", 0.0, 50.0),
+            ("geofence_radius_m", 1.0, 1000.0),
+            ("max_target_distance_m", 0.5, 1000.0),
+            ("shaft_correction_gain", 0.0, 1.0),
+            ("max_shaft_correction_m", 0.0, 2.0),
+            ("track_update_max_m", 0.0, 5.0),
+            ("path_spacing_m", 0.01, 1.0),
+            ("takeoff_timeout_s", 1.0, 600.0),
+            ("tof_stale_s", 0.1, 60.0),
+            ("tof_stale_abort_s", 0.0, 600.0),
+            ("gs_loss_abort_s", 0.0, 3600.0),
+            ("battery_reserve_pct", 0.0, 100.0),
+            ("state_rate_hz", 0.1, 50.0),
+            ("health_rate_hz", 0.1, 50.0),
+        ):
+            check_range(f"mission.{name}", getattr(self, name), lo, hi)
+        for name in ("auto_descend", "auto_ascend"):
+            if not isinstance(getattr(self, name), bool):
+                raise SettingsError(f"mission.{name}", f"must be true or false, got {getattr(self, name)!r}")
+        g = self.fixed_goal_xy
+        if g is not None and (
+            len(g) != 2 or not all(isinstance(c, (int, float)) and not isinstance(c, bool) and math.isfinite(c) for c in g)
+        ):
+            raise SettingsError("mission.fixed_goal_xy", f"must be two finite numbers (x, y in map, m), got {g!r}")
+
+
+@dataclass
+class _Job:
+    """One blocking vehicle action on the worker thread: its name, and its outcome once done."""
+
+    name: str
+    thread: threading.Thread
+    done: bool = False
+    error: str = ""
+
+
+def _v(p: Sequence[float]) -> np.ndarray:
+    return np.asarray(p, dtype=float).reshape(3)
+
+
+def _vec3(p: Sequence[float]) -> tuple[float, float, float]:
+    a = _v(p)
+    return (float(a[0]), float(a[1]), float(a[2]))
+
+
+class Mission:
+    """The mission state machine of one drone.
+
+    Parameters
+    ----------
+    link : Link
+        Zenoh (product) or in-memory (tests).
+    drone_id : str
+        This drone's name; keys are ``sewerdrone/<drone_id>/...``.
+    bridge : Bridge
+        The autopilot (:class:`onboard.mavlink_bridge.MavlinkBridge` or a test double).
+    detection : object, optional
+        ``resolve_target(TargetRequest) -> TargetReply`` and ``set_selected(track_id)``
+        (:class:`onboard.detection.node.DetectionNode`). Without it, targets come from
+        ``settings.fixed_goal_xy`` or :meth:`fly_to_goal`.
+    descent, controller : object, optional
+        ``latest_plan()``/``latest_shaft()`` (:class:`onboard.descent.node.DescentNode`) and
+        ``update(plan, shaft, state, now_s) -> DescentSetpoint``
+        (:class:`onboard.descent.controller.DescentController`). Without both, the descent follows the
+        target's vertical axis down to ``settings.fallback_depth_m``.
+    settings : MissionSettings
+    """
+
+    def __init__(
+        self,
+        link: Any,
+        drone_id: str,
+        bridge: Bridge,
+        *,
+        detection: Any = None,
+        descent: Any = None,
+        controller: Any = None,
+        settings: MissionSettings = MissionSettings(),
+    ) -> None:
+        check_name("drone_id", drone_id)
+        if not isinstance(settings, MissionSettings):
+            raise ValueError(f"settings must be a MissionSettings, got {type(settings).__name__}")
+        self.link = link
+        self.drone_id = drone_id
+        self.bridge = bridge
+        self.detection = detection
+        self.descent = descent
+        self.controller = controller
+        self.settings = settings
+        self._lock = threading.RLock()
+        self._outbox: list[tuple[str, Any]] = []
+        self._handles: list[Any] = []
+        self._token: Any = None
+        # state machine
+        self.state = S.IDLE
+        self.previous = S.IDLE
+        self.reason = "waiting for take-off"
+        self._entered_s = 0.0  # when the current state was entered (tick clock)
+        self._held_state = S.IDLE
+        self._hold_point: np.ndarray | None = None
+        self._home = np.zeros(3)
+        self._yaw: float | None = None
+        self._goal: np.ndarray | None = None  # map x, y, z of the manhole centre
+        self._track_id = 0
+        self._descend_requested = False
+        self._fixed_goal_used = False
+        self._land_in_offboard = False
+        self._route: list[np.ndarray] = []
+        self._route_speed = settings.cruise_speed_m_s
+        self._aligned_since: float | None = None
+        self._path: list[np.ndarray] = []  # flown path while airborne (for ABORT/ASCEND)
+        self._descent_start_index = 0
+        self._bottom_point: np.ndarray | None = None
+        self._job: _Job | None = None
+        self._pending_after_job: Callable[[], None] | None = None
+        # inputs
+        self._detections: Any = None
+        self._gs_seen = False
+        self._gs_alive = False
+        self._gs_lost_since: float | None = None
+        self._plan_stamp: int | None = None
+        self._plan_seen_s: float | None = None
+        self._stale_since: float | None = None
+        self._last_state: VehicleState | None = None
+        # publishing
+        self._last_state_pub = -math.inf
+        self._last_health_pub = -math.inf
+        self._tick_count = 0
+        self._vs_count = 0
+        self._rate_window: tuple[float, int] | None = None
+        self._vs_rate_hz = 0.0
+        self._now_s = 0.0
+
+    # -- lifecycle ----------------------------------------------------------------------------
+
+    def start(self) -> None:
+        """Declare the queryables, the liveliness token, and subscribe to detections and to the ground
+        station's liveliness."""
+        d = self.drone_id
+        self._handles.append(self.link.declare_queryable(key(d, Keys.COMMAND), self._on_command))
+        self._handles.append(self.link.declare_queryable(key(d, Keys.TARGET), self._on_target))
+        self._handles.append(self.link.subscribe(key(d, Keys.DETECTIONS), self._on_detections))
+        self._handles.append(self.link.watch_liveliness(key(d, Keys.ALIVE + "/groundstation"), self._on_gs_liveliness))
+        self._token = self.link.declare_token(key(d, Keys.ALIVE + "/onboard"))
+        self._publish_state_now()
+        self._flush()
+
+    def close(self) -> None:
+        """Undeclare everything this mission declared (before the link's session is closed)."""
+        handles, self._handles = self._handles, []
+        if self._token is not None:
+            handles.append(self._token)
+            self._token = None
+        for h in reversed(handles):
+            try:
+                h.close()
+            except Exception:
+                log.exception("closing a link handle failed")
+        job = self._job
+        if job is not None and job.thread.is_alive():
+            job.thread.join(timeout=5.0)
+
+    # -- link callbacks (link threads: validate, record, never block) -------------------------
+
+    def _on_detections(self, _key: str, msg: Any) -> None:
+        if isinstance(msg, messages.Detections):
+            self._detections = msg
+
+    def _on_gs_liveliness(self, _key: str, alive: bool) -> None:
+        with self._lock:
+            if alive:
+                self._gs_seen = True
+            self._gs_alive = bool(alive)
+
+    def _on_command(self, _key: str, msg: Any) -> Any:
+        if not isinstance(msg, Command):
+            return CommandAck("", CommandName.HOLD, False, f"expected a Command, got {type(msg).__name__}", self.state)
+        try:
+            ack = self.command(msg.command, request_id=msg.request_id, operator=msg.operator)
+        finally:
+            self._flush()
+        return ack
+
+    def _on_target(self, _key: str, msg: Any) -> Any:
+        if not isinstance(msg, TargetRequest):
+            return TargetReply("", False, f"expected a TargetRequest, got {type(msg).__name__}")
+        try:
+            return self.select_target(msg)
+        finally:
+            self._flush()
+
+    # -- operator commands --------------------------------------------------------------------
+
+    def command(self, command: CommandName | str, *, request_id: str = "", operator: str = "") -> CommandAck:
+        """Apply an operator command if the current state allows it; the ack says why not otherwise."""
+        try:
+            cmd = CommandName(command)
+        except ValueError:
+            allowed = ", ".join(c.value for c in CommandName)
+            return CommandAck(request_id, CommandName.HOLD, False, f"unknown command {command!r}; allowed: {allowed}", self.state)
+        who = f" by {operator}" if operator else ""
+        with self._lock:
+            ok, reason = self._apply_command(cmd, who)
+            ack = CommandAck(request_id, cmd, ok, reason, self.state)
+        level = LogLevel.INFO if ok else LogLevel.WARNING
+        self._log(level, "command", f"{cmd.value}{who}: {'accepted' if ok else 'rejected'}: {reason}")
+        return ack
+
+    def _apply_command(self, cmd: CommandName, who: str) -> tuple[bool, str]:
+        st = self.state
+        if cmd == CommandName.TAKEOFF:
+            if st not in (S.IDLE, S.LANDED):
+                return False, f"take-off only from IDLE or LANDED, the drone is in {st.value}"
+            if self._job is not None and not self._job.done:
+                return False, f"the autopilot is busy ({self._job.name})"
+            vs = self._last_state
+            if vs is not None and not vs.connected:
+                return False, "no heartbeat from the autopilot"
+            self._transition(S.ARMING, f"take-off commanded{who}")
+            return True, "arming"
+        if cmd == CommandName.HOLD:
+            if st == S.HOLD:
+                return False, "already holding"
+            if st not in INTERRUPTIBLE:
+                return False, f"hold only in the air, the drone is in {st.value}"
+            self._enter_hold(f"hold commanded{who}")
+            return True, "holding position"
+        if cmd == CommandName.RESUME:
+            if st == S.HOLD:
+                back = self._held_state
+                self._transition(back, f"resumed{who}", resume=True)
+                return True, f"resuming {back.value}"
+            if st == S.AT_BOTTOM:
+                self._start_ascend(f"ascent commanded{who}")
+                return True, "ascending"
+            return False, f"nothing to resume in {st.value} (resume works in HOLD and AT_BOTTOM)"
+        if cmd == CommandName.ABORT:
+            if st == S.ABORT:
+                return False, "already aborting"
+            if st not in INTERRUPTIBLE:
+                return False, f"abort only in the air, the drone is in {st.value}"
+            self._start_abort(f"abort commanded{who}")
+            return True, "climbing out along the flown path, then return and land"
+        if cmd == CommandName.LAND:
+            if st == S.LAND:
+                return False, "already landing"
+            if st not in INTERRUPTIBLE:
+                return False, f"land only in the air, the drone is in {st.value}"
+            if self._below_street():
+                return False, "the drone is inside the shaft: abort first to climb out"
+            self._transition(S.LAND, f"landing commanded{who}")
+            return True, "landing here"
+        if cmd == CommandName.START_DESCENT:
+            if st == S.ALIGN:
+                self._descend_requested = True
+                return True, "descent starts once aligned over the manhole"
+            if st == S.APPROACH:
+                self._descend_requested = True
+                return True, "descent will start once over the manhole and aligned"
+            if st == S.HOLD and self._held_state in (S.ALIGN, S.APPROACH):
+                self._descend_requested = True
+                return True, f"descent will start after resume ({self._held_state.value})"
+            if st == S.DESCEND:
+                return False, "already descending"
+            return False, f"start_descent needs a target first (APPROACH or ALIGN), the drone is in {st.value}"
+        return False, f"unhandled command {cmd.value}"
+
+    # -- targets ------------------------------------------------------------------------------
+
+    def select_target(self, request: TargetRequest) -> TargetReply:
+        """Resolve an operator's target with the detection node, validate it, and fly there."""
+        if self.detection is None:
+            return TargetReply(request.request_id, False, "no detection running on this drone: give a fixed goal (--goal X,Y)", request.track_id)
+        try:
+            reply = self.detection.resolve_target(request)
+        except Exception as exc:  # the detector's failure must not take the mission down
+            log.exception("resolve_target failed")
+            return TargetReply(request.request_id, False, f"the detector could not resolve the target: {exc}", request.track_id)
+        if not isinstance(reply, TargetReply):
+            return TargetReply(request.request_id, False, "the detector gave no reply", request.track_id)
+        if not reply.accepted or reply.goal_m is None:
+            return TargetReply(request.request_id, False, reply.reason or "the detector rejected the target", reply.track_id)
+        out = self.fly_to_goal(reply.goal_m, track_id=reply.track_id, request_id=request.request_id, why=reply.reason)
+        if out.accepted and reply.track_id and hasattr(self.detection, "set_selected"):
+            try:
+                self.detection.set_selected(reply.track_id)
+            except Exception:
+                log.exception("set_selected failed")
+        return out
+
+    def fly_to_goal(
+        self, goal_m: Sequence[float], *, track_id: int = 0, request_id: str = "", why: str = ""
+    ) -> TargetReply:
+        """Validate a goal (the manhole centre in ``map``) against state, geofence and distance, then
+        APPROACH it at take-off altitude. ``goal_m`` may be (x, y) or (x, y, z)."""
+        g = np.asarray(goal_m, dtype=float).reshape(-1)
+        if g.shape not in ((2,), (3,)) or not np.all(np.isfinite(g)):
+            return TargetReply(request_id, False, f"goal must be finite (x, y[, z]) in map, got {goal_m!r}", track_id)
+        if g.shape == (2,):
+            g = np.array([g[0], g[1], 0.0])
+        with self._lock:
+            ok, reason = self._check_goal(g)
+            if ok:
+                self._goal = g
+                self._track_id = int(track_id)
+                self._descend_requested = self.settings.auto_descend
+                text = f"target {('track %d' % track_id) if track_id else 'goal'} at ({g[0]:.2f}, {g[1]:.2f})"
+                self._transition(S.APPROACH, text + (f": {why}" if why else ""))
+                reason = f"approaching ({g[0]:.2f}, {g[1]:.2f}) at {self.settings.takeoff_altitude_m:.1f} m"
+        self._log(LogLevel.INFO if ok else LogLevel.WARNING, "target", f"{'accepted' if ok else 'rejected'}: {reason}")
+        return TargetReply(request_id, ok, reason, int(track_id), _vec3(g) if ok else None)
+
+    def _check_goal(self, g: np.ndarray) -> tuple[bool, str]:
+        st = self.state
+        if st not in TARGET_STATES:
+            return False, f"targets are taken in SEARCH, AWAIT_TARGET or HOLD, the drone is in {st.value}"
+        if st == S.HOLD and self._held_state not in (S.SEARCH, S.AWAIT_TARGET, S.APPROACH, S.ALIGN):
+            return False, f"holding during {self._held_state.value}: resume or abort first"
+        if self._below_street():
+            return False, "the drone is inside the shaft"
+        s = self.settings
+        from_home = float(np.hypot(*(g[:2] - self._home[:2])))
+        if from_home > s.geofence_radius_m:
+            return False, f"goal is {from_home:.1f} m from the take-off point, outside the {s.geofence_radius_m:.0f} m geofence"
+        pos = self._position()
+        dist = float(np.hypot(*(g[:2] - pos[:2])))
+        if dist > s.max_target_distance_m:
+            return False, f"goal is {dist:.1f} m away, farther than the {s.max_target_distance_m:.1f} m limit"
+        return True, ""
+
+    # -- transitions --------------------------------------------------------------------------
+
+    def _transition(self, new: S, reason: str, *, resume: bool = False) -> None:
+        """Enter ``new`` (under the lock); published at the next flush."""
+        old = self.state
+        if new in (S.HOLD, S.FAILSAFE) and old not in (S.HOLD, S.FAILSAFE):
+            self._held_state = old
+        self.previous, self.state, self.reason = old, new, reason
+        self._entered_s = self._now_s
+        self._aligned_since = None
+        self._stale_since = None
+        if new not in (S.HOLD, S.FAILSAFE):
+            self._hold_point = None
+        if not resume:
+            self._on_enter(new)
+        else:
+            self._on_resume(new)
+        level = LogLevel.WARNING if new in (S.HOLD, S.ABORT, S.FAILSAFE) else LogLevel.INFO
+        log.info("mission %s → %s: %s", old.value, new.value, reason)
+        self._queue_state()
+        self._queue(
+            key(self.drone_id, Keys.LOG),
+            LogEvent(Header(messages.now_ns()), level, NODE, "transition", f"{old.value} → {new.value}: {reason}"),
+        )
+
+    def _on_enter(self, new: S) -> None:
+        s = self.settings
+        pos = self._position()
+        if new == S.ARMING:
+            self._home = pos.copy()
+            self._path = []
+            self._descent_start_index = 0
+            self._fixed_goal_used = False
+            self._land_in_offboard = False
+            vs = self._last_state
+            self._yaw = yaw_from_quat_wxyz(vs.orientation_wxyz) if vs is not None else None
+            self._start_job("arm", self._arm_sequence)
+        elif new == S.TAKEOFF:
+            self._set_route([self._home + (0.0, 0.0, s.takeoff_altitude_m)], s.climb_speed_m_s)
+        elif new == S.APPROACH and self._goal is not None:
+            self._set_route([self._above(self._goal)], s.cruise_speed_m_s)
+        elif new == S.DESCEND:
+            self._descent_start_index = len(self._path)
+            if not self._use_descent_node() and self._goal is not None:
+                bottom = np.array([self._goal[0], self._goal[1], self._home[2] - s.fallback_depth_m])
+                self._set_route([bottom], s.descent_speed_m_s)
+            self._plan_stamp = None
+            self._plan_seen_s = None
+        elif new == S.AT_BOTTOM:
+            self._bottom_point = pos.copy()
+        elif new == S.RETURN:
+            alt = self._home[2] + s.takeoff_altitude_m
+            self._set_route([np.array([pos[0], pos[1], alt]), np.array([self._home[0], self._home[1], alt])], s.cruise_speed_m_s)
+        elif new == S.LAND:
+            self._start_job("land", self.bridge.land)
+        elif new in (S.HOLD, S.FAILSAFE):
+            if self._hold_point is None:
+                self._hold_point = pos.copy()
+
+    def _on_resume(self, new: S) -> None:
+        # re-aim the state's route from where the drone is now (the route itself is kept)
+        self._hold_point = None
+        if new == S.DESCEND:
+            self._plan_seen_s = None  # the staleness clock restarts at the resume
+        if new == S.LAND:
+            self._start_job("land", self.bridge.land)
+
+    def _enter_hold(self, reason: str) -> None:
+        self._hold_point = self._position()
+        self._transition(S.HOLD, reason)
+
+    def _start_abort(self, reason: str) -> None:
+        self._transition(S.ABORT, reason)
+        self._set_route(self._retrace_route(0), self.settings.climb_speed_m_s)
+
+    def _start_ascend(self, reason: str) -> None:
+        self._transition(S.ASCEND, reason)
+        self._set_route(self._retrace_route(self._descent_start_index), self.settings.climb_speed_m_s)
+
+    def _retrace_route(self, start_index: int) -> list[np.ndarray]:
+        """Back along the flown path until out of the shaft (at take-off altitude over the manhole)."""
+        s = self.settings
+        alt = self._home[2] + s.takeoff_altitude_m
+        street = self._home[2]
+        pos = self._position()
+        route: list[np.ndarray] = []
+        if pos[2] < alt - s.arrive_tolerance_m:
+            path = self._path[start_index:]
+            if path:  # start from the flown point nearest to where the drone is now
+                nearest = int(np.argmin([float(np.linalg.norm(p - pos)) for p in path]))
+                path = path[: nearest + 1]
+            for p in reversed(path):
+                route.append(p.copy())
+                if p[2] >= street + 0.5 * s.takeoff_altitude_m and p[2] >= pos[2]:
+                    break  # out of the shaft: the rest is plain air
+            top = route[-1] if route else pos
+            route.append(np.array([top[0], top[1], alt]))
+        return route
+
+    # -- the step -----------------------------------------------------------------------------
+
+    def tick(self, now_s: float) -> None:
+        """One step of the mission at time ``now_s`` (seconds; any monotonic clock)."""
+        self._now_s = float(now_s)
+        vs = self.bridge.state()
+        with self._lock:
+            self._last_state = vs
+            self._tick_count += 1
+            self._record_path(vs)
+            self._failsafes(vs, now_s)
+            self._finish_job()
+            self._step(vs, now_s)
+            if now_s - self._last_state_pub >= 1.0 / self.settings.state_rate_hz:
+                self._queue_state()
+        self._vs_count += 1
+        self._queue(key(self.drone_id, Keys.VEHICLE_STATE), vs)
+        self._pump_status_texts()
+        self._rates(now_s)
+        if now_s - self._last_health_pub >= 1.0 / self.settings.health_rate_hz:
+            self._last_health_pub = now_s
+            self._queue(key(self.drone_id, Keys.HEALTH + "/mission"), self._health(vs))
+        self._flush()
+
+    def _step(self, vs: VehicleState, now: float) -> None:
+        s = self.settings
+        st = self.state
+        pos = _v(vs.position_m)
+        if st in (S.IDLE, S.ARMING, S.LANDED):
+            return
+        if st in (S.HOLD, S.FAILSAFE):
+            self._hold_at(self._hold_point if self._hold_point is not None else pos)
+            return
+        if st == S.TAKEOFF:
+            if self._follow_route(pos):
+                self._transition(S.SEARCH, f"reached {s.takeoff_altitude_m:.1f} m")
+            elif now - self._entered_s > s.takeoff_timeout_s:
+                self._transition(S.LAND, f"take-off did not reach {s.takeoff_altitude_m:.1f} m within {s.takeoff_timeout_s:.0f} s")
+            return
+        if st in (S.SEARCH, S.AWAIT_TARGET):
+            self._hold_at(self._hover_point(pos))
+            if s.fixed_goal_xy is not None and not self._fixed_goal_used:
+                self._fixed_goal_used = True
+                self.fly_to_goal(s.fixed_goal_xy, why="fixed goal from the settings")
+                return
+            if st == S.SEARCH:
+                found = self._confirmed_manholes()
+                if found:
+                    ids = ", ".join(str(m.track_id) for m in found)
+                    self._transition(S.AWAIT_TARGET, f"manhole(s) found (track {ids}): waiting for the operator's choice")
+            return
+        if st == S.APPROACH:
+            self._update_goal_from_track()
+            if self._follow_route(pos) and self._speed(vs) < s.settle_speed_m_s:
+                self._transition(S.ALIGN, "over the target")
+            return
+        if st == S.ALIGN:
+            self._align(vs, now)
+            return
+        if st == S.DESCEND:
+            self._descend(vs, now)
+            return
+        if st == S.AT_BOTTOM:
+            self._hold_at(self._bottom_point if self._bottom_point is not None else pos)
+            if s.auto_ascend and now - self._entered_s >= s.bottom_dwell_s:
+                self._start_ascend(f"{s.bottom_dwell_s:.0f} s at the bottom")
+            return
+        if st == S.ASCEND:
+            if self._follow_route(pos):
+                self._transition(S.RETURN, "out of the shaft")
+            return
+        if st == S.ABORT:
+            if self._follow_route(pos):
+                self._transition(S.RETURN, "out of the shaft after abort" if self._descent_start_index else "abort: returning")
+            return
+        if st == S.RETURN:
+            if self._follow_route(pos) and self._speed(vs) < s.settle_speed_m_s:
+                self._transition(S.LAND, "over the take-off point")
+            return
+        if st == S.LAND:
+            if self._land_in_offboard:
+                self._follow_route(pos)
+            if self._job is None and (vs.landed and not vs.armed):
+                self._transition(S.LANDED, "landed and disarmed")
+            elif self._job is None and vs.landed and now - self._entered_s > 10.0:
+                self._transition(S.LANDED, "on the ground")
+            return
+
+    # -- state helpers ------------------------------------------------------------------------
+
+    def _align(self, vs: VehicleState, now: float) -> None:
+        s = self.settings
+        pos = _v(vs.position_m)
+        goal = self._above(self._goal)
+        self._correct_goal_from_shaft(pos)
+        goal = self._above(self._goal)
+        self.bridge.set_position_target(_vec3(goal), self._yaw, max_speed_m_s=s.cruise_speed_m_s)
+        err = float(np.hypot(*(pos[:2] - goal[:2])))
+        if err <= s.align_tolerance_m and self._speed(vs) < s.settle_speed_m_s:
+            if self._aligned_since is None:
+                self._aligned_since = now
+        else:
+            self._aligned_since = None
+        aligned = self._aligned_since is not None and now - self._aligned_since >= s.align_dwell_s
+        if aligned and (self._descend_requested or s.auto_descend):
+            why = "start_descent" if self._descend_requested and not s.auto_descend else "auto descent"
+            self._transition(S.DESCEND, f"aligned within {err * 1000:.0f} mm ({why})")
+
+    def _descend(self, vs: VehicleState, now: float) -> None:
+        s = self.settings
+        pos = _v(vs.position_m)
+        if not self._use_descent_node():
+            if self._follow_route(pos):
+                self._transition(S.AT_BOTTOM, f"{s.fallback_depth_m:.1f} m below the street (no descent node)")
+            return
+        plan = self.descent.latest_plan()
+        shaft = self.descent.latest_shaft() if hasattr(self.descent, "latest_shaft") else None
+        stamp = plan.header.stamp_ns if plan is not None else None
+        if stamp is not None and stamp != self._plan_stamp:
+            self._plan_stamp, self._plan_seen_s = stamp, now
+        if self._plan_seen_s is None:
+            self._plan_seen_s = self._entered_s  # no plan yet: the clock starts at DESCEND
+        age = now - self._plan_seen_s
+        if age > s.tof_stale_s:
+            self._enter_hold(f"descent plan stale ({age:.1f} s without a new depth frame)")
+            self._stale_since = now
+            return
+        sp = self.controller.update(plan, shaft, vs, now)
+        reason = getattr(sp, "reason", "")
+        if getattr(sp, "climb_out", False):
+            self._start_abort(f"descent controller: {reason or 'climb out'}")
+            return
+        if getattr(sp, "done", False):
+            self._transition(S.AT_BOTTOM, f"descent done: {reason}" if reason else "descent done")
+            return
+        if getattr(sp, "hold", False) or sp.position_m is None:
+            self._hold_at(pos if self._hold_point is None else self._hold_point)
+            if self._hold_point is None:
+                self._hold_point = pos.copy()
+            return
+        self._hold_point = None
+        speed = getattr(sp, "max_descent_speed_m_s", None) or s.descent_speed_m_s
+        yaw = getattr(sp, "yaw_rad", None)
+        self.bridge.set_position_target(_vec3(sp.position_m), self._yaw if yaw is None else float(yaw), max_speed_m_s=float(speed))
+
+    def _use_descent_node(self) -> bool:
+        return self.descent is not None and self.controller is not None
+
+    def _correct_goal_from_shaft(self, pos: np.ndarray) -> None:
+        """Over the manhole the ToF camera sees the shaft: nudge the goal towards its axis (the visual
+        odometry drifts; the shaft does not)."""
+        s = self.settings
+        if self.descent is None or not hasattr(self.descent, "latest_shaft") or s.shaft_correction_gain <= 0:
+            return
+        shaft = self.descent.latest_shaft()
+        if shaft is None or not getattr(shaft, "ok", False):
+            return
+        axis = pos[:2] + np.asarray(shaft.offset_m, dtype=float)
+        delta = axis - self._goal[:2]
+        dist = float(np.hypot(*delta))
+        if dist > s.max_shaft_correction_m or dist < 1e-4:
+            return
+        self._goal[:2] += s.shaft_correction_gain * delta
+
+    def _update_goal_from_track(self) -> None:
+        det = self._detections
+        if det is None or not self._track_id:
+            return
+        for m in det.manholes:
+            if m.track_id == self._track_id and m.confirmed:
+                c = np.asarray(m.center_map_m, dtype=float)
+                if np.all(np.isfinite(c)) and float(np.hypot(*(c[:2] - self._goal[:2]))) <= self.settings.track_update_max_m:
+                    self._goal[:2] = c[:2]
+                    self._route = [self._above(self._goal)]
+                return
+
+    def _confirmed_manholes(self) -> list[Any]:
+        det = self._detections
+        return [] if det is None else [m for m in det.manholes if m.confirmed]
+
+    def _set_route(self, points: list[np.ndarray], speed_m_s: float) -> None:
+        self._route = [np.asarray(p, dtype=float).copy() for p in points]
+        self._route_speed = float(speed_m_s)
+
+    def _follow_route(self, pos: np.ndarray) -> bool:
+        """Steer along the route; True when its last point is reached."""
+        tol = self.settings.arrive_tolerance_m
+        while len(self._route) > 1 and float(np.linalg.norm(pos - self._route[0])) <= max(tol, 0.2):
+            self._route.pop(0)
+        if not self._route:
+            self._hold_at(pos if self._hold_point is None else self._hold_point)
+            if self._hold_point is None:
+                self._hold_point = pos.copy()
+            return True
+        target = self._route[0]
+        self.bridge.set_position_target(_vec3(target), self._yaw, max_speed_m_s=self._route_speed)
+        return len(self._route) == 1 and float(np.linalg.norm(pos - target)) <= tol
+
+    def _hold_at(self, p: np.ndarray) -> None:
+        self.bridge.set_position_target(_vec3(p), self._yaw, max_speed_m_s=self.settings.cruise_speed_m_s)
+
+    def _hover_point(self, pos: np.ndarray) -> np.ndarray:
+        if self._hold_point is None:
+            self._hold_point = pos.copy()
+        return self._hold_point
+
+    def _above(self, p: np.ndarray) -> np.ndarray:
+        return np.array([p[0], p[1], self._home[2] + self.settings.takeoff_altitude_m])
+
+    def _position(self) -> np.ndarray:
+        vs = self._last_state
+        return _v(vs.position_m) if vs is not None else np.zeros(3)
+
+    def _below_street(self) -> bool:
+        return bool(self._position()[2] < self._home[2] - 0.05 and self.state in AIRBORNE)
+
+    @staticmethod
+    def _speed(vs: VehicleState) -> float:
+        return float(np.linalg.norm(vs.velocity_m_s))
+
+    def _record_path(self, vs: VehicleState) -> None:
+        if self.state not in AIRBORNE or self.state in (S.ABORT, S.ASCEND, S.RETURN, S.LAND):
+            return
+        p = _v(vs.position_m)
+        if not self._path or float(np.linalg.norm(p - self._path[-1])) >= self.settings.path_spacing_m:
+            if len(self._path) < 100_000:
+                self._path.append(p)
+
+    @property
+    def flown_path(self) -> list[tuple[float, float, float]]:
+        """The recorded path (map, m) since the last take-off."""
+        with self._lock:
+            return [_vec3(p) for p in self._path]
+
+    @property
+    def goal_m(self) -> tuple[float, float, float] | None:
+        g = self._goal
+        return None if g is None else _vec3(g)
+
+    # -- failsafes ----------------------------------------------------------------------------
+
+    def _failsafes(self, vs: VehicleState, now: float) -> None:
+        s = self.settings
+        st = self.state
+        airborne = st in AIRBORNE and st != S.LAND
+        # autopilot heartbeat
+        if not vs.connected:
+            if airborne and st != S.FAILSAFE:
+                self._hold_point = _v(vs.position_m)
+                self._transition(S.FAILSAFE, f"autopilot heartbeat lost ({vs.heartbeat_age_s:.1f} s)")
+            return
+        if st == S.FAILSAFE:
+            self._hold_point = _v(vs.position_m)
+            self._transition(S.HOLD, "autopilot heartbeat back: holding for the operator")
+            return
+        # ground station link
+        if self._gs_seen and not self._gs_alive:
+            if self._gs_lost_since is None:
+                self._gs_lost_since = now
+                if st in INTERRUPTIBLE and st not in (S.HOLD, S.ABORT, S.RETURN):
+                    self._enter_hold("ground station link lost")
+            elif st == S.HOLD and s.gs_loss_abort_s > 0 and now - self._gs_lost_since >= s.gs_loss_abort_s:
+                self._gs_lost_since = now  # once
+                self._start_abort(f"ground station link lost for {s.gs_loss_abort_s:.0f} s")
+        elif self._gs_alive and self._gs_lost_since is not None:
+            self._gs_lost_since = None
+            self._log(LogLevel.INFO, "failsafe", "ground station link back")
+        # stale ToF: HOLD (entered in _descend), then climb out
+        if st == S.HOLD and self._held_state == S.DESCEND and self._stale_since is not None:
+            if now - self._stale_since >= s.tof_stale_abort_s:
+                self._start_abort(f"no fresh depth frames for {s.tof_stale_abort_s:.0f} s while descending")
+        # battery reserve
+        if airborne and st not in (S.ABORT, S.RETURN) and 0.0 <= vs.battery_pct < s.battery_reserve_pct:
+            self._start_abort(f"battery at {vs.battery_pct:.0f} %, below the {s.battery_reserve_pct:.0f} % reserve")
+
+    # -- vehicle jobs (worker thread) ---------------------------------------------------------
+
+    def _start_job(self, name: str, fn: Callable[[], None]) -> None:
+        if self._job is not None and not self._job.done:
+            log.warning("vehicle job %s still running; %s waits", self._job.name, name)
+
+        def run() -> None:
+            err = ""
+            try:
+                fn()
+            except VehicleError as exc:
+                err = str(exc)
+            except Exception as exc:  # logged, and reported as the transition's reason
+                log.exception("vehicle job %s failed", name)
+                err = f"{type(exc).__name__}: {exc}"
+            job.error = err
+            job.done = True
+
+        job = _Job(name, threading.Thread(target=run, name=f"mission-{name}", daemon=True))
+        self._job = job
+        job.thread.start()
+
+    def _arm_sequence(self) -> None:
+        vs = self.bridge.state()
+        self.bridge.set_position_target(vs.position_m, self._yaw)  # hold on the ground while arming
+        if vs.mode != "OFFBOARD":
+            self.bridge.set_offboard()
+        self.bridge.arm()
+
+    def _finish_job(self) -> None:
+        job = self._job
+        if job is None or not job.done:
+            return
+        self._job = None
+        if job.name == "arm":
+            if self.state != S.ARMING:
+                return
+            if job.error:
+                self._transition(S.IDLE, f"arming failed: {job.error}")
+            else:
+                self._transition(S.TAKEOFF, "armed in OFFBOARD")
+        elif job.name == "land" and job.error:
+            self._log(LogLevel.ERROR, "land", f"land command failed: {job.error}; descending in OFFBOARD")
+            pos = self._position()
+            self._land_in_offboard = True
+            self._set_route([np.array([pos[0], pos[1], self._home[2] - 0.5])], self.settings.descent_speed_m_s)
+
+    # -- publishing ---------------------------------------------------------------------------
+
+    def _queue(self, k: str, msg: Any) -> None:
+        self._outbox.append((k, msg))
+
+    def _queue_state(self) -> None:
+        self._last_state_pub = self._now_s
+        g = self._goal
+        self._queue(
+            key(self.drone_id, Keys.MISSION_STATE),
+            MissionState(
+                Header(messages.now_ns(), "map"),
+                self.state,
+                self.previous,
+                self.reason,
+                None if g is None else _vec3(g),
+                self._track_id,
+            ),
+        )
+
+    def _publish_state_now(self) -> None:
+        with self._lock:
+            self._queue_state()
+
+    def _log(self, level: LogLevel, event: str, message: str, node: str = NODE) -> None:
+        with self._lock:
+            self._queue(key(self.drone_id, Keys.LOG), LogEvent(Header(messages.now_ns()), level, node, event, message))
+
+    def _pump_status_texts(self) -> None:
+        pop = getattr(self.bridge, "pop_status_texts", None)
+        if pop is None:
+            return
+        for t in pop():
+            level = LogLevel.ERROR if t.severity <= 3 else LogLevel.WARNING if t.severity == 4 else LogLevel.INFO
+            self._log(level, "statustext", t.text, node="autopilot")
+
+    def _flush(self) -> None:
+        with self._lock:
+            out, self._outbox = self._outbox, []
+        for k, msg in out:
+            try:
+                self.link.publish(k, msg)
+            except Exception:  # the link's failure must not stop the state machine
+                log.exception("publishing on %s failed", k)
+
+    def _rates(self, now: float) -> None:
+        if self._rate_window is None:
+            self._rate_window = (now, self._vs_count)
+            return
+        t0, n0 = self._rate_window
+        if now - t0 >= 2.0:
+            self._vs_rate_hz = (self._vs_count - n0) / (now - t0)
+            self._rate_window = (now, self._vs_count)
+
+    def _health(self, vs: VehicleState) -> Health:
+        ok = vs.connected and self.state != S.FAILSAFE
+        detail = f"{self.state.value}: {self.reason}; autopilot {vs.mode or '?'}" + (
+            "" if vs.connected else f", no heartbeat for {vs.heartbeat_age_s:.1f} s"
+        )
+        if self._gs_seen and not self._gs_alive:
+            detail += "; ground station link lost"
+        return Health(
+            Header(messages.now_ns()),
+            NODE,
+            bool(ok),
+            detail,
+            (StreamStat("vehicle_state", round(self._vs_rate_hz, 2), 0.0),),
+            int(getattr(self.link, "decode_errors", 0)),
+        )

@@ -1,0 +1,536 @@
+"""The mission state machine over the in-memory link with a kinematic fake bridge and a test clock."""
+
+from __future__ import annotations
+
+import math
+import threading
+from dataclasses import dataclass
+
+import numpy as np
+import pytest
+
+from onboard.mission import Mission, MissionSettings
+from sewerdrone import messages
+from sewerdrone.errors import CommandDenied, SettingsError
+from sewerdrone.link import InMemoryLink
+from sewerdrone.messages import (
+    Command,
+    CommandAck,
+    CommandName,
+    Header,
+    Keys,
+    MissionState,
+    MissionStateName as S,
+    TargetReply,
+    TargetRequest,
+    VehicleState,
+    key,
+)
+
+DRONE = "t1"
+DT = 0.05
+
+
+class FakeBridge:
+    """A point mass that moves towards its position target at the given max speed."""
+
+    def __init__(self) -> None:
+        self.pos = np.zeros(3)
+        self.vel = np.zeros(3)
+        self.target = None
+        self.max_speed = 1.0
+        self.armed = False
+        self.mode = "AUTO.LOITER"
+        self.connected = True
+        self.battery_pct = 90.0
+        self.arm_error: Exception | None = None
+        self.calls: list[str] = []
+        self.lock = threading.Lock()
+
+    def state(self) -> VehicleState:
+        with self.lock:
+            landed = abs(self.pos[2]) <= 0.02 and not (self.target is not None and self.target[2] > 0.05 and self.armed)
+            return VehicleState(
+                Header(messages.now_ns(), "map"), tuple(self.pos), tuple(self.vel), (1.0, 0.0, 0.0, 0.0),
+                self.armed, self.mode, bool(landed), self.connected, 0.1 if self.connected else 9.0, self.battery_pct,
+            )
+
+    def set_offboard(self) -> None:
+        self.calls.append("offboard")
+        self.mode = "OFFBOARD"
+
+    def arm(self) -> None:
+        self.calls.append("arm")
+        if self.arm_error is not None:
+            raise self.arm_error
+        self.armed = True
+
+    def land(self) -> None:
+        self.calls.append("land")
+        self.mode = "AUTO.LAND"
+        self.target = np.array([self.pos[0], self.pos[1], 0.0])
+        self.max_speed = 0.5
+
+    def set_position_target(self, position_map_m, yaw_rad=None, *, max_speed_m_s=None) -> None:
+        with self.lock:
+            if self.mode == "AUTO.LAND":
+                return
+            self.target = np.asarray(position_map_m, dtype=float)
+            self.max_speed = max_speed_m_s or 2.0
+
+    def step(self, dt: float) -> None:
+        with self.lock:
+            if not self.armed or self.target is None:
+                self.vel = np.zeros(3)
+                return
+            d = self.target - self.pos
+            n = float(np.linalg.norm(d))
+            stepn = min(n, self.max_speed * dt)
+            v = d / n * stepn if n > 1e-9 else np.zeros(3)
+            self.pos = self.pos + v
+            self.vel = v / dt
+            if self.mode == "AUTO.LAND" and self.pos[2] <= 0.0:  # the street (the shaft is open below)
+                self.pos[2] = 0.0
+                self.armed = False
+
+
+class FakeDetection:
+    def __init__(self, goal=(3.0, 1.0, 0.0), accept=True, reason="") -> None:
+        self.goal = goal
+        self.accept = accept
+        self.reason = reason
+        self.selected = None
+
+    def resolve_target(self, request: TargetRequest) -> TargetReply:
+        if not self.accept:
+            return TargetReply(request.request_id, False, self.reason or "no manhole under that pixel", request.track_id)
+        return TargetReply(request.request_id, True, "track 7 confirmed", 7, self.goal)
+
+    def set_selected(self, track_id: int) -> None:
+        self.selected = track_id
+
+
+@dataclass
+class Harness:
+    link: InMemoryLink
+    op: InMemoryLink
+    bridge: FakeBridge
+    mission: Mission
+    states: list
+    logs: list
+    vstates: list
+    t: float = 0.0
+
+    def tick(self, n: int = 1) -> None:
+        for _ in range(n):
+            self.bridge.step(DT)
+            self.t += DT
+            self.mission.tick(self.t)
+
+    def run_until(self, state: S, max_s: float = 120.0) -> None:
+        steps = int(max_s / DT)
+        for _ in range(steps):
+            if self.mission.state == state:
+                return
+            job = self.mission._job
+            if job is not None:
+                job.thread.join(2.0)
+            self.tick()
+        raise AssertionError(f"{state.value} not reached within {max_s} s; in {self.mission.state.value}: {self.mission.reason}")
+
+    def cmd(self, name: str) -> CommandAck:
+        return self.op.request(key(DRONE, Keys.COMMAND), Command("r1", "alice", CommandName(name)))
+
+    def target(self, track_id: int = 7) -> TargetReply:
+        return self.op.request(key(DRONE, Keys.TARGET), TargetRequest("q1", "alice", track_id=track_id))
+
+    def visited(self) -> list[S]:
+        out = []
+        for m in self.states:
+            if not out or out[-1] != m.state:
+                out.append(m.state)
+        return out
+
+
+def make(settings: MissionSettings = MissionSettings(align_dwell_s=0.5, bottom_dwell_s=1.0), **kw) -> Harness:
+    link = InMemoryLink()
+    op = link.peer()
+    bridge = kw.pop("bridge", None) or FakeBridge()
+    states, logs, vstates = [], [], []
+    op.subscribe(key(DRONE, Keys.MISSION_STATE), lambda k, m: states.append(m))
+    op.subscribe(key(DRONE, Keys.LOG), lambda k, m: logs.append(m))
+    op.subscribe(key(DRONE, Keys.VEHICLE_STATE), lambda k, m: vstates.append(m))
+    mission = Mission(link, DRONE, bridge, settings=settings, **kw)
+    mission.start()
+    h = Harness(link, op, bridge, mission, states, logs, vstates)
+    h.tick()
+    return h
+
+
+def test_settings_validated():
+    with pytest.raises(SettingsError, match="takeoff_altitude_m"):
+        MissionSettings(takeoff_altitude_m=-1)
+    with pytest.raises(SettingsError, match="fixed_goal_xy"):
+        MissionSettings(fixed_goal_xy=(1.0, float("nan")))
+
+
+def test_full_mission_with_fallback_descent_publishes_every_transition():
+    h = make(detection=FakeDetection())
+    assert h.mission.state == S.IDLE
+    ack = h.cmd("takeoff")
+    assert ack.accepted and ack.state == S.ARMING
+    h.run_until(S.SEARCH)
+    assert h.bridge.calls[:2] == ["offboard", "arm"]
+    assert h.bridge.pos[2] == pytest.approx(2.0, abs=0.16)
+    reply = h.target()
+    assert reply.accepted and reply.goal_m == pytest.approx((3.0, 1.0, 0.0))
+    assert h.mission.detection.selected == 7
+    h.run_until(S.ALIGN)
+    assert h.cmd("start_descent").accepted
+    h.run_until(S.DESCEND)
+    h.run_until(S.AT_BOTTOM)
+    assert h.bridge.pos[2] == pytest.approx(-3.5, abs=0.16)
+    assert h.bridge.pos[:2] == pytest.approx([3.0, 1.0], abs=0.1)
+    h.run_until(S.ASCEND)
+    h.run_until(S.RETURN)
+    assert h.bridge.pos[2] == pytest.approx(2.0, abs=0.16)
+    h.run_until(S.LANDED)
+    assert h.bridge.pos[:2] == pytest.approx([0.0, 0.0], abs=0.2)
+    assert h.visited() == [S.IDLE, S.ARMING, S.TAKEOFF, S.SEARCH, S.APPROACH, S.ALIGN, S.DESCEND, S.AT_BOTTOM, S.ASCEND, S.RETURN, S.LAND, S.LANDED]
+    assert all(m.reason for m in h.states)
+    transitions = [e for e in h.logs if e.event == "transition"]
+    assert len(transitions) == 11
+    assert transitions[0].message.startswith("IDLE → ARMING")
+    assert len(h.vstates) >= h.mission._tick_count - 1  # one VehicleState per tick (20 Hz in the process)
+
+
+def test_mission_state_repeats_at_2_hz():
+    h = make()
+    n0 = len(h.states)
+    h.tick(int(2.0 / DT))
+    assert 3 <= len(h.states) - n0 <= 5
+
+
+def test_search_goes_to_await_target_when_a_manhole_is_confirmed():
+    h = make(detection=FakeDetection())
+    h.cmd("takeoff")
+    h.run_until(S.SEARCH)
+    e = messages.Ellipse(320, 240, 50, 30, 0.0, 0.9)
+    m = messages.Manhole(4, e, (2.0, 0.0, 0.0), (320.0, 240.0), 0.7, 0.9, confirmed=True, hits=5)
+    h.op.publish(key(DRONE, Keys.DETECTIONS), messages.Detections(Header(1), "aamed", (e,), (m,)))
+    h.tick()
+    assert h.mission.state == S.AWAIT_TARGET
+    assert "track 4" in h.mission.reason
+    assert h.target().accepted
+
+
+@pytest.mark.parametrize(
+    "state_cmds, cmd, why",
+    [
+        ([], "start_descent", "needs a target"),
+        ([], "hold", "only in the air"),
+        ([], "resume", "nothing to resume"),
+        ([], "abort", "only in the air"),
+        ([], "land", "only in the air"),
+        (["takeoff"], "takeoff", "only from IDLE"),
+    ],
+)
+def test_commands_rejected_with_reasons(state_cmds, cmd, why):
+    h = make()
+    for c in state_cmds:
+        assert h.cmd(c).accepted
+        h.run_until(S.SEARCH)
+    ack = h.cmd(cmd)
+    assert not ack.accepted
+    assert why in ack.reason
+    assert any(e.event == "command" and "rejected" in e.message for e in h.logs)
+
+
+def test_unknown_command_payload_is_rejected_not_raised():
+    h = make()
+    ack = h.mission.command("dance")
+    assert not ack.accepted and "unknown command" in ack.reason
+
+
+def test_arming_refused_returns_to_idle_with_reason():
+    b = FakeBridge()
+    b.arm_error = CommandDenied("TEMPORARILY_REJECTED", "arm", "Arming denied: no position estimate")
+    h = make(bridge=b)
+    h.cmd("takeoff")
+    h.run_until(S.IDLE)
+    assert "no position estimate" in h.mission.reason
+    assert h.states[-1].state == S.IDLE and h.states[-1].previous == S.ARMING
+
+
+def test_target_rejections():
+    h = make(detection=FakeDetection())
+    r = h.target()
+    assert not r.accepted and "SEARCH" in r.reason  # still on the ground
+    h.cmd("takeoff")
+    h.run_until(S.SEARCH)
+    h.mission.detection.accept = False
+    r = h.target()
+    assert not r.accepted and "no manhole" in r.reason
+    h.mission.detection.accept = True
+    h.mission.detection.goal = (40.0, 0.0, 0.0)
+    r = h.target()
+    assert not r.accepted and "geofence" in r.reason
+    h.mission.detection.goal = (9.0, 0.0, 0.0)
+    r = h.target()
+    assert not r.accepted and "farther than" in r.reason
+    assert h.mission.state == S.SEARCH
+
+
+def test_target_without_detection_node_is_rejected():
+    h = make()
+    h.cmd("takeoff")
+    h.run_until(S.SEARCH)
+    r = h.target()
+    assert not r.accepted and "--goal" in r.reason
+
+
+def test_hold_and_resume_return_to_the_held_state():
+    h = make(detection=FakeDetection())
+    h.cmd("takeoff")
+    h.run_until(S.SEARCH)
+    h.target()
+    h.tick(10)
+    assert h.mission.state == S.APPROACH
+    assert h.cmd("hold").accepted
+    p = h.bridge.pos.copy()
+    h.tick(20)
+    assert h.bridge.pos == pytest.approx(p, abs=0.06)  # hovering
+    assert not h.cmd("hold").accepted
+    ack = h.cmd("resume")
+    assert ack.accepted and ack.state == S.APPROACH
+    h.run_until(S.ALIGN)
+
+
+def test_auto_descend_and_fixed_goal():
+    h = make(MissionSettings(auto_descend=True, fixed_goal_xy=(2.0, -1.0), align_dwell_s=0.2, bottom_dwell_s=0.5))
+    h.cmd("takeoff")
+    h.run_until(S.DESCEND, max_s=60)
+    assert h.mission.goal_m == pytest.approx((2.0, -1.0, 0.0))
+    h.run_until(S.LANDED)
+
+
+def test_abort_in_the_shaft_climbs_along_the_flown_path():
+    h = make(detection=FakeDetection(goal=(2.0, 0.0, 0.0)))
+    h.cmd("takeoff")
+    h.run_until(S.SEARCH)
+    h.target()
+    h.run_until(S.ALIGN)
+    h.cmd("start_descent")
+    h.run_until(S.DESCEND)
+    h.tick(int(6.0 / DT))  # 0.3 m/s for 6 s: ~1.8 m down from 2 m
+    z_abort = h.bridge.pos[2]
+    assert z_abort < 0.5
+    path = np.array(h.mission.flown_path)
+    ack = h.cmd("abort")
+    assert ack.accepted and ack.state == S.ABORT
+    trace = []
+    while h.mission.state == S.ABORT:
+        h.tick()
+        trace.append(h.bridge.pos.copy())
+        assert len(trace) < 2000
+    assert h.mission.state == S.RETURN
+    trace = np.array(trace)
+    # while climbing out of the shaft (below the street + 1 m) the drone stays on the flown path
+    low = trace[trace[:, 2] < 1.0]
+    assert len(low) > 10
+    d = np.min(np.linalg.norm(low[:, None, :] - path[None, :, :], axis=2), axis=1)
+    assert d.max() < 0.1
+    assert trace[:, 2].min() >= z_abort - 0.05  # never deeper than where it aborted
+    h.run_until(S.LANDED)
+
+
+def test_abort_above_the_street_returns_directly():
+    h = make(detection=FakeDetection())
+    h.cmd("takeoff")
+    h.run_until(S.SEARCH)
+    assert h.cmd("abort").accepted
+    h.run_until(S.LANDED)
+    assert h.visited()[-5:] == [S.SEARCH, S.ABORT, S.RETURN, S.LAND, S.LANDED]
+
+
+def test_land_refused_inside_the_shaft():
+    h = make(detection=FakeDetection(goal=(1.0, 0.0, 0.0)))
+    h.cmd("takeoff")
+    h.run_until(S.SEARCH)
+    h.target()
+    h.run_until(S.ALIGN)
+    h.cmd("start_descent")
+    h.run_until(S.DESCEND)
+    h.tick(int(8.0 / DT))
+    ack = h.cmd("land")
+    assert not ack.accepted and "inside the shaft" in ack.reason
+
+
+def test_at_bottom_waits_for_resume_when_auto_ascend_is_off():
+    h = make(MissionSettings(auto_ascend=False, auto_descend=True, fixed_goal_xy=(1.0, 0.0), align_dwell_s=0.1, bottom_dwell_s=0.1))
+    h.cmd("takeoff")
+    h.run_until(S.AT_BOTTOM)
+    h.tick(100)
+    assert h.mission.state == S.AT_BOTTOM
+    assert h.cmd("resume").accepted
+    assert h.mission.state == S.ASCEND
+
+
+def test_heartbeat_loss_failsafe_then_hold():
+    h = make()
+    h.cmd("takeoff")
+    h.run_until(S.SEARCH)
+    h.bridge.connected = False
+    h.tick()
+    assert h.mission.state == S.FAILSAFE and "heartbeat" in h.mission.reason
+    h.bridge.connected = True
+    h.tick()
+    assert h.mission.state == S.HOLD
+    assert h.cmd("resume").state == S.SEARCH
+
+
+def test_ground_station_loss_holds_then_aborts():
+    h = make(MissionSettings(gs_loss_abort_s=2.0))
+    gs_token = h.op.declare_token(key(DRONE, Keys.ALIVE + "/groundstation"))
+    h.cmd("takeoff")
+    h.run_until(S.SEARCH)
+    gs_token.close()
+    h.tick()
+    assert h.mission.state == S.HOLD and "ground station" in h.mission.reason
+    h.tick(int(2.5 / DT))
+    assert S.ABORT in h.visited() and "lost for 2 s" in [m.reason for m in h.states if m.state == S.ABORT][0]
+
+
+def test_battery_reserve_aborts():
+    h = make()
+    h.cmd("takeoff")
+    h.run_until(S.SEARCH)
+    h.bridge.battery_pct = 15.0
+    h.tick()
+    assert h.mission.state in (S.ABORT, S.RETURN, S.LAND)
+    assert any(m.state == S.ABORT and "battery at 15 %" in m.reason for m in h.states)
+
+
+def test_onboard_liveliness_token():
+    h = make()
+    seen = []
+    h.op.watch_liveliness(key(DRONE, Keys.ALIVE + "/**"), lambda k, alive: seen.append((k, alive)))
+    assert (key(DRONE, Keys.ALIVE + "/onboard"), True) in seen
+    h.mission.close()
+    assert (key(DRONE, Keys.ALIVE + "/onboard"), False) in seen
+
+
+def test_health_published():
+    h = make()
+    health = []
+    h.op.subscribe(key(DRONE, Keys.HEALTH + "/mission"), lambda k, m: health.append(m))
+    h.tick(int(1.5 / DT))
+    assert health and health[-1].node == "mission" and health[-1].ok
+
+
+# ---------------------------------------------------------------------------------------------
+# With a descent node and controller (stand-ins for the descent issue's real ones)
+# ---------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class _SP:
+    position_m: tuple | None
+    yaw_rad: float | None
+    max_descent_speed_m_s: float
+    hold: bool
+    done: bool
+    climb_out: bool
+    reason: str
+
+
+class FakeDescent:
+    def __init__(self) -> None:
+        self.stamp = 0
+        self.shaft = None
+
+    def latest_plan(self):
+        if self.stamp == 0:
+            return None
+        return messages.DescentPlan(Header(self.stamp), True, "", ((1.0, 0.0, -1.0),), (), (0, 0, 0), 0.0)
+
+    def latest_shaft(self):
+        return self.shaft
+
+
+class FakeController:
+    def __init__(self, bottom_z=-2.0) -> None:
+        self.bottom_z = bottom_z
+        self.calls = 0
+        self.climb_out_at = None
+
+    def update(self, plan, shaft, state, now_s):
+        self.calls += 1
+        if self.climb_out_at is not None and state.position_m[2] <= self.climb_out_at:
+            return _SP(None, None, 0.0, False, False, True, "wall too close")
+        if state.position_m[2] <= self.bottom_z + 0.05:
+            return _SP(None, None, 0.0, False, True, False, "floor at 1.0 m")
+        return _SP((1.0, 0.0, self.bottom_z), 0.0, 0.4, False, False, False, "following")
+
+
+def _descent_harness(**kw):
+    desc = FakeDescent()
+    ctl = FakeController(**kw)
+    h = make(MissionSettings(auto_descend=True, fixed_goal_xy=(1.0, 0.0), align_dwell_s=0.1, bottom_dwell_s=0.5, tof_stale_s=0.5, tof_stale_abort_s=1.0), descent=desc, controller=ctl)
+    return h, desc, ctl
+
+
+def test_descend_feeds_the_controller_and_reaches_the_bottom():
+    h, desc, ctl = _descent_harness()
+    h.cmd("takeoff")
+    h.run_until(S.DESCEND)
+    for _ in range(int(20 / DT)):
+        desc.stamp += 1  # a fresh plan every tick
+        h.tick()
+        if h.mission.state != S.DESCEND:
+            break
+    assert h.mission.state == S.AT_BOTTOM
+    assert ctl.calls > 10
+    assert h.bridge.pos[2] == pytest.approx(-2.0, abs=0.06)
+    assert "floor" in h.mission.reason
+
+
+def test_stale_depth_in_descend_holds_then_climbs_out():
+    h, desc, ctl = _descent_harness()
+    h.cmd("takeoff")
+    h.run_until(S.DESCEND)
+    for _ in range(40):
+        desc.stamp += 1
+        h.tick()
+    assert h.mission.state == S.DESCEND
+    h.tick(int(0.7 / DT))  # no new plan
+    assert h.mission.state == S.HOLD and "stale" in h.mission.reason
+    h.tick(int(1.2 / DT))
+    assert h.mission.state == S.ABORT and "depth" in h.mission.reason
+    h.run_until(S.LANDED)
+
+
+def test_controller_climb_out_aborts():
+    h, desc, ctl = _descent_harness()
+    ctl.climb_out_at = 0.5
+    h.cmd("takeoff")
+    h.run_until(S.DESCEND)
+    for _ in range(int(20 / DT)):
+        desc.stamp += 1
+        h.tick()
+        if h.mission.state != S.DESCEND:
+            break
+    assert h.mission.state == S.ABORT and "wall too close" in h.mission.reason
+
+
+def test_shaft_estimate_corrects_the_goal_in_align():
+    h, desc, ctl = _descent_harness()
+    h.mission.settings = MissionSettings(fixed_goal_xy=(1.0, 0.0), align_dwell_s=5.0)
+    h.cmd("takeoff")
+    h.run_until(S.ALIGN)
+    # the shaft's axis is 0.2 m further east than the detector thought
+    for _ in range(60):
+        pos = h.bridge.pos
+        desc.shaft = messages.ShaftEstimate(Header(1), True, "", (1.2, 0.0), (1.2 - pos[0], -pos[1]), 0.3, 0.9)
+        h.tick()
+    assert h.mission.goal_m[0] == pytest.approx(1.2, abs=0.03)
