@@ -1,0 +1,316 @@
+"""From a raw fisheye frame to manholes: undistort, detect ellipses, keep the metric 600–800 mm circles
+on the ground, drop duplicates, and find each circle's true centre (thesis §4.2.2.2 steps 6–7, §4.2.3).
+
+The ground test is metric: each ellipse's conic is carried onto the ground plane ``z = plane_z_m`` of
+``map`` through the plane homography (see :mod:`onboard.detection.conics`), where it must be a circle
+(both axes, and their ratio) of a manhole's size. The centre of that ground conic is the circle's true
+centre; its image is the true centre in pixels (not the ellipse centre, which perspective shifts).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from onboard.detection.aamed import AamedParams
+from onboard.detection.conics import conic_to_ellipse, ellipse_to_conic, plane_homography
+from onboard.detection.contour import ContourParams
+from onboard.detection.result import EllipseResult
+from onboard.detection.undistort import Undistorter
+from sewerdrone.messages import CameraInfo, Ellipse, Manhole
+
+ALGORITHMS = ("aamed", "contour")
+
+
+@dataclass(frozen=True)
+class ManholeParams:
+    """Tunables of the manhole steps (the detectors' own are ``aamed`` and ``contour``).
+
+    Attributes
+    ----------
+    diameter_m : (float, float)
+        Manhole diameters (600–800 mm).
+    diameter_tol_m : float
+        Slack on both ends of ``diameter_m`` for fitting and pose errors.
+    min_circularity : float
+        Least minor/major axis ratio of the back-projected ellipse on the ground.
+    plane_z_m : float
+        Height of the ground in ``map``.
+    focal_scale : float
+        Focal length of the undistorted image relative to the raw one (for an undistorter built here).
+    """
+
+    diameter_m: tuple[float, float] = (0.6, 0.8)
+    diameter_tol_m: float = 0.05
+    min_circularity: float = 0.8
+    plane_z_m: float = 0.0
+    focal_scale: float = 0.7
+    aamed: AamedParams = field(default_factory=AamedParams)
+    contour: ContourParams = field(default_factory=ContourParams)
+
+    def __post_init__(self) -> None:
+        lo, hi = self.diameter_m
+        if not (0 < lo <= hi):
+            raise ValueError(f"diameter_m must be an increasing positive range, got {self.diameter_m}")
+        if not (0 < self.min_circularity <= 1):
+            raise ValueError(f"min_circularity must be in (0, 1], got {self.min_circularity}")
+        if self.diameter_tol_m < 0:
+            raise ValueError(f"diameter_tol_m must be ≥ 0, got {self.diameter_tol_m}")
+
+
+@dataclass(frozen=True)
+class GroundCircle:
+    """An image ellipse carried onto the ground plane; falsy with a reason when it is no ground ellipse.
+
+    ``center_map_m`` is the centre of the ground ellipse (the circle's true centre) in ``map``;
+    ``center_px`` its image; ``axes_m`` the ground semi-axes (major, minor).
+    """
+
+    center_map_m: tuple[float, float, float]
+    center_px: tuple[float, float]
+    axes_m: tuple[float, float]
+    reason: str = ""
+
+    def __bool__(self) -> bool:
+        return not self.reason
+
+    @property
+    def diameter_m(self) -> float:
+        return float(self.axes_m[0] + self.axes_m[1])
+
+    @property
+    def circularity(self) -> float:
+        return float(self.axes_m[1] / self.axes_m[0]) if self.axes_m[0] > 0 else 0.0
+
+
+_NAN3 = (math.nan, math.nan, math.nan)
+
+
+def ellipse_on_ground(
+    ellipse: Ellipse, K: np.ndarray, T_map_optical: np.ndarray, plane_z_m: float = 0.0
+) -> GroundCircle:
+    """Back-project an ellipse of the pinhole image ``K`` onto the plane ``z = plane_z_m`` of ``map``.
+
+    Parameters
+    ----------
+    ellipse : Ellipse
+        In pixels of the undistorted image.
+    K : (3, 3) float
+        Camera matrix of that image.
+    T_map_optical : (4, 4) float
+        Pose of the optical frame in ``map`` at the frame's capture time.
+    plane_z_m : float
+        Height of the ground.
+
+    Returns
+    -------
+    GroundCircle
+        The ground ellipse's centre (the true circle centre), its image and its semi-axes; falsy when the
+        image ellipse reaches above the horizon or the conic is degenerate.
+    """
+    H = plane_homography(K, T_map_optical, plane_z_m)
+    try:
+        C = ellipse_to_conic(ellipse)
+    except ValueError as exc:
+        return GroundCircle(_NAN3, (math.nan, math.nan), (math.nan, math.nan), str(exc))
+    Q = H.T @ C @ H
+    Q = Q / max(float(np.abs(Q).max()), 1e-300)
+    g = conic_to_ellipse(Q)
+    if not g:
+        return GroundCircle(_NAN3, (math.nan, math.nan), (math.nan, math.nan), f"not an ellipse on the ground: {g.reason} (the ellipse reaches the horizon)")
+    c = H @ np.array([g.cx, g.cy, 1.0])
+    if c[2] <= 0:
+        # Ground points behind the camera map to pixels above the horizon with negative depth.
+        return GroundCircle(_NAN3, (math.nan, math.nan), (math.nan, math.nan), "the ellipse is above the horizon (ground behind the camera)")
+    return GroundCircle(
+        (float(g.cx), float(g.cy), float(plane_z_m)),
+        (float(c[0] / c[2]), float(c[1] / c[2])),
+        (float(g.a), float(g.b)),
+    )
+
+
+def true_center_px(ellipse: Ellipse, K: np.ndarray, T_map_optical: np.ndarray, plane_z_m: float = 0.0) -> tuple[float, float]:
+    """Image of the centre of the ground circle seen as ``ellipse``: the pole ``C^{-1} l`` of the
+    plane's vanishing line ``l`` with respect to the ellipse's conic ``C`` (same result as
+    :func:`ellipse_on_ground`'s ``center_px``, computed without leaving the image)."""
+    H = plane_homography(K, T_map_optical, plane_z_m)
+    l = np.linalg.solve(H.T, np.array([0.0, 0.0, 1.0]))  # l = H^{-T} (0, 0, 1): the line at infinity's image
+    c = np.linalg.solve(ellipse_to_conic(ellipse), l)
+    return float(c[0] / c[2]), float(c[1] / c[2])
+
+
+@dataclass(frozen=True)
+class ManholeResult:
+    """Manholes found in one frame; falsy (with ``reason``) when none.
+
+    Attributes
+    ----------
+    candidates : tuple of Ellipse
+        Every ellipse the detector found, in the undistorted image.
+    manholes : tuple of Manhole
+        The accepted ones (``track_id`` 0: tracking assigns ids), best first.
+    K_undistorted : (3, 3) ndarray
+        Camera matrix of the undistorted image the ellipses refer to.
+    reason : str
+        Empty when manholes were found, else why not.
+    rejections : tuple of str
+        Why each rejected candidate was rejected (same order as the rejected candidates).
+    timings_ms : dict
+        Time per stage.
+    undistorted : (H, W) uint8 ndarray or None
+        The undistorted image (for overlays).
+    """
+
+    candidates: tuple[Ellipse, ...]
+    manholes: tuple[Manhole, ...]
+    K_undistorted: np.ndarray
+    reason: str = ""
+    rejections: tuple[str, ...] = ()
+    timings_ms: dict = field(default_factory=dict, compare=False)
+    undistorted: np.ndarray | None = field(default=None, repr=False, compare=False)
+
+    def __bool__(self) -> bool:
+        return len(self.manholes) > 0
+
+
+def filter_manholes(
+    candidates: tuple[Ellipse, ...] | list[Ellipse],
+    K: np.ndarray,
+    T_map_optical: np.ndarray,
+    *,
+    params: ManholeParams = ManholeParams(),
+) -> tuple[tuple[Manhole, ...], tuple[str, ...]]:
+    """Keep the ellipses that are manhole-sized circles on the ground; drop overlapping duplicates.
+
+    Returns
+    -------
+    manholes : tuple of Manhole
+        Best (highest score) first; ``track_id`` 0, ``center_px`` the true circle centre's image.
+    rejections : tuple of str
+        One line per rejected candidate.
+    """
+    lo = params.diameter_m[0] - params.diameter_tol_m
+    hi = params.diameter_m[1] + params.diameter_tol_m
+    accepted: list[tuple[Ellipse, GroundCircle]] = []
+    rejections: list[str] = []
+    for e in candidates:
+        g = ellipse_on_ground(e, K, T_map_optical, params.plane_z_m)
+        where = f"ellipse at ({e.cx_px:.0f}, {e.cy_px:.0f}) px"
+        if not g:
+            rejections.append(f"{where}: {g.reason}")
+            continue
+        d_major, d_minor = 2 * g.axes_m[0], 2 * g.axes_m[1]
+        if g.circularity < params.min_circularity:
+            rejections.append(f"{where}: not a circle on the ground (axes {d_major:.2f} × {d_minor:.2f} m)")
+            continue
+        if not (lo <= d_minor and d_major <= hi):
+            rejections.append(
+                f"{where}: diameter {g.diameter_m:.2f} m outside {params.diameter_m[0]:.2f}–{params.diameter_m[1]:.2f} m"
+            )
+            continue
+        accepted.append((e, g))
+    accepted.sort(key=lambda eg: -eg[0].score)
+    kept: list[tuple[Ellipse, GroundCircle]] = []
+    for e, g in accepted:
+        clash = None
+        for ke, kg in kept:
+            dist = math.hypot(g.center_map_m[0] - kg.center_map_m[0], g.center_map_m[1] - kg.center_map_m[1])
+            # Two manholes cannot overlap: concentric rims (lid and frame) and overlapping fits are one.
+            if dist < (g.diameter_m + kg.diameter_m) / 2:
+                clash = kg
+                break
+        if clash is not None:
+            rejections.append(
+                f"ellipse at ({e.cx_px:.0f}, {e.cy_px:.0f}) px: duplicate of the manhole at "
+                f"({clash.center_map_m[0]:.2f}, {clash.center_map_m[1]:.2f}) m"
+            )
+            continue
+        kept.append((e, g))
+    manholes = tuple(
+        Manhole(
+            track_id=0,
+            ellipse=e,
+            center_map_m=g.center_map_m,
+            center_px=g.center_px,
+            diameter_m=g.diameter_m,
+            confidence=float(e.score),
+        )
+        for e, g in kept
+    )
+    return manholes, tuple(rejections)
+
+
+def detect_manholes(
+    frame: np.ndarray,
+    camera_info: CameraInfo,
+    T_map_optical: np.ndarray,
+    *,
+    algorithm: str = "aamed",
+    undistorter: Undistorter | None = None,
+    params: ManholeParams = ManholeParams(),
+) -> ManholeResult:
+    """Manholes in one raw tracking frame.
+
+    Parameters
+    ----------
+    frame : (H, W) uint8
+        Raw (fisheye) mono8 frame of the camera described by ``camera_info``.
+    camera_info : CameraInfo
+        Its intrinsics.
+    T_map_optical : (4, 4) float
+        Pose of the camera's optical frame in ``map`` at the frame's capture time.
+    algorithm : {"aamed", "contour"}
+        Ellipse detector.
+    undistorter : Undistorter, optional
+        Maps built once for this camera (built here, slowly, when omitted).
+    params : ManholeParams
+        Tunables.
+
+    Returns
+    -------
+    ManholeResult
+        Falsy with a reason when no manhole was found.
+    """
+    if algorithm not in ALGORITHMS:
+        raise ValueError(f"algorithm must be one of {ALGORITHMS}, got {algorithm!r}")
+    if not isinstance(camera_info, CameraInfo):
+        raise ValueError(f"camera_info must be a CameraInfo, got {type(camera_info).__name__}")
+    if not isinstance(frame, np.ndarray) or frame.ndim != 2 or frame.dtype != np.uint8:
+        raise ValueError(
+            f"frame must be a (H, W) uint8 array, got {getattr(frame, 'dtype', type(frame).__name__)} "
+            f"of shape {getattr(frame, 'shape', None)}"
+        )
+    if frame.shape != (camera_info.height, camera_info.width):
+        raise ValueError(f"frame has shape {frame.shape}, camera_info says {(camera_info.height, camera_info.width)}")
+    T = np.asarray(T_map_optical, dtype=float)
+    if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+        raise ValueError(f"T_map_optical must be a finite (4, 4) transform, got shape {T.shape}")
+    if undistorter is None:
+        undistorter = Undistorter(camera_info, focal_scale=params.focal_scale)
+    elif not undistorter.matches(camera_info):
+        raise ValueError("undistorter was built for another camera_info (size or intrinsics differ)")
+    t0 = time.perf_counter()
+    img = undistorter.apply(frame)
+    t1 = time.perf_counter()
+    K = undistorter.K_undistorted
+    if algorithm == "aamed":
+        from onboard.detection.aamed import detect_ellipses
+
+        found: EllipseResult = detect_ellipses(img, params.aamed)
+    else:
+        from onboard.detection.contour import detect_ellipses_contour
+
+        found = detect_ellipses_contour(img, params=params.contour)
+    t2 = time.perf_counter()
+    timings = {"undistort": (t1 - t0) * 1e3, "detect": (t2 - t1) * 1e3}
+    if not found:
+        return ManholeResult((), (), K, f"no ellipse: {found.reason}", (), timings, img)
+    manholes, rejections = filter_manholes(found.ellipses, K, T, params=params)
+    timings["filter"] = (time.perf_counter() - t2) * 1e3
+    reason = ""
+    if not manholes:
+        reason = f"none of {len(found.ellipses)} ellipses is a {params.diameter_m[0]:.1f}–{params.diameter_m[1]:.1f} m circle on the ground"
+    return ManholeResult(found.ellipses, manholes, K, reason, rejections, timings, img)
