@@ -1,0 +1,93 @@
+"""Shared dependencies of the routers: the app's context, the caller's role, drone lookup."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Annotated, Any
+
+from fastapi import Depends, HTTPException, Request, status
+
+from groundstation.api.security import RateLimiter, Role, Tokens, client_key, presented_token
+from groundstation.settings import GroundStationSettings
+from groundstation.state import GroundStationState
+from sewerdrone.settings import check_name
+from sewerdrone.errors import SettingsError
+
+
+@dataclass
+class AppContext:
+    """Everything one app instance owns (no globals): settings, link, state, replay, 3D scene."""
+
+    settings: GroundStationSettings
+    tokens: Tokens
+    link: Any
+    state: GroundStationState
+    replay: Any = None
+    scene: Any = None
+    limiter: RateLimiter | None = None
+    owns_link: bool = False
+    closed: bool = False
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    def close(self) -> None:
+        if self.closed:
+            return
+        self.closed = True
+        self.state.close()
+        if self.scene is not None:
+            self.scene.close()
+        if self.owns_link and self.link is not None:
+            self.link.close()
+
+
+def get_ctx(request: Request) -> AppContext:
+    return request.app.state.gs
+
+
+Ctx = Annotated[AppContext, Depends(get_ctx)]
+
+
+def caller(request: Request) -> tuple[Role, str]:
+    ctx: AppContext = request.app.state.gs
+    tok = presented_token(request.headers, request.cookies, request.query_params)
+    return ctx.tokens.role(tok), client_key(tok)
+
+
+def require_viewer(request: Request) -> Role:
+    role, _ = caller(request)
+    if role < Role.VIEWER:
+        raise HTTPException(status.HTTP_401_UNAUTHORIZED, "a viewer or operator token is required",
+                            headers={"WWW-Authenticate": "Bearer"})
+    return role
+
+
+def require_operator(request: Request) -> str:
+    role, key = caller(request)
+    if role == Role.NONE:
+        raise HTTPException(status.HTTP_401_UNAUTHORIZED, "the operator's token is required",
+                            headers={"WWW-Authenticate": "Bearer"})
+    if role < Role.OPERATOR:
+        raise HTTPException(status.HTTP_403_FORBIDDEN, "the viewer token is read-only: the operator's token is required")
+    return key
+
+
+Viewer = Annotated[Role, Depends(require_viewer)]
+Operator = Annotated[str, Depends(require_operator)]
+
+
+def known_drone(ctx: AppContext, drone_id: str) -> str:
+    """The drone id when the ground station knows it; 404 (unknown) or 422 (not a name) otherwise."""
+    try:
+        check_name("drone_id", drone_id)
+    except SettingsError as exc:
+        raise HTTPException(status.HTTP_422_UNPROCESSABLE_CONTENT if hasattr(status, "HTTP_422_UNPROCESSABLE_CONTENT")
+                            else 422, str(exc)) from exc
+    if not ctx.state.known(drone_id):
+        raise HTTPException(status.HTTP_404_NOT_FOUND,
+                            f"unknown drone {drone_id!r}; known: {', '.join(ctx.state.drone_ids()) or 'none yet'}")
+    return drone_id
+
+
+def refuse_in_replay(ctx: AppContext) -> None:
+    if ctx.replay is not None:
+        raise HTTPException(status.HTTP_409_CONFLICT, "replaying: commands are disabled")

@@ -1,0 +1,353 @@
+"""The 3D view (viser): drone pose and trail, manholes, the shaft with its ladder, the safe zone, the
+planned descent path and the waypoints reached, the ToF point cloud and the tracking camera's frustum.
+
+viser runs its own websocket server on 127.0.0.1 (a free port by default); the browser never talks
+to it directly: FastAPI serves viser's client build under ``/viser/`` and relays the websocket at
+``/viser-ws`` behind the operator's token (:mod:`groundstation.api.scene`). viser has no
+authentication and lets any client ask for a public share tunnel: the share button is hidden and
+the request is disabled on the server.
+
+All updates come from the ground station's processing thread (:class:`GroundStationState`), never
+from a Zenoh callback; each kind is throttled so a fast stream cannot flood the browsers.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import math
+import sys
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from sewerdrone import messages as m
+
+log = logging.getLogger(__name__)
+
+DRONE_SIZE_M = (0.2578, 0.2578, 0.2178)
+
+
+@dataclass(frozen=True)
+class SceneParams:
+    """Defaults for what the drone did not measure.
+
+    ``shaft_radius_m`` (a 600 mm shaft) and ``shaft_depth_m`` draw the shaft around the target until
+    a ShaftEstimate gives the radius; ``safe_zone_radius_m`` is the thesis' 120 mm safe zone;
+    ``reached_tolerance_m`` how close the drone must pass a waypoint to count it as reached.
+    """
+
+    shaft_radius_m: float = 0.30
+    shaft_depth_m: float = 4.5
+    ladder_width_m: float = 0.40
+    ladder_depth_m: float = 0.14
+    safe_zone_radius_m: float = 0.12
+    reached_tolerance_m: float = 0.15
+    pose_period_s: float = 0.05
+    trail_period_s: float = 0.5
+    cloud_period_s: float = 0.3
+    cloud_stride_px: int = 2
+
+
+def viser_client_dir() -> Path:
+    """The viser client build shipped in the wheel (``viser/client/build``)."""
+    import viser
+
+    return Path(viser.__file__).resolve().parent / "client" / "build"
+
+
+def viser_version() -> str:
+    import viser
+
+    return str(viser.__version__)
+
+
+def circle_segments(center_m: np.ndarray, radius_m: float, n: int = 48) -> np.ndarray:
+    """(n, 2, 3) line segments of a horizontal circle."""
+    a = np.linspace(0.0, 2 * math.pi, n + 1)
+    pts = np.stack([center_m[0] + radius_m * np.cos(a), center_m[1] + radius_m * np.sin(a),
+                    np.full_like(a, center_m[2])], axis=1)
+    return np.stack([pts[:-1], pts[1:]], axis=1)
+
+
+def cylinder_wireframe(axis_xy_m: tuple[float, float], top_z_m: float, bottom_z_m: float, radius_m: float, *,
+                       rings: int = 10, verticals: int = 12) -> np.ndarray:
+    """(N, 2, 3) segments of a vertical cylinder: ``rings`` circles and ``verticals`` generators."""
+    segs = []
+    for z in np.linspace(top_z_m, bottom_z_m, max(rings, 2)):
+        segs.append(circle_segments(np.array([axis_xy_m[0], axis_xy_m[1], z]), radius_m))
+    for a in np.linspace(0.0, 2 * math.pi, verticals, endpoint=False):
+        x, y = axis_xy_m[0] + radius_m * math.cos(a), axis_xy_m[1] + radius_m * math.sin(a)
+        segs.append(np.array([[[x, y, top_z_m], [x, y, bottom_z_m]]]))
+    return np.concatenate(segs, axis=0)
+
+
+def ladder_segments(axis_xy_m: tuple[float, float], radius_m: float, bearing_rad: float, top_z_m: float,
+                    bottom_z_m: float, *, width_m: float = 0.40, standoff_m: float = 0.14,
+                    rung_step_m: float = 0.30) -> np.ndarray:
+    """(N, 2, 3) segments of a ladder on the shaft wall at ``bearing_rad`` (two rails and rungs)."""
+    radial = np.array([math.cos(bearing_rad), math.sin(bearing_rad), 0.0])
+    tangent = np.array([-radial[1], radial[0], 0.0])
+    base = np.array([axis_xy_m[0], axis_xy_m[1], 0.0]) + radial * max(radius_m - standoff_m, 0.05)
+    top, bottom = np.array([0, 0, top_z_m]), np.array([0, 0, bottom_z_m])
+    half = tangent * (width_m / 2)
+    segs = [[base - half + top, base - half + bottom], [base + half + top, base + half + bottom]]
+    z = top_z_m - rung_step_m
+    while z > bottom_z_m:
+        segs.append([base - half + np.array([0, 0, z]), base + half + np.array([0, 0, z])])
+        z -= rung_step_m
+    return np.asarray(segs, dtype=float)
+
+
+def tof_points_map(depth_m: np.ndarray, info: m.CameraInfo, T_map_base: np.ndarray, *, stride: int = 2) -> np.ndarray:
+    """(N, 3) float32 points in ``map`` from a ToF depth image (depth = optical z, NaN invalid)."""
+    from onboard.geometry import transform_points
+
+    K = info.K_matrix()
+    d = depth_m[::stride, ::stride]
+    v, u = np.mgrid[0 : depth_m.shape[0] : stride, 0 : depth_m.shape[1] : stride]
+    ok = np.isfinite(d) & (d > 0)
+    z = d[ok].astype(float)
+    x = (u[ok] - K[0, 2]) / K[0, 0] * z
+    y = (v[ok] - K[1, 2]) / K[1, 1] * z
+    pts_opt = np.stack([x, y, z], axis=1)
+    T_map_optical = T_map_base @ info.T_base_optical_matrix()
+    return transform_points(T_map_optical, pts_opt).astype(np.float32)
+
+
+def _height_colors(z_m: np.ndarray) -> np.ndarray:
+    t = np.clip((z_m + 5.0) / 7.0, 0.0, 1.0)[:, None]
+    low, high = np.array([40, 90, 255]), np.array([255, 200, 40])
+    return (low * (1 - t) + high * t).astype(np.uint8)
+
+
+class Scene3D:
+    """A viser server holding the 3D scene of every drone (nodes under ``/drones/<drone_id>/``).
+
+    Parameters
+    ----------
+    port : int
+        Port of viser's own websocket server on 127.0.0.1 (0 = a free port); see :attr:`port`.
+    params : SceneParams
+        Defaults and throttling.
+    """
+
+    def __init__(self, *, port: int = 0, params: SceneParams = SceneParams()) -> None:
+        import viser
+
+        self.params = params
+        # viser prints a banner on stdout; keep stdout clean for `--json` tools.
+        with contextlib.redirect_stdout(sys.stderr):
+            self.server = viser.ViserServer(host="127.0.0.1", port=int(port), label="sewerdrone", verbose=False)
+        # No public share tunnels, whatever a client asks (the handler looks the method up per call).
+        self.server.request_share_url = _refuse_share  # type: ignore[method-assign]
+        self.server.gui.configure_theme(show_share_button=False, control_layout="collapsible", show_logo=False)
+        self.port = int(self.server.get_port())
+        self.version = viser.__version__
+        self._lock = threading.Lock()
+        self._last: dict[tuple[str, str], float] = {}
+        self._drones: dict[str, dict[str, Any]] = {}
+        self.server.scene.set_up_direction("+z")
+        self.server.scene.add_grid("/ground", width=20.0, height=20.0, cell_size=1.0, position=(0.0, 0.0, 0.0))
+        self.server.scene.add_frame("/map", axes_length=0.5, axes_radius=0.01)
+        self.server.initial_camera.position = (-4.0, -4.0, 3.0)
+        self.server.initial_camera.look_at = (0.0, 0.0, -1.0)
+        self.updates = 0
+
+    def close(self) -> None:
+        with contextlib.redirect_stdout(sys.stderr):
+            try:
+                self.server.stop()
+            except Exception:
+                log.exception("stopping viser failed")
+
+    # -- helpers ----------------------------------------------------------------------------
+
+    def _due(self, drone_id: str, kind: str, period_s: float) -> bool:
+        now = time.monotonic()
+        k = (drone_id, kind)
+        if now - self._last.get(k, -1e9) < period_s:
+            return False
+        self._last[k] = now
+        return True
+
+    def _d(self, drone_id: str) -> dict[str, Any]:
+        return self._drones.setdefault(drone_id, {"manholes": {}, "reached": [], "target": None, "plan": None,
+                                                  "shaft": None, "drawn_shaft": None})
+
+    # -- entry point (processing thread) ----------------------------------------------------
+
+    def update(self, drone_id: str, kind: str, msg: Any, state: Any) -> None:
+        """Apply one update: kinds ``pose``, ``manholes``, ``plan``, ``shaft``, ``mission``, ``target``, ``tof``."""
+        with self._lock:
+            fn = getattr(self, f"_update_{kind}", None)
+            if fn is None:
+                return
+            fn(drone_id, msg, state)
+            self.updates += 1
+
+    def _update_pose(self, drone_id: str, msg: m.VehicleState, state: Any) -> None:
+        from onboard.geometry import T_map_base, matrix_to_quat_wxyz
+
+        p = self.params
+        root = f"/drones/{drone_id}"
+        pos, wxyz = np.asarray(msg.position_m, float), np.asarray(msg.orientation_wxyz, float)
+        if not (np.all(np.isfinite(pos)) and np.all(np.isfinite(wxyz)) and np.linalg.norm(wxyz) > 0.5):
+            return
+        d = self._d(drone_id)
+        if self._due(drone_id, "pose", p.pose_period_s):
+            body = d.get("body")
+            if body is None:
+                d["body"] = body = self.server.scene.add_frame(f"{root}/base_link", axes_length=0.3, axes_radius=0.01)
+                self.server.scene.add_box(f"{root}/base_link/body", color=(230, 80, 30), dimensions=DRONE_SIZE_M,
+                                          opacity=0.8)
+                self.server.scene.add_label(f"{root}/base_link/label", drone_id, position=(0.0, 0.0, 0.25))
+            body.position, body.wxyz = tuple(pos), tuple(wxyz / np.linalg.norm(wxyz))
+            with state.locked():
+                data = state.data(drone_id)
+                info = data.tracking_info if data is not None else None
+            if info is not None:
+                T = T_map_base(pos, wxyz) @ info.T_base_optical_matrix()
+                K = info.K_matrix()
+                fov = 2.0 * math.atan(info.height / (2.0 * K[1, 1]))
+                fr = d.get("frustum")
+                if fr is None:
+                    d["frustum"] = fr = self.server.scene.add_camera_frustum(
+                        f"{root}/tracking_camera", fov=fov, aspect=info.width / info.height, scale=0.25,
+                        thickness=0.008, color=(40, 160, 255))
+                fr.position, fr.wxyz = tuple(T[:3, 3]), tuple(matrix_to_quat_wxyz(T[:3, :3]))
+            # waypoints reached by the drone
+            plan = d.get("plan")
+            if plan is not None:
+                for w in plan.waypoints_m:
+                    wp = np.asarray(w, float)
+                    if np.linalg.norm(wp - pos) <= p.reached_tolerance_m and not any(
+                        np.linalg.norm(wp - r) < 0.05 for r in d["reached"]
+                    ):
+                        d["reached"].append(wp)
+                        pts = np.asarray(d["reached"], dtype=np.float32)
+                        self.server.scene.add_point_cloud(f"{root}/reached", pts, (40, 220, 90), point_size=0.05,
+                                                          precision="float32", point_shape="circle")
+        if self._due(drone_id, "trail", p.trail_period_s):
+            with state.locked():
+                data = state.data(drone_id)
+                trail = np.asarray(list(data.trail_m), dtype=float) if data is not None else np.zeros((0, 3))
+            if len(trail) >= 2:
+                segs = np.stack([trail[:-1], trail[1:]], axis=1)
+                self.server.scene.add_line_segments(f"{root}/trail", segs, (250, 170, 30), thickness=0.01)
+
+    def _update_manholes(self, drone_id: str, msg: m.Detections, state: Any) -> None:
+        root = f"/drones/{drone_id}/manholes"
+        d = self._d(drone_id)
+        for mh in msg.manholes:
+            if not mh.confirmed or mh.track_id <= 0:
+                continue
+            c = np.asarray(mh.center_map_m, float)
+            if not np.all(np.isfinite(c)) or not (0.05 < mh.diameter_m < 5.0):
+                continue
+            old = d["manholes"].get(mh.track_id)
+            if old is not None and np.linalg.norm(old[0] - c) < 0.01 and abs(old[1] - mh.diameter_m) < 0.01:
+                continue
+            d["manholes"][mh.track_id] = (c, mh.diameter_m)
+            self.server.scene.add_line_segments(f"{root}/{mh.track_id}", circle_segments(c, mh.diameter_m / 2),
+                                                (255, 60, 200), thickness=0.015)
+            self.server.scene.add_label(f"{root}/{mh.track_id}_label",
+                                        f"#{mh.track_id} {mh.diameter_m * 1000:.0f} mm",
+                                        position=tuple(c + np.array([0.0, 0.0, 0.1])))
+
+    def _update_plan(self, drone_id: str, msg: m.DescentPlan, state: Any) -> None:
+        root = f"/drones/{drone_id}"
+        d = self._d(drone_id)
+        d["plan"] = msg
+        wps = np.asarray(msg.waypoints_m, dtype=float).reshape(-1, 3)
+        if not msg.ok or len(wps) == 0:
+            return
+        start = np.asarray(msg.drone_position_m, float).reshape(1, 3)
+        path = np.concatenate([start, wps], axis=0) if np.all(np.isfinite(start)) else wps
+        if len(path) >= 2:
+            segs = np.stack([path[:-1], path[1:]], axis=1)
+            self.server.scene.add_line_segments(f"{root}/plan/path", segs, (255, 120, 0), thickness=0.012)
+        self.server.scene.add_point_cloud(f"{root}/plan/waypoints", wps.astype(np.float32), (255, 120, 0),
+                                          point_size=0.04, precision="float32", point_shape="diamond")
+
+    def _update_shaft(self, drone_id: str, msg: m.ShaftEstimate, state: Any) -> None:
+        d = self._d(drone_id)
+        if msg.ok:
+            d["shaft"] = msg
+            self._draw_shaft(drone_id)
+
+    def _update_mission(self, drone_id: str, msg: m.MissionState, state: Any) -> None:
+        if msg.target_m is not None:
+            self._set_target(drone_id, np.asarray(msg.target_m, float))
+
+    def _update_target(self, drone_id: str, msg: m.TargetReply, state: Any) -> None:
+        if msg.goal_m is not None:
+            self._set_target(drone_id, np.asarray(msg.goal_m, float))
+
+    def _set_target(self, drone_id: str, goal: np.ndarray) -> None:
+        if not np.all(np.isfinite(goal)):
+            return
+        d = self._d(drone_id)
+        if d["target"] is not None and np.linalg.norm(d["target"] - goal) < 0.005:
+            return
+        d["target"] = goal
+        self.server.scene.add_icosphere(f"/drones/{drone_id}/goal", radius=0.06, color=(255, 30, 30),
+                                        position=tuple(goal))
+        self.server.scene.add_label(f"/drones/{drone_id}/goal_label", "GOAL", position=tuple(goal + [0, 0, 0.15]))
+        self._draw_shaft(drone_id)
+
+    def _draw_shaft(self, drone_id: str) -> None:
+        p = self.params
+        d = self._d(drone_id)
+        goal = d["target"]
+        shaft: m.ShaftEstimate | None = d["shaft"]
+        if goal is None and shaft is None:
+            return
+        if goal is not None:
+            axis, top = (float(goal[0]), float(goal[1])), float(goal[2])
+        else:
+            axis, top = (float(shaft.axis_xy_m[0]), float(shaft.axis_xy_m[1])), 0.0
+        radius = shaft.radius_m if shaft is not None and 0.1 < shaft.radius_m < 3.0 else p.shaft_radius_m
+        bearing = shaft.ladder_bearing_rad if shaft is not None and shaft.ladder_bearing_rad is not None else 0.0
+        key = (round(axis[0], 3), round(axis[1], 3), round(top, 3), round(radius, 3), round(bearing, 3))
+        if d["drawn_shaft"] == key:
+            return
+        d["drawn_shaft"] = key
+        bottom = top - p.shaft_depth_m
+        root = f"/drones/{drone_id}/shaft"
+        self.server.scene.add_line_segments(f"{root}/wall", cylinder_wireframe(axis, top, bottom, radius),
+                                            (150, 150, 160), thickness=0.006)
+        self.server.scene.add_line_segments(
+            f"{root}/ladder", ladder_segments(axis, radius, bearing, top, bottom, width_m=p.ladder_width_m,
+                                              standoff_m=p.ladder_depth_m), (200, 200, 60), thickness=0.01)
+        self.server.scene.add_line_segments(
+            f"{root}/safe_zone", cylinder_wireframe(axis, top + 2.0, bottom, p.safe_zone_radius_m, rings=8,
+                                                    verticals=6), (60, 220, 90), thickness=0.004)
+
+    def _update_tof(self, drone_id: str, msg: tuple[m.Image, np.ndarray], state: Any) -> None:
+        from onboard.geometry import T_map_base
+
+        if not self._due(drone_id, "cloud", self.params.cloud_period_s):
+            return
+        _, depth = msg
+        with state.locked():
+            data = state.data(drone_id)
+            info = data.tof_info if data is not None else None
+            vehicle = data.vehicle if data is not None else None
+        if info is None or vehicle is None or (info.height, info.width) != depth.shape:
+            return
+        pts = tof_points_map(depth, info, T_map_base(vehicle.position_m, vehicle.orientation_wxyz),
+                             stride=self.params.cloud_stride_px)
+        if len(pts) == 0:
+            return
+        self.server.scene.add_point_cloud(f"/drones/{drone_id}/tof_cloud", pts, _height_colors(pts[:, 2]),
+                                          point_size=0.02, precision="float32")
+
+
+def _refuse_share(*_args: Any, **_kwargs: Any) -> None:
+    log.warning("a 3D client asked for a public share URL: refused (disabled in the ground station)")
+    return None
