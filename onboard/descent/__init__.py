@@ -6,5 +6,17 @@
 """
 
 from onboard.descent.planner import DescentParams, DescentResult, IntervalResult, plan_descent
+from onboard.descent.shaft import FusedLateral, ShaftFit, ShaftFusion, ShaftParams, SlabFit, estimate_shaft
 
-__all__ = ["DescentParams", "DescentResult", "IntervalResult", "plan_descent"]
+__all__ = [
+    "DescentParams",
+    "DescentResult",
+    "FusedLateral",
+    "IntervalResult",
+    "ShaftFit",
+    "ShaftFusion",
+    "ShaftParams",
+    "SlabFit",
+    "estimate_shaft",
+    "plan_descent",
+]

@@ -1,0 +1,503 @@
+"""Shaft-relative localization from one ToF frame: the wall's circle, the drone's offset from the axis.
+
+The thesis's real flights failed on visual-odometry drift. The shaft itself is a landmark: its wall
+is a vertical surface of (piecewise) constant radius around a vertical axis, seen all around by the
+downward ToF camera. Fitting that circle in the frame gives the drone's lateral offset from the axis
+without any drift, because every point is measured relative to the camera.
+
+1. Back-project depth pixels (a strided grid) to 3D in ``map``; keep points on vertical surfaces
+   (surface normal from the grid's neighbours within 60° of horizontal): the wall and the ladder's
+   faces, not the floor or the street.
+2. In horizontal slabs of ``slab_m`` (the radius may change with depth), fit a circle in x–y by
+   RANSAC (three-point circles, vectorised) and refine it by iteratively re-weighted least squares
+   with a Huber loss on the geometric residual; the ladder's points lie inside the circle and are
+   outliers.
+3. Combine the slabs' centres by a weighted median → the axis; ``offset = axis − drone`` (x, y).
+4. Ladder: wall-like points well inside the circle, clustered in bearing around the axis → the
+   ladder's bearing and how far it reaches in (so the free area is known before it is in view).
+
+:class:`ShaftFusion` combines the autopilot's (drifting) position with these drift-free offsets.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from onboard.descent.planner import _check_inputs
+from sewerdrone import messages
+
+__all__ = ["FusedLateral", "ShaftFit", "ShaftFusion", "ShaftParams", "SlabFit", "estimate_shaft"]
+
+
+@dataclass(frozen=True)
+class ShaftParams:
+    """Tunables of :func:`estimate_shaft`.
+
+    Attributes
+    ----------
+    stride_px : int
+        Use every ``stride_px``-th pixel in each direction.
+    max_normal_z : float
+        Points whose unit normal has ``|n_z|`` above this are not on a vertical surface.
+    slab_m : float
+        Height of the horizontal slabs fitted separately.
+    min_slab_points : int
+        Slabs with fewer wall points are skipped.
+    radius_range_m : (float, float)
+        Plausible shaft radii.
+    inlier_m : float
+        RANSAC inlier band around the circle.
+    ransac_hypotheses : int
+    huber_m : float
+        Huber threshold of the refinement.
+    min_inlier_fraction : float
+        A slab fit with fewer inliers is rejected.
+    min_coverage : float
+        Fraction of 16 bearing sectors around the centre that must hold inliers (a short arc fits
+        badly).
+    max_offset_m : float
+        Axis farther than this from the drone is implausible.
+    ladder_min_inset_m : float
+        Points this far inside the circle may be the ladder.
+    ladder_min_points : int
+    ladder_min_resultant : float
+        Mean resultant length of the inside points' bearings (1 = all on one side).
+    seed : int
+        RANSAC's random seed (the function is deterministic).
+    """
+
+    stride_px: int = 2
+    max_normal_z: float = 0.5
+    slab_m: float = 0.5
+    min_slab_points: int = 60
+    radius_range_m: tuple[float, float] = (0.2, 0.8)
+    inlier_m: float = 0.02
+    ransac_hypotheses: int = 64
+    huber_m: float = 0.01
+    min_inlier_fraction: float = 0.5
+    min_coverage: float = 0.5
+    max_offset_m: float = 0.6
+    ladder_min_inset_m: float = 0.04
+    ladder_min_points: int = 20
+    ladder_min_resultant: float = 0.8
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        if self.stride_px < 1:
+            raise ValueError(f"stride_px must be ≥ 1, got {self.stride_px}")
+        lo, hi = self.radius_range_m
+        if not (0 < lo < hi):
+            raise ValueError(f"radius_range_m must be (lo, hi) with 0 < lo < hi, got {self.radius_range_m}")
+        if self.slab_m <= 0 or self.inlier_m <= 0 or self.huber_m <= 0:
+            raise ValueError("slab_m, inlier_m and huber_m must be positive")
+
+
+@dataclass(frozen=True)
+class SlabFit:
+    """The circle fitted in one horizontal slab ``[z_lo_m, z_hi_m]`` of ``map``."""
+
+    z_lo_m: float
+    z_hi_m: float
+    n_points: int
+    center_xy_m: tuple[float, float]
+    radius_m: float
+    inlier_fraction: float
+    coverage: float
+    ok: bool
+    reason: str = ""
+
+
+@dataclass(frozen=True)
+class ShaftFit:
+    """The shaft relative to the drone from one frame; falsy with ``reason`` when not fitted.
+
+    Attributes
+    ----------
+    axis_xy_m : (2,) float
+        The axis in ``map`` (in the autopilot's map: it moves with the autopilot's drift).
+    offset_m : (2,) float
+        ``axis_xy_m − drone_xy_m``: what to fly to be on the axis; drift-free.
+    radius_m : float
+        The wall's radius in the slab nearest the drone.
+    inlier_fraction : float
+        Inliers of the used slabs over their wall points.
+    ladder_bearing_rad : float or None
+        Direction of the ladder from the axis in ``map`` (None if not seen).
+    ladder_inset_m : float or None
+        How far the ladder reaches in from the wall.
+    drone_xy_m : (2,) float
+        The drone's (base_link) position the offset is relative to.
+    slabs : tuple of SlabFit
+    """
+
+    ok: bool
+    reason: str
+    axis_xy_m: np.ndarray
+    offset_m: np.ndarray
+    radius_m: float
+    inlier_fraction: float
+    drone_xy_m: np.ndarray
+    ladder_bearing_rad: float | None = None
+    ladder_inset_m: float | None = None
+    slabs: tuple[SlabFit, ...] = ()
+    n_points: int = 0
+    stamp_ns: int = 0
+    processing_ms: float = 0.0
+
+    def __bool__(self) -> bool:
+        return bool(self.ok)
+
+    @property
+    def safe_center_xy_m(self) -> np.ndarray:
+        """The free area's centre: the axis moved away from the ladder by half its inset."""
+        if self.ladder_bearing_rad is None or self.ladder_inset_m is None:
+            return np.asarray(self.axis_xy_m, dtype=float)
+        b = self.ladder_bearing_rad
+        return np.asarray(self.axis_xy_m, dtype=float) - 0.5 * self.ladder_inset_m * np.array([math.cos(b), math.sin(b)])
+
+    def to_message(self, header: messages.Header) -> messages.ShaftEstimate:
+        return messages.ShaftEstimate(
+            header=header,
+            ok=bool(self.ok),
+            reason=self.reason,
+            axis_xy_m=(float(self.axis_xy_m[0]), float(self.axis_xy_m[1])),
+            offset_m=(float(self.offset_m[0]), float(self.offset_m[1])),
+            radius_m=float(self.radius_m),
+            inlier_fraction=float(self.inlier_fraction),
+            ladder_bearing_rad=None if self.ladder_bearing_rad is None else float(self.ladder_bearing_rad),
+        )
+
+
+def _nan2() -> np.ndarray:
+    return np.full(2, np.nan)
+
+
+def _wall_points(depth: np.ndarray, K: np.ndarray, T: np.ndarray, dmin: float, dmax: float, p: ShaftParams):
+    """Grid points (N, 3) in ``map`` that lie on vertical surfaces."""
+    s = p.stride_px
+    d = depth[::s, ::s].astype(np.float64)
+    h, w = d.shape
+    vv, uu = np.mgrid[0:h, 0:w]
+    x = (uu * s - K[0, 2]) / K[0, 0]
+    y = (vv * s - K[1, 2]) / K[1, 1]
+    with np.errstate(invalid="ignore"):
+        valid = np.isfinite(d) & (d >= dmin) & (d <= dmax)
+    P_opt = np.stack((x * d, y * d, d), axis=-1)
+    P = P_opt @ T[:3, :3].T + T[:3, 3]
+    # normals from central differences on the grid; only where all four neighbours are valid and
+    # close in depth (no depth edge in between)
+    du = P[1:-1, 2:] - P[1:-1, :-2]
+    dv = P[2:, 1:-1] - P[:-2, 1:-1]
+    n = np.cross(du, dv)
+    nn = np.linalg.norm(n, axis=-1)
+    dc = d[1:-1, 1:-1]
+    with np.errstate(invalid="ignore"):
+        ok = (
+            valid[1:-1, 1:-1] & valid[1:-1, 2:] & valid[1:-1, :-2] & valid[2:, 1:-1] & valid[:-2, 1:-1]
+            & (np.abs(d[1:-1, 2:] - d[1:-1, :-2]) < 0.15 * dc) & (np.abs(d[2:, 1:-1] - d[:-2, 1:-1]) < 0.15 * dc)
+            & (nn > 1e-12)
+        )
+        vertical = ok & (np.abs(n[..., 2]) < p.max_normal_z * nn)
+    return P[1:-1, 1:-1][vertical], int(ok.sum())
+
+
+def _circles_from_triples(a: np.ndarray, b: np.ndarray, c: np.ndarray):
+    """Circumcircles (centres (M, 2), radii (M,)) of point triples; NaN for collinear ones."""
+    ax, ay = a[:, 0], a[:, 1]
+    bx, by = b[:, 0], b[:, 1]
+    cx, cy = c[:, 0], c[:, 1]
+    dd = 2 * (ax * (by - cy) + bx * (cy - ay) + cx * (ay - by))
+    a2, b2, c2 = ax * ax + ay * ay, bx * bx + by * by, cx * cx + cy * cy
+    with np.errstate(invalid="ignore", divide="ignore"):
+        ux = (a2 * (by - cy) + b2 * (cy - ay) + c2 * (ay - by)) / dd
+        uy = (a2 * (cx - bx) + b2 * (ax - cx) + c2 * (bx - ax)) / dd
+    centres = np.column_stack((ux, uy))
+    r = np.hypot(ax - ux, ay - uy)
+    bad = np.abs(dd) < 1e-12
+    centres[bad] = np.nan
+    r[bad] = np.nan
+    return centres, r
+
+
+def _fit_circle(xy: np.ndarray, guess_xy: np.ndarray, p: ShaftParams, rng: np.random.Generator):
+    """RANSAC + Huber-IRLS circle fit; returns (centre, radius, inlier mask, reason)."""
+    n = len(xy)
+    lo, hi = p.radius_range_m
+    idx = rng.integers(0, n, size=(p.ransac_hypotheses, 3))
+    centres, radii = _circles_from_triples(xy[idx[:, 0]], xy[idx[:, 1]], xy[idx[:, 2]])
+    with np.errstate(invalid="ignore"):
+        plausible = (radii >= lo) & (radii <= hi) & (np.hypot(*(centres - guess_xy).T) <= p.max_offset_m + hi)
+    if not plausible.any():
+        return None, math.nan, None, "no plausible three-point circle (radius or position out of range)"
+    centres, radii = centres[plausible], radii[plausible]
+    score_pts = xy[:: max(1, n // 250)]
+    res = np.abs(np.hypot(score_pts[None, :, 0] - centres[:, None, 0], score_pts[None, :, 1] - centres[:, None, 1]) - radii[:, None])
+    counts = (res < p.inlier_m).sum(axis=1)
+    best = int(np.argmax(counts))
+    c, r = centres[best].copy(), float(radii[best])
+    # refine: Gauss–Newton on the geometric residual, Huber weights (IRLS), points near the circle
+    for _ in range(6):
+        dx, dy = xy[:, 0] - c[0], xy[:, 1] - c[1]
+        dist = np.hypot(dx, dy)
+        e = dist - r
+        near = np.abs(e) < 4 * p.inlier_m
+        if near.sum() < 3:
+            break
+        wgt = np.where(np.abs(e) <= p.huber_m, 1.0, p.huber_m / np.maximum(np.abs(e), 1e-12)) * near
+        safe = np.maximum(dist, 1e-9)
+        J = np.column_stack((-dx / safe, -dy / safe, -np.ones(n)))
+        A = J.T @ (J * wgt[:, None])
+        g = J.T @ (wgt * e)
+        try:
+            step = np.linalg.solve(A, -g)
+        except np.linalg.LinAlgError:
+            break
+        c += step[:2]
+        r += float(step[2])
+        if np.linalg.norm(step) < 1e-6:
+            break
+    inl = np.abs(np.hypot(xy[:, 0] - c[0], xy[:, 1] - c[1]) - r) < p.inlier_m
+    return c, r, inl, ""
+
+
+def _coverage(xy: np.ndarray, c: np.ndarray) -> float:
+    if len(xy) == 0:
+        return 0.0
+    ang = np.arctan2(xy[:, 1] - c[1], xy[:, 0] - c[0])
+    sectors = np.floor((ang + math.pi) / (2 * math.pi) * 16).astype(int) % 16
+    counts = np.bincount(sectors, minlength=16)
+    return float((counts >= max(2, len(xy) // 200)).mean())
+
+
+def _weighted_median(values: np.ndarray, weights: np.ndarray) -> float:
+    order = np.argsort(values)
+    cw = np.cumsum(weights[order])
+    return float(values[order][np.searchsorted(cw, 0.5 * cw[-1])])
+
+
+def estimate_shaft(
+    depth_m: np.ndarray,
+    camera_info: messages.CameraInfo,
+    T_map_optical: np.ndarray,
+    *,
+    params: ShaftParams = ShaftParams(),
+    stamp_ns: int = 0,
+) -> ShaftFit:
+    """Fit the shaft's wall in one downward ToF frame: axis, the drone's offset from it, ladder.
+
+    Parameters
+    ----------
+    depth_m : (H, W) float
+        Depth (optical z) in metres; NaN/0/out of range = invalid.
+    camera_info : messages.CameraInfo
+        The ToF camera (pinhole).
+    T_map_optical : (4, 4) float
+        The optical frame's pose in ``map`` at the frame's capture time.
+    params : ShaftParams
+    stamp_ns : int
+
+    Returns
+    -------
+    ShaftFit
+        Falsy with a reason when too few wall points are seen or no slab fits a plausible circle.
+
+    Raises
+    ------
+    ValueError
+        When an argument breaks the contract, naming it.
+    """
+    t0 = time.perf_counter()
+    depth, K, T, T_map_base = _check_inputs(depth_m, camera_info, T_map_optical)
+    drone_xy = T_map_base[:2, 3].copy()
+    dmin = camera_info.depth_min_m if camera_info.depth_min_m > 0 else 0.0
+    dmax = camera_info.depth_max_m if camera_info.depth_max_m > 0 else np.inf
+
+    def fail(reason, slabs=(), n=0):
+        return ShaftFit(False, reason, _nan2(), _nan2(), math.nan, 0.0, drone_xy, slabs=tuple(slabs), n_points=n,
+                        stamp_ns=int(stamp_ns), processing_ms=(time.perf_counter() - t0) * 1e3)
+
+    pts, n_surface = _wall_points(depth, K, T, dmin, dmax, params)
+    if len(pts) < params.min_slab_points:
+        return fail(f"too few points on vertical surfaces: {len(pts)} (need {params.min_slab_points})", n=len(pts))
+
+    rng = np.random.default_rng(params.seed)
+    z_top = float(pts[:, 2].max())
+    n_slabs = max(1, int(math.ceil((z_top - float(pts[:, 2].min())) / params.slab_m)))
+    slab_of = np.minimum(((z_top - pts[:, 2]) / params.slab_m).astype(int), n_slabs - 1)
+    slabs: list[SlabFit] = []
+    used: list[tuple[np.ndarray, float, int, int]] = []  # centre, radius, inliers, points
+    for k in range(n_slabs):
+        sel = slab_of == k
+        xy = pts[sel, :2]
+        z_hi, z_lo = z_top - k * params.slab_m, z_top - (k + 1) * params.slab_m
+        if len(xy) < params.min_slab_points:
+            slabs.append(SlabFit(z_lo, z_hi, len(xy), (math.nan, math.nan), math.nan, 0.0, 0.0, False,
+                                 f"{len(xy)} wall points, need {params.min_slab_points}"))
+            continue
+        c, r, inl, why = _fit_circle(xy, drone_xy, params, rng)
+        if why:
+            slabs.append(SlabFit(z_lo, z_hi, len(xy), (math.nan, math.nan), math.nan, 0.0, 0.0, False, why))
+            continue
+        frac = float(inl.mean())
+        cov = _coverage(xy[inl], c)
+        lo, hi = params.radius_range_m
+        reason = ""
+        if not (lo <= r <= hi):
+            reason = f"radius {r:.3f} m outside {lo}–{hi} m"
+        elif np.hypot(*(c - drone_xy)) > params.max_offset_m:
+            reason = f"axis {np.hypot(*(c - drone_xy)):.2f} m from the drone (limit {params.max_offset_m} m)"
+        elif frac < params.min_inlier_fraction:
+            reason = f"only {frac:.0%} inliers (need {params.min_inlier_fraction:.0%})"
+        elif cov < params.min_coverage:
+            reason = f"wall seen over {cov:.0%} of the circle (need {params.min_coverage:.0%})"
+        slabs.append(SlabFit(z_lo, z_hi, len(xy), (float(c[0]), float(c[1])), float(r), frac, cov, not reason, reason))
+        if not reason:
+            used.append((c, float(r), int(inl.sum()), len(xy)))
+    if not used:
+        return fail("no slab gave a plausible circle: " + "; ".join(
+            f"[{s.z_hi_m:.2f}…{s.z_lo_m:.2f} m] {s.reason}" for s in slabs), slabs, len(pts))
+
+    cs = np.array([u[0] for u in used])
+    wts = np.array([u[2] for u in used], dtype=float)
+    axis = np.array([_weighted_median(cs[:, 0], wts), _weighted_median(cs[:, 1], wts)])
+    radius = used[0][1]  # the slab nearest the drone
+    inlier_fraction = float(sum(u[2] for u in used) / sum(u[3] for u in used))
+
+    # Ladder: wall-like points well inside the circle of their slab, on one side of the axis.
+    r_slab = np.full(n_slabs, np.nan)
+    k_used = [k for k, s in enumerate(slabs) if s.ok]
+    for k in k_used:
+        r_slab[k] = slabs[k].radius_m
+    r_pt = r_slab[slab_of]
+    rel = pts[:, :2] - axis
+    dist = np.hypot(rel[:, 0], rel[:, 1])
+    with np.errstate(invalid="ignore"):
+        inside = np.isfinite(r_pt) & (dist < r_pt - params.ladder_min_inset_m) & (dist > 0.3 * r_pt)
+    bearing = inset = None
+    if inside.sum() >= params.ladder_min_points:
+        ang = np.arctan2(rel[inside, 1], rel[inside, 0])
+        cm, sm = float(np.cos(ang).mean()), float(np.sin(ang).mean())
+        if math.hypot(cm, sm) >= params.ladder_min_resultant:
+            bearing = math.atan2(sm, cm)
+            inset = float(np.median(r_pt[inside] - dist[inside]))
+    return ShaftFit(
+        ok=True,
+        reason=f"{len(used)} of {len(slabs)} slabs fitted",
+        axis_xy_m=axis,
+        offset_m=axis - drone_xy,
+        radius_m=radius,
+        inlier_fraction=inlier_fraction,
+        drone_xy_m=drone_xy,
+        ladder_bearing_rad=bearing,
+        ladder_inset_m=inset,
+        slabs=tuple(slabs),
+        n_points=len(pts),
+        stamp_ns=int(stamp_ns),
+        processing_ms=(time.perf_counter() - t0) * 1e3,
+    )
+
+
+# ---------------------------------------------------------------------------------------------
+# Fusion with the autopilot's position
+# ---------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class FusedLateral:
+    """The drift-corrected lateral estimate.
+
+    Attributes
+    ----------
+    position_xy_m : (2,) float
+        The drone's position in the shaft-anchored ``map``: the autopilot's minus the estimated drift.
+    offset_xy_m : (2,) float
+        Axis minus the corrected position (what to fly to be on the axis).
+    drift_xy_m : (2,) float
+        Estimated autopilot drift since the anchor was set.
+    sigma_m : float
+        1-σ of the drift estimate (per axis).
+    ok : bool
+        False before the first shaft fit set the anchor.
+    reason : str
+    """
+
+    position_xy_m: np.ndarray
+    offset_xy_m: np.ndarray
+    drift_xy_m: np.ndarray
+    sigma_m: float
+    ok: bool
+    reason: str = ""
+
+    def __bool__(self) -> bool:
+        return self.ok
+
+
+class ShaftFusion:
+    """Kalman filter on the autopilot's lateral drift, anchored on the shaft's axis.
+
+    State: the drift ``b`` (x, y) of the autopilot's position relative to the true one, a random walk
+    (``drift_rate_m_per_sqrt_s``). The anchor is the axis in ``map`` when first seen (or given),
+    defined drift-free. Each shaft fit measures ``b = p_autopilot + offset − anchor`` with
+    ``meas_sigma_m``; measurements beyond ``gate_sigma`` standard deviations are rejected (a bad fit
+    must not yank the estimate). Not thread-safe: one owner calls it.
+    """
+
+    def __init__(
+        self,
+        *,
+        anchor_xy_m=None,
+        drift_rate_m_per_sqrt_s: float = 0.02,
+        meas_sigma_m: float = 0.01,
+        gate_sigma: float = 4.0,
+    ) -> None:
+        if drift_rate_m_per_sqrt_s <= 0 or meas_sigma_m <= 0 or gate_sigma <= 0:
+            raise ValueError("drift_rate_m_per_sqrt_s, meas_sigma_m and gate_sigma must be positive")
+        self._anchor = None if anchor_xy_m is None else np.asarray(anchor_xy_m, dtype=float).reshape(2)
+        self._q = drift_rate_m_per_sqrt_s**2
+        self._r = meas_sigma_m**2
+        self._gate = gate_sigma
+        self._b = np.zeros(2)
+        self._P = 0.0 if anchor_xy_m is None else meas_sigma_m**2
+        self._t: float | None = None
+        self.rejected = 0
+
+    @property
+    def anchor_xy_m(self) -> np.ndarray | None:
+        return None if self._anchor is None else self._anchor.copy()
+
+    def update(self, t_s: float, autopilot_xy_m, shaft: ShaftFit | messages.ShaftEstimate | None = None) -> FusedLateral:
+        """Advance to ``t_s``, fuse ``shaft`` (if ok) measured at the autopilot position ``autopilot_xy_m``.
+
+        ``shaft.offset_m`` must be relative to the autopilot position at the frame's time; pass the
+        autopilot position of that time.
+        """
+        p = np.asarray(autopilot_xy_m, dtype=float).reshape(-1)[:2]
+        if self._t is not None and t_s > self._t:
+            self._P += self._q * (t_s - self._t)
+        self._t = t_s if self._t is None else max(self._t, t_s)
+        reason = ""
+        if shaft is not None and shaft.ok:
+            off = np.asarray(shaft.offset_m, dtype=float)
+            if self._anchor is None:
+                self._anchor = p + off
+                self._b = np.zeros(2)
+                self._P = self._r
+            else:
+                z = p + off - self._anchor
+                innov = z - self._b
+                S = self._P + self._r
+                if float(innov @ innov) / S > self._gate**2 * 2:
+                    self.rejected += 1
+                    reason = f"shaft fit rejected: innovation {np.linalg.norm(innov):.3f} m"
+                else:
+                    k = self._P / S
+                    self._b = self._b + k * innov
+                    self._P = (1 - k) * self._P
+        if self._anchor is None:
+            return FusedLateral(p.copy(), _nan2(), np.zeros(2), math.inf, False, "no shaft fit yet: no anchor")
+        pos = p - self._b
+        return FusedLateral(pos, self._anchor - pos, self._b.copy(), math.sqrt(self._P), True, reason)
