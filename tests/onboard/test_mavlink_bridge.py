@@ -332,3 +332,138 @@ def test_command_without_ack_times_out(fake):
 # ---------------------------------------------------------------------------------------------
 # Against the simulator's PX4-like vehicle over real UDP
 # ---------------------------------------------------------------------------------------------
+
+
+class SimPump:
+    """The simulator's vehicle + PX4-like autopilot, stepped in wall-clock time on a thread."""
+
+    def __init__(self, port: int, *, estimator_init_s: float = 0.3, params: dict | None = None) -> None:
+        from sim.autopilot import AutopilotParams, SimAutopilot
+        from sim.vehicle import Quadrotor
+
+        self.vehicle = Quadrotor(seed=3)
+        self.ap = SimAutopilot(
+            self.vehicle, f"udpout:127.0.0.1:{port}", params=params, settings=AutopilotParams(estimator_init_s=estimator_init_s)
+        )
+        self.stop = threading.Event()
+        self.lock = threading.Lock()
+        self.t = threading.Thread(target=self._run, daemon=True)
+        self.t.start()
+
+    def _run(self) -> None:
+        t0 = time.monotonic()
+        last = t0
+        while not self.stop.is_set():
+            now = time.monotonic()
+            dt = now - last
+            if dt > 0:
+                with self.lock:
+                    self.vehicle.step(min(dt, 0.05))
+                    self.ap.update(now - t0)
+            last = now
+            time.sleep(0.005)
+
+    def close(self) -> None:
+        self.stop.set()
+        self.t.join(2)
+        self.ap.close()
+
+
+@pytest.fixture
+def sim_bridge():
+    pytest.importorskip("sim.autopilot")
+    port = free_udp_port()
+    bridge = mb.MavlinkBridge(f"udpin:127.0.0.1:{port}")
+    pump = SimPump(port)
+    try:
+        bridge.connect(timeout_s=5.0)
+        yield pump, bridge
+    finally:
+        bridge.close()
+        pump.close()
+
+
+def _offboard_when_stream_counts(bridge: mb.MavlinkBridge, timeout_s: float = 4.0) -> None:
+    """PX4 wants ~1 s of setpoints before OFFBOARD: retry while it says 'temporarily rejected'."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        try:
+            bridge.set_offboard()
+            return
+        except CommandDenied as exc:
+            if exc.result != "TEMPORARILY_REJECTED" or time.monotonic() > deadline:
+                raise
+            time.sleep(0.2)
+
+
+def test_sim_arm_refused_when_not_ready_names_the_reason():
+    pytest.importorskip("sim.autopilot")
+    port = free_udp_port()
+    bridge = mb.MavlinkBridge(f"udpin:127.0.0.1:{port}")
+    pump = SimPump(port, estimator_init_s=60.0)
+    try:
+        bridge.connect(timeout_s=5.0)
+        with pytest.raises(CommandDenied) as ei:
+            bridge.arm()
+        assert ei.value.command == "arm"
+        assert "estimator" in ei.value.reason  # the STATUSTEXT PX4 sends on a GCS link
+        assert not bridge.armed
+    finally:
+        bridge.close()
+        pump.close()
+
+
+def test_sim_offboard_loss_action_set_to_hold(sim_bridge):
+    pump, bridge = sim_bridge
+    assert bridge.offboard_loss.timeout_s == pytest.approx(1.0)
+    assert bridge.offboard_loss.action == mb.COM_OBL_RC_ACT_HOLD
+    assert pump.ap.param("COM_OBL_RC_ACT") == 5
+
+
+def test_sim_offboard_refused_without_setpoint_stream(sim_bridge):
+    pump, bridge = sim_bridge
+    bridge.set_streaming(False)
+    time.sleep(0.8)
+    with pytest.raises(CommandDenied) as ei:
+        bridge.set_offboard()
+    assert "setpoint" in ei.value.reason
+    bridge.set_streaming(True)
+    _offboard_when_stream_counts(bridge)
+    assert bridge.mode() == "OFFBOARD"
+
+
+def test_sim_takeoff_goto_land(sim_bridge):
+    pump, bridge = sim_bridge
+    _offboard_when_stream_counts(bridge)
+    bridge.arm()
+    s0 = bridge.state()
+    assert s0.armed and s0.mode == "OFFBOARD"
+    home = np.array(s0.position_m)
+    bridge.set_position_target(home + (0, 0, 2.0), 0.0, max_speed_m_s=1.0)
+    assert wait_for(lambda: abs(bridge.state().position_m[2] - (home[2] + 2.0)) < 0.1, 10.0)
+    assert not bridge.state().landed
+    goal = home + (1.0, -0.5, 2.0)
+    bridge.set_position_target(goal, 0.0, max_speed_m_s=1.0)
+    assert wait_for(lambda: np.linalg.norm(np.array(bridge.state().position_m) - goal) < 0.1, 10.0)
+    # ENU: +x east in map is +y east in the vehicle's NED
+    assert pump.vehicle.reported_state().position_m[0] == pytest.approx(goal[0], abs=0.15)
+    bridge.land()
+    assert wait_for(lambda: bridge.mode() == "AUTO.LAND", 2.0)
+    assert wait_for(lambda: bridge.state().landed, 10.0)
+    assert wait_for(lambda: not bridge.armed, 5.0)  # PX4 disarms itself after landing
+
+
+def test_sim_setpoint_loss_fails_over_to_hold(sim_bridge):
+    pump, bridge = sim_bridge
+    _offboard_when_stream_counts(bridge)
+    bridge.arm()
+    home = np.array(bridge.state().position_m)
+    bridge.set_position_target(home + (0, 0, 1.5), None, max_speed_m_s=1.5)
+    assert wait_for(lambda: bridge.state().position_m[2] > home[2] + 1.3, 10.0)
+    bridge.set_streaming(False)
+    assert wait_for(lambda: bridge.mode() == "AUTO.LOITER", 3.0)  # hold, not the default descent
+    texts = [t.text for t in bridge.pop_status_texts()]
+    assert any("offboard" in t.lower() for t in texts)
+    z = bridge.state().position_m[2]
+    time.sleep(0.5)
+    assert bridge.state().position_m[2] == pytest.approx(z, abs=0.15)
