@@ -1,0 +1,382 @@
+"""A seek index over an MCAP mission log, built once and extended while the file grows.
+
+The index is built from the file's own indexes: one linear pass over the top-level records that reads
+each chunk's header (time range, compression, sizes) and the message-index records that follow it
+(log time and offset of every message of every channel) and *skips* the chunk data. Channel
+definitions live inside chunks, so a chunk is opened only when it introduces a channel. This works the
+same for a finished file and for one still being written (or cut by a crash): the pass stops at the
+first incomplete record and :meth:`LogIndex.refresh` continues from there later (tailing).
+
+A message is then read by decompressing its chunk (a small LRU cache keeps recent chunks), so a seek
+costs one binary search per channel and a few chunk reads.
+"""
+
+from __future__ import annotations
+
+import collections
+import logging
+import os
+import struct
+import threading
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from groundstation.logs import schemas as S
+
+log = logging.getLogger(__name__)
+
+MAGIC = b"\x89MCAP0\r\n"
+OP_HEADER, OP_FOOTER, OP_SCHEMA, OP_CHANNEL, OP_MESSAGE, OP_CHUNK, OP_MESSAGE_INDEX = 1, 2, 3, 4, 5, 6, 7
+OP_DATA_END = 0x0F
+_REC = struct.Struct("<BQ")
+_U16, _U32, _U64 = struct.Struct("<H"), struct.Struct("<I"), struct.Struct("<Q")
+_MSG_HEAD = struct.Struct("<HIQQ")
+_MAX_RECORD = 1 << 32
+
+
+class LogFormatError(ValueError):
+    """The file is not an MCAP file (or is damaged before its first message)."""
+
+
+@dataclass(frozen=True)
+class ChannelInfo:
+    """One channel of a log: topic, encodings, schema name, metadata and the wire type name."""
+
+    id: int
+    topic: str
+    message_encoding: str
+    schema_name: str
+    metadata: dict = field(default_factory=dict)
+
+    @property
+    def type_name(self) -> str:
+        """The sewerdrone message type (``Image``...), or "" for Foxglove / unknown channels."""
+        if self.schema_name.startswith(S.SCHEMA_PREFIX):
+            return self.schema_name[len(S.SCHEMA_PREFIX) :]
+        return ""
+
+    @property
+    def replayable(self) -> bool:
+        """True for the project's own channels (codec bytes that replay republishes)."""
+        return self.message_encoding == S.SEWERDRONE_ENCODING
+
+
+@dataclass(frozen=True)
+class _Chunk:
+    data_offset: int
+    data_len: int
+    compression: str
+    uncompressed_size: int
+    start_ns: int
+    end_ns: int
+
+
+def _read_str(buf: bytes | memoryview, off: int) -> tuple[str, int]:
+    (n,) = _U32.unpack_from(buf, off)
+    off += 4
+    return bytes(buf[off : off + n]).decode("utf-8", errors="replace"), off + n
+
+
+def _decompress(compression: str, data: bytes, size: int) -> bytes:
+    if compression == "":
+        return data
+    if compression == "zstd":
+        import zstandard
+
+        return zstandard.ZstdDecompressor().decompress(data, max_output_size=size)
+    if compression == "lz4":
+        import lz4.frame
+
+        return lz4.frame.decompress(data)
+    raise LogFormatError(f"unsupported chunk compression {compression!r}")
+
+
+class LogIndex:
+    """Index of the messages of one MCAP file, in log-time order.
+
+    Parameters
+    ----------
+    path : str or os.PathLike
+        The MCAP file (finished, unfinished or still being written).
+    accept : callable, optional
+        ``accept(ChannelInfo) -> bool``: channels whose messages are indexed (default: the project's
+        own channels, :attr:`ChannelInfo.replayable`). Every channel is still counted in
+        :attr:`counts`.
+    cache_chunks : int
+        How many decompressed chunks to keep.
+
+    Attributes
+    ----------
+    times_ns : (N,) int64 array
+        Log time of every indexed message, sorted.
+    channel_ids : (N,) int32 array
+        Its channel.
+    finished : bool
+        The data section ended (a complete file); False for a file being written or cut.
+    """
+
+    def __init__(
+        self,
+        path: str | os.PathLike,
+        *,
+        accept: Callable[[ChannelInfo], bool] | None = None,
+        cache_chunks: int = 48,
+    ) -> None:
+        self.path = os.fspath(path)
+        self._accept = accept or (lambda ch: ch.replayable)
+        self._lock = threading.RLock()
+        try:
+            self._file = open(self.path, "rb")
+        except OSError as exc:
+            raise LogFormatError(f"cannot open the log {self.path}: {exc}") from exc
+        head = self._file.read(len(MAGIC))
+        if head != MAGIC:
+            self._file.close()
+            raise LogFormatError(f"{self.path} is not an MCAP file (bad magic {head[:8]!r})")
+        self._pos = len(MAGIC)
+        self.finished = False
+        self.channels: dict[int, ChannelInfo] = {}
+        self.schemas: dict[int, tuple[str, str, bytes]] = {}
+        self._raw_channels: dict[int, tuple] = {}
+        self.counts: collections.Counter = collections.Counter()
+        self.first_ns: dict[int, int] = {}
+        self.last_ns: dict[int, int] = {}
+        self._chunks: list[_Chunk] = []
+        self._cache: collections.OrderedDict[int, bytes] = collections.OrderedDict()
+        self._cache_size = max(2, int(cache_chunks))
+        self._new_t: list[np.ndarray] = []
+        self._new_c: list[np.ndarray] = []
+        self._new_k: list[np.ndarray] = []
+        self._new_o: list[np.ndarray] = []
+        self.times_ns = np.zeros(0, np.int64)
+        self.channel_ids = np.zeros(0, np.int32)
+        self._chunk_of = np.zeros(0, np.int64)
+        self._offset_of = np.zeros(0, np.int64)
+        self._by_channel: dict[int, np.ndarray] = {}
+        self.bytes_indexed = 0
+        self.refresh()
+
+    # -- building -------------------------------------------------------------------------------
+
+    def refresh(self) -> int:
+        """Index the complete records added since the last call; returns how many messages were
+        added to the index."""
+        with self._lock:
+            if self.finished:
+                return 0
+            size = os.fstat(self._file.fileno()).st_size
+            f = self._file
+            pos = self._pos
+            while True:
+                if pos + _REC.size > size:
+                    break
+                f.seek(pos)
+                op, length = _REC.unpack(f.read(_REC.size))
+                if length > _MAX_RECORD:
+                    log.warning("%s: implausible record length %d at %d; stopping there", self.path, length, pos)
+                    self.finished = True
+                    break
+                end = pos + _REC.size + length
+                if end > size:
+                    break  # incomplete record: the writer is still at it (or was cut here)
+                if op == OP_CHUNK:
+                    head = f.read(min(length, 28 + 4 + 64))
+                    start_ns, end_ns, usize, _crc = struct.unpack_from("<QQQI", head, 0)
+                    comp, off = _read_str(head, 28)
+                    (rlen,) = _U64.unpack_from(head, off)
+                    data_off = pos + _REC.size + off + 8
+                    self._chunks.append(_Chunk(data_off, rlen, comp, usize, start_ns, end_ns))
+                elif op == OP_MESSAGE_INDEX:
+                    self._message_index(f.read(length))
+                elif op == OP_MESSAGE:
+                    content = f.read(min(length, _MSG_HEAD.size))
+                    cid, _seq, t, _pub = _MSG_HEAD.unpack_from(content, 0)
+                    self._add_entries(cid, np.array([t], np.int64), np.array([-1], np.int64), np.array([pos], np.int64))
+                elif op in (OP_SCHEMA, OP_CHANNEL):
+                    self._definition(op, f.read(length))
+                elif op in (OP_DATA_END, OP_FOOTER):
+                    self.finished = True
+                    pos = end
+                    break
+                pos = end
+            self._pos = pos
+            self.bytes_indexed = pos
+            return self._merge()
+
+    def _message_index(self, content: bytes) -> None:
+        if not self._chunks:
+            return
+        (cid,) = _U16.unpack_from(content, 0)
+        (n,) = _U32.unpack_from(content, 2)
+        recs = np.frombuffer(content, dtype=[("t", "<u8"), ("o", "<u8")], count=n // 16, offset=6)
+        k = len(self._chunks) - 1
+        if cid not in self.channels:
+            self._find_definitions(k, cid)
+        self._add_entries(cid, recs["t"].astype(np.int64), np.full(len(recs), k, np.int64), recs["o"].astype(np.int64))
+
+    def _add_entries(self, cid: int, t: np.ndarray, chunk: np.ndarray, off: np.ndarray) -> None:
+        if len(t) == 0:
+            return
+        self.counts[cid] += len(t)
+        lo, hi = int(t.min()), int(t.max())
+        self.first_ns[cid] = min(self.first_ns.get(cid, lo), lo)
+        self.last_ns[cid] = max(self.last_ns.get(cid, hi), hi)
+        ch = self.channels.get(cid)
+        if ch is None or not self._accept(ch):
+            return
+        self._new_t.append(t)
+        self._new_c.append(np.full(len(t), cid, np.int32))
+        self._new_k.append(chunk)
+        self._new_o.append(off)
+
+    def _definition(self, op: int, content: bytes | memoryview) -> None:
+        if op == OP_SCHEMA:
+            (sid,) = _U16.unpack_from(content, 0)
+            name, off = _read_str(content, 2)
+            enc, off = _read_str(content, off)
+            (n,) = _U32.unpack_from(content, off)
+            self.schemas[sid] = (name, enc, bytes(content[off + 4 : off + 4 + n]))
+            return
+        cid, sid = struct.unpack_from("<HH", content, 0)
+        topic, off = _read_str(content, 4)
+        enc, off = _read_str(content, off)
+        (mlen,) = _U32.unpack_from(content, off)
+        off += 4
+        stop = off + mlen
+        meta = {}
+        while off < stop:
+            k, off = _read_str(content, off)
+            v, off = _read_str(content, off)
+            meta[k] = v
+        self._raw_channels.setdefault(cid, (sid, topic, enc, meta))
+        self._resolve(cid)
+
+    def _resolve(self, cid: int) -> None:
+        raw = self._raw_channels.get(cid)
+        if raw is None or cid in self.channels:
+            return
+        sid, topic, enc, meta = raw
+        if sid and sid not in self.schemas:
+            return  # its schema is in an earlier chunk
+        sname = self.schemas[sid][0] if sid else ""
+        self.channels[cid] = ChannelInfo(cid, topic, enc, sname, meta)
+
+    def _find_definitions(self, k: int, cid: int) -> None:
+        # The channel is registered just before its first message: in this chunk or an earlier one.
+        for j in range(k, -1, -1):
+            for op, content in self._records(self._chunk_data(j)):
+                if op in (OP_SCHEMA, OP_CHANNEL):
+                    self._definition(op, content)
+            self._resolve(cid)
+            if cid in self.channels:
+                return
+        log.warning("%s: channel %d has no definition; its messages are not indexed", self.path, cid)
+
+    @staticmethod
+    def _records(data: bytes):
+        mv = memoryview(data)
+        off = 0
+        while off + _REC.size <= len(mv):
+            op, length = _REC.unpack_from(mv, off)
+            start = off + _REC.size
+            if start + length > len(mv):
+                return
+            yield op, mv[start : start + length]
+            off = start + length
+
+    def _merge(self) -> int:
+        if not self._new_t:
+            return 0
+        added = sum(len(a) for a in self._new_t)
+        t = np.concatenate([self.times_ns, *self._new_t])
+        c = np.concatenate([self.channel_ids, *self._new_c])
+        k = np.concatenate([self._chunk_of, *self._new_k])
+        o = np.concatenate([self._offset_of, *self._new_o])
+        self._new_t, self._new_c, self._new_k, self._new_o = [], [], [], []
+        order = np.argsort(t, kind="stable")
+        self.times_ns, self.channel_ids, self._chunk_of, self._offset_of = t[order], c[order], k[order], o[order]
+        self._by_channel = {int(cid): np.flatnonzero(self.channel_ids == cid) for cid in np.unique(self.channel_ids)}
+        return added
+
+    # -- reading --------------------------------------------------------------------------------
+
+    def __len__(self) -> int:
+        return len(self.times_ns)
+
+    @property
+    def start_ns(self) -> int:
+        """Log time of the first indexed message (0 when empty)."""
+        return int(self.times_ns[0]) if len(self.times_ns) else 0
+
+    @property
+    def end_ns(self) -> int:
+        """Log time of the last indexed message (0 when empty)."""
+        return int(self.times_ns[-1]) if len(self.times_ns) else 0
+
+    def channel_positions(self, channel_id: int) -> np.ndarray:
+        """Positions (into the sorted index) of one channel's messages."""
+        return self._by_channel.get(int(channel_id), np.zeros(0, np.int64))
+
+    def position_at(self, t_ns: int) -> int:
+        """Index position of the first message with log time > ``t_ns``."""
+        return int(np.searchsorted(self.times_ns, int(t_ns), side="right"))
+
+    def latest_at(self, t_ns: int) -> dict[int, int]:
+        """Channel id → position of its latest message with log time ≤ ``t_ns`` (channels with none
+        are left out)."""
+        out = {}
+        for cid, pos in self._by_channel.items():
+            i = int(np.searchsorted(self.times_ns[pos], int(t_ns), side="right")) - 1
+            if i >= 0:
+                out[cid] = int(pos[i])
+        return out
+
+    def _chunk_data(self, k: int) -> bytes:
+        data = self._cache.get(k)
+        if data is not None:
+            self._cache.move_to_end(k)
+            return data
+        ch = self._chunks[k]
+        self._file.seek(ch.data_offset)
+        data = _decompress(ch.compression, self._file.read(ch.data_len), ch.uncompressed_size)
+        self._cache[k] = data
+        if len(self._cache) > self._cache_size:
+            self._cache.popitem(last=False)
+        return data
+
+    def read(self, i: int) -> tuple[ChannelInfo, int, bytes]:
+        """The message at index position ``i``: its channel, log time (ns) and payload bytes."""
+        with self._lock:
+            k = int(self._chunk_of[i])
+            off = int(self._offset_of[i])
+            if k < 0:
+                self._file.seek(off)
+                op, length = _REC.unpack(self._file.read(_REC.size))
+                content = self._file.read(length)
+                base = 0
+            else:
+                content = self._chunk_data(k)
+                op, length = _REC.unpack_from(content, off)
+                base = off + _REC.size
+            if op != OP_MESSAGE:
+                raise LogFormatError(f"{self.path}: index entry {i} does not point at a message")
+            cid, _seq, t, _pub = _MSG_HEAD.unpack_from(content, base)
+            data = bytes(content[base + _MSG_HEAD.size : base + length])
+            return self.channels[cid], int(t), data
+
+    def topics(self) -> dict[str, ChannelInfo]:
+        """Topic → channel of every channel seen."""
+        return {ch.topic: ch for ch in self.channels.values()}
+
+    def close(self) -> None:
+        with self._lock:
+            self._cache.clear()
+            self._file.close()
+
+    def __enter__(self) -> "LogIndex":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
