@@ -6,9 +6,13 @@
 """
 
 from onboard.descent.planner import DescentParams, DescentResult, IntervalResult, plan_descent
+from onboard.descent.controller import ControllerParams, DescentController, DescentSetpoint
 from onboard.descent.shaft import FusedLateral, ShaftFit, ShaftFusion, ShaftParams, SlabFit, estimate_shaft
 
 __all__ = [
+    "ControllerParams",
+    "DescentController",
+    "DescentSetpoint",
     "DescentParams",
     "DescentResult",
     "FusedLateral",

@@ -1,0 +1,264 @@
+"""The descent controller: from the newest plan and shaft fit to a position setpoint for the autopilot.
+
+Rules (issue 5, thesis §4.3):
+
+* Lateral setpoint: the plan's waypoint ``lookahead_m`` below the drone, blended towards the free
+  area's centre seen by the shaft localizer (``shaft_weight``, the correction clipped to
+  ``max_shaft_correction_m``).
+* Vertical: the setpoint goes down only while the drone is within ``lateral_tolerance_m`` of its
+  lateral target; the allowed descent speed shrinks near the floor and near obstacles.
+* Never descend blind: no plan, a failed plan or a stale one (older than ``plan_timeout_s``) is a
+  hold at the position where the hold began; after ``climb_out_after_s`` of holding, climb back out
+  along the flown path (latched until :meth:`DescentController.reset`).
+* ``done`` when the plan says AT_BOTTOM: hover there.
+
+Positions are in the autopilot's ``map``. A :class:`ShaftFusion` runs inside: hold points and the
+flown path are stored drift-corrected (relative to the shaft's axis), so a hold or the climb out
+stays where it was meant to be in the shaft even while the autopilot's estimate drifts.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from onboard.descent.planner import DescentResult
+from onboard.descent.shaft import ShaftFit, ShaftFusion
+from onboard.geometry import yaw_from_quat_wxyz
+from sewerdrone import messages
+
+__all__ = ["ControllerParams", "DescentController", "DescentSetpoint"]
+
+
+@dataclass(frozen=True)
+class ControllerParams:
+    """Tunables of :class:`DescentController` (metres, seconds)."""
+
+    max_descent_speed_m_s: float = 0.3
+    min_descent_speed_m_s: float = 0.05
+    lookahead_m: float = 0.3
+    lateral_tolerance_m: float = 0.05
+    bottom_height_m: float = 0.9
+    slow_zone_m: float = 1.0
+    clearance_slow_m: float = 0.06
+    plan_timeout_s: float = 0.5
+    shaft_timeout_s: float = 0.5
+    climb_out_after_s: float = 5.0
+    shaft_weight: float = 0.5
+    max_shaft_correction_m: float = 0.05
+    ladder_inset_default_m: float = 0.1
+    breadcrumb_dz_m: float = 0.1
+
+    def __post_init__(self) -> None:
+        for name in ("max_descent_speed_m_s", "lookahead_m", "lateral_tolerance_m", "plan_timeout_s",
+                     "shaft_timeout_s", "climb_out_after_s", "slow_zone_m", "breadcrumb_dz_m"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"{name} must be positive and finite, got {v}")
+        if not (0 <= self.min_descent_speed_m_s <= self.max_descent_speed_m_s):
+            raise ValueError("min_descent_speed_m_s must be in [0, max_descent_speed_m_s]")
+        if not (0.0 <= self.shaft_weight <= 1.0):
+            raise ValueError(f"shaft_weight must be in [0, 1], got {self.shaft_weight}")
+
+
+@dataclass(frozen=True)
+class DescentSetpoint:
+    """What the autopilot should do now.
+
+    Attributes
+    ----------
+    position_m : (3,) float
+        Position setpoint in ``map``.
+    yaw_rad : float
+    max_descent_speed_m_s : float
+        Upper bound on the descent speed (0 = do not descend).
+    hold : bool
+        Holding (no usable plan).
+    done : bool
+        At the bottom: hover (AT_BOTTOM).
+    climb_out : bool
+        Climbing back out along the flown path (after a hold timeout).
+    reason : str
+    """
+
+    position_m: np.ndarray
+    yaw_rad: float
+    max_descent_speed_m_s: float
+    hold: bool
+    done: bool
+    climb_out: bool
+    reason: str
+
+
+@dataclass(frozen=True)
+class _Plan:
+    ok: bool
+    reason: str
+    stamp_s: float
+    waypoints: np.ndarray
+    at_bottom: bool
+    floor_distance_m: float | None
+    min_clearance_m: float | None
+
+
+def _normalise_plan(plan) -> _Plan | None:
+    if plan is None:
+        return None
+    if isinstance(plan, DescentResult):
+        stamp = plan.stamp_ns
+        clear = [iv.clearance_m for iv in plan.intervals if iv.accepted]
+    elif isinstance(plan, messages.DescentPlan):
+        stamp = plan.header.stamp_ns
+        clear = [iv.clearance_m for iv in plan.intervals if iv.accepted]
+    else:
+        raise ValueError(f"plan must be a DescentResult or messages.DescentPlan, got {type(plan).__name__}")
+    wp = np.asarray(plan.waypoints_m, dtype=float).reshape(-1, 3)
+    return _Plan(bool(plan.ok), plan.reason, stamp / 1e9, wp, bool(plan.at_bottom), plan.floor_distance_m,
+                 min(clear) if clear else None)
+
+
+def _shaft_stamp_s(shaft) -> float:
+    if isinstance(shaft, ShaftFit):
+        return shaft.stamp_ns / 1e9
+    return shaft.header.stamp_ns / 1e9
+
+
+def _shaft_safe_center_offset(shaft, params: ControllerParams) -> np.ndarray:
+    """Offset (x, y) from the drone to the free area's centre by the shaft fit."""
+    if isinstance(shaft, ShaftFit):
+        return np.asarray(shaft.safe_center_xy_m, dtype=float) - np.asarray(shaft.drone_xy_m, dtype=float)
+    off = np.asarray(shaft.offset_m, dtype=float)
+    if shaft.ladder_bearing_rad is not None:
+        b = shaft.ladder_bearing_rad
+        off = off - 0.5 * params.ladder_inset_default_m * np.array([math.cos(b), math.sin(b)])
+    return off
+
+
+class DescentController:
+    """Stateful: holds, the flown path and the drift filter live here. One owner calls :meth:`update`."""
+
+    def __init__(self, params: ControllerParams | None = None) -> None:
+        self.params = params or ControllerParams()
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget holds, the climb-out latch, the flown path and the drift estimate."""
+        self._fusion = ShaftFusion()
+        self._crumbs: list[np.ndarray] = []  # drift-corrected positions, top to bottom
+        self._hold_since: float | None = None
+        self._hold_point: np.ndarray | None = None  # drift-corrected
+        self._climbing = False
+        self._yaw: float | None = None
+
+    @property
+    def flown_path_m(self) -> np.ndarray:
+        """The drift-corrected breadcrumbs of the descent (M, 3), top to bottom."""
+        return np.asarray(self._crumbs).reshape(-1, 3)
+
+    def update(self, plan, shaft, vehicle_state: messages.VehicleState, now_s: float) -> DescentSetpoint:
+        """One control step.
+
+        Parameters
+        ----------
+        plan : DescentResult or messages.DescentPlan or None
+            The newest plan (its stamp is the depth frame's capture time).
+        shaft : ShaftFit or messages.ShaftEstimate or None
+            The newest shaft fit.
+        vehicle_state : messages.VehicleState
+            The autopilot's state (``map``).
+        now_s : float
+            Current time in seconds on the same clock as the stamps (ns / 1e9).
+        """
+        p = self.params
+        if not isinstance(vehicle_state, messages.VehicleState):
+            raise ValueError(f"vehicle_state must be a messages.VehicleState, got {type(vehicle_state).__name__}")
+        pos = np.asarray(vehicle_state.position_m, dtype=float)
+        if self._yaw is None:
+            self._yaw = yaw_from_quat_wxyz(vehicle_state.orientation_wxyz)
+        yaw = self._yaw
+
+        shaft_fresh = shaft is not None and shaft.ok and (now_s - _shaft_stamp_s(shaft)) <= p.shaft_timeout_s
+        fused = self._fusion.update(now_s, pos[:2], shaft if shaft_fresh else None)
+        drift = np.append(fused.drift_xy_m, 0.0)
+        corrected = pos - drift
+        if not self._crumbs or corrected[2] < self._crumbs[-1][2] - p.breadcrumb_dz_m:
+            self._crumbs.append(corrected.copy())
+
+        if self._climbing:
+            return self._climb(corrected, drift, yaw)
+
+        pl = _normalise_plan(plan)
+        why = ""
+        if pl is None:
+            why = "no descent plan yet"
+        elif not pl.ok:
+            why = f"plan failed: {pl.reason}"
+        elif now_s - pl.stamp_s > p.plan_timeout_s:
+            why = f"plan is stale: {now_s - pl.stamp_s:.2f} s old (limit {p.plan_timeout_s:.2f} s)"
+        elif len(pl.waypoints) == 0:
+            why = "plan has no waypoints"
+        if why:
+            return self._hold(corrected, drift, yaw, now_s, why)
+
+        if pl.at_bottom:
+            self._hold_since = None
+            self._hold_point = corrected.copy() if self._hold_point is None else self._hold_point
+            return DescentSetpoint(self._hold_point + drift, yaw, 0.0, False, True, False,
+                                   f"at bottom: {pl.reason}")
+        self._hold_since = None
+        self._hold_point = None
+
+        # Lateral target: the waypoint `lookahead_m` below the drone (or the last one).
+        wp = pl.waypoints
+        below = np.nonzero(wp[:, 2] <= pos[2] - p.lookahead_m)[0]
+        target = wp[below[0]] if len(below) else wp[-1]
+        target_xy = target[:2].copy()
+        note = ""
+        if shaft_fresh and p.shaft_weight > 0:
+            shaft_xy = pos[:2] + _shaft_safe_center_offset(shaft, p)
+            corr = p.shaft_weight * (shaft_xy - target_xy)
+            n = float(np.linalg.norm(corr))
+            if n > p.max_shaft_correction_m:
+                corr *= p.max_shaft_correction_m / n
+            target_xy += corr
+            note = f", shaft correction {n * 100:.1f} cm"
+        lat_err = float(np.linalg.norm(target_xy - pos[:2]))
+
+        # Vertical: only while aligned; slower near the floor and near obstacles.
+        v = p.max_descent_speed_m_s
+        factors = []
+        if pl.floor_distance_m is not None:
+            f = (pl.floor_distance_m - p.bottom_height_m) / p.slow_zone_m
+            factors.append(("floor", f))
+        if pl.min_clearance_m is not None:
+            factors.append(("clearance", pl.min_clearance_m / p.clearance_slow_m))
+        for _, f in factors:
+            v = min(v, max(p.min_descent_speed_m_s, p.max_descent_speed_m_s * min(1.0, f)))
+        if lat_err > p.lateral_tolerance_m:
+            return DescentSetpoint(np.array([target_xy[0], target_xy[1], pos[2]]), yaw, 0.0, False, False, False,
+                                   f"aligning: {lat_err * 100:.1f} cm from the path{note}")
+        z_sp = min(float(target[2]), pos[2])
+        return DescentSetpoint(np.array([target_xy[0], target_xy[1], z_sp]), yaw, float(v), False, False, False,
+                               f"descending at ≤ {v:.2f} m/s{note}")
+
+    def _hold(self, corrected, drift, yaw, now_s, why) -> DescentSetpoint:
+        p = self.params
+        if self._hold_since is None:
+            self._hold_since = now_s
+            self._hold_point = corrected.copy()
+        held = now_s - self._hold_since
+        if held > p.climb_out_after_s:
+            self._climbing = True
+            return self._climb(corrected, drift, yaw, f"held {held:.1f} s ({why}): climbing out")
+        return DescentSetpoint(self._hold_point + drift, yaw, 0.0, True, False, False, f"hold: {why}")
+
+    def _climb(self, corrected, drift, yaw, why: str = "climbing out") -> DescentSetpoint:
+        # the deepest breadcrumb above the drone: retrace the flown path upwards
+        above = [c for c in self._crumbs if c[2] > corrected[2] + 0.05]
+        if above:
+            target = above[-1]
+            return DescentSetpoint(target + drift, yaw, 0.0, True, False, True, why)
+        top = self._crumbs[0]
+        return DescentSetpoint(top + drift, yaw, 0.0, True, False, True, "climbed out to the entry point")

@@ -1,0 +1,123 @@
+"""The descent controller: holds on stale/failed plans, climbs out, slows near the floor."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from onboard.descent import ControllerParams, DescentController, plan_descent
+from onboard.descent.raycast import ShaftScene
+from sewerdrone import messages
+
+
+def _state(pos, t_s=0.0):
+    return messages.VehicleState(
+        header=messages.Header(stamp_ns=int(t_s * 1e9)),
+        position_m=tuple(float(c) for c in pos),
+        velocity_m_s=(0.0, 0.0, 0.0),
+        orientation_wxyz=(1.0, 0.0, 0.0, 0.0),
+        armed=True,
+        mode="OFFBOARD",
+        landed=False,
+        connected=True,
+        heartbeat_age_s=0.0,
+        battery_pct=90.0,
+    )
+
+
+def _plan(ok=True, t_s=0.0, waypoints=((0, 0, -1.0), (0, 0, -1.1), (0, 0, -1.2), (0, 0, -1.3), (0, 0, -1.4)),
+          floor=None, at_bottom=False, reason="ok"):
+    return messages.DescentPlan(
+        header=messages.Header(stamp_ns=int(t_s * 1e9)),
+        ok=ok,
+        reason=reason,
+        waypoints_m=tuple(tuple(float(c) for c in w) for w in waypoints) if ok else (),
+        intervals=(),
+        drone_position_m=(0.0, 0.0, -1.0),
+        invalid_fraction=0.1,
+        floor_distance_m=floor,
+        at_bottom=at_bottom,
+    )
+
+
+def test_descends_along_a_fresh_plan():
+    c = DescentController()
+    sp = c.update(_plan(t_s=10.0), None, _state((0, 0, -1.0)), 10.1)
+    assert not sp.hold and not sp.done and not sp.climb_out
+    assert sp.position_m[2] < -1.0 and sp.max_descent_speed_m_s > 0
+
+
+def test_holds_on_stale_and_failed_plans_and_climbs_out_after_timeout():
+    p = ControllerParams(plan_timeout_s=0.5, climb_out_after_s=3.0)
+    c = DescentController(p)
+    # descend a little first so there is a flown path to retrace
+    for k in range(6):
+        z = -1.0 - 0.12 * k
+        c.update(_plan(t_s=k, waypoints=((0, 0, z), (0, 0, z - 0.4))), None, _state((0.0, 0.0, z)), k + 0.05)
+    z = -1.6
+    stale = c.update(_plan(t_s=5.0), None, _state((0.01, 0.0, z)), 6.0)
+    assert stale.hold and stale.max_descent_speed_m_s == 0 and "stale" in stale.reason
+    np.testing.assert_allclose(stale.position_m, (0.01, 0.0, z))
+    failed = c.update(_plan(ok=False, t_s=6.5, reason="no valid centre"), None, _state((0.02, 0.0, z)), 6.6)
+    assert failed.hold and "no valid centre" in failed.reason
+    np.testing.assert_allclose(failed.position_m, (0.01, 0.0, z))  # the hold point does not creep
+    none = c.update(None, None, _state((0.0, 0.0, z)), 8.0)
+    assert none.hold and not none.climb_out
+    out = c.update(None, None, _state((0.0, 0.0, z)), 9.5)
+    assert out.climb_out and out.position_m[2] > z
+    # latched: even a good plan does not resume the descent
+    again = c.update(_plan(t_s=9.6), None, _state((0.0, 0.0, z + 0.2)), 9.7)
+    assert again.climb_out and again.position_m[2] > z + 0.2
+    # at the top of the flown path
+    top = c.update(None, None, _state((0.0, 0.0, -0.9)), 12.0)
+    assert top.climb_out and "entry point" in top.reason
+    c.reset()
+    assert not c.update(_plan(t_s=20.0), None, _state((0, 0, -1.0)), 20.05).climb_out
+
+
+def test_slows_near_the_floor():
+    c = DescentController()
+    far = c.update(_plan(t_s=1.0, floor=3.0), None, _state((0, 0, -1.0)), 1.05)
+    near = c.update(_plan(t_s=2.0, floor=1.2), None, _state((0, 0, -1.0)), 2.05)
+    assert far.max_descent_speed_m_s == pytest.approx(ControllerParams().max_descent_speed_m_s)
+    assert 0 < near.max_descent_speed_m_s < 0.5 * far.max_descent_speed_m_s
+
+
+def test_at_bottom_is_done_and_hovers():
+    c = DescentController()
+    sp = c.update(_plan(t_s=1.0, floor=0.8, at_bottom=True, waypoints=((0.0, 0.0, -5.2),)), None,
+                  _state((0.0, 0.0, -5.2)), 1.05)
+    assert sp.done and sp.max_descent_speed_m_s == 0
+    np.testing.assert_allclose(sp.position_m, (0.0, 0.0, -5.2))
+
+
+def test_aligns_before_descending():
+    c = DescentController()
+    wps = ((0.0, 0.0, -1.0), (0.1, 0.0, -1.1), (0.1, 0.0, -1.4), (0.1, 0.0, -1.8))
+    sp = c.update(_plan(t_s=1.0, waypoints=wps), None, _state((0, 0, -1.0)), 1.05)
+    assert sp.max_descent_speed_m_s == 0 and sp.position_m[2] == pytest.approx(-1.0)
+    assert sp.position_m[0] == pytest.approx(0.1) and "aligning" in sp.reason
+
+
+def test_shaft_fit_corrects_the_lateral_target(info, render):
+    scene = ShaftScene(depth_m=6.0, ladder_bearing_rad=0.0)
+    depth, T = render(scene, (0.0, 0.0, -1.5))
+    plan = plan_descent(depth, info, T, stamp_ns=int(1e9))
+    from onboard.descent import estimate_shaft
+
+    shaft = estimate_shaft(depth, info, T, stamp_ns=int(1e9))
+    c = DescentController(ControllerParams(shaft_weight=1.0, max_shaft_correction_m=0.2))
+    sp = c.update(plan, shaft, _state((0.0, 0.0, -1.5), 1.0), 1.05)
+    # with full weight the lateral target is the shaft's free-area centre (axis moved off the ladder)
+    np.testing.assert_allclose(sp.position_m[:2], shaft.safe_center_xy_m, atol=1e-9)
+    assert sp.position_m[0] == pytest.approx(-0.05, abs=0.015)
+
+
+def test_bad_arguments_raise():
+    c = DescentController()
+    with pytest.raises(ValueError, match="vehicle_state"):
+        c.update(None, None, {"position_m": (0, 0, 0)}, 0.0)
+    with pytest.raises(ValueError, match="plan"):
+        c.update("plan", None, _state((0, 0, 0)), 0.0)
+    with pytest.raises(ValueError, match="shaft_weight"):
+        ControllerParams(shaft_weight=2.0)
