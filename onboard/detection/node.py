@@ -1,0 +1,312 @@
+"""The detection node: tracking frames in, ``Detections`` out, and the operator's target resolved.
+
+Subscribes to the tracking camera (image + info) and the vehicle state (for the pose at each frame's
+capture time), runs :func:`detect_manholes` and the tracker on its own worker thread (the newest frame
+wins; link callbacks only hand frames over), publishes :class:`Detections` on ``Keys.DETECTIONS`` and
+:class:`Health` on ``Keys.HEALTH + "/detection"`` at 1 Hz. The mission state machine owns the TARGET
+queryable and calls :meth:`DetectionNode.resolve_target`.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections import deque
+from typing import Any
+
+import numpy as np
+
+from onboard.detection.manhole import ManholeParams, detect_manholes
+from onboard.detection.target import resolve_target
+from onboard.detection.tracking import ManholeTracker, Track, TrackerParams
+from onboard.pose_buffer import PoseBuffer
+from sewerdrone import messages
+from sewerdrone.messages import (
+    CameraInfo,
+    Detections,
+    Header,
+    Health,
+    Image,
+    Keys,
+    StreamStat,
+    TargetReply,
+    TargetRequest,
+    VehicleState,
+    key,
+)
+
+log = logging.getLogger(__name__)
+
+NODE_NAME = "detection"
+
+
+class DetectionNode:
+    """Manhole detection on the drone.
+
+    Parameters
+    ----------
+    link : Link
+        Transport (ZenohLink in the product, InMemoryLink in tests).
+    drone_id : str
+        Drone whose keys to use.
+    algorithm : {"aamed", "contour"}
+        Ellipse detector.
+    params : ManholeParams, optional
+        Detection tunables.
+    tracker_params : TrackerParams, optional
+        Tracking tunables.
+    max_distance_m, geofence_radius_m : float
+        Limits for accepted targets (see :func:`resolve_target`).
+    """
+
+    def __init__(
+        self,
+        link: Any,
+        drone_id: str,
+        *,
+        algorithm: str = "aamed",
+        params: ManholeParams | None = None,
+        tracker_params: TrackerParams | None = None,
+        max_distance_m: float = 10.0,
+        geofence_radius_m: float = 50.0,
+        health_period_s: float = 1.0,
+    ) -> None:
+        if algorithm not in ("aamed", "contour"):
+            raise ValueError(f"algorithm must be 'aamed' or 'contour', got {algorithm!r}")
+        key(drone_id, "")  # validates drone_id
+        self.link = link
+        self.drone_id = drone_id
+        self.algorithm = algorithm
+        self.params = params if params is not None else ManholeParams()
+        self.tracker = ManholeTracker(tracker_params if tracker_params is not None else TrackerParams())
+        self.max_distance_m = float(max_distance_m)
+        self.geofence_radius_m = float(geofence_radius_m)
+        self.health_period_s = float(health_period_s)
+        self.poses = PoseBuffer()
+        self._lock = threading.Lock()
+        self._cv = threading.Condition(self._lock)
+        self._frame: Image | None = None
+        self._info: CameraInfo | None = None
+        self._undistorter = None
+        self._vehicle_position: tuple[float, float, float] | None = None
+        self._selected = 0
+        self._handles: list[Any] = []
+        self._threads: list[threading.Thread] = []
+        self._stop = threading.Event()
+        self._seq = 0
+        self._frames_in: deque[float] = deque(maxlen=60)
+        self._dropped = 0
+        self._processed = 0
+        self._last_latency_ms = 0.0
+        self._last_processed_s = 0.0
+        self._last_reason = "no frame yet"
+        self._errors = 0
+
+    # -- lifecycle ------------------------------------------------------------------------
+
+    def start(self) -> "DetectionNode":
+        """Subscribe and start the worker and health threads."""
+        if self._threads:
+            return self
+        k = lambda suffix: key(self.drone_id, suffix)  # noqa: E731
+        self._handles.append(self.link.subscribe(k(Keys.TRACKING_INFO), self._on_info))
+        self._handles.append(self.link.subscribe(k(Keys.VEHICLE_STATE), self._on_vehicle))
+        self._handles.append(self.link.subscribe(k(Keys.TRACKING_IMAGE), self._on_image))
+        for target, name in ((self._work, "detection-worker"), (self._health_loop, "detection-health")):
+            t = threading.Thread(target=target, name=name, daemon=True)
+            t.start()
+            self._threads.append(t)
+        return self
+
+    def close(self) -> None:
+        """Unsubscribe and stop the threads."""
+        for h in self._handles:
+            try:
+                h.close()
+            except Exception:  # closing must go on for the others
+                log.exception("closing a subscription failed")
+        self._handles.clear()
+        self._stop.set()
+        with self._cv:
+            self._cv.notify_all()
+        for t in self._threads:
+            t.join(timeout=5.0)
+        self._threads.clear()
+
+    def __enter__(self) -> "DetectionNode":
+        return self.start()
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()
+
+    # -- link callbacks (never block) ---------------------------------------------------------
+
+    def _on_info(self, _key: str, msg: Any) -> None:
+        if isinstance(msg, CameraInfo):
+            with self._lock:
+                self._info = msg
+
+    def _on_vehicle(self, _key: str, msg: Any) -> None:
+        if isinstance(msg, VehicleState):
+            self.poses.add(msg.header.stamp_ns, msg.position_m, msg.orientation_wxyz)
+            with self._lock:
+                self._vehicle_position = tuple(float(x) for x in msg.position_m)
+
+    def _on_image(self, _key: str, msg: Any) -> None:
+        if not isinstance(msg, Image):
+            return
+        with self._cv:
+            if self._frame is not None:
+                self._dropped += 1  # the worker was busy: the newest frame wins
+            self._frame = msg
+            self._frames_in.append(time.monotonic())
+            self._cv.notify()
+
+    # -- the worker ------------------------------------------------------------------------------
+
+    def _work(self) -> None:
+        while not self._stop.is_set():
+            with self._cv:
+                while self._frame is None and not self._stop.is_set():
+                    self._cv.wait(timeout=0.2)
+                if self._stop.is_set():
+                    return
+                frame, self._frame = self._frame, None
+                info = self._info
+            try:
+                self._process(frame, info)
+            except Exception:  # a bad frame must not kill the node
+                self._errors += 1
+                log.exception("detection failed on frame %d", frame.header.stamp_ns)
+
+    def _process(self, frame: Image, info: CameraInfo | None) -> None:
+        from onboard.detection.undistort import Undistorter
+
+        t0 = time.perf_counter()
+        stamp = int(frame.header.stamp_ns)
+        if info is None:
+            self._publish_empty(stamp, "no camera info yet", t0)
+            return
+        if (frame.width, frame.height) != (info.width, info.height):
+            self._publish_empty(stamp, f"frame is {frame.width}×{frame.height}, camera info says {info.width}×{info.height}", t0)
+            return
+        if self._undistorter is None or not self._undistorter.matches(info):
+            self._undistorter = Undistorter(info, focal_scale=self.params.focal_scale)
+        try:
+            gray = messages.image_to_array(frame)
+        except messages.DecodeError as exc:
+            self._publish_empty(stamp, f"bad frame: {exc}", t0)
+            return
+        if gray.dtype != np.uint8:
+            self._publish_empty(stamp, f"frame encoding {frame.encoding.value} is not mono8", t0)
+            return
+        pose = self.poses.at(stamp)
+        if not pose:
+            self._publish_empty(stamp, f"no vehicle pose for the frame: {pose.reason}", t0)
+            return
+        T_map_optical = pose.T_map_base @ info.T_base_optical_matrix()
+        result = detect_manholes(gray, info, T_map_optical, algorithm=self.algorithm, undistorter=self._undistorter, params=self.params)
+        tracked = self.tracker.update(result.manholes, stamp)
+        with self._lock:
+            selected = self._selected
+        ms = (time.perf_counter() - t0) * 1e3
+        self._publish(Detections(
+            header=self._header(stamp),
+            algorithm=self.algorithm,
+            candidates=tuple(result.candidates),
+            manholes=tracked,
+            K_undistorted=tuple(float(x) for x in self._undistorter.K_undistorted.ravel()),
+            processing_ms=ms,
+            selected_track_id=selected,
+            reason=result.reason,
+        ), stamp, result.reason)
+
+    def _header(self, stamp: int) -> Header:
+        self._seq += 1
+        return Header(stamp_ns=stamp, frame_id="tracking_undistorted", seq=self._seq)
+
+    def _publish_empty(self, stamp: int, reason: str, t0: float) -> None:
+        K = tuple(float(x) for x in self._undistorter.K_undistorted.ravel()) if self._undistorter is not None else ()
+        with self._lock:
+            selected = self._selected
+        det = Detections(self._header(stamp), self.algorithm, (), (), K, (time.perf_counter() - t0) * 1e3, selected, reason)
+        self._publish(det, stamp, reason)
+
+    def _publish(self, det: Detections, stamp: int, reason: str) -> None:
+        self.link.publish(key(self.drone_id, Keys.DETECTIONS), det)
+        self._processed += 1
+        self._last_processed_s = time.monotonic()
+        self._last_latency_ms = max(0.0, (messages.now_ns() - stamp) / 1e6)
+        self._last_reason = reason
+
+    # -- health ---------------------------------------------------------------------------------
+
+    def _health_loop(self) -> None:
+        while not self._stop.wait(self.health_period_s):
+            try:
+                self.link.publish(key(self.drone_id, Keys.HEALTH + "/" + NODE_NAME), self.health())
+            except Exception:
+                log.exception("publishing health failed")
+
+    def health(self) -> Health:
+        """The node's health now."""
+        now = time.monotonic()
+        with self._lock:
+            stamps = [s for s in self._frames_in if now - s <= 2.0]
+            info = self._info
+        rate = (len(stamps) - 1) / (stamps[-1] - stamps[0]) if len(stamps) >= 2 and stamps[-1] > stamps[0] else 0.0
+        fresh = self._processed > 0 and now - self._last_processed_s < 2.0
+        if info is None:
+            ok, detail = False, "no camera info yet"
+        elif not fresh:
+            ok, detail = False, "no frame processed in the last 2 s"
+        elif self._last_reason.startswith(("no vehicle pose", "bad frame", "frame is", "frame encoding")):
+            ok, detail = False, self._last_reason
+        else:
+            ok, detail = True, f"{self.algorithm}: {len(self.tracker.tracks(confirmed_only=True))} confirmed manhole(s)"
+        return Health(
+            header=Header(stamp_ns=messages.now_ns(), frame_id=""),
+            node=NODE_NAME,
+            ok=ok,
+            detail=detail,
+            streams=(StreamStat("tracking_image", rate, self._last_latency_ms, self._dropped),),
+            decode_errors=int(getattr(self.link, "decode_errors", 0)),
+        )
+
+    # -- operator's target --------------------------------------------------------------------------
+
+    def resolve_target(self, request: TargetRequest) -> TargetReply:
+        """Accept or reject a target request against the current tracks (thread-safe)."""
+        with self._lock:
+            position = self._vehicle_position
+            und = self._undistorter
+        if und is None:
+            return TargetReply(request.request_id, False, "no tracking frame processed yet")
+        if position is None:
+            return TargetReply(request.request_id, False, "no vehicle position yet")
+        reply = resolve_target(
+            request,
+            self.tracker.tracks(),
+            vehicle_position_m=position,
+            max_distance_m=self.max_distance_m,
+            geofence_radius_m=self.geofence_radius_m,
+            K_undistorted=und.K_undistorted,
+        )
+        if reply.accepted:
+            self.set_selected(reply.track_id)
+        return reply
+
+    def set_selected(self, track_id: int) -> None:
+        """The track the mission is flying to (0 for none), echoed in every Detections."""
+        with self._lock:
+            self._selected = int(track_id)
+
+    def tracks(self, *, confirmed_only: bool = False) -> tuple[Track, ...]:
+        """Snapshot of the tracker's tracks."""
+        return self.tracker.tracks(confirmed_only=confirmed_only)
+
+    @property
+    def processed(self) -> int:
+        """Frames processed so far."""
+        return self._processed

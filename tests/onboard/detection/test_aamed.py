@@ -1,0 +1,127 @@
+import math
+
+import numpy as np
+import pytest
+
+from onboard.detection.aamed import AamedParams, detect_ellipses
+from sewerdrone.messages import Ellipse
+
+from .helpers import assert_close, best_match, draw_ellipse, noisy
+
+H, W = 480, 640
+
+
+def blank(value: int = 170) -> np.ndarray:
+    return np.full((H, W), value, np.uint8)
+
+
+@pytest.mark.parametrize(
+    "truth",
+    [
+        Ellipse(320.3, 240.6, 100.0, 60.0, math.radians(30)),
+        Ellipse(200.7, 150.2, 40.0, 25.0, math.radians(-50)),
+        Ellipse(400.1, 300.9, 150.0, 140.0, math.radians(80)),
+        Ellipse(330.0, 250.0, 22.0, 12.0, math.radians(10)),
+        Ellipse(300.5, 220.5, 180.0, 60.0, math.radians(-15)),
+        Ellipse(310.2, 230.8, 60.0, 60.0, 0.0),
+    ],
+)
+def test_recovers_filled_ellipses_of_several_sizes_and_angles(truth):
+    img = noisy(draw_ellipse(blank(), truth, 60), 3.0, seed=1)
+    res = detect_ellipses(img)
+    assert res, res.reason
+    e = best_match(res.ellipses, truth)
+    # Canny puts the edge half a pixel inside or outside the drawn boundary.
+    assert_close(e, truth, center_px=1.0, axis_frac=0.02, angle_rad=0.05)
+    assert e.score > 0.77
+
+
+def test_recovers_a_partial_arc_of_60_percent():
+    truth = Ellipse(320.0, 240.0, 120.0, 80.0, math.radians(20))
+    img = draw_ellipse(blank(), truth, 40, thickness=3, start_deg=0, end_deg=216)
+    res = detect_ellipses(noisy(img, 2.0, seed=2))
+    assert res, res.reason
+    assert_close(best_match(res.ellipses, truth), truth, center_px=2.0, axis_frac=0.03, angle_rad=0.06)
+
+
+def test_recovers_an_occluded_ellipse():
+    import cv2
+
+    truth = Ellipse(300.0, 250.0, 110.0, 70.0, math.radians(-25))
+    img = draw_ellipse(blank(), truth, 70)
+    cv2.rectangle(img, (360, 150), (460, 360), 120, -1)  # hides 28 % of the rim
+    res = detect_ellipses(noisy(img, 2.0, seed=3))
+    assert res, res.reason
+    assert_close(best_match(res.ellipses, truth), truth, center_px=1.5, axis_frac=0.03, angle_rad=0.06)
+
+
+def test_recovers_under_heavy_noise():
+    truth = Ellipse(320.0, 240.0, 90.0, 55.0, math.radians(45))
+    img = noisy(draw_ellipse(blank(), truth, 90), 12.0, seed=4)
+    res = detect_ellipses(img)
+    assert res, res.reason
+    assert_close(best_match(res.ellipses, truth), truth, center_px=1.5, axis_frac=0.04, angle_rad=0.08)
+
+
+def test_finds_several_ellipses_and_no_duplicates():
+    truths = [
+        Ellipse(150.0, 150.0, 60.0, 40.0, 0.3),
+        Ellipse(450.0, 150.0, 70.0, 30.0, -0.6),
+        Ellipse(320.0, 360.0, 80.0, 75.0, 1.0),
+    ]
+    img = blank()
+    for t in truths:
+        draw_ellipse(img, t, 50)
+    res = detect_ellipses(noisy(img, 2.0, seed=5))
+    assert len(res.ellipses) == 3, res.ellipses
+    for t in truths:
+        assert_close(best_match(res.ellipses, t), t, center_px=1.0)
+
+
+def test_rejects_straight_edges_and_corners():
+    import cv2
+
+    img = blank()
+    cv2.rectangle(img, (100, 100), (300, 250), 60, -1)
+    cv2.line(img, (350, 50), (600, 400), 30, 3)
+    res = detect_ellipses(noisy(img, 2.0, seed=6))
+    assert not res
+    assert res.reason
+
+
+def test_all_black_gives_an_empty_result_with_reason():
+    res = detect_ellipses(np.zeros((H, W), np.uint8))
+    assert not res and len(res) == 0
+    assert "no edge" in res.reason
+
+
+@pytest.mark.parametrize(
+    "bad, word",
+    [
+        (np.zeros((0, 0), np.uint8), "at least"),
+        (np.zeros((H, W), np.float32), "uint8"),
+        (np.zeros((H, W, 3), np.uint8), "2-D"),
+        ([[0, 1], [2, 3]], "numpy array"),
+    ],
+)
+def test_bad_input_raises_value_error_naming_gray(bad, word):
+    with pytest.raises(ValueError, match="gray") as err:
+        detect_ellipses(bad)
+    assert word in str(err.value)
+
+
+def test_unknown_parameter_is_named():
+    with pytest.raises(ValueError, match="t_vall"):
+        detect_ellipses(blank(), t_vall=0.8)
+
+
+def test_params_validate():
+    with pytest.raises(ValueError, match="t_val"):
+        AamedParams(t_val=1.5)
+
+
+def test_threshold_controls_acceptance():
+    truth = Ellipse(320.0, 240.0, 100.0, 60.0, 0.4)
+    img = draw_ellipse(blank(), truth, 40, thickness=3, start_deg=0, end_deg=150)  # 42 %: too little
+    assert not detect_ellipses(img)
+    assert detect_ellipses(img, t_val=0.6)

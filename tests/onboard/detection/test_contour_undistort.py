@@ -1,0 +1,58 @@
+import math
+
+import numpy as np
+import pytest
+
+from onboard.detection.contour import ContourParams, detect_ellipses_contour
+from onboard.detection.synth import tracking_camera_info
+from onboard.detection.undistort import Undistorter
+from onboard.geometry import project_points
+from sewerdrone.messages import Ellipse
+
+from .helpers import assert_close, best_match, draw_ellipse, noisy
+
+
+@pytest.mark.parametrize("truth", [Ellipse(320.0, 240.0, 100.0, 60.0, 0.5), Ellipse(200.0, 180.0, 45.0, 30.0, -1.0)])
+def test_contour_recovers_a_filled_ellipse(truth):
+    img = noisy(draw_ellipse(np.full((480, 640), 170, np.uint8), truth, 60), 2.0)
+    res = detect_ellipses_contour(img)
+    assert res, res.reason
+    assert_close(best_match(res.ellipses, truth), truth, center_px=1.5, axis_frac=0.05, angle_rad=0.08)
+
+
+def test_contour_empty_and_bad_inputs():
+    assert "no edges" in detect_ellipses_contour(np.zeros((480, 640), np.uint8)).reason
+    with pytest.raises(ValueError, match="gray"):
+        detect_ellipses_contour(np.zeros((480, 640), np.int16))
+    with pytest.raises(ValueError, match="min_points"):
+        ContourParams(min_points=3)
+
+
+def test_contour_area_range_filters():
+    truth = Ellipse(320.0, 240.0, 100.0, 60.0, 0.5)
+    img = draw_ellipse(np.full((480, 640), 170, np.uint8), truth, 60)
+    res = detect_ellipses_contour(img, params=ContourParams(area_px=(100.0, 1000.0)))
+    assert not res and "area" in res.reason
+
+
+def test_undistorter_maps_fisheye_pixels_to_the_pinhole_image():
+    ci = tracking_camera_info()
+    und = Undistorter(ci)
+    K = und.K_undistorted
+    assert K[0, 0] == pytest.approx(0.7 * ci.K[0])
+    # A bright dot at a known ray lands where the pinhole camera K puts that ray.
+    p = np.array([[0.4, -0.2, 1.0]])
+    uv_f, _ = project_points(p, ci.K_matrix(), ci.D_array())
+    uv_p, _ = project_points(p, K)
+    import cv2
+
+    raw = np.zeros((480, 640), np.uint8)
+    cv2.circle(raw, (int(round(uv_f[0, 0] * 16)), int(round(uv_f[0, 1] * 16))), 3 * 16, 255, -1, cv2.LINE_AA, 4)
+    out = und.apply(raw)
+    ys, xs = np.nonzero(out > 128)
+    assert math.hypot(xs.mean() - uv_p[0, 0], ys.mean() - uv_p[0, 1]) < 1.0
+    assert und.matches(ci)
+    with pytest.raises(ValueError, match="gray"):
+        und.apply(np.zeros((10, 10), np.uint8))
+    with pytest.raises(ValueError, match="focal_scale"):
+        Undistorter(ci, focal_scale=0.0)

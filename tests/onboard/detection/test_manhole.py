@@ -1,0 +1,185 @@
+import math
+
+import numpy as np
+import pytest
+
+from onboard.detection.conics import ellipse_from_points, ellipse_to_conic, conic_to_ellipse
+from onboard.detection.manhole import (
+    ManholeParams,
+    detect_manholes,
+    ellipse_on_ground,
+    filter_manholes,
+    true_center_px,
+)
+from onboard.detection.synth import (
+    FisheyeRenderer,
+    GroundDisc,
+    GroundRect,
+    GroundScene,
+    disc_truth,
+    pose_T_map_optical,
+    tracking_camera_info,
+)
+from onboard.detection.undistort import Undistorter
+from onboard.geometry import project_points, transform_points, invert_transform
+from sewerdrone.messages import Ellipse
+
+
+@pytest.fixture(scope="module")
+def cam():
+    ci = tracking_camera_info()
+    return ci, Undistorter(ci), FisheyeRenderer(ci)
+
+
+def test_conic_round_trip():
+    e = Ellipse(123.4, 56.7, 40.0, 22.0, 0.7)
+    back = conic_to_ellipse(ellipse_to_conic(e))
+    assert back
+    assert (back.cx, back.cy, back.a, back.b) == pytest.approx((123.4, 56.7, 40.0, 22.0))
+    assert back.angle_rad == pytest.approx(0.7)
+    assert conic_to_ellipse(-3.0 * ellipse_to_conic(e)).a == pytest.approx(40.0)
+
+
+def test_hyperbola_is_not_an_ellipse():
+    C = np.array([[1.0, 0, 0], [0, -1.0, 0], [0, 0, -1.0]])
+    r = conic_to_ellipse(C)
+    assert not r and "not an ellipse" in r.reason
+
+
+@pytest.mark.parametrize("pos, yaw", [((-2.0, 0.3, 2.0), 0.0), ((-1.2, -1.0, 2.0), 0.4), ((-3.5, 1.4, 2.0), -0.3)])
+def test_true_center_matches_the_exact_projection_and_the_ellipse_centre_does_not(cam, pos, yaw):
+    ci, und, _ = cam
+    T = pose_T_map_optical(ci, pos, yaw)
+    K = und.K_undistorted
+    # The exact ellipse: project many points of the 0.7 m circle into the pinhole image and fit.
+    t = np.linspace(0, 2 * np.pi, 720, endpoint=False)
+    circle = np.column_stack((0.35 * np.cos(t), 0.35 * np.sin(t), np.zeros_like(t)))
+    uv, ok = project_points(transform_points(invert_transform(T), circle), K)
+    assert ok.all()
+    ell = ellipse_from_points(uv)
+    exact, _ = project_points(transform_points(invert_transform(T), np.zeros((1, 3))), K)
+    exact = exact[0]
+    g = ellipse_on_ground(ell, K, T)
+    assert g
+    assert math.hypot(g.center_px[0] - exact[0], g.center_px[1] - exact[1]) < 0.01  # ≪ 1 px
+    pole = true_center_px(ell, K, T)
+    assert math.hypot(pole[0] - exact[0], pole[1] - exact[1]) < 0.01
+    assert g.center_map_m[:2] == pytest.approx((0.0, 0.0), abs=1e-6)
+    assert g.diameter_m == pytest.approx(0.7, abs=1e-6)
+    assert g.circularity == pytest.approx(1.0, abs=1e-6)
+    # The ellipse's own centre is off by a good fraction of a pixel or more.
+    assert math.hypot(ell.cx_px - exact[0], ell.cy_px - exact[1]) > 0.3
+
+
+def test_synth_truth_agrees_with_projection(cam):
+    ci, und, _ = cam
+    T = pose_T_map_optical(ci, (-2.0, 0.0, 2.0))
+    e, c = disc_truth((0.0, 0.0), 0.7, und.K_undistorted, T)
+    exact, _ = project_points(transform_points(invert_transform(T), np.zeros((1, 3))), und.K_undistorted)
+    assert c == pytest.approx(tuple(exact[0]), abs=1e-6)
+    assert e.cy_px > c[1] + 1.0  # perspective: the near half looks bigger, the ellipse centre lies nearer (lower)
+
+
+@pytest.mark.parametrize("diameter, keep", [(0.6, True), (0.7, True), (0.8, True), (0.3, False), (1.5, False)])
+def test_metric_filter_by_diameter_on_the_ground(cam, diameter, keep):
+    ci, und, _ = cam
+    T = pose_T_map_optical(ci, (-2.5, 0.4, 2.0), 0.1)
+    e, _ = disc_truth((0.0, 0.0), diameter, und.K_undistorted, T)
+    manholes, rejections = filter_manholes([Ellipse(e.cx_px, e.cy_px, e.a_px, e.b_px, e.angle_rad, 0.9)], und.K_undistorted, T)
+    assert (len(manholes) == 1) == keep, rejections
+    if keep:
+        m = manholes[0]
+        assert m.diameter_m == pytest.approx(diameter, abs=1e-6)
+        assert m.center_map_m[:2] == pytest.approx((0.0, 0.0), abs=1e-6)
+        assert m.track_id == 0
+    else:
+        assert "diameter" in rejections[0]
+
+
+def test_metric_filter_rejects_a_non_circle_and_the_sky(cam):
+    ci, und, _ = cam
+    T = pose_T_map_optical(ci, (-2.5, 0.0, 2.0))
+    e, _ = disc_truth((0.0, 0.0), 0.7, und.K_undistorted, T)
+    # Same image size, but round in the image: on the ground it is stretched along the view.
+    round_img = Ellipse(e.cx_px, e.cy_px, e.a_px, e.a_px * 0.98, 0.0, 0.9)
+    sky = Ellipse(320.0, 10.0, 30.0, 20.0, 0.0, 0.9)  # above the horizon
+    manholes, rej = filter_manholes([round_img, sky], und.K_undistorted, T)
+    assert manholes == ()
+    assert "not a circle" in rej[0]
+    assert "horizon" in rej[1]
+
+
+def test_concentric_duplicates_keep_the_best(cam):
+    ci, und, _ = cam
+    T = pose_T_map_optical(ci, (-2.0, 0.0, 2.0))
+    inner, _ = disc_truth((0.0, 0.0), 0.62, und.K_undistorted, T)
+    outer, _ = disc_truth((0.0, 0.0), 0.76, und.K_undistorted, T)
+    far, _ = disc_truth((1.2, 0.9), 0.7, und.K_undistorted, T)
+    cands = [
+        Ellipse(inner.cx_px, inner.cy_px, inner.a_px, inner.b_px, inner.angle_rad, 0.85),
+        Ellipse(outer.cx_px, outer.cy_px, outer.a_px, outer.b_px, outer.angle_rad, 0.95),
+        Ellipse(far.cx_px, far.cy_px, far.a_px, far.b_px, far.angle_rad, 0.8),
+    ]
+    manholes, rej = filter_manholes(cands, und.K_undistorted, T)
+    assert len(manholes) == 2
+    assert manholes[0].diameter_m == pytest.approx(0.76, abs=1e-6)
+    assert any("duplicate" in r for r in rej)
+
+
+def test_detect_manholes_end_to_end_on_a_rendered_frame(cam):
+    ci, und, renderer = cam
+    T = pose_T_map_optical(ci, (-2.2, 0.5, 2.0), 0.15)
+    scene = GroundScene(
+        discs=(GroundDisc((0.0, 0.0), 0.7, 60.0), GroundDisc((0.8, -1.3), 0.3, 70.0), GroundDisc((1.2, 1.6), 1.5, 110.0)),
+        rects=(GroundRect((0.9, 0.0), (0.5, 0.3), 0.3),),
+    )
+    frame = renderer.render(scene, T, rng=np.random.default_rng(0))
+    for algorithm in ("aamed", "contour"):
+        res = detect_manholes(frame, ci, T, algorithm=algorithm, undistorter=und)
+        assert res, (algorithm, res.reason, res.rejections)
+        assert len(res.manholes) == 1, res.manholes
+        m = res.manholes[0]
+        assert math.hypot(*m.center_map_m[:2]) < 0.03, (algorithm, m.center_map_m)
+        assert m.diameter_m == pytest.approx(0.7, abs=0.05)
+        _, c_exact = disc_truth((0.0, 0.0), 0.7, und.K_undistorted, T)
+        assert math.hypot(m.center_px[0] - c_exact[0], m.center_px[1] - c_exact[1]) < 1.0
+        assert res.K_undistorted.shape == (3, 3)
+
+
+def test_detect_manholes_on_empty_ground_gives_a_reason(cam):
+    ci, und, renderer = cam
+    T = pose_T_map_optical(ci, (-2.0, 0.0, 2.0))
+    frame = renderer.render(GroundScene(), T, rng=np.random.default_rng(1))
+    res = detect_manholes(frame, ci, T, undistorter=und)
+    assert not res
+    assert res.reason
+
+
+def test_detect_manholes_all_black(cam):
+    ci, und, _ = cam
+    res = detect_manholes(np.zeros((480, 640), np.uint8), ci, np.eye(4), undistorter=und)
+    assert not res and "no ellipse" in res.reason
+
+
+@pytest.mark.parametrize(
+    "kwargs, word",
+    [
+        ({"frame": np.zeros((480, 640), np.float32)}, "frame"),
+        ({"frame": np.zeros((240, 320), np.uint8)}, "frame"),
+        ({"T_map_optical": np.eye(3)}, "T_map_optical"),
+        ({"algorithm": "hough"}, "algorithm"),
+        ({"camera_info": "tracking"}, "camera_info"),
+    ],
+)
+def test_detect_manholes_bad_arguments(cam, kwargs, word):
+    ci, und, _ = cam
+    args = {"frame": np.zeros((480, 640), np.uint8), "camera_info": ci, "T_map_optical": np.eye(4)}
+    algorithm = kwargs.pop("algorithm", "aamed")
+    args.update(kwargs)
+    with pytest.raises(ValueError, match=word):
+        detect_manholes(args["frame"], args["camera_info"], args["T_map_optical"], algorithm=algorithm, undistorter=und)
+
+
+def test_params_validate():
+    with pytest.raises(ValueError, match="diameter_m"):
+        ManholeParams(diameter_m=(0.8, 0.6))
