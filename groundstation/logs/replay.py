@@ -378,6 +378,8 @@ class Replayer:
                 self._reanchor()
             return 0
         stop = int(np.searchsorted(idx.times_ns, target, side="right"))
+        # The position moves first, so a subscriber asking for it sees the time of what it is handed.
+        self._position_ns = max(self._position_ns, min(target, idx.end_ns))
         delivered = 0
         if stop > self._cursor:
             batch = range(self._cursor, stop)
@@ -396,7 +398,6 @@ class Replayer:
                 self.link.deliver(ch.topic, data)
                 delivered += 1
             self._cursor = stop
-        self._position_ns = max(self._position_ns, min(target, idx.end_ns))
         if self._cursor >= n and idx.finished:
             self._position_ns = idx.end_ns
             self._playing = False

@@ -34,10 +34,10 @@ def write_mission(path: Path, params: SynthParams, *, finish: bool = True, foxgl
     return WrittenLog(path, items, params)
 
 
-@pytest.fixture
-def mission_log(tmp_path: Path) -> WrittenLog:
-    """A 12-second scripted mission with a hold and a collision."""
-    return write_mission(tmp_path / "mission.mcap", SynthParams(duration_s=12.0, hold_at=0.6, collision_at=0.7, seed=1))
+@pytest.fixture(scope="session")
+def mission_log(tmp_path_factory) -> WrittenLog:
+    """A 12-second scripted mission with a hold and a collision (shared: read it, don't change it)."""
+    return write_mission(tmp_path_factory.mktemp("logs") / "mission.mcap", SynthParams(duration_s=12.0, hold_at=0.6, collision_at=0.7, seed=1))
 
 
 @pytest.fixture
