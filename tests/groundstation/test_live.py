@@ -1,0 +1,144 @@
+"""The live websocket and the latest-frame-wins feeds."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import threading
+
+import cv2
+import numpy as np
+import pytest
+from fastapi.testclient import TestClient
+from starlette.websockets import WebSocketDisconnect
+
+from conftest import OPERATOR, VIEWER, auth
+from groundstation.state import LiveFeed, frame_message, jsonable, parse_frame_message
+from sewerdrone import messages as m
+
+
+def _receive_until(ws, pred, limit=200):
+    for _ in range(limit):
+        msg = ws.receive()
+        if msg.get("bytes") is not None:
+            item = ("bytes", msg["bytes"])
+        elif msg.get("text") is not None:
+            item = ("text", json.loads(msg["text"]))
+        else:
+            raise AssertionError(f"socket closed: {msg}")
+        if pred(item):
+            return item
+    raise AssertionError("not received")
+
+
+def test_live_socket_pushes_state_frames_and_the_same_frames_detections(app_and_drone):
+    app, drone = app_and_drone
+    with TestClient(app) as c, c.websocket_connect("/ws/live?drone=drone1", headers=auth(VIEWER)) as ws:
+        hello = json.loads(ws.receive_text())
+        assert hello == {"type": "hello", "drone": "drone1", "role": "viewer", "replay": False}
+        _receive_until(ws, lambda it: it[0] == "text" and it[1]["type"] == "drones"
+                       and it[1]["drones"][0]["alive"] is True)
+        _, st = _receive_until(ws, lambda it: it[0] == "text" and it[1]["type"] == "state" and it[1]["vehicle"])
+        assert st["drone"] == "drone1" and st["vehicle"]["mode"] == "OFFBOARD"
+        # like the page: keep detections by stamp, and match the frame's stamp (detections may come
+        # before or after their frame)
+        dets, frame = {}, None
+        for _ in range(400):
+            kind, item = _receive_until(ws, lambda it: True)
+            if kind == "text" and item["type"] == "detections":
+                dets[item["stamp"]] = item
+            elif kind == "bytes":
+                hdr, jpeg = parse_frame_message(item)
+                assert hdr["drone"] == "drone1"
+                if hdr["camera"] == "tracking":
+                    frame = (hdr, jpeg)
+            if frame is not None and frame[0]["stamp"] in dets:
+                break
+        hdr, jpeg = frame
+        img = cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_GRAYSCALE)
+        assert img.shape == (hdr["h"], hdr["w"]) == (480, 640)
+        stamp = hdr["stamp"]
+        assert isinstance(stamp, str) and int(stamp) > 0
+        det = dets[stamp]
+        assert det["data"]["manholes"][0]["track_id"] == 1
+        assert det["data"]["header"]["stamp_ns"] == stamp
+        e = det["data"]["manholes"][0]["ellipse"]
+        assert img[int(e["cy_px"]), int(e["cx_px"])] < 60  # the overlay lies on the dark manhole of that frame
+
+
+def test_live_socket_needs_a_token_and_a_valid_drone_name(app_and_drone):
+    app, _ = app_and_drone
+    with TestClient(app) as c:
+        with pytest.raises(WebSocketDisconnect) as exc:
+            with c.websocket_connect("/ws/live?drone=drone1") as ws:
+                ws.receive_text()
+        assert exc.value.code == 4401
+        with pytest.raises(WebSocketDisconnect) as exc:
+            with c.websocket_connect("/ws/live?drone=bad/id", headers=auth()) as ws:
+                ws.receive_text()
+        assert exc.value.code == 4400
+        with pytest.raises(WebSocketDisconnect) as exc:
+            with c.websocket_connect("/ws/live?drone=drone1", headers={**auth(), "Origin": "http://evil.example"}) as ws:
+                ws.receive_text()
+        assert exc.value.code == 4403
+        with c.websocket_connect(f"/ws/live?drone=drone1&token={OPERATOR}") as ws:
+            assert json.loads(ws.receive_text())["role"] == "operator"
+
+
+def test_3d_relay_is_closed_when_3d_is_off_and_needs_the_operator(app_and_drone):
+    app, _ = app_and_drone
+    with TestClient(app) as c:
+        with pytest.raises(WebSocketDisconnect) as exc:
+            with c.websocket_connect("/viser-ws", headers=auth(), subprotocols=["viser-v1.1.1"]) as ws:
+                ws.receive_bytes()
+        assert exc.value.code == 4404
+
+
+def test_feed_keeps_only_the_newest_frame_and_never_blocks():
+    loop = asyncio.new_event_loop()
+    try:
+        feed = LiveFeed(loop, "d")
+        for i in range(100):
+            feed.put("tracking", i)
+        for i in range(20):
+            feed.put("detections", {"i": i}, key=str(i))
+        feed.put("state", "s")
+        items = feed.take()
+        kinds = [k for k, _ in items]
+        assert kinds[0] == "state" and kinds[-1] == "tracking"
+        assert dict((k, v) for k, v in items if k == "tracking")["tracking"] == 99
+        dets = [v["i"] for k, v in items if k == "detections"]
+        assert dets == list(range(12, 20))  # the newest 8
+        assert feed.dropped == 99 + 12
+        assert feed.take() == []
+    finally:
+        loop.close()
+
+
+def test_a_stuck_client_does_not_hold_up_the_link(app_and_drone):
+    """A feed nobody reads: publishing goes on at full speed and the feed holds one frame."""
+    app, drone = app_and_drone
+    state = app.state.gs.state
+    loop = asyncio.new_event_loop()  # never run: the 'browser' never reads
+    feed = LiveFeed(loop, "drone1")
+    state.add_feed(feed)
+    try:
+        for _ in range(30):
+            drone.publish_once()
+        from sewerdrone.link import wait_for
+
+        assert wait_for(lambda: any(k == "tracking" for k, _ in list(feed._slots.items())), 3.0)
+        assert sum(1 for k in feed._slots if k == "tracking") == 1
+    finally:
+        state.remove_feed(feed)
+        loop.close()
+
+
+def test_jsonable_and_frame_messages():
+    d = jsonable(m.Header(stamp_ns=1_700_000_000_123_456_789, frame_id="x", seq=3))
+    assert d == {"stamp_ns": "1700000000123456789", "frame_id": "x", "seq": 3}
+    assert jsonable(float("nan")) is None and jsonable(b"abc") == {"bytes": 3}
+    hdr, payload = parse_frame_message(frame_message({"a": 1}, b"\xff\xd8"))
+    assert hdr == {"a": 1} and payload == b"\xff\xd8"
+    with pytest.raises(ValueError):
+        parse_frame_message(b"nope")
