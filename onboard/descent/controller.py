@@ -7,8 +7,8 @@ Rules (issue 5, thesis §4.3):
   ``max_shaft_correction_m``).
 * Vertical: the setpoint goes down only while the drone is within ``lateral_tolerance_m`` of its
   lateral target; the allowed descent speed shrinks near the floor and near obstacles.
-* Never descend blind: no plan, a failed plan or a stale one (older than ``plan_timeout_s``) is a
-  hold at the position where the hold began; after ``climb_out_after_s`` of holding, climb back out
+* Never descend blind: no plan, a failed plan or a stale one (no new plan — a new capture stamp —
+  for ``plan_timeout_s`` of ``now_s``, which may be any monotonic clock) is a hold at the position where the hold began; after ``climb_out_after_s`` of holding, climb back out
   along the flown path (latched until :meth:`DescentController.reset`).
 * ``done`` when the plan says AT_BOTTOM: hover there.
 
@@ -151,6 +151,10 @@ class DescentController:
         self._hold_point: np.ndarray | None = None  # drift-corrected
         self._climbing = False
         self._yaw: float | None = None
+        self._plan_stamp: float | None = None
+        self._plan_seen = -math.inf
+        self._shaft_stamp: float | None = None
+        self._shaft_seen = -math.inf
 
     @property
     def flown_path_m(self) -> np.ndarray:
@@ -179,7 +183,14 @@ class DescentController:
             self._yaw = yaw_from_quat_wxyz(vehicle_state.orientation_wxyz)
         yaw = self._yaw
 
-        shaft_fresh = shaft is not None and shaft.ok and (now_s - _shaft_stamp_s(shaft)) <= p.shaft_timeout_s
+        # Staleness by arrival: ``now_s`` may be any monotonic clock, the stamps are capture times on
+        # the epoch clock (the node rejects frames that are already old when they arrive).
+        shaft_fresh = False
+        if shaft is not None:
+            st = _shaft_stamp_s(shaft)
+            if st != self._shaft_stamp:
+                self._shaft_stamp, self._shaft_seen = st, now_s
+            shaft_fresh = bool(shaft.ok) and now_s - self._shaft_seen <= p.shaft_timeout_s
         fused = self._fusion.update(now_s, pos[:2], shaft if shaft_fresh else None)
         drift = np.append(fused.drift_xy_m, 0.0)
         corrected = pos - drift
@@ -190,13 +201,15 @@ class DescentController:
             return self._climb(corrected, drift, yaw)
 
         pl = _normalise_plan(plan)
+        if pl is not None and pl.stamp_s != self._plan_stamp:
+            self._plan_stamp, self._plan_seen = pl.stamp_s, now_s
         why = ""
         if pl is None:
             why = "no descent plan yet"
         elif not pl.ok:
             why = f"plan failed: {pl.reason}"
-        elif now_s - pl.stamp_s > p.plan_timeout_s:
-            why = f"plan is stale: {now_s - pl.stamp_s:.2f} s old (limit {p.plan_timeout_s:.2f} s)"
+        elif now_s - self._plan_seen > p.plan_timeout_s:
+            why = f"plan is stale: no new plan for {now_s - self._plan_seen:.2f} s (limit {p.plan_timeout_s:.2f} s)"
         elif len(pl.waypoints) == 0:
             why = "plan has no waypoints"
         if why:

@@ -1,0 +1,265 @@
+"""The descent node: plans on every ToF depth frame and publishes the plan and the shaft estimate.
+
+Subscribes to ``TOF_DEPTH`` (``16UC1`` images), ``TOF_INFO`` and ``VEHICLE_STATE`` (kept in a
+:class:`PoseBuffer`, looked up at each frame's capture time); a worker thread plans on the newest
+frame (latest frame wins: frames that arrive while it is busy replace each other and are counted as
+dropped). For every processed frame it publishes a :class:`messages.DescentPlan` on
+``Keys.DESCENT_PLAN`` and a :class:`messages.ShaftEstimate` on ``Keys.SHAFT_ESTIMATE`` — failed
+ones too, with their reason — and its :class:`messages.Health` on ``Keys.HEALTH + "/descent"``.
+
+The mission state machine reads :meth:`DescentNode.latest_plan` / :meth:`DescentNode.latest_shaft`
+and calls :class:`onboard.descent.controller.DescentController` with them in DESCEND.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from onboard.descent.planner import DescentParams, DescentResult, plan_descent
+from onboard.descent.shaft import ShaftFit, ShaftParams, estimate_shaft
+from onboard.pose_buffer import PoseBuffer
+from sewerdrone import messages
+from sewerdrone.errors import DecodeError
+from sewerdrone.messages import Keys, key
+
+log = logging.getLogger(__name__)
+
+NODE_NAME = "descent"
+
+__all__ = ["DescentNode", "DescentNodeParams", "NODE_NAME"]
+
+
+@dataclass(frozen=True)
+class DescentNodeParams:
+    """The node's settings: the algorithms' parameters, the pose lookup and the health period."""
+
+    planner: DescentParams = field(default_factory=DescentParams)
+    shaft: ShaftParams = field(default_factory=ShaftParams)
+    max_pose_gap_s: float = 0.2
+    health_period_s: float = 1.0
+    check_age: bool = True  # reject frames older than planner.max_age_s on arrival (wall clock)
+
+    def __post_init__(self) -> None:
+        if self.max_pose_gap_s <= 0 or self.health_period_s <= 0:
+            raise ValueError("max_pose_gap_s and health_period_s must be positive")
+
+
+class DescentNode:
+    """Runs :func:`plan_descent` and :func:`estimate_shaft` on every ToF frame (see module docstring)."""
+
+    def __init__(self, link, drone_id: str, *, params: DescentNodeParams | None = None) -> None:
+        self.link = link
+        self.drone_id = drone_id
+        key(drone_id, "")  # validates the id
+        self.params = params or DescentNodeParams()
+        self.poses = PoseBuffer()
+        self._lock = threading.Lock()
+        self._wake = threading.Condition(self._lock)
+        self._stop = threading.Event()
+        self._pending: messages.Image | None = None
+        self._info: messages.CameraInfo | None = None
+        self._vehicle_position = np.zeros(3)
+        self._plan: messages.DescentPlan | None = None
+        self._shaft: messages.ShaftEstimate | None = None
+        self._result: DescentResult | None = None
+        self._fit: ShaftFit | None = None
+        self._frames_in: list[float] = []
+        self._dropped = 0
+        self._processed = 0
+        self._last_processed_s = -1e9
+        self._last_latency_ms = 0.0
+        self._last_reason = "no depth frame yet"
+        self._seq = 0
+        self._handles: list = []
+        self._threads: list[threading.Thread] = []
+
+    # -- lifecycle -------------------------------------------------------------------------------
+
+    def start(self) -> "DescentNode":
+        d = self.drone_id
+        self._handles = [
+            self.link.subscribe(key(d, Keys.TOF_INFO), self._on_info),
+            self.link.subscribe(key(d, Keys.VEHICLE_STATE), self._on_state),
+            self.link.subscribe(key(d, Keys.TOF_DEPTH), self._on_depth),
+        ]
+        for target, name in ((self._work_loop, "descent-planner"), (self._health_loop, "descent-health")):
+            t = threading.Thread(target=target, name=name, daemon=True)
+            t.start()
+            self._threads.append(t)
+        return self
+
+    def close(self) -> None:
+        self._stop.set()
+        with self._wake:
+            self._wake.notify_all()
+        for h in self._handles:
+            try:
+                h.close()
+            except Exception:
+                log.exception("closing a subscription failed")
+        self._handles = []
+        for t in self._threads:
+            t.join(timeout=2.0)
+        self._threads = []
+
+    def __enter__(self) -> "DescentNode":
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    # -- what others read ----------------------------------------------------------------------------
+
+    def latest_plan(self) -> messages.DescentPlan | None:
+        with self._lock:
+            return self._plan
+
+    def latest_shaft(self) -> messages.ShaftEstimate | None:
+        with self._lock:
+            return self._shaft
+
+    def latest_result(self) -> tuple[DescentResult | None, ShaftFit | None]:
+        """The newest plan and shaft fit as the algorithms returned them (masks, slabs, ...)."""
+        with self._lock:
+            return self._result, self._fit
+
+    # -- callbacks (link threads: never block) -------------------------------------------------------
+
+    def _on_info(self, _key: str, msg) -> None:
+        if isinstance(msg, messages.CameraInfo):
+            with self._lock:
+                self._info = msg
+
+    def _on_state(self, _key: str, msg) -> None:
+        if isinstance(msg, messages.VehicleState):
+            self.poses.add(msg.header.stamp_ns, msg.position_m, msg.orientation_wxyz)
+            with self._lock:
+                self._vehicle_position = np.asarray(msg.position_m, dtype=float)
+
+    def _on_depth(self, _key: str, msg) -> None:
+        if not isinstance(msg, messages.Image):
+            return
+        with self._wake:
+            if self._pending is not None:
+                self._dropped += 1
+            self._pending = msg
+            now = time.monotonic()
+            self._frames_in.append(now)
+            self._frames_in = [s for s in self._frames_in if now - s <= 2.0]
+            self._wake.notify()
+
+    # -- the worker ------------------------------------------------------------------------------------
+
+    def _work_loop(self) -> None:
+        while not self._stop.is_set():
+            with self._wake:
+                while self._pending is None and not self._stop.is_set():
+                    self._wake.wait(timeout=0.5)
+                if self._stop.is_set():
+                    return
+                img, self._pending = self._pending, None
+                info = self._info
+                position = self._vehicle_position.copy()
+            try:
+                self.process(img, info, position)
+            except Exception:  # never lose the worker
+                log.exception("planning a depth frame failed")
+
+    def process(self, img: messages.Image, info: messages.CameraInfo | None, position=None) -> messages.DescentPlan:
+        """Plan on one frame and publish; also usable synchronously (tests, replay)."""
+        t0 = time.perf_counter()
+        stamp = img.header.stamp_ns
+        header = messages.Header(stamp_ns=stamp, frame_id="map", seq=self._next_seq())
+        pos = np.zeros(3) if position is None else np.asarray(position, dtype=float)
+        result = fit = None
+        why = ""
+        if info is None:
+            why = "no ToF camera info yet"
+        if not why:
+            try:
+                depth = messages.image_to_array(img)
+                if img.encoding != messages.ImageEncoding.DEPTH_MM_U16:
+                    why = f"frame encoding is {img.encoding.value}, expected 16UC1 depth"
+                elif depth.shape != (info.height, info.width):
+                    why = f"bad frame: {img.width}×{img.height}, camera info says {info.width}×{info.height}"
+            except DecodeError as exc:
+                why = f"bad frame: {exc}"
+        if not why:
+            look = self.poses.at(stamp, max_gap_ns=int(self.params.max_pose_gap_s * 1e9))
+            if not look:
+                why = f"no vehicle pose at the frame's time: {look.reason}"
+        if why:
+            plan_msg = messages.DescentPlan(header, False, why, (), (), tuple(float(c) for c in pos), 1.0,
+                                            processing_ms=(time.perf_counter() - t0) * 1e3)
+            shaft_msg = messages.ShaftEstimate(header, False, why, (float("nan"),) * 2, (float("nan"),) * 2, 0.0, 0.0)
+        else:
+            T_map_optical = look.T_map_base @ info.T_base_optical_matrix()
+            now = messages.now_ns() if self.params.check_age else None
+            try:
+                result = plan_descent(depth, info, T_map_optical, params=self.params.planner, stamp_ns=stamp, now_ns=now)
+                fit = estimate_shaft(depth, info, T_map_optical, params=self.params.shaft, stamp_ns=stamp)
+            except ValueError as exc:  # e.g. a camera info the planner cannot use
+                why = f"bad input: {exc}"
+            if why:
+                plan_msg = messages.DescentPlan(header, False, why, (), (), tuple(float(c) for c in pos), 1.0)
+                shaft_msg = messages.ShaftEstimate(header, False, why, (float("nan"),) * 2, (float("nan"),) * 2, 0.0, 0.0)
+            else:
+                plan_msg = result.to_message(header)
+                shaft_msg = fit.to_message(header)
+        elapsed_ms = (time.perf_counter() - t0) * 1e3
+        with self._lock:
+            self._plan, self._shaft = plan_msg, shaft_msg
+            if result is not None:
+                self._result, self._fit = result, fit
+            self._processed += 1
+            self._last_processed_s = time.monotonic()
+            self._last_latency_ms = max(0.0, (messages.now_ns() - stamp) / 1e6) if stamp > 1e15 else elapsed_ms
+            self._last_reason = plan_msg.reason
+        d = self.drone_id
+        self.link.publish(key(d, Keys.DESCENT_PLAN), plan_msg)
+        self.link.publish(key(d, Keys.SHAFT_ESTIMATE), shaft_msg)
+        return plan_msg
+
+    def _next_seq(self) -> int:
+        with self._lock:
+            self._seq += 1
+            return self._seq
+
+    # -- health ----------------------------------------------------------------------------------------
+
+    def _health_loop(self) -> None:
+        while not self._stop.wait(self.params.health_period_s):
+            try:
+                self.link.publish(key(self.drone_id, Keys.HEALTH + "/" + NODE_NAME), self.health())
+            except Exception:
+                log.exception("publishing health failed")
+
+    def health(self) -> messages.Health:
+        """The node's health now: ok while frames arrive and plans succeed."""
+        now = time.monotonic()
+        with self._lock:
+            stamps = [s for s in self._frames_in if now - s <= 2.0]
+            info, plan, reason = self._info, self._plan, self._last_reason
+            processed, last, dropped, lat = self._processed, self._last_processed_s, self._dropped, self._last_latency_ms
+        rate = (len(stamps) - 1) / (stamps[-1] - stamps[0]) if len(stamps) >= 2 and stamps[-1] > stamps[0] else 0.0
+        if info is None:
+            ok, detail = False, "no ToF camera info yet"
+        elif processed == 0 or now - last > 2.0:
+            ok, detail = False, "no depth frame processed in the last 2 s"
+        elif plan is not None and not plan.ok:
+            ok, detail = False, f"plan failed: {reason}"
+        else:
+            ok, detail = True, reason
+        return messages.Health(
+            header=messages.Header(stamp_ns=messages.now_ns()),
+            node=NODE_NAME,
+            ok=ok,
+            detail=detail,
+            streams=(messages.StreamStat("tof_depth", rate, lat, dropped),),
+            decode_errors=int(getattr(self.link, "decode_errors", 0)),
+        )
