@@ -339,31 +339,37 @@ class MavlinkBridge:
         self._threads: list[threading.Thread] = []
         self._setpoints_sent = 0
         self.offboard_loss = OffboardLossConfig(None, None, "unknown")
-        self.connected = False
+        self._connected = False
 
     # -- connection ---------------------------------------------------------------------------
 
     def connect(self, timeout_s: float = 10.0) -> OffboardLossConfig:
-        """Open the link, wait for the autopilot's heartbeat, start the threads, read (and maybe set) the
-        offboard-loss parameters. Raises :class:`VehicleTimeout` when no heartbeat comes in ``timeout_s``,
-        :class:`VehicleError` when the link cannot be opened."""
+        """Open the link, wait for the autopilot's heartbeat, start the setpoint stream, read (and maybe
+        set) the offboard-loss parameters.
+
+        Raises :class:`VehicleTimeout` when no heartbeat comes within ``timeout_s`` (the link stays open:
+        call again to keep waiting, or :meth:`close`), :class:`VehicleError` when the link cannot be opened.
+        """
         check_range("timeout_s", timeout_s, 0.01, 3600.0)
-        if self._conn is not None:
-            raise VehicleError("connect() was already called on this bridge")
-        mavutil = _import_mavutil()
-        self._mavutil = mavutil
-        try:
-            self._conn = mavutil.mavlink_connection(
-                self.url,
-                baud=self.settings.baud,
-                source_system=self.settings.source_system,
-                source_component=self.settings.source_component,
-                dialect="common",
-                autoreconnect=False,
-            )
-        except (OSError, ValueError) as exc:
-            raise VehicleError(f"could not open the MAVLink link {self.url!r}: {exc}") from exc
-        self._start_thread(self._rx_loop, "mavlink-rx")
+        if self._closed.is_set():
+            raise VehicleError("this bridge was closed; make a new one")
+        if self._connected:
+            return self.offboard_loss
+        if self._conn is None:
+            mavutil = _import_mavutil()
+            self._mavutil = mavutil
+            try:
+                self._conn = mavutil.mavlink_connection(
+                    self.url,
+                    baud=self.settings.baud,
+                    source_system=self.settings.source_system,
+                    source_component=self.settings.source_component,
+                    dialect="common",
+                    autoreconnect=False,
+                )
+            except Exception as exc:  # pymavlink raises OSError, ValueError or bare exceptions for bad URLs
+                raise VehicleError(f"could not open the MAVLink link {self.url!r}: {exc}") from exc
+            self._start_thread(self._rx_loop, "mavlink-rx")
         deadline = time.monotonic() + float(timeout_s)
         with self._cond:
             while self._tel.heartbeat_time == 0.0:
@@ -373,9 +379,8 @@ class MavlinkBridge:
                 self._cond.wait(min(left, 0.1))
             got = self._tel.heartbeat_time > 0.0
         if not got:
-            self.close()
             raise VehicleTimeout(f"no autopilot heartbeat on {self.url} within {timeout_s:.1f} s")
-        self.connected = True
+        self._connected = True
         log.info("autopilot %d/%d found on %s, mode %s", self._target_system, self._target_component, self.url, self.mode())
         self._start_thread(self._tx_loop, "mavlink-tx")
         self.offboard_loss = self._configure_offboard_loss()
@@ -399,7 +404,7 @@ class MavlinkBridge:
                 conn.close()
             except Exception:  # closing a dead socket must not raise into shutdown
                 log.debug("closing the MAVLink link failed", exc_info=True)
-        self.connected = False
+        self._connected = False
 
     def __enter__(self) -> "MavlinkBridge":
         return self
@@ -811,6 +816,11 @@ class MavlinkBridge:
         return OffboardLossConfig(timeout_s, action, name, changed)
 
     # -- telemetry ----------------------------------------------------------------------------
+
+    @property
+    def connected(self) -> bool:
+        """The autopilot's heartbeat is fresh (within ``heartbeat_timeout_s``)."""
+        return self._connected and self.heartbeat_age_s() < self.settings.heartbeat_timeout_s
 
     @property
     def armed(self) -> bool:

@@ -29,6 +29,7 @@ from __future__ import annotations
 import logging
 import math
 import threading
+import time
 from dataclasses import dataclass, field
 from typing import Any, Callable, Protocol, Sequence
 
@@ -36,7 +37,7 @@ import numpy as np
 
 from onboard.geometry import yaw_from_quat_wxyz
 from sewerdrone import messages
-from sewerdrone.errors import SettingsError, VehicleError
+from sewerdrone.errors import CommandDenied, SettingsError, VehicleError
 from sewerdrone.messages import (
     Command,
     CommandAck,
@@ -111,6 +112,7 @@ class MissionSettings:
     track_update_max_m: float = 0.5
     path_spacing_m: float = 0.1
     takeoff_timeout_s: float = 30.0
+    arm_retry_s: float = 10.0
     tof_stale_s: float = 1.0
     tof_stale_abort_s: float = 3.0
     gs_loss_abort_s: float = 30.0
@@ -137,6 +139,7 @@ class MissionSettings:
             ("track_update_max_m", 0.0, 5.0),
             ("path_spacing_m", 0.01, 1.0),
             ("takeoff_timeout_s", 1.0, 600.0),
+            ("arm_retry_s", 0.0, 120.0),
             ("tof_stale_s", 0.1, 60.0),
             ("tof_stale_abort_s", 0.0, 600.0),
             ("gs_loss_abort_s", 0.0, 3600.0),
@@ -219,6 +222,7 @@ class Mission:
         self.controller = controller
         self.settings = settings
         self._lock = threading.RLock()
+        self._closing = threading.Event()
         self._outbox: list[tuple[str, Any]] = []
         self._handles: list[Any] = []
         self._token: Any = None
@@ -278,6 +282,7 @@ class Mission:
 
     def close(self) -> None:
         """Undeclare everything this mission declared (before the link's session is closed)."""
+        self._closing.set()
         handles, self._handles = self._handles, []
         if self._token is not None:
             handles.append(self._token)
@@ -856,11 +861,22 @@ class Mission:
         job.thread.start()
 
     def _arm_sequence(self) -> None:
+        """OFFBOARD, then arm. PX4 refuses both "temporarily" while its estimator settles or before the
+        setpoint stream has run for about a second: retry those for ``arm_retry_s``."""
         vs = self.bridge.state()
         self.bridge.set_position_target(vs.position_m, self._yaw)  # hold on the ground while arming
-        if vs.mode != "OFFBOARD":
-            self.bridge.set_offboard()
-        self.bridge.arm()
+        deadline = time.monotonic() + self.settings.arm_retry_s
+        while True:
+            try:
+                if self.bridge.state().mode != "OFFBOARD":
+                    self.bridge.set_offboard()
+                self.bridge.arm()
+                return
+            except CommandDenied as exc:
+                if exc.result != "TEMPORARILY_REJECTED" or time.monotonic() >= deadline or self._closing.is_set():
+                    raise
+                log.info("%s; retrying", exc)
+                self._closing.wait(0.5)
 
     def _finish_job(self) -> None:
         job = self._job

@@ -254,12 +254,24 @@ def test_unknown_command_payload_is_rejected_not_raised():
 
 def test_arming_refused_returns_to_idle_with_reason():
     b = FakeBridge()
-    b.arm_error = CommandDenied("TEMPORARILY_REJECTED", "arm", "Arming denied: no position estimate")
+    b.arm_error = CommandDenied("DENIED", "arm", "Arming denied: battery level too low")
     h = make(bridge=b)
     h.cmd("takeoff")
     h.run_until(S.IDLE)
-    assert "no position estimate" in h.mission.reason
+    assert "battery level too low" in h.mission.reason
     assert h.states[-1].state == S.IDLE and h.states[-1].previous == S.ARMING
+
+
+def test_arming_retries_temporary_refusals():
+    b = FakeBridge()
+    b.arm_error = CommandDenied("TEMPORARILY_REJECTED", "arm", "Arming denied: estimator not ready")
+    h = make(bridge=b)
+    h.cmd("takeoff")
+    h.tick(5)
+    assert h.mission.state == S.ARMING
+    b.arm_error = None  # the estimator settled
+    h.run_until(S.TAKEOFF)
+    assert b.calls.count("arm") >= 2
 
 
 def test_target_rejections():

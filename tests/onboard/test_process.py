@@ -1,0 +1,186 @@
+"""The onboard process end to end: real Zenoh on free loopback ports, real MAVLink over UDP to the
+simulator's PX4-like vehicle, and the ``sewerdrone onboard`` command line (settings, SIGTERM)."""
+
+from __future__ import annotations
+
+import argparse
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+
+import pytest
+
+from onboard import cli
+from onboard.process import OnboardProcess, OnboardSettings
+from onboard.mission import MissionSettings
+from sewerdrone.errors import SettingsError
+from sewerdrone.link import ZenohLink, wait_for
+from sewerdrone.messages import Command, CommandName, Keys, MissionStateName as S, key
+from sewerdrone.settings import LinkSettings
+
+
+def free_port(kind: int = socket.SOCK_STREAM) -> int:
+    with socket.socket(socket.AF_INET, kind) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def parse(*argv: str) -> argparse.Namespace:
+    p = argparse.ArgumentParser()
+    cli.configure(p)
+    return p.parse_args(list(argv))
+
+
+# ---------------------------------------------------------------------------------------------
+# Command line → settings
+# ---------------------------------------------------------------------------------------------
+
+
+def test_settings_from_the_command_line():
+    link, s = cli.build_settings(parse("--mavlink", "udpin:127.0.0.1:14600", "--drone-id", "d7", "--goal", "3,-1.5", "--auto", "--auto-descend", "--algorithm", "contour"))
+    assert link.drone_id == "d7"
+    assert s.mavlink_url == "udpin:127.0.0.1:14600"
+    assert s.mission.fixed_goal_xy == (3.0, -1.5)
+    assert s.auto and s.mission.auto_descend and s.algorithm == "contour"
+
+
+def test_bad_goal_names_the_option():
+    with pytest.raises(ValueError, match="--goal"):
+        cli.build_settings(parse("--goal", "3"))
+
+
+def test_config_file_unknown_setting_is_named(tmp_path):
+    f = tmp_path / "onboard.toml"
+    f.write_text("[mission]\ntakeoff_altitude_m = 2.5\nspeed = 3\n")
+    with pytest.raises(SettingsError, match="mission.speed"):
+        cli.build_settings(parse("--config", str(f)))
+    f.write_text("[mission]\ntakeoff_altitude_m = 2.5\n[bridge]\nsetpoint_rate_hz = 30.0\n")
+    _, s = cli.build_settings(parse("--config", str(f)))
+    assert s.mission.takeoff_altitude_m == 2.5 and s.bridge.setpoint_rate_hz == 30.0
+
+
+def test_bad_mavlink_url_is_a_settings_error():
+    with pytest.raises(SettingsError, match="mavlink_url"):
+        OnboardSettings(mavlink_url="nonsense")
+
+
+# ---------------------------------------------------------------------------------------------
+# A full mission over real UDP MAVLink and real Zenoh
+# ---------------------------------------------------------------------------------------------
+
+
+class AcceleratedSim:
+    """The simulator's vehicle and PX4-like autopilot, ``factor`` × faster than the wall clock."""
+
+    def __init__(self, port: int, factor: float = 2.0) -> None:
+        from sim.autopilot import AutopilotParams, SimAutopilot
+        from sim.vehicle import Quadrotor
+
+        self.vehicle = Quadrotor(seed=5)
+        self.ap = SimAutopilot(self.vehicle, f"udpout:127.0.0.1:{port}", settings=AutopilotParams(estimator_init_s=1.0))
+        self.factor = factor
+        self.min_z = 1e9
+        self.stop = threading.Event()
+        self.t = threading.Thread(target=self._run, daemon=True)
+        self.t.start()
+
+    def _run(self) -> None:
+        t0 = last = time.monotonic()
+        while not self.stop.is_set():
+            now = time.monotonic()
+            dt = (now - last) * self.factor
+            if dt > 0:
+                self.vehicle.step(min(dt, 0.05), ground_z_m=self._ground(), in_shaft=False)
+                self.ap.update((now - t0) * self.factor)
+                self.min_z = min(self.min_z, self.vehicle.true_state.position_m[2])
+            last = now
+            time.sleep(0.004)
+
+    def _ground(self) -> float:
+        # an open shaft of 0.6 m diameter under (1.5, 0.5), 4 m deep; the street elsewhere
+        x, y, _ = self.vehicle.true_state.position_m
+        return -4.0 if (x - 1.5) ** 2 + (y - 0.5) ** 2 < 0.3**2 else 0.0
+
+    def close(self) -> None:
+        self.stop.set()
+        self.t.join(2)
+        self.ap.close()
+
+
+def test_full_mission_over_udp_mavlink_and_zenoh():
+    pytest.importorskip("sim.autopilot")
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    mav_port = free_port(socket.SOCK_DGRAM)
+    link_settings = LinkSettings(drone_id="e2e", listen=(ep,), connect=(ep,))
+    mission = MissionSettings(
+        fixed_goal_xy=(1.5, 0.5),
+        auto_descend=True,
+        align_dwell_s=0.5,
+        bottom_dwell_s=0.5,
+        fallback_depth_m=2.0,
+        cruise_speed_m_s=1.2,
+        climb_speed_m_s=1.0,
+        descent_speed_m_s=0.8,
+    )
+    settings = OnboardSettings(mavlink_url=f"udpin:127.0.0.1:{mav_port}", auto=True, detection=False, descent=False, mission=mission)
+    sim = AcceleratedSim(mav_port)
+    op = ZenohLink(LinkSettings(drone_id="e2e", listen=(), connect=(ep,)))
+    states = []
+    vstates = []
+    h1 = op.subscribe(key("e2e", Keys.MISSION_STATE), lambda k, m: states.append(m))
+    h2 = op.subscribe(key("e2e", Keys.VEHICLE_STATE), lambda k, m: vstates.append(m))
+    proc = OnboardProcess(link_settings, settings)
+    runner = threading.Thread(target=proc.run, daemon=True)
+    try:
+        proc.start()
+        runner.start()
+        landed = wait_for(lambda: proc.mission.state == S.LANDED, 60.0)
+        assert landed, f"in {proc.mission.state.value}: {proc.mission.reason}"
+        # an operator command over Zenoh after the mission: rejected with a reason
+        ack = op.request(key("e2e", Keys.COMMAND), Command("c1", "bob", CommandName.START_DESCENT), timeout_s=2.0)
+        assert not ack.accepted and ack.reason
+    finally:
+        proc.stop_event.set()
+        runner.join(5)
+        proc.close()
+        h1.close()
+        h2.close()
+        op.close()
+        sim.close()
+    seen = []
+    for m in states:
+        if not seen or seen[-1] != m.state:
+            seen.append(m.state)
+    expected = [S.ARMING, S.TAKEOFF, S.SEARCH, S.APPROACH, S.ALIGN, S.DESCEND, S.AT_BOTTOM, S.ASCEND, S.RETURN, S.LAND, S.LANDED]
+    assert [s for s in seen if s in expected] == expected
+    assert sim.min_z < -1.5  # it really went down the shaft (true position)
+    assert any(v.mode == "OFFBOARD" and v.armed for v in vstates)
+    assert not sim.ap.armed  # PX4-like auto-disarm after landing
+
+
+def test_sigterm_shuts_the_onboard_process_down_cleanly():
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    mav_port = free_port(socket.SOCK_DGRAM)
+    cmd = [sys.executable, "-m", "sewerdrone.cli", "onboard", "--mavlink", f"udpin:127.0.0.1:{mav_port}", "--drone-id", "sig",
+           "--zenoh-listen", ep, "--zenoh-connect", ep, "--no-detection", "--no-descent"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=dict(os.environ, PYTHONUNBUFFERED="1"))
+    op = None
+    try:
+        op = ZenohLink(LinkSettings(drone_id="sig", listen=(), connect=(ep,)))
+        alive = []
+        h = op.watch_liveliness(key("sig", Keys.ALIVE + "/onboard"), lambda k, a: alive.append(a))
+        assert wait_for(lambda: True in alive, 20.0)
+        proc.send_signal(signal.SIGTERM)
+        out, _ = proc.communicate(timeout=15)
+        assert proc.returncode == 0, out
+        assert wait_for(lambda: False in alive, 5.0)  # the token went with the clean shutdown
+        h.close()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        if op is not None:
+            op.close()
