@@ -507,6 +507,8 @@ class Mission:
             self._set_route([self._above(self._goal)], s.cruise_speed_m_s)
         elif new == S.DESCEND:
             self._descent_start_index = len(self._path)
+            if self.controller is not None and hasattr(self.controller, "reset"):
+                self.controller.reset()  # a new descent: forget the last one's holds and path
             if not self._use_descent_node() and self._goal is not None:
                 bottom = np.array([self._goal[0], self._goal[1], self._home[2] - s.fallback_depth_m])
                 self._set_route([bottom], s.descent_speed_m_s)
@@ -698,15 +700,20 @@ class Mission:
         if getattr(sp, "done", False):
             self._transition(S.AT_BOTTOM, f"descent done: {reason}" if reason else "descent done")
             return
-        if getattr(sp, "hold", False) or sp.position_m is None:
-            self._hold_at(pos if self._hold_point is None else self._hold_point)
+        target = getattr(sp, "position_m", None)
+        if target is None or not np.all(np.isfinite(np.asarray(target, dtype=float))):
             if self._hold_point is None:
                 self._hold_point = pos.copy()
+            self._hold_at(self._hold_point)
             return
         self._hold_point = None
-        speed = getattr(sp, "max_descent_speed_m_s", None) or s.descent_speed_m_s
+        # the controller's speed bounds the descent; 0 (hold, aligning) still allows lateral moves
+        speed = float(getattr(sp, "max_descent_speed_m_s", 0.0) or 0.0)
+        if speed <= 0.0:
+            speed = s.descent_speed_m_s
         yaw = getattr(sp, "yaw_rad", None)
-        self.bridge.set_position_target(_vec3(sp.position_m), self._yaw if yaw is None else float(yaw), max_speed_m_s=float(speed))
+        yaw = self._yaw if yaw is None or not math.isfinite(float(yaw)) else float(yaw)
+        self.bridge.set_position_target(_vec3(target), yaw, max_speed_m_s=speed)
 
     def _use_descent_node(self) -> bool:
         return self.descent is not None and self.controller is not None

@@ -136,7 +136,7 @@ class OnboardProcess:
             return None, None
         node = DescentNode(self.link, self.drone_id)
         node.start()
-        return node, DescentController()
+        return node, DescentController()  # its ControllerParams defaults (0.3 m/s, 0.5 s plan timeout)
 
     def _connect_loop(self) -> None:
         bridge = self.bridge

@@ -546,3 +546,64 @@ def test_shaft_estimate_corrects_the_goal_in_align():
         desc.shaft = messages.ShaftEstimate(Header(1), True, "", (1.2, 0.0), (1.2 - pos[0], -pos[1]), 0.3, 0.9)
         h.tick()
     assert h.mission.goal_m[0] == pytest.approx(1.2, abs=0.03)
+
+
+class AxisPlans:
+    """Plans as the descent node would publish them for a straight shaft under (1, 0), floor at −4 m."""
+
+    def __init__(self, bridge: FakeBridge) -> None:
+        self.bridge = bridge
+        self.stamp = 0
+        self.frozen = False
+
+    def latest_plan(self):
+        if not self.frozen:
+            self.stamp += 1
+        z = float(self.bridge.pos[2])
+        floor_dist = z + 4.0
+        wps = tuple((1.0, 0.0, z - d) for d in (0.3, 0.6, 0.9, 1.2) if z - d > -3.6)
+        return messages.DescentPlan(
+            Header(self.stamp), True, "", wps or ((1.0, 0.0, z),), (), tuple(self.bridge.pos), 0.0,
+            floor_distance_m=floor_dist, at_bottom=floor_dist <= 1.0,
+        )
+
+    def latest_shaft(self):
+        return None
+
+
+def test_with_the_real_descent_controller():
+    ctl_mod = pytest.importorskip("onboard.descent.controller")
+    b = FakeBridge()
+    plans = AxisPlans(b)
+    h = make(
+        MissionSettings(auto_descend=True, fixed_goal_xy=(1.0, 0.0), align_dwell_s=0.1, bottom_dwell_s=0.5),
+        bridge=b, descent=plans, controller=ctl_mod.DescentController(),
+    )
+    h.cmd("takeoff")
+    h.run_until(S.DESCEND)
+    h.run_until(S.AT_BOTTOM, max_s=60)
+    assert b.pos[2] == pytest.approx(-3.0, abs=0.15)  # 1 m above the floor
+    assert b.pos[:2] == pytest.approx([1.0, 0.0], abs=0.06)
+    assert "bottom" in h.mission.reason
+    h.run_until(S.LANDED)
+
+
+def test_real_controller_hold_on_frozen_plans_then_abort():
+    ctl_mod = pytest.importorskip("onboard.descent.controller")
+    b = FakeBridge()
+    plans = AxisPlans(b)
+    h = make(
+        MissionSettings(auto_descend=True, fixed_goal_xy=(1.0, 0.0), align_dwell_s=0.1, tof_stale_s=1.0, tof_stale_abort_s=2.0),
+        bridge=b, descent=plans, controller=ctl_mod.DescentController(),
+    )
+    h.cmd("takeoff")
+    h.run_until(S.DESCEND)
+    h.tick(int(3.0 / DT))
+    z = b.pos[2]
+    plans.frozen = True  # the ToF camera stopped
+    h.tick(int(0.9 / DT))
+    assert b.pos[2] == pytest.approx(z, abs=0.2)  # the controller holds (not descending blind)
+    h.run_until(S.HOLD)
+    assert "stale" in h.mission.reason
+    h.run_until(S.ABORT)
+    h.run_until(S.LANDED)
