@@ -486,6 +486,16 @@ class Quadrotor:
         self._v = np.asarray(velocity_m_s, dtype=float).reshape(3).copy()
         self._on_ground = self._p[2] <= self._ground_z_m + self._half_h + 1e-9 and not np.any(self._v)
 
+    def collide(self, xy_m) -> None:
+        """An inelastic side impact: put the body back at ``xy_m`` (the last free spot) and stop its
+        horizontal motion; the controller's integrator is reset as after a bump."""
+        xy = np.asarray(xy_m, dtype=float).reshape(-1)
+        if xy.shape != (2,) or not np.all(np.isfinite(xy)):
+            raise ValueError(f"xy_m must be 2 finite numbers, got {xy_m!r}")
+        self._p[:2] = xy
+        self._v[:2] = 0.0
+        self._vel_int[:2] = 0.0
+
     def push(self, delta_velocity_m_s) -> None:
         """Add an impulse to the true velocity (a gust, a test pushing the vehicle)."""
         dv = np.asarray(delta_velocity_m_s, dtype=float).reshape(3)

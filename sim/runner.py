@@ -1,0 +1,579 @@
+"""The simulator's main loop: world + vehicle + PX4-like autopilot + cameras, published as the drone's.
+
+:class:`SimRunner` steps the :class:`~sim.vehicle.Quadrotor` at ``physics_hz``, lets the
+:class:`~sim.autopilot.SimAutopilot` talk MAVLink (UDP, as PX4 SITL), renders the tracking camera
+(30 Hz) and the ToF camera (15 Hz, up to 45) at the vehicle's *true* pose
+(``T_map_optical = T_map_base(true) · T_base_optical``), and publishes on the link exactly what the
+drone's camera drivers publish:
+
+* ``Keys.TRACKING_IMAGE``: :class:`~sewerdrone.messages.Image` mono8, ``frame_id="tracking_optical"``
+* ``Keys.TOF_DEPTH``: Image 16UC1 (millimetres, 0 = invalid), ``frame_id="tof_optical"``
+* ``Keys.TRACKING_INFO`` / ``Keys.TOF_INFO``: :class:`~sewerdrone.messages.CameraInfo` every
+  ``info_period_s`` and whenever it changes
+* ``Keys.SIM_TRUTH``: :class:`~sewerdrone.messages.SimTruth` at 10 Hz (never used onboard)
+* a liveliness token ``sewerdrone/<drone>/alive/sim``
+
+``header.stamp_ns`` is the capture time: the wall clock in real-time mode, a simulated epoch clock
+(``epoch_start_ns`` + simulated time) in the headless fast mode, where the autopilot also runs on
+simulated time.
+
+Contacts of the true body with the world (:meth:`sim.world.World.contacts`) are recorded with their
+surface and counted once per contact episode; resting on the street or a shaft's floor is not a
+collision (a touch-down faster than ``hard_landing_m_s`` is).
+
+With ``external_autopilot`` the runner has no vehicle or autopilot of its own: it listens to an
+external PX4 (e.g. SITL with SIH) and renders the world at that vehicle's pose: PX4's simulated true
+state from HIL_STATE_QUATERNION where PX4 sends it, else its estimate (LOCAL_POSITION_NED +
+ATTITUDE_QUATERNION). ``map`` z = PX4's up − ``world_offset_z_m``: the virtual street lies that far
+above PX4's own flat ground, so a shaft can be deeper than PX4's ground allows; onboard code must use
+the same offset.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Any, Callable, Protocol
+
+import numpy as np
+
+from onboard.geometry import T_map_base
+from sewerdrone.errors import SettingsError
+from sewerdrone.messages import CameraInfo, Header, Keys, SimTruth, image_from_array, key
+from sewerdrone.settings import check_name, check_range
+from sim.autopilot import AutopilotParams, SimAutopilot, mavlink_module, ned_enu, quat_ned_frd_to_enu_flu
+from sim.vehicle import Quadrotor, VehicleParams
+
+log = logging.getLogger(__name__)
+
+__all__ = ["Collision", "ExternalPose", "SimCameras", "SimRunner", "SimSettings", "SimStats"]
+
+_GROUND_SURFACES = ("ground", "floor")
+
+
+@dataclass(frozen=True)
+class SimSettings:
+    """Settings of one simulator process; a bad value raises SettingsError naming the field.
+
+    ``mavlink_url``: where the sim autopilot sends MAVLink (PX4 SITL's offboard link by default).
+    ``physics_hz``: vehicle and autopilot rate. ``tracking_rate_hz`` (0 = off), ``tof_rate_hz``
+    (0 = off, ≤ 45), ``truth_rate_hz``, ``info_period_s``: publication rates. ``start_xy_m`` /
+    ``start_yaw_rad``: take-off spot. ``px4_params``: PX4 parameter overrides
+    (``{"COM_OBL_RC_ACT": 5}``). ``epoch_start_ns``: origin of the simulated epoch clock of the fast
+    mode (0 = the wall clock at start). ``external_autopilot``: a pymavlink URL of an external PX4
+    ("" = fly our own vehicle). ``world_offset_z_m``: height of the virtual street above the
+    external PX4's ground.
+    """
+
+    mavlink_url: str = "udpout:127.0.0.1:14540"
+    sysid: int = 1
+    physics_hz: float = 100.0
+    tracking_rate_hz: float = 30.0
+    tof_rate_hz: float = 15.0
+    truth_rate_hz: float = 10.0
+    info_period_s: float = 1.0
+    seed: int = 0
+    start_xy_m: tuple[float, float] = (0.0, 0.0)
+    start_yaw_rad: float = 0.0
+    tracking_noise: bool = True
+    tof_noise: bool = True
+    tof_dropout_prob: float = 0.0
+    estimator_init_s: float = 3.0
+    px4_params: dict[str, float] = field(default_factory=dict)
+    epoch_start_ns: int = 0
+    hard_landing_m_s: float = 1.0
+    external_autopilot: str = ""
+    world_offset_z_m: float = 0.0
+    vehicle: VehicleParams = field(default_factory=VehicleParams)
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.mavlink_url, str) or ":" not in self.mavlink_url:
+            raise SettingsError("sim.mavlink_url", f"must be a pymavlink URL such as 'udpout:127.0.0.1:14540', got {self.mavlink_url!r}")
+        if isinstance(self.sysid, bool) or not isinstance(self.sysid, int) or not 1 <= self.sysid <= 255:
+            raise SettingsError("sim.sysid", f"must be an integer within [1, 255], got {self.sysid!r}")
+        check_range("sim.physics_hz", self.physics_hz, 20.0, 1000.0)
+        check_range("sim.tracking_rate_hz", self.tracking_rate_hz, 0.0, 120.0)
+        check_range("sim.tof_rate_hz", self.tof_rate_hz, 0.0, 45.0)
+        check_range("sim.truth_rate_hz", self.truth_rate_hz, 0.0, 100.0)
+        check_range("sim.info_period_s", self.info_period_s, 0.05, 60.0)
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
+            raise SettingsError("sim.seed", f"must be an integer ≥ 0, got {self.seed!r}")
+        if len(self.start_xy_m) != 2:
+            raise SettingsError("sim.start_xy_m", f"must be 2 numbers, got {self.start_xy_m!r}")
+        for v in self.start_xy_m:
+            check_range("sim.start_xy_m", v, -100.0, 100.0)
+        check_range("sim.start_yaw_rad", self.start_yaw_rad, -2 * math.pi, 2 * math.pi)
+        check_range("sim.tof_dropout_prob", self.tof_dropout_prob, 0.0, 1.0)
+        check_range("sim.estimator_init_s", self.estimator_init_s, 0.0, 60.0)
+        check_range("sim.hard_landing_m_s", self.hard_landing_m_s, 0.1, 20.0)
+        check_range("sim.world_offset_z_m", self.world_offset_z_m, 0.0, 100.0)
+        if isinstance(self.epoch_start_ns, bool) or not isinstance(self.epoch_start_ns, int) or self.epoch_start_ns < 0:
+            raise SettingsError("sim.epoch_start_ns", f"must be an integer ≥ 0, got {self.epoch_start_ns!r}")
+        if not isinstance(self.external_autopilot, str):
+            raise SettingsError("sim.external_autopilot", "must be a pymavlink URL or ''")
+        if not isinstance(self.px4_params, dict):
+            raise SettingsError("sim.px4_params", "must be a table of PX4 parameter names to values")
+        if not isinstance(self.vehicle, VehicleParams):
+            raise SettingsError("sim.vehicle", f"must be VehicleParams, got {type(self.vehicle).__name__}")
+
+
+class Renderer(Protocol):
+    def render(self, T_map_optical: np.ndarray) -> np.ndarray | None: ...
+
+
+@dataclass(frozen=True)
+class SimCameras:
+    """The two cameras: their infos and renderers (``render(T_map_optical)``)."""
+
+    tracking_info: CameraInfo
+    tof_info: CameraInfo
+    tracking: Renderer
+    tof: Renderer
+
+    @classmethod
+    def default(cls, world: Any, settings: SimSettings) -> "SimCameras":
+        """The real renderers of :mod:`sim.cameras` for ``world``."""
+        from sim import cameras
+
+        ti = cameras.tracking_camera_info()
+        fi = cameras.tof_camera_info(rate_hz=settings.tof_rate_hz if settings.tof_rate_hz > 0 else 15.0)
+        return cls(
+            tracking_info=ti,
+            tof_info=fi,
+            tracking=cameras.TrackingRenderer(world, ti, noise=settings.tracking_noise, seed=settings.seed),
+            tof=cameras.TofRenderer(world, fi, seed=settings.seed + 1, dropout_prob=settings.tof_dropout_prob, noise=settings.tof_noise),
+        )
+
+
+@dataclass(frozen=True)
+class Collision:
+    """One contact episode of the true body with a surface of the world."""
+
+    time_s: float
+    surface: str
+    position_m: tuple[float, float, float]
+    speed_m_s: float
+
+
+@dataclass(frozen=True)
+class SimStats:
+    """Counters and timings of a run. ``timings_ms``: mean milliseconds per call of each part;
+    ``real_time_factor``: simulated seconds per second spent stepping."""
+
+    sim_time_s: float
+    steps: int
+    step_wall_s: float
+    real_time_factor: float
+    tracking_frames: int
+    tof_frames: int
+    tof_dropouts: int
+    infos: int
+    truths: int
+    collisions: int
+    last_collision: str
+    timings_ms: dict[str, float]
+    totals_s: dict[str, float]
+
+
+class ExternalPose:
+    """The pose of an external PX4 over MAVLink, in ``map`` (ENU; z = PX4 up − ``world_offset_z_m``).
+
+    Prefers HIL_STATE_QUATERNION (PX4's simulated true state; position from lat/lon/alt relative to
+    the first fix) and falls back to LOCAL_POSITION_NED + ATTITUDE_QUATERNION when it has not seen one
+    for a second. Sends a heartbeat at 1 Hz and asks for the streams with SET_MESSAGE_INTERVAL.
+    """
+
+    _EARTH_R = 6378137.0
+
+    def __init__(self, url: str, *, world_offset_z_m: float = 0.0, sysid: int = 1) -> None:
+        mavutil = mavlink_module()
+        self._ml = mavutil.mavlink
+        try:
+            self._conn = mavutil.mavlink_connection(url, source_system=250, source_component=191, dialect="common")
+        except Exception as exc:
+            raise SettingsError("sim.external_autopilot", f"cannot open MAVLink connection {url!r}: {exc}") from exc
+        self.url = url
+        self.offset_z = float(world_offset_z_m)
+        self.sysid = int(sysid)
+        self.position_m = np.array([0.0, 0.0, -self.offset_z])
+        self.velocity_m_s = np.zeros(3)
+        self.orientation_wxyz = np.array([1.0, 0.0, 0.0, 0.0])
+        self.source = ""
+        self.connected = False
+        self._origin: tuple[float, float, float] | None = None
+        self._last_hil_s = -math.inf
+        self._next_hb_s = 0.0
+        self._next_req_s = 0.0
+
+    def poll(self, now_s: float) -> None:
+        """Read everything pending; send the heartbeat and stream requests when due."""
+        ml = self._ml
+        for _ in range(1000):
+            try:
+                m = self._conn.recv_match(blocking=False)
+            except Exception as exc:
+                log.warning("external autopilot: receive error %s", exc)
+                continue
+            if m is None:
+                break
+            t = m.get_type()
+            if t == "HEARTBEAT" and m.autopilot != ml.MAV_AUTOPILOT_INVALID:
+                if not self.connected:
+                    log.info("external autopilot %s: heartbeat from system %d", self.url, m.get_srcSystem())
+                self.connected = True
+                self.sysid = m.get_srcSystem()
+            elif t == "HIL_STATE_QUATERNION":
+                self._on_hil(m, now_s)
+            elif t == "LOCAL_POSITION_NED" and now_s - self._last_hil_s > 1.0:
+                self.position_m = ned_enu((m.x, m.y, m.z)) - np.array([0.0, 0.0, self.offset_z])
+                self.velocity_m_s = ned_enu((m.vx, m.vy, m.vz))
+                self.source = "local_position"
+            elif t == "ATTITUDE_QUATERNION" and now_s - self._last_hil_s > 1.0:
+                self.orientation_wxyz = quat_ned_frd_to_enu_flu((m.q1, m.q2, m.q3, m.q4))
+        try:
+            if now_s >= self._next_hb_s:
+                self._next_hb_s = now_s + 1.0
+                self._conn.mav.heartbeat_send(ml.MAV_TYPE_ONBOARD_CONTROLLER, ml.MAV_AUTOPILOT_INVALID, 0, 0, 0)
+            if self.connected and now_s >= self._next_req_s and now_s - self._last_hil_s > 1.0:
+                self._next_req_s = now_s + 5.0
+                for msg_id in (115, 32, 31):  # HIL_STATE_QUATERNION, LOCAL_POSITION_NED, ATTITUDE_QUATERNION
+                    self._conn.mav.command_long_send(self.sysid, 1, ml.MAV_CMD_SET_MESSAGE_INTERVAL, 0, msg_id, 20000, 0, 0, 0, 0, 0)
+        except OSError as exc:
+            log.debug("external autopilot: send failed: %s", exc)
+
+    def _on_hil(self, m: Any, now_s: float) -> None:
+        lat, lon, alt = m.lat * 1e-7, m.lon * 1e-7, m.alt * 1e-3
+        if self._origin is None:
+            self._origin = (lat, lon, alt)
+        lat0, lon0, alt0 = self._origin
+        north = math.radians(lat - lat0) * self._EARTH_R
+        east = math.radians(lon - lon0) * self._EARTH_R * math.cos(math.radians(lat0))
+        self.position_m = np.array([east, north, alt - alt0 - self.offset_z])
+        self.velocity_m_s = ned_enu((m.vx / 100.0, m.vy / 100.0, m.vz / 100.0))
+        self.orientation_wxyz = quat_ned_frd_to_enu_flu(tuple(m.attitude_quaternion))
+        self._last_hil_s = now_s
+        self.source = "hil_state"
+
+    def close(self) -> None:
+        try:
+            self._conn.close()
+        except Exception:
+            log.debug("closing the external MAVLink connection failed", exc_info=True)
+
+
+class SimRunner:
+    """World, vehicle, autopilot and cameras on one clock, publishing on ``link`` as drone ``drone_id``.
+
+    Parameters
+    ----------
+    world : sim.world.World
+    link : sewerdrone.link.Link
+    drone_id : str
+    settings : SimSettings
+    cameras : SimCameras, optional
+        Default: the renderers of :mod:`sim.cameras` (tests may pass fakes).
+    """
+
+    def __init__(self, world: Any, link: Any, drone_id: str, *, settings: SimSettings = SimSettings(), cameras: SimCameras | None = None) -> None:
+        check_name("drone_id", drone_id)
+        if not isinstance(settings, SimSettings):
+            raise ValueError(f"settings must be SimSettings, got {type(settings).__name__}")
+        self.world = world
+        self.link = link
+        self.drone_id = drone_id
+        self.settings = settings
+        self.cameras = cameras if cameras is not None else SimCameras.default(world, settings)
+        self._keys = {
+            "tracking": key(drone_id, Keys.TRACKING_IMAGE),
+            "tracking_info": key(drone_id, Keys.TRACKING_INFO),
+            "tof": key(drone_id, Keys.TOF_DEPTH),
+            "tof_info": key(drone_id, Keys.TOF_INFO),
+            "truth": key(drone_id, Keys.SIM_TRUTH),
+        }
+        self._half_w = settings.vehicle.width_m / 2
+        self._half_h = settings.vehicle.height_m / 2
+        self.external: ExternalPose | None = None
+        self.vehicle: Quadrotor | None = None
+        self.autopilot: SimAutopilot | None = None
+        if settings.external_autopilot:
+            self.external = ExternalPose(settings.external_autopilot, world_offset_z_m=settings.world_offset_z_m)
+        else:
+            x, y = settings.start_xy_m
+            z = world.floor_z_at(x, y) + self._half_h
+            self.vehicle = Quadrotor(settings.vehicle, seed=settings.seed, position_m=(x, y, z), yaw_rad=settings.start_yaw_rad)
+            try:
+                self.autopilot = SimAutopilot(
+                    self.vehicle,
+                    settings.mavlink_url,
+                    sysid=settings.sysid,
+                    params=settings.px4_params,
+                    settings=AutopilotParams(estimator_init_s=settings.estimator_init_s),
+                )
+            except ValueError as exc:
+                raise SettingsError("sim.px4_params" if "params" in str(exc) else "sim.mavlink_url", str(exc)) from exc
+        self._dt = 1.0 / settings.physics_hz
+        self._t = 0.0
+        self._steps = 0
+        self._realtime = True
+        self._epoch0_ns = settings.epoch_start_ns or time.time_ns()
+        self._next = {"tracking": 0.0, "tof": 0.0, "truth": 0.0, "info": 0.0}
+        self._seq = {"tracking": 0, "tof": 0}
+        self._counts = {"tracking": 0, "tof": 0, "tof_dropouts": 0, "infos": 0, "truths": 0}
+        self._timing: dict[str, list[float]] = {}
+        self._step_wall_s = 0.0
+        self._featureless = False
+        self._contact_now: set[str] = set()
+        self.collisions: list[Collision] = []
+        self._been_above_street = self.external is None
+        self._prev_velocity = np.zeros(3)
+        self._last_free_xy = tuple(settings.start_xy_m)
+        self._stop = threading.Event()
+        self._closed = False
+        self._info_dirty = True
+        self._token = link.declare_token(key(drone_id, Keys.ALIVE + "/sim"))
+
+    # ------------------------------------------------------------------------------- clock
+
+    @property
+    def sim_time_s(self) -> float:
+        return self._t
+
+    def stamp_ns(self) -> int:
+        """Capture time now: wall clock in real-time mode, the simulated epoch clock in fast mode."""
+        if self._realtime:
+            return time.time_ns()
+        return self._epoch0_ns + int(round(self._t * 1e9))
+
+    # ------------------------------------------------------------------------------- state
+
+    def true_pose(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(position_m, orientation_wxyz, velocity_m_s)`` of the body in ``map``."""
+        if self.vehicle is not None:
+            s = self.vehicle.true_state
+            return np.array(s.position_m), np.array(s.orientation_wxyz), np.array(s.velocity_m_s)
+        e = self.external
+        return e.position_m.copy(), np.asarray(e.orientation_wxyz, dtype=float), e.velocity_m_s.copy()
+
+    def set_tof_rate(self, rate_hz: float) -> None:
+        """Change the ToF rate (0.5–45 Hz); the new camera info is published at once."""
+        check_range("sim.tof_rate_hz", rate_hz, 0.5, 45.0)
+        self.settings = dataclasses.replace(self.settings, tof_rate_hz=float(rate_hz))
+        self.cameras = dataclasses.replace(self.cameras, tof_info=dataclasses.replace(self.cameras.tof_info, rate_hz=float(rate_hz)))
+        self._info_dirty = True
+
+    # ------------------------------------------------------------------------------- stepping
+
+    def _timed(self, name: str, t0: float) -> float:
+        t1 = time.perf_counter()
+        rec = self._timing.setdefault(name, [0.0, 0])
+        rec[0] += t1 - t0
+        rec[1] += 1
+        return t1
+
+    def step(self) -> None:
+        """Advance one physics tick: vehicle, autopilot, contacts, and whatever publication is due."""
+        if self._closed:
+            return
+        w0 = t0 = time.perf_counter()
+        dt = self._dt
+        if self.vehicle is not None:
+            p = self.vehicle.true_state.position_m
+            self._prev_velocity = np.array(self.vehicle.true_state.velocity_m_s)
+            in_shaft = p[2] - self._half_h < 0.0 and self.world.shaft_at(p[0], p[1]) is not None
+            ground_z = self.world.floor_z_at(p[0], p[1], z_m=p[2])
+            self.vehicle.step(dt, in_shaft=in_shaft, featureless=self._featureless or p[2] < 0.0, ground_z_m=ground_z)
+            t0 = self._timed("vehicle", t0)
+        self._t += dt
+        self._steps += 1
+        if self.autopilot is not None:
+            self.autopilot.update(self._t)
+            t0 = self._timed("autopilot", t0)
+        if self.external is not None:
+            self.external.poll(self._t)
+            t0 = self._timed("external", t0)
+        self._check_contacts()
+        t0 = self._timed("contacts", t0)
+        s = self.settings
+        if self._info_dirty or self._t >= self._next["info"]:
+            self._next["info"] = self._t + s.info_period_s
+            self._info_dirty = False
+            self._publish_infos()
+            t0 = self._timed("infos", t0)
+        if s.tracking_rate_hz > 0 and self._t >= self._next["tracking"]:
+            self._next["tracking"] = _next_due(self._next["tracking"], 1.0 / s.tracking_rate_hz, self._t)
+            self._capture("tracking")
+        if s.tof_rate_hz > 0 and self._t >= self._next["tof"]:
+            self._next["tof"] = _next_due(self._next["tof"], 1.0 / s.tof_rate_hz, self._t)
+            self._capture("tof")
+        if s.truth_rate_hz > 0 and self._t >= self._next["truth"]:
+            self._next["truth"] = _next_due(self._next["truth"], 1.0 / s.truth_rate_hz, self._t)
+            self._publish_truth()
+            self._timed("truth", time.perf_counter())
+        self._step_wall_s += time.perf_counter() - w0
+
+    def _publish(self, k: str, msg: Any, *, video: bool = False) -> None:
+        try:
+            self.link.publish(k, msg, video=video)
+        except Exception as exc:  # a link hiccup must not stop the simulation
+            log.warning("publishing on %s failed: %s", k, exc)
+
+    def _publish_infos(self) -> None:
+        stamp = self.stamp_ns()
+        for name, info in (("tracking_info", self.cameras.tracking_info), ("tof_info", self.cameras.tof_info)):
+            frame = info.header.frame_id or ("tracking_optical" if name == "tracking_info" else "tof_optical")
+            self._publish(self._keys[name], dataclasses.replace(info, header=Header(stamp_ns=stamp, frame_id=frame)))
+            self._counts["infos"] += 1
+
+    def _capture(self, cam: str) -> None:
+        t0 = time.perf_counter()
+        info = self.cameras.tracking_info if cam == "tracking" else self.cameras.tof_info
+        renderer = self.cameras.tracking if cam == "tracking" else self.cameras.tof
+        stamp = self.stamp_ns()
+        p, q, _ = self.true_pose()
+        T_map_optical = T_map_base(p, q) @ info.T_base_optical_matrix()
+        try:
+            arr = renderer.render(T_map_optical)
+        except Exception:
+            log.exception("rendering the %s camera failed", cam)
+            return
+        t0 = self._timed(f"{cam}_render", t0)
+        if arr is None:  # a dropped frame (the ToF camera loses some)
+            if cam == "tof":
+                self._counts["tof_dropouts"] += 1
+            return
+        if cam == "tracking":
+            sub = arr[::4, ::4]
+            self._featureless = float(sub.std()) < 10.0  # VO needs texture (a shaft's wall is dark and smooth)
+        self._seq[cam] += 1
+        frame = info.header.frame_id or f"{cam}_optical"
+        msg = image_from_array(arr, stamp_ns=stamp, camera=info.camera, frame_id=frame, seq=self._seq[cam])
+        self._publish(self._keys[cam], msg, video=True)
+        self._counts[cam] += 1
+        self._timed(f"{cam}_publish", t0)
+
+    def _publish_truth(self) -> None:
+        p, q, v = self.true_pose()
+        self._counts["truths"] += 1
+        self._publish(
+            self._keys["truth"],
+            SimTruth(
+                header=Header(stamp_ns=self.stamp_ns(), frame_id="map"),
+                position_m=tuple(float(x) for x in p),
+                orientation_wxyz=tuple(float(x) for x in q),
+                velocity_m_s=tuple(float(x) for x in v),
+                collisions=len(self.collisions),
+                last_collision=self.collisions[-1].surface if self.collisions else "",
+                sim_time_s=self._t,
+            ),
+        )
+
+    def _check_contacts(self) -> None:
+        p, _, v = self.true_pose()
+        if not self._been_above_street:
+            # external PX4: its own ground is below the virtual street; contacts count once above it
+            if p[2] - self._half_h > 0.0:
+                self._been_above_street = True
+            return
+        try:
+            now = set(self.world.contacts(p, half_width_m=self._half_w, half_height_m=self._half_h))
+        except ValueError as exc:
+            log.warning("contact check failed: %s", exc)
+            return
+        solid = [c for c in now if c.startswith(("wall:", "ladder:"))]
+        if self.vehicle is not None:
+            if solid:
+                self.vehicle.collide(self._last_free_xy)  # walls and ladders are solid
+            else:
+                self._last_free_xy = (float(p[0]), float(p[1]))
+        for surface in sorted(now - self._contact_now):
+            speed = float(np.linalg.norm(self._prev_velocity if self.vehicle is not None else v))
+            if surface.split(":", 1)[0] in _GROUND_SURFACES:
+                resting = self.vehicle.on_ground if self.vehicle is not None else True
+                vz = abs(float(self._prev_velocity[2] if self.vehicle is not None else v[2]))
+                if resting and vz <= self.settings.hard_landing_m_s:
+                    continue  # a landing, not a collision
+            c = Collision(time_s=self._t, surface=surface, position_m=tuple(float(x) for x in p), speed_m_s=speed)
+            self.collisions.append(c)
+            log.warning("collision with %s at %s (%.2f m/s)", surface, np.round(p, 3).tolist(), speed)
+        self._contact_now = now
+
+    # ------------------------------------------------------------------------------- running
+
+    def run(self, duration_s: float | None = None, *, realtime: bool = True, on_step: Callable[["SimRunner"], None] | None = None) -> SimStats:
+        """Step until ``duration_s`` simulated seconds have passed (None: until :meth:`stop`).
+
+        ``realtime`` paces the loop by the wall clock; without it the loop runs as fast as it can
+        and stamps use the simulated epoch clock. ``on_step`` is called after every step.
+        """
+        if duration_s is not None:
+            check_range("duration_s", duration_s, 0.0, 1e7)
+        self._realtime = bool(realtime)
+        t_start = self._t
+        wall0 = time.perf_counter()
+        while not self._stop.is_set() and not self._closed:
+            if duration_s is not None and self._t - t_start >= duration_s - 1e-9:
+                break
+            self.step()
+            if on_step is not None:
+                on_step(self)
+            if self._realtime:
+                ahead = (self._t - t_start) - (time.perf_counter() - wall0)
+                if ahead > 0:
+                    self._stop.wait(ahead)
+                elif ahead < -0.5:
+                    wall0 += -ahead - 0.5  # fell behind: do not try to catch up more than 0.5 s
+        return self.stats()
+
+    def stop(self) -> None:
+        """Make :meth:`run` return after the current step (thread- and signal-safe)."""
+        self._stop.set()
+
+    def stats(self) -> SimStats:
+        timings = {k: (v[0] / v[1] * 1000.0 if v[1] else 0.0) for k, v in self._timing.items()}
+        totals = {k: v[0] for k, v in self._timing.items()}
+        return SimStats(
+            sim_time_s=self._t,
+            steps=self._steps,
+            step_wall_s=self._step_wall_s,
+            real_time_factor=self._t / self._step_wall_s if self._step_wall_s > 0 else 0.0,
+            tracking_frames=self._counts["tracking"],
+            tof_frames=self._counts["tof"],
+            tof_dropouts=self._counts["tof_dropouts"],
+            infos=self._counts["infos"],
+            truths=self._counts["truths"],
+            collisions=len(self.collisions),
+            last_collision=self.collisions[-1].surface if self.collisions else "",
+            timings_ms=timings,
+            totals_s=totals,
+        )
+
+    def close(self) -> None:
+        """Stop, drop the liveliness token, close the MAVLink sockets (not the link); idempotent."""
+        if self._closed:
+            return
+        self._stop.set()
+        self._closed = True
+        try:
+            self._token.close()
+        except Exception:
+            log.debug("closing the liveliness token failed", exc_info=True)
+        if self.autopilot is not None:
+            self.autopilot.close()
+        if self.external is not None:
+            self.external.close()
+
+    def __enter__(self) -> "SimRunner":
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()
+
+
+def _next_due(prev_due: float, period: float, now: float) -> float:
+    """The next due time on a fixed cadence; after a stall, restart from now."""
+    nxt = prev_due + period
+    return nxt if nxt > now else now + period

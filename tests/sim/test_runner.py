@@ -1,0 +1,249 @@
+"""The simulator runner: what it publishes over the link, its clock, and contacts as collisions."""
+
+from __future__ import annotations
+
+import math
+import socket
+
+import numpy as np
+import pytest
+
+from onboard.geometry import T_map_base, camera_mount_transform, intrinsics_matrix
+from sewerdrone.errors import SettingsError
+from sewerdrone.link import InMemoryLink
+from sewerdrone.messages import CameraInfo, DistortionModel, Header, Image, ImageEncoding, Keys, SimTruth, image_to_array, key
+from sim.runner import SimCameras, SimRunner, SimSettings
+
+EPOCH = 1_700_000_000_000_000_000
+
+
+def free_udp_port() -> int:
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    s.close()
+    return port
+
+
+class FakeWorld:
+    """Flat street with one vertical wall at x = 1 m (only for the runner's unit tests)."""
+
+    def shaft_at(self, x, y):
+        return None
+
+    def floor_z_at(self, x, y, *, z_m=None):
+        return 0.0
+
+    def contacts(self, position_m, *, half_width_m, half_height_m):
+        x, y, z = position_m
+        out = []
+        if z - half_height_m <= 0:
+            out.append("ground")
+        if x + half_width_m >= 1.0:
+            out.append("wall:fake")
+        return tuple(out)
+
+
+class FakeRenderer:
+    def __init__(self, shape, value, dtype):
+        self.shape, self.value, self.dtype = shape, value, dtype
+        self.poses: list[np.ndarray] = []
+
+    def render(self, T_map_optical):
+        self.poses.append(np.array(T_map_optical))
+        return np.full(self.shape, self.value, dtype=self.dtype)
+
+
+def fake_cameras() -> SimCameras:
+    ti = CameraInfo(
+        header=Header(0, "tracking_optical"),
+        camera="tracking",
+        width=640,
+        height=480,
+        K=tuple(intrinsics_matrix(280, 280, 319.5, 239.5).ravel()),
+        D=(0.0, 0.0, 0.0, 0.0),
+        distortion_model=DistortionModel.EQUIDISTANT,
+        T_base_optical=tuple(camera_mount_transform((0.1, 0, 0), math.pi / 4).ravel()),
+        rate_hz=30.0,
+    )
+    fi = CameraInfo(
+        header=Header(0, "tof_optical"),
+        camera="tof",
+        width=224,
+        height=172,
+        K=tuple(intrinsics_matrix(110, 110, 111.5, 85.5).ravel()),
+        D=(),
+        distortion_model=DistortionModel.NONE,
+        T_base_optical=tuple(camera_mount_transform((0, 0, -0.06), math.pi / 2).ravel()),
+        rate_hz=15.0,
+        depth_min_m=0.5,
+        depth_max_m=4.0,
+    )
+    return SimCameras(ti, fi, FakeRenderer((480, 640), 128, np.uint8), FakeRenderer((172, 224), 2.0, np.float32))
+
+
+@pytest.fixture
+def link():
+    lk = InMemoryLink()
+    yield lk
+    lk.close()
+
+
+def make_runner(link, world=None, **kw) -> SimRunner:
+    settings = SimSettings(mavlink_url=f"udpout:127.0.0.1:{free_udp_port()}", epoch_start_ns=EPOCH, **kw)
+    return SimRunner(world or FakeWorld(), link, "d1", settings=settings, cameras=fake_cameras())
+
+
+def collect(link, pattern="sewerdrone/d1/**"):
+    got: list[tuple[str, object]] = []
+    link.subscribe(pattern, lambda k, m: got.append((k, m)))
+    return got
+
+
+def test_publishes_images_infos_and_truth_at_their_rates(link):
+    got = collect(link)
+    alive: list = []
+    link.watch_liveliness("sewerdrone/*/alive/**", lambda k, a: alive.append((k, a)))
+    r = make_runner(link)
+    try:
+        assert (key("d1", Keys.ALIVE + "/sim"), True) in alive
+        stats = r.run(2.0, realtime=False)
+        by_key: dict[str, list] = {}
+        for k, m in got:
+            by_key.setdefault(k, []).append(m)
+        tracking = by_key[key("d1", Keys.TRACKING_IMAGE)]
+        tof = by_key[key("d1", Keys.TOF_DEPTH)]
+        assert 59 <= len(tracking) <= 61 and 29 <= len(tof) <= 31
+        assert stats.tracking_frames == len(tracking) and stats.tof_frames == len(tof)
+        assert 19 <= len(by_key[key("d1", Keys.SIM_TRUTH)]) <= 21
+        assert 2 <= len(by_key[key("d1", Keys.TRACKING_INFO)]) <= 3
+        assert 2 <= len(by_key[key("d1", Keys.TOF_INFO)]) <= 3
+        t0, tf0 = tracking[0], tof[0]
+        assert isinstance(t0, Image) and t0.encoding == ImageEncoding.MONO8 and (t0.width, t0.height) == (640, 480)
+        assert t0.header.frame_id == "tracking_optical" and t0.camera == "tracking"
+        assert tf0.encoding == ImageEncoding.DEPTH_MM_U16 and (tf0.width, tf0.height) == (224, 172)
+        assert tf0.header.frame_id == "tof_optical"
+        assert np.allclose(image_to_array(tf0), 2.0)
+        # fast mode: stamps are the simulated epoch clock, 1/30 s apart, increasing
+        stamps = [m.header.stamp_ns for m in tracking]
+        assert stamps[0] >= EPOCH and stamps[-1] <= EPOCH + 2_000_000_000 + 10_000_000
+        assert all(b > a for a, b in zip(stamps, stamps[1:]))
+        assert abs(np.median(np.diff(stamps)) - 1e9 / 30) < 1e7
+        assert [m.header.seq for m in tracking] == list(range(1, len(tracking) + 1))
+        truth = by_key[key("d1", Keys.SIM_TRUTH)][-1]
+        assert isinstance(truth, SimTruth) and truth.collisions == 0
+        assert math.isclose(truth.sim_time_s, r.sim_time_s, abs_tol=0.11)
+        assert np.allclose(truth.position_m, r.vehicle.true_state.position_m, atol=1e-6)
+        assert set(stats.timings_ms) >= {"vehicle", "autopilot", "tracking_render", "tof_render"}
+    finally:
+        r.close()
+    assert (key("d1", Keys.ALIVE + "/sim"), False) in alive
+
+
+def test_cameras_render_at_the_true_pose_times_the_mount(link):
+    r = make_runner(link)
+    try:
+        r.vehicle.place((0.3, -0.2, 1.5))
+        r.run(0.05, realtime=False)
+        s = r.vehicle.true_state
+        expected = T_map_base(s.position_m, s.orientation_wxyz) @ r.cameras.tracking_info.T_base_optical_matrix()
+        assert np.allclose(r.cameras.tracking.poses[-1], expected, atol=0.02)  # the body falls a little between frames
+        # the ToF looks straight down (optical z = −map z) when the body is level
+        assert np.allclose(r.cameras.tof.poses[-1][:3, 2], [0, 0, -1], atol=1e-6)
+    finally:
+        r.close()
+
+
+def test_tof_rate_change_publishes_the_new_info(link):
+    got = collect(link, key("d1", Keys.TOF_INFO))
+    r = make_runner(link)
+    try:
+        r.run(0.1, realtime=False)
+        n = len(got)
+        r.set_tof_rate(45.0)
+        r.step()
+        assert len(got) == n + 1 and got[-1][1].rate_hz == 45.0
+        frames = r.stats().tof_frames
+        r.run(1.0, realtime=False)
+        assert 43 <= r.stats().tof_frames - frames <= 46
+        with pytest.raises(SettingsError, match="tof_rate_hz"):
+            r.set_tof_rate(100.0)
+    finally:
+        r.close()
+
+
+def test_resting_on_the_ground_is_no_collision_but_a_push_into_the_wall_is_one(link):
+    r = make_runner(link)
+    try:
+        r.run(1.0, realtime=False)
+        assert r.collisions == []  # the body rests on the street: a contact, not a collision
+        r.vehicle.place((0.7, 0.0, 1.0))
+        r.run(0.1, realtime=False)
+        r.vehicle.push((2.0, 0.0, 0.0))
+        r.run(0.5, realtime=False)
+        walls = [c for c in r.collisions if c.surface == "wall:fake"]
+        assert len(walls) == 1, "one contact episode counts once"
+        assert walls[0].speed_m_s > 1.5
+        # the wall is solid: the body stays on this side
+        assert r.vehicle.true_state.position_m[0] + r.settings.vehicle.width_m / 2 < 1.0 + 0.05
+        # it falls (disarmed) onto the street fast: a hard landing is a collision too
+        r.run(1.0, realtime=False)
+        assert any(c.surface == "ground" for c in r.collisions)
+        truths = []
+        link.subscribe(key("d1", Keys.SIM_TRUTH), lambda k, m: truths.append(m))
+        r.run(0.2, realtime=False)
+        assert truths[-1].collisions == len(r.collisions) >= 2
+        assert truths[-1].last_collision == r.collisions[-1].surface
+    finally:
+        r.close()
+
+
+def test_settings_are_validated():
+    with pytest.raises(SettingsError, match="tof_rate_hz"):
+        SimSettings(tof_rate_hz=60.0)
+    with pytest.raises(SettingsError, match="physics_hz"):
+        SimSettings(physics_hz=5.0)
+    with pytest.raises(SettingsError, match="mavlink_url"):
+        SimSettings(mavlink_url="nowhere")
+
+
+def test_realtime_run_is_paced_and_stops(link):
+    r = make_runner(link)
+    try:
+        import threading
+        import time
+
+        th = threading.Thread(target=r.run, kwargs={"realtime": True})
+        wall0 = time.perf_counter()
+        th.start()
+        time.sleep(0.3)
+        r.stop()
+        th.join(timeout=5)
+        assert not th.is_alive()
+        # paced: it cannot have simulated much more than the wall time that passed
+        assert r.sim_time_s <= (time.perf_counter() - wall0) + 0.1
+    finally:
+        r.close()
+
+
+def test_with_the_real_world_and_cameras_a_push_into_the_shaft_wall_is_a_collision(link):
+    scenario = pytest.importorskip("sim.scenario")
+    pytest.importorskip("sim.cameras")
+    world = scenario.default_scenario()
+    shaft = world.shafts[0]
+    cx, cy = shaft.center_xy_m
+    got = collect(link)
+    settings = SimSettings(mavlink_url=f"udpout:127.0.0.1:{free_udp_port()}", epoch_start_ns=EPOCH)
+    r = SimRunner(world, link, "d1", settings=settings)
+    try:
+        r.run(0.2, realtime=False)
+        imgs = [m for k, m in got if k == key("d1", Keys.TRACKING_IMAGE)]
+        assert imgs and image_to_array(imgs[-1]).std() > 5, "the street is textured"
+        r.vehicle.place((cx, cy, -1.0))
+        r.vehicle.push((1.5, 0.0, 0.0))
+        r.run(0.4, realtime=False)
+        assert any(c.surface == f"wall:{shaft.name}" for c in r.collisions)
+        depth = [m for k, m in got if k == key("d1", Keys.TOF_DEPTH)]
+        assert depth
+    finally:
+        r.close()
