@@ -55,6 +55,10 @@ class DescentParams:
         Half the drone's width and the extra clearance; together the dilation radius.
     gate_px : float
         Maximum distance of an accepted centre from the gate reference pixel (thesis's gate).
+    closed_gate_px : float
+        Beyond the thesis: a centre of a free region closed by obstacles on all sides (not touching
+        the image border, so not a partial view) is accepted up to this distance. Set it to
+        ``gate_px`` for the thesis's gate alone.
     gate_reference : {"image_center", "nadir"}
         ``"image_center"`` is the thesis's principal point; ``"nadir"`` is the pixel straight below
         the camera (differs when the drone tilts).
@@ -70,9 +74,11 @@ class DescentParams:
         More invalid pixels than this fail the plan.
     min_valid_px : int
         Fewer valid pixels than this fail the plan.
-    near_invalid_m : float
-        An invalid region whose valid border is nearer than this on average is treated as too near
-        to measure (occupied); otherwise as too far (free).
+    near_invalid_m, near_band_m, max_hole_px : float, float, int
+        How invalid regions are judged (see ``_fill_invalid``): a border reaching within
+        ``near_band_m`` of the minimum range means too near (occupied at the minimum range); a hole
+        of at most ``max_hole_px`` pixels or with a border nearer than ``near_invalid_m`` on average
+        is a dropout (filled with its border's nearest depth); anything else is beyond range (free).
     floor_window_px : int
         Radius of the patch around the image centre used to find the floor.
     floor_flatness_m : float
@@ -94,6 +100,7 @@ class DescentParams:
     drone_radius_m: float = DRONE_WIDTH_M / 2
     margin_m: float = 0.03
     gate_px: float = 35.0
+    closed_gate_px: float = 70.0
     gate_reference: str = "image_center"
     min_region_px: int = 4
     z_step_m: float = 0.1
@@ -101,6 +108,8 @@ class DescentParams:
     max_invalid_fraction: float = 0.85
     min_valid_px: int = 300
     near_invalid_m: float = 1.0
+    near_band_m: float = 0.1
+    max_hole_px: int = 16
     floor_window_px: int = 10
     floor_flatness_m: float = 0.05
     bottom_height_m: float = 0.9
@@ -306,30 +315,44 @@ def _gate_reference(K: np.ndarray, T: np.ndarray, params: DescentParams) -> np.n
 # ---------------------------------------------------------------------------------------------
 
 
-def _classify_invalid(depth: np.ndarray, valid: np.ndarray, params: DescentParams) -> np.ndarray:
-    """Invalid pixels that are too near to measure (occupied), by the mean depth of their valid border.
+def _fill_invalid(depth: np.ndarray, valid: np.ndarray, dmin: float, params: DescentParams) -> np.ndarray:
+    """Depth (H, W) to assume for invalid pixels that are obstacles; +inf where they are free.
 
     A ToF camera returns no depth both for surfaces nearer than its minimum range and for those
-    beyond its maximum. Far ones are free space for the planner; near ones are the most dangerous
-    obstacles there are.
+    beyond its maximum (and drops single pixels). Each connected invalid region is judged by the
+    valid pixels around it:
+
+    * its border reaches down to the minimum range (within ``near_band_m``): too near to measure,
+      an obstacle at ``dmin`` — the most dangerous kind there is;
+    * a small hole (``max_hole_px``) or a region whose border is nearer than ``near_invalid_m`` on
+      average: a dropout, filled with its border's nearest depth;
+    * otherwise: beyond the maximum range, free.
     """
     import cv2
 
+    out = np.full(depth.shape, np.inf, dtype=np.float32)
     invalid = (~valid).astype(np.uint8)
     n, labels = cv2.connectedComponents(invalid, connectivity=8)
     if n <= 1:
-        return np.zeros_like(valid)
-    lab_f = labels.astype(np.float32)
-    lab_d = cv2.dilate(lab_f, np.ones((3, 3), np.uint8))
+        return out
+    lab_d = cv2.dilate(labels.astype(np.float32), np.ones((3, 3), np.uint8))
     ring = valid & (lab_d > 0)
     lab_ring = lab_d[ring].astype(np.int64)
-    sums = np.bincount(lab_ring, weights=depth[ring], minlength=n)
+    d_ring = depth[ring].astype(np.float64)
+    sums = np.bincount(lab_ring, weights=d_ring, minlength=n)
     counts = np.bincount(lab_ring, minlength=n)
+    mins = np.full(n, np.inf)
+    np.minimum.at(mins, lab_ring, d_ring)
+    area = np.bincount(labels.ravel(), minlength=n)
     with np.errstate(invalid="ignore", divide="ignore"):
         mean_border = np.where(counts > 0, sums / np.maximum(counts, 1), np.inf)
-    near_label = mean_border < params.near_invalid_m
-    near_label[0] = False
-    return near_label[labels]
+    fill = np.full(n, np.inf)
+    too_near = mins <= dmin + params.near_band_m
+    hole = ~too_near & ((area <= params.max_hole_px) | (mean_border < params.near_invalid_m)) & np.isfinite(mins)
+    fill[too_near] = dmin
+    fill[hole] = mins[hole]
+    fill[0] = np.inf  # label 0 is the valid pixels
+    return np.where(labels > 0, fill[labels], np.inf).astype(np.float32)
 
 
 def _floor_distance(
@@ -380,15 +403,19 @@ def _region_centre(free: np.ndarray, ref_px: np.ndarray, gate_px: float, params:
         return (math.nan, math.nan), 0.0, f"no free region of at least {params.min_region_px} px"
     best = None
     rejected = []
+    closed_gate = params.closed_gate_px / params.downsample
     for k in order:
         x, y, bw, bh = stats[k, 0], stats[k, 1], stats[k, 2], stats[k, 3]
+        # a region that touches the image border is a partial view (thesis fig. 4.10); one closed
+        # by obstacles all around has a trustworthy centre and gets the wider gate
+        closed = x > 0 and y > 0 and x + bw < w and y + bh < h
         sub = np.where(labels[y : y + bh, x : x + bw] == k, dt[y : y + bh, x : x + bw], -1.0)
         idx = int(np.argmax(sub))
         cv_, cu = divmod(idx, bw)
         uv = np.array([cu + x, cv_ + y], dtype=float) + _subpixel_peak(dt, cu + x, cv_ + y)
         clear = float(sub.flat[idx])
         dist = float(np.hypot(*(uv - ref_px)))
-        if dist > gate_px:
+        if dist > (max(gate_px, closed_gate) if closed else gate_px):
             rejected.append((dist, uv, clear))
             continue
         if best is None or clear > best[1]:
@@ -525,17 +552,16 @@ def plan_descent(
     # Work on a min-pooled grid (nearest depth of each block, so no obstacle is lost): the distance
     # transforms dominate the cost and a 2× grid makes them 4× cheaper.
     ds = params.downsample
-    near_occ_full = too_near | _classify_invalid(depth, valid, params)
-    depth_v_full = np.where(valid, depth, np.inf)
+    filled = _fill_invalid(depth, valid, max(dmin, 0.05), params)
+    depth_v_full = np.where(valid, depth, np.where(too_near, np.float32(max(dmin, 0.05)), filled))
     if ds > 1:
         hp, wp = h // ds, w // ds
         depth_v = _pool(depth_v_full[: hp * ds, : wp * ds], ds, np.minimum)
-        near_occ = _pool(near_occ_full[: hp * ds, : wp * ds], ds, np.logical_or)
         Kp = K.copy()
         Kp[0, 0], Kp[1, 1] = K[0, 0] / ds, K[1, 1] / ds
         Kp[0, 2], Kp[1, 2] = (K[0, 2] - (ds - 1) / 2) / ds, (K[1, 2] - (ds - 1) / 2) / ds
     else:
-        hp, wp, depth_v, near_occ, Kp = h, w, depth_v_full, near_occ_full, K
+        hp, wp, depth_v, Kp = h, w, depth_v_full, K
     fxp = float(Kp[0, 0])
     ref_p = (ref_px - (ds - 1) / 2) / ds
     gate_p = params.gate_px / ds
@@ -568,8 +594,6 @@ def plan_descent(
         b_lo = lo_prev
         for c in cuts:
             own = (depth_v > b_lo) & (depth_v <= c)
-            if b_lo == -np.inf:
-                own |= near_occ
             d_near = max(b_lo if math.isfinite(b_lo) else lo, d_floor)
             b_lo = c
             if not own.any():
@@ -699,15 +723,18 @@ def _check_segment(seg: np.ndarray, T_opt_map: np.ndarray, K: np.ndarray, edges:
     """Why a path segment (M, 3) in ``map`` is unsafe, or "" when every step is clear in the frame."""
     h, w = path_masks.shape[1:]
     p = seg @ T_opt_map[:3, :3].T + T_opt_map[:3, 3]
+    d_first = float(edges[0])
     for q in p:
         if q[2] <= 1e-3:
             continue  # at or above the camera: not seen by a downward camera
-        u = K[0, 0] * q[0] / q[2] + K[0, 2]
-        v = K[1, 1] * q[1] / q[2] + K[1, 2]
+        # nearer than anything measured: check the same lateral position at the nearest depth
+        qz = max(float(q[2]), d_first)
+        u = K[0, 0] * q[0] / qz + K[0, 2]
+        v = K[1, 1] * q[1] / qz + K[1, 2]
         ui, vi = int(round(u)), int(round(v))
         if not (0 <= ui < w and 0 <= vi < h):
-            return f"path leaves the field of view at {q[2]:.2f} m depth"
+            return f"path leaves the field of view at {qz:.2f} m depth"
         k = min(max(int(np.searchsorted(edges, q[2])) - 1, 0), len(path_masks) - 1)
         if not path_masks[k, vi, ui]:
-            return f"path to the centre crosses a surface seen at {q[2]:.2f} m depth"
+            return f"path to the centre crosses a surface seen at {qz:.2f} m depth"
     return ""

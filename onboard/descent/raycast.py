@@ -20,7 +20,7 @@ import numpy as np
 from onboard.geometry import camera_mount_transform, intrinsics_matrix
 from sewerdrone import messages
 
-__all__ = ["ShaftScene", "ladder_safe_zone_center", "render_depth", "safe_zone_radius", "tof_camera_info"]
+__all__ = ["ShaftScene", "ladder_safe_zone_center", "render_depth", "safe_zone_radius", "wall_clearance", "tof_camera_info"]
 
 #: Nominal ToF mount: 5 cm below the body centre, looking straight down.
 TOF_MOUNT_XYZ_M = (0.0, 0.0, -0.05)
@@ -92,6 +92,31 @@ def ladder_safe_zone_center(scene: ShaftScene, z_m: float | None = None) -> np.n
         z_m = float(zs[int(np.argmin(scene._nodes[:, 1]))])
     c, _ = _safe_zone(scene, round(float(z_m), 3))
     return np.array(c)
+
+
+def wall_clearance(scene: ShaftScene, xy_m, z_m: float) -> float:
+    """Horizontal distance (m) from a point inside the shaft at height ``z_m`` to the nearest wall or
+    ladder surface (negative when inside either). Above the street (z > 0) it is +inf."""
+    if z_m > 0:
+        return math.inf
+    a = np.asarray(scene.axis_xy_m, dtype=float)
+    rel = np.asarray(xy_m, dtype=float)[:2] - a
+    d_wall = float(scene.radius_at(z_m)) - float(np.hypot(*rel))
+    if scene.ladder_bearing_rad is None:
+        return d_wall
+    b = scene.ladder_bearing_rad
+    sr = rel[0] * math.cos(b) + rel[1] * math.sin(b)
+    st = -rel[0] * math.sin(b) + rel[1] * math.cos(b)
+    r0 = scene.min_radius_m - scene.ladder_protrusion_m
+    hw = scene.ladder_width_m / 2
+    # distance to the slab [r0, ∞) × [−hw, hw] in (radial, tangential)
+    dr = max(r0 - sr, 0.0)
+    dt = max(abs(st) - hw, 0.0)
+    if dr == 0.0 and dt == 0.0:
+        d_lad = -min(sr - r0, hw - abs(st))
+    else:
+        d_lad = math.hypot(dr, dt)
+    return min(d_wall, d_lad)
 
 
 def safe_zone_radius(scene: ShaftScene, z_m: float | None = None) -> float:
