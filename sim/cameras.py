@@ -1,0 +1,454 @@
+"""The simulated cameras: camera infos and renderers of the world by geometry.
+
+Tracking camera (OV7251 stand-in): 640×480 mono8, equidistant fisheye from
+``sim/calibration/tracking_fisheye.yaml`` (OpenCV fisheye model, cv2.FileStorage YAML), mounted
+at the front and tilted 45° down. :class:`TrackingRenderer` samples the street's orthographic
+texture (:mod:`sim.textures`) through the ground-plane homography: every fisheye pixel has a
+fixed pinhole-normalised ray ``(x, y, 1)`` (computed once from the calibration); per frame the
+3×3 homography ``H = A_texture · M_ground(t) · R`` maps it to texture coordinates
+(``cv2.perspectiveTransform``) and ``cv2.remap`` samples the texture. Pixels whose ray points
+at or above the horizon get the sky's grey. Pixels that look into an open shaft are ray-cast
+against its wall, ladder and water (:meth:`sim.world.World.cast_rays`) and shaded darker with
+depth. Then optional motion blur, exposure and sensor noise.
+
+ToF camera (PMD stand-in): 224×172 pinhole pointing straight down; :class:`TofRenderer`
+ray-casts every pixel (precomputed unit rays × the frame's rotation) and returns depth as
+optical z in metres, NaN where invalid: outside 0.5–4 m, no return, or a dropped flying pixel.
+Noise σ = 1 cm + 0.5 % of the depth; at depth edges some pixels become flying pixels (a mix of
+the two sides) and others are dropped as a real sensor's confidence filter would; whole frames
+drop out with ``dropout_prob``.
+
+Frames: ``T_map_optical`` (4, 4) is the optical frame's pose in ``map`` (OpenCV optical: x right,
+y down, z forward).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from functools import lru_cache
+from pathlib import Path
+
+import numpy as np
+
+from onboard.geometry import camera_mount_transform, intrinsics_matrix, invert_transform, pixel_rays, project_points, transform_points
+from sewerdrone.errors import SettingsError
+from sewerdrone.messages import CameraInfo, DistortionModel, Header
+from sim.textures import HOLE_GRAY
+from sim.world import RayHits, Surface, World, _cast_shaft_xyz
+
+__all__ = [
+    "TRACKING_CALIBRATION",
+    "TofRenderer",
+    "TrackingRenderer",
+    "load_fisheye_calibration",
+    "tof_camera_info",
+    "tracking_camera_info",
+]
+
+_log = logging.getLogger(__name__)
+
+TRACKING_CALIBRATION = Path(__file__).resolve().parent / "calibration" / "tracking_fisheye.yaml"
+
+#: ToF mount in base_link (FLU): under the body's centre, pointing straight down.
+TOF_MOUNT_XYZ_M = (0.0, 0.0, -0.06)
+TOF_SIZE_WH = (224, 172)
+TOF_FOCAL_PX = 110.0  # ≈ 91° × 76° field of view
+
+SKY_GRAY = 232
+
+
+# ---------------------------------------------------------------------------------------------
+# Camera infos
+# ---------------------------------------------------------------------------------------------
+
+
+@lru_cache(maxsize=4)
+def load_fisheye_calibration(path: str | Path = TRACKING_CALIBRATION) -> dict:
+    """Read an OpenCV fisheye calibration (cv2.FileStorage YAML).
+
+    Returns a dict with ``K`` (3, 3), ``D`` (4,), ``width``, ``height``, ``mount_xyz_m`` (3,) and
+    ``mount_pitch_down_rad``; a missing file or field raises SettingsError naming it.
+    """
+    import cv2
+
+    p = Path(path)
+    if not p.is_file():
+        raise SettingsError(str(p), "calibration file not found")
+    fs = cv2.FileStorage(str(p), cv2.FILE_STORAGE_READ)
+    try:
+        if not fs.isOpened():
+            raise SettingsError(str(p), "cannot be read as an OpenCV YAML file")
+
+        def mat(name: str, shape: tuple[int, ...]) -> np.ndarray:
+            node = fs.getNode(name)
+            m = None if node.empty() else node.mat()
+            if m is None or m.size != int(np.prod(shape)):
+                raise SettingsError(f"{p}:{name}", f"missing or not a matrix of {int(np.prod(shape))} values")
+            return np.asarray(m, dtype=float).reshape(shape)
+
+        K = mat("camera_matrix", (3, 3))
+        D = mat("distortion_coefficients", (4,))
+        model = fs.getNode("distortion_model").string() or "equidistant"
+        if model not in ("equidistant", "fisheye"):
+            raise SettingsError(f"{p}:distortion_model", f"must be 'equidistant' (OpenCV fisheye), got {model!r}")
+        width, height = int(fs.getNode("image_width").real()), int(fs.getNode("image_height").real())
+        if width <= 0 or height <= 0:
+            raise SettingsError(f"{p}:image_width", "image_width and image_height must be positive")
+        node = fs.getNode("mount_xyz_m")
+        mount = np.array([node.at(i).real() for i in range(node.size())]) if not node.empty() else np.array([0.09, 0.0, 0.02])
+        if mount.shape != (3,):
+            raise SettingsError(f"{p}:mount_xyz_m", "must be 3 numbers")
+        pitch_node = fs.getNode("mount_pitch_down_deg")
+        pitch = math.radians(pitch_node.real()) if not pitch_node.empty() else math.pi / 4
+    finally:
+        fs.release()
+    intrinsics_matrix(K[0, 0], K[1, 1], K[0, 2], K[1, 2])  # validates
+    return {"K": K, "D": D, "width": width, "height": height, "mount_xyz_m": mount, "mount_pitch_down_rad": pitch}
+
+
+def tracking_camera_info(*, stamp_ns: int = 0) -> CameraInfo:
+    """The tracking camera: 640×480 equidistant fisheye, front, 45° down, 30 Hz."""
+    cal = load_fisheye_calibration(TRACKING_CALIBRATION)
+    T = camera_mount_transform(tuple(cal["mount_xyz_m"]), cal["mount_pitch_down_rad"])
+    return CameraInfo(
+        header=Header(stamp_ns=int(stamp_ns), frame_id="tracking_optical"),
+        camera="tracking",
+        width=cal["width"],
+        height=cal["height"],
+        K=tuple(float(v) for v in cal["K"].ravel()),
+        D=tuple(float(v) for v in cal["D"]),
+        distortion_model=DistortionModel.EQUIDISTANT,
+        T_base_optical=tuple(float(v) for v in T.ravel()),
+        rate_hz=30.0,
+    )
+
+
+def tof_camera_info(*, stamp_ns: int = 0, rate_hz: float = 15.0) -> CameraInfo:
+    """The ToF camera: 224×172 pinhole pointing straight down, valid 0.5–4 m, 15 Hz (≤ 45 Hz)."""
+    if not (isinstance(rate_hz, (int, float)) and 0 < rate_hz <= 45):
+        raise ValueError(f"rate_hz must be within (0, 45], got {rate_hz!r}")
+    w, h = TOF_SIZE_WH
+    K = intrinsics_matrix(TOF_FOCAL_PX, TOF_FOCAL_PX, (w - 1) / 2, (h - 1) / 2)
+    T = camera_mount_transform(TOF_MOUNT_XYZ_M, math.pi / 2)
+    return CameraInfo(
+        header=Header(stamp_ns=int(stamp_ns), frame_id="tof_optical"),
+        camera="tof",
+        width=w,
+        height=h,
+        K=tuple(float(v) for v in K.ravel()),
+        D=(),
+        distortion_model=DistortionModel.NONE,
+        T_base_optical=tuple(float(v) for v in T.ravel()),
+        rate_hz=float(rate_hz),
+        depth_min_m=0.5,
+        depth_max_m=4.0,
+    )
+
+
+def _check_pose(T: np.ndarray) -> np.ndarray:
+    T = np.asarray(T, dtype=float)
+    if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+        raise ValueError(f"T_map_optical must be a finite (4, 4) transform, got shape {T.shape}")
+    return T
+
+
+def _all_pixels(width: int, height: int) -> np.ndarray:
+    u, v = np.meshgrid(np.arange(width, dtype=float), np.arange(height, dtype=float))
+    return np.column_stack((u.ravel(), v.ravel()))
+
+
+def _shade_shaft(hits, dz_map: np.ndarray, origin: np.ndarray) -> np.ndarray:
+    """Grey values (N,) float32 of shaft-interior hits: lit from above, darker with depth."""
+    with np.errstate(invalid="ignore", over="ignore"):
+        depth = np.minimum(hits.range_m * dz_map, 1e3)
+        depth = np.maximum(-(float(origin[2]) + depth), 0.0, dtype=np.float32)
+    fall = np.exp(depth * np.float32(-1.0 / 0.8))
+    surf = hits.surface
+    out = np.full(len(depth), 6.0, dtype=np.float32)
+    wall = surf == Surface.WALL
+    # Concrete rings every 0.5 m leave darker joints.
+    twice = depth * 2.0
+    joint = (twice - np.floor(twice)) < 0.04
+    shade = 6.0 + 95.0 * fall
+    shade[joint] *= 0.7
+    np.copyto(out, shade, where=wall)
+    lad = surf == Surface.LADDER
+    np.copyto(out, 8.0 + 150.0 * fall, where=lad)
+    floor = surf == Surface.FLOOR
+    np.copyto(out, 4.0 + 25.0 * fall, where=floor)
+    out[surf == Surface.GROUND] = 90.0
+    out[surf == Surface.NONE] = SKY_GRAY
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# Tracking camera
+# ---------------------------------------------------------------------------------------------
+
+
+class TrackingRenderer:
+    """Renders the tracking camera's mono8 fisheye image of a world by geometry.
+
+    Parameters
+    ----------
+    world : World
+    camera_info : CameraInfo
+        Usually :func:`tracking_camera_info`; any equidistant fisheye (or pinhole) info works
+        whose pixels all look less than 90° off the axis.
+    noise : bool
+        Add sensor noise (σ ≈ 2.5 grey levels).
+    seed : int
+        Seed of the noise.
+    """
+
+    NOISE_SIGMA = 2.5
+    _LOWRES = 4  # below the street the whole image is ray-cast at 1/4 resolution
+
+    def __init__(self, world: World, camera_info: CameraInfo, *, noise: bool = True, seed: int = 0) -> None:
+        import cv2
+
+        from sim.textures import build_ground_texture
+
+        if not isinstance(world, World):
+            raise ValueError(f"world must be a World, got {type(world).__name__}")
+        self.world = world
+        self.info = camera_info
+        self.K = camera_info.K_matrix()
+        self.D = camera_info.D_array()
+        self.width, self.height = int(camera_info.width), int(camera_info.height)
+        w, h = self.width, self.height
+        rays = pixel_rays(_all_pixels(w, h), self.K, self.D)
+        if np.any(rays[:, 2] <= 1e-3):
+            raise ValueError("camera_info: some pixels look 90° or more off the axis; the ground homography needs z > 0")
+        self._rays = rays.astype(np.float32)  # (N, 3) unit, optical
+        self._rx, self._ry, self._rz = (np.ascontiguousarray(rays[:, k], dtype=np.float32) for k in range(3))
+        xy = rays[:, :2] / rays[:, 2:3]
+        self._xy = np.ascontiguousarray(xy.reshape(h, w, 2).astype(np.float32))
+        self._x = np.ascontiguousarray(self._xy[..., 0])
+        self._y = np.ascontiguousarray(self._xy[..., 1])
+        self._xy_box = (float(xy[:, 0].min()), float(xy[:, 0].max()), float(xy[:, 1].min()), float(xy[:, 1].max()))
+        self.texture = build_ground_texture(world)
+        self._A = self.texture.map_to_texture()
+        self._sky = np.full((h, w), SKY_GRAY, dtype=np.uint8)
+        step = self._LOWRES
+        self._low_shape = (h // step, w // step)
+        uv_low = _all_pixels(w // step, h // step) * step + (step - 1) / 2
+        self._rays_low = pixel_rays(uv_low, self.K, self.D)
+        self.noise = bool(noise)
+        self._rng = np.random.default_rng(seed)
+        if self.noise:
+            pad = 16
+            bank = 128.0 + self.NOISE_SIGMA * self._rng.standard_normal((3, h + pad, w + pad))
+            self._noise_bank = np.clip(bank, 0, 255).astype(np.uint8)
+            self._pad = pad
+        self._cv2 = cv2
+
+    # -- per frame ------------------------------------------------------------------------------
+
+    def render(self, T_map_optical: np.ndarray, *, exposure: float = 1.0, motion_blur_px: float = 0.0) -> np.ndarray:
+        """The mono8 image (H, W) uint8 seen from ``T_map_optical``.
+
+        ``exposure`` scales brightness (1 = nominal); ``motion_blur_px`` is the length of a
+        horizontal box blur (0 = none).
+        """
+        cv2 = self._cv2
+        T = _check_pose(T_map_optical)
+        if not (math.isfinite(exposure) and 0 < exposure <= 10):
+            raise ValueError(f"exposure must be within (0, 10], got {exposure}")
+        if not (math.isfinite(motion_blur_px) and 0 <= motion_blur_px <= 100):
+            raise ValueError(f"motion_blur_px must be within [0, 100], got {motion_blur_px}")
+        R, t = T[:3, :3], T[:3, 3]
+        if t[2] > 1e-3:
+            img = self._render_above(R, t, T)
+        else:
+            img = self._render_below(R, t)
+        if motion_blur_px >= 1.5:
+            img = cv2.blur(img, (int(round(motion_blur_px)), 1))
+        if self.noise:
+            k = int(self._rng.integers(len(self._noise_bank)))
+            r0, c0 = (int(v) for v in self._rng.integers(0, self._pad, size=2))
+            crop = self._noise_bank[k, r0 : r0 + self.height, c0 : c0 + self.width]
+            img = cv2.addWeighted(img, float(exposure), crop, 1.0, -128.0)
+        elif exposure != 1.0:
+            img = cv2.convertScaleAbs(img, alpha=float(exposure))
+        return img
+
+    def _render_above(self, R: np.ndarray, t: np.ndarray, T: np.ndarray) -> np.ndarray:
+        cv2 = self._cv2
+        tx, ty, tz = t
+        # Ground point of the map ray d: (tx dz − tz dx, ty dz − tz dy, dz) ~ (x, y, 1).
+        M_ground = np.array([[-tz, 0.0, tx], [0.0, -tz, ty], [0.0, 0.0, 1.0]])
+        H = self._A @ M_ground @ R
+        maps = cv2.perspectiveTransform(self._xy, H)
+        tex = self.texture
+        img = cv2.remap(tex.gray, maps, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=tex.fill_gray)
+        # Sky: rays with a non-negative map z component, w = R[2] · (x, y, 1).
+        a, b, c = R[2]
+        x0, x1, y0, y1 = self._xy_box
+        if max(a * x + b * y for x in (x0, x1) for y in (y0, y1)) + c > -1e-6:
+            w = cv2.addWeighted(self._x, float(a), self._y, float(b), float(c))
+            mask = cv2.compare(w, -1e-6, cv2.CMP_GT)
+            cv2.copyTo(self._sky, mask, img)
+        self._draw_holes(img, maps, R, t, T)
+        return img
+
+    def _draw_holes(self, img: np.ndarray, maps: np.ndarray, R: np.ndarray, t: np.ndarray, T: np.ndarray) -> None:
+        """Ray-cast the pixels that look into an open shaft and shade them.
+
+        The texture marks the inside of every opening with ``HOLE_GRAY`` and nothing else is
+        that dark, so those pixels are found in one pass over the image; each is assigned to the
+        shaft whose axis is nearest to its ground point.
+        """
+        cv2 = self._cv2
+        if not self.world.shafts:
+            return
+        mask = cv2.compare(img, HOLE_GRAY + 1, cv2.CMP_LT)
+        pts = cv2.findNonZero(mask)
+        if pts is None:
+            return
+        pts = pts.reshape(-1, 2)
+        cc, rr = pts[:, 0], pts[:, 1]
+        flat = rr * self.width + cc
+        tex = self.texture
+        m = maps.reshape(-1, 2)[flat]
+        gx = tex.x_min_m + m[:, 0] * tex.resolution_m
+        gy = tex.y_max_m - m[:, 1] * tex.resolution_m
+        shafts = self.world.shafts
+        owner = np.zeros(len(flat), dtype=np.int16)
+        if len(shafts) > 1:
+            best = (gx - shafts[0].center_xy_m[0]) ** 2 + (gy - shafts[0].center_xy_m[1]) ** 2
+            for i in range(1, len(shafts)):
+                d2 = (gx - shafts[i].center_xy_m[0]) ** 2 + (gy - shafts[i].center_xy_m[1]) ** 2
+                closer = d2 < best
+                np.copyto(best, d2, where=closer)
+                owner[closer] = i
+        origin = (float(t[0]), float(t[1]), float(t[2]))
+        flat_img = img.reshape(-1)  # a view: remap's output is contiguous
+        for i, s in enumerate(shafts):
+            sel = flat if len(shafts) == 1 else flat[owner == i]
+            if len(sel) == 0:
+                continue
+            rx, ry, rz = self._rx[sel], self._ry[sel], self._rz[sel]
+            dx, dy, dz = (float(R[k, 0]) * rx + float(R[k, 1]) * ry + float(R[k, 2]) * rz for k in range(3))
+            t_s, c_s = _cast_shaft_xyz(s, origin, dx, dy, dz)
+            hits = RayHits(t_s, c_s, np.full(len(sel), i, dtype=np.int16))
+            flat_img[sel] = np.clip(_shade_shaft(hits, dz, t), 0, 255).astype(np.uint8)
+
+    def _render_below(self, R: np.ndarray, t: np.ndarray) -> np.ndarray:
+        cv2 = self._cv2
+        dirs = self._rays_low @ R.T
+        hits = self.world.cast_rays(t, dirs)
+        low = np.clip(_shade_shaft(hits, dirs[:, 2], t), 0, 255).astype(np.uint8).reshape(self._low_shape)
+        return cv2.resize(low, (self.width, self.height), interpolation=cv2.INTER_LINEAR)
+
+
+# ---------------------------------------------------------------------------------------------
+# ToF camera
+# ---------------------------------------------------------------------------------------------
+
+
+class TofRenderer:
+    """Renders the ToF camera's depth image (optical z, metres) of a world by ray casting.
+
+    Parameters
+    ----------
+    world : World
+    camera_info : CameraInfo
+        Usually :func:`tof_camera_info`; a pinhole camera with ``depth_min_m``/``depth_max_m``.
+    seed : int
+        Seed of the noise, flying pixels and dropouts.
+    dropout_prob : float
+        Probability that a frame is lost (``render`` returns None).
+    noise : bool
+        Depth noise (σ = 1 cm + 0.5 % of the depth) and flying pixels at depth edges.
+    """
+
+    FLYING_EDGE_M = 0.06  # a jump larger than this (+3 % of the depth) between neighbours is an edge
+    FLYING_KEEP = 0.35  # share of edge pixels that stay as flying pixels; the rest are dropped
+    WATER_DROP = 0.05  # share of water pixels without a return (specular surface)
+
+    def __init__(self, world: World, camera_info: CameraInfo, *, seed: int = 0, dropout_prob: float = 0.0, noise: bool = True) -> None:
+        if not isinstance(world, World):
+            raise ValueError(f"world must be a World, got {type(world).__name__}")
+        if not (isinstance(dropout_prob, (int, float)) and 0.0 <= dropout_prob <= 1.0):
+            raise ValueError(f"dropout_prob must be within [0, 1], got {dropout_prob!r}")
+        self.world = world
+        self.info = camera_info
+        self.width, self.height = int(camera_info.width), int(camera_info.height)
+        self.K = camera_info.K_matrix()
+        rays = pixel_rays(_all_pixels(self.width, self.height), self.K, camera_info.D_array())
+        self._rays = rays  # (N, 3) unit, optical
+        self._rx, self._ry, self._rz = (np.ascontiguousarray(rays[:, k], dtype=np.float32) for k in range(3))
+        self._ray_z = rays[:, 2].copy()
+        self.depth_min_m = float(camera_info.depth_min_m or 0.5)
+        self.depth_max_m = float(camera_info.depth_max_m or 4.0)
+        if not 0 < self.depth_min_m < self.depth_max_m:
+            raise ValueError(f"camera_info depth range must satisfy 0 < min < max, got {self.depth_min_m}, {self.depth_max_m}")
+        min_cos = float(self._ray_z.min())
+        if min_cos <= 0.05:
+            raise ValueError("camera_info: the ToF renderer needs a pinhole field of view under ~170°")
+        self._max_range_m = self.depth_max_m / min_cos + 0.5
+        self.dropout_prob = float(dropout_prob)
+        self.noise = bool(noise)
+        self._rng = np.random.default_rng(seed)
+        # Standard normal samples read at a random offset per frame (cheaper than drawing anew).
+        self._normal_bank = self._rng.standard_normal(4 * len(rays)).astype(np.float32)
+
+    def render(self, T_map_optical: np.ndarray) -> np.ndarray | None:
+        """Depth (H, W) float32 metres = optical z, NaN where invalid; None for a dropped frame."""
+        T = _check_pose(T_map_optical)
+        rng = self._rng
+        if self.dropout_prob > 0 and rng.random() < self.dropout_prob:
+            return None
+        R, t = T[:3, :3], T[:3, 3]
+        rx, ry, rz = self._rx, self._ry, self._rz
+        # Map directions of the optical unit rays, per component (contiguous float32).
+        dx, dy, dz = (float(R[k, 0]) * rx + float(R[k, 1]) * ry + float(R[k, 2]) * rz for k in range(3))
+        hits = self.world.cast_rays_xyz(t, dx, dy, dz, max_range_m=self._max_range_m)
+        z = hits.range_m * rz  # optical z of the hit; inf where nothing was hit
+        n = len(z)
+        with np.errstate(invalid="ignore"):
+            invalid = ~(z <= self.depth_max_m * 1.5)
+        if self.noise:
+            sigma = 0.01 + 0.005 * np.minimum(z, 10.0)
+            water = hits.surface == Surface.FLOOR
+            sigma[water] *= 2.0
+            k = int(rng.integers(0, len(self._normal_bank) - n))
+            z = z + sigma * self._normal_bank[k : k + n]
+            if water.any():
+                idx = np.flatnonzero(water)
+                invalid[idx[rng.random(len(idx)) < self.WATER_DROP]] = True
+            z[invalid] = np.nan
+            img = self._flying_pixels(z.reshape(self.height, self.width), rng)
+        else:
+            z[invalid] = np.nan
+            img = z.reshape(self.height, self.width)
+        with np.errstate(invalid="ignore"):
+            img[(img < self.depth_min_m) | (img > self.depth_max_m)] = np.nan
+        return img
+
+    def _flying_pixels(self, img: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """At depth edges the far-side pixel mixes both sides (a flying pixel) or is dropped."""
+        out = img.copy()
+        for axis in (0, 1):
+            a = img[:-1, :] if axis == 0 else img[:, :-1]
+            b = img[1:, :] if axis == 0 else img[:, 1:]
+            with np.errstate(invalid="ignore"):
+                edge = np.abs(a - b) > self.FLYING_EDGE_M + 0.03 * np.minimum(a, b)
+            ii, jj = np.nonzero(edge)
+            if len(ii) == 0:
+                continue
+            ia, ja = ii, jj
+            ib, jb = (ii + 1, jj) if axis == 0 else (ii, jj + 1)
+            za, zb = img[ia, ja], img[ib, jb]
+            far_is_a = za > zb
+            fi = np.where(far_is_a, ia, ib)
+            fj = np.where(far_is_a, ja, jb)
+            near = np.where(far_is_a, zb, za)
+            far = np.where(far_is_a, za, zb)
+            keep = rng.random(len(fi)) < self.FLYING_KEEP
+            mix = rng.uniform(0.1, 0.9, len(fi)).astype(np.float32)
+            vals = np.where(keep, near + mix * (far - near), np.nan)
+            out[fi, fj] = vals
+        return out

@@ -1,0 +1,199 @@
+"""World geometry: contacts of the drone's body, shaft queries and ray casting."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from sewerdrone.errors import SettingsError
+from sim.scenario import default_scenario
+from sim.world import Distractor, Ladder, Shaft, Surface, World
+
+HW, HH = 0.1289, 0.1089
+
+
+@pytest.fixture(scope="module")
+def world() -> World:
+    return default_scenario()
+
+
+@pytest.fixture(scope="module")
+def main(world: World) -> Shaft:
+    return next(s for s in world.shafts if s.name == "main")
+
+
+@pytest.fixture(scope="module")
+def varying(world: World) -> Shaft:
+    return next(s for s in world.shafts if s.name == "varying")
+
+
+# -- contacts ------------------------------------------------------------------------------------
+
+
+def test_on_the_axis_inside_the_shaft_is_clear(world, main):
+    cx, cy = main.center_xy_m
+    for z in (-0.5, -2.0, -5.0):
+        assert world.contacts((cx, cy, z)) == ()
+
+
+def test_near_the_wall_touches_the_wall(world, main):
+    cx, cy = main.center_xy_m
+    # The ladder is at +y (bearing 90°); move towards +x, away from it.
+    assert world.contacts((cx + 0.30 - HW + 0.005, cy, -2.0)) == ("wall:main",)
+    assert world.contacts((cx + 0.30 - HW - 0.005, cy, -2.0)) == ()
+    assert world.contacts((cx, cy - 0.30 + HW - 0.005, -3.0)) == ("wall:main",)
+
+
+def test_towards_the_ladder_touches_the_ladder(world, main):
+    cx, cy = main.center_xy_m
+    # Ladder inner face at 0.30 - 0.10 = 0.20 m from the axis along +y.
+    assert world.contacts((cx, cy + 0.20 - HW + 0.005, -2.0)) == ("ladder:main",)
+    assert world.contacts((cx, cy + 0.20 - HW - 0.005, -2.0)) == ()
+    # Beside the ladder (off its width) the same offset is clear.
+    assert "ladder:main" not in world.contacts((cx + 0.12, cy + 0.2 - HW + 0.005, -2.0))
+
+
+def test_floor_contact_at_the_bottom(world, main):
+    cx, cy = main.center_xy_m
+    assert world.contacts((cx, cy, -main.depth_m + HH - 0.001)) == ("floor:main",)
+    assert world.contacts((cx, cy, -main.depth_m + HH + 0.01)) == ()
+
+
+def test_ground_contact_on_the_street(world):
+    assert world.contacts((0.0, 0.0, HH - 0.001)) == ("ground",)
+    assert world.contacts((0.0, 0.0, HH + 0.001)) == ()
+    assert world.contacts((0.0, 0.0, 2.0)) == ()
+    assert world.contacts((1.0, 1.0, -1.0)) == ("ground",)  # buried
+
+
+def test_over_the_opening_and_straddling_its_edge(world, main):
+    cx, cy = main.center_xy_m
+    assert world.contacts((cx, cy, 0.05)) == ()  # fits through the 600 mm opening
+    assert "ground" in world.contacts((cx + 0.28, cy, 0.05))  # straddles the rim
+
+
+def test_varying_shaft_wider_part_is_clear_where_the_neck_is_not(world, varying):
+    cx, cy = varying.center_xy_m
+    x = cx + 0.30  # beyond the 0.30 m neck, within the 0.50 m body below 1.2 m
+    assert world.contacts((x, cy, -2.0)) == ()
+    assert world.contacts((x, cy, -0.2)) == ("wall:varying",)
+
+
+def test_contacts_rejects_bad_position(world):
+    with pytest.raises(ValueError, match="position_m"):
+        world.contacts((0.0, math.nan, 1.0))
+
+
+# -- queries -------------------------------------------------------------------------------------
+
+
+def test_shaft_at_and_floor_z(world, main, varying):
+    assert world.shaft_at(*main.center_xy_m) is main
+    assert world.shaft_at(main.center_xy_m[0] + 0.31, main.center_xy_m[1]) is None
+    assert world.floor_z_at(*main.center_xy_m) == -6.0
+    assert world.floor_z_at(0.0, 0.0) == 0.0
+    x = varying.center_xy_m[0] + 0.4
+    assert world.floor_z_at(x, varying.center_xy_m[1]) == 0.0
+    assert world.floor_z_at(x, varying.center_xy_m[1], z_m=-2.0) == -4.5
+
+
+def test_radius_profile(varying):
+    assert varying.radius_at(0.0) == pytest.approx(0.30)
+    assert varying.radius_at(0.8) == pytest.approx(0.40)
+    assert varying.radius_at(3.0) == pytest.approx(0.50)
+    assert varying.radius_at(99.0) == pytest.approx(0.50)
+    assert varying.min_radius_between(0.2, 2.0) == pytest.approx(0.30)
+    assert varying.min_radius_between(1.0, 2.0) == pytest.approx(0.45)
+
+
+# -- ray casting ---------------------------------------------------------------------------------
+
+
+def test_vertical_ray_hits_the_water(world, main):
+    cx, cy = main.center_xy_m
+    hits = world.cast_rays((cx, cy, 2.0), np.array([[0.0, 0.0, -1.0]]))
+    assert hits.surface[0] == Surface.FLOOR
+    assert hits.range_m[0] == pytest.approx(2.0 + 6.0 - 0.05, abs=1e-4)
+    assert hits.shaft_index[0] == world.shafts.index(main)
+
+
+def test_horizontal_rays_hit_wall_and_ladder(world, main):
+    cx, cy = main.center_xy_m
+    dirs = np.array([[1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 1.0, 0.0]])
+    hits = world.cast_rays((cx, cy, -2.0), dirs)
+    assert list(hits.surface) == [Surface.WALL, Surface.WALL, Surface.LADDER]
+    np.testing.assert_allclose(hits.range_m, [0.30, 0.30, 0.20], atol=1e-5)
+
+
+def test_ground_and_sky(world):
+    hits = world.cast_rays((0.0, 0.0, 2.0), np.array([[0.0, 0.0, -1.0], [0.0, 0.0, 1.0], [1.0, 0.0, 0.0]]))
+    assert list(hits.surface) == [Surface.GROUND, Surface.NONE, Surface.NONE]
+    assert hits.range_m[0] == pytest.approx(2.0)
+    assert np.isinf(hits.range_m[1:]).all()
+
+
+@pytest.mark.parametrize("origin_z", [-0.3, -1.0, -3.0, 0.8])
+def test_random_rays_land_on_the_varying_wall(world, varying, origin_z):
+    """Forward check: every wall hit lies at radius_at(depth) from the axis, every floor hit
+    on the water surface within the wall, every ladder hit inside the slab."""
+    rng = np.random.default_rng(3)
+    d = rng.normal(size=(4000, 3))
+    d[:, 2] = -np.abs(d[:, 2])
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    cx, cy = varying.center_xy_m
+    o = np.array([cx + 0.05, cy - 0.03, origin_z])
+    hits = world.cast_rays(o, d)
+    p = o + hits.range_m[:, None].astype(float) * d
+    r = np.hypot(p[:, 0] - cx, p[:, 1] - cy)
+    mine = hits.shaft_index == world.shafts.index(varying)
+    wall = (hits.surface == Surface.WALL) & mine
+    assert wall.sum() > 100
+    expected = np.array([varying.radius_at(-z) for z in p[wall, 2]])
+    np.testing.assert_allclose(r[wall], expected, atol=2e-4)
+    floor = (hits.surface == Surface.FLOOR) & mine
+    assert floor.any()
+    np.testing.assert_allclose(p[floor, 2], -varying.depth_m + varying.water_depth_m, atol=1e-4)
+    lad = (hits.surface == Surface.LADDER) & mine
+    assert lad.any()
+    u = varying.ladder.direction_xy
+    rho = (p[lad, 0] - cx) * u[0] + (p[lad, 1] - cy) * u[1]
+    tau = -(p[lad, 0] - cx) * u[1] + (p[lad, 1] - cy) * u[0]
+    assert np.all(np.abs(tau) <= varying.ladder.width_m / 2 + 1e-4)
+    r_lad = np.array([varying.radius_at(max(-z, 0.0)) for z in p[lad, 2]])
+    assert np.all(rho >= r_lad - varying.ladder.depth_m - 1e-4)
+    if origin_z > 0:
+        # From above, rays outside the opening stop on the street.
+        assert (hits.surface == Surface.GROUND).any()
+
+
+# -- validation ----------------------------------------------------------------------------------
+
+
+def test_shaft_validation_names_the_field():
+    with pytest.raises(SettingsError) as e:
+        Shaft("s", (0.0, 0.0), 3.0, ((0.0, 0.25),))
+    assert e.value.field == "radius_profile[0].radius_m"
+    with pytest.raises(SettingsError) as e:
+        Shaft("s", (0.0, 0.0), -1.0, ((0.0, 0.3),))
+    assert e.value.field == "depth_m"
+    with pytest.raises(SettingsError) as e:
+        Ladder(bearing_rad=0.0, width_m=2.0)
+    assert e.value.field == "width_m"
+    with pytest.raises(SettingsError) as e:
+        Distractor("pothole", (0.0, 0.0), 0.5)
+    assert e.value.field == "kind"
+
+
+def test_world_rejects_overlaps():
+    a = Shaft("a", (3.0, 0.0), 3.0, ((0.0, 0.3),))
+    b = Shaft("b", (3.5, 0.0), 3.0, ((0.0, 0.3),))
+    with pytest.raises(SettingsError, match="0.2 m"):
+        World(shafts=(a, b))
+    with pytest.raises(SettingsError, match="overlaps"):
+        World(shafts=(a,), distractors=(Distractor("closed_cover", (3.2, 0.0), 0.6),))
+    # A shadow may fall over a shaft.
+    World(shafts=(a,), distractors=(Distractor("shadow", (3.2, 0.0), 1.0),))
+    with pytest.raises(SettingsError, match="duplicate"):
+        World(shafts=(a, Shaft("a", (8.0, 0.0), 3.0, ((0.0, 0.3),))))
