@@ -72,6 +72,8 @@ class AamedParams:
         Largest turn from one arc's end direction to the next arc's start direction.
     max_arcs : int
         Most arcs in one combination.
+    max_successors : int
+        Only the nearest adjacent arcs after each arc are followed.
     min_single_turn_rad : float
         A single arc is a candidate by itself when it turns at least this much.
     max_candidates : int
@@ -101,6 +103,7 @@ class AamedParams:
     tangent_tol_rad: float = 0.35
     max_join_turn_rad: float = 2.0
     max_arcs: int = 6
+    max_successors: int = 4
     min_single_turn_rad: float = math.pi / 2  # also the least total turn of a combination
     max_candidates: int = 3000
     fit_tol_px: float = 1.5
@@ -462,45 +465,39 @@ class _Detector:
                 seen.add(key)
                 out.append(tuple(group))
 
-        def grow(group: list[int], total: float, forward: bool) -> None:
-            if len(out) >= limit:
+        expanded: set[frozenset] = set()
+        succ = [lst[: p.max_successors] for lst in self.succ]
+
+        def grow(group: list[int], total: float) -> None:
+            # Posterior arc search: extend the combination at its end along the adjacency.
+            key = frozenset(group)
+            if key in expanded or len(out) >= limit:
                 return
+            expanded.add(key)
             if len(group) >= 2:
                 emit(group, total)
             if len(group) >= p.max_arcs:
                 return
-            end = group[-1] if forward else group[0]
-            nxt = self.succ[end] if forward else self.pred[end]
-            for c in nxt:
+            for c in succ[group[-1]]:
                 if c in group:
                     continue
                 t = total + turn[c]
                 if t > max_turn:
                     continue
-                # Bidirectional verification: the new arc against every arc already in the group.
-                if not all(compat(c, g) for g in group):
+                # Bidirectional verification: the new arc against every arc already in the group,
+                # both ways (each on the inner side of the other's chord and tangents).
+                if not all(compat(c, g) for g in group[:-1]):
                     continue
-                grow(group + [c] if forward else [c] + group, t, forward)
-                if len(out) >= limit:
-                    return
-            # Anterior search continues from the posterior search's result (paths through the root).
-            if forward and len(group) >= 1 and group[0] == root[0]:
-                for c in self.pred[group[0]]:
-                    if c in group:
-                        continue
-                    t = total + turn[c]
-                    if t > max_turn or not all(compat(c, g) for g in group):
-                        continue
-                    grow([c] + group, t, False)
+                grow(group + [c], t)
 
-        root = [0]
+        # Starting a posterior search at every arc also finds every anterior combination (the
+        # anterior search from an arc is the posterior search from the combination's first arc).
         for a in range(n):
             if len(out) >= limit:
                 break
             emit([a], turn[a])
-            if self.succ[a] or self.pred[a]:
-                root[0] = a
-                grow([a], turn[a], True)
+            if succ[a]:
+                grow([a], turn[a])
         return out
 
     # -- 4. fitting with the cumulative matrices ----------------------------------------------

@@ -41,6 +41,16 @@ class ManholeParams:
         Height of the ground in ``map``.
     focal_scale : float
         Focal length of the undistorted image relative to the raw one (for an undistorter built here).
+    frame_allowance_m : float
+        A manhole's frame (the bright ring around the opening) may be what is seen as the ellipse: its
+        outer diameter may exceed the opening's by up to this much.
+    max_interior_ratio : float or None
+        An open shaft looks dark: the median grey inside the ellipse (within 0.85 of its size) must be
+        at most this fraction of the median grey in the band just outside it (1.05–1.2 of its size,
+        the frame). Rejects closed covers, grates, round shadows and painted circles of a manhole's
+        size (in the simulator: shafts 0.34–0.52, shadows ≥ 0.53, covers ≥ 0.66). None disables it.
+    aamed, contour : AamedParams, ContourParams
+        The detectors' tunables.
     """
 
     diameter_m: tuple[float, float] = (0.6, 0.8)
@@ -48,6 +58,8 @@ class ManholeParams:
     min_circularity: float = 0.8
     plane_z_m: float = 0.0
     focal_scale: float = 0.7
+    frame_allowance_m: float = 0.17
+    max_interior_ratio: float | None = 0.5
     aamed: AamedParams = field(default_factory=AamedParams)
     contour: ContourParams = field(default_factory=ContourParams)
 
@@ -176,14 +188,37 @@ class ManholeResult:
         return len(self.manholes) > 0
 
 
+def interior_ratio(image: np.ndarray, e: Ellipse) -> float:
+    """Median grey inside ``e`` (radii 0–0.85, area-uniform) over the median grey of the band
+    1.05–1.2 around it; NaN when either region has too few pixels in the image."""
+    h, w = image.shape
+    rho_in = np.sqrt(np.linspace(0.0, 0.85**2, 8))[:, None]
+    rho_out = np.linspace(1.05, 1.2, 4)[:, None]
+    t = np.linspace(0, 2 * np.pi, 64, endpoint=False)[None, :]
+    c, s = math.cos(e.angle_rad), math.sin(e.angle_rad)
+    vals = []
+    for rho in (rho_in, rho_out):
+        x = rho * e.a_px * np.cos(t)
+        y = rho * e.b_px * np.sin(t)
+        u = np.rint(e.cx_px + c * x - s * y).astype(np.intp).ravel()
+        v = np.rint(e.cy_px + s * x + c * y).astype(np.intp).ravel()
+        ok = (u >= 0) & (u < w) & (v >= 0) & (v < h)
+        if ok.sum() < 0.5 * len(u):
+            return math.nan
+        vals.append(float(np.median(image[v[ok], u[ok]])))
+    return vals[0] / max(vals[1], 1.0)
+
+
 def filter_manholes(
     candidates: tuple[Ellipse, ...] | list[Ellipse],
     K: np.ndarray,
     T_map_optical: np.ndarray,
     *,
     params: ManholeParams = ManholeParams(),
+    image: np.ndarray | None = None,
 ) -> tuple[tuple[Manhole, ...], tuple[str, ...]]:
-    """Keep the ellipses that are manhole-sized circles on the ground; drop overlapping duplicates.
+    """Keep the ellipses that are manhole-sized circles on the ground (and, given the undistorted
+    ``image``, look open: dark inside); drop overlapping duplicates.
 
     Returns
     -------
@@ -193,7 +228,8 @@ def filter_manholes(
         One line per rejected candidate.
     """
     lo = params.diameter_m[0] - params.diameter_tol_m
-    hi = params.diameter_m[1] + params.diameter_tol_m
+    hi = params.diameter_m[1] + params.diameter_tol_m + params.frame_allowance_m
+    nominal_hi = params.diameter_m[1] + params.diameter_tol_m
     accepted: list[tuple[Ellipse, GroundCircle]] = []
     rejections: list[str] = []
     for e in candidates:
@@ -208,11 +244,18 @@ def filter_manholes(
             continue
         if not (lo <= d_minor and d_major <= hi):
             rejections.append(
-                f"{where}: diameter {g.diameter_m:.2f} m outside {params.diameter_m[0]:.2f}–{params.diameter_m[1]:.2f} m"
+                f"{where}: diameter {g.diameter_m:.2f} m outside {params.diameter_m[0]:.2f}–{params.diameter_m[1]:.2f} m "
+                f"(+{params.frame_allowance_m:.2f} m for a frame)"
             )
             continue
+        if image is not None and params.max_interior_ratio is not None:
+            ratio = interior_ratio(image, e)
+            if not (ratio <= params.max_interior_ratio):
+                rejections.append(f"{where}: not dark inside like an open shaft (interior/outside grey {ratio:.2f})")
+                continue
         accepted.append((e, g))
-    accepted.sort(key=lambda eg: -eg[0].score)
+    # Concentric rims (opening and frame) are one manhole: prefer the opening, then the best score.
+    accepted.sort(key=lambda eg: (eg[1].diameter_m > nominal_hi, -eg[0].score))
     kept: list[tuple[Ellipse, GroundCircle]] = []
     for e, g in accepted:
         clash = None
@@ -308,7 +351,7 @@ def detect_manholes(
     timings = {"undistort": (t1 - t0) * 1e3, "detect": (t2 - t1) * 1e3}
     if not found:
         return ManholeResult((), (), K, f"no ellipse: {found.reason}", (), timings, img)
-    manholes, rejections = filter_manholes(found.ellipses, K, T, params=params)
+    manholes, rejections = filter_manholes(found.ellipses, K, T, params=params, image=img)
     timings["filter"] = (time.perf_counter() - t2) * 1e3
     reason = ""
     if not manholes:

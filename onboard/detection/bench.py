@@ -1,0 +1,421 @@
+"""``sewerdrone bench detect``: speed and accuracy of the contour baseline and AAMED.
+
+Frames come from the simulator's tracking renderer (``sim.cameras.TrackingRenderer`` over
+``sim.scenario.random_scenario`` worlds) when it is installed, else from this package's own forward
+model (:mod:`onboard.detection.synth`). Start positions cover 1–6 m behind a shaft and ±3 m aside at
+2 m altitude. Per frame: the time of each detector on the undistorted image (one thread), and the
+manholes it yields after the metric filter, matched to the true shaft openings with the ellipse
+literature's protocol (overlap ratio > 0.8; duplicates are false positives). Goal error: the map
+distance of the true-centre estimate and of the thesis's ellipse-centre back-projection from the true
+centre. ``--goal-accuracy`` adds the tracked goal over a grid of start positions; ``--photos DIR`` runs
+AAMED on photographs and writes overlays (not scored).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+log = logging.getLogger(__name__)
+
+
+def configure(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--frames", type=int, default=200, help="number of frames (default 200)")
+    parser.add_argument("--seed", type=int, default=0, help="random seed")
+    parser.add_argument("--synthetic", action="store_true", help="use the package's own forward model, not the simulator")
+    parser.add_argument("--goal-accuracy", action="store_true", help="also measure the tracked goal's error over a grid of start positions")
+    parser.add_argument("--photos", metavar="DIR", default=None, help="run AAMED on the photographs in DIR and write overlays")
+    parser.add_argument("--out", metavar="DIR", default="bench-detect-out", help="where --photos writes its overlays")
+    parser.add_argument("--no-memory", action="store_true", help="skip the memory probe (a child process)")
+
+
+def _progress(msg: str) -> None:
+    print(msg, file=sys.stderr, flush=True)
+
+
+# ---------------------------------------------------------------------------------------------
+# Scenes
+# ---------------------------------------------------------------------------------------------
+
+
+class _Source:
+    """Frames with truth: each shaft's opening and frame-ring ellipses in the undistorted image."""
+
+    def __init__(self, synthetic: bool, seed: int) -> None:
+        import numpy as np
+
+        from onboard.detection.undistort import Undistorter
+
+        self.rng = np.random.default_rng(seed)
+        self.seed = seed
+        self.use_sim = False
+        if not synthetic:
+            try:
+                from sim.cameras import TrackingRenderer, tracking_camera_info  # noqa: F401
+                from sim.scenario import random_scenario  # noqa: F401
+
+                self.use_sim = True
+            except ImportError as exc:
+                _progress(f"simulator renderer not available ({exc}); using the synthetic forward model")
+        if self.use_sim:
+            from sim.cameras import tracking_camera_info
+
+            self.camera_info = tracking_camera_info()
+        else:
+            from onboard.detection.synth import FisheyeRenderer, tracking_camera_info
+
+            self.camera_info = tracking_camera_info()
+            self._renderer = FisheyeRenderer(self.camera_info)
+        self.undistorter = Undistorter(self.camera_info)
+        self._world_index = -1
+        self._world: Any = None
+        self._sim_renderer: Any = None
+
+    @property
+    def name(self) -> str:
+        return "sim" if self.use_sim else "synthetic"
+
+    def world(self, index: int) -> None:
+        if index == self._world_index:
+            return
+        self._world_index = index
+        if self.use_sim:
+            from sim.cameras import TrackingRenderer
+            from sim.scenario import random_scenario
+
+            self._world = random_scenario(self.seed * 1000 + index)
+            self._sim_renderer = TrackingRenderer(self._world, self.camera_info, seed=index)
+        else:
+            from onboard.detection.synth import GroundDisc, GroundRect, GroundScene
+
+            rng = self.rng
+            discs = [GroundDisc((0.0, 0.0), float(rng.uniform(0.6, 0.8)), float(rng.uniform(30, 70)), ring_m=0.08, ring_intensity=190.0)]
+            discs += [GroundDisc((float(rng.uniform(1, 3)), float(rng.uniform(-3, 3))), float(d), float(rng.uniform(60, 120))) for d in (0.3, 1.5)]
+            rects = [GroundRect((float(rng.uniform(1, 3)), float(rng.uniform(-3, 3))), (0.5, 0.3), float(rng.uniform(0, 3)))]
+            self._world = GroundScene(tuple(discs), tuple(rects), seed=index)
+
+    def shafts(self) -> list[tuple[tuple[float, float], float, float]]:
+        """(centre_xy_m, opening diameter, frame outer diameter) of every shaft in the world."""
+        if self.use_sim:
+            return [(tuple(s.center_xy_m), 2 * s.opening_radius_m, 2 * (s.opening_radius_m + s.rim_width_m)) for s in self._world.shafts]
+        d = self._world.discs[0]
+        return [(d.center_xy_m, d.diameter_m, d.diameter_m + 2 * d.ring_m)]
+
+    def render(self, T_map_optical):
+        if self.use_sim:
+            return self._sim_renderer.render(T_map_optical)
+        return self._renderer.render(self._world, T_map_optical, rng=self.rng)
+
+    def pose(self, shaft_xy, dx: float, dy: float, yaw: float):
+        import numpy as np
+
+        from onboard.detection.synth import pose_T_map_optical
+
+        c, s = math.cos(yaw), math.sin(yaw)
+        pos = np.array([shaft_xy[0] - (c * dx - s * dy), shaft_xy[1] - (s * dx + c * dy), 2.0])
+        return pose_T_map_optical(self.camera_info, pos, yaw), pos
+
+    def truth(self, T) -> list[dict]:
+        """Visible shafts: their ellipses (opening, frame) and centres, for this pose."""
+        from onboard.detection.synth import disc_truth
+
+        K = self.undistorter.K_undistorted
+        w, h = self.camera_info.width, self.camera_info.height
+        out = []
+        for center, d_open, d_frame in self.shafts():
+            try:
+                e_open, c_px = disc_truth(center, d_open, K, T)
+                e_frame, _ = disc_truth(center, d_frame, K, T)
+            except ValueError:
+                continue
+            if e_open.cx_px - e_open.a_px < 2 or e_open.cx_px + e_open.a_px > w - 2:
+                continue
+            if e_open.cy_px - e_open.a_px < 2 or e_open.cy_px + e_open.a_px > h - 2:
+                continue
+            if e_open.b_px < 4.0:
+                continue  # below any detector's size limit
+            out.append({"center": center, "ellipses": (e_open, e_frame), "center_px": c_px})
+        return out
+
+
+def overlap_ratio(e1, e2, n: int = 160) -> float:
+    """area(E1 ∩ E2) / area(E1 ∪ E2), by sampling the union's bounding box on an n×n grid."""
+    import numpy as np
+
+    x0 = min(e1.cx_px - e1.a_px, e2.cx_px - e2.a_px)
+    x1 = max(e1.cx_px + e1.a_px, e2.cx_px + e2.a_px)
+    y0 = min(e1.cy_px - e1.a_px, e2.cy_px - e2.a_px)
+    y1 = max(e1.cy_px + e1.a_px, e2.cy_px + e2.a_px)
+    xs, ys = np.meshgrid(np.linspace(x0, x1, n), np.linspace(y0, y1, n))
+
+    def inside(e):
+        c, s = math.cos(e.angle_rad), math.sin(e.angle_rad)
+        dx, dy = xs - e.cx_px, ys - e.cy_px
+        u, v = c * dx + s * dy, -s * dx + c * dy
+        return (u / e.a_px) ** 2 + (v / e.b_px) ** 2 <= 1.0
+
+    a, b = inside(e1), inside(e2)
+    union = np.count_nonzero(a | b)
+    return float(np.count_nonzero(a & b) / union) if union else 0.0
+
+
+def _match(manholes, truth: list[dict]) -> tuple[int, int, list[tuple[Any, dict]]]:
+    """(true positives, false positives, matched pairs) with the overlap > 0.8 protocol."""
+    used: set[int] = set()
+    tp = fp = 0
+    pairs = []
+    for m in manholes:
+        hit = None
+        for i, t in enumerate(truth):
+            if i in used:
+                continue
+            if any(overlap_ratio(m.ellipse, e) > 0.8 for e in t["ellipses"]):
+                hit = i
+                break
+        if hit is None:
+            fp += 1
+        else:
+            used.add(hit)
+            tp += 1
+            pairs.append((m, truth[hit]))
+    return tp, fp, pairs
+
+
+def _pct(values, q: float) -> float:
+    import numpy as np
+
+    return float(np.percentile(values, q)) if len(values) else math.nan
+
+
+# ---------------------------------------------------------------------------------------------
+# The benchmark
+# ---------------------------------------------------------------------------------------------
+
+
+def _bench_frames(src: _Source, n_frames: int) -> tuple[dict, list]:
+    import numpy as np
+
+    from onboard.detection.aamed import detect_ellipses
+    from onboard.detection.contour import detect_ellipses_contour
+    from onboard.detection.manhole import ManholeParams, filter_manholes
+    from onboard.geometry import back_project
+
+    params = ManholeParams()
+    K = src.undistorter.K_undistorted
+    times = {"aamed": [], "contour": []}
+    counts = {a: {"tp": 0, "fp": 0, "gt": 0} for a in times}
+    err_true: list[float] = []
+    err_ell: list[float] = []
+    undist_ms: list[float] = []
+    kept_frames = []
+    rng = src.rng
+    frames_per_world = 10
+    for i in range(n_frames):
+        src.world(i // frames_per_world)
+        shafts = src.shafts()
+        if not shafts:
+            continue
+        center = shafts[int(rng.integers(len(shafts)))][0]
+        T, _ = src.pose(center, float(rng.uniform(1.0, 6.0)), float(rng.uniform(-3.0, 3.0)), float(rng.uniform(-0.3, 0.3)))
+        raw = src.render(T)
+        t0 = time.perf_counter()
+        img = src.undistorter.apply(raw)
+        undist_ms.append((time.perf_counter() - t0) * 1e3)
+        truth = src.truth(T)
+        if len(kept_frames) < 400:
+            kept_frames.append(img)
+        for algo in times:
+            t0 = time.perf_counter()
+            res = detect_ellipses(img, params.aamed) if algo == "aamed" else detect_ellipses_contour(img, params=params.contour)
+            times[algo].append((time.perf_counter() - t0) * 1e3)
+            manholes, _ = filter_manholes(res.ellipses, K, T, params=params, image=img)
+            tp, fp, pairs = _match(manholes, truth)
+            counts[algo]["tp"] += tp
+            counts[algo]["fp"] += fp
+            counts[algo]["gt"] += len(truth)
+            if algo == "aamed":
+                for m, t in pairs:
+                    cx, cy = t["center"]
+                    err_true.append(1e3 * math.hypot(m.center_map_m[0] - cx, m.center_map_m[1] - cy))
+                    hit = back_project((m.ellipse.cx_px, m.ellipse.cy_px), K, T, 0.0)
+                    if hit:
+                        err_ell.append(1e3 * math.hypot(hit.point_map_m[0] - cx, hit.point_map_m[1] - cy))
+        if (i + 1) % 20 == 0:
+            _progress(f"  {i + 1}/{n_frames} frames: AAMED median {np.median(times['aamed']):.2f} ms, contour {np.median(times['contour']):.2f} ms")
+    out: dict[str, Any] = {"frames": len(times["aamed"]), "source": src.name, "undistort_ms_p50": _pct(undist_ms, 50)}
+    for algo, ts in times.items():
+        p50 = _pct(ts, 50)
+        out[f"{algo}_ms_p50"] = p50
+        out[f"{algo}_ms_median"] = p50
+        out[f"{algo}_ms_p95"] = _pct(ts, 95)
+        out[f"{algo}_fps"] = 1e3 / p50 if p50 > 0 else math.nan
+        c = counts[algo]
+        prec = c["tp"] / (c["tp"] + c["fp"]) if c["tp"] + c["fp"] else 0.0
+        rec = c["tp"] / c["gt"] if c["gt"] else 0.0
+        f1 = 2 * prec * rec / (prec + rec) if prec + rec else 0.0
+        prefix = "" if algo == "aamed" else "contour_"
+        out[f"{prefix}precision"] = prec
+        out[f"{prefix}recall"] = rec
+        out[f"{prefix}f1"] = f1
+        out[f"{algo}_true_positives"] = c["tp"]
+        out[f"{algo}_false_positives"] = c["fp"]
+        out[f"{algo}_ground_truth"] = c["gt"]
+    out["center_error_mm_true"] = _pct(err_true, 50)
+    out["center_error_mm_true_p95"] = _pct(err_true, 95)
+    out["center_error_mm_ellipse"] = _pct(err_ell, 50)
+    out["center_error_mm_ellipse_p95"] = _pct(err_ell, 95)
+    return out, kept_frames
+
+
+def _goal_accuracy(src: _Source, frames_per_start: int = 5) -> dict:
+    import numpy as np
+
+    from onboard.detection.manhole import detect_manholes
+    from onboard.detection.tracking import ManholeTracker
+
+    errors: list[float] = []
+    errors_inner: list[float] = []
+    starts = found = 0
+    for wi in range(3):
+        src.world(10_000 + wi)
+        for center, _, _ in src.shafts()[:1]:
+            for dx in (1.0, 2.0, 3.0, 4.0, 5.0, 6.0):
+                for dy in (-3.0, -1.5, 0.0, 1.5, 3.0):
+                    starts += 1
+                    tracker = ManholeTracker()
+                    T, _ = src.pose(center, dx, dy, 0.0)
+                    for k in range(frames_per_start):
+                        res = detect_manholes(src.render(T), src.camera_info, T, undistorter=src.undistorter)
+                        tracker.update(res.manholes, k)
+                    tracks = [t for t in tracker.tracks(confirmed_only=True)]
+                    near = [t for t in tracks if math.hypot(t.center_map_m[0] - center[0], t.center_map_m[1] - center[1]) < 0.3]
+                    if not near:
+                        continue
+                    found += 1
+                    t = near[0]
+                    e = math.hypot(t.center_map_m[0] - center[0], t.center_map_m[1] - center[1])
+                    errors.append(e)
+                    if dx <= 4.0 and abs(dy) <= 1.5:
+                        errors_inner.append(e)
+        _progress(f"  goal accuracy: world {wi + 1}/3, {found}/{starts} starts with a confirmed goal")
+    return {
+        "goal_error_p95_m": _pct(errors, 95),
+        "goal_error_p50_m": _pct(errors, 50),
+        "goal_error_max_m": float(np.max(errors)) if errors else math.nan,
+        "goal_error_p95_m_x1_4_y1_5": _pct(errors_inner, 95),
+        "goal_found_fraction": found / starts if starts else 0.0,
+        "goal_starts": starts,
+    }
+
+
+def _memory_probe(path: str, queue: Any) -> None:
+    """Child process: peak RSS growth while AAMED runs over the frames in ``path``."""
+    import resource
+
+    import numpy as np
+
+    from onboard.detection import aamed
+
+    frames = np.load(path)
+    import cv2
+
+    cv2.setNumThreads(1)
+    aamed.detect_ellipses(frames[0])  # imports scipy and warms up
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    for f in frames:
+        aamed.detect_ellipses(f)
+    after = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    queue.put({"detector_peak_rss_growth_mb": after - before, "probe_peak_rss_mb": after, "probe_frames_mb": frames.nbytes / 2**20})
+
+
+def _memory(frames: list) -> dict:
+    import multiprocessing as mp
+    import tempfile
+
+    import numpy as np
+
+    with tempfile.TemporaryDirectory() as d:
+        path = str(Path(d) / "frames.npy")
+        np.save(path, np.array(frames[:100]))
+        ctx = mp.get_context("spawn")
+        q = ctx.Queue()
+        p = ctx.Process(target=_memory_probe, args=(path, q))
+        p.start()
+        try:
+            out = q.get(timeout=300)
+        finally:
+            p.join(timeout=10)
+    return out
+
+
+def _photos(directory: str, out_dir: str) -> dict:
+    import cv2
+    import numpy as np
+
+    from onboard.detection.aamed import detect_ellipses
+
+    paths = sorted(p for p in Path(directory).iterdir() if p.suffix.lower() in (".jpg", ".jpeg", ".png", ".bmp"))
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    per = {}
+    for p in paths:
+        gray = cv2.imread(str(p), cv2.IMREAD_GRAYSCALE)
+        if gray is None:
+            _progress(f"  {p.name}: not an image, skipped")
+            continue
+        res = detect_ellipses(gray)
+        ts = []
+        for _ in range(20):
+            t0 = time.perf_counter()
+            detect_ellipses(gray)
+            ts.append((time.perf_counter() - t0) * 1e3)
+        vis = cv2.cvtColor(gray, cv2.COLOR_GRAY2BGR)
+        for e in res.ellipses:
+            cv2.ellipse(vis, ((e.cx_px, e.cy_px), (2 * e.a_px, 2 * e.b_px), math.degrees(e.angle_rad)), (0, 0, 255), 2, cv2.LINE_AA)
+        cv2.imwrite(str(out / f"{p.stem}_aamed.png"), vis)
+        per[p.name] = {"ms_median": float(np.median(ts)), "ellipses": len(res.ellipses), "size": f"{gray.shape[1]}x{gray.shape[0]}"}
+        _progress(f"  {p.name} ({gray.shape[1]}×{gray.shape[0]}): {len(res.ellipses)} ellipses, {np.median(ts):.2f} ms median")
+    return {"photos": per, "photos_ms_median": float(np.median([v["ms_median"] for v in per.values()])) if per else math.nan, "photos_overlays": str(out)}
+
+
+def run(args: argparse.Namespace) -> int:
+    import resource
+
+    import cv2
+
+    cv2.setNumThreads(1)  # one thread, as the target is stated
+    if args.frames < 1:
+        print("--frames must be ≥ 1", file=sys.stderr)
+        return 2
+    if args.photos is not None and not Path(args.photos).is_dir():
+        print(f"--photos: {args.photos} is not a directory", file=sys.stderr)
+        return 2
+    _progress(f"detection benchmark: {args.frames} frames")
+    src = _Source(args.synthetic, args.seed)
+    _progress(f"  frames from the {src.name} renderer")
+    out, frames = _bench_frames(src, args.frames)
+    if not args.no_memory and frames:
+        _progress("  memory probe (child process)")
+        out.update(_memory(frames))
+    if args.goal_accuracy:
+        out.update(_goal_accuracy(src))
+    if args.photos is not None:
+        out.update(_photos(args.photos, args.out))
+    out["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    if args.json:
+        print(json.dumps(out, default=float))
+    else:
+        for k, v in out.items():
+            if isinstance(v, float):
+                print(f"{k:32s} {v:10.3f}")
+            elif not isinstance(v, dict):
+                print(f"{k:32s} {v}")
+            else:
+                print(f"{k:32s} {json.dumps(v)}")
+    return 0
