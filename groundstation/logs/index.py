@@ -166,36 +166,37 @@ class LogIndex:
         with self._lock:
             if self.finished:
                 return 0
-            size = os.fstat(self._file.fileno()).st_size
-            f = self._file
+            fd = self._file.fileno()
+            size = os.fstat(fd).st_size
             pos = self._pos
+            # pread of exact sizes: buffered reads would fetch 8 KiB at every record and re-read the
+            # frames that the index skips.
             while True:
                 if pos + _REC.size > size:
                     break
-                f.seek(pos)
-                op, length = _REC.unpack(f.read(_REC.size))
+                op, length = _REC.unpack(os.pread(fd, _REC.size, pos))
                 if length > _MAX_RECORD:
                     log.warning("%s: implausible record length %d at %d; stopping there", self.path, length, pos)
                     self.finished = True
                     break
-                end = pos + _REC.size + length
+                body = pos + _REC.size
+                end = body + length
                 if end > size:
                     break  # incomplete record: the writer is still at it (or was cut here)
                 if op == OP_CHUNK:
-                    head = f.read(min(length, 28 + 4 + 64))
+                    head = os.pread(fd, min(length, 28 + 4 + 64), body)
                     start_ns, end_ns, usize, _crc = struct.unpack_from("<QQQI", head, 0)
                     comp, off = _read_str(head, 28)
                     (rlen,) = _U64.unpack_from(head, off)
-                    data_off = pos + _REC.size + off + 8
-                    self._chunks.append(_Chunk(data_off, rlen, comp, usize, start_ns, end_ns))
+                    self._chunks.append(_Chunk(body + off + 8, rlen, comp, usize, start_ns, end_ns))
                 elif op == OP_MESSAGE_INDEX:
-                    self._message_index(f.read(length))
+                    self._message_index(os.pread(fd, length, body))
                 elif op == OP_MESSAGE:
-                    content = f.read(min(length, _MSG_HEAD.size))
+                    content = os.pread(fd, min(length, _MSG_HEAD.size), body)
                     cid, _seq, t, _pub = _MSG_HEAD.unpack_from(content, 0)
                     self._add_entries(cid, np.array([t], np.int64), np.array([-1], np.int64), np.array([pos], np.int64))
                 elif op in (OP_SCHEMA, OP_CHANNEL):
-                    self._definition(op, f.read(length))
+                    self._definition(op, os.pread(fd, length, body))
                 elif op in (OP_DATA_END, OP_FOOTER):
                     self.finished = True
                     pos = end
@@ -339,8 +340,7 @@ class LogIndex:
             self._cache.move_to_end(k)
             return data
         ch = self._chunks[k]
-        self._file.seek(ch.data_offset)
-        data = _decompress(ch.compression, self._file.read(ch.data_len), ch.uncompressed_size)
+        data = _decompress(ch.compression, os.pread(self._file.fileno(), ch.data_len, ch.data_offset), ch.uncompressed_size)
         self._cache[k] = data
         if len(self._cache) > self._cache_size:
             self._cache.popitem(last=False)
@@ -352,9 +352,9 @@ class LogIndex:
             k = int(self._chunk_of[i])
             off = int(self._offset_of[i])
             if k < 0:
-                self._file.seek(off)
-                op, length = _REC.unpack(self._file.read(_REC.size))
-                content = self._file.read(length)
+                fd = self._file.fileno()
+                op, length = _REC.unpack(os.pread(fd, _REC.size, off))
+                content = os.pread(fd, length, off + _REC.size)
                 base = 0
             else:
                 content = self._chunk_data(k)

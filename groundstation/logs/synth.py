@@ -168,6 +168,11 @@ def synthetic_mission(p: SynthParams = SynthParams()) -> Iterator[tuple[str, m.M
     dh, dw = p.depth_hw
     yy, xx = np.mgrid[0:dh, 0:dw]
     phase = float(rng.uniform(0, 6.28))
+    r_px = np.hypot(xx - dw / 2, yy - dh / 2)
+    depth_pool = [  # a few noisy depth frames, reused: synthesising noise per frame dominates long logs
+        np.where(r_px < dw * 0.3, 3.9, 2.0 + 0.3 * np.sin(xx / 9.0) + 0.002 * rng.standard_normal((dh, dw))).astype(np.float32)
+        for _ in range(8)
+    ]
     ty, tx = np.mgrid[0:h, 0:w]
     manhole_mask = (tx - w * 0.5) ** 2 / (0.2 * w) ** 2 + (ty - h * 0.6) ** 2 / (0.12 * w) ** 2 <= 1
     while True:
@@ -208,9 +213,7 @@ def synthetic_mission(p: SynthParams = SynthParams()) -> Iterator[tuple[str, m.M
                     m.Header(t, "tracking_optical", seq[name]), "contour", (ell,), (mh,), (), 4.0 + rng.uniform(0, 2), sel
                 ), t + 5_000_000
         elif name == "tof":
-            base = 2.0 + 0.3 * np.sin(xx / 9.0) + 0.002 * rng.standard_normal((dh, dw))
-            r = np.hypot(xx - dw / 2, yy - dh / 2)
-            depth = np.where(r < dw * 0.3, 3.9, base).astype(np.float32)
+            depth = depth_pool[seq[name] % len(depth_pool)]
             yield m.key(d, Keys.TOF_DEPTH), m.image_from_array(depth, stamp_ns=t, camera="tof", frame_id="tof_optical", seq=seq[name]), t
             if state == S.DESCEND:
                 mx, my = p.manhole_xy_m

@@ -84,6 +84,7 @@ class LogWriter:
             raise RuntimeError("this mcap version has no chunk finalizer; LogWriter needs mcap 1.x")
         self._writer.start(profile=S.PROFILE, library="sewerdrone-recorder")
         self._schemas: dict[str, int] = {}
+        self._large_bytes = max(int(chunk_size) // 4, 1024)
         self._channels: dict[tuple[str, str], int] = {}
         self._closed = False
         if metadata:
@@ -99,10 +100,12 @@ class LogWriter:
             self._schemas[name] = sid
         return sid
 
-    def _channel_id(self, topic: str, encoding: str, schema: str, schema_data: bytes | None, meta: dict[str, str]) -> int:
+    def _channel_id(self, topic: str, encoding: str, schema: str, schema_data: Any, meta: dict[str, str]) -> int:
+        """``schema_data``: a callable giving the schema bytes (only called for a new channel), or
+        None for a channel without schema."""
         cid = self._channels.get((topic, encoding))
         if cid is None:
-            sid = self._schema_id(schema, schema_data) if schema_data is not None else 0
+            sid = self._schema_id(schema, schema_data()) if schema_data is not None else 0
             cid = self._writer.register_channel(topic=topic, message_encoding=encoding, schema_id=sid, metadata=meta)
             self._channels[(topic, encoding)] = cid
         return cid
@@ -133,13 +136,13 @@ class LogWriter:
                 key,
                 S.SEWERDRONE_ENCODING,
                 S.schema_name(tname),
-                json.dumps(S.json_schema_for(type(msg)), sort_keys=True).encode(),
+                lambda: json.dumps(S.json_schema_for(type(msg)), sort_keys=True).encode(),
                 {"type": tname, "schema_version": str(m.SCHEMA_VERSION)},
             )
         else:
             t_ns = int(receive_ns)
             cid = self._channel_id(key, S.SEWERDRONE_ENCODING, "", None, {"type": "", "undecodable": "true"})
-        self._writer.add_message(channel_id=cid, log_time=t_ns, data=payload, publish_time=int(receive_ns))
+        self._add(cid, t_ns, payload, receive_ns)
         st = self.stats
         st.messages += 1
         st.bytes += len(payload)
@@ -155,11 +158,21 @@ class LogWriter:
                 extras = []
             for fx in extras:
                 fcid = self._channel_id(
-                    fx.topic, "json", fx.schema, json.dumps(S.FOXGLOVE_SCHEMAS[fx.schema]).encode(), {"source": key}
+                    fx.topic, "json", fx.schema, lambda: json.dumps(S.FOXGLOVE_SCHEMAS[fx.schema]).encode(), {"source": key}
                 )
-                self._writer.add_message(channel_id=fcid, log_time=t_ns, data=fx.encode(), publish_time=int(receive_ns))
+                self._add(fcid, t_ns, fx.encode(), receive_ns)
                 st.foxglove_messages += 1
         return t_ns
+
+    def _add(self, cid: int, t_ns: int, data: bytes, receive_ns: int) -> None:
+        # Large messages (frames) get chunks of their own, so the small ones (state, events) share
+        # small chunks: seeking and building the timeline then never decompress a frame to read them.
+        large = len(data) >= self._large_bytes
+        if large:
+            self._finalize_chunk()
+        self._writer.add_message(channel_id=cid, log_time=t_ns, data=data, publish_time=int(receive_ns))
+        if large:
+            self._finalize_chunk()
 
     def write_message(self, key: str, msg: Any, *, receive_ns: int | None = None) -> int:
         """Encode and write a message (for operator actions and replies the app logs itself)."""
