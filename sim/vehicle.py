@@ -212,6 +212,7 @@ class Quadrotor:
         self._bias = np.zeros(3)
         self._yaw_bias = 0.0
         self._vel_noise = np.zeros(3)
+        self._cache: dict[str, object] = {}
 
     # ----------------------------------------------------------------------------------- commands
 
@@ -222,6 +223,7 @@ class Quadrotor:
     def set_armed(self, armed: bool) -> None:
         """Spin the motors up (armed) or cut them (disarmed: no thrust, the vehicle falls)."""
         armed = bool(armed)
+        self._cache.clear()
         if armed and not self._armed:
             self._vel_int[:] = 0.0
             self._hold_pos = self._estimated_position()
@@ -288,6 +290,7 @@ class Quadrotor:
             self._ground_z_m = float(ground_z_m)
         n = max(1, int(math.ceil(dt_s / self.params.max_substep_s - 1e-9)))
         h = dt_s / n
+        self._cache.clear()
         for _ in range(n):
             self._substep(h, bool(in_shaft), bool(featureless))
 
@@ -406,18 +409,26 @@ class Quadrotor:
 
     def _orientation_matrix(self) -> np.ndarray:
         """Body FLU → map: z along the thrust direction, x towards the heading."""
+        R = self._cache.get("R")
+        if R is None:
+            R = self._cache["R"] = self._orientation_matrix_uncached()
+        return R  # type: ignore[return-value]
+
+    def _orientation_matrix_uncached(self) -> np.ndarray:
         if self._on_ground or not self._armed:
             return rot_z(self._yaw)
         f = self._a_ctrl + np.array([0.0, 0.0, GRAVITY_M_S2])
         n = float(np.linalg.norm(f))
         if n < 1e-6 or f[2] <= 0:
             return rot_z(self._yaw)
-        zb = f / n
-        xc = np.array([math.cos(self._yaw), math.sin(self._yaw), 0.0])
-        yb = np.cross(zb, xc)
-        yb /= np.linalg.norm(yb)
-        xb = np.cross(yb, zb)
-        return np.column_stack([xb, yb, zb])
+        zx, zy, zz = (float(c) / n for c in f)
+        cx, cy = math.cos(self._yaw), math.sin(self._yaw)
+        # y_b = z_b × x_c (x_c = heading in the horizontal plane), x_b = y_b × z_b
+        yx, yy, yz = -zz * cy, zz * cx, zx * cy - zy * cx
+        ny = math.sqrt(yx * yx + yy * yy + yz * yz)
+        yx, yy, yz = yx / ny, yy / ny, yz / ny
+        xx, xy, xz = yy * zz - yz * zy, yz * zx - yx * zz, yx * zy - yy * zx
+        return np.array([[xx, yx, zx], [xy, yy, zy], [xz, yz, zz]])
 
     @property
     def time_s(self) -> float:
@@ -448,8 +459,11 @@ class Quadrotor:
     @property
     def true_state(self) -> TrueState:
         """Ground truth (``map`` ENU, body FLU)."""
+        cached = self._cache.get("true")
+        if cached is not None:
+            return cached  # type: ignore[return-value]
         R = self._orientation_matrix()
-        return TrueState(
+        out = TrueState(
             time_s=self._t,
             position_m=_tup(self._p),
             velocity_m_s=_tup(self._v),
@@ -464,11 +478,16 @@ class Quadrotor:
             battery_current_a=self.battery_current_a(),
             battery_consumed_mah=self._consumed_mah,
         )
+        self._cache["true"] = out
+        return out
 
     def reported_state(self) -> ReportedState:
         """The estimator's view: true position + VO bias, heading + yaw bias (``map`` ENU)."""
+        cached = self._cache.get("reported")
+        if cached is not None:
+            return cached  # type: ignore[return-value]
         R = rot_z(self._yaw_bias) @ self._orientation_matrix()
-        return ReportedState(
+        out = ReportedState(
             position_m=_tup(self._estimated_position()),
             velocity_m_s=_tup(self._v + self._vel_noise),
             orientation_wxyz=_tup(matrix_to_quat_wxyz(R)),
@@ -476,12 +495,15 @@ class Quadrotor:
             bias_m=_tup(self._bias),
             yaw_bias_rad=float(self._yaw_bias),
         )
+        self._cache["reported"] = out
+        return out
 
     def place(self, position_m, *, velocity_m_s=(0.0, 0.0, 0.0)) -> None:
         """Move the true body (tests, scenario start); the estimate keeps its bias."""
         p = np.asarray(position_m, dtype=float).reshape(3)
         if not np.all(np.isfinite(p)):
             raise ValueError(f"position_m must be finite, got {p.tolist()}")
+        self._cache.clear()
         self._p = p.copy()
         self._v = np.asarray(velocity_m_s, dtype=float).reshape(3).copy()
         self._on_ground = self._p[2] <= self._ground_z_m + self._half_h + 1e-9 and not np.any(self._v)
@@ -492,6 +514,7 @@ class Quadrotor:
         xy = np.asarray(xy_m, dtype=float).reshape(-1)
         if xy.shape != (2,) or not np.all(np.isfinite(xy)):
             raise ValueError(f"xy_m must be 2 finite numbers, got {xy_m!r}")
+        self._cache.clear()
         self._p[:2] = xy
         self._v[:2] = 0.0
         self._vel_int[:2] = 0.0
@@ -499,6 +522,7 @@ class Quadrotor:
     def push(self, delta_velocity_m_s) -> None:
         """Add an impulse to the true velocity (a gust, a test pushing the vehicle)."""
         dv = np.asarray(delta_velocity_m_s, dtype=float).reshape(3)
+        self._cache.clear()
         self._v = self._v + dv
         if np.any(dv):
             self._on_ground = False

@@ -247,3 +247,31 @@ def test_with_the_real_world_and_cameras_a_push_into_the_shaft_wall_is_a_collisi
         assert depth
     finally:
         r.close()
+
+
+def test_cli_prints_where_it_sends_mavlink_and_stops_cleanly_on_sigterm():
+    import os
+    import signal
+    import subprocess
+    import sys
+
+    tcp = socket.socket()
+    tcp.bind(("127.0.0.1", 0))
+    zport = tcp.getsockname()[1]
+    tcp.close()
+    url = f"udpout:127.0.0.1:{free_udp_port()}"
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    cmd = [sys.executable, "-m", "sewerdrone.cli", "sim", "--mavlink", url, "--drone-id", "clitest",
+           "--zenoh-listen", f"tcp/127.0.0.1:{zport}", "--zenoh-connect", f"tcp/127.0.0.1:{zport}"]
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    try:
+        line = proc.stdout.readline()
+        assert url in line, line
+        proc.send_signal(signal.SIGTERM)
+        out, err = proc.communicate(timeout=20)
+        assert proc.returncode == 0, err[-2000:]
+        assert "simulated" in err
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()

@@ -1,0 +1,215 @@
+"""``sewerdrone bench sim``: the simulator's real-time factor in headless fast mode.
+
+Both cameras render at their default rates (tracking 30 Hz, ToF 15 Hz) while a minimal MAVLink
+client in this process flies the sim vehicle through its autopilot as the onboard bridge would
+(setpoints streaming at 20 Hz, OFFBOARD, arm, take off to 2 m, then a square pattern), everything on
+the simulated clock. The real-time factor is simulated seconds per wall second, measured over
+windows of ``--window`` simulated seconds; the median over the windows is reported, with the mean
+time of each part (vehicle, autopilot, rendering, publishing). Progress goes to stderr; ``--json``
+prints one JSON object on stdout.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import os
+import socket
+import statistics
+import sys
+import time
+from typing import Any
+
+log = logging.getLogger(__name__)
+
+
+def configure(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--duration", type=float, default=60.0, metavar="S", help="simulated seconds (default: %(default)s)")
+    parser.add_argument("--window", type=float, default=5.0, metavar="S", help="window of the real-time factor (default: %(default)s)")
+    parser.add_argument("--seed", type=int, default=None, metavar="N", help="a random scene (default: the demo scene)")
+    parser.add_argument("--tof-rate", type=float, default=15.0, metavar="HZ", help="ToF rate (default: %(default)s)")
+    parser.add_argument("--cores", type=int, default=1, metavar="N",
+                        help="pin to N CPU cores and use N OpenCV threads (0 = no pinning; default: %(default)s)")
+    parser.add_argument("--no-client", action="store_true", help="no MAVLink client: the vehicle only idles on the ground")
+
+
+class OffboardClient:
+    """A minimal bridge-like MAVLink client driven by the simulated clock (for the benchmark).
+
+    Streams position setpoints at 20 Hz from the first heartbeat, asks for OFFBOARD after 1.5 s of
+    streaming, arms, climbs to 2 m and flies a 2 m square at 2 m altitude.
+    """
+
+    SQUARE_ENU = ((0.0, 0.0), (2.0, 0.0), (2.0, 2.0), (0.0, 2.0))
+
+    def __init__(self, url: str) -> None:
+        from sim.autopilot import mavlink_module
+
+        mavutil = mavlink_module()
+        self.ml = mavutil.mavlink
+        self.conn = mavutil.mavlink_connection(url, source_system=255, source_component=190, dialect="common")
+        self.connected = False
+        self.mode = (0, 0)
+        self.armed = False
+        self.position_enu = (0.0, 0.0, 0.0)
+        self._stream_start: float | None = None
+        self._next_sp = 0.0
+        self._next_cmd = 0.0
+        self._next_hb = 0.0
+        self._pattern_start: float | None = None
+
+    def target(self, now_s: float) -> tuple[float, float, float]:
+        if self._pattern_start is None:
+            return (0.0, 0.0, 2.0)
+        leg = int((now_s - self._pattern_start) // 6.0) % len(self.SQUARE_ENU)
+        x, y = self.SQUARE_ENU[leg]
+        return (x, y, 2.0)
+
+    def update(self, now_s: float) -> None:
+        from sim.autopilot import decode_px4_custom_mode, ned_enu, yaw_ned_enu
+
+        ml = self.ml
+        while True:
+            m = self.conn.recv_match(blocking=False)
+            if m is None:
+                break
+            t = m.get_type()
+            if t == "HEARTBEAT" and m.autopilot == ml.MAV_AUTOPILOT_PX4:
+                self.connected = True
+                self.mode = decode_px4_custom_mode(m.custom_mode)
+                self.armed = bool(m.base_mode & ml.MAV_MODE_FLAG_SAFETY_ARMED)
+            elif t == "LOCAL_POSITION_NED":
+                self.position_enu = tuple(float(v) for v in ned_enu((m.x, m.y, m.z)))
+        if not self.connected:
+            return
+        if now_s >= self._next_hb:
+            self._next_hb = now_s + 1.0
+            self.conn.mav.heartbeat_send(ml.MAV_TYPE_ONBOARD_CONTROLLER, ml.MAV_AUTOPILOT_INVALID, 0, 0, 0)
+        if now_s >= self._next_sp:
+            self._next_sp = now_s + 0.05
+            if self._stream_start is None:
+                self._stream_start = now_s
+            n = ned_enu(self.target(now_s))
+            self.conn.mav.set_position_target_local_ned_send(
+                0, 1, 1, ml.MAV_FRAME_LOCAL_NED, 0b0000_1001_1111_1000, n[0], n[1], n[2], 0, 0, 0, 0, 0, 0, yaw_ned_enu(0.0), 0
+            )
+        if self._stream_start is not None and now_s - self._stream_start > 1.5 and now_s >= self._next_cmd:
+            self._next_cmd = now_s + 0.5
+            if self.mode != (6, 0):
+                self.conn.mav.command_long_send(1, 1, ml.MAV_CMD_DO_SET_MODE, 0, ml.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 6, 0, 0, 0, 0, 0)
+            elif not self.armed:
+                self.conn.mav.command_long_send(1, 1, ml.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0)
+        if self._pattern_start is None and self.armed and self.position_enu[2] > 1.8:
+            self._pattern_start = now_s
+
+    def close(self) -> None:
+        self.conn.close()
+
+
+def _free_udp_port() -> int:
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    s.close()
+    return port
+
+
+def _pin(cores: int) -> str:
+    if cores <= 0:
+        return "not pinned"
+    import cv2
+
+    cv2.setNumThreads(cores)
+    try:
+        avail = sorted(os.sched_getaffinity(0))
+        os.sched_setaffinity(0, set(avail[:cores]))
+        return f"pinned to CPU(s) {avail[:cores]}, {cores} OpenCV thread(s)"
+    except (AttributeError, OSError) as exc:
+        return f"could not pin ({exc}); {cores} OpenCV thread(s)"
+
+
+def run(args: argparse.Namespace) -> int:
+    from sewerdrone.link import InMemoryLink
+    from sim import scenario
+    from sim.runner import SimRunner, SimSettings
+
+    if not (args.duration > 0 and 0 < args.window <= args.duration):
+        print("sewerdrone bench sim: need --duration > 0 and 0 < --window ≤ --duration", file=sys.stderr)
+        return 2
+    pinning = _pin(int(args.cores))
+    world = scenario.random_scenario(args.seed) if args.seed is not None else scenario.default_scenario()
+    port = _free_udp_port()
+    client = None if args.no_client else OffboardClient(f"udpin:127.0.0.1:{port}")
+    link = InMemoryLink()
+    received = {"n": 0, "bytes": 0}
+
+    def on_msg(_k: str, m: Any) -> None:  # a subscriber, so publishing does its full work
+        received["n"] += 1
+        received["bytes"] += len(getattr(m, "data", b""))
+
+    link.subscribe("sewerdrone/bench/**", on_msg)
+    settings = SimSettings(mavlink_url=f"udpout:127.0.0.1:{port}", tof_rate_hz=float(args.tof_rate), seed=args.seed or 0)
+    runner = SimRunner(world, link, "bench", settings=settings)
+    print(f"bench sim: {pinning}; {args.duration:.0f} s simulated in windows of {args.window:.0f} s", file=sys.stderr)
+    windows: list[float] = []
+    max_z = 0.0
+    try:
+        on_step = (lambda r: client.update(r.sim_time_s)) if client is not None else None
+        elapsed = 0.0
+        wall_total0 = time.perf_counter()
+        while elapsed < args.duration - 1e-9:
+            w = min(args.window, args.duration - elapsed)
+            wall0 = time.perf_counter()
+            runner.run(w, realtime=False, on_step=on_step)
+            wall = time.perf_counter() - wall0
+            elapsed += w
+            windows.append(w / wall if wall > 0 else math.inf)
+            z = runner.vehicle.true_state.position_m[2]
+            max_z = max(max_z, z)
+            print(
+                f"bench sim: t={elapsed:5.1f} s  rtf={windows[-1]:5.1f}×  z={z:4.2f} m  "
+                f"mode={runner.autopilot.status().mode} armed={runner.autopilot.armed}",
+                file=sys.stderr,
+            )
+        wall_total = time.perf_counter() - wall_total0
+        stats = runner.stats()
+        ap = runner.autopilot.status()
+    finally:
+        runner.close()
+        if client is not None:
+            client.close()
+        link.close()
+    client_s = wall_total - stats.step_wall_s
+    parts = {k: round(v, 3) for k, v in sorted(stats.timings_ms.items())}
+    share = {k: round(v / wall_total, 3) for k, v in sorted(stats.totals_s.items())}
+    share["client_and_loop"] = round(max(0.0, client_s) / wall_total, 3)
+    result = {
+        "real_time_factor": round(statistics.median(windows), 2),
+        "real_time_factor_min": round(min(windows), 2),
+        "real_time_factor_overall": round(stats.sim_time_s / wall_total, 2),
+        "sim_seconds": round(stats.sim_time_s, 2),
+        "wall_seconds": round(wall_total, 2),
+        "windows": len(windows),
+        "tracking_hz": round(stats.tracking_frames / stats.sim_time_s, 2),
+        "tof_hz": round(stats.tof_frames / stats.sim_time_s, 2),
+        "tracking_frames": stats.tracking_frames,
+        "tof_frames": stats.tof_frames,
+        "messages_published": received["n"],
+        "image_megabytes": round(received["bytes"] / 1e6, 1),
+        "part_ms_per_call": parts,
+        "part_share_of_wall": share,
+        "collisions": stats.collisions,
+        "flew": bool(max_z > 1.5),
+        "final_mode": ap.mode,
+        "pinning": pinning,
+    }
+    if args.json:
+        print(json.dumps(result))
+    else:
+        print(f"real-time factor (median of {len(windows)} windows): {result['real_time_factor']}×")
+        for k, v in result.items():
+            if k != "real_time_factor":
+                print(f"  {k}: {v}")
+    return 0
