@@ -87,6 +87,10 @@ class AamedParams:
     cluster_center_frac, cluster_axis_frac, cluster_angle_rad : float
         Two ellipses are duplicates when centres and axes differ by less than these fractions of the
         axes (at least 2 px) and the angles by less than ``cluster_angle_rad`` (ignored for near circles).
+    refine : bool
+        Refit each accepted ellipse to sub-pixel edge points (the gradient maximum along the normal
+        at each sample, parabolic interpolation): removes Canny's half-pixel bias towards the bright
+        side. An addition to the paper, for metric accuracy.
     """
 
     theta_fsa_rad: float = math.pi / 3
@@ -114,6 +118,7 @@ class AamedParams:
     cluster_center_frac: float = 0.1
     cluster_axis_frac: float = 0.1
     cluster_angle_rad: float = 0.2
+    refine: bool = True
 
     def __post_init__(self) -> None:
         if not (0 < self.theta_fsa_rad < math.pi / 2 + 1e-9):
@@ -347,23 +352,6 @@ class _Detector:
         gap = pairs["v"]
         ok = i != j
         i, j, gap = i[ok], j[ok], gap[ok]
-        # Pairs found with distance 0 are missing from sparse_distance_matrix: add touching ends.
-        if n:
-            key_e = {}
-            for k, (x, y) in enumerate(map(tuple, E.tolist())):
-                key_e.setdefault((x, y), []).append(k)
-            extra_i, extra_j = [], []
-            for k, xy in enumerate(map(tuple, S.tolist())):
-                for m in key_e.get(xy, ()):
-                    if m != k:
-                        extra_i.append(m)
-                        extra_j.append(k)
-            if extra_i:
-                i = np.r_[i, extra_i].astype(np.intp)
-                j = np.r_[j, extra_j].astype(np.intp)
-                gap = np.r_[gap, np.zeros(len(extra_i))]
-                _, u = np.unique(i * n + j, return_index=True)
-                i, j, gap = i[u], j[u], gap[u]
         ok = self._pair_ok(i, j, gap)
         i, j, gap = i[ok], j[ok], gap[ok]
         order = np.lexsort((gap, i))
@@ -561,13 +549,13 @@ class _Detector:
 
     # -- 5. validation --------------------------------------------------------------------------
 
-    def _validate(self, ell: dict[str, np.ndarray], sel: np.ndarray) -> np.ndarray:
+    def _validate(self, ell: dict[str, np.ndarray], sel: np.ndarray, max_samples: int | None = None) -> np.ndarray:
         import cv2
 
         p = self.p
         cx, cy, a, b, th = (ell[k][sel] for k in ("cx", "cy", "a", "b", "angle"))
         perim = np.pi * (3 * (a + b) - np.sqrt((3 * a + b) * (a + 3 * b)))  # Ramanujan
-        ns = np.clip(np.round(perim), 16, p.max_samples).astype(np.intp)
+        ns = np.clip(np.round(perim), 16, max_samples or p.max_samples).astype(np.intp)
         cand = np.repeat(np.arange(len(sel)), ns)
         k = np.arange(int(ns.sum())) - np.repeat(np.cumsum(ns) - ns, ns)
         t = 2 * np.pi * k / ns[cand]
@@ -648,23 +636,106 @@ class _Detector:
         tm["fitting"] = (t5 - t4) * 1e3
         if len(idx) == 0:
             return self._empty(f"none of {len(groups)} arc combinations fits an ellipse")
-        score = self._validate(ell, idx)
+        # A coarse pass (48 samples) first: most candidates from texture fail it by far.
+        if len(idx) > 8:
+            coarse = self._validate(ell, idx, 48)
+            idx = idx[coarse > p.t_val - 0.1]
+        score = self._validate(ell, idx) if len(idx) else np.zeros(0)
         good = score > p.t_val
         t6 = time.perf_counter()
         tm["validation"] = (t6 - t5) * 1e3
         if not good.any():
-            return self._empty(
-                f"no ellipse passed validation (best score {score.max():.2f} ≤ T_val {p.t_val:.2f}, "
-                f"{len(idx)} candidates)"
-            )
+            best = f"best score {score.max():.2f}" if len(score) else "none close"
+            return self._empty(f"no ellipse passed validation ({best} ≤ T_val {p.t_val:.2f})")
         idx, score = idx[good], score[good]
         found = _cluster(ell, idx, score, p)
+        if p.refine:
+            found = [self._refine(e) for e in found]
         tm["clustering"] = (time.perf_counter() - t6) * 1e3
         tm["total"] = (time.perf_counter() - t0) * 1e3
         return EllipseResult(tuple(found), "", dict(tm))
 
+    def _refine(self, e: Ellipse) -> Ellipse:
+        """Sub-pixel refit of an accepted ellipse (see ``AamedParams.refine``); unchanged if it fails."""
+        import cv2
+
+        a, b = e.a_px, e.b_px
+        perim = math.pi * (3 * (a + b) - math.sqrt((3 * a + b) * (a + 3 * b)))
+        n = int(np.clip(round(perim), 32, self.p.max_samples))
+        t = np.linspace(0, 2 * np.pi, n, endpoint=False)
+        c, s = math.cos(e.angle_rad), math.sin(e.angle_rad)
+        ex, ey = a * np.cos(t), b * np.sin(t)
+        px = e.cx_px + c * ex - s * ey
+        py = e.cy_px + s * ex + c * ey
+        nx0, ny0 = np.cos(t) / a, np.sin(t) / b
+        nx, ny = c * nx0 - s * ny0, s * nx0 + c * ny0
+        nn = np.hypot(nx, ny)
+        nx, ny = nx / nn, ny / nn
+        offs = np.arange(-2.5, 2.51, 0.5)
+        mx = (px[:, None] + offs[None, :] * nx[:, None]).astype(np.float32)
+        my = (py[:, None] + offs[None, :] * ny[:, None]).astype(np.float32)
+        prof = cv2.remap(self._blur_f, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        d = np.diff(prof, axis=1)  # derivative at offs[:-1] + 0.25
+        sign = np.sign(np.median(d[:, 4:6]))
+        if sign == 0:
+            return e
+        g = d * sign
+        k = np.argmax(g, axis=1)
+        inner = (k > 0) & (k < g.shape[1] - 1)
+        rows = np.arange(n)
+        kc = np.clip(k, 1, g.shape[1] - 2)
+        g0, g1, g2 = g[rows, kc - 1], g[rows, kc], g[rows, kc + 1]
+        den = g0 - 2 * g1 + g2
+        frac = np.where(den < 0, 0.5 * (g0 - g2) / np.where(den < 0, den, -1.0), 0.0)
+        s_star = offs[kc] + 0.25 + 0.5 * np.clip(frac, -0.5, 0.5)
+        xi = np.clip(np.rint(px).astype(np.intp), 0, self.w - 1)
+        yi = np.clip(np.rint(py).astype(np.intp), 0, self.h - 1)
+        ok = inner & (g1 > 2.0) & (self._edge_dil[yi, xi] > 0)
+        if ok.sum() < max(12, 0.3 * n):
+            return e
+        qx = px[ok] + s_star[ok] * nx[ok]
+        qy = py[ok] + s_star[ok] * ny[ok]
+        fit = fit_ellipse_points(np.column_stack((qx, qy)))
+        if fit is None:
+            return e
+        if math.hypot(fit.cx_px - e.cx_px, fit.cy_px - e.cy_px) > 2.0 or abs(fit.a_px - a) > 0.1 * a + 1 or abs(fit.b_px - b) > 0.1 * b + 1:
+            return e
+        return Ellipse(fit.cx_px, fit.cy_px, fit.a_px, fit.b_px, fit.angle_rad, e.score)
+
     def _empty(self, reason: str) -> EllipseResult:
         return EllipseResult((), reason, dict(self.timings))
+
+
+def fit_ellipse_points(uv: np.ndarray) -> Ellipse | None:
+    """Direct least-squares ellipse (Fitzgibbon / Halíř–Flusser) through points (N ≥ 6, 2); None when
+    the points define no ellipse."""
+    uv = np.asarray(uv, dtype=np.float64).reshape(-1, 2)
+    if len(uv) < 6:
+        return None
+    x0, y0 = uv.mean(axis=0)
+    s = max(float(np.abs(uv - (x0, y0)).max()), 1e-9)
+    x, y = (uv[:, 0] - x0) / s, (uv[:, 1] - y0) / s
+    D = np.column_stack((x * x, x * y, y * y, x, y, np.ones_like(x)))
+    S = (D.T @ D)[None]
+    S1, S2, S3 = S[:, :3, :3], S[:, :3, 3:], S[:, 3:, 3:]
+    try:
+        T = -np.linalg.solve(S3, np.transpose(S2, (0, 2, 1)))
+    except np.linalg.LinAlgError:
+        return None
+    M = _C1_INV @ (S1 + S2 @ T)
+    w, v = np.linalg.eig(M[0])
+    v = np.real(v)
+    cond = 4 * v[0] * v[2] - v[1] ** 2
+    cond = np.where(np.abs(np.imag(w)) > 1e-9, -np.inf, cond)
+    k = int(np.argmax(cond))
+    if cond[k] <= 0:
+        return None
+    a1 = v[:, k]
+    conic = np.concatenate([a1, T[0] @ a1])[None]
+    par = _conic_to_params(conic, (x0, y0, s))
+    if not par["ok"][0]:
+        return None
+    return normalize_ellipse(par["cx"][0], par["cy"][0], par["a"][0], par["b"][0], par["angle"][0], 1.0)
 
 
 def _dedupe_fits(ell: dict[str, np.ndarray], idx: np.ndarray, err: np.ndarray) -> np.ndarray:

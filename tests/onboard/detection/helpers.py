@@ -51,8 +51,21 @@ def best_match(found, truth: Ellipse):
 def assert_close(e: Ellipse, truth: Ellipse, *, center_px: float = 1.0, axis_frac: float = 0.03, angle_rad: float = 0.05) -> None:
     assert e is not None, "no ellipse found"
     assert math.hypot(e.cx_px - truth.cx_px, e.cy_px - truth.cy_px) < center_px, (e, truth)
-    assert abs(e.a_px - truth.a_px) < axis_frac * truth.a_px + 0.8, (e, truth)
-    assert abs(e.b_px - truth.b_px) < axis_frac * truth.b_px + 0.8, (e, truth)
+    assert abs(e.a_px - truth.a_px) < axis_frac * truth.a_px + (0.8 if axis_frac else 0.15), (e, truth)
+    assert abs(e.b_px - truth.b_px) < axis_frac * truth.b_px + (0.8 if axis_frac else 0.15), (e, truth)
     if truth.b_px < 0.95 * truth.a_px:
         assert angle_diff(e.angle_rad, truth.angle_rad) < angle_rad, (e, truth)
     assert e.a_px >= e.b_px
+
+
+def render_exact(e: Ellipse, fg: float, bg: float, shape=(480, 640), ss: int = 8) -> np.ndarray:
+    """An ellipse rendered by exact area coverage (ss×ss supersampling), float image."""
+    h, w = shape
+    ys, xs = np.mgrid[0 : h * ss, 0 : w * ss]
+    x = (xs + 0.5) / ss - 0.5
+    y = (ys + 0.5) / ss - 0.5
+    c, s = math.cos(e.angle_rad), math.sin(e.angle_rad)
+    u = c * (x - e.cx_px) + s * (y - e.cy_px)
+    v = -s * (x - e.cx_px) + c * (y - e.cy_px)
+    cov = ((u / e.a_px) ** 2 + (v / e.b_px) ** 2 <= 1).reshape(h, ss, w, ss).mean(axis=(1, 3))
+    return bg + (fg - bg) * cov

@@ -125,3 +125,14 @@ def test_threshold_controls_acceptance():
     img = draw_ellipse(blank(), truth, 40, thickness=3, start_deg=0, end_deg=150)  # 42 %: too little
     assert not detect_ellipses(img)
     assert detect_ellipses(img, t_val=0.6)
+
+
+@pytest.mark.parametrize("fg, bg", [(60, 170), (170, 60)])
+def test_subpixel_refinement_is_unbiased_for_both_polarities(fg, bg):
+    from .helpers import render_exact
+
+    truth = Ellipse(320.3, 240.7, 100.0, 60.0, 0.5)
+    img = noisy(render_exact(truth, fg, bg), 2.0, seed=7)
+    e = best_match(detect_ellipses(img).ellipses, truth)
+    assert_close(e, truth, center_px=0.1, axis_frac=0.0, angle_rad=0.005)
+    assert abs(e.a_px - truth.a_px) < 0.15 and abs(e.b_px - truth.b_px) < 0.15
