@@ -24,6 +24,7 @@ PX4, because the onboard bridge must cope with it on a real PX4:
   (2 s) after landing.
 * Telemetry: LOCAL_POSITION_NED (once the estimator is valid), ATTITUDE_QUATERNION, EXTENDED_SYS_STATE,
   BATTERY_STATUS, SYS_STATUS. Positions are the vehicle's *estimate* (with its drift), not the truth.
+  HIL_STATE_QUATERNION of the true state (what PX4's SIH sends) only with ``send_hil_state``.
 
 ``map`` (ENU, body FLU) ↔ PX4 local NED (body FRD) is converted here and only here
 (:func:`ned_enu`, :func:`yaw_ned_enu`, :func:`quat_enu_flu_to_ned_frd`).
@@ -149,6 +150,7 @@ def mavlink_module() -> Any:
 # Settings and status
 # ---------------------------------------------------------------------------------------------
 
+_EARTH_R_M = 6378137.0
 _REAL32 = 9
 _INT32 = 6
 
@@ -189,6 +191,7 @@ _STREAM_IDS = {
     "ATTITUDE_QUATERNION": 31,
     "BATTERY_STATUS": 147,
     "EXTENDED_SYS_STATE": 245,
+    "HIL_STATE_QUATERNION": 115,
 }
 
 
@@ -196,7 +199,9 @@ _STREAM_IDS = {
 class AutopilotParams:
     """Behaviour of the simulated autopilot that PX4 does not expose as parameters.
 
-    ``estimator_init_s``: seconds after boot before the position estimate is valid (arming refused).
+    ``send_hil_state``: also send HIL_STATE_QUATERNION of the *true* state at 50 Hz, as PX4's SIH does
+(position as lat/lon/alt around ``home_lat_deg``/``home_lon_deg``/``home_amsl_m``).
+``estimator_init_s``: seconds after boot before the position estimate is valid (arming refused).
     ``offboard_stream_min_s`` / ``offboard_stream_max_gap_s``: OFFBOARD (and arming in OFFBOARD) need
     setpoints for at least this long with no gap above this (PX4: > 2 Hz for about a second).
     ``home_amsl_m``: the AMSL altitude of home, for NAV_TAKEOFF's param7.
@@ -212,6 +217,9 @@ class AutopilotParams:
     home_amsl_m: float = 0.0
     max_messages_per_update: int = 500
     stream_hz: dict[str, float] = field(default_factory=dict)
+    send_hil_state: bool = False
+    home_lat_deg: float = 47.397742
+    home_lon_deg: float = 8.545594
 
     def __post_init__(self) -> None:
         for name in ("estimator_init_s", "offboard_stream_min_s", "land_detect_s", "duplicate_ack_delay_s"):
@@ -333,7 +341,10 @@ class SimAutopilot:
         self._statustext_id = 0
         self._pending: list[tuple[float, tuple]] = []
         self._stream_period: dict[str, float] = {}
-        for name, hz in {**_STREAMS_DEFAULT_HZ, **settings.stream_hz}.items():
+        streams = {**_STREAMS_DEFAULT_HZ, **settings.stream_hz}
+        if settings.send_hil_state:
+            streams["HIL_STATE_QUATERNION"] = 50.0
+        for name, hz in streams.items():
             self._stream_period[name] = 0.0 if hz <= 0 else 1.0 / hz
         self._stream_due: dict[str, float] = {name: 0.0 for name in self._stream_period}
         self._warned: set[str] = set()
@@ -746,6 +757,8 @@ class SimAutopilot:
             self._send_autopilot_version()
             return True
         for name, mid in _STREAM_IDS.items():
+            if name == "HIL_STATE_QUATERNION" and not self.settings.send_hil_state:
+                continue
             if mid == msg_id:
                 self._send_stream(name)
                 return True
@@ -753,11 +766,13 @@ class SimAutopilot:
 
     def _set_interval(self, msg_id: int, interval_us: float) -> bool:
         for name, mid in _STREAM_IDS.items():
+            if name == "HIL_STATE_QUATERNION" and not self.settings.send_hil_state:
+                continue  # only a vehicle with a simulator inside (SIH) has a true state to send
             if mid == msg_id:
                 if interval_us < 0:
                     self._stream_period[name] = 0.0
                 elif interval_us == 0:
-                    self._stream_period[name] = 1.0 / _STREAMS_DEFAULT_HZ[name]
+                    self._stream_period[name] = 1.0 / _STREAMS_DEFAULT_HZ.get(name, 50.0)
                 else:
                     self._stream_period[name] = max(0.002, interval_us / 1e6)
                 self._stream_due[name] = self._now
@@ -979,6 +994,30 @@ class SimAutopilot:
                 int(v.true_state.battery_consumed_mah),
                 -1,
                 int(round(v.battery_fraction * 100)),
+            )
+        elif name == "HIL_STATE_QUATERNION":
+            s = v.true_state
+            q = quat_enu_flu_to_ned_frd(s.orientation_wxyz)
+            east, north, up = s.position_m
+            lat0 = self.settings.home_lat_deg
+            lat = lat0 + math.degrees(north / _EARTH_R_M)
+            lon = self.settings.home_lon_deg + math.degrees(east / (_EARTH_R_M * math.cos(math.radians(lat0))))
+            vel = ned_enu(s.velocity_m_s)
+            acc = ned_enu(np.array(s.acceleration_m_s2) + np.array([0.0, 0.0, 9.80665]))  # specific force, NED
+            self._send(
+                "hil_state_quaternion_send",
+                int(self._now * 1e6),
+                [float(c) for c in q],
+                0.0,
+                0.0,
+                float(-s.angular_velocity_rad_s[2]),
+                int(round(lat * 1e7)),
+                int(round(lon * 1e7)),
+                int(round((self.settings.home_amsl_m + up) * 1000)),
+                *(int(round(c * 100)) for c in vel),
+                0,
+                0,
+                *(int(round(-c / 9.80665 * 1000)) for c in acc),
             )
         elif name == "SYS_STATUS":
             sensors = 0b1111  # gyro, accel, mag, baro

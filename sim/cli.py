@@ -102,20 +102,19 @@ def run(args: argparse.Namespace) -> int:
         except (SewerdroneError, ValueError) as exc:
             print(f"sewerdrone sim: {exc}", file=sys.stderr)
             return 2
-        if settings.external_autopilot:
-            print(f"sewerdrone sim: following the external autopilot at {settings.external_autopilot} "
-                  f"(virtual street {settings.world_offset_z_m:.2f} m above its ground)", flush=True)
-        else:
-            print(f"sewerdrone sim: MAVLink vehicle (as PX4 SITL) sending to {settings.mavlink_url}", flush=True)
-        print(f"sewerdrone sim: drone '{link_settings.drone_id}', {len(world.shafts)} shaft(s), "
-              f"{'fast headless' if args.fast else 'real-time'} mode", flush=True)
-
         def on_signal(signum: int, _frame: Any) -> None:
             log.info("signal %d: stopping", signum)
             runner.stop()
 
         old = {s: signal.signal(s, on_signal) for s in (signal.SIGTERM, signal.SIGINT)}
         try:
+            if settings.external_autopilot:
+                print(f"sewerdrone sim: following the external autopilot at {settings.external_autopilot} "
+                      f"(virtual street {settings.world_offset_z_m:.2f} m above its ground)", flush=True)
+            else:
+                print(f"sewerdrone sim: MAVLink vehicle (as PX4 SITL) sending to {settings.mavlink_url}", flush=True)
+            print(f"sewerdrone sim: drone '{link_settings.drone_id}', {len(world.shafts)} shaft(s), "
+                  f"{'fast headless' if args.fast else 'real-time'} mode", flush=True)
             stats = runner.run(args.duration, realtime=not args.fast)
         finally:
             for s, h in old.items():

@@ -19,7 +19,8 @@ simulated time.
 
 Contacts of the true body with the world (:meth:`sim.world.World.contacts`) are recorded with their
 surface and counted once per contact episode; resting on the street or a shaft's floor is not a
-collision (a touch-down faster than ``hard_landing_m_s`` is).
+collision (a touch-down faster than ``hard_landing_m_s`` is). Walls and ladders are solid: the body is
+put back to its last free spot and its horizontal motion stops (an inelastic bump).
 
 With ``external_autopilot`` the runner has no vehicle or autopilot of its own: it listens to an
 external PX4 (e.g. SITL with SIH) and renders the world at that vehicle's pose: PX4's simulated true
@@ -205,6 +206,8 @@ class ExternalPose:
         self.source = ""
         self.connected = False
         self._origin: tuple[float, float, float] | None = None
+        self._origin_local = np.zeros(3)
+        self._local_enu = np.zeros(3)
         self._last_hil_s = -math.inf
         self._next_hb_s = 0.0
         self._next_req_s = 0.0
@@ -228,10 +231,12 @@ class ExternalPose:
                 self.sysid = m.get_srcSystem()
             elif t == "HIL_STATE_QUATERNION":
                 self._on_hil(m, now_s)
-            elif t == "LOCAL_POSITION_NED" and now_s - self._last_hil_s > 1.0:
-                self.position_m = ned_enu((m.x, m.y, m.z)) - np.array([0.0, 0.0, self.offset_z])
-                self.velocity_m_s = ned_enu((m.vx, m.vy, m.vz))
-                self.source = "local_position"
+            elif t == "LOCAL_POSITION_NED":
+                self._local_enu = ned_enu((m.x, m.y, m.z))
+                if now_s - self._last_hil_s > 1.0:
+                    self.position_m = self._local_enu - np.array([0.0, 0.0, self.offset_z])
+                    self.velocity_m_s = ned_enu((m.vx, m.vy, m.vz))
+                    self.source = "local_position"
             elif t == "ATTITUDE_QUATERNION" and now_s - self._last_hil_s > 1.0:
                 self.orientation_wxyz = quat_ned_frd_to_enu_flu((m.q1, m.q2, m.q3, m.q4))
         try:
@@ -248,11 +253,14 @@ class ExternalPose:
     def _on_hil(self, m: Any, now_s: float) -> None:
         lat, lon, alt = m.lat * 1e-7, m.lon * 1e-7, m.alt * 1e-3
         if self._origin is None:
+            # the first fix is where PX4's local frame put the vehicle then (its origin if no local
+            # position was seen yet, i.e. on the ground at boot)
             self._origin = (lat, lon, alt)
+            self._origin_local = self._local_enu.copy()
         lat0, lon0, alt0 = self._origin
         north = math.radians(lat - lat0) * self._EARTH_R
         east = math.radians(lon - lon0) * self._EARTH_R * math.cos(math.radians(lat0))
-        self.position_m = np.array([east, north, alt - alt0 - self.offset_z])
+        self.position_m = self._origin_local + np.array([east, north, alt - alt0]) - np.array([0.0, 0.0, self.offset_z])
         self.velocity_m_s = ned_enu((m.vx / 100.0, m.vy / 100.0, m.vz / 100.0))
         self.orientation_wxyz = quat_ned_frd_to_enu_flu(tuple(m.attitude_quaternion))
         self._last_hil_s = now_s

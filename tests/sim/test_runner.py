@@ -275,3 +275,45 @@ def test_cli_prints_where_it_sends_mavlink_and_stops_cleanly_on_sigterm():
         if proc.poll() is None:
             proc.kill()
             proc.wait()
+
+
+@pytest.mark.parametrize("hil", [True, False])
+def test_external_autopilot_pose_drives_the_cameras_with_the_world_offset(link, hil):
+    from sim.autopilot import AutopilotParams, SimAutopilot
+    from sim.vehicle import Quadrotor
+
+    port = free_udp_port()
+    ext_vehicle = Quadrotor(seed=4)
+    px4 = SimAutopilot(ext_vehicle, f"udpout:127.0.0.1:{port}", settings=AutopilotParams(estimator_init_s=0.0, send_hil_state=hil))
+    settings = SimSettings(external_autopilot=f"udpin:127.0.0.1:{port}", world_offset_z_m=3.0, epoch_start_ns=EPOCH)
+    r = SimRunner(FakeWorld(), link, "d1", settings=settings, cameras=fake_cameras())
+    assert r.vehicle is None and r.autopilot is None
+    t = 0.0
+
+    def advance(n):
+        nonlocal t
+        for _ in range(n):
+            t += 0.01
+            ext_vehicle.step(0.01)
+            px4.update(t)
+            r.step()
+
+    try:
+        advance(30)
+        assert r.external.connected
+        ext_vehicle.place((0.5, 2.0, 5.0))
+        advance(30)
+        p, q, _ = r.true_pose()
+        assert r.external.source == ("hil_state" if hil else "local_position")
+        expected = np.array(ext_vehicle.true_state.position_m if hil else ext_vehicle.reported_state().position_m)
+        # HIL positions are aligned to PX4's local frame at the first fix, so both agree
+        assert np.allclose(p, expected - [0, 0, 3.0], atol=0.05)
+        assert np.allclose(r.cameras.tof.poses[-1][:3, 3], p + [0, 0, -0.06], atol=0.05)
+        # PX4's ground is 3 m below the virtual street: no contacts counted there; above it they are
+        assert r.collisions == []
+        ext_vehicle.place((0.95, 2.0, 5.0))
+        advance(5)
+        assert [c.surface for c in r.collisions] == ["wall:fake"]
+    finally:
+        r.close()
+        px4.close()
