@@ -145,7 +145,7 @@ class Scene3D:
             self.server = viser.ViserServer(host="127.0.0.1", port=int(port), label="sewerdrone", verbose=False)
         # No public share tunnels, whatever a client asks (the handler looks the method up per call).
         self.server.request_share_url = _refuse_share  # type: ignore[method-assign]
-        self.server.gui.configure_theme(show_share_button=False, control_layout="collapsible", show_logo=False)
+        self.server.gui.configure_theme(show_share_button=False, show_logo=False)
         self.port = int(self.server.get_port())
         self.version = viser.__version__
         self._lock = threading.Lock()
@@ -320,7 +320,7 @@ class Scene3D:
         bottom = top - p.shaft_depth_m
         root = f"/drones/{drone_id}/shaft"
         self.server.scene.add_line_segments(f"{root}/wall", cylinder_wireframe(axis, top, bottom, radius),
-                                            (150, 150, 160), thickness=0.006)
+                                            (70, 70, 90), thickness=0.01)
         self.server.scene.add_line_segments(
             f"{root}/ladder", ladder_segments(axis, radius, bearing, top, bottom, width_m=p.ladder_width_m,
                                               standoff_m=p.ladder_depth_m), (200, 200, 60), thickness=0.01)

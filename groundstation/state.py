@@ -477,7 +477,7 @@ class GroundStationState:
         now = time.monotonic()
         header = getattr(msg, "header", None)
         latency_ms = None
-        if header is not None and not self.replay:
+        if header is not None and not self.replay and int(header.stamp_ns) > 0 and not isinstance(msg, m.CameraInfo):
             latency_ms = (time.time_ns() - int(header.stamp_ns)) / 1e6
         with self._lock:
             d = self._drone(drone_id)

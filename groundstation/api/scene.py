@@ -76,5 +76,5 @@ async def viser_relay(ws: WebSocket) -> None:
         await upstream.close()
         try:
             await ws.close()
-        except RuntimeError:
-            pass
+        except (RuntimeError, WebSocketDisconnect):
+            pass  # the browser is already gone

@@ -398,12 +398,24 @@ function onState(s) {
 
 function setup3d() {
   const s = gs.session;
-  if (!s.three_d) { $("scene-info").textContent = "(disabled)"; $("scene3d").remove(); return; }
-  if (s.role !== "operator") { $("scene-info").textContent = "(operator only)"; $("scene3d").remove(); return; }
-  const proto = location.protocol === "https:" ? "wss:" : "ws:";
-  $("scene3d").src = "/viser/?websocket=" + encodeURIComponent(proto + "//" + location.host + "/viser-ws");
-  $("scene-info").textContent = "viser " + (s.viser_version || "");
+  if (!s.three_d) { $("scene-info").textContent = "(disabled)"; $("scene3d").remove(); $("scene-toggle").remove(); return; }
+  if (s.role !== "operator") { $("scene-info").textContent = "(operator only)"; $("scene3d").remove(); $("scene-toggle").remove(); return; }
+  $("scene-toggle").onclick = () => show3d(!gs.show3d);
+  // ?3d=0 starts with the 3D view off (software-rendered WebGL is heavy on small machines)
+  show3d(new URLSearchParams(location.search).get("3d") !== "0");
 }
+
+function show3d(on) {
+  const f = $("scene3d");
+  if (!f) return;
+  gs.show3d = on;
+  const proto = location.protocol === "https:" ? "wss:" : "ws:";
+  f.hidden = !on;
+  f.src = on ? "/viser/?websocket=" + encodeURIComponent(proto + "//" + location.host + "/viser-ws") : "about:blank";
+  $("scene-toggle").textContent = on ? "Hide 3D" : "Show 3D";
+  $("scene-info").textContent = on ? "viser " + (gs.session.viser_version || "") : "(hidden)";
+}
+window.gsShow3d = show3d;
 
 let rpStatus = null;
 function setupTimeline() {

@@ -1,0 +1,191 @@
+"""The page in a real headless Chromium, with real Zenoh and a fake drone in its own process.
+
+Screenshots go to ``artifacts/screenshots/``.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from conftest import OPERATOR, VIEWER, free_port
+
+CHROMIUM = "/usr/bin/chromium"
+ROOT = Path(__file__).resolve().parents[2]
+SHOTS = ROOT / "artifacts" / "screenshots"
+LAUNCH_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networking", "--no-first-run"]
+
+pytestmark = [
+    pytest.mark.browser,
+    pytest.mark.skipif(not os.path.exists(CHROMIUM), reason="needs Debian's chromium at /usr/bin/chromium"),
+]
+
+
+@pytest.fixture(scope="module")
+def browser():
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as p:
+        b = p.chromium.launch(executable_path=CHROMIUM, args=LAUNCH_ARGS)
+        yield b
+        b.close()
+
+
+@pytest.fixture(scope="module")
+def station():
+    """Ground station on a real ZenohLink + a fake drone process connected to it."""
+    from groundstation.server import GroundStationServer
+    from groundstation.settings import GroundStationSettings
+    from sewerdrone.link import ZenohLink, wait_for
+    from sewerdrone.settings import LinkSettings
+
+    zport = free_port()
+    link = ZenohLink(LinkSettings(listen=(f"tcp/127.0.0.1:{zport}",), connect=()))
+    proc = subprocess.Popen(
+        [sys.executable, str(Path(__file__).with_name("fake_drone.py")), "--connect", f"tcp/127.0.0.1:{zport}"],
+        stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, cwd=str(ROOT),
+    )
+    try:
+        ready = proc.stdout.readline()
+        assert ready.startswith("READY"), ready
+        ellipse = [float(x) for x in ready.split("ellipse=")[1].split(",")]
+        gs = GroundStationServer(GroundStationSettings(port=0, token=OPERATOR, viewer_token=VIEWER), link=link).start()
+        try:
+            assert wait_for(lambda: gs.app.state.gs.state.latest_frame("drone1") is not None, 15.0)
+            yield gs, ellipse
+        finally:
+            gs.stop()
+    finally:
+        proc.stdin.close()
+        try:
+            proc.wait(timeout=5)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+        link.close()
+
+
+def _shot(page, name):
+    SHOTS.mkdir(parents=True, exist_ok=True)
+    page.screenshot(path=str(SHOTS / name), full_page=True)
+
+
+def _pixel(page, u, v):
+    return page.evaluate(f"Array.from(document.getElementById('camera').getContext('2d').getImageData({u},{v},1,1).data)")
+
+
+def test_operator_page_camera_click_goal_3d_and_abort(browser, station):
+    gs, (cx, cy, a, b) = station
+    page = browser.new_page(viewport={"width": 1400, "height": 1500})
+    page.set_default_timeout(30000)
+    try:
+        page.goto(gs.url + "&3d=0")  # the 3D view is switched on below (software WebGL is slow)
+        # the camera shows the frame with the manhole outlined from THAT frame's detections
+        page.wait_for_function("window.gs.lastOverlay && window.gs.lastOverlay.confirmed >= 1", timeout=15000)
+        ov = page.evaluate("window.gs.lastOverlay")
+        assert ov["manholes"] == 1 and ov["candidates"] == 2
+        r, g, bl, _ = _pixel(page, round(cx + a), round(cy))  # on the ellipse's outline (magenta)
+        assert r > 180 and bl > 150 and g < 120, (r, g, bl)
+        assert page.evaluate("window.gs.draws.length") > 0
+        _shot(page, "01_camera_manhole_outlined.png")
+
+        # a click on empty ground is rejected with the drone's reason; the drone is not sent anywhere
+        page.click("#camera", position={"x": 40, "y": 460})
+        page.wait_for_function("document.getElementById('target-status').textContent.startsWith('Rejected')")
+        assert "empty ground" in page.text_content("#target-status")
+        assert gs.app.state.gs.scene._d("drone1")["target"] is None
+        _shot(page, "02_click_empty_ground_rejected.png")
+
+        # a click on the manhole is accepted; the goal is drawn in 2D and appears in 3D
+        page.click("#camera", position={"x": cx, "y": cy})
+        page.wait_for_function("document.getElementById('target-status').textContent.startsWith('Accepted')")
+        assert "#1" in page.text_content("#target-status")
+        page.wait_for_function("window.gs.lastOverlay.selected === 1")
+        from sewerdrone.link import wait_for
+
+        assert wait_for(lambda: gs.app.state.gs.scene._d("drone1")["target"] is not None, 5.0)
+        r, g, bl, _ = _pixel(page, round(cx + a), round(cy))  # the selected manhole turns red
+        assert r > 180 and g < 100 and bl < 100, (r, g, bl)
+        _shot(page, "03_target_accepted_goal_2d.png")
+
+        # take-off asks for a confirmation; cancel sends nothing
+        n_acks = page.evaluate("window.gs.acks.length")
+        page.click("button[data-cmd=takeoff]")
+        assert page.is_visible("#modal")
+        page.click("#modal-cancel")
+        assert page.evaluate("window.gs.acks.length") == n_acks
+        page.click("button[data-cmd=takeoff]")
+        page.click("#modal-ok")
+        page.wait_for_function(f"window.gs.acks.length > {n_acks}")
+        assert "TAKEOFF accepted" in page.text_content("#last-ack")
+
+        # ABORT is one key away and acknowledged
+        page.keyboard.press("Escape")
+        page.wait_for_function("document.getElementById('last-ack').textContent.match(/^ABORT (accepted|rejected|refused)/)")
+        assert "ABORT accepted" in page.text_content("#last-ack")
+        page.keyboard.press("h")
+        page.wait_for_function("document.getElementById('last-ack').textContent.match(/^HOLD (accepted|rejected|refused)/)")
+        assert "HOLD accepted" in page.text_content("#last-ack")
+        page.click("#btn-abort")
+        page.wait_for_function("window.gs.acks.filter(a => a.command === 'abort').length >= 2")
+        _shot(page, "04_abort_acknowledged.png")
+
+        # the 3D view loads through the relay (viser counts a client once it sent its camera)
+        page.evaluate("window.gsShow3d(true)")
+        frame = page.frame_locator("#scene3d")
+        frame.locator("canvas").first.wait_for(timeout=20000)
+        assert wait_for(lambda: len(gs.app.state.gs.scene.server.get_clients()) >= 1, 20.0)
+        scene = gs.app.state.gs.scene._d("drone1")
+        assert "body" in scene and "frustum" in scene and scene["plan"] is not None and scene["drawn_shaft"]
+        # the browser's own render of the scene (a page screenshot waits long on software WebGL)
+        import cv2
+        import time
+
+        client = gs.app.state.gs.scene.server.get_clients()
+        client = next(iter(client.values())) if isinstance(client, dict) else client[0]
+        client.camera.position, client.camera.look_at = (0.5, -2.5, 2.8), (3.5, 0.0, -0.5)
+        time.sleep(0.5)
+        rgb = client.get_render(height=480, width=720, timeout=60.0)
+        assert rgb.shape[:2] == (480, 720) and rgb.std() > 5  # not a blank canvas
+        SHOTS.mkdir(parents=True, exist_ok=True)
+        cv2.imwrite(str(SHOTS / "05_3d_view_drone_goal_shaft_path.png"), cv2.cvtColor(rgb[..., :3], cv2.COLOR_RGB2BGR))
+
+
+    finally:
+        page.close()
+
+
+def test_viewer_page_is_read_only_and_has_no_3d(browser, station):
+    gs, _ = station
+    page = browser.new_page(viewport={"width": 1400, "height": 1100})
+    try:
+        page.goto(f"{gs.base_url}/?token={VIEWER}")
+        page.wait_for_function("window.gs.frames > 0", timeout=15000)
+        assert page.is_disabled("#btn-abort") and page.is_disabled("button[data-cmd=takeoff]")
+        assert page.query_selector("#scene3d") is None
+        assert "viewer" in page.text_content("#role-badge")
+        _shot(page, "06_viewer_read_only.png")
+    finally:
+        page.close()
+
+
+def test_page_serves_before_any_drone_and_login_is_required(browser):
+    from groundstation.server import GroundStationServer
+    from groundstation.settings import GroundStationSettings
+    from sewerdrone.link import InMemoryLink
+
+    with GroundStationServer(GroundStationSettings(port=0, token=OPERATOR, enable_3d=False), link=InMemoryLink()) as gs:
+        page = browser.new_page()
+        try:
+            page.goto(gs.base_url + "/")
+            assert page.url.endswith("/login")
+            page.fill("input[name=token]", OPERATOR)
+            page.click("button[type=submit]")
+            page.wait_for_function("window.gs && window.gs.session && window.gs.session.role === 'operator'")
+            page.wait_for_function("document.getElementById('link-badge').textContent === 'NO DRONE'")
+            _shot(page, "07_no_drone_yet.png")
+        finally:
+            page.close()
