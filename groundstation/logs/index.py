@@ -146,10 +146,7 @@ class LogIndex:
         self._chunks: list[_Chunk] = []
         self._cache: collections.OrderedDict[int, bytes] = collections.OrderedDict()
         self._cache_size = max(2, int(cache_chunks))
-        self._new_t: list[np.ndarray] = []
-        self._new_c: list[np.ndarray] = []
-        self._new_k: list[np.ndarray] = []
-        self._new_o: list[np.ndarray] = []
+        self._pending: list[tuple[int, int, bytes]] = []
         self.times_ns = np.zeros(0, np.int64)
         self.channel_ids = np.zeros(0, np.int32)
         self._chunk_of = np.zeros(0, np.int64)
@@ -194,7 +191,7 @@ class LogIndex:
                 elif op == OP_MESSAGE:
                     content = os.pread(fd, min(length, _MSG_HEAD.size), body)
                     cid, _seq, t, _pub = _MSG_HEAD.unpack_from(content, 0)
-                    self._add_entries(cid, np.array([t], np.int64), np.array([-1], np.int64), np.array([pos], np.int64))
+                    self._pending.append((cid, -1, struct.pack("<QQ", t, pos)))
                 elif op in (OP_SCHEMA, OP_CHANNEL):
                     self._definition(op, os.pread(fd, length, body))
                 elif op in (OP_DATA_END, OP_FOOTER):
@@ -211,26 +208,11 @@ class LogIndex:
             return
         (cid,) = _U16.unpack_from(content, 0)
         (n,) = _U32.unpack_from(content, 2)
-        recs = np.frombuffer(content, dtype=[("t", "<u8"), ("o", "<u8")], count=n // 16, offset=6)
         k = len(self._chunks) - 1
         if cid not in self.channels:
             self._find_definitions(k, cid)
-        self._add_entries(cid, recs["t"].astype(np.int64), np.full(len(recs), k, np.int64), recs["o"].astype(np.int64))
-
-    def _add_entries(self, cid: int, t: np.ndarray, chunk: np.ndarray, off: np.ndarray) -> None:
-        if len(t) == 0:
-            return
-        self.counts[cid] += len(t)
-        lo, hi = int(t.min()), int(t.max())
-        self.first_ns[cid] = min(self.first_ns.get(cid, lo), lo)
-        self.last_ns[cid] = max(self.last_ns.get(cid, hi), hi)
-        ch = self.channels.get(cid)
-        if ch is None or not self._accept(ch):
-            return
-        self._new_t.append(t)
-        self._new_c.append(np.full(len(t), cid, np.int32))
-        self._new_k.append(chunk)
-        self._new_o.append(off)
+        # Kept as raw (log time u64, offset u64) records; turned into arrays once per refresh.
+        self._pending.append((cid, k, content[6 : 6 + (n // 16) * 16]))
 
     def _definition(self, op: int, content: bytes | memoryview) -> None:
         if op == OP_SCHEMA:
@@ -288,14 +270,33 @@ class LogIndex:
             off = start + length
 
     def _merge(self) -> int:
-        if not self._new_t:
+        if not self._pending:
             return 0
-        added = sum(len(a) for a in self._new_t)
-        t = np.concatenate([self.times_ns, *self._new_t])
-        c = np.concatenate([self.channel_ids, *self._new_c])
-        k = np.concatenate([self._chunk_of, *self._new_k])
-        o = np.concatenate([self._offset_of, *self._new_o])
-        self._new_t, self._new_c, self._new_k, self._new_o = [], [], [], []
+        pending, self._pending = self._pending, []
+        lens = np.fromiter((len(r) // 16 for _c, _k, r in pending), np.int64, len(pending))
+        recs = np.frombuffer(b"".join(r for _c, _k, r in pending), dtype=[("t", "<u8"), ("o", "<u8")])
+        cids = np.repeat(np.fromiter((c for c, _k, _r in pending), np.int32, len(pending)), lens)
+        ks = np.repeat(np.fromiter((k for _c, k, _r in pending), np.int64, len(pending)), lens)
+        t_new = recs["t"].astype(np.int64)
+        accepted = []
+        for cid in np.unique(cids):
+            sel = cids == cid
+            c = int(cid)
+            ts = t_new[sel]
+            self.counts[c] += int(sel.sum())
+            self.first_ns[c] = min(self.first_ns.get(c, int(ts.min())), int(ts.min()))
+            self.last_ns[c] = max(self.last_ns.get(c, int(ts.max())), int(ts.max()))
+            ch = self.channels.get(c)
+            if ch is not None and self._accept(ch):
+                accepted.append(c)
+        keep = np.isin(cids, accepted)
+        added = int(keep.sum())
+        if not added:
+            return 0
+        t = np.concatenate([self.times_ns, t_new[keep]])
+        c = np.concatenate([self.channel_ids, cids[keep]])
+        k = np.concatenate([self._chunk_of, ks[keep]])
+        o = np.concatenate([self._offset_of, recs["o"][keep].astype(np.int64)])
         order = np.argsort(t, kind="stable")
         self.times_ns, self.channel_ids, self._chunk_of, self._offset_of = t[order], c[order], k[order], o[order]
         self._by_channel = {int(cid): np.flatnonzero(self.channel_ids == cid) for cid in np.unique(self.channel_ids)}
@@ -348,6 +349,11 @@ class LogIndex:
 
     def read(self, i: int) -> tuple[ChannelInfo, int, bytes]:
         """The message at index position ``i``: its channel, log time (ns) and payload bytes."""
+        ch, t, _pub, data = self.read_full(i)
+        return ch, t, data
+
+    def read_full(self, i: int) -> tuple[ChannelInfo, int, int, bytes]:
+        """As :meth:`read`, with the publish time too (the recorder's receive time, ns)."""
         with self._lock:
             k = int(self._chunk_of[i])
             off = int(self._offset_of[i])
@@ -362,9 +368,9 @@ class LogIndex:
                 base = off + _REC.size
             if op != OP_MESSAGE:
                 raise LogFormatError(f"{self.path}: index entry {i} does not point at a message")
-            cid, _seq, t, _pub = _MSG_HEAD.unpack_from(content, base)
+            cid, _seq, t, pub = _MSG_HEAD.unpack_from(content, base)
             data = bytes(content[base + _MSG_HEAD.size : base + length])
-            return self.channels[cid], int(t), data
+            return self.channels[cid], int(t), int(pub), data
 
     def topics(self) -> dict[str, ChannelInfo]:
         """Topic → channel of every channel seen."""
