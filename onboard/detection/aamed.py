@@ -32,6 +32,7 @@ Coordinates: ``x`` = column (right), ``y`` = row (down), pixels; angles in radia
 from __future__ import annotations
 
 import math
+import threading
 import time
 from dataclasses import dataclass, fields, replace
 
@@ -144,11 +145,26 @@ class AamedParams:
 _D_POW = ((2, 0), (1, 1), (0, 2), (1, 0), (0, 1), (0, 0))
 _MONO = [(p, q) for p in range(5) for q in range(5) if p + q <= 4]
 _MONO_INDEX = {m: i for i, m in enumerate(_MONO)}
+_MONO_P = np.array([m[0] for m in _MONO], dtype=np.intp)
+_MONO_Q = np.array([m[1] for m in _MONO], dtype=np.intp)
 _S_INDEX = np.array(
     [[_MONO_INDEX[(a[0] + b[0], a[1] + b[1])] for b in _D_POW] for a in _D_POW], dtype=np.intp
 )
 _CHORD_TOL_PX = 2.0  # slack of the chord-side test (pixel quantisation of arc ends)
 _C1_INV = np.array([[0.0, 0.0, 0.5], [0.0, -1.0, 0.0], [0.5, 0.0, 0.0]])
+
+
+_SCRATCH = threading.local()
+
+
+def _scratch_index_image(n: int) -> np.ndarray:
+    """A per-thread int32 buffer of at least ``n`` entries, reused across frames: a fresh image-sized
+    array per frame costs page faults that show in the timings. Contents are garbage."""
+    buf = getattr(_SCRATCH, "buf", None)
+    if buf is None or len(buf) < n:
+        buf = np.empty(n, dtype=np.int32)
+        _SCRATCH.buf = buf
+    return buf
 
 
 def detect_ellipses(gray: np.ndarray, params: AamedParams | None = None, **overrides) -> EllipseResult:
@@ -226,7 +242,7 @@ class _Detector:
         # cut the walk wherever it revisits pixels, so every run is a non-branching chain.
         lin = pts[:, 1].astype(np.int64) * self.w + pts[:, 0]
         order = np.arange(len(lin), dtype=np.int32)
-        first_img = np.empty(self.h * self.w, dtype=np.int32)
+        first_img = _scratch_index_image(self.h * self.w)
         # Assigning in reverse order leaves each pixel's first visit (numpy writes repeated indices in
         # order, the last one staying).
         first_img[lin[::-1]] = order[::-1]
@@ -253,7 +269,8 @@ class _Detector:
         import cv2
 
         P = self.P
-        idx_img = np.full((self.h, self.w), -1, dtype=np.int32)
+        # Only pixels of P are written and read back, so the scratch buffer needs no clearing.
+        idx_img = _scratch_index_image(self.h * self.w)[: self.h * self.w].reshape(self.h, self.w)
         idx_img[P[:, 1], P[:, 0]] = np.arange(len(P), dtype=np.int32)
         eps = self.p.dp_epsilon_px
         P3 = P.reshape(-1, 1, 2)
@@ -369,17 +386,19 @@ class _Detector:
         p = self.p
         S, E, ds, de = self.S, self.E, self.ds, self.de
         sin_tol = math.sin(p.tangent_tol_rad)
-        ok = self._region_ok(i, j) & self._region_ok(j, i)
         # Curvature: the junction turns the arcs' way (convex) and by a bounded angle.
         c = de[i, 0] * ds[j, 1] - de[i, 1] * ds[j, 0]
         d = (de[i] * ds[j]).sum(axis=1)
         psi = np.arctan2(c, d)
-        ok &= (psi >= -p.tangent_tol_rad) & (psi <= p.max_join_turn_rad)
+        ok = (psi >= -p.tangent_tol_rad) & (psi <= p.max_join_turn_rad)
         g = S[j] - E[i]
         gn = np.maximum(np.hypot(g[:, 0], g[:, 1]), 1e-9)
         cg = (de[i, 0] * g[:, 1] - de[i, 1] * g[:, 0]) / gn
         ok &= (gap < 3.0) | (cg >= -sin_tol)
         ok &= self.turn[i] + self.turn[j] + np.maximum(psi, 0) <= 2 * math.pi + p.tangent_tol_rad
+        # Region constraint, both ways, on the pairs left (the costlier test).
+        k = np.flatnonzero(ok)
+        ok[k] = self._region_ok(i[k], j[k]) & self._region_ok(j[k], i[k])
         return ok
 
     def _region_ok(self, i: np.ndarray, j: np.ndarray) -> np.ndarray:
@@ -440,52 +459,48 @@ class _Detector:
             return v
 
         turn = self.turn.tolist()
-        seen: set[frozenset] = set()
-        out: list[tuple[int, ...]] = []
         limit = p.max_candidates
         max_turn = 2 * math.pi + p.tangent_tol_rad
-
-        def emit(group: list[int], total: float) -> None:
-            if total < p.min_single_turn_rad:
-                return  # too flat a combination to pin down an ellipse
-            key = frozenset(group)
-            if key not in seen:
-                seen.add(key)
-                out.append(tuple(group))
-
-        expanded: set[frozenset] = set()
+        min_turn = p.min_single_turn_rad  # too flat a combination cannot pin down an ellipse
+        max_arcs = p.max_arcs
         succ = [lst[: p.max_successors] for lst in self.succ]
-
-        def grow(group: list[int], total: float) -> None:
-            # Posterior arc search: extend the combination at its end along the adjacency.
-            key = frozenset(group)
-            if key in expanded or len(out) >= limit:
-                return
-            expanded.add(key)
-            if len(group) >= 2:
-                emit(group, total)
-            if len(group) >= p.max_arcs:
-                return
-            for c in succ[group[-1]]:
-                if c in group:
-                    continue
-                t = total + turn[c]
-                if t > max_turn:
-                    continue
-                # Bidirectional verification: the new arc against every arc already in the group,
-                # both ways (each on the inner side of the other's chord and tangents).
-                if not all(compat(c, g) for g in group[:-1]):
-                    continue
-                grow(group + [c], t)
-
-        # Starting a posterior search at every arc also finds every anterior combination (the
-        # anterior search from an arc is the posterior search from the combination's first arc).
+        out: list[tuple[int, ...]] = [(a,) for a in range(n) if turn[a] >= min_turn]
+        seen: set[frozenset] = set()
+        # Posterior arc search from every arc (depth first, explicit stack). Starting at every arc
+        # also yields every anterior combination: the anterior search from an arc is the posterior
+        # search from the combination's first arc. A combination reached twice is expanded once.
         for a in range(n):
-            if len(out) >= limit:
-                break
-            emit([a], turn[a])
-            if succ[a]:
-                grow([a], turn[a])
+            if not succ[a]:
+                continue
+            stack = [((a,), turn[a])]
+            while stack:
+                group, total = stack.pop()
+                if len(group) >= 2:
+                    key = frozenset(group)
+                    if key in seen:
+                        continue
+                    seen.add(key)
+                    if total >= min_turn:
+                        out.append(group)
+                        if len(out) >= limit:
+                            return out
+                if len(group) >= max_arcs:
+                    continue
+                for c in succ[group[-1]]:
+                    if c in group:
+                        continue
+                    t = total + turn[c]
+                    if t > max_turn:
+                        continue
+                    # Bidirectional verification: the new arc against every arc of the combination,
+                    # both ways (each on the inner side of the other's chord and end tangents).
+                    ok = True
+                    for g in group[:-1]:
+                        if not compat(c, g):
+                            ok = False
+                            break
+                    if ok:
+                        stack.append((group + (c,), t))
         return out
 
     # -- 4. fitting with the cumulative matrices ----------------------------------------------
@@ -495,19 +510,36 @@ class _Detector:
         self.norm = (self.w / 2.0, self.h / 2.0, s)
         x = (self.P[:, 0] - self.norm[0]) / s
         y = (self.P[:, 1] - self.norm[1]) / s
-        xp = [np.ones_like(x), x, x * x, x * x * x, (x * x) * (x * x)]
-        yp = [np.ones_like(y), y, y * y, y * y * y, (y * y) * (y * y)]
-        m = np.empty((len(x) + 1, len(_MONO)))
-        m[0] = 0.0
+        n = len(x)
+        xp = [None, x, x * x, None, None]
+        xp[3] = xp[2] * x
+        xp[4] = xp[2] * xp[2]
+        yp = [None, y, y * y, None, None]
+        yp[3] = yp[2] * y
+        yp[4] = yp[2] * yp[2]
+        # Column-major scratch (15, N + 1): each moment's prefix sum is one contiguous cumsum.
+        buf = getattr(_SCRATCH, "cum", None)
+        if buf is None or buf.shape[1] < n + 1:
+            buf = np.empty((len(_MONO), max(n + 1, 4096)))
+            _SCRATCH.cum = buf
+        m = buf[:, : n + 1]
+        m[:, 0] = 0.0
         for k, (pp, qq) in enumerate(_MONO):
-            np.cumsum(xp[pp] * yp[qq], out=m[1:, k])
+            if pp == 0 and qq == 0:
+                m[k, 1:] = np.arange(1, n + 1)
+            elif qq == 0:
+                np.cumsum(xp[pp], out=m[k, 1:])
+            elif pp == 0:
+                np.cumsum(yp[qq], out=m[k, 1:])
+            else:
+                np.cumsum(xp[pp] * yp[qq], out=m[k, 1:])
         self.cum = m
 
     def _fit(self, groups: list[tuple[int, ...]]) -> dict[str, np.ndarray]:
         lens = np.fromiter((len(g) for g in groups), dtype=np.intp, count=len(groups))
         flat = np.fromiter((a for g in groups for a in g), dtype=np.intp, count=int(lens.sum()))
         lo, hi = self.arc_lo[flat], self.arc_hi[flat]
-        mom_arc = self.cum[hi + 1] - self.cum[lo]  # prefix-sum difference: the arc's moments
+        mom_arc = (self.cum[:, hi + 1] - self.cum[:, lo]).T  # prefix-sum difference: the arc's moments
         starts = np.r_[0, np.cumsum(lens)[:-1]]
         mom = np.add.reduceat(mom_arc, starts, axis=0)
         Smat = mom[:, _S_INDEX]  # (K, 6, 6) scatter matrices
@@ -576,13 +608,12 @@ class _Detector:
         inside = (xi >= 1) & (xi < self.w - 1) & (yi >= 1) & (yi < self.h - 1)
         if not hasattr(self, "_edge_dil"):
             self._edge_dil = cv2.dilate(self.edges, np.ones((3, 3), np.uint8))
-            self._blur_f = self.blur.astype(np.float32)
         xi_c = np.where(inside, xi, 1)
         yi_c = np.where(inside, yi, 1)
         near_edge = self._edge_dil[yi_c, xi_c] > 0  # location index
-        bf = self._blur_f
-        gx = bf[yi_c, xi_c + 1] - bf[yi_c, xi_c - 1]
-        gy = bf[yi_c + 1, xi_c] - bf[yi_c - 1, xi_c]
+        bf = self.blur
+        gx = bf[yi_c, xi_c + 1].astype(np.float32) - bf[yi_c, xi_c - 1]
+        gy = bf[yi_c + 1, xi_c].astype(np.float32) - bf[yi_c - 1, xi_c]
         gn = np.hypot(gx, gy) * np.hypot(nx, ny)
         cosang = np.abs(gx * nx + gy * ny) / np.maximum(gn, 1e-9)
         gi = np.abs(1 - (2 / np.pi) * np.arccos(np.clip(cosang, 0, 1)))  # gradient index
@@ -672,9 +703,14 @@ class _Detector:
         nn = np.hypot(nx, ny)
         nx, ny = nx / nn, ny / nn
         offs = np.arange(-2.5, 2.51, 0.5)
-        mx = (px[:, None] + offs[None, :] * nx[:, None]).astype(np.float32)
-        my = (py[:, None] + offs[None, :] * ny[:, None]).astype(np.float32)
-        prof = cv2.remap(self._blur_f, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        mx = px[:, None] + offs[None, :] * nx[:, None]
+        my = py[:, None] + offs[None, :] * ny[:, None]
+        x0 = int(np.clip(np.floor(mx.min()) - 1, 0, self.w - 1))
+        x1 = int(np.clip(np.ceil(mx.max()) + 2, x0 + 1, self.w))
+        y0 = int(np.clip(np.floor(my.min()) - 1, 0, self.h - 1))
+        y1 = int(np.clip(np.ceil(my.max()) + 2, y0 + 1, self.h))
+        roi = self.blur[y0:y1, x0:x1].astype(np.float32)
+        prof = cv2.remap(roi, (mx - x0).astype(np.float32), (my - y0).astype(np.float32), cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
         d = np.diff(prof, axis=1)  # derivative at offs[:-1] + 0.25
         sign = np.sign(np.median(d[:, 4:6]))
         if sign == 0:
