@@ -168,8 +168,9 @@ def _shade_shaft(hits, dz_map: np.ndarray, origin: np.ndarray) -> np.ndarray:
     out = np.full(len(depth), 6.0, dtype=np.float32)
     wall = surf == Surface.WALL
     # Concrete rings every 0.5 m leave darker joints.
-    twice = depth * 2.0
-    joint = (twice - np.floor(twice)) < 0.04
+    with np.errstate(invalid="ignore"):
+        twice = depth * 2.0
+        joint = (twice - np.floor(twice)) < 0.04
     shade = 6.0 + 95.0 * fall
     shade[joint] *= 0.7
     np.copyto(out, shade, where=wall)
@@ -203,6 +204,8 @@ class TrackingRenderer:
     """
 
     NOISE_SIGMA = 2.5
+    HALF_RES_HOLE_PX = 3000  # holes larger than this are ray-cast at half resolution
+    SMALL_HOLE_PX = 300  # holes smaller than this (far away) are not ray-cast: uniformly dark
     _LOWRES = 4  # below the street the whole image is ray-cast at 1/4 resolution
 
     def __init__(self, world: World, camera_info: CameraInfo, *, noise: bool = True, seed: int = 0) -> None:
@@ -223,6 +226,8 @@ class TrackingRenderer:
             raise ValueError("camera_info: some pixels look 90° or more off the axis; the ground homography needs z > 0")
         self._rays = rays.astype(np.float32)  # (N, 3) unit, optical
         self._rx, self._ry, self._rz = (np.ascontiguousarray(rays[:, k], dtype=np.float32) for k in range(3))
+        rays2 = pixel_rays(_all_pixels(w // 2, h // 2) * 2 + 0.5, self.K, self.D)  # half-res cell centres
+        self._rx2, self._ry2, self._rz2 = (np.ascontiguousarray(rays2[:, k], dtype=np.float32) for k in range(3))
         xy = rays[:, :2] / rays[:, 2:3]
         self._xy = np.ascontiguousarray(xy.reshape(h, w, 2).astype(np.float32))
         self._x = np.ascontiguousarray(self._xy[..., 0])
@@ -231,6 +236,7 @@ class TrackingRenderer:
         self.texture = build_ground_texture(world)
         self._A = self.texture.map_to_texture()
         self._sky = np.full((h, w), SKY_GRAY, dtype=np.uint8)
+        self._kernel3 = np.ones((3, 3), dtype=np.uint8)
         step = self._LOWRES
         self._low_shape = (h // step, w // step)
         uv_low = _all_pixels(w // step, h // step) * step + (step - 1) / 2
@@ -286,54 +292,98 @@ class TrackingRenderer:
         # Sky: rays with a non-negative map z component, w = R[2] · (x, y, 1).
         a, b, c = R[2]
         x0, x1, y0, y1 = self._xy_box
-        if max(a * x + b * y for x in (x0, x1) for y in (y0, y1)) + c > -1e-6:
+        sky = max(a * x + b * y for x in (x0, x1) for y in (y0, y1)) + c > -1e-6
+        if sky:
             w = cv2.addWeighted(self._x, float(a), self._y, float(b), float(c))
             mask = cv2.compare(w, -1e-6, cv2.CMP_GT)
             cv2.copyTo(self._sky, mask, img)
-        self._draw_holes(img, maps, R, t, T)
+        self._draw_holes(img, maps, R, t, sky)
         return img
 
-    def _draw_holes(self, img: np.ndarray, maps: np.ndarray, R: np.ndarray, t: np.ndarray, T: np.ndarray) -> None:
+    def _draw_holes(self, img: np.ndarray, maps: np.ndarray, R: np.ndarray, t: np.ndarray, sky: bool) -> None:
         """Ray-cast the pixels that look into an open shaft and shade them.
 
         The texture marks the inside of every opening with ``HOLE_GRAY`` and nothing else is
-        that dark, so those pixels are found in one pass over the image; each is assigned to the
-        shaft whose axis is nearest to its ground point.
+        that dark, so one pass over the image finds where the holes are; each dark pixel goes to
+        the shaft whose axis is nearest to its ground point. Within a box around those pixels
+        the exact test (ground point inside the opening) picks the pixels to shade, so the edge
+        is geometric, not the texture's. Holes of fewer than ``SMALL_HOLE_PX`` pixels (far away)
+        stay uniformly dark; boxes with more than ``HALF_RES_HOLE_PX`` inside pixels are cast at
+        half resolution and upsampled.
         """
         cv2 = self._cv2
-        if not self.world.shafts:
+        shafts = self.world.shafts
+        if not shafts:
             return
         mask = cv2.compare(img, HOLE_GRAY + 1, cv2.CMP_LT)
-        pts = cv2.findNonZero(mask)
-        if pts is None:
-            return
-        pts = pts.reshape(-1, 2)
-        cc, rr = pts[:, 0], pts[:, 1]
-        flat = rr * self.width + cc
+        if cv2.countNonZero(mask) < self.SMALL_HOLE_PX:
+            return  # far away: the inside of a small hole stays uniformly dark
+        # Blobs of dark pixels on an 8× smaller grid give the boxes to test exactly.
+        f = 8
+        small = cv2.resize(mask, (self.width // f, self.height // f), interpolation=cv2.INTER_AREA)
+        n, _, stats, _ = cv2.connectedComponentsWithStats(cv2.compare(small, 0, cv2.CMP_GT), connectivity=8)
         tex = self.texture
-        m = maps.reshape(-1, 2)[flat]
-        gx = tex.x_min_m + m[:, 0] * tex.resolution_m
-        gy = tex.y_max_m - m[:, 1] * tex.resolution_m
-        shafts = self.world.shafts
-        owner = np.zeros(len(flat), dtype=np.int16)
-        if len(shafts) > 1:
-            best = (gx - shafts[0].center_xy_m[0]) ** 2 + (gy - shafts[0].center_xy_m[1]) ** 2
-            for i in range(1, len(shafts)):
-                d2 = (gx - shafts[i].center_xy_m[0]) ** 2 + (gy - shafts[i].center_xy_m[1]) ** 2
-                closer = d2 < best
-                np.copyto(best, d2, where=closer)
-                owner[closer] = i
+        h, w = self.height, self.width
+        for x, y, bw, bh, _area in stats[1:n]:
+            c0, r0 = max(0, (x - 1) * f), max(0, (y - 1) * f)
+            c1, r1 = min(w, (x + bw + 1) * f), min(h, (y + bh + 1) * f)
+            # The shaft whose axis is nearest to the ground point at the box's centre.
+            u, v = maps[(r0 + r1) // 2, (c0 + c1) // 2]
+            gx, gy = tex.x_min_m + float(u) * tex.resolution_m, tex.y_max_m - float(v) * tex.resolution_m
+            i = min(range(len(shafts)), key=lambda k: math.dist((gx, gy), shafts[k].center_xy_m))
+            s = shafts[i]
+            sub = maps[r0:r1, c0:c1]
+            res = tex.resolution_m
+            ex = sub[..., 0] * res + (tex.x_min_m - s.center_xy_m[0])
+            ey = sub[..., 1] * (-res) + (tex.y_max_m - s.center_xy_m[1])
+            inside = ex * ex + ey * ey < s.opening_radius_m**2
+            if sky:
+                # Rays at or above the horizon map to mirrored ground points: not inside.
+                xy = self._xy[r0:r1, c0:c1]
+                inside &= float(R[2, 0]) * xy[..., 0] + float(R[2, 1]) * xy[..., 1] + float(R[2, 2]) < 0
+            n_in = int(np.count_nonzero(inside))
+            if n_in < self.SMALL_HOLE_PX:
+                continue  # a far hole: uniformly dark
+            if n_in > self.HALF_RES_HOLE_PX:
+                self._shade_box_half(img, inside, (r0, r1, c0, c1), i, R, t)
+            else:
+                rr, cc = np.nonzero(inside)
+                flat = (rr + r0) * w + (cc + c0)
+                img.reshape(-1)[flat] = self._shade_rays(flat, i, self._rx, self._ry, self._rz, R, t)
+
+    def _shade_box_half(self, img: np.ndarray, inside: np.ndarray, box, i: int, R: np.ndarray, t: np.ndarray) -> None:
+        """Shade the ``inside`` pixels of ``box`` from rays cast at half resolution."""
+        cv2 = self._cv2
+        r0, r1, c0, c1 = box
+        w2 = self.width // 2
+        # Half-res cells covering the box (cell (j, k) covers pixels 2j..2j+1, 2k..2k+1).
+        j0, j1 = r0 // 2, min((r1 + 1) // 2, self.height // 2)
+        k0, k1 = c0 // 2, min((c1 + 1) // 2, w2)
+        cell = np.zeros((j1 - j0, k1 - k0), dtype=np.uint8)
+        rr, cc = np.nonzero(inside)
+        cell[np.minimum((rr + r0) // 2 - j0, j1 - j0 - 1), np.minimum((cc + c0) // 2 - k0, k1 - k0 - 1)] = 255
+        # One more ring of cells, so that upsampling has values on both sides of the edge.
+        cell = cv2.dilate(cell, self._kernel3)
+        jj, kk = np.nonzero(cell)
+        flat_low = (jj + j0) * w2 + (kk + k0)
+        low = np.zeros(cell.shape, dtype=np.uint8)
+        low[jj, kk] = self._shade_rays(flat_low, i, self._rx2, self._ry2, self._rz2, R, t)
+        # Cell centres sit at pixel 2j + 0.5: upsample with that alignment, then crop the box.
+        up = cv2.resize(low, (2 * (k1 - k0), 2 * (j1 - j0)), interpolation=cv2.INTER_LINEAR)
+        up = up[r0 - 2 * j0 : r1 - 2 * j0, c0 - 2 * k0 : c1 - 2 * k0]
+        target = img[r0:r1, c0:c1]
+        hh, ww = min(up.shape[0], target.shape[0]), min(up.shape[1], target.shape[1])
+        m = inside[:hh, :ww]
+        target[:hh, :ww][m] = up[:hh, :ww][m]
+
+    def _shade_rays(self, ray_idx: np.ndarray, i: int, rx, ry, rz, R: np.ndarray, t: np.ndarray) -> np.ndarray:
+        """Grey values (M,) uint8 of the optical rays ``(rx, ry, rz)[ray_idx]`` into shaft ``i``."""
+        ox, oy, oz = rx[ray_idx], ry[ray_idx], rz[ray_idx]
+        dx, dy, dz = (float(R[k, 0]) * ox + float(R[k, 1]) * oy + float(R[k, 2]) * oz for k in range(3))
         origin = (float(t[0]), float(t[1]), float(t[2]))
-        flat_img = img.reshape(-1)  # a view: remap's output is contiguous
-        for i, s in enumerate(shafts):
-            sel = flat if len(shafts) == 1 else flat[owner == i]
-            if len(sel) == 0:
-                continue
-            rx, ry, rz = self._rx[sel], self._ry[sel], self._rz[sel]
-            dx, dy, dz = (float(R[k, 0]) * rx + float(R[k, 1]) * ry + float(R[k, 2]) * rz for k in range(3))
-            t_s, c_s = _cast_shaft_xyz(s, origin, dx, dy, dz)
-            hits = RayHits(t_s, c_s, np.full(len(sel), i, dtype=np.int16))
-            flat_img[sel] = np.clip(_shade_shaft(hits, dz, t), 0, 255).astype(np.uint8)
+        t_s, c_s = _cast_shaft_xyz(self.world.shafts[i], origin, dx, dy, dz)
+        hits = RayHits(t_s, c_s, np.full(len(ray_idx), i, dtype=np.int16))
+        return np.clip(_shade_shaft(hits, dz, t), 0, 255).astype(np.uint8)
 
     def _render_below(self, R: np.ndarray, t: np.ndarray) -> np.ndarray:
         cv2 = self._cv2
@@ -452,3 +502,63 @@ class TofRenderer:
             vals = np.where(keep, near + mix * (far - near), np.nan)
             out[fi, fj] = vals
         return out
+
+
+# ---------------------------------------------------------------------------------------------
+# Speed
+# ---------------------------------------------------------------------------------------------
+
+
+def render_benchmark(world: World | None = None, *, frames: int = 300, seed: int = 0) -> dict:
+    """Per-frame CPU time (ms, this thread) of both renderers along a demo-like flight.
+
+    The flight: take-off spot at 2 m → over the first shaft → down to 1 m above its floor.
+    Returns ``{"tracking_ms": {"median", "p90", "max"}, "tof_ms": {...}, "frames": n}``.
+    """
+    import time
+
+    import cv2
+
+    cv2.setNumThreads(1)
+    if world is None:
+        from sim.scenario import default_scenario
+
+        world = default_scenario()
+    if not world.shafts:
+        raise ValueError("world must have a shaft to fly to")
+    s = world.shafts[0]
+    tr_info, tof_info = tracking_camera_info(), tof_camera_info()
+    tracking = TrackingRenderer(world, tr_info, seed=seed)
+    tof = TofRenderer(world, tof_info, seed=seed)
+    from onboard.geometry import T_map_base
+
+    cx, cy = s.center_xy_m
+    third = max(1, frames // 3)
+    poses = []
+    for i in range(frames):
+        f = i / max(1, frames - 1)
+        if i < third:
+            a = i / third
+            p = (a * (cx - 0.0), a * cy, 2.0)
+        elif i < 2 * third:
+            a = (i - third) / third
+            p = (cx, cy, 2.0 - 2.0 * a)
+        else:
+            a = (i - 2 * third) / max(1, frames - 2 * third)
+            p = (cx, cy, -a * (s.depth_m - 1.0))
+        yaw = 0.05 * math.sin(7 * f)
+        q = (math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2))
+        poses.append(T_map_base(p, q))
+    out = {}
+    for name, renderer, info in (("tracking_ms", tracking, tr_info), ("tof_ms", tof, tof_info)):
+        T_bo = info.T_base_optical_matrix()
+        times = []
+        renderer.render(poses[0] @ T_bo)
+        for T in poses:
+            t0 = time.thread_time()
+            renderer.render(T @ T_bo)
+            times.append((time.thread_time() - t0) * 1e3)
+        a = np.asarray(times)
+        out[name] = {"median": float(np.median(a)), "p90": float(np.percentile(a, 90)), "max": float(a.max())}
+    out["frames"] = frames
+    return out

@@ -234,7 +234,12 @@ def _draw_shaft_opening(c: _Canvas, s: Shaft) -> None:
     joint = c.coverage(dist, r0 + rim + 0.012) - c.coverage(dist, r0 + rim)
     c.blend(sl, 60.0, joint)
     c.blend(sl, rim_val, ring)
-    c.blend(sl, float(HOLE_GRAY), c.coverage(dist, r0))
+    # The hole's dark marker starts one texel inside the opening, under rim-coloured texels, so
+    # that bilinear samples of ground points outside the opening never mix it in; the renderer
+    # decides what is inside geometrically.
+    inner = c.coverage(dist, r0) - c.coverage(dist, r0 - c.res)
+    c.blend(sl, rim_val, inner)
+    c.blend(sl, float(HOLE_GRAY), c.coverage(dist, r0 - c.res))
 
 
 def _draw_distractor(c: _Canvas, d: Distractor) -> None:
@@ -284,7 +289,7 @@ def _hole_mask(world: World, c: _Canvas) -> np.ndarray:
         if win is None:
             continue
         sl, dx, dy = win
-        mask[sl] |= np.hypot(dx, dy) < s.opening_radius_m - 0.5 * c.res
+        mask[sl] |= np.hypot(dx, dy) < s.opening_radius_m - 1.5 * c.res
     return mask
 
 
