@@ -183,16 +183,7 @@ class DescentController:
             self._yaw = yaw_from_quat_wxyz(vehicle_state.orientation_wxyz)
         yaw = self._yaw
 
-        # Staleness by arrival: ``now_s`` may be any monotonic clock, the stamps are capture times on
-        # the epoch clock (the node rejects frames that are already old when they arrive).
-        shaft_fresh = False
-        if shaft is not None:
-            st = _shaft_stamp_s(shaft)
-            if st != self._shaft_stamp:
-                self._shaft_stamp, self._shaft_seen = st, now_s
-            shaft_fresh = bool(shaft.ok) and now_s - self._shaft_seen <= p.shaft_timeout_s
-        fused = self._fusion.update(now_s, pos[:2], shaft if shaft_fresh else None)
-        drift = np.append(fused.drift_xy_m, 0.0)
+        shaft_fresh, drift = self._fuse(pos, shaft, now_s)
         corrected = pos - drift
         if not self._crumbs or corrected[2] < self._crumbs[-1][2] - p.breadcrumb_dz_m:
             self._crumbs.append(corrected.copy())
@@ -255,6 +246,32 @@ class DescentController:
         z_sp = min(float(target[2]), pos[2])
         return DescentSetpoint(np.array([target_xy[0], target_xy[1], z_sp]), yaw, float(v), False, False, False,
                                f"descending at ≤ {v:.2f} m/s{note}")
+
+    def climb_out(self, vehicle_state: messages.VehicleState, now_s: float, shaft=None) -> DescentSetpoint:
+        """Climb back out along the flown path from now on (latched; e.g. after AT_BOTTOM or ABORT)."""
+        pos = np.asarray(vehicle_state.position_m, dtype=float)
+        if self._yaw is None:
+            self._yaw = yaw_from_quat_wxyz(vehicle_state.orientation_wxyz)
+        _, drift = self._fuse(pos, shaft, now_s)
+        if not self._crumbs:
+            self._crumbs.append(pos - drift)
+        self._climbing = True
+        return self._climb(pos - drift, drift, self._yaw)
+
+    def _fuse(self, pos: np.ndarray, shaft, now_s: float) -> tuple[bool, np.ndarray]:
+        """Feed the drift filter; returns (shaft is fresh, drift (3,) with z = 0).
+
+        Staleness by arrival: ``now_s`` may be any monotonic clock while stamps are capture times on
+        the epoch clock (the node rejects frames that are already old when they arrive).
+        """
+        fresh = False
+        if shaft is not None:
+            st = _shaft_stamp_s(shaft)
+            if st != self._shaft_stamp:
+                self._shaft_stamp, self._shaft_seen = st, now_s
+            fresh = bool(shaft.ok) and now_s - self._shaft_seen <= self.params.shaft_timeout_s
+        fused = self._fusion.update(now_s, pos[:2], shaft if fresh else None)
+        return fresh, np.append(fused.drift_xy_m, 0.0)
 
     def _hold(self, corrected, drift, yaw, now_s, why) -> DescentSetpoint:
         p = self.params

@@ -1,0 +1,344 @@
+"""Monte Carlo evaluation of the descent: the planner, shaft localizer and controller fly a simple
+kinematic drone through randomized ray-cast shafts (thesis §5.1.2, figures 5.6 and 5.14–5.18).
+
+Each run: a shaft (600–800 mm, constant or varying diameter, ladder or not, 4.5–8 m deep), a start
+2 m above the street over the manhole with a phase-1 goal error, ToF frames at 15 Hz rendered at the
+*true* pose (by the simulator's :class:`sim.cameras.TofRenderer` when ``sim`` is importable, else by
+:mod:`onboard.descent.raycast`) with noise and frame dropouts, placed in ``map`` with the
+*autopilot's* pose (which drifts when ``drift`` is on). The controller's setpoints drive an
+autopilot-like kinematic model (P position loop, speed limits, first-order velocity lag, air
+disturbance inside the shaft). Down to AT_BOTTOM, then back out along the flown path.
+
+Per run: success (reached the bottom, climbed out, no contact), contacts, max and RMS lateral
+deviation from the safe zone's axis inside the shaft, minimum side clearance to wall and ladder,
+time. This is the descent part of the lead's ``sewerdrone evaluate`` (``sim/evaluate.py``), which
+also flies phase 1.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from onboard.descent.controller import ControllerParams, DescentController
+from onboard.descent.planner import DRONE_WIDTH_M, DescentParams, plan_descent
+from onboard.descent.raycast import ShaftScene, ladder_safe_zone_center, render_depth, tof_camera_info, wall_clearance
+from onboard.descent.shaft import estimate_shaft
+from onboard.geometry import T_map_base
+from sewerdrone import messages
+
+log = logging.getLogger(__name__)
+
+__all__ = ["MonteCarloReport", "RunResult", "run_monte_carlo", "run_one"]
+
+HALF_WIDTH_M = DRONE_WIDTH_M / 2
+HALF_HEIGHT_M = 0.2178 / 2
+
+
+@dataclass(frozen=True)
+class RunResult:
+    """One descent run's outcome (metres, seconds)."""
+
+    seed: int
+    success: bool
+    reason: str
+    reached_bottom: bool
+    climbed_out: bool
+    contacts: int
+    lateral_max_m: float
+    lateral_rms_m: float
+    min_clearance_m: float
+    time_s: float
+    shaft_depth_m: float
+    radius_m: float
+    varying: bool
+    ladder: bool
+    drift: bool
+    renderer: str
+    trajectory: np.ndarray = field(default=None, repr=False)  # (T, 7): t, true xyz, autopilot xyz
+    scene: ShaftScene = field(default=None, repr=False)
+
+
+@dataclass(frozen=True)
+class MonteCarloReport:
+    runs: tuple[RunResult, ...]
+    figures: tuple[str, ...] = ()
+
+    def summary(self) -> dict:
+        n = len(self.runs)
+        lat = np.array([r.lateral_max_m for r in self.runs]) if n else np.zeros(0)
+        rms = np.array([r.lateral_rms_m for r in self.runs]) if n else np.zeros(0)
+        in_shaft = [r for r in self.runs if np.isfinite(r.lateral_rms_m)]
+        return {
+            "missions": n,
+            "success_rate": round(sum(r.success for r in self.runs) / n, 4) if n else 0.0,
+            "collisions": int(sum(r.contacts for r in self.runs)),
+            "runs_with_contact": int(sum(r.contacts > 0 for r in self.runs)),
+            "reached_bottom_rate": round(sum(r.reached_bottom for r in self.runs) / n, 4) if n else 0.0,
+            "lateral_rms_m": round(float(np.sqrt(np.mean(np.square([r.lateral_rms_m for r in in_shaft])))), 4)
+            if in_shaft else None,
+            "lateral_max_m": round(float(np.nanmax(lat)), 4) if n else None,
+            "lateral_max_p95_m": round(float(np.nanpercentile(lat, 95)), 4) if n else None,
+            "lateral_rms_median_m": round(float(np.nanmedian(rms)), 4) if n else None,
+            "min_clearance_m": round(float(min(r.min_clearance_m for r in self.runs)), 4) if n else None,
+            "time_median_s": round(float(np.median([r.time_s for r in self.runs])), 2) if n else None,
+            "figures": list(self.figures),
+        }
+
+
+# ---------------------------------------------------------------------------------------------
+# Scenes and renderers
+# ---------------------------------------------------------------------------------------------
+
+
+def random_scene(rng: np.random.Generator, *, depth_range_m=(4.5, 8.0)) -> ShaftScene:
+    """A shaft as in the thesis' test set: 600–800 mm, constant or varying diameter, a ladder on most."""
+    r = float(rng.uniform(0.30, 0.40))
+    depth = float(rng.uniform(*depth_range_m))
+    if rng.random() < 0.5:
+        nodes: tuple = ((0.0, r),)
+    else:
+        neck = float(rng.uniform(0.3, 1.0))
+        cone = float(rng.uniform(0.5, 1.0))
+        nodes = ((0.0, r), (-neck, r), (-min(neck + cone, depth - 0.5), float(rng.uniform(r + 0.1, 0.6))))
+    ladder = float(rng.uniform(-math.pi, math.pi)) if rng.random() < 0.8 else None
+    axis = (float(rng.uniform(1.0, 6.0)), float(rng.uniform(-3.0, 3.0)))
+    return ShaftScene(axis_xy_m=axis, radius_nodes=nodes, depth_m=depth, ladder_bearing_rad=ladder,
+                      ladder_width_m=0.14, ladder_protrusion_m=0.1)
+
+
+class _RaycastTof:
+    name = "raycast"
+
+    def __init__(self, scene: ShaftScene, rng: np.random.Generator, dropout_prob: float) -> None:
+        self.scene, self.rng, self.dropout = scene, rng, dropout_prob
+        self.info = tof_camera_info()
+
+    def render(self, T_map_optical):
+        if self.rng.random() < self.dropout:
+            return None
+        return render_depth(self.scene, self.info, T_map_optical, noise_m=0.005, noise_per_m=0.004, dropout=0.005,
+                            rng=self.rng)
+
+    def contacts(self, p) -> int:
+        return int(_clearance(self.scene, p) <= 0.0)
+
+
+class _SimTof:
+    """The simulator's renderer and contact model on an equivalent world (one shaft)."""
+
+    name = "sim"
+
+    def __init__(self, scene: ShaftScene, seed: int, dropout_prob: float) -> None:
+        from sim.cameras import TofRenderer, tof_camera_info as sim_tof_info
+        from sim.world import Ladder, Shaft, World
+
+        nodes = scene._nodes
+        profile = []
+        for z, r in nodes:
+            d = float(-z)
+            if not profile or d > profile[-1][0]:
+                profile.append((d, float(r)))
+        ladder = None
+        if scene.ladder_bearing_rad is not None:
+            ladder = Ladder(bearing_rad=scene.ladder_bearing_rad, width_m=scene.ladder_width_m,
+                            depth_m=scene.ladder_protrusion_m)
+        shaft = Shaft(name="mc", center_xy_m=scene.axis_xy_m, depth_m=scene.depth_m,
+                      radius_profile=tuple(profile), ladder=ladder)
+        self.world = World(shafts=(shaft,), seed=int(seed) % (2**62))
+        self.info = sim_tof_info()
+        self.renderer = TofRenderer(self.world, self.info, seed=int(seed) % (2**62), dropout_prob=dropout_prob)
+
+    def render(self, T_map_optical):
+        return self.renderer.render(T_map_optical)
+
+    def contacts(self, p) -> int:
+        names = self.world.contacts(p, half_width_m=HALF_WIDTH_M, half_height_m=HALF_HEIGHT_M)
+        return int(any(not n.startswith("floor") for n in names))
+
+
+def _clearance(scene: ShaftScene, p) -> float:
+    """Side clearance (m) of the drone's body (a cylinder) at ``p`` to wall and ladder, over its height."""
+    zs = [z for z in (p[2] - HALF_HEIGHT_M, p[2], p[2] + HALF_HEIGHT_M) if z <= 0.0]
+    if not zs:
+        return math.inf
+    return min(wall_clearance(scene, p[:2], z) for z in zs) - HALF_WIDTH_M
+
+
+# ---------------------------------------------------------------------------------------------
+# One run
+# ---------------------------------------------------------------------------------------------
+
+
+def _state(p_est: np.ndarray, t_s: float) -> messages.VehicleState:
+    return messages.VehicleState(
+        header=messages.Header(stamp_ns=int(t_s * 1e9)),
+        position_m=(float(p_est[0]), float(p_est[1]), float(p_est[2])),
+        velocity_m_s=(0.0, 0.0, 0.0),
+        orientation_wxyz=(1.0, 0.0, 0.0, 0.0),
+        armed=True, mode="OFFBOARD", landed=False, connected=True, heartbeat_age_s=0.0, battery_pct=80.0,
+    )
+
+
+def run_one(
+    seed: int,
+    *,
+    drift: bool = False,
+    renderer: str = "auto",
+    scene: ShaftScene | None = None,
+    start_error_m: float = 0.02,
+    dropout_prob: float = 0.05,
+    rate_hz: float = 15.0,
+    max_time_s: float = 150.0,
+    planner: DescentParams = DescentParams(),
+    controller: ControllerParams = ControllerParams(),
+) -> RunResult:
+    """Fly one randomized descent and climb-out; see the module docstring."""
+    rng = np.random.default_rng(seed)
+    scene = scene or random_scene(rng)
+    tof = None
+    if renderer in ("auto", "sim"):
+        try:
+            tof = _SimTof(scene, seed, dropout_prob)
+        except ImportError:
+            if renderer == "sim":
+                raise
+    if tof is None:
+        tof = _RaycastTof(scene, rng, dropout_prob)
+    info = tof.info
+    T_base_opt = info.T_base_optical_matrix()
+    ctl = DescentController(controller)
+    dt = 1.0 / rate_hz
+    axis = np.asarray(scene.axis_xy_m, dtype=float)
+    safe_xy = ladder_safe_zone_center(scene)
+    p = np.array([*(axis + rng.normal(0.0, start_error_m, 2)), 2.0])  # true position
+    v = np.zeros(3)
+    bias = np.zeros(2)
+    bias_rate = rng.normal(0.0, 0.01, 2) if drift else np.zeros(2)  # m/s, VO-like drift
+    plan = shaft = None
+    phase = "descend"
+    reached = climbed = False
+    contacts = 0
+    in_contact = False
+    dev, clear = [], []
+    traj = []
+    reason = ""
+    t = 0.0
+    while t < max_time_s:
+        if drift:
+            bias_rate = bias_rate + rng.normal(0.0, 0.003, 2) * math.sqrt(dt)
+            bias = bias + bias_rate * dt
+        p_est = p + np.array([bias[0], bias[1], 0.0])
+        T_est = T_map_base(p_est, (1.0, 0.0, 0.0, 0.0)) @ T_base_opt
+        T_true = T_map_base(p, (1.0, 0.0, 0.0, 0.0)) @ T_base_opt
+        depth = tof.render(T_true)
+        stamp = int(t * 1e9)
+        if depth is not None:
+            plan = plan_descent(depth, info, T_est, params=planner, stamp_ns=stamp)
+            shaft = estimate_shaft(depth, info, T_est, stamp_ns=stamp)
+        vs = _state(p_est, t)
+        if phase == "descend":
+            sp = ctl.update(plan, shaft, vs, t)
+            if sp.done:
+                reached = True
+                phase = "climb"
+                sp = ctl.climb_out(vs, t, shaft)
+            elif sp.climb_out:
+                reason = f"climb out before the bottom: {sp.reason}"
+                phase = "climb"
+        else:
+            sp = ctl.climb_out(vs, t, shaft if depth is not None else None)
+            if p[2] >= 1.8 and "entry point" in sp.reason:
+                climbed = True
+                break
+        # autopilot: P position loop on its (drifting) estimate, speed limits, velocity lag
+        err = np.asarray(sp.position_m, dtype=float) - p_est
+        v_cmd = 1.2 * err
+        lat = float(np.hypot(v_cmd[0], v_cmd[1]))
+        if lat > 0.5:
+            v_cmd[:2] *= 0.5 / lat
+        v_cmd[2] = float(np.clip(v_cmd[2], -sp.max_descent_speed_m_s if phase == "descend" else -0.3, 0.4))
+        v = v + (v_cmd - v) * min(1.0, dt / 0.3)
+        gust = rng.normal(0.0, 0.03 if p[2] < 0 else 0.01, 2)  # air disturbance, stronger in the shaft
+        p = p + dt * (v + np.array([gust[0], gust[1], 0.0]))
+        t += dt
+        traj.append((t, *p, *p_est))
+        if p[2] < 0:
+            dev.append(float(np.hypot(*(p[:2] - safe_xy))))
+            clear.append(_clearance(scene, p))
+        c = tof.contacts(p)
+        if c and not in_contact:
+            contacts += 1
+        in_contact = bool(c)
+    if not reason:
+        if not reached:
+            reason = f"did not reach the bottom in {max_time_s:.0f} s: {sp.reason}"
+        elif not climbed:
+            reason = f"did not climb out in {max_time_s:.0f} s"
+        elif contacts:
+            reason = f"{contacts} contact(s)"
+        else:
+            reason = "ok"
+    dev_a = np.asarray(dev)
+    return RunResult(
+        seed=seed,
+        success=reached and climbed and contacts == 0,
+        reason=reason,
+        reached_bottom=reached,
+        climbed_out=climbed,
+        contacts=contacts,
+        lateral_max_m=float(dev_a.max()) if len(dev_a) else math.nan,
+        lateral_rms_m=float(np.sqrt(np.mean(dev_a**2))) if len(dev_a) else math.nan,
+        min_clearance_m=float(min(clear)) if clear else math.inf,
+        time_s=t,
+        shaft_depth_m=scene.depth_m,
+        radius_m=scene.min_radius_m,
+        varying=len(set(r for _, r in scene.radius_nodes)) > 1,
+        ladder=scene.ladder_bearing_rad is not None,
+        drift=drift,
+        renderer=tof.name,
+        trajectory=np.asarray(traj),
+        scene=scene,
+    )
+
+
+def run_monte_carlo(
+    n: int,
+    seed: int = 0,
+    *,
+    drift: bool = False,
+    renderer: str = "auto",
+    out_dir: str | Path | None = None,
+    plot_runs: int = 3,
+    progress: Callable[[int, int, RunResult], None] | None = None,
+    **run_kwargs,
+) -> MonteCarloReport:
+    """``n`` runs with seeds derived from ``seed``; figures (PNG) into ``out_dir`` when given."""
+    if n < 1:
+        raise ValueError(f"n must be at least 1, got {n}")
+    seeds = np.random.SeedSequence(seed).generate_state(n, dtype=np.uint32)
+    runs = []
+    for i, s in enumerate(seeds):
+        r = run_one(int(s), drift=drift, renderer=renderer, **run_kwargs)
+        runs.append(r)
+        if progress is not None:
+            progress(i + 1, n, r)
+    figures: tuple[str, ...] = ()
+    if out_dir is not None:
+        from onboard.descent import plots
+
+        figures = tuple(plots.write_figures(runs, Path(out_dir), plot_runs=plot_runs))
+    return MonteCarloReport(tuple(runs), figures)
+
+
+def run_result_dict(r: RunResult) -> dict:
+    d = asdict(r)
+    d.pop("trajectory", None)
+    d.pop("scene", None)
+    return d
