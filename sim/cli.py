@@ -102,6 +102,7 @@ def run(args: argparse.Namespace) -> int:
         except (SewerdroneError, ValueError) as exc:
             print(f"sewerdrone sim: {exc}", file=sys.stderr)
             return 2
+
         def on_signal(signum: int, _frame: Any) -> None:
             log.info("signal %d: stopping", signum)
             runner.stop()

@@ -286,6 +286,9 @@ class SimRunner:
         Default: the renderers of :mod:`sim.cameras` (tests may pass fakes).
     """
 
+    #: seconds clear of a surface before touching it again counts as a new collision
+    CONTACT_GAP_S = 0.5
+
     def __init__(self, world: Any, link: Any, drone_id: str, *, settings: SimSettings = SimSettings(), cameras: SimCameras | None = None) -> None:
         check_name("drone_id", drone_id)
         if not isinstance(settings, SimSettings):
@@ -334,7 +337,7 @@ class SimRunner:
         self._timing: dict[str, list[float]] = {}
         self._step_wall_s = 0.0
         self._featureless = False
-        self._contact_now: set[str] = set()
+        self._contact_seen: dict[str, float] = {}
         self.collisions: list[Collision] = []
         self._been_above_street = self.external is None
         self._prev_velocity = np.zeros(3)
@@ -497,7 +500,12 @@ class SimRunner:
                 self.vehicle.collide(self._last_free_xy)  # walls and ladders are solid
             else:
                 self._last_free_xy = (float(p[0]), float(p[1]))
-        for surface in sorted(now - self._contact_now):
+        # an episode ends only after the body has been clear of that surface for CONTACT_GAP_S (a body
+        # pressed against a solid wall alternates touching / put back every step: one episode)
+        started = {c for c in now if self._t - self._contact_seen.get(c, -math.inf) > self.CONTACT_GAP_S}
+        for c in now:
+            self._contact_seen[c] = self._t
+        for surface in sorted(started):
             speed = float(np.linalg.norm(self._prev_velocity if self.vehicle is not None else v))
             if surface.split(":", 1)[0] in _GROUND_SURFACES:
                 resting = self.vehicle.on_ground if self.vehicle is not None else True
@@ -507,7 +515,6 @@ class SimRunner:
             c = Collision(time_s=self._t, surface=surface, position_m=tuple(float(x) for x in p), speed_m_s=speed)
             self.collisions.append(c)
             log.warning("collision with %s at %s (%.2f m/s)", surface, np.round(p, 3).tolist(), speed)
-        self._contact_now = now
 
     # ------------------------------------------------------------------------------- running
 

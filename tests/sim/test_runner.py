@@ -177,7 +177,7 @@ def test_resting_on_the_ground_is_no_collision_but_a_push_into_the_wall_is_one(l
     try:
         r.run(1.0, realtime=False)
         assert r.collisions == []  # the body rests on the street: a contact, not a collision
-        r.vehicle.place((0.7, 0.0, 1.0))
+        r.vehicle.place((0.7, 0.0, 2.0))
         r.run(0.1, realtime=False)
         r.vehicle.push((2.0, 0.0, 0.0))
         r.run(0.5, realtime=False)
