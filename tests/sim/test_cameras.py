@@ -98,6 +98,19 @@ def test_rim_appears_where_the_camera_model_projects_it(world, tracking, positio
     assert np.mean(off > 150) < 0.8
 
 
+def test_ladder_and_wall_inside_the_opening(world, tracking):
+    """Looking into the shaft from above: the ladder (at +y) is lit brighter than the wall."""
+    info, renderer = tracking
+    (cx, cy), T = world.shafts[0].center_xy_m, _pose(info, (3.5, 0.0, 0.8))
+    img = renderer.render(T)
+    pts = np.array([[cx, cy + 0.20, -0.3], [cx + 0.30, cy, -0.3], [cx, cy, -world.shafts[0].depth_m]])
+    uv, front = project_points(transform_points(invert_transform(T), pts), info.K_matrix(), info.D_array())
+    assert front.all() and np.all((uv >= 0) & (uv < [640, 480]))
+    ladder, wall, _floor = _sample(img, uv)
+    assert ladder > wall + 20
+    assert wall > 30  # the upper wall is lit, not black
+
+
 def test_closed_cover_is_not_a_hole(world, tracking):
     info, renderer = tracking
     cover = next(d for d in world.distractors if d.kind == "closed_cover")
