@@ -315,23 +315,26 @@ def _goal_accuracy(src: _Source, frames_per_start: int = 5) -> dict:
 
 
 def _memory_probe(path: str, queue: Any) -> None:
-    """Child process: peak RSS growth while AAMED runs over the frames in ``path``."""
+    """Child process: peak RSS above the interpreter with its libraries while AAMED runs over the
+    frames in ``path`` (memory-mapped; the frames' own bytes are subtracted)."""
     import resource
 
-    import numpy as np
-
-    from onboard.detection import aamed
-
-    frames = np.load(path)
     import cv2
+    import numpy as np
+    import scipy.spatial  # noqa: F401  (a library of the detector: part of the baseline)
 
     cv2.setNumThreads(1)
-    aamed.detect_ellipses(frames[0])  # imports scipy and warms up
-    before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    from onboard.detection import aamed
+
+    base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    frames = np.load(path, mmap_mode="r")
     for f in frames:
-        aamed.detect_ellipses(f)
+        aamed.detect_ellipses(np.array(f))
     after = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
-    queue.put({"detector_peak_rss_growth_mb": after - before, "probe_peak_rss_mb": after, "probe_frames_mb": frames.nbytes / 2**20})
+    queue.put({
+        "interpreter_rss_mb": base,
+        "detector_peak_rss_mb": max(0.0, after - base - frames.nbytes / 2**20),
+    })
 
 
 def _memory(frames: list) -> dict:
@@ -342,7 +345,7 @@ def _memory(frames: list) -> dict:
 
     with tempfile.TemporaryDirectory() as d:
         path = str(Path(d) / "frames.npy")
-        np.save(path, np.array(frames[:100]))
+        np.save(path, np.array(frames[:50]))
         ctx = mp.get_context("spawn")
         q = ctx.Queue()
         p = ctx.Process(target=_memory_probe, args=(path, q))

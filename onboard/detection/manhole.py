@@ -45,10 +45,11 @@ class ManholeParams:
         A manhole's frame (the bright ring around the opening) may be what is seen as the ellipse: its
         outer diameter may exceed the opening's by up to this much.
     max_interior_ratio : float or None
-        An open shaft looks dark: the median grey inside the ellipse (within 0.85 of its size) must be
-        at most this fraction of the median grey in the band just outside it (1.05–1.2 of its size,
-        the frame). Rejects closed covers, grates, round shadows and painted circles of a manhole's
-        size (in the simulator: shafts 0.34–0.52, shadows ≥ 0.53, covers ≥ 0.66). None disables it.
+        An open shaft looks dark: the median grey inside the ellipse (within 0.6 of its size) must be
+        at most this fraction of the brighter of two bands, just inside (0.8–0.95) and just outside
+        (1.05–1.25) the ellipse, one of which is the frame (see :func:`interior_ratio`). Rejects
+        closed covers, grates, round shadows and painted circles of a manhole's size (in the
+        simulator: shafts ≤ 0.51 in 95 % of views, shadows ≥ 0.52, covers ≥ 0.66). None disables it.
     aamed, contour : AamedParams, ContourParams
         The detectors' tunables.
     """
@@ -189,24 +190,26 @@ class ManholeResult:
 
 
 def interior_ratio(image: np.ndarray, e: Ellipse) -> float:
-    """Median grey inside ``e`` (radii 0–0.85, area-uniform) over the median grey of the band
-    1.05–1.2 around it; NaN when either region has too few pixels in the image."""
+    """Median grey inside ``e`` (radii 0–0.6, area-uniform) over the brighter of the medians of the
+    bands 0.8–0.95 (a frame seen from its outer edge) and 1.05–1.25 (a frame around the opening);
+    NaN when a region has too few pixels in the image."""
     h, w = image.shape
-    rho_in = np.sqrt(np.linspace(0.0, 0.85**2, 8))[:, None]
-    rho_out = np.linspace(1.05, 1.2, 4)[:, None]
     t = np.linspace(0, 2 * np.pi, 64, endpoint=False)[None, :]
     c, s = math.cos(e.angle_rad), math.sin(e.angle_rad)
-    vals = []
-    for rho in (rho_in, rho_out):
-        x = rho * e.a_px * np.cos(t)
-        y = rho * e.b_px * np.sin(t)
+
+    def median(rho: np.ndarray) -> float:
+        x = rho[:, None] * e.a_px * np.cos(t)
+        y = rho[:, None] * e.b_px * np.sin(t)
         u = np.rint(e.cx_px + c * x - s * y).astype(np.intp).ravel()
         v = np.rint(e.cy_px + s * x + c * y).astype(np.intp).ravel()
         ok = (u >= 0) & (u < w) & (v >= 0) & (v < h)
         if ok.sum() < 0.5 * len(u):
             return math.nan
-        vals.append(float(np.median(image[v[ok], u[ok]])))
-    return vals[0] / max(vals[1], 1.0)
+        return float(np.median(image[v[ok], u[ok]]))
+
+    inside = median(np.sqrt(np.linspace(0.0, 0.36, 8)))
+    band = max(median(np.linspace(0.8, 0.95, 4)), median(np.linspace(1.05, 1.25, 4)))
+    return inside / max(band, 1.0)
 
 
 def filter_manholes(
