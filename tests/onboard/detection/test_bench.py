@@ -1,0 +1,26 @@
+import json
+
+import pytest
+
+from onboard.detection.bench import overlap_ratio
+from sewerdrone.messages import Ellipse
+
+
+def test_overlap_ratio():
+    e = Ellipse(100.0, 100.0, 40.0, 20.0, 0.3)
+    assert overlap_ratio(e, e) == pytest.approx(1.0)
+    shifted = Ellipse(110.0, 100.0, 40.0, 20.0, 0.3)
+    assert 0.5 < overlap_ratio(e, shifted) < 0.8
+    assert overlap_ratio(e, Ellipse(300.0, 300.0, 10.0, 5.0, 0.0)) == 0.0
+
+
+def test_bench_cli_prints_one_json_object(capsys):
+    from sewerdrone.cli import main
+
+    assert main(["bench", "detect", "--frames", "3", "--synthetic", "--no-memory", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    for k in ("contour_fps", "aamed_fps", "contour_ms_p50", "aamed_ms_p50", "aamed_ms_median", "precision", "recall", "f1",
+              "center_error_mm_true", "center_error_mm_ellipse", "peak_rss_mb"):
+        assert k in out
+    assert out["frames"] == 3 and out["source"] == "synthetic"
+    assert out["aamed_ms_p50"] > 0
