@@ -31,7 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
-from onboard.geometry import camera_mount_transform, intrinsics_matrix, invert_transform, pixel_rays, project_points, transform_points
+from onboard.geometry import camera_mount_transform, intrinsics_matrix, pixel_rays
 from sewerdrone.errors import SettingsError
 from sewerdrone.messages import CameraInfo, DistortionModel, Header
 from sim.textures import HOLE_GRAY
@@ -63,13 +63,18 @@ SKY_GRAY = 232
 # ---------------------------------------------------------------------------------------------
 
 
-@lru_cache(maxsize=4)
 def load_fisheye_calibration(path: str | Path = TRACKING_CALIBRATION) -> dict:
     """Read an OpenCV fisheye calibration (cv2.FileStorage YAML).
 
     Returns a dict with ``K`` (3, 3), ``D`` (4,), ``width``, ``height``, ``mount_xyz_m`` (3,) and
     ``mount_pitch_down_rad``; a missing file or field raises SettingsError naming it.
     """
+    cal = _load_fisheye_calibration(str(Path(path).resolve()))
+    return {k: (v.copy() if isinstance(v, np.ndarray) else v) for k, v in cal.items()}
+
+
+@lru_cache(maxsize=4)
+def _load_fisheye_calibration(path: str) -> dict:
     import cv2
 
     p = Path(path)
@@ -266,7 +271,7 @@ class TrackingRenderer:
             raise ValueError(f"motion_blur_px must be within [0, 100], got {motion_blur_px}")
         R, t = T[:3, :3], T[:3, 3]
         if t[2] > 1e-3:
-            img = self._render_above(R, t, T)
+            img = self._render_above(R, t)
         else:
             img = self._render_below(R, t)
         if motion_blur_px >= 1.5:
@@ -280,7 +285,7 @@ class TrackingRenderer:
             img = cv2.convertScaleAbs(img, alpha=float(exposure))
         return img
 
-    def _render_above(self, R: np.ndarray, t: np.ndarray, T: np.ndarray) -> np.ndarray:
+    def _render_above(self, R: np.ndarray, t: np.ndarray) -> np.ndarray:
         cv2 = self._cv2
         tx, ty, tz = t
         # Ground point of the map ray d: (tx dz − tz dx, ty dz − tz dy, dz) ~ (x, y, 1).

@@ -9,7 +9,8 @@ import pytest
 
 from onboard.geometry import T_map_base, back_project_many, invert_transform, matrix_to_quat_wxyz, project_points, rot_x, rot_z, transform_points
 from sewerdrone.messages import DistortionModel
-from sim.cameras import SKY_GRAY, TofRenderer, TrackingRenderer, tof_camera_info, tracking_camera_info
+from sewerdrone.errors import SettingsError
+from sim.cameras import SKY_GRAY, TRACKING_CALIBRATION, TofRenderer, TrackingRenderer, load_fisheye_calibration, tof_camera_info, tracking_camera_info
 from sim.scenario import default_scenario
 from sim.world import Ladder, Shaft, World
 
@@ -32,6 +33,20 @@ def test_tracking_info_is_the_calibrated_fisheye():
     z_axis = info.T_base_optical_matrix()[:3, 2]  # optical +z in base_link (FLU)
     np.testing.assert_allclose(z_axis, [math.cos(math.pi / 4), 0.0, -math.sin(math.pi / 4)], atol=1e-9)
     assert info.rate_hz == 30.0
+
+
+def test_calibration_file_errors_name_the_field(tmp_path):
+    with pytest.raises(SettingsError, match="not found"):
+        load_fisheye_calibration(tmp_path / "none.yaml")
+    text = TRACKING_CALIBRATION.read_text()
+    broken = tmp_path / "broken.yaml"
+    broken.write_text(text.replace("camera_matrix:", "camera_matrx:"))
+    with pytest.raises(SettingsError) as e:
+        load_fisheye_calibration(broken)
+    assert e.value.field.endswith(":camera_matrix")
+    cal = load_fisheye_calibration()
+    cal["K"][0, 0] = 1.0  # a copy: the cached calibration is untouched
+    assert load_fisheye_calibration()["K"][0, 0] == pytest.approx(273.5)
 
 
 def test_tof_info_points_down():
