@@ -96,6 +96,7 @@ class MissionSettings:
     cruise_speed_m_s: float = 0.8
     climb_speed_m_s: float = 0.5
     descent_speed_m_s: float = 0.3
+    descent_lead_s: float = 1.0
     arrive_tolerance_m: float = 0.15
     align_tolerance_m: float = 0.08
     align_dwell_s: float = 2.0
@@ -126,6 +127,7 @@ class MissionSettings:
             ("cruise_speed_m_s", 0.05, 5.0),
             ("climb_speed_m_s", 0.05, 3.0),
             ("descent_speed_m_s", 0.05, 2.0),
+            ("descent_lead_s", 0.1, 5.0),
             ("arrive_tolerance_m", 0.01, 2.0),
             ("align_tolerance_m", 0.01, 1.0),
             ("align_dwell_s", 0.0, 60.0),
@@ -254,6 +256,8 @@ class Mission:
         self._gs_alive = False
         self._gs_lost_since: float | None = None
         self._plan_stamp: int | None = None
+        self._shaft_stamp: int | None = None
+        self._shaft_seen_s = -math.inf
         self._plan_seen_s: float | None = None
         self._stale_since: float | None = None
         self._last_state: VehicleState | None = None
@@ -628,16 +632,20 @@ class Mission:
             self._descend(vs, now)
             return
         if st == S.AT_BOTTOM:
-            self._hold_at(self._bottom_point if self._bottom_point is not None else pos)
+            hold = (self._bottom_point if self._bottom_point is not None else pos).copy()
+            axis = self._shaft_axis_xy(pos, now)
+            if axis is not None:  # hover on the shaft's axis as the ToF sees it, not on the drifting estimate
+                hold[:2] = axis
+            self._hold_at(hold)
             if s.auto_ascend and now - self._entered_s >= s.bottom_dwell_s:
                 self._start_ascend(f"{s.bottom_dwell_s:.0f} s at the bottom")
             return
         if st == S.ASCEND:
-            if self._follow_route(pos):
+            if self._follow_route(pos, axis_xy=self._shaft_axis_xy(pos, now)):
                 self._transition(S.RETURN, "out of the shaft")
             return
         if st == S.ABORT:
-            if self._follow_route(pos):
+            if self._follow_route(pos, axis_xy=self._shaft_axis_xy(pos, now)):
                 self._transition(S.RETURN, "out of the shaft after abort" if self._descent_start_index else "abort: returning")
             return
         if st == S.RETURN:
@@ -707,13 +715,15 @@ class Mission:
             self._hold_at(self._hold_point)
             return
         self._hold_point = None
-        # the controller's speed bounds the descent; 0 (hold, aligning) still allows lateral moves
-        speed = float(getattr(sp, "max_descent_speed_m_s", 0.0) or 0.0)
-        if speed <= 0.0:
-            speed = s.descent_speed_m_s
+        # Lateral corrections go straight to the autopilot (a rate-limited carrot would lag them in
+        # the shaft's gusts); the descent speed is bounded by keeping the vertical setpoint within
+        # one second of travel at the controller's speed (the autopilot's z gain is about 1/s).
+        t = np.asarray(target, dtype=float).copy()
+        speed = max(0.0, float(getattr(sp, "max_descent_speed_m_s", 0.0) or 0.0))
+        t[2] = max(t[2], pos[2] - speed * s.descent_lead_s) if t[2] < pos[2] else t[2]
         yaw = getattr(sp, "yaw_rad", None)
         yaw = self._yaw if yaw is None or not math.isfinite(float(yaw)) else float(yaw)
-        self.bridge.set_position_target(_vec3(target), yaw, max_speed_m_s=speed)
+        self.bridge.set_position_target(_vec3(t), yaw)
 
     def _use_descent_node(self) -> bool:
         return self.descent is not None and self.controller is not None
@@ -754,19 +764,48 @@ class Mission:
         self._route = [np.asarray(p, dtype=float).copy() for p in points]
         self._route_speed = float(speed_m_s)
 
-    def _follow_route(self, pos: np.ndarray) -> bool:
-        """Steer along the route; True when its last point is reached."""
+    def _follow_route(self, pos: np.ndarray, *, axis_xy: np.ndarray | None = None) -> bool:
+        """Steer along the route; True when its last point is reached.
+
+        With ``axis_xy`` (the shaft's axis seen by the ToF camera, while inside the shaft) the lateral
+        target is the axis and the route only sets the height: the recorded path is in the autopilot's
+        drifting estimate, the shaft is where it is.
+        """
         tol = self.settings.arrive_tolerance_m
-        while len(self._route) > 1 and float(np.linalg.norm(pos - self._route[0])) <= max(tol, 0.2):
+        inside = axis_xy is not None and pos[2] < self._home[2] - 0.1
+
+        def reached(p: np.ndarray, t: float) -> bool:
+            return abs(float(pos[2] - p[2])) <= t if inside else float(np.linalg.norm(pos - p)) <= t
+
+        while len(self._route) > 1 and reached(self._route[0], max(tol, 0.2)):
             self._route.pop(0)
         if not self._route:
             self._hold_at(pos if self._hold_point is None else self._hold_point)
             if self._hold_point is None:
                 self._hold_point = pos.copy()
             return True
-        target = self._route[0]
+        target = self._route[0].copy()
+        if inside:
+            target[:2] = axis_xy
         self.bridge.set_position_target(_vec3(target), self._yaw, max_speed_m_s=self._route_speed)
-        return len(self._route) == 1 and float(np.linalg.norm(pos - target)) <= tol
+        return len(self._route) == 1 and reached(target, tol)
+
+    def _shaft_axis_xy(self, pos: np.ndarray, now: float) -> np.ndarray | None:
+        """The shaft's axis in ``map`` x, y from a fresh, good ShaftEstimate (None otherwise)."""
+        if self.descent is None or not hasattr(self.descent, "latest_shaft"):
+            return None
+        sh = self.descent.latest_shaft()
+        if sh is None or not getattr(sh, "ok", False):
+            return None
+        stamp = sh.header.stamp_ns
+        if stamp != self._shaft_stamp:
+            self._shaft_stamp, self._shaft_seen_s = stamp, now
+        if now - self._shaft_seen_s > self.settings.tof_stale_s:
+            return None
+        off = np.asarray(sh.offset_m, dtype=float)
+        if off.shape != (2,) or not np.all(np.isfinite(off)) or float(np.hypot(*off)) > self.settings.max_shaft_correction_m:
+            return None
+        return pos[:2] + off
 
     def _hold_at(self, p: np.ndarray) -> None:
         self.bridge.set_position_target(_vec3(p), self._yaw, max_speed_m_s=self.settings.cruise_speed_m_s)

@@ -85,7 +85,8 @@ class FakeBridge:
                 return
             d = self.target - self.pos
             n = float(np.linalg.norm(d))
-            stepn = min(n, self.max_speed * dt)
+            # a position controller: speed ∝ distance (gain 2/s) up to the limit
+            stepn = min(n, min(self.max_speed, 2.0 * n + 0.05) * dt)
             v = d / n * stepn if n > 1e-9 else np.zeros(3)
             self.pos = self.pos + v
             self.vel = v / dt
@@ -599,10 +600,11 @@ def test_real_controller_hold_on_frozen_plans_then_abort():
     h.cmd("takeoff")
     h.run_until(S.DESCEND)
     h.tick(int(3.0 / DT))
-    z = b.pos[2]
     plans.frozen = True  # the ToF camera stopped
-    h.tick(int(0.9 / DT))
-    assert b.pos[2] == pytest.approx(z, abs=0.2)  # the controller holds (not descending blind)
+    h.tick(int(0.7 / DT))  # the controller's plan timeout (0.5 s) has passed
+    z = b.pos[2]
+    h.tick(int(0.25 / DT))
+    assert b.pos[2] == pytest.approx(z, abs=0.06)  # holding, not descending blind
     h.run_until(S.HOLD)
     assert "stale" in h.mission.reason
     h.run_until(S.ABORT)

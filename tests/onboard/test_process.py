@@ -184,3 +184,69 @@ def test_sigterm_shuts_the_onboard_process_down_cleanly():
             proc.kill()
         if op is not None:
             op.close()
+
+
+def test_full_mission_with_the_simulator_and_the_real_descent_node():
+    """SimRunner (world, vehicle, PX4-like autopilot, ToF camera) in wall-clock time → UDP MAVLink →
+    OnboardProcess (bridge, descent node + controller, mission) ↔ Zenoh ↔ an operator link."""
+    runner_mod = pytest.importorskip("sim.runner")
+    pytest.importorskip("onboard.descent.node")
+    from sim.scenario import parse_scenario
+    from sim.vehicle import VehicleParams
+
+    world = parse_scenario(
+        {"seed": 1, "shafts": [{"name": "s1", "center_xy_m": [1.5, 0.0], "depth_m": 3.0, "diameter_m": 0.8}]}, source="test"
+    )
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    mav_port = free_port(socket.SOCK_DGRAM)
+    sim_link = ZenohLink(LinkSettings(drone_id="full", listen=(ep,), connect=(ep,)))
+    op = ZenohLink(LinkSettings(drone_id="full", listen=(), connect=(ep,)))
+    runner = runner_mod.SimRunner(
+        world, sim_link, "full",
+        settings=runner_mod.SimSettings(
+            mavlink_url=f"udpout:127.0.0.1:{mav_port}", tracking_rate_hz=0.0, estimator_init_s=1.0, seed=2,
+            # calmer air in the shaft than the default gusts (σ 0.6 m/s²), under which the descent
+            # controller's 5 cm alignment gate holds the drone near the top: this test is about the
+            # wiring, the descent's robustness is the descent tests' and the evaluation's business
+            vehicle=VehicleParams(wind_sigma_shaft_m_s2=0.15),
+        ),
+    )
+    mission = MissionSettings(
+        fixed_goal_xy=(1.5, 0.0), auto_descend=True, align_dwell_s=0.5, bottom_dwell_s=0.5,
+        cruise_speed_m_s=1.2, climb_speed_m_s=1.0,
+    )
+    settings = OnboardSettings(mavlink_url=f"udpin:127.0.0.1:{mav_port}", auto=True, detection=False, descent=True, mission=mission)
+    proc = OnboardProcess(LinkSettings(drone_id="full", listen=("tcp/127.0.0.1:0",), connect=(ep,)), settings)
+    states, min_z = [], [1e9]
+    h = op.subscribe(key("full", Keys.MISSION_STATE), lambda k, m: states.append(m))
+
+    def on_step(r):
+        min_z[0] = min(min_z[0], float(r.true_pose()[0][2]))
+
+    sim_thread = threading.Thread(target=runner.run, kwargs={"realtime": True, "on_step": on_step}, daemon=True)
+    tick_thread = threading.Thread(target=proc.run, daemon=True)
+    try:
+        sim_thread.start()
+        proc.start()
+        assert proc.descent is not None and proc.controller is not None  # the real ones
+        tick_thread.start()
+        landed = wait_for(lambda: proc.mission.state == S.LANDED, 75.0)
+        assert landed, f"in {proc.mission.state.value}: {proc.mission.reason}"
+    finally:
+        proc.stop_event.set()
+        tick_thread.join(5)
+        proc.close()
+        runner.stop()
+        sim_thread.join(5)
+        runner.close()
+        h.close()
+        op.close()
+        sim_link.close()
+    seen = []
+    for m in states:
+        if not seen or seen[-1] != m.state:
+            seen.append(m.state)
+    expected = [S.TAKEOFF, S.SEARCH, S.APPROACH, S.ALIGN, S.DESCEND, S.AT_BOTTOM, S.ASCEND, S.RETURN, S.LAND, S.LANDED]
+    assert [s for s in seen if s in expected] == expected, seen
+    assert min_z[0] < -1.0  # the true body went well below the street, into the shaft
+    assert not [c for c in runner.collisions if not c.surface.startswith(("ground", "floor"))], runner.collisions
