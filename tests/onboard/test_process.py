@@ -186,6 +186,7 @@ def test_sigterm_shuts_the_onboard_process_down_cleanly():
             op.close()
 
 
+@pytest.mark.slow
 def test_full_mission_with_the_simulator_and_the_real_descent_node():
     """SimRunner (world, vehicle, PX4-like autopilot, ToF camera) in wall-clock time → UDP MAVLink →
     OnboardProcess (bridge, descent node + controller, mission) ↔ Zenoh ↔ an operator link."""
@@ -195,7 +196,7 @@ def test_full_mission_with_the_simulator_and_the_real_descent_node():
     from sim.vehicle import VehicleParams
 
     world = parse_scenario(
-        {"seed": 1, "shafts": [{"name": "s1", "center_xy_m": [1.5, 0.0], "depth_m": 3.0, "diameter_m": 0.8}]}, source="test"
+        {"seed": 1, "shafts": [{"name": "s1", "center_xy_m": [1.5, 0.0], "depth_m": 2.5, "diameter_m": 0.8}]}, source="test"
     )
     ep = f"tcp/127.0.0.1:{free_port()}"
     mav_port = free_port(socket.SOCK_DGRAM)
@@ -248,5 +249,5 @@ def test_full_mission_with_the_simulator_and_the_real_descent_node():
             seen.append(m.state)
     expected = [S.TAKEOFF, S.SEARCH, S.APPROACH, S.ALIGN, S.DESCEND, S.AT_BOTTOM, S.ASCEND, S.RETURN, S.LAND, S.LANDED]
     assert [s for s in seen if s in expected] == expected, seen
-    assert min_z[0] < -1.0  # the true body went well below the street, into the shaft
+    assert min_z[0] < -1.2  # the true body went down the shaft to ~0.9 m above its floor (−2.5 m)
     assert not [c for c in runner.collisions if not c.surface.startswith(("ground", "floor"))], runner.collisions
