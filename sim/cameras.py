@@ -210,6 +210,7 @@ class TrackingRenderer:
 
     NOISE_SIGMA = 2.5
     HALF_RES_HOLE_PX = 3000  # holes larger than this are ray-cast at half resolution
+    QUARTER_RES_HOLE_PX = 40000  # ... and larger than this at quarter resolution
     SMALL_HOLE_PX = 300  # holes smaller than this (far away) are not ray-cast: uniformly dark
     _LOWRES = 4  # below the street the whole image is ray-cast at 1/4 resolution
 
@@ -231,8 +232,11 @@ class TrackingRenderer:
             raise ValueError("camera_info: some pixels look 90° or more off the axis; the ground homography needs z > 0")
         self._rays = rays.astype(np.float32)  # (N, 3) unit, optical
         self._rx, self._ry, self._rz = (np.ascontiguousarray(rays[:, k], dtype=np.float32) for k in range(3))
-        rays2 = pixel_rays(_all_pixels(w // 2, h // 2) * 2 + 0.5, self.K, self.D)  # half-res cell centres
-        self._rx2, self._ry2, self._rz2 = (np.ascontiguousarray(rays2[:, k], dtype=np.float32) for k in range(3))
+        # Rays through the centres of 2×2 and 4×4 cells, for large holes.
+        self._coarse_rays = {}
+        for f in (2, 4):
+            rays_f = pixel_rays(_all_pixels(w // f, h // f) * f + (f - 1) / 2, self.K, self.D)
+            self._coarse_rays[f] = tuple(np.ascontiguousarray(rays_f[:, k], dtype=np.float32) for k in range(3))
         xy = rays[:, :2] / rays[:, 2:3]
         self._xy = np.ascontiguousarray(xy.reshape(h, w, 2).astype(np.float32))
         self._x = np.ascontiguousarray(self._xy[..., 0])
@@ -242,10 +246,6 @@ class TrackingRenderer:
         self._A = self.texture.map_to_texture()
         self._sky = np.full((h, w), SKY_GRAY, dtype=np.uint8)
         self._kernel3 = np.ones((3, 3), dtype=np.uint8)
-        step = self._LOWRES
-        self._low_shape = (h // step, w // step)
-        uv_low = _all_pixels(w // step, h // step) * step + (step - 1) / 2
-        self._rays_low = pixel_rays(uv_low, self.K, self.D)
         self.noise = bool(noise)
         self._rng = np.random.default_rng(seed)
         if self.noise:
@@ -314,7 +314,7 @@ class TrackingRenderer:
         the exact test (ground point inside the opening) picks the pixels to shade, so the edge
         is geometric, not the texture's. Holes of fewer than ``SMALL_HOLE_PX`` pixels (far away)
         stay uniformly dark; boxes with more than ``HALF_RES_HOLE_PX`` inside pixels are cast at
-        half resolution and upsampled.
+        half resolution (quarter beyond ``QUARTER_RES_HOLE_PX``) and upsampled.
         """
         cv2 = self._cv2
         shafts = self.world.shafts
@@ -350,36 +350,30 @@ class TrackingRenderer:
             if n_in < self.SMALL_HOLE_PX:
                 continue  # a far hole: uniformly dark
             if n_in > self.HALF_RES_HOLE_PX:
-                self._shade_box_half(img, inside, (r0, r1, c0, c1), i, R, t)
+                f = 4 if n_in > self.QUARTER_RES_HOLE_PX else 2
+                self._shade_box_coarse(img, inside, (r0, r1, c0, c1), i, R, t, f)
             else:
                 rr, cc = np.nonzero(inside)
                 flat = (rr + r0) * w + (cc + c0)
                 img.reshape(-1)[flat] = self._shade_rays(flat, i, self._rx, self._ry, self._rz, R, t)
 
-    def _shade_box_half(self, img: np.ndarray, inside: np.ndarray, box, i: int, R: np.ndarray, t: np.ndarray) -> None:
-        """Shade the ``inside`` pixels of ``box`` from rays cast at half resolution."""
+    def _shade_box_coarse(self, img: np.ndarray, inside: np.ndarray, box, i: int, R: np.ndarray, t: np.ndarray, f: int) -> None:
+        """Shade the ``inside`` pixels of the 8-aligned ``box`` from rays cast on an f× coarser grid."""
         cv2 = self._cv2
         r0, r1, c0, c1 = box
-        w2 = self.width // 2
-        # Half-res cells covering the box (cell (j, k) covers pixels 2j..2j+1, 2k..2k+1).
-        j0, j1 = r0 // 2, min((r1 + 1) // 2, self.height // 2)
-        k0, k1 = c0 // 2, min((c1 + 1) // 2, w2)
-        cell = np.zeros((j1 - j0, k1 - k0), dtype=np.uint8)
-        rr, cc = np.nonzero(inside)
-        cell[np.minimum((rr + r0) // 2 - j0, j1 - j0 - 1), np.minimum((cc + c0) // 2 - k0, k1 - k0 - 1)] = 255
+        wf = self.width // f
+        cells = cv2.resize(inside.view(np.uint8), ((c1 - c0) // f, (r1 - r0) // f), interpolation=cv2.INTER_AREA)
         # One more ring of cells, so that upsampling has values on both sides of the edge.
-        cell = cv2.dilate(cell, self._kernel3)
-        jj, kk = np.nonzero(cell)
-        flat_low = (jj + j0) * w2 + (kk + k0)
-        low = np.zeros(cell.shape, dtype=np.uint8)
-        low[jj, kk] = self._shade_rays(flat_low, i, self._rx2, self._ry2, self._rz2, R, t)
-        # Cell centres sit at pixel 2j + 0.5: upsample with that alignment, then crop the box.
-        up = cv2.resize(low, (2 * (k1 - k0), 2 * (j1 - j0)), interpolation=cv2.INTER_LINEAR)
-        up = up[r0 - 2 * j0 : r1 - 2 * j0, c0 - 2 * k0 : c1 - 2 * k0]
+        cells = cv2.dilate(cv2.compare(cells, 0, cv2.CMP_GT), self._kernel3)
+        jj, kk = np.nonzero(cells)
+        flat = (jj + r0 // f) * wf + (kk + c0 // f)
+        rx, ry, rz = self._coarse_rays[f]
+        low = np.zeros(cells.shape, dtype=np.uint8)
+        low[jj, kk] = self._shade_rays(flat, i, rx, ry, rz, R, t)
+        # Cell centres sit at pixel f·k + (f − 1)/2, which is how cv2.resize aligns an upsampling.
+        up = cv2.resize(low, (c1 - c0, r1 - r0), interpolation=cv2.INTER_LINEAR)
         target = img[r0:r1, c0:c1]
-        hh, ww = min(up.shape[0], target.shape[0]), min(up.shape[1], target.shape[1])
-        m = inside[:hh, :ww]
-        target[:hh, :ww][m] = up[:hh, :ww][m]
+        target[inside] = up[inside]
 
     def _shade_rays(self, ray_idx: np.ndarray, i: int, rx, ry, rz, R: np.ndarray, t: np.ndarray) -> np.ndarray:
         """Grey values (M,) uint8 of the optical rays ``(rx, ry, rz)[ray_idx]`` into shaft ``i``."""
@@ -391,10 +385,13 @@ class TrackingRenderer:
         return np.clip(_shade_shaft(hits, dz, t), 0, 255).astype(np.uint8)
 
     def _render_below(self, R: np.ndarray, t: np.ndarray) -> np.ndarray:
+        """Below the street (in a shaft) every pixel sees the shaft: ray-cast at 1/4 resolution."""
         cv2 = self._cv2
-        dirs = self._rays_low @ R.T
-        hits = self.world.cast_rays(t, dirs)
-        low = np.clip(_shade_shaft(hits, dirs[:, 2], t), 0, 255).astype(np.uint8).reshape(self._low_shape)
+        f = self._LOWRES
+        rx, ry, rz = self._coarse_rays[f]
+        dx, dy, dz = (float(R[k, 0]) * rx + float(R[k, 1]) * ry + float(R[k, 2]) * rz for k in range(3))
+        hits = self.world.cast_rays_xyz(t, dx, dy, dz)
+        low = np.clip(_shade_shaft(hits, dz, t), 0, 255).astype(np.uint8).reshape(self.height // f, self.width // f)
         return cv2.resize(low, (self.width, self.height), interpolation=cv2.INTER_LINEAR)
 
 
