@@ -26,7 +26,7 @@ from typing import Callable
 
 import numpy as np
 
-from onboard.geometry import matrix_to_quat_wxyz, quat_wxyz_to_matrix, rot_z
+from onboard.geometry import rot_z
 
 __all__ = [
     "GRAVITY_M_S2",
@@ -87,7 +87,7 @@ class VehicleParams:
     battery_sag_v_per_cell: float = 0.12
     # visual-odometry drift of the reported pose
     drift_xy_m_per_sqrt_s: float = 0.004
-    drift_xy_featureless_m_per_sqrt_s: float = 0.03
+    drift_xy_featureless_m_per_sqrt_s: float = 0.02
     drift_xy_m_per_sqrt_m: float = 0.01
     drift_z_m_per_sqrt_s: float = 0.002
     drift_yaw_rad_per_sqrt_s: float = 0.0015
@@ -144,7 +144,29 @@ def _wrap(angle_rad: float) -> float:
 
 
 def _tup(v: np.ndarray) -> tuple:
-    return tuple(float(x) for x in v)
+    return tuple(np.asarray(v, dtype=float).tolist())
+
+
+def _quat_wxyz(R) -> tuple[float, float, float, float]:
+    """Unit quaternion (w ≥ 0) of a rotation matrix given as nested sequences (Shepperd's method);
+    plain floats (the per-step hot path)."""
+    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = R
+    tr = r00 + r11 + r22
+    if tr > 0:
+        s = math.sqrt(tr + 1.0) * 2
+        q = (0.25 * s, (r21 - r12) / s, (r02 - r20) / s, (r10 - r01) / s)
+    elif r00 > r11 and r00 > r22:
+        s = math.sqrt(1.0 + r00 - r11 - r22) * 2
+        q = ((r21 - r12) / s, 0.25 * s, (r01 + r10) / s, (r02 + r20) / s)
+    elif r11 > r22:
+        s = math.sqrt(1.0 + r11 - r00 - r22) * 2
+        q = ((r02 - r20) / s, (r01 + r10) / s, 0.25 * s, (r12 + r21) / s)
+    else:
+        s = math.sqrt(1.0 + r22 - r00 - r11) * 2
+        q = ((r10 - r01) / s, (r02 + r20) / s, (r12 + r21) / s, 0.25 * s)
+    n = math.sqrt(q[0] ** 2 + q[1] ** 2 + q[2] ** 2 + q[3] ** 2)
+    sign = -1.0 if q[0] < 0 else 1.0
+    return (sign * q[0] / n, sign * q[1] / n, sign * q[2] / n, sign * q[3] / n)
 
 
 class Quadrotor:
@@ -196,6 +218,8 @@ class Quadrotor:
         self._vel_int = np.zeros(3)
         self._wind = wind
         self._dist = np.zeros(3)
+        self._dist_l = [0.0, 0.0, 0.0]
+        self._tan_tilt = math.tan(params.tilt_max_rad)
         self._armed = False
         self._ground_z_m = 0.0 if position_m is not None else p0[2] - self._half_h
         self._on_ground = bool(p0[2] <= self._ground_z_m + self._half_h + 1e-9)
@@ -297,58 +321,80 @@ class Quadrotor:
     def _estimated_position(self) -> np.ndarray:
         return self._p + self._bias
 
-    def _control(self, h: float) -> tuple[np.ndarray, float]:
-        """PX4-like cascade on the estimated state: returns (acceleration setpoint (3,), yaw setpoint)."""
+    def _control(self, h: float, p: list[float], v: list[float]) -> tuple[list[float], float]:
+        """PX4-like cascade on the estimated state (``p``, ``v`` lists): (acceleration setpoint, yaw setpoint).
+
+        Plain floats rather than numpy: three-element arrays cost more in call overhead than in maths.
+        """
         P = self.params
-        p_est = self._estimated_position()
-        v_est = self._v + self._vel_noise
-        sp_pos, sp_vel = self._sp_pos, self._sp_vel
-        no_axis = ~np.isfinite(sp_pos) & ~np.isfinite(sp_vel)
-        kp = np.array([P.pos_gain_xy, P.pos_gain_xy, P.pos_gain_z])
-        vel_sp = np.where(np.isfinite(sp_pos), kp * (np.nan_to_num(sp_pos) - p_est), 0.0)
-        vel_sp = vel_sp + np.where(np.isfinite(sp_vel), np.nan_to_num(sp_vel), 0.0)
-        vel_sp[no_axis] = 0.0
+        b = self._bias_l
+        vn = self._vel_noise_l
+        kp = (P.pos_gain_xy, P.pos_gain_xy, P.pos_gain_z)
+        vel_sp = [0.0, 0.0, 0.0]
+        for i in range(3):
+            sp, sv = self._sp_pos_l[i], self._sp_vel_l[i]
+            if sp == sp:  # not NaN
+                vel_sp[i] += kp[i] * (sp - (p[i] + b[i]))
+            if sv == sv:
+                vel_sp[i] += sv
         # velocity limits: horizontal norm, vertical up/down
         hn = math.hypot(vel_sp[0], vel_sp[1])
         if hn > P.xy_vel_max_m_s:
-            vel_sp[:2] *= P.xy_vel_max_m_s / hn
+            k = P.xy_vel_max_m_s / hn
+            vel_sp[0] *= k
+            vel_sp[1] *= k
         vel_sp[2] = min(max(vel_sp[2], -P.z_vel_max_down_m_s), P.z_vel_max_up_m_s)
-        err = vel_sp - v_est
-        kv = np.array([P.vel_gain_xy, P.vel_gain_xy, P.vel_gain_z])
-        ki = np.array([P.vel_int_xy, P.vel_int_xy, P.vel_int_z])
-        acc_sp = kv * err + self._vel_int
+        err = [vel_sp[i] - (v[i] + vn[i]) for i in range(3)]
+        kv = (P.vel_gain_xy, P.vel_gain_xy, P.vel_gain_z)
+        ki = (P.vel_int_xy, P.vel_int_xy, P.vel_int_z)
+        vi = self._vel_int_l
+        acc = [kv[i] * err[i] + vi[i] for i in range(3)]
         # limits: vertical, then horizontal by the acceleration limit and the tilt the thrust allows
-        acc_sp[2] = min(max(acc_sp[2], -P.z_acc_max_down_m_s2), P.z_acc_max_up_m_s2)
-        tilt_lim = (GRAVITY_M_S2 + acc_sp[2]) * math.tan(P.tilt_max_rad)
+        acc[2] = min(max(acc[2], -P.z_acc_max_down_m_s2), P.z_acc_max_up_m_s2)
+        tilt_lim = (GRAVITY_M_S2 + acc[2]) * self._tan_tilt
         hmax = max(0.0, min(P.xy_acc_max_m_s2, tilt_lim))
-        an = math.hypot(acc_sp[0], acc_sp[1])
+        an = math.hypot(acc[0], acc[1])
         saturated = an > hmax
         if saturated:
-            acc_sp[:2] *= hmax / an
+            k = hmax / an
+            acc[0] *= k
+            acc[1] *= k
         # integrate with anti-windup (no integration while saturated or on the ground)
         if not saturated and not self._on_ground:
-            self._vel_int = np.clip(self._vel_int + ki * err * h, -2.0, 2.0)
+            self._vel_int_l = [min(2.0, max(-2.0, vi[i] + ki[i] * err[i] * h)) for i in range(3)]
         yaw_sp = self._yaw if self._sp_yaw is None else self._sp_yaw - self._yaw_bias
-        return acc_sp, yaw_sp
+        return acc, yaw_sp
 
     def _substep(self, h: float, in_shaft: bool, featureless: bool) -> None:
         P = self.params
-        rng = self._rng
+        # state as plain floats for the step (see _control)
+        p = self._p.tolist()
+        v = self._v.tolist()
+        ac = self._a_ctrl.tolist()
+        self._bias_l = self._bias.tolist()
+        self._vel_noise_l = self._vel_noise.tolist()
+        self._vel_int_l = self._vel_int.tolist()
+        self._sp_pos_l = self._sp_pos.tolist()
+        self._sp_vel_l = self._sp_vel.tolist()
         # disturbance (OU process), always drawn so the random sequence is independent of the branch
         sigma = P.wind_sigma_shaft_m_s2 if in_shaft else P.wind_sigma_open_m_s2
         alpha = math.exp(-h / P.wind_tau_s)
-        noise = rng.standard_normal(7)
-        self._dist = alpha * self._dist + sigma * math.sqrt(1 - alpha * alpha) * noise[:3] * np.array([1.0, 1.0, 0.5])
+        noise = self._rng.standard_normal(7).tolist()
+        kd = sigma * math.sqrt(1 - alpha * alpha)
+        d = self._dist_l
+        d = [alpha * d[0] + kd * noise[0], alpha * d[1] + kd * noise[1], alpha * d[2] + 0.5 * kd * noise[2]]
+        self._dist_l = d
 
         if self._armed:
-            acc_sp, yaw_sp = self._control(h)
+            acc_sp, yaw_sp = self._control(h, p, v)
         else:
-            acc_sp, yaw_sp = np.array([0.0, 0.0, -GRAVITY_M_S2]), self._yaw
+            acc_sp, yaw_sp = [0.0, 0.0, -GRAVITY_M_S2], self._yaw
         # first-order attitude/thrust response
         beta = 1.0 - math.exp(-h / P.attitude_tau_s)
-        self._a_ctrl = self._a_ctrl + beta * (acc_sp - self._a_ctrl)
-        if not self._armed:
-            self._a_ctrl[:] = (0.0, 0.0, -GRAVITY_M_S2)
+        if self._armed:
+            ac = [ac[i] + beta * (acc_sp[i] - ac[i]) for i in range(3)]
+        else:
+            ac = [0.0, 0.0, -GRAVITY_M_S2]
         # yaw: first-order with a rate limit
         yaw_err = _wrap(yaw_sp - self._yaw)
         rate = max(-P.yaw_rate_max_rad_s, min(P.yaw_rate_max_rad_s, yaw_err / P.yaw_tau_s))
@@ -357,34 +403,35 @@ class Quadrotor:
         self._yaw = _wrap(self._yaw + rate * h)
         self._yaw_rate = rate
 
-        a = self._a_ctrl.copy()
+        a = list(ac)
         if not self._on_ground:
-            a += self._dist - P.drag_per_s * self._v
+            for i in range(3):
+                a[i] += d[i] - P.drag_per_s * v[i]
             if self._wind is not None:
-                a += np.asarray(self._wind(self._p.copy(), self._t), dtype=float).reshape(3)
+                w = np.asarray(self._wind(np.array(p), self._t), dtype=float).reshape(3).tolist()
+                a = [a[i] + w[i] for i in range(3)]
         # ground contact: stay on the ground unless the thrust lifts the vehicle off
         floor_center = self._ground_z_m + self._half_h
         dist_m = 0.0
         if self._on_ground and a[2] <= 0.05:
-            a[:] = 0.0
-            self._v[:] = 0.0
-            self._p[2] = floor_center
+            a = [0.0, 0.0, 0.0]
+            v = [0.0, 0.0, 0.0]
+            p[2] = floor_center
         else:
             self._on_ground = False
-            p_old = self._p.copy()
-            self._v = self._v + a * h
-            self._p = self._p + self._v * h
-            if self._p[2] <= floor_center:
-                self._p[2] = floor_center
-                self._v[:] = 0.0
+            x0, y0 = p[0], p[1]
+            v = [v[i] + a[i] * h for i in range(3)]
+            p = [p[i] + v[i] * h for i in range(3)]
+            if p[2] <= floor_center:
+                p[2] = floor_center
+                v = [0.0, 0.0, 0.0]
                 self._on_ground = True
-                self._vel_int[:] = 0.0
-            dist_m = float(np.linalg.norm(self._p[:2] - p_old[:2]))
+                self._vel_int_l = [0.0, 0.0, 0.0]
+            dist_m = math.hypot(p[0] - x0, p[1] - y0)
         self._drift(h, featureless, dist_m, noise[3:])
-        self._a_total = a
         # battery: electric power ∝ thrust^1.5 (momentum theory), 1.0 at hover
         if self._armed:
-            thrust = float(np.linalg.norm(self._a_ctrl + np.array([0.0, 0.0, GRAVITY_M_S2]))) / GRAVITY_M_S2
+            thrust = math.sqrt(ac[0] ** 2 + ac[1] ** 2 + (ac[2] + GRAVITY_M_S2) ** 2) / GRAVITY_M_S2
             self._power_ratio = max(0.05, thrust) ** 1.5 if not self._on_ground else 0.08
         else:
             self._power_ratio = P.battery_idle_power_ratio
@@ -392,18 +439,30 @@ class Quadrotor:
         self._battery = max(0.0, self._battery - used)
         self._consumed_mah += used * P.battery_capacity_mah
         self._t += h
+        # back to arrays
+        self._p = np.array(p)
+        self._v = np.array(v)
+        self._a_ctrl = np.array(ac)
+        self._a_total = np.array(a)
+        self._bias = np.array(self._bias_l)
+        self._vel_noise = np.array(self._vel_noise_l)
+        self._vel_int = np.array(self._vel_int_l)
+        self._dist = np.array(d)
 
-    def _drift(self, h: float, featureless: bool, dist_m: float, noise: np.ndarray) -> None:
+    def _drift(self, h: float, featureless: bool, dist_m: float, noise: list[float]) -> None:
         P = self.params
         s_t = P.drift_xy_featureless_m_per_sqrt_s if featureless else P.drift_xy_m_per_sqrt_s
-        if self._on_ground and not self._armed:
-            s_t = 0.0  # standing still on the ground: VO does not drift
+        still = self._on_ground and not self._armed  # standing still on the ground: VO does not drift
+        if still:
+            s_t = 0.0
         s_xy = math.sqrt(s_t * s_t * h + P.drift_xy_m_per_sqrt_m**2 * dist_m)
-        s_z = 0.0 if (self._on_ground and not self._armed) else P.drift_z_m_per_sqrt_s * math.sqrt(h)
-        s_yaw = 0.0 if (self._on_ground and not self._armed) else P.drift_yaw_rad_per_sqrt_s * math.sqrt(h)
-        self._bias = self._bias + np.array([s_xy * noise[0], s_xy * noise[1], s_z * noise[2]])
+        s_z = 0.0 if still else P.drift_z_m_per_sqrt_s * math.sqrt(h)
+        s_yaw = 0.0 if still else P.drift_yaw_rad_per_sqrt_s * math.sqrt(h)
+        b = self._bias_l
+        self._bias_l = [b[0] + s_xy * noise[0], b[1] + s_xy * noise[1], b[2] + s_z * noise[2]]
         self._yaw_bias = _wrap(self._yaw_bias + s_yaw * noise[3])
-        self._vel_noise = P.velocity_noise_m_s * np.array([noise[1], noise[2], noise[0]]) * 0.5
+        k = 0.5 * P.velocity_noise_m_s
+        self._vel_noise_l = [k * noise[1], k * noise[2], k * noise[0]]
 
     # ----------------------------------------------------------------------------------- state
 
@@ -468,7 +527,7 @@ class Quadrotor:
             position_m=_tup(self._p),
             velocity_m_s=_tup(self._v),
             acceleration_m_s2=_tup(self._a_total),
-            orientation_wxyz=_tup(matrix_to_quat_wxyz(R)),
+            orientation_wxyz=_quat_wxyz(R.tolist()),
             yaw_rad=float(self._yaw),
             angular_velocity_rad_s=(0.0, 0.0, self._yaw_rate),
             on_ground=self._on_ground,
@@ -490,7 +549,7 @@ class Quadrotor:
         out = ReportedState(
             position_m=_tup(self._estimated_position()),
             velocity_m_s=_tup(self._v + self._vel_noise),
-            orientation_wxyz=_tup(matrix_to_quat_wxyz(R)),
+            orientation_wxyz=_quat_wxyz(R.tolist()),
             yaw_rad=float(_wrap(self._yaw + self._yaw_bias)),
             bias_m=_tup(self._bias),
             yaw_bias_rad=float(self._yaw_bias),
