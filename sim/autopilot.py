@@ -476,11 +476,18 @@ class SimAutopilot:
     # ------------------------------------------------------------------------------- input
 
     def _receive(self) -> None:
+        errors = 0
         for _ in range(self.settings.max_messages_per_update):
             try:
                 msg = self._conn.recv_match(blocking=False)
+            except OSError as exc:  # the socket is gone (closing) or broken: try again next update
+                if not self._closed:
+                    log.warning("MAVLink receive failed: %s", exc)
+                break
             except Exception as exc:  # malformed input must never stop the vehicle
-                log.warning("MAVLink receive error: %s", exc)
+                errors += 1
+                if errors == 1:
+                    log.warning("MAVLink receive error: %s", exc)
                 continue
             if msg is None:
                 break

@@ -317,3 +317,24 @@ def test_external_autopilot_pose_drives_the_cameras_with_the_world_offset(link, 
     finally:
         r.close()
         px4.close()
+
+
+def test_bench_prints_one_json_object_with_the_real_time_factor(capsys):
+    import argparse
+    import json
+
+    pytest.importorskip("sim.cameras")
+    from sim import bench
+
+    parser = argparse.ArgumentParser()
+    parser.add_argument("--json", action="store_true")
+    bench.configure(parser)
+    args = parser.parse_args(["--json", "--duration", "6", "--window", "3", "--cores", "0"])
+    assert bench.run(args) == 0
+    out = capsys.readouterr().out.strip().splitlines()
+    assert len(out) == 1
+    result = json.loads(out[0])
+    assert result["real_time_factor"] > 0 and result["windows"] == 2
+    assert 29 <= result["tracking_hz"] <= 31 and 14 <= result["tof_hz"] <= 16
+    assert {"tracking_render", "tof_render", "vehicle", "autopilot"} <= set(result["part_ms_per_call"])
+    assert result["final_mode"] == "OFFBOARD", "the in-process client got the vehicle into OFFBOARD"
