@@ -200,6 +200,8 @@ def synthetic_mission(p: SynthParams = SynthParams()) -> Iterator[tuple[str, m.M
                 frame = np.full((h, w), 90, np.uint8)
                 frame += rng.integers(0, 20, size=(h, w), dtype=np.uint8)
                 frame[manhole_mask] = 30
+                col = (seq[name] * 3) % max(w - 4, 1)  # a bright stripe sweeping across: frames differ visibly
+                frame[:, col : col + 4] = 220
                 img = m.Image(m.Header(t, "tracking_optical", seq[name]), "tracking", w, h, m.ImageEncoding.MONO8, frame.tobytes())
             yield m.key(d, Keys.TRACKING_IMAGE), img, t
             if state in (S.SEARCH, S.AWAIT_TARGET, S.APPROACH, S.ALIGN):

@@ -92,12 +92,25 @@ def test_browser_receives_the_recorded_frames_detections_and_state(replay_app):
         assert got_dets[stamp]["data"] == jsonable(dets[stamp])
         # The frame is the recorded frame (re-encoded as JPEG for the browser).
         shown = cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_GRAYSCALE)
-        original = m.image_to_array(imgs[stamp])
+        info = recorded[m.key("sim1", m.Keys.TRACKING_INFO)][0][1]
+
+        def as_shown(img):  # the page shows the undistorted frame
+            a = m.image_to_array(img)
+            if hdr.get("undistorted") and info.D_array() is not None:
+                from onboard.geometry import fisheye_rectify_maps
+
+                K_new = np.asarray(dets[stamp].K_undistorted or info.K, dtype=float).reshape(3, 3)
+                m1, m2 = fisheye_rectify_maps(info.K_matrix(), info.D_array(), (info.width, info.height), K_new)
+                a = cv2.remap(a, m1, m2, interpolation=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+            return a
+
+        original = as_shown(imgs[stamp])
         assert shown.shape == original.shape
+
         def diff(a):
             return np.abs(shown.astype(int) - a.astype(int)).mean()
 
-        others = [m.image_to_array(img) for t, img in sorted(imgs.items()) if t != stamp][:30]
+        others = [as_shown(img) for t, img in sorted(imgs.items()) if t != stamp][:30]
         assert diff(original) < 8 and diff(original) < min(diff(o) for o in others)  # that frame, no other
         # And the vehicle state pushed is a recorded one, near the play position.
         _, state = _receive(ws, lambda it: it[0] == "text" and it[1]["type"] == "state" and it[1].get("vehicle"))
