@@ -467,3 +467,38 @@ def test_sim_setpoint_loss_fails_over_to_hold(sim_bridge):
     z = bridge.state().position_m[2]
     time.sleep(0.5)
     assert bridge.state().position_m[2] == pytest.approx(z, abs=0.15)
+
+
+class _Text:
+    """A STATUSTEXT as pymavlink decodes it."""
+
+    def __init__(self, text: str, ident: int, seq: int, severity: int = 4) -> None:
+        self.text, self.id, self.chunk_seq, self.severity = text, ident, seq, severity
+
+    def get_srcComponent(self) -> int:
+        return 1
+
+
+@pytest.mark.parametrize("length", [10, 50, 99, 100, 151])
+def test_statustext_reassembly_of_chunks(length):
+    bridge = mb.MavlinkBridge("udpin:127.0.0.1:1")
+    text = "".join(chr(ord("a") + i % 26) for i in range(length))
+    chunks = [text[i : i + 50] for i in range(0, len(text), 50)]
+    if len(chunks) > 1 and len(chunks[-1]) == 50:
+        chunks.append("")  # MAVLink: a text that fills its last chunk ends with an empty one
+    ident = 0 if len(chunks) == 1 else 42
+    for seq, c in enumerate(chunks):
+        bridge._statustext(_Text(c, ident, seq), 1, time.monotonic())
+    assert [t.text for t in bridge.pop_status_texts()] == [text]
+    assert bridge.pop_status_texts() == []
+
+
+def test_interleaved_statustexts_from_two_ids():
+    bridge = mb.MavlinkBridge("udpin:127.0.0.1:1")
+    a, b = "A" * 50 + "tail-a", "B" * 50 + "tail-b"
+    now = time.monotonic()
+    bridge._statustext(_Text(a[:50], 1, 0), 1, now)
+    bridge._statustext(_Text(b[:50], 2, 0), 1, now)
+    bridge._statustext(_Text(b[50:], 2, 1), 1, now)
+    bridge._statustext(_Text(a[50:], 1, 1), 1, now)
+    assert [t.text for t in bridge.pop_status_texts()] == [b, a]
