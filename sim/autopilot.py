@@ -496,9 +496,9 @@ class SimAutopilot:
             except Exception:
                 log.exception("handling %s failed", msg.get_type())
 
-    def _for_us(self, msg: Any, field_name: str = "target_system") -> bool:
-        t = getattr(msg, field_name, 0)
-        return t in (0, self.sysid)
+    def _for_us(self, msg: Any) -> bool:
+        """Addressed to this system (or broadcast) and to the autopilot component (or all)."""
+        return getattr(msg, "target_system", 0) in (0, self.sysid) and getattr(msg, "target_component", 0) in (0, self.compid)
 
     def _handle(self, msg: Any) -> None:
         mtype = msg.get_type()
