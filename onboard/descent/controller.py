@@ -285,10 +285,10 @@ class DescentController:
         return DescentSetpoint(self._hold_point + drift, yaw, 0.0, True, False, False, f"hold: {why}")
 
     def _climb(self, corrected, drift, yaw, why: str = "climbing out") -> DescentSetpoint:
-        # the deepest breadcrumb above the drone: retrace the flown path upwards
-        above = [c for c in self._crumbs if c[2] > corrected[2] + 0.05]
-        if above:
-            target = above[-1]
+        # the deepest breadcrumb at least lookahead_m above the drone: retrace the flown path upwards
+        ahead = [c for c in self._crumbs if c[2] >= corrected[2] + self.params.lookahead_m]
+        if ahead:
+            target = ahead[-1]
             return DescentSetpoint(target + drift, yaw, 0.0, True, False, True, why)
         top = self._crumbs[0]
         return DescentSetpoint(top + drift, yaw, 0.0, True, False, True, "climbed out to the entry point")

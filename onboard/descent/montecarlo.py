@@ -240,7 +240,8 @@ def run_one(
         depth = tof.render(T_true)
         stamp = int(t * 1e9)
         if depth is not None:
-            plan = plan_descent(depth, info, T_est, params=planner, stamp_ns=stamp)
+            if phase == "descend":  # the climb out retraces the flown path: no planning needed
+                plan = plan_descent(depth, info, T_est, params=planner, stamp_ns=stamp)
             shaft = estimate_shaft(depth, info, T_est, stamp_ns=stamp)
         vs = _state(p_est, t)
         if phase == "descend":
@@ -342,3 +343,62 @@ def run_result_dict(r: RunResult) -> dict:
     d.pop("trajectory", None)
     d.pop("scene", None)
     return d
+
+
+# ---------------------------------------------------------------------------------------------
+# Command line (for ``sim/evaluate.py`` to delegate to, or to run as a module)
+# ---------------------------------------------------------------------------------------------
+
+
+def configure(parser) -> None:
+    parser.add_argument("--missions", type=int, default=20, help="number of descent runs (default 20)")
+    parser.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    parser.add_argument("--drift", action="store_true", help="autopilot drift model on")
+    parser.add_argument("--renderer", choices=("auto", "sim", "raycast"), default="auto",
+                        help="ToF renderer: the simulator's (auto, when installed) or the analytic ray-caster")
+    parser.add_argument("--out", default="descent-eval", help="directory for the PNG figures (default descent-eval)")
+    parser.add_argument("--plots", type=int, default=3, help="runs to draw path figures for (default 3)")
+    if not any(a.dest == "json" for a in parser._actions):
+        parser.add_argument("--json", action="store_true", help="print one JSON object with the figures")
+
+
+def run(args) -> int:
+    import json
+    import sys
+
+    if args.missions < 1:
+        print("--missions must be at least 1", file=sys.stderr)
+        return 2
+    t0 = time.monotonic()
+
+    def progress(i, n, r):
+        bar = "#" * int(30 * i / n)
+        print(f"\r[{bar:<30}] {i}/{n} {'ok' if r.success else 'FAIL'} {time.monotonic() - t0:.0f} s",
+              end="", file=sys.stderr, flush=True)
+
+    rep = run_monte_carlo(args.missions, args.seed, drift=args.drift, renderer=args.renderer, out_dir=args.out,
+                          plot_runs=args.plots, progress=progress)
+    print("", file=sys.stderr)
+    summary = rep.summary()
+    summary["drift"] = bool(args.drift)
+    summary["runs"] = [run_result_dict(r) for r in rep.runs]
+    if getattr(args, "json", False):
+        print(json.dumps(summary, default=float))
+    else:
+        for k, v in summary.items():
+            if k != "runs":
+                print(f"{k:22s} {v}")
+        for r in rep.runs:
+            if not r.success:
+                print(f"run {r.seed}: {r.reason}")
+    return 0 if summary["success_rate"] == 1.0 else 1
+
+
+if __name__ == "__main__":
+    import argparse
+    import sys
+
+    _p = argparse.ArgumentParser(description="Monte Carlo descent evaluation")
+    configure(_p)
+    logging.basicConfig(level=logging.INFO)
+    sys.exit(run(_p.parse_args()))

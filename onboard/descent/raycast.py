@@ -210,13 +210,24 @@ def _ladder_hits(o: np.ndarray, d: np.ndarray, scene: ShaftScene, t_min) -> np.n
     lo = np.array([scene.min_radius_m - scene.ladder_protrusion_m, -scene.ladder_width_m / 2, -scene.depth_m])
     hi = np.array([max(scene.radius_at(z) for z in scene._nodes[:, 0]) + 0.05, scene.ladder_width_m / 2, 0.0])
     ol = np.array([rel @ er, rel @ et, o[2]])
-    dl = np.column_stack((d[:, :2] @ er, d[:, :2] @ et, d[:, 2]))
-    with np.errstate(invalid="ignore", divide="ignore"):
-        t1 = (lo - ol) / dl
-        t2 = (hi - ol) / dl
-    tnear = np.nanmax(np.minimum(t1, t2), axis=1)
-    tfar = np.nanmin(np.maximum(t1, t2), axis=1)
-    inside0 = np.all((ol >= lo) & (ol <= hi))
+    dl = (d[:, :2] @ er, d[:, :2] @ et, d[:, 2])
+    tnear = np.full(n, -np.inf)
+    tfar = np.full(n, np.inf)
+    for k in range(3):  # slab by slab (Kay–Kajiya)
+        dk = dl[k]
+        par = np.abs(dk) < 1e-12
+        with np.errstate(invalid="ignore", divide="ignore"):
+            inv = 1.0 / np.where(par, 1.0, dk)
+        t1 = (lo[k] - ol[k]) * inv
+        t2 = (hi[k] - ol[k]) * inv
+        tmin, tmax = np.minimum(t1, t2), np.maximum(t1, t2)
+        if par.any():
+            inside_k = lo[k] <= ol[k] <= hi[k]
+            tmin = np.where(par, -np.inf if inside_k else np.inf, tmin)
+            tmax = np.where(par, np.inf if inside_k else -np.inf, tmax)
+        np.maximum(tnear, tmin, out=tnear)
+        np.minimum(tfar, tmax, out=tfar)
+    inside0 = bool(np.all((ol >= lo) & (ol <= hi)))
     hit = (tfar >= tnear) & (tfar > t_min)
     t = np.where(inside0, t_min, np.maximum(tnear, t_min))
     return np.where(hit, t, np.inf)
