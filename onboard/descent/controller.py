@@ -5,8 +5,9 @@ Rules (issue 5, thesis §4.3):
 * Lateral setpoint: the plan's waypoint ``lookahead_m`` below the drone, blended towards the free
   area's centre seen by the shaft localizer (``shaft_weight``, the correction clipped to
   ``max_shaft_correction_m``).
-* Vertical: the setpoint goes down only while the drone is within ``lateral_tolerance_m`` of its
-  lateral target; the allowed descent speed shrinks near the floor and near obstacles.
+* Vertical: full descent speed within ``lateral_tolerance_m`` of the lateral target, slower farther
+  off, none beyond ``lateral_stop_m`` (align first); the allowed speed also shrinks near the floor
+  and near obstacles.
 * Never descend blind: no plan, a failed plan or a stale one (no new plan — a new capture stamp —
   for ``plan_timeout_s`` of ``now_s``, which may be any monotonic clock) is a hold at the position where the hold began; after ``climb_out_after_s`` of holding, climb back out
   along the flown path (latched until :meth:`DescentController.reset`).
@@ -40,6 +41,7 @@ class ControllerParams:
     min_descent_speed_m_s: float = 0.05
     lookahead_m: float = 0.3
     lateral_tolerance_m: float = 0.05
+    lateral_stop_m: float = 0.12
     bottom_height_m: float = 0.9
     slow_zone_m: float = 1.0
     clearance_slow_m: float = 0.06
@@ -59,6 +61,8 @@ class ControllerParams:
                 raise ValueError(f"{name} must be positive and finite, got {v}")
         if not (0 <= self.min_descent_speed_m_s <= self.max_descent_speed_m_s):
             raise ValueError("min_descent_speed_m_s must be in [0, max_descent_speed_m_s]")
+        if self.lateral_stop_m <= self.lateral_tolerance_m:
+            raise ValueError("lateral_stop_m must be larger than lateral_tolerance_m")
         if not (0.0 <= self.shaft_weight <= 1.0):
             raise ValueError(f"shaft_weight must be in [0, 1], got {self.shaft_weight}")
 
@@ -240,9 +244,12 @@ class DescentController:
             factors.append(("clearance", pl.min_clearance_m / p.clearance_slow_m))
         for _, f in factors:
             v = min(v, max(p.min_descent_speed_m_s, p.max_descent_speed_m_s * min(1.0, f)))
-        if lat_err > p.lateral_tolerance_m:
+        if lat_err >= p.lateral_stop_m:
             return DescentSetpoint(np.array([target_xy[0], target_xy[1], pos[2]]), yaw, 0.0, False, False, False,
                                    f"aligning: {lat_err * 100:.1f} cm from the path{note}")
+        if lat_err > p.lateral_tolerance_m:
+            # gusts push the drone about: descend slower the farther it is off the path
+            v *= (p.lateral_stop_m - lat_err) / (p.lateral_stop_m - p.lateral_tolerance_m)
         z_sp = min(float(target[2]), pos[2])
         return DescentSetpoint(np.array([target_xy[0], target_xy[1], z_sp]), yaw, float(v), False, False, False,
                                f"descending at ≤ {v:.2f} m/s{note}")

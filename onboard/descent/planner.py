@@ -315,7 +315,7 @@ def _gate_reference(K: np.ndarray, T: np.ndarray, params: DescentParams) -> np.n
 # ---------------------------------------------------------------------------------------------
 
 
-def _fill_invalid(depth: np.ndarray, valid: np.ndarray, dmin: float, params: DescentParams) -> np.ndarray:
+def _fill_invalid(depth: np.ndarray, valid: np.ndarray, dmin: float, params: DescentParams, ds: int = 1) -> np.ndarray:
     """Depth (H, W) to assume for invalid pixels that are obstacles; +inf where they are free.
 
     A ToF camera returns no depth both for surfaces nearer than its minimum range and for those
@@ -348,7 +348,8 @@ def _fill_invalid(depth: np.ndarray, valid: np.ndarray, dmin: float, params: Des
         mean_border = np.where(counts > 0, sums / np.maximum(counts, 1), np.inf)
     fill = np.full(n, np.inf)
     too_near = mins <= dmin + params.near_band_m
-    hole = ~too_near & ((area <= params.max_hole_px) | (mean_border < params.near_invalid_m)) & np.isfinite(mins)
+    max_hole = max(1, params.max_hole_px // (ds * ds))  # on the pooled grid
+    hole = ~too_near & ((area <= max_hole) | (mean_border < params.near_invalid_m)) & np.isfinite(mins)
     fill[too_near] = dmin
     fill[hole] = mins[hole]
     fill[0] = np.inf  # label 0 is the valid pixels
@@ -552,16 +553,18 @@ def plan_descent(
     # Work on a min-pooled grid (nearest depth of each block, so no obstacle is lost): the distance
     # transforms dominate the cost and a 2× grid makes them 4× cheaper.
     ds = params.downsample
-    filled = _fill_invalid(depth, valid, max(dmin, 0.05), params)
-    depth_v_full = np.where(valid, depth, np.where(too_near, np.float32(max(dmin, 0.05)), filled))
+    d_near_min = np.float32(max(dmin, 0.05))
+    known = np.where(valid, depth, np.where(too_near, d_near_min, np.float32(np.inf)))
     if ds > 1:
         hp, wp = h // ds, w // ds
-        depth_v = _pool(depth_v_full[: hp * ds, : wp * ds], ds, np.minimum)
+        known = _pool(known[: hp * ds, : wp * ds], ds, np.minimum)
         Kp = K.copy()
         Kp[0, 0], Kp[1, 1] = K[0, 0] / ds, K[1, 1] / ds
         Kp[0, 2], Kp[1, 2] = (K[0, 2] - (ds - 1) / 2) / ds, (K[1, 2] - (ds - 1) / 2) / ds
     else:
-        hp, wp, depth_v, Kp = h, w, depth_v_full, K
+        hp, wp, Kp = h, w, K
+    known_ok = np.isfinite(known)
+    depth_v = np.where(known_ok, known, _fill_invalid(known, known_ok, float(d_near_min), params, ds))
     fxp = float(Kp[0, 0])
     ref_p = (ref_px - (ds - 1) / 2) / ds
     gate_p = params.gate_px / ds

@@ -93,10 +93,14 @@ def test_at_bottom_is_done_and_hovers():
 
 def test_aligns_before_descending():
     c = DescentController()
-    wps = ((0.0, 0.0, -1.0), (0.1, 0.0, -1.1), (0.1, 0.0, -1.4), (0.1, 0.0, -1.8))
+    wps = ((0.0, 0.0, -1.0), (0.15, 0.0, -1.1), (0.15, 0.0, -1.4), (0.15, 0.0, -1.8))
     sp = c.update(_plan(t_s=1.0, waypoints=wps), None, _state((0, 0, -1.0)), 1.05)
     assert sp.max_descent_speed_m_s == 0 and sp.position_m[2] == pytest.approx(-1.0)
-    assert sp.position_m[0] == pytest.approx(0.1) and "aligning" in sp.reason
+    assert sp.position_m[0] == pytest.approx(0.15) and "aligning" in sp.reason
+    # 8 cm off: descending, but slower than on the path
+    near = c.update(_plan(t_s=2.0, waypoints=wps), None, _state((0.07, 0, -1.0)), 2.05)
+    on = c.update(_plan(t_s=3.0, waypoints=wps), None, _state((0.15, 0, -1.0)), 3.05)
+    assert 0 < near.max_descent_speed_m_s < on.max_descent_speed_m_s
 
 
 def test_shaft_fit_corrects_the_lateral_target(info, render):
