@@ -86,6 +86,7 @@ def main(argv: list[str] | None = None) -> int:
         level=logging.DEBUG if args.verbose else logging.INFO,
         format="%(asctime)s %(levelname)s %(name)s: %(message)s",
     )
+    logging.getLogger("httpx").setLevel(logging.WARNING)  # one line per HTTP request is noise here
     module = getattr(args, "_module", None)
     if module is None:
         parser.print_help()
