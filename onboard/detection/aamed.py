@@ -232,10 +232,10 @@ class _Detector:
         import cv2
 
         contours, _ = cv2.findContours(self.edges, cv2.RETR_LIST, cv2.CHAIN_APPROX_NONE)
-        contours = [c for c in contours if len(c) >= self.p.min_chain_px]
         if not contours:
             return False
-        lens = np.fromiter((len(c) for c in contours), dtype=np.intp, count=len(contours))
+        # Short contours only give short runs, which the run-length filter below drops.
+        lens = np.fromiter(map(len, contours), dtype=np.intp, count=len(contours))
         pts = np.concatenate(contours).reshape(-1, 2)
         cid = np.repeat(np.arange(len(contours)), lens)
         # findContours walks an open chain out and back: keep each pixel at its first visit only, and
@@ -278,7 +278,7 @@ class _Detector:
             cv2.approxPolyDP(P3[lo:hi], eps, False)
             for lo, hi in zip(self.chain_lo.tolist(), self.chain_hi.tolist())
         ]
-        nv = np.fromiter((len(v) for v in verts), dtype=np.intp, count=len(verts))
+        nv = np.fromiter(map(len, verts), dtype=np.intp, count=len(verts))
         V = np.concatenate(verts).reshape(-1, 2)
         self.V_idx = idx_img[V[:, 1], V[:, 0]].astype(np.intp)
         self.V_chain = np.repeat(np.arange(len(verts), dtype=np.int32), nv)

@@ -314,11 +314,18 @@ def _goal_accuracy(src: _Source, frames_per_start: int = 5) -> dict:
     }
 
 
-def _memory_probe(path: str, queue: Any) -> None:
-    """Child process: peak RSS above the interpreter with its libraries while AAMED runs over the
-    frames in ``path`` (memory-mapped; the frames' own bytes are subtracted)."""
-    import resource
+def _status_mb(field: str) -> float:
+    import re
 
+    with open("/proc/self/status") as f:
+        m = re.search(field + r":\s+(\d+)", f.read())
+    return int(m.group(1)) / 1024.0 if m else math.nan
+
+
+def _memory_probe(path: str) -> dict:
+    """Child process: peak RSS above the interpreter with its libraries loaded while AAMED runs over
+    the frames in ``path`` (Linux: the high-water mark is reset after the imports and one warm-up
+    frame; the frames' own bytes are subtracted)."""
     import cv2
     import numpy as np
     import scipy.spatial  # noqa: F401  (a library of the detector: part of the baseline)
@@ -326,19 +333,23 @@ def _memory_probe(path: str, queue: Any) -> None:
     cv2.setNumThreads(1)
     from onboard.detection import aamed
 
-    base = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
-    frames = np.load(path, mmap_mode="r")
+    frames = np.load(path)
+    aamed.detect_ellipses(frames[0])
+    base = _status_mb("VmRSS")
+    try:
+        with open("/proc/self/clear_refs", "w") as f:
+            f.write("5")  # reset VmHWM to the current RSS
+    except OSError:
+        pass
     for f in frames:
-        aamed.detect_ellipses(np.array(f))
-    after = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
-    queue.put({
-        "interpreter_rss_mb": base,
-        "detector_peak_rss_mb": max(0.0, after - base - frames.nbytes / 2**20),
-    })
+        aamed.detect_ellipses(f)
+    peak = _status_mb("VmHWM")
+    return {"interpreter_rss_mb": base, "detector_peak_rss_mb": max(0.0, peak - base)}
 
 
 def _memory(frames: list) -> dict:
-    import multiprocessing as mp
+    """Run :func:`_memory_probe` in a fresh interpreter (so the benchmark's own memory is not counted)."""
+    import subprocess
     import tempfile
 
     import numpy as np
@@ -346,15 +357,14 @@ def _memory(frames: list) -> dict:
     with tempfile.TemporaryDirectory() as d:
         path = str(Path(d) / "frames.npy")
         np.save(path, np.array(frames[:50]))
-        ctx = mp.get_context("spawn")
-        q = ctx.Queue()
-        p = ctx.Process(target=_memory_probe, args=(path, q))
-        p.start()
+        code = f"import json; from onboard.detection.bench import _memory_probe; print(json.dumps(_memory_probe({path!r})))"
         try:
-            out = q.get(timeout=300)
-        finally:
-            p.join(timeout=10)
-    return out
+            proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+        except subprocess.TimeoutExpired:
+            return {"memory_probe": "timed out"}
+    if proc.returncode != 0:
+        return {"memory_probe": f"failed: {proc.stderr.strip().splitlines()[-1:]}"}
+    return json.loads(proc.stdout.strip().splitlines()[-1])
 
 
 def _photos(directory: str, out_dir: str) -> dict:
