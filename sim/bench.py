@@ -20,7 +20,6 @@ import socket
 import statistics
 import sys
 import time
-from typing import Any
 
 log = logging.getLogger(__name__)
 
@@ -145,11 +144,11 @@ def run(args: argparse.Namespace) -> int:
     link = InMemoryLink()
     received = {"n": 0, "bytes": 0}
 
-    def on_msg(_k: str, m: Any) -> None:  # a subscriber, so publishing does its full work
+    def on_payload(_k: str, payload: bytes) -> None:  # encoded as for Zenoh; decoding is the receiver's cost
         received["n"] += 1
-        received["bytes"] += len(getattr(m, "data", b""))
+        received["bytes"] += len(payload)
 
-    link.subscribe("sewerdrone/bench/**", on_msg)
+    link.subscribe_raw("sewerdrone/bench/**", on_payload)
     settings = SimSettings(mavlink_url=f"udpout:127.0.0.1:{port}", tof_rate_hz=float(args.tof_rate), seed=args.seed or 0)
     runner = SimRunner(world, link, "bench", settings=settings)
     print(f"bench sim: {pinning}; {args.duration:.0f} s simulated in windows of {args.window:.0f} s", file=sys.stderr)
@@ -197,7 +196,7 @@ def run(args: argparse.Namespace) -> int:
         "tracking_frames": stats.tracking_frames,
         "tof_frames": stats.tof_frames,
         "messages_published": received["n"],
-        "image_megabytes": round(received["bytes"] / 1e6, 1),
+        "published_megabytes": round(received["bytes"] / 1e6, 1),
         "part_ms_per_call": parts,
         "part_share_of_wall": share,
         "collisions": stats.collisions,
