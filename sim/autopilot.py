@@ -568,7 +568,6 @@ class SimAutopilot:
 
     def _on_command(self, command: int, p: list[float], src: tuple[int, int]) -> None:
         ml = self._ml
-        R = ml
         if command == ml.MAV_CMD_COMPONENT_ARM_DISARM:
             self._cmd_arm(p, src)
         elif command == ml.MAV_CMD_DO_SET_MODE:
@@ -577,23 +576,23 @@ class SimAutopilot:
             self._cmd_takeoff(p, src)
         elif command == ml.MAV_CMD_NAV_LAND:
             self._set_user_mode((AUTO, SUB_LAND))
-            self._ack(command, R.MAV_RESULT_ACCEPTED, src)
+            self._ack(command, ml.MAV_RESULT_ACCEPTED, src)
         elif command == ml.MAV_CMD_NAV_RETURN_TO_LAUNCH:
             if not self._armed:
-                self._ack(command, R.MAV_RESULT_DENIED, src)
+                self._ack(command, ml.MAV_RESULT_DENIED, src)
             else:
                 self._set_user_mode((AUTO, SUB_RTL))
-                self._ack(command, R.MAV_RESULT_ACCEPTED, src)
+                self._ack(command, ml.MAV_RESULT_ACCEPTED, src)
         elif command == ml.MAV_CMD_REQUEST_MESSAGE:
             ok = self._send_on_request(int(p[0]))
-            self._ack(command, R.MAV_RESULT_ACCEPTED if ok else R.MAV_RESULT_DENIED, src)
+            self._ack(command, ml.MAV_RESULT_ACCEPTED if ok else ml.MAV_RESULT_DENIED, src)
         elif command == ml.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
-            self._ack(command, R.MAV_RESULT_ACCEPTED, src)
+            self._ack(command, ml.MAV_RESULT_ACCEPTED, src)
             self._send_autopilot_version()
         elif command == ml.MAV_CMD_SET_MESSAGE_INTERVAL:
-            self._ack(command, R.MAV_RESULT_ACCEPTED if self._set_interval(int(p[0]), p[1]) else R.MAV_RESULT_DENIED, src)
+            self._ack(command, ml.MAV_RESULT_ACCEPTED if self._set_interval(int(p[0]), p[1]) else ml.MAV_RESULT_DENIED, src)
         else:
-            self._ack(command, R.MAV_RESULT_UNSUPPORTED, src)
+            self._ack(command, ml.MAV_RESULT_UNSUPPORTED, src)
 
     def _cmd_arm(self, p: list[float], src: tuple[int, int]) -> None:
         ml = self._ml
