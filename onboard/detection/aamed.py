@@ -59,8 +59,10 @@ class AamedParams:
     blur_ksize, blur_sigma : int, float
         Gaussian smoothing.
     canny_percentile, canny_low_ratio, canny_min_high : float
-        Adaptive Canny: high threshold at this percentile of the |dx|+|dy| histogram (64 bins on a
-        1/10-size copy), low = ratio × high; the high threshold never goes below ``canny_min_high``.
+        Adaptive Canny as the paper's code: on a 1/10-size copy, a 64-bin histogram of |dx|+|dy|;
+        the high threshold is the count of bins holding the lowest ``canny_percentile`` of the pixels,
+        scaled to 0–255 (so 4–255 in Sobel units), low = ratio × high; the high threshold never goes
+        below ``canny_min_high``.
     dp_epsilon_px : float
         Douglas–Peucker tolerance.
     min_chain_px : float
@@ -101,7 +103,7 @@ class AamedParams:
     blur_sigma: float = 0.75
     canny_percentile: float = 0.7
     canny_low_ratio: float = 0.4
-    canny_min_high: float = 30.0
+    canny_min_high: float = 0.0
     dp_epsilon_px: float = 1.0
     min_chain_px: float = 2 * (math.pi / 3) / (1 - math.cos(math.pi / 6))
     gap_px: float = 30.0
@@ -210,19 +212,16 @@ class _Detector:
 
         p = self.p
         blur = cv2.GaussianBlur(self.gray, (p.blur_ksize, p.blur_ksize), p.blur_sigma)
-        small = cv2.resize(blur, (max(self.w // 10, 8), max(self.h // 10, 8)), interpolation=cv2.INTER_AREA)
+        small = cv2.resize(blur, (max(self.w // 10, 8), max(self.h // 10, 8)), interpolation=cv2.INTER_LINEAR)
         dx = cv2.Sobel(small, cv2.CV_16S, 1, 0)
         dy = cv2.Sobel(small, cv2.CV_16S, 0, 1)
-        mag = np.abs(dx.astype(np.int32)) + np.abs(dy.astype(np.int32))
-        top = int(mag.max())
-        if top <= 0:
-            high = float(p.canny_min_high)
-        else:
-            # 64-bin histogram of |dx|+|dy| scaled to 0–255; high threshold at the percentile bin.
-            hist = np.bincount(np.minimum(mag.ravel() * 64 // (top + 1), 63), minlength=64)
-            cdf = np.cumsum(hist) / hist.sum()
-            k = int(np.searchsorted(cdf, p.canny_percentile))
-            high = max((k + 1) / 64.0 * top, float(p.canny_min_high))
+        mag = (np.abs(dx.astype(np.int32)) + np.abs(dy.astype(np.int32))).ravel()
+        # 64-bin histogram of |dx|+|dy| (bins of about max/64); the high threshold is the number of
+        # bins holding the lowest 70 % of the pixels, scaled from 64 bins to 0–255.
+        bin_size = int(math.floor(int(mag.max()) / 64.0 + 0.5)) + 1
+        hist = np.bincount(np.minimum(mag // bin_size, 63), minlength=64)
+        k = int(np.searchsorted(np.cumsum(hist), p.canny_percentile * mag.size)) + 1
+        high = max(float(int(k * 255.0 / 64.0)), float(p.canny_min_high))
         low = p.canny_low_ratio * high
         self.canny_high = high
         self.blur = blur

@@ -24,6 +24,10 @@ from sewerdrone.messages import CameraInfo, Ellipse, Manhole
 
 ALGORITHMS = ("aamed", "contour")
 
+#: Floor of AAMED's adaptive Canny high threshold for manhole frames: a shaft's rim is a strong edge,
+#: and street texture with sensor noise otherwise turns a quarter of the pixels into edges (5× slower).
+MANHOLE_CANNY_MIN_HIGH = 80.0
+
 
 @dataclass(frozen=True)
 class ManholeParams:
@@ -51,7 +55,7 @@ class ManholeParams:
         closed covers, grates, round shadows and painted circles of a manhole's size (in the
         simulator: shafts ≤ 0.51 in 95 % of views, shadows ≥ 0.52, covers ≥ 0.66). None disables it.
     aamed, contour : AamedParams, ContourParams
-        The detectors' tunables.
+        The detectors' tunables (AAMED with ``canny_min_high`` = :data:`MANHOLE_CANNY_MIN_HIGH`).
     """
 
     diameter_m: tuple[float, float] = (0.6, 0.8)
@@ -61,7 +65,7 @@ class ManholeParams:
     focal_scale: float = 0.7
     frame_allowance_m: float = 0.17
     max_interior_ratio: float | None = 0.5
-    aamed: AamedParams = field(default_factory=AamedParams)
+    aamed: AamedParams = field(default_factory=lambda: AamedParams(canny_min_high=MANHOLE_CANNY_MIN_HIGH))
     contour: ContourParams = field(default_factory=ContourParams)
 
     def __post_init__(self) -> None:
