@@ -14,6 +14,7 @@ from groundstation.api.security import Role
 
 log = logging.getLogger(__name__)
 router = APIRouter(tags=["3d"])
+_CLOSING: set[asyncio.Future] = set()
 
 
 @router.websocket("/viser-ws")
@@ -38,43 +39,44 @@ async def viser_relay(ws: WebSocket) -> None:
 
     try:
         upstream = await connect(f"ws://127.0.0.1:{ctx.scene.port}", subprotocols=[proto], max_size=None,
-                                 compression=None, open_timeout=5.0)
+                                 compression=None, open_timeout=5.0, close_timeout=1.0)
     except (OSError, websockets.exceptions.WebSocketException, asyncio.TimeoutError) as exc:
         log.warning("3D relay could not reach viser: %s", exc)
         await ws.close(code=1011, reason="the 3D server is not reachable")
         return
     await ws.accept(subprotocol=upstream.subprotocol or proto)
 
-    async def browser_to_viser() -> None:
+    async def viser_to_browser() -> None:
+        try:
+            async for data in upstream:
+                if isinstance(data, bytes):
+                    await ws.send_bytes(data)
+                else:
+                    await ws.send_text(data)
+        except (websockets.exceptions.ConnectionClosed, WebSocketDisconnect, RuntimeError):
+            pass
+        # viser went away: close the browser's socket, which ends the receive loop below
+        try:
+            await ws.close(code=1011, reason="the 3D server closed")
+        except (RuntimeError, WebSocketDisconnect):
+            pass
+
+    pump = asyncio.create_task(viser_to_browser())
+    try:
+        # The handler's own task reads the browser (so cancellation always reaches it directly).
         while True:
             msg = await ws.receive()
             if msg["type"] == "websocket.disconnect":
-                return
+                break
             if msg.get("bytes") is not None:
                 await upstream.send(msg["bytes"])
             elif msg.get("text") is not None:
                 await upstream.send(msg["text"])
-
-    async def viser_to_browser() -> None:
-        async for data in upstream:
-            if isinstance(data, bytes):
-                await ws.send_bytes(data)
-            else:
-                await ws.send_text(data)
-
-    tasks = [asyncio.create_task(browser_to_viser()), asyncio.create_task(viser_to_browser())]
-    try:
-        done, _ = await asyncio.wait(tasks, return_when=asyncio.FIRST_COMPLETED)
-        for t in done:
-            exc = t.exception()
-            if exc is not None and not isinstance(exc, (WebSocketDisconnect, websockets.exceptions.ConnectionClosed)):
-                log.warning("3D relay ended: %r", exc)
+    except (websockets.exceptions.ConnectionClosed, WebSocketDisconnect, RuntimeError):
+        pass
     finally:
-        for t in tasks:
-            t.cancel()
-        await asyncio.gather(*tasks, return_exceptions=True)
-        await upstream.close()
-        try:
-            await ws.close()
-        except (RuntimeError, WebSocketDisconnect):
-            pass  # the browser is already gone
+        pump.cancel()
+        # Close viser's side in the background: the browser is gone, nobody needs to wait for it.
+        closing = asyncio.ensure_future(upstream.close())
+        _CLOSING.add(closing)
+        closing.add_done_callback(_CLOSING.discard)

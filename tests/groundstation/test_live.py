@@ -142,3 +142,15 @@ def test_jsonable_and_frame_messages():
     assert hdr == {"a": 1} and payload == b"\xff\xd8"
     with pytest.raises(ValueError):
         parse_frame_message(b"nope")
+
+
+def test_several_browsers_watch_at_once(app_and_drone):
+    app, drone = app_and_drone
+    with TestClient(app) as c, \
+            c.websocket_connect("/ws/live?drone=drone1", headers=auth()) as a, \
+            c.websocket_connect("/ws/live?drone=drone1", headers=auth(VIEWER)) as b:
+        for ws in (a, b):
+            _, data = _receive_until(ws, lambda it: it[0] == "bytes"
+                                     and parse_frame_message(it[1])[0]["camera"] == "tracking", limit=400)
+            assert parse_frame_message(data)[0]["drone"] == "drone1"
+        assert len(app.state.gs.state._feeds) == 2

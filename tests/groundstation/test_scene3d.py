@@ -1,0 +1,102 @@
+"""The 3D scene's geometry and the viser relay (real viser server, relayed through the app)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from fastapi.testclient import TestClient
+from starlette.websockets import WebSocketDisconnect
+
+from conftest import OPERATOR, VIEWER, auth
+from groundstation.scene3d import circle_segments, cylinder_wireframe, ladder_segments, tof_points_map
+from sewerdrone import messages as m
+
+
+def test_cylinder_wireframe_lies_on_the_cylinder():
+    segs = cylinder_wireframe((4.0, 1.0), 0.0, -4.5, 0.3, rings=5, verticals=8)
+    pts = segs.reshape(-1, 3)
+    r = np.hypot(pts[:, 0] - 4.0, pts[:, 1] - 1.0)
+    assert np.allclose(r, 0.3) and pts[:, 2].max() == pytest.approx(0.0) and pts[:, 2].min() == pytest.approx(-4.5)
+    assert segs.shape == (5 * 48 + 8, 2, 3)
+    c = circle_segments(np.array([0.0, 0.0, -1.0]), 2.0, n=12)
+    assert c.shape == (12, 2, 3) and np.allclose(np.linalg.norm(c[..., :2], axis=-1), 2.0)
+
+
+def test_ladder_sits_inside_the_wall_at_its_bearing():
+    segs = ladder_segments((0.0, 0.0), 0.3, math.pi / 2, 0.0, -3.0, width_m=0.4, standoff_m=0.1, rung_step_m=0.5)
+    pts = segs.reshape(-1, 3)
+    assert np.allclose(pts[:, 1], 0.2)  # on +y, 0.1 m in from the 0.3 m wall
+    assert np.allclose(np.abs(pts[:, 0]), 0.2)  # rails ±0.2 m wide
+    assert len(segs) == 2 + 5  # two rails, rungs every 0.5 m strictly between top and bottom
+
+
+def test_tof_points_land_on_the_floor_below_the_drone():
+    from onboard.geometry import T_map_base, camera_mount_transform, intrinsics_matrix
+
+    K = intrinsics_matrix(110.0, 110.0, 111.5, 85.5)
+    info = m.CameraInfo(m.Header(0), "tof", 224, 172, tuple(K.ravel()), (), m.DistortionModel.NONE,
+                        tuple(camera_mount_transform((0.0, 0.0, 0.0), math.pi / 2).ravel()), 15.0, 0.5, 4.0)
+    depth = np.full((172, 224), 2.0, np.float32)
+    depth[:10] = np.nan
+    depth[-10:] = np.nan  # symmetric: the mean stays under the drone
+    pts = tof_points_map(depth, info, T_map_base((10.0, 5.0, 2.0), (1.0, 0.0, 0.0, 0.0)), stride=2)
+    assert pts.dtype == np.float32 and len(pts) == 76 * 112
+    assert np.allclose(pts[:, 2], 0.0, atol=1e-4)  # metric precision far from the origin
+    assert abs(pts[:, 0].mean() - 10.0) < 0.05 and abs(pts[:, 1].mean() - 5.0) < 0.2
+
+
+@pytest.fixture
+def app3d(bus):
+    from groundstation.api.app import create_app
+    from groundstation.settings import GroundStationSettings
+
+    gs_link, _ = bus
+    app = create_app(GroundStationSettings(port=0, token=OPERATOR, viewer_token=VIEWER), link=gs_link)
+    yield app
+    app.state.gs.close()
+
+
+def test_share_url_is_disabled_and_client_build_is_served(app3d):
+    scene = app3d.state.gs.scene
+    assert scene.server.request_share_url() is None
+    with TestClient(app3d) as c:
+        r = c.get("/viser/")
+        assert r.status_code == 200 and "<html" in r.text.lower()
+
+
+def test_viser_websocket_is_relayed_with_its_subprotocol_and_needs_the_operator(app3d):
+    scene = app3d.state.gs.scene
+    proto = f"viser-v{scene.version}"
+    with TestClient(app3d) as c:
+        with pytest.raises(WebSocketDisconnect) as exc:
+            with c.websocket_connect("/viser-ws", subprotocols=[proto]) as ws:
+                ws.receive_bytes()
+        assert exc.value.code == 4401
+        with pytest.raises(WebSocketDisconnect) as exc:
+            with c.websocket_connect("/viser-ws", headers=auth(VIEWER), subprotocols=[proto]) as ws:
+                ws.receive_bytes()
+        assert exc.value.code == 4401
+        with pytest.raises(WebSocketDisconnect) as exc:
+            with c.websocket_connect("/viser-ws", headers=auth(), subprotocols=["other"]) as ws:
+                ws.receive_bytes()
+        assert exc.value.code == 4400
+        with c.websocket_connect("/viser-ws", headers=auth(), subprotocols=[proto]) as ws:
+            assert ws.accepted_subprotocol == proto
+            data = ws.receive_bytes()  # viser's scene backlog (msgpack), through the relay
+            assert len(data) > 0
+
+
+def test_scene_follows_the_drone(app3d, bus, drone):
+    from sewerdrone.link import wait_for
+
+    drone.start()
+    scene = app3d.state.gs.scene
+    assert wait_for(lambda: "body" in scene._d("drone1") and scene._d("drone1")["plan"] is not None, 5.0)
+    assert wait_for(lambda: 1 in scene._d("drone1")["manholes"], 5.0)
+    center, diameter = scene._d("drone1")["manholes"][1]
+    assert np.allclose(center, drone.goal) and diameter == pytest.approx(drone.diameter_m)
+    drone.on_target("k", m.TargetRequest("r", "op", track_id=1))  # the drone now reports its target
+    assert wait_for(lambda: scene._d("drone1")["drawn_shaft"] is not None, 5.0)
+    assert scene._d("drone1")["drawn_shaft"][:2] == (round(drone.goal[0], 3), round(drone.goal[1], 3))
