@@ -89,7 +89,10 @@ class MissionSettings:
     ``auto_ascend`` leaves the bottom after ``bottom_dwell_s`` (else ``resume`` does).
     ``fixed_goal_xy`` flies to that goal when SEARCH is reached (no detection needed).
     ``fallback_depth_m`` is how far below the street the descent goes when there is no descent node
-    (straight down the target's vertical axis).
+    (straight down the target's vertical axis). Inside the shaft routes fly at most
+    ``shaft_speed_m_s`` and, with a fresh ShaftEstimate, laterally on the free area's centre (the axis,
+    ``ladder_offset_m`` away from a seen ladder). ``descent_lead_s`` bounds how far below the drone the
+    descent setpoint may be (speed × lead).
     """
 
     takeoff_altitude_m: float = 2.0
@@ -97,6 +100,8 @@ class MissionSettings:
     climb_speed_m_s: float = 0.5
     descent_speed_m_s: float = 0.3
     descent_lead_s: float = 1.0
+    shaft_speed_m_s: float = 0.3
+    ladder_offset_m: float = 0.05
     arrive_tolerance_m: float = 0.15
     align_tolerance_m: float = 0.08
     align_dwell_s: float = 2.0
@@ -128,6 +133,8 @@ class MissionSettings:
             ("climb_speed_m_s", 0.05, 3.0),
             ("descent_speed_m_s", 0.05, 2.0),
             ("descent_lead_s", 0.1, 5.0),
+            ("shaft_speed_m_s", 0.05, 2.0),
+            ("ladder_offset_m", 0.0, 0.3),
             ("arrive_tolerance_m", 0.01, 2.0),
             ("align_tolerance_m", 0.01, 1.0),
             ("align_dwell_s", 0.0, 60.0),
@@ -785,9 +792,12 @@ class Mission:
                 self._hold_point = pos.copy()
             return True
         target = self._route[0].copy()
+        speed = self._route_speed
         if inside:
             target[:2] = axis_xy
-        self.bridge.set_position_target(_vec3(target), self._yaw, max_speed_m_s=self._route_speed)
+        if pos[2] < self._home[2]:  # inside the shaft: gusts, walls within a hand's width
+            speed = min(speed, self.settings.shaft_speed_m_s)
+        self.bridge.set_position_target(_vec3(target), self._yaw, max_speed_m_s=speed)
         return len(self._route) == 1 and reached(target, tol)
 
     def _shaft_axis_xy(self, pos: np.ndarray, now: float) -> np.ndarray | None:
@@ -805,7 +815,12 @@ class Mission:
         off = np.asarray(sh.offset_m, dtype=float)
         if off.shape != (2,) or not np.all(np.isfinite(off)) or float(np.hypot(*off)) > self.settings.max_shaft_correction_m:
             return None
-        return pos[:2] + off
+        centre = pos[:2] + off
+        bearing = getattr(sh, "ladder_bearing_rad", None)
+        if bearing is not None and math.isfinite(bearing):
+            # the ladder narrows the shaft on its side: keep the free area's centre, not the axis
+            centre -= self.settings.ladder_offset_m * np.array([math.cos(bearing), math.sin(bearing)])
+        return centre
 
     def _hold_at(self, p: np.ndarray) -> None:
         self.bridge.set_position_target(_vec3(p), self._yaw, max_speed_m_s=self.settings.cruise_speed_m_s)

@@ -609,3 +609,38 @@ def test_real_controller_hold_on_frozen_plans_then_abort():
     assert "stale" in h.mission.reason
     h.run_until(S.ABORT)
     h.run_until(S.LANDED)
+
+
+def test_ascent_follows_the_shaft_axis_seen_by_the_tof_not_the_drifted_path():
+    h, desc, ctl = _descent_harness()
+    h.mission.settings = MissionSettings(auto_descend=True, fixed_goal_xy=(1.0, 0.0), align_dwell_s=0.1, bottom_dwell_s=0.5, auto_ascend=False)
+    h.cmd("takeoff")
+    h.run_until(S.DESCEND)
+    for _ in range(int(20 / DT)):
+        desc.stamp += 1
+        h.tick()
+        if h.mission.state != S.DESCEND:
+            break
+    assert h.mission.state == S.AT_BOTTOM
+    # the estimate has drifted: the ToF sees the shaft's axis 0.12 m east of where the drone thinks it is,
+    # with the ladder on the north side (bearing +90°)
+    def shaft():
+        pos = h.bridge.pos
+        return messages.ShaftEstimate(Header(desc.stamp), True, "", (1.12, 0.0), (1.12 - pos[0], -pos[1]), 0.3, 0.9, ladder_bearing_rad=math.pi / 2)
+
+    assert h.cmd("resume").accepted and h.mission.state == S.ASCEND
+    xs = []
+    for _ in range(int(30 / DT)):
+        desc.stamp += 1
+        desc.shaft = shaft()
+        h.tick()
+        if h.bridge.pos[2] < -0.2:
+            xs.append(h.bridge.target[:2].copy())
+            assert h.bridge.max_speed <= 0.3 + 1e-9  # slow inside the shaft
+        if h.mission.state != S.ASCEND:
+            break
+    assert h.mission.state == S.RETURN
+    xs = np.array(xs)
+    assert len(xs) > 5
+    # laterally on the free centre: the axis, 5 cm away from the ladder
+    np.testing.assert_allclose(xs[-1], [1.12, -0.05], atol=0.02)
