@@ -541,22 +541,7 @@ class _Detector:
         mom_arc = (self.cum[:, hi + 1] - self.cum[:, lo]).T  # prefix-sum difference: the arc's moments
         starts = np.r_[0, np.cumsum(lens)[:-1]]
         mom = np.add.reduceat(mom_arc, starts, axis=0)
-        Smat = mom[:, _S_INDEX]  # (K, 6, 6) scatter matrices
-        S1, S2, S3 = Smat[:, :3, :3], Smat[:, :3, 3:], Smat[:, 3:, 3:]
-        reg = 1e-12 * np.trace(S3, axis1=1, axis2=2)[:, None, None] * np.eye(3)
-        T = -np.linalg.solve(S3 + reg, np.transpose(S2, (0, 2, 1)))
-        M = S1 + S2 @ T
-        M = _C1_INV @ M
-        with np.errstate(all="ignore"):
-            w, v = np.linalg.eig(M)
-        v = np.real(v)
-        cond = 4 * v[:, 0, :] * v[:, 2, :] - v[:, 1, :] ** 2  # (K, 3): per eigenvector
-        cond = np.where(np.abs(np.imag(w)) > 1e-9, -np.inf, cond)
-        best = np.argmax(cond, axis=1)
-        ok = cond[np.arange(len(best)), best] > 0
-        a1 = v[np.arange(len(best)), :, best]
-        a2 = np.einsum("kij,kj->ki", T, a1)
-        conic = np.concatenate([a1, a2], axis=1)  # A, B, C, D, E, F in normalised coordinates
+        conic, ok = _direct_fit(mom[:, _S_INDEX])  # (K, 6, 6) scatter matrices
         ell = _conic_to_params(conic, self.norm)
         ell["ok"] = ok & ell["ok"]
         ell["group_len"] = lens
@@ -680,44 +665,55 @@ class _Detector:
         idx, score = idx[good], score[good]
         found = _cluster(ell, idx, score, p)
         if p.refine:
-            found = [self._refine(e) for e in found]
+            found = self._refine_all(found)
         tm["clustering"] = (time.perf_counter() - t6) * 1e3
         tm["total"] = (time.perf_counter() - t0) * 1e3
         return EllipseResult(tuple(found), "", dict(tm))
 
-    def _refine(self, e: Ellipse) -> Ellipse:
-        """Sub-pixel refit of an accepted ellipse (see ``AamedParams.refine``); unchanged if it fails."""
+    def _refine_all(self, found: list[Ellipse]) -> list[Ellipse]:
+        """Sub-pixel refit of the accepted ellipses, all at once (see ``AamedParams.refine``): at each
+        sample the gradient maximum along the normal (±2.5 px, parabolic interpolation), then a direct
+        least-squares fit per ellipse. An ellipse whose refit fails or moves too far is kept as it was."""
         import cv2
 
-        a, b = e.a_px, e.b_px
-        perim = math.pi * (3 * (a + b) - math.sqrt((3 * a + b) * (a + 3 * b)))
-        n = int(np.clip(round(perim), 32, self.p.max_samples))
-        t = np.linspace(0, 2 * np.pi, n, endpoint=False)
-        c, s = math.cos(e.angle_rad), math.sin(e.angle_rad)
-        ex, ey = a * np.cos(t), b * np.sin(t)
-        px = e.cx_px + c * ex - s * ey
-        py = e.cy_px + s * ex + c * ey
-        nx0, ny0 = np.cos(t) / a, np.sin(t) / b
+        if not found:
+            return found
+        K = len(found)
+        cx = np.array([e.cx_px for e in found])
+        cy = np.array([e.cy_px for e in found])
+        a = np.array([e.a_px for e in found])
+        b = np.array([e.b_px for e in found])
+        th = np.array([e.angle_rad for e in found])
+        perim = np.pi * (3 * (a + b) - np.sqrt((3 * a + b) * (a + 3 * b)))
+        ns = np.clip(np.round(perim), 32, self.p.max_samples).astype(np.intp)
+        cand = np.repeat(np.arange(K), ns)
+        t = 2 * np.pi * (np.arange(int(ns.sum())) - np.repeat(np.cumsum(ns) - ns, ns)) / ns[cand]
+        ct, st = np.cos(t), np.sin(t)
+        c, s = np.cos(th)[cand], np.sin(th)[cand]
+        A, B = a[cand], b[cand]
+        px = cx[cand] + c * A * ct - s * B * st
+        py = cy[cand] + s * A * ct + c * B * st
+        nx0, ny0 = ct / A, st / B
         nx, ny = c * nx0 - s * ny0, s * nx0 + c * ny0
         nn = np.hypot(nx, ny)
         nx, ny = nx / nn, ny / nn
         offs = np.arange(-2.5, 2.51, 0.5)
-        mx = px[:, None] + offs[None, :] * nx[:, None]
-        my = py[:, None] + offs[None, :] * ny[:, None]
-        x0 = int(np.clip(np.floor(mx.min()) - 1, 0, self.w - 1))
-        x1 = int(np.clip(np.ceil(mx.max()) + 2, x0 + 1, self.w))
-        y0 = int(np.clip(np.floor(my.min()) - 1, 0, self.h - 1))
-        y1 = int(np.clip(np.ceil(my.max()) + 2, y0 + 1, self.h))
-        roi = self.blur[y0:y1, x0:x1].astype(np.float32)
-        prof = cv2.remap(roi, (mx - x0).astype(np.float32), (my - y0).astype(np.float32), cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        mx = (px[:, None] + offs[None, :] * nx[:, None]).astype(np.float32)
+        my = (py[:, None] + offs[None, :] * ny[:, None]).astype(np.float32)
+        buf = getattr(_SCRATCH, "blur_f", None)
+        if buf is None or buf.shape != self.blur.shape:
+            buf = np.empty(self.blur.shape, np.float32)
+            _SCRATCH.blur_f = buf
+        np.copyto(buf, self.blur, casting="unsafe")
+        prof = np.empty(mx.shape, np.float32)
+        for lo in range(0, len(mx), 30000):  # remap maps must stay below 32767 rows
+            hi = lo + 30000
+            prof[lo:hi] = cv2.remap(buf, mx[lo:hi], my[lo:hi], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
         d = np.diff(prof, axis=1)  # derivative at offs[:-1] + 0.25
-        sign = np.sign(np.median(d[:, 4:6]))
-        if sign == 0:
-            return e
-        g = d * sign
+        pol = np.sign(np.bincount(cand, weights=d[:, 4] + d[:, 5], minlength=K))  # edge polarity per ellipse
+        g = d * pol[cand][:, None]
         k = np.argmax(g, axis=1)
-        inner = (k > 0) & (k < g.shape[1] - 1)
-        rows = np.arange(n)
+        rows = np.arange(len(k))
         kc = np.clip(k, 1, g.shape[1] - 2)
         g0, g1, g2 = g[rows, kc - 1], g[rows, kc], g[rows, kc + 1]
         den = g0 - 2 * g1 + g2
@@ -725,20 +721,60 @@ class _Detector:
         s_star = offs[kc] + 0.25 + 0.5 * np.clip(frac, -0.5, 0.5)
         xi = np.clip(np.rint(px).astype(np.intp), 0, self.w - 1)
         yi = np.clip(np.rint(py).astype(np.intp), 0, self.h - 1)
-        ok = inner & (g1 > 2.0) & (self._edge_dil[yi, xi] > 0)
-        if ok.sum() < max(12, 0.3 * n):
-            return e
-        qx = px[ok] + s_star[ok] * nx[ok]
-        qy = py[ok] + s_star[ok] * ny[ok]
-        fit = fit_ellipse_points(np.column_stack((qx, qy)))
-        if fit is None:
-            return e
-        if math.hypot(fit.cx_px - e.cx_px, fit.cy_px - e.cy_px) > 2.0 or abs(fit.a_px - a) > 0.1 * a + 1 or abs(fit.b_px - b) > 0.1 * b + 1:
-            return e
-        return Ellipse(fit.cx_px, fit.cy_px, fit.a_px, fit.b_px, fit.angle_rad, e.score)
+        ok = (k > 0) & (k < g.shape[1] - 1) & (g1 > 2.0) & (self._edge_dil[yi, xi] > 0)
+        n_ok = np.bincount(cand, weights=ok.astype(float), minlength=K)
+        # Scatter matrices of the sub-pixel points, in coordinates centred and scaled per ellipse.
+        qc = cand[ok]
+        sc = a[qc]
+        qx = (px[ok] + s_star[ok] * nx[ok] - cx[qc]) / sc
+        qy = (py[ok] + s_star[ok] * ny[ok] - cy[qc]) / sc
+        D = np.column_stack((qx * qx, qx * qy, qy * qy, qx, qy, np.ones_like(qx)))
+        outer = (D[:, :, None] * D[:, None, :]).reshape(-1, 36)
+        Smat = np.zeros((K, 36))
+        if len(qc):
+            # qc is sorted (samples are grouped by ellipse), so each ellipse's rows are contiguous.
+            starts = np.flatnonzero(np.r_[True, qc[1:] != qc[:-1]])
+            Smat[qc[starts]] = np.add.reduceat(outer, starts, axis=0)
+        good = n_ok >= np.maximum(12, 0.3 * ns)
+        if not good.any():
+            return found
+        Smat[~good] = np.eye(6).ravel()  # placeholder keeps the batch solvable
+        conic, fit_ok = _direct_fit(Smat.reshape(K, 6, 6))
+        par = _conic_to_params(conic, (cx, cy, a))
+        out = []
+        for i, e in enumerate(found):
+            if not (good[i] and fit_ok[i] and par["ok"][i]):
+                out.append(e)
+                continue
+            f_cx, f_cy, f_a, f_b = par["cx"][i], par["cy"][i], par["a"][i], par["b"][i]
+            if math.hypot(f_cx - e.cx_px, f_cy - e.cy_px) > 2.0 or abs(f_a - e.a_px) > 0.1 * e.a_px + 1 or abs(f_b - e.b_px) > 0.1 * e.b_px + 1:
+                out.append(e)
+                continue
+            out.append(normalize_ellipse(f_cx, f_cy, f_a, f_b, par["angle"][i], e.score))
+        return out
 
     def _empty(self, reason: str) -> EllipseResult:
         return EllipseResult((), reason, dict(self.timings))
+
+
+def _direct_fit(Smat: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Direct least-squares ellipse fits (Fitzgibbon et al., Halíř–Flusser's stable form) of scatter
+    matrices (K, 6, 6) of ``[x², xy, y², x, y, 1]``: conics (K, 6) and which are ellipses (K,)."""
+    S1, S2, S3 = Smat[:, :3, :3], Smat[:, :3, 3:], Smat[:, 3:, 3:]
+    reg = 1e-12 * np.trace(S3, axis1=1, axis2=2)[:, None, None] * np.eye(3)
+    T = -np.linalg.solve(S3 + reg, np.transpose(S2, (0, 2, 1)))
+    M = _C1_INV @ (S1 + S2 @ T)
+    with np.errstate(all="ignore"):
+        w, v = np.linalg.eig(M)
+    v = np.real(v)
+    cond = 4 * v[:, 0, :] * v[:, 2, :] - v[:, 1, :] ** 2  # (K, 3): the ellipse constraint per eigenvector
+    cond = np.where(np.abs(np.imag(w)) > 1e-9, -np.inf, cond)
+    best = np.argmax(cond, axis=1)
+    rows = np.arange(len(best))
+    ok = cond[rows, best] > 0
+    a1 = v[rows, :, best]
+    a2 = np.einsum("kij,kj->ki", T, a1)
+    return np.concatenate([a1, a2], axis=1), ok
 
 
 def fit_ellipse_points(uv: np.ndarray) -> Ellipse | None:
