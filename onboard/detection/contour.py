@@ -24,7 +24,7 @@ class ContourParams:
     ``aspect_ratio`` the range of the rotated rectangle's short/long side ratio.
     """
 
-    bilateral_d: int = 7
+    bilateral_d: int = 5  # 7 costs 5× the time (OpenCV switches to a slower kernel) for no gain here
     bilateral_sigma_color: float = 50.0
     bilateral_sigma_space: float = 5.0
     canny_low: float = 40.0
