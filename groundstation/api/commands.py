@@ -13,11 +13,11 @@ from fastapi import APIRouter, HTTPException
 from fastapi.concurrency import run_in_threadpool
 from pydantic import BaseModel, Field
 
-from groundstation.api.deps import Ctx, Operator, known_drone, refuse_in_replay
+from groundstation.api.deps import error_responses, Ctx, Operator, known_drone, refuse_in_replay
 from sewerdrone import messages as m
 from sewerdrone.errors import LinkError, LinkTimeout
 
-router = APIRouter(prefix="/api/drones", tags=["commands"])
+router = APIRouter(prefix="/api/drones", tags=["commands"], responses=error_responses(401, 403, 404, 409, 422, 429))
 
 #: Never rate-limited: the operator must always be able to stop the drone.
 SAFETY_COMMANDS = frozenset({m.CommandName.HOLD, m.CommandName.ABORT})

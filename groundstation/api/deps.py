@@ -6,6 +6,7 @@ from dataclasses import dataclass, field
 from typing import Annotated, Any
 
 from fastapi import Depends, HTTPException, Request, status
+from pydantic import BaseModel
 
 from groundstation.api.security import RateLimiter, Role, Tokens, client_key, presented_token
 from groundstation.settings import GroundStationSettings
@@ -91,3 +92,17 @@ def known_drone(ctx: AppContext, drone_id: str) -> str:
 def refuse_in_replay(ctx: AppContext) -> None:
     if ctx.replay is not None:
         raise HTTPException(status.HTTP_409_CONFLICT, "replaying: commands are disabled")
+
+
+class ErrorBody(BaseModel):
+    detail: str
+
+
+_ERROR_TEXT = {400: "bad value", 401: "no valid token", 403: "not allowed with this token", 404: "not found",
+               409: "replaying: commands are disabled", 422: "invalid request", 429: "rate limit"}
+
+
+def error_responses(*codes: int) -> dict[int | str, dict[str, Any]]:
+    """OpenAPI entries for the 4xx answers a router gives (each a ``{"detail": message}``)."""
+    every = sorted(set(codes) | {400, 422})  # malformed bodies and parameters, on every route
+    return {c: {"model": ErrorBody, "description": _ERROR_TEXT.get(c, "error")} for c in every}

@@ -6,10 +6,10 @@ from typing import Any
 
 from fastapi import APIRouter, HTTPException, Response
 
-from groundstation.api.deps import Ctx, Viewer, known_drone
+from groundstation.api.deps import error_responses, Ctx, Viewer, known_drone
 from groundstation.state import jsonable
 
-router = APIRouter(prefix="/api/drones", tags=["drones"])
+router = APIRouter(prefix="/api/drones", tags=["drones"], responses=error_responses(401, 404, 422))
 
 
 @router.get("", summary="Drones on the link (liveliness) or configured")

@@ -14,11 +14,11 @@ from typing import Any
 from fastapi import APIRouter, HTTPException
 from fastapi.responses import FileResponse
 
-from groundstation.api.deps import Ctx, Viewer
+from groundstation.api.deps import error_responses, Ctx, Viewer
 from groundstation.state import jsonable
 
 log = logging.getLogger(__name__)
-router = APIRouter(prefix="/api/missions", tags=["missions"])
+router = APIRouter(prefix="/api/missions", tags=["missions"], responses=error_responses(400, 401, 403, 404))
 
 _SERVED_SUFFIXES = {".html", ".mcap", ".json", ".png", ".jpg", ".svg", ".csv", ".txt"}
 

@@ -8,11 +8,11 @@ from fastapi import APIRouter, HTTPException
 from fastapi.concurrency import run_in_threadpool
 from pydantic import BaseModel, Field
 
-from groundstation.api.deps import Ctx, Viewer
+from groundstation.api.deps import error_responses, Ctx, Viewer
 from groundstation.replay_api import MAX_SPEED, MIN_SPEED
 from groundstation.state import jsonable
 
-router = APIRouter(prefix="/api/replay", tags=["replay"])
+router = APIRouter(prefix="/api/replay", tags=["replay"], responses=error_responses(401, 404, 422))
 
 
 class SpeedBody(BaseModel):

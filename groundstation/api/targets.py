@@ -15,12 +15,12 @@ from fastapi import APIRouter, HTTPException
 from fastapi.concurrency import run_in_threadpool
 from pydantic import BaseModel, Field, field_validator, model_validator
 
-from groundstation.api.deps import Ctx, Operator, known_drone, refuse_in_replay
+from groundstation.api.deps import error_responses, Ctx, Operator, known_drone, refuse_in_replay
 from groundstation.state import jsonable
 from sewerdrone import messages as m
 from sewerdrone.errors import LinkError, LinkTimeout
 
-router = APIRouter(prefix="/api/drones", tags=["targets"])
+router = APIRouter(prefix="/api/drones", tags=["targets"], responses=error_responses(401, 403, 404, 409, 422))
 
 
 class TargetBody(BaseModel):

@@ -63,7 +63,7 @@ function connect() {
   const q = gs.drone ? "?drone=" + encodeURIComponent(gs.drone) : "";
   ws = new WebSocket(proto + "//" + location.host + "/ws/live" + q);
   ws.binaryType = "arraybuffer";
-  ws.onopen = () => { $("ws-status").textContent = "live"; };
+  ws.onopen = () => { $("ws-status").textContent = gs.session && gs.session.replay ? "connected (replay)" : "live"; };
   ws.onclose = (ev) => {
     $("ws-status").textContent = "disconnected (" + ev.code + ") – retrying";
     clearTimeout(reconnectTimer);

@@ -198,3 +198,50 @@ def test_latency_bench_reports_its_figures(browser):
     for k in ("frame_p50_ms", "frame_p95_ms", "click_rtt_p50_ms", "click_rtt_p95_ms"):
         assert isinstance(res[k], float) and res[k] > 0, (k, res)
     assert res["frames_drawn"] > 10 and res["clicks"] == 3 and res["clicks_accepted"] == 3
+
+
+def test_replay_shows_a_timeline_and_disables_commands(browser):
+    from groundstation.server import GroundStationServer
+    from groundstation.settings import GroundStationSettings
+    from sewerdrone.link import InMemoryLink
+
+    class Replay:
+        def __init__(self):
+            self.calls, self.pos, self.playing, self.speed = [], 1_700_000_000_000_000_000, False, 1.0
+
+        def play(self): self.calls.append("play"); self.playing = True
+        def pause(self): self.calls.append("pause"); self.playing = False
+        def set_speed(self, x): self.calls.append(("speed", x)); self.speed = x
+        def seek(self, t_ns): self.calls.append(("seek", t_ns)); self.pos = t_ns
+        def step(self, n): self.calls.append(("step", n))
+
+        def status(self):
+            return {"position_ns": self.pos, "start_ns": 1_700_000_000_000_000_000,
+                    "end_ns": 1_700_000_060_000_000_000, "playing": self.playing, "speed": self.speed, "live": False}
+
+        def events(self):
+            return [{"t_ns": 1_700_000_030_000_000_000, "kind": "hold", "text": "operator hold"}]
+
+    replay = Replay()
+    link = InMemoryLink()
+    token = link.peer().declare_token("sewerdrone/drone1/alive/onboard")
+    with GroundStationServer(GroundStationSettings(port=0, token=OPERATOR, enable_3d=False), link=link,
+                             replay=replay) as gs:
+        page = browser.new_page(viewport={"width": 1400, "height": 1100})
+        try:
+            page.goto(gs.url)
+            page.wait_for_selector("#timeline-panel:not([hidden])")
+            assert page.is_visible("#replay-badge") and page.is_disabled("#btn-abort")
+            page.wait_for_function("document.getElementById('rp-events').children.length === 1")
+            page.click("#rp-play")
+            page.wait_for_function("document.getElementById('rp-pos').textContent.includes('playing')")
+            page.select_option("#rp-speed", "4")
+            page.click("#rp-fwd")
+            page.keyboard.press("Escape")  # no command in replay, not even ABORT
+            page.wait_for_timeout(300)
+            assert replay.calls[:3] == ["play", ("speed", 4.0), ("step", 1)]
+            assert page.evaluate("window.gs.acks.length") == 0
+            _shot(page, "08_replay_timeline.png")
+        finally:
+            page.close()
+    token.close()
