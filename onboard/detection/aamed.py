@@ -419,21 +419,17 @@ class _Detector:
                 ok &= (rn < 3.0) | (cr >= -sin_tol * rn)
         return ok
 
-    # -- 3. candidates: posterior/anterior arc search with bidirectional verification ------
-
-    def _candidates(self) -> list[tuple[int, ...]]:
-        p = self.p
-        n = len(self.S)
-        memo: dict[tuple[int, int], bool] = {}
+    def _region_scalar(self):
+        """``region(i, j)``: :meth:`_region_ok` for one pair, in pure Python (numpy's per-call cost
+        dwarfs one pair's arithmetic in the candidate search). Kept equal to it by a test."""
         Sx, Sy = self.S[:, 0].tolist(), self.S[:, 1].tolist()
         Ex, Ey = self.E[:, 0].tolist(), self.E[:, 1].tolist()
         dsx, dsy = self.ds[:, 0].tolist(), self.ds[:, 1].tolist()
         dex, dey = self.de[:, 0].tolist(), self.de[:, 1].tolist()
-        sin_tol = math.sin(p.tangent_tol_rad)
+        sin_tol = math.sin(self.p.tangent_tol_rad)
         hypot = math.hypot
 
         def region(i: int, j: int) -> bool:
-            # Scalar twin of _region_ok (pure Python is faster than numpy on one pair).
             cx, cy = Ex[i] - Sx[i], Ey[i] - Sy[i]
             cn = hypot(cx, cy) or 1e-9
             for X, Y in ((Sx[j], Sy[j]), (Ex[j], Ey[j])):
@@ -448,6 +444,16 @@ class _Detector:
                 if rn >= 3.0 and dsx[i] * ry - dsy[i] * rx < -sin_tol * rn:
                     return False
             return True
+
+        return region
+
+    # -- 3. candidates: posterior/anterior arc search with bidirectional verification ------
+
+    def _candidates(self) -> list[tuple[int, ...]]:
+        p = self.p
+        n = len(self.S)
+        memo: dict[tuple[int, int], bool] = {}
+        region = self._region_scalar()
 
         def compat(a: int, b: int) -> bool:
             k = (a, b) if a < b else (b, a)

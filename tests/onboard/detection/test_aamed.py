@@ -136,3 +136,25 @@ def test_subpixel_refinement_is_unbiased_for_both_polarities(fg, bg):
     e = best_match(detect_ellipses(img).ellipses, truth)
     assert_close(e, truth, center_px=0.1, axis_frac=0.0, angle_rad=0.005)
     assert abs(e.a_px - truth.a_px) < 0.15 and abs(e.b_px - truth.b_px) < 0.15
+
+
+def test_scalar_and_vectorised_region_constraints_agree():
+    from onboard.detection.aamed import _Detector
+
+    truth = [Ellipse(200.0, 200.0, 80.0, 50.0, 0.4), Ellipse(450.0, 250.0, 60.0, 55.0, -0.2)]
+    img = blank()
+    for t in truth:
+        draw_ellipse(img, t, 50, thickness=2)
+    d = _Detector(noisy(img, 6.0, seed=8), AamedParams())
+    d._edges()
+    assert d._chains()
+    d._polygons()
+    assert d._arcs()
+    n = len(d.S)
+    rng = np.random.default_rng(0)
+    i = rng.integers(0, n, 400)
+    j = rng.integers(0, n, 400)
+    vec = d._region_ok(i, j)
+    region = d._region_scalar()
+    assert [region(int(a), int(b)) for a, b in zip(i, j)] == vec.tolist()
+    assert 0 < vec.sum() < len(vec)  # both outcomes occur
