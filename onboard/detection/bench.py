@@ -17,6 +17,7 @@ import argparse
 import json
 import logging
 import math
+import os
 import sys
 import time
 from pathlib import Path
@@ -209,6 +210,7 @@ def _bench_frames(src: _Source, n_frames: int) -> tuple[dict, list]:
     params = ManholeParams()
     K = src.undistorter.K_undistorted
     times = {"aamed": [], "contour": []}
+    cpu = {"aamed": [], "contour": []}
     counts = {a: {"tp": 0, "fp": 0, "gt": 0} for a in times}
     err_true: list[float] = []
     err_ell: list[float] = []
@@ -231,9 +233,10 @@ def _bench_frames(src: _Source, n_frames: int) -> tuple[dict, list]:
         if len(kept_frames) < 400:
             kept_frames.append(img)
         for algo in times:
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             res = detect_ellipses(img, params.aamed) if algo == "aamed" else detect_ellipses_contour(img, params=params.contour)
             times[algo].append((time.perf_counter() - t0) * 1e3)
+            cpu[algo].append((time.process_time() - c0) * 1e3)
             manholes, _ = filter_manholes(res.ellipses, K, T, params=params, image=img)
             tp, fp, pairs = _match(manholes, truth)
             counts[algo]["tp"] += tp
@@ -255,6 +258,7 @@ def _bench_frames(src: _Source, n_frames: int) -> tuple[dict, list]:
         out[f"{algo}_ms_median"] = p50
         out[f"{algo}_ms_p95"] = _pct(ts, 95)
         out[f"{algo}_fps"] = 1e3 / p50 if p50 > 0 else math.nan
+        out[f"{algo}_cpu_ms_p50"] = _pct(cpu[algo], 50)  # CPU time: less sensitive to a busy machine
         c = counts[algo]
         prec = c["tp"] / (c["tp"] + c["fp"]) if c["tp"] + c["fp"] else 0.0
         rec = c["tp"] / c["gt"] if c["gt"] else 0.0
@@ -421,6 +425,7 @@ def run(args: argparse.Namespace) -> int:
     if args.photos is not None:
         out.update(_photos(args.photos, args.out))
     out["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    out["load_average_1min"] = os.getloadavg()[0]  # timings are wall clock: a busy machine inflates them
     if args.json:
         print(json.dumps(out, default=float))
     else:
