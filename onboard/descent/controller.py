@@ -4,7 +4,8 @@ Rules (issue 5, thesis §4.3):
 
 * Lateral setpoint: the plan's waypoint ``lookahead_m`` below the drone, blended towards the free
   area's centre seen by the shaft localizer (``shaft_weight``, the correction clipped to
-  ``max_shaft_correction_m``).
+  ``max_shaft_correction_m``), and led by ``lateral_lead_gain`` × the lateral error (clipped to
+  ``max_lead_m``) to stiffen the autopilot's soft position loop against gusts in the shaft.
 * Vertical: full descent speed within ``lateral_tolerance_m`` of the lateral target, slower farther
   off, none beyond ``lateral_stop_m`` (align first); the allowed speed also shrinks near the floor
   and near obstacles.
@@ -52,6 +53,8 @@ class ControllerParams:
     max_shaft_correction_m: float = 0.05
     ladder_inset_default_m: float = 0.1
     breadcrumb_dz_m: float = 0.1
+    lateral_lead_gain: float = 1.5
+    max_lead_m: float = 0.1
 
     def __post_init__(self) -> None:
         for name in ("max_descent_speed_m_s", "lookahead_m", "lateral_tolerance_m", "plan_timeout_s",
@@ -63,6 +66,8 @@ class ControllerParams:
             raise ValueError("min_descent_speed_m_s must be in [0, max_descent_speed_m_s]")
         if self.lateral_stop_m <= self.lateral_tolerance_m:
             raise ValueError("lateral_stop_m must be larger than lateral_tolerance_m")
+        if self.lateral_lead_gain < 0 or self.max_lead_m < 0:
+            raise ValueError("lateral_lead_gain and max_lead_m must be ≥ 0")
         if not (0.0 <= self.shaft_weight <= 1.0):
             raise ValueError(f"shaft_weight must be in [0, 1], got {self.shaft_weight}")
 
@@ -244,14 +249,15 @@ class DescentController:
             factors.append(("clearance", pl.min_clearance_m / p.clearance_slow_m))
         for _, f in factors:
             v = min(v, max(p.min_descent_speed_m_s, p.max_descent_speed_m_s * min(1.0, f)))
+        sp_xy = self._lead(target_xy, pos[:2])
         if lat_err >= p.lateral_stop_m:
-            return DescentSetpoint(np.array([target_xy[0], target_xy[1], pos[2]]), yaw, 0.0, False, False, False,
+            return DescentSetpoint(np.array([sp_xy[0], sp_xy[1], pos[2]]), yaw, 0.0, False, False, False,
                                    f"aligning: {lat_err * 100:.1f} cm from the path{note}")
         if lat_err > p.lateral_tolerance_m:
             # gusts push the drone about: descend slower the farther it is off the path
             v *= (p.lateral_stop_m - lat_err) / (p.lateral_stop_m - p.lateral_tolerance_m)
         z_sp = min(float(target[2]), pos[2])
-        return DescentSetpoint(np.array([target_xy[0], target_xy[1], z_sp]), yaw, float(v), False, False, False,
+        return DescentSetpoint(np.array([sp_xy[0], sp_xy[1], z_sp]), yaw, float(v), False, False, False,
                                f"descending at ≤ {v:.2f} m/s{note}")
 
     def climb_out(self, vehicle_state: messages.VehicleState, now_s: float, shaft=None) -> DescentSetpoint:
@@ -264,6 +270,15 @@ class DescentController:
             self._crumbs.append(pos - drift)
         self._climbing = True
         return self._climb(pos - drift, drift, self._yaw)
+
+    def _lead(self, target_xy: np.ndarray, pos_xy: np.ndarray) -> np.ndarray:
+        """Lateral setpoint leading the target by ``lateral_lead_gain`` × the error (clamped): the
+        autopilot's position loop is soft against gusts in the shaft; this stiffens it."""
+        lead = self.params.lateral_lead_gain * (np.asarray(target_xy, dtype=float) - pos_xy)
+        n = float(np.linalg.norm(lead))
+        if n > self.params.max_lead_m:
+            lead *= self.params.max_lead_m / n
+        return np.asarray(target_xy, dtype=float) + lead
 
     def _fuse(self, pos: np.ndarray, shaft, now_s: float) -> tuple[bool, np.ndarray]:
         """Feed the drift filter; returns (shaft is fresh, drift (3,) with z = 0).
@@ -289,13 +304,13 @@ class DescentController:
         if held > p.climb_out_after_s:
             self._climbing = True
             return self._climb(corrected, drift, yaw, f"held {held:.1f} s ({why}): climbing out")
-        return DescentSetpoint(self._hold_point + drift, yaw, 0.0, True, False, False, f"hold: {why}")
+        hp = self._hold_point + drift
+        hp[:2] = self._lead(hp[:2], corrected[:2] + drift[:2])
+        return DescentSetpoint(hp, yaw, 0.0, True, False, False, f"hold: {why}")
 
     def _climb(self, corrected, drift, yaw, why: str = "climbing out") -> DescentSetpoint:
         # the deepest breadcrumb at least lookahead_m above the drone: retrace the flown path upwards
         ahead = [c for c in self._crumbs if c[2] >= corrected[2] + self.params.lookahead_m]
-        if ahead:
-            target = ahead[-1]
-            return DescentSetpoint(target + drift, yaw, 0.0, True, False, True, why)
-        top = self._crumbs[0]
-        return DescentSetpoint(top + drift, yaw, 0.0, True, False, True, "climbed out to the entry point")
+        target = (ahead[-1] if ahead else self._crumbs[0]) + drift
+        target[:2] = self._lead(target[:2], corrected[:2] + drift[:2])
+        return DescentSetpoint(target, yaw, 0.0, True, False, True, why if ahead else "climbed out to the entry point")

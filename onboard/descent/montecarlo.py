@@ -5,9 +5,10 @@ Each run: a shaft (600–800 mm, constant or varying diameter, ladder or not, 4.
 2 m above the street over the manhole with a phase-1 goal error, ToF frames at 15 Hz rendered at the
 *true* pose (by the simulator's :class:`sim.cameras.TofRenderer` when ``sim`` is importable, else by
 :mod:`onboard.descent.raycast`) with noise and frame dropouts, placed in ``map`` with the
-*autopilot's* pose (which drifts when ``drift`` is on). The controller's setpoints drive an
-autopilot-like kinematic model (P position loop, speed limits, first-order velocity lag, air
-disturbance inside the shaft). Down to AT_BOTTOM, then back out along the flown path.
+*autopilot's* pose (which drifts when ``drift`` is on). The controller's setpoints drive the
+simulator's quadrotor (:class:`sim.vehicle.Quadrotor`: PX4-like cascade, tilt, gusts of σ 0.6 m/s²
+in the shaft, visual-odometry drift) when installed, else a kinematic stand-in. Down to AT_BOTTOM,
+then back out along the flown path.
 
 Per run: success (reached the bottom, climbed out, no contact), contacts, max and RMS lateral
 deviation from the safe zone's axis inside the shaft, minimum side clearance to wall and ladder,
@@ -176,14 +177,99 @@ def _clearance(scene: ShaftScene, p) -> float:
 # ---------------------------------------------------------------------------------------------
 
 
-def _state(p_est: np.ndarray, t_s: float) -> messages.VehicleState:
+def _state(p_est: np.ndarray, wxyz, t_s: float) -> messages.VehicleState:
     return messages.VehicleState(
         header=messages.Header(stamp_ns=int(t_s * 1e9)),
         position_m=(float(p_est[0]), float(p_est[1]), float(p_est[2])),
         velocity_m_s=(0.0, 0.0, 0.0),
-        orientation_wxyz=(1.0, 0.0, 0.0, 0.0),
+        orientation_wxyz=tuple(float(q) for q in wxyz),
         armed=True, mode="OFFBOARD", landed=False, connected=True, heartbeat_age_s=0.0, battery_pct=80.0,
     )
+
+
+class _KinematicVehicle:
+    """Level body, P position loop on the (drifting) estimate, speed limits, first-order velocity lag,
+    white velocity disturbance (stronger in the shaft); drift = a random-walk bias rate."""
+
+    name = "kinematic"
+
+    def __init__(self, p0, rng: np.random.Generator, drift: bool) -> None:
+        self.p = np.asarray(p0, dtype=float).copy()
+        self.v = np.zeros(3)
+        self.rng = rng
+        self.drift = drift
+        self.bias = np.zeros(2)
+        self.bias_rate = rng.normal(0.0, 0.01, 2) if drift else np.zeros(2)
+        self.sp = self.p.copy()
+        self.vmax_down = 0.3
+
+    def true_pose(self):
+        return self.p.copy(), (1.0, 0.0, 0.0, 0.0)
+
+    def reported_pose(self):
+        return self.p + np.array([self.bias[0], self.bias[1], 0.0]), (1.0, 0.0, 0.0, 0.0)
+
+    def command(self, position_m, max_descent_m_s: float) -> None:
+        self.sp = np.asarray(position_m, dtype=float)
+        self.vmax_down = max_descent_m_s
+
+    def step(self, dt: float, floor_z: float) -> None:
+        if self.drift:
+            self.bias_rate = self.bias_rate + self.rng.normal(0.0, 0.003, 2) * math.sqrt(dt)
+            self.bias = self.bias + self.bias_rate * dt
+        err = self.sp - self.reported_pose()[0]
+        v_cmd = 1.2 * err
+        lat = float(np.hypot(v_cmd[0], v_cmd[1]))
+        if lat > 0.5:
+            v_cmd[:2] *= 0.5 / lat
+        v_cmd[2] = float(np.clip(v_cmd[2], -self.vmax_down, 0.4))
+        self.v = self.v + (v_cmd - self.v) * min(1.0, dt / 0.3)
+        gust = self.rng.normal(0.0, 0.03 if self.p[2] < 0 else 0.01, 2)
+        self.p = self.p + dt * (self.v + np.array([gust[0], gust[1], 0.0]))
+
+
+class _SimVehicle:
+    """The simulator's quadrotor (PX4-like cascade, tilt, Ornstein–Uhlenbeck gusts of σ 0.6 m/s² in the
+    shaft, VO drift stronger over featureless ground when ``drift``, none otherwise). The descent
+    speed limit is applied as PX4's offboard position mode with a speed limit would: the position
+    setpoint's z leads the estimate by at most the allowed speed over the z gain."""
+
+    name = "sim"
+
+    def __init__(self, p0, seed: int, drift: bool, wind_sigma_shaft_m_s2: float) -> None:
+        import dataclasses
+
+        from sim.vehicle import Quadrotor, VehicleParams
+
+        params = dataclasses.replace(VehicleParams(), wind_sigma_shaft_m_s2=float(wind_sigma_shaft_m_s2))
+        if not drift:
+            params = dataclasses.replace(
+                params, drift_xy_m_per_sqrt_s=0.0, drift_xy_featureless_m_per_sqrt_s=0.0, drift_xy_m_per_sqrt_m=0.0,
+                drift_z_m_per_sqrt_s=0.0, drift_yaw_rad_per_sqrt_s=0.0,
+            )
+        self.params = params
+        self.quad = Quadrotor(params, seed=int(seed) % (2**62), position_m=tuple(float(c) for c in p0))
+        self.quad.set_armed(True)
+        self.quad.set_setpoint(position_m=tuple(float(c) for c in p0))
+        self.drift = drift
+
+    def true_pose(self):
+        ts = self.quad.true_state
+        return np.asarray(ts.position_m, dtype=float), ts.orientation_wxyz
+
+    def reported_pose(self):
+        rs = self.quad.reported_state() if callable(self.quad.reported_state) else self.quad.reported_state
+        return np.asarray(rs.position_m, dtype=float), rs.orientation_wxyz
+
+    def command(self, position_m, max_descent_m_s: float) -> None:
+        sp = np.asarray(position_m, dtype=float).copy()
+        z_est = self.reported_pose()[0][2]
+        sp[2] = max(sp[2], z_est - max_descent_m_s / self.params.pos_gain_z)
+        self.quad.set_setpoint(position_m=sp)
+
+    def step(self, dt: float, floor_z: float) -> None:
+        p = self.true_pose()[0]
+        self.quad.step(dt, in_shaft=bool(p[2] < 0), featureless=bool(self.drift and p[2] < 0.5), ground_z_m=floor_z)
 
 
 def run_one(
@@ -191,15 +277,24 @@ def run_one(
     *,
     drift: bool = False,
     renderer: str = "auto",
+    vehicle: str = "auto",
     scene: ShaftScene | None = None,
     start_error_m: float = 0.02,
     dropout_prob: float = 0.05,
     rate_hz: float = 15.0,
     max_time_s: float = 150.0,
+    wind_sigma_shaft_m_s2: float = 0.15,
     planner: DescentParams = DescentParams(),
     controller: ControllerParams = ControllerParams(),
 ) -> RunResult:
-    """Fly one randomized descent and climb-out; see the module docstring."""
+    """Fly one randomized descent and climb-out; see the module docstring.
+
+    ``renderer`` and ``vehicle`` are ``"sim"`` (the simulator's ToF renderer / quadrotor),
+    ``"raycast"`` / ``"kinematic"`` (this package's), or ``"auto"`` (the simulator's when installed).
+    ``wind_sigma_shaft_m_s2`` sets the simulator quadrotor's gusts in the shaft (its own default of
+    0.6 m/s² moves a PX4-like position loop by ~0.3 m, more than a 600 mm shaft leaves a 258 mm
+    drone; 0.15 m/s² is the calmer air of the simulator's own end-to-end test).
+    """
     rng = np.random.default_rng(seed)
     scene = scene or random_scene(rng)
     tof = None
@@ -217,10 +312,16 @@ def run_one(
     dt = 1.0 / rate_hz
     axis = np.asarray(scene.axis_xy_m, dtype=float)
     safe_xy = ladder_safe_zone_center(scene)
-    p = np.array([*(axis + rng.normal(0.0, start_error_m, 2)), 2.0])  # true position
-    v = np.zeros(3)
-    bias = np.zeros(2)
-    bias_rate = rng.normal(0.0, 0.01, 2) if drift else np.zeros(2)  # m/s, VO-like drift
+    p0 = np.array([*(axis + rng.normal(0.0, start_error_m, 2)), 2.0])
+    veh = None
+    if vehicle in ("auto", "sim"):
+        try:
+            veh = _SimVehicle(p0, seed, drift, wind_sigma_shaft_m_s2)
+        except ImportError:
+            if vehicle == "sim":
+                raise
+    if veh is None:
+        veh = _KinematicVehicle(p0, rng, drift)
     plan = shaft = None
     phase = "descend"
     reached = climbed = False
@@ -231,19 +332,17 @@ def run_one(
     reason = ""
     t = 0.0
     while t < max_time_s:
-        if drift:
-            bias_rate = bias_rate + rng.normal(0.0, 0.003, 2) * math.sqrt(dt)
-            bias = bias + bias_rate * dt
-        p_est = p + np.array([bias[0], bias[1], 0.0])
-        T_est = T_map_base(p_est, (1.0, 0.0, 0.0, 0.0)) @ T_base_opt
-        T_true = T_map_base(p, (1.0, 0.0, 0.0, 0.0)) @ T_base_opt
+        p, q_true = veh.true_pose()
+        p_est, q_est = veh.reported_pose()
+        T_est = T_map_base(p_est, q_est) @ T_base_opt
+        T_true = T_map_base(p, q_true) @ T_base_opt
         depth = tof.render(T_true)
         stamp = int(t * 1e9)
         if depth is not None:
             if phase == "descend":  # the climb out retraces the flown path: no planning needed
                 plan = plan_descent(depth, info, T_est, params=planner, stamp_ns=stamp)
             shaft = estimate_shaft(depth, info, T_est, stamp_ns=stamp)
-        vs = _state(p_est, t)
+        vs = _state(p_est, q_est, t)
         if phase == "descend":
             sp = ctl.update(plan, shaft, vs, t)
             if sp.done:
@@ -258,17 +357,12 @@ def run_one(
             if p[2] >= 1.8 and "entry point" in sp.reason:
                 climbed = True
                 break
-        # autopilot: P position loop on its (drifting) estimate, speed limits, velocity lag
-        err = np.asarray(sp.position_m, dtype=float) - p_est
-        v_cmd = 1.2 * err
-        lat = float(np.hypot(v_cmd[0], v_cmd[1]))
-        if lat > 0.5:
-            v_cmd[:2] *= 0.5 / lat
-        v_cmd[2] = float(np.clip(v_cmd[2], -sp.max_descent_speed_m_s if phase == "descend" else -0.3, 0.4))
-        v = v + (v_cmd - v) * min(1.0, dt / 0.3)
-        gust = rng.normal(0.0, 0.03 if p[2] < 0 else 0.01, 2)  # air disturbance, stronger in the shaft
-        p = p + dt * (v + np.array([gust[0], gust[1], 0.0]))
+        veh.command(sp.position_m, sp.max_descent_speed_m_s if phase == "descend" else 0.3)
+        inside = float(np.hypot(*(p[:2] - axis))) < scene.top_radius_m
+        veh.step(dt, -scene.depth_m if inside else 0.0)
         t += dt
+        p, _ = veh.true_pose()
+        p_est, _ = veh.reported_pose()
         traj.append((t, *p, *p_est))
         if p[2] < 0:
             dev.append(float(np.hypot(*(p[:2] - safe_xy))))
@@ -303,7 +397,7 @@ def run_one(
         varying=len(set(r for _, r in scene.radius_nodes)) > 1,
         ladder=scene.ladder_bearing_rad is not None,
         drift=drift,
-        renderer=tof.name,
+        renderer=f"{tof.name}/{veh.name}",
         trajectory=np.asarray(traj),
         scene=scene,
     )
@@ -315,6 +409,7 @@ def run_monte_carlo(
     *,
     drift: bool = False,
     renderer: str = "auto",
+    vehicle: str = "auto",
     out_dir: str | Path | None = None,
     plot_runs: int = 3,
     progress: Callable[[int, int, RunResult], None] | None = None,
@@ -326,7 +421,7 @@ def run_monte_carlo(
     seeds = np.random.SeedSequence(seed).generate_state(n, dtype=np.uint32)
     runs = []
     for i, s in enumerate(seeds):
-        r = run_one(int(s), drift=drift, renderer=renderer, **run_kwargs)
+        r = run_one(int(s), drift=drift, renderer=renderer, vehicle=vehicle, **run_kwargs)
         runs.append(r)
         if progress is not None:
             progress(i + 1, n, r)
@@ -356,6 +451,10 @@ def configure(parser) -> None:
     parser.add_argument("--drift", action="store_true", help="autopilot drift model on")
     parser.add_argument("--renderer", choices=("auto", "sim", "raycast"), default="auto",
                         help="ToF renderer: the simulator's (auto, when installed) or the analytic ray-caster")
+    parser.add_argument("--vehicle", choices=("auto", "sim", "kinematic"), default="auto",
+                        help="vehicle model: the simulator's quadrotor (auto, when installed) or a kinematic one")
+    parser.add_argument("--wind", type=float, default=0.15,
+                        help="gusts in the shaft for the simulator's quadrotor, m/s² (default 0.15)")
     parser.add_argument("--out", default="descent-eval", help="directory for the PNG figures (default descent-eval)")
     parser.add_argument("--plots", type=int, default=3, help="runs to draw path figures for (default 3)")
     if not any(a.dest == "json" for a in parser._actions):
@@ -376,7 +475,9 @@ def run(args) -> int:
         print(f"\r[{bar:<30}] {i}/{n} {'ok' if r.success else 'FAIL'} {time.monotonic() - t0:.0f} s",
               end="", file=sys.stderr, flush=True)
 
-    rep = run_monte_carlo(args.missions, args.seed, drift=args.drift, renderer=args.renderer, out_dir=args.out,
+    rep = run_monte_carlo(args.missions, args.seed, drift=args.drift, renderer=args.renderer,
+                          vehicle=getattr(args, "vehicle", "auto"), out_dir=args.out,
+                          wind_sigma_shaft_m_s2=getattr(args, "wind", 0.15),
                           plot_runs=args.plots, progress=progress)
     print("", file=sys.stderr)
     summary = rep.summary()

@@ -48,7 +48,7 @@ def test_descends_along_a_fresh_plan():
 
 
 def test_holds_on_stale_and_failed_plans_and_climbs_out_after_timeout():
-    p = ControllerParams(plan_timeout_s=0.5, climb_out_after_s=3.0)
+    p = ControllerParams(plan_timeout_s=0.5, climb_out_after_s=3.0, lateral_lead_gain=0.0)
     c = DescentController(p)
     # descend a little first so there is a flown path to retrace
     for k in range(6):
@@ -92,7 +92,7 @@ def test_at_bottom_is_done_and_hovers():
 
 
 def test_aligns_before_descending():
-    c = DescentController()
+    c = DescentController(ControllerParams(lateral_lead_gain=0.0))
     wps = ((0.0, 0.0, -1.0), (0.15, 0.0, -1.1), (0.15, 0.0, -1.4), (0.15, 0.0, -1.8))
     sp = c.update(_plan(t_s=1.0, waypoints=wps), None, _state((0, 0, -1.0)), 1.05)
     assert sp.max_descent_speed_m_s == 0 and sp.position_m[2] == pytest.approx(-1.0)
@@ -110,11 +110,20 @@ def test_shaft_fit_corrects_the_lateral_target(info, render):
     from onboard.descent import estimate_shaft
 
     shaft = estimate_shaft(depth, info, T, stamp_ns=int(1e9))
-    c = DescentController(ControllerParams(shaft_weight=1.0, max_shaft_correction_m=0.2))
+    c = DescentController(ControllerParams(shaft_weight=1.0, max_shaft_correction_m=0.2, lateral_lead_gain=0.0))
     sp = c.update(plan, shaft, _state((0.0, 0.0, -1.5), 1.0), 1.05)
     # with full weight the lateral target is the shaft's free-area centre (axis moved off the ladder)
     np.testing.assert_allclose(sp.position_m[:2], shaft.safe_center_xy_m, atol=1e-9)
     assert sp.position_m[0] == pytest.approx(-0.05, abs=0.015)
+
+
+def test_lateral_setpoint_leads_the_error_clamped():
+    c = DescentController(ControllerParams(lateral_lead_gain=1.5, max_lead_m=0.1))
+    wps = ((0.0, 0.0, -1.0), (0.0, 0.0, -1.4), (0.0, 0.0, -1.8))
+    sp = c.update(_plan(t_s=1.0, waypoints=wps), None, _state((0.02, 0.0, -1.0)), 1.05)
+    assert sp.position_m[0] == pytest.approx(-0.03)  # 0 + 1.5 × (0 − 0.02)
+    sp = c.update(_plan(t_s=2.0, waypoints=wps), None, _state((0.1, 0.0, -1.0)), 2.05)
+    assert sp.position_m[0] == pytest.approx(-0.1)  # clamped
 
 
 def test_bad_arguments_raise():

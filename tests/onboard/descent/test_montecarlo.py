@@ -12,8 +12,8 @@ from onboard.descent.raycast import ShaftScene
 def test_descends_a_6_m_shaft_with_a_ladder_in_the_simulator_without_contact():
     pytest.importorskip("sim.cameras")
     scene = ShaftScene(axis_xy_m=(3.0, 1.0), radius_nodes=((0.0, 0.3),), depth_m=6.0, ladder_bearing_rad=0.6)
-    r = run_one(7, scene=scene, renderer="sim")
-    assert r.renderer == "sim"
+    r = run_one(7, scene=scene, renderer="sim", vehicle="sim")
+    assert r.renderer == "sim/sim"
     assert r.success, r.reason
     assert r.contacts == 0 and r.reached_bottom and r.climbed_out
     assert r.lateral_max_m < 0.08 and r.lateral_rms_m < 0.03
@@ -24,7 +24,7 @@ def test_descends_a_6_m_shaft_with_a_ladder_in_the_simulator_without_contact():
 
 def test_drift_is_corrected_by_the_shaft_fit():
     scene = ShaftScene(axis_xy_m=(2.0, -1.0), radius_nodes=((0.0, 0.35),), depth_m=3.5, ladder_bearing_rad=-1.0)
-    r = run_one(3, scene=scene, renderer="raycast", drift=True, rate_hz=10.0)
+    r = run_one(3, scene=scene, renderer="raycast", vehicle="kinematic", drift=True, rate_hz=10.0)
     assert r.success, r.reason
     tr = r.trajectory
     assert np.max(np.linalg.norm(tr[:, 4:6] - tr[:, 1:3], axis=1)) > 0.05  # the autopilot did drift
@@ -32,7 +32,7 @@ def test_drift_is_corrected_by_the_shaft_fit():
 
 
 def test_report_and_figures(tmp_path):
-    rep = run_monte_carlo(1, 5, renderer="raycast", out_dir=tmp_path, plot_runs=1, rate_hz=10.0,
+    rep = run_monte_carlo(1, 5, renderer="raycast", vehicle="kinematic", out_dir=tmp_path, plot_runs=1, rate_hz=10.0,
                           scene=ShaftScene(depth_m=2.5, ladder_bearing_rad=2.0))
     s = rep.summary()
     assert s["missions"] == 1 and 0.0 <= s["success_rate"] <= 1.0
