@@ -77,6 +77,8 @@ class AamedParams:
         Most arcs in one combination.
     max_successors : int
         Only the nearest adjacent arcs after each arc are followed.
+    min_root_segments : int
+        Arcs with fewer DP segments neither start a combination nor stand alone as a candidate.
     min_single_turn_rad : float
         A single arc is a candidate by itself when it turns at least this much.
     max_candidates : int
@@ -111,6 +113,7 @@ class AamedParams:
     max_join_turn_rad: float = 2.0
     max_arcs: int = 6
     max_successors: int = 4
+    min_root_segments: int = 3
     min_single_turn_rad: float = math.pi / 2  # also the least total turn of a combination
     max_candidates: int = 3000
     fit_tol_px: float = 1.5
@@ -469,13 +472,16 @@ class _Detector:
         min_turn = p.min_single_turn_rad  # too flat a combination cannot pin down an ellipse
         max_arcs = p.max_arcs
         succ = [lst[: p.max_successors] for lst in self.succ]
-        out: list[tuple[int, ...]] = [(a,) for a in range(n) if turn[a] >= min_turn]
+        # As the paper's code: arcs of fewer than three DP segments do not start a search (nor stand
+        # alone), they only join one; most texture arcs are that short.
+        root_ok = ((self.arc_vhi - self.arc_vlo) >= p.min_root_segments).tolist()
+        out: list[tuple[int, ...]] = [(a,) for a in range(n) if turn[a] >= min_turn and root_ok[a]]
         seen: set[frozenset] = set()
         # Posterior arc search from every arc (depth first, explicit stack). Starting at every arc
         # also yields every anterior combination: the anterior search from an arc is the posterior
         # search from the combination's first arc. A combination reached twice is expanded once.
         for a in range(n):
-            if not succ[a]:
+            if not succ[a] or not root_ok[a]:
                 continue
             stack = [((a,), turn[a])]
             while stack:
