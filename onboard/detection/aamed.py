@@ -3,28 +3,35 @@ numpy implementation (thesis §4.2.2.2 steps 1–5).
 
 Stages (the paper's section in brackets):
 
-1. Arc extraction [III-A]: Gaussian blur, Canny with adaptive thresholds, non-branching edge chains
-   (OpenCV's ``findContours`` split into runs of first-visited pixels), Douglas–Peucker polygons, and arc
-   segmentation by convexity and curvature: a DP vertex continues an arc when the next segment turns the
-   same way as the arc by at most θ_fsa and their lengths differ by at most a factor λ.
-2. Arc adjacency matrix [III-B]: every arc is oriented so that it turns counter-clockwise (in the image's
-   x-right/y-down frame, positive cross product); arc ``j`` is adjacent after arc ``i`` when ``j``'s start
-   is within ``gap_px`` of ``i``'s end (scipy ``cKDTree`` over arc ends), the pair meets the region
-   constraint (each arc lies on the inner side of the other's chord and of its end tangents) and the
-   curvature constraint (the turn across the junction is convex and bounded).
-3. Candidates [III-C]: posterior/anterior arc search walks the adjacency from every arc in both
-   directions; bidirectional combination verification checks every new arc against every arc of the
-   combination (not only its neighbour) before the combination is kept.
+1. Arc extraction [III-A]: 7×7 Gaussian blur (σ 0.75); Canny with the paper code's adaptive thresholds
+   (a 64-bin histogram of |dx|+|dy| on a 1/10-size copy, high = the bins holding 70 % of the pixels
+   scaled to 0–255, low = 0.4·high); non-branching edge chains (OpenCV's ``findContours`` walks an
+   open chain out and back: we keep each pixel's first visit and cut where the walk revisits pixels);
+   Douglas–Peucker polygons; arc segmentation by convexity and curvature: a DP vertex continues an arc
+   when the next segment turns the same way as the arc by at most θ_fsa and their lengths differ by at
+   most a factor λ.
+2. Arc adjacency matrix [III-B]: every arc is oriented so that it turns with a positive cross product
+   (x right, y down); arc ``j`` may follow arc ``i`` when ``j``'s start is within ``gap_px`` of ``i``'s
+   end (scipy ``cKDTree`` over arc ends), the pair meets the region constraint (each arc lies on the
+   inner side of the other's chord and end tangents) and the curvature constraint (the turn across the
+   junction is convex and bounded). The matrix is kept as successor/predecessor lists.
+3. Candidates [III-C]: posterior arc search along the adjacency from every arc of at least three DP
+   segments (which also yields every anterior combination: the anterior search from an arc is the
+   posterior search from the combination's first arc), with bidirectional verification of every new
+   arc against every arc already in the combination.
 4. Fitting [III-D]: each edge pixel carries prefix sums of the 15 moments ``x^p y^q`` (p + q ≤ 4) of the
    conic design vector ``[x², xy, y², x, y, 1]``, so the 6×6 scatter matrix of any arc or combination is
-   a sum of differences of two prefix rows; all candidates are then fitted at once by the direct
-   least-squares ellipse fit (Fitzgibbon et al., in the numerically stable form of Halíř and Flusser).
+   a sum of differences of two prefix rows (the cumulative matrices); all candidates are then fitted at
+   once by the direct least-squares ellipse fit (Fitzgibbon et al., in Halíř and Flusser's stable form).
 5. Validation [III-E]: up to 360 samples on each fitted ellipse; a sample scores 0.5 when no edge pixel
    is within 1 px (location index), else ``|1 − (2/π)·acos|cos ∠(gradient, ellipse normal)||`` (gradient
    index); samples are weighted by ``m/(m² cos²φ + sin²φ)``, ``m = max(b/a, 0.4)`` (weight index);
    ellipses with too small a minor axis or axis ratio are refused first (shape index). Accept when the
-   weighted mean over the samples inside the image exceeds ``T_val`` = 0.77.
+   weighted mean over the samples inside the image exceeds ``T_val`` = 0.77. (A 48-sample pass first
+   drops the candidates far below the threshold.)
 6. Clustering: near-identical ellipses (centre, axes, angle) are merged; the higher score stays.
+7. Sub-pixel refinement (ours, for metric use): each accepted ellipse is refitted to the gradient
+   maxima along its normals, which removes Canny's half-pixel bias towards the bright side.
 
 Coordinates: ``x`` = column (right), ``y`` = row (down), pixels; angles in radians from +x towards +y.
 """
