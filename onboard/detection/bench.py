@@ -127,7 +127,7 @@ class _Source:
         from onboard.detection.synth import disc_truth
 
         K = self.undistorter.K_undistorted
-        w, h = self.camera_info.width, self.camera_info.height
+        w, h = self.undistorter.width, self.undistorter.height
         out = []
         for center, d_open, d_frame in self.shafts():
             try:

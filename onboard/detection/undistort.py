@@ -26,9 +26,13 @@ class Undistorter:
         Intrinsics of the raw camera (equidistant fisheye or pinhole).
     focal_scale : float
         Focal length of the undistorted image relative to the raw one, in (0, 2].
+    size_wh : (int, int), optional
+        Size of the undistorted image (default: the raw size). With ``focal_scale`` 1 and a size of
+        the raw size / 0.7, the same field of view keeps the fisheye's full resolution at the centre
+        (manholes 5–6 m away stay above the detector's size limit) at twice the pixels to process.
     """
 
-    def __init__(self, camera_info: CameraInfo, *, focal_scale: float = 0.7) -> None:
+    def __init__(self, camera_info: CameraInfo, *, focal_scale: float = 0.7, size_wh: tuple[int, int] | None = None) -> None:
         import cv2  # noqa: F401  (fail here, not on the first frame)
 
         if not isinstance(camera_info, CameraInfo):
@@ -36,18 +40,19 @@ class Undistorter:
         if not (math.isfinite(focal_scale) and 0 < focal_scale <= 2):
             raise ValueError(f"focal_scale must be in (0, 2], got {focal_scale}")
         self.camera_info = camera_info
-        self.width = int(camera_info.width)
-        self.height = int(camera_info.height)
+        self.raw_width, self.raw_height = int(camera_info.width), int(camera_info.height)
+        if size_wh is None:
+            size_wh = (self.raw_width, self.raw_height)
+        if len(size_wh) != 2 or min(size_wh) < 8 or max(size_wh) > 8192:
+            raise ValueError(f"size_wh must be (width, height) within 8–8192 px, got {size_wh}")
+        self.width, self.height = int(size_wh[0]), int(size_wh[1])
         K = camera_info.K_matrix()
         self.K = K
         self.D = camera_info.D_array()
         self.K_undistorted = intrinsics_matrix(
             K[0, 0] * focal_scale, K[1, 1] * focal_scale, (self.width - 1) / 2.0, (self.height - 1) / 2.0
         )
-        if self.D is None:
-            self._identity = focal_scale == 1.0 and np.allclose(K, self.K_undistorted)
-        else:
-            self._identity = False
+        self._identity = self.D is None and (self.width, self.height) == (self.raw_width, self.raw_height) and np.allclose(K, self.K_undistorted)
         self.map_x, self.map_y = fisheye_rectify_maps(
             K, self.D if self.D is not None else np.zeros(4), (self.width, self.height), self.K_undistorted
         )
@@ -59,8 +64,8 @@ class Undistorter:
     def matches(self, camera_info: CameraInfo) -> bool:
         """True when ``camera_info`` has the intrinsics these maps were built for."""
         return (
-            camera_info.width == self.width
-            and camera_info.height == self.height
+            camera_info.width == self.raw_width
+            and camera_info.height == self.raw_height
             and tuple(camera_info.K) == tuple(self.camera_info.K)
             and tuple(camera_info.D) == tuple(self.camera_info.D)
             and camera_info.distortion_model == self.camera_info.distortion_model
@@ -72,8 +77,8 @@ class Undistorter:
 
         if not isinstance(gray, np.ndarray) or gray.ndim != 2:
             raise ValueError(f"gray must be a 2-D (H, W) array, got {getattr(gray, 'shape', type(gray).__name__)}")
-        if gray.shape != (self.height, self.width):
-            raise ValueError(f"gray must have shape {(self.height, self.width)} for this camera, got {gray.shape}")
+        if gray.shape != (self.raw_height, self.raw_width):
+            raise ValueError(f"gray must have shape {(self.raw_height, self.raw_width)} for this camera, got {gray.shape}")
         if gray.dtype != np.uint8:
             raise ValueError(f"gray must have dtype uint8, got {gray.dtype}")
         if self._identity:
@@ -82,4 +87,4 @@ class Undistorter:
 
     def valid_mask(self) -> np.ndarray:
         """(H, W) bool: undistorted pixels that come from inside the raw frame."""
-        return (self.map_x >= 0) & (self.map_x <= self.width - 1) & (self.map_y >= 0) & (self.map_y <= self.height - 1)
+        return (self.map_x >= 0) & (self.map_x <= self.raw_width - 1) & (self.map_y >= 0) & (self.map_y <= self.raw_height - 1)

@@ -56,3 +56,17 @@ def test_undistorter_maps_fisheye_pixels_to_the_pinhole_image():
         und.apply(np.zeros((10, 10), np.uint8))
     with pytest.raises(ValueError, match="focal_scale"):
         Undistorter(ci, focal_scale=0.0)
+
+
+def test_undistorter_with_a_larger_output_keeps_the_field_of_view():
+    ci = tracking_camera_info()
+    small = Undistorter(ci)
+    big = Undistorter(ci, focal_scale=1.0, size_wh=(914, 686))
+    assert big.apply(np.zeros((480, 640), np.uint8)).shape == (686, 914)
+    # The same ray lands at the same place relative to the image size.
+    p = np.array([[0.5, 0.3, 1.0]])
+    uv_s, _ = project_points(p, small.K_undistorted)
+    uv_b, _ = project_points(p, big.K_undistorted)
+    assert uv_b[0, 0] / 914 == pytest.approx(uv_s[0, 0] / 640, abs=0.01)
+    with pytest.raises(ValueError, match="size_wh"):
+        Undistorter(ci, size_wh=(4, 4))
