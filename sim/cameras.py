@@ -213,6 +213,9 @@ class TrackingRenderer:
     QUARTER_RES_HOLE_PX = 40000  # ... and larger than this at quarter resolution
     SMALL_HOLE_PX = 300  # holes smaller than this (far away) are not ray-cast: uniformly dark
     _LOWRES = 4  # below the street the whole image is ray-cast at 1/4 resolution
+    _HORIZON_EPS = 1e-6  # rays whose map z is above −this see the sky
+    _RING_POINTS = 64  # samples of an opening's edge projected for its pixel box
+    _RING_MARGIN_PX = 3  # ... and the box's margin (the projected circle bulges between samples)
 
     def __init__(self, world: World, camera_info: CameraInfo, *, noise: bool = True, seed: int = 0) -> None:
         import cv2
@@ -237,14 +240,23 @@ class TrackingRenderer:
         for f in (2, 4):
             rays_f = pixel_rays(_all_pixels(w // f, h // f) * f + (f - 1) / 2, self.K, self.D)
             self._coarse_rays[f] = tuple(np.ascontiguousarray(rays_f[:, k], dtype=np.float32) for k in range(3))
-        xy = rays[:, :2] / rays[:, 2:3]
-        self._xy = np.ascontiguousarray(xy.reshape(h, w, 2).astype(np.float32))
-        self._x = np.ascontiguousarray(self._xy[..., 0])
-        self._y = np.ascontiguousarray(self._xy[..., 1])
-        self._xy_box = (float(xy[:, 0].min()), float(xy[:, 0].max()), float(xy[:, 1].min()), float(xy[:, 1].max()))
+        xy = (rays[:, :2] / rays[:, 2:3]).astype(np.float32).reshape(h, w, 2)
+        self._x = np.ascontiguousarray(xy[..., 0])  # pinhole-normalised ray coordinates (H, W)
+        self._y = np.ascontiguousarray(xy[..., 1])
+        # Each row's range of x and y bounds the ray's map z per row (the horizon's rows).
+        self._row_x = np.stack((self._x.min(axis=1), self._x.max(axis=1))).astype(float)
+        self._row_y = np.stack((self._y.min(axis=1), self._y.max(axis=1))).astype(float)
+        # Widest angle off the axis a pixel sees: openings beyond it are not projected.
+        self._min_cos = float(rays[:, 2].min())
+        ang = np.linspace(0.0, 2.0 * math.pi, self._RING_POINTS, endpoint=False)
+        self._ring_unit = np.column_stack((np.cos(ang), np.sin(ang), np.zeros_like(ang)))
+        # Per-frame buffers: the ray's map z and the texture coordinates of every pixel.
+        self._den = np.empty((h, w), dtype=np.float32)
+        self._mu = np.empty((h, w), dtype=np.float32)
+        self._mv = np.empty((h, w), dtype=np.float32)
+        self._interp = cv2.INTER_LINEAR
         self.texture = build_ground_texture(world)
         self._A = self.texture.map_to_texture()
-        self._sky = np.full((h, w), SKY_GRAY, dtype=np.uint8)
         self._kernel3 = np.ones((3, 3), dtype=np.uint8)
         self.noise = bool(noise)
         self._rng = np.random.default_rng(seed)
@@ -287,65 +299,111 @@ class TrackingRenderer:
 
     def _render_above(self, R: np.ndarray, t: np.ndarray) -> np.ndarray:
         cv2 = self._cv2
-        tx, ty, tz = t
-        # Ground point of the map ray d: (tx dz − tz dx, ty dz − tz dy, dz) ~ (x, y, 1).
+        h, w = self.height, self.width
+        tx, ty, tz = (float(v) for v in t)
+        # Ground point of the map ray d: (tx dz − tz dx, ty dz − tz dy, dz) ~ (x, y, 1). The third
+        # row of H is R's third row: den = R[2] · (x, y, 1) is the ray's map z (< 0: ground).
         M_ground = np.array([[-tz, 0.0, tx], [0.0, -tz, ty], [0.0, 0.0, 1.0]])
         H = self._A @ M_ground @ R
-        maps = cv2.perspectiveTransform(self._xy, H)
+        a, b, c = (float(v) for v in R[2])
+        # Bounds of den per row (from each row's x, y ranges): rows that see no ground are sky.
+        lo = np.minimum(a * self._row_x[0], a * self._row_x[1]) + np.minimum(b * self._row_y[0], b * self._row_y[1]) + c
+        hi = np.maximum(a * self._row_x[0], a * self._row_x[1]) + np.maximum(b * self._row_y[0], b * self._row_y[1]) + c
+        ground_rows = np.flatnonzero(lo < -self._HORIZON_EPS)
+        img = np.empty((h, w), dtype=np.uint8)
+        if len(ground_rows) == 0:
+            img[:] = SKY_GRAY
+            return img
+        # 8-aligned (the coarse hole casting's cell grid); extra rows are sky rows, masked below.
+        r0, r1 = int(ground_rows[0]) // 8 * 8, min(h, -(-(int(ground_rows[-1]) + 1) // 8) * 8)
+        img[:r0] = SKY_GRAY
+        img[r1:] = SKY_GRAY
+        x, y = self._x[r0:r1], self._y[r0:r1]
+        den, mu, mv = self._den[r0:r1], self._mu[r0:r1], self._mv[r0:r1]
+        cv2.addWeighted(x, a, y, b, c, dst=den)
+        # Texture coordinates (col, row) = (H[0] · p, H[1] · p) / den, each in two passes.
+        cv2.addWeighted(x, float(H[0, 0]), y, float(H[0, 1]), float(H[0, 2]), dst=mu)
+        cv2.divide(mu, den, dst=mu)
+        cv2.addWeighted(x, float(H[1, 0]), y, float(H[1, 1]), float(H[1, 2]), dst=mv)
+        cv2.divide(mv, den, dst=mv)
         tex = self.texture
-        img = cv2.remap(tex.gray, maps, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=tex.fill_gray)
-        # Sky: rays with a non-negative map z component, w = R[2] · (x, y, 1).
-        a, b, c = R[2]
-        x0, x1, y0, y1 = self._xy_box
-        sky = max(a * x + b * y for x in (x0, x1) for y in (y0, y1)) + c > -1e-6
-        if sky:
-            w = cv2.addWeighted(self._x, float(a), self._y, float(b), float(c))
-            mask = cv2.compare(w, -1e-6, cv2.CMP_GT)
-            cv2.copyTo(self._sky, mask, img)
-        self._draw_holes(img, maps, R, t, sky)
+        band = img[r0:r1]
+        cv2.remap(tex.gray, mu, mv, self._interp, dst=band, borderMode=cv2.BORDER_CONSTANT, borderValue=tex.fill_gray)
+        # Rows that see the horizon: rays at or above it get the sky (they map to mirrored points).
+        mixed = np.flatnonzero(hi[r0:r1] >= -self._HORIZON_EPS)
+        if len(mixed):
+            m0, m1 = int(mixed[0]), int(mixed[-1]) + 1
+            sky = cv2.compare(den[m0:m1], -self._HORIZON_EPS, cv2.CMP_GE)
+            band[m0:m1][sky.view(bool)] = SKY_GRAY
+        self._draw_holes(img, r0, r1, R, t)
         return img
 
-    def _draw_holes(self, img: np.ndarray, maps: np.ndarray, R: np.ndarray, t: np.ndarray, sky: bool) -> None:
+    def _hole_box(self, s, R: np.ndarray, t: np.ndarray, r0: int, r1: int) -> tuple[int, int, int, int] | None:
+        """Pixel box (r0, r1, c0, c1) holding the image of the opening of shaft ``s``; None if empty.
+
+        The opening is a disc on the street; when all of it lies in front of the camera within the
+        field of view its image is bounded by the projection of its edge circle (sampled densely,
+        plus a margin). Otherwise the box is the whole ground band ``r0:r1``.
+        """
+        ring = self._ring_unit * s.opening_radius_m + np.array([s.center_xy_m[0], s.center_xy_m[1], 0.0])
+        p = (ring - t) @ R  # optical frame (rows: R^T (p − t))
+        z = p[:, 2]
+        rn = np.linalg.norm(p, axis=1)
+        if np.all(z > self._min_cos * rn):
+            u, v = self._project(p)
+            m = self._RING_MARGIN_PX
+            c0, c1 = int(math.floor(u.min() - m)), int(math.ceil(u.max() + m)) + 1
+            rr0, rr1 = int(math.floor(v.min() - m)), int(math.ceil(v.max() + m)) + 1
+            c0, c1 = max(0, c0), min(self.width, c1)
+            rr0, rr1 = max(r0, rr0), min(r1, rr1)
+        else:
+            c0, c1, rr0, rr1 = 0, self.width, r0, r1
+        if c1 <= c0 or rr1 <= rr0:
+            return None
+        return rr0, rr1, c0, c1
+
+    def _project(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Pixels (u, v) of optical points (N, 3) in front of the camera (as ``project_points``)."""
+        K, D = self.K, self.D
+        x, y, z = p[:, 0] / p[:, 2], p[:, 1] / p[:, 2], p[:, 2]
+        if D is not None:
+            r = np.hypot(x, y)
+            th = np.arctan(r)
+            t2 = th * th
+            th_d = th * (1 + t2 * (D[0] + t2 * (D[1] + t2 * (D[2] + t2 * D[3]))))
+            scale = np.where(r > 1e-12, th_d / np.maximum(r, 1e-12), 1.0)
+            x, y = x * scale, y * scale
+        return x * K[0, 0] + K[0, 2], y * K[1, 1] + K[1, 2]
+
+    def _draw_holes(self, img: np.ndarray, band_r0: int, band_r1: int, R: np.ndarray, t: np.ndarray) -> None:
         """Ray-cast the pixels that look into an open shaft and shade them.
 
-        The texture marks the inside of every opening with ``HOLE_GRAY`` and nothing else is
-        that dark, so one pass over the image finds where the holes are; each dark pixel goes to
-        the shaft whose axis is nearest to its ground point. Within a box around those pixels
-        the exact test (ground point inside the opening) picks the pixels to shade, so the edge
-        is geometric, not the texture's. Holes of fewer than ``SMALL_HOLE_PX`` pixels (far away)
-        stay uniformly dark; boxes with more than ``HALF_RES_HOLE_PX`` inside pixels are cast at
-        half resolution (quarter beyond ``QUARTER_RES_HOLE_PX``) and upsampled.
+        For every shaft, only the box around the projection of its opening is examined: the
+        exact test (the pixel's ground point lies inside the opening, and below the horizon)
+        picks the pixels to shade, so the edge is geometric, not the texture's. Holes of fewer
+        than ``SMALL_HOLE_PX`` pixels (far away) keep the texture's uniform dark; more than
+        ``HALF_RES_HOLE_PX`` inside pixels are cast at half resolution (quarter beyond
+        ``QUARTER_RES_HOLE_PX``) and upsampled.
         """
-        cv2 = self._cv2
-        shafts = self.world.shafts
-        if not shafts:
-            return
-        mask = cv2.compare(img, HOLE_GRAY + 1, cv2.CMP_LT)
-        if cv2.countNonZero(mask) < self.SMALL_HOLE_PX:
-            return  # far away: the inside of a small hole stays uniformly dark
-        # Blobs of dark pixels on an 8× smaller grid give the boxes to test exactly.
-        f = 8
-        small = cv2.resize(mask, (self.width // f, self.height // f), interpolation=cv2.INTER_AREA)
-        n, _, stats, _ = cv2.connectedComponentsWithStats(cv2.compare(small, 0, cv2.CMP_GT), connectivity=8)
         tex = self.texture
-        h, w = self.height, self.width
-        for x, y, bw, bh, _area in stats[1:n]:
-            c0, r0 = max(0, (x - 1) * f), max(0, (y - 1) * f)
-            c1, r1 = min(w, (x + bw + 1) * f), min(h, (y + bh + 1) * f)
-            # The shaft whose axis is nearest to the ground point at the box's centre.
-            u, v = maps[(r0 + r1) // 2, (c0 + c1) // 2]
-            gx, gy = tex.x_min_m + float(u) * tex.resolution_m, tex.y_max_m - float(v) * tex.resolution_m
-            i = min(range(len(shafts)), key=lambda k: math.dist((gx, gy), shafts[k].center_xy_m))
-            s = shafts[i]
-            sub = maps[r0:r1, c0:c1]
-            res = tex.resolution_m
-            ex = sub[..., 0] * res + (tex.x_min_m - s.center_xy_m[0])
-            ey = sub[..., 1] * (-res) + (tex.y_max_m - s.center_xy_m[1])
+        res = tex.resolution_m
+        w = self.width
+        for i, s in enumerate(self.world.shafts):
+            box = self._hole_box(s, R, t, band_r0, band_r1)
+            if box is None:
+                continue
+            r0, r1, c0, c1 = box
+            if (r1 - r0) * (c1 - c0) < self.SMALL_HOLE_PX:
+                continue
+            # 8-aligned boxes for the coarse casting's cell grid (the band is 8-aligned too)
+            r0, c0 = r0 // 8 * 8, c0 // 8 * 8
+            r1, c1 = min(band_r1, -(-r1 // 8) * 8), min(w, -(-c1 // 8) * 8)
+            mu, mv, den = self._mu[r0:r1, c0:c1], self._mv[r0:r1, c0:c1], self._den[r0:r1, c0:c1]
+            ex = mu * res + (tex.x_min_m - s.center_xy_m[0])
+            ey = mv * (-res) + (tex.y_max_m - s.center_xy_m[1])
             inside = ex * ex + ey * ey < s.opening_radius_m**2
-            if sky:
-                # Rays at or above the horizon map to mirrored ground points: not inside.
-                xy = self._xy[r0:r1, c0:c1]
-                inside &= float(R[2, 0]) * xy[..., 0] + float(R[2, 1]) * xy[..., 1] + float(R[2, 2]) < 0
+            # Rays at or above the horizon map to mirrored ground points: not inside.
+            inside &= den < -self._HORIZON_EPS
             n_in = int(np.count_nonzero(inside))
             if n_in < self.SMALL_HOLE_PX:
                 continue  # a far hole: uniformly dark
@@ -433,6 +491,12 @@ class TofRenderer:
         self._rays = rays  # (N, 3) unit, optical
         self._rx, self._ry, self._rz = (np.ascontiguousarray(rays[:, k], dtype=np.float32) for k in range(3))
         self._ray_z = rays[:, 2].copy()
+        self._rays_3n = np.ascontiguousarray(rays.T, dtype=np.float32)  # (3, N)
+        h, w = self.height, self.width
+        self._edge_thr0 = tuple(np.full(shape, self.FLYING_EDGE_M, dtype=np.float32) for shape in ((h - 1, w), (h, w - 1)))
+        import cv2
+
+        self._cv2 = cv2
         self.depth_min_m = float(camera_info.depth_min_m or 0.5)
         self.depth_max_m = float(camera_info.depth_max_m or 4.0)
         if not 0 < self.depth_min_m < self.depth_max_m:
@@ -454,43 +518,58 @@ class TofRenderer:
         if self.dropout_prob > 0 and rng.random() < self.dropout_prob:
             return None
         R, t = T[:3, :3], T[:3, 3]
-        rx, ry, rz = self._rx, self._ry, self._rz
-        # Map directions of the optical unit rays, per component (contiguous float32).
-        dx, dy, dz = (float(R[k, 0]) * rx + float(R[k, 1]) * ry + float(R[k, 2]) * rz for k in range(3))
-        hits = self.world.cast_rays_xyz(t, dx, dy, dz, max_range_m=self._max_range_m)
-        z = hits.range_m * rz  # optical z of the hit; inf where nothing was hit
+        # Map directions of the optical unit rays: one (3, 3) @ (3, N) product, rows contiguous.
+        d = np.dot(R.astype(np.float32), self._rays_3n)
+        hits = self.world.cast_rays_xyz(t, d[0], d[1], d[2], max_range_m=self._max_range_m)
+        z = np.multiply(hits.range_m, self._rz, dtype=np.float32)  # optical z; inf where nothing was hit
         n = len(z)
         with np.errstate(invalid="ignore"):
-            invalid = ~(z <= self.depth_max_m * 1.5)
+            z[~(z <= self.depth_max_m * 1.5)] = np.nan  # no return, or far beyond the range
         if self.noise:
-            sigma = 0.01 + 0.005 * np.minimum(z, 10.0)
+            # σ = 1 cm + 0.5 % of the depth (doubled on water), times standard normal samples read
+            # at a random offset of the bank (cheaper than drawing anew).
+            sigma = np.minimum(z, 10.0)
+            sigma *= 0.005
+            sigma += 0.01
             water = hits.surface == Surface.FLOOR
-            sigma[water] *= 2.0
+            any_water = bool(water.any())
+            if any_water:
+                sigma[water] *= 2.0
             k = int(rng.integers(0, len(self._normal_bank) - n))
-            z = z + sigma * self._normal_bank[k : k + n]
-            if water.any():
+            sigma *= self._normal_bank[k : k + n]
+            z += sigma
+            if any_water:
                 idx = np.flatnonzero(water)
-                invalid[idx[rng.random(len(idx)) < self.WATER_DROP]] = True
-            z[invalid] = np.nan
-            img = self._flying_pixels(z.reshape(self.height, self.width), rng)
-        else:
-            z[invalid] = np.nan
+                z[idx[rng.random(len(idx)) < self.WATER_DROP]] = np.nan
             img = z.reshape(self.height, self.width)
+            img = self._flying_pixels(img, rng)
+        else:
+            img = z.reshape(self.height, self.width)
+        # Outside the valid range is invalid.
         with np.errstate(invalid="ignore"):
-            img[(img < self.depth_min_m) | (img > self.depth_max_m)] = np.nan
+            img[~((img >= self.depth_min_m) & (img <= self.depth_max_m))] = np.nan
         return img
 
     def _flying_pixels(self, img: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-        """At depth edges the far-side pixel mixes both sides (a flying pixel) or is dropped."""
-        out = img.copy()
+        """At depth edges the far-side pixel mixes both sides (a flying pixel) or is dropped.
+
+        NaN pixels (no return, dropped) are never either side of an edge.
+        """
+        cv2 = self._cv2
+        out = None
+        thr1 = 0.03
         for axis in (0, 1):
             a = img[:-1, :] if axis == 0 else img[:, :-1]
             b = img[1:, :] if axis == 0 else img[:, 1:]
-            with np.errstate(invalid="ignore"):
-                edge = np.abs(a - b) > self.FLYING_EDGE_M + 0.03 * np.minimum(a, b)
-            ii, jj = np.nonzero(edge)
-            if len(ii) == 0:
+            # |a − b| > FLYING_EDGE_M + 3 % of the nearer side; NaN compares false.
+            jump = cv2.absdiff(a, b)
+            thr = cv2.min(a, b)
+            cv2.scaleAdd(thr, thr1, self._edge_thr0[axis], dst=thr)
+            edge = cv2.compare(jump, thr, cv2.CMP_GT)
+            if cv2.countNonZero(edge) == 0:
                 continue
+            pts = cv2.findNonZero(edge).reshape(-1, 2)  # (M, 2) column, row
+            ii, jj = pts[:, 1], pts[:, 0]
             ia, ja = ii, jj
             ib, jb = (ii + 1, jj) if axis == 0 else (ii, jj + 1)
             za, zb = img[ia, ja], img[ib, jb]
@@ -502,8 +581,10 @@ class TofRenderer:
             keep = rng.random(len(fi)) < self.FLYING_KEEP
             mix = rng.uniform(0.1, 0.9, len(fi)).astype(np.float32)
             vals = np.where(keep, near + mix * (far - near), np.nan)
+            if out is None:
+                out = img.copy()
             out[fi, fj] = vals
-        return out
+        return img if out is None else out
 
 
 # ---------------------------------------------------------------------------------------------
