@@ -55,7 +55,9 @@ class ManholeParams:
         closed covers, grates, round shadows and painted circles of a manhole's size (in the
         simulator: shafts ≤ 0.51 in 95 % of views, shadows ≥ 0.52, covers ≥ 0.66). None disables it.
     aamed, contour : AamedParams, ContourParams
-        The detectors' tunables (AAMED with ``canny_min_high`` = :data:`MANHOLE_CANNY_MIN_HIGH`).
+        The detectors' tunables (AAMED with ``canny_min_high`` = :data:`MANHOLE_CANNY_MIN_HIGH`, and
+        short arcs allowed to start combinations: far manholes are small, and the metric filter
+        takes care of the extra false ellipses).
     """
 
     diameter_m: tuple[float, float] = (0.6, 0.8)
@@ -65,7 +67,7 @@ class ManholeParams:
     focal_scale: float = 0.7
     frame_allowance_m: float = 0.17
     max_interior_ratio: float | None = 0.5
-    aamed: AamedParams = field(default_factory=lambda: AamedParams(canny_min_high=MANHOLE_CANNY_MIN_HIGH))
+    aamed: AamedParams = field(default_factory=lambda: AamedParams(canny_min_high=MANHOLE_CANNY_MIN_HIGH, min_root_segments=2))
     contour: ContourParams = field(default_factory=ContourParams)
 
     def __post_init__(self) -> None:
