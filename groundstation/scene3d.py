@@ -140,6 +140,9 @@ class Scene3D:
         import viser
 
         self.params = params
+        ws_log = logging.getLogger("websockets.server")
+        if ws_log.level == logging.NOTSET:
+            ws_log.setLevel(logging.WARNING)  # viser's "server listening" lines
         # viser prints a banner on stdout; keep stdout clean for `--json` tools.
         with contextlib.redirect_stdout(sys.stderr):
             self.server = viser.ViserServer(host="127.0.0.1", port=int(port), label="sewerdrone", verbose=False)

@@ -79,6 +79,7 @@ function selectDrone(id) {
   if (id === gs.drone) return;
   gs.drone = id;
   currentFrame = null; pendingFrame = null; tofFrame = null; plan = null; target = null; lastClick = null;
+  held.length = 0; lastDetMs = -1e12;
   detsByStamp.clear();
   const u = new URL(location.href); u.searchParams.set("drone", id); history.replaceState(null, "", u);
   clearCanvas($("camera")); clearCanvas($("tof"));
@@ -134,9 +135,45 @@ function onBinary(buf) {
   const hdr = JSON.parse(new TextDecoder().decode(new Uint8Array(buf, 8, n)));
   if (hdr.drone !== gs.drone) return;
   const blob = new Blob([new Uint8Array(buf, 8 + n)], { type: "image/jpeg" });
-  if (hdr.camera === "tracking") { pendingFrame = { hdr, blob }; pumpFrames(); }
+  if (hdr.camera === "tracking") onTrackingFrame(hdr, blob);
   else if (hdr.camera === "tof") { pendingTof = { hdr, blob }; pumpTof(); }
 }
+
+// Frames wait (up to HOLD_MS) for the detections of the same stamp while a detector is publishing,
+// so the overlay always belongs to the frame under it; a frame the detector skipped is dropped
+// when a newer frame with detections is shown, or shown bare after HOLD_MS. With no detector
+// running, frames are shown at once.
+const HOLD_MS = 250, DETECTOR_IDLE_MS = 1000;
+const held = [];
+let lastDetMs = -1e12;
+
+function onTrackingFrame(hdr, blob) {
+  const f = { hdr, blob, t: nowMs() };
+  if (detsByStamp.has(hdr.stamp) || f.t - lastDetMs > DETECTOR_IDLE_MS) {
+    const older = held.filter((h) => h.hdr.stamp_ms <= hdr.stamp_ms).length;
+    held.splice(0, older);
+    show(f);
+  } else {
+    held.push(f);
+    if (held.length > 16) held.shift();
+  }
+}
+
+function show(f) {
+  if (currentFrame && f.hdr.stamp_ms < currentFrame.hdr.stamp_ms) return;  // never go back in time
+  if (pendingFrame && f.hdr.stamp_ms < pendingFrame.hdr.stamp_ms) return;
+  pendingFrame = f;
+  pumpFrames();
+}
+
+setInterval(() => {
+  if (!held.length) return;
+  const now = nowMs();
+  if (now - lastDetMs > DETECTOR_IDLE_MS) { const f = held[held.length - 1]; held.length = 0; show(f); return; }
+  let k = -1;
+  for (let i = 0; i < held.length; i++) if (now - held[i].t > HOLD_MS) k = i;
+  if (k >= 0) { const f = held[k]; held.splice(0, k + 1); show(f); }
+}, 20);
 
 async function pumpFrames() {
   if (decoding) return;
@@ -174,9 +211,12 @@ async function pumpTof() {
 function clearCanvas(c) { const x = c.getContext("2d"); x.fillStyle = "#000"; x.fillRect(0, 0, c.width, c.height); }
 
 function onDetections(msg) {
+  lastDetMs = nowMs();
   detsByStamp.set(msg.stamp, msg.data);
   if (detsByStamp.size > 64) detsByStamp.delete(detsByStamp.keys().next().value);
-  if (currentFrame && currentFrame.hdr.stamp === msg.stamp) drawCamera();
+  const i = held.findIndex((f) => f.hdr.stamp === msg.stamp);
+  if (i >= 0) { const f = held[i]; held.splice(0, i + 1); show(f); }
+  else if (currentFrame && currentFrame.hdr.stamp === msg.stamp) drawCamera();
 }
 
 function ellipsePath(x, e) {
@@ -213,7 +253,7 @@ function drawCamera() {
     info += " · " + det.algorithm + " " + det.candidates.length + " candidates, " + det.manholes.length + " manholes";
     if (det.reason) info += " · " + det.reason;
   } else {
-    info += " · no detections for this frame yet";
+    info += nowMs() - lastDetMs > DETECTOR_IDLE_MS ? " · no detector publishing" : " · the detector skipped this frame";
   }
   if (lastClick) {
     x.strokeStyle = lastClick.accepted === null ? "#fff" : (lastClick.accepted ? "#3ccf6e" : "#ff4d4d");
