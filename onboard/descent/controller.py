@@ -53,7 +53,7 @@ class ControllerParams:
     max_shaft_correction_m: float = 0.05
     ladder_inset_default_m: float = 0.1
     breadcrumb_dz_m: float = 0.1
-    lateral_lead_gain: float = 1.5
+    lateral_lead_gain: float = 2.0
     max_lead_m: float = 0.1
 
     def __post_init__(self) -> None:

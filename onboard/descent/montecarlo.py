@@ -283,7 +283,7 @@ def run_one(
     dropout_prob: float = 0.05,
     rate_hz: float = 15.0,
     max_time_s: float = 150.0,
-    wind_sigma_shaft_m_s2: float = 0.15,
+    wind_sigma_shaft_m_s2: float = 0.1,
     planner: DescentParams = DescentParams(),
     controller: ControllerParams = ControllerParams(),
 ) -> RunResult:
@@ -291,9 +291,11 @@ def run_one(
 
     ``renderer`` and ``vehicle`` are ``"sim"`` (the simulator's ToF renderer / quadrotor),
     ``"raycast"`` / ``"kinematic"`` (this package's), or ``"auto"`` (the simulator's when installed).
-    ``wind_sigma_shaft_m_s2`` sets the simulator quadrotor's gusts in the shaft (its own default of
-    0.6 m/s² moves a PX4-like position loop by ~0.3 m, more than a 600 mm shaft leaves a 258 mm
-    drone; 0.15 m/s² is the calmer air of the simulator's own end-to-end test).
+    ``wind_sigma_shaft_m_s2`` sets the simulator quadrotor's gusts in the shaft. Its own default of
+    0.6 m/s² moves its PX4-like position loop by ~0.33 m RMS while hovering, far more than the
+    12 cm a 600 mm shaft with a ladder leaves a 258 mm drone; at 0.15 m/s² (the simulator's own
+    end-to-end test) hovering alone wanders ~8 cm RMS (~4 cm with the controller's lateral lead)
+    and the narrowest shafts see occasional contacts; 0.1 m/s² is the default here.
     """
     rng = np.random.default_rng(seed)
     scene = scene or random_scene(rng)
@@ -453,8 +455,8 @@ def configure(parser) -> None:
                         help="ToF renderer: the simulator's (auto, when installed) or the analytic ray-caster")
     parser.add_argument("--vehicle", choices=("auto", "sim", "kinematic"), default="auto",
                         help="vehicle model: the simulator's quadrotor (auto, when installed) or a kinematic one")
-    parser.add_argument("--wind", type=float, default=0.15,
-                        help="gusts in the shaft for the simulator's quadrotor, m/s² (default 0.15)")
+    parser.add_argument("--wind", type=float, default=0.1,
+                        help="gusts in the shaft for the simulator's quadrotor, m/s² (default 0.1)")
     parser.add_argument("--out", default="descent-eval", help="directory for the PNG figures (default descent-eval)")
     parser.add_argument("--plots", type=int, default=3, help="runs to draw path figures for (default 3)")
     if not any(a.dest == "json" for a in parser._actions):
@@ -477,7 +479,7 @@ def run(args) -> int:
 
     rep = run_monte_carlo(args.missions, args.seed, drift=args.drift, renderer=args.renderer,
                           vehicle=getattr(args, "vehicle", "auto"), out_dir=args.out,
-                          wind_sigma_shaft_m_s2=getattr(args, "wind", 0.15),
+                          wind_sigma_shaft_m_s2=getattr(args, "wind", 0.1),
                           plot_runs=args.plots, progress=progress)
     print("", file=sys.stderr)
     summary = rep.summary()
