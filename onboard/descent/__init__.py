@@ -5,6 +5,7 @@
 ``DescentController`` and the ``DescentNode`` that runs them on every ToF frame.
 """
 
+from onboard.descent.node import DescentNode, DescentNodeParams
 from onboard.descent.planner import DescentParams, DescentResult, IntervalResult, plan_descent
 from onboard.descent.controller import ControllerParams, DescentController, DescentSetpoint
 from onboard.descent.shaft import FusedLateral, ShaftFit, ShaftFusion, ShaftParams, SlabFit, estimate_shaft
@@ -12,6 +13,8 @@ from onboard.descent.shaft import FusedLateral, ShaftFit, ShaftFusion, ShaftPara
 __all__ = [
     "ControllerParams",
     "DescentController",
+    "DescentNode",
+    "DescentNodeParams",
     "DescentSetpoint",
     "DescentParams",
     "DescentResult",
