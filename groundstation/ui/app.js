@@ -186,7 +186,7 @@ async function pumpFrames() {
       currentFrame = { hdr: f.hdr, bitmap };
       drawCamera();
       gs.frames++;
-      gs.draws.push({ stamp: f.hdr.stamp, stamp_ms: f.hdr.stamp_ms, drawn_ms: nowMs() });
+      gs.draws.push({ drone: f.hdr.drone, stamp: f.hdr.stamp, stamp_ms: f.hdr.stamp_ms, drawn_ms: nowMs() });
       if (gs.draws.length > 5000) gs.draws.splice(0, 1000);
     }
   } catch (e) { console.error(e); }

@@ -245,3 +245,34 @@ def test_replay_shows_a_timeline_and_disables_commands(browser):
         finally:
             page.close()
     token.close()
+
+
+def test_drone_selector_switches_the_page_to_the_other_drone(browser):
+    from fake_drone import FakeDrone
+    from groundstation.server import GroundStationServer
+    from groundstation.settings import GroundStationSettings
+    from sewerdrone.link import InMemoryLink
+
+    link = InMemoryLink()
+    drones = [FakeDrone(link.peer(), name, use_sim=False, rate_hz=10).start() for name in ("alpha", "bravo")]
+    try:
+        with GroundStationServer(GroundStationSettings(port=0, token=OPERATOR, enable_3d=False), link=link) as gs:
+            page = browser.new_page(viewport={"width": 1400, "height": 1100})
+            try:
+                page.goto(gs.url + "&drone=alpha")
+                page.wait_for_function("window.gs.draws.some(d => d.drone === 'alpha')")
+                page.wait_for_function("document.getElementById('drone-select').options.length === 2")
+                page.select_option("#drone-select", "bravo")
+                page.wait_for_function("window.gs.draws.some(d => d.drone === 'bravo')")
+                n = page.evaluate("window.gs.draws.length")
+                page.wait_for_function(f"window.gs.draws.length > {n} + 3")
+                assert {d["drone"] for d in page.evaluate(f"window.gs.draws.slice({n})")} == {"bravo"}
+                assert "drone=bravo" in page.url
+                page.click("#btn-hold")
+                page.wait_for_function("document.getElementById('last-ack').textContent.match(/^HOLD (accepted|rejected)/)")
+                assert [type(r).__name__ for r in drones[1].requests] == ["Command"] and not drones[0].requests
+            finally:
+                page.close()
+    finally:
+        for d in drones:
+            d.stop()

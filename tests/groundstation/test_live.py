@@ -154,3 +154,39 @@ def test_several_browsers_watch_at_once(app_and_drone):
                                      and parse_frame_message(it[1])[0]["camera"] == "tracking", limit=400)
             assert parse_frame_message(data)[0]["drone"] == "drone1"
         assert len(app.state.gs.state._feeds) == 2
+
+
+def test_two_drones_each_browser_gets_only_the_drone_it_watches(settings, bus):
+    from fake_drone import FakeDrone
+    from groundstation.api.app import create_app
+    from sewerdrone.link import wait_for
+
+    gs_link, drone_link = bus
+    app = create_app(settings, link=gs_link)
+    d1 = FakeDrone(drone_link, "alpha", use_sim=False).start()
+    d2 = FakeDrone(drone_link.peer(), "bravo", use_sim=False).start()
+    try:
+        assert wait_for(lambda: app.state.gs.state.drone_ids() == ["alpha", "bravo"], 3.0)
+        with TestClient(app) as c:
+            listed = c.get("/api/drones", headers=auth()).json()["drones"]
+            assert [d["drone_id"] for d in listed] == ["alpha", "bravo"] and all(d["alive"] for d in listed)
+            with c.websocket_connect("/ws/live?drone=bravo", headers=auth()) as ws:
+                seen = set()
+                for _ in range(300):
+                    msg = ws.receive()
+                    if msg.get("bytes") is not None:
+                        seen.add(parse_frame_message(msg["bytes"])[0]["drone"])
+                    elif msg.get("text") is not None:
+                        j = json.loads(msg["text"])
+                        if j["type"] in ("state", "detections", "plan"):
+                            seen.add(j["drone"])
+                    if len(seen) >= 1 and "bravo" in seen and len(d2.requests) == 0 and _ > 60:
+                        break
+                assert seen == {"bravo"}
+            # commands name their drone: only bravo gets bravo's abort
+            c.post("/api/drones/bravo/commands", headers=auth(), json={"command": "abort"})
+            assert len(d2.requests) == 1 and len(d1.requests) == 0
+    finally:
+        d1.stop()
+        d2.stop()
+        app.state.gs.close()
