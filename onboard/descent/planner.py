@@ -5,14 +5,19 @@ One depth frame of the downward ToF camera in, one descent plan out (a pure func
 1. The valid depths are cut into ``n_intervals`` **equal-count** intervals (quantiles, thesis §4.3
    step 1), so that near obstacles, which fill many pixels, get finer z steps.
 2. Each interval's occupancy (pixels whose depth falls in it) is dilated by the drone's radius plus a
-   margin converted to pixels at that interval's near edge, ``r_px = fx · r_m / depth`` (a fixed
-   metric clearance covers fewer pixels farther down), and **accumulated** with every nearer
+   margin converted to pixels at its depth, ``r_px = fx · r_m / depth`` (a fixed metric clearance
+   covers fewer pixels farther down; a wide interval is dilated in sub-bins of depth ratio
+   ≤ ``dilation_bin_ratio``, each at its near edge), and **accumulated** with every nearer
    interval's (step 3; accumulation is also what handles occlusion: what hides behind a near
-   obstacle is unknown, so the near obstacle blocks its whole pixel column).
+   obstacle is unknown, so the near obstacle blocks its whole pixel column). Invalid pixels are
+   judged by their surroundings: too near to measure (occupied), a dropout (filled), or beyond
+   range (free). Masks are built on a 2× min-pooled grid (``downsample``) for speed.
 3. Free area = the complement; connected regions, a distance transform (the image border counts as
-   an obstacle), and each region's point farthest from any obstacle is its centre. Centres farther
-   than ``gate_px`` from the image centre are discarded (the thesis's gate, against partial views as
-   in its figure 4.10); the region with the largest clearance among the rest wins.
+   an obstacle), and each region's point farthest from any obstacle is its centre (sub-pixel).
+   Centres farther than ``gate_px`` from the image centre are discarded (the thesis's gate, against
+   partial views as in its figure 4.10) unless their region is closed by obstacles on all sides
+   (``closed_gate_px``, beyond the thesis); the region with the largest clearance among the rest
+   wins.
 4. Each accepted centre is back-projected (eqs. 4.1–4.6) onto the horizontal plane of eq. 4.7.
 5. The path runs from the drone to each accepted centre in steps of at most ``z_step_m`` in height;
    every step is checked against the frame's seen surfaces, so a centre never pulls the drone across
