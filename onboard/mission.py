@@ -102,6 +102,7 @@ class MissionSettings:
     descent_lead_s: float = 1.0
     shaft_speed_m_s: float = 0.3
     ladder_offset_m: float = 0.05
+    shaft_smoothing: float = 0.3
     arrive_tolerance_m: float = 0.15
     align_tolerance_m: float = 0.08
     align_dwell_s: float = 2.0
@@ -135,6 +136,7 @@ class MissionSettings:
             ("descent_lead_s", 0.1, 5.0),
             ("shaft_speed_m_s", 0.05, 2.0),
             ("ladder_offset_m", 0.0, 0.3),
+            ("shaft_smoothing", 0.01, 1.0),
             ("arrive_tolerance_m", 0.01, 2.0),
             ("align_tolerance_m", 0.01, 1.0),
             ("align_dwell_s", 0.0, 60.0),
@@ -265,6 +267,7 @@ class Mission:
         self._plan_stamp: int | None = None
         self._shaft_stamp: int | None = None
         self._shaft_seen_s = -math.inf
+        self._shaft_filtered: np.ndarray | None = None
         self._plan_seen_s: float | None = None
         self._stale_since: float | None = None
         self._last_state: VehicleState | None = None
@@ -509,6 +512,7 @@ class Mission:
             self._descent_start_index = 0
             self._fixed_goal_used = False
             self._land_in_offboard = False
+            self._shaft_filtered = None
             vs = self._last_state
             self._yaw = yaw_from_quat_wxyz(vs.orientation_wxyz) if vs is not None else None
             self._start_job("arm", self._arm_sequence)
@@ -779,7 +783,11 @@ class Mission:
         drifting estimate, the shaft is where it is.
         """
         tol = self.settings.arrive_tolerance_m
-        inside = axis_xy is not None and pos[2] < self._home[2] - 0.1
+        # until the body is well clear of the rim (half a metre above the take-off height)
+        inside = axis_xy is not None and pos[2] < self._home[2] + 0.5
+        if inside:
+            for p in self._route:  # straight up the shaft's centre, no jump back to the drifted path at the rim
+                p[:2] = axis_xy
 
         def reached(p: np.ndarray, t: float) -> bool:
             return abs(float(pos[2] - p[2])) <= t if inside else float(np.linalg.norm(pos - p)) <= t
@@ -793,34 +801,47 @@ class Mission:
             return True
         target = self._route[0].copy()
         speed = self._route_speed
-        if inside:
-            target[:2] = axis_xy
         if pos[2] < self._home[2]:  # inside the shaft: gusts, walls within a hand's width
             speed = min(speed, self.settings.shaft_speed_m_s)
         self.bridge.set_position_target(_vec3(target), self._yaw, max_speed_m_s=speed)
         return len(self._route) == 1 and reached(target, tol)
 
     def _shaft_axis_xy(self, pos: np.ndarray, now: float) -> np.ndarray | None:
-        """The shaft's axis in ``map`` x, y from a fresh, good ShaftEstimate (None otherwise)."""
+        """The free area's centre in ``map`` x, y from fresh, good ShaftEstimates (None otherwise).
+
+        The estimate's ``axis_xy_m`` was computed with the pose at its frame's time (no latency error);
+        new frames are averaged (exponentially, ``shaft_smoothing``) because single fits jitter by
+        centimetres while the autopilot's drift against the shaft changes slowly.
+        """
         if self.descent is None or not hasattr(self.descent, "latest_shaft"):
             return None
         sh = self.descent.latest_shaft()
         if sh is None or not getattr(sh, "ok", False):
-            return None
+            return self._shaft_filtered if self._shaft_filtered is not None and now - self._shaft_seen_s <= self.settings.tof_stale_s else None
         stamp = sh.header.stamp_ns
         if stamp != self._shaft_stamp:
-            self._shaft_stamp, self._shaft_seen_s = stamp, now
+            self._shaft_stamp = stamp
+            axis = np.asarray(sh.axis_xy_m, dtype=float)
+            if axis.shape != (2,) or not np.all(np.isfinite(axis)):
+                off = np.asarray(sh.offset_m, dtype=float)
+                if off.shape != (2,) or not np.all(np.isfinite(off)):
+                    return None
+                axis = pos[:2] + off
+            if float(np.hypot(*(axis - pos[:2]))) > self.settings.max_shaft_correction_m:
+                return None  # implausibly far: a bad fit, not the shaft we are in
+            bearing = getattr(sh, "ladder_bearing_rad", None)
+            if bearing is not None and math.isfinite(bearing):
+                # the ladder narrows the shaft on its side: keep the free area's centre, not the axis
+                axis = axis - self.settings.ladder_offset_m * np.array([math.cos(bearing), math.sin(bearing)])
+            if self._shaft_filtered is None or now - self._shaft_seen_s > self.settings.tof_stale_s:
+                self._shaft_filtered = axis
+            else:
+                a = self.settings.shaft_smoothing
+                self._shaft_filtered = (1.0 - a) * self._shaft_filtered + a * axis
+            self._shaft_seen_s = now
         if now - self._shaft_seen_s > self.settings.tof_stale_s:
             return None
-        off = np.asarray(sh.offset_m, dtype=float)
-        if off.shape != (2,) or not np.all(np.isfinite(off)) or float(np.hypot(*off)) > self.settings.max_shaft_correction_m:
-            return None
-        centre = pos[:2] + off
-        bearing = getattr(sh, "ladder_bearing_rad", None)
-        if bearing is not None and math.isfinite(bearing):
-            # the ladder narrows the shaft on its side: keep the free area's centre, not the axis
-            centre -= self.settings.ladder_offset_m * np.array([math.cos(bearing), math.sin(bearing)])
-        return centre
+        return None if self._shaft_filtered is None else self._shaft_filtered.copy()
 
     def _hold_at(self, p: np.ndarray) -> None:
         self.bridge.set_position_target(_vec3(p), self._yaw, max_speed_m_s=self.settings.cruise_speed_m_s)

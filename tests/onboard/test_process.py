@@ -248,6 +248,7 @@ def test_full_mission_with_the_simulator_and_the_real_descent_node():
         if not seen or seen[-1] != m.state:
             seen.append(m.state)
     expected = [S.TAKEOFF, S.SEARCH, S.APPROACH, S.ALIGN, S.DESCEND, S.AT_BOTTOM, S.ASCEND, S.RETURN, S.LAND, S.LANDED]
-    assert [s for s in seen if s in expected] == expected, seen
+    story = [f"{m.state.value}: {m.reason}" for i, m in enumerate(states) if i == 0 or states[i - 1].state != m.state]
+    assert [s for s in seen if s in expected] == expected, story
     assert min_z[0] < -1.2  # the true body went down the shaft to ~0.9 m above its floor (−2.5 m)
     assert not [c for c in runner.collisions if not c.surface.startswith(("ground", "floor"))], runner.collisions
