@@ -130,7 +130,10 @@ def ellipse_on_ground(
         The ground ellipse's centre (the true circle centre), its image and its semi-axes; falsy when the
         image ellipse reaches above the horizon or the conic is degenerate.
     """
-    H = plane_homography(K, T_map_optical, plane_z_m)
+    return _ground_from_homography(ellipse, plane_homography(K, T_map_optical, plane_z_m), plane_z_m)
+
+
+def _ground_from_homography(ellipse: Ellipse, H: np.ndarray, plane_z_m: float) -> GroundCircle:
     try:
         C = ellipse_to_conic(ellipse)
     except ValueError as exc:
@@ -241,8 +244,9 @@ def filter_manholes(
     nominal_hi = params.diameter_m[1] + params.diameter_tol_m
     accepted: list[tuple[Ellipse, GroundCircle]] = []
     rejections: list[str] = []
+    H = plane_homography(K, T_map_optical, params.plane_z_m)
     for e in candidates:
-        g = ellipse_on_ground(e, K, T_map_optical, params.plane_z_m)
+        g = _ground_from_homography(e, H, params.plane_z_m)
         where = f"ellipse at ({e.cx_px:.0f}, {e.cy_px:.0f}) px"
         if not g:
             rejections.append(f"{where}: {g.reason}")
