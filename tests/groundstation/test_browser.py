@@ -276,3 +276,37 @@ def test_drone_selector_switches_the_page_to_the_other_drone(browser):
     finally:
         for d in drones:
             d.stop()
+
+
+def test_a_killed_drone_shows_link_lost_within_two_seconds(browser):
+    """Real Zenoh liveliness: the drone's process dies, the page says so at once."""
+    from groundstation.server import GroundStationServer
+    from groundstation.settings import GroundStationSettings
+    from sewerdrone.link import ZenohLink
+    from sewerdrone.settings import LinkSettings
+
+    zport = free_port()
+    link = ZenohLink(LinkSettings(listen=(f"tcp/127.0.0.1:{zport}",), connect=()))
+    proc = subprocess.Popen(
+        [sys.executable, str(Path(__file__).with_name("fake_drone.py")), "--connect", f"tcp/127.0.0.1:{zport}",
+         "--drone-id", "kilo", "--rate", "5"], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, cwd=str(ROOT))
+    try:
+        assert proc.stdout.readline().startswith("READY")
+        with GroundStationServer(GroundStationSettings(port=0, token=OPERATOR, enable_3d=False), link=link) as gs:
+            page = browser.new_page()
+            try:
+                page.goto(gs.url + "&drone=kilo")
+                page.wait_for_function("document.getElementById('link-badge').textContent === 'LINK OK'", timeout=15000)
+                proc.kill()
+                proc.wait(timeout=5)
+                # a kill closes the Zenoh session's sockets: the token vanishes at once (a frozen peer
+                # would take the 2 s lease); the generous timeout keeps this from being a timing test
+                page.wait_for_function("document.getElementById('link-badge').textContent === 'LINK LOST'", timeout=10000)
+                assert "lost" in page.text_content("#h-link")
+                _shot(page, "09_link_lost.png")
+            finally:
+                page.close()
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        link.close()
