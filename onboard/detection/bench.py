@@ -34,6 +34,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--photos", metavar="DIR", default=None, help="run AAMED on the photographs in DIR and write overlays")
     parser.add_argument("--out", metavar="DIR", default="bench-detect-out", help="where --photos writes its overlays")
     parser.add_argument("--no-memory", action="store_true", help="skip the memory probe (a child process)")
+    parser.add_argument("--synthetic-ellipses", type=int, default=100, metavar="N",
+                        help="also score both detectors on N synthesized images of known ellipses (default 100, 0 = skip)")
 
 
 def _progress(msg: str) -> None:
@@ -186,6 +188,79 @@ def _match(manholes, truth: list[dict]) -> tuple[int, int, list[tuple[Any, dict]
             tp += 1
             pairs.append((m, truth[hit]))
     return tp, fp, pairs
+
+
+def _synthetic_ellipse_images(n: int, rng) -> list:
+    """Images (480×640 uint8) with known ellipses: filled or stroked (2 px), 1–5 per image, semi-minor axes
+    8–100 px, axis ratios 0.3–1, on a smooth textured background with lines, rectangles (some of
+    them occluding), and noise σ 1–5. Returns ``[(image, [Ellipse, ...]), ...]``."""
+    import cv2
+    import numpy as np
+
+    from sewerdrone.messages import Ellipse
+
+    out = []
+    for _ in range(n):
+        h, w = 480, 640
+        bg = cv2.GaussianBlur(rng.normal(0, 1, (h // 8, w // 8)), (0, 0), 2)
+        img = np.clip(128 + 40 * cv2.resize(bg / (np.abs(bg).max() + 1e-9), (w, h)), 0, 255).astype(np.uint8)
+        for _ in range(int(rng.integers(2, 6))):  # clutter: lines
+            p0 = tuple(int(v) for v in rng.integers(0, (w, h)))
+            p1 = tuple(int(v) for v in rng.integers(0, (w, h)))
+            cv2.line(img, p0, p1, int(rng.integers(0, 255)), int(rng.integers(1, 4)), cv2.LINE_AA)
+        truth = []
+        for _ in range(int(rng.integers(1, 6))):
+            b = float(rng.uniform(8, 100))
+            a = b / float(rng.uniform(0.3, 1.0))
+            a = min(a, 220.0)
+            e = Ellipse(float(rng.uniform(a * 0.5, w - a * 0.5)), float(rng.uniform(b * 0.5, h - b * 0.5)), a, b, float(rng.uniform(-1.57, 1.57)), 1.0)
+            if any(math.hypot(e.cx_px - t.cx_px, e.cy_px - t.cy_px) < 0.5 * (e.a_px + t.a_px) for t in truth):
+                continue
+            s = 16
+            thick = -1 if rng.random() < 0.6 else 2
+            value = int(rng.integers(0, 90)) if rng.random() < 0.5 else int(rng.integers(170, 255))
+            cv2.ellipse(img, (int(e.cx_px * s), int(e.cy_px * s)), (int(e.a_px * s), int(e.b_px * s)), math.degrees(e.angle_rad), 0, 360, value, thick, cv2.LINE_AA, 4)
+            truth.append(e)
+        for _ in range(int(rng.integers(0, 3))):  # rectangles, some over the ellipses (occlusion)
+            x0, y0 = (int(v) for v in rng.integers(0, (w, h)))
+            cv2.rectangle(img, (x0, y0), (x0 + int(rng.integers(20, 90)), y0 + int(rng.integers(20, 90))), int(rng.integers(0, 255)), -1)
+        sigma = float(rng.uniform(1, 5))
+        img = np.clip(img + rng.normal(0, sigma, img.shape), 0, 255).astype(np.uint8)
+        out.append((img, truth))
+    return out
+
+
+def _ellipse_prf(images) -> dict:
+    """Ellipse-level precision/recall/F (overlap > 0.8; duplicates are false positives) and time."""
+    from onboard.detection.aamed import detect_ellipses
+    from onboard.detection.contour import detect_ellipses_contour
+
+    out = {}
+    for algo in ("aamed", "contour"):
+        tp = ndet = ngt = 0
+        ts = []
+        for img, truth in images:
+            t0 = time.perf_counter()
+            res = detect_ellipses(img) if algo == "aamed" else detect_ellipses_contour(img)
+            ts.append((time.perf_counter() - t0) * 1e3)
+            used: set[int] = set()
+            for e in res.ellipses:
+                for i, t in enumerate(truth):
+                    if i not in used and overlap_ratio(e, t) > 0.8:
+                        used.add(i)
+                        tp += 1
+                        break
+            ndet += len(res.ellipses)
+            ngt += len(truth)
+        p = tp / ndet if ndet else 0.0
+        r = tp / ngt if ngt else 0.0
+        out[f"synth_ellipses_{algo}_precision"] = p
+        out[f"synth_ellipses_{algo}_recall"] = r
+        out[f"synth_ellipses_{algo}_f1"] = 2 * p * r / (p + r) if p + r else 0.0
+        out[f"synth_ellipses_{algo}_ms_p50"] = _pct(ts, 50)
+    out["synth_ellipses_images"] = len(images)
+    out["synth_ellipses_ground_truth"] = sum(len(t) for _, t in images)
+    return out
 
 
 def _pct(values, q: float) -> float:
@@ -417,6 +492,11 @@ def run(args: argparse.Namespace) -> int:
     src = _Source(args.synthetic, args.seed)
     _progress(f"  frames from the {src.name} renderer")
     out, frames = _bench_frames(src, args.frames)
+    if args.synthetic_ellipses > 0:
+        import numpy as np
+
+        _progress(f"  {args.synthetic_ellipses} synthesized images of known ellipses")
+        out.update(_ellipse_prf(_synthetic_ellipse_images(args.synthetic_ellipses, np.random.default_rng(args.seed + 7))))
     if not args.no_memory and frames:
         _progress("  memory probe (child process)")
         out.update(_memory(frames))

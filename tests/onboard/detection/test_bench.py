@@ -17,10 +17,11 @@ def test_overlap_ratio():
 def test_bench_cli_prints_one_json_object(capsys):
     from sewerdrone.cli import main
 
-    assert main(["bench", "detect", "--frames", "3", "--synthetic", "--no-memory", "--json"]) == 0
+    assert main(["bench", "detect", "--frames", "3", "--synthetic", "--no-memory", "--synthetic-ellipses", "2", "--json"]) == 0
     out = json.loads(capsys.readouterr().out)
     for k in ("contour_fps", "aamed_fps", "contour_ms_p50", "aamed_ms_p50", "aamed_ms_median", "precision", "recall", "f1",
               "center_error_mm_true", "center_error_mm_ellipse", "peak_rss_mb"):
         assert k in out
     assert out["frames"] == 3 and out["source"] == "synthetic"
     assert out["aamed_ms_p50"] > 0
+    assert out["synth_ellipses_images"] == 2 and 0 <= out["synth_ellipses_aamed_f1"] <= 1
