@@ -177,12 +177,12 @@ class _StreamStat:
         if latency_ms is not None:
             self.latencies_ms.append(latency_ms)
 
-    def summary(self, now_mono: float, window_s: float = 2.0) -> dict[str, Any]:
+    def summary(self, now_mono: float, window_s: float = 5.0) -> dict[str, Any]:
+        """Rate over the last ``window_s`` (0 once the stream stopped), median latency, age."""
         recent = [t for t in self.arrivals if now_mono - t <= window_s]
         rate = 0.0
         if len(recent) >= 2:
-            span = max(now_mono - recent[0], recent[-1] - recent[0], 1e-3)
-            rate = (len(recent) - 1) / span if now_mono - recent[-1] < window_s else 0.0
+            rate = (len(recent) - 1) / max(recent[-1] - recent[0], 1e-3)
         lat = float(np.median(self.latencies_ms)) if self.latencies_ms else None
         age = now_mono - self.arrivals[-1] if self.arrivals else None
         return {"rate_hz": round(rate, 2), "latency_ms": None if lat is None else round(lat, 1),
