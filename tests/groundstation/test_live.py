@@ -190,3 +190,14 @@ def test_two_drones_each_browser_gets_only_the_drone_it_watches(settings, bus):
         d1.stop()
         d2.stop()
         app.state.gs.close()
+
+
+def test_stream_rates_and_ages():
+    from groundstation.state import _StreamStat
+
+    st = _StreamStat()
+    for i in range(21):
+        st.add(100.0 + i * 0.1, 5.0 + i % 3)
+    s = st.summary(102.05)
+    assert s["rate_hz"] == pytest.approx(10.0, rel=0.01) and s["latency_ms"] == 6.0 and s["age_s"] == pytest.approx(0.05)
+    assert st.summary(200.0)["rate_hz"] == 0.0  # the stream stopped
