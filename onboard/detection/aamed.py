@@ -369,7 +369,7 @@ class _Detector:
 
         p = self.p
         n = len(self.S)
-        S, E, ds, de = self.S, self.E, self.ds, self.de
+        S, E = self.S, self.E
         tree_s = cKDTree(S)
         tree_e = cKDTree(E)
         pairs = tree_e.sparse_distance_matrix(tree_s, p.gap_px, output_type="ndarray")

@@ -60,8 +60,8 @@ class _Source:
         self.use_sim = False
         if not synthetic:
             try:
-                from sim.cameras import TrackingRenderer, tracking_camera_info  # noqa: F401
-                from sim.scenario import random_scenario  # noqa: F401
+                import sim.cameras  # noqa: F401  (is the simulator's renderer installed?)
+                import sim.scenario  # noqa: F401
 
                 self.use_sim = True
             except ImportError as exc:
@@ -407,7 +407,7 @@ def _memory_probe(path: str) -> dict:
     frame; the frames' own bytes are subtracted)."""
     import cv2
     import numpy as np
-    import scipy.spatial  # noqa: F401  (a library of the detector: part of the baseline)
+    import scipy.spatial  # noqa: F401  (the detector's library: part of the baseline)
 
     cv2.setNumThreads(1)
     from onboard.detection import aamed

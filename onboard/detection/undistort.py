@@ -33,7 +33,7 @@ class Undistorter:
     """
 
     def __init__(self, camera_info: CameraInfo, *, focal_scale: float = 0.7, size_wh: tuple[int, int] | None = None) -> None:
-        import cv2  # noqa: F401  (fail here, not on the first frame)
+        import cv2  # fail here, not on the first frame
 
         if not isinstance(camera_info, CameraInfo):
             raise ValueError(f"camera_info must be a CameraInfo, got {type(camera_info).__name__}")
@@ -56,8 +56,6 @@ class Undistorter:
         self.map_x, self.map_y = fisheye_rectify_maps(
             K, self.D if self.D is not None else np.zeros(4), (self.width, self.height), self.K_undistorted
         )
-        import cv2
-
         # Fixed-point maps remap about twice as fast as float maps, with 1/32-pixel precision.
         self._m1, self._m2 = cv2.convertMaps(self.map_x, self.map_y, cv2.CV_16SC2)
 

@@ -3,7 +3,6 @@ click on a shaft gives a goal within tolerance and a click on empty ground is re
 
 import math
 
-import numpy as np
 import pytest
 
 pytest.importorskip("sim.cameras")
