@@ -5,7 +5,6 @@
 from __future__ import annotations
 
 import math
-import os
 import socket
 import struct
 import threading

@@ -19,7 +19,6 @@ from sewerdrone.messages import (
     CommandName,
     Header,
     Keys,
-    MissionState,
     MissionStateName as S,
     TargetReply,
     TargetRequest,

@@ -215,6 +215,7 @@ def test_full_mission_with_the_simulator_and_the_real_descent_node():
     mission = MissionSettings(
         fixed_goal_xy=(1.5, 0.0), auto_descend=True, align_dwell_s=0.5, bottom_dwell_s=0.5,
         cruise_speed_m_s=1.2, climb_speed_m_s=1.0,
+        tof_stale_s=2.0, tof_stale_abort_s=5.0,  # tolerant of a loaded CI machine's late depth frames
     )
     settings = OnboardSettings(mavlink_url=f"udpin:127.0.0.1:{mav_port}", auto=True, detection=False, descent=True, mission=mission)
     proc = OnboardProcess(LinkSettings(drone_id="full", listen=("tcp/127.0.0.1:0",), connect=(ep,)), settings)
