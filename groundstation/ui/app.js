@@ -150,8 +150,7 @@ let lastDetMs = -1e12;
 function onTrackingFrame(hdr, blob) {
   const f = { hdr, blob, t: nowMs() };
   if (detsByStamp.has(hdr.stamp) || f.t - lastDetMs > DETECTOR_IDLE_MS) {
-    const older = held.filter((h) => h.hdr.stamp_ms <= hdr.stamp_ms).length;
-    held.splice(0, older);
+    held.length = 0;  // anything still waiting is older than this frame
     show(f);
   } else {
     held.push(f);
@@ -159,9 +158,16 @@ function onTrackingFrame(hdr, blob) {
   }
 }
 
+function isOlder(a, b) {
+  // Live: never step back in time (a late frame); a jump back of more than 1 s is a restart.
+  // Replay: seeks and steps go back on purpose, so frames are shown in the order they come.
+  if (!b || (gs.session && gs.session.replay)) return false;
+  const d = b.hdr.stamp_ms - a.hdr.stamp_ms;
+  return d > 0 && d < 1000;
+}
+
 function show(f) {
-  if (currentFrame && f.hdr.stamp_ms < currentFrame.hdr.stamp_ms) return;  // never go back in time
-  if (pendingFrame && f.hdr.stamp_ms < pendingFrame.hdr.stamp_ms) return;
+  if (isOlder(f, currentFrame) || isOlder(f, pendingFrame)) return;
   pendingFrame = f;
   pumpFrames();
 }

@@ -310,3 +310,46 @@ def test_a_killed_drone_shows_link_lost_within_two_seconds(browser):
         if proc.poll() is None:
             proc.kill()
         link.close()
+
+
+def test_a_recorded_mission_replays_in_the_page(browser, tmp_path):
+    """The log helper's replay drives the page: frames play, the timeline moves, a seek back shows
+    the earlier frames again."""
+    logs = pytest.importorskip("groundstation.logs.replay")
+    synth = pytest.importorskip("groundstation.logs.synth")
+    writer = pytest.importorskip("groundstation.logs.writer")
+    from groundstation.server import GroundStationServer
+    from groundstation.settings import GroundStationSettings
+    from sewerdrone import messages as m
+
+    path = tmp_path / "mission.mcap"
+    w = writer.LogWriter(path)
+    for key, msg, t in synth.synthetic_mission(synth.SynthParams(duration_s=6.0, seed=2)):
+        w.write(key, m.encode(msg), receive_ns=t, msg=msg)
+    w.close()
+    r = logs.Replayer(path)
+    try:
+        with GroundStationServer(GroundStationSettings(port=0, token=OPERATOR, enable_3d=False), link=r.link,
+                                 replay=r) as gs:
+            page = browser.new_page(viewport={"width": 1400, "height": 1100})
+            try:
+                page.goto(gs.url)  # the page picks the log's drone
+                page.wait_for_selector("#timeline-panel:not([hidden])")
+                page.click("#rp-play")
+                page.wait_for_function("window.gs.frames > 5", timeout=20000)
+                page.click("#rp-pause")
+                first = page.evaluate("window.gs.draws[0].stamp_ms")
+                last = page.evaluate("window.gs.draws[window.gs.draws.length - 1].stamp_ms")
+                assert last > first
+                st = r.status()
+                page.evaluate(f"fetch('/api/replay/seek', {{method: 'POST', headers: {{'Content-Type': 'application/json'}},"
+                              f" body: JSON.stringify({{t_ns: '{st['start_ns']}'}})}})")
+                page.click("#rp-play")
+                page.wait_for_function(f"window.gs.draws.some(d => d.stamp_ms < {first} + 200) && "
+                                       f"window.gs.draws.length > 0 && "
+                                       f"window.gs.draws[window.gs.draws.length - 1].stamp_ms < {last}", timeout=20000)
+                _shot(page, "10_replay_of_a_recorded_mission.png")
+            finally:
+                page.close()
+    finally:
+        r.close()
