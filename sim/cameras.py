@@ -233,13 +233,12 @@ class TrackingRenderer:
         rays = pixel_rays(_all_pixels(w, h), self.K, self.D)
         if np.any(rays[:, 2] <= 1e-3):
             raise ValueError("camera_info: some pixels look 90° or more off the axis; the ground homography needs z > 0")
-        self._rays = rays.astype(np.float32)  # (N, 3) unit, optical
-        self._rx, self._ry, self._rz = (np.ascontiguousarray(rays[:, k], dtype=np.float32) for k in range(3))
+        self._rays_3n = np.ascontiguousarray(rays.T, dtype=np.float32)  # (3, N) unit, optical
         # Rays through the centres of 2×2 and 4×4 cells, for large holes.
         self._coarse_rays = {}
         for f in (2, 4):
             rays_f = pixel_rays(_all_pixels(w // f, h // f) * f + (f - 1) / 2, self.K, self.D)
-            self._coarse_rays[f] = tuple(np.ascontiguousarray(rays_f[:, k], dtype=np.float32) for k in range(3))
+            self._coarse_rays[f] = np.ascontiguousarray(rays_f.T, dtype=np.float32)
         xy = (rays[:, :2] / rays[:, 2:3]).astype(np.float32).reshape(h, w, 2)
         self._x = np.ascontiguousarray(xy[..., 0])  # pinhole-normalised ray coordinates (H, W)
         self._y = np.ascontiguousarray(xy[..., 1])
@@ -247,14 +246,24 @@ class TrackingRenderer:
         self._row_x = np.stack((self._x.min(axis=1), self._x.max(axis=1))).astype(float)
         self._row_y = np.stack((self._y.min(axis=1), self._y.max(axis=1))).astype(float)
         # Widest angle off the axis a pixel sees: openings beyond it are not projected.
-        self._min_cos = float(rays[:, 2].min())
+        theta_max = float(np.arccos(np.clip(rays[:, 2].min(), -1.0, 1.0)))
+        self._min_cot = 1.0 / math.tan(theta_max)
+        # The lens model θ → θd (equidistant fisheye; tan θ for a pinhole), tabulated up to the
+        # widest angle, for projecting the openings' edges.
+        self._theta_tab = np.linspace(0.0, theta_max, 2048)
+        if self.D is not None:
+            t2 = self._theta_tab**2
+            k1, k2, k3, k4 = (float(v) for v in self.D)
+            self._theta_d_tab = self._theta_tab * (1 + t2 * (k1 + t2 * (k2 + t2 * (k3 + t2 * k4))))
+        else:
+            self._theta_d_tab = np.tan(self._theta_tab)
         ang = np.linspace(0.0, 2.0 * math.pi, self._RING_POINTS, endpoint=False)
-        self._ring_unit = np.column_stack((np.cos(ang), np.sin(ang), np.zeros_like(ang)))
+        ring = np.column_stack((np.cos(ang), np.sin(ang), np.zeros_like(ang)))
+        self._rings_map = [ring * s.opening_radius_m + (s.center_xy_m[0], s.center_xy_m[1], 0.0) for s in world.shafts]
         # Per-frame buffers: the ray's map z and the texture coordinates of every pixel.
         self._den = np.empty((h, w), dtype=np.float32)
         self._mu = np.empty((h, w), dtype=np.float32)
         self._mv = np.empty((h, w), dtype=np.float32)
-        self._interp = cv2.INTER_LINEAR
         self.texture = build_ground_texture(world)
         self._A = self.texture.map_to_texture()
         self._kernel3 = np.ones((3, 3), dtype=np.uint8)
@@ -328,7 +337,7 @@ class TrackingRenderer:
         cv2.divide(mv, den, dst=mv)
         tex = self.texture
         band = img[r0:r1]
-        cv2.remap(tex.gray, mu, mv, self._interp, dst=band, borderMode=cv2.BORDER_CONSTANT, borderValue=tex.fill_gray)
+        cv2.remap(tex.gray, mu, mv, cv2.INTER_LINEAR, dst=band, borderMode=cv2.BORDER_CONSTANT, borderValue=tex.fill_gray)
         # Rows that see the horizon: rays at or above it get the sky (they map to mirrored points).
         mixed = np.flatnonzero(hi[r0:r1] >= -self._HORIZON_EPS)
         if len(mixed):
@@ -338,22 +347,26 @@ class TrackingRenderer:
         self._draw_holes(img, r0, r1, R, t)
         return img
 
-    def _hole_box(self, s, R: np.ndarray, t: np.ndarray, r0: int, r1: int) -> tuple[int, int, int, int] | None:
-        """Pixel box (r0, r1, c0, c1) holding the image of the opening of shaft ``s``; None if empty.
+    def _hole_box(self, i: int, R: np.ndarray, t: np.ndarray, r0: int, r1: int) -> tuple[int, int, int, int] | None:
+        """Pixel box (r0, r1, c0, c1) holding the image of the opening of shaft ``i``; None if empty.
 
         The opening is a disc on the street; when all of it lies in front of the camera within the
         field of view its image is bounded by the projection of its edge circle (sampled densely,
         plus a margin). Otherwise the box is the whole ground band ``r0:r1``.
         """
-        ring = self._ring_unit * s.opening_radius_m + np.array([s.center_xy_m[0], s.center_xy_m[1], 0.0])
-        p = (ring - t) @ R  # optical frame (rows: R^T (p − t))
-        z = p[:, 2]
-        rn = np.linalg.norm(p, axis=1)
-        if np.all(z > self._min_cos * rn):
-            u, v = self._project(p)
+        p = (self._rings_map[i] - t) @ R  # optical frame: R^T (p − t), row-wise
+        px, py, pz = p[:, 0], p[:, 1], p[:, 2]
+        rxy = np.hypot(px, py)
+        if pz.min() > 0 and bool(np.all(pz > self._min_cot * rxy)):
+            # the lens: image radius = f · θd(θ), θ = atan2(r_xy, z) (θd tabulated)
+            scale = np.interp(np.arctan2(rxy, pz), self._theta_tab, self._theta_d_tab)
+            scale /= np.maximum(rxy, 1e-12)
+            u = px * scale
+            v = py * scale
+            fx, fy, cx, cy = self.K[0, 0], self.K[1, 1], self.K[0, 2], self.K[1, 2]
             m = self._RING_MARGIN_PX
-            c0, c1 = int(math.floor(u.min() - m)), int(math.ceil(u.max() + m)) + 1
-            rr0, rr1 = int(math.floor(v.min() - m)), int(math.ceil(v.max() + m)) + 1
+            c0, c1 = int(math.floor(fx * u.min() + cx - m)), int(math.ceil(fx * u.max() + cx + m)) + 1
+            rr0, rr1 = int(math.floor(fy * v.min() + cy - m)), int(math.ceil(fy * v.max() + cy + m)) + 1
             c0, c1 = max(0, c0), min(self.width, c1)
             rr0, rr1 = max(r0, rr0), min(r1, rr1)
         else:
@@ -361,19 +374,6 @@ class TrackingRenderer:
         if c1 <= c0 or rr1 <= rr0:
             return None
         return rr0, rr1, c0, c1
-
-    def _project(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Pixels (u, v) of optical points (N, 3) in front of the camera (as ``project_points``)."""
-        K, D = self.K, self.D
-        x, y, z = p[:, 0] / p[:, 2], p[:, 1] / p[:, 2], p[:, 2]
-        if D is not None:
-            r = np.hypot(x, y)
-            th = np.arctan(r)
-            t2 = th * th
-            th_d = th * (1 + t2 * (D[0] + t2 * (D[1] + t2 * (D[2] + t2 * D[3]))))
-            scale = np.where(r > 1e-12, th_d / np.maximum(r, 1e-12), 1.0)
-            x, y = x * scale, y * scale
-        return x * K[0, 0] + K[0, 2], y * K[1, 1] + K[1, 2]
 
     def _draw_holes(self, img: np.ndarray, band_r0: int, band_r1: int, R: np.ndarray, t: np.ndarray) -> None:
         """Ray-cast the pixels that look into an open shaft and shade them.
@@ -389,7 +389,7 @@ class TrackingRenderer:
         res = tex.resolution_m
         w = self.width
         for i, s in enumerate(self.world.shafts):
-            box = self._hole_box(s, R, t, band_r0, band_r1)
+            box = self._hole_box(i, R, t, band_r0, band_r1)
             if box is None:
                 continue
             r0, r1, c0, c1 = box
@@ -413,7 +413,7 @@ class TrackingRenderer:
             else:
                 rr, cc = np.nonzero(inside)
                 flat = (rr + r0) * w + (cc + c0)
-                img.reshape(-1)[flat] = self._shade_rays(flat, i, self._rx, self._ry, self._rz, R, t)
+                img.reshape(-1)[flat] = self._shade_rays(flat, i, self._rays_3n, R, t)
 
     def _shade_box_coarse(self, img: np.ndarray, inside: np.ndarray, box, i: int, R: np.ndarray, t: np.ndarray, f: int) -> None:
         """Shade the ``inside`` pixels of the 8-aligned ``box`` from rays cast on an f× coarser grid."""
@@ -425,31 +425,28 @@ class TrackingRenderer:
         cells = cv2.dilate(cv2.compare(cells, 0, cv2.CMP_GT), self._kernel3)
         jj, kk = np.nonzero(cells)
         flat = (jj + r0 // f) * wf + (kk + c0 // f)
-        rx, ry, rz = self._coarse_rays[f]
         low = np.zeros(cells.shape, dtype=np.uint8)
-        low[jj, kk] = self._shade_rays(flat, i, rx, ry, rz, R, t)
+        low[jj, kk] = self._shade_rays(flat, i, self._coarse_rays[f], R, t)
         # Cell centres sit at pixel f·k + (f − 1)/2, which is how cv2.resize aligns an upsampling.
         up = cv2.resize(low, (c1 - c0, r1 - r0), interpolation=cv2.INTER_LINEAR)
         target = img[r0:r1, c0:c1]
         target[inside] = up[inside]
 
-    def _shade_rays(self, ray_idx: np.ndarray, i: int, rx, ry, rz, R: np.ndarray, t: np.ndarray) -> np.ndarray:
-        """Grey values (M,) uint8 of the optical rays ``(rx, ry, rz)[ray_idx]`` into shaft ``i``."""
-        ox, oy, oz = rx[ray_idx], ry[ray_idx], rz[ray_idx]
-        dx, dy, dz = (float(R[k, 0]) * ox + float(R[k, 1]) * oy + float(R[k, 2]) * oz for k in range(3))
+    def _shade_rays(self, ray_idx: np.ndarray, i: int, rays_3n: np.ndarray, R: np.ndarray, t: np.ndarray) -> np.ndarray:
+        """Grey values (M,) uint8 of the optical rays ``rays_3n[:, ray_idx]`` into shaft ``i``."""
+        d = np.dot(R.astype(np.float32), rays_3n[:, ray_idx])  # map directions (3, M), rows contiguous
         origin = (float(t[0]), float(t[1]), float(t[2]))
-        t_s, c_s = _cast_shaft_xyz(self.world.shafts[i], origin, dx, dy, dz)
+        t_s, c_s = _cast_shaft_xyz(self.world.shafts[i], origin, d[0], d[1], d[2])
         hits = RayHits(t_s, c_s, np.full(len(ray_idx), i, dtype=np.int16))
-        return np.clip(_shade_shaft(hits, dz, t), 0, 255).astype(np.uint8)
+        return np.clip(_shade_shaft(hits, d[2], t), 0, 255).astype(np.uint8)
 
     def _render_below(self, R: np.ndarray, t: np.ndarray) -> np.ndarray:
         """Below the street (in a shaft) every pixel sees the shaft: ray-cast at 1/4 resolution."""
         cv2 = self._cv2
         f = self._LOWRES
-        rx, ry, rz = self._coarse_rays[f]
-        dx, dy, dz = (float(R[k, 0]) * rx + float(R[k, 1]) * ry + float(R[k, 2]) * rz for k in range(3))
-        hits = self.world.cast_rays_xyz(t, dx, dy, dz)
-        low = np.clip(_shade_shaft(hits, dz, t), 0, 255).astype(np.uint8).reshape(self.height // f, self.width // f)
+        d = np.dot(R.astype(np.float32), self._coarse_rays[f])
+        hits = self.world.cast_rays_xyz(t, d[0], d[1], d[2])
+        low = np.clip(_shade_shaft(hits, d[2], t), 0, 255).astype(np.uint8).reshape(self.height // f, self.width // f)
         return cv2.resize(low, (self.width, self.height), interpolation=cv2.INTER_LINEAR)
 
 
