@@ -179,7 +179,9 @@ def _scratch_index_image(n: int) -> np.ndarray:
     return buf
 
 
-def detect_ellipses(gray: np.ndarray, params: AamedParams | None = None, **overrides) -> EllipseResult:
+def detect_ellipses(
+    gray: np.ndarray, params: AamedParams | None = None, *, mask: np.ndarray | None = None, **overrides
+) -> EllipseResult:
     """Detect ellipses in a grayscale image with AAMED.
 
     Parameters
@@ -188,6 +190,9 @@ def detect_ellipses(gray: np.ndarray, params: AamedParams | None = None, **overr
         Grayscale (undistorted) image.
     params : AamedParams, optional
         Tunables; keyword ``overrides`` replace single fields (``detect_ellipses(g, t_val=0.8)``).
+    mask : (H, W) bool or uint8, optional
+        Where to look: edges outside it are dropped, and validation ignores samples outside it (as
+        samples outside the image).
 
     Returns
     -------
@@ -196,6 +201,11 @@ def detect_ellipses(gray: np.ndarray, params: AamedParams | None = None, **overr
         angle in radians, score in [0, 1]) by decreasing score; falsy with the reason when none.
     """
     gray = check_gray(gray)
+    if mask is not None:
+        mask = np.asarray(mask)
+        if mask.shape != gray.shape:
+            raise ValueError(f"mask must have the shape of gray {gray.shape}, got {mask.shape}")
+        mask = mask.astype(bool, copy=False)
     p = params if params is not None else AamedParams()
     if overrides:
         names = {f.name for f in fields(AamedParams)}
@@ -203,14 +213,15 @@ def detect_ellipses(gray: np.ndarray, params: AamedParams | None = None, **overr
         if unknown:
             raise ValueError(f"unknown AAMED parameter(s) {unknown}; known: {sorted(names)}")
         p = replace(p, **overrides)
-    return _Detector(gray, p).run()
+    return _Detector(gray, p, mask).run()
 
 
 class _Detector:
     """One run of AAMED on one image (the stages share the image's arrays)."""
 
-    def __init__(self, gray: np.ndarray, p: AamedParams) -> None:
+    def __init__(self, gray: np.ndarray, p: AamedParams, mask: np.ndarray | None = None) -> None:
         self.gray = gray
+        self.mask = mask
         self.p = p
         self.h, self.w = gray.shape
         self.timings: dict[str, float] = {}
@@ -236,6 +247,8 @@ class _Detector:
         self.canny_high = high
         self.blur = blur
         self.edges = cv2.Canny(blur, low, high, L2gradient=False)
+        if self.mask is not None:
+            self.edges[~self.mask] = 0
 
     def _chains(self) -> bool:
         import cv2
@@ -609,6 +622,8 @@ class _Detector:
         xi = np.rint(x).astype(np.intp)
         yi = np.rint(y).astype(np.intp)
         inside = (xi >= 1) & (xi < self.w - 1) & (yi >= 1) & (yi < self.h - 1)
+        if self.mask is not None:
+            inside &= self.mask[np.clip(yi, 0, self.h - 1), np.clip(xi, 0, self.w - 1)]
         if not hasattr(self, "_edge_dil"):
             self._edge_dil = cv2.dilate(self.edges, np.ones((3, 3), np.uint8))
         xi_c = np.where(inside, xi, 1)

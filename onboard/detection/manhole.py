@@ -54,6 +54,10 @@ class ManholeParams:
         (1.05–1.25) the ellipse, one of which is the frame (see :func:`interior_ratio`). Rejects
         closed covers, grates, round shadows and painted circles of a manhole's size (in the
         simulator: shafts ≤ 0.51 in 95 % of views, shadows ≥ 0.52, covers ≥ 0.66). None disables it.
+    max_range_m : float or None
+        AAMED looks only at ground within this horizontal distance of the camera (farther manholes
+        are below its size limit, and the far street's compressed texture is most of the edges).
+        None (the default) looks everywhere: on the simulator the saving was within the noise.
     aamed, contour : AamedParams, ContourParams
         The detectors' tunables (AAMED with ``canny_min_high`` = :data:`MANHOLE_CANNY_MIN_HIGH`, and
         short arcs allowed to start combinations: far manholes are small, and the metric filter
@@ -67,6 +71,7 @@ class ManholeParams:
     focal_scale: float = 0.7
     frame_allowance_m: float = 0.17
     max_interior_ratio: float | None = 0.5
+    max_range_m: float | None = None
     aamed: AamedParams = field(default_factory=lambda: AamedParams(canny_min_high=MANHOLE_CANNY_MIN_HIGH, min_root_segments=2))
     contour: ContourParams = field(default_factory=ContourParams)
 
@@ -162,6 +167,29 @@ def true_center_px(ellipse: Ellipse, K: np.ndarray, T_map_optical: np.ndarray, p
     l = np.linalg.solve(H.T, np.array([0.0, 0.0, 1.0]))  # l = H^{-T} (0, 0, 1): the line at infinity's image
     c = np.linalg.solve(ellipse_to_conic(ellipse), l)
     return float(c[0] / c[2]), float(c[1] / c[2])
+
+
+def ground_mask(undistorter: Undistorter, T_map_optical: np.ndarray, max_range_m: float, plane_z_m: float = 0.0, *, step_px: int = 16) -> np.ndarray:
+    """(H, W) bool of the undistorted image: pixels whose ray meets the ground within ``max_range_m``
+    (horizontally) of the camera. Computed on a ``step_px`` grid and grown by one cell (conservative)."""
+    import cv2
+
+    w, h = undistorter.width, undistorter.height
+    K = undistorter.K_undistorted
+    us = np.arange(0, w + step_px, step_px, dtype=float)
+    vs = np.arange(0, h + step_px, step_px, dtype=float)
+    uu, vv = np.meshgrid(us, vs)
+    rays = np.stack(((uu - K[0, 2]) / K[0, 0], (vv - K[1, 2]) / K[1, 1], np.ones_like(uu)), axis=-1)
+    R, t = T_map_optical[:3, :3], T_map_optical[:3, 3]
+    d = rays @ R.T
+    with np.errstate(divide="ignore", invalid="ignore"):
+        lam = (plane_z_m - t[2]) / d[..., 2]
+    ok = np.isfinite(lam) & (lam > 0) & (np.hypot(lam * d[..., 0], lam * d[..., 1]) <= max_range_m)
+    cells = cv2.dilate(ok.astype(np.uint8), np.ones((3, 3), np.uint8))
+    full = cv2.resize(cells, (len(us) * step_px, len(vs) * step_px), interpolation=cv2.INTER_NEAREST)
+    # Grid node k covers pixels [k·step − step/2, k·step + step/2): shift by half a cell.
+    half = step_px // 2
+    return full[half : half + h, half : half + w].astype(bool)
 
 
 @dataclass(frozen=True)
@@ -355,7 +383,8 @@ def detect_manholes(
     if algorithm == "aamed":
         from onboard.detection.aamed import detect_ellipses
 
-        found: EllipseResult = detect_ellipses(img, params.aamed)
+        mask = None if params.max_range_m is None else ground_mask(undistorter, T, params.max_range_m, params.plane_z_m)
+        found: EllipseResult = detect_ellipses(img, params.aamed, mask=mask)
     else:
         from onboard.detection.contour import detect_ellipses_contour
 

@@ -183,3 +183,24 @@ def test_detect_manholes_bad_arguments(cam, kwargs, word):
 def test_params_validate():
     with pytest.raises(ValueError, match="diameter_m"):
         ManholeParams(diameter_m=(0.8, 0.6))
+
+
+def test_ground_mask_and_aamed_mask(cam):
+    from onboard.detection.aamed import detect_ellipses
+    from onboard.detection.manhole import ground_mask
+
+    ci, und, renderer = cam
+    T = pose_T_map_optical(ci, (-2.2, 0.0, 2.0))
+    mask = ground_mask(und, T, 6.0)
+    assert mask.shape == (480, 640)
+    assert mask[470, 320] and not mask[5, 320]  # near ground in, sky out
+    e, _ = disc_truth((0.0, 0.0), 0.7, und.K_undistorted, T)
+    assert mask[int(e.cy_px), int(e.cx_px)]
+    frame = renderer.render(GroundScene(discs=(GroundDisc((0.0, 0.0), 0.7, 60.0),)), T, rng=np.random.default_rng(2))
+    img = und.apply(frame)
+    assert detect_ellipses(img, mask=mask)
+    assert not detect_ellipses(img, mask=np.zeros_like(mask))
+    with pytest.raises(ValueError, match="mask"):
+        detect_ellipses(img, mask=mask[:10])
+    res = detect_manholes(frame, ci, T, undistorter=und, params=ManholeParams(max_range_m=6.0))
+    assert len(res.manholes) == 1
