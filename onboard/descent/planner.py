@@ -401,6 +401,15 @@ def _region_centre(free: np.ndarray, ref_px: np.ndarray, gate_px: float, params:
     padded = np.zeros((h + 2, w + 2), np.uint8)
     padded[1:-1, 1:-1] = free
     dt = cv2.distanceTransform(padded, cv2.DIST_L2, 5)[1:-1, 1:-1]
+    # Fast path: the point farthest from all obstacles is its own region's centre and the best of
+    # all; when it passes the gate (and its region is surely big enough) no labelling is needed.
+    idx = int(np.argmax(dt))
+    v0, u0 = divmod(idx, w)
+    peak = float(dt[v0, u0])
+    if peak >= 2.0 and math.isfinite(peak):
+        uv = np.array([u0, v0], dtype=float) + _subpixel_peak(dt, u0, v0)
+        if float(np.hypot(*(uv - ref_px))) <= gate_px:
+            return (float(uv[0]), float(uv[1])), peak, ""
     n, labels, stats, _ = cv2.connectedComponentsWithStats(free.view(np.uint8), connectivity=8)
     areas = stats[1:, cv2.CC_STAT_AREA]
     order = np.argsort(-areas)[:8] + 1
@@ -587,9 +596,6 @@ def plan_descent(
     # its near edge (conservative within the ratio), and accumulated with everything nearer.
     r_m = params.clearance_radius_m
     d_floor = max(dmin, 0.05)
-    geo = [max(float(edges[0]), d_floor)]
-    while geo[-1] * params.dilation_bin_ratio < edges[-1]:
-        geo.append(geo[-1] * params.dilation_bin_ratio)
     acc = np.zeros((hp, wp), dtype=bool)  # accumulated dilated occupancy
     acc_path = np.zeros((hp, wp), dtype=bool)  # accumulated occupancy dilated by path_clearance_m
     free_masks = np.zeros((params.n_intervals, hp, wp), dtype=bool)
@@ -598,7 +604,12 @@ def plan_descent(
     lo_prev = -np.inf
     for i in range(params.n_intervals):
         lo, hi = float(edges[i]), float(edges[i + 1])
-        cuts = [c for c in geo if lo < c < hi] + [hi]
+        cuts = []  # sub-bins of the interval, each at most dilation_bin_ratio deep
+        c = max(lo, d_floor) * params.dilation_bin_ratio
+        while c < hi:
+            cuts.append(c)
+            c *= params.dilation_bin_ratio
+        cuts.append(hi)
         b_lo = lo_prev
         for c in cuts:
             own = (depth_v > b_lo) & (depth_v <= c)
