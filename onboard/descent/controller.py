@@ -182,7 +182,8 @@ class DescentController:
         vehicle_state : messages.VehicleState
             The autopilot's state (``map``).
         now_s : float
-            Current time in seconds on the same clock as the stamps (ns / 1e9).
+            Current time in seconds on any monotonic clock (staleness is judged by when a plan with
+            a new stamp arrives, not by comparing clocks).
         """
         p = self.params
         if not isinstance(vehicle_state, messages.VehicleState):
@@ -218,8 +219,9 @@ class DescentController:
         if pl.at_bottom:
             self._hold_since = None
             self._hold_point = corrected.copy() if self._hold_point is None else self._hold_point
-            return DescentSetpoint(self._hold_point + drift, yaw, 0.0, False, True, False,
-                                   f"at bottom: {pl.reason}")
+            hp = self._hold_point + drift
+            hp[:2] = self._lead(hp[:2], pos[:2])
+            return DescentSetpoint(hp, yaw, 0.0, False, True, False, f"at bottom: {pl.reason}")
         self._hold_since = None
         self._hold_point = None
 
@@ -239,7 +241,7 @@ class DescentController:
             note = f", shaft correction {n * 100:.1f} cm"
         lat_err = float(np.linalg.norm(target_xy - pos[:2]))
 
-        # Vertical: only while aligned; slower near the floor and near obstacles.
+        # Vertical: slower near the floor, near obstacles and off the path; none when far off it.
         v = p.max_descent_speed_m_s
         factors = []
         if pl.floor_distance_m is not None:
