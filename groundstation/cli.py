@@ -22,6 +22,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help="Zenoh endpoint to listen on (repeatable)")
     parser.add_argument("--zenoh-mode", choices=("peer", "client"), default=None)
     parser.add_argument("--log-dir", default=None, help="directory of mission logs to list")
+    parser.add_argument("--record", action="store_true",
+                        help="record this run's mission log (every message, commands and replies) into --log-dir")
     parser.add_argument("--no-3d", action="store_true", help="do not run the 3D view")
     parser.add_argument("--cors-origin", action="append", default=[], metavar="ORIGIN",
                         help="extra origin allowed by CORS (repeatable)")
@@ -42,7 +44,7 @@ def run(args: argparse.Namespace) -> int:
         settings = GroundStationSettings(
             host=args.host, port=args.port, token=args.token, viewer_token=args.viewer_token, link=link,
             log_dir=args.log_dir, drone_ids=tuple(args.drone_id), cors_origins=tuple(args.cors_origin),
-            enable_3d=not args.no_3d,
+            enable_3d=not args.no_3d, record=args.record,
         ).with_generated_tokens()
     except SettingsError as exc:
         print(f"sewerdrone groundstation: {exc}", file=sys.stderr)

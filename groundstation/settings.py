@@ -52,6 +52,9 @@ class GroundStationSettings:
         The Zenoh link (``link.drone_id`` is only a default; drones are found by liveliness).
     log_dir : str or None
         Where mission logs live (listed under ``/api/missions``).
+    record : bool
+        Record everything on the link, and the operator's requests with their replies, into a new
+        MCAP file in ``log_dir`` (one per ground-station run).
     drone_ids : tuple of str
         Serve only these drones; empty = every drone found by its liveliness token.
     cors_origins : tuple of str
@@ -72,6 +75,7 @@ class GroundStationSettings:
     viewer_token: str | None = None
     link: LinkSettings = field(default_factory=LinkSettings)
     log_dir: str | None = None
+    record: bool = False
     drone_ids: tuple[str, ...] = ()
     cors_origins: tuple[str, ...] = ()
     viser_port: int = 0
@@ -95,6 +99,10 @@ class GroundStationSettings:
             raise SettingsError("groundstation.link", f"must be LinkSettings, got {type(self.link).__name__}")
         if self.log_dir is not None and not isinstance(self.log_dir, (str, Path)):
             raise SettingsError("groundstation.log_dir", f"must be a path, got {type(self.log_dir).__name__}")
+        if not isinstance(self.record, bool):
+            raise SettingsError("groundstation.record", "must be true or false")
+        if self.record and self.log_dir is None:
+            raise SettingsError("groundstation.record", "needs log_dir: where to write the mission log")
         if isinstance(self.drone_ids, str):
             raise SettingsError("groundstation.drone_ids", "must be a list of drone ids, not one string")
         for d in self.drone_ids:

@@ -36,6 +36,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--timeout", type=float, default=600.0, help="--auto: give up after this many seconds")
     parser.add_argument("--token", default=None, help="operator token (default: generated and printed)")
     parser.add_argument("--drone-id", default="drone1")
+    parser.add_argument("--log-dir", default="missions",
+                        help="where the ground station records the mission log (default ./missions)")
 
 
 def _free_port(kind: int) -> int:
@@ -58,7 +60,8 @@ def start_processes(args: argparse.Namespace, token: str) -> tuple[list[tuple[st
     zenoh = ["--drone-id", args.drone_id, "--zenoh-listen", zenoh_ep, "--zenoh-connect", zenoh_ep]
     scenario = ["--scenario", args.scenario] if args.scenario else (["--seed", str(args.seed)] if args.seed is not None else [])
     cmds = [
-        ("groundstation", exe + ["groundstation", "--host", args.host, "--port", str(args.port), "--token", token] + zenoh),
+        ("groundstation", exe + ["groundstation", "--host", args.host, "--port", str(args.port), "--token", token,
+                                 "--log-dir", args.log_dir, "--record"] + zenoh),
         ("sim", exe + ["sim", "--mavlink", f"udpout:127.0.0.1:{mav_port}"] + scenario + zenoh),
         ("onboard", exe + ["onboard", "--mavlink", f"udpin:127.0.0.1:{mav_port}", "--algorithm", args.algorithm] + zenoh),
     ]

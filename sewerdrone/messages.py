@@ -64,6 +64,12 @@ class Keys:
     TARGET = "target"  # queryable: TargetRequest → TargetReply
     COMMAND = "command"  # queryable: Command → CommandAck
     SIM_TRUTH = "sim/truth"
+    # What the ground station asked and what the drone answered (request/reply never reaches a
+    # subscriber, so the ground station's recorder writes them under these keys).
+    OPERATOR_COMMAND = "operator/command"
+    OPERATOR_COMMAND_ACK = "operator/command_ack"
+    OPERATOR_TARGET = "operator/target"
+    OPERATOR_TARGET_REPLY = "operator/target_reply"
     ALIVE = "alive"  # liveliness token, + "/<node>"
 
 

@@ -83,6 +83,8 @@ def create_app(settings: GroundStationSettings, *, link: Any = None, replay: Any
         raise
     ctx = AppContext(settings=settings, tokens=tokens, link=link, state=state, replay=replay, scene=scene,
                      limiter=RateLimiter(settings.command_rate_per_s, settings.command_burst), owns_link=owns_link)
+    if settings.record and replay is None:
+        ctx.recorder = _start_recorder(settings, link)
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
@@ -181,6 +183,27 @@ def create_app(settings: GroundStationSettings, *, link: Any = None, replay: Any
 
         app.mount("/viser", StaticFiles(directory=viser_client_dir(), html=True), name="viser")
     return app
+
+
+def _start_recorder(settings: GroundStationSettings, link: Any) -> Any:
+    """A mission log for this run: ``<log_dir>/mission-<UTC time>.mcap``, fed by the link."""
+    import datetime
+    from pathlib import Path
+
+    from groundstation.logs.recorder import MissionRecorder
+
+    directory = Path(settings.log_dir)
+    directory.mkdir(parents=True, exist_ok=True)
+    stamp = datetime.datetime.now(datetime.timezone.utc).strftime("%Y%m%dT%H%M%SZ")
+    path = directory / f"mission-{stamp}.mcap"
+    n = 1
+    while path.exists():
+        n += 1
+        path = directory / f"mission-{stamp}-{n}.mcap"
+    recorder = MissionRecorder(path, metadata={"recorded_by": "groundstation", "drones": ",".join(settings.drone_ids)})
+    recorder.attach(link)
+    log.info("recording the mission into %s", path)
+    return recorder
 
 
 def _safe_errors(exc: RequestValidationError) -> list[dict[str, Any]]:

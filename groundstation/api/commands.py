@@ -51,6 +51,7 @@ async def send_command(drone_id: str, body: CommandBody, ctx: Ctx, client: Opera
             raise HTTPException(429, f"too many commands: wait {wait_s:.1f} s (HOLD and ABORT are never limited)",
                                 headers={"Retry-After": str(max(1, round(wait_s)))})
     cmd = m.Command(request_id=uuid.uuid4().hex, operator="operator", command=body.command)
+    ctx.record(drone_id, m.Keys.OPERATOR_COMMAND, cmd)
     t0 = time.perf_counter()
     timeout = ctx.settings.request_timeout_s
     delivered, bad = True, None
@@ -72,5 +73,6 @@ async def send_command(drone_id: str, body: CommandBody, ctx: Ctx, client: Opera
     else:
         state_name = ack.state.value
     ctx.state.record_reply(drone_id, ack, request={"kind": "command", "command": body.command.value})
+    ctx.record(drone_id, m.Keys.OPERATOR_COMMAND_ACK, ack)
     return CommandResult(drone_id=drone_id, request_id=cmd.request_id, command=body.command, delivered=delivered,
                          accepted=ack.accepted, reason=ack.reason, state=state_name, rtt_ms=round(rtt_ms, 3))

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass, field
 from typing import Annotated, Any
 
@@ -12,7 +13,10 @@ from groundstation.api.security import RateLimiter, Role, Tokens, client_key, pr
 from groundstation.settings import GroundStationSettings
 from groundstation.state import GroundStationState
 from sewerdrone.settings import check_name
+from sewerdrone import messages as m
 from sewerdrone.errors import SettingsError
+
+log = logging.getLogger(__name__)
 
 
 @dataclass
@@ -29,11 +33,22 @@ class AppContext:
     owns_link: bool = False
     closed: bool = False
     extra: dict[str, Any] = field(default_factory=dict)
+    recorder: Any = None
+
+    def record(self, drone_id: str, suffix: str, msg: Any) -> None:
+        """Write an operator request or its reply into the mission log (when recording)."""
+        if self.recorder is not None:
+            try:
+                self.recorder.write_message(m.key(drone_id, suffix), msg)
+            except Exception:  # the log must never fail a command
+                log.exception("could not record %s for %s", suffix, drone_id)
 
     def close(self) -> None:
         if self.closed:
             return
         self.closed = True
+        if self.recorder is not None:
+            self.recorder.close()
         self.state.close()
         if self.scene is not None:
             self.scene.close()

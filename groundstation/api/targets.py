@@ -74,6 +74,7 @@ async def request_target(drone_id: str, body: TargetBody, ctx: Ctx, _: Operator)
             raise HTTPException(422, f"pixel_uv ({u:.1f}, {v:.1f}) lies outside the {w}×{h} image")
     req = m.TargetRequest(request_id=uuid.uuid4().hex, operator="operator", track_id=body.track_id,
                           pixel_uv=body.pixel_uv, image_stamp_ns=body.image_stamp_ns)
+    ctx.record(drone_id, m.Keys.OPERATOR_TARGET, req)
     t0 = time.perf_counter()
     timeout = ctx.settings.request_timeout_s
     delivered, reply = True, None
@@ -88,5 +89,6 @@ async def request_target(drone_id: str, body: TargetBody, ctx: Ctx, _: Operator)
     if reason_if_bad is not None:
         reply = m.TargetReply(request_id=req.request_id, accepted=False, reason=reason_if_bad, track_id=body.track_id)
     ctx.state.record_reply(drone_id, reply, request={"kind": "target", **jsonable(body.model_dump())})
+    ctx.record(drone_id, m.Keys.OPERATOR_TARGET_REPLY, reply)
     return TargetResult(drone_id=drone_id, request_id=req.request_id, delivered=delivered, accepted=reply.accepted,
                         reason=reply.reason, track_id=reply.track_id, goal_m=reply.goal_m, rtt_ms=round(rtt_ms, 3))
