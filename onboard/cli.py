@@ -32,6 +32,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--auto-descend", action="store_true", help="descend once aligned, without the operator's start_descent")
     parser.add_argument("--no-detection", action="store_true", help="do not run the detection node")
     parser.add_argument("--no-descent", action="store_true", help="no descent node: descend along the target's vertical axis")
+    parser.add_argument("--world-offset-z", type=float, default=None, metavar="M",
+                        help="an external PX4's ground lies M metres below the simulator's virtual street "
+                             "(the simulator's --world-offset-z): map z = PX4's up − M, altitudes from the street")
     parser.add_argument("--config", default=None, metavar="TOML", help="settings file with [mission] and [bridge] tables")
 
 
@@ -72,6 +75,9 @@ def build_settings(args: argparse.Namespace):
         changes["fixed_goal_xy"] = _parse_goal(args.goal)
     if args.auto_descend:
         changes["auto_descend"] = True
+    if args.world_offset_z is not None:
+        changes["street_z_m"] = 0.0
+        bridge = dataclasses.replace(bridge, map_z_offset_m=args.world_offset_z)
     if changes:
         mission = dataclasses.replace(mission, **changes)
     onboard = OnboardSettings(

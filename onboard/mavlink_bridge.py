@@ -170,7 +170,8 @@ class BridgeSettings:
     ``source_system``/``source_component`` default to MAVSDK's (245/190): PX4 treats the peer as a
     ground station, so it sends STATUSTEXT. ``setpoint_rate_hz`` must be ≥ 20. ``heartbeat_timeout_s``
     is when the autopilot counts as lost. ``set_loss_action_hold`` sets ``COM_OBL_RC_ACT`` to Hold on
-    connect when it is anything else.
+    connect when it is anything else. ``map_z_offset_m``: ``map`` z = the autopilot's up − this (the
+    simulator's ``world_offset_z_m`` when it renders a virtual street above an external PX4's ground).
     """
 
     source_system: int = 245
@@ -186,6 +187,7 @@ class BridgeSettings:
     set_loss_action_hold: bool = True
     default_max_speed_m_s: float = 1.0
     baud: int = 921600
+    map_z_offset_m: float = 0.0
 
     def __post_init__(self) -> None:
         for name, lo, hi in (("source_system", 1, 255), ("source_component", 0, 255), ("command_retries", 1, 20), ("param_retries", 1, 20)):
@@ -199,6 +201,7 @@ class BridgeSettings:
         check_range("bridge.mode_confirm_timeout_s", self.mode_confirm_timeout_s, 0.1, 60.0)
         check_range("bridge.param_timeout_s", self.param_timeout_s, 0.05, 30.0)
         check_range("bridge.default_max_speed_m_s", self.default_max_speed_m_s, 0.05, 15.0)
+        check_range("bridge.map_z_offset_m", self.map_z_offset_m, 0.0, 100.0)
         if not isinstance(self.set_loss_action_hold, bool):
             raise SettingsError("bridge.set_loss_action_hold", f"must be true or false, got {self.set_loss_action_hold!r}")
 
@@ -621,7 +624,7 @@ class MavlinkBridge:
         yaw_ned = self._yaw_arg(yaw_rad)
         if max_speed_m_s is not None:
             check_range("max_speed_m_s", max_speed_m_s, 0.01, 20.0)
-        sp = _Setpoint("position", enu_to_ned(p), yaw_ned, None if max_speed_m_s is None else float(max_speed_m_s))
+        sp = _Setpoint("position", self._map_to_ned(p), yaw_ned, None if max_speed_m_s is None else float(max_speed_m_s))
         with self._lock:
             prev = self._setpoint
             carrot_active = prev is not None and prev.kind == "position" and prev.max_speed_m_s is not None
@@ -647,6 +650,16 @@ class MavlinkBridge:
         st = self.state()
         self.set_position_target(st.position_m, None)
 
+    def _ned_to_map(self, p_ned: Sequence[float]) -> tuple[float, float, float]:
+        """A position from PX4's local NED to ``map`` (ENU, minus ``map_z_offset_m`` in z)."""
+        x, y, z = ned_to_enu(p_ned)
+        return (x, y, z - self.settings.map_z_offset_m)
+
+    def _map_to_ned(self, p_map: Sequence[float]) -> tuple[float, float, float]:
+        """A position from ``map`` to PX4's local NED (the inverse of :meth:`_ned_to_map`)."""
+        x, y, z = (float(c) for c in p_map)
+        return enu_to_ned((x, y, z + self.settings.map_z_offset_m))
+
     @staticmethod
     def _yaw_arg(yaw_rad: float | None) -> float | None:
         if yaw_rad is None:
@@ -659,7 +672,9 @@ class MavlinkBridge:
         """The commanded (kind, vector in map ENU), or None before the first one."""
         with self._lock:
             sp = self._setpoint
-        return None if sp is None else (sp.kind, ned_to_enu(sp.vector_ned))
+        if sp is None:
+            return None
+        return (sp.kind, self._ned_to_map(sp.vector_ned) if sp.kind == "position" else ned_to_enu(sp.vector_ned))
 
     # -- commands -----------------------------------------------------------------------------
 
@@ -854,7 +869,7 @@ class MavlinkBridge:
         with self._lock:
             tel = copy.copy(self._tel)
         hb_age = math.inf if tel.heartbeat_time == 0.0 else time.monotonic() - tel.heartbeat_time
-        pos = ned_to_enu(tel.position_ned) if tel.position_ned is not None else (0.0, 0.0, 0.0)
+        pos = self._ned_to_map(tel.position_ned) if tel.position_ned is not None else (0.0, 0.0, 0.0)
         armed = bool(tel.base_mode & _MAV_MODE_FLAG_SAFETY_ARMED)
         landed = (tel.landed_state == _MAV_LANDED_STATE_ON_GROUND) if tel.landed_state is not None else not armed
         return messages.VehicleState(

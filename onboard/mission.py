@@ -92,7 +92,9 @@ class MissionSettings:
     (straight down the target's vertical axis). Inside the shaft routes fly at most
     ``shaft_speed_m_s`` and, with a fresh ShaftEstimate, laterally on the free area's centre (the axis,
     ``ladder_offset_m`` away from a seen ladder). ``descent_lead_s`` bounds how far below the drone the
-    descent setpoint may be (speed × lead).
+    descent setpoint may be (speed × lead). ``street_z_m``: the street's ``map`` z, which altitudes
+    refer to (None: the take-off height; 0 against an external PX4 whose ground lies below the
+    virtual street, with the bridge's ``map_z_offset_m``).
     """
 
     takeoff_altitude_m: float = 2.0
@@ -111,6 +113,7 @@ class MissionSettings:
     auto_descend: bool = False
     auto_ascend: bool = True
     fixed_goal_xy: tuple[float, float] | None = None
+    street_z_m: float | None = None
     fallback_depth_m: float = 3.5
     geofence_radius_m: float = 30.0
     max_target_distance_m: float = 8.0
@@ -162,6 +165,8 @@ class MissionSettings:
         for name in ("auto_descend", "auto_ascend"):
             if not isinstance(getattr(self, name), bool):
                 raise SettingsError(f"mission.{name}", f"must be true or false, got {getattr(self, name)!r}")
+        if self.street_z_m is not None:
+            check_range("mission.street_z_m", self.street_z_m, -100.0, 100.0)
         g = self.fixed_goal_xy
         if g is not None and (
             len(g) != 2 or not all(isinstance(c, (int, float)) and not isinstance(c, bool) and math.isfinite(c) for c in g)
@@ -245,6 +250,8 @@ class Mission:
         self._held_state = S.IDLE
         self._hold_point: np.ndarray | None = None
         self._home = np.zeros(3)
+        self._street_z = 0.0  # map z of the street: the take-off height unless settings.street_z_m
+        self._in_shaft = False  # a descent began and the drone has not come out yet
         self._yaw: float | None = None
         self._goal: np.ndarray | None = None  # map x, y, z of the manhole centre
         self._track_id = 0
@@ -508,6 +515,8 @@ class Mission:
         pos = self._position()
         if new == S.ARMING:
             self._home = pos.copy()
+            self._street_z = float(pos[2]) if s.street_z_m is None else float(s.street_z_m)
+            self._in_shaft = False
             self._path = []
             self._descent_start_index = 0
             self._fixed_goal_used = False
@@ -517,22 +526,24 @@ class Mission:
             self._yaw = yaw_from_quat_wxyz(vs.orientation_wxyz) if vs is not None else None
             self._start_job("arm", self._arm_sequence)
         elif new == S.TAKEOFF:
-            self._set_route([self._home + (0.0, 0.0, s.takeoff_altitude_m)], s.climb_speed_m_s)
+            self._set_route([np.array([self._home[0], self._home[1], self._street_z + s.takeoff_altitude_m])], s.climb_speed_m_s)
         elif new == S.APPROACH and self._goal is not None:
             self._set_route([self._above(self._goal)], s.cruise_speed_m_s)
         elif new == S.DESCEND:
             self._descent_start_index = len(self._path)
+            self._in_shaft = True
             if self.controller is not None and hasattr(self.controller, "reset"):
                 self.controller.reset()  # a new descent: forget the last one's holds and path
             if not self._use_descent_node() and self._goal is not None:
-                bottom = np.array([self._goal[0], self._goal[1], self._home[2] - s.fallback_depth_m])
+                bottom = np.array([self._goal[0], self._goal[1], self._street_z - s.fallback_depth_m])
                 self._set_route([bottom], s.descent_speed_m_s)
             self._plan_stamp = None
             self._plan_seen_s = None
         elif new == S.AT_BOTTOM:
             self._bottom_point = pos.copy()
         elif new == S.RETURN:
-            alt = self._home[2] + s.takeoff_altitude_m
+            self._in_shaft = False
+            alt = self._street_z + s.takeoff_altitude_m
             self._set_route([np.array([pos[0], pos[1], alt]), np.array([self._home[0], self._home[1], alt])], s.cruise_speed_m_s)
         elif new == S.LAND:
             self._start_job("land", self.bridge.land)
@@ -563,11 +574,13 @@ class Mission:
     def _retrace_route(self, start_index: int) -> list[np.ndarray]:
         """Back along the flown path until out of the shaft (at take-off altitude over the manhole)."""
         s = self.settings
-        alt = self._home[2] + s.takeoff_altitude_m
-        street = self._home[2]
+        alt = self._street_z + s.takeoff_altitude_m
+        street = self._street_z
         pos = self._position()
         route: list[np.ndarray] = []
-        if pos[2] < alt - s.arrive_tolerance_m:
+        if pos[2] < alt - s.arrive_tolerance_m and not self._in_shaft:
+            route.append(np.array([pos[0], pos[1], alt]))  # not in a shaft: straight up
+        elif pos[2] < alt - s.arrive_tolerance_m:
             path = self._path[start_index:]
             if path:  # start from the flown point nearest to where the drone is now
                 nearest = int(np.argmin([float(np.linalg.norm(p - pos)) for p in path]))
@@ -784,7 +797,7 @@ class Mission:
         """
         tol = self.settings.arrive_tolerance_m
         # until the body is well clear of the rim (half a metre above the take-off height)
-        inside = axis_xy is not None and pos[2] < self._home[2] + 0.5
+        inside = axis_xy is not None and self._in_shaft and pos[2] < self._street_z + 0.5
         if inside:
             for p in self._route:  # straight up the shaft's centre, no jump back to the drifted path at the rim
                 p[:2] = axis_xy
@@ -801,7 +814,7 @@ class Mission:
             return True
         target = self._route[0].copy()
         speed = self._route_speed
-        if pos[2] < self._home[2]:  # inside the shaft: gusts, walls within a hand's width
+        if self._in_shaft and pos[2] < self._street_z:  # inside the shaft: gusts, walls within a hand's width
             speed = min(speed, self.settings.shaft_speed_m_s)
         self.bridge.set_position_target(_vec3(target), self._yaw, max_speed_m_s=speed)
         return len(self._route) == 1 and reached(target, tol)
@@ -852,14 +865,16 @@ class Mission:
         return self._hold_point
 
     def _above(self, p: np.ndarray) -> np.ndarray:
-        return np.array([p[0], p[1], self._home[2] + self.settings.takeoff_altitude_m])
+        return np.array([p[0], p[1], self._street_z + self.settings.takeoff_altitude_m])
 
     def _position(self) -> np.ndarray:
         vs = self._last_state
         return _v(vs.position_m) if vs is not None else np.zeros(3)
 
     def _below_street(self) -> bool:
-        return bool(self._position()[2] < self._home[2] - 0.05 and self.state in AIRBORNE)
+        """In the shaft: below the street after a descent began (an external PX4's ground may lie below
+        the virtual street: climbing from it is not being in a shaft)."""
+        return bool(self._in_shaft and self._position()[2] < self._street_z - 0.05 and self.state in AIRBORNE)
 
     @staticmethod
     def _speed(vs: VehicleState) -> float:

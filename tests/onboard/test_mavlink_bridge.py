@@ -501,3 +501,21 @@ def test_interleaved_statustexts_from_two_ids():
     bridge._statustext(_Text(b[50:], 2, 1), 1, now)
     bridge._statustext(_Text(a[50:], 1, 1), 1, now)
     assert [t.text for t in bridge.pop_status_texts()] == [b, a]
+
+
+def test_map_z_offset_for_a_virtual_street_above_an_external_px4():
+    port = free_udp_port()
+    peer = FakePX4(port)
+    bridge = mb.MavlinkBridge(f"udpin:127.0.0.1:{port}", settings=mb.BridgeSettings(map_z_offset_m=8.0))
+    try:
+        bridge.connect(timeout_s=5.0)
+        assert wait_for(lambda: bridge.state().position_m[2] == pytest.approx(-8.0), 2.0)  # PX4's ground
+        peer.ready = True
+        bridge.set_offboard()
+        bridge.arm()
+        bridge.set_position_target((0.0, 0.0, 2.0), None)  # 2 m above the virtual street
+        assert wait_for(lambda: peer.last_sp is not None and peer.last_sp.z == pytest.approx(-10.0), 2.0)
+        assert bridge.current_setpoint_map() == ("position", pytest.approx((0.0, 0.0, 2.0)))
+    finally:
+        bridge.close()
+        peer.close()

@@ -643,3 +643,29 @@ def test_ascent_follows_the_shaft_axis_seen_by_the_tof_not_the_drifted_path():
     assert len(xs) > 5
     # laterally on the free centre: the axis, 5 cm away from the ladder
     np.testing.assert_allclose(xs[-1], [1.12, -0.05], atol=0.02)
+
+
+def test_altitudes_refer_to_the_street_when_it_is_above_the_autopilots_ground():
+    b = FakeBridge()
+    b.pos = np.array([0.0, 0.0, -8.0])  # an external PX4's ground, 8 m below the virtual street
+    h = make(MissionSettings(street_z_m=0.0), bridge=b)
+    h.cmd("takeoff")
+    h.run_until(S.SEARCH)
+    assert b.pos[2] == pytest.approx(2.0, abs=0.16)
+
+
+def test_abort_during_take_off_climbs_straight_up_not_back_down_the_path():
+    h = make(detection=FakeDetection())
+    h.cmd("takeoff")
+    h.run_until(S.TAKEOFF)
+    while h.bridge.pos[2] < 0.8:
+        h.tick()
+    assert h.cmd("abort").accepted
+    zs = []
+    while h.mission.state == S.ABORT:
+        h.tick()
+        zs.append(h.bridge.pos[2])
+        assert len(zs) < 400
+    assert min(zs) >= 0.75  # never back towards the ground
+    assert h.mission.state == S.RETURN
+    h.run_until(S.LANDED)

@@ -48,6 +48,13 @@ def test_settings_from_the_command_line():
     assert s.auto and s.mission.auto_descend and s.algorithm == "contour"
 
 
+def test_world_offset_sets_the_bridge_offset_and_the_street():
+    _, s = cli.build_settings(parse("--world-offset-z", "8"))
+    assert s.bridge.map_z_offset_m == 8.0 and s.mission.street_z_m == 0.0
+    with pytest.raises(SettingsError, match="map_z_offset_m"):
+        cli.build_settings(parse("--world-offset-z", "-3"))
+
+
 def test_bad_goal_names_the_option():
     with pytest.raises(ValueError, match="--goal"):
         cli.build_settings(parse("--goal", "3"))
