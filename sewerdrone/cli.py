@@ -30,7 +30,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
 #: benchmark → (module, one-line help)
 BENCHES: dict[str, tuple[str, str]] = {
     "sim": ("sim.bench", "simulator real-time factor in headless mode"),
-    "detect": ("onboard.detection.bench", "detection speed and accuracy (contour vs AAMED)"),
+    "detection": ("onboard.detection.bench", "detection speed, memory and accuracy (contour vs AAMED)"),
+    "detect": ("onboard.detection.bench", "alias of detection"),
     "descent": ("onboard.descent.bench", "descent planner speed"),
     "latency": ("groundstation.bench", "camera→browser and click→reply latency"),
     "replay": ("groundstation.replay_bench", "log replay seek time"),
