@@ -7,11 +7,19 @@ the simulated clock. The real-time factor is simulated seconds per wall second, 
 windows of ``--window`` simulated seconds; the median over the windows is reported, with the mean
 time of each part (vehicle, autopilot, rendering, publishing). Progress goes to stderr; ``--json``
 prints one JSON object on stdout.
+
+Only the simulator is measured: images are encoded as for Zenoh and published on an in-process link
+whose one raw subscriber only counts the bytes (no decoding). The MAVLink client stands in for the
+onboard bridge (another process on the drone); it runs in this process at its own 20 Hz cadence.
+On a loaded machine the wall-clock factor depends on how much of the core the process gets, so the
+result also gives ``real_time_factor_cpu`` (simulated seconds per CPU second of this process, median
+over the windows) and the CPU time per rendered frame (``time.thread_time``).
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import logging
 import math
@@ -42,6 +50,7 @@ class OffboardClient:
     """
 
     SQUARE_ENU = ((0.0, 0.0), (2.0, 0.0), (2.0, 2.0), (0.0, 2.0))
+    SETPOINT_PERIOD_S = 0.05
 
     def __init__(self, url: str) -> None:
         from sim.autopilot import mavlink_module
@@ -86,8 +95,8 @@ class OffboardClient:
         if now_s >= self._next_hb:
             self._next_hb = now_s + 1.0
             self.conn.mav.heartbeat_send(ml.MAV_TYPE_ONBOARD_CONTROLLER, ml.MAV_AUTOPILOT_INVALID, 0, 0, 0)
-        if now_s >= self._next_sp:
-            self._next_sp = now_s + 0.05
+        if now_s >= self._next_sp - 1e-6:
+            self._next_sp = now_s + self.SETPOINT_PERIOD_S
             if self._stream_start is None:
                 self._stream_start = now_s
             n = ned_enu(self.target(now_s))
@@ -105,6 +114,27 @@ class OffboardClient:
 
     def close(self) -> None:
         self.conn.close()
+
+
+class _CpuTimed:
+    """A renderer proxy that adds up the CPU time (this thread) of its frames."""
+
+    def __init__(self, renderer) -> None:
+        self.renderer = renderer
+        self.cpu_s: list[float] = []
+
+    def render(self, T_map_optical):
+        t0 = time.thread_time()
+        out = self.renderer.render(T_map_optical)
+        self.cpu_s.append(time.thread_time() - t0)
+        return out
+
+
+def _ms_stats(seconds: list[float]) -> dict:
+    if not seconds:
+        return {"median": 0.0, "mean": 0.0, "p90": 0.0}
+    ms = sorted(1e3 * v for v in seconds)
+    return {"median": round(statistics.median(ms), 3), "mean": round(statistics.fmean(ms), 3), "p90": round(ms[int(0.9 * (len(ms) - 1))], 3)}
 
 
 def _free_udp_port() -> int:
@@ -132,7 +162,7 @@ def _pin(cores: int) -> str:
 def run(args: argparse.Namespace) -> int:
     from sewerdrone.link import InMemoryLink
     from sim import scenario
-    from sim.runner import SimRunner, SimSettings
+    from sim.runner import SimCameras, SimRunner, SimSettings
 
     if not (args.duration > 0 and 0 < args.window <= args.duration):
         print("sewerdrone bench sim: need --duration > 0 and 0 < --window ≤ --duration", file=sys.stderr)
@@ -150,29 +180,43 @@ def run(args: argparse.Namespace) -> int:
 
     link.subscribe_raw("sewerdrone/bench/**", on_payload)
     settings = SimSettings(mavlink_url=f"udpout:127.0.0.1:{port}", tof_rate_hz=float(args.tof_rate), seed=args.seed or 0)
-    runner = SimRunner(world, link, "bench", settings=settings)
+    cameras = SimCameras.default(world, settings)
+    tracking, tof = _CpuTimed(cameras.tracking), _CpuTimed(cameras.tof)
+    cameras = dataclasses.replace(cameras, tracking=tracking, tof=tof)
+    runner = SimRunner(world, link, "bench", settings=settings, cameras=cameras)
     print(f"bench sim: {pinning}; {args.duration:.0f} s simulated in windows of {args.window:.0f} s", file=sys.stderr)
     windows: list[float] = []
+    windows_cpu: list[float] = []
     max_z = 0.0
     try:
-        on_step = (lambda r: client.update(r.sim_time_s)) if client is not None else None
+        on_step = None
+        if client is not None:
+            due = [0.0]
+
+            def on_step(r: SimRunner) -> None:
+                # the bridge's own cadence: it reads and streams at 20 Hz
+                if r.sim_time_s >= due[0] - 1e-6:
+                    due[0] = r.sim_time_s + client.SETPOINT_PERIOD_S
+                    client.update(r.sim_time_s)
+
         elapsed = 0.0
-        wall_total0 = time.perf_counter()
+        wall_total0, cpu_total0 = time.perf_counter(), time.process_time()
         while elapsed < args.duration - 1e-9:
             w = min(args.window, args.duration - elapsed)
-            wall0 = time.perf_counter()
+            wall0, cpu0 = time.perf_counter(), time.process_time()
             runner.run(w, realtime=False, on_step=on_step)
-            wall = time.perf_counter() - wall0
+            wall, cpu = time.perf_counter() - wall0, time.process_time() - cpu0
             elapsed += w
             windows.append(w / wall if wall > 0 else math.inf)
+            windows_cpu.append(w / cpu if cpu > 0 else math.inf)
             z = runner.vehicle.true_state.position_m[2]
             max_z = max(max_z, z)
             print(
-                f"bench sim: t={elapsed:5.1f} s  rtf={windows[-1]:5.1f}×  z={z:4.2f} m  "
+                f"bench sim: t={elapsed:5.1f} s  rtf={windows[-1]:5.1f}×  cpu-rtf={windows_cpu[-1]:5.1f}×  z={z:4.2f} m  "
                 f"mode={runner.autopilot.status().mode} armed={runner.autopilot.armed}",
                 file=sys.stderr,
             )
-        wall_total = time.perf_counter() - wall_total0
+        wall_total, cpu_total = time.perf_counter() - wall_total0, time.process_time() - cpu_total0
         stats = runner.stats()
         ap = runner.autopilot.status()
     finally:
@@ -188,8 +232,13 @@ def run(args: argparse.Namespace) -> int:
         "real_time_factor": round(statistics.median(windows), 2),
         "real_time_factor_min": round(min(windows), 2),
         "real_time_factor_overall": round(stats.sim_time_s / wall_total, 2),
+        "real_time_factor_cpu": round(statistics.median(windows_cpu), 2),
         "sim_seconds": round(stats.sim_time_s, 2),
         "wall_seconds": round(wall_total, 2),
+        "cpu_seconds": round(cpu_total, 2),
+        "cpu_share_of_wall": round(cpu_total / wall_total, 3) if wall_total > 0 else 0.0,
+        "tracking_cpu_ms": _ms_stats(tracking.cpu_s),
+        "tof_cpu_ms": _ms_stats(tof.cpu_s),
         "windows": len(windows),
         "tracking_hz": round(stats.tracking_frames / stats.sim_time_s, 2),
         "tof_hz": round(stats.tof_frames / stats.sim_time_s, 2),

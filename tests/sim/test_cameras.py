@@ -286,3 +286,55 @@ def test_dropout(tof_world, tof_info):
     assert 15 < sum(da) < 45
     with pytest.raises(ValueError, match="dropout_prob"):
         TofRenderer(tof_world, tof_info, dropout_prob=2.0)
+
+
+# -- tracking camera: the shortcuts of the fast path give the exact image --------------------------
+
+
+@pytest.mark.parametrize(
+    "position, yaw, roll",
+    [((0.0, 0.0, 2.0), 0.0, 0.0), ((2.5, 0.3, 1.0), 0.1, 0.0), ((3.6, -0.2, 0.6), 0.0, 0.3), ((1.0, 2.0, 2.5), -0.8, -0.4), ((4.0, 0.0, 0.4), 0.0, 0.0)],
+)
+def test_hole_boxes_hold_every_pixel_of_the_opening(world, tracking, position, yaw, roll):
+    """Examining only the projected box of each opening renders what examining every pixel does."""
+    info, renderer = tracking
+    T = _pose(info, position, yaw, roll)
+    boxed = renderer.render(T)
+    full = TrackingRenderer(world, info, noise=False)
+    full._hole_box = lambda i, R, t, r0, r1: (r0, r1, 0, full.width)  # the whole ground band
+    everything = full.render(T)
+    assert np.count_nonzero(boxed != everything) == 0
+    # and the check can fail: a box that misses part of the opening changes the image
+    cx, cy = world.shafts[0].center_xy_m
+    if math.dist(position[:2], (cx, cy)) < 1.5:
+        cut = TrackingRenderer(world, info, noise=False)
+        real = cut._hole_box
+        cut._hole_box = lambda i, R, t, r0, r1: (lambda b: None if b is None else (b[0], (b[0] + b[1]) // 2, b[2], b[3]))(real(i, R, t, r0, r1))
+        assert np.count_nonzero(cut.render(T) != everything) > 100
+
+
+@pytest.mark.parametrize("pitch_up_rad, roll_rad", [(0.0, 0.0), (0.9, 0.0), (0.6, 1.0), (0.3, -1.4)])
+def test_sky_exactly_where_rays_point_above_the_horizon(tracking, pitch_up_rad, roll_rad):
+    """Rows without ground are skipped: pixels whose ray rises are sky, the others see the street."""
+    info, renderer = tracking
+    q = matrix_to_quat_wxyz(rot_x(roll_rad) @ np.array([[math.cos(pitch_up_rad), 0, -math.sin(pitch_up_rad)], [0, 1, 0], [math.sin(pitch_up_rad), 0, math.cos(pitch_up_rad)]]))
+    T = T_map_base((0.0, 0.0, 2.0), q) @ info.T_base_optical_matrix()
+    img = renderer.render(T)
+    u, v = np.meshgrid(np.arange(640.0), np.arange(480.0))
+    from onboard.geometry import pixel_rays
+
+    rays = pixel_rays(np.column_stack((u.ravel(), v.ravel())), info.K_matrix(), info.D_array())
+    z_map = (rays @ T[:3, :3].T)[:, 2].reshape(480, 640)
+    up, down = z_map > 1e-3, z_map < -0.05
+    assert up.any() and down.any()
+    assert np.all(img[up] == SKY_GRAY)
+    assert np.mean(img[down] != SKY_GRAY) > 0.99
+
+
+def test_looking_straight_up_is_all_sky(tracking):
+    _, renderer = tracking
+    T = np.eye(4)
+    T[2, 3] = 2.0  # optical z = map z: every ray rises
+    assert np.all(renderer.render(T) == SKY_GRAY)
+    T[:3, :3] = rot_x(math.pi)  # straight down: no sky at all
+    assert np.mean(renderer.render(T) == SKY_GRAY) < 0.01
