@@ -5,7 +5,8 @@
     IDLE → ARMING → TAKEOFF → SEARCH → AWAIT_TARGET → APPROACH → ALIGN → DESCEND → AT_BOTTOM
          → ASCEND → RETURN → LAND → LANDED
     HOLD   from any airborne state (hover where it is; ``resume`` goes back)
-    ABORT  from any airborne state: climb out of the shaft along the flown path, then RETURN and LAND
+    ABORT  from any airborne state: climb out of the shaft along the flown path (laterally on the
+           shaft's centre as the ToF camera sees it, when it does), then RETURN and LAND
     FAILSAFE  the autopilot's heartbeat is lost (hover setpoints keep streaming; HOLD when it is back)
 
 Every transition is published as :class:`~sewerdrone.messages.MissionState` on ``Keys.MISSION_STATE``
@@ -14,8 +15,8 @@ reason. Operator commands arrive on the ``Keys.COMMAND`` queryable and are answe
 :class:`~sewerdrone.messages.CommandAck`; target selections on ``Keys.TARGET`` with a
 :class:`~sewerdrone.messages.TargetReply`.
 
-:meth:`Mission.tick` does one step; the onboard process calls it at 20 Hz with the wall clock, tests
-call it with their own clock. Queryable handlers (on the link's threads) only validate and record a
+:meth:`Mission.tick` does one step; the onboard process calls it at 20 Hz with ``time.monotonic()``,
+tests call it with their own clock. Queryable handlers (on the link's threads) only validate and record a
 transition under the lock; everything that blocks (arming, mode changes, landing) runs on one worker
 thread, never on the link's threads and never in :meth:`tick`.
 
