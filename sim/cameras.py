@@ -5,11 +5,13 @@ Tracking camera (OV7251 stand-in): 640×480 mono8, equidistant fisheye from
 at the front and tilted 45° down. :class:`TrackingRenderer` samples the street's orthographic
 texture (:mod:`sim.textures`) through the ground-plane homography: every fisheye pixel has a
 fixed pinhole-normalised ray ``(x, y, 1)`` (computed once from the calibration); per frame the
-3×3 homography ``H = A_texture · M_ground(t) · R`` maps it to texture coordinates
-(``cv2.perspectiveTransform``) and ``cv2.remap`` samples the texture. Pixels whose ray points
-at or above the horizon get the sky's grey. Pixels that look into an open shaft are ray-cast
-against its wall, ladder and water (:meth:`sim.world.World.cast_rays`) and shaded darker with
-depth. Then optional motion blur, exposure and sensor noise.
+3×3 homography ``H = A_texture · M_ground(t) · R`` maps it to texture coordinates (three
+``cv2.addWeighted`` and two ``cv2.divide`` passes over planar float32 arrays, only over the rows
+that see ground) and ``cv2.remap`` samples the texture bilinearly. Pixels whose ray points at or
+above the horizon get the sky's grey. Pixels that look into an open shaft (found inside the box
+around the projection of each opening) are ray-cast against its wall, ladder and water
+(:func:`sim.world._cast_shaft_xyz`) and shaded darker with depth. Then optional motion blur,
+exposure and sensor noise (crops of a seeded bank of noise frames).
 
 ToF camera (PMD stand-in): 224×172 pinhole pointing straight down; :class:`TofRenderer`
 ray-casts every pixel (precomputed unit rays × the frame's rotation) and returns depth as
