@@ -522,7 +522,8 @@ def encode(msg: Any) -> bytes:
 
     body = json.dumps(to_json(msg), separators=(",", ":")).encode()
     tname = name.encode()
-    return _PREFIX.pack(MAGIC, SCHEMA_VERSION, len(tname), len(body)) + tname + body + b"".join(blobs)
+    # one join: an image's pixels are copied once into the payload, not once per concatenation
+    return b"".join((_PREFIX.pack(MAGIC, SCHEMA_VERSION, len(tname), len(body)), tname, body, *blobs))
 
 
 def peek_type(payload: bytes) -> str:
