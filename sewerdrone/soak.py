@@ -314,20 +314,18 @@ class _Soak:
         self.missions_failed = 0
         self.mission_reasons: list[str] = []
         self.exits: list[str] = []
+        self.sample_s = 5.0
+        self._last_sample = -1e9
 
     def say(self, text: str) -> None:
         t = time.monotonic() - (self.t_steady if self.t_steady is not None else self.t0)
         phase = "soak" if self.t_steady is not None else "setup"
         print(f"[soak {phase} {t:7.1f} s] {text}", file=self.err, flush=True)
 
-    def now_s(self) -> float:
-        """Seconds since the steady start (negative during setup)."""
-        ref = self.t_steady if self.t_steady is not None else time.monotonic()
-        return time.monotonic() - ref
-
     def sample(self, procs: list[tuple[str, Any]]) -> dict[str, Any]:
+        self._last_sample = time.monotonic()
         ppids = _ppid_map()
-        row: dict[str, Any] = {"t_s": self.now_s()}
+        row: dict[str, Any] = {"mono": self._last_sample}
         for name, p in procs:
             row[name] = tree_rss_kb(descendants(p.pid, ppids)) if p.poll() is None else None
         chromium = browser_pids(os.getpid(), ppids)
@@ -336,6 +334,11 @@ class _Soak:
         row["browser_pss"] = tree_pss_kb(chromium)
         self.samples.append(row)
         return row
+
+    def maybe_sample(self, procs: list[tuple[str, Any]]) -> None:
+        """A sample if the last one is at least ``sample_s`` old (during setup: shows the start-up climb)."""
+        if time.monotonic() - self._last_sample >= self.sample_s:
+            self.sample(procs)
 
     def note_state(self, s: str | None) -> None:
         if s and (not self.states or self.states[-1] != s):
@@ -397,6 +400,7 @@ def run(args: argparse.Namespace) -> int:
 
     err = sys.stderr
     soak = _Soak(args, err)
+    soak.sample_s = sample_s
     token = secrets.token_urlsafe(24)
     port = _free_tcp_port()
     base = f"http://127.0.0.1:{port}"
@@ -417,6 +421,7 @@ def run(args: argparse.Namespace) -> int:
         api = _Api(base, token, drone)
 
         def ready() -> bool:
+            soak.maybe_sample(procs)
             soak.note_state(s := api.mission_state())
             return s in ("IDLE", "LANDED") or any(p.poll() is not None for _, p in procs)
 
@@ -480,6 +485,7 @@ def _take_off(soak: _Soak, api: _Api, procs, timeout_s: float) -> bool:
         return False
 
     def airborne() -> bool:
+        soak.maybe_sample(procs)
         soak.note_state(s := api.mission_state())
         return s in HOVER_STATES or any(p.poll() is not None for _, p in procs)
 
@@ -556,6 +562,8 @@ def _loop(args, soak: _Soak, procs, api: _Api, page, run_s: float, sample_s: flo
 
 
 def _report(args, soak: _Soak, run_s: float, warmup_s: float, out: Path) -> int:
+    for r in soak.samples:   # setup samples come out negative
+        r["t_s"] = r["mono"] - soak.t_steady
     times = [r["t_s"] for r in soak.samples]
     per: dict[str, Any] = {}
     totals: list[float | None] = []
@@ -581,7 +589,7 @@ def _report(args, soak: _Soak, run_s: float, warmup_s: float, out: Path) -> int:
             w.writerow([f"{r['t_s']:.2f}"] + ["" if r.get(n) is None else r[n] for n in cols])
     plot_path = out / "soak_rss.png"
     try:
-        _plot(soak.samples, warmup_s, plot_path)
+        _plot(soak.samples, per, warmup_s, plot_path)
     except Exception as exc:  # no plot is no reason to lose the figures
         log.warning("could not write the plot: %s", exc)
         plot_path = None
@@ -597,6 +605,8 @@ def _report(args, soak: _Soak, run_s: float, warmup_s: float, out: Path) -> int:
         "rss_growth_pct": growth,
         "rss_start_mb": total["start_mb"],
         "rss_end_mb": total["end_mb"],
+        "rss_growth_pct_worst_process": max((v["growth_pct"] for v in per.values() if v["growth_pct"] is not None),
+                                            default=None),
         "per_process": per,
         "browser_pss": browser_pss,
         "commands_sent": c.sent,
@@ -642,7 +652,8 @@ def _pct(v: float | None) -> str:
     return "n/a" if v is None else f"{v:+.1f} %"
 
 
-def _plot(samples: list[dict[str, Any]], warmup_s: float, path: Path) -> None:
+def _plot(samples: list[dict[str, Any]], per: Mapping[str, Mapping[str, Any]], warmup_s: float, path: Path) -> None:
+    """RSS over time: MiB per process and the total (top); each process relative to its steady start (bottom)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -650,20 +661,27 @@ def _plot(samples: list[dict[str, Any]], warmup_s: float, path: Path) -> None:
 
     nan = float("nan")
     t_min = [r["t_s"] / 60.0 for r in samples]
-    fig, ax = plt.subplots(figsize=(10, 5))
+    fig, (ax, ax_pct) = plt.subplots(2, 1, figsize=(10, 8), sharex=True)
     try:
         for name in PROCESS_NAMES:
-            ax.plot(t_min, [nan if r.get(name) is None else r[name] / 1024 for r in samples], label=name)
+            mib = [nan if r.get(name) is None else r[name] / 1024 for r in samples]
+            line, = ax.plot(t_min, mib, label=name)
+            start = per.get(name, {}).get("start_mb") or 0.0
+            if start > 0:
+                ax_pct.plot(t_min, [100.0 * (v - start) / start for v in mib], label=name, color=line.get_color())
         totals = [sum(r[n] for n in PROCESS_NAMES) / 1024 if all(r.get(n) for n in PROCESS_NAMES) else nan
                   for r in samples]
         ax.plot(t_min, totals, label="total", color="black", linewidth=1.5)
-        ax.axvline(0.0, color="grey", linestyle=":", label="steady start")
-        ax.axvline(warmup_s / 60.0, color="grey", linestyle="--", label="end of warm-up")
-        ax.set_xlabel("time since steady start [min]")
+        ax_pct.axhline(10.0, color="red", linewidth=0.8, label="+10 %")
+        for a in (ax, ax_pct):
+            a.axvline(0.0, color="grey", linestyle=":", label="steady start")
+            a.axvline(warmup_s / 60.0, color="grey", linestyle="--", label="end of warm-up")
+            a.grid(True, alpha=0.3)
+            a.legend(loc="upper left", fontsize="small")
         ax.set_ylabel("RSS [MiB]")
-        ax.set_title("sewerdrone soak: resident memory per process")
-        ax.grid(True, alpha=0.3)
-        ax.legend(loc="upper left", fontsize="small")
+        ax.set_title("sewerdrone soak: resident memory per process (browser: its process tree summed)")
+        ax_pct.set_ylabel("RSS vs. steady start [%]")
+        ax_pct.set_xlabel("time since steady start [min]")
         fig.tight_layout()
         fig.savefig(path, dpi=100)
     finally:
