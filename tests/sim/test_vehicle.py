@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import math
 
 import numpy as np
@@ -133,7 +135,9 @@ def test_deterministic_for_a_seed_and_different_across_seeds():
 
 def test_shaft_disturbance_moves_the_vehicle_more():
     def spread(in_shaft: bool) -> float:
-        q = Quadrotor(seed=2, position_m=(0, 0, 2.0))
+        # the mechanism, at a shaft gust level well above the open air's
+        params = dataclasses.replace(VehicleParams(), wind_sigma_open_m_s2=0.05, wind_sigma_shaft_m_s2=0.6)
+        q = Quadrotor(params, seed=2, position_m=(0, 0, 2.0))
         q.set_armed(True)
         q.set_setpoint(position_m=(0, 0, 2.0))
         fly(q, 2.0)
