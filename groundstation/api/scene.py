@@ -39,7 +39,7 @@ async def viser_relay(ws: WebSocket) -> None:
 
     try:
         upstream = await connect(f"ws://127.0.0.1:{ctx.scene.port}", subprotocols=[proto], max_size=None,
-                                 compression=None, open_timeout=5.0, close_timeout=1.0)
+                                 compression=None, open_timeout=15.0, close_timeout=1.0)  # generous: a loaded machine
     except (OSError, websockets.exceptions.WebSocketException, asyncio.TimeoutError) as exc:
         log.warning("3D relay could not reach viser: %s", exc)
         await ws.close(code=1011, reason="the 3D server is not reachable")
