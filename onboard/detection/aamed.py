@@ -14,7 +14,7 @@ Stages (the paper's section in brackets):
    (x right, y down); arc ``j`` may follow arc ``i`` when ``j``'s start is within ``gap_px`` of ``i``'s
    end (scipy ``cKDTree`` over arc ends), the pair meets the region constraint (each arc lies on the
    inner side of the other's chord and end tangents) and the curvature constraint (the turn across the
-   junction is convex and bounded). The matrix is kept as successor/predecessor lists.
+   junction is convex and bounded). The matrix is kept as successor lists (nearest first).
 3. Candidates [III-C]: posterior arc search along the adjacency from every arc of at least three DP
    segments (which also yields every anterior combination: the anterior search from an arc is the
    posterior search from the combination's first arc), with bidirectional verification of every new
@@ -256,35 +256,37 @@ class _Detector:
         contours, _ = cv2.findContours(self.edges, cv2.RETR_LIST, cv2.CHAIN_APPROX_NONE)
         if not contours:
             return False
-        # Short contours only give short runs, which the run-length filter below drops.
         lens = np.fromiter(map(len, contours), dtype=np.intp, count=len(contours))
         pts = np.concatenate(contours).reshape(-1, 2)
-        cid = np.repeat(np.arange(len(contours)), lens)
+        n_pts = len(pts)
+        # Contour boundaries (a walk restarts at each).
+        cstart = np.zeros(n_pts, dtype=bool)
+        cstart[np.cumsum(lens[:-1])] = True
+        cstart[0] = True
         # findContours walks an open chain out and back: keep each pixel at its first visit only, and
         # cut the walk wherever it revisits pixels, so every run is a non-branching chain.
-        lin = pts[:, 1].astype(np.int64) * self.w + pts[:, 0]
-        order = np.arange(len(lin), dtype=np.int32)
+        lin = pts[:, 1] * self.w + pts[:, 0]  # int32 (images are far below 2³¹ pixels)
+        order = np.arange(n_pts, dtype=np.int32)
         first_img = _scratch_index_image(self.h * self.w)
         # Assigning in reverse order leaves each pixel's first visit (numpy writes repeated indices in
         # order, the last one staying).
         first_img[lin[::-1]] = order[::-1]
         keep = first_img[lin] == order
-        start = keep.copy()
-        start[1:] &= ~keep[:-1] | (cid[1:] != cid[:-1])
-        run = np.cumsum(start) - 1
-        run_kept = run[keep]
-        pts_k = pts[keep]
-        n_run = int(run_kept[-1]) + 1 if len(run_kept) else 0
-        run_len = np.bincount(run_kept, minlength=n_run)
-        good_run = run_len >= self.p.min_chain_px
-        sel = good_run[run_kept]
-        if not sel.any():
+        kept = np.flatnonzero(keep)
+        if len(kept) == 0:
             return False
-        self.P = pts_k[sel].astype(np.int32)
-        run_sel = run_kept[sel]
-        bounds = np.flatnonzero(np.r_[True, run_sel[1:] != run_sel[:-1]])
-        self.chain_lo = bounds
-        self.chain_hi = np.r_[bounds[1:], len(run_sel)]  # exclusive
+        # A kept point starts a run when the walk skipped points before it or a new contour begins.
+        run_start = np.ones(len(kept), dtype=bool)
+        run_start[1:] = (np.diff(kept) != 1) | cstart[kept[1:]]
+        b = np.flatnonzero(run_start)
+        run_len = np.diff(np.r_[b, len(kept)])
+        good_run = run_len >= self.p.min_chain_px
+        if not good_run.any():
+            return False
+        self.P = pts[kept[np.repeat(good_run, run_len)]]
+        good_len = run_len[good_run]
+        self.chain_hi = np.cumsum(good_len)  # exclusive
+        self.chain_lo = self.chain_hi - good_len
         return True
 
     def _polygons(self) -> None:
@@ -395,52 +397,77 @@ class _Detector:
         i, j, gap = i[ok], j[ok], gap[ok]
         order = np.lexsort((gap, i))
         i, j = i[order], j[order]
+        self.n_adjacent = len(i)
+        # Successor lists, nearest first; only the first ``max_successors`` of each are ever followed.
+        first = np.flatnonzero(np.r_[True, i[1:] != i[:-1]]) if len(i) else np.zeros(0, np.intp)
+        cnt = np.diff(np.r_[first, len(i)])
+        rank = np.arange(len(i)) - np.repeat(first, cnt)
+        near = rank < p.max_successors
+        i, j = i[near], j[near]
         succ: list[list[int]] = [[] for _ in range(n)]
-        pred: list[list[int]] = [[] for _ in range(n)]
         for a, b in zip(i.tolist(), j.tolist()):
             succ[a].append(b)
-            pred[b].append(a)
-        self.succ, self.pred = succ, pred
-        self.n_adjacent = len(i)
+        self.succ = succ
+
+    def _columns(self) -> tuple[np.ndarray, ...]:
+        """Arc ends and end directions as contiguous 1-D arrays (Sx, Sy, Ex, Ey, dsx, dsy, dex, dey):
+        gathering from them is cheaper than from the (n, 2) arrays."""
+        cols = getattr(self, "_cols", None)
+        if cols is None:
+            cols = tuple(np.ascontiguousarray(v[:, k]) for v in (self.S, self.E, self.ds, self.de) for k in (0, 1))
+            self._cols = cols
+        return cols
 
     def _pair_ok(self, i: np.ndarray, j: np.ndarray, gap: np.ndarray) -> np.ndarray:
-        """Region and curvature constraints for ``j`` following ``i`` (vectorised over pairs)."""
+        """Region and curvature constraints for ``j`` following ``i`` (vectorised over pairs). The
+        tests run cheapest first, each on the pairs the previous ones left."""
         p = self.p
-        S, E, ds, de = self.S, self.E, self.ds, self.de
+        Sx, Sy, Ex, Ey, dsx, dsy, dex, dey = self._columns()
         sin_tol = math.sin(p.tangent_tol_rad)
-        # Curvature: the junction turns the arcs' way (convex) and by a bounded angle.
-        c = de[i, 0] * ds[j, 1] - de[i, 1] * ds[j, 0]
-        d = (de[i] * ds[j]).sum(axis=1)
-        psi = np.arctan2(c, d)
+        out = np.zeros(len(i), dtype=bool)
+        # Curvature: the junction turns the arcs' way (convex) and by a bounded angle, and the two arcs
+        # with the junction turn at most once around.
+        dxi, dyi = dex[i], dey[i]
+        psi = np.arctan2(dxi * dsy[j] - dyi * dsx[j], dxi * dsx[j] + dyi * dsy[j])
         ok = (psi >= -p.tangent_tol_rad) & (psi <= p.max_join_turn_rad)
-        g = S[j] - E[i]
-        gn = np.maximum(np.hypot(g[:, 0], g[:, 1]), 1e-9)
-        cg = (de[i, 0] * g[:, 1] - de[i, 1] * g[:, 0]) / gn
-        ok &= (gap < 3.0) | (cg >= -sin_tol)
         ok &= self.turn[i] + self.turn[j] + np.maximum(psi, 0) <= 2 * math.pi + p.tangent_tol_rad
-        # Region constraint, both ways, on the pairs left (the costlier test).
         k = np.flatnonzero(ok)
-        ok[k] = self._region_ok(i[k], j[k]) & self._region_ok(j[k], i[k])
-        return ok
+        i, j, gap = i[k], j[k], gap[k]
+        # The gap leaves arc i on its inner side.
+        gx, gy = Sx[j] - Ex[i], Sy[j] - Ey[i]
+        gn = np.maximum(np.hypot(gx, gy), 1e-9)
+        m = (gap < 3.0) | ((dex[i] * gy - dey[i] * gx) / gn >= -sin_tol)
+        k, i, j = k[m], i[m], j[m]
+        # Region constraint, both ways (the costlier test).
+        m = self._region_ok(i, j)
+        k, i, j = k[m], i[m], j[m]
+        m = self._region_ok(j, i)
+        out[k[m]] = True
+        return out
 
     def _region_ok(self, i: np.ndarray, j: np.ndarray) -> np.ndarray:
-        """Arc ``j``'s ends lie on the inner side of arc ``i``'s chord and of its two end tangents."""
-        p = self.p
-        S, E, ds, de = self.S, self.E, self.ds, self.de
-        tol_px = _CHORD_TOL_PX
-        sin_tol = math.sin(p.tangent_tol_rad)
-        ch = E[i] - S[i]
-        chn = np.maximum(np.hypot(ch[:, 0], ch[:, 1]), 1e-9)
-        ok = np.ones(len(i), dtype=bool)
-        for X in (S[j], E[j]):
-            r = X - S[i]
-            ok &= (ch[:, 0] * r[:, 1] - ch[:, 1] * r[:, 0]) / chn >= -tol_px
-            for T, Q in ((de[i], E[i]), (ds[i], S[i])):
-                r = X - Q
-                rn = np.hypot(r[:, 0], r[:, 1])
-                cr = T[:, 0] * r[:, 1] - T[:, 1] * r[:, 0]
-                ok &= (rn < 3.0) | (cr >= -sin_tol * rn)
-        return ok
+        """Arc ``j``'s ends lie on the inner side of arc ``i``'s chord and of its two end tangents.
+        Each of the six tests runs on the pairs the previous ones left."""
+        Sx, Sy, Ex, Ey, dsx, dsy, dex, dey = self._columns()
+        sin_tol = math.sin(self.p.tangent_tol_rad)
+        out = np.zeros(len(i), dtype=bool)
+        k = np.arange(len(i))
+        # Chord side, for both ends of j.
+        chx, chy = Ex[i] - Sx[i], Ey[i] - Sy[i]
+        chn = np.maximum(np.hypot(chx, chy), 1e-9)
+        for Xs, Ys in ((Sx, Sy), (Ex, Ey)):
+            X, Y = Xs[j], Ys[j]
+            m = (chx * (Y - Sy[i]) - chy * (X - Sx[i])) / chn >= -_CHORD_TOL_PX
+            k, i, j, chx, chy, chn = k[m], i[m], j[m], chx[m], chy[m], chn[m]
+        # End tangents of i (at its end, then at its start), for both ends of j.
+        for Xs, Ys in ((Sx, Sy), (Ex, Ey)):
+            for Tx, Ty, Qx, Qy in ((dex, dey, Ex, Ey), (dsx, dsy, Sx, Sy)):
+                rx, ry = Xs[j] - Qx[i], Ys[j] - Qy[i]
+                rn = np.hypot(rx, ry)
+                m = (rn < 3.0) | (Tx[i] * ry - Ty[i] * rx >= -sin_tol * rn)
+                k, i, j = k[m], i[m], j[m]
+        out[k] = True
+        return out
 
     def _region_scalar(self):
         """``region(i, j)``: :meth:`_region_ok` for one pair, in pure Python (numpy's per-call cost
@@ -491,7 +518,7 @@ class _Detector:
         max_turn = 2 * math.pi + p.tangent_tol_rad
         min_turn = p.min_single_turn_rad  # too flat a combination cannot pin down an ellipse
         max_arcs = p.max_arcs
-        succ = [lst[: p.max_successors] for lst in self.succ]
+        succ = self.succ  # already cut to the nearest max_successors
         # As the paper's code: arcs of fewer than three DP segments do not start a search (nor stand
         # alone), they only join one; most texture arcs are that short.
         root_ok = ((self.arc_vhi - self.arc_vlo) >= p.min_root_segments).tolist()
@@ -537,40 +564,50 @@ class _Detector:
     # -- 4. fitting with the cumulative matrices ----------------------------------------------
 
     def _prefix_moments(self) -> None:
+        """Cumulative moments of the edge pixels, at the arc ends only: ``self.cum[:, k]`` holds the
+        15 moments of the pixels before ``self.cum_at[k]`` (the sorted starts and ends + 1 of all arcs)."""
         s = max(self.w, self.h) / 2.0
         self.norm = (self.w / 2.0, self.h / 2.0, s)
+        n = len(self.P)
         x = (self.P[:, 0] - self.norm[0]) / s
         y = (self.P[:, 1] - self.norm[1]) / s
-        n = len(x)
         xp = [None, x, x * x, None, None]
         xp[3] = xp[2] * x
         xp[4] = xp[2] * xp[2]
         yp = [None, y, y * y, None, None]
         yp[3] = yp[2] * y
         yp[4] = yp[2] * yp[2]
-        # Column-major scratch (15, N + 1): each moment's prefix sum is one contiguous cumsum.
-        buf = getattr(_SCRATCH, "cum", None)
-        if buf is None or buf.shape[1] < n + 1:
-            buf = np.empty((len(_MONO), max(n + 1, 4096)))
-            _SCRATCH.cum = buf
-        m = buf[:, : n + 1]
-        m[:, 0] = 0.0
+        buf = getattr(_SCRATCH, "mono", None)
+        if buf is None or buf.shape[1] < n:
+            buf = np.empty((len(_MONO), max(n, 4096)))
+            _SCRATCH.mono = buf
+        m = buf[:, :n]
         for k, (pp, qq) in enumerate(_MONO):
             if pp == 0 and qq == 0:
-                m[k, 1:] = np.arange(1, n + 1)
+                m[k] = 1.0
             elif qq == 0:
-                np.cumsum(xp[pp], out=m[k, 1:])
+                m[k] = xp[pp]
             elif pp == 0:
-                np.cumsum(yp[qq], out=m[k, 1:])
+                m[k] = yp[qq]
             else:
-                np.cumsum(xp[pp] * yp[qq], out=m[k, 1:])
-        self.cum = m
+                np.multiply(xp[pp], yp[qq], out=m[k])
+        # Block sums between consecutive arc ends (one pass of summing), then their running sum: the
+        # prefix sums only where arcs start or end.
+        at = np.unique(np.r_[0, self.arc_lo, self.arc_hi + 1])
+        inner = at[at < n]
+        blocks = np.add.reduceat(m, inner, axis=1)
+        cum = np.zeros((len(_MONO), len(at)))
+        np.cumsum(blocks[:, : len(at) - 1], axis=1, out=cum[:, 1:])
+        self.cum = cum
+        self.cum_at = at
 
     def _fit(self, groups: list[tuple[int, ...]]) -> dict[str, np.ndarray]:
         lens = np.fromiter((len(g) for g in groups), dtype=np.intp, count=len(groups))
         flat = np.fromiter((a for g in groups for a in g), dtype=np.intp, count=int(lens.sum()))
         lo, hi = self.arc_lo[flat], self.arc_hi[flat]
-        mom_arc = (self.cum[:, hi + 1] - self.cum[:, lo]).T  # prefix-sum difference: the arc's moments
+        ka = np.searchsorted(self.cum_at, lo)
+        kb = np.searchsorted(self.cum_at, hi + 1)
+        mom_arc = (self.cum[:, kb] - self.cum[:, ka]).T  # prefix-sum difference: the arc's moments
         starts = np.r_[0, np.cumsum(lens)[:-1]]
         mom = np.add.reduceat(mom_arc, starts, axis=0)
         conic, ok = _direct_fit(mom[:, _S_INDEX])  # (K, 6, 6) scatter matrices
