@@ -127,7 +127,21 @@ class MissionSettings:
     tof_stale_s: float = 1.0
     tof_stale_abort_s: float = 3.0
     gs_loss_abort_s: float = 30.0
-    battery_reserve_pct: float = 20.0
+    battery_reserve_pct: float = 10.0
+    battery_hover_life_s: float = 1200.0
+    battery_margin: float = 1.5
+    battery_margin_s: float = 30.0
+    land_speed_m_s: float = 0.5
+    max_altitude_m: float = 6.0
+    max_depth_m: float = 12.0
+    drift_bound_m: float = 0.5
+    drift_rate_bound_m_s: float = 0.08
+    tracking_stale_s: float = 2.0
+    tracking_loss_abort_s: float = 10.0
+    shaft_lead_gain: float = 2.0
+    shaft_max_lead_m: float = 0.1
+    shaft_lateral_tolerance_m: float = 0.05
+    shaft_lateral_stop_m: float = 0.12
     state_rate_hz: float = 2.0
     health_rate_hz: float = 1.0
 
@@ -159,6 +173,20 @@ class MissionSettings:
             ("tof_stale_abort_s", 0.0, 600.0),
             ("gs_loss_abort_s", 0.0, 3600.0),
             ("battery_reserve_pct", 0.0, 100.0),
+            ("battery_hover_life_s", 10.0, 36000.0),
+            ("battery_margin", 1.0, 10.0),
+            ("battery_margin_s", 0.0, 3600.0),
+            ("land_speed_m_s", 0.05, 5.0),
+            ("max_altitude_m", 0.5, 500.0),
+            ("max_depth_m", 0.5, 100.0),
+            ("drift_bound_m", 0.05, 10.0),
+            ("drift_rate_bound_m_s", 0.005, 5.0),
+            ("tracking_stale_s", 0.1, 60.0),
+            ("tracking_loss_abort_s", 0.0, 600.0),
+            ("shaft_lead_gain", 0.0, 10.0),
+            ("shaft_max_lead_m", 0.0, 0.5),
+            ("shaft_lateral_tolerance_m", 0.005, 1.0),
+            ("shaft_lateral_stop_m", 0.01, 2.0),
             ("state_rate_hz", 0.1, 50.0),
             ("health_rate_hz", 0.1, 50.0),
         ):
@@ -166,6 +194,10 @@ class MissionSettings:
         for name in ("auto_descend", "auto_ascend"):
             if not isinstance(getattr(self, name), bool):
                 raise SettingsError(f"mission.{name}", f"must be true or false, got {getattr(self, name)!r}")
+        if self.shaft_lateral_stop_m <= self.shaft_lateral_tolerance_m:
+            raise SettingsError("mission.shaft_lateral_stop_m", f"must be larger than shaft_lateral_tolerance_m ({self.shaft_lateral_tolerance_m}), got {self.shaft_lateral_stop_m}")
+        if self.max_altitude_m <= self.takeoff_altitude_m:
+            raise SettingsError("mission.max_altitude_m", f"must be above takeoff_altitude_m ({self.takeoff_altitude_m}), got {self.max_altitude_m}")
         if self.street_z_m is not None:
             check_range("mission.street_z_m", self.street_z_m, -100.0, 100.0)
         g = self.fixed_goal_xy
@@ -273,12 +305,25 @@ class Mission:
         self._gs_alive = False
         self._gs_lost_since: float | None = None
         self._plan_stamp: int | None = None
+        self._plan_stamp_any: int | None = None
         self._shaft_stamp: int | None = None
         self._shaft_seen_s = -math.inf
         self._shaft_filtered: np.ndarray | None = None
         self._plan_seen_s: float | None = None
         self._stale_since: float | None = None
         self._last_state: VehicleState | None = None
+        self._ladder_bearing: float | None = None  # latched once seen in this shaft (the ladder stays put)
+        self._path_axis: list[np.ndarray | None] = []  # the filtered shaft axis when each path point was recorded
+        self._climb_xy: np.ndarray | None = None  # the last lateral target of the climb inside the shaft
+        self._tracking_seen = False
+        self._tracking_ok_s = -math.inf  # tick time of the last usable tracking frame
+        self._tracking_bad = ""  # why the last tracking frame was unusable
+        self._det_seen_s: float | None = None  # tick time of the last Detections
+        self._sensor_hold = ""  # HOLD entered by a sensor failsafe ("tracking", "depth"): resumes on its own
+        self._sensor_hold_since = 0.0
+        self._battery_hist: list[tuple[float, float]] = []
+        self._fence_tripped = False
+        self._drift_hist: list[tuple[float, np.ndarray]] = []
         # publishing
         self._last_state_pub = -math.inf
         self._last_health_pub = -math.inf
@@ -297,6 +342,7 @@ class Mission:
         self._handles.append(self.link.declare_queryable(key(d, Keys.COMMAND), self._on_command))
         self._handles.append(self.link.declare_queryable(key(d, Keys.TARGET), self._on_target))
         self._handles.append(self.link.subscribe(key(d, Keys.DETECTIONS), self._on_detections))
+        self._handles.append(self.link.subscribe(key(d, Keys.TRACKING_IMAGE), self._on_tracking_image))
         self._handles.append(self.link.watch_liveliness(key(d, Keys.ALIVE + "/groundstation"), self._on_gs_liveliness))
         self._token = self.link.declare_token(key(d, Keys.ALIVE + "/onboard"))
         self._publish_state_now()
@@ -323,6 +369,30 @@ class Mission:
     def _on_detections(self, _key: str, msg: Any) -> None:
         if isinstance(msg, messages.Detections):
             self._detections = msg
+            self._det_seen_s = self._now_s
+
+    def _on_tracking_image(self, _key: str, msg: Any) -> None:
+        """Watch the tracking camera (cheaply: a sparse subsample): a black or flat frame is no frame
+        for the detector and the visual odometry."""
+        if not isinstance(msg, messages.Image):
+            return
+        try:
+            arr = messages.image_to_array(msg)
+        except Exception as exc:  # a bad frame is an unusable frame, not a crash
+            self._tracking_bad = f"undecodable tracking frame: {exc}"
+            self._tracking_seen = True
+            return
+        sub = np.asarray(arr[::16, ::16], dtype=float)
+        self._tracking_seen = True
+        if sub.size == 0 or not np.all(np.isfinite(sub)):
+            self._tracking_bad = "tracking frame empty or not finite"
+        elif float(sub.std()) < 2.0 and float(sub.mean()) < 20.0:
+            self._tracking_bad = "tracking camera blacked out"
+        elif float(sub.std()) < 1.0:
+            self._tracking_bad = "tracking frames are flat (no texture)"
+        else:
+            self._tracking_bad = ""
+            self._tracking_ok_s = self._now_s
 
     def _on_gs_liveliness(self, _key: str, alive: bool) -> None:
         with self._lock:
@@ -497,6 +567,8 @@ class Mission:
         self._entered_s = self._now_s
         self._aligned_since = None
         self._stale_since = None
+        if new != S.HOLD:
+            self._sensor_hold = ""
         if new not in (S.HOLD, S.FAILSAFE):
             self._hold_point = None
         if not resume:
@@ -519,7 +591,12 @@ class Mission:
             self._street_z = float(pos[2]) if s.street_z_m is None else float(s.street_z_m)
             self._in_shaft = False
             self._path = []
+            self._path_axis = []
             self._descent_start_index = 0
+            self._ladder_bearing = None
+            self._fence_tripped = False
+            self._battery_hist = []
+            self._drift_hist = []
             self._fixed_goal_used = False
             self._land_in_offboard = False
             self._shaft_filtered = None
@@ -533,6 +610,9 @@ class Mission:
         elif new == S.DESCEND:
             self._descent_start_index = len(self._path)
             self._in_shaft = True
+            self._ladder_bearing = None
+            self._shaft_filtered = None
+            self._drift_hist = []
             if self.controller is not None and hasattr(self.controller, "reset"):
                 self.controller.reset()  # a new descent: forget the last one's holds and path
             if not self._use_descent_node() and self._goal is not None:
@@ -586,13 +666,39 @@ class Mission:
             if path:  # start from the flown point nearest to where the drone is now
                 nearest = int(np.argmin([float(np.linalg.norm(p - pos)) for p in path]))
                 path = path[: nearest + 1]
-            for p in reversed(path):
-                route.append(p.copy())
+            shift = self._path_drift_shifts(start_index, len(path))
+            for p, d in zip(reversed(path), reversed(shift)):
+                route.append(p + d)
                 if p[2] >= street + 0.5 * s.takeoff_altitude_m and p[2] >= pos[2]:
                     break  # out of the shaft: the rest is plain air
             top = route[-1] if route else pos
             route.append(np.array([top[0], top[1], alt]))
         return route
+
+    def _path_drift_shifts(self, start: int, n: int) -> list[np.ndarray]:
+        """For the path points ``start … start+n-1``: how far (x, y) the autopilot's estimate has drifted
+        since each was recorded, by the shaft's axis then and now (the newest axis the ToF saw). Points
+        recorded before the axis was seen take the nearest later one's shift; none at all: no shift."""
+        now_axis = self._shaft_filtered
+        axes = self._path_axis[start : start + n]
+        axes = axes + [None] * (n - len(axes))
+        out = [np.zeros(3) for _ in range(n)]
+        if now_axis is None:
+            return out
+        nxt: np.ndarray | None = None
+        for i in range(n - 1, -1, -1):  # propagate down the list from the deepest known point
+            if axes[i] is not None:
+                nxt = axes[i]
+        last: np.ndarray | None = None
+        for i in range(n):
+            a = axes[i] if axes[i] is not None else (last if last is not None else nxt)
+            if axes[i] is not None:
+                last = axes[i]
+            if a is not None:
+                d = now_axis - a
+                n_d = float(np.hypot(*d))
+                out[i][:2] = d if n_d <= 0.5 else d * (0.5 / n_d)
+        return out
 
     # -- the step -----------------------------------------------------------------------------
 
@@ -625,7 +731,11 @@ class Mission:
         if st in (S.IDLE, S.ARMING, S.LANDED):
             return
         if st in (S.HOLD, S.FAILSAFE):
-            self._hold_at(self._hold_point if self._hold_point is not None else pos)
+            hp = self._hold_point if self._hold_point is not None else pos
+            if self._inside_shaft(pos):
+                self._hold_in_shaft(hp, pos, now)
+            else:
+                self._hold_at(hp)
             return
         if st == S.TAKEOFF:
             if self._follow_route(pos):
@@ -657,20 +767,17 @@ class Mission:
             self._descend(vs, now)
             return
         if st == S.AT_BOTTOM:
-            hold = (self._bottom_point if self._bottom_point is not None else pos).copy()
-            axis = self._shaft_axis_xy(pos, now)
-            if axis is not None:  # hover on the shaft's axis as the ToF sees it, not on the drifting estimate
-                hold[:2] = axis
-            self._hold_at(hold)
+            # hover on the shaft's free centre as the ToF sees it, not on the drifting estimate
+            self._hold_in_shaft(self._bottom_point if self._bottom_point is not None else pos, pos, now)
             if s.auto_ascend and now - self._entered_s >= s.bottom_dwell_s:
                 self._start_ascend(f"{s.bottom_dwell_s:.0f} s at the bottom")
             return
         if st == S.ASCEND:
-            if self._follow_route(pos, axis_xy=self._shaft_axis_xy(pos, now)):
+            if self._climb_step(pos, now):
                 self._transition(S.RETURN, "out of the shaft")
             return
         if st == S.ABORT:
-            if self._follow_route(pos, axis_xy=self._shaft_axis_xy(pos, now)):
+            if self._climb_step(pos, now):
                 self._transition(S.RETURN, "out of the shaft after abort" if self._descent_start_index else "abort: returning")
             return
         if st == S.RETURN:
@@ -715,16 +822,19 @@ class Mission:
             return
         plan = self.descent.latest_plan()
         shaft = self.descent.latest_shaft() if hasattr(self.descent, "latest_shaft") else None
-        stamp = plan.header.stamp_ns if plan is not None else None
-        if stamp is not None and stamp != self._plan_stamp:
-            self._plan_stamp, self._plan_seen_s = stamp, now
+        self._plan_fresh(now)
         if self._plan_seen_s is None:
             self._plan_seen_s = self._entered_s  # no plan yet: the clock starts at DESCEND
         age = now - self._plan_seen_s
         if age > s.tof_stale_s:
-            self._enter_hold(f"descent plan stale ({age:.1f} s without a new depth frame)")
+            if plan is not None and not plan.ok:
+                why = f"no usable descent plan for {age:.1f} s: {plan.reason or 'no reason given'}"
+            else:
+                why = f"descent plan stale ({age:.1f} s without a new depth frame)"
+            self._enter_hold(why)
             self._stale_since = now
             return
+        self._shaft_axis_xy(pos, now)  # keeps the shaft filter (flown path's drift, drift check) current
         sp = self.controller.update(plan, shaft, vs, now)
         reason = getattr(sp, "reason", "")
         if getattr(sp, "climb_out", False):
@@ -749,6 +859,21 @@ class Mission:
         yaw = getattr(sp, "yaw_rad", None)
         yaw = self._yaw if yaw is None or not math.isfinite(float(yaw)) else float(yaw)
         self.bridge.set_position_target(_vec3(t), yaw)
+
+    def _plan_fresh(self, now: float) -> bool:
+        """A new, good plan (a new depth frame's capture stamp, ``ok``) since the last call: the
+        staleness clock restarts. All-invalid depth frames give failed plans: those are not fresh."""
+        if not self._use_descent_node():
+            return False
+        plan = self.descent.latest_plan()
+        if plan is None:
+            return False
+        stamp = plan.header.stamp_ns
+        self._plan_stamp_any = stamp
+        if stamp == self._plan_stamp or not getattr(plan, "ok", False):
+            return False
+        self._plan_stamp, self._plan_seen_s = stamp, now
+        return True
 
     def _use_descent_node(self) -> bool:
         return self.descent is not None and self.controller is not None
@@ -788,25 +913,17 @@ class Mission:
     def _set_route(self, points: list[np.ndarray], speed_m_s: float) -> None:
         self._route = [np.asarray(p, dtype=float).copy() for p in points]
         self._route_speed = float(speed_m_s)
+        self._climb_xy = None
 
-    def _follow_route(self, pos: np.ndarray, *, axis_xy: np.ndarray | None = None) -> bool:
-        """Steer along the route; True when its last point is reached.
-
-        With ``axis_xy`` (the shaft's axis seen by the ToF camera, while inside the shaft) the lateral
-        target is the axis and the route only sets the height: the recorded path is in the autopilot's
-        drifting estimate, the shaft is where it is.
-        """
+    def _follow_route(self, pos: np.ndarray) -> bool:
+        """Steer along the route (through the bridge's rate-limited carrot); True when its last point
+        is reached."""
         tol = self.settings.arrive_tolerance_m
-        # until the body is well clear of the rim (half a metre above the take-off height)
-        inside = axis_xy is not None and self._in_shaft and pos[2] < self._street_z + 0.5
-        if inside:
-            for p in self._route:  # straight up the shaft's centre, no jump back to the drifted path at the rim
-                p[:2] = axis_xy
-
-        def reached(p: np.ndarray, t: float) -> bool:
-            return abs(float(pos[2] - p[2])) <= t if inside else float(np.linalg.norm(pos - p)) <= t
-
-        while len(self._route) > 1 and reached(self._route[0], max(tol, 0.2)):
+        if self._climb_xy is not None:  # just out of the shaft: no jump back to the drifted path at the rim
+            for p in self._route:
+                p[:2] = self._climb_xy
+            self._climb_xy = None
+        while len(self._route) > 1 and float(np.linalg.norm(pos - self._route[0])) <= max(tol, 0.2):
             self._route.pop(0)
         if not self._route:
             self._hold_at(pos if self._hold_point is None else self._hold_point)
@@ -818,7 +935,66 @@ class Mission:
         if self._in_shaft and pos[2] < self._street_z:  # inside the shaft: gusts, walls within a hand's width
             speed = min(speed, self.settings.shaft_speed_m_s)
         self.bridge.set_position_target(_vec3(target), self._yaw, max_speed_m_s=speed)
-        return len(self._route) == 1 and reached(target, tol)
+        return len(self._route) == 1 and float(np.linalg.norm(pos - target)) <= tol
+
+    def _inside_shaft(self, pos: np.ndarray) -> bool:
+        """In the shaft or still near its rim (the body is clear half a metre above the street)."""
+        return bool(self._in_shaft and pos[2] < self._street_z + 0.5)
+
+    def _lead_xy(self, target_xy: np.ndarray, pos_xy: np.ndarray) -> np.ndarray:
+        """A lateral setpoint leading the target by ``shaft_lead_gain`` × the error (clipped to
+        ``shaft_max_lead_m``): the autopilot's position loop is soft against the shaft's gusts, as in
+        the descent controller."""
+        s = self.settings
+        lead = s.shaft_lead_gain * (target_xy - pos_xy)
+        n = float(np.hypot(*lead))
+        if n > s.shaft_max_lead_m:
+            lead *= s.shaft_max_lead_m / n
+        return target_xy + lead
+
+    def _climb_step(self, pos: np.ndarray, now: float) -> bool:
+        """ASCEND / ABORT: True when the route's last point is reached.
+
+        Inside the shaft the route (the flown path reversed, drift-corrected by the shaft's axis when it
+        was built) sets the height; laterally the drone flies on the free area's centre the ToF camera
+        sees now (no fresh estimate: the drift-corrected flown path). As in the descent, the lateral
+        setpoint goes straight to the autopilot with a lead (a rate-limited carrot lags it in the
+        gusts), and the climb slows with the lateral error and stops beyond ``shaft_lateral_stop_m``
+        (a shaft may narrow upwards: never rise into a rim off-centre).
+        """
+        s = self.settings
+        if not self._inside_shaft(pos) or not self._route:
+            return self._follow_route(pos)
+        axis = self._shaft_axis_xy(pos, now)
+        while len(self._route) > 1 and abs(float(pos[2] - self._route[0][2])) <= max(s.arrive_tolerance_m, 0.2):
+            self._route.pop(0)
+        wp = self._route[0]
+        lat = axis if axis is not None else wp[:2].copy()
+        self._climb_xy = lat.copy()
+        err = float(np.hypot(*(lat - pos[:2])))
+        v = min(self._route_speed, s.shaft_speed_m_s)
+        if axis is None:
+            v *= 0.5  # blind: slower
+        if err >= s.shaft_lateral_stop_m:
+            v = 0.0
+        elif err > s.shaft_lateral_tolerance_m:
+            v *= (s.shaft_lateral_stop_m - err) / (s.shaft_lateral_stop_m - s.shaft_lateral_tolerance_m)
+        z = float(wp[2])
+        if z > pos[2]:
+            z = min(z, float(pos[2]) + v * s.descent_lead_s)
+        else:
+            z = max(z, float(pos[2]) - v * s.descent_lead_s)
+        sp_xy = self._lead_xy(lat, pos[:2])
+        self.bridge.set_position_target((float(sp_xy[0]), float(sp_xy[1]), z), self._yaw)
+        return False
+
+    def _hold_in_shaft(self, point: np.ndarray, pos: np.ndarray, now: float) -> None:
+        """Hover at ``point``'s height inside the shaft, laterally on the shaft's free centre when the ToF
+        sees it (the held point is in the drifting estimate), with the lateral lead."""
+        axis = self._shaft_axis_xy(pos, now)
+        lat = axis if axis is not None else np.asarray(point[:2], dtype=float)
+        sp_xy = self._lead_xy(lat, pos[:2])
+        self.bridge.set_position_target((float(sp_xy[0]), float(sp_xy[1]), float(point[2])), self._yaw)
 
     def _shaft_axis_xy(self, pos: np.ndarray, now: float) -> np.ndarray | None:
         """The free area's centre in ``map`` x, y from fresh, good ShaftEstimates (None otherwise).
@@ -843,10 +1019,22 @@ class Mission:
                 axis = pos[:2] + off
             if float(np.hypot(*(axis - pos[:2]))) > self.settings.max_shaft_correction_m:
                 return None  # implausibly far: a bad fit, not the shaft we are in
+            self._drift_hist.append((now, axis.copy()))
+            if len(self._drift_hist) > 200:
+                del self._drift_hist[:100]
             bearing = getattr(sh, "ladder_bearing_rad", None)
             if bearing is not None and math.isfinite(bearing):
-                # the ladder narrows the shaft on its side: keep the free area's centre, not the axis
-                axis = axis - self.settings.ladder_offset_m * np.array([math.cos(bearing), math.sin(bearing)])
+                b0 = self._ladder_bearing
+                if b0 is None:
+                    self._ladder_bearing = float(bearing)
+                else:  # a circular average: single fits wobble by degrees
+                    d = math.atan2(math.sin(bearing - b0), math.cos(bearing - b0))
+                    self._ladder_bearing = b0 + 0.2 * d
+            b = self._ladder_bearing
+            if b is not None:
+                # the ladder narrows the shaft on its side: keep the free area's centre, not the axis (a
+                # frame that does not see the ladder does not move it: it is still there)
+                axis = axis - self.settings.ladder_offset_m * np.array([math.cos(b), math.sin(b)])
             if self._shaft_filtered is None or now - self._shaft_seen_s > self.settings.tof_stale_s:
                 self._shaft_filtered = axis
             else:
@@ -888,6 +1076,8 @@ class Mission:
         if not self._path or float(np.linalg.norm(p - self._path[-1])) >= self.settings.path_spacing_m:
             if len(self._path) < 100_000:
                 self._path.append(p)
+                fresh = self._shaft_filtered is not None and self._now_s - self._shaft_seen_s <= self.settings.tof_stale_s
+                self._path_axis.append(self._shaft_filtered.copy() if fresh else None)
 
     @property
     def flown_path(self) -> list[tuple[float, float, float]]:
@@ -902,39 +1092,176 @@ class Mission:
 
     # -- failsafes ----------------------------------------------------------------------------
 
+    def battery_reserve_pct(self, vs: VehicleState | None = None) -> tuple[float, str]:
+        """The battery (%) needed to climb out of the shaft, fly home and land from where the drone is
+        now, with the margins, above the ``battery_reserve_pct`` floor; and how it was computed.
+
+        Time: the climb to take-off altitude (at the shaft speed while below the street), the flight
+        home at cruise speed, the landing; × ``battery_margin`` + ``battery_margin_s``. Drain: the
+        faster of the nominal hover drain (100 % in ``battery_hover_life_s``) and the drain measured
+        over the last minute.
+        """
+        s = self.settings
+        vs = vs or self._last_state
+        pos = _v(vs.position_m) if vs is not None else self._position()
+        alt = self._street_z + s.takeoff_altitude_m
+        depth = max(0.0, self._street_z - float(pos[2])) if self._in_shaft else 0.0
+        climb = max(0.0, alt - float(pos[2]))
+        t_climb = depth / s.shaft_speed_m_s + max(0.0, climb - depth) / s.climb_speed_m_s
+        dist = float(np.hypot(*(pos[:2] - self._home[:2])))
+        t_home = dist / s.cruise_speed_m_s
+        t_land = max(0.0, alt - float(self._home[2])) / s.land_speed_m_s
+        t = (t_climb + t_home + t_land) * s.battery_margin + s.battery_margin_s
+        rate = 100.0 / s.battery_hover_life_s
+        hist = self._battery_hist
+        if len(hist) >= 2 and hist[-1][0] - hist[0][0] >= 20.0:
+            measured = (hist[0][1] - hist[-1][1]) / (hist[-1][0] - hist[0][0])
+            rate = max(rate, measured)
+        need = s.battery_reserve_pct + rate * t
+        why = (f"{depth:.1f} m deep, {dist:.1f} m from home: {t:.0f} s to climb out, return and land "
+               f"at {rate:.3f} %/s + the {s.battery_reserve_pct:.0f} % floor")
+        return need, why
+
     def _failsafes(self, vs: VehicleState, now: float) -> None:
+        """Detect faults and react (each reaction is a transition with its reason; see docs/failsafes.md)."""
         s = self.settings
         st = self.state
         airborne = st in AIRBORNE and st != S.LAND
-        # autopilot heartbeat
+        pos = _v(vs.position_m)
+        inside = self._below_street() or (self._in_shaft and st in (S.DESCEND, S.AT_BOTTOM))
+        # autopilot heartbeat: hover setpoints keep streaming; the autopilot runs its own offboard-loss
         if not vs.connected:
             if airborne and st != S.FAILSAFE:
-                self._hold_point = _v(vs.position_m)
+                self._hold_point = pos
                 self._transition(S.FAILSAFE, f"autopilot heartbeat lost ({vs.heartbeat_age_s:.1f} s)")
             return
         if st == S.FAILSAFE:
-            self._hold_point = _v(vs.position_m)
-            self._transition(S.HOLD, "autopilot heartbeat back: holding for the operator")
+            if inside:
+                self._start_abort("autopilot heartbeat back inside the shaft: climbing out")
+            else:
+                self._hold_point = pos
+                self._transition(S.HOLD, "autopilot heartbeat back: holding for the operator")
+            return
+        if not airborne or st in (S.ABORT, S.RETURN, S.ASCEND):
+            self._gs_lost_check(now, st, inside)
             return
         # ground station link
+        if self._gs_lost_check(now, st, inside):
+            return
+        # geofence: distance from home, altitude above the street, depth below it
+        dist = float(np.hypot(*(pos[:2] - self._home[:2])))
+        height = float(pos[2]) - self._street_z
+        fence = ""
+        if dist > s.geofence_radius_m:
+            fence = f"geofence: {dist:.1f} m from the take-off point (limit {s.geofence_radius_m:.0f} m)"
+        elif height > s.max_altitude_m:
+            fence = f"geofence: {height:.1f} m above the street (limit {s.max_altitude_m:.1f} m)"
+        elif -height > s.max_depth_m:
+            fence = f"geofence: {-height:.1f} m below the street (limit {s.max_depth_m:.1f} m)"
+        if fence and not self._fence_tripped:
+            self._fence_tripped = True
+            self._start_abort(fence)
+            return
+        # battery below what the way out and home needs
+        if 0.0 <= vs.battery_pct <= 100.0:
+            self._battery_hist.append((now, float(vs.battery_pct)))
+            while len(self._battery_hist) > 2 and now - self._battery_hist[0][0] > 60.0:
+                self._battery_hist.pop(0)
+            need, why = self.battery_reserve_pct(vs)
+            if vs.battery_pct < need:
+                self._start_abort(f"battery at {vs.battery_pct:.0f} %, below the {need:.0f} % needed ({why})")
+                return
+        # the autopilot's drift against the shaft localizer
+        if inside and self._drift_check(now):
+            return
+        # depth frames: stale or failed plans (HOLD entered in _descend) → climb out; back in time → resume
+        if st == S.HOLD and self._held_state == S.DESCEND and self._stale_since is not None:
+            if self._plan_fresh(now):
+                self._transition(S.DESCEND, "depth frames back: descending again", resume=True)
+            elif now - self._stale_since >= s.tof_stale_abort_s:
+                self._start_abort(f"no usable depth frames for {s.tof_stale_abort_s:.0f} s while descending")
+            return
+        if st == S.AT_BOTTOM and self._use_descent_node():
+            self._plan_fresh(now)
+            age = now - max(self._shaft_seen_s, self._plan_seen_s if self._plan_seen_s is not None else -math.inf, self._entered_s)
+            if age >= s.tof_stale_abort_s:
+                self._start_ascend(f"no usable depth frames for {age:.0f} s at the bottom: climbing out along the flown path")
+                return
+        # tracking camera / detection node (search and approach need them)
+        self._tracking_check(now, st)
+
+    def _gs_lost_check(self, now: float, st: S, inside: bool) -> bool:
+        """Ground station's liveliness: lost → HOLD (outside the shaft) or climb out at once (inside),
+        still lost after ``gs_loss_abort_s`` → ABORT (return and land). True when it transitioned."""
+        s = self.settings
         if self._gs_seen and not self._gs_alive:
             if self._gs_lost_since is None:
                 self._gs_lost_since = now
-                if st in INTERRUPTIBLE and st not in (S.HOLD, S.ABORT, S.RETURN):
+                if inside and st in INTERRUPTIBLE and st not in (S.ABORT, S.ASCEND, S.RETURN):
+                    self._start_abort("ground station link lost inside the shaft: climbing out")
+                    return True
+                if st in INTERRUPTIBLE and st not in (S.HOLD, S.ABORT, S.RETURN, S.ASCEND):
                     self._enter_hold("ground station link lost")
+                    return True
             elif st == S.HOLD and s.gs_loss_abort_s > 0 and now - self._gs_lost_since >= s.gs_loss_abort_s:
-                self._gs_lost_since = now  # once
+                self._gs_lost_since = math.inf  # once
                 self._start_abort(f"ground station link lost for {s.gs_loss_abort_s:.0f} s")
+                return True
         elif self._gs_alive and self._gs_lost_since is not None:
             self._gs_lost_since = None
             self._log(LogLevel.INFO, "failsafe", "ground station link back")
-        # stale ToF: HOLD (entered in _descend), then climb out
-        if st == S.HOLD and self._held_state == S.DESCEND and self._stale_since is not None:
-            if now - self._stale_since >= s.tof_stale_abort_s:
-                self._start_abort(f"no fresh depth frames for {s.tof_stale_abort_s:.0f} s while descending")
-        # battery reserve
-        if airborne and st not in (S.ABORT, S.RETURN) and 0.0 <= vs.battery_pct < s.battery_reserve_pct:
-            self._start_abort(f"battery at {vs.battery_pct:.0f} %, below the {s.battery_reserve_pct:.0f} % reserve")
+        return False
+
+    def _drift_check(self, now: float) -> bool:
+        """The shaft does not move: its axis, as the ToF sees it in the autopilot's ``map``, moves only by
+        the autopilot's drift. Too far from the goal, or moving too fast → climb out on the shaft."""
+        s = self.settings
+        hist = self._drift_hist
+        if not hist or now - hist[-1][0] > s.tof_stale_s or self._goal is None:
+            return False
+        axis = hist[-1][1]
+        off = float(np.hypot(*(axis - self._goal[:2])))
+        why = ""
+        if off > s.drift_bound_m:
+            why = f"drift: the shaft localizer puts the axis {off:.2f} m from the goal (bound {s.drift_bound_m:.2f} m)"
+        else:
+            old = [a for t, a in hist if now - t >= 1.0]
+            if old:
+                t0 = max(t for t, _ in hist if now - t >= 1.0)
+                rate = float(np.hypot(*(axis - old[-1]))) / max(now - t0, 1e-6)
+                if rate > s.drift_rate_bound_m_s:
+                    why = f"drift: the autopilot's estimate moves {rate:.2f} m/s against the shaft localizer (bound {s.drift_rate_bound_m_s:.2f} m/s)"
+        if not why:
+            return False
+        self._drift_hist = []
+        if self.state == S.AT_BOTTOM:
+            self._start_ascend(why + ": climbing out on the shaft's axis")
+        else:
+            self._start_abort(why)
+        return True
+
+    def _tracking_check(self, now: float, st: S) -> None:
+        """SEARCH / AWAIT_TARGET / APPROACH / ALIGN need the tracking camera and the detector: no usable
+        frame (or no Detections) for ``tracking_stale_s`` → HOLD; back → resume; not back within
+        ``tracking_loss_abort_s`` → ABORT (return on the autopilot's estimate and land)."""
+        s = self.settings
+        needs = (S.SEARCH, S.AWAIT_TARGET, S.APPROACH, S.ALIGN)
+        why = ""
+        if self._tracking_seen and now - self._tracking_ok_s > s.tracking_stale_s:
+            why = self._tracking_bad or f"no tracking frame for {now - self._tracking_ok_s:.1f} s"
+        elif self.detection is not None and self._det_seen_s is not None and now - self._det_seen_s > s.tracking_stale_s:
+            why = f"no detections for {now - self._det_seen_s:.1f} s (detection node down?)"
+        if st in needs and why:
+            self._sensor_hold, self._sensor_hold_since = "tracking", now
+            self._enter_hold(f"tracking camera: {why}")
+            return
+        if st == S.HOLD and self._sensor_hold == "tracking":
+            if not why:
+                self._sensor_hold = ""
+                self._transition(self._held_state, "tracking camera back: resuming", resume=True)
+            elif now - self._sensor_hold_since >= s.tracking_loss_abort_s:
+                self._sensor_hold = ""
+                self._start_abort(f"tracking camera: {why} for {s.tracking_loss_abort_s:.0f} s")
 
     # -- vehicle jobs (worker thread) ---------------------------------------------------------
 

@@ -417,10 +417,15 @@ def test_battery_reserve_aborts():
     h = make()
     h.cmd("takeoff")
     h.run_until(S.SEARCH)
-    h.bridge.battery_pct = 15.0
+    need, why = h.mission.battery_reserve_pct()
+    assert 10.0 < need < 20.0 and "from home" in why  # the floor + the way home from 2 m over it
+    h.bridge.battery_pct = need + 1.0
+    h.tick()
+    assert h.mission.state == S.SEARCH
+    h.bridge.battery_pct = need - 1.0
     h.tick()
     assert h.mission.state in (S.ABORT, S.RETURN, S.LAND)
-    assert any(m.state == S.ABORT and "battery at 15 %" in m.reason for m in h.states)
+    assert any(m.state == S.ABORT and "battery at" in m.reason and "needed" in m.reason for m in h.states)
 
 
 def test_onboard_liveliness_token():
@@ -635,7 +640,8 @@ def test_ascent_follows_the_shaft_axis_seen_by_the_tof_not_the_drifted_path():
         h.tick()
         if h.bridge.pos[2] < -0.2:
             xs.append(h.bridge.target[:2].copy())
-            assert h.bridge.max_speed <= 0.3 + 1e-9  # slow inside the shaft
+            # slow inside the shaft: the height setpoint leads the drone by at most 0.3 m/s × 1 s
+            assert h.bridge.target[2] - h.bridge.pos[2] <= 0.3 + 1e-6
         if h.mission.state != S.ASCEND:
             break
     assert h.mission.state == S.RETURN
