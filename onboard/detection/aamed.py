@@ -610,7 +610,7 @@ class _Detector:
         mom_arc = (self.cum[:, kb] - self.cum[:, ka]).T  # prefix-sum difference: the arc's moments
         starts = np.r_[0, np.cumsum(lens)[:-1]]
         mom = np.add.reduceat(mom_arc, starts, axis=0)
-        conic, ok = _direct_fit(mom[:, _S_INDEX])  # (K, 6, 6) scatter matrices
+        conic, ok = _direct_fit_fast(mom[:, _S_INDEX])  # (K, 6, 6) scatter matrices
         ell = _conic_to_params(conic, self.norm)
         ell["ok"] = ok & ell["ok"]
         ell["group_len"] = lens
@@ -671,7 +671,7 @@ class _Detector:
         gy = bf[yi_c + 1, xi_c].astype(np.float32) - bf[yi_c - 1, xi_c]
         gn = np.hypot(gx, gy) * np.hypot(nx, ny)
         cosang = np.abs(gx * nx + gy * ny) / np.maximum(gn, 1e-9)
-        gi = np.abs(1 - (2 / np.pi) * np.arccos(np.clip(cosang, 0, 1)))  # gradient index
+        gi = (2 / np.pi) * np.arcsin(np.minimum(cosang, 1.0))  # gradient index |1 − (2/π)·acos|cos||
         score_s = np.where(near_edge, gi, 0.5)
         w_in = np.where(inside, wgt, 0.0)
         num = np.bincount(cand, weights=w_in * score_s, minlength=len(sel))
@@ -722,10 +722,14 @@ class _Detector:
         tm["fitting"] = (t5 - t4) * 1e3
         if len(idx) == 0:
             return self._empty(f"none of {len(groups)} arc combinations fits an ellipse")
-        # A coarse pass (48 samples) first: most candidates from texture fail it by far.
+        # Coarse passes first (48, then 120 samples, with margins of 0.1 and 0.05 under T_val): most
+        # candidates from texture fail them by far, and only the promising ones get every sample.
         if len(idx) > 8:
             coarse = self._validate(ell, idx, 48)
             idx = idx[coarse > p.t_val - 0.1]
+        if len(idx) > 8 and p.max_samples > 120:
+            coarse = self._validate(ell, idx, 120)
+            idx = idx[coarse > p.t_val - 0.05]
         score = self._validate(ell, idx) if len(idx) else np.zeros(0)
         good = score > p.t_val
         t6 = time.perf_counter()
@@ -844,6 +848,53 @@ def _direct_fit(Smat: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     rows = np.arange(len(best))
     ok = cond[rows, best] > 0
     a1 = v[rows, :, best]
+    a2 = np.einsum("kij,kj->ki", T, a1)
+    return np.concatenate([a1, a2], axis=1), ok
+
+
+def _direct_fit_fast(Smat: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`_direct_fit` without a general eigen-solver, for the many candidate fits.
+
+    The reduced scatter matrix ``S_r = S1 − S2 S3⁻¹ S2ᵀ`` is symmetric positive definite, so the
+    eigenvalues of ``M = C1⁻¹ S_r`` are real and exactly one is positive (``C1⁻¹`` has one positive
+    and two negative eigenvalues, Sylvester's law of inertia): that one belongs to the ellipse
+    (``4ac − b² > 0``). It is the largest root of M's characteristic cubic (trigonometric form, one
+    Newton step), and its eigenvector is the largest cross product of two rows of ``M − λI``."""
+    S1, S2, S3 = Smat[:, :3, :3], Smat[:, :3, 3:], Smat[:, 3:, 3:]
+    reg = 1e-12 * np.trace(S3, axis1=1, axis2=2)[:, None, None] * np.eye(3)
+    T = -np.linalg.solve(S3 + reg, np.transpose(S2, (0, 2, 1)))
+    M = _C1_INV @ (S1 + S2 @ T)
+    m = M.reshape(-1, 9)
+    m00, m01, m02, m10, m11, m12, m20, m21, m22 = m.T
+    tr = m00 + m11 + m22
+    c2 = m00 * m11 - m01 * m10 + m00 * m22 - m02 * m20 + m11 * m22 - m12 * m21
+    det = m00 * (m11 * m22 - m12 * m21) - m01 * (m10 * m22 - m12 * m20) + m02 * (m10 * m21 - m11 * m20)
+    with np.errstate(all="ignore"):
+        # λ³ − tr λ² + c2 λ − det = 0; λ = t + tr/3 gives t³ + p t + q = 0.
+        p = c2 - tr * tr / 3.0
+        q = -2.0 * tr**3 / 27.0 + tr * c2 / 3.0 - det
+        r = np.sqrt(np.maximum(-p / 3.0, 0.0))
+        arg = np.clip(np.where(r > 0, -q / (2.0 * r**3), 0.0), -1.0, 1.0)
+        lam = 2.0 * r * np.cos(np.arccos(arg) / 3.0) + tr / 3.0  # the largest real root
+        f = ((lam - tr) * lam + c2) * lam - det
+        fp = (3.0 * lam - 2.0 * tr) * lam + c2
+        lam = np.where(np.abs(fp) > 0, lam - f / fp, lam)
+    a00, a11, a22 = m00 - lam, m11 - lam, m22 - lam
+    # Cross products of the row pairs (0, 1), (0, 2), (1, 2) of M − λI, as (3 candidates, 3, K).
+    cands = np.array(
+        [
+            [m01 * m12 - m02 * a11, m02 * m10 - a00 * m12, a00 * a11 - m01 * m10],
+            [m01 * a22 - m02 * m21, m02 * m20 - a00 * a22, a00 * m21 - m01 * m20],
+            [a11 * a22 - m12 * m21, m12 * m20 - m10 * a22, m10 * m21 - a11 * m20],
+        ]
+    )
+    nrm = (cands * cands).sum(axis=1)  # (3, K)
+    best = np.argmax(nrm, axis=0)
+    cols = np.arange(len(M))
+    a1 = cands[best, :, cols] / np.sqrt(np.maximum(nrm[best, cols], 1e-300))[:, None]  # (K, 3)
+    cond = 4 * a1[:, 0] * a1[:, 2] - a1[:, 1] ** 2
+    ok = np.isfinite(cond) & (cond > 0) & (lam > 0)
+    a1 = np.nan_to_num(a1)
     a2 = np.einsum("kij,kj->ki", T, a1)
     return np.concatenate([a1, a2], axis=1), ok
 
