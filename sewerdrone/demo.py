@@ -38,6 +38,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--drone-id", default="drone1")
     parser.add_argument("--log-dir", default="missions",
                         help="where the ground station records the mission log (default ./missions)")
+    parser.add_argument("--no-record", action="store_true", help="do not record the mission log")
 
 
 def _free_port(kind: int) -> int:
@@ -61,7 +62,7 @@ def start_processes(args: argparse.Namespace, token: str) -> tuple[list[tuple[st
     scenario = ["--scenario", args.scenario] if args.scenario else (["--seed", str(args.seed)] if args.seed is not None else [])
     cmds = [
         ("groundstation", exe + ["groundstation", "--host", args.host, "--port", str(args.port), "--token", token,
-                                 "--log-dir", args.log_dir, "--record"] + zenoh),
+                                 "--log-dir", args.log_dir] + ([] if getattr(args, "no_record", False) else ["--record"]) + zenoh),
         ("sim", exe + ["sim", "--mavlink", f"udpout:127.0.0.1:{mav_port}"] + scenario + zenoh),
         ("onboard", exe + ["onboard", "--mavlink", f"udpin:127.0.0.1:{mav_port}", "--algorithm", args.algorithm] + zenoh),
     ]

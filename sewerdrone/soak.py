@@ -59,6 +59,10 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--algorithm", choices=("aamed", "contour"), default="aamed", help="ellipse detector")
     parser.add_argument("--scenario", default=None, help="simulator scenario file (TOML)")
     parser.add_argument("--seed", type=int, default=None, help="random scenario from this seed")
+    parser.add_argument("--no-record", action="store_true",
+                        help="the ground station does not record the mission log (default: it does, as in the field)")
+    parser.add_argument("--keep-log", action="store_true",
+                        help="keep the recorded mission log in --out/missions (default: delete it, report its size)")
     parser.add_argument("--startup-timeout-s", type=float, default=180.0, help="give up if not in steady state by then")
 
 
@@ -293,6 +297,7 @@ def _demo_args(args: argparse.Namespace, port: int, out: Path) -> argparse.Names
     demo.configure(p)
     ns = p.parse_args(["--port", str(port), "--algorithm", args.algorithm])
     ns.scenario, ns.seed = args.scenario, args.seed
+    ns.no_record = args.no_record
     if hasattr(ns, "log_dir"):
         ns.log_dir = str(out / "missions")
     return ns
@@ -437,6 +442,9 @@ def run(args: argparse.Namespace) -> int:
         stop_processes(procs)
         sys.stderr = err
         proc_log.close()
+        if not args.keep_log:  # about 10 MB/s of raw frames: a 30 minute soak leaves ~20 GB behind
+            for f in (out / "missions").glob("*.mcap"):
+                f.unlink(missing_ok=True)
 
 
 def _soak_with_browser(args, soak: _Soak, procs, api: _Api, base: str, token: str, drone: str,
@@ -555,8 +563,7 @@ def _loop(args, soak: _Soak, procs, api: _Api, page, run_s: float, sample_s: flo
             c = soak.commands
             soak.say(f"state {soak.states[-1] if soak.states else '?'}; commands {c.sent} sent, {c.acked} acked, "
                      f"{c.lost} lost; frames {soak.frames - soak.frames_at_steady}; RSS MiB: {mem}")
-        # the page drives its own websocket; this only paces our loop (and lets Playwright pump events)
-        page.wait_for_timeout(100)
+        time.sleep(0.1)  # the page runs its websocket on its own; page.evaluate above is our only call into it
     soak.sample(procs)
     return rc
 
@@ -625,6 +632,9 @@ def _report(args, soak: _Soak, run_s: float, warmup_s: float, out: Path) -> int:
         "missions_failed": soak.missions_failed,
         "process_exits": soak.exits,
         "target_met": bool(growth is not None and growth <= args.max_growth_pct and c.lost == 0 and not soak.exits),
+        "recording": not args.no_record,
+        "mission_log_mb": round(sum(f.stat().st_size for f in (out / "missions").glob("*.mcap")) / 2**20, 1)
+        if (out / "missions").is_dir() else 0.0,
         "plot": str(plot_path) if plot_path else None,
         "samples_csv": str(csv_path),
     }
@@ -641,6 +651,9 @@ def _report(args, soak: _Soak, run_s: float, warmup_s: float, out: Path) -> int:
                      f"{_pct(browser_pss['growth_pct'])}")
         lines.append(f"  commands: {c.sent} sent, {c.acked} acked ({c.accepted} accepted, {c.rejected} rejected), {c.lost} lost")
         lines.append(f"  browser: {frames} frames drawn ({result['frames_per_s']} /s), {soak.frame_stalls} stalls")
+        if result["recording"]:
+            lines.append(f"  mission log: {result['mission_log_mb']} MiB recorded"
+                         + ("" if args.keep_log else " (deleted: --keep-log keeps it)"))
         if args.mode == "mission":
             lines.append(f"  missions: {soak.missions_ok} complete, {soak.missions_failed} failed")
         lines.append(f"  plot: {result['plot']}; samples: {csv_path}")
