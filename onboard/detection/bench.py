@@ -308,10 +308,10 @@ def _bench_frames(src: _Source, n_frames: int) -> tuple[dict, list]:
         if len(kept_frames) < 400:
             kept_frames.append(img)
         for algo in times:
-            t0, c0 = time.perf_counter(), time.process_time()
+            t0, c0 = time.perf_counter(), time.thread_time()
             res = detect_ellipses(img, params.aamed) if algo == "aamed" else detect_ellipses_contour(img, params=params.contour)
             times[algo].append((time.perf_counter() - t0) * 1e3)
-            cpu[algo].append((time.process_time() - c0) * 1e3)
+            cpu[algo].append((time.thread_time() - c0) * 1e3)
             manholes, _ = filter_manholes(res.ellipses, K, T, params=params, image=img)
             tp, fp, pairs = _match(manholes, truth)
             counts[algo]["tp"] += tp
@@ -463,17 +463,23 @@ def _photos(directory: str, out_dir: str) -> dict:
             continue
         res = detect_ellipses(gray)
         ts = []
+        cpu = []
         for _ in range(20):
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.thread_time()
             detect_ellipses(gray)
             ts.append((time.perf_counter() - t0) * 1e3)
+            cpu.append((time.thread_time() - c0) * 1e3)
         vis = cv2.cvtColor(gray, cv2.COLOR_GRAY2BGR)
         for e in res.ellipses:
             cv2.ellipse(vis, ((e.cx_px, e.cy_px), (2 * e.a_px, 2 * e.b_px), math.degrees(e.angle_rad)), (0, 0, 255), 2, cv2.LINE_AA)
         cv2.imwrite(str(out / f"{p.stem}_aamed.png"), vis)
-        per[p.name] = {"ms_median": float(np.median(ts)), "ellipses": len(res.ellipses), "size": f"{gray.shape[1]}x{gray.shape[0]}"}
-        _progress(f"  {p.name} ({gray.shape[1]}×{gray.shape[0]}): {len(res.ellipses)} ellipses, {np.median(ts):.2f} ms median")
-    return {"photos": per, "photos_ms_median": float(np.median([v["ms_median"] for v in per.values()])) if per else math.nan, "photos_overlays": str(out)}
+        per[p.name] = {"ms_median": float(np.median(ts)), "cpu_ms_median": float(np.median(cpu)), "ellipses": len(res.ellipses), "size": f"{gray.shape[1]}x{gray.shape[0]}"}
+        _progress(f"  {p.name} ({gray.shape[1]}×{gray.shape[0]}): {len(res.ellipses)} ellipses, {np.median(ts):.2f} ms median ({np.median(cpu):.2f} ms CPU)")
+    out_d = {"photos": per, "photos_overlays": str(out)}
+    # Wall time and the thread's CPU time (less sensitive to a busy machine), medians over the photos.
+    out_d["photos_ms_median"] = float(np.median([v["ms_median"] for v in per.values()])) if per else math.nan
+    out_d["photos_cpu_ms_median"] = float(np.median([v["cpu_ms_median"] for v in per.values()])) if per else math.nan
+    return out_d
 
 
 def run(args: argparse.Namespace) -> int:

@@ -25,3 +25,21 @@ def test_bench_cli_prints_one_json_object(capsys):
     assert out["frames"] == 3 and out["source"] == "synthetic"
     assert out["aamed_ms_p50"] > 0
     assert out["synth_ellipses_images"] == 2 and 0 <= out["synth_ellipses_aamed_f1"] <= 1
+
+
+def test_photos_report_wall_and_cpu_time_per_photo(tmp_path):
+    import cv2
+    import numpy as np
+
+    from onboard.detection.bench import _photos
+
+    img = np.full((240, 320), 170, np.uint8)
+    cv2.ellipse(img, (160, 120), (70, 40), 20, 0, 360, 60, -1, cv2.LINE_AA)
+    cv2.imwrite(str(tmp_path / "one.png"), img)
+    (tmp_path / "notes.txt").write_text("not an image")
+    out = _photos(str(tmp_path), str(tmp_path / "overlays"))
+    assert set(out["photos"]) == {"one.png"}
+    one = out["photos"]["one.png"]
+    assert one["ellipses"] >= 1 and one["size"] == "320x240"
+    assert one["cpu_ms_median"] > 0 and out["photos_cpu_ms_median"] == one["cpu_ms_median"]
+    assert (tmp_path / "overlays" / "one_aamed.png").exists()
