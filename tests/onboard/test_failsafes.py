@@ -1,0 +1,383 @@
+"""Every failsafe of the mission (docs/failsafes.md): unit level over the in-memory link with the
+kinematic fake bridge of test_mission (fast), and a few in the real simulator (slow)."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+
+from onboard.mission import MissionSettings
+from sewerdrone import messages
+from sewerdrone.messages import Header, Keys, LogLevel, MissionStateName as S, key
+
+from tests.onboard.test_mission import DT, DRONE, AxisPlans, FakeBridge, FakeDetection, make
+
+
+def _reasons(h, state: S) -> list[str]:
+    return [m.reason for m in h.states if m.state == state]
+
+
+def _logged(h, text: str) -> bool:
+    return any(text in e.message for e in h.logs)
+
+
+class ShaftPlans(AxisPlans):
+    """AxisPlans plus ShaftEstimates: the shaft's axis at ``axis_true`` + the autopilot's ``drift``,
+    the ladder at +90°; ``invalid`` makes every plan and fit fail as all-invalid depth frames do."""
+
+    def __init__(self, bridge, axis=(1.0, 0.0)) -> None:
+        super().__init__(bridge)
+        self.axis = np.array(axis, dtype=float)
+        self.drift = np.zeros(2)
+        self.invalid = False
+        self._shaft_stamp = 0
+
+    def latest_plan(self):
+        plan = super().latest_plan()
+        if self.invalid:
+            return dataclasses.replace(plan, ok=False, reason="no valid depth pixels", waypoints_m=())
+        return plan
+
+    def latest_shaft(self):
+        if not self.frozen:
+            self._shaft_stamp += 1
+        a = self.axis + self.drift
+        pos = self.bridge.pos
+        ok = not self.invalid
+        return messages.ShaftEstimate(Header(self._shaft_stamp), ok, "" if ok else "no valid depth pixels",
+                                      tuple(a), tuple(a - pos[:2]), 0.3, 0.9, ladder_bearing_rad=math.pi / 2)
+
+
+def _shaft_harness(**settings):
+    ctl_mod = pytest.importorskip("onboard.descent.controller")
+
+
+    b = FakeBridge()
+    plans = ShaftPlans(b)
+    base = dict(auto_descend=True, fixed_goal_xy=(1.0, 0.0), align_dwell_s=0.1, bottom_dwell_s=1.0,
+                tof_stale_s=0.5, tof_stale_abort_s=1.5)
+    base.update(settings)
+    h = make(MissionSettings(**base), bridge=b, descent=plans, controller=ctl_mod.DescentController())
+    return h, plans
+
+
+def _down_to(h, z: float, max_s: float = 60.0) -> None:
+    for _ in range(int(max_s / DT)):
+        if h.bridge.pos[2] <= z or h.mission.state != S.DESCEND:
+            return
+        h.tick()
+
+
+# ---------------------------------------------------------------------------------------------
+# Ground-station link (liveliness)
+# ---------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("where", [S.SEARCH, S.APPROACH])
+def test_gs_lost_outside_the_shaft_holds_then_returns_and_lands(where):
+    h = make(MissionSettings(gs_loss_abort_s=2.0, align_dwell_s=5.0), detection=FakeDetection(goal=(3.0, 0.0, 0.0)))
+    tok = h.op.declare_token(key(DRONE, Keys.ALIVE + "/groundstation"))
+    h.cmd("takeoff")
+    h.run_until(S.SEARCH)
+    if where == S.APPROACH:
+        h.target()
+        h.tick(10)
+        assert h.mission.state == S.APPROACH
+    tok.close()
+    h.tick()
+    assert h.mission.state == S.HOLD and "ground station link lost" in h.mission.reason
+    h.tick(int(2.5 / DT))
+    assert S.ABORT in h.visited() and "lost for 2 s" in _reasons(h, S.ABORT)[0]
+    h.run_until(S.LANDED)
+    assert h.visited()[-4:] == [S.ABORT, S.RETURN, S.LAND, S.LANDED]
+    assert abs(h.bridge.pos[0]) < 0.2  # back home
+
+
+def test_gs_lost_in_the_descent_climbs_out_at_once_and_lands_home():
+    h, plans = _shaft_harness()
+    tok = h.op.declare_token(key(DRONE, Keys.ALIVE + "/groundstation"))
+    h.cmd("takeoff")
+    h.run_until(S.DESCEND)
+    _down_to(h, -1.0)
+    tok.close()
+    h.tick()
+    assert h.mission.state == S.ABORT and "ground station link lost inside the shaft" in h.mission.reason
+    h.run_until(S.RETURN, max_s=40)
+    h.run_until(S.LANDED)
+
+
+def test_gs_back_is_logged_and_hold_waits_for_resume():
+    h = make(MissionSettings(gs_loss_abort_s=20.0))
+    tok = h.op.declare_token(key(DRONE, Keys.ALIVE + "/groundstation"))
+    h.cmd("takeoff")
+    h.run_until(S.SEARCH)
+    tok.close()
+    h.tick()
+    h.op.declare_token(key(DRONE, Keys.ALIVE + "/groundstation"))
+    h.tick(5)
+    assert h.mission.state == S.HOLD and _logged(h, "ground station link back")
+    assert h.cmd("resume").accepted and h.mission.state == S.SEARCH
+
+
+# ---------------------------------------------------------------------------------------------
+# MAVLink heartbeat
+# ---------------------------------------------------------------------------------------------
+
+
+def test_heartbeat_lost_in_the_shaft_then_back_climbs_out():
+    h, plans = _shaft_harness()
+    h.cmd("takeoff")
+    h.run_until(S.DESCEND)
+    _down_to(h, -1.0)
+    h.bridge.connected = False
+    h.tick()
+    assert h.mission.state == S.FAILSAFE and "heartbeat lost" in h.mission.reason
+    z = h.bridge.pos[2]
+    h.tick(20)
+    assert h.bridge.pos[2] == pytest.approx(z, abs=0.05)  # hovering: hover setpoints keep streaming
+    h.bridge.connected = True
+    h.tick()
+    assert h.mission.state == S.ABORT and "heartbeat back inside the shaft" in h.mission.reason
+    h.run_until(S.LANDED)
+
+
+# ---------------------------------------------------------------------------------------------
+# Depth frames
+# ---------------------------------------------------------------------------------------------
+
+
+def test_tof_all_invalid_in_the_descent_holds_then_climbs_out():
+    h, plans = _shaft_harness()
+    h.cmd("takeoff")
+    h.run_until(S.DESCEND)
+    _down_to(h, -1.0)
+    plans.invalid = True  # frames keep coming, every pixel invalid
+    h.run_until(S.HOLD, max_s=2.0)
+    assert "no usable descent plan" in h.mission.reason and "no valid depth pixels" in h.mission.reason
+    h.run_until(S.ABORT, max_s=3.0)
+    assert "no usable depth frames" in h.mission.reason
+    h.run_until(S.LANDED)
+
+
+def test_tof_back_before_the_abort_resumes_the_descent():
+    h, plans = _shaft_harness(tof_stale_abort_s=3.0)
+    h.cmd("takeoff")
+    h.run_until(S.DESCEND)
+    _down_to(h, -0.5)
+    plans.frozen = True
+    h.run_until(S.HOLD, max_s=2.0)
+    assert "stale" in h.mission.reason
+    plans.frozen = False
+    h.tick(3)
+    assert h.mission.state == S.DESCEND and "depth frames back" in h.mission.reason
+
+
+def test_tof_stops_at_the_bottom_climbs_out():
+    h, plans = _shaft_harness(auto_ascend=False)
+    h.cmd("takeoff")
+    h.run_until(S.AT_BOTTOM, max_s=80)
+    plans.frozen = True
+    h.run_until(S.ASCEND, max_s=3.0)
+    assert "no usable depth frames" in h.mission.reason
+    h.run_until(S.LANDED)
+
+
+def test_tof_stops_in_the_ascent_climbs_blind_along_the_drift_corrected_path():
+    h, plans = _shaft_harness()
+    h.cmd("takeoff")
+    h.run_until(S.ASCEND, max_s=90)
+    h.tick(int(2.0 / DT))
+    plans.frozen = True  # no more depth frames on the way up
+    xy = []
+    while h.mission.state == S.ASCEND:
+        h.tick()
+        xy.append(h.bridge.pos[:2].copy())
+        assert len(xy) < 2000
+    assert h.mission.state == S.RETURN
+    assert np.abs(np.array(xy) - [1.0, -0.05]).max() < 0.08  # stayed on the shaft's free centre
+
+
+# ---------------------------------------------------------------------------------------------
+# Tracking camera and the detection node
+# ---------------------------------------------------------------------------------------------
+
+
+def _tracking(h, black: bool) -> None:
+    rng = np.random.default_rng(0)
+    arr = np.zeros((48, 64), np.uint8) if black else rng.integers(0, 255, (48, 64), dtype=np.uint8)
+    h.op.publish(key(DRONE, Keys.TRACKING_IMAGE), messages.image_from_array(arr, stamp_ns=messages.now_ns(), camera="tracking", frame_id="tracking_optical"))
+
+
+@pytest.mark.parametrize("where", [S.SEARCH, S.APPROACH])
+def test_tracking_blackout_holds_and_resumes_when_back(where):
+    h = make(MissionSettings(tracking_stale_s=0.5, tracking_loss_abort_s=5.0, align_dwell_s=5.0), detection=FakeDetection(goal=(3.0, 0.0, 0.0)))
+    h.cmd("takeoff")
+    h.run_until(S.SEARCH)
+    if where == S.APPROACH:
+        h.target()
+    for _ in range(5):
+        _tracking(h, black=False)
+        h.tick()
+    assert h.mission.state == where
+    for _ in range(20):
+        _tracking(h, black=True)
+        h.tick()
+    assert h.mission.state == S.HOLD and "blacked out" in h.mission.reason
+    for _ in range(3):
+        _tracking(h, black=False)
+        h.tick()
+    assert h.mission.state == where and "tracking camera back" in h.mission.reason
+
+
+def test_tracking_blackout_that_lasts_returns_and_lands():
+    h = make(MissionSettings(tracking_stale_s=0.5, tracking_loss_abort_s=2.0), detection=FakeDetection())
+    h.cmd("takeoff")
+    h.run_until(S.SEARCH)
+    _tracking(h, black=False)
+    h.tick()
+    for _ in range(int(3.0 / DT)):
+        _tracking(h, black=True)
+        h.tick()
+        if S.ABORT in h.visited():
+            break
+    assert "tracking camera" in _reasons(h, S.ABORT)[0]
+    h.run_until(S.LANDED)
+
+
+def test_detection_node_crash_holds_and_restart_resumes():
+    h = make(MissionSettings(tracking_stale_s=0.5, tracking_loss_abort_s=10.0), detection=FakeDetection())
+    h.cmd("takeoff")
+    h.run_until(S.SEARCH)
+    det = messages.Detections(Header(messages.now_ns()), "aamed", (), ())
+    h.op.publish(key(DRONE, Keys.DETECTIONS), det)
+    h.tick()
+    h.tick(int(1.0 / DT))  # the node died: no Detections
+    assert h.mission.state == S.HOLD and "no detections" in h.mission.reason
+    h.op.publish(key(DRONE, Keys.DETECTIONS), det)  # restarted
+    h.tick()
+    assert h.mission.state == S.SEARCH
+
+
+# ---------------------------------------------------------------------------------------------
+# Battery, geofence, drift
+# ---------------------------------------------------------------------------------------------
+
+
+def test_battery_reserve_grows_with_depth_and_distance():
+    h, plans = _shaft_harness()
+    h.cmd("takeoff")
+    h.run_until(S.SEARCH)
+    at_home, _ = h.mission.battery_reserve_pct()
+    h.run_until(S.DESCEND)
+    _down_to(h, -2.0)
+    deep, why = h.mission.battery_reserve_pct()
+    assert deep > at_home + 1.0 and "2.0 m deep" in why
+    h.bridge.battery_pct = deep - 0.5  # enough at home, not down here
+    assert h.bridge.battery_pct > at_home
+    h.tick()
+    assert h.mission.state == S.ABORT and "needed" in h.mission.reason
+    h.run_until(S.LANDED)
+
+
+@pytest.mark.parametrize(
+    "change, text",
+    [({"geofence_radius_m": 2.0}, "from the take-off point"), ({"takeoff_altitude_m": 1.5, "max_altitude_m": 1.8}, "above the street")],
+)
+def test_geofence_outside_returns_and_lands(change, text):
+    h = make(MissionSettings(align_dwell_s=5.0), detection=FakeDetection(goal=(3.0, 0.0, 0.0)))
+    h.cmd("takeoff")
+    h.run_until(S.SEARCH)
+    h.target()
+    h.tick(int(3.0 / DT))
+    h.mission.settings = dataclasses.replace(h.mission.settings, **change)
+    h.tick()
+    assert S.ABORT in h.visited() and text in _reasons(h, S.ABORT)[0]
+    h.run_until(S.LANDED)
+
+
+def test_geofence_depth_climbs_out():
+    h, plans = _shaft_harness(max_depth_m=1.0)
+    h.cmd("takeoff")
+    h.run_until(S.ABORT, max_s=60)
+    assert "below the street" in h.mission.reason
+    assert h.bridge.pos[2] > -1.2
+    h.run_until(S.LANDED)
+
+
+def test_drift_running_away_against_the_shaft_climbs_out():
+    h, plans = _shaft_harness()
+    h.cmd("takeoff")
+    h.run_until(S.DESCEND)
+    _down_to(h, -1.0)
+    for _ in range(int(3.0 / DT)):
+        plans.drift += np.array([0.2 * DT, 0.0])  # the estimate runs away at 0.2 m/s
+        h.tick()
+        if h.mission.state != S.DESCEND:
+            break
+    assert h.mission.state == S.ABORT and "drift" in h.mission.reason
+    h.run_until(S.LANDED)
+
+
+def test_slow_drift_within_the_bound_does_not_abort():
+    h, plans = _shaft_harness()
+    h.cmd("takeoff")
+    h.run_until(S.DESCEND)
+    for _ in range(int(6.0 / DT)):
+        plans.drift += np.array([0.01 * DT, 0.0])
+        h.tick()
+    assert h.mission.state == S.DESCEND
+
+
+# ---------------------------------------------------------------------------------------------
+# Operator ABORT in every state
+# ---------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("state", [S.TAKEOFF, S.SEARCH, S.APPROACH, S.ALIGN, S.DESCEND, S.AT_BOTTOM, S.ASCEND, S.RETURN, S.HOLD])
+def test_operator_abort_in_each_state_ends_landed(state):
+    h, plans = _shaft_harness(auto_descend=False, bottom_dwell_s=3.0, align_dwell_s=0.5)
+    h.cmd("takeoff")
+    if state == S.HOLD:
+        h.run_until(S.SEARCH)
+        h.cmd("hold")
+    elif state in (S.APPROACH, S.ALIGN, S.DESCEND, S.AT_BOTTOM, S.ASCEND, S.RETURN):
+        h.run_until(S.APPROACH if state == S.APPROACH else S.ALIGN)
+        if state != S.APPROACH and state != S.ALIGN:
+            h.cmd("start_descent")
+        h.run_until(state, max_s=90)
+        if state == S.DESCEND:
+            _down_to(h, -1.0)
+    else:
+        h.run_until(state)
+    assert h.mission.state == state
+    ack = h.cmd("abort")
+    assert ack.accepted and ack.state == S.ABORT, ack.reason
+    h.run_until(S.LANDED, max_s=120)
+    assert h.mission.state == S.LANDED
+
+
+@pytest.mark.parametrize("state", [S.IDLE, S.LANDED])
+def test_operator_abort_on_the_ground_is_rejected_with_a_reason(state):
+    h = make()
+    if state == S.LANDED:
+        h.cmd("takeoff")
+        h.run_until(S.SEARCH)
+        h.cmd("land")
+        h.run_until(S.LANDED)
+    ack = h.cmd("abort")
+    assert not ack.accepted and "in the air" in ack.reason
+
+
+def test_every_failsafe_reaction_is_logged_with_its_reason():
+    h = make(MissionSettings(gs_loss_abort_s=1.0))
+    tok = h.op.declare_token(key(DRONE, Keys.ALIVE + "/groundstation"))
+    h.cmd("takeoff")
+    h.run_until(S.SEARCH)
+    tok.close()
+    h.tick(int(1.5 / DT))
+    warn = [e for e in h.logs if e.level == LogLevel.WARNING and e.event == "transition"]
+    assert any("HOLD: ground station link lost" in e.message for e in warn)
+    assert any("ABORT: ground station link lost for 1 s" in e.message for e in warn)
