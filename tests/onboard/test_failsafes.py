@@ -381,3 +381,172 @@ def test_every_failsafe_reaction_is_logged_with_its_reason():
     warn = [e for e in h.logs if e.level == LogLevel.WARNING and e.event == "transition"]
     assert any("HOLD: ground station link lost" in e.message for e in warn)
     assert any("ABORT: ground station link lost for 1 s" in e.message for e in warn)
+
+
+# ---------------------------------------------------------------------------------------------
+# In the real simulator (wall clock): world, vehicle, PX4-like autopilot over UDP MAVLink, ToF camera,
+# the real descent node and controller, the mission; faults from sim.faults
+# ---------------------------------------------------------------------------------------------
+
+
+class SimHarness:
+    """What sim.faults expects of a harness (``runner``, ``onboard``, ``gs_token``, ``declare_gs_token``,
+    ``link``, ``now_s``), running in real time on one in-memory bus."""
+
+    def __init__(self, *, diameter_m: float = 0.7, depth_m: float = 3.0, seed: int = 2, **mission) -> None:
+        import socket
+        import threading
+
+        from onboard.process import OnboardProcess, OnboardSettings
+        from sewerdrone.link import InMemoryLink
+        from sewerdrone.settings import LinkSettings
+        from sim.runner import SimRunner, SimSettings
+        from sim.scenario import parse_scenario
+
+        world = parse_scenario({"seed": 1, "shafts": [{
+            "name": "s1", "center_xy_m": [2.0, 0.0], "depth_m": depth_m, "diameter_m": diameter_m,
+            "ladder": {"bearing_deg": 90, "width_m": 0.14, "depth_m": 0.10}}]}, source="test")
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+            s.bind(("127.0.0.1", 0))
+            port = s.getsockname()[1]
+        self.link = InMemoryLink()
+        self.drone_id = "fs"
+        self.runner = SimRunner(world, self.link, self.drone_id, settings=SimSettings(
+            mavlink_url=f"udpout:127.0.0.1:{port}", tracking_rate_hz=0.0, estimator_init_s=1.0, seed=seed))
+        ms = dict(fixed_goal_xy=(2.0, 0.0), auto_descend=True, align_dwell_s=0.5, bottom_dwell_s=1.0,
+                  cruise_speed_m_s=1.0, tof_stale_s=2.0, tof_stale_abort_s=4.0)
+        ms.update(mission)
+        self.onboard = OnboardProcess(LinkSettings(drone_id=self.drone_id), OnboardSettings(
+            mavlink_url=f"udpin:127.0.0.1:{port}", auto=True, detection=False, descent=True,
+            mission=MissionSettings(**ms)), link=self.link.peer())
+        self._gs_link = self.link.peer()
+        self.gs_token = None
+        self.states: list = []
+        self._gs_link.subscribe(key(self.drone_id, Keys.MISSION_STATE), lambda k, m: self.states.append(m))
+        self._threads = [
+            threading.Thread(target=self.runner.run, kwargs={"realtime": True}, daemon=True),
+            threading.Thread(target=self.onboard.run, daemon=True),
+        ]
+
+    @property
+    def now_s(self) -> float:
+        return self.runner.sim_time_s
+
+    def declare_gs_token(self) -> None:
+        self.gs_token = self._gs_link.declare_token(key(self.drone_id, Keys.ALIVE + "/groundstation"))
+
+    def fly(self, fault, *, timeout_s: float = 150.0) -> None:
+        """Fly the mission with ``fault`` injected until LANDED (or a HOLD in the open) or the timeout."""
+        import time
+
+        self._threads[0].start()
+        self.onboard.start()
+        self.declare_gs_token()
+        self._threads[1].start()
+        m = self.onboard.mission
+        t_end = time.monotonic() + timeout_s
+        entered = started = stopped = None
+        while time.monotonic() < t_end and m.state != S.LANDED:
+            now = time.monotonic()
+            if entered is None and (fault.trigger_state is None or m.state == fault.trigger_state):
+                entered = now
+            if entered is not None and started is None and now - entered >= fault.trigger_time_s:
+                fault.start(self)
+                started = now
+            if started is not None and stopped is None and now - started >= fault.duration_s:
+                fault.stop(self)
+                stopped = now
+            time.sleep(0.02)
+        assert started is not None, f"{fault.name}: never triggered; in {m.state.value}: {m.reason}"
+
+    def close(self) -> None:
+        self.onboard.stop_event.set()
+        self._threads[1].join(5) if self._threads[1].is_alive() else None
+        self.onboard.close()
+        self.runner.stop()
+        self._threads[0].join(5) if self._threads[0].is_alive() else None
+        self.runner.close()
+
+    def visited(self) -> list[S]:
+        out: list[S] = []
+        for msg in self.states:
+            if not out or out[-1] != msg.state:
+                out.append(msg.state)
+        return out
+
+    def story(self) -> list[str]:
+        return [f"{m.state.value}: {m.reason}" for i, m in enumerate(self.states) if i == 0 or self.states[i - 1].state != m.state]
+
+    def contacts(self) -> list:
+        return [c for c in self.runner.collisions if not c.surface.startswith(("ground", "floor"))]
+
+
+_SIM_CASES = {"tof_stop": {}, "gs_lost_descend": {}, "abort_at_bottom": {"bottom_dwell_s": 30.0}}
+
+
+@pytest.fixture(scope="module")
+def sim_runs():
+    """The three simulator missions, flown at the same time (each in real time, on its own bus and
+    UDP port): the module's wall time is one mission's."""
+    pytest.importorskip("sim.runner")
+    pytest.importorskip("onboard.descent.node")
+    import threading
+
+    from sim.faults import FAULTS
+
+    runs, errors = {}, {}
+
+    def fly(name: str, mission: dict) -> None:
+        h = SimHarness(depth_m=2.5, **mission)
+        runs[name] = h
+        try:
+            h.fly(FAULTS[name]())
+        except BaseException as exc:  # reported by the test that needs this run
+            errors[name] = exc
+        finally:
+            h.close()
+
+    threads = [threading.Thread(target=fly, args=(n, m), daemon=True) for n, m in _SIM_CASES.items()]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(200)
+    return runs, errors
+
+
+def _sim_fault(sim_runs, name: str) -> "SimHarness":
+    runs, errors = sim_runs
+    if name in errors:
+        raise errors[name]
+    return runs[name]
+
+
+@pytest.mark.slow
+def test_sim_tof_blackout_in_the_shaft_climbs_out_without_contact(sim_runs):
+    h = _sim_fault(sim_runs, "tof_stop")
+    story = h.story()
+    assert h.onboard.mission.state == S.LANDED, story
+    seen = h.visited()
+    assert S.HOLD in seen and S.ABORT in seen and seen.index(S.HOLD) < seen.index(S.ABORT), story
+    assert any("no usable depth frames" in r for r in story), story
+    assert not h.contacts(), h.contacts()
+
+
+@pytest.mark.slow
+def test_sim_gs_link_lost_in_the_descent_climbs_out_and_lands_without_contact(sim_runs):
+    h = _sim_fault(sim_runs, "gs_lost_descend")
+    story = h.story()
+    assert h.onboard.mission.state == S.LANDED, story
+    assert any("ground station link lost inside the shaft" in r for r in story), story
+    assert S.AT_BOTTOM not in h.visited(), story
+    assert not h.contacts(), h.contacts()
+
+
+@pytest.mark.slow
+def test_sim_abort_at_the_bottom_climbs_out_without_contact(sim_runs):
+    h = _sim_fault(sim_runs, "abort_at_bottom")
+    story = h.story()
+    assert h.onboard.mission.state == S.LANDED, story
+    seen = h.visited()
+    assert seen[seen.index(S.AT_BOTTOM):][:2] == [S.AT_BOTTOM, S.ABORT], story
+    assert not h.contacts(), h.contacts()
