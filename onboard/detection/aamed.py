@@ -19,16 +19,17 @@ Stages (the paper's section in brackets):
    segments (which also yields every anterior combination: the anterior search from an arc is the
    posterior search from the combination's first arc), with bidirectional verification of every new
    arc against every arc already in the combination.
-4. Fitting [III-D]: each edge pixel carries prefix sums of the 15 moments ``x^p y^q`` (p + q ≤ 4) of the
-   conic design vector ``[x², xy, y², x, y, 1]``, so the 6×6 scatter matrix of any arc or combination is
-   a sum of differences of two prefix rows (the cumulative matrices); all candidates are then fitted at
-   once by the direct least-squares ellipse fit (Fitzgibbon et al., in Halíř and Flusser's stable form).
+4. Fitting [III-D]: prefix sums of the 15 moments ``x^p y^q`` (p + q ≤ 4) of the conic design vector
+   ``[x², xy, y², x, y, 1]`` along the edge pixels, kept at the arc ends (the cumulative matrices), so the
+   6×6 scatter matrix of any arc or combination is a sum of differences of two prefix rows; all candidates are then fitted at
+   once by the direct least-squares ellipse fit (Fitzgibbon et al., in Halíř and Flusser's stable form;
+   the one positive eigenvalue as the largest root of the 3×3 cubic, no general eigen-solver).
 5. Validation [III-E]: up to 360 samples on each fitted ellipse; a sample scores 0.5 when no edge pixel
    is within 1 px (location index), else ``|1 − (2/π)·acos|cos ∠(gradient, ellipse normal)||`` (gradient
    index); samples are weighted by ``m/(m² cos²φ + sin²φ)``, ``m = max(b/a, 0.4)`` (weight index);
    ellipses with too small a minor axis or axis ratio are refused first (shape index). Accept when the
-   weighted mean over the samples inside the image exceeds ``T_val`` = 0.77. (A 48-sample pass first
-   drops the candidates far below the threshold.)
+   weighted mean over the samples inside the image exceeds ``T_val`` = 0.77. (Passes of 48, then 120
+   samples first drop the candidates more than 0.1, then 0.05 below the threshold.)
 6. Clustering: near-identical ellipses (centre, axes, angle) are merged; the higher score stays.
 7. Sub-pixel refinement (ours, for metric use): each accepted ellipse is refitted to the gradient
    maxima along its normals, which removes Canny's half-pixel bias towards the bright side.
