@@ -137,6 +137,7 @@ class MissionSettings:
     drift_bound_m: float = 0.5
     drift_rate_bound_m_s: float = 0.08
     tracking_stale_s: float = 2.0
+    detection_stale_s: float = 5.0
     tracking_loss_abort_s: float = 10.0
     shaft_lead_gain: float = 2.0
     shaft_max_lead_m: float = 0.1
@@ -182,6 +183,7 @@ class MissionSettings:
             ("drift_bound_m", 0.05, 10.0),
             ("drift_rate_bound_m_s", 0.005, 5.0),
             ("tracking_stale_s", 0.1, 60.0),
+            ("detection_stale_s", 0.1, 120.0),
             ("tracking_loss_abort_s", 0.0, 600.0),
             ("shaft_lead_gain", 0.0, 10.0),
             ("shaft_max_lead_m", 0.0, 0.5),
@@ -1249,7 +1251,7 @@ class Mission:
         why = ""
         if self._tracking_seen and now - self._tracking_ok_s > s.tracking_stale_s:
             why = self._tracking_bad or f"no tracking frame for {now - self._tracking_ok_s:.1f} s"
-        elif self.detection is not None and self._det_seen_s is not None and now - self._det_seen_s > s.tracking_stale_s:
+        elif self.detection is not None and self._det_seen_s is not None and now - self._det_seen_s > s.detection_stale_s:
             why = f"no detections for {now - self._det_seen_s:.1f} s (detection node down?)"
         if st in needs and why:
             self._sensor_hold, self._sensor_hold_since = "tracking", now

@@ -155,15 +155,20 @@ class NodeRestart(Fault):
             return
         ob = h.onboard
         link = getattr(ob, "link", None) or h.link
+        # a lockstep harness's clocks and threading carry over to the new node
+        lockstep = {k: getattr(old, f"_{k}") for k in ("clock", "clock_ns", "threaded") if hasattr(old, f"_{k}")}
         if self.node == "descent":
             from onboard.descent.node import DescentNode
 
-            new = DescentNode(link, ob.drone_id, params=old.params)
+            try:
+                new = DescentNode(link, ob.drone_id, params=old.params, **lockstep)
+            except TypeError:  # a node without the lockstep options
+                new = DescentNode(link, ob.drone_id, params=old.params)
         else:
             from onboard.detection.node import DetectionNode
 
             new = DetectionNode(link, ob.drone_id, algorithm=old.algorithm, params=old.params,
-                                max_distance_m=old.max_distance_m, geofence_radius_m=old.geofence_radius_m)
+                                max_distance_m=old.max_distance_m, geofence_radius_m=old.geofence_radius_m, **lockstep)
         new.start()
         setattr(ob, self.node, new)
         setattr(ob.mission, self.node, new)

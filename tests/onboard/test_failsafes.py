@@ -248,7 +248,7 @@ def test_tracking_blackout_that_lasts_returns_and_lands():
 
 
 def test_detection_node_crash_holds_and_restart_resumes():
-    h = make(MissionSettings(tracking_stale_s=0.5, tracking_loss_abort_s=10.0), detection=FakeDetection())
+    h = make(MissionSettings(detection_stale_s=0.5, tracking_loss_abort_s=10.0), detection=FakeDetection())
     h.cmd("takeoff")
     h.run_until(S.SEARCH)
     det = messages.Detections(Header(messages.now_ns()), "aamed", (), ())
@@ -381,6 +381,117 @@ def test_every_failsafe_reaction_is_logged_with_its_reason():
     warn = [e for e in h.logs if e.level == LogLevel.WARNING and e.event == "transition"]
     assert any("HOLD: ground station link lost" in e.message for e in warn)
     assert any("ABORT: ground station link lost for 1 s" in e.message for e in warn)
+
+
+# ---------------------------------------------------------------------------------------------
+# sim.faults: the contract, and each injection on stand-ins
+# ---------------------------------------------------------------------------------------------
+
+
+def test_every_fault_has_the_contract():
+    from sim.faults import FAULTS
+
+    assert {"gs_lost_descend", "heartbeat_lost", "tof_stop", "tof_invalid", "tracking_blackout_search",
+            "descent_node_restart", "battery_low", "geofence_distance", "geofence_depth", "drift_ramp",
+            "abort_at_bottom", "abort_takeoff"} <= set(FAULTS)
+    for name, make_fault in FAULTS.items():
+        f = make_fault()
+        assert f.name == name
+        assert f.trigger_state is None or isinstance(f.trigger_state, S)
+        assert f.trigger_time_s >= 0 and f.duration_s >= 0
+        assert callable(f.start) and callable(f.stop)
+        assert make_fault() is not f  # a fresh object each time
+
+
+class _Cam:
+    def render(self, T):
+        return np.ones((4, 5), np.float32)
+
+
+class _Stub:
+    pass
+
+
+def _stub_harness():
+    from sim.runner import SimCameras
+
+    h = _Stub()
+    h.runner = _Stub()
+    h.runner.cameras = SimCameras(tracking_info=None, tof_info=None, tracking=_Cam(), tof=_Cam())
+    h.runner.autopilot = _Stub()
+    h.runner.autopilot.update = None
+    return h
+
+
+def test_camera_faults_wrap_and_restore_the_renderers():
+    from sim.faults import FAULTS
+
+    h = _stub_harness()
+    orig = h.runner.cameras.tof
+    for name, check in (("tof_stop", lambda a: a is None), ("tof_invalid", lambda a: np.isnan(a).all()),
+                        ("tracking_blackout_search", lambda a: not a.any())):
+        f = FAULTS[name]()
+        f.start(h)
+        cam = h.runner.cameras.tof if name.startswith("tof") else h.runner.cameras.tracking
+        assert check(cam.render(np.eye(4))), name
+        f.stop(h)
+        assert h.runner.cameras.tof is orig and h.runner.cameras.tracking.render(np.eye(4)).all()
+
+
+def test_heartbeat_fault_silences_the_autopilot_and_restores_it():
+    from sim.autopilot import SimAutopilot
+    from sim.faults import FAULTS
+
+    calls = []
+
+    class AP(SimAutopilot):
+        def __init__(self):
+            pass
+
+        def update(self, now_s):
+            calls.append(now_s)
+
+    h = _stub_harness()
+    h.runner.autopilot = AP()
+    f = FAULTS["heartbeat_lost"]()
+    f.start(h)
+    h.runner.autopilot.update(1.0)
+    assert calls == []
+    f.stop(h)
+    h.runner.autopilot.update(2.0)
+    assert calls == [2.0]
+
+
+def test_gs_fault_closes_and_redeclares_the_token():
+    from sim.faults import FAULTS
+
+    h = make()
+    h.gs_token = h.op.declare_token(key(DRONE, Keys.ALIVE + "/groundstation"))
+    h.declare_gs_token = lambda: setattr(h, "gs_token", h.op.declare_token(key(DRONE, Keys.ALIVE + "/groundstation")))
+    h.cmd("takeoff")
+    h.run_until(S.SEARCH)
+    f = FAULTS["gs_lost_search"]()
+    f.start(h)
+    h.tick()
+    assert h.mission.state == S.HOLD and "ground station" in h.mission.reason
+    f.stop(h)
+    h.tick()
+    assert h.gs_token is not None and _logged(h, "ground station link back")
+
+
+def test_battery_and_geofence_faults_trip_the_mission():
+    from sim.faults import FAULTS
+
+    h = make(MissionSettings(align_dwell_s=5.0), detection=FakeDetection(goal=(3.0, 0.0, 0.0)))
+    h.onboard = _Stub()
+    h.onboard.mission, h.onboard.bridge = h.mission, h.bridge
+    h.cmd("takeoff")
+    h.run_until(S.SEARCH)
+    h.target()
+    h.tick(int(3.0 / DT))
+    FAULTS["geofence_distance"]().start(h)
+    h.tick()
+    assert S.ABORT in h.visited() and "geofence" in _reasons(h, S.ABORT)[0]
 
 
 # ---------------------------------------------------------------------------------------------
