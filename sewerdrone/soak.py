@@ -40,6 +40,8 @@ CHROMIUM = "/usr/bin/chromium"
 LAUNCH_ARGS = ("--no-sandbox", "--disable-gpu", "--disable-background-networking", "--no-first-run")
 #: Process names in the report, in plotting order; ``browser`` is Chromium's whole process tree.
 PROCESS_NAMES = ("sim", "onboard", "groundstation", "browser")
+#: Mission states on the ground (the rest count as airborne time).
+GROUND_STATES = frozenset({"IDLE", "LANDED", "ARMING"})
 #: Mission states in which the hover soak holds and resumes.
 HOVER_STATES = frozenset({"SEARCH", "AWAIT_TARGET"})
 
@@ -59,6 +61,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--algorithm", choices=("aamed", "contour"), default="aamed", help="ellipse detector")
     parser.add_argument("--scenario", default=None, help="simulator scenario file (TOML)")
     parser.add_argument("--seed", type=int, default=None, help="random scenario from this seed")
+    parser.add_argument("--min-takeoff-battery-pct", type=float, default=50.0,
+                        help="hover: take off again after a landing only with this much battery (default 50; "
+                             "the sim's battery lasts 20 min at hover, the reserve failsafe lands it before)")
     parser.add_argument("--no-record", action="store_true",
                         help="the ground station does not record the mission log (default: it does, as in the field)")
     parser.add_argument("--keep-log", action="store_true",
@@ -264,8 +269,16 @@ class _Api:
         return r.json() if r.status_code == 200 else None
 
     def mission_state(self) -> str | None:
-        st = self.state()
-        return ((st or {}).get("mission") or {}).get("state")
+        return _mission_state(self.state())
+
+
+def _mission_state(st: dict[str, Any] | None) -> str | None:
+    return ((st or {}).get("mission") or {}).get("state")
+
+
+def _battery_pct(st: dict[str, Any] | None) -> float | None:
+    v = ((st or {}).get("vehicle") or {}).get("battery_pct")
+    return float(v) if isinstance(v, (int, float)) else None
 
     def command(self, name: str) -> tuple[dict[str, Any] | None, str]:
         try:
@@ -319,6 +332,8 @@ class _Soak:
         self.missions_failed = 0
         self.mission_reasons: list[str] = []
         self.exits: list[str] = []
+        self.battery_pct: float | None = None
+        self.airborne_s = 0.0
         self.sample_s = 5.0
         self._last_sample = -1e9
 
@@ -504,15 +519,18 @@ def _take_off(soak: _Soak, api: _Api, procs, timeout_s: float) -> bool:
     return True
 
 
-def _hover_command(state: str | None) -> str:
-    """Next command of the hover soak: RESUME when holding, HOLD when hovering, TAKEOFF on the ground,
-    else a START_DESCENT probe (rejected with an ack without a target)."""
+def _hover_command(state: str | None, battery_pct: float | None = None, *, min_takeoff_battery_pct: float = 50.0) -> str:
+    """Next command of the hover soak: RESUME when holding, HOLD when hovering, TAKEOFF on the ground
+    while the battery allows a flight, else a command the drone must reject with an ack (HOLD on the
+    ground, START_DESCENT without a target)."""
     if state == "HOLD":
         return "resume"
     if state in HOVER_STATES:
         return "hold"
     if state in ("IDLE", "LANDED"):
-        return "takeoff"
+        if battery_pct is not None and battery_pct >= min_takeoff_battery_pct:
+            return "takeoff"
+        return "hold"
     return "start_descent"
 
 
@@ -533,12 +551,19 @@ def _loop(args, soak: _Soak, procs, api: _Api, page, run_s: float, sample_s: flo
         if now >= next_cmd:
             next_cmd += args.command_period_s
             if args.mode == "hover":
-                st = api.mission_state()
+                full = api.state()
+                st = _mission_state(full)
                 soak.note_state(st)
-                name = _hover_command(st)
+                soak.battery_pct = _battery_pct(full) if full else soak.battery_pct
+                name = _hover_command(st, soak.battery_pct, min_takeoff_battery_pct=args.min_takeoff_battery_pct)
             else:
-                soak.note_state(api.mission_state())
+                full = api.state()
+                st = _mission_state(full)
+                soak.note_state(st)
+                soak.battery_pct = _battery_pct(full) if full else soak.battery_pct
                 name = "start_descent"
+            if st is not None and st not in GROUND_STATES:
+                soak.airborne_s += args.command_period_s
             reply, error = api.command(name)
             soak.commands.record(name, reply, error)
             if reply is not None:
@@ -560,8 +585,9 @@ def _loop(args, soak: _Soak, procs, api: _Api, page, run_s: float, sample_s: flo
             next_progress += 10.0
             row = soak.samples[-1] if soak.samples else {}
             mem = ", ".join(f"{n} {row[n] / 1024:.0f}" for n in PROCESS_NAMES if row.get(n))
+            batt = "?" if soak.battery_pct is None else f"{soak.battery_pct:.0f} %"
             c = soak.commands
-            soak.say(f"state {soak.states[-1] if soak.states else '?'}; commands {c.sent} sent, {c.acked} acked, "
+            soak.say(f"state {soak.states[-1] if soak.states else '?'} (battery {batt}); commands {c.sent} sent, {c.acked} acked, "
                      f"{c.lost} lost; frames {soak.frames - soak.frames_at_steady}; RSS MiB: {mem}")
         time.sleep(0.1)  # the page runs its websocket on its own; page.evaluate above is our only call into it
     soak.sample(procs)
@@ -628,6 +654,8 @@ def _report(args, soak: _Soak, run_s: float, warmup_s: float, out: Path) -> int:
         "frames_per_s": round(frames / steady_s, 2) if steady_s > 0 else None,
         "browser_stalls": soak.frame_stalls,
         "states_seen": soak.states[-50:],
+        "airborne_min": round(soak.airborne_s / 60.0, 1),
+        "battery_pct_end": soak.battery_pct,
         "missions_ok": soak.missions_ok,
         "missions_failed": soak.missions_failed,
         "process_exits": soak.exits,

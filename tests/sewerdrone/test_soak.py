@@ -104,9 +104,20 @@ def test_hover_commands_alternate_hold_and_resume_and_never_leave_a_state_withou
     assert soak._hover_command("AWAIT_TARGET") == "hold"
     assert soak._hover_command("SEARCH") == "hold"
     assert soak._hover_command("HOLD") == "resume"
-    assert soak._hover_command("LANDED") == "takeoff"
     for st in ("TAKEOFF", "FAILSAFE", "LAND", None):
         assert soak._hover_command(st) == "start_descent"
+
+
+def test_hover_takes_off_again_only_with_battery_for_a_flight():
+    assert soak._hover_command("LANDED", 80.0) == "takeoff"
+    assert soak._hover_command("IDLE", 50.0, min_takeoff_battery_pct=50.0) == "takeoff"
+    # low or unknown battery: a command the drone must reject with an ack instead
+    assert soak._hover_command("LANDED", 19.0) == "hold"
+    assert soak._hover_command("IDLE", None) == "hold"
+    assert soak._battery_pct({"vehicle": {"battery_pct": 42}}) == 42.0
+    assert soak._battery_pct({"vehicle": None}) is None
+    assert soak._mission_state({"mission": {"state": "HOLD"}}) == "HOLD"
+    assert soak._mission_state(None) is None
 
 
 def test_a_command_counts_as_lost_unless_the_drone_acked_it():
