@@ -284,7 +284,9 @@ class _Detector:
         good_run = run_len >= self.p.min_chain_px
         if not good_run.any():
             return False
-        self.P = pts[kept[np.repeat(good_run, run_len)]]
+        chosen = kept[np.repeat(good_run, run_len)]
+        self.P = pts[chosen]
+        self.P_lin = lin[chosen]  # flat pixel index of each point of P
         good_len = run_len[good_run]
         self.chain_hi = np.cumsum(good_len)  # exclusive
         self.chain_lo = self.chain_hi - good_len
@@ -295,8 +297,8 @@ class _Detector:
 
         P = self.P
         # Only pixels of P are written and read back, so the scratch buffer needs no clearing.
-        idx_img = _scratch_index_image(self.h * self.w)[: self.h * self.w].reshape(self.h, self.w)
-        idx_img[P[:, 1], P[:, 0]] = np.arange(len(P), dtype=np.int32)
+        idx_img = _scratch_index_image(self.h * self.w)
+        idx_img[self.P_lin] = np.arange(len(P), dtype=np.int32)
         eps = self.p.dp_epsilon_px
         P3 = P.reshape(-1, 1, 2)
         verts = [
@@ -305,7 +307,7 @@ class _Detector:
         ]
         nv = np.fromiter(map(len, verts), dtype=np.intp, count=len(verts))
         V = np.concatenate(verts).reshape(-1, 2)
-        self.V_idx = idx_img[V[:, 1], V[:, 0]].astype(np.intp)
+        self.V_idx = idx_img[V[:, 1] * self.w + V[:, 0]].astype(np.intp)
         self.V_chain = np.repeat(np.arange(len(verts), dtype=np.int32), nv)
 
     def _arcs(self) -> bool:
@@ -664,12 +666,13 @@ class _Detector:
             inside &= self.mask[np.clip(yi, 0, self.h - 1), np.clip(xi, 0, self.w - 1)]
         if not hasattr(self, "_edge_dil"):
             self._edge_dil = cv2.dilate(self.edges, np.ones((3, 3), np.uint8))
-        xi_c = np.where(inside, xi, 1)
-        yi_c = np.where(inside, yi, 1)
-        near_edge = self._edge_dil[yi_c, xi_c] > 0  # location index
-        bf = self.blur
-        gx = bf[yi_c, xi_c + 1].astype(np.float32) - bf[yi_c, xi_c - 1]
-        gy = bf[yi_c + 1, xi_c].astype(np.float32) - bf[yi_c - 1, xi_c]
+        # Flat indices (one gather per lookup is cheaper than a 2-D fancy index); outside → pixel (1, 1).
+        w = self.w
+        lin = np.where(inside, yi * w + xi, w + 1)
+        near_edge = self._edge_dil.ravel()[lin] > 0  # location index
+        bf = self.blur.ravel()
+        gx = bf[lin + 1].astype(np.float32) - bf[lin - 1]
+        gy = bf[lin + w].astype(np.float32) - bf[lin - w]
         gn = np.hypot(gx, gy) * np.hypot(nx, ny)
         cosang = np.abs(gx * nx + gy * ny) / np.maximum(gn, 1e-9)
         gi = (2 / np.pi) * np.arcsin(np.minimum(cosang, 1.0))  # gradient index |1 − (2/π)·acos|cos||
