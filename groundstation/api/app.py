@@ -200,7 +200,8 @@ def _start_recorder(settings: GroundStationSettings, link: Any) -> Any:
     while path.exists():
         n += 1
         path = directory / f"mission-{stamp}-{n}.mcap"
-    recorder = MissionRecorder(path, metadata={"recorded_by": "groundstation", "drones": ",".join(settings.drone_ids)})
+    recorder = MissionRecorder(path, metadata={"recorded_by": "groundstation", "drones": ",".join(settings.drone_ids)},
+                               jpeg_quality=90)  # tracking frames as JPEG: ~10× smaller logs
     recorder.attach(link)
     log.info("recording the mission into %s", path)
     return recorder

@@ -58,6 +58,7 @@ class MissionRecorder:
         foxglove: bool = True,
         max_queue_bytes: int = 512 * 1024 * 1024,
         metadata: dict[str, str] | None = None,
+        jpeg_quality: int | None = None,
     ) -> None:
         if not 0.05 <= float(flush_interval_s) <= 10.0:
             raise ValueError(f"flush_interval_s must be within 0.05–10 s, got {flush_interval_s}")
@@ -66,6 +67,10 @@ class MissionRecorder:
         self.path = os.fspath(path)
         self.flush_interval_s = float(flush_interval_s)
         self.max_queue_bytes = int(max_queue_bytes)
+        if jpeg_quality is not None and not 10 <= int(jpeg_quality) <= 100:
+            raise ValueError(f"jpeg_quality must be within 10–100 or None, got {jpeg_quality}")
+        # raw mono8 camera frames are ~9 MB/s at 30 Hz: with a quality, they are stored as JPEG
+        self.jpeg_quality = None if jpeg_quality is None else int(jpeg_quality)
         self._writer = LogWriter(self.path, chunk_size=chunk_size, foxglove=foxglove, metadata=meta)
         self._queue: collections.deque = collections.deque()
         self._queued_bytes = 0
@@ -131,6 +136,8 @@ class MissionRecorder:
                 waiters, self._flush_waiters = self._flush_waiters, []
             for key, payload, t in batch:
                 try:
+                    if self.jpeg_quality is not None:
+                        payload = _jpeg_mono8(payload, self.jpeg_quality)
                     self._writer.write(key, payload, receive_ns=t)
                     dirty = True
                 except Exception:
@@ -197,3 +204,23 @@ class MissionRecorder:
 
     def __exit__(self, *exc: Any) -> None:
         self.close()
+
+
+def _jpeg_mono8(payload: bytes, quality: int) -> bytes:
+    """A raw mono8 :class:`~sewerdrone.messages.Image` re-encoded as JPEG (same header and stamp);
+    every other payload, and anything that does not decode, unchanged."""
+    try:
+        if m.peek_type(payload) != "Image":
+            return payload
+        img = m.decode(payload, expected=m.Image)
+    except m.DecodeError:
+        return payload
+    if img.encoding != m.ImageEncoding.MONO8:
+        return payload
+    try:
+        arr = m.image_to_array(img)
+        jpeg = m.image_from_array(arr, stamp_ns=img.header.stamp_ns, camera=img.camera,
+                                  frame_id=img.header.frame_id, seq=img.header.seq, jpeg_quality=quality)
+    except (m.DecodeError, ValueError):
+        return payload
+    return m.encode(jpeg)

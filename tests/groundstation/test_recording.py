@@ -54,3 +54,30 @@ def test_mission_log_holds_link_messages_commands_and_replies(tmp_path, settings
         if ch.topic == m.key("drone1", m.Keys.OPERATOR_COMMAND_ACK):
             acks.append(m.decode(payload))
     assert len(acks) == 1 and acks[0].command == m.CommandName.HOLD
+
+
+def test_recorder_stores_raw_camera_frames_as_jpeg(tmp_path):
+    import numpy as np
+
+    from groundstation.logs.index import LogIndex
+    from groundstation.logs.recorder import MissionRecorder
+
+    rng = np.random.default_rng(1)
+    frame = (np.tile(np.linspace(0, 255, 640, dtype=np.uint8), (480, 1)) // 2 + rng.integers(0, 8, (480, 640)).astype(np.uint8))
+    raw = m.image_from_array(frame, stamp_ns=1_700_000_000_000_000_000, camera="tracking", frame_id="tracking_optical", seq=4)
+    depth = m.image_from_array(np.full((4, 5), 1.5, np.float32), stamp_ns=1_700_000_000_000_000_001, camera="tof")
+    rec = MissionRecorder(tmp_path / "m.mcap", jpeg_quality=90, foxglove=False)
+    rec.write("sewerdrone/d1/camera/tracking/image", m.encode(raw))
+    rec.write("sewerdrone/d1/camera/tof/depth", m.encode(depth))
+    rec.write("sewerdrone/d1/log", b"not a message")  # kept as it came
+    rec.close()
+    idx = LogIndex(tmp_path / "m.mcap")
+    got = {idx.read(i)[0].topic: idx.read(i)[2] for i in range(len(idx))}
+    img = m.decode(got["sewerdrone/d1/camera/tracking/image"])
+    assert img.encoding == m.ImageEncoding.JPEG and len(img.data) < len(raw.data) / 3
+    assert img.header == raw.header and img.camera == raw.camera
+    assert np.abs(m.image_to_array(img).astype(int) - frame).mean() < 3
+    assert m.decode(got["sewerdrone/d1/camera/tof/depth"]) == depth  # depth stays exact
+    assert got["sewerdrone/d1/log"] == b"not a message"
+    with pytest.raises(ValueError, match="jpeg_quality"):
+        MissionRecorder(tmp_path / "x.mcap", jpeg_quality=5)
