@@ -315,13 +315,30 @@ class MavlinkBridge:
     :class:`VehicleTimeout` when unanswered. Telemetry is read with :meth:`state`.
     """
 
-    def __init__(self, url: str = "udpin:0.0.0.0:14540", *, settings: BridgeSettings = BridgeSettings()) -> None:
+    def __init__(
+        self,
+        url: str = "udpin:0.0.0.0:14540",
+        *,
+        settings: BridgeSettings = BridgeSettings(),
+        clock: Any = None,
+        stamp_clock_ns: Any = None,
+        threaded: bool = True,
+    ) -> None:
         if not isinstance(url, str) or ":" not in url and not url.startswith("/"):
             raise ValueError(f"url must be a pymavlink connection string like 'udpin:0.0.0.0:14540', got {url!r}")
         if not isinstance(settings, BridgeSettings):
             raise ValueError(f"settings must be a BridgeSettings, got {type(settings).__name__}")
         self.url = url
         self.settings = settings
+        # lockstep runs (sim/evaluate.py): ``clock`` (seconds, monotonic) for every timeout, telemetry
+        # age and the setpoint stream's cadence; ``stamp_clock_ns`` for VehicleState stamps; with
+        # ``threaded=False`` no receive/transmit threads: the caller drives :meth:`pump`
+        self._clock = clock if clock is not None else time.monotonic
+        self._stamp_clock_ns = stamp_clock_ns if stamp_clock_ns is not None else messages.now_ns
+        self._threaded = bool(threaded)
+        self._next_pump_hb = 0.0
+        self._next_pump_sp = 0.0
+        self._last_pump_sp: float | None = None
         self._mavutil: Any = None
         self._conn: Any = None
         self._lock = threading.Lock()
@@ -372,11 +389,12 @@ class MavlinkBridge:
                 )
             except Exception as exc:  # pymavlink raises OSError, ValueError or bare exceptions for bad URLs
                 raise VehicleError(f"could not open the MAVLink link {self.url!r}: {exc}") from exc
-            self._start_thread(self._rx_loop, "mavlink-rx")
-        deadline = time.monotonic() + float(timeout_s)
+            if self._threaded:
+                self._start_thread(self._rx_loop, "mavlink-rx")
+        deadline = self._clock() + float(timeout_s)
         with self._cond:
             while self._tel.heartbeat_time == 0.0:
-                left = deadline - time.monotonic()
+                left = deadline - self._clock()
                 if left <= 0 or self._closed.is_set():
                     break
                 self._cond.wait(min(left, 0.1))
@@ -385,7 +403,8 @@ class MavlinkBridge:
             raise VehicleTimeout(f"no autopilot heartbeat on {self.url} within {timeout_s:.1f} s")
         self._connected = True
         log.info("autopilot %d/%d found on %s, mode %s", self._target_system, self._target_component, self.url, self.mode())
-        self._start_thread(self._tx_loop, "mavlink-tx")
+        if self._threaded:
+            self._start_thread(self._tx_loop, "mavlink-tx")
         self.offboard_loss = self._configure_offboard_loss()
         return self.offboard_loss
 
@@ -442,7 +461,7 @@ class MavlinkBridge:
         src = msg.get_srcSystem()
         if src == self.settings.source_system and msg.get_srcComponent() == self.settings.source_component:
             return  # our own echo
-        now = time.monotonic()
+        now = self._clock()
         with self._cond:
             tel = self._tel
             if mtype == "HEARTBEAT":
@@ -551,6 +570,45 @@ class MavlinkBridge:
                 delay = 0.0
             self._closed.wait(max(delay, 0.0))
 
+    def pump(self, now_s: float | None = None, *, max_messages: int = 1000) -> int:
+        """Lockstep mode (``threaded=False``): handle every MAVLink message waiting on the link, then
+        send the heartbeat and the setpoint when due by the injected clock. Returns how many messages
+        were handled. Harmless before :meth:`connect` opened the link (returns 0)."""
+        conn = self._conn
+        if conn is None or self._closed.is_set():
+            return 0
+        n = 0
+        for _ in range(max_messages):
+            try:
+                msg = conn.recv_match(blocking=False)
+            except Exception as exc:  # a garbled packet
+                log.warning("MAVLink receive failed: %s", exc)
+                break
+            if msg is None:
+                break
+            n += 1
+            try:
+                self._handle(msg)
+            except Exception:
+                log.exception("handling %s failed", msg.get_type())
+        if not self._connected:
+            return n
+        now = self._clock() if now_s is None else float(now_s)
+        try:
+            if now >= self._next_pump_hb:
+                self._send("heartbeat_send", _MAV_TYPE_GCS, _MAV_AUTOPILOT_INVALID, 0, 0, _MAV_STATE_ACTIVE)
+                self._next_pump_hb = now + 1.0 / self.settings.heartbeat_rate_hz
+            if self._streaming and now >= self._next_pump_sp:
+                period = 1.0 / self.settings.setpoint_rate_hz
+                last = self._last_pump_sp
+                self._send_setpoint(0.0 if last is None else now - last)
+                self._last_pump_sp = now
+                self._next_pump_sp = now + period if now - self._next_pump_sp > period else self._next_pump_sp + period
+        except Exception:
+            if not self._closed.is_set():
+                log.exception("sending to the autopilot failed")
+        return n
+
     def _send_setpoint(self, dt_s: float) -> None:
         with self._lock:
             sp = self._setpoint
@@ -585,7 +643,7 @@ class MavlinkBridge:
             mask |= _IGNORE_POS
             x = y = z = 0.0
             vx, vy, vz = target
-        t_boot_ms = int(time.monotonic() * 1000) & 0xFFFFFFFF
+        t_boot_ms = int(self._clock() * 1000) & 0xFFFFFFFF
         self._send(
             "set_position_target_local_ned_send",
             t_boot_ms,
@@ -681,25 +739,25 @@ class MavlinkBridge:
     def _command(self, name: str, command: int, *params: float) -> int:
         """Send COMMAND_LONG until acknowledged; return the result, raise CommandDenied/VehicleTimeout."""
         p = list(params) + [0.0] * (7 - len(params))
-        sent_at = time.monotonic()
+        sent_at = self._clock()
         with self._cond:
             self._acks.pop(command, None)  # a late duplicate ack of an earlier command is stale
         denied: int | None = None
         for attempt in range(self.settings.command_retries):
             self._send("command_long_send", self._target_system, self._target_component, command, attempt, *p)
-            deadline = time.monotonic() + self.settings.command_timeout_s
+            deadline = self._clock() + self.settings.command_timeout_s
             with self._cond:
                 while denied is None:
                     q = self._acks.get(command)
                     while q and denied is None:
                         result, _ = q.popleft()
                         if result == _MAV_RESULT_IN_PROGRESS:
-                            deadline = time.monotonic() + self.settings.command_timeout_s
+                            deadline = self._clock() + self.settings.command_timeout_s
                         elif result == _MAV_RESULT_ACCEPTED:
                             return result
                         else:
                             denied = result
-                    left = deadline - time.monotonic()
+                    left = deadline - self._clock()
                     if denied is not None or left <= 0 or self._closed.is_set():
                         break
                     self._cond.wait(min(left, 0.05))
@@ -714,14 +772,14 @@ class MavlinkBridge:
 
     def _denial_reason(self, since: float) -> str:
         """The autopilot's STATUSTEXT explaining a refusal (PX4 sends it around the ack): wait briefly."""
-        deadline = time.monotonic() + 0.3
+        deadline = self._clock() + 0.3
         while True:
             with self._lock:
                 texts = [t for t in self._texts if t.received_monotonic_s >= since - 0.05]
             warn = [t for t in texts if t.severity <= 4] or texts
             if warn:
                 return warn[-1].text
-            if time.monotonic() >= deadline:
+            if self._clock() >= deadline:
                 return ""
             time.sleep(0.02)
 
@@ -756,10 +814,10 @@ class MavlinkBridge:
         self._command("land", _MAV_CMD_NAV_LAND, 0.0, 0.0, 0.0, nan, nan, nan, nan)
 
     def _wait_for(self, pred: Any, what: str) -> None:
-        deadline = time.monotonic() + self.settings.mode_confirm_timeout_s
+        deadline = self._clock() + self.settings.mode_confirm_timeout_s
         with self._cond:
             while not pred():
-                left = deadline - time.monotonic()
+                left = deadline - self._clock()
                 if left <= 0 or self._closed.is_set():
                     raise VehicleTimeout(f"{what} within {self.settings.mode_confirm_timeout_s:.1f} s")
                 self._cond.wait(min(left, 0.05))
@@ -778,10 +836,10 @@ class MavlinkBridge:
             self._params.pop(name, None)
         for _ in range(self.settings.param_retries):
             self._send("param_request_read_send", self._target_system, self._target_component, name.encode(), -1)
-            deadline = time.monotonic() + self.settings.param_timeout_s
+            deadline = self._clock() + self.settings.param_timeout_s
             with self._cond:
                 while name not in self._params:
-                    left = deadline - time.monotonic()
+                    left = deadline - self._clock()
                     if left <= 0 or self._closed.is_set():
                         break
                     self._cond.wait(min(left, 0.05))
@@ -799,10 +857,10 @@ class MavlinkBridge:
             self._params.pop(name, None)
         for _ in range(self.settings.param_retries):
             self._send("param_set_send", self._target_system, self._target_component, name.encode(), raw, _MAV_PARAM_TYPE_INT32)
-            deadline = time.monotonic() + self.settings.param_timeout_s
+            deadline = self._clock() + self.settings.param_timeout_s
             with self._cond:
                 while name not in self._params:
-                    left = deadline - time.monotonic()
+                    left = deadline - self._clock()
                     if left <= 0 or self._closed.is_set():
                         break
                     self._cond.wait(min(left, 0.05))
@@ -850,12 +908,12 @@ class MavlinkBridge:
     def heartbeat_age_s(self) -> float:
         """Seconds since the autopilot's last heartbeat (inf before the first)."""
         t = self._tel.heartbeat_time
-        return math.inf if t == 0.0 else time.monotonic() - t
+        return math.inf if t == 0.0 else self._clock() - t
 
     def position_age_s(self) -> float:
         """Seconds since the last LOCAL_POSITION_NED (inf before the first)."""
         t = self._tel.position_time
-        return math.inf if t == 0.0 else time.monotonic() - t
+        return math.inf if t == 0.0 else self._clock() - t
 
     def pop_status_texts(self) -> list[StatusText]:
         """The STATUSTEXTs that arrived since the last call (oldest first)."""
@@ -868,12 +926,12 @@ class MavlinkBridge:
         """The vehicle as the autopilot reports it, in ``map`` (ENU, FLU body)."""
         with self._lock:
             tel = copy.copy(self._tel)
-        hb_age = math.inf if tel.heartbeat_time == 0.0 else time.monotonic() - tel.heartbeat_time
+        hb_age = math.inf if tel.heartbeat_time == 0.0 else self._clock() - tel.heartbeat_time
         pos = self._ned_to_map(tel.position_ned) if tel.position_ned is not None else (0.0, 0.0, 0.0)
         armed = bool(tel.base_mode & _MAV_MODE_FLAG_SAFETY_ARMED)
         landed = (tel.landed_state == _MAV_LANDED_STATE_ON_GROUND) if tel.landed_state is not None else not armed
         return messages.VehicleState(
-            header=messages.Header(stamp_ns=messages.now_ns(), frame_id="map"),
+            header=messages.Header(stamp_ns=int(self._stamp_clock_ns()), frame_id="map"),
             position_m=pos,
             velocity_m_s=ned_to_enu(tel.velocity_ned),
             orientation_wxyz=quat_ned_frd_to_enu_flu(tel.attitude_ned_frd),

@@ -63,9 +63,27 @@ class OnboardProcess:
     link : Link, optional
         An already open link (tests); by default a :class:`~sewerdrone.link.ZenohLink` is opened and
         closed by this process.
+    clock, stamp_clock_ns : callable, optional
+        Lockstep runs (``sim/evaluate.py``): seconds of a monotonic clock and epoch nanoseconds for
+        stamps, given to the bridge and the nodes instead of the wall clock.
+    lockstep : bool
+        No bridge or node threads: the caller drives :meth:`pump` (MAVLink in and out, the nodes'
+        pending frames) and :meth:`step` (the mission) itself, e.g. after every simulator step.
     """
 
-    def __init__(self, link_settings: LinkSettings, settings: OnboardSettings = OnboardSettings(), *, link: Any = None) -> None:
+    def __init__(
+        self,
+        link_settings: LinkSettings,
+        settings: OnboardSettings = OnboardSettings(),
+        *,
+        link: Any = None,
+        clock: Any = None,
+        stamp_clock_ns: Any = None,
+        lockstep: bool = False,
+    ) -> None:
+        self._clock = clock
+        self._stamp_clock_ns = stamp_clock_ns
+        self.lockstep = bool(lockstep)
         self.link_settings = link_settings
         self.settings = settings
         self.drone_id = link_settings.drone_id
@@ -92,7 +110,9 @@ class OnboardProcess:
 
             self.link = ZenohLink(self.link_settings)
         try:
-            self.bridge = MavlinkBridge(s.mavlink_url, settings=s.bridge)
+            self.bridge = MavlinkBridge(
+                s.mavlink_url, settings=s.bridge, clock=self._clock, stamp_clock_ns=self._stamp_clock_ns, threaded=not self.lockstep
+            )
             if s.detection:
                 self.detection = self._start_detection()
             if s.descent:
@@ -123,6 +143,9 @@ class OnboardProcess:
             algorithm=self.settings.algorithm,
             max_distance_m=self.settings.mission.max_target_distance_m,
             geofence_radius_m=self.settings.mission.geofence_radius_m,
+            clock=self._clock,
+            clock_ns=self._stamp_clock_ns,
+            threaded=not self.lockstep,
         )
         node.start()
         return node
@@ -134,7 +157,7 @@ class OnboardProcess:
         except ImportError as exc:
             log.warning("descent node not available (%s): descending along the target's axis instead", exc)
             return None, None
-        node = DescentNode(self.link, self.drone_id)
+        node = DescentNode(self.link, self.drone_id, clock=self._clock, clock_ns=self._stamp_clock_ns, threaded=not self.lockstep)
         node.start()
         return node, DescentController()  # its ControllerParams defaults (0.3 m/s, 0.5 s plan timeout)
 
@@ -174,6 +197,17 @@ class OnboardProcess:
                 next_t = time.monotonic()
                 delay = 0.0
             self.stop_event.wait(max(0.0, delay))
+
+    def pump(self, now_s: float | None = None, *, detection: bool = True) -> None:
+        """Lockstep mode: the bridge's MAVLink in and out, then the nodes' newest pending frames (the
+        detection node's only with ``detection``; its frame is dropped otherwise)."""
+        if self.bridge is not None:
+            self.bridge.pump(now_s)
+        if self.detection is not None and hasattr(self.detection, "process_pending"):
+            if detection:
+                self.detection.process_pending()
+        if self.descent is not None and hasattr(self.descent, "process_pending"):
+            self.descent.process_pending()
 
     def step(self, now_s: float) -> None:
         """One tick: the mission's step, and the ``auto`` take-off once the autopilot answers."""

@@ -345,6 +345,7 @@ class SimRunner:
         self._stop = threading.Event()
         self._closed = False
         self._info_dirty = True
+        self._tof_enabled = True
         self._token = link.declare_token(key(drone_id, Keys.ALIVE + "/sim"))
 
     # ------------------------------------------------------------------------------- clock
@@ -368,6 +369,25 @@ class SimRunner:
             return np.array(s.position_m), np.array(s.orientation_wxyz), np.array(s.velocity_m_s)
         e = self.external
         return e.position_m.copy(), np.asarray(e.orientation_wxyz, dtype=float), e.velocity_m_s.copy()
+
+    def set_realtime(self, realtime: bool) -> None:
+        """Stamp by the wall clock (True) or by the simulated epoch clock (False) when stepping with
+        :meth:`step` directly (lockstep runs; :meth:`run` sets it from its own argument)."""
+        self._realtime = bool(realtime)
+
+    def set_tracking_rate(self, rate_hz: float) -> None:
+        """Change the tracking camera's rate (0 = off, up to 120 Hz), e.g. off while nothing needs it."""
+        check_range("sim.tracking_rate_hz", rate_hz, 0.0, 120.0)
+        if float(rate_hz) != self.settings.tracking_rate_hz:
+            self.settings = dataclasses.replace(self.settings, tracking_rate_hz=float(rate_hz))
+            self._next["tracking"] = self._t
+
+    def set_tof_enabled(self, enabled: bool) -> None:
+        """Render and publish the ToF camera (True, the default) or not, e.g. while nothing needs it."""
+        enabled = bool(enabled)
+        if enabled and not self._tof_enabled:
+            self._next["tof"] = self._t
+        self._tof_enabled = enabled
 
     def set_tof_rate(self, rate_hz: float) -> None:
         """Change the ToF rate (0.5–45 Hz); the new camera info is published at once."""
@@ -417,7 +437,7 @@ class SimRunner:
         if s.tracking_rate_hz > 0 and self._t >= self._next["tracking"]:
             self._next["tracking"] = _next_due(self._next["tracking"], 1.0 / s.tracking_rate_hz, self._t)
             self._capture("tracking")
-        if s.tof_rate_hz > 0 and self._t >= self._next["tof"]:
+        if s.tof_rate_hz > 0 and self._tof_enabled and self._t >= self._next["tof"]:
             self._next["tof"] = _next_due(self._next["tof"], 1.0 / s.tof_rate_hz, self._t)
             self._capture("tof")
         if s.truth_rate_hz > 0 and self._t >= self._next["truth"]:

@@ -52,7 +52,13 @@ class DescentNodeParams:
 class DescentNode:
     """Runs :func:`plan_descent` and :func:`estimate_shaft` on every ToF frame (see module docstring)."""
 
-    def __init__(self, link, drone_id: str, *, params: DescentNodeParams | None = None) -> None:
+    def __init__(self, link, drone_id: str, *, params: DescentNodeParams | None = None, clock=None, clock_ns=None,
+                 threaded: bool = True) -> None:
+        # lockstep runs (sim/evaluate.py): ``clock`` (s) / ``clock_ns`` (epoch ns) replace the wall
+        # clock; with ``threaded=False`` no worker or health thread: call :meth:`process_pending`
+        self._clock = clock if clock is not None else time.monotonic
+        self._clock_ns = clock_ns if clock_ns is not None else messages.now_ns
+        self._threaded = bool(threaded)
         self.link = link
         self.drone_id = drone_id
         key(drone_id, "")  # validates the id
@@ -88,6 +94,8 @@ class DescentNode:
             self.link.subscribe(key(d, Keys.TOF_DEPTH), self._on_depth),
         ]
         for target, name in ((self._work_loop, "descent-planner"), (self._health_loop, "descent-health")):
+            if not self._threaded:
+                break
             t = threading.Thread(target=target, name=name, daemon=True)
             t.start()
             self._threads.append(t)
@@ -148,12 +156,27 @@ class DescentNode:
             if self._pending is not None:
                 self._dropped += 1
             self._pending = msg
-            now = time.monotonic()
+            now = self._clock()
             self._frames_in.append(now)
             self._frames_in = [s for s in self._frames_in if now - s <= 2.0]
             self._wake.notify()
 
     # -- the worker ------------------------------------------------------------------------------------
+
+    def process_pending(self) -> messages.DescentPlan | None:
+        """Lockstep mode: plan on the newest waiting frame now (on the caller's thread); None when no
+        frame is waiting."""
+        with self._wake:
+            img, self._pending = self._pending, None
+            info = self._info
+            position = self._vehicle_position.copy()
+        if img is None:
+            return None
+        try:
+            return self.process(img, info, position)
+        except Exception:
+            log.exception("planning a depth frame failed")
+            return None
 
     def _work_loop(self) -> None:
         while not self._stop.is_set():
@@ -199,7 +222,7 @@ class DescentNode:
             shaft_msg = messages.ShaftEstimate(header, False, why, (float("nan"),) * 2, (float("nan"),) * 2, 0.0, 0.0)
         else:
             T_map_optical = look.T_map_base @ info.T_base_optical_matrix()
-            now = messages.now_ns() if self.params.check_age else None
+            now = self._clock_ns() if self.params.check_age else None
             try:
                 result = plan_descent(depth, info, T_map_optical, params=self.params.planner, stamp_ns=stamp, now_ns=now)
                 fit = estimate_shaft(depth, info, T_map_optical, params=self.params.shaft, stamp_ns=stamp)
@@ -217,8 +240,8 @@ class DescentNode:
             if result is not None:
                 self._result, self._fit = result, fit
             self._processed += 1
-            self._last_processed_s = time.monotonic()
-            self._last_latency_ms = max(0.0, (messages.now_ns() - stamp) / 1e6) if stamp > 1e15 else elapsed_ms
+            self._last_processed_s = self._clock()
+            self._last_latency_ms = max(0.0, (self._clock_ns() - stamp) / 1e6) if stamp > 1e15 else elapsed_ms
             self._last_reason = plan_msg.reason
         d = self.drone_id
         self.link.publish(key(d, Keys.DESCENT_PLAN), plan_msg)
@@ -241,7 +264,7 @@ class DescentNode:
 
     def health(self) -> messages.Health:
         """The node's health now: ok while frames arrive and plans succeed."""
-        now = time.monotonic()
+        now = self._clock()
         with self._lock:
             stamps = [s for s in self._frames_in if now - s <= 2.0]
             info, plan, reason = self._info, self._plan, self._last_reason
@@ -256,7 +279,7 @@ class DescentNode:
         else:
             ok, detail = True, reason
         return messages.Health(
-            header=messages.Header(stamp_ns=messages.now_ns()),
+            header=messages.Header(stamp_ns=self._clock_ns()),
             node=NODE_NAME,
             ok=ok,
             detail=detail,

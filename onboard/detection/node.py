@@ -71,10 +71,18 @@ class DetectionNode:
         max_distance_m: float = 10.0,
         geofence_radius_m: float = 50.0,
         health_period_s: float = 1.0,
+        clock: Any = None,
+        clock_ns: Any = None,
+        threaded: bool = True,
     ) -> None:
         if algorithm not in ("aamed", "contour"):
             raise ValueError(f"algorithm must be 'aamed' or 'contour', got {algorithm!r}")
         key(drone_id, "")  # validates drone_id
+        # lockstep runs (sim/evaluate.py): ``clock`` (s) / ``clock_ns`` (epoch ns) replace the wall
+        # clock; with ``threaded=False`` no worker or health thread: call :meth:`process_pending`
+        self._clock = clock if clock is not None else time.monotonic
+        self._clock_ns = clock_ns if clock_ns is not None else messages.now_ns
+        self._threaded = bool(threaded)
         self.link = link
         self.drone_id = drone_id
         self.algorithm = algorithm
@@ -114,6 +122,9 @@ class DetectionNode:
         self._handles.append(self.link.subscribe(k(Keys.VEHICLE_STATE), self._on_vehicle))
         self._handles.append(self.link.subscribe(k(Keys.TRACKING_IMAGE), self._on_image))
         for target, name in ((self._work, "detection-worker"), (self._health_loop, "detection-health")):
+            if not self._threaded:
+                self._threads.append(None)  # type: ignore[arg-type]  # marks the node started
+                break
             t = threading.Thread(target=target, name=name, daemon=True)
             t.start()
             self._threads.append(t)
@@ -131,7 +142,8 @@ class DetectionNode:
         with self._cv:
             self._cv.notify_all()
         for t in self._threads:
-            t.join(timeout=5.0)
+            if t is not None:
+                t.join(timeout=5.0)
         self._threads.clear()
 
     def __enter__(self) -> "DetectionNode":
@@ -160,10 +172,25 @@ class DetectionNode:
             if self._frame is not None:
                 self._dropped += 1  # the worker was busy: the newest frame wins
             self._frame = msg
-            self._frames_in.append(time.monotonic())
+            self._frames_in.append(self._clock())
             self._cv.notify()
 
     # -- the worker ------------------------------------------------------------------------------
+
+    def process_pending(self) -> bool:
+        """Lockstep mode: detect on the newest waiting frame now (on the caller's thread); False when
+        no frame was waiting."""
+        with self._cv:
+            frame, self._frame = self._frame, None
+            info = self._info
+        if frame is None:
+            return False
+        try:
+            self._process(frame, info)
+        except Exception:
+            self._errors += 1
+            log.exception("detection failed on frame %d", frame.header.stamp_ns)
+        return True
 
     def _work(self) -> None:
         while not self._stop.is_set():
@@ -236,8 +263,8 @@ class DetectionNode:
     def _publish(self, det: Detections, stamp: int, reason: str) -> None:
         self.link.publish(key(self.drone_id, Keys.DETECTIONS), det)
         self._processed += 1
-        self._last_processed_s = time.monotonic()
-        self._last_latency_ms = max(0.0, (messages.now_ns() - stamp) / 1e6)
+        self._last_processed_s = self._clock()
+        self._last_latency_ms = max(0.0, (self._clock_ns() - stamp) / 1e6)
         self._last_reason = reason
 
     # -- health ---------------------------------------------------------------------------------
@@ -251,7 +278,7 @@ class DetectionNode:
 
     def health(self) -> Health:
         """The node's health now."""
-        now = time.monotonic()
+        now = self._clock()
         with self._lock:
             stamps = [s for s in self._frames_in if now - s <= 2.0]
             info = self._info
@@ -266,7 +293,7 @@ class DetectionNode:
         else:
             ok, detail = True, f"{self.algorithm}: {len(self.tracker.tracks(confirmed_only=True))} confirmed manhole(s)"
         return Health(
-            header=Header(stamp_ns=messages.now_ns(), frame_id=""),
+            header=Header(stamp_ns=self._clock_ns(), frame_id=""),
             node=NODE_NAME,
             ok=ok,
             detail=detail,

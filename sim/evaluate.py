@@ -1,0 +1,641 @@
+"""``sewerdrone evaluate``: full missions headless in the simulator, lockstep and accelerated.
+
+Each mission (one seed): a random shaft (:func:`onboard.descent.montecarlo.random_scene`: 600–800 mm,
+constant or varying diameter, a ladder on most, 4.5–8 m deep, its axis x 1–6 m, y ±3 m from the
+take-off spot) placed in a :class:`sim.world.World` with distractors; the simulator
+(:class:`sim.runner.SimRunner`: quadrotor, PX4-like autopilot over real UDP MAVLink, tracking and ToF
+cameras with noise, ToF frame dropouts, visual-odometry drift with ``--drift``) and the real onboard
+process (:class:`onboard.process.OnboardProcess`: bridge, detection node, descent node + controller,
+mission) on one :class:`sewerdrone.link.InMemoryLink` bus. Take-off (``auto``), detection, the target
+chosen by a scripted operator through the same :class:`~sewerdrone.messages.TargetRequest` the ground
+station sends (a request to the mission's ``Keys.TARGET`` queryable, the confirmed track nearest the
+open shaft), approach, align, descent to the floor, climb out, return, land.
+
+Lockstep: one loop on one thread. Every physics step (100 Hz) ``runner.step()`` → ``onboard.pump(now)``
+(the bridge drains its UDP socket and sends due setpoints/heartbeats by the *simulated* clock; the
+detection and descent nodes process their newest pending frame synchronously) → every 5th step
+``onboard.step(now)`` (``mission.tick``, 20 Hz). All stamps (images, VehicleState) use the simulator's
+epoch clock. To save CPU the tracking camera is rendered and detected only in IDLE..ALIGN (and HOLD
+before the descent), the ToF camera only in ALIGN, DESCEND, AT_BOTTOM, ASCEND, ABORT (and HOLD or
+FAILSAFE after the descent started): the states whose logic reads them. The mission's blocking vehicle
+jobs (arm, offboard, land) still run on its worker thread and wait on the simulated clock while the
+loop steps on, so runs are reproducible up to when those jobs' acks land (a few physics steps).
+
+Metrics per mission and in total: success (reached the floor, came back and landed, no contact),
+collisions (the runner's contact episodes, hard landings included), phase-1 goal error (the accepted
+goal vs the true shaft axis, m), lateral deviation of the true body from the safe-zone axis inside the
+shaft (RMS, max; the axis as :func:`onboard.descent.raycast.ladder_safe_zone_center`, as in the
+descent Monte Carlo), minimum side clearance to wall and ladder, mission time (simulated s), wall time.
+Figures (PNG, Agg) of :mod:`onboard.descent.plots` into ``--out``.
+
+Faults (``--faults``): each mission gets one fault drawn from ``sim.faults.FAULTS`` (name → factory
+``factory(rng: numpy.random.Generator) -> fault``). The harness contract a fault codes against:
+
+``fault.name`` (str), ``fault.trigger_state`` (a :class:`~sewerdrone.messages.MissionStateName` or
+None), ``fault.trigger_time_s`` (float: seconds after the mission start when ``trigger_state`` is None,
+else seconds after that state is first entered), ``fault.duration_s`` (float; ``math.inf`` = never
+stopped), ``fault.start(h)`` and ``fault.stop(h)``, each called once on the loop's thread, where ``h`` is
+a :class:`MissionHarness` exposing
+
+* ``h.runner``: the :class:`sim.runner.SimRunner` (``vehicle``, ``autopilot``, ``cameras``, ``settings``,
+  ``set_tof_rate``, ``set_tracking_rate``, ...),
+* ``h.onboard``: the :class:`onboard.process.OnboardProcess` (``bridge``, ``mission``, ``detection``,
+  ``descent``, ``controller``),
+* ``h.link``: the onboard side's :class:`~sewerdrone.link.InMemoryLink` (``h.gs_link``: the ground
+  station's peer on the same bus),
+* ``h.gs_token``: the ground station's liveliness token handle (``alive/groundstation``); a fault may
+  ``h.gs_token.close()`` and later ``h.declare_gs_token()`` (which re-declares it and stores the new
+  handle in ``h.gs_token``),
+* ``h.now_s``: simulated seconds since the mission start, ``h.rng``: the mission's generator,
+* ``h.state``: the mission's current :class:`~sewerdrone.messages.MissionStateName`.
+
+Per fault the report gives the final state, contacts, and whether the mission ended landed or
+hovering above the street; ``unsafe_outcomes`` counts missions with a contact or ending neither.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import logging
+import math
+import socket
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+__all__ = ["EvalSettings", "MissionHarness", "MissionResult", "configure", "evaluate", "run", "run_mission", "summarize"]
+
+#: the simulated clock the onboard side sees starts here (a zero telemetry time means "never" there)
+CLOCK_OFFSET_S = 1000.0
+
+
+@dataclass(frozen=True)
+class EvalSettings:
+    """What every mission shares. ``max_time_s``: simulated seconds before a mission is cut off."""
+
+    drift: bool = False
+    dropout_prob: float = 0.05
+    wind_sigma_shaft_m_s2: float = 0.15
+    tracking_rate_hz: float = 30.0
+    tof_rate_hz: float = 15.0
+    max_time_s: float = 300.0
+    bottom_dwell_s: float = 2.0
+    align_dwell_s: float = 1.0
+    algorithm: str = "aamed"
+    faults: bool = False
+    hover_end_s: float = 30.0  # with a fault: end once hovering this long after the fault stopped
+
+    def __post_init__(self) -> None:
+        from sewerdrone.settings import check_range
+
+        check_range("dropout_prob", self.dropout_prob, 0.0, 1.0)
+        check_range("wind_sigma_shaft_m_s2", self.wind_sigma_shaft_m_s2, 0.0, 5.0)
+        check_range("tracking_rate_hz", self.tracking_rate_hz, 1.0, 120.0)
+        check_range("tof_rate_hz", self.tof_rate_hz, 1.0, 45.0)
+        check_range("max_time_s", self.max_time_s, 10.0, 3600.0)
+
+
+@dataclass(frozen=True)
+class MissionResult:
+    """One mission's outcome (metres, seconds; ``time_s`` simulated, ``wall_s`` on the wall clock)."""
+
+    seed: int
+    success: bool
+    reason: str
+    final_state: str
+    reached_bottom: bool
+    landed: bool
+    hovering_in_open: bool
+    collisions: int
+    collision_surfaces: tuple[str, ...]
+    goal_error_m: float
+    lateral_rms_m: float
+    lateral_max_m: float
+    min_clearance_m: float
+    time_s: float
+    wall_s: float
+    shaft_depth_m: float
+    radius_m: float
+    varying: bool
+    ladder: bool
+    drift: bool
+    start_to_shaft_m: tuple[float, float]
+    states: tuple[str, ...]
+    fault: str = ""
+    trajectory: Any = field(default=None, repr=False, compare=False)
+    scene: Any = field(default=None, repr=False, compare=False)
+
+    def to_dict(self) -> dict:
+        d = dataclasses.asdict(self)
+        d.pop("trajectory", None)
+        d.pop("scene", None)
+        return d
+
+
+def _free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def scene_world(scene: Any, seed: int) -> Any:
+    """A :class:`sim.world.World` with ``scene``'s shaft (a ShaftScene) and distractors kept clear of it."""
+    from sim.scenario import random_scenario
+    from sim.world import Ladder, Shaft, World
+
+    profile: list[tuple[float, float]] = []
+    for z, r in scene._nodes:
+        d = float(-z)
+        if d < scene.depth_m and (not profile or d > profile[-1][0]):
+            profile.append((d, float(r)))
+    ladder = None
+    if scene.ladder_bearing_rad is not None:
+        ladder = Ladder(bearing_rad=scene.ladder_bearing_rad, width_m=scene.ladder_width_m, depth_m=scene.ladder_protrusion_m)
+    shaft = Shaft(name="target", center_xy_m=tuple(scene.axis_xy_m), depth_m=scene.depth_m, radius_profile=tuple(profile), ladder=ladder)
+    base = random_scenario(seed % (2**31), n_shafts=0, n_distractors=4)
+    keep = shaft.max_radius_m + shaft.rim_width_m + 0.4
+    distractors = tuple(
+        d for d in base.distractors
+        if math.dist(d.center_xy_m, scene.axis_xy_m) > keep + d.diameter_m / 2 and math.hypot(*d.center_xy_m) > 0.8
+    )
+    return World(shafts=(shaft,), distractors=distractors, seed=int(seed) % (2**62), ground=base.ground)
+
+
+class MissionHarness:
+    """One mission's simulator and onboard process on one lockstep loop (see the module docstring)."""
+
+    DRONE_ID = "eval"
+
+    def __init__(self, seed: int, settings: EvalSettings = EvalSettings(), *, fault: Any = None) -> None:
+        from onboard.descent.montecarlo import random_scene
+        from onboard.mission import MissionSettings
+        from onboard.process import OnboardProcess, OnboardSettings
+        from sewerdrone.link import InMemoryLink
+        from sewerdrone.settings import LinkSettings
+        from sim.runner import SimRunner, SimSettings
+        from sim.vehicle import VehicleParams
+
+        self.seed = int(seed)
+        self.settings = settings
+        self.rng = np.random.default_rng(self.seed)
+        self.scene = random_scene(self.rng)
+        self.world = scene_world(self.scene, self.seed)
+        self.fault = fault
+        port = _free_udp_port()
+        vp = dataclasses.replace(VehicleParams(), wind_sigma_shaft_m_s2=settings.wind_sigma_shaft_m_s2)
+        if not settings.drift:
+            vp = dataclasses.replace(
+                vp, drift_xy_m_per_sqrt_s=0.0, drift_xy_featureless_m_per_sqrt_s=0.0, drift_xy_m_per_sqrt_m=0.0,
+                drift_z_m_per_sqrt_s=0.0, drift_yaw_rad_per_sqrt_s=0.0,
+            )
+        self.link = InMemoryLink()
+        self.gs_link = self.link.peer()
+        self.sim_link = self.link.peer()
+        sim_settings = SimSettings(
+            mavlink_url=f"udpout:127.0.0.1:{port}",
+            tracking_rate_hz=settings.tracking_rate_hz,
+            tof_rate_hz=settings.tof_rate_hz,
+            seed=self.seed % (2**31),
+            tof_dropout_prob=settings.dropout_prob,
+            estimator_init_s=1.0,
+            epoch_start_ns=1_700_000_000_000_000_000,
+            vehicle=vp,
+        )
+        self.runner = SimRunner(self.world, self.sim_link, self.DRONE_ID, settings=sim_settings)
+        self.runner.set_realtime(False)
+        self._t0 = self.runner.sim_time_s
+        mission = MissionSettings(
+            auto_descend=True, bottom_dwell_s=settings.bottom_dwell_s, align_dwell_s=settings.align_dwell_s,
+        )
+        onboard_settings = OnboardSettings(
+            mavlink_url=f"udpin:127.0.0.1:{port}", algorithm=settings.algorithm, auto=True, detection=True,
+            descent=True, mission=mission,
+        )
+        self.onboard = OnboardProcess(
+            LinkSettings(drone_id=self.DRONE_ID), onboard_settings, link=self.link,
+            clock=self.clock_s, stamp_clock_ns=self.runner.stamp_ns, lockstep=True,
+        )
+        self.gs_token = None
+        self.declare_gs_token()
+        self.target_reply: Any = None
+        self._requested_at = -math.inf
+
+    # -- the interface faults use ----------------------------------------------------------------
+
+    def clock_s(self) -> float:
+        """The onboard side's monotonic clock: simulated seconds (plus a constant offset)."""
+        return CLOCK_OFFSET_S + self.runner.sim_time_s
+
+    @property
+    def now_s(self) -> float:
+        """Simulated seconds since the mission started."""
+        return self.runner.sim_time_s - self._t0
+
+    @property
+    def state(self) -> Any:
+        return self.onboard.mission.state if self.onboard.mission is not None else None
+
+    def declare_gs_token(self) -> Any:
+        """(Re-)declare the ground station's liveliness token; the handle is also kept in ``gs_token``."""
+        from sewerdrone.messages import Keys, key
+
+        self.gs_token = self.gs_link.declare_token(key(self.DRONE_ID, Keys.ALIVE + "/groundstation"))
+        return self.gs_token
+
+    # -- the operator --------------------------------------------------------------------------------
+
+    def _operator(self) -> None:
+        """In AWAIT_TARGET: choose the confirmed track nearest the open shaft, as the operator would,
+        and send the ground station's TargetRequest over the link (retried every 2 s while refused)."""
+        from sewerdrone.messages import Keys, MissionStateName as S, TargetRequest, key
+
+        if self.state != S.AWAIT_TARGET or self.now_s - self._requested_at < 2.0:
+            return
+        self._requested_at = self.now_s
+        det = self.onboard.detection
+        tracks = det.tracks(confirmed_only=True) if det is not None else ()
+        if not tracks:
+            return
+        axis = np.asarray(self.scene.axis_xy_m)
+
+        def dist(tr: Any) -> float:
+            c = getattr(tr, "center_map_m", (1e9, 1e9))
+            return float(np.hypot(*(np.asarray(c, dtype=float)[:2] - axis)))
+
+        best = min(tracks, key=dist)
+        req = TargetRequest(request_id=f"eval-{self.seed}-{int(self.now_s * 10)}", operator="evaluate", track_id=int(best.track_id))
+        try:
+            reply = self.gs_link.request(key(self.DRONE_ID, Keys.TARGET), req, timeout_s=2.0)
+        except Exception as exc:
+            log.warning("target request failed: %s", exc)
+            return
+        if getattr(reply, "accepted", False):
+            self.target_reply = reply
+
+    # -- running -----------------------------------------------------------------------------------------
+
+    def run(self) -> MissionResult:
+        from onboard.descent.montecarlo import _clearance
+        from onboard.descent.raycast import ladder_safe_zone_center
+        from sewerdrone.messages import MissionStateName as S
+
+        wall0 = time.perf_counter()
+        s = self.settings
+        runner, onboard = self.runner, self.onboard
+        detect_states = {S.IDLE, S.ARMING, S.TAKEOFF, S.SEARCH, S.AWAIT_TARGET, S.APPROACH, S.ALIGN}
+        tof_states = {S.ALIGN, S.DESCEND, S.AT_BOTTOM, S.ASCEND, S.ABORT}
+        onboard.start()
+        mission = onboard.mission
+        steps_per_tick = max(1, round(runner.settings.physics_hz / onboard.settings.tick_rate_hz))
+        axis = np.asarray(self.scene.axis_xy_m, dtype=float)
+        safe_xy = ladder_safe_zone_center(self.scene)
+        top_r = float(self.scene.top_radius_m)
+        dev: list[float] = []
+        clear: list[float] = []
+        traj: list[tuple[float, ...]] = []
+        states: list[str] = []
+        reached_bottom = False
+        descent_started = False
+        fault = self.fault
+        fault_started_at: float | None = None
+        fault_stopped_at: float | None = None
+        state_entered: dict[Any, float] = {}
+        hover_since: float | None = None
+        step = 0
+        try:
+            while self.now_s < s.max_time_s:
+                runner.step()
+                step += 1
+                now = self.clock_s()
+                st = mission.state
+                detect = st in detect_states or (st == S.HOLD and not descent_started)
+                if detect != (runner.settings.tracking_rate_hz > 0):
+                    runner.set_tracking_rate(s.tracking_rate_hz if detect else 0.0)
+                tof = st in tof_states or (st in (S.HOLD, S.FAILSAFE) and descent_started)
+                runner.set_tof_enabled(tof)
+                onboard.pump(now, detection=detect)
+                if step % steps_per_tick == 0:
+                    onboard.step(now)
+                    st = mission.state
+                    if not states or states[-1] != st.value:
+                        states.append(st.value)
+                        state_entered.setdefault(st, self.now_s)
+                    if st == S.DESCEND:
+                        descent_started = True
+                    if st == S.AT_BOTTOM:
+                        reached_bottom = True
+                    self._operator()
+                    p, _, _ = runner.true_pose()
+                    est = onboard.bridge.state().position_m if onboard.bridge is not None else (math.nan,) * 3
+                    if math.hypot(p[0] - axis[0], p[1] - axis[1]) < top_r + 0.6:
+                        traj.append((self.now_s, float(p[0]), float(p[1]), float(p[2]), *map(float, est)))
+                    if fault is not None:
+                        fault_started_at, fault_stopped_at = self._drive_fault(fault, state_entered, fault_started_at, fault_stopped_at)
+                    if st == S.LANDED:
+                        break
+                    if fault is not None and fault_stopped_at is not None:
+                        hovering = st in (S.HOLD, S.FAILSAFE) and p[2] > 0.3
+                        hover_since = (hover_since if hover_since is not None else self.now_s) if hovering else None
+                        if hover_since is not None and self.now_s - hover_since >= s.hover_end_s:
+                            break
+                p, _, _ = runner.true_pose()
+                if p[2] < 0.0 and math.hypot(p[0] - axis[0], p[1] - axis[1]) < top_r + 0.2:
+                    dev.append(math.hypot(p[0] - safe_xy[0], p[1] - safe_xy[1]))
+                    clear.append(_clearance(self.scene, p))
+        finally:
+            if fault is not None and fault_started_at is not None and fault_stopped_at is None:
+                try:
+                    fault.stop(self)
+                except Exception:
+                    log.exception("stopping fault %s failed", getattr(fault, "name", fault))
+            final = mission.state
+            p, _, _ = runner.true_pose()
+            vs = onboard.bridge.state() if onboard.bridge is not None else None
+            onboard.close()
+            runner.close()
+            try:
+                self.gs_token.close()
+            except Exception:
+                pass
+        collisions = list(runner.collisions)
+        landed = final == S.LANDED or bool(vs is not None and vs.landed and not vs.armed and p[2] < 0.3 + 0.11 and p[2] > -0.1)
+        in_shaft = math.hypot(p[0] - axis[0], p[1] - axis[1]) < top_r + 0.3
+        hovering_open = (not landed) and p[2] > 0.3 and not in_shaft
+        goal_err = math.nan
+        if self.target_reply is not None and self.target_reply.goal_m is not None:
+            g = np.asarray(self.target_reply.goal_m, dtype=float)
+            goal_err = float(np.hypot(*(g[:2] - axis)))
+        success = reached_bottom and final == S.LANDED and not collisions
+        if success:
+            reason = "ok"
+        elif collisions:
+            reason = f"{len(collisions)} contact(s): " + ", ".join(sorted({c.surface for c in collisions}))
+        elif not reached_bottom:
+            reason = f"did not reach the floor; ended in {final.value}: {mission.reason}"
+        else:
+            reason = f"did not land; ended in {final.value}: {mission.reason}"
+        dev_a = np.asarray(dev)
+        return MissionResult(
+            seed=self.seed,
+            success=success,
+            reason=reason,
+            final_state=final.value,
+            reached_bottom=reached_bottom,
+            landed=landed,
+            hovering_in_open=hovering_open,
+            collisions=len(collisions),
+            collision_surfaces=tuple(c.surface for c in collisions),
+            goal_error_m=goal_err,
+            lateral_rms_m=float(np.sqrt(np.mean(dev_a**2))) if len(dev_a) else math.nan,
+            lateral_max_m=float(dev_a.max()) if len(dev_a) else math.nan,
+            min_clearance_m=float(min(clear)) if clear else math.inf,
+            time_s=self.now_s,
+            wall_s=time.perf_counter() - wall0,
+            shaft_depth_m=float(self.scene.depth_m),
+            radius_m=float(self.scene.min_radius_m),
+            varying=len({r for _, r in self.scene.radius_nodes}) > 1,
+            ladder=self.scene.ladder_bearing_rad is not None,
+            drift=s.drift,
+            start_to_shaft_m=(float(axis[0]), float(axis[1])),
+            states=tuple(states),
+            fault=getattr(fault, "name", "") if fault is not None else "",
+            trajectory=np.asarray(traj) if traj else np.zeros((0, 7)),
+            scene=self.scene,
+        )
+
+    def _drive_fault(self, fault: Any, entered: dict, started: float | None, stopped: float | None) -> tuple[float | None, float | None]:
+        if started is None:
+            trig = getattr(fault, "trigger_state", None)
+            t_trig = float(getattr(fault, "trigger_time_s", 0.0) or 0.0)
+            base = 0.0 if trig is None else entered.get(trig)
+            if base is not None and self.now_s >= base + t_trig:
+                log.info("fault %s starts at %.1f s in %s", fault.name, self.now_s, self.state.value)
+                try:
+                    fault.start(self)
+                except Exception:
+                    log.exception("starting fault %s failed", fault.name)
+                return self.now_s, None
+            return None, None
+        if stopped is None and self.now_s - started >= float(getattr(fault, "duration_s", math.inf)):
+            try:
+                fault.stop(self)
+            except Exception:
+                log.exception("stopping fault %s failed", fault.name)
+            return started, self.now_s
+        return started, stopped
+
+
+def load_faults() -> dict | None:
+    """``sim.faults.FAULTS`` (name → factory), or None when that module is not there."""
+    try:
+        from sim.faults import FAULTS
+    except ImportError as exc:
+        log.warning("sim.faults is not available (%s): no faults", exc)
+        return None
+    return dict(FAULTS)
+
+
+def run_mission(seed: int, settings: EvalSettings = EvalSettings(), fault_name: str = "") -> MissionResult:
+    """One mission (with the named fault of ``sim.faults.FAULTS`` when given)."""
+    fault = None
+    if fault_name:
+        faults = load_faults()
+        if faults is None or fault_name not in faults:
+            raise ValueError(f"fault_name {fault_name!r} is not in sim.faults.FAULTS")
+        fault = faults[fault_name](np.random.default_rng(seed + 7919))
+    return MissionHarness(seed, settings, fault=fault).run()
+
+
+def _run_job(job: tuple[int, EvalSettings, str]) -> MissionResult:
+    logging.getLogger().setLevel(logging.ERROR)
+    return run_mission(*job)
+
+
+def _finite(values: list[float]) -> np.ndarray:
+    a = np.asarray([v for v in values if v is not None and math.isfinite(v)], dtype=float)
+    return a
+
+
+def summarize(results: list[MissionResult]) -> dict:
+    """The totals over ``results`` (the JSON's top level)."""
+    n = len(results)
+    goal = _finite([r.goal_error_m for r in results])
+    rms = _finite([r.lateral_rms_m for r in results])
+    mx = _finite([r.lateral_max_m for r in results])
+    clear = _finite([r.min_clearance_m for r in results])
+    # overall in-shaft RMS: the RMS of the per-mission RMS (missions weigh equally)
+    out = {
+        "missions": n,
+        "success_rate": (sum(r.success for r in results) / n) if n else 0.0,
+        "successes": sum(r.success for r in results),
+        "collisions": sum(r.collisions for r in results),
+        "missions_with_contact": sum(r.collisions > 0 for r in results),
+        "goal_error_p95_m": float(np.percentile(goal, 95)) if len(goal) else math.nan,
+        "goal_error_median_m": float(np.median(goal)) if len(goal) else math.nan,
+        "lateral_rms_m": float(np.sqrt(np.mean(rms**2))) if len(rms) else math.nan,
+        "lateral_max_m": float(mx.max()) if len(mx) else math.nan,
+        "min_clearance_m": float(clear.min()) if len(clear) else math.nan,
+        "mission_time_mean_s": float(np.mean([r.time_s for r in results])) if n else math.nan,
+        "wall_s_per_mission": float(np.mean([r.wall_s for r in results])) if n else math.nan,
+        "drift": bool(results[0].drift) if n else False,
+    }
+    faulted = [r for r in results if r.fault]
+    if faulted:
+        per: dict[str, dict] = {}
+        for r in faulted:
+            d = per.setdefault(r.fault, {"missions": 0, "contacts": 0, "landed": 0, "hovering_in_open": 0, "unsafe": 0, "final_states": {}})
+            d["missions"] += 1
+            d["contacts"] += r.collisions
+            d["landed"] += int(r.landed)
+            d["hovering_in_open"] += int(r.hovering_in_open)
+            d["unsafe"] += int(_unsafe(r))
+            d["final_states"][r.final_state] = d["final_states"].get(r.final_state, 0) + 1
+        out["faults"] = per
+    out["unsafe_outcomes"] = sum(_unsafe(r) for r in results)
+    return out
+
+
+def _unsafe(r: MissionResult) -> bool:
+    return r.collisions > 0 or not (r.landed or r.hovering_in_open)
+
+
+def _as_run_result(r: MissionResult) -> Any:
+    """The descent Monte Carlo's RunResult for :mod:`onboard.descent.plots`."""
+    from onboard.descent.montecarlo import RunResult
+
+    return RunResult(
+        seed=r.seed, success=r.success, reason=r.reason, reached_bottom=r.reached_bottom, climbed_out=r.landed,
+        contacts=r.collisions, lateral_max_m=r.lateral_max_m, lateral_rms_m=r.lateral_rms_m,
+        min_clearance_m=r.min_clearance_m, time_s=r.time_s, shaft_depth_m=r.shaft_depth_m, radius_m=r.radius_m,
+        varying=r.varying, ladder=r.ladder, drift=r.drift, renderer="sim/mission", trajectory=r.trajectory, scene=r.scene,
+    )
+
+
+def write_figures(results: list[MissionResult], out_dir: str | Path, *, plot_runs: int = 3) -> list[str]:
+    """The thesis's figures (3D path with shaft and safe zone, x and y against depth, summary) as PNG."""
+    from onboard.descent import plots
+
+    runs = [_as_run_result(r) for r in results if r.trajectory is not None and len(r.trajectory)]
+    if not runs:
+        return []
+    return plots.write_figures(runs, Path(out_dir), plot_runs=plot_runs)
+
+
+def evaluate(n: int, seed: int = 0, settings: EvalSettings = EvalSettings(), *, jobs: int = 1, progress: Any = None) -> list[MissionResult]:
+    """``n`` missions with seeds derived from ``seed`` (in ``jobs`` processes); with
+    ``settings.faults`` each gets one fault of ``sim.faults.FAULTS`` drawn by its seed."""
+    if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+        raise ValueError(f"n must be a positive integer, got {n!r}")
+    seeds = [int(s) for s in np.random.SeedSequence(seed).generate_state(n, dtype=np.uint32)]
+    names = [""] * n
+    if settings.faults:
+        faults = load_faults()
+        if faults:
+            keys = sorted(faults)
+            names = [keys[int(np.random.default_rng(s).integers(len(keys)))] for s in seeds]
+    job_list = [(s, settings, f) for s, f in zip(seeds, names)]
+    results: list[MissionResult] = []
+    if jobs <= 1:
+        for i, job in enumerate(job_list):
+            results.append(run_mission(*job))
+            if progress:
+                progress(i + 1, n, results[-1])
+        return results
+    from concurrent.futures import ProcessPoolExecutor
+    import multiprocessing as mp
+
+    with ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context("spawn")) as ex:
+        for i, r in enumerate(ex.map(_run_job, job_list)):
+            results.append(r)
+            if progress:
+                progress(i + 1, n, r)
+    return results
+
+
+# ---------------------------------------------------------------------------------------------
+# Command line
+# ---------------------------------------------------------------------------------------------
+
+
+def configure(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--missions", type=int, default=10, help="number of missions (default 10)")
+    parser.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    parser.add_argument("--drift", action="store_true", help="visual-odometry drift model on")
+    parser.add_argument("--faults", action="store_true", help="inject one random fault of sim.faults.FAULTS per mission")
+    parser.add_argument("--jobs", type=int, default=1, help="missions in parallel processes (default 1)")
+    parser.add_argument("--wind", type=float, default=0.15, help="gusts in the shaft, σ m/s² (default 0.15)")
+    parser.add_argument("--dropout", type=float, default=0.05, help="ToF frame dropout probability (default 0.05)")
+    parser.add_argument("--max-time", type=float, default=300.0, help="simulated seconds per mission at most (default 300)")
+    parser.add_argument("--algorithm", choices=("aamed", "contour"), default="aamed", help="manhole detector (default aamed)")
+    parser.add_argument("--out", default="evaluation", help="directory for the PNG figures (default ./evaluation)")
+    parser.add_argument("--plots", type=int, default=3, help="missions to draw path figures for (default 3)")
+    parser.add_argument("--autopilot", default="", help="an external PX4 SITL's MAVLink URL (not supported yet)")
+    if not any(a.dest == "json" for a in parser._actions):
+        parser.add_argument("--json", action="store_true", help="print one JSON object with the figures")
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.missions < 1:
+        print("--missions must be at least 1", file=sys.stderr)
+        return 2
+    if args.jobs < 1:
+        print("--jobs must be at least 1", file=sys.stderr)
+        return 2
+    if getattr(args, "autopilot", ""):
+        print("--autopilot: flying the evaluation against an external PX4 is not supported yet", file=sys.stderr)
+        return 2
+    try:
+        settings = EvalSettings(drift=args.drift, faults=args.faults, wind_sigma_shaft_m_s2=args.wind,
+                                dropout_prob=args.dropout, max_time_s=args.max_time, algorithm=args.algorithm)
+    except Exception as exc:
+        print(f"bad setting: {exc}", file=sys.stderr)
+        return 2
+    if args.faults and load_faults() is None:
+        print("--faults: sim.faults is not available; running without faults", file=sys.stderr)
+    logging.getLogger("onboard").setLevel(logging.ERROR)
+    logging.getLogger("sim").setLevel(logging.ERROR)
+    t0 = time.monotonic()
+    fails = [0]
+
+    def progress(i: int, n: int, r: MissionResult) -> None:
+        fails[0] += 0 if r.success else 1
+        bar = "#" * int(30 * i / n)
+        print(f"\r[{bar:<30}] {i}/{n} {fails[0]} failed, {time.monotonic() - t0:.0f} s", end="", file=sys.stderr, flush=True)
+
+    results = evaluate(args.missions, args.seed, settings, jobs=args.jobs, progress=progress)
+    print("", file=sys.stderr)
+    summary = summarize(results)
+    summary["wall_s_total"] = time.monotonic() - t0
+    try:
+        summary["figures"] = write_figures(results, args.out, plot_runs=args.plots)
+    except Exception as exc:  # plots must not lose the numbers
+        log.exception("writing the figures failed")
+        summary["figures"] = []
+        summary["figures_error"] = str(exc)
+    summary["runs"] = [r.to_dict() for r in results]
+    if getattr(args, "json", False):
+        print(json.dumps(summary, default=_json_default))
+    else:
+        for k, v in summary.items():
+            if k != "runs":
+                print(f"{k:22s} {v}")
+        for r in results:
+            if not r.success:
+                print(f"mission {r.seed}{' [' + r.fault + ']' if r.fault else ''}: {r.reason}")
+    return 0 if summary["success_rate"] == 1.0 else 1
+
+
+def _json_default(o: Any) -> Any:
+    if isinstance(o, (np.floating, np.integer)):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    return str(o)
