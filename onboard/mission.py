@@ -20,9 +20,19 @@ tests call it with their own clock. Queryable handlers (on the link's threads) o
 transition under the lock; everything that blocks (arming, mode changes, landing) runs on one worker
 thread, never on the link's threads and never in :meth:`tick`.
 
-Failsafes (state → reaction, with the reason): autopilot heartbeat lost → FAILSAFE; ground station's
-liveliness token lost → HOLD, and ABORT if it stays lost for ``gs_loss_abort_s``; descent plan stale in
-DESCEND → HOLD, then ABORT after ``tof_stale_abort_s``; battery below ``battery_reserve_pct`` → ABORT.
+Failsafes (:meth:`Mission._failsafes`; the table fault → detection → reaction is docs/failsafes.md):
+autopilot heartbeat lost → FAILSAFE (back: ABORT inside the shaft, HOLD outside); ground station's
+liveliness lost → HOLD, ABORT after ``gs_loss_abort_s`` (inside the shaft: ABORT at once); depth frames
+stale or all invalid in DESCEND → HOLD, resumed when they are back, ABORT after ``tof_stale_abort_s``
+(at the bottom: ASCEND; in the climb: blind along the drift-corrected flown path); tracking camera black
+or silent, or the detector silent, in SEARCH … ALIGN → HOLD, resumed when back, ABORT after
+``tracking_loss_abort_s``; battery below the reserve computed from depth and distance
+(:meth:`Mission.battery_reserve_pct`), geofence (distance, altitude, depth) or the shaft localizer
+disagreeing with the autopilot's drift (bound or rate) → ABORT.
+
+Inside the shaft the climb (ASCEND, ABORT) steers like the descent: the lateral setpoint (the shaft's free
+centre seen by the ToF camera) goes straight to the autopilot with a lead, and the climb slows with the
+lateral error and stops beyond ``shaft_lateral_stop_m``.
 """
 
 from __future__ import annotations
@@ -1227,10 +1237,12 @@ class Mission:
         if off > s.drift_bound_m:
             why = f"drift: the shaft localizer puts the axis {off:.2f} m from the goal (bound {s.drift_bound_m:.2f} m)"
         else:
-            old = [a for t, a in hist if now - t >= 1.0]
-            if old:
-                t0 = max(t for t, _ in hist if now - t >= 1.0)
-                rate = float(np.hypot(*(axis - old[-1]))) / max(now - t0, 1e-6)
+            # the mean of the fits of the last 0.5 s against those of 0.5 s, 1.5 s earlier (single fits
+            # jitter by centimetres)
+            new_ = [a for t, a in hist if now - t <= 0.5]
+            old = [a for t, a in hist if 1.5 <= now - t <= 2.0]
+            if len(new_) >= 2 and len(old) >= 2:
+                rate = float(np.hypot(*(np.mean(new_, axis=0) - np.mean(old, axis=0)))) / 1.5
                 if rate > s.drift_rate_bound_m_s:
                     why = f"drift: the autopilot's estimate moves {rate:.2f} m/s against the shaft localizer (bound {s.drift_rate_bound_m_s:.2f} m/s)"
         if not why:
