@@ -272,14 +272,6 @@ class _Api:
         return _mission_state(self.state())
 
 
-def _mission_state(st: dict[str, Any] | None) -> str | None:
-    return ((st or {}).get("mission") or {}).get("state")
-
-
-def _battery_pct(st: dict[str, Any] | None) -> float | None:
-    v = ((st or {}).get("vehicle") or {}).get("battery_pct")
-    return float(v) if isinstance(v, (int, float)) else None
-
     def command(self, name: str) -> tuple[dict[str, Any] | None, str]:
         try:
             r = self.client.post(f"/api/drones/{self.drone_id}/commands", json={"command": name})
@@ -294,6 +286,15 @@ def _battery_pct(st: dict[str, Any] | None) -> float | None:
 
     def close(self) -> None:
         self.client.close()
+
+
+def _mission_state(st: dict[str, Any] | None) -> str | None:
+    return ((st or {}).get("mission") or {}).get("state")
+
+
+def _battery_pct(st: dict[str, Any] | None) -> float | None:
+    v = ((st or {}).get("vehicle") or {}).get("battery_pct")
+    return float(v) if isinstance(v, (int, float)) else None
 
 
 def _free_tcp_port() -> int:
@@ -452,11 +453,13 @@ def run(args: argparse.Namespace) -> int:
         return _soak_with_browser(args, soak, procs, api, base, token, drone, stop, run_s, sample_s, warmup_s, out)
     finally:
         stop.set()
-        if api is not None:
-            api.close()
-        stop_processes(procs)
-        sys.stderr = err
-        proc_log.close()
+        try:
+            if api is not None:
+                api.close()
+            stop_processes(procs)
+        finally:
+            sys.stderr = err
+            proc_log.close()
         if not args.keep_log:  # about 10 MB/s of raw frames: a 30 minute soak leaves ~20 GB behind
             for f in (out / "missions").glob("*.mcap"):
                 f.unlink(missing_ok=True)
