@@ -1148,8 +1148,8 @@ class Mission:
                 self._transition(S.FAILSAFE, f"autopilot heartbeat lost ({vs.heartbeat_age_s:.1f} s)")
             return
         if st == S.FAILSAFE:
-            if inside:
-                self._start_abort("autopilot heartbeat back inside the shaft: climbing out")
+            if self._in_shaft:  # a descent began: do not wait over (or in) the shaft for the operator
+                self._start_abort("autopilot heartbeat back during the descent: climbing out")
             else:
                 self._hold_point = pos
                 self._transition(S.HOLD, "autopilot heartbeat back: holding for the operator")

@@ -140,7 +140,7 @@ def test_heartbeat_lost_in_the_shaft_then_back_climbs_out():
     assert h.bridge.pos[2] == pytest.approx(z, abs=0.05)  # hovering: hover setpoints keep streaming
     h.bridge.connected = True
     h.tick()
-    assert h.mission.state == S.ABORT and "heartbeat back inside the shaft" in h.mission.reason
+    assert h.mission.state == S.ABORT and "heartbeat back during the descent" in h.mission.reason
     h.run_until(S.LANDED)
 
 
