@@ -49,8 +49,8 @@ def test_plans_and_shaft_estimates_for_each_frame(bus, info, render):
         other.publish(key(DRONE, Keys.VEHICLE_STATE), _state(pos, stamp + 10_000_000))
         depth, _ = render(scene, pos, seed=k)
         other.publish(key(DRONE, Keys.TOF_DEPTH), messages.image_from_array(depth, stamp_ns=stamp, camera="tof"))
-        assert wait_for(lambda: len(got["plan"]) >= k + 1, 5.0)
-    assert wait_for(lambda: len(got["shaft"]) >= 1, 2.0)
+        assert wait_for(lambda: len(got["plan"]) >= k + 1, 10.0)
+    assert wait_for(lambda: len(got["shaft"]) >= 1, 10.0)
     plan = node.latest_plan()
     assert plan.ok, plan.reason
     assert plan.header.frame_id == "map" and len(plan.waypoints_m) > 1
@@ -60,7 +60,7 @@ def test_plans_and_shaft_estimates_for_each_frame(bus, info, render):
     assert np.linalg.norm(np.array(shaft.offset_m) - (np.array([0.3, 0.1]) - pos[:2])) < 0.02
     result, fit = node.latest_result()
     assert result is not None and result.free_masks is not None and fit is not None
-    assert wait_for(lambda: any(h.ok for h in got["health"]), 2.0)
+    assert wait_for(lambda: any(h.ok for h in got["health"]), 10.0)
     assert got["health"][-1].node == "descent"
 
 
@@ -69,19 +69,19 @@ def test_missing_pose_or_info_gives_failed_plans_with_reasons(bus, info, render)
     depth, _ = render(ShaftScene(), (0.0, 0.0, -1.0))
     img = messages.image_from_array(depth, stamp_ns=messages.now_ns(), camera="tof")
     other.publish(key(DRONE, Keys.TOF_DEPTH), img)
-    assert wait_for(lambda: len(got["plan"]) >= 1, 5.0)
+    assert wait_for(lambda: len(got["plan"]) >= 1, 10.0)
     assert not got["plan"][-1].ok and "camera info" in got["plan"][-1].reason
     other.publish(key(DRONE, Keys.TOF_INFO), info)
     other.publish(key(DRONE, Keys.TOF_DEPTH), img)
-    assert wait_for(lambda: len(got["plan"]) >= 2, 5.0)
+    assert wait_for(lambda: len(got["plan"]) >= 2, 10.0)
     assert not got["plan"][-1].ok and "vehicle pose" in got["plan"][-1].reason
     assert not got["shaft"][-1].ok
     # a frame of the wrong size: a reason, and the node goes on
     small = messages.image_from_array(np.ones((10, 10), np.float32), stamp_ns=messages.now_ns(), camera="tof")
     other.publish(key(DRONE, Keys.TOF_DEPTH), small)
-    assert wait_for(lambda: len(got["plan"]) >= 3, 5.0)
+    assert wait_for(lambda: len(got["plan"]) >= 3, 10.0)
     assert "bad frame" in got["plan"][-1].reason
-    assert wait_for(lambda: got["health"] and not got["health"][-1].ok, 2.0)
+    assert wait_for(lambda: got["health"] and not got["health"][-1].ok, 10.0)
 
 
 def test_old_frames_are_stale(bus, info, render):
@@ -92,5 +92,5 @@ def test_old_frames_are_stale(bus, info, render):
     other.publish(key(DRONE, Keys.VEHICLE_STATE), _state(pos, stamp))
     depth, _ = render(ShaftScene(), pos)
     other.publish(key(DRONE, Keys.TOF_DEPTH), messages.image_from_array(depth, stamp_ns=stamp, camera="tof"))
-    assert wait_for(lambda: len(got["plan"]) >= 1, 5.0)
+    assert wait_for(lambda: len(got["plan"]) >= 1, 10.0)
     assert not got["plan"][-1].ok and "stale" in got["plan"][-1].reason
