@@ -505,6 +505,22 @@ class Quadrotor:
     def battery_fraction(self) -> float:
         return self._battery
 
+    def set_battery_fraction(self, fraction: float) -> None:
+        """Set the state of charge (0–1): fault injection of a weak or aged pack."""
+        f = float(fraction)
+        if not 0.0 <= f <= 1.0:
+            raise ValueError(f"fraction must be within [0, 1], got {fraction}")
+        self._battery = f
+        self._cache.clear()
+
+    def add_estimate_bias(self, dxyz_m) -> None:
+        """Shift the autopilot's position estimate by ``dxyz_m`` (ENU, m): fault injection of drift."""
+        d = np.asarray(dxyz_m, dtype=float).reshape(-1)
+        if d.shape != (3,) or not np.all(np.isfinite(d)):
+            raise ValueError(f"dxyz_m must be 3 finite numbers, got {dxyz_m!r}")
+        self._bias = self._bias + d
+        self._cache.clear()
+
     def battery_voltage_v(self) -> float:
         """Pack voltage (V): a LiPo open-circuit curve minus the sag under the present load."""
         P = self.params

@@ -166,3 +166,17 @@ def test_bad_input_is_rejected_with_the_argument_named():
         VehicleParams(tilt_max_rad=2.0)
     with pytest.raises(ValueError, match="height_m"):
         VehicleParams(height_m=0.0)
+
+
+def test_fault_injection_hooks():
+    q = Quadrotor(seed=1, position_m=(0, 0, 2.0))
+    q.set_battery_fraction(0.2)
+    assert q.battery_fraction == pytest.approx(0.2)
+    before = np.array(q.reported_state().position_m)
+    q.add_estimate_bias((0.3, -0.1, 0.0))
+    np.testing.assert_allclose(np.array(q.reported_state().position_m) - before, [0.3, -0.1, 0.0], atol=1e-9)
+    np.testing.assert_allclose(q.true_state.position_m, (0, 0, 2.0))  # the truth does not move
+    with pytest.raises(ValueError, match="fraction"):
+        q.set_battery_fraction(1.5)
+    with pytest.raises(ValueError, match="dxyz_m"):
+        q.add_estimate_bias((1.0, float("nan"), 0.0))
