@@ -29,7 +29,8 @@ descent Monte Carlo), minimum side clearance to wall and ladder, mission time (s
 Figures (PNG, Agg) of :mod:`onboard.descent.plots` into ``--out``.
 
 Faults (``--faults``): each mission gets one fault drawn from ``sim.faults.FAULTS`` (name → factory
-``factory(rng: numpy.random.Generator) -> fault``). The harness contract a fault codes against:
+``factory() -> fault``; a factory that needs arguments gets a ``numpy.random.Generator``). The
+harness contract a fault codes against:
 
 ``fault.name`` (str), ``fault.trigger_state`` (a :class:`~sewerdrone.messages.MissionStateName` or
 None), ``fault.trigger_time_s`` (float: seconds after the mission start when ``trigger_state`` is None,
@@ -91,7 +92,7 @@ class EvalSettings:
     align_dwell_s: float = 1.0
     algorithm: str = "aamed"
     faults: bool = False
-    hover_end_s: float = 30.0  # with a fault: end once hovering this long after the fault stopped
+    hover_end_s: float = 45.0  # with a fault: end once hovering above the street this long after it started
 
     def __post_init__(self) -> None:
         from sewerdrone.settings import check_range
@@ -341,7 +342,7 @@ class MissionHarness:
                         fault_started_at, fault_stopped_at = self._drive_fault(fault, state_entered, fault_started_at, fault_stopped_at)
                     if st == S.LANDED:
                         break
-                    if fault is not None and fault_stopped_at is not None:
+                    if fault is not None and fault_started_at is not None:
                         hovering = st in (S.HOLD, S.FAILSAFE) and p[2] > 0.3
                         hover_since = (hover_since if hover_since is not None else self.now_s) if hovering else None
                         if hover_since is not None and self.now_s - hover_since >= s.hover_end_s:
@@ -450,7 +451,11 @@ def run_mission(seed: int, settings: EvalSettings = EvalSettings(), fault_name: 
         faults = load_faults()
         if faults is None or fault_name not in faults:
             raise ValueError(f"fault_name {fault_name!r} is not in sim.faults.FAULTS")
-        fault = faults[fault_name](np.random.default_rng(seed + 7919))
+        factory = faults[fault_name]
+        try:
+            fault = factory()
+        except TypeError:  # a factory that wants the mission's generator
+            fault = factory(np.random.default_rng(seed + 7919))
     return MissionHarness(seed, settings, fault=fault).run()
 
 
