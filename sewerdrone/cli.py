@@ -92,6 +92,9 @@ def main(argv: list[str] | None = None) -> int:
     if module is None:
         parser.print_help()
         return 0 if args.command is None else 2
+    from sewerdrone.memory import pin_mmap_threshold
+
+    pin_mmap_threshold()  # long-running processes churn ~300 kB frames: give freed ones back (see memory.py)
     mod = importlib.import_module(module)
     try:
         return int(mod.run(args) or 0)
