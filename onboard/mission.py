@@ -138,6 +138,7 @@ class MissionSettings:
     tof_stale_abort_s: float = 3.0
     gs_loss_abort_s: float = 30.0
     battery_reserve_pct: float = 10.0
+    min_takeoff_battery_pct: float = 30.0  # the reserve floor plus a whole inspection (~3 min) and margin
     battery_hover_life_s: float = 1200.0
     battery_margin: float = 1.5
     battery_margin_s: float = 30.0
@@ -184,6 +185,7 @@ class MissionSettings:
             ("tof_stale_abort_s", 0.0, 600.0),
             ("gs_loss_abort_s", 0.0, 3600.0),
             ("battery_reserve_pct", 0.0, 100.0),
+            ("min_takeoff_battery_pct", 0.0, 100.0),
             ("battery_hover_life_s", 10.0, 36000.0),
             ("battery_margin", 1.0, 10.0),
             ("battery_margin_s", 0.0, 3600.0),
@@ -456,6 +458,9 @@ class Mission:
             vs = self._last_state
             if vs is not None and not vs.connected:
                 return False, "no heartbeat from the autopilot"
+            if vs is not None and vs.battery_pct < self.settings.min_takeoff_battery_pct:
+                return False, (f"battery {vs.battery_pct:.0f} % is below the {self.settings.min_takeoff_battery_pct:.0f} % "
+                               "needed to take off (the reserve to climb out and return, plus an inspection)")
             self._transition(S.ARMING, f"take-off commanded{who}")
             return True, "arming"
         if cmd == CommandName.HOLD:

@@ -262,6 +262,19 @@ def test_arming_refused_returns_to_idle_with_reason():
     assert h.states[-1].state == S.IDLE and h.states[-1].previous == S.ARMING
 
 
+def test_takeoff_refused_below_the_takeoff_battery():
+    b = FakeBridge()
+    b.battery_pct = 19.0
+    h = make(bridge=b)
+    h.tick()  # the mission sees the vehicle's state
+    ack = h.cmd("takeoff")
+    assert not ack.accepted and "battery 19 % is below the 30 %" in ack.reason
+    assert h.mission.state == S.IDLE
+    b.battery_pct = 80.0
+    h.tick()
+    assert h.cmd("takeoff").accepted
+
+
 def test_arming_retries_temporary_refusals():
     b = FakeBridge()
     b.arm_error = CommandDenied("TEMPORARILY_REJECTED", "arm", "Arming denied: estimator not ready")
