@@ -6,7 +6,8 @@ take-off spot) placed in a :class:`sim.world.World` with distractors; the simula
 (:class:`sim.runner.SimRunner`: quadrotor, PX4-like autopilot over real UDP MAVLink, tracking and ToF
 cameras with noise, ToF frame dropouts, visual-odometry drift with ``--drift``) and the real onboard
 process (:class:`onboard.process.OnboardProcess`: bridge, detection node, descent node + controller,
-mission) on one :class:`sewerdrone.link.InMemoryLink` bus. Take-off (``auto``), detection, the target
+mission) on one :class:`sewerdrone.link.InMemoryLink` bus. Take-off (the operator's TAKEOFF command
+over the link once the autopilot's estimator is up, retried if arming fails), detection, the target
 chosen by a scripted operator through the same :class:`~sewerdrone.messages.TargetRequest` the ground
 station sends (a request to the mission's ``Keys.TARGET`` queryable, the confirmed track nearest the
 open shaft), approach, align, descent to the floor, climb out, return, land.
@@ -217,7 +218,7 @@ class MissionHarness:
             auto_descend=True, bottom_dwell_s=settings.bottom_dwell_s, align_dwell_s=settings.align_dwell_s,
         )
         onboard_settings = OnboardSettings(
-            mavlink_url=f"udpin:127.0.0.1:{port}", algorithm=settings.algorithm, auto=True, detection=True,
+            mavlink_url=f"udpin:127.0.0.1:{port}", algorithm=settings.algorithm, auto=False, detection=True,
             descent=True, mission=mission,
         )
         self.onboard = OnboardProcess(
@@ -228,6 +229,9 @@ class MissionHarness:
         self.declare_gs_token()
         self.target_reply: Any = None
         self._requested_at = -math.inf
+        self._takeoff_at = -math.inf
+        self.takeoff_attempts = 0
+        self._flown = False
 
     # -- the interface faults use ----------------------------------------------------------------
 
@@ -258,7 +262,13 @@ class MissionHarness:
         and send the ground station's TargetRequest over the link (retried every 2 s while refused)."""
         from sewerdrone.messages import Keys, MissionStateName as S, TargetRequest, key
 
-        if self.state != S.AWAIT_TARGET or self.now_s - self._requested_at < 2.0:
+        st = self.state
+        if st not in (S.IDLE, S.ARMING):
+            self._flown = True
+        if st == S.IDLE and not self._flown:
+            self._request_takeoff()
+            return
+        if st != S.AWAIT_TARGET or self.now_s - self._requested_at < 2.0:
             return
         self._requested_at = self.now_s
         det = self.onboard.detection
@@ -280,6 +290,26 @@ class MissionHarness:
             return
         if getattr(reply, "accepted", False):
             self.target_reply = reply
+
+    def _request_takeoff(self) -> None:
+        """The operator's take-off (the ground station's Command over the link) once the autopilot
+        answers and its estimator is up; again 3 s after the mission fell back to IDLE (the mission's
+        arming retry runs on the wall clock, which a loaded machine can exhaust), at most 5 times."""
+        from sewerdrone.messages import Command, CommandName, Keys, key
+
+        bridge = self.onboard.bridge
+        ready = bridge is not None and bridge.connected and self.now_s >= self.runner.settings.estimator_init_s + 1.0
+        if not ready or self.now_s - self._takeoff_at < 3.0 or self.takeoff_attempts >= 5:
+            return
+        self._takeoff_at = self.now_s
+        self.takeoff_attempts += 1
+        cmd = Command(f"eval-takeoff-{self.takeoff_attempts}", "evaluate", CommandName.TAKEOFF)
+        try:
+            ack = self.gs_link.request(key(self.DRONE_ID, Keys.COMMAND), cmd, timeout_s=2.0)
+        except Exception as exc:
+            log.warning("take-off request failed: %s", exc)
+            return
+        log.info("take-off request %d: %s", self.takeoff_attempts, getattr(ack, "reason", ack))
 
     # -- running -----------------------------------------------------------------------------------------
 
