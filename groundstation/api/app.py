@@ -201,7 +201,10 @@ def _start_recorder(settings: GroundStationSettings, link: Any) -> Any:
         n += 1
         path = directory / f"mission-{stamp}-{n}.mcap"
     recorder = MissionRecorder(path, metadata={"recorded_by": "groundstation", "drones": ",".join(settings.drone_ids)},
-                               jpeg_quality=90)  # tracking frames as JPEG: ~10× smaller logs
+                               jpeg_quality=90,  # tracking frames as JPEG: ~10× smaller logs
+                               # crash safety comes from the 1 s flush; big chunks keep the writer's
+                               # in-memory chunk index small (32 KiB chunks grew it ~7 MB a minute)
+                               chunk_size=1024 * 1024)
     recorder.attach(link)
     log.info("recording the mission into %s", path)
     return recorder
