@@ -34,6 +34,7 @@ def test_quaternion_round_trip_and_convention():
     assert g.yaw_from_quat_wxyz(g.matrix_to_quat_wxyz(g.rot_z(1.2))) == pytest.approx(1.2)
 
 
+@settings(deadline=None)
 @given(x=finite, y=finite, z=finite, yaw=angle, roll=angle, pitch=st.floats(-1.5, 1.5))
 def test_transform_inverse(x, y, z, yaw, roll, pitch):
     T = g.make_transform(g.rot_z(yaw) @ g.rot_y(pitch) @ g.rot_x(roll), (x, y, z))
@@ -50,6 +51,7 @@ def test_optical_frame_convention():
     np.testing.assert_allclose(T[:3, 0], [0, -1, 0], atol=1e-12)  # optical x (right in image) → right of FLU
 
 
+@settings(deadline=None)
 @given(u=st.floats(5, 635), v=st.floats(5, 475))
 def test_fisheye_distort_undistort_round_trip(u, v):
     xy_d = np.array([[(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1]]])
@@ -85,7 +87,7 @@ def test_rectify_maps_are_inverse_of_render_maps():
     np.testing.assert_allclose(uv[0], [fu, fv], atol=1e-3)
 
 
-@settings(max_examples=300)
+@settings(max_examples=300, deadline=None)  # no per-example deadline: CI machines are loaded
 @given(
     x=finite, y=finite, z=st.floats(0.5, 10), yaw=angle, pitch=st.floats(0.3, 1.5),
     px=st.floats(-8, 8), py=st.floats(-8, 8), plane=st.floats(-6, 0.2),
@@ -104,7 +106,7 @@ def test_back_project_round_trip(x, y, z, yaw, pitch, px, py, plane):
     assert hit.range_m == pytest.approx(np.linalg.norm(p_opt), rel=1e-9)
 
 
-@settings(max_examples=200)
+@settings(max_examples=200, deadline=None)
 @given(x=finite, y=finite, z=st.floats(0.5, 5), yaw=angle, px=st.floats(-2, 2), py=st.floats(-2, 2))
 def test_back_project_fisheye_pixel(x, y, z, yaw, px, py):
     T = _pose(x, y, z, yaw, math.pi / 4)

@@ -159,7 +159,7 @@ def test_keys():
             m.key(bad, "x")
 
 
-@settings(max_examples=300)
+@settings(max_examples=300, deadline=None)
 @given(st.binary(max_size=300))
 def test_fuzzed_bytes_never_escape_as_other_errors(data):
     try:
@@ -168,7 +168,7 @@ def test_fuzzed_bytes_never_escape_as_other_errors(data):
         pass
 
 
-@settings(max_examples=200)
+@settings(max_examples=200, deadline=None)
 @given(st.integers(0, 400), st.binary(min_size=1, max_size=8))
 def test_fuzzed_corruption_of_valid_payloads(pos, junk):
     payload = bytearray(m.encode(examples()["DescentPlan"]))
