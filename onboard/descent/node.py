@@ -183,15 +183,9 @@ class DescentNode:
             with self._wake:
                 while self._pending is None and not self._stop.is_set():
                     self._wake.wait(timeout=0.5)
-                if self._stop.is_set():
-                    return
-                img, self._pending = self._pending, None
-                info = self._info
-                position = self._vehicle_position.copy()
-            try:
-                self.process(img, info, position)
-            except Exception:  # never lose the worker
-                log.exception("planning a depth frame failed")
+            if self._stop.is_set():
+                return
+            self.process_pending()  # logs and survives a failed frame: never lose the worker
 
     def process(self, img: messages.Image, info: messages.CameraInfo | None, position=None) -> messages.DescentPlan:
         """Plan on one frame and publish; also usable synchronously (tests, replay)."""

@@ -197,15 +197,9 @@ class DetectionNode:
             with self._cv:
                 while self._frame is None and not self._stop.is_set():
                     self._cv.wait(timeout=0.2)
-                if self._stop.is_set():
-                    return
-                frame, self._frame = self._frame, None
-                info = self._info
-            try:
-                self._process(frame, info)
-            except Exception:  # a bad frame must not kill the node
-                self._errors += 1
-                log.exception("detection failed on frame %d", frame.header.stamp_ns)
+            if self._stop.is_set():
+                return
+            self.process_pending()  # counts and logs a bad frame: it must not kill the node
 
     def _process(self, frame: Image, info: CameraInfo | None) -> None:
         from onboard.detection.undistort import Undistorter
