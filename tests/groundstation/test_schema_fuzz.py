@@ -35,4 +35,5 @@ def _drone_on_the_link():
 def test_api_never_fails_on_any_input(case):
     case.headers = {**(case.headers or {}), "Authorization": f"Bearer {OPERATOR}"}
     # Schema-valid requests for drones that are not on the link are rightly 404: not a failure.
-    case.call_and_validate(excluded_checks=[positive_data_acceptance])
+    response = case.call_and_validate(excluded_checks=[positive_data_acceptance])
+    assert response.status_code < 500, response.text

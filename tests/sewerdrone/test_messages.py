@@ -163,9 +163,11 @@ def test_keys():
 @given(st.binary(max_size=300))
 def test_fuzzed_bytes_never_escape_as_other_errors(data):
     try:
-        m.decode(data)
-    except DecodeError:
-        pass
+        msg = m.decode(data)
+    except DecodeError as exc:
+        assert str(exc)  # it says what is wrong
+    else:
+        assert type(msg).TYPE in m.MESSAGE_TYPES
 
 
 @settings(max_examples=200, deadline=None)
@@ -175,6 +177,8 @@ def test_fuzzed_corruption_of_valid_payloads(pos, junk):
     pos = pos % len(payload)
     payload[pos : pos + len(junk)] = junk
     try:
-        m.decode(bytes(payload))
-    except DecodeError:
-        pass
+        msg = m.decode(bytes(payload))
+    except DecodeError as exc:
+        assert str(exc)  # it says what is wrong
+    else:
+        assert isinstance(msg, m.DescentPlan)  # a corruption that still decodes is still the same type
