@@ -1309,7 +1309,9 @@ class Mission:
         setpoint stream has run for about a second: retry those for ``arm_retry_s``."""
         vs = self.bridge.state()
         self.bridge.set_position_target(vs.position_m, self._yaw)  # hold on the ground while arming
-        deadline = time.monotonic() + self.settings.arm_retry_s
+        # the deadline is on the mission's own clock (the one tick() is given), so a lockstep or
+        # accelerated run retries for arm_retry_s of its time, not of the wall clock
+        deadline = self._now_s + self.settings.arm_retry_s
         while True:
             try:
                 if self.bridge.state().mode != "OFFBOARD":
@@ -1317,7 +1319,7 @@ class Mission:
                 self.bridge.arm()
                 return
             except CommandDenied as exc:
-                if exc.result != "TEMPORARILY_REJECTED" or time.monotonic() >= deadline or self._closing.is_set():
+                if exc.result != "TEMPORARILY_REJECTED" or self._now_s >= deadline or self._closing.is_set():
                     raise
                 log.info("%s; retrying", exc)
                 self._closing.wait(0.5)
