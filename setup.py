@@ -1,0 +1,16 @@
+"""Build the optional C kernels (hot loops of AAMED and of the simulator's renderers).
+
+Every kernel is a plain shared library loaded with ctypes by ``sewerdrone.native``; each has a pure
+NumPy/OpenCV fallback, so an install without a C compiler still works (slower, with a warning).
+"""
+from setuptools import Extension, setup
+
+_FLAGS = ["-O3", "-std=c99", "-fno-strict-aliasing", "-Wall", "-Wno-unused-function"]
+
+setup(
+    ext_modules=[
+        Extension("onboard.detection._aamed_c", ["onboard/detection/native/aamed.c"],
+                  extra_compile_args=_FLAGS, optional=True),
+        Extension("sim._render_c", ["sim/native/render.c"], extra_compile_args=_FLAGS, optional=True),
+    ]
+)

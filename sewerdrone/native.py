@@ -1,0 +1,60 @@
+"""Load the optional C kernels that setup.py builds next to their Python packages.
+
+The kernels are plain shared libraries (no Python API) called through ctypes; callers check shapes,
+dtypes and contiguity before every call, and keep a NumPy/OpenCV fallback for when the library is
+missing (an install without a compiler). ``SEWERDRONE_NO_NATIVE=1`` forces the fallbacks (tests
+compare both paths).
+"""
+from __future__ import annotations
+
+import ctypes
+import importlib.machinery
+import importlib.util
+import logging
+import os
+from pathlib import Path
+
+log = logging.getLogger(__name__)
+
+ABI_VERSION = 1
+_cache: dict[str, ctypes.CDLL | None] = {}
+_why: dict[str, str] = {}
+
+
+def disabled() -> bool:
+    return os.environ.get("SEWERDRONE_NO_NATIVE", "") not in ("", "0")
+
+
+def load(module: str) -> ctypes.CDLL | None:
+    """The shared library built for ``module`` (e.g. ``"sim._render_c"``), or None with a logged reason."""
+    if module in _cache:
+        return _cache[module]
+    lib = None
+    if disabled():
+        _why[module] = "disabled by SEWERDRONE_NO_NATIVE"
+    else:
+        package, _, name = module.rpartition(".")
+        spec = importlib.util.find_spec(package)
+        dirs = list(spec.submodule_search_locations or []) if spec else []
+        path = next((Path(d) / (name + s) for d in dirs for s in importlib.machinery.EXTENSION_SUFFIXES
+                     if (Path(d) / (name + s)).is_file()), None)
+        if path is None:
+            _why[module] = f"{module} is not built (pip install -e . builds it; needs a C compiler)"
+        else:
+            try:
+                lib = ctypes.CDLL(str(path))
+                if lib.sd_abi_version() != ABI_VERSION:
+                    _why[module] = f"{path.name} is stale (ABI {lib.sd_abi_version()}, need {ABI_VERSION}); reinstall"
+                    lib = None
+            except (OSError, AttributeError) as exc:
+                _why[module] = f"cannot load {path}: {exc}"
+                lib = None
+    if lib is None:
+        log.warning("native kernels unavailable, using the slower fallback: %s", _why[module])
+    _cache[module] = lib
+    return lib
+
+
+def why_missing(module: str) -> str:
+    """Why ``load(module)`` returned None ('' when it did not)."""
+    return _why.get(module, "")
