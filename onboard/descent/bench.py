@@ -16,6 +16,7 @@ import argparse
 import json
 import logging
 import math
+import os
 import sys
 import time
 
@@ -26,6 +27,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--frames", type=int, default=200, help="number of ray-cast frames (default 200)")
     parser.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     parser.add_argument("--repeat", type=int, default=3, help="timed calls per frame; the median counts (default 3)")
+    parser.add_argument("--no-pin", action="store_true", help="don't pin the process to one core")
 
 
 def random_frame(rng, info):
@@ -72,22 +74,32 @@ def run(args: argparse.Namespace) -> int:
         print("--frames must be at least 1", file=sys.stderr)
         return 2
     cv2.setNumThreads(1)
+    pinning = "not pinned"
+    if not getattr(args, "no_pin", False):
+        try:  # "on one core": the last core this process may use, one OpenCV thread
+            core = sorted(os.sched_getaffinity(0))[-1]
+            os.sched_setaffinity(0, {core})
+            pinning = f"pinned to CPU {core}, 1 OpenCV thread"
+        except (AttributeError, OSError) as exc:
+            pinning = f"could not pin ({exc})"
     rng = np.random.default_rng(args.seed)
     info = tof_camera_info()
-    plan_ms, shaft_ms, off_err, centre_err, clear = [], [], [], [], []
+    plan_ms, plan_wall_ms, shaft_ms, off_err, centre_err, clear = [], [], [], [], [], []
     plan_ok = shaft_ok = 0
     for i in range(args.frames):
         scene, pos, T, depth = random_frame(rng, info)
-        tp, ts = [], []
-        for _ in range(max(1, args.repeat)):
-            t0 = time.perf_counter()
+        tp, tw, ts = [], [], []
+        for _ in range(max(1, args.repeat)):  # CPU time of this thread: what the planner itself costs
+            w0, t0 = time.perf_counter(), time.thread_time()
             plan = plan_descent(depth, info, T)
-            t1 = time.perf_counter()
+            w1, t1 = time.perf_counter(), time.thread_time()
             fit = estimate_shaft(depth, info, T)
-            t2 = time.perf_counter()
+            t2 = time.thread_time()
             tp.append((t1 - t0) * 1e3)
+            tw.append((w1 - w0) * 1e3)
             ts.append((t2 - t1) * 1e3)
         plan_ms.append(float(np.median(tp)))
+        plan_wall_ms.append(float(np.median(tw)))
         shaft_ms.append(float(np.median(ts)))
         if plan:
             plan_ok += 1
@@ -110,6 +122,7 @@ def run(args: argparse.Namespace) -> int:
         "frames": args.frames,
         "plan_ms_median": round(_pct(plan_ms, 50), 3),
         "plan_ms_p95": round(_pct(plan_ms, 95), 3),
+        "plan_wall_ms_median": round(_pct(plan_wall_ms, 50), 3),
         "shaft_ms_median": round(_pct(shaft_ms, 50), 3),
         "shaft_ms_p95": round(_pct(shaft_ms, 95), 3),
         "total_ms_median": round(_pct(np.add(plan_ms, shaft_ms), 50), 3),
@@ -121,6 +134,9 @@ def run(args: argparse.Namespace) -> int:
         "centre_err_median_m": round(_pct(centre_err, 50), 4),
         "centre_err_p95_m": round(_pct(centre_err, 95), 4),
         "centre_side_clearance_min_m": round(min(clear), 4) if clear else None,
+        "timing": "CPU time (time.thread_time) of one thread",
+        "pinning": pinning,
+        "load_average_1min": round(os.getloadavg()[0], 2),
     }
     if getattr(args, "json", False):
         print(json.dumps(out))
