@@ -5,6 +5,15 @@ Examples::
     sewerdrone sim                                  # default scene, MAVLink to udpout:127.0.0.1:14540
     sewerdrone sim --seed 7 --fast --duration 120   # a random scene, headless, as fast as it goes
     sewerdrone sim --external-autopilot udpin:0.0.0.0:14550 --world-offset-z 8   # cameras for a PX4 SITL
+    sewerdrone sim --autopilot-only                 # a stand-in for PX4 SITL with SIH (tests, no PX4 at hand)
+
+``--autopilot-only`` runs only the sim vehicle and its PX4-like autopilot, in real time, over PX4 SITL's
+two UDP links: the offboard API link to ``--mavlink`` (udpout:127.0.0.1:14540) and the GCS link to
+``--gcs-mavlink`` (udpout:127.0.0.1:14550), with HIL_STATE_QUATERNION of the true state on both (what
+``sewerdrone evaluate --autopilot`` and ``sewerdrone sim --external-autopilot`` read). Its world is flat
+ground (as PX4's SIH); no cameras, no Zenoh. The physics and the autopilot are the simulator's own
+(:class:`sim.vehicle.Quadrotor`, :class:`sim.autopilot.SimAutopilot`), so it behaves like the vehicle
+of ``sewerdrone sim``, not like a real PX4 in every detail (see README, "Flying against PX4").
 """
 
 from __future__ import annotations
@@ -38,6 +47,14 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help="render the world at the pose of an external PX4 (pymavlink URL); no own vehicle")
     parser.add_argument("--world-offset-z", type=float, default=0.0, metavar="M",
                         help="with --external-autopilot: height of the virtual street above PX4's ground (m)")
+    parser.add_argument("--autopilot-only", action="store_true",
+                        help="only the sim vehicle and autopilot on flat ground, real time, no cameras or Zenoh: "
+                             "a stand-in for PX4 SITL with SIH")
+    parser.add_argument("--gcs-mavlink", default=None, metavar="URL",
+                        help="a second MAVLink link of the sim vehicle, as PX4 SITL's GCS link "
+                             "(udpout:HOST:PORT; default with --autopilot-only: udpout:127.0.0.1:14550)")
+    parser.add_argument("--no-hil-state", action="store_true",
+                        help="with --autopilot-only: do not send HIL_STATE_QUATERNION (as a PX4 without SIH's truth)")
 
 
 def _px4_params(items: list[str]) -> dict[str, float]:
@@ -64,8 +81,60 @@ def build_world(args: Any) -> Any:
     return scenario.default_scenario()
 
 
+def run_autopilot_only(args: argparse.Namespace) -> int:
+    """``--autopilot-only``: the sim vehicle and autopilot on flat ground, in real time, until a signal
+    or ``--duration``."""
+    from sewerdrone.errors import SewerdroneError
+    from sewerdrone.link import InMemoryLink
+    from sim.runner import SimRunner, SimSettings
+    from sim.world import World
+
+    if args.external_autopilot or args.fast or args.scenario:
+        print("sewerdrone sim: --autopilot-only runs in real time on flat ground; it takes neither "
+              "--external-autopilot, --fast nor --scenario", file=sys.stderr)
+        return 2
+    try:
+        settings = SimSettings(
+            mavlink_url=args.mavlink,
+            gcs_mavlink_url=args.gcs_mavlink if args.gcs_mavlink is not None else "udpout:127.0.0.1:14550",
+            send_hil_state=not args.no_hil_state,
+            tracking_rate_hz=0.0,
+            tof_rate_hz=0.0,
+            truth_rate_hz=0.0,
+            start_xy_m=(float(args.start[0]), float(args.start[1])),
+            px4_params=_px4_params(args.px4_param),
+            seed=int(args.seed) if args.seed is not None else 0,
+        )
+        runner = SimRunner(World(shafts=()), InMemoryLink(), "standin", settings=settings)
+    except (SewerdroneError, ValueError) as exc:
+        print(f"sewerdrone sim: {exc}", file=sys.stderr)
+        return 2
+
+    def on_signal(signum: int, _frame: Any) -> None:
+        log.info("signal %d: stopping", signum)
+        runner.stop()
+
+    old = {s: signal.signal(s, on_signal) for s in (signal.SIGTERM, signal.SIGINT)}
+    try:
+        print(f"sewerdrone sim: autopilot only (a stand-in for PX4 SITL with SIH): offboard link to {settings.mavlink_url}, "
+              f"GCS link to {settings.gcs_mavlink_url}{', HIL_STATE_QUATERNION on' if settings.send_hil_state else ''}", flush=True)
+        stats = runner.run(args.duration, realtime=True)
+        log.info("simulated %.1f s", stats.sim_time_s)
+        return 0
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+        runner.close()
+
+
 def run(args: argparse.Namespace) -> int:
     from sewerdrone.errors import SewerdroneError
+
+    if getattr(args, "autopilot_only", False):
+        return run_autopilot_only(args)
+    if getattr(args, "gcs_mavlink", None) and args.external_autopilot:
+        print("sewerdrone sim: --gcs-mavlink is a link of the sim vehicle; with --external-autopilot there is none", file=sys.stderr)
+        return 2
     from sewerdrone.link import ZenohLink
     from sewerdrone.settings import LinkSettings
     from sim.runner import SimRunner, SimSettings
@@ -79,6 +148,7 @@ def run(args: argparse.Namespace) -> int:
             px4_params=_px4_params(args.px4_param),
             external_autopilot=args.external_autopilot or "",
             world_offset_z_m=float(args.world_offset_z),
+            gcs_mavlink_url=args.gcs_mavlink or "",
             seed=int(args.seed) if args.seed is not None else 0,
         )
         link_settings = LinkSettings.from_env(

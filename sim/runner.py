@@ -51,7 +51,7 @@ from sim.vehicle import Quadrotor, VehicleParams
 
 log = logging.getLogger(__name__)
 
-__all__ = ["Collision", "ExternalPose", "SimCameras", "SimRunner", "SimSettings", "SimStats"]
+__all__ = ["Collision", "ExternalPose", "MavlinkTee", "SimCameras", "SimRunner", "SimSettings", "SimStats"]
 
 _GROUND_SURFACES = ("ground", "floor")
 
@@ -89,6 +89,8 @@ class SimSettings:
     hard_landing_m_s: float = 1.0
     external_autopilot: str = ""
     world_offset_z_m: float = 0.0
+    gcs_mavlink_url: str = ""
+    send_hil_state: bool = False
     vehicle: VehicleParams = field(default_factory=VehicleParams)
 
     def __post_init__(self) -> None:
@@ -116,10 +118,93 @@ class SimSettings:
             raise SettingsError("sim.epoch_start_ns", f"must be an integer ≥ 0, got {self.epoch_start_ns!r}")
         if not isinstance(self.external_autopilot, str):
             raise SettingsError("sim.external_autopilot", "must be a pymavlink URL or ''")
+        if not isinstance(self.gcs_mavlink_url, str):
+            raise SettingsError("sim.gcs_mavlink_url", "must be 'udpout:HOST:PORT' or ''")
+        if self.gcs_mavlink_url:
+            _udpout_address("sim.gcs_mavlink_url", self.gcs_mavlink_url)
+            _udpout_address("sim.mavlink_url", self.mavlink_url)
         if not isinstance(self.px4_params, dict):
             raise SettingsError("sim.px4_params", "must be a table of PX4 parameter names to values")
         if not isinstance(self.vehicle, VehicleParams):
             raise SettingsError("sim.vehicle", f"must be VehicleParams, got {type(self.vehicle).__name__}")
+
+
+def _udpout_address(name: str, url: str) -> tuple[str, int]:
+    """``(host, port)`` of a ``udpout:HOST:PORT`` URL; SettingsError naming ``name`` otherwise."""
+    kind, _, rest = url.partition(":")
+    host, _, port = rest.rpartition(":")
+    if kind != "udpout" or not host or not port.isdigit() or not 0 < int(port) < 65536:
+        raise SettingsError(name, f"must be 'udpout:HOST:PORT' (PX4 SITL sends to fixed ports) when a GCS link is set, got {url!r}")
+    return host, int(port)
+
+
+class MavlinkTee:
+    """Several MAVLink links for the one socket of the sim autopilot, as PX4 SITL's MAVLink instances.
+
+    PX4 SITL runs one MAVLink instance per link, each on its own UDP port sending to a fixed remote port
+    (the offboard API link from 14580 to 14540, the GCS link from 18570 to 14550). The sim autopilot
+    has one socket; it sends to this relay's inner socket (:attr:`autopilot_url`), and every datagram
+    from it goes out on every link, each from its own socket to its ``udpout:HOST:PORT``; whatever
+    arrives on a link's socket goes to the autopilot. Datagrams are relayed raw (MAVLink frames are
+    self-contained), so the autopilot sees every peer's messages and all peers see its telemetry and
+    acks (a real PX4 streams a different set per link). Call :meth:`pump` often (every physics step).
+    """
+
+    MAX_DATAGRAMS = 2000
+
+    def __init__(self, urls: list[str]) -> None:
+        import socket
+
+        self._inner = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self._inner.bind(("127.0.0.1", 0))
+        self._inner.setblocking(False)
+        self.autopilot_url = f"udpout:127.0.0.1:{self._inner.getsockname()[1]}"
+        self._links: list[tuple[Any, tuple[str, int]]] = []
+        for i, url in enumerate(urls):
+            host, port = _udpout_address(f"sim.mavlink link {i}", url)
+            sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            sock.bind(("0.0.0.0", 0))
+            sock.setblocking(False)
+            self._links.append((sock, (host, port)))
+        self._autopilot_addr: tuple[str, int] | None = None
+        self.relayed = 0
+
+    def pump(self) -> None:
+        """Relay what is pending in both directions (never blocks)."""
+        for _ in range(self.MAX_DATAGRAMS):
+            try:
+                data, addr = self._inner.recvfrom(65535)
+            except (BlockingIOError, InterruptedError):
+                break
+            except OSError:
+                break
+            self._autopilot_addr = addr
+            for sock, target in self._links:
+                try:
+                    sock.sendto(data, target)
+                    self.relayed += 1
+                except OSError:
+                    pass  # nobody listening there yet
+        for sock, _ in self._links:
+            for _ in range(self.MAX_DATAGRAMS):
+                try:
+                    data, _addr = sock.recvfrom(65535)
+                except (BlockingIOError, InterruptedError):
+                    break
+                except OSError:
+                    break
+                if self._autopilot_addr is not None:
+                    try:
+                        self._inner.sendto(data, self._autopilot_addr)
+                    except OSError:
+                        pass
+
+    def close(self) -> None:
+        for sock in [self._inner] + [s for s, _ in self._links]:
+            try:
+                sock.close()
+            except OSError:
+                pass
 
 
 class Renderer(Protocol):
@@ -205,6 +290,13 @@ class ExternalPose:
         self.orientation_wxyz = np.array([1.0, 0.0, 0.0, 0.0])
         self.source = ""
         self.connected = False
+        self.armed = False
+        self.landed_state = 0  # MAV_LANDED_STATE (0 undefined, 1 on ground, 2 in air, 3 taking off, 4 landing)
+        self.autopilot_type: int | None = None
+        self.last_heartbeat_monotonic = -math.inf
+        self.last_pose_monotonic = -math.inf
+        self._local_seen = False
+        self._first_hil_s: float | None = None
         self._origin: tuple[float, float, float] | None = None
         self._origin_local = np.zeros(3)
         self._local_enu = np.zeros(3)
@@ -229,11 +321,18 @@ class ExternalPose:
                     log.info("external autopilot %s: heartbeat from system %d", self.url, m.get_srcSystem())
                 self.connected = True
                 self.sysid = m.get_srcSystem()
+                self.autopilot_type = int(m.autopilot)
+                self.armed = bool(m.base_mode & ml.MAV_MODE_FLAG_SAFETY_ARMED)
+                self.last_heartbeat_monotonic = time.monotonic()
+            elif t == "EXTENDED_SYS_STATE":
+                self.landed_state = int(m.landed_state)
             elif t == "HIL_STATE_QUATERNION":
                 self._on_hil(m, now_s)
             elif t == "LOCAL_POSITION_NED":
                 self._local_enu = ned_enu((m.x, m.y, m.z))
+                self._local_seen = True
                 if now_s - self._last_hil_s > 1.0:
+                    self.last_pose_monotonic = time.monotonic()
                     self.position_m = self._local_enu - np.array([0.0, 0.0, self.offset_z])
                     self.velocity_m_s = ned_enu((m.vx, m.vy, m.vz))
                     self.source = "local_position"
@@ -252,6 +351,12 @@ class ExternalPose:
 
     def _on_hil(self, m: Any, now_s: float) -> None:
         lat, lon, alt = m.lat * 1e-7, m.lon * 1e-7, m.alt * 1e-3
+        if self._origin is None and not self._local_seen:
+            # anchor the fix to PX4's local frame: wait up to a second for a LOCAL_POSITION_NED
+            if self._first_hil_s is None:
+                self._first_hil_s = now_s
+            if now_s - self._first_hil_s < 1.0:
+                return
         if self._origin is None:
             # the first fix is where PX4's local frame put the vehicle then (its origin if no local
             # position was seen yet, i.e. on the ground at boot)
@@ -264,7 +369,37 @@ class ExternalPose:
         self.velocity_m_s = ned_enu((m.vx / 100.0, m.vy / 100.0, m.vz / 100.0))
         self.orientation_wxyz = quat_ned_frd_to_enu_flu(tuple(m.attitude_quaternion))
         self._last_hil_s = now_s
+        self.last_pose_monotonic = time.monotonic()
         self.source = "hil_state"
+
+    def reset_clock(self) -> None:
+        """Forget the times of the ``now_s`` given so far (a new runner, or another clock, polls next);
+        keeps the origin of the HIL fixes, so ``map`` stays the same frame."""
+        self._last_hil_s = -math.inf
+        self._next_hb_s = 0.0
+        self._next_req_s = 0.0
+        if self._first_hil_s is not None:
+            self._first_hil_s = -math.inf if self._origin is None else self._first_hil_s
+
+    def set_world_offset(self, world_offset_z_m: float) -> None:
+        """Lift the virtual street to ``world_offset_z_m`` above PX4's ground from now on."""
+        check_range("world_offset_z_m", world_offset_z_m, 0.0, 100.0)
+        self.position_m = self.position_m + np.array([0.0, 0.0, self.offset_z - float(world_offset_z_m)])
+        self.offset_z = float(world_offset_z_m)
+
+    @property
+    def has_pose(self) -> bool:
+        """A pose arrived within the last second (wall clock)."""
+        return time.monotonic() - self.last_pose_monotonic < 1.0
+
+    def heartbeat_age_s(self) -> float:
+        return time.monotonic() - self.last_heartbeat_monotonic
+
+    def describe(self) -> str:
+        """Which autopilot this is, e.g. ``PX4 system 1 at udpin:0.0.0.0:14550``."""
+        names = {12: "PX4", 3: "ArduPilot"}
+        kind = names.get(self.autopilot_type, f"MAV_AUTOPILOT {self.autopilot_type}") if self.autopilot_type is not None else "no autopilot yet"
+        return f"{kind} system {self.sysid} at {self.url}"
 
     def close(self) -> None:
         try:
@@ -284,12 +419,19 @@ class SimRunner:
     settings : SimSettings
     cameras : SimCameras, optional
         Default: the renderers of :mod:`sim.cameras` (tests may pass fakes).
+    external : ExternalPose, optional
+        An already open external autopilot's pose to follow (kept open by :meth:`close`; one
+        evaluation flies several missions on one connection, so ``map`` stays PX4's frame); by
+        default one is opened from ``settings.external_autopilot``.
     """
 
     #: seconds clear of a surface before touching it again counts as a new collision
     CONTACT_GAP_S = 0.5
 
-    def __init__(self, world: Any, link: Any, drone_id: str, *, settings: SimSettings = SimSettings(), cameras: SimCameras | None = None) -> None:
+    def __init__(
+        self, world: Any, link: Any, drone_id: str, *, settings: SimSettings = SimSettings(), cameras: SimCameras | None = None,
+        external: ExternalPose | None = None,
+    ) -> None:
         check_name("drone_id", drone_id)
         if not isinstance(settings, SimSettings):
             raise ValueError(f"settings must be SimSettings, got {type(settings).__name__}")
@@ -310,21 +452,33 @@ class SimRunner:
         self.external: ExternalPose | None = None
         self.vehicle: Quadrotor | None = None
         self.autopilot: SimAutopilot | None = None
-        if settings.external_autopilot:
+        self.tee: MavlinkTee | None = None
+        self._own_external = external is None
+        if external is not None:
+            self.external = external
+            external.reset_clock()
+            external.set_world_offset(settings.world_offset_z_m)
+        elif settings.external_autopilot:
             self.external = ExternalPose(settings.external_autopilot, world_offset_z_m=settings.world_offset_z_m)
         else:
             x, y = settings.start_xy_m
             z = world.floor_z_at(x, y) + self._half_h
             self.vehicle = Quadrotor(settings.vehicle, seed=settings.seed, position_m=(x, y, z), yaw_rad=settings.start_yaw_rad)
+            url = settings.mavlink_url
+            if settings.gcs_mavlink_url:
+                self.tee = MavlinkTee([settings.mavlink_url, settings.gcs_mavlink_url])
+                url = self.tee.autopilot_url
             try:
                 self.autopilot = SimAutopilot(
                     self.vehicle,
-                    settings.mavlink_url,
+                    url,
                     sysid=settings.sysid,
                     params=settings.px4_params,
-                    settings=AutopilotParams(estimator_init_s=settings.estimator_init_s),
+                    settings=AutopilotParams(estimator_init_s=settings.estimator_init_s, send_hil_state=settings.send_hil_state),
                 )
             except ValueError as exc:
+                if self.tee is not None:
+                    self.tee.close()
                 raise SettingsError("sim.px4_params" if "params" in str(exc) else "sim.mavlink_url", str(exc)) from exc
         self._dt = 1.0 / settings.physics_hz
         self._t = 0.0
@@ -421,7 +575,11 @@ class SimRunner:
         self._t += dt
         self._steps += 1
         if self.autopilot is not None:
+            if self.tee is not None:
+                self.tee.pump()
             self.autopilot.update(self._t)
+            if self.tee is not None:
+                self.tee.pump()
             t0 = self._timed("autopilot", t0)
         if self.external is not None:
             self.external.poll(self._t)
@@ -598,7 +756,9 @@ class SimRunner:
             log.debug("closing the liveliness token failed", exc_info=True)
         if self.autopilot is not None:
             self.autopilot.close()
-        if self.external is not None:
+        if self.tee is not None:
+            self.tee.close()
+        if self.external is not None and self._own_external:
             self.external.close()
 
     def __enter__(self) -> "SimRunner":
