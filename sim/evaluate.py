@@ -206,6 +206,7 @@ class MissionHarness:
     DRONE_ID = "eval"
     # what the external-autopilot harness changes (see ExternalMissionHarness)
     autopilot_name = ""
+    last_takeoff_ack: Any = None
     street_crossings: tuple = ()
     _ground_z = 0.0
     _start_xy = (0.0, 0.0)
@@ -346,6 +347,7 @@ class MissionHarness:
         except Exception as exc:
             log.warning("take-off request failed: %s", exc)
             return
+        self.last_takeoff_ack = ack
         log.info("take-off request %d: %s", self.takeoff_attempts, getattr(ack, "reason", ack))
 
     # -- running -----------------------------------------------------------------------------------------
@@ -848,13 +850,17 @@ class ExternalMissionHarness(MissionHarness):
         )
 
     def _check_arming(self, st: Any) -> None:
-        """Arming refused (back in IDLE with the reason, PX4's STATUSTEXT included): stop the evaluation.
+        """Arming refused (back in IDLE with the reason, PX4's STATUSTEXT included), or the take-off
+        refused by the mission (e.g. the battery below ``min_takeoff_battery_pct``): stop the evaluation.
         In real time the mission already retried PX4's temporary refusals for ``arm_retry_s``."""
         from sewerdrone.messages import MissionStateName as S
 
         reason = self.onboard.mission.reason or ""
         if st == S.IDLE and self.takeoff_attempts >= 1 and reason.startswith("arming failed"):
             raise ExternalAutopilotError(f"the autopilot on {self.ext.autopilot_url} refused to arm: {reason}")
+        ack = self.last_takeoff_ack
+        if st == S.IDLE and ack is not None and not getattr(ack, "accepted", True):
+            raise ExternalAutopilotError(f"the mission refused the take-off: {getattr(ack, 'reason', ack)}")
 
     def _step_for(self, seconds: float, until: Any) -> bool:
         """Keep the simulator, the mission and the contact sorting going in real time for up to
