@@ -7,6 +7,13 @@ What a real PX4 (v1.16) expects, and what this bridge does about it:
   descending). The bridge streams the current setpoint at ``settings.setpoint_rate_hz`` (≥ 20 Hz) from
   :meth:`MavlinkBridge.connect` on, reads both parameters on connect, and (``settings.set_loss_action_hold``)
   sets the fallback to *Hold*.
+* PX4's default horizontal position loop (``MPC_XY_P`` 0.95, ``MPC_XY_VEL_P_ACC`` 1.8, ``_I_ACC`` 0.4,
+  ``_D_ACC`` 0.2) is tuned for open air: in a shaft's gusts it wanders ±5 cm, a large part of a 600 mm
+  shaft with a ladder. With ``settings.tune_xy_gains`` (on by default) the bridge sets the four on
+  connect (PARAM_SET, each read back from its PARAM_VALUE; values within PX4 v1.16's documented ranges),
+  reports what it read back (:attr:`MavlinkBridge.xy_gains`, the log) and, with
+  ``settings.restore_xy_gains``, sets the previous values again on :meth:`MavlinkBridge.close` (PX4
+  keeps parameters across reboots).
 * OFFBOARD is ``MAV_CMD_DO_SET_MODE`` with param1 = 1 (custom mode), param2 = 6; the mode is read back from
   ``HEARTBEAT.custom_mode`` (main mode in bits 16–23, sub-mode in bits 24–31). A mode change may be
   acknowledged twice: stale acks are dropped.
@@ -163,6 +170,16 @@ def px4_mode_name(custom_mode: int) -> str:
 # ---------------------------------------------------------------------------------------------
 
 
+#: PX4 v1.16's documented ranges of the horizontal position-loop gains
+#: (src/modules/mc_pos_control/multicopter_position_control_gain_params.c)
+XY_GAIN_RANGES: dict[str, tuple[float, float]] = {
+    "MPC_XY_P": (0.0, 2.0),
+    "MPC_XY_VEL_P_ACC": (1.2, 5.0),
+    "MPC_XY_VEL_I_ACC": (0.0, 60.0),
+    "MPC_XY_VEL_D_ACC": (0.1, 2.0),
+}
+
+
 @dataclass(frozen=True)
 class BridgeSettings:
     """How the bridge talks to the autopilot.
@@ -172,6 +189,10 @@ class BridgeSettings:
     is when the autopilot counts as lost. ``set_loss_action_hold`` sets ``COM_OBL_RC_ACT`` to Hold on
     connect when it is anything else. ``map_z_offset_m``: ``map`` z = the autopilot's up − this (the
     simulator's ``world_offset_z_m`` when it renders a virtual street above an external PX4's ground).
+    ``tune_xy_gains``: set PX4's horizontal position-loop gains ``mpc_xy_p`` (MPC_XY_P), ``mpc_xy_vel_p_acc``,
+    ``mpc_xy_vel_i_acc``, ``mpc_xy_vel_d_acc`` on connect (each within PX4 v1.16's documented range,
+    :data:`XY_GAIN_RANGES`): stiffer than PX4's defaults (0.95, 1.8, 0.4, 0.2) against the shaft's gusts;
+    ``restore_xy_gains`` sets the values found on connect again on close.
     """
 
     source_system: int = 245
@@ -188,6 +209,12 @@ class BridgeSettings:
     default_max_speed_m_s: float = 1.0
     baud: int = 921600
     map_z_offset_m: float = 0.0
+    tune_xy_gains: bool = True
+    mpc_xy_p: float = 1.8
+    mpc_xy_vel_p_acc: float = 4.0
+    mpc_xy_vel_i_acc: float = 2.0
+    mpc_xy_vel_d_acc: float = 0.2
+    restore_xy_gains: bool = True
 
     def __post_init__(self) -> None:
         for name, lo, hi in (("source_system", 1, 255), ("source_component", 0, 255), ("command_retries", 1, 20), ("param_retries", 1, 20)):
@@ -202,8 +229,33 @@ class BridgeSettings:
         check_range("bridge.param_timeout_s", self.param_timeout_s, 0.05, 30.0)
         check_range("bridge.default_max_speed_m_s", self.default_max_speed_m_s, 0.05, 15.0)
         check_range("bridge.map_z_offset_m", self.map_z_offset_m, 0.0, 100.0)
-        if not isinstance(self.set_loss_action_hold, bool):
-            raise SettingsError("bridge.set_loss_action_hold", f"must be true or false, got {self.set_loss_action_hold!r}")
+        for name in ("set_loss_action_hold", "tune_xy_gains", "restore_xy_gains"):
+            if not isinstance(getattr(self, name), bool):
+                raise SettingsError(f"bridge.{name}", f"must be true or false, got {getattr(self, name)!r}")
+        for param, (lo, hi) in XY_GAIN_RANGES.items():
+            check_range(f"bridge.{param.lower()}", getattr(self, param.lower()), lo, hi)
+
+    def xy_gains(self) -> dict[str, float]:
+        """The MPC_XY_* values to set on connect (PX4 parameter name → value)."""
+        return {param: float(getattr(self, param.lower())) for param in XY_GAIN_RANGES}
+
+
+@dataclass(frozen=True)
+class XyGainsConfig:
+    """The horizontal position-loop gains as found and left on connect (PX4 name → value; None = not
+    answered). ``requested`` is empty when tuning is off; ``applied`` says every value read back is the
+    requested one."""
+
+    requested: dict
+    previous: dict
+    read_back: dict
+    applied: bool
+
+    def summary(self) -> str:
+        if not self.requested:
+            return "left as they are (tune_xy_gains off)"
+        parts = [f"{k} {self.previous.get(k)!s} → {self.read_back.get(k)!s}" for k in self.requested]
+        return ("set: " if self.applied else "NOT all set: ") + ", ".join(parts)
 
 
 @dataclass(frozen=True)
@@ -359,6 +411,7 @@ class MavlinkBridge:
         self._threads: list[threading.Thread] = []
         self._setpoints_sent = 0
         self.offboard_loss = OffboardLossConfig(None, None, "unknown")
+        self.xy_gains = XyGainsConfig({}, {}, {}, False)
         self._connected = False
 
     # -- connection ---------------------------------------------------------------------------
@@ -406,6 +459,7 @@ class MavlinkBridge:
         if self._threaded:
             self._start_thread(self._tx_loop, "mavlink-tx")
         self.offboard_loss = self._configure_offboard_loss()
+        self.xy_gains = self._configure_xy_gains()
         return self.offboard_loss
 
     def _start_thread(self, fn: Any, name: str) -> None:
@@ -414,7 +468,10 @@ class MavlinkBridge:
         self._threads.append(t)
 
     def close(self) -> None:
-        """Stop the threads and close the link (idempotent)."""
+        """Restore the position-loop gains (``restore_xy_gains``), stop the threads and close the link
+        (idempotent)."""
+        if not self._closed.is_set():
+            self._restore_xy_gains()
         self._closed.set()
         for t in self._threads:
             if t is not threading.current_thread():
@@ -867,6 +924,70 @@ class MavlinkBridge:
                 if name in self._params:
                     return int(self._params[name][0])
         return None
+
+    def set_param_float(self, name: str, value: float) -> float | None:
+        """Set a REAL32 parameter and return the value read back from its PARAM_VALUE (None when
+        unanswered). The caller checks the range: PX4 does not enforce the documented limits."""
+        if not isinstance(name, str) or not 0 < len(name) <= 16:
+            raise ValueError(f"name must be a parameter name of 1–16 characters, got {name!r}")
+        v = float(value)
+        if not math.isfinite(v):
+            raise ValueError(f"value of {name} must be finite, got {value!r}")
+        with self._cond:
+            self._params.pop(name, None)
+        for _ in range(self.settings.param_retries):
+            self._send("param_set_send", self._target_system, self._target_component, name.encode(), v, _MAV_PARAM_TYPE_REAL32)
+            deadline = self._clock() + self.settings.param_timeout_s
+            with self._cond:
+                while name not in self._params:
+                    left = deadline - self._clock()
+                    if left <= 0 or self._closed.is_set():
+                        break
+                    self._cond.wait(min(left, 0.05))
+                if name in self._params:
+                    return float(self._params[name][0])
+        return None
+
+    def _configure_xy_gains(self) -> XyGainsConfig:
+        """Read the MPC_XY_* gains, set the configured ones (``tune_xy_gains``), read them back."""
+        s = self.settings
+        if not s.tune_xy_gains:
+            log.info("position-loop gains (MPC_XY_*) left as they are (tune_xy_gains off)")
+            return XyGainsConfig({}, {}, {}, False)
+        requested = s.xy_gains()
+        previous: dict[str, float | None] = {}
+        back: dict[str, float | None] = {}
+        for name, value in requested.items():
+            old = self._param_request(name)
+            previous[name] = None if old is None else float(old[0])
+            if old is None:
+                back[name] = None  # PX4 did not answer: do not write what we could not restore
+                continue
+            back[name] = old[0] if math.isclose(old[0], value, rel_tol=1e-5, abs_tol=1e-6) else self.set_param_float(name, value)
+        applied = all(b is not None and math.isclose(b, requested[k], rel_tol=1e-5, abs_tol=1e-6) for k, b in back.items())
+        cfg = XyGainsConfig(requested, previous, back, applied)
+        (log.info if applied else log.warning)("position-loop gains %s", cfg.summary())
+        return cfg
+
+    def _restore_xy_gains(self) -> None:
+        """Set the MPC_XY_* values found on connect again (once, not waiting for the answer: close must
+        not block on a vehicle that may be gone)."""
+        cfg = self.xy_gains
+        if not (self.settings.restore_xy_gains and self._connected and self._conn is not None and cfg.requested):
+            return
+        restored = []
+        for name, old in cfg.previous.items():
+            new = cfg.read_back.get(name)
+            if old is None or new is None or math.isclose(old, new, rel_tol=1e-5, abs_tol=1e-6):
+                continue
+            try:
+                self._send("param_set_send", self._target_system, self._target_component, name.encode(), float(old), _MAV_PARAM_TYPE_REAL32)
+            except Exception as exc:  # a dead link must not raise into shutdown
+                log.warning("could not restore %s to %g: %s", name, old, exc)
+                continue
+            restored.append(f"{name} {old:g}")
+        if restored:
+            log.info("position-loop gains restored: %s", ", ".join(restored))
 
     def _configure_offboard_loss(self) -> OffboardLossConfig:
         t = self._param_request("COM_OF_LOSS_T")

@@ -179,8 +179,8 @@ class OnboardProcess:
                 self.stop_event.set()
                 return
             log.info(
-                "autopilot connected on %s; offboard loss after %s s: %s",
-                url, "?" if loss.timeout_s is None else f"{loss.timeout_s:.1f}", loss.action_name,
+                "autopilot connected on %s; offboard loss after %s s: %s; position-loop gains %s",
+                url, "?" if loss.timeout_s is None else f"{loss.timeout_s:.1f}", loss.action_name, bridge.xy_gains.summary(),
             )
             return
 

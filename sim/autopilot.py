@@ -164,7 +164,21 @@ DEFAULT_PX4_PARAMS: dict[str, tuple[float, int]] = {
     "MPC_LAND_SPEED": (0.7, _REAL32),
     "NAV_DLL_ACT": (0, _INT32),
     "COM_RC_IN_MODE": (4, _INT32),
+    # the horizontal position controller (mc_pos_control); initialised from the vehicle's gains
+    "MPC_XY_P": (0.95, _REAL32),
+    "MPC_XY_VEL_P_ACC": (1.8, _REAL32),
+    "MPC_XY_VEL_I_ACC": (0.4, _REAL32),
+    "MPC_XY_VEL_D_ACC": (0.2, _REAL32),
 }
+#: MPC_XY_* parameter → the Quadrotor.set_xy_gains keyword and VehicleParams field it drives
+_XY_GAIN_PARAMS = {
+    "MPC_XY_P": ("pos_p", "pos_gain_xy"),
+    "MPC_XY_VEL_P_ACC": ("vel_p", "vel_gain_xy"),
+    "MPC_XY_VEL_I_ACC": ("vel_i", "vel_int_xy"),
+    "MPC_XY_VEL_D_ACC": ("vel_d", "vel_deriv_xy"),
+}
+#: PX4 v1.16's documented ranges (src/modules/*/..._params.c @min/@max); the MPC_XY_* ones are in
+#: mc_pos_control/multicopter_position_control_gain_params.c
 _PARAM_RANGES = {
     "COM_OF_LOSS_T": (0.0, 60.0),
     "COM_OBL_RC_ACT": (0, 7),
@@ -174,6 +188,10 @@ _PARAM_RANGES = {
     "MPC_LAND_SPEED": (0.2, 3.0),
     "NAV_DLL_ACT": (0, 6),
     "COM_RC_IN_MODE": (0, 4),
+    "MPC_XY_P": (0.0, 2.0),
+    "MPC_XY_VEL_P_ACC": (1.2, 5.0),
+    "MPC_XY_VEL_I_ACC": (0.0, 60.0),
+    "MPC_XY_VEL_D_ACC": (0.1, 2.0),
 }
 
 _STREAMS_DEFAULT_HZ = {
@@ -298,11 +316,14 @@ class SimAutopilot:
         self.compid = int(compid)
         self.settings = settings
         self._params: dict[str, list] = {k: [v, t] for k, (v, t) in DEFAULT_PX4_PARAMS.items()}
+        for k, (_, field_name) in _XY_GAIN_PARAMS.items():  # the vehicle's tuning is the stored value
+            self._params[k][0] = float(getattr(vehicle.params, field_name))
         for k, v in (params or {}).items():
             if k not in self._params:
                 raise ValueError(f"params: unknown PX4 parameter {k!r}; known: {sorted(self._params)}")
             self._check_param(k, v)
             self._params[k][0] = int(v) if self._params[k][1] == _INT32 else float(v)
+        self._apply_xy_gains()
         self._mavutil = mavlink_module()
         self._ml = self._mavutil.mavlink
         try:
@@ -752,9 +773,16 @@ class SimAutopilot:
             hint = " (PX4 encodes integer parameters bytewise in the float field)" if ptype == _INT32 else ""
             log.warning("PARAM_SET %s = %r refused: outside its range%s", name, value, hint)
         else:
-            self._params[name][0] = int(value) if ptype == _INT32 else value
+            # PX4 stores REAL32 parameters as float32: the value read back is the float32 one
+            self._params[name][0] = int(value) if ptype == _INT32 else struct.unpack("<f", struct.pack("<f", value))[0]
             log.info("parameter %s set to %r", name, self._params[name][0])
+            if name in _XY_GAIN_PARAMS:
+                self._apply_xy_gains()
         self._send_param(name, list(self._params).index(name))
+
+    def _apply_xy_gains(self) -> None:
+        """mc_pos_control's parameter update: the MPC_XY_* gains go to the vehicle's controller."""
+        self.vehicle.set_xy_gains(**{kw: float(self._params[name][0]) for name, (kw, _) in _XY_GAIN_PARAMS.items()})
 
     # on-request messages ----------------------------------------------------------------
 

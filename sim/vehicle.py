@@ -56,9 +56,12 @@ class VehicleParams:
     # position → velocity (MPC_XY_P, MPC_Z_P)
     pos_gain_xy: float = 0.95
     pos_gain_z: float = 1.0
-    # velocity → acceleration (MPC_XY_VEL_P_ACC / _I_ACC / _D_ACC, MPC_Z_VEL_*)
+    # velocity → acceleration (MPC_XY_VEL_P_ACC / _I_ACC / _D_ACC, MPC_Z_VEL_*); the D term acts on the
+    # estimator's acceleration as in PX4's PositionControl (acc_sp = P·e_v + ∫ − D·a). The xy gains can be
+    # changed in flight (Quadrotor.set_xy_gains: the autopilot's PARAM_SET of the MPC_XY_* parameters).
     vel_gain_xy: float = 1.8
     vel_int_xy: float = 0.4
+    vel_deriv_xy: float = 0.2
     vel_gain_z: float = 4.0
     vel_int_z: float = 2.0
     # limits (MPC_XY_VEL_MAX, MPC_Z_VEL_MAX_UP/_DN, MPC_ACC_HOR_MAX, MPC_ACC_UP_MAX/_DOWN_MAX, MPC_TILTMAX_AIR)
@@ -275,6 +278,30 @@ class Quadrotor:
             yaw_rad = None
         self._sp_yaw = None if yaw_rad is None else float(yaw_rad)
 
+    def set_xy_gains(
+        self,
+        *,
+        pos_p: float | None = None,
+        vel_p: float | None = None,
+        vel_i: float | None = None,
+        vel_d: float | None = None,
+    ) -> None:
+        """Change the horizontal controller gains in flight (PX4's ``MPC_XY_P``, ``MPC_XY_VEL_P_ACC``,
+        ``MPC_XY_VEL_I_ACC``, ``MPC_XY_VEL_D_ACC``); None keeps a gain. The integrator is kept, as PX4
+        keeps it across a parameter update."""
+        import dataclasses
+
+        changes = {}
+        for field_name, v in (("pos_gain_xy", pos_p), ("vel_gain_xy", vel_p), ("vel_int_xy", vel_i), ("vel_deriv_xy", vel_d)):
+            if v is None:
+                continue
+            v = float(v)
+            if not math.isfinite(v) or v < 0:
+                raise ValueError(f"{field_name} must be finite and ≥ 0, got {v}")
+            changes[field_name] = v
+        if changes:
+            self.params = dataclasses.replace(self.params, **changes)
+
     def hold(self, yaw_rad: float | None = None) -> None:
         """Hold the current estimated position (PX4's hold / position mode without sticks)."""
         self.set_setpoint(position_m=self._estimated_position(), yaw_rad=yaw_rad)
@@ -353,6 +380,10 @@ class Quadrotor:
         ki = (P.vel_int_xy, P.vel_int_xy, P.vel_int_z)
         vi = self._vel_int_l
         acc = [kv[i] * err[i] + vi[i] for i in range(3)]
+        kd = P.vel_deriv_xy
+        if kd > 0.0:  # PX4: − MPC_XY_VEL_D_ACC × the estimator's acceleration
+            acc[0] -= kd * self._a_meas_l[0]
+            acc[1] -= kd * self._a_meas_l[1]
         # limits: vertical, then horizontal by the acceleration limit and the tilt the thrust allows
         acc[2] = min(max(acc[2], -P.z_acc_max_down_m_s2), P.z_acc_max_up_m_s2)
         tilt_lim = (GRAVITY_M_S2 + acc[2]) * self._tan_tilt
@@ -380,6 +411,7 @@ class Quadrotor:
         self._vel_int_l = self._vel_int.tolist()
         self._sp_pos_l = self._sp_pos.tolist()
         self._sp_vel_l = self._sp_vel.tolist()
+        self._a_meas_l = self._a_total.tolist()
         # disturbance (OU process), always drawn so the random sequence is independent of the branch
         sigma = P.wind_sigma_shaft_m_s2 if in_shaft else P.wind_sigma_open_m_s2
         alpha = math.exp(-h / P.wind_tau_s)

@@ -145,7 +145,9 @@ class FakePX4:
         self.last_setpoint = 0.0
         self.setpoints = 0
         self.last_sp = None
-        self.params = {"COM_OF_LOSS_T": (1.0, 9), "COM_OBL_RC_ACT": (0, 6)}
+        self.params = {"COM_OF_LOSS_T": (1.0, 9), "COM_OBL_RC_ACT": (0, 6), "MPC_XY_P": (0.95, 9),
+                       "MPC_XY_VEL_P_ACC": (1.8, 9), "MPC_XY_VEL_I_ACC": (0.4, 9), "MPC_XY_VEL_D_ACC": (0.2, 9)}
+        self.param_sets: list[tuple[str, float]] = []
         self.heartbeats_from_gcs = 0
         self.stop = threading.Event()
         self.t = threading.Thread(target=self._run, daemon=True)
@@ -181,10 +183,15 @@ class FakePX4:
                     self.pos_ned = [msg.x, msg.y, msg.z]
             elif t == "PARAM_REQUEST_READ":
                 name = msg.param_id
+                if name not in self.params:  # PX4 does not answer unknown parameters
+                    continue
                 mav.param_value_send(name.encode(), self._param_raw(name), self.params[name][1], len(self.params), 0)
             elif t == "PARAM_SET":
                 name = msg.param_id
+                if name not in self.params:
+                    continue
                 v = struct.unpack("<i", struct.pack("<f", msg.param_value))[0] if msg.param_type == 6 else msg.param_value
+                self.param_sets.append((name, v))
                 self.params[name] = (v, self.params[name][1])
                 mav.param_value_send(name.encode(), self._param_raw(name), self.params[name][1], len(self.params), 0)
             elif t == "COMMAND_LONG":
