@@ -191,6 +191,119 @@ def _shade_shaft(hits, dz_map: np.ndarray, origin: np.ndarray) -> np.ndarray:
 
 
 # ---------------------------------------------------------------------------------------------
+# Native kernels (sim/native/render.c), with the NumPy/OpenCV code below as the fallback
+# ---------------------------------------------------------------------------------------------
+
+_SH_STRIDE = 16  # doubles per shaft in the kernels' shaft table (render.c: SD_SH)
+_MAX_SHAFTS = 64  # render.c: MAX_SHAFTS
+_MAX_WIDTH = 4096  # render.c: the per-row buffers of sd_track_ground
+
+
+@lru_cache(maxsize=1)
+def _native_lib():
+    """The ctypes library of sim/native/render.c with its signatures, or None (fallback)."""
+    import ctypes
+
+    from sewerdrone import native
+
+    lib = native.load("sim._render_c")
+    if lib is None:
+        return None
+    P, I, D = ctypes.c_void_p, ctypes.c_int, ctypes.c_double
+    try:
+        if lib.sd_shaft_stride() != _SH_STRIDE:
+            _log.warning("sim._render_c has a different shaft table layout; using the fallback renderers")
+            return None
+        lib.sd_cast_shade.argtypes = [P, I, P, I, P, P, P, I, P, I, I, D, P]
+        lib.sd_cast_shade.restype = I
+        lib.sd_tof.argtypes = [P, I, P, I, P, P, P, I, D, D, P, P, P]
+        lib.sd_tof.restype = I
+        lib.sd_track_ground.argtypes = [P, P, I, I, I, I, P, D, P, P, P, I, P, P, P, P, P, P]
+        lib.sd_track_ground.restype = I
+    except AttributeError as exc:  # an old build without these kernels
+        _log.warning("sim._render_c lacks a kernel (%s); using the fallback renderers", exc)
+        return None
+    return lib
+
+
+def native_renderers() -> bool:
+    """Whether the renderers use the C kernels (False: the NumPy/OpenCV fallback)."""
+    return _native_lib() is not None
+
+
+def _need(name: str, a, dtype, shape: tuple[int, ...]) -> int:
+    """The data pointer of ``a`` after checking it is a C-contiguous ``dtype`` array of ``shape``."""
+    if not isinstance(a, np.ndarray) or a.dtype != dtype or a.shape != shape or not a.flags.c_contiguous:
+        got = f"{a.dtype} {a.shape}" if isinstance(a, np.ndarray) else type(a).__name__
+        raise ValueError(f"native renderer: {name} must be a C-contiguous {np.dtype(dtype)} array of shape {shape}, got {got}")
+    return a.ctypes.data
+
+
+class _NativeWorld:
+    """A world's shafts packed for the C kernels: a (S, 16) float64 table and (K, 4) wall segments."""
+
+    def __init__(self, world: World) -> None:
+        shafts = world.shafts
+        if len(shafts) > _MAX_SHAFTS:
+            raise ValueError(f"native renderer: at most {_MAX_SHAFTS} shafts, got {len(shafts)}")
+        rows, segs = [], []
+        for s in shafts:
+            seg = np.asarray(s.segments(), dtype=np.float64).reshape(-1, 4)
+            lad = s.ladder
+            ux, uy = (float(v) for v in lad.direction_xy) if lad is not None else (0.0, 0.0)
+            rows.append([
+                s.center_xy_m[0], s.center_xy_m[1], s.depth_m, s.water_depth_m, s.opening_radius_m, s.min_radius_m,
+                s.max_radius_m, s.radius_at(float(s.depth_m) - float(s.water_depth_m)), 1.0 if lad is not None else 0.0,
+                lad.depth_m if lad is not None else 0.0, lad.width_m / 2 if lad is not None else 0.0, ux, uy,
+                float(sum(len(g) for g in segs)), float(len(seg)), 0.0,
+            ])
+            segs.append(seg)
+        self.n = len(shafts)
+        self.table = np.ascontiguousarray(np.array(rows, dtype=np.float64).reshape(self.n, _SH_STRIDE))
+        self.segs = np.ascontiguousarray(np.concatenate(segs) if segs else np.zeros((0, 4)), dtype=np.float64)
+        if not (np.all(np.isfinite(self.table)) and np.all(np.isfinite(self.segs))):
+            raise ValueError("native renderer: the world's shafts have non-finite values")
+
+    def args(self) -> tuple:
+        return (self.table.ctypes.data, self.n, self.segs.ctypes.data, len(self.segs))
+
+
+def _pose_args(R: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``t`` (3,) and ``R`` (3, 3) as contiguous float64 (kept alive by the caller while C runs)."""
+    o = np.ascontiguousarray(t, dtype=np.float64).reshape(3)
+    Rm = np.ascontiguousarray(R, dtype=np.float64).reshape(3, 3)
+    if not (np.all(np.isfinite(o)) and np.all(np.isfinite(Rm))):
+        raise ValueError("native renderer: the pose must be finite")
+    return o, Rm
+
+
+def _native_cast_shade(nw: _NativeWorld, R: np.ndarray, t: np.ndarray, rays_3n: np.ndarray, idx: np.ndarray | None, only: int) -> np.ndarray:
+    """Grey values (M,) uint8 of rays ``rays_3n[:, idx]`` (all if idx is None) cast into shaft
+    ``only`` (or the world, −1) and shaded as :func:`_shade_shaft` does."""
+    lib = _native_lib()
+    nrays = rays_3n.shape[1] if isinstance(rays_3n, np.ndarray) and rays_3n.ndim == 2 else -1
+    p_rays = _need("rays_3n", rays_3n, np.float32, (3, nrays))
+    if idx is None:
+        p_idx, n = None, nrays
+    else:
+        idx = np.ascontiguousarray(idx, dtype=np.int32)
+        n = len(idx)
+        if n and (int(idx.min()) < 0 or int(idx.max()) >= nrays):
+            raise ValueError(f"native renderer: ray indices must lie in [0, {nrays})")
+        p_idx = idx.ctypes.data
+    if not -1 <= only < nw.n:
+        raise ValueError(f"native renderer: shaft index {only} out of range")
+    o, Rm = _pose_args(R, t)
+    out = np.empty(n, dtype=np.uint8)
+    if n == 0:
+        return out
+    rc = lib.sd_cast_shade(*nw.args(), o.ctypes.data, Rm.ctypes.data, p_rays, nrays, p_idx, n, int(only), float(SKY_GRAY), out.ctypes.data)
+    if rc != 0:
+        raise ValueError("native renderer: sd_cast_shade refused its arguments")
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
 # Tracking camera
 # ---------------------------------------------------------------------------------------------
 
@@ -277,6 +390,18 @@ class TrackingRenderer:
             self._noise_bank = np.clip(bank, 0, 255).astype(np.uint8)
             self._pad = pad
         self._cv2 = cv2
+        # The C kernels (sim/native/render.c) when built, else the NumPy/OpenCV code below.
+        self._native = _NativeWorld(world) if native_renderers() and w <= _MAX_WIDTH else None
+        if self._native is not None:
+            self._label = np.zeros((h, w), dtype=np.uint8)
+            self._sky = np.zeros((h, w), dtype=np.uint8)
+            self._sky_rows = np.zeros(h, dtype=np.int32)
+            self._texgeo = np.array([self.texture.x_min_m, self.texture.y_max_m, self.texture.resolution_m], dtype=np.float64)
+
+    @property
+    def native(self) -> bool:
+        """Whether this renderer uses the C kernels (False: the NumPy/OpenCV fallback)."""
+        return self._native is not None
 
     # -- per frame ------------------------------------------------------------------------------
 
@@ -327,6 +452,8 @@ class TrackingRenderer:
             return img
         # 8-aligned (the coarse hole casting's cell grid); extra rows are sky rows, masked below.
         r0, r1 = int(ground_rows[0]) // 8 * 8, min(h, -(-(int(ground_rows[-1]) + 1) // 8) * 8)
+        if self._native is not None:
+            return self._render_above_native(img, H, r0, r1, R, t)
         img[:r0] = SKY_GRAY
         img[r1:] = SKY_GRAY
         x, y = self._x[r0:r1], self._y[r0:r1]
@@ -347,6 +474,66 @@ class TrackingRenderer:
             sky = cv2.compare(den[m0:m1], -self._HORIZON_EPS, cv2.CMP_GE)
             band[m0:m1][sky.view(bool)] = SKY_GRAY
         self._draw_holes(img, r0, r1, R, t)
+        return img
+
+    def _render_above_native(self, img: np.ndarray, H: np.ndarray, r0: int, r1: int, R: np.ndarray, t: np.ndarray) -> np.ndarray:
+        """The street and the holes as the fallback computes them: sd_track_ground fuses the texture
+        coordinates, the sky mask and the labels of the pixels inside each opening's box; cv2.remap
+        samples the texture."""
+        cv2 = self._cv2
+        lib = _native_lib()
+        h, w = self.height, self.width
+        boxes, circles = [], []
+        for i, s in enumerate(self.world.shafts):
+            box = self._hole_box(i, R, t, r0, r1)
+            if box is None:
+                continue
+            br0, br1, c0, c1 = box
+            if (br1 - br0) * (c1 - c0) < self.SMALL_HOLE_PX:
+                continue
+            br0, c0 = br0 // 8 * 8, c0 // 8 * 8
+            br1, c1 = min(r1, -(-br1 // 8) * 8), min(w, -(-c1 // 8) * 8)
+            boxes.append((br0, br1, c0, c1, i))
+            circles.append((s.center_xy_m[0], s.center_xy_m[1], s.opening_radius_m))
+        nb = len(boxes)
+        boxes_a = np.ascontiguousarray(np.array(boxes, dtype=np.int32).reshape(nb, 5))
+        circles_a = np.ascontiguousarray(np.array(circles, dtype=np.float64).reshape(nb, 3))
+        counts = np.zeros(nb, dtype=np.int32)
+        Hm = np.ascontiguousarray(H, dtype=np.float64)
+        if Hm.shape != (3, 3) or not np.all(np.isfinite(Hm)):
+            raise ValueError("native renderer: the ground homography must be a finite (3, 3) matrix")
+        if not 0 <= r0 <= r1 <= h:
+            raise ValueError(f"native renderer: ground rows {r0}..{r1} outside the image")
+        rc = lib.sd_track_ground(
+            _need("x", self._x, np.float32, (h, w)), _need("y", self._y, np.float32, (h, w)), w, h, int(r0), int(r1),
+            Hm.ctypes.data, float(self._HORIZON_EPS), self._texgeo.ctypes.data, boxes_a.ctypes.data, circles_a.ctypes.data, nb,
+            _need("mu", self._mu, np.float32, (h, w)), _need("mv", self._mv, np.float32, (h, w)),
+            _need("sky", self._sky, np.uint8, (h, w)), _need("sky rows", self._sky_rows, np.int32, (h,)),
+            _need("label", self._label, np.uint8, (h, w)), counts.ctypes.data,
+        )
+        if rc != 0:
+            raise ValueError("native renderer: sd_track_ground refused its arguments")
+        img[:r0] = SKY_GRAY
+        img[r1:] = SKY_GRAY
+        tex = self.texture
+        band = img[r0:r1]
+        cv2.remap(tex.gray, self._mu[r0:r1], self._mv[r0:r1], cv2.INTER_LINEAR, dst=band,
+                  borderMode=cv2.BORDER_CONSTANT, borderValue=tex.fill_gray)
+        mixed = np.flatnonzero(self._sky_rows[r0:r1])
+        if len(mixed):
+            m0, m1 = int(mixed[0]), int(mixed[-1]) + 1
+            band[m0:m1][self._sky[r0 + m0 : r0 + m1].view(bool)] = SKY_GRAY
+        for (br0, br1, c0, c1, i), n_in in zip(boxes, counts.tolist()):
+            if n_in < self.SMALL_HOLE_PX:
+                continue  # a far hole: the texture's uniform dark
+            inside = self._label[br0:br1, c0:c1] == i + 1
+            if n_in > self.HALF_RES_HOLE_PX:
+                f = 4 if n_in > self.QUARTER_RES_HOLE_PX else 2
+                self._shade_box_coarse(img, inside, (br0, br1, c0, c1), i, R, t, f)
+            else:
+                rr, cc = np.nonzero(inside)
+                flat = (rr + br0) * w + (cc + c0)
+                img.reshape(-1)[flat] = self._shade_rays(flat, i, self._rays_3n, R, t)
         return img
 
     def _hole_box(self, i: int, R: np.ndarray, t: np.ndarray, r0: int, r1: int) -> tuple[int, int, int, int] | None:
@@ -436,6 +623,8 @@ class TrackingRenderer:
 
     def _shade_rays(self, ray_idx: np.ndarray, i: int, rays_3n: np.ndarray, R: np.ndarray, t: np.ndarray) -> np.ndarray:
         """Grey values (M,) uint8 of the optical rays ``rays_3n[:, ray_idx]`` into shaft ``i``."""
+        if self._native is not None:
+            return _native_cast_shade(self._native, R, t, rays_3n, ray_idx, i)
         d = np.dot(R.astype(np.float32), rays_3n[:, ray_idx])  # map directions (3, M), rows contiguous
         origin = (float(t[0]), float(t[1]), float(t[2]))
         t_s, c_s = _cast_shaft_xyz(self.world.shafts[i], origin, d[0], d[1], d[2])
@@ -446,6 +635,9 @@ class TrackingRenderer:
         """Below the street (in a shaft) every pixel sees the shaft: ray-cast at 1/4 resolution."""
         cv2 = self._cv2
         f = self._LOWRES
+        if self._native is not None:
+            low = _native_cast_shade(self._native, R, t, self._coarse_rays[f], None, -1).reshape(self.height // f, self.width // f)
+            return cv2.resize(low, (self.width, self.height), interpolation=cv2.INTER_LINEAR)
         d = np.dot(R.astype(np.float32), self._coarse_rays[f])
         hits = self.world.cast_rays_xyz(t, d[0], d[1], d[2])
         low = np.clip(_shade_shaft(hits, d[2], t), 0, 255).astype(np.uint8).reshape(self.height // f, self.width // f)
@@ -509,6 +701,12 @@ class TofRenderer:
         self._rng = np.random.default_rng(seed)
         # Standard normal samples read at a random offset per frame (cheaper than drawing anew).
         self._normal_bank = self._rng.standard_normal(4 * len(rays)).astype(np.float32)
+        self._native = _NativeWorld(world) if native_renderers() else None
+
+    @property
+    def native(self) -> bool:
+        """Whether this renderer uses the C kernels (False: the NumPy/OpenCV fallback)."""
+        return self._native is not None
 
     def render(self, T_map_optical: np.ndarray) -> np.ndarray | None:
         """Depth (H, W) float32 metres = optical z, NaN where invalid; None for a dropped frame."""
@@ -517,6 +715,8 @@ class TofRenderer:
         if self.dropout_prob > 0 and rng.random() < self.dropout_prob:
             return None
         R, t = T[:3, :3], T[:3, 3]
+        if self._native is not None:
+            return self._render_native(R, t, rng)
         # Map directions of the optical unit rays: one (3, 3) @ (3, N) product, rows contiguous.
         d = np.dot(R.astype(np.float32), self._rays_3n)
         hits = self.world.cast_rays_xyz(t, d[0], d[1], d[2], max_range_m=self._max_range_m)
@@ -545,6 +745,34 @@ class TofRenderer:
         else:
             img = z.reshape(self.height, self.width)
         # Outside the valid range is invalid.
+        with np.errstate(invalid="ignore"):
+            img[~((img >= self.depth_min_m) & (img <= self.depth_max_m))] = np.nan
+        return img
+
+    def _render_native(self, R: np.ndarray, t: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """``render`` through sd_tof (ray casting, optical z, depth noise); the random draws are the
+        fallback's, in its order (bank offset, water drops, flying pixels)."""
+        lib = _native_lib()
+        n = self.width * self.height
+        o, Rm = _pose_args(R, t)
+        z = np.empty(n, dtype=np.float32)
+        code = np.empty(n, dtype=np.int8)
+        p_bank = None
+        if self.noise:
+            k = int(rng.integers(0, len(self._normal_bank) - n))
+            p_bank = _need("normal bank", self._normal_bank, np.float32, (len(self._normal_bank),)) + 4 * k  # samples k … k + n − 1
+        rc = lib.sd_tof(
+            *self._native.args(), o.ctypes.data, Rm.ctypes.data, _need("rays_3n", self._rays_3n, np.float32, (3, n)), n,
+            float(self._max_range_m), float(self.depth_max_m * 1.5), p_bank, z.ctypes.data, code.ctypes.data,
+        )
+        if rc != 0:
+            raise ValueError("native renderer: sd_tof refused its arguments")
+        img = z.reshape(self.height, self.width)
+        if self.noise:
+            water = np.flatnonzero(code == Surface.FLOOR)
+            if len(water):
+                z[water[rng.random(len(water)) < self.WATER_DROP]] = np.nan
+            img = self._flying_pixels(img, rng)
         with np.errstate(invalid="ignore"):
             img[~((img >= self.depth_min_m) & (img <= self.depth_max_m))] = np.nan
         return img

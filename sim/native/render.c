@@ -1,4 +1,399 @@
-/* Hot loops in C, loaded with ctypes (see sewerdrone/native.py). No Python API is used. */
+/* Hot loops of the simulator's renderers (sim/cameras.py), loaded with ctypes (see
+ * sewerdrone/native.py). No Python API is used.
+ *
+ * The Python wrappers in sim/cameras.py check every array's dtype, shape and contiguity and every
+ * index before calling; these functions trust the sizes they are given and never read or write
+ * outside them (texture taps are bounds-checked, indices into ray arrays are checked again here).
+ *
+ * Geometry mirrors sim/world.py (World.cast_rays_xyz, _cast_shaft_xyz, _solve_wall, _cast_ladder)
+ * ray by ray, in double precision; the shading mirrors sim/cameras.py (_shade_shaft) and the
+ * ground sampling mirrors cv2.remap's INTER_LINEAR fixed-point arithmetic (1/32 pixel positions,
+ * 15-bit weights), so the native and the NumPy/OpenCV images agree.
+ *
+ * A shaft is described by SD_SH doubles (see the SH_* offsets) and its wall segments by rows of
+ * four doubles (depth_top, depth_bottom, A, B: radius A + B z) in a shared segment array.
+ */
+#include <math.h>
+#include <stdlib.h>
+#include <stddef.h>
 #include <stdint.h>
+#include <string.h>
 
 int sd_abi_version(void) { return 1; }
+
+enum {
+    SH_CX, SH_CY, SH_DEPTH, SH_WATER, SH_ROPEN, SH_RMIN, SH_RMAX, SH_RFLOOR,
+    SH_HAS_LADDER, SH_LAD_L, SH_LAD_HW, SH_LAD_UX, SH_LAD_UY, SH_SEG_OFF, SH_SEG_N, SH_SPARE,
+    SD_SH
+};
+
+int sd_shaft_stride(void) { return SD_SH; }
+
+enum { S_NONE = 0, S_GROUND = 1, S_WALL = 2, S_LADDER = 3, S_FLOOR = 4 };
+
+#define EPS_T 1e-6
+#define EPS_DOWN 1e-9
+
+typedef struct {
+    const double *h;    /* SD_SH values */
+    const double *seg;  /* n rows of 4 */
+    int nseg;
+} shaft_t;
+
+static int make_shaft(shaft_t *s, const double *sh, int i, const double *segs, int nseg_total) {
+    s->h = sh + (size_t)i * SD_SH;
+    int off = (int)s->h[SH_SEG_OFF], n = (int)s->h[SH_SEG_N];
+    if (off < 0 || n < 1 || off + n > nseg_total) return -1;
+    s->seg = segs + (size_t)off * 4;
+    s->nseg = n;
+    return 0;
+}
+
+static double wall_radius_at_z(const shaft_t *s, double z) {
+    const double *g = s->seg;
+    double r;
+    if (g[3] != 0.0) {
+        double zc = z < -g[1] ? -g[1] : (z > -g[0] ? -g[0] : z);
+        r = g[2] + g[3] * zc;
+    } else {
+        r = g[2];
+    }
+    for (int k = 1; k < s->nseg; k++) {
+        g = s->seg + 4 * k;
+        if (z < -g[0]) {
+            if (g[3] == 0.0) {
+                r = g[2];
+            } else {
+                double zc = z < -g[1] ? -g[1] : (z > -g[0] ? -g[0] : z);
+                r = g[2] + g[3] * zc;
+            }
+        }
+    }
+    return r;
+}
+
+/* First hit of the unit ray (dx, dy, dz) from (ox, oy, oz) (relative to the axis) with the inside
+ * of the shaft: wall, water surface, ladder. *t = INFINITY and code S_NONE when nothing. */
+static void cast_shaft(const shaft_t *s, double ox, double oy, double oz, double dx, double dy, double dz,
+                       double *t_out, int *code_out) {
+    const double *h = s->h;
+    double t_best = INFINITY;
+    int code = S_NONE;
+    double dxy2 = dx * dx + dy * dy, odotd = ox * dx + oy * dy, oo = ox * ox + oy * oy;
+    /* wall: |p_xy| = A + B z per segment */
+    double t_wall = INFINITY;
+    for (int k = 0; k < s->nseg; k++) {
+        const double *g = s->seg + 4 * k;
+        double d_top = g[0], d_bot = g[1], A = g[2], B = g[3];
+        double e = A + B * oz, qc = oo - e * e, qa, qb;
+        if (B == 0.0) {
+            qa = dxy2;
+            qb = 2.0 * odotd;
+        } else {
+            qa = dxy2 - (B * B) * (dz * dz);
+            qb = 2.0 * odotd - (2.0 * B * e) * dz;
+        }
+        double disc = qb * qb - (4.0 * qc) * qa;
+        if (disc < 0 || qa == 0.0) continue;
+        double sq = sqrt(disc), inv = 0.5 / qa;
+        for (int r = 0; r < 2; r++) {
+            if (r == 0 && B == 0.0 && qc < 0) continue; /* inside a cylinder: only the '+' root */
+            double t = r == 0 ? (-sq - qb) * inv : (sq - qb) * inv;
+            double z = oz + t * dz;
+            if (t > EPS_T && z <= -d_top + 1e-6 && z >= -d_bot - 1e-6 && t < t_wall && (B == 0.0 || A + B * z >= 0))
+                t_wall = t;
+        }
+    }
+    if (t_wall < t_best) {
+        t_best = t_wall;
+        code = S_WALL;
+    }
+    /* water surface on the floor */
+    if (dz != 0.0) {
+        double zf = -h[SH_DEPTH] + h[SH_WATER];
+        double tf = (zf - oz) / dz;
+        double fx = ox + tf * dx, fy = oy + tf * dy, rf = h[SH_RFLOOR];
+        if (tf > EPS_T && fx * fx + fy * fy <= rf * rf && tf < t_best) {
+            t_best = tf;
+            code = S_FLOOR;
+        }
+    }
+    if (h[SH_HAS_LADDER] != 0.0) {
+        double L = h[SH_LAD_L], hw = h[SH_LAD_HW], ux = h[SH_LAD_UX], uy = h[SH_LAD_UY];
+        double o_rho = ox * ux + oy * uy, o_tau = -ox * uy + oy * ux;
+        double d_rho = dx * ux + dy * uy, d_tau = dy * ux - dx * uy;
+        double t_end = t_best < 50.0 ? t_best : 50.0;
+        double rho_end = o_rho + t_end * d_rho, tau_end = o_tau + t_end * d_tau;
+        double r_in = h[SH_RMIN] - L;
+        int cand = (o_rho >= r_in - 1e-6) || (rho_end >= r_in - 1e-6);
+        if (o_tau > hw) cand = cand && tau_end <= hw;
+        else if (o_tau < -hw) cand = cand && tau_end >= -hw;
+        if (cand) {
+            double t_lad = INFINITY;
+            for (int k = 0; k < s->nseg; k++) {
+                const double *g = s->seg + 4 * k;
+                double d_top = g[0], d_bot = g[1], A = g[2], B = g[3];
+                double den = d_rho - B * dz;
+                if (den == 0.0) continue;
+                double t_in = (A + B * oz - L - o_rho) / den;
+                double z = oz + t_in * dz, tau = o_tau + t_in * d_tau;
+                if (t_in > EPS_T && z <= -d_top + 1e-6 && z >= -d_bot - 1e-6 && fabs(tau) <= hw && t_in < t_lad)
+                    t_lad = t_in;
+            }
+            if (d_tau != 0.0) {
+                for (int k = 0; k < 2; k++) {
+                    double side = k == 0 ? -hw : hw;
+                    double ts = (side - o_tau) / d_tau;
+                    double z = oz + ts * dz, rho = o_rho + ts * d_rho;
+                    if (!(ts > EPS_T && z <= 0 && z >= -h[SH_DEPTH] && ts < t_lad)) continue;
+                    double rw = wall_radius_at_z(s, z);
+                    if (rho >= rw - L && rho * rho + side * side <= rw * rw) t_lad = ts;
+                }
+            }
+            if (oz > 0 && dz != 0.0) {
+                double tt = -oz / dz;
+                double rho = o_rho + tt * d_rho, tau = o_tau + tt * d_tau;
+                if (tt > EPS_T && rho >= h[SH_ROPEN] - L && fabs(tau) <= hw && tt < t_lad) t_lad = tt;
+            }
+            if (t_lad < t_best) {
+                t_best = t_lad;
+                code = S_LADDER;
+            }
+        }
+    }
+    *t_out = t_best;
+    *code_out = code;
+}
+
+/* The world's "mode" for a ray origin: -2 above the street, i >= 0 inside shaft i, -1 buried. */
+static int origin_mode(const shaft_t *shafts, int ns, const double *o, double max_range, unsigned char *near) {
+    for (int i = 0; i < ns; i++) {
+        const double *h = shafts[i].h;
+        near[i] = hypot(o[0] - h[SH_CX], o[1] - h[SH_CY]) - h[SH_RMAX] <= max_range;
+    }
+    if (o[2] > 0) return -2;
+    for (int i = 0; i < ns; i++) {
+        const double *h = shafts[i].h;
+        if (near[i] && hypot(o[0] - h[SH_CX], o[1] - h[SH_CY]) < wall_radius_at_z(&shafts[i], o[2]) && o[2] > -h[SH_DEPTH])
+            return i;
+    }
+    return -1;
+}
+
+/* World.cast_rays_xyz for one ray. */
+static void cast_world(const shaft_t *shafts, int ns, const unsigned char *near, int mode, const double *o,
+                       double dx, double dy, double dz, double *t, int *code, int *sidx) {
+    *sidx = -1;
+    if (mode == -1) {
+        *t = 0.0;
+        *code = S_GROUND;
+        return;
+    }
+    if (mode >= 0) {
+        const double *h = shafts[mode].h;
+        cast_shaft(&shafts[mode], o[0] - h[SH_CX], o[1] - h[SH_CY], o[2], dx, dy, dz, t, code);
+        if (*code > 0) *sidx = mode;
+        return;
+    }
+    if (!(dz < -EPS_DOWN)) {
+        *t = INFINITY;
+        *code = S_NONE;
+        return;
+    }
+    double tg = -o[2] / dz;
+    double tgf = tg < 1e6 ? tg : 1e6;
+    for (int i = 0; i < ns; i++) {
+        if (!near[i]) continue;
+        const double *h = shafts[i].h;
+        double gx = (o[0] - h[SH_CX]) + tgf * dx, gy = (o[1] - h[SH_CY]) + tgf * dy;
+        if (gx * gx + gy * gy < h[SH_ROPEN] * h[SH_ROPEN]) {
+            cast_shaft(&shafts[i], o[0] - h[SH_CX], o[1] - h[SH_CY], o[2], dx, dy, dz, t, code);
+            if (*code > 0) *sidx = i;
+            return;
+        }
+    }
+    *t = tg;
+    *code = S_GROUND;
+}
+
+/* _shade_shaft for one hit: lit from above, darker with depth; concrete joints every 0.5 m. */
+static uint8_t shade(double t, int code, double dz, double oz, double sky) {
+    if (code == S_NONE) return (uint8_t)sky;
+    if (code == S_GROUND) return 90;
+    double depth = t * dz;
+    if (depth > 1e3) depth = 1e3;
+    depth = -(oz + depth);
+    if (depth < 0) depth = 0;
+    double fall = exp(depth * (-1.0 / 0.8)), v;
+    if (code == S_WALL) {
+        double twice = depth * 2.0;
+        v = 6.0 + 95.0 * fall;
+        if (twice - floor(twice) < 0.04) v *= 0.7;
+    } else if (code == S_LADDER) {
+        v = 8.0 + 150.0 * fall;
+    } else if (code == S_FLOOR) {
+        v = 4.0 + 25.0 * fall;
+    } else {
+        v = 6.0;
+    }
+    if (!(v > 0)) v = 0;
+    if (v > 255) v = 255;
+    return (uint8_t)v;
+}
+
+static int make_shafts(shaft_t *out, const double *sh, int ns, const double *segs, int nseg_total) {
+    for (int i = 0; i < ns; i++)
+        if (make_shaft(&out[i], sh, i, segs, nseg_total)) return -1;
+    return 0;
+}
+
+#define MAX_SHAFTS 64
+
+/* Grey values of the optical unit rays rays3n[:, idx[j]] (rays3n is (3, nrays) float32), rotated
+ * to map by R (row-major 3x3) from origin o: cast into shaft `only` (>= 0, as _cast_shaft_xyz) or
+ * into the whole world (only = -1, as World.cast_rays_xyz), then shaded. idx NULL: all rays.
+ * Returns 0, or -1 on bad arguments (nothing written). */
+int sd_cast_shade(const double *sh, int ns, const double *segs, int nseg_total, const double *o, const double *R,
+                  const float *rays3n, int nrays, const int32_t *idx, int n, int only, double sky, uint8_t *out) {
+    shaft_t shafts[MAX_SHAFTS];
+    unsigned char near[MAX_SHAFTS];
+    if (ns < 0 || ns > MAX_SHAFTS || n < 0 || nrays < 0 || only >= ns || only < -1) return -1;
+    if (idx == NULL && n != nrays) return -1;
+    if (make_shafts(shafts, sh, ns, segs, nseg_total)) return -1;
+    if (idx != NULL)
+        for (int j = 0; j < n; j++)
+            if (idx[j] < 0 || idx[j] >= nrays) return -1;
+    int mode = origin_mode(shafts, ns, o, INFINITY, near);
+    const float *rx = rays3n, *ry = rays3n + nrays, *rz = rays3n + 2 * (size_t)nrays;
+    for (int j = 0; j < n; j++) {
+        int k = idx ? idx[j] : j;
+        double x = rx[k], y = ry[k], z = rz[k];
+        double dx = R[0] * x + R[1] * y + R[2] * z, dy = R[3] * x + R[4] * y + R[5] * z, dz = R[6] * x + R[7] * y + R[8] * z;
+        double t;
+        int code, si;
+        if (only >= 0) {
+            const double *h = shafts[only].h;
+            cast_shaft(&shafts[only], o[0] - h[SH_CX], o[1] - h[SH_CY], o[2], dx, dy, dz, &t, &code);
+        } else {
+            cast_world(shafts, ns, near, mode, o, dx, dy, dz, &t, &code, &si);
+        }
+        out[j] = shade(t, code, dz, o[2], sky);
+    }
+    return 0;
+}
+
+/* The ToF camera's depth before flying pixels: every ray cast into the world (shafts farther than
+ * max_range skipped), z = range * rz (optical z), NaN where nothing was hit or z > z_keep; with
+ * `bank` (n standard normal samples) the noise sigma = (1 cm + 0.5 % of min(z, 10)) (doubled on
+ * water) times bank[i] is added. code_out gets the surface codes. Returns 0 or -1. */
+int sd_tof(const double *sh, int ns, const double *segs, int nseg_total, const double *o, const double *R,
+           const float *rays3n, int n, double max_range, double z_keep, const float *bank, float *z_out, int8_t *code_out) {
+    shaft_t shafts[MAX_SHAFTS];
+    unsigned char near[MAX_SHAFTS];
+    if (ns < 0 || ns > MAX_SHAFTS || n < 0) return -1;
+    if (make_shafts(shafts, sh, ns, segs, nseg_total)) return -1;
+    int mode = origin_mode(shafts, ns, o, max_range, near);
+    const float *rx = rays3n, *ry = rays3n + n, *rz = rays3n + 2 * (size_t)n;
+    for (int j = 0; j < n; j++) {
+        double x = rx[j], y = ry[j], z = rz[j];
+        double dx = R[0] * x + R[1] * y + R[2] * z, dy = R[3] * x + R[4] * y + R[5] * z, dz = R[6] * x + R[7] * y + R[8] * z;
+        double t;
+        int code, si;
+        cast_world(shafts, ns, near, mode, o, dx, dy, dz, &t, &code, &si);
+        code_out[j] = (int8_t)code;
+        float zz = (float)t * rz[j];
+        if (!(zz <= z_keep)) {
+            z_out[j] = NAN;
+            continue;
+        }
+        if (bank) {
+            float sigma = (zz < 10.0f ? zz : 10.0f) * 0.005f + 0.01f;
+            if (code == S_FLOOR) sigma *= 2.0f;
+            zz += sigma * bank[j];
+        }
+        z_out[j] = zz;
+    }
+    return 0;
+}
+
+/* Texture positions (col, row) of one row of pixels (vectorised: comparisons do not trap). Sky
+ * pixels (ray's map z >= -eps, or NaN) get (-1e6, -1e6) (far outside: the border value) and 1 in
+ * `sky`; the positions are clamped to +-1e6. */
+__attribute__((optimize("no-trapping-math", "no-math-errno")))
+static void texture_positions(const float *x, const float *y, int w, const float *hh, float feps, float *mu, float *mv, uint8_t *sky) {
+    const float h00 = hh[0], h01 = hh[1], h02 = hh[2], h10 = hh[3], h11 = hh[4], h12 = hh[5], a = hh[6], bb = hh[7], c = hh[8];
+    const float lim = 1.0e6f;
+    for (int j = 0; j < w; j++) {
+        float den = a * x[j] + bb * y[j] + c;
+        float u = (h00 * x[j] + h01 * y[j] + h02) / den;
+        float v = (h10 * x[j] + h11 * y[j] + h12) / den;
+        u = u > lim ? lim : u;
+        u = u < -lim ? -lim : u;
+        v = v > lim ? lim : v;
+        v = v < -lim ? -lim : v;
+        int ground = den < feps;
+        mu[j] = ground ? u : -lim;
+        mv[j] = ground ? v : -lim;
+        sky[j] = (uint8_t)!ground;
+    }
+}
+
+/* The tracking camera's street, step 1 (step 2 is cv2.remap of the texture at these positions):
+ * for rows r0..r1-1 of the (h, w) image, the pinhole-normalised ray (x, y) of each pixel maps
+ * through the homography Hm (row-major 3x3; its third row is the ray's map z) to texture
+ * (col, row) in mu, mv ((h, w) float32, rows r0..r1-1 written); `sky` ((h, w) uint8) gets 1 where
+ * the ray's map z >= -eps (at or above the horizon), else 0; sky_rows[r] = number of sky pixels
+ * in row r (rows r0..r1-1).
+ *
+ * Then for each of the nb boxes (rows b0..b1, cols c0..c1, shaft k: 5 ints each, inside r0..r1)
+ * the pixels whose ground point lies inside the opening (map centre cx, cy, radius r: 3 doubles
+ * per box; texgeo = (x_min, y_max, res) of the texture) and below the horizon get label k + 1 in
+ * `label` ((h, w) uint8, zeroed in all boxes first) and are counted in counts[box]. Returns 0, or
+ * -1 on bad arguments (nothing written). */
+int sd_track_ground(const float *xs, const float *ys, int w, int h, int r0, int r1, const double *Hm, double eps,
+                    const double *texgeo, const int32_t *boxes, const double *circles, int nb,
+                    float *mu, float *mv, uint8_t *sky, int32_t *sky_rows, uint8_t *label, int32_t *counts) {
+    if (w <= 0 || h <= 0 || nb < 0 || r0 < 0 || r1 > h || r1 < r0) return -1;
+    for (int b = 0; b < nb; b++) {
+        const int32_t *bx = boxes + 5 * b;
+        if (bx[0] < r0 || bx[1] > r1 || bx[2] < 0 || bx[3] > w || bx[4] < 0 || bx[4] > 254) return -1;
+    }
+    const float h00 = (float)Hm[0], h01 = (float)Hm[1], h02 = (float)Hm[2];
+    const float h10 = (float)Hm[3], h11 = (float)Hm[4], h12 = (float)Hm[5];
+    const float a = (float)Hm[6], bb = (float)Hm[7], c = (float)Hm[8];
+    const float feps = (float)-eps;
+    const float hh[9] = {h00, h01, h02, h10, h11, h12, a, bb, c};
+    for (int r = r0; r < r1; r++) {
+        size_t o = (size_t)r * w;
+        texture_positions(xs + o, ys + o, w, hh, feps, mu + o, mv + o, sky + o);
+        int32_t n = 0;
+        for (int j = 0; j < w; j++) n += sky[o + j];
+        sky_rows[r] = n;
+    }
+    const double x_min = texgeo[0], y_max = texgeo[1], res = texgeo[2];
+    for (int b = 0; b < nb; b++) { /* boxes may overlap: clear them all before labelling */
+        const int32_t *bx = boxes + 5 * b;
+        for (int r = bx[0]; r < bx[1]; r++)
+            if (bx[3] > bx[2]) memset(label + (size_t)r * w + bx[2], 0, (size_t)(bx[3] - bx[2]));
+    }
+    for (int b = 0; b < nb; b++) {
+        const int32_t *bx = boxes + 5 * b;
+        const double cx = circles[3 * b], cy = circles[3 * b + 1], rr = circles[3 * b + 2] * circles[3 * b + 2];
+        uint8_t lab = (uint8_t)(bx[4] + 1);
+        int32_t cnt = 0;
+        for (int r = bx[0]; r < bx[1]; r++) {
+            size_t o = (size_t)r * w;
+            uint8_t *lrow = label + o;
+            for (int j = bx[2]; j < bx[3]; j++) {
+                if (sky[o + j]) continue;
+                double ex = mu[o + j] * res + (x_min - cx), ey = mv[o + j] * (-res) + (y_max - cy);
+                if (ex * ex + ey * ey < rr) {
+                    lrow[j] = lab;
+                    cnt++;
+                }
+            }
+        }
+        counts[b] = cnt;
+    }
+    return 0;
+}
