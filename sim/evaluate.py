@@ -53,6 +53,19 @@ a :class:`MissionHarness` exposing
 
 Per fault the report gives the final state, contacts, and whether the mission ended landed or
 hovering above the street; ``unsafe_outcomes`` counts missions with a contact or ending neither.
+
+Against an external autopilot (``--autopilot URL``, :func:`evaluate_external`,
+:class:`ExternalMissionHarness`): PX4 (SITL with SIH) runs on its own clock, so the missions fly in real
+time, one after the other, on one MAVLink stream from PX4 for the simulator (``--autopilot-state``,
+PX4 SITL's GCS link on UDP 14550 by default; :class:`sim.runner.ExternalPose`, shared by all missions so
+``map`` stays PX4's local frame) and the onboard process's own bridge on URL (PX4 SITL's offboard link,
+``udpin:0.0.0.0:14540``), threaded as on the drone. Before each mission the vehicle must be landed and
+disarmed; the scene is placed at its pose and heading (it starts where the previous mission landed);
+the virtual street lies the shaft's depth + 1 m above PX4's flat ground (``--world-offset-z``). Times
+are wall-clock seconds. No heartbeat, a refused arming or take-off, or a vehicle that does not settle
+raise :class:`ExternalAutopilotError` (the command line prints it and exits 1); Ctrl-C brings the
+vehicle down (ABORT in the shaft, else LAND) before it stops. ``sewerdrone sim --autopilot-only``
+stands in for PX4 SITL in the tests.
 """
 
 from __future__ import annotations
