@@ -218,7 +218,7 @@ def _native_lib():
         lib.sd_cast_shade.restype = I
         lib.sd_tof.argtypes = [P, I, P, I, P, P, P, I, D, D, P, P, P]
         lib.sd_tof.restype = I
-        lib.sd_track_ground.argtypes = [P, P, I, I, I, I, P, D, P, P, P, I, P, P, P, P, P, P]
+        lib.sd_track_ground.argtypes = [P, P, I, I, I, I, P, D, P, P, P, I, P, P, P, P, P, P, P, I, I, I, P]
         lib.sd_track_ground.restype = I
     except AttributeError as exc:  # an old build without these kernels
         _log.warning("sim._render_c lacks a kernel (%s); using the fallback renderers", exc)
@@ -395,6 +395,9 @@ class TrackingRenderer:
         if self._native is not None:
             self._label = np.zeros((h, w), dtype=np.uint8)
             self._sky = np.zeros((h, w), dtype=np.uint8)
+            g = self.texture.gray
+            self._tex_padded = np.full((g.shape[0] + 4, g.shape[1] + 4), int(self.texture.fill_gray), dtype=np.uint8)
+            self._tex_padded[2:-2, 2:-2] = g  # sd_track_ground's taps read the 2-texel border beyond it
             self._sky_rows = np.zeros(h, dtype=np.int32)
             self._texgeo = np.array([self.texture.x_min_m, self.texture.y_max_m, self.texture.resolution_m], dtype=np.float64)
 
@@ -478,9 +481,8 @@ class TrackingRenderer:
 
     def _render_above_native(self, img: np.ndarray, H: np.ndarray, r0: int, r1: int, R: np.ndarray, t: np.ndarray) -> np.ndarray:
         """The street and the holes as the fallback computes them: sd_track_ground fuses the texture
-        coordinates, the sky mask and the labels of the pixels inside each opening's box; cv2.remap
-        samples the texture."""
-        cv2 = self._cv2
+        coordinates, the sky, the bilinear sampling (cv2.remap's arithmetic) and the labels of the
+        pixels inside each opening's box."""
         lib = _native_lib()
         h, w = self.height, self.width
         boxes, circles = [], []
@@ -502,6 +504,7 @@ class TrackingRenderer:
         Hm = np.ascontiguousarray(H, dtype=np.float64)
         if Hm.shape != (3, 3) or not np.all(np.isfinite(Hm)):
             raise ValueError("native renderer: the ground homography must be a finite (3, 3) matrix")
+        th, tw = self.texture.gray.shape
         if not 0 <= r0 <= r1 <= h:
             raise ValueError(f"native renderer: ground rows {r0}..{r1} outside the image")
         rc = lib.sd_track_ground(
@@ -510,19 +513,12 @@ class TrackingRenderer:
             _need("mu", self._mu, np.float32, (h, w)), _need("mv", self._mv, np.float32, (h, w)),
             _need("sky", self._sky, np.uint8, (h, w)), _need("sky rows", self._sky_rows, np.int32, (h,)),
             _need("label", self._label, np.uint8, (h, w)), counts.ctypes.data,
+            _need("padded texture", self._tex_padded, np.uint8, (th + 4, tw + 4)), tw, th, int(SKY_GRAY), _need("img", img, np.uint8, (h, w)),
         )
         if rc != 0:
             raise ValueError("native renderer: sd_track_ground refused its arguments")
         img[:r0] = SKY_GRAY
         img[r1:] = SKY_GRAY
-        tex = self.texture
-        band = img[r0:r1]
-        cv2.remap(tex.gray, self._mu[r0:r1], self._mv[r0:r1], cv2.INTER_LINEAR, dst=band,
-                  borderMode=cv2.BORDER_CONSTANT, borderValue=tex.fill_gray)
-        mixed = np.flatnonzero(self._sky_rows[r0:r1])
-        if len(mixed):
-            m0, m1 = int(mixed[0]), int(mixed[-1]) + 1
-            band[m0:m1][self._sky[r0 + m0 : r0 + m1].view(bool)] = SKY_GRAY
         for (br0, br1, c0, c1, i), n_in in zip(boxes, counts.tolist()):
             if n_in < self.SMALL_HOLE_PX:
                 continue  # a far hole: the texture's uniform dark

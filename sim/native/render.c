@@ -21,6 +21,16 @@
 
 int sd_abi_version(void) { return 1; }
 
+/* Row loops that vectorise: comparisons may not trap (so that selects become blends) and, with
+ * GCC on x86-64, an AVX2 clone is chosen at load time where the CPU has it (SSE2 otherwise). */
+#if defined(__GNUC__) && !defined(__clang__) && defined(__x86_64__) && defined(__linux__)
+#define VEC_FN __attribute__((optimize("no-trapping-math", "no-math-errno"), target_clones("avx2", "default")))
+#elif defined(__GNUC__) && !defined(__clang__)
+#define VEC_FN __attribute__((optimize("no-trapping-math", "no-math-errno")))
+#else
+#define VEC_FN
+#endif
+
 enum {
     SH_CX, SH_CY, SH_DEPTH, SH_WATER, SH_ROPEN, SH_RMIN, SH_RMAX, SH_RFLOOR,
     SH_HAS_LADDER, SH_LAD_L, SH_LAD_HW, SH_LAD_UX, SH_LAD_UY, SH_SEG_OFF, SH_SEG_N, SH_SPARE,
@@ -319,14 +329,14 @@ int sd_tof(const double *sh, int ns, const double *segs, int nseg_total, const d
 /* Texture positions (col, row) of one row of pixels (vectorised: comparisons do not trap). Sky
  * pixels (ray's map z >= -eps, or NaN) get (-1e6, -1e6) (far outside: the border value) and 1 in
  * `sky`; the positions are clamped to +-1e6. */
-__attribute__((optimize("no-trapping-math", "no-math-errno")))
-static void texture_positions(const float *x, const float *y, int w, const float *hh, float feps, float *mu, float *mv, uint8_t *sky) {
+VEC_FN static void texture_positions(const float *x, const float *y, int w, const float *hh, float feps, float *mu, float *mv, uint8_t *sky) {
     const float h00 = hh[0], h01 = hh[1], h02 = hh[2], h10 = hh[3], h11 = hh[4], h12 = hh[5], a = hh[6], bb = hh[7], c = hh[8];
     const float lim = 1.0e6f;
     for (int j = 0; j < w; j++) {
         float den = a * x[j] + bb * y[j] + c;
-        float u = (h00 * x[j] + h01 * y[j] + h02) / den;
-        float v = (h10 * x[j] + h11 * y[j] + h12) / den;
+        float inv = 1.0f / den;
+        float u = (h00 * x[j] + h01 * y[j] + h02) * inv;
+        float v = (h10 * x[j] + h11 * y[j] + h12) * inv;
         u = u > lim ? lim : u;
         u = u < -lim ? -lim : u;
         v = v > lim ? lim : v;
@@ -336,6 +346,54 @@ static void texture_positions(const float *x, const float *y, int w, const float
         mv[j] = ground ? v : -lim;
         sky[j] = (uint8_t)!ground;
     }
+}
+
+/* Bilinear sampling of one row as cv2.remap(INTER_LINEAR, BORDER_CONSTANT) computes it, in three
+ * passes so that two of them vectorise: (A) 1/32-texel fixed-point positions -> tap offsets and
+ * fractions, (B) the taps (two 16-bit loads per pixel), (C) the 15-bit weighted sum, rounded:
+ * ((32 T + ay (B - T) + 512) >> 10 with T = 32 p00 + ax (p01 - p00), B likewise, which equals
+ * cv2's sum of (32 - ax)(32 - ay) 32 p00 + ... + 2^14, >> 15). The texture `ptex` is padded by 2
+ * texels of the border value on every side ((th + 4) x (tw + 4)); positions are clamped to
+ * [-2, tw] x [-2, th], so every tap lies inside the padded texture. */
+VEC_FN static void tap_offsets(const float *mu, const float *mv, int w, int tw, int th, int pw, int32_t *off, int32_t *ax, int32_t *ay) {
+    for (int j = 0; j < w; j++) {
+        float fu = mu[j] * 32.0f + 0.5f, fv = mv[j] * 32.0f + 0.5f;
+        int32_t iu = (int32_t)fu, iv = (int32_t)fv;
+        iu -= fu < (float)iu; /* floor */
+        iv -= fv < (float)iv;
+        int32_t X = iu >> 5, Y = iv >> 5;
+        X = X < -2 ? -2 : X;
+        X = X > tw ? tw : X;
+        Y = Y < -2 ? -2 : Y;
+        Y = Y > th ? th : Y;
+        off[j] = (Y + 2) * pw + (X + 2);
+        ax[j] = iu & 31;
+        ay[j] = iv & 31;
+    }
+}
+
+VEC_FN static void blend_row(const uint16_t *q0, const uint16_t *q1, const int32_t *ax, const int32_t *ay, const uint8_t *sky,
+                      int w, uint8_t skyv, uint8_t *row) {
+    for (int j = 0; j < w; j++) {
+        int32_t p00 = q0[j] & 255, p01 = q0[j] >> 8, p10 = q1[j] & 255, p11 = q1[j] >> 8;
+        int32_t top = p00 * 32 + (p01 - p00) * ax[j], bot = p10 * 32 + (p11 - p10) * ax[j];
+        int32_t val = (top * 32 + (bot - top) * ay[j] + 512) >> 10;
+        row[j] = sky[j] ? skyv : (uint8_t)val;
+    }
+}
+
+static void sample_row(const float *mu, const float *mv, const uint8_t *sky, int w, const uint8_t *ptex, int tw, int th,
+                       uint8_t skyv, uint8_t *row) {
+    int32_t off[4096], ax[4096], ay[4096];
+    uint16_t q0[4096], q1[4096];
+    const int pw = tw + 4;
+    tap_offsets(mu, mv, w, tw, th, pw, off, ax, ay);
+    for (int j = 0; j < w; j++) {
+        const uint8_t *p = ptex + off[j];
+        q0[j] = (uint16_t)(p[0] | (p[1] << 8));
+        q1[j] = (uint16_t)(p[pw] | (p[pw + 1] << 8));
+    }
+    blend_row(q0, q1, ax, ay, sky, w, skyv, row);
 }
 
 /* The tracking camera's street, step 1 (step 2 is cv2.remap of the texture at these positions):
@@ -349,11 +407,18 @@ static void texture_positions(const float *x, const float *y, int w, const float
  * the pixels whose ground point lies inside the opening (map centre cx, cy, radius r: 3 doubles
  * per box; texgeo = (x_min, y_max, res) of the texture) and below the horizon get label k + 1 in
  * `label` ((h, w) uint8, zeroed in all boxes first) and are counted in counts[box]. Returns 0, or
- * -1 on bad arguments (nothing written). */
+ * -1 on bad arguments (nothing written).
+ *
+ * With `ptex` (the texture padded by 2 texels of the border value: (th + 4, tw + 4) uint8) the
+ * rows r0..r1-1 of `img` ((h, w) uint8) also get the street sampled as cv2.remap(INTER_LINEAR,
+ * BORDER_CONSTANT) would (sample_row) and `skyv` where the ray sees the sky; NULL leaves the
+ * sampling to the caller. */
 int sd_track_ground(const float *xs, const float *ys, int w, int h, int r0, int r1, const double *Hm, double eps,
                     const double *texgeo, const int32_t *boxes, const double *circles, int nb,
-                    float *mu, float *mv, uint8_t *sky, int32_t *sky_rows, uint8_t *label, int32_t *counts) {
+                    float *mu, float *mv, uint8_t *sky, int32_t *sky_rows, uint8_t *label, int32_t *counts,
+                    const uint8_t *ptex, int tw, int th, int skyv, uint8_t *img) {
     if (w <= 0 || h <= 0 || nb < 0 || r0 < 0 || r1 > h || r1 < r0) return -1;
+    if (ptex != NULL && (w > 4096 || tw <= 0 || th <= 0 || (int64_t)(tw + 4) * (th + 4) > 2000000000)) return -1;
     for (int b = 0; b < nb; b++) {
         const int32_t *bx = boxes + 5 * b;
         if (bx[0] < r0 || bx[1] > r1 || bx[2] < 0 || bx[3] > w || bx[4] < 0 || bx[4] > 254) return -1;
@@ -369,6 +434,7 @@ int sd_track_ground(const float *xs, const float *ys, int w, int h, int r0, int 
         int32_t n = 0;
         for (int j = 0; j < w; j++) n += sky[o + j];
         sky_rows[r] = n;
+        if (ptex != NULL) sample_row(mu + o, mv + o, sky + o, w, ptex, tw, th, (uint8_t)skyv, img + o);
     }
     const double x_min = texgeo[0], y_max = texgeo[1], res = texgeo[2];
     for (int b = 0; b < nb; b++) { /* boxes may overlap: clear them all before labelling */
