@@ -134,15 +134,13 @@ def _shaft_stamp_s(shaft) -> float:
     return shaft.header.stamp_ns / 1e9
 
 
-def _shaft_safe_center_offset(shaft, params: ControllerParams) -> np.ndarray:
-    """Offset (x, y) from the drone to the free area's centre by the shaft fit."""
-    if isinstance(shaft, ShaftFit):
-        return np.asarray(shaft.safe_center_xy_m, dtype=float) - np.asarray(shaft.drone_xy_m, dtype=float)
-    off = np.asarray(shaft.offset_m, dtype=float)
-    if shaft.ladder_bearing_rad is not None:
-        b = shaft.ladder_bearing_rad
-        off = off - 0.5 * params.ladder_inset_default_m * np.array([math.cos(b), math.sin(b)])
-    return off
+def _shaft_axis_xy(shaft, pos_xy: np.ndarray) -> np.ndarray:
+    """The shaft's axis in ``map`` x, y as fitted with the pose at the frame's time (so the drone's
+    motion since the frame does not move it); ``pos_xy + offset`` when the fit has no finite axis."""
+    axis = np.asarray(shaft.axis_xy_m, dtype=float).reshape(-1)
+    if axis.shape == (2,) and np.all(np.isfinite(axis)):
+        return axis
+    return np.asarray(pos_xy, dtype=float) + np.asarray(shaft.offset_m, dtype=float)
 
 
 class DescentController:
@@ -164,6 +162,8 @@ class DescentController:
         self._plan_seen = -math.inf
         self._shaft_stamp: float | None = None
         self._shaft_seen = -math.inf
+        self._ladder_bearing: float | None = None  # remembered: a frame that misses the ladder does not remove it
+        self._ladder_inset: float | None = None
 
     @property
     def flown_path_m(self) -> np.ndarray:
@@ -232,7 +232,7 @@ class DescentController:
         target_xy = target[:2].copy()
         note = ""
         if shaft_fresh and p.shaft_weight > 0:
-            shaft_xy = pos[:2] + _shaft_safe_center_offset(shaft, p)
+            shaft_xy = self._shaft_safe_center(shaft, pos[:2])
             corr = p.shaft_weight * (shaft_xy - target_xy)
             n = float(np.linalg.norm(corr))
             if n > p.max_shaft_correction_m:
@@ -272,6 +272,27 @@ class DescentController:
             self._crumbs.append(pos - drift)
         self._climbing = True
         return self._climb(pos - drift, drift, self._yaw)
+
+    def _shaft_safe_center(self, shaft, pos_xy: np.ndarray) -> np.ndarray:
+        """The free area's centre by the shaft fit: its axis moved away from the ladder by half the
+        ladder's inset. The ladder's bearing (and inset) are remembered across frames (circular average;
+        a frame that does not see the ladder keeps the last one: it is still there)."""
+        b = getattr(shaft, "ladder_bearing_rad", None)
+        if b is not None and math.isfinite(b):
+            if self._ladder_bearing is None:
+                self._ladder_bearing = float(b)
+            else:
+                d = math.atan2(math.sin(b - self._ladder_bearing), math.cos(b - self._ladder_bearing))
+                self._ladder_bearing = self._ladder_bearing + 0.2 * d
+        inset = getattr(shaft, "ladder_inset_m", None)
+        if inset is not None and math.isfinite(inset) and inset > 0:
+            self._ladder_inset = float(inset) if self._ladder_inset is None else 0.8 * self._ladder_inset + 0.2 * float(inset)
+        axis = _shaft_axis_xy(shaft, pos_xy)
+        if self._ladder_bearing is None:
+            return axis
+        lb = self._ladder_bearing
+        inset_m = self._ladder_inset if self._ladder_inset is not None else self.params.ladder_inset_default_m
+        return axis - 0.5 * inset_m * np.array([math.cos(lb), math.sin(lb)])
 
     def _lead(self, target_xy: np.ndarray, pos_xy: np.ndarray) -> np.ndarray:
         """Lateral setpoint leading the target by ``lateral_lead_gain`` × the error (clamped): the
