@@ -218,7 +218,7 @@ def _native_lib():
         lib.sd_cast_shade.restype = I
         lib.sd_tof.argtypes = [P, I, P, I, P, P, P, I, D, D, P, P, P]
         lib.sd_tof.restype = I
-        lib.sd_track_ground.argtypes = [P, P, I, I, I, I, P, D, P, P, P, I, P, P, P, P, P, P, P, I, I, I, P]
+        lib.sd_track_ground.argtypes = [P, P, I, I, I, I, P, D, P, I, I, I, P, P, P, I, P, P, P]
         lib.sd_track_ground.restype = I
     except AttributeError as exc:  # an old build without these kernels
         _log.warning("sim._render_c lacks a kernel (%s); using the fallback renderers", exc)
@@ -394,11 +394,13 @@ class TrackingRenderer:
         self._native = _NativeWorld(world) if native_renderers() and w <= _MAX_WIDTH else None
         if self._native is not None:
             self._label = np.zeros((h, w), dtype=np.uint8)
-            self._sky = np.zeros((h, w), dtype=np.uint8)
+            # the frame is drawn here; render() returns a new array (noise, exposure or a copy), so
+            # that a frame-sized block is not allocated (and, with glibc's pinned mmap threshold,
+            # page-faulted in) twice per frame
+            self._work = np.empty((h, w), dtype=np.uint8)
             g = self.texture.gray
             self._tex_padded = np.full((g.shape[0] + 4, g.shape[1] + 4), int(self.texture.fill_gray), dtype=np.uint8)
             self._tex_padded[2:-2, 2:-2] = g  # sd_track_ground's taps read the 2-texel border beyond it
-            self._sky_rows = np.zeros(h, dtype=np.int32)
             self._texgeo = np.array([self.texture.x_min_m, self.texture.y_max_m, self.texture.resolution_m], dtype=np.float64)
 
     @property
@@ -434,6 +436,8 @@ class TrackingRenderer:
             img = cv2.addWeighted(img, float(exposure), crop, 1.0, -128.0)
         elif exposure != 1.0:
             img = cv2.convertScaleAbs(img, alpha=float(exposure))
+        elif self._native is not None and img is self._work:
+            img = img.copy()  # the work buffer is reused by the next frame
         return img
 
     def _render_above(self, R: np.ndarray, t: np.ndarray) -> np.ndarray:
@@ -449,7 +453,7 @@ class TrackingRenderer:
         lo = np.minimum(a * self._row_x[0], a * self._row_x[1]) + np.minimum(b * self._row_y[0], b * self._row_y[1]) + c
         hi = np.maximum(a * self._row_x[0], a * self._row_x[1]) + np.maximum(b * self._row_y[0], b * self._row_y[1]) + c
         ground_rows = np.flatnonzero(lo < -self._HORIZON_EPS)
-        img = np.empty((h, w), dtype=np.uint8)
+        img = self._work if self._native is not None else np.empty((h, w), dtype=np.uint8)
         if len(ground_rows) == 0:
             img[:] = SKY_GRAY
             return img
@@ -509,11 +513,9 @@ class TrackingRenderer:
             raise ValueError(f"native renderer: ground rows {r0}..{r1} outside the image")
         rc = lib.sd_track_ground(
             _need("x", self._x, np.float32, (h, w)), _need("y", self._y, np.float32, (h, w)), w, h, int(r0), int(r1),
-            Hm.ctypes.data, float(self._HORIZON_EPS), self._texgeo.ctypes.data, boxes_a.ctypes.data, circles_a.ctypes.data, nb,
-            _need("mu", self._mu, np.float32, (h, w)), _need("mv", self._mv, np.float32, (h, w)),
-            _need("sky", self._sky, np.uint8, (h, w)), _need("sky rows", self._sky_rows, np.int32, (h,)),
-            _need("label", self._label, np.uint8, (h, w)), counts.ctypes.data,
-            _need("padded texture", self._tex_padded, np.uint8, (th + 4, tw + 4)), tw, th, int(SKY_GRAY), _need("img", img, np.uint8, (h, w)),
+            Hm.ctypes.data, float(self._HORIZON_EPS), _need("padded texture", self._tex_padded, np.uint8, (th + 4, tw + 4)),
+            tw, th, int(SKY_GRAY), self._texgeo.ctypes.data, boxes_a.ctypes.data, circles_a.ctypes.data, nb,
+            _need("img", img, np.uint8, (h, w)), _need("label", self._label, np.uint8, (h, w)), counts.ctypes.data,
         )
         if rc != 0:
             raise ValueError("native renderer: sd_track_ground refused its arguments")
@@ -633,7 +635,7 @@ class TrackingRenderer:
         f = self._LOWRES
         if self._native is not None:
             low = _native_cast_shade(self._native, R, t, self._coarse_rays[f], None, -1).reshape(self.height // f, self.width // f)
-            return cv2.resize(low, (self.width, self.height), interpolation=cv2.INTER_LINEAR)
+            return cv2.resize(low, (self.width, self.height), dst=self._work, interpolation=cv2.INTER_LINEAR)
         d = np.dot(R.astype(np.float32), self._coarse_rays[f])
         hits = self.world.cast_rays_xyz(t, d[0], d[1], d[2])
         low = np.clip(_shade_shaft(hits, d[2], t), 0, 255).astype(np.uint8).reshape(self.height // f, self.width // f)
@@ -698,6 +700,9 @@ class TofRenderer:
         # Standard normal samples read at a random offset per frame (cheaper than drawing anew).
         self._normal_bank = self._rng.standard_normal(4 * len(rays)).astype(np.float32)
         self._native = _NativeWorld(world) if native_renderers() else None
+        if self._native is not None:
+            self._z = np.empty(len(rays), dtype=np.float32)
+            self._code = np.empty(len(rays), dtype=np.int8)
 
     @property
     def native(self) -> bool:
@@ -751,35 +756,37 @@ class TofRenderer:
         lib = _native_lib()
         n = self.width * self.height
         o, Rm = _pose_args(R, t)
-        z = np.empty(n, dtype=np.float32)
-        code = np.empty(n, dtype=np.int8)
+        z, code = self._z, self._code  # scratch: the frame returned is one copy of z
         p_bank = None
         if self.noise:
             k = int(rng.integers(0, len(self._normal_bank) - n))
             p_bank = _need("normal bank", self._normal_bank, np.float32, (len(self._normal_bank),)) + 4 * k  # samples k … k + n − 1
         rc = lib.sd_tof(
             *self._native.args(), o.ctypes.data, Rm.ctypes.data, _need("rays_3n", self._rays_3n, np.float32, (3, n)), n,
-            float(self._max_range_m), float(self.depth_max_m * 1.5), p_bank, z.ctypes.data, code.ctypes.data,
+            float(self._max_range_m), float(self.depth_max_m * 1.5), p_bank,
+            _need("z", z, np.float32, (n,)), _need("code", code, np.int8, (n,)),
         )
         if rc != 0:
             raise ValueError("native renderer: sd_tof refused its arguments")
-        img = z.reshape(self.height, self.width)
         if self.noise:
             water = np.flatnonzero(code == Surface.FLOOR)
             if len(water):
                 z[water[rng.random(len(water)) < self.WATER_DROP]] = np.nan
-            img = self._flying_pixels(img, rng)
+        src = z.reshape(self.height, self.width)
+        img = src.copy()
+        if self.noise:
+            self._flying_pixels(src, rng, out=img)
         with np.errstate(invalid="ignore"):
             img[~((img >= self.depth_min_m) & (img <= self.depth_max_m))] = np.nan
         return img
 
-    def _flying_pixels(self, img: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    def _flying_pixels(self, img: np.ndarray, rng: np.random.Generator, out: np.ndarray | None = None) -> np.ndarray:
         """At depth edges the far-side pixel mixes both sides (a flying pixel) or is dropped.
 
-        NaN pixels (no return, dropped) are never either side of an edge.
+        NaN pixels (no return, dropped) are never either side of an edge. Edges are found in
+        ``img``; the changed pixels go to ``out`` (a copy of ``img``, made when needed if None).
         """
         cv2 = self._cv2
-        out = None
         thr1 = 0.03
         for axis in (0, 1):
             a = img[:-1, :] if axis == 0 else img[:, :-1]

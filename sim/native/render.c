@@ -396,70 +396,59 @@ static void sample_row(const float *mu, const float *mv, const uint8_t *sky, int
     blend_row(q0, q1, ax, ay, sky, w, skyv, row);
 }
 
-/* The tracking camera's street, step 1 (step 2 is cv2.remap of the texture at these positions):
- * for rows r0..r1-1 of the (h, w) image, the pinhole-normalised ray (x, y) of each pixel maps
- * through the homography Hm (row-major 3x3; its third row is the ray's map z) to texture
- * (col, row) in mu, mv ((h, w) float32, rows r0..r1-1 written); `sky` ((h, w) uint8) gets 1 where
- * the ray's map z >= -eps (at or above the horizon), else 0; sky_rows[r] = number of sky pixels
- * in row r (rows r0..r1-1).
+/* The tracking camera's street: for rows r0..r1-1 of the (h, w) image `img`, the pinhole-
+ * normalised ray (x, y) of each pixel maps through the homography Hm (row-major 3x3; its third
+ * row is the ray's map z) to texture (col, row); pixels whose ray's map z >= -eps see the sky
+ * (`skyv`), the others sample the (th, tw) texture bilinearly as cv2.remap(INTER_LINEAR,
+ * BORDER_CONSTANT) does (sample_row). `ptex` is the texture padded by 2 texels of the border
+ * value on every side: (th + 4, tw + 4) uint8. Rows outside r0..r1 are not written.
  *
- * Then for each of the nb boxes (rows b0..b1, cols c0..c1, shaft k: 5 ints each, inside r0..r1)
- * the pixels whose ground point lies inside the opening (map centre cx, cy, radius r: 3 doubles
- * per box; texgeo = (x_min, y_max, res) of the texture) and below the horizon get label k + 1 in
- * `label` ((h, w) uint8, zeroed in all boxes first) and are counted in counts[box]. Returns 0, or
- * -1 on bad arguments (nothing written).
- *
- * With `ptex` (the texture padded by 2 texels of the border value: (th + 4, tw + 4) uint8) the
- * rows r0..r1-1 of `img` ((h, w) uint8) also get the street sampled as cv2.remap(INTER_LINEAR,
- * BORDER_CONSTANT) would (sample_row) and `skyv` where the ray sees the sky; NULL leaves the
- * sampling to the caller. */
+ * For each of the nb boxes (rows b0..b1 within r0..r1, cols c0..c1, shaft k: 5 ints each) the
+ * pixels whose ground point lies inside the opening (map centre cx, cy, radius r: 3 doubles per
+ * box; texgeo = (x_min, y_max, res) of the texture) and below the horizon get label k + 1 in
+ * `label` ((h, w) uint8, zeroed in all boxes first) and are counted in counts[box].
+ * Returns 0, or -1 on bad arguments (nothing written). */
 int sd_track_ground(const float *xs, const float *ys, int w, int h, int r0, int r1, const double *Hm, double eps,
-                    const double *texgeo, const int32_t *boxes, const double *circles, int nb,
-                    float *mu, float *mv, uint8_t *sky, int32_t *sky_rows, uint8_t *label, int32_t *counts,
-                    const uint8_t *ptex, int tw, int th, int skyv, uint8_t *img) {
-    if (w <= 0 || h <= 0 || nb < 0 || r0 < 0 || r1 > h || r1 < r0) return -1;
-    if (ptex != NULL && (w > 4096 || tw <= 0 || th <= 0 || (int64_t)(tw + 4) * (th + 4) > 2000000000)) return -1;
+                    const uint8_t *ptex, int tw, int th, int skyv, const double *texgeo,
+                    const int32_t *boxes, const double *circles, int nb, uint8_t *img, uint8_t *label, int32_t *counts) {
+    if (w <= 0 || h <= 0 || w > 4096 || nb < 0 || r0 < 0 || r1 > h || r1 < r0) return -1;
+    if (tw <= 0 || th <= 0 || (int64_t)(tw + 4) * (th + 4) > 2000000000) return -1;
     for (int b = 0; b < nb; b++) {
         const int32_t *bx = boxes + 5 * b;
         if (bx[0] < r0 || bx[1] > r1 || bx[2] < 0 || bx[3] > w || bx[4] < 0 || bx[4] > 254) return -1;
     }
-    const float h00 = (float)Hm[0], h01 = (float)Hm[1], h02 = (float)Hm[2];
-    const float h10 = (float)Hm[3], h11 = (float)Hm[4], h12 = (float)Hm[5];
-    const float a = (float)Hm[6], bb = (float)Hm[7], c = (float)Hm[8];
+    const float hh[9] = {(float)Hm[0], (float)Hm[1], (float)Hm[2], (float)Hm[3], (float)Hm[4],
+                         (float)Hm[5], (float)Hm[6], (float)Hm[7], (float)Hm[8]};
     const float feps = (float)-eps;
-    const float hh[9] = {h00, h01, h02, h10, h11, h12, a, bb, c};
-    for (int r = r0; r < r1; r++) {
-        size_t o = (size_t)r * w;
-        texture_positions(xs + o, ys + o, w, hh, feps, mu + o, mv + o, sky + o);
-        int32_t n = 0;
-        for (int j = 0; j < w; j++) n += sky[o + j];
-        sky_rows[r] = n;
-        if (ptex != NULL) sample_row(mu + o, mv + o, sky + o, w, ptex, tw, th, (uint8_t)skyv, img + o);
-    }
     const double x_min = texgeo[0], y_max = texgeo[1], res = texgeo[2];
     for (int b = 0; b < nb; b++) { /* boxes may overlap: clear them all before labelling */
         const int32_t *bx = boxes + 5 * b;
+        counts[b] = 0;
         for (int r = bx[0]; r < bx[1]; r++)
             if (bx[3] > bx[2]) memset(label + (size_t)r * w + bx[2], 0, (size_t)(bx[3] - bx[2]));
     }
-    for (int b = 0; b < nb; b++) {
-        const int32_t *bx = boxes + 5 * b;
-        const double cx = circles[3 * b], cy = circles[3 * b + 1], rr = circles[3 * b + 2] * circles[3 * b + 2];
-        uint8_t lab = (uint8_t)(bx[4] + 1);
-        int32_t cnt = 0;
-        for (int r = bx[0]; r < bx[1]; r++) {
-            size_t o = (size_t)r * w;
-            uint8_t *lrow = label + o;
+    float mu[4096], mv[4096];
+    uint8_t sky[4096];
+    for (int r = r0; r < r1; r++) {
+        size_t o = (size_t)r * w;
+        texture_positions(xs + o, ys + o, w, hh, feps, mu, mv, sky);
+        for (int b = 0; b < nb; b++) {
+            const int32_t *bx = boxes + 5 * b;
+            if (r < bx[0] || r >= bx[1]) continue;
+            const double cx = circles[3 * b], cy = circles[3 * b + 1], rr = circles[3 * b + 2] * circles[3 * b + 2];
+            uint8_t lab = (uint8_t)(bx[4] + 1), *lrow = label + o;
+            int32_t cnt = 0;
             for (int j = bx[2]; j < bx[3]; j++) {
-                if (sky[o + j]) continue;
-                double ex = mu[o + j] * res + (x_min - cx), ey = mv[o + j] * (-res) + (y_max - cy);
+                if (sky[j]) continue;
+                double ex = mu[j] * res + (x_min - cx), ey = mv[j] * (-res) + (y_max - cy);
                 if (ex * ex + ey * ey < rr) {
                     lrow[j] = lab;
                     cnt++;
                 }
             }
+            counts[b] += cnt;
         }
-        counts[b] = cnt;
+        sample_row(mu, mv, sky, w, ptex, tw, th, (uint8_t)skyv, img + o);
     }
     return 0;
 }
