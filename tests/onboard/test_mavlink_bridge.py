@@ -148,6 +148,7 @@ class FakePX4:
         self.params = {"COM_OF_LOSS_T": (1.0, 9), "COM_OBL_RC_ACT": (0, 6), "MPC_XY_P": (0.95, 9),
                        "MPC_XY_VEL_P_ACC": (1.8, 9), "MPC_XY_VEL_I_ACC": (0.4, 9), "MPC_XY_VEL_D_ACC": (0.2, 9)}
         self.param_sets: list[tuple[str, float]] = []
+        self.refuse: set[str] = set()  # PARAM_SETs kept out (answered with the old value)
         self.heartbeats_from_gcs = 0
         self.stop = threading.Event()
         self.t = threading.Thread(target=self._run, daemon=True)
@@ -192,7 +193,8 @@ class FakePX4:
                     continue
                 v = struct.unpack("<i", struct.pack("<f", msg.param_value))[0] if msg.param_type == 6 else msg.param_value
                 self.param_sets.append((name, v))
-                self.params[name] = (v, self.params[name][1])
+                if name not in self.refuse:
+                    self.params[name] = (v, self.params[name][1])
                 mav.param_value_send(name.encode(), self._param_raw(name), self.params[name][1], len(self.params), 0)
             elif t == "COMMAND_LONG":
                 self._command(msg)
@@ -526,3 +528,87 @@ def test_map_z_offset_for_a_virtual_street_above_an_external_px4():
     finally:
         bridge.close()
         peer.close()
+
+
+# ---------------------------------------------------------------------------------------------
+# the horizontal position-loop gains (MPC_XY_*)
+# ---------------------------------------------------------------------------------------------
+
+_TUNED = {"MPC_XY_P": 1.8, "MPC_XY_VEL_P_ACC": 4.0, "MPC_XY_VEL_I_ACC": 2.0, "MPC_XY_VEL_D_ACC": 0.2}
+_PX4_DEFAULTS = {"MPC_XY_P": 0.95, "MPC_XY_VEL_P_ACC": 1.8, "MPC_XY_VEL_I_ACC": 0.4, "MPC_XY_VEL_D_ACC": 0.2}
+
+
+def test_connect_sets_the_xy_gains_reads_them_back_and_close_restores_them():
+    port = free_udp_port()
+    peer = FakePX4(port)
+    bridge = mb.MavlinkBridge(f"udpin:127.0.0.1:{port}", settings=mb.BridgeSettings(command_timeout_s=0.5))
+    try:
+        bridge.connect(timeout_s=5.0)
+        g = bridge.xy_gains
+        assert g.applied, g.summary()
+        assert g.requested == _TUNED
+        assert g.previous == pytest.approx(_PX4_DEFAULTS)
+        assert g.read_back == pytest.approx(_TUNED)
+        for name, v in _TUNED.items():
+            assert peer.params[name][0] == pytest.approx(v)
+        # MPC_XY_VEL_D_ACC already had the wanted value: not written
+        assert {n for n, _ in peer.param_sets} == {"MPC_XY_P", "MPC_XY_VEL_P_ACC", "MPC_XY_VEL_I_ACC", "COM_OBL_RC_ACT"}
+        assert "MPC_XY_P 0.95 → 1.8" in g.summary().replace("0.949999988079071", "0.95").replace("1.7999999523162842", "1.8")
+        peer.param_sets.clear()
+    finally:
+        bridge.close()
+    try:
+        assert wait_for(lambda: len(peer.param_sets) >= 3, 2.0), peer.param_sets
+        for name, v in _PX4_DEFAULTS.items():
+            assert peer.params[name][0] == pytest.approx(v), f"{name} restored on close"
+    finally:
+        peer.close()
+
+
+def test_xy_gains_not_touched_when_tuning_is_off():
+    port = free_udp_port()
+    peer = FakePX4(port)
+    bridge = mb.MavlinkBridge(f"udpin:127.0.0.1:{port}", settings=mb.BridgeSettings(tune_xy_gains=False))
+    try:
+        bridge.connect(timeout_s=5.0)
+        assert not bridge.xy_gains.requested and "off" in bridge.xy_gains.summary()
+        assert not any(n.startswith("MPC_") for n, _ in peer.param_sets)
+    finally:
+        bridge.close()
+        peer.close()
+    assert not any(n.startswith("MPC_") for n, _ in peer.param_sets), "nothing to restore"
+
+
+def test_xy_gains_refused_by_the_autopilot_are_reported_not_applied():
+    port = free_udp_port()
+    peer = FakePX4(port)
+    refused = "MPC_XY_VEL_P_ACC"
+    peer.refuse.add(refused)
+    bridge = mb.MavlinkBridge(f"udpin:127.0.0.1:{port}", settings=mb.BridgeSettings(param_timeout_s=0.3, param_retries=1))
+    try:
+        bridge.connect(timeout_s=5.0)
+        g = bridge.xy_gains
+        assert not g.applied
+        assert g.read_back[refused] == pytest.approx(1.8) and g.read_back["MPC_XY_P"] == pytest.approx(1.8)
+        assert g.summary().startswith("NOT all set")
+    finally:
+        bridge.close()
+        peer.close()
+
+
+@pytest.mark.parametrize("field, value", [("mpc_xy_p", 2.1), ("mpc_xy_vel_p_acc", 1.0), ("mpc_xy_vel_p_acc", 6.0),
+                                          ("mpc_xy_vel_i_acc", -0.1), ("mpc_xy_vel_d_acc", 0.05), ("mpc_xy_p", float("nan"))])
+def test_xy_gain_settings_outside_px4s_documented_ranges_are_refused(field, value):
+    from sewerdrone.errors import SettingsError
+
+    with pytest.raises(SettingsError, match=field):
+        mb.BridgeSettings(**{field: value})
+    with pytest.raises(SettingsError, match="tune_xy_gains"):
+        mb.BridgeSettings(tune_xy_gains="yes")
+
+
+def test_sim_autopilot_flies_with_the_gains_the_bridge_set(sim_bridge):
+    pump, bridge = sim_bridge
+    assert bridge.xy_gains.applied, bridge.xy_gains.summary()
+    p = pump.vehicle.params
+    assert (p.pos_gain_xy, p.vel_gain_xy, p.vel_int_xy, p.vel_deriv_xy) == pytest.approx(tuple(_TUNED.values()))

@@ -427,3 +427,49 @@ def test_constructor_validates():
         SimAutopilot(Quadrotor(), "udpout:127.0.0.1:9", params={"COM_OBL_RC_ACT": 42})
     with pytest.raises(ValueError, match="vehicle"):
         SimAutopilot(object(), "udpout:127.0.0.1:9")  # type: ignore[arg-type]
+
+
+def _param_value(h: Harness, name: str):
+    assert h.run_until(lambda: any(m.param_id == name for m in h.msgs if m.get_type() == "PARAM_VALUE"), 1.0), f"no PARAM_VALUE for {name}"
+    return [m for m in h.take("PARAM_VALUE") if m.param_id == name][-1]
+
+
+def test_xy_gain_params_read_the_vehicles_gains_and_param_set_applies_them(h):
+    assert h.run_until(lambda: h.last("HEARTBEAT") is not None, 2.0)
+    for name, field in (("MPC_XY_P", "pos_gain_xy"), ("MPC_XY_VEL_P_ACC", "vel_gain_xy"),
+                        ("MPC_XY_VEL_I_ACC", "vel_int_xy"), ("MPC_XY_VEL_D_ACC", "vel_deriv_xy")):
+        h.client.mav.param_request_read_send(1, 1, name.encode(), -1)
+        pv = _param_value(h, name)
+        assert pv.param_type == ml.MAV_PARAM_TYPE_REAL32
+        assert math.isclose(pv.param_value, getattr(h.vehicle.params, field), rel_tol=1e-6)
+    h.client.mav.param_set_send(1, 1, b"MPC_XY_VEL_P_ACC", 4.0, ml.MAV_PARAM_TYPE_REAL32)
+    pv = _param_value(h, "MPC_XY_VEL_P_ACC")
+    assert math.isclose(pv.param_value, 4.0, rel_tol=1e-6)
+    assert h.vehicle.params.vel_gain_xy == pytest.approx(4.0)
+    h.client.mav.param_set_send(1, 1, b"MPC_XY_P", 1.8, ml.MAV_PARAM_TYPE_REAL32)
+    assert math.isclose(_param_value(h, "MPC_XY_P").param_value, 1.8, rel_tol=1e-6)
+    assert h.vehicle.params.pos_gain_xy == pytest.approx(1.8, rel=1e-6)
+    assert h.vehicle.params.vel_gain_xy == pytest.approx(4.0), "one PARAM_SET leaves the other gains"
+
+
+@pytest.mark.parametrize("name, value", [("MPC_XY_P", 2.5), ("MPC_XY_VEL_P_ACC", 1.0), ("MPC_XY_VEL_P_ACC", 5.5),
+                                         ("MPC_XY_VEL_D_ACC", 0.0), ("MPC_XY_VEL_I_ACC", float("nan"))])
+def test_xy_gain_param_set_outside_px4s_range_is_refused_with_the_old_value(h, name, value):
+    assert h.run_until(lambda: h.last("HEARTBEAT") is not None, 2.0)
+    before = h.ap.param(name)
+    params_before = h.vehicle.params
+    h.client.mav.param_set_send(1, 1, name.encode(), value, ml.MAV_PARAM_TYPE_REAL32)
+    pv = _param_value(h, name)
+    assert math.isclose(pv.param_value, before, rel_tol=1e-6), "PARAM_VALUE answers with the value kept"
+    assert h.ap.param(name) == before and h.vehicle.params == params_before
+
+
+def test_xy_gain_overrides_in_the_constructor_reach_the_vehicle():
+    harness = Harness(params={"MPC_XY_P": 1.5, "MPC_XY_VEL_I_ACC": 1.0})
+    try:
+        assert harness.vehicle.params.pos_gain_xy == 1.5 and harness.vehicle.params.vel_int_xy == 1.0
+        assert harness.ap.param("MPC_XY_VEL_P_ACC") == harness.vehicle.params.vel_gain_xy
+    finally:
+        harness.close()
+    with pytest.raises(ValueError, match="MPC_XY_VEL_P_ACC"):
+        SimAutopilot(Quadrotor(), "udpout:127.0.0.1:9", params={"MPC_XY_VEL_P_ACC": 9.0})

@@ -180,3 +180,43 @@ def test_fault_injection_hooks():
         q.set_battery_fraction(1.5)
     with pytest.raises(ValueError, match="dxyz_m"):
         q.add_estimate_bias((1.0, float("nan"), 0.0))
+
+
+def _hover_wander_m(q: Quadrotor, seconds: float = 60.0) -> float:
+    q.set_armed(True)
+    q.set_setpoint(position_m=(0, 0, 2.0))
+    fly(q, 2.0, in_shaft=True)
+    xy = np.array([s.position_m[:2] for s in fly(q, seconds, in_shaft=True)])
+    return float(np.sqrt(np.mean(np.sum(xy**2, axis=1))))
+
+
+def test_stiffer_xy_gains_hold_position_closer_in_the_shafts_gusts():
+    still = dict(drift_xy_m_per_sqrt_s=0.0, drift_xy_featureless_m_per_sqrt_s=0.0, drift_xy_m_per_sqrt_m=0.0, velocity_noise_m_s=0.0)
+    params = dataclasses.replace(VehicleParams(), wind_sigma_shaft_m_s2=0.15, **still)
+    soft = _hover_wander_m(Quadrotor(params, seed=4, position_m=(0, 0, 2.0)))
+    q = Quadrotor(params, seed=4, position_m=(0, 0, 2.0))
+    q.set_xy_gains(pos_p=1.8, vel_p=4.0, vel_i=2.0, vel_d=0.2)  # what the bridge sets on connect
+    stiff = _hover_wander_m(q)
+    assert q.params.pos_gain_xy == 1.8 and q.params.vel_gain_xy == 4.0 and q.params.vel_int_xy == 2.0
+    assert soft > 0.03, f"PX4's default gains wander visibly at 0.15 m/s² ({soft * 1000:.0f} mm)"
+    assert stiff < soft / 2.5, f"stiff {stiff * 1000:.1f} mm vs default {soft * 1000:.1f} mm"
+
+
+def test_stiff_xy_gains_step_response_is_damped():
+    q = Quadrotor(dataclasses.replace(VehicleParams(), wind_sigma_open_m_s2=0.0), seed=0, position_m=(0, 0, 2.0))
+    q.set_xy_gains(pos_p=1.8, vel_p=4.0, vel_i=2.0, vel_d=0.2)
+    q.set_armed(True)
+    q.set_setpoint(position_m=(0.2, 0, 2.0))
+    xs = [s.position_m[0] - q.reported_state().bias_m[0] for s in fly(q, 6.0)]
+    assert max(xs) < 0.2 * 1.15, f"overshoot {max(xs) - 0.2:.3f} m"
+    assert abs(xs[-1] - 0.2) < 0.01
+
+
+def test_set_xy_gains_validates_and_none_keeps_a_gain():
+    q = Quadrotor()
+    q.set_xy_gains(vel_d=0.5)
+    assert q.params.vel_deriv_xy == 0.5 and q.params.pos_gain_xy == VehicleParams().pos_gain_xy
+    for bad in (dict(pos_p=-1.0), dict(vel_p=float("nan")), dict(vel_i=float("inf"))):
+        with pytest.raises(ValueError, match="must be finite"):
+            q.set_xy_gains(**bad)
+    assert q.params.vel_deriv_xy == 0.5
