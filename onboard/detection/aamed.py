@@ -214,7 +214,106 @@ def detect_ellipses(
         if unknown:
             raise ValueError(f"unknown AAMED parameter(s) {unknown}; known: {sorted(names)}")
         p = replace(p, **overrides)
-    return _Detector(gray, p, mask).run()
+    return _run(gray, p, mask)
+
+
+def _run(gray: np.ndarray, p: AamedParams, mask: np.ndarray | None = None, *, native: bool | None = None) -> EllipseResult:
+    """One detection on a checked image: the C kernel when it is built and can take ``p`` (``native``
+    None), or forced either way (``native=True`` raises when the kernel is unavailable)."""
+    lib = _native_lib()
+    if native is None:
+        native = lib is not None and p.max_arcs <= _MAX_ARCS_NATIVE
+    elif native and lib is None:
+        raise RuntimeError(f"the AAMED C kernel is unavailable: {why_not_native()}")
+    elif native and p.max_arcs > _MAX_ARCS_NATIVE:
+        raise ValueError(f"the AAMED C kernel takes max_arcs ≤ {_MAX_ARCS_NATIVE}, got {p.max_arcs}")
+    d = _Detector(gray, p, mask)
+    return d.run_native(lib) if native else d.run()
+
+
+# -- the C kernel (onboard/detection/native/aamed.c) ------------------------------------------------
+
+_MAX_ARCS_NATIVE = 8  # MAX_ARCS_NATIVE in aamed.c
+# The parameter vector of sd_aamed_detect, in the order of its P_* enum.
+_NATIVE_PARAMS = (
+    "theta_fsa_rad", "length_ratio", "t_val", "dp_epsilon_px", "min_chain_px", "gap_px", "tangent_tol_rad",
+    "max_join_turn_rad", "max_arcs", "max_successors", "min_root_segments", "min_single_turn_rad",
+    "max_candidates", "fit_tol_px", "min_semi_minor_px", "max_semi_major_px", "min_axis_ratio", "max_samples",
+    "cluster_center_frac", "cluster_axis_frac", "cluster_angle_rad", "refine",
+)
+_NATIVE_STATUS = ("status", "chains", "points", "arcs", "adjacent", "groups", "fitted", "validated", "found")
+_NATIVE_TIMINGS = ("chains", "arcs", "grouping", "fitting", "validation", "clustering")
+_NATIVE_ERRORS = {-1: "bad argument", -2: "out of memory", -3: "output buffer too small"}
+_lib_state: dict = {}
+
+
+def _native_lib():
+    """The loaded kernel with its argument types declared, or None (see :func:`why_not_native`)."""
+    if "lib" not in _lib_state:
+        import ctypes
+
+        from sewerdrone import native
+
+        lib = native.load("onboard.detection._aamed_c")
+        if lib is not None:
+            vp, i64, dbl, cint = ctypes.c_void_p, ctypes.c_int64, ctypes.c_double, ctypes.c_int
+            lib.sd_aamed_detect.argtypes = [vp, vp, vp, vp, cint, cint, vp, cint, vp, i64, vp, vp, vp]
+            lib.sd_aamed_detect.restype = cint
+            lib.sd_aamed_trace.argtypes = [vp, cint, cint, dbl, dbl, vp, i64, vp, i64, vp, i64, vp]
+            lib.sd_aamed_trace.restype = cint
+        _lib_state["lib"] = lib
+    return _lib_state["lib"]
+
+
+def uses_native() -> bool:
+    """Whether :func:`detect_ellipses` runs the C kernel (with the default parameters)."""
+    return _native_lib() is not None
+
+
+def why_not_native() -> str:
+    """Why the C kernel is not used ('' when it is)."""
+    from sewerdrone import native
+
+    return "" if _native_lib() is not None else native.why_missing("onboard.detection._aamed_c")
+
+
+def _check_edges(edges: np.ndarray) -> np.ndarray:
+    if not isinstance(edges, np.ndarray) or edges.ndim != 2 or edges.dtype != np.uint8:
+        raise ValueError(f"edges must be a 2-D uint8 array, got {getattr(edges, 'dtype', type(edges).__name__)} "
+                         f"of shape {getattr(edges, 'shape', None)}")
+    if edges.shape[0] < 1 or edges.shape[1] < 1:
+        raise ValueError(f"edges must not be empty, got shape {edges.shape}")
+    return np.ascontiguousarray(edges)
+
+
+def trace_chains(edges: np.ndarray, min_len: float = 0.0, dp_epsilon_px: float = 1.0):
+    """The C kernel's edge chains: every edge pixel (nonzero) is walked once, 8-connected, straight on
+    first; a chain is every pixel one walk reaches (both ways from its first pixel in raster order).
+
+    Returns ``(points (N, 2) int32 x, y; chain bounds (C, 2) int64 [lo, hi) into points; DP vertex
+    indices (V,) int64 into points, chain by chain)``, chains of at least ``min_len`` pixels only.
+    RuntimeError when the kernel is not built."""
+    lib = _native_lib()
+    if lib is None:
+        raise RuntimeError(f"the AAMED C kernel is unavailable: {why_not_native()}")
+    edges = _check_edges(edges)
+    if not (dp_epsilon_px > 0) or not (min_len >= 0):
+        raise ValueError(f"need dp_epsilon_px > 0 and min_len ≥ 0, got {dp_epsilon_px}, {min_len}")
+    import ctypes
+
+    n = int(np.count_nonzero(edges))
+    pts = np.empty((n + 1, 2), np.int32)
+    bounds = np.empty((n + 1, 2), np.int64)
+    vidx = np.empty(n + 1, np.int64)
+    counts = np.zeros(3, np.int64)
+    h, w = edges.shape
+    rc = lib.sd_aamed_trace(edges.ctypes.data, h, w, ctypes.c_double(min_len), ctypes.c_double(dp_epsilon_px),
+                            pts.ctypes.data, len(pts), bounds.ctypes.data, len(bounds), vidx.ctypes.data, len(vidx),
+                            counts.ctypes.data)
+    if rc < 0:
+        raise RuntimeError(f"sd_aamed_trace failed: {_NATIVE_ERRORS.get(rc, rc)}")
+    npts, nch, nv = (int(v) for v in counts)
+    return pts[:npts].copy(), bounds[:nch].copy(), vidx[:nv].copy()
 
 
 class _Detector:
@@ -398,7 +497,7 @@ class _Detector:
         i, j, gap = i[ok], j[ok], gap[ok]
         ok = self._pair_ok(i, j, gap)
         i, j, gap = i[ok], j[ok], gap[ok]
-        order = np.lexsort((gap, i))
+        order = np.lexsort((j, gap, i))  # ties in gap: the lower index first (as the C kernel)
         i, j = i[order], j[order]
         self.n_adjacent = len(i)
         # Successor lists, nearest first; only the first ``max_successors`` of each are ever followed.
@@ -687,16 +786,92 @@ class _Detector:
 
     # -- the pipeline ------------------------------------------------------------------------------
 
-    def run(self) -> EllipseResult:
+    def _native_front(self) -> bool:
+        """Chains and DP vertices from the C tracer instead of findContours + approxPolyDP (tests run
+        the Python stages on them to check the C port of the later stages)."""
+        pts, bounds, vidx = trace_chains(self.edges, self.p.min_chain_px, self.p.dp_epsilon_px)
+        if len(bounds) == 0:
+            return False
+        self.P = pts
+        self.P_lin = pts[:, 1] * self.w + pts[:, 0]
+        self.chain_lo, self.chain_hi = bounds[:, 0], bounds[:, 1]
+        self.V_idx = vidx.astype(np.intp)
+        self.V_chain = (np.searchsorted(self.chain_hi, vidx, side="right")).astype(np.int32)
+        return True
+
+    def run_native(self, lib) -> EllipseResult:
+        """Edges with OpenCV, every later stage in one call of the C kernel (the same stages as
+        :meth:`run`, with the C tracer's chains)."""
         p = self.p
         tm = self.timings
         t0 = time.perf_counter()
         self._edges()
         t1 = time.perf_counter()
         tm["edges"] = (t1 - t0) * 1e3
-        if not self._chains():
+        sc = getattr(_SCRATCH, "native", None)
+        if sc is None:
+            sc = {"params": np.zeros(len(_NATIVE_PARAMS)), "out": np.zeros((256, 6)), "stats": np.zeros(len(_NATIVE_STATUS), np.int64),
+                  "timings": np.zeros(len(_NATIVE_TIMINGS)), "best": np.zeros(1)}
+            _SCRATCH.native = sc
+        par = sc["params"]
+        for k, name in enumerate(_NATIVE_PARAMS):
+            par[k] = float(getattr(p, name))
+        mask_ptr = None
+        if self.mask is not None:
+            mask_u8 = np.ascontiguousarray(self.mask, dtype=np.uint8)
+            mask_ptr = mask_u8.ctypes.data
+        import cv2
+
+        blur = np.ascontiguousarray(self.blur)
+        edges = np.ascontiguousarray(self.edges)
+        dil = np.ascontiguousarray(cv2.dilate(edges, np.ones((3, 3), np.uint8)))
+        while True:
+            out = sc["out"]
+            rc = lib.sd_aamed_detect(blur.ctypes.data, edges.ctypes.data, dil.ctypes.data, mask_ptr, self.h, self.w, par.ctypes.data, len(par),
+                                     out.ctypes.data, len(out), sc["stats"].ctypes.data, sc["timings"].ctypes.data, sc["best"].ctypes.data)
+            if rc < 0:
+                if rc == -2:
+                    raise MemoryError("AAMED C kernel: out of memory")
+                raise RuntimeError(f"AAMED C kernel failed: {_NATIVE_ERRORS.get(rc, rc)}")
+            found = int(sc["stats"][_NATIVE_STATUS.index("found")])
+            if found <= len(out):
+                break
+            sc["out"] = np.zeros((2 * found, 6))  # more ellipses than the buffer holds: again, larger
+        st = dict(zip(_NATIVE_STATUS, sc["stats"].tolist()))
+        for name, v in zip(_NATIVE_TIMINGS, sc["timings"].tolist()):
+            if v > 0 or name == "chains":
+                tm[name] = v
+        status = st["status"]
+        if status != 0 or rc == 0:
+            if status == 1 or status == 0:
+                return self._empty("no edge chains in the image (flat or too smooth)")
+            if status == 2:
+                return self._empty("no curved arcs among the edges")
+            if status == 3:
+                return self._empty(f"no arc combination among {st['arcs']} arcs")
+            if status == 4:
+                return self._empty(f"none of {st['groups']} arc combinations fits an ellipse")
+            best_v = float(sc["best"][0])
+            best = f"best score {best_v:.2f}" if best_v >= 0 else "none close"
+            return self._empty(f"no ellipse passed validation ({best} ≤ T_val {p.t_val:.2f})")
+        found_e = [normalize_ellipse(*row) for row in out[:rc].tolist()]
+        tm["total"] = (time.perf_counter() - t0) * 1e3
+        return EllipseResult(tuple(found_e), "", dict(tm))
+
+    def run(self, *, native_front: bool = False) -> EllipseResult:
+        p = self.p
+        tm = self.timings
+        t0 = time.perf_counter()
+        self._edges()
+        t1 = time.perf_counter()
+        tm["edges"] = (t1 - t0) * 1e3
+        if native_front:
+            if not self._native_front():
+                return self._empty("no edge chains in the image (flat or too smooth)")
+        elif not self._chains():
             return self._empty("no edge chains in the image (flat or too smooth)")
-        self._polygons()
+        else:
+            self._polygons()
         t2 = time.perf_counter()
         tm["chains"] = (t2 - t1) * 1e3
         if not self._arcs():
