@@ -134,3 +134,38 @@ def test_bad_arguments_raise():
         c.update("plan", None, _state((0, 0, 0)), 0.0)
     with pytest.raises(ValueError, match="shaft_weight"):
         ControllerParams(shaft_weight=2.0)
+
+
+def _shaft_msg(t_s, axis, offset, bearing=None):
+    return messages.ShaftEstimate(
+        header=messages.Header(stamp_ns=int(t_s * 1e9)), ok=True, reason="ok", axis_xy_m=tuple(axis),
+        offset_m=tuple(offset), radius_m=0.35, inlier_fraction=0.9, ladder_bearing_rad=bearing,
+    )
+
+
+def test_shaft_centre_keeps_the_ladder_a_frame_does_not_see():
+    c = DescentController(ControllerParams(shaft_weight=1.0, max_shaft_correction_m=0.2, lateral_lead_gain=0.0))
+    wps = ((0.0, 0.0, -1.0), (0.0, 0.0, -1.4), (0.0, 0.0, -1.8))
+    seen = c.update(_plan(t_s=1.0, waypoints=wps), _shaft_msg(1.0, (0.0, 0.0), (0.0, 0.0), bearing=0.0), _state((0, 0, -1.0)), 1.05)
+    # ladder on +x, 0.1 m default inset: the free centre is 5 cm towards −x
+    assert seen.position_m[0] == pytest.approx(-0.05) and seen.position_m[1] == pytest.approx(0.0)
+    missed = c.update(_plan(t_s=2.0, waypoints=wps), _shaft_msg(2.0, (0.0, 0.0), (0.0, 0.0), bearing=None), _state((0, 0, -1.0)), 2.05)
+    assert missed.position_m[0] == pytest.approx(-0.05), "the ladder is still there when a frame misses it"
+    # a new bearing moves the remembered one smoothly (circular average), not by a jump
+    turned = c.update(_plan(t_s=3.0, waypoints=wps), _shaft_msg(3.0, (0.0, 0.0), (0.0, 0.0), bearing=np.pi / 2), _state((0, 0, -1.0)), 3.05)
+    assert -0.05 < turned.position_m[0] < -0.04 and -0.02 < turned.position_m[1] < 0.0
+    c.reset()
+    fresh = c.update(_plan(t_s=4.0, waypoints=wps), _shaft_msg(4.0, (0.0, 0.0), (0.0, 0.0), bearing=None), _state((0, 0, -1.0)), 4.05)
+    assert fresh.position_m[0] == pytest.approx(0.0), "reset forgets the ladder"
+
+
+def test_shaft_centre_is_the_fits_frame_time_axis_not_the_offset_from_where_the_drone_is_now():
+    c = DescentController(ControllerParams(shaft_weight=1.0, max_shaft_correction_m=0.2, lateral_lead_gain=0.0))
+    wps = ((0.0, 0.0, -1.0), (0.0, 0.0, -1.4), (0.0, 0.0, -1.8))
+    # the frame was taken with the drone at x = 0.03 (offset −0.03 to the axis at 0); it has moved to 0.08 since
+    sp = c.update(_plan(t_s=1.0, waypoints=wps), _shaft_msg(1.0, (0.0, 0.0), (-0.03, 0.0)), _state((0.08, 0.0, -1.0)), 1.05)
+    assert sp.position_m[0] == pytest.approx(0.0, abs=1e-9)
+    # without a finite axis the offset from the present position is what there is
+    c2 = DescentController(ControllerParams(shaft_weight=1.0, max_shaft_correction_m=0.2, lateral_lead_gain=0.0))
+    sp2 = c2.update(_plan(t_s=1.0, waypoints=wps), _shaft_msg(1.0, (float("nan"), float("nan")), (-0.03, 0.0)), _state((0.08, 0.0, -1.0)), 1.05)
+    assert sp2.position_m[0] == pytest.approx(0.05)
