@@ -8,7 +8,8 @@ manholes it yields after the metric filter, matched to the true shaft openings w
 literature's protocol (overlap ratio > 0.8; duplicates are false positives). Goal error: the map
 distance of the true-centre estimate and of the thesis's ellipse-centre back-projection from the true
 centre. ``--goal-accuracy`` adds the tracked goal over a grid of start positions; ``--photos DIR`` runs
-AAMED on photographs and writes overlays (not scored).
+AAMED on photographs (timed at their own size and resized to 640×480) and writes overlays (not
+scored). ``aamed_native`` says whether AAMED ran its C kernel or the slower Python/OpenCV fallback.
 """
 
 from __future__ import annotations
@@ -446,11 +447,27 @@ def _memory(frames: list) -> dict:
     return json.loads(proc.stdout.strip().splitlines()[-1])
 
 
-def _photos(directory: str, out_dir: str) -> dict:
-    import cv2
+def _time_aamed(gray, reps: int = 20) -> tuple[Any, float, float]:
+    """(result, median wall ms, median thread CPU ms) of AAMED on ``gray`` (one warm-up call first)."""
     import numpy as np
 
     from onboard.detection.aamed import detect_ellipses
+
+    res = detect_ellipses(gray)
+    ts, cpu = [], []
+    for _ in range(reps):
+        t0, c0 = time.perf_counter(), time.thread_time()
+        detect_ellipses(gray)
+        ts.append((time.perf_counter() - t0) * 1e3)
+        cpu.append((time.thread_time() - c0) * 1e3)
+    return res, float(np.median(ts)), float(np.median(cpu))
+
+
+def _photos(directory: str, out_dir: str) -> dict:
+    """AAMED on every photograph in ``directory``: at its own size and resized to 640×480 (the size
+    the speed target is stated at), with overlays of the native-size detections."""
+    import cv2
+    import numpy as np
 
     paths = sorted(p for p in Path(directory).iterdir() if p.suffix.lower() in (".jpg", ".jpeg", ".png", ".bmp"))
     out = Path(out_dir)
@@ -461,24 +478,23 @@ def _photos(directory: str, out_dir: str) -> dict:
         if gray is None:
             _progress(f"  {p.name}: not an image, skipped")
             continue
-        res = detect_ellipses(gray)
-        ts = []
-        cpu = []
-        for _ in range(20):
-            t0, c0 = time.perf_counter(), time.thread_time()
-            detect_ellipses(gray)
-            ts.append((time.perf_counter() - t0) * 1e3)
-            cpu.append((time.thread_time() - c0) * 1e3)
+        res, ms, cpu = _time_aamed(gray)
+        g640 = gray if gray.shape == (480, 640) else cv2.resize(gray, (640, 480), interpolation=cv2.INTER_AREA)
+        res640, ms640, cpu640 = _time_aamed(g640)
         vis = cv2.cvtColor(gray, cv2.COLOR_GRAY2BGR)
         for e in res.ellipses:
             cv2.ellipse(vis, ((e.cx_px, e.cy_px), (2 * e.a_px, 2 * e.b_px), math.degrees(e.angle_rad)), (0, 0, 255), 2, cv2.LINE_AA)
         cv2.imwrite(str(out / f"{p.stem}_aamed.png"), vis)
-        per[p.name] = {"ms_median": float(np.median(ts)), "cpu_ms_median": float(np.median(cpu)), "ellipses": len(res.ellipses), "size": f"{gray.shape[1]}x{gray.shape[0]}"}
-        _progress(f"  {p.name} ({gray.shape[1]}×{gray.shape[0]}): {len(res.ellipses)} ellipses, {np.median(ts):.2f} ms median ({np.median(cpu):.2f} ms CPU)")
+        per[p.name] = {"ms_median": ms, "cpu_ms_median": cpu, "ellipses": len(res.ellipses), "size": f"{gray.shape[1]}x{gray.shape[0]}",
+                       "ms_median_640": ms640, "cpu_ms_median_640": cpu640, "ellipses_640": len(res640.ellipses)}
+        _progress(f"  {p.name} ({gray.shape[1]}×{gray.shape[0]}): {len(res.ellipses)} ellipses, {ms:.2f} ms median ({cpu:.2f} ms CPU); "
+                  f"at 640×480: {len(res640.ellipses)} ellipses, {ms640:.2f} ms ({cpu640:.2f} ms CPU)")
     out_d = {"photos": per, "photos_overlays": str(out)}
     # Wall time and the thread's CPU time (less sensitive to a busy machine), medians over the photos.
-    out_d["photos_ms_median"] = float(np.median([v["ms_median"] for v in per.values()])) if per else math.nan
-    out_d["photos_cpu_ms_median"] = float(np.median([v["cpu_ms_median"] for v in per.values()])) if per else math.nan
+    for key, field in (("photos_ms_median", "ms_median"), ("photos_cpu_ms_median", "cpu_ms_median"),
+                       ("photos_640_ms_median", "ms_median_640"), ("photos_640_cpu_ms_median", "cpu_ms_median_640")):
+        out_d[key] = float(np.median([v[field] for v in per.values()])) if per else math.nan
+    out_d["photos_640_ms_max"] = float(max(v["ms_median_640"] for v in per.values())) if per else math.nan
     return out_d
 
 
@@ -494,10 +510,17 @@ def run(args: argparse.Namespace) -> int:
     if args.photos is not None and not Path(args.photos).is_dir():
         print(f"--photos: {args.photos} is not a directory", file=sys.stderr)
         return 2
+    from onboard.detection import aamed
+
     _progress(f"detection benchmark: {args.frames} frames")
+    native = {"aamed_native": aamed.uses_native()}  # so that no figure silently comes from the fallback
+    if not native["aamed_native"]:
+        native["aamed_native_reason"] = aamed.why_not_native()
+        _progress(f"  AAMED runs its Python/OpenCV fallback: {native['aamed_native_reason']}")
     src = _Source(args.synthetic, args.seed)
     _progress(f"  frames from the {src.name} renderer")
     out, frames = _bench_frames(src, args.frames)
+    out.update(native)
     if args.synthetic_ellipses > 0:
         import numpy as np
 

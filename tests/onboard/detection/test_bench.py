@@ -23,6 +23,10 @@ def test_bench_cli_prints_one_json_object(capsys):
               "center_error_mm_true", "center_error_mm_ellipse", "peak_rss_mb"):
         assert k in out
     assert out["frames"] == 3 and out["source"] == "synthetic"
+    from onboard.detection import aamed
+
+    assert out["aamed_native"] is aamed.uses_native()
+    assert out["aamed_native"] or out["aamed_native_reason"]
     assert out["aamed_ms_p50"] > 0
     assert out["synth_ellipses_images"] == 2 and 0 <= out["synth_ellipses_aamed_f1"] <= 1
 
@@ -42,4 +46,7 @@ def test_photos_report_wall_and_cpu_time_per_photo(tmp_path):
     one = out["photos"]["one.png"]
     assert one["ellipses"] >= 1 and one["size"] == "320x240"
     assert one["cpu_ms_median"] > 0 and out["photos_cpu_ms_median"] == one["cpu_ms_median"]
+    # Timed again resized to 640×480, the size of the speed target.
+    assert one["ellipses_640"] >= 1 and one["cpu_ms_median_640"] > 0
+    assert out["photos_640_cpu_ms_median"] == one["cpu_ms_median_640"] and out["photos_640_ms_max"] == one["ms_median_640"]
     assert (tmp_path / "overlays" / "one_aamed.png").exists()
