@@ -13,7 +13,9 @@ whose one raw subscriber only counts the bytes (no decoding). The MAVLink client
 onboard bridge (another process on the drone); it runs in this process at its own 20 Hz cadence.
 On a loaded machine the wall-clock factor depends on how much of the core the process gets, so the
 result also gives ``real_time_factor_cpu`` (simulated seconds per CPU second of this process, median
-over the windows) and the CPU time per rendered frame (``time.thread_time``).
+over the windows) and the CPU time per rendered frame (``time.thread_time``). ``native`` says
+whether the renderers ran the C kernels of ``sim/native/render.c`` (false: the slower NumPy/OpenCV
+fallback, e.g. with ``SEWERDRONE_NO_NATIVE=1`` or without a compiler; ``native_missing`` says why).
 """
 
 from __future__ import annotations
@@ -160,8 +162,10 @@ def _pin(cores: int) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
+    from sewerdrone import native
     from sewerdrone.link import InMemoryLink
     from sim import scenario
+    from sim.cameras import native_renderers
     from sim.runner import SimCameras, SimRunner, SimSettings
 
     if not (args.duration > 0 and 0 < args.window <= args.duration):
@@ -184,7 +188,8 @@ def run(args: argparse.Namespace) -> int:
     tracking, tof = _CpuTimed(cameras.tracking), _CpuTimed(cameras.tof)
     cameras = dataclasses.replace(cameras, tracking=tracking, tof=tof)
     runner = SimRunner(world, link, "bench", settings=settings, cameras=cameras)
-    print(f"bench sim: {pinning}; {args.duration:.0f} s simulated in windows of {args.window:.0f} s", file=sys.stderr)
+    kernels = "native C kernels" if native_renderers() else f"NumPy/OpenCV fallback renderers ({native.why_missing('sim._render_c')})"
+    print(f"bench sim: {pinning}; {kernels}; {args.duration:.0f} s simulated in windows of {args.window:.0f} s", file=sys.stderr)
     windows: list[float] = []
     windows_cpu: list[float] = []
     max_z = 0.0
@@ -252,6 +257,9 @@ def run(args: argparse.Namespace) -> int:
         "flew": bool(max_z > 1.5),
         "final_mode": ap.mode,
         "pinning": pinning,
+        # whether the renderers ran the C kernels (sim/native/render.c) or the NumPy/OpenCV fallback
+        "native": bool(getattr(cameras.tracking.renderer, "native", False) and getattr(cameras.tof.renderer, "native", False)),
+        "native_missing": "" if native_renderers() else (native.why_missing("sim._render_c") or "kernels incomplete"),
     }
     if args.json:
         print(json.dumps(result))

@@ -36,6 +36,19 @@ def test_reports_wall_and_cpu_real_time_factors_and_frame_cpu_times(capsys):
     assert r["published_megabytes"] > 180 * 640 * 480 / 1e6 * 0.99
     # the client flies at its 20 Hz cadence: OFFBOARD reached and the vehicle climbed
     assert r["final_mode"] == "OFFBOARD"
+    # the figure says which renderers produced it
+    from sim.cameras import native_renderers
+
+    assert r["native"] is native_renderers()
+    assert (r["native_missing"] == "") is native_renderers()
+
+
+def test_reports_when_the_fallback_renderers_ran(capsys, monkeypatch):
+    from sim import cameras
+
+    monkeypatch.setattr(cameras, "_native_lib", lambda: None)
+    r = _run(capsys, "--duration", "1", "--window", "1", "--cores", "0", "--no-client")
+    assert r["native"] is False and r["native_missing"]
 
 
 def test_bad_durations_are_refused(capsys):
