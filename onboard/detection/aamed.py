@@ -261,6 +261,8 @@ def _native_lib():
             lib.sd_aamed_detect.restype = cint
             lib.sd_aamed_trace.argtypes = [vp, cint, cint, dbl, dbl, vp, i64, vp, i64, vp, i64, vp]
             lib.sd_aamed_trace.restype = cint
+            lib.sd_canny.argtypes = [vp, vp, cint, cint, dbl, dbl, vp]
+            lib.sd_canny.restype = cint
         _lib_state["lib"] = lib
     return _lib_state["lib"]
 
@@ -284,6 +286,27 @@ def _check_edges(edges: np.ndarray) -> np.ndarray:
     if edges.shape[0] < 1 or edges.shape[1] < 1:
         raise ValueError(f"edges must not be empty, got shape {edges.shape}")
     return np.ascontiguousarray(edges)
+
+
+def canny_native(blur: np.ndarray, low: float, high: float) -> np.ndarray:
+    """``cv2.Canny(blur, low, high)`` (aperture 3, L1 gradient), with OpenCV's Sobel derivatives and
+    the C kernel's non-maximum suppression and hysteresis (equal results, faster on textured images).
+    RuntimeError when the kernel is not built."""
+    import cv2
+
+    lib = _native_lib()
+    if lib is None:
+        raise RuntimeError(f"the AAMED C kernel is unavailable: {why_not_native()}")
+    blur = check_gray(blur, "blur")
+    dx = cv2.Sobel(blur, cv2.CV_16S, 1, 0, ksize=3, borderType=cv2.BORDER_REPLICATE)
+    dy = cv2.Sobel(blur, cv2.CV_16S, 0, 1, ksize=3, borderType=cv2.BORDER_REPLICATE)
+    out = np.empty_like(blur)
+    rc = lib.sd_canny(dx.ctypes.data, dy.ctypes.data, blur.shape[0], blur.shape[1], float(low), float(high), out.ctypes.data)
+    if rc < 0:
+        if rc == -2:
+            raise MemoryError("sd_canny: out of memory")
+        raise RuntimeError(f"sd_canny failed: {_NATIVE_ERRORS.get(rc, rc)}")
+    return out
 
 
 def trace_chains(edges: np.ndarray, min_len: float = 0.0, dp_epsilon_px: float = 1.0):
@@ -328,7 +351,7 @@ class _Detector:
 
     # -- 1. arc extraction -------------------------------------------------------------------
 
-    def _edges(self) -> None:
+    def _edges(self, native: bool = False) -> None:
         import cv2
 
         p = self.p
@@ -346,7 +369,7 @@ class _Detector:
         low = p.canny_low_ratio * high
         self.canny_high = high
         self.blur = blur
-        self.edges = cv2.Canny(blur, low, high, L2gradient=False)
+        self.edges = canny_native(blur, low, high) if native else cv2.Canny(blur, low, high, L2gradient=False)
         if self.mask is not None:
             self.edges[~self.mask] = 0
 
@@ -800,12 +823,13 @@ class _Detector:
         return True
 
     def run_native(self, lib) -> EllipseResult:
-        """Edges with OpenCV, every later stage in one call of the C kernel (the same stages as
+        """Blur, derivatives and thresholds with OpenCV, Canny's suppression and hysteresis in C (the
+        same edges as cv2.Canny), every later stage in one call of the C kernel (the same stages as
         :meth:`run`, with the C tracer's chains)."""
         p = self.p
         tm = self.timings
         t0 = time.perf_counter()
-        self._edges()
+        self._edges(native=True)
         t1 = time.perf_counter()
         tm["edges"] = (t1 - t0) * 1e3
         sc = getattr(_SCRATCH, "native", None)

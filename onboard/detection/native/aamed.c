@@ -57,7 +57,8 @@ enum {
     W_BUF, W_WA, W_WB, W_PTS, W_CLO, W_CHI, W_KEEP, W_STACK, W_VIDX, W_VCHAIN,
     W_SX, W_SY, W_EX, W_EY, W_DSX, W_DSY, W_DEX, W_DEY, W_TURN, W_LO, W_HI, W_VLO, W_VHI, W_PHI,
     W_KDIDX, W_HITS, W_SUCCST, W_SUCC, W_GSTART, W_GLEN, W_GFLAT, W_SEENK, W_SEENU, W_SEENK2, W_SEENU2,
-    W_DFS, W_PROF, W_GEO, W_ATSLOT, W_CUM, W_ELL, W_SEL, W_ERR, W_DK, W_SCORE, W_SV, W_KEPT, W_COUNT
+    W_DFS, W_PROF, W_GEO, W_ATSLOT, W_CUM, W_ELL, W_SEL, W_ERR, W_DK, W_SCORE, W_SV, W_KEPT, W_MAG, W_MAP,
+    W_CSTACK, W_COUNT
 };
 typedef struct { void *p; size_t cap; } WsSlot;
 static __thread WsSlot ws[W_COUNT];
@@ -89,6 +90,79 @@ void sd_aamed_release(void) {
         ws[k].p = NULL;
         ws[k].cap = 0;
     }
+}
+
+/* ---------------------------------------------------------------------------------------------
+ * 0. Canny's non-maximum suppression and hysteresis, as cv2.Canny (aperture 3, L1 magnitude) decides
+ *    them, on the Sobel derivatives the caller computed (cv2.Sobel, CV_16S, BORDER_REPLICATE):
+ *    magnitude |dx| + |dy|; a pixel above floor(low) survives when it is a maximum along its
+ *    gradient direction (quantised with tan 22.5° in 15-bit fixed point, the same comparisons);
+ *    those above floor(high) seed the edges, which grow through 8-connected survivors. The result
+ *    equals cv2.Canny's (a test checks it); its hysteresis here is a flat stack, several times faster.
+ * ------------------------------------------------------------------------------------------- */
+
+int sd_canny(const int16_t *dx, const int16_t *dy, int h, int w, double low_thresh, double high_thresh, uint8_t *edges) {
+    if (!dx || !dy || !edges || h < 1 || w < 1 || !(low_thresh == low_thresh) || !(high_thresh == high_thresh)) return SD_EARG;
+    if (low_thresh > high_thresh) { double t = low_thresh; low_thresh = high_thresh; high_thresh = t; }
+    if (low_thresh < -1e9) low_thresh = -1e9;
+    if (high_thresh > 1e9) high_thresh = 1e9;
+    int low = (int)floor(low_thresh), high = (int)floor(high_thresh);
+    int64_t W2 = (int64_t)w + 2, H2 = (int64_t)h + 2;
+    int32_t *mag = WS(W_MAG, W2 * H2, int32_t);
+    uint8_t *map = WS(W_MAP, W2 * H2, uint8_t);
+    int64_t *stack = WS(W_CSTACK, (int64_t)h * w + 1, int64_t);
+    if (!mag || !map || !stack) return SD_ENOMEM;
+    memset(mag, 0, (size_t)W2 * sizeof(int32_t));
+    memset(mag + (H2 - 1) * W2, 0, (size_t)W2 * sizeof(int32_t));
+    memset(map, 1, (size_t)W2);
+    memset(map + (H2 - 1) * W2, 1, (size_t)W2);
+    for (int64_t y = 0; y < h; y++) {
+        int32_t *mr = mag + (y + 1) * W2 + 1;
+        const int16_t *xr = dx + y * w, *yr = dy + y * w;
+        mr[-1] = mr[w] = 0;
+        for (int64_t x = 0; x < w; x++) mr[x] = abs((int)xr[x]) + abs((int)yr[x]);
+        map[(y + 1) * W2] = map[(y + 1) * W2 + w + 1] = 1;
+    }
+    const int TG22 = (int)(0.4142135623730950488016887242097 * (1 << 15) + 0.5);
+    int64_t sp = 0;
+    for (int64_t y = 0; y < h; y++) {
+        const int32_t *restrict ma = mag + (y + 1) * W2 + 1, *restrict mp = ma - W2, *restrict mn = ma + W2;
+        const int16_t *restrict xr = dx + y * w, *restrict yr = dy + y * w;
+        uint8_t *restrict pm = map + (y + 1) * W2 + 1;
+        /* Branch-free, so that the compiler vectorises it (texture makes every branch a coin toss);
+         * int32 suffices: |d| ≤ 1020, so |d| << 16 + |d| · TG22 < 2^31. */
+        for (int x = 0; x < w; x++) {
+            int m = ma[x], xs = xr[x], ys = yr[x];
+            int sx = xs >> 31, sy = ys >> 31;
+            int ax = (xs ^ sx) - sx, ay = ((ys ^ sy) - sy) << 15;
+            int tg22x = ax * TG22, tg67x = tg22x + (ax << 16);
+            int kh = (m > ma[x - 1]) & (m >= ma[x + 1]);
+            int kv = (m > mp[x]) & (m >= mn[x]);
+            int same = (xs ^ ys) >= 0;
+            int kd = (same & (m > mp[x - 1]) & (m > mn[x + 1])) | ((same ^ 1) & (m > mp[x + 1]) & (m > mn[x - 1]));
+            int hz = ay < tg22x, vt = ay > tg67x;
+            int keep = (m > low) & ((hz & kh) | ((hz ^ 1) & vt & kv) | ((hz ^ 1) & (vt ^ 1) & kd));
+            int strong = keep & (m > high);
+            pm[x] = (uint8_t)(1 - keep + 2 * strong);
+        }
+        int64_t base = (y + 1) * W2 + 1;
+        for (int64_t x = 0; x < w; x++)
+            if (pm[x] == 2) stack[sp++] = base + x;
+    }
+    const int64_t off[8] = {-W2 - 1, -W2, -W2 + 1, -1, 1, W2 - 1, W2, W2 + 1};
+    while (sp > 0) { /* every pixel is pushed at most once (it is 2 from then on): sp ≤ h·w */
+        int64_t q = stack[--sp];
+        for (int k = 0; k < 8; k++) {
+            int64_t r = q + off[k];
+            if (!map[r]) { map[r] = 2; stack[sp++] = r; }
+        }
+    }
+    for (int64_t y = 0; y < h; y++) {
+        const uint8_t *pm = map + (y + 1) * W2 + 1;
+        uint8_t *er = edges + y * w;
+        for (int64_t x = 0; x < w; x++) er[x] = pm[x] == 2 ? 255 : 0;
+    }
+    return 0;
 }
 
 /* ---------------------------------------------------------------------------------------------
@@ -215,9 +289,23 @@ static int trace_chains(const uint8_t *edges, int h, int w, double min_len, doub
     memset(out, 0, sizeof(*out));
     init_next_dir();
     int64_t W2 = (int64_t)w + 2, H2 = (int64_t)h + 2;
-    int64_t nedge = 0;
-    for (int64_t k = 0; k < (int64_t)h * w; k++) nedge += edges[k] != 0;
     uint8_t *buf = WS(W_BUF, W2 * H2, uint8_t);
+    if (!buf) return SD_ENOMEM;
+    int64_t nedge = 0;
+    for (int64_t y = 0; y < h; y++) { /* copy into the padded buffer (0/1), counting */
+        const uint8_t *row = edges + y * w;
+        uint8_t *dst = buf + (y + 1) * W2 + 1;
+        dst[-1] = dst[w] = 0; /* left and right borders */
+        int64_t cnt = 0;
+        for (int64_t x = 0; x < w; x++) {
+            uint8_t v = row[x] != 0;
+            dst[x] = v;
+            cnt += v;
+        }
+        nedge += cnt;
+    }
+    memset(buf, 0, (size_t)W2);                 /* top border */
+    memset(buf + (H2 - 1) * W2, 0, (size_t)W2); /* bottom border */
     int32_t *wa = WS(W_WA, 2 * (nedge + 1), int32_t);
     int32_t *wb = WS(W_WB, 2 * (nedge + 1), int32_t);
     out->pts = WS(W_PTS, 2 * (nedge + 1), int32_t);
@@ -227,14 +315,6 @@ static int trace_chains(const uint8_t *edges, int h, int w, double min_len, doub
     if (!buf || !wa || !wb || !out->pts || !out->clo || !out->chi) {
         chains_free(out);
         return SD_ENOMEM;
-    }
-    memset(buf, 0, (size_t)W2);                    /* top border */
-    memset(buf + (H2 - 1) * W2, 0, (size_t)W2);    /* bottom border */
-    for (int64_t y = 0; y < h; y++) {
-        const uint8_t *row = edges + y * w;
-        uint8_t *dst = buf + (y + 1) * W2 + 1;
-        dst[-1] = dst[w] = 0; /* left and right borders */
-        for (int64_t x = 0; x < w; x++) dst[x] = row[x] != 0;
     }
     int64_t npts = 0, nch = 0, left = nedge;
     for (int64_t y = 1; y <= h && left > 0; y++) {
@@ -488,13 +568,15 @@ static int region_ok(const Arcs *A, int64_t i, int64_t j, double sin_tol) {
 
 /* Region and curvature constraints for j following i at distance gap. */
 static int pair_ok(const Arcs *A, int64_t i, int64_t j, double gap, const double *p) {
+    /* Every test must pass; the cheap ones run first (the junction angle needs an atan2). */
     double tol = p[P_TANGENT_TOL], sin_tol = sin(tol);
-    double psi = atan2(A->dex[i] * A->dsy[j] - A->dey[i] * A->dsx[j], A->dex[i] * A->dsx[j] + A->dey[i] * A->dsy[j]);
-    if (!(psi >= -tol && psi <= p[P_MAX_JOIN_TURN])) return 0;
-    if (!(A->turn[i] + A->turn[j] + fmax(psi, 0.0) <= 2 * PI + tol)) return 0;
+    if (!(A->turn[i] + A->turn[j] <= 2 * PI + tol)) return 0;
     double gx = A->Sx[j] - A->Ex[i], gy = A->Sy[j] - A->Ey[i], gn = fmax(hyp(gx, gy), 1e-9);
     if (!(gap < 3.0 || (A->dex[i] * gy - A->dey[i] * gx) / gn >= -sin_tol)) return 0;
-    return region_ok(A, i, j, sin_tol) && region_ok(A, j, i, sin_tol);
+    if (!region_ok(A, i, j, sin_tol) || !region_ok(A, j, i, sin_tol)) return 0;
+    double psi = atan2(A->dex[i] * A->dsy[j] - A->dey[i] * A->dsx[j], A->dex[i] * A->dsx[j] + A->dey[i] * A->dsy[j]);
+    if (!(psi >= -tol && psi <= p[P_MAX_JOIN_TURN])) return 0;
+    return A->turn[i] + A->turn[j] + fmax(psi, 0.0) <= 2 * PI + tol;
 }
 
 static int hit_cmp(const void *a, const void *b) {
@@ -897,7 +979,7 @@ static double validate_one(const Image *im, const Ell *e, int max_samples) {
             double gy = (double)im->blur[l + w] - im->blur[l - w];
             double gn = sqrt((gx * gx + gy * gy) * (nx * nx + ny * ny));
             double ca = fabs(gx * nx + gy * ny) / fmax(gn, 1e-9);
-            sc = (2 / PI) * asin(fmin(ca, 1.0));
+            sc = (2 / PI) * (double)asinf((float)fmin(ca, 1.0)); /* float: ~1e-7, and twice as fast */
         }
         num += wgt * sc;
         den += wgt;

@@ -150,6 +150,20 @@ def test_more_ellipses_than_the_output_buffer_holds():
     assert len(aamed._SCRATCH.native["out"]) >= len(nat)
 
 
+def test_native_canny_equals_opencv():
+    import cv2
+
+    rng = np.random.default_rng(4)
+    images = [cv2.GaussianBlur(_scene(s), (7, 7), 0.75) for s in range(3)] + [_sim_frame()]
+    images += [rng.integers(0, 256, tuple(int(v) for v in rng.integers(8, 70, 2)), dtype=np.uint8) for _ in range(30)]
+    images += [np.zeros((8, 8), np.uint8), np.full((9, 13), 255, np.uint8)]
+    for img in images:
+        for low, high in ((22.0, 55.0), (21.6, 54.0), (4.0, 10.0), (0.0, 0.0), (100.0, 300.0), (60.0, 20.0)):
+            assert np.array_equal(aamed.canny_native(img, low, high), cv2.Canny(img, low, high)), (img.shape, low, high)
+    with pytest.raises(ValueError, match="blur"):
+        aamed.canny_native(np.zeros((9, 9), np.float32), 1, 2)
+
+
 # -- bad input never crashes ---------------------------------------------------------------------------
 
 
