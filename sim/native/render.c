@@ -388,7 +388,13 @@ static void sample_row(const float *mu, const float *mv, const uint8_t *sky, int
     uint16_t q0[4096], q1[4096];
     const int pw = tw + 4;
     tap_offsets(mu, mv, w, tw, th, pw, off, ax, ay);
-    for (int j = 0; j < w; j++) {
+    const int ahead = 24; /* prefetch the taps this many pixels ahead (the loads are latency bound) */
+    int j = 0;
+    for (; j < w; j++) {
+        if (j + ahead < w) {
+            __builtin_prefetch(ptex + off[j + ahead]);
+            __builtin_prefetch(ptex + off[j + ahead] + pw);
+        }
         const uint8_t *p = ptex + off[j];
         q0[j] = (uint16_t)(p[0] | (p[1] << 8));
         q1[j] = (uint16_t)(p[pw] | (p[pw + 1] << 8));
