@@ -20,6 +20,15 @@ Noise σ = 1 cm + 0.5 % of the depth; at depth edges some pixels become flying p
 the two sides) and others are dropped as a real sensor's confidence filter would; whole frames
 drop out with ``dropout_prob``.
 
+Native kernels: when ``sim._render_c`` is built (``sim/native/render.c``, loaded by
+:mod:`sewerdrone.native`), both renderers run their per-pixel work in C: the tracking camera's
+street in one fused pass per row (texture coordinates through the homography, the sky, the
+opening labels, then bilinear taps with cv2.remap's fixed-point arithmetic), the shafts' ray
+casting and shading, and the ToF camera's ray casting with its depth noise. The random draws
+(noise bank offsets, water drops, flying pixels, dropouts) stay in NumPy in the same order, so the
+native and the NumPy/OpenCV fallback (``SEWERDRONE_NO_NATIVE=1``, or no compiler) render the same
+images (tests/sim/test_render_native.py); ``native_renderers()`` says which one runs.
+
 Frames: ``T_map_optical`` (4, 4) is the optical frame's pose in ``map`` (OpenCV optical: x right,
 y down, z forward).
 """
@@ -41,6 +50,7 @@ from sim.world import RayHits, Surface, World, _cast_shaft_xyz
 
 __all__ = [
     "TRACKING_CALIBRATION",
+    "native_renderers",
     "TofRenderer",
     "TrackingRenderer",
     "load_fisheye_calibration",
