@@ -157,6 +157,7 @@ class MissionResult:
     states: tuple[str, ...]
     fault: str = ""
     autopilot: str = ""  # "" = the sim vehicle (lockstep); else which external autopilot flew it
+    start_xy_m: tuple[float, float] = (0.0, 0.0)  # the take-off spot in map (external: where the last mission landed)
     world_offset_z_m: float = 0.0
     street_crossings: int = 0  # external autopilot: the virtual street crossed on PX4's way to its own ground
     trajectory: Any = field(default=None, repr=False, compare=False)
@@ -507,6 +508,7 @@ class MissionHarness:
             trajectory=np.asarray(traj) if traj else np.zeros((0, 7)),
             scene=self.scene,
             autopilot=self.autopilot_name,
+            start_xy_m=(float(self._start_xy[0]), float(self._start_xy[1])),
             world_offset_z_m=self._world_offset_z,
             street_crossings=len(self.street_crossings),
         )
@@ -778,6 +780,7 @@ class ExternalMissionHarness(MissionHarness):
         clear: list[float] = []
         traj: list[tuple[float, ...]] = []
         states: list[str] = []
+        self._states = states  # _step_for adds the states of bringing the vehicle down
         reached_bottom = False
         descent_started = False
         dt = 1.0 / runner.settings.physics_hz
@@ -855,12 +858,15 @@ class ExternalMissionHarness(MissionHarness):
                     self.gs_token.close()
                 except Exception:
                     pass
-        if interrupted is not None:
-            raise interrupted
-        return self._make_result(
+        result = self._make_result(
             final=final, p=p, vs=vs, reached_bottom=reached_bottom, dev=dev, clear=clear, traj=traj, states=states,
             wall0=wall0, fault=None, axis=axis, top_r=top_r,
         )
+        if interrupted is not None:  # the report keeps the interrupted mission (how it ended)
+            self.result = dataclasses.replace(result, success=False, reason=f"interrupted (Ctrl-C); ended {final.value}, landed {result.landed}")
+            raise interrupted
+        self.result = result
+        return result
 
     def _check_arming(self, st: Any) -> None:
         """Arming refused (back in IDLE with the reason, PX4's STATUSTEXT included), or the take-off
@@ -885,9 +891,14 @@ class ExternalMissionHarness(MissionHarness):
             step += 1
             if step % 5 == 0:
                 self.onboard.step(time.monotonic())
-                self._sort_contacts(self.onboard.mission.state)
+                st = self.onboard.mission.state
+                self._sort_contacts(st)
+                if self._states and self._states[-1] != st.value:
+                    self._states.append(st.value)
                 if until():
                     return True
+                if step % 100 == 0:
+                    self._say(f"bringing down: {st.value}, z {self.runner.true_pose()[0][2]:+.1f} m")
             time.sleep(0.01)
         return bool(until())
 
@@ -983,7 +994,12 @@ def evaluate_external(
             _settle(pose, ext, first=(i == 0))
             say = (lambda text, i=i: status(f"mission {i + 1}/{n}: {text}")) if status else None
             harness = ExternalMissionHarness(sd, settings, ext, pose, status=say)
-            results.append(harness.run())
+            try:
+                results.append(harness.run())
+            except KeyboardInterrupt:
+                if getattr(harness, "result", None) is not None:
+                    results.append(harness.result)
+                raise
             if progress:
                 progress(i + 1, n, results[-1])
     finally:
