@@ -48,6 +48,19 @@ def test_autopilot_refuses_one_url_for_both_streams_and_a_shallow_offset(capsys)
     assert "pymavlink URL" in capsys.readouterr().err
 
 
+def test_the_stand_in_takes_no_scene_or_fast_mode(capsys):
+    from sim import cli
+
+    p = argparse.ArgumentParser()
+    cli.configure(p)
+    assert cli.run(p.parse_args(["--autopilot-only", "--fast"])) == 2
+    assert "--autopilot-only" in capsys.readouterr().err
+    assert cli.run(p.parse_args(["--autopilot-only", "--gcs-mavlink", "udpin:0.0.0.0:14550"])) == 2
+    assert "udpout:HOST:PORT" in capsys.readouterr().err
+    assert cli.run(p.parse_args(["--external-autopilot", "udpin:127.0.0.1:1", "--gcs-mavlink", "udpout:127.0.0.1:2"])) == 2
+    assert "with --external-autopilot there is none" in capsys.readouterr().err
+
+
 def test_start_and_depth_ranges_are_checked():
     with pytest.raises(ValueError, match="start_x_range_m"):
         evaluate.EvalSettings(start_x_range_m=(0.2, 3.0))
