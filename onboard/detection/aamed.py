@@ -35,6 +35,16 @@ Stages (the paper's section in brackets):
    maxima along its normals, which removes Canny's half-pixel bias towards the bright side.
 
 Coordinates: ``x`` = column (right), ``y`` = row (down), pixels; angles in radians from +x towards +y.
+
+Two implementations of the same stages: the C kernel (``onboard/detection/native/aamed.c``, used
+when built) and this module's numpy/OpenCV code (the fallback; ``SEWERDRONE_NO_NATIVE=1`` forces it).
+They differ in one place, the edge chains of stage 1: the kernel walks the Canny map itself (each
+edge pixel once, 8-connected, straight on first, a staircase corner's diagonal preferred, both ways
+from the first pixel of a chain in raster order) instead of cutting findContours' out-and-back walks,
+and its Douglas–Peucker measures distances to the segment rather than the line. Every later stage
+gives the same result on the same chains (``_Detector.run(native_front=True)`` runs the Python stages
+on the kernel's chains; the tests compare them), and the kernel's Canny suppression and hysteresis give
+cv2.Canny's edges.
 """
 
 from __future__ import annotations
