@@ -461,7 +461,7 @@ class MissionHarness:
         """The mission's :class:`MissionResult` from what :meth:`run` gathered."""
         from sewerdrone.messages import MissionStateName as S
 
-        s, runner, mission = self.settings, self.runner, self.onboard.mission
+        s, mission = self.settings, self.onboard.mission
         ground_z = self._ground_z
         collisions = self._collisions()
         landed = final == S.LANDED or bool(vs is not None and vs.landed and not vs.armed and p[2] < ground_z + 0.3 + 0.11 and p[2] > ground_z - 0.1)
