@@ -229,8 +229,9 @@ class _KinematicVehicle:
 
 
 class _SimVehicle:
-    """The simulator's quadrotor (PX4-like cascade, tilt, Ornstein–Uhlenbeck gusts of σ 0.6 m/s² in the
-    shaft, VO drift stronger over featureless ground when ``drift``, none otherwise). The descent
+    """The simulator's quadrotor (PX4-like cascade with the MPC_XY_* gains the onboard bridge sets, tilt,
+    Ornstein–Uhlenbeck gusts in the shaft, VO drift stronger over featureless ground when ``drift``, none
+    otherwise). The descent
     speed limit is applied as PX4's offboard position mode with a speed limit would: the position
     setpoint's z leads the estimate by at most the allowed speed over the z gain."""
 
@@ -249,6 +250,11 @@ class _SimVehicle:
             )
         self.params = params
         self.quad = Quadrotor(params, seed=int(seed) % (2**62), position_m=tuple(float(c) for c in p0))
+        # the horizontal position-loop gains the onboard bridge sets on connect (BridgeSettings.tune_xy_gains)
+        from onboard.mavlink_bridge import BridgeSettings
+
+        g = BridgeSettings().xy_gains()
+        self.quad.set_xy_gains(pos_p=g["MPC_XY_P"], vel_p=g["MPC_XY_VEL_P_ACC"], vel_i=g["MPC_XY_VEL_I_ACC"], vel_d=g["MPC_XY_VEL_D_ACC"])
         self.quad.set_armed(True)
         self.quad.set_setpoint(position_m=tuple(float(c) for c in p0))
         self.drift = drift
