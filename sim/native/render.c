@@ -292,6 +292,34 @@ int sd_cast_shade(const double *sh, int ns, const double *segs, int nseg_total, 
     return 0;
 }
 
+/* Above the street most rays end on the street: a vectorised pass finds, per block of rays, their
+ * map directions, the street's range (-oz / dz; inf for rays that do not come down) and whether
+ * the ground point lies inside an opening (those rays are cast exactly by cast_world). */
+#define TOF_BLOCK 512
+
+VEC_FN static void tof_street_pass(const float *restrict rx, const float *restrict ry, const float *restrict rz, int n,
+                                   const float *restrict R9, float oz, float *restrict dx, float *restrict dy,
+                                   float *restrict dz, float *restrict tg) {
+    const float Rf[9] = {R9[0], R9[1], R9[2], R9[3], R9[4], R9[5], R9[6], R9[7], R9[8]};
+    for (int j = 0; j < n; j++) {
+        float x = rx[j], y = ry[j], z = rz[j];
+        float a = Rf[0] * x + Rf[1] * y + Rf[2] * z, b = Rf[3] * x + Rf[4] * y + Rf[5] * z, c = Rf[6] * x + Rf[7] * y + Rf[8] * z;
+        dx[j] = a;
+        dy[j] = b;
+        dz[j] = c;
+        float t = -oz / c;
+        tg[j] = c < -1e-9f ? t : INFINITY;
+    }
+}
+
+VEC_FN static void tof_opening_pass(const float *dx, const float *dy, const float *tg, int n, float ox, float oy, float r2m, uint8_t *hole) {
+    for (int j = 0; j < n; j++) {
+        float t = tg[j] < 1.5e6f ? tg[j] : 1.5e6f; /* the margin covers cast_world's 1e6 clamp */
+        float gx = ox + t * dx[j], gy = oy + t * dy[j];
+        hole[j] |= (uint8_t)(gx * gx + gy * gy < r2m);
+    }
+}
+
 /* The ToF camera's depth before flying pixels: every ray cast into the world (shafts farther than
  * max_range skipped), z = range * rz (optical z), NaN where nothing was hit or z > z_keep; with
  * `bank` (n standard normal samples) the noise sigma = (1 cm + 0.5 % of min(z, 10)) (doubled on
@@ -304,24 +332,47 @@ int sd_tof(const double *sh, int ns, const double *segs, int nseg_total, const d
     if (make_shafts(shafts, sh, ns, segs, nseg_total)) return -1;
     int mode = origin_mode(shafts, ns, o, max_range, near);
     const float *rx = rays3n, *ry = rays3n + n, *rz = rays3n + 2 * (size_t)n;
-    for (int j = 0; j < n; j++) {
-        double x = rx[j], y = ry[j], z = rz[j];
-        double dx = R[0] * x + R[1] * y + R[2] * z, dy = R[3] * x + R[4] * y + R[5] * z, dz = R[6] * x + R[7] * y + R[8] * z;
-        double t;
-        int code, si;
-        cast_world(shafts, ns, near, mode, o, dx, dy, dz, &t, &code, &si);
-        code_out[j] = (int8_t)code;
-        float zz = (float)t * rz[j];
-        if (!(zz <= z_keep)) {
-            z_out[j] = NAN;
-            continue;
+    const float Rf[9] = {(float)R[0], (float)R[1], (float)R[2], (float)R[3], (float)R[4], (float)R[5], (float)R[6], (float)R[7], (float)R[8]};
+    float bx[TOF_BLOCK], by[TOF_BLOCK], bz[TOF_BLOCK], btg[TOF_BLOCK];
+    uint8_t hole[TOF_BLOCK];
+    for (int j0 = 0; j0 < n; j0 += TOF_BLOCK) {
+        int m = n - j0 < TOF_BLOCK ? n - j0 : TOF_BLOCK;
+        if (mode == -2) {
+            tof_street_pass(rx + j0, ry + j0, rz + j0, m, Rf, (float)o[2], bx, by, bz, btg);
+            memset(hole, 0, (size_t)m);
+            for (int i = 0; i < ns; i++) {
+                if (!near[i]) continue;
+                const double *h = shafts[i].h;
+                /* a slightly larger disc: the exact test (double) is cast_world's */
+                double rm = h[SH_ROPEN] * 1.001 + 1e-4;
+                tof_opening_pass(bx, by, btg, m, (float)(o[0] - h[SH_CX]), (float)(o[1] - h[SH_CY]), (float)(rm * rm), hole);
+            }
         }
-        if (bank) {
-            float sigma = (zz < 10.0f ? zz : 10.0f) * 0.005f + 0.01f;
-            if (code == S_FLOOR) sigma *= 2.0f;
-            zz += sigma * bank[j];
+        for (int k = 0; k < m; k++) {
+            int j = j0 + k, code;
+            double t;
+            if (mode == -2 && !hole[k]) {
+                t = btg[k];
+                code = isinf(btg[k]) ? S_NONE : S_GROUND;
+            } else {
+                double x = rx[j], y = ry[j], z = rz[j];
+                double dx = R[0] * x + R[1] * y + R[2] * z, dy = R[3] * x + R[4] * y + R[5] * z, dz = R[6] * x + R[7] * y + R[8] * z;
+                int si;
+                cast_world(shafts, ns, near, mode, o, dx, dy, dz, &t, &code, &si);
+            }
+            code_out[j] = (int8_t)code;
+            float zz = (float)t * rz[j];
+            if (!(zz <= z_keep)) {
+                z_out[j] = NAN;
+                continue;
+            }
+            if (bank) {
+                float sigma = (zz < 10.0f ? zz : 10.0f) * 0.005f + 0.01f;
+                if (code == S_FLOOR) sigma *= 2.0f;
+                zz += sigma * bank[j];
+            }
+            z_out[j] = zz;
         }
-        z_out[j] = zz;
     }
     return 0;
 }
