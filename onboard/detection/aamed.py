@@ -273,8 +273,18 @@ def _native_lib():
             lib.sd_aamed_trace.restype = cint
             lib.sd_canny.argtypes = [vp, vp, cint, cint, dbl, dbl, vp]
             lib.sd_canny.restype = cint
+            lib.sd_aamed_release.argtypes = []
+            lib.sd_aamed_release.restype = None
         _lib_state["lib"] = lib
     return _lib_state["lib"]
+
+
+def release_native_buffers() -> None:
+    """Free the C kernel's working memory of the calling thread (it keeps its buffers between calls,
+    sized by the largest image so far; after a very large image this gives the memory back)."""
+    lib = _native_lib()
+    if lib is not None:
+        lib.sd_aamed_release()
 
 
 def uses_native() -> bool:

@@ -19,6 +19,14 @@
 
 int sd_abi_version(void) { return 1; }
 
+static void init_tables(void);
+static void init_next_dir(void);
+/* The lookup tables are filled when the library is loaded (before any thread can call in). */
+__attribute__((constructor)) static void init_at_load(void) {
+    init_tables();
+    init_next_dir();
+}
+
 #define SD_EARG (-1)    /* bad argument */
 #define SD_ENOMEM (-2)  /* out of memory */
 #define SD_ESPACE (-3)  /* an output buffer is too small (the needed size is reported) */
@@ -110,7 +118,8 @@ int sd_canny(const int16_t *dx, const int16_t *dy, int h, int w, double low_thre
     int64_t W2 = (int64_t)w + 2, H2 = (int64_t)h + 2;
     int32_t *mag = WS(W_MAG, W2 * H2, int32_t);
     uint8_t *map = WS(W_MAP, W2 * H2, uint8_t);
-    int64_t *stack = WS(W_CSTACK, (int64_t)h * w + 1, int64_t);
+    if (W2 * H2 >= INT32_MAX) return SD_EARG;
+    int32_t *stack = WS(W_CSTACK, (int64_t)h * w + 1, int32_t); /* positions < 2^31 */
     if (!mag || !map || !stack) return SD_ENOMEM;
     memset(mag, 0, (size_t)W2 * sizeof(int32_t));
     memset(mag + (H2 - 1) * W2, 0, (size_t)W2 * sizeof(int32_t));
@@ -147,14 +156,14 @@ int sd_canny(const int16_t *dx, const int16_t *dy, int h, int w, double low_thre
         }
         int64_t base = (y + 1) * W2 + 1;
         for (int64_t x = 0; x < w; x++)
-            if (pm[x] == 2) stack[sp++] = base + x;
+            if (pm[x] == 2) stack[sp++] = (int32_t)(base + x);
     }
     const int64_t off[8] = {-W2 - 1, -W2, -W2 + 1, -1, 1, W2 - 1, W2, W2 + 1};
     while (sp > 0) { /* every pixel is pushed at most once (it is 2 from then on): sp ≤ h·w */
         int64_t q = stack[--sp];
         for (int k = 0; k < 8; k++) {
             int64_t r = q + off[k];
-            if (!map[r]) { map[r] = 2; stack[sp++] = r; }
+            if (!map[r]) { map[r] = 2; stack[sp++] = (int32_t)r; }
         }
     }
     for (int64_t y = 0; y < h; y++) {

@@ -164,6 +164,26 @@ def test_native_canny_equals_opencv():
         aamed.canny_native(np.zeros((9, 9), np.float32), 1, 2)
 
 
+def test_kernel_buffers_are_released_and_regrown():
+    img = _scene(2)
+    first = aamed._run(img, P, native=True)
+    aamed.release_native_buffers()
+    assert aamed._run(img, P, native=True) == first
+    big = np.tile(img, (2, 2))  # the buffers grow for a larger image, results stay right
+    assert len(aamed._run(big, P, native=True).ellipses) >= 4 * len(first.ellipses) - 2
+    assert aamed._run(img, P, native=True) == first
+
+
+def test_threads_run_the_kernel_concurrently_with_the_same_results():
+    from concurrent.futures import ThreadPoolExecutor
+
+    imgs = [_scene(s) for s in range(4)]
+    want = [aamed._run(i, P, native=True) for i in imgs]
+    with ThreadPoolExecutor(4) as ex:
+        got = list(ex.map(lambda i: aamed._run(i, P, native=True), imgs * 3))
+    assert got == want * 3
+
+
 # -- bad input never crashes ---------------------------------------------------------------------------
 
 
