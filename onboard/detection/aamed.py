@@ -265,6 +265,10 @@ def _native_lib():
         from sewerdrone import native
 
         lib = native.load("onboard.detection._aamed_c")
+        if lib is not None and not all(hasattr(lib, f) for f in ("sd_aamed_detect", "sd_aamed_trace", "sd_canny", "sd_aamed_release")):
+            # A library built from an older aamed.c (same ABI number, fewer entry points): rebuild it.
+            native._why["onboard.detection._aamed_c"] = "_aamed_c lacks the AAMED entry points (stale build); reinstall"
+            lib = None
         if lib is not None:
             vp, i64, dbl, cint = ctypes.c_void_p, ctypes.c_int64, ctypes.c_double, ctypes.c_int
             lib.sd_aamed_detect.argtypes = [vp, vp, vp, vp, cint, cint, vp, cint, vp, i64, vp, vp, vp]

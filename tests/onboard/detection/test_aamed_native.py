@@ -123,6 +123,20 @@ def test_detect_ellipses_uses_the_kernel_and_the_environment_forces_the_fallback
         aamed._run(img, P, native=True)
 
 
+def test_a_stale_library_without_the_entry_points_means_the_fallback(monkeypatch):
+    from sewerdrone import native
+
+    class Stale:  # what a build of the old stub aamed.c offers
+        def sd_abi_version(self):
+            return native.ABI_VERSION
+
+    monkeypatch.setattr(aamed, "_lib_state", {})
+    monkeypatch.setattr(native, "_why", {})
+    monkeypatch.setattr(native, "load", lambda module: Stale())
+    assert not aamed.uses_native() and "stale" in aamed.why_not_native()
+    assert detect_ellipses(_scene(0)) == aamed._run(_scene(0), P, native=False)
+
+
 def test_mask_is_honoured_by_the_kernel():
     truth = [Ellipse(160.0, 240.0, 80.0, 50.0, 0.3), Ellipse(470.0, 240.0, 70.0, 60.0, -0.4)]
     img = _blank()
