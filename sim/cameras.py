@@ -230,8 +230,6 @@ def _native_lib():
         lib.sd_tof.restype = I
         lib.sd_track_ground.argtypes = [P, P, I, I, I, I, P, D, P, I, I, I, P, P, P, I, P, P, P]
         lib.sd_track_ground.restype = I
-        lib.sd_add_noise.argtypes = [P, P, I, I, I, D, P]
-        lib.sd_add_noise.restype = I
     except AttributeError as exc:  # an old build without these kernels
         _log.warning("sim._render_c lacks a kernel (%s); using the fallback renderers", exc)
         return None
@@ -444,31 +442,13 @@ class TrackingRenderer:
         if self.noise:
             k = int(self._rng.integers(len(self._noise_bank)))
             r0, c0 = (int(v) for v in self._rng.integers(0, self._pad, size=2))
-            if self._native is not None:
-                img = self._add_noise_native(img, k, r0, c0, float(exposure))
-            else:
-                crop = self._noise_bank[k, r0 : r0 + self.height, c0 : c0 + self.width]
-                img = cv2.addWeighted(img, float(exposure), crop, 1.0, -128.0)
+            crop = self._noise_bank[k, r0 : r0 + self.height, c0 : c0 + self.width]
+            img = cv2.addWeighted(img, float(exposure), crop, 1.0, -128.0)  # (OpenCV's SIMD beats a C loop here)
         elif exposure != 1.0:
             img = cv2.convertScaleAbs(img, alpha=float(exposure))
         elif self._native is not None and img is self._work:
             img = img.copy()  # the work buffer is reused by the next frame
         return img
-
-    def _add_noise_native(self, img: np.ndarray, k: int, r0: int, c0: int, exposure: float) -> np.ndarray:
-        """cv2.addWeighted(img, exposure, crop, 1, −128) of the noise bank's crop (k, r0, c0), in C."""
-        h, w = self.height, self.width
-        bank = self._noise_bank
-        nb, bh, bw = bank.shape
-        if not (0 <= k < nb and 0 <= r0 <= bh - h and 0 <= c0 <= bw - w):
-            raise ValueError(f"native renderer: noise crop ({k}, {r0}, {c0}) outside the bank")
-        src = np.ascontiguousarray(img)
-        out = np.empty((h, w), dtype=np.uint8)
-        p_bank = _need("noise bank", bank, np.uint8, (nb, bh, bw)) + (k * bh + r0) * bw + c0
-        rc = _native_lib().sd_add_noise(_need("img", src, np.uint8, (h, w)), p_bank, bw, w, h, exposure, out.ctypes.data)
-        if rc != 0:
-            raise ValueError("native renderer: sd_add_noise refused its arguments")
-        return out
 
     def _render_above(self, R: np.ndarray, t: np.ndarray) -> np.ndarray:
         cv2 = self._cv2

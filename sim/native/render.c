@@ -509,23 +509,3 @@ int sd_track_ground(const float *xs, const float *ys, int w, int h, int r0, int 
     }
     return 0;
 }
-
-/* The tracking camera's sensor noise and exposure, as cv2.addWeighted(img, exposure, crop, 1, -128)
- * computes it for uint8: out = saturate(round_half_even(img * exposure + crop - 128)). img and out
- * are (h, w) with row stride w; crop rows are `crop_stride` bytes apart. Returns 0 or -1. */
-VEC_FN static void noise_row(const uint8_t *img, const uint8_t *crop, int w, float alpha, uint8_t *out) {
-    for (int j = 0; j < w; j++) {
-        float v = (float)img[j] * alpha + (float)crop[j] - 128.0f;
-        v = nearbyintf(v);
-        v = v < 0.0f ? 0.0f : v;
-        v = v > 255.0f ? 255.0f : v;
-        out[j] = (uint8_t)(int32_t)v;
-    }
-}
-
-int sd_add_noise(const uint8_t *img, const uint8_t *crop, int crop_stride, int w, int h, double exposure, uint8_t *out) {
-    if (w <= 0 || h <= 0 || crop_stride < w || !(exposure > 0 && exposure <= 10)) return -1;
-    for (int r = 0; r < h; r++)
-        noise_row(img + (size_t)r * w, crop + (size_t)r * crop_stride, w, (float)exposure, out + (size_t)r * w);
-    return 0;
-}
