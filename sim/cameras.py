@@ -278,6 +278,24 @@ class _NativeWorld:
         return (self.table.ctypes.data, self.n, self.segs.ctypes.data, len(self.segs))
 
 
+def _free_frame(pool: list, shape: tuple[int, int], dtype) -> np.ndarray | None:
+    """A frame of ``pool`` that nobody else references any more (None: let the caller allocate).
+
+    A frame a caller still holds (or a view of it) has more references than the pool's own, so it is
+    never overwritten; reusing released frames spares the allocation and, with glibc's pinned mmap
+    threshold (sewerdrone.memory), the page faults of a fresh frame-sized block every frame.
+    """
+    import sys
+
+    for a in pool:
+        if sys.getrefcount(a) == 3:  # the list's, the loop variable's and getrefcount's argument
+            return a
+    if len(pool) < 4:
+        pool.append(np.empty(shape, dtype=dtype))
+        return pool[-1]
+    return None
+
+
 def _pose_args(R: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """``t`` (3,) and ``R`` (3, 3) as contiguous float64 (kept alive by the caller while C runs)."""
     o = np.ascontiguousarray(t, dtype=np.float64).reshape(3)
@@ -408,6 +426,7 @@ class TrackingRenderer:
             # that a frame-sized block is not allocated (and, with glibc's pinned mmap threshold,
             # page-faulted in) twice per frame
             self._work = np.empty((h, w), dtype=np.uint8)
+            self._out_pool: list[np.ndarray] = []
             g = self.texture.gray
             self._tex_padded = np.full((g.shape[0] + 4, g.shape[1] + 4), int(self.texture.fill_gray), dtype=np.uint8)
             self._tex_padded[2:-2, 2:-2] = g  # sd_track_ground's taps read the 2-texel border beyond it
@@ -443,7 +462,8 @@ class TrackingRenderer:
             k = int(self._rng.integers(len(self._noise_bank)))
             r0, c0 = (int(v) for v in self._rng.integers(0, self._pad, size=2))
             crop = self._noise_bank[k, r0 : r0 + self.height, c0 : c0 + self.width]
-            img = cv2.addWeighted(img, float(exposure), crop, 1.0, -128.0)  # (OpenCV's SIMD beats a C loop here)
+            out = _free_frame(self._out_pool, (self.height, self.width), np.uint8) if self._native is not None else None
+            img = cv2.addWeighted(img, float(exposure), crop, 1.0, -128.0, dst=out)  # (OpenCV's SIMD beats a C loop here)
         elif exposure != 1.0:
             img = cv2.convertScaleAbs(img, alpha=float(exposure))
         elif self._native is not None and img is self._work:
@@ -713,6 +733,7 @@ class TofRenderer:
         if self._native is not None:
             self._z = np.empty(len(rays), dtype=np.float32)
             self._code = np.empty(len(rays), dtype=np.int8)
+            self._out_pool: list[np.ndarray] = []
 
     @property
     def native(self) -> bool:
@@ -783,7 +804,11 @@ class TofRenderer:
             if len(water):
                 z[water[rng.random(len(water)) < self.WATER_DROP]] = np.nan
         src = z.reshape(self.height, self.width)
-        img = src.copy()
+        img = _free_frame(self._out_pool, (self.height, self.width), np.float32)
+        if img is None:
+            img = src.copy()
+        else:
+            np.copyto(img, src)
         if self.noise:
             self._flying_pixels(src, rng, out=img)
         with np.errstate(invalid="ignore"):

@@ -90,16 +90,25 @@ def test_tracking_agrees_with_exposure_and_motion_blur(world, infos):
         assert d.mean() < 0.3, kw
 
 
-def test_tracking_frames_are_independent_arrays(world, infos):
-    """The native path draws into a reused work buffer: what render() returns must not change later."""
-    info = infos[0]
+@pytest.mark.parametrize("camera", ["tracking", "tof"])
+def test_frames_held_by_the_caller_are_never_overwritten(world, infos, camera):
+    """The native path reuses work buffers and released output frames: a frame (or a view of one)
+    that the caller still holds must keep its pixels, and the pool of frames stays small."""
+    info = infos[0] if camera == "tracking" else infos[1]
+    cls = TrackingRenderer if camera == "tracking" else TofRenderer
+    T_bo = info.T_base_optical_matrix()
+    poses = [T @ T_bo for T in _poses(world).values()]
     for noise in (False, True):
-        r = TrackingRenderer(world, info, noise=noise)
-        poses = list(_poses(world).values())
-        first = r.render(poses[0] @ info.T_base_optical_matrix())
-        keep = first.copy()
-        r.render(poses[1] @ info.T_base_optical_matrix())
-        assert np.array_equal(first, keep)
+        r = cls(world, info, noise=noise)
+        held = r.render(poses[0])
+        kept = held.copy()
+        view = r.render(poses[1])[::4, ::4]  # only a view of the frame survives
+        kept_view = view.copy()
+        for T in poses[2:] * 2:
+            r.render(T)  # released at once: their buffers get reused
+        assert np.array_equal(held, kept, equal_nan=True)
+        assert np.array_equal(view, kept_view, equal_nan=True)
+        assert len(getattr(r, "_out_pool", [])) <= 4
 
 
 def _surfaces_and_depths(renderer: TofRenderer, T: np.ndarray, native: bool):
