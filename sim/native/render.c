@@ -442,10 +442,12 @@ static void sample_row(const float *mu, const float *mv, const uint8_t *sky, int
     const int ahead = 24; /* prefetch the taps this many pixels ahead (the loads are latency bound) */
     int j = 0;
     for (; j < w; j++) {
+#if defined(__GNUC__) || defined(__clang__)
         if (j + ahead < w) {
             __builtin_prefetch(ptex + off[j + ahead]);
             __builtin_prefetch(ptex + off[j + ahead] + pw);
         }
+#endif
         const uint8_t *p = ptex + off[j];
         q0[j] = (uint16_t)(p[0] | (p[1] << 8));
         q1[j] = (uint16_t)(p[pw] | (p[pw + 1] << 8));
