@@ -92,10 +92,12 @@ def main(argv: list[str] | None = None) -> int:
     if module is None:
         parser.print_help()
         return 0 if args.command is None else 2
-    from sewerdrone.memory import pin_mmap_threshold
+    from sewerdrone.memory import DEFAULT_MMAP_THRESHOLD_BYTES, pin_mmap_threshold
 
-    pin_mmap_threshold()  # long-running processes churn ~300 kB frames: give freed ones back (see memory.py)
     mod = importlib.import_module(module)
+    # long-running processes churn ~300 kB frames: give freed ones back (see memory.py); a module may
+    # ask for another threshold (the simulator: steady fixed-size frames, no backlog)
+    pin_mmap_threshold(int(getattr(mod, "MMAP_THRESHOLD_BYTES", DEFAULT_MMAP_THRESHOLD_BYTES)))
     try:
         return int(mod.run(args) or 0)
     except KeyboardInterrupt:

@@ -33,6 +33,8 @@ import time
 
 log = logging.getLogger(__name__)
 
+from sewerdrone.memory import STEADY_FRAMES_MMAP_THRESHOLD_BYTES as MMAP_THRESHOLD_BYTES  # noqa: E402  (see memory.py)
+
 
 def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--duration", type=float, default=60.0, metavar="S", help="simulated seconds (default: %(default)s)")

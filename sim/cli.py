@@ -26,6 +26,8 @@ from typing import Any
 
 log = logging.getLogger(__name__)
 
+from sewerdrone.memory import STEADY_FRAMES_MMAP_THRESHOLD_BYTES as MMAP_THRESHOLD_BYTES  # noqa: E402  (see memory.py)
+
 
 def configure(parser: argparse.ArgumentParser) -> None:
     scene = parser.add_mutually_exclusive_group()
