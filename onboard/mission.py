@@ -47,6 +47,7 @@ from typing import Any, Callable, Protocol, Sequence
 import numpy as np
 
 from onboard.geometry import yaw_from_quat_wxyz
+from onboard.ladder import LadderTrack
 from sewerdrone import messages
 from sewerdrone.errors import CommandDenied, SettingsError, VehicleError
 from sewerdrone.messages import (
@@ -326,7 +327,7 @@ class Mission:
         self._plan_seen_s: float | None = None
         self._stale_since: float | None = None
         self._last_state: VehicleState | None = None
-        self._ladder_bearing: float | None = None  # latched once seen in this shaft (the ladder stays put)
+        self._ladder = LadderTrack()  # confirmed by sightings, then latched in this shaft (the ladder stays put)
         self._path_axis: list[np.ndarray | None] = []  # the filtered shaft axis when each path point was recorded
         self._climb_xy: np.ndarray | None = None  # the last lateral target of the climb inside the shaft
         self._tracking_seen = False
@@ -610,7 +611,7 @@ class Mission:
             self._path = []
             self._path_axis = []
             self._descent_start_index = 0
-            self._ladder_bearing = None
+            self._ladder.reset()
             self._fence_tripped = False
             self._battery_hist = []
             self._drift_hist = []
@@ -627,7 +628,7 @@ class Mission:
         elif new == S.DESCEND:
             self._descent_start_index = len(self._path)
             self._in_shaft = True
-            self._ladder_bearing = None
+            self._ladder.reset()
             self._shaft_filtered = None
             self._drift_hist = []
             if self.controller is not None and hasattr(self.controller, "reset"):
@@ -1039,15 +1040,9 @@ class Mission:
             self._drift_hist.append((now, axis.copy()))
             if len(self._drift_hist) > 200:
                 del self._drift_hist[:100]
-            bearing = getattr(sh, "ladder_bearing_rad", None)
-            if bearing is not None and math.isfinite(bearing):
-                b0 = self._ladder_bearing
-                if b0 is None:
-                    self._ladder_bearing = float(bearing)
-                else:  # a circular average: single fits wobble by degrees
-                    d = math.atan2(math.sin(bearing - b0), math.cos(bearing - b0))
-                    self._ladder_bearing = b0 + 0.2 * d
-            b = self._ladder_bearing
+            # circular average of the sightings, counted once confirmed by repeated ones (a single
+            # frame's false ladder must not shift the target for the rest of the shaft)
+            b = self._ladder.update(getattr(sh, "ladder_bearing_rad", None))
             if b is not None:
                 # the ladder narrows the shaft on its side: keep the free area's centre, not the axis (a
                 # frame that does not see the ladder does not move it: it is still there)

@@ -29,6 +29,7 @@ import numpy as np
 from onboard.descent.planner import DescentResult
 from onboard.descent.shaft import ShaftFit, ShaftFusion
 from onboard.geometry import yaw_from_quat_wxyz
+from onboard.ladder import LadderTrack
 from sewerdrone import messages
 
 __all__ = ["ControllerParams", "DescentController", "DescentSetpoint"]
@@ -162,8 +163,8 @@ class DescentController:
         self._plan_seen = -math.inf
         self._shaft_stamp: float | None = None
         self._shaft_seen = -math.inf
-        self._ladder_bearing: float | None = None  # remembered: a frame that misses the ladder does not remove it
-        self._ladder_inset: float | None = None
+        self._ladder_stamp: float | None = None
+        self._ladder = LadderTrack()  # confirmed by sightings, then kept through frames that miss it
 
     @property
     def flown_path_m(self) -> np.ndarray:
@@ -275,23 +276,17 @@ class DescentController:
 
     def _shaft_safe_center(self, shaft, pos_xy: np.ndarray) -> np.ndarray:
         """The free area's centre by the shaft fit: its axis moved away from the ladder by half the
-        ladder's inset. The ladder's bearing (and inset) are remembered across frames (circular average;
-        a frame that does not see the ladder keeps the last one: it is still there)."""
-        b = getattr(shaft, "ladder_bearing_rad", None)
-        if b is not None and math.isfinite(b):
-            if self._ladder_bearing is None:
-                self._ladder_bearing = float(b)
-            else:
-                d = math.atan2(math.sin(b - self._ladder_bearing), math.cos(b - self._ladder_bearing))
-                self._ladder_bearing = self._ladder_bearing + 0.2 * d
-        inset = getattr(shaft, "ladder_inset_m", None)
-        if inset is not None and math.isfinite(inset) and inset > 0:
-            self._ladder_inset = float(inset) if self._ladder_inset is None else 0.8 * self._ladder_inset + 0.2 * float(inset)
+        ladder's inset. The ladder counts once confirmed by repeated sightings and is then kept through
+        frames that miss it (:class:`onboard.ladder.LadderTrack`)."""
+        stamp = _shaft_stamp_s(shaft)
+        if stamp != self._ladder_stamp:  # once per frame
+            self._ladder_stamp = stamp
+            self._ladder.update(getattr(shaft, "ladder_bearing_rad", None), getattr(shaft, "ladder_inset_m", None))
         axis = _shaft_axis_xy(shaft, pos_xy)
-        if self._ladder_bearing is None:
+        lb = self._ladder.bearing_rad
+        if lb is None:
             return axis
-        lb = self._ladder_bearing
-        inset_m = self._ladder_inset if self._ladder_inset is not None else self.params.ladder_inset_default_m
+        inset_m = self._ladder.inset_m if self._ladder.inset_m is not None else self.params.ladder_inset_default_m
         return axis - 0.5 * inset_m * np.array([math.cos(lb), math.sin(lb)])
 
     def _lead(self, target_xy: np.ndarray, pos_xy: np.ndarray) -> np.ndarray:

@@ -111,7 +111,11 @@ def test_shaft_fit_corrects_the_lateral_target(info, render):
 
     shaft = estimate_shaft(depth, info, T, stamp_ns=int(1e9))
     c = DescentController(ControllerParams(shaft_weight=1.0, max_shaft_correction_m=0.2, lateral_lead_gain=0.0))
-    sp = c.update(plan, shaft, _state((0.0, 0.0, -1.5), 1.0), 1.05)
+    import dataclasses
+
+    for k in range(6):  # the ladder counts once seen in a few frames (a single false sighting must not move the target)
+        st = int((1 + k * 0.07) * 1e9)
+        sp = c.update(dataclasses.replace(plan, stamp_ns=st), dataclasses.replace(shaft, stamp_ns=st), _state((0.0, 0.0, -1.5), 1.0), 1.05 + k * 0.07)
     # with full weight the lateral target is the shaft's free-area centre (axis moved off the ladder)
     np.testing.assert_allclose(sp.position_m[:2], shaft.safe_center_xy_m, atol=1e-9)
     assert sp.position_m[0] == pytest.approx(-0.05, abs=0.015)
@@ -146,8 +150,12 @@ def _shaft_msg(t_s, axis, offset, bearing=None):
 def test_shaft_centre_keeps_the_ladder_a_frame_does_not_see():
     c = DescentController(ControllerParams(shaft_weight=1.0, max_shaft_correction_m=0.2, lateral_lead_gain=0.0))
     wps = ((0.0, 0.0, -1.0), (0.0, 0.0, -1.4), (0.0, 0.0, -1.8))
-    seen = c.update(_plan(t_s=1.0, waypoints=wps), _shaft_msg(1.0, (0.0, 0.0), (0.0, 0.0), bearing=0.0), _state((0, 0, -1.0)), 1.05)
-    # ladder on +x, 0.1 m default inset: the free centre is 5 cm towards −x
+    first = c.update(_plan(t_s=0.5, waypoints=wps), _shaft_msg(0.5, (0.0, 0.0), (0.0, 0.0), bearing=0.0), _state((0, 0, -1.0)), 0.55)
+    assert first.position_m[0] == pytest.approx(0.0), "one sighting does not confirm a ladder"
+    for k in range(1, 5):
+        t = 0.5 + 0.1 * k
+        seen = c.update(_plan(t_s=t, waypoints=wps), _shaft_msg(t, (0.0, 0.0), (0.0, 0.0), bearing=0.0), _state((0, 0, -1.0)), t + 0.05)
+    # confirmed; ladder on +x, 0.1 m default inset: the free centre is 5 cm towards −x
     assert seen.position_m[0] == pytest.approx(-0.05) and seen.position_m[1] == pytest.approx(0.0)
     missed = c.update(_plan(t_s=2.0, waypoints=wps), _shaft_msg(2.0, (0.0, 0.0), (0.0, 0.0), bearing=None), _state((0, 0, -1.0)), 2.05)
     assert missed.position_m[0] == pytest.approx(-0.05), "the ladder is still there when a frame misses it"
@@ -169,3 +177,13 @@ def test_shaft_centre_is_the_fits_frame_time_axis_not_the_offset_from_where_the_
     c2 = DescentController(ControllerParams(shaft_weight=1.0, max_shaft_correction_m=0.2, lateral_lead_gain=0.0))
     sp2 = c2.update(_plan(t_s=1.0, waypoints=wps), _shaft_msg(1.0, (float("nan"), float("nan")), (-0.03, 0.0)), _state((0.08, 0.0, -1.0)), 1.05)
     assert sp2.position_m[0] == pytest.approx(0.05)
+
+
+def test_a_false_ladder_in_a_few_frames_does_not_move_the_target():
+    c = DescentController(ControllerParams(shaft_weight=1.0, max_shaft_correction_m=0.2, lateral_lead_gain=0.0))
+    wps = ((0.0, 0.0, -1.0), (0.0, 0.0, -1.4), (0.0, 0.0, -1.8))
+    for k in range(60):  # two stray sightings among 60 frames of a shaft without a ladder
+        t = 1.0 + k / 15
+        b = 1.0 if k in (10, 11) else None
+        sp = c.update(_plan(t_s=t, waypoints=wps), _shaft_msg(t, (0.0, 0.0), (0.0, 0.0), bearing=b), _state((0, 0, -1.0)), t + 0.02)
+        assert sp.position_m[:2] == pytest.approx((0.0, 0.0), abs=1e-12), f"frame {k}"
