@@ -97,6 +97,8 @@ class OnboardProcess:
         self.stop_event = threading.Event()
         self._connector: threading.Thread | None = None
         self._auto_done = False
+        self._auto_retry_s = -math.inf  # the next auto take-off attempt (refused ones are retried)
+        self._auto_last_reason = ""
         self.ticks = 0
         self.error = ""  # why the process stopped on its own (the link to the autopilot failed)
 
@@ -218,10 +220,20 @@ class OnboardProcess:
             log.exception("mission tick failed")
         self.ticks += 1
         if self.settings.auto and not self._auto_done and self.bridge is not None and self.bridge.connected:
-            if mission.state == MissionStateName.IDLE:
-                self._auto_done = True
+            if mission.state != MissionStateName.IDLE:
+                self._auto_done = True  # someone else started the flight
+            elif now_s >= self._auto_retry_s:
+                # a take-off refused now (autopilot not ready yet, estimator settling) is asked again
+                # every second, as an operator would, instead of leaving the mission in IDLE
                 ack = mission.command(CommandName.TAKEOFF, request_id="auto", operator="onboard --auto")
-                log.info("auto take-off: %s", ack.reason)
+                if ack.accepted:
+                    self._auto_done = True
+                    log.info("auto take-off: %s", ack.reason)
+                else:
+                    self._auto_retry_s = now_s + 1.0
+                    if ack.reason != self._auto_last_reason:
+                        log.warning("auto take-off refused (retrying every second): %s", ack.reason)
+                    self._auto_last_reason = ack.reason
 
     def close(self) -> None:
         """Stop: mission and nodes first (their Zenoh handles), then the bridge, then the session."""

@@ -260,3 +260,40 @@ def test_full_mission_with_the_simulator_and_the_real_descent_node():
     assert [s for s in seen if s in expected] == expected, story
     assert min_z[0] < -1.2  # the true body went down the shaft to ~0.9 m above its floor (−2.5 m)
     assert not [c for c in runner.collisions if not c.surface.startswith(("ground", "floor"))], runner.collisions
+
+
+def test_auto_take_off_is_retried_until_the_mission_accepts_it():
+    """``--auto``: a take-off refused while the autopilot is not ready yet is asked again every second
+    (a single refused attempt used to leave the mission in IDLE for good)."""
+    import math
+    from types import SimpleNamespace
+
+    from sewerdrone.messages import MissionStateName
+
+    class Mission:
+        state = MissionStateName.IDLE
+        answers = [False, False, True]
+        calls: list[float] = []
+
+        def tick(self, now_s):
+            pass
+
+        def command(self, name, **kw):
+            assert name == CommandName.TAKEOFF
+            self.calls.append(self.now)
+            ok = self.answers.pop(0)
+            if ok:
+                self.state = MissionStateName.ARMING
+            return SimpleNamespace(accepted=ok, reason="accepted" if ok else "autopilot not ready: estimator")
+
+    proc = OnboardProcess.__new__(OnboardProcess)
+    proc.settings = OnboardSettings(mavlink_url="udpin:127.0.0.1:1", auto=True)
+    proc.mission = Mission()
+    proc.bridge = SimpleNamespace(connected=True)
+    proc.ticks = 0
+    proc._auto_done, proc._auto_retry_s, proc._auto_last_reason = False, -math.inf, ""
+    for i in range(60):  # 3 s at 20 Hz
+        proc.mission.now = i * 0.05
+        proc.step(i * 0.05)
+    assert proc.mission.calls == pytest.approx([0.0, 1.0, 2.0])  # refused twice, once a second, then accepted
+    assert proc._auto_done and proc.mission.state == MissionStateName.ARMING
