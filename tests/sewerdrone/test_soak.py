@@ -140,7 +140,7 @@ def test_a_command_counts_as_lost_unless_the_drone_acked_it():
 @pytest.mark.skipif(any(importlib.util.find_spec(mod) is None for mod in ("sim.cli", "onboard.cli", "groundstation.cli")),
                     reason="needs the simulator, the onboard processes and the ground station")
 def test_short_soak_of_the_whole_system(tmp_path):
-    proc = subprocess.run([sys.executable, "-m", "sewerdrone.cli", "bench", "soak", "--minutes", "0.4", "--json",
+    proc = subprocess.run([sys.executable, "-m", "sewerdrone.cli", "bench", "soak", "--minutes", "0.4", "--command-period-s", "1", "--json",
                            "--out", str(tmp_path)], capture_output=True, text=True, timeout=240, cwd=str(ROOT))
     assert proc.returncode == 0, proc.stderr[-3000:]
     result = json.loads(proc.stdout)
