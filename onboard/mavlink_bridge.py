@@ -910,20 +910,8 @@ class MavlinkBridge:
         answered the same way."""
         plain = like_raw is not None and math.isfinite(like_raw) and like_raw == round(like_raw) and like_raw != 0.0
         raw = float(value) if plain else _encode_int_bytewise(value)
-        with self._cond:
-            self._params.pop(name, None)
-        for _ in range(self.settings.param_retries):
-            self._send("param_set_send", self._target_system, self._target_component, name.encode(), raw, _MAV_PARAM_TYPE_INT32)
-            deadline = self._clock() + self.settings.param_timeout_s
-            with self._cond:
-                while name not in self._params:
-                    left = deadline - self._clock()
-                    if left <= 0 or self._closed.is_set():
-                        break
-                    self._cond.wait(min(left, 0.05))
-                if name in self._params:
-                    return int(self._params[name][0])
-        return None
+        got = self._set_param(name, raw, _MAV_PARAM_TYPE_INT32)
+        return None if got is None else int(got)
 
     def set_param_float(self, name: str, value: float) -> float | None:
         """Set a REAL32 parameter and return the value read back from its PARAM_VALUE (None when
@@ -933,10 +921,14 @@ class MavlinkBridge:
         v = float(value)
         if not math.isfinite(v):
             raise ValueError(f"value of {name} must be finite, got {value!r}")
+        return self._set_param(name, v, _MAV_PARAM_TYPE_REAL32)
+
+    def _set_param(self, name: str, raw: float, param_type: int) -> float | None:
+        """PARAM_SET ``name`` (retried) and wait for its PARAM_VALUE: the value read back, or None."""
         with self._cond:
             self._params.pop(name, None)
         for _ in range(self.settings.param_retries):
-            self._send("param_set_send", self._target_system, self._target_component, name.encode(), v, _MAV_PARAM_TYPE_REAL32)
+            self._send("param_set_send", self._target_system, self._target_component, name.encode(), raw, param_type)
             deadline = self._clock() + self.settings.param_timeout_s
             with self._cond:
                 while name not in self._params:
