@@ -520,15 +520,7 @@ class TrackingRenderer:
         lib = _native_lib()
         h, w = self.height, self.width
         boxes, circles = [], []
-        for i, s in enumerate(self.world.shafts):
-            box = self._hole_box(i, R, t, r0, r1)
-            if box is None:
-                continue
-            br0, br1, c0, c1 = box
-            if (br1 - br0) * (c1 - c0) < self.SMALL_HOLE_PX:
-                continue
-            br0, c0 = br0 // 8 * 8, c0 // 8 * 8
-            br1, c1 = min(r1, -(-br1 // 8) * 8), min(w, -(-c1 // 8) * 8)
+        for i, s, (br0, br1, c0, c1) in self._hole_boxes(R, t, r0, r1):
             boxes.append((br0, br1, c0, c1, i))
             circles.append((s.center_xy_m[0], s.center_xy_m[1], s.opening_radius_m))
         nb = len(boxes)
@@ -592,6 +584,23 @@ class TrackingRenderer:
             return None
         return rr0, rr1, c0, c1
 
+    def _hole_boxes(self, R: np.ndarray, t: np.ndarray, band_r0: int, band_r1: int):
+        """``(i, shaft, (r0, r1, c0, c1))`` per opening worth drawing in the band: its image box grown
+        to 8-aligned edges (the coarse casting's cell grid; the band is 8-aligned too), clipped to the
+        band and the image. Boxes of fewer than ``SMALL_HOLE_PX`` pixels (far holes) are left out.
+        Both renderers (native and fallback) draw the same holes from this."""
+        w = self.width
+        for i, s in enumerate(self.world.shafts):
+            box = self._hole_box(i, R, t, band_r0, band_r1)
+            if box is None:
+                continue
+            r0, r1, c0, c1 = box
+            if (r1 - r0) * (c1 - c0) < self.SMALL_HOLE_PX:
+                continue
+            r0, c0 = r0 // 8 * 8, c0 // 8 * 8
+            r1, c1 = min(band_r1, -(-r1 // 8) * 8), min(w, -(-c1 // 8) * 8)
+            yield i, s, (r0, r1, c0, c1)
+
     def _draw_holes(self, img: np.ndarray, band_r0: int, band_r1: int, R: np.ndarray, t: np.ndarray) -> None:
         """Ray-cast the pixels that look into an open shaft and shade them.
 
@@ -605,16 +614,7 @@ class TrackingRenderer:
         tex = self.texture
         res = tex.resolution_m
         w = self.width
-        for i, s in enumerate(self.world.shafts):
-            box = self._hole_box(i, R, t, band_r0, band_r1)
-            if box is None:
-                continue
-            r0, r1, c0, c1 = box
-            if (r1 - r0) * (c1 - c0) < self.SMALL_HOLE_PX:
-                continue
-            # 8-aligned boxes for the coarse casting's cell grid (the band is 8-aligned too)
-            r0, c0 = r0 // 8 * 8, c0 // 8 * 8
-            r1, c1 = min(band_r1, -(-r1 // 8) * 8), min(w, -(-c1 // 8) * 8)
+        for i, s, (r0, r1, c0, c1) in self._hole_boxes(R, t, band_r0, band_r1):
             mu, mv, den = self._mu[r0:r1, c0:c1], self._mv[r0:r1, c0:c1], self._den[r0:r1, c0:c1]
             ex = mu * res + (tex.x_min_m - s.center_xy_m[0])
             ey = mv * (-res) + (tex.y_max_m - s.center_xy_m[1])
