@@ -13,7 +13,7 @@ Parts:
 - :mod:`groundstation.replay_api` — the :class:`ReplayControl` protocol a log replay implements.
 - :mod:`groundstation.server` — :class:`GroundStationServer` (background thread) and ``run_server``.
 - ``groundstation/ui/`` — the page (plain HTML/JS/CSS).
-- :mod:`groundstation.bench` — ``sewerdrone bench latency``.
+- :mod:`evaluation.bench_latency` — ``sewerdrone bench latency``.
 
 Run it: ``sewerdrone groundstation --port 8080`` prints ``http://127.0.0.1:8080/?token=...``; open
 that link (it sets an HttpOnly cookie and drops the token from the address bar). Keys on the page:

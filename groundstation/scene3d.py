@@ -105,7 +105,7 @@ def ladder_segments(axis_xy_m: tuple[float, float], radius_m: float, bearing_rad
 
 def tof_points_map(depth_m: np.ndarray, info: m.CameraInfo, T_map_base: np.ndarray, *, stride: int = 2) -> np.ndarray:
     """(N, 3) float32 points in ``map`` from a ToF depth image (depth = optical z, NaN invalid)."""
-    from onboard.geometry import transform_points
+    from sewerdrone.geometry import transform_points
 
     K = info.K_matrix()
     d = depth_m[::stride, ::stride]
@@ -194,7 +194,7 @@ class Scene3D:
             self.updates += 1
 
     def _update_pose(self, drone_id: str, msg: m.VehicleState, state: Any) -> None:
-        from onboard.geometry import T_map_base, matrix_to_quat_wxyz
+        from sewerdrone.geometry import T_map_base, matrix_to_quat_wxyz
 
         p = self.params
         root = f"/drones/{drone_id}"
@@ -332,7 +332,7 @@ class Scene3D:
                                                     verticals=6), (60, 220, 90), thickness=0.004)
 
     def _update_tof(self, drone_id: str, msg: tuple[m.Image, np.ndarray], state: Any) -> None:
-        from onboard.geometry import T_map_base
+        from sewerdrone.geometry import T_map_base
 
         if not self._due(drone_id, "cloud", self.params.cloud_period_s):
             return

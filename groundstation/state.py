@@ -590,7 +590,7 @@ class GroundStationState:
         self._processor.submit((drone_id, "scene", kind), lambda: self.scene.update(drone_id, kind, msg, self))
 
     def _rectify_maps(self, info: m.CameraInfo, K_new: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        from onboard.geometry import fisheye_rectify_maps
+        from sewerdrone.geometry import fisheye_rectify_maps
 
         k = (info.K, info.D, info.width, info.height, tuple(np.round(K_new.ravel(), 6)))
         maps = self._maps.get(k)

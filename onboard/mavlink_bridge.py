@@ -46,7 +46,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from onboard.geometry import matrix_to_quat_wxyz, quat_wxyz_to_matrix
+from sewerdrone.geometry import matrix_to_quat_wxyz, quat_wxyz_to_matrix
 from sewerdrone import messages
 from sewerdrone.errors import CommandDenied, SettingsError, VehicleError, VehicleTimeout
 from sewerdrone.settings import check_range
@@ -382,7 +382,7 @@ class MavlinkBridge:
             raise ValueError(f"settings must be a BridgeSettings, got {type(settings).__name__}")
         self.url = url
         self.settings = settings
-        # lockstep runs (sim/evaluate.py): ``clock`` (seconds, monotonic) for every timeout, telemetry
+        # lockstep runs (evaluation/evaluate.py): ``clock`` (seconds, monotonic) for every timeout, telemetry
         # age and the setpoint stream's cadence; ``stamp_clock_ns`` for VehicleState stamps; with
         # ``threaded=False`` no receive/transmit threads: the caller drives :meth:`pump`
         self._clock = clock if clock is not None else time.monotonic

@@ -46,7 +46,7 @@ from typing import Any, Callable, Protocol, Sequence
 
 import numpy as np
 
-from onboard.geometry import yaw_from_quat_wxyz
+from sewerdrone.geometry import yaw_from_quat_wxyz
 from onboard.ladder import LadderTrack
 from sewerdrone import messages
 from sewerdrone.errors import CommandDenied, SettingsError, VehicleError

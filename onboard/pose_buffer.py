@@ -8,7 +8,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from onboard.geometry import T_map_base, matrix_to_quat_wxyz, quat_wxyz_to_matrix
+from sewerdrone.geometry import T_map_base, matrix_to_quat_wxyz, quat_wxyz_to_matrix
 
 
 @dataclass(frozen=True)

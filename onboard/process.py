@@ -64,7 +64,7 @@ class OnboardProcess:
         An already open link (tests); by default a :class:`~sewerdrone.link.ZenohLink` is opened and
         closed by this process.
     clock, stamp_clock_ns : callable, optional
-        Lockstep runs (``sim/evaluate.py``): seconds of a monotonic clock and epoch nanoseconds for
+        Lockstep runs (``evaluation/evaluate.py``): seconds of a monotonic clock and epoch nanoseconds for
         stamps, given to the bridge and the nodes instead of the wall clock.
     lockstep : bool
         No bridge or node threads: the caller drives :meth:`pump` (MAVLink in and out, the nodes'

@@ -23,19 +23,19 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "logs": ("groundstation.logs_cli", "mission log tools (recover an unfinished log)"),
     "import-bag": ("groundstation.importbag_cli", "convert a ROS 1 bag into a mission log (MCAP)"),
     "report": ("groundstation.report_cli", "write the HTML report of a mission log"),
-    "evaluate": ("sim.evaluate", "Monte Carlo evaluation of missions in the simulator"),
+    "evaluate": ("evaluation.evaluate", "Monte Carlo evaluation of missions in the simulator"),
     "router": ("sewerdrone.router_cli", "run a Zenoh router for deployments across machines"),
 }
 
 #: benchmark → (module, one-line help)
 BENCHES: dict[str, tuple[str, str]] = {
-    "sim": ("sim.bench", "simulator real-time factor in headless mode"),
-    "detection": ("onboard.detection.bench", "detection speed, memory and accuracy (contour vs AAMED)"),
-    "detect": ("onboard.detection.bench", "alias of detection"),
-    "descent": ("onboard.descent.bench", "descent planner speed"),
-    "latency": ("groundstation.bench", "camera→browser and click→reply latency"),
-    "replay": ("groundstation.replay_bench", "log replay seek time"),
-    "soak": ("sewerdrone.soak", "full system soak: memory growth and lost commands"),
+    "sim": ("evaluation.bench_sim", "simulator real-time factor in headless mode"),
+    "detection": ("evaluation.bench_detection", "detection speed, memory and accuracy (contour vs AAMED)"),
+    "detect": ("evaluation.bench_detection", "alias of detection"),
+    "descent": ("evaluation.bench_descent", "descent planner speed"),
+    "latency": ("evaluation.bench_latency", "camera→browser and click→reply latency"),
+    "replay": ("evaluation.bench_replay", "log replay seek time"),
+    "soak": ("evaluation.soak", "full system soak: memory growth and lost commands"),
 }
 
 

@@ -44,7 +44,7 @@ from typing import Any
 
 import numpy as np
 
-from onboard.geometry import matrix_to_quat_wxyz, quat_wxyz_to_matrix
+from sewerdrone.geometry import matrix_to_quat_wxyz, quat_wxyz_to_matrix
 from sim.vehicle import Quadrotor
 
 log = logging.getLogger(__name__)

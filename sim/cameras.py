@@ -42,7 +42,7 @@ from pathlib import Path
 
 import numpy as np
 
-from onboard.geometry import camera_mount_transform, intrinsics_matrix, pixel_rays
+from sewerdrone.geometry import camera_mount_transform, intrinsics_matrix, pixel_rays
 from sewerdrone.errors import SettingsError
 from sewerdrone.messages import CameraInfo, DistortionModel, Header
 from sim.textures import HOLE_GRAY
@@ -878,7 +878,7 @@ def render_benchmark(world: World | None = None, *, frames: int = 300, seed: int
     tr_info, tof_info = tracking_camera_info(), tof_camera_info()
     tracking = TrackingRenderer(world, tr_info, seed=seed)
     tof = TofRenderer(world, tof_info, seed=seed)
-    from onboard.geometry import T_map_base
+    from sewerdrone.geometry import T_map_base
 
     cx, cy = s.center_xy_m
     third = max(1, frames // 3)

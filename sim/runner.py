@@ -42,7 +42,7 @@ from typing import Any, Callable, Protocol
 
 import numpy as np
 
-from onboard.geometry import T_map_base
+from sewerdrone.geometry import T_map_base
 from sewerdrone.errors import SettingsError
 from sewerdrone.messages import CameraInfo, Header, Keys, SimTruth, image_from_array, key
 from sewerdrone.settings import check_name, check_range

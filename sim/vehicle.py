@@ -26,7 +26,7 @@ from typing import Callable
 
 import numpy as np
 
-from onboard.geometry import rot_z
+from sewerdrone.geometry import rot_z
 
 __all__ = [
     "GRAVITY_M_S2",
@@ -82,7 +82,7 @@ class VehicleParams:
     # In the shaft: 0.1 m/s² (σ) by default, the level the descent was tuned and evaluated at. With
     # PX4's default (soft) position gains the hovering vehicle wanders ~45 mm RMS at 0.15 m/s² and
     # ~330 mm at 0.6 m/s², more than a 600 mm shaft with a ladder leaves; the Monte Carlo takes the
-    # level as a parameter (onboard/descent/montecarlo.py --wind) to show that sensitivity. The onboard
+    # level as a parameter (evaluation/descent_montecarlo.py --wind) to show that sensitivity. The onboard
     # bridge sets stiffer gains on connect (MPC_XY_P 1.8, MPC_XY_VEL_P_ACC 4, _I_ACC 2: ~20 mm at 0.15).
     wind_sigma_open_m_s2: float = 0.05
     wind_sigma_shaft_m_s2: float = 0.1

@@ -186,7 +186,7 @@ def _image_array(msg: Any) -> np.ndarray:
 
 
 def _camera_info(msg: Any, camera: str, stamp: int, rate_hz: float, warnings: list[str]) -> m.CameraInfo:
-    from onboard.geometry import camera_mount_transform
+    from sewerdrone.geometry import camera_mount_transform
 
     K = tuple(float(x) for x in _field(msg, "K"))
     D = [float(x) for x in _field(msg, "D")]
@@ -214,7 +214,7 @@ def _camera_info(msg: Any, camera: str, stamp: int, rate_hz: float, warnings: li
 
 
 def _quat_rotate(wxyz: tuple, v: np.ndarray) -> np.ndarray:
-    from onboard.geometry import quat_wxyz_to_matrix
+    from sewerdrone.geometry import quat_wxyz_to_matrix
 
     return quat_wxyz_to_matrix(np.asarray(wxyz, dtype=float)) @ v
 

@@ -28,7 +28,7 @@ import numpy as np
 
 from onboard.descent.planner import DescentResult
 from onboard.descent.shaft import ShaftFit, ShaftFusion
-from onboard.geometry import yaw_from_quat_wxyz
+from sewerdrone.geometry import yaw_from_quat_wxyz
 from onboard.ladder import LadderTrack
 from sewerdrone import messages
 

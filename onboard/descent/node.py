@@ -54,7 +54,7 @@ class DescentNode:
 
     def __init__(self, link, drone_id: str, *, params: DescentNodeParams | None = None, clock=None, clock_ns=None,
                  threaded: bool = True) -> None:
-        # lockstep runs (sim/evaluate.py): ``clock`` (s) / ``clock_ns`` (epoch ns) replace the wall
+        # lockstep runs (evaluation/evaluate.py): ``clock`` (s) / ``clock_ns`` (epoch ns) replace the wall
         # clock; with ``threaded=False`` no worker or health thread: call :meth:`process_pending`
         self._clock = clock if clock is not None else time.monotonic
         self._clock_ns = clock_ns if clock_ns is not None else messages.now_ns

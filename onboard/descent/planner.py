@@ -40,7 +40,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from onboard.geometry import invert_transform
+from sewerdrone.geometry import invert_transform
 from sewerdrone import messages
 
 __all__ = ["DescentParams", "DescentResult", "IntervalResult", "plan_descent"]
@@ -710,7 +710,7 @@ def plan_descent(
 
 def _back_project_plane(uv, K: np.ndarray, T: np.ndarray, plane_z_m: float):
     """Thesis eqs. 4.1–4.6 for one pinhole pixel onto ``z = plane_z_m`` (as
-    :func:`onboard.geometry.back_project`, without its per-call checks: this runs per interval)."""
+    :func:`sewerdrone.geometry.back_project`, without its per-call checks: this runs per interval)."""
     ray = np.array([(uv[0] - K[0, 2]) / K[0, 0], (uv[1] - K[1, 2]) / K[1, 1], 1.0])  # eqs. 4.1–4.2
     dir_map = T[:3, :3] @ ray
     if abs(dir_map[2]) < 1e-12:

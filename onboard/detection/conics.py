@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from onboard.geometry import invert_transform
+from sewerdrone.geometry import invert_transform
 from sewerdrone.messages import Ellipse
 
 

@@ -78,7 +78,7 @@ class DetectionNode:
         if algorithm not in ("aamed", "contour"):
             raise ValueError(f"algorithm must be 'aamed' or 'contour', got {algorithm!r}")
         key(drone_id, "")  # validates drone_id
-        # lockstep runs (sim/evaluate.py): ``clock`` (s) / ``clock_ns`` (epoch ns) replace the wall
+        # lockstep runs (evaluation/evaluate.py): ``clock`` (s) / ``clock_ns`` (epoch ns) replace the wall
         # clock; with ``threaded=False`` no worker or health thread: call :meth:`process_pending`
         self._clock = clock if clock is not None else time.monotonic
         self._clock_ns = clock_ns if clock_ns is not None else messages.now_ns

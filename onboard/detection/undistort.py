@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 
-from onboard.geometry import fisheye_rectify_maps, intrinsics_matrix
+from sewerdrone.geometry import fisheye_rectify_maps, intrinsics_matrix
 from sewerdrone.messages import CameraInfo
 
 

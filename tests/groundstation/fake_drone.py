@@ -70,7 +70,7 @@ class FakeDrone:
     # -- camera and detections --------------------------------------------------------------
 
     def _setup_camera(self, use_sim: bool) -> None:
-        from onboard.geometry import T_map_base, project_points, invert_transform, transform_points
+        from sewerdrone.geometry import T_map_base, project_points, invert_transform, transform_points
 
         self.sim = False
         if use_sim:
@@ -98,7 +98,7 @@ class FakeDrone:
             except ImportError:
                 pass
         if not self.sim:
-            from onboard.geometry import camera_mount_transform, intrinsics_matrix
+            from sewerdrone.geometry import camera_mount_transform, intrinsics_matrix
 
             K = intrinsics_matrix(300.0, 300.0, 319.5, 239.5)
             T_bo = camera_mount_transform((0.1, 0.0, 0.0), math.pi / 4)

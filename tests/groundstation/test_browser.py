@@ -192,7 +192,7 @@ def test_page_serves_before_any_drone_and_login_is_required(browser):
 
 
 def test_latency_bench_reports_its_figures(browser):
-    from groundstation.bench import measure
+    from evaluation.bench_latency import measure
 
     res = measure(seconds=1.5, rate_hz=30.0, clicks=3, browser=browser)
     for k in ("frame_p50_ms", "frame_p95_ms", "click_rtt_p50_ms", "click_rtt_p95_ms"):
@@ -316,7 +316,7 @@ def test_a_recorded_mission_replays_in_the_page(browser, tmp_path):
     """The log helper's replay drives the page: frames play, the timeline moves, a seek back shows
     the earlier frames again."""
     logs = pytest.importorskip("groundstation.logs.replay")
-    synth = pytest.importorskip("groundstation.logs.synth")
+    synth = pytest.importorskip("evaluation.synth_logs")
     writer = pytest.importorskip("groundstation.logs.writer")
     from groundstation.server import GroundStationServer
     from groundstation.settings import GroundStationSettings

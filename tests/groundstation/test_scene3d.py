@@ -33,7 +33,7 @@ def test_ladder_sits_inside_the_wall_at_its_bearing():
 
 
 def test_tof_points_land_on_the_floor_below_the_drone():
-    from onboard.geometry import T_map_base, camera_mount_transform, intrinsics_matrix
+    from sewerdrone.geometry import T_map_base, camera_mount_transform, intrinsics_matrix
 
     K = intrinsics_matrix(110.0, 110.0, 111.5, 85.5)
     info = m.CameraInfo(m.Header(0), "tof", 224, 172, tuple(K.ravel()), (), m.DistortionModel.NONE,

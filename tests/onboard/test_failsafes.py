@@ -384,12 +384,12 @@ def test_every_failsafe_reaction_is_logged_with_its_reason():
 
 
 # ---------------------------------------------------------------------------------------------
-# sim.faults: the contract, and each injection on stand-ins
+# evaluation.faults: the contract, and each injection on stand-ins
 # ---------------------------------------------------------------------------------------------
 
 
 def test_every_fault_has_the_contract():
-    from sim.faults import FAULTS
+    from evaluation.faults import FAULTS
 
     assert {"gs_lost_descend", "heartbeat_lost", "tof_stop", "tof_invalid", "tracking_blackout_search",
             "descent_node_restart", "battery_low", "geofence_distance", "geofence_depth", "drift_ramp",
@@ -424,7 +424,7 @@ def _stub_harness():
 
 
 def test_camera_faults_wrap_and_restore_the_renderers():
-    from sim.faults import FAULTS
+    from evaluation.faults import FAULTS
 
     h = _stub_harness()
     orig = h.runner.cameras.tof
@@ -440,7 +440,7 @@ def test_camera_faults_wrap_and_restore_the_renderers():
 
 def test_heartbeat_fault_silences_the_autopilot_and_restores_it():
     from sim.autopilot import SimAutopilot
-    from sim.faults import FAULTS
+    from evaluation.faults import FAULTS
 
     calls = []
 
@@ -463,7 +463,7 @@ def test_heartbeat_fault_silences_the_autopilot_and_restores_it():
 
 
 def test_gs_fault_closes_and_redeclares_the_token():
-    from sim.faults import FAULTS
+    from evaluation.faults import FAULTS
 
     h = make()
     h.gs_token = h.op.declare_token(key(DRONE, Keys.ALIVE + "/groundstation"))
@@ -480,7 +480,7 @@ def test_gs_fault_closes_and_redeclares_the_token():
 
 
 def test_battery_and_geofence_faults_trip_the_mission():
-    from sim.faults import FAULTS
+    from evaluation.faults import FAULTS
 
     h = make(MissionSettings(align_dwell_s=5.0), detection=FakeDetection(goal=(3.0, 0.0, 0.0)))
     h.onboard = _Stub()
@@ -496,12 +496,12 @@ def test_battery_and_geofence_faults_trip_the_mission():
 
 # ---------------------------------------------------------------------------------------------
 # In the real simulator (wall clock): world, vehicle, PX4-like autopilot over UDP MAVLink, ToF camera,
-# the real descent node and controller, the mission; faults from sim.faults
+# the real descent node and controller, the mission; faults from evaluation.faults
 # ---------------------------------------------------------------------------------------------
 
 
 class SimHarness:
-    """What sim.faults expects of a harness (``runner``, ``onboard``, ``gs_token``, ``declare_gs_token``,
+    """What evaluation.faults expects of a harness (``runner``, ``onboard``, ``gs_token``, ``declare_gs_token``,
     ``link``, ``now_s``), running in real time on one in-memory bus."""
 
     def __init__(self, *, diameter_m: float = 0.7, depth_m: float = 3.0, seed: int = 2, **mission) -> None:
@@ -603,7 +603,7 @@ def sim_runs():
     pytest.importorskip("onboard.descent.node")
     import threading
 
-    from sim.faults import FAULTS
+    from evaluation.faults import FAULTS
 
     runs, errors = {}, {}
 

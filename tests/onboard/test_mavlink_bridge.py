@@ -15,7 +15,7 @@ import pytest
 from hypothesis import given, settings as hsettings, strategies as st
 
 from onboard import mavlink_bridge as mb
-from onboard.geometry import matrix_to_quat_wxyz, quat_wxyz_to_matrix, rot_z, yaw_from_quat_wxyz
+from sewerdrone.geometry import matrix_to_quat_wxyz, quat_wxyz_to_matrix, rot_z, yaw_from_quat_wxyz
 from sewerdrone.errors import CommandDenied, VehicleTimeout
 from sewerdrone.link import wait_for
 

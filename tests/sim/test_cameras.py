@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from onboard.geometry import T_map_base, back_project_many, invert_transform, matrix_to_quat_wxyz, project_points, rot_x, rot_z, transform_points
+from sewerdrone.geometry import T_map_base, back_project_many, invert_transform, matrix_to_quat_wxyz, project_points, rot_x, rot_z, transform_points
 from sewerdrone.messages import DistortionModel
 from sewerdrone.errors import SettingsError
 from sim.cameras import SKY_GRAY, TRACKING_CALIBRATION, TofRenderer, TrackingRenderer, load_fisheye_calibration, tof_camera_info, tracking_camera_info
@@ -321,7 +321,7 @@ def test_sky_exactly_where_rays_point_above_the_horizon(tracking, pitch_up_rad, 
     T = T_map_base((0.0, 0.0, 2.0), q) @ info.T_base_optical_matrix()
     img = renderer.render(T)
     u, v = np.meshgrid(np.arange(640.0), np.arange(480.0))
-    from onboard.geometry import pixel_rays
+    from sewerdrone.geometry import pixel_rays
 
     rays = pixel_rays(np.column_stack((u.ravel(), v.ravel())), info.K_matrix(), info.D_array())
     z_map = (rays @ T[:3, :3].T)[:, 2].reshape(480, 640)

@@ -17,7 +17,7 @@ import pytest
 
 pytest.importorskip("cv2")
 
-from onboard.geometry import T_map_base, matrix_to_quat_wxyz, rot_x  # noqa: E402
+from sewerdrone.geometry import T_map_base, matrix_to_quat_wxyz, rot_x  # noqa: E402
 from sim import cameras  # noqa: E402
 from sim.cameras import TofRenderer, TrackingRenderer, tof_camera_info, tracking_camera_info  # noqa: E402
 from sim.scenario import default_scenario, random_scenario  # noqa: E402

@@ -8,7 +8,7 @@ import socket
 import numpy as np
 import pytest
 
-from onboard.geometry import T_map_base, camera_mount_transform, intrinsics_matrix
+from sewerdrone.geometry import T_map_base, camera_mount_transform, intrinsics_matrix
 from sewerdrone.errors import SettingsError
 from sewerdrone.link import InMemoryLink
 from sewerdrone.messages import CameraInfo, DistortionModel, Header, Image, ImageEncoding, Keys, SimTruth, image_to_array, key
@@ -324,7 +324,7 @@ def test_bench_prints_one_json_object_with_the_real_time_factor(capsys):
     import json
 
     pytest.importorskip("sim.cameras")
-    from sim import bench
+    from evaluation import bench_sim as bench
 
     parser = argparse.ArgumentParser()
     parser.add_argument("--json", action="store_true")

@@ -9,7 +9,7 @@ import math
 import numpy as np
 import pytest
 
-from onboard.geometry import quat_wxyz_to_matrix
+from sewerdrone.geometry import quat_wxyz_to_matrix
 from sim.vehicle import Quadrotor, VehicleParams
 
 DT = 0.01

@@ -9,7 +9,7 @@ import pytest
 
 from sewerdrone import messages as m
 
-from groundstation.logs.synth import SynthParams, synthetic_mission
+from evaluation.synth_logs import SynthParams, synthetic_mission
 from groundstation.logs.writer import LogWriter
 
 

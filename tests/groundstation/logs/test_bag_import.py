@@ -23,7 +23,7 @@ MANHOLE_XY = (2.5, 0.0)
 @functools.lru_cache(maxsize=None)
 def _rendered(n_frames: int):
     """The tracking camera and ``n_frames`` rendered frames of a 0.7 m manhole ahead (rendered once)."""
-    from onboard.detection.synth import FisheyeRenderer, GroundDisc, GroundScene, pose_T_map_optical, tracking_camera_info
+    from evaluation.synth_images import FisheyeRenderer, GroundDisc, GroundScene, pose_T_map_optical, tracking_camera_info
 
     info = tracking_camera_info()
     renderer = FisheyeRenderer(info)

@@ -19,7 +19,7 @@ from sewerdrone.link import InMemoryLink, wait_for
 from groundstation.logs.index import LogIndex
 from groundstation.logs.recorder import MissionRecorder
 from groundstation.logs.recover import recover
-from groundstation.logs.synth import SynthParams, synthetic_mission
+from evaluation.synth_logs import SynthParams, synthetic_mission
 
 
 def _read_all(path: Path, *, replayable: bool = True) -> list[tuple[str, bytes, int]]:

@@ -9,7 +9,7 @@ from sewerdrone import messages as m
 from sewerdrone.errors import LinkError
 
 from groundstation.logs.replay import ReplayLink, Replayer
-from groundstation.logs.synth import SynthParams
+from evaluation.synth_logs import SynthParams
 from groundstation.replay_api import ReplayControl
 
 
@@ -167,7 +167,7 @@ def test_replay_link_is_read_only_and_reports_the_drone_alive(replayer):
 
 def test_replay_follows_a_log_still_being_written(tmp_path, make_log):
     from groundstation.logs.writer import LogWriter
-    from groundstation.logs.synth import synthetic_mission
+    from evaluation.synth_logs import synthetic_mission
 
     path = tmp_path / "growing.mcap"
     items = list(synthetic_mission(SynthParams(duration_s=6.0, seed=5)))

@@ -97,7 +97,7 @@ def test_browser_receives_the_recorded_frames_detections_and_state(replay_app):
         def as_shown(img):  # the page shows the undistorted frame
             a = m.image_to_array(img)
             if hdr.get("undistorted") and info.D_array() is not None:
-                from onboard.geometry import fisheye_rectify_maps
+                from sewerdrone.geometry import fisheye_rectify_maps
 
                 K_new = np.asarray(dets[stamp].K_undistorted or info.K, dtype=float).reshape(3, 3)
                 m1, m2 = fisheye_rectify_maps(info.K_matrix(), info.D_array(), (info.width, info.height), K_new)

@@ -10,7 +10,7 @@ import pytest
 
 from groundstation.logs.catalog import list_missions, summarize
 from groundstation.logs.report import build_report
-from groundstation.logs.synth import SynthParams
+from evaluation.synth_logs import SynthParams
 
 
 def test_report_has_every_plot_and_the_missions_numbers(mission_log, tmp_path):

@@ -14,7 +14,7 @@ from sewerdrone import messages as m
 
 from groundstation.logs import schemas as S
 from groundstation.logs.index import LogIndex
-from groundstation.logs.synth import SynthParams, synthetic_mission
+from evaluation.synth_logs import SynthParams, synthetic_mission
 
 
 def _body(payload: bytes) -> dict:
@@ -129,7 +129,7 @@ def test_depth_png_keeps_millimetres():
 
 
 def test_point_cloud_validates():
-    from groundstation.logs.synth import _tof_info
+    from evaluation.synth_logs import _tof_info
 
     p = SynthParams()
     info = _tof_info(p, 10)

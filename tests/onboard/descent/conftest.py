@@ -6,8 +6,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from onboard.descent.raycast import render_depth, tof_camera_info
-from onboard.geometry import T_map_base, matrix_to_quat_wxyz, rot_z
+from evaluation.raycast import render_depth, tof_camera_info
+from sewerdrone.geometry import T_map_base, matrix_to_quat_wxyz, rot_z
 
 
 @pytest.fixture(scope="session")

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from onboard.descent import DescentParams, plan_descent
-from onboard.descent.raycast import ShaftScene, ladder_safe_zone_center
+from evaluation.raycast import ShaftScene, ladder_safe_zone_center
 from sewerdrone import messages
 
 

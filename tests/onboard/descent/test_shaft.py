@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from onboard.descent import ShaftFusion, ShaftParams, estimate_shaft
-from onboard.descent.raycast import ShaftScene
+from evaluation.raycast import ShaftScene
 from sewerdrone import messages
 
 VARYING = ((0.0, 0.3), (-1.0, 0.3), (-1.6, 0.5), (-6.0, 0.5))

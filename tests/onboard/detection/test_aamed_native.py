@@ -35,7 +35,7 @@ def _scene(seed: int) -> np.ndarray:
 
 def _sim_frame():
     pytest.importorskip("sim.cameras")
-    from onboard.detection.synth import pose_T_map_optical
+    from evaluation.synth_images import pose_T_map_optical
     from onboard.detection.undistort import Undistorter
     from sim.cameras import TrackingRenderer, tracking_camera_info
     from sim.scenario import default_scenario

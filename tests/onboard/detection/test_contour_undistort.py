@@ -4,9 +4,9 @@ import numpy as np
 import pytest
 
 from onboard.detection.contour import ContourParams, detect_ellipses_contour
-from onboard.detection.synth import tracking_camera_info
+from evaluation.synth_images import tracking_camera_info
 from onboard.detection.undistort import Undistorter
-from onboard.geometry import project_points
+from sewerdrone.geometry import project_points
 from sewerdrone.messages import Ellipse
 
 from .helpers import assert_close, best_match, draw_ellipse, noisy

@@ -11,7 +11,7 @@ from onboard.detection.manhole import (
     filter_manholes,
     true_center_px,
 )
-from onboard.detection.synth import (
+from evaluation.synth_images import (
     FisheyeRenderer,
     GroundDisc,
     GroundRect,
@@ -21,7 +21,7 @@ from onboard.detection.synth import (
     tracking_camera_info,
 )
 from onboard.detection.undistort import Undistorter
-from onboard.geometry import project_points, transform_points, invert_transform
+from sewerdrone.geometry import project_points, transform_points, invert_transform
 from sewerdrone.messages import Ellipse
 
 

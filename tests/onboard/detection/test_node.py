@@ -3,7 +3,7 @@ import math
 import numpy as np
 
 from onboard.detection.node import DetectionNode
-from onboard.detection.synth import FisheyeRenderer, GroundDisc, GroundScene, pose_T_map_optical, tracking_camera_info
+from evaluation.synth_images import FisheyeRenderer, GroundDisc, GroundScene, pose_T_map_optical, tracking_camera_info
 from sewerdrone.link import InMemoryLink, wait_for
 from sewerdrone.messages import (
     Detections,

@@ -8,7 +8,7 @@ import pytest
 pytest.importorskip("sim.cameras")
 
 from onboard.detection.manhole import detect_manholes  # noqa: E402
-from onboard.detection.synth import pose_T_map_optical  # noqa: E402
+from evaluation.synth_images import pose_T_map_optical  # noqa: E402
 from onboard.detection.target import resolve_target  # noqa: E402
 from onboard.detection.tracking import ManholeTracker  # noqa: E402
 from onboard.detection.undistort import Undistorter  # noqa: E402

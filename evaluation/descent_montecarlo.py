@@ -4,7 +4,7 @@ kinematic drone through randomized ray-cast shafts (thesis §5.1.2, figures 5.6 
 Each run: a shaft (600–800 mm, constant or varying diameter, ladder or not, 4.5–8 m deep), a start
 2 m above the street over the manhole with a phase-1 goal error, ToF frames at 15 Hz rendered at the
 *true* pose (by the simulator's :class:`sim.cameras.TofRenderer` when ``sim`` is importable, else by
-:mod:`onboard.descent.raycast`) with noise and frame dropouts, placed in ``map`` with the
+:mod:`evaluation.raycast`) with noise and frame dropouts, placed in ``map`` with the
 *autopilot's* pose (which drifts when ``drift`` is on). The controller's setpoints drive the
 simulator's quadrotor (:class:`sim.vehicle.Quadrotor`: PX4-like cascade, tilt, gusts of σ 0.6 m/s²
 in the shaft, visual-odometry drift) when installed, else a kinematic stand-in. Down to AT_BOTTOM,
@@ -12,7 +12,7 @@ then back out along the flown path.
 
 Per run: success (reached the bottom, climbed out, no contact), contacts, max and RMS lateral
 deviation from the safe zone's axis inside the shaft, minimum side clearance to wall and ladder,
-time. This is the descent part of the lead's ``sewerdrone evaluate`` (``sim/evaluate.py``), which
+time. This is the descent part of the lead's ``sewerdrone evaluate`` (``evaluation/evaluate.py``), which
 also flies phase 1.
 """
 
@@ -29,9 +29,9 @@ import numpy as np
 
 from onboard.descent.controller import ControllerParams, DescentController
 from onboard.descent.planner import DRONE_WIDTH_M, DescentParams, plan_descent
-from onboard.descent.raycast import ShaftScene, ladder_safe_zone_center, render_depth, tof_camera_info, wall_clearance
+from evaluation.raycast import ShaftScene, ladder_safe_zone_center, render_depth, tof_camera_info, wall_clearance
 from onboard.descent.shaft import estimate_shaft
-from onboard.geometry import T_map_base
+from sewerdrone.geometry import T_map_base
 from sewerdrone import messages
 
 log = logging.getLogger(__name__)
@@ -435,7 +435,7 @@ def run_monte_carlo(
             progress(i + 1, n, r)
     figures: tuple[str, ...] = ()
     if out_dir is not None:
-        from onboard.descent import plots
+        from evaluation import plots
 
         figures = tuple(plots.write_figures(runs, Path(out_dir), plot_runs=plot_runs))
     return MonteCarloReport(tuple(runs), figures)
@@ -449,7 +449,7 @@ def run_result_dict(r: RunResult) -> dict:
 
 
 # ---------------------------------------------------------------------------------------------
-# Command line (for ``sim/evaluate.py`` to delegate to, or to run as a module)
+# Command line (for ``evaluation/evaluate.py`` to delegate to, or to run as a module)
 # ---------------------------------------------------------------------------------------------
 
 

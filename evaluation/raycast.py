@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from onboard.geometry import camera_mount_transform, intrinsics_matrix
+from sewerdrone.geometry import camera_mount_transform, intrinsics_matrix
 from sewerdrone import messages
 
 __all__ = ["ShaftScene", "ladder_safe_zone_center", "render_depth", "safe_zone_radius", "wall_clearance", "tof_camera_info"]

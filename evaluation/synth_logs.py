@@ -99,7 +99,7 @@ def position_at(p: SynthParams, frac: float, rng_phase: float = 0.0) -> np.ndarr
 def _tracking_info(p: SynthParams, stamp: int) -> m.CameraInfo:
     h, w = p.image_hw
     f = 0.45 * w
-    from onboard.geometry import camera_mount_transform
+    from sewerdrone.geometry import camera_mount_transform
 
     T = camera_mount_transform((0.1, 0.0, 0.0), math.radians(45.0))
     return m.CameraInfo(

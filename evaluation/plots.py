@@ -39,8 +39,8 @@ def write_figures(runs, out_dir: Path, *, plot_runs: int = 3) -> list[str]:
 
 
 def path_figure(run, path: Path) -> Path:
-    from onboard.descent.montecarlo import HALF_WIDTH_M
-    from onboard.descent.raycast import ladder_safe_zone_center, safe_zone_radius
+    from evaluation.descent_montecarlo import HALF_WIDTH_M
+    from evaluation.raycast import ladder_safe_zone_center, safe_zone_radius
 
     plt = _plt()
     scene, tr = run.scene, run.trajectory
@@ -91,8 +91,8 @@ def path_figure(run, path: Path) -> Path:
 
 def intervals_figure(scene, path: Path, *, z_m: float | None = None) -> Path:
     from onboard.descent.planner import plan_descent
-    from onboard.descent.raycast import ladder_safe_zone_center, render_depth, tof_camera_info
-    from onboard.geometry import T_map_base
+    from evaluation.raycast import ladder_safe_zone_center, render_depth, tof_camera_info
+    from sewerdrone.geometry import T_map_base
 
     plt = _plt()
     info = tof_camera_info()

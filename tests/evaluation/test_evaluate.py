@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from sewerdrone.messages import MissionStateName as S
-from sim import evaluate
+from evaluation import evaluate
 
 
 def free_udp_port() -> int:
@@ -65,7 +65,7 @@ def test_bridge_pump_runs_on_the_injected_clock_without_threads():
 
 
 def test_scene_world_has_the_scene_shaft_and_no_distractor_on_it():
-    from onboard.descent.montecarlo import random_scene
+    from evaluation.descent_montecarlo import random_scene
 
     for seed in range(5):
         scene = random_scene(np.random.default_rng(seed))

@@ -9,8 +9,8 @@ import math
 import numpy as np
 import pytest
 
-from onboard.descent import bench
-from onboard.descent.raycast import ShaftScene, ladder_safe_zone_center, render_depth, safe_zone_radius, wall_clearance
+from evaluation import bench_descent as bench
+from evaluation.raycast import ShaftScene, ladder_safe_zone_center, render_depth, safe_zone_radius, wall_clearance
 
 
 def test_depths_match_closed_form(info, pose):

@@ -1,6 +1,6 @@
 """``sewerdrone bench descent``: planner and shaft-fit time per 224×172 frame, and their accuracy.
 
-Frames are ray-cast (``onboard.descent.raycast``) from randomized shafts (radius 0.3–0.4 m, constant
+Frames are ray-cast (``evaluation.raycast``) from randomized shafts (radius 0.3–0.4 m, constant
 or varying, ladder or not, 4.5–8 m deep) at randomized positions along a descent (lateral offset up
 to 8 cm), with depth noise and dropouts. Timing is per call on one thread (OpenCV limited to one).
 
@@ -34,8 +34,8 @@ def random_frame(rng, info):
     """One randomized (scene, T_map_optical, depth) for benchmarks and Monte Carlo checks."""
     import numpy as np
 
-    from onboard.descent.raycast import ShaftScene, render_depth
-    from onboard.geometry import T_map_base, matrix_to_quat_wxyz, rot_z
+    from evaluation.raycast import ShaftScene, render_depth
+    from sewerdrone.geometry import T_map_base, matrix_to_quat_wxyz, rot_z
 
     r = float(rng.uniform(0.3, 0.4))
     depth_m = float(rng.uniform(4.5, 8.0))
@@ -67,7 +67,7 @@ def run(args: argparse.Namespace) -> int:
     import numpy as np
 
     from onboard.descent.planner import DescentParams, plan_descent
-    from onboard.descent.raycast import ladder_safe_zone_center, tof_camera_info, wall_clearance
+    from evaluation.raycast import ladder_safe_zone_center, tof_camera_info, wall_clearance
     from onboard.descent.shaft import estimate_shaft
 
     if args.frames < 1:

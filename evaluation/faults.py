@@ -10,7 +10,7 @@
   never; 0: a one-shot event such as an operator's ABORT);
 * ``start(h)`` / ``stop(h)``: inject and remove it.
 
-``h`` is the harness (``sim/evaluate.py`` or the tests): ``h.runner`` (:class:`sim.runner.SimRunner`),
+``h`` is the harness (``evaluation/evaluate.py`` or the tests): ``h.runner`` (:class:`sim.runner.SimRunner`),
 ``h.onboard`` (``.bridge``, ``.mission``, ``.detection``, ``.descent``, ``.link``, ``.drone_id`` as
 :class:`onboard.process.OnboardProcess`), ``h.gs_token`` + ``h.declare_gs_token()`` (the ground
 station's liveliness token), ``h.link``, ``h.now_s``.

@@ -18,7 +18,7 @@ import time
 import numpy as np
 import pytest
 
-from sim import evaluate
+from evaluation import evaluate
 from tests.conftest import free_port
 
 
@@ -70,7 +70,7 @@ def test_start_and_depth_ranges_are_checked():
     scene = evaluate.mission_scene(np.random.default_rng(1), 1, s)
     assert scene.depth_m == 4.5 and scene.axis_xy_m == (1.5, 0.0)
     # the defaults keep the lockstep missions' scenes as they were
-    from onboard.descent.montecarlo import random_scene
+    from evaluation.descent_montecarlo import random_scene
 
     assert evaluate.mission_scene(np.random.default_rng(9), 9, evaluate.EvalSettings()) == random_scene(np.random.default_rng(9))
 

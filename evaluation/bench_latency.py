@@ -72,7 +72,7 @@ def _drone_main(connect: str, rate_hz: float) -> int:
 
         info = tracking_camera_info()
     except ImportError:
-        from onboard.geometry import camera_mount_transform, intrinsics_matrix
+        from sewerdrone.geometry import camera_mount_transform, intrinsics_matrix
 
         K = intrinsics_matrix(300.0, 300.0, 319.5, 239.5)
         info = m.CameraInfo(m.Header(0), "tracking", 640, 480, tuple(K.ravel()), (), m.DistortionModel.NONE,
@@ -138,7 +138,7 @@ def measure(*, seconds: float = 10.0, rate_hz: float = 30.0, clicks: int = 60, c
         raise FileNotFoundError(f"chromium not found at {chromium} (apt-get install -y chromium)")
     zport = _free_port()
     link = ZenohLink(LinkSettings(listen=(f"tcp/127.0.0.1:{zport}",), connect=()))
-    proc = subprocess.Popen([sys.executable, "-c", f"from groundstation.bench import _drone_main; "
+    proc = subprocess.Popen([sys.executable, "-c", f"from evaluation.bench_latency import _drone_main; "
                              f"raise SystemExit(_drone_main('tcp/127.0.0.1:{zport}', {float(rate_hz)!r}))"],
                             stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
     try:

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from onboard.descent.montecarlo import run_monte_carlo, run_one
-from onboard.descent.raycast import ShaftScene
+from evaluation.descent_montecarlo import run_monte_carlo, run_one
+from evaluation.raycast import ShaftScene
 
 
 def test_descends_a_6_m_shaft_with_a_ladder_in_the_simulator_without_contact():

@@ -2,7 +2,7 @@
 
 Frames come from the simulator's tracking renderer (``sim.cameras.TrackingRenderer`` over
 ``sim.scenario.random_scenario`` worlds) when it is installed, else from this package's own forward
-model (:mod:`onboard.detection.synth`). Start positions cover 1–6 m behind a shaft and ±3 m aside at
+model (:mod:`evaluation.synth_images`). Start positions cover 1–6 m behind a shaft and ±3 m aside at
 2 m altitude. Per frame: the time of each detector on the undistorted image (one thread), and the
 manholes it yields after the metric filter, matched to the true shaft openings with the ellipse
 literature's protocol (overlap ratio > 0.8; duplicates are false positives). Goal error: the map
@@ -72,7 +72,7 @@ class _Source:
 
             self.camera_info = tracking_camera_info()
         else:
-            from onboard.detection.synth import FisheyeRenderer, tracking_camera_info
+            from evaluation.synth_images import FisheyeRenderer, tracking_camera_info
 
             self.camera_info = tracking_camera_info()
             self._renderer = FisheyeRenderer(self.camera_info)
@@ -96,7 +96,7 @@ class _Source:
             self._world = random_scenario(self.seed * 1000 + index)
             self._sim_renderer = TrackingRenderer(self._world, self.camera_info, seed=index)
         else:
-            from onboard.detection.synth import GroundDisc, GroundRect, GroundScene
+            from evaluation.synth_images import GroundDisc, GroundRect, GroundScene
 
             rng = self.rng
             discs = [GroundDisc((0.0, 0.0), float(rng.uniform(0.6, 0.8)), float(rng.uniform(30, 70)), ring_m=0.08, ring_intensity=190.0)]
@@ -119,7 +119,7 @@ class _Source:
     def pose(self, shaft_xy, dx: float, dy: float, yaw: float):
         import numpy as np
 
-        from onboard.detection.synth import pose_T_map_optical
+        from evaluation.synth_images import pose_T_map_optical
 
         c, s = math.cos(yaw), math.sin(yaw)
         pos = np.array([shaft_xy[0] - (c * dx - s * dy), shaft_xy[1] - (s * dx + c * dy), 2.0])
@@ -127,7 +127,7 @@ class _Source:
 
     def truth(self, T) -> list[dict]:
         """Visible shafts: their ellipses (opening, frame) and centres, for this pose."""
-        from onboard.detection.synth import disc_truth
+        from evaluation.synth_images import disc_truth
 
         K = self.undistorter.K_undistorted
         w, h = self.undistorter.width, self.undistorter.height
@@ -281,7 +281,7 @@ def _bench_frames(src: _Source, n_frames: int) -> tuple[dict, list]:
     from onboard.detection.aamed import detect_ellipses
     from onboard.detection.contour import detect_ellipses_contour
     from onboard.detection.manhole import ManholeParams, filter_manholes
-    from onboard.geometry import back_project
+    from sewerdrone.geometry import back_project
 
     params = ManholeParams()
     K = src.undistorter.K_undistorted
@@ -437,7 +437,7 @@ def _memory(frames: list) -> dict:
     with tempfile.TemporaryDirectory() as d:
         path = str(Path(d) / "frames.npy")
         np.save(path, np.array(frames[:50]))
-        code = f"import json; from onboard.detection.bench import _memory_probe; print(json.dumps(_memory_probe({path!r})))"
+        code = f"import json; from evaluation.bench_detection import _memory_probe; print(json.dumps(_memory_probe({path!r})))"
         try:
             proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
         except subprocess.TimeoutExpired:

@@ -1,7 +1,7 @@
 """A forward model for tests and benchmarks: ground scenes with manholes and distractors, seen by the
 45°-tilted fisheye tracking camera, with their exact ground truth.
 
-This is not the simulator (``sim/``); it only needs :mod:`onboard.geometry`. Every pixel's ray is
+This is not the simulator (``sim/``); it only needs :mod:`sewerdrone.geometry`. Every pixel's ray is
 computed once per camera and intersected with the ground plane ``z = 0`` for each pose.
 """
 
@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from onboard.detection.conics import conic_to_ellipse, plane_homography
-from onboard.geometry import (
+from sewerdrone.geometry import (
     T_map_base,
     camera_mount_transform,
     matrix_to_quat_wxyz,

@@ -9,7 +9,7 @@ import pytest
 
 pytest.importorskip("cv2")
 
-from sim import bench  # noqa: E402
+from evaluation import bench_sim as bench  # noqa: E402
 
 
 def _run(capsys, *argv: str) -> dict:

@@ -2,7 +2,7 @@ import json
 
 import pytest
 
-from onboard.detection.bench import overlap_ratio
+from evaluation.bench_detection import overlap_ratio
 from sewerdrone.messages import Ellipse
 
 
@@ -35,7 +35,7 @@ def test_photos_report_wall_and_cpu_time_per_photo(tmp_path):
     import cv2
     import numpy as np
 
-    from onboard.detection.bench import _photos
+    from evaluation.bench_detection import _photos
 
     img = np.full((240, 320), 170, np.uint8)
     cv2.ellipse(img, (160, 120), (70, 40), 20, 0, 360, 60, -1, cv2.LINE_AA)

@@ -10,7 +10,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from onboard import geometry as g
+from sewerdrone import geometry as g
 
 K = g.intrinsics_matrix(285.0, 286.0, 319.5, 241.0)
 D = np.array([-0.012, 0.047, -0.043, 0.011])  # an OV7251-like equidistant calibration

@@ -35,7 +35,7 @@ def run(args: argparse.Namespace) -> int:
     from sewerdrone import messages as m
 
     from groundstation.logs.replay import Replayer
-    from groundstation.logs.synth import SynthParams, synthetic_mission
+    from evaluation.synth_logs import SynthParams, synthetic_mission
     from groundstation.logs.writer import LogWriter
 
     if not args.minutes > 0 or args.seeks < 1 or args.jpeg_bytes < 100:

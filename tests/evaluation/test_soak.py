@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from sewerdrone import soak
+from evaluation import soak
 
 ROOT = Path(__file__).resolve().parents[2]
 

@@ -1,6 +1,6 @@
 """``sewerdrone evaluate``: full missions headless in the simulator, lockstep and accelerated.
 
-Each mission (one seed): a random shaft (:func:`onboard.descent.montecarlo.random_scene`: 600–800 mm,
+Each mission (one seed): a random shaft (:func:`evaluation.descent_montecarlo.random_scene`: 600–800 mm,
 constant or varying diameter, a ladder on most, 4.5–8 m deep, its axis x 1–6 m, y ±3 m from the
 take-off spot) placed in a :class:`sim.world.World` with distractors; the simulator
 (:class:`sim.runner.SimRunner`: quadrotor, PX4-like autopilot over real UDP MAVLink, tracking and ToF
@@ -25,11 +25,11 @@ loop steps on, so runs are reproducible up to when those jobs' acks land (a few 
 Metrics per mission and in total: success (reached the floor, came back and landed, no contact),
 collisions (the runner's contact episodes, hard landings included), phase-1 goal error (the accepted
 goal vs the true shaft axis, m), lateral deviation of the true body from the safe-zone axis inside the
-shaft (RMS, max; the axis as :func:`onboard.descent.raycast.ladder_safe_zone_center`, as in the
+shaft (RMS, max; the axis as :func:`evaluation.raycast.ladder_safe_zone_center`, as in the
 descent Monte Carlo), minimum side clearance to wall and ladder, mission time (simulated s), wall time.
-Figures (PNG, Agg) of :mod:`onboard.descent.plots` into ``--out``.
+Figures (PNG, Agg) of :mod:`evaluation.plots` into ``--out``.
 
-Faults (``--faults``): each mission gets one fault drawn from ``sim.faults.FAULTS`` (name → factory
+Faults (``--faults``): each mission gets one fault drawn from ``evaluation.faults.FAULTS`` (name → factory
 ``factory() -> fault``; a factory that needs arguments gets a ``numpy.random.Generator``). The
 harness contract a fault codes against:
 
@@ -200,9 +200,9 @@ def scene_world(scene: Any, seed: int) -> Any:
 
 
 def mission_scene(rng: np.random.Generator, seed: int, settings: EvalSettings) -> Any:
-    """The mission's shaft (:func:`onboard.descent.montecarlo.random_scene`) relative to the take-off
+    """The mission's shaft (:func:`evaluation.descent_montecarlo.random_scene`) relative to the take-off
     spot; with other ``start_*_range_m`` than the defaults its axis is drawn again from those."""
-    from onboard.descent.montecarlo import random_scene
+    from evaluation.descent_montecarlo import random_scene
 
     scene = random_scene(rng, depth_range_m=tuple(settings.depth_range_m))
     defaults = EvalSettings.__dataclass_fields__
@@ -367,8 +367,8 @@ class MissionHarness:
     # -- running -----------------------------------------------------------------------------------------
 
     def run(self) -> MissionResult:
-        from onboard.descent.montecarlo import _clearance
-        from onboard.descent.raycast import ladder_safe_zone_center
+        from evaluation.descent_montecarlo import _clearance
+        from evaluation.raycast import ladder_safe_zone_center
         from sewerdrone.messages import MissionStateName as S
 
         wall0 = time.perf_counter()
@@ -536,22 +536,22 @@ class MissionHarness:
 
 
 def load_faults() -> dict | None:
-    """``sim.faults.FAULTS`` (name → factory), or None when that module is not there."""
+    """``evaluation.faults.FAULTS`` (name → factory), or None when that module is not there."""
     try:
-        from sim.faults import FAULTS
+        from evaluation.faults import FAULTS
     except ImportError as exc:
-        log.warning("sim.faults is not available (%s): no faults", exc)
+        log.warning("evaluation.faults is not available (%s): no faults", exc)
         return None
     return dict(FAULTS)
 
 
 def run_mission(seed: int, settings: EvalSettings = EvalSettings(), fault_name: str = "") -> MissionResult:
-    """One mission (with the named fault of ``sim.faults.FAULTS`` when given)."""
+    """One mission (with the named fault of ``evaluation.faults.FAULTS`` when given)."""
     fault = None
     if fault_name:
         faults = load_faults()
         if faults is None or fault_name not in faults:
-            raise ValueError(f"fault_name {fault_name!r} is not in sim.faults.FAULTS")
+            raise ValueError(f"fault_name {fault_name!r} is not in evaluation.faults.FAULTS")
         factory = faults[fault_name]
         try:
             fault = factory()
@@ -764,8 +764,8 @@ class ExternalMissionHarness(MissionHarness):
             time.sleep(0.01)
 
     def run(self) -> MissionResult:
-        from onboard.descent.montecarlo import _clearance
-        from onboard.descent.raycast import ladder_safe_zone_center
+        from evaluation.descent_montecarlo import _clearance
+        from evaluation.raycast import ladder_safe_zone_center
         from sewerdrone.messages import MissionStateName as S
 
         wall0 = time.perf_counter()
@@ -1068,8 +1068,8 @@ def _unsafe(r: MissionResult) -> bool:
 
 
 def _as_run_result(r: MissionResult) -> Any:
-    """The descent Monte Carlo's RunResult for :mod:`onboard.descent.plots`."""
-    from onboard.descent.montecarlo import RunResult
+    """The descent Monte Carlo's RunResult for :mod:`evaluation.plots`."""
+    from evaluation.descent_montecarlo import RunResult
 
     return RunResult(
         seed=r.seed, success=r.success, reason=r.reason, reached_bottom=r.reached_bottom, climbed_out=r.landed,
@@ -1081,7 +1081,7 @@ def _as_run_result(r: MissionResult) -> Any:
 
 def write_figures(results: list[MissionResult], out_dir: str | Path, *, plot_runs: int = 3) -> list[str]:
     """The thesis's figures (3D path with shaft and safe zone, x and y against depth, summary) as PNG."""
-    from onboard.descent import plots
+    from evaluation import plots
 
     runs = [_as_run_result(r) for r in results if r.trajectory is not None and len(r.trajectory)]
     if not runs:
@@ -1091,7 +1091,7 @@ def write_figures(results: list[MissionResult], out_dir: str | Path, *, plot_run
 
 def evaluate(n: int, seed: int = 0, settings: EvalSettings = EvalSettings(), *, jobs: int = 1, progress: Any = None) -> list[MissionResult]:
     """``n`` missions with seeds derived from ``seed`` (in ``jobs`` processes); with
-    ``settings.faults`` each gets one fault of ``sim.faults.FAULTS`` drawn by its seed."""
+    ``settings.faults`` each gets one fault of ``evaluation.faults.FAULTS`` drawn by its seed."""
     if isinstance(n, bool) or not isinstance(n, int) or n < 1:
         raise ValueError(f"n must be a positive integer, got {n!r}")
     seeds = [int(s) for s in np.random.SeedSequence(seed).generate_state(n, dtype=np.uint32)]
@@ -1129,7 +1129,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--missions", type=int, default=10, help="number of missions (default 10)")
     parser.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     parser.add_argument("--drift", action="store_true", help="visual-odometry drift model on")
-    parser.add_argument("--faults", action="store_true", help="inject one random fault of sim.faults.FAULTS per mission")
+    parser.add_argument("--faults", action="store_true", help="inject one random fault of evaluation.faults.FAULTS per mission")
     parser.add_argument("--jobs", type=int, default=1, help="missions in parallel processes (default 1)")
     parser.add_argument("--wind", type=float, default=0.15, help="gusts in the shaft, σ m/s² (default 0.15)")
     parser.add_argument("--dropout", type=float, default=0.05, help="ToF frame dropout probability (default 0.05)")
@@ -1198,7 +1198,7 @@ def run(args: argparse.Namespace) -> int:
               f"({settings.depth_range_m[1]:g} m + 0.3 m); raise it or lower --depth-range", file=sys.stderr)
         return 2
     if args.faults and load_faults() is None:
-        print("--faults: sim.faults is not available; running without faults", file=sys.stderr)
+        print("--faults: evaluation.faults is not available; running without faults", file=sys.stderr)
     logging.getLogger("onboard").setLevel(logging.ERROR)
     logging.getLogger("sim").setLevel(logging.ERROR)
     t0 = time.monotonic()
