@@ -1,9 +1,11 @@
 """The simulated cameras: camera infos and renderers of the world by geometry.
 
-Tracking camera (OV7251 stand-in): 640×480 mono8, equidistant fisheye from
-``sim/calibration/tracking_fisheye.yaml`` (OpenCV fisheye model, cv2.FileStorage YAML), mounted
-at the front and tilted 45° down. :class:`TrackingRenderer` samples the street's orthographic
-texture (:mod:`sim.textures`) through the ground-plane homography: every fisheye pixel has a
+Tracking camera (OV7251 stand-in): 640×480 mono8, equidistant fisheye, mounted at the front and
+tilted 45° down; ToF camera 224×172 pinhole looking down. Both descriptions (intrinsics,
+distortion, mount) are the core's (:mod:`sewerdrone.cameras`), imported here.
+
+:class:`TrackingRenderer` samples the street's orthographic texture (:mod:`sim.textures`) through
+the ground-plane homography: every fisheye pixel has a
 fixed pinhole-normalised ray ``(x, y, 1)`` (computed once from the calibration); per frame the
 3×3 homography ``H = A_texture · M_ground(t) · R`` maps it to texture coordinates (three
 ``cv2.addWeighted`` and two ``cv2.divide`` passes over planar float32 arrays, only over the rows
@@ -38,13 +40,20 @@ from __future__ import annotations
 import logging
 import math
 from functools import lru_cache
-from pathlib import Path
 
 import numpy as np
 
-from sewerdrone.geometry import camera_mount_transform, intrinsics_matrix, pixel_rays
-from sewerdrone.errors import SettingsError
-from sewerdrone.messages import CameraInfo, DistortionModel, Header
+from sewerdrone.cameras import (  # the camera descriptions live in the core; re-exported here
+    TOF_FOCAL_PX,
+    TOF_MOUNT_XYZ_M,
+    TOF_SIZE_WH,
+    TRACKING_CALIBRATION,
+    load_fisheye_calibration,
+    tof_camera_info,
+    tracking_camera_info,
+)
+from sewerdrone.geometry import pixel_rays
+from sewerdrone.messages import CameraInfo
 from sim.textures import HOLE_GRAY
 from sim.world import RayHits, Surface, World, _cast_shaft_xyz
 
@@ -60,107 +69,7 @@ __all__ = [
 
 _log = logging.getLogger(__name__)
 
-TRACKING_CALIBRATION = Path(__file__).resolve().parent / "calibration" / "tracking_fisheye.yaml"
-
-#: ToF mount in base_link (FLU): under the body's centre, pointing straight down.
-TOF_MOUNT_XYZ_M = (0.0, 0.0, -0.06)
-TOF_SIZE_WH = (224, 172)
-TOF_FOCAL_PX = 110.0  # ≈ 91° × 76° field of view
-
 SKY_GRAY = 232
-
-
-# ---------------------------------------------------------------------------------------------
-# Camera infos
-# ---------------------------------------------------------------------------------------------
-
-
-def load_fisheye_calibration(path: str | Path = TRACKING_CALIBRATION) -> dict:
-    """Read an OpenCV fisheye calibration (cv2.FileStorage YAML).
-
-    Returns a dict with ``K`` (3, 3), ``D`` (4,), ``width``, ``height``, ``mount_xyz_m`` (3,) and
-    ``mount_pitch_down_rad``; a missing file or field raises SettingsError naming it.
-    """
-    cal = _load_fisheye_calibration(str(Path(path).resolve()))
-    return {k: (v.copy() if isinstance(v, np.ndarray) else v) for k, v in cal.items()}
-
-
-@lru_cache(maxsize=4)
-def _load_fisheye_calibration(path: str) -> dict:
-    import cv2
-
-    p = Path(path)
-    if not p.is_file():
-        raise SettingsError(str(p), "calibration file not found")
-    fs = cv2.FileStorage(str(p), cv2.FILE_STORAGE_READ)
-    try:
-        if not fs.isOpened():
-            raise SettingsError(str(p), "cannot be read as an OpenCV YAML file")
-
-        def mat(name: str, shape: tuple[int, ...]) -> np.ndarray:
-            node = fs.getNode(name)
-            m = None if node.empty() else node.mat()
-            if m is None or m.size != int(np.prod(shape)):
-                raise SettingsError(f"{p}:{name}", f"missing or not a matrix of {int(np.prod(shape))} values")
-            return np.asarray(m, dtype=float).reshape(shape)
-
-        K = mat("camera_matrix", (3, 3))
-        D = mat("distortion_coefficients", (4,))
-        model = fs.getNode("distortion_model").string() or "equidistant"
-        if model not in ("equidistant", "fisheye"):
-            raise SettingsError(f"{p}:distortion_model", f"must be 'equidistant' (OpenCV fisheye), got {model!r}")
-        width, height = int(fs.getNode("image_width").real()), int(fs.getNode("image_height").real())
-        if width <= 0 or height <= 0:
-            raise SettingsError(f"{p}:image_width", "image_width and image_height must be positive")
-        node = fs.getNode("mount_xyz_m")
-        mount = np.array([node.at(i).real() for i in range(node.size())]) if not node.empty() else np.array([0.09, 0.0, 0.02])
-        if mount.shape != (3,):
-            raise SettingsError(f"{p}:mount_xyz_m", "must be 3 numbers")
-        pitch_node = fs.getNode("mount_pitch_down_deg")
-        pitch = math.radians(pitch_node.real()) if not pitch_node.empty() else math.pi / 4
-    finally:
-        fs.release()
-    intrinsics_matrix(K[0, 0], K[1, 1], K[0, 2], K[1, 2])  # validates
-    return {"K": K, "D": D, "width": width, "height": height, "mount_xyz_m": mount, "mount_pitch_down_rad": pitch}
-
-
-def tracking_camera_info(*, stamp_ns: int = 0) -> CameraInfo:
-    """The tracking camera: 640×480 equidistant fisheye, front, 45° down, 30 Hz."""
-    cal = load_fisheye_calibration(TRACKING_CALIBRATION)
-    T = camera_mount_transform(tuple(cal["mount_xyz_m"]), cal["mount_pitch_down_rad"])
-    return CameraInfo(
-        header=Header(stamp_ns=int(stamp_ns), frame_id="tracking_optical"),
-        camera="tracking",
-        width=cal["width"],
-        height=cal["height"],
-        K=tuple(float(v) for v in cal["K"].ravel()),
-        D=tuple(float(v) for v in cal["D"]),
-        distortion_model=DistortionModel.EQUIDISTANT,
-        T_base_optical=tuple(float(v) for v in T.ravel()),
-        rate_hz=30.0,
-    )
-
-
-def tof_camera_info(*, stamp_ns: int = 0, rate_hz: float = 15.0) -> CameraInfo:
-    """The ToF camera: 224×172 pinhole pointing straight down, valid 0.5–4 m, 15 Hz (≤ 45 Hz)."""
-    if not (isinstance(rate_hz, (int, float)) and 0 < rate_hz <= 45):
-        raise ValueError(f"rate_hz must be within (0, 45], got {rate_hz!r}")
-    w, h = TOF_SIZE_WH
-    K = intrinsics_matrix(TOF_FOCAL_PX, TOF_FOCAL_PX, (w - 1) / 2, (h - 1) / 2)
-    T = camera_mount_transform(TOF_MOUNT_XYZ_M, math.pi / 2)
-    return CameraInfo(
-        header=Header(stamp_ns=int(stamp_ns), frame_id="tof_optical"),
-        camera="tof",
-        width=w,
-        height=h,
-        K=tuple(float(v) for v in K.ravel()),
-        D=(),
-        distortion_model=DistortionModel.NONE,
-        T_base_optical=tuple(float(v) for v in T.ravel()),
-        rate_hz=float(rate_hz),
-        depth_min_m=0.5,
-        depth_max_m=4.0,
-    )
 
 
 def _check_pose(T: np.ndarray) -> np.ndarray:

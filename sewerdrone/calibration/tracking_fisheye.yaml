@@ -2,7 +2,8 @@
 ---
 # Tracking camera (OV7251, 640x480 mono, fisheye ~166 deg diagonal), OpenCV fisheye model
 # (cv2.fisheye: equidistant, D = k1..k4), written as cv2.FileStorage writes calibration results.
-# The simulator renders with it and publishes it in the tracking CameraInfo.
+# The camera description (sewerdrone/cameras.py) reads it: the simulator renders with it and publishes
+# it in the tracking CameraInfo; tests and benchmarks use the same.
 camera_name: "tracking"
 image_width: 640
 image_height: 480
