@@ -1,15 +1,21 @@
-"""``sewerdrone bench detect``: speed and accuracy of the contour baseline and AAMED.
+"""``sewerdrone bench detection``: speed and accuracy of AAMED (and the contour baseline), on the
+simulator's frames and on labelled photographs.
 
 Frames come from the simulator's tracking renderer (``sim.cameras.TrackingRenderer`` over
 ``sim.scenario.random_scenario`` worlds) when it is installed, else from this package's own forward
 model (:mod:`evaluation.synth_images`). Start positions cover 1–6 m behind a shaft and ±3 m aside at
-2 m altitude. Per frame: the time of each detector on the undistorted image (one thread), and the
-manholes it yields after the metric filter, matched to the true shaft openings with the ellipse
+2 m altitude. Per frame: the whole per-frame detection of the AAMED path as the detection node runs
+it (undistortion, ground mask and ellipses, manhole filter, tracker), timed in total and by stage
+(one thread), the contour baseline's time on the same undistorted image, and the
+manholes each yields after the metric filter, matched to the true shaft openings with the ellipse
 literature's protocol (overlap ratio > 0.8; duplicates are false positives). Goal error: the map
 distance of the true-centre estimate and of the thesis's ellipse-centre back-projection from the true
 centre. ``--goal-accuracy`` adds the tracked goal over a grid of start positions; ``--photos DIR`` runs
 AAMED on photographs (timed at their own size and resized to 640×480) and writes overlays (not
-scored). ``aamed_native`` says whether AAMED ran its C kernel or the slower Python/OpenCV fallback.
+scored). ``--dataset DIR`` (repeatable) scores AAMED on labelled photographs with the AAMED paper's
+rule (:mod:`evaluation.ellipse_dataset`) and times it per photo at 640×480; ``--pictures OUT`` draws
+each photo's misses and false detections. ``aamed_native`` says whether AAMED ran its C kernel or the
+slower Python/OpenCV fallback.
 """
 
 from __future__ import annotations
@@ -28,7 +34,15 @@ log = logging.getLogger(__name__)
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--frames", type=int, default=200, help="number of frames (default 200)")
+    parser.add_argument("--frames", type=int, default=None,
+                        help="number of simulator frames (default 200; with --dataset none unless given)")
+    parser.add_argument("--dataset", metavar="DIR", action="append", default=[],
+                        help="score AAMED on a labelled photo set (images/ and gt/, see evaluation/ellipse_dataset.py); repeatable")
+    parser.add_argument("--zero-based", action="store_true", help="the --dataset labels are 0-based (default: 1-based, as MATLAB)")
+    parser.add_argument("--pictures", metavar="OUT", default=None,
+                        help="with --dataset: write each photo with its misses (yellow) and false detections (red) to OUT")
+    parser.add_argument("--time-reps", type=int, default=3, metavar="N",
+                        help="with --dataset: timed runs per photo at 640×480 (the median counts; default 3)")
     parser.add_argument("--seed", type=int, default=0, help="random seed")
     parser.add_argument("--synthetic", action="store_true", help="use the package's own forward model, not the simulator")
     parser.add_argument("--goal-accuracy", action="store_true", help="also measure the tracked goal's error over a grid of start positions")
@@ -148,25 +162,12 @@ class _Source:
         return out
 
 
-def overlap_ratio(e1, e2, n: int = 160) -> float:
-    """area(E1 ∩ E2) / area(E1 ∪ E2), by sampling the union's bounding box on an n×n grid."""
-    import numpy as np
+def overlap_ratio(e1, e2) -> float:
+    """area(E1 ∩ E2) / area(E1 ∪ E2) of two filled ellipses (one definition:
+    :func:`evaluation.ellipse_dataset.overlap`)."""
+    from evaluation.ellipse_dataset import overlap
 
-    x0 = min(e1.cx_px - e1.a_px, e2.cx_px - e2.a_px)
-    x1 = max(e1.cx_px + e1.a_px, e2.cx_px + e2.a_px)
-    y0 = min(e1.cy_px - e1.a_px, e2.cy_px - e2.a_px)
-    y1 = max(e1.cy_px + e1.a_px, e2.cy_px + e2.a_px)
-    xs, ys = np.meshgrid(np.linspace(x0, x1, n), np.linspace(y0, y1, n))
-
-    def inside(e):
-        c, s = math.cos(e.angle_rad), math.sin(e.angle_rad)
-        dx, dy = xs - e.cx_px, ys - e.cy_px
-        u, v = c * dx + s * dy, -s * dx + c * dy
-        return (u / e.a_px) ** 2 + (v / e.b_px) ** 2 <= 1.0
-
-    a, b = inside(e1), inside(e2)
-    union = np.count_nonzero(a | b)
-    return float(np.count_nonzero(a & b) / union) if union else 0.0
+    return overlap(e1, e2)
 
 
 def _match(manholes, truth: list[dict]) -> tuple[int, int, list[tuple[Any, dict]]]:
@@ -276,25 +277,32 @@ def _pct(values, q: float) -> float:
 
 
 def _bench_frames(src: _Source, n_frames: int) -> tuple[dict, list]:
+    """Per frame, AAMED's path as it flies (``detect_manholes``: undistortion, ground mask and ellipses,
+    the manhole filter; then the tracker's update, as the detection node does), timed as a whole and
+    by stage; the contour baseline on the same undistorted image, with the same filter."""
     import numpy as np
 
-    from onboard.detection.aamed import detect_ellipses
     from onboard.detection.contour import detect_ellipses_contour
-    from onboard.detection.manhole import ManholeParams, filter_manholes
+    from onboard.detection.manhole import ManholeParams, detect_manholes, filter_manholes
+    from onboard.detection.tracking import ManholeTracker
     from sewerdrone.geometry import back_project
 
     params = ManholeParams()
     K = src.undistorter.K_undistorted
     times = {"aamed": [], "contour": []}
     cpu = {"aamed": [], "contour": []}
+    split: dict[str, list[float]] = {"undistort": [], "ellipses": [], "filter": [], "tracker": [], "total": []}
+    pipe_cpu: list[float] = []
     counts = {a: {"tp": 0, "fp": 0, "gt": 0} for a in times}
     err_true: list[float] = []
     err_ell: list[float] = []
-    undist_ms: list[float] = []
     kept_frames = []
     rng = src.rng
     frames_per_world = 10
+    tracker = ManholeTracker()
     for i in range(n_frames):
+        if i % frames_per_world == 0:
+            tracker = ManholeTracker()  # a new world: a new flight
         src.world(i // frames_per_world)
         shafts = src.shafts()
         if not shafts:
@@ -302,18 +310,31 @@ def _bench_frames(src: _Source, n_frames: int) -> tuple[dict, list]:
         center = shafts[int(rng.integers(len(shafts)))][0]
         T, _ = src.pose(center, float(rng.uniform(1.0, 6.0)), float(rng.uniform(-3.0, 3.0)), float(rng.uniform(-0.3, 0.3)))
         raw = src.render(T)
-        t0 = time.perf_counter()
-        img = src.undistorter.apply(raw)
-        undist_ms.append((time.perf_counter() - t0) * 1e3)
         truth = src.truth(T)
+        # AAMED: the whole per-frame detection.
+        t0, c0 = time.perf_counter(), time.thread_time()
+        res = detect_manholes(raw, src.camera_info, T, undistorter=src.undistorter, params=params)
+        t1 = time.perf_counter()
+        tracker.update(res.manholes, i * 33_000_000)
+        t2, c2 = time.perf_counter(), time.thread_time()
+        tm = res.timings_ms
+        split["undistort"].append(tm.get("undistort", 0.0))
+        split["ellipses"].append(tm.get("detect", 0.0))
+        split["filter"].append(tm.get("filter", 0.0))
+        split["tracker"].append((t2 - t1) * 1e3)
+        split["total"].append((t2 - t0) * 1e3)
+        pipe_cpu.append((c2 - c0) * 1e3)
+        times["aamed"].append(tm.get("detect", 0.0))
+        img = res.undistorted
         if len(kept_frames) < 400:
             kept_frames.append(img)
-        for algo in times:
-            t0, c0 = time.perf_counter(), time.thread_time()
-            res = detect_ellipses(img, params.aamed) if algo == "aamed" else detect_ellipses_contour(img, params=params.contour)
-            times[algo].append((time.perf_counter() - t0) * 1e3)
-            cpu[algo].append((time.thread_time() - c0) * 1e3)
-            manholes, _ = filter_manholes(res.ellipses, K, T, params=params, image=img)
+        per_algo = {"aamed": res.manholes}
+        t0, c0 = time.perf_counter(), time.thread_time()
+        found = detect_ellipses_contour(img, params=params.contour)
+        times["contour"].append((time.perf_counter() - t0) * 1e3)
+        cpu["contour"].append((time.thread_time() - c0) * 1e3)
+        per_algo["contour"], _ = filter_manholes(found.ellipses, K, T, params=params, image=img)
+        for algo, manholes in per_algo.items():
             tp, fp, pairs = _match(manholes, truth)
             counts[algo]["tp"] += tp
             counts[algo]["fp"] += fp
@@ -326,15 +347,16 @@ def _bench_frames(src: _Source, n_frames: int) -> tuple[dict, list]:
                     if hit:
                         err_ell.append(1e3 * math.hypot(hit.point_map_m[0] - cx, hit.point_map_m[1] - cy))
         if (i + 1) % 20 == 0:
-            _progress(f"  {i + 1}/{n_frames} frames: AAMED median {np.median(times['aamed']):.2f} ms, contour {np.median(times['contour']):.2f} ms")
-    out: dict[str, Any] = {"frames": len(times["aamed"]), "source": src.name, "undistort_ms_p50": _pct(undist_ms, 50)}
+            _progress(f"  {i + 1}/{n_frames} frames: per-frame detection median {np.median(split['total']):.2f} ms "
+                      f"(AAMED {np.median(times['aamed']):.2f} ms), contour {np.median(times['contour']):.2f} ms")
+    cpu["aamed"] = pipe_cpu
+    out: dict[str, Any] = {"frames": len(times["aamed"]), "source": src.name, "undistort_ms_p50": _pct(split["undistort"], 50)}
     for algo, ts in times.items():
         p50 = _pct(ts, 50)
         out[f"{algo}_ms_p50"] = p50
         out[f"{algo}_ms_median"] = p50
         out[f"{algo}_ms_p95"] = _pct(ts, 95)
         out[f"{algo}_fps"] = 1e3 / p50 if p50 > 0 else math.nan
-        out[f"{algo}_cpu_ms_p50"] = _pct(cpu[algo], 50)  # CPU time: less sensitive to a busy machine
         c = counts[algo]
         prec = c["tp"] / (c["tp"] + c["fp"]) if c["tp"] + c["fp"] else 0.0
         rec = c["tp"] / c["gt"] if c["gt"] else 0.0
@@ -346,6 +368,13 @@ def _bench_frames(src: _Source, n_frames: int) -> tuple[dict, list]:
         out[f"{algo}_true_positives"] = c["tp"]
         out[f"{algo}_false_positives"] = c["fp"]
         out[f"{algo}_ground_truth"] = c["gt"]
+    out["contour_cpu_ms_p50"] = _pct(cpu["contour"], 50)  # CPU time: less sensitive to a busy machine
+    # The whole per-frame detection of the AAMED path (what the detection node does per frame).
+    out["pipeline_ms_p50"] = _pct(split["total"], 50)
+    out["pipeline_ms_p95"] = _pct(split["total"], 95)
+    out["pipeline_cpu_ms_p50"] = _pct(pipe_cpu, 50)
+    out["pipeline_fps"] = 1e3 / out["pipeline_ms_p50"] if out["pipeline_ms_p50"] > 0 else math.nan
+    out["pipeline_split_ms_p50"] = {k: _pct(v, 50) for k, v in split.items()}
     out["center_error_mm_true"] = _pct(err_true, 50)
     out["center_error_mm_true_p95"] = _pct(err_true, 95)
     out["center_error_mm_ellipse"] = _pct(err_ell, 50)
@@ -498,51 +527,141 @@ def _photos(directory: str, out_dir: str) -> dict:
     return out_d
 
 
+def _dataset(directory: str, *, one_based: bool, pictures: str | None, reps: int) -> dict:
+    """AAMED (default parameters) on a labelled photo set: P, R and F with the AAMED paper's rule
+    (:mod:`evaluation.ellipse_dataset`), each photo detected at its own size; the time per photo
+    resized to 640×480 (the tracking camera's size; median of ``reps`` runs after a warm-up);
+    with ``pictures`` an image per photo with its misses and false detections drawn."""
+    import cv2
+    import numpy as np
+
+    from evaluation import ellipse_dataset as ds
+    from onboard.detection.aamed import detect_ellipses
+
+    items = ds.load_dataset(directory, one_based=one_based)
+    name = Path(directory).resolve().name
+    out_dir = None
+    if pictures is not None:
+        out_dir = Path(pictures) / name
+        out_dir.mkdir(parents=True, exist_ok=True)
+    scores = []
+    wall, cpu, native_ms = [], [], []
+    unreadable = []
+    t_start = time.perf_counter()
+    for k, item in enumerate(items):
+        colour = cv2.imread(str(item.image_path), cv2.IMREAD_COLOR)
+        if colour is None:
+            unreadable.append(item.name)
+            continue
+        gray = cv2.cvtColor(colour, cv2.COLOR_BGR2GRAY)
+        t0 = time.perf_counter()
+        found = detect_ellipses(gray).ellipses
+        native_ms.append((time.perf_counter() - t0) * 1e3)
+        score = ds.score_image(item.name, found, item.labels)
+        scores.append(score)
+        g640 = gray if gray.shape == (480, 640) else cv2.resize(gray, (640, 480), interpolation=cv2.INTER_LINEAR)
+        detect_ellipses(g640)  # warm-up (buffers sized for this image)
+        ts, cs = [], []
+        for _ in range(max(reps, 1)):
+            t0, c0 = time.perf_counter(), time.thread_time()
+            detect_ellipses(g640)
+            ts.append((time.perf_counter() - t0) * 1e3)
+            cs.append((time.thread_time() - c0) * 1e3)
+        wall.append(float(np.median(ts)))
+        cpu.append(float(np.median(cs)))
+        if out_dir is not None:
+            cv2.imwrite(str(out_dir / f"{Path(item.name).stem}.png"), ds.draw_score(colour, found, item.labels, score))
+        if (k + 1) % 25 == 0 or k + 1 == len(items):
+            t = ds.totals(scores)
+            _progress(f"  {name}: {k + 1}/{len(items)} photos, F {t.f_measure:.3f} (P {t.precision:.3f}, R {t.recall:.3f}), "
+                      f"{np.median(wall):.2f} ms median at 640×480, {time.perf_counter() - t_start:.0f} s")
+    t = ds.totals(scores)
+    out = {"dataset": str(directory), **t.as_dict(),
+           "ms_640_median": _pct(wall, 50), "ms_640_p95": _pct(wall, 95), "ms_640_max": float(max(wall)) if wall else math.nan,
+           "cpu_ms_640_median": _pct(cpu, 50), "ms_own_size_median": _pct(native_ms, 50)}
+    if unreadable:
+        out["unreadable"] = unreadable
+    if out_dir is not None:
+        out["pictures"] = str(out_dir)
+    return out
+
+
 def run(args: argparse.Namespace) -> int:
     import resource
 
     import cv2
 
     cv2.setNumThreads(1)  # one thread, as the target is stated
-    if args.frames < 1:
+    frames = args.frames if args.frames is not None else (0 if args.dataset else 200)
+    if frames < 0 or (args.frames is not None and args.frames < 1):
         print("--frames must be ≥ 1", file=sys.stderr)
         return 2
     if args.photos is not None and not Path(args.photos).is_dir():
         print(f"--photos: {args.photos} is not a directory", file=sys.stderr)
         return 2
+    for d in args.dataset:
+        if not (Path(d) / "images").is_dir() or not (Path(d) / "gt").is_dir():
+            print(f"--dataset: {d} needs the folders images/ and gt/ (see evaluation/ellipse_dataset.py)", file=sys.stderr)
+            return 2
+    if args.pictures is not None and not args.dataset:
+        print("--pictures needs --dataset", file=sys.stderr)
+        return 2
     from onboard.detection import aamed
 
-    _progress(f"detection benchmark: {args.frames} frames")
     native = {"aamed_native": aamed.uses_native()}  # so that no figure silently comes from the fallback
     if not native["aamed_native"]:
         native["aamed_native_reason"] = aamed.why_not_native()
         _progress(f"  AAMED runs its Python/OpenCV fallback: {native['aamed_native_reason']}")
-    src = _Source(args.synthetic, args.seed)
-    _progress(f"  frames from the {src.name} renderer")
-    out, frames = _bench_frames(src, args.frames)
+    out: dict[str, Any] = {}
+    if args.dataset:
+        sets = []
+        for d in args.dataset:
+            _progress(f"detection benchmark: labelled photos in {d}")
+            try:
+                sets.append(_dataset(d, one_based=not args.zero_based, pictures=args.pictures, reps=args.time_reps))
+            except ValueError as exc:  # a malformed label file: name it, no traceback
+                print(f"--dataset {d}: {exc}", file=sys.stderr)
+                return 2
+        out["datasets"] = sets
     out.update(native)
-    if args.synthetic_ellipses > 0:
-        import numpy as np
+    if frames > 0:
+        _progress(f"detection benchmark: {frames} frames")
+        src = _Source(args.synthetic, args.seed)
+        _progress(f"  frames from the {src.name} renderer")
+        res, kept = _bench_frames(src, frames)
+        out.update(res)
+        if args.synthetic_ellipses > 0:
+            import numpy as np
 
-        _progress(f"  {args.synthetic_ellipses} synthesized images of known ellipses")
-        out.update(_ellipse_prf(_synthetic_ellipse_images(args.synthetic_ellipses, np.random.default_rng(args.seed + 7))))
-    if not args.no_memory and frames:
-        _progress("  memory probe (child process)")
-        out.update(_memory(frames))
-    if args.goal_accuracy:
-        out.update(_goal_accuracy(src))
+            _progress(f"  {args.synthetic_ellipses} synthesized images of known ellipses")
+            out.update(_ellipse_prf(_synthetic_ellipse_images(args.synthetic_ellipses, np.random.default_rng(args.seed + 7))))
+        if not args.no_memory and kept:
+            _progress("  memory probe (child process)")
+            out.update(_memory(kept))
+        if args.goal_accuracy:
+            out.update(_goal_accuracy(src))
     if args.photos is not None:
         out.update(_photos(args.photos, args.out))
     out["peak_rss_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
     out["load_average_1min"] = os.getloadavg()[0]  # timings are wall clock: a busy machine inflates them
     if args.json:
         print(json.dumps(out, default=float))
-    else:
-        for k, v in out.items():
-            if isinstance(v, float):
-                print(f"{k:32s} {v:10.3f}")
-            elif not isinstance(v, dict):
-                print(f"{k:32s} {v}")
-            else:
-                print(f"{k:32s} {json.dumps(v)}")
+        return 0
+    for d in out.pop("datasets", []):
+        print(f"dataset {d['dataset']}: {d['images']} photos, {d['labels']} labelled ellipses, {d['detections']} detections")
+        print(f"  F {d['f_measure']:.3f}  P {d['precision']:.3f}  R {d['recall']:.3f}  (TP {d['true_positives']})")
+        print(f"  time per photo at 640×480: median {d['ms_640_median']:.2f} ms (CPU {d['cpu_ms_640_median']:.2f} ms), "
+              f"p95 {d['ms_640_p95']:.2f} ms, max {d['ms_640_max']:.2f} ms")
+        if "pictures" in d:
+            print(f"  pictures: {d['pictures']}")
+    split = out.pop("pipeline_split_ms_p50", None)
+    for k, v in out.items():
+        if isinstance(v, float):
+            print(f"{k:32s} {v:10.3f}")
+        elif not isinstance(v, dict):
+            print(f"{k:32s} {v}")
+        else:
+            print(f"{k:32s} {json.dumps(v)}")
+    if split:
+        print("per-frame detection (median ms): " + ", ".join(f"{k} {v:.2f}" for k, v in split.items()))
     return 0
