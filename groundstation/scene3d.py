@@ -8,7 +8,11 @@ authentication and lets any client ask for a public share tunnel: the share butt
 the request is disabled on the server.
 
 All updates come from the ground station's processing thread (:class:`GroundStationState`), never
-from a Zenoh callback; each kind is throttled so a fast stream cannot flood the browsers.
+from a Zenoh callback. The scene has a budget so the 3D view never costs the camera (each update is
+a message every browser must apply and redraw): the pose at 5 Hz, the flown path once a second as one
+line object of at most ``trail_max_points`` points, the ToF cloud once a second decimated to at most
+``cloud_max_points`` points, everything else only when it changed. The browser side of the budget
+(render on change) is ``groundstation/ui/budget3d.js``. Labels are placed so they do not overlap.
 """
 
 from __future__ import annotations
@@ -47,10 +51,13 @@ class SceneParams:
     ladder_depth_m: float = 0.14
     safe_zone_radius_m: float = 0.12
     reached_tolerance_m: float = 0.15
-    pose_period_s: float = 0.05
-    trail_period_s: float = 0.5
-    cloud_period_s: float = 0.3
+    pose_period_s: float = 0.2
+    trail_period_s: float = 1.0
+    trail_max_points: int = 400
+    cloud_period_s: float = 1.0
     cloud_stride_px: int = 2
+    cloud_max_points: int = 1500
+    label_gap_m: float = 0.22
 
 
 def viser_client_dir() -> Path:
@@ -119,6 +126,31 @@ def tof_points_map(depth_m: np.ndarray, info: m.CameraInfo, T_map_base: np.ndarr
     return transform_points(T_map_optical, pts_opt).astype(np.float32)
 
 
+def decimate(points: np.ndarray, max_points: int) -> np.ndarray:
+    """At most ``max_points`` rows of ``points``, evenly spread, keeping the first and the last."""
+    n = len(points)
+    if max_points < 2:
+        raise ValueError(f"max_points must be ≥ 2, got {max_points}")
+    if n <= max_points:
+        return points
+    idx = np.unique(np.linspace(0, n - 1, max_points).round().astype(int))
+    return points[idx]
+
+
+def place_label(anchor_m: np.ndarray, taken_m: list[np.ndarray], *, gap_m: float = 0.22,
+                radius_m: float = 0.6) -> np.ndarray:
+    """Where a label anchored at ``anchor_m`` goes so it does not cover the labels at ``taken_m``:
+    raised by ``gap_m`` steps until no label within ``radius_m`` horizontally is closer than ``gap_m``
+    vertically."""
+    p = np.asarray(anchor_m, float).copy()
+    for _ in range(50):
+        clash = any(np.hypot(*(p[:2] - q[:2])) < radius_m and abs(p[2] - q[2]) < gap_m for q in taken_m)
+        if not clash:
+            return p
+        p[2] += gap_m
+    return p
+
+
 def _height_colors(z_m: np.ndarray) -> np.ndarray:
     t = np.clip((z_m + 5.0) / 7.0, 0.0, 1.0)[:, None]
     low, high = np.array([40, 90, 255]), np.array([255, 200, 40])
@@ -154,6 +186,7 @@ class Scene3D:
         self._lock = threading.Lock()
         self._last: dict[tuple[str, str], float] = {}
         self._drones: dict[str, dict[str, Any]] = {}
+        self.sent: dict[str, int] = {}  # scene messages sent, per kind (the budget's own count)
         self.server.scene.set_up_direction("+z")
         self.server.scene.add_grid("/ground", width=20.0, height=20.0, cell_size=1.0, position=(0.0, 0.0, 0.0))
         self.server.scene.add_frame("/map", axes_length=0.5, axes_radius=0.01)
@@ -180,7 +213,34 @@ class Scene3D:
 
     def _d(self, drone_id: str) -> dict[str, Any]:
         return self._drones.setdefault(drone_id, {"manholes": {}, "reached": [], "target": None, "plan": None,
-                                                  "shaft": None, "drawn_shaft": None})
+                                                  "shaft": None, "drawn_shaft": None, "labels": {},
+                                                  "trail_n": 0})
+
+    def _count(self, kind: str) -> None:
+        self.sent[kind] = self.sent.get(kind, 0) + 1
+
+    def _label(self, drone_id: str, name: str, text: str, anchor_m: np.ndarray) -> None:
+        """A label that does not overlap the drone's other labels (placed once per name and text)."""
+        d = self._d(drone_id)
+        old = d["labels"].get(name)
+        if old is not None and old[0] == text and np.linalg.norm(old[1] - anchor_m) < 0.01:
+            return
+        taken = [pos for n, (_t, _a, pos) in d["labels"].items() if n != name]
+        pos = place_label(anchor_m, taken, gap_m=self.params.label_gap_m)
+        d["labels"][name] = (text, np.asarray(anchor_m, float), pos)
+        self.server.scene.add_label(f"/drones/{drone_id}/{name}", text, position=tuple(pos), anchor="bottom-left")
+        self._count("label")
+
+    def reset(self, drone_id: str) -> None:
+        """Forget and remove everything drawn for ``drone_id`` (a replay seek rebuilds it as of then)."""
+        with self._lock:
+            self._drones.pop(drone_id, None)
+            for k in [k for k in self._last if k[0] == drone_id]:
+                del self._last[k]
+            try:
+                self.server.scene.remove_by_name(f"/drones/{drone_id}")
+            except Exception:
+                log.exception("removing the 3D scene of %s failed", drone_id)
 
     # -- entry point (processing thread) ----------------------------------------------------
 
@@ -210,6 +270,7 @@ class Scene3D:
                                           opacity=0.8)
                 self.server.scene.add_label(f"{root}/base_link/label", drone_id, position=(0.0, 0.0, 0.25))
             body.position, body.wxyz = tuple(pos), tuple(wxyz / np.linalg.norm(wxyz))
+            self._count("pose")
             with state.locked():
                 data = state.data(drone_id)
                 info = data.tracking_info if data is not None else None
@@ -239,9 +300,23 @@ class Scene3D:
             with state.locked():
                 data = state.data(drone_id)
                 trail = np.asarray(list(data.trail_m), dtype=float) if data is not None else np.zeros((0, 3))
-            if len(trail) >= 2:
-                segs = np.stack([trail[:-1], trail[1:]], axis=1)
-                self.server.scene.add_line_segments(f"{root}/trail", segs, (250, 170, 30), thickness=0.01)
+            self._draw_trail(drone_id, trail)
+
+    def _draw_trail(self, drone_id: str, trail: np.ndarray, *, force: bool = False) -> None:
+        """The flown path: one line object, decimated, redrawn only when it grew."""
+        d = self._d(drone_id)
+        if len(trail) < 2 or (len(trail) == d["trail_n"] and not force):
+            return
+        d["trail_n"] = len(trail)
+        pts = decimate(trail, self.params.trail_max_points)
+        segs = np.stack([pts[:-1], pts[1:]], axis=1)
+        self.server.scene.add_line_segments(f"/drones/{drone_id}/trail", segs, (250, 170, 30), thickness=0.01)
+        self._count("trail")
+
+    def rebuild_trail(self, drone_id: str, trail: np.ndarray) -> None:
+        """Draw the flown path ``trail`` ((N, 3) map) now (a replay seek)."""
+        with self._lock:
+            self._draw_trail(drone_id, np.asarray(trail, float).reshape(-1, 3), force=True)
 
     def _update_manholes(self, drone_id: str, msg: m.Detections, state: Any) -> None:
         root = f"/drones/{drone_id}/manholes"
@@ -258,9 +333,9 @@ class Scene3D:
             d["manholes"][mh.track_id] = (c, mh.diameter_m)
             self.server.scene.add_line_segments(f"{root}/{mh.track_id}", circle_segments(c, mh.diameter_m / 2),
                                                 (255, 60, 200), thickness=0.015)
-            self.server.scene.add_label(f"{root}/{mh.track_id}_label",
-                                        f"#{mh.track_id} {mh.diameter_m * 1000:.0f} mm",
-                                        position=tuple(c + np.array([0.0, 0.0, 0.1])))
+            self._count("manhole")
+            self._label(drone_id, f"manholes/{mh.track_id}_label", f"#{mh.track_id} {mh.diameter_m * 1000:.0f} mm",
+                        c + np.array([0.0, 0.0, 0.1]))
 
     def _update_plan(self, drone_id: str, msg: m.DescentPlan, state: Any) -> None:
         root = f"/drones/{drone_id}"
@@ -269,6 +344,11 @@ class Scene3D:
         wps = np.asarray(msg.waypoints_m, dtype=float).reshape(-1, 3)
         if not msg.ok or len(wps) == 0:
             return
+        key = tuple(np.round(wps, 2).ravel())
+        if key == d.get("drawn_plan") or not self._due(drone_id, "plan", 0.5):
+            return  # unchanged (the planner repeats itself at the ToF rate), or redrawn just now
+        d["drawn_plan"] = key
+        self._count("plan")
         start = np.asarray(msg.drone_position_m, float).reshape(1, 3)
         path = np.concatenate([start, wps], axis=0) if np.all(np.isfinite(start)) else wps
         if len(path) >= 2:
@@ -300,7 +380,8 @@ class Scene3D:
         d["target"] = goal
         self.server.scene.add_icosphere(f"/drones/{drone_id}/goal", radius=0.06, color=(255, 30, 30),
                                         position=tuple(goal))
-        self.server.scene.add_label(f"/drones/{drone_id}/goal_label", "GOAL", position=tuple(goal + [0, 0, 0.15]))
+        self._count("goal")
+        self._label(drone_id, "goal_label", "GOAL", goal + np.array([0.0, 0.0, 0.1]))
         self._draw_shaft(drone_id)
 
     def _draw_shaft(self, drone_id: str) -> None:
@@ -347,6 +428,8 @@ class Scene3D:
                              stride=self.params.cloud_stride_px)
         if len(pts) == 0:
             return
+        pts = decimate(pts, self.params.cloud_max_points)
+        self._count("cloud")
         self.server.scene.add_point_cloud(f"/drones/{drone_id}/tof_cloud", pts, _height_colors(pts[:, 2]),
                                           point_size=0.02, precision="float32")
 

@@ -228,6 +228,11 @@ class DroneData:
     target: dict[str, Any] | None = None
     trail_m: collections.deque = field(default_factory=lambda: collections.deque(maxlen=_TRAIL_KEPT))
     streams: dict[str, _StreamStat] = field(default_factory=dict)
+    # the mission so far (for the summary at LANDED)
+    mission_start_mono: float | None = None
+    min_z_m: float | None = None
+    reached_bottom: bool = False
+    deviations: list = field(default_factory=list)
 
     @property
     def alive(self) -> bool:
@@ -311,13 +316,20 @@ class GroundStationState:
         The 3D scene (:class:`groundstation.scene3d.Scene3D`); updated from the processing thread.
     jpeg_quality : int
         Quality of the frames sent to browsers.
+    clock : callable or None
+        Seconds for arrival times and ages (default ``time.monotonic``). In replay the log's time
+        (the replay position), so ages stand still while paused and count in log time.
     """
 
     def __init__(self, link: Any, *, drone_ids: tuple[str, ...] = (), replay: bool = False, scene: Any = None,
-                 jpeg_quality: int = 80) -> None:
+                 jpeg_quality: int = 80, clock: Callable[[], float] | None = None) -> None:
         self.link = link
         self.replay = replay
         self.scene = scene
+        self._now = clock or time.monotonic
+        #: Where the page finds the report of this mission (None: why not in ``report_reason``).
+        self.report_url: str | None = None
+        self.report_reason = "the ground station is not recording this mission (start it with --record)"
         self.jpeg_quality = int(jpeg_quality)
         self._configured = tuple(drone_ids)
         self._lock = threading.RLock()
@@ -429,7 +441,7 @@ class GroundStationState:
 
     def drones(self) -> dict[str, Any]:
         """``{"type": "drones", "drones": [{drone_id, alive, nodes, mission_state, last_message_age_s}]}``."""
-        now = time.monotonic()
+        now = self._now()
         out = []
         with self._lock:
             for d in sorted(self._drones.values(), key=lambda x: x.drone_id):
@@ -455,7 +467,7 @@ class GroundStationState:
                 return
             was = d.alive
             (d.alive_tokens.add if alive else d.alive_tokens.discard)(node)
-            now = time.monotonic()
+            now = self._now()
             if d.alive and not was:
                 d.alive_since_mono, d.lost_at_mono = now, None
             elif was and not d.alive:
@@ -474,7 +486,7 @@ class GroundStationState:
         suffix = key_expr.split("/", 2)[2] if key_expr.count("/") >= 2 else ""
         if suffix.startswith(Keys.ALIVE):
             return
-        now = time.monotonic()
+        now = self._now()
         header = getattr(msg, "header", None)
         latency_ms = None
         if header is not None and not self.replay and int(header.stamp_ns) > 0 and not isinstance(msg, m.CameraInfo):
@@ -526,12 +538,27 @@ class GroundStationState:
             p = np.asarray(msg.position_m, dtype=float)
             if np.all(np.isfinite(p)) and (not d.trail_m or np.linalg.norm(p - d.trail_m[-1]) >= _TRAIL_STEP_M):
                 d.trail_m.append(p)
+            if np.all(np.isfinite(p)) and (d.mission_start_mono is not None or d.min_z_m is not None):
+                d.min_z_m = float(p[2]) if d.min_z_m is None else min(d.min_z_m, float(p[2]))
         self._push_state(drone_id)
         self._scene_job(drone_id, "pose", msg)
 
     def _on_mission(self, drone_id: str, suffix: str, msg: m.MissionState, now: float) -> None:
+        S = m.MissionStateName
         with self._lock:
-            self._drones[drone_id].mission = msg
+            d = self._drones[drone_id]
+            old = d.mission.state if d.mission is not None else None
+            d.mission = msg
+            st = msg.state
+            if st != old:
+                if st in (S.ARMING, S.TAKEOFF) and old in (None, S.IDLE, S.LANDED):
+                    d.mission_start_mono, d.min_z_m, d.reached_bottom, d.deviations = now, None, False, []
+                    if d.vehicle is not None:
+                        d.min_z_m = float(d.vehicle.position_m[2])
+                if st == S.AT_BOTTOM:
+                    d.reached_bottom = True
+                if st in (S.HOLD, S.ABORT, S.FAILSAFE):
+                    d.deviations.append({"state": st.value, "reason": msg.reason, "from": msg.previous.value})
         self._push(None, "drones", self.drones())
         self._push_state(drone_id)
         self._scene_job(drone_id, "mission", msg)
@@ -697,7 +724,7 @@ class GroundStationState:
 
     def snapshot(self, drone_id: str) -> dict[str, Any]:
         """The drone's state as JSON data for the page and ``GET /api/drones/{id}/state``."""
-        now = time.monotonic()
+        now = self._now()
         with self._lock:
             d = self._drones.get(drone_id)
             if d is None:
@@ -738,7 +765,57 @@ class GroundStationState:
                 "truth": jsonable(d.truth) if d.truth else None,
                 "log": [jsonable(e) for e in list(d.log_events)[-40:]],
                 "acks": list(d.acks)[-20:],
+                "summary": self._summary(d, now),
             }
+
+    def _summary(self, d: DroneData, now: float) -> dict[str, Any]:
+        """The mission so far: outcome, depth reached below the street, deviations, report link."""
+        S = m.MissionStateName
+        aborted = [x for x in d.deviations if x["state"] in (S.ABORT.value, S.FAILSAFE.value)]
+        if aborted:
+            outcome, ok = f"{aborted[-1]['state'].lower()}: {aborted[-1]['reason']}", False
+        elif d.reached_bottom:
+            outcome, ok = "inspection done: reached the bottom of the shaft and climbed out", True
+        elif d.mission is not None and d.mission.state == S.LANDED:
+            outcome, ok = f"landed without reaching the bottom: {d.mission.reason}", False
+        else:
+            outcome, ok = "in progress", None
+        depth = None if d.min_z_m is None else round(max(0.0, -d.min_z_m), 3)
+        return {"outcome": outcome, "ok": ok, "depth_reached_m": depth, "reached_bottom": d.reached_bottom,
+                "deviations": list(d.deviations[-20:]),
+                "duration_s": None if d.mission_start_mono is None else round(now - d.mission_start_mono, 1),
+                "report_url": self.report_url, "report_reason": "" if self.report_url else self.report_reason}
+
+    # -- replay --------------------------------------------------------------------------------
+
+    def rewind(self, paths: dict[str, np.ndarray] | None = None) -> None:
+        """A replay jumped: forget what was learnt from messages after the new position (targets,
+        plans, detections, events, the flown path) and rebuild the flown path and the 3D scene as of
+        then. ``paths`` gives each drone's flown path up to the new position ((N, 3) map)."""
+        paths = paths or {}
+        with self._lock:
+            ids = list(self._drones)
+            for drone_id in ids:
+                d = self._drones[drone_id]
+                d.trail_m.clear()
+                for p in np.asarray(paths.get(drone_id, np.zeros((0, 3))), float).reshape(-1, 3):
+                    if not d.trail_m or np.linalg.norm(p - d.trail_m[-1]) >= _TRAIL_STEP_M:
+                        d.trail_m.append(p)
+                d.target, d.plan, d.shaft, d.latest_detections = None, None, None, None
+                d.detections.clear()
+                d.log_events.clear()
+                d.acks.clear()
+                d.mission = None
+                d.mission_start_mono, d.min_z_m, d.reached_bottom, d.deviations = None, None, False, []
+                if d.trail_m:
+                    d.min_z_m = float(min(p[2] for p in d.trail_m))
+        if self.scene is not None:
+            for drone_id in ids:
+                self.scene.reset(drone_id)
+                with self._lock:
+                    trail = np.asarray(list(self._drones[drone_id].trail_m), float).reshape(-1, 3)
+                if len(trail) >= 2:
+                    self.scene.rebuild_trail(drone_id, trail)
 
 
 class _LazySnapshot:

@@ -74,7 +74,8 @@ def create_app(settings: GroundStationSettings, *, link: Any = None, replay: Any
             from groundstation.scene3d import Scene3D
 
             scene = Scene3D(port=settings.viser_port)
-        state = GroundStationState(link, drone_ids=settings.drone_ids, replay=replay is not None, scene=scene)
+        state = GroundStationState(link, drone_ids=settings.drone_ids, replay=replay is not None, scene=scene,
+                                   clock=_log_clock(replay))
     except BaseException:
         if scene is not None:
             scene.close()
@@ -85,6 +86,19 @@ def create_app(settings: GroundStationSettings, *, link: Any = None, replay: Any
                      limiter=RateLimiter(settings.command_rate_per_s, settings.command_burst), owns_link=owns_link)
     if settings.record and replay is None:
         ctx.recorder = _start_recorder(settings, link)
+    if ctx.recorder is not None or getattr(replay, "path", None):
+        state.report_url = "/api/missions/current/report"
+    elif replay is not None:
+        state.report_reason = "replay: no log file to report on"
+    if replay is not None and hasattr(replay, "add_seek_listener"):
+        def _on_seek(t_ns: int) -> None:
+            paths = {}
+            if hasattr(replay, "path_until"):
+                for d in state.drone_ids():
+                    paths[d] = replay.path_until(d, t_ns)
+            state.rewind(paths)
+
+        replay.add_seek_listener(_on_seek)
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
@@ -177,12 +191,45 @@ def create_app(settings: GroundStationSettings, *, link: Any = None, replay: Any
     def health() -> dict[str, Any]:
         return {"ok": True, "replay": ctx.replay is not None}
 
+    @app.get("/favicon.ico", include_in_schema=False)
+    def favicon() -> Response:
+        return FileResponse(UI_DIR / "favicon.svg", media_type="image/svg+xml",
+                            headers={"Cache-Control": "max-age=86400"})
+
     app.mount("/ui", StaticFiles(directory=UI_DIR), name="ui")
     if scene is not None:
         from groundstation.scene3d import viser_client_dir
 
+        viser_index = _budgeted_viser_index(viser_client_dir() / "index.html")
+
+        @app.get("/viser/", include_in_schema=False)
+        @app.get("/viser/index.html", include_in_schema=False)
+        def viser_page() -> HTMLResponse:
+            return HTMLResponse(viser_index, headers={"Cache-Control": "no-store"})
+
         app.mount("/viser", StaticFiles(directory=viser_client_dir(), html=True), name="viser")
     return app
+
+
+def _log_clock(replay: Any) -> Any:
+    """In replay, the log's time (ages count in log time and stand still while paused); live, None."""
+    if replay is None:
+        return None
+    if hasattr(replay, "log_time_s"):
+        return replay.log_time_s
+    return lambda: int(replay.status()["position_ns"]) / 1e9
+
+
+def _budgeted_viser_index(path: Path) -> str:
+    """viser's page with the render budget (``/ui/budget3d.js``) loaded before viser's own code: the
+    3D view draws when the scene or the view changes, at most a few frames a second, never starving
+    the camera of the same page."""
+    text = path.read_text(encoding="utf-8")
+    tag = '<script src="/ui/budget3d.js"></script>'
+    i = text.find("<head>")
+    if i < 0:
+        return tag + text
+    return text[: i + 6] + tag + text[i + 6 :]
 
 
 def _start_recorder(settings: GroundStationSettings, link: Any) -> Any:

@@ -63,3 +63,29 @@ def mission_file(name: str, ctx: Ctx, _: Viewer) -> FileResponse:
     if p.suffix.lower() not in _SERVED_SUFFIXES:
         raise HTTPException(403, f"files of type {p.suffix!r} are not served")
     return FileResponse(p)
+
+
+@router.get("/current/report", summary="The report of this run's mission (recorded, or replayed), built now")
+async def current_report(ctx: Ctx, _: Viewer) -> FileResponse:
+    from starlette.concurrency import run_in_threadpool
+
+    recorder = getattr(ctx, "recorder", None)
+    path = getattr(recorder, "path", None) or getattr(ctx.replay, "path", None)
+    if not path:
+        raise HTTPException(404, "this ground station is not recording (start it with --record)")
+    if recorder is not None:
+        await run_in_threadpool(recorder.flush, 5.0)
+
+    def build() -> Any:
+        from groundstation.logs.report import build_report
+
+        return build_report(path)
+
+    try:
+        res = await run_in_threadpool(build)
+    except Exception as exc:  # a report failing must not take the page down
+        log.exception("building the report of %s failed", path)
+        raise HTTPException(500, f"the report of {Path(path).name} could not be built: {exc}") from exc
+    if not res.ok:
+        raise HTTPException(404, f"no report for {Path(path).name}: {res.reason}")
+    return FileResponse(res.output, media_type="text/html", headers={"Cache-Control": "no-store"})

@@ -215,6 +215,7 @@ class Replayer:
         self._event_channels: set[int] = set()
         self._closed = False
         self._drones: set[str] = set()
+        self._seek_listeners: list[Callable[[int], None]] = []
         self._update_channels()
         self._thread: threading.Thread | None = None
         if start_thread:
@@ -249,6 +250,40 @@ class Replayer:
         if not pool:
             return None
         return max(pool, key=lambda ch: self.index.counts[ch.id])
+
+    def log_time_s(self) -> float:
+        """The replay position in seconds of log time (lock-free: a clock for the ground station's
+        ages, which then stand still while paused)."""
+        return self._position_ns / 1e9
+
+    def add_seek_listener(self, fn: Callable[[int], None]) -> None:
+        """Call ``fn(t_ns)`` on every jump (a seek back, or forward by more than a second), before the
+        state at ``t_ns`` is delivered: the ground station forgets what it learnt later than that."""
+        with self._lock:
+            self._seek_listeners.append(fn)
+
+    def path_until(self, drone_id: str, t_ns: int, *, max_points: int = 2000) -> np.ndarray:
+        """(N, 3) positions in ``map`` the drone flew up to ``t_ns`` (its VehicleState messages,
+        evenly thinned to at most ``max_points``)."""
+        topic = m.key(drone_id, m.Keys.VEHICLE_STATE)
+        with self._lock:
+            ch = next((c for c in self.index.channels.values() if c.topic == topic), None)
+            if ch is None or ch.id not in self.index.counts:
+                return np.zeros((0, 3))
+            pos = self.index.channel_positions(ch.id)
+            pos = pos[self.index.times_ns[pos] <= int(t_ns)]
+            if len(pos) > max_points:
+                pos = pos[np.unique(np.linspace(0, len(pos) - 1, max_points).round().astype(int))]
+            out = []
+            for i in pos:
+                try:
+                    msg = m.decode(self.index.read(int(i))[2])
+                except DecodeError:
+                    continue
+                p = getattr(msg, "position_m", None)
+                if p is not None and all(np.isfinite(p)):
+                    out.append(p)
+        return np.asarray(out, float).reshape(-1, 3)
 
     # -- ReplayControl --------------------------------------------------------------------------
 
@@ -348,6 +383,12 @@ class Replayer:
         idx = self.index
         if len(idx):
             t = int(np.clip(t, idx.start_ns, idx.end_ns))
+        if t < self._position_ns or t - self._position_ns > 1_000_000_000:
+            for fn in list(self._seek_listeners):
+                try:
+                    fn(t)
+                except Exception:
+                    log.exception("a seek listener failed")
         latest = idx.latest_at(t)
         snapshot = []
         for cid, i in latest.items():

@@ -1,60 +1,82 @@
 // sewerdrone ground station page: plain JS, no build step.
 // Frames come as binary websocket messages ("GSF1" | u32 header length | JSON header | JPEG), state and
-// detections as JSON. The newest frame wins everywhere; overlays are drawn from the detections whose
-// stamp equals the shown frame's stamp (stamps travel as decimal strings: ns do not fit a JS number).
+// detections as JSON. The newest frame wins everywhere and is drawn at once: its overlay comes from
+// the detections of the same stamp, or, until those arrive, from the latest detections, labelled with
+// their age (stamps travel as decimal strings: ns do not fit a JS number).
+// Link truth: when the websocket is down, silent, or the drone's link or heartbeat is stale, every live
+// value is greyed, a red LINK LOST banner gives the age of what is shown, and the title says so.
 "use strict";
 
 const $ = (id) => document.getElementById(id);
 const gs = (window.gs = {
-  draws: [],          // {stamp, stamp_ms, drawn_ms}: the latency hook read by tests and the bench
+  draws: [],          // {drone, stamp, stamp_ms, drawn_ms}: the latency hook read by tests and the bench
   clicks: [],         // {rtt_ms, accepted, reason}
   acks: [],           // command results
   frames: 0,
-  lastOverlay: null,  // {stamp, candidates, manholes, confirmed}
+  lastOverlay: null,  // {stamp, candidates, manholes, confirmed, selected, exact, age_ms}
   session: null,
   drone: null,
   state: null,
+  link: { stale: true, why: "connecting", age_s: null },
+  show3d: false,
 });
 const nowMs = () => performance.timeOrigin + performance.now();
 
+const HEARTBEAT_LIMIT_S = 2.0;      // autopilot heartbeat older than this: stale
+const SILENCE_LIMIT_MS = 3000;      // no websocket message for this long: stale (the server ticks at 1 Hz)
+const DESCENT_STATES = ["ALIGN", "DESCEND", "AT_BOTTOM", "ASCEND"];
+const BAD_STATES = ["ABORT", "FAILSAFE"];
+
 let ws = null;
+let wsOpen = false, wsCloseCode = null, wsClosedMs = null;
+let lastMsgMs = 0;           // last websocket message of any kind
+let lastDataMs = 0;          // last message carrying the drone's data (state/frame)
 let currentFrame = null;     // {hdr, bitmap}
 let pendingFrame = null;     // newest undecoded {hdr, blob}
 let decoding = false;
 let tofFrame = null, pendingTof = null, decodingTof = false;
 const detsByStamp = new Map();
+let latestDet = null;        // {stamp, stamp_ms, data}
 let plan = null;
 let target = null;           // last accepted TargetReply (goal)
-let lastClick = null;        // {u, v, accepted|null}
+let lastClick = null;        // {u, v, accepted|null, missionState}
 let reconnectTimer = null;
+let lastMissionState = null;
+let summaryShownFor = null;
 
 // ------------------------------------------------------------------------------------------
 // session, drones, websocket
 // ------------------------------------------------------------------------------------------
 
+function toLogin() { if (!location.pathname.startsWith("/login")) location.href = "/login?expired=1"; }
+
 async function api(path, opts = {}) {
   const r = await fetch(path, Object.assign({ credentials: "same-origin", headers: { "Content-Type": "application/json" } }, opts));
   let body = null;
   try { body = await r.json(); } catch (e) { body = { detail: r.statusText }; }
+  if (r.status === 401) toLogin();   // the token was rejected (the ground station restarted with a new one)
   return { status: r.status, ok: r.ok, body };
 }
 
 async function init() {
   const s = await api("/api/session");
   gs.session = s.body;
-  if (s.body.role === "none") { location.href = "/login"; return; }
+  if (s.body.role === "none") { toLogin(); return; }
   $("role-badge").textContent = s.body.role;
   if (s.body.role !== "operator") document.querySelectorAll("button[data-cmd]").forEach((b) => (b.disabled = true));
   if (s.body.replay) {
+    document.body.classList.add("replay");
     $("replay-badge").classList.remove("hidden");
     $("timeline-panel").hidden = false;
     document.querySelectorAll("button[data-cmd]").forEach((b) => { b.disabled = true; b.title = "replaying: commands are disabled"; });
+    $("target-status").textContent = "Replay: the clicks of the recorded mission are in the Events panel.";
     setupTimeline();
   }
   const params = new URLSearchParams(location.search);
   gs.drone = params.get("drone") || (s.body.drones.length ? s.body.drones[0] : null);
   setup3d();
   connect();
+  setInterval(renderLink, 250);
 }
 
 function connect() {
@@ -63,23 +85,41 @@ function connect() {
   const q = gs.drone ? "?drone=" + encodeURIComponent(gs.drone) : "";
   ws = new WebSocket(proto + "//" + location.host + "/ws/live" + q);
   ws.binaryType = "arraybuffer";
-  ws.onopen = () => { $("ws-status").textContent = gs.session && gs.session.replay ? "connected (replay)" : "live"; };
+  ws.onopen = () => {
+    wsOpen = true; wsCloseCode = null;
+    $("ws-status").textContent = gs.session && gs.session.replay ? "connected (replay)" : "live";
+    renderLink();
+  };
   ws.onclose = (ev) => {
+    if (wsOpen || wsClosedMs === null) wsClosedMs = nowMs();
+    wsOpen = false; wsCloseCode = ev.code;
     $("ws-status").textContent = "disconnected (" + ev.code + ") – retrying";
+    renderLink();
     clearTimeout(reconnectTimer);
-    reconnectTimer = setTimeout(connect, 1000);
+    // A refused handshake looks like 1006 in the browser: ask whether the token still works.
+    checkSession().finally(() => { reconnectTimer = setTimeout(connect, 1000); });
   };
   ws.onmessage = (ev) => {
+    lastMsgMs = nowMs();
     if (typeof ev.data === "string") onJson(JSON.parse(ev.data));
     else onBinary(ev.data);
   };
+}
+
+async function checkSession() {
+  try {
+    const r = await fetch("/api/session", { credentials: "same-origin" });
+    if (!r.ok) return;
+    const b = await r.json();
+    if (b.role === "none") toLogin();
+  } catch (e) { /* the ground station is down: keep retrying */ }
 }
 
 function selectDrone(id) {
   if (id === gs.drone) return;
   gs.drone = id;
   currentFrame = null; pendingFrame = null; tofFrame = null; plan = null; target = null; lastClick = null;
-  held.length = 0; lastDetMs = -1e12;
+  latestDet = null; lastDataMs = 0; gs.state = null;
   detsByStamp.clear();
   const u = new URL(location.href); u.searchParams.set("drone", id); history.replaceState(null, "", u);
   clearCanvas($("camera")); clearCanvas($("tof"));
@@ -92,13 +132,14 @@ function onJson(msg) {
   switch (msg.type) {
     case "hello": if (!gs.drone && msg.drone) gs.drone = msg.drone; break;
     case "drones": onDrones(msg.drones); break;
-    case "state": if (msg.drone === gs.drone) onState(msg); break;
+    case "state": if (msg.drone === gs.drone) { lastDataMs = nowMs(); onState(msg); } break;
     case "detections": if (msg.drone === gs.drone) onDetections(msg); break;
     case "plan": if (msg.drone === gs.drone) { plan = msg.data; drawTof(); showPlan(); } break;
     case "replay": onReplay(msg); break;
   }
 }
 
+let droneEntry = null;
 function onDrones(list) {
   const sel = $("drone-select");
   const ids = list.map((d) => d.drone_id);
@@ -111,17 +152,61 @@ function onDrones(list) {
   }
   if (!gs.drone && ids.length) { selectDrone(ids[0]); return; }
   if (gs.drone) sel.value = gs.drone;
-  const me = list.find((d) => d.drone_id === gs.drone);
-  setLink(me ? me.alive : false, me);
+  droneEntry = list.find((d) => d.drone_id === gs.drone) || null;
+  renderLink();
 }
 
-function setLink(alive, d) {
+// ------------------------------------------------------------------------------------------
+// link truth
+// ------------------------------------------------------------------------------------------
+
+function linkProblem() {
+  const now = nowMs();
+  const replay = gs.session && gs.session.replay;
+  const shownAge = () => (lastDataMs ? (now - lastDataMs) / 1000 : null);
+  if (!wsOpen) return { why: "no connection to the ground station" + (wsCloseCode ? " (" + wsCloseCode + ")" : ""), age_s: shownAge() };
+  if (now - lastMsgMs > SILENCE_LIMIT_MS) return { why: "the ground station went silent", age_s: (now - lastMsgMs) / 1000 };
+  if (!gs.drone) return { why: "no drone on the link", age_s: null };
+  const s = gs.state;
+  const alive = s ? s.link.alive : (droneEntry ? droneEntry.alive : false);
+  if (!alive) {
+    const lost = s && s.link.lost_for_s !== null ? s.link.lost_for_s : (s ? s.link.last_message_age_s : null);
+    return { why: droneEntry || s ? (replay ? "the log has no link here" : "drone link lost") : "no drone yet", age_s: lost };
+  }
+  const v = s && s.vehicle;
+  if (v) {
+    const hb = v.heartbeat_age_total_s;
+    if (!v.connected) return { why: "autopilot disconnected", age_s: hb };
+    if (hb !== null && hb > HEARTBEAT_LIMIT_S) return { why: "autopilot heartbeat stale", age_s: hb };
+  }
+  return null;
+}
+
+function renderLink() {
+  const p = linkProblem();
+  const stale = !!p;
+  gs.link = { stale, why: p ? p.why : "", age_s: p ? p.age_s : null };
+  document.body.classList.toggle("stale", stale);
+  const banner = $("link-banner");
+  const replay = gs.session && gs.session.replay;
   const b = $("link-badge");
-  if (gs.session && gs.session.replay) { b.textContent = alive ? "LOG: LINK UP" : "LOG: NO LINK"; }
-  else b.textContent = alive ? "LINK OK" : (d ? "LINK LOST" : "NO DRONE");
-  b.className = "badge " + (alive ? "ok" : "bad");
-  $("h-link").textContent = alive ? "alive (" + ((d && d.nodes) || []).join(", ") + ")" : "lost";
-  $("h-link").className = alive ? "ok" : "bad";
+  if (stale) {
+    const age = p.age_s === null || p.age_s === undefined ? "" : " · shown values " + fmt(p.age_s, 1) + " s old";
+    banner.textContent = (replay ? "LOG: LINK LOST — " : "LINK LOST — ") + p.why + age;
+    banner.hidden = false;
+    b.textContent = !gs.drone && wsOpen ? "NO DRONE" : (replay ? "LOG: NO LINK" : "LINK LOST");
+    b.className = "badge bad";
+    $("h-link").textContent = p.why; $("h-link").className = "bad";
+    document.title = "LINK LOST " + (p.age_s !== null && p.age_s !== undefined ? fmt(p.age_s, 0) + " s " : "") + "· sewerdrone";
+  } else {
+    banner.hidden = true;
+    b.textContent = replay ? "LOG: LINK UP" : "LINK OK";
+    b.className = "badge ok";
+    const nodes = (gs.state && gs.state.link.nodes) || (droneEntry && droneEntry.nodes) || [];
+    $("h-link").textContent = "alive (" + nodes.join(", ") + ")"; $("h-link").className = "ok";
+    const ms = gs.state && gs.state.mission ? gs.state.mission.state : "";
+    document.title = (gs.drone || "") + (ms ? " " + ms : "") + " · sewerdrone";
+  }
 }
 
 // ------------------------------------------------------------------------------------------
@@ -134,28 +219,10 @@ function onBinary(buf) {
   const n = dv.getUint32(4, true);
   const hdr = JSON.parse(new TextDecoder().decode(new Uint8Array(buf, 8, n)));
   if (hdr.drone !== gs.drone) return;
+  lastDataMs = nowMs();
   const blob = new Blob([new Uint8Array(buf, 8 + n)], { type: "image/jpeg" });
-  if (hdr.camera === "tracking") onTrackingFrame(hdr, blob);
+  if (hdr.camera === "tracking") show({ hdr, blob });
   else if (hdr.camera === "tof") { pendingTof = { hdr, blob }; pumpTof(); }
-}
-
-// Frames wait (up to HOLD_MS) for the detections of the same stamp while a detector is publishing,
-// so the overlay always belongs to the frame under it; a frame the detector skipped is dropped
-// when a newer frame with detections is shown, or shown bare after HOLD_MS. With no detector
-// running, frames are shown at once.
-const HOLD_MS = 250, DETECTOR_IDLE_MS = 1000;
-const held = [];
-let lastDetMs = -1e12;
-
-function onTrackingFrame(hdr, blob) {
-  const f = { hdr, blob, t: nowMs() };
-  if (detsByStamp.has(hdr.stamp) || f.t - lastDetMs > DETECTOR_IDLE_MS) {
-    held.length = 0;  // anything still waiting is older than this frame
-    show(f);
-  } else {
-    held.push(f);
-    if (held.length > 16) held.shift();
-  }
 }
 
 function isOlder(a, b) {
@@ -172,15 +239,6 @@ function show(f) {
   pumpFrames();
 }
 
-setInterval(() => {
-  if (!held.length) return;
-  const now = nowMs();
-  if (now - lastDetMs > DETECTOR_IDLE_MS) { const f = held[held.length - 1]; held.length = 0; show(f); return; }
-  let k = -1;
-  for (let i = 0; i < held.length; i++) if (now - held[i].t > HOLD_MS) k = i;
-  if (k >= 0) { const f = held[k]; held.splice(0, k + 1); show(f); }
-}, 20);
-
 async function pumpFrames() {
   if (decoding) return;
   decoding = true;
@@ -192,7 +250,10 @@ async function pumpFrames() {
       currentFrame = { hdr: f.hdr, bitmap };
       drawCamera();
       gs.frames++;
-      gs.draws.push({ drone: f.hdr.drone, stamp: f.hdr.stamp, stamp_ms: f.hdr.stamp_ms, drawn_ms: nowMs() });
+      const rec = { drone: f.hdr.drone, stamp: f.hdr.stamp, stamp_ms: f.hdr.stamp_ms, drawn_ms: nowMs() };
+      gs.draws.push(rec);
+      // drawn = painted: the canvas reaches the screen with the next animation frame
+      requestAnimationFrame(() => { rec.drawn_ms = nowMs(); });
       if (gs.draws.length > 5000) gs.draws.splice(0, 1000);
     }
   } catch (e) { console.error(e); }
@@ -216,13 +277,14 @@ async function pumpTof() {
 
 function clearCanvas(c) { const x = c.getContext("2d"); x.fillStyle = "#000"; x.fillRect(0, 0, c.width, c.height); }
 
+function stampMs(stamp) { return Number(BigInt(stamp) / 1000n) / 1000; }
+
 function onDetections(msg) {
-  lastDetMs = nowMs();
   detsByStamp.set(msg.stamp, msg.data);
   if (detsByStamp.size > 64) detsByStamp.delete(detsByStamp.keys().next().value);
-  const i = held.findIndex((f) => f.hdr.stamp === msg.stamp);
-  if (i >= 0) { const f = held[i]; held.splice(0, i + 1); show(f); }
-  else if (currentFrame && currentFrame.hdr.stamp === msg.stamp) drawCamera();
+  const ms = stampMs(msg.stamp);
+  if (!latestDet || ms >= latestDet.stamp_ms || (gs.session && gs.session.replay)) latestDet = { stamp: msg.stamp, stamp_ms: ms, data: msg.data };
+  if (currentFrame && currentFrame.hdr.stamp === msg.stamp) drawCamera();   // the shown frame's own overlay arrived
 }
 
 function ellipsePath(x, e) {
@@ -236,13 +298,20 @@ function drawCamera() {
   const h = currentFrame.hdr;
   if (c.width !== h.w || c.height !== h.h) { c.width = h.w; c.height = h.h; }
   x.drawImage(currentFrame.bitmap, 0, 0);
-  const det = detsByStamp.get(h.stamp);   // detections of THIS frame only
+  let det = detsByStamp.get(h.stamp), exact = !!det, ageMs = 0;
+  if (!det && latestDet) {     // this frame's detections are not here (yet): the latest ones, with their age
+    ageMs = h.stamp_ms - latestDet.stamp_ms;
+    if (Math.abs(ageMs) <= 2000) det = latestDet.data; else ageMs = 0;
+  }
   let info = (h.undistorted ? "undistorted" : "raw (no camera info)") + " · seq " + (h.seq ?? "");
   if (det) {
+    x.save();
+    if (!exact) x.globalAlpha = 0.75;
     x.lineWidth = 1; x.strokeStyle = "rgba(0,220,255,0.8)";
     for (const e of det.candidates) { ellipsePath(x, e); x.stroke(); }
     const selected = det.selected_track_id || (target ? target.track_id : 0);
     let confirmed = 0;
+    const placed = [];
     for (const mh of det.manholes) {
       const e = mh.ellipse;
       x.lineWidth = mh.confirmed ? 3 : 2;
@@ -251,21 +320,33 @@ function drawCamera() {
       ellipsePath(x, e); x.stroke(); x.setLineDash([]);
       if (mh.confirmed) confirmed++;
       const label = "#" + mh.track_id + " ⌀" + Math.round(mh.diameter_m * 1000) + " mm " + Math.round(mh.confidence * 100) + "%";
-      x.font = "bold 14px system-ui"; x.fillStyle = "#000"; x.fillText(label, e.cx_px - e.a_px + 1, e.cy_px - e.b_px - 5);
-      x.fillStyle = mh.confirmed ? "#ff80e0" : "#ffe060"; x.fillText(label, e.cx_px - e.a_px, e.cy_px - e.b_px - 6);
+      let ly = e.cy_px - e.b_px - 6;
+      const lx = e.cx_px - e.a_px;
+      while (placed.some((p) => Math.abs(p[0] - lx) < 120 && Math.abs(p[1] - ly) < 16)) ly -= 16;
+      placed.push([lx, ly]);
+      x.font = "bold 14px system-ui"; x.fillStyle = "#000"; x.fillText(label, lx + 1, ly + 1);
+      x.fillStyle = mh.confirmed ? "#ff80e0" : "#ffe060"; x.fillText(label, lx, ly);
       if (mh.track_id && mh.track_id === selected) drawGoal(x, mh.center_px[0], mh.center_px[1]);
     }
-    gs.lastOverlay = { stamp: h.stamp, candidates: det.candidates.length, manholes: det.manholes.length, confirmed, selected };
+    x.restore();
+    gs.lastOverlay = { stamp: h.stamp, candidates: det.candidates.length, manholes: det.manholes.length, confirmed, selected, exact, age_ms: ageMs };
     info += " · " + det.algorithm + " " + det.candidates.length + " candidates, " + det.manholes.length + " manholes";
+    if (!exact) {
+      info += " · overlay " + Math.round(ageMs) + " ms old";
+      x.font = "bold 12px system-ui"; x.fillStyle = "rgba(0,0,0,0.6)"; x.fillRect(4, 4, 150, 18);
+      x.fillStyle = "#ffd000"; x.fillText("overlay " + Math.round(ageMs) + " ms old", 8, 17);
+    }
     if (det.reason) info += " · " + det.reason;
   } else {
-    info += nowMs() - lastDetMs > DETECTOR_IDLE_MS ? " · no detector publishing" : " · the detector skipped this frame";
+    gs.lastOverlay = Object.assign({}, gs.lastOverlay || {}, { stamp: h.stamp, exact: false, none: true });
+    info += " · no detections";
   }
   if (lastClick) {
     x.strokeStyle = lastClick.accepted === null ? "#fff" : (lastClick.accepted ? "#3ccf6e" : "#ff4d4d");
     x.lineWidth = 2; x.beginPath(); x.arc(lastClick.u, lastClick.v, 6, 0, 2 * Math.PI); x.stroke();
   }
   $("cam-info").textContent = info;
+  $("cam-info").title = info;
 }
 
 function drawGoal(x, u, v) {
@@ -290,18 +371,40 @@ function drawTof() {
   }
 }
 
+function inDescent() {
+  const mi = gs.state && gs.state.mission;
+  if (!mi) return false;
+  return DESCENT_STATES.includes(mi.state) || (mi.state === "HOLD" && DESCENT_STATES.includes(mi.previous));
+}
+
 function showPlan() {
   const el = $("plan-status");
   if (!plan) { el.textContent = "no descent plan"; el.className = "status dim"; return; }
   const n = (plan.intervals || []).filter((i) => i.accepted).length;
-  el.textContent = (plan.ok ? "plan ok: " : "HOLD: ") + (plan.reason || "") + " · " + n + "/" + (plan.intervals || []).length +
-    " free-area centres · invalid " + Math.round((plan.invalid_fraction || 0) * 100) + "%";
-  el.className = "status " + (plan.ok ? "ok" : "warn");
+  const tail = " · " + n + "/" + (plan.intervals || []).length + " free-area centres · invalid " + Math.round((plan.invalid_fraction || 0) * 100) + "%";
+  if (!inDescent()) {
+    // outside the shaft the planner has nothing to plan: that is not a fault, nor the mission's HOLD
+    el.textContent = "standby (plans in the shaft)" + (plan.ok ? " · plan ok" : " · " + (plan.reason || "")) + tail;
+    el.className = "status dim";
+  } else {
+    el.textContent = (plan.ok ? "plan ok: " : "no plan: ") + (plan.reason || "") + tail;
+    el.className = "status " + (plan.ok ? "ok" : "warn");
+  }
+  el.title = el.textContent;
 }
 
 // ------------------------------------------------------------------------------------------
 // click → target request
 // ------------------------------------------------------------------------------------------
+
+const CLICK_HINT = "Click a manhole to inspect it.";
+
+function resetClick(text) {
+  lastClick = null;
+  const st = $("target-status");
+  st.textContent = text || CLICK_HINT; st.className = "status dim";
+  drawCamera();
+}
 
 $("camera").addEventListener("click", async (ev) => {
   if (!currentFrame || !gs.drone) return;
@@ -310,7 +413,7 @@ $("camera").addEventListener("click", async (ev) => {
   const status = $("target-status");
   if (gs.session.replay) { status.textContent = "replaying: commands are disabled"; status.className = "status warn"; return; }
   const t0 = nowMs();
-  lastClick = { u, v, accepted: null };
+  const click = (lastClick = { u, v, accepted: null, missionState: gs.state && gs.state.mission ? gs.state.mission.state : null });
   status.textContent = "asking " + gs.drone + " to inspect (" + u.toFixed(0) + ", " + v.toFixed(0) + ")…";
   status.className = "status dim";
   drawCamera();
@@ -319,19 +422,22 @@ $("camera").addEventListener("click", async (ev) => {
     body: JSON.stringify({ pixel_uv: [u, v], image_stamp_ns: currentFrame.hdr.stamp }),
   });
   const rtt = nowMs() - t0;
-  if (res.ok && res.body.accepted) {
+  const accepted = !!(res.ok && res.body.accepted);
+  gs.clicks.push({ rtt_ms: rtt, accepted, reason: res.body.reason || res.body.detail, status: res.status });
+  if (lastClick !== click) return;   // a newer click, or the mission moved on meanwhile
+  if (accepted) {
     target = res.body;
-    lastClick.accepted = true;
+    click.accepted = true;
     const g = res.body.goal_m;
     status.textContent = "Accepted: manhole #" + res.body.track_id + (g ? " · goal (" + g.map((z) => z.toFixed(2)).join(", ") + ") m" : "");
     status.className = "status ok";
   } else {
-    lastClick.accepted = false;
+    click.accepted = false;
     const reason = res.ok ? res.body.reason : (res.body.detail || ("HTTP " + res.status));
     status.textContent = "Rejected: " + reason;
     status.className = "status bad";
   }
-  gs.clicks.push({ rtt_ms: rtt, accepted: !!(res.ok && res.body.accepted), reason: res.body.reason || res.body.detail, status: res.status });
+  status.title = status.textContent;
   drawCamera();
 });
 
@@ -362,7 +468,7 @@ async function sendCommand(cmd) {
     text = cmd.toUpperCase() + (b.accepted ? " accepted" : " rejected: " + b.reason) + (b.state ? " (state " + b.state + ")" : "");
     cls = b.accepted ? "ok" : "bad";
   } else { text = cmd.toUpperCase() + " refused: " + (b.detail || res.status); cls = "bad"; }
-  el.textContent = text; el.className = "status " + cls;
+  el.textContent = text; el.className = "status " + cls; el.title = text;
   const li = document.createElement("li"); li.textContent = new Date().toLocaleTimeString() + " " + text; li.className = cls;
   $("ack-list").prepend(li);
   while ($("ack-list").children.length > 30) $("ack-list").lastChild.remove();
@@ -393,14 +499,15 @@ document.addEventListener("keydown", (ev) => {
 
 const fmt = (v, d = 1) => (v === null || v === undefined ? "—" : Number(v).toFixed(d));
 
+function cell(text, cls) { const td = document.createElement("td"); td.textContent = text; td.title = text; if (cls) td.className = cls; return td; }
+
 function onState(s) {
   gs.state = s;
   const v = s.vehicle, mi = s.mission;
-  setLink(s.link.alive, { nodes: s.link.nodes });
   if (v) {
     const hb = v.heartbeat_age_total_s;
     $("h-heartbeat").textContent = fmt(hb, 2) + " s" + (v.connected ? "" : " (autopilot disconnected)");
-    $("h-heartbeat").className = hb > 2 || !v.connected ? "bad" : "ok";
+    $("h-heartbeat").className = hb > HEARTBEAT_LIMIT_S || !v.connected ? "bad" : "ok";
     $("h-mode").textContent = v.mode; $("mode-badge").textContent = "mode " + v.mode;
     $("h-armed").textContent = v.armed ? "ARMED" : "disarmed"; $("h-armed").className = v.armed ? "warn" : "";
     $("h-battery").textContent = fmt(v.battery_pct, 0) + " %" + (v.battery_v ? " · " + fmt(v.battery_v, 2) + " V" : "");
@@ -409,46 +516,86 @@ function onState(s) {
   }
   if (mi) {
     $("h-mission").textContent = mi.state + " (from " + mi.previous + ")";
-    $("h-reason").textContent = mi.reason || "—";
+    $("h-reason").textContent = mi.reason || "—"; $("h-reason").title = mi.reason || "";
     const mb = $("mission-badge"); mb.textContent = mi.state;
-    mb.className = "badge " + (["ABORT", "FAILSAFE"].includes(mi.state) ? "bad" : ["HOLD"].includes(mi.state) ? "warn" : "ok");
+    mb.className = "badge " + (BAD_STATES.includes(mi.state) ? "bad" : ["HOLD"].includes(mi.state) ? "warn" : "ok");
+    if (lastMissionState !== null && mi.state !== lastMissionState) onMissionMoved(mi);
+    lastMissionState = mi.state;
+    if (mi.state === "LANDED") showSummary(s); else if (summaryShownFor !== null && mi.state !== "LANDED") { summaryShownFor = null; $("summary").hidden = true; }
   }
   if (s.target && !target) target = s.target;
   const sb = $("streams-table").querySelector("tbody"); sb.innerHTML = "";
   for (const [k, st] of Object.entries(s.streams || {})) {
     const tr = document.createElement("tr");
-    tr.innerHTML = "<td></td><td>" + fmt(st.rate_hz) + "</td><td>" + fmt(st.latency_ms) + "</td><td>" + fmt(st.age_s, 2) + "</td>";
-    tr.firstChild.textContent = k;
+    tr.append(cell(k), cell(fmt(st.rate_hz)), cell(fmt(st.latency_ms)), cell(fmt(st.age_s, 2)));
     sb.appendChild(tr);
   }
   const nb = $("nodes-table").querySelector("tbody"); nb.innerHTML = "";
   for (const [node, h] of Object.entries(s.health || {})) {
+    const standby = h.ok && /^standby/.test(h.detail || "");
     const tr = document.createElement("tr");
-    const c1 = document.createElement("td"); c1.textContent = node;
-    const c2 = document.createElement("td"); c2.textContent = h.ok ? "ok" : "FAULT"; c2.className = h.ok ? "ok" : "bad";
-    const c3 = document.createElement("td"); c3.textContent = h.detail + (h.streams && h.streams.length ? " · " + h.streams.map((x) => x.name + " " + fmt(x.rate_hz) + " Hz " + fmt(x.latency_ms) + " ms").join(", ") : "");
-    tr.append(c1, c2, c3); nb.appendChild(tr);
+    const detail = h.detail + (h.streams && h.streams.length ? " · " + h.streams.map((x) => x.name + " " + fmt(x.rate_hz) + " Hz " + fmt(x.latency_ms) + " ms").join(", ") : "");
+    tr.append(cell(node), cell(standby ? "standby" : h.ok ? "ok" : "FAULT", standby ? "dim" : h.ok ? "ok" : "bad"), cell(detail));
+    nb.appendChild(tr);
   }
-  const ll = $("log-list"); ll.innerHTML = "";
-  for (const e of (s.log || []).slice().reverse()) {
-    const li = document.createElement("li");
-    li.textContent = "[" + e.level + "] " + e.node + ": " + e.event + " – " + e.message;
-    li.className = e.level === "error" ? "bad" : e.level === "warning" ? "warn" : "";
-    ll.appendChild(li);
+  showPlan();
+  if (!(gs.session && gs.session.replay)) {
+    const ll = $("log-list"); ll.innerHTML = "";
+    for (const e of (s.log || []).slice().reverse()) {
+      const li = document.createElement("li");
+      li.textContent = "[" + e.level + "] " + e.node + ": " + e.event + " – " + e.message;
+      li.title = li.textContent;
+      li.className = e.level === "error" ? "bad" : e.level === "warning" ? "warn" : "";
+      ll.appendChild(li);
+    }
   }
+  renderLink();
 }
+
+function onMissionMoved(mi) {
+  // the click marker and its message belong to the state they were made in
+  if (lastClick && lastClick.missionState !== mi.state) resetClick();
+  else if (!lastClick && $("target-status").className !== "status dim") resetClick();
+}
+
+function showSummary(s) {
+  const mi = s.mission, box = $("summary");
+  const key = String(mi.header && mi.header.stamp_ns);
+  if (summaryShownFor === key) return;
+  summaryShownFor = key;
+  const sm = s.summary || {};
+  const dev = sm.deviations || [];
+  const outcome = sm.outcome || (mi.reason || "landed");
+  $("summary-outcome").textContent = outcome;
+  $("summary-outcome").className = sm.ok === false ? "bad" : "ok";
+  $("summary-depth").textContent = sm.depth_reached_m === null || sm.depth_reached_m === undefined ? "—" :
+    fmt(sm.depth_reached_m, 2) + " m below the street" + (sm.reached_bottom ? " (bottom reached)" : "");
+  $("summary-deviations").textContent = dev.length ? dev.length + ": " + dev.map((d) => d.state + " (" + d.reason + ")").join("; ") : "none";
+  $("summary-duration").textContent = sm.duration_s ? fmt(sm.duration_s, 0) + " s" : "—";
+  const a = $("summary-report");
+  if (sm.report_url) { a.href = sm.report_url; a.hidden = false; $("summary-noreport").hidden = true; }
+  else { a.hidden = true; $("summary-noreport").hidden = false; $("summary-noreport").textContent = sm.report_reason || "no report (the ground station is not recording)"; }
+  box.hidden = false;
+}
+$("summary-close").addEventListener("click", () => { $("summary").hidden = true; });
 
 // ------------------------------------------------------------------------------------------
 // 3D view and replay timeline
 // ------------------------------------------------------------------------------------------
 
+const SHOW3D_KEY = "sewerdrone.show3d";
+
 function setup3d() {
   const s = gs.session;
-  if (!s.three_d) { $("scene-info").textContent = "(disabled)"; $("scene3d").remove(); $("scene-toggle").remove(); return; }
+  if (!s.three_d) { $("scene-info").textContent = "(off: the ground station runs with --no-3d)"; $("scene3d").remove(); $("scene-toggle").remove(); return; }
   if (s.role !== "operator") { $("scene-info").textContent = "(operator only)"; $("scene3d").remove(); $("scene-toggle").remove(); return; }
-  $("scene-toggle").onclick = () => show3d(!gs.show3d);
-  // ?3d=0 starts with the 3D view off (software-rendered WebGL is heavy on small machines)
-  show3d(new URLSearchParams(location.search).get("3d") !== "0");
+  $("scene-toggle").onclick = () => { show3d(!gs.show3d); try { localStorage.setItem(SHOW3D_KEY, gs.show3d ? "1" : "0"); } catch (e) {} };
+  // ?3d=0 / ?3d=1 choose for this tab; otherwise the operator's last choice (remembered), on by default
+  const q = new URLSearchParams(location.search).get("3d");
+  let on = true;
+  try { const mem = localStorage.getItem(SHOW3D_KEY); if (mem !== null) on = mem === "1"; } catch (e) {}
+  if (q === "0" || q === "1") on = q === "1";
+  show3d(on);
 }
 
 function show3d(on) {
@@ -457,13 +604,18 @@ function show3d(on) {
   gs.show3d = on;
   const proto = location.protocol === "https:" ? "wss:" : "ws:";
   f.hidden = !on;
-  f.src = on ? "/viser/?websocket=" + encodeURIComponent(proto + "//" + location.host + "/viser-ws") : "about:blank";
+  const src = on ? "/viser/?websocket=" + encodeURIComponent(proto + "//" + location.host + "/viser-ws") : "about:blank";
+  if (f.getAttribute("src") !== src) f.src = src;
   $("scene-toggle").textContent = on ? "Hide 3D" : "Show 3D";
-  $("scene-info").textContent = on ? "viser " + (gs.session.viser_version || "") : "(hidden)";
+  $("scene-info").textContent = on ? "viser " + (gs.session.viser_version || "") + " · renders on change" : "(hidden)";
 }
 window.gsShow3d = show3d;
 
-let rpStatus = null;
+let rpStatus = null, rpLastPos = null;
+function seekTo(tNs) {
+  return api("/api/replay/seek", { method: "POST", body: JSON.stringify({ t_ns: String(tNs) }) });  // a string: ns exceed 2**53
+}
+
 function setupTimeline() {
   $("rp-play").onclick = () => api("/api/replay/play", { method: "POST" });
   $("rp-pause").onclick = () => api("/api/replay/pause", { method: "POST" });
@@ -473,25 +625,52 @@ function setupTimeline() {
   $("rp-slider").onchange = (e) => {
     if (!rpStatus) return;
     const lo = BigInt(rpStatus.start_ns), hi = BigInt(rpStatus.end_ns);
-    const t = lo + ((hi - lo) * BigInt(e.target.value)) / 1000n;
-    api("/api/replay/seek", { method: "POST", body: JSON.stringify({ t_ns: t.toString() }) });  // a string: ns exceed 2**53
+    seekTo(lo + ((hi - lo) * BigInt(e.target.value)) / 1000n);
   };
+  loadReplayEvents();
+  setInterval(loadReplayEvents, 5000);   // a log still being written grows
+}
+
+function loadReplayEvents() {
   api("/api/replay/events").then((r) => {
     if (!r.ok) return;
     gs.replayEvents = r.body.events;
     drawEvents();
+    fillReplayEvents();
   });
 }
 
 function drawEvents() {
   if (!rpStatus || !gs.replayEvents) return;
-  const lo = Number(rpStatus.start_ns) / 1e6, hi = Number(rpStatus.end_ns) / 1e6, box = $("rp-events");
+  const lo = BigInt(rpStatus.start_ns), span = Number(BigInt(rpStatus.end_ns) - lo) || 1, box = $("rp-events");
   box.innerHTML = "";
   for (const e of gs.replayEvents) {
-    const s = document.createElement("span");
-    s.style.left = ((Number(e.t_ns) / 1e6 - lo) / Math.max(hi - lo, 1)) * 100 + "%";
-    s.title = e.kind + ": " + e.text;
+    const s = document.createElement("button");
+    s.className = "mark " + (e.kind || "");
+    s.style.left = (Number(BigInt(e.t_ns) - lo) / span) * 100 + "%";
+    s.title = e.kind + ": " + e.text + " (click to jump here)";
+    s.dataset.t = String(e.t_ns);
+    s.onclick = (ev) => { ev.stopPropagation(); seekTo(e.t_ns); };
     box.appendChild(s);
+  }
+}
+
+function fillReplayEvents() {
+  // the Events panel plays along: the events up to the replay's position, newest first, each a jump
+  if (!rpStatus || !gs.replayEvents) return;
+  const pos = BigInt(rpStatus.position_ns), lo = BigInt(rpStatus.start_ns);
+  const shown = gs.replayEvents.filter((e) => BigInt(e.t_ns) <= pos);
+  const ll = $("log-list");
+  if (ll.dataset.n === String(shown.length) && ll.dataset.total === String(gs.replayEvents.length)) return;
+  ll.dataset.n = String(shown.length); ll.dataset.total = String(gs.replayEvents.length);
+  ll.innerHTML = "";
+  for (const e of shown.slice().reverse()) {
+    const li = document.createElement("li");
+    li.textContent = "+" + (Number(BigInt(e.t_ns) - lo) / 1e9).toFixed(1) + " s " + e.kind + ": " + e.text;
+    li.title = "click to jump here";
+    li.className = "jump " + (["abort", "collision", "error", "failsafe"].includes(e.kind) ? "bad" : e.kind === "hold" ? "warn" : "");
+    li.onclick = () => seekTo(e.t_ns);
+    ll.appendChild(li);
   }
 }
 
@@ -500,10 +679,16 @@ function onReplay(msg) {
   const first = !rpStatus;
   rpStatus = msg.status;
   const lo = Number(rpStatus.start_ns) / 1e6, hi = Number(rpStatus.end_ns) / 1e6, pos = Number(rpStatus.position_ns) / 1e6;
+  if (rpLastPos !== null && pos < rpLastPos - 1) {
+    // a seek back: what the page drew later is not true at this moment
+    target = null; lastClick = null; latestDet = null; detsByStamp.clear(); plan = null; showPlan();
+  }
+  rpLastPos = pos;
   if (document.activeElement !== $("rp-slider")) $("rp-slider").value = Math.round(((pos - lo) / Math.max(hi - lo, 1)) * 1000);
   $("rp-pos").textContent = ((pos - lo) / 1000).toFixed(2) + " / " + ((hi - lo) / 1000).toFixed(2) + " s · " +
     (rpStatus.playing ? "playing" : "paused") + " ×" + rpStatus.speed;
   if (first) drawEvents();
+  fillReplayEvents();
 }
 
 init();
