@@ -165,8 +165,8 @@ def _signed_area(xy: np.ndarray) -> float:
     return 0.5 * float(np.dot(x, np.roll(y, -1)) - np.dot(np.roll(x, -1), y))
 
 
-def strip_gap_m(poly_xy: np.ndarray, inner_m: float, half_width_m: float) -> float:
-    """Signed gap (m) between a closed polygon and the half-strip ``{x ≥ inner_m, |y| ≤ half_width_m}``.
+def strip_gap_m(poly_xy: np.ndarray, inner_m: float, half_width_m: float, *, distance: bool = True) -> float:
+    """Signed gap (m) between closed polygons and the half-strip ``{x ≥ inner_m, |y| ≤ half_width_m}``.
 
     Used for the body against a ladder (x: radial from the shaft axis, y: tangential). Positive: the
     distance between them; ≤ 0: they overlap (minus the deepest vertex's depth inside the strip; 0 when
@@ -174,46 +174,47 @@ def strip_gap_m(poly_xy: np.ndarray, inner_m: float, half_width_m: float) -> flo
 
     Parameters
     ----------
-    poly_xy : (N, 2) float
-        The polygon's vertices in the strip's frame (either orientation).
+    poly_xy : (N, 2) or (L, N, 2) float
+        A polygon's vertices (either orientation) in the strip's frame, or L polygons (the least gap
+        of them is returned).
     inner_m, half_width_m : float
+    distance : bool
+        False: when apart, return ``inf`` instead of the distance (an overlap test only, cheaper).
     """
     P = np.asarray(poly_xy, dtype=float)
-    if P.ndim != 2 or P.shape[1] != 2 or len(P) < 3:
-        raise ValueError(f"poly_xy must have shape (N ≥ 3, 2), got {P.shape}")
+    if P.ndim == 2:
+        P = P[None]
+    if P.ndim != 3 or P.shape[2] != 2 or P.shape[1] < 3:
+        raise ValueError(f"poly_xy must have shape (N ≥ 3, 2) or (L, N ≥ 3, 2), got {np.shape(poly_xy)}")
     hw = float(half_width_m)
-    x, y = P[:, 0], P[:, 1]
+    x, y = P[..., 0], P[..., 1]
     inside = (x >= inner_m) & (np.abs(y) <= hw)
     if inside.any():
         depth = np.minimum(x[inside] - inner_m, hw - np.abs(y[inside]))
         return -float(depth.max())
-    Q = np.roll(P, -1, axis=0)
-    d = Q - P
+    d = np.roll(P, -1, axis=1) - P
     # Liang–Barsky: does an edge p + t d, t ∈ [0, 1], enter the strip?
-    t0 = np.zeros(len(P))
-    t1 = np.ones(len(P))
-    ok = np.ones(len(P), dtype=bool)
-    for pk, qk in ((-d[:, 0], x - inner_m), (d[:, 1], hw - y), (-d[:, 1], hw + y)):
-        par = pk == 0
-        ok &= ~(par & (qk < 0))
-        with np.errstate(divide="ignore", invalid="ignore"):
+    t0 = np.zeros(x.shape)
+    t1 = np.ones(x.shape)
+    ok = np.ones(x.shape, dtype=bool)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        for pk, qk in ((-d[..., 0], x - inner_m), (d[..., 1], hw - y), (-d[..., 1], hw + y)):
+            par = pk == 0
+            ok &= ~(par & (qk < 0))
             r = qk / pk
-        enter = ~par & (pk < 0)
-        leave = ~par & (pk > 0)
-        t0 = np.where(enter, np.maximum(t0, r), t0)
-        t1 = np.where(leave, np.minimum(t1, r), t1)
+            np.maximum(t0, r, out=t0, where=~par & (pk < 0))
+            np.minimum(t1, r, out=t1, where=~par & (pk > 0))
     if np.any(ok & (t0 <= t1)):
         return 0.0
-    # apart: the distance is attained at a vertex of one of them (the polygon's, or a strip corner)
-    gx = np.maximum(inner_m - x, 0.0)
-    gy = np.maximum(np.abs(y) - hw, 0.0)
-    best = float(np.min(np.hypot(gx, gy)))
-    dd = np.maximum(np.einsum("ij,ij->i", d, d), 1e-18)
+    if not distance:
+        return math.inf
+    # apart: the distance is attained at a vertex of one of them (the polygons', or a strip corner)
+    best = float(np.min(np.hypot(np.maximum(inner_m - x, 0.0), np.maximum(np.abs(y) - hw, 0.0))))
+    dd = np.maximum(d[..., 0] ** 2 + d[..., 1] ** 2, 1e-18)
     for cy in (-hw, hw):
-        c = np.array([inner_m, cy])
-        t = np.clip(np.einsum("ij,ij->i", c - P, d) / dd, 0.0, 1.0)
-        foot = P + t[:, None] * d
-        best = min(best, float(np.min(np.hypot(foot[:, 0] - c[0], foot[:, 1] - c[1]))))
+        ex, ey = inner_m - x, cy - y
+        t = np.clip((ex * d[..., 0] + ey * d[..., 1]) / dd, 0.0, 1.0)
+        best = min(best, float(np.min(np.hypot(ex - t * d[..., 0], ey - t * d[..., 1]))))
     return best
 
 

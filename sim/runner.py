@@ -447,7 +447,6 @@ class SimRunner:
             "tof_info": key(drone_id, Keys.TOF_INFO),
             "truth": key(drone_id, Keys.SIM_TRUTH),
         }
-        self._half_w = settings.vehicle.width_m / 2
         self._half_h = settings.vehicle.height_m / 2
         self.external: ExternalPose | None = None
         self.vehicle: Quadrotor | None = None
@@ -661,14 +660,14 @@ class SimRunner:
         )
 
     def _check_contacts(self) -> None:
-        p, _, v = self.true_pose()
+        p, q, v = self.true_pose()
         if not self._been_above_street:
             # external PX4: its own ground is below the virtual street; contacts count once above it
             if p[2] - self._half_h > 0.0:
                 self._been_above_street = True
             return
         try:
-            now = set(self.world.contacts(p, half_width_m=self._half_w, half_height_m=self._half_h))
+            now = set(self.world.contacts(p, q))  # the airframe's footprint with the body's attitude
         except ValueError as exc:
             log.warning("contact check failed: %s", exc)
             return

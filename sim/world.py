@@ -19,9 +19,11 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from functools import lru_cache
 
 import numpy as np
 
+from sewerdrone.airframe import AIRFRAME, Airframe, strip_gap_m
 from sewerdrone.errors import SettingsError
 from sewerdrone.settings import check_name, check_range
 
@@ -32,6 +34,7 @@ __all__ = [
     "Ladder",
     "MIN_RADIUS_M",
     "RayHits",
+    "SafeZone",
     "Shaft",
     "Surface",
     "World",
@@ -232,6 +235,17 @@ class Shaft:
         inner = [r for d, r in zip(self._depths, self._radii) if lo < d < hi]
         return min([self.radius_at(lo), self.radius_at(hi), *inner])
 
+    def safe_zone(self, depth_m: float | None = None) -> "SafeZone":
+        """The largest disc free of wall and ladder in the cross-section at ``depth_m`` below the
+        street (default: the narrowest), the thesis's safe zone: its centre is the axis the descent
+        should follow. On a 2 mm grid (cv2 distance transform)."""
+        if depth_m is None:
+            depth_m = float(self._depths[int(np.argmin(self._radii))])
+        d = float(depth_m)
+        if not (math.isfinite(d) and 0.0 <= d <= float(self.depth_m)):
+            raise ValueError(f"depth_m must be within [0, {self.depth_m}], got {depth_m!r}")
+        return _safe_zone(self, round(d, 3))
+
     def segments(self) -> np.ndarray:
         """Wall segments (S, 4): ``(depth_top, depth_bottom, A, B)`` with radius ``A + B z`` there."""
         d0, d1 = self._depths[:-1], self._depths[1:]
@@ -239,6 +253,37 @@ class Shaft:
         k = (r1 - r0) / (d1 - d0)
         # r(d) = r0 + k (d − d0) and d = −z  →  r(z) = (r0 − k d0) − k z
         return np.column_stack((d0, d1, r0 - k * d0, -k))
+
+
+@dataclass(frozen=True)
+class SafeZone:
+    """The largest disc free of wall and ladder in a shaft's cross-section (``map``, metres)."""
+
+    center_xy_m: tuple[float, float]
+    radius_m: float
+    depth_m: float
+
+
+@lru_cache(maxsize=512)
+def _safe_zone(s: Shaft, depth_m: float) -> SafeZone:
+    import cv2
+
+    r = s.radius_at(depth_m)
+    step = 0.002
+    n = int(math.ceil(2 * (r + 0.01) / step)) + 1
+    g = (np.arange(n) - (n - 1) / 2) * step
+    X, Y = np.meshgrid(g, g)
+    free = np.hypot(X, Y) < r
+    if s.ladder is not None:
+        u = s.ladder.direction_xy
+        rho = X * u[0] + Y * u[1]
+        tau = -X * u[1] + Y * u[0]
+        free &= ~((rho >= r - s.ladder.depth_m) & (np.abs(tau) <= s.ladder.width_m / 2))
+    dt = cv2.distanceTransform(free.astype(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+    i = int(np.argmax(dt))
+    iy, ix = divmod(i, n)
+    cx, cy = s.center_xy_m
+    return SafeZone((float(cx + g[ix]), float(cy + g[iy])), float(dt.flat[i] * step), float(depth_m))
 
 
 @dataclass(frozen=True)
@@ -280,6 +325,106 @@ class RayHits:
 
 
 _EPS = 1e-9
+
+
+@dataclass(frozen=True)
+class _BodyCheck:
+    surfaces: tuple[str, ...]
+    clearance_m: float
+
+
+_CLEAR = _BodyCheck((), math.inf)
+
+
+def _ring_levels(airframe: Airframe, q: tuple[float, float, float, float]) -> tuple[int, float, float]:
+    """Rings of the body to test (at most ~5 mm of horizontal shift between neighbours when tilted),
+    and the sine and cosine of the body's tilt."""
+    n = math.hypot(*q)
+    x, y = q[1] / n, q[2] / n
+    cos_tilt = min(1.0, abs(1.0 - 2.0 * (x * x + y * y)))  # |R[2, 2]|
+    sin_tilt = math.sqrt(max(0.0, 1.0 - cos_tilt * cos_tilt))
+    shift = airframe.height_m * sin_tilt
+    return int(min(40, max(5, 2 + math.ceil(shift / 0.005)))), sin_tilt, cos_tilt
+
+
+def _ladder_gap_bound(s: Shaft, x: float, y: float, rho_in: float) -> float:
+    """Distance (m) from the point (x, y) to the ladder's half-strip (no ladder: inf)."""
+    if s.ladder is None:
+        return math.inf
+    u = s.ladder.direction_xy
+    dx, dy = x - s.center_xy_m[0], y - s.center_xy_m[1]
+    rho, tau = dx * u[0] + dy * u[1], -dx * u[1] + dy * u[0]
+    return math.hypot(max(rho_in - rho, 0.0), max(abs(tau) - s.ladder.width_m / 2, 0.0))
+
+
+def _clear_by_reach(s: Shaft, x: float, y: float, z: float, reach_xy: float, reach_z: float) -> bool:
+    """Whether a body within ``reach_xy`` horizontally and ``reach_z`` vertically of its centre is
+    clear of every surface of ``s``."""
+    dist = math.hypot(x - s.center_xy_m[0], y - s.center_xy_m[1])
+    d_lo, d_hi = max(0.0, -(z + reach_z)), min(float(s.depth_m), -(z - reach_z))
+    if z - reach_z <= -s.depth_m or d_hi < d_lo:
+        return False
+    r_min = s.min_radius_between(d_lo, d_hi)
+    if dist + reach_xy >= r_min:
+        return False
+    if s.ladder is not None and _ladder_gap_bound(s, x, y, r_min - s.ladder.depth_m) <= reach_xy:
+        return False
+    return True
+
+
+def _shaft_contacts(s: Shaft, rings: np.ndarray, zmin: float, zmax: float, need_clearance: bool) -> _BodyCheck:
+    """Contacts and side clearance of the body (rings (L, N, 3) in ``map``) by shaft ``s``.
+
+    Wall: every vertical edge of the body's prism is tested at its ends and where it crosses a node
+    of the radius profile (between nodes the wall is a cone: the gap is convex along a straight edge,
+    so these points are where it is least); street: where the edges cross z = 0; ladder: each ring's
+    polygon against the slab's cross-section (the narrowest wall over the ring's depths), exactly in
+    2D; floor: any point at or below the floor.
+    """
+    cx, cy = s.center_xy_m
+    bottom, top = rings[0], rings[-1]
+    pts = [rings.reshape(-1, 3)]
+    dzv = top[:, 2] - bottom[:, 2]
+    if abs(float(dzv[0])) > 1e-9:
+        for d in s._depths:
+            t = (-float(d) - bottom[:, 2]) / dzv
+            ok = (t > 0.0) & (t < 1.0)
+            if ok.any():
+                pts.append(bottom[ok] + t[ok, None] * (top[ok] - bottom[ok]))
+    P = np.concatenate(pts)
+    below = P[:, 2] <= 0.0
+    P = P[below]
+    rx, ry = P[:, 0] - cx, P[:, 1] - cy
+    r = np.hypot(rx, ry)
+    depth = np.clip(-P[:, 2], 0.0, float(s.depth_m))
+    R_wall = np.interp(depth, s._depths, s._radii)
+    at_street = P[:, 2] >= -1e-9
+    names: list[str] = []
+    straddles = zmax >= 0.0
+    if straddles and at_street.any() and bool(np.all(r[at_street] >= s.opening_radius_m)) and bool(np.all(r >= R_wall)):
+        return _BodyCheck(("ground",), math.inf)  # beside the opening, on the street
+    gap_wall = R_wall - r
+    under = ~at_street
+    if straddles and bool(np.any(r[at_street] >= s.opening_radius_m)):
+        names.append("ground")  # the body straddles the opening's edge at street level
+    wall_min = float(gap_wall[under].min()) if under.any() else float(gap_wall.min())
+    if under.any() and wall_min <= 0.0:
+        names.append(f"wall:{s.name}")
+    clearance = wall_min
+    if s.ladder is not None:
+        # the slab's inner face over the body's depths (the narrowest wall there), every ring at once
+        d_lo, d_hi = max(0.0, -zmax), min(float(s.depth_m), -zmin)
+        rho_in = s.min_radius_between(d_lo, d_hi) - s.ladder.depth_m
+        u = s.ladder.direction_xy
+        dx, dy = rings[..., 0] - cx, rings[..., 1] - cy
+        polys = np.stack((dx * u[0] + dy * u[1], -dx * u[1] + dy * u[0]), axis=-1)
+        lad_min = strip_gap_m(polys, rho_in, s.ladder.width_m / 2, distance=need_clearance)
+        if lad_min <= 0.0:
+            names.append(f"ladder:{s.name}")
+        clearance = min(clearance, lad_min)
+    if zmin <= -s.depth_m:
+        names.append(f"floor:{s.name}")
+    return _BodyCheck(tuple(names), float(clearance))
 
 
 @dataclass(frozen=True)
@@ -345,50 +490,63 @@ class World:
                     return -float(s.depth_m)
         return 0.0
 
-    def contacts(self, position_m, *, half_width_m: float = 0.1289, half_height_m: float = 0.1089) -> tuple[str, ...]:
+    def contacts(self, position_m, orientation_wxyz=(1.0, 0.0, 0.0, 0.0), *, airframe: Airframe = AIRFRAME) -> tuple[str, ...]:
         """Surfaces the drone's body touches at ``position_m`` (``map``, the body's centre).
 
-        The body is a vertical cylinder of radius ``half_width_m`` and half-height
-        ``half_height_m`` (257.8 mm × 217.8 mm), attitude ignored. Names: ``"ground"``,
-        ``"wall:<shaft>"``, ``"ladder:<shaft>"``, ``"floor:<shaft>"``; ``()`` when clear.
-        Touching counts (distance ≤ 0).
+        The body is the airframe's footprint (:mod:`sewerdrone.airframe`: the outline of body, arms
+        and propeller discs) over its full height, turned by ``orientation_wxyz`` (roll, pitch and
+        yaw). Names: ``"ground"``, ``"wall:<shaft>"``, ``"ladder:<shaft>"``, ``"floor:<shaft>"``;
+        ``()`` when clear. Touching counts (distance ≤ 0).
         """
-        p = np.asarray(position_m, dtype=float).reshape(-1)
-        if p.shape != (3,) or not np.all(np.isfinite(p)):
+        return self._body_check(position_m, orientation_wxyz, airframe).surfaces
+
+    def body_clearance_m(self, position_m, orientation_wxyz=(1.0, 0.0, 0.0, 0.0), *, airframe: Airframe = AIRFRAME) -> float:
+        """Side clearance (m) of the drone's body to the nearest wall or ladder of the shaft it is in.
+
+        The horizontal gap between the airframe's body (as in :meth:`contacts`) and the wall and
+        ladder, over the part of the body below the street; ≤ 0 is a contact; ``inf`` when no part of
+        the body is below the street by a shaft.
+        """
+        return self._body_check(position_m, orientation_wxyz, airframe, need_clearance=True).clearance_m
+
+    def _body_check(self, position_m, orientation_wxyz, airframe: Airframe, *, need_clearance: bool = False) -> "_BodyCheck":
+        # plain floats: this runs every physics tick, and most ticks end at the sphere test below
+        try:
+            x, y, z = (float(v) for v in np.ravel(position_m)) if isinstance(position_m, np.ndarray) else map(float, position_m)
+        except (TypeError, ValueError):
+            raise ValueError(f"position_m must be 3 finite numbers, got {position_m!r}") from None
+        if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(z)):
             raise ValueError(f"position_m must be 3 finite numbers, got {position_m!r}")
-        x, y, z = p
-        hw, hh = float(half_width_m), float(half_height_m)
-        bottom, top = z - hh, z + hh
-        if bottom > 0:
-            return ()
-        out: list[str] = []
+        try:
+            q = tuple(float(v) for v in (np.ravel(orientation_wxyz) if isinstance(orientation_wxyz, np.ndarray) else orientation_wxyz))
+        except (TypeError, ValueError):
+            q = ()
+        if len(q) != 4 or not all(math.isfinite(v) for v in q) or not abs(math.hypot(*q) - 1.0) < 1e-3:
+            raise ValueError(f"orientation_wxyz must be a unit quaternion (w, x, y, z), got {orientation_wxyz!r}")
+        rb = airframe.bounding_radius_m
+        if z - rb > 0:
+            return _CLEAR
+        near = None
+        best = math.inf
         for s in self.shafts:
-            dx, dy = x - s.center_xy_m[0], y - s.center_xy_m[1]
-            dist = math.hypot(dx, dy)
-            if dist >= s.max_radius_m + hw:
-                continue
-            # Part of the body below the street (depths, clipped to the shaft).
-            d_lo, d_hi = max(0.0, -top), min(float(s.depth_m), -bottom)
-            if dist - hw >= s.opening_radius_m and top >= 0:
-                continue  # beside this opening: handled as plain ground below
-            names: list[str] = []
-            if top >= 0 and dist + hw >= s.opening_radius_m:
-                names.append("ground")  # the body straddles the opening's edge at street level
-            if d_hi >= d_lo and dist + hw >= s.min_radius_between(d_lo, d_hi):
-                names.append(f"wall:{s.name}")
-            if s.ladder is not None and d_hi >= d_lo:
-                u = s.ladder.direction_xy
-                rho = dx * u[0] + dy * u[1]
-                tau = -dx * u[1] + dy * u[0]
-                rho_in = s.min_radius_between(d_lo, d_hi) - s.ladder.depth_m
-                gx = max(rho_in - rho, 0.0)
-                gy = max(abs(tau) - s.ladder.width_m / 2, 0.0)
-                if math.hypot(gx, gy) <= hw:
-                    names.append(f"ladder:{s.name}")
-            if bottom <= -s.depth_m:
-                names.append(f"floor:{s.name}")
-            return tuple(names)
-        return ("ground",)
+            dist = math.hypot(x - s.center_xy_m[0], y - s.center_xy_m[1])
+            if dist < s.max_radius_m + rb and dist < best:
+                near, best = s, dist
+        levels, sin_tilt, cos_tilt = _ring_levels(airframe, q)
+        # how far the body reaches from its centre: the footprint's radius, plus the tilted height
+        reach_xy = airframe.radius_m + airframe.half_height_m * sin_tilt
+        reach_z = airframe.half_height_m * cos_tilt + airframe.radius_m * sin_tilt
+        if z - reach_z > 0:
+            return _CLEAR
+        if near is not None and not need_clearance and _clear_by_reach(near, x, y, z, reach_xy, reach_z):
+            return _CLEAR
+        rings = airframe.body_rings_map((x, y, z), q, levels=levels)
+        zmin, zmax = float(rings[..., 2].min()), float(rings[..., 2].max())
+        if zmin > 0:
+            return _CLEAR
+        if near is None:
+            return _BodyCheck(("ground",), math.inf)
+        return _shaft_contacts(near, rings, zmin, zmax, need_clearance)
 
     # -- ray casting ----------------------------------------------------------------------------
 

@@ -34,7 +34,8 @@ class FakeWorld:
     def floor_z_at(self, x, y, *, z_m=None):
         return 0.0
 
-    def contacts(self, position_m, *, half_width_m, half_height_m):
+    def contacts(self, position_m, orientation_wxyz=(1.0, 0.0, 0.0, 0.0)):
+        half_width_m, half_height_m = 0.1289, 0.1089
         x, y, z = position_m
         out = []
         if z - half_height_m <= 0:
