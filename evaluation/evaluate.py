@@ -1,33 +1,45 @@
-"""``sewerdrone evaluate``: full missions headless in the simulator, lockstep and accelerated.
+"""``sewerdrone evaluate``: full missions headless in the simulator, in the world the drone will meet.
 
 Each mission (one seed): a random shaft (:func:`evaluation.descent_montecarlo.random_scene`: 600–800 mm,
 constant or varying diameter, a ladder on most, 4.5–8 m deep, its axis x 1–6 m, y ±3 m from the
 take-off spot) placed in a :class:`sim.world.World` with distractors; the simulator
 (:class:`sim.runner.SimRunner`: quadrotor, PX4-like autopilot over real UDP MAVLink, tracking and ToF
-cameras with noise, ToF frame dropouts, visual-odometry drift with ``--drift``) and the real onboard
-process (:class:`onboard.process.OnboardProcess`: bridge, detection node, descent node + controller,
-mission) on one :class:`sewerdrone.link.InMemoryLink` bus. Take-off (the operator's TAKEOFF command
-over the link once the autopilot's estimator is up, retried if arming fails), detection, the target
-chosen by a scripted operator through the same :class:`~sewerdrone.messages.TargetRequest` the ground
-station sends (a request to the mission's ``Keys.TARGET`` queryable, the confirmed track nearest the
-open shaft), approach, align, descent to the floor, climb out, return, land.
+cameras) and the real onboard process (:class:`onboard.process.OnboardProcess`: bridge, detection node,
+descent node + controller, mission) on one :class:`sewerdrone.link.InMemoryLink` bus.
 
-Lockstep: one loop on one thread. Every physics step (100 Hz) ``runner.step()`` → ``onboard.pump(now)``
-(the bridge drains its UDP socket and sends due setpoints/heartbeats by the *simulated* clock; the
-detection and descent nodes process their newest pending frame synchronously) → every 5th step
-``onboard.step(now)`` (``mission.tick``, 20 Hz). All stamps (images, VehicleState) use the simulator's
-epoch clock. To save CPU the tracking camera is rendered and detected only in IDLE..ALIGN (and HOLD
-before the descent), the ToF camera only in ALIGN, DESCEND, AT_BOTTOM, ASCEND, ABORT (and HOLD or
-FAILSAFE after the descent started): the states whose logic reads them. The mission's blocking vehicle
-jobs (arm, offboard, land) still run on its worker thread and wait on the simulated clock while the
-loop steps on, so runs are reproducible up to when those jobs' acks land (a few physics steps).
+The world is a *profile* (``--profile``, :mod:`evaluation.profiles`): ``field`` (the default) turns on
+visual-odometry drift, the prop wash of a confined shaft (:mod:`sim.propwash`), late node outputs (each
+node's work takes simulated time equal to its measured CPU time), per-mission calibration error
+(the onboard's camera infos differ from the rendering ones), motion blur and exposure steps, ToF
+multipath and a wet floor, ladders 0.10–0.20 m wide reaching 0.05–0.15 m from the wall, distractors
+1–3 m from the target; ``ideal`` is the gentle world of before.
 
-Metrics per mission and in total: success (reached the floor, came back and landed, no contact),
-collisions (the runner's contact episodes, hard landings included), phase-1 goal error (the accepted
-goal vs the true shaft axis, m), lateral deviation of the true body from the safe-zone axis inside the
-shaft (RMS, max; the axis as :func:`evaluation.raycast.ladder_safe_zone_center`, as in the
-descent Monte Carlo), minimum side clearance to wall and ladder, mission time (simulated s), wall time.
-Figures (PNG, Agg) of :mod:`evaluation.plots` into ``--out``.
+The operator is a person (:class:`evaluation.operator.PersonOperator`): they press take-off, then,
+knowing where the manhole of their work order is, click its centre in the frame the page shows (the
+true centre projected, plus the hand's error, after a reaction time) with the page's pixel
+:class:`~sewerdrone.messages.TargetRequest`; rejected, they click again on a later frame, up to five
+times, then give up and land. Nothing chooses among tracks by truth.
+
+One mission loop (:meth:`MissionHarness.run`) serves the lockstep runs and the runs against an external
+autopilot (:class:`ExternalMissionHarness` changes its clock, pacing and node threading). Lockstep: every
+physics step (100 Hz) ``runner.step()`` → the bridge's MAVLink pump on the simulated clock → the
+detection and descent nodes' newest pending frame (through :class:`evaluation.profiles.NodeLatency`) →
+every 5th step ``onboard.step(now)`` (``mission.tick``, 20 Hz). The tracking camera is rendered only in
+IDLE..ALIGN (and HOLD before the descent), the ToF camera only from ALIGN on: the states whose logic
+reads them. The mission's blocking vehicle jobs (arm, offboard, land) run on its worker thread and
+wait on the simulated clock, so runs are reproducible up to when those jobs' acks land; with the field
+profile's measured node latency, up to the CPU time each frame took.
+
+Outcome (:mod:`evaluation.outcomes`): success = reached the floor, climbed out, landed within 0.5 m
+of the take-off point, no contact, no operator give-up; else aborted safely, operator gave up,
+contact, timeout or error. Metrics (one definition in :mod:`sewerdrone.metrics`): phase-1 goal error
+(the accepted goal vs the true axis), in-shaft lateral deviation of the true body from the true axis
+of the free space (:func:`evaluation.raycast.ladder_safe_zone_center`; RMS and max per mission),
+minimum side clearance, mission time (simulated s), wall time and CPU time. ``--seed S --missions 1
+--record FILE`` reproduces one mission alone and writes its log (``replay``, ``report``). ``--jobs N``
+runs the missions as Ray tasks (the ``ray`` extra; a process pool without it), ``--ray-address`` on a
+cluster; results are ordered by seed, whatever the worker count. ``--shard K/N`` runs every N-th
+mission; ``--merge`` sums per-mission tables (CSV) into one summary.
 
 Faults (``--faults``): each mission gets one fault drawn from ``evaluation.faults.FAULTS`` (name → factory
 ``factory() -> fault``; a factory that needs arguments gets a ``numpy.random.Generator``). The
@@ -65,12 +77,14 @@ the virtual street lies the shaft's depth + 1 m above PX4's flat ground (``--wor
 are wall-clock seconds. No heartbeat, a refused arming or take-off, or a vehicle that does not settle
 raise :class:`ExternalAutopilotError` (the command line prints it and exits 1); Ctrl-C brings the
 vehicle down (ABORT in the shaft, else LAND) before it stops. ``sewerdrone sim --autopilot-only``
-stands in for PX4 SITL in the tests.
+stands in for PX4 SITL in the tests. The field profile's drift and prop wash are the sim vehicle's
+models (PX4 flies its own); its cameras, calibration error and scenes apply.
 """
 
 from __future__ import annotations
 
 import argparse
+import csv
 import dataclasses
 import json
 import logging
@@ -84,9 +98,15 @@ from typing import Any
 
 import numpy as np
 
+from evaluation.operator import OperatorParams
+from evaluation.outcomes import Outcome, classify
+
 log = logging.getLogger(__name__)
 
-__all__ = ["EvalSettings", "MissionHarness", "MissionResult", "configure", "evaluate", "run", "run_mission", "summarize"]
+__all__ = [
+    "EvalSettings", "MissionHarness", "MissionResult", "configure", "cpu_model", "evaluate", "merge_tables", "read_table",
+    "run", "run_mission", "summarize", "write_table",
+]
 
 #: the simulated clock the onboard side sees starts here (a zero telemetry time means "never" there)
 CLOCK_OFFSET_S = 1000.0
@@ -94,7 +114,9 @@ CLOCK_OFFSET_S = 1000.0
 
 @dataclass(frozen=True)
 class EvalSettings:
-    """What every mission shares. ``max_time_s``: simulated seconds before a mission is cut off."""
+    """What every mission shares. ``max_time_s``: simulated seconds before a mission is cut off.
+    ``profile``: ``field`` or ``ideal`` (:mod:`evaluation.profiles`); ``drift`` turns drift on in a
+    profile that has it off."""
 
     drift: bool = False
     dropout_prob: float = 0.05
@@ -110,8 +132,11 @@ class EvalSettings:
     depth_range_m: tuple[float, float] = (4.5, 8.0)
     start_x_range_m: tuple[float, float] = (1.0, 6.0)  # the shaft's axis from the take-off spot, ahead
     start_y_range_m: tuple[float, float] = (-3.0, 3.0)  # and sideways
+    profile: str = "field"
+    operator: OperatorParams = OperatorParams()
 
     def __post_init__(self) -> None:
+        from evaluation.profiles import profile
         from sewerdrone.settings import check_range
 
         # the axis at least 1 m ahead: take-off and landing (through the street, against an external
@@ -127,11 +152,21 @@ class EvalSettings:
         check_range("tracking_rate_hz", self.tracking_rate_hz, 1.0, 120.0)
         check_range("tof_rate_hz", self.tof_rate_hz, 1.0, 45.0)
         check_range("max_time_s", self.max_time_s, 10.0, 3600.0)
+        profile(self.profile)  # ValueError naming the choices
+        if not isinstance(self.operator, OperatorParams):
+            raise ValueError(f"operator must be OperatorParams, got {type(self.operator).__name__}")
+
+    @property
+    def drift_on(self) -> bool:
+        from evaluation.profiles import profile
+
+        return bool(self.drift or profile(self.profile).drift)
 
 
 @dataclass(frozen=True)
 class MissionResult:
-    """One mission's outcome (metres, seconds; ``time_s`` simulated, ``wall_s`` on the wall clock)."""
+    """One mission's outcome (metres, seconds; ``time_s`` simulated, ``wall_s`` on the wall clock,
+    ``cpu_s`` the process's CPU time)."""
 
     seed: int
     success: bool
@@ -160,13 +195,28 @@ class MissionResult:
     start_xy_m: tuple[float, float] = (0.0, 0.0)  # the take-off spot in map (external: where the last mission landed)
     world_offset_z_m: float = 0.0
     street_crossings: int = 0  # external autopilot: the virtual street crossed on PX4's way to its own ground
+    outcome: str = ""
+    profile: str = ""
+    climbed_out: bool = False
+    landing_offset_m: float = math.nan
+    operator_clicks: int = 0
+    operator_gave_up: bool = False
+    cpu_s: float = math.nan
+    detection_cpu_ms: float = math.nan  # median per frame
+    descent_cpu_ms: float = math.nan
+    ladder_width_m: float = math.nan
+    ladder_protrusion_m: float = math.nan
+    lateral_reference: str = "true axis"
+    error: str = ""
+    index: int = 0  # the mission's place in the evaluation (its seed is the index-th of the seed sequence)
     trajectory: Any = field(default=None, repr=False, compare=False)
     scene: Any = field(default=None, repr=False, compare=False)
+    depth_deviation: Any = field(default=None, repr=False, compare=False)  # (N, 2): depth below street m, deviation m
 
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)
-        d.pop("trajectory", None)
-        d.pop("scene", None)
+        for k in ("trajectory", "scene", "depth_deviation"):
+            d.pop(k, None)
         return d
 
 
@@ -176,10 +226,17 @@ def _free_udp_port() -> int:
         return s.getsockname()[1]
 
 
-def scene_world(scene: Any, seed: int) -> Any:
-    """A :class:`sim.world.World` with ``scene``'s shaft (a ShaftScene) and distractors kept clear of it."""
+#: the distractors a field scene puts near its target: kind → diameters (m). Puddles are drawn as
+#: dark patches (the world's ``shadow`` kind: a dark disc on the street).
+NEAR_DISTRACTORS = (("closed_cover", (0.6, 0.8)), ("drain_grate", (0.25, 0.35)), ("planter", (1.0, 1.4)),
+                    ("shadow", (0.5, 1.2)), ("shadow", (0.4, 0.9)))
+
+
+def scene_world(scene: Any, seed: int, *, near_distractors: bool = False) -> Any:
+    """A :class:`sim.world.World` with ``scene``'s shaft (a ShaftScene) and distractors kept clear of it;
+    with ``near_distractors`` also 2–4 of :data:`NEAR_DISTRACTORS` with their centres 1–3 m from the target."""
     from sim.scenario import random_scenario
-    from sim.world import Ladder, Shaft, World
+    from sim.world import Distractor, Ladder, Shaft, World
 
     profile: list[tuple[float, float]] = []
     for z, r in scene._nodes:
@@ -192,11 +249,28 @@ def scene_world(scene: Any, seed: int) -> Any:
     shaft = Shaft(name="target", center_xy_m=tuple(scene.axis_xy_m), depth_m=scene.depth_m, radius_profile=tuple(profile), ladder=ladder)
     base = random_scenario(seed % (2**31), n_shafts=0, n_distractors=4)
     keep = shaft.max_radius_m + shaft.rim_width_m + 0.4
-    distractors = tuple(
+    distractors = [
         d for d in base.distractors
         if math.dist(d.center_xy_m, scene.axis_xy_m) > keep + d.diameter_m / 2 and math.hypot(*d.center_xy_m) > 0.8
-    )
-    return World(shafts=(shaft,), distractors=distractors, seed=int(seed) % (2**62), ground=base.ground)
+    ]
+    if near_distractors:
+        rng = np.random.default_rng([int(seed) % (2**63), 31])
+        ax, ay = (float(v) for v in scene.axis_xy_m)
+        rim = shaft.max_radius_m + shaft.rim_width_m
+        for i in rng.permutation(len(NEAR_DISTRACTORS))[: int(rng.integers(2, 5))]:
+            kind, (lo, hi) = NEAR_DISTRACTORS[int(i)]
+            dia = float(rng.uniform(lo, hi))
+            for _ in range(50):
+                r = float(rng.uniform(1.0, 3.0))
+                a = float(rng.uniform(-math.pi, math.pi))
+                x, y = ax + r * math.cos(a), ay + r * math.sin(a)
+                clear_target = r > rim + dia / 2 + 0.15
+                clear_start = math.hypot(x, y) > dia / 2 + 0.6
+                clear_others = all(math.dist((x, y), o.center_xy_m) > (dia + o.diameter_m) / 2 + 0.1 for o in distractors)
+                if clear_target and clear_start and clear_others:
+                    distractors.append(Distractor(kind, (x, y), dia))
+                    break
+    return World(shafts=(shaft,), distractors=tuple(distractors), seed=int(seed) % (2**62), ground=base.ground)
 
 
 def mission_scene(rng: np.random.Generator, seed: int, settings: EvalSettings) -> Any:
@@ -214,8 +288,19 @@ def mission_scene(rng: np.random.Generator, seed: int, settings: EvalSettings) -
     return scene
 
 
+def profile_scene(scene: Any, seed: int, prof: Any) -> Any:
+    """``scene`` with the profile's ladder: width and reach from the wall drawn in its ranges (their
+    own random stream, so the shaft is the same in every profile)."""
+    if scene.ladder_bearing_rad is None:
+        return scene
+    rng = np.random.default_rng([int(seed) % (2**63), 23])
+    w = float(rng.uniform(*prof.ladder_width_range_m))
+    p = float(rng.uniform(*prof.ladder_protrusion_range_m))
+    return dataclasses.replace(scene, ladder_width_m=w, ladder_protrusion_m=p)
+
+
 class MissionHarness:
-    """One mission's simulator and onboard process on one lockstep loop (see the module docstring)."""
+    """One mission's simulator and onboard process on one loop (see the module docstring)."""
 
     DRONE_ID = "eval"
     # what the external-autopilot harness changes (see ExternalMissionHarness)
@@ -225,11 +310,15 @@ class MissionHarness:
     _ground_z = 0.0
     _start_xy = (0.0, 0.0)
     _world_offset_z = 0.0
+    operator: Any = None
+    recorder: Any = None
+    _cams: Any = None
 
     def _collisions(self) -> list:
         return list(self.runner.collisions)
 
-    def __init__(self, seed: int, settings: EvalSettings = EvalSettings(), *, fault: Any = None) -> None:
+    def __init__(self, seed: int, settings: EvalSettings = EvalSettings(), *, fault: Any = None, record: str = "") -> None:
+        from evaluation.profiles import draw_calibration, profile
         from onboard.mission import MissionSettings
         from onboard.process import OnboardProcess, OnboardSettings
         from sewerdrone.link import InMemoryLink
@@ -239,13 +328,14 @@ class MissionHarness:
 
         self.seed = int(seed)
         self.settings = settings
+        self.profile = profile(settings.profile)
         self.rng = np.random.default_rng(self.seed)
-        self.scene = mission_scene(self.rng, self.seed, settings)
-        self.world = scene_world(self.scene, self.seed)
+        self.scene = profile_scene(mission_scene(self.rng, self.seed, settings), self.seed, self.profile)
+        self.world = scene_world(self.scene, self.seed, near_distractors=self.profile.near_distractors)
         self.fault = fault
         port = _free_udp_port()
         vp = dataclasses.replace(VehicleParams(), wind_sigma_shaft_m_s2=settings.wind_sigma_shaft_m_s2)
-        if not settings.drift:
+        if not settings.drift_on:
             vp = dataclasses.replace(
                 vp, drift_xy_m_per_sqrt_s=0.0, drift_xy_featureless_m_per_sqrt_s=0.0, drift_xy_m_per_sqrt_m=0.0,
                 drift_z_m_per_sqrt_s=0.0, drift_yaw_rad_per_sqrt_s=0.0,
@@ -263,8 +353,17 @@ class MissionHarness:
             epoch_start_ns=1_700_000_000_000_000_000,
             vehicle=vp,
         )
-        self.runner = SimRunner(self.world, self.sim_link, self.DRONE_ID, settings=sim_settings)
+        fx_rng = np.random.default_rng([self.seed, 13])
+        self.calibration = draw_calibration(fx_rng, self.profile)
+        self._make_cameras(sim_settings, fx_rng)
+        self.runner = SimRunner(self.world, self.sim_link, self.DRONE_ID, settings=sim_settings,
+                                cameras=self._cams.cameras if self._cams is not None else None)
         self.runner.set_realtime(False)
+        if self.profile.prop_wash and self.runner.vehicle is not None:
+            from sim.propwash import PropWash
+
+            self.propwash = PropWash(self.world, seed=(self.seed + 7) % (2**31))
+            self.runner.vehicle.set_wind(self.propwash)
         self._t0 = self.runner.sim_time_s
         mission = MissionSettings(
             auto_descend=True, bottom_dwell_s=settings.bottom_dwell_s, align_dwell_s=settings.align_dwell_s,
@@ -277,13 +376,52 @@ class MissionHarness:
             LinkSettings(drone_id=self.DRONE_ID), onboard_settings, link=self.link,
             clock=self.clock_s, stamp_clock_ns=self.runner.stamp_ns, lockstep=True,
         )
+        self._setup_people(record)
+
+    def _make_cameras(self, sim_settings: Any, fx_rng: np.random.Generator) -> None:
+        p = self.profile
+        if p.calibration_error or p.tracking_effects or p.tof_effects:
+            from evaluation.profiles import FieldCameras
+
+            self._cams = FieldCameras(self.world, sim_settings, p, self.calibration, fx_rng, self._body_motion)
+
+    def _body_motion(self) -> tuple[float, float, float]:
+        """(t_s, angular rate rad/s, speed m/s) of the true body, for the motion blur."""
+        veh = getattr(self.runner, "vehicle", None)
+        _, _, v = self.runner.true_pose()
+        w = float(np.linalg.norm(veh.true_state.angular_velocity_rad_s)) if veh is not None else 0.0
+        return self.runner.sim_time_s, w, float(np.linalg.norm(v))
+
+    def _setup_people(self, record: str) -> None:
+        """The ground station's side: its liveliness token, the person at the page, the recorder."""
+        from evaluation.operator import PersonOperator, PoseHistory
+
         self.gs_token = None
         self.declare_gs_token()
         self.target_reply: Any = None
-        self._requested_at = -math.inf
         self._takeoff_at = -math.inf
         self.takeoff_attempts = 0
         self._flown = False
+        self._gave_up_sent = False
+        self.poses = PoseHistory()
+        true_info = self._cams.true_tracking_info if self._cams is not None else self.runner.cameras.tracking_info
+        self.operator = PersonOperator(self.gs_link, self.DRONE_ID, tuple(self.scene.axis_xy_m), true_info, self.poses.at,
+                                       np.random.default_rng([self.seed, 17]), self.settings.operator)
+        self.recorder = None
+        if record:
+            from evaluation.raycast import ladder_safe_zone_center
+            from groundstation.logs.recorder import MissionRecorder
+
+            safe = ladder_safe_zone_center(self.scene)
+            meta = {
+                "drone_id": self.DRONE_ID, "source": "sewerdrone evaluate", "seed": str(self.seed),
+                "profile": self.profile.name, "sim_axis_xy_m": json.dumps([float(v) for v in self.scene.axis_xy_m]),
+                "sim_safe_axis_xy_m": json.dumps([float(v) for v in safe]),
+                "sim_shaft_depth_m": f"{self.scene.depth_m:.3f}", "sim_top_radius_m": f"{self.scene.top_radius_m:.3f}",
+                "calibration": json.dumps(self.calibration.to_dict()),
+            }
+            self.recorder = MissionRecorder(record, metadata=meta)
+            self._rec_handle = self.gs_link.subscribe_raw("sewerdrone/**", lambda k, p: self.recorder.write(k, p, receive_ns=self.runner.stamp_ns()))
 
     # -- the interface faults use ----------------------------------------------------------------
 
@@ -307,41 +445,40 @@ class MissionHarness:
         self.gs_token = self.gs_link.declare_token(key(self.DRONE_ID, Keys.ALIVE + "/groundstation"))
         return self.gs_token
 
-    # -- the operator --------------------------------------------------------------------------------
+    # -- the person at the page ----------------------------------------------------------------------
 
-    def _operator(self) -> None:
-        """In AWAIT_TARGET: choose the confirmed track nearest the open shaft, as the operator would,
-        and send the ground station's TargetRequest over the link (retried every 2 s while refused)."""
-        from sewerdrone.messages import Keys, MissionStateName as S, TargetRequest, key
+    def _people(self, st: Any) -> None:
+        """The operator: take-off once the autopilot answers, the click when the mission waits for a
+        target, LAND after giving up."""
+        from sewerdrone.messages import Command, CommandName, Keys, MissionStateName as S, key
 
-        st = self.state
         if st not in (S.IDLE, S.ARMING):
             self._flown = True
         if st == S.IDLE and not self._flown:
             self._request_takeoff()
             return
-        if st != S.AWAIT_TARGET or self.now_s - self._requested_at < 2.0:
+        op = self.operator
+        if op is None:
             return
-        self._requested_at = self.now_s
-        det = self.onboard.detection
-        tracks = det.tracks(confirmed_only=True) if det is not None else ()
-        if not tracks:
-            return
-        axis = np.asarray(self.scene.axis_xy_m)
+        had = len(op.clicks)
+        op.step(self.now_s, st == S.AWAIT_TARGET)
+        if len(op.clicks) > had and self.recorder is not None:
+            self._record_click(op.clicks[-1])
+        if op.accepted is not None:
+            self.target_reply = op.accepted
+        if op.gave_up and not self._gave_up_sent:
+            self._gave_up_sent = True
+            try:
+                self.gs_link.request(key(self.DRONE_ID, Keys.COMMAND), Command(f"eval-giveup-{self.seed}", "evaluate", CommandName.LAND), timeout_s=2.0)
+            except Exception as exc:
+                log.warning("land after giving up failed: %s", exc)
 
-        def dist(tr: Any) -> float:
-            c = getattr(tr, "center_map_m", (1e9, 1e9))
-            return float(np.hypot(*(np.asarray(c, dtype=float)[:2] - axis)))
+    def _record_click(self, click: dict) -> None:
+        from sewerdrone import messages as m
 
-        best = min(tracks, key=dist)
-        req = TargetRequest(request_id=f"eval-{self.seed}-{int(self.now_s * 10)}", operator="evaluate", track_id=int(best.track_id))
-        try:
-            reply = self.gs_link.request(key(self.DRONE_ID, Keys.TARGET), req, timeout_s=2.0)
-        except Exception as exc:
-            log.warning("target request failed: %s", exc)
-            return
-        if getattr(reply, "accepted", False):
-            self.target_reply = reply
+        req = m.TargetRequest(request_id=f"op-{len(self.operator.clicks)}", operator="evaluate", pixel_uv=tuple(click["pixel_uv"]),
+                              image_stamp_ns=int(click["image_stamp_ns"]))
+        self.recorder.write_message(m.key(self.DRONE_ID, m.Keys.OPERATOR_TARGET), req, receive_ns=self.runner.stamp_ns())
 
     def _request_takeoff(self) -> None:
         """The operator's take-off (the ground station's Command over the link) once the autopilot
@@ -350,7 +487,7 @@ class MissionHarness:
         from sewerdrone.messages import Command, CommandName, Keys, key
 
         bridge = self.onboard.bridge
-        ready = bridge is not None and bridge.connected and self.now_s >= self.runner.settings.estimator_init_s + 1.0
+        ready = bridge is not None and bridge.connected and self.now_s >= self._estimator_ready_s()
         if not ready or self.now_s - self._takeoff_at < 3.0 or self.takeoff_attempts >= 5:
             return
         self._takeoff_at = self.now_s
@@ -364,51 +501,108 @@ class MissionHarness:
         self.last_takeoff_ack = ack
         log.info("take-off request %d: %s", self.takeoff_attempts, getattr(ack, "reason", ack))
 
+    def _estimator_ready_s(self) -> float:
+        return self.runner.settings.estimator_init_s + 1.0
+
+    # -- the loop's hooks (ExternalMissionHarness changes them) ---------------------------------------------
+
+    def _begin(self) -> None:
+        """Start the onboard process; put the nodes' work on the simulated clock."""
+        from evaluation.profiles import DelayedDescent, NodeLatency
+
+        self.onboard.start()
+        lat = self.profile.node_latency
+        self._det_gate = NodeLatency(self.onboard.detection, enabled=lat) if self.onboard.detection is not None else None
+        self._desc_gate = None
+        if self.onboard.descent is not None:
+            delayed = DelayedDescent(self.onboard.descent)
+            mission = self.onboard.mission
+            if hasattr(mission, "descent"):
+                mission.descent = delayed
+            self._desc_gate = NodeLatency(self.onboard.descent, enabled=lat, descent=delayed)
+
+    def _pump(self, detect: bool) -> None:
+        """Lockstep: the bridge's MAVLink on the simulated clock, then the nodes' pending frames."""
+        now = self.clock_s()
+        onboard = self.onboard
+        if onboard.bridge is not None:
+            onboard.bridge.pump(now)
+        t = self.runner.sim_time_s
+        if self._det_gate is not None:
+            if detect:
+                self._det_gate.run(t, onboard.detection.process_pending)
+            self._det_gate.poll(t)
+        if self._desc_gate is not None:
+            self._desc_gate.run(t, onboard.descent.process_pending)
+            self._desc_gate.poll(t)
+
+    def _after_tick(self, st: Any) -> None:
+        """Per tick after the mission's step (external: contacts, arming, heartbeat)."""
+
+    def _pace(self) -> None:
+        """Between physics steps (external: keep to the wall clock)."""
+
+    def _finish(self, interrupted: bool) -> None:
+        """After the loop, before closing (external: bring the vehicle down)."""
+
     # -- running -----------------------------------------------------------------------------------------
 
     def run(self) -> MissionResult:
+        """Fly the mission: the one loop of lockstep and external-autopilot runs."""
         from evaluation.descent_montecarlo import _clearance
         from evaluation.raycast import ladder_safe_zone_center
+        from sewerdrone.geometry import T_map_base
         from sewerdrone.messages import MissionStateName as S
 
         wall0 = time.perf_counter()
+        cpu0 = time.process_time()
         s = self.settings
         runner, onboard = self.runner, self.onboard
         detect_states = {S.IDLE, S.ARMING, S.TAKEOFF, S.SEARCH, S.AWAIT_TARGET, S.APPROACH, S.ALIGN}
         tof_states = {S.ALIGN, S.DESCEND, S.AT_BOTTOM, S.ASCEND, S.ABORT}
-        onboard.start()
-        mission = onboard.mission
-        steps_per_tick = max(1, round(runner.settings.physics_hz / onboard.settings.tick_rate_hz))
         axis = np.asarray(self.scene.axis_xy_m, dtype=float)
         safe_xy = ladder_safe_zone_center(self.scene)
         top_r = float(self.scene.top_radius_m)
+        half_h = runner.settings.vehicle.height_m / 2
         dev: list[float] = []
+        depth_dev: list[tuple[float, float]] = []
         clear: list[float] = []
         traj: list[tuple[float, ...]] = []
         states: list[str] = []
-        reached_bottom = False
-        descent_started = False
+        self._states = states
+        reached_bottom = climbed_out = descent_started = False
         fault = self.fault
         fault_started_at: float | None = None
         fault_stopped_at: float | None = None
         state_entered: dict[Any, float] = {}
         hover_since: float | None = None
-        step = 0
+        mission = None
+        error = ""
+        interrupted: BaseException | None = None
+        timed_out = False
         try:
-            while self.now_s < s.max_time_s:
+            self._begin()
+            mission = onboard.mission
+            steps_per_tick = max(1, round(runner.settings.physics_hz / onboard.settings.tick_rate_hz))
+            step = 0
+            while True:
+                if self.now_s >= s.max_time_s:
+                    timed_out = True
+                    break
                 runner.step()
                 step += 1
-                now = self.clock_s()
+                p, q, _ = runner.true_pose()
+                self.poses.add(runner.stamp_ns(), T_map_base(p, q))
                 st = mission.state
                 detect = st in detect_states or (st == S.HOLD and not descent_started)
                 if detect != (runner.settings.tracking_rate_hz > 0):
                     runner.set_tracking_rate(s.tracking_rate_hz if detect else 0.0)
-                tof = st in tof_states or (st in (S.HOLD, S.FAILSAFE) and descent_started)
-                runner.set_tof_enabled(tof)
-                onboard.pump(now, detection=detect)
+                runner.set_tof_enabled(st in tof_states or (st in (S.HOLD, S.FAILSAFE) and descent_started))
+                self._pump(detect)
                 if step % steps_per_tick == 0:
-                    onboard.step(now)
+                    onboard.step(self.clock_s())
                     st = mission.state
+                    self._after_tick(st)
                     if not states or states[-1] != st.value:
                         states.append(st.value)
                         state_entered.setdefault(st, self.now_s)
@@ -416,7 +610,7 @@ class MissionHarness:
                         descent_started = True
                     if st == S.AT_BOTTOM:
                         reached_bottom = True
-                    self._operator()
+                    self._people(st)
                     p, _, _ = runner.true_pose()
                     est = onboard.bridge.state().position_m if onboard.bridge is not None else (math.nan,) * 3
                     if math.hypot(p[0] - axis[0], p[1] - axis[1]) < top_r + 0.6:
@@ -431,35 +625,79 @@ class MissionHarness:
                         if hover_since is not None and self.now_s - hover_since >= s.hover_end_s:
                             break
                 p, _, _ = runner.true_pose()
+                if reached_bottom and p[2] - half_h > 0.0:
+                    climbed_out = True
                 if p[2] < 0.0 and math.hypot(p[0] - axis[0], p[1] - axis[1]) < top_r + 0.2:
-                    dev.append(math.hypot(p[0] - safe_xy[0], p[1] - safe_xy[1]))
+                    d = math.hypot(p[0] - safe_xy[0], p[1] - safe_xy[1])
+                    dev.append(d)
+                    if step % 10 == 0:
+                        depth_dev.append((-float(p[2]), d))
                     clear.append(_clearance(self.scene, p))
+                self._pace()
+        except KeyboardInterrupt as exc:
+            interrupted = exc
+        except Exception as exc:  # the mission's outcome is "error", with the reason; the evaluation goes on
+            if getattr(self, "autopilot_name", "") and type(exc).__name__ == "ExternalAutopilotError":
+                raise
+            log.exception("mission %d failed", self.seed)
+            error = f"{type(exc).__name__}: {exc}"
         finally:
-            if fault is not None and fault_started_at is not None and fault_stopped_at is None:
-                try:
-                    fault.stop(self)
-                except Exception:
-                    log.exception("stopping fault %s failed", getattr(fault, "name", fault))
-            final = mission.state
-            p, _, _ = runner.true_pose()
-            vs = onboard.bridge.state() if onboard.bridge is not None else None
-            onboard.close()
-            runner.close()
             try:
-                self.gs_token.close()
+                if fault is not None and fault_started_at is not None and fault_stopped_at is None:
+                    try:
+                        fault.stop(self)
+                    except Exception:
+                        log.exception("stopping fault %s failed", getattr(fault, "name", fault))
+                if mission is not None:
+                    try:
+                        self._finish(interrupted is not None)
+                    except KeyboardInterrupt as exc:
+                        interrupted = exc
+            finally:
+                final = mission.state if mission is not None else S.IDLE
+                p, _, _ = runner.true_pose()
+                vs = onboard.bridge.state() if onboard.bridge is not None else None
+                self._close()
+        result = self._make_result(
+            final=final, p=p, vs=vs, reached_bottom=reached_bottom, climbed_out=climbed_out, dev=dev, clear=clear,
+            traj=traj, states=states, wall0=wall0, cpu0=cpu0, fault=fault, axis=axis, top_r=top_r, error=error,
+            timed_out=timed_out, depth_dev=depth_dev,
+        )
+        if interrupted is not None:  # the report keeps the interrupted mission (how it ended)
+            self.result = dataclasses.replace(result, success=False, outcome=Outcome.ERROR.value,
+                                              reason=f"interrupted (Ctrl-C); ended {final.value}, landed {result.landed}")
+            raise interrupted
+        self.result = result
+        return result
+
+    def _close(self) -> None:
+        for name in ("onboard", "runner"):
+            try:
+                getattr(self, name).close()
+            except Exception:
+                log.exception("closing the %s failed", name)
+        for h in (self.gs_token,):
+            try:
+                h.close()
             except Exception:
                 pass
-        return self._make_result(
-            final=final, p=p, vs=vs, reached_bottom=reached_bottom, dev=dev, clear=clear, traj=traj, states=states,
-            wall0=wall0, fault=fault, axis=axis, top_r=top_r,
-        )
+        if self.operator is not None:
+            self.operator.close()
+        if self.recorder is not None:
+            try:
+                self._rec_handle.close()
+            except Exception:
+                pass
+            self.recorder.close()
 
     def _make_result(
-        self, *, final: Any, p: np.ndarray, vs: Any, reached_bottom: bool, dev: list, clear: list, traj: list,
-        states: list, wall0: float, fault: Any, axis: np.ndarray, top_r: float,
+        self, *, final: Any, p: np.ndarray, vs: Any, reached_bottom: bool, climbed_out: bool, dev: list, clear: list,
+        traj: list, states: list, wall0: float, cpu0: float, fault: Any, axis: np.ndarray, top_r: float, error: str = "",
+        timed_out: bool = False, depth_dev: list | None = None,
     ) -> MissionResult:
         """The mission's :class:`MissionResult` from what :meth:`run` gathered."""
         from sewerdrone.messages import MissionStateName as S
+        from sewerdrone.metrics import TRUE_AXIS, deviation_stats, goal_error_m
 
         s, mission = self.settings, self.onboard.mission
         ground_z = self._ground_z
@@ -467,23 +705,25 @@ class MissionHarness:
         landed = final == S.LANDED or bool(vs is not None and vs.landed and not vs.armed and p[2] < ground_z + 0.3 + 0.11 and p[2] > ground_z - 0.1)
         in_shaft = math.hypot(p[0] - axis[0], p[1] - axis[1]) < top_r + 0.3
         hovering_open = (not landed) and p[2] > 0.3 and not in_shaft
-        goal_err = math.nan
-        if self.target_reply is not None and self.target_reply.goal_m is not None:
-            g = np.asarray(self.target_reply.goal_m, dtype=float)
-            goal_err = float(np.hypot(*(g[:2] - axis)))
-        success = reached_bottom and final == S.LANDED and not collisions
-        if success:
-            reason = "ok"
-        elif collisions:
-            reason = f"{len(collisions)} contact(s): " + ", ".join(sorted({c.surface for c in collisions}))
-        elif not reached_bottom:
-            reason = f"did not reach the floor; ended in {final.value}: {mission.reason}"
-        else:
-            reason = f"did not land; ended in {final.value}: {mission.reason}"
-        dev_a = np.asarray(dev)
+        goal = self.target_reply.goal_m if self.target_reply is not None else None
+        goal_err = goal_error_m(goal, axis)
+        landing_offset = float(math.hypot(p[0] - self._start_xy[0], p[1] - self._start_xy[1])) if landed else math.nan
+        op = self.operator
+        outcome, reason = classify(
+            error=error, contacts=len(collisions), contact_surfaces=tuple(c.surface for c in collisions),
+            gave_up=bool(op is not None and op.gave_up), reached_bottom=reached_bottom, climbed_out=climbed_out,
+            landed=landed, landing_offset_m=landing_offset, timed_out=timed_out, safe_hover=hovering_open,
+            final_state=final.value, mission_reason=getattr(mission, "reason", "") if mission is not None else "",
+        )
+        stats = deviation_stats(dev, TRUE_AXIS)
+
+        def med_ms(gate: Any) -> float:
+            c = getattr(gate, "cpu_s", None) if gate is not None else None
+            return float(np.median(c) * 1e3) if c else math.nan
+
         return MissionResult(
             seed=self.seed,
-            success=success,
+            success=outcome == Outcome.SUCCESS,
             reason=reason,
             final_state=final.value,
             reached_bottom=reached_bottom,
@@ -492,8 +732,8 @@ class MissionHarness:
             collisions=len(collisions),
             collision_surfaces=tuple(c.surface for c in collisions),
             goal_error_m=goal_err,
-            lateral_rms_m=float(np.sqrt(np.mean(dev_a**2))) if len(dev_a) else math.nan,
-            lateral_max_m=float(dev_a.max()) if len(dev_a) else math.nan,
+            lateral_rms_m=stats.rms_m,
+            lateral_max_m=stats.max_m,
             min_clearance_m=float(min(clear)) if clear else math.inf,
             time_s=self.now_s,
             wall_s=time.perf_counter() - wall0,
@@ -501,7 +741,7 @@ class MissionHarness:
             radius_m=float(self.scene.min_radius_m),
             varying=len({r for _, r in self.scene.radius_nodes}) > 1,
             ladder=self.scene.ladder_bearing_rad is not None,
-            drift=s.drift,
+            drift=s.drift_on if not self.autopilot_name else False,
             start_to_shaft_m=(float(axis[0] - self._start_xy[0]), float(axis[1] - self._start_xy[1])),
             states=tuple(states),
             fault=getattr(fault, "name", "") if fault is not None else "",
@@ -511,6 +751,20 @@ class MissionHarness:
             start_xy_m=(float(self._start_xy[0]), float(self._start_xy[1])),
             world_offset_z_m=self._world_offset_z,
             street_crossings=len(self.street_crossings),
+            outcome=outcome.value,
+            profile=self.profile.name,
+            climbed_out=climbed_out,
+            landing_offset_m=landing_offset,
+            operator_clicks=len(op.clicks) if op is not None else 0,
+            operator_gave_up=bool(op is not None and op.gave_up),
+            cpu_s=time.process_time() - cpu0,
+            detection_cpu_ms=med_ms(getattr(self, "_det_gate", None)),
+            descent_cpu_ms=med_ms(getattr(self, "_desc_gate", None)),
+            ladder_width_m=float(self.scene.ladder_width_m) if self.scene.ladder_bearing_rad is not None else math.nan,
+            ladder_protrusion_m=float(self.scene.ladder_protrusion_m) if self.scene.ladder_bearing_rad is not None else math.nan,
+            lateral_reference=stats.reference,
+            error=error,
+            depth_deviation=np.asarray(depth_dev) if depth_dev else np.zeros((0, 2)),
         )
 
     def _drive_fault(self, fault: Any, entered: dict, started: float | None, stopped: float | None) -> tuple[float | None, float | None]:
@@ -545,8 +799,9 @@ def load_faults() -> dict | None:
     return dict(FAULTS)
 
 
-def run_mission(seed: int, settings: EvalSettings = EvalSettings(), fault_name: str = "") -> MissionResult:
-    """One mission (with the named fault of ``evaluation.faults.FAULTS`` when given)."""
+def run_mission(seed: int, settings: EvalSettings = EvalSettings(), fault_name: str = "", *, record: str = "", index: int = 0) -> MissionResult:
+    """One mission (with the named fault of ``evaluation.faults.FAULTS`` when given; its log into
+    ``record`` when given)."""
     fault = None
     if fault_name:
         faults = load_faults()
@@ -557,7 +812,22 @@ def run_mission(seed: int, settings: EvalSettings = EvalSettings(), fault_name: 
             fault = factory()
         except TypeError:  # a factory that wants the mission's generator
             fault = factory(np.random.default_rng(seed + 7919))
-    return MissionHarness(seed, settings, fault=fault).run()
+    try:
+        harness = MissionHarness(seed, settings, fault=fault, record=record)
+    except Exception as exc:  # set-up failed: the mission's outcome is "error"
+        log.exception("setting up mission %d failed", seed)
+        return _error_result(seed, settings, f"{type(exc).__name__}: {exc}", index)
+    return dataclasses.replace(harness.run(), index=index)
+
+
+def _error_result(seed: int, settings: EvalSettings, error: str, index: int = 0) -> MissionResult:
+    return MissionResult(
+        seed=int(seed), success=False, reason=f"error: {error}", final_state="", reached_bottom=False, landed=False,
+        hovering_in_open=False, collisions=0, collision_surfaces=(), goal_error_m=math.nan, lateral_rms_m=math.nan,
+        lateral_max_m=math.nan, min_clearance_m=math.inf, time_s=0.0, wall_s=0.0, shaft_depth_m=math.nan,
+        radius_m=math.nan, varying=False, ladder=False, drift=settings.drift_on, start_to_shaft_m=(math.nan, math.nan),
+        states=(), outcome=Outcome.ERROR.value, profile=settings.profile, error=error, index=index,
+    )
 
 
 # ---------------------------------------------------------------------------------------------
@@ -661,8 +931,11 @@ class ExternalMissionHarness(MissionHarness):
         self.pose = pose
         self.fault = None
         self._status = status
+        from evaluation.profiles import draw_calibration, profile
+
+        self.profile = profile(settings.profile)
         self.rng = np.random.default_rng(self.seed)
-        local = mission_scene(self.rng, self.seed, settings)
+        local = profile_scene(mission_scene(self.rng, self.seed, settings), self.seed, self.profile)
         offset = ext.world_offset_z_m if ext.world_offset_z_m is not None else local.depth_m + ext.floor_clearance_m
         if offset < local.depth_m + 0.3:
             raise ValueError(
@@ -681,7 +954,7 @@ class ExternalMissionHarness(MissionHarness):
         axis = (p0[0] + c * ax - s_ * ay, p0[1] + s_ * ax + c * ay)
         ladder = None if local.ladder_bearing_rad is None else math.remainder(local.ladder_bearing_rad + yaw0, 2 * math.pi)
         self.scene = dataclasses.replace(local, axis_xy_m=(float(axis[0]), float(axis[1])), ladder_bearing_rad=ladder)
-        self.world = placed_world(scene_world(local, self.seed), self._start_xy, yaw0)
+        self.world = placed_world(scene_world(local, self.seed, near_distractors=self.profile.near_distractors), self._start_xy, yaw0)
         self.autopilot_name = f"{pose.describe()} (bridge: {ext.autopilot_url})"
         self.street_crossings = []
         self._excluded = 0
@@ -697,7 +970,11 @@ class ExternalMissionHarness(MissionHarness):
             seed=self.seed % (2**31),
             tof_dropout_prob=settings.dropout_prob,
         )
-        self.runner = SimRunner(self.world, self.sim_link, self.DRONE_ID, settings=sim_settings, external=pose)
+        fx_rng = np.random.default_rng([self.seed, 13])
+        self.calibration = draw_calibration(fx_rng, self.profile)
+        self._make_cameras(sim_settings, fx_rng)
+        self.runner = SimRunner(self.world, self.sim_link, self.DRONE_ID, settings=sim_settings, external=pose,
+                                cameras=self._cams.cameras if self._cams is not None else None)
         self.runner.set_realtime(True)
         climb = MissionSettings().climb_speed_m_s
         mission = MissionSettings(
@@ -711,14 +988,8 @@ class ExternalMissionHarness(MissionHarness):
             mission=mission, bridge=dataclasses.replace(BridgeSettings(), map_z_offset_m=float(offset)),
         )
         self.onboard = OnboardProcess(LinkSettings(drone_id=self.DRONE_ID), onboard_settings, link=self.link)
-        self.gs_token = None
-        self.declare_gs_token()
-        self.target_reply = None
-        self._requested_at = -math.inf
-        self._takeoff_at = -math.inf
-        self.takeoff_attempts = 0
-        self._flown = False
         self._t0 = time.monotonic()
+        self._setup_people("")
 
     # the clocks: the wall clock (PX4 runs on its own)
     def clock_s(self) -> float:
@@ -763,110 +1034,45 @@ class ExternalMissionHarness(MissionHarness):
             self.runner.step()
             time.sleep(0.01)
 
-    def run(self) -> MissionResult:
-        from evaluation.descent_montecarlo import _clearance
-        from evaluation.raycast import ladder_safe_zone_center
-        from sewerdrone.messages import MissionStateName as S
+    # -- the loop's hooks: threaded nodes, the wall clock, the vehicle brought down at the end ------------
 
-        wall0 = time.perf_counter()
-        s = self.settings
-        runner, onboard = self.runner, self.onboard
-        detect_states = {S.IDLE, S.ARMING, S.TAKEOFF, S.SEARCH, S.AWAIT_TARGET, S.APPROACH, S.ALIGN}
-        tof_states = {S.ALIGN, S.DESCEND, S.AT_BOTTOM, S.ASCEND, S.ABORT}
-        axis = np.asarray(self.scene.axis_xy_m, dtype=float)
-        safe_xy = ladder_safe_zone_center(self.scene)
-        top_r = float(self.scene.top_radius_m)
-        dev: list[float] = []
-        clear: list[float] = []
-        traj: list[tuple[float, ...]] = []
-        states: list[str] = []
-        self._states = states  # _step_for adds the states of bringing the vehicle down
-        reached_bottom = False
-        descent_started = False
-        dt = 1.0 / runner.settings.physics_hz
-        steps_per_tick = max(1, round(runner.settings.physics_hz / onboard.settings.tick_rate_hz))
-        mission = None
-        interrupted: BaseException | None = None
-        try:
-            onboard.start()
-            mission = onboard.mission
-            self._wait_connected()
-            self._t0 = time.monotonic()
-            next_t = time.monotonic()
-            step = 0
-            last_say = -math.inf
-            while self.now_s < s.max_time_s:
-                runner.step()
-                step += 1
-                st = mission.state
-                detect = st in detect_states or (st == S.HOLD and not descent_started)
-                if detect != (runner.settings.tracking_rate_hz > 0):
-                    runner.set_tracking_rate(s.tracking_rate_hz if detect else 0.0)
-                runner.set_tof_enabled(st in tof_states or (st in (S.HOLD, S.FAILSAFE) and descent_started))
-                if step % steps_per_tick == 0:
-                    onboard.step(time.monotonic())
-                    st = mission.state
-                    self._sort_contacts(st)
-                    if not states or states[-1] != st.value:
-                        states.append(st.value)
-                    if st == S.DESCEND:
-                        descent_started = True
-                    if st == S.AT_BOTTOM:
-                        reached_bottom = True
-                    self._operator()
-                    self._check_arming(st)
-                    if not onboard.bridge.connected and self.now_s > 5.0:
-                        raise ExternalAutopilotError(
-                            f"lost the autopilot's heartbeat on {self.ext.autopilot_url} in {st.value}"
-                        )
-                    p, _, _ = runner.true_pose()
-                    est = onboard.bridge.state().position_m
-                    if math.hypot(p[0] - axis[0], p[1] - axis[1]) < top_r + 0.6:
-                        traj.append((self.now_s, float(p[0]), float(p[1]), float(p[2]), *map(float, est)))
-                    if self.now_s - last_say >= 1.0:
-                        last_say = self.now_s
-                        self._say(f"{st.value} {self.now_s:.0f} s, z {p[2]:+.1f} m ({self.pose.source or 'no pose'})")
-                    if st == S.LANDED:
-                        break
-                p, _, _ = runner.true_pose()
-                if p[2] < 0.0 and math.hypot(p[0] - axis[0], p[1] - axis[1]) < top_r + 0.2:
-                    dev.append(math.hypot(p[0] - safe_xy[0], p[1] - safe_xy[1]))
-                    clear.append(_clearance(self.scene, p))
-                next_t += dt
-                delay = next_t - time.monotonic()
-                if delay > 0:
-                    time.sleep(delay)
-                elif delay < -0.5:
-                    next_t = time.monotonic()  # fell behind: do not burst to catch up
-        except KeyboardInterrupt as exc:
-            interrupted = exc
+    def _begin(self) -> None:
+        self._det_gate = self._desc_gate = None
+        self.onboard.start()
+        self._wait_connected()
+        self._t0 = time.monotonic()
+        self._next_t = time.monotonic()
+        self._last_say = -math.inf
+
+    def _pump(self, detect: bool) -> None:
+        """Threaded nodes and bridge, as on the drone: nothing to pump."""
+
+    def _after_tick(self, st: Any) -> None:
+        self._sort_contacts(st)
+        self._check_arming(st)
+        if not self.onboard.bridge.connected and self.now_s > 5.0:
+            raise ExternalAutopilotError(f"lost the autopilot's heartbeat on {self.ext.autopilot_url} in {st.value}")
+        if self.now_s - self._last_say >= 1.0:
+            self._last_say = self.now_s
+            p, _, _ = self.runner.true_pose()
+            self._say(f"{st.value} {self.now_s:.0f} s, z {p[2]:+.1f} m ({self.pose.source or 'no pose'})")
+
+    def _pace(self) -> None:
+        self._next_t += 1.0 / self.runner.settings.physics_hz
+        delay = self._next_t - time.monotonic()
+        if delay > 0:
+            time.sleep(delay)
+        elif delay < -0.5:
+            self._next_t = time.monotonic()  # fell behind: do not burst to catch up
+
+    def _finish(self, interrupted: bool) -> None:
+        if interrupted:
             self._say("interrupted: bringing the vehicle down")
-        finally:
-            try:
-                if mission is not None:
-                    self._bring_down(interrupted is not None)
-            except KeyboardInterrupt as exc:  # a second Ctrl-C: land where it is, now
-                interrupted = exc
-                self._land_now()
-            finally:
-                final = mission.state if mission is not None else S.IDLE
-                p, _, _ = runner.true_pose()
-                vs = onboard.bridge.state() if onboard.bridge is not None else None
-                onboard.close()
-                runner.close()
-                try:
-                    self.gs_token.close()
-                except Exception:
-                    pass
-        result = self._make_result(
-            final=final, p=p, vs=vs, reached_bottom=reached_bottom, dev=dev, clear=clear, traj=traj, states=states,
-            wall0=wall0, fault=None, axis=axis, top_r=top_r,
-        )
-        if interrupted is not None:  # the report keeps the interrupted mission (how it ended)
-            self.result = dataclasses.replace(result, success=False, reason=f"interrupted (Ctrl-C); ended {final.value}, landed {result.landed}")
-            raise interrupted
-        self.result = result
-        return result
+        try:
+            self._bring_down(interrupted)
+        except KeyboardInterrupt:  # a second Ctrl-C: land where it is, now
+            self._land_now()
+            raise
 
     def _check_arming(self, st: Any) -> None:
         """Arming refused (back in IDLE with the reason, PX4's STATUSTEXT included), or the take-off
@@ -1007,64 +1213,262 @@ def evaluate_external(
     return results
 
 
-def _run_job(job: tuple[int, EvalSettings, str]) -> MissionResult:
+# ---------------------------------------------------------------------------------------------
+# Many missions: seeds, workers (Ray or a process pool), shards, tables, totals
+# ---------------------------------------------------------------------------------------------
+
+
+def mission_seeds(n: int, seed: int = 0) -> list[int]:
+    """The seeds of an evaluation of ``n`` missions from ``seed`` (mission i gets the i-th)."""
+    if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+        raise ValueError(f"n must be a positive integer, got {n!r}")
+    return [int(s) for s in np.random.SeedSequence(seed).generate_state(n, dtype=np.uint32)]
+
+
+def parse_shard(text: str) -> tuple[int, int]:
+    """``"K/N"`` → (K, N) with 1 ≤ K ≤ N; ValueError naming the form otherwise."""
+    try:
+        k, n = (int(x) for x in str(text).split("/"))
+    except ValueError:
+        raise ValueError(f"shard must be K/N (e.g. 2/4), got {text!r}") from None
+    if not 1 <= k <= n:
+        raise ValueError(f"shard K/N needs 1 ≤ K ≤ N, got {text!r}")
+    return k, n
+
+
+def _run_job(job: tuple) -> MissionResult:
     logging.getLogger().setLevel(logging.ERROR)
-    return run_mission(*job)
+    seed, settings, fault, index = job
+    return run_mission(seed, settings, fault, index=index)
 
 
-def _finite(values: list[float]) -> np.ndarray:
-    a = np.asarray([v for v in values if v is not None and math.isfinite(v)], dtype=float)
-    return a
+def cpu_model() -> str:
+    """The CPU's model name (``/proc/cpuinfo``), else ``platform.processor()``."""
+    import platform
+
+    try:
+        with open("/proc/cpuinfo") as f:
+            for line in f:
+                if line.startswith("model name"):
+                    return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
 
 
-def summarize(results: list[MissionResult]) -> dict:
-    """The totals over ``results`` (the JSON's top level)."""
-    n = len(results)
-    goal = _finite([r.goal_error_m for r in results])
-    rms = _finite([r.lateral_rms_m for r in results])
-    mx = _finite([r.lateral_max_m for r in results])
-    clear = _finite([r.min_clearance_m for r in results])
-    # overall in-shaft RMS: the RMS of the per-mission RMS (missions weigh equally)
+def evaluate(n: int, seed: int = 0, settings: EvalSettings = EvalSettings(), *, jobs: int = 1, progress: Any = None,
+             ray_address: str = "", shard: tuple[int, int] = (1, 1)) -> list[MissionResult]:
+    """``n`` missions with seeds derived from ``seed`` (only shard K of N: every N-th from the K-th);
+    with ``settings.faults`` each gets one fault of ``evaluation.faults.FAULTS`` drawn by its seed.
+    ``jobs`` > 1 or ``ray_address``: one Ray task a mission (a process pool when Ray is not installed
+    and no address is given). Results come in mission order whatever the workers."""
+    seeds = mission_seeds(n, seed)
+    k, m = shard
+    if not (isinstance(k, int) and isinstance(m, int) and 1 <= k <= m):
+        raise ValueError(f"shard must be (K, N) with 1 ≤ K ≤ N, got {shard!r}")
+    names = [""] * n
+    if settings.faults:
+        faults = load_faults()
+        if faults:
+            keys = sorted(faults)
+            names = [keys[int(np.random.default_rng(s).integers(len(keys)))] for s in seeds]
+    job_list = [(s, settings, f, i) for i, (s, f) in enumerate(zip(seeds, names)) if i % m == k - 1]
+    total = len(job_list)
+    results: list[MissionResult] = []
+    if jobs <= 1 and not ray_address:
+        for job in job_list:
+            results.append(run_mission(job[0], job[1], job[2], index=job[3]))
+            if progress:
+                progress(len(results), total, results[-1])
+        return results
+    try:
+        import ray  # noqa: F401
+    except ImportError:
+        if ray_address:
+            raise ValueError("--ray-address needs Ray: pip install 'sewerdrone[ray]'") from None
+        log.warning("Ray is not installed (pip install 'sewerdrone[ray]'): a local process pool runs the missions")
+        return _pool(job_list, jobs, progress)
+    return _ray(job_list, jobs, ray_address, progress)
+
+
+def _pool(job_list: list, jobs: int, progress: Any) -> list[MissionResult]:
+    from concurrent.futures import ProcessPoolExecutor
+    import multiprocessing as mp
+
+    results: list[MissionResult] = []
+    with ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context("spawn")) as ex:
+        for r in ex.map(_run_job, job_list):
+            results.append(r)
+            if progress:
+                progress(len(results), len(job_list), r)
+    return results
+
+
+def _ray(job_list: list, jobs: int, address: str, progress: Any) -> list[MissionResult]:
+    import os
+
+    import ray
+
+    root = str(Path(__file__).resolve().parents[1])
+    started = False
+    if not ray.is_initialized():
+        kw: dict[str, Any] = {"include_dashboard": False, "log_to_driver": False, "logging_level": logging.ERROR}
+        if address:
+            kw["address"] = address
+        else:
+            kw.update(num_cpus=jobs, object_store_memory=200 * 1024 * 1024,
+                      runtime_env={"env_vars": {"PYTHONPATH": os.pathsep.join(p for p in (root, os.environ.get("PYTHONPATH", "")) if p),
+                                                "SEWERDRONE_EVAL_WORKER": "1"}})
+        ray.init(**kw)
+        started = True
+    try:
+        task = ray.remote(num_cpus=1, max_retries=0)(_run_job)
+        refs = [task.remote(job) for job in job_list]
+        where = {ref: i for i, ref in enumerate(refs)}
+        out: list[MissionResult | None] = [None] * len(refs)
+        pending = list(refs)
+        done_n = 0
+        while pending:
+            done, pending = ray.wait(pending, num_returns=1)
+            for ref in done:
+                i = where[ref]
+                try:
+                    out[i] = ray.get(ref)
+                except Exception as exc:  # a worker lost: that mission's outcome is "error"
+                    sd, st, _f, idx = job_list[i]
+                    out[i] = _error_result(sd, st, f"Ray task failed: {exc}", idx)
+                done_n += 1
+                if progress:
+                    progress(done_n, len(refs), out[i])
+        return [r for r in out if r is not None]
+    finally:
+        if started:
+            ray.shutdown()
+
+
+def _finite(values: Any) -> np.ndarray:
+    return np.asarray([float(v) for v in values if v is not None and v == v and math.isfinite(float(v))], dtype=float)
+
+
+def summarize(results: list) -> dict:
+    """The totals over ``results`` (MissionResult or rows of the per-mission table; the JSON's top level)."""
+    from sewerdrone.metrics import summary_metrics
+
+    rows = [r.to_dict() if isinstance(r, MissionResult) else dict(r) for r in results]
+    n = len(rows)
+    goal = _finite(r["goal_error_m"] for r in rows)
+    rms = _finite(r["lateral_rms_m"] for r in rows)
+    mx = _finite(r["lateral_max_m"] for r in rows)
+    clear = _finite(r["min_clearance_m"] for r in rows)
+    cpu = _finite(r.get("cpu_s", math.nan) for r in rows)
+    outcomes = {o.value: 0 for o in Outcome}
+    for r in rows:
+        o = r.get("outcome") or (Outcome.SUCCESS.value if r["success"] else Outcome.ABORTED_SAFELY.value)
+        outcomes[o] = outcomes.get(o, 0) + 1
+    profiles = sorted({r.get("profile", "") for r in rows if r.get("profile")})
     out = {
+        "profile": profiles[0] if len(profiles) == 1 else ",".join(profiles),
         "missions": n,
-        "success_rate": (sum(r.success for r in results) / n) if n else 0.0,
-        "successes": sum(r.success for r in results),
-        "collisions": sum(r.collisions for r in results),
-        "missions_with_contact": sum(r.collisions > 0 for r in results),
-        "goal_error_p95_m": float(np.percentile(goal, 95)) if len(goal) else math.nan,
+        "success_rate": (sum(bool(r["success"]) for r in rows) / n) if n else 0.0,
+        "successes": sum(bool(r["success"]) for r in rows),
+        "collisions": sum(int(r["collisions"]) for r in rows),
+        "missions_with_contact": sum(int(r["collisions"]) > 0 for r in rows),
+        "outcomes": outcomes,
+        **summary_metrics(goal, rms, mx),
         "goal_error_median_m": float(np.median(goal)) if len(goal) else math.nan,
         "lateral_rms_m": float(np.sqrt(np.mean(rms**2))) if len(rms) else math.nan,
         "lateral_max_m": float(mx.max()) if len(mx) else math.nan,
+        "lateral_reference": "true axis",
         "min_clearance_m": float(clear.min()) if len(clear) else math.nan,
-        "mission_time_mean_s": float(np.mean([r.time_s for r in results])) if n else math.nan,
-        "wall_s_per_mission": float(np.mean([r.wall_s for r in results])) if n else math.nan,
-        "drift": bool(results[0].drift) if n else False,
+        "mission_time_mean_s": float(np.mean([float(r["time_s"]) for r in rows])) if n else math.nan,
+        "wall_s_per_mission": float(np.mean([float(r["wall_s"]) for r in rows])) if n else math.nan,
+        "cpu_s_per_mission_median": float(np.median(cpu)) if len(cpu) else math.nan,
+        "cpu_s_per_mission_mean": float(np.mean(cpu)) if len(cpu) else math.nan,
+        "cpu_model": cpu_model(),
+        "drift": bool(rows[0]["drift"]) if n else False,
+        "failures": [{"seed": int(r["seed"]), "index": int(r.get("index", 0)), "outcome": r.get("outcome", ""), "reason": r["reason"]}
+                     for r in rows if not r["success"]],
     }
-    faulted = [r for r in results if r.fault]
+    faulted = [r for r in rows if r.get("fault")]
     if faulted:
         per: dict[str, dict] = {}
         for r in faulted:
-            d = per.setdefault(r.fault, {"missions": 0, "contacts": 0, "landed": 0, "hovering_in_open": 0, "unsafe": 0, "final_states": {}})
+            d = per.setdefault(r["fault"], {"missions": 0, "contacts": 0, "landed": 0, "hovering_in_open": 0, "unsafe": 0, "final_states": {}})
             d["missions"] += 1
-            d["contacts"] += r.collisions
-            d["landed"] += int(r.landed)
-            d["hovering_in_open"] += int(r.hovering_in_open)
+            d["contacts"] += int(r["collisions"])
+            d["landed"] += int(bool(r["landed"]))
+            d["hovering_in_open"] += int(bool(r["hovering_in_open"]))
             d["unsafe"] += int(_unsafe(r))
-            d["final_states"][r.final_state] = d["final_states"].get(r.final_state, 0) + 1
+            d["final_states"][r["final_state"]] = d["final_states"].get(r["final_state"], 0) + 1
         out["faults"] = per
-    out["unsafe_outcomes"] = sum(_unsafe(r) for r in results)
-    flown = [r for r in results if r.autopilot]
+    out["unsafe_outcomes"] = sum(_unsafe(r) for r in rows)
+    flown = [r for r in rows if r.get("autopilot")]
     if flown:  # which missions ran against which external autopilot
         per_ap: dict[str, list[int]] = {}
         for r in flown:
-            per_ap.setdefault(r.autopilot, []).append(r.seed)
+            per_ap.setdefault(r["autopilot"], []).append(int(r["seed"]))
         out["autopilots"] = per_ap
-        out["street_crossings"] = sum(r.street_crossings for r in flown)
+        out["street_crossings"] = sum(int(r.get("street_crossings", 0)) for r in flown)
     return out
 
 
-def _unsafe(r: MissionResult) -> bool:
-    return r.collisions > 0 or not (r.landed or r.hovering_in_open)
+def _unsafe(r: Any) -> bool:
+    if isinstance(r, MissionResult):
+        r = r.to_dict()
+    return int(r["collisions"]) > 0 or not (bool(r["landed"]) or bool(r["hovering_in_open"]))
+
+
+#: the per-mission table's columns: every field of MissionResult but the arrays
+TABLE_COLUMNS = tuple(f.name for f in dataclasses.fields(MissionResult) if f.name not in ("trajectory", "scene", "depth_deviation"))
+
+
+def write_table(results: list[MissionResult], path: str | Path) -> str:
+    """The per-mission table as CSV (one row a mission; tuples as JSON)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=TABLE_COLUMNS)
+        w.writeheader()
+        for r in results:
+            d = r.to_dict()
+            w.writerow({k: json.dumps(v, default=_json_default) if isinstance(v, (tuple, list, dict)) else v for k, v in d.items()})
+    return str(path)
+
+
+def read_table(path: str | Path) -> list[dict]:
+    """Rows of a per-mission table written by :func:`write_table` (values typed as in MissionResult)."""
+    types = {f.name: f.type for f in dataclasses.fields(MissionResult)}
+    rows = []
+    with open(path, newline="") as f:
+        for raw in csv.DictReader(f):
+            missing = [c for c in ("seed", "success", "collisions", "goal_error_m") if c not in raw]
+            if missing:
+                raise ValueError(f"{path}: not a per-mission table (no column {missing[0]!r})")
+            row: dict[str, Any] = {}
+            for k, v in raw.items():
+                t = str(types.get(k, "str"))
+                if t == "bool":
+                    row[k] = v == "True"
+                elif t == "int":
+                    row[k] = int(v) if v else 0
+                elif t == "float":
+                    row[k] = float(v) if v else math.nan
+                elif t.startswith("tuple"):
+                    row[k] = tuple(json.loads(v)) if v else ()
+                else:
+                    row[k] = v
+            rows.append(row)
+    return rows
+
+
+def merge_tables(paths: list[str | Path]) -> dict:
+    """One summary over the per-mission tables of several shards (a mission counted once, by index and seed)."""
+    seen: dict[tuple[int, int], dict] = {}
+    for p in paths:
+        for r in read_table(p):
+            seen[(int(r.get("index", 0)), int(r["seed"]))] = r
+    rows = [seen[k] for k in sorted(seen)]
+    return summarize(rows)
 
 
 def _as_run_result(r: MissionResult) -> Any:
@@ -1080,44 +1484,21 @@ def _as_run_result(r: MissionResult) -> Any:
 
 
 def write_figures(results: list[MissionResult], out_dir: str | Path, *, plot_runs: int = 3) -> list[str]:
-    """The thesis's figures (3D path with shaft and safe zone, x and y against depth, summary) as PNG."""
+    """The thesis's figures (3D path with shaft and safe zone, x and y against depth, summary), the
+    outcomes by class and the lateral deviation against depth, as PNG."""
     from evaluation import plots
 
+    out: list[str] = []
     runs = [_as_run_result(r) for r in results if r.trajectory is not None and len(r.trajectory)]
-    if not runs:
-        return []
-    return plots.write_figures(runs, Path(out_dir), plot_runs=plot_runs)
-
-
-def evaluate(n: int, seed: int = 0, settings: EvalSettings = EvalSettings(), *, jobs: int = 1, progress: Any = None) -> list[MissionResult]:
-    """``n`` missions with seeds derived from ``seed`` (in ``jobs`` processes); with
-    ``settings.faults`` each gets one fault of ``evaluation.faults.FAULTS`` drawn by its seed."""
-    if isinstance(n, bool) or not isinstance(n, int) or n < 1:
-        raise ValueError(f"n must be a positive integer, got {n!r}")
-    seeds = [int(s) for s in np.random.SeedSequence(seed).generate_state(n, dtype=np.uint32)]
-    names = [""] * n
-    if settings.faults:
-        faults = load_faults()
-        if faults:
-            keys = sorted(faults)
-            names = [keys[int(np.random.default_rng(s).integers(len(keys)))] for s in seeds]
-    job_list = [(s, settings, f) for s, f in zip(seeds, names)]
-    results: list[MissionResult] = []
-    if jobs <= 1:
-        for i, job in enumerate(job_list):
-            results.append(run_mission(*job))
-            if progress:
-                progress(i + 1, n, results[-1])
-        return results
-    from concurrent.futures import ProcessPoolExecutor
-    import multiprocessing as mp
-
-    with ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context("spawn")) as ex:
-        for i, r in enumerate(ex.map(_run_job, job_list)):
-            results.append(r)
-            if progress:
-                progress(i + 1, n, r)
-    return results
+    if runs:
+        out += plots.write_figures(runs, Path(out_dir), plot_runs=plot_runs)
+    if results:
+        out.append(plots.outcomes_figure(summarize(results)["outcomes"], Path(out_dir) / "outcomes.png",
+                                         title=f"{len(results)} missions, profile {results[0].profile or '?'}"))
+        dd = [r.depth_deviation for r in results if r.depth_deviation is not None and len(r.depth_deviation)]
+        if dd:
+            out.append(plots.deviation_vs_depth_figure(dd, Path(out_dir) / "lateral_vs_depth.png", reference="true axis"))
+    return out
 
 
 # ---------------------------------------------------------------------------------------------
@@ -1127,15 +1508,26 @@ def evaluate(n: int, seed: int = 0, settings: EvalSettings = EvalSettings(), *, 
 
 def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--missions", type=int, default=10, help="number of missions (default 10)")
-    parser.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
-    parser.add_argument("--drift", action="store_true", help="visual-odometry drift model on")
+    parser.add_argument("--seed", type=int, default=0, help="random seed of the evaluation (default 0)")
+    parser.add_argument("--mission-seed", type=int, default=None, metavar="S",
+                        help="fly the one mission of this seed (as printed for a failure), e.g. with --record")
+    parser.add_argument("--profile", choices=("field", "ideal"), default="field",
+                        help="the world: field (drift, prop wash, late plans, calibration error, sensor effects; the default) "
+                             "or ideal (the gentle world of before)")
+    parser.add_argument("--drift", action="store_true", help="visual-odometry drift on (always on in the field profile)")
     parser.add_argument("--faults", action="store_true", help="inject one random fault of evaluation.faults.FAULTS per mission")
-    parser.add_argument("--jobs", type=int, default=1, help="missions in parallel processes (default 1)")
-    parser.add_argument("--wind", type=float, default=0.15, help="gusts in the shaft, σ m/s² (default 0.15)")
+    parser.add_argument("--jobs", type=int, default=1, help="missions in parallel: Ray tasks on a local Ray (default 1)")
+    parser.add_argument("--ray-address", default="", metavar="ADDR", help="run the missions on an existing Ray cluster (ray://host:10001 or auto)")
+    parser.add_argument("--shard", default="1/1", metavar="K/N", help="run only every N-th mission from the K-th (default 1/1)")
+    parser.add_argument("--merge", nargs="+", default=None, metavar="CSV", help="sum the per-mission tables of shards into one summary, fly nothing")
+    parser.add_argument("--table", default="", metavar="CSV", help="the per-mission table (default OUT/missions.csv)")
+    parser.add_argument("--record", default="", metavar="FILE", help="with one mission: write its log (MCAP) for replay and report")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument("--wind", type=float, default=0.15, help="the vehicle's own gusts in the shaft, σ m/s² (default 0.15)")
     parser.add_argument("--dropout", type=float, default=0.05, help="ToF frame dropout probability (default 0.05)")
     parser.add_argument("--max-time", type=float, default=300.0, help="simulated seconds per mission at most (default 300)")
     parser.add_argument("--algorithm", choices=("aamed", "contour"), default="aamed", help="manhole detector (default aamed)")
-    parser.add_argument("--out", default="evaluation", help="directory for the PNG figures (default ./evaluation)")
+    parser.add_argument("--out", default="evaluation", help="directory for the PNG figures and the table (default ./evaluation)")
     parser.add_argument("--plots", type=int, default=3, help="missions to draw path figures for (default 3)")
     parser.add_argument("--depth-range", type=float, nargs=2, default=(4.5, 8.0), metavar=("MIN", "MAX"),
                         help="shaft depths in metres (default 4.5 8)")
@@ -1158,17 +1550,82 @@ def configure(parser: argparse.ArgumentParser) -> None:
         parser.add_argument("--json", action="store_true", help="print one JSON object with the figures")
 
 
+class _Progress:
+    """A tqdm bar on stderr with the running success rate (and ETA); a plain line without tqdm."""
+
+    def __init__(self, total: int, enabled: bool = True) -> None:
+        self.t0 = time.monotonic()
+        self.ok = 0
+        self.bar = None
+        self.enabled = enabled
+        if enabled:
+            try:
+                from tqdm import tqdm
+
+                self.bar = tqdm(total=total, file=sys.stderr, unit="mission", dynamic_ncols=True, smoothing=0.1)
+            except ImportError:
+                self.bar = None
+
+    def __call__(self, i: int, n: int, r: MissionResult) -> None:
+        self.ok += int(r.success)
+        if not self.enabled:
+            return
+        rate = self.ok / i
+        if self.bar is not None:
+            self.bar.set_postfix_str(f"success {rate:.1%}, last: {r.outcome or ('success' if r.success else 'failed')}")
+            self.bar.update(1)
+        else:
+            el = time.monotonic() - self.t0
+            eta = el / i * (n - i)
+            print(f"\r{i}/{n} success {rate:.1%}, {el:.0f} s, ETA {eta:.0f} s", end="", file=sys.stderr, flush=True)
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+        elif self.enabled:
+            print("", file=sys.stderr)
+
+
+def _print_summary(summary: dict, as_json: bool) -> None:
+    if as_json:
+        print(json.dumps(summary, default=_json_default))
+        return
+    for k, v in summary.items():
+        if k not in ("runs", "failures"):
+            print(f"{k:26s} {v}")
+    for f in summary.get("failures", []):
+        print(f"mission {f['index']} (--mission-seed {f['seed']}) {f['outcome']}: {f['reason']}")
+
+
 def run(args: argparse.Namespace) -> int:
+    if getattr(args, "merge", None):
+        try:
+            summary = merge_tables(args.merge)
+        except (OSError, ValueError) as exc:
+            print(f"--merge: {exc}", file=sys.stderr)
+            return 2
+        _print_summary(summary, getattr(args, "json", False))
+        return 0 if summary["success_rate"] == 1.0 else 1
     if args.missions < 1:
         print("--missions must be at least 1", file=sys.stderr)
         return 2
     if args.jobs < 1:
         print("--jobs must be at least 1", file=sys.stderr)
         return 2
+    try:
+        shard = parse_shard(getattr(args, "shard", "1/1"))
+    except ValueError as exc:
+        print(f"--shard: {exc}", file=sys.stderr)
+        return 2
+    mission_seed = getattr(args, "mission_seed", None)
+    record = getattr(args, "record", "")
+    if record and args.missions != 1 and mission_seed is None:
+        print("--record writes one mission's log: give --missions 1 (or --mission-seed S)", file=sys.stderr)
+        return 2
     external = bool(getattr(args, "autopilot", ""))
     ext = None
     if external:
-        if args.jobs != 1:
+        if args.jobs != 1 or getattr(args, "ray_address", ""):
             print(f"--autopilot: missions against an external autopilot fly one after the other in real time; "
                   f"--jobs must be 1, got {args.jobs}", file=sys.stderr)
             return 2
@@ -1189,7 +1646,8 @@ def run(args: argparse.Namespace) -> int:
                                 dropout_prob=args.dropout, max_time_s=args.max_time, algorithm=args.algorithm,
                                 depth_range_m=tuple(getattr(args, "depth_range", (4.5, 8.0))),
                                 start_x_range_m=tuple(getattr(args, "start_x_range", (1.0, 6.0))),
-                                start_y_range_m=tuple(getattr(args, "start_y_range", (-3.0, 3.0))))
+                                start_y_range_m=tuple(getattr(args, "start_y_range", (-3.0, 3.0))),
+                                profile=getattr(args, "profile", "field"))
     except Exception as exc:
         print(f"bad setting: {exc}", file=sys.stderr)
         return 2
@@ -1201,20 +1659,16 @@ def run(args: argparse.Namespace) -> int:
         print("--faults: evaluation.faults is not available; running without faults", file=sys.stderr)
     logging.getLogger("onboard").setLevel(logging.ERROR)
     logging.getLogger("sim").setLevel(logging.ERROR)
+    logging.getLogger("evaluation").setLevel(logging.ERROR)
     t0 = time.monotonic()
-    fails = [0]
-
-    def progress(i: int, n: int, r: MissionResult) -> None:
-        fails[0] += 0 if r.success else 1
-        bar = "#" * int(30 * i / n)
-        print(f"\r[{bar:<30}] {i}/{n} {fails[0]} failed, {time.monotonic() - t0:.0f} s", end="", file=sys.stderr, flush=True)
-
     exit_code = None
+    results: list[MissionResult] = []
     if ext is not None:
-        results: list[MissionResult] = []
+        progress = _Progress(args.missions, enabled=not getattr(args, "no_progress", False))
 
         def status(text: str) -> None:
-            print(f"\r{text[:100]:<100}", end="", file=sys.stderr, flush=True)
+            if progress.bar is not None:
+                progress.bar.set_description_str(text[:60])
 
         try:
             evaluate_external(args.missions, args.seed, settings, ext, progress=progress, status=status, results=results)
@@ -1224,29 +1678,42 @@ def run(args: argparse.Namespace) -> int:
         except KeyboardInterrupt:
             print(f"\ninterrupted after {len(results)} mission(s)", file=sys.stderr)
             exit_code = 130
+        progress.close()
         if not results:
             return exit_code if exit_code is not None else 1
+    elif mission_seed is not None or record:
+        sd = int(mission_seed) if mission_seed is not None else mission_seeds(1, args.seed)[0]
+        results = [run_mission(sd, settings, record=record)]
     else:
-        results = evaluate(args.missions, args.seed, settings, jobs=args.jobs, progress=progress)
-    print("", file=sys.stderr)
+        n_run = len(range(shard[0] - 1, args.missions, shard[1]))
+        progress = _Progress(n_run, enabled=not getattr(args, "no_progress", False))
+        try:
+            results = evaluate(args.missions, args.seed, settings, jobs=args.jobs, progress=progress,
+                               ray_address=getattr(args, "ray_address", ""), shard=shard)
+        except ValueError as exc:
+            progress.close()
+            print(f"evaluate: {exc}", file=sys.stderr)
+            return 2
+        progress.close()
     summary = summarize(results)
+    summary["seed"] = args.seed
+    summary["shard"] = f"{shard[0]}/{shard[1]}"
+    summary["jobs"] = args.jobs
     summary["wall_s_total"] = time.monotonic() - t0
+    try:
+        summary["table"] = write_table(results, getattr(args, "table", "") or Path(args.out) / "missions.csv")
+    except OSError as exc:
+        summary["table_error"] = str(exc)
     try:
         summary["figures"] = write_figures(results, args.out, plot_runs=args.plots)
     except Exception as exc:  # plots must not lose the numbers
         log.exception("writing the figures failed")
         summary["figures"] = []
         summary["figures_error"] = str(exc)
+    if record:
+        summary["record"] = record
     summary["runs"] = [r.to_dict() for r in results]
-    if getattr(args, "json", False):
-        print(json.dumps(summary, default=_json_default))
-    else:
-        for k, v in summary.items():
-            if k != "runs":
-                print(f"{k:22s} {v}")
-        for r in results:
-            if not r.success:
-                print(f"mission {r.seed}{' [' + r.fault + ']' if r.fault else ''}: {r.reason}")
+    _print_summary(summary, getattr(args, "json", False))
     if exit_code is not None:
         return exit_code
     return 0 if summary["success_rate"] == 1.0 else 1

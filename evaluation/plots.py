@@ -39,13 +39,13 @@ def write_figures(runs, out_dir: Path, *, plot_runs: int = 3) -> list[str]:
 
 
 def path_figure(run, path: Path) -> Path:
-    from evaluation.descent_montecarlo import HALF_WIDTH_M
-    from evaluation.raycast import ladder_safe_zone_center, safe_zone_radius
+    from evaluation.metrics import ladder_safe_zone_center, safe_zone_radius
+    from sewerdrone.airframe import AIRFRAME
 
     plt = _plt()
     scene, tr = run.scene, run.trajectory
     safe = ladder_safe_zone_center(scene)
-    safe_r = max(safe_zone_radius(scene) - HALF_WIDTH_M, 0.0)
+    safe_r = max(safe_zone_radius(scene) - AIRFRAME.radius_m, 0.0)  # the body's centre, any yaw
     a = np.asarray(scene.axis_xy_m)
     fig = plt.figure(figsize=(12, 6))
     ax = fig.add_subplot(1, 2, 1, projection="3d")
@@ -91,8 +91,10 @@ def path_figure(run, path: Path) -> Path:
 
 def intervals_figure(scene, path: Path, *, z_m: float | None = None) -> Path:
     from onboard.descent.planner import plan_descent
-    from evaluation.raycast import ladder_safe_zone_center, render_depth, tof_camera_info
+    from evaluation.metrics import ladder_safe_zone_center
+    from sewerdrone.cameras import tof_camera_info
     from sewerdrone.geometry import T_map_base
+    from sim.cameras import TofRenderer
 
     plt = _plt()
     info = tof_camera_info()
@@ -100,7 +102,7 @@ def intervals_figure(scene, path: Path, *, z_m: float | None = None) -> Path:
     a = np.asarray(scene.axis_xy_m)
     pos = (a[0] + 0.03, a[1] - 0.02, z)
     T = T_map_base(pos, (1.0, 0.0, 0.0, 0.0)) @ info.T_base_optical_matrix()
-    depth = render_depth(scene, info, T, noise_m=0.005, noise_per_m=0.004, rng=np.random.default_rng(0))
+    depth = TofRenderer(scene.world, info, seed=0).render(T)
     plan = plan_descent(depth, info, T)
     edges = plan.edges_m
     n = len(plan.intervals)
@@ -164,3 +166,67 @@ def summary_figure(runs, path: Path) -> Path:
     fig.savefig(path, dpi=90)
     plt.close(fig)
     return path
+
+
+#: outcome class → colour (evaluation.outcomes.Outcome values)
+_OUTCOME_COLORS = {
+    "success": "#31a354", "aborted safely": "#fdae6b", "operator gave up": "#9e9ac8", "contact": "#de2d26",
+    "timeout": "#636363", "error": "#000000",
+}
+
+
+def outcomes_figure(counts: dict, path: Path, *, title: str = "") -> str:
+    """A bar per outcome class (missions), the count written on each bar."""
+    plt = _plt()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    names = list(counts)
+    vals = [int(counts[k]) for k in names]
+    fig, ax = plt.subplots(figsize=(7, 3.8))
+    bars = ax.bar(names, vals, color=[_OUTCOME_COLORS.get(k, "#3182bd") for k in names])
+    for b, v in zip(bars, vals):
+        ax.text(b.get_x() + b.get_width() / 2, b.get_height(), str(v), ha="center", va="bottom", fontsize=9)
+    ax.set_ylabel("missions")
+    ax.set_title(("Outcomes by class — " + title) if title else "Outcomes by class")
+    ax.tick_params(axis="x", labelsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return str(path)
+
+
+def deviation_vs_depth_figure(samples, path: Path, *, reference: str = "true axis", bin_m: float = 0.25) -> str:
+    """Lateral deviation (mm) of the true body against depth below the street (m) in the shaft: every
+    mission's samples (light) and, per depth bin, the median and the 99th percentile over missions.
+    ``samples``: per mission an (N, 2) array of (depth m, deviation m)."""
+    plt = _plt()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig, ax = plt.subplots(figsize=(6, 6))
+    allv = []
+    for s in samples:
+        s = np.asarray(s, dtype=float).reshape(-1, 2)
+        if len(s):
+            ax.plot(s[:, 1] * 1000, s[:, 0], color="#9ecae1", lw=0.5, alpha=0.5)
+            allv.append(s)
+    if allv:
+        a = np.vstack(allv)
+        edges = np.arange(0.0, float(a[:, 0].max()) + bin_m, bin_m)
+        mids, med, p99 = [], [], []
+        for lo, hi in zip(edges[:-1], edges[1:]):
+            sel = a[(a[:, 0] >= lo) & (a[:, 0] < hi), 1]
+            if len(sel) >= 5:
+                mids.append((lo + hi) / 2)
+                med.append(np.median(sel) * 1000)
+                p99.append(np.percentile(sel, 99) * 1000)
+        ax.plot(med, mids, color="#08519c", lw=2, label="median")
+        ax.plot(p99, mids, color="#de2d26", lw=2, label="99th percentile")
+        ax.legend(loc="best", fontsize=8)
+    ax.invert_yaxis()
+    ax.set_xlabel(f"lateral deviation from the {reference} (mm)")
+    ax.set_ylabel("depth below the street (m)")
+    ax.set_title(f"Lateral deviation against depth ({len(allv)} missions)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return str(path)

@@ -631,6 +631,13 @@ class Quadrotor:
         self._v[:2] = 0.0
         self._vel_int[:2] = 0.0
 
+    def set_wind(self, wind: WindField | None) -> None:
+        """Replace the extra acceleration field (``WindField``, m/s² ENU; None = none), e.g. the
+        prop wash of :class:`sim.propwash.PropWash` in a confined shaft."""
+        if wind is not None and not callable(wind):
+            raise ValueError(f"wind must be a WindField (callable) or None, got {type(wind).__name__}")
+        self._wind = wind
+
     def push(self, delta_velocity_m_s) -> None:
         """Add an impulse to the true velocity (a gust, a test pushing the vehicle)."""
         dv = np.asarray(delta_velocity_m_s, dtype=float).reshape(3)
