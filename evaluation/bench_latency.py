@@ -1,12 +1,21 @@
-"""``sewerdrone bench latency``: camera frame published onboard → drawn in the browser, and click →
-reply shown in the browser, on one machine, over real Zenoh, with the real app in a real headless
-Chromium.
+"""``sewerdrone bench latency``: the operator's page measured end to end through the real stack.
 
-A drone stand-in runs in its own process: it publishes 640×480 tracking frames at 30 Hz (fisheye
-camera info when the simulator is installed, so the ground station undistorts as in the product),
-each stamped with its publish time, plus Detections of the same stamp, and answers TargetRequests
-from a queryable. The page reports each frame's draw time through its JS hook (``window.gs.draws``)
-and each click's round trip (``window.gs.clicks``). Targets: frame p95 ≤ 100 ms, click p95 ≤ 50 ms.
+The whole system runs as in ``sewerdrone demo``: the simulator (world, cameras, PX4-like vehicle), the
+onboard processes (MAVLink bridge, the real AAMED detector, descent, mission) and the ground station,
+over Zenoh on loopback, and a real headless Chromium shows the page with the 3D view open (software
+WebGL). The drone takes off and hovers while the operator looks at it (``--no-fly``: it stays on the
+ground), then:
+
+* **capture → drawn**: every frame the page draws reports the camera's capture stamp (the simulator
+  stamps a frame when it renders it) and the time the page painted it (``window.gs.draws``);
+* **drawn frames per second**: how many of the camera's frames the page drew, per second;
+* **click → reply**: clicks on the camera's image go the whole way: page → ground station → Zenoh →
+  the mission's own target queryable (which asks the detector) → back to the page
+  (``window.gs.clicks``); clicks land on bare ground, so the mission is not sent anywhere.
+
+Targets on a 2-core machine with everything running: capture → drawn p95 ≤ 150 ms, ≥ 20 frames/s
+drawn with the 3D view open, click → reply p95 ≤ 100 ms. ``--json`` prints the figures
+(``capture_to_drawn_p95_ms``, ``drawn_fps``, ``click_rtt_p95_ms``, ``three_d``, the load, ...).
 """
 
 from __future__ import annotations
@@ -16,23 +25,32 @@ import contextlib
 import json
 import logging
 import os
-import subprocess
+import secrets
+import socket
 import sys
+import tempfile
 import time
 from typing import Any
 
 log = logging.getLogger(__name__)
 
 CHROMIUM = "/usr/bin/chromium"
-TARGET_FRAME_P95_MS = 100.0
-TARGET_CLICK_P95_MS = 50.0
-ELLIPSE = (320.0, 300.0, 70.0, 45.0)  # cx, cy, a, b of the manhole in the undistorted image
+LAUNCH_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networking", "--no-first-run"]
+TARGET_CAPTURE_TO_DRAWN_P95_MS = 150.0
+TARGET_DRAWN_FPS = 20.0
+TARGET_CLICK_RTT_P95_MS = 100.0
+DRONE = "bench"
+#: Where the clicks land (CSS pixels of the 640 px wide camera canvas): the bottom corners, ground
+#: right below and beside the drone, never a manhole.
+CLICK_SPOTS = ((24.0, 462.0), (616.0, 462.0), (40.0, 440.0), (600.0, 440.0))
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--seconds", type=float, default=10.0, help="how long to stream frames (default 10)")
-    parser.add_argument("--rate", type=float, default=30.0, help="frame rate in Hz (default 30)")
-    parser.add_argument("--clicks", type=int, default=60, help="number of clicks to time (default 60)")
+    parser.add_argument("--seconds", type=float, default=10.0, help="how long to measure drawn frames (default 10)")
+    parser.add_argument("--clicks", type=int, default=30, help="number of clicks to time (default 30)")
+    parser.add_argument("--no-3d", action="store_true", help="measure with the 3D view closed (for comparison)")
+    parser.add_argument("--no-fly", action="store_true", help="measure on the ground (no take-off)")
+    parser.add_argument("--timeout", type=float, default=240.0, help="give up after this many seconds (default 240)")
     parser.add_argument("--chromium", default=CHROMIUM, help="Chromium executable (default /usr/bin/chromium)")
 
 
@@ -43,172 +61,174 @@ def _percentile(values: list[float], q: float) -> float | None:
 
 
 def _free_port() -> int:
-    import socket
-
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
 
 
-# ---------------------------------------------------------------------------------------------
-# The drone stand-in (its own process)
-# ---------------------------------------------------------------------------------------------
+def _say(text: str) -> None:
+    print(f"bench latency: {text}", file=sys.stderr, flush=True)
 
 
-def _drone_main(connect: str, rate_hz: float) -> int:
-    """Publish frames + detections at ``rate_hz``; answer target requests. Stops when stdin closes."""
-    import threading
+class _Api:
+    def __init__(self, base: str, token: str) -> None:
+        import httpx
 
-    import numpy as np
+        self.client = httpx.Client(base_url=base, headers={"Authorization": f"Bearer {token}"}, timeout=5.0)
 
-    from sewerdrone import messages as m
-    from sewerdrone.link import ZenohLink
-    from sewerdrone.settings import LinkSettings
+    def state(self) -> dict[str, Any]:
+        import httpx
 
-    link = ZenohLink(LinkSettings(listen=("tcp/127.0.0.1:0",), connect=(connect,)))
-    drone = "bench"
-    try:
-        from sim.cameras import tracking_camera_info
+        try:
+            r = self.client.get(f"/api/drones/{DRONE}/state")
+            return r.json() if r.status_code == 200 else {}
+        except (httpx.HTTPError, ValueError):
+            return {}
 
-        info = tracking_camera_info()
-    except ImportError:
-        from sewerdrone.geometry import camera_mount_transform, intrinsics_matrix
+    def command(self, name: str) -> dict[str, Any]:
+        r = self.client.post(f"/api/drones/{DRONE}/commands", json={"command": name})
+        return r.json()
 
-        K = intrinsics_matrix(300.0, 300.0, 319.5, 239.5)
-        info = m.CameraInfo(m.Header(0), "tracking", 640, 480, tuple(K.ravel()), (), m.DistortionModel.NONE,
-                            tuple(camera_mount_transform((0.1, 0, 0), 0.785).ravel()), 30.0)
-    rng = np.random.default_rng(0)
-    frames = [np.clip(110 + 25 * rng.standard_normal((480, 640)), 0, 255).astype(np.uint8) for _ in range(4)]
-    cx, cy, a, b = ELLIPSE
-    for f in frames:
-        yy, xx = np.mgrid[0:480, 0:640]
-        f[((xx - cx) / a) ** 2 + ((yy - cy) / b) ** 2 <= 1] = 20
-    ell = m.Ellipse(cx, cy, a, b, 0.0, 0.9)
-    mh = m.Manhole(1, ell, (4.0, 0.0, 0.0), (cx, cy), 0.6, 0.9, True, 10)
-
-    def on_target(_k: str, req: Any) -> Any:
-        ok = req.pixel_uv is not None and ((req.pixel_uv[0] - cx) / a) ** 2 + ((req.pixel_uv[1] - cy) / b) ** 2 <= 1
-        if ok:
-            return m.TargetReply(req.request_id, True, "ok", 1, (4.0, 0.0, 0.0))
-        return m.TargetReply(req.request_id, False, "no manhole there")
-
-    token = link.declare_token(m.key(drone, "alive/onboard"))
-    q = link.declare_queryable(m.key(drone, m.Keys.TARGET), on_target)
-    stop = threading.Event()
-    threading.Thread(target=lambda: (sys.stdin.read(), stop.set()), daemon=True).start()
-    print("READY", flush=True)
-    period, seq, t_next = 1.0 / rate_hz, 0, time.monotonic()
-    link.publish(m.key(drone, m.Keys.TRACKING_INFO), info)
-    while not stop.is_set():
-        seq += 1
-        stamp = time.time_ns()  # the publish time, embedded as the frame's stamp
-        link.publish(m.key(drone, m.Keys.TRACKING_IMAGE),
-                     m.image_from_array(frames[seq % 4], stamp_ns=stamp, camera="tracking", seq=seq), video=True)
-        link.publish(m.key(drone, m.Keys.DETECTIONS), m.Detections(m.Header(stamp, seq=seq), "bench", (ell,), (mh,)))
-        if seq % 30 == 0:
-            link.publish(m.key(drone, m.Keys.TRACKING_INFO), info)
-        t_next += period
-        stop.wait(max(0.0, t_next - time.monotonic()))
-    q.close()
-    token.close()
-    link.close()
-    return 0
+    def close(self) -> None:
+        self.client.close()
 
 
-# ---------------------------------------------------------------------------------------------
-# The benchmark
-# ---------------------------------------------------------------------------------------------
+def _mission(st: dict[str, Any]) -> str | None:
+    return (st.get("mission") or {}).get("state")
 
 
-def measure(*, seconds: float = 10.0, rate_hz: float = 30.0, clicks: int = 60, chromium: str = CHROMIUM,
-            browser: Any = None) -> dict[str, Any]:
-    """Run the benchmark; returns the figures (see the module docstring).
+def _wait(pred: Any, limit_s: float, what: str, deadline: float) -> None:
+    end = min(deadline, time.monotonic() + limit_s)
+    while time.monotonic() < end:
+        if pred():
+            return
+        time.sleep(0.5)
+    raise RuntimeError(f"timed out waiting for {what}")
+
+
+def measure(*, seconds: float = 10.0, clicks: int = 30, three_d: bool = True, fly: bool = True,
+            timeout_s: float = 240.0, chromium: str = CHROMIUM, browser: Any = None) -> dict[str, Any]:
+    """Run the real stack and the page; returns the figures (see the module docstring).
 
     ``browser`` is an already launched Playwright (sync) Chromium to reuse (tests); by default one is
     launched from ``chromium``.
     """
     from playwright.sync_api import sync_playwright
 
-    from groundstation.server import GroundStationServer
-    from groundstation.settings import GroundStationSettings
-    from sewerdrone.link import ZenohLink, wait_for
-    from sewerdrone.settings import LinkSettings
+    from sewerdrone.demo import start_processes, stop_processes
 
-    if not os.path.exists(chromium):
+    if not os.path.exists(chromium) and browser is None:
         raise FileNotFoundError(f"chromium not found at {chromium} (apt-get install -y chromium)")
-    zport = _free_port()
-    link = ZenohLink(LinkSettings(listen=(f"tcp/127.0.0.1:{zport}",), connect=()))
-    proc = subprocess.Popen([sys.executable, "-c", f"from evaluation.bench_latency import _drone_main; "
-                             f"raise SystemExit(_drone_main('tcp/127.0.0.1:{zport}', {float(rate_hz)!r}))"],
-                            stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + timeout_s
+    token = secrets.token_urlsafe(18)
+    port = _free_port()
+    base = f"http://127.0.0.1:{port}"
+    tmp = tempfile.TemporaryDirectory(prefix="bench-latency-")
+    args = argparse.Namespace(port=port, host="127.0.0.1", scenario=None, seed=None, algorithm="aamed",
+                              drone_id=DRONE, log_dir=tmp.name, no_record=True, no_3d=not three_d)
+    _say("starting the simulator, the onboard processes and the ground station…")
+    procs, _url = start_processes(args, token)
+    api = _Api(base, token)
     try:
-        if not proc.stdout.readline().startswith("READY"):
-            raise RuntimeError("the drone stand-in did not start")
-        settings = GroundStationSettings(port=0, enable_3d=False, drone_ids=("bench",))
-        with GroundStationServer(settings, link=link) as gs:
-            if not wait_for(lambda: gs.app.state.gs.state.latest_frame("bench") is not None, 15.0):
-                raise RuntimeError("no frame reached the ground station")
-            with contextlib.ExitStack() as stack:
-                if browser is None:
-                    p = stack.enter_context(sync_playwright())
-                    b = p.chromium.launch(executable_path=chromium, args=[
-                        "--no-sandbox", "--disable-gpu", "--disable-background-networking", "--no-first-run"])
-                    stack.callback(b.close)
-                else:
-                    b = browser
-                page = b.new_page(viewport={"width": 1400, "height": 1000})
-                stack.callback(page.close)
-                page.goto(gs.url + "&drone=bench")
-                page.wait_for_function("window.gs && window.gs.frames > 10", timeout=20000)
-                print(f"streaming {seconds:.0f} s at {rate_hz:.0f} Hz…", file=sys.stderr)
-                page.evaluate("window.gs.draws = []")
-                t0_ms = time.time() * 1000.0
-                time.sleep(seconds)
-                draws = page.evaluate("window.gs.draws")
-                lat = [d["drawn_ms"] - d["stamp_ms"] for d in draws if d["stamp_ms"] >= t0_ms]
-                print(f"timing {clicks} clicks…", file=sys.stderr)
-                cx, cy, _, _ = ELLIPSE
-                for i in range(clicks):
-                    page.click("#camera", position={"x": cx + (i % 5) - 2, "y": cy + (i % 3) - 1})
-                    page.wait_for_function(f"window.gs.clicks.length >= {i + 1}", timeout=10000)
-                click_data = page.evaluate("window.gs.clicks")
+        _wait(lambda: _mission(api.state()) == "IDLE", 90.0, "the mission to report IDLE", deadline)
+        if fly:
+            _say("taking off…")
+            t_cmd = time.monotonic()
+            while True:
+                ack = api.command("takeoff")
+                if ack.get("accepted"):
+                    break
+                if time.monotonic() - t_cmd > 60 or time.monotonic() > deadline:
+                    raise RuntimeError(f"take-off refused: {ack.get('reason') or ack.get('detail')}")
+                time.sleep(1.0)
+            _wait(lambda: _mission(api.state()) in ("SEARCH", "AWAIT_TARGET"), 120.0, "the drone to reach its search height",
+                  deadline)
+            _say(f"hovering ({_mission(api.state())})")
+        with contextlib.ExitStack() as stack:
+            if browser is None:
+                p = stack.enter_context(sync_playwright())
+                b = p.chromium.launch(executable_path=chromium, args=LAUNCH_ARGS)
+                stack.callback(b.close)
+            else:
+                b = browser
+            ctx = b.new_context(viewport={"width": 1400, "height": 1100})
+            stack.callback(ctx.close)
+            page = ctx.new_page()
+            page.goto(f"{base}/?token={token}&drone={DRONE}&3d={'1' if three_d else '0'}")
+            page.wait_for_function("window.gs && window.gs.frames > 10", timeout=60000)
+            three_d_open = False
+            if three_d:
+                page.frame_locator("#scene3d").locator("canvas").first.wait_for(timeout=60000)
+                page.wait_for_function("document.getElementById('scene3d').contentWindow.__budget3d"
+                                       " && document.getElementById('scene3d').contentWindow.__budget3d.frames > 0",
+                                       timeout=60000)
+                three_d_open = bool(page.evaluate("window.gs.show3d && !document.getElementById('scene3d').hidden"))
+            time.sleep(2.0)  # the page settles (first 3D frames, first detections)
+            _say(f"measuring drawn frames for {seconds:.0f} s (3D view {'open' if three_d_open else 'closed'})…")
+            page.evaluate("window.gs.draws = []")
+            b0 = page.evaluate("(() => { const w = document.getElementById('scene3d'); "
+                               "return w && w.contentWindow.__budget3d ? w.contentWindow.__budget3d.frames : 0; })()")
+            st0 = api.state()
+            t0_ms = time.time() * 1000.0
+            time.sleep(seconds)
+            t1_ms = time.time() * 1000.0
+            draws = page.evaluate("window.gs.draws")
+            b1 = page.evaluate("(() => { const w = document.getElementById('scene3d'); "
+                               "return w && w.contentWindow.__budget3d ? w.contentWindow.__budget3d.frames : 0; })()")
+            st1 = api.state()
+            lat = [d["drawn_ms"] - d["stamp_ms"] for d in draws if d["stamp_ms"] >= t0_ms and d["drawn_ms"] <= t1_ms]
+            _say(f"timing {clicks} clicks through the mission's target queryable…")
+            n0 = page.evaluate("window.gs.clicks.length")
+            for i in range(clicks):
+                x, y = CLICK_SPOTS[i % len(CLICK_SPOTS)]
+                page.click("#camera", position={"x": x, "y": y})
+                page.wait_for_function(f"window.gs.clicks.length >= {n0 + i + 1}", timeout=15000)
+            click_data = page.evaluate(f"window.gs.clicks.slice({n0})")
+            overlay = page.evaluate("window.gs.lastOverlay")
     finally:
-        try:
-            proc.stdin.close()
-            proc.wait(timeout=5)
-        except (subprocess.TimeoutExpired, OSError):
-            proc.kill()
-        link.close()
+        api.close()
+        _say("stopping the stack…")
+        stop_processes(procs)
+        tmp.cleanup()
     rtts = [c["rtt_ms"] for c in click_data]
-    expected = seconds * rate_hz
+    reasons = sorted({str(c.get("reason")) for c in click_data})
+    cam = (st1.get("streams") or {}).get("camera/tracking/image") or next(
+        (v for k, v in (st1.get("streams") or {}).items() if k.endswith("tracking/image")), {})
     out = {
-        "frame_p50_ms": _percentile(lat, 50),
-        "frame_p95_ms": _percentile(lat, 95),
-        "frame_max_ms": None if not lat else round(max(lat), 2),
+        "capture_to_drawn_p50_ms": _percentile(lat, 50),
+        "capture_to_drawn_p95_ms": _percentile(lat, 95),
+        "capture_to_drawn_max_ms": None if not lat else round(max(lat), 2),
+        "drawn_fps": round(len(lat) / seconds, 2),
+        "camera_fps_at_ground_station": cam.get("rate_hz"),
         "frames_drawn": len(lat),
-        "frames_expected": int(expected),
-        "frames_drawn_fraction": round(len(lat) / expected, 3) if expected else None,
         "click_rtt_p50_ms": _percentile(rtts, 50),
         "click_rtt_p95_ms": _percentile(rtts, 95),
         "clicks": len(rtts),
-        "clicks_accepted": sum(1 for c in click_data if c["accepted"]),
-        "rate_hz": rate_hz,
-        "target_frame_p95_ms": TARGET_FRAME_P95_MS,
-        "target_click_rtt_p95_ms": TARGET_CLICK_P95_MS,
+        "click_replies": reasons[:4],
+        "three_d": three_d_open,
+        "three_d_frames_per_s": round((b1 - b0) / seconds, 2),
+        "mission_state": _mission(st1) or _mission(st0),
+        "detector_overlay": overlay,
+        "target_capture_to_drawn_p95_ms": TARGET_CAPTURE_TO_DRAWN_P95_MS,
+        "target_drawn_fps": TARGET_DRAWN_FPS,
+        "target_click_rtt_p95_ms": TARGET_CLICK_RTT_P95_MS,
         "cpus": os.cpu_count(),
         "load_avg_1min": round(os.getloadavg()[0], 2),
     }
-    out["meets_targets"] = bool(out["frame_p95_ms"] is not None and out["frame_p95_ms"] <= TARGET_FRAME_P95_MS
-                                and out["click_rtt_p95_ms"] is not None and out["click_rtt_p95_ms"] <= TARGET_CLICK_P95_MS)
+    out["meets_targets"] = bool(
+        out["capture_to_drawn_p95_ms"] is not None and out["capture_to_drawn_p95_ms"] <= TARGET_CAPTURE_TO_DRAWN_P95_MS
+        and out["drawn_fps"] >= TARGET_DRAWN_FPS
+        and out["click_rtt_p95_ms"] is not None and out["click_rtt_p95_ms"] <= TARGET_CLICK_RTT_P95_MS)
     return out
 
 
 def run(args: argparse.Namespace) -> int:
-    if args.seconds <= 0 or args.rate <= 0 or args.rate > 120 or args.clicks < 1:
-        print("bench latency: --seconds and --rate must be positive (rate ≤ 120), --clicks ≥ 1", file=sys.stderr)
+    if args.seconds <= 0 or args.clicks < 1 or args.timeout <= 0:
+        print("bench latency: --seconds and --timeout must be positive, --clicks ≥ 1", file=sys.stderr)
         return 2
     try:
-        res = measure(seconds=args.seconds, rate_hz=args.rate, clicks=args.clicks, chromium=args.chromium)
+        res = measure(seconds=args.seconds, clicks=args.clicks, three_d=not args.no_3d, fly=not args.no_fly,
+                      timeout_s=args.timeout, chromium=args.chromium)
     except (FileNotFoundError, RuntimeError) as exc:
         print(f"bench latency: {exc}", file=sys.stderr)
         return 1
@@ -216,5 +236,5 @@ def run(args: argparse.Namespace) -> int:
         print(json.dumps(res))
     else:
         for k, v in res.items():
-            print(f"{k:28s} {v}")
+            print(f"{k:32s} {v}")
     return 0

@@ -39,6 +39,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--log-dir", default="missions",
                         help="where the ground station records the mission log (default ./missions)")
     parser.add_argument("--no-record", action="store_true", help="do not record the mission log")
+    parser.add_argument("--no-3d", action="store_true", help="run the ground station without the 3D view")
 
 
 def _free_port(kind: int) -> int:
@@ -50,6 +51,8 @@ def _free_port(kind: int) -> int:
 def _pump(proc: subprocess.Popen, name: str) -> None:
     assert proc.stdout is not None
     for line in proc.stdout:
+        if "://" in line and ("http" in line or "ws" in line):
+            continue  # the page's address is printed once, by the demo (the children announce their own)
         sys.stderr.write(f"[{name}] {line}")
 
 
@@ -62,7 +65,8 @@ def start_processes(args: argparse.Namespace, token: str) -> tuple[list[tuple[st
     scenario = ["--scenario", args.scenario] if args.scenario else (["--seed", str(args.seed)] if args.seed is not None else [])
     cmds = [
         ("groundstation", exe + ["groundstation", "--host", args.host, "--port", str(args.port), "--token", token,
-                                 "--log-dir", args.log_dir] + ([] if getattr(args, "no_record", False) else ["--record"]) + zenoh),
+                                 "--log-dir", args.log_dir] + ([] if getattr(args, "no_record", False) else ["--record"])
+                          + (["--no-3d"] if getattr(args, "no_3d", False) else []) + zenoh),
         ("sim", exe + ["sim", "--mavlink", f"udpout:127.0.0.1:{mav_port}"] + scenario + zenoh),
         ("onboard", exe + ["onboard", "--mavlink", f"udpin:127.0.0.1:{mav_port}", "--algorithm", args.algorithm] + zenoh),
     ]

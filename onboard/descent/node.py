@@ -29,6 +29,9 @@ from sewerdrone.messages import Keys, key
 
 log = logging.getLogger(__name__)
 
+#: Mission states in which the descent plan matters (elsewhere a failed plan is "standby", not a fault).
+IN_SHAFT_STATES = ("ALIGN", "DESCEND", "AT_BOTTOM", "ASCEND")
+
 NODE_NAME = "descent"
 
 __all__ = ["DescentNode", "DescentNodeParams", "NODE_NAME"]
@@ -80,6 +83,7 @@ class DescentNode:
         self._last_processed_s = -1e9
         self._last_latency_ms = 0.0
         self._last_reason = "no depth frame yet"
+        self._mission_state: str | None = None  # None: no mission heard (a bench or a lockstep run)
         self._seq = 0
         self._handles: list = []
         self._threads: list[threading.Thread] = []
@@ -92,6 +96,7 @@ class DescentNode:
             self.link.subscribe(key(d, Keys.TOF_INFO), self._on_info),
             self.link.subscribe(key(d, Keys.VEHICLE_STATE), self._on_state),
             self.link.subscribe(key(d, Keys.TOF_DEPTH), self._on_depth),
+            self.link.subscribe(key(d, Keys.MISSION_STATE), self._on_mission),
         ]
         for target, name in ((self._work_loop, "descent-planner"), (self._health_loop, "descent-health")):
             if not self._threaded:
@@ -256,18 +261,32 @@ class DescentNode:
             except Exception:
                 log.exception("publishing health failed")
 
+    def _on_mission(self, _key: str, msg: object) -> None:
+        state, previous = getattr(msg, "state", None), getattr(msg, "previous", None)
+        if state is None:
+            return
+        name = getattr(state, "value", str(state))
+        if name == "HOLD":  # a hold in the shaft is still in the shaft
+            name = "HOLD_IN_SHAFT" if getattr(previous, "value", str(previous)) in IN_SHAFT_STATES else "HOLD"
+        with self._lock:
+            self._mission_state = name
+
     def health(self) -> messages.Health:
-        """The node's health now: ok while frames arrive and plans succeed."""
+        """The node's health now: ok while frames arrive and plans succeed; "standby" (ok) while the
+        mission is not in the shaft, where a failed plan (no shaft below) is expected, not a fault."""
         now = self._clock()
         with self._lock:
             stamps = [s for s in self._frames_in if now - s <= 2.0]
             info, plan, reason = self._info, self._plan, self._last_reason
+            mission = self._mission_state
             processed, last, dropped, lat = self._processed, self._last_processed_s, self._dropped, self._last_latency_ms
         rate = (len(stamps) - 1) / (stamps[-1] - stamps[0]) if len(stamps) >= 2 and stamps[-1] > stamps[0] else 0.0
         if info is None:
             ok, detail = False, "no ToF camera info yet"
         elif processed == 0 or now - last > 2.0:
             ok, detail = False, "no depth frame processed in the last 2 s"
+        elif plan is not None and not plan.ok and mission is not None and mission not in IN_SHAFT_STATES + ("HOLD_IN_SHAFT",):
+            ok, detail = True, f"standby (mission {mission}): {reason}"
         elif plan is not None and not plan.ok:
             ok, detail = False, f"plan failed: {reason}"
         else:

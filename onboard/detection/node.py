@@ -229,6 +229,8 @@ class DetectionNode:
         T_map_optical = pose.T_map_base @ info.T_base_optical_matrix()
         result = detect_manholes(gray, info, T_map_optical, algorithm=self.algorithm, undistorter=self._undistorter, params=self.params)
         tracked = self.tracker.update(result.manholes, stamp)
+        with self._lock:  # what a click that hits no manhole is told about
+            self._last_frame_fit = (tuple(result.candidates), T_map_optical, self._undistorter.K_undistorted)
         with self._lock:
             selected = self._selected
         ms = (time.perf_counter() - t0) * 1e3
@@ -316,6 +318,11 @@ class DetectionNode:
         )
         if reply.accepted:
             self.set_selected(reply.track_id)
+        elif request.track_id <= 0 and request.pixel_uv is not None and reply.reason == "no manhole at this pixel":
+            with self._lock:
+                fit = getattr(self, "_last_frame_fit", None)
+            why = explain_miss(tuple(float(x) for x in request.pixel_uv), self.tracker.tracks(), fit, self.params)
+            reply = TargetReply(request.request_id, False, why, reply.track_id)
         return reply
 
     def set_selected(self, track_id: int) -> None:
@@ -331,3 +338,39 @@ class DetectionNode:
     def processed(self) -> int:
         """Frames processed so far."""
         return self._processed
+
+
+def explain_miss(uv: tuple[float, float], tracks: Any, fit: Any, params: ManholeParams) -> str:
+    """Why a click at ``uv`` (undistorted pixels) selects no manhole, in the operator's words.
+
+    ``tracks`` are the tracker's tracks (an unconfirmed one is "not confirmed yet"); ``fit`` is
+    ``(candidates, T_map_optical, K_undistorted)`` of the last frame (an ellipse there that failed
+    the manhole test is named with its size on the ground), None before the first frame.
+    """
+    from onboard.detection.conics import plane_homography
+    from onboard.detection.manhole import _ground_from_homography
+    from onboard.detection.target import ellipse_radius
+
+    for t in tracks:
+        if not t.confirmed and ellipse_radius(t.ellipse, uv) <= 1.1:
+            return f"manhole #{t.track_id} not confirmed yet (seen {t.hits} times): wait a moment and click again"
+    if fit is None:
+        return "no ellipse here (no frame analysed yet)"
+    candidates, T_map_optical, K = fit
+    hit = [e for e in candidates if ellipse_radius(e, uv) <= 1.1]
+    if not hit:
+        return "no ellipse here"
+    e = min(hit, key=lambda c: c.a_px * c.b_px)  # the innermost ellipse under the click
+    g = _ground_from_homography(e, plane_homography(K, T_map_optical, params.plane_z_m), params.plane_z_m)
+    if not g:
+        return f"ellipse here is not a shape on the ground: {g.reason}"
+    lo = params.diameter_m[0] - params.diameter_tol_m
+    hi = params.diameter_m[1] + params.diameter_tol_m + params.frame_allowance_m
+    d_major, d_minor = 2 * g.axes_m[0], 2 * g.axes_m[1]
+    if g.circularity < params.min_circularity:
+        return f"ellipse {d_major:.2f} × {d_minor:.2f} m on the ground: not round like a manhole"
+    if d_minor < lo:
+        return f"ellipse {g.diameter_m:.2f} m across: too small for a manhole ({params.diameter_m[0]:.2f}–{params.diameter_m[1]:.2f} m)"
+    if d_major > hi:
+        return f"ellipse {g.diameter_m:.2f} m across: too large for a manhole ({params.diameter_m[0]:.2f}–{params.diameter_m[1]:.2f} m)"
+    return f"ellipse {g.diameter_m:.2f} m across, but not dark inside like an open shaft"
