@@ -25,6 +25,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "report": ("groundstation.report_cli", "write the HTML report of a mission log"),
     "evaluate": ("evaluation.evaluate", "Monte Carlo evaluation of missions in the simulator"),
     "router": ("sewerdrone.router_cli", "run a Zenoh router for deployments across machines"),
+    "survey": ("groundstation.survey_cli", "survey a shaft from a mission log: point cloud (PLY), profile (CSV), plots"),
 }
 
 #: benchmark → (module, one-line help)
@@ -36,6 +37,7 @@ BENCHES: dict[str, tuple[str, str]] = {
     "latency": ("evaluation.bench_latency", "camera→browser and click→reply latency"),
     "replay": ("evaluation.bench_replay", "log replay seek time"),
     "soak": ("evaluation.soak", "full system soak: memory growth and lost commands"),
+    "survey": ("evaluation.bench_survey", "shaft survey accuracy (diameter, ladder) against the simulator's truth"),
 }
 
 
