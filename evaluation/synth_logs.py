@@ -35,9 +35,9 @@ SCRIPT = (
 class SynthParams:
     """What to synthesise.
 
-    ``image_hw``/``depth_hw`` are the frame sizes; ``jpeg_bytes`` > 0 sends tracking frames as JPEG
-    payloads of about that size (random bytes behind a JPEG marker: sized like real frames, not
-    decodable), else as mono8 frames drawn with the manhole's ellipse. ``collision_at`` and
+    ``image_hw``/``depth_hw`` are the frame sizes; ``jpeg_bytes`` > 0 sends tracking frames as real
+    640×480 JPEGs of about that size (a noisy texture at the quality that comes closest), else as
+    mono8 frames drawn with the manhole's ellipse. ``collision_at`` and
     ``hold_at`` (fractions of the mission) add a collision (SimTruth) and an operator HOLD.
     """
 
@@ -134,6 +134,30 @@ def _tof_info(p: SynthParams, stamp: int) -> m.CameraInfo:
     )
 
 
+def _jpeg_near(rng: np.random.Generator, n_bytes: int, hw: tuple[int, int] = (480, 640)) -> bytes:
+    """A decodable JPEG of a noisy grey texture, at the quality whose size comes closest to
+    ``n_bytes``."""
+    import cv2
+
+    h, w = hw
+    yy, xx = np.mgrid[0:h, 0:w]
+    base = 100 + 40 * np.sin(xx / 23.0) * np.cos(yy / 17.0)
+    img = np.clip(base + rng.normal(0, 12, (h, w)), 0, 255).astype(np.uint8)
+    best = b""
+    lo, hi = 5, 100
+    while lo <= hi:
+        q = (lo + hi) // 2
+        ok, buf = cv2.imencode(".jpg", img, [int(cv2.IMWRITE_JPEG_QUALITY), q])
+        data = buf.tobytes()
+        if not best or abs(len(data) - n_bytes) < abs(len(best) - n_bytes):
+            best = data
+        if len(data) < n_bytes:
+            lo = q + 1
+        else:
+            hi = q - 1
+    return best
+
+
 def synthetic_mission(p: SynthParams = SynthParams()) -> Iterator[tuple[str, m.Message, int]]:
     """Yield ``(key, message, t_ns)`` of a scripted mission in time order.
 
@@ -161,9 +185,7 @@ def synthetic_mission(p: SynthParams = SynthParams()) -> Iterator[tuple[str, m.M
     descent_ack = False
     jpeg_pool = []
     if p.jpeg_bytes > 0:
-        for _ in range(4):
-            body = rng.integers(0, 256, size=max(p.jpeg_bytes - 4, 1), dtype=np.uint8).tobytes()
-            jpeg_pool.append(b"\xff\xd8" + body + b"\xff\xd9")
+        jpeg_pool = [_jpeg_near(rng, p.jpeg_bytes) for _ in range(4)]
     h, w = p.image_hw
     dh, dw = p.depth_hw
     yy, xx = np.mgrid[0:dh, 0:dw]

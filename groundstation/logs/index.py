@@ -1,14 +1,27 @@
-"""A seek index over an MCAP mission log, built once and extended while the file grows.
+"""A seek index over an MCAP mission log, read with the ``mcap`` library, extended while the file grows.
 
-The index is built from the file's own indexes: one linear pass over the top-level records that reads
-each chunk's header (time range, compression, sizes) and the message-index records that follow it
-(log time and offset of every message of every channel) and *skips* the chunk data. Channel
-definitions live inside chunks, so a chunk is opened only when it introduces a channel. This works the
-same for a finished file and for one still being written (or cut by a crash): the pass stops at the
-first incomplete record and :meth:`LogIndex.refresh` continues from there later (tailing).
+A finished file is indexed from its summary: ``mcap.reader.SeekingReader.get_summary()`` gives the
+schemas, channels and chunk indexes, and each chunk's ``MessageIndex`` records (log time and offset
+of every message, read with ``mcap.stream_reader.StreamReader``) are read without touching the
+chunk data. A message is read by reading its chunk (``StreamReader`` at the chunk's offset) and
+decompressing it (``mcap.stream_reader.get_chunk_data_stream``); a small LRU cache keeps recent chunks.
 
-A message is then read by decompressing its chunk (a small LRU cache keeps recent chunks), so a seek
-costs one binary search per channel and a few chunk reads.
+Following a growing file (live replay of a log being written, a log cut by a crash) needs two things
+the library lacks, and only these are done here:
+
+1. **Resuming after an incomplete record.** The library's readers need the summary (``SeekingReader``)
+   or read a stream once from its start (``StreamReader``, ``NonSeekingReader``); none reports where a
+   record ends, and ``ReadDataStream`` accepts a short read at the end of the file as if it were the
+   whole record. :class:`_Window` is the file object handed to ``StreamReader``: it reads with
+   ``os.pread`` and returns either all the bytes asked for or none (so the library raises
+   ``EndOfFile`` at a record still being written), and its position after each record is where the
+   next :meth:`LogIndex.refresh` starts a new ``StreamReader``.
+2. **Reading one message by its ``MessageIndex`` offset.** The library only iterates all of a
+   chunk's records (``breakup_chunk``) and drops their offsets. :func:`_chunk_records` walks the
+   chunk's uncompressed records with the library's ``ReadDataStream`` (record framing: opcode u8,
+   length u64) and reads the message, schema and channel records with the library's
+   ``Message.read`` / ``Schema.read`` / ``Channel.read``, keeping each message's offset. A chunk that
+   lost its message indexes (a kill between the chunk and its indexes) is indexed from that too.
 """
 
 from __future__ import annotations
@@ -23,21 +36,17 @@ from typing import Callable
 
 import numpy as np
 
+from sewerdrone import messages as m
+from sewerdrone.errors import DecodeError
+
 from groundstation.logs import schemas as S
 
 log = logging.getLogger(__name__)
 
-MAGIC = b"\x89MCAP0\r\n"
-OP_HEADER, OP_FOOTER, OP_SCHEMA, OP_CHANNEL, OP_MESSAGE, OP_CHUNK, OP_MESSAGE_INDEX = 1, 2, 3, 4, 5, 6, 7
-OP_DATA_END = 0x0F
-_REC = struct.Struct("<BQ")
-_U16, _U32, _U64 = struct.Struct("<H"), struct.Struct("<I"), struct.Struct("<Q")
-_MSG_HEAD = struct.Struct("<HIQQ")
-_MAX_RECORD = 1 << 32
-
 
 class LogFormatError(ValueError):
-    """The file is not an MCAP file (or is damaged before its first message)."""
+    """The file is not an MCAP file (or is damaged before its first message), or is of a log format
+    this reader does not know."""
 
 
 @dataclass(frozen=True)
@@ -51,46 +60,88 @@ class ChannelInfo:
     metadata: dict = field(default_factory=dict)
 
     @property
+    def is_image(self) -> bool:
+        """A camera frame stored as a Foxglove image (log format 2), replayed as an Image."""
+        return S.is_image_channel(self.schema_name, self.message_encoding, self.metadata)
+
+    @property
     def type_name(self) -> str:
-        """The sewerdrone message type (``Image``...), or "" for Foxglove / unknown channels."""
+        """The sewerdrone message type (``Image``...), or "" for Foxglove views / unknown channels."""
         if self.schema_name.startswith(S.SCHEMA_PREFIX):
             return self.schema_name[len(S.SCHEMA_PREFIX) :]
+        if self.is_image:
+            return "Image"
         return ""
 
     @property
     def replayable(self) -> bool:
-        """True for the project's own channels (codec bytes that replay republishes)."""
-        return self.message_encoding == S.SEWERDRONE_ENCODING
+        """True for the project's own channels (what replay republishes as codec bytes)."""
+        return self.message_encoding == S.SEWERDRONE_ENCODING or self.is_image
 
 
-@dataclass(frozen=True)
-class _Chunk:
-    data_offset: int
-    data_len: int
-    compression: str
-    uncompressed_size: int
-    start_ns: int
-    end_ns: int
+class _Window:
+    """A read-only view of ``fd`` from ``pos`` to ``end`` that returns whole reads or nothing.
 
+    Deliberately not an ``io.RawIOBase``: ``StreamReader`` would wrap that in a ``BufferedReader``,
+    whose read-ahead hides where a record ends.
+    """
 
-def _read_str(buf: bytes | memoryview, off: int) -> tuple[str, int]:
-    (n,) = _U32.unpack_from(buf, off)
-    off += 4
-    return bytes(buf[off : off + n]).decode("utf-8", errors="replace"), off + n
+    def __init__(self, fd: int, pos: int, end: int) -> None:
+        self.fd, self.pos, self.end = fd, int(pos), int(end)
 
-
-def _decompress(compression: str, data: bytes, size: int) -> bytes:
-    if compression == "":
+    def read(self, n: int = -1) -> bytes:
+        if n is None or n < 0:
+            n = self.end - self.pos
+        if self.pos + n > self.end:
+            return b""  # a record still being written: the library raises EndOfFile
+        data = os.pread(self.fd, n, self.pos)
+        if len(data) != n:
+            return b""
+        self.pos += n
         return data
-    if compression == "zstd":
-        import zstandard
 
-        return zstandard.ZstdDecompressor().decompress(data, max_output_size=size)
-    if compression == "lz4":
-        import lz4.frame
 
-        return lz4.frame.decompress(data)
-    raise LogFormatError(f"unsupported chunk compression {compression!r}")
+def _records(stream, *, on_error: str = "stop"):
+    """Top-level records of ``stream`` (no magic) until its end or an incomplete record."""
+    from mcap.exceptions import EndOfFile, McapError
+    from mcap.stream_reader import StreamReader
+
+    it = StreamReader(stream, skip_magic=True, emit_chunks=True).records
+    while True:
+        try:
+            rec = next(it)
+        except (StopIteration, EndOfFile):
+            return
+        except (McapError, struct.error, UnicodeDecodeError) as exc:
+            if on_error == "raise":
+                raise
+            log.warning("stopped reading at a damaged record: %s", exc)
+            return
+        yield rec
+
+
+def _chunk_records(chunk) -> tuple[dict[int, object], list]:
+    """Messages of a chunk by offset in its uncompressed records, and its schema/channel records."""
+    from mcap.opcode import Opcode
+    from mcap.records import Channel, Message, Schema
+    from mcap.stream_reader import get_chunk_data_stream
+
+    stream, n = get_chunk_data_stream(chunk)
+    messages: dict[int, object] = {}
+    definitions: list = []
+    while stream.count < n:
+        off = stream.count
+        opcode = stream.read1()
+        length = stream.read8()
+        if opcode == Opcode.MESSAGE:
+            messages[off] = Message.read(stream, length)
+        elif opcode == Opcode.SCHEMA:
+            definitions.append(Schema.read(stream))
+        elif opcode == Opcode.CHANNEL:
+            definitions.append(Channel.read(stream))
+        else:
+            stream.read(length)
+    return messages, definitions
 
 
 class LogIndex:
@@ -115,6 +166,8 @@ class LogIndex:
         Its channel.
     finished : bool
         The data section ended (a complete file); False for a file being written or cut.
+    metadata : dict
+        Metadata records by name (what the recorder wrote about the mission).
     """
 
     def __init__(
@@ -124,6 +177,11 @@ class LogIndex:
         accept: Callable[[ChannelInfo], bool] | None = None,
         cache_chunks: int = 48,
     ) -> None:
+        from mcap.exceptions import McapError
+        from mcap.records import Header
+        from mcap.stream_reader import MAGIC_SIZE, read_magic
+        from mcap.data_stream import ReadDataStream
+
         self.path = os.fspath(path)
         self._accept = accept or (lambda ch: ch.replayable)
         self._lock = threading.RLock()
@@ -131,153 +189,214 @@ class LogIndex:
             self._file = open(self.path, "rb")
         except OSError as exc:
             raise LogFormatError(f"cannot open the log {self.path}: {exc}") from exc
-        head = self._file.read(len(MAGIC))
-        if head != MAGIC:
+        self._fd = self._file.fileno()
+        try:
+            read_magic(ReadDataStream(_Window(self._fd, 0, MAGIC_SIZE)))
+        except (McapError, Exception) as exc:
             self._file.close()
-            raise LogFormatError(f"{self.path} is not an MCAP file (bad magic {head[:8]!r})")
-        self._pos = len(MAGIC)
+            raise LogFormatError(f"{self.path} is not an MCAP file ({exc})") from None
+        self._pos = MAGIC_SIZE
         self.finished = False
         self.channels: dict[int, ChannelInfo] = {}
         self.schemas: dict[int, tuple[str, str, bytes]] = {}
-        self._raw_channels: dict[int, tuple] = {}
+        self._raw_channels: dict[int, object] = {}
+        self.metadata: dict[str, dict] = {}
         self.counts: collections.Counter = collections.Counter()
         self.first_ns: dict[int, int] = {}
         self.last_ns: dict[int, int] = {}
-        self._chunks: list[_Chunk] = []
-        self._cache: collections.OrderedDict[int, bytes] = collections.OrderedDict()
+        self._chunks: list[int] = []  # file offset of each chunk record (or of a top-level message)
+        self._content_indexed: set[int] = set()  # chunks indexed from their records
+        self._has_index: set[int] = set()  # chunks that have message index records
+        self._top: set[int] = set()  # "chunks" that are top-level messages (unchunked files)
+        self._cache: collections.OrderedDict[int, dict] = collections.OrderedDict()
         self._cache_size = max(2, int(cache_chunks))
-        self._pending: list[tuple[int, int, bytes]] = []
+        self._pending: list[tuple[int, int, np.ndarray]] = []  # (channel, chunk, (n, 2) [t, offset])
         self.times_ns = np.zeros(0, np.int64)
         self.channel_ids = np.zeros(0, np.int32)
         self._chunk_of = np.zeros(0, np.int64)
         self._offset_of = np.zeros(0, np.int64)
         self._by_channel: dict[int, np.ndarray] = {}
         self.bytes_indexed = 0
-        self.refresh()
+        self._header_seen = False
+        try:
+            if not self._from_summary():
+                self.refresh()
+        except LogFormatError:
+            self._file.close()
+            raise
+        if not self._header_seen and not self.finished and os.fstat(self._fd).st_size > MAGIC_SIZE + 64:
+            first = next(_records(_Window(self._fd, MAGIC_SIZE, os.fstat(self._fd).st_size)), None)
+            if not isinstance(first, Header):
+                self._file.close()
+                raise LogFormatError(f"{self.path} is damaged: no MCAP header after the magic")
+        self._check_format()
 
     # -- building -------------------------------------------------------------------------------
+
+    def _from_summary(self) -> bool:
+        """Index a finished file from its summary; False when it has none usable (then the file is
+        read record by record)."""
+        from mcap.exceptions import McapError
+        from mcap.reader import SeekingReader
+        from mcap.stream_reader import MAGIC_SIZE, read_magic
+        from mcap.data_stream import ReadDataStream
+
+        size = os.fstat(self._fd).st_size
+        try:
+            read_magic(ReadDataStream(_Window(self._fd, size - MAGIC_SIZE, size)))
+            self._file.seek(0)
+            reader = SeekingReader(self._file)
+            summary = reader.get_summary()
+        except (McapError, ValueError, EOFError, OSError, Exception) as exc:
+            log.debug("%s has no usable summary (%s): reading it record by record", self.path, exc)
+            return False
+        if summary is None or not summary.chunk_indexes:
+            return False
+        for s in summary.schemas.values():
+            self.schemas[s.id] = (s.name, s.encoding, bytes(s.data))
+        for c in summary.channels.values():
+            self._raw_channels[c.id] = c
+            self._resolve(c.id)
+        try:
+            for md in reader.iter_metadata():
+                self.metadata[md.name] = dict(md.metadata)
+        except (McapError, Exception) as exc:
+            log.warning("%s: metadata unreadable: %s", self.path, exc)
+        from mcap.records import MessageIndex
+
+        for ci in sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset):
+            k = len(self._chunks)
+            self._chunks.append(int(ci.chunk_start_offset))
+            start = ci.chunk_start_offset + ci.chunk_length
+            got = False
+            if ci.message_index_length > 0:
+                win = _Window(self._fd, start, start + ci.message_index_length)
+                for rec in _records(win):
+                    if isinstance(rec, MessageIndex):
+                        self._add_index(rec.channel_id, k, rec.records)
+                        got = True
+            if not got:
+                self._index_from_content(k)
+        self.finished = True
+        self._header_seen = True
+        self.bytes_indexed = size
+        self._merge()
+        return True
 
     def refresh(self) -> int:
         """Index the complete records added since the last call; returns how many messages were
         added to the index."""
+        from mcap.records import Channel, Chunk, DataEnd, Footer, Header, Message, MessageIndex, Metadata, Schema
+
         with self._lock:
             if self.finished:
                 return 0
-            fd = self._file.fileno()
-            size = os.fstat(fd).st_size
-            pos = self._pos
-            # pread of exact sizes: buffered reads would fetch 8 KiB at every record and re-read the
-            # frames that the index skips.
-            while True:
-                if pos + _REC.size > size:
-                    break
-                op, length = _REC.unpack(os.pread(fd, _REC.size, pos))
-                if length > _MAX_RECORD:
-                    log.warning("%s: implausible record length %d at %d; stopping there", self.path, length, pos)
+            size = os.fstat(self._fd).st_size
+            win = _Window(self._fd, self._pos, size)
+            last_chunk = -1 if not self._chunks else len(self._chunks) - 1
+            for rec in _records(win):
+                start, self._pos = self._pos, win.pos
+                if isinstance(rec, Chunk):
+                    if last_chunk >= 0 and last_chunk not in self._has_index:
+                        self._index_from_content(last_chunk)  # its message indexes never came
+                    self._chunks.append(start)
+                    last_chunk = len(self._chunks) - 1
+                elif isinstance(rec, MessageIndex):
+                    if last_chunk >= 0 and self._chunk_is_record(last_chunk):
+                        if rec.channel_id not in self.channels:
+                            self._definitions_from(last_chunk, rec.channel_id)
+                        self._add_index(rec.channel_id, last_chunk, rec.records)
+                elif isinstance(rec, Message):  # an unchunked file
+                    self._chunks.append(start)
+                    self._top.add(len(self._chunks) - 1)
+                    self._add_index(rec.channel_id, len(self._chunks) - 1, [(rec.log_time, -1)])
+                    last_chunk = -1
+                elif isinstance(rec, (Schema, Channel)):
+                    self._definition(rec)
+                elif isinstance(rec, Metadata):
+                    self.metadata[rec.name] = dict(rec.metadata)
+                elif isinstance(rec, Header):
+                    self._header_seen = True
+                elif isinstance(rec, (DataEnd, Footer)):
                     self.finished = True
                     break
-                body = pos + _REC.size
-                end = body + length
-                if end > size:
-                    break  # incomplete record: the writer is still at it (or was cut here)
-                if op == OP_CHUNK:
-                    head = os.pread(fd, min(length, 28 + 4 + 64), body)
-                    start_ns, end_ns, usize, _crc = struct.unpack_from("<QQQI", head, 0)
-                    comp, off = _read_str(head, 28)
-                    (rlen,) = _U64.unpack_from(head, off)
-                    self._chunks.append(_Chunk(body + off + 8, rlen, comp, usize, start_ns, end_ns))
-                elif op == OP_MESSAGE_INDEX:
-                    self._message_index(os.pread(fd, length, body))
-                elif op == OP_MESSAGE:
-                    content = os.pread(fd, min(length, _MSG_HEAD.size), body)
-                    cid, _seq, t, _pub = _MSG_HEAD.unpack_from(content, 0)
-                    self._pending.append((cid, -1, struct.pack("<QQ", t, pos)))
-                elif op in (OP_SCHEMA, OP_CHANNEL):
-                    self._definition(op, os.pread(fd, length, body))
-                elif op in (OP_DATA_END, OP_FOOTER):
-                    self.finished = True
-                    pos = end
-                    break
-                pos = end
-            self._pos = pos
-            self.bytes_indexed = pos
+            # A chunk whose indexes have not come yet: index it from its content now, so a log
+            # being written shows its newest second without waiting for the next chunk.
+            if last_chunk >= 0 and last_chunk not in self._has_index:
+                self._index_from_content(last_chunk)
+            self.bytes_indexed = self._pos
             return self._merge()
 
-    def _message_index(self, content: bytes) -> None:
-        if not self._chunks:
-            return
-        (cid,) = _U16.unpack_from(content, 0)
-        (n,) = _U32.unpack_from(content, 2)
-        k = len(self._chunks) - 1
-        if cid not in self.channels:
-            self._find_definitions(k, cid)
-        # Kept as raw (log time u64, offset u64) records; turned into arrays once per refresh.
-        self._pending.append((cid, k, content[6 : 6 + (n // 16) * 16]))
+    def _chunk_is_record(self, k: int) -> bool:
+        return k not in self._top
 
-    def _definition(self, op: int, content: bytes | memoryview) -> None:
-        if op == OP_SCHEMA:
-            (sid,) = _U16.unpack_from(content, 0)
-            name, off = _read_str(content, 2)
-            enc, off = _read_str(content, off)
-            (n,) = _U32.unpack_from(content, off)
-            self.schemas[sid] = (name, enc, bytes(content[off + 4 : off + 4 + n]))
+    def _add_index(self, cid: int, k: int, records) -> None:
+        if k in self._content_indexed:
+            return  # indexed from its records already (its message indexes came late)
+        self._has_index.add(k)
+        self._pending.append((int(cid), int(k), np.asarray(records, dtype=np.int64).reshape(-1, 2)))
+
+    def _index_from_content(self, k: int) -> None:
+        """Index chunk ``k`` from its records (no message index for it, or not yet)."""
+        self._content_indexed.add(k)
+        try:
+            messages, definitions = self._load_chunk(k)
+        except Exception as exc:
+            log.warning("%s: chunk %d unreadable (%s); its messages are not indexed", self.path, k, exc)
             return
-        cid, sid = struct.unpack_from("<HH", content, 0)
-        topic, off = _read_str(content, 4)
-        enc, off = _read_str(content, off)
-        (mlen,) = _U32.unpack_from(content, off)
-        off += 4
-        stop = off + mlen
-        meta = {}
-        while off < stop:
-            k, off = _read_str(content, off)
-            v, off = _read_str(content, off)
-            meta[k] = v
-        self._raw_channels.setdefault(cid, (sid, topic, enc, meta))
-        self._resolve(cid)
+        for d in definitions:
+            self._definition(d)
+        by_channel: dict[int, list] = collections.defaultdict(list)
+        for off, msg in messages.items():
+            by_channel[msg.channel_id].append((msg.log_time, off))
+        for cid, recs in by_channel.items():
+            self._pending.append((cid, k, np.asarray(recs, dtype=np.int64).reshape(-1, 2)))
+
+    def _definition(self, rec) -> None:
+        from mcap.records import Schema
+
+        if isinstance(rec, Schema):
+            self.schemas.setdefault(rec.id, (rec.name, rec.encoding, bytes(rec.data)))
+            for cid in list(self._raw_channels):
+                self._resolve(cid)
+            return
+        self._raw_channels.setdefault(rec.id, rec)
+        self._resolve(rec.id)
 
     def _resolve(self, cid: int) -> None:
         raw = self._raw_channels.get(cid)
         if raw is None or cid in self.channels:
             return
-        sid, topic, enc, meta = raw
-        if sid and sid not in self.schemas:
+        if raw.schema_id and raw.schema_id not in self.schemas:
             return  # its schema is in an earlier chunk
-        sname = self.schemas[sid][0] if sid else ""
-        self.channels[cid] = ChannelInfo(cid, topic, enc, sname, meta)
+        sname = self.schemas[raw.schema_id][0] if raw.schema_id else ""
+        self.channels[cid] = ChannelInfo(cid, raw.topic, raw.message_encoding, sname, dict(raw.metadata))
 
-    def _find_definitions(self, k: int, cid: int) -> None:
+    def _definitions_from(self, k: int, cid: int) -> None:
         # The channel is registered just before its first message: in this chunk or an earlier one.
         for j in range(k, -1, -1):
-            for op, content in self._records(self._chunk_data(j)):
-                if op in (OP_SCHEMA, OP_CHANNEL):
-                    self._definition(op, content)
-            self._resolve(cid)
+            if not self._chunk_is_record(j):
+                continue
+            try:
+                _msgs, definitions = self._load_chunk(j)
+            except Exception as exc:
+                log.warning("%s: chunk %d unreadable: %s", self.path, j, exc)
+                continue
+            for d in definitions:
+                self._definition(d)
             if cid in self.channels:
                 return
         log.warning("%s: channel %d has no definition; its messages are not indexed", self.path, cid)
-
-    @staticmethod
-    def _records(data: bytes):
-        mv = memoryview(data)
-        off = 0
-        while off + _REC.size <= len(mv):
-            op, length = _REC.unpack_from(mv, off)
-            start = off + _REC.size
-            if start + length > len(mv):
-                return
-            yield op, mv[start : start + length]
-            off = start + length
 
     def _merge(self) -> int:
         if not self._pending:
             return 0
         pending, self._pending = self._pending, []
-        lens = np.fromiter((len(r) // 16 for _c, _k, r in pending), np.int64, len(pending))
-        recs = np.frombuffer(b"".join(r for _c, _k, r in pending), dtype=[("t", "<u8"), ("o", "<u8")])
-        cids = np.repeat(np.fromiter((c for c, _k, _r in pending), np.int32, len(pending)), lens)
-        ks = np.repeat(np.fromiter((k for _c, k, _r in pending), np.int64, len(pending)), lens)
-        t_new = recs["t"].astype(np.int64)
+        lens = np.fromiter((len(a) for _c, _k, a in pending), np.int64, len(pending))
+        recs = np.concatenate([a for _c, _k, a in pending]) if pending else np.zeros((0, 2), np.int64)
+        cids = np.repeat(np.fromiter((c for c, _k, _a in pending), np.int32, len(pending)), lens)
+        ks = np.repeat(np.fromiter((k for _c, k, _a in pending), np.int64, len(pending)), lens)
+        t_new = recs[:, 0]
         accepted = []
         for cid in np.unique(cids):
             sel = cids == cid
@@ -296,11 +415,33 @@ class LogIndex:
         t = np.concatenate([self.times_ns, t_new[keep]])
         c = np.concatenate([self.channel_ids, cids[keep]])
         k = np.concatenate([self._chunk_of, ks[keep]])
-        o = np.concatenate([self._offset_of, recs["o"][keep].astype(np.int64)])
+        o = np.concatenate([self._offset_of, recs[keep, 1]])
         order = np.argsort(t, kind="stable")
         self.times_ns, self.channel_ids, self._chunk_of, self._offset_of = t[order], c[order], k[order], o[order]
         self._by_channel = {int(cid): np.flatnonzero(self.channel_ids == cid) for cid in np.unique(self.channel_ids)}
         return added
+
+    def _check_format(self) -> None:
+        meta = self.metadata.get("sewerdrone.mission", {})
+        try:
+            fmt = int(meta.get("log_format", "1"))
+        except ValueError:
+            fmt = S.LOG_FORMAT + 1
+        if fmt > S.LOG_FORMAT:
+            self._file.close()
+            raise LogFormatError(f"{self.path} is of log format {meta.get('log_format')!r}, newer than this reader "
+                                 f"(log format {S.LOG_FORMAT}): update sewerdrone")
+
+    @property
+    def log_format(self) -> int:
+        """The log format of the file (1: frames as codec bytes beside base64 JSON copies; 2: each
+        frame once, as a Foxglove protobuf image)."""
+        if any(ch.is_image for ch in self.channels.values()):
+            return S.LOG_FORMAT
+        try:
+            return int(self.metadata.get("sewerdrone.mission", {}).get("log_format", "1"))
+        except ValueError:
+            return 1
 
     # -- reading --------------------------------------------------------------------------------
 
@@ -335,42 +476,62 @@ class LogIndex:
                 out[cid] = int(pos[i])
         return out
 
-    def _chunk_data(self, k: int) -> bytes:
+    def _load_chunk(self, k: int) -> tuple[dict, list]:
+        from mcap.records import Chunk, Message
+
+        off = self._chunks[k]
+        rec = next(_records(_Window(self._fd, off, os.fstat(self._fd).st_size), on_error="raise"), None)
+        if isinstance(rec, Message):
+            return {-1: rec}, []
+        if not isinstance(rec, Chunk):
+            raise LogFormatError(f"{self.path}: no chunk at offset {off}")
+        return _chunk_records(rec)
+
+    def _chunk_messages(self, k: int) -> dict:
         data = self._cache.get(k)
         if data is not None:
             self._cache.move_to_end(k)
             return data
-        ch = self._chunks[k]
-        data = _decompress(ch.compression, os.pread(self._file.fileno(), ch.data_len, ch.data_offset), ch.uncompressed_size)
+        data, _defs = self._load_chunk(k)
         self._cache[k] = data
         if len(self._cache) > self._cache_size:
             self._cache.popitem(last=False)
         return data
 
+    def read_record(self, i: int):
+        """The message at index position ``i`` as stored: its channel and the ``mcap`` Message
+        record (``log_time``, ``publish_time``, ``sequence``, ``data``)."""
+        with self._lock:
+            k = int(self._chunk_of[i])
+            off = int(self._offset_of[i])
+            msg = self._chunk_messages(k).get(off)
+            if msg is None:
+                raise LogFormatError(f"{self.path}: index entry {i} does not point at a message")
+            return self.channels[msg.channel_id], msg
+
+    def payload(self, ch: ChannelInfo, msg) -> bytes:
+        """The codec bytes of a stored message: a frame stored as a Foxglove image is rebuilt as its
+        :class:`~sewerdrone.messages.Image` and encoded; other channels' bytes as stored."""
+        if ch.is_image:
+            try:
+                return m.encode(S.image_from_record(ch.schema_name, ch.metadata, msg.data, msg.sequence))
+            except DecodeError as exc:
+                if "newer" in str(exc):
+                    raise LogFormatError(f"{self.path}: {exc}") from None
+                log.warning("%s: a frame on %s does not decode: %s", self.path, ch.topic, exc)
+                return b""
+        return bytes(msg.data)
+
     def read(self, i: int) -> tuple[ChannelInfo, int, bytes]:
-        """The message at index position ``i``: its channel, log time (ns) and payload bytes."""
+        """The message at index position ``i``: its channel, log time (ns) and payload bytes (codec
+        bytes for the project's channels, frames included)."""
         ch, t, _pub, data = self.read_full(i)
         return ch, t, data
 
     def read_full(self, i: int) -> tuple[ChannelInfo, int, int, bytes]:
         """As :meth:`read`, with the publish time too (the recorder's receive time, ns)."""
-        with self._lock:
-            k = int(self._chunk_of[i])
-            off = int(self._offset_of[i])
-            if k < 0:
-                fd = self._file.fileno()
-                op, length = _REC.unpack(os.pread(fd, _REC.size, off))
-                content = os.pread(fd, length, off + _REC.size)
-                base = 0
-            else:
-                content = self._chunk_data(k)
-                op, length = _REC.unpack_from(content, off)
-                base = off + _REC.size
-            if op != OP_MESSAGE:
-                raise LogFormatError(f"{self.path}: index entry {i} does not point at a message")
-            cid, _seq, t, pub = _MSG_HEAD.unpack_from(content, base)
-            data = bytes(content[base + _MSG_HEAD.size : base + length])
-            return self.channels[cid], int(t), int(pub), data
+        ch, msg = self.read_record(i)
+        return ch, int(msg.log_time), int(msg.publish_time), self.payload(ch, msg)
 
     def topics(self) -> dict[str, ChannelInfo]:
         """Topic → channel of every channel seen."""

@@ -28,6 +28,9 @@ from groundstation.logs.writer import LogWriter, WriterStats
 
 log = logging.getLogger(__name__)
 
+#: JPEG quality of the raw mono8 tracking frames in the ground station's mission log.
+RECORD_JPEG_QUALITY = 90
+
 
 class MissionRecorder:
     """Record payloads into an MCAP file from a writer thread.
@@ -37,7 +40,8 @@ class MissionRecorder:
     path : str or os.PathLike
         The MCAP file to create.
     chunk_size : int
-        Chunk size in bytes (32 KiB: a crash loses at most one small chunk besides the last second).
+        Chunk size in bytes (uncompressed; 1 MiB). The flush closes the open chunk at least every
+        ``flush_interval_s`` whatever its size, so a crash loses at most that long.
     flush_interval_s : float
         Longest time between flushes (0.05–10 s).
     foxglove : bool
@@ -47,13 +51,23 @@ class MissionRecorder:
         growing memory without bound.
     metadata : dict, optional
         Extra metadata written at the start (drone id, operator, ...).
+    jpeg_quality : int, optional
+        Raw mono8 frames are stored as JPEG at this quality (10–100); None: lossless PNG (see
+        :class:`~groundstation.logs.writer.LogWriter`).
+
+    Attributes
+    ----------
+    dropped : int
+        Payloads refused because the backlog was over ``max_queue_bytes`` (0 in a healthy run).
+    max_backlog_bytes : int
+        The largest backlog seen (bytes waiting for the writer thread).
     """
 
     def __init__(
         self,
         path: str | os.PathLike,
         *,
-        chunk_size: int = 32 * 1024,
+        chunk_size: int = 1024 * 1024,
         flush_interval_s: float = 1.0,
         foxglove: bool = True,
         max_queue_bytes: int = 512 * 1024 * 1024,
@@ -67,11 +81,10 @@ class MissionRecorder:
         self.path = os.fspath(path)
         self.flush_interval_s = float(flush_interval_s)
         self.max_queue_bytes = int(max_queue_bytes)
-        if jpeg_quality is not None and not 10 <= int(jpeg_quality) <= 100:
-            raise ValueError(f"jpeg_quality must be within 10–100 or None, got {jpeg_quality}")
         # raw mono8 camera frames are ~9 MB/s at 30 Hz: with a quality, they are stored as JPEG
-        self.jpeg_quality = None if jpeg_quality is None else int(jpeg_quality)
-        self._writer = LogWriter(self.path, chunk_size=chunk_size, foxglove=foxglove, metadata=meta)
+        self._writer = LogWriter(self.path, chunk_size=chunk_size, foxglove=foxglove, metadata=meta,
+                                 jpeg_quality=jpeg_quality)
+        self.jpeg_quality = self._writer.jpeg_quality
         self._queue: collections.deque = collections.deque()
         self._queued_bytes = 0
         self._cond = threading.Condition()
@@ -80,6 +93,7 @@ class MissionRecorder:
         self._flush_waiters: list[threading.Event] = []
         self.dropped = 0
         self.write_errors = 0
+        self.max_backlog_bytes = 0
         self._thread = threading.Thread(target=self._run, name="mission-recorder", daemon=True)
         self._thread.start()
 
@@ -105,6 +119,8 @@ class MissionRecorder:
                 return
             self._queue.append((str(key), bytes(payload), t))
             self._queued_bytes += n
+            if self._queued_bytes > self.max_backlog_bytes:
+                self.max_backlog_bytes = self._queued_bytes
             self._cond.notify()
 
     def write_message(self, key: str, msg: Any, *, receive_ns: int | None = None) -> None:
@@ -136,8 +152,6 @@ class MissionRecorder:
                 waiters, self._flush_waiters = self._flush_waiters, []
             for key, payload, t in batch:
                 try:
-                    if self.jpeg_quality is not None:
-                        payload = _jpeg_mono8(payload, self.jpeg_quality)
                     self._writer.write(key, payload, receive_ns=t)
                     dirty = True
                 except Exception:
@@ -205,22 +219,3 @@ class MissionRecorder:
     def __exit__(self, *exc: Any) -> None:
         self.close()
 
-
-def _jpeg_mono8(payload: bytes, quality: int) -> bytes:
-    """A raw mono8 :class:`~sewerdrone.messages.Image` re-encoded as JPEG (same header and stamp);
-    every other payload, and anything that does not decode, unchanged."""
-    try:
-        if m.peek_type(payload) != "Image":
-            return payload
-        img = m.decode(payload, expected=m.Image)
-    except m.DecodeError:
-        return payload
-    if img.encoding != m.ImageEncoding.MONO8:
-        return payload
-    try:
-        arr = m.image_to_array(img)
-        jpeg = m.image_from_array(arr, stamp_ns=img.header.stamp_ns, camera=img.camera,
-                                  frame_id=img.header.frame_id, seq=img.header.seq, jpeg_quality=quality)
-    except (m.DecodeError, ValueError):
-        return payload
-    return m.encode(jpeg)

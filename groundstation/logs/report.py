@@ -120,8 +120,8 @@ def _load(path: str | os.PathLike) -> tuple[_Series, Any, str]:
                 # capture → recorder latency from the publish (receive) times, without decoding frames
                 lat = []
                 for i in pos[:: max(1, len(pos) // 2000)]:
-                    _c, t, pub, _d = idx.read_full(int(i))
-                    lat.append((pub - t) / 1e6)
+                    _c, rec = idx.read_record(int(i))  # times only: the frame is not rebuilt
+                    lat.append((rec.publish_time - rec.log_time) / 1e6)
                 s.arrival[suffix].extend(lat)
                 continue
             if ch.type_name not in _DECODED:

@@ -1,15 +1,27 @@
 """MCAP channel and schema mapping, derived from the message contract (never kept by hand).
 
-Two kinds of channels in a mission log:
+Three kinds of channels in a mission log (log format :data:`LOG_FORMAT`):
 
-* **sewerdrone channels**: topic = the Zenoh key (``sewerdrone/<drone>/camera/tracking/image``),
-  message encoding :data:`SEWERDRONE_ENCODING` (the project's codec bytes exactly as they came on
-  Zenoh, so replay republishes them bit-exact), schema ``sewerdrone.<Type>`` with encoding
-  ``jsonschema``: a JSON schema of the codec's JSON body, generated from the dataclass type hints of
-  :mod:`sewerdrone.messages` by :func:`json_schema_for`.
-* **Foxglove channels**: topic ``foxglove/<zenoh key>[/<part>]``, message encoding ``json``, schema
-  named exactly as Foxglove's well-known schema (``foxglove.CompressedImage`` ...), bytes in base64
-  and times as ``{sec, nsec}`` (epoch). Produced from decoded messages by :func:`foxglove_messages`.
+* **camera frames** (:class:`~sewerdrone.messages.Image`), each stored ONCE, binary, as a Foxglove
+  protobuf message on the Zenoh key's topic: tracking frames as ``foxglove.CompressedImage`` (the JPEG
+  bytes as they came, a raw mono8 frame as JPEG at the recorder's quality or lossless PNG), depth as
+  ``foxglove.RawImage`` ``16UC1`` (millimetres, exact; the chunk's zstd compresses it). What the
+  Foxglove message lacks is kept beside it: the camera name, width and height in the channel
+  metadata (``type=Image``, ``camera``, ``width``, ``height``, ``log_format``), ``header.seq`` in
+  the MCAP message's ``sequence``. :func:`image_from_record` rebuilds the very same
+  :class:`~sewerdrone.messages.Image` for replay, re-run, report and import.
+* **sewerdrone channels** (every other message): topic = the Zenoh key, message encoding
+  :data:`SEWERDRONE_ENCODING` (the codec bytes exactly as they came on Zenoh, so replay republishes
+  them bit-exact), schema ``sewerdrone.<Type>`` with encoding ``jsonschema``: a JSON schema of the
+  codec's JSON body, generated from the dataclass type hints of :mod:`sewerdrone.messages` by
+  :func:`json_schema_for`.
+* **Foxglove views** of the non-image messages: topic ``foxglove/<zenoh key>[/<part>]``, message
+  encoding ``json``, schema named exactly as Foxglove's well-known schema (``foxglove.PoseInFrame``
+  ...), times as ``{sec, nsec}`` (epoch). Produced from decoded messages by
+  :func:`foxglove_messages`.
+
+Log format 1 (before): frames as codec bytes *and* again as base64 JSON ``foxglove.CompressedImage``
+on ``foxglove/...`` topics. Such logs still open: their frames are codec channels like any other.
 
 Log time of every message is its own capture stamp (``header.stamp_ns``) where it has one, else the
 time it was received (:func:`log_time_ns`).
@@ -39,6 +51,14 @@ SCHEMA_PREFIX = "sewerdrone."
 FOXGLOVE_PREFIX = "foxglove/"
 #: MCAP profile written in the header.
 PROFILE = "sewerdrone"
+#: The log format this module writes (channel metadata ``log_format`` of the image channels).
+LOG_FORMAT = 2
+#: Message encoding of the image channels.
+PROTOBUF_ENCODING = "protobuf"
+#: Foxglove schema of tracking frames (JPEG / PNG) and of depth frames (16UC1, exact).
+COMPRESSED_IMAGE = "foxglove.CompressedImage"
+RAW_IMAGE = "foxglove.RawImage"
+IMAGE_SCHEMAS = (COMPRESSED_IMAGE, RAW_IMAGE)
 
 _JSON_SCHEMA_DIALECT = "https://json-schema.org/draft/2020-12/schema"
 
@@ -308,11 +328,6 @@ _PACKED_FIELD = _obj(
 #: Foxglove well-known schema name → JSON schema (the fields Foxglove publishes for it; ``required``
 #: lists what this project always fills).
 FOXGLOVE_SCHEMAS: dict[str, dict] = {
-    "foxglove.CompressedImage": _obj(
-        "foxglove.CompressedImage",
-        {"timestamp": _time(), "frame_id": {"type": "string"}, "data": _B64, "format": {"type": "string"}},
-        ("timestamp", "frame_id", "data", "format"),
-    ),
     "foxglove.ImageAnnotations": _obj(
         "foxglove.ImageAnnotations",
         {"circles": _arr(_CIRCLE), "points": _arr(_POINTS_ANN), "labels": _arr(_TEXT_ANN)},
@@ -406,34 +421,6 @@ def ellipse_polygon_px(e: m.Ellipse, n: int = 36) -> list[dict]:
     x = e.cx_px + e.a_px * np.cos(t) * c - e.b_px * np.sin(t) * s
     y = e.cy_px + e.a_px * np.cos(t) * s + e.b_px * np.sin(t) * c
     return [{"x": float(a), "y": float(b)} for a, b in zip(x, y)]
-
-
-def _image(key: str, msg: m.Image, t_ns: int) -> list[FoxgloveMessage]:
-    if msg.encoding == m.ImageEncoding.JPEG:
-        data, fmt = msg.data, "jpeg"
-    else:
-        import cv2
-
-        arr = np.frombuffer(msg.data, dtype=np.uint8 if msg.encoding == m.ImageEncoding.MONO8 else "<u2")
-        if arr.size != msg.width * msg.height:
-            return []
-        arr = arr.reshape(msg.height, msg.width)
-        if msg.encoding == m.ImageEncoding.MONO8:
-            ok, buf = cv2.imencode(".jpg", arr, [int(cv2.IMWRITE_JPEG_QUALITY), 85])
-            fmt = "jpeg"
-        else:
-            ok, buf = cv2.imencode(".png", arr.astype(np.uint16), [int(cv2.IMWRITE_PNG_COMPRESSION), 1])
-            fmt = "png"
-        if not ok:
-            return []
-        data = buf.tobytes()
-    payload = {
-        "timestamp": ftime(t_ns),
-        "frame_id": msg.header.frame_id or f"{msg.camera}_optical",
-        "data": base64.b64encode(data).decode("ascii"),
-        "format": fmt,
-    }
-    return [FoxgloveMessage(FOXGLOVE_PREFIX + key, "foxglove.CompressedImage", payload)]
 
 
 def _detections(key: str, msg: m.Detections, t_ns: int) -> list[FoxgloveMessage]:
@@ -590,7 +577,6 @@ def depth_point_cloud(key: str, msg: m.Image, info: m.CameraInfo, t_ns: int, *, 
 
 
 _CONVERTERS = {
-    m.Image: _image,
     m.Detections: _detections,
     m.VehicleState: _vehicle,
     m.DescentPlan: _plan,
@@ -602,12 +588,160 @@ _CONVERTERS = {
 def foxglove_messages(key: str, msg: Any, t_ns: int) -> list[FoxgloveMessage]:
     """The Foxglove well-known messages that show ``msg`` (received on Zenoh key ``key``).
 
-    Tracking images become ``foxglove.CompressedImage`` (JPEG; a raw mono8 frame is compressed),
-    depth images ``foxglove.CompressedImage`` (16-bit PNG, millimetres), detections
-    ``foxglove.ImageAnnotations`` (in the undistorted image the detector works in) plus a
+    Images have none: the frame itself is stored once as a Foxglove message (:func:`image_record`).
+    Detections become ``foxglove.ImageAnnotations`` (in the undistorted image the detector works in) plus a
     ``foxglove.SceneUpdate`` of the manholes in ``map``, vehicle state ``foxglove.PoseInFrame``,
     descent plans ``foxglove.PosesInFrame``, shaft estimates ``foxglove.SceneUpdate`` and log events
     ``foxglove.Log``. Other types give an empty list.
     """
     conv = _CONVERTERS.get(type(msg))
     return conv(key, msg, int(t_ns)) if conv is not None else []
+
+
+# ---------------------------------------------------------------------------------------------
+# Camera frames: one Foxglove protobuf message each (log format 2)
+# ---------------------------------------------------------------------------------------------
+
+_U32_MAX = 2**32 - 1
+
+
+def _proto_classes() -> dict[str, type]:
+    from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
+    from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
+
+    return {COMPRESSED_IMAGE: CompressedImage, RAW_IMAGE: RawImage}
+
+
+def protobuf_schema(name: str) -> bytes:
+    """The serialized ``FileDescriptorSet`` of a Foxglove protobuf schema (with its dependencies),
+    as MCAP's ``protobuf`` schema encoding wants it."""
+    from google.protobuf import descriptor_pb2
+
+    cls = _proto_classes().get(name)
+    if cls is None:
+        raise ValueError(f"name must be one of {IMAGE_SCHEMAS}, got {name!r}")
+    fds = descriptor_pb2.FileDescriptorSet()
+    seen: set[str] = set()
+
+    def add(fd: Any) -> None:
+        if fd.name in seen:
+            return
+        seen.add(fd.name)
+        for dep in fd.dependencies:
+            add(dep)
+        fd.CopyToProto(fds.file.add())
+
+    add(cls.DESCRIPTOR.file)
+    return fds.SerializeToString()
+
+
+@dataclass(frozen=True)
+class ImageRecord:
+    """One camera frame as it is stored: schema name, the serialized protobuf message, the channel
+    metadata it needs (camera, width, height) and the MCAP ``sequence`` (= ``header.seq``)."""
+
+    schema: str
+    data: bytes
+    metadata: dict
+    sequence: int
+
+
+def image_record(msg: m.Image, *, jpeg_quality: int | None = None) -> ImageRecord | None:
+    """The Foxglove message that stores ``msg`` (None when it cannot be stored so that
+    :func:`image_from_record` gives ``msg`` back; the caller keeps the codec bytes then).
+
+    JPEG frames are kept byte for byte (``foxglove.CompressedImage``, format ``jpeg``); a raw mono8
+    frame is JPEG-compressed at ``jpeg_quality`` (lossy: the replayed frame is that JPEG) or, with
+    None, stored as lossless 8-bit PNG; depth (``16UC1`` mm) becomes ``foxglove.RawImage`` with the
+    exact millimetres.
+    """
+    if not isinstance(msg, m.Image):
+        raise ValueError(f"msg must be an Image, got {type(msg).__name__}")
+    h = msg.header
+    if not (0 <= h.seq <= _U32_MAX and h.stamp_ns >= 0 and msg.width > 0 and msg.height > 0):
+        return None
+    classes = _proto_classes()
+    meta = {"type": "Image", "camera": msg.camera, "width": str(msg.width), "height": str(msg.height),
+            "log_format": str(LOG_FORMAT), "schema_version": str(m.SCHEMA_VERSION)}
+    sec, nsec = divmod(int(h.stamp_ns), 1_000_000_000)
+    if msg.encoding == m.ImageEncoding.DEPTH_MM_U16:
+        if len(msg.data) != msg.width * msg.height * 2:
+            return None
+        pb = classes[RAW_IMAGE](frame_id=h.frame_id, width=msg.width, height=msg.height, encoding="16UC1",
+                                step=2 * msg.width, data=msg.data)
+        pb.timestamp.seconds, pb.timestamp.nanos = sec, nsec
+        return ImageRecord(RAW_IMAGE, pb.SerializeToString(), meta, int(h.seq))
+    if msg.encoding == m.ImageEncoding.JPEG:
+        data, fmt = msg.data, "jpeg"
+    elif msg.encoding == m.ImageEncoding.MONO8:
+        if len(msg.data) != msg.width * msg.height:
+            return None
+        import cv2
+
+        arr = np.frombuffer(msg.data, np.uint8).reshape(msg.height, msg.width)
+        if jpeg_quality is not None:
+            ok, buf = cv2.imencode(".jpg", arr, [int(cv2.IMWRITE_JPEG_QUALITY), int(jpeg_quality)])
+            fmt = "jpeg"
+        else:
+            ok, buf = cv2.imencode(".png", arr, [int(cv2.IMWRITE_PNG_COMPRESSION), 3])
+            fmt = "png"
+        if not ok:
+            return None
+        data = buf.tobytes()
+    else:
+        return None
+    pb = classes[COMPRESSED_IMAGE](frame_id=h.frame_id, data=data, format=fmt)
+    pb.timestamp.seconds, pb.timestamp.nanos = sec, nsec
+    return ImageRecord(COMPRESSED_IMAGE, pb.SerializeToString(), meta, int(h.seq))
+
+
+def is_image_channel(schema_name: str, message_encoding: str, metadata: dict) -> bool:
+    """True for a log-format-2 image channel (a Foxglove protobuf frame that replays as an Image)."""
+    return (schema_name in IMAGE_SCHEMAS and message_encoding == PROTOBUF_ENCODING
+            and metadata.get("type") == "Image" and "log_format" in metadata)
+
+
+def image_from_record(schema_name: str, metadata: dict, data: bytes, sequence: int) -> m.Image:
+    """The :class:`~sewerdrone.messages.Image` a stored frame came from (inverse of
+    :func:`image_record`; a PNG-stored mono8 frame comes back as the same mono8 bytes).
+
+    Raises
+    ------
+    DecodeError
+        When the bytes or the channel metadata do not make a frame, or the log format is newer than
+        this reader.
+    """
+    from sewerdrone.errors import DecodeError
+
+    try:
+        fmt_version = int(metadata.get("log_format", "0"))
+        width, height = int(metadata["width"]), int(metadata["height"])
+        camera = metadata["camera"]
+    except (KeyError, ValueError) as exc:
+        raise DecodeError(f"image channel metadata lacks {exc} (camera, width, height, log_format)") from None
+    if fmt_version > LOG_FORMAT:
+        raise DecodeError(f"log format {fmt_version} is newer than this reader (log format {LOG_FORMAT})")
+    cls = _proto_classes().get(schema_name)
+    if cls is None:
+        raise DecodeError(f"not an image schema: {schema_name!r}")
+    pb = cls()
+    try:
+        pb.ParseFromString(data)
+    except Exception as exc:  # google.protobuf.message.DecodeError
+        raise DecodeError(f"{schema_name} does not parse: {exc}") from None
+    header = m.Header(pb.timestamp.seconds * 1_000_000_000 + pb.timestamp.nanos, pb.frame_id, int(sequence))
+    if schema_name == RAW_IMAGE:
+        if pb.encoding != "16UC1" or pb.width != width or pb.height != height or len(pb.data) != width * height * 2:
+            raise DecodeError(f"RawImage {pb.width}×{pb.height} {pb.encoding!r} ({len(pb.data)} bytes) is not "
+                              f"the channel's 16UC1 {width}×{height}")
+        return m.Image(header, camera, width, height, m.ImageEncoding.DEPTH_MM_U16, bytes(pb.data))
+    if pb.format == "jpeg":
+        return m.Image(header, camera, width, height, m.ImageEncoding.JPEG, bytes(pb.data))
+    if pb.format == "png":
+        import cv2
+
+        arr = cv2.imdecode(np.frombuffer(pb.data, np.uint8), cv2.IMREAD_UNCHANGED)
+        if arr is None or arr.dtype != np.uint8 or arr.shape != (height, width):
+            raise DecodeError(f"PNG frame does not decode to mono8 {width}×{height}")
+        return m.Image(header, camera, width, height, m.ImageEncoding.MONO8, arr.tobytes())
+    raise DecodeError(f"unsupported CompressedImage format {pb.format!r}")

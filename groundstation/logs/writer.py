@@ -1,9 +1,14 @@
 """Synchronous MCAP writing of sewerdrone payloads (the recorder's and the bag importer's one code path).
 
-:class:`LogWriter` registers one channel per Zenoh key on first sight (schema from the payload's type
-name), writes the payload bytes unchanged with the message's own stamp as log time, and writes the
-Foxglove well-known messages beside it. :meth:`LogWriter.flush` closes the open chunk and flushes the
-file, so whatever was written before survives a ``kill -9``.
+:class:`LogWriter` registers one channel per Zenoh key on first sight and writes every message with
+its own stamp as log time, through the public API of the ``mcap`` library only (``Writer``:
+``register_schema``, ``register_channel``, ``add_message``, ``add_metadata``, ``flush``, ``finish``).
+
+Camera frames are stored once, binary, as the Foxglove message that shows them
+(:func:`groundstation.logs.schemas.image_record`: ``foxglove.CompressedImage`` for tracking frames,
+``foxglove.RawImage`` 16UC1 for depth); every other payload as the codec bytes it came as, plus its
+Foxglove JSON view. :meth:`LogWriter.flush` (``mcap.Writer.flush``: closes the open chunk with its
+message indexes and flushes the file) bounds what a ``kill -9`` loses.
 """
 
 from __future__ import annotations
@@ -28,11 +33,14 @@ METADATA_NAME = "sewerdrone.mission"
 
 @dataclass
 class WriterStats:
-    """Counts of one writer: messages per topic, bytes, undecodable payloads, Foxglove failures."""
+    """Counts of one writer: messages per topic, payload bytes as received, bytes stored for them,
+    frames stored as Foxglove images, undecodable payloads, Foxglove failures."""
 
     messages: int = 0
     foxglove_messages: int = 0
     bytes: int = 0
+    stored_bytes: int = 0
+    images: int = 0
     decode_errors: int = 0
     foxglove_errors: int = 0
     per_topic: dict[str, int] = field(default_factory=dict)
@@ -48,23 +56,29 @@ class LogWriter:
     path : str or os.PathLike
         The file to create (truncated when it exists).
     chunk_size : int
-        Chunk size in bytes; small chunks lose little on a crash.
+        Chunk size in bytes (uncompressed). Whatever is in the open chunk is lost on a crash unless
+        :meth:`flush` ran since; the recorder flushes at least once a second.
     foxglove : bool
-        Also write Foxglove well-known messages on ``foxglove/...`` topics.
+        Also write Foxglove JSON views of the non-image messages on ``foxglove/...`` topics (frames
+        are Foxglove messages in any case).
     compression : str
         ``"zstd"``, ``"lz4"`` or ``"none"``.
     metadata : dict of str to str, optional
         Written as a metadata record named :data:`METADATA_NAME`.
+    jpeg_quality : int, optional
+        Raw mono8 frames are stored as JPEG at this quality (10–100); None: lossless PNG. JPEG
+        frames are always kept byte for byte, depth always exact.
     """
 
     def __init__(
         self,
         path: str | os.PathLike,
         *,
-        chunk_size: int = 32 * 1024,
+        chunk_size: int = 1024 * 1024,
         foxglove: bool = True,
         compression: str = "zstd",
         metadata: dict[str, str] | None = None,
+        jpeg_quality: int | None = None,
     ) -> None:
         from mcap.writer import CompressionType, Writer
 
@@ -73,41 +87,43 @@ class LogWriter:
         comp = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}.get(compression)
         if comp is None:
             raise ValueError(f"compression must be 'zstd', 'lz4' or 'none', got {compression!r}")
+        if jpeg_quality is not None and not 10 <= int(jpeg_quality) <= 100:
+            raise ValueError(f"jpeg_quality must be within 10–100 or None, got {jpeg_quality}")
+        if not callable(getattr(Writer, "flush", None)):
+            raise RuntimeError("LogWriter needs mcap >= 1.6 (mcap.writer.Writer.flush)")
         self.path = os.fspath(path)
         self.foxglove = bool(foxglove)
+        self.jpeg_quality = None if jpeg_quality is None else int(jpeg_quality)
         self.stats = WriterStats()
         self._file: BinaryIO = open(self.path, "wb")
         self._writer = Writer(self._file, chunk_size=int(chunk_size), compression=comp)
-        # The mcap writer has no public "close this chunk now"; flush() needs it to bound crash loss.
-        self._finalize_chunk = getattr(self._writer, "_Writer__finalize_chunk", None)
-        if self._finalize_chunk is None:
-            raise RuntimeError("this mcap version has no chunk finalizer; LogWriter needs mcap 1.x")
         self._writer.start(profile=S.PROFILE, library="sewerdrone-recorder")
         self._schemas: dict[str, int] = {}
-        self._large_bytes = max(int(chunk_size) // 4, 1024)
-        self._channels: dict[tuple[str, str], int] = {}
+        self._channels: dict[tuple, int] = {}
         self._closed = False
-        if metadata:
-            self._writer.add_metadata(METADATA_NAME, {str(k): str(v) for k, v in metadata.items()})
+        meta = {"log_format": str(S.LOG_FORMAT)}
+        meta.update({str(k): str(v) for k, v in (metadata or {}).items()})
+        self._writer.add_metadata(METADATA_NAME, meta)
         self._file.flush()
 
     # -- channels ---------------------------------------------------------------------------
 
-    def _schema_id(self, name: str, data: bytes, encoding: str = "jsonschema") -> int:
+    def _schema_id(self, name: str, encoding: str, data: Any) -> int:
         sid = self._schemas.get(name)
         if sid is None:
-            sid = self._writer.register_schema(name=name, encoding=encoding, data=data)
+            sid = self._writer.register_schema(name=name, encoding=encoding, data=data())
             self._schemas[name] = sid
         return sid
 
-    def _channel_id(self, topic: str, encoding: str, schema: str, schema_data: Any, meta: dict[str, str]) -> int:
-        """``schema_data``: a callable giving the schema bytes (only called for a new channel), or
+    def _channel_id(self, key: tuple, topic: str, encoding: str, schema: str, schema_encoding: str,
+                    schema_data: Any, meta: dict[str, str]) -> int:
+        """``schema_data``: a callable giving the schema bytes (only called for a new schema), or
         None for a channel without schema."""
-        cid = self._channels.get((topic, encoding))
+        cid = self._channels.get(key)
         if cid is None:
-            sid = self._schema_id(schema, schema_data()) if schema_data is not None else 0
+            sid = self._schema_id(schema, schema_encoding, schema_data) if schema_data is not None else 0
             cid = self._writer.register_channel(topic=topic, message_encoding=encoding, schema_id=sid, metadata=meta)
-            self._channels[(topic, encoding)] = cid
+            self._channels[key] = cid
         return cid
 
     # -- writing ----------------------------------------------------------------------------
@@ -115,9 +131,9 @@ class LogWriter:
     def write(self, key: str, payload: bytes, *, receive_ns: int, msg: Any = None) -> int:
         """Write one payload as it came on ``key``; returns its log time (ns).
 
-        ``msg`` is the decoded message when the caller has it (saves decoding again). A payload that
-        does not decode is still written (on a channel with no schema, log time = ``receive_ns``) and
-        counted in ``stats.decode_errors``.
+        ``msg`` is the decoded message when the caller has it (saves decoding again). A camera
+        frame is stored as its Foxglove image; a payload that does not decode is still written (on a
+        channel with no schema, log time = ``receive_ns``) and counted in ``stats.decode_errors``.
         """
         if self._closed:
             raise ValueError("the log writer is closed")
@@ -129,27 +145,34 @@ class LogWriter:
                 self.stats.decode_errors += 1
                 log.debug("recording an undecodable payload on %s: %s", key, exc)
                 msg = None
+        st = self.stats
+        stored = None
         if msg is not None:
-            tname = type(msg).TYPE
             t_ns = S.log_time_ns(msg, receive_ns)
-            cid = self._channel_id(
-                key,
-                S.SEWERDRONE_ENCODING,
-                S.schema_name(tname),
-                lambda: json.dumps(S.json_schema_for(type(msg)), sort_keys=True).encode(),
-                {"type": tname, "schema_version": str(m.SCHEMA_VERSION)},
-            )
+            if isinstance(msg, m.Image):
+                stored = self._write_image(key, msg, t_ns, receive_ns)
+            if stored is None:
+                tname = type(msg).TYPE
+                cid = self._channel_id(
+                    (key, S.SEWERDRONE_ENCODING), key, S.SEWERDRONE_ENCODING, S.schema_name(tname), "jsonschema",
+                    lambda: json.dumps(S.json_schema_for(type(msg)), sort_keys=True).encode(),
+                    {"type": tname, "schema_version": str(m.SCHEMA_VERSION)},
+                )
+                self._writer.add_message(channel_id=cid, log_time=t_ns, data=payload, publish_time=int(receive_ns))
+                stored = len(payload)
         else:
             t_ns = int(receive_ns)
-            cid = self._channel_id(key, S.SEWERDRONE_ENCODING, "", None, {"type": "", "undecodable": "true"})
-        self._add(cid, t_ns, payload, receive_ns)
-        st = self.stats
+            cid = self._channel_id((key, S.SEWERDRONE_ENCODING), key, S.SEWERDRONE_ENCODING, "", "", None,
+                                   {"type": "", "undecodable": "true"})
+            self._writer.add_message(channel_id=cid, log_time=t_ns, data=payload, publish_time=int(receive_ns))
+            stored = len(payload)
         st.messages += 1
         st.bytes += len(payload)
+        st.stored_bytes += stored
         st.per_topic[key] = st.per_topic.get(key, 0) + 1
         st.start_ns = t_ns if st.start_ns == 0 else min(st.start_ns, t_ns)
         st.end_ns = max(st.end_ns, t_ns)
-        if self.foxglove and msg is not None:
+        if self.foxglove and msg is not None and not isinstance(msg, m.Image):
             try:
                 extras = S.foxglove_messages(key, msg, t_ns)
             except Exception:  # a Foxglove view must never lose the original message
@@ -158,32 +181,46 @@ class LogWriter:
                 extras = []
             for fx in extras:
                 fcid = self._channel_id(
-                    fx.topic, "json", fx.schema, lambda: json.dumps(S.FOXGLOVE_SCHEMAS[fx.schema]).encode(), {"source": key}
+                    (fx.topic, "json"), fx.topic, "json", fx.schema, "jsonschema",
+                    lambda: json.dumps(S.FOXGLOVE_SCHEMAS[fx.schema]).encode(), {"source": key},
                 )
-                self._add(fcid, t_ns, fx.encode(), receive_ns)
+                data = fx.encode()
+                self._writer.add_message(channel_id=fcid, log_time=t_ns, data=data, publish_time=int(receive_ns))
                 st.foxglove_messages += 1
+                st.stored_bytes += len(data)
         return t_ns
 
-    def _add(self, cid: int, t_ns: int, data: bytes, receive_ns: int) -> None:
-        # Large messages (frames) get chunks of their own, so the small ones (state, events) share
-        # small chunks: seeking and building the timeline then never decompress a frame to read them.
-        large = len(data) >= self._large_bytes
-        if large:
-            self._finalize_chunk()
-        self._writer.add_message(channel_id=cid, log_time=t_ns, data=data, publish_time=int(receive_ns))
-        if large:
-            self._finalize_chunk()
+    def _write_image(self, key: str, msg: m.Image, t_ns: int, receive_ns: int) -> int | None:
+        """Store a frame as its Foxglove image; the stored size, or None (the caller then stores
+        the codec bytes) when it cannot be stored so that it reads back the same."""
+        try:
+            rec = S.image_record(msg, jpeg_quality=self.jpeg_quality)
+        except Exception:
+            self.stats.foxglove_errors += 1
+            log.exception("storing a frame on %s as a Foxglove image failed; keeping its codec bytes", key)
+            return None
+        if rec is None:
+            return None
+        md = rec.metadata
+        cid = self._channel_id(
+            (key, rec.schema, md["camera"], md["width"], md["height"]), key, S.PROTOBUF_ENCODING, rec.schema,
+            "protobuf", lambda: S.protobuf_schema(rec.schema), md,
+        )
+        self._writer.add_message(channel_id=cid, log_time=t_ns, data=rec.data, publish_time=int(receive_ns),
+                                 sequence=rec.sequence)
+        self.stats.images += 1
+        return len(rec.data)
 
     def write_message(self, key: str, msg: Any, *, receive_ns: int | None = None) -> int:
         """Encode and write a message (for operator actions and replies the app logs itself)."""
         return self.write(key, m.encode(msg), receive_ns=time.time_ns() if receive_ns is None else receive_ns, msg=msg)
 
     def flush(self) -> None:
-        """Close the open chunk (with its message indexes) and flush the file to the OS."""
+        """Close the open chunk (with its message indexes) and flush the file to the OS
+        (``mcap.writer.Writer.flush``)."""
         if self._closed:
             return
-        self._finalize_chunk()
-        self._file.flush()
+        self._writer.flush()
 
     def close(self) -> None:
         """Write the summary and footer and close the file (idempotent)."""

@@ -10,12 +10,14 @@ import textwrap
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 from mcap.reader import make_reader
 
 from sewerdrone import messages as m
 from sewerdrone.link import InMemoryLink, wait_for
 
+from groundstation.logs import schemas as S
 from groundstation.logs.index import LogIndex
 from groundstation.logs.recorder import MissionRecorder
 from groundstation.logs.recover import recover
@@ -23,13 +25,23 @@ from evaluation.synth_logs import SynthParams, synthetic_mission
 
 
 def _read_all(path: Path, *, replayable: bool = True) -> list[tuple[str, bytes, int]]:
+    """(topic, payload, log time) of every message; for the project's channels the payload is the
+    codec bytes (frames rebuilt from their Foxglove images), read through the mcap library's
+    non-seeking reader (which also reads a recovered or unfinished file)."""
+    from groundstation.logs.index import ChannelInfo, LogIndex
+
+    out = []
     with open(path, "rb") as f:
         reader = make_reader(f)
-        out = []
-        for _schema, ch, msg in reader.iter_messages(log_time_order=False):
-            if (ch.message_encoding == "sewerdrone") == replayable:
-                out.append((ch.topic, msg.data, msg.log_time))
-        return out
+        for schema, ch, msg in reader.iter_messages(log_time_order=False):
+            info = ChannelInfo(ch.id, ch.topic, ch.message_encoding, schema.name if schema else "", dict(ch.metadata))
+            if info.replayable == replayable:
+                data = msg.data
+                if info.is_image:
+                    data = m.encode(S.image_from_record(info.schema_name, info.metadata, msg.data, msg.sequence))
+                out.append((ch.topic, data, msg.log_time))
+    assert LogIndex  # the same rebuild as LogIndex.payload
+    return out
 
 
 def test_recorded_stream_reads_back_identical(tmp_path):
@@ -45,7 +57,7 @@ def test_recorded_stream_reads_back_identical(tmp_path):
         sent.append((key, payload, msg))
     rec.close()
     got = _read_all(path)
-    assert sorted((k, p) for k, p, _ in got) == sorted((k, p) for k, p, _ in sent)  # bit-exact
+    assert sorted((k, p) for k, p, _ in got) == sorted((k, p) for k, p, _ in sent)  # bit-exact, frames too
     # Log time is the capture stamp for stamped messages.
     stamp = {(k, p): msg.header.stamp_ns for k, p, msg in sent if hasattr(msg, "header")}
     for k, p, t in got:
@@ -54,10 +66,20 @@ def test_recorded_stream_reads_back_identical(tmp_path):
     with open(path, "rb") as f:
         summary = make_reader(f).get_summary()
     chans = {c.topic: c for c in summary.channels.values()}
+    # Each frame once, as the Foxglove image; no second copy anywhere.
     img = chans[m.key("sim1", m.Keys.TRACKING_IMAGE)]
-    assert img.message_encoding == "sewerdrone" and summary.schemas[img.schema_id].name == "sewerdrone.Image"
-    assert summary.schemas[chans["foxglove/" + m.key("sim1", m.Keys.TRACKING_IMAGE)].schema_id].name == "foxglove.CompressedImage"
-    assert rec.stats.decode_errors == 0 and rec.dropped == 0
+    depth = chans[m.key("sim1", m.Keys.TOF_DEPTH)]
+    assert img.message_encoding == "protobuf" and summary.schemas[img.schema_id].name == "foxglove.CompressedImage"
+    assert depth.message_encoding == "protobuf" and summary.schemas[depth.schema_id].name == "foxglove.RawImage"
+    assert summary.schemas[img.schema_id].encoding == "protobuf"
+    n_frames = sum(isinstance(msg, m.Image) for _k, _p, msg in sent)
+    image_channels = [c.id for c in summary.channels.values()
+                      if c.schema_id and summary.schemas[c.schema_id].name in ("foxglove.CompressedImage", "foxglove.RawImage")]
+    assert sum(summary.statistics.channel_message_counts[c] for c in image_channels) == n_frames
+    assert not any(t.startswith("foxglove/") and "camera" in t for t in chans)
+    assert summary.schemas[chans[m.key("sim1", m.Keys.VEHICLE_STATE)].schema_id].name == "sewerdrone.VehicleState"
+    assert summary.schemas[chans["foxglove/" + m.key("sim1", m.Keys.VEHICLE_STATE) + "/pose"].schema_id].name == "foxglove.PoseInFrame"
+    assert rec.stats.decode_errors == 0 and rec.dropped == 0 and rec.stats.images == n_frames
 
 
 def test_undecodable_payloads_are_kept_and_counted(tmp_path):
@@ -101,7 +123,7 @@ _CHILD = textwrap.dedent(
     from groundstation.logs.recorder import MissionRecorder
 
     rec = MissionRecorder(sys.argv[1], flush_interval_s=float(sys.argv[2]))
-    img = bytes(np.random.default_rng(0).integers(0, 256, 20000, dtype=np.uint8))
+    img = b"\\xff\\xd8" + bytes(np.random.default_rng(0).integers(0, 256, 20000, dtype=np.uint8)) + b"\\xff\\xd9"
     i = 0
     print("started", flush=True)
     while True:
@@ -118,6 +140,9 @@ _CHILD = textwrap.dedent(
         time.sleep(0.02)
     """
 )
+
+
+_CHILD_JPEG = b"\xff\xd8" + bytes(np.random.default_rng(0).integers(0, 256, 20000, dtype=np.uint8)) + b"\xff\xd9"
 
 
 def test_sigkill_loses_at_most_the_last_second_and_recover_reads_the_rest(tmp_path):
@@ -147,11 +172,16 @@ def test_sigkill_loses_at_most_the_last_second_and_recover_reads_the_rest(tmp_pa
     assert seqs == list(range(len(seqs))), "messages before the cut are all there, in order, no holes"
     last_t = max(t for _, t in got)
     assert kill_ns - last_t <= 1_000_000_000, f"lost {(kill_ns - last_t) / 1e9:.2f} s before the kill"
-    # The recovered file is complete: summary, statistics, and Foxglove channels survive too.
+    # The recovered file is complete: summary, statistics, frames and Foxglove channels survive too.
     with open(res.output, "rb") as f:
         summary = make_reader(f).get_summary()
     assert summary is not None and summary.statistics.message_count == res.messages
     assert any(c.topic.startswith("foxglove/") for c in summary.channels.values())
+    frames = [m.decode(p) for k, p, _t in _read_all(Path(res.output)) if k.endswith(m.Keys.TRACKING_IMAGE)]
+    assert frames and all(f.data == _CHILD_JPEG for f in frames)  # the JPEG bytes as they were sent
+    # The unfinished file itself is read up to the cut by the index (tailing), with the same messages.
+    with LogIndex(path) as idx:
+        assert not idx.finished and sum(idx.counts.values()) == res.messages
 
 
 def test_recover_refuses_what_is_not_a_log(tmp_path):

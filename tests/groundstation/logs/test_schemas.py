@@ -95,9 +95,10 @@ def _foxglove_from_log(path) -> dict[str, list[tuple[str, dict]]]:
 
 def test_foxglove_messages_validate_and_carry_required_fields(mission_log):
     got, schemas = _foxglove_from_log(mission_log.path)
-    expected = {"foxglove.CompressedImage", "foxglove.ImageAnnotations", "foxglove.PoseInFrame",
-                "foxglove.PosesInFrame", "foxglove.SceneUpdate", "foxglove.Log"}
+    expected = {"foxglove.ImageAnnotations", "foxglove.PoseInFrame", "foxglove.PosesInFrame", "foxglove.SceneUpdate",
+                "foxglove.Log"}
     assert expected <= set(got)
+    assert "foxglove.CompressedImage" not in got  # frames are not copied into JSON any more
     for name, items in got.items():
         assert schemas[name] == S.FOXGLOVE_SCHEMAS[name]  # the schema written into the file
         validator = jsonschema_rs.validator_for(S.FOXGLOVE_SCHEMAS[name])
@@ -106,26 +107,81 @@ def test_foxglove_messages_validate_and_carry_required_fields(mission_log):
             validator.validate(data)
             for req in S.FOXGLOVE_SCHEMAS[name]["required"]:
                 assert req in data, f"{name} on {topic} lacks {req}"
-    # Epoch times in {sec, nsec}; images base64 of real JPEG / PNG.
-    for topic, data in got["foxglove.CompressedImage"]:
-        assert data["timestamp"]["sec"] > 1_600_000_000
-        raw = base64.b64decode(data["data"])
-        if data["format"] == "jpeg":
-            assert raw[:2] == b"\xff\xd8"
-        else:
-            assert data["format"] == "png" and raw[:8] == b"\x89PNG\r\n\x1a\n"
     levels = {d["level"] for _t, d in got["foxglove.Log"]}
     assert levels <= {1, 2, 3, 4}
 
 
-def test_depth_png_keeps_millimetres():
+def test_frames_are_foxglove_protobuf_images_with_foxglove_schemas(mission_log):
+    """The frames' channels carry Foxglove's own protobuf schemas (a FileDescriptorSet naming the
+    message exactly), and each message parses with Foxglove's generated classes: epoch timestamps,
+    the JPEG / PNG bytes, depth as 16UC1 millimetres."""
+    from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
+    from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
+    from google.protobuf import descriptor_pb2
+    from mcap.reader import make_reader
+
+    with open(mission_log.path, "rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        by_schema: dict[str, list] = {}
+        for schema, ch, msg in reader.iter_messages(log_time_order=False):
+            if ch.message_encoding == "protobuf":
+                by_schema.setdefault(schema.name, []).append((schema, ch, msg))
+    assert set(by_schema) == {"foxglove.CompressedImage", "foxglove.RawImage"}
+    for name, cls in (("foxglove.CompressedImage", CompressedImage), ("foxglove.RawImage", RawImage)):
+        schema = by_schema[name][0][0]
+        assert schema.encoding == "protobuf"
+        fds = descriptor_pb2.FileDescriptorSet.FromString(schema.data)
+        names = {f"{fd.package}.{mt.name}" for fd in fds.file for mt in fd.message_type}
+        assert name in names and "google.protobuf.Timestamp" in names
+        assert cls.DESCRIPTOR.full_name == name
+    sent = {(k, t): p for k, p, t in mission_log.items}
+    for _schema, ch, msg in by_schema["foxglove.CompressedImage"]:
+        pb = CompressedImage.FromString(msg.data)
+        assert pb.timestamp.seconds > 1_600_000_000 and pb.frame_id == "tracking_optical"
+        assert pb.format == "png" and pb.data[:8] == b"\x89PNG\r\n\x1a\n"  # raw mono8 kept lossless
+        orig = m.decode(sent[(ch.topic, msg.log_time)])
+        assert msg.sequence == orig.header.seq
+    for _schema, ch, msg in by_schema["foxglove.RawImage"]:
+        pb = RawImage.FromString(msg.data)
+        orig = m.decode(sent[(ch.topic, msg.log_time)])
+        assert (pb.encoding, pb.width, pb.height, pb.step) == ("16UC1", orig.width, orig.height, 2 * orig.width)
+        assert pb.data == orig.data  # millimetres, exact
+    assert all(c.metadata.get("log_format") == str(S.LOG_FORMAT) for c in summary.channels.values()
+               if c.message_encoding == "protobuf")
+
+
+def test_image_records_round_trip_exactly():
     import cv2
 
-    depth = np.full((10, 12), 2.345, np.float32)
-    img = m.image_from_array(depth, stamp_ns=5, camera="tof")
-    (fx,) = S.foxglove_messages("sewerdrone/d/camera/tof/depth", img, 5)
-    png = cv2.imdecode(np.frombuffer(base64.b64decode(fx.data["data"]), np.uint8), cv2.IMREAD_UNCHANGED)
-    assert png.dtype == np.uint16 and int(png[3, 4]) == 2345
+    rng = np.random.default_rng(4)
+    arr = rng.integers(0, 256, (48, 64), dtype=np.uint8)
+    ok, jpg = cv2.imencode(".jpg", arr, [int(cv2.IMWRITE_JPEG_QUALITY), 80])
+    jpeg = m.Image(m.Header(1_700_000_000_123_456_789, "tracking_optical", 7), "tracking", 64, 48, m.ImageEncoding.JPEG, jpg.tobytes())
+    mono = m.image_from_array(arr, stamp_ns=1_700_000_000_000_000_001, camera="tracking", frame_id="", seq=2**32 - 1)
+    mm = rng.integers(0, 65536, (43, 56), dtype=np.uint16)
+    mm[0, :5] = (0, 1, 65535, 500, 4000)
+    depth = m.image_from_array(mm, stamp_ns=1_700_000_000_000_000_002, camera="tof", frame_id="tof_optical", seq=3)
+    for img in (jpeg, mono, depth):
+        rec = S.image_record(img)
+        back = S.image_from_record(rec.schema, rec.metadata, rec.data, rec.sequence)
+        assert back == img and m.encode(back) == m.encode(img)
+    assert S.image_record(jpeg).schema == "foxglove.CompressedImage" and S.image_record(depth).schema == "foxglove.RawImage"
+    back = S.image_from_record(*(lambda r: (r.schema, r.metadata, r.data, r.sequence))(S.image_record(depth)))
+    assert np.array_equal(np.frombuffer(back.data, "<u2").reshape(43, 56), mm)  # every millimetre
+    # With a quality, a raw mono8 frame is stored as JPEG (lossy) and replays as that JPEG.
+    rec = S.image_record(mono, jpeg_quality=60)
+    back = S.image_from_record(rec.schema, rec.metadata, rec.data, rec.sequence)
+    assert back.encoding == m.ImageEncoding.JPEG and back.header == mono.header and back.data[:2] == b"\xff\xd8"
+    # What cannot come back the same is refused (the writer keeps the codec bytes then).
+    assert S.image_record(m.Image(m.Header(5, "x", 2**32), "tracking", 64, 48, m.ImageEncoding.JPEG, jpg.tobytes())) is None
+    assert S.image_record(m.Image(m.Header(5, "x"), "tof", 4, 4, m.ImageEncoding.DEPTH_MM_U16, b"\0" * 7)) is None
+    # A newer log format is named in the error.
+    rec = S.image_record(jpeg)
+    with pytest.raises(m.DecodeError, match="log format 3"):
+        S.image_from_record(rec.schema, dict(rec.metadata, log_format="3"), rec.data, rec.sequence)
+    with pytest.raises(m.DecodeError, match="does not parse"):
+        S.image_from_record(rec.schema, rec.metadata, b"\xff\xff\xff", 0)
 
 
 def test_point_cloud_validates():
