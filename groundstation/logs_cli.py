@@ -64,6 +64,7 @@ def _info(args: argparse.Namespace) -> int:
             "file": args.file,
             "size_bytes": os.path.getsize(args.file),
             "complete": idx.finished,
+            "log_format": idx.log_format,
             "messages": sum(idx.counts.values()),
             "start_ns": min(idx.first_ns.values(), default=0),
             "end_ns": max(idx.last_ns.values(), default=0),
@@ -73,8 +74,10 @@ def _info(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(out))
         return 0
-    print(f"{out['file']}: {out['size_bytes'] / 1e6:.1f} MB, {out['messages']} messages, "
-          f"{out['duration_s']:.1f} s, {'complete' if out['complete'] else 'UNFINISHED (sewerdrone logs recover)'}")
+    per_min = out["size_bytes"] / 1e6 / (out["duration_s"] / 60.0) if out["duration_s"] > 0 else 0.0
+    print(f"{out['file']}: {out['size_bytes'] / 1e6:.1f} MB ({per_min:.1f} MB/min), {out['messages']} messages, "
+          f"{out['duration_s']:.1f} s, log format {out['log_format']}, "
+          f"{'complete' if out['complete'] else 'UNFINISHED (sewerdrone logs recover)'}")
     width = max((len(c["topic"]) for c in chans), default=10)
     for c in chans:
         print(f"  {c['topic']:<{width}}  {c['messages']:>8}  {c['rate_hz']:>7.2f} Hz  {c['schema'] or '-'} ({c['encoding']})")
