@@ -34,7 +34,7 @@ Outcome (:mod:`evaluation.outcomes`): success = reached the floor, climbed out, 
 of the take-off point, no contact, no operator give-up; else aborted safely, operator gave up,
 contact, timeout or error. Metrics (one definition in :mod:`sewerdrone.metrics`): phase-1 goal error
 (the accepted goal vs the true axis), in-shaft lateral deviation of the true body from the true axis
-of the free space (:func:`evaluation.raycast.ladder_safe_zone_center`; RMS and max per mission),
+of the free space (:func:`evaluation.metrics.ladder_safe_zone_center`; RMS and max per mission),
 minimum side clearance, mission time (simulated s), wall time and CPU time. ``--seed S --missions 1
 --record FILE`` reproduces one mission alone and writes its log (``replay``, ``report``). ``--jobs N``
 runs the missions as Ray tasks (the ``ray`` extra; a process pool without it), ``--ray-address`` on a
@@ -207,6 +207,7 @@ class MissionResult:
     ladder_width_m: float = math.nan
     ladder_protrusion_m: float = math.nan
     lateral_reference: str = "true axis"
+    descent_goal_error_m: float = math.nan  # the goal the mission held when the descent started (refined in APPROACH/ALIGN)
     error: str = ""
     index: int = 0  # the mission's place in the evaluation (its seed is the index-th of the seed sequence)
     trajectory: Any = field(default=None, repr=False, compare=False)
@@ -409,7 +410,7 @@ class MissionHarness:
                                        np.random.default_rng([self.seed, 17]), self.settings.operator)
         self.recorder = None
         if record:
-            from evaluation.raycast import ladder_safe_zone_center
+            from evaluation.metrics import ladder_safe_zone_center
             from groundstation.logs.recorder import MissionRecorder
 
             safe = ladder_safe_zone_center(self.scene)
@@ -549,8 +550,7 @@ class MissionHarness:
 
     def run(self) -> MissionResult:
         """Fly the mission: the one loop of lockstep and external-autopilot runs."""
-        from evaluation.descent_montecarlo import _clearance
-        from evaluation.raycast import ladder_safe_zone_center
+        from evaluation.metrics import body_clearance_m, ladder_safe_zone_center
         from sewerdrone.geometry import T_map_base
         from sewerdrone.messages import MissionStateName as S
 
@@ -606,8 +606,9 @@ class MissionHarness:
                     if not states or states[-1] != st.value:
                         states.append(st.value)
                         state_entered.setdefault(st, self.now_s)
-                    if st == S.DESCEND:
+                    if st == S.DESCEND and not descent_started:
                         descent_started = True
+                        self.descent_goal = getattr(mission, "goal_m", None)
                     if st == S.AT_BOTTOM:
                         reached_bottom = True
                     self._people(st)
@@ -624,7 +625,7 @@ class MissionHarness:
                         hover_since = (hover_since if hover_since is not None else self.now_s) if hovering else None
                         if hover_since is not None and self.now_s - hover_since >= s.hover_end_s:
                             break
-                p, _, _ = runner.true_pose()
+                p, q_true, _ = runner.true_pose()
                 if reached_bottom and p[2] - half_h > 0.0:
                     climbed_out = True
                 if p[2] < 0.0 and math.hypot(p[0] - axis[0], p[1] - axis[1]) < top_r + 0.2:
@@ -632,7 +633,7 @@ class MissionHarness:
                     dev.append(d)
                     if step % 10 == 0:
                         depth_dev.append((-float(p[2]), d))
-                    clear.append(_clearance(self.scene, p))
+                    clear.append(body_clearance_m(self.world, p, q_true))  # the airframe, with its attitude
                 self._pace()
         except KeyboardInterrupt as exc:
             interrupted = exc
@@ -763,6 +764,7 @@ class MissionHarness:
             ladder_width_m=float(self.scene.ladder_width_m) if self.scene.ladder_bearing_rad is not None else math.nan,
             ladder_protrusion_m=float(self.scene.ladder_protrusion_m) if self.scene.ladder_bearing_rad is not None else math.nan,
             lateral_reference=stats.reference,
+            descent_goal_error_m=goal_error_m(getattr(self, "descent_goal", None), axis),
             error=error,
             depth_deviation=np.asarray(depth_dev) if depth_dev else np.zeros((0, 2)),
         )
@@ -1304,7 +1306,8 @@ def _pool(job_list: list, jobs: int, progress: Any) -> list[MissionResult]:
     return results
 
 
-def _ray(job_list: list, jobs: int, address: str, progress: Any) -> list[MissionResult]:
+def _ray(job_list: list, jobs: int, address: str, progress: Any, fn: Any = None) -> list:
+    """One Ray task a job (``fn(job)``, default one mission); the results in the jobs' order."""
     import os
 
     import ray
@@ -1322,14 +1325,14 @@ def _ray(job_list: list, jobs: int, address: str, progress: Any) -> list[Mission
         ray.init(**kw)
         started = True
     try:
-        task = ray.remote(num_cpus=1, max_retries=0)(_run_job)
+        task = ray.remote(num_cpus=1, max_retries=0)(fn or _run_job)
         refs = [task.remote(job) for job in job_list]
         where = {ref: i for i, ref in enumerate(refs)}
         out: list[MissionResult | None] = [None] * len(refs)
         pending = list(refs)
         done_n = 0
         while pending:
-            done, pending = ray.wait(pending, num_returns=1)
+            done, pending = ray.wait(pending, num_returns=1, timeout=1.0)  # back to Python each second (Ctrl-C)
             for ref in done:
                 i = where[ref]
                 try:
@@ -1352,7 +1355,7 @@ def _finite(values: Any) -> np.ndarray:
 
 def summarize(results: list) -> dict:
     """The totals over ``results`` (MissionResult or rows of the per-mission table; the JSON's top level)."""
-    from sewerdrone.metrics import summary_metrics
+    from sewerdrone.metrics import percentile, summary_metrics
 
     rows = [r.to_dict() if isinstance(r, MissionResult) else dict(r) for r in results]
     n = len(rows)
@@ -1375,6 +1378,7 @@ def summarize(results: list) -> dict:
         "missions_with_contact": sum(int(r["collisions"]) > 0 for r in rows),
         "outcomes": outcomes,
         **summary_metrics(goal, rms, mx),
+        "descent_goal_error_p95_m": percentile((r.get("descent_goal_error_m", math.nan) for r in rows), 95),
         "goal_error_median_m": float(np.median(goal)) if len(goal) else math.nan,
         "lateral_rms_m": float(np.sqrt(np.mean(rms**2))) if len(rms) else math.nan,
         "lateral_max_m": float(mx.max()) if len(mx) else math.nan,
@@ -1553,7 +1557,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
 class _Progress:
     """A tqdm bar on stderr with the running success rate (and ETA); a plain line without tqdm."""
 
-    def __init__(self, total: int, enabled: bool = True) -> None:
+    def __init__(self, total: int, enabled: bool = True, log_path: str | Path | None = None) -> None:
+        self.log_path = log_path
         self.t0 = time.monotonic()
         self.ok = 0
         self.bar = None
@@ -1568,6 +1573,9 @@ class _Progress:
 
     def __call__(self, i: int, n: int, r: MissionResult) -> None:
         self.ok += int(r.success)
+        if self.log_path:  # each mission's row as it finishes: a long run that is cut keeps what it has
+            with open(self.log_path, "a") as f:
+                f.write(json.dumps(r.to_dict(), default=_json_default) + "\n")
         if not self.enabled:
             return
         rate = self.ok / i
@@ -1686,7 +1694,10 @@ def run(args: argparse.Namespace) -> int:
         results = [run_mission(sd, settings, record=record)]
     else:
         n_run = len(range(shard[0] - 1, args.missions, shard[1]))
-        progress = _Progress(n_run, enabled=not getattr(args, "no_progress", False))
+        Path(args.out).mkdir(parents=True, exist_ok=True)
+        jsonl = Path(args.out) / "missions.jsonl"
+        jsonl.write_text("")
+        progress = _Progress(n_run, enabled=not getattr(args, "no_progress", False), log_path=jsonl)
         try:
             results = evaluate(args.missions, args.seed, settings, jobs=args.jobs, progress=progress,
                                ray_address=getattr(args, "ray_address", ""), shard=shard)

@@ -204,8 +204,12 @@ class Shaft:
         object.__setattr__(self, "_depths", np.array([p[0] for p in pairs]))
         object.__setattr__(self, "_radii", np.array([p[1] for p in pairs]))
         object.__setattr__(self, "_segs", tuple(tuple(float(v) for v in row) for row in self.segments()))
-        if self.ladder is not None and self.ladder.depth_m > self.min_radius_m - 0.2 + 1e-9:
-            raise SettingsError("ladder.depth_m", f"must leave 0.2 m to the axis: at most {self.min_radius_m - 0.2:.2f}, got {self.ladder.depth_m}")
+        # the ladder must leave the airframe a way down: from its face to the opposite wall at least the
+        # drone's width + 0.1 m (a 600 mm shaft takes a ladder reaching 0.24 m in; field ladders reach 0.05–0.15 m)
+        if self.ladder is not None:
+            reach = 2 * self.min_radius_m - AIRFRAME.width_m - 0.1
+            if self.ladder.depth_m > reach + 1e-9:
+                raise SettingsError("ladder.depth_m", f"must leave the drone's width + 0.1 m to the opposite wall: at most {reach:.2f}, got {self.ladder.depth_m}")
 
     # -- geometry -------------------------------------------------------------------------------
 

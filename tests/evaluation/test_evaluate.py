@@ -8,6 +8,7 @@ import json
 import math
 import socket
 import threading
+import time
 
 import numpy as np
 import pytest
@@ -153,17 +154,387 @@ def test_cli_rejects_bad_counts():
 
 
 @pytest.mark.slow
-def test_one_full_mission_lands_after_the_floor_without_contact(tmp_path, capsys):
+def test_one_full_field_mission_lands_back_home_and_its_log_opens(tmp_path, capsys):
     p = argparse.ArgumentParser()
     evaluate.configure(p)
-    rc = evaluate.run(p.parse_args(["--missions", "1", "--seed", "3", "--json", "--out", str(tmp_path), "--plots", "1"]))
+    log_path = tmp_path / "mission.mcap"
+    rc = evaluate.run(p.parse_args(["--missions", "1", "--seed", "3", "--json", "--out", str(tmp_path), "--plots", "1",
+                                    "--record", str(log_path), "--no-progress"]))
     out = json.loads(capsys.readouterr().out)
-    for k in ("missions", "success_rate", "collisions", "goal_error_p95_m", "lateral_rms_m", "lateral_max_m"):
+    for k in ("profile", "missions", "success_rate", "collisions", "goal_error_p95_m", "lateral_rms_median_m",
+              "lateral_max_p99_m", "outcomes", "cpu_s_per_mission_median", "cpu_model"):
         assert k in out
     run = out["runs"][0]
+    assert out["profile"] == "field" and run["drift"]
     assert rc == 0 and out["success_rate"] == 1.0, run["reason"]
+    assert out["outcomes"]["success"] == 1 and run["outcome"] == "success"
     assert out["collisions"] == 0
-    assert run["reached_bottom"] and run["final_state"] == "LANDED"
+    assert run["reached_bottom"] and run["climbed_out"] and run["final_state"] == "LANDED"
+    assert run["landing_offset_m"] <= 0.5
+    assert 1 <= run["operator_clicks"] <= 5 and not run["operator_gave_up"]
+    assert run["detection_cpu_ms"] > 0 and run["descent_cpu_ms"] > 0  # the nodes' work took simulated time
     assert out["goal_error_p95_m"] < 0.3
-    assert 0 < out["lateral_max_m"] < 0.3
-    assert any(f.endswith(".png") for f in out["figures"]) and (tmp_path / "descent_path_0.png").exists()
+    assert 0 < out["lateral_max_p99_m"] < 0.3
+    for f in ("descent_path_0.png", "outcomes.png", "lateral_vs_depth.png", "missions.csv"):
+        assert (tmp_path / f).exists(), f
+    assert evaluate.read_table(tmp_path / "missions.csv")[0]["seed"] == run["seed"]
+    # the mission's log: the replay's index and the report open it
+    from groundstation.logs.report import build_report
+
+    assert log_path.exists() and log_path.stat().st_size > 10_000
+    rep = build_report(log_path, tmp_path / "report.html")
+    assert rep, rep.reason
+    assert (tmp_path / "report.html").exists()
+
+
+# -- the person at the page -------------------------------------------------------------------------
+
+
+def _infos():
+    from sim import cameras
+
+    return cameras.tracking_camera_info()
+
+
+def test_click_lands_on_the_projected_centre_through_the_pages_undistortion():
+    from evaluation.operator import click_pixel
+    from onboard.detection.undistort import Undistorter
+    from sewerdrone.geometry import T_map_base, back_project
+
+    info = _infos()
+    und = Undistorter(info)
+    T = T_map_base(np.array([0.0, 0.0, 2.0]), np.array([1.0, 0.0, 0.0, 0.0]))
+    target = np.array([3.0, 0.5, 0.0])
+    uv = click_pixel(target, T, info, info, und.K_undistorted)
+    assert uv is not None
+    # back through the undistorted pinhole camera onto the street: the same point
+    import inspect
+
+    sig = inspect.signature(back_project)
+    assert "K" in sig.parameters or len(sig.parameters) >= 3
+    from sewerdrone.geometry import invert_transform, transform_points
+
+    T_opt = T @ info.T_base_optical_matrix()
+    p = transform_points(invert_transform(T_opt), target.reshape(1, 3))[0]
+    K = und.K_undistorted
+    assert uv[0] == pytest.approx(K[0, 0] * p[0] / p[2] + K[0, 2], abs=0.5)
+    assert uv[1] == pytest.approx(K[1, 1] * p[1] / p[2] + K[1, 2], abs=0.5)
+    # behind the camera: not in view
+    assert click_pixel(np.array([-3.0, 0.0, 0.0]), T, info, info, und.K_undistorted) is None
+
+
+class _Reply:
+    def __init__(self, accepted, reason="", goal=None):
+        self.accepted, self.reason, self.goal_m, self.track_id = accepted, reason, goal, 1
+
+
+class _FakeLink:
+    def __init__(self, accept_after=None):
+        self.requests = []
+        self.accept_after = accept_after
+        self.subs = {}
+
+    def subscribe(self, k, cb):
+        self.subs[k] = cb
+        return argparse.Namespace(close=lambda: None)
+
+    def request(self, k, req, timeout_s=1.0):
+        self.requests.append(req)
+        if self.accept_after is not None and len(self.requests) > self.accept_after:
+            return _Reply(True, "ok", (3.0, 0.5, 0.0))
+        return _Reply(False, "no manhole at this pixel")
+
+
+def _operator(link, seed=0, **kw):
+    from evaluation.operator import OperatorParams, PersonOperator
+    from onboard.detection.undistort import Undistorter
+    from sewerdrone import messages as m
+    from sewerdrone.geometry import T_map_base
+
+    info = _infos()
+    T = T_map_base(np.array([0.0, 0.0, 2.0]), np.array([1.0, 0.0, 0.0, 0.0]))
+    op = PersonOperator(link, "d", (3.0, 0.5), info, lambda stamp: T, np.random.default_rng(seed), OperatorParams(**kw))
+    op._on_info("", info)
+    det = argparse.Namespace(K_undistorted=tuple(Undistorter(info).K_undistorted.ravel()))
+    op._on_detections("", det)
+    op._on_image("", argparse.Namespace(header=m.Header(stamp_ns=123)))
+    return op
+
+
+def test_operator_clicks_the_pixel_after_a_reaction_time_and_gives_up_after_five_rejections():
+    link = _FakeLink()
+    op = _operator(link)
+    t = 0.0
+    while not op.done and t < 60:
+        op.step(t, True)
+        t += 0.05
+    assert op.gave_up and op.accepted is None
+    assert len(link.requests) == 5
+    for r in link.requests:
+        assert r.track_id == 0 and r.pixel_uv is not None and r.image_stamp_ns == 123  # the page's request
+    times = [c["t_s"] for c in op.clicks]
+    gaps = np.diff([0.0] + times)
+    assert np.all(gaps >= 1.0 - 0.06) and np.all(gaps <= 3.0 + 0.06)  # reaction time 1–3 s
+    # accepted on the third click: stops clicking
+    link2 = _FakeLink(accept_after=2)
+    op2 = _operator(link2, seed=1)
+    t = 0.0
+    while not op2.done and t < 60:
+        op2.step(t, True)
+        t += 0.05
+    assert op2.accepted is not None and len(link2.requests) == 3 and not op2.gave_up
+    # nothing happens while the mission does not wait for a target
+    link3 = _FakeLink()
+    op3 = _operator(link3)
+    for i in range(200):
+        op3.step(i * 0.05, False)
+    assert not link3.requests
+
+
+def test_click_errors_have_the_hands_statistics():
+    link = _FakeLink()
+    errs, slips = [], 0
+    for seed in range(400):
+        op = _operator(link, seed=seed, max_clicks=1)
+        t = 0.0
+        while not op.done:
+            op.step(t, True)
+            t += 0.1
+        c = op.clicks[0]
+        e = np.subtract(c["pixel_uv"], c["aim_uv"])
+        if c["slip"]:
+            slips += 1
+            assert 10.0 - 1e-9 <= np.hypot(*e) <= 20.0 + 1e-9
+        else:
+            errs.append(e)
+    errs = np.asarray(errs)
+    assert 0.05 < slips / 400 < 0.16
+    assert 3.4 < errs.std() < 4.6
+
+
+# -- outcomes, profiles, world effects -------------------------------------------------------------------
+
+
+def test_outcome_classes():
+    from evaluation.outcomes import Outcome, classify
+
+    ok = dict(reached_bottom=True, climbed_out=True, landed=True, landing_offset_m=0.2)
+    assert classify(**ok)[0] == Outcome.SUCCESS
+    assert classify(**{**ok, "landing_offset_m": 0.7})[0] == Outcome.ABORTED_SAFELY
+    assert classify(**ok, contacts=1, contact_surfaces=("wall:t",))[0] == Outcome.CONTACT
+    assert classify(**ok, gave_up=True)[0] == Outcome.OPERATOR_GAVE_UP
+    assert classify(**ok, error="boom")[0] == Outcome.ERROR
+    assert classify(reached_bottom=True, timed_out=True, final_state="DESCEND")[0] == Outcome.TIMEOUT
+    assert classify(reached_bottom=False, landed=True, landing_offset_m=0.1, final_state="LANDED")[0] == Outcome.ABORTED_SAFELY
+    assert classify(reached_bottom=True, climbed_out=False, landed=False, safe_hover=False)[0] == Outcome.TIMEOUT
+
+
+def test_profiles_and_calibration_error_within_bounds():
+    from evaluation.profiles import Calibration, draw_calibration, perturbed_info, profile
+
+    with pytest.raises(ValueError, match="profile must be one of"):
+        profile("gentle")
+    with pytest.raises(ValueError, match="profile"):
+        evaluate.EvalSettings(profile="gentle")
+    assert evaluate.EvalSettings().profile == "field" and evaluate.EvalSettings().drift_on
+    assert not evaluate.EvalSettings(profile="ideal").drift_on
+    assert draw_calibration(np.random.default_rng(0), profile("ideal")) == Calibration()
+    info = _infos()
+    for seed in range(20):
+        c = draw_calibration(np.random.default_rng(seed), profile("field"))
+        assert abs(c.tracking_focal - 1) <= 0.02 and abs(c.tof_focal - 1) <= 0.02
+        assert max(map(abs, c.tracking_pp_px + c.tof_pp_px)) <= 3.0
+        assert max(map(abs, c.tracking_rot_rad + c.tof_rot_rad)) <= math.radians(1.0)
+        assert max(map(abs, c.tof_xyz_m)) <= 0.005
+        pub = perturbed_info(info, c.tracking_focal, c.tracking_pp_px, c.tracking_rot_rad)
+        K0, K1 = info.K_matrix(), pub.K_matrix()
+        assert K1[0, 0] == pytest.approx(K0[0, 0] * c.tracking_focal) and K1[0, 2] == pytest.approx(K0[0, 2] + c.tracking_pp_px[0])
+        R0, R1 = info.T_base_optical_matrix()[:3, :3], pub.T_base_optical_matrix()[:3, :3]
+        ang = math.acos(max(-1.0, min(1.0, (np.trace(R0.T @ R1) - 1) / 2)))
+        assert 0 < ang <= math.radians(1.0) * math.sqrt(3) + 1e-9
+
+
+def test_field_scenes_ladders_and_near_distractors():
+    from evaluation.descent_montecarlo import random_scene
+    from evaluation.profiles import profile
+
+    field, ideal = profile("field"), profile("ideal")
+    near_counts = []
+    for seed in range(30):
+        base = random_scene(np.random.default_rng(seed))
+        sc = evaluate.profile_scene(base, seed, field)
+        assert sc.axis_xy_m == base.axis_xy_m and sc.depth_m == base.depth_m  # the same shaft in every profile
+        if base.ladder_bearing_rad is not None:
+            assert 0.10 <= sc.ladder_width_m <= 0.20 and 0.05 <= sc.ladder_protrusion_m <= 0.15
+            si = evaluate.profile_scene(base, seed, ideal)
+            assert si.ladder_width_m == 0.14 and si.ladder_protrusion_m == 0.10
+        w = evaluate.scene_world(sc, seed, near_distractors=True)
+        (shaft,) = w.shafts
+        near = [d for d in w.distractors if 1.0 <= math.dist(d.center_xy_m, sc.axis_xy_m) <= 3.0]
+        near_counts.append(len(near))
+        for d in w.distractors:
+            assert math.dist(d.center_xy_m, sc.axis_xy_m) > shaft.max_radius_m + d.diameter_m / 2
+    assert min(near_counts) >= 2
+    assert any(d.kind == "closed_cover" and 0.6 <= d.diameter_m <= 0.8
+               for seed in range(10) for d in evaluate.scene_world(random_scene(np.random.default_rng(seed)), seed, near_distractors=True).distractors)
+
+
+def test_node_latency_holds_outputs_until_the_work_is_done():
+    from evaluation.profiles import DelayedDescent, NodeLatency
+
+    published = []
+
+    class Link:
+        def publish(self, k, msg, **kw):
+            published.append((k, msg))
+
+    class Node:
+        def __init__(self):
+            self.link = Link()
+            self.plan = None
+
+        def latest_plan(self):
+            return self.plan
+
+        def latest_shaft(self):
+            return None
+
+        def process_pending(self):
+            t = time.thread_time()
+            while time.thread_time() - t < 0.02:  # 20 ms of CPU
+                pass
+            self.plan = "plan"
+            self.link.publish("k/plan", "plan")
+            return "plan"
+
+    node = Node()
+    delayed = DelayedDescent(node)
+    gate = NodeLatency(node, enabled=True, descent=delayed)
+    gate.run(10.0, node.process_pending)
+    assert published == [] and delayed.latest_plan() is None  # still working (simulated)
+    assert gate.cpu_s[0] >= 0.019
+    gate.run(10.001, node.process_pending)  # busy: not run again
+    assert len(gate.cpu_s) == 1
+    gate.poll(10.0 + gate.cpu_s[0] + 1e-6)
+    assert published == [("k/plan", "plan")] and delayed.latest_plan() == "plan"
+    # zero-time (ideal): at once
+    published.clear()
+    node2 = Node()
+    d2 = DelayedDescent(node2)
+    NodeLatency(node2, enabled=False, descent=d2).run(0.0, node2.process_pending)
+    assert published == [("k/plan", "plan")] and d2.latest_plan() == "plan"
+
+
+def test_prop_wash_pulls_towards_the_near_wall_and_conserves_mass():
+    from sim.propwash import PropWash
+    from sim.world import Shaft, World
+
+    w = World(shafts=(Shaft("s", (2.0, 0.0), 6.0, ((0.0, 0.30),)),))
+    wash = PropWash(w, seed=1)
+    u, a0, sigma = wash.flow(0.30, 0.0)
+    assert a0 == 0.0 and sigma > 0
+    # mass conservation: the returning flow's flux equals the discs' flux
+    P = wash.params
+    assert u * (math.pi * 0.3**2 - wash.footprint_area_m2) == pytest.approx(P.disc_area_m2 * P.induced_velocity_m_s)
+    a_small, a_big = wash.flow(0.30, 0.02)[1], wash.flow(0.30, 0.05)[1]
+    assert 0 < a_small < a_big
+    assert wash.flow(0.40, 0.05)[1] < a_big  # a wider shaft pulls less
+    # above the street or outside the shaft: nothing
+    assert not np.any(wash(np.array([2.0, 0.0, 1.0]), 0.0))
+    assert not np.any(wash(np.array([0.0, 0.0, 0.11]), 0.01))
+    # inside, off the axis towards +x: mean pull towards +x
+    acc = np.array([wash(np.array([2.05, 0.0, -2.0]), 0.02 + i * 0.01) for i in range(3000)])
+    assert acc[:, 0].mean() == pytest.approx(a_big, abs=0.02) and abs(acc[:, 1].mean()) < 0.02
+    assert acc[:, 2].max() == 0.0
+
+
+def test_sensor_effects():
+    from sim.sensor_effects import ExposureSteps, motion_blur_px, multipath, wet_floor
+
+    assert motion_blur_px(300.0, 0.008, 1.0, 0.0, 2.0) == pytest.approx(2.4)
+    assert motion_blur_px(300.0, 0.008, 0.0, 1.0, 2.0) == pytest.approx(1.2)
+    with pytest.raises(ValueError, match="exposure_s"):
+        motion_blur_px(300.0, 0.0, 1.0, 1.0, 2.0)
+    ex = ExposureSteps(np.random.default_rng(0))
+    vals = [ex.factor(t * 0.1) for t in range(600)]
+    assert 0.5 <= min(vals) and max(vals) <= 1.8 and len(set(vals)) >= 8  # steps, held in between
+    assert sum(a != b for a, b in zip(vals, vals[1:])) <= 60 / 2 + 1
+    # a floor (3 m) beside a wall (1 m): the floor next to the wall reads farther, at most 3 cm
+    d = np.full((40, 40), 3.0, np.float32)
+    d[:, :10] = 1.0
+    d[0, 0] = np.nan
+    mp = multipath(d)
+    assert np.isnan(mp[0, 0])
+    assert mp[20, 12] == pytest.approx(3.03, abs=1e-5) and mp[20, 30] == pytest.approx(3.0)
+    assert np.all(mp[:, 1:10][np.isfinite(mp[:, 1:10])] == 1.0)
+    wf = wet_floor(d, np.random.default_rng(0))
+    floor = d >= 2.95
+    dropped = np.isnan(wf) & floor
+    assert 0.2 < dropped.sum() / floor.sum() < 0.4
+    assert np.all(wf[~floor & np.isfinite(d)] == 1.0)
+    assert np.nanmax(wf) > 3.1  # mirror returns
+    flat = np.full((40, 40), 2.0, np.float32)
+    assert np.array_equal(wet_floor(flat, np.random.default_rng(0)), flat)  # no floor in view
+
+
+# -- many missions: shards, tables, Ray ----------------------------------------------------------------
+
+
+def test_shards_partition_the_missions_and_tables_merge_into_one_summary(tmp_path):
+    assert evaluate.parse_shard("2/4") == (2, 4)
+    for bad in ("0/2", "3/2", "x", "1/0"):
+        with pytest.raises(ValueError, match="shard"):
+            evaluate.parse_shard(bad)
+    seeds = evaluate.mission_seeds(10, 5)
+    assert seeds == evaluate.mission_seeds(10, 5) and len(set(seeds)) == 10
+    rs = [_result(seed=s, index=i, outcome="success", profile="field") for i, s in enumerate(seeds)]
+    rs[3] = _result(seed=seeds[3], index=3, success=False, collisions=1, collision_surfaces=("wall:target",), outcome="contact",
+                    profile="field", reason="1 contact(s): wall:target")
+    whole = evaluate.summarize(rs)
+    a = evaluate.write_table([r for r in rs if r.index % 2 == 0], tmp_path / "a.csv")
+    b = evaluate.write_table([r for r in rs if r.index % 2 == 1], tmp_path / "b.csv")
+    merged = evaluate.merge_tables([a, b, a])  # a shard given twice counts once
+    for k in ("missions", "success_rate", "collisions", "outcomes", "goal_error_p95_m", "lateral_rms_median_m", "lateral_max_p99_m", "profile"):
+        assert merged[k] == whole[k], k
+    assert merged["outcomes"]["contact"] == 1 and merged["failures"][0]["seed"] == seeds[3]
+    with pytest.raises(ValueError, match="not a per-mission table"):
+        (tmp_path / "x.csv").write_text("a,b\n1,2\n")
+        evaluate.read_table(tmp_path / "x.csv")
+
+
+def _square(job):
+    return job * job
+
+
+def test_ray_returns_results_in_mission_order_on_any_worker_count():
+    pytest.importorskip("ray")
+    jobs = list(range(6))
+    seen = []
+    out = evaluate._ray(jobs, 2, "", lambda i, n, r: seen.append((i, n)), fn=_square)
+    assert out == [j * j for j in jobs]
+    assert seen[-1] == (6, 6)
+
+
+def test_cli_record_and_shard_checks(capsys):
+    p = argparse.ArgumentParser()
+    evaluate.configure(p)
+    assert evaluate.run(p.parse_args(["--missions", "3", "--record", "x.mcap"])) == 2
+    assert evaluate.run(p.parse_args(["--shard", "5/2"])) == 2
+    assert evaluate.run(p.parse_args(["--profile", "ideal", "--merge", "/nonexistent.csv"])) == 2
+
+
+def test_shared_metrics():
+    from sewerdrone import metrics
+
+    d, ref = metrics.lateral_deviation(np.array([[1.0, 0.0], [0.0, 2.0]]), true_axis_xy_m=(0.0, 0.0), fitted_axis_xy_m=(5.0, 5.0))
+    assert ref == metrics.TRUE_AXIS and d.tolist() == [1.0, 2.0]
+    d, ref = metrics.lateral_deviation(np.array([[5.0, 6.0]]), fitted_axis_xy_m=(5.0, 5.0))
+    assert ref == metrics.FITTED_AXIS and d.tolist() == [1.0]
+    with pytest.raises(ValueError, match="axis"):
+        metrics.lateral_deviation(np.zeros((1, 2)))
+    st = metrics.deviation_stats([0.03, 0.04, math.nan])
+    assert st.rms_m == pytest.approx(math.sqrt((0.03**2 + 0.04**2) / 2)) and st.max_m == 0.04 and st.samples == 2
+    assert not metrics.deviation_stats([])
+    s = metrics.summary_metrics([0.01, 0.02, math.nan], [0.01, 0.03], [0.05, 0.09])
+    assert s["lateral_rms_median_m"] == pytest.approx(0.02) and s["goal_error_p95_m"] == pytest.approx(0.0195)
+    assert metrics.goal_error_m(None, (0, 0)) != metrics.goal_error_m(None, (0, 0))  # NaN
