@@ -11,5 +11,6 @@ Only this package and ``tests/`` may import ``sim`` together with ``onboard`` or
 - :mod:`evaluation.soak` — ``sewerdrone bench soak``.
 - ``bench_*`` — ``sewerdrone bench <name>`` (sim, detection, descent, latency, replay).
 - :mod:`evaluation.synth_images`, :mod:`evaluation.synth_logs` — synthesized test images and logs.
-- :mod:`evaluation.raycast`, :mod:`evaluation.plots` — the descent harness's ray caster and plots.
+- :mod:`evaluation.scenes`, :mod:`evaluation.metrics`, :mod:`evaluation.plots` — the randomized shafts (their
+  geometry the simulator's), the shared clearance / contact / safe-zone metrics, and the plots.
 """

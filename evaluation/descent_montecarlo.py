@@ -3,16 +3,17 @@ kinematic drone through randomized ray-cast shafts (thesis §5.1.2, figures 5.6 
 
 Each run: a shaft (600–800 mm, constant or varying diameter, ladder or not, 4.5–8 m deep), a start
 2 m above the street over the manhole with a phase-1 goal error, ToF frames at 15 Hz rendered at the
-*true* pose (by the simulator's :class:`sim.cameras.TofRenderer` when ``sim`` is importable, else by
-:mod:`evaluation.raycast`) with noise and frame dropouts, placed in ``map`` with the
-*autopilot's* pose (which drifts when ``drift`` is on). The controller's setpoints drive the
+*true* pose by the simulator's :class:`sim.cameras.TofRenderer` (the camera that flies:
+:func:`sewerdrone.cameras.tof_camera_info`) with noise, flying pixels and frame dropouts, placed in
+``map`` with the *autopilot's* pose (which drifts when ``drift`` is on). The controller's setpoints drive the
 simulator's quadrotor (:class:`sim.vehicle.Quadrotor`: PX4-like cascade, tilt, gusts of σ 0.6 m/s²
 in the shaft, visual-odometry drift) when installed, else a kinematic stand-in. Down to AT_BOTTOM,
 then back out along the flown path.
 
 Per run: success (reached the bottom, climbed out, no contact), contacts, max and RMS lateral
 deviation from the safe zone's axis inside the shaft, minimum side clearance to wall and ladder,
-time. This is the descent part of the lead's ``sewerdrone evaluate`` (``evaluation/evaluate.py``), which
+time. Contacts and clearance are the airframe's footprint with the body's attitude against the
+simulator's world (:mod:`evaluation.metrics`). This is the descent part of the lead's ``sewerdrone evaluate`` (``evaluation/evaluate.py``), which
 also flies phase 1.
 """
 
@@ -28,18 +29,17 @@ from typing import Callable
 import numpy as np
 
 from onboard.descent.controller import ControllerParams, DescentController
-from onboard.descent.planner import DRONE_WIDTH_M, DescentParams, plan_descent
-from evaluation.raycast import ShaftScene, ladder_safe_zone_center, render_depth, tof_camera_info, wall_clearance
+from evaluation.metrics import body_clearance_m, descent_contacts, ladder_safe_zone_center
+from evaluation.scenes import ShaftScene
+from onboard.descent.planner import DescentParams, plan_descent
 from onboard.descent.shaft import estimate_shaft
+from sewerdrone.cameras import tof_camera_info
 from sewerdrone.geometry import T_map_base
 from sewerdrone import messages
 
 log = logging.getLogger(__name__)
 
 __all__ = ["MonteCarloReport", "RunResult", "run_monte_carlo", "run_one"]
-
-HALF_WIDTH_M = DRONE_WIDTH_M / 2
-HALF_HEIGHT_M = 0.2178 / 2
 
 
 @dataclass(frozen=True)
@@ -114,62 +114,30 @@ def random_scene(rng: np.random.Generator, *, depth_range_m=(4.5, 8.0)) -> Shaft
                       ladder_width_m=0.14, ladder_protrusion_m=0.1)
 
 
-class _RaycastTof:
-    name = "raycast"
-
-    def __init__(self, scene: ShaftScene, rng: np.random.Generator, dropout_prob: float) -> None:
-        self.scene, self.rng, self.dropout = scene, rng, dropout_prob
-        self.info = tof_camera_info()
-
-    def render(self, T_map_optical):
-        if self.rng.random() < self.dropout:
-            return None
-        return render_depth(self.scene, self.info, T_map_optical, noise_m=0.005, noise_per_m=0.004, dropout=0.005,
-                            rng=self.rng)
-
-    def contacts(self, p) -> int:
-        return int(_clearance(self.scene, p) <= 0.0)
-
-
 class _SimTof:
     """The simulator's renderer and contact model on an equivalent world (one shaft)."""
 
     name = "sim"
 
     def __init__(self, scene: ShaftScene, seed: int, dropout_prob: float) -> None:
-        from sim.cameras import TofRenderer, tof_camera_info as sim_tof_info
-        from sim.world import Ladder, Shaft, World
+        from sim.cameras import TofRenderer
+        from sim.world import World
 
-        nodes = scene._nodes
-        profile = []
-        for z, r in nodes:
-            d = float(-z)
-            if not profile or d > profile[-1][0]:
-                profile.append((d, float(r)))
-        ladder = None
-        if scene.ladder_bearing_rad is not None:
-            ladder = Ladder(bearing_rad=scene.ladder_bearing_rad, width_m=scene.ladder_width_m,
-                            depth_m=scene.ladder_protrusion_m)
-        shaft = Shaft(name="mc", center_xy_m=scene.axis_xy_m, depth_m=scene.depth_m,
-                      radius_profile=tuple(profile), ladder=ladder)
-        self.world = World(shafts=(shaft,), seed=int(seed) % (2**62))
-        self.info = sim_tof_info()
+        self.world = World(shafts=(scene.shaft("mc"),), seed=int(seed) % (2**62))
+        self.info = tof_camera_info()
         self.renderer = TofRenderer(self.world, self.info, seed=int(seed) % (2**62), dropout_prob=dropout_prob)
 
     def render(self, T_map_optical):
         return self.renderer.render(T_map_optical)
 
-    def contacts(self, p) -> int:
-        names = self.world.contacts(p, half_width_m=HALF_WIDTH_M, half_height_m=HALF_HEIGHT_M)
-        return int(any(not n.startswith("floor") for n in names))
+    def contacts(self, p, q=(1.0, 0.0, 0.0, 0.0)) -> int:
+        return int(bool(descent_contacts(self.world, p, q)))
 
 
-def _clearance(scene: ShaftScene, p) -> float:
-    """Side clearance (m) of the drone's body (a cylinder) at ``p`` to wall and ladder, over its height."""
-    zs = [z for z in (p[2] - HALF_HEIGHT_M, p[2], p[2] + HALF_HEIGHT_M) if z <= 0.0]
-    if not zs:
-        return math.inf
-    return min(wall_clearance(scene, p[:2], z) for z in zs) - HALF_WIDTH_M
+def _clearance(scene: ShaftScene, p, q=(1.0, 0.0, 0.0, 0.0)) -> float:
+    """Side clearance (m) of the airframe's body at ``p`` with attitude ``q`` to wall and ladder
+    (:func:`evaluation.metrics.body_clearance_m`)."""
+    return body_clearance_m(scene, p, q)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -295,8 +263,9 @@ def run_one(
 ) -> RunResult:
     """Fly one randomized descent and climb-out; see the module docstring.
 
-    ``renderer`` and ``vehicle`` are ``"sim"`` (the simulator's ToF renderer / quadrotor),
-    ``"raycast"`` / ``"kinematic"`` (this package's), or ``"auto"`` (the simulator's when installed).
+    ``renderer`` is ``"sim"`` (or ``"auto"``): the simulator's ToF renderer, the one world model.
+    ``vehicle`` is ``"sim"`` (the simulator's quadrotor), ``"kinematic"`` (this module's), or ``"auto"``
+    (the simulator's when installed).
     ``wind_sigma_shaft_m_s2`` sets the simulator quadrotor's gusts in the shaft. Its own default of
     0.6 m/s² moves its PX4-like position loop by ~0.33 m RMS while hovering, far more than the
     12 cm a 600 mm shaft with a ladder leaves a 258 mm drone; at 0.15 m/s² (the simulator's own
@@ -305,15 +274,9 @@ def run_one(
     """
     rng = np.random.default_rng(seed)
     scene = scene or random_scene(rng)
-    tof = None
-    if renderer in ("auto", "sim"):
-        try:
-            tof = _SimTof(scene, seed, dropout_prob)
-        except ImportError:
-            if renderer == "sim":
-                raise
-    if tof is None:
-        tof = _RaycastTof(scene, rng, dropout_prob)
+    if renderer not in ("auto", "sim"):
+        raise ValueError(f"renderer must be 'sim' or 'auto', got {renderer!r}")
+    tof = _SimTof(scene, seed, dropout_prob)
     info = tof.info
     T_base_opt = info.T_base_optical_matrix()
     ctl = DescentController(controller)
@@ -372,10 +335,11 @@ def run_one(
         p, _ = veh.true_pose()
         p_est, _ = veh.reported_pose()
         traj.append((t, *p, *p_est))
+        q_now = veh.true_pose()[1]
         if p[2] < 0:
             dev.append(float(np.hypot(*(p[:2] - safe_xy))))
-            clear.append(_clearance(scene, p))
-        c = tof.contacts(p)
+            clear.append(_clearance(scene, p, q_now))
+        c = tof.contacts(p, q_now)
         if c and not in_contact:
             contacts += 1
         in_contact = bool(c)
@@ -457,8 +421,8 @@ def configure(parser) -> None:
     parser.add_argument("--missions", type=int, default=20, help="number of descent runs (default 20)")
     parser.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     parser.add_argument("--drift", action="store_true", help="autopilot drift model on")
-    parser.add_argument("--renderer", choices=("auto", "sim", "raycast"), default="auto",
-                        help="ToF renderer: the simulator's (auto, when installed) or the analytic ray-caster")
+    parser.add_argument("--renderer", choices=("auto", "sim"), default="auto",
+                        help="ToF renderer: the simulator's (the only one; kept for old command lines)")
     parser.add_argument("--vehicle", choices=("auto", "sim", "kinematic"), default="auto",
                         help="vehicle model: the simulator's quadrotor (auto, when installed) or a kinematic one")
     parser.add_argument("--wind", type=float, default=0.1,

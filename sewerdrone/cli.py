@@ -33,7 +33,7 @@ BENCHES: dict[str, tuple[str, str]] = {
     "sim": ("evaluation.bench_sim", "simulator real-time factor in headless mode"),
     "detection": ("evaluation.bench_detection", "detection speed, memory and accuracy (contour vs AAMED)"),
     "detect": ("evaluation.bench_detection", "alias of detection"),
-    "descent": ("evaluation.bench_descent", "descent planner speed"),
+    "descent": ("evaluation.bench_descent", "per-frame descent work (plan + shaft fit) on the ToF camera that flies"),
     "latency": ("evaluation.bench_latency", "camera→browser and click→reply latency"),
     "replay": ("evaluation.bench_replay", "log replay seek time"),
     "soak": ("evaluation.soak", "full system soak: memory growth and lost commands"),

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from onboard.descent import ControllerParams, DescentController, plan_descent
-from evaluation.raycast import ShaftScene
+from evaluation.scenes import ShaftScene
 from sewerdrone import messages
 
 

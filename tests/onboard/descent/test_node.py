@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from onboard.descent.node import DescentNode, DescentNodeParams
-from evaluation.raycast import ShaftScene
+from evaluation.scenes import ShaftScene
 from sewerdrone import messages
 from sewerdrone.link import InMemoryLink, wait_for
 from sewerdrone.messages import Keys, key

@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 from onboard.descent import DescentParams, plan_descent
-from evaluation.raycast import ShaftScene, ladder_safe_zone_center
+from evaluation.metrics import ladder_safe_zone_center
+from evaluation.scenes import ShaftScene
 from sewerdrone import messages
 
 
@@ -91,7 +92,8 @@ def test_intervals_hold_equal_counts(info, render):
 
 def test_partial_view_is_gated_not_followed(info, render):
     """Thesis figure 4.10: only part of the opening is in view, at the image border."""
-    scene = ShaftScene(axis_xy_m=(0.0, 0.95), depth_m=6.0)
+    # from 2 m the ToF camera (f = 110 px, 224 px across) sees ±1.97 m along map y: ~80 % of the opening
+    scene = ShaftScene(axis_xy_m=(0.0, 1.78), depth_m=6.0)
     depth, T = render(scene, (0.0, 0.0, 2.0), seed=6)
     plan = plan_descent(depth, info, T)
     assert not plan
@@ -137,7 +139,7 @@ def test_floor_detection_and_at_bottom(info, render):
     depth, T = render(scene, (0.0, 0.0, -6.0 + 2.0 - cam_offset), seed=8)
     plan = plan_descent(depth, info, T)
     assert plan and not plan.at_bottom
-    assert plan.floor_distance_m == pytest.approx(2.0, abs=0.03)
+    assert plan.floor_distance_m == pytest.approx(2.0 - scene.water_depth_m, abs=0.03)  # the water's surface
     assert np.all(plan.waypoints_m[:, 2] >= -6.0 + p.hover_height_m - 1e-9)
     # 0.8 m above the floor: AT_BOTTOM, hover where it is
     depth, T = render(scene, (0.0, 0.0, -6.0 + 0.8 - cam_offset), seed=9)

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from onboard.descent import ShaftFusion, ShaftParams, estimate_shaft
-from evaluation.raycast import ShaftScene
+from evaluation.scenes import ShaftScene
 from sewerdrone import messages
 
 VARYING = ((0.0, 0.3), (-1.0, 0.3), (-1.6, 0.5), (-6.0, 0.5))
@@ -20,7 +20,31 @@ def _angle_diff(a, b):
 
 @pytest.mark.parametrize("profile", [((0.0, 0.3),), ((0.0, 0.4),), VARYING])
 @pytest.mark.parametrize("offset", [(0.0, 0.0), (0.08, -0.03), (-0.05, 0.09)])
-@pytest.mark.parametrize("z_m", [2.0, -1.2, -3.0])
+def test_from_above_the_street_the_fit_is_right_or_refuses(info, render, profile, offset):
+    """From 2 m above the street the ToF camera (f = 110 px, valid to 4 m) sees only the top ~2 m of
+    the wall, through the opening, in a thin ring of pixels, and the flying pixels at the rim mix street
+    and wall depths: the fit may refuse (with its reason), but never gives a wrong axis."""
+    axis = np.array([1.5, -0.7])
+    scene = ShaftScene(axis_xy_m=tuple(axis), radius_nodes=profile, depth_m=6.0, ladder_bearing_rad=0.4)
+    pos = (axis[0] + offset[0], axis[1] + offset[1], 2.0)
+    for seed in (11, 12, 13):
+        depth, T = render(scene, pos, seed=seed)
+        fit = estimate_shaft(depth, info, T)
+        if fit:
+            assert np.linalg.norm(fit.offset_m + np.asarray(offset)) < 0.02
+        else:
+            assert fit.reason
+    # without the sensor's noise (no flying pixels) the wider shaft is fitted from up there
+    if profile == ((0.0, 0.4),):
+        depth, T = render(scene, pos, noise=False)
+        fit = estimate_shaft(depth, info, T)
+        assert fit, fit.reason
+        assert np.linalg.norm(fit.offset_m + np.asarray(offset)) < 0.02
+
+
+@pytest.mark.parametrize("profile", [((0.0, 0.3),), ((0.0, 0.4),), VARYING])
+@pytest.mark.parametrize("offset", [(0.0, 0.0), (0.08, -0.03), (-0.05, 0.09)])
+@pytest.mark.parametrize("z_m", [-1.2, -3.0])
 def test_offset_comes_back_within_2_cm(info, render, profile, offset, z_m):
     axis = np.array([1.5, -0.7])
     scene = ShaftScene(axis_xy_m=tuple(axis), radius_nodes=profile, depth_m=6.0, ladder_bearing_rad=0.4)
