@@ -66,6 +66,7 @@ class MissionNumbers:
     plans: int
     plans_ok: int
     latency_ms_p50: dict = field(default_factory=dict)
+    lateral_reference: str = "ToF-fitted axis"  # sewerdrone.metrics: "true axis" when the log holds the simulator's truth
 
 
 @dataclass(frozen=True)
@@ -95,6 +96,7 @@ class _Series:
     arrival: dict = field(default_factory=lambda: defaultdict(list))  # suffix → [latency_ms]
     tracking_times: list = field(default_factory=list)
     logs: list = field(default_factory=list)  # (t_ns, level, node, text)
+    meta: dict = field(default_factory=dict)  # the log's metadata records, merged
 
 
 def _load(path: str | os.PathLike) -> tuple[_Series, Any, str]:
@@ -104,6 +106,8 @@ def _load(path: str | os.PathLike) -> tuple[_Series, Any, str]:
     drones = defaultdict(int)
     with LogIndex(path) as idx:
         start = idx.start_ns
+        for md in getattr(idx, "metadata", {}).values():
+            s.meta.update(md)
         for cid, ch in idx.channels.items():
             pos = idx.channel_positions(cid)
             if not len(pos):
@@ -264,6 +268,26 @@ def build_report(path: str | os.PathLike, output: str | os.PathLike | None = Non
     d_dev = dev[in_desc]
     dt = np.diff(V[:, 0], append=V[-1, 0]) / 1e9
     outside = float(np.sum(dt[in_desc][d_dev > safe_r])) if axis is not None and len(d_dev) else 0.0
+    # one definition of the lateral deviation (sewerdrone.metrics): from the true axis when the log holds
+    # the simulator's truth and the scene's axis (a mission recorded by `sewerdrone evaluate --record`),
+    # else from the ToF-fitted axis of the vehicle's own estimate; the figure says which
+    from sewerdrone.metrics import FITTED_AXIS, lateral_deviation
+
+    dev_ref, dev_z = FITTED_AXIS, V[in_desc, 3]
+    true_axis = s.meta.get("sim_safe_axis_xy_m")
+    if s.truth and true_axis:
+        import json
+
+        Tr = np.array([r[:4] for r in s.truth], dtype=float)
+        t_in = np.zeros(len(Tr), bool)
+        for st, a, b in spans:
+            if st in desc_states:
+                t_in |= (Tr[:, 0] >= a) & (Tr[:, 0] < b)
+        if t_in.any():
+            d_dev, dev_ref = lateral_deviation(Tr[t_in, 1:3], true_axis_xy_m=json.loads(true_axis))
+            dev_z = Tr[t_in, 3]
+    elif axis is not None and len(d_dev):
+        d_dev, dev_ref = lateral_deviation(V[in_desc, 1:3], fitted_axis_xy_m=axis)
 
     plots: dict[str, str] = {}
     # 1. x–y path to the manhole
@@ -317,7 +341,7 @@ def build_report(path: str | os.PathLike, output: str | os.PathLike | None = Non
     # 4. lateral deviation against depth
     fig, ax = plt.subplots(figsize=(6, 4.5))
     if axis is not None and len(d_dev):
-        ax.plot(d_dev * 1000, V[in_desc, 3], color="#3182bd", lw=1.2, label="deviation from the shaft axis")
+        ax.plot(d_dev * 1000, dev_z, color="#3182bd", lw=1.2, label=f"deviation from the {dev_ref}")
         ax.axvline(safe_r * 1000, color="#31a354", ls="--", label=f"safe zone {safe_r * 1000:.0f} mm")
         ax.axvline(diameter / 2 * 1000, color="#e6550d", label="wall")
     ax.set_xlabel("lateral deviation (mm)")
@@ -376,6 +400,7 @@ def build_report(path: str | os.PathLike, output: str | os.PathLike | None = Non
         max_lateral_deviation_m=float(np.max(d_dev)) if len(d_dev) and axis is not None else math.nan,
         rms_lateral_deviation_m=float(np.sqrt(np.mean(d_dev**2))) if len(d_dev) and axis is not None else math.nan,
         outside_safe_zone_s=outside,
+        lateral_reference=dev_ref,
         deepest_z_m=float(np.min(V[:, 3])),
         collisions=collisions,
         detection_frames=len(s.detections),
@@ -408,8 +433,8 @@ def _html(name: str, n: MissionNumbers, plots: dict[str, str], logs: list, t0: i
         ("Shaft axis (map)", "–" if n.shaft_axis_xy_m is None else f"({n.shaft_axis_xy_m[0]:.3f}, {n.shaft_axis_xy_m[1]:.3f}) m"),
         ("Manhole diameter", _fmt_mm(n.shaft_diameter_m)),
         ("Safe zone radius", _fmt_mm(n.safe_zone_radius_m)),
-        ("Max lateral deviation in the descent", _fmt_mm(n.max_lateral_deviation_m)),
-        ("RMS lateral deviation in the descent", _fmt_mm(n.rms_lateral_deviation_m)),
+        (f"Max lateral deviation in the descent (from the {n.lateral_reference})", _fmt_mm(n.max_lateral_deviation_m)),
+        (f"RMS lateral deviation in the descent (from the {n.lateral_reference})", _fmt_mm(n.rms_lateral_deviation_m)),
         ("Time outside the safe zone", f"{n.outside_safe_zone_s:.2f} s"),
         ("Deepest point", f"{n.deepest_z_m:.2f} m"),
         ("Collisions (simulator truth)", f"{n.collisions}"),
