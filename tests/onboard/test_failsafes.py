@@ -661,3 +661,65 @@ def test_sim_abort_at_the_bottom_climbs_out_without_contact(sim_runs):
     seen = h.visited()
     assert seen[seen.index(S.AT_BOTTOM):][:2] == [S.AT_BOTTOM, S.ABORT], story
     assert not h.contacts(), h.contacts()
+
+
+# ---------------------------------------------------------------------------------------------
+# The monitor alone: a pure function from inputs to a reaction with its cause
+# ---------------------------------------------------------------------------------------------
+
+
+def _inputs(**kw):
+    from onboard.mission.failsafe import FailsafeInputs
+
+    base = dict(now_s=100.0, state=S.DESCEND, held_state=S.ALIGN, connected=True, heartbeat_age_s=0.1,
+                position_m=(2.0, 0.0, -1.0), battery_pct=80.0, battery_need_pct=20.0, battery_need_why="test",
+                home_m=(0.0, 0.0, 0.0), street_z_m=0.0, in_shaft=True, inside=True, goal_xy_m=(2.0, 0.0),
+                drift_hist=(), use_descent_node=True, depth_stale_since_s=None, depth_fresh=False, depth_age_s=0.0,
+                entered_s=90.0, gs_seen=True, gs_alive=True, tracking_seen=False, tracking_ok_s=0.0, tracking_bad="",
+                detection_running=False, detections_seen_s=None)
+    base.update(kw)
+    return FailsafeInputs(**base)
+
+
+def test_the_monitor_names_the_cause_of_each_reaction():
+    from onboard.mission.failsafe import Cause, FailsafeMemory, Reaction, check_failsafes
+
+    s, mem = MissionSettings(), FailsafeMemory()
+    quiet = check_failsafes(_inputs(), mem, s)
+    assert not quiet and quiet.cause == Cause.NONE
+    v = check_failsafes(_inputs(battery_pct=15.0), mem, s)
+    assert (v.reaction, v.cause) == (Reaction.ABORT, Cause.BATTERY_RESERVE) and "battery at 15 %" in v.reason
+    v = check_failsafes(_inputs(connected=False, heartbeat_age_s=3.2), mem, s)
+    assert (v.reaction, v.cause) == (Reaction.FAILSAFE, Cause.HEARTBEAT_LOST) and "3.2 s" in v.reason
+    v = check_failsafes(_inputs(state=S.FAILSAFE), mem, s)
+    assert (v.reaction, v.cause) == (Reaction.ABORT, Cause.HEARTBEAT_BACK)  # in the shaft: climb out
+    v = check_failsafes(_inputs(gs_alive=False), mem, s)
+    assert (v.reaction, v.cause) == (Reaction.ABORT, Cause.GROUND_STATION_LOST) and v.memory.gs_lost_since_s == 100.0
+    far = tuple((100.0 - 0.05 * i, (2.6, 0.0)) for i in range(3))
+    v = check_failsafes(_inputs(drift_hist=far), mem, s)
+    assert (v.reaction, v.cause) == (Reaction.ABORT, Cause.DRIFT_BOUND)
+    moving = tuple((100.0 - t, (2.0 + 0.2 * (2.0 - t), 0.0)) for t in (2.0, 1.8, 1.6, 0.4, 0.2, 0.0))
+    v = check_failsafes(_inputs(drift_hist=moving), mem, s)
+    assert v.cause == Cause.DRIFT_RATE and "0.21 m/s against the shaft" in v.reason
+    v = check_failsafes(_inputs(state=S.AT_BOTTOM, drift_hist=moving), mem, s)
+    assert v.reaction == Reaction.ASCEND
+    v = check_failsafes(_inputs(state=S.AT_BOTTOM, depth_age_s=5.0), mem, s)
+    assert (v.reaction, v.cause) == (Reaction.ASCEND, Cause.DEPTH_STALE)
+    v = check_failsafes(_inputs(position_m=(40.0, 0.0, 2.0), state=S.SEARCH, in_shaft=False, inside=False), mem, s)
+    assert (v.reaction, v.cause) == (Reaction.ABORT, Cause.GEOFENCE) and v.memory.fence_tripped
+    again = check_failsafes(_inputs(position_m=(40.0, 0.0, 2.0), state=S.SEARCH, in_shaft=False, inside=False), v.memory, s)
+    assert again.cause != Cause.GEOFENCE  # once
+
+
+def test_the_monitor_resumes_a_tracking_hold_and_aborts_it_when_it_lasts():
+    from onboard.mission.failsafe import Cause, FailsafeMemory, Reaction, check_failsafes
+
+    s = MissionSettings(tracking_stale_s=1.0, tracking_loss_abort_s=5.0)
+    kw = dict(state=S.SEARCH, in_shaft=False, inside=False, tracking_seen=True, tracking_bad="tracking camera blacked out")
+    v = check_failsafes(_inputs(tracking_ok_s=98.0, **kw), FailsafeMemory(), s)
+    assert (v.reaction, v.cause) == (Reaction.HOLD, Cause.TRACKING_LOST) and "blacked out" in v.reason
+    kw["state"], kw["held_state"] = S.HOLD, S.SEARCH
+    back = check_failsafes(_inputs(now_s=101.0, tracking_ok_s=101.0, **kw), v.memory, s)
+    assert (back.reaction, back.cause) == (Reaction.RESUME, Cause.TRACKING_BACK)
+    late = check_failsafes(_inputs(now_s=106.0, tracking_ok_s=98.0, **kw), v.memory, s)
+    assert (late.reaction, late.cause) == (Reaction.ABORT, Cause.TRACKING_LOST)

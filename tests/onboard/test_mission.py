@@ -132,9 +132,7 @@ class Harness:
         for _ in range(steps):
             if self.mission.state == state:
                 return
-            job = self.mission._job
-            if job is not None:
-                job.thread.join(2.0)
+            self.mission.jobs.join(2.0)
             self.tick()
         raise AssertionError(f"{state.value} not reached within {max_s} s; in {self.mission.state.value}: {self.mission.reason}")
 
@@ -688,3 +686,48 @@ def test_abort_during_take_off_climbs_straight_up_not_back_down_the_path():
     assert min(zs) >= 0.75  # never back towards the ground
     assert h.mission.state == S.RETURN
     h.run_until(S.LANDED)
+
+
+# ---------------------------------------------------------------------------------------------
+# The parts: transition table, command decisions
+# ---------------------------------------------------------------------------------------------
+
+
+def test_the_transition_table_covers_every_state_and_refuses_the_rest():
+    from onboard.mission.states import INTERRUPTIBLE, TRANSITIONS, check_transition
+
+    assert set(TRANSITIONS) == set(S)
+    for st in INTERRUPTIBLE:
+        assert {S.HOLD, S.ABORT} - {st} <= TRANSITIONS[st]
+    assert TRANSITIONS[S.IDLE] == {S.ARMING}
+    check_transition(S.ALIGN, S.DESCEND)
+    with pytest.raises(ValueError, match="IDLE → DESCEND"):
+        check_transition(S.IDLE, S.DESCEND)
+    with pytest.raises(ValueError, match="LANDED → ABORT"):
+        check_transition(S.LANDED, S.ABORT)
+
+
+def test_a_whole_mission_only_takes_transitions_of_the_table():
+    from onboard.mission.states import TRANSITIONS
+
+    h = make(MissionSettings(auto_descend=True, fixed_goal_xy=(2.0, -1.0), align_dwell_s=0.2, bottom_dwell_s=0.5))
+    h.cmd("takeoff")
+    h.run_until(S.LANDED)
+    seen = h.visited()
+    assert seen[:3] == [S.IDLE, S.ARMING, S.TAKEOFF] and seen[-1] == S.LANDED
+    for a, b in zip(seen, seen[1:]):
+        assert b in TRANSITIONS[a], (a, b)
+
+
+def test_command_decisions_are_pure_and_say_why():
+    from onboard.mission.states import Action, CommandContext, decide_command
+
+    ctx = CommandContext(S.IDLE, S.IDLE, "", True, 80.0, 30.0, False)
+    assert decide_command(CommandName.TAKEOFF, ctx).action == Action.ARM
+    low = decide_command(CommandName.TAKEOFF, CommandContext(S.IDLE, S.IDLE, "", True, 20.0, 30.0, False))
+    assert not low and "battery 20 %" in low.reason
+    busy = decide_command(CommandName.TAKEOFF, CommandContext(S.LANDED, S.IDLE, "land", True, 80.0, 30.0, False))
+    assert not busy and "busy (land)" in busy.reason
+    inside = decide_command(CommandName.LAND, CommandContext(S.DESCEND, S.IDLE, "", True, 80.0, 30.0, True))
+    assert not inside and "abort first" in inside.reason
+    assert decide_command(CommandName.RESUME, CommandContext(S.HOLD, S.ALIGN, "", True, 80.0, 30.0, False)).reason == "resuming ALIGN"

@@ -1,0 +1,272 @@
+"""What the mission does in each state, one tick at a time (:func:`step`), and the goal's checks.
+
+The handlers read and steer the :class:`~onboard.mission.core.Mission` they are given; transitions go
+through its table-checked ``_transition``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from sewerdrone.geometry import yaw_from_quat_wxyz
+from sewerdrone.messages import MissionStateName as S, VehicleState
+
+from onboard.mission.jobs import arm_sequence
+
+from onboard.mission.settings import MissionSettings
+from onboard.mission.states import TARGET_STATES
+from onboard.mission.steering import v3, vec3
+
+if TYPE_CHECKING:  # pragma: no cover
+    from onboard.mission.core import Mission
+
+
+def check_goal(state: S, held_state: S, below_street: bool, goal: np.ndarray, home: np.ndarray, pos: np.ndarray,
+               settings: MissionSettings) -> str:
+    """Why ``goal`` (map x, y, z) cannot be flown to now ("" when it can)."""
+    if state not in TARGET_STATES:
+        return f"targets are taken in SEARCH, AWAIT_TARGET or HOLD, the drone is in {state.value}"
+    if state == S.HOLD and held_state not in (S.SEARCH, S.AWAIT_TARGET, S.APPROACH, S.ALIGN):
+        return f"holding during {held_state.value}: resume or abort first"
+    if below_street:
+        return "the drone is inside the shaft"
+    s = settings
+    from_home = float(np.hypot(*(goal[:2] - home[:2])))
+    if from_home > s.geofence_radius_m:
+        return f"goal is {from_home:.1f} m from the take-off point, outside the {s.geofence_radius_m:.0f} m geofence"
+    dist = float(np.hypot(*(goal[:2] - pos[:2])))
+    if dist > s.max_target_distance_m:
+        return f"goal is {dist:.1f} m away, farther than the {s.max_target_distance_m:.1f} m limit"
+    return ""
+
+
+def on_enter(m: "Mission", new: S) -> None:
+    """What entering ``new`` starts: routes, the arm and land jobs, the flight's and the shaft's resets."""
+    s = m.settings
+    pos = m._position()
+    if new == S.ARMING:
+        m._home = pos.copy()
+        vs = m._last_state
+        yaw = yaw_from_quat_wxyz(vs.orientation_wxyz) if vs is not None else None
+        m.fly.new_flight(float(pos[2]) if s.street_z_m is None else float(s.street_z_m), yaw)
+        m.shaft.reset()
+        m._fs = replace(m._fs, fence_tripped=False)
+        m._battery_hist = []
+        m._fixed_goal_used = False
+        m._land_in_offboard = False
+        m.jobs.start("arm", lambda: arm_sequence(m.bridge, m.fly.yaw, lambda: m._now_s, m.settings.arm_retry_s, m._closing))
+    elif new == S.TAKEOFF:
+        m.fly.set_route([np.array([m._home[0], m._home[1], m.fly.street_z + s.takeoff_altitude_m])], s.climb_speed_m_s)
+    elif new == S.APPROACH and m._goal is not None:
+        m.fly.set_route([m.fly.above(m._goal)], s.cruise_speed_m_s)
+    elif new == S.DESCEND:
+        m.fly.descent_start_index = len(m.fly.path)
+        m.fly.in_shaft = True
+        m.shaft.reset()
+        if m.controller is not None and hasattr(m.controller, "reset"):
+            m.controller.reset()  # a new descent: forget the last one's holds and path
+        if not m._use_descent_node() and m._goal is not None:
+            bottom = np.array([m._goal[0], m._goal[1], m.fly.street_z - s.fallback_depth_m])
+            m.fly.set_route([bottom], s.descent_speed_m_s)
+        m._plan_stamp = None
+        m._plan_seen_s = None
+    elif new == S.AT_BOTTOM:
+        m._bottom_point = pos.copy()
+    elif new == S.RETURN:
+        m.fly.in_shaft = False
+        alt = m.fly.street_z + s.takeoff_altitude_m
+        m.fly.set_route([np.array([pos[0], pos[1], alt]), np.array([m._home[0], m._home[1], alt])], s.cruise_speed_m_s)
+    elif new == S.LAND:
+        m.jobs.start("land", m.bridge.land)
+    elif new in (S.HOLD, S.FAILSAFE):
+        if m.fly.hold_point is None:
+            m.fly.hold_point = pos.copy()
+
+
+def on_resume(m: "Mission", new: S) -> None:
+    """Back in ``new`` after a HOLD: re-aim its route from where the drone is now (the route itself is kept)."""
+    m.fly.hold_point = None
+    if new == S.DESCEND:
+        m._plan_seen_s = None  # the staleness clock restarts at the resume
+    if new == S.LAND:
+        m.jobs.start("land", m.bridge.land)
+
+
+def confirmed_manholes(detections: Any) -> list[Any]:
+    return [] if detections is None else [m for m in detections.manholes if m.confirmed]
+
+
+def speed(vs: VehicleState) -> float:
+    return float(np.linalg.norm(vs.velocity_m_s))
+
+
+def step(m: "Mission", vs: VehicleState, now: float) -> None:
+    """The current state's work for this tick."""
+    s = m.settings
+    st = m.state
+    fly = m.fly
+    pos = v3(vs.position_m)
+    if st in (S.IDLE, S.ARMING, S.LANDED):
+        return
+    if st in (S.HOLD, S.FAILSAFE):
+        hp = fly.hold_point if fly.hold_point is not None else pos
+        if fly.inside_shaft(pos):
+            fly.hold_in_shaft(hp, pos, now)
+        else:
+            fly.hold_at(hp)
+        return
+    if st == S.TAKEOFF:
+        if fly.follow_route(pos):
+            m._transition(S.SEARCH, f"reached {s.takeoff_altitude_m:.1f} m")
+        elif now - m._entered_s > s.takeoff_timeout_s:
+            m._transition(S.LAND, f"take-off did not reach {s.takeoff_altitude_m:.1f} m within {s.takeoff_timeout_s:.0f} s", cause="take_off")
+        return
+    if st in (S.SEARCH, S.AWAIT_TARGET):
+        fly.hold_at(fly.hover_point(pos))
+        if s.fixed_goal_xy is not None and not m._fixed_goal_used:
+            m._fixed_goal_used = True
+            m.fly_to_goal(s.fixed_goal_xy, why="fixed goal from the settings")
+            return
+        if st == S.SEARCH:
+            found = confirmed_manholes(m.io.detections)
+            if found:
+                ids = ", ".join(str(x.track_id) for x in found)
+                m._transition(S.AWAIT_TARGET, f"manhole(s) found (track {ids}): waiting for the operator's choice")
+        return
+    if st == S.APPROACH:
+        _update_goal_from_track(m)
+        if fly.follow_route(pos) and speed(vs) < s.settle_speed_m_s:
+            m._transition(S.ALIGN, "over the target")
+        return
+    if st == S.ALIGN:
+        _align(m, vs, now)
+        return
+    if st == S.DESCEND:
+        _descend(m, vs, now)
+        return
+    if st == S.AT_BOTTOM:
+        # hover on the shaft's free centre as the ToF sees it, not on the drifting estimate
+        fly.hold_in_shaft(m._bottom_point if m._bottom_point is not None else pos, pos, now)
+        if s.auto_ascend and now - m._entered_s >= s.bottom_dwell_s:
+            m._start_ascend(f"{s.bottom_dwell_s:.0f} s at the bottom")
+        return
+    if st == S.ASCEND:
+        if fly.climb_step(pos, now):
+            m._transition(S.RETURN, "out of the shaft")
+        return
+    if st == S.ABORT:
+        if fly.climb_step(pos, now):
+            m._transition(S.RETURN, "out of the shaft after abort" if fly.descent_start_index else "abort: returning")
+        return
+    if st == S.RETURN:
+        if fly.follow_route(pos) and speed(vs) < s.settle_speed_m_s:
+            m._transition(S.LAND, "over the take-off point")
+        return
+    if st == S.LAND:
+        if m._land_in_offboard:
+            fly.follow_route(pos)
+        if m.jobs.current is None and (vs.landed and not vs.armed):
+            m._transition(S.LANDED, "landed and disarmed")
+        elif m.jobs.current is None and vs.landed and now - m._entered_s > 10.0:
+            m._transition(S.LANDED, "on the ground")
+        return
+
+
+def _align(m: "Mission", vs: VehicleState, now: float) -> None:
+    s = m.settings
+    pos = v3(vs.position_m)
+    _correct_goal_from_shaft(m, pos)
+    goal = m.fly.above(m._goal)
+    m.bridge.set_position_target(vec3(goal), m.fly.yaw, max_speed_m_s=s.cruise_speed_m_s)
+    err = float(np.hypot(*(pos[:2] - goal[:2])))
+    if err <= s.align_tolerance_m and speed(vs) < s.settle_speed_m_s:
+        if m._aligned_since is None:
+            m._aligned_since = now
+    else:
+        m._aligned_since = None
+    aligned = m._aligned_since is not None and now - m._aligned_since >= s.align_dwell_s
+    if aligned and (m._descend_requested or s.auto_descend):
+        why = "start_descent" if m._descend_requested and not s.auto_descend else "auto descent"
+        m._transition(S.DESCEND, f"aligned within {err * 1000:.0f} mm ({why})")
+
+
+def _descend(m: "Mission", vs: VehicleState, now: float) -> None:
+    s = m.settings
+    pos = v3(vs.position_m)
+    if not m._use_descent_node():
+        if m.fly.follow_route(pos):
+            m._transition(S.AT_BOTTOM, f"{s.fallback_depth_m:.1f} m below the street (no descent node)")
+        return
+    plan = m.descent.latest_plan()
+    shaft = m.descent.latest_shaft() if hasattr(m.descent, "latest_shaft") else None
+    m._plan_fresh(now)
+    if m._plan_seen_s is None:
+        m._plan_seen_s = m._entered_s  # no plan yet: the clock starts at DESCEND
+    age = now - m._plan_seen_s
+    if age > s.tof_stale_s:
+        if plan is not None and not plan.ok:
+            why = f"no usable descent plan for {age:.1f} s: {plan.reason or 'no reason given'}"
+        else:
+            why = f"descent plan stale ({age:.1f} s without a new depth frame)"
+        m._enter_hold(why, cause="depth_stale")
+        m._stale_since = now
+        return
+    m._shaft_axis_xy(pos, now)  # keeps the shaft filter (flown path's drift, drift check) current
+    sp = m.controller.update(plan, shaft, vs, now)
+    reason = getattr(sp, "reason", "")
+    if getattr(sp, "climb_out", False):
+        m._start_abort(f"descent controller: {reason or 'climb out'}", cause="descent_controller")
+        return
+    if getattr(sp, "done", False):
+        m._transition(S.AT_BOTTOM, f"descent done: {reason}" if reason else "descent done")
+        return
+    target = getattr(sp, "position_m", None)
+    if target is None or not np.all(np.isfinite(np.asarray(target, dtype=float))):
+        if m.fly.hold_point is None:
+            m.fly.hold_point = pos.copy()
+        m.fly.hold_at(m.fly.hold_point)
+        return
+    m.fly.hold_point = None
+    # Lateral corrections go straight to the autopilot (a rate-limited carrot would lag them in the shaft's
+    # gusts); the descent speed is bounded by keeping the vertical setpoint within one lead of travel at
+    # the controller's speed (the autopilot's z gain is about 1/s).
+    t = np.asarray(target, dtype=float).copy()
+    v = max(0.0, float(getattr(sp, "max_descent_speed_m_s", 0.0) or 0.0))
+    t[2] = max(t[2], pos[2] - v * s.descent_lead_s) if t[2] < pos[2] else t[2]
+    yaw = getattr(sp, "yaw_rad", None)
+    yaw = m.fly.yaw if yaw is None or not math.isfinite(float(yaw)) else float(yaw)
+    m.bridge.set_position_target(vec3(t), yaw)
+
+
+def _correct_goal_from_shaft(m: "Mission", pos: np.ndarray) -> None:
+    """Over the manhole the ToF camera sees the shaft: nudge the goal towards its axis (the visual odometry
+    drifts; the shaft does not)."""
+    s = m.settings
+    if m.descent is None or not hasattr(m.descent, "latest_shaft") or s.shaft_correction_gain <= 0:
+        return
+    shaft = m.descent.latest_shaft()
+    if shaft is None or not getattr(shaft, "ok", False):
+        return
+    axis = pos[:2] + np.asarray(shaft.offset_m, dtype=float)
+    delta = axis - m._goal[:2]
+    dist = float(np.hypot(*delta))
+    if dist > s.max_shaft_correction_m or dist < 1e-4:
+        return
+    m._goal[:2] += s.shaft_correction_gain * delta
+
+
+def _update_goal_from_track(m: "Mission") -> None:
+    det = m.io.detections
+    if det is None or not m._track_id:
+        return
+    for x in det.manholes:
+        if x.track_id == m._track_id and x.confirmed:
+            c = np.asarray(x.center_map_m, dtype=float)
+            if np.all(np.isfinite(c)) and float(np.hypot(*(c[:2] - m._goal[:2]))) <= m.settings.track_update_max_m:
+                m._goal[:2] = c[:2]
+                m.fly.route = [m.fly.above(m._goal)]
+            return
