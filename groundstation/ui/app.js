@@ -426,6 +426,7 @@ $("camera").addEventListener("click", async (ev) => {
   gs.clicks.push({ rtt_ms: rtt, accepted, reason: res.body.reason || res.body.detail, status: res.status });
   if (lastClick !== click) return;   // a newer click, or the mission moved on meanwhile
   if (accepted) {
+    click.settleUntil = nowMs() + 1500;  // the state change an accepted click causes is not "moving on"
     target = res.body;
     click.accepted = true;
     const g = res.body.goal_m;
@@ -553,7 +554,8 @@ function onState(s) {
 }
 
 function onMissionMoved(mi) {
-  // the click marker and its message belong to the state they were made in
+  // the click marker and its message belong to the state they were made in (or that they caused)
+  if (lastClick && lastClick.settleUntil && nowMs() < lastClick.settleUntil) { lastClick.missionState = mi.state; return; }
   if (lastClick && lastClick.missionState !== mi.state) resetClick();
   else if (!lastClick && $("target-status").className !== "status dim") resetClick();
 }

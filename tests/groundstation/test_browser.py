@@ -353,3 +353,224 @@ def test_a_recorded_mission_replays_in_the_page(browser, tmp_path):
                 page.close()
     finally:
         r.close()
+
+
+# ---------------------------------------------------------------------------------------------
+# issue 16: the page tells the truth at a glance
+# ---------------------------------------------------------------------------------------------
+
+
+def _server(link, **kw):
+    from groundstation.server import GroundStationServer
+    from groundstation.settings import GroundStationSettings
+
+    kw.setdefault("token", OPERATOR)
+    kw.setdefault("enable_3d", False)
+    return GroundStationServer(GroundStationSettings(**kw), link=link)
+
+
+def test_websocket_loss_and_a_stale_heartbeat_grey_the_page_and_a_new_token_sends_it_to_login(browser):
+    from fake_drone import FakeDrone
+    from sewerdrone.link import InMemoryLink
+
+    link = InMemoryLink()
+    drone = FakeDrone(link.peer(), "drone1", use_sim=False, rate_hz=10).start()
+    port = free_port()
+    page = browser.new_page(viewport={"width": 1400, "height": 1100})
+    try:
+        gs = _server(link, port=port).start()
+        page.goto(gs.url)
+        page.wait_for_function("document.getElementById('link-badge').textContent === 'LINK OK'", timeout=15000)
+        assert page.is_hidden("#link-banner")
+        assert not page.evaluate("document.body.classList.contains('stale')")
+        assert page.evaluate("getComputedStyle(document.getElementById('camera')).filter") == "none"
+
+        # the drone stops sending (its liveliness token stays): the heartbeat ages on the server's tick
+        drone._stop.set()
+        drone._thread.join(timeout=2.0)
+        page.wait_for_function("!document.getElementById('link-banner').hidden", timeout=10000)
+        assert "heartbeat" in page.text_content("#link-banner")
+        assert "s old" in page.text_content("#link-banner")
+        assert page.title().startswith("LINK LOST")
+        _shot(page, "11_stale_heartbeat_greyed.png")
+
+        # the ground station goes away: the websocket drops, the banner says so with the age
+        gs.stop()
+        page.wait_for_function("document.getElementById('link-banner').textContent.includes('no connection')",
+                               timeout=10000)
+        assert page.evaluate("document.body.classList.contains('stale')")
+        assert "grayscale" in page.evaluate("getComputedStyle(document.getElementById('camera')).filter")
+        assert "grayscale" in page.evaluate("getComputedStyle(document.getElementById('health-table')).filter")
+        a1 = float(page.text_content("#link-banner").split("values ")[1].split(" s")[0])
+        page.wait_for_timeout(1500)
+        a2 = float(page.text_content("#link-banner").split("values ")[1].split(" s")[0])
+        assert a2 > a1  # the age counts on
+        _shot(page, "12_link_lost_banner.png")
+
+        # it comes back with a new token: the tab's cookie is refused, the tab goes to the login page
+        gs = _server(link, port=port, token="op-another-token-Zx81").start()
+        try:
+            page.wait_for_url("**/login**", timeout=15000)
+        finally:
+            gs.stop()
+    finally:
+        page.close()
+        drone.stop()
+
+
+def test_the_3d_view_has_a_budget_and_is_remembered_and_can_be_off(browser):
+    from fake_drone import FakeDrone
+    from sewerdrone.link import InMemoryLink, wait_for
+
+    link = InMemoryLink()
+    drone = FakeDrone(link.peer(), "drone1", use_sim=False, rate_hz=15).start()
+    ctx = browser.new_context(viewport={"width": 1400, "height": 1100})
+    try:
+        with _server(link, port=0, enable_3d=True) as gs:
+            scene = gs.app.state.gs.scene
+            page = ctx.new_page()
+            page.goto(gs.url + "&3d=1")
+            page.frame_locator("#scene3d").locator("canvas").first.wait_for(timeout=30000)
+            budget = "document.getElementById('scene3d').contentWindow.__budget3d"
+            page.wait_for_function(f"{budget} && {budget}.frames > 0", timeout=30000)
+            # render on change, at most maxFps frames a second (viser alone draws every animation frame)
+            page.wait_for_timeout(1500)
+            f0, s0 = page.evaluate(f"{budget}.frames"), scene.updates
+            page.wait_for_timeout(3000)
+            f1 = page.evaluate(f"{budget}.frames")
+            assert f1 - f0 <= 3 * page.evaluate(f"{budget}.maxFps") + 2, (f0, f1)
+            assert page.evaluate(f"{budget}.messages") > 0
+            # scene updates: pose at 5 Hz, cloud and path at 1 Hz, decimated
+            assert wait_for(lambda: scene.sent.get("cloud", 0) >= 2, 10.0)
+            n0 = dict(scene.sent)
+            import time
+
+            time.sleep(3.0)
+            n1 = dict(scene.sent)
+            assert n1.get("pose", 0) - n0.get("pose", 0) <= 3 * 5 + 2
+            assert n1.get("cloud", 0) - n0.get("cloud", 0) <= 3 + 1
+            assert n1.get("plan", 0) - n0.get("plan", 0) <= 1  # the same plan again is not redrawn
+            assert scene.updates > s0
+            # the camera keeps drawing meanwhile
+            assert page.evaluate("window.gs.frames") > 10
+
+            # the toggle is remembered across reloads (no ?3d in the URL)
+            page.click("#scene-toggle")
+            assert page.evaluate("window.gs.show3d") is False
+            page.goto(gs.base_url + "/")
+            page.wait_for_function("window.gs && window.gs.session && window.gs.session.role === 'operator'")
+            page.wait_for_function("window.gs.show3d === false && document.getElementById('scene3d').hidden")
+            assert page.text_content("#scene-toggle") == "Show 3D"
+            page.click("#scene-toggle")
+            page.goto(gs.base_url + "/")
+            page.wait_for_function("window.gs && window.gs.show3d === true")
+            page.close()
+        with _server(link, port=0, enable_3d=False) as gs:  # `sewerdrone groundstation --no-3d`
+            page = ctx.new_page()
+            page.goto(gs.url)
+            page.wait_for_function("window.gs && window.gs.frames > 0", timeout=15000)
+            assert page.query_selector("#scene3d") is None
+            assert "--no-3d" in page.text_content("#scene-info")
+            page.close()
+    finally:
+        ctx.close()
+        drone.stop()
+
+
+class _SkippyDrone:
+    """A fake drone whose detector skips every other frame and whose planner finds no centre."""
+
+    @staticmethod
+    def make(link, **kw):
+        from fake_drone import FakeDrone
+        from sewerdrone import messages as m
+
+        class Drone(FakeDrone):
+            def publish_once(self):
+                stamp = super().publish_once()
+                k = lambda s: m.key(self.drone_id, s)  # noqa: E731
+                self.link.publish(k(m.Keys.DESCENT_PLAN), m.DescentPlan(
+                    m.Header(stamp), False, "no valid centre in the depth image", (), (), tuple(self.position), 0.9))
+                self.link.publish(k(m.Keys.HEALTH + "/descent"), m.Health(
+                    m.Header(stamp), "descent", True, "standby (mission AWAIT_TARGET): no valid centre"))
+                return stamp
+
+            def detections(self, stamp_ns):
+                det = super().detections(stamp_ns)
+                if self.seq % 2 == 0:  # published by FakeDrone.publish_once right after: make it a no-op
+                    return m.Detections(m.Header(1, "tracking_optical", 0), "contour", (), ())
+                return det
+
+        return Drone(link, **kw)
+
+
+def test_states_explain_themselves(browser, tmp_path):
+    from sewerdrone import messages as m
+    from sewerdrone.link import InMemoryLink
+
+    link = InMemoryLink()
+    drone = _SkippyDrone.make(link.peer(), drone_id="drone1", use_sim=False, rate_hz=10).start()
+    page = browser.new_page(viewport={"width": 1400, "height": 1300})
+    try:
+        with _server(link, port=0, record=True, log_dir=str(tmp_path)) as gs:
+            page.goto(gs.url)
+            page.wait_for_function("window.gs.frames > 5", timeout=15000)
+            # a frame without its own detections is drawn with the latest ones, with their age
+            page.wait_for_function("window.gs.lastOverlay && window.gs.lastOverlay.exact === false"
+                                   " && window.gs.lastOverlay.manholes === 1 && window.gs.lastOverlay.age_ms > 0",
+                                   timeout=15000)
+            page.wait_for_function("document.getElementById('cam-info').textContent.includes('ms old')")
+            # the planner outside the shaft is standby, not a FAULT, nor a HOLD
+            page.wait_for_function("document.getElementById('plan-status').textContent.startsWith('standby')")
+            assert "HOLD" not in page.text_content("#plan-status")
+            page.wait_for_function("[...document.querySelectorAll('#nodes-table td')].some(td => td.textContent === 'standby')")
+            assert "FAULT" not in page.text_content("#nodes-table")
+            # a legend explains the overlay colours
+            assert page.is_visible("#legend")
+            legend = page.text_content("#legend")
+            for words in ("not a manhole", "not confirmed", "confirmed manhole", "GOAL", "your click"):
+                assert words in legend
+            # the layout does not move when texts change length; event numbers ≥ 10 are not clipped
+            boxes = "JSON.stringify(['camera-panel','right','health-panel','commands-panel','log-panel','tof-panel']" \
+                    ".map(id => { const r = document.getElementById(id).getBoundingClientRect(); return [r.x, r.y, r.width, r.height]; }))"
+            link.peer().publish(m.key("drone1", m.Keys.HEALTH + "/detection"),
+                                m.Health(m.Header(m.now_ns()), "detection", True, "short"))
+            page.wait_for_function("document.getElementById('nodes-table').textContent.includes('short')")
+            page.wait_for_timeout(300)
+            before = page.evaluate(boxes)
+            long = "a very long detail " * 30
+            for _ in range(3):
+                link.peer().publish(m.key("drone1", m.Keys.HEALTH + "/detection"),
+                                    m.Health(m.Header(m.now_ns()), "detection", False, long))
+            page.wait_for_function("document.getElementById('nodes-table').textContent.includes('a very long detail')")
+            assert page.evaluate(boxes) == before
+            assert float(page.evaluate("getComputedStyle(document.getElementById('log-list')).paddingLeft")[:-2]) >= 28
+            # a rejected click's marker and message go when the mission moves on
+            page.click("#camera", position={"x": 40, "y": 460})
+            page.wait_for_function("document.getElementById('target-status').textContent.startsWith('Rejected')")
+            drone.previous, drone.state, drone.reason = drone.state, m.MissionStateName.SEARCH, "looking again"
+            page.wait_for_function("document.getElementById('target-status').textContent === 'Click a manhole to inspect it.'",
+                                   timeout=10000)
+            # an accepted click survives the state change it causes
+            e = drone.ellipse
+            page.click("#camera", position={"x": e.cx_px, "y": e.cy_px})
+            page.wait_for_function("document.getElementById('target-status').textContent.startsWith('Accepted')")
+            page.wait_for_function("window.gs.state.mission.state === 'APPROACH'")
+            page.wait_for_timeout(500)
+            assert page.text_content("#target-status").startswith("Accepted")
+            # deviations, then LANDED: the mission summary with a link to the report
+            drone.previous, drone.state, drone.reason = drone.state, m.MissionStateName.HOLD, "operator: hold"
+            page.wait_for_function("window.gs.state.mission.state === 'HOLD'")
+            drone.previous, drone.state, drone.reason = drone.state, m.MissionStateName.LANDED, "landed at home"
+            page.wait_for_selector("#summary:not([hidden])", timeout=10000)
+            assert "HOLD" in page.text_content("#summary-deviations")
+            assert page.text_content("#summary-outcome")
+            assert page.get_attribute("#summary-report", "href") == "/api/missions/current/report"
+            _shot(page, "13_mission_summary.png")
+            # (the report itself is built by the route: tests/groundstation/test_api.py)
+            # the favicon is there
+            r = page.request.get(gs.base_url + "/favicon.ico")
+            assert r.status == 200 and "svg" in r.headers["content-type"]
+    finally:
+        page.close()
+        drone.stop()
