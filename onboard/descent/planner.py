@@ -40,12 +40,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from sewerdrone.airframe import AIRFRAME
 from sewerdrone.geometry import invert_transform
 from sewerdrone import messages
 
 __all__ = ["DescentParams", "DescentResult", "IntervalResult", "plan_descent"]
-
-DRONE_WIDTH_M = 0.2578
 
 
 @dataclass(frozen=True)
@@ -57,7 +56,10 @@ class DescentParams:
     n_intervals : int
         Equal-count depth intervals per frame (the thesis used 5).
     drone_radius_m, margin_m : float
-        Half the drone's width and the extra clearance; together the dilation radius.
+        How far the drone reaches from its centre and the extra clearance; together the dilation
+        radius. The default is the airframe's circumradius (:data:`sewerdrone.airframe.AIRFRAME`: the
+        propeller tips, 161 mm), the disc that holds the footprint at any yaw: the plan does not
+        depend on the heading the drone holds.
     gate_px : float
         Maximum distance of an accepted centre from the gate reference pixel (thesis's gate).
     closed_gate_px : float
@@ -102,7 +104,7 @@ class DescentParams:
     """
 
     n_intervals: int = 5
-    drone_radius_m: float = DRONE_WIDTH_M / 2
+    drone_radius_m: float = AIRFRAME.radius_m
     margin_m: float = 0.03
     gate_px: float = 35.0
     closed_gate_px: float = 70.0

@@ -8,9 +8,10 @@ import numpy as np
 import pytest
 
 from onboard.descent import DescentParams, plan_descent
-from evaluation.metrics import ladder_safe_zone_center
+from evaluation.metrics import body_clearance_m, ladder_safe_zone_center
 from evaluation.scenes import ShaftScene
 from sewerdrone import messages
+from sewerdrone.airframe import AIRFRAME
 
 
 def _xy(p):
@@ -27,10 +28,17 @@ def test_centres_come_back_to_the_safe_zone_centre_with_a_ladder(info, render, b
     assert plan, plan.reason
     acc = plan.accepted
     assert len(acc) >= 3
-    for iv in acc:
+    errs = [float(np.linalg.norm(_xy(iv.point_m) - goal)) for iv in acc]
+    for iv, err in zip(acc, errs):
         # the free-area centre of the accumulated pixel masks is not exactly the metric one (the
-        # layers of different depth shrink by different pixel radii): within 4 cm
-        assert np.linalg.norm(_xy(iv.point_m) - goal) < 0.04, (iv, goal)
+        # layers of different depth shrink by different pixel radii, here by the airframe's 161 mm
+        # circumradius + margin out of a 250 mm free disc): within 5 cm, most within 4 cm
+        assert err < 0.05, (iv, goal)
+        # and the airframe placed there (level, any yaw) clears wall and ladder
+        if iv.point_m[2] < 0:
+            for yaw in (0.0, math.pi / 4):
+                assert body_clearance_m(scene, iv.point_m, (math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2))) > 0.02
+    assert np.median(errs) < 0.04
     # the path descends monotonically in steps no larger than z_step_m
     dz = -np.diff(plan.waypoints_m[:, 2])
     assert np.all(dz > 0) and np.all(dz <= DescentParams().z_step_m + 1e-9)
@@ -126,9 +134,13 @@ def test_path_never_enters_the_wall_or_the_ladder(info, render):
         assert plan, plan.reason
         wp = plan.waypoints_m[1:]
         r = np.linalg.norm(wp[:, :2], axis=1)
-        assert np.all(r < 0.3 - 0.129), r.max()
+        assert np.all(r < 0.3 - AIRFRAME.half_width_m), r.max()
         # the ladder's inner face is at y = 0.2: keep the drone's half-width from it
-        assert np.all(wp[:, 1] < 0.2 - 0.129 + 0.005), wp[:, 1].max()
+        assert np.all(wp[:, 1] < 0.2 - AIRFRAME.half_width_m + 0.005), wp[:, 1].max()
+        # the airframe (at the drone's heading) never touches along the path below the street
+        for w in wp:
+            if w[2] < -AIRFRAME.half_height_m:
+                assert body_clearance_m(scene, w) > 0.0, w
 
 
 def test_floor_detection_and_at_bottom(info, render):
