@@ -12,7 +12,12 @@ without any drift, because every point is measured relative to the camera.
    RANSAC (three-point circles, vectorised) and refine it by iteratively re-weighted least squares
    with a Huber loss on the geometric residual; the ladder's points lie inside the circle and are
    outliers.
-3. Combine the slabs' centres by a weighted median → the axis; ``offset = axis − drone`` (x, y).
+3. Combine the slabs' centres → the axis at the drone's level; ``offset = axis − drone`` (x, y). A shaft
+   is vertical, so slab centres that drift with depth say the camera's tilt is not what the pose says
+   (its mount off by a degree, the attitude estimate): with two or more slabs spanning ``tilt_min_span_m``
+   a weighted line centre(z) is fitted and read at the drone's height (a 1° tilt moves the centre 17 mm
+   per metre below the camera; the nearest slab is ~1 m down); else, or when the slope exceeds
+   ``max_tilt_rad``, the weighted median of the centres.
 4. Ladder: wall-like points well inside the circle, clustered in bearing around the axis → the
    ladder's bearing and how far it reaches in (so the free area is known before it is in view).
 
@@ -66,6 +71,10 @@ class ShaftParams:
     ladder_min_points : int
     ladder_min_resultant : float
         Mean resultant length of the inside points' bearings (1 = all on one side).
+    tilt_min_span_m : float
+        The slabs' heights must span this much for the axis line (0 = always the median).
+    max_tilt_rad : float
+        A steeper line is not trusted (the median is used).
     seed : int
         RANSAC's random seed (the function is deterministic).
     """
@@ -84,6 +93,8 @@ class ShaftParams:
     ladder_min_inset_m: float = 0.04
     ladder_min_points: int = 20
     ladder_min_resultant: float = 0.8
+    tilt_min_span_m: float = 0.4
+    max_tilt_rad: float = math.radians(3.0)
     seed: int = 0
 
     def __post_init__(self) -> None:
@@ -356,7 +367,7 @@ def estimate_shaft(
             reason = f"wall seen over {cov:.0%} of the circle (need {params.min_coverage:.0%})"
         slabs.append(SlabFit(z_lo, z_hi, len(xy), (float(c[0]), float(c[1])), float(r), frac, cov, not reason, reason))
         if not reason:
-            used.append((c, float(r), int(inl.sum()), len(xy)))
+            used.append((c, float(r), int(inl.sum()), len(xy), 0.5 * (z_lo + z_hi)))
     if not used:
         return fail("no slab gave a plausible circle: " + "; ".join(
             f"[{s.z_hi_m:.2f}…{s.z_lo_m:.2f} m] {s.reason}" for s in slabs), slabs, len(pts))
@@ -364,6 +375,14 @@ def estimate_shaft(
     cs = np.array([u[0] for u in used])
     wts = np.array([u[2] for u in used], dtype=float)
     axis = np.array([_weighted_median(cs[:, 0], wts), _weighted_median(cs[:, 1], wts)])
+    slope = np.zeros(2)  # d centre / d z (m/m)
+    z_ref = float(T_map_base[2, 3])  # the drone's height: the axis where it is
+    zs = np.array([u[4] for u in used])
+    if params.tilt_min_span_m > 0 and len(used) >= 2 and float(zs.max() - zs.min()) >= params.tilt_min_span_m:
+        A = np.column_stack((np.ones(len(zs)), zs - z_ref)) * np.sqrt(wts)[:, None]
+        coef, *_ = np.linalg.lstsq(A, cs * np.sqrt(wts)[:, None], rcond=None)  # rows: value at z_ref, slope
+        if float(np.hypot(*coef[1])) <= math.tan(params.max_tilt_rad):
+            axis, slope = coef[0].copy(), coef[1].copy()
     radius = used[0][1]  # the slab nearest the drone
     inlier_fraction = float(sum(u[2] for u in used) / sum(u[3] for u in used))
 
@@ -373,7 +392,7 @@ def estimate_shaft(
     for k in k_used:
         r_slab[k] = slabs[k].radius_m
     r_pt = r_slab[slab_of]
-    rel = pts[:, :2] - axis
+    rel = pts[:, :2] - (axis + (pts[:, 2:3] - z_ref) * slope)  # from the axis at each point's height
     dist = np.hypot(rel[:, 0], rel[:, 1])
     with np.errstate(invalid="ignore"):
         inside = np.isfinite(r_pt) & (dist < r_pt - params.ladder_min_inset_m) & (dist > 0.3 * r_pt)

@@ -161,3 +161,25 @@ def test_fusion_without_anchor_and_outlier_gate():
     failed = messages.ShaftEstimate(messages.Header(0), False, "no wall", (0.0, 0.0), (0.0, 0.0), 0.0, 0.0)
     out = f.update(5.0, (1.0, 2.0), failed)
     assert out.sigma_m > 0.02  # uncertainty grows without measurements
+
+
+@pytest.mark.parametrize("axis_deg", [(1.0, 0.0), (0.0, -1.0)])
+def test_a_camera_tilted_a_degree_more_than_calibrated_still_finds_the_axis_at_the_drone(axis_deg):
+    """The shaft is vertical: slab centres that move with depth are the camera's tilt, read at the drone's level."""
+    from sewerdrone.geometry import T_map_base, rot_x, rot_y
+    from sim import cameras
+    from sim.world import Shaft, World
+
+    world = World(shafts=(Shaft("s", (0.0, 0.0), 6.0, ((0.0, 0.30),)),))
+    info = cameras.tof_camera_info()
+    renderer = cameras.TofRenderer(world, info, seed=3, noise=True)
+    T_true = info.T_base_optical_matrix().copy()
+    T_true[:3, :3] = T_true[:3, :3] @ rot_x(math.radians(axis_deg[0])) @ rot_y(math.radians(axis_deg[1]))
+    for z in (-1.0, -3.0):
+        T_base = T_map_base(np.array([0.0, 0.0, z]), np.array([1.0, 0.0, 0.0, 0.0]))
+        depth = renderer.render(T_base @ T_true)
+        fit = estimate_shaft(depth, info, T_base @ info.T_base_optical_matrix())  # the calibration says: not tilted
+        assert fit, fit.reason
+        assert float(np.hypot(*fit.axis_xy_m)) < 0.006  # the nearest slab alone is ~12 mm off
+        median_only = estimate_shaft(depth, info, T_base @ info.T_base_optical_matrix(), params=ShaftParams(tilt_min_span_m=0.0))
+        assert float(np.hypot(*median_only.axis_xy_m)) > 0.009
