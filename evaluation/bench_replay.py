@@ -193,7 +193,7 @@ def run(args: argparse.Namespace) -> int:
                 n += 1
                 if n % 5000 == 0 and time.perf_counter() - last_report > 5.0:
                     last_report = time.perf_counter()
-                    print(f"writing: {n} messages, {w.stats.stored_bytes / 1e6:.0f} MB, {(t - w.stats.start_ns) / 6e10:.1f} min",
+                    print(f"writing: {n} messages, {w.stats.stored_bytes / 1e6:.0f} MB stored (before chunk compression), {(t - w.stats.start_ns) / 6e10:.1f} min",
                           file=sys.stderr)
         write_s = time.perf_counter() - t0
         size_mb = os.path.getsize(path) / 1e6

@@ -17,16 +17,17 @@ the library lacks, and only these are done here:
    ``EndOfFile`` at a record still being written), and its position after each record is where the
    next :meth:`LogIndex.refresh` starts a new ``StreamReader``.
 2. **Reading one message by its ``MessageIndex`` offset.** The library only iterates all of a
-   chunk's records (``breakup_chunk``) and drops their offsets. :func:`_chunk_records` walks the
-   chunk's uncompressed records with the library's ``ReadDataStream`` (record framing: opcode u8,
-   length u64) and reads the message, schema and channel records with the library's
-   ``Message.read`` / ``Schema.read`` / ``Channel.read``, keeping each message's offset. A chunk that
-   lost its message indexes (a kill between the chunk and its indexes) is indexed from that too.
+   chunk's records (``breakup_chunk``) and drops their offsets. :func:`_message_at` reads the one
+   record at a message index's offset in the chunk's uncompressed records with the library's
+   ``ReadDataStream`` and ``Message.read`` (record framing: opcode u8, length u64); a chunk that lost
+   its message indexes (a kill between the chunk and its indexes) is walked record by record the
+   same way (:func:`_chunk_records`, with ``Schema.read`` / ``Channel.read`` for its definitions).
 """
 
 from __future__ import annotations
 
 import collections
+import io
 import logging
 import os
 import struct
@@ -120,13 +121,35 @@ def _records(stream, *, on_error: str = "stop"):
         yield rec
 
 
-def _chunk_records(chunk) -> tuple[dict[int, object], list]:
-    """Messages of a chunk by offset in its uncompressed records, and its schema/channel records."""
-    from mcap.opcode import Opcode
-    from mcap.records import Channel, Message, Schema
+def _chunk_data(chunk) -> bytes:
+    """The uncompressed records of a chunk (decompressed by the library)."""
     from mcap.stream_reader import get_chunk_data_stream
 
     stream, n = get_chunk_data_stream(chunk)
+    return stream.read(n)
+
+
+def _message_at(data: bytes, offset: int):
+    """The message record at ``offset`` of a chunk's uncompressed records (``Message.read``)."""
+    from mcap.data_stream import ReadDataStream
+    from mcap.opcode import Opcode
+    from mcap.records import Message
+
+    buf = io.BytesIO(data)
+    buf.seek(offset)
+    stream = ReadDataStream(buf)
+    if stream.read1() != Opcode.MESSAGE:
+        return None
+    return Message.read(stream, stream.read8())
+
+
+def _chunk_records(data: bytes) -> tuple[dict[int, object], list]:
+    """Messages of a chunk's uncompressed records by offset, and its schema/channel records."""
+    from mcap.data_stream import ReadDataStream
+    from mcap.opcode import Opcode
+    from mcap.records import Channel, Message, Schema
+
+    stream, n = ReadDataStream(io.BytesIO(data)), len(data)
     messages: dict[int, object] = {}
     definitions: list = []
     while stream.count < n:
@@ -208,7 +231,7 @@ class LogIndex:
         self._content_indexed: set[int] = set()  # chunks indexed from their records
         self._has_index: set[int] = set()  # chunks that have message index records
         self._top: set[int] = set()  # "chunks" that are top-level messages (unchunked files)
-        self._cache: collections.OrderedDict[int, dict] = collections.OrderedDict()
+        self._cache: collections.OrderedDict[int, object] = collections.OrderedDict()
         self._cache_size = max(2, int(cache_chunks))
         self._pending: list[tuple[int, int, np.ndarray]] = []  # (channel, chunk, (n, 2) [t, offset])
         self.times_ns = np.zeros(0, np.int64)
@@ -476,23 +499,31 @@ class LogIndex:
                 out[cid] = int(pos[i])
         return out
 
-    def _load_chunk(self, k: int) -> tuple[dict, list]:
+    def _read_chunk(self, k: int):
+        """Chunk ``k`` uncompressed (bytes), or the top-level Message record it stands for."""
         from mcap.records import Chunk, Message
 
         off = self._chunks[k]
         rec = next(_records(_Window(self._fd, off, os.fstat(self._fd).st_size), on_error="raise"), None)
         if isinstance(rec, Message):
-            return {-1: rec}, []
+            return rec
         if not isinstance(rec, Chunk):
             raise LogFormatError(f"{self.path}: no chunk at offset {off}")
-        return _chunk_records(rec)
+        return _chunk_data(rec)
 
-    def _chunk_messages(self, k: int) -> dict:
+    def _load_chunk(self, k: int) -> tuple[dict, list]:
+        """Every message (by offset) and definition of chunk ``k``."""
+        data = self._read_chunk(k)
+        if not isinstance(data, (bytes, bytearray, memoryview)):
+            return {-1: data}, []
+        return _chunk_records(data)
+
+    def _cached_chunk(self, k: int):
         data = self._cache.get(k)
         if data is not None:
             self._cache.move_to_end(k)
             return data
-        data, _defs = self._load_chunk(k)
+        data = self._read_chunk(k)
         self._cache[k] = data
         if len(self._cache) > self._cache_size:
             self._cache.popitem(last=False)
@@ -504,8 +535,12 @@ class LogIndex:
         with self._lock:
             k = int(self._chunk_of[i])
             off = int(self._offset_of[i])
-            msg = self._chunk_messages(k).get(off)
-            if msg is None:
+            data = self._cached_chunk(k)
+            try:
+                msg = data if off < 0 else _message_at(data, off)
+            except Exception as exc:
+                raise LogFormatError(f"{self.path}: index entry {i} does not point at a message ({exc})") from None
+            if msg is None or getattr(msg, "channel_id", None) not in self.channels:
                 raise LogFormatError(f"{self.path}: index entry {i} does not point at a message")
             return self.channels[msg.channel_id], msg
 

@@ -9,6 +9,13 @@ Camera frames are stored once, binary, as the Foxglove message that shows them
 ``foxglove.RawImage`` 16UC1 for depth); every other payload as the codec bytes it came as, plus its
 Foxglove JSON view. :meth:`LogWriter.flush` (``mcap.Writer.flush``: closes the open chunk with its
 message indexes and flushes the file) bounds what a ``kill -9`` loses.
+
+Frames and the small messages go into separate chunks: frames are written as they come, the small
+messages (state, detections, plans, events, Foxglove views) wait in a buffer of at most
+``chunk_size // 4`` bytes that :meth:`LogWriter.flush` (or the buffer filling up) writes as a chunk of
+its own, the open frame chunk closed first. So the replay timeline, seeks and reports read small
+chunks and never decompress a frame to get at a state message; MCAP readers order by log time, not
+by chunk.
 """
 
 from __future__ import annotations
@@ -100,6 +107,9 @@ class LogWriter:
         self._writer.start(profile=S.PROFILE, library="sewerdrone-recorder")
         self._schemas: dict[str, int] = {}
         self._channels: dict[tuple, int] = {}
+        self._small: list[tuple[int, int, bytes, int]] = []  # (channel, log time, data, publish time)
+        self._small_bytes = 0
+        self._small_cap = max(int(chunk_size) // 4, 1024)
         self._closed = False
         meta = {"log_format": str(S.LOG_FORMAT)}
         meta.update({str(k): str(v) for k, v in (metadata or {}).items()})
@@ -158,13 +168,13 @@ class LogWriter:
                     lambda: json.dumps(S.json_schema_for(type(msg)), sort_keys=True).encode(),
                     {"type": tname, "schema_version": str(m.SCHEMA_VERSION)},
                 )
-                self._writer.add_message(channel_id=cid, log_time=t_ns, data=payload, publish_time=int(receive_ns))
+                self._add_small(cid, t_ns, payload, receive_ns)
                 stored = len(payload)
         else:
             t_ns = int(receive_ns)
             cid = self._channel_id((key, S.SEWERDRONE_ENCODING), key, S.SEWERDRONE_ENCODING, "", "", None,
                                    {"type": "", "undecodable": "true"})
-            self._writer.add_message(channel_id=cid, log_time=t_ns, data=payload, publish_time=int(receive_ns))
+            self._add_small(cid, t_ns, payload, receive_ns)
             stored = len(payload)
         st.messages += 1
         st.bytes += len(payload)
@@ -185,10 +195,26 @@ class LogWriter:
                     lambda: json.dumps(S.FOXGLOVE_SCHEMAS[fx.schema]).encode(), {"source": key},
                 )
                 data = fx.encode()
-                self._writer.add_message(channel_id=fcid, log_time=t_ns, data=data, publish_time=int(receive_ns))
+                self._add_small(fcid, t_ns, data, receive_ns)
                 st.foxglove_messages += 1
                 st.stored_bytes += len(data)
         return t_ns
+
+    def _add_small(self, cid: int, t_ns: int, data: bytes, receive_ns: int) -> None:
+        self._small.append((cid, t_ns, data, int(receive_ns)))
+        self._small_bytes += len(data) + 31
+        if self._small_bytes >= self._small_cap:
+            self._write_small()
+
+    def _write_small(self) -> None:
+        """Close the open (frame) chunk, write the buffered small messages, close their chunk."""
+        if not self._small:
+            return
+        small, self._small, self._small_bytes = self._small, [], 0
+        self._writer.flush()
+        for cid, t_ns, data, pub in small:
+            self._writer.add_message(channel_id=cid, log_time=t_ns, data=data, publish_time=pub)
+        self._writer.flush()
 
     def _write_image(self, key: str, msg: m.Image, t_ns: int, receive_ns: int) -> int | None:
         """Store a frame as its Foxglove image; the stored size, or None (the caller then stores
@@ -220,6 +246,7 @@ class LogWriter:
         (``mcap.writer.Writer.flush``)."""
         if self._closed:
             return
+        self._write_small()
         self._writer.flush()
 
     def close(self) -> None:
@@ -228,6 +255,7 @@ class LogWriter:
             return
         self._closed = True
         try:
+            self._write_small()
             self._writer.finish()
         finally:
             self._file.close()
