@@ -292,3 +292,40 @@ async def test_httpx_async_client_round_trip(app_and_drone):
 @pytest.fixture
 def anyio_backend():
     return "asyncio"
+
+
+def test_the_mission_summary_links_a_report_that_the_route_builds(settings, tmp_path):
+    from groundstation.api.app import create_app
+    from groundstation.logs.replay import Replayer
+    from groundstation.logs.writer import LogWriter
+    from evaluation.synth_logs import SynthParams, synthetic_mission
+
+    path = tmp_path / "mission.mcap"
+    w = LogWriter(path)
+    for key, msg, t in synthetic_mission(SynthParams(duration_s=2.0, seed=1)):
+        w.write(key, m.encode(msg), receive_ns=t, msg=msg)
+    w.close()
+    r = Replayer(path, start_thread=False)
+    try:
+        app = create_app(settings, link=r.link, replay=r)
+        with TestClient(app) as c:
+            assert app.state.gs.state.report_url == "/api/missions/current/report"
+            res = c.get("/api/missions/current/report", headers=auth())
+            assert res.status_code == 200, res.text
+            assert "text/html" in res.headers["content-type"] and "<html" in res.text.lower()
+            assert (tmp_path / "mission.html").is_file()
+            assert c.get("/api/missions/current/report").status_code == 401
+    finally:
+        r.close()
+
+
+def test_without_a_recording_the_report_route_says_why(settings, bus):
+    from groundstation.api.app import create_app
+
+    gs_link, _ = bus
+    app = create_app(settings, link=gs_link)
+    with TestClient(app) as c:
+        res = c.get("/api/missions/current/report", headers=auth())
+        assert res.status_code == 404 and "--record" in res.json()["detail"]
+        assert app.state.gs.state.report_url is None
+        assert c.get("/favicon.ico").status_code == 200

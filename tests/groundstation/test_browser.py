@@ -574,3 +574,77 @@ def test_states_explain_themselves(browser, tmp_path):
     finally:
         page.close()
         drone.stop()
+
+
+def test_replay_marks_jump_events_fill_ages_in_log_time_and_seeks_rebuild_the_3d_scene(browser, tmp_path):
+    logs = pytest.importorskip("groundstation.logs.replay")
+    synth = pytest.importorskip("evaluation.synth_logs")
+    writer = pytest.importorskip("groundstation.logs.writer")
+    from sewerdrone import messages as m
+    from sewerdrone.link import wait_for
+
+    path = tmp_path / "mission.mcap"
+    w = writer.LogWriter(path)
+    for key, msg, t in synth.synthetic_mission(synth.SynthParams(duration_s=12.0, seed=3)):
+        w.write(key, m.encode(msg), receive_ns=t, msg=msg)
+    w.close()
+    r = logs.Replayer(path)
+    try:
+        from groundstation.server import GroundStationServer
+        from groundstation.settings import GroundStationSettings
+
+        with GroundStationServer(GroundStationSettings(port=0, token=OPERATOR, enable_3d=True), link=r.link,
+                                 replay=r) as gs:
+            scene = gs.app.state.gs.scene
+            drone = r.drone_ids[0]
+            page = browser.new_page(viewport={"width": 1400, "height": 1100})
+            try:
+                page.goto(gs.url + "&3d=0")
+                page.wait_for_selector("#timeline-panel:not([hidden])")
+                assert page.is_hidden(".live-only")  # live-only hints are not shown in replay
+                events = r.events()
+                assert len(events) >= 3
+                page.wait_for_function(f"document.querySelectorAll('#rp-events .mark').length === {len(events)}")
+                # the Events panel fills as the log plays
+                assert page.evaluate("document.querySelectorAll('#log-list li').length") == 0
+                r.set_speed(4.0)
+                page.click("#rp-play")
+                page.wait_for_function("document.querySelectorAll('#log-list li.jump').length >= 2", timeout=20000)
+                page.click("#rp-pause")
+                # paused, ages count in log time: they stand still
+                page.wait_for_function("window.gs.state && window.gs.state.vehicle")
+                page.wait_for_timeout(600)
+                hb = page.evaluate("window.gs.state.vehicle.heartbeat_age_total_s")
+                page.wait_for_timeout(2500)
+                assert page.evaluate("window.gs.state.vehicle.heartbeat_age_total_s") == hb
+                assert abs(page.evaluate("window.gs.state.streams['vehicle/state'] ? "
+                                         "window.gs.state.streams['vehicle/state'].age_s : 0")) < 1.0
+                # late in the mission the goal exists and the path is long
+                late = [e for e in events if int(e["t_ns"]) > r.status()["start_ns"] + 8_000_000_000] or events[-1:]
+                page.evaluate(f"document.querySelector('#rp-events .mark[data-t=\"{late[0]['t_ns']}\"]').click()")
+                assert wait_for(lambda: abs(r.status()["position_ns"] - int(late[0]["t_ns"])) < 50_000_000, 5.0)
+                assert wait_for(lambda: scene._d(drone)["target"] is not None, 5.0)
+                with gs.app.state.gs.state.locked():
+                    n_late = len(gs.app.state.gs.state.data(drone).trail_m)
+                assert n_late >= 10
+                # an event mark jumps back: the 3D scene and the flown path are those of that moment
+                first = events[0]
+                page.evaluate(f"document.querySelector('#rp-events .mark[data-t=\"{first['t_ns']}\"]').click()")
+                assert wait_for(lambda: abs(r.status()["position_ns"] - int(first["t_ns"])) < 50_000_000, 5.0)
+                with gs.app.state.gs.state.locked():
+                    n_early = len(gs.app.state.gs.state.data(drone).trail_m)
+                assert n_early < n_late
+                expect = r.path_until(drone, int(first["t_ns"]))
+                assert n_early <= max(len(expect), 1)
+                synth_target_frac = 0.25
+                if int(first["t_ns"]) < r.status()["start_ns"] + synth_target_frac * 12e9:
+                    assert scene._d(drone)["target"] is None  # the goal was not chosen yet
+                # the Events panel is that of the moment too
+                page.wait_for_function(
+                    f"document.querySelectorAll('#log-list li.jump').length === "
+                    f"{sum(1 for e in events if int(e['t_ns']) <= int(first['t_ns']))}", timeout=5000)
+                _shot(page, "14_replay_events_jump.png")
+            finally:
+                page.close()
+    finally:
+        r.close()

@@ -201,3 +201,45 @@ def test_stream_rates_and_ages():
     s = st.summary(102.05)
     assert s["rate_hz"] == pytest.approx(10.0, rel=0.01) and s["latency_ms"] == 6.0 and s["age_s"] == pytest.approx(0.05)
     assert st.summary(200.0)["rate_hz"] == 0.0  # the stream stopped
+
+
+def test_descent_node_outside_the_shaft_is_standby_not_a_fault():
+    from onboard.descent.node import DescentNode
+    from sewerdrone.link import InMemoryLink
+
+    node = DescentNode(InMemoryLink(), "d1", threaded=False)
+    node._info = object()  # a camera info arrived
+    node._processed, node._last_processed_s = 5, node._clock()
+    node._plan = m.DescentPlan(m.Header(1), False, "no valid centre", (), (), (0.0, 0.0, 1.0), 0.9)
+    node._last_reason = "no valid centre"
+    assert not node.health().ok  # no mission heard (a bench): a failed plan is a fault
+    for state, previous, ok in (("AWAIT_TARGET", "SEARCH", True), ("APPROACH", "AWAIT_TARGET", True),
+                                ("HOLD", "APPROACH", True), ("DESCEND", "ALIGN", False), ("HOLD", "DESCEND", False)):
+        node._on_mission("k", m.MissionState(m.Header(1), m.MissionStateName(state), m.MissionStateName(previous), ""))
+        h = node.health()
+        assert h.ok is ok, (state, previous, h)
+        assert h.detail.startswith("standby") is ok
+
+
+def test_a_click_that_hits_no_manhole_says_why():
+    from onboard.detection.manhole import ManholeParams
+    from onboard.detection.node import explain_miss
+
+    # a camera 3 m above the street looking straight down: 100 px on the image are 1 m on the ground
+    K = np.array([[300.0, 0, 320], [0, 300.0, 240], [0, 0, 1]])
+    T = np.eye(4)
+    T[:3, :3] = np.array([[1.0, 0, 0], [0, -1.0, 0], [0, 0, -1.0]])
+    T[:3, 3] = (0.0, 0.0, 3.0)
+    small = m.Ellipse(320.0, 240.0, 17.5, 17.5, 0.0, 0.9)   # 0.35 m across
+    big = m.Ellipse(100.0, 100.0, 75.0, 75.0, 0.0, 0.9)     # 1.5 m across
+    fit = ((small, big), T, K)
+    p = ManholeParams()
+    assert explain_miss((320.0, 240.0), (), fit, p).startswith("ellipse 0.35 m across: too small for a manhole")
+    assert "too large for a manhole" in explain_miss((100.0, 100.0), (), fit, p)
+    assert explain_miss((600.0, 450.0), (), fit, p) == "no ellipse here"
+    assert explain_miss((600.0, 450.0), (), None, p).startswith("no ellipse here")
+
+    class Track:
+        track_id, confirmed, hits, ellipse = 3, False, 2, m.Ellipse(500.0, 400.0, 30.0, 30.0, 0.0, 0.9)
+
+    assert explain_miss((500.0, 400.0), (Track(),), fit, p).startswith("manhole #3 not confirmed yet")

@@ -100,3 +100,43 @@ def test_scene_follows_the_drone(app3d, bus, drone):
     drone.on_target("k", m.TargetRequest("r", "op", track_id=1))  # the drone now reports its target
     assert wait_for(lambda: scene._d("drone1")["drawn_shaft"] is not None, 5.0)
     assert scene._d("drone1")["drawn_shaft"][:2] == (round(drone.goal[0], 3), round(drone.goal[1], 3))
+
+
+def test_labels_never_overlap_and_paths_and_clouds_are_decimated():
+    from groundstation.scene3d import decimate, place_label
+
+    taken: list[np.ndarray] = []
+    for _ in range(4):  # four labels anchored at one point (a manhole, its goal, ...) stack up
+        taken.append(place_label(np.array([4.0, 0.0, 0.1]), taken, gap_m=0.2))
+    z = sorted(p[2] for p in taken)
+    assert all(b - a >= 0.2 - 1e-9 for a, b in zip(z, z[1:]))
+    far = place_label(np.array([8.0, 0.0, 0.1]), taken, gap_m=0.2)  # nothing near: stays put
+    assert far[2] == pytest.approx(0.1)
+    pts = np.random.default_rng(0).normal(size=(5000, 3))
+    d = decimate(pts, 400)
+    assert len(d) <= 400 and np.array_equal(d[0], pts[0]) and np.array_equal(d[-1], pts[-1])
+    assert decimate(pts[:10], 400) is not None and len(decimate(pts[:10], 400)) == 10
+    with pytest.raises(ValueError, match="max_points"):
+        decimate(pts, 1)
+
+
+def test_scene_labels_of_a_manhole_and_its_goal_do_not_overlap_and_reset_forgets():
+    from groundstation.scene3d import Scene3D
+
+    scene = Scene3D(port=0)
+    try:
+        e = m.Ellipse(320, 300, 60, 40, 0.0, 0.9)
+        det = m.Detections(m.Header(1), "contour", (e,), (
+            m.Manhole(1, e, (4.0, 0.0, 0.0), (320.0, 300.0), 0.6, 0.9, True, 9),
+            m.Manhole(2, e, (4.3, 0.1, 0.0), (330.0, 300.0), 0.62, 0.9, True, 9)))
+        scene.update("d1", "manholes", det, None)
+        scene.update("d1", "target", m.TargetReply("r", True, "ok", 1, (4.0, 0.0, 0.0)), None)
+        labels = [pos for _t, _a, pos in scene._d("d1")["labels"].values()]
+        assert len(labels) == 3
+        for i, p in enumerate(labels):
+            for q in labels[i + 1:]:
+                assert np.hypot(*(p[:2] - q[:2])) >= 0.6 or abs(p[2] - q[2]) >= scene.params.label_gap_m - 1e-9
+        scene.reset("d1")
+        assert scene._d("d1")["target"] is None and not scene._d("d1")["labels"]
+    finally:
+        scene.close()
