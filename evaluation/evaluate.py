@@ -1324,6 +1324,11 @@ def _ray(job_list: list, jobs: int, address: str, progress: Any, fn: Any = None)
                                                 "SEWERDRONE_EVAL_WORKER": "1"}})
         ray.init(**kw)
         started = True
+        import signal
+        import threading
+
+        if threading.current_thread() is threading.main_thread():
+            signal.signal(signal.SIGINT, signal.default_int_handler)  # Ctrl-C stops the run (and Ray, below)
     try:
         task = ray.remote(num_cpus=1, max_retries=0)(fn or _run_job)
         refs = [task.remote(job) for job in job_list]

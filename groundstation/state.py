@@ -300,6 +300,18 @@ def _colorise_depth(depth_m: np.ndarray, lo_m: float = 0.5, hi_m: float = 4.0) -
     return bgr
 
 
+def _lateral(d: Any) -> dict | None:
+    """The live lateral deviation by the one definition of :mod:`sewerdrone.metrics`: the vehicle from the
+    ToF-fitted axis (the page has no truth of the shaft), with the reference it is measured from."""
+    from sewerdrone.metrics import lateral_deviation
+
+    sh, vs = d.shaft, d.vehicle
+    if sh is None or vs is None or not getattr(sh, "ok", False):
+        return None
+    dev, ref = lateral_deviation(np.asarray(vs.position_m[:2], dtype=float), fitted_axis_xy_m=tuple(sh.axis_xy_m))
+    return {"deviation_m": round(float(dev[0]), 4), "reference": ref}
+
+
 class GroundStationState:
     """Everything the ground station knows, per drone, fed by ``link``.
 
@@ -761,6 +773,7 @@ class GroundStationState:
                                "reason": det.reason} if det else None,
                 "plan": jsonable(d.plan) if d.plan else None,
                 "shaft": jsonable(d.shaft) if d.shaft else None,
+                "lateral": _lateral(d),
                 "target": d.target,
                 "truth": jsonable(d.truth) if d.truth else None,
                 "log": [jsonable(e) for e in list(d.log_events)[-40:]],

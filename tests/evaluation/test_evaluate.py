@@ -538,3 +538,14 @@ def test_shared_metrics():
     s = metrics.summary_metrics([0.01, 0.02, math.nan], [0.01, 0.03], [0.05, 0.09])
     assert s["lateral_rms_median_m"] == pytest.approx(0.02) and s["goal_error_p95_m"] == pytest.approx(0.0195)
     assert metrics.goal_error_m(None, (0, 0)) != metrics.goal_error_m(None, (0, 0))  # NaN
+
+
+def test_the_live_page_measures_lateral_deviation_by_the_same_definition():
+    from groundstation.state import _lateral
+    from sewerdrone import metrics
+
+    d = argparse.Namespace(shaft=argparse.Namespace(ok=True, axis_xy_m=(1.0, 2.0)),
+                           vehicle=argparse.Namespace(position_m=(1.03, 2.04, -1.0)))
+    out = _lateral(d)
+    assert out == {"deviation_m": pytest.approx(0.05), "reference": metrics.FITTED_AXIS}
+    assert _lateral(argparse.Namespace(shaft=None, vehicle=d.vehicle)) is None
