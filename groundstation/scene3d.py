@@ -30,10 +30,9 @@ from typing import Any
 import numpy as np
 
 from sewerdrone import messages as m
+from sewerdrone.airframe import AIRFRAME
 
 log = logging.getLogger(__name__)
-
-DRONE_SIZE_M = (0.2578, 0.2578, 0.2178)
 
 
 @dataclass(frozen=True)
@@ -266,8 +265,10 @@ class Scene3D:
             body = d.get("body")
             if body is None:
                 d["body"] = body = self.server.scene.add_frame(f"{root}/base_link", axes_length=0.3, axes_radius=0.01)
-                self.server.scene.add_box(f"{root}/base_link/body", color=(230, 80, 30), dimensions=DRONE_SIZE_M,
-                                          opacity=0.8)
+                # the airframe's footprint with its propellers, over its height (sewerdrone.airframe)
+                verts, faces = AIRFRAME.mesh()
+                self.server.scene.add_mesh_simple(f"{root}/base_link/body", verts, faces, color=(230, 80, 30),
+                                                  opacity=0.8)
                 self.server.scene.add_label(f"{root}/base_link/label", drone_id, position=(0.0, 0.0, 0.25))
             body.position, body.wxyz = tuple(pos), tuple(wxyz / np.linalg.norm(wxyz))
             self._count("pose")

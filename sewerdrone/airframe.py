@@ -128,6 +128,50 @@ class Airframe:
         return poly
 
     @cached_property
+    def parts_xy_m(self) -> tuple[np.ndarray, ...]:
+        """The footprint as convex parts (each (M, 2), counter-clockwise, ``base_link`` x–y): the four
+        propeller discs (64-gons), the four arms and the centre body; their union is the footprint."""
+        ang = np.linspace(0.0, 2.0 * math.pi, 64, endpoint=False)
+        circle = np.column_stack((np.cos(ang), np.sin(ang))) * (self.prop_diameter_m / 2)
+        parts = [c + circle for c in self.motor_xy_m]
+        for c in self.motor_xy_m:
+            d = c / np.linalg.norm(c)
+            nrm = np.array([-d[1], d[0]]) * self.arm_width_m / 2
+            parts.append(np.array([-nrm, c - nrm, c + nrm, nrm]))
+        bl, bw = self.body_length_m / 2, self.body_width_m / 2
+        parts.append(np.array([[bl, bw], [-bl, bw], [-bl, -bw], [bl, -bw]]))
+        return tuple(parts)
+
+    def mesh(self) -> tuple[np.ndarray, np.ndarray]:
+        """A triangle mesh of the body in ``base_link``: ``(vertices (V, 3) float32, faces (F, 3) int32)``.
+
+        Top and bottom faces from the convex parts (fans), the sides from the footprint's outline.
+        """
+        hh = self.half_height_m
+        verts: list[np.ndarray] = []
+        faces: list[np.ndarray] = []
+        n0 = 0
+        for part in self.parts_xy_m:
+            m = len(part)
+            for z, flip in ((hh, False), (-hh, True)):
+                verts.append(np.column_stack((part, np.full(m, z))))
+                k = np.arange(1, m - 1)
+                tri = np.column_stack((np.zeros_like(k), k, k + 1)) + n0
+                faces.append(tri[:, ::-1] if flip else tri)
+                n0 += m
+        fp = self.footprint_xy_m
+        n = len(fp)
+        verts.append(np.column_stack((fp, np.full(n, -hh))))
+        verts.append(np.column_stack((fp, np.full(n, hh))))
+        i = np.arange(n)
+        j = (i + 1) % n
+        b0, t0 = n0 + i, n0 + n + i
+        b1, t1 = n0 + j, n0 + n + j
+        faces.append(np.column_stack((b0, b1, t1)))
+        faces.append(np.column_stack((b0, t1, t0)))
+        return np.concatenate(verts).astype(np.float32), np.concatenate(faces).astype(np.int32)
+
+    @cached_property
     def radius_m(self) -> float:
         """Circumradius (m): the farthest the footprint reaches from the body's origin (any yaw)."""
         return float(np.max(np.hypot(self.footprint_xy_m[:, 0], self.footprint_xy_m[:, 1])))

@@ -27,11 +27,11 @@ from typing import Any
 import numpy as np
 
 from sewerdrone import messages as m
+from sewerdrone.airframe import AIRFRAME
 from sewerdrone.errors import DecodeError
 
 log = logging.getLogger(__name__)
 
-DRONE_WIDTH_M = 0.2578
 DEFAULT_MANHOLE_DIAMETER_M = 0.7
 #: Types decoded for the report (frames are only counted, never decoded).
 _DECODED = ("VehicleState", "MissionState", "Detections", "DescentPlan", "ShaftEstimate", "SimTruth", "Health", "LogEvent")
@@ -254,7 +254,7 @@ def build_report(path: str | os.PathLike, output: str | os.PathLike | None = Non
         diameter = 2.0 * float(np.median(np.array(s.shafts)[:, 2]))
     else:
         diameter = DEFAULT_MANHOLE_DIAMETER_M
-    safe_r = max(diameter / 2 - DRONE_WIDTH_M / 2, 0.0)
+    safe_r = max(diameter / 2 - AIRFRAME.radius_m, 0.0)  # the body's centre, the airframe at any yaw
 
     # The descent: samples in DESCEND / AT_BOTTOM (else below street level).
     desc_states = {"DESCEND", "AT_BOTTOM"}

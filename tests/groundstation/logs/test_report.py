@@ -11,6 +11,7 @@ import pytest
 from groundstation.logs.catalog import list_missions, summarize
 from groundstation.logs.report import build_report
 from evaluation.synth_logs import SynthParams
+from sewerdrone.airframe import AIRFRAME
 
 
 def test_report_has_every_plot_and_the_missions_numbers(mission_log, tmp_path):
@@ -28,7 +29,7 @@ def test_report_has_every_plot_and_the_missions_numbers(mission_log, tmp_path):
     assert n.duration_s == pytest.approx(p.duration_s, abs=0.6)
     assert n.shaft_axis_xy_m == pytest.approx(p.manhole_xy_m, abs=0.02)
     assert n.shaft_diameter_m == pytest.approx(p.manhole_diameter_m)
-    assert n.safe_zone_radius_m == pytest.approx(p.manhole_diameter_m / 2 - 0.2578 / 2)
+    assert n.safe_zone_radius_m == pytest.approx(p.manhole_diameter_m / 2 - AIRFRAME.radius_m)
     # The scripted descent wobbles by at most ~3 cm around the axis.
     assert 0.005 < n.max_lateral_deviation_m < 0.035 and n.rms_lateral_deviation_m <= n.max_lateral_deviation_m
     assert n.outside_safe_zone_s == 0.0
