@@ -33,8 +33,11 @@ def test_operator_flies_the_real_stack_from_the_page():
 
     port = free_port()
     base = f"http://127.0.0.1:{port}"
-    proc = subprocess.Popen([sys.executable, "-m", "sewerdrone.cli", "demo", "--port", str(port), "--token", OPERATOR],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True, cwd=str(ROOT))
+    SHOTS.parent.mkdir(parents=True, exist_ok=True)
+    out = open(SHOTS.parent / "e2e_demo_output.txt", "w")
+    proc = subprocess.Popen([sys.executable, "-m", "sewerdrone.cli", "demo", "--port", str(port), "--no-record"],
+                            stdout=out, stderr=subprocess.STDOUT, start_new_session=True, cwd=str(ROOT),
+                            env=dict(os.environ, SEWERDRONE_OPERATOR_TOKEN=OPERATOR))
     headers = {"Authorization": f"Bearer {OPERATOR}"}
     try:
         deadline = time.monotonic() + 60
@@ -53,7 +56,7 @@ def test_operator_flies_the_real_stack_from_the_page():
                                   args=["--no-sandbox", "--disable-gpu", "--disable-background-networking", "--no-first-run"])
             page = b.new_page(viewport={"width": 1400, "height": 1500})
             page.set_default_timeout(30000)
-            page.goto(f"{base}/?token={OPERATOR}&drone=drone1&3d=0")
+            page.goto(f"{base}/?token={OPERATOR}&drone=drone1&3d=1")  # the 3D view open, as an operator has it
             page.wait_for_function("window.gs.frames > 3")
             page.click("button[data-cmd=takeoff]")
             page.click("#modal-ok")
@@ -84,3 +87,8 @@ def test_operator_flies_the_real_stack_from_the_page():
             proc.wait(timeout=20)
         except subprocess.TimeoutExpired:
             os.killpg(proc.pid, signal.SIGKILL)
+        out.close()
+    # the demo prints one address to open (the page with the token), not one per process
+    text = (SHOTS.parent / "e2e_demo_output.txt").read_text()
+    urls = [line for line in text.splitlines() if "http://" in line or "https://" in line]
+    assert len(urls) == 1 and f"?token={OPERATOR}" in urls[0], urls
