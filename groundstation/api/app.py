@@ -237,7 +237,7 @@ def _start_recorder(settings: GroundStationSettings, link: Any) -> Any:
     import datetime
     from pathlib import Path
 
-    from groundstation.logs.recorder import MissionRecorder
+    from groundstation.logs.recorder import RECORD_JPEG_QUALITY, MissionRecorder
 
     directory = Path(settings.log_dir)
     directory.mkdir(parents=True, exist_ok=True)
@@ -248,7 +248,7 @@ def _start_recorder(settings: GroundStationSettings, link: Any) -> Any:
         n += 1
         path = directory / f"mission-{stamp}-{n}.mcap"
     recorder = MissionRecorder(path, metadata={"recorded_by": "groundstation", "drones": ",".join(settings.drone_ids)},
-                               jpeg_quality=90,  # tracking frames as JPEG: ~10× smaller logs
+                               jpeg_quality=RECORD_JPEG_QUALITY,  # raw tracking frames as JPEG (the recorder says why)
                                # crash safety comes from the 1 s flush; big chunks keep the writer's
                                # in-memory chunk index small (32 KiB chunks grew it ~7 MB a minute)
                                chunk_size=1024 * 1024)
