@@ -191,15 +191,6 @@ def test_page_serves_before_any_drone_and_login_is_required(browser):
             page.close()
 
 
-def test_latency_bench_reports_its_figures(browser):
-    from evaluation.bench_latency import measure
-
-    res = measure(seconds=1.5, rate_hz=30.0, clicks=3, browser=browser)
-    for k in ("frame_p50_ms", "frame_p95_ms", "click_rtt_p50_ms", "click_rtt_p95_ms"):
-        assert isinstance(res[k], float) and res[k] > 0, (k, res)
-    assert res["frames_drawn"] > 10 and res["clicks"] == 3 and res["clicks_accepted"] == 3
-
-
 def test_replay_shows_a_timeline_and_disables_commands(browser):
     from groundstation.server import GroundStationServer
     from groundstation.settings import GroundStationSettings

@@ -92,3 +92,16 @@ def test_operator_flies_the_real_stack_from_the_page():
     text = (SHOTS.parent / "e2e_demo_output.txt").read_text()
     urls = [line for line in text.splitlines() if "http://" in line or "https://" in line]
     assert len(urls) == 1 and f"?token={OPERATOR}" in urls[0], urls
+
+
+def test_latency_bench_measures_the_real_stack_with_the_3d_view_open():
+    """``sewerdrone bench latency`` end to end (on the ground, short): the figures exist and come from the
+    real parts (capture stamps of the simulator, clicks answered by the mission's target queryable)."""
+    from evaluation.bench_latency import measure
+
+    res = measure(seconds=2.0, clicks=3, fly=False, timeout_s=180.0)
+    for k in ("capture_to_drawn_p50_ms", "capture_to_drawn_p95_ms", "click_rtt_p50_ms", "click_rtt_p95_ms"):
+        assert isinstance(res[k], float) and res[k] > 0, (k, res)
+    assert res["three_d"] is True and res["frames_drawn"] > 0 and res["drawn_fps"] > 0
+    assert res["clicks"] == 3 and all(r and r != "None" for r in res["click_replies"]), res["click_replies"]
+    assert {"capture_to_drawn_p95_ms", "drawn_fps", "click_rtt_p95_ms", "three_d", "load_avg_1min"} <= set(res)
