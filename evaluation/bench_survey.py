@@ -350,7 +350,7 @@ def run(args: argparse.Namespace) -> int:
 
     outcomes: list[ShaftOutcome] = []
     t0 = time.perf_counter()
-    bar = tqdm(range(args.shafts), desc="survey", unit="shaft", file=sys.stderr, disable=None)
+    bar = tqdm(range(args.shafts), desc="survey", unit="shaft", file=sys.stderr, mininterval=1.0)
     for i in bar:
         o = survey_one(args.seed + i, calibration=args.calibration)
         outcomes.append(o)

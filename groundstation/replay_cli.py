@@ -20,7 +20,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("file", help="the MCAP mission log (may still be being written)")
     parser.add_argument("--host", default="127.0.0.1", help="address to serve on (default 127.0.0.1)")
     parser.add_argument("--port", type=int, default=8080, help="port of the page (default 8080; 0 = free port)")
-    parser.add_argument("--token", default=None, help="operator token (default: generated and printed)")
+    from groundstation.cli import add_token_arguments
+
+    add_token_arguments(parser)  # --token-file or $SEWERDRONE_OPERATOR_TOKEN, never the token itself
     parser.add_argument("--rerun", choices=("detection", "descent"), default=None,
                         help="re-run today's algorithm on the logged frames, shown as <id>-rerun")
     parser.add_argument("--algorithm", default="aamed", choices=("aamed", "contour"), help="detector for --rerun detection")
@@ -61,8 +63,11 @@ def run(args: argparse.Namespace) -> int:
         from sewerdrone.errors import SettingsError
 
         try:
+            from groundstation.cli import tokens_from_args
+
+            token, _ = tokens_from_args(args)
             settings = GroundStationSettings(
-                host=args.host, port=args.port, token=args.token,
+                host=args.host, port=args.port, token=token,
                 log_dir=os.path.dirname(os.path.abspath(args.file)), enable_3d=not args.no_3d,
             ).with_generated_tokens()
         except SettingsError as exc:
@@ -74,7 +79,7 @@ def run(args: argparse.Namespace) -> int:
             print(f"Replaying {args.file} ({(st['end_ns'] - st['start_ns']) / 1e9:.0f} s, drones "
                   f"{', '.join(replayer.drone_ids) or '-'}{', re-running ' + args.rerun if args.rerun else ''})", flush=True)
             print(f"Ground station: {url}", flush=True)
-            if args.token is None:
+            if token is None:
                 print(f"Operator token (generated): {settings.token}", flush=True)
             replayer.seek(st["start_ns"])  # the app is subscribed now: show the first state
             if not args.paused:

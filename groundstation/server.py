@@ -49,7 +49,7 @@ class GroundStationServer:
     def base_url(self) -> str:
         host = self.settings.host
         shown = "127.0.0.1" if host in ("0.0.0.0", "") else (f"[{host}]" if ":" in host else host)
-        return f"http://{shown}:{self.port}"
+        return f"{self.settings.scheme}://{shown}:{self.port}"
 
     @property
     def url(self) -> str:
@@ -66,7 +66,7 @@ class GroundStationServer:
         self._sock = _bind(self.settings.host, self.settings.port)
         self.port = self._sock.getsockname()[1]
         config = uvicorn.Config(self.app, log_level="warning", ws="websockets-sansio", lifespan="on",
-                                ws_max_size=16 * 1024 * 1024, timeout_graceful_shutdown=2)
+                                ws_max_size=16 * 1024 * 1024, timeout_graceful_shutdown=2, **_tls_kwargs(self.settings))
         self._server = uvicorn.Server(config)
         self._server.install_signal_handlers = lambda: None  # type: ignore[method-assign]
         self._thread = threading.Thread(target=self._server.run, kwargs={"sockets": [self._sock]},
@@ -105,6 +105,13 @@ class GroundStationServer:
         self.stop()
 
 
+def _tls_kwargs(settings: GroundStationSettings) -> dict[str, Any]:
+    """uvicorn's HTTPS arguments (none when the settings hold no certificate)."""
+    if not settings.tls:
+        return {}
+    return {"ssl_certfile": str(settings.tls_cert), "ssl_keyfile": str(settings.tls_key)}
+
+
 def run_server(settings: GroundStationSettings, *, link: Any = None, replay: Any = None,
                announce: Any = None) -> int:
     """Serve until interrupted (Ctrl-C). ``announce(url)`` is called once the page is up (the CLI
@@ -118,8 +125,9 @@ def run_server(settings: GroundStationSettings, *, link: Any = None, replay: Any
     sock = _bind(settings.host, settings.port)
     port = sock.getsockname()[1]
     host = "127.0.0.1" if settings.host in ("0.0.0.0", "") else settings.host
-    url = f"http://{host}:{port}/?token={settings.token}"
-    config = uvicorn.Config(app, log_level="warning", ws="websockets-sansio", lifespan="on", timeout_graceful_shutdown=2)
+    url = f"{settings.scheme}://{host}:{port}/?token={settings.token}"
+    config = uvicorn.Config(app, log_level="warning", ws="websockets-sansio", lifespan="on", timeout_graceful_shutdown=2,
+                            **_tls_kwargs(settings))
     server = uvicorn.Server(config)
 
     def _announce() -> None:

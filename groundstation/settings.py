@@ -2,12 +2,15 @@
 
 from __future__ import annotations
 
+import os
 import re
 import secrets
+import stat
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
+from sewerdrone.secure import OPERATOR_TOKEN_ENV, VIEWER_TOKEN_ENV, read_token_file, token_from  # noqa: F401 (re-exported)
 from sewerdrone.settings import LinkSettings, SettingsError, check_name, check_range, from_mapping
 
 #: Tokens nobody should ever deploy: refused whatever their length.
@@ -15,6 +18,20 @@ _PLACEHOLDERS = ("changeme", "password", "secret", "token", "admin", "default", 
                  "placeholder", "operator", "viewer", "x", "a", "0", "1234", "12345678", "abc", "abcd", "qwerty")
 _MIN_TOKEN_CHARS = 16
 _ORIGIN = re.compile(r"^https?://[A-Za-z0-9.\-\[\]:]+$")
+
+def _check_tls_file(field_name: str, value: str | Path | None, *, private: bool) -> None:
+    if value is None:
+        return
+    if not isinstance(value, (str, Path)) or not str(value):
+        raise SettingsError(field_name, f"must be a path, got {type(value).__name__}")
+    p = Path(value)
+    if not p.is_file():
+        raise SettingsError(field_name, f"{p}: no such file")
+    if private:
+        mode = stat.S_IMODE(p.stat().st_mode)
+        if mode & 0o077:
+            raise SettingsError(field_name, f"{p}: a private key must be readable by its owner only, its rights are "
+                                            f"{mode:04o} (chmod 600 {p})")
 
 
 def _check_token(field_name: str, value: str | None) -> str | None:
@@ -67,6 +84,9 @@ class GroundStationSettings:
         Rate limit of non-safety commands per operator (HOLD and ABORT are never limited).
     request_timeout_s : float
         How long a command or target request waits for the drone's reply.
+    tls_cert, tls_key : str or None
+        Serve the page over HTTPS with this certificate chain and private key (PEM; the key readable by
+        its owner only); the login cookie is then ``Secure``. Both or neither.
     """
 
     host: str = "127.0.0.1"
@@ -83,6 +103,17 @@ class GroundStationSettings:
     command_rate_per_s: float = 2.0
     command_burst: int = 5
     request_timeout_s: float = 2.0
+    tls_cert: str | None = None
+    tls_key: str | None = None
+
+    @property
+    def tls(self) -> bool:
+        """Whether the page is served over HTTPS."""
+        return self.tls_cert is not None
+
+    @property
+    def scheme(self) -> str:
+        return "https" if self.tls else "http"
 
     def __post_init__(self) -> None:
         if not isinstance(self.host, str) or not self.host or any(c.isspace() for c in self.host):
@@ -118,6 +149,11 @@ class GroundStationSettings:
         if isinstance(self.command_burst, bool) or not isinstance(self.command_burst, int) or not 1 <= self.command_burst <= 100:
             raise SettingsError("groundstation.command_burst", f"must be an integer within [1, 100], got {self.command_burst!r}")
         check_range("groundstation.request_timeout_s", self.request_timeout_s, 0.05, 30.0)
+        if (self.tls_cert is None) != (self.tls_key is None):
+            missing = "tls_key" if self.tls_key is None else "tls_cert"
+            raise SettingsError(f"groundstation.{missing}", "HTTPS needs both a certificate (tls_cert) and its key (tls_key)")
+        _check_tls_file("groundstation.tls_cert", self.tls_cert, private=False)
+        _check_tls_file("groundstation.tls_key", self.tls_key, private=True)
 
     def with_generated_tokens(self) -> "GroundStationSettings":
         """A copy whose operator token is set (a fresh ``secrets.token_urlsafe(24)`` when it was None)."""

@@ -34,7 +34,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--algorithm", choices=("aamed", "contour"), default="aamed", help="ellipse detector")
     parser.add_argument("--auto", action="store_true", help="fly the mission with a scripted operator and exit")
     parser.add_argument("--timeout", type=float, default=600.0, help="--auto: give up after this many seconds")
-    parser.add_argument("--token", default=None, help="operator token (default: generated and printed)")
+    parser.add_argument("--token-file", default=None, metavar="FILE",
+                        help="file holding the operator token, rights 0600 (default: $SEWERDRONE_OPERATOR_TOKEN, "
+                             "else a generated one, printed in the URL)")
     parser.add_argument("--drone-id", default="drone1")
     parser.add_argument("--log-dir", default="missions",
                         help="where the ground station records the mission log (default ./missions)")
@@ -56,24 +58,49 @@ def _pump(proc: subprocess.Popen, name: str) -> None:
         sys.stderr.write(f"[{name}] {line}")
 
 
+def _peer_certificates() -> str:
+    """A private directory (0700) with this run's CA and peer certificates (keys 0600), removed at exit."""
+    import atexit
+    import shutil
+    import tempfile
+
+    from sewerdrone.secure import make_peer_certificates
+
+    d = tempfile.mkdtemp(prefix="sewerdrone-demo-tls-")
+    atexit.register(shutil.rmtree, d, ignore_errors=True)
+    make_peer_certificates(d)
+    return d
+
+
 def start_processes(args: argparse.Namespace, token: str) -> tuple[list[tuple[str, subprocess.Popen]], str]:
-    """Start sim, onboard and ground station; returns the processes and the page URL."""
-    zenoh_ep = f"tcp/127.0.0.1:{_free_port(socket.SOCK_STREAM)}"
+    """Start sim, onboard and ground station; returns the processes and the page URL.
+
+    The three meet as Zenoh peers on loopback with mutual TLS (certificates of a CA made for this run,
+    in a private directory): another local process cannot join their session, so it can neither
+    command the drone nor feed it forged data (docs/deployment.md)."""
+    cert_dir = _peer_certificates()
+    zenoh_ep = f"tls/127.0.0.1:{_free_port(socket.SOCK_STREAM)}"
     mav_port = _free_port(socket.SOCK_DGRAM)
     exe = [sys.executable, "-m", "sewerdrone.cli"]
     zenoh = ["--drone-id", args.drone_id, "--zenoh-listen", zenoh_ep, "--zenoh-connect", zenoh_ep]
     scenario = ["--scenario", args.scenario] if args.scenario else (["--seed", str(args.seed)] if args.seed is not None else [])
     cmds = [
-        ("groundstation", exe + ["groundstation", "--host", args.host, "--port", str(args.port), "--token", token,
+        ("groundstation", exe + ["groundstation", "--host", args.host, "--port", str(args.port),
                                  "--log-dir", args.log_dir] + ([] if getattr(args, "no_record", False) else ["--record"])
                           + (["--no-3d"] if getattr(args, "no_3d", False) else []) + zenoh),
         ("sim", exe + ["sim", "--mavlink", f"udpout:127.0.0.1:{mav_port}"] + scenario + zenoh),
         ("onboard", exe + ["onboard", "--mavlink", f"udpin:127.0.0.1:{mav_port}", "--algorithm", args.algorithm] + zenoh),
     ]
     procs = []
-    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    env = dict(os.environ, PYTHONUNBUFFERED="1", SEWERDRONE_TLS_DIR=cert_dir)
+    env.pop("SEWERDRONE_OPERATOR_TOKEN", None)
     for name, cmd in cmds:
-        p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
+        # the token goes to the ground station in its environment, never on its command line (ps shows those)
+        if name == "groundstation":
+            penv = dict(env, SEWERDRONE_OPERATOR_TOKEN=token, SEWERDRONE_TLS_NAME="groundstation")
+        else:
+            penv = dict(env, SEWERDRONE_TLS_NAME="drone")
+        p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=penv)
         threading.Thread(target=_pump, args=(p, name), daemon=True).start()
         procs.append((name, p))
         time.sleep(0.3)
@@ -94,8 +121,21 @@ def stop_processes(procs: list[tuple[str, subprocess.Popen]]) -> None:
             p.kill()
 
 
+def _token(args: argparse.Namespace) -> str:
+    from sewerdrone.secure import OPERATOR_TOKEN_ENV, token_from
+
+    return token_from(token_file=getattr(args, "token_file", None), env_var=OPERATOR_TOKEN_ENV,
+                      field_name="--token-file") or secrets.token_urlsafe(24)
+
+
 def run(args: argparse.Namespace) -> int:
-    token = args.token or secrets.token_urlsafe(24)
+    from sewerdrone.errors import SettingsError
+
+    try:
+        token = _token(args)
+    except SettingsError as exc:
+        print(f"sewerdrone demo: {exc}", file=sys.stderr)
+        return 2
     procs, url = start_processes(args, token)
     print(f"sewerdrone demo: open {url}", flush=True)
     stop = threading.Event()

@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 from typing import Any, Callable, Protocol
 
 from sewerdrone import messages
-from sewerdrone.errors import DecodeError, LinkError, LinkTimeout
+from sewerdrone.errors import DecodeError, LinkError, LinkTimeout, SettingsError
 from sewerdrone.settings import LinkSettings
 
 log = logging.getLogger(__name__)
@@ -92,6 +92,9 @@ def zenoh_config(settings: LinkSettings, *, listen: list[str] | None = None) -> 
     cfg.insert_json5("transport/link/tx/keep_alive", "4")
     endpoints = settings.listen if listen is None else listen
     if settings.mode != "client":
+        from sewerdrone.secure import check_authenticated_endpoints
+
+        check_authenticated_endpoints(settings.extra_config, endpoints)
         cfg.insert_json5("listen/endpoints", json.dumps(list(endpoints)))
     cfg.insert_json5("connect/endpoints", json.dumps(list(settings.connect)))
     for path, value in settings.extra_config.items():
@@ -105,6 +108,11 @@ class ZenohLink:
     In peer mode the first process on the machine listens on the rendezvous endpoint
     (``settings.listen``); when it is taken, this process listens on an ephemeral port and connects
     to it, and Zenoh's gossip connects the peers to each other.
+
+    Authentication: with ``settings.extra_config`` from :func:`sewerdrone.secure.client_tls_config`
+    (``SEWERDRONE_TLS_DIR``) every link is mutual TLS, in peer mode on loopback too (``tls/127.0.0.1:P``
+    endpoints; a ``tcp/`` listener beside it is refused); a process without a certificate of that CA
+    cannot join. Without it, any local process may connect to the peers' TCP ports.
     """
 
     def __init__(self, settings: LinkSettings) -> None:
@@ -118,6 +126,8 @@ class ZenohLink:
         self._handles: list[Any] = []
         try:
             self.session = zenoh.open(zenoh_config(settings))
+        except SettingsError as exc:
+            raise LinkError(f"could not open the Zenoh session: {exc}") from exc
         except zenoh.ZError as exc:
             if settings.mode != "peer" or "Address already in use" not in str(exc):
                 raise LinkError(f"could not open the Zenoh session: {exc}") from exc

@@ -14,12 +14,72 @@ from __future__ import annotations
 
 import datetime
 import ipaddress
+import os
+import stat
 from pathlib import Path
 from typing import Any
 
 from sewerdrone.errors import SettingsError
 
 ROLES = ("router", "groundstation", "drone")
+
+#: Environment variables holding the tokens (never a command-line argument: ``ps`` shows those).
+OPERATOR_TOKEN_ENV = "SEWERDRONE_OPERATOR_TOKEN"
+VIEWER_TOKEN_ENV = "SEWERDRONE_VIEWER_TOKEN"
+_MAX_TOKEN_FILE_BYTES = 4096
+
+
+def read_token_file(path: str | os.PathLike, *, field_name: str = "token_file") -> str:
+    """The token in ``path`` (one line; surrounding whitespace stripped).
+
+    The file must be a regular file readable by its owner only (no group or other rights: 0600 or
+    0400), like an SSH key; a looser one is refused, because anyone who can read it can fly the drone.
+
+    Raises
+    ------
+    SettingsError
+        Naming ``field_name``: missing file, not a regular file, rights too open, empty or too long.
+    """
+    p = os.fspath(path)
+    try:
+        # O_NOFOLLOW: check the file itself, not what a symlink points to today
+        fd = os.open(p, os.O_RDONLY | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_CLOEXEC", 0))
+    except FileNotFoundError:
+        raise SettingsError(field_name, f"{p}: no such file") from None
+    except OSError as exc:
+        raise SettingsError(field_name, f"{p}: cannot open it: {exc.strerror or exc}") from None
+    try:
+        st = os.fstat(fd)
+        if not stat.S_ISREG(st.st_mode):
+            raise SettingsError(field_name, f"{p}: not a regular file")
+        mode = stat.S_IMODE(st.st_mode)
+        if mode & 0o077:
+            raise SettingsError(field_name, f"{p}: its rights are {mode:04o}; a token file must be readable by its owner "
+                                            f"only (chmod 600 {p})")
+        data = os.read(fd, _MAX_TOKEN_FILE_BYTES + 1)
+    finally:
+        os.close(fd)
+    if len(data) > _MAX_TOKEN_FILE_BYTES:
+        raise SettingsError(field_name, f"{p}: longer than {_MAX_TOKEN_FILE_BYTES} bytes: not a token file")
+    try:
+        token = data.decode("utf-8").strip()
+    except UnicodeDecodeError:
+        raise SettingsError(field_name, f"{p}: not UTF-8 text") from None
+    if not token:
+        raise SettingsError(field_name, f"{p}: empty")
+    if "\n" in token:
+        raise SettingsError(field_name, f"{p}: holds more than one line; put only the token in it")
+    return token
+
+
+def token_from(*, token_file: str | os.PathLike | None, env_var: str, field_name: str,
+               environ: dict[str, str] | None = None) -> str | None:
+    """A token from ``token_file`` (preferred) or the environment variable ``env_var``; None if neither."""
+    if token_file is not None:
+        return read_token_file(token_file, field_name=field_name)
+    env = os.environ if environ is None else environ
+    value = env.get(env_var)
+    return value.strip() if value and value.strip() else None
 
 # Every message kind of Zenoh 1.x's access control.
 _ALL_MESSAGES = [
@@ -68,12 +128,35 @@ def make_dev_certificates(directory: str | Path, *, names: tuple[str, ...] = ROL
             .sign(ca_key, hashes.SHA256())
         )
         (out / f"{name}.pem").write_bytes(cert.public_bytes(serialization.Encoding.PEM))
-        keyfile = out / f"{name}.key"
-        keyfile.write_bytes(
-            key.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8, serialization.NoEncryption())
-        )
-        keyfile.chmod(0o600)
+        write_private_file(out / f"{name}.key", key.private_bytes(
+            serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8, serialization.NoEncryption()))
     return out
+
+
+def write_private_file(path: str | Path, data: bytes) -> Path:
+    """Write ``data`` to a new file readable and writable by its owner only (0600) from its first byte.
+
+    The file is created with that mode by ``os.open`` (a ``chmod`` after writing would leave a moment
+    in which others could read it); an existing file is replaced, never reused with its old rights, and
+    a symlink at ``path`` is not followed.
+    """
+    p = Path(path)
+    try:
+        if p.is_symlink() or p.exists():
+            p.unlink()
+    except OSError as exc:
+        raise SettingsError(str(p), f"cannot replace it: {exc.strerror or exc}") from None
+    flags = os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_NOFOLLOW", 0) | getattr(os, "O_CLOEXEC", 0)
+    fd = os.open(p, flags, 0o600)
+    try:
+        os.fchmod(fd, 0o600)  # whatever the umask
+        view = memoryview(data)
+        while view:
+            n = os.write(fd, view)
+            view = view[n:]
+    finally:
+        os.close(fd)
+    return p
 
 
 def _files(cert_dir: str | Path, name: str) -> tuple[str, str, str]:
@@ -123,9 +206,38 @@ def router_config(cert_dir: str | Path, listen: list[str], **acl: Any) -> dict[s
 
 
 def client_tls_config(cert_dir: str | Path, name: str) -> dict[str, Any]:
-    """``LinkSettings.extra_config`` for a client connecting with certificate ``name``."""
+    """``LinkSettings.extra_config`` for a process using certificate ``name``: a client connecting to a
+    router, or a peer that also listens (both sides of every link then prove their certificate)."""
     ca, cert, key = _files(cert_dir, name)
-    return {"transport/link/tls": {"root_ca_certificate": ca, "connect_private_key": key, "connect_certificate": cert, "enable_mtls": True}}
+    return {"transport/link/tls": {"root_ca_certificate": ca, "connect_private_key": key, "connect_certificate": cert,
+                                   "listen_private_key": key, "listen_certificate": cert, "enable_mtls": True}}
+
+
+#: Certificates of a private loopback deployment (:func:`make_peer_certificates`).
+PEER_NAMES = ("groundstation", "drone")
+
+
+def make_peer_certificates(directory: str | Path) -> Path:
+    """A private CA and ``groundstation``/``drone`` certificates for peers on this machine (loopback).
+
+    Peer mode on one machine: with every process on ``tls/127.0.0.1:PORT`` endpoints and mutual TLS
+    from these certificates (``SEWERDRONE_TLS_DIR``), a local process that has no certificate of this CA
+    (another user's, which cannot read the 0600 keys) cannot join the session: it can neither command
+    the drone nor publish into it, nor pose as the rendezvous peer (each side checks the other's
+    certificate). The CA's key is not kept.
+    """
+    return make_dev_certificates(directory, names=PEER_NAMES, hosts=("localhost", "127.0.0.1", "::1"))
+
+
+def check_authenticated_endpoints(extra_config: dict[str, Any], listen: tuple[str, ...] | list[str]) -> None:
+    """With mutual TLS configured, every listening endpoint must be ``tls/``: a ``tcp/`` listener beside
+    it would let anyone in unauthenticated. SettingsError naming the endpoint otherwise."""
+    tls = extra_config.get("transport/link/tls") if isinstance(extra_config, dict) else None
+    if not (isinstance(tls, dict) and tls.get("enable_mtls")):
+        return
+    for ep in listen:
+        if not str(ep).startswith("tls/"):
+            raise SettingsError("link.listen", f"{ep!r} would accept unauthenticated peers beside mutual TLS: use tls/HOST:PORT")
 
 
 def open_secure_router(cert_dir: str | Path, listen: list[str], **acl: Any) -> Any:

@@ -143,7 +143,9 @@ def create_app(settings: GroundStationSettings, *, link: Any = None, replay: Any
 
     # -- the page ---------------------------------------------------------------------------------
     def _set_cookie(resp: Response, token: str) -> Response:
-        resp.set_cookie(COOKIE, token, httponly=True, samesite="strict", path="/", max_age=12 * 3600)
+        # Secure over HTTPS: the browser then never sends the token over plain HTTP
+        resp.set_cookie(COOKIE, token, httponly=True, samesite="strict", path="/", max_age=12 * 3600,
+                        secure=settings.tls)
         return resp
 
     @app.get("/", include_in_schema=False)
@@ -177,7 +179,7 @@ def create_app(settings: GroundStationSettings, *, link: Any = None, replay: Any
     @app.post("/api/logout", tags=["session"])
     def logout() -> Response:
         resp = JSONResponse({"ok": True})
-        resp.delete_cookie(COOKIE, path="/")
+        resp.delete_cookie(COOKIE, path="/", secure=settings.tls, httponly=True, samesite="strict")
         return resp
 
     @app.get("/api/session", tags=["session"], summary="Who am I, is this a replay, is the 3D view on")

@@ -9,11 +9,11 @@ from __future__ import annotations
 import time
 import uuid
 
-from fastapi import APIRouter, HTTPException
+from fastapi import APIRouter
 from fastapi.concurrency import run_in_threadpool
 from pydantic import BaseModel, Field
 
-from groundstation.api.deps import error_responses, Ctx, Operator, known_drone, refuse_in_replay
+from groundstation.api.deps import error_responses, Ctx, Operator, known_drone, rate_limit, refuse_in_replay
 from sewerdrone import messages as m
 from sewerdrone.errors import LinkError, LinkTimeout
 
@@ -45,11 +45,8 @@ class CommandResult(BaseModel):
 async def send_command(drone_id: str, body: CommandBody, ctx: Ctx, client: Operator) -> CommandResult:
     refuse_in_replay(ctx)
     known_drone(ctx, drone_id)
-    if body.command not in SAFETY_COMMANDS and ctx.limiter is not None:
-        ok, wait_s = ctx.limiter.allow(client)
-        if not ok:
-            raise HTTPException(429, f"too many commands: wait {wait_s:.1f} s (HOLD and ABORT are never limited)",
-                                headers={"Retry-After": str(max(1, round(wait_s)))})
+    if body.command not in SAFETY_COMMANDS:
+        rate_limit(ctx, client, "commands")
     cmd = m.Command(request_id=uuid.uuid4().hex, operator="operator", command=body.command)
     ctx.record(drone_id, m.Keys.OPERATOR_COMMAND, cmd)
     t0 = time.perf_counter()

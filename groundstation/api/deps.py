@@ -64,8 +64,10 @@ Ctx = Annotated[AppContext, Depends(get_ctx)]
 
 
 def caller(request: Request) -> tuple[Role, str]:
+    """The caller's role and rate-limit key from the bearer header or the cookie (never ``?token=``:
+    only the page's first load and the websockets take the token from the URL)."""
     ctx: AppContext = request.app.state.gs
-    tok = presented_token(request.headers, request.cookies, request.query_params)
+    tok = presented_token(request.headers, request.cookies)
     return ctx.tokens.role(tok), client_key(tok)
 
 
@@ -102,6 +104,25 @@ def known_drone(ctx: AppContext, drone_id: str) -> str:
         raise HTTPException(status.HTTP_404_NOT_FOUND,
                             f"unknown drone {drone_id!r}; known: {', '.join(ctx.state.drone_ids()) or 'none yet'}")
     return drone_id
+
+
+def rate_limit(ctx: AppContext, client: str, kind: str) -> None:
+    """429 with ``Retry-After`` when ``client`` sent too many requests of ``kind`` ("commands" or
+    "targets"; one token bucket per kind and operator, ``command_rate_per_s``/``command_burst``).
+    Callers exempt HOLD and ABORT: the operator must always be able to stop the drone."""
+    if ctx.limiter is None:
+        return
+    if kind == "commands":
+        limiter = ctx.limiter
+    else:
+        limiter = ctx.extra.get(f"limiter:{kind}")
+        if limiter is None:
+            limiter = ctx.extra.setdefault(f"limiter:{kind}", RateLimiter(ctx.limiter.rate, int(ctx.limiter.burst)))
+    ok, wait_s = limiter.allow(client)
+    if not ok:
+        raise HTTPException(status.HTTP_429_TOO_MANY_REQUESTS,
+                            f"too many {kind}: wait {wait_s:.1f} s (HOLD and ABORT are never limited)",
+                            headers={"Retry-After": str(max(1, round(wait_s)))})
 
 
 def refuse_in_replay(ctx: AppContext) -> None:

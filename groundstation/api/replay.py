@@ -1,4 +1,7 @@
-"""``/api/replay``: transport controls when the app replays a mission log (404 when live)."""
+"""``/api/replay``: transport controls when the app replays a mission log (404 when live).
+
+Status and events need a viewer token; the controls (play, pause, speed, seek, step) the operator's:
+a viewer watches, the operator drives the replay everyone sees."""
 
 from __future__ import annotations
 
@@ -8,11 +11,11 @@ from fastapi import APIRouter, HTTPException
 from fastapi.concurrency import run_in_threadpool
 from pydantic import BaseModel, Field
 
-from groundstation.api.deps import error_responses, Ctx, Viewer
+from groundstation.api.deps import error_responses, Ctx, Operator, Viewer
 from groundstation.replay_api import MAX_SPEED, MIN_SPEED
 from groundstation.state import jsonable
 
-router = APIRouter(prefix="/api/replay", tags=["replay"], responses=error_responses(401, 404, 422))
+router = APIRouter(prefix="/api/replay", tags=["replay"], responses=error_responses(401, 403, 404, 422))
 
 
 class SpeedBody(BaseModel):
@@ -55,22 +58,22 @@ async def events(ctx: Ctx, _: Viewer) -> dict[str, Any]:
 
 
 @router.post("/play")
-async def play(ctx: Ctx, _: Viewer) -> dict[str, Any]:
+async def play(ctx: Ctx, _: Operator) -> dict[str, Any]:
     return await _call(ctx, _replay(ctx).play)
 
 
 @router.post("/pause")
-async def pause(ctx: Ctx, _: Viewer) -> dict[str, Any]:
+async def pause(ctx: Ctx, _: Operator) -> dict[str, Any]:
     return await _call(ctx, _replay(ctx).pause)
 
 
 @router.post("/speed")
-async def speed(body: SpeedBody, ctx: Ctx, _: Viewer) -> dict[str, Any]:
+async def speed(body: SpeedBody, ctx: Ctx, _: Operator) -> dict[str, Any]:
     return await _call(ctx, _replay(ctx).set_speed, body.speed)
 
 
 @router.post("/seek")
-async def seek(body: SeekBody, ctx: Ctx, _: Viewer) -> dict[str, Any]:
+async def seek(body: SeekBody, ctx: Ctx, _: Operator) -> dict[str, Any]:
     r = _replay(ctx)
     st = await run_in_threadpool(r.status)
     lo, hi = int(st.get("start_ns", 0)), int(st.get("end_ns", 2**63 - 1))
@@ -80,5 +83,5 @@ async def seek(body: SeekBody, ctx: Ctx, _: Viewer) -> dict[str, Any]:
 
 
 @router.post("/step")
-async def step(body: StepBody, ctx: Ctx, _: Viewer) -> dict[str, Any]:
+async def step(body: StepBody, ctx: Ctx, _: Operator) -> dict[str, Any]:
     return await _call(ctx, _replay(ctx).step, body.n_frames)

@@ -1,9 +1,14 @@
 """Tokens, roles and rate limits of the ground station.
 
-Two secrets: the operator's token (commands, targets, the 3D relay) and an optional viewer token
-(read-only). A browser presents one as ``Authorization: Bearer <token>``, as the ``gs_token`` cookie
-(set by the login form or by opening the page link ``/?token=...``), or as ``?token=`` on a
-websocket. Comparisons use :func:`secrets.compare_digest`.
+Two secrets: the operator's token (commands, targets, replay controls, the 3D relay) and an optional
+viewer token (read-only). A browser presents one as ``Authorization: Bearer <token>`` or as the
+``gs_token`` cookie (set by the login form or by the page's first load ``/?token=...``, which
+redirects to a URL without it). ``?token=`` is accepted only there and on the websockets (a browser
+cannot set headers on a websocket); the API ignores it, so a token never sits in an API URL, a proxy's
+access log or the browser's history. Comparisons use :func:`secrets.compare_digest`.
+
+The token itself never comes from a command line (``ps`` shows every process's arguments): see
+:func:`groundstation.settings.read_token_file` and ``SEWERDRONE_OPERATOR_TOKEN``.
 """
 
 from __future__ import annotations
@@ -45,8 +50,9 @@ class Tokens:
         return Role.NONE
 
 
-def presented_token(headers: Any, cookies: Any, query: Any) -> str | None:
-    """The token a request carries: bearer header first, then cookie, then ``?token=``."""
+def presented_token(headers: Any, cookies: Any, query: Any = None) -> str | None:
+    """The token a request carries: bearer header first, then cookie, then ``?token=`` — the last only
+    when ``query`` is given (websockets; the API passes none)."""
     auth = headers.get("authorization")
     if auth:
         scheme, _, value = auth.partition(" ")
@@ -55,6 +61,8 @@ def presented_token(headers: Any, cookies: Any, query: Any) -> str | None:
     c = cookies.get(COOKIE)
     if c:
         return c
+    if query is None:
+        return None
     q = query.get("token")
     return q or None
 

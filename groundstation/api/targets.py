@@ -15,12 +15,12 @@ from fastapi import APIRouter, HTTPException
 from fastapi.concurrency import run_in_threadpool
 from pydantic import BaseModel, Field, field_validator, model_validator
 
-from groundstation.api.deps import error_responses, Ctx, Operator, known_drone, refuse_in_replay
+from groundstation.api.deps import error_responses, Ctx, Operator, known_drone, rate_limit, refuse_in_replay
 from groundstation.state import jsonable
 from sewerdrone import messages as m
 from sewerdrone.errors import LinkError, LinkTimeout
 
-router = APIRouter(prefix="/api/drones", tags=["targets"], responses=error_responses(401, 403, 404, 409, 422))
+router = APIRouter(prefix="/api/drones", tags=["targets"], responses=error_responses(401, 403, 404, 409, 422, 429))
 
 
 class TargetBody(BaseModel):
@@ -61,10 +61,12 @@ class TargetResult(BaseModel):
 @router.post("/{drone_id}/targets", response_model=TargetResult,
              summary="Ask the drone to inspect a manhole (reply: accepted with its goal, or rejected with a reason)",
              responses={401: {"description": "no operator token"}, 404: {"description": "unknown drone"},
-                        409: {"description": "replaying"}, 422: {"description": "bad body or pixel off the image"}})
-async def request_target(drone_id: str, body: TargetBody, ctx: Ctx, _: Operator) -> TargetResult:
+                        409: {"description": "replaying"}, 422: {"description": "bad body or pixel off the image"},
+                        429: {"description": "rate limit"}})
+async def request_target(drone_id: str, body: TargetBody, ctx: Ctx, client: Operator) -> TargetResult:
     refuse_in_replay(ctx)
     known_drone(ctx, drone_id)
+    rate_limit(ctx, client, "targets")  # as commands: a flood of clicks must not flood the drone
     if body.pixel_uv is not None:
         with ctx.state.locked():
             d = ctx.state.data(drone_id)

@@ -166,3 +166,100 @@ def test_link_settings_from_env(monkeypatch):
     monkeypatch.setenv("SEWERDRONE_ZENOH_CONNECT", "tcp/127.0.0.1:9000, tcp/127.0.0.1:9001")
     s = LinkSettings.from_env(mode="peer")
     assert s.drone_id == "alpha" and s.connect == ("tcp/127.0.0.1:9000", "tcp/127.0.0.1:9001")
+
+
+# -- peer mode on one machine, authenticated (issue 17 §4) --------------------------------------
+
+INTRUDER = """
+import json, sys, time
+import zenoh
+from sewerdrone import messages as m
+ep, mode, certs = sys.argv[1], sys.argv[2], sys.argv[3]
+cfg = zenoh.Config()
+cfg.insert_json5("mode", '"peer"')
+cfg.insert_json5("scouting/multicast/enabled", "false")
+cfg.insert_json5("listen/endpoints", "[]")
+if mode == "tcp":
+    ep = "tcp/" + ep.split("/", 1)[1]
+if mode == "own-ca":
+    k, p = certs + "/drone.key", certs + "/drone.pem"
+    cfg.insert_json5("transport/link/tls", json.dumps({"root_ca_certificate": certs + "/ca.pem", "connect_private_key": k,
+                     "connect_certificate": p, "listen_private_key": k, "listen_certificate": p, "enable_mtls": True}))
+cfg.insert_json5("connect/endpoints", json.dumps([ep]))
+s = zenoh.open(cfg)
+time.sleep(1.0)
+cmd = m.encode(m.Command("x1", "intruder", m.CommandName.TAKEOFF))
+answered = 0
+for _ in range(3):
+    s.put("sewerdrone/d1/log", m.encode(m.LogEvent(m.Header(2), m.LogLevel.INFO, "t", "e", "forged")))
+    answered += sum(1 for r in s.get("sewerdrone/d1/command", payload=cmd, timeout=1.0) if r.ok is not None)
+print("answered", answered, flush=True)
+s.close()
+"""
+
+
+@pytest.mark.parametrize("mode", ["tcp", "tls-without-certificate", "own-ca"])
+def test_peer_mode_with_mutual_tls_keeps_a_foreign_local_process_out(tmp_path, mode):
+    """Drone and ground station as peers on loopback with this run's certificates; a local process of
+    another user (no access to the 0600 keys) cannot command the drone nor publish into its session."""
+    from sewerdrone.secure import client_tls_config, make_dev_certificates, make_peer_certificates
+
+    certs = make_peer_certificates(tmp_path / "certs")
+    other = make_dev_certificates(tmp_path / "other", names=("drone",))
+    ep = f"tls/127.0.0.1:{free_port()}"
+    drone = ZenohLink(LinkSettings(drone_id="d1", listen=(ep,), connect=(), extra_config=client_tls_config(certs, "drone")))
+    gs = ZenohLink(LinkSettings(drone_id="d1", listen=("tls/127.0.0.1:0",), connect=(ep,),
+                                extra_config=client_tls_config(certs, "groundstation")))
+    try:
+        commands = []
+        drone.declare_queryable("sewerdrone/d1/command", lambda k, req: (commands.append(req.operator), _ack(k, req))[1])
+        logs = []
+        drone.subscribe("sewerdrone/d1/log", lambda k, msg: logs.append(msg.message))
+
+        def gs_commands():
+            try:
+                return gs.request("sewerdrone/d1/command", m.Command("r1", "operator", m.CommandName.HOLD), timeout_s=1.0).accepted
+            except (LinkTimeout, LinkError):
+                return False
+
+        assert wait_for(gs_commands, 10, 0.2), "our own ground station could not command the drone over mutual TLS"
+        r = subprocess.run([sys.executable, "-c", INTRUDER, ep, mode, str(other)], capture_output=True, text=True, timeout=60)
+        assert "answered 0" in r.stdout, (r.stdout, r.stderr[-2000:])
+        assert "intruder" not in commands
+        assert "forged" not in logs
+        gs.publish("sewerdrone/d1/log", m.LogEvent(m.Header(3), m.LogLevel.INFO, "t", "e", "ours"))
+        assert wait_for(lambda: "ours" in logs, 5)
+    finally:
+        gs.close()
+        drone.close()
+
+
+def test_a_squatter_on_the_rendezvous_port_gets_nothing(tmp_path):
+    """A foreign process listening first on the rendezvous port: our peer connects to it, but mutual TLS
+    (it checks the listener's certificate too) keeps the squatter from querying it."""
+    from sewerdrone.secure import client_tls_config, make_dev_certificates, make_peer_certificates
+
+    certs = make_peer_certificates(tmp_path / "certs")
+    other = make_dev_certificates(tmp_path / "other", names=("drone",))
+    ep = f"tls/127.0.0.1:{free_port()}"
+    squatter = ZenohLink(LinkSettings(drone_id="d1", listen=(ep,), connect=(), extra_config=client_tls_config(other, "drone")))
+    ours = ZenohLink(LinkSettings(drone_id="d1", listen=(ep,), connect=(ep,), extra_config=client_tls_config(certs, "drone")))
+    try:
+        asked = []
+        ours.declare_queryable("sewerdrone/d1/command", lambda k, req: (asked.append(1), _ack(k, req))[1])
+        time.sleep(1.5)
+        with pytest.raises(LinkTimeout):
+            squatter.request("sewerdrone/d1/command", m.Command("x", "intruder", m.CommandName.TAKEOFF), timeout_s=1.0)
+        assert asked == []
+    finally:
+        ours.close()
+        squatter.close()
+
+
+def test_a_tcp_listener_beside_mutual_tls_is_refused(tmp_path):
+    from sewerdrone.secure import client_tls_config, make_peer_certificates
+
+    certs = make_peer_certificates(tmp_path / "certs")
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    with pytest.raises(LinkError, match="unauthenticated"):
+        ZenohLink(LinkSettings(drone_id="d1", listen=(ep,), connect=(), extra_config=client_tls_config(certs, "drone")))

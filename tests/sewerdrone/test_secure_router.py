@@ -88,3 +88,43 @@ def test_only_the_groundstation_can_command(secure_router):
 def test_missing_certificates_name_the_file(tmp_path):
     with pytest.raises(SettingsError, match="ca.pem is missing"):
         client_tls_config(tmp_path, "groundstation")
+
+
+def test_private_keys_are_0600_from_their_first_byte(tmp_path, monkeypatch):
+    """Each key file exists with rights 0600 before a byte is written (no chmod afterwards), whatever the
+    umask, and an existing looser file at the path is replaced, not reused."""
+    import os
+    import stat
+
+    from sewerdrone import secure
+
+    seen = []
+    real_write = os.write
+
+    def spy_write(fd, data):
+        seen.append(stat.S_IMODE(os.fstat(fd).st_mode))
+        return real_write(fd, data)
+
+    monkeypatch.setattr(secure.os, "write", spy_write)
+    old_umask = os.umask(0)
+    try:
+        (tmp_path / "drone.key").write_text("old")
+        os.chmod(tmp_path / "drone.key", 0o666)
+        secure.make_dev_certificates(tmp_path, names=("router", "drone"))
+    finally:
+        os.umask(old_umask)
+    assert seen and all(mode == 0o600 for mode in seen), [oct(x) for x in seen]
+    for name in ("router", "drone"):
+        assert stat.S_IMODE(os.stat(tmp_path / f"{name}.key").st_mode) == 0o600
+        assert b"PRIVATE KEY" in (tmp_path / f"{name}.key").read_bytes()
+
+
+def test_a_symlink_at_a_key_path_is_not_followed(tmp_path):
+    from sewerdrone.secure import write_private_file
+
+    victim = tmp_path / "victim"
+    victim.write_text("keep me")
+    (tmp_path / "k").symlink_to(victim)
+    write_private_file(tmp_path / "k", b"secret")
+    assert victim.read_text() == "keep me" and (tmp_path / "k").read_bytes() == b"secret"
+    assert not (tmp_path / "k").is_symlink()
