@@ -1445,9 +1445,23 @@ def write_table(results: list[MissionResult], path: str | Path) -> str:
 
 
 def read_table(path: str | Path) -> list[dict]:
-    """Rows of a per-mission table written by :func:`write_table` (values typed as in MissionResult)."""
+    """Rows of a per-mission table written by :func:`write_table` (values typed as in MissionResult), or
+    of the ``missions.jsonl`` a run appends to as missions finish (one JSON object a line)."""
     types = {f.name: f.type for f in dataclasses.fields(MissionResult)}
     rows = []
+    if str(path).endswith(".jsonl"):
+        with open(path) as f:
+            for n, line in enumerate(f, 1):
+                if not line.strip():
+                    continue
+                try:
+                    r = json.loads(line)
+                except json.JSONDecodeError as exc:
+                    raise ValueError(f"{path}:{n}: not a JSON line ({exc})") from None
+                if not isinstance(r, dict) or "seed" not in r or "success" not in r:
+                    raise ValueError(f"{path}:{n}: not a per-mission row (no 'seed' or 'success')")
+                rows.append({k: (math.nan if v is None and str(types.get(k)) == "float" else v) for k, v in r.items()})
+        return rows
     with open(path, newline="") as f:
         for raw in csv.DictReader(f):
             missing = [c for c in ("seed", "success", "collisions", "goal_error_m") if c not in raw]
