@@ -1,8 +1,13 @@
-"""A forward model for tests and benchmarks: ground scenes with manholes and distractors, seen by the
-45°-tilted fisheye tracking camera, with their exact ground truth.
+"""Synthesized test images: ground shapes the simulator's street does not draw, seen by the tracking
+camera that flies, with their exact ground truth.
 
-This is not the simulator (``sim/``); it only needs :mod:`sewerdrone.geometry`. Every pixel's ray is
-computed once per camera and intersected with the ground plane ``z = 0`` for each pose.
+The simulator (:class:`sim.cameras.TrackingRenderer`) renders its world: open shafts, its distractor
+kinds and a textured street. The detection tests and ``bench detection`` also need flat discs of any
+grey with or without a frame ring and straight-edged patches, with the ellipse each one must give:
+that is what :class:`FisheyeRenderer` draws. It has no camera of its own: the camera is the one
+description (:func:`sewerdrone.cameras.tracking_camera_info`, the calibration the simulator renders
+with and publishes), and every pixel's ray comes from the same lens model
+(:func:`sewerdrone.geometry.pixel_rays`), intersected with the ground plane ``z = 0`` for each pose.
 """
 
 from __future__ import annotations
@@ -13,36 +18,21 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from onboard.detection.conics import conic_to_ellipse, plane_homography
-from sewerdrone.geometry import (
-    T_map_base,
-    camera_mount_transform,
-    matrix_to_quat_wxyz,
-    pixel_rays,
-    rot_z,
-)
-from sewerdrone.messages import CameraInfo, DistortionModel, Ellipse, Header
+from sewerdrone.cameras import tracking_camera_info
+from sewerdrone.geometry import T_map_base, matrix_to_quat_wxyz, pixel_rays, rot_z
+from sewerdrone.messages import CameraInfo, Ellipse
 
-#: A plausible 640×480 equidistant fisheye (about 160° diagonal), front, 45° down, 10 cm ahead.
-DEFAULT_K = (280.0, 0.0, 319.5, 0.0, 280.0, 239.5, 0.0, 0.0, 1.0)
-DEFAULT_D = (-0.02, 0.01, -0.005, 0.001)
-
-
-def tracking_camera_info(
-    *, K: tuple[float, ...] = DEFAULT_K, D: tuple[float, ...] = DEFAULT_D, pitch_down_rad: float = math.pi / 4
-) -> CameraInfo:
-    """CameraInfo of the tracking camera (640×480 mono8 fisheye, front, tilted 45° down)."""
-    T = camera_mount_transform(np.array([0.1, 0.0, 0.0]), pitch_down_rad)
-    return CameraInfo(
-        header=Header(stamp_ns=0, frame_id="tracking_optical"),
-        camera="tracking",
-        width=640,
-        height=480,
-        K=tuple(float(k) for k in K),
-        D=tuple(float(d) for d in D),
-        distortion_model=DistortionModel.EQUIDISTANT,
-        T_base_optical=tuple(float(v) for v in T.ravel()),
-        rate_hz=30.0,
-    )
+__all__ = [
+    "FisheyeRenderer",
+    "GroundDisc",
+    "GroundRect",
+    "GroundScene",
+    "SynthFrame",
+    "disc_truth",
+    "pose_T_map_optical",
+    "random_scene_frame",
+    "tracking_camera_info",  # the core's, re-exported for the tests and bench detection
+]
 
 
 def pose_T_map_optical(camera_info: CameraInfo, position_m, yaw_rad: float = 0.0) -> np.ndarray:
