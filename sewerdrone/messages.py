@@ -495,6 +495,10 @@ def _check_len(name: str, value: tuple, n: int) -> None:
 
 def encode(msg: Any) -> bytes:
     """Encode a message (an instance of a type in :data:`MESSAGE_TYPES`) to bytes."""
+    return _encode(msg)
+
+
+def _encode(msg: Any, *, head_only: bool = False, head_size: int = 0) -> bytes:
     name = getattr(type(msg), "TYPE", None)
     if name not in MESSAGE_TYPES or MESSAGE_TYPES[name] is not type(msg):
         raise TypeError(f"not a message type of the contract: {type(msg).__name__}")
@@ -506,6 +510,11 @@ def encode(msg: Any) -> bytes:
             return {f.name: to_json(getattr(value, f.name)) for f in dataclasses.fields(value)}
         if isinstance(value, enum.Enum):
             return value.value
+        if isinstance(value, BlobSpace):
+            ref = {"$blob": [offset[0], value.nbytes]}
+            blobs.append(value)
+            offset[0] += value.nbytes
+            return ref
         if isinstance(value, (bytes, bytearray, memoryview)):
             b = bytes(value)
             ref = {"$blob": [offset[0], len(b)]}
@@ -522,8 +531,42 @@ def encode(msg: Any) -> bytes:
 
     body = json.dumps(to_json(msg), separators=(",", ":")).encode()
     tname = name.encode()
+    if any(isinstance(b, BlobSpace) for b in blobs):
+        if not head_only:
+            raise TypeError("a message with BlobSpace fields is encoded with encode_head")
+        if head_size:
+            pad = head_size - (_PREFIX.size + len(tname) + len(body))
+            if pad < 0:
+                raise ValueError(f"head_size {head_size} is too small: the head needs {head_size - pad} bytes")
+            body += b" " * pad  # JSON whitespace: decode reads the same message
+        return _PREFIX.pack(MAGIC, SCHEMA_VERSION, len(tname), len(body)) + tname + body
+    if head_only:
+        raise TypeError("encode_head needs a message whose bytes field is a BlobSpace")
     # one join: an image's pixels are copied once into the payload, not once per concatenation
     return b"".join((_PREFIX.pack(MAGIC, SCHEMA_VERSION, len(tname), len(body)), tname, body, *blobs))
+
+
+class BlobSpace:
+    """Room for ``nbytes`` bytes in place of a message's ``bytes`` field, for :func:`encode_head`."""
+
+    __slots__ = ("nbytes",)
+
+    def __init__(self, nbytes: int) -> None:
+        if isinstance(nbytes, bool) or not isinstance(nbytes, int) or nbytes < 0:
+            raise ValueError(f"nbytes must be a non-negative int, got {nbytes!r}")
+        self.nbytes = nbytes
+
+
+def encode_head(msg: Any, *, head_size: int = 0) -> bytes:
+    """The head of a payload whose one blob the caller writes itself (no copy of a frame's pixels).
+
+    ``msg`` has a :class:`BlobSpace` in its ``bytes`` field (e.g. ``Image.data``). ``head +
+    blob`` (the blob's ``nbytes`` bytes right after the head) decodes as ``msg`` with the blob,
+    exactly as ``encode`` of that message would. With ``head_size`` the JSON body is padded with
+    spaces so that the head is exactly ``head_size`` bytes (ValueError if it needs more), so that
+    payload buffers of one size can be reused frame after frame.
+    """
+    return _encode(msg, head_only=True, head_size=int(head_size))
 
 
 def peek_type(payload: bytes) -> str:

@@ -348,14 +348,21 @@ class TrackingRenderer:
 
     # -- per frame ------------------------------------------------------------------------------
 
-    def render(self, T_map_optical: np.ndarray, *, exposure: float = 1.0, motion_blur_px: float = 0.0) -> np.ndarray:
+    def render(self, T_map_optical: np.ndarray, *, exposure: float = 1.0, motion_blur_px: float = 0.0,
+               out: np.ndarray | None = None) -> np.ndarray:
         """The mono8 image (H, W) uint8 seen from ``T_map_optical``.
 
         ``exposure`` scales brightness (1 = nominal); ``motion_blur_px`` is the length of a
-        horizontal box blur (0 = none).
+        horizontal box blur (0 = none). ``out``: a writable C-contiguous (H, W) uint8 array the
+        image is written into (e.g. a payload's pixels) and returned; by default a new array (or a
+        released one of the renderer's pool).
         """
         cv2 = self._cv2
         T = _check_pose(T_map_optical)
+        if out is not None and not (isinstance(out, np.ndarray) and out.dtype == np.uint8 and out.shape == (self.height, self.width)
+                                    and out.flags.c_contiguous and out.flags.writeable):
+            got = f"{out.dtype} {out.shape}" if isinstance(out, np.ndarray) else type(out).__name__
+            raise ValueError(f"out must be a writable C-contiguous uint8 array of shape {(self.height, self.width)}, got {got}")
         if not (math.isfinite(exposure) and 0 < exposure <= 10):
             raise ValueError(f"exposure must be within (0, 10], got {exposure}")
         if not (math.isfinite(motion_blur_px) and 0 <= motion_blur_px <= 100):
@@ -367,16 +374,24 @@ class TrackingRenderer:
             img = self._render_below(R, t)
         if motion_blur_px >= 1.5:
             img = cv2.blur(img, (int(round(motion_blur_px)), 1))
+        given = out
         if self.noise:
             k = int(self._rng.integers(len(self._noise_bank)))
             r0, c0 = (int(v) for v in self._rng.integers(0, self._pad, size=2))
             crop = self._noise_bank[k, r0 : r0 + self.height, c0 : c0 + self.width]
-            out = _free_frame(self._out_pool, (self.height, self.width), np.uint8) if self._native is not None else None
+            if out is None and self._native is not None:
+                out = _free_frame(self._out_pool, (self.height, self.width), np.uint8)
             img = cv2.addWeighted(img, float(exposure), crop, 1.0, -128.0, dst=out)  # (OpenCV's SIMD beats a C loop here)
         elif exposure != 1.0:
-            img = cv2.convertScaleAbs(img, alpha=float(exposure))
+            img = cv2.convertScaleAbs(img, dst=out, alpha=float(exposure))
+        elif out is not None:
+            np.copyto(out, img)
+            img = out
         elif self._native is not None and img is self._work:
             img = img.copy()  # the work buffer is reused by the next frame
+        if given is not None and img is not given:  # (OpenCV gave a new array)
+            np.copyto(given, img)
+            img = given
         return img
 
     def _render_above(self, R: np.ndarray, t: np.ndarray) -> np.ndarray:

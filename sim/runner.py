@@ -44,7 +44,7 @@ import numpy as np
 
 from sewerdrone.geometry import T_map_base
 from sewerdrone.errors import SettingsError
-from sewerdrone.messages import CameraInfo, Header, Keys, SimTruth, image_from_array, key
+from sewerdrone.messages import BlobSpace, CameraInfo, Header, Image, ImageEncoding, Keys, SimTruth, encode_head, image_from_array, key
 from sewerdrone.settings import check_name, check_range
 from sim.autopilot import AutopilotParams, SimAutopilot, mavlink_module, ned_enu, quat_ned_frd_to_enu_flu
 from sim.vehicle import Quadrotor, VehicleParams
@@ -408,6 +408,77 @@ class ExternalPose:
             log.debug("closing the external MAVLink connection failed", exc_info=True)
 
 
+#: bytes reserved for a frame payload's head (prefix, type name, JSON body padded with spaces)
+_FRAME_HEAD_BYTES = 512
+
+
+def _raw_video_publisher(link: Any) -> Callable[[str, Any], None] | None:
+    """``link.publish_raw`` when it may carry camera frames: one with a ``video`` keyword (latest
+    frame wins), or the in-process link (nothing to congest); None otherwise (frames go as messages)."""
+    import functools
+    import inspect
+
+    from sewerdrone.link import InMemoryLink
+
+    fn = getattr(link, "publish_raw", None)
+    if fn is None:
+        return None
+    try:
+        params = inspect.signature(fn).parameters
+    except (TypeError, ValueError):
+        return None
+    if "video" in params:
+        return functools.partial(fn, video=True)
+    return fn if isinstance(link, InMemoryLink) else None
+
+
+class _PayloadPool:
+    """Frame payload buffers per camera, reused once nobody else holds them (a subscriber that
+    keeps a payload keeps its buffer out of the pool), and the depth conversion's scratch."""
+
+    MAX_PER_CAMERA = 4
+
+    def __init__(self) -> None:
+        self._bufs: dict[str, list[bytearray]] = {}
+        self.scratch: dict[tuple, np.ndarray] = {}
+
+    def get(self, cam: str, size: int) -> bytearray:
+        import sys
+
+        pool = self._bufs.setdefault(cam, [])
+        for b in pool:
+            if len(b) == size and sys.getrefcount(b) == 3:  # the list's, the loop variable's, the argument's
+                return b
+        b = bytearray(size)
+        if len(pool) >= self.MAX_PER_CAMERA:
+            pool.pop(0)
+        pool.append(b)
+        return b
+
+
+def _renders_into(renderer: Any) -> bool:
+    """Whether ``renderer.render`` takes ``out=`` (a (H, W) uint8 array to draw the frame into)."""
+    import inspect
+
+    try:
+        return "out" in inspect.signature(renderer.render).parameters
+    except (AttributeError, TypeError, ValueError):
+        return False
+
+
+def _depth_mm_into(depth: np.ndarray, out: np.ndarray, pool: _PayloadPool) -> None:
+    """``image_from_array``'s depth encoding written into ``out`` (uint16 mm): round(depth · 1000)
+    in the depth's own precision, 0 where not finite, not positive or beyond 65535 mm."""
+    mm = pool.scratch.get((depth.shape, depth.dtype))
+    if mm is None:
+        mm = pool.scratch[(depth.shape, depth.dtype)] = np.empty(depth.shape, dtype=depth.dtype)
+    np.multiply(depth, 1000.0, out=mm)
+    np.rint(mm, out=mm)
+    with np.errstate(invalid="ignore"):
+        mm[~((mm > 0) & (mm <= 65535))] = 0  # NaN, inf, ≤ 0 and out of range
+    np.copyto(out, mm, casting="unsafe")
+
+
 class SimRunner:
     """World, vehicle, autopilot and cameras on one clock, publishing on ``link`` as drone ``drone_id``.
 
@@ -500,6 +571,9 @@ class SimRunner:
         self._info_dirty = True
         self._tof_enabled = True
         self._token = link.declare_token(key(drone_id, Keys.ALIVE + "/sim"))
+        self._raw_video = _raw_video_publisher(link)
+        self._payloads = _PayloadPool()
+        self._into: dict[int, tuple[Any, bool]] = {}
 
     # ------------------------------------------------------------------------------- clock
 
@@ -623,8 +697,14 @@ class SimRunner:
         stamp = self.stamp_ns()
         p, q, _ = self.true_pose()
         T_map_optical = T_map_base(p, q) @ info.T_base_optical_matrix()
+        out_buf, kw = None, {}
+        if self._raw_video is not None and self._renders_into(renderer):
+            # the renderer writes the frame straight into the payload, after its head
+            w, h = int(info.width), int(info.height)
+            out_buf = self._payloads.get(cam, _FRAME_HEAD_BYTES + w * h)
+            kw["out"] = np.frombuffer(out_buf, dtype=np.uint8, count=w * h, offset=_FRAME_HEAD_BYTES).reshape(h, w)
         try:
-            arr = renderer.render(T_map_optical)
+            arr = renderer.render(T_map_optical, **kw)
         except Exception:
             log.exception("rendering the %s camera failed", cam)
             return
@@ -638,10 +718,54 @@ class SimRunner:
             self._featureless = float(sub.std()) < 10.0  # VO needs texture (a shaft's wall is dark and smooth)
         self._seq[cam] += 1
         frame = info.header.frame_id or f"{cam}_optical"
-        msg = image_from_array(arr, stamp_ns=stamp, camera=info.camera, frame_id=frame, seq=self._seq[cam])
-        self._publish(self._keys[cam], msg, video=True)
+        in_place = out_buf if out_buf is not None and arr is kw["out"] else None
+        if not self._publish_frame(cam, arr, stamp, info.camera, frame, in_place):
+            msg = image_from_array(arr, stamp_ns=stamp, camera=info.camera, frame_id=frame, seq=self._seq[cam])
+            self._publish(self._keys[cam], msg, video=True)
         self._counts[cam] += 1
         self._timed(f"{cam}_publish", t0)
+
+    def _renders_into(self, renderer: Any) -> bool:
+        hit = self._into.get(id(renderer))
+        if hit is None or hit[0] is not renderer:
+            hit = self._into[id(renderer)] = (renderer, _renders_into(renderer))
+        return hit[1]
+
+    def _publish_frame(self, cam: str, arr: np.ndarray, stamp: int, camera: str, frame: str, in_place: bytearray | None = None) -> bool:
+        """Publish a frame as one payload written in place: the message's head, then the pixels
+        (``in_place``: the payload the renderer drew them into, not copied at all; else mono8
+        copied once, depth converted to millimetres once, into it), in a buffer reused once nobody
+        holds it: no intermediate ``bytes`` of the pixels and no join. Decodes as
+        ``image_from_array``'s message. False when the link takes no raw video payloads or the
+        array is not a 2-D uint8 / float frame (publish the message then)."""
+        if self._raw_video is None or not isinstance(arr, np.ndarray) or arr.ndim != 2:
+            return False
+        if arr.dtype == np.uint8:
+            enc, itemsize = ImageEncoding.MONO8, 1
+        elif arr.dtype in (np.float32, np.float64):
+            enc, itemsize = ImageEncoding.DEPTH_MM_U16, 2
+        else:
+            return False
+        h, w = arr.shape
+        n = h * w * itemsize
+        msg = Image(Header(stamp_ns=int(stamp), frame_id=frame, seq=self._seq[cam]), camera, w, h, enc, BlobSpace(n))
+        try:
+            head = encode_head(msg, head_size=_FRAME_HEAD_BYTES)
+        except ValueError:  # an unusually long camera or frame name: the message path
+            return False
+        buf = in_place if in_place is not None and len(in_place) == _FRAME_HEAD_BYTES + n else self._payloads.get(cam, _FRAME_HEAD_BYTES + n)
+        buf[:_FRAME_HEAD_BYTES] = head
+        if buf is in_place:
+            pass  # the pixels are there already
+        elif enc is ImageEncoding.MONO8:
+            np.copyto(np.frombuffer(buf, dtype=np.uint8, count=n, offset=_FRAME_HEAD_BYTES).reshape(h, w), arr)
+        else:
+            _depth_mm_into(arr, np.frombuffer(buf, dtype="<u2", count=h * w, offset=_FRAME_HEAD_BYTES).reshape(h, w), self._payloads)
+        try:
+            self._raw_video(self._keys[cam], buf)
+        except Exception as exc:  # a link hiccup must not stop the simulation
+            log.warning("publishing on %s failed: %s", self._keys[cam], exc)
+        return True
 
     def _publish_truth(self) -> None:
         p, q, v = self.true_pose()

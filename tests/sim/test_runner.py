@@ -339,3 +339,98 @@ def test_bench_prints_one_json_object_with_the_real_time_factor(capsys):
     assert 29 <= result["tracking_hz"] <= 31 and 14 <= result["tof_hz"] <= 16
     assert {"tracking_render", "tof_render", "vehicle", "autopilot"} <= set(result["part_ms_per_call"])
     assert result["final_mode"] == "OFFBOARD", "the in-process client got the vehicle into OFFBOARD"
+
+
+class _SeqRenderer:
+    """Frames that change every call (a counter pattern), optionally drawn into ``out``."""
+
+    def __init__(self, shape, dtype, *, takes_out):
+        self.shape, self.dtype, self.n = shape, dtype, 0
+        self.frames: list[np.ndarray] = []
+        if takes_out:
+            self.render = self._render_out
+
+    def _frame(self):
+        self.n += 1
+        h, w = self.shape
+        if self.dtype == np.uint8:
+            a = ((np.arange(h * w).reshape(h, w) + 7 * self.n) % 251).astype(np.uint8)
+        else:  # depth with every case of the encoding: NaN, inf, ≤ 0, sub-mm, out of range, halves
+            a = (0.5 + (np.arange(h * w).reshape(h, w) % 997) * 0.0037 + 0.001 * self.n).astype(self.dtype)
+            a.flat[:8] = [np.nan, np.inf, -1.0, 0.0, 1e-5, 70.0, 1.0005, 2.0015]
+        self.frames.append(a.copy())
+        return a
+
+    def render(self, T_map_optical):
+        return self._frame()
+
+    def _render_out(self, T_map_optical, *, out=None):
+        a = self._frame()
+        if out is None:
+            return a
+        out[...] = a
+        return out
+
+
+@pytest.mark.parametrize("takes_out", [True, False])
+def test_frames_published_in_place_decode_as_image_from_array(link, takes_out):
+    from sewerdrone.messages import image_from_array
+
+    got = collect(link)
+    raw: list[bytes | bytearray] = []
+    link.subscribe_raw(key("d1", Keys.TRACKING_IMAGE), lambda k, p: raw.append(p))  # held: never reused
+    cams = fake_cameras()
+    tr = _SeqRenderer((480, 640), np.uint8, takes_out=takes_out)
+    tof = _SeqRenderer((172, 224), np.float32, takes_out=False)
+    import dataclasses
+
+    cams = dataclasses.replace(cams, tracking=tr, tof=tof)
+    settings = SimSettings(mavlink_url=f"udpout:127.0.0.1:{free_udp_port()}", epoch_start_ns=EPOCH)
+    r = SimRunner(FakeWorld(), link, "d1", settings=settings, cameras=cams)
+    try:
+        r.run(0.5, realtime=False)
+    finally:
+        r.close()
+    imgs = [m for k, m in got if k == key("d1", Keys.TRACKING_IMAGE)]
+    depths = [m for k, m in got if k == key("d1", Keys.TOF_DEPTH)]
+    assert len(imgs) == len(tr.frames) >= 14 and len(depths) == len(tof.frames) >= 7
+    for m, a in zip(imgs, tr.frames):
+        assert m == image_from_array(a, stamp_ns=m.header.stamp_ns, camera="tracking", frame_id="tracking_optical", seq=m.header.seq)
+    for m, a in zip(depths, tof.frames):
+        assert m == image_from_array(a, stamp_ns=m.header.stamp_ns, camera="tof", frame_id="tof_optical", seq=m.header.seq)
+    # payloads a subscriber holds are never overwritten by later frames
+    from sewerdrone.messages import decode
+
+    assert len(raw) == len(imgs)
+    for p, m in zip(raw, imgs):
+        assert decode(p) == m
+
+
+def test_payload_buffers_are_reused_once_released(link):
+    seen: list[int] = []
+    link.subscribe_raw(key("d1", Keys.TRACKING_IMAGE), lambda k, p: seen.append(id(p)))
+    r = make_runner(link)
+    try:
+        r.run(0.5, realtime=False)
+    finally:
+        r.close()
+    assert len(seen) >= 14 and len(set(seen)) <= 2  # released at once: one buffer (or two) serves every frame
+
+
+def test_encode_head_pads_to_its_size_and_refuses_what_does_not_fit():
+    import dataclasses
+
+    from sewerdrone.messages import BlobSpace, decode, encode, encode_head, image_from_array
+
+    a = np.arange(12, dtype=np.uint8).reshape(3, 4)
+    img = image_from_array(a, stamp_ns=5, camera="tracking", frame_id="f", seq=3)
+    spaced = dataclasses.replace(img, data=BlobSpace(a.size))
+    head = encode_head(spaced, head_size=300)
+    assert len(head) == 300 and decode(head + a.tobytes()) == img
+    assert decode(encode_head(spaced) + a.tobytes()) == img
+    with pytest.raises(ValueError, match="head_size"):
+        encode_head(spaced, head_size=40)
+    with pytest.raises(TypeError):
+        encode(spaced)
+    with pytest.raises(TypeError):
+        encode_head(img)
