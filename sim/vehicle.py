@@ -26,6 +26,7 @@ from typing import Callable
 
 import numpy as np
 
+from sewerdrone.airframe import AIRFRAME
 from sewerdrone.geometry import rot_z
 
 __all__ = [
@@ -51,8 +52,8 @@ class VehicleParams:
     limits are those of a small indoor inspection drone, lower than PX4's outdoor defaults.
     """
 
-    width_m: float = 0.2578
-    height_m: float = 0.2178
+    width_m: float = AIRFRAME.width_m  # the airframe's (sewerdrone.airframe): one definition
+    height_m: float = AIRFRAME.height_m
     # position → velocity (MPC_XY_P, MPC_Z_P)
     pos_gain_xy: float = 0.95
     pos_gain_z: float = 1.0
