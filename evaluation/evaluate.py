@@ -631,9 +631,9 @@ class MissionHarness:
                 if p[2] < 0.0 and math.hypot(p[0] - axis[0], p[1] - axis[1]) < top_r + 0.2:
                     d = math.hypot(p[0] - safe_xy[0], p[1] - safe_xy[1])
                     dev.append(d)
-                    if step % 10 == 0:
+                    if step % 10 == 0:  # 10 Hz: the airframe's clearance with attitude costs ~2–5 ms a call
                         depth_dev.append((-float(p[2]), d))
-                    clear.append(body_clearance_m(self.world, p, q_true))  # the airframe, with its attitude
+                        clear.append(body_clearance_m(self.world, p, q_true))  # the airframe, with its attitude
                 self._pace()
         except KeyboardInterrupt as exc:
             interrupted = exc
