@@ -433,17 +433,13 @@ VEC_FN static void blend_row(const uint16_t *q0, const uint16_t *q1, const int32
     }
 }
 
-static void sample_row(const float *mu, const float *mv, const uint8_t *sky, int w, const uint8_t *ptex, int tw, int th,
-                       uint8_t skyv, uint8_t *row) {
-    int32_t off[4096], ax[4096], ay[4096];
-    uint16_t q0[4096], q1[4096];
-    const int pw = tw + 4;
-    tap_offsets(mu, mv, w, tw, th, pw, off, ax, ay);
-    const int ahead = 24; /* prefetch the taps this many pixels ahead (the loads are latency bound) */
-    int j = 0;
-    for (; j < w; j++) {
+/* The taps of n pixels (tap offsets from tap_offsets): two 16-bit loads per pixel, the texture
+ * lines prefetched `ahead` pixels in advance (the loads are latency bound). */
+static void gather_taps(const int32_t *off, int n, const uint8_t *ptex, int pw, uint16_t *q0, uint16_t *q1) {
+    const int ahead = 24;
+    for (int j = 0; j < n; j++) {
 #if defined(__GNUC__) || defined(__clang__)
-        if (j + ahead < w) {
+        if (j + ahead < n) {
             __builtin_prefetch(ptex + off[j + ahead]);
             __builtin_prefetch(ptex + off[j + ahead] + pw);
         }
@@ -452,8 +448,66 @@ static void sample_row(const float *mu, const float *mv, const uint8_t *sky, int
         q0[j] = (uint16_t)(p[0] | (p[1] << 8));
         q1[j] = (uint16_t)(p[pw] | (p[pw + 1] << 8));
     }
-    blend_row(q0, q1, ax, ay, sky, w, skyv, row);
 }
+
+#if defined(__GNUC__) && !defined(__clang__) && defined(__x86_64__) && defined(__linux__)
+#define HAVE_AVX2_SPAN 1
+#include <immintrin.h>
+
+/* texture_positions and tap_offsets fused for AVX2, 8 pixels at a time in registers: the same
+ * single-precision operations in the same order (no FMA contraction: ISO C mode) and the same
+ * integer arithmetic, so the same offsets, fractions and sky flags; the positions themselves are
+ * stored only when mu is not NULL (rows crossing an opening's box). The tail (n % 8) takes the
+ * portable functions. (A fused AVX2 gather of the taps was slower on Zen 2 than the scalar loads
+ * with prefetch: its gathers are microcoded.) */
+__attribute__((target("avx2"))) static void positions_offsets_avx2(const float *x, const float *y, int n, const float *hh, float feps,
+                                                                    int tw, int th, int pw, float *mu, float *mv, uint8_t *sky,
+                                                                    int32_t *off, int32_t *axo, int32_t *ayo) {
+    const __m256 h00 = _mm256_set1_ps(hh[0]), h01 = _mm256_set1_ps(hh[1]), h02 = _mm256_set1_ps(hh[2]);
+    const __m256 h10 = _mm256_set1_ps(hh[3]), h11 = _mm256_set1_ps(hh[4]), h12 = _mm256_set1_ps(hh[5]);
+    const __m256 ha = _mm256_set1_ps(hh[6]), hb = _mm256_set1_ps(hh[7]), hc = _mm256_set1_ps(hh[8]);
+    const __m256 one = _mm256_set1_ps(1.0f), lim = _mm256_set1_ps(1.0e6f), nlim = _mm256_set1_ps(-1.0e6f);
+    const __m256 veps = _mm256_set1_ps(feps), k32 = _mm256_set1_ps(32.0f), khalf = _mm256_set1_ps(0.5f);
+    const __m256i m2 = _mm256_set1_epi32(-2), vtw = _mm256_set1_epi32(tw), vth = _mm256_set1_epi32(th);
+    const __m256i two = _mm256_set1_epi32(2), vpw = _mm256_set1_epi32(pw), m31 = _mm256_set1_epi32(31);
+    int j = 0;
+    for (; j + 8 <= n; j += 8) {
+        const __m256 X = _mm256_loadu_ps(x + j), Y = _mm256_loadu_ps(y + j);
+        const __m256 den = _mm256_add_ps(_mm256_add_ps(_mm256_mul_ps(ha, X), _mm256_mul_ps(hb, Y)), hc);
+        const __m256 inv = _mm256_div_ps(one, den);
+        __m256 u = _mm256_mul_ps(_mm256_add_ps(_mm256_add_ps(_mm256_mul_ps(h00, X), _mm256_mul_ps(h01, Y)), h02), inv);
+        __m256 v = _mm256_mul_ps(_mm256_add_ps(_mm256_add_ps(_mm256_mul_ps(h10, X), _mm256_mul_ps(h11, Y)), h12), inv);
+        u = _mm256_max_ps(nlim, _mm256_min_ps(lim, u)); /* u > lim ? lim : u, then u < -lim ? -lim : u */
+        v = _mm256_max_ps(nlim, _mm256_min_ps(lim, v));
+        const __m256 ground = _mm256_cmp_ps(den, veps, _CMP_LT_OQ);
+        u = _mm256_blendv_ps(nlim, u, ground);
+        v = _mm256_blendv_ps(nlim, v, ground);
+        if (mu) {
+            _mm256_storeu_ps(mu + j, u);
+            _mm256_storeu_ps(mv + j, v);
+        }
+        /* sky flags: 1 where not ground (the mask's bits packed to bytes) */
+        const __m256i gi = _mm256_castps_si256(ground);
+        const __m128i g16 = _mm_packs_epi32(_mm256_castsi256_si128(gi), _mm256_extracti128_si256(gi, 1));
+        _mm_storel_epi64((__m128i *)(sky + j), _mm_add_epi8(_mm_packs_epi16(g16, g16), _mm_set1_epi8(1)));
+        const __m256 fu = _mm256_add_ps(_mm256_mul_ps(u, k32), khalf), fv = _mm256_add_ps(_mm256_mul_ps(v, k32), khalf);
+        __m256i iu = _mm256_cvttps_epi32(fu), iv = _mm256_cvttps_epi32(fv);
+        iu = _mm256_add_epi32(iu, _mm256_castps_si256(_mm256_cmp_ps(fu, _mm256_cvtepi32_ps(iu), _CMP_LT_OQ))); /* floor */
+        iv = _mm256_add_epi32(iv, _mm256_castps_si256(_mm256_cmp_ps(fv, _mm256_cvtepi32_ps(iv), _CMP_LT_OQ)));
+        const __m256i TX = _mm256_min_epi32(_mm256_max_epi32(_mm256_srai_epi32(iu, 5), m2), vtw);
+        const __m256i TY = _mm256_min_epi32(_mm256_max_epi32(_mm256_srai_epi32(iv, 5), m2), vth);
+        _mm256_storeu_si256((__m256i *)(off + j), _mm256_add_epi32(_mm256_mullo_epi32(_mm256_add_epi32(TY, two), vpw), _mm256_add_epi32(TX, two)));
+        _mm256_storeu_si256((__m256i *)(axo + j), _mm256_and_si256(iu, m31));
+        _mm256_storeu_si256((__m256i *)(ayo + j), _mm256_and_si256(iv, m31));
+    }
+    if (j < n) {
+        float tmu[8], tmv[8];
+        float *pu = mu ? mu + j : tmu, *pv = mu ? mv + j : tmv;
+        texture_positions(x + j, y + j, n - j, hh, feps, pu, pv, sky + j);
+        tap_offsets(pu, pv, n - j, tw, th, pw, off + j, axo + j, ayo + j);
+    }
+}
+#endif
 
 /* The tracking camera's street: for rows r0..r1-1 of the (h, w) image `img`, the pinhole-
  * normalised ray (x, y) of each pixel maps through the homography Hm (row-major 3x3; its third
@@ -486,12 +540,31 @@ int sd_track_ground(const float *xs, const float *ys, int w, int h, int r0, int 
         for (int r = bx[0]; r < bx[1]; r++)
             if (bx[3] > bx[2]) memset(label + (size_t)r * w + bx[2], 0, (size_t)(bx[3] - bx[2]));
     }
+    /* Row by row (the texture lines of a row's taps follow each other with a steady stride, which
+     * the hardware prefetchers follow; 2-D tiles of the image measured slower). Per-row buffers
+     * on the stack: nothing is allocated. */
     float mu[4096], mv[4096];
     uint8_t sky[4096];
+    int32_t off[4096], ax[4096], ay[4096];
+    uint16_t q0[4096], q1[4096];
+    const int pw = tw + 4;
+#ifdef HAVE_AVX2_SPAN
+    const int avx2 = __builtin_cpu_supports("avx2");
+#endif
     for (int r = r0; r < r1; r++) {
-        size_t o = (size_t)r * w;
-        texture_positions(xs + o, ys + o, w, hh, feps, mu, mv, sky);
-        for (int b = 0; b < nb; b++) {
+        const size_t o = (size_t)r * w;
+        int in_box = 0;
+        for (int b = 0; b < nb; b++) in_box |= r >= boxes[5 * b] && r < boxes[5 * b + 1];
+#ifdef HAVE_AVX2_SPAN
+        if (avx2) {
+            positions_offsets_avx2(xs + o, ys + o, w, hh, feps, tw, th, pw, in_box ? mu : NULL, mv, sky, off, ax, ay);
+        } else
+#endif
+        {
+            texture_positions(xs + o, ys + o, w, hh, feps, mu, mv, sky);
+            tap_offsets(mu, mv, w, tw, th, pw, off, ax, ay);
+        }
+        for (int b = 0; b < nb && in_box; b++) {
             const int32_t *bx = boxes + 5 * b;
             if (r < bx[0] || r >= bx[1]) continue;
             const double cx = circles[3 * b], cy = circles[3 * b + 1], rr = circles[3 * b + 2] * circles[3 * b + 2];
@@ -507,7 +580,8 @@ int sd_track_ground(const float *xs, const float *ys, int w, int h, int r0, int 
             }
             counts[b] += cnt;
         }
-        sample_row(mu, mv, sky, w, ptex, tw, th, (uint8_t)skyv, img + o);
+        gather_taps(off, w, ptex, pw, q0, q1);
+        blend_row(q0, q1, ax, ay, sky, w, (uint8_t)skyv, img + o);
     }
     return 0;
 }
