@@ -134,12 +134,6 @@ class _SimTof:
         return int(bool(descent_contacts(self.world, p, q)))
 
 
-def _clearance(scene: ShaftScene, p, q=(1.0, 0.0, 0.0, 0.0)) -> float:
-    """Side clearance (m) of the airframe's body at ``p`` with attitude ``q`` to wall and ladder
-    (:func:`evaluation.metrics.body_clearance_m`)."""
-    return body_clearance_m(scene, p, q)
-
-
 # ---------------------------------------------------------------------------------------------
 # One run
 # ---------------------------------------------------------------------------------------------
@@ -338,7 +332,7 @@ def run_one(
         q_now = veh.true_pose()[1]
         if p[2] < 0:
             dev.append(float(np.hypot(*(p[:2] - safe_xy))))
-            clear.append(_clearance(scene, p, q_now))
+            clear.append(body_clearance_m(tof.world, p, q_now))
         c = tof.contacts(p, q_now)
         if c and not in_contact:
             contacts += 1
