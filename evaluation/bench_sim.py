@@ -2,8 +2,9 @@
 
 Both cameras render at their default rates (tracking 30 Hz, ToF 15 Hz) while a minimal MAVLink
 client in this process flies the sim vehicle through its autopilot as the onboard bridge would
-(setpoints streaming at 20 Hz, OFFBOARD, arm, take off to 2 m, then a square pattern), everything on
-the simulated clock. The real-time factor is simulated seconds per wall second, measured over
+(setpoints streaming at 20 Hz, OFFBOARD, arm, take off to 2 m, a 2 m square, then over the scene's first
+shaft and down it to 1.5 m below the street, back up, and the square again), everything on the
+simulated clock. The real-time factor is simulated seconds per wall second, measured over
 windows of ``--window`` simulated seconds; the median over the windows is reported, with the mean
 time of each part (vehicle, autopilot, rendering, publishing). Progress goes to stderr; ``--json``
 prints one JSON object on stdout.
@@ -16,6 +17,12 @@ result also gives ``real_time_factor_cpu`` (simulated seconds per CPU second of 
 over the windows) and the CPU time per rendered frame (``time.thread_time``). ``native`` says
 whether the renderers ran the C kernels of ``sim/native/render.c`` (false: the slower NumPy/OpenCV
 fallback, e.g. with ``SEWERDRONE_NO_NATIVE=1`` or without a compiler; ``native_missing`` says why).
+
+So that figures from different machines compare, the result names the CPU (``cpu_model``, from
+``/proc/cpuinfo``), the load average before and after the run (``load_avg``: other processes share the
+cores) and the CPU seconds per simulated second (``cpu_s_per_sim_s``, the whole process). Windows the
+vehicle spent wholly below the street are also reported apart (``real_time_factor_in_shaft``,
+``..._cpu_in_shaft``): there every tracking pixel is ray-cast.
 """
 
 from __future__ import annotations
@@ -55,8 +62,12 @@ class OffboardClient:
 
     SQUARE_ENU = ((0.0, 0.0), (2.0, 0.0), (2.0, 2.0), (0.0, 2.0))
     SETPOINT_PERIOD_S = 0.05
+    LEG_S = 6.0  # per side of the square
+    SHAFT_BOTTOM_M = -1.5  # how far down the shaft (map z)
+    SHAFT_SPEED_M_S = 0.5  # descent and climb
+    SHAFT_HOLD_S = 3.0  # above the opening, and at the bottom
 
-    def __init__(self, url: str) -> None:
+    def __init__(self, url: str, shaft_xy: tuple[float, float] | None = None) -> None:
         from sim.autopilot import mavlink_module
 
         mavutil = mavlink_module()
@@ -71,15 +82,37 @@ class OffboardClient:
         self._next_cmd = 0.0
         self._next_hb = 0.0
         self._pattern_start: float | None = None
+        self.shaft_xy = shaft_xy
 
     def target(self, now_s: float) -> tuple[float, float, float]:
+        """The setpoint (ENU): the square once, then (with a shaft) over it, down, up, and again."""
         if self._pattern_start is None:
             return (0.0, 0.0, 2.0)
-        leg = int((now_s - self._pattern_start) // 6.0) % len(self.SQUARE_ENU)
-        x, y = self.SQUARE_ENU[leg]
-        return (x, y, 2.0)
+        square_s = self.LEG_S * len(self.SQUARE_ENU)
+        travel = 2.0 - self.SHAFT_BOTTOM_M
+        shaft_s = 2 * self.SHAFT_HOLD_S + 2 * travel / self.SHAFT_SPEED_M_S if self.shaft_xy is not None else 0.0
+        t = (now_s - self._pattern_start) % (square_s + shaft_s)
+        if t < square_s:
+            x, y = self.SQUARE_ENU[int(t // self.LEG_S)]
+            return (x, y, 2.0)
+        t -= square_s
+        sx, sy = self.shaft_xy
+        if t < self.SHAFT_HOLD_S:  # over the opening
+            return (sx, sy, 2.0)
+        t -= self.SHAFT_HOLD_S
+        down = travel / self.SHAFT_SPEED_M_S
+        if t < down:
+            return (sx, sy, 2.0 - self.SHAFT_SPEED_M_S * t)
+        t -= down
+        if t < self.SHAFT_HOLD_S:
+            return (sx, sy, self.SHAFT_BOTTOM_M)
+        t -= self.SHAFT_HOLD_S
+        return (sx, sy, min(2.0, self.SHAFT_BOTTOM_M + self.SHAFT_SPEED_M_S * t))
 
-    def update(self, now_s: float) -> None:
+    def update(self, now_s: float, true_position_m=None) -> None:
+        """Read the autopilot's messages and send what is due. With ``true_position_m`` the
+        setpoints are shifted by the estimate's drift (estimate − truth), so that the flight down the
+        shaft follows its true axis (this client only drives the benchmark's flight)."""
         from sim.autopilot import decode_px4_custom_mode, ned_enu, yaw_ned_enu
 
         ml = self.ml
@@ -103,7 +136,11 @@ class OffboardClient:
             self._next_sp = now_s + self.SETPOINT_PERIOD_S
             if self._stream_start is None:
                 self._stream_start = now_s
-            n = ned_enu(self.target(now_s))
+            tx, ty, tz = self.target(now_s)
+            if true_position_m is not None and self.armed:
+                tx += self.position_enu[0] - float(true_position_m[0])
+                ty += self.position_enu[1] - float(true_position_m[1])
+            n = ned_enu((tx, ty, tz))
             self.conn.mav.set_position_target_local_ned_send(
                 0, 1, 1, ml.MAV_FRAME_LOCAL_NED, 0b0000_1001_1111_1000, n[0], n[1], n[2], 0, 0, 0, 0, 0, 0, yaw_ned_enu(0.0), 0
             )
@@ -126,6 +163,8 @@ class _CpuTimed:
     def __init__(self, renderer) -> None:
         self.renderer = renderer
         self.cpu_s: list[float] = []
+        if _takes_out(renderer):  # let the runner hand the renderer its payload to draw into
+            self.render = self._render_out
 
     def render(self, T_map_optical):
         t0 = time.thread_time()
@@ -133,12 +172,46 @@ class _CpuTimed:
         self.cpu_s.append(time.thread_time() - t0)
         return out
 
+    def _render_out(self, T_map_optical, *, out=None):
+        t0 = time.thread_time()
+        img = self.renderer.render(T_map_optical, out=out)
+        self.cpu_s.append(time.thread_time() - t0)
+        return img
+
+
+def _takes_out(renderer) -> bool:
+    import inspect
+
+    try:
+        return "out" in inspect.signature(renderer.render).parameters
+    except (AttributeError, TypeError, ValueError):
+        return False
+
 
 def _ms_stats(seconds: list[float]) -> dict:
     if not seconds:
         return {"median": 0.0, "mean": 0.0, "p90": 0.0}
     ms = sorted(1e3 * v for v in seconds)
     return {"median": round(statistics.median(ms), 3), "mean": round(statistics.fmean(ms), 3), "p90": round(ms[int(0.9 * (len(ms) - 1))], 3)}
+
+
+def _cpu_model() -> str:
+    """The CPU's model name (``/proc/cpuinfo``), as the evaluation reports it."""
+    try:
+        from evaluation.evaluate import cpu_model
+    except ImportError:  # pragma: no cover - the evaluation's own imports failing
+        import platform
+
+        return platform.processor() or platform.machine()
+    return cpu_model()
+
+
+def _load_avg() -> list[float] | None:
+    """The 1, 5 and 15 minute load averages (None where the OS has none)."""
+    try:
+        return [round(v, 2) for v in os.getloadavg()]
+    except (AttributeError, OSError):
+        return None
 
 
 def _free_udp_port() -> int:
@@ -176,7 +249,10 @@ def run(args: argparse.Namespace) -> int:
     pinning = _pin(int(args.cores))
     world = scenario.random_scenario(args.seed) if args.seed is not None else scenario.default_scenario()
     port = _free_udp_port()
-    client = None if args.no_client else OffboardClient(f"udpin:127.0.0.1:{port}")
+    shaft_xy = None
+    if world.shafts:  # the middle of its free space (clear of the ladder)
+        shaft_xy = tuple(float(v) for v in world.shafts[0].safe_zone(0.5).center_xy_m)
+    client = None if args.no_client else OffboardClient(f"udpin:127.0.0.1:{port}", shaft_xy=shaft_xy)
     link = InMemoryLink()
     received = {"n": 0, "bytes": 0}
 
@@ -194,7 +270,9 @@ def run(args: argparse.Namespace) -> int:
     print(f"bench sim: {pinning}; {kernels}; {args.duration:.0f} s simulated in windows of {args.window:.0f} s", file=sys.stderr)
     windows: list[float] = []
     windows_cpu: list[float] = []
-    max_z = 0.0
+    in_shaft: list[bool] = []  # per window: wholly below the street
+    max_z, min_z = 0.0, 0.0
+    load0 = _load_avg()
     try:
         on_step = None
         if client is not None:
@@ -204,12 +282,15 @@ def run(args: argparse.Namespace) -> int:
                 # the bridge's own cadence: it reads and streams at 20 Hz
                 if r.sim_time_s >= due[0] - 1e-6:
                     due[0] = r.sim_time_s + client.SETPOINT_PERIOD_S
-                    client.update(r.sim_time_s)
+                    client.update(r.sim_time_s, r.vehicle.true_state.position_m)
+                    top[0] = max(top[0], float(r.vehicle.true_state.position_m[2]))
 
+        top = [0.0]  # the highest the body was in this window
         elapsed = 0.0
         wall_total0, cpu_total0 = time.perf_counter(), time.process_time()
         while elapsed < args.duration - 1e-9:
             w = min(args.window, args.duration - elapsed)
+            top[0] = float(runner.vehicle.true_state.position_m[2])
             wall0, cpu0 = time.perf_counter(), time.process_time()
             runner.run(w, realtime=False, on_step=on_step)
             wall, cpu = time.perf_counter() - wall0, time.process_time() - cpu0
@@ -217,7 +298,8 @@ def run(args: argparse.Namespace) -> int:
             windows.append(w / wall if wall > 0 else math.inf)
             windows_cpu.append(w / cpu if cpu > 0 else math.inf)
             z = runner.vehicle.true_state.position_m[2]
-            max_z = max(max_z, z)
+            max_z, min_z = max(max_z, z), min(min_z, z)
+            in_shaft.append(client is not None and max(top[0], z) < 0.0)
             print(
                 f"bench sim: t={elapsed:5.1f} s  rtf={windows[-1]:5.1f}×  cpu-rtf={windows_cpu[-1]:5.1f}×  z={z:4.2f} m  "
                 f"mode={runner.autopilot.status().mode} armed={runner.autopilot.armed}",
@@ -235,11 +317,20 @@ def run(args: argparse.Namespace) -> int:
     parts = {k: round(v, 3) for k, v in sorted(stats.timings_ms.items())}
     share = {k: round(v / wall_total, 3) for k, v in sorted(stats.totals_s.items())}
     share["client_and_loop"] = round(max(0.0, client_s) / wall_total, 3)
+    shaft_w = [v for v, b in zip(windows, in_shaft) if b]
+    shaft_c = [v for v, b in zip(windows_cpu, in_shaft) if b]
     result = {
         "real_time_factor": round(statistics.median(windows), 2),
         "real_time_factor_min": round(min(windows), 2),
         "real_time_factor_overall": round(stats.sim_time_s / wall_total, 2),
         "real_time_factor_cpu": round(statistics.median(windows_cpu), 2),
+        "real_time_factor_in_shaft": round(statistics.median(shaft_w), 2) if shaft_w else None,
+        "real_time_factor_cpu_in_shaft": round(statistics.median(shaft_c), 2) if shaft_c else None,
+        "windows_in_shaft": len(shaft_w),
+        "cpu_s_per_sim_s": round(cpu_total / stats.sim_time_s, 4) if stats.sim_time_s > 0 else None,
+        "cpu_model": _cpu_model(),
+        "cpu_count": os.cpu_count(),
+        "load_avg": {"before": load0, "after": _load_avg()},
         "sim_seconds": round(stats.sim_time_s, 2),
         "wall_seconds": round(wall_total, 2),
         "cpu_seconds": round(cpu_total, 2),
@@ -257,6 +348,7 @@ def run(args: argparse.Namespace) -> int:
         "part_share_of_wall": share,
         "collisions": stats.collisions,
         "flew": bool(max_z > 1.5),
+        "min_z_m": round(min_z, 2),
         "final_mode": ap.mode,
         "pinning": pinning,
         # whether the renderers ran the C kernels (sim/native/render.c) or the NumPy/OpenCV fallback

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 
+import numpy as np
 import pytest
 
 pytest.importorskip("cv2")
@@ -41,6 +42,31 @@ def test_reports_wall_and_cpu_real_time_factors_and_frame_cpu_times(capsys):
 
     assert r["native"] is native_renderers()
     assert (r["native_missing"] == "") is native_renderers()
+    # figures from different machines compare: the CPU, its load, CPU seconds per simulated second
+    assert r["cpu_model"] and r["cpu_count"] >= 1
+    assert r["cpu_s_per_sim_s"] == pytest.approx(r["cpu_seconds"] / r["sim_seconds"], rel=0.02)
+    assert r["load_avg"]["before"] is None or len(r["load_avg"]["before"]) == 3
+
+
+def test_the_flight_goes_down_the_first_shaft_and_back(capsys):
+    from sim import scenario
+
+    s = scenario.default_scenario().shafts[0]
+    c = bench.OffboardClient.__new__(bench.OffboardClient)  # the flight plan only: no connection
+    c._pattern_start, c.shaft_xy = 0.0, (4.0, -0.05)
+    square_s = c.LEG_S * 4
+    zs = [c.target(t)[2] for t in np.arange(0.0, 60.0, 0.05)]
+    xy_low = {c.target(t)[:2] for t in np.arange(0.0, 60.0, 0.05) if c.target(t)[2] < 0}
+    assert min(zs) == pytest.approx(c.SHAFT_BOTTOM_M) and -s.depth_m < c.SHAFT_BOTTOM_M < 0
+    assert xy_low == {(4.0, -0.05)}  # only on the shaft's axis below the street
+    assert c.target(square_s - 0.1)[2] == 2.0 and c.target(0.5)[:2] == (0.0, 0.0)
+    assert max(zs[-20:]) <= 2.0  # climbs back to 2 m
+
+
+def test_a_real_run_descends_below_the_street_without_contact(capsys):
+    r = _run(capsys, "--duration", "45", "--window", "5", "--cores", "0")
+    assert r["min_z_m"] < -0.5 and r["windows_in_shaft"] >= 1 and r["collisions"] == 0
+    assert r["real_time_factor_cpu_in_shaft"] > 0
 
 
 def test_reports_when_the_fallback_renderers_ran(capsys, monkeypatch):
@@ -67,6 +93,13 @@ def test_cpu_timed_proxy_counts_every_frame():
     p = bench._CpuTimed(Fake())
     assert p.render("a") == "a" and p.render("drop") is None
     assert len(p.cpu_s) == 2 and all(v >= 0 for v in p.cpu_s)
+
+    class FakeOut:
+        def render(self, T, *, out=None):
+            return ("into", out)
+
+    q = bench._CpuTimed(FakeOut())  # passes the runner's payload on to a renderer that draws into it
+    assert q.render("a", out="buf") == ("into", "buf") and len(q.cpu_s) == 1
     stats = bench._ms_stats([0.001, 0.002, 0.003])
     assert stats["median"] == pytest.approx(2.0) and stats["mean"] == pytest.approx(2.0)
     assert bench._ms_stats([])["median"] == 0.0
