@@ -84,20 +84,30 @@ class _Window:
     """A read-only view of ``fd`` from ``pos`` to ``end`` that returns whole reads or nothing.
 
     Deliberately not an ``io.RawIOBase``: ``StreamReader`` would wrap that in a ``BufferedReader``,
-    whose read-ahead hides where a record ends.
+    whose read-ahead hides where a record ends. It reads ahead itself (``os.pread`` of up to 256 KiB,
+    never past ``end``) but counts ``pos`` by what it handed out.
     """
+
+    _AHEAD = 256 * 1024
 
     def __init__(self, fd: int, pos: int, end: int) -> None:
         self.fd, self.pos, self.end = fd, int(pos), int(end)
+        self._buf = b""
+        self._buf_at = self.pos
 
     def read(self, n: int = -1) -> bytes:
         if n is None or n < 0:
             n = self.end - self.pos
         if self.pos + n > self.end:
             return b""  # a record still being written: the library raises EndOfFile
-        data = os.pread(self.fd, n, self.pos)
-        if len(data) != n:
-            return b""
+        lo = self.pos - self._buf_at
+        if lo < 0 or lo + n > len(self._buf):
+            size = min(max(n, self._AHEAD), self.end - self.pos)
+            self._buf = os.pread(self.fd, size, self.pos)
+            self._buf_at, lo = self.pos, 0
+            if len(self._buf) < n:
+                return b""
+        data = self._buf[lo : lo + n]
         self.pos += n
         return data
 
@@ -287,19 +297,33 @@ class LogIndex:
             log.warning("%s: metadata unreadable: %s", self.path, exc)
         from mcap.records import MessageIndex
 
+        # Only the accepted channels' message indexes are read (the chunk index says where each
+        # is); the others are counted from the statistics, their time range from their chunks'.
+        skipped: dict[int, list[int]] = {}
         for ci in sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset):
             k = len(self._chunks)
             self._chunks.append(int(ci.chunk_start_offset))
-            start = ci.chunk_start_offset + ci.chunk_length
-            got = False
-            if ci.message_index_length > 0:
-                win = _Window(self._fd, start, start + ci.message_index_length)
-                for rec in _records(win):
-                    if isinstance(rec, MessageIndex):
-                        self._add_index(rec.channel_id, k, rec.records)
-                        got = True
-            if not got:
+            block_end = ci.chunk_start_offset + ci.chunk_length + ci.message_index_length
+            offsets = sorted(ci.message_index_offsets.items(), key=lambda kv: kv[1])
+            if not offsets or ci.message_index_length == 0:
                 self._index_from_content(k)
+                continue
+            for j, (cid, off) in enumerate(offsets):
+                ch = self.channels.get(cid)
+                if ch is None or not self._accept(ch):
+                    span = skipped.setdefault(cid, [ci.message_start_time, ci.message_end_time])
+                    span[0], span[1] = min(span[0], ci.message_start_time), max(span[1], ci.message_end_time)
+                    continue
+                end = offsets[j + 1][1] if j + 1 < len(offsets) else block_end
+                rec = next(_records(_Window(self._fd, off, end)), None)
+                if isinstance(rec, MessageIndex):
+                    self._add_index(rec.channel_id, k, rec.records)
+        stats = summary.statistics
+        for cid, (lo, hi) in skipped.items():
+            n = stats.channel_message_counts.get(cid, 0) if stats is not None else 0
+            if n:
+                self.counts[cid] += int(n)
+                self.first_ns[cid], self.last_ns[cid] = int(lo), int(hi)
         self.finished = True
         self._header_seen = True
         self.bytes_indexed = size
