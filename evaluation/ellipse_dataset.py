@@ -189,7 +189,7 @@ def _x_range(e: Ellipse, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 def overlap(e1: Ellipse, e2: Ellipse) -> float:
     """Intersection over union of two filled ellipses: the intersection by scan lines (exact x-ranges on
-    lines at most 0.2 px or 1/400 of the common height apart), the areas πab exactly."""
+    at least 400 lines, or one per 0.2 px, across the common height), the areas πab exactly."""
     h1 = math.hypot(e1.a_px * math.sin(e1.angle_rad), e1.b_px * math.cos(e1.angle_rad))
     h2 = math.hypot(e2.a_px * math.sin(e2.angle_rad), e2.b_px * math.cos(e2.angle_rad))
     y0 = max(e1.cy_px - h1, e2.cy_px - h2)
@@ -200,14 +200,17 @@ def overlap(e1: Ellipse, e2: Ellipse) -> float:
     w2 = math.hypot(e2.a_px * math.cos(e2.angle_rad), e2.b_px * math.sin(e2.angle_rad))
     if max(e1.cx_px - w1, e2.cx_px - w2) >= min(e1.cx_px + w1, e2.cx_px + w2):
         return 0.0
-    step = min(0.2, (y1 - y0) / 400.0)
-    n = max(int(math.ceil((y1 - y0) / step)), 1)
-    y = y0 + (np.arange(n) + 0.5) * ((y1 - y0) / n)  # midpoint rule
+    n = max(int(math.ceil((y1 - y0) / 0.2)), 400)
+    # Lines spaced as y = y0 + (y1 − y0)(1 − cos u)/2, u uniform (midpoint rule in u): dense near the
+    # ends, where the chord length has its square-root singularities.
+    u = (np.arange(n) + 0.5) * (math.pi / n)
+    y = y0 + (y1 - y0) * 0.5 * (1.0 - np.cos(u))
+    dy = (y1 - y0) * 0.5 * np.sin(u) * (math.pi / n)
     l1, r1 = _x_range(e1, y)
     l2, r2 = _x_range(e2, y)
-    inter = float(np.maximum(np.minimum(r1, r2) - np.maximum(l1, l2), 0.0).sum() * ((y1 - y0) / n))
+    inter = float((np.maximum(np.minimum(r1, r2) - np.maximum(l1, l2), 0.0) * dy).sum())
     union = math.pi * (e1.a_px * e1.b_px + e2.a_px * e2.b_px) - inter
-    return inter / union if union > 0 else 0.0
+    return min(inter / union, 1.0) if union > 0 else 0.0
 
 
 def _could_overlap(d: Ellipse, g: Ellipse, threshold: float) -> bool:

@@ -24,13 +24,18 @@ Stages (the paper's section in brackets):
    6×6 scatter matrix of any arc or combination is a sum of differences of two prefix rows; all candidates are then fitted at
    once by the direct least-squares ellipse fit (Fitzgibbon et al., in Halíř and Flusser's stable form;
    the one positive eigenvalue as the largest root of the 3×3 cubic, no general eigen-solver).
-5. Validation [III-E]: up to 360 samples on each fitted ellipse; a sample scores 0.5 when no edge pixel
-   is within 1 px (location index), else ``|1 − (2/π)·acos|cos ∠(gradient, ellipse normal)||`` (gradient
-   index); samples are weighted by ``m/(m² cos²φ + sin²φ)``, ``m = max(b/a, 0.4)`` (weight index);
-   ellipses with too small a minor axis or axis ratio are refused first (shape index). Accept when the
-   weighted mean over the samples inside the image exceeds ``T_val`` = 0.77. (Passes of 48, then 120
-   samples first drop the candidates more than 0.1, then 0.05 below the threshold.)
-6. Clustering: near-identical ellipses (centre, axes, angle) are merged; the higher score stays.
+5. Validation [III-E]: up to 360 samples on each fitted ellipse; a sample scores 0.5 when no pixel of
+   an edge chain is within 1 px (location index; edge fragments shorter than a chain give no credit,
+   as in the paper's code, whose map holds only the kept contours), else
+   ``|1 − (2/π)·acos|cos ∠(gradient, ellipse normal)||`` (gradient index); samples are weighted by
+   ``m/(m² cos²φ + sin²φ)``, ``m = max(b/a, 0.4)`` (weight index); ellipses refused first by the
+   shape index of the paper's code: ``a·b ≥ k·√(a² + b²)`` with ``k = 2·T_dp/(√2 − 1)`` ≈ 6.83 px
+   (``T_dp = √2``) and ``b/a ≥ 0.2``. Accept when the weighted mean over the samples inside the image
+   exceeds ``T_val`` = 0.77. (Passes of 48, then 120 samples first drop the candidates more than 0.1,
+   then 0.05 below the threshold.)
+6. Duplicate suppression: by decreasing score, an accepted ellipse is dropped when it shares an arc
+   with one kept before it (the paper's code lets an arc of an accepted ellipse start no further
+   search), or when centre, axes and angle are within the clustering tolerances of the paper's code.
 7. Sub-pixel refinement (ours, for metric use): each accepted ellipse is refitted to the gradient
    maxima along its normals, which removes Canny's half-pixel bias towards the bright side.
 
@@ -104,12 +109,22 @@ class AamedParams:
     fit_tol_px : float
         Largest mean distance of a combination's DP vertices from its fitted ellipse.
     min_semi_minor_px, max_semi_major_px, min_axis_ratio : float
-        Shape index: plausible sizes and b/a.
+        Plausible sizes and b/a (the paper code's shape index refuses b/a < 0.2).
+    shape_index_px : float
+        The paper code's shape index on the semi-axes: refuse ``a·b < k·√(a² + b²)`` with
+        ``k = 2·T_dp/(√2 − 1)``, ``T_dp = √2`` its polygon tolerance, so ≈ 6.83 px: circles of radius
+        below ≈ 9.7 px and ellipses with ``b`` below ≈ 6.8 px are too small for their DP polygon to tell
+        them from a corner (0 turns it off).
     max_samples : int
         Validation samples per ellipse (fewer on small ellipses: about one per pixel of perimeter).
-    cluster_center_frac, cluster_axis_frac, cluster_angle_rad : float
-        Two ellipses are duplicates when centres and axes differ by less than these fractions of the
-        axes (at least 2 px) and the angles by less than ``cluster_angle_rad`` (ignored for near circles).
+    cluster_center_frac, cluster_axis_frac, cluster_angle_rad, cluster_min_center_px, cluster_min_axis_px : float
+        Two accepted ellipses are duplicates when they share an arc (the same edge pixels cannot lie
+        on two ellipses), or when their centres differ by at most ``cluster_center_frac`` of the
+        smaller semi-minor axis (at least ``cluster_min_center_px``), their axes by at most
+        ``cluster_axis_frac`` of the axis (at least ``cluster_min_axis_px``) and their angles by at
+        most ``cluster_angle_rad`` (not compared when either has b/a ≥ 0.8). The defaults are the
+        paper code's clustering (it states them on full axes: 12 % of the minor axis or 3.6 px for the
+        centre, 12 % or 10 px for the axes, 30°); the higher score stays.
     refine : bool
         Refit each accepted ellipse to sub-pixel edge points (the gradient maximum along the normal
         at each sample, parabolic interpolation): removes Canny's half-pixel bias towards the bright
@@ -137,11 +152,14 @@ class AamedParams:
     fit_tol_px: float = 1.5
     min_semi_minor_px: float = 4.0
     max_semi_major_px: float = 2000.0
-    min_axis_ratio: float = 0.1
+    min_axis_ratio: float = 0.2
+    shape_index_px: float = 2 * math.sqrt(2) / (math.sqrt(2) - 1)
     max_samples: int = 360
-    cluster_center_frac: float = 0.1
-    cluster_axis_frac: float = 0.1
-    cluster_angle_rad: float = 0.2
+    cluster_center_frac: float = 0.24
+    cluster_axis_frac: float = 0.12
+    cluster_angle_rad: float = math.pi / 6
+    cluster_min_center_px: float = 3.6
+    cluster_min_axis_px: float = 5.0
     refine: bool = True
 
     def __post_init__(self) -> None:
@@ -161,6 +179,8 @@ class AamedParams:
             raise ValueError(f"max_arcs must be ≥ 1, got {self.max_arcs}")
         if self.max_samples < 8:
             raise ValueError(f"max_samples must be ≥ 8, got {self.max_samples}")
+        if not (self.shape_index_px >= 0):
+            raise ValueError(f"shape_index_px must be ≥ 0, got {self.shape_index_px}")
 
 
 # Monomials x^p y^q with p + q ≤ 4, and where each entry of the 6×6 scatter matrix of
@@ -174,6 +194,7 @@ _S_INDEX = np.array(
     [[_MONO_INDEX[(a[0] + b[0], a[1] + b[1])] for b in _D_POW] for a in _D_POW], dtype=np.intp
 )
 _CHORD_TOL_PX = 2.0  # slack of the chord-side test (pixel quantisation of arc ends)
+_CL_ROUND = 0.8  # clustering: angles are not compared when either ellipse has b/a at least this
 _C1_INV = np.array([[0.0, 0.0, 0.5], [0.0, -1.0, 0.0], [0.5, 0.0, 0.0]])
 
 
@@ -244,12 +265,13 @@ def _run(gray: np.ndarray, p: AamedParams, mask: np.ndarray | None = None, *, na
 # -- the C kernel (onboard/detection/native/aamed.c) ------------------------------------------------
 
 _MAX_ARCS_NATIVE = 8  # MAX_ARCS_NATIVE in aamed.c
-# The parameter vector of sd_aamed_detect, in the order of its P_* enum.
+# The parameter vector of sd_aamed_find, in the order of its P_* enum.
 _NATIVE_PARAMS = (
     "theta_fsa_rad", "length_ratio", "t_val", "dp_epsilon_px", "min_chain_px", "gap_px", "tangent_tol_rad",
     "max_join_turn_rad", "max_arcs", "max_successors", "min_root_segments", "min_single_turn_rad",
     "max_candidates", "fit_tol_px", "min_semi_minor_px", "max_semi_major_px", "min_axis_ratio", "max_samples",
-    "cluster_center_frac", "cluster_axis_frac", "cluster_angle_rad", "refine",
+    "cluster_center_frac", "cluster_axis_frac", "cluster_angle_rad", "refine", "shape_index_px",
+    "cluster_min_center_px", "cluster_min_axis_px",
 )
 _NATIVE_STATUS = ("status", "chains", "points", "arcs", "adjacent", "groups", "fitted", "validated", "found")
 _NATIVE_TIMINGS = ("chains", "arcs", "grouping", "fitting", "validation", "clustering")
@@ -265,14 +287,14 @@ def _native_lib():
         from sewerdrone import native
 
         lib = native.load("onboard.detection._aamed_c")
-        if lib is not None and not all(hasattr(lib, f) for f in ("sd_aamed_detect", "sd_aamed_trace", "sd_canny", "sd_aamed_release")):
+        if lib is not None and not all(hasattr(lib, f) for f in ("sd_aamed_find", "sd_aamed_trace", "sd_canny", "sd_aamed_release")):
             # A library built from an older aamed.c (same ABI number, fewer entry points): rebuild it.
             native._why["onboard.detection._aamed_c"] = "_aamed_c lacks the AAMED entry points (stale build); reinstall"
             lib = None
         if lib is not None:
             vp, i64, dbl, cint = ctypes.c_void_p, ctypes.c_int64, ctypes.c_double, ctypes.c_int
-            lib.sd_aamed_detect.argtypes = [vp, vp, vp, vp, cint, cint, vp, cint, vp, i64, vp, vp, vp]
-            lib.sd_aamed_detect.restype = cint
+            lib.sd_aamed_find.argtypes = [vp, vp, vp, cint, cint, vp, cint, vp, i64, vp, vp, vp]
+            lib.sd_aamed_find.restype = cint
             lib.sd_aamed_trace.argtypes = [vp, cint, cint, dbl, dbl, vp, i64, vp, i64, vp, i64, vp]
             lib.sd_aamed_trace.restype = cint
             lib.sd_canny.argtypes = [vp, vp, cint, cint, dbl, dbl, vp]
@@ -811,7 +833,7 @@ class _Detector:
         if self.mask is not None:
             inside &= self.mask[np.clip(yi, 0, self.h - 1), np.clip(xi, 0, self.w - 1)]
         if not hasattr(self, "_edge_dil"):
-            self._edge_dil = cv2.dilate(self.edges, np.ones((3, 3), np.uint8))
+            self._edge_dil = self._chain_map()
         # Flat indices (one gather per lookup is cheaper than a 2-D fancy index); outside → pixel (1, 1).
         w = self.w
         lin = np.where(inside, yi * w + xi, w + 1)
@@ -830,6 +852,16 @@ class _Detector:
         score = num / np.maximum(den, 1e-9)
         # An ellipse mostly outside the image cannot be verified.
         return np.where(frac_in >= 0.25, score, 0.0)
+
+    def _chain_map(self) -> np.ndarray:
+        """The location index's map: the pixels of the edge chains (those of at least
+        ``min_chain_px``), dilated by a 3×3 square. Edge fragments too short to be a chain (texture)
+        give no location credit, as in the paper's code (its map holds only the kept contours)."""
+        import cv2
+
+        em = np.zeros(self.edges.shape, np.uint8)
+        em.ravel()[self.P_lin] = 1
+        return cv2.dilate(em, np.ones((3, 3), np.uint8))
 
     # -- the pipeline ------------------------------------------------------------------------------
 
@@ -868,15 +900,12 @@ class _Detector:
         if self.mask is not None:
             mask_u8 = np.ascontiguousarray(self.mask, dtype=np.uint8)
             mask_ptr = mask_u8.ctypes.data
-        import cv2
-
         blur = np.ascontiguousarray(self.blur)
         edges = np.ascontiguousarray(self.edges)
-        dil = np.ascontiguousarray(cv2.dilate(edges, np.ones((3, 3), np.uint8)))
         while True:
             out = sc["out"]
-            rc = lib.sd_aamed_detect(blur.ctypes.data, edges.ctypes.data, dil.ctypes.data, mask_ptr, self.h, self.w, par.ctypes.data, len(par),
-                                     out.ctypes.data, len(out), sc["stats"].ctypes.data, sc["timings"].ctypes.data, sc["best"].ctypes.data)
+            rc = lib.sd_aamed_find(blur.ctypes.data, edges.ctypes.data, mask_ptr, self.h, self.w, par.ctypes.data, len(par),
+                                   out.ctypes.data, len(out), sc["stats"].ctypes.data, sc["timings"].ctypes.data, sc["best"].ctypes.data)
             if rc < 0:
                 if rc == -2:
                     raise MemoryError("AAMED C kernel: out of memory")
@@ -937,6 +966,7 @@ class _Detector:
         ok = ell["ok"]
         ok &= (ell["b"] >= p.min_semi_minor_px) & (ell["a"] <= p.max_semi_major_px)
         ok &= ell["b"] >= p.min_axis_ratio * ell["a"]  # shape index
+        ok &= ell["a"] * ell["b"] >= p.shape_index_px * np.hypot(ell["a"], ell["b"])
         ok &= (ell["cx"] > -ell["a"]) & (ell["cx"] < self.w + ell["a"])
         ok &= (ell["cy"] > -ell["a"]) & (ell["cy"] < self.h + ell["a"])
         idx = np.flatnonzero(ok)
@@ -965,7 +995,7 @@ class _Detector:
             best = f"best score {score.max():.2f}" if len(score) else "none close"
             return self._empty(f"no ellipse passed validation ({best} ≤ T_val {p.t_val:.2f})")
         idx, score = idx[good], score[good]
-        found = _cluster(ell, idx, score, p)
+        found = _select(ell, idx, score, p)
         if p.refine:
             found = self._refine_all(found)
         tm["clustering"] = (time.perf_counter() - t6) * 1e3
@@ -1239,27 +1269,34 @@ def _ellipse_distance(pts: np.ndarray, ell: dict[str, np.ndarray], cand: np.ndar
     return np.abs(rho - 1) * r / np.maximum(rho, 1e-9)
 
 
-def _cluster(ell: dict[str, np.ndarray], idx: np.ndarray, score: np.ndarray, p: AamedParams) -> list[Ellipse]:
-    """Merge near-identical ellipses; the higher score stays (best first)."""
+def _same_ellipse(e: tuple, k: tuple, p: AamedParams) -> bool:
+    """Whether two ellipses ``(cx, cy, a, b, angle, …)`` are one (the clustering tolerances)."""
+    if math.hypot(e[0] - k[0], e[1] - k[1]) > max(p.cluster_min_center_px, p.cluster_center_frac * min(e[3], k[3])):
+        return False
+    if abs(e[2] - k[2]) > max(p.cluster_min_axis_px, p.cluster_axis_frac * max(e[2], k[2])):
+        return False
+    if abs(e[3] - k[3]) > max(p.cluster_min_axis_px, p.cluster_axis_frac * min(e[3], k[3])):
+        return False
+    dang = abs((e[4] - k[4] + np.pi / 2) % np.pi - np.pi / 2)
+    return dang <= p.cluster_angle_rad or max(e[3] / e[2], k[3] / k[2]) >= _CL_ROUND
+
+
+def _select(ell: dict[str, np.ndarray], idx: np.ndarray, score: np.ndarray, p: AamedParams) -> list[Ellipse]:
+    """Duplicate suppression (best first): by decreasing score, an accepted ellipse is dropped when it
+    shares an arc with one kept before it (its edge pixels are already explained) or is the same
+    ellipse by the clustering tolerances (:func:`_same_ellipse`)."""
     order = np.argsort(-score, kind="stable")
+    flat, starts, lens = ell["flat"], ell["starts"], ell["group_len"]
+    used: set[int] = set()
     kept: list[tuple[float, float, float, float, float, float]] = []
     for o in order.tolist():
         i = int(idx[o])
+        arcs = flat[starts[i]: starts[i] + lens[i]].tolist()
+        if any(a in used for a in arcs):
+            continue
         e = (float(ell["cx"][i]), float(ell["cy"][i]), float(ell["a"][i]), float(ell["b"][i]), float(ell["angle"][i]), float(score[o]))
-        dup = False
-        for k in kept:
-            tol_c = max(2.0, p.cluster_center_frac * min(e[3], k[3]))
-            if math.hypot(e[0] - k[0], e[1] - k[1]) > tol_c:
-                continue
-            if abs(e[2] - k[2]) > max(2.0, p.cluster_axis_frac * k[2]):
-                continue
-            if abs(e[3] - k[3]) > max(2.0, p.cluster_axis_frac * k[3]):
-                continue
-            dang = abs((e[4] - k[4] + np.pi / 2) % np.pi - np.pi / 2)
-            if dang > p.cluster_angle_rad and min(e[3] / e[2], k[3] / k[2]) < 0.9:
-                continue
-            dup = True
-            break
-        if not dup:
-            kept.append(e)
+        if any(_same_ellipse(e, k, p) for k in kept):
+            continue
+        used.update(arcs)
+        kept.append(e)
     return [normalize_ellipse(*k) for k in kept]

@@ -5,8 +5,9 @@
  *
  * Entry points:
  *   sd_aamed_trace   edge map -> non-branching edge chains and their Douglas–Peucker vertices
- *   sd_aamed_detect  blurred image + edge map -> ellipses (chains, DP, arcs, adjacency, candidates,
- *                    cumulative-matrix fitting, validation, clustering, sub-pixel refinement)
+ *   sd_aamed_find    blurred image + edge map -> ellipses (chains, DP, arcs, adjacency, candidates,
+ *                    cumulative-matrix fitting, validation, duplicate suppression, sub-pixel
+ *                    refinement)
  *
  * Return codes: >= 0 success (see each function), negative = error (SD_E*).
  */
@@ -39,10 +40,10 @@ enum {
     P_THETA_FSA, P_LENGTH_RATIO, P_T_VAL, P_DP_EPS, P_MIN_CHAIN, P_GAP, P_TANGENT_TOL, P_MAX_JOIN_TURN,
     P_MAX_ARCS, P_MAX_SUCC, P_MIN_ROOT_SEG, P_MIN_SINGLE_TURN, P_MAX_CAND, P_FIT_TOL, P_MIN_SEMI_MINOR,
     P_MAX_SEMI_MAJOR, P_MIN_AXIS_RATIO, P_MAX_SAMPLES, P_CL_CENTER, P_CL_AXIS, P_CL_ANGLE, P_REFINE,
-    P_COUNT
+    P_SHAPE_INDEX, P_CL_MIN_CENTER, P_CL_MIN_AXIS, P_COUNT
 };
 
-/* Statistics reported by sd_aamed_detect (int64 vector). */
+/* Statistics reported by sd_aamed_find (int64 vector). */
 enum {
     ST_STATUS, ST_CHAINS, ST_POINTS, ST_ARCS, ST_ADJACENT, ST_GROUPS, ST_FITTED, ST_VALIDATED, ST_FOUND,
     ST_COUNT
@@ -66,7 +67,7 @@ enum {
     W_SX, W_SY, W_EX, W_EY, W_DSX, W_DSY, W_DEX, W_DEY, W_TURN, W_LO, W_HI, W_VLO, W_VHI, W_PHI,
     W_KDIDX, W_HITS, W_SUCCST, W_SUCC, W_GSTART, W_GLEN, W_GFLAT, W_SEENK, W_SEENU, W_SEENK2, W_SEENU2,
     W_DFS, W_PROF, W_GEO, W_ATSLOT, W_CUM, W_ELL, W_SEL, W_ERR, W_DK, W_SCORE, W_SV, W_KEPT, W_MAG, W_MAP,
-    W_CSTACK, W_COUNT
+    W_CSTACK, W_CMAP, W_CDIL, W_USED, W_COUNT
 };
 typedef struct { void *p; size_t cap; } WsSlot;
 static __thread WsSlot ws[W_COUNT];
@@ -1078,6 +1079,38 @@ static void refine_one(const Image *im, double max_samples, double e_in[6], doub
     out[0] = f.cx; out[1] = f.cy; out[2] = f.a; out[3] = f.b; out[4] = f.ang;
 }
 
+/* The location index's map: the chain pixels (chains of at least min_chain_px), dilated by a 3×3
+ * square, into out (h×w). Edge fragments too short to be a chain give no location credit. */
+static int chain_map(const Chains *c, int h, int w, uint8_t **out) {
+    uint8_t *m = WS(W_CMAP, (int64_t)h * w, uint8_t), *d = WS(W_CDIL, (int64_t)h * w, uint8_t);
+    if (!m || !d) return SD_ENOMEM;
+    memset(m, 0, (size_t)h * (size_t)w);
+    for (int64_t k = 0; k < c->npts; k++) m[(int64_t)c->pts[2 * k + 1] * w + c->pts[2 * k]] = 1;
+    /* Separable dilation: rows (into d), then columns (back into m is not possible in place: d → m). */
+    for (int64_t y = 0; y < h; y++) {
+        const uint8_t *r = m + y * w;
+        uint8_t *o = d + y * w;
+        for (int64_t x = 0; x < w; x++) o[x] = r[x] | (x > 0 ? r[x - 1] : 0) | (x + 1 < w ? r[x + 1] : 0);
+    }
+    for (int64_t y = 0; y < h; y++) {
+        const uint8_t *a = d + (y > 0 ? y - 1 : y) * w, *b = d + y * w, *e = d + (y + 1 < h ? y + 1 : y) * w;
+        uint8_t *o = m + y * w;
+        for (int64_t x = 0; x < w; x++) o[x] = a[x] | b[x] | e[x];
+    }
+    *out = m;
+    return 0;
+}
+
+/* Clustering: whether ellipses e and k (cx, cy, a, b, angle) are one (see AamedParams). */
+#define CL_ROUND 0.8
+static int same_ellipse(const double *e, const double *k, const double *p) {
+    if (hyp(e[0] - k[0], e[1] - k[1]) > fmax(p[P_CL_MIN_CENTER], p[P_CL_CENTER] * fmin(e[3], k[3]))) return 0;
+    if (fabs(e[2] - k[2]) > fmax(p[P_CL_MIN_AXIS], p[P_CL_AXIS] * fmax(e[2], k[2]))) return 0;
+    if (fabs(e[3] - k[3]) > fmax(p[P_CL_MIN_AXIS], p[P_CL_AXIS] * fmin(e[3], k[3]))) return 0;
+    double dang = fabs(pymod(e[4] - k[4] + PI / 2, PI) - PI / 2);
+    return dang <= p[P_CL_ANGLE] || fmax(e[3] / e[2], k[3] / k[2]) >= CL_ROUND;
+}
+
 /* ---------------------------------------------------------------------------------------------
  * The pipeline
  * ------------------------------------------------------------------------------------------- */
@@ -1113,26 +1146,26 @@ static int i64_cmp(const void *pa, const void *pb) {
     return (a > b) - (a < b);
 }
 
-/* Detect ellipses. blur, edges, dil (the edge map dilated by a 3×3 square): h×w uint8 (C order);
- * mask: h×w uint8 or NULL; params[P_COUNT].
+/* Detect ellipses. blur, edges: h×w uint8 (C order); mask: h×w uint8 or NULL; params[P_COUNT].
  * out: (cap_out, 6) doubles cx, cy, a, b, angle, score, best score first; stats[ST_COUNT] int64;
  * timings[T_COUNT] ms; best_score[1]: the best final validation score (−1 when none was scored).
  * Returns the number of ellipses (≤ cap_out; stats[ST_FOUND] holds how many there were). */
-int sd_aamed_detect(const uint8_t *blur, const uint8_t *edges, const uint8_t *dil, const uint8_t *mask, int h, int w,
-                    const double *params, int nparams, double *out, int64_t cap_out,
-                    int64_t *stats, double *timings, double *best_score) {
-    if (!blur || !edges || !dil || !params || !out || !stats || !timings || !best_score || h < 3 || w < 3 ||
+int sd_aamed_find(const uint8_t *blur, const uint8_t *edges, const uint8_t *mask, int h, int w,
+                  const double *params, int nparams, double *out, int64_t cap_out,
+                  int64_t *stats, double *timings, double *best_score) {
+    if (!blur || !edges || !params || !out || !stats || !timings || !best_score || h < 3 || w < 3 ||
         nparams != P_COUNT || cap_out < 0)
         return SD_EARG;
     const double *p = params;
     if (!(p[P_MAX_ARCS] >= 1 && p[P_MAX_ARCS] <= MAX_ARCS_NATIVE) || !(p[P_DP_EPS] > 0) || !(p[P_MAX_SAMPLES] >= 8) ||
-        !(p[P_MAX_SAMPLES] <= 1e6) || !(p[P_MAX_CAND] >= 1) || !(p[P_MAX_SUCC] >= 0) || !(p[P_GAP] >= 0))
+        !(p[P_MAX_SAMPLES] <= 1e6) || !(p[P_MAX_CAND] >= 1) || !(p[P_MAX_SUCC] >= 0) || !(p[P_GAP] >= 0) ||
+        !(p[P_SHAPE_INDEX] >= 0))
         return SD_EARG;
     init_tables();
     memset(stats, 0, ST_COUNT * sizeof(int64_t));
     for (int k = 0; k < T_COUNT; k++) timings[k] = 0;
     *best_score = -1;
-    Image im = {blur, edges, dil, mask, h, w};
+    Image im = {blur, edges, NULL, mask, h, w};
     Chains ch = {0};
     Arcs A = {0};
     Groups G = {0};
@@ -1154,6 +1187,12 @@ int sd_aamed_detect(const uint8_t *blur, const uint8_t *edges, const uint8_t *di
     double t1 = now_ms();
     timings[T_CHAINS] = t1 - t0;
     if (ch.nch == 0) { stats[ST_STATUS] = S_NO_CHAINS; goto done; }
+    {
+        uint8_t *cm = NULL;
+        rc = chain_map(&ch, h, w, &cm);
+        if (rc < 0) goto done;
+        im.dil = cm;
+    }
     rc = make_arcs(&ch, p, &A);
     if (rc < 0) goto done;
     stats[ST_ARCS] = A.n;
@@ -1216,6 +1255,7 @@ int sd_aamed_detect(const uint8_t *blur, const uint8_t *edges, const uint8_t *di
     for (int64_t g = 0; g < G.n; g++) {
         Ell *e = &ell[g];
         int ok = e->ok && e->b >= p[P_MIN_SEMI_MINOR] && e->a <= p[P_MAX_SEMI_MAJOR] && e->b >= p[P_MIN_AXIS_RATIO] * e->a;
+        ok = ok && e->a * e->b >= p[P_SHAPE_INDEX] * hyp(e->a, e->b); /* the paper code's shape index */
         ok = ok && e->cx > -e->a && e->cx < w + e->a && e->cy > -e->a && e->cy < h + e->a;
         if (!ok) continue;
         double tot = 0, ce = cos(e->ang), se = sin(e->ang);
@@ -1281,27 +1321,26 @@ int sd_aamed_detect(const uint8_t *blur, const uint8_t *edges, const uint8_t *di
     timings[T_VALIDATION] = t5 - t4;
     if (ngood == 0) { stats[ST_STATUS] = S_NO_VALID; goto done; }
 
-    /* Clustering: the higher score stays. */
+    /* Duplicate suppression, best score first: an ellipse sharing an arc with one kept before it, or
+     * the same ellipse by the clustering tolerances, is dropped. */
     sv = WS(W_SV, ngood, Scored);
     kept = WS(W_KEPT, ngood * 6, double);
-    if (!sv || !kept) { rc = SD_ENOMEM; goto done; }
+    uint8_t *used = WS(W_USED, A.n, uint8_t);
+    if (!sv || !kept || !used) { rc = SD_ENOMEM; goto done; }
+    memset(used, 0, (size_t)A.n);
     for (int64_t k = 0; k < ngood; k++) { sv[k].score = score[k]; sv[k].idx = k; }
     qsort(sv, (size_t)ngood, sizeof(Scored), scored_cmp);
     for (int64_t o = 0; o < ngood; o++) {
-        const Ell *e = &ell[sel[sv[o].idx]];
-        double ev[6] = {e->cx, e->cy, e->a, e->b, e->ang, sv[o].score};
+        int64_t g = sel[sv[o].idx];
+        const Ell *e = &ell[g];
         int dup = 0;
-        for (int64_t q = 0; q < nfound && !dup; q++) {
-            const double *k = kept + 6 * q;
-            double tol_c = fmax(2.0, p[P_CL_CENTER] * fmin(ev[3], k[3]));
-            if (hyp(ev[0] - k[0], ev[1] - k[1]) > tol_c) continue;
-            if (fabs(ev[2] - k[2]) > fmax(2.0, p[P_CL_AXIS] * k[2])) continue;
-            if (fabs(ev[3] - k[3]) > fmax(2.0, p[P_CL_AXIS] * k[3])) continue;
-            double dang = fabs(pymod(ev[4] - k[4] + PI / 2, PI) - PI / 2);
-            if (dang > p[P_CL_ANGLE] && fmin(ev[3] / ev[2], k[3] / k[2]) < 0.9) continue;
-            dup = 1;
-        }
-        if (!dup) { memcpy(kept + 6 * nfound, ev, sizeof(ev)); nfound++; }
+        for (int k = 0; k < G.len[g] && !dup; k++) dup = used[G.flat[G.start[g] + k]];
+        double ev[6] = {e->cx, e->cy, e->a, e->b, e->ang, sv[o].score};
+        for (int64_t q = 0; q < nfound && !dup; q++) dup = same_ellipse(ev, kept + 6 * q, p);
+        if (dup) continue;
+        for (int k = 0; k < G.len[g]; k++) used[G.flat[G.start[g] + k]] = 1;
+        memcpy(kept + 6 * nfound, ev, sizeof(ev));
+        nfound++;
     }
     for (int64_t q = 0; q < nfound; q++) {
         double *k = kept + 6 * q;
