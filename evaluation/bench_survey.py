@@ -7,7 +7,7 @@ PX4-like cascade with the gains the onboard bridge sets, gusts in the shaft, vis
 position and heading) takes off over the opening with a phase-1 goal error, descends at 0.35 m/s
 holding the axis the shaft localizer (:func:`onboard.descent.shaft.estimate_shaft`) fits, hovers
 above the floor (stopped by the ToF's own floor distance), and climbs out. The ToF frames (15 Hz, 2 %
-dropped) are rendered by the simulator (:class:`sim.cameras.TofRenderer`: depth noise σ = 1 cm +
+dropped; by default every 3rd is surveyed, ``--frame-step``) are rendered by the simulator (:class:`sim.cameras.TofRenderer`: depth noise σ = 1 cm +
 0.5 %, flying pixels at depth edges, a wet floor) at the *true* pose and quantised to millimetres as
 the 16UC1 wire format; the onboard side places them with the *autopilot's* (drifting) pose and a camera
 model with calibration errors drawn per shaft: focal lengths ±2 %, principal point ±3 px, mount angles
@@ -49,6 +49,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help="field: the onboard camera model differs from the rendering one (default); exact: same")
     parser.add_argument("--plots", default="bench-survey", metavar="DIR", help="where to write the plots (default ./bench-survey)")
     parser.add_argument("--no-plots", action="store_true", help="do not write plots")
+    parser.add_argument("--frame-step", type=int, default=3,
+                        help="survey every k-th ToF frame (default 3: 5 Hz of the 15 Hz stream; 1 = every frame)")
+    parser.add_argument("--jobs", type=int, default=1, help="shafts surveyed in parallel processes (default 1)")
 
 
 @dataclass(frozen=True)
@@ -122,8 +125,9 @@ def perturbed_camera_info(info, rng: np.random.Generator, *, focal=0.02, princip
     return replace(info, K=tuple(float(v) for v in K.ravel()), T_base_optical=tuple(float(v) for v in T.ravel())), (ex, ey)
 
 
-def survey_one(seed: int, *, calibration: str = "field") -> ShaftOutcome:
-    """Fly one random shaft, survey it, compare with its truth."""
+def survey_one(seed: int, *, calibration: str = "field", frame_step: int = 1) -> ShaftOutcome:
+    """Fly one random shaft, survey it, compare with its truth; ``frame_step`` k > 1 renders, localizes and
+    fuses every k-th ToF frame only (15/k Hz; the vehicle still steps at 15 Hz)."""
     from dataclasses import replace
 
     from onboard.descent.shaft import estimate_shaft
@@ -160,14 +164,18 @@ def survey_one(seed: int, *, calibration: str = "field") -> ShaftOutcome:
     survey_s = 0.0
     frames = 0
     t = 0.0
+    tick = 0
     floor_z = -shaft.depth_m + shaft.water_depth_m
     while t < 120.0:
         quad.step(dt, in_shaft=quad.true_state.position_m[2] < 0, featureless=quad.true_state.position_m[2] < 0.5,
                   ground_z_m=floor_z)
         t += dt
+        tick += 1
         ts, rs = quad.true_state, quad.reported_state()
-        depth = renderer.render(T_map_base(ts.position_m, ts.orientation_wxyz) @ T_bo_true)
         est_pos = np.asarray(rs.position_m, dtype=float)
+        if tick % frame_step:
+            continue
+        depth = renderer.render(T_map_base(ts.position_m, ts.orientation_wxyz) @ T_bo_true)
         if depth is not None:
             depth = np.round(depth * 1000.0) / 1000.0  # 16UC1 millimetres on the wire
             T_onboard = T_map_base(rs.position_m, rs.orientation_wxyz) @ T_bo
@@ -300,40 +308,10 @@ def write_plots(outcomes: list[ShaftOutcome], directory: str | Path) -> list[str
     worst = max((o for o in outcomes if np.isfinite(o.diameter_rms_m)), key=lambda o: o.diameter_rms_m, default=None)
     if worst is not None and worst.profile is not None:
         files.append(str(out / "survey_worst_shaft.png"))
+        from groundstation.survey import plot_profile
+
         plot_profile(worst.profile, files[-1], truth=worst.shaft, title=f"seed {worst.seed}: RMS {1e3 * worst.diameter_rms_m:.1f} mm")
     return files
-
-
-def plot_profile(profile, path: str | Path, *, truth=None, title: str = "") -> str:
-    """Diameter against depth (and the truth when given) beside the deformation map (cylinder)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, axs = plt.subplots(1, 2, figsize=(10, 5), gridspec_kw={"width_ratios": [1, 2]})
-    bins = profile.fitted_bins()
-    axs[0].plot([1e3 * b.diameter_m for b in bins], [b.depth_m for b in bins], ".-", ms=3, label="survey")
-    if truth is not None:
-        ds = np.linspace(0, truth.depth_m, 200)
-        axs[0].plot([2e3 * truth.radius_at(d) for d in ds], ds, "k--", lw=0.8, label="truth")
-    axs[0].invert_yaxis()
-    axs[0].set_xlabel("diameter (mm)")
-    axs[0].set_ylabel("depth below the street (m)")
-    axs[0].legend()
-    dm = profile.deformation
-    if dm is not None and dm.from_cylinder_m.size:
-        im = axs[1].imshow(1e3 * dm.from_cylinder_m, aspect="auto", cmap="coolwarm", vmin=-30, vmax=30,
-                           extent=(-180, 180, dm.depth_edges_m[-1], dm.depth_edges_m[0]))
-        fig.colorbar(im, ax=axs[1], label=f"deviation from the {2e3 * dm.cylinder_radius_m:.0f} mm cylinder (mm)")
-        axs[1].set_xlabel("bearing around the wall (° from +x of map)")
-    if profile.ladder:
-        axs[1].axvline(math.degrees(profile.ladder.bearing_rad), color="k", lw=0.8, ls=":")
-    fig.suptitle(title or "shaft survey")
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return str(path)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -348,17 +326,34 @@ def run(args: argparse.Namespace) -> int:
         pass
     from tqdm import tqdm
 
+    if args.frame_step < 1 or args.jobs < 1:
+        print("error: --frame-step and --jobs must be at least 1", file=sys.stderr)
+        return 2
+    import functools
+
     outcomes: list[ShaftOutcome] = []
     t0 = time.perf_counter()
-    bar = tqdm(range(args.shafts), desc="survey", unit="shaft", file=sys.stderr, mininterval=1.0)
-    for i in bar:
-        o = survey_one(args.seed + i, calibration=args.calibration)
+    one = functools.partial(survey_one, calibration=args.calibration, frame_step=args.frame_step)
+    seeds = [args.seed + i for i in range(args.shafts)]
+    pool = None
+    if args.jobs > 1:
+        import multiprocessing
+
+        pool = multiprocessing.get_context("spawn").Pool(args.jobs)
+        results = pool.imap(one, seeds)  # in seed order: the same figures on any number of jobs
+    else:
+        results = map(one, seeds)
+    bar = tqdm(results, total=len(seeds), desc="survey", unit="shaft", file=sys.stderr, mininterval=1.0)
+    for o in bar:
         outcomes.append(o)
         errs = np.concatenate([x.diameter_errors_m for x in outcomes])
         bar.set_postfix(diam_rms_mm=f"{1e3 * np.sqrt(np.mean(errs ** 2)):.1f}" if len(errs) else "-",
                         ladder=sum(x.ladder_found for x in outcomes))
+    if pool is not None:
+        pool.close()
+        pool.join()
     out = summarise(outcomes)
-    out.update({"calibration": args.calibration, "seed": args.seed, "wall_time_s": round(time.perf_counter() - t0, 1),
+    out.update({"frame_step": args.frame_step, "calibration": args.calibration, "seed": args.seed, "wall_time_s": round(time.perf_counter() - t0, 1),
                 "load_average_1min": round(os.getloadavg()[0], 2)})
     if not args.no_plots:
         out["plots"] = write_plots(outcomes, args.plots)

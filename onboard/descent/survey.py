@@ -85,7 +85,8 @@ class SurveyParams:
     ladder_min_bin_points : int
         A bin holds the ladder when it has at least this many ladder voxels (for its extent).
     ladder_min_share : float
-        Share of the points inside the wall that must lie within ±29° of their densest bearing.
+        Share of the points inside the wall that must lie within 0.35 m (along the wall) of their densest
+        bearing.
     ladder_floor_margin_m : float
         Points this close above the floor are not used for the ladder (mixed pixels at the corner).
     ladder_edge_fraction : float
@@ -612,11 +613,13 @@ def _fit_ladder(wp, ww, wd, row, bin_c, bin_r, bin_rms, floor_depth, p: SurveyPa
     smooth = sum(np.roll(hist, s) for s in range(-3, 4))
     j = int(np.argmax(smooth))
     b0 = -math.pi + (j + 0.5) * 2 * math.pi / nh
-    near = np.abs(np.angle(np.exp(1j * (ang - b0)))) < 0.5
+    d_c = dist[cand]
+    # the side of the densest bearing, within 0.35 m along the wall (wider than any ladder)
+    near = (np.cos(ang - b0) > 0) & (np.abs(d_c * np.sin(ang - b0)) < 0.35)
     share = float(w[near].sum() / w.sum())
-    density_ratio = float(w[near].sum() / 1.0 / max(w[~near].sum() / (2 * math.pi - 1.0), 1e-9))  # per radian
+    density_ratio = float(w[near].sum() / 0.7 / max(w[~near].sum() / max(2 * math.pi * float(np.median(d_c)) - 0.7, 0.1), 1e-9))
     if share < p.ladder_min_share or w[near].sum() < p.ladder_min_points:
-        return LadderFit(False, f"the points inside the wall are not on one side ({share:.0%} within ±29° of the densest bearing)",
+        return LadderFit(False, f"the points inside the wall are not on one side ({share:.0%} within 0.35 m of the densest bearing)",
                          n_points=n_c)
     ang, w = ang[near], w[near]
     d_l, r_l = dist[cand][near], rr[cand][near]
