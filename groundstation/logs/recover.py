@@ -2,7 +2,10 @@
 
 An unfinished file has no summary or footer, so seeking readers refuse it; a non-seeking read gets
 every complete record up to the cut. :func:`recover` reads that way and writes the schemas, channels
-and messages again into a new file with chunk indexes, statistics and a footer.
+and messages again into a new file with chunk indexes, statistics and a footer. Both sides are the
+``mcap`` library's public API (``StreamReader`` with CRC checks, so a chunk cut short fails its CRC
+instead of passing as data; ``Writer``); frames stay the Foxglove images they were, channel metadata
+and message sequence numbers included, so the recovered log replays like the original.
 """
 
 from __future__ import annotations

@@ -162,6 +162,18 @@ def test_compressed_images_and_fisheye_name(tmp_path):
     assert img.encoding == m.ImageEncoding.JPEG and m.image_to_array(img).shape == (480, 640)
     cam = next(x for k, t, x in got if k.endswith(m.Keys.TRACKING_INFO))
     assert cam.distortion_model == m.DistortionModel.EQUIDISTANT
+    # The bag's JPEG bytes are the log's frame, stored once as a foxglove.CompressedImage; depth as
+    # a foxglove.RawImage.
+    from rosbags.highlevel import AnyReader
+
+    with AnyReader([bag]) as reader:
+        conn = [c for c in reader.connections if c.topic == "/camera/image_raw/compressed"]
+        bag_jpegs = [bytes(reader.deserialize(raw, c.msgtype).data) for c, _t, raw in reader.messages(connections=conn)]
+    assert [x.data for k, t, x in got if k.endswith(m.Keys.TRACKING_IMAGE)] == bag_jpegs
+    with LogIndex(tmp_path / "c.mcap") as idx:
+        kinds = {ch.topic: ch.schema_name for ch in idx.channels.values() if ch.is_image}
+    assert kinds == {m.key("bag", m.Keys.TRACKING_IMAGE): "foxglove.CompressedImage",
+                     m.key("bag", m.Keys.TOF_DEPTH): "foxglove.RawImage"}
 
 
 def test_bad_bags_are_refused_clearly(tmp_path):
