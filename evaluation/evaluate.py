@@ -1189,7 +1189,7 @@ def evaluate_external(
         raise ValueError(f"n must be a positive integer, got {n!r}")
     if settings.faults:
         raise ValueError("faults are injected into the sim vehicle; against an external autopilot there is none")
-    seeds = [int(s) for s in np.random.SeedSequence(seed).generate_state(n, dtype=np.uint32)]
+    seeds = mission_seeds(n, seed)
     results = [] if results is None else results
     try:
         pose = ExternalPose(ext.state_url)
@@ -1221,10 +1221,14 @@ def evaluate_external(
 
 
 def mission_seeds(n: int, seed: int = 0) -> list[int]:
-    """The seeds of an evaluation of ``n`` missions from ``seed`` (mission i gets the i-th)."""
+    """The seeds of an evaluation of ``n`` missions from ``seed``: mission i flies seed ``seed + i``, so
+    ``evaluate --seed S --missions 1`` flies the mission of seed S alone (every generator of a mission is
+    seeded through numpy's SeedSequence, so neighbouring seeds give independent missions)."""
     if isinstance(n, bool) or not isinstance(n, int) or n < 1:
         raise ValueError(f"n must be a positive integer, got {n!r}")
-    return [int(s) for s in np.random.SeedSequence(seed).generate_state(n, dtype=np.uint32)]
+    if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed < 2**62:
+        raise ValueError(f"seed must be an integer within [0, 2**62), got {seed!r}")
+    return [seed + i for i in range(n)]
 
 
 def parse_shard(text: str) -> tuple[int, int]:
@@ -1531,9 +1535,10 @@ def write_figures(results: list[MissionResult], out_dir: str | Path, *, plot_run
 
 def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--missions", type=int, default=10, help="number of missions (default 10)")
-    parser.add_argument("--seed", type=int, default=0, help="random seed of the evaluation (default 0)")
+    parser.add_argument("--seed", type=int, default=0,
+                        help="mission i flies seed SEED + i (default 0): --seed S --missions 1 flies the mission of seed S alone")
     parser.add_argument("--mission-seed", type=int, default=None, metavar="S",
-                        help="fly the one mission of this seed (as printed for a failure), e.g. with --record")
+                        help="fly the one mission of this seed (the same as --seed S --missions 1)")
     parser.add_argument("--profile", choices=("field", "ideal"), default="field",
                         help="the world: field (drift, prop wash, late plans, calibration error, sensor effects; the default) "
                              "or ideal (the gentle world of before)")
@@ -1621,7 +1626,7 @@ def _print_summary(summary: dict, as_json: bool) -> None:
         if k not in ("runs", "failures"):
             print(f"{k:26s} {v}")
     for f in summary.get("failures", []):
-        print(f"mission {f['index']} (--mission-seed {f['seed']}) {f['outcome']}: {f['reason']}")
+        print(f"mission {f['index']} {f['outcome']}: {f['reason']} (alone: sewerdrone evaluate --seed {f['seed']} --missions 1 --record FILE)")
 
 
 def run(args: argparse.Namespace) -> int:

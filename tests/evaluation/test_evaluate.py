@@ -158,14 +158,16 @@ def test_one_full_field_mission_lands_back_home_and_its_log_opens(tmp_path, caps
     p = argparse.ArgumentParser()
     evaluate.configure(p)
     log_path = tmp_path / "mission.mcap"
-    rc = evaluate.run(p.parse_args(["--missions", "1", "--seed", "3", "--json", "--out", str(tmp_path), "--plots", "1",
+    # mission i of an evaluation flies seed SEED + i: --seed S --missions 1 is the mission of seed S alone
+    assert evaluate.mission_seeds(3, 1576890649) == [1576890649, 1576890650, 1576890651]
+    rc = evaluate.run(p.parse_args(["--missions", "1", "--seed", "1576890651", "--json", "--out", str(tmp_path), "--plots", "1",
                                     "--record", str(log_path), "--no-progress"]))
     out = json.loads(capsys.readouterr().out)
     for k in ("profile", "missions", "success_rate", "collisions", "goal_error_p95_m", "lateral_rms_median_m",
               "lateral_max_p99_m", "outcomes", "cpu_s_per_mission_median", "cpu_model"):
         assert k in out
     run = out["runs"][0]
-    assert out["profile"] == "field" and run["drift"]
+    assert out["profile"] == "field" and run["drift"] and run["seed"] == 1576890651
     assert rc == 0 and out["success_rate"] == 1.0, run["reason"]
     assert out["outcomes"]["success"] == 1 and run["outcome"] == "success"
     assert out["collisions"] == 0
