@@ -50,3 +50,89 @@ def test_photos_report_wall_and_cpu_time_per_photo(tmp_path):
     assert one["ellipses_640"] >= 1 and one["cpu_ms_median_640"] > 0
     assert out["photos_640_cpu_ms_median"] == one["cpu_ms_median_640"] and out["photos_640_ms_max"] == one["ms_median_640"]
     assert (tmp_path / "overlays" / "one_aamed.png").exists()
+
+
+# -- labelled photo sets (evaluation.ellipse_dataset) and `bench detection --dataset` -----------------
+
+FIXTURE = __import__("pathlib").Path(__file__).resolve().parents[1] / "data" / "prasad-subset"
+
+
+def test_overlap_is_exact_for_nested_and_disjoint_ellipses():
+    from evaluation.ellipse_dataset import overlap
+
+    assert overlap(Ellipse(0.0, 0.0, 10.0, 10.0, 0.0), Ellipse(0.0, 0.0, 5.0, 5.0, 0.0)) == pytest.approx(0.25, abs=1e-6)
+    # A cross of two 40×10 ellipses: the intersection is known in closed form, 4ab·atan(b/a) with a = 40, b = 10.
+    import math
+
+    inter = 4 * 40 * 10 * math.atan(10 / 40)
+    want = inter / (2 * math.pi * 400 - inter)
+    assert overlap(Ellipse(0.0, 0.0, 40.0, 10.0, 0.0), Ellipse(0.0, 0.0, 40.0, 10.0, math.pi / 2)) == pytest.approx(want, abs=1e-4)
+    e = Ellipse(50.0, 60.0, 30.0, 12.0, 0.7)
+    assert overlap(e, e) == pytest.approx(1.0, abs=1e-9)
+    assert overlap(e, Ellipse(200.0, 60.0, 30.0, 12.0, 0.7)) == 0.0
+    # Symmetric, and below 1 once shifted.
+    f = Ellipse(53.0, 61.0, 29.0, 13.0, 0.6)
+    assert overlap(e, f) == pytest.approx(overlap(f, e), abs=1e-6) and 0.5 < overlap(e, f) < 1.0
+
+
+def test_read_labels_formats(tmp_path):
+    import math
+
+    from evaluation.ellipse_dataset import read_labels
+
+    p = tmp_path / "gt_a.jpg.txt"
+    p.write_text("2\n11.0\t21.0\t8.0\t4.0\t0.5\n31\t41\t3\t6\t0.0\n")
+    a, b = read_labels(p)
+    assert (a.cx_px, a.cy_px, a.a_px, a.b_px, a.angle_rad) == (10.0, 20.0, 8.0, 4.0, 0.5)  # 1-based → 0-based
+    assert (b.a_px, b.b_px) == (6.0, 3.0) and b.angle_rad == pytest.approx(-math.pi / 2)  # a ≥ b, angle wrapped
+    c = tmp_path / "gt_c.txt"
+    c.write_text("10 20 7\n30, 40, 9\n")  # circles, no count line, commas allowed
+    (r1, r2) = read_labels(c, one_based=False)
+    assert (r1.cx_px, r1.a_px, r1.b_px) == (10.0, 7.0, 7.0) and (r2.cy_px, r2.a_px) == (40.0, 9.0)
+    for text, word in (("3\n1 2 3 4 5\n", "says 3 rows"), ("1 2 3 4\n", "4 numbers"), ("1 2 -3\n", "positive"), ("1 x 3\n", "not numbers")):
+        p.write_text(text)
+        with pytest.raises(ValueError, match=word) as err:
+            read_labels(p)
+        assert str(p) in str(err.value)
+
+
+def test_score_image_matches_one_to_one_and_duplicates_are_false():
+    from evaluation.ellipse_dataset import score_image, totals
+
+    gt = [Ellipse(50.0, 50.0, 20.0, 10.0, 0.0), Ellipse(150.0, 50.0, 20.0, 20.0, 0.0)]
+    det = [Ellipse(50.5, 50.0, 20.0, 10.0, 0.0), Ellipse(50.0, 50.4, 20.2, 10.0, 0.0), Ellipse(300.0, 50.0, 9.0, 9.0, 0.0)]
+    s = score_image("x", det, gt)
+    assert s.true_positives == 1 and len(s.false_detections) == 2 and s.missed_labels == (1,)
+    t = totals([s, score_image("y", [], gt[:1])])
+    assert (t.labels, t.detections, t.true_positives) == (3, 3, 1)
+    assert t.precision == pytest.approx(1 / 3) and t.recall == pytest.approx(1 / 3) and t.f_measure == pytest.approx(1 / 3)
+
+
+def test_bench_dataset_scores_times_and_draws(tmp_path, capsys):
+    from sewerdrone.cli import main
+
+    assert main(["bench", "detection", "--dataset", str(FIXTURE), "--pictures", str(tmp_path), "--time-reps", "1", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    (d,) = out["datasets"]
+    assert d["images"] == 8 and d["labels"] == 73
+    assert 0 < d["true_positives"] <= min(d["detections"], d["labels"])
+    assert d["precision"] == pytest.approx(d["true_positives"] / d["detections"])
+    assert d["ms_640_median"] > 0 and d["cpu_ms_640_median"] > 0
+    assert "frames" not in out  # no simulator frames unless --frames is given
+    assert len(list((tmp_path / "prasad-subset").glob("*.png"))) == 8
+
+
+def test_bench_dataset_names_a_bad_folder_or_label_file(tmp_path, capsys):
+    from sewerdrone.cli import main
+
+    assert main(["bench", "detection", "--dataset", str(tmp_path)]) == 2
+    assert "images/ and gt/" in capsys.readouterr().err
+    (tmp_path / "images").mkdir()
+    (tmp_path / "gt").mkdir()
+    import cv2
+    import numpy as np
+
+    cv2.imwrite(str(tmp_path / "images" / "a.png"), np.full((40, 40), 128, np.uint8))
+    (tmp_path / "gt" / "gt_a.png.txt").write_text("1\n1 2 3 4\n")
+    assert main(["bench", "detection", "--dataset", str(tmp_path)]) == 2
+    assert "gt_a.png.txt" in capsys.readouterr().err
