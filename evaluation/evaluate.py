@@ -1323,6 +1323,9 @@ def _ray(job_list: list, jobs: int, address: str, progress: Any, fn: Any = None)
         if address:
             kw["address"] = address
         else:
+            # Ray starts its workers at nice 15; on a busy machine they would get almost no CPU (the
+            # missions are the work here, not background): normal priority unless the user says otherwise
+            os.environ.setdefault("RAY_worker_niceness", "0")
             kw.update(num_cpus=jobs, object_store_memory=200 * 1024 * 1024,
                       runtime_env={"env_vars": {"PYTHONPATH": os.pathsep.join(p for p in (root, os.environ.get("PYTHONPATH", "")) if p),
                                                 "SEWERDRONE_EVAL_WORKER": "1"}})
