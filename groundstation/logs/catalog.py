@@ -43,9 +43,10 @@ def summarize(path: str | os.PathLike) -> MissionSummary:
     rep = report_path_for(p)
     report = str(rep) if rep.is_file() else None
     try:
-        with LogIndex(p) as idx:
-            start, end = idx.start_ns, idx.end_ns
-            return MissionSummary(str(p), p.stem, start, (end - start) / 1e9, size, report, idx.finished, len(idx))
+        with LogIndex(p, accept=lambda ch: False) as idx:  # counts and times only: a finished log's summary
+            start, end = idx.time_range_ns
+            return MissionSummary(str(p), p.stem, start, (end - start) / 1e9, size, report, idx.finished,
+                                  idx.replayable_count())
     except (LogFormatError, OSError, ValueError) as exc:
         return MissionSummary(str(p), p.stem, 0, 0.0, size, report, False, 0, str(exc))
 

@@ -251,6 +251,7 @@ class LogIndex:
         self._by_channel: dict[int, np.ndarray] = {}
         self.bytes_indexed = 0
         self._header_seen = False
+        self._stats_range: tuple[int, int] | None = None
         try:
             if not self._from_summary():
                 self.refresh()
@@ -319,6 +320,8 @@ class LogIndex:
                 if isinstance(rec, MessageIndex):
                     self._add_index(rec.channel_id, k, rec.records)
         stats = summary.statistics
+        if stats is not None and stats.message_count:
+            self._stats_range = (int(stats.message_start_time), int(stats.message_end_time))
         for cid, (lo, hi) in skipped.items():
             n = stats.channel_message_counts.get(cid, 0) if stats is not None else 0
             if n:
@@ -504,6 +507,20 @@ class LogIndex:
     def end_ns(self) -> int:
         """Log time of the last indexed message (0 when empty)."""
         return int(self.times_ns[-1]) if len(self.times_ns) else 0
+
+    @property
+    def time_range_ns(self) -> tuple[int, int]:
+        """First and last log time of every message of the file (indexed or only counted; (0, 0)
+        when empty)."""
+        if self._stats_range is not None:
+            return self._stats_range
+        if not self.first_ns:
+            return (0, 0)
+        return (min(self.first_ns.values()), max(self.last_ns.values()))
+
+    def replayable_count(self) -> int:
+        """How many messages the project's own channels hold (frames included), indexed or not."""
+        return sum(n for cid, n in self.counts.items() if cid in self.channels and self.channels[cid].replayable)
 
     def channel_positions(self, channel_id: int) -> np.ndarray:
         """Positions (into the sorted index) of one channel's messages."""

@@ -187,3 +187,16 @@ def test_recorded_jpeg_frames_keep_their_bytes_and_depth_its_millimetres(tmp_pat
     assert np.abs(m.image_to_array(by_seq[2]).astype(int) - arr).mean() < 40
     assert by_seq[9] == depth
     assert np.array_equal(np.frombuffer(by_seq[9].data, "<u2").reshape(172, 224), mm)
+
+
+def test_the_mission_list_reads_counts_and_times_from_the_summary(mission_log):
+    """The mission list does not index the messages of a finished log: its counts and time range come
+    from the summary's statistics, and they are the log's."""
+    from groundstation.logs.catalog import summarize
+
+    s = summarize(mission_log.path)
+    times = [t for _k, _p, t in mission_log.items]
+    assert s.finished and s.messages == len(mission_log.items)
+    assert s.start_ns == min(times) and s.duration_s == pytest.approx((max(times) - min(times)) / 1e9)
+    with LogIndex(mission_log.path, accept=lambda ch: False) as idx:
+        assert len(idx) == 0 and idx.replayable_count() == len(mission_log.items)
