@@ -312,6 +312,8 @@ class TrackingRenderer:
         ang = np.linspace(0.0, 2.0 * math.pi, self._RING_POINTS, endpoint=False)
         ring = np.column_stack((np.cos(ang), np.sin(ang), np.zeros_like(ang)))
         self._rings_map = [ring * s.opening_radius_m + (s.center_xy_m[0], s.center_xy_m[1], 0.0) for s in world.shafts]
+        # all the rings in one array: one projection per frame for every opening (_hole_box_list)
+        self._rings_all = np.concatenate(self._rings_map) if world.shafts else np.zeros((0, 3))
         # Per-frame buffers: the ray's map z and the texture coordinates of every pixel.
         self._den = np.empty((h, w), dtype=np.float32)
         self._mu = np.empty((h, w), dtype=np.float32)
@@ -508,14 +510,45 @@ class TrackingRenderer:
             return None
         return rr0, rr1, c0, c1
 
+    def _hole_box_list(self, R: np.ndarray, t: np.ndarray, r0: int, r1: int) -> list:
+        """:meth:`_hole_box` of every shaft, with the ring points of all of them projected at once
+        (the same per-point arithmetic; one set of NumPy calls per frame instead of one per shaft)."""
+        n = len(self.world.shafts)
+        if n == 0:
+            return []
+        k = self._RING_POINTS
+        p = (self._rings_all - t) @ R
+        px, py, pz = p[:, 0], p[:, 1], p[:, 2]
+        rxy = np.hypot(px, py)
+        front = (pz > 0) & (pz > self._min_cot * rxy)
+        whole = front.reshape(n, k).all(axis=1)
+        out: list = []
+        if whole.any():
+            scale = np.interp(np.arctan2(rxy, pz), self._theta_tab, self._theta_d_tab)
+            scale /= np.maximum(rxy, 1e-12)
+            u = (px * scale).reshape(n, k)
+            v = (py * scale).reshape(n, k)
+            umin, umax, vmin, vmax = u.min(axis=1), u.max(axis=1), v.min(axis=1), v.max(axis=1)
+        fx, fy, cx, cy = self.K[0, 0], self.K[1, 1], self.K[0, 2], self.K[1, 2]
+        m = self._RING_MARGIN_PX
+        for i in range(n):
+            if whole[i]:
+                c0, c1 = int(math.floor(fx * umin[i] + cx - m)), int(math.ceil(fx * umax[i] + cx + m)) + 1
+                rr0, rr1 = int(math.floor(fy * vmin[i] + cy - m)), int(math.ceil(fy * vmax[i] + cy + m)) + 1
+                c0, c1 = max(0, c0), min(self.width, c1)
+                rr0, rr1 = max(r0, rr0), min(r1, rr1)
+            else:
+                c0, c1, rr0, rr1 = 0, self.width, r0, r1
+            out.append(None if c1 <= c0 or rr1 <= rr0 else (rr0, rr1, c0, c1))
+        return out
+
     def _hole_boxes(self, R: np.ndarray, t: np.ndarray, band_r0: int, band_r1: int):
         """``(i, shaft, (r0, r1, c0, c1))`` per opening worth drawing in the band: its image box grown
         to 8-aligned edges (the coarse casting's cell grid; the band is 8-aligned too), clipped to the
         band and the image. Boxes of fewer than ``SMALL_HOLE_PX`` pixels (far holes) are left out.
         Both renderers (native and fallback) draw the same holes from this."""
         w = self.width
-        for i, s in enumerate(self.world.shafts):
-            box = self._hole_box(i, R, t, band_r0, band_r1)
+        for i, (s, box) in enumerate(zip(self.world.shafts, self._hole_box_list(R, t, band_r0, band_r1))):
             if box is None:
                 continue
             r0, r1, c0, c1 = box

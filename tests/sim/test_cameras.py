@@ -301,16 +301,31 @@ def test_hole_boxes_hold_every_pixel_of_the_opening(world, tracking, position, y
     T = _pose(info, position, yaw, roll)
     boxed = renderer.render(T)
     full = TrackingRenderer(world, info, noise=False)
-    full._hole_box = lambda i, R, t, r0, r1: (r0, r1, 0, full.width)  # the whole ground band
+    full._hole_box_list = lambda R, t, r0, r1: [(r0, r1, 0, full.width)] * len(world.shafts)  # the whole ground band
     everything = full.render(T)
     assert np.count_nonzero(boxed != everything) == 0
     # and the check can fail: a box that misses part of the opening changes the image
     cx, cy = world.shafts[0].center_xy_m
     if math.dist(position[:2], (cx, cy)) < 1.5:
         cut = TrackingRenderer(world, info, noise=False)
-        real = cut._hole_box
-        cut._hole_box = lambda i, R, t, r0, r1: (lambda b: None if b is None else (b[0], (b[0] + b[1]) // 2, b[2], b[3]))(real(i, R, t, r0, r1))
+        real = cut._hole_box_list
+        cut._hole_box_list = lambda R, t, r0, r1: [None if b is None else (b[0], (b[0] + b[1]) // 2, b[2], b[3]) for b in real(R, t, r0, r1)]
         assert np.count_nonzero(cut.render(T) != everything) > 100
+
+
+def test_the_boxes_of_all_openings_at_once_are_those_of_one_at_a_time(world, tracking):
+    """One projection of every opening's ring per frame gives each opening's own box."""
+    info, renderer = tracking
+    rng = np.random.default_rng(3)
+    kinds = set()
+    for _ in range(400):
+        p = (rng.uniform(-2, 9), rng.uniform(-4, 5), rng.uniform(0.1, 4.0))
+        T = _pose(info, p, rng.uniform(-math.pi, math.pi), rng.uniform(-0.3, 0.3))
+        R, t = T[:3, :3], T[:3, 3]
+        one = [renderer._hole_box(i, R, t, 8, 472) for i in range(len(world.shafts))]
+        assert renderer._hole_box_list(R, t, 8, 472) == one
+        kinds.update("none" if b is None else ("band" if b == (8, 472, 0, 640) else "box") for b in one)
+    assert kinds == {"none", "band", "box"}  # every branch was compared
 
 
 @pytest.mark.parametrize("pitch_up_rad, roll_rad", [(0.0, 0.0), (0.9, 0.0), (0.6, 1.0), (0.3, -1.4)])
