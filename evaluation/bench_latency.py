@@ -151,18 +151,21 @@ def measure(*, seconds: float = 10.0, clicks: int = 30, three_d: bool = True, fl
                 stack.callback(b.close)
             else:
                 b = browser
-            ctx = b.new_context(viewport={"width": 1400, "height": 1100})
+            ctx = b.new_context(viewport={"width": 1400, "height": 1700})  # camera and 3D view both on screen
             stack.callback(ctx.close)
             page = ctx.new_page()
             page.goto(f"{base}/?token={token}&drone={DRONE}&3d={'1' if three_d else '0'}")
             page.wait_for_function("window.gs && window.gs.frames > 10", timeout=60000)
             three_d_open = False
             if three_d:
-                page.frame_locator("#scene3d").locator("canvas").first.wait_for(timeout=60000)
+                page.frame_locator("#scene3d").locator("canvas").first.wait_for(timeout=180000)
                 page.wait_for_function("document.getElementById('scene3d').contentWindow.__budget3d"
                                        " && document.getElementById('scene3d').contentWindow.__budget3d.frames > 0",
                                        timeout=60000)
-                three_d_open = bool(page.evaluate("window.gs.show3d && !document.getElementById('scene3d').hidden"))
+                # open = shown, loaded and on screen (an iframe scrolled away may not be drawn at all)
+                three_d_open = bool(page.evaluate(
+                    "(() => { const f = document.getElementById('scene3d'); const r = f.getBoundingClientRect();"
+                    " return window.gs.show3d && !f.hidden && r.top >= 0 && r.bottom <= window.innerHeight; })()"))
             time.sleep(2.0)  # the page settles (first 3D frames, first detections)
             _say(f"measuring drawn frames for {seconds:.0f} s (3D view {'open' if three_d_open else 'closed'})…")
             page.evaluate("window.gs.draws = []")

@@ -24,7 +24,7 @@ from sewerdrone.settings import SettingsError, check_name
 log = logging.getLogger(__name__)
 router = APIRouter(tags=["live"])
 
-STATE_MIN_PERIOD_S = 0.1
+STATE_MIN_PERIOD_S = 0.2  # 5 states a second: enough for a person, cheap for the camera
 TICK_PERIOD_S = 1.0
 REPLAY_PERIOD_S = 0.25
 

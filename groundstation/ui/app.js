@@ -12,7 +12,8 @@ const gs = (window.gs = {
   draws: [],          // {drone, stamp, stamp_ms, drawn_ms}: the latency hook read by tests and the bench
   clicks: [],         // {rtt_ms, accepted, reason}
   acks: [],           // command results
-  frames: 0,
+  frames: 0,          // tracking frames drawn
+  received: 0,        // tracking frames received (more than drawn: the newest wins while one decodes)
   lastOverlay: null,  // {stamp, candidates, manholes, confirmed, selected, exact, age_ms}
   session: null,
   drone: null,
@@ -33,7 +34,6 @@ let lastMsgMs = 0;           // last websocket message of any kind
 let lastDataMs = 0;          // last message carrying the drone's data (state/frame)
 let currentFrame = null;     // {hdr, bitmap}
 let pendingFrame = null;     // newest undecoded {hdr, blob}
-let decoding = false;
 let tofFrame = null, pendingTof = null, decodingTof = false;
 const detsByStamp = new Map();
 let latestDet = null;        // {stamp, stamp_ms, data}
@@ -221,7 +221,7 @@ function onBinary(buf) {
   if (hdr.drone !== gs.drone) return;
   lastDataMs = nowMs();
   const blob = new Blob([new Uint8Array(buf, 8 + n)], { type: "image/jpeg" });
-  if (hdr.camera === "tracking") show({ hdr, blob });
+  if (hdr.camera === "tracking") { gs.received++; show({ hdr, blob }); }
   else if (hdr.camera === "tof") { pendingTof = { hdr, blob }; pumpTof(); }
 }
 
@@ -233,31 +233,39 @@ function isOlder(a, b) {
   return d > 0 && d < 1000;
 }
 
+// Frames are decoded in parallel (up to MAX_DECODING at once: on a loaded machine each decode waits for
+// a core, and one at a time would draw a fraction of the frames) and drawn in the order they arrived; a
+// frame that finishes decoding after a newer one was drawn is dropped. Beyond MAX_DECODING the newest
+// waiting frame wins.
+const MAX_DECODING = 3;
+let decodingN = 0, arrivals = 0;
+
 function show(f) {
   if (isOlder(f, currentFrame) || isOlder(f, pendingFrame)) return;
-  pendingFrame = f;
-  pumpFrames();
+  f.n = ++arrivals;
+  if (decodingN >= MAX_DECODING) { pendingFrame = f; return; }
+  decodeFrame(f);
 }
 
-async function pumpFrames() {
-  if (decoding) return;
-  decoding = true;
+async function decodeFrame(f) {
+  decodingN++;
   try {
-    while (pendingFrame) {
-      const f = pendingFrame; pendingFrame = null;   // latest wins: anything older is dropped
-      const bitmap = await createImageBitmap(f.blob);
-      if (currentFrame && currentFrame.bitmap) currentFrame.bitmap.close();
-      currentFrame = { hdr: f.hdr, bitmap };
-      drawCamera();
-      gs.frames++;
-      const rec = { drone: f.hdr.drone, stamp: f.hdr.stamp, stamp_ms: f.hdr.stamp_ms, drawn_ms: nowMs() };
-      gs.draws.push(rec);
-      // drawn = painted: the canvas reaches the screen with the next animation frame
-      requestAnimationFrame(() => { rec.drawn_ms = nowMs(); });
-      if (gs.draws.length > 5000) gs.draws.splice(0, 1000);
-    }
+    const bitmap = await createImageBitmap(f.blob);
+    if (f.hdr.drone !== gs.drone || (currentFrame && currentFrame.n > f.n)) { bitmap.close(); return; }
+    if (currentFrame && currentFrame.bitmap) currentFrame.bitmap.close();
+    currentFrame = { hdr: f.hdr, bitmap, n: f.n };
+    drawCamera();
+    gs.frames++;
+    const rec = { drone: f.hdr.drone, stamp: f.hdr.stamp, stamp_ms: f.hdr.stamp_ms, drawn_ms: nowMs() };
+    gs.draws.push(rec);
+    // drawn = painted: the canvas reaches the screen with the next animation frame
+    requestAnimationFrame(() => { rec.drawn_ms = nowMs(); });
+    if (gs.draws.length > 5000) gs.draws.splice(0, 1000);
   } catch (e) { console.error(e); }
-  finally { decoding = false; }
+  finally {
+    decodingN--;
+    if (pendingFrame && decodingN < MAX_DECODING) { const p = pendingFrame; pendingFrame = null; decodeFrame(p); }
+  }
 }
 
 async function pumpTof() {
@@ -303,7 +311,7 @@ function drawCamera() {
     ageMs = h.stamp_ms - latestDet.stamp_ms;
     if (Math.abs(ageMs) <= 2000) det = latestDet.data; else ageMs = 0;
   }
-  let info = (h.undistorted ? "undistorted" : "raw (no camera info)") + " · seq " + (h.seq ?? "");
+  let info = h.undistorted ? "undistorted" : "raw (no camera info)";
   if (det) {
     x.save();
     if (!exact) x.globalAlpha = 0.75;
@@ -332,7 +340,7 @@ function drawCamera() {
     gs.lastOverlay = { stamp: h.stamp, candidates: det.candidates.length, manholes: det.manholes.length, confirmed, selected, exact, age_ms: ageMs };
     info += " · " + det.algorithm + " " + det.candidates.length + " candidates, " + det.manholes.length + " manholes";
     if (!exact) {
-      info += " · overlay " + Math.round(ageMs) + " ms old";
+      info += " · overlay of an earlier frame (ms old on the image)";
       x.font = "bold 12px system-ui"; x.fillStyle = "rgba(0,0,0,0.6)"; x.fillRect(4, 4, 150, 18);
       x.fillStyle = "#ffd000"; x.fillText("overlay " + Math.round(ageMs) + " ms old", 8, 17);
     }
@@ -345,8 +353,8 @@ function drawCamera() {
     x.strokeStyle = lastClick.accepted === null ? "#fff" : (lastClick.accepted ? "#3ccf6e" : "#ff4d4d");
     x.lineWidth = 2; x.beginPath(); x.arc(lastClick.u, lastClick.v, 6, 0, 2 * Math.PI); x.stroke();
   }
-  $("cam-info").textContent = info;
-  $("cam-info").title = info;
+  const ci = $("cam-info");
+  if (ci.textContent !== info) { ci.textContent = info; ci.title = info; }   // no layout per frame
 }
 
 function drawGoal(x, u, v) {
@@ -502,8 +510,28 @@ const fmt = (v, d = 1) => (v === null || v === undefined ? "—" : Number(v).toF
 
 function cell(text, cls) { const td = document.createElement("td"); td.textContent = text; td.title = text; if (cls) td.className = cls; return td; }
 
+const TABLES_PERIOD_MS = 250;   // the tables are rebuilt at most 4 times a second: the camera comes first
+let tablesMs = 0, tablesTimer = null, logKey = "";
+
 function onState(s) {
   gs.state = s;
+  const mi = s.mission;
+  if (mi) {
+    if (lastMissionState !== null && mi.state !== lastMissionState) onMissionMoved(mi);
+    lastMissionState = mi.state;
+    if (mi.state === "LANDED") showSummary(s); else if (summaryShownFor !== null && mi.state !== "LANDED") { summaryShownFor = null; $("summary").hidden = true; }
+  }
+  if (s.target && !target) target = s.target;
+  renderLink();
+  const wait = tablesMs + TABLES_PERIOD_MS - nowMs();
+  if (wait <= 0) renderTables();
+  else if (tablesTimer === null) tablesTimer = setTimeout(renderTables, wait);
+}
+
+function renderTables() {
+  tablesTimer = null; tablesMs = nowMs();
+  const s = gs.state;
+  if (!s) return;
   const v = s.vehicle, mi = s.mission;
   if (v) {
     const hb = v.heartbeat_age_total_s;
@@ -519,12 +547,8 @@ function onState(s) {
     $("h-mission").textContent = mi.state + " (from " + mi.previous + ")";
     $("h-reason").textContent = mi.reason || "—"; $("h-reason").title = mi.reason || "";
     const mb = $("mission-badge"); mb.textContent = mi.state;
-    mb.className = "badge " + (BAD_STATES.includes(mi.state) ? "bad" : ["HOLD"].includes(mi.state) ? "warn" : "ok");
-    if (lastMissionState !== null && mi.state !== lastMissionState) onMissionMoved(mi);
-    lastMissionState = mi.state;
-    if (mi.state === "LANDED") showSummary(s); else if (summaryShownFor !== null && mi.state !== "LANDED") { summaryShownFor = null; $("summary").hidden = true; }
+    mb.className = "badge live " + (BAD_STATES.includes(mi.state) ? "bad" : ["HOLD"].includes(mi.state) ? "warn" : "ok");
   }
-  if (s.target && !target) target = s.target;
   const sb = $("streams-table").querySelector("tbody"); sb.innerHTML = "";
   for (const [k, st] of Object.entries(s.streams || {})) {
     const tr = document.createElement("tr");
@@ -540,7 +564,10 @@ function onState(s) {
     nb.appendChild(tr);
   }
   showPlan();
-  if (!(gs.session && gs.session.replay)) {
+  const log = s.log || [];
+  const key = log.length + ":" + (log.length ? log[log.length - 1].header.stamp_ns : "");
+  if (!(gs.session && gs.session.replay) && key !== logKey) {
+    logKey = key;
     const ll = $("log-list"); ll.innerHTML = "";
     for (const e of (s.log || []).slice().reverse()) {
       const li = document.createElement("li");
@@ -550,7 +577,6 @@ function onState(s) {
       ll.appendChild(li);
     }
   }
-  renderLink();
 }
 
 function onMissionMoved(mi) {

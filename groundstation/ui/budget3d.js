@@ -8,9 +8,9 @@
 (function () {
   "use strict";
   if (window.__budget3d) return;
-  const MAX_FPS = 8;
+  const MAX_FPS = 5;
   const IDLE_PERIOD_MS = 2000;
-  const MESSAGE_HOLD_MS = 150;   // frames drawn after a scene message (lets transitions settle)
+  const MESSAGE_HOLD_MS = 100;   // frames drawn after a scene message (lets transitions settle)
   const INPUT_HOLD_MS = 700;     // frames drawn after the operator's input (damped camera motion)
   const nativeRaf = window.requestAnimationFrame.bind(window);
   const stats = (window.__budget3d = { frames: 0, messages: 0, inputs: 0, maxFps: MAX_FPS });

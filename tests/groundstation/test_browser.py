@@ -510,7 +510,7 @@ def test_states_explain_themselves(browser, tmp_path):
             page.wait_for_function("window.gs.lastOverlay && window.gs.lastOverlay.exact === false"
                                    " && window.gs.lastOverlay.manholes === 1 && window.gs.lastOverlay.age_ms > 0",
                                    timeout=15000)
-            page.wait_for_function("document.getElementById('cam-info').textContent.includes('ms old')")
+            page.wait_for_function("document.getElementById('cam-info').textContent.includes('earlier frame')")
             # the planner outside the shaft is standby, not a FAULT, nor a HOLD
             page.wait_for_function("document.getElementById('plan-status').textContent.startsWith('standby')")
             assert "HOLD" not in page.text_content("#plan-status")
