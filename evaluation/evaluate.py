@@ -1248,6 +1248,13 @@ def _run_job(job: tuple) -> MissionResult:
     return run_mission(seed, settings, fault, index=index)
 
 
+def _cpu_per_sim_s(rows: list[dict]) -> float:
+    """Total CPU seconds over total simulated seconds of the missions whose both are known."""
+    pairs = [(float(r.get("cpu_s", math.nan)), float(r.get("time_s", math.nan))) for r in rows]
+    pairs = [(c, t) for c, t in pairs if math.isfinite(c) and math.isfinite(t) and t > 0]
+    return sum(c for c, _ in pairs) / sum(t for _, t in pairs) if pairs else math.nan
+
+
 def cpu_model() -> str:
     """The CPU's model name (``/proc/cpuinfo``), else ``platform.processor()``."""
     import platform
@@ -1400,6 +1407,8 @@ def summarize(results: list) -> dict:
         "wall_s_per_mission": float(np.mean([float(r["wall_s"]) for r in rows])) if n else math.nan,
         "cpu_s_per_mission_median": float(np.median(cpu)) if len(cpu) else math.nan,
         "cpu_s_per_mission_mean": float(np.mean(cpu)) if len(cpu) else math.nan,
+        # CPU seconds per simulated second (missions whose CPU time is known), as bench sim reports it
+        "cpu_s_per_sim_s": _cpu_per_sim_s(rows),
         "cpu_model": cpu_model(),
         "drift": bool(rows[0]["drift"]) if n else False,
         "failures": [{"seed": int(r["seed"]), "index": int(r.get("index", 0)), "outcome": r.get("outcome", ""), "reason": r["reason"]}

@@ -107,6 +107,9 @@ def test_summary_fields_and_unsafe_outcomes():
     assert s["faults"]["gs_loss"]["missions"] == 2 and s["faults"]["gs_loss"]["hovering_in_open"] == 1
     assert s["faults"]["tof_freeze"]["final_states"] == {"DESCEND": 1}
     json.dumps(s)
+    # CPU per simulated second over the missions whose CPU time is known
+    rows = [dict(r.to_dict(), cpu_s=c, time_s=t) for r, (c, t) in zip(rs, [(10.0, 100.0), (math.nan, 50.0), (20.0, 100.0), (6.0, 0.0)])]
+    assert evaluate.summarize(rows)["cpu_s_per_sim_s"] == pytest.approx(0.15)
 
 
 class _FakeFault:
@@ -164,7 +167,7 @@ def test_one_full_field_mission_lands_back_home_and_its_log_opens(tmp_path, caps
                                     "--record", str(log_path), "--no-progress"]))
     out = json.loads(capsys.readouterr().out)
     for k in ("profile", "missions", "success_rate", "collisions", "goal_error_p95_m", "lateral_rms_median_m",
-              "lateral_max_p99_m", "outcomes", "cpu_s_per_mission_median", "cpu_model"):
+              "lateral_max_p99_m", "outcomes", "cpu_s_per_mission_median", "cpu_s_per_sim_s", "cpu_model"):
         assert k in out
     run = out["runs"][0]
     assert out["profile"] == "field" and run["drift"] and run["seed"] == 1576890651
