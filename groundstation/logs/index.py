@@ -252,6 +252,7 @@ class LogIndex:
         self.bytes_indexed = 0
         self._header_seen = False
         self._stats_range: tuple[int, int] | None = None
+        self._missing: set[int] = set()  # channels whose definition was searched for and not found
         try:
             if not self._from_summary():
                 self.refresh()
@@ -353,7 +354,7 @@ class LogIndex:
                     last_chunk = len(self._chunks) - 1
                 elif isinstance(rec, MessageIndex):
                     if last_chunk >= 0 and self._chunk_is_record(last_chunk):
-                        if rec.channel_id not in self.channels:
+                        if rec.channel_id not in self.channels and rec.channel_id not in self._missing:
                             self._definitions_from(last_chunk, rec.channel_id)
                         self._add_index(rec.channel_id, last_chunk, rec.records)
                 elif isinstance(rec, Message):  # an unchunked file
@@ -436,6 +437,7 @@ class LogIndex:
                 self._definition(d)
             if cid in self.channels:
                 return
+        self._missing.add(cid)  # not searched again
         log.warning("%s: channel %d has no definition; its messages are not indexed", self.path, cid)
 
     def _merge(self) -> int:
