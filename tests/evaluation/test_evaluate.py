@@ -157,6 +157,7 @@ def test_cli_rejects_bad_counts():
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(1200)  # one full mission: ~45 s of CPU, several minutes on a loaded machine
 def test_one_full_field_mission_lands_back_home_and_its_log_opens(tmp_path, capsys):
     p = argparse.ArgumentParser()
     evaluate.configure(p)
