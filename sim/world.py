@@ -525,8 +525,11 @@ class World:
             q = tuple(float(v) for v in (np.ravel(orientation_wxyz) if isinstance(orientation_wxyz, np.ndarray) else orientation_wxyz))
         except (TypeError, ValueError):
             q = ()
-        if len(q) != 4 or not all(math.isfinite(v) for v in q) or not abs(math.hypot(*q) - 1.0) < 1e-3:
+        # an autopilot's quaternion is unit only to its float precision: normalise what is nearly unit
+        if len(q) != 4 or not all(math.isfinite(v) for v in q) or not abs(math.hypot(*q) - 1.0) < 0.1:
             raise ValueError(f"orientation_wxyz must be a unit quaternion (w, x, y, z), got {orientation_wxyz!r}")
+        qn = math.hypot(*q)
+        q = (q[0] / qn, q[1] / qn, q[2] / qn, q[3] / qn)
         rb = airframe.bounding_radius_m
         if z - rb > 0:
             return _CLEAR
