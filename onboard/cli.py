@@ -2,7 +2,7 @@
 
 Against PX4 SITL (its offboard API link sends to UDP 14540 on localhost)::
 
-    sewerdrone onboard --mavlink udpin:0.0.0.0:14540
+    sewerdrone onboard --mavlink udpin:0.0.0.0:14540 --tune-ekf2
 
 Against the simulator on a private port, flying to a fixed goal and descending on its own::
 
@@ -35,6 +35,12 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--world-offset-z", type=float, default=None, metavar="M",
                         help="an external PX4's ground lies M metres below the simulator's virtual street "
                              "(the simulator's --world-offset-z): map z = PX4's up − M, altitudes from the street")
+    parser.add_argument("--tune-ekf2", action="store_true",
+                        help="set PX4's EKF2 up for the VIO's ODOMETRY on connect (EKF2_EV_CTRL 15, EKF2_HGT_REF vision, "
+                             "GPS/baro/range finder/mag off, noise floors); the values found are logged and restored on exit")
+    parser.add_argument("--ekf2-ev-delay-ms", type=float, default=None, metavar="MS",
+                        help="EKF2_EV_DELAY to set with --tune-ekf2 (the VIO's latency, default 0)")
+    parser.add_argument("--no-vio", action="store_true", help="do not forward the VIO's odometry to the autopilot")
     parser.add_argument("--config", default=None, metavar="TOML", help="settings file with [mission] and [bridge] tables")
 
 
@@ -78,6 +84,10 @@ def build_settings(args: argparse.Namespace):
     if args.world_offset_z is not None:
         changes["street_z_m"] = 0.0
         bridge = dataclasses.replace(bridge, map_z_offset_m=args.world_offset_z)
+    if args.tune_ekf2:
+        bridge = dataclasses.replace(bridge, tune_ekf2=True)
+    if args.ekf2_ev_delay_ms is not None:
+        bridge = dataclasses.replace(bridge, ekf2_ev_delay_ms=args.ekf2_ev_delay_ms)
     if changes:
         mission = dataclasses.replace(mission, **changes)
     onboard = OnboardSettings(
@@ -86,6 +96,7 @@ def build_settings(args: argparse.Namespace):
         auto=bool(args.auto),
         detection=not args.no_detection,
         descent=not args.no_descent,
+        forward_vio=not args.no_vio,
         mission=mission,
         bridge=bridge,
     )

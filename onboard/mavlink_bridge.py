@@ -50,6 +50,7 @@ from sewerdrone.geometry import matrix_to_quat_wxyz, quat_wxyz_to_matrix
 from sewerdrone import messages
 from sewerdrone.errors import CommandDenied, SettingsError, VehicleError, VehicleTimeout
 from sewerdrone.settings import check_range
+from onboard.trajectory import TrajectoryLimits, TrajectoryState, jerk_limited_step
 
 log = logging.getLogger(__name__)
 
@@ -179,6 +180,27 @@ XY_GAIN_RANGES: dict[str, tuple[float, float]] = {
     "MPC_XY_VEL_D_ACC": (0.1, 2.0),
 }
 
+#: The EKF2 set-up for flying on the tracking camera's visual odometry (ODOMETRY, no GPS in a shaft):
+#: name → (value, integer?). Vision for horizontal and vertical position, velocity and yaw
+#: (EKF2_EV_CTRL 15) and as the height reference (EKF2_HGT_REF 3); GPS, baro, range finder and
+#: magnetometer off (a shaft has no GPS, its air pressure and a down-looking range finder jump at the
+#: rim, the steel of a shaft bends the field); the noise floors below what a VIO reports, so the
+#: message's covariance counts (EKF2_EV_NOISE_MD 0). Measured against PX4 v1.16 SITL (SIH):
+#: /work/shared/NOTES.md, "PX4 v1.16 SITL with SIH".
+EKF2_VIO_PARAMS: dict[str, tuple[float, bool]] = {
+    "EKF2_EV_CTRL": (15, True),
+    "EKF2_HGT_REF": (3, True),
+    "EKF2_GPS_CTRL": (0, True),
+    "EKF2_BARO_CTRL": (0, True),
+    "EKF2_RNG_CTRL": (0, True),
+    "EKF2_MAG_TYPE": (5, True),
+    "EKF2_EV_NOISE_MD": (0, True),
+    "EKF2_EV_DELAY": (0.0, False),
+    "EKF2_EVP_NOISE": (0.02, False),
+    "EKF2_EVV_NOISE": (0.05, False),
+    "EKF2_EVA_NOISE": (0.05, False),
+}
+
 
 @dataclass(frozen=True)
 class BridgeSettings:
@@ -192,7 +214,9 @@ class BridgeSettings:
     ``tune_xy_gains``: set PX4's horizontal position-loop gains ``mpc_xy_p`` (MPC_XY_P), ``mpc_xy_vel_p_acc``,
     ``mpc_xy_vel_i_acc``, ``mpc_xy_vel_d_acc`` on connect (each within PX4 v1.16's documented range,
     :data:`XY_GAIN_RANGES`): stiffer than PX4's defaults (0.95, 1.8, 0.4, 0.2) against the shaft's gusts;
-    ``restore_xy_gains`` sets the values found on connect again on close.
+    ``restore_xy_gains`` sets the values found on connect again on close. ``tune_ekf2``: set EKF2 up for
+    external vision (:data:`EKF2_VIO_PARAMS`, with ``ekf2_ev_delay_ms`` for EKF2_EV_DELAY) on connect;
+    ``restore_params`` sets every other parameter the bridge changed (EKF2, COM_OBL_RC_ACT) back on close.
     """
 
     source_system: int = 245
@@ -215,6 +239,10 @@ class BridgeSettings:
     mpc_xy_vel_i_acc: float = 2.0
     mpc_xy_vel_d_acc: float = 0.2
     restore_xy_gains: bool = True
+    tune_ekf2: bool = False
+    ekf2_ev_delay_ms: float = 0.0
+    restore_params: bool = True
+    trajectory: TrajectoryLimits = TrajectoryLimits()
 
     def __post_init__(self) -> None:
         for name, lo, hi in (("source_system", 1, 255), ("source_component", 0, 255), ("command_retries", 1, 20), ("param_retries", 1, 20)):
@@ -229,7 +257,8 @@ class BridgeSettings:
         check_range("bridge.param_timeout_s", self.param_timeout_s, 0.05, 30.0)
         check_range("bridge.default_max_speed_m_s", self.default_max_speed_m_s, 0.05, 15.0)
         check_range("bridge.map_z_offset_m", self.map_z_offset_m, 0.0, 100.0)
-        for name in ("set_loss_action_hold", "tune_xy_gains", "restore_xy_gains"):
+        check_range("bridge.ekf2_ev_delay_ms", self.ekf2_ev_delay_ms, 0.0, 300.0)
+        for name in ("set_loss_action_hold", "tune_xy_gains", "restore_xy_gains", "tune_ekf2", "restore_params"):
             if not isinstance(getattr(self, name), bool):
                 raise SettingsError(f"bridge.{name}", f"must be true or false, got {getattr(self, name)!r}")
         for param, (lo, hi) in XY_GAIN_RANGES.items():
@@ -238,6 +267,12 @@ class BridgeSettings:
     def xy_gains(self) -> dict[str, float]:
         """The MPC_XY_* values to set on connect (PX4 parameter name → value)."""
         return {param: float(getattr(self, param.lower())) for param in XY_GAIN_RANGES}
+
+    def ekf2_params(self) -> dict[str, tuple[float, bool]]:
+        """The EKF2 values to set on connect with ``tune_ekf2`` (name → (value, integer?))."""
+        out = dict(EKF2_VIO_PARAMS)
+        out["EKF2_EV_DELAY"] = (float(self.ekf2_ev_delay_ms), False)
+        return out
 
 
 @dataclass(frozen=True)
@@ -251,9 +286,11 @@ class XyGainsConfig:
     read_back: dict
     applied: bool
 
+    off: str = "tune_xy_gains off"
+
     def summary(self) -> str:
         if not self.requested:
-            return "left as they are (tune_xy_gains off)"
+            return f"left as they are ({self.off})"
         parts = [f"{k} {self.previous.get(k)!s} → {self.read_back.get(k)!s}" for k in self.requested]
         return ("set: " if self.applied else "NOT all set: ") + ", ".join(parts)
 
@@ -279,12 +316,15 @@ class OffboardLossConfig:
 
 @dataclass(frozen=True)
 class _Setpoint:
-    """What the stream sends: a position (NED, with a max speed) or a velocity (NED), plus a yaw."""
+    """What the stream sends: a position (NED; with a max speed: the goal of a jerk-limited trajectory;
+    else as it is, with the given velocity / acceleration feed-forward) or a velocity (NED), plus a yaw."""
 
     kind: str  # "position" | "velocity"
     vector_ned: tuple[float, float, float]
     yaw_ned_rad: float | None
     max_speed_m_s: float | None = None
+    vel_ff_ned: tuple[float, float, float] | None = None
+    acc_ff_ned: tuple[float, float, float] | None = None
 
 
 @dataclass
@@ -316,6 +356,7 @@ _MAV_RESULT_ACCEPTED = 0
 _MAV_RESULT_IN_PROGRESS = 5
 _MAV_RESULT_NAMES = {0: "ACCEPTED", 1: "TEMPORARILY_REJECTED", 2: "DENIED", 3: "UNSUPPORTED", 4: "FAILED", 5: "IN_PROGRESS", 6: "CANCELLED"}
 _MAV_FRAME_LOCAL_NED = 1
+_MAV_ESTIMATOR_TYPE_VIO = 3
 _MAV_PARAM_TYPE_INT32 = 6
 _MAV_PARAM_TYPE_REAL32 = 9
 # POSITION_TARGET_TYPEMASK bits
@@ -405,14 +446,18 @@ class MavlinkBridge:
         self._texts: deque[StatusText] = deque(maxlen=64)
         self._new_texts: deque[StatusText] = deque(maxlen=256)
         self._setpoint: _Setpoint | None = None
-        self._carrot_ned: np.ndarray | None = None
+        self._traj: TrajectoryState | None = None  # the jerk-limited carrot (NED) while a max speed is given
         self._streaming = True
         self._closed = threading.Event()
         self._threads: list[threading.Thread] = []
         self._setpoints_sent = 0
         self.offboard_loss = OffboardLossConfig(None, None, "unknown")
         self.xy_gains = XyGainsConfig({}, {}, {}, False)
+        self.ekf2 = XyGainsConfig({}, {}, {}, False, "tune_ekf2 off")
+        self._restore: dict[str, tuple[float, int]] = {}  # parameters changed on connect: name → (raw, type) found
         self._connected = False
+        self._ready = False  # connected AND the parameters are set: only then the mission may fly
+        self._odom_sent = 0
 
     # -- connection ---------------------------------------------------------------------------
 
@@ -460,6 +505,8 @@ class MavlinkBridge:
             self._start_thread(self._tx_loop, "mavlink-tx")
         self.offboard_loss = self._configure_offboard_loss()
         self.xy_gains = self._configure_xy_gains()
+        self.ekf2 = self._configure_ekf2()
+        self._ready = True  # only now: the mission must not arm on a vehicle still being set up
         return self.offboard_loss
 
     def _start_thread(self, fn: Any, name: str) -> None:
@@ -472,6 +519,7 @@ class MavlinkBridge:
         (idempotent)."""
         if not self._closed.is_set():
             self._restore_xy_gains()
+            self._restore_params()
         self._closed.set()
         for t in self._threads:
             if t is not threading.current_thread():
@@ -484,6 +532,7 @@ class MavlinkBridge:
             except Exception:  # closing a dead socket must not raise into shutdown
                 log.debug("closing the MAVLink link failed", exc_info=True)
         self._connected = False
+        self._ready = False
 
     def __enter__(self) -> "MavlinkBridge":
         return self
@@ -667,6 +716,9 @@ class MavlinkBridge:
         return n
 
     def _send_setpoint(self, dt_s: float) -> None:
+        """Send the current setpoint: a position goal with a max speed moves a jerk-limited trajectory one
+        step and sends its position, velocity and acceleration (type mask: all three used); a plain
+        position goes with its feed-forward (velocity 0 and no acceleration when none was given)."""
         with self._lock:
             sp = self._setpoint
             pos = self._tel.position_ned
@@ -675,30 +727,26 @@ class MavlinkBridge:
                     sp = _Setpoint("velocity", (0.0, 0.0, 0.0), None)
                 else:  # hold where we are until told otherwise
                     sp = _Setpoint("position", pos, None)
-            vel_ff = (0.0, 0.0, 0.0)
+            vel_ff = sp.vel_ff_ned or (0.0, 0.0, 0.0)
+            acc_ff = sp.acc_ff_ned
             target = sp.vector_ned
             if sp.kind == "position" and sp.max_speed_m_s is not None:
-                goal = np.asarray(sp.vector_ned, dtype=float)
-                if self._carrot_ned is None:
-                    self._carrot_ned = np.asarray(pos if pos is not None else goal, dtype=float)
-                step = goal - self._carrot_ned
-                dist = float(np.linalg.norm(step))
-                max_step = sp.max_speed_m_s * max(min(dt_s, 0.2), 0.0)
-                if dist > max_step and dist > 1e-9:
-                    self._carrot_ned = self._carrot_ned + step / dist * max_step
-                    vel_ff = tuple(float(c) for c in step / dist * sp.max_speed_m_s)  # type: ignore[assignment]
-                else:
-                    self._carrot_ned = goal
-                target = tuple(float(c) for c in self._carrot_ned)  # type: ignore[assignment]
+                if self._traj is None:
+                    self._traj = TrajectoryState(tuple(float(c) for c in (pos if pos is not None else sp.vector_ned)))
+                self._traj = jerk_limited_step(self._traj, np.asarray(sp.vector_ned, dtype=float), max(min(dt_s, 0.2), 0.0),
+                                               sp.max_speed_m_s, self.settings.trajectory)
+                target, vel_ff, acc_ff = self._traj.p, self._traj.v, self._traj.a
             self._setpoints_sent += 1
         yaw = sp.yaw_ned_rad
-        mask = _IGNORE_ACC | _IGNORE_YAW_RATE | (_IGNORE_YAW if yaw is None else 0)
+        mask = _IGNORE_YAW_RATE | (_IGNORE_YAW if yaw is None else 0) | (_IGNORE_ACC if acc_ff is None else 0)
+        ax, ay, az = acc_ff if acc_ff is not None else (0.0, 0.0, 0.0)
         if sp.kind == "position":
             x, y, z = target
             vx, vy, vz = vel_ff
         else:
-            mask |= _IGNORE_POS
+            mask |= _IGNORE_POS | _IGNORE_ACC
             x = y = z = 0.0
+            ax = ay = az = 0.0
             vx, vy, vz = target
         t_boot_ms = int(self._clock() * 1000) & 0xFFFFFFFF
         self._send(
@@ -710,7 +758,7 @@ class MavlinkBridge:
             mask,
             x, y, z,
             vx, vy, vz,
-            0.0, 0.0, 0.0,
+            ax, ay, az,
             0.0 if yaw is None else float(yaw),
             0.0,
         )
@@ -728,26 +776,38 @@ class MavlinkBridge:
     # -- setpoints ----------------------------------------------------------------------------
 
     def set_position_target(
-        self, position_map_m: Sequence[float], yaw_rad: float | None = None, *, max_speed_m_s: float | None = None
+        self, position_map_m: Sequence[float], yaw_rad: float | None = None, *, max_speed_m_s: float | None = None,
+        velocity_map_m_s: Sequence[float] | None = None, acceleration_map_m_s2: Sequence[float] | None = None,
     ) -> None:
         """Fly to ``position_map_m`` (map ENU, m) with heading ``yaw_rad`` (map, CCW from +x; None keeps
-        the autopilot's). With ``max_speed_m_s`` the streamed setpoint moves towards the goal at that
-        speed (a rate-limited carrot with velocity feed-forward); without it, the goal is sent as it is."""
+        the autopilot's). With ``max_speed_m_s`` the streamed setpoint is a jerk-limited trajectory to the
+        goal at most that fast (:mod:`onboard.trajectory`, ``BridgeSettings.trajectory``), sent with its
+        velocity and acceleration as feed-forward; without it, the goal is sent as it is, with
+        ``velocity_map_m_s`` (m/s) and ``acceleration_map_m_s2`` (m/s²) as feed-forward when given."""
         p = np.asarray(position_map_m, dtype=float).reshape(-1)
         if p.shape != (3,) or not np.all(np.isfinite(p)):
             raise ValueError(f"position_map_m must be 3 finite numbers (x, y, z in map, m), got {position_map_m!r}")
         yaw_ned = self._yaw_arg(yaw_rad)
         if max_speed_m_s is not None:
             check_range("max_speed_m_s", max_speed_m_s, 0.01, 20.0)
-        sp = _Setpoint("position", self._map_to_ned(p), yaw_ned, None if max_speed_m_s is None else float(max_speed_m_s))
+        ff = []
+        for name, vec in (("velocity_map_m_s", velocity_map_m_s), ("acceleration_map_m_s2", acceleration_map_m_s2)):
+            if vec is None:
+                ff.append(None)
+                continue
+            a = np.asarray(vec, dtype=float).reshape(-1)
+            if a.shape != (3,) or not np.all(np.isfinite(a)):
+                raise ValueError(f"{name} must be 3 finite numbers (map), got {vec!r}")
+            ff.append(enu_to_ned(a))
+        sp = _Setpoint("position", self._map_to_ned(p), yaw_ned, None if max_speed_m_s is None else float(max_speed_m_s), ff[0], ff[1])
         with self._lock:
             prev = self._setpoint
             carrot_active = prev is not None and prev.kind == "position" and prev.max_speed_m_s is not None
-            if not carrot_active:
-                # the carrot starts at the last commanded point, or (None) where the vehicle is
-                self._carrot_ned = (
-                    np.asarray(prev.vector_ned, dtype=float) if prev is not None and prev.kind == "position" else None
-                )
+            if sp.max_speed_m_s is not None and not carrot_active:
+                # the trajectory starts at the last commanded point (with its feed-forward velocity), or (None)
+                # where the vehicle is
+                self._traj = None if prev is None or prev.kind != "position" else TrajectoryState(
+                    prev.vector_ned, prev.vel_ff_ned or (0.0, 0.0, 0.0))
             self._setpoint = sp
 
     def set_velocity_target(self, vel_map_m_s: Sequence[float], yaw_rad: float | None = None) -> None:
@@ -758,7 +818,53 @@ class MavlinkBridge:
         yaw_ned = self._yaw_arg(yaw_rad)
         with self._lock:
             self._setpoint = _Setpoint("velocity", enu_to_ned(v), yaw_ned)
-            self._carrot_ned = None
+            self._traj = None
+
+    def send_odometry(self, odom: messages.VisualOdometry, *, reset_counter: int | None = None,
+                      offset_map_m: Sequence[float] = (0.0, 0.0, 0.0)) -> None:
+        """Forward the tracking camera's visual odometry to the autopilot as MAVLink ``ODOMETRY``, the way
+        ModalAI's vision hub and MAVROS's ``vision_pose`` do: pose in ``MAV_FRAME_LOCAL_NED`` (the VIO's
+        ``odom`` is ``map``: both start at the take-off point), body FRD, velocity in
+        ``MAV_FRAME_LOCAL_NED``, the variances on the covariances' diagonals (x, y swapped into NED),
+        ``estimator_type`` VIO, ``quality`` and the reset counter (``reset_counter`` overrides the VIO's:
+        a correction counts as a reset). ``offset_map_m`` (map ENU, m) is added to the position (the
+        shaft localizer's correction). PX4 fuses it with ``EKF2_EV_CTRL`` (``tune_ekf2``)."""
+        if not isinstance(odom, messages.VisualOdometry):
+            raise ValueError(f"odom must be a VisualOdometry, got {type(odom).__name__}")
+        pos = np.asarray(odom.position_m, dtype=float) + np.asarray(offset_map_m, dtype=float).reshape(3)
+        if not np.all(np.isfinite(pos)):
+            raise ValueError(f"odometry position must be finite, got {odom.position_m!r}")
+        x, y, z = self._map_to_ned(pos)
+        q = quat_enu_flu_to_ned_frd(odom.orientation_wxyz)
+        vx, vy, vz = enu_to_ned(odom.velocity_m_s)
+        wx, wy, wz = (float(c) for c in R_FRD_FLU @ np.asarray(odom.angular_velocity_rad_s, dtype=float))
+        pv = [float(c) for c in odom.position_variance_m2]
+        vv = [float(c) for c in odom.velocity_variance_m2_s2]
+        pose_cov = [float("nan")] * 21
+        vel_cov = [float("nan")] * 21
+        pose_cov[0], pose_cov[6], pose_cov[11] = pv[1], pv[0], pv[2]  # NED x = map y
+        pose_cov[15] = pose_cov[18] = pose_cov[20] = float(odom.yaw_variance_rad2)
+        vel_cov[0], vel_cov[6], vel_cov[11] = vv[1], vv[0], vv[2]
+        for i in range(21):  # the cross terms: 0 (the diagonal is what PX4 reads)
+            if i not in (0, 6, 11, 15, 18, 20):
+                pose_cov[i] = 0.0
+                vel_cov[i] = 0.0
+        vel_cov[15] = vel_cov[18] = vel_cov[20] = 0.0
+        rc = int(odom.reset_counter if reset_counter is None else reset_counter) & 0xFF
+        self._send(
+            "odometry_send",
+            int(odom.header.stamp_ns // 1000),
+            _MAV_FRAME_LOCAL_NED, _MAV_FRAME_LOCAL_NED,
+            float(x), float(y), float(z), [float(c) for c in q],
+            float(vx), float(vy), float(vz), wx, wy, wz,
+            pose_cov, vel_cov, rc, _MAV_ESTIMATOR_TYPE_VIO, int(max(0, min(100, odom.quality_pct))),
+        )
+        self._odom_sent += 1
+
+    @property
+    def odometry_sent(self) -> int:
+        """How many ODOMETRY messages were sent."""
+        return self._odom_sent
 
     def hold_position(self) -> None:
         """Hold the current position (the setpoint becomes the latest reported position, yaw kept)."""
@@ -981,6 +1087,57 @@ class MavlinkBridge:
         if restored:
             log.info("position-loop gains restored: %s", ", ".join(restored))
 
+    def _configure_ekf2(self) -> XyGainsConfig:
+        """Read the EKF2 parameters of :meth:`BridgeSettings.ekf2_params`, log what was found, and with
+        ``tune_ekf2`` set them (each read back; remembered for :meth:`_restore_params`)."""
+        s = self.settings
+        wanted = s.ekf2_params()
+        previous: dict[str, float | None] = {}
+        back: dict[str, float | None] = {}
+        raws: dict[str, tuple[float, float] | None] = {}
+        for name in wanted:
+            raws[name] = self._param_request(name)
+            previous[name] = None if raws[name] is None else float(raws[name][0])
+        found = ", ".join(f"{k} {'?' if v is None else f'{v:g}'}" for k, v in previous.items())
+        if not s.tune_ekf2:
+            log.info("EKF2 left as it is (tune_ekf2 off): %s", found)
+            return XyGainsConfig({}, previous, {}, False, "tune_ekf2 off")
+        log.info("EKF2 found: %s", found)
+        for name, (value, is_int) in wanted.items():
+            old = raws[name]
+            if old is None:
+                back[name] = None  # not answered (another PX4 version?): do not write what we could not restore
+                continue
+            if math.isclose(old[0], value, rel_tol=1e-5, abs_tol=1e-6):
+                back[name] = old[0]
+                continue
+            got = self.set_param_int(name, int(value), like_raw=old[1]) if is_int else self.set_param_float(name, float(value))
+            back[name] = None if got is None else float(got)
+            if got is not None:
+                self._restore.setdefault(name, (old[1], _MAV_PARAM_TYPE_INT32 if is_int else _MAV_PARAM_TYPE_REAL32))
+        requested = {k: float(v) for k, (v, _) in wanted.items()}
+        applied = all(b is not None and math.isclose(b, requested[k], rel_tol=1e-5, abs_tol=1e-6) for k, b in back.items())
+        cfg = XyGainsConfig(requested, previous, back, applied, "tune_ekf2 off")
+        (log.info if applied else log.warning)("EKF2 for external vision %s", cfg.summary())
+        return cfg
+
+    def _restore_params(self) -> None:
+        """Set every parameter recorded in ``_restore`` (EKF2, COM_OBL_RC_ACT) back to the value found on
+        connect, as it was sent (once, not waiting: close must not block on a vehicle that may be gone)."""
+        if not (self.settings.restore_params and self._connected and self._conn is not None):
+            return
+        done = []
+        for name, (raw, ptype) in list(self._restore.items()):
+            try:
+                self._send("param_set_send", self._target_system, self._target_component, name.encode(), float(raw), ptype)
+            except Exception as exc:  # a dead link must not raise into shutdown
+                log.warning("could not restore %s: %s", name, exc)
+                continue
+            done.append(name)
+        self._restore.clear()
+        if done:
+            log.info("parameters restored: %s", ", ".join(done))
+
     def _configure_offboard_loss(self) -> OffboardLossConfig:
         t = self._param_request("COM_OF_LOSS_T")
         a = self._param_request("COM_OBL_RC_ACT")
@@ -991,6 +1148,7 @@ class MavlinkBridge:
             back = self.set_param_int("COM_OBL_RC_ACT", COM_OBL_RC_ACT_HOLD, like_raw=a[1] if a else None)
             if back == COM_OBL_RC_ACT_HOLD:
                 log.info("offboard-loss action set from %s to hold", COM_OBL_RC_ACT_NAMES.get(action, action))
+                self._restore.setdefault("COM_OBL_RC_ACT", (a[1], _MAV_PARAM_TYPE_INT32))
                 action, changed = back, True
             else:
                 log.warning("could not set COM_OBL_RC_ACT to hold (read back %r)", back)
@@ -1005,8 +1163,9 @@ class MavlinkBridge:
 
     @property
     def connected(self) -> bool:
-        """The autopilot's heartbeat is fresh (within ``heartbeat_timeout_s``)."""
-        return self._connected and self.heartbeat_age_s() < self.settings.heartbeat_timeout_s
+        """Ready: the parameters are set (:meth:`connect` returned) and the autopilot's heartbeat is fresh
+        (within ``heartbeat_timeout_s``)."""
+        return self._ready and self.heartbeat_age_s() < self.settings.heartbeat_timeout_s
 
     @property
     def armed(self) -> bool:
@@ -1051,7 +1210,7 @@ class MavlinkBridge:
             armed=armed,
             mode=px4_mode_name(tel.custom_mode) if tel.heartbeat_time else "",
             landed=landed,
-            connected=hb_age < self.settings.heartbeat_timeout_s and not self._closed.is_set(),
+            connected=self._ready and hb_age < self.settings.heartbeat_timeout_s and not self._closed.is_set(),
             heartbeat_age_s=hb_age if math.isfinite(hb_age) else 1e9,
             battery_pct=tel.battery_pct,
             battery_v=tel.battery_v,

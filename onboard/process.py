@@ -30,7 +30,8 @@ class OnboardSettings:
     """What the onboard process runs: the autopilot's URL, the detector, the mission's tunables.
 
     ``auto`` takes off at start (once the autopilot answers) and searches; with ``mission.fixed_goal_xy``
-    the drone flies to that goal without the detector.
+    the drone flies to that goal without the detector. ``forward_vio``: the tracking camera's visual
+    odometry goes on to the autopilot as ODOMETRY (:class:`onboard.vio.VioForwarder`).
     """
 
     mavlink_url: str = "udpin:0.0.0.0:14540"
@@ -38,6 +39,7 @@ class OnboardSettings:
     auto: bool = False
     detection: bool = True
     descent: bool = True
+    forward_vio: bool = True
     tick_rate_hz: float = 20.0
     connect_retry_s: float = 2.0
     mission: MissionSettings = field(default_factory=MissionSettings)
@@ -94,6 +96,7 @@ class OnboardProcess:
         self.descent: Any = None
         self.controller: Any = None
         self.mission: Mission | None = None
+        self.vio: Any = None
         self.stop_event = threading.Event()
         self._connector: threading.Thread | None = None
         self._auto_done = False
@@ -115,6 +118,11 @@ class OnboardProcess:
             self.bridge = MavlinkBridge(
                 s.mavlink_url, settings=s.bridge, clock=self._clock, stamp_clock_ns=self._stamp_clock_ns, threaded=not self.lockstep
             )
+            if s.forward_vio:
+                from onboard.vio import VioForwarder
+
+                self.vio = VioForwarder(self.link, self.drone_id, self.bridge, clock=self._clock)
+                self.vio.start()
             if s.detection:
                 self.detection = self._start_detection()
             if s.descent:
@@ -127,6 +135,7 @@ class OnboardProcess:
                 descent=self.descent,
                 controller=self.controller,
                 settings=s.mission,
+                vio=self.vio,
             )
             self.mission.start()
         except BaseException:
@@ -181,8 +190,9 @@ class OnboardProcess:
                 self.stop_event.set()
                 return
             log.info(
-                "autopilot connected on %s; offboard loss after %s s: %s; position-loop gains %s",
+                "autopilot ready on %s; offboard loss after %s s: %s; position-loop gains %s; EKF2 %s",
                 url, "?" if loss.timeout_s is None else f"{loss.timeout_s:.1f}", loss.action_name, bridge.xy_gains.summary(),
+                bridge.ekf2.summary(),
             )
             return
 
@@ -238,7 +248,7 @@ class OnboardProcess:
     def close(self) -> None:
         """Stop: mission and nodes first (their Zenoh handles), then the bridge, then the session."""
         self.stop_event.set()
-        for name in ("mission", "descent", "detection"):
+        for name in ("vio", "mission", "descent", "detection"):
             obj = getattr(self, name)
             if obj is not None:
                 try:

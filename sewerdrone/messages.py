@@ -64,6 +64,7 @@ class Keys:
     TARGET = "target"  # queryable: TargetRequest → TargetReply
     COMMAND = "command"  # queryable: Command → CommandAck
     SIM_TRUTH = "sim/truth"
+    ODOMETRY = "vio/odometry"  # the tracking camera's visual odometry (VisualOdometry)
     # What the ground station asked and what the drone answered (request/reply never reaches a
     # subscriber, so the ground station's recorder writes them under these keys).
     OPERATOR_COMMAND = "operator/command"
@@ -444,6 +445,31 @@ class SimTruth:
     sim_time_s: float = 0.0
 
 
+@dataclass(frozen=True)
+class VisualOdometry:
+    """The tracking camera's visual-inertial odometry, as a VIO publishes it (ModalAI's qVIO, a ROS
+    ``nav_msgs/Odometry``): the pose of ``base_link`` in the VIO's own ``odom`` frame (ENU, z up; origin
+    where the VIO started: the take-off point, so it coincides with ``map`` until it drifts), FLU body.
+
+    ``velocity_m_s`` is in ``odom``; ``angular_velocity_rad_s`` in the body (FLU). Variances are the
+    diagonal of the pose / velocity covariance (m², m²/s², rad²). ``reset_counter`` grows whenever the
+    pose jumps (a VIO re-initialisation, or a correction applied on purpose): consumers re-anchor
+    instead of treating the jump as motion. ``quality_pct`` 0–100 (0: lost).
+    """
+
+    TYPE: ClassVar[str] = "VisualOdometry"
+    header: Header
+    position_m: Vec3
+    orientation_wxyz: Quat
+    velocity_m_s: Vec3
+    angular_velocity_rad_s: Vec3
+    position_variance_m2: Vec3
+    velocity_variance_m2_s2: Vec3
+    yaw_variance_rad2: float
+    reset_counter: int = 0
+    quality_pct: int = 100
+
+
 #: Every top-level message type by its wire name.
 MESSAGE_TYPES: dict[str, type] = {
     cls.TYPE: cls
@@ -462,6 +488,7 @@ MESSAGE_TYPES: dict[str, type] = {
         CommandAck,
         LogEvent,
         SimTruth,
+        VisualOdometry,
     )
 }
 

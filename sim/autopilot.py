@@ -169,6 +169,18 @@ DEFAULT_PX4_PARAMS: dict[str, tuple[float, int]] = {
     "MPC_XY_VEL_P_ACC": (1.8, _REAL32),
     "MPC_XY_VEL_I_ACC": (0.4, _REAL32),
     "MPC_XY_VEL_D_ACC": (0.2, _REAL32),
+    # EKF2's aiding sources (PX4 v1.16 defaults: GPS and baro on, external vision off)
+    "EKF2_EV_CTRL": (0, _INT32),
+    "EKF2_HGT_REF": (1, _INT32),
+    "EKF2_GPS_CTRL": (7, _INT32),
+    "EKF2_BARO_CTRL": (1, _INT32),
+    "EKF2_RNG_CTRL": (1, _INT32),
+    "EKF2_MAG_TYPE": (0, _INT32),
+    "EKF2_EV_NOISE_MD": (0, _INT32),
+    "EKF2_EV_DELAY": (0.0, _REAL32),
+    "EKF2_EVP_NOISE": (0.1, _REAL32),
+    "EKF2_EVV_NOISE": (0.1, _REAL32),
+    "EKF2_EVA_NOISE": (0.1, _REAL32),
 }
 #: MPC_XY_* parameter → the Quadrotor.set_xy_gains keyword and VehicleParams field it drives
 _XY_GAIN_PARAMS = {
@@ -192,7 +204,25 @@ _PARAM_RANGES = {
     "MPC_XY_VEL_P_ACC": (1.2, 5.0),
     "MPC_XY_VEL_I_ACC": (0.0, 60.0),
     "MPC_XY_VEL_D_ACC": (0.1, 2.0),
+    "EKF2_EV_CTRL": (0, 15),
+    "EKF2_HGT_REF": (0, 3),
+    "EKF2_GPS_CTRL": (0, 15),
+    "EKF2_BARO_CTRL": (0, 1),
+    "EKF2_RNG_CTRL": (0, 2),
+    "EKF2_MAG_TYPE": (0, 6),
+    "EKF2_EV_NOISE_MD": (0, 1),
+    "EKF2_EV_DELAY": (0.0, 300.0),
+    "EKF2_EVP_NOISE": (0.01, 10.0),
+    "EKF2_EVV_NOISE": (0.01, 10.0),
+    "EKF2_EVA_NOISE": (0.05, 10.0),
 }
+#: How fast the stand-in's estimator pulls its estimate onto fused external-vision positions (s); a
+#: reset (a new ODOMETRY ``reset_counter``) moves it at once. Beyond ``_EV_GATE_M`` a sample is rejected
+#: as PX4's innovation gate would (without a reset).
+_EV_TAU_S = 0.2
+_EV_GATE_M = 1.0
+#: External vision counts as lost after this long without ODOMETRY (PX4: EKF2's EV timeout).
+_EV_TIMEOUT_S = 0.5
 
 _STREAMS_DEFAULT_HZ = {
     "HEARTBEAT": 1.0,
@@ -346,8 +376,14 @@ class SimAutopilot:
         # offboard setpoint stream
         self._sp_pos = np.full(3, np.nan)
         self._sp_vel = np.full(3, np.nan)
+        self._sp_acc = np.full(3, np.nan)
         self._sp_yaw: float | None = None
         self._sp_yaw_rate: float | None = None
+        # external vision (ODOMETRY)
+        self._ev_last_s: float | None = None
+        self._ev_reset: int | None = None
+        self._ev_count = 0
+        self._ev_rejected = 0
         self._have_sp = False
         self._last_sp_s: float | None = None
         self._stream_start_s: float | None = None
@@ -550,6 +586,8 @@ class SimAutopilot:
         elif mtype == "PARAM_SET":
             if self._for_us(msg):
                 self._on_param_set(msg.param_id, msg.param_value)
+        elif mtype == "ODOMETRY":
+            self._on_odometry(msg)
         elif mtype == "TIMESYNC":
             if msg.tc1 == 0:
                 self._send("timesync_send", int(self._now * 1e9), msg.ts1)
@@ -566,16 +604,20 @@ class SimAutopilot:
         m = int(msg.type_mask)
         pos_ned = np.array([msg.x, msg.y, msg.z], dtype=float)
         vel_ned = np.array([msg.vx, msg.vy, msg.vz], dtype=float)
+        acc_ned = np.array([msg.afx, msg.afy, msg.afz], dtype=float)
         for i in range(3):
             if m & (1 << i):
                 pos_ned[i] = np.nan
             if m & (1 << (3 + i)):
                 vel_ned[i] = np.nan
+            if m & (1 << (6 + i)) or m & 512:  # 512: the afx..afz are forces, which PX4 does not support
+                acc_ned[i] = np.nan
         if np.all(np.isnan(pos_ned)) and np.all(np.isnan(vel_ned)) and "accel" not in self._warned:
             self._warned.add("accel")
             log.warning("SET_POSITION_TARGET_LOCAL_NED with neither position nor velocity (type_mask %#x): holding", m)
         self._sp_pos = ned_enu(pos_ned)
         self._sp_vel = ned_enu(vel_ned)
+        self._sp_acc = ned_enu(acc_ned)
         self._sp_yaw = None if (m & 1024) or not math.isfinite(msg.yaw) else yaw_ned_enu(msg.yaw)
         # NED yaw rate is clockwise-positive; ENU counter-clockwise
         self._sp_yaw_rate = None if (m & 2048) or not math.isfinite(msg.yaw_rate) else -float(msg.yaw_rate)
@@ -584,6 +626,54 @@ class SimAutopilot:
         if self._last_sp_s is None or self._now - self._last_sp_s > gap:
             self._stream_start_s = self._now
         self._last_sp_s = self._now
+
+    # external vision -----------------------------------------------------------------------
+
+    def _on_odometry(self, msg: Any) -> None:
+        """Fuse an ODOMETRY (external vision) as EKF2 does when ``EKF2_EV_CTRL`` asks for positions: the
+        estimate follows the vision's position (horizontal: bit 0, vertical: bit 1); a new
+        ``reset_counter`` moves it at once, otherwise it converges within ``_EV_TAU_S`` and a sample more
+        than ``_EV_GATE_M`` off is rejected. Only MAV_FRAME_LOCAL_NED poses are fused (as here
+        ``MAV_FRAME_LOCAL_FRD`` would need a heading alignment this stand-in does not model)."""
+        ml = self._ml
+        if int(msg.frame_id) != ml.MAV_FRAME_LOCAL_NED:
+            if "odom_frame" not in self._warned:
+                self._warned.add("odom_frame")
+                log.warning("ODOMETRY in frame %d not fused: only MAV_FRAME_LOCAL_NED (1)", msg.frame_id)
+            return
+        ctrl = int(self._params["EKF2_EV_CTRL"][0])
+        if not ctrl & 3:
+            return
+        pos = ned_enu(np.array([msg.x, msg.y, msg.z], dtype=float))
+        if not np.all(np.isfinite(pos)):
+            return
+        v = self.vehicle
+        vio = np.asarray(v.vio_state().position_m, dtype=float)
+        target = pos - vio  # what the vision says the estimate should add to the VIO's drifted pose
+        cur = np.asarray(v.estimate_offset_m, dtype=float)
+        axes = np.array([ctrl & 1, ctrl & 1, ctrl & 2], dtype=bool)
+        reset = self._ev_reset is not None and int(msg.reset_counter) != self._ev_reset
+        self._ev_reset = int(msg.reset_counter)
+        dt = 0.0 if self._ev_last_s is None else max(0.0, self._now - self._ev_last_s)
+        self._ev_last_s = self._now
+        self._ev_count += 1
+        if reset or self._ev_count == 1:
+            new = np.where(axes, target, cur)
+        else:
+            if float(np.linalg.norm(np.where(axes, target - cur, 0.0))) > _EV_GATE_M:
+                self._ev_rejected += 1
+                return
+            k = min(1.0, dt / _EV_TAU_S) if dt > 0 else 0.0
+            new = np.where(axes, cur + k * (target - cur), cur)
+        v.set_estimate_offset(new)
+
+    @property
+    def external_vision(self) -> dict[str, Any]:
+        """What the estimator makes of the ODOMETRY stream: fused count, rejected, last reset counter, and
+        whether it is current (within ``_EV_TIMEOUT_S``)."""
+        fresh = self._ev_last_s is not None and self._now - self._ev_last_s <= _EV_TIMEOUT_S
+        return {"fused": self._ev_count, "rejected": self._ev_rejected, "reset_counter": self._ev_reset,
+                "active": bool(fresh and int(self._params["EKF2_EV_CTRL"][0]) & 3)}
 
     # commands ----------------------------------------------------------------------------
 
@@ -924,7 +1014,7 @@ class SimAutopilot:
             if yaw is None and self._sp_yaw_rate is not None:
                 est = v.reported_state()
                 yaw = est.yaw_rad + self._sp_yaw_rate * v.params.yaw_tau_s
-            v.set_setpoint(position_m=self._sp_pos, velocity_m_s=self._sp_vel, yaw_rad=yaw)
+            v.set_setpoint(position_m=self._sp_pos, velocity_m_s=self._sp_vel, yaw_rad=yaw, acceleration_m_s2=self._sp_acc)
         elif mode == (AUTO, SUB_TAKEOFF):
             z = self._takeoff_z_enu if self._takeoff_z_enu is not None else hold[2] + 2.5
             v.set_setpoint(position_m=(hold[0], hold[1], z), yaw_rad=self._hold_yaw)

@@ -11,6 +11,8 @@ drone's camera drivers publish:
 * ``Keys.TRACKING_INFO`` / ``Keys.TOF_INFO``: :class:`~sewerdrone.messages.CameraInfo` every
   ``info_period_s`` and whenever it changes
 * ``Keys.SIM_TRUTH``: :class:`~sewerdrone.messages.SimTruth` at 10 Hz (never used onboard)
+* ``Keys.ODOMETRY``: :class:`~sewerdrone.messages.VisualOdometry` at ``vio_rate_hz`` (50 Hz): the tracking
+  camera's VIO, the true pose plus the VO drift model (the onboard forwards it to the autopilot)
 * a liveliness token ``sewerdrone/<drone>/alive/sim``
 
 ``header.stamp_ns`` is the capture time: the wall clock in real-time mode, a simulated epoch clock
@@ -46,8 +48,10 @@ from sewerdrone.geometry import T_map_base
 from sewerdrone.errors import SettingsError
 from sewerdrone.messages import BlobSpace, CameraInfo, Header, Image, ImageEncoding, Keys, SimTruth, encode_head, image_from_array, key
 from sewerdrone.settings import check_name, check_range
+from sewerdrone.geometry import matrix_to_quat_wxyz, quat_wxyz_to_matrix, rot_z
+from sewerdrone.messages import VisualOdometry
 from sim.autopilot import AutopilotParams, SimAutopilot, mavlink_module, ned_enu, quat_ned_frd_to_enu_flu
-from sim.vehicle import Quadrotor, VehicleParams
+from sim.vehicle import Quadrotor, VehicleParams, VioDrift
 
 log = logging.getLogger(__name__)
 
@@ -76,6 +80,7 @@ class SimSettings:
     tracking_rate_hz: float = 30.0
     tof_rate_hz: float = 15.0
     truth_rate_hz: float = 10.0
+    vio_rate_hz: float = 50.0
     info_period_s: float = 1.0
     seed: int = 0
     start_xy_m: tuple[float, float] = (0.0, 0.0)
@@ -102,6 +107,7 @@ class SimSettings:
         check_range("sim.tracking_rate_hz", self.tracking_rate_hz, 0.0, 120.0)
         check_range("sim.tof_rate_hz", self.tof_rate_hz, 0.0, 45.0)
         check_range("sim.truth_rate_hz", self.truth_rate_hz, 0.0, 100.0)
+        check_range("sim.vio_rate_hz", self.vio_rate_hz, 0.0, 200.0)
         check_range("sim.info_period_s", self.info_period_s, 0.05, 60.0)
         if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
             raise SettingsError("sim.seed", f"must be an integer ≥ 0, got {self.seed!r}")
@@ -517,6 +523,7 @@ class SimRunner:
             "tof": key(drone_id, Keys.TOF_DEPTH),
             "tof_info": key(drone_id, Keys.TOF_INFO),
             "truth": key(drone_id, Keys.SIM_TRUTH),
+            "vio": key(drone_id, Keys.ODOMETRY),
         }
         self._half_h = settings.vehicle.height_m / 2
         self.external: ExternalPose | None = None
@@ -555,7 +562,9 @@ class SimRunner:
         self._steps = 0
         self._realtime = True
         self._epoch0_ns = settings.epoch_start_ns or time.time_ns()
-        self._next = {"tracking": 0.0, "tof": 0.0, "truth": 0.0, "info": 0.0}
+        self._next = {"tracking": 0.0, "tof": 0.0, "truth": 0.0, "info": 0.0, "vio": 0.0}
+        self._vio_drift = VioDrift(settings.vehicle, seed=settings.seed + 7919)
+        self._vio_drift_t = 0.0
         self._seq = {"tracking": 0, "tof": 0}
         self._counts = {"tracking": 0, "tof": 0, "tof_dropouts": 0, "infos": 0, "truths": 0}
         self._timing: dict[str, list[float]] = {}
@@ -671,6 +680,9 @@ class SimRunner:
         if s.tof_rate_hz > 0 and self._tof_enabled and self._t >= self._next["tof"]:
             self._next["tof"] = _next_due(self._next["tof"], 1.0 / s.tof_rate_hz, self._t)
             self._capture("tof")
+        if s.vio_rate_hz > 0 and self._t >= self._next["vio"]:
+            self._next["vio"] = _next_due(self._next["vio"], 1.0 / s.vio_rate_hz, self._t)
+            self._publish_vio()
         if s.truth_rate_hz > 0 and self._t >= self._next["truth"]:
             self._next["truth"] = _next_due(self._next["truth"], 1.0 / s.truth_rate_hz, self._t)
             self._publish_truth()
@@ -766,6 +778,32 @@ class SimRunner:
         except Exception as exc:  # a link hiccup must not stop the simulation
             log.warning("publishing on %s failed: %s", self._keys[cam], exc)
         return True
+
+    def _publish_vio(self) -> None:
+        """The tracking camera's visual odometry, as the VIO on the drone publishes it: the true pose plus
+        the VO drift (the vehicle's drift model; for an external PX4, :class:`~sim.vehicle.VioDrift` on its
+        true pose), with the covariance a VIO reports (larger over featureless ground, where it drifts)."""
+        featureless = self._featureless
+        if self.vehicle is not None:
+            vio = self.vehicle.vio_state()
+            p, q, v = vio.position_m, vio.orientation_wxyz, vio.velocity_m_s
+            w = self.vehicle.true_state.angular_velocity_rad_s
+            featureless = featureless or p[2] < 0.0
+        else:
+            tp, tq, tv = self.true_pose()
+            featureless = featureless or tp[2] < 0.0  # map z: below the street, in a shaft
+            d = self._vio_drift
+            d.step(tp, self._t - self._vio_drift_t, featureless=featureless, still=not self.external.armed)
+            self._vio_drift_t = self._t
+            p = tuple(float(a + b) for a, b in zip(tp, d.bias_m))
+            q = tuple(float(c) for c in matrix_to_quat_wxyz(rot_z(d.yaw_bias_rad) @ quat_wxyz_to_matrix(tq)))
+            v, w = tuple(float(c) for c in tv), (0.0, 0.0, 0.0)
+        sd = 0.05 if featureless else 0.02
+        self._counts["vio"] = self._counts.get("vio", 0) + 1
+        self._publish(self._keys["vio"], VisualOdometry(
+            Header(stamp_ns=self.stamp_ns(), frame_id="odom"), tuple(float(c) for c in p), tuple(float(c) for c in q),
+            tuple(float(c) for c in v), tuple(float(c) for c in w), (sd * sd, sd * sd, (sd / 2) ** 2), (0.05**2,) * 3, 0.01**2,
+            0, 40 if featureless else 100))
 
     def _publish_truth(self) -> None:
         p, q, v = self.true_pose()

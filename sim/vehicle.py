@@ -35,7 +35,9 @@ __all__ = [
     "ReportedState",
     "TrueState",
     "VehicleParams",
+    "VioDrift",
     "WindField",
+    "vo_drift_step",
 ]
 
 GRAVITY_M_S2 = 9.80665
@@ -148,6 +150,38 @@ class ReportedState:
     yaw_bias_rad: float
 
 
+def vo_drift_step(P: VehicleParams, bias: list[float], yaw_bias: float, h: float, featureless: bool, dist_m: float,
+                  still: bool, noise: list[float]) -> tuple[list[float], float]:
+    """One step of the visual odometry's drift: a random walk in time (stronger over featureless ground)
+    and in distance flown (``dist_m`` this step); none while standing still. ``noise``: 4 standard normal
+    draws. Returns the new (x, y, z) bias (m) and yaw bias (rad)."""
+    s_t = 0.0 if still else P.drift_xy_featureless_m_per_sqrt_s if featureless else P.drift_xy_m_per_sqrt_s
+    s_xy = math.sqrt(s_t * s_t * h + P.drift_xy_m_per_sqrt_m**2 * dist_m)
+    s_z = 0.0 if still else P.drift_z_m_per_sqrt_s * math.sqrt(h)
+    s_yaw = 0.0 if still else P.drift_yaw_rad_per_sqrt_s * math.sqrt(h)
+    return [bias[0] + s_xy * noise[0], bias[1] + s_xy * noise[1], bias[2] + s_z * noise[2]], _wrap(yaw_bias + s_yaw * noise[3])
+
+
+class VioDrift:
+    """The VO drift model on its own, for a vehicle simulated elsewhere (PX4's SIH): feed it the true
+    position each step; :attr:`bias_m` / :attr:`yaw_bias_rad` are what the VIO adds to the truth."""
+
+    def __init__(self, params: VehicleParams = VehicleParams(), *, seed: int = 0) -> None:
+        self.params = params
+        self._rng = np.random.default_rng(seed)
+        self.bias_m = [0.0, 0.0, 0.0]
+        self.yaw_bias_rad = 0.0
+        self._last: np.ndarray | None = None
+
+    def step(self, position_m, dt_s: float, *, featureless: bool = False, still: bool = False) -> None:
+        p = np.asarray(position_m, dtype=float).reshape(3)
+        dist = 0.0 if self._last is None else float(np.linalg.norm(p - self._last))
+        self._last = p.copy()
+        if dt_s > 0:
+            self.bias_m, self.yaw_bias_rad = vo_drift_step(self.params, self.bias_m, self.yaw_bias_rad, float(dt_s), featureless,
+                                                           dist, still, self._rng.standard_normal(4).tolist())
+
+
 def _wrap(angle_rad: float) -> float:
     return (angle_rad + math.pi) % (2.0 * math.pi) - math.pi
 
@@ -235,14 +269,17 @@ class Quadrotor:
         # setpoint (ENU); NaN = axis not commanded
         self._sp_pos = np.full(3, np.nan)
         self._sp_vel = np.full(3, np.nan)
+        self._sp_acc_l = [0.0, 0.0, 0.0]
         self._sp_yaw: float | None = None
         self._hold_pos = p0.copy()
         # battery
         self._battery = 1.0
         self._power_ratio = 0.0
         self._consumed_mah = 0.0
-        # VO drift
+        # VO drift: ``_bias`` is the estimate's error; the VIO's own error is ``_bias − _est_offset`` (the
+        # offset is what the autopilot's estimator adds to the VIO: a correction sent in ODOMETRY)
         self._bias = np.zeros(3)
+        self._est_offset = np.zeros(3)
         self._yaw_bias = 0.0
         self._vel_noise = np.zeros(3)
         self._cache: dict[str, object] = {}
@@ -267,15 +304,19 @@ class Quadrotor:
         position_m: tuple[float, float, float] | np.ndarray | None = None,
         velocity_m_s: tuple[float, float, float] | np.ndarray | None = None,
         yaw_rad: float | None = None,
+        acceleration_m_s2: tuple[float, float, float] | np.ndarray | None = None,
     ) -> None:
         """Set the controller's setpoint in ``map`` (ENU), in the *estimated* frame (as PX4's).
 
         Each axis may be NaN (not commanded). An axis with a position follows it, with the velocity
         as feed-forward; an axis with only a velocity follows the velocity; an axis with neither
-        holds the velocity at zero. ``yaw_rad`` None keeps the current heading.
+        holds the velocity at zero. ``acceleration_m_s2`` is added to the velocity loop's output
+        (PX4's acceleration feed-forward), NaN axes none. ``yaw_rad`` None keeps the current heading.
         """
         self._sp_pos = self._vec_or_nan(position_m, "position_m")
         self._sp_vel = self._vec_or_nan(velocity_m_s, "velocity_m_s")
+        acc = self._vec_or_nan(acceleration_m_s2, "acceleration_m_s2")
+        self._sp_acc_l = [0.0 if c != c else float(c) for c in acc.tolist()]
         if yaw_rad is not None and not math.isfinite(float(yaw_rad)):
             yaw_rad = None
         self._sp_yaw = None if yaw_rad is None else float(yaw_rad)
@@ -381,7 +422,7 @@ class Quadrotor:
         kv = (P.vel_gain_xy, P.vel_gain_xy, P.vel_gain_z)
         ki = (P.vel_int_xy, P.vel_int_xy, P.vel_int_z)
         vi = self._vel_int_l
-        acc = [kv[i] * err[i] + vi[i] for i in range(3)]
+        acc = [kv[i] * err[i] + vi[i] + self._sp_acc_l[i] for i in range(3)]
         kd = P.vel_deriv_xy
         if kd > 0.0:  # PX4: − MPC_XY_VEL_D_ACC × the estimator's acceleration
             acc[0] -= kd * self._a_meas_l[0]
@@ -488,18 +529,9 @@ class Quadrotor:
         self._dist = np.array(d)
 
     def _drift(self, h: float, featureless: bool, dist_m: float, noise: list[float]) -> None:
-        P = self.params
-        s_t = P.drift_xy_featureless_m_per_sqrt_s if featureless else P.drift_xy_m_per_sqrt_s
         still = self._on_ground and not self._armed  # standing still on the ground: VO does not drift
-        if still:
-            s_t = 0.0
-        s_xy = math.sqrt(s_t * s_t * h + P.drift_xy_m_per_sqrt_m**2 * dist_m)
-        s_z = 0.0 if still else P.drift_z_m_per_sqrt_s * math.sqrt(h)
-        s_yaw = 0.0 if still else P.drift_yaw_rad_per_sqrt_s * math.sqrt(h)
-        b = self._bias_l
-        self._bias_l = [b[0] + s_xy * noise[0], b[1] + s_xy * noise[1], b[2] + s_z * noise[2]]
-        self._yaw_bias = _wrap(self._yaw_bias + s_yaw * noise[3])
-        k = 0.5 * P.velocity_noise_m_s
+        self._bias_l, self._yaw_bias = vo_drift_step(self.params, self._bias_l, self._yaw_bias, h, featureless, dist_m, still, noise)
+        k = 0.5 * self.params.velocity_noise_m_s
         self._vel_noise_l = [k * noise[1], k * noise[2], k * noise[0]]
 
     # ----------------------------------------------------------------------------------- state
@@ -554,6 +586,40 @@ class Quadrotor:
             raise ValueError(f"dxyz_m must be 3 finite numbers, got {dxyz_m!r}")
         self._bias = self._bias + d
         self._cache.clear()
+
+    @property
+    def estimate_offset_m(self) -> tuple[float, float, float]:
+        """The autopilot's estimate minus the VIO's pose (ENU, m): 0 unless a correction was fused."""
+        return _tup(self._est_offset)
+
+    def set_estimate_offset(self, offset_m) -> None:
+        """Make the autopilot's estimate the VIO's pose plus ``offset_m`` (ENU, m): what an estimator
+        fusing external-vision odometry does when that odometry carries a correction (or a reset)."""
+        d = np.asarray(offset_m, dtype=float).reshape(-1)
+        if d.shape != (3,) or not np.all(np.isfinite(d)):
+            raise ValueError(f"offset_m must be 3 finite numbers, got {offset_m!r}")
+        self._bias = self._bias + (d - self._est_offset)
+        self._est_offset = d.copy()
+        self._cache.clear()
+
+    def vio_state(self) -> ReportedState:
+        """What the tracking camera's visual odometry reports: the true pose plus the VO drift (without the
+        estimator's offset), heading with the yaw drift (``map`` ENU; the VIO's ``odom`` frame starts on it)."""
+        cached = self._cache.get("vio")
+        if cached is not None:
+            return cached  # type: ignore[return-value]
+        R = rot_z(self._yaw_bias) @ self._orientation_matrix()
+        bias = self._bias - self._est_offset
+        out = ReportedState(
+            position_m=_tup(self._p + bias),
+            velocity_m_s=_tup(self._v + self._vel_noise),
+            orientation_wxyz=_quat_wxyz(R.tolist()),
+            yaw_rad=float(_wrap(self._yaw + self._yaw_bias)),
+            bias_m=_tup(bias),
+            yaw_bias_rad=float(self._yaw_bias),
+        )
+        self._cache["vio"] = out
+        return out
 
     def battery_voltage_v(self) -> float:
         """Pack voltage (V): a LiPo open-circuit curve minus the sag under the present load."""

@@ -84,10 +84,13 @@ class Mission:
         (:class:`onboard.descent.controller.DescentController`). Without both, the descent follows the
         target's vertical axis down to ``settings.fallback_depth_m``.
     settings : MissionSettings
+    vio : object, optional
+        ``correct(delta_xy_m, reason)`` (:class:`onboard.vio.VioForwarder`): at the bottom of the shaft the
+        VIO's drift, as the shaft localizer measures it, is corrected (a reset of the odometry).
     """
 
     def __init__(self, link: Any, drone_id: str, bridge: Bridge, *, detection: Any = None, descent: Any = None,
-                 controller: Any = None, settings: MissionSettings = MissionSettings()) -> None:
+                 controller: Any = None, settings: MissionSettings = MissionSettings(), vio: Any = None) -> None:
         check_name("drone_id", drone_id)
         if not isinstance(settings, MissionSettings):
             raise ValueError(f"settings must be a MissionSettings, got {type(settings).__name__}")
@@ -97,6 +100,8 @@ class Mission:
         self.detection = detection
         self.descent = descent
         self.controller = controller
+        self.vio = vio
+        self._last_vio_correction_s = -math.inf
         self._lock = threading.RLock()
         self._closing = threading.Event()
         self._now_s = 0.0
@@ -310,6 +315,7 @@ class Mission:
             self._failsafes(vs, now_s)
             self._finish_job()
             flight.step(self, vs, now_s)
+            flight.correct_vio(self, now_s)
             if now_s - self._last_state_pub >= 1.0 / self.settings.state_rate_hz:
                 self._queue_state()
         self.io.vehicle_state(vs, now_s)

@@ -13,7 +13,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from sewerdrone.geometry import yaw_from_quat_wxyz
-from sewerdrone.messages import MissionStateName as S, VehicleState
+from sewerdrone.messages import LogLevel, MissionStateName as S, VehicleState
 
 from onboard.mission.jobs import arm_sequence
 
@@ -270,3 +270,45 @@ def _update_goal_from_track(m: "Mission") -> None:
                 m._goal[:2] = c[:2]
                 m.fly.route = [m.fly.above(m._goal)]
             return
+
+
+def correct_vio(m: "Mission", now: float) -> None:
+    """At the bottom and in the climb (where the descent controller no longer keeps map positions of its
+    own), correct the VIO's drift as the shaft localizer sees it: the goal is where the shaft's axis is, so
+    ``goal − axis`` is how far the estimate has drifted. The forwarder adds it to the odometry as a reset
+    (:meth:`onboard.vio.VioForwarder.correct`), and everything the mission keeps in ``map`` moves with the
+    estimate: the shaft filter and its history, the flown path and its axes, the route, the held points."""
+    s = m.settings
+    if m.vio is None or s.vio_correction_m <= 0 or m.state not in (S.AT_BOTTOM, S.ASCEND) or m._goal is None:
+        return
+    if now - m._last_vio_correction_s < s.vio_correction_interval_s or not m.shaft.fresh(now):
+        return
+    d = m._goal[:2] - m.shaft.filtered
+    n = float(np.hypot(*d))
+    if n < s.vio_correction_m or n > s.drift_bound_m:
+        return
+    if n > 0.1:  # at most 0.1 m a step: depth frames in flight still carry the old frame's poses
+        d = d * (0.1 / n)
+    m._last_vio_correction_s = now
+    why = f"the shaft localizer sees the axis {n * 1000:.0f} mm from the goal ({m.state.value})"
+    try:
+        m.vio.correct((float(d[0]), float(d[1])), why)
+    except Exception:  # the forwarder's failure must not stop the mission: nothing was shifted
+        import logging
+
+        logging.getLogger(__name__).exception("VIO correction failed")
+        return
+    shift = np.array([d[0], d[1], 0.0])
+    m.shaft.filtered = m.shaft.filtered + d
+    m.shaft.history = [(t, a + d) for t, a in m.shaft.history]
+    fly = m.fly
+    fly.path = [p + shift for p in fly.path]
+    fly.path_axis = [None if a is None else a + d for a in fly.path_axis]
+    fly.route = [p + shift for p in fly.route]
+    if fly.hold_point is not None:
+        fly.hold_point = fly.hold_point + shift
+    if fly.climb_xy is not None:
+        fly.climb_xy = fly.climb_xy + d
+    if m._bottom_point is not None:
+        m._bottom_point = m._bottom_point + shift
+    m._log(LogLevel.INFO, "vio_correction", f"VIO corrected by ({d[0]:+.3f}, {d[1]:+.3f}) m as a reset: {why}")

@@ -22,7 +22,9 @@ class MissionSettings:
     ``ladder_offset_m`` away from a seen ladder). ``descent_lead_s`` bounds how far below the drone the
     descent setpoint may be (speed × lead). ``street_z_m``: the street's ``map`` z, which altitudes
     refer to (None: the take-off height; 0 against an external PX4 whose ground lies below the
-    virtual street, with the bridge's ``map_z_offset_m``).
+    virtual street, with the bridge's ``map_z_offset_m``). ``vio_correction_m``: at the bottom and in the
+    climb, a VIO drift (the goal minus the shaft's axis as the ToF sees it) of at least this much is
+    corrected as an odometry reset, at most every ``vio_correction_interval_s`` (0: never).
     """
 
     takeoff_altitude_m: float = 2.0
@@ -71,6 +73,8 @@ class MissionSettings:
     shaft_max_lead_m: float = 0.1
     shaft_lateral_tolerance_m: float = 0.05
     shaft_lateral_stop_m: float = 0.12
+    vio_correction_m: float = 0.05
+    vio_correction_interval_s: float = 2.0
     state_rate_hz: float = 2.0
     health_rate_hz: float = 1.0
 
@@ -118,6 +122,8 @@ class MissionSettings:
             ("shaft_max_lead_m", 0.0, 0.5),
             ("shaft_lateral_tolerance_m", 0.005, 1.0),
             ("shaft_lateral_stop_m", 0.01, 2.0),
+            ("vio_correction_m", 0.0, 1.0),
+            ("vio_correction_interval_s", 0.1, 600.0),
             ("state_rate_hz", 0.1, 50.0),
             ("health_rate_hz", 0.1, 50.0),
         ):

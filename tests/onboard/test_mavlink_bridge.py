@@ -146,7 +146,13 @@ class FakePX4:
         self.setpoints = 0
         self.last_sp = None
         self.params = {"COM_OF_LOSS_T": (1.0, 9), "COM_OBL_RC_ACT": (0, 6), "MPC_XY_P": (0.95, 9),
-                       "MPC_XY_VEL_P_ACC": (1.8, 9), "MPC_XY_VEL_I_ACC": (0.4, 9), "MPC_XY_VEL_D_ACC": (0.2, 9)}
+                       "MPC_XY_VEL_P_ACC": (1.8, 9), "MPC_XY_VEL_I_ACC": (0.4, 9), "MPC_XY_VEL_D_ACC": (0.2, 9),
+                       # EKF2 with PX4 v1.16's defaults
+                       "EKF2_EV_CTRL": (0, 6), "EKF2_HGT_REF": (1, 6), "EKF2_GPS_CTRL": (7, 6), "EKF2_BARO_CTRL": (1, 6),
+                       "EKF2_RNG_CTRL": (1, 6), "EKF2_MAG_TYPE": (0, 6), "EKF2_EV_NOISE_MD": (0, 6), "EKF2_EV_DELAY": (0.0, 9),
+                       "EKF2_EVP_NOISE": (0.1, 9), "EKF2_EVV_NOISE": (0.1, 9), "EKF2_EVA_NOISE": (0.1, 9)}
+        self.param_delay_s = 0.0  # answer PARAM_SETs this late (a PX4 busy writing its parameter file)
+        self.odometry: list = []
         self.param_sets: list[tuple[str, float]] = []
         self.refuse: set[str] = set()  # PARAM_SETs kept out (answered with the old value)
         self.heartbeats_from_gcs = 0
@@ -187,10 +193,14 @@ class FakePX4:
                 if name not in self.params:  # PX4 does not answer unknown parameters
                     continue
                 mav.param_value_send(name.encode(), self._param_raw(name), self.params[name][1], len(self.params), 0)
+            elif t == "ODOMETRY":
+                self.odometry.append(msg)
             elif t == "PARAM_SET":
                 name = msg.param_id
                 if name not in self.params:
                     continue
+                if self.param_delay_s:
+                    time.sleep(self.param_delay_s)
                 v = struct.unpack("<i", struct.pack("<f", msg.param_value))[0] if msg.param_type == 6 else msg.param_value
                 self.param_sets.append((name, v))
                 if name not in self.refuse:
@@ -296,17 +306,29 @@ def test_position_setpoint_in_ned_and_state_in_enu(fake):
     assert s.armed and s.connected and s.mode == "OFFBOARD" and not s.landed
 
 
-def test_max_speed_limits_the_streamed_carrot(fake):
+def test_max_speed_streams_a_jerk_limited_trajectory_with_feed_forward(fake):
     peer, bridge = fake
     peer.ready = True
     bridge.set_offboard()
     bridge.arm()
     bridge.set_position_target((0.0, 0.0, 2.0), 0.0, max_speed_m_s=0.5)
-    time.sleep(0.4)
-    sp = peer.last_sp
+    seen, t_end = [], time.monotonic() + 1.5
+    while time.monotonic() < t_end:
+        sp = peer.last_sp
+        if sp is not None and (not seen or seen[-1] is not sp):
+            seen.append(sp)
+        time.sleep(0.01)
+    sp = seen[-1]
     up = -sp.z
-    assert 0.0 < up < 1.0  # moving towards 2 m, not jumped there
-    assert sp.vz == pytest.approx(-0.5)  # velocity feed-forward, NED
+    assert 0.0 < up < 1.5  # moving towards 2 m, not jumped there
+    assert sp.vz == pytest.approx(-0.5, abs=0.02)  # velocity feed-forward (NED) at the speed limit by now
+    assert not sp.type_mask & (64 | 128 | 256)  # acceleration feed-forward used
+    lim = bridge.settings.trajectory
+    assert all(-s.vz <= 0.5 + 1e-6 and abs(s.afz) <= lim.a_max_m_s2 + 1e-6 for s in seen)
+    accs = [s.afz for s in seen]
+    assert max(accs[:5], key=abs) != 0.0 and max(abs(a) for a in accs) > 0.3  # it accelerated, ramped
+    # the acceleration changes at most j_max per step (25 Hz stream; a late step may be 0.2 s)
+    assert all(abs(b - a) <= lim.j_max_m_s3 * 0.2 + 1e-6 for a, b in zip(accs, accs[1:]))
 
 
 def test_velocity_setpoint(fake):
@@ -561,8 +583,97 @@ def test_connect_sets_the_xy_gains_reads_them_back_and_close_restores_them():
         assert wait_for(lambda: len(peer.param_sets) >= 3, 2.0), peer.param_sets
         for name, v in _PX4_DEFAULTS.items():
             assert peer.params[name][0] == pytest.approx(v), f"{name} restored on close"
+        assert wait_for(lambda: peer.params["COM_OBL_RC_ACT"][0] == 0, 2.0), "the offboard-loss action restored on close"
     finally:
         peer.close()
+
+
+def test_the_bridge_is_ready_only_once_its_parameters_are_set():
+    port = free_udp_port()
+    peer = FakePX4(port)
+    peer.param_delay_s = 0.15  # every PARAM_SET takes a while: connect() is still setting gains
+    bridge = mb.MavlinkBridge(f"udpin:127.0.0.1:{port}", settings=mb.BridgeSettings(command_timeout_s=0.5))
+    done = threading.Event()
+    seen_ready_early = []
+
+    def watch():
+        while not done.is_set():
+            if bridge.connected or bridge.state().connected:
+                seen_ready_early.append(sorted(n for n, _ in peer.param_sets))
+                return
+            time.sleep(0.005)
+
+    w = threading.Thread(target=watch, daemon=True)
+    try:
+        w.start()
+        bridge.connect(timeout_s=5.0)  # the watcher asks all along, while connect() sets the parameters
+        done.set()
+        w.join(1.0)
+        assert not seen_ready_early, f"reported connected while still setting parameters: {seen_ready_early}"
+        assert bridge.connected and bridge.state().connected
+    finally:
+        done.set()
+        bridge.close()
+        peer.close()
+
+
+def test_tune_ekf2_sets_the_vision_set_up_reads_it_back_and_restores_it():
+    port = free_udp_port()
+    peer = FakePX4(port)
+    bridge = mb.MavlinkBridge(f"udpin:127.0.0.1:{port}", settings=mb.BridgeSettings(tune_ekf2=True, ekf2_ev_delay_ms=20.0))
+    try:
+        bridge.connect(timeout_s=5.0)
+        e = bridge.ekf2
+        assert e.applied, e.summary()
+        assert peer.params["EKF2_EV_CTRL"][0] == 15 and peer.params["EKF2_HGT_REF"][0] == 3
+        assert peer.params["EKF2_GPS_CTRL"][0] == 0 and peer.params["EKF2_MAG_TYPE"][0] == 5
+        assert peer.params["EKF2_EV_DELAY"][0] == pytest.approx(20.0) and peer.params["EKF2_EVP_NOISE"][0] == pytest.approx(0.02)
+        assert e.previous["EKF2_GPS_CTRL"] == 7 and e.previous["EKF2_EV_CTRL"] == 0
+        # EKF2_EV_NOISE_MD already 0: not written
+        assert "EKF2_EV_NOISE_MD" not in {n for n, _ in peer.param_sets}
+    finally:
+        bridge.close()
+    try:
+        assert wait_for(lambda: peer.params["EKF2_EV_CTRL"][0] == 0 and peer.params["EKF2_GPS_CTRL"][0] == 7
+                        and peer.params["EKF2_HGT_REF"][0] == 1 and peer.params["EKF2_EVP_NOISE"][0] == pytest.approx(0.1), 2.0), peer.params
+    finally:
+        peer.close()
+
+
+def test_ekf2_left_alone_without_tune_ekf2_but_what_it_found_is_kept():
+    port = free_udp_port()
+    peer = FakePX4(port)
+    bridge = mb.MavlinkBridge(f"udpin:127.0.0.1:{port}")
+    try:
+        bridge.connect(timeout_s=5.0)
+        assert not bridge.ekf2.requested and "tune_ekf2 off" in bridge.ekf2.summary()
+        assert bridge.ekf2.previous["EKF2_GPS_CTRL"] == 7
+        assert not any(n.startswith("EKF2_") for n, _ in peer.param_sets)
+    finally:
+        bridge.close()
+        peer.close()
+
+
+def test_odometry_goes_out_in_ned_with_covariance_reset_counter_and_correction(fake):
+    from sewerdrone import messages as m
+
+    peer, bridge = fake
+    odom = m.VisualOdometry(m.Header(1_700_000_000_000_000_000, "odom"), (1.0, 2.0, 3.0), (1.0, 0.0, 0.0, 0.0), (0.5, -0.2, 0.1),
+                            (0.0, 0.0, 0.3), (0.01, 0.04, 0.09), (0.001, 0.002, 0.003), 0.0004, 4, 80)
+    bridge.send_odometry(odom, reset_counter=5, offset_map_m=(0.1, -0.1, 0.0))
+    assert wait_for(lambda: peer.odometry, 2.0)
+    o = peer.odometry[-1]
+    assert (o.frame_id, o.child_frame_id, o.estimator_type) == (1, 1, 3)  # LOCAL_NED pose and velocity, VIO
+    assert (o.x, o.y, o.z) == pytest.approx((1.9, 1.1, -3.0))  # map (1.1, 1.9, 3) → NED
+    assert (o.vx, o.vy, o.vz) == pytest.approx((-0.2, 0.5, -0.1))
+    assert o.yawspeed == pytest.approx(-0.3)  # FLU CCW → FRD CW
+    assert (o.pose_covariance[0], o.pose_covariance[6], o.pose_covariance[11]) == pytest.approx((0.04, 0.01, 0.09))
+    assert o.pose_covariance[20] == pytest.approx(0.0004)
+    assert (o.reset_counter, o.quality) == (5, 80)
+    assert o.time_usec == 1_700_000_000_000_000
+    assert bridge.odometry_sent == 1
+    with pytest.raises(ValueError, match="VisualOdometry"):
+        bridge.send_odometry("not odometry")
 
 
 def test_xy_gains_not_touched_when_tuning_is_off():

@@ -195,8 +195,11 @@ def test_sigterm_shuts_the_onboard_process_down_cleanly():
 
 @pytest.mark.slow
 def test_full_mission_with_the_simulator_and_the_real_descent_node():
-    """SimRunner (world, vehicle, PX4-like autopilot, ToF camera) in wall-clock time → UDP MAVLink →
-    OnboardProcess (bridge, descent node + controller, mission) ↔ Zenoh ↔ an operator link."""
+    """SimRunner (world, vehicle, PX4-like autopilot, ToF camera, VIO) in wall-clock time → UDP MAVLink →
+    OnboardProcess (bridge with ``tune_ekf2``, VIO forwarded as ODOMETRY, descent node + controller,
+    mission) ↔ Zenoh ↔ an operator link. The autopilot flies on the fused odometry."""
+    from onboard.mavlink_bridge import BridgeSettings
+
     runner_mod = pytest.importorskip("sim.runner")
     pytest.importorskip("onboard.descent.node")
     from sim.scenario import parse_scenario
@@ -224,7 +227,8 @@ def test_full_mission_with_the_simulator_and_the_real_descent_node():
         cruise_speed_m_s=1.2, climb_speed_m_s=1.0,
         tof_stale_s=2.0, tof_stale_abort_s=5.0,  # tolerant of a loaded CI machine's late depth frames
     )
-    settings = OnboardSettings(mavlink_url=f"udpin:127.0.0.1:{mav_port}", auto=True, detection=False, descent=True, mission=mission)
+    settings = OnboardSettings(mavlink_url=f"udpin:127.0.0.1:{mav_port}", auto=True, detection=False, descent=True, mission=mission,
+                               bridge=BridgeSettings(tune_ekf2=True))
     proc = OnboardProcess(LinkSettings(drone_id="full", listen=("tcp/127.0.0.1:0",), connect=(ep,)), settings)
     states, min_z = [], [1e9]
     h = op.subscribe(key("full", Keys.MISSION_STATE), lambda k, m: states.append(m))
@@ -239,12 +243,21 @@ def test_full_mission_with_the_simulator_and_the_real_descent_node():
         proc.start()
         assert proc.descent is not None and proc.controller is not None  # the real ones
         tick_thread.start()
+        t0, n0 = time.monotonic(), proc.vio.forwarded
         landed = wait_for(lambda: proc.mission.state == S.LANDED, 75.0)
+        vio_rate = (proc.vio.forwarded - n0) / (time.monotonic() - t0)
         assert landed, f"in {proc.mission.state.value}: {proc.mission.reason}"
+        ev = runner.autopilot.external_vision
+        assert proc.bridge.ekf2.applied, proc.bridge.ekf2.summary()
+        assert runner.autopilot.param("EKF2_EV_CTRL") == 15 and runner.autopilot.param("EKF2_GPS_CTRL") == 0
+        assert ev["fused"] > 500 and ev["rejected"] == 0, ev
+        assert vio_rate >= 30.0, f"odometry forwarded at {vio_rate:.1f} Hz"
     finally:
         proc.stop_event.set()
         tick_thread.join(5)
         proc.close()
+        restored = wait_for(lambda: runner.autopilot.param("EKF2_EV_CTRL") == 0 and runner.autopilot.param("EKF2_GPS_CTRL") == 7
+                            and runner.autopilot.param("COM_OBL_RC_ACT") == 0, 3.0)
         runner.stop()
         sim_thread.join(5)
         runner.close()
@@ -258,6 +271,7 @@ def test_full_mission_with_the_simulator_and_the_real_descent_node():
     expected = [S.TAKEOFF, S.SEARCH, S.APPROACH, S.ALIGN, S.DESCEND, S.AT_BOTTOM, S.ASCEND, S.RETURN, S.LAND, S.LANDED]
     story = [f"{m.state.value}: {m.reason}" for i, m in enumerate(states) if i == 0 or states[i - 1].state != m.state]
     assert [s for s in seen if s in expected] == expected, story
+    assert restored, "EKF2 and COM_OBL_RC_ACT restored when the onboard process closed"
     assert min_z[0] < -1.2  # the true body went down the shaft to ~0.9 m above its floor (−2.5 m)
     assert not [c for c in runner.collisions if not c.surface.startswith(("ground", "floor"))], runner.collisions
 

@@ -45,6 +45,8 @@ def examples() -> dict[str, object]:
         "CommandAck": m.CommandAck("req-2", m.CommandName.ABORT, True, "", m.MissionStateName.ABORT),
         "LogEvent": m.LogEvent(H, m.LogLevel.WARNING, "mission", "transition", "HOLD: link lost"),
         "SimTruth": m.SimTruth(H, (0.0, 0.0, 2.0), (1.0, 0.0, 0.0, 0.0), (0.0, 0.0, 0.0), 0, "", 12.5),
+        "VisualOdometry": m.VisualOdometry(H, (0.1, -0.2, 2.0), (1.0, 0.0, 0.0, 0.0), (0.3, 0.0, -0.1), (0.0, 0.0, 0.05),
+                                           (1e-4, 1e-4, 4e-4), (1e-3, 1e-3, 1e-3), 1e-4, 2, 90),
     }
 
 

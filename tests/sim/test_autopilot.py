@@ -473,3 +473,84 @@ def test_xy_gain_overrides_in_the_constructor_reach_the_vehicle():
         harness.close()
     with pytest.raises(ValueError, match="MPC_XY_VEL_P_ACC"):
         SimAutopilot(Quadrotor(), "udpout:127.0.0.1:9", params={"MPC_XY_VEL_P_ACC": 9.0})
+
+
+# ---------------------------------------------------------------------------------------------
+# external vision (ODOMETRY) fused as EKF2 does, and setpoints with acceleration feed-forward
+# ---------------------------------------------------------------------------------------------
+
+
+def _send_odometry(h: Harness, pos_enu, reset: int = 0, frame: int = ml.MAV_FRAME_LOCAL_NED) -> None:
+    n = ned_enu(pos_enu)
+    nan = float("nan")
+    h.client.mav.odometry_send(int(h.t * 1e6), frame, ml.MAV_FRAME_LOCAL_NED, *map(float, n), [1.0, 0.0, 0.0, 0.0],
+                               0.0, 0.0, 0.0, nan, nan, nan, [nan] * 21, [nan] * 21, reset, ml.MAV_ESTIMATOR_TYPE_VIO, 100)
+
+
+def _vio_stream(h: Harness, offset, seconds: float, reset: int = 0) -> None:
+    """Stream the vehicle's own VIO pose + ``offset`` (ENU) at 50 Hz for ``seconds`` of sim time."""
+    for _ in range(int(seconds / 0.02)):
+        vio = np.asarray(h.vehicle.vio_state().position_m)
+        _send_odometry(h, vio + np.asarray(offset, dtype=float), reset)
+        h.run_until(lambda: False, 0.02)
+
+
+def test_odometry_is_ignored_until_ekf2_ev_ctrl_asks_for_it(h):
+    assert h.run_until(lambda: h.last("LOCAL_POSITION_NED") is not None, 5.0)
+    _vio_stream(h, (0.3, 0.0, 0.0), 0.5)
+    assert h.ap.external_vision["fused"] == 0
+    assert h.vehicle.estimate_offset_m == pytest.approx((0.0, 0.0, 0.0))
+
+
+def test_odometry_moves_the_estimate_onto_the_vision_and_a_reset_at_once():
+    h = Harness(params={"EKF2_EV_CTRL": 15, "EKF2_GPS_CTRL": 0, "EKF2_HGT_REF": 3})
+    try:
+        assert h.run_until(lambda: h.last("LOCAL_POSITION_NED") is not None, 5.0)
+        _vio_stream(h, (0.0, 0.0, 0.0), 0.3)  # the first sample anchors the estimate
+        truth = np.asarray(h.vehicle.true_state.position_m)
+        _vio_stream(h, (0.2, -0.1, 0.0), 1.5)
+        assert h.ap.external_vision["fused"] > 60 and h.ap.external_vision["active"]
+        assert h.vehicle.estimate_offset_m[:2] == pytest.approx((0.2, -0.1), abs=0.01)
+        h.drain()
+        est = h.position_enu()  # what PX4 reports: the vision's pose
+        vio = np.asarray(h.vehicle.vio_state().position_m)
+        assert est[:2] == pytest.approx(vio[:2] + (0.2, -0.1), abs=0.02)
+        assert np.asarray(h.vehicle.true_state.position_m)[:2] == pytest.approx(truth[:2], abs=1e-6)  # the body did not move
+        # a jump beyond the gate without a reset is rejected; with a new reset counter it is taken at once
+        _vio_stream(h, (1.5, 0.0, 0.0), 0.1)
+        assert h.ap.external_vision["rejected"] > 0 and h.vehicle.estimate_offset_m[0] == pytest.approx(0.2, abs=0.01)
+        _send_odometry(h, np.asarray(h.vehicle.vio_state().position_m) + (1.5, 0.0, 0.0), reset=1)
+        h.run_until(lambda: h.ap.external_vision["reset_counter"] == 1, 0.5)
+        assert h.vehicle.estimate_offset_m[0] == pytest.approx(1.5, abs=0.02)
+        h.run_until(lambda: False, 1.0)
+        assert not h.ap.external_vision["active"]  # the stream stopped: EV timed out
+    finally:
+        h.close()
+
+
+def test_odometry_in_another_frame_is_not_fused():
+    h = Harness(params={"EKF2_EV_CTRL": 15})
+    try:
+        assert h.run_until(lambda: h.last("LOCAL_POSITION_NED") is not None, 5.0)
+        for _ in range(10):
+            _send_odometry(h, (0.5, 0.0, 0.1), frame=ml.MAV_FRAME_LOCAL_FRD)
+            h.run_until(lambda: False, 0.02)
+        assert h.ap.external_vision["fused"] == 0
+    finally:
+        h.close()
+
+
+def test_acceleration_feed_forward_of_a_setpoint_reaches_the_controller(h):
+    h.ready_and_streaming()
+    h.run_until(lambda: h.position_enu()[2] > 1.9, 10.0)
+    h.streaming = None
+    n = ned_enu((0.0, 0.0, 2.0))
+    a = ned_enu((1.0, 0.0, 0.0))
+    v0 = np.asarray(h.vehicle.true_state.velocity_m_s)
+    for _ in range(6):  # position held, +1 m/s² east as feed-forward: the vehicle accelerates east at first
+        mask = ml.POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE  # position, velocity (0) and acceleration used
+        h.client.mav.set_position_target_local_ned_send(0, 1, 1, ml.MAV_FRAME_LOCAL_NED, mask, *map(float, n), 0.0, 0.0, 0.0,
+                                                        *map(float, a), 0.0, 0.0)
+        h.run_until(lambda: False, 0.05)
+    assert h.vehicle.true_state.velocity_m_s[0] - v0[0] > 0.08
+    assert h.ap._sp_acc[0] == pytest.approx(1.0)

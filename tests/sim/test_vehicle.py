@@ -220,3 +220,41 @@ def test_set_xy_gains_validates_and_none_keeps_a_gain():
         with pytest.raises(ValueError, match="must be finite"):
             q.set_xy_gains(**bad)
     assert q.params.vel_deriv_xy == 0.5
+
+
+def test_the_vio_reports_truth_plus_drift_and_the_estimate_adds_the_fused_offset():
+    from sim.vehicle import Quadrotor
+
+    q = Quadrotor(seed=3)
+    q.set_armed(True)
+    q.set_setpoint(position_m=(0.0, 0.0, 1.5))
+    for _ in range(300):
+        q.step(0.01, featureless=True)
+    truth = np.asarray(q.true_state.position_m)
+    vio = np.asarray(q.vio_state().position_m)
+    assert np.linalg.norm(vio - truth) > 1e-4  # it drifted
+    assert np.asarray(q.reported_state().position_m) == pytest.approx(vio)  # nothing fused yet: estimate = VIO
+    q.set_estimate_offset((0.1, -0.2, 0.0))
+    assert np.asarray(q.reported_state().position_m) == pytest.approx(vio + (0.1, -0.2, 0.0))
+    assert np.asarray(q.vio_state().position_m) == pytest.approx(vio)  # the VIO does not see the offset
+    q.set_estimate_offset((0.0, 0.0, 0.0))
+    assert np.asarray(q.reported_state().position_m) == pytest.approx(vio)
+    with pytest.raises(ValueError, match="offset_m"):
+        q.set_estimate_offset((0.0, float("nan"), 0.0))
+
+
+def test_vio_drift_alone_is_the_vehicles_drift_model():
+    from sim.vehicle import VehicleParams, VioDrift
+
+    d = VioDrift(VehicleParams(), seed=1)
+    for i in range(200):
+        d.step((0.0, 0.0, 1.0), 0.01, still=True)
+    assert d.bias_m == [0.0, 0.0, 0.0] and d.yaw_bias_rad == 0.0  # standing still: no drift
+    rms = []
+    for seed in range(20):
+        d = VioDrift(VehicleParams(), seed=seed)
+        for i in range(100):
+            d.step((0.0, 0.0, 1.0), 0.01, featureless=True)
+        rms.append(d.bias_m[0])
+    # featureless: 0.02 m/√s → about 0.02 m after 1 s
+    assert 0.008 < float(np.std(rms)) < 0.04
