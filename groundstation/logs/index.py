@@ -189,7 +189,7 @@ class LogIndex:
         own channels, :attr:`ChannelInfo.replayable`). Every channel is still counted in
         :attr:`counts`.
     cache_chunks : int
-        How many decompressed chunks to keep.
+        How many decompressed chunks to keep (a frame chunk is about a second of frames, ~1.5 MB).
 
     Attributes
     ----------
@@ -208,7 +208,7 @@ class LogIndex:
         path: str | os.PathLike,
         *,
         accept: Callable[[ChannelInfo], bool] | None = None,
-        cache_chunks: int = 48,
+        cache_chunks: int = 16,
     ) -> None:
         from mcap.exceptions import McapError
         from mcap.records import Header
