@@ -159,9 +159,8 @@ def measure(*, seconds: float = 10.0, clicks: int = 30, three_d: bool = True, fl
             three_d_open = False
             if three_d:
                 page.frame_locator("#scene3d").locator("canvas").first.wait_for(timeout=180000)
-                page.wait_for_function("document.getElementById('scene3d').contentWindow.__budget3d"
-                                       " && document.getElementById('scene3d').contentWindow.__budget3d.frames > 0",
-                                       timeout=60000)
+                scene_frame = next(f for f in page.frames if "/viser/" in f.url)
+                scene_frame.wait_for_function("window.__budget3d && window.__budget3d.frames > 0", timeout=60000)
                 # open = shown, loaded and on screen (an iframe scrolled away may not be drawn at all)
                 three_d_open = bool(page.evaluate(
                     "(() => { const f = document.getElementById('scene3d'); const r = f.getBoundingClientRect();"
@@ -169,15 +168,15 @@ def measure(*, seconds: float = 10.0, clicks: int = 30, three_d: bool = True, fl
             time.sleep(2.0)  # the page settles (first 3D frames, first detections)
             _say(f"measuring drawn frames for {seconds:.0f} s (3D view {'open' if three_d_open else 'closed'})…")
             page.evaluate("window.gs.draws = []")
-            b0 = page.evaluate("(() => { const w = document.getElementById('scene3d'); "
-                               "return w && w.contentWindow.__budget3d ? w.contentWindow.__budget3d.frames : 0; })()")
+            frames_3d = lambda: next((f.evaluate("window.__budget3d ? window.__budget3d.frames : 0")  # noqa: E731
+                                      for f in page.frames if "/viser/" in f.url), 0)
+            b0 = frames_3d()
             st0 = api.state()
             t0_ms = time.time() * 1000.0
             time.sleep(seconds)
             t1_ms = time.time() * 1000.0
             draws = page.evaluate("window.gs.draws")
-            b1 = page.evaluate("(() => { const w = document.getElementById('scene3d'); "
-                               "return w && w.contentWindow.__budget3d ? w.contentWindow.__budget3d.frames : 0; })()")
+            b1 = frames_3d()
             st1 = api.state()
             lat = [d["drawn_ms"] - d["stamp_ms"] for d in draws if d["stamp_ms"] >= t0_ms and d["drawn_ms"] <= t1_ms]
             _say(f"timing {clicks} clicks through the mission's target queryable…")

@@ -1,13 +1,22 @@
 """The 3D view on the page's port: viser's client build under ``/viser/`` and its websocket relayed
-at ``/viser-ws`` (operator token required; the ``viser-v<version>`` subprotocol is passed through)."""
+at ``/viser-ws`` (operator token required; the ``viser-v<version>`` subprotocol is passed through).
+
+The page loads the 3D view from another site of the same server when it can (``localhost`` for a page
+on ``127.0.0.1`` and the other way round), so the browser runs it in a process of its own: loading
+and drawing the 3D scene then never holds up the page's camera. That frame has no cookie: it presents
+a 3D ticket (``POST /api/scene/ticket``, operator only), which opens the 3D relay and nothing else."""
 
 from __future__ import annotations
 
 import asyncio
 import logging
+import secrets
+import time
 from typing import Any
 
-from fastapi import APIRouter, WebSocket, WebSocketDisconnect
+from fastapi import APIRouter, Request, WebSocket, WebSocketDisconnect
+
+from groundstation.api.deps import Operator
 
 from groundstation.api.live import ws_origin_ok, ws_role
 from groundstation.api.security import Role
@@ -15,6 +24,39 @@ from groundstation.api.security import Role
 log = logging.getLogger(__name__)
 router = APIRouter(tags=["3d"])
 _CLOSING: set[asyncio.Future] = set()
+TICKET_LIFETIME_S = 12 * 3600.0  # as long as the login cookie
+_TICKETS_KEPT = 64
+
+
+def _tickets(app: Any) -> dict[str, float]:
+    t = getattr(app.state, "scene_tickets", None)
+    if t is None:
+        t = app.state.scene_tickets = {}
+    return t
+
+
+@router.post("/api/scene/ticket", summary="A ticket that opens the 3D relay (for the 3D view's own frame)")
+def scene_ticket(request: Request, _: Operator) -> dict[str, Any]:
+    tickets = _tickets(request.app)
+    now = time.monotonic()
+    for k in [k for k, exp in tickets.items() if exp < now]:
+        del tickets[k]
+    while len(tickets) >= _TICKETS_KEPT:
+        del tickets[next(iter(tickets))]
+    ticket = secrets.token_urlsafe(24)
+    tickets[ticket] = now + TICKET_LIFETIME_S
+    return {"ticket": ticket, "expires_in_s": TICKET_LIFETIME_S}
+
+
+def _ticket_ok(ws: WebSocket) -> bool:
+    presented = ws.query_params.get("ticket")
+    if not presented or len(presented) > 128:
+        return False
+    tickets = _tickets(ws.app)
+    for k, exp in list(tickets.items()):
+        if secrets.compare_digest(k.encode(), presented.encode()):
+            return exp >= time.monotonic()
+    return False
 
 
 @router.websocket("/viser-ws")
@@ -26,7 +68,7 @@ async def viser_relay(ws: WebSocket) -> None:
     if not ws_origin_ok(ws):
         await ws.close(code=4403, reason="origin not allowed")
         return
-    if ws_role(ws) < Role.OPERATOR:
+    if ws_role(ws) < Role.OPERATOR and not _ticket_ok(ws):
         await ws.close(code=4401, reason="the operator's token is required for the 3D view")
         return
     protos = list(ws.scope.get("subprotocols") or [])

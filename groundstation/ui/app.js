@@ -626,16 +626,39 @@ function setup3d() {
   show3d(on);
 }
 
-function show3d(on) {
+// The 3D view comes from the other name of this machine when there is one (127.0.0.1 ↔ localhost): a
+// different site gets a renderer process of its own, so viser's loading and drawing never hold up this
+// page's main thread (the camera). That frame has no cookie; it opens the 3D relay with a ticket.
+function sceneHost() {
+  const h = location.hostname;
+  if (h === "127.0.0.1") return "localhost";
+  if (h === "localhost") return "127.0.0.1";
+  return null;   // another address: same site, same process
+}
+
+async function scene3dSrc() {
+  const proto = location.protocol === "https:" ? "wss:" : "ws:";
+  const alt = sceneHost();
+  if (!alt) return "/viser/?websocket=" + encodeURIComponent(proto + "//" + location.host + "/viser-ws");
+  const r = await api("/api/scene/ticket", { method: "POST" });
+  if (!r.ok) return "/viser/?websocket=" + encodeURIComponent(proto + "//" + location.host + "/viser-ws");
+  const host = alt + (location.port ? ":" + location.port : "");
+  return location.protocol + "//" + host + "/viser/?websocket=" +
+    encodeURIComponent(proto + "//" + host + "/viser-ws?ticket=" + encodeURIComponent(r.body.ticket));
+}
+
+let scene3dUrl = null;
+async function show3d(on) {
   const f = $("scene3d");
   if (!f) return;
   gs.show3d = on;
-  const proto = location.protocol === "https:" ? "wss:" : "ws:";
   f.hidden = !on;
-  const src = on ? "/viser/?websocket=" + encodeURIComponent(proto + "//" + location.host + "/viser-ws") : "about:blank";
-  if (f.getAttribute("src") !== src) f.src = src;
   $("scene-toggle").textContent = on ? "Hide 3D" : "Show 3D";
   $("scene-info").textContent = on ? "viser " + (gs.session.viser_version || "") + " · renders on change" : "(hidden)";
+  if (on && !scene3dUrl) scene3dUrl = await scene3dSrc();
+  if (gs.show3d !== on) return;   // toggled again meanwhile
+  const src = on ? scene3dUrl : "about:blank";
+  if (f.getAttribute("src") !== src) f.src = src;
 }
 window.gsShow3d = show3d;
 

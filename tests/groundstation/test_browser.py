@@ -415,22 +415,25 @@ def test_the_3d_view_has_a_budget_and_is_remembered_and_can_be_off(browser):
 
     link = InMemoryLink()
     drone = FakeDrone(link.peer(), "drone1", use_sim=False, rate_hz=15).start()
-    ctx = browser.new_context(viewport={"width": 1400, "height": 1100})
+    ctx = browser.new_context(viewport={"width": 1400, "height": 1700})  # the 3D view on screen
     try:
         with _server(link, port=0, enable_3d=True) as gs:
             scene = gs.app.state.gs.scene
             page = ctx.new_page()
             page.goto(gs.url + "&3d=1")
-            page.frame_locator("#scene3d").locator("canvas").first.wait_for(timeout=30000)
-            budget = "document.getElementById('scene3d').contentWindow.__budget3d"
-            page.wait_for_function(f"{budget} && {budget}.frames > 0", timeout=30000)
+            page.frame_locator("#scene3d").locator("canvas").first.wait_for(timeout=60000)
+            # the 3D view comes from the other name of this machine: a renderer process of its own
+            frame = next(f for f in page.frames if "/viser/" in f.url)
+            assert frame.url.startswith("http://localhost:"), frame.url
+            budget = "window.__budget3d"
+            frame.wait_for_function(f"{budget} && {budget}.frames > 0", timeout=30000)
             # render on change, at most maxFps frames a second (viser alone draws every animation frame)
             page.wait_for_timeout(1500)
-            f0, s0 = page.evaluate(f"{budget}.frames"), scene.updates
+            f0, s0 = frame.evaluate(f"{budget}.frames"), scene.updates
             page.wait_for_timeout(3000)
-            f1 = page.evaluate(f"{budget}.frames")
-            assert f1 - f0 <= 3 * page.evaluate(f"{budget}.maxFps") + 2, (f0, f1)
-            assert page.evaluate(f"{budget}.messages") > 0
+            f1 = frame.evaluate(f"{budget}.frames")
+            assert f1 - f0 <= 3 * frame.evaluate(f"{budget}.maxFps") + 2, (f0, f1)
+            assert frame.evaluate(f"{budget}.messages") > 0
             # scene updates: pose at 5 Hz, cloud and path at 1 Hz, decimated
             assert wait_for(lambda: scene.sent.get("cloud", 0) >= 2, 10.0)
             n0 = dict(scene.sent)

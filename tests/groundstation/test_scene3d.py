@@ -140,3 +140,22 @@ def test_scene_labels_of_a_manhole_and_its_goal_do_not_overlap_and_reset_forgets
         assert scene._d("d1")["target"] is None and not scene._d("d1")["labels"]
     finally:
         scene.close()
+
+
+def test_the_3d_frame_opens_the_relay_with_an_operators_ticket_only(app3d):
+    scene = app3d.state.gs.scene
+    proto = f"viser-v{scene.version}"
+    with TestClient(app3d) as c:
+        r = c.get("/viser/")
+        assert '<script src="/ui/budget3d.js"></script>' in r.text  # the render budget comes first
+        assert c.post("/api/scene/ticket", headers=auth(VIEWER)).status_code == 403
+        assert c.post("/api/scene/ticket").status_code == 401
+        ticket = c.post("/api/scene/ticket", headers=auth()).json()["ticket"]
+        for bad in ("nope", ticket[:-1] + ("A" if ticket[-1] != "A" else "B")):
+            with pytest.raises(WebSocketDisconnect) as exc:
+                with c.websocket_connect(f"/viser-ws?ticket={bad}", subprotocols=[proto]) as ws:
+                    ws.receive_bytes()
+            assert exc.value.code == 4401
+        with c.websocket_connect(f"/viser-ws?ticket={ticket}", subprotocols=[proto]) as ws:  # no cookie, no header
+            assert ws.accepted_subprotocol == proto
+            assert len(ws.receive_bytes()) > 0
