@@ -54,6 +54,9 @@ class SceneParams:
     trail_period_s: float = 1.0
     trail_max_points: int = 400
     cloud_period_s: float = 1.0
+    survey_period_s: float = 0.2  # ToF frames fused into the live survey at most this often
+    survey_draw_period_s: float = 1.0
+    survey_max_points: int = 80_000
     cloud_stride_px: int = 2
     cloud_max_points: int = 1500
     label_gap_m: float = 0.22
@@ -416,14 +419,15 @@ class Scene3D:
     def _update_tof(self, drone_id: str, msg: tuple[m.Image, np.ndarray], state: Any) -> None:
         from sewerdrone.geometry import T_map_base
 
-        if not self._due(drone_id, "cloud", self.params.cloud_period_s):
-            return
         _, depth = msg
         with state.locked():
             data = state.data(drone_id)
             info = data.tof_info if data is not None else None
             vehicle = data.vehicle if data is not None else None
         if info is None or vehicle is None or (info.height, info.width) != depth.shape:
+            return
+        self._grow_survey(drone_id, depth, info, vehicle)
+        if not self._due(drone_id, "cloud", self.params.cloud_period_s):
             return
         pts = tof_points_map(depth, info, T_map_base(vehicle.position_m, vehicle.orientation_wxyz),
                              stride=self.params.cloud_stride_px)
@@ -433,6 +437,44 @@ class Scene3D:
         self._count("cloud")
         self.server.scene.add_point_cloud(f"/drones/{drone_id}/tof_cloud", pts, _height_colors(pts[:, 2]),
                                           point_size=0.02, precision="float32")
+
+
+    def _grow_survey(self, drone_id: str, depth: np.ndarray, info: m.CameraInfo, vehicle: m.VehicleState) -> None:
+        """The shaft survey growing live: ToF frames fused at the drone's pose, shifted by the newest shaft
+        axis (:class:`onboard.descent.survey.SurveyCloud`), drawn in ``map`` under ``.../survey``. A new
+        shaft (an axis 0.5 m from the survey's) starts a new survey."""
+        from onboard.descent.survey import SurveyCloud
+        from sewerdrone.geometry import T_map_base
+
+        d = self._d(drone_id)
+        shaft: m.ShaftEstimate | None = d["shaft"]
+        if shaft is None or not self._due(drone_id, "survey", self.params.survey_period_s):
+            return
+        axis = np.asarray(shaft.axis_xy_m, dtype=float)
+        if not np.all(np.isfinite(axis)):
+            return
+        cloud = d.get("survey")
+        if cloud is None or np.hypot(*(axis - d["survey_axis"])) > 0.5:
+            cloud = d["survey"] = SurveyCloud()
+            d["survey_axis"] = axis
+        T = T_map_base(vehicle.position_m, vehicle.orientation_wxyz) @ info.T_base_optical_matrix()
+        try:
+            cloud.add_frame(depth, info, T, axis)
+        except ValueError as exc:
+            log.debug("survey frame of %s skipped: %s", drone_id, exc)
+            return
+        if not self._due(drone_id, "survey_draw", self.params.survey_draw_period_s):
+            return
+        pts, _counts, vertical = cloud.points()
+        pts = pts[vertical]
+        if len(pts) == 0:
+            return
+        if len(pts) > self.params.survey_max_points:
+            pts = pts[np.linspace(0, len(pts) - 1, self.params.survey_max_points).astype(int)]
+        shown = (pts + np.array([axis[0], axis[1], cloud.params.street_z_m])).astype(np.float32)
+        self.server.scene.add_point_cloud(f"/drones/{drone_id}/survey", shown, _height_colors(shown[:, 2]),
+                                          point_size=0.012, precision="float32")
+        d["survey_points"] = len(pts)
 
 
 def _refuse_share(*_args: Any, **_kwargs: Any) -> None:

@@ -56,7 +56,7 @@ def _suffix(topic: str) -> tuple[str, str] | None:
 
 
 def survey_log(path: str | os.PathLike, *, drone_id: str | None = None, params: Any = None,
-               progress: Callable[[int, int], None] | None = None) -> LogSurvey:
+               progress: Callable[[int, int], None] | None = None, frame_step: int = 1) -> LogSurvey:
     """Survey the shaft from a mission log's ToF frames.
 
     Parameters
@@ -68,6 +68,8 @@ def survey_log(path: str | os.PathLike, *, drone_id: str | None = None, params: 
     params : onboard.descent.survey.SurveyParams, optional
     progress : callable(done, total), optional
         Called after each ToF frame.
+    frame_step : int
+        Fuse every ``frame_step``-th ToF frame (1: all; the report uses 3 to stay quick).
 
     Raises
     ------
@@ -112,7 +114,9 @@ def survey_log(path: str | os.PathLike, *, drone_id: str | None = None, params: 
                                  reason="the log holds no ToF depth frame")
             drone_id = max(frames, key=lambda d: len(frames[d]))
         cloud = SurveyCloud(params)
-        todo = frames.get(drone_id, [])
+        if isinstance(frame_step, bool) or not isinstance(frame_step, int) or frame_step < 1:
+            raise ValueError(f"frame_step must be an integer ≥ 1, got {frame_step!r}")
+        todo = frames.get(drone_id, [])[::frame_step]
         out = LogSurvey(drone_id, cloud, None, frames=len(todo))
         info = infos.get(drone_id)
         pb = poses.get(drone_id)
@@ -178,6 +182,25 @@ def survey_log(path: str | os.PathLike, *, drone_id: str | None = None, params: 
 # ---------------------------------------------------------------------------------------------
 # Exports
 # ---------------------------------------------------------------------------------------------
+
+
+def survey_figure_png(path: str | os.PathLike, *, frame_step: int = 3) -> tuple[bytes, dict[str, Any]] | None:
+    """The survey's figure (PNG bytes) and summary for a mission report; None when the log holds no
+    surveyable ToF frames."""
+    import io
+
+    s = survey_log(path, frame_step=frame_step)
+    if not s:
+        return None
+    buf = io.BytesIO()
+    lad = s.profile.ladder
+    good = s.profile.fitted_bins()
+    d = [b.diameter_m for b in good]
+    title = (f"Shaft survey ({s.used} ToF frames): diameter {1e3 * min(d):.0f}–{1e3 * max(d):.0f} mm over "
+             f"{good[0].depth_lo_m:.2f}–{good[-1].depth_hi_m:.2f} m"
+             + (f"; ladder at {math.degrees(lad.bearing_rad):.0f}°, {1e3 * lad.width_m:.0f} mm wide" if lad else "; no ladder"))
+    plot_profile(s.profile, buf, title=title)
+    return buf.getvalue(), summary(s)
 
 
 def cylinder_deviation(xyz_m: np.ndarray, profile: Any) -> np.ndarray:
@@ -288,8 +311,9 @@ def summary(s: LogSurvey) -> dict[str, Any]:
     return out
 
 
-def plot_profile(profile: Any, path: str | os.PathLike, *, truth: Any = None, title: str = "") -> str:
-    """Diameter against depth (and ``truth.radius_at(depth)`` when given) beside the deformation map."""
+def plot_profile(profile: Any, path: Any, *, truth: Any = None, title: str = "") -> str:
+    """Diameter against depth (and ``truth.radius_at(depth)`` when given) beside the deformation map;
+    ``path`` is a file name or a binary file object (PNG)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -316,7 +340,7 @@ def plot_profile(profile: Any, path: str | os.PathLike, *, truth: Any = None, ti
             axs[1].axvline(math.degrees(profile.ladder.bearing_rad), color="k", lw=0.8, ls=":")
         fig.suptitle(title or "shaft survey")
         fig.tight_layout()
-        fig.savefig(path, dpi=110)
+        fig.savefig(path, dpi=110, format="png")
     finally:
         plt.close(fig)
     return str(path)

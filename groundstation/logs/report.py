@@ -386,6 +386,16 @@ def build_report(path: str | os.PathLike, output: str | os.PathLike | None = Non
         ax2.legend(fontsize=7, loc="best")
     plots["latencies"] = _png(fig)
 
+    # The shaft survey: the ToF frames fused in the shaft's frame (profile and deformation map).
+    try:
+        from groundstation.survey import survey_figure_png
+
+        fig_survey = survey_figure_png(path)
+        if fig_survey is not None:
+            plots["survey"] = base64.b64encode(fig_survey[0]).decode()
+    except Exception:  # the survey is an extra: it never costs the report
+        log.exception("the shaft survey of %s failed", path)
+
     collisions = int(max((r[4] for r in s.truth), default=0))
     numbers = MissionNumbers(
         drone_id=drone,
@@ -447,6 +457,7 @@ def _html(name: str, n: MissionNumbers, plots: dict[str, str], logs: list, t0: i
     titles = {
         "xy_path": "Path to the manhole (x–y)", "altitude": "Altitude over time", "descent_3d": "3D descent path, shaft and safe zone",
         "deviation_depth": "Lateral deviation against depth", "detection_rate": "Detection rate", "latencies": "Stream latencies",
+        "survey": "Shaft survey: diameter against depth, and the wall's deviation from the fitted cylinder (depth × bearing)",
     }
     figs = "\n".join(
         f'<figure id="{k}"><img alt="{e(titles.get(k, k))}" src="data:image/png;base64,{v}"><figcaption>{e(titles.get(k, k))}</figcaption></figure>'

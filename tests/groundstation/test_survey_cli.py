@@ -110,3 +110,17 @@ def test_a_log_without_tof_frames_says_so(tmp_path):
     assert r.returncode == 1
     s = json.loads(r.stdout.strip().splitlines()[-1])
     assert not s["ok"] and "no ToF depth frame" in s["reason"]
+
+
+def test_the_mission_report_shows_the_survey(tmp_path):
+    from groundstation.logs.report import build_report
+
+    log = tmp_path / "mission.mcap"
+    _write_log(log, with_estimates=True)
+    res = build_report(log, tmp_path / "report.html")
+    text = (tmp_path / "report.html").read_text()
+    assert res and '<figure id="survey">' in text and "Shaft survey" in text
+    plain = tmp_path / "no_tof.mcap"
+    _write_log(plain, with_estimates=False, with_frames=False)
+    build_report(plain, tmp_path / "plain.html")
+    assert '<figure id="survey">' not in (tmp_path / "plain.html").read_text()
