@@ -1,5 +1,6 @@
-"""Monte Carlo evaluation of the descent: the planner, shaft localizer and controller fly a simple
-kinematic drone through randomized ray-cast shafts (thesis §5.1.2, figures 5.6 and 5.14–5.18).
+"""Monte Carlo evaluation of the descent: the planner, shaft localizer and controller fly the simulator's
+quadrotor (or a kinematic stand-in) through randomized shafts of the simulator's world (thesis §5.1.2,
+figures 5.6 and 5.14–5.18).
 
 Each run: a shaft (600–800 mm, constant or varying diameter, ladder or not, 4.5–8 m deep), a start
 2 m above the street over the manhole with a phase-1 goal error, ToF frames at 15 Hz rendered at the
