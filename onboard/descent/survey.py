@@ -63,7 +63,8 @@ class SurveyParams:
     max_radius_m : float
         Points farther than this from the frame's axis are not the shaft's.
     min_depth_m : float
-        Points less than this below the street are the street or the rim, not the wall.
+        Points less than this below the street are left out: the street, the rim and the mixed pixels
+        at the opening's edge (a 10 cm band at the top of the wall goes unsurveyed).
     max_normal_z : float
         A point whose unit normal has ``|n_z|`` above this lies on a horizontal surface (the floor).
     bin_m : float
@@ -100,7 +101,7 @@ class SurveyParams:
     stride_px: int = 2
     street_z_m: float = 0.0
     max_radius_m: float = 1.5
-    min_depth_m: float = 0.03
+    min_depth_m: float = 0.10
     max_normal_z: float = 0.5
     bin_m: float = 0.05
     min_bin_points: int = 40

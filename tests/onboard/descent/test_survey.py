@@ -167,7 +167,7 @@ def test_rendered_frames_fuse_into_the_true_shaft():
     cloud = SurveyCloud()
     for depth, T in _render_pass(shaft, info, np.arange(1.0, -1.9, -0.05)):
         fp = frame_points(depth, info, T, shaft.center_xy_m)
-        assert fp and fp.xyz_m[:, 2].max() <= -0.03
+        assert fp and fp.xyz_m[:, 2].max() <= -0.10
         cloud.add_frame(depth, info, T, shaft.center_xy_m)
     prof = fit_profile(*cloud.points())
     good = [b for b in prof.fitted_bins() if b.depth_hi_m < 2.8]
