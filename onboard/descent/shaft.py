@@ -26,6 +26,7 @@ without any drift, because every point is measured relative to the camera.
 
 from __future__ import annotations
 
+import functools
 import math
 import time
 from dataclasses import dataclass
@@ -187,14 +188,23 @@ def _nan2() -> np.ndarray:
     return np.full(2, np.nan)
 
 
+@functools.lru_cache(maxsize=8)
+def _grid_rays(h: int, w: int, s: int, fx: float, fy: float, cx: float, cy: float) -> tuple[np.ndarray, np.ndarray]:
+    """Pinhole-normalised x and y (h, w) of the every-``s``-th-pixel grid (read-only; the same per camera)."""
+    vv, uu = np.mgrid[0:h, 0:w]
+    x = (uu * s - cx) / fx
+    y = (vv * s - cy) / fy
+    x.flags.writeable = False
+    y.flags.writeable = False
+    return x, y
+
+
 def _wall_points(depth: np.ndarray, K: np.ndarray, T: np.ndarray, dmin: float, dmax: float, p: ShaftParams):
     """Grid points (N, 3) in ``map`` that lie on vertical surfaces."""
     s = p.stride_px
     d = depth[::s, ::s].astype(np.float64)
     h, w = d.shape
-    vv, uu = np.mgrid[0:h, 0:w]
-    x = (uu * s - K[0, 2]) / K[0, 0]
-    y = (vv * s - K[1, 2]) / K[1, 1]
+    x, y = _grid_rays(h, w, s, float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]))
     with np.errstate(invalid="ignore"):
         valid = np.isfinite(d) & (d >= dmin) & (d <= dmax)
     P_opt = np.stack((x * d, y * d, d), axis=-1)
@@ -250,17 +260,26 @@ def _fit_circle(xy: np.ndarray, guess_xy: np.ndarray, p: ShaftParams, rng: np.ra
     counts = (res < p.inlier_m).sum(axis=1)
     best = int(np.argmax(counts))
     c, r = centres[best].copy(), float(radii[best])
-    # refine: Gauss–Newton on the geometric residual, Huber weights (IRLS), points near the circle
+    # refine: Gauss–Newton on the geometric residual, Huber weights (IRLS), points near the circle.
+    # (The same operations as ever, with fewer passes: |e| once, the Jacobian written in place into
+    # one C-ordered (n, 3) array whose last column is set once; the results are bit for bit equal.)
+    X, Y = np.ascontiguousarray(xy[:, 0]), np.ascontiguousarray(xy[:, 1])
+    J = np.empty((n, 3))
+    J[:, 2] = -1.0
+    dx, dy, dist, ae = np.empty(n), np.empty(n), np.empty(n), np.empty(n)
     for _ in range(6):
-        dx, dy = xy[:, 0] - c[0], xy[:, 1] - c[1]
-        dist = np.hypot(dx, dy)
+        np.subtract(X, c[0], out=dx)
+        np.subtract(Y, c[1], out=dy)
+        np.hypot(dx, dy, out=dist)
         e = dist - r
-        near = np.abs(e) < 4 * p.inlier_m
-        if near.sum() < 3:
+        np.abs(e, out=ae)
+        near = ae < 4 * p.inlier_m
+        if np.count_nonzero(near) < 3:
             break
-        wgt = np.where(np.abs(e) <= p.huber_m, 1.0, p.huber_m / np.maximum(np.abs(e), 1e-12)) * near
+        wgt = np.where(ae <= p.huber_m, 1.0, p.huber_m / np.maximum(ae, 1e-12)) * near
         safe = np.maximum(dist, 1e-9)
-        J = np.column_stack((-dx / safe, -dy / safe, -np.ones(n)))
+        np.divide(np.negative(dx), safe, out=J[:, 0])
+        np.divide(np.negative(dy), safe, out=J[:, 1])
         A = J.T @ (J * wgt[:, None])
         g = J.T @ (wgt * e)
         try:
@@ -269,9 +288,9 @@ def _fit_circle(xy: np.ndarray, guess_xy: np.ndarray, p: ShaftParams, rng: np.ra
             break
         c += step[:2]
         r += float(step[2])
-        if np.linalg.norm(step) < 1e-6:
+        if math.sqrt(float(step.dot(step))) < 1e-6:  # np.linalg.norm(step)
             break
-    inl = np.abs(np.hypot(xy[:, 0] - c[0], xy[:, 1] - c[1]) - r) < p.inlier_m
+    inl = np.abs(np.hypot(X - c[0], Y - c[1]) - r) < p.inlier_m
     return c, r, inl, ""
 
 

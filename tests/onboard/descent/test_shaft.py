@@ -183,3 +183,57 @@ def test_a_camera_tilted_a_degree_more_than_calibrated_still_finds_the_axis_at_t
         assert float(np.hypot(*fit.axis_xy_m)) < 0.006  # the nearest slab alone is ~12 mm off
         median_only = estimate_shaft(depth, info, T_base @ info.T_base_optical_matrix(), params=ShaftParams(tilt_min_span_m=0.0))
         assert float(np.hypot(*median_only.axis_xy_m)) > 0.009
+
+
+def _fit_circle_reference(xy, guess_xy, p, rng):
+    """The circle fit as first written (column_stack Jacobian, |e| recomputed): the fast loop must
+    compute exactly this."""
+    from onboard.descent.shaft import _circles_from_triples
+
+    n = len(xy)
+    lo, hi = p.radius_range_m
+    idx = rng.integers(0, n, size=(p.ransac_hypotheses, 3))
+    centres, radii = _circles_from_triples(xy[idx[:, 0]], xy[idx[:, 1]], xy[idx[:, 2]])
+    with np.errstate(invalid="ignore"):
+        plausible = (radii >= lo) & (radii <= hi) & (np.hypot(*(centres - guess_xy).T) <= p.max_offset_m + hi)
+    if not plausible.any():
+        return None, math.nan, None, "none"
+    centres, radii = centres[plausible], radii[plausible]
+    score_pts = xy[:: max(1, n // 250)]
+    res = np.abs(np.hypot(score_pts[None, :, 0] - centres[:, None, 0], score_pts[None, :, 1] - centres[:, None, 1]) - radii[:, None])
+    best = int(np.argmax((res < p.inlier_m).sum(axis=1)))
+    c, r = centres[best].copy(), float(radii[best])
+    for _ in range(6):
+        dx, dy = xy[:, 0] - c[0], xy[:, 1] - c[1]
+        dist = np.hypot(dx, dy)
+        e = dist - r
+        near = np.abs(e) < 4 * p.inlier_m
+        if near.sum() < 3:
+            break
+        wgt = np.where(np.abs(e) <= p.huber_m, 1.0, p.huber_m / np.maximum(np.abs(e), 1e-12)) * near
+        safe = np.maximum(dist, 1e-9)
+        J = np.column_stack((-dx / safe, -dy / safe, -np.ones(n)))
+        step = np.linalg.solve(J.T @ (J * wgt[:, None]), -(J.T @ (wgt * e)))
+        c += step[:2]
+        r += float(step[2])
+        if np.linalg.norm(step) < 1e-6:
+            break
+    return c, r, np.abs(np.hypot(xy[:, 0] - c[0], xy[:, 1] - c[1]) - r) < p.inlier_m, ""
+
+
+@pytest.mark.parametrize("seed", range(12))
+def test_the_circle_fit_computes_bit_for_bit_what_it_did_before_its_speed_up(seed):
+    from onboard.descent.shaft import _fit_circle
+
+    g = np.random.default_rng(seed)
+    n = int(g.integers(80, 3000))
+    ang = g.uniform(0, 2 * math.pi * g.uniform(0.4, 1.0), n)
+    r0 = g.uniform(0.28, 0.5)
+    xy = np.column_stack((1.0 + r0 * np.cos(ang), -0.5 + r0 * np.sin(ang))) + g.normal(0, g.uniform(0.002, 0.02), (n, 2))
+    xy[: n // 10] += g.uniform(-0.3, 0.3, (n // 10, 2))  # outliers (a ladder, noise)
+    p = ShaftParams()
+    a = _fit_circle(xy, np.array([1.05, -0.45]), p, np.random.default_rng(7))
+    b = _fit_circle_reference(xy, np.array([1.05, -0.45]), p, np.random.default_rng(7))
+    assert (a[0] is None) == (b[0] is None)
+    if a[0] is not None:
+        assert np.array_equal(a[0], b[0]) and a[1] == b[1] and np.array_equal(a[2], b[2])
