@@ -208,6 +208,7 @@ class MissionResult:
     ladder_protrusion_m: float = math.nan
     lateral_reference: str = "true axis"
     descent_goal_error_m: float = math.nan  # the goal the mission held when the descent started (refined in APPROACH/ALIGN)
+    contact_detail: str = ""  # each contact: surface, state, time, position, speed
     error: str = ""
     index: int = 0  # the mission's place in the evaluation (its seed is the index-th of the seed sequence)
     trajectory: Any = field(default=None, repr=False, compare=False)
@@ -570,6 +571,7 @@ class MissionHarness:
         traj: list[tuple[float, ...]] = []
         states: list[str] = []
         self._states = states
+        self._state_log: list[tuple[float, str]] = []  # (simulator time s, state entered)
         reached_bottom = climbed_out = descent_started = False
         fault = self.fault
         fault_started_at: float | None = None
@@ -606,6 +608,7 @@ class MissionHarness:
                     if not states or states[-1] != st.value:
                         states.append(st.value)
                         state_entered.setdefault(st, self.now_s)
+                        self._state_log.append((runner.sim_time_s, st.value))
                     if st == S.DESCEND and not descent_started:
                         descent_started = True
                         self.descent_goal = getattr(mission, "goal_m", None)
@@ -714,7 +717,9 @@ class MissionHarness:
             error=error, contacts=len(collisions), contact_surfaces=tuple(c.surface for c in collisions),
             gave_up=bool(op is not None and op.gave_up), reached_bottom=reached_bottom, climbed_out=climbed_out,
             landed=landed, landing_offset_m=landing_offset, timed_out=timed_out, safe_hover=hovering_open,
-            final_state=final.value, mission_reason=getattr(mission, "reason", "") if mission is not None else "",
+            final_state=final.value,
+            # the cause that turned the mission (battery reserve, drift, no opening, ...), not its last transition
+            mission_reason=(getattr(mission, "outcome_reason", "") or getattr(mission, "reason", "")) if mission is not None else "",
         )
         stats = deviation_stats(dev, TRUE_AXIS)
 
@@ -765,9 +770,20 @@ class MissionHarness:
             ladder_protrusion_m=float(self.scene.ladder_protrusion_m) if self.scene.ladder_bearing_rad is not None else math.nan,
             lateral_reference=stats.reference,
             descent_goal_error_m=goal_error_m(getattr(self, "descent_goal", None), axis),
+            contact_detail=self._contact_detail(collisions),
             error=error,
             depth_deviation=np.asarray(depth_dev) if depth_dev else np.zeros((0, 2)),
         )
+
+    def _contact_detail(self, collisions: list) -> str:
+        """``surface in STATE at t s, (x, y, z) m, v m/s`` for each contact (the simulator's time)."""
+        log_ = getattr(self, "_state_log", [])
+        out = []
+        for c in collisions:
+            st = next((name for t, name in reversed(log_) if t <= c.time_s), "?")
+            x, y, z = c.position_m
+            out.append(f"{c.surface} in {st} at {c.time_s:.1f} s, ({x:.2f}, {y:.2f}, {z:.2f}) m, {c.speed_m_s:.2f} m/s")
+        return "; ".join(out)
 
     def _drive_fault(self, fault: Any, entered: dict, started: float | None, stopped: float | None) -> tuple[float | None, float | None]:
         if started is None:
@@ -863,6 +879,8 @@ class ExternalSettings:
     connect_timeout_s: float = 15.0
     settle_timeout_s: float = 30.0
     land_timeout_s: float = 120.0
+    tune_ekf2: bool = False  # the bridge sets EKF2 up for the VIO's ODOMETRY (onboard --tune-ekf2), restores it after
+    log_dir: str = ""  # each mission's onboard and simulator log (INFO) goes to <log_dir>/mission-<seed>.log
 
     def __post_init__(self) -> None:
         from sewerdrone.settings import check_range
@@ -987,7 +1005,7 @@ class ExternalMissionHarness(MissionHarness):
         )
         onboard_settings = OnboardSettings(
             mavlink_url=ext.autopilot_url, algorithm=settings.algorithm, auto=False, detection=True, descent=True,
-            mission=mission, bridge=dataclasses.replace(BridgeSettings(), map_z_offset_m=float(offset)),
+            mission=mission, bridge=dataclasses.replace(BridgeSettings(), map_z_offset_m=float(offset), tune_ekf2=ext.tune_ekf2),
         )
         self.onboard = OnboardProcess(LinkSettings(drone_id=self.DRONE_ID), onboard_settings, link=self.link)
         self._t0 = time.monotonic()
@@ -1040,6 +1058,7 @@ class ExternalMissionHarness(MissionHarness):
 
     def _begin(self) -> None:
         self._det_gate = self._desc_gate = None
+        self._mission_log = _MissionLog(Path(self.ext.log_dir) / f"mission-{self.seed}.log") if self.ext.log_dir else None
         self.onboard.start()
         self._wait_connected()
         self._t0 = time.monotonic()
@@ -1075,6 +1094,9 @@ class ExternalMissionHarness(MissionHarness):
         except KeyboardInterrupt:  # a second Ctrl-C: land where it is, now
             self._land_now()
             raise
+        finally:
+            if getattr(self, "_mission_log", None) is not None:
+                self._mission_log.close()
 
     def _check_arming(self, st: Any) -> None:
         """Arming refused (back in IDLE with the reason, PX4's STATUSTEXT included), or the take-off
@@ -1144,6 +1166,46 @@ class ExternalMissionHarness(MissionHarness):
             self.onboard.bridge.land()
         except Exception as exc:
             log.error("land command failed: %s", exc)
+
+
+class _MissionLog:
+    """The onboard's and the simulator's log (INFO and up) of one mission into its own file, while the
+    console stays quiet (their loggers are at ERROR there)."""
+
+    NAMES = ("onboard", "sim", "sewerdrone")
+
+    def __init__(self, path: Path) -> None:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        self.path = path
+        self.handler = logging.FileHandler(path, mode="w")
+        self.handler.setLevel(logging.INFO)
+        self.handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
+        self._saved = []
+        for name in self.NAMES:
+            lg = logging.getLogger(name)
+            self._saved.append((lg, lg.level))
+            lg.setLevel(logging.INFO)
+            lg.addHandler(self.handler)
+        self._quiet = _QuietBelow(logging.ERROR)
+        for h in logging.getLogger().handlers:  # the console keeps only errors of these loggers
+            h.addFilter(self._quiet)
+
+    def close(self) -> None:
+        for lg, level in self._saved:
+            lg.removeHandler(self.handler)
+            lg.setLevel(level)
+        for h in logging.getLogger().handlers:
+            h.removeFilter(self._quiet)
+        self.handler.close()
+
+
+class _QuietBelow(logging.Filter):
+    def __init__(self, level: int) -> None:
+        super().__init__()
+        self.level = level
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return record.levelno >= self.level or not record.name.startswith(_MissionLog.NAMES)
 
 
 def _settle(pose: Any, ext: ExternalSettings, *, first: bool) -> None:
@@ -1681,7 +1743,8 @@ def run(args: argparse.Namespace) -> int:
             return 2
         try:
             ext = ExternalSettings(autopilot_url=args.autopilot, state_url=args.autopilot_state,
-                                   world_offset_z_m=args.world_offset_z, connect_timeout_s=args.connect_timeout)
+                                   world_offset_z_m=args.world_offset_z, connect_timeout_s=args.connect_timeout,
+                                   log_dir=str(Path(args.out) / "logs"))
         except Exception as exc:
             print(f"--autopilot: {exc}", file=sys.stderr)
             return 2

@@ -848,8 +848,15 @@ class SimRunner:
             speed = float(np.linalg.norm(self._prev_velocity if self.vehicle is not None else v))
             if surface.split(":", 1)[0] in _GROUND_SURFACES:
                 resting = self.vehicle.on_ground if self.vehicle is not None else True
-                vz = abs(float(self._prev_velocity[2] if self.vehicle is not None else v[2]))
-                if resting and vz <= self.settings.hard_landing_m_s:
+                vz_signed = float(self._prev_velocity[2] if self.vehicle is not None else v[2])
+                vz = abs(vz_signed)
+                # a touch-down: resting, or coming down with the body a few cm above resting height, its
+                # tilted footprint's prop tip meeting the surface a moment before its centre rests (not
+                # over a shaft's opening, where touching the street from below is a strike on the rim)
+                ground_z = self.world.floor_z_at(p[0], p[1], z_m=p[2])
+                touching_down = (vz_signed <= 0.0 and p[2] - self._half_h <= ground_z + 0.05
+                                 and (surface != "ground" or self.world.shaft_at(p[0], p[1]) is None))
+                if (resting or touching_down) and vz <= self.settings.hard_landing_m_s:
                     continue  # a landing, not a collision
             c = Collision(time_s=self._t, surface=surface, position_m=tuple(float(x) for x in p), speed_m_s=speed)
             self.collisions.append(c)
