@@ -4,6 +4,10 @@ Text messages are JSON (``drones``, ``state``, ``detections``, ``plan``, ``repla
 are frames (:func:`groundstation.state.frame_message`: tracking camera and ToF depth as JPEG). Each
 browser has its own :class:`LiveFeed` holding the newest item per kind: a slow browser skips frames,
 it never delays the link or another browser.
+
+Flow control: a page that answers each tracking frame with ``{"type": "ack"}`` (decoded and drawn, or
+dropped) gets at most ``MAX_FRAMES_IN_FLIGHT`` frames ahead of its acks; the newest frame waits here
+meanwhile. Without it a busy browser's socket buffers fill with frames it draws seconds late.
 """
 
 from __future__ import annotations
@@ -27,6 +31,20 @@ router = APIRouter(tags=["live"])
 STATE_MIN_PERIOD_S = 0.2  # 5 states a second: enough for a person, cheap for the camera
 TICK_PERIOD_S = 1.0
 REPLAY_PERIOD_S = 0.25
+MAX_FRAMES_IN_FLIGHT = 2
+ACK_LOST_S = 1.0  # no ack for this long: the acks were lost (a reloading page), send again
+
+
+class _Flow:
+    """Tracking frames sent and not yet acknowledged by the page (flow control, see the docstring)."""
+
+    __slots__ = ("acks", "in_flight", "held", "last_sent")
+
+    def __init__(self) -> None:
+        self.acks = False  # the page acknowledges frames (else: no flow control)
+        self.in_flight = 0
+        self.held: bytes | None = None
+        self.last_sent = 0.0
 
 
 def ws_role(ws: WebSocket) -> Role:
@@ -65,13 +83,20 @@ async def live(ws: WebSocket) -> None:
     await ws.send_text(json.dumps({"type": "hello", "drone": drone, "role": role.name.lower(),
                                    "replay": ctx.replay is not None}))
     ctx.state.add_feed(feed)
-    tasks = [asyncio.create_task(_sender(ws, feed, ctx)), asyncio.create_task(_ticker(feed, ctx))]
+    flow = _Flow()
+    tasks = [asyncio.create_task(_sender(ws, feed, ctx, flow)), asyncio.create_task(_ticker(feed, ctx))]
     try:
         while True:
             msg = await ws.receive()
             if msg["type"] == "websocket.disconnect":
                 break
-            # the page may send {"type": "ping"}; anything else is ignored
+            # the page sends {"type": "ack"} per tracking frame (may send {"type": "ping"}); anything else is ignored
+            text = msg.get("text")
+            if text and len(text) < 256 and '"ack"' in text:
+                flow.acks = True
+                flow.in_flight = max(0, flow.in_flight - 1)
+                if flow.held is not None:
+                    feed.put("_wake", None)
     except WebSocketDisconnect:
         pass
     finally:
@@ -81,14 +106,29 @@ async def live(ws: WebSocket) -> None:
         await asyncio.gather(*tasks, return_exceptions=True)
 
 
-async def _sender(ws: WebSocket, feed: LiveFeed, ctx: Any) -> None:
+async def _sender(ws: WebSocket, feed: LiveFeed, ctx: Any, flow: _Flow | None = None) -> None:
     last_state = 0.0
     loop = asyncio.get_running_loop()
+    flow = flow or _Flow()
     try:
         while True:
             await feed.wait()
             for kind, item in feed.take():
-                if kind in ("tracking", "tof"):
+                if kind == "_wake":
+                    continue
+                if kind == "tracking":
+                    now = time.monotonic()
+                    if flow.acks and flow.in_flight >= MAX_FRAMES_IN_FLIGHT and now - flow.last_sent < ACK_LOST_S:
+                        flow.held = item  # the page is busy: the newest frame waits (older ones are dropped)
+                        continue
+                    if now - flow.last_sent >= ACK_LOST_S:
+                        flow.in_flight = 0
+                    flow.held = None
+                    flow.in_flight += 1
+                    flow.last_sent = now
+                    await ws.send_bytes(item)
+                    continue
+                if kind == "tof":
                     await ws.send_bytes(item)
                     continue
                 if kind == "state":
@@ -104,6 +144,12 @@ async def _sender(ws: WebSocket, feed: LiveFeed, ctx: Any) -> None:
                         except KeyError:
                             continue
                 await ws.send_text(json.dumps(item, separators=(",", ":")))
+            if flow.held is not None and (flow.in_flight < MAX_FRAMES_IN_FLIGHT
+                                          or time.monotonic() - flow.last_sent >= ACK_LOST_S):
+                item, flow.held = flow.held, None
+                flow.in_flight = min(flow.in_flight, MAX_FRAMES_IN_FLIGHT - 1) + 1
+                flow.last_sent = time.monotonic()
+                await ws.send_bytes(item)
     except (WebSocketDisconnect, RuntimeError, ConnectionError):
         return
     except asyncio.CancelledError:

@@ -218,7 +218,7 @@ function onBinary(buf) {
   if (buf.byteLength < 8 || dv.getUint8(0) !== 0x47 || dv.getUint8(1) !== 0x53) return;  // "GS"
   const n = dv.getUint32(4, true);
   const hdr = JSON.parse(new TextDecoder().decode(new Uint8Array(buf, 8, n)));
-  if (hdr.drone !== gs.drone) return;
+  if (hdr.drone !== gs.drone) { if (hdr.camera === "tracking") ackFrame(); return; }
   lastDataMs = nowMs();
   const blob = new Blob([new Uint8Array(buf, 8 + n)], { type: "image/jpeg" });
   if (hdr.camera === "tracking") { gs.received++; show({ hdr, blob }); }
@@ -240,10 +240,14 @@ function isOlder(a, b) {
 const MAX_DECODING = 3;
 let decodingN = 0, arrivals = 0;
 
+// Each tracking frame is acknowledged once (drawn or dropped): the ground station sends the next ones
+// only as fast as this page takes them, so no frame waits in a socket buffer to be drawn late.
+function ackFrame() { if (ws && ws.readyState === 1) ws.send('{"type":"ack"}'); }
+
 function show(f) {
-  if (isOlder(f, currentFrame) || isOlder(f, pendingFrame)) return;
+  if (isOlder(f, currentFrame) || isOlder(f, pendingFrame)) { ackFrame(); return; }
   f.n = ++arrivals;
-  if (decodingN >= MAX_DECODING) { pendingFrame = f; return; }
+  if (decodingN >= MAX_DECODING) { if (pendingFrame) ackFrame(); pendingFrame = f; return; }
   decodeFrame(f);
 }
 
@@ -264,6 +268,7 @@ async function decodeFrame(f) {
   } catch (e) { console.error(e); }
   finally {
     decodingN--;
+    ackFrame();
     if (pendingFrame && decodingN < MAX_DECODING) { const p = pendingFrame; pendingFrame = null; decodeFrame(p); }
   }
 }

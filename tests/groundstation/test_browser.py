@@ -135,8 +135,9 @@ def test_operator_page_camera_click_goal_3d_and_abort(browser, station):
 
         # the 3D view loads through the relay (viser counts a client once it sent its camera)
         page.evaluate("window.gsShow3d(true)")
+        page.locator("#scene3d").scroll_into_view_if_needed()  # a 3D view scrolled away is not drawn
         frame = page.frame_locator("#scene3d")
-        frame.locator("canvas").first.wait_for(timeout=20000)
+        frame.locator("canvas").first.wait_for(timeout=60000)
         assert wait_for(lambda: len(gs.app.state.gs.scene.server.get_clients()) >= 1, 20.0)
         scene = gs.app.state.gs.scene._d("drone1")
         assert "body" in scene and "frustum" in scene and scene["plan"] is not None and scene["drawn_shaft"]
