@@ -243,3 +243,36 @@ def test_a_click_that_hits_no_manhole_says_why():
         track_id, confirmed, hits, ellipse = 3, False, 2, m.Ellipse(500.0, 400.0, 30.0, 30.0, 0.0, 0.9)
 
     assert explain_miss((500.0, 400.0), (Track(),), fit, p).startswith("manhole #3 not confirmed yet")
+
+
+def test_frames_wait_for_the_pages_acks_and_the_newest_wins():
+    from groundstation.api.live import MAX_FRAMES_IN_FLIGHT, _Flow, _sender
+
+    class WS:
+        def __init__(self):
+            self.sent = []
+
+        async def send_bytes(self, b):
+            self.sent.append(b)
+
+        async def send_text(self, t):
+            pass
+
+    async def run():
+        loop = asyncio.get_running_loop()
+        feed, ws, flow = LiveFeed(loop, "d1"), WS(), _Flow()
+        flow.acks = True  # the page acknowledges frames
+        task = asyncio.create_task(_sender(ws, feed, None, flow))
+        for i in range(6):
+            feed.put("tracking", b"frame%d" % i)
+            await asyncio.sleep(0.02)
+        assert ws.sent == [b"frame0", b"frame1"][:MAX_FRAMES_IN_FLIGHT]
+        assert flow.held == b"frame5"  # the newest waits, the others were dropped
+        flow.in_flight -= 1  # an ack (what live() does on {"type": "ack"})
+        feed.put("_wake", None)
+        await asyncio.sleep(0.05)
+        assert ws.sent[-1] == b"frame5" and flow.held is None
+        task.cancel()
+        await asyncio.gather(task, return_exceptions=True)
+
+    asyncio.run(run())
