@@ -32,8 +32,10 @@ log = logging.getLogger(__name__)
 #: the simulator's 640×480 frames at 2 m over the street: q90 77 kB, q50 22 kB a frame; the mean
 #: pixel error against the raw frame 2.3 (q90) against 4.0 grey levels (q50), i.e. about the
 #: camera's own noise; a detection re-run on q50 frames finds the same manholes as on the raw ones
-#: (centre within 0.04 px, diameter within 0.3 mm, 40 frames). At 30 Hz a quality of 90 alone is
-#: ~80 MB a minute, far past the log budget (600 MB for a 15-minute mission).
+#: (centre within 0.04 px, diameter within 0.3 mm, 40 frames); on the 2743 frames of a demo mission,
+#: re-run at q50 against q90: a manhole in 698 against 707 frames (37 marginal frames differ), the
+#: centre within 0.02 px median, 0.21 px p95. At 30 Hz a quality of 90 alone is ~80 MB a minute,
+#: far past the log budget (600 MB for a 15-minute mission).
 RECORD_JPEG_QUALITY = 50
 
 
