@@ -151,7 +151,7 @@ def measure(*, seconds: float = 10.0, clicks: int = 30, three_d: bool = True, fl
                 stack.callback(b.close)
             else:
                 b = browser
-            ctx = b.new_context(viewport={"width": 1400, "height": 1700})  # camera and 3D view both on screen
+            ctx = b.new_context(viewport={"width": 1400, "height": 1900})  # camera and 3D view both on screen
             stack.callback(ctx.close)
             page = ctx.new_page()
             page.goto(f"{base}/?token={token}&drone={DRONE}&3d={'1' if three_d else '0'}")
@@ -165,6 +165,8 @@ def measure(*, seconds: float = 10.0, clicks: int = 30, three_d: bool = True, fl
                 three_d_open = bool(page.evaluate(
                     "(() => { const f = document.getElementById('scene3d'); const r = f.getBoundingClientRect();"
                     " return window.gs.show3d && !f.hidden && r.top >= 0 && r.bottom <= window.innerHeight; })()"))
+            if three_d and not three_d_open:
+                raise RuntimeError("the 3D view is not on screen (the page's layout changed?): its figures would not count")
             time.sleep(2.0)  # the page settles (first 3D frames, first detections)
             _say(f"measuring drawn frames for {seconds:.0f} s (3D view {'open' if three_d_open else 'closed'})…")
             page.evaluate("window.gs.draws = []")
