@@ -7,6 +7,10 @@ result), mounted at the front of the body and tilted 45° down, 30 Hz.
 ToF camera (PMD): 224×172 pinhole (f = 110 px, about 91° × 76°) under the body's centre, looking
 straight down, depth valid 0.5–4 m, 15 Hz (at most 45 Hz).
 
+Top ToF camera: the same PMD model on top of the body's centre, looking straight up (thesis ch. 2: "the
+bottom and top ToF cameras" keep the drone clear of walls and ladder in descent and ascent); it guides
+the climb to the opening.
+
 The simulator renders with these and publishes them as the cameras' ``CameraInfo``; the descent and
 detection tests, the benchmarks and the evaluation use the same functions, so the camera that is
 tested is the camera that flies. Mounts are ``T_base_optical`` (``base_link`` FLU → OpenCV optical).
@@ -28,9 +32,11 @@ __all__ = [
     "TOF_FOCAL_PX",
     "TOF_MOUNT_XYZ_M",
     "TOF_SIZE_WH",
+    "TOP_TOF_MOUNT_XYZ_M",
     "TRACKING_CALIBRATION",
     "load_fisheye_calibration",
     "tof_camera_info",
+    "top_tof_camera_info",
     "tracking_camera_info",
 ]
 
@@ -38,6 +44,8 @@ TRACKING_CALIBRATION = Path(__file__).resolve().parent / "calibration" / "tracki
 
 #: ToF mount in base_link (FLU): under the body's centre, pointing straight down.
 TOF_MOUNT_XYZ_M = (0.0, 0.0, -0.06)
+#: top ToF mount in base_link (FLU): on top of the body's centre, pointing straight up.
+TOP_TOF_MOUNT_XYZ_M = (0.0, 0.0, 0.06)
 TOF_SIZE_WH = (224, 172)
 TOF_FOCAL_PX = 110.0  # ≈ 91° × 76° field of view
 TOF_DEPTH_RANGE_M = (0.5, 4.0)
@@ -111,14 +119,25 @@ def tracking_camera_info(*, stamp_ns: int = 0, calibration: str | Path = TRACKIN
 
 def tof_camera_info(*, stamp_ns: int = 0, rate_hz: float = 15.0) -> CameraInfo:
     """The ToF camera: 224×172 pinhole pointing straight down, valid 0.5–4 m, 15 Hz (≤ 45 Hz)."""
+    return _pmd_camera_info("tof", TOF_MOUNT_XYZ_M, math.pi / 2, stamp_ns=stamp_ns, rate_hz=rate_hz)
+
+
+def top_tof_camera_info(*, stamp_ns: int = 0, rate_hz: float = 15.0) -> CameraInfo:
+    """The top ToF camera: the same 224×172 pinhole model on top of the body, pointing straight up
+    (optical z = map up for a level drone), valid 0.5–4 m, 15 Hz (≤ 45 Hz); ``camera="tof_top"``."""
+    return _pmd_camera_info("tof_top", TOP_TOF_MOUNT_XYZ_M, -math.pi / 2, stamp_ns=stamp_ns, rate_hz=rate_hz)
+
+
+def _pmd_camera_info(camera: str, mount_xyz_m: tuple[float, float, float], pitch_down_rad: float, *, stamp_ns: int,
+                     rate_hz: float) -> CameraInfo:
     if isinstance(rate_hz, bool) or not (isinstance(rate_hz, (int, float)) and 0 < rate_hz <= 45):
         raise ValueError(f"rate_hz must be within (0, 45], got {rate_hz!r}")
     w, h = TOF_SIZE_WH
     K = intrinsics_matrix(TOF_FOCAL_PX, TOF_FOCAL_PX, (w - 1) / 2, (h - 1) / 2)
-    T = camera_mount_transform(TOF_MOUNT_XYZ_M, math.pi / 2)
+    T = camera_mount_transform(mount_xyz_m, pitch_down_rad)
     return CameraInfo(
-        header=Header(stamp_ns=int(stamp_ns), frame_id="tof_optical"),
-        camera="tof",
+        header=Header(stamp_ns=int(stamp_ns), frame_id=f"{camera}_optical"),
+        camera=camera,
         width=w,
         height=h,
         K=tuple(float(v) for v in K.ravel()),

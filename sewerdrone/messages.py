@@ -54,10 +54,13 @@ class Keys:
     TRACKING_INFO = "camera/tracking/info"
     TOF_DEPTH = "camera/tof/depth"
     TOF_INFO = "camera/tof/info"
+    TOF_TOP_DEPTH = "camera/tof_top/depth"  # the top ToF camera (looking up; guides the climb)
+    TOF_TOP_INFO = "camera/tof_top/info"
     DETECTIONS = "detections"
     VEHICLE_STATE = "vehicle/state"
     DESCENT_PLAN = "descent/plan"
     SHAFT_ESTIMATE = "descent/shaft"
+    ASCENT_PLAN = "ascent/plan"  # DescentPlan from the top ToF camera (the climb's free centre above)
     MISSION_STATE = "mission/state"
     HEALTH = "health"  # + "/<node>"
     LOG = "log"

@@ -6,7 +6,7 @@
 """
 
 from onboard.descent.node import DescentNode, DescentNodeParams
-from onboard.descent.planner import DescentParams, DescentResult, IntervalResult, plan_descent
+from onboard.descent.planner import DescentParams, DescentResult, IntervalResult, plan_ascent, plan_descent
 from onboard.descent.controller import ControllerParams, DescentController, DescentSetpoint
 from onboard.descent.shaft import FusedLateral, ShaftFit, ShaftFusion, ShaftParams, SlabFit, estimate_shaft
 
@@ -25,5 +25,6 @@ __all__ = [
     "ShaftParams",
     "SlabFit",
     "estimate_shaft",
+    "plan_ascent",
     "plan_descent",
 ]

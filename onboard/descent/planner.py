@@ -30,6 +30,11 @@ z counted as a depth (positive downwards). In our ``map`` (ENU, z up) the ToF ca
 the plane of an interval lies *below* the camera: ``Z = z_camera − (depth_lo + depth_hi) / 2``,
 where ``z_camera`` is the optical centre's height in ``map`` (``T_map_optical[2, 3]``) and the
 interval's depths are optical z (= vertical distance for a level camera).
+
+Looking up (:func:`plan_ascent`, beyond the thesis): the same steps on a frame of the top ToF camera guide
+the climb. The planes lie *above* the camera (``Z = z_camera + (depth_lo + depth_hi) / 2``), the path
+rises, and there is no floor to find; the opening above (the sky, beyond the camera's range) is free
+area, the wall and the ladder beside and above the drone are obstacles.
 """
 
 from __future__ import annotations
@@ -44,7 +49,7 @@ from sewerdrone.airframe import AIRFRAME
 from sewerdrone.geometry import invert_transform
 from sewerdrone import messages
 
-__all__ = ["DescentParams", "DescentResult", "IntervalResult", "plan_descent"]
+__all__ = ["DescentParams", "DescentResult", "IntervalResult", "plan_ascent", "plan_descent"]
 
 
 @dataclass(frozen=True)
@@ -309,9 +314,9 @@ def _check_inputs(depth_m, camera_info, T_map_optical) -> tuple[np.ndarray, np.n
     return depth_m.astype(np.float32, copy=False), K, T, T_map_base
 
 
-def _gate_reference(K: np.ndarray, T: np.ndarray, params: DescentParams) -> np.ndarray:
-    if params.gate_reference == "nadir":
-        down_opt = T[:3, :3].T @ np.array([0.0, 0.0, -1.0])
+def _gate_reference(K: np.ndarray, T: np.ndarray, params: DescentParams, up: bool = False) -> np.ndarray:
+    if params.gate_reference == "nadir":  # looking up: the zenith
+        down_opt = T[:3, :3].T @ np.array([0.0, 0.0, 1.0 if up else -1.0])
         if down_opt[2] > 1e-6:
             return np.array([K[0, 0] * down_opt[0] / down_opt[2] + K[0, 2], K[1, 1] * down_opt[1] / down_opt[2] + K[1, 2]])
     return np.array([K[0, 2], K[1, 2]])
@@ -483,6 +488,29 @@ def _fail(reason, *, drone_pos, invalid_fraction, stamp_ns, t0, intervals=(), fl
 # ---------------------------------------------------------------------------------------------
 
 
+def plan_ascent(
+    depth_m: np.ndarray,
+    camera_info: messages.CameraInfo,
+    T_map_optical: np.ndarray,
+    *,
+    params: DescentParams = DescentParams(),
+    stamp_ns: int = 0,
+    now_ns: int | None = None,
+) -> DescentResult:
+    """Plan the climb from one frame of the top ToF camera, looking up: :func:`plan_descent`'s steps with
+    the planes above the camera, a rising path and no floor (see the module docstring).
+
+    The free-area centres are where the drone clears wall and ladder above it; the path (waypoints
+    rising from the drone) leads to them. Falsy with a reason (stale frame, too many invalid pixels, no
+    free area) when the climb must not rely on it. Raises ValueError as :func:`plan_descent` does, and
+    when ``T_map_optical``'s optical axis does not point up (within 60° of the vertical).
+    """
+    T = np.asarray(T_map_optical, dtype=float)
+    if T.shape == (4, 4) and np.all(np.isfinite(T)) and T[2, 2] < 0.5:
+        raise ValueError(f"T_map_optical must look up (optical axis within 60° of map +z), its axis' z is {T[2, 2]:.2f}")
+    return _plan(depth_m, camera_info, T_map_optical, params=params, stamp_ns=stamp_ns, now_ns=now_ns, up=True)
+
+
 def plan_descent(
     depth_m: np.ndarray,
     camera_info: messages.CameraInfo,
@@ -519,6 +547,11 @@ def plan_descent(
     ValueError
         When an argument breaks the contract (shape, dtype, camera model), naming it.
     """
+    return _plan(depth_m, camera_info, T_map_optical, params=params, stamp_ns=stamp_ns, now_ns=now_ns, up=False)
+
+
+def _plan(depth_m, camera_info, T_map_optical, *, params: DescentParams, stamp_ns: int, now_ns: int | None, up: bool) -> DescentResult:
+    """:func:`plan_descent` (``up`` False) or :func:`plan_ascent` (``up`` True)."""
     t0 = time.perf_counter()
     import cv2
 
@@ -550,8 +583,8 @@ def plan_descent(
             drone_pos=drone_pos, invalid_fraction=invalid_fraction, stamp_ns=stamp_ns, t0=t0,
         )
 
-    ref_px = _gate_reference(K, T, params)
-    floor = _floor_distance(depth, valid, K, T, ref_px, params)
+    ref_px = _gate_reference(K, T, params, up)
+    floor = None if up else _floor_distance(depth, valid, K, T, ref_px, params)
     if floor is not None and floor <= params.bottom_height_m:
         return DescentResult(
             ok=True,
@@ -644,8 +677,8 @@ def plan_descent(
         if why:
             intervals.append(IntervalResult(lo, hi, r_px, free_fraction, uv, clear_px, clear_m, False, why))
             continue
-        # Step 4: back-project onto the plane of eq. 4.7 (ENU: below the camera).
-        point, why = _back_project_plane(uv, K, T, float(T[2, 3] - d_mid))
+        # Step 4: back-project onto the plane of eq. 4.7 (ENU: below the camera; looking up, above it).
+        point, why = _back_project_plane(uv, K, T, float(T[2, 3] + d_mid) if up else float(T[2, 3] - d_mid))
         if why:
             intervals.append(IntervalResult(lo, hi, r_px, free_fraction, uv, clear_px, clear_m, False,
                                             f"back-projection failed: {why}"))
@@ -665,9 +698,10 @@ def plan_descent(
         if floor_z is not None:
             target[2] = max(target[2], floor_z + params.hover_height_m)
         prev = waypoints[-1]
-        dz = prev[2] - target[2]
+        dz = target[2] - prev[2] if up else prev[2] - target[2]
         if dz <= 1e-6:
-            final.append(_replace(iv, accepted=False, reason="centre is not below the path's last waypoint (floor guard)"))
+            final.append(_replace(iv, accepted=False, reason="centre is not above the path's last waypoint" if up
+                                  else "centre is not below the path's last waypoint (floor guard)"))
             continue
         steps = max(1, int(math.ceil(dz / params.z_step_m)))
         seg = prev[None, :] + (target - prev)[None, :] * (np.arange(1, steps + 1)[:, None] / steps)
