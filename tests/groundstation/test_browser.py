@@ -376,6 +376,8 @@ def test_websocket_loss_and_a_stale_heartbeat_grey_the_page_and_a_new_token_send
         assert page.is_hidden("#link-banner")
         assert not page.evaluate("document.body.classList.contains('stale')")
         assert page.evaluate("getComputedStyle(document.getElementById('camera')).filter") == "none"
+        cam_box = "JSON.stringify(document.getElementById('camera').getBoundingClientRect())"
+        box = page.evaluate(cam_box)
 
         # the drone stops sending (its liveliness token stays): the heartbeat ages on the server's tick
         drone._stop.set()
@@ -384,6 +386,7 @@ def test_websocket_loss_and_a_stale_heartbeat_grey_the_page_and_a_new_token_send
         assert "heartbeat" in page.text_content("#link-banner")
         assert "s old" in page.text_content("#link-banner")
         assert page.title().startswith("LINK LOST")
+        assert page.evaluate(cam_box) == box  # the banner covers, it does not push the page about
         _shot(page, "11_stale_heartbeat_greyed.png")
 
         # the ground station goes away: the websocket drops, the banner says so with the age

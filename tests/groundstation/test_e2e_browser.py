@@ -99,7 +99,7 @@ def test_latency_bench_measures_the_real_stack_with_the_3d_view_open():
     real parts (capture stamps of the simulator, clicks answered by the mission's target queryable)."""
     from evaluation.bench_latency import measure
 
-    res = measure(seconds=2.0, clicks=3, fly=False, timeout_s=180.0)
+    res = measure(seconds=5.0, clicks=3, fly=False, timeout_s=240.0)
     for k in ("capture_to_drawn_p50_ms", "capture_to_drawn_p95_ms", "click_rtt_p50_ms", "click_rtt_p95_ms"):
         assert isinstance(res[k], float) and res[k] > 0, (k, res)
     assert res["three_d"] is True and res["frames_drawn"] > 0 and res["drawn_fps"] > 0
