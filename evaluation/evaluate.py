@@ -879,7 +879,7 @@ class ExternalSettings:
     connect_timeout_s: float = 15.0
     settle_timeout_s: float = 30.0
     land_timeout_s: float = 120.0
-    tune_ekf2: bool = False  # the bridge sets EKF2 up for the VIO's ODOMETRY (onboard --tune-ekf2), restores it after
+    tune_ekf2: bool = True  # the bridge sets EKF2 up for the VIO's ODOMETRY (onboard --tune-ekf2), restores it after
     log_dir: str = ""  # each mission's onboard and simulator log (INFO) goes to <log_dir>/mission-<seed>.log
 
     def __post_init__(self) -> None:

@@ -124,6 +124,7 @@ class Mission:
         self._fixed_goal_used = False
         self._land_in_offboard = False
         self._aligned_since: float | None = None
+        self._no_opening_since: float | None = None
         self._bottom_point: np.ndarray | None = None
         # inputs
         self._plan_stamp: int | None = None
@@ -239,7 +240,11 @@ class Mission:
         if g.shape == (2,):
             g = np.array([g[0], g[1], 0.0])
         with self._lock:
-            reason = flight.check_goal(self.state, self._held_state, self._below_street(), g, self._home, self._position(), self.settings)
+            reason = flight.check_goal(self.state, self._held_state, self._below_street(), g, self._home, self._position(), self.settings,
+                                       self.io.detections if track_id and self.detection is not None else None)
+            if reason and track_id:
+                self.incidents.append(Incident("not_a_manhole" if "manhole" in reason else "target_refused", self.state.value,
+                                               self.state.value, reason))
             ok = not reason
             if ok:
                 self._goal = g
@@ -359,6 +364,17 @@ class Mission:
         """The recorded path (map, m) since the last take-off."""
         with self._lock:
             return [vec3(p) for p in self.fly.path]
+
+    @property
+    def outcome_reason(self) -> str:
+        """Why the mission went as it did, naming the cause: the first incident since the take-off that
+        turned it (``battery_reserve: battery at 68 %, below ...``, ``drift_rate: ...``, ``no_opening: ...``),
+        else the last transition's reason."""
+        with self._lock:
+            first = next((i for i in self.incidents if i.to in ("ABORT", "ASCEND", "FAILSAFE", "LAND", "IDLE", "AWAIT_TARGET")), None)
+            if first is None and self.incidents:
+                first = self.incidents[0]
+            return f"{first.cause}: {first.reason}" if first is not None else self.reason
 
     @property
     def goal_m(self) -> tuple[float, float, float] | None:

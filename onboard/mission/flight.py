@@ -26,8 +26,9 @@ if TYPE_CHECKING:  # pragma: no cover
 
 
 def check_goal(state: S, held_state: S, below_street: bool, goal: np.ndarray, home: np.ndarray, pos: np.ndarray,
-               settings: MissionSettings) -> str:
-    """Why ``goal`` (map x, y, z) cannot be flown to now ("" when it can)."""
+               settings: MissionSettings, detections: Any = None) -> str:
+    """Why ``goal`` (map x, y, z) cannot be flown to now ("" when it can). With ``detections`` (the
+    detector's newest), the goal must lie within ``max_goal_track_m`` of a confirmed manhole."""
     if state not in TARGET_STATES:
         return f"targets are taken in SEARCH, AWAIT_TARGET or HOLD, the drone is in {state.value}"
     if state == S.HOLD and held_state not in (S.SEARCH, S.AWAIT_TARGET, S.APPROACH, S.ALIGN):
@@ -41,6 +42,15 @@ def check_goal(state: S, held_state: S, below_street: bool, goal: np.ndarray, ho
     dist = float(np.hypot(*(goal[:2] - pos[:2])))
     if dist > s.max_target_distance_m:
         return f"goal is {dist:.1f} m away, farther than the {s.max_target_distance_m:.1f} m limit"
+    if detections is not None:
+        found = confirmed_manholes(detections)
+        if not found:
+            return "no confirmed manhole: the goal is not one the detector has confirmed"
+        d = [float(np.hypot(*(np.asarray(x.center_map_m, dtype=float)[:2] - goal[:2]))) for x in found]
+        i = int(np.argmin(d))
+        if d[i] > s.max_goal_track_m:
+            return (f"the goal is {d[i]:.2f} m from the nearest confirmed manhole (track {found[i].track_id}), "
+                    f"farther than {s.max_goal_track_m:.2f} m: not a manhole")
     return ""
 
 
@@ -79,7 +89,8 @@ def on_enter(m: "Mission", new: S) -> None:
     elif new == S.RETURN:
         m.fly.in_shaft = False
         alt = m.fly.street_z + s.takeoff_altitude_m
-        m.fly.set_route([np.array([pos[0], pos[1], alt]), np.array([m._home[0], m._home[1], alt])], s.cruise_speed_m_s)
+        home = m._home[:2] + _drift_seen_at_the_shaft(m)
+        m.fly.set_route([np.array([pos[0], pos[1], alt]), np.array([home[0], home[1], alt])], s.cruise_speed_m_s)
     elif new == S.LAND:
         m.jobs.start("land", m.bridge.land)
     elif new in (S.HOLD, S.FAILSAFE):
@@ -189,9 +200,36 @@ def _align(m: "Mission", vs: VehicleState, now: float) -> None:
     else:
         m._aligned_since = None
     aligned = m._aligned_since is not None and now - m._aligned_since >= s.align_dwell_s
-    if aligned and (m._descend_requested or s.auto_descend):
+    opening = _opening_under(m, err, now)
+    if opening is False:
+        return
+    if aligned and opening and (m._descend_requested or s.auto_descend):
         why = "start_descent" if m._descend_requested and not s.auto_descend else "auto descent"
         m._transition(S.DESCEND, f"aligned within {err * 1000:.0f} mm ({why})")
+
+
+def _opening_under(m: "Mission", err: float, now: float) -> bool | None:
+    """Over the goal, does the ToF camera see an opening to descend into (a good descent plan)? True: yes
+    (or no descent node to ask); None: not known yet; False: it has seen none for ``no_opening_s``, and
+    the mission went back to AWAIT_TARGET saying so."""
+    if not m._use_descent_node():
+        return True
+    s = m.settings
+    plan = m.descent.latest_plan()
+    if err > s.arrive_tolerance_m or plan is None:
+        m._no_opening_since = None
+        return None
+    if plan.ok:
+        m._no_opening_since = None
+        return True
+    if m._no_opening_since is None:
+        m._no_opening_since = now
+    if now - m._no_opening_since < s.no_opening_s:
+        return None
+    m._no_opening_since = None
+    why = (plan.reason or "no reason given").split(";")[0]
+    m._refuse_goal("no_opening", f"the ToF camera finds no opening under the goal for {s.no_opening_s:.0f} s ({why}): not descending")
+    return False
 
 
 def _descend(m: "Mission", vs: VehicleState, now: float) -> None:
@@ -257,6 +295,23 @@ def _correct_goal_from_shaft(m: "Mission", pos: np.ndarray) -> None:
     if dist > s.max_shaft_correction_m or dist < 1e-4:
         return
     m._goal[:2] += s.shaft_correction_gain * delta
+
+
+def _drift_seen_at_the_shaft(m: "Mission") -> np.ndarray:
+    """How far the position estimate has drifted since the goal was set over the shaft, as the shaft (a
+    landmark that does not move) says on the way out: the newest raw axis sightings (the last 2 s) minus
+    the goal, which ALIGN pulled onto the axis. Home (recorded before the drift) is moved by it, so the
+    drone lands where it took off and not where its drifted estimate says. Zero without fresh sightings,
+    after the VIO's own correction (which moves the sightings onto the goal), or beyond ``drift_bound_m``."""
+    hist = getattr(getattr(m, "shaft", None), "history", None)
+    if not hist or m._goal is None or getattr(m, "vio", None) is not None:
+        return np.zeros(2)
+    t_last = hist[-1][0]
+    recent = np.array([a for t, a in hist if t_last - t <= 2.0], dtype=float)
+    d = recent.mean(axis=0) - np.asarray(m._goal[:2], dtype=float)
+    if not np.all(np.isfinite(d)) or float(np.hypot(*d)) > m.settings.drift_bound_m:
+        return np.zeros(2)
+    return d
 
 
 def _update_goal_from_track(m: "Mission") -> None:

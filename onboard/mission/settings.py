@@ -24,7 +24,11 @@ class MissionSettings:
     refer to (None: the take-off height; 0 against an external PX4 whose ground lies below the
     virtual street, with the bridge's ``map_z_offset_m``). ``vio_correction_m``: at the bottom and in the
     climb, a VIO drift (the goal minus the shaft's axis as the ToF sees it) of at least this much is
-    corrected as an odometry reset, at most every ``vio_correction_interval_s`` (0: never).
+    corrected as an odometry reset, at most every ``vio_correction_interval_s`` (0: never). Never the
+    wrong shaft: a target farther than ``max_goal_track_m`` from every confirmed manhole is refused, and
+    over the goal a ToF camera that finds no opening (no good descent plan) for ``no_opening_s`` sends the
+    mission back to AWAIT_TARGET with the reason, asking the operator again (and the descent never starts
+    without a good plan).
     """
 
     takeoff_altitude_m: float = 2.0
@@ -73,6 +77,8 @@ class MissionSettings:
     shaft_max_lead_m: float = 0.1
     shaft_lateral_tolerance_m: float = 0.05
     shaft_lateral_stop_m: float = 0.12
+    max_goal_track_m: float = 0.5
+    no_opening_s: float = 3.0
     vio_correction_m: float = 0.05
     vio_correction_interval_s: float = 2.0
     state_rate_hz: float = 2.0
@@ -122,6 +128,8 @@ class MissionSettings:
             ("shaft_max_lead_m", 0.0, 0.5),
             ("shaft_lateral_tolerance_m", 0.005, 1.0),
             ("shaft_lateral_stop_m", 0.01, 2.0),
+            ("max_goal_track_m", 0.05, 10.0),
+            ("no_opening_s", 0.5, 60.0),
             ("vio_correction_m", 0.0, 1.0),
             ("vio_correction_interval_s", 0.1, 600.0),
             ("state_rate_hz", 0.1, 50.0),

@@ -723,3 +723,14 @@ def test_the_monitor_resumes_a_tracking_hold_and_aborts_it_when_it_lasts():
     assert (back.reaction, back.cause) == (Reaction.RESUME, Cause.TRACKING_BACK)
     late = check_failsafes(_inputs(now_s=106.0, tracking_ok_s=98.0, **kw), v.memory, s)
     assert (late.reaction, late.cause) == (Reaction.ABORT, Cause.TRACKING_LOST)
+
+
+def test_the_mission_names_the_cause_that_turned_it():
+    h = make(MissionSettings(auto_descend=True, fixed_goal_xy=(1.0, 0.0), align_dwell_s=0.1))
+    h.cmd("takeoff")
+    h.run_until(S.APPROACH)
+    assert h.mission.outcome_reason == h.mission.reason  # nothing turned it yet
+    h.bridge.battery_pct = 12.0
+    h.run_until(S.LANDED, max_s=120.0)
+    assert h.mission.outcome_reason.startswith("battery_reserve: battery at 12 %, below the"), h.mission.outcome_reason
+    assert h.mission.incidents[0].to == "ABORT"

@@ -210,7 +210,7 @@ def test_mission_state_repeats_at_2_hz():
 
 
 def test_search_goes_to_await_target_when_a_manhole_is_confirmed():
-    h = make(detection=FakeDetection())
+    h = make(detection=FakeDetection(goal=(2.05, 0.0, 0.0)))
     h.cmd("takeoff")
     h.run_until(S.SEARCH)
     e = messages.Ellipse(320, 240, 50, 30, 0.0, 0.9)
@@ -474,7 +474,7 @@ class _SP:
 
 class FakeDescent:
     def __init__(self) -> None:
-        self.stamp = 0
+        self.stamp = 1  # a good plan over the opening already in ALIGN (the descent waits for one)
         self.shaft = None
 
     def latest_plan(self):
@@ -731,3 +731,64 @@ def test_command_decisions_are_pure_and_say_why():
     inside = decide_command(CommandName.LAND, CommandContext(S.DESCEND, S.IDLE, "", True, 80.0, 30.0, True))
     assert not inside and "abort first" in inside.reason
     assert decide_command(CommandName.RESUME, CommandContext(S.HOLD, S.ALIGN, "", True, 80.0, 30.0, False)).reason == "resuming ALIGN"
+
+
+# ---------------------------------------------------------------------------------------------
+# Never the wrong shaft
+# ---------------------------------------------------------------------------------------------
+
+
+def _confirmed(h, *centres):
+    e = messages.Ellipse(320, 240, 50, 30, 0.0, 0.9)
+    ms = tuple(messages.Manhole(i + 1, e, c, (320.0, 240.0), 0.7, 0.9, confirmed=True, hits=5) for i, c in enumerate(centres))
+    h.op.publish(key(DRONE, Keys.DETECTIONS), messages.Detections(Header(1), "aamed", (e,), ms))
+
+
+def test_a_goal_far_from_every_confirmed_manhole_is_refused_and_the_operator_asked_again():
+    h = make(detection=FakeDetection(goal=(3.0, 1.0, 0.0)))
+    h.cmd("takeoff")
+    h.run_until(S.SEARCH)
+    _confirmed(h, (2.0, 0.0, 0.0), (-1.0, 2.0, 0.0))
+    h.tick()
+    assert h.mission.state == S.AWAIT_TARGET
+    r = h.target(7)
+    assert not r.accepted and "1.41 m from the nearest confirmed manhole (track 1)" in r.reason and "not a manhole" in r.reason
+    h.tick(5)
+    assert h.mission.state == S.AWAIT_TARGET  # still asking, not flying anywhere
+    assert h.mission.incidents[-1].cause == "not_a_manhole"
+    h.mission.detection.goal = (2.1, 0.05, 0.0)  # the operator picks the real one
+    assert h.target(1).accepted and h.mission.state == S.APPROACH
+
+
+class _NoOpening:
+    """Plans as the descent node makes them over solid ground: no free area."""
+
+    def __init__(self) -> None:
+        self.stamp = 0
+        self.ok = False
+
+    def latest_plan(self):
+        self.stamp += 1
+        return messages.DescentPlan(Header(self.stamp), self.ok, "no valid centre in any depth interval: beyond the gate; more",
+                                    (), (), (0.0, 0.0, 0.0), 0.0)
+
+    def latest_shaft(self):
+        return None
+
+
+def test_no_opening_under_the_goal_goes_back_to_await_target_instead_of_descending():
+    desc = _NoOpening()
+    h = make(MissionSettings(auto_descend=True, fixed_goal_xy=(1.0, 0.0), align_dwell_s=0.2, no_opening_s=1.5),
+             descent=desc, controller=FakeController())
+    h.cmd("takeoff")
+    h.run_until(S.ALIGN)
+    h.run_until(S.AWAIT_TARGET, max_s=10.0)
+    assert S.DESCEND not in h.visited()
+    assert "finds no opening under the goal for 2 s (no valid centre in any depth interval: beyond the gate)" in h.mission.reason
+    assert "choose the target again" in h.mission.reason
+    assert h.mission.goal_m is None and h.mission.incidents[-1].cause == "no_opening"
+    h.tick(int(2.0 / DT))
+    assert h.mission.state == S.AWAIT_TARGET  # hovering, waiting for the operator
+    desc.ok = True  # the operator's next goal is over an opening: the descent starts
+    assert h.mission.fly_to_goal((1.0, 0.0)).accepted
+    h.run_until(S.DESCEND, max_s=20.0)
