@@ -168,6 +168,14 @@ class ZenohLink:
         """Publish bytes as they are (for tests of malformed payloads and for replay)."""
         self._publisher(key_expr, False).put(payload)
 
+    def has_subscribers(self, key_expr: str) -> bool:
+        """Whether any subscriber matches ``key_expr`` now (Zenoh's matching status of a video publisher on
+        it); True when Zenoh cannot say (publish then)."""
+        try:
+            return bool(self._publisher(key_expr, True).matching_status.matching)
+        except Exception:
+            return True
+
     def subscribe(self, key_expr: str, callback: MessageCallback) -> Handle:
         def on_sample(sample: Any) -> None:
             k = str(sample.key_expr)
@@ -370,6 +378,11 @@ class InMemoryLink:
     def subscribe_raw(self, key_expr: str, callback: Callable[[str, bytes], None]) -> Handle:
         """Payload bytes without decoding (as :meth:`ZenohLink.subscribe_raw`)."""
         return self._add(self._bus.raw_subs, (key_expr, callback, self))
+
+    def has_subscribers(self, key_expr: str) -> bool:
+        """Whether any subscriber on the bus matches ``key_expr`` now (as :meth:`ZenohLink.has_subscribers`)."""
+        with self._bus.lock:
+            return any(key_matches(pat, key_expr) for pat, _, _ in self._bus.subs + self._bus.raw_subs)
 
     def declare_queryable(self, key_expr: str, handler: QueryHandler) -> Handle:
         return self._add(self._bus.queryables, (key_expr, handler, self))

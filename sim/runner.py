@@ -10,6 +10,9 @@ drone's camera drivers publish:
 * ``Keys.TOF_DEPTH``: Image 16UC1 (millimetres, 0 = invalid), ``frame_id="tof_optical"``
 * ``Keys.TRACKING_INFO`` / ``Keys.TOF_INFO``: :class:`~sewerdrone.messages.CameraInfo` every
   ``info_period_s`` and whenever it changes
+* ``Keys.TOF_TOP_DEPTH`` / ``Keys.TOF_TOP_INFO``: the top ToF camera (the same model, looking up), at
+  ``tof_rate_hz``, only while it is wanted: enabled (:meth:`SimRunner.set_top_tof_enabled`) or subscribed to
+  (the link's ``has_subscribers``, checked twice a second), so it costs nothing when unused
 * ``Keys.SIM_TRUTH``: :class:`~sewerdrone.messages.SimTruth` at 10 Hz (never used onboard)
 * ``Keys.ODOMETRY``: :class:`~sewerdrone.messages.VisualOdometry` at ``vio_rate_hz`` (50 Hz): the tracking
   camera's VIO, the true pose plus the VO drift model (the onboard forwards it to the autopilot)
@@ -225,6 +228,8 @@ class SimCameras:
     tof_info: CameraInfo
     tracking: Renderer
     tof: Renderer
+    tof_top_info: CameraInfo | None = None  # the top ToF camera (None: the vehicle has none)
+    tof_top: Renderer | None = None
 
     @classmethod
     def default(cls, world: Any, settings: SimSettings) -> "SimCameras":
@@ -233,11 +238,16 @@ class SimCameras:
 
         ti = cameras.tracking_camera_info()
         fi = cameras.tof_camera_info(rate_hz=settings.tof_rate_hz if settings.tof_rate_hz > 0 else 15.0)
+        from sewerdrone.cameras import top_tof_camera_info
+
+        ui = top_tof_camera_info(rate_hz=fi.rate_hz)
         return cls(
             tracking_info=ti,
             tof_info=fi,
             tracking=cameras.TrackingRenderer(world, ti, noise=settings.tracking_noise, seed=settings.seed),
             tof=cameras.TofRenderer(world, fi, seed=settings.seed + 1, dropout_prob=settings.tof_dropout_prob, noise=settings.tof_noise),
+            tof_top_info=ui,
+            tof_top=cameras.TofRenderer(world, ui, seed=settings.seed + 2, dropout_prob=settings.tof_dropout_prob, noise=settings.tof_noise),
         )
 
 
@@ -269,6 +279,7 @@ class SimStats:
     last_collision: str
     timings_ms: dict[str, float]
     totals_s: dict[str, float]
+    tof_top_frames: int = 0
 
 
 class ExternalPose:
@@ -522,6 +533,8 @@ class SimRunner:
             "tracking_info": key(drone_id, Keys.TRACKING_INFO),
             "tof": key(drone_id, Keys.TOF_DEPTH),
             "tof_info": key(drone_id, Keys.TOF_INFO),
+            "tof_top": key(drone_id, Keys.TOF_TOP_DEPTH),
+            "tof_top_info": key(drone_id, Keys.TOF_TOP_INFO),
             "truth": key(drone_id, Keys.SIM_TRUTH),
             "vio": key(drone_id, Keys.ODOMETRY),
         }
@@ -562,11 +575,11 @@ class SimRunner:
         self._steps = 0
         self._realtime = True
         self._epoch0_ns = settings.epoch_start_ns or time.time_ns()
-        self._next = {"tracking": 0.0, "tof": 0.0, "truth": 0.0, "info": 0.0, "vio": 0.0}
+        self._next = {"tracking": 0.0, "tof": 0.0, "tof_top": 0.0, "truth": 0.0, "info": 0.0, "vio": 0.0}
         self._vio_drift = VioDrift(settings.vehicle, seed=settings.seed + 7919)
         self._vio_drift_t = 0.0
-        self._seq = {"tracking": 0, "tof": 0}
-        self._counts = {"tracking": 0, "tof": 0, "tof_dropouts": 0, "infos": 0, "truths": 0}
+        self._seq = {"tracking": 0, "tof": 0, "tof_top": 0}
+        self._counts = {"tracking": 0, "tof": 0, "tof_top": 0, "tof_dropouts": 0, "infos": 0, "truths": 0}
         self._timing: dict[str, list[float]] = {}
         self._step_wall_s = 0.0
         self._featureless = False
@@ -579,6 +592,9 @@ class SimRunner:
         self._closed = False
         self._info_dirty = True
         self._tof_enabled = True
+        self._tof_top_enabled = False
+        self._tof_top_wanted = False
+        self._tof_top_checked_s = -math.inf
         self._token = link.declare_token(key(drone_id, Keys.ALIVE + "/sim"))
         self._raw_video = _raw_video_publisher(link)
         self._payloads = _PayloadPool()
@@ -624,6 +640,33 @@ class SimRunner:
         if enabled and not self._tof_enabled:
             self._next["tof"] = self._t
         self._tof_enabled = enabled
+
+    def set_top_tof_enabled(self, enabled: bool) -> None:
+        """Render and publish the top ToF camera whether or not anyone subscribes (True) or only while
+        someone does (False, the default)."""
+        self._tof_top_enabled = bool(enabled)
+        self._tof_top_checked_s = -math.inf
+
+    def _top_tof_wanted(self) -> bool:
+        """Enabled, or subscribed to (asked of the link at most twice a simulated second)."""
+        if self.cameras.tof_top is None or self.cameras.tof_top_info is None:
+            return False
+        if self._tof_top_enabled:
+            wanted = True
+        elif self._t - self._tof_top_checked_s < 0.5:
+            return self._tof_top_wanted
+        else:
+            self._tof_top_checked_s = self._t
+            has = getattr(self.link, "has_subscribers", None)
+            try:
+                wanted = bool(has(self._keys["tof_top"])) if has is not None else False
+            except Exception:
+                wanted = False
+        if wanted and not self._tof_top_wanted:
+            self._next["tof_top"] = self._t
+            self._info_dirty = True
+        self._tof_top_wanted = wanted
+        return wanted
 
     def set_tof_rate(self, rate_hz: float) -> None:
         """Change the ToF rate (0.5–45 Hz); the new camera info is published at once."""
@@ -680,6 +723,9 @@ class SimRunner:
         if s.tof_rate_hz > 0 and self._tof_enabled and self._t >= self._next["tof"]:
             self._next["tof"] = _next_due(self._next["tof"], 1.0 / s.tof_rate_hz, self._t)
             self._capture("tof")
+        if s.tof_rate_hz > 0 and self._t >= self._next["tof_top"] and self._top_tof_wanted():
+            self._next["tof_top"] = _next_due(self._next["tof_top"], 1.0 / s.tof_rate_hz, self._t)
+            self._capture("tof_top")
         if s.vio_rate_hz > 0 and self._t >= self._next["vio"]:
             self._next["vio"] = _next_due(self._next["vio"], 1.0 / s.vio_rate_hz, self._t)
             self._publish_vio()
@@ -697,15 +743,19 @@ class SimRunner:
 
     def _publish_infos(self) -> None:
         stamp = self.stamp_ns()
-        for name, info in (("tracking_info", self.cameras.tracking_info), ("tof_info", self.cameras.tof_info)):
-            frame = info.header.frame_id or ("tracking_optical" if name == "tracking_info" else "tof_optical")
+        infos = [("tracking_info", self.cameras.tracking_info), ("tof_info", self.cameras.tof_info)]
+        if self._tof_top_wanted and self.cameras.tof_top_info is not None:
+            infos.append(("tof_top_info", self.cameras.tof_top_info))
+        for name, info in infos:
+            frame = info.header.frame_id or name.replace("_info", "_optical")
             self._publish(self._keys[name], dataclasses.replace(info, header=Header(stamp_ns=stamp, frame_id=frame)))
             self._counts["infos"] += 1
 
     def _capture(self, cam: str) -> None:
         t0 = time.perf_counter()
-        info = self.cameras.tracking_info if cam == "tracking" else self.cameras.tof_info
-        renderer = self.cameras.tracking if cam == "tracking" else self.cameras.tof
+        c = self.cameras
+        info = c.tracking_info if cam == "tracking" else c.tof_top_info if cam == "tof_top" else c.tof_info
+        renderer = c.tracking if cam == "tracking" else c.tof_top if cam == "tof_top" else c.tof
         stamp = self.stamp_ns()
         p, q, _ = self.true_pose()
         T_map_optical = T_map_base(p, q) @ info.T_base_optical_matrix()
@@ -722,7 +772,7 @@ class SimRunner:
             return
         t0 = self._timed(f"{cam}_render", t0)
         if arr is None:  # a dropped frame (the ToF camera loses some)
-            if cam == "tof":
+            if cam in ("tof", "tof_top"):
                 self._counts["tof_dropouts"] += 1
             return
         if cam == "tracking":
@@ -910,6 +960,7 @@ class SimRunner:
             last_collision=self.collisions[-1].surface if self.collisions else "",
             timings_ms=timings,
             totals_s=totals,
+            tof_top_frames=self._counts["tof_top"],
         )
 
     def close(self) -> None:
