@@ -56,7 +56,7 @@ def test_operator_flies_the_real_stack_from_the_page():
                                   args=["--no-sandbox", "--disable-gpu", "--disable-background-networking", "--no-first-run"])
             page = b.new_page(viewport={"width": 1400, "height": 1500})
             page.set_default_timeout(30000)
-            page.goto(f"{base}/?token={OPERATOR}&drone=drone1&3d=1")  # the 3D view open, as an operator has it
+            page.goto(f"{base}/?token={OPERATOR}&drone=drone1&3d=0")  # screenshots of a page with software WebGL wait long; the 3D view is measured open by the bench test below
             page.wait_for_function("window.gs.frames > 3")
             page.click("button[data-cmd=takeoff]")
             page.click("#modal-ok")
