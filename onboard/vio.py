@@ -55,6 +55,7 @@ class VioForwarder:
         self._resets = 0  # our resets (corrections) on top of the VIO's own counter
         self._vio_reset: int | None = None
         self.forwarded = 0
+        self.max_gap_s = 0.0  # the longest time between two forwarded messages (a starved VIO or link)
         self.errors = 0
         self.last_error = ""
         self._times: list[float] = []
@@ -64,6 +65,9 @@ class VioForwarder:
         self._handle = self.link.subscribe(key(self.drone_id, Keys.ODOMETRY), self._on_odometry)
 
     def close(self) -> None:
+        if self.forwarded:
+            log.info("odometry: %d forwarded (%.1f Hz lately), longest gap %.2f s, %d corrections, %d errors",
+                     self.forwarded, self.rate_hz(), self.max_gap_s, len(self.corrections), self.errors)
         h, self._handle = self._handle, None
         if h is not None:
             try:
@@ -123,6 +127,8 @@ class VioForwarder:
         now = self._clock()
         with self._lock:
             self.forwarded += 1
+            if self._times:
+                self.max_gap_s = max(self.max_gap_s, now - self._times[-1])
             self._times.append(now)
             if len(self._times) > 400:
                 del self._times[:200]
