@@ -549,7 +549,8 @@ int sd_track_ground(const float *xs, const float *ys, int w, int h, int r0, int 
     uint16_t q0[4096], q1[4096];
     const int pw = tw + 4;
 #ifdef HAVE_AVX2_SPAN
-    const int avx2 = __builtin_cpu_supports("avx2");
+    /* SD_RENDER_PORTABLE set: the portable passes (tests compare them with the AVX2 ones) */
+    const int avx2 = __builtin_cpu_supports("avx2") && getenv("SD_RENDER_PORTABLE") == NULL;
 #endif
     for (int r = r0; r < r1; r++) {
         const size_t o = (size_t)r * w;

@@ -81,6 +81,22 @@ def test_tracking_images_agree(world, infos, noise):
         assert len(np.unique(a)) > 3, f"{name}: a flat image says nothing"
 
 
+def test_the_avx2_and_portable_street_passes_draw_the_same_bytes(world, infos, monkeypatch):
+    """sd_track_ground's AVX2 pass (taken where the CPU has AVX2) and its portable passes
+    (SD_RENDER_PORTABLE) do the same arithmetic: byte-identical images and opening labels."""
+    info = infos[0]
+    a_r, b_r = TrackingRenderer(world, info, noise=True, seed=3), TrackingRenderer(world, info, noise=True, seed=3)
+    T_bo = info.T_base_optical_matrix()
+    for name, T in _poses(world).items():
+        monkeypatch.delenv("SD_RENDER_PORTABLE", raising=False)
+        a = a_r.render(T @ T_bo).copy()
+        la = a_r._label.copy()
+        monkeypatch.setenv("SD_RENDER_PORTABLE", "1")
+        b = b_r.render(T @ T_bo)
+        assert np.array_equal(a, b), f"{name}: {np.count_nonzero(a != b)} pixels differ"
+        assert np.array_equal(la, b_r._label), name
+
+
 def test_tracking_agrees_with_exposure_and_motion_blur(world, infos):
     info = infos[0]
     native, fallback = _pair(TrackingRenderer, world, info, noise=False)
