@@ -11,8 +11,8 @@ Stages (the paper's section in brackets):
    when the next segment turns the same way as the arc by at most θ_fsa and their lengths differ by at
    most a factor λ.
 2. Arc adjacency matrix [III-B]: every arc is oriented so that it turns with a positive cross product
-   (x right, y down); arc ``j`` may follow arc ``i`` when ``j``'s start is within ``gap_px`` of ``i``'s
-   end (scipy ``cKDTree`` over arc ends), the pair meets the region constraint (each arc lies on the
+   (x right, y down); arc ``j`` may follow arc ``i`` when ``j``'s start is within the L1 chords of both
+   arcs (or ``gap_px``) of ``i``'s end (scipy ``cKDTree`` over arc ends), the pair meets the region constraint (each arc lies on the
    inner side of the other's chord and end tangents) and the curvature constraint (the turn across the
    junction is convex and bounded). The matrix is kept as successor lists (nearest first).
 3. Candidates [III-C]: posterior arc search along the adjacency from every arc of at least three DP
@@ -90,8 +90,11 @@ class AamedParams:
         Douglas–Peucker tolerance.
     min_chain_px : float
         Edge chains with fewer pixels are noise (2·θ_fsa / (1 − cos(θ_fsa/2)) ≈ 15.6 with the defaults).
-    gap_px : float
-        Largest gap between the end of one arc and the start of the next in one combination.
+    gap_px, gap_chord_factor : float
+        Largest gap between the end of one arc and the start of the next in one combination:
+        ``max(gap_px, gap_chord_factor × the shorter of the two arcs' chords)``, chords in L1 (the
+        paper's code searches the next arc within the first arc's L1 chord, so that larger arcs bridge
+        larger gaps; the shorter chord keeps an 8-pixel fragment from jumping a 100-pixel gap).
     tangent_tol_rad : float
         Slack of the region and curvature constraints (DP segment directions are not tangents).
     max_join_turn_rad : float
@@ -141,7 +144,8 @@ class AamedParams:
     canny_min_high: float = 0.0
     dp_epsilon_px: float = 1.0
     min_chain_px: float = 2 * (math.pi / 3) / (1 - math.cos(math.pi / 6))
-    gap_px: float = 30.0
+    gap_px: float = 0.0
+    gap_chord_factor: float = 1.0
     tangent_tol_rad: float = 0.35
     max_join_turn_rad: float = 2.0
     max_arcs: int = 6
@@ -179,6 +183,8 @@ class AamedParams:
             raise ValueError(f"max_arcs must be ≥ 1, got {self.max_arcs}")
         if self.max_samples < 8:
             raise ValueError(f"max_samples must be ≥ 8, got {self.max_samples}")
+        if not (self.gap_px >= 0 and self.gap_chord_factor >= 0) or self.gap_px + self.gap_chord_factor <= 0:
+            raise ValueError(f"gap_px and gap_chord_factor must be ≥ 0, not both 0, got {self.gap_px}, {self.gap_chord_factor}")
         if not (self.shape_index_px >= 0):
             raise ValueError(f"shape_index_px must be ≥ 0, got {self.shape_index_px}")
 
@@ -271,7 +277,7 @@ _NATIVE_PARAMS = (
     "max_join_turn_rad", "max_arcs", "max_successors", "min_root_segments", "min_single_turn_rad",
     "max_candidates", "fit_tol_px", "min_semi_minor_px", "max_semi_major_px", "min_axis_ratio", "max_samples",
     "cluster_center_frac", "cluster_axis_frac", "cluster_angle_rad", "refine", "shape_index_px",
-    "cluster_min_center_px", "cluster_min_axis_px",
+    "cluster_min_center_px", "cluster_min_axis_px", "gap_chord_factor",
 )
 _NATIVE_STATUS = ("status", "chains", "points", "arcs", "adjacent", "groups", "fitted", "validated", "found")
 _NATIVE_TIMINGS = ("chains", "arcs", "grouping", "fitting", "validation", "clustering")
@@ -558,11 +564,14 @@ class _Detector:
         S, E = self.S, self.E
         tree_s = cKDTree(S)
         tree_e = cKDTree(E)
-        pairs = tree_e.sparse_distance_matrix(tree_s, p.gap_px, output_type="ndarray")
+        # A gap is bridged when it is within the L1 chords of both arcs (the paper's code searches
+        # within the first arc's chord; a short arc may not jump a long gap), or within gap_px.
+        chord = p.gap_chord_factor * np.abs(E - S).sum(axis=1)
+        pairs = tree_e.sparse_distance_matrix(tree_s, float(max(p.gap_px, chord.max())), output_type="ndarray")
         i = pairs["i"].astype(np.intp)
         j = pairs["j"].astype(np.intp)
         gap = pairs["v"]
-        ok = i != j
+        ok = (i != j) & (gap <= np.maximum(p.gap_px, np.minimum(chord[i], chord[j])))
         i, j, gap = i[ok], j[ok], gap[ok]
         ok = self._pair_ok(i, j, gap)
         i, j, gap = i[ok], j[ok], gap[ok]

@@ -28,10 +28,11 @@ ALGORITHMS = ("aamed", "contour")
 #: and street texture with sensor noise otherwise turns a quarter of the pixels into edges (5× slower).
 MANHOLE_CANNY_MIN_HIGH = 80.0
 
-#: AAMED's size and duplicate rules for manhole frames: far rims are small and seen flat (the paper
-#: code's shape index and b/a ≥ 0.2 would drop them; the metric filter judges size on the ground), and a
-#: shaft's opening and its frame ring are concentric ellipses a few pixels apart that must not merge.
-MANHOLE_AAMED_SIZES = dict(shape_index_px=0.0, min_axis_ratio=0.1, cluster_center_frac=0.1, cluster_axis_frac=0.1,
+#: AAMED's size, gap and duplicate rules for manhole frames: far rims are small and seen flat (the paper
+#: code's shape index and b/a ≥ 0.2 would drop them; the metric filter judges size on the ground), their
+#: short arcs still bridge 30 px gaps (near rims bridge their chord), and a shaft's opening and its frame
+#: ring are concentric ellipses a few pixels apart that must not merge.
+MANHOLE_AAMED_RULES = dict(shape_index_px=0.0, min_axis_ratio=0.1, gap_px=30.0, cluster_center_frac=0.1, cluster_axis_frac=0.1,
                            cluster_angle_rad=0.2, cluster_min_center_px=2.0, cluster_min_axis_px=2.0)
 
 
@@ -67,7 +68,7 @@ class ManholeParams:
     aamed, contour : AamedParams, ContourParams
         The detectors' tunables (AAMED with ``canny_min_high`` = :data:`MANHOLE_CANNY_MIN_HIGH`,
         short arcs allowed to start combinations: far manholes are small, and the metric filter
-        takes care of the extra false ellipses; and :data:`MANHOLE_AAMED_SIZES`).
+        takes care of the extra false ellipses; and :data:`MANHOLE_AAMED_RULES`).
     """
 
     diameter_m: tuple[float, float] = (0.6, 0.8)
@@ -78,7 +79,7 @@ class ManholeParams:
     frame_allowance_m: float = 0.17
     max_interior_ratio: float | None = 0.5
     max_range_m: float | None = None
-    aamed: AamedParams = field(default_factory=lambda: AamedParams(canny_min_high=MANHOLE_CANNY_MIN_HIGH, min_root_segments=2, **MANHOLE_AAMED_SIZES))
+    aamed: AamedParams = field(default_factory=lambda: AamedParams(canny_min_high=MANHOLE_CANNY_MIN_HIGH, min_root_segments=2, **MANHOLE_AAMED_RULES))
     contour: ContourParams = field(default_factory=ContourParams)
 
     def __post_init__(self) -> None:

@@ -40,7 +40,7 @@ enum {
     P_THETA_FSA, P_LENGTH_RATIO, P_T_VAL, P_DP_EPS, P_MIN_CHAIN, P_GAP, P_TANGENT_TOL, P_MAX_JOIN_TURN,
     P_MAX_ARCS, P_MAX_SUCC, P_MIN_ROOT_SEG, P_MIN_SINGLE_TURN, P_MAX_CAND, P_FIT_TOL, P_MIN_SEMI_MINOR,
     P_MAX_SEMI_MAJOR, P_MIN_AXIS_RATIO, P_MAX_SAMPLES, P_CL_CENTER, P_CL_AXIS, P_CL_ANGLE, P_REFINE,
-    P_SHAPE_INDEX, P_CL_MIN_CENTER, P_CL_MIN_AXIS, P_COUNT
+    P_SHAPE_INDEX, P_CL_MIN_CENTER, P_CL_MIN_AXIS, P_GAP_CHORD, P_COUNT
 };
 
 /* Statistics reported by sd_aamed_find (int64 vector). */
@@ -612,10 +612,15 @@ static int adjacency(const Arcs *A, const double *p, int64_t **succ_start, int32
     for (int64_t i = 0; i < n; i++) {
         st[i] = m;
         int64_t nh = 0;
-        kd_query(&t, 0, n, 0, A->Ex[i], A->Ey[i], p[P_GAP], hits, &nh);
+        /* A gap is bridged within the L1 chords of both arcs (the paper's code: the first arc's), or P_GAP. */
+        double chord_i = p[P_GAP_CHORD] * (fabs(A->Ex[i] - A->Sx[i]) + fabs(A->Ey[i] - A->Sy[i]));
+        kd_query(&t, 0, n, 0, A->Ex[i], A->Ey[i], fmax(p[P_GAP], chord_i), hits, &nh);
         int64_t k2 = 0;
-        for (int64_t k = 0; k < nh; k++)
-            if (hits[k].j != i && pair_ok(A, i, hits[k].j, hits[k].d, p)) hits[k2++] = hits[k];
+        for (int64_t k = 0; k < nh; k++) {
+            int32_t j = hits[k].j;
+            double chord_j = p[P_GAP_CHORD] * (fabs(A->Ex[j] - A->Sx[j]) + fabs(A->Ey[j] - A->Sy[j]));
+            if (j != i && hits[k].d <= fmax(p[P_GAP], fmin(chord_i, chord_j)) && pair_ok(A, i, j, hits[k].d, p)) hits[k2++] = hits[k];
+        }
         nadj += k2;
         qsort(hits, (size_t)k2, sizeof(Hit), hit_cmp);
         for (int64_t k = 0; k < k2 && k < ms; k++) {
@@ -1159,7 +1164,7 @@ int sd_aamed_find(const uint8_t *blur, const uint8_t *edges, const uint8_t *mask
     const double *p = params;
     if (!(p[P_MAX_ARCS] >= 1 && p[P_MAX_ARCS] <= MAX_ARCS_NATIVE) || !(p[P_DP_EPS] > 0) || !(p[P_MAX_SAMPLES] >= 8) ||
         !(p[P_MAX_SAMPLES] <= 1e6) || !(p[P_MAX_CAND] >= 1) || !(p[P_MAX_SUCC] >= 0) || !(p[P_GAP] >= 0) ||
-        !(p[P_SHAPE_INDEX] >= 0))
+        !(p[P_SHAPE_INDEX] >= 0) || !(p[P_GAP_CHORD] >= 0))
         return SD_EARG;
     init_tables();
     memset(stats, 0, ST_COUNT * sizeof(int64_t));
