@@ -282,6 +282,7 @@ def _bench_frames(src: _Source, n_frames: int) -> tuple[dict, list]:
     by stage; the contour baseline on the same undistorted image, with the same filter."""
     import numpy as np
 
+    from onboard.detection.aamed import detect_ellipses
     from onboard.detection.contour import detect_ellipses_contour
     from onboard.detection.manhole import ManholeParams, detect_manholes, filter_manholes
     from onboard.detection.tracking import ManholeTracker
@@ -293,6 +294,7 @@ def _bench_frames(src: _Source, n_frames: int) -> tuple[dict, list]:
     cpu = {"aamed": [], "contour": []}
     split: dict[str, list[float]] = {"undistort": [], "ellipses": [], "filter": [], "tracker": [], "total": []}
     pipe_cpu: list[float] = []
+    aamed_cpu: list[float] = []
     counts = {a: {"tp": 0, "fp": 0, "gt": 0} for a in times}
     err_true: list[float] = []
     err_ell: list[float] = []
@@ -329,6 +331,10 @@ def _bench_frames(src: _Source, n_frames: int) -> tuple[dict, list]:
         if len(kept_frames) < 400:
             kept_frames.append(img)
         per_algo = {"aamed": res.manholes}
+        # The ellipse stage alone again, in thread CPU time (a busy machine inflates wall time).
+        c0 = time.thread_time()
+        detect_ellipses(img, params.aamed)
+        aamed_cpu.append((time.thread_time() - c0) * 1e3)
         t0, c0 = time.perf_counter(), time.thread_time()
         found = detect_ellipses_contour(img, params=params.contour)
         times["contour"].append((time.perf_counter() - t0) * 1e3)
@@ -349,7 +355,6 @@ def _bench_frames(src: _Source, n_frames: int) -> tuple[dict, list]:
         if (i + 1) % 20 == 0:
             _progress(f"  {i + 1}/{n_frames} frames: per-frame detection median {np.median(split['total']):.2f} ms "
                       f"(AAMED {np.median(times['aamed']):.2f} ms), contour {np.median(times['contour']):.2f} ms")
-    cpu["aamed"] = pipe_cpu
     out: dict[str, Any] = {"frames": len(times["aamed"]), "source": src.name, "undistort_ms_p50": _pct(split["undistort"], 50)}
     for algo, ts in times.items():
         p50 = _pct(ts, 50)
@@ -369,6 +374,8 @@ def _bench_frames(src: _Source, n_frames: int) -> tuple[dict, list]:
         out[f"{algo}_false_positives"] = c["fp"]
         out[f"{algo}_ground_truth"] = c["gt"]
     out["contour_cpu_ms_p50"] = _pct(cpu["contour"], 50)  # CPU time: less sensitive to a busy machine
+    out["aamed_cpu_ms_p50"] = _pct(aamed_cpu, 50)
+    out["aamed_cpu_fps"] = 1e3 / out["aamed_cpu_ms_p50"] if out["aamed_cpu_ms_p50"] > 0 else math.nan
     # The whole per-frame detection of the AAMED path (what the detection node does per frame).
     out["pipeline_ms_p50"] = _pct(split["total"], 50)
     out["pipeline_ms_p95"] = _pct(split["total"], 95)
