@@ -9,6 +9,11 @@ ones too, with their reason — and its :class:`messages.Health` on ``Keys.HEALT
 
 The mission state machine reads :meth:`DescentNode.latest_plan` / :meth:`DescentNode.latest_shaft`
 and calls :class:`onboard.descent.controller.DescentController` with them in DESCEND.
+
+During the climb (mission ASCEND or ABORT) the node also subscribes to the top ToF camera
+(``TOF_TOP_DEPTH``, ``TOF_TOP_INFO``; unsubscribed otherwise, so the camera need not render) and plans on
+its newest frame with :func:`~onboard.descent.planner.plan_ascent` (the same planner, looking up),
+publishing the plan on ``Keys.ASCENT_PLAN``; the mission reads :meth:`DescentNode.latest_ascent_plan`.
 """
 
 from __future__ import annotations
@@ -20,7 +25,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from onboard.descent.planner import DescentParams, DescentResult, plan_descent
+from onboard.descent.planner import DescentParams, DescentResult, plan_ascent, plan_descent
 from onboard.descent.shaft import ShaftFit, ShaftParams, estimate_shaft
 from onboard.pose_buffer import PoseBuffer
 from sewerdrone import messages
@@ -31,6 +36,9 @@ log = logging.getLogger(__name__)
 
 #: Mission states in which the descent plan matters (elsewhere a failed plan is "standby", not a fault).
 IN_SHAFT_STATES = ("ALIGN", "DESCEND", "AT_BOTTOM", "ASCEND")
+
+#: Mission states in which the top ToF camera guides the climb (the node subscribes to it only then).
+CLIMB_STATES = ("ASCEND", "ABORT")
 
 NODE_NAME = "descent"
 
@@ -87,6 +95,12 @@ class DescentNode:
         self._seq = 0
         self._handles: list = []
         self._threads: list[threading.Thread] = []
+        # the top ToF camera, during the climb
+        self._top_wanted = False
+        self._top_handles: list = []
+        self._top_pending: messages.Image | None = None
+        self._top_info: messages.CameraInfo | None = None
+        self._ascent_plan: messages.DescentPlan | None = None
 
     # -- lifecycle -------------------------------------------------------------------------------
 
@@ -110,12 +124,12 @@ class DescentNode:
         self._stop.set()
         with self._wake:
             self._wake.notify_all()
-        for h in self._handles:
+        for h in self._handles + self._top_handles:
             try:
                 h.close()
             except Exception:
                 log.exception("closing a subscription failed")
-        self._handles = []
+        self._handles, self._top_handles = [], []
         for t in self._threads:
             t.join(timeout=2.0)
         self._threads = []
@@ -135,6 +149,16 @@ class DescentNode:
     def latest_shaft(self) -> messages.ShaftEstimate | None:
         with self._lock:
             return self._shaft
+
+    def latest_ascent_plan(self) -> messages.DescentPlan | None:
+        """The newest plan from the top ToF camera (the climb's free centres above); None before any."""
+        with self._lock:
+            return self._ascent_plan
+
+    @property
+    def top_subscribed(self) -> bool:
+        """Whether the node listens to the top ToF camera now (during the climb)."""
+        return bool(self._top_handles)
 
     def latest_result(self) -> tuple[DescentResult | None, ShaftFit | None]:
         """The newest plan and shaft fit as the algorithms returned them (masks, slabs, ...)."""
@@ -168,9 +192,53 @@ class DescentNode:
 
     # -- the worker ------------------------------------------------------------------------------------
 
+    def _sync_top_subscription(self) -> None:
+        """Subscribe to the top ToF camera while the mission climbs, unsubscribe otherwise (on the worker's
+        or the lockstep caller's thread: never declared from a link callback)."""
+        with self._lock:
+            wanted, have = self._top_wanted, bool(self._top_handles)
+        if wanted == have or self._stop.is_set():
+            return
+        if wanted:
+            d = self.drone_id
+            handles = [self.link.subscribe(key(d, Keys.TOF_TOP_INFO), self._on_top_info),
+                       self.link.subscribe(key(d, Keys.TOF_TOP_DEPTH), self._on_top_depth)]
+            with self._lock:
+                self._top_handles = handles
+            return
+        with self._lock:
+            handles, self._top_handles = self._top_handles, []
+            self._top_pending = None
+        for h in handles:
+            try:
+                h.close()
+            except Exception:
+                log.exception("closing the top ToF subscription failed")
+
+    def _on_top_info(self, _key: str, msg) -> None:
+        if isinstance(msg, messages.CameraInfo):
+            with self._lock:
+                self._top_info = msg
+
+    def _on_top_depth(self, _key: str, msg) -> None:
+        if not isinstance(msg, messages.Image):
+            return
+        with self._wake:
+            self._top_pending = msg
+            self._wake.notify()
+
     def process_pending(self) -> messages.DescentPlan | None:
         """Lockstep mode: plan on the newest waiting frame now (on the caller's thread); None when no
-        frame is waiting."""
+        frame is waiting. The top ToF camera's newest frame (during the climb) is planned on too."""
+        self._sync_top_subscription()
+        with self._wake:
+            top, self._top_pending = self._top_pending, None
+            top_info = self._top_info
+        if top is not None:
+            try:
+                self.process_top(top, top_info)
+            except Exception:
+                log.exception("planning a top ToF frame failed")
         with self._wake:
             img, self._pending = self._pending, None
             info = self._info
@@ -186,7 +254,9 @@ class DescentNode:
     def _work_loop(self) -> None:
         while not self._stop.is_set():
             with self._wake:
-                while self._pending is None and not self._stop.is_set():
+                while self._pending is None and self._top_pending is None and not self._stop.is_set():
+                    if self._top_wanted != bool(self._top_handles):
+                        break
                     self._wake.wait(timeout=0.5)
             if self._stop.is_set():
                 return
@@ -247,6 +317,47 @@ class DescentNode:
         self.link.publish(key(d, Keys.SHAFT_ESTIMATE), shaft_msg)
         return plan_msg
 
+    def process_top(self, img: messages.Image, info: messages.CameraInfo | None) -> messages.DescentPlan:
+        """Plan the climb on one top ToF frame (:func:`plan_ascent`) and publish it on ``ASCENT_PLAN``; a
+        frame that cannot be planned on gives a failed plan with its reason."""
+        t0 = time.perf_counter()
+        stamp = img.header.stamp_ns
+        header = messages.Header(stamp_ns=stamp, frame_id="map", seq=self._next_seq())
+        with self._lock:
+            pos = self._vehicle_position.copy()
+        why, depth, look = "", None, None
+        if info is None:
+            why = "no top ToF camera info yet"
+        else:
+            try:
+                depth = messages.image_to_array(img)
+                if img.encoding != messages.ImageEncoding.DEPTH_MM_U16:
+                    why = f"top ToF frame encoding is {img.encoding.value}, expected 16UC1 depth"
+                elif depth.shape != (info.height, info.width):
+                    why = f"bad top ToF frame: {img.width}×{img.height}, camera info says {info.width}×{info.height}"
+            except DecodeError as exc:
+                why = f"bad top ToF frame: {exc}"
+        if not why:
+            look = self.poses.at(stamp, max_gap_ns=int(self.params.max_pose_gap_s * 1e9))
+            if not look:
+                why = f"no vehicle pose at the top ToF frame's time: {look.reason}"
+        plan_msg = None
+        if not why:
+            now = self._clock_ns() if self.params.check_age else None
+            try:
+                result = plan_ascent(depth, info, look.T_map_base @ info.T_base_optical_matrix(), params=self.params.planner,
+                                     stamp_ns=stamp, now_ns=now)
+                plan_msg = result.to_message(header)
+            except ValueError as exc:
+                why = f"bad input: {exc}"
+        if plan_msg is None:
+            plan_msg = messages.DescentPlan(header, False, why, (), (), tuple(float(c) for c in pos), 1.0,
+                                            processing_ms=(time.perf_counter() - t0) * 1e3)
+        with self._lock:
+            self._ascent_plan = plan_msg
+        self.link.publish(key(self.drone_id, Keys.ASCENT_PLAN), plan_msg)
+        return plan_msg
+
     def _next_seq(self) -> int:
         with self._lock:
             self._seq += 1
@@ -270,6 +381,8 @@ class DescentNode:
             name = "HOLD_IN_SHAFT" if getattr(previous, "value", str(previous)) in IN_SHAFT_STATES else "HOLD"
         with self._lock:
             self._mission_state = name
+            self._top_wanted = name in CLIMB_STATES
+            self._wake.notify()
 
     def health(self) -> messages.Health:
         """The node's health now: ok while frames arrive and plans succeed; "standby" (ok) while the

@@ -27,6 +27,7 @@ from sewerdrone.messages import (
 )
 from sewerdrone.settings import check_name
 
+from onboard.mission.ascent import AscentGuide
 from onboard.mission.adapters import MissionLink
 from onboard.mission.failsafe import Cause, FailsafeInputs, FailsafeMemory, Reaction, battery_reserve, check_failsafes
 from onboard.mission.jobs import VehicleJobs
@@ -109,6 +110,7 @@ class Mission:
         self.jobs = VehicleJobs()
         self.shaft = ShaftAxis(settings)
         self.fly = Steering(bridge, settings, self._shaft_axis_xy)
+        self.fly.ascent = AscentGuide(settings, lambda: self.descent, self._ascent_fallback)
         self._settings = settings
         # state machine
         self.state = S.IDLE
@@ -346,6 +348,13 @@ class Mission:
 
     def _use_descent_node(self) -> bool:
         return self.descent is not None and self.controller is not None
+
+    def _ascent_fallback(self, cause: str, reason: str) -> None:
+        """The top ToF camera failed in the climb (``top_tof_stale`` / ``top_tof_no_free_area``): record it as
+        an incident and log it; the climb goes on along the flown path."""
+        self.incidents.append(Incident(cause, self.state.value, self.state.value, reason))
+        log.warning("climb: %s", reason)
+        self._log(LogLevel.WARNING, "failsafe", reason)
 
     def _shaft_axis_xy(self, pos: np.ndarray, now: float) -> np.ndarray | None:
         return self.shaft.update(self.descent, pos, now)

@@ -3,7 +3,9 @@ on the free centre the ToF camera sees, and the flown path that ABORT and ASCEND
 
 Inside the shaft the climb (ASCEND, ABORT) steers like the descent: the lateral setpoint (the shaft's free
 centre) goes straight to the autopilot with a lead, and the climb slows with the lateral error and stops
-beyond ``shaft_lateral_stop_m``.
+beyond ``shaft_lateral_stop_m``. With a top ToF camera (``Steering.ascent``, an
+:class:`~onboard.mission.ascent.AscentGuide`) the free centre *above* the drone, re-planned every frame,
+leads the climb; the shaft's centre seen below and the flown path are the fallback when it fails.
 """
 
 from __future__ import annotations
@@ -46,6 +48,7 @@ class Steering:
         self.route: list[np.ndarray] = []
         self.route_speed = settings.cruise_speed_m_s
         self.climb_xy: np.ndarray | None = None  # the last lateral target of the climb inside the shaft
+        self.ascent: Any = None  # an AscentGuide: the climb's target from the top ToF camera (None: none)
         self.hold_point: np.ndarray | None = None
         self.path: list[np.ndarray] = []  # flown path while airborne (for ABORT/ASCEND)
         self.path_axis: list[np.ndarray | None] = []  # the filtered shaft axis when each path point was recorded
@@ -63,6 +66,8 @@ class Steering:
         self.route = [np.asarray(p, dtype=float).copy() for p in points]
         self.route_speed = float(speed_m_s)
         self.climb_xy = None
+        if self.ascent is not None:
+            self.ascent.reset()  # a new route: a new climb for the top ToF's guidance
 
     def above(self, p: np.ndarray) -> np.ndarray:
         """``p``'s x, y at take-off altitude."""
@@ -119,7 +124,8 @@ class Steering:
 
         Inside the shaft the route (the flown path reversed, drift-corrected by the shaft's axis when it
         was built) sets the height; laterally the drone flies on the free area's centre the ToF camera sees
-        now (no fresh estimate: the drift-corrected flown path). The lateral setpoint goes straight to the
+        now (no fresh estimate: the drift-corrected flown path); with a top ToF camera, on the free centre it
+        sees above, re-planned every frame (when it fails: as without it). The lateral setpoint goes straight to the
         autopilot with a lead, and the climb slows with the lateral error and stops beyond
         ``shaft_lateral_stop_m`` (a shaft may narrow upwards: never rise into a rim off-centre).
         """
@@ -127,9 +133,12 @@ class Steering:
         if not self.inside_shaft(pos) or not self.route:
             return self.follow_route(pos)
         axis = self._shaft_axis(pos, now)
+        up = self.ascent.target(pos, now, self.street_z) if self.ascent is not None else None
         while len(self.route) > 1 and abs(float(pos[2] - self.route[0][2])) <= max(s.arrive_tolerance_m, 0.2):
             self.route.pop(0)
         wp = self.route[0]
+        if up is not None:
+            axis = up  # the top ToF's free centre above leads the climb
         lat = axis if axis is not None else wp[:2].copy()
         self.climb_xy = lat.copy()
         err = float(np.hypot(*(lat - pos[:2])))
