@@ -555,3 +555,22 @@ def test_the_live_page_measures_lateral_deviation_by_the_same_definition():
     out = _lateral(d)
     assert out == {"deviation_m": pytest.approx(0.05), "reference": metrics.FITTED_AXIS}
     assert _lateral(argparse.Namespace(shaft=None, vehicle=d.vehicle)) is None
+
+
+def test_the_way_home_moves_by_the_drift_the_shaft_shows_on_the_way_out():
+    """Field missions drift in the dark shaft: the mission lands where it took off, not where its drifted
+    estimate says (the shaft's axis is a landmark; ALIGN put the goal on it)."""
+    from onboard.mission.flight import _drift_seen_at_the_shaft
+    from onboard.mission.settings import MissionSettings
+
+    goal = np.array([3.0, 1.0, 0.0])
+    hist = [(10.0, np.array([3.0, 1.0])), (50.0, np.array([3.11, 0.93])), (50.5, np.array([3.13, 0.95]))]
+    m = argparse.Namespace(shaft=argparse.Namespace(history=hist), _goal=goal, vio=None, settings=MissionSettings())
+    assert _drift_seen_at_the_shaft(m) == pytest.approx([0.12, -0.06])  # the last 2 s of sightings
+    m.vio = object()  # the VIO's own correction moves the sightings: nothing more to do
+    assert not np.any(_drift_seen_at_the_shaft(m))
+    m.vio = None
+    m.shaft.history = [(50.0, np.array([4.0, 1.0]))]  # beyond drift_bound_m: not the shaft's word
+    assert not np.any(_drift_seen_at_the_shaft(m))
+    m.shaft.history = []
+    assert not np.any(_drift_seen_at_the_shaft(m))
