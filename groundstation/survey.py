@@ -105,7 +105,7 @@ def survey_log(path: str | os.PathLike, *, drone_id: str | None = None, params: 
             if isinstance(msg, m.CameraInfo) and drone not in infos:
                 infos[drone] = msg
             elif isinstance(msg, m.VehicleState):
-                poses.setdefault(drone, PoseBuffer()).add(msg.header.stamp_ns, msg.position_m, msg.orientation_wxyz)
+                poses.setdefault(drone, PoseBuffer(maxlen=10_000_000)).add(msg.header.stamp_ns, msg.position_m, msg.orientation_wxyz)
             elif isinstance(msg, m.ShaftEstimate):
                 estimates[(drone, msg.header.stamp_ns)] = msg
         if drone_id is None:

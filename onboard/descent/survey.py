@@ -79,8 +79,11 @@ class SurveyParams:
         Voxels farther than this from the circle are ignored (flying pixels, the floor's edge).
     floor_margin_m : float
         Bins reaching this close to the floor are not fitted (the corner's mixed pixels).
+    wall_band_m : float
+        Voxels more than this inside the circle do not count for the circle (the ladder, strays).
     ladder_min_inset_m : float
-        Voxels this far inside their bin's circle may be the ladder.
+        Voxels this far inside their bin's circle (and 4 × the bin's RMS) may be the ladder: a ladder
+        standing less far out of the wall is not detected.
     ladder_min_points : int
         Fewer ladder voxels over the whole shaft: no ladder.
     ladder_min_bin_points : int
@@ -109,7 +112,8 @@ class SurveyParams:
     huber_m: float = 0.004
     outlier_m: float = 0.05
     floor_margin_m: float = 0.1
-    ladder_min_inset_m: float = 0.025
+    wall_band_m: float = 0.025
+    ladder_min_inset_m: float = 0.04
     ladder_min_points: int = 30
     ladder_min_bin_points: int = 3
     ladder_min_share: float = 0.35
@@ -419,8 +423,8 @@ class SurveyProfile:
 
 
 def _fit_circle(xy: np.ndarray, w: np.ndarray, c0: np.ndarray, p: SurveyParams):
-    """Huber-weighted Gauss–Newton circle fit from ``c0``; points far inside (the ladder) or off the
-    circle get no weight. Returns (centre, radius, inlier mask)."""
+    """Huber-weighted Gauss–Newton circle fit from ``c0``; points more than ``wall_band_m`` inside (the
+    ladder) or ``outlier_m`` off the circle get no weight. Returns (centre, radius, inlier mask)."""
     dist = np.hypot(xy[:, 0] - c0[0], xy[:, 1] - c0[1])
     order = np.argsort(dist)
     cw = np.cumsum(w[order])
@@ -432,7 +436,7 @@ def _fit_circle(xy: np.ndarray, w: np.ndarray, c0: np.ndarray, p: SurveyParams):
         dx, dy = xy[:, 0] - c[0], xy[:, 1] - c[1]
         dist = np.hypot(dx, dy)
         e = dist - r
-        inl = (e > -p.ladder_min_inset_m) & (np.abs(e) < p.outlier_m)
+        inl = (e > -p.wall_band_m) & (np.abs(e) < p.outlier_m)
         if inl.sum() < 3:
             break
         ae = np.abs(e)
@@ -450,7 +454,7 @@ def _fit_circle(xy: np.ndarray, w: np.ndarray, c0: np.ndarray, p: SurveyParams):
         if np.linalg.norm(step) < 1e-7:
             break
     e = np.hypot(xy[:, 0] - c[0], xy[:, 1] - c[1]) - r
-    inl = (e > -p.ladder_min_inset_m) & (np.abs(e) < p.outlier_m)
+    inl = (e > -p.wall_band_m) & (np.abs(e) < p.outlier_m)
     return c, r, inl, e
 
 
@@ -597,8 +601,8 @@ def _fit_ladder(wp, ww, wd, row, bin_c, bin_r, bin_rms, floor_depth, p: SurveyPa
     rr = bin_r[row]
     relx, rely = wp[:, 0] - c[:, 0], wp[:, 1] - c[:, 1]
     dist = np.hypot(relx, rely)
-    # inside the wall by more than the wall's own scatter in that bin (3 × its RMS)
-    thr = np.maximum(p.ladder_min_inset_m, 3.0 * np.nan_to_num(bin_rms[row], nan=1.0))
+    # inside the wall by more than the wall's own scatter in that bin (4 × its RMS)
+    thr = np.maximum(p.ladder_min_inset_m, 4.0 * np.nan_to_num(bin_rms[row], nan=1.0))
     with np.errstate(invalid="ignore"):
         cand = fitted & (dist < rr - thr) & (dist > 0.3 * rr)
         if np.isfinite(floor_depth):
