@@ -168,9 +168,10 @@ class ZenohLink:
         """Publish bytes as they are (for tests of malformed payloads and for replay)."""
         self._publisher(key_expr, False).put(payload)
 
-    def has_subscribers(self, key_expr: str) -> bool:
+    def has_subscribers(self, key_expr: str, *, exact: bool = False) -> bool:
         """Whether any subscriber matches ``key_expr`` now (Zenoh's matching status of a video publisher on
-        it); True when Zenoh cannot say (publish then)."""
+        it); True when Zenoh cannot say (publish then). Zenoh does not tell a catch-all subscriber from one
+        naming the key: ``exact`` is accepted for :class:`InMemoryLink`'s signature and counts both."""
         try:
             return bool(self._publisher(key_expr, True).matching_status.matching)
         except Exception:
@@ -379,10 +380,12 @@ class InMemoryLink:
         """Payload bytes without decoding (as :meth:`ZenohLink.subscribe_raw`)."""
         return self._add(self._bus.raw_subs, (key_expr, callback, self))
 
-    def has_subscribers(self, key_expr: str) -> bool:
-        """Whether any subscriber on the bus matches ``key_expr`` now (as :meth:`ZenohLink.has_subscribers`)."""
+    def has_subscribers(self, key_expr: str, *, exact: bool = False) -> bool:
+        """Whether any subscriber on the bus matches ``key_expr`` now (as :meth:`ZenohLink.has_subscribers`);
+        ``exact``: only subscribers naming it without wildcards (not a recorder's catch-all ``sewerdrone/**``)."""
         with self._bus.lock:
-            return any(key_matches(pat, key_expr) for pat, _, _ in self._bus.subs + self._bus.raw_subs)
+            pats = [pat for pat, _, _ in self._bus.subs + self._bus.raw_subs]
+        return any(key_matches(pat, key_expr) and not (exact and "*" in pat) for pat in pats)
 
     def declare_queryable(self, key_expr: str, handler: QueryHandler) -> Handle:
         return self._add(self._bus.queryables, (key_expr, handler, self))

@@ -12,7 +12,9 @@ drone's camera drivers publish:
   ``info_period_s`` and whenever it changes
 * ``Keys.TOF_TOP_DEPTH`` / ``Keys.TOF_TOP_INFO``: the top ToF camera (the same model, looking up), at
   ``tof_rate_hz``, only while it is wanted: enabled (:meth:`SimRunner.set_top_tof_enabled`) or subscribed to
-  (the link's ``has_subscribers``, checked twice a second), so it costs nothing when unused
+  by name (the link's ``has_subscribers(exact=True)``, checked twice a second: a recorder's or ground
+  station's catch-all subscription does not count on the in-process link; Zenoh's matching status counts
+  it), so it costs nothing when unused
 * ``Keys.SIM_TRUTH``: :class:`~sewerdrone.messages.SimTruth` at 10 Hz (never used onboard)
 * ``Keys.ODOMETRY``: :class:`~sewerdrone.messages.VisualOdometry` at ``vio_rate_hz`` (50 Hz): the tracking
   camera's VIO, the true pose plus the VO drift model (the onboard forwards it to the autopilot)
@@ -659,7 +661,7 @@ class SimRunner:
             self._tof_top_checked_s = self._t
             has = getattr(self.link, "has_subscribers", None)
             try:
-                wanted = bool(has(self._keys["tof_top"])) if has is not None else False
+                wanted = bool(has(self._keys["tof_top"], exact=True)) if has is not None else False
             except Exception:
                 wanted = False
         if wanted and not self._tof_top_wanted:

@@ -34,6 +34,7 @@ def test_top_tof_costs_nothing_unsubscribed_and_looks_up_when_subscribed():
     link = InMemoryLink()
     bottom: list = []
     link.subscribe(key("d1", Keys.TOF_DEPTH), lambda k, m: bottom.append(m))
+    link.subscribe("sewerdrone/**", lambda k, m: None)  # a recorder's catch-all: not a reason to render
     world, r = _runner(link)
     try:
         shaft = world.shafts[0]
