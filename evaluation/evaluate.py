@@ -1351,10 +1351,13 @@ def evaluate(n: int, seed: int = 0, settings: EvalSettings = EvalSettings(), *, 
     total = len(job_list)
     results: list[MissionResult] = []
     if jobs <= 1 and not ray_address:
-        for job in job_list:
-            results.append(run_mission(job[0], job[1], job[2], index=job[3]))
-            if progress:
-                progress(len(results), total, results[-1])
+        try:
+            for job in job_list:
+                results.append(run_mission(job[0], job[1], job[2], index=job[3]))
+                if progress:
+                    progress(len(results), total, results[-1])
+        except KeyboardInterrupt:  # Ctrl-C: the missions flown so far still make a summary
+            log.warning("interrupted after %d of %d missions", len(results), total)
         return results
     try:
         import ray  # noqa: F401
@@ -1413,7 +1416,13 @@ def _ray(job_list: list, jobs: int, address: str, progress: Any, fn: Any = None)
         pending = list(refs)
         done_n = 0
         while pending:
-            done, pending = ray.wait(pending, num_returns=1, timeout=1.0)  # back to Python each second (Ctrl-C)
+            try:
+                done, pending = ray.wait(pending, num_returns=1, timeout=1.0)  # back to Python each second (Ctrl-C)
+            except KeyboardInterrupt:  # the missions flown so far still make a summary
+                log.warning("interrupted after %d of %d missions", done_n, len(refs))
+                for ref in pending:
+                    ray.cancel(ref, force=True)
+                break
             for ref in done:
                 i = where[ref]
                 try:
