@@ -350,6 +350,8 @@ class GroundStationState:
         self._tokens: dict[str, Any] = {}
         self._maps: dict[Any, tuple[np.ndarray, np.ndarray]] = {}
         self._processor = _Processor()
+        # the 3D scene has a thread of its own: its updates (clouds, paths) never delay a camera frame
+        self._scene_processor = _Processor("groundstation-scene") if scene is not None else None
         self._handles: list[Any] = []
         self._closed = False
         for d in drone_ids:
@@ -369,6 +371,8 @@ class GroundStationState:
             except Exception:
                 log.exception("closing a subscription failed")
         self._processor.stop()
+        if self._scene_processor is not None:
+            self._scene_processor.stop()
         with self._lock:
             tokens, self._tokens = list(self._tokens.values()), {}
         for t in tokens:
@@ -624,9 +628,9 @@ class GroundStationState:
     # -- processing thread jobs ------------------------------------------------------------
 
     def _scene_job(self, drone_id: str, kind: str, msg: Any) -> None:
-        if self.scene is None:
+        if self.scene is None or self._scene_processor is None:
             return
-        self._processor.submit((drone_id, "scene", kind), lambda: self.scene.update(drone_id, kind, msg, self))
+        self._scene_processor.submit((drone_id, "scene", kind), lambda: self.scene.update(drone_id, kind, msg, self))
 
     def _rectify_maps(self, info: m.CameraInfo, K_new: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         from sewerdrone.geometry import fisheye_rectify_maps
@@ -700,8 +704,7 @@ class GroundStationState:
             d = self._drones[drone_id]
             d.tof_jpeg, d.tof_stamp_ns, d.tof_message = buf.tobytes(), stamp, fm
         self._push(drone_id, "tof", fm)
-        if self.scene is not None:
-            self.scene.update(drone_id, "tof", (msg, depth), self)
+        self._scene_job(drone_id, "tof", (msg, depth))
 
     # -- reading ----------------------------------------------------------------------------
 

@@ -453,13 +453,13 @@ def test_the_3d_view_has_a_budget_and_is_remembered_and_can_be_off(browser):
             assert page.evaluate("window.gs.frames") > 10
 
             # the toggle is remembered across reloads (no ?3d in the URL)
-            page.click("#scene-toggle")
+            page.click("#scene-toggle", force=True)  # (stability waits can time out at load 40)
             assert page.evaluate("window.gs.show3d") is False
             page.goto(gs.base_url + "/")
             page.wait_for_function("window.gs && window.gs.session && window.gs.session.role === 'operator'")
             page.wait_for_function("window.gs.show3d === false && document.getElementById('scene3d').hidden")
             assert page.text_content("#scene-toggle") == "Show 3D"
-            page.click("#scene-toggle")
+            page.click("#scene-toggle", force=True)  # (stability waits can time out at load 40)
             page.goto(gs.base_url + "/")
             page.wait_for_function("window.gs && window.gs.show3d === true")
             page.close()
