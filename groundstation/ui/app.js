@@ -22,6 +22,9 @@ const gs = (window.gs = {
   show3d: false,
 });
 const nowMs = () => performance.timeOrigin + performance.now();
+// Capture stamps are the drone's wall clock: a frame's drawn time is read from the same clock (the page's
+// monotonic clock drifts from it when the system clock is stepped)
+const wallMs = () => Date.now();
 
 const HEARTBEAT_LIMIT_S = 2.0;      // autopilot heartbeat older than this: stale
 const SILENCE_LIMIT_MS = 3000;      // no websocket message for this long: stale (the server ticks at 1 Hz)
@@ -260,10 +263,10 @@ async function decodeFrame(f) {
     currentFrame = { hdr: f.hdr, bitmap, n: f.n };
     drawCamera();
     gs.frames++;
-    const rec = { drone: f.hdr.drone, stamp: f.hdr.stamp, stamp_ms: f.hdr.stamp_ms, drawn_ms: nowMs() };
+    const rec = { drone: f.hdr.drone, stamp: f.hdr.stamp, stamp_ms: f.hdr.stamp_ms, drawn_ms: wallMs() };
     gs.draws.push(rec);
     // drawn = painted: the canvas reaches the screen with the next animation frame
-    requestAnimationFrame(() => { rec.drawn_ms = nowMs(); });
+    requestAnimationFrame(() => { rec.drawn_ms = wallMs(); });
     if (gs.draws.length > 5000) gs.draws.splice(0, 1000);
   } catch (e) { console.error(e); }
   finally {
