@@ -616,6 +616,14 @@ class MavlinkBridge:
                 self._cond.notify_all()
             elif mtype == "STATUSTEXT":
                 self._statustext(msg, src, now)
+            elif mtype == "TIMESYNC" and int(msg.tc1) == 0:
+                # answer PX4's time-sync request with our stamp clock (the clock of the odometry's time_usec):
+                # once PX4's estimate of the offset converges it places each ODOMETRY at its capture time
+                # instead of its arrival (EKF2's delay compensation then sees the true latency)
+                try:
+                    self._send("timesync_send", int(self._stamp_clock_ns()), int(msg.ts1))
+                except Exception as exc:  # the link may be closing
+                    log.debug("TIMESYNC reply failed: %s", exc)
 
     def _statustext(self, msg: Any, src: int, now: float) -> None:
         text = msg.text if isinstance(msg.text, str) else msg.text.decode(errors="replace")

@@ -217,10 +217,11 @@ _PARAM_RANGES = {
     "EKF2_EVA_NOISE": (0.05, 10.0),
 }
 #: How fast the stand-in's estimator pulls its estimate onto fused external-vision positions (s); a
-#: reset (a new ODOMETRY ``reset_counter``) moves it at once. Beyond ``_EV_GATE_M`` a sample is rejected
-#: as PX4's innovation gate would (without a reset).
+#: reset (a new ODOMETRY ``reset_counter``) moves it at once. A sample whose innovation exceeds
+#: ``_EV_GATE_SD`` standard deviations (the larger of EKF2_EVP_NOISE and the reported one, as EKF2 with
+#: EKF2_EV_NOISE_MD 0 and EKF2_EVP_GATE 5) is rejected: a late sample (a starved link) is not fused as now.
 _EV_TAU_S = 0.2
-_EV_GATE_M = 1.0
+_EV_GATE_SD = 5.0
 #: External vision counts as lost after this long without ODOMETRY (PX4: EKF2's EV timeout).
 _EV_TIMEOUT_S = 0.5
 
@@ -633,7 +634,7 @@ class SimAutopilot:
         """Fuse an ODOMETRY (external vision) as EKF2 does when ``EKF2_EV_CTRL`` asks for positions: the
         estimate follows the vision's position (horizontal: bit 0, vertical: bit 1); a new
         ``reset_counter`` moves it at once, otherwise it converges within ``_EV_TAU_S`` and a sample more
-        than ``_EV_GATE_M`` off is rejected. Only MAV_FRAME_LOCAL_NED poses are fused (as here
+        than ``_EV_GATE_SD`` standard deviations off is rejected. Only MAV_FRAME_LOCAL_NED poses are fused (as here
         ``MAV_FRAME_LOCAL_FRD`` would need a heading alignment this stand-in does not model)."""
         ml = self._ml
         if int(msg.frame_id) != ml.MAV_FRAME_LOCAL_NED:
@@ -660,10 +661,13 @@ class SimAutopilot:
         if reset or self._ev_count == 1:
             new = np.where(axes, target, cur)
         else:
-            if float(np.linalg.norm(np.where(axes, target - cur, 0.0))) > _EV_GATE_M:
+            var = float(msg.pose_covariance[0]) if math.isfinite(float(msg.pose_covariance[0])) else 0.0
+            sd = max(float(self._params["EKF2_EVP_NOISE"][0]), math.sqrt(max(var, 0.0)))
+            if float(np.linalg.norm(np.where(axes, target - cur, 0.0))) > _EV_GATE_SD * sd:
                 self._ev_rejected += 1
                 return
-            k = min(1.0, dt / _EV_TAU_S) if dt > 0 else 0.0
+            # a sample after a gap counts as one sample, not as the whole gap (it may be late: a starved link)
+            k = min(1.0, min(dt, 0.05) / _EV_TAU_S) if dt > 0 else 0.0
             new = np.where(axes, cur + k * (target - cur), cur)
         v.set_estimate_offset(new)
 

@@ -153,6 +153,7 @@ class FakePX4:
                        "EKF2_EVP_NOISE": (0.1, 9), "EKF2_EVV_NOISE": (0.1, 9), "EKF2_EVA_NOISE": (0.1, 9)}
         self.param_delay_s = 0.0  # answer PARAM_SETs this late (a PX4 busy writing its parameter file)
         self.odometry: list = []
+        self.timesyncs: list = []
         self.param_sets: list[tuple[str, float]] = []
         self.refuse: set[str] = set()  # PARAM_SETs kept out (answered with the old value)
         self.heartbeats_from_gcs = 0
@@ -195,6 +196,8 @@ class FakePX4:
                 mav.param_value_send(name.encode(), self._param_raw(name), self.params[name][1], len(self.params), 0)
             elif t == "ODOMETRY":
                 self.odometry.append(msg)
+            elif t == "TIMESYNC":
+                self.timesyncs.append(msg)
             elif t == "PARAM_SET":
                 name = msg.param_id
                 if name not in self.params:
@@ -723,3 +726,12 @@ def test_sim_autopilot_flies_with_the_gains_the_bridge_set(sim_bridge):
     assert bridge.xy_gains.applied, bridge.xy_gains.summary()
     p = pump.vehicle.params
     assert (p.pos_gain_xy, p.vel_gain_xy, p.vel_int_xy, p.vel_deriv_xy) == pytest.approx(tuple(_TUNED.values()))
+
+
+def test_px4s_time_sync_requests_are_answered_with_the_odometry_clock(fake):
+    peer, bridge = fake
+    before = time.time_ns()
+    peer.conn.mav.timesync_send(0, 123456789)  # PX4 asks: tc1 = 0, ts1 = its own time (ns)
+    assert wait_for(lambda: peer.timesyncs, 2.0)
+    r = peer.timesyncs[-1]
+    assert r.ts1 == 123456789 and before <= r.tc1 <= time.time_ns()  # our stamp clock (epoch ns, as the odometry's)
