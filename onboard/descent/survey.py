@@ -91,6 +91,10 @@ class SurveyParams:
     ladder_min_share : float
         Share of the points inside the wall that must lie within 0.35 m (along the wall) of their densest
         bearing.
+    ladder_min_fraction, ladder_min_density_ratio : float
+        The ladder's points must weigh this share of the wall's at least (a 10 cm ladder in a 600 mm
+        shaft is ~5 %), and lie this many times denser (per metre along the wall) than the other
+        points inside the wall: scattered strays are not a ladder.
     ladder_floor_margin_m : float
         Points this close above the floor are not used for the ladder (mixed pixels at the corner).
     ladder_edge_fraction : float
@@ -117,6 +121,8 @@ class SurveyParams:
     ladder_min_points: int = 30
     ladder_min_bin_points: int = 3
     ladder_min_share: float = 0.35
+    ladder_min_fraction: float = 0.005
+    ladder_min_density_ratio: float = 10.0
     ladder_floor_margin_m: float = 0.25
     ladder_edge_fraction: float = 0.25
     map_bearing_bins: int = 72
@@ -623,6 +629,10 @@ def _fit_ladder(wp, ww, wd, row, bin_c, bin_r, bin_rms, floor_depth, p: SurveyPa
     near = (np.cos(ang - b0) > 0) & (np.abs(d_c * np.sin(ang - b0)) < 0.35)
     share = float(w[near].sum() / w.sum())
     density_ratio = float(w[near].sum() / 0.7 / max(w[~near].sum() / max(2 * math.pi * float(np.median(d_c)) - 0.7, 0.1), 1e-9))
+    frac = float(w[near].sum() / max(float(ww[fitted].sum()), 1e-9))
+    if frac < p.ladder_min_fraction or density_ratio < p.ladder_min_density_ratio:
+        return LadderFit(False, f"too few points inside the wall to be a ladder ({frac:.2%} of the wall's, density "
+                                f"×{density_ratio:.0f} of the rest)", n_points=n_c)
     if share < p.ladder_min_share or w[near].sum() < p.ladder_min_points:
         return LadderFit(False, f"the points inside the wall are not on one side ({share:.0%} within 0.35 m of the densest bearing)",
                          n_points=n_c)
