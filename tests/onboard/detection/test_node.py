@@ -61,7 +61,7 @@ def test_node_end_to_end_over_the_in_memory_link():
         reply = node.resolve_target(TargetRequest("q1", "op", pixel_uv=(m.ellipse.cx_px, m.ellipse.cy_px)))
         assert reply.accepted and reply.track_id == 1 and math.hypot(*reply.goal_m[:2]) < 0.03
         reply = node.resolve_target(TargetRequest("q2", "op", pixel_uv=(600.0, 460.0)))
-        assert not reply.accepted and reply.reason == "no manhole at this pixel"
+        assert not reply.accepted and reply.reason.startswith("no ellipse here"), reply.reason
         ground.publish(key(DRONE, Keys.TRACKING_IMAGE), image_from_array(frame, stamp_ns=T0 + 4 * 33_000_000, camera="tracking"))
         assert wait_for(lambda: got[-1].selected_track_id == 1, 5.0)
         assert wait_for(lambda: any(h.ok for h in health), 5.0)
