@@ -209,6 +209,10 @@ class MissionResult:
     lateral_reference: str = "true axis"
     descent_goal_error_m: float = math.nan  # the goal the mission held when the descent started (refined in APPROACH/ALIGN)
     contact_detail: str = ""  # each contact: surface, state, time, position, speed
+    lateral_rms_descent_m: float = math.nan  # the in-shaft lateral RMS (sewerdrone.metrics) in DESCEND only
+    lateral_rms_climb_m: float = math.nan  # ... in the climb (ASCEND, ABORT) only
+    climb_contacts: int = 0  # contacts while climbing (ASCEND, ABORT)
+    climb_fallback: str = ""  # the climb's fallback from the top ToF camera to the flown path: its cause, else ""
     error: str = ""
     index: int = 0  # the mission's place in the evaluation (its seed is the index-th of the seed sequence)
     trajectory: Any = field(default=None, repr=False, compare=False)
@@ -566,6 +570,7 @@ class MissionHarness:
         top_r = float(self.scene.top_radius_m)
         half_h = runner.settings.vehicle.height_m / 2
         dev: list[float] = []
+        phase_dev: dict[str, list[float]] = {"descent": [], "climb": []}
         depth_dev: list[tuple[float, float]] = []
         clear: list[float] = []
         traj: list[tuple[float, ...]] = []
@@ -634,6 +639,8 @@ class MissionHarness:
                 if p[2] < 0.0 and math.hypot(p[0] - axis[0], p[1] - axis[1]) < top_r + 0.2:
                     d = math.hypot(p[0] - safe_xy[0], p[1] - safe_xy[1])
                     dev.append(d)
+                    if st == S.DESCEND or st in (S.ASCEND, S.ABORT):
+                        phase_dev["descent" if st == S.DESCEND else "climb"].append(d)
                     if step % 10 == 0:  # 10 Hz: the airframe's clearance with attitude costs ~2–5 ms a call
                         depth_dev.append((-float(p[2]), d))
                         clear.append(body_clearance_m(self.world, p, q_true))  # the airframe, with its attitude
@@ -667,6 +674,7 @@ class MissionHarness:
             traj=traj, states=states, wall0=wall0, cpu0=cpu0, fault=fault, axis=axis, top_r=top_r, error=error,
             timed_out=timed_out, depth_dev=depth_dev,
         )
+        result = dataclasses.replace(result, **self._phase_metrics(phase_dev, mission))
         if interrupted is not None:  # the report keeps the interrupted mission (how it ended)
             self.result = dataclasses.replace(result, success=False, outcome=Outcome.ERROR.value,
                                               reason=f"interrupted (Ctrl-C); ended {final.value}, landed {result.landed}")
@@ -773,6 +781,30 @@ class MissionHarness:
             contact_detail=self._contact_detail(collisions),
             error=error,
             depth_deviation=np.asarray(depth_dev) if depth_dev else np.zeros((0, 2)),
+        )
+
+    def _phase_metrics(self, phase_dev: dict, mission: Any) -> dict:
+        """The descent's and the climb's lateral RMS (the same deviation, :func:`sewerdrone.metrics.deviation_stats`),
+        the contacts while climbing and the climb's fallback cause (top ToF → flown path)."""
+        from sewerdrone.metrics import TRUE_AXIS, deviation_stats
+
+        log_ = getattr(self, "_state_log", [])
+
+        def state_at(t: float) -> str:
+            st = ""
+            for t0, name in log_:
+                if t0 <= t:
+                    st = name
+            return st
+
+        collisions = list(getattr(self.runner, "collisions", []))
+        incidents = getattr(mission, "incidents", []) if mission is not None else []
+        fb = [i.cause for i in incidents if str(getattr(i, "cause", "")).startswith("top_tof_")]
+        return dict(
+            lateral_rms_descent_m=deviation_stats(phase_dev["descent"], TRUE_AXIS).rms_m,
+            lateral_rms_climb_m=deviation_stats(phase_dev["climb"], TRUE_AXIS).rms_m,
+            climb_contacts=sum(state_at(c.time_s) in ("ASCEND", "ABORT") for c in collisions),
+            climb_fallback=",".join(fb),
         )
 
     def _contact_detail(self, collisions: list) -> str:

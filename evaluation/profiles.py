@@ -251,17 +251,22 @@ class _DelayLink:
 
 
 class DelayedDescent:
-    """What the mission reads of the descent node (``latest_plan``, ``latest_shaft``) as of the end
+    """What the mission reads of the descent node (``latest_plan``, ``latest_shaft``, ``latest_ascent_plan``) as of the end
     of the node's simulated work; everything else is the node's."""
 
     def __init__(self, node: Any) -> None:
         self._node = node
         self._plan = node.latest_plan()
         self._shaft = node.latest_shaft() if hasattr(node, "latest_shaft") else None
+        self._ascent = node.latest_ascent_plan() if hasattr(node, "latest_ascent_plan") else None
 
     def release(self) -> None:
         self._plan = self._node.latest_plan()
         self._shaft = self._node.latest_shaft() if hasattr(self._node, "latest_shaft") else None
+        self._ascent = self._node.latest_ascent_plan() if hasattr(self._node, "latest_ascent_plan") else None
+
+    def latest_ascent_plan(self) -> Any:
+        return self._ascent
 
     def latest_plan(self) -> Any:
         return self._plan
