@@ -212,7 +212,7 @@ class MissionResult:
     lateral_rms_descent_m: float = math.nan  # the in-shaft lateral RMS (sewerdrone.metrics) in DESCEND only
     lateral_rms_climb_m: float = math.nan  # ... in the climb (ASCEND, ABORT) only
     climb_contacts: int = 0  # contacts while climbing (ASCEND, ABORT)
-    climb_fallback: str = ""  # the climb's fallback from the top ToF camera to the flown path: its cause, else ""
+    climb_fallback: str = ""  # the climb's fallback from the top ToF camera to the flown path: "cause: reason", else ""
     error: str = ""
     index: int = 0  # the mission's place in the evaluation (its seed is the index-th of the seed sequence)
     trajectory: Any = field(default=None, repr=False, compare=False)
@@ -799,12 +799,12 @@ class MissionHarness:
 
         collisions = list(getattr(self.runner, "collisions", []))
         incidents = getattr(mission, "incidents", []) if mission is not None else []
-        fb = [i.cause for i in incidents if str(getattr(i, "cause", "")).startswith("top_tof_")]
+        fb = [f"{i.cause}: {i.reason}" for i in incidents if str(getattr(i, "cause", "")).startswith("top_tof_")]
         return dict(
             lateral_rms_descent_m=deviation_stats(phase_dev["descent"], TRUE_AXIS).rms_m,
             lateral_rms_climb_m=deviation_stats(phase_dev["climb"], TRUE_AXIS).rms_m,
             climb_contacts=sum(state_at(c.time_s) in ("ASCEND", "ABORT") for c in collisions),
-            climb_fallback=",".join(fb),
+            climb_fallback="; ".join(fb),
         )
 
     def _contact_detail(self, collisions: list) -> str:

@@ -10,7 +10,7 @@ ones too, with their reason — and its :class:`messages.Health` on ``Keys.HEALT
 The mission state machine reads :meth:`DescentNode.latest_plan` / :meth:`DescentNode.latest_shaft`
 and calls :class:`onboard.descent.controller.DescentController` with them in DESCEND.
 
-During the climb (mission ASCEND or ABORT) the node also subscribes to the top ToF camera
+During the climb (mission ASCEND or ABORT, and AT_BOTTOM before it) the node also subscribes to the top ToF camera
 (``TOF_TOP_DEPTH``, ``TOF_TOP_INFO``; unsubscribed otherwise, so the camera need not render) and plans on
 its newest frame with :func:`~onboard.descent.planner.plan_ascent` (the same planner, looking up),
 publishing the plan on ``Keys.ASCENT_PLAN``; the mission reads :meth:`DescentNode.latest_ascent_plan`.
@@ -37,8 +37,9 @@ log = logging.getLogger(__name__)
 #: Mission states in which the descent plan matters (elsewhere a failed plan is "standby", not a fault).
 IN_SHAFT_STATES = ("ALIGN", "DESCEND", "AT_BOTTOM", "ASCEND")
 
-#: Mission states in which the top ToF camera guides the climb (the node subscribes to it only then).
-CLIMB_STATES = ("ASCEND", "ABORT")
+#: Mission states in which the node subscribes to the top ToF camera: the climb (ASCEND, ABORT) and the
+#: bottom before it (so its frames are there when the climb starts).
+CLIMB_STATES = ("AT_BOTTOM", "ASCEND", "ABORT")
 
 NODE_NAME = "descent"
 

@@ -5,7 +5,8 @@ The descent node plans on every frame of the top ToF camera during the climb
 newest plan through :class:`AscentGuide`: the accepted free-area centres above the drone (wall and ladder
 dilated away by the airframe's radius) give the climb's lateral target, smoothed as the shaft's axis is.
 
-Failsafe: when the top camera fails during the climb — no new frame for ``tof_stale_s`` (frames stale) or
+Failsafe: when the top camera fails during the climb — no new frame for ``tof_stale_s`` (frames stale; the
+first may take ``START_GRACE_S`` from the climb's start) or
 only failed plans for ``tof_stale_s`` (no free area, too many invalid pixels) — the guide gives up for the
 rest of this climb, says why once (``on_fallback(cause, reason)``: the mission records an incident and
 logs it) and the climb steers as before: on the shaft's centre the bottom ToF camera sees, else the
@@ -31,6 +32,9 @@ CAUSE_NO_FREE_AREA = "top_tof_no_free_area"
 RIM_M = 1.0
 #: accepted centres up to this far above the drone set the target (the nearer ones say where to be next)
 LOOK_AHEAD_M = 2.0
+#: from the climb's start, how long the first plan may take (the top camera is subscribed to, starts and
+#: its first frame is planned on) before the frames count as stale
+START_GRACE_S = 3.0
 
 
 def ascent_target_xy(plan: Any, z_m: float) -> np.ndarray | None:
@@ -115,7 +119,7 @@ class AscentGuide:
             self.guided_ticks += 1
             return self.xy.copy()  # at the rim: the opening fills the view; keep the last good centre
         since = max(self._good_s, self._start_s)
-        if now_s - since <= s.tof_stale_s:
+        if now_s - since <= s.tof_stale_s or (self._stamp is None and now_s - self._start_s <= START_GRACE_S):
             return None  # the first frames are on their way (or a short gap): the flown path meanwhile
         if now_s - max(self._new_s, self._start_s) > s.tof_stale_s:
             cause = CAUSE_STALE
