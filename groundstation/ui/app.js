@@ -349,8 +349,9 @@ function drawCamera() {
     info += " · " + det.algorithm + " " + det.candidates.length + " candidates, " + det.manholes.length + " manholes";
     if (!exact) {
       info += " · overlay of an earlier frame (ms old on the image)";
-      x.font = "bold 12px system-ui"; x.fillStyle = "rgba(0,0,0,0.6)"; x.fillRect(4, 4, 150, 18);
-      x.fillStyle = "#ffd000"; x.fillText("overlay " + Math.round(ageMs) + " ms old", 8, 17);
+      x.font = "bold 12px system-ui"; x.fillStyle = "rgba(0,0,0,0.6)"; x.fillRect(4, 4, 210, 18);
+      const age = ageMs >= 0 ? "overlay " + Math.round(ageMs) + " ms old" : "overlay of a frame " + Math.round(-ageMs) + " ms later";
+      x.fillStyle = "#ffd000"; x.fillText(age, 8, 17);
     }
     if (det.reason) info += " · " + det.reason;
   } else {
