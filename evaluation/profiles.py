@@ -195,6 +195,13 @@ class FieldCameras:
         tr = cameras.TrackingRenderer(world, ti, noise=sim_settings.tracking_noise, seed=sim_settings.seed)
         tof = cameras.TofRenderer(world, fi, seed=sim_settings.seed + 1, dropout_prob=sim_settings.tof_dropout_prob,
                                   noise=sim_settings.tof_noise)
+        # the top ToF camera (the same model, looking up): the bottom one's calibration error draws, multipath
+        from sewerdrone.cameras import top_tof_camera_info
+
+        ui = top_tof_camera_info(rate_hz=fi.rate_hz)
+        pub_u = perturbed_info(ui, cal.tof_focal, cal.tof_pp_px, cal.tof_rot_rad, cal.tof_xyz_m)
+        top = cameras.TofRenderer(world, ui, seed=sim_settings.seed + 2, dropout_prob=sim_settings.tof_dropout_prob,
+                                  noise=sim_settings.tof_noise)
         self.blur_px: list[float] = []
         self.cameras = SimCameras(
             tracking_info=pub_t, tof_info=pub_f,
@@ -202,6 +209,9 @@ class FieldCameras:
                                 self._tracking_effect if p.tracking_effects else None),
             tof=_TrueMount(tof, pub_f.T_base_optical_matrix(), fi.T_base_optical_matrix(),
                            self._tof_effect if p.tof_effects else None),
+            tof_top_info=pub_u,
+            tof_top=_TrueMount(top, pub_u.T_base_optical_matrix(), ui.T_base_optical_matrix(),
+                               self._top_tof_effect if p.tof_effects else None),
         )
 
     def _tracking_effect(self, inner: Any, T: np.ndarray) -> Any:
@@ -221,6 +231,20 @@ class FieldCameras:
         if depth is None:
             return None
         out = wet_floor(multipath(depth), self._rng)
+        lo, hi = self.true_tof_info.depth_min_m, self.true_tof_info.depth_max_m
+        with np.errstate(invalid="ignore"):
+            out[~((out >= lo) & (out <= hi))] = np.nan
+        return out
+
+
+    def _top_tof_effect(self, inner: Any, T: np.ndarray) -> Any:
+        """The top ToF's field effects: multipath (no wet floor above it), then its range."""
+        from sim.sensor_effects import multipath
+
+        depth = inner.render(T)
+        if depth is None:
+            return None
+        out = multipath(depth)
         lo, hi = self.true_tof_info.depth_min_m, self.true_tof_info.depth_max_m
         with np.errstate(invalid="ignore"):
             out[~((out >= lo) & (out <= hi))] = np.nan
