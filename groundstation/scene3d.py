@@ -9,7 +9,7 @@ the request is disabled on the server.
 
 All updates come from the ground station's processing thread (:class:`GroundStationState`), never
 from a Zenoh callback. The scene has a budget so the 3D view never costs the camera (each update is
-a message every browser must apply and redraw): the pose at 5 Hz, the flown path once a second as one
+a message every browser must apply and redraw): the pose at 2.5 Hz, the flown path once a second as one
 line object of at most ``trail_max_points`` points, the ToF cloud once a second decimated to at most
 ``cloud_max_points`` points, everything else only when it changed. The browser side of the budget
 (render on change) is ``groundstation/ui/budget3d.js``. Labels are placed so they do not overlap.
@@ -50,7 +50,7 @@ class SceneParams:
     ladder_depth_m: float = 0.14
     safe_zone_radius_m: float = 0.12
     reached_tolerance_m: float = 0.15
-    pose_period_s: float = 0.2
+    pose_period_s: float = 0.4
     trail_period_s: float = 1.0
     trail_max_points: int = 400
     cloud_period_s: float = 1.0

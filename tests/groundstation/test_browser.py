@@ -438,7 +438,7 @@ def test_the_3d_view_has_a_budget_and_is_remembered_and_can_be_off(browser):
             f1 = frame.evaluate(f"{budget}.frames")
             assert f1 - f0 <= 3 * frame.evaluate(f"{budget}.maxFps") + 2, (f0, f1)
             assert frame.evaluate(f"{budget}.messages") > 0
-            # scene updates: pose at 5 Hz, cloud and path at 1 Hz, decimated
+            # scene updates: pose at 2.5 Hz (asserted ≤ 5 Hz), cloud and path at 1 Hz, decimated
             assert wait_for(lambda: scene.sent.get("cloud", 0) >= 2, 10.0)
             n0 = dict(scene.sent)
             import time
