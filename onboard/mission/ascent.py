@@ -12,6 +12,13 @@ rest of this climb, says why once (``on_fallback(cause, reason)``: the mission r
 logs it) and the climb steers as before: on the shaft's centre the bottom ToF camera sees, else the
 drift-corrected flown path. Within ``RIM_M`` below the street the opening fills the camera's view and the
 rim comes within its minimum range: there the last good centre is kept (not a failure).
+
+Calibration against the bottom camera: a mount or principal-point error of the top camera of a degree
+moves its centres by 1–3 cm at the depths it plans on (the evaluation's field profile draws such errors).
+At the climb's start both cameras see the same shaft: the first ``CAL_FRAMES`` top centres are compared
+with the bottom camera's shaft centre (the one the descent flew on) and their mean difference (at most
+``CAL_MAX_M``) is taken off every later top centre; meanwhile the bottom centre steers. Without a bottom
+centre the top one steers uncalibrated.
 """
 
 from __future__ import annotations
@@ -35,6 +42,9 @@ LOOK_AHEAD_M = 2.0
 #: from the climb's start, how long the first plan may take (the top camera is subscribed to, starts and
 #: its first frame is planned on) before the frames count as stale
 START_GRACE_S = 3.0
+#: top frames compared with the bottom camera's centre at the climb's start, and the largest offset taken
+CAL_FRAMES = 8
+CAL_MAX_M = 0.08
 
 
 def ascent_target_xy(plan: Any, z_m: float) -> np.ndarray | None:
@@ -82,13 +92,16 @@ class AscentGuide:
         self._new_s = -math.inf
         self._good_s = -math.inf
         self._last_reason = "no plan from the top ToF camera yet"
+        self._cal: list[np.ndarray] = []
+        self.offset_xy: np.ndarray | None = None  # the top camera's offset against the bottom one, once measured
 
     @property
     def fell_back(self) -> bool:
         return bool(self.fallback_cause)
 
-    def target(self, pos: np.ndarray, now_s: float, street_z: float) -> np.ndarray | None:
-        """The lateral target now, or None (no top camera, not yet a fresh plan, or fallen back)."""
+    def target(self, pos: np.ndarray, now_s: float, street_z: float, below_xy: np.ndarray | None = None) -> np.ndarray | None:
+        """The lateral target now, or None (no top camera, not yet a fresh plan, calibrating against
+        ``below_xy`` (the bottom camera's fresh shaft centre), or fallen back)."""
         if self.fell_back:
             return None
         node = self._descent()
@@ -106,18 +119,24 @@ class AscentGuide:
             xy = ascent_target_xy(plan, float(pos[2]))
             if xy is not None and float(np.hypot(*(xy - pos[:2]))) > s.max_shaft_correction_m:
                 xy, self._last_reason = None, f"free centre {float(np.hypot(*(xy - pos[:2]))):.2f} m away: implausible"
+            if xy is not None and self.offset_xy is None and below_xy is not None:
+                self._cal.append(xy - np.asarray(below_xy, dtype=float))
+                if len(self._cal) >= CAL_FRAMES:
+                    off = np.mean(self._cal, axis=0)
+                    n = float(np.hypot(*off))
+                    self.offset_xy = off if n <= CAL_MAX_M else off * (CAL_MAX_M / n)
             if xy is not None:
                 fresh = now_s - self._good_s <= s.tof_stale_s and self.xy is not None
                 self.xy = xy if not fresh else (1.0 - s.shaft_smoothing) * self.xy + s.shaft_smoothing * xy
                 self._good_s = now_s
             elif not plan.ok:
                 self._last_reason = (plan.reason or "no reason given").split(";")[0]
-        if now_s - self._good_s <= s.tof_stale_s:
+        if now_s - self._good_s <= s.tof_stale_s or (self.xy is not None and pos[2] > street_z - RIM_M):
+            # (at the rim the opening fills the view: the last good centre is kept)
+            if self.offset_xy is None and below_xy is not None and len(self._cal) < CAL_FRAMES:
+                return None  # calibrating against the bottom camera: its centre steers meanwhile
             self.guided_ticks += 1
-            return self.xy.copy()
-        if self.xy is not None and pos[2] > street_z - RIM_M:
-            self.guided_ticks += 1
-            return self.xy.copy()  # at the rim: the opening fills the view; keep the last good centre
+            return self.xy - (self.offset_xy if self.offset_xy is not None else 0.0)
         since = max(self._good_s, self._start_s)
         if now_s - since <= s.tof_stale_s or (self._stamp is None and now_s - self._start_s <= START_GRACE_S):
             return None  # the first frames are on their way (or a short gap): the flown path meanwhile

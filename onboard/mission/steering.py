@@ -133,7 +133,7 @@ class Steering:
         if not self.inside_shaft(pos) or not self.route:
             return self.follow_route(pos)
         axis = self._shaft_axis(pos, now)
-        up = self.ascent.target(pos, now, self.street_z) if self.ascent is not None else None
+        up = self.ascent.target(pos, now, self.street_z, axis) if self.ascent is not None else None
         while len(self.route) > 1 and abs(float(pos[2] - self.route[0][2])) <= max(s.arrive_tolerance_m, 0.2):
             self.route.pop(0)
         wp = self.route[0]
