@@ -314,10 +314,10 @@ function drawCamera() {
   const h = currentFrame.hdr;
   if (c.width !== h.w || c.height !== h.h) { c.width = h.w; c.height = h.h; }
   x.drawImage(currentFrame.bitmap, 0, 0);
-  let det = detsByStamp.get(h.stamp), exact = !!det, ageMs = 0;
+  let det = detsByStamp.get(h.stamp), exact = !!det, ageMs = 0, detStamp = det ? h.stamp : null;
   if (!det && latestDet) {     // this frame's detections are not here (yet): the latest ones, with their age
     ageMs = h.stamp_ms - latestDet.stamp_ms;
-    if (Math.abs(ageMs) <= 2000) det = latestDet.data; else ageMs = 0;
+    if (Math.abs(ageMs) <= 2000) { det = latestDet.data; detStamp = latestDet.stamp; } else ageMs = 0;
   }
   let info = h.undistorted ? "undistorted" : "raw (no camera info)";
   if (det) {
@@ -345,7 +345,7 @@ function drawCamera() {
       if (mh.track_id && mh.track_id === selected) drawGoal(x, mh.center_px[0], mh.center_px[1]);
     }
     x.restore();
-    gs.lastOverlay = { stamp: h.stamp, candidates: det.candidates.length, manholes: det.manholes.length, confirmed, selected, exact, age_ms: ageMs };
+    gs.lastOverlay = { stamp: h.stamp, det_stamp: detStamp, candidates: det.candidates.length, manholes: det.manholes.length, confirmed, selected, exact, age_ms: ageMs };
     info += " · " + det.algorithm + " " + det.candidates.length + " candidates, " + det.manholes.length + " manholes";
     if (!exact) {
       info += " · overlay of an earlier frame (ms old on the image)";

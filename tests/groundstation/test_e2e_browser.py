@@ -70,11 +70,14 @@ def test_operator_flies_the_real_stack_from_the_page():
             page.click("#camera", position={"x": 30, "y": 470})
             page.wait_for_function("document.getElementById('target-status').textContent.match(/^(Rejected|Accepted)/)")
             assert page.text_content("#target-status").startswith("Rejected")
-            stamp = page.evaluate("window.gs.lastOverlay.stamp")
+            stamp = page.evaluate("window.gs.lastOverlay.det_stamp")  # the detections the overlay shows
             det = httpx.get(f"{base}/api/drones/drone1/detections/{stamp}", headers=headers).json()
             mh = next(m for m in det["manholes"] if m["confirmed"])
+            n = page.evaluate("window.gs.clicks.length")
             page.click("#camera", position={"x": mh["ellipse"]["cx_px"], "y": mh["ellipse"]["cy_px"]})
-            page.wait_for_function("document.getElementById('target-status').textContent.startsWith('Accepted')")
+            page.wait_for_function(f"window.gs.clicks.length > {n}")
+            assert page.evaluate("window.gs.clicks[window.gs.clicks.length - 1]")["accepted"], page.evaluate(
+                "window.gs.clicks[window.gs.clicks.length - 1]")
             page.wait_for_function(f"window.gs.lastOverlay.selected === {mh['track_id']}")
             page.screenshot(path=str(SHOTS / "e2e_02_target_accepted.png"))
             page.keyboard.press("Escape")
