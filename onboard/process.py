@@ -136,6 +136,7 @@ class OnboardProcess:
                 controller=self.controller,
                 settings=s.mission,
                 vio=self.vio,
+                clock_ns=self._stamp_clock_ns,
             )
             self.mission.start()
         except BaseException:

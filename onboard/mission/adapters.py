@@ -72,8 +72,12 @@ class MissionLink:
     """
 
     def __init__(self, link: Any, drone_id: str, node: str, clock: Callable[[], float],
-                 on_command: Callable[[Any], Any], on_target: Callable[[Any], Any]) -> None:
+                 on_command: Callable[[Any], Any], on_target: Callable[[Any], Any],
+                 clock_ns: Callable[[], int] | None = None) -> None:
         self.link = link
+        # stamps of what the mission publishes: the process's capture clock (the simulated epoch clock in
+        # lockstep runs), so a log holds one time base
+        self.clock_ns = clock_ns or messages.now_ns
         self.drone_id = drone_id
         self.node = node
         self._clock = clock
@@ -144,7 +148,7 @@ class MissionLink:
             self._outbox.append((key(self.drone_id, suffix), msg))
 
     def log(self, level: LogLevel, event: str, message: str, node: str = "") -> None:
-        self.queue(Keys.LOG, LogEvent(Header(messages.now_ns()), level, node or self.node, event, message))
+        self.queue(Keys.LOG, LogEvent(Header(self.clock_ns()), level, node or self.node, event, message))
 
     def flush(self) -> None:
         with self._lock:
@@ -189,5 +193,5 @@ class MissionLink:
         if self.gs_seen and not self.gs_alive:
             detail += "; ground station link lost"
         self.queue(Keys.HEALTH + "/" + self.node, messages.Health(
-            Header(messages.now_ns()), self.node, bool(ok), detail,
+            Header(self.clock_ns()), self.node, bool(ok), detail,
             (messages.StreamStat("vehicle_state", round(self._vs_rate_hz, 2), 0.0),), self.decode_errors))

@@ -91,7 +91,8 @@ class Mission:
     """
 
     def __init__(self, link: Any, drone_id: str, bridge: Bridge, *, detection: Any = None, descent: Any = None,
-                 controller: Any = None, settings: MissionSettings = MissionSettings(), vio: Any = None) -> None:
+                 controller: Any = None, settings: MissionSettings = MissionSettings(), vio: Any = None,
+                 clock_ns: Any = None) -> None:
         check_name("drone_id", drone_id)
         if not isinstance(settings, MissionSettings):
             raise ValueError(f"settings must be a MissionSettings, got {type(settings).__name__}")
@@ -106,7 +107,7 @@ class Mission:
         self._lock = threading.RLock()
         self._closing = threading.Event()
         self._now_s = 0.0
-        self.io = MissionLink(link, drone_id, NODE, lambda: self._now_s, self._on_command, self._on_target)
+        self.io = MissionLink(link, drone_id, NODE, lambda: self._now_s, self._on_command, self._on_target, clock_ns=clock_ns)
         self.jobs = VehicleJobs()
         self.shaft = ShaftAxis(settings)
         self.fly = Steering(bridge, settings, self._shaft_axis_xy)
@@ -465,7 +466,7 @@ class Mission:
     def _queue_state(self) -> None:
         self._last_state_pub = self._now_s
         g = self._goal
-        self.io.queue(Keys.MISSION_STATE, MissionState(Header(messages.now_ns(), "map"), self.state, self.previous, self.reason,
+        self.io.queue(Keys.MISSION_STATE, MissionState(Header(self.io.clock_ns(), "map"), self.state, self.previous, self.reason,
                                                        None if g is None else vec3(g), self._track_id))
 
     def _log(self, level: LogLevel, event: str, message: str, node: str = NODE) -> None:

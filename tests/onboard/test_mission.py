@@ -792,3 +792,18 @@ def test_no_opening_under_the_goal_goes_back_to_await_target_instead_of_descendi
     desc.ok = True  # the operator's next goal is over an opening: the descent starts
     assert h.mission.fly_to_goal((1.0, 0.0)).accepted
     h.run_until(S.DESCEND, max_s=20.0)
+
+
+def test_what_the_mission_publishes_is_stamped_by_the_process_clock():
+    """A lockstep run gives the simulated epoch clock: mission state, logs and health share the cameras' time
+    base (one log, one timeline), not the wall clock."""
+    t0 = 1_700_000_000_000_000_000
+    sim_t = [0.0]
+    h = make(detection=FakeDetection(), clock_ns=lambda: t0 + int(round(sim_t[0] * 1e9)))
+    assert h.cmd("takeoff").accepted
+    for _ in range(20):
+        sim_t[0] = h.t
+        h.tick()
+    assert h.states and h.logs
+    stamps = [m.header.stamp_ns for m in h.states] + [e.header.stamp_ns for e in h.logs]
+    assert all(t0 <= s <= t0 + 60 * 10**9 for s in stamps), stamps[:5]
