@@ -354,14 +354,19 @@ def build_report(path: str | os.PathLike, output: str | os.PathLike | None = Non
     fig, ax = plt.subplots(figsize=(8, 3.5))
     _shade_states(ax, spans, t0)
     dur = max((end - t0) / 1e9, 1.0)
-    bins = np.arange(0.0, dur + 1.0, 1.0)
+    # one-second bins, at most 2000 of them (a long log, or one whose clocks disagree, must not cost memory in
+    # proportion to its time span); counts are scaled to "per second" whatever the bin width
+    width = max(1.0, dur / 2000.0)
+    bins = np.arange(0.0, dur + width, width)
     if s.tracking_times:
-        ax.hist((np.array(s.tracking_times) - t0) / 1e9, bins=bins, histtype="step", color="#636363", label="tracking frames / s")
+        tt = (np.array(s.tracking_times) - t0) / 1e9
+        ax.hist(tt, bins=bins, weights=np.full(len(tt), 1.0 / width), histtype="step", color="#636363", label="tracking frames / s")
     if s.detections:
         td = (np.array([d[0] for d in s.detections]) - t0) / 1e9
         found = np.array([d[1] > 0 for d in s.detections])
-        ax.hist(td, bins=bins, histtype="step", color="#3182bd", label="detections / s")
-        ax.hist(td[found], bins=bins, histtype="stepfilled", alpha=0.4, color="#31a354", label="with a manhole / s")
+        w = np.full(len(td), 1.0 / width)
+        ax.hist(td, bins=bins, weights=w, histtype="step", color="#3182bd", label="detections / s")
+        ax.hist(td[found], bins=bins, weights=w[found], histtype="stepfilled", alpha=0.4, color="#31a354", label="with a manhole / s")
     ax.set_xlabel("time (s)")
     ax.set_ylabel("per second")
     ax.legend(loc="best", fontsize=8)

@@ -81,3 +81,36 @@ def test_mission_list(tmp_path, make_log):
     with pytest.raises(ValueError, match="directory"):
         list_missions(tmp_path / "nope")
     assert summarize(a.path) == sa
+
+
+def test_a_log_whose_clocks_disagree_by_years_still_reports_in_bounded_memory(tmp_path):
+    """One message stamped three years after the rest (two clocks in one log) must not make the detection-rate
+    plot allocate a bin per second of the span (it once took 17 GB)."""
+    import resource
+
+    from sewerdrone import messages as m
+
+    from groundstation.logs.writer import LogWriter
+    from evaluation.synth_logs import synthetic_mission
+
+    import dataclasses
+
+    path = tmp_path / "two-clocks.mcap"
+    w = LogWriter(path)
+    last, state = 0, None
+    for k, msg, t in synthetic_mission(SynthParams(duration_s=4.0, seed=2)):
+        w.write(k, m.encode(msg), receive_ns=t, msg=msg)
+        last = max(last, t)
+        if isinstance(msg, m.MissionState):
+            state = (k, msg)
+    far = last + 3 * 365 * 86400 * 10**9
+    k, msg = state
+    late = dataclasses.replace(msg, header=dataclasses.replace(msg.header, stamp_ns=far))
+    w.write(k, m.encode(late), receive_ns=far, msg=late)
+    w.close()
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    res = build_report(path, tmp_path / "r.html")
+    grown_mb = (resource.getrusage(resource.RUSAGE_SELF).ru_maxrss - before) / 1024
+    assert res, res.reason
+    assert res.numbers.duration_s > 3 * 365 * 86400 * 0.99
+    assert grown_mb < 1500, grown_mb
