@@ -279,12 +279,15 @@ def build_report(path: str | os.PathLike, output: str | os.PathLike | None = Non
         import json
 
         Tr = np.array([r[:4] for r in s.truth], dtype=float)
-        t_in = np.zeros(len(Tr), bool)
-        for st, a, b in spans:
-            if st in desc_states:
-                t_in |= (Tr[:, 0] >= a) & (Tr[:, 0] < b)
+        ta = np.asarray(json.loads(true_axis), dtype=float)
+        top_r = float(s.meta.get("sim_top_radius_m", "nan"))
+        # in the shaft as evaluate counts it: below the street, within the opening (+ 0.2 m); by the truth's
+        # own positions, so the truth's and the states' clocks need not agree
+        t_in = Tr[:, 3] < 0.0
+        if math.isfinite(top_r):
+            t_in &= np.hypot(Tr[:, 1] - ta[0], Tr[:, 2] - ta[1]) < top_r + 0.2
         if t_in.any():
-            d_dev, dev_ref = lateral_deviation(Tr[t_in, 1:3], true_axis_xy_m=json.loads(true_axis))
+            d_dev, dev_ref = lateral_deviation(Tr[t_in, 1:3], true_axis_xy_m=ta)
             dev_z = Tr[t_in, 3]
     elif axis is not None and len(d_dev):
         d_dev, dev_ref = lateral_deviation(V[in_desc, 1:3], fitted_axis_xy_m=axis)
