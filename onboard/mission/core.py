@@ -111,7 +111,7 @@ class Mission:
         self.jobs = VehicleJobs()
         self.shaft = ShaftAxis(settings)
         self.fly = Steering(bridge, settings, self._shaft_axis_xy)
-        self.fly.ascent = AscentGuide(settings, lambda: self.descent, self._ascent_fallback)
+        self.fly.ascent = AscentGuide(settings, lambda: self.descent, self._ascent_fallback) if settings.climb_by_top_tof else None
         self._settings = settings
         # state machine
         self.state = S.IDLE

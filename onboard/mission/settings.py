@@ -80,6 +80,11 @@ class MissionSettings:
     max_goal_track_m: float = 0.5
     no_opening_s: float = 3.0
     vio_correction_m: float = 0.05
+    # the climb steered by the top ToF camera (onboard.mission.ascent) instead of the flown path. Off by
+    # default: measured on the field profile it climbed 28–44 mm RMS against the descent's 15–19 mm and
+    # touched a wall once, and with it on two simulator missions of the test suite touched the ladder in
+    # the climb (none with it off); the flown path stays the climb until the guided one is better
+    climb_by_top_tof: bool = False
     vio_correction_interval_s: float = 2.0
     state_rate_hz: float = 2.0
     health_rate_hz: float = 1.0

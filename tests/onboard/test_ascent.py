@@ -120,8 +120,19 @@ def _climb(h, node, *, stop_at_z=None):
     return np.array(xs)
 
 
+GUIDED = MissionSettings(align_dwell_s=0.5, bottom_dwell_s=1.0, climb_by_top_tof=True)
+
+
+def test_the_guided_climb_is_opt_in():
+    """By default the climb follows the flown path (the guided one has not yet flown better); opted in, the
+    mission holds an ascent guide."""
+    assert MissionSettings().climb_by_top_tof is False
+    assert make(detection=FakeDetection()).mission.fly.ascent is None
+    assert make(GUIDED, detection=FakeDetection()).mission.fly.ascent is not None
+
+
 def test_the_climb_steers_on_the_free_centre_above():
-    h = make(detection=FakeDetection(goal=(3.0, 1.0, 0.0)))
+    h = make(GUIDED, detection=FakeDetection(goal=(3.0, 1.0, 0.0)))
     node = TopNode(h.bridge, (3.08, 1.0))  # the free centre above: 8 cm off the flown path (ladder side away)
     h.mission.descent = node
     assert h.cmd("takeoff").accepted
@@ -133,7 +144,7 @@ def test_the_climb_steers_on_the_free_centre_above():
 
 
 def test_the_climb_falls_back_to_the_flown_path_when_top_frames_stop():
-    h = make(detection=FakeDetection(goal=(3.0, 1.0, 0.0)))
+    h = make(GUIDED, detection=FakeDetection(goal=(3.0, 1.0, 0.0)))
     node = TopNode(h.bridge, (3.08, 1.0))
     h.mission.descent = node
     assert h.cmd("takeoff").accepted
