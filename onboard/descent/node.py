@@ -22,6 +22,7 @@ import logging
 import threading
 import time
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -263,6 +264,25 @@ class DescentNode:
                 return
             self.process_pending()  # logs and survives a failed frame: never lose the worker
 
+
+    def _frame_and_pose(self, img: Any, info: Any, stamp: int, info_name: str, frame_name: str) -> tuple[str, Any, Any]:
+        """The depth array of a ToF frame and the vehicle's pose at its stamp, or why there is none:
+        ``(why, depth, look)`` with ``why`` empty when both are good."""
+        if info is None:
+            return f"no {info_name} yet", None, None
+        try:
+            depth = messages.image_to_array(img)
+        except DecodeError as exc:
+            return f"bad {frame_name}: {exc}", None, None
+        if img.encoding != messages.ImageEncoding.DEPTH_MM_U16:
+            return f"{frame_name} encoding is {img.encoding.value}, expected 16UC1 depth", depth, None
+        if depth.shape != (info.height, info.width):
+            return f"bad {frame_name}: {img.width}×{img.height}, camera info says {info.width}×{info.height}", depth, None
+        look = self.poses.at(stamp, max_gap_ns=int(self.params.max_pose_gap_s * 1e9))
+        if not look:
+            return f"no vehicle pose at the {frame_name}'s time: {look.reason}", depth, look
+        return "", depth, look
+
     def process(self, img: messages.Image, info: messages.CameraInfo | None, position=None) -> messages.DescentPlan:
         """Plan on one frame and publish; also usable synchronously (tests, replay)."""
         t0 = time.perf_counter()
@@ -270,22 +290,7 @@ class DescentNode:
         header = messages.Header(stamp_ns=stamp, frame_id="map", seq=self._next_seq())
         pos = np.zeros(3) if position is None else np.asarray(position, dtype=float)
         result = fit = None
-        why = ""
-        if info is None:
-            why = "no ToF camera info yet"
-        if not why:
-            try:
-                depth = messages.image_to_array(img)
-                if img.encoding != messages.ImageEncoding.DEPTH_MM_U16:
-                    why = f"frame encoding is {img.encoding.value}, expected 16UC1 depth"
-                elif depth.shape != (info.height, info.width):
-                    why = f"bad frame: {img.width}×{img.height}, camera info says {info.width}×{info.height}"
-            except DecodeError as exc:
-                why = f"bad frame: {exc}"
-        if not why:
-            look = self.poses.at(stamp, max_gap_ns=int(self.params.max_pose_gap_s * 1e9))
-            if not look:
-                why = f"no vehicle pose at the frame's time: {look.reason}"
+        why, depth, look = self._frame_and_pose(img, info, stamp, "ToF camera info", "frame")
         if why:
             plan_msg = messages.DescentPlan(header, False, why, (), (), tuple(float(c) for c in pos), 1.0,
                                             processing_ms=(time.perf_counter() - t0) * 1e3)
@@ -326,22 +331,7 @@ class DescentNode:
         header = messages.Header(stamp_ns=stamp, frame_id="map", seq=self._next_seq())
         with self._lock:
             pos = self._vehicle_position.copy()
-        why, depth, look = "", None, None
-        if info is None:
-            why = "no top ToF camera info yet"
-        else:
-            try:
-                depth = messages.image_to_array(img)
-                if img.encoding != messages.ImageEncoding.DEPTH_MM_U16:
-                    why = f"top ToF frame encoding is {img.encoding.value}, expected 16UC1 depth"
-                elif depth.shape != (info.height, info.width):
-                    why = f"bad top ToF frame: {img.width}×{img.height}, camera info says {info.width}×{info.height}"
-            except DecodeError as exc:
-                why = f"bad top ToF frame: {exc}"
-        if not why:
-            look = self.poses.at(stamp, max_gap_ns=int(self.params.max_pose_gap_s * 1e9))
-            if not look:
-                why = f"no vehicle pose at the top ToF frame's time: {look.reason}"
+        why, depth, look = self._frame_and_pose(img, info, stamp, "top ToF camera info", "top ToF frame")
         plan_msg = None
         if not why:
             now = self._clock_ns() if self.params.check_age else None
