@@ -56,6 +56,9 @@ class Keys:
     TOF_INFO = "camera/tof/info"
     TOF_TOP_DEPTH = "camera/tof_top/depth"  # the top ToF camera (looking up; guides the climb)
     TOF_TOP_INFO = "camera/tof_top/info"
+    # liveliness tokens ``camera/tof_top/wanted/<consumer>``: a node that needs the top ToF camera holds
+    # one; the camera runs only while one is alive (a recorder's catch-all subscription does not start it)
+    TOF_TOP_WANTED = "camera/tof_top/wanted"
     DETECTIONS = "detections"
     VEHICLE_STATE = "vehicle/state"
     DESCENT_PLAN = "descent/plan"

@@ -11,10 +11,10 @@ drone's camera drivers publish:
 * ``Keys.TRACKING_INFO`` / ``Keys.TOF_INFO``: :class:`~sewerdrone.messages.CameraInfo` every
   ``info_period_s`` and whenever it changes
 * ``Keys.TOF_TOP_DEPTH`` / ``Keys.TOF_TOP_INFO``: the top ToF camera (the same model, looking up), at
-  ``tof_rate_hz``, only while it is wanted: enabled (:meth:`SimRunner.set_top_tof_enabled`) or subscribed to
-  by name (the link's ``has_subscribers(exact=True)``, checked twice a second: a recorder's or ground
-  station's catch-all subscription does not count on the in-process link; Zenoh's matching status counts
-  it), so it costs nothing when unused
+  ``tof_rate_hz``, only while it is wanted: enabled (:meth:`SimRunner.set_top_tof_enabled`) or asked for
+  by a liveliness token under ``Keys.TOF_TOP_WANTED`` (the descent node holds one while it plans the
+  climb on it), so it costs nothing when unused; a recorder's or ground station's catch-all subscription
+  does not start it (Zenoh's matching status cannot tell it from a consumer's)
 * ``Keys.SIM_TRUTH``: :class:`~sewerdrone.messages.SimTruth` at 10 Hz (never used onboard)
 * ``Keys.ODOMETRY``: :class:`~sewerdrone.messages.VisualOdometry` at ``vio_rate_hz`` (50 Hz): the tracking
   camera's VIO, the true pose plus the VO drift model (the onboard forwards it to the autopilot)
@@ -596,7 +596,11 @@ class SimRunner:
         self._tof_enabled = True
         self._tof_top_enabled = False
         self._tof_top_wanted = False
-        self._tof_top_checked_s = -math.inf
+        self._tof_top_requests: set[str] = set()  # alive tokens under Keys.TOF_TOP_WANTED
+        self._tof_top_watch = None
+        watch = getattr(self.link, "watch_liveliness", None)
+        if watch is not None and self.cameras.tof_top is not None:
+            self._tof_top_watch = watch(key(drone_id, Keys.TOF_TOP_WANTED) + "/**", self._on_top_tof_request)
         self._token = link.declare_token(key(drone_id, Keys.ALIVE + "/sim"))
         self._raw_video = _raw_video_publisher(link)
         self._payloads = _PayloadPool()
@@ -644,26 +648,22 @@ class SimRunner:
         self._tof_enabled = enabled
 
     def set_top_tof_enabled(self, enabled: bool) -> None:
-        """Render and publish the top ToF camera whether or not anyone subscribes (True) or only while
-        someone does (False, the default)."""
+        """Render and publish the top ToF camera whether or not anyone asks for it (True) or only while a
+        liveliness token under ``Keys.TOF_TOP_WANTED`` is alive (False, the default)."""
         self._tof_top_enabled = bool(enabled)
-        self._tof_top_checked_s = -math.inf
+
+    def _on_top_tof_request(self, token_key: str, alive: bool) -> None:
+        """A consumer's token under ``Keys.TOF_TOP_WANTED`` appeared or went (a link callback)."""
+        if alive:
+            self._tof_top_requests.add(token_key)
+        else:
+            self._tof_top_requests.discard(token_key)
 
     def _top_tof_wanted(self) -> bool:
-        """Enabled, or subscribed to (asked of the link at most twice a simulated second)."""
+        """Enabled, or asked for by a live token."""
         if self.cameras.tof_top is None or self.cameras.tof_top_info is None:
             return False
-        if self._tof_top_enabled:
-            wanted = True
-        elif self._t - self._tof_top_checked_s < 0.5:
-            return self._tof_top_wanted
-        else:
-            self._tof_top_checked_s = self._t
-            has = getattr(self.link, "has_subscribers", None)
-            try:
-                wanted = bool(has(self._keys["tof_top"], exact=True)) if has is not None else False
-            except Exception:
-                wanted = False
+        wanted = self._tof_top_enabled or bool(self._tof_top_requests)
         if wanted and not self._tof_top_wanted:
             self._next["tof_top"] = self._t
             self._info_dirty = True
@@ -971,10 +971,12 @@ class SimRunner:
             return
         self._stop.set()
         self._closed = True
-        try:
-            self._token.close()
-        except Exception:
-            log.debug("closing the liveliness token failed", exc_info=True)
+        for h in (self._token, self._tof_top_watch):
+            try:
+                if h is not None:
+                    h.close()
+            except Exception:
+                log.debug("closing a liveliness handle failed", exc_info=True)
         if self.autopilot is not None:
             self.autopilot.close()
         if self.tee is not None:

@@ -204,7 +204,8 @@ class DescentNode:
         if wanted:
             d = self.drone_id
             handles = [self.link.subscribe(key(d, Keys.TOF_TOP_INFO), self._on_top_info),
-                       self.link.subscribe(key(d, Keys.TOF_TOP_DEPTH), self._on_top_depth)]
+                       self.link.subscribe(key(d, Keys.TOF_TOP_DEPTH), self._on_top_depth),
+                       self.link.declare_token(key(d, Keys.TOF_TOP_WANTED) + "/descent")]  # starts the camera
             with self._lock:
                 self._top_handles = handles
             return

@@ -162,12 +162,15 @@ def test_descent_node_plans_on_the_top_camera_only_during_the_climb():
     other = link.peer()
     topic = key(DRONE, Keys.TOF_TOP_DEPTH)
     node = DescentNode(link, DRONE, threaded=False).start()
+    asks: dict = {}
+    other.watch_liveliness(key(DRONE, Keys.TOF_TOP_WANTED) + "/**", lambda k, alive: asks.__setitem__(k, alive))
     try:
         node.process_pending()
-        assert not node.top_subscribed and not link.has_subscribers(topic)
+        assert not node.top_subscribed and not link.has_subscribers(topic) and not any(asks.values())
         other.publish(key(DRONE, Keys.MISSION_STATE), MissionState(Header(1, "map"), S.ASCEND, S.AT_BOTTOM, "climb", None, 0))
         node.process_pending()
         assert node.top_subscribed and link.has_subscribers(topic)
+        assert any(asks.values())  # the node asks the camera to run (a liveliness token)
         scene = ShaftScene(axis_xy_m=(0.4, 0.2), depth_m=6.0, ladder_bearing_rad=1.0)
         goal = ladder_safe_zone_center(scene)
         pos = (float(goal[0]) - 0.05, float(goal[1]) + 0.04, -3.0)
@@ -192,7 +195,7 @@ def test_descent_node_plans_on_the_top_camera_only_during_the_climb():
         assert float(np.hypot(*(xy - goal))) < 0.03  # the free centre above: the ladder's safe zone
         other.publish(key(DRONE, Keys.MISSION_STATE), MissionState(Header(2, "map"), S.RETURN, S.ASCEND, "out", None, 0))
         node.process_pending()
-        assert not node.top_subscribed and not link.has_subscribers(topic)
+        assert not node.top_subscribed and not link.has_subscribers(topic) and not any(asks.values())
     finally:
         node.close()
 
