@@ -1,0 +1,14 @@
+"""The parts of the onboard MAVLink bridge (:class:`onboard.mavlink_bridge.MavlinkBridge` owns one of each).
+
+- :mod:`onboard.bridge.frames`: ``map`` ENU/FLU against PX4's NED/FRD (the one place they are converted).
+- :mod:`onboard.bridge.px4`: PX4 flight modes, MAVLink numbers, integer parameters' bytewise encoding.
+- :mod:`onboard.bridge.settings`: :class:`BridgeSettings` and the records the bridge reports.
+- :mod:`onboard.bridge.link`: the connection, the receive/transmit loops (or lockstep pump), the GCS heartbeat.
+- :mod:`onboard.bridge.telemetry`: heartbeat, position, attitude, battery, STATUSTEXT parsed into a VehicleState.
+- :mod:`onboard.bridge.params`: parameters read/set/read back, the set-up on connect and its undoing on close.
+- :mod:`onboard.bridge.commands`: COMMAND_LONG/ACK: arm, disarm, OFFBOARD, Hold, land.
+- :mod:`onboard.bridge.setpoints`: the setpoint stream (jerk-limited position goals, velocities).
+- :mod:`onboard.bridge.odometry`: visual odometry forwarded as ODOMETRY, TIMESYNC answered.
+
+No pymavlink message leaves these modules and :mod:`onboard.mavlink_bridge`.
+"""
