@@ -8,6 +8,8 @@ Parts:
   ``link.subscribe("sewerdrone/*/**")`` and liveliness ``sewerdrone/*/alive/**``; frames are
   undistorted and JPEG-encoded on one processing thread (newest wins) and pushed to per-browser
   :class:`LiveFeed` slots. It holds ``sewerdrone/<id>/alive/groundstation`` for each drone served.
+  Its parts: :mod:`groundstation.wire` (JSON and frame messages), :mod:`groundstation.frames`
+  (undistortion and encoding), :mod:`groundstation.snapshot` (a drone's state as the page shows it).
 - :mod:`groundstation.api.app` — ``create_app(settings, *, link=None, replay=None) -> FastAPI``.
 - :mod:`groundstation.scene3d` — the viser 3D scene, relayed on the page's port.
 - :mod:`groundstation.replay_api` — the :class:`ReplayControl` protocol a log replay implements.

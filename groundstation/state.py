@@ -5,17 +5,17 @@ hand heavy work (undistorting and JPEG-encoding frames, colourising depth, updat
 one processing thread, newest-wins per (drone, kind). Browsers get the results through
 :class:`LiveFeed` objects: one slot per kind, so a slow browser only ever skips frames, it never
 queues them, and never slows the link or the other browsers.
+
+Its parts: :mod:`groundstation.wire` (JSON data and frame messages for the browser, re-exported here),
+:mod:`groundstation.frames` (undistorting and encoding the camera frames), :mod:`groundstation.snapshot`
+(a drone's state as the page shows it) and :class:`DroneData`, which keeps its own flown path and
+mission summary up to date.
 """
 
 from __future__ import annotations
 
 import collections
-import dataclasses
-import enum
-import json
 import logging
-import math
-import struct
 import threading
 import time
 from dataclasses import dataclass, field
@@ -25,68 +25,22 @@ import numpy as np
 
 from sewerdrone import messages as m
 from sewerdrone.messages import Keys
+from groundstation.frames import FrameEncoder
+from groundstation.snapshot import detections_json, drone_snapshot
+from groundstation.snapshot import lateral_json as _lateral  # noqa: F401 (the name of before)
+from groundstation.wire import FRAME_MAGIC, frame_message, jsonable, parse_frame_message
+
+__all__ = ["DroneData", "FRAME_MAGIC", "GROUNDSTATION_NODE", "GroundStationState", "LiveFeed", "frame_message",
+           "jsonable", "parse_frame_message"]
 
 log = logging.getLogger(__name__)
 
 GROUNDSTATION_NODE = "groundstation"
-FRAME_MAGIC = b"GSF1"
-_JS_SAFE_INT = 2**53 - 1
 _LOG_EVENTS_KEPT = 100
 _ACKS_KEPT = 30
 _DETECTIONS_KEPT = 64
 _TRAIL_KEPT = 2000
 _TRAIL_STEP_M = 0.05
-
-
-# ---------------------------------------------------------------------------------------------
-# JSON for the browser
-# ---------------------------------------------------------------------------------------------
-
-
-def jsonable(obj: Any) -> Any:
-    """A message (or any value) as plain JSON data for the browser.
-
-    Enums become their values, ``bytes`` their length (pixels travel as binary frames), integers
-    beyond JavaScript's 2**53 (nanosecond stamps) become decimal strings so they survive
-    ``JSON.parse``, and non-finite floats become None.
-    """
-    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
-        return {f.name: jsonable(getattr(obj, f.name)) for f in dataclasses.fields(obj)}
-    if isinstance(obj, enum.Enum):
-        return obj.value
-    if isinstance(obj, (bytes, bytearray, memoryview)):
-        return {"bytes": len(obj)}
-    if isinstance(obj, bool) or obj is None or isinstance(obj, str):
-        return obj
-    if isinstance(obj, (int, np.integer)):
-        v = int(obj)
-        return str(v) if abs(v) > _JS_SAFE_INT else v
-    if isinstance(obj, (float, np.floating)):
-        v = float(obj)
-        return v if math.isfinite(v) else None
-    if isinstance(obj, dict):
-        return {str(k): jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple, collections.deque)):
-        return [jsonable(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return jsonable(obj.tolist())
-    return str(obj)
-
-
-def frame_message(header: dict[str, Any], payload: bytes) -> bytes:
-    """A binary websocket message: ``b"GSF1" | u32 LE header length | JSON header | image bytes``."""
-    h = json.dumps(header, separators=(",", ":")).encode()
-    return FRAME_MAGIC + struct.pack("<I", len(h)) + h + payload
-
-
-def parse_frame_message(data: bytes) -> tuple[dict[str, Any], bytes]:
-    """Inverse of :func:`frame_message` (tests and tools); ValueError when malformed."""
-    if len(data) < 8 or data[:4] != FRAME_MAGIC:
-        raise ValueError("data is not a ground-station frame message")
-    (n,) = struct.unpack_from("<I", data, 4)
-    if 8 + n > len(data):
-        raise ValueError("frame message truncated")
-    return json.loads(data[8 : 8 + n]), data[8 + n :]
 
 
 # ---------------------------------------------------------------------------------------------
@@ -238,6 +192,53 @@ class DroneData:
     def alive(self) -> bool:
         return bool(self.alive_tokens)
 
+    def add_to_trail(self, p_m: np.ndarray) -> None:
+        """Extend the flown path by ``p_m`` ((3,) map, m) once it is ``_TRAIL_STEP_M`` from its last point."""
+        if not self.trail_m or np.linalg.norm(p_m - self.trail_m[-1]) >= _TRAIL_STEP_M:
+            self.trail_m.append(p_m)
+
+    def note_vehicle(self, msg: m.VehicleState, now: float) -> None:
+        """A vehicle state arrived at ``now``: the flown path and the depth reached."""
+        self.vehicle, self.vehicle_mono = msg, now
+        p = np.asarray(msg.position_m, dtype=float)
+        if np.all(np.isfinite(p)):
+            self.add_to_trail(p)
+            if self.mission_start_mono is not None or self.min_z_m is not None:
+                self.min_z_m = float(p[2]) if self.min_z_m is None else min(self.min_z_m, float(p[2]))
+
+    def note_mission(self, msg: m.MissionState, now: float) -> None:
+        """A mission state arrived at ``now``: a take-off starts the summary, the bottom and every
+        HOLD, ABORT or FAILSAFE are kept for it."""
+        S = m.MissionStateName
+        old = self.mission.state if self.mission is not None else None
+        self.mission = msg
+        st = msg.state
+        if st == old:
+            return
+        if st in (S.ARMING, S.TAKEOFF) and old in (None, S.IDLE, S.LANDED):
+            self.mission_start_mono, self.min_z_m, self.reached_bottom, self.deviations = now, None, False, []
+            if self.vehicle is not None:
+                self.min_z_m = float(self.vehicle.position_m[2])
+        if st == S.AT_BOTTOM:
+            self.reached_bottom = True
+        if st in (S.HOLD, S.ABORT, S.FAILSAFE):
+            self.deviations.append({"state": st.value, "reason": msg.reason, "from": msg.previous.value})
+
+    def rewind(self, path_m: np.ndarray) -> None:
+        """A replay jumped: forget what came from later messages; ``path_m`` ((N, 3) map, m) is the
+        path flown up to the new position."""
+        self.trail_m.clear()
+        for p in np.asarray(path_m, float).reshape(-1, 3):
+            self.add_to_trail(p)
+        self.target, self.plan, self.shaft, self.latest_detections = None, None, None, None
+        self.detections.clear()
+        self.log_events.clear()
+        self.acks.clear()
+        self.mission = None
+        self.mission_start_mono, self.min_z_m, self.reached_bottom, self.deviations = None, None, False, []
+        if self.trail_m:
+            self.min_z_m = float(min(p[2] for p in self.trail_m))
+
 
 # ---------------------------------------------------------------------------------------------
 # The processing thread (newest wins per job key)
@@ -287,31 +288,6 @@ class _Processor:
 # ---------------------------------------------------------------------------------------------
 
 
-def _colorise_depth(depth_m: np.ndarray, lo_m: float = 0.5, hi_m: float = 4.0) -> np.ndarray:
-    """(H, W) depth in metres (NaN invalid) → (H, W, 3) BGR uint8, near = warm, invalid = black."""
-    import cv2
-
-    d = np.nan_to_num(depth_m, nan=0.0)
-    valid = d > 0
-    scaled = np.clip((d - lo_m) / max(hi_m - lo_m, 1e-6), 0.0, 1.0)
-    u8 = (255 - scaled * 255).astype(np.uint8)
-    bgr = cv2.applyColorMap(u8, cv2.COLORMAP_TURBO)
-    bgr[~valid] = 0
-    return bgr
-
-
-def _lateral(d: Any) -> dict | None:
-    """The live lateral deviation by the one definition of :mod:`sewerdrone.metrics`: the vehicle from the
-    ToF-fitted axis (the page has no truth of the shaft), with the reference it is measured from."""
-    from sewerdrone.metrics import lateral_deviation
-
-    sh, vs = d.shaft, d.vehicle
-    if sh is None or vs is None or not getattr(sh, "ok", False):
-        return None
-    dev, ref = lateral_deviation(np.asarray(vs.position_m[:2], dtype=float), fitted_axis_xy_m=tuple(sh.axis_xy_m))
-    return {"deviation_m": round(float(dev[0]), 4), "reference": ref}
-
-
 class GroundStationState:
     """Everything the ground station knows, per drone, fed by ``link``.
 
@@ -348,7 +324,7 @@ class GroundStationState:
         self._drones: dict[str, DroneData] = {d: DroneData(d) for d in drone_ids}
         self._feeds: list[LiveFeed] = []
         self._tokens: dict[str, Any] = {}
-        self._maps: dict[Any, tuple[np.ndarray, np.ndarray]] = {}
+        self._frames = FrameEncoder()
         self._processor = _Processor()
         # the 3D scene has a thread of its own: its updates (clouds, paths) never delay a camera frame
         self._scene_processor = _Processor("groundstation-scene") if scene is not None else None
@@ -392,7 +368,7 @@ class GroundStationState:
         if feed.drone_id:
             feed.put("state", self.snapshot(feed.drone_id))
             if d is not None and d.latest_detections is not None:
-                feed.put("detections", self._detections_json(feed.drone_id, d.latest_detections),
+                feed.put("detections", detections_json(feed.drone_id, d.latest_detections),
                          key=str(d.latest_detections.header.stamp_ns))
             if d is not None and d.plan is not None:
                 feed.put("plan", {"type": "plan", "drone": feed.drone_id, "data": jsonable(d.plan)})
@@ -541,40 +517,18 @@ class GroundStationState:
             while len(d.detections) > _DETECTIONS_KEPT:
                 d.detections.popitem(last=False)
             d.latest_detections = msg
-        self._push(drone_id, "detections", self._detections_json(drone_id, msg), key=str(msg.header.stamp_ns))
+        self._push(drone_id, "detections", detections_json(drone_id, msg), key=str(msg.header.stamp_ns))
         self._scene_job(drone_id, "manholes", msg)
-
-    def _detections_json(self, drone_id: str, msg: m.Detections) -> dict[str, Any]:
-        return {"type": "detections", "drone": drone_id, "stamp": str(msg.header.stamp_ns), "data": jsonable(msg)}
 
     def _on_vehicle(self, drone_id: str, suffix: str, msg: m.VehicleState, now: float) -> None:
         with self._lock:
-            d = self._drones[drone_id]
-            d.vehicle, d.vehicle_mono = msg, now
-            p = np.asarray(msg.position_m, dtype=float)
-            if np.all(np.isfinite(p)) and (not d.trail_m or np.linalg.norm(p - d.trail_m[-1]) >= _TRAIL_STEP_M):
-                d.trail_m.append(p)
-            if np.all(np.isfinite(p)) and (d.mission_start_mono is not None or d.min_z_m is not None):
-                d.min_z_m = float(p[2]) if d.min_z_m is None else min(d.min_z_m, float(p[2]))
+            self._drones[drone_id].note_vehicle(msg, now)
         self._push_state(drone_id)
         self._scene_job(drone_id, "pose", msg)
 
     def _on_mission(self, drone_id: str, suffix: str, msg: m.MissionState, now: float) -> None:
-        S = m.MissionStateName
         with self._lock:
-            d = self._drones[drone_id]
-            old = d.mission.state if d.mission is not None else None
-            d.mission = msg
-            st = msg.state
-            if st != old:
-                if st in (S.ARMING, S.TAKEOFF) and old in (None, S.IDLE, S.LANDED):
-                    d.mission_start_mono, d.min_z_m, d.reached_bottom, d.deviations = now, None, False, []
-                    if d.vehicle is not None:
-                        d.min_z_m = float(d.vehicle.position_m[2])
-                if st == S.AT_BOTTOM:
-                    d.reached_bottom = True
-                if st in (S.HOLD, S.ABORT, S.FAILSAFE):
-                    d.deviations.append({"state": st.value, "reason": msg.reason, "from": msg.previous.value})
+            self._drones[drone_id].note_mission(msg, now)
         self._push(None, "drones", self.drones())
         self._push_state(drone_id)
         self._scene_job(drone_id, "mission", msg)
@@ -632,79 +586,29 @@ class GroundStationState:
             return
         self._scene_processor.submit((drone_id, "scene", kind), lambda: self.scene.update(drone_id, kind, msg, self))
 
-    def _rectify_maps(self, info: m.CameraInfo, K_new: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        from sewerdrone.geometry import fisheye_rectify_maps
-
-        k = (info.K, info.D, info.width, info.height, tuple(np.round(K_new.ravel(), 6)))
-        maps = self._maps.get(k)
-        if maps is None:
-            if len(self._maps) > 8:
-                self._maps.clear()
-            maps = fisheye_rectify_maps(info.K_matrix(), info.D_array(), (info.width, info.height), K_new)
-            self._maps[k] = maps
-        return maps
-
     def _process_tracking(self, drone_id: str, msg: m.Image) -> None:
-        import cv2
-
-        try:
-            img = m.image_to_array(msg)
-        except m.DecodeError as exc:
-            log.warning("tracking frame of %s dropped: %s", drone_id, exc)
-            return
         with self._lock:
             d = self._drones[drone_id]
-            info = d.tracking_info
-            det = d.latest_detections
-        undistorted = False
-        if info is not None and info.D_array() is not None and (info.width, info.height) == (msg.width, msg.height):
-            K_new = np.asarray(det.K_undistorted, dtype=float).reshape(3, 3) if det is not None and len(det.K_undistorted) == 9 else info.K_matrix()
-            map1, map2 = self._rectify_maps(info, K_new)
-            img = cv2.remap(img, map1, map2, interpolation=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
-            undistorted = True
-        elif info is not None and info.D_array() is None:
-            undistorted = True  # a pinhole camera: the image is already undistorted
-        ok, buf = cv2.imencode(".jpg", img, [int(cv2.IMWRITE_JPEG_QUALITY), self.jpeg_quality])
-        if not ok:
-            log.warning("JPEG encoding of a tracking frame of %s failed", drone_id)
+            info, det = d.tracking_info, d.latest_detections
+        f = self._frames.tracking(drone_id, msg, info, det, self.jpeg_quality)
+        if f is None:
             return
-        jpeg = buf.tobytes()
-        stamp = int(msg.header.stamp_ns)
-        header = {"type": "frame", "camera": "tracking", "drone": drone_id, "stamp": str(stamp),
-                  "stamp_ms": stamp / 1e6, "seq": msg.header.seq, "w": int(img.shape[1]), "h": int(img.shape[0]),
-                  "undistorted": undistorted}
-        fm = frame_message(header, jpeg)
         with self._lock:
-            d.frame_jpeg, d.frame_stamp_ns, d.frame_size = jpeg, stamp, (int(img.shape[1]), int(img.shape[0]))
-            d.frame_undistorted, d.frame_message = undistorted, fm
-        self._push(drone_id, "tracking", fm)
+            d.frame_jpeg, d.frame_stamp_ns, d.frame_size = f.jpeg, f.stamp_ns, f.size
+            d.frame_undistorted, d.frame_message = f.undistorted, f.message
+        self._push(drone_id, "tracking", f.message)
 
     def _process_tof(self, drone_id: str, msg: m.Image) -> None:
-        import cv2
-
-        try:
-            depth = m.image_to_array(msg)
-        except m.DecodeError as exc:
-            log.warning("ToF frame of %s dropped: %s", drone_id, exc)
-            return
-        if depth.dtype != np.float32:
-            return
         with self._lock:
             info = self._drones[drone_id].tof_info
-        lo, hi = (info.depth_min_m or 0.5, info.depth_max_m or 4.0) if info is not None else (0.5, 4.0)
-        bgr = _colorise_depth(depth, lo, hi)
-        ok, buf = cv2.imencode(".jpg", bgr, [int(cv2.IMWRITE_JPEG_QUALITY), self.jpeg_quality])
-        if not ok:
+        f = self._frames.tof(drone_id, msg, info, self.jpeg_quality)
+        if f is None:
             return
-        stamp = int(msg.header.stamp_ns)
-        header = {"type": "frame", "camera": "tof", "drone": drone_id, "stamp": str(stamp), "stamp_ms": stamp / 1e6,
-                  "w": msg.width, "h": msg.height, "depth_min_m": lo, "depth_max_m": hi}
-        fm = frame_message(header, buf.tobytes())
         with self._lock:
             d = self._drones[drone_id]
-            d.tof_jpeg, d.tof_stamp_ns, d.tof_message = buf.tobytes(), stamp, fm
-        self._push(drone_id, "tof", fm)
-        self._scene_job(drone_id, "tof", (msg, depth))
+            d.tof_jpeg, d.tof_stamp_ns, d.tof_message = f.jpeg, f.stamp_ns, f.message
+        self._push(drone_id, "tof", f.message)
+        self._scene_job(drone_id, "tof", (msg, f.depth_m))
 
     # -- reading ----------------------------------------------------------------------------
 
@@ -744,63 +648,8 @@ class GroundStationState:
             d = self._drones.get(drone_id)
             if d is None:
                 raise KeyError(drone_id)
-            vehicle = jsonable(d.vehicle) if d.vehicle else None
-            if vehicle is not None and d.vehicle_mono is not None:
-                vehicle["message_age_s"] = round(now - d.vehicle_mono, 3)
-                vehicle["heartbeat_age_total_s"] = round(d.vehicle.heartbeat_age_s + (now - d.vehicle_mono), 3)
-            health = {}
-            for node, h in d.health.items():
-                hj = jsonable(h)
-                hj["age_s"] = round(now - d.health_mono.get(node, now), 3)
-                health[node] = hj
-            det = d.latest_detections
-            return {
-                "type": "state",
-                "drone": drone_id,
-                "replay": self.replay,
-                "link": {
-                    "alive": d.alive,
-                    "nodes": sorted(d.alive_tokens),
-                    "lost_for_s": None if d.lost_at_mono is None else round(now - d.lost_at_mono, 3),
-                    "last_message_age_s": None if d.last_message_mono is None else round(now - d.last_message_mono, 3),
-                },
-                "vehicle": vehicle,
-                "mission": jsonable(d.mission) if d.mission else None,
-                "health": health,
-                "streams": {k: v.summary(now) for k, v in sorted(d.streams.items())},
-                "frame": {"stamp": str(d.frame_stamp_ns), "w": d.frame_size[0], "h": d.frame_size[1],
-                          "undistorted": d.frame_undistorted} if d.frame_jpeg else None,
-                "detections": {"stamp": str(det.header.stamp_ns), "algorithm": det.algorithm,
-                               "candidates": len(det.candidates), "manholes": len(det.manholes),
-                               "selected_track_id": det.selected_track_id, "processing_ms": det.processing_ms,
-                               "reason": det.reason} if det else None,
-                "plan": jsonable(d.plan) if d.plan else None,
-                "shaft": jsonable(d.shaft) if d.shaft else None,
-                "lateral": _lateral(d),
-                "target": d.target,
-                "truth": jsonable(d.truth) if d.truth else None,
-                "log": [jsonable(e) for e in list(d.log_events)[-40:]],
-                "acks": list(d.acks)[-20:],
-                "summary": self._summary(d, now),
-            }
-
-    def _summary(self, d: DroneData, now: float) -> dict[str, Any]:
-        """The mission so far: outcome, depth reached below the street, deviations, report link."""
-        S = m.MissionStateName
-        aborted = [x for x in d.deviations if x["state"] in (S.ABORT.value, S.FAILSAFE.value)]
-        if aborted:
-            outcome, ok = f"{aborted[-1]['state'].lower()}: {aborted[-1]['reason']}", False
-        elif d.reached_bottom:
-            outcome, ok = "inspection done: reached the bottom of the shaft and climbed out", True
-        elif d.mission is not None and d.mission.state == S.LANDED:
-            outcome, ok = f"landed without reaching the bottom: {d.mission.reason}", False
-        else:
-            outcome, ok = "in progress", None
-        depth = None if d.min_z_m is None else round(max(0.0, -d.min_z_m), 3)
-        return {"outcome": outcome, "ok": ok, "depth_reached_m": depth, "reached_bottom": d.reached_bottom,
-                "deviations": list(d.deviations[-20:]),
-                "duration_s": None if d.mission_start_mono is None else round(now - d.mission_start_mono, 1),
-                "report_url": self.report_url, "report_reason": "" if self.report_url else self.report_reason}
+            return drone_snapshot(d, now, replay=self.replay, report_url=self.report_url,
+                                  report_reason=self.report_reason)
 
     # -- replay --------------------------------------------------------------------------------
 
@@ -812,19 +661,7 @@ class GroundStationState:
         with self._lock:
             ids = list(self._drones)
             for drone_id in ids:
-                d = self._drones[drone_id]
-                d.trail_m.clear()
-                for p in np.asarray(paths.get(drone_id, np.zeros((0, 3))), float).reshape(-1, 3):
-                    if not d.trail_m or np.linalg.norm(p - d.trail_m[-1]) >= _TRAIL_STEP_M:
-                        d.trail_m.append(p)
-                d.target, d.plan, d.shaft, d.latest_detections = None, None, None, None
-                d.detections.clear()
-                d.log_events.clear()
-                d.acks.clear()
-                d.mission = None
-                d.mission_start_mono, d.min_z_m, d.reached_bottom, d.deviations = None, None, False, []
-                if d.trail_m:
-                    d.min_z_m = float(min(p[2] for p in d.trail_m))
+                self._drones[drone_id].rewind(paths.get(drone_id, np.zeros((0, 3))))
         if self.scene is not None:
             for drone_id in ids:
                 self.scene.reset(drone_id)
