@@ -216,6 +216,7 @@ class ZenohLink:
 
     def request(self, key_expr: str, msg: Any, *, timeout_s: float = 1.0) -> Any:
         z = self._zenoh
+        t0 = time.monotonic()
         try:
             replies = self.session.get(
                 key_expr,
@@ -231,6 +232,11 @@ class ZenohLink:
                 raise LinkError(f"request on {key_expr} failed: {err}")
         except z.ZError as exc:
             raise LinkError(f"request on {key_expr} failed: {exc}") from exc
+        if time.monotonic() - t0 < 0.9 * float(timeout_s):
+            # the query ended before its timeout with no reply: nothing answers there, or a router's
+            # access control refused it (sewerdrone.fleet: a ground station without the right)
+            raise LinkTimeout(f"no reply on {key_expr}: no queryable answered (none is there, or the router's "
+                              "access control refused the query)")
         raise LinkTimeout(f"no reply on {key_expr} within {timeout_s:.2f} s")
 
     def declare_token(self, key_expr: str) -> Handle:

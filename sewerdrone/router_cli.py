@@ -22,6 +22,10 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--make-certs", default=None, metavar="DIR",
                         help="write a private CA and router/groundstation/drone certificates into DIR and exit")
     parser.add_argument("--host", action="append", default=None, help="--make-certs: host names/IPs for the certificates")
+    parser.add_argument("--fleet", default=None, metavar="FILE",
+                        help="a fleet file (TOML: drones, ground stations and which drones each may command): "
+                             "with --make-certs, a certificate per member; with --tls-dir, the fleet's access "
+                             "control (each drone publishes only under sewerdrone/<its id>/**)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -31,19 +35,40 @@ def run(args: argparse.Namespace) -> int:
 
     from sewerdrone.errors import SewerdroneError
 
+    fleet = None
+    if args.fleet:
+        from sewerdrone.fleet import load_fleet
+
+        if not (args.make_certs or args.tls_dir):
+            log.error("--fleet needs --make-certs DIR (issue the fleet's certificates) or --tls-dir DIR (run its router)")
+            return 2
+        try:
+            fleet = load_fleet(args.fleet)
+        except SewerdroneError as exc:
+            log.error("bad fleet file %s: %s", args.fleet, exc)
+            return 2
     if args.make_certs:
-        from sewerdrone.secure import make_dev_certificates
+        from sewerdrone.secure import ROLES, make_dev_certificates
 
         hosts = tuple(args.host or ("localhost", "127.0.0.1"))
-        out = make_dev_certificates(args.make_certs, hosts=hosts)
-        log.info("wrote a CA and router/groundstation/drone certificates for %s into %s", ", ".join(hosts), out)
+        names = fleet.names if fleet is not None else ROLES
+        out = make_dev_certificates(args.make_certs, names=names, hosts=hosts)
+        log.info("wrote a CA and %s certificates for %s into %s", "/".join(names), ", ".join(hosts), out)
         return 0
     listen = args.listen or (["tls/0.0.0.0:7447"] if args.tls_dir else ["tcp/0.0.0.0:7447"])
     if args.tls_dir:
         from sewerdrone.secure import open_secure_router
 
+        acl = None
+        if fleet is not None:
+            from sewerdrone.fleet import fleet_access_control
+
+            acl = fleet_access_control(fleet)
+            for g in fleet.groundstations:
+                log.info("ground station %s may command %s and watch %s", g.name, ", ".join(g.command) or "no drone",
+                         ", ".join(g.watch) or "no drone")
         try:
-            session = open_secure_router(args.tls_dir, listen)
+            session = open_secure_router(args.tls_dir, listen, acl=acl)
         except SewerdroneError as exc:
             log.error("%s", exc)
             return 2

@@ -193,15 +193,16 @@ def access_control(*, groundstation_names: tuple[str, ...] = ("groundstation",),
     }
 
 
-def router_config(cert_dir: str | Path, listen: list[str], **acl: Any) -> dict[str, Any]:
-    """Config paths for a Zenoh router with mTLS and access control."""
+def router_config(cert_dir: str | Path, listen: list[str], *, acl: dict[str, Any] | None = None, **roles: Any) -> dict[str, Any]:
+    """Config paths for a Zenoh router with mTLS and access control: ``acl`` (an ``access_control``
+    block, e.g. :func:`sewerdrone.fleet.fleet_access_control`) or the roles' :func:`access_control`."""
     ca, cert, key = _files(cert_dir, "router")
     return {
         "mode": "router",
         "scouting/multicast/enabled": False,
         "listen/endpoints": list(listen),
         "transport/link/tls": {"root_ca_certificate": ca, "listen_private_key": key, "listen_certificate": cert, "enable_mtls": True},
-        "access_control": access_control(**acl),
+        "access_control": acl if acl is not None else access_control(**roles),
     }
 
 
@@ -241,7 +242,8 @@ def check_authenticated_endpoints(extra_config: dict[str, Any], listen: tuple[st
 
 
 def open_secure_router(cert_dir: str | Path, listen: list[str], **acl: Any) -> Any:
-    """Open a Zenoh router session with mTLS and access control; close it to stop."""
+    """Open a Zenoh router session with mTLS and access control (arguments of :func:`router_config`);
+    close it to stop."""
     import json
 
     import zenoh
