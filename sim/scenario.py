@@ -25,6 +25,17 @@ A scenario file::
     center_xy_m = [2.5, -1.5]
     diameter_m = 0.7
 
+    [[markings]]                   # flat paint on the street, texture only
+    shape = "disc"                 # disc: diameter_m, gray, optional ring_m and ring_gray
+    center_xy_m = [1.0, 2.0]
+    diameter_m = 0.7
+    gray = 60
+    [[markings]]
+    shape = "rect"                 # rect: size_m = [along, across], gray, optional yaw_deg (or yaw_rad)
+    center_xy_m = [2.0, 2.5]
+    size_m = [0.5, 0.3]
+    gray = 90
+
 A wrong value raises :class:`~sewerdrone.errors.SettingsError` whose ``field`` is the dotted path
 (``"shafts[1].depth_m"``) and whose text gives the allowed range.
 """
@@ -39,16 +50,18 @@ import numpy as np
 
 from sewerdrone.errors import SettingsError
 from sewerdrone.settings import check_range, load_toml
-from sim.world import DISTRACTOR_DIAMETERS_M, Distractor, GroundStyle, Ladder, Shaft, World
+from sim.world import DISTRACTOR_DIAMETERS_M, DiscMarking, Distractor, GroundStyle, Ladder, RectMarking, Shaft, World
 
 __all__ = ["SCENARIO_DIR", "default_scenario", "load_scenario", "parse_scenario", "random_scenario"]
 
 SCENARIO_DIR = Path(__file__).resolve().parent / "scenarios"
 
-_TOP_KEYS = {"seed", "ground", "shafts", "distractors", "description"}
+_TOP_KEYS = {"seed", "ground", "shafts", "distractors", "markings", "description"}
 _SHAFT_KEYS = {"name", "center_xy_m", "depth_m", "diameter_m", "radius_profile", "ladder", "rim_width_m", "water_depth_m"}
 _LADDER_KEYS = {"bearing_rad", "bearing_deg", "width_m", "depth_m"}
 _DISTRACTOR_KEYS = {"kind", "center_xy_m", "diameter_m"}
+_MARKING_KEYS = {"disc": {"shape", "center_xy_m", "diameter_m", "gray", "ring_m", "ring_gray"},
+                 "rect": {"shape", "center_xy_m", "size_m", "gray", "yaw_deg", "yaw_rad"}}
 _GROUND_KEYS = {
     "asphalt_gray",
     "asphalt_contrast",
@@ -146,6 +159,27 @@ def _parse_distractor(raw: Any, where: str) -> Distractor:
         raise _prefixed(where, exc) from None
 
 
+def _parse_marking(raw: Any, where: str) -> DiscMarking | RectMarking:
+    if not isinstance(raw, dict):
+        raise SettingsError(where, f"must be a table, got {type(raw).__name__}")
+    shape = raw.get("shape")
+    if shape not in _MARKING_KEYS:
+        raise SettingsError(f"{where}.shape", f"must be one of {', '.join(_MARKING_KEYS)}, got {shape!r}")
+    tab = _table(raw, where, _MARKING_KEYS[shape])
+    for required in ("center_xy_m", "diameter_m" if shape == "disc" else "size_m", "gray"):
+        if required not in tab:
+            raise SettingsError(f"{where}.{required}", "missing (required)")
+    kwargs = {k: _tuplify(v) for k, v in tab.items() if k not in ("shape", "yaw_deg")}
+    if "yaw_deg" in tab:
+        if "yaw_rad" in tab:
+            raise SettingsError(f"{where}.yaw_deg", "give either yaw_rad or yaw_deg, not both")
+        kwargs["yaw_rad"] = math.radians(check_range(f"{where}.yaw_deg", tab["yaw_deg"], -360.0, 360.0))
+    try:
+        return DiscMarking(**kwargs) if shape == "disc" else RectMarking(**kwargs)
+    except SettingsError as exc:
+        raise _prefixed(where, exc) from None
+
+
 def parse_scenario(mapping: dict, source: str = "<mapping>") -> World:
     """Build a :class:`~sim.world.World` from a scenario mapping (a parsed TOML document).
 
@@ -171,7 +205,8 @@ def parse_scenario(mapping: dict, source: str = "<mapping>") -> World:
         distractors = tuple(
             _parse_distractor(d, f"distractors[{i}]") for i, d in enumerate(_array_of_tables(top.get("distractors"), "distractors"))
         )
-        return World(shafts=shafts, distractors=distractors, seed=seed, ground=ground)
+        markings = tuple(_parse_marking(m, f"markings[{i}]") for i, m in enumerate(_array_of_tables(top.get("markings"), "markings")))
+        return World(shafts=shafts, distractors=distractors, seed=seed, ground=ground, markings=markings)
     except SettingsError as exc:
         text = str(exc)
         head = f"{exc.field}: "

@@ -3,7 +3,9 @@
 The texture is a map-aligned raster (``resolution_m`` per pixel, 1 cm by default): column
 ``(x − x_min_m) / resolution_m``, row ``(y_max_m − y) / resolution_m`` (rows grow towards −y).
 It holds asphalt, road markings, kerbs and kerb stones, pavement tiles, grass, the open shafts'
-bright rims around dark holes, closed covers, drain grates, planters and round shadows. The
+bright rims around dark holes, closed covers, drain grates, planters, round shadows and the world's
+flat markings (discs with an optional frame ring, rectangles; their edges anti-aliased by the exact
+share of each texel they cover, from 4 × 4 samples per texel along the edge). The
 tracking camera samples it through the ground homography (:mod:`sim.cameras`); the inside of an
 open shaft is rendered there by ray casting, so the hole here is only a dark placeholder.
 
@@ -18,7 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from sim.world import Distractor, Shaft, World
+from sim.world import DiscMarking, Distractor, RectMarking, Shaft, World
 
 __all__ = ["GroundTexture", "build_ground_texture", "HOLE_GRAY", "RIM_GRAY"]
 
@@ -76,6 +78,10 @@ def _bounds(world: World) -> tuple[float, float, float, float]:
         r = d.diameter_m / 2
         xs += [d.center_xy_m[0] - r, d.center_xy_m[0] + r]
         ys += [d.center_xy_m[1] - r, d.center_xy_m[1] + r]
+    for mk in world.markings:
+        r = mk.outer_radius_m
+        xs += [mk.center_xy_m[0] - r, mk.center_xy_m[0] + r]
+        ys += [mk.center_xy_m[1] - r, mk.center_xy_m[1] + r]
     m = world.ground.margin_m
     return min(xs) - m, max(xs) + m, min(ys) - m, max(ys) + m
 
@@ -193,6 +199,7 @@ def _draw_grass_patches(c: _Canvas, world: World) -> None:
     g = world.ground
     keep_out = [(s.center_xy_m, s.max_radius_m + s.rim_width_m + 0.5) for s in world.shafts]
     keep_out += [(d.center_xy_m, d.diameter_m / 2 + 0.4) for d in world.distractors]
+    keep_out += [(mk.center_xy_m, mk.outer_radius_m + 0.4) for mk in world.markings]
     h, w = c.img.shape
     x_lo, x_hi = c.x_min + 1.0, c.x_min + w * c.res - 1.0
     y_lo, y_hi = c.y_max - h * c.res + 1.0, c.y_max - 1.0
@@ -281,6 +288,44 @@ def _draw_distractor(c: _Canvas, d: Distractor) -> None:
         c.blend(sl, plants, c.coverage(dist, r - wall - 0.08) * np.clip(0.5 + _smooth_noise(c.rng, dist.shape, 12), 0, 1))
 
 
+_SUB = 4  # samples per texel side where a marking's edge crosses it
+
+
+def _supersampled(c: _Canvas, dx: np.ndarray, dy: np.ndarray, signed_distance) -> np.ndarray:
+    """Coverage (0..1) of the shape whose signed distance (m, < 0 inside) ``signed_distance(dx, dy)``
+    gives, over the window's texels: 0 or 1 away from the edge, the share of ``_SUB`` × ``_SUB``
+    samples inside for texels within one texel of it."""
+    sd = signed_distance(dx, dy)
+    alpha = (sd < 0).astype(np.float32)
+    edge = np.abs(sd) < c.res  # a texel's square reaches at most res/√2 from its centre
+    if edge.any():
+        offs = (np.arange(_SUB, dtype=np.float32) + 0.5) / _SUB - 0.5
+        ox, oy = (g.ravel() * c.res for g in np.meshgrid(offs, offs))
+        ex, ey = dx[edge][:, None] + ox[None, :], dy[edge][:, None] + oy[None, :]
+        alpha[edge] = (signed_distance(ex, ey) < 0).mean(axis=1)
+    return alpha
+
+
+def _draw_marking(c: _Canvas, mk: DiscMarking | RectMarking) -> None:
+    win = c.window(mk.center_xy_m[0], mk.center_xy_m[1], mk.outer_radius_m + 2 * c.res)
+    if win is None:
+        return
+    sl, dx, dy = win
+    if isinstance(mk, DiscMarking):
+        r = mk.diameter_m / 2
+        if mk.ring_m > 0:
+            c.blend(sl, float(mk.ring_gray), _supersampled(c, dx, dy, lambda x, y: np.hypot(x, y) - (r + mk.ring_m)))
+        c.blend(sl, float(mk.gray), _supersampled(c, dx, dy, lambda x, y: np.hypot(x, y) - r))
+        return
+    co, si = math.cos(mk.yaw_rad), math.sin(mk.yaw_rad)
+    hx, hy = mk.size_m[0] / 2, mk.size_m[1] / 2
+
+    def box(x, y):
+        return np.maximum(np.abs(co * x + si * y) - hx, np.abs(-si * x + co * y) - hy)
+
+    c.blend(sl, float(mk.gray), _supersampled(c, dx, dy, box))
+
+
 def _hole_mask(world: World, c: _Canvas) -> np.ndarray:
     """Boolean raster (H, W): pixel centres inside an open shaft's opening."""
     mask = np.zeros(c.img.shape, dtype=bool)
@@ -321,6 +366,8 @@ def build_ground_texture(world: World) -> GroundTexture:
     for d in world.distractors:
         if d.kind != "shadow":
             _draw_distractor(c, d)
+    for mk in world.markings:
+        _draw_marking(c, mk)
     for s in world.shafts:
         _draw_shaft_opening(c, s)
     for d in world.distractors:

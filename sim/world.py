@@ -1,4 +1,5 @@
-"""The simulated world: a street (the plane z = 0 of ``map``) with open shafts and distractors.
+"""The simulated world: a street (the plane z = 0 of ``map``) with open shafts, distractors and
+flat markings painted on it (discs with or without a frame ring, rectangles: texture only).
 
 Geometry only; the cameras (:mod:`sim.cameras`) render it and the vehicle asks it for contacts.
 
@@ -29,11 +30,13 @@ from sewerdrone.settings import check_name, check_range
 
 __all__ = [
     "DISTRACTOR_KINDS",
+    "DiscMarking",
     "Distractor",
     "GroundStyle",
     "Ladder",
     "MIN_RADIUS_M",
     "RayHits",
+    "RectMarking",
     "SafeZone",
     "Shaft",
     "Surface",
@@ -310,6 +313,52 @@ class Distractor:
 
 
 @dataclass(frozen=True)
+class DiscMarking:
+    """A flat disc painted on the street in one grey (a lid, a round patch), optionally inside a
+    frame ring ``ring_m`` wide of grey ``ring_gray`` (0: none). Texture only: no geometry."""
+
+    center_xy_m: tuple[float, float]
+    diameter_m: float
+    gray: float
+    ring_m: float = 0.0
+    ring_gray: float = 120.0
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "center_xy_m", _check_xy("center_xy_m", self.center_xy_m))
+        for name, lo, hi in (("diameter_m", 0.02, 5.0), ("gray", 0.0, 255.0), ("ring_m", 0.0, 0.5), ("ring_gray", 0.0, 255.0)):
+            object.__setattr__(self, name, check_range(name, getattr(self, name), lo, hi))
+
+    @property
+    def outer_radius_m(self) -> float:
+        """Radius (m) of the disc about the centre that holds the marking (its ring included)."""
+        return self.diameter_m / 2 + self.ring_m
+
+
+@dataclass(frozen=True)
+class RectMarking:
+    """A flat rectangle painted on the street in one grey (a patch, a grate's outline): ``size_m``
+    (along, across) its heading ``yaw_rad`` (counter-clockwise from +x of ``map``). Texture only."""
+
+    center_xy_m: tuple[float, float]
+    size_m: tuple[float, float]
+    gray: float
+    yaw_rad: float = 0.0
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "center_xy_m", _check_xy("center_xy_m", self.center_xy_m))
+        if isinstance(self.size_m, (str, bytes)) or not hasattr(self.size_m, "__len__") or len(self.size_m) != 2:
+            raise SettingsError("size_m", f"must be a pair [along, across] of numbers, got {self.size_m!r}")
+        object.__setattr__(self, "size_m", tuple(check_range("size_m", v, 0.02, 5.0) for v in self.size_m))
+        for name, lo, hi in (("gray", 0.0, 255.0), ("yaw_rad", -2 * math.pi, 2 * math.pi)):
+            object.__setattr__(self, name, check_range(name, getattr(self, name), lo, hi))
+
+    @property
+    def outer_radius_m(self) -> float:
+        """Radius (m) of the disc about the centre that holds the marking (half its diagonal)."""
+        return math.hypot(*self.size_m) / 2
+
+
+@dataclass(frozen=True)
 class RayHits:
     """Where rays first meet the world.
 
@@ -433,16 +482,22 @@ def _shaft_contacts(s: Shaft, rings: np.ndarray, zmin: float, zmax: float, need_
 
 @dataclass(frozen=True)
 class World:
-    """A scene: shafts, distractors and the street's look; immutable and cheap to share."""
+    """A scene: shafts, distractors, flat markings and the street's look; immutable and cheap to share.
+
+    ``markings`` (:class:`DiscMarking`, :class:`RectMarking`) are painted into the street's texture
+    in their order, after the distractors; they have no geometry.
+    """
 
     shafts: tuple[Shaft, ...]
     distractors: tuple[Distractor, ...] = ()
     seed: int = 0
     ground: GroundStyle = field(default_factory=GroundStyle)
+    markings: tuple[DiscMarking | RectMarking, ...] = ()
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "shafts", tuple(self.shafts))
         object.__setattr__(self, "distractors", tuple(self.distractors))
+        object.__setattr__(self, "markings", tuple(self.markings))
         if isinstance(self.seed, bool) or not isinstance(self.seed, int) or not 0 <= self.seed < 2**63:
             raise SettingsError("seed", f"must be an integer within [0, 2**63), got {self.seed!r}")
         names = [s.name for s in self.shafts]
@@ -469,6 +524,12 @@ class World:
                     raise SettingsError(f"distractors[{i}].center_xy_m", f"{dist.kind} overlaps the opening of shaft {s.name!r}")
         if not isinstance(self.ground, GroundStyle):
             raise SettingsError("ground", f"must be a GroundStyle, got {type(self.ground).__name__}")
+        for i, mk in enumerate(self.markings):
+            if not isinstance(mk, (DiscMarking, RectMarking)):
+                raise SettingsError(f"markings[{i}]", f"must be a DiscMarking or a RectMarking, got {type(mk).__name__}")
+            for s in self.shafts:
+                if math.dist(mk.center_xy_m, s.center_xy_m) < mk.outer_radius_m + s.opening_radius_m + s.rim_width_m:
+                    raise SettingsError(f"markings[{i}].center_xy_m", f"the marking overlaps the opening of shaft {s.name!r}")
 
     # -- queries --------------------------------------------------------------------------------
 
