@@ -7,30 +7,18 @@ chunk data. A message is read by reading its chunk (``StreamReader`` at the chun
 decompressing it (``mcap.stream_reader.get_chunk_data_stream``); a small LRU cache keeps recent chunks.
 
 Following a growing file (live replay of a log being written, a log cut by a crash) needs two things
-the library lacks, and only these are done here:
-
-1. **Resuming after an incomplete record.** The library's readers need the summary (``SeekingReader``)
-   or read a stream once from its start (``StreamReader``, ``NonSeekingReader``); none reports where a
-   record ends, and ``ReadDataStream`` accepts a short read at the end of the file as if it were the
-   whole record. :class:`_Window` is the file object handed to ``StreamReader``: it reads with
-   ``os.pread`` and returns either all the bytes asked for or none (so the library raises
-   ``EndOfFile`` at a record still being written), and its position after each record is where the
-   next :meth:`LogIndex.refresh` starts a new ``StreamReader``.
-2. **Reading one message by its ``MessageIndex`` offset.** The library only iterates all of a
-   chunk's records (``breakup_chunk``) and drops their offsets. :func:`_message_at` reads the one
-   record at a message index's offset in the chunk's uncompressed records with the library's
-   ``ReadDataStream`` and ``Message.read`` (record framing: opcode u8, length u64); a chunk that lost
-   its message indexes (a kill between the chunk and its indexes) is walked record by record the
-   same way (:func:`_chunk_records`, with ``Schema.read`` / ``Channel.read`` for its definitions).
+the library lacks: resuming after an incomplete record, and reading one message by its
+``MessageIndex`` offset. Only these are done outside the library, in :mod:`groundstation.logs.chunks`
+(which says exactly how), beside :class:`~groundstation.logs.chunks.ChunkStore`, the chunks of the
+file with their cache. :class:`_MessageTable` is the index itself: where each message is, sorted by
+log time, and every channel's counts and time span.
 """
 
 from __future__ import annotations
 
 import collections
-import io
 import logging
 import os
-import struct
 import threading
 from dataclasses import dataclass, field
 from typing import Callable
@@ -41,13 +29,11 @@ from sewerdrone import messages as m
 from sewerdrone.errors import DecodeError
 
 from groundstation.logs import schemas as S
+from groundstation.logs.chunks import ChunkStore, LogFormatError, Window, message_at, records
+
+__all__ = ["ChannelInfo", "LogFormatError", "LogIndex"]
 
 log = logging.getLogger(__name__)
-
-
-class LogFormatError(ValueError):
-    """The file is not an MCAP file (or is damaged before its first message), or is of a log format
-    this reader does not know."""
 
 
 @dataclass(frozen=True)
@@ -80,101 +66,59 @@ class ChannelInfo:
         return self.message_encoding == S.SEWERDRONE_ENCODING or self.is_image
 
 
-class _Window:
-    """A read-only view of ``fd`` from ``pos`` to ``end`` that returns whole reads or nothing.
+class _MessageTable:
+    """The indexed messages in log-time order (each one's channel, chunk and offset in the chunk's
+    records, -1 for a top-level message), and every channel's message count and time span, indexed
+    or only counted. Records are added in batches (:meth:`add`) and sorted in by :meth:`merge`."""
 
-    Deliberately not an ``io.RawIOBase``: ``StreamReader`` would wrap that in a ``BufferedReader``,
-    whose read-ahead hides where a record ends. It reads ahead itself (``os.pread`` of up to 256 KiB,
-    never past ``end``) but counts ``pos`` by what it handed out.
-    """
+    def __init__(self) -> None:
+        self._pending: list[tuple[int, int, np.ndarray]] = []  # (channel, chunk, (n, 2) [t, offset])
+        self.times_ns = np.zeros(0, np.int64)
+        self.channel_ids = np.zeros(0, np.int32)
+        self.chunk_of = np.zeros(0, np.int64)
+        self.offset_of = np.zeros(0, np.int64)
+        self.by_channel: dict[int, np.ndarray] = {}
+        self.counts: collections.Counter = collections.Counter()
+        self.first_ns: dict[int, int] = {}
+        self.last_ns: dict[int, int] = {}
 
-    _AHEAD = 256 * 1024
+    def add(self, cid: int, k: int, recs) -> None:
+        """Messages of channel ``cid`` in chunk ``k``: ``recs`` pairs of (log time ns, offset)."""
+        self._pending.append((int(cid), int(k), np.asarray(recs, dtype=np.int64).reshape(-1, 2)))
 
-    def __init__(self, fd: int, pos: int, end: int) -> None:
-        self.fd, self.pos, self.end = fd, int(pos), int(end)
-        self._buf = b""
-        self._buf_at = self.pos
-
-    def read(self, n: int = -1) -> bytes:
-        if n is None or n < 0:
-            n = self.end - self.pos
-        if self.pos + n > self.end:
-            return b""  # a record still being written: the library raises EndOfFile
-        lo = self.pos - self._buf_at
-        if lo < 0 or lo + n > len(self._buf):
-            size = min(max(n, self._AHEAD), self.end - self.pos)
-            self._buf = os.pread(self.fd, size, self.pos)
-            self._buf_at, lo = self.pos, 0
-            if len(self._buf) < n:
-                return b""
-        data = self._buf[lo : lo + n]
-        self.pos += n
-        return data
-
-
-def _records(stream, *, on_error: str = "stop"):
-    """Top-level records of ``stream`` (no magic) until its end or an incomplete record."""
-    from mcap.exceptions import EndOfFile, McapError
-    from mcap.stream_reader import StreamReader
-
-    it = StreamReader(stream, skip_magic=True, emit_chunks=True).records
-    while True:
-        try:
-            rec = next(it)
-        except (StopIteration, EndOfFile):
-            return
-        except (McapError, struct.error, UnicodeDecodeError) as exc:
-            if on_error == "raise":
-                raise
-            log.warning("stopped reading at a damaged record: %s", exc)
-            return
-        yield rec
-
-
-def _chunk_data(chunk) -> bytes:
-    """The uncompressed records of a chunk (decompressed by the library)."""
-    from mcap.stream_reader import get_chunk_data_stream
-
-    stream, n = get_chunk_data_stream(chunk)
-    return stream.read(n)
-
-
-def _message_at(data: bytes, offset: int):
-    """The message record at ``offset`` of a chunk's uncompressed records (``Message.read``)."""
-    from mcap.data_stream import ReadDataStream
-    from mcap.opcode import Opcode
-    from mcap.records import Message
-
-    buf = io.BytesIO(data)
-    buf.seek(offset)
-    stream = ReadDataStream(buf)
-    if stream.read1() != Opcode.MESSAGE:
-        return None
-    return Message.read(stream, stream.read8())
-
-
-def _chunk_records(data: bytes) -> tuple[dict[int, object], list]:
-    """Messages of a chunk's uncompressed records by offset, and its schema/channel records."""
-    from mcap.data_stream import ReadDataStream
-    from mcap.opcode import Opcode
-    from mcap.records import Channel, Message, Schema
-
-    stream, n = ReadDataStream(io.BytesIO(data)), len(data)
-    messages: dict[int, object] = {}
-    definitions: list = []
-    while stream.count < n:
-        off = stream.count
-        opcode = stream.read1()
-        length = stream.read8()
-        if opcode == Opcode.MESSAGE:
-            messages[off] = Message.read(stream, length)
-        elif opcode == Opcode.SCHEMA:
-            definitions.append(Schema.read(stream))
-        elif opcode == Opcode.CHANNEL:
-            definitions.append(Channel.read(stream))
-        else:
-            stream.read(length)
-    return messages, definitions
+    def merge(self, accepted: Callable[[int], bool]) -> int:
+        """Count everything added since the last merge and sort in the messages of the channels
+        ``accepted(cid)`` takes; returns how many were sorted in."""
+        if not self._pending:
+            return 0
+        pending, self._pending = self._pending, []
+        lens = np.fromiter((len(a) for _c, _k, a in pending), np.int64, len(pending))
+        recs = np.concatenate([a for _c, _k, a in pending]) if pending else np.zeros((0, 2), np.int64)
+        cids = np.repeat(np.fromiter((c for c, _k, _a in pending), np.int32, len(pending)), lens)
+        ks = np.repeat(np.fromiter((k for _c, k, _a in pending), np.int64, len(pending)), lens)
+        t_new = recs[:, 0]
+        taken = []
+        for cid in np.unique(cids):
+            sel = cids == cid
+            c = int(cid)
+            ts = t_new[sel]
+            self.counts[c] += int(sel.sum())
+            self.first_ns[c] = min(self.first_ns.get(c, int(ts.min())), int(ts.min()))
+            self.last_ns[c] = max(self.last_ns.get(c, int(ts.max())), int(ts.max()))
+            if accepted(c):
+                taken.append(c)
+        keep = np.isin(cids, taken)
+        added = int(keep.sum())
+        if not added:
+            return 0
+        t = np.concatenate([self.times_ns, t_new[keep]])
+        c = np.concatenate([self.channel_ids, cids[keep]])
+        k = np.concatenate([self.chunk_of, ks[keep]])
+        o = np.concatenate([self.offset_of, recs[keep, 1]])
+        order = np.argsort(t, kind="stable")
+        self.times_ns, self.channel_ids, self.chunk_of, self.offset_of = t[order], c[order], k[order], o[order]
+        self.by_channel = {int(cid): np.flatnonzero(self.channel_ids == cid) for cid in np.unique(self.channel_ids)}
+        return added
 
 
 class LogIndex:
@@ -224,7 +168,7 @@ class LogIndex:
             raise LogFormatError(f"cannot open the log {self.path}: {exc}") from exc
         self._fd = self._file.fileno()
         try:
-            read_magic(ReadDataStream(_Window(self._fd, 0, MAGIC_SIZE)))
+            read_magic(ReadDataStream(Window(self._fd, 0, MAGIC_SIZE)))
         except (McapError, Exception) as exc:
             self._file.close()
             raise LogFormatError(f"{self.path} is not an MCAP file ({exc})") from None
@@ -234,21 +178,11 @@ class LogIndex:
         self.schemas: dict[int, tuple[str, str, bytes]] = {}
         self._raw_channels: dict[int, object] = {}
         self.metadata: dict[str, dict] = {}
-        self.counts: collections.Counter = collections.Counter()
-        self.first_ns: dict[int, int] = {}
-        self.last_ns: dict[int, int] = {}
-        self._chunks: list[int] = []  # file offset of each chunk record (or of a top-level message)
+        self._table = _MessageTable()
+        self.counts, self.first_ns, self.last_ns = self._table.counts, self._table.first_ns, self._table.last_ns
+        self._chunks = ChunkStore(self._fd, self.path, cache_chunks)
         self._content_indexed: set[int] = set()  # chunks indexed from their records
         self._has_index: set[int] = set()  # chunks that have message index records
-        self._top: set[int] = set()  # "chunks" that are top-level messages (unchunked files)
-        self._cache: collections.OrderedDict[int, object] = collections.OrderedDict()
-        self._cache_size = max(2, int(cache_chunks))
-        self._pending: list[tuple[int, int, np.ndarray]] = []  # (channel, chunk, (n, 2) [t, offset])
-        self.times_ns = np.zeros(0, np.int64)
-        self.channel_ids = np.zeros(0, np.int32)
-        self._chunk_of = np.zeros(0, np.int64)
-        self._offset_of = np.zeros(0, np.int64)
-        self._by_channel: dict[int, np.ndarray] = {}
         self.bytes_indexed = 0
         self._header_seen = False
         self._stats_range: tuple[int, int] | None = None
@@ -260,7 +194,7 @@ class LogIndex:
             self._file.close()
             raise
         if not self._header_seen and not self.finished and os.fstat(self._fd).st_size > MAGIC_SIZE + 64:
-            first = next(_records(_Window(self._fd, MAGIC_SIZE, os.fstat(self._fd).st_size)), None)
+            first = next(records(Window(self._fd, MAGIC_SIZE, os.fstat(self._fd).st_size)), None)
             if not isinstance(first, Header):
                 self._file.close()
                 raise LogFormatError(f"{self.path} is damaged: no MCAP header after the magic")
@@ -278,7 +212,7 @@ class LogIndex:
 
         size = os.fstat(self._fd).st_size
         try:
-            read_magic(ReadDataStream(_Window(self._fd, size - MAGIC_SIZE, size)))
+            read_magic(ReadDataStream(Window(self._fd, size - MAGIC_SIZE, size)))
             self._file.seek(0)
             reader = SeekingReader(self._file)
             summary = reader.get_summary()
@@ -303,8 +237,7 @@ class LogIndex:
         # is); the others are counted from the statistics, their time range from their chunks'.
         skipped: dict[int, list[int]] = {}
         for ci in sorted(summary.chunk_indexes, key=lambda c: c.chunk_start_offset):
-            k = len(self._chunks)
-            self._chunks.append(int(ci.chunk_start_offset))
+            k = self._chunks.add(ci.chunk_start_offset)
             block_end = ci.chunk_start_offset + ci.chunk_length + ci.message_index_length
             offsets = sorted(ci.message_index_offsets.items(), key=lambda kv: kv[1])
             if not offsets or ci.message_index_length == 0:
@@ -317,7 +250,7 @@ class LogIndex:
                     span[0], span[1] = min(span[0], ci.message_start_time), max(span[1], ci.message_end_time)
                     continue
                 end = offsets[j + 1][1] if j + 1 < len(offsets) else block_end
-                rec = next(_records(_Window(self._fd, off, end)), None)
+                rec = next(records(Window(self._fd, off, end)), None)
                 if isinstance(rec, MessageIndex):
                     self._add_index(rec.channel_id, k, rec.records)
         stats = summary.statistics
@@ -343,24 +276,22 @@ class LogIndex:
             if self.finished:
                 return 0
             size = os.fstat(self._fd).st_size
-            win = _Window(self._fd, self._pos, size)
-            last_chunk = -1 if not self._chunks else len(self._chunks) - 1
-            for rec in _records(win):
+            win = Window(self._fd, self._pos, size)
+            last_chunk = len(self._chunks) - 1
+            for rec in records(win):
                 start, self._pos = self._pos, win.pos
                 if isinstance(rec, Chunk):
                     if last_chunk >= 0 and last_chunk not in self._has_index:
                         self._index_from_content(last_chunk)  # its message indexes never came
-                    self._chunks.append(start)
-                    last_chunk = len(self._chunks) - 1
+                    last_chunk = self._chunks.add(start)
                 elif isinstance(rec, MessageIndex):
-                    if last_chunk >= 0 and self._chunk_is_record(last_chunk):
+                    if last_chunk >= 0 and self._chunks.is_record(last_chunk):
                         if rec.channel_id not in self.channels and rec.channel_id not in self._missing:
                             self._definitions_from(last_chunk, rec.channel_id)
                         self._add_index(rec.channel_id, last_chunk, rec.records)
                 elif isinstance(rec, Message):  # an unchunked file
-                    self._chunks.append(start)
-                    self._top.add(len(self._chunks) - 1)
-                    self._add_index(rec.channel_id, len(self._chunks) - 1, [(rec.log_time, -1)])
+                    self._add_index(rec.channel_id, self._chunks.add(start, top_level_message=True),
+                                    [(rec.log_time, -1)])
                     last_chunk = -1
                 elif isinstance(rec, (Schema, Channel)):
                     self._definition(rec)
@@ -378,20 +309,17 @@ class LogIndex:
             self.bytes_indexed = self._pos
             return self._merge()
 
-    def _chunk_is_record(self, k: int) -> bool:
-        return k not in self._top
-
     def _add_index(self, cid: int, k: int, records) -> None:
         if k in self._content_indexed:
             return  # indexed from its records already (its message indexes came late)
         self._has_index.add(k)
-        self._pending.append((int(cid), int(k), np.asarray(records, dtype=np.int64).reshape(-1, 2)))
+        self._table.add(cid, k, records)
 
     def _index_from_content(self, k: int) -> None:
         """Index chunk ``k`` from its records (no message index for it, or not yet)."""
         self._content_indexed.add(k)
         try:
-            messages, definitions = self._load_chunk(k)
+            messages, definitions = self._chunks.load(k)
         except Exception as exc:
             log.warning("%s: chunk %d unreadable (%s); its messages are not indexed", self.path, k, exc)
             return
@@ -401,7 +329,7 @@ class LogIndex:
         for off, msg in messages.items():
             by_channel[msg.channel_id].append((msg.log_time, off))
         for cid, recs in by_channel.items():
-            self._pending.append((cid, k, np.asarray(recs, dtype=np.int64).reshape(-1, 2)))
+            self._table.add(cid, k, recs)
 
     def _definition(self, rec) -> None:
         from mcap.records import Schema
@@ -426,10 +354,10 @@ class LogIndex:
     def _definitions_from(self, k: int, cid: int) -> None:
         # The channel is registered just before its first message: in this chunk or an earlier one.
         for j in range(k, -1, -1):
-            if not self._chunk_is_record(j):
+            if not self._chunks.is_record(j):
                 continue
             try:
-                _msgs, definitions = self._load_chunk(j)
+                _msgs, definitions = self._chunks.load(j)
             except Exception as exc:
                 log.warning("%s: chunk %d unreadable: %s", self.path, j, exc)
                 continue
@@ -441,37 +369,11 @@ class LogIndex:
         log.warning("%s: channel %d has no definition; its messages are not indexed", self.path, cid)
 
     def _merge(self) -> int:
-        if not self._pending:
-            return 0
-        pending, self._pending = self._pending, []
-        lens = np.fromiter((len(a) for _c, _k, a in pending), np.int64, len(pending))
-        recs = np.concatenate([a for _c, _k, a in pending]) if pending else np.zeros((0, 2), np.int64)
-        cids = np.repeat(np.fromiter((c for c, _k, _a in pending), np.int32, len(pending)), lens)
-        ks = np.repeat(np.fromiter((k for _c, k, _a in pending), np.int64, len(pending)), lens)
-        t_new = recs[:, 0]
-        accepted = []
-        for cid in np.unique(cids):
-            sel = cids == cid
-            c = int(cid)
-            ts = t_new[sel]
-            self.counts[c] += int(sel.sum())
-            self.first_ns[c] = min(self.first_ns.get(c, int(ts.min())), int(ts.min()))
-            self.last_ns[c] = max(self.last_ns.get(c, int(ts.max())), int(ts.max()))
-            ch = self.channels.get(c)
-            if ch is not None and self._accept(ch):
-                accepted.append(c)
-        keep = np.isin(cids, accepted)
-        added = int(keep.sum())
-        if not added:
-            return 0
-        t = np.concatenate([self.times_ns, t_new[keep]])
-        c = np.concatenate([self.channel_ids, cids[keep]])
-        k = np.concatenate([self._chunk_of, ks[keep]])
-        o = np.concatenate([self._offset_of, recs[keep, 1]])
-        order = np.argsort(t, kind="stable")
-        self.times_ns, self.channel_ids, self._chunk_of, self._offset_of = t[order], c[order], k[order], o[order]
-        self._by_channel = {int(cid): np.flatnonzero(self.channel_ids == cid) for cid in np.unique(self.channel_ids)}
-        return added
+        def accepted(cid: int) -> bool:
+            ch = self.channels.get(cid)
+            return ch is not None and self._accept(ch)
+
+        return self._table.merge(accepted)
 
     def _check_format(self) -> None:
         meta = self.metadata.get("sewerdrone.mission", {})
@@ -496,6 +398,14 @@ class LogIndex:
             return 1
 
     # -- reading --------------------------------------------------------------------------------
+
+    @property
+    def times_ns(self) -> np.ndarray:
+        return self._table.times_ns
+
+    @property
+    def channel_ids(self) -> np.ndarray:
+        return self._table.channel_ids
 
     def __len__(self) -> int:
         return len(self.times_ns)
@@ -526,7 +436,7 @@ class LogIndex:
 
     def channel_positions(self, channel_id: int) -> np.ndarray:
         """Positions (into the sorted index) of one channel's messages."""
-        return self._by_channel.get(int(channel_id), np.zeros(0, np.int64))
+        return self._table.by_channel.get(int(channel_id), np.zeros(0, np.int64))
 
     def position_at(self, t_ns: int) -> int:
         """Index position of the first message with log time > ``t_ns``."""
@@ -536,51 +446,21 @@ class LogIndex:
         """Channel id → position of its latest message with log time ≤ ``t_ns`` (channels with none
         are left out)."""
         out = {}
-        for cid, pos in self._by_channel.items():
+        for cid, pos in self._table.by_channel.items():
             i = int(np.searchsorted(self.times_ns[pos], int(t_ns), side="right")) - 1
             if i >= 0:
                 out[cid] = int(pos[i])
         return out
 
-    def _read_chunk(self, k: int):
-        """Chunk ``k`` uncompressed (bytes), or the top-level Message record it stands for."""
-        from mcap.records import Chunk, Message
-
-        off = self._chunks[k]
-        rec = next(_records(_Window(self._fd, off, os.fstat(self._fd).st_size), on_error="raise"), None)
-        if isinstance(rec, Message):
-            return rec
-        if not isinstance(rec, Chunk):
-            raise LogFormatError(f"{self.path}: no chunk at offset {off}")
-        return _chunk_data(rec)
-
-    def _load_chunk(self, k: int) -> tuple[dict, list]:
-        """Every message (by offset) and definition of chunk ``k``."""
-        data = self._read_chunk(k)
-        if not isinstance(data, (bytes, bytearray, memoryview)):
-            return {-1: data}, []
-        return _chunk_records(data)
-
-    def _cached_chunk(self, k: int):
-        data = self._cache.get(k)
-        if data is not None:
-            self._cache.move_to_end(k)
-            return data
-        data = self._read_chunk(k)
-        self._cache[k] = data
-        if len(self._cache) > self._cache_size:
-            self._cache.popitem(last=False)
-        return data
-
     def read_record(self, i: int):
         """The message at index position ``i`` as stored: its channel and the ``mcap`` Message
         record (``log_time``, ``publish_time``, ``sequence``, ``data``)."""
         with self._lock:
-            k = int(self._chunk_of[i])
-            off = int(self._offset_of[i])
-            data = self._cached_chunk(k)
+            k = int(self._table.chunk_of[i])
+            off = int(self._table.offset_of[i])
+            data = self._chunks.cached(k)
             try:
-                msg = data if off < 0 else _message_at(data, off)
+                msg = data if off < 0 else message_at(data, off)
             except Exception as exc:
                 raise LogFormatError(f"{self.path}: index entry {i} does not point at a message ({exc})") from None
             if msg is None or getattr(msg, "channel_id", None) not in self.channels:
@@ -617,7 +497,7 @@ class LogIndex:
 
     def close(self) -> None:
         with self._lock:
-            self._cache.clear()
+            self._chunks.clear()
             self._file.close()
 
     def __enter__(self) -> "LogIndex":

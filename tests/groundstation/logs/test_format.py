@@ -31,10 +31,11 @@ def test_no_private_mcap_api_and_no_mcap_parser_of_our_own():
             for mt in private.finditer(text):
                 hits.append(f"{py.relative_to(ROOT)}: {mt.group(0)}")
     assert not hits, hits
-    index_src = (ROOT / "groundstation/logs/index.py").read_text(encoding="utf-8")
-    assert "MCAP0" not in index_src and "\\x89MCAP" not in index_src
-    assert "struct.Struct" not in index_src and "unpack_from" not in index_src
-    assert "from mcap.reader import SeekingReader" in index_src
+    for part in ("index.py", "chunks.py"):  # the index and the records it reads where the library lacks
+        src = (ROOT / "groundstation/logs" / part).read_text(encoding="utf-8")
+        assert "MCAP0" not in src and "\\x89MCAP" not in src, part
+        assert "struct.Struct" not in src and "unpack_from" not in src, part
+    assert "from mcap.reader import SeekingReader" in (ROOT / "groundstation/logs/index.py").read_text(encoding="utf-8")
 
 
 def _write_format1(path: Path, items) -> list[tuple[str, bytes, int]]:
