@@ -7,6 +7,7 @@
     ├── SettingsError        a settings, scenario or calibration value is wrong (names the field)
     ├── LinkError            the Zenoh link failed
     │   └── LinkTimeout      a request got no reply in time
+    │       └── NoReply      it ended early with none: nothing answers there, or a router refused it
     └── VehicleError         the autopilot refused or did not answer
         ├── CommandDenied    a MAVLink command was refused (which command and why)
         └── VehicleTimeout   no heartbeat / no ack in time
@@ -43,6 +44,11 @@ class LinkError(SewerdroneError):
 
 class LinkTimeout(LinkError, TimeoutError):
     """A request/reply got no reply within its timeout."""
+
+
+class NoReply(LinkTimeout):
+    """A request ended before its timeout without a reply: nothing answers on that key, or a router's
+    access control refused the query (a fleet's ground station commanding a drone it may not)."""
 
 
 class VehicleError(SewerdroneError):

@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 from typing import Any, Callable, Protocol
 
 from sewerdrone import messages
-from sewerdrone.errors import DecodeError, LinkError, LinkTimeout, SettingsError
+from sewerdrone.errors import DecodeError, LinkError, LinkTimeout, NoReply, SettingsError
 from sewerdrone.settings import LinkSettings
 
 log = logging.getLogger(__name__)
@@ -235,8 +235,8 @@ class ZenohLink:
         if time.monotonic() - t0 < 0.9 * float(timeout_s):
             # the query ended before its timeout with no reply: nothing answers there, or a router's
             # access control refused it (sewerdrone.fleet: a ground station without the right)
-            raise LinkTimeout(f"no reply on {key_expr}: no queryable answered (none is there, or the router's "
-                              "access control refused the query)")
+            raise NoReply(f"no reply on {key_expr}: no queryable answered (none is there, or the router's "
+                          "access control refused the query)")
         raise LinkTimeout(f"no reply on {key_expr} within {timeout_s:.2f} s")
 
     def declare_token(self, key_expr: str) -> Handle:

@@ -20,7 +20,7 @@ from pathlib import Path
 import pytest
 
 from sewerdrone import messages as m
-from sewerdrone.errors import LinkError, LinkTimeout
+from sewerdrone.errors import LinkError, LinkTimeout, NoReply
 from sewerdrone.link import ZenohLink, wait_for
 from sewerdrone.secure import client_tls_config
 from sewerdrone.settings import LinkSettings
@@ -284,6 +284,7 @@ def test_a_groundstation_commands_only_the_drones_it_has_the_right_to(fleet):
     r = _post(fleet, "gsA", "/api/drones/d2/commands", {"command": "abort"})
     assert r.status_code == 200, r.text
     assert not r.json()["delivered"] and not r.json()["accepted"], r.json()
+    assert "refused" in r.json()["reason"] and r.json()["rtt_ms"] < 1000, r.json()  # at once, not a 2 s timeout
     r = _post(fleet, "gsA", "/api/drones/d2/targets", {"track_id": 1})
     assert not r.json()["delivered"] and not r.json()["accepted"], r.json()
     # gsB may command d2
@@ -310,7 +311,7 @@ def test_the_router_refuses_a_query_from_a_certificate_without_the_right(fleet):
         assert wait_for(gs_a_commands, 10, 0.2)
         n = len(_status(fleet, "d1")["requests"])
         for who in ("gsB", "d2"):
-            with pytest.raises(LinkTimeout, match="refused|within"):
+            with pytest.raises(NoReply, match="refused"):  # at once: the router said no
                 links[who].request("sewerdrone/d1/command", cmd, timeout_s=1.0)
             with pytest.raises(LinkTimeout):
                 links[who].request("sewerdrone/d1/target", m.TargetRequest("r-t", "operator", track_id=1), timeout_s=1.0)

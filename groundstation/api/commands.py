@@ -15,7 +15,7 @@ from pydantic import BaseModel, Field
 
 from groundstation.api.deps import error_responses, Ctx, Operator, known_drone, rate_limit, refuse_in_replay
 from sewerdrone import messages as m
-from sewerdrone.errors import LinkError, LinkTimeout
+from sewerdrone.errors import LinkError, LinkTimeout, NoReply
 
 router = APIRouter(prefix="/api/drones", tags=["commands"], responses=error_responses(401, 403, 404, 409, 422, 429))
 
@@ -56,6 +56,9 @@ async def send_command(drone_id: str, body: CommandBody, ctx: Ctx, client: Opera
         ack = await run_in_threadpool(ctx.link.request, m.key(drone_id, m.Keys.COMMAND), cmd, timeout_s=timeout)
         if not isinstance(ack, m.CommandAck):
             bad = f"unexpected reply type {type(ack).__name__}"
+    except NoReply:
+        delivered, bad = False, (f"no reply from {drone_id}: nothing answers there, or the router refused the command "
+                                 "(in a fleet a ground station may command only the drones its certificate allows)")
     except LinkTimeout:
         delivered, bad = False, f"no reply from {drone_id} within {timeout:.1f} s"
     except LinkError as exc:

@@ -18,7 +18,7 @@ from pydantic import BaseModel, Field, field_validator, model_validator
 from groundstation.api.deps import error_responses, Ctx, Operator, known_drone, rate_limit, refuse_in_replay
 from groundstation.state import jsonable
 from sewerdrone import messages as m
-from sewerdrone.errors import LinkError, LinkTimeout
+from sewerdrone.errors import LinkError, LinkTimeout, NoReply
 
 router = APIRouter(prefix="/api/drones", tags=["targets"], responses=error_responses(401, 403, 404, 409, 422, 429))
 
@@ -83,6 +83,10 @@ async def request_target(drone_id: str, body: TargetBody, ctx: Ctx, client: Oper
     try:
         reply = await run_in_threadpool(ctx.link.request, m.key(drone_id, m.Keys.TARGET), req, timeout_s=timeout)
         reason_if_bad = None if isinstance(reply, m.TargetReply) else f"unexpected reply type {type(reply).__name__}"
+    except NoReply:
+        delivered, reason_if_bad = False, (f"no reply from {drone_id}: nothing answers there, or the router refused the "
+                                           "request (in a fleet a ground station may command only the drones its "
+                                           "certificate allows)")
     except LinkTimeout:
         delivered, reason_if_bad = False, f"no reply from {drone_id} within {timeout:.1f} s"
     except LinkError as exc:
