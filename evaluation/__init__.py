@@ -10,7 +10,8 @@ Only this package and ``tests/`` may import ``sim`` together with ``onboard`` or
 - :mod:`evaluation.faults` — fault scenarios injected into a lockstep run.
 - :mod:`evaluation.soak` — ``sewerdrone bench soak``.
 - ``bench_*`` — ``sewerdrone bench <name>`` (sim, detection, descent, latency, replay).
-- :mod:`evaluation.synth_images`, :mod:`evaluation.synth_logs` — synthesized test images and logs.
+- :mod:`evaluation.synth_images`, :mod:`evaluation.synth_logs` — test scenes of painted markings (the
+  simulator renders them) with their exact truth, and synthesized logs.
 - :mod:`evaluation.scenes`, :mod:`evaluation.metrics`, :mod:`evaluation.plots` — the randomized shafts (their
   geometry the simulator's), the shared clearance / contact / safe-zone metrics, and the plots.
 """

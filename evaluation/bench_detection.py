@@ -1,21 +1,21 @@
 """``sewerdrone bench detection``: speed and accuracy of AAMED (and the contour baseline), on the
 simulator's frames and on labelled photographs.
 
-Frames come from the simulator's tracking renderer (``sim.cameras.TrackingRenderer`` over
-``sim.scenario.random_scenario`` worlds) when it is installed, else from this package's own forward
-model (:mod:`evaluation.synth_images`). Start positions cover 1–6 m behind a shaft and ±3 m aside at
-2 m altitude. Per frame: the whole per-frame detection of the AAMED path as the detection node runs
-it (undistortion, ground mask and ellipses, manhole filter, tracker), timed in total and by stage
-(one thread), the contour baseline's time on the same undistorted image, and the
-manholes each yields after the metric filter, matched to the true shaft openings with the ellipse
-literature's protocol (overlap ratio > 0.8; duplicates are false positives). Goal error: the map
-distance of the true-centre estimate and of the thesis's ellipse-centre back-projection from the true
-centre. ``--goal-accuracy`` adds the tracked goal over a grid of start positions; ``--photos DIR`` runs
-AAMED on photographs (timed at their own size and resized to 640×480) and writes overlays (not
-scored). ``--dataset DIR`` (repeatable) scores AAMED on labelled photographs with the AAMED paper's
-rule (:mod:`evaluation.ellipse_dataset`) and times it per photo at 640×480; ``--pictures OUT`` draws
-each photo's misses and false detections. ``aamed_native`` says whether AAMED ran its C kernel or the
-slower Python/OpenCV fallback.
+Frames come from the simulator's tracking renderer (``sim.cameras.TrackingRenderer``) over
+``sim.scenario.random_scenario`` worlds, or with ``--synthetic`` over plain streets with a painted
+lid in a frame ring and painted distractors (:func:`evaluation.synth_images.random_marked_street`).
+Start positions cover 1–6 m behind a shaft and ±3 m aside at 2 m altitude. Per frame: the whole
+per-frame detection of the AAMED path as the detection node runs it (undistortion, ground mask and
+ellipses, manhole filter, tracker), timed in total and by stage (one thread), the contour baseline's
+time on the same undistorted image, and the manholes each yields after the metric filter, matched to
+the true shaft openings with the ellipse literature's protocol (overlap ratio > 0.8; duplicates are
+false positives). Goal error: the map distance of the true-centre estimate and of the thesis's
+ellipse-centre back-projection from the true centre. ``--goal-accuracy`` adds the tracked goal over
+a grid of start positions; ``--photos DIR`` runs AAMED on photographs (timed at their own size and
+resized to 640×480) and writes overlays (not scored). ``--dataset DIR`` (repeatable) scores AAMED on
+labelled photographs with the AAMED paper's rule (:mod:`evaluation.ellipse_dataset`) and times it
+per photo at 640×480; ``--pictures OUT`` draws each photo's misses and false detections.
+``aamed_native`` says whether AAMED ran its C kernel or the slower Python/OpenCV fallback.
 """
 
 from __future__ import annotations
@@ -44,7 +44,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--time-reps", type=int, default=3, metavar="N",
                         help="with --dataset: timed runs per photo at 640×480 (the median counts; default 3)")
     parser.add_argument("--seed", type=int, default=0, help="random seed")
-    parser.add_argument("--synthetic", action="store_true", help="use the package's own forward model, not the simulator")
+    parser.add_argument("--synthetic", action="store_true", help="plain streets with a painted lid and distractors (evaluation.synth_images), not random scenarios")
     parser.add_argument("--goal-accuracy", action="store_true", help="also measure the tracked goal's error over a grid of start positions")
     parser.add_argument("--photos", metavar="DIR", default=None, help="run AAMED on the photographs in DIR and write overlays")
     parser.add_argument("--out", metavar="DIR", default="bench-detect-out", help="where --photos writes its overlays")
@@ -69,31 +69,17 @@ class _Source:
         import numpy as np
 
         from onboard.detection.undistort import Undistorter
+        from sim.cameras import tracking_camera_info
 
         self.rng = np.random.default_rng(seed)
         self.seed = seed
-        self.use_sim = False
-        if not synthetic:
-            try:
-                import sim.cameras  # noqa: F401  (is the simulator's renderer installed?)
-                import sim.scenario  # noqa: F401
-
-                self.use_sim = True
-            except ImportError as exc:
-                _progress(f"simulator renderer not available ({exc}); using the synthetic forward model")
-        if self.use_sim:
-            from sim.cameras import tracking_camera_info
-
-            self.camera_info = tracking_camera_info()
-        else:
-            from evaluation.synth_images import FisheyeRenderer, tracking_camera_info
-
-            self.camera_info = tracking_camera_info()
-            self._renderer = FisheyeRenderer(self.camera_info)
+        self.use_sim = not synthetic
+        self.camera_info = tracking_camera_info()
         self.undistorter = Undistorter(self.camera_info)
         self._world_index = -1
         self._world: Any = None
-        self._sim_renderer: Any = None
+        self._manholes: tuple = ()
+        self._renderer: Any = None
 
     @property
     def name(self) -> str:
@@ -103,32 +89,27 @@ class _Source:
         if index == self._world_index:
             return
         self._world_index = index
+        from sim.cameras import TrackingRenderer
+
         if self.use_sim:
-            from sim.cameras import TrackingRenderer
             from sim.scenario import random_scenario
 
             self._world = random_scenario(self.seed * 1000 + index)
-            self._sim_renderer = TrackingRenderer(self._world, self.camera_info, seed=index)
         else:
-            from evaluation.synth_images import GroundDisc, GroundRect, GroundScene
+            from evaluation.synth_images import random_marked_street
 
-            rng = self.rng
-            discs = [GroundDisc((0.0, 0.0), float(rng.uniform(0.6, 0.8)), float(rng.uniform(30, 70)), ring_m=0.08, ring_intensity=190.0)]
-            discs += [GroundDisc((float(rng.uniform(1, 3)), float(rng.uniform(-3, 3))), float(d), float(rng.uniform(60, 120))) for d in (0.3, 1.5)]
-            rects = [GroundRect((float(rng.uniform(1, 3)), float(rng.uniform(-3, 3))), (0.5, 0.3), float(rng.uniform(0, 3)))]
-            self._world = GroundScene(tuple(discs), tuple(rects), seed=index)
+            street = random_marked_street(self.rng, seed=index)
+            self._world, self._manholes = street.world, street.manholes
+        self._renderer = TrackingRenderer(self._world, self.camera_info, seed=index)
 
     def shafts(self) -> list[tuple[tuple[float, float], float, float]]:
         """(centre_xy_m, opening diameter, frame outer diameter) of every shaft in the world."""
         if self.use_sim:
             return [(tuple(s.center_xy_m), 2 * s.opening_radius_m, 2 * (s.opening_radius_m + s.rim_width_m)) for s in self._world.shafts]
-        d = self._world.discs[0]
-        return [(d.center_xy_m, d.diameter_m, d.diameter_m + 2 * d.ring_m)]
+        return [(d.center_xy_m, d.diameter_m, d.diameter_m + 2 * d.ring_m) for d in self._manholes]
 
     def render(self, T_map_optical):
-        if self.use_sim:
-            return self._sim_renderer.render(T_map_optical)
-        return self._renderer.render(self._world, T_map_optical, rng=self.rng)
+        return self._renderer.render(T_map_optical)
 
     def pose(self, shaft_xy, dx: float, dy: float, yaw: float):
         import numpy as np
@@ -634,7 +615,7 @@ def run(args: argparse.Namespace) -> int:
     if frames > 0:
         _progress(f"detection benchmark: {frames} frames")
         src = _Source(args.synthetic, args.seed)
-        _progress(f"  frames from the {src.name} renderer")
+        _progress(f"  frames of {src.name} scenes by the simulator's tracking renderer")
         res, kept = _bench_frames(src, frames)
         out.update(res)
         if args.synthetic_ellipses > 0:

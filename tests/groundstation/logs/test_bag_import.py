@@ -23,15 +23,16 @@ MANHOLE_XY = (2.5, 0.0)
 @functools.lru_cache(maxsize=None)
 def _rendered(n_frames: int):
     """The tracking camera and ``n_frames`` rendered frames of a 0.7 m manhole ahead (rendered once)."""
-    from evaluation.synth_images import FisheyeRenderer, GroundDisc, GroundScene, pose_T_map_optical, tracking_camera_info
+    from evaluation.synth_images import marked_street, pose_T_map_optical, tracking_camera_info
+    from sim.cameras import TrackingRenderer
+    from sim.world import DiscMarking
 
     info = tracking_camera_info()
-    renderer = FisheyeRenderer(info)
-    scene = GroundScene((GroundDisc(MANHOLE_XY, 0.7, intensity=55.0),), seed=3)
+    renderer = TrackingRenderer(marked_street((DiscMarking(MANHOLE_XY, 0.7, 55.0),), seed=3), info, seed=3)
     frames = []
     for i in range(n_frames):
         x = 0.01 * (2 + 5 * i)
-        frames.append(renderer.render(scene, pose_T_map_optical(info, (x, 0.0, 2.0)), rng=np.random.default_rng(i)))
+        frames.append(renderer.render(pose_T_map_optical(info, (x, 0.0, 2.0))))
     return info, tuple(frames)
 
 

@@ -11,24 +11,23 @@ from onboard.detection.manhole import (
     filter_manholes,
     true_center_px,
 )
-from evaluation.synth_images import (
-    FisheyeRenderer,
-    GroundDisc,
-    GroundRect,
-    GroundScene,
-    disc_truth,
-    pose_T_map_optical,
-    tracking_camera_info,
-)
+from evaluation.synth_images import disc_truth, marked_street, pose_T_map_optical, tracking_camera_info
 from onboard.detection.undistort import Undistorter
 from sewerdrone.geometry import project_points, transform_points, invert_transform
 from sewerdrone.messages import Ellipse
+from sim.cameras import TrackingRenderer
+from sim.world import DiscMarking, RectMarking
 
 
 @pytest.fixture(scope="module")
 def cam():
     ci = tracking_camera_info()
-    return ci, Undistorter(ci), FisheyeRenderer(ci)
+
+    def render(markings, T, seed=0):
+        """The simulator's frame of a plain street with ``markings`` seen from ``T``."""
+        return TrackingRenderer(marked_street(markings, seed=seed), ci, seed=seed).render(T)
+
+    return ci, Undistorter(ci), render
 
 
 def test_conic_round_trip():
@@ -127,13 +126,13 @@ def test_concentric_duplicates_keep_the_best(cam):
 
 
 def test_detect_manholes_end_to_end_on_a_rendered_frame(cam):
-    ci, und, renderer = cam
+    ci, und, render = cam
     T = pose_T_map_optical(ci, (-2.2, 0.5, 2.0), 0.15)
-    scene = GroundScene(
-        discs=(GroundDisc((0.0, 0.0), 0.7, 60.0), GroundDisc((0.8, -1.3), 0.3, 70.0), GroundDisc((1.2, 1.6), 1.5, 110.0)),
-        rects=(GroundRect((0.9, 0.0), (0.5, 0.3), 0.3),),
+    markings = (
+        RectMarking((0.9, 0.0), (0.5, 0.3), 90.0, yaw_rad=0.3),
+        DiscMarking((0.0, 0.0), 0.7, 60.0), DiscMarking((0.8, -1.3), 0.3, 70.0), DiscMarking((1.2, 1.6), 1.5, 110.0),
     )
-    frame = renderer.render(scene, T, rng=np.random.default_rng(0))
+    frame = render(markings, T, seed=0)
     for algorithm in ("aamed", "contour"):
         res = detect_manholes(frame, ci, T, algorithm=algorithm, undistorter=und)
         assert res, (algorithm, res.reason, res.rejections)
@@ -147,9 +146,9 @@ def test_detect_manholes_end_to_end_on_a_rendered_frame(cam):
 
 
 def test_detect_manholes_on_empty_ground_gives_a_reason(cam):
-    ci, und, renderer = cam
+    ci, und, render = cam
     T = pose_T_map_optical(ci, (-2.0, 0.0, 2.0))
-    frame = renderer.render(GroundScene(), T, rng=np.random.default_rng(1))
+    frame = render((), T, seed=1)
     res = detect_manholes(frame, ci, T, undistorter=und)
     assert not res
     assert res.reason
@@ -189,14 +188,14 @@ def test_ground_mask_and_aamed_mask(cam):
     from onboard.detection.aamed import detect_ellipses
     from onboard.detection.manhole import ground_mask
 
-    ci, und, renderer = cam
+    ci, und, render = cam
     T = pose_T_map_optical(ci, (-2.2, 0.0, 2.0))
     mask = ground_mask(und, T, 6.0)
     assert mask.shape == (480, 640)
     assert mask[470, 320] and not mask[5, 320]  # near ground in, sky out
     e, _ = disc_truth((0.0, 0.0), 0.7, und.K_undistorted, T)
     assert mask[int(e.cy_px), int(e.cx_px)]
-    frame = renderer.render(GroundScene(discs=(GroundDisc((0.0, 0.0), 0.7, 60.0),)), T, rng=np.random.default_rng(2))
+    frame = render((DiscMarking((0.0, 0.0), 0.7, 60.0),), T, seed=2)
     img = und.apply(frame)
     assert detect_ellipses(img, mask=mask)
     assert not detect_ellipses(img, mask=np.zeros_like(mask))

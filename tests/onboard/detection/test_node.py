@@ -1,10 +1,10 @@
 import math
 
-import numpy as np
-
 from onboard.detection.node import DetectionNode
-from evaluation.synth_images import FisheyeRenderer, GroundDisc, GroundScene, pose_T_map_optical, tracking_camera_info
+from evaluation.synth_images import marked_street, pose_T_map_optical, tracking_camera_info
 from sewerdrone.link import InMemoryLink, wait_for
+from sim.cameras import TrackingRenderer
+from sim.world import DiscMarking
 from sewerdrone.messages import (
     Detections,
     Header,
@@ -26,10 +26,10 @@ def vehicle_state(stamp, position):
 
 def test_node_end_to_end_over_the_in_memory_link():
     ci = tracking_camera_info()
-    renderer = FisheyeRenderer(ci)
+    renderer = TrackingRenderer(marked_street((DiscMarking((0.0, 0.0), 0.7, 60.0),)), ci, seed=0)
     position = (-2.0, 0.3, 2.0)
     T = pose_T_map_optical(ci, position)
-    frame = renderer.render(GroundScene(discs=(GroundDisc((0.0, 0.0), 0.7, 60.0),)), T, rng=np.random.default_rng(0))
+    frame = renderer.render(T)
 
     bus = InMemoryLink()
     ground = bus.peer()
