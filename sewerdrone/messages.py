@@ -56,6 +56,11 @@ class Keys:
     TOF_INFO = "camera/tof/info"
     TOF_TOP_DEPTH = "camera/tof_top/depth"  # the top ToF camera (looking up; guides the climb)
     TOF_TOP_INFO = "camera/tof_top/info"
+    # liveliness tokens ``camera/<camera>/standby/<holder>``: the mission holds one while its state does not
+    # need that camera's full rate (on the ground, over the street for the ToF, in the shaft for the
+    # tracking camera); the camera then runs at its standby rate (see sim.runner); no token: full rate
+    TRACKING_STANDBY = "camera/tracking/standby"
+    TOF_STANDBY = "camera/tof/standby"
     # liveliness tokens ``camera/tof_top/wanted/<consumer>``: a node that needs the top ToF camera holds
     # one; the camera runs only while one is alive (a recorder's catch-all subscription does not start it)
     TOF_TOP_WANTED = "camera/tof_top/wanted"

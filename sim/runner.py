@@ -40,6 +40,7 @@ the same offset.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import logging
 import math
 import threading
@@ -71,7 +72,9 @@ class SimSettings:
 
     ``mavlink_url``: where the sim autopilot sends MAVLink (PX4 SITL's offboard link by default).
     ``physics_hz``: vehicle and autopilot rate. ``tracking_rate_hz`` (0 = off), ``tof_rate_hz``
-    (0 = off, ≤ 45), ``truth_rate_hz``, ``info_period_s``: publication rates. ``start_xy_m`` /
+    (0 = off, ≤ 45), ``truth_rate_hz``, ``info_period_s``: publication rates; ``standby_rate_hz``: a
+    camera's rate (at most) while a liveliness token under its ``Keys.*_STANDBY`` is alive (the mission
+    holds one where it does not need that camera). ``start_xy_m`` /
     ``start_yaw_rad``: take-off spot. ``px4_params``: PX4 parameter overrides
     (``{"COM_OBL_RC_ACT": 5}``). ``epoch_start_ns``: origin of the simulated epoch clock of the fast
     mode (0 = the wall clock at start). ``external_autopilot``: a pymavlink URL of an external PX4
@@ -84,6 +87,7 @@ class SimSettings:
     physics_hz: float = 100.0
     tracking_rate_hz: float = 30.0
     tof_rate_hz: float = 15.0
+    standby_rate_hz: float = 2.0
     truth_rate_hz: float = 10.0
     vio_rate_hz: float = 50.0
     info_period_s: float = 1.0
@@ -111,6 +115,7 @@ class SimSettings:
         check_range("sim.physics_hz", self.physics_hz, 20.0, 1000.0)
         check_range("sim.tracking_rate_hz", self.tracking_rate_hz, 0.0, 120.0)
         check_range("sim.tof_rate_hz", self.tof_rate_hz, 0.0, 45.0)
+        check_range("sim.standby_rate_hz", self.standby_rate_hz, 0.1, 45.0)
         check_range("sim.truth_rate_hz", self.truth_rate_hz, 0.0, 100.0)
         check_range("sim.vio_rate_hz", self.vio_rate_hz, 0.0, 200.0)
         check_range("sim.info_period_s", self.info_period_s, 0.05, 60.0)
@@ -598,9 +603,17 @@ class SimRunner:
         self._tof_top_wanted = False
         self._tof_top_requests: set[str] = set()  # alive tokens under Keys.TOF_TOP_WANTED
         self._tof_top_watch = None
+        # standby tokens per camera (Keys.TRACKING_STANDBY / TOF_STANDBY); a camera leaving standby takes
+        # its next frame at once (`_wake`, set by the link callback, read by step)
+        self._standby: dict[str, set[str]] = {"tracking": set(), "tof": set()}
+        self._wake: dict[str, bool] = {"tracking": False, "tof": False}
+        self._standby_watches: list = []
         watch = getattr(self.link, "watch_liveliness", None)
         if watch is not None and self.cameras.tof_top is not None:
             self._tof_top_watch = watch(key(drone_id, Keys.TOF_TOP_WANTED) + "/**", self._on_top_tof_request)
+        if watch is not None:
+            for cam, suffix in (("tracking", Keys.TRACKING_STANDBY), ("tof", Keys.TOF_STANDBY)):
+                self._standby_watches.append(watch(key(drone_id, suffix) + "/**", functools.partial(self._on_standby, cam)))
         self._token = link.declare_token(key(drone_id, Keys.ALIVE + "/sim"))
         self._raw_video = _raw_video_publisher(link)
         self._payloads = _PayloadPool()
@@ -658,6 +671,23 @@ class SimRunner:
             self._tof_top_requests.add(token_key)
         else:
             self._tof_top_requests.discard(token_key)
+
+    def _on_standby(self, cam: str, token_key: str, alive: bool) -> None:
+        """A standby token of camera ``cam`` appeared or went (a link callback)."""
+        held = self._standby[cam]
+        if alive:
+            held.add(token_key)
+        else:
+            held.discard(token_key)
+            if not held:
+                self._wake[cam] = True
+
+    def camera_rate_hz(self, cam: str) -> float:
+        """The rate camera ``cam`` ("tracking" or "tof") runs at now: its setting, at most
+        ``standby_rate_hz`` while a standby token is held."""
+        s = self.settings
+        rate = s.tracking_rate_hz if cam == "tracking" else s.tof_rate_hz
+        return min(rate, s.standby_rate_hz) if self._standby[cam] else rate
 
     def _top_tof_wanted(self) -> bool:
         """Enabled, or asked for by a live token."""
@@ -719,11 +749,15 @@ class SimRunner:
             self._info_dirty = False
             self._publish_infos()
             t0 = self._timed("infos", t0)
+        for cam in ("tracking", "tof"):
+            if self._wake[cam]:
+                self._wake[cam] = False
+                self._next[cam] = min(self._next[cam], self._t)
         if s.tracking_rate_hz > 0 and self._t >= self._next["tracking"]:
-            self._next["tracking"] = _next_due(self._next["tracking"], 1.0 / s.tracking_rate_hz, self._t)
+            self._next["tracking"] = _next_due(self._next["tracking"], 1.0 / self.camera_rate_hz("tracking"), self._t)
             self._capture("tracking")
         if s.tof_rate_hz > 0 and self._tof_enabled and self._t >= self._next["tof"]:
-            self._next["tof"] = _next_due(self._next["tof"], 1.0 / s.tof_rate_hz, self._t)
+            self._next["tof"] = _next_due(self._next["tof"], 1.0 / self.camera_rate_hz("tof"), self._t)
             self._capture("tof")
         if s.tof_rate_hz > 0 and self._t >= self._next["tof_top"] and self._top_tof_wanted():
             self._next["tof_top"] = _next_due(self._next["tof_top"], 1.0 / s.tof_rate_hz, self._t)
@@ -971,7 +1005,7 @@ class SimRunner:
             return
         self._stop.set()
         self._closed = True
-        for h in (self._token, self._tof_top_watch):
+        for h in (self._token, self._tof_top_watch, *self._standby_watches):
             try:
                 if h is not None:
                     h.close()

@@ -55,6 +55,59 @@ class TrackingWatch:
             self.ok_s = now_s
 
 
+class CameraStandby:
+    """Asks the cameras for their standby rate while the mission's state does not need their frames: the
+    bottom ToF camera until the approach and after landing, the tracking camera on the ground and inside
+    the shaft. A liveliness token under ``Keys.TOF_STANDBY`` / ``Keys.TRACKING_STANDBY`` per camera while
+    it may rest; no token (no mission, a crash, any state not listed): full rate. Fewer frames where
+    nobody reads them save the drone's power (a ToF's illumination is its largest draw), its CPU, the
+    link and the mission log (a ToF frame over the street is ~30 kB after compression, a tracking frame
+    ~20 kB).
+
+    ``sync(state)`` declares or undeclares the tokens from the mission's tick (never from a link callback).
+    """
+
+    #: states in which each camera may rest (mission state names)
+    RESTS = {
+        Keys.TOF_STANDBY: frozenset({"IDLE", "ARMING", "TAKEOFF", "SEARCH", "AWAIT_TARGET", "LANDED"}),
+        Keys.TRACKING_STANDBY: frozenset({"IDLE", "ARMING", "LANDED", "DESCEND", "AT_BOTTOM", "ASCEND"}),
+    }
+
+    def __init__(self, link: Any, drone_id: str, holder: str = "mission") -> None:
+        self.link = link
+        self.drone_id = drone_id
+        self.holder = holder
+        self._tokens: dict[str, Any] = {}
+
+    @property
+    def resting(self) -> frozenset:
+        """The standby keys now held."""
+        return frozenset(self._tokens)
+
+    def sync(self, state: Any) -> None:
+        name = getattr(state, "value", state)
+        for suffix, rests in self.RESTS.items():
+            want = name in rests
+            if want and suffix not in self._tokens:
+                try:
+                    self._tokens[suffix] = self.link.declare_token(key(self.drone_id, suffix) + "/" + self.holder)
+                except Exception:
+                    log.exception("declaring %s failed (the camera stays at full rate)", suffix)
+            elif not want and suffix in self._tokens:
+                self._close(suffix)
+
+    def close(self) -> None:
+        for suffix in list(self._tokens):
+            self._close(suffix)
+
+    def _close(self, suffix: str) -> None:
+        tok = self._tokens.pop(suffix)
+        try:
+            tok.close()
+        except Exception:
+            log.exception("undeclaring %s failed", suffix)
+
+
 class MissionLink:
     """The mission's side of the link.
 
@@ -95,6 +148,7 @@ class MissionLink:
         self._vs_count = 0
         self._rate_window: tuple[float, int] | None = None
         self._vs_rate_hz = 0.0
+        self.standby = CameraStandby(link, drone_id)
 
     # -- lifecycle ----------------------------------------------------------------------------
 
@@ -111,6 +165,7 @@ class MissionLink:
 
     def close(self) -> None:
         """Undeclare everything (before the link's session is closed)."""
+        self.standby.close()
         handles, self._handles = self._handles, []
         if self._token is not None:
             handles.append(self._token)

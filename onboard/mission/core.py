@@ -331,6 +331,7 @@ class Mission:
         if now_s - self._last_health_pub >= 1.0 / self.settings.health_rate_hz:
             self._last_health_pub = now_s
             self.io.health(vs, self.state, self.reason, ok=bool(vs.connected and self.state != S.FAILSAFE))
+        self.io.standby.sync(self.state)
         self.io.flush()
 
     def _plan_fresh(self, now: float) -> bool:
