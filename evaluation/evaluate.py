@@ -35,7 +35,8 @@ of the take-off point, no contact, no operator give-up; else aborted safely, ope
 contact, timeout or error. Metrics (one definition in :mod:`sewerdrone.metrics`): phase-1 goal error
 (the accepted goal vs the true axis), in-shaft lateral deviation of the true body from the true axis
 of the free space (:func:`evaluation.metrics.ladder_safe_zone_center`; RMS and max per mission),
-minimum side clearance, mission time (simulated s), wall time and CPU time. ``--seed S --missions 1
+minimum side clearance, mission time (simulated s), wall time and CPU time; what the loop measures and
+the :class:`MissionResult` made of it are :mod:`evaluation.mission_result`'s. ``--seed S --missions 1
 --record FILE`` reproduces one mission alone and writes its log (``replay``, ``report``). ``--jobs N``
 runs the missions as Ray tasks (the ``ray`` extra; a process pool without it), ``--ray-address`` on a
 cluster; results are ordered by seed, whatever the worker count. ``--shard K/N`` runs every N-th
@@ -92,14 +93,15 @@ import math
 import socket
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from evaluation.mission_result import MissionRecord, MissionResult
 from evaluation.operator import OperatorParams
-from evaluation.outcomes import Outcome, classify
+from evaluation.outcomes import Outcome
 
 log = logging.getLogger(__name__)
 
@@ -161,69 +163,6 @@ class EvalSettings:
         from evaluation.profiles import profile
 
         return bool(self.drift or profile(self.profile).drift)
-
-
-@dataclass(frozen=True)
-class MissionResult:
-    """One mission's outcome (metres, seconds; ``time_s`` simulated, ``wall_s`` on the wall clock,
-    ``cpu_s`` the process's CPU time)."""
-
-    seed: int
-    success: bool
-    reason: str
-    final_state: str
-    reached_bottom: bool
-    landed: bool
-    hovering_in_open: bool
-    collisions: int
-    collision_surfaces: tuple[str, ...]
-    goal_error_m: float
-    lateral_rms_m: float
-    lateral_max_m: float
-    min_clearance_m: float
-    time_s: float
-    wall_s: float
-    shaft_depth_m: float
-    radius_m: float
-    varying: bool
-    ladder: bool
-    drift: bool
-    start_to_shaft_m: tuple[float, float]
-    states: tuple[str, ...]
-    fault: str = ""
-    autopilot: str = ""  # "" = the sim vehicle (lockstep); else which external autopilot flew it
-    start_xy_m: tuple[float, float] = (0.0, 0.0)  # the take-off spot in map (external: where the last mission landed)
-    world_offset_z_m: float = 0.0
-    street_crossings: int = 0  # external autopilot: the virtual street crossed on PX4's way to its own ground
-    outcome: str = ""
-    profile: str = ""
-    climbed_out: bool = False
-    landing_offset_m: float = math.nan
-    operator_clicks: int = 0
-    operator_gave_up: bool = False
-    cpu_s: float = math.nan
-    detection_cpu_ms: float = math.nan  # median per frame
-    descent_cpu_ms: float = math.nan
-    ladder_width_m: float = math.nan
-    ladder_protrusion_m: float = math.nan
-    lateral_reference: str = "true axis"
-    descent_goal_error_m: float = math.nan  # the goal the mission held when the descent started (refined in APPROACH/ALIGN)
-    contact_detail: str = ""  # each contact: surface, state, time, position, speed
-    lateral_rms_descent_m: float = math.nan  # the in-shaft lateral RMS (sewerdrone.metrics) in DESCEND only
-    lateral_rms_climb_m: float = math.nan  # ... in the climb (ASCEND, ABORT) only
-    climb_contacts: int = 0  # contacts while climbing (ASCEND, ABORT)
-    climb_fallback: str = ""  # the climb's fallback from the top ToF camera to the flown path: "cause: reason", else ""
-    error: str = ""
-    index: int = 0  # the mission's place in the evaluation (its seed is the index-th of the seed sequence)
-    trajectory: Any = field(default=None, repr=False, compare=False)
-    scene: Any = field(default=None, repr=False, compare=False)
-    depth_deviation: Any = field(default=None, repr=False, compare=False)  # (N, 2): depth below street m, deviation m
-
-    def to_dict(self) -> dict:
-        d = dataclasses.asdict(self)
-        for k in ("trajectory", "scene", "depth_deviation"):
-            d.pop(k, None)
-        return d
 
 
 def _free_udp_port() -> int:
@@ -555,7 +494,6 @@ class MissionHarness:
 
     def run(self) -> MissionResult:
         """Fly the mission: the one loop of lockstep and external-autopilot runs."""
-        from evaluation.metrics import body_clearance_m, ladder_safe_zone_center
         from sewerdrone.geometry import T_map_base
         from sewerdrone.messages import MissionStateName as S
 
@@ -565,19 +503,9 @@ class MissionHarness:
         runner, onboard = self.runner, self.onboard
         detect_states = {S.IDLE, S.ARMING, S.TAKEOFF, S.SEARCH, S.AWAIT_TARGET, S.APPROACH, S.ALIGN}
         tof_states = {S.ALIGN, S.DESCEND, S.AT_BOTTOM, S.ASCEND, S.ABORT}
-        axis = np.asarray(self.scene.axis_xy_m, dtype=float)
-        safe_xy = ladder_safe_zone_center(self.scene)
-        top_r = float(self.scene.top_radius_m)
-        half_h = runner.settings.vehicle.height_m / 2
-        dev: list[float] = []
-        phase_dev: dict[str, list[float]] = {"descent": [], "climb": []}
-        depth_dev: list[tuple[float, float]] = []
-        clear: list[float] = []
-        traj: list[tuple[float, ...]] = []
-        states: list[str] = []
-        self._states = states
-        self._state_log: list[tuple[float, str]] = []  # (simulator time s, state entered)
-        reached_bottom = climbed_out = descent_started = False
+        rec = MissionRecord(self.scene, self.world, runner.settings.vehicle.height_m / 2)
+        self._states, self._state_log = rec.states, rec.state_log
+        descent_started = False
         fault = self.fault
         fault_started_at: float | None = None
         fault_stopped_at: float | None = None
@@ -610,20 +538,15 @@ class MissionHarness:
                     onboard.step(self.clock_s())
                     st = mission.state
                     self._after_tick(st)
-                    if not states or states[-1] != st.value:
-                        states.append(st.value)
+                    if rec.tick(st, runner.sim_time_s):
                         state_entered.setdefault(st, self.now_s)
-                        self._state_log.append((runner.sim_time_s, st.value))
                     if st == S.DESCEND and not descent_started:
                         descent_started = True
                         self.descent_goal = getattr(mission, "goal_m", None)
-                    if st == S.AT_BOTTOM:
-                        reached_bottom = True
                     self._people(st)
                     p, _, _ = runner.true_pose()
                     est = onboard.bridge.state().position_m if onboard.bridge is not None else (math.nan,) * 3
-                    if math.hypot(p[0] - axis[0], p[1] - axis[1]) < top_r + 0.6:
-                        traj.append((self.now_s, float(p[0]), float(p[1]), float(p[2]), *map(float, est)))
+                    rec.path(self.now_s, p, est)
                     if fault is not None:
                         fault_started_at, fault_stopped_at = self._drive_fault(fault, state_entered, fault_started_at, fault_stopped_at)
                     if st == S.LANDED:
@@ -634,16 +557,7 @@ class MissionHarness:
                         if hover_since is not None and self.now_s - hover_since >= s.hover_end_s:
                             break
                 p, q_true, _ = runner.true_pose()
-                if reached_bottom and p[2] - half_h > 0.0:
-                    climbed_out = True
-                if p[2] < 0.0 and math.hypot(p[0] - axis[0], p[1] - axis[1]) < top_r + 0.2:
-                    d = math.hypot(p[0] - safe_xy[0], p[1] - safe_xy[1])
-                    dev.append(d)
-                    if st == S.DESCEND or st in (S.ASCEND, S.ABORT):
-                        phase_dev["descent" if st == S.DESCEND else "climb"].append(d)
-                    if step % 10 == 0:  # 10 Hz: the airframe's clearance with attitude costs ~2–5 ms a call
-                        depth_dev.append((-float(p[2]), d))
-                        clear.append(body_clearance_m(self.world, p, q_true))  # the airframe, with its attitude
+                rec.body(step, st, p, q_true)
                 self._pace()
         except KeyboardInterrupt as exc:
             interrupted = exc
@@ -669,12 +583,9 @@ class MissionHarness:
                 p, _, _ = runner.true_pose()
                 vs = onboard.bridge.state() if onboard.bridge is not None else None
                 self._close()
-        result = self._make_result(
-            final=final, p=p, vs=vs, reached_bottom=reached_bottom, climbed_out=climbed_out, dev=dev, clear=clear,
-            traj=traj, states=states, wall0=wall0, cpu0=cpu0, fault=fault, axis=axis, top_r=top_r, error=error,
-            timed_out=timed_out, depth_dev=depth_dev,
-        )
-        result = dataclasses.replace(result, **self._phase_metrics(phase_dev, mission))
+        result = rec.result(self, final=final, p=p, vs=vs, wall0=wall0, cpu0=cpu0, fault=fault, error=error,
+                            timed_out=timed_out)
+        result = dataclasses.replace(result, **rec.phase_metrics(list(getattr(runner, "collisions", [])), mission))
         if interrupted is not None:  # the report keeps the interrupted mission (how it ended)
             self.result = dataclasses.replace(result, success=False, outcome=Outcome.ERROR.value,
                                               reason=f"interrupted (Ctrl-C); ended {final.value}, landed {result.landed}")
@@ -701,121 +612,6 @@ class MissionHarness:
             except Exception:
                 pass
             self.recorder.close()
-
-    def _make_result(
-        self, *, final: Any, p: np.ndarray, vs: Any, reached_bottom: bool, climbed_out: bool, dev: list, clear: list,
-        traj: list, states: list, wall0: float, cpu0: float, fault: Any, axis: np.ndarray, top_r: float, error: str = "",
-        timed_out: bool = False, depth_dev: list | None = None,
-    ) -> MissionResult:
-        """The mission's :class:`MissionResult` from what :meth:`run` gathered."""
-        from sewerdrone.messages import MissionStateName as S
-        from sewerdrone.metrics import TRUE_AXIS, deviation_stats, goal_error_m
-
-        s, mission = self.settings, self.onboard.mission
-        ground_z = self._ground_z
-        collisions = self._collisions()
-        landed = final == S.LANDED or bool(vs is not None and vs.landed and not vs.armed and p[2] < ground_z + 0.3 + 0.11 and p[2] > ground_z - 0.1)
-        in_shaft = math.hypot(p[0] - axis[0], p[1] - axis[1]) < top_r + 0.3
-        hovering_open = (not landed) and p[2] > 0.3 and not in_shaft
-        goal = self.target_reply.goal_m if self.target_reply is not None else None
-        goal_err = goal_error_m(goal, axis)
-        landing_offset = float(math.hypot(p[0] - self._start_xy[0], p[1] - self._start_xy[1])) if landed else math.nan
-        op = self.operator
-        outcome, reason = classify(
-            error=error, contacts=len(collisions), contact_surfaces=tuple(c.surface for c in collisions),
-            gave_up=bool(op is not None and op.gave_up), reached_bottom=reached_bottom, climbed_out=climbed_out,
-            landed=landed, landing_offset_m=landing_offset, timed_out=timed_out, safe_hover=hovering_open,
-            final_state=final.value,
-            # the cause that turned the mission (battery reserve, drift, no opening, ...), not its last transition
-            mission_reason=(getattr(mission, "outcome_reason", "") or getattr(mission, "reason", "")) if mission is not None else "",
-        )
-        stats = deviation_stats(dev, TRUE_AXIS)
-
-        def med_ms(gate: Any) -> float:
-            c = getattr(gate, "cpu_s", None) if gate is not None else None
-            return float(np.median(c) * 1e3) if c else math.nan
-
-        return MissionResult(
-            seed=self.seed,
-            success=outcome == Outcome.SUCCESS,
-            reason=reason,
-            final_state=final.value,
-            reached_bottom=reached_bottom,
-            landed=landed,
-            hovering_in_open=hovering_open,
-            collisions=len(collisions),
-            collision_surfaces=tuple(c.surface for c in collisions),
-            goal_error_m=goal_err,
-            lateral_rms_m=stats.rms_m,
-            lateral_max_m=stats.max_m,
-            min_clearance_m=float(min(clear)) if clear else math.inf,
-            time_s=self.now_s,
-            wall_s=time.perf_counter() - wall0,
-            shaft_depth_m=float(self.scene.depth_m),
-            radius_m=float(self.scene.min_radius_m),
-            varying=len({r for _, r in self.scene.radius_nodes}) > 1,
-            ladder=self.scene.ladder_bearing_rad is not None,
-            drift=s.drift_on if not self.autopilot_name else False,
-            start_to_shaft_m=(float(axis[0] - self._start_xy[0]), float(axis[1] - self._start_xy[1])),
-            states=tuple(states),
-            fault=getattr(fault, "name", "") if fault is not None else "",
-            trajectory=np.asarray(traj) if traj else np.zeros((0, 7)),
-            scene=self.scene,
-            autopilot=self.autopilot_name,
-            start_xy_m=(float(self._start_xy[0]), float(self._start_xy[1])),
-            world_offset_z_m=self._world_offset_z,
-            street_crossings=len(self.street_crossings),
-            outcome=outcome.value,
-            profile=self.profile.name,
-            climbed_out=climbed_out,
-            landing_offset_m=landing_offset,
-            operator_clicks=len(op.clicks) if op is not None else 0,
-            operator_gave_up=bool(op is not None and op.gave_up),
-            cpu_s=time.process_time() - cpu0,
-            detection_cpu_ms=med_ms(getattr(self, "_det_gate", None)),
-            descent_cpu_ms=med_ms(getattr(self, "_desc_gate", None)),
-            ladder_width_m=float(self.scene.ladder_width_m) if self.scene.ladder_bearing_rad is not None else math.nan,
-            ladder_protrusion_m=float(self.scene.ladder_protrusion_m) if self.scene.ladder_bearing_rad is not None else math.nan,
-            lateral_reference=stats.reference,
-            descent_goal_error_m=goal_error_m(getattr(self, "descent_goal", None), axis),
-            contact_detail=self._contact_detail(collisions),
-            error=error,
-            depth_deviation=np.asarray(depth_dev) if depth_dev else np.zeros((0, 2)),
-        )
-
-    def _phase_metrics(self, phase_dev: dict, mission: Any) -> dict:
-        """The descent's and the climb's lateral RMS (the same deviation, :func:`sewerdrone.metrics.deviation_stats`),
-        the contacts while climbing and the climb's fallback cause (top ToF → flown path)."""
-        from sewerdrone.metrics import TRUE_AXIS, deviation_stats
-
-        log_ = getattr(self, "_state_log", [])
-
-        def state_at(t: float) -> str:
-            st = ""
-            for t0, name in log_:
-                if t0 <= t:
-                    st = name
-            return st
-
-        collisions = list(getattr(self.runner, "collisions", []))
-        incidents = getattr(mission, "incidents", []) if mission is not None else []
-        fb = [f"{i.cause}: {i.reason}" for i in incidents if str(getattr(i, "cause", "")).startswith("top_tof_")]
-        return dict(
-            lateral_rms_descent_m=deviation_stats(phase_dev["descent"], TRUE_AXIS).rms_m,
-            lateral_rms_climb_m=deviation_stats(phase_dev["climb"], TRUE_AXIS).rms_m,
-            climb_contacts=sum(state_at(c.time_s) in ("ASCEND", "ABORT") for c in collisions),
-            climb_fallback="; ".join(fb),
-        )
-
-    def _contact_detail(self, collisions: list) -> str:
-        """``surface in STATE at t s, (x, y, z) m, v m/s`` for each contact (the simulator's time)."""
-        log_ = getattr(self, "_state_log", [])
-        out = []
-        for c in collisions:
-            st = next((name for t, name in reversed(log_) if t <= c.time_s), "?")
-            x, y, z = c.position_m
-            out.append(f"{c.surface} in {st} at {c.time_s:.1f} s, ({x:.2f}, {y:.2f}, {z:.2f}) m, {c.speed_m_s:.2f} m/s")
-        return "; ".join(out)
 
     def _drive_fault(self, fault: Any, entered: dict, started: float | None, stopped: float | None) -> tuple[float | None, float | None]:
         if started is None:
