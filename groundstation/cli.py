@@ -26,6 +26,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help="the certificate's private key, PEM, readable by its owner only (0600)")
     parser.add_argument("--drone-id", action="append", default=[], metavar="ID",
                         help="serve only this drone (repeatable; default: every drone found on the link)")
+    parser.add_argument("--fleet", default=None, metavar="FILE",
+                        help="the fleet file (docs/deployment.md §8): the page shows the drones this ground station "
+                             "($SEWERDRONE_TLS_NAME, its certificate) may not command as watch-only")
     parser.add_argument("--zenoh-connect", action="append", default=[], metavar="ENDPOINT",
                         help="Zenoh endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable)")
     parser.add_argument("--zenoh-listen", action="append", default=[], metavar="ENDPOINT",
@@ -73,6 +76,20 @@ def tokens_from_args(args: argparse.Namespace) -> tuple[str | None, str | None]:
     return op, viewer
 
 
+def _fleet_rights(path: str) -> tuple[str, ...]:
+    """The drones this ground station may command, by its certificate's name in the fleet file."""
+    import os
+
+    from sewerdrone.errors import SettingsError
+    from sewerdrone.fleet import load_fleet
+
+    name = os.environ.get("SEWERDRONE_TLS_NAME", "").strip()
+    if not name or not os.environ.get("SEWERDRONE_TLS_DIR"):
+        raise SettingsError("--fleet", "needs SEWERDRONE_TLS_DIR and SEWERDRONE_TLS_NAME (this ground station's "
+                                       "certificate in the fleet)")
+    return load_fleet(path).rights(name).command
+
+
 def run(args: argparse.Namespace) -> int:
     from groundstation.server import run_server
     from groundstation.settings import GroundStationSettings
@@ -81,6 +98,7 @@ def run(args: argparse.Namespace) -> int:
 
     try:
         token, viewer_token = tokens_from_args(args)
+        command_drones = _fleet_rights(args.fleet) if getattr(args, "fleet", None) else None
         link = LinkSettings.from_env(
             connect=tuple(args.zenoh_connect) or None,
             listen=tuple(args.zenoh_listen) or None,
@@ -88,7 +106,8 @@ def run(args: argparse.Namespace) -> int:
         )
         settings = GroundStationSettings(
             host=args.host, port=args.port, token=token, viewer_token=viewer_token, link=link,
-            log_dir=args.log_dir, drone_ids=tuple(args.drone_id), cors_origins=tuple(args.cors_origin),
+            log_dir=args.log_dir, drone_ids=tuple(args.drone_id), command_drones=command_drones,
+            cors_origins=tuple(args.cors_origin),
             enable_3d=not args.no_3d, record=args.record, tls_cert=args.tls_cert, tls_key=args.tls_key,
         ).with_generated_tokens()
     except SettingsError as exc:

@@ -74,6 +74,10 @@ class GroundStationSettings:
         MCAP file in ``log_dir`` (one per ground-station run).
     drone_ids : tuple of str
         Serve only these drones; empty = every drone found by its liveliness token.
+    command_drones : tuple of str or None
+        In a fleet (docs/deployment.md §8): the drones this ground station's certificate may command,
+        from the fleet file; the page shows the others as watch-only (the router refuses their commands
+        anyway). None: not in a fleet, every drone served may be commanded.
     cors_origins : tuple of str
         Extra origins allowed by CORS (the page's own origin needs none).
     viser_port : int
@@ -97,6 +101,7 @@ class GroundStationSettings:
     log_dir: str | None = None
     record: bool = False
     drone_ids: tuple[str, ...] = ()
+    command_drones: tuple[str, ...] | None = None
     cors_origins: tuple[str, ...] = ()
     viser_port: int = 0
     enable_3d: bool = True
@@ -138,6 +143,11 @@ class GroundStationSettings:
             raise SettingsError("groundstation.drone_ids", "must be a list of drone ids, not one string")
         for d in self.drone_ids:
             check_name("groundstation.drone_ids", d)
+        if self.command_drones is not None:
+            if isinstance(self.command_drones, str):
+                raise SettingsError("groundstation.command_drones", "must be a list of drone ids, not one string")
+            for d in self.command_drones:
+                check_name("groundstation.command_drones", d)
         if isinstance(self.cors_origins, str):
             raise SettingsError("groundstation.cors_origins", "must be a list of origins, not one string")
         for o in self.cors_origins:

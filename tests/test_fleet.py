@@ -136,3 +136,29 @@ def test_router_refuses_a_bad_fleet_file(tmp_path, caplog):
     assert main(["router", "--make-certs", str(tmp_path / "c"), "--fleet", str(p)]) == 2
     assert "d7" in caplog.text and not (tmp_path / "c").exists()
     assert main(["router", "--fleet", str(p)]) == 2  # neither --make-certs nor --tls-dir
+
+
+def test_groundstation_fleet_rights_need_its_certificate_name(tmp_path, monkeypatch, capsys):
+    from sewerdrone.cli import main
+
+    p = tmp_path / "fleet.toml"
+    p.write_text('drones = ["d1"]\n[groundstations.gs1]\ncommand = ["d1"]\n')
+    for var in ("SEWERDRONE_TLS_DIR", "SEWERDRONE_TLS_NAME"):
+        monkeypatch.delenv(var, raising=False)
+    assert main(["groundstation", "--fleet", str(p), "--port", "0"]) == 2
+    assert "SEWERDRONE_TLS_NAME" in capsys.readouterr().err
+    monkeypatch.setenv("SEWERDRONE_TLS_DIR", str(tmp_path))
+    monkeypatch.setenv("SEWERDRONE_TLS_NAME", "gs9")
+    assert main(["groundstation", "--fleet", str(p), "--port", "0"]) == 2
+    assert "no ground station 'gs9'" in capsys.readouterr().err
+
+
+def test_groundstation_settings_command_drones():
+    from groundstation.settings import GroundStationSettings
+
+    assert GroundStationSettings(command_drones=("d1",)).command_drones == ("d1",)
+    assert GroundStationSettings().command_drones is None
+    with pytest.raises(SettingsError, match="command_drones"):
+        GroundStationSettings(command_drones="d1")
+    with pytest.raises(SettingsError, match="command_drones"):
+        GroundStationSettings(command_drones=("d/1",))

@@ -179,7 +179,9 @@ def fleet(tmp_path_factory):
             port = free_port()
             genv = dict(env, SEWERDRONE_ZENOH_MODE="client", SEWERDRONE_ZENOH_CONNECT=ep, SEWERDRONE_TLS_DIR=str(certs),
                         SEWERDRONE_TLS_NAME=g, SEWERDRONE_OPERATOR_TOKEN=TOKEN)
-            procs[g] = Proc(g, [*cli, "groundstation", "--port", str(port), "--no-3d"], genv, work)
+            # gsA knows its rights from the fleet file (its page shows d2 as watch-only); gsB does not
+            fleet_arg = ["--fleet", str(work / "fleet.toml")] if g == "gsA" else []
+            procs[g] = Proc(g, [*cli, "groundstation", "--port", str(port), "--no-3d", *fleet_arg], genv, work)
             urls[g] = f"http://127.0.0.1:{port}"
         for name in ("d1", "d2"):
             procs[name].wait_for_line("READY", 60)
@@ -344,7 +346,13 @@ def test_the_page_switches_between_drones_and_shows_each_ones_state(fleet):
                 page.wait_for_function(
                     f"document.getElementById('mission-badge').textContent === {json.dumps(states[d])}", timeout=10000)
                 assert page.evaluate("document.getElementById('link-badge').textContent") != "LINK LOST"
-            options = page.evaluate("Array.from(document.getElementById('drone-select').options).map(o => o.value)")
-            assert sorted(options) == ["d1", "d2"]
+                # gsA may command d1, not d2 (its fleet file): d2 is watch-only on its page
+                watch_only = d == "d2"
+                assert page.is_disabled("#btn-hold") == watch_only and page.is_disabled("#btn-abort") == watch_only
+                assert page.is_visible("#rights-status") == watch_only
+                if watch_only:
+                    assert "may not command d2" in page.inner_text("#rights-status")
+            options = page.evaluate("Array.from(document.getElementById('drone-select').options).map(o => o.textContent)")
+            assert sorted(options) == ["d1", "d2 · watch only"]
         finally:
             browser.close()

@@ -187,7 +187,10 @@ def create_app(settings: GroundStationSettings, *, link: Any = None, replay: Any
         role, _ = caller(request)
         return {"role": role.name.lower(), "replay": ctx.replay is not None, "three_d": ctx.scene is not None,
                 "viser_version": getattr(ctx.scene, "version", None), "version": VERSION,
-                "drones": ctx.state.drone_ids() if role >= Role.VIEWER else []}
+                "drones": ctx.state.drone_ids() if role >= Role.VIEWER else [],
+                # in a fleet: the drones this ground station may command (None: every one)
+                "may_command": None if settings.command_drones is None else
+                               (list(settings.command_drones) if role >= Role.VIEWER else [])}
 
     @app.get("/api/health", tags=["session"], summary="Liveness of the ground station itself")
     def health() -> dict[str, Any]:

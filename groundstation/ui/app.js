@@ -77,6 +77,7 @@ async function init() {
   }
   const params = new URLSearchParams(location.search);
   gs.drone = params.get("drone") || (s.body.drones.length ? s.body.drones[0] : null);
+  applyRights();
   setup3d();
   connect();
   setInterval(renderLink, 250);
@@ -126,7 +127,31 @@ function selectDrone(id) {
   detsByStamp.clear();
   const u = new URL(location.href); u.searchParams.set("drone", id); history.replaceState(null, "", u);
   clearCanvas($("camera")); clearCanvas($("tof"));
+  applyRights();
   connect();
+}
+
+// In a fleet (docs/deployment.md §8) the session names the drones this ground station may command
+// (may_command); the others are watch-only here, and the router refuses their commands anyway.
+function mayCommand(id) {
+  const mc = gs.session ? gs.session.may_command : null;
+  return mc === null || mc === undefined || mc.includes(id);
+}
+
+function applyRights() {
+  const s = gs.session || {};
+  const watchOnly = !!gs.drone && !mayCommand(gs.drone);
+  if (s.role === "operator" && !s.replay) {
+    document.querySelectorAll("button[data-cmd]").forEach((b) => {
+      if (b.dataset.shortcut === undefined) b.dataset.shortcut = b.title || "";
+      b.disabled = watchOnly;
+      b.title = watchOnly ? "watch only: this ground station may not command " + gs.drone : b.dataset.shortcut;
+    });
+  }
+  const el = $("rights-status");
+  el.hidden = !watchOnly;
+  el.textContent = watchOnly ? "Watch only: this ground station's certificate may not command " + gs.drone + "." : "";
+  document.body.classList.toggle("watch-only", watchOnly);
 }
 
 $("drone-select").addEventListener("change", (e) => selectDrone(e.target.value));
@@ -150,12 +175,13 @@ function onDrones(list) {
   for (const d of list) {
     const o = document.createElement("option");
     o.value = d.drone_id;
-    o.textContent = d.drone_id + (d.alive ? "" : " (lost)");
+    o.textContent = d.drone_id + (d.alive ? "" : " (lost)") + (mayCommand(d.drone_id) ? "" : " · watch only");
     sel.appendChild(o);
   }
   if (!gs.drone && ids.length) { selectDrone(ids[0]); return; }
   if (gs.drone) sel.value = gs.drone;
   droneEntry = list.find((d) => d.drone_id === gs.drone) || null;
+  applyRights();
   renderLink();
 }
 
@@ -429,6 +455,7 @@ $("camera").addEventListener("click", async (ev) => {
   const u = (ev.clientX - r.left) * (c.width / r.width), v = (ev.clientY - r.top) * (c.height / r.height);
   const status = $("target-status");
   if (gs.session.replay) { status.textContent = "replaying: commands are disabled"; status.className = "status warn"; return; }
+  if (!mayCommand(gs.drone)) { status.textContent = "watch only: this ground station may not command " + gs.drone; status.className = "status warn"; return; }
   const t0 = nowMs();
   const click = (lastClick = { u, v, accepted: null, missionState: gs.state && gs.state.mission ? gs.state.mission.state : null });
   status.textContent = "asking " + gs.drone + " to inspect (" + u.toFixed(0) + ", " + v.toFixed(0) + ")…";
@@ -477,6 +504,10 @@ $("modal-cancel").addEventListener("click", () => closeModal(false));
 async function sendCommand(cmd) {
   if (!gs.drone) return;
   const el = $("last-ack");
+  if (!mayCommand(gs.drone)) {
+    el.textContent = cmd.toUpperCase() + " not sent: this ground station may not command " + gs.drone; el.className = "status warn";
+    return;
+  }
   el.textContent = cmd.toUpperCase() + " sent…"; el.className = "status dim";
   const t0 = nowMs();
   const res = await api("/api/drones/" + encodeURIComponent(gs.drone) + "/commands", { method: "POST", body: JSON.stringify({ command: cmd }) });
