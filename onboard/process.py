@@ -165,11 +165,13 @@ class OnboardProcess:
     def _start_descent(self) -> tuple[Any, Any]:
         try:
             from onboard.descent.controller import DescentController
-            from onboard.descent.node import DescentNode
+            from onboard.descent.node import DescentNode, DescentNodeParams
         except ImportError as exc:
             log.warning("descent node not available (%s): descending along the target's axis instead", exc)
             return None, None
-        node = DescentNode(self.link, self.drone_id, clock=self._clock, clock_ns=self._stamp_clock_ns, threaded=not self.lockstep)
+        params = DescentNodeParams(plan_climb=self.settings.mission.climb_by_top_tof)
+        node = DescentNode(self.link, self.drone_id, params=params, clock=self._clock, clock_ns=self._stamp_clock_ns,
+                           threaded=not self.lockstep)
         node.start()
         return node, DescentController()  # its ControllerParams defaults (0.3 m/s, 0.5 s plan timeout)
 

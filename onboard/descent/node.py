@@ -56,6 +56,9 @@ class DescentNodeParams:
     max_pose_gap_s: float = 0.2
     health_period_s: float = 1.0
     check_age: bool = True  # reject frames older than planner.max_age_s on arrival (wall clock)
+    # plan on the top ToF camera in the climb (the mission's climb_by_top_tof); off: the camera is never
+    # subscribed to nor asked to run
+    plan_climb: bool = True
 
     def __post_init__(self) -> None:
         if self.max_pose_gap_s <= 0 or self.health_period_s <= 0:
@@ -373,7 +376,7 @@ class DescentNode:
             name = "HOLD_IN_SHAFT" if getattr(previous, "value", str(previous)) in IN_SHAFT_STATES else "HOLD"
         with self._lock:
             self._mission_state = name
-            self._top_wanted = name in CLIMB_STATES
+            self._top_wanted = self.params.plan_climb and name in CLIMB_STATES
             self._wake.notify()
 
     def health(self) -> messages.Health:
