@@ -553,4 +553,4 @@ def test_acceleration_feed_forward_of_a_setpoint_reaches_the_controller(h):
                                                         *map(float, a), 0.0, 0.0)
         h.run_until(lambda: False, 0.05)
     assert h.vehicle.true_state.velocity_m_s[0] - v0[0] > 0.08
-    assert h.ap._sp_acc[0] == pytest.approx(1.0)
+    assert h.ap._offboard.acc[0] == pytest.approx(1.0)
