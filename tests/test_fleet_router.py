@@ -28,6 +28,7 @@ from tests.conftest import free_port
 
 ROOT = Path(__file__).resolve().parents[1]
 CHROMIUM = "/usr/bin/chromium"
+SHOTS = ROOT / "artifacts" / "screenshots"
 LAUNCH_ARGS = ["--no-sandbox", "--disable-gpu", "--disable-background-networking", "--no-first-run"]
 TOKEN = "op-Fleet7Qz3LmPq9Rw2xYk"
 
@@ -49,6 +50,7 @@ STATES = {"d1": m.MissionStateName.AWAIT_TARGET, "d2": m.MissionStateName.SEARCH
 #   forge OTHER   publish under OTHER's keys (mission state and log), then a marker under its own
 #   spy OTHER     subscribe to OTHER's keys (what it receives is counted)
 #   leave / join  drop / declare again its liveliness token
+#   pose OTHER    declare OTHER's command queryable (answering "impostor") and a token sewerdrone/OTHER/alive/impostor
 #   status        one JSON line: the requests it answered, forged messages reaching it, what it spied
 DRONE = r"""
 import json, sys, threading
@@ -87,6 +89,11 @@ for line in sys.stdin:
     elif cmd == "spy":
         link.subscribe(f"sewerdrone/{arg}/**", lambda k, msg: spied.append(k))
         print("SPYING", flush=True)
+    elif cmd == "pose":
+        link.declare_queryable(m.key(arg, m.Keys.COMMAND),
+                               lambda k, c: m.CommandAck(c.request_id, c.command, True, "impostor", m.MissionStateName.IDLE))
+        link.declare_token(m.key(arg, "alive/impostor"))
+        print("POSING", flush=True)
     elif cmd == "leave":
         token[0].close()
         print("LEFT", flush=True)
@@ -275,6 +282,20 @@ def test_a_drone_cannot_listen_to_another_drone(fleet):
     assert _status(fleet, "d2")["spied"] == 0
 
 
+def test_a_drone_cannot_pose_as_another(fleet):
+    """d1 declares d2's command queryable and a liveliness token under d2's keys: the router drops both;
+    gsB's commands to d2 are answered by d2 alone, and no ground station lists the impostor's token."""
+    fleet["procs"]["d1"].ask("pose d2", "POSING")
+    time.sleep(0.5)
+    n = len(_status(fleet, "d2")["requests"])
+    for _ in range(3):
+        r = _post(fleet, "gsB", "/api/drones/d2/commands", {"command": "hold"})
+        assert r.json()["delivered"] and r.json()["reason"] == "ok", r.json()  # d2's answer, not "impostor"
+    assert len(_status(fleet, "d2")["requests"]) == n + 3
+    nodes = {d["drone_id"]: d["nodes"] for d in _get(fleet, "gsA", "/api/drones").json()["drones"]}
+    assert nodes["d2"] == ["onboard"], nodes
+
+
 def test_a_groundstation_commands_only_the_drones_it_has_the_right_to(fleet):
     assert wait_for(lambda: _alive(fleet, "gsA") == {"d1": True, "d2": True}, 20, 0.2)
     before = {d: len(_status(fleet, d)["requests"]) for d in ("d1", "d2")}
@@ -352,6 +373,8 @@ def test_the_page_switches_between_drones_and_shows_each_ones_state(fleet):
                 assert page.is_visible("#rights-status") == watch_only
                 if watch_only:
                     assert "may not command d2" in page.inner_text("#rights-status")
+                    SHOTS.mkdir(parents=True, exist_ok=True)
+                    page.screenshot(path=str(SHOTS / "fleet_gsA_d2_watch_only.png"), full_page=True)
             options = page.evaluate("Array.from(document.getElementById('drone-select').options).map(o => o.textContent)")
             assert sorted(options) == ["d1", "d2 · watch only"]
         finally:
