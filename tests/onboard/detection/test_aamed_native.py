@@ -6,7 +6,7 @@ import math
 import numpy as np
 import pytest
 
-from onboard.detection import aamed
+from onboard.detection import aamed, aamed_native
 from onboard.detection.aamed import AamedParams, detect_ellipses
 from sewerdrone.messages import Ellipse
 
@@ -112,7 +112,7 @@ def test_detect_ellipses_uses_the_kernel_and_the_environment_forces_the_fallback
     assert aamed.uses_native() and aamed.why_not_native() == ""
     img = _scene(0)
     assert detect_ellipses(img) == aamed._run(img, P, native=True)
-    monkeypatch.setattr(aamed, "_lib_state", {})
+    monkeypatch.setattr(aamed_native, "_lib_state", {})  # the loaded kernel is cached there
     monkeypatch.setattr(native, "_cache", {})
     monkeypatch.setenv("SEWERDRONE_NO_NATIVE", "1")
     assert not aamed.uses_native() and "SEWERDRONE_NO_NATIVE" in aamed.why_not_native()
@@ -130,7 +130,7 @@ def test_a_stale_library_without_the_entry_points_means_the_fallback(monkeypatch
         def sd_abi_version(self):
             return native.ABI_VERSION
 
-    monkeypatch.setattr(aamed, "_lib_state", {})
+    monkeypatch.setattr(aamed_native, "_lib_state", {})
     monkeypatch.setattr(native, "_why", {})
     monkeypatch.setattr(native, "load", lambda module: Stale())
     assert not aamed.uses_native() and "stale" in aamed.why_not_native()
