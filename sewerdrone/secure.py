@@ -8,6 +8,9 @@ gets nothing. See docs/deployment.md.
 
 :func:`make_dev_certificates` writes a private CA and the role certificates (for trials and tests;
 in the field, issue them from your own CA).
+
+A fleet (several drones, each publishing only under its own keys, and ground stations with their own
+rights) replaces the roles with one certificate per member: :mod:`sewerdrone.fleet`.
 """
 
 from __future__ import annotations
