@@ -35,12 +35,14 @@ state from HIL_STATE_QUATERNION where PX4 sends it, else its estimate (LOCAL_POS
 ATTITUDE_QUATERNION). ``map`` z = PX4's up − ``world_offset_z_m``: the virtual street lies that far
 above PX4's own flat ground, so a shaft can be deeper than PX4's ground allows; onboard code must use
 the same offset.
+
+Its parts: :mod:`sim.contacts` (contacts as collisions), :mod:`sim.frames` (frames published as
+payloads written in place), :mod:`sim.camera_demand` (the standby and top-ToF tokens on the link).
 """
 
 from __future__ import annotations
 
 import dataclasses
-import functools
 import logging
 import math
 import threading
@@ -52,18 +54,19 @@ import numpy as np
 
 from sewerdrone.geometry import T_map_base
 from sewerdrone.errors import SettingsError
-from sewerdrone.messages import BlobSpace, CameraInfo, Header, Image, ImageEncoding, Keys, SimTruth, encode_head, image_from_array, key
+from sewerdrone.messages import CameraInfo, Header, Keys, SimTruth, image_from_array, key
 from sewerdrone.settings import check_name, check_range
 from sewerdrone.geometry import matrix_to_quat_wxyz, quat_wxyz_to_matrix, rot_z
 from sewerdrone.messages import VisualOdometry
 from sim.autopilot import AutopilotParams, SimAutopilot, mavlink_module, ned_enu, quat_ned_frd_to_enu_flu
 from sim.vehicle import Quadrotor, VehicleParams, VioDrift
+from sim.camera_demand import CameraDemand
+from sim.contacts import Collision, ContactMonitor
+from sim.frames import FramePublisher
 
 log = logging.getLogger(__name__)
 
 __all__ = ["Collision", "ExternalPose", "MavlinkTee", "SimCameras", "SimRunner", "SimSettings", "SimStats"]
-
-_GROUND_SURFACES = ("ground", "floor")
 
 
 @dataclass(frozen=True)
@@ -259,16 +262,6 @@ class SimCameras:
 
 
 @dataclass(frozen=True)
-class Collision:
-    """One contact episode of the true body with a surface of the world."""
-
-    time_s: float
-    surface: str
-    position_m: tuple[float, float, float]
-    speed_m_s: float
-
-
-@dataclass(frozen=True)
 class SimStats:
     """Counters and timings of a run. ``timings_ms``: mean milliseconds per call of each part;
     ``real_time_factor``: simulated seconds per second spent stepping."""
@@ -432,75 +425,29 @@ class ExternalPose:
             log.debug("closing the external MAVLink connection failed", exc_info=True)
 
 
-#: bytes reserved for a frame payload's head (prefix, type name, JSON body padded with spaces)
-_FRAME_HEAD_BYTES = 512
-
-
-def _raw_video_publisher(link: Any) -> Callable[[str, Any], None] | None:
-    """``link.publish_raw`` when it may carry camera frames: one with a ``video`` keyword (latest
-    frame wins), or the in-process link (nothing to congest); None otherwise (frames go as messages)."""
-    import functools
-    import inspect
-
-    from sewerdrone.link import InMemoryLink
-
-    fn = getattr(link, "publish_raw", None)
-    if fn is None:
-        return None
+def _own_vehicle(world: Any, settings: SimSettings) -> tuple[Quadrotor, SimAutopilot, MavlinkTee | None]:
+    """The simulator's own quadrotor, standing on the floor at ``settings.start_xy_m``, and its PX4-like
+    autopilot on ``settings.mavlink_url`` (through a :class:`MavlinkTee` when a GCS link is set too)."""
+    x, y = settings.start_xy_m
+    z = world.floor_z_at(x, y) + settings.vehicle.height_m / 2
+    vehicle = Quadrotor(settings.vehicle, seed=settings.seed, position_m=(x, y, z), yaw_rad=settings.start_yaw_rad)
+    url, tee = settings.mavlink_url, None
+    if settings.gcs_mavlink_url:
+        tee = MavlinkTee([settings.mavlink_url, settings.gcs_mavlink_url])
+        url = tee.autopilot_url
     try:
-        params = inspect.signature(fn).parameters
-    except (TypeError, ValueError):
-        return None
-    if "video" in params:
-        return functools.partial(fn, video=True)
-    return fn if isinstance(link, InMemoryLink) else None
-
-
-class _PayloadPool:
-    """Frame payload buffers per camera, reused once nobody else holds them (a subscriber that
-    keeps a payload keeps its buffer out of the pool), and the depth conversion's scratch."""
-
-    MAX_PER_CAMERA = 4
-
-    def __init__(self) -> None:
-        self._bufs: dict[str, list[bytearray]] = {}
-        self.scratch: dict[tuple, np.ndarray] = {}
-
-    def get(self, cam: str, size: int) -> bytearray:
-        import sys
-
-        pool = self._bufs.setdefault(cam, [])
-        for b in pool:
-            if len(b) == size and sys.getrefcount(b) == 3:  # the list's, the loop variable's, the argument's
-                return b
-        b = bytearray(size)
-        if len(pool) >= self.MAX_PER_CAMERA:
-            pool.pop(0)
-        pool.append(b)
-        return b
-
-
-def _renders_into(renderer: Any) -> bool:
-    """Whether ``renderer.render`` takes ``out=`` (a (H, W) uint8 array to draw the frame into)."""
-    import inspect
-
-    try:
-        return "out" in inspect.signature(renderer.render).parameters
-    except (AttributeError, TypeError, ValueError):
-        return False
-
-
-def _depth_mm_into(depth: np.ndarray, out: np.ndarray, pool: _PayloadPool) -> None:
-    """``image_from_array``'s depth encoding written into ``out`` (uint16 mm): round(depth · 1000)
-    in the depth's own precision, 0 where not finite, not positive or beyond 65535 mm."""
-    mm = pool.scratch.get((depth.shape, depth.dtype))
-    if mm is None:
-        mm = pool.scratch[(depth.shape, depth.dtype)] = np.empty(depth.shape, dtype=depth.dtype)
-    np.multiply(depth, 1000.0, out=mm)
-    np.rint(mm, out=mm)
-    with np.errstate(invalid="ignore"):
-        mm[~((mm > 0) & (mm <= 65535))] = 0  # NaN, inf, ≤ 0 and out of range
-    np.copyto(out, mm, casting="unsafe")
+        autopilot = SimAutopilot(
+            vehicle,
+            url,
+            sysid=settings.sysid,
+            params=settings.px4_params,
+            settings=AutopilotParams(estimator_init_s=settings.estimator_init_s, send_hil_state=settings.send_hil_state),
+        )
+    except ValueError as exc:
+        if tee is not None:
+            tee.close()
+        raise SettingsError("sim.px4_params" if "params" in str(exc) else "sim.mavlink_url", str(exc)) from exc
+    return vehicle, autopilot, tee
 
 
 class SimRunner:
@@ -558,25 +505,7 @@ class SimRunner:
         elif settings.external_autopilot:
             self.external = ExternalPose(settings.external_autopilot, world_offset_z_m=settings.world_offset_z_m)
         else:
-            x, y = settings.start_xy_m
-            z = world.floor_z_at(x, y) + self._half_h
-            self.vehicle = Quadrotor(settings.vehicle, seed=settings.seed, position_m=(x, y, z), yaw_rad=settings.start_yaw_rad)
-            url = settings.mavlink_url
-            if settings.gcs_mavlink_url:
-                self.tee = MavlinkTee([settings.mavlink_url, settings.gcs_mavlink_url])
-                url = self.tee.autopilot_url
-            try:
-                self.autopilot = SimAutopilot(
-                    self.vehicle,
-                    url,
-                    sysid=settings.sysid,
-                    params=settings.px4_params,
-                    settings=AutopilotParams(estimator_init_s=settings.estimator_init_s, send_hil_state=settings.send_hil_state),
-                )
-            except ValueError as exc:
-                if self.tee is not None:
-                    self.tee.close()
-                raise SettingsError("sim.px4_params" if "params" in str(exc) else "sim.mavlink_url", str(exc)) from exc
+            self.vehicle, self.autopilot, self.tee = _own_vehicle(world, settings)
         self._dt = 1.0 / settings.physics_hz
         self._t = 0.0
         self._steps = 0
@@ -590,34 +519,20 @@ class SimRunner:
         self._timing: dict[str, list[float]] = {}
         self._step_wall_s = 0.0
         self._featureless = False
-        self._contact_seen: dict[str, float] = {}
-        self.collisions: list[Collision] = []
-        self._been_above_street = self.external is None
-        self._prev_velocity = np.zeros(3)
-        self._last_free_xy = tuple(settings.start_xy_m)
+        self._contacts = ContactMonitor(world, self.vehicle, half_height_m=self._half_h,
+                                        hard_landing_m_s=settings.hard_landing_m_s,
+                                        start_xy_m=tuple(settings.start_xy_m), gap_s=self.CONTACT_GAP_S)
+        #: every collision so far (:class:`sim.contacts.Collision`), in order
+        self.collisions: list[Collision] = self._contacts.collisions
         self._stop = threading.Event()
         self._closed = False
         self._info_dirty = True
         self._tof_enabled = True
-        self._tof_top_enabled = False
-        self._tof_top_wanted = False
-        self._tof_top_requests: set[str] = set()  # alive tokens under Keys.TOF_TOP_WANTED
-        self._tof_top_watch = None
-        # standby tokens per camera (Keys.TRACKING_STANDBY / TOF_STANDBY); a camera leaving standby takes
-        # its next frame at once (`_wake`, set by the link callback, read by step)
-        self._standby: dict[str, set[str]] = {"tracking": set(), "tof": set()}
-        self._wake: dict[str, bool] = {"tracking": False, "tof": False}
-        self._standby_watches: list = []
-        watch = getattr(self.link, "watch_liveliness", None)
-        if watch is not None and self.cameras.tof_top is not None:
-            self._tof_top_watch = watch(key(drone_id, Keys.TOF_TOP_WANTED) + "/**", self._on_top_tof_request)
-        if watch is not None:
-            for cam, suffix in (("tracking", Keys.TRACKING_STANDBY), ("tof", Keys.TOF_STANDBY)):
-                self._standby_watches.append(watch(key(drone_id, suffix) + "/**", functools.partial(self._on_standby, cam)))
+        # standby tokens per camera and the top ToF camera's requests (a camera leaving standby takes
+        # its next frame at once)
+        self._demand = CameraDemand(self.link, drone_id, has_top_tof=self.cameras.tof_top is not None)
         self._token = link.declare_token(key(drone_id, Keys.ALIVE + "/sim"))
-        self._raw_video = _raw_video_publisher(link)
-        self._payloads = _PayloadPool()
-        self._into: dict[int, tuple[Any, bool]] = {}
+        self._frames = FramePublisher(link)
 
     # ------------------------------------------------------------------------------- clock
 
@@ -663,41 +578,23 @@ class SimRunner:
     def set_top_tof_enabled(self, enabled: bool) -> None:
         """Render and publish the top ToF camera whether or not anyone asks for it (True) or only while a
         liveliness token under ``Keys.TOF_TOP_WANTED`` is alive (False, the default)."""
-        self._tof_top_enabled = bool(enabled)
-
-    def _on_top_tof_request(self, token_key: str, alive: bool) -> None:
-        """A consumer's token under ``Keys.TOF_TOP_WANTED`` appeared or went (a link callback)."""
-        if alive:
-            self._tof_top_requests.add(token_key)
-        else:
-            self._tof_top_requests.discard(token_key)
-
-    def _on_standby(self, cam: str, token_key: str, alive: bool) -> None:
-        """A standby token of camera ``cam`` appeared or went (a link callback)."""
-        held = self._standby[cam]
-        if alive:
-            held.add(token_key)
-        else:
-            held.discard(token_key)
-            if not held:
-                self._wake[cam] = True
+        self._demand.top_enabled = bool(enabled)
 
     def camera_rate_hz(self, cam: str) -> float:
         """The rate camera ``cam`` ("tracking" or "tof") runs at now: its setting, at most
         ``standby_rate_hz`` while a standby token is held."""
         s = self.settings
         rate = s.tracking_rate_hz if cam == "tracking" else s.tof_rate_hz
-        return min(rate, s.standby_rate_hz) if self._standby[cam] else rate
+        return min(rate, s.standby_rate_hz) if self._demand.in_standby(cam) else rate
 
     def _top_tof_wanted(self) -> bool:
         """Enabled, or asked for by a live token."""
         if self.cameras.tof_top is None or self.cameras.tof_top_info is None:
             return False
-        wanted = self._tof_top_enabled or bool(self._tof_top_requests)
-        if wanted and not self._tof_top_wanted:
+        wanted, started = self._demand.update_top()
+        if started:
             self._next["tof_top"] = self._t
             self._info_dirty = True
-        self._tof_top_wanted = wanted
         return wanted
 
     def set_tof_rate(self, rate_hz: float) -> None:
@@ -724,7 +621,7 @@ class SimRunner:
         dt = self._dt
         if self.vehicle is not None:
             p = self.vehicle.true_state.position_m
-            self._prev_velocity = np.array(self.vehicle.true_state.velocity_m_s)
+            self._contacts.before_step()
             in_shaft = p[2] - self._half_h < 0.0 and self.world.shaft_at(p[0], p[1]) is not None
             ground_z = self.world.floor_z_at(p[0], p[1], z_m=p[2])
             self.vehicle.step(dt, in_shaft=in_shaft, featureless=self._featureless or p[2] < 0.0, ground_z_m=ground_z)
@@ -750,8 +647,7 @@ class SimRunner:
             self._publish_infos()
             t0 = self._timed("infos", t0)
         for cam in ("tracking", "tof"):
-            if self._wake[cam]:
-                self._wake[cam] = False
+            if self._demand.woken(cam):
                 self._next[cam] = min(self._next[cam], self._t)
         if s.tracking_rate_hz > 0 and self._t >= self._next["tracking"]:
             self._next["tracking"] = _next_due(self._next["tracking"], 1.0 / self.camera_rate_hz("tracking"), self._t)
@@ -780,7 +676,7 @@ class SimRunner:
     def _publish_infos(self) -> None:
         stamp = self.stamp_ns()
         infos = [("tracking_info", self.cameras.tracking_info), ("tof_info", self.cameras.tof_info)]
-        if self._tof_top_wanted and self.cameras.tof_top_info is not None:
+        if self._demand.top_wanted and self.cameras.tof_top_info is not None:
             infos.append(("tof_top_info", self.cameras.tof_top_info))
         for name, info in infos:
             frame = info.header.frame_id or name.replace("_info", "_optical")
@@ -795,12 +691,7 @@ class SimRunner:
         stamp = self.stamp_ns()
         p, q, _ = self.true_pose()
         T_map_optical = T_map_base(p, q) @ info.T_base_optical_matrix()
-        out_buf, kw = None, {}
-        if self._raw_video is not None and self._renders_into(renderer):
-            # the renderer writes the frame straight into the payload, after its head
-            w, h = int(info.width), int(info.height)
-            out_buf = self._payloads.get(cam, _FRAME_HEAD_BYTES + w * h)
-            kw["out"] = np.frombuffer(out_buf, dtype=np.uint8, count=w * h, offset=_FRAME_HEAD_BYTES).reshape(h, w)
+        out_buf, kw = self._frames.target(cam, renderer, info)  # the renderer may draw into the payload
         try:
             arr = renderer.render(T_map_optical, **kw)
         except Exception:
@@ -817,53 +708,11 @@ class SimRunner:
         self._seq[cam] += 1
         frame = info.header.frame_id or f"{cam}_optical"
         in_place = out_buf if out_buf is not None and arr is kw["out"] else None
-        if not self._publish_frame(cam, arr, stamp, info.camera, frame, in_place):
+        if not self._frames.publish(cam, self._keys[cam], arr, stamp, self._seq[cam], info.camera, frame, in_place):
             msg = image_from_array(arr, stamp_ns=stamp, camera=info.camera, frame_id=frame, seq=self._seq[cam])
             self._publish(self._keys[cam], msg, video=True)
         self._counts[cam] += 1
         self._timed(f"{cam}_publish", t0)
-
-    def _renders_into(self, renderer: Any) -> bool:
-        hit = self._into.get(id(renderer))
-        if hit is None or hit[0] is not renderer:
-            hit = self._into[id(renderer)] = (renderer, _renders_into(renderer))
-        return hit[1]
-
-    def _publish_frame(self, cam: str, arr: np.ndarray, stamp: int, camera: str, frame: str, in_place: bytearray | None = None) -> bool:
-        """Publish a frame as one payload written in place: the message's head, then the pixels
-        (``in_place``: the payload the renderer drew them into, not copied at all; else mono8
-        copied once, depth converted to millimetres once, into it), in a buffer reused once nobody
-        holds it: no intermediate ``bytes`` of the pixels and no join. Decodes as
-        ``image_from_array``'s message. False when the link takes no raw video payloads or the
-        array is not a 2-D uint8 / float frame (publish the message then)."""
-        if self._raw_video is None or not isinstance(arr, np.ndarray) or arr.ndim != 2:
-            return False
-        if arr.dtype == np.uint8:
-            enc, itemsize = ImageEncoding.MONO8, 1
-        elif arr.dtype in (np.float32, np.float64):
-            enc, itemsize = ImageEncoding.DEPTH_MM_U16, 2
-        else:
-            return False
-        h, w = arr.shape
-        n = h * w * itemsize
-        msg = Image(Header(stamp_ns=int(stamp), frame_id=frame, seq=self._seq[cam]), camera, w, h, enc, BlobSpace(n))
-        try:
-            head = encode_head(msg, head_size=_FRAME_HEAD_BYTES)
-        except ValueError:  # an unusually long camera or frame name: the message path
-            return False
-        buf = in_place if in_place is not None and len(in_place) == _FRAME_HEAD_BYTES + n else self._payloads.get(cam, _FRAME_HEAD_BYTES + n)
-        buf[:_FRAME_HEAD_BYTES] = head
-        if buf is in_place:
-            pass  # the pixels are there already
-        elif enc is ImageEncoding.MONO8:
-            np.copyto(np.frombuffer(buf, dtype=np.uint8, count=n, offset=_FRAME_HEAD_BYTES).reshape(h, w), arr)
-        else:
-            _depth_mm_into(arr, np.frombuffer(buf, dtype="<u2", count=h * w, offset=_FRAME_HEAD_BYTES).reshape(h, w), self._payloads)
-        try:
-            self._raw_video(self._keys[cam], buf)
-        except Exception as exc:  # a link hiccup must not stop the simulation
-            log.warning("publishing on %s failed: %s", self._keys[cam], exc)
-        return True
 
     def _publish_vio(self) -> None:
         """The tracking camera's visual odometry, as the VIO on the drone publishes it: the true pose plus
@@ -909,44 +758,7 @@ class SimRunner:
 
     def _check_contacts(self) -> None:
         p, q, v = self.true_pose()
-        if not self._been_above_street:
-            # external PX4: its own ground is below the virtual street; contacts count once above it
-            if p[2] - self._half_h > 0.0:
-                self._been_above_street = True
-            return
-        try:
-            now = set(self.world.contacts(p, q))  # the airframe's footprint with the body's attitude
-        except ValueError as exc:
-            log.warning("contact check failed: %s", exc)
-            return
-        solid = [c for c in now if c.startswith(("wall:", "ladder:"))]
-        if self.vehicle is not None:
-            if solid:
-                self.vehicle.collide(self._last_free_xy)  # walls and ladders are solid
-            else:
-                self._last_free_xy = (float(p[0]), float(p[1]))
-        # an episode ends only after the body has been clear of that surface for CONTACT_GAP_S (a body
-        # pressed against a solid wall alternates touching / put back every step: one episode)
-        started = {c for c in now if self._t - self._contact_seen.get(c, -math.inf) > self.CONTACT_GAP_S}
-        for c in now:
-            self._contact_seen[c] = self._t
-        for surface in sorted(started):
-            speed = float(np.linalg.norm(self._prev_velocity if self.vehicle is not None else v))
-            if surface.split(":", 1)[0] in _GROUND_SURFACES:
-                resting = self.vehicle.on_ground if self.vehicle is not None else True
-                vz_signed = float(self._prev_velocity[2] if self.vehicle is not None else v[2])
-                vz = abs(vz_signed)
-                # a touch-down: resting, or coming down with the body a few cm above resting height, its
-                # tilted footprint's prop tip meeting the surface a moment before its centre rests (not
-                # over a shaft's opening, where touching the street from below is a strike on the rim)
-                ground_z = self.world.floor_z_at(p[0], p[1], z_m=p[2])
-                touching_down = (vz_signed <= 0.0 and p[2] - self._half_h <= ground_z + 0.05
-                                 and (surface != "ground" or self.world.shaft_at(p[0], p[1]) is None))
-                if (resting or touching_down) and vz <= self.settings.hard_landing_m_s:
-                    continue  # a landing, not a collision
-            c = Collision(time_s=self._t, surface=surface, position_m=tuple(float(x) for x in p), speed_m_s=speed)
-            self.collisions.append(c)
-            log.warning("collision with %s at %s (%.2f m/s)", surface, np.round(p, 3).tolist(), speed)
+        self._contacts.check(self._t, p, q, v)
 
     # ------------------------------------------------------------------------------- running
 
@@ -1005,12 +817,11 @@ class SimRunner:
             return
         self._stop.set()
         self._closed = True
-        for h in (self._token, self._tof_top_watch, *self._standby_watches):
-            try:
-                if h is not None:
-                    h.close()
-            except Exception:
-                log.debug("closing a liveliness handle failed", exc_info=True)
+        try:
+            self._token.close()
+        except Exception:
+            log.debug("closing a liveliness handle failed", exc_info=True)
+        self._demand.close()
         if self.autopilot is not None:
             self.autopilot.close()
         if self.tee is not None:

@@ -1,0 +1,150 @@
+"""Camera frames onto the link the cheap way: one payload per frame, written in place.
+
+:class:`FramePublisher` publishes a rendered frame as the raw payload of an
+:class:`~sewerdrone.messages.Image` (its head, then the pixels) when the link takes raw video
+payloads, in buffers reused once nobody holds them; a renderer that takes ``out=`` draws straight
+into the payload. The payload decodes as ``image_from_array``'s message.
+"""
+
+from __future__ import annotations
+
+import logging
+from typing import Any, Callable
+
+import numpy as np
+
+from sewerdrone.messages import BlobSpace, Header, Image, ImageEncoding, encode_head
+
+log = logging.getLogger(__name__)
+
+#: bytes reserved for a frame payload's head (prefix, type name, JSON body padded with spaces)
+FRAME_HEAD_BYTES = 512
+
+
+def raw_video_publisher(link: Any) -> Callable[[str, Any], None] | None:
+    """``link.publish_raw`` when it may carry camera frames: one with a ``video`` keyword (latest
+    frame wins), or the in-process link (nothing to congest); None otherwise (frames go as messages)."""
+    import functools
+    import inspect
+
+    from sewerdrone.link import InMemoryLink
+
+    fn = getattr(link, "publish_raw", None)
+    if fn is None:
+        return None
+    try:
+        params = inspect.signature(fn).parameters
+    except (TypeError, ValueError):
+        return None
+    if "video" in params:
+        return functools.partial(fn, video=True)
+    return fn if isinstance(link, InMemoryLink) else None
+
+
+class PayloadPool:
+    """Frame payload buffers per camera, reused once nobody else holds them (a subscriber that
+    keeps a payload keeps its buffer out of the pool), and the depth conversion's scratch."""
+
+    MAX_PER_CAMERA = 4
+
+    def __init__(self) -> None:
+        self._bufs: dict[str, list[bytearray]] = {}
+        self.scratch: dict[tuple, np.ndarray] = {}
+
+    def get(self, cam: str, size: int) -> bytearray:
+        import sys
+
+        pool = self._bufs.setdefault(cam, [])
+        for b in pool:
+            if len(b) == size and sys.getrefcount(b) == 3:  # the list's, the loop variable's, the argument's
+                return b
+        b = bytearray(size)
+        if len(pool) >= self.MAX_PER_CAMERA:
+            pool.pop(0)
+        pool.append(b)
+        return b
+
+
+def renders_into(renderer: Any) -> bool:
+    """Whether ``renderer.render`` takes ``out=`` (a (H, W) uint8 array to draw the frame into)."""
+    import inspect
+
+    try:
+        return "out" in inspect.signature(renderer.render).parameters
+    except (AttributeError, TypeError, ValueError):
+        return False
+
+
+def depth_mm_into(depth: np.ndarray, out: np.ndarray, pool: PayloadPool) -> None:
+    """``image_from_array``'s depth encoding written into ``out`` (uint16 mm): round(depth · 1000)
+    in the depth's own precision, 0 where not finite, not positive or beyond 65535 mm."""
+    mm = pool.scratch.get((depth.shape, depth.dtype))
+    if mm is None:
+        mm = pool.scratch[(depth.shape, depth.dtype)] = np.empty(depth.shape, dtype=depth.dtype)
+    np.multiply(depth, 1000.0, out=mm)
+    np.rint(mm, out=mm)
+    with np.errstate(invalid="ignore"):
+        mm[~((mm > 0) & (mm <= 65535))] = 0  # NaN, inf, ≤ 0 and out of range
+    np.copyto(out, mm, casting="unsafe")
+
+
+class FramePublisher:
+    """Publishes the frames of the simulator's cameras on ``link`` as payloads written in place."""
+
+    def __init__(self, link: Any) -> None:
+        self._raw_video = raw_video_publisher(link)
+        self._payloads = PayloadPool()
+        self._into: dict[int, tuple[Any, bool]] = {}
+
+    def _renders_into(self, renderer: Any) -> bool:
+        hit = self._into.get(id(renderer))
+        if hit is None or hit[0] is not renderer:
+            hit = self._into[id(renderer)] = (renderer, renders_into(renderer))
+        return hit[1]
+
+    def target(self, cam: str, renderer: Any, info: Any) -> tuple[bytearray | None, dict[str, np.ndarray]]:
+        """Where ``renderer`` may draw camera ``cam``'s next mono8 frame of ``info``'s size: a payload
+        buffer and ``{"out": (H, W) uint8 view of it after the head}``, or ``(None, {})`` when the link
+        takes no raw payloads or the renderer draws into none."""
+        if self._raw_video is None or not self._renders_into(renderer):
+            return None, {}
+        w, h = int(info.width), int(info.height)
+        buf = self._payloads.get(cam, FRAME_HEAD_BYTES + w * h)
+        return buf, {"out": np.frombuffer(buf, dtype=np.uint8, count=w * h, offset=FRAME_HEAD_BYTES).reshape(h, w)}
+
+    def publish(self, cam: str, key: str, arr: np.ndarray, stamp: int, seq: int, camera: str, frame: str,
+                in_place: bytearray | None = None) -> bool:
+        """Publish a frame on ``key`` as one payload written in place: the message's head, then the pixels
+        (``in_place``: the payload the renderer drew them into, not copied at all; else mono8
+        copied once, depth converted to millimetres once, into it), in a buffer reused once nobody
+        holds it: no intermediate ``bytes`` of the pixels and no join. Decodes as
+        ``image_from_array``'s message. False when the link takes no raw video payloads or the
+        array is not a 2-D uint8 / float frame (publish the message then)."""
+        if self._raw_video is None or not isinstance(arr, np.ndarray) or arr.ndim != 2:
+            return False
+        if arr.dtype == np.uint8:
+            enc, itemsize = ImageEncoding.MONO8, 1
+        elif arr.dtype in (np.float32, np.float64):
+            enc, itemsize = ImageEncoding.DEPTH_MM_U16, 2
+        else:
+            return False
+        h, w = arr.shape
+        n = h * w * itemsize
+        msg = Image(Header(stamp_ns=int(stamp), frame_id=frame, seq=seq), camera, w, h, enc, BlobSpace(n))
+        try:
+            head = encode_head(msg, head_size=FRAME_HEAD_BYTES)
+        except ValueError:  # an unusually long camera or frame name: the message path
+            return False
+        buf = in_place if in_place is not None and len(in_place) == FRAME_HEAD_BYTES + n else self._payloads.get(cam, FRAME_HEAD_BYTES + n)
+        buf[:FRAME_HEAD_BYTES] = head
+        if buf is in_place:
+            pass  # the pixels are there already
+        elif enc is ImageEncoding.MONO8:
+            np.copyto(np.frombuffer(buf, dtype=np.uint8, count=n, offset=FRAME_HEAD_BYTES).reshape(h, w), arr)
+        else:
+            depth_mm_into(arr, np.frombuffer(buf, dtype="<u2", count=h * w, offset=FRAME_HEAD_BYTES).reshape(h, w), self._payloads)
+        try:
+            self._raw_video(key, buf)
+        except Exception as exc:  # a link hiccup must not stop the simulation
+            log.warning("publishing on %s failed: %s", key, exc)
+        return True
