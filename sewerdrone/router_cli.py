@@ -26,6 +26,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help="a fleet file (TOML: drones, ground stations and which drones each may command): "
                              "with --make-certs, a certificate per member; with --tls-dir, the fleet's access "
                              "control (each drone publishes only under sewerdrone/<its id>/**)")
+    parser.add_argument("--print-acl", action="store_true",
+                        help="with --fleet: print the fleet's access_control block (JSON, for a zenohd config of "
+                             "your own) and exit")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -39,14 +42,25 @@ def run(args: argparse.Namespace) -> int:
     if args.fleet:
         from sewerdrone.fleet import load_fleet
 
-        if not (args.make_certs or args.tls_dir):
-            log.error("--fleet needs --make-certs DIR (issue the fleet's certificates) or --tls-dir DIR (run its router)")
+        if not (args.make_certs or args.tls_dir or args.print_acl):
+            log.error("--fleet needs --make-certs DIR (issue the fleet's certificates), --tls-dir DIR (run its router) "
+                      "or --print-acl")
             return 2
         try:
             fleet = load_fleet(args.fleet)
         except SewerdroneError as exc:
             log.error("bad fleet file %s: %s", args.fleet, exc)
             return 2
+        if args.print_acl:
+            import json
+
+            from sewerdrone.fleet import fleet_access_control
+
+            print(json.dumps({"access_control": fleet_access_control(fleet)}, indent=2))
+            return 0
+    elif getattr(args, "print_acl", False):
+        log.error("--print-acl needs --fleet FILE")
+        return 2
     if args.make_certs:
         from sewerdrone.secure import ROLES, make_dev_certificates
 

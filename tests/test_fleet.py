@@ -162,3 +162,16 @@ def test_groundstation_settings_command_drones():
         GroundStationSettings(command_drones="d1")
     with pytest.raises(SettingsError, match="command_drones"):
         GroundStationSettings(command_drones=("d/1",))
+
+
+def test_router_prints_the_fleets_access_control(tmp_path, capsys):
+    import json
+
+    from sewerdrone.cli import main
+
+    p = tmp_path / "fleet.toml"
+    p.write_text('drones = ["d1", "d2"]\n[groundstations.gs1]\ncommand = ["d1"]\n')
+    assert main(["router", "--fleet", str(p), "--print-acl"]) == 0
+    acl = json.loads(capsys.readouterr().out)["access_control"]
+    assert acl == fleet_access_control(load_fleet(p))
+    assert main(["router", "--print-acl"]) == 2
