@@ -101,7 +101,10 @@ class AamedParams:
         scaled to 0–255 (so 4–255 in Sobel units), low = ratio × high; the high threshold never goes
         below ``canny_min_high``.
     dp_epsilon_px : float
-        Douglas–Peucker tolerance.
+        Douglas–Peucker tolerance, ``T_dp = √2`` as the paper's code (its fixed-tolerance polygons, and the
+        value its shape index ``2·T_dp/(√2 − 1)`` is derived from; its adaptive polygons allow 1–1.9 px by
+        segment length and direction). A tighter polygon follows the pixel staircase, whose false turns
+        break arcs by convexity and the length ratio.
     min_chain_px : float
         Edge chains with fewer pixels are noise (2·θ_fsa / (1 − cos(θ_fsa/2)) ≈ 15.6 with the defaults).
     gap_px, gap_chord_factor : float
@@ -156,7 +159,7 @@ class AamedParams:
     canny_percentile: float = 0.7
     canny_low_ratio: float = 0.4
     canny_min_high: float = 0.0
-    dp_epsilon_px: float = 1.0
+    dp_epsilon_px: float = math.sqrt(2.0)
     min_chain_px: float = 2 * (math.pi / 3) / (1 - math.cos(math.pi / 6))
     gap_px: float = 0.0
     gap_chord_factor: float = 1.0

@@ -31,9 +31,10 @@ MANHOLE_CANNY_MIN_HIGH = 80.0
 #: AAMED's size, gap and duplicate rules for manhole frames: far rims are small and seen flat (the paper
 #: code's shape index and b/a ≥ 0.2 would drop them; the metric filter judges size on the ground), their
 #: short arcs still bridge 30 px gaps (near rims bridge their chord), and a shaft's opening and its frame
-#: ring are concentric ellipses a few pixels apart that must not merge.
+#: ring are concentric ellipses a few pixels apart that must not merge. Their polygons keep a 1 px
+#: tolerance: on a far, flat rim the paper's √2 makes segments whose turns at the rim's ends exceed θ_fsa.
 MANHOLE_AAMED_RULES = dict(shape_index_px=0.0, min_axis_ratio=0.1, gap_px=30.0, cluster_center_frac=0.1, cluster_axis_frac=0.1,
-                           cluster_angle_rad=0.2, cluster_min_center_px=2.0, cluster_min_axis_px=2.0)
+                           cluster_angle_rad=0.2, cluster_min_center_px=2.0, cluster_min_axis_px=2.0, dp_epsilon_px=1.0)
 
 
 @dataclass(frozen=True)
