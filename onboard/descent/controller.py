@@ -226,20 +226,7 @@ class DescentController:
         self._hold_since = None
         self._hold_point = None
 
-        # Lateral target: the waypoint `lookahead_m` below the drone (or the last one).
-        wp = pl.waypoints
-        below = np.nonzero(wp[:, 2] <= pos[2] - p.lookahead_m)[0]
-        target = wp[below[0]] if len(below) else wp[-1]
-        target_xy = target[:2].copy()
-        note = ""
-        if shaft_fresh and p.shaft_weight > 0:
-            shaft_xy = self._shaft_safe_center(shaft, pos[:2])
-            corr = p.shaft_weight * (shaft_xy - target_xy)
-            n = float(np.linalg.norm(corr))
-            if n > p.max_shaft_correction_m:
-                corr *= p.max_shaft_correction_m / n
-            target_xy += corr
-            note = f", shaft correction {n * 100:.1f} cm"
+        target, target_xy, note = self._lateral(pl, shaft if shaft_fresh else None, pos)
         lat_err = float(np.linalg.norm(target_xy - pos[:2]))
 
         # Vertical: slower near the floor, near obstacles and off the path; none when far off it.
@@ -262,6 +249,44 @@ class DescentController:
         z_sp = min(float(target[2]), pos[2])
         return DescentSetpoint(np.array([sp_xy[0], sp_xy[1], z_sp]), yaw, float(v), False, False, False,
                                f"descending at ≤ {v:.2f} m/s{note}")
+
+    def _lateral(self, pl: "_Plan", shaft, pos: np.ndarray) -> tuple[np.ndarray, np.ndarray, str]:
+        """The lateral target: the plan's waypoint ``lookahead_m`` below the drone (or its last one), blended
+        towards the shaft's free centre (``shaft`` fresh, else None). Returns (waypoint, target xy, note)."""
+        p = self.params
+        wp = pl.waypoints
+        below = np.nonzero(wp[:, 2] <= pos[2] - p.lookahead_m)[0]
+        target = wp[below[0]] if len(below) else wp[-1]
+        target_xy = target[:2].copy()
+        note = ""
+        if shaft is not None and p.shaft_weight > 0:
+            shaft_xy = self._shaft_safe_center(shaft, pos[:2])
+            corr = p.shaft_weight * (shaft_xy - target_xy)
+            n = float(np.linalg.norm(corr))
+            if n > p.max_shaft_correction_m:
+                corr *= p.max_shaft_correction_m / n
+            target_xy += corr
+            note = f", shaft correction {n * 100:.1f} cm"
+        return target, target_xy, note
+
+    def lateral_target(self, plan, shaft, position_m, now_s: float) -> np.ndarray | None:
+        """The descent's lateral target (x, y in ``map``) at ``position_m`` from the newest plan and shaft
+        fit, as :meth:`update` steers the descent (the free centre below, blended with the shaft's): for
+        whoever steers the drone in the shaft otherwise (the climb). None without a fresh, good plan."""
+        p = self.params
+        pos = np.asarray(position_m, dtype=float).reshape(3)
+        pl = _normalise_plan(plan)
+        if pl is not None and pl.stamp_s != self._plan_stamp:
+            self._plan_stamp, self._plan_seen = pl.stamp_s, now_s
+        if pl is None or not pl.ok or now_s - self._plan_seen > p.plan_timeout_s or len(pl.waypoints) == 0:
+            return None
+        fresh = False
+        if shaft is not None:
+            st = _shaft_stamp_s(shaft)
+            if st != self._shaft_stamp:
+                self._shaft_stamp, self._shaft_seen = st, now_s
+            fresh = bool(shaft.ok) and now_s - self._shaft_seen <= p.shaft_timeout_s
+        return self._lateral(pl, shaft if fresh else None, pos)[1]
 
     def climb_out(self, vehicle_state: messages.VehicleState, now_s: float, shaft=None) -> DescentSetpoint:
         """Climb back out along the flown path from now on (latched; e.g. after AT_BOTTOM or ABORT)."""

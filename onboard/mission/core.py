@@ -110,7 +110,7 @@ class Mission:
         self.io = MissionLink(link, drone_id, NODE, lambda: self._now_s, self._on_command, self._on_target, clock_ns=clock_ns)
         self.jobs = VehicleJobs()
         self.shaft = ShaftAxis(settings)
-        self.fly = Steering(bridge, settings, self._shaft_axis_xy)
+        self.fly = Steering(bridge, settings, self._shaft_axis_xy, self._climb_lateral_xy)
         self.fly.ascent = AscentGuide(settings, lambda: self.descent, self._ascent_fallback) if settings.climb_by_top_tof else None
         self._settings = settings
         # state machine
@@ -360,6 +360,14 @@ class Mission:
 
     def _shaft_axis_xy(self, pos: np.ndarray, now: float) -> np.ndarray | None:
         return self.shaft.update(self.descent, pos, now)
+
+    def _climb_lateral_xy(self, pos: np.ndarray, now: float) -> np.ndarray | None:
+        """The climb steers laterally as the descent did: the descent controller's target from the newest
+        plan and shaft fit of the bottom ToF camera (None without a fresh plan: the shaft's centre then)."""
+        if not self._use_descent_node() or not hasattr(self.controller, "lateral_target"):
+            return None
+        shaft = self.descent.latest_shaft() if hasattr(self.descent, "latest_shaft") else None
+        return self.controller.lateral_target(self.descent.latest_plan(), shaft, pos, now)
 
     def _position(self) -> np.ndarray:
         vs = self._last_state

@@ -85,6 +85,10 @@ class MissionSettings:
     # touched a wall once, and with it on two simulator missions of the test suite touched the ladder in
     # the climb (none with it off); the flown path stays the climb until the guided one is better
     climb_by_top_tof: bool = False
+    # with it: the top camera's free centre above pulls the bottom camera's target by this weight, at
+    # most this far (the descent's own blend of its plan with the shaft fit); no bottom target: the top's
+    climb_top_weight: float = 0.5
+    climb_top_max_correction_m: float = 0.05
     vio_correction_interval_s: float = 2.0
     state_rate_hz: float = 2.0
     health_rate_hz: float = 1.0
@@ -133,6 +137,8 @@ class MissionSettings:
             ("shaft_max_lead_m", 0.0, 0.5),
             ("shaft_lateral_tolerance_m", 0.005, 1.0),
             ("shaft_lateral_stop_m", 0.01, 2.0),
+            ("climb_top_weight", 0.0, 1.0),
+            ("climb_top_max_correction_m", 0.0, 0.5),
             ("max_goal_track_m", 0.05, 10.0),
             ("no_opening_s", 0.5, 60.0),
             ("vio_correction_m", 0.0, 1.0),

@@ -36,12 +36,17 @@ class Steering:
     settings : MissionSettings
     shaft_axis : callable
         ``(pos, now_s) -> (x, y) or None``: the shaft's free centre in ``map`` from a fresh estimate.
+    climb_lateral : callable, optional
+        ``(pos, now_s) -> (x, y) or None``: the climb's lateral target from the bottom ToF camera (the
+        descent controller's: the free centre below blended with the shaft's); None: the shaft's centre.
     """
 
-    def __init__(self, bridge: Any, settings: MissionSettings, shaft_axis: Callable[[np.ndarray, float], np.ndarray | None]) -> None:
+    def __init__(self, bridge: Any, settings: MissionSettings, shaft_axis: Callable[[np.ndarray, float], np.ndarray | None],
+                 climb_lateral: Callable[[np.ndarray, float], np.ndarray | None] | None = None) -> None:
         self.bridge = bridge
         self.settings = settings
         self._shaft_axis = shaft_axis
+        self.climb_lateral = climb_lateral
         self.street_z = 0.0  # map z of the street: the take-off height unless settings.street_z_m
         self.in_shaft = False  # a descent began and the drone has not come out yet
         self.yaw: float | None = None
@@ -133,12 +138,23 @@ class Steering:
         if not self.inside_shaft(pos) or not self.route:
             return self.follow_route(pos)
         axis = self._shaft_axis(pos, now)
+        if self.climb_lateral is not None:
+            below = self.climb_lateral(pos, now)  # the descent's own lateral target (free centre below + shaft)
+            if below is not None:
+                axis = below
         up = self.ascent.target(pos, now, self.street_z, axis) if self.ascent is not None else None
         while len(self.route) > 1 and abs(float(pos[2] - self.route[0][2])) <= max(s.arrive_tolerance_m, 0.2):
             self.route.pop(0)
         wp = self.route[0]
-        if up is not None:
-            axis = up  # the top ToF's free centre above leads the climb
+        if up is not None and axis is not None:
+            # the top ToF's free centre above pulls the bottom camera's target (the descent's blend)
+            corr = s.climb_top_weight * (up - axis)
+            n = float(np.hypot(*corr))
+            if n > s.climb_top_max_correction_m:
+                corr *= s.climb_top_max_correction_m / n
+            axis = axis + corr
+        elif up is not None:
+            axis = up  # no bottom target: the top ToF's free centre above leads the climb
         lat = axis if axis is not None else wp[:2].copy()
         self.climb_xy = lat.copy()
         err = float(np.hypot(*(lat - pos[:2])))
