@@ -1,0 +1,145 @@
+"""The parts of the PX4 stand-in (sim.px4) on their own: parameter table, offboard stream, land detector, clock.
+
+The full vehicle over real UDP is tests/sim/test_autopilot.py; here each part gets real pymavlink
+messages and, where it sends, a recording link.
+"""
+
+from __future__ import annotations
+
+import math
+import struct
+
+import numpy as np
+import pytest
+
+from sim.px4.clock import Clock
+from sim.px4.conventions import mavlink_module, ned_enu
+from sim.px4.estimator import Estimator
+from sim.px4.land_detector import LandDetector
+from sim.px4.offboard import OffboardSetpoints
+from sim.px4.params import Parameters
+from sim.vehicle import Quadrotor, VehicleParams
+
+ml = mavlink_module().mavlink
+
+
+class RecordingLink:
+    """Stands in for the MAVLink endpoint: keeps what would have been sent."""
+
+    def __init__(self) -> None:
+        self.sent: list[tuple] = []
+
+    def send(self, fn_name: str, *args) -> None:
+        self.sent.append((fn_name, *args))
+
+
+def _int_as_float(i: int) -> float:
+    return struct.unpack("<f", struct.pack("<i", i))[0]
+
+
+def test_parameters_start_from_the_vehicle_tuning_and_set_its_gains():
+    q = Quadrotor(VehicleParams(pos_gain_xy=1.3))
+    params = Parameters(q, {"COM_OBL_RC_ACT": 5})
+    assert params["MPC_XY_P"] == pytest.approx(1.3) and params["COM_OBL_RC_ACT"] == 5
+    link = RecordingLink()
+    params.on_set(link, b"MPC_XY_VEL_P_ACC\x00\x00", 4.0)
+    assert q.params.vel_gain_xy == pytest.approx(4.0), "a MPC_XY_* change reaches the vehicle's controller"
+    (fn, name, value, ptype, count, index), = link.sent
+    assert fn == "param_value_send" and name == b"MPC_XY_VEL_P_ACC" and value == pytest.approx(4.0)
+    assert ptype == ml.MAV_PARAM_TYPE_REAL32 and 0 <= index < count
+
+
+def test_integer_parameters_are_bytewise_and_out_of_range_sets_are_refused():
+    params = Parameters(Quadrotor())
+    link = RecordingLink()
+    params.on_set(link, "COM_OBL_RC_ACT", _int_as_float(3))
+    assert params["COM_OBL_RC_ACT"] == 3
+    params.on_set(link, "COM_OBL_RC_ACT", 3.0)  # a float 3.0 is not the integer 3 bytewise: out of range
+    assert params["COM_OBL_RC_ACT"] == 3
+    assert [s[2] for s in link.sent] == [_int_as_float(3)] * 2, "both answered with the stored value, bytewise"
+    params.on_set(link, "MPC_LAND_SPEED", 0.7)
+    assert params["MPC_LAND_SPEED"] == struct.unpack("<f", struct.pack("<f", 0.7))[0], "REAL32 is stored as float32"
+    link.sent.clear()
+    params.on_set(link, "NOPE", 1.0)
+    params.on_request_read(link, b"NOPE", -1)
+    assert link.sent == [], "an unknown name is not answered (as PX4)"
+    with pytest.raises(ValueError, match="COM_OBL_RC_ACT"):
+        Parameters(Quadrotor(), {"COM_OBL_RC_ACT": 9})
+
+
+def test_parameter_list_and_read_by_index_agree():
+    params = Parameters(Quadrotor())
+    link = RecordingLink()
+    params.on_request_list(link)
+    names = [s[1] for s in link.sent]
+    assert len(names) == link.sent[0][4] and len(set(names)) == len(names)
+    link.sent.clear()
+    params.on_request_read(link, b"", 3)
+    assert link.sent[0][1] == names[3] and link.sent[0][5] == 3
+
+
+def _setpoint(mask: int, pos=(1.0, 2.0, -3.0), vel=(0.1, 0.2, 0.3), acc=(0.0, 0.0, 0.0), yaw=0.5, yaw_rate=0.2, frame=ml.MAV_FRAME_LOCAL_NED):
+    return ml.MAVLink_set_position_target_local_ned_message(0, 1, 1, frame, mask, *pos, *vel, *acc, yaw, yaw_rate)
+
+
+def test_offboard_setpoint_axes_follow_the_type_mask_in_enu():
+    clock = Clock()
+    sp = OffboardSetpoints(clock, min_s=1.0, max_gap_s=0.5)
+    ignore_vel_yaw_rate = (ml.POSITION_TARGET_TYPEMASK_VX_IGNORE | ml.POSITION_TARGET_TYPEMASK_VY_IGNORE
+                           | ml.POSITION_TARGET_TYPEMASK_VZ_IGNORE | ml.POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE)
+    sp.on_setpoint(_setpoint(ignore_vel_yaw_rate, acc=(1.0, 0.0, 0.0)), ml)
+    assert np.allclose(sp.pos, ned_enu((1.0, 2.0, -3.0))) and np.all(np.isnan(sp.vel))
+    assert np.allclose(sp.acc, ned_enu((1.0, 0.0, 0.0)))
+    assert sp.yaw == pytest.approx(math.pi / 2 - 0.5) and sp.yaw_rate is None and sp.have
+    sp.on_setpoint(_setpoint(ml.POSITION_TARGET_TYPEMASK_YAW_IGNORE | 512), ml)  # 512: forces, not supported
+    assert np.all(np.isnan(sp.acc)) and sp.yaw is None and sp.yaw_rate == pytest.approx(-0.2)
+    before = sp.pos.copy()
+    sp.on_setpoint(_setpoint(0, pos=(9.0, 9.0, 9.0), frame=ml.MAV_FRAME_BODY_NED), ml)
+    assert np.allclose(sp.pos, before), "a setpoint in another frame is ignored"
+
+
+def test_offboard_stream_is_ok_after_min_s_without_gaps_and_lost_after_the_timeout():
+    clock = Clock()
+    sp = OffboardSetpoints(clock, min_s=1.0, max_gap_s=0.5)
+    assert not sp.stream_ok() and sp.lost(1.0)
+    t = 0.0
+    while t < 0.95:
+        clock.advance(t)
+        sp.on_setpoint(_setpoint(0), ml)
+        assert not sp.stream_ok()
+        t = round(t + 0.05, 6)
+    clock.advance(1.0)
+    sp.on_setpoint(_setpoint(0), ml)
+    assert sp.stream_ok() and not sp.lost(1.0)
+    clock.advance(1.6)
+    assert not sp.stream_ok() and not sp.lost(1.0)
+    clock.advance(2.1)
+    assert sp.lost(1.0)
+    clock.advance(2.2)
+    sp.on_setpoint(_setpoint(0), ml)
+    assert not sp.stream_ok(), "after a gap the stream starts again"
+
+
+def test_land_detector_confirms_the_contact_after_its_time():
+    land = LandDetector(0.3)
+    assert land.landed, "at boot the vehicle stands on the ground"
+    land.update(False, 1.0)
+    assert not land.landed and land.landed_for_s(1.0) is None
+    land.update(True, 2.0)
+    land.update(True, 2.2)
+    assert not land.landed and land.landed_for_s(2.2) == pytest.approx(-0.1)
+    land.update(True, 2.31)
+    assert land.landed and land.landed_for_s(3.3) == pytest.approx(1.0)
+
+
+def test_clock_never_goes_back_and_the_estimator_waits_its_init_time():
+    clock = Clock()
+    est = Estimator(Quadrotor(), Parameters(Quadrotor()), clock, init_s=2.0)
+    assert not est.valid() and clock.since_boot_s() is None
+    clock.advance(10.0)
+    clock.advance(9.0)
+    assert clock.now_s == 10.0 and clock.boot_ms() == 0
+    clock.advance(11.5)
+    assert clock.boot_ms() == 1500 and not est.valid()
+    clock.advance(12.0)
+    assert est.valid()
