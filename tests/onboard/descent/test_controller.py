@@ -187,3 +187,19 @@ def test_a_false_ladder_in_a_few_frames_does_not_move_the_target():
         b = 1.0 if k in (10, 11) else None
         sp = c.update(_plan(t_s=t, waypoints=wps), _shaft_msg(t, (0.0, 0.0), (0.0, 0.0), bearing=b), _state((0, 0, -1.0)), t + 0.02)
         assert sp.position_m[:2] == pytest.approx((0.0, 0.0), abs=1e-12), f"frame {k}"
+
+
+def test_lateral_target_is_the_descents_target_without_the_lead_and_none_when_the_plan_is_stale():
+    wps = ((0.03, -0.02, -1.0), (0.04, -0.02, -1.4), (0.05, -0.02, -1.8))
+    c = DescentController(ControllerParams(lateral_lead_gain=0.0))
+    sp = c.update(_plan(t_s=1.0, waypoints=wps), None, _state((0.0, 0.0, -1.0)), 1.05)
+    c2 = DescentController()
+    xy = c2.lateral_target(_plan(t_s=1.0, waypoints=wps), None, (0.0, 0.0, -1.0), 1.05)
+    np.testing.assert_allclose(xy, sp.position_m[:2], atol=1e-12)  # the same target the descent steers on
+    np.testing.assert_allclose(xy, (0.04, -0.02))  # the waypoint lookahead_m below the drone
+    # the drone climbing: the plan below is still the free area's centre where it is
+    np.testing.assert_allclose(c2.lateral_target(_plan(t_s=1.1, waypoints=wps), None, (0.0, 0.0, -0.5), 1.15), (0.03, -0.02))
+    # no new plan for longer than plan_timeout_s: no target (the caller falls back)
+    assert c2.lateral_target(_plan(t_s=1.1, waypoints=wps), None, (0.0, 0.0, -1.0), 1.15 + 0.6) is None
+    assert c2.lateral_target(_plan(ok=False, t_s=3.0), None, (0.0, 0.0, -1.0), 3.05) is None
+    assert c2.lateral_target(None, None, (0.0, 0.0, -1.0), 3.1) is None
