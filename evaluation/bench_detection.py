@@ -14,7 +14,9 @@ ellipse-centre back-projection from the true centre. ``--goal-accuracy`` adds th
 a grid of start positions; ``--photos DIR`` runs AAMED on photographs (timed at their own size and
 resized to 640×480) and writes overlays (not scored). ``--dataset DIR`` (repeatable) scores AAMED on
 labelled photographs with the AAMED paper's rule (:mod:`evaluation.ellipse_dataset`) and times it
-per photo at 640×480; ``--pictures OUT`` draws each photo's misses and false detections.
+per photo at 640×480; ``--pictures OUT`` draws each photo's misses and false detections;
+``--diagnose`` charges each missed label to the stage that lost it and sorts the false detections by
+kind (:mod:`evaluation.ellipse_diagnosis`).
 ``aamed_native`` says whether AAMED ran its C kernel or the slower Python/OpenCV fallback.
 """
 
@@ -41,6 +43,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--zero-based", action="store_true", help="the --dataset labels are 0-based (default: 1-based, as MATLAB)")
     parser.add_argument("--pictures", metavar="OUT", default=None,
                         help="with --dataset: write each photo with its misses (yellow) and false detections (red) to OUT")
+    parser.add_argument("--diagnose", action="store_true",
+                        help="with --dataset: misses by the stage that lost them, false detections by kind, by size (evaluation/ellipse_diagnosis.py)")
     parser.add_argument("--time-reps", type=int, default=3, metavar="N",
                         help="with --dataset: timed runs per photo at 640×480 (the median counts; default 3)")
     parser.add_argument("--seed", type=int, default=0, help="random seed")
@@ -594,6 +598,9 @@ def run(args: argparse.Namespace) -> int:
     if args.pictures is not None and not args.dataset:
         print("--pictures needs --dataset", file=sys.stderr)
         return 2
+    if args.diagnose and not args.dataset:
+        print("--diagnose needs --dataset", file=sys.stderr)
+        return 2
     from onboard.detection import aamed
 
     native = {"aamed_native": aamed.uses_native()}  # so that no figure silently comes from the fallback
@@ -607,6 +614,12 @@ def run(args: argparse.Namespace) -> int:
             _progress(f"detection benchmark: labelled photos in {d}")
             try:
                 sets.append(_dataset(d, one_based=not args.zero_based, pictures=args.pictures, reps=args.time_reps))
+                if args.diagnose:
+                    from evaluation import ellipse_dataset, ellipse_diagnosis
+
+                    _progress("  diagnosis: the candidates of every stage (Python stages, slower)")
+                    items = ellipse_dataset.load_dataset(d, one_based=not args.zero_based)
+                    sets[-1]["diagnosis"] = ellipse_diagnosis.diagnose(items, progress=_progress).as_dict()
             except ValueError as exc:  # a malformed label file: name it, no traceback
                 print(f"--dataset {d}: {exc}", file=sys.stderr)
                 return 2
@@ -642,6 +655,13 @@ def run(args: argparse.Namespace) -> int:
               f"p95 {d['ms_640_p95']:.2f} ms, max {d['ms_640_max']:.2f} ms")
         if "pictures" in d:
             print(f"  pictures: {d['pictures']}")
+        if "diagnosis" in d:
+            g = d["diagnosis"]
+            print("  missed labels by cause: " + ", ".join(f"{k} {v}" for k, v in g["misses"].items()))
+            print("  false detections by kind: " + ", ".join(f"{k} {v}" for k, v in g["false_detections"].items()))
+            for k, n in g["labels_by_size"].items():
+                m = ", ".join(f"{c} {v}" for c, v in g["misses_by_size"][k].items() if v)
+                print(f"    semi-minor {k:>8} px: {n:4d} labels, {g['found_by_size'][k]:4d} found; missed: {m or '-'}")
     split = out.pop("pipeline_split_ms_p50", None)
     for k, v in out.items():
         if isinstance(v, float):

@@ -256,6 +256,53 @@ def _run(gray: np.ndarray, p: AamedParams, mask: np.ndarray | None = None, *, na
     return d.run_native(lib) if native else d.run()
 
 
+#: The stages whose surviving candidates :func:`candidates_by_stage` reports, in pipeline order.
+STAGES = ("fitted", "shape", "fit_tol", "deduped", "validated")
+
+
+@dataclass(frozen=True)
+class StageCandidates:
+    """The candidates of one detection after each stage (for diagnosis: where a true ellipse was lost).
+
+    Attributes
+    ----------
+    by_stage : dict[str, tuple[Ellipse, ...]]
+        For each name of :data:`STAGES`: the fitted ellipses (px, unrefined, score 1) still in the run
+        after it: ``fitted`` (every arc combination with an ellipse of plausible size), ``shape``
+        (the shape index, b/a and centre rules), ``fit_tol`` (DP vertices within ``fit_tol_px``),
+        ``deduped`` (one fit per cell), ``validated`` (score > ``t_val``; duplicates not yet removed).
+    counts : dict[str, int]
+        Edge chains, arcs, adjacent arc pairs and arc combinations of the run.
+    result : EllipseResult
+        The detection itself (the Python stages on the C tracer's chains when the kernel is built,
+        which give the kernel's result to rounding, else the fallback).
+    """
+
+    by_stage: dict
+    counts: dict
+    result: EllipseResult
+
+
+def candidates_by_stage(gray: np.ndarray, params: AamedParams | None = None) -> StageCandidates:
+    """Run AAMED on ``gray`` and keep the candidates after every stage (:class:`StageCandidates`); slower
+    than :func:`detect_ellipses` (Python stages), for diagnosis and benchmarks only."""
+    from onboard.detection.result import normalize_ellipse
+
+    gray = check_gray(gray)
+    p = params if params is not None else AamedParams()
+    d = _Detector(gray, p)
+    result = d.run(native_front=_native_lib() is not None)
+    ell = getattr(d, "ell", None)
+    by_stage = {}
+    for name in STAGES:
+        idx = d.stages.get(name, np.zeros(0, np.intp)) if ell is not None else ()
+        by_stage[name] = tuple(normalize_ellipse(float(ell["cx"][i]), float(ell["cy"][i]), float(ell["a"][i]), float(ell["b"][i]),
+                                                 float(ell["angle"][i]), 1.0) for i in idx)
+    counts = {"chains": len(getattr(d, "chain_lo", ())), "arcs": len(getattr(d, "turn", ())),
+              "adjacent": int(getattr(d, "n_adjacent", 0)), "combinations": len(ell["a"]) if ell is not None else 0}
+    return StageCandidates(by_stage, counts, result)
+
+
 class _Detector(ArcStage, GroupingStage, FittingStage, ValidationStage, KernelStage):
     """One run of AAMED on one image: the stages (their modules ``aamed_arcs``, ``aamed_grouping``,
     ``aamed_fitting``, ``aamed_validation``, ``aamed_native``) share the image's arrays on ``self``."""
@@ -266,6 +313,7 @@ class _Detector(ArcStage, GroupingStage, FittingStage, ValidationStage, KernelSt
         self.p = p
         self.h, self.w = gray.shape
         self.timings: dict[str, float] = {}
+        self.stages: dict[str, np.ndarray] = {}  # candidate indices into self.ell after each stage (run())
 
     def run(self, *, native_front: bool = False) -> EllipseResult:
         p = self.p
@@ -295,18 +343,23 @@ class _Detector(ArcStage, GroupingStage, FittingStage, ValidationStage, KernelSt
             return self._empty(f"no arc combination among {len(self.S)} arcs")
         self._prefix_moments()
         ell = self._fit(groups)
+        self.ell = ell
         ok = ell["ok"]
         ok &= (ell["b"] >= p.min_semi_minor_px) & (ell["a"] <= p.max_semi_major_px)
+        self.stages["fitted"] = np.flatnonzero(ok)
         ok &= ell["b"] >= p.min_axis_ratio * ell["a"]  # shape index
         ok &= ell["a"] * ell["b"] >= p.shape_index_px * np.hypot(ell["a"], ell["b"])
         ok &= (ell["cx"] > -ell["a"]) & (ell["cx"] < self.w + ell["a"])
         ok &= (ell["cy"] > -ell["a"]) & (ell["cy"] < self.h + ell["a"])
         idx = np.flatnonzero(ok)
+        self.stages["shape"] = idx
         if len(idx):
             err = self._fit_error(_subset(ell, idx))
             good_fit = err <= p.fit_tol_px
             idx, err = idx[good_fit], err[good_fit]
+            self.stages["fit_tol"] = idx
             idx = _dedupe_fits(ell, idx, err)
+        self.stages["deduped"] = idx
         t5 = time.perf_counter()
         tm["fitting"] = (t5 - t4) * 1e3
         if len(idx) == 0:
@@ -327,6 +380,7 @@ class _Detector(ArcStage, GroupingStage, FittingStage, ValidationStage, KernelSt
             best = f"best score {score.max():.2f}" if len(score) else "none close"
             return self._empty(f"no ellipse passed validation ({best} ≤ T_val {p.t_val:.2f})")
         idx, score = idx[good], score[good]
+        self.stages["validated"] = idx
         found = _select(ell, idx, score, p)
         if p.refine:
             found = self._refine_all(found)

@@ -136,3 +136,43 @@ def test_bench_dataset_names_a_bad_folder_or_label_file(tmp_path, capsys):
     (tmp_path / "gt" / "gt_a.png.txt").write_text("1\n1 2 3 4\n")
     assert main(["bench", "detection", "--dataset", str(tmp_path)]) == 2
     assert "gt_a.png.txt" in capsys.readouterr().err
+
+
+def test_bench_dataset_diagnosis_accounts_for_every_miss_and_false_detection(capsys):
+    from sewerdrone.cli import main
+
+    assert main(["bench", "detection", "--dataset", str(FIXTURE), "--diagnose", "--time-reps", "1", "--json"]) == 0
+    (d,) = json.loads(capsys.readouterr().out)["datasets"]
+    g = d["diagnosis"]
+    assert g["true_positives"] == d["true_positives"] and g["detections"] == d["detections"]  # the same detections
+    assert sum(g["misses"].values()) == d["labels"] - d["true_positives"]
+    assert sum(g["false_detections"].values()) == d["detections"] - d["true_positives"]
+    assert sum(g["labels_by_size"].values()) == d["labels"] and sum(g["found_by_size"].values()) == d["true_positives"]
+    for k, n in g["labels_by_size"].items():
+        assert g["found_by_size"][k] + sum(g["misses_by_size"][k].values()) == n
+    sc = g["stage_counts"]
+    assert sc["fitted"] >= sc["shape"] >= sc["fit_tol"] >= sc["deduped"] >= sc["validated"] >= d["detections"]
+    assert main(["bench", "detection", "--diagnose"]) == 2  # needs --dataset
+
+
+def test_diagnosis_charges_misses_and_sorts_false_detections():
+    import numpy as np
+
+    from evaluation.ellipse_diagnosis import diagnose_image
+    from tests.onboard.detection.helpers import draw_ellipse, noisy
+
+    drawn = [Ellipse(200.0, 200.0, 80.0, 50.0, 0.4), Ellipse(450.0, 250.0, 60.0, 60.0, 0.0)]
+    img = np.full((480, 640), 170, np.uint8)
+    for e in drawn:
+        draw_ellipse(img, e, 60)
+    img = noisy(img, 3.0, seed=2)
+    nowhere = Ellipse(560.0, 80.0, 30.0, 20.0, 0.0)  # no edge there: no candidate can fit it
+    shrunk = Ellipse(450.0, 250.0, 51.0, 51.0, 0.0)  # IoU (51/60)² ≈ 0.72 with the drawn circle
+    score, causes, kinds, counts = diagnose_image(img, [drawn[0], nowhere, shrunk])
+    assert score.true_positives == 1 and score.missed_labels == (1, 2)
+    assert causes[0] == "no_candidate" and causes[1] in ("no_candidate", "validation")  # the circle's fits are not it
+    assert kinds == ["imprecise"]  # the circle, a fit of the shrunk label that is not close enough
+    _, _, kinds, _ = diagnose_image(img, [drawn[0]])
+    assert kinds == ["unlabelled"]
+    _, _, kinds, _ = diagnose_image(img, drawn + [drawn[1]])  # the circle labelled twice: the second is missed
+    assert kinds == [] and counts["validated"] >= 2

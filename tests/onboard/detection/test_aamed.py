@@ -158,3 +158,23 @@ def test_scalar_and_vectorised_region_constraints_agree():
     region = d._region_scalar()
     assert [region(int(a), int(b)) for a, b in zip(i, j)] == vec.tolist()
     assert 0 < vec.sum() < len(vec)  # both outcomes occur
+
+
+def test_candidates_by_stage_narrow_down_to_the_result():
+    from onboard.detection.aamed import STAGES, candidates_by_stage
+
+    truth = [Ellipse(220.0, 200.0, 90.0, 55.0, math.radians(20)), Ellipse(470.0, 260.0, 70.0, 60.0, math.radians(-40))]
+    img = blank()
+    for t in truth:
+        draw_ellipse(img, t, 60)
+    img = noisy(img, 3.0, seed=4)
+    sc = candidates_by_stage(img)
+    sizes = [len(sc.by_stage[s]) for s in STAGES]
+    assert sizes == sorted(sizes, reverse=True) and sizes[-1] >= len(truth)  # each stage keeps a subset
+    assert sc.counts["combinations"] >= sizes[0] and sc.counts["arcs"] > 0 and sc.counts["chains"] > 0
+    ref = detect_ellipses(img).ellipses
+    assert len(sc.result.ellipses) == len(ref)
+    for e, f in zip(sc.result.ellipses, ref):
+        assert abs(e.cx_px - f.cx_px) < 1e-3 and abs(e.a_px - f.a_px) < 1e-3
+    for t in truth:  # every true ellipse has a validated candidate near it
+        assert min(math.hypot(e.cx_px - t.cx_px, e.cy_px - t.cy_px) for e in sc.by_stage["validated"]) < 2.0

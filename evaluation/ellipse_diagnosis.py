@@ -1,0 +1,179 @@
+"""Where AAMED loses the labelled ellipses of a photo set, and what its false detections are.
+
+For every photograph of a dataset (:mod:`evaluation.ellipse_dataset`) the detector runs with its
+candidates kept after each stage (:func:`onboard.detection.aamed.candidates_by_stage`). A missed label
+is charged to the stage after the last one that still held a candidate overlapping it by more than the
+matching threshold (IoU 0.8):
+
+- ``no_candidate``: no arc combination fits it (the edges, chains, arcs or grouping lost it);
+- ``shape``: only fits the size rules refuse (the paper code's shape index, b/a ≥ 0.2, centre);
+- ``fit_tol``: only fits whose DP vertices stray more than ``fit_tol_px``;
+- ``deduped``: its fit lost the one-fit-per-cell pruning to another combination;
+- ``validation``: its fits score ≤ ``t_val``;
+- ``selection``: a fit of it passed validation, yet the result holds none (duplicate suppression kept
+  another ellipse, or the kept one is matched to another label).
+
+A false detection is ``duplicate`` (IoU > 0.8 with a label another detection matched), ``near_duplicate``
+(0.5–0.8 with a matched label), ``imprecise`` (0.5–0.8 with an unmatched label: a fit of it, not close
+enough) or ``unlabelled`` (below 0.5 with every label: a non-ellipse, or an ellipse nobody labelled).
+
+``python -m evaluation.ellipse_diagnosis DIR [--json]`` prints the counts, also by the label's semi-minor
+axis.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from collections import Counter
+from dataclasses import dataclass
+
+from evaluation import ellipse_dataset as ds
+
+log = logging.getLogger(__name__)
+
+__all__ = ["Diagnosis", "MISS_CAUSES", "FALSE_KINDS", "diagnose", "diagnose_image", "main"]
+
+MISS_CAUSES = ("no_candidate", "shape", "fit_tol", "deduped", "validation", "selection")
+FALSE_KINDS = ("duplicate", "near_duplicate", "imprecise", "unlabelled")
+#: Semi-minor axis bins (px) of the per-size counts: below ~6.8 px the shape index refuses every ellipse.
+SIZE_BINS = (0.0, 7.0, 10.0, 15.0, 25.0, 40.0, 70.0, 120.0, float("inf"))
+_NEXT_LOSS = {None: "no_candidate", "fitted": "shape", "shape": "fit_tol", "fit_tol": "deduped", "deduped": "validation",
+              "validated": "selection"}
+
+
+@dataclass(frozen=True)
+class Diagnosis:
+    """Counts over a set: misses by cause, false detections by kind, and both by size.
+
+    ``labels_by_size`` / ``found_by_size`` / ``misses_by_size`` are keyed ``"lo-hi"`` (semi-minor px)."""
+
+    totals: ds.Totals
+    misses: dict
+    false_detections: dict
+    labels_by_size: dict
+    found_by_size: dict
+    misses_by_size: dict
+    stage_counts: dict
+
+    def as_dict(self) -> dict:
+        return {**self.totals.as_dict(), "misses": self.misses, "false_detections": self.false_detections,
+                "labels_by_size": self.labels_by_size, "found_by_size": self.found_by_size,
+                "misses_by_size": self.misses_by_size, "stage_counts": self.stage_counts}
+
+
+def _size_key(b: float) -> str:
+    for lo, hi in zip(SIZE_BINS[:-1], SIZE_BINS[1:]):
+        if lo <= b < hi:
+            return f"{lo:g}-{hi:g}"
+    return f"{SIZE_BINS[-2]:g}-inf"
+
+
+def _best_iou(cands, g) -> float:
+    best = 0.0
+    for e in cands:
+        if ds._could_overlap(e, g, ds.IOU_THRESHOLD):
+            best = max(best, ds.overlap(e, g))
+    return best
+
+
+def diagnose_image(gray, labels, params=None, *, name: str = "") -> tuple[ds.ImageScore, list[str], list[str], dict]:
+    """One photograph: its score, the cause of each missed label (in ``score.missed_labels`` order), the
+    kind of each false detection (in ``score.false_detections`` order) and the candidate counts by stage."""
+    from onboard.detection.aamed import STAGES, candidates_by_stage
+
+    sc_all = candidates_by_stage(gray, params)
+    found = list(sc_all.result.ellipses)
+    score = ds.score_image(name, found, labels)
+    causes = []
+    for j in score.missed_labels:
+        last = None
+        for stage in STAGES:
+            if _best_iou(sc_all.by_stage[stage], labels[j]) > ds.IOU_THRESHOLD:
+                last = stage
+            else:
+                break
+        causes.append(_NEXT_LOSS[last])
+    matched = {m[1] for m in score.matches}
+    kinds = []
+    for i in score.false_detections:
+        e = found[i]
+        ious = [ds.overlap(e, g) if ds._could_overlap(e, g, 0.5) else 0.0 for g in labels]
+        best = max(ious, default=0.0)
+        j = ious.index(best) if ious else -1
+        if best > ds.IOU_THRESHOLD:
+            kinds.append("duplicate")
+        elif best > 0.5:
+            kinds.append("near_duplicate" if j in matched else "imprecise")
+        else:
+            kinds.append("unlabelled")
+    counts = dict(sc_all.counts, **{k: len(v) for k, v in sc_all.by_stage.items()})
+    return score, causes, kinds, counts
+
+
+def diagnose(items, params=None, *, progress=None) -> Diagnosis:
+    """:func:`diagnose_image` over labelled photographs (:func:`evaluation.ellipse_dataset.load_dataset`)."""
+    import cv2
+
+    scores, misses, false_kinds = [], Counter(), Counter()
+    labels_by, found_by, misses_by = Counter(), Counter(), {}
+    stage_counts: Counter = Counter()
+    for k, it in enumerate(items):
+        colour = cv2.imread(str(it.image_path), cv2.IMREAD_COLOR)
+        if colour is None:
+            log.warning("unreadable photograph %s", it.image_path)
+            continue
+        gray = cv2.cvtColor(colour, cv2.COLOR_BGR2GRAY)
+        score, causes, kinds, counts = diagnose_image(gray, it.labels, params, name=it.name)
+        scores.append(score)
+        misses.update(causes)
+        false_kinds.update(kinds)
+        stage_counts.update(counts)
+        missed = dict(zip(score.missed_labels, causes))
+        for j, g in enumerate(it.labels):
+            key = _size_key(g.b_px)
+            labels_by[key] += 1
+            if j in missed:
+                misses_by.setdefault(key, Counter())[missed[j]] += 1
+            else:
+                found_by[key] += 1
+        if progress is not None and ((k + 1) % 25 == 0 or k + 1 == len(items)):
+            progress(f"  {k + 1}/{len(items)} photos")
+    order = [_size_key(lo) for lo in SIZE_BINS[:-1]]
+    return Diagnosis(ds.totals(scores), {c: misses[c] for c in MISS_CAUSES}, {c: false_kinds[c] for c in FALSE_KINDS},
+                     {k: labels_by[k] for k in order}, {k: found_by[k] for k in order},
+                     {k: {c: misses_by.get(k, Counter())[c] for c in MISS_CAUSES} for k in order}, dict(stage_counts))
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m evaluation.ellipse_diagnosis", description=__doc__.split("\n\n")[0])
+    ap.add_argument("dataset", help="a folder with images/ and gt/ (evaluation/ellipse_dataset.py)")
+    ap.add_argument("--zero-based", action="store_true", help="the labels are 0-based (default 1-based, as MATLAB)")
+    ap.add_argument("--json", action="store_true", help="print the counts as JSON")
+    args = ap.parse_args(argv)
+    try:
+        items = ds.load_dataset(args.dataset, one_based=not args.zero_based)
+    except ValueError as exc:
+        print(exc, file=sys.stderr)
+        return 2
+    d = diagnose(items, progress=lambda m: print(m, file=sys.stderr, flush=True))
+    if args.json:
+        print(json.dumps(d.as_dict(), indent=1))
+        return 0
+    t = d.totals
+    print(f"F {t.f_measure:.3f} (P {t.precision:.3f}, R {t.recall:.3f}): {t.true_positives} of {t.labels} labels, "
+          f"{t.detections} detections")
+    print("missed labels by cause:", ", ".join(f"{k} {v}" for k, v in d.misses.items()))
+    print("false detections by kind:", ", ".join(f"{k} {v}" for k, v in d.false_detections.items()))
+    print("by semi-minor axis (px): labels / found / misses by cause")
+    for k in d.labels_by_size:
+        m = d.misses_by_size[k]
+        print(f"  {k:>8}: {d.labels_by_size[k]:4d} / {d.found_by_size[k]:4d} / " + ", ".join(f"{c} {m[c]}" for c in MISS_CAUSES if m[c]))
+    print("candidates summed over the photos:", ", ".join(f"{k} {v}" for k, v in d.stage_counts.items()))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
