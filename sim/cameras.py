@@ -116,6 +116,27 @@ def _shade_shaft(hits, dz_map: np.ndarray, origin: np.ndarray) -> np.ndarray:
 _SH_STRIDE = 16  # doubles per shaft in the kernels' shaft table (render.c: SD_SH)
 _MAX_SHAFTS = 64  # render.c: MAX_SHAFTS
 _MAX_WIDTH = 4096  # render.c: the per-row buffers of sd_track_ground
+_RENDER_ABI = 2  # render.c: sd_render_abi (2: the texture as vertical pairs, the noise in sd_track_ground)
+_HUGE_PAGE = 2 << 20
+
+
+def _page_aligned(shape: tuple[int, ...], dtype) -> np.ndarray:
+    """A C-contiguous array starting on a 2 MiB boundary: NumPy asks the kernel for transparent huge
+    pages for large arrays, and aligned they back all of it (the texture's taps then miss the TLB far
+    less: a 4 KiB page holds fewer than two texture rows)."""
+    dtype = np.dtype(dtype)
+    nbytes = int(np.prod(shape)) * dtype.itemsize
+    raw = np.empty(nbytes + _HUGE_PAGE, dtype=np.uint8)
+    start = (-raw.ctypes.data) % _HUGE_PAGE
+    return raw[start : start + nbytes].view(dtype).reshape(shape)
+
+
+def _with_noise(values: np.ndarray, noise: np.ndarray) -> np.ndarray:
+    """``saturate(values + noise − 128)`` as uint8: cv2.addWeighted(values, 1, noise, 1, −128)."""
+    v = values.astype(np.int16)
+    v += noise
+    v -= 128
+    return np.clip(v, 0, 255).astype(np.uint8)
 
 
 @lru_cache(maxsize=1)
@@ -137,7 +158,10 @@ def _native_lib():
         lib.sd_cast_shade.restype = I
         lib.sd_tof.argtypes = [P, I, P, I, P, P, P, I, D, D, P, P, P]
         lib.sd_tof.restype = I
-        lib.sd_track_ground.argtypes = [P, P, I, I, I, I, P, D, P, I, I, I, P, P, P, I, P, P, P]
+        if lib.sd_render_abi() != _RENDER_ABI:
+            _log.warning("sim._render_c is stale (kernel ABI %s, need %s); using the fallback renderers", lib.sd_render_abi(), _RENDER_ABI)
+            return None
+        lib.sd_track_ground.argtypes = [P, P, I, I, I, I, P, D, P, I, I, I, P, P, P, I, P, P, P, P, I]
         lib.sd_track_ground.restype = I
     except AttributeError as exc:  # an old build without these kernels
         _log.warning("sim._render_c lacks a kernel (%s); using the fallback renderers", exc)
@@ -339,8 +363,12 @@ class TrackingRenderer:
             self._work = np.empty((h, w), dtype=np.uint8)
             self._out_pool: list[np.ndarray] = []
             g = self.texture.gray
-            self._tex_padded = np.full((g.shape[0] + 4, g.shape[1] + 4), int(self.texture.fill_gray), dtype=np.uint8)
-            self._tex_padded[2:-2, 2:-2] = g  # sd_track_ground's taps read the 2-texel border beyond it
+            padded = np.full((g.shape[0] + 4, g.shape[1] + 4), int(self.texture.fill_gray), dtype=np.uint8)
+            padded[2:-2, 2:-2] = g  # sd_track_ground's taps read the 2-texel border beyond it
+            # vertical pairs (row r | row r + 1 << 8): a pixel's four taps are one 32-bit load
+            self._tex_pairs = _page_aligned((padded.shape[0] - 1, padded.shape[1]), np.uint16)
+            np.left_shift(padded[1:], 8, out=self._tex_pairs, dtype=np.uint16)
+            self._tex_pairs |= padded[:-1]
             self._texgeo = np.array([self.texture.x_min_m, self.texture.y_max_m, self.texture.resolution_m], dtype=np.float64)
 
     @property
@@ -370,6 +398,15 @@ class TrackingRenderer:
         if not (math.isfinite(motion_blur_px) and 0 <= motion_blur_px <= 100):
             raise ValueError(f"motion_blur_px must be within [0, 100], got {motion_blur_px}")
         R, t = T[:3, :3], T[:3, 3]
+        if self._native is not None and self.noise and exposure == 1.0 and motion_blur_px < 1.5 and t[2] > 1e-3:
+            # sd_track_ground adds the noise as it draws (the same draws of the same bank, the same
+            # saturate(v + noise − 128) as the addWeighted below), straight into the frame returned
+            crop = self._noise_crop()
+            if out is None:
+                out = _free_frame(self._out_pool, (self.height, self.width), np.uint8)
+            if out is None:
+                out = np.empty((self.height, self.width), dtype=np.uint8)
+            return self._render_above(R, t, noise=crop, dst=out)
         if t[2] > 1e-3:
             img = self._render_above(R, t)
         else:
@@ -378,9 +415,7 @@ class TrackingRenderer:
             img = cv2.blur(img, (int(round(motion_blur_px)), 1))
         given = out
         if self.noise:
-            k = int(self._rng.integers(len(self._noise_bank)))
-            r0, c0 = (int(v) for v in self._rng.integers(0, self._pad, size=2))
-            crop = self._noise_bank[k, r0 : r0 + self.height, c0 : c0 + self.width]
+            crop = self._noise_crop()
             if out is None and self._native is not None:
                 out = _free_frame(self._out_pool, (self.height, self.width), np.uint8)
             img = cv2.addWeighted(img, float(exposure), crop, 1.0, -128.0, dst=out)  # (OpenCV's SIMD beats a C loop here)
@@ -396,7 +431,14 @@ class TrackingRenderer:
             img = given
         return img
 
-    def _render_above(self, R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    def _noise_crop(self) -> np.ndarray:
+        """This frame's noise: a (H, W) crop (a view) of a random frame of the bank at a random offset."""
+        k = int(self._rng.integers(len(self._noise_bank)))
+        r0, c0 = (int(v) for v in self._rng.integers(0, self._pad, size=2))
+        return self._noise_bank[k, r0 : r0 + self.height, c0 : c0 + self.width]
+
+    def _render_above(self, R: np.ndarray, t: np.ndarray, noise: np.ndarray | None = None, dst: np.ndarray | None = None) -> np.ndarray:
+        """The image above the street; with ``noise`` (native only) drawn with the noise into ``dst``."""
         cv2 = self._cv2
         h, w = self.height, self.width
         tx, ty, tz = (float(v) for v in t)
@@ -409,6 +451,9 @@ class TrackingRenderer:
         lo = np.minimum(a * self._row_x[0], a * self._row_x[1]) + np.minimum(b * self._row_y[0], b * self._row_y[1]) + c
         hi = np.maximum(a * self._row_x[0], a * self._row_x[1]) + np.maximum(b * self._row_y[0], b * self._row_y[1]) + c
         ground_rows = np.flatnonzero(lo < -self._HORIZON_EPS)
+        if noise is not None:
+            r0, r1 = (0, 0) if len(ground_rows) == 0 else (int(ground_rows[0]) // 8 * 8, min(h, -(-(int(ground_rows[-1]) + 1) // 8) * 8))
+            return self._render_above_native(dst, H, r0, r1, R, t, noise)
         img = self._work if self._native is not None else np.empty((h, w), dtype=np.uint8)
         if len(ground_rows) == 0:
             img[:] = SKY_GRAY
@@ -439,10 +484,12 @@ class TrackingRenderer:
         self._draw_holes(img, r0, r1, R, t)
         return img
 
-    def _render_above_native(self, img: np.ndarray, H: np.ndarray, r0: int, r1: int, R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    def _render_above_native(self, img: np.ndarray, H: np.ndarray, r0: int, r1: int, R: np.ndarray, t: np.ndarray,
+                             noise: np.ndarray | None = None) -> np.ndarray:
         """The street and the holes as the fallback computes them: sd_track_ground fuses the texture
         coordinates, the sky, the bilinear sampling (cv2.remap's arithmetic) and the labels of the
-        pixels inside each opening's box."""
+        pixels inside each opening's box; with ``noise`` ((H, W) uint8, rows of any stride) it also
+        adds the sensor noise to every pixel (the holes' pixels get theirs as they are shaded)."""
         lib = _native_lib()
         h, w = self.height, self.width
         boxes, circles = [], []
@@ -459,27 +506,37 @@ class TrackingRenderer:
         th, tw = self.texture.gray.shape
         if not 0 <= r0 <= r1 <= h:
             raise ValueError(f"native renderer: ground rows {r0}..{r1} outside the image")
+        p_noise, noise_stride = None, 0
+        if noise is not None:
+            if not (isinstance(noise, np.ndarray) and noise.dtype == np.uint8 and noise.shape == (h, w) and noise.strides[1] == 1
+                    and noise.strides[0] >= w):
+                raise ValueError(f"native renderer: noise must be a (H, W) uint8 array of contiguous rows, got {getattr(noise, 'shape', noise)}")
+            p_noise, noise_stride = noise.ctypes.data, int(noise.strides[0])
         rc = lib.sd_track_ground(
             _need("x", self._x, np.float32, (h, w)), _need("y", self._y, np.float32, (h, w)), w, h, int(r0), int(r1),
-            Hm.ctypes.data, float(self._HORIZON_EPS), _need("padded texture", self._tex_padded, np.uint8, (th + 4, tw + 4)),
+            Hm.ctypes.data, float(self._HORIZON_EPS), _need("texture pairs", self._tex_pairs, np.uint16, (th + 3, tw + 4)),
             tw, th, int(SKY_GRAY), self._texgeo.ctypes.data, boxes_a.ctypes.data, circles_a.ctypes.data, nb,
             _need("img", img, np.uint8, (h, w)), _need("label", self._label, np.uint8, (h, w)), counts.ctypes.data,
+            p_noise, noise_stride,
         )
         if rc != 0:
             raise ValueError("native renderer: sd_track_ground refused its arguments")
-        img[:r0] = SKY_GRAY
-        img[r1:] = SKY_GRAY
+        if noise is None:
+            img[:r0] = SKY_GRAY
+            img[r1:] = SKY_GRAY
         for (br0, br1, c0, c1, i), n_in in zip(boxes, counts.tolist()):
             if n_in < self.SMALL_HOLE_PX:
                 continue  # a far hole: the texture's uniform dark
             inside = self._label[br0:br1, c0:c1] == i + 1
             if n_in > self.HALF_RES_HOLE_PX:
                 f = 4 if n_in > self.QUARTER_RES_HOLE_PX else 2
-                self._shade_box_coarse(img, inside, (br0, br1, c0, c1), i, R, t, f)
+                self._shade_box_coarse(img, inside, (br0, br1, c0, c1), i, R, t, f, noise)
             else:
                 rr, cc = np.nonzero(inside)
-                flat = (rr + br0) * w + (cc + c0)
-                img.reshape(-1)[flat] = self._shade_rays(flat, i, self._rays_3n, R, t)
+                rr += br0
+                cc += c0
+                vals = self._shade_rays(rr * w + cc, i, self._rays_3n, R, t)
+                img[rr, cc] = vals if noise is None else _with_noise(vals, noise[rr, cc])
         return img
 
     def _hole_box(self, i: int, R: np.ndarray, t: np.ndarray, r0: int, r1: int) -> tuple[int, int, int, int] | None:
@@ -589,8 +646,10 @@ class TrackingRenderer:
                 flat = (rr + r0) * w + (cc + c0)
                 img.reshape(-1)[flat] = self._shade_rays(flat, i, self._rays_3n, R, t)
 
-    def _shade_box_coarse(self, img: np.ndarray, inside: np.ndarray, box, i: int, R: np.ndarray, t: np.ndarray, f: int) -> None:
-        """Shade the ``inside`` pixels of the 8-aligned ``box`` from rays cast on an f× coarser grid."""
+    def _shade_box_coarse(self, img: np.ndarray, inside: np.ndarray, box, i: int, R: np.ndarray, t: np.ndarray, f: int,
+                          noise: np.ndarray | None = None) -> None:
+        """Shade the ``inside`` pixels of the 8-aligned ``box`` from rays cast on an f× coarser grid
+        (with ``noise``, the (H, W) sensor noise added to them)."""
         cv2 = self._cv2
         r0, r1, c0, c1 = box
         wf = self.width // f
@@ -604,7 +663,7 @@ class TrackingRenderer:
         # Cell centres sit at pixel f·k + (f − 1)/2, which is how cv2.resize aligns an upsampling.
         up = cv2.resize(low, (c1 - c0, r1 - r0), interpolation=cv2.INTER_LINEAR)
         target = img[r0:r1, c0:c1]
-        target[inside] = up[inside]
+        target[inside] = up[inside] if noise is None else _with_noise(up[inside], noise[r0:r1, c0:c1][inside])
 
     def _shade_rays(self, ray_idx: np.ndarray, i: int, rays_3n: np.ndarray, R: np.ndarray, t: np.ndarray) -> np.ndarray:
         """Grey values (M,) uint8 of the optical rays ``rays_3n[:, ray_idx]`` into shaft ``i``."""

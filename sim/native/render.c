@@ -401,11 +401,13 @@ VEC_FN static void texture_positions(const float *x, const float *y, int w, cons
 
 /* Bilinear sampling of one row as cv2.remap(INTER_LINEAR, BORDER_CONSTANT) computes it, in three
  * passes so that two of them vectorise: (A) 1/32-texel fixed-point positions -> tap offsets and
- * fractions, (B) the taps (two 16-bit loads per pixel), (C) the 15-bit weighted sum, rounded:
- * ((32 T + ay (B - T) + 512) >> 10 with T = 32 p00 + ax (p01 - p00), B likewise, which equals
- * cv2's sum of (32 - ax)(32 - ay) 32 p00 + ... + 2^14, >> 15). The texture `ptex` is padded by 2
- * texels of the border value on every side ((th + 4) x (tw + 4)); positions are clamped to
- * [-2, tw] x [-2, th], so every tap lies inside the padded texture. */
+ * fractions, (B) the taps (one 32-bit load per pixel), (C) the 15-bit weighted sum, rounded:
+ * (T (32 - ay) + B ay + 512) >> 10 with T = p00 (32 - ax) + p01 ax, B likewise, which equals cv2's
+ * sum of (32 - ax)(32 - ay) 32 p00 + ... + 2^14, >> 15. The texture is stored as vertical pairs
+ * (`ptex2`, uint16: entry [r][c] = P[r][c] | P[r + 1][c] << 8, P the texture padded by 2 texels of
+ * the border value on every side, (th + 4) x (tw + 4)), so that the 4 bytes at entry [Y][X] are
+ * p00, p10, p01, p11: every pixel's four taps are one load from (mostly) one cache line. Positions
+ * are clamped to [-2, tw] x [-2, th], so every tap lies inside the (th + 3) x (tw + 4) entries. */
 VEC_FN static void tap_offsets(const float *mu, const float *mv, int w, int tw, int th, int pw, int32_t *off, int32_t *ax, int32_t *ay) {
     for (int j = 0; j < w; j++) {
         float fu = mu[j] * 32.0f + 0.5f, fv = mv[j] * 32.0f + 0.5f;
@@ -423,30 +425,40 @@ VEC_FN static void tap_offsets(const float *mu, const float *mv, int w, int tw, 
     }
 }
 
-VEC_FN static void blend_row(const uint16_t *q0, const uint16_t *q1, const int32_t *ax, const int32_t *ay, const uint8_t *sky,
-                      int w, uint8_t skyv, uint8_t *row) {
+/* (C) for n pixels: the taps q (p00, p10, p01, p11 bytes), the fractions, the sky flags; with
+ * `noise` (a row of the noise bank) the sensor noise is added as cv2.addWeighted(img, 1, noise, 1,
+ * -128) does: saturate(v + noise - 128). */
+VEC_FN static void blend_row(const uint32_t *q, const int32_t *ax, const int32_t *ay, const uint8_t *sky, int w, uint8_t skyv,
+                             const uint8_t *noise, uint8_t *row) {
     for (int j = 0; j < w; j++) {
-        int32_t p00 = q0[j] & 255, p01 = q0[j] >> 8, p10 = q1[j] & 255, p11 = q1[j] >> 8;
-        int32_t top = p00 * 32 + (p01 - p00) * ax[j], bot = p10 * 32 + (p11 - p10) * ax[j];
-        int32_t val = (top * 32 + (bot - top) * ay[j] + 512) >> 10;
-        row[j] = sky[j] ? skyv : (uint8_t)val;
+        int32_t p00 = q[j] & 255, p10 = (q[j] >> 8) & 255, p01 = (q[j] >> 16) & 255, p11 = q[j] >> 24;
+        int32_t top = p00 * (32 - ax[j]) + p01 * ax[j], bot = p10 * (32 - ax[j]) + p11 * ax[j];
+        int32_t val = (top * (32 - ay[j]) + bot * ay[j] + 512) >> 10;
+        val = sky[j] ? skyv : val;
+        if (noise) {
+            val += noise[j] - 128;
+            val = val < 0 ? 0 : (val > 255 ? 255 : val);
+        }
+        row[j] = (uint8_t)val;
     }
 }
 
-/* The taps of n pixels (tap offsets from tap_offsets): two 16-bit loads per pixel, the texture
- * lines prefetched `ahead` pixels in advance (the loads are latency bound). */
-static void gather_taps(const int32_t *off, int n, const uint8_t *ptex, int pw, uint16_t *q0, uint16_t *q1) {
-    const int ahead = 24;
+/* A row that sees only the sky, with the sensor noise: saturate(skyv + noise - 128). */
+VEC_FN static void sky_row_noise(const uint8_t *noise, int w, int skyv, uint8_t *row) {
+    for (int j = 0; j < w; j++) {
+        int32_t val = skyv + noise[j] - 128;
+        row[j] = (uint8_t)(val < 0 ? 0 : (val > 255 ? 255 : val));
+    }
+}
+
+/* (B) The taps of n pixels (tap offsets from tap_offsets): one unaligned 32-bit load per pixel.
+ * (Software prefetching measured slower: the loads of a row follow the texture with a steady
+ * stride that the hardware prefetchers track.) */
+static void gather_taps(const int32_t *off, int n, const uint16_t *ptex2, uint32_t *q) {
     for (int j = 0; j < n; j++) {
-#if defined(__GNUC__) || defined(__clang__)
-        if (j + ahead < n) {
-            __builtin_prefetch(ptex + off[j + ahead]);
-            __builtin_prefetch(ptex + off[j + ahead] + pw);
-        }
-#endif
-        const uint8_t *p = ptex + off[j];
-        q0[j] = (uint16_t)(p[0] | (p[1] << 8));
-        q1[j] = (uint16_t)(p[pw] | (p[pw + 1] << 8));
+        uint32_t g;
+        memcpy(&g, ptex2 + off[j], 4);
+        q[j] = g;
     }
 }
 
@@ -507,25 +519,56 @@ __attribute__((target("avx2"))) static void positions_offsets_avx2(const float *
         tap_offsets(pu, pv, n - j, tw, th, pw, off + j, axo + j, ayo + j);
     }
 }
+
+/* blend_row for AVX2, 8 pixels at a time: the taps' byte pairs times the fractions' pairs with
+ * madd (exact integers, as blend_row), the sky, the noise and the saturation by the packs. */
+__attribute__((target("avx2"))) static void blend_row_avx2(const uint32_t *q, const int32_t *ax, const int32_t *ay, const uint8_t *sky,
+                                                            int n, uint8_t skyv, const uint8_t *noise, uint8_t *row) {
+    const __m256i m00ff = _mm256_set1_epi32(0x00ff00ff), k32 = _mm256_set1_epi32(32), r512 = _mm256_set1_epi32(512);
+    const __m256i vsky = _mm256_set1_epi32(skyv), k128 = _mm256_set1_epi32(128), zero = _mm256_setzero_si256();
+    int j = 0;
+    for (; j + 8 <= n; j += 8) {
+        const __m256i g = _mm256_loadu_si256((const __m256i *)(q + j));
+        const __m256i q0 = _mm256_and_si256(g, m00ff), q1 = _mm256_and_si256(_mm256_srli_epi32(g, 8), m00ff); /* p00|p01<<16, p10|p11<<16 */
+        const __m256i vax = _mm256_loadu_si256((const __m256i *)(ax + j)), vay = _mm256_loadu_si256((const __m256i *)(ay + j));
+        const __m256i wx = _mm256_or_si256(_mm256_sub_epi32(k32, vax), _mm256_slli_epi32(vax, 16));
+        const __m256i wy = _mm256_or_si256(_mm256_sub_epi32(k32, vay), _mm256_slli_epi32(vay, 16));
+        const __m256i top = _mm256_madd_epi16(q0, wx), bot = _mm256_madd_epi16(q1, wx); /* <= 8160: one int16 each */
+        __m256i val = _mm256_srai_epi32(_mm256_add_epi32(_mm256_madd_epi16(_mm256_or_si256(top, _mm256_slli_epi32(bot, 16)), wy), r512), 10);
+        const __m256i s = _mm256_cvtepu8_epi32(_mm_loadl_epi64((const __m128i *)(sky + j)));
+        val = _mm256_blendv_epi8(val, vsky, _mm256_cmpgt_epi32(s, zero));
+        if (noise) val = _mm256_sub_epi32(_mm256_add_epi32(val, _mm256_cvtepu8_epi32(_mm_loadl_epi64((const __m128i *)(noise + j)))), k128);
+        const __m128i v16 = _mm_packus_epi32(_mm256_castsi256_si128(val), _mm256_extracti128_si256(val, 1)); /* < 0 -> 0 */
+        _mm_storel_epi64((__m128i *)(row + j), _mm_packus_epi16(v16, v16)); /* > 255 -> 255 */
+    }
+    if (j < n) blend_row(q + j, ax + j, ay + j, sky + j, n - j, skyv, noise ? noise + j : NULL, row + j);
+}
 #endif
 
 /* The tracking camera's street: for rows r0..r1-1 of the (h, w) image `img`, the pinhole-
  * normalised ray (x, y) of each pixel maps through the homography Hm (row-major 3x3; its third
  * row is the ray's map z) to texture (col, row); pixels whose ray's map z >= -eps see the sky
  * (`skyv`), the others sample the (th, tw) texture bilinearly as cv2.remap(INTER_LINEAR,
- * BORDER_CONSTANT) does (sample_row). `ptex` is the texture padded by 2 texels of the border
- * value on every side: (th + 4, tw + 4) uint8. Rows outside r0..r1 are not written.
+ * BORDER_CONSTANT) does. `ptex2` is the texture padded by 2 texels of the border value on every
+ * side, stored as vertical pairs (see tap_offsets): (th + 3, tw + 4) uint16. Rows outside r0..r1
+ * are not written, unless `noise` is given: then every row of the image is written with the
+ * sensor noise added (saturate(v + noise - 128), noise[r * noise_stride + c] for pixel (r, c);
+ * rows outside r0..r1 are the sky's), as cv2.addWeighted(img, 1, noise, 1, -128) would.
  *
  * For each of the nb boxes (rows b0..b1 within r0..r1, cols c0..c1, shaft k: 5 ints each) the
  * pixels whose ground point lies inside the opening (map centre cx, cy, radius r: 3 doubles per
  * box; texgeo = (x_min, y_max, res) of the texture) and below the horizon get label k + 1 in
  * `label` ((h, w) uint8, zeroed in all boxes first) and are counted in counts[box].
  * Returns 0, or -1 on bad arguments (nothing written). */
+int sd_render_abi(void) { return 2; }
+
 int sd_track_ground(const float *xs, const float *ys, int w, int h, int r0, int r1, const double *Hm, double eps,
-                    const uint8_t *ptex, int tw, int th, int skyv, const double *texgeo,
-                    const int32_t *boxes, const double *circles, int nb, uint8_t *img, uint8_t *label, int32_t *counts) {
-    if (w <= 0 || h <= 0 || w > 4096 || nb < 0 || r0 < 0 || r1 > h || r1 < r0) return -1;
-    if (tw <= 0 || th <= 0 || (int64_t)(tw + 4) * (th + 4) > 2000000000) return -1;
+                    const uint16_t *ptex2, int tw, int th, int skyv, const double *texgeo,
+                    const int32_t *boxes, const double *circles, int nb, uint8_t *img, uint8_t *label, int32_t *counts,
+                    const uint8_t *noise, int noise_stride) {
+    if (w <= 0 || h <= 0 || w > 4096 || nb < 0 || r0 < 0 || r1 > h || r1 < r0 || skyv < 0 || skyv > 255) return -1;
+    if (tw <= 0 || th <= 0 || (int64_t)(tw + 4) * (th + 4) > 1000000000) return -1;
+    if (noise && noise_stride < w) return -1;
     for (int b = 0; b < nb; b++) {
         const int32_t *bx = boxes + 5 * b;
         if (bx[0] < r0 || bx[1] > r1 || bx[2] < 0 || bx[3] > w || bx[4] < 0 || bx[4] > 254) return -1;
@@ -546,14 +589,18 @@ int sd_track_ground(const float *xs, const float *ys, int w, int h, int r0, int 
     float mu[4096], mv[4096];
     uint8_t sky[4096];
     int32_t off[4096], ax[4096], ay[4096];
-    uint16_t q0[4096], q1[4096];
+    uint32_t q[4096];
     const int pw = tw + 4;
 #ifdef HAVE_AVX2_SPAN
     /* SD_RENDER_PORTABLE set: the portable passes (tests compare them with the AVX2 ones) */
     const int avx2 = __builtin_cpu_supports("avx2") && getenv("SD_RENDER_PORTABLE") == NULL;
 #endif
+    if (noise)
+        for (int r = 0; r < h; r++)
+            if (r < r0 || r >= r1) sky_row_noise(noise + (size_t)r * noise_stride, w, skyv, img + (size_t)r * w);
     for (int r = r0; r < r1; r++) {
         const size_t o = (size_t)r * w;
+        const uint8_t *nrow = noise ? noise + (size_t)r * noise_stride : NULL;
         int in_box = 0;
         for (int b = 0; b < nb; b++) in_box |= r >= boxes[5 * b] && r < boxes[5 * b + 1];
 #ifdef HAVE_AVX2_SPAN
@@ -581,8 +628,15 @@ int sd_track_ground(const float *xs, const float *ys, int w, int h, int r0, int 
             }
             counts[b] += cnt;
         }
-        gather_taps(off, w, ptex, pw, q0, q1);
-        blend_row(q0, q1, ax, ay, sky, w, (uint8_t)skyv, img + o);
+        gather_taps(off, w, ptex2, q);
+#ifdef HAVE_AVX2_SPAN
+        if (avx2) {
+            blend_row_avx2(q, ax, ay, sky, w, (uint8_t)skyv, nrow, img + o);
+        } else
+#endif
+        {
+            blend_row(q, ax, ay, sky, w, (uint8_t)skyv, nrow, img + o);
+        }
     }
     return 0;
 }

@@ -222,8 +222,9 @@ def test_bad_arrays_are_refused_before_the_kernels_run(world, infos):
     circles = np.zeros((1, 3))
     counts = np.zeros(1, dtype=np.int32)
     rc = lib.sd_track_ground(
-        tr._x.ctypes.data, tr._y.ctypes.data, w, h, 0, h, np.eye(3).ctypes.data, 1e-6, tr._tex_padded.ctypes.data, tw, th, 232,
+        tr._x.ctypes.data, tr._y.ctypes.data, w, h, 0, h, np.eye(3).ctypes.data, 1e-6, tr._tex_pairs.ctypes.data, tw, th, 232,
         tr._texgeo.ctypes.data, boxes.ctypes.data, circles.ctypes.data, 1, tr._work.ctypes.data, tr._label.ctypes.data, counts.ctypes.data,
+        None, 0,
     )
     assert rc == -1
 
