@@ -97,6 +97,28 @@ def test_the_avx2_and_portable_street_passes_draw_the_same_bytes(world, infos, m
         assert np.array_equal(la, b_r._label), name
 
 
+def test_the_noise_added_in_the_kernel_is_the_addweighted_noise(world, infos):
+    """With noise at exposure 1 and no blur sd_track_ground adds the bank's noise as it draws; the frame
+    equals the clean frame (holes shaded) plus the same crop through cv2.addWeighted, byte for byte."""
+    import cv2
+
+    info = infos[0]
+    r = TrackingRenderer(world, info, noise=True, seed=7)
+    T_bo = info.T_base_optical_matrix()
+    for name, T in _poses(world).items():
+        Tm = T @ T_bo
+        if Tm[2, 3] <= 1e-3:
+            continue  # below the street the noise is added by addWeighted anyway
+        state = r._rng.bit_generator.state
+        img = r.render(Tm).copy()
+        r._rng.bit_generator.state = state
+        crop = r._noise_crop()
+        clean = r._render_above(Tm[:3, :3], Tm[:3, 3]).copy()
+        expected = cv2.addWeighted(clean, 1.0, crop, 1.0, -128.0)
+        assert np.array_equal(img, expected), f"{name}: {np.count_nonzero(img != expected)} pixels differ"
+        assert np.count_nonzero(img != clean) > img.size // 4, name  # the noise is there
+
+
 def test_tracking_agrees_with_exposure_and_motion_blur(world, infos):
     info = infos[0]
     native, fallback = _pair(TrackingRenderer, world, info, noise=False)
