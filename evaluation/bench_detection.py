@@ -519,6 +519,12 @@ def _photos(directory: str, out_dir: str) -> dict:
     return out_d
 
 
+def ellipse_diagnosis_tags() -> dict:
+    from evaluation.ellipse_diagnosis import TAGS
+
+    return TAGS
+
+
 def _dataset(directory: str, *, one_based: bool, pictures: str | None, reps: int) -> dict:
     """AAMED (default parameters) on a labelled photo set: P, R and F with the AAMED paper's rule
     (:mod:`evaluation.ellipse_dataset`), each photo detected at its own size; the time per photo
@@ -619,7 +625,10 @@ def run(args: argparse.Namespace) -> int:
 
                     _progress("  diagnosis: the candidates of every stage (Python stages, slower)")
                     items = ellipse_dataset.load_dataset(d, one_based=not args.zero_based)
-                    sets[-1]["diagnosis"] = ellipse_diagnosis.diagnose(items, progress=_progress).as_dict()
+                    pics = None if args.pictures is None else Path(args.pictures) / f"{Path(d).resolve().name}-diagnosis"
+                    sets[-1]["diagnosis"] = ellipse_diagnosis.diagnose(items, progress=_progress, pictures=pics).as_dict()
+                    if pics is not None:
+                        sets[-1]["diagnosis_pictures"] = str(pics)
             except ValueError as exc:  # a malformed label file: name it, no traceback
                 print(f"--dataset {d}: {exc}", file=sys.stderr)
                 return 2
@@ -657,6 +666,8 @@ def run(args: argparse.Namespace) -> int:
             print(f"  pictures: {d['pictures']}")
         if "diagnosis" in d:
             g = d["diagnosis"]
+            if "diagnosis_pictures" in d:
+                print(f"  diagnosis pictures (tags: {' '.join(f'{v}={k}' for k, v in ellipse_diagnosis_tags().items())}): {d['diagnosis_pictures']}")
             print("  missed labels by cause: " + ", ".join(f"{k} {v}" for k, v in g["misses"].items()))
             print("  false detections by kind: " + ", ".join(f"{k} {v}" for k, v in g["false_detections"].items()))
             for k, n in g["labels_by_size"].items():

@@ -17,8 +17,9 @@ A false detection is ``duplicate`` (IoU > 0.8 with a label another detection mat
 (0.5–0.8 with a matched label), ``imprecise`` (0.5–0.8 with an unmatched label: a fit of it, not close
 enough) or ``unlabelled`` (below 0.5 with every label: a non-ellipse, or an ellipse nobody labelled).
 
-``python -m evaluation.ellipse_diagnosis DIR [--json]`` prints the counts, also by the label's semi-minor
-axis.
+``python -m evaluation.ellipse_diagnosis DIR [--json] [--pictures OUT]`` prints the counts, also by the
+label's semi-minor axis; with ``--pictures`` each photo is drawn as by ``bench detection --pictures``
+with a tag beside every miss (its cause) and every false detection (its kind): :data:`TAGS`.
 """
 
 from __future__ import annotations
@@ -34,12 +35,15 @@ from evaluation import ellipse_dataset as ds
 
 log = logging.getLogger(__name__)
 
-__all__ = ["Diagnosis", "MISS_CAUSES", "FALSE_KINDS", "diagnose", "diagnose_image", "main"]
+__all__ = ["Diagnosis", "MISS_CAUSES", "FALSE_KINDS", "TAGS", "diagnose", "diagnose_image", "draw_diagnosis", "main"]
 
 MISS_CAUSES = ("no_candidate", "shape", "fit_tol", "deduped", "validation", "selection")
 FALSE_KINDS = ("duplicate", "near_duplicate", "imprecise", "unlabelled")
 #: Semi-minor axis bins (px) of the per-size counts: below ~6.8 px the shape index refuses every ellipse.
 SIZE_BINS = (0.0, 7.0, 10.0, 15.0, 25.0, 40.0, 70.0, 120.0, float("inf"))
+#: The one-letter tags of the pictures: causes of misses (upper case), kinds of false detections (lower).
+TAGS = {"no_candidate": "N", "shape": "S", "fit_tol": "T", "deduped": "D", "validation": "V", "selection": "X",
+        "duplicate": "d", "near_duplicate": "n", "imprecise": "i", "unlabelled": "u"}
 _NEXT_LOSS = {None: "no_candidate", "fitted": "shape", "shape": "fit_tol", "fit_tol": "deduped", "deduped": "validation",
               "validated": "selection"}
 
@@ -82,6 +86,10 @@ def _best_iou(cands, g) -> float:
 def diagnose_image(gray, labels, params=None, *, name: str = "") -> tuple[ds.ImageScore, list[str], list[str], dict]:
     """One photograph: its score, the cause of each missed label (in ``score.missed_labels`` order), the
     kind of each false detection (in ``score.false_detections`` order) and the candidate counts by stage."""
+    return _diagnose_image(gray, labels, params, name)[:4]
+
+
+def _diagnose_image(gray, labels, params, name):
     from onboard.detection.aamed import STAGES, candidates_by_stage
 
     sc_all = candidates_by_stage(gray, params)
@@ -110,12 +118,39 @@ def diagnose_image(gray, labels, params=None, *, name: str = "") -> tuple[ds.Ima
         else:
             kinds.append("unlabelled")
     counts = dict(sc_all.counts, **{k: len(v) for k, v in sc_all.by_stage.items()})
-    return score, causes, kinds, counts
+    return score, causes, kinds, counts, found
 
 
-def diagnose(items, params=None, *, progress=None) -> Diagnosis:
-    """:func:`diagnose_image` over labelled photographs (:func:`evaluation.ellipse_dataset.load_dataset`)."""
+def draw_diagnosis(image_bgr, detections, labels, score: ds.ImageScore, causes, kinds):
+    """:func:`evaluation.ellipse_dataset.draw_score` with each miss tagged by its cause and each false
+    detection by its kind (:data:`TAGS`), the tag at the ellipse's top."""
+    import math
+
     import cv2
+
+    vis = ds.draw_score(image_bgr, detections, labels, score)
+
+    def tag(e, text, colour):
+        top = (int(e.cx_px), int(e.cy_px - math.hypot(e.a_px * math.sin(e.angle_rad), e.b_px * math.cos(e.angle_rad))) - 2)
+        cv2.putText(vis, text, top, cv2.FONT_HERSHEY_SIMPLEX, 0.45, (0, 0, 0), 3, cv2.LINE_AA)
+        cv2.putText(vis, text, top, cv2.FONT_HERSHEY_SIMPLEX, 0.45, colour, 1, cv2.LINE_AA)
+
+    for j, c in zip(score.missed_labels, causes):
+        tag(labels[j], TAGS[c], (0, 220, 255))
+    for i, k in zip(score.false_detections, kinds):
+        tag(detections[i], TAGS[k], (0, 0, 255))
+    return vis
+
+
+def diagnose(items, params=None, *, progress=None, pictures=None) -> Diagnosis:
+    """:func:`diagnose_image` over labelled photographs (:func:`evaluation.ellipse_dataset.load_dataset`);
+    with ``pictures`` (a folder, made if missing) each photo drawn by :func:`draw_diagnosis` as PNG."""
+    from pathlib import Path
+
+    import cv2
+
+    if pictures is not None:
+        Path(pictures).mkdir(parents=True, exist_ok=True)
 
     scores, misses, false_kinds = [], Counter(), Counter()
     labels_by, found_by, misses_by = Counter(), Counter(), {}
@@ -126,7 +161,9 @@ def diagnose(items, params=None, *, progress=None) -> Diagnosis:
             log.warning("unreadable photograph %s", it.image_path)
             continue
         gray = cv2.cvtColor(colour, cv2.COLOR_BGR2GRAY)
-        score, causes, kinds, counts = diagnose_image(gray, it.labels, params, name=it.name)
+        score, causes, kinds, counts, found = _diagnose_image(gray, it.labels, params, it.name)
+        if pictures is not None:
+            cv2.imwrite(str(Path(pictures) / f"{Path(it.name).stem}.png"), draw_diagnosis(colour, found, it.labels, score, causes, kinds))
         scores.append(score)
         misses.update(causes)
         false_kinds.update(kinds)
@@ -152,13 +189,14 @@ def main(argv=None) -> int:
     ap.add_argument("dataset", help="a folder with images/ and gt/ (evaluation/ellipse_dataset.py)")
     ap.add_argument("--zero-based", action="store_true", help="the labels are 0-based (default 1-based, as MATLAB)")
     ap.add_argument("--json", action="store_true", help="print the counts as JSON")
+    ap.add_argument("--pictures", metavar="OUT", default=None, help="draw each photo with its tagged misses and false detections into OUT")
     args = ap.parse_args(argv)
     try:
         items = ds.load_dataset(args.dataset, one_based=not args.zero_based)
     except ValueError as exc:
         print(exc, file=sys.stderr)
         return 2
-    d = diagnose(items, progress=lambda m: print(m, file=sys.stderr, flush=True))
+    d = diagnose(items, progress=lambda m: print(m, file=sys.stderr, flush=True), pictures=args.pictures)
     if args.json:
         print(json.dumps(d.as_dict(), indent=1))
         return 0

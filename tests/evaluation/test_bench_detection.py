@@ -138,11 +138,13 @@ def test_bench_dataset_names_a_bad_folder_or_label_file(tmp_path, capsys):
     assert "gt_a.png.txt" in capsys.readouterr().err
 
 
-def test_bench_dataset_diagnosis_accounts_for_every_miss_and_false_detection(capsys):
+def test_bench_dataset_diagnosis_accounts_for_every_miss_and_false_detection(tmp_path, capsys):
     from sewerdrone.cli import main
 
-    assert main(["bench", "detection", "--dataset", str(FIXTURE), "--diagnose", "--time-reps", "1", "--json"]) == 0
+    args = ["bench", "detection", "--dataset", str(FIXTURE), "--diagnose", "--pictures", str(tmp_path), "--time-reps", "1", "--json"]
+    assert main(args) == 0
     (d,) = json.loads(capsys.readouterr().out)["datasets"]
+    assert len(list((tmp_path / "prasad-subset-diagnosis").glob("*.png"))) == 8 == len(list((tmp_path / "prasad-subset").glob("*.png")))
     g = d["diagnosis"]
     assert g["true_positives"] == d["true_positives"] and g["detections"] == d["detections"]  # the same detections
     assert sum(g["misses"].values()) == d["labels"] - d["true_positives"]
