@@ -519,7 +519,7 @@ def _photos(directory: str, out_dir: str) -> dict:
     return out_d
 
 
-def ellipse_diagnosis_tags() -> dict:
+def _diagnosis_tags() -> dict:
     from evaluation.ellipse_diagnosis import TAGS
 
     return TAGS
@@ -667,7 +667,7 @@ def run(args: argparse.Namespace) -> int:
         if "diagnosis" in d:
             g = d["diagnosis"]
             if "diagnosis_pictures" in d:
-                print(f"  diagnosis pictures (tags: {' '.join(f'{v}={k}' for k, v in ellipse_diagnosis_tags().items())}): {d['diagnosis_pictures']}")
+                print(f"  diagnosis pictures (tags: {' '.join(f'{v}={k}' for k, v in _diagnosis_tags().items())}): {d['diagnosis_pictures']}")
             print("  missed labels by cause: " + ", ".join(f"{k} {v}" for k, v in g["misses"].items()))
             print("  false detections by kind: " + ", ".join(f"{k} {v}" for k, v in g["false_detections"].items()))
             for k, n in g["labels_by_size"].items():
