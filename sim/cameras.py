@@ -163,6 +163,10 @@ def _native_lib():
             return None
         lib.sd_track_ground.argtypes = [P, P, I, I, I, I, P, D, P, I, I, I, P, P, P, I, P, P, P, P, I]
         lib.sd_track_ground.restype = I
+        lib.sd_tof_edges.argtypes = [P, I, I, I, ctypes.c_float, ctypes.c_float, P, P, P, I]
+        lib.sd_tof_edges.restype = I
+        lib.sd_depth_range.argtypes = [P, I, ctypes.c_float, ctypes.c_float]
+        lib.sd_depth_range.restype = None
     except AttributeError as exc:  # an old build without these kernels
         _log.warning("sim._render_c lacks a kernel (%s); using the fallback renderers", exc)
         return None
@@ -750,6 +754,10 @@ class TofRenderer:
             self._z = np.empty(len(rays), dtype=np.float32)
             self._code = np.empty(len(rays), dtype=np.int8)
             self._out_pool: list[np.ndarray] = []
+            # sd_tof_edges' output: the farther pixel's index, the nearer and the farther depth per edge
+            self._edge_idx = np.empty(len(rays), dtype=np.int32)
+            self._edge_near = np.empty(len(rays), dtype=np.float32)
+            self._edge_far = np.empty(len(rays), dtype=np.float32)
 
     @property
     def native(self) -> bool:
@@ -826,10 +834,29 @@ class TofRenderer:
         else:
             np.copyto(img, src)
         if self.noise:
-            self._flying_pixels(src, rng, out=img)
-        with np.errstate(invalid="ignore"):
-            img[~((img >= self.depth_min_m) & (img <= self.depth_max_m))] = np.nan
+            self._flying_pixels_native(src, rng, img)
+        lib.sd_depth_range(_need("depth", img, np.float32, (self.height, self.width)), n, self.depth_min_m, self.depth_max_m)
         return img
+
+    def _flying_pixels_native(self, img: np.ndarray, rng: np.random.Generator, out: np.ndarray) -> None:
+        """:meth:`_flying_pixels` with the edges found by sd_tof_edges (the same test in float32, the
+        edges in the same order), the random draws and the mixing as there."""
+        lib = _native_lib()
+        h, w = self.height, self.width
+        p_img = _need("depth", img, np.float32, (h, w))
+        idx, near_a, far_a = self._edge_idx, self._edge_near, self._edge_far
+        flat = out.reshape(-1)
+        for axis in (0, 1):
+            m = lib.sd_tof_edges(p_img, h, w, axis, float(np.float32(self.FLYING_EDGE_M)), 0.03, idx.ctypes.data, near_a.ctypes.data,
+                                 far_a.ctypes.data, len(idx))
+            if m < 0:
+                raise ValueError("native renderer: sd_tof_edges refused its arguments")
+            if m == 0:
+                continue
+            near, far = near_a[:m], far_a[:m]
+            keep = rng.random(m) < self.FLYING_KEEP
+            mix = rng.uniform(0.1, 0.9, m).astype(np.float32)
+            flat[idx[:m]] = np.where(keep, near + mix * (far - near), np.nan)
 
     def _flying_pixels(self, img: np.ndarray, rng: np.random.Generator, out: np.ndarray | None = None) -> np.ndarray:
         """At depth edges the far-side pixel mixes both sides (a flying pixel) or is dropped.

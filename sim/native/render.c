@@ -320,6 +320,23 @@ VEC_FN static void tof_opening_pass(const float *dx, const float *dy, const floa
     }
 }
 
+/* The street rays of a block (no opening in the way): their surface code and optical z (range times
+ * rz; NaN where nothing was hit or beyond z_keep, compared as the double z_keep), with the noise of
+ * `bank` as sd_tof adds it (the street is never water). */
+VEC_FN static void tof_street_finish(const float *tg, const float *rz, const float *bank, int m, float zk, float *z_out, int8_t *code_out) {
+    for (int k = 0; k < m; k++) {
+        const float t = tg[k];
+        code_out[k] = (int8_t)(t < INFINITY ? S_GROUND : S_NONE);
+        float zz = t * rz[k];
+        const int keep = zz <= zk;
+        if (bank) {
+            const float sigma = (zz < 10.0f ? zz : 10.0f) * 0.005f + 0.01f;
+            zz += sigma * bank[k];
+        }
+        z_out[k] = keep ? zz : NAN;
+    }
+}
+
 /* The ToF camera's depth before flying pixels: every ray cast into the world (shafts farther than
  * max_range skipped), z = range * rz (optical z), NaN where nothing was hit or z > z_keep; with
  * `bank` (n standard normal samples) the noise sigma = (1 cm + 0.5 % of min(z, 10)) (doubled on
@@ -335,6 +352,9 @@ int sd_tof(const double *sh, int ns, const double *segs, int nseg_total, const d
     const float Rf[9] = {(float)R[0], (float)R[1], (float)R[2], (float)R[3], (float)R[4], (float)R[5], (float)R[6], (float)R[7], (float)R[8]};
     float bx[TOF_BLOCK], by[TOF_BLOCK], bz[TOF_BLOCK], btg[TOF_BLOCK];
     uint8_t hole[TOF_BLOCK];
+    /* the largest float <= z_keep: (float)zz <= zk exactly when (double)zz <= z_keep */
+    float zk = (float)z_keep;
+    if ((double)zk > z_keep) zk = nextafterf(zk, -INFINITY);
     for (int j0 = 0; j0 < n; j0 += TOF_BLOCK) {
         int m = n - j0 < TOF_BLOCK ? n - j0 : TOF_BLOCK;
         if (mode == -2) {
@@ -347,13 +367,14 @@ int sd_tof(const double *sh, int ns, const double *segs, int nseg_total, const d
                 double rm = h[SH_ROPEN] * 1.001 + 1e-4;
                 tof_opening_pass(bx, by, btg, m, (float)(o[0] - h[SH_CX]), (float)(o[1] - h[SH_CY]), (float)(rm * rm), hole);
             }
+            /* every ray as a street ray (vectorised), then the few near an opening cast exactly */
+            tof_street_finish(btg, rz + j0, bank ? bank + j0 : NULL, m, zk, z_out + j0, code_out + j0);
         }
         for (int k = 0; k < m; k++) {
             int j = j0 + k, code;
             double t;
             if (mode == -2 && !hole[k]) {
-                t = btg[k];
-                code = isinf(btg[k]) ? S_NONE : S_GROUND;
+                continue; /* done by tof_street_finish */
             } else {
                 double x = rx[j], y = ry[j], z = rz[j];
                 double dx = R[0] * x + R[1] * y + R[2] * z, dy = R[3] * x + R[4] * y + R[5] * z, dz = R[6] * x + R[7] * y + R[8] * z;
@@ -375,6 +396,54 @@ int sd_tof(const double *sh, int ns, const double *segs, int nseg_total, const d
         }
     }
     return 0;
+}
+
+/* Depth edges of an (h, w) float32 image for the flying pixels (TofRenderer._flying_pixels): the
+ * pairs (a, b) of neighbours along `axis` (0: a = [i][j], b = [i + 1][j]; 1: b = [i][j + 1]) with
+ * |a - b| > min(a, b) * e1 + e0 (NaN compares false), in row-major order of a, as
+ * cv2.findNonZero lists them. Per edge: the flat index of the farther pixel, the nearer and the
+ * farther depth. Returns the number of edges (at most cap; -1 on bad arguments). */
+VEC_FN static void edge_row(const float *a, const float *b, int n, float e0, float e1, uint8_t *mask) {
+    for (int j = 0; j < n; j++) {
+        const float d = a[j] > b[j] ? a[j] - b[j] : b[j] - a[j], mn = a[j] < b[j] ? a[j] : b[j];
+        mask[j] = d > mn * e1 + e0;
+    }
+}
+
+int sd_tof_edges(const float *img, int h, int w, int axis, float e0, float e1, int32_t *far_idx, float *near_out, float *far_out, int cap) {
+    if (h < 1 || w < 1 || w > 4096 || (axis != 0 && axis != 1) || cap < 0) return -1;
+    uint8_t mask[4096];
+    const int rows = axis == 0 ? h - 1 : h, n = axis == 0 ? w : w - 1, step = axis == 0 ? w : 1;
+    int m = 0;
+    for (int i = 0; i < rows; i++) {
+        const float *a = img + (size_t)i * w, *b = a + step;
+        edge_row(a, b, n, e0, e1, mask);
+        for (int j = 0; j < n; j++) {
+            if (j + 8 <= n) {
+                uint64_t word;
+                memcpy(&word, mask + j, 8);
+                if (word == 0) {
+                    j += 7;
+                    continue;
+                }
+            }
+            if (!mask[j]) continue;
+            if (m >= cap) return -1;
+            const int ia = i * w + j, ib = ia + step;
+            const float za = img[ia], zb = img[ib];
+            const int far_is_a = za > zb;
+            far_idx[m] = far_is_a ? ia : ib;
+            near_out[m] = far_is_a ? zb : za;
+            far_out[m] = far_is_a ? za : zb;
+            m++;
+        }
+    }
+    return m;
+}
+
+/* NaN where the depth lies outside [lo, hi] (or is NaN), in place. */
+VEC_FN void sd_depth_range(float *z, int n, float lo, float hi) {
+    for (int j = 0; j < n; j++) z[j] = (z[j] >= lo && z[j] <= hi) ? z[j] : NAN;
 }
 
 /* Texture positions (col, row) of one row of pixels (vectorised: comparisons do not trap). Sky

@@ -200,6 +200,26 @@ def test_tof_depth_images_agree(world, infos, noise):
         assert np.all((a[np.isfinite(a)] >= 0.5) & (a[np.isfinite(a)] <= 4.0))
 
 
+def test_the_native_flying_pixels_are_the_opencv_ones(world, infos):
+    """sd_tof_edges finds the same depth edges in the same order as the cv2 passes of _flying_pixels:
+    with the same random draws the same pixels become flying pixels or are dropped, bit for bit."""
+    info = infos[1]
+    r = TofRenderer(world, info, noise=True, seed=2)
+    T_bo = info.T_base_optical_matrix()
+    edges = 0
+    for k, (name, T) in enumerate(_poses(world).items()):
+        r.render(T @ T_bo)
+        src = r._z.reshape(r.height, r.width).copy()
+        a, b = src.copy(), src.copy()
+        g_cv, g_c = np.random.default_rng(k), np.random.default_rng(k)
+        r._flying_pixels(src, g_cv, out=a)
+        r._flying_pixels_native(src, g_c, b)
+        assert np.array_equal(a, b, equal_nan=True), f"{name}: {np.count_nonzero(~((a == b) | (np.isnan(a) & np.isnan(b))))} pixels differ"
+        assert g_cv.random() == g_c.random(), f"{name}: not the same number of draws"
+        edges += int(np.count_nonzero(~((a == src) | (np.isnan(a) & np.isnan(src)))))
+    assert edges > 100  # the poses have depth edges (opening rims, the ladder, the floor)
+
+
 def test_tof_dropouts_follow_the_same_draws(world, infos):
     """A frame's dropout is its first random draw, as in the fallback (later draws depend on how many
     edge pixels a frame has, which float rounding can change by one)."""
