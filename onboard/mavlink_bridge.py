@@ -21,7 +21,7 @@ What a real PX4 (v1.16) expects, and what this bridge does about it:
   bridge sends one at 1 Hz; texts come in 50-character chunks and are reassembled here.
 
 Frames: PX4's local frame is NED with FRD body axes; the project's ``map`` is ENU with FLU body axes. The
-conversions live in :mod:`onboard.bridge.frames` only (:func:`ned_to_enu`, :func:`enu_to_ned`,
+conversions are :mod:`sewerdrone.px4`'s, given to the bridge by :mod:`onboard.bridge.frames` only (:func:`ned_to_enu`, :func:`enu_to_ned`,
 :func:`yaw_ned_to_enu`, :func:`yaw_enu_to_ned`, :func:`quat_ned_frd_to_enu_flu`,
 :func:`quat_enu_flu_to_ned_frd`, re-exported here); no pymavlink message leaves the bridge.
 

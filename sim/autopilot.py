@@ -26,8 +26,8 @@ PX4, because the onboard bridge must cope with it on a real PX4:
   BATTERY_STATUS, SYS_STATUS. Positions are the vehicle's *estimate* (with its drift), not the truth.
   HIL_STATE_QUATERNION of the true state (what PX4's SIH sends) only with ``send_hil_state``.
 
-``map`` (ENU, body FLU) ↔ PX4 local NED (body FRD) is converted in one place,
-:mod:`sim.px4.conventions` (:func:`ned_enu`, :func:`yaw_ned_enu`, :func:`quat_enu_flu_to_ned_frd`).
+``map`` (ENU, body FLU) ↔ PX4 local NED (body FRD) is converted in one place, :mod:`sewerdrone.px4`
+(through :mod:`sim.px4.conventions`: :func:`ned_enu`, :func:`yaw_ned_enu`, :func:`quat_enu_flu_to_ned_frd`).
 
 All timing comes from the ``now_s`` given to :meth:`SimAutopilot.update`, so the simulator's fast
 mode drives it with simulated time.

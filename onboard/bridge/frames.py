@@ -1,7 +1,8 @@
-"""Frames: the project's ``map`` (ENU, FLU body) against PX4's local frame (NED, FRD body).
+"""Frames: the project's ``map`` (ENU, FLU body) against PX4's local frame (NED, FRD body), for the bridge.
 
-The one place where they are converted (vectors, headings, attitudes, and positions with the bridge's
-``map_z_offset_m``); nothing else in ``onboard`` knows about NED.
+The conversions are :mod:`sewerdrone.px4`'s (shared with the simulator's PX4 stand-in); this module gives
+them to the bridge as tuples of floats (vectors, headings, attitudes, and positions with the bridge's
+``map_z_offset_m``) and checks a caller's yaw argument. Nothing else in ``onboard`` knows about NED.
 """
 
 from __future__ import annotations
@@ -9,56 +10,33 @@ from __future__ import annotations
 import math
 from typing import Sequence
 
-import numpy as np
+from sewerdrone import px4
+from sewerdrone.px4 import R_ENU_NED, R_FRD_FLU, wrap_angle, yaw_enu_to_ned, yaw_ned_to_enu
 
-from sewerdrone.geometry import matrix_to_quat_wxyz, quat_wxyz_to_matrix
-
-#: Rotation taking NED coordinates to ENU coordinates (a symmetric permutation with a sign: its own inverse).
-R_ENU_NED = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
-#: Rotation taking FLU body coordinates to FRD body coordinates (its own inverse).
-R_FRD_FLU = np.diag([1.0, -1.0, -1.0])
+__all__ = [
+    "R_ENU_NED", "R_FRD_FLU", "enu_to_ned", "map_to_ned", "ned_to_enu", "ned_to_map", "quat_enu_flu_to_ned_frd",
+    "quat_ned_frd_to_enu_flu", "wrap_angle", "yaw_arg_to_ned", "yaw_enu_to_ned", "yaw_ned_to_enu",
+]
 
 
 def ned_to_enu(v_ned: Sequence[float]) -> tuple[float, float, float]:
     """A vector (position in m or velocity in m/s) from PX4's local NED to ``map`` ENU: (y, x, −z)."""
-    n, e, d = (float(c) for c in v_ned)
-    return (e, n, -d)
+    return tuple(px4.ned_to_enu(v_ned).tolist())  # type: ignore[return-value]
 
 
 def enu_to_ned(v_enu: Sequence[float]) -> tuple[float, float, float]:
     """A vector from ``map`` ENU to PX4's local NED: (y, x, −z) (the same swap as :func:`ned_to_enu`)."""
-    e, n, u = (float(c) for c in v_enu)
-    return (n, e, -u)
+    return tuple(px4.enu_to_ned(v_enu).tolist())  # type: ignore[return-value]
 
 
 def ned_to_map(p_ned: Sequence[float], z_offset_m: float) -> tuple[float, float, float]:
     """A position from PX4's local NED to ``map`` (ENU, minus ``z_offset_m`` in z; m)."""
-    x, y, z = ned_to_enu(p_ned)
-    return (x, y, z - z_offset_m)
+    return tuple(px4.ned_to_map(p_ned, z_offset_m).tolist())  # type: ignore[return-value]
 
 
 def map_to_ned(p_map: Sequence[float], z_offset_m: float) -> tuple[float, float, float]:
     """A position from ``map`` to PX4's local NED (the inverse of :func:`ned_to_map`; m)."""
-    x, y, z = (float(c) for c in p_map)
-    return enu_to_ned((x, y, z + z_offset_m))
-
-
-def wrap_angle(angle_rad: float) -> float:
-    """An angle wrapped to (−π, π]."""
-    a = math.fmod(float(angle_rad) + math.pi, 2.0 * math.pi)
-    if a <= 0.0:
-        a += 2.0 * math.pi
-    return a - math.pi
-
-
-def yaw_enu_to_ned(yaw_enu_rad: float) -> float:
-    """Heading counter-clockwise from East (ENU) to heading clockwise from North (NED): π/2 − yaw."""
-    return wrap_angle(math.pi / 2.0 - float(yaw_enu_rad))
-
-
-def yaw_ned_to_enu(yaw_ned_rad: float) -> float:
-    """Heading clockwise from North (NED) to counter-clockwise from East (ENU): π/2 − yaw."""
-    return wrap_angle(math.pi / 2.0 - float(yaw_ned_rad))
+    return tuple(px4.map_to_ned(p_map, z_offset_m).tolist())  # type: ignore[return-value]
 
 
 def yaw_arg_to_ned(yaw_rad: float | None) -> float | None:
@@ -74,15 +52,10 @@ def yaw_arg_to_ned(yaw_rad: float | None) -> float | None:
 
 
 def quat_ned_frd_to_enu_flu(q_wxyz: Sequence[float]) -> tuple[float, float, float, float]:
-    """Attitude of the FRD body in NED (PX4, ``wxyz``) → attitude of the FLU body in ENU (``wxyz``).
-
-    ``R_enu_flu = R_ENU_NED · R_ned_frd · R_FRD_FLU``.
-    """
-    R = R_ENU_NED @ quat_wxyz_to_matrix(q_wxyz) @ R_FRD_FLU
-    return tuple(float(c) for c in matrix_to_quat_wxyz(R))  # type: ignore[return-value]
+    """Attitude of the FRD body in NED (PX4, ``wxyz``) → attitude of the FLU body in ENU (``wxyz``)."""
+    return tuple(px4.quat_ned_frd_to_enu_flu(q_wxyz).tolist())  # type: ignore[return-value]
 
 
 def quat_enu_flu_to_ned_frd(q_wxyz: Sequence[float]) -> tuple[float, float, float, float]:
     """Attitude of the FLU body in ENU (``wxyz``) → attitude of the FRD body in NED (PX4, ``wxyz``)."""
-    R = R_ENU_NED.T @ quat_wxyz_to_matrix(q_wxyz) @ R_FRD_FLU.T
-    return tuple(float(c) for c in matrix_to_quat_wxyz(R))  # type: ignore[return-value]
+    return tuple(px4.quat_enu_flu_to_ned_frd(q_wxyz).tolist())  # type: ignore[return-value]

@@ -1,7 +1,7 @@
 """The parts of the simulator's PX4 stand-in, :class:`sim.autopilot.SimAutopilot`, which owns one of each.
 
-* :mod:`~sim.px4.conventions`: PX4's custom modes and the ENU/FLU ↔ NED/FRD conversions (the one place
-  of the simulator where frames are converted), pymavlink set up for MAVLink 2.
+* :mod:`~sim.px4.conventions`: PX4's custom modes and the ENU/FLU ↔ NED/FRD conversions (:mod:`sewerdrone.px4`'s,
+  the one definition shared with the bridge), the modes the stand-in flies, pymavlink set up for MAVLink 2.
 * :mod:`~sim.px4.clock`: the simulated clock every part reads.
 * :mod:`~sim.px4.link`: the MAVLink endpoint: the UDP connection, sending, COMMAND_ACK (and PX4's
   duplicate ack of a mode change), STATUSTEXT in chunks, the receive loop.

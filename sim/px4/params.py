@@ -15,6 +15,8 @@ import math
 import struct
 from typing import TYPE_CHECKING, Any
 
+from sewerdrone.px4 import MAV_PARAM_TYPE_INT32, MAV_PARAM_TYPE_REAL32, decode_int_bytewise, encode_int_bytewise
+
 if TYPE_CHECKING:
     from sim.px4.link import MavlinkEndpoint
     from sim.vehicle import Quadrotor
@@ -23,8 +25,8 @@ log = logging.getLogger(__name__)
 
 __all__ = ["DEFAULT_PX4_PARAMS", "Parameters"]
 
-_REAL32 = 9
-_INT32 = 6
+_REAL32 = MAV_PARAM_TYPE_REAL32
+_INT32 = MAV_PARAM_TYPE_INT32
 
 #: PX4 parameters this vehicle knows: name → (default, MAV_PARAM_TYPE).
 DEFAULT_PX4_PARAMS: dict[str, tuple[float, int]] = {
@@ -149,7 +151,7 @@ class Parameters:
             return
         ptype = self._params[name][1]
         if ptype == _INT32:
-            value: float = struct.unpack("<i", struct.pack("<f", float(raw_value)))[0]
+            value: float = decode_int_bytewise(raw_value)
         else:
             value = float(raw_value)
         try:
@@ -176,7 +178,7 @@ class Parameters:
     def _encode(self, name: str) -> float:
         value, ptype = self._params[name]
         if ptype == _INT32:  # bytewise, as PX4
-            return struct.unpack("<f", struct.pack("<i", int(value)))[0]
+            return encode_int_bytewise(value)
         return float(value)
 
     def _send(self, link: MavlinkEndpoint, name: str, index: int) -> None:
