@@ -182,6 +182,7 @@ class DroneData:
     target: dict[str, Any] | None = None
     trail_m: collections.deque = field(default_factory=lambda: collections.deque(maxlen=_TRAIL_KEPT))
     streams: dict[str, _StreamStat] = field(default_factory=dict)
+    standby: set = field(default_factory=set)  # "camera/<cam>" of the cameras the mission rests (standby tokens)
     # the mission so far (for the summary at LANDED)
     mission_start_mono: float | None = None
     min_z_m: float | None = None
@@ -334,6 +335,8 @@ class GroundStationState:
             self._ensure_token(d)
         self._handles.append(link.subscribe(f"{m.ROOT}/*/**", self._on_message))
         self._handles.append(link.watch_liveliness(f"{m.ROOT}/*/{Keys.ALIVE}/**", self._on_liveliness))
+        # cameras the mission runs at their standby rate (Keys.*_STANDBY): the page says so beside their rate
+        self._handles.append(link.watch_liveliness(f"{m.ROOT}/*/camera/*/standby/**", self._on_standby))
 
     # -- lifecycle --------------------------------------------------------------------------
 
@@ -445,6 +448,17 @@ class GroundStationState:
                     "last_message_age_s": None if d.last_message_mono is None else round(now - d.last_message_mono, 3),
                 })
         return {"type": "drones", "drones": out}
+
+    def _on_standby(self, key_expr: str, alive: bool) -> None:
+        parts = key_expr.split("/")  # sewerdrone/<drone>/camera/<cam>/standby/<holder>
+        if len(parts) < 6 or parts[0] != m.ROOT or parts[2] != "camera" or parts[4] != "standby":
+            return
+        with self._lock:
+            d = self._drones.get(parts[1])
+            if d is None:
+                return
+            (d.standby.add if alive else d.standby.discard)("camera/" + parts[3])
+        self._push_state(parts[1])
 
     def _on_liveliness(self, key_expr: str, alive: bool) -> None:
         parts = key_expr.split("/")

@@ -592,7 +592,9 @@ function renderTables() {
   const sb = $("streams-table").querySelector("tbody"); sb.innerHTML = "";
   for (const [k, st] of Object.entries(s.streams || {})) {
     const tr = document.createElement("tr");
-    tr.append(cell(k), cell(fmt(st.rate_hz)), cell(fmt(st.latency_ms)), cell(fmt(st.age_s, 2)));
+    // a camera the mission rests (on the ground, in the shaft, ...) runs at its standby rate: said, not alarming
+    tr.append(cell(k), cell(fmt(st.rate_hz) + (st.standby ? " · standby" : "")), cell(fmt(st.latency_ms)), cell(fmt(st.age_s, 2)));
+    if (st.standby) tr.title = "the mission does not need this camera now: it runs at its standby rate";
     sb.appendChild(tr);
   }
   const nb = $("nodes-table").querySelector("tbody"); nb.innerHTML = "";

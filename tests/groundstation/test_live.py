@@ -276,3 +276,32 @@ def test_frames_wait_for_the_pages_acks_and_the_newest_wins():
         await asyncio.gather(task, return_exceptions=True)
 
     asyncio.run(run())
+
+
+def test_a_camera_in_standby_is_marked_in_the_streams_not_alarming():
+    import time
+
+    from groundstation.state import GroundStationState
+    from sewerdrone.link import InMemoryLink
+
+    link = InMemoryLink()
+    drone = link.peer()
+    gs = GroundStationState(link, drone_ids=("d1",))
+    try:
+        img = m.image_from_array(np.zeros((4, 4), np.uint8), stamp_ns=time.time_ns(), camera="tracking", frame_id="tracking_optical")
+        depth = m.image_from_array(np.zeros((4, 4), np.float32), stamp_ns=time.time_ns(), camera="tof", frame_id="tof_optical")
+        drone.publish(m.key("d1", m.Keys.TRACKING_IMAGE), img)
+        drone.publish(m.key("d1", m.Keys.TOF_DEPTH), depth)
+        for _ in range(50):
+            st = gs.snapshot("d1")["streams"]
+            if "camera/tracking/image" in st and "camera/tof/depth" in st:
+                break
+            time.sleep(0.02)
+        assert not st["camera/tracking/image"]["standby"] and not st["camera/tof/depth"]["standby"]
+        tok = drone.declare_token(m.key("d1", m.Keys.TOF_STANDBY) + "/mission")
+        st = gs.snapshot("d1")["streams"]
+        assert st["camera/tof/depth"]["standby"] and not st["camera/tracking/image"]["standby"]
+        tok.close()
+        assert not gs.snapshot("d1")["streams"]["camera/tof/depth"]["standby"]
+    finally:
+        gs.close()
