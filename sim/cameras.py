@@ -374,6 +374,13 @@ class TrackingRenderer:
             np.left_shift(padded[1:], 8, out=self._tex_pairs, dtype=np.uint16)
             self._tex_pairs |= padded[:-1]
             self._texgeo = np.array([self.texture.x_min_m, self.texture.y_max_m, self.texture.resolution_m], dtype=np.float64)
+            th, tw = g.shape
+            # the arrays every frame passes (never reallocated), checked once
+            self._fixed_ptrs = (
+                _need("x", self._x, np.float32, (h, w)), _need("y", self._y, np.float32, (h, w)),
+                _need("texture pairs", self._tex_pairs, np.uint16, (th + 3, tw + 4)), _need("texgeo", self._texgeo, np.float64, (3,)),
+                _need("label", self._label, np.uint8, (h, w)),
+            )
 
     @property
     def native(self) -> bool:
@@ -451,9 +458,12 @@ class TrackingRenderer:
         M_ground = np.array([[-tz, 0.0, tx], [0.0, -tz, ty], [0.0, 0.0, 1.0]])
         H = self._A @ M_ground @ R
         a, b, c = (float(v) for v in R[2])
-        # Bounds of den per row (from each row's x, y ranges): rows that see no ground are sky.
-        lo = np.minimum(a * self._row_x[0], a * self._row_x[1]) + np.minimum(b * self._row_y[0], b * self._row_y[1]) + c
-        hi = np.maximum(a * self._row_x[0], a * self._row_x[1]) + np.maximum(b * self._row_y[0], b * self._row_y[1]) + c
+        # Lower bound of den per row (from each row's x, y ranges): rows that see no ground are sky.
+        # (a · min or a · max by a's sign: the same values as min(a · x0, a · x1), fewer passes)
+        rx, ry = self._row_x, self._row_y
+        lo = a * rx[0 if a >= 0 else 1]
+        lo += b * ry[0 if b >= 0 else 1]
+        lo += c
         ground_rows = np.flatnonzero(lo < -self._HORIZON_EPS)
         if noise is not None:
             r0, r1 = (0, 0) if len(ground_rows) == 0 else (int(ground_rows[0]) // 8 * 8, min(h, -(-(int(ground_rows[-1]) + 1) // 8) * 8))
@@ -468,6 +478,7 @@ class TrackingRenderer:
             return self._render_above_native(img, H, r0, r1, R, t)
         img[:r0] = SKY_GRAY
         img[r1:] = SKY_GRAY
+        hi = np.maximum(a * rx[0], a * rx[1]) + np.maximum(b * ry[0], b * ry[1]) + c
         x, y = self._x[r0:r1], self._y[r0:r1]
         den, mu, mv = self._den[r0:r1], self._mu[r0:r1], self._mv[r0:r1]
         cv2.addWeighted(x, a, y, b, c, dst=den)
@@ -516,11 +527,10 @@ class TrackingRenderer:
                     and noise.strides[0] >= w):
                 raise ValueError(f"native renderer: noise must be a (H, W) uint8 array of contiguous rows, got {getattr(noise, 'shape', noise)}")
             p_noise, noise_stride = noise.ctypes.data, int(noise.strides[0])
+        p_x, p_y, p_tex, p_geo, p_label = self._fixed_ptrs
         rc = lib.sd_track_ground(
-            _need("x", self._x, np.float32, (h, w)), _need("y", self._y, np.float32, (h, w)), w, h, int(r0), int(r1),
-            Hm.ctypes.data, float(self._HORIZON_EPS), _need("texture pairs", self._tex_pairs, np.uint16, (th + 3, tw + 4)),
-            tw, th, int(SKY_GRAY), self._texgeo.ctypes.data, boxes_a.ctypes.data, circles_a.ctypes.data, nb,
-            _need("img", img, np.uint8, (h, w)), _need("label", self._label, np.uint8, (h, w)), counts.ctypes.data,
+            p_x, p_y, w, h, int(r0), int(r1), Hm.ctypes.data, float(self._HORIZON_EPS), p_tex, tw, th, int(SKY_GRAY), p_geo,
+            boxes_a.ctypes.data, circles_a.ctypes.data, nb, _need("img", img, np.uint8, (h, w)), p_label, counts.ctypes.data,
             p_noise, noise_stride,
         )
         if rc != 0:
