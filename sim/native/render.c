@@ -31,6 +31,15 @@ int sd_abi_version(void) { return 1; }
 #define VEC_FN
 #endif
 
+/* The ray casters' entry points: an AVX2 clone too (VEX code, roundsd for floor, sqrt inline), with
+ * the geometry inlined into each clone. The same double-precision operations (no FMA contraction in
+ * ISO C mode), so the same results. */
+#if defined(__GNUC__) && !defined(__clang__) && defined(__x86_64__) && defined(__linux__)
+#define RAY_FN __attribute__((optimize("no-trapping-math", "no-math-errno"), target_clones("avx2", "default"), flatten))
+#else
+#define RAY_FN
+#endif
+
 enum {
     SH_CX, SH_CY, SH_DEPTH, SH_WATER, SH_ROPEN, SH_RMIN, SH_RMAX, SH_RFLOOR,
     SH_HAS_LADDER, SH_LAD_L, SH_LAD_HW, SH_LAD_UX, SH_LAD_UY, SH_SEG_OFF, SH_SEG_N, SH_SPARE,
@@ -263,7 +272,7 @@ static int make_shafts(shaft_t *out, const double *sh, int ns, const double *seg
  * to map by R (row-major 3x3) from origin o: cast into shaft `only` (>= 0, as _cast_shaft_xyz) or
  * into the whole world (only = -1, as World.cast_rays_xyz), then shaded. idx NULL: all rays.
  * Returns 0, or -1 on bad arguments (nothing written). */
-int sd_cast_shade(const double *sh, int ns, const double *segs, int nseg_total, const double *o, const double *R,
+RAY_FN int sd_cast_shade(const double *sh, int ns, const double *segs, int nseg_total, const double *o, const double *R,
                   const float *rays3n, int nrays, const int32_t *idx, int n, int only, double sky, uint8_t *out) {
     shaft_t shafts[MAX_SHAFTS];
     unsigned char near[MAX_SHAFTS];
@@ -341,7 +350,7 @@ VEC_FN static void tof_street_finish(const float *tg, const float *rz, const flo
  * max_range skipped), z = range * rz (optical z), NaN where nothing was hit or z > z_keep; with
  * `bank` (n standard normal samples) the noise sigma = (1 cm + 0.5 % of min(z, 10)) (doubled on
  * water) times bank[i] is added. code_out gets the surface codes. Returns 0 or -1. */
-int sd_tof(const double *sh, int ns, const double *segs, int nseg_total, const double *o, const double *R,
+RAY_FN int sd_tof(const double *sh, int ns, const double *segs, int nseg_total, const double *o, const double *R,
            const float *rays3n, int n, double max_range, double z_keep, const float *bank, float *z_out, int8_t *code_out) {
     shaft_t shafts[MAX_SHAFTS];
     unsigned char near[MAX_SHAFTS];
