@@ -184,6 +184,199 @@ static void cast_shaft(const shaft_t *s, double ox, double oy, double oz, double
     *code_out = code;
 }
 
+/* cast_shaft for many rays from one origin: four at a time in AVX2 registers where the CPU has it
+ * (the same double operations in the same order, the branches as masks: the same t and codes),
+ * else (or SD_RENDER_PORTABLE) ray by ray. */
+#if defined(__GNUC__) && !defined(__clang__) && defined(__x86_64__) && defined(__linux__)
+#define HAVE_AVX2_CAST 1
+#include <immintrin.h>
+
+__attribute__((target("avx2"))) static __m256d wall_radius_at_z4(const shaft_t *s, __m256d z) {
+    const double *g = s->seg;
+    __m256d r;
+    if (g[3] != 0.0) {
+        const __m256d lo = _mm256_set1_pd(-g[1]), hi = _mm256_set1_pd(-g[0]);
+        /* z < -g1 ? -g1 : (z > -g0 ? -g0 : z) */
+        __m256d zc = _mm256_blendv_pd(z, hi, _mm256_cmp_pd(z, hi, _CMP_GT_OQ));
+        zc = _mm256_blendv_pd(zc, lo, _mm256_cmp_pd(z, lo, _CMP_LT_OQ));
+        r = _mm256_add_pd(_mm256_set1_pd(g[2]), _mm256_mul_pd(_mm256_set1_pd(g[3]), zc));
+    } else {
+        r = _mm256_set1_pd(g[2]);
+    }
+    for (int k = 1; k < s->nseg; k++) {
+        g = s->seg + 4 * k;
+        const __m256d hi = _mm256_set1_pd(-g[0]), below = _mm256_cmp_pd(z, hi, _CMP_LT_OQ);
+        __m256d rk;
+        if (g[3] == 0.0) {
+            rk = _mm256_set1_pd(g[2]);
+        } else {
+            const __m256d lo = _mm256_set1_pd(-g[1]);
+            __m256d zc = _mm256_blendv_pd(z, hi, _mm256_cmp_pd(z, hi, _CMP_GT_OQ));
+            zc = _mm256_blendv_pd(zc, lo, _mm256_cmp_pd(z, lo, _CMP_LT_OQ));
+            rk = _mm256_add_pd(_mm256_set1_pd(g[2]), _mm256_mul_pd(_mm256_set1_pd(g[3]), zc));
+        }
+        r = _mm256_blendv_pd(r, rk, below);
+    }
+    return r;
+}
+
+#define V1(x) _mm256_set1_pd(x)
+#define VAND _mm256_and_pd
+#define VCMP _mm256_cmp_pd
+
+__attribute__((target("avx2"))) static void cast_shaft4(const shaft_t *s, double ox, double oy, double oz, __m256d dx, __m256d dy, __m256d dz,
+                                                         __m256d *t_out, __m256d *code_out) {
+    const double *h = s->h;
+    const __m256d inf = V1(INFINITY), eps_t = V1(EPS_T), sign = V1(-0.0);
+    __m256d t_best = inf, code = V1((double)S_NONE);
+    const __m256d dxy2 = _mm256_add_pd(_mm256_mul_pd(dx, dx), _mm256_mul_pd(dy, dy));
+    const __m256d odotd = _mm256_add_pd(_mm256_mul_pd(V1(ox), dx), _mm256_mul_pd(V1(oy), dy));
+    const double oo = ox * ox + oy * oy;
+    const __m256d voz = V1(oz);
+    __m256d t_wall = inf;
+    for (int k = 0; k < s->nseg; k++) {
+        const double *g = s->seg + 4 * k;
+        const double d_top = g[0], d_bot = g[1], A = g[2], B = g[3];
+        const double e = A + B * oz, qc = oo - e * e;
+        __m256d qa, qb;
+        if (B == 0.0) {
+            qa = dxy2;
+            qb = _mm256_mul_pd(V1(2.0), odotd);
+        } else {
+            qa = _mm256_sub_pd(dxy2, _mm256_mul_pd(V1(B * B), _mm256_mul_pd(dz, dz)));
+            qb = _mm256_sub_pd(_mm256_mul_pd(V1(2.0), odotd), _mm256_mul_pd(V1(2.0 * B * e), dz));
+        }
+        const __m256d disc = _mm256_sub_pd(_mm256_mul_pd(qb, qb), _mm256_mul_pd(V1(4.0 * qc), qa));
+        /* !(disc < 0 || qa == 0) */
+        const __m256d ok = _mm256_andnot_pd(_mm256_or_pd(VCMP(disc, _mm256_setzero_pd(), _CMP_LT_OQ), VCMP(qa, _mm256_setzero_pd(), _CMP_EQ_OQ)),
+                                            _mm256_castsi256_pd(_mm256_set1_epi64x(-1)));
+        const __m256d sq = _mm256_sqrt_pd(disc), inv = _mm256_div_pd(V1(0.5), qa);
+        const __m256d ztop = V1(-d_top + 1e-6), zbot = V1(-d_bot - 1e-6);
+        for (int r = 0; r < 2; r++) {
+            if (r == 0 && B == 0.0 && qc < 0) continue; /* inside a cylinder: only the '+' root */
+            const __m256d t = r == 0 ? _mm256_mul_pd(_mm256_sub_pd(_mm256_xor_pd(sq, sign), qb), inv) : _mm256_mul_pd(_mm256_sub_pd(sq, qb), inv);
+            const __m256d z = _mm256_add_pd(voz, _mm256_mul_pd(t, dz));
+            __m256d c = VAND(ok, VAND(VCMP(t, eps_t, _CMP_GT_OQ), VAND(VCMP(z, ztop, _CMP_LE_OQ), VAND(VCMP(z, zbot, _CMP_GE_OQ), VCMP(t, t_wall, _CMP_LT_OQ)))));
+            if (B != 0.0) c = VAND(c, VCMP(_mm256_add_pd(V1(A), _mm256_mul_pd(V1(B), z)), _mm256_setzero_pd(), _CMP_GE_OQ));
+            t_wall = _mm256_blendv_pd(t_wall, t, c);
+        }
+    }
+    {
+        const __m256d c = VCMP(t_wall, t_best, _CMP_LT_OQ);
+        t_best = _mm256_blendv_pd(t_best, t_wall, c);
+        code = _mm256_blendv_pd(code, V1((double)S_WALL), c);
+    }
+    /* water surface on the floor */
+    {
+        const double zf = -h[SH_DEPTH] + h[SH_WATER], rf = h[SH_RFLOOR];
+        const __m256d tf = _mm256_div_pd(_mm256_sub_pd(V1(zf), voz), dz);
+        const __m256d fx = _mm256_add_pd(V1(ox), _mm256_mul_pd(tf, dx)), fy = _mm256_add_pd(V1(oy), _mm256_mul_pd(tf, dy));
+        const __m256d r2 = _mm256_add_pd(_mm256_mul_pd(fx, fx), _mm256_mul_pd(fy, fy));
+        const __m256d c = VAND(VCMP(dz, _mm256_setzero_pd(), _CMP_NEQ_UQ),
+                               VAND(VCMP(tf, eps_t, _CMP_GT_OQ), VAND(VCMP(r2, V1(rf * rf), _CMP_LE_OQ), VCMP(tf, t_best, _CMP_LT_OQ))));
+        t_best = _mm256_blendv_pd(t_best, tf, c);
+        code = _mm256_blendv_pd(code, V1((double)S_FLOOR), c);
+    }
+    if (h[SH_HAS_LADDER] != 0.0) {
+        const double L = h[SH_LAD_L], hw = h[SH_LAD_HW], ux = h[SH_LAD_UX], uy = h[SH_LAD_UY];
+        const double o_rho = ox * ux + oy * uy, o_tau = -ox * uy + oy * ux;
+        const __m256d d_rho = _mm256_add_pd(_mm256_mul_pd(dx, V1(ux)), _mm256_mul_pd(dy, V1(uy)));
+        const __m256d d_tau = _mm256_sub_pd(_mm256_mul_pd(dy, V1(ux)), _mm256_mul_pd(dx, V1(uy)));
+        const __m256d t_end = _mm256_blendv_pd(V1(50.0), t_best, VCMP(t_best, V1(50.0), _CMP_LT_OQ));
+        const __m256d rho_end = _mm256_add_pd(V1(o_rho), _mm256_mul_pd(t_end, d_rho));
+        const __m256d tau_end = _mm256_add_pd(V1(o_tau), _mm256_mul_pd(t_end, d_tau));
+        const double r_in = h[SH_RMIN] - L;
+        __m256d cand = (o_rho >= r_in - 1e-6) ? _mm256_castsi256_pd(_mm256_set1_epi64x(-1)) : VCMP(rho_end, V1(r_in - 1e-6), _CMP_GE_OQ);
+        if (o_tau > hw) cand = VAND(cand, VCMP(tau_end, V1(hw), _CMP_LE_OQ));
+        else if (o_tau < -hw) cand = VAND(cand, VCMP(tau_end, V1(-hw), _CMP_GE_OQ));
+        if (_mm256_movemask_pd(cand)) {
+            __m256d t_lad = inf;
+            for (int k = 0; k < s->nseg; k++) {
+                const double *g = s->seg + 4 * k;
+                const double d_top = g[0], d_bot = g[1], A = g[2], B = g[3];
+                const __m256d den = _mm256_sub_pd(d_rho, _mm256_mul_pd(V1(B), dz));
+                const __m256d t_in = _mm256_div_pd(V1(A + B * oz - L - o_rho), den);
+                const __m256d z = _mm256_add_pd(voz, _mm256_mul_pd(t_in, dz)), tau = _mm256_add_pd(V1(o_tau), _mm256_mul_pd(t_in, d_tau));
+                const __m256d c = VAND(VCMP(den, _mm256_setzero_pd(), _CMP_NEQ_UQ),
+                                       VAND(VCMP(t_in, eps_t, _CMP_GT_OQ),
+                                            VAND(VCMP(z, V1(-d_top + 1e-6), _CMP_LE_OQ),
+                                                 VAND(VCMP(z, V1(-d_bot - 1e-6), _CMP_GE_OQ),
+                                                      VAND(VCMP(_mm256_andnot_pd(sign, tau), V1(hw), _CMP_LE_OQ), VCMP(t_in, t_lad, _CMP_LT_OQ))))));
+                t_lad = _mm256_blendv_pd(t_lad, t_in, c);
+            }
+            const __m256d dtau_ok = VCMP(d_tau, _mm256_setzero_pd(), _CMP_NEQ_UQ);
+            if (_mm256_movemask_pd(dtau_ok)) {
+                for (int k = 0; k < 2; k++) {
+                    const double side = k == 0 ? -hw : hw;
+                    const __m256d ts = _mm256_div_pd(V1(side - o_tau), d_tau);
+                    const __m256d z = _mm256_add_pd(voz, _mm256_mul_pd(ts, dz)), rho = _mm256_add_pd(V1(o_rho), _mm256_mul_pd(ts, d_rho));
+                    const __m256d c1 = VAND(dtau_ok, VAND(VCMP(ts, eps_t, _CMP_GT_OQ),
+                                                          VAND(VCMP(z, _mm256_setzero_pd(), _CMP_LE_OQ),
+                                                               VAND(VCMP(z, V1(-h[SH_DEPTH]), _CMP_GE_OQ), VCMP(ts, t_lad, _CMP_LT_OQ)))));
+                    if (!_mm256_movemask_pd(c1)) continue;
+                    const __m256d rw = wall_radius_at_z4(s, z);
+                    const __m256d c2 = VAND(VCMP(rho, _mm256_sub_pd(rw, V1(L)), _CMP_GE_OQ),
+                                            VCMP(_mm256_add_pd(_mm256_mul_pd(rho, rho), V1(side * side)), _mm256_mul_pd(rw, rw), _CMP_LE_OQ));
+                    t_lad = _mm256_blendv_pd(t_lad, ts, VAND(c1, c2));
+                }
+            }
+            if (oz > 0) {
+                const __m256d tt = _mm256_div_pd(V1(-oz), dz);
+                const __m256d rho = _mm256_add_pd(V1(o_rho), _mm256_mul_pd(tt, d_rho)), tau = _mm256_add_pd(V1(o_tau), _mm256_mul_pd(tt, d_tau));
+                const __m256d c = VAND(VCMP(dz, _mm256_setzero_pd(), _CMP_NEQ_UQ),
+                                       VAND(VCMP(tt, eps_t, _CMP_GT_OQ),
+                                            VAND(VCMP(rho, V1(h[SH_ROPEN] - L), _CMP_GE_OQ),
+                                                 VAND(VCMP(_mm256_andnot_pd(sign, tau), V1(hw), _CMP_LE_OQ), VCMP(tt, t_lad, _CMP_LT_OQ)))));
+                t_lad = _mm256_blendv_pd(t_lad, tt, c);
+            }
+            const __m256d c = VAND(cand, VCMP(t_lad, t_best, _CMP_LT_OQ));
+            t_best = _mm256_blendv_pd(t_best, t_lad, c);
+            code = _mm256_blendv_pd(code, V1((double)S_LADDER), c);
+        }
+    }
+    *t_out = t_best;
+    *code_out = code;
+}
+#undef V1
+#undef VAND
+#undef VCMP
+
+__attribute__((target("avx2"))) static void cast_shaft_block_avx2(const shaft_t *s, double ox, double oy, double oz, const double *dx,
+                                                                    const double *dy, const double *dz, int n, double *t, int *code) {
+    int j = 0;
+    for (; j + 4 <= n; j += 4) {
+        __m256d tv, cv;
+        cast_shaft4(s, ox, oy, oz, _mm256_loadu_pd(dx + j), _mm256_loadu_pd(dy + j), _mm256_loadu_pd(dz + j), &tv, &cv);
+        _mm256_storeu_pd(t + j, tv);
+        _mm_storeu_si128((__m128i *)(code + j), _mm256_cvttpd_epi32(cv));
+    }
+    for (; j < n; j++) cast_shaft(s, ox, oy, oz, dx[j], dy[j], dz[j], t + j, code + j);
+}
+#endif
+
+static int cast_avx2(void) {
+#ifdef HAVE_AVX2_CAST
+    return __builtin_cpu_supports("avx2") && getenv("SD_RENDER_PORTABLE") == NULL;
+#else
+    return 0;
+#endif
+}
+
+/* cast_shaft of n rays (map directions dx, dy, dz) from (ox, oy, oz) relative to the shaft's axis. */
+static void cast_shaft_block(const shaft_t *s, double ox, double oy, double oz, const double *dx, const double *dy, const double *dz,
+                             int n, int avx2, double *t, int *code) {
+#ifdef HAVE_AVX2_CAST
+    if (avx2) {
+        cast_shaft_block_avx2(s, ox, oy, oz, dx, dy, dz, n, t, code);
+        return;
+    }
+#endif
+    (void)avx2;
+    for (int j = 0; j < n; j++) cast_shaft(s, ox, oy, oz, dx[j], dy[j], dz[j], t + j, code + j);
+}
+
+#define CAST_BLOCK 256
+
 /* The world's "mode" for a ray origin: -2 above the street, i >= 0 inside shaft i, -1 buried. */
 static int origin_mode(const shaft_t *shafts, int ns, const double *o, double max_range, unsigned char *near) {
     for (int i = 0; i < ns; i++) {
@@ -284,6 +477,26 @@ RAY_FN int sd_cast_shade(const double *sh, int ns, const double *segs, int nseg_
             if (idx[j] < 0 || idx[j] >= nrays) return -1;
     int mode = origin_mode(shafts, ns, o, INFINITY, near);
     const float *rx = rays3n, *ry = rays3n + nrays, *rz = rays3n + 2 * (size_t)nrays;
+    const int in_one = only >= 0 ? only : mode; /* every ray is cast into this one shaft */
+    if (in_one >= 0) {
+        const int avx2 = cast_avx2();
+        const double *h = shafts[in_one].h;
+        double bdx[CAST_BLOCK], bdy[CAST_BLOCK], bdz[CAST_BLOCK], bt[CAST_BLOCK];
+        int bc[CAST_BLOCK];
+        for (int j0 = 0; j0 < n; j0 += CAST_BLOCK) {
+            const int m = n - j0 < CAST_BLOCK ? n - j0 : CAST_BLOCK;
+            for (int q = 0; q < m; q++) {
+                const int k = idx ? idx[j0 + q] : j0 + q;
+                double x = rx[k], y = ry[k], z = rz[k];
+                bdx[q] = R[0] * x + R[1] * y + R[2] * z;
+                bdy[q] = R[3] * x + R[4] * y + R[5] * z;
+                bdz[q] = R[6] * x + R[7] * y + R[8] * z;
+            }
+            cast_shaft_block(&shafts[in_one], o[0] - h[SH_CX], o[1] - h[SH_CY], o[2], bdx, bdy, bdz, m, avx2, bt, bc);
+            for (int q = 0; q < m; q++) out[j0 + q] = shade(bt[q], bc[q], bdz[q], o[2], sky);
+        }
+        return 0;
+    }
     for (int j = 0; j < n; j++) {
         int k = idx ? idx[j] : j;
         double x = rx[k], y = ry[k], z = rz[k];
@@ -364,8 +577,37 @@ RAY_FN int sd_tof(const double *sh, int ns, const double *segs, int nseg_total, 
     /* the largest float <= z_keep: (float)zz <= zk exactly when (double)zz <= z_keep */
     float zk = (float)z_keep;
     if ((double)zk > z_keep) zk = nextafterf(zk, -INFINITY);
+    const int avx2 = cast_avx2();
     for (int j0 = 0; j0 < n; j0 += TOF_BLOCK) {
         int m = n - j0 < TOF_BLOCK ? n - j0 : TOF_BLOCK;
+        if (mode >= 0) { /* inside shaft `mode`: every ray is cast into it, a block at a time */
+            const double *h = shafts[mode].h;
+            double dx[TOF_BLOCK], dy[TOF_BLOCK], dz[TOF_BLOCK], tt[TOF_BLOCK];
+            int cc[TOF_BLOCK];
+            for (int k = 0; k < m; k++) {
+                double x = rx[j0 + k], y = ry[j0 + k], z = rz[j0 + k];
+                dx[k] = R[0] * x + R[1] * y + R[2] * z;
+                dy[k] = R[3] * x + R[4] * y + R[5] * z;
+                dz[k] = R[6] * x + R[7] * y + R[8] * z;
+            }
+            cast_shaft_block(&shafts[mode], o[0] - h[SH_CX], o[1] - h[SH_CY], o[2], dx, dy, dz, m, avx2, tt, cc);
+            for (int k = 0; k < m; k++) {
+                const int j = j0 + k, code = cc[k];
+                code_out[j] = (int8_t)code;
+                float zz = (float)tt[k] * rz[j];
+                if (!(zz <= z_keep)) {
+                    z_out[j] = NAN;
+                    continue;
+                }
+                if (bank) {
+                    float sigma = (zz < 10.0f ? zz : 10.0f) * 0.005f + 0.01f;
+                    if (code == S_FLOOR) sigma *= 2.0f;
+                    zz += sigma * bank[j];
+                }
+                z_out[j] = zz;
+            }
+            continue;
+        }
         if (mode == -2) {
             tof_street_pass(rx + j0, ry + j0, rz + j0, m, Rf, (float)o[2], bx, by, bz, btg);
             memset(hole, 0, (size_t)m);

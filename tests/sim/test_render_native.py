@@ -119,6 +119,37 @@ def test_the_noise_added_in_the_kernel_is_the_addweighted_noise(world, infos):
         assert np.count_nonzero(img != clean) > img.size // 4, name  # the noise is there
 
 
+def test_the_avx2_and_portable_shaft_casts_agree_bit_for_bit(infos, monkeypatch):
+    """Inside a shaft (and into an opening) the rays are cast four at a time with AVX2 where the CPU has
+    it; SD_RENDER_PORTABLE casts them one by one: the same depths, surface codes and grey values."""
+    tr_info, tof_info = infos
+    rng = np.random.default_rng(4)
+    for world, named in ((default_scenario(), True), (random_scenario(11), False)):
+        tof, tr = TofRenderer(world, tof_info, noise=False), TrackingRenderer(world, tr_info, noise=False)
+        poses = list(_poses(world).values()) if named else []  # the named poses need the default scene's two shafts
+        for s in world.shafts:
+            for _ in range(6):
+                r, a = rng.uniform(0, 0.9) * s.min_radius_m, rng.uniform(0, 2 * math.pi)
+                q = rng.normal(size=4)
+                p = (s.center_xy_m[0] + r * math.cos(a), s.center_xy_m[1] + r * math.sin(a), -rng.uniform(0.1, s.depth_m - 0.1))
+                poses.append(T_map_base(p, tuple(q / np.linalg.norm(q))))
+        seen = set()
+        for T in poses:
+            got = {}
+            for portable in (False, True):
+                if portable:
+                    monkeypatch.setenv("SD_RENDER_PORTABLE", "1")
+                else:
+                    monkeypatch.delenv("SD_RENDER_PORTABLE", raising=False)
+                tof.render(T @ tof_info.T_base_optical_matrix())
+                img = tr.render(T @ tr_info.T_base_optical_matrix()).copy()
+                got[portable] = (tof._z.copy(), tof._code.copy(), img)
+            (za, ca, ia), (zb, cb, ib) = got[False], got[True]
+            assert np.array_equal(za, zb, equal_nan=True) and np.array_equal(ca, cb) and np.array_equal(ia, ib)
+            seen |= set(np.unique(ca).tolist())
+        assert {Surface.WALL, Surface.LADDER, Surface.FLOOR} <= seen
+
+
 def test_tracking_agrees_with_exposure_and_motion_blur(world, infos):
     info = infos[0]
     native, fallback = _pair(TrackingRenderer, world, info, noise=False)
