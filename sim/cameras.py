@@ -121,14 +121,39 @@ _HUGE_PAGE = 2 << 20
 
 
 def _page_aligned(shape: tuple[int, ...], dtype) -> np.ndarray:
-    """A C-contiguous array starting on a 2 MiB boundary: NumPy asks the kernel for transparent huge
-    pages for large arrays, and aligned they back all of it (the texture's taps then miss the TLB far
-    less: a 4 KiB page holds fewer than two texture rows)."""
+    """A C-contiguous array on whole 2 MiB pages, with transparent huge pages asked for (Linux
+    madvise; ignored where unavailable): the texture's taps and the per-pixel tables then miss the
+    TLB far less (a 4 KiB page holds fewer than two texture rows)."""
     dtype = np.dtype(dtype)
     nbytes = int(np.prod(shape)) * dtype.itemsize
-    raw = np.empty(nbytes + _HUGE_PAGE, dtype=np.uint8)
+    span = -(-max(nbytes, 1) // _HUGE_PAGE) * _HUGE_PAGE
+    raw = np.empty(span + _HUGE_PAGE, dtype=np.uint8)
     start = (-raw.ctypes.data) % _HUGE_PAGE
+    _advise_huge_pages(raw.ctypes.data + start, span)
     return raw[start : start + nbytes].view(dtype).reshape(shape)
+
+
+@lru_cache(maxsize=1)
+def _madvise():
+    import ctypes
+    import sys
+
+    if not sys.platform.startswith("linux"):
+        return None
+    try:
+        fn = ctypes.CDLL(None, use_errno=True).madvise
+    except (OSError, AttributeError):
+        return None
+    fn.argtypes = [ctypes.c_void_p, ctypes.c_size_t, ctypes.c_int]
+    fn.restype = ctypes.c_int
+    return fn
+
+
+def _advise_huge_pages(addr: int, nbytes: int) -> None:
+    """madvise(MADV_HUGEPAGE) on a 2 MiB-aligned range (a hint: nothing happens where unsupported)."""
+    fn = _madvise()
+    if fn is not None:
+        fn(addr, nbytes, 14)  # MADV_HUGEPAGE
 
 
 def _with_noise(values: np.ndarray, noise: np.ndarray) -> np.ndarray:
@@ -320,8 +345,10 @@ class TrackingRenderer:
             rays_f = pixel_rays(_all_pixels(w // f, h // f) * f + (f - 1) / 2, self.K, self.D)
             self._coarse_rays[f] = np.ascontiguousarray(rays_f.T, dtype=np.float32)
         xy = (rays[:, :2] / rays[:, 2:3]).astype(np.float32).reshape(h, w, 2)
-        self._x = np.ascontiguousarray(xy[..., 0])  # pinhole-normalised ray coordinates (H, W)
-        self._y = np.ascontiguousarray(xy[..., 1])
+        # pinhole-normalised ray coordinates (H, W), read by every frame: on huge pages
+        xy_planes = _page_aligned((2, h, w), np.float32)
+        xy_planes[0], xy_planes[1] = xy[..., 0], xy[..., 1]
+        self._x, self._y = xy_planes[0], xy_planes[1]
         # Each row's range of x and y bounds the ray's map z per row (the horizon's rows).
         self._row_x = np.stack((self._x.min(axis=1), self._x.max(axis=1))).astype(float)
         self._row_y = np.stack((self._y.min(axis=1), self._y.max(axis=1))).astype(float)
@@ -354,7 +381,8 @@ class TrackingRenderer:
         if self.noise:
             pad = 16
             bank = 128.0 + self.NOISE_SIGMA * self._rng.standard_normal((3, h + pad, w + pad))
-            self._noise_bank = np.clip(bank, 0, 255).astype(np.uint8)
+            self._noise_bank = _page_aligned(bank.shape, np.uint8)
+            np.copyto(self._noise_bank, np.clip(bank, 0, 255), casting="unsafe")
             self._pad = pad
         self._cv2 = cv2
         # The C kernels (sim/native/render.c) when built, else the NumPy/OpenCV code below.
