@@ -192,6 +192,8 @@ def _native_lib():
         lib.sd_tof_edges.restype = I
         lib.sd_depth_range.argtypes = [P, I, ctypes.c_float, ctypes.c_float]
         lib.sd_depth_range.restype = None
+        lib.sd_shade_label.argtypes = [P, I, P, I, P, P, P, I, I, I, P, I, I, I, I, I, D, P, I, P]
+        lib.sd_shade_label.restype = I
     except AttributeError as exc:  # an old build without these kernels
         _log.warning("sim._render_c lacks a kernel (%s); using the fallback renderers", exc)
         return None
@@ -569,16 +571,19 @@ class TrackingRenderer:
         for (br0, br1, c0, c1, i), n_in in zip(boxes, counts.tolist()):
             if n_in < self.SMALL_HOLE_PX:
                 continue  # a far hole: the texture's uniform dark
-            inside = self._label[br0:br1, c0:c1] == i + 1
             if n_in > self.HALF_RES_HOLE_PX:
                 f = 4 if n_in > self.QUARTER_RES_HOLE_PX else 2
+                inside = self._label[br0:br1, c0:c1] == i + 1
                 self._shade_box_coarse(img, inside, (br0, br1, c0, c1), i, R, t, f, noise)
             else:
-                rr, cc = np.nonzero(inside)
-                rr += br0
-                cc += c0
-                vals = self._shade_rays(rr * w + cc, i, self._rays_3n, R, t)
-                img[rr, cc] = vals if noise is None else _with_noise(vals, noise[rr, cc])
+                # the labelled pixels cast, shaded (and noised) in one call: as _shade_rays of their rays
+                o, Rm = _pose_args(R, t)
+                done = lib.sd_shade_label(
+                    *self._native.args(), o.ctypes.data, Rm.ctypes.data, _need("rays_3n", self._rays_3n, np.float32, (3, h * w)), h * w,
+                    w, h, p_label, br0, br1, c0, c1, i, float(SKY_GRAY), p_noise, noise_stride, img.ctypes.data,
+                )
+                if done != n_in:
+                    raise ValueError(f"native renderer: sd_shade_label shaded {done} pixels of {n_in}")
         return img
 
     def _hole_box(self, i: int, R: np.ndarray, t: np.ndarray, r0: int, r1: int) -> tuple[int, int, int, int] | None:

@@ -514,6 +514,59 @@ RAY_FN int sd_cast_shade(const double *sh, int ns, const double *segs, int nseg_
     return 0;
 }
 
+/* The pixels of box rows b0..b1, cols c0..c1 of the (h, w) image labelled shaft + 1 in `label`,
+ * shaded as sd_cast_shade(only = shaft) shades the optical rays rays3n[:, r * w + c] (nrays = h * w),
+ * with the sensor noise added as sd_track_ground adds it when `noise` is given (rows of
+ * noise_stride bytes), written into `img`. Returns the number of pixels shaded, or -1 on bad
+ * arguments (nothing written). */
+static void shade_label_flush(const shaft_t *sf, const double *o, int m, const double *bdx, const double *bdy, const double *bdz,
+                              const int *pix, int avx2, double sky, int w, const uint8_t *noise, int noise_stride, uint8_t *img) {
+    double bt[CAST_BLOCK];
+    int bc[CAST_BLOCK];
+    const double *hh = sf->h;
+    cast_shaft_block(sf, o[0] - hh[SH_CX], o[1] - hh[SH_CY], o[2], bdx, bdy, bdz, m, avx2, bt, bc);
+    for (int q = 0; q < m; q++) {
+        int v = shade(bt[q], bc[q], bdz[q], o[2], sky);
+        if (noise) {
+            v += noise[(size_t)(pix[q] / w) * noise_stride + pix[q] % w] - 128;
+            v = v < 0 ? 0 : (v > 255 ? 255 : v);
+        }
+        img[pix[q]] = (uint8_t)v;
+    }
+}
+
+RAY_FN int sd_shade_label(const double *sh, int ns, const double *segs, int nseg_total, const double *o, const double *R,
+                          const float *rays3n, int nrays, int w, int h, const uint8_t *label, int b0, int b1, int c0, int c1, int shaft,
+                          double sky, const uint8_t *noise, int noise_stride, uint8_t *img) {
+    shaft_t shafts[MAX_SHAFTS];
+    if (ns < 1 || ns > MAX_SHAFTS || shaft < 0 || shaft >= ns || shaft > 254 || w < 1 || h < 1 || (int64_t)w * h != nrays) return -1;
+    if (b0 < 0 || b1 > h || b0 > b1 || c0 < 0 || c1 > w || c0 > c1 || (noise && noise_stride < w)) return -1;
+    if (make_shafts(shafts, sh, ns, segs, nseg_total)) return -1;
+    const int avx2 = cast_avx2();
+    const float *rx = rays3n, *ry = rays3n + nrays, *rz = rays3n + 2 * (size_t)nrays;
+    const uint8_t lab = (uint8_t)(shaft + 1);
+    double bdx[CAST_BLOCK], bdy[CAST_BLOCK], bdz[CAST_BLOCK];
+    int pix[CAST_BLOCK];
+    int m = 0, total = 0;
+    for (int r = b0; r < b1; r++)
+        for (int c = c0; c < c1; c++) {
+            const int k = r * w + c;
+            if (label[k] != lab) continue;
+            double x = rx[k], y = ry[k], z = rz[k];
+            bdx[m] = R[0] * x + R[1] * y + R[2] * z;
+            bdy[m] = R[3] * x + R[4] * y + R[5] * z;
+            bdz[m] = R[6] * x + R[7] * y + R[8] * z;
+            pix[m++] = k;
+            if (m == CAST_BLOCK) {
+                shade_label_flush(&shafts[shaft], o, m, bdx, bdy, bdz, pix, avx2, sky, w, noise, noise_stride, img);
+                total += m;
+                m = 0;
+            }
+        }
+    if (m) shade_label_flush(&shafts[shaft], o, m, bdx, bdy, bdz, pix, avx2, sky, w, noise, noise_stride, img);
+    return total + m;
+}
+
 /* Above the street most rays end on the street: a vectorised pass finds, per block of rays, their
  * map directions, the street's range (-oz / dz; inf for rays that do not come down) and whether
  * the ground point lies inside an opening (those rays are cast exactly by cast_world). */
