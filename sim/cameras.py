@@ -237,9 +237,10 @@ class _NativeWorld:
         self.segs = np.ascontiguousarray(np.concatenate(segs) if segs else np.zeros((0, 4)), dtype=np.float64)
         if not (np.all(np.isfinite(self.table)) and np.all(np.isfinite(self.segs))):
             raise ValueError("native renderer: the world's shafts have non-finite values")
+        self._args = (self.table.ctypes.data, self.n, self.segs.ctypes.data, len(self.segs))  # the arrays live as long as self
 
     def args(self) -> tuple:
-        return (self.table.ctypes.data, self.n, self.segs.ctypes.data, len(self.segs))
+        return self._args
 
 
 def _free_frame(pool: list, shape: tuple[int, int], dtype) -> np.ndarray | None:
@@ -630,13 +631,12 @@ class TrackingRenderer:
         if whole.any():
             scale = np.interp(np.arctan2(rxy, pz), self._theta_tab, self._theta_d_tab)
             scale /= np.maximum(rxy, 1e-12)
-            u = (px * scale).reshape(n, k)
-            v = (py * scale).reshape(n, k)
-            umin, umax, vmin, vmax = u.min(axis=1), u.max(axis=1), v.min(axis=1), v.max(axis=1)
+            uv = (p[:, :2] * scale[:, None]).reshape(n, k, 2)  # (px · scale, py · scale) per point
+            (umin, vmin), (umax, vmax) = uv.min(axis=1).T, uv.max(axis=1).T
         fx, fy, cx, cy = self.K[0, 0], self.K[1, 1], self.K[0, 2], self.K[1, 2]
         m = self._RING_MARGIN_PX
-        for i in range(n):
-            if whole[i]:
+        for i, whole_i in enumerate(whole.tolist()):
+            if whole_i:
                 c0, c1 = int(math.floor(fx * umin[i] + cx - m)), int(math.ceil(fx * umax[i] + cx + m)) + 1
                 rr0, rr1 = int(math.floor(fy * vmin[i] + cy - m)), int(math.ceil(fy * vmax[i] + cy + m)) + 1
                 c0, c1 = max(0, c0), min(self.width, c1)
