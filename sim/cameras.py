@@ -25,8 +25,10 @@ drop out with ``dropout_prob``.
 Native kernels: when ``sim._render_c`` is built (``sim/native/render.c``, loaded by
 :mod:`sewerdrone.native`), both renderers run their per-pixel work in C: the tracking camera's
 street in one fused pass per row (texture coordinates through the homography, the sky, the
-opening labels, then bilinear taps with cv2.remap's fixed-point arithmetic), the shafts' ray
-casting and shading, and the ToF camera's ray casting with its depth noise. The random draws
+opening labels, then bilinear taps with cv2.remap's fixed-point arithmetic from the texture stored
+as vertical pairs on huge pages, one load per pixel, and the sensor noise at exposure 1), the
+shafts' ray casting (four rays at a time with AVX2) and shading, and the ToF camera's ray casting
+with its depth noise, depth edges and valid range. The random draws
 (noise bank offsets, water drops, flying pixels, dropouts) stay in NumPy in the same order, so the
 native and the NumPy/OpenCV fallback (``SEWERDRONE_NO_NATIVE=1``, or no compiler) render the same
 images (tests/sim/test_render_native.py); ``native_renderers()`` says which one runs.

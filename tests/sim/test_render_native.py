@@ -300,6 +300,14 @@ def test_bad_arrays_are_refused_before_the_kernels_run(world, infos):
         None, 0,
     )
     assert rc == -1
+    # sd_shade_label refuses a box outside the image and a shaft index out of range
+    o, Rm = np.array([0.0, 0.0, 2.0]), np.eye(3)
+    for box, shaft in (((0, h + 1, 0, w), 0), ((0, h, 0, w), len(world.shafts))):
+        rc = lib.sd_shade_label(
+            *nw.args(), o.ctypes.data, Rm.ctypes.data, tr._rays_3n.ctypes.data, h * w, w, h, tr._label.ctypes.data, *box, shaft,
+            232.0, None, 0, tr._work.ctypes.data,
+        )
+        assert rc == -1, (box, shaft)
 
 
 def test_no_native_env_selects_the_fallback():
