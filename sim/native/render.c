@@ -876,9 +876,8 @@ __attribute__((target("avx2"))) static void positions_offsets_avx2(const float *
         const __m128i g16 = _mm_packs_epi32(_mm256_castsi256_si128(gi), _mm256_extracti128_si256(gi, 1));
         _mm_storel_epi64((__m128i *)(sky + j), _mm_add_epi8(_mm_packs_epi16(g16, g16), _mm_set1_epi8(1)));
         const __m256 fu = _mm256_add_ps(_mm256_mul_ps(u, k32), khalf), fv = _mm256_add_ps(_mm256_mul_ps(v, k32), khalf);
-        __m256i iu = _mm256_cvttps_epi32(fu), iv = _mm256_cvttps_epi32(fv);
-        iu = _mm256_add_epi32(iu, _mm256_castps_si256(_mm256_cmp_ps(fu, _mm256_cvtepi32_ps(iu), _CMP_LT_OQ))); /* floor */
-        iv = _mm256_add_epi32(iv, _mm256_castps_si256(_mm256_cmp_ps(fv, _mm256_cvtepi32_ps(iv), _CMP_LT_OQ)));
+        /* floor (|fu|, |fv| <= 3.2e7 + 0.5: exact, as the portable truncate-and-correct) */
+        const __m256i iu = _mm256_cvttps_epi32(_mm256_floor_ps(fu)), iv = _mm256_cvttps_epi32(_mm256_floor_ps(fv));
         const __m256i TX = _mm256_min_epi32(_mm256_max_epi32(_mm256_srai_epi32(iu, 5), m2), vtw);
         const __m256i TY = _mm256_min_epi32(_mm256_max_epi32(_mm256_srai_epi32(iv, 5), m2), vth);
         _mm256_storeu_si256((__m256i *)(off + j), _mm256_add_epi32(_mm256_mullo_epi32(_mm256_add_epi32(TY, two), vpw), _mm256_add_epi32(TX, two)));
