@@ -42,6 +42,8 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--fast", action="store_true", help="headless fast mode: no wall-clock pacing, simulated clock")
     parser.add_argument("--duration", type=float, metavar="S", help="stop after S simulated seconds")
     parser.add_argument("--tof-rate", type=float, default=15.0, metavar="HZ", help="ToF frame rate, ≤ 45 (default: %(default)s)")
+    parser.add_argument("--standby-rate", type=float, default=2.0, metavar="HZ",
+                        help="a camera's rate while the mission holds its standby token (default: %(default)s)")
     parser.add_argument("--start", type=float, nargs=2, metavar=("X", "Y"), default=(0.0, 0.0), help="take-off spot in map (m)")
     parser.add_argument("--px4-param", action="append", default=[], metavar="NAME=VALUE",
                         help="PX4 parameter of the sim vehicle, e.g. COM_OBL_RC_ACT=5 (repeatable)")
@@ -146,6 +148,7 @@ def run(args: argparse.Namespace) -> int:
         settings = SimSettings(
             mavlink_url=args.mavlink,
             tof_rate_hz=float(args.tof_rate),
+            standby_rate_hz=float(args.standby_rate),
             start_xy_m=(float(args.start[0]), float(args.start[1])),
             px4_params=_px4_params(args.px4_param),
             external_autopilot=args.external_autopilot or "",
