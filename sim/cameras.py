@@ -303,6 +303,104 @@ def _native_cast_shade(nw: _NativeWorld, R: np.ndarray, t: np.ndarray, rays_3n: 
 # ---------------------------------------------------------------------------------------------
 
 
+class OpeningBoxes:
+    """Where the shafts' openings fall in a fisheye (or pinhole) image: the pixel box of each opening's
+    edge circle, projected through the lens model tabulated θ → θd (the tracking renderer draws and
+    ray-casts only inside these boxes).
+
+    Parameters
+    ----------
+    world : World
+    K : ndarray (3, 3)
+        The camera matrix.
+    width : int
+        Image width (px).
+    theta_max : float
+        Widest angle off the axis a pixel sees (rad): openings beyond it are not projected.
+    D : ndarray or None
+        Equidistant fisheye coefficients k1..k4 (None: a pinhole).
+    """
+
+    RING_POINTS = 64  # samples of an opening's edge projected for its pixel box
+    RING_MARGIN_PX = 3  # ... and the box's margin (the projected circle bulges between samples)
+
+    def __init__(self, world: World, K: np.ndarray, width: int, theta_max: float, D: np.ndarray | None) -> None:
+        self.K = K
+        self.width = int(width)
+        self.min_cot = 1.0 / math.tan(theta_max)
+        self.theta_tab = np.linspace(0.0, theta_max, 2048)
+        if D is not None:
+            t2 = self.theta_tab**2
+            k1, k2, k3, k4 = (float(v) for v in D)
+            self.theta_d_tab = self.theta_tab * (1 + t2 * (k1 + t2 * (k2 + t2 * (k3 + t2 * k4))))
+        else:
+            self.theta_d_tab = np.tan(self.theta_tab)
+        ang = np.linspace(0.0, 2.0 * math.pi, self.RING_POINTS, endpoint=False)
+        ring = np.column_stack((np.cos(ang), np.sin(ang), np.zeros_like(ang)))
+        self.rings_map = [ring * s.opening_radius_m + (s.center_xy_m[0], s.center_xy_m[1], 0.0) for s in world.shafts]
+        # all the rings in one array: one projection per frame for every opening (boxes)
+        self.rings_all = np.concatenate(self.rings_map) if world.shafts else np.zeros((0, 3))
+
+    def box(self, i: int, R: np.ndarray, t: np.ndarray, r0: int, r1: int) -> tuple[int, int, int, int] | None:
+        """Pixel box (r0, r1, c0, c1) holding the image of the opening of shaft ``i``; None if empty.
+
+        The opening is a disc on the street; when all of it lies in front of the camera within the
+        field of view its image is bounded by the projection of its edge circle (sampled densely,
+        plus a margin). Otherwise the box is the whole ground band ``r0:r1``.
+        """
+        p = (self.rings_map[i] - t) @ R  # optical frame: R^T (p − t), row-wise
+        px, py, pz = p[:, 0], p[:, 1], p[:, 2]
+        rxy = np.hypot(px, py)
+        if pz.min() > 0 and bool(np.all(pz > self.min_cot * rxy)):
+            # the lens: image radius = f · θd(θ), θ = atan2(r_xy, z) (θd tabulated)
+            scale = np.interp(np.arctan2(rxy, pz), self.theta_tab, self.theta_d_tab)
+            scale /= np.maximum(rxy, 1e-12)
+            u = px * scale
+            v = py * scale
+            fx, fy, cx, cy = self.K[0, 0], self.K[1, 1], self.K[0, 2], self.K[1, 2]
+            m = self.RING_MARGIN_PX
+            c0, c1 = int(math.floor(fx * u.min() + cx - m)), int(math.ceil(fx * u.max() + cx + m)) + 1
+            rr0, rr1 = int(math.floor(fy * v.min() + cy - m)), int(math.ceil(fy * v.max() + cy + m)) + 1
+            c0, c1 = max(0, c0), min(self.width, c1)
+            rr0, rr1 = max(r0, rr0), min(r1, rr1)
+        else:
+            c0, c1, rr0, rr1 = 0, self.width, r0, r1
+        if c1 <= c0 or rr1 <= rr0:
+            return None
+        return rr0, rr1, c0, c1
+
+    def boxes(self, R: np.ndarray, t: np.ndarray, r0: int, r1: int) -> list:
+        """:meth:`box` of every shaft, with the ring points of all of them projected at once
+        (the same per-point arithmetic; one set of NumPy calls per frame instead of one per shaft)."""
+        n = len(self.rings_map)
+        if n == 0:
+            return []
+        k = self.RING_POINTS
+        p = (self.rings_all - t) @ R
+        px, py, pz = p[:, 0], p[:, 1], p[:, 2]
+        rxy = np.hypot(px, py)
+        front = (pz > 0) & (pz > self.min_cot * rxy)
+        whole = front.reshape(n, k).all(axis=1)
+        out: list = []
+        if whole.any():
+            scale = np.interp(np.arctan2(rxy, pz), self.theta_tab, self.theta_d_tab)
+            scale /= np.maximum(rxy, 1e-12)
+            uv = (p[:, :2] * scale[:, None]).reshape(n, k, 2)  # (px · scale, py · scale) per point
+            (umin, vmin), (umax, vmax) = uv.min(axis=1).T, uv.max(axis=1).T
+        fx, fy, cx, cy = self.K[0, 0], self.K[1, 1], self.K[0, 2], self.K[1, 2]
+        m = self.RING_MARGIN_PX
+        for i, whole_i in enumerate(whole.tolist()):
+            if whole_i:
+                c0, c1 = int(math.floor(fx * umin[i] + cx - m)), int(math.ceil(fx * umax[i] + cx + m)) + 1
+                rr0, rr1 = int(math.floor(fy * vmin[i] + cy - m)), int(math.ceil(fy * vmax[i] + cy + m)) + 1
+                c0, c1 = max(0, c0), min(self.width, c1)
+                rr0, rr1 = max(r0, rr0), min(r1, rr1)
+            else:
+                c0, c1, rr0, rr1 = 0, self.width, r0, r1
+            out.append(None if c1 <= c0 or rr1 <= rr0 else (rr0, rr1, c0, c1))
+        return out
+
+
 class TrackingRenderer:
     """Renders the tracking camera's mono8 fisheye image of a world by geometry.
 
@@ -324,8 +422,6 @@ class TrackingRenderer:
     SMALL_HOLE_PX = 300  # holes smaller than this (far away) are not ray-cast: uniformly dark
     _LOWRES = 4  # below the street the whole image is ray-cast at 1/4 resolution
     _HORIZON_EPS = 1e-6  # rays whose map z is above −this see the sky
-    _RING_POINTS = 64  # samples of an opening's edge projected for its pixel box
-    _RING_MARGIN_PX = 3  # ... and the box's margin (the projected circle bulges between samples)
 
     def __init__(self, world: World, camera_info: CameraInfo, *, noise: bool = True, seed: int = 0) -> None:
         import cv2
@@ -357,23 +453,10 @@ class TrackingRenderer:
         # Each row's range of x and y bounds the ray's map z per row (the horizon's rows).
         self._row_x = np.stack((self._x.min(axis=1), self._x.max(axis=1))).astype(float)
         self._row_y = np.stack((self._y.min(axis=1), self._y.max(axis=1))).astype(float)
-        # Widest angle off the axis a pixel sees: openings beyond it are not projected.
+        # Widest angle off the axis a pixel sees: openings beyond it are not projected; the openings'
+        # pixel boxes through the lens model (θ → θd tabulated up to it)
         theta_max = float(np.arccos(np.clip(rays[:, 2].min(), -1.0, 1.0)))
-        self._min_cot = 1.0 / math.tan(theta_max)
-        # The lens model θ → θd (equidistant fisheye; tan θ for a pinhole), tabulated up to the
-        # widest angle, for projecting the openings' edges.
-        self._theta_tab = np.linspace(0.0, theta_max, 2048)
-        if self.D is not None:
-            t2 = self._theta_tab**2
-            k1, k2, k3, k4 = (float(v) for v in self.D)
-            self._theta_d_tab = self._theta_tab * (1 + t2 * (k1 + t2 * (k2 + t2 * (k3 + t2 * k4))))
-        else:
-            self._theta_d_tab = np.tan(self._theta_tab)
-        ang = np.linspace(0.0, 2.0 * math.pi, self._RING_POINTS, endpoint=False)
-        ring = np.column_stack((np.cos(ang), np.sin(ang), np.zeros_like(ang)))
-        self._rings_map = [ring * s.opening_radius_m + (s.center_xy_m[0], s.center_xy_m[1], 0.0) for s in world.shafts]
-        # all the rings in one array: one projection per frame for every opening (_hole_box_list)
-        self._rings_all = np.concatenate(self._rings_map) if world.shafts else np.zeros((0, 3))
+        self._openings = OpeningBoxes(world, self.K, w, theta_max, self.D)
         # Per-frame buffers: the ray's map z and the texture coordinates of every pixel.
         self._den = np.empty((h, w), dtype=np.float32)
         self._mu = np.empty((h, w), dtype=np.float32)
@@ -590,63 +673,12 @@ class TrackingRenderer:
         return img
 
     def _hole_box(self, i: int, R: np.ndarray, t: np.ndarray, r0: int, r1: int) -> tuple[int, int, int, int] | None:
-        """Pixel box (r0, r1, c0, c1) holding the image of the opening of shaft ``i``; None if empty.
-
-        The opening is a disc on the street; when all of it lies in front of the camera within the
-        field of view its image is bounded by the projection of its edge circle (sampled densely,
-        plus a margin). Otherwise the box is the whole ground band ``r0:r1``.
-        """
-        p = (self._rings_map[i] - t) @ R  # optical frame: R^T (p − t), row-wise
-        px, py, pz = p[:, 0], p[:, 1], p[:, 2]
-        rxy = np.hypot(px, py)
-        if pz.min() > 0 and bool(np.all(pz > self._min_cot * rxy)):
-            # the lens: image radius = f · θd(θ), θ = atan2(r_xy, z) (θd tabulated)
-            scale = np.interp(np.arctan2(rxy, pz), self._theta_tab, self._theta_d_tab)
-            scale /= np.maximum(rxy, 1e-12)
-            u = px * scale
-            v = py * scale
-            fx, fy, cx, cy = self.K[0, 0], self.K[1, 1], self.K[0, 2], self.K[1, 2]
-            m = self._RING_MARGIN_PX
-            c0, c1 = int(math.floor(fx * u.min() + cx - m)), int(math.ceil(fx * u.max() + cx + m)) + 1
-            rr0, rr1 = int(math.floor(fy * v.min() + cy - m)), int(math.ceil(fy * v.max() + cy + m)) + 1
-            c0, c1 = max(0, c0), min(self.width, c1)
-            rr0, rr1 = max(r0, rr0), min(r1, rr1)
-        else:
-            c0, c1, rr0, rr1 = 0, self.width, r0, r1
-        if c1 <= c0 or rr1 <= rr0:
-            return None
-        return rr0, rr1, c0, c1
+        """Pixel box (r0, r1, c0, c1) of the opening of shaft ``i`` (:meth:`OpeningBoxes.box`)."""
+        return self._openings.box(i, R, t, r0, r1)
 
     def _hole_box_list(self, R: np.ndarray, t: np.ndarray, r0: int, r1: int) -> list:
-        """:meth:`_hole_box` of every shaft, with the ring points of all of them projected at once
-        (the same per-point arithmetic; one set of NumPy calls per frame instead of one per shaft)."""
-        n = len(self.world.shafts)
-        if n == 0:
-            return []
-        k = self._RING_POINTS
-        p = (self._rings_all - t) @ R
-        px, py, pz = p[:, 0], p[:, 1], p[:, 2]
-        rxy = np.hypot(px, py)
-        front = (pz > 0) & (pz > self._min_cot * rxy)
-        whole = front.reshape(n, k).all(axis=1)
-        out: list = []
-        if whole.any():
-            scale = np.interp(np.arctan2(rxy, pz), self._theta_tab, self._theta_d_tab)
-            scale /= np.maximum(rxy, 1e-12)
-            uv = (p[:, :2] * scale[:, None]).reshape(n, k, 2)  # (px · scale, py · scale) per point
-            (umin, vmin), (umax, vmax) = uv.min(axis=1).T, uv.max(axis=1).T
-        fx, fy, cx, cy = self.K[0, 0], self.K[1, 1], self.K[0, 2], self.K[1, 2]
-        m = self._RING_MARGIN_PX
-        for i, whole_i in enumerate(whole.tolist()):
-            if whole_i:
-                c0, c1 = int(math.floor(fx * umin[i] + cx - m)), int(math.ceil(fx * umax[i] + cx + m)) + 1
-                rr0, rr1 = int(math.floor(fy * vmin[i] + cy - m)), int(math.ceil(fy * vmax[i] + cy + m)) + 1
-                c0, c1 = max(0, c0), min(self.width, c1)
-                rr0, rr1 = max(r0, rr0), min(r1, rr1)
-            else:
-                c0, c1, rr0, rr1 = 0, self.width, r0, r1
-            out.append(None if c1 <= c0 or rr1 <= rr0 else (rr0, rr1, c0, c1))
-        return out
+        """The boxes of every opening at once (:meth:`OpeningBoxes.boxes`)."""
+        return self._openings.boxes(R, t, r0, r1)
 
     def _hole_boxes(self, R: np.ndarray, t: np.ndarray, band_r0: int, band_r1: int):
         """``(i, shaft, (r0, r1, c0, c1))`` per opening worth drawing in the band: its image box grown
