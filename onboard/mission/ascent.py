@@ -14,11 +14,14 @@ drift-corrected flown path. Within ``RIM_M`` below the street the opening fills 
 rim comes within its minimum range: there the last good centre is kept (not a failure).
 
 Calibration against the bottom camera: a mount or principal-point error of the top camera of a degree
-moves its centres by 1–3 cm at the depths it plans on (the evaluation's field profile draws such errors).
-At the climb's start both cameras see the same shaft: the first ``CAL_FRAMES`` top centres are compared
-with the bottom camera's shaft centre (the one the descent flew on) and their mean difference (at most
-``CAL_MAX_M``) is taken off every later top centre; meanwhile the bottom centre steers. Without a bottom
-centre the top one steers uncalibrated.
+moves its centres by 1–3 cm at the depths it plans on (the evaluation's field profile draws such errors;
+measured in one field mission: a steady (−7, +30) mm bias with 4–8 mm scatter). Both cameras see the
+same shaft: every top centre is compared with the bottom camera's target (the one the descent flew on)
+and the running mean of their difference (at most ``CAL_MAX_M``) is taken off the top centres, once
+``CAL_FRAMES`` frames are in; meanwhile the bottom target steers. Frames within ``CAL_SKIP_M`` above the
+climb's start are not compared: at the bottom the bottom camera sees mostly the floor and its centre is
+off by centimetres (a calibration there moved the top's bias instead of removing it). Without a bottom
+target the top one steers uncalibrated.
 """
 
 from __future__ import annotations
@@ -45,6 +48,8 @@ START_GRACE_S = 3.0
 #: top frames compared with the bottom camera's centre at the climb's start, and the largest offset taken
 CAL_FRAMES = 8
 CAL_MAX_M = 0.08
+#: frames this close above the climb's start are not used for the calibration
+CAL_SKIP_M = 1.0
 
 
 def ascent_target_xy(plan: Any, z_m: float) -> np.ndarray | None:
@@ -93,7 +98,8 @@ class AscentGuide:
         self._good_s = -math.inf
         self._last_reason = "no plan from the top ToF camera yet"
         self._cal: list[np.ndarray] = []
-        self.offset_xy: np.ndarray | None = None  # the top camera's offset against the bottom one, once measured
+        self._start_z: float | None = None
+        self.offset_xy: np.ndarray | None = None  # the top camera's offset against the bottom one (running mean)
 
     @property
     def fell_back(self) -> bool:
@@ -110,7 +116,7 @@ class AscentGuide:
             return None  # no top camera on this drone: the flown path, as always (not a failure)
         s = self.settings
         if self._start_s is None:
-            self._start_s = now_s
+            self._start_s, self._start_z = now_s, float(pos[2])
         plan = get()
         stamp = None if plan is None else plan.header.stamp_ns
         if plan is not None and stamp != self._stamp:
@@ -119,7 +125,7 @@ class AscentGuide:
             xy = ascent_target_xy(plan, float(pos[2]))
             if xy is not None and float(np.hypot(*(xy - pos[:2]))) > s.max_shaft_correction_m:
                 xy, self._last_reason = None, f"free centre {float(np.hypot(*(xy - pos[:2]))):.2f} m away: implausible"
-            if xy is not None and self.offset_xy is None and below_xy is not None:
+            if xy is not None and below_xy is not None and float(pos[2]) - self._start_z >= CAL_SKIP_M:
                 self._cal.append(xy - np.asarray(below_xy, dtype=float))
                 if len(self._cal) >= CAL_FRAMES:
                     off = np.mean(self._cal, axis=0)
@@ -133,8 +139,8 @@ class AscentGuide:
                 self._last_reason = (plan.reason or "no reason given").split(";")[0]
         if now_s - self._good_s <= s.tof_stale_s or (self.xy is not None and pos[2] > street_z - RIM_M):
             # (at the rim the opening fills the view: the last good centre is kept)
-            if self.offset_xy is None and below_xy is not None and len(self._cal) < CAL_FRAMES:
-                return None  # calibrating against the bottom camera: its centre steers meanwhile
+            if self.offset_xy is None and below_xy is not None:
+                return None  # calibrating against the bottom camera: its target steers meanwhile
             self.guided_ticks += 1
             return self.xy - (self.offset_xy if self.offset_xy is not None else 0.0)
         since = max(self._good_s, self._start_s)

@@ -200,20 +200,24 @@ def test_descent_node_plans_on_the_top_camera_only_during_the_climb():
         node.close()
 
 
-def test_the_top_cameras_offset_is_measured_against_the_bottom_centre_at_the_start():
+def test_the_top_cameras_offset_is_measured_against_the_bottom_target_above_the_bottom():
     class B:
         pos = np.array([1.0, 2.0, -4.0])
 
     node = TopNode(B, (1.03, 1.99))  # the top camera's centre, 3 cm off by its mount error
     g = AscentGuide(MissionSettings(), lambda: node, lambda c, r: None)
-    below = np.array([1.0, 2.0])  # the bottom camera's shaft centre (what the descent flew on)
-    from onboard.mission.ascent import CAL_FRAMES
+    below = np.array([1.0, 2.0])  # the bottom camera's target (what the descent flew on)
+    from onboard.mission.ascent import CAL_FRAMES, CAL_SKIP_M
 
-    out = [g.target(B.pos, 0.05 * k, 0.0, below) for k in range(CAL_FRAMES + 5)]
-    assert all(o is None for o in out[: CAL_FRAMES - 1])  # calibrating: the bottom centre steers meanwhile
+    # at the climb's start the bottom camera sees mostly the floor: not compared, the bottom target steers
+    near = [g.target(B.pos, 0.05 * k, 0.0, np.array([1.02, 2.03])) for k in range(20)]
+    assert all(o is None for o in near) and g.offset_xy is None
+    B.pos = np.array([1.0, 2.0, -4.0 + CAL_SKIP_M + 0.1])
+    out = [g.target(B.pos, 1.0 + 0.05 * k, 0.0, below) for k in range(CAL_FRAMES + 5)]
+    assert all(o is None for o in out[: CAL_FRAMES - 1])  # calibrating: the bottom target steers meanwhile
     np.testing.assert_allclose(g.offset_xy, (0.03, -0.01), atol=1e-9)
     np.testing.assert_allclose(out[-1], below, atol=1e-6)
     node.xy = np.array([1.08, 1.99])  # higher up the free centre moves (ladder): followed, offset kept
     for k in range(40):
-        xy = g.target(B.pos, 1.0 + 0.05 * k, 0.0, None)
+        xy = g.target(B.pos, 2.0 + 0.05 * k, 0.0, None)
     np.testing.assert_allclose(xy, (1.05, 2.0), atol=1e-3)
