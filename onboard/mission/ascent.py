@@ -11,7 +11,8 @@ only failed plans for ``tof_stale_s`` (no free area, too many invalid pixels) â€
 rest of this climb, says why once (``on_fallback(cause, reason)``: the mission records an incident and
 logs it) and the climb steers as before: on the shaft's centre the bottom ToF camera sees, else the
 drift-corrected flown path. Within ``RIM_M`` below the street the opening fills the camera's view and the
-rim comes within its minimum range: there the last good centre is kept (not a failure).
+rim comes within its minimum range: there the bottom camera's target steers (the last good centre is
+kept only without one); not a failure.
 
 Calibration against the bottom camera: a mount or principal-point error of the top camera of a degree
 moves its centres by 1â€“3 cm at the depths it plans on (the evaluation's field profile draws such errors;
@@ -137,8 +138,13 @@ class AscentGuide:
                 self._good_s = now_s
             elif not plan.ok:
                 self._last_reason = (plan.reason or "no reason given").split(";")[0]
+        if pos[2] > street_z - RIM_M and below_xy is not None and self.xy is not None:
+            # at the rim the opening fills the top camera's view and the rim is within its minimum range:
+            # the bottom camera's target (it sees the shaft below) steers the last metre (not a failure;
+            # a field mission that kept the top's last centre there touched the rim)
+            return None
         if now_s - self._good_s <= s.tof_stale_s or (self.xy is not None and pos[2] > street_z - RIM_M):
-            # (at the rim the opening fills the view: the last good centre is kept)
+            # (at the rim without a bottom target the last good centre is kept)
             if self.offset_xy is None and below_xy is not None:
                 return None  # calibrating against the bottom camera: its target steers meanwhile
             self.guided_ticks += 1

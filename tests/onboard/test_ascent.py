@@ -221,3 +221,25 @@ def test_the_top_cameras_offset_is_measured_against_the_bottom_target_above_the_
     for k in range(40):
         xy = g.target(B.pos, 2.0 + 0.05 * k, 0.0, None)
     np.testing.assert_allclose(xy, (1.05, 2.0), atol=1e-3)
+
+
+def test_within_a_metre_of_the_street_the_bottom_target_steers_and_the_top_keeps_its_last_centre_without_one():
+    from onboard.mission.ascent import CAL_FRAMES, RIM_M
+
+    class B:
+        pos = np.array([1.0, 2.0, -3.0])
+
+    node = TopNode(B, (1.0, 2.0))
+    g = AscentGuide(MissionSettings(), lambda: node, lambda c, r: None)
+    below = np.array([1.0, 2.0])
+    assert g.target(B.pos, 0.0, 0.0, below) is None  # the climb starts at -3 m
+    B.pos = np.array([1.0, 2.0, -1.9])  # more than CAL_SKIP_M above the climb's start: calibrates
+    for k in range(CAL_FRAMES + 2):
+        xy = g.target(B.pos, 0.05 + 0.05 * k, 0.0, below)
+    assert xy is not None  # guided below the rim zone
+    B.pos = np.array([1.0, 2.0, -RIM_M + 0.2])
+    assert g.target(B.pos, 1.0, 0.0, below) is None  # at the rim: the bottom camera's target steers
+    node.mode = "stopped"
+    got = g.target(B.pos, 1.5, 0.0, None)  # no bottom target: the top's last centre is kept
+    np.testing.assert_allclose(got, (1.0, 2.0), atol=1e-6)
+    assert not g.fell_back
