@@ -80,11 +80,10 @@ class MissionSettings:
     max_goal_track_m: float = 0.5
     no_opening_s: float = 3.0
     vio_correction_m: float = 0.05
-    # the climb steered by the top ToF camera (onboard.mission.ascent) instead of the flown path. Off by
-    # default: measured on the field profile it climbed 28–44 mm RMS against the descent's 15–19 mm and
-    # touched a wall once, and with it on two simulator missions of the test suite touched the ladder in
-    # the climb (none with it off); the flown path stays the climb until the guided one is better
-    climb_by_top_tof: bool = False
+    # the climb guided by the top ToF camera too (onboard.mission.ascent): its free centre above pulls the
+    # bottom camera's target (below). On by default: field profile seeds 0–5 climbed 15.1–21.8 mm RMS
+    # against the descent's 14.8–25.0 mm, within +2.4 mm of it, no contact. Off: the bottom camera alone
+    climb_by_top_tof: bool = True
     # with it: the top camera's free centre above pulls the bottom camera's target by this weight, at
     # most this far (the descent's own blend of its plan with the shaft fit); no bottom target: the top's
     climb_top_weight: float = 0.5

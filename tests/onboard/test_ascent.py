@@ -123,12 +123,11 @@ def _climb(h, node, *, stop_at_z=None):
 GUIDED = MissionSettings(align_dwell_s=0.5, bottom_dwell_s=1.0, climb_by_top_tof=True)
 
 
-def test_the_guided_climb_is_opt_in():
-    """By default the climb follows the flown path (the guided one has not yet flown better); opted in, the
-    mission holds an ascent guide."""
-    assert MissionSettings().climb_by_top_tof is False
-    assert make(detection=FakeDetection()).mission.fly.ascent is None
-    assert make(GUIDED, detection=FakeDetection()).mission.fly.ascent is not None
+def test_the_top_camera_guides_the_climb_by_default():
+    """By default the mission holds an ascent guide (the top camera); opted out, the bottom camera alone."""
+    assert MissionSettings().climb_by_top_tof is True
+    assert make(detection=FakeDetection()).mission.fly.ascent is not None
+    assert make(MissionSettings(climb_by_top_tof=False), detection=FakeDetection()).mission.fly.ascent is None
 
 
 def test_the_climb_steers_on_the_free_centre_above():
