@@ -612,6 +612,24 @@ VEC_FN static void tof_street_finish(const float *tg, const float *rz, const flo
     }
 }
 
+/* One ToF pixel from its ray's range t and surface code: optical z = t * rz, NaN beyond z_keep (or
+ * nothing hit), else with the noise sigma = (1 cm + 0.5 % of min(z, 10)) (doubled on water) * bank[j]. */
+static inline void tof_store(int j, double t, int code, const float *rz, double z_keep, const float *bank,
+                             float *z_out, int8_t *code_out) {
+    code_out[j] = (int8_t)code;
+    float zz = (float)t * rz[j];
+    if (!(zz <= z_keep)) {
+        z_out[j] = NAN;
+        return;
+    }
+    if (bank) {
+        float sigma = (zz < 10.0f ? zz : 10.0f) * 0.005f + 0.01f;
+        if (code == S_FLOOR) sigma *= 2.0f;
+        zz += sigma * bank[j];
+    }
+    z_out[j] = zz;
+}
+
 /* The ToF camera's depth before flying pixels: every ray cast into the world (shafts farther than
  * max_range skipped), z = range * rz (optical z), NaN where nothing was hit or z > z_keep; with
  * `bank` (n standard normal samples) the noise sigma = (1 cm + 0.5 % of min(z, 10)) (doubled on
@@ -644,21 +662,7 @@ RAY_FN int sd_tof(const double *sh, int ns, const double *segs, int nseg_total, 
                 dz[k] = R[6] * x + R[7] * y + R[8] * z;
             }
             cast_shaft_block(&shafts[mode], o[0] - h[SH_CX], o[1] - h[SH_CY], o[2], dx, dy, dz, m, avx2, tt, cc);
-            for (int k = 0; k < m; k++) {
-                const int j = j0 + k, code = cc[k];
-                code_out[j] = (int8_t)code;
-                float zz = (float)tt[k] * rz[j];
-                if (!(zz <= z_keep)) {
-                    z_out[j] = NAN;
-                    continue;
-                }
-                if (bank) {
-                    float sigma = (zz < 10.0f ? zz : 10.0f) * 0.005f + 0.01f;
-                    if (code == S_FLOOR) sigma *= 2.0f;
-                    zz += sigma * bank[j];
-                }
-                z_out[j] = zz;
-            }
+            for (int k = 0; k < m; k++) tof_store(j0 + k, tt[k], cc[k], rz, z_keep, bank, z_out, code_out);
             continue;
         }
         if (mode == -2) {
@@ -675,28 +679,13 @@ RAY_FN int sd_tof(const double *sh, int ns, const double *segs, int nseg_total, 
             tof_street_finish(btg, rz + j0, bank ? bank + j0 : NULL, m, zk, z_out + j0, code_out + j0);
         }
         for (int k = 0; k < m; k++) {
-            int j = j0 + k, code;
-            double t;
-            if (mode == -2 && !hole[k]) {
-                continue; /* done by tof_street_finish */
-            } else {
-                double x = rx[j], y = ry[j], z = rz[j];
-                double dx = R[0] * x + R[1] * y + R[2] * z, dy = R[3] * x + R[4] * y + R[5] * z, dz = R[6] * x + R[7] * y + R[8] * z;
-                int si;
-                cast_world(shafts, ns, near, mode, o, dx, dy, dz, &t, &code, &si);
-            }
-            code_out[j] = (int8_t)code;
-            float zz = (float)t * rz[j];
-            if (!(zz <= z_keep)) {
-                z_out[j] = NAN;
-                continue;
-            }
-            if (bank) {
-                float sigma = (zz < 10.0f ? zz : 10.0f) * 0.005f + 0.01f;
-                if (code == S_FLOOR) sigma *= 2.0f;
-                zz += sigma * bank[j];
-            }
-            z_out[j] = zz;
+            if (mode == -2 && !hole[k]) continue; /* done by tof_street_finish */
+            const int j = j0 + k;
+            double x = rx[j], y = ry[j], z = rz[j], t;
+            double dx = R[0] * x + R[1] * y + R[2] * z, dy = R[3] * x + R[4] * y + R[5] * z, dz = R[6] * x + R[7] * y + R[8] * z;
+            int code, si;
+            cast_world(shafts, ns, near, mode, o, dx, dy, dz, &t, &code, &si);
+            tof_store(j, t, code, rz, z_keep, bank, z_out, code_out);
         }
     }
     return 0;
