@@ -216,9 +216,15 @@ def test_restore_on_a_dead_link_does_not_raise():
     pm = ParameterManager(link)
     pm.xy_gains = XyGainsConfig({"MPC_XY_P": 1.8}, {"MPC_XY_P": 0.95}, {"MPC_XY_P": 1.8}, True)
     mav.dead = True
-    pm.restore()
+    pm.restore()  # the socket raises on send: logged, not raised
+    assert mav.named("param_set_send") == []
+    mav.dead = False
+    pm.restore()  # alive again: the gain is set back
+    sent = mav.named("param_set_send")
+    assert len(sent) == 1 and sent[0][2] == b"MPC_XY_P" and sent[0][3] == pytest.approx(0.95)
     link.conn = None
-    pm.restore()
+    pm.restore()  # no connection at all: nothing is sent
+    assert len(mav.named("param_set_send")) == 1
 
 
 # -- commands ---------------------------------------------------------------------------------
