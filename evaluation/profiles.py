@@ -230,21 +230,17 @@ class FieldCameras:
         depth = inner.render(T)
         if depth is None:
             return None
-        out = wet_floor(multipath(depth), self._rng)
-        lo, hi = self.true_tof_info.depth_min_m, self.true_tof_info.depth_max_m
-        with np.errstate(invalid="ignore"):
-            out[~((out >= lo) & (out <= hi))] = np.nan
-        return out
-
+        return self._in_range(wet_floor(multipath(depth), self._rng))
 
     def _top_tof_effect(self, inner: Any, T: np.ndarray) -> Any:
         """The top ToF's field effects: multipath (no wet floor above it), then its range."""
         from sim.sensor_effects import multipath
 
         depth = inner.render(T)
-        if depth is None:
-            return None
-        out = multipath(depth)
+        return None if depth is None else self._in_range(multipath(depth))
+
+    def _in_range(self, out: np.ndarray) -> np.ndarray:
+        """The ToF camera's valid range after the effects (both cameras are the same model): NaN outside."""
         lo, hi = self.true_tof_info.depth_min_m, self.true_tof_info.depth_max_m
         with np.errstate(invalid="ignore"):
             out[~((out >= lo) & (out <= hi))] = np.nan
