@@ -202,9 +202,7 @@ class DescentController:
         if self._climbing:
             return self._climb(corrected, drift, yaw)
 
-        pl = _normalise_plan(plan)
-        if pl is not None and pl.stamp_s != self._plan_stamp:
-            self._plan_stamp, self._plan_seen = pl.stamp_s, now_s
+        pl = self._note_plan(plan, now_s)
         why = ""
         if pl is None:
             why = "no descent plan yet"
@@ -275,18 +273,26 @@ class DescentController:
         whoever steers the drone in the shaft otherwise (the climb). None without a fresh, good plan."""
         p = self.params
         pos = np.asarray(position_m, dtype=float).reshape(3)
+        pl = self._note_plan(plan, now_s)
+        if pl is None or not pl.ok or now_s - self._plan_seen > p.plan_timeout_s or len(pl.waypoints) == 0:
+            return None
+        return self._lateral(pl, shaft if self._shaft_fresh(shaft, now_s) else None, pos)[1]
+
+    def _note_plan(self, plan, now_s: float) -> "_Plan | None":
+        """The plan normalised; a new capture stamp is noted as seen at ``now_s`` (staleness by arrival)."""
         pl = _normalise_plan(plan)
         if pl is not None and pl.stamp_s != self._plan_stamp:
             self._plan_stamp, self._plan_seen = pl.stamp_s, now_s
-        if pl is None or not pl.ok or now_s - self._plan_seen > p.plan_timeout_s or len(pl.waypoints) == 0:
-            return None
-        fresh = False
-        if shaft is not None:
-            st = _shaft_stamp_s(shaft)
-            if st != self._shaft_stamp:
-                self._shaft_stamp, self._shaft_seen = st, now_s
-            fresh = bool(shaft.ok) and now_s - self._shaft_seen <= p.shaft_timeout_s
-        return self._lateral(pl, shaft if fresh else None, pos)[1]
+        return pl
+
+    def _shaft_fresh(self, shaft, now_s: float) -> bool:
+        """A good shaft fit whose capture stamp arrived within ``shaft_timeout_s`` of ``now_s``."""
+        if shaft is None:
+            return False
+        st = _shaft_stamp_s(shaft)
+        if st != self._shaft_stamp:
+            self._shaft_stamp, self._shaft_seen = st, now_s
+        return bool(shaft.ok) and now_s - self._shaft_seen <= self.params.shaft_timeout_s
 
     def climb_out(self, vehicle_state: messages.VehicleState, now_s: float, shaft=None) -> DescentSetpoint:
         """Climb back out along the flown path from now on (latched; e.g. after AT_BOTTOM or ABORT)."""
@@ -329,12 +335,7 @@ class DescentController:
         Staleness by arrival: ``now_s`` may be any monotonic clock while stamps are capture times on
         the epoch clock (the node rejects frames that are already old when they arrive).
         """
-        fresh = False
-        if shaft is not None:
-            st = _shaft_stamp_s(shaft)
-            if st != self._shaft_stamp:
-                self._shaft_stamp, self._shaft_seen = st, now_s
-            fresh = bool(shaft.ok) and now_s - self._shaft_seen <= self.params.shaft_timeout_s
+        fresh = self._shaft_fresh(shaft, now_s)
         fused = self._fusion.update(now_s, pos[:2], shaft if fresh else None)
         return fresh, np.append(fused.drift_xy_m, 0.0)
 
