@@ -11,6 +11,7 @@ event loop.
 from __future__ import annotations
 
 import fnmatch
+import functools
 import json
 import logging
 import threading
@@ -323,8 +324,10 @@ def run_router(listen: list[str]) -> Any:
 # ---------------------------------------------------------------------------------------------
 
 
+@functools.lru_cache(maxsize=4096)
 def key_matches(pattern: str, key_expr: str) -> bool:
-    """Zenoh-style match: ``*`` is one chunk, ``**`` any number of chunks."""
+    """Zenoh-style match: ``*`` is one chunk, ``**`` any number of chunks (results kept: a bus asks
+    the same few pairs on every publish)."""
     p, k = pattern.split("/"), key_expr.split("/")
 
     def match(i: int, j: int) -> bool:
@@ -347,13 +350,17 @@ class _Bus:
     queryables: list[tuple[str, Any, Any]] = field(default_factory=list)
     tokens: dict[int, tuple[str, Any]] = field(default_factory=dict)
     watchers: list[tuple[str, Any, Any]] = field(default_factory=list)
+    # per key: the (callback, owner) of the subscribers and the raw subscribers' callbacks matching it,
+    # as of the subscriptions now (emptied whenever a subscription comes or goes)
+    routes: dict[str, tuple[tuple[tuple[Any, Any], ...], tuple[Any, ...]]] = field(default_factory=dict)
 
 
 class InMemoryLink:
     """:class:`Link` within one process, for unit tests. Links made with :meth:`peer` share a bus.
 
     Every message still goes through the codec, so a test sees exactly what Zenoh would carry.
-    Delivery is synchronous, on the publisher's thread.
+    Delivery is synchronous, on the publisher's thread. A payload is decoded once per publish and
+    the message (frozen, its sequences tuples) is handed to every subscriber.
     """
 
     def __init__(self, bus: _Bus | None = None) -> None:
@@ -368,16 +375,34 @@ class InMemoryLink:
     def publish(self, key_expr: str, msg: Any, *, video: bool = False) -> None:
         self.publish_raw(key_expr, messages.encode(msg))
 
+    def _routes(self, key_expr: str) -> tuple[tuple[tuple[Any, Any], ...], tuple[Any, ...]]:
+        bus = self._bus
+        with bus.lock:
+            hit = bus.routes.get(key_expr)
+            if hit is None:
+                hit = (tuple((cb, owner) for pat, cb, owner in bus.subs if key_matches(pat, key_expr)),
+                       tuple(cb for pat, cb, _ in bus.raw_subs if key_matches(pat, key_expr)))
+                if len(bus.routes) >= 4096:
+                    bus.routes.clear()
+                bus.routes[key_expr] = hit
+        return hit
+
     def publish_raw(self, key_expr: str, payload: bytes) -> None:
-        with self._bus.lock:
-            subs = [(cb, owner) for pat, cb, owner in self._bus.subs if key_matches(pat, key_expr)]
-            raws = [cb for pat, cb, _ in self._bus.raw_subs if key_matches(pat, key_expr)]
+        subs, raws = self._routes(key_expr)
         for cb in raws:
             _safe_call(cb, key_expr, payload)
+        msg = error = None
         for cb, owner in subs:
-            msg = _decode_or_log(owner, key_expr, payload)
-            if msg is not None:
-                _safe_call(cb, key_expr, msg)
+            if msg is None and error is None:
+                try:
+                    msg = messages.decode(payload)
+                except DecodeError as exc:
+                    error = exc
+            if error is not None:  # every subscriber's link counts it, as each would decode it
+                owner.decode_errors += 1
+                log.warning("dropped a payload on %s: %s", key_expr, error)
+                continue
+            _safe_call(cb, key_expr, msg)
 
     def subscribe(self, key_expr: str, callback: MessageCallback) -> Handle:
         return self._add(self._bus.subs, (key_expr, callback, self))
@@ -448,6 +473,7 @@ class InMemoryLink:
     def _add(self, registry: list, entry: tuple) -> Handle:
         with self._bus.lock:
             registry.append(entry)
+            self._bus.routes.clear()
         bus = self._bus
 
         class _H:
@@ -455,6 +481,7 @@ class InMemoryLink:
                 with bus.lock:
                     if entry in registry:
                         registry.remove(entry)
+                        bus.routes.clear()
 
         h = _H()
         self._mine.append(h)

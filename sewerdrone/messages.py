@@ -531,6 +531,14 @@ def _check_len(name: str, value: tuple, n: int) -> None:
 # ---------------------------------------------------------------------------------------------
 
 
+#: types ``to_json`` passes through as they are (exact types: an enum member or a numpy scalar is not one)
+_PLAIN = frozenset((str, int, float, bool, type(None)))
+#: a dataclass's field names in order, per class (``dataclasses.fields`` once, not per value)
+_FIELD_NAMES: dict[type, tuple[str, ...]] = {}
+#: what ``json.dumps(obj, separators=(",", ":"))`` builds on every call
+_JSON_ENCODER = json.JSONEncoder(separators=(",", ":"))
+
+
 def encode(msg: Any) -> bytes:
     """Encode a message (an instance of a type in :data:`MESSAGE_TYPES`) to bytes."""
     return _encode(msg)
@@ -544,6 +552,19 @@ def _encode(msg: Any, *, head_only: bool = False, head_size: int = 0) -> bytes:
     offset = [0]
 
     def to_json(value: Any) -> Any:
+        # the common cases first, exactly as the checks below would treat them: a plain JSON scalar
+        # as it is, a list of them copied, a message's fields by the names kept per class
+        t = type(value)
+        if t in _PLAIN:
+            return value
+        names = _FIELD_NAMES.get(t)
+        if names is not None:
+            return {n: (v if type(v) in _PLAIN else to_json(v)) for n in names for v in (getattr(value, n),)}
+        if t is tuple or t is list:
+            return [v if type(v) in _PLAIN else to_json(v) for v in value]
+        if dataclasses.is_dataclass(value) and not isinstance(value, type):
+            _FIELD_NAMES[t] = tuple(f.name for f in dataclasses.fields(value))
+            return to_json(value)
         if dataclasses.is_dataclass(value):
             return {f.name: to_json(getattr(value, f.name)) for f in dataclasses.fields(value)}
         if isinstance(value, enum.Enum):
@@ -567,7 +588,7 @@ def _encode(msg: Any, *, head_only: bool = False, head_size: int = 0) -> bytes:
             return value.item()
         return value
 
-    body = json.dumps(to_json(msg), separators=(",", ":")).encode()
+    body = _JSON_ENCODER.encode(to_json(msg)).encode()  # = json.dumps(..., separators=(",", ":"))
     tname = name.encode()
     if any(isinstance(b, BlobSpace) for b in blobs):
         if not head_only:
@@ -649,7 +670,150 @@ def decode(payload: bytes | bytearray | memoryview, expected: type | None = None
         obj = json.loads(body)
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise DecodeError(f"{name}: body is not valid JSON ({exc})") from exc
-    return _from_json(cls, obj, name, blobs)
+    conv = _DECODERS.get(cls)
+    if conv is None:
+        conv = _DECODERS[cls] = _decoder(cls)
+    try:
+        return conv(obj, blobs)
+    except Exception:  # the checks of _from_json, which says what is wrong
+        return _from_json(cls, obj, name, blobs)
+
+
+class _Invalid(Exception):
+    """A compiled decoder's check failed: :func:`_from_json` decodes the message again to say why."""
+
+
+#: a compiled decoder per message class: ``conv(json_value, blobs)``
+_DECODERS: dict[type, Any] = {}
+
+
+def _decoder(tp: Any) -> Any:
+    """``conv(value, blobs)`` for the type hint ``tp``: what :func:`_from_json` returns for a value it
+    accepts, with the same checks (a JSON value has exact types: dict, list, str, int, float, bool,
+    None), built once per type instead of reading the hints per value; any value it refuses raises
+    (:class:`_Invalid` or the constructor's error) and :func:`decode` asks ``_from_json`` for the reason."""
+    origin = typing.get_origin(tp)
+    args = typing.get_args(tp)
+    if origin in (Union, types.UnionType):
+        non_none = [a for a in args if a is not type(None)]
+        if len(non_none) != 1:
+            def bad_union(value: Any, blobs: memoryview) -> Any:
+                if value is None and type(None) in args:
+                    return None
+                raise _Invalid(tp)
+            return bad_union
+        inner = _decoder(non_none[0])
+        if type(None) not in args:
+            return inner
+        return lambda value, blobs: None if value is None else inner(value, blobs)
+    if dataclasses.is_dataclass(tp):
+        hints = _hints(tp)
+        fields = [(f.name, _decoder(hints[f.name]), f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING)
+                  for f in dataclasses.fields(tp)]
+
+        def dataclass_(value: Any, blobs: memoryview) -> Any:
+            if type(value) is not dict:
+                raise _Invalid(tp)
+            kwargs = {}
+            for name, conv, required in fields:
+                if name in value:
+                    kwargs[name] = conv(value[name], blobs)
+                elif required:
+                    raise _Invalid(name)
+            if len(kwargs) != len(value):  # a key that is not a field
+                raise _Invalid(tp)
+            return tp(**kwargs)
+        return dataclass_
+    if origin is tuple:
+        if len(args) == 2 and args[1] is Ellipsis:
+            if args[0] is float:
+                def floats(value: Any, blobs: memoryview) -> Any:
+                    if type(value) is not list:
+                        raise _Invalid(tp)
+                    for v in value:
+                        if type(v) is not float:
+                            return tuple(_float(v, blobs) for v in value)
+                    return tuple(value)
+                return floats
+            each = _decoder(args[0])
+
+            def var_tuple(value: Any, blobs: memoryview) -> Any:
+                if type(value) is not list:
+                    raise _Invalid(tp)
+                return tuple([each(v, blobs) for v in value])
+            return var_tuple
+        convs = [_decoder(a) for a in args]
+        n = len(convs)
+        if all(a is float for a in args):
+            def float_tuple(value: Any, blobs: memoryview) -> Any:
+                if type(value) is not list or len(value) != n:
+                    raise _Invalid(tp)
+                for v in value:
+                    if type(v) is not float:
+                        return tuple(_float(v, blobs) for v in value)
+                return tuple(value)
+            return float_tuple
+
+        def fixed_tuple(value: Any, blobs: memoryview) -> Any:
+            if type(value) is not list or len(value) != n:
+                raise _Invalid(tp)
+            return tuple([c(v, blobs) for c, v in zip(convs, value)])
+        return fixed_tuple
+    if origin is dict:
+        each = _decoder(args[1])
+
+        def dict_(value: Any, blobs: memoryview) -> Any:
+            if type(value) is not dict:
+                raise _Invalid(tp)
+            return {k: each(v, blobs) for k, v in value.items()}
+        return dict_
+    if isinstance(tp, type) and issubclass(tp, enum.Enum):
+        members = tp._value2member_map_
+
+        def enum_(value: Any, blobs: memoryview) -> Any:
+            return members[value] if type(value) is str and value in members else tp(value)
+        return enum_
+    if tp is bool:
+        return _bool
+    if tp is int:
+        return _int
+    if tp is float:
+        return _float
+    if tp is str:
+        return _str
+    if tp is bytes:
+        return lambda value, blobs: _from_json(bytes, value, "", blobs)
+
+    def unsupported(value: Any, blobs: memoryview) -> Any:
+        raise _Invalid(tp)
+    return unsupported
+
+
+def _bool(value: Any, blobs: memoryview) -> bool:
+    if type(value) is not bool:
+        raise _Invalid(bool)
+    return value
+
+
+def _int(value: Any, blobs: memoryview) -> int:
+    if type(value) is not int:
+        raise _Invalid(int)
+    return value
+
+
+def _float(value: Any, blobs: memoryview) -> float:
+    t = type(value)
+    if t is float:
+        return value
+    if t is not int:
+        raise _Invalid(float)
+    return float(value)
+
+
+def _str(value: Any, blobs: memoryview) -> str:
+    if type(value) is not str:
+        raise _Invalid(str)
+    return value
 
 
 _HINTS: dict[type, dict[str, Any]] = {}
