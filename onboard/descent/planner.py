@@ -41,7 +41,9 @@ from __future__ import annotations
 
 import math
 import time
+from bisect import bisect_left
 from dataclasses import dataclass, field
+from functools import lru_cache
 
 import numpy as np
 
@@ -284,8 +286,63 @@ class DescentResult:
 # Input checks
 # ---------------------------------------------------------------------------------------------
 
+_F32_TINY = np.float32(np.finfo(np.float32).smallest_subnormal)  # the least positive float32
+_F32_MAX = np.float32(np.finfo(np.float32).max)
 
-def _check_inputs(depth_m, camera_info, T_map_optical) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+
+@dataclass(frozen=True)
+class _Camera:
+    """What the planner derives from one camera's ``CameraInfo``, checked and computed once per camera
+    (read-only arrays; :func:`_camera`).
+
+    ``valid_lo``/``valid_hi`` and ``near_hi`` are float32 bounds for the depth tests: a depth ``d``
+    (float32) is valid when ``valid_lo ≤ d ≤ valid_hi`` (finite, positive and within the camera's
+    range, as NumPy compares a float32 array with the range's floats: in float32) and too near when
+    ``_F32_TINY ≤ d ≤ near_hi`` (positive, below the minimum range); ``near_hi`` is None when nothing
+    can be too near.
+    """
+
+    K: np.ndarray
+    T_optical_base: np.ndarray
+    dmin: float
+    dmax: float
+    valid_lo: np.float32
+    valid_hi: np.float32
+    near_hi: np.float32 | None
+
+
+def _camera(camera_info: messages.CameraInfo) -> _Camera:
+    return _camera_cached(camera_info.K, camera_info.D, camera_info.distortion_model, camera_info.T_base_optical,
+                          camera_info.depth_min_m, camera_info.depth_max_m)
+
+
+@lru_cache(maxsize=16)
+def _camera_cached(K_rowmajor, D, distortion_model, T_base_optical, depth_min_m, depth_max_m) -> _Camera:
+    if distortion_model != messages.DistortionModel.NONE and D:
+        raise ValueError("camera_info must describe a pinhole depth camera (distortion_model none)")
+    K = np.asarray(K_rowmajor, dtype=float).reshape(3, 3)
+    if not (np.all(np.isfinite(K)) and K[0, 0] > 0 and K[1, 1] > 0):
+        raise ValueError("camera_info.K must be finite with positive focal lengths")
+    T_optical_base = invert_transform(np.asarray(T_base_optical, dtype=float).reshape(4, 4))
+    dmin = float(depth_min_m) if depth_min_m > 0 else 0.0
+    dmax = float(depth_max_m) if depth_max_m > 0 else math.inf
+    with np.errstate(over="ignore"):
+        lo32, hi32 = np.float32(dmin), np.float32(dmax)
+    for a in (K, T_optical_base):
+        a.setflags(write=False)
+    return _Camera(
+        K=K,
+        T_optical_base=T_optical_base,
+        dmin=dmin,
+        dmax=dmax,
+        valid_lo=lo32 if lo32 > 0 else _F32_TINY,
+        valid_hi=min(hi32, _F32_MAX),
+        near_hi=np.nextafter(lo32, np.float32(0)) if lo32 > _F32_TINY else None,
+    )
+
+
+def _checked(depth_m, camera_info, T_map_optical) -> tuple[np.ndarray, _Camera, np.ndarray, np.ndarray]:
+    """The checked inputs: depth (float32), the camera's constants, ``T_map_optical`` and ``T_map_base``."""
     if not isinstance(depth_m, np.ndarray):
         raise ValueError(f"depth_m must be a numpy array (H, W) of float metres, got {type(depth_m).__name__}")
     if depth_m.ndim != 2:
@@ -301,17 +358,18 @@ def _check_inputs(depth_m, camera_info, T_map_optical) -> tuple[np.ndarray, np.n
         raise ValueError(
             f"depth_m has shape {depth_m.shape} but camera_info says {camera_info.height}×{camera_info.width} (H×W)"
         )
-    if camera_info.D_array() is not None:
-        raise ValueError("camera_info must describe a pinhole depth camera (distortion_model none)")
-    K = camera_info.K_matrix()
-    if not (np.all(np.isfinite(K)) and K[0, 0] > 0 and K[1, 1] > 0):
-        raise ValueError("camera_info.K must be finite with positive focal lengths")
+    cam = _camera(camera_info)
     T = np.asarray(T_map_optical, dtype=float)
     if T.shape != (4, 4) or not np.all(np.isfinite(T)):
         raise ValueError(f"T_map_optical must be a finite (4, 4) transform, got shape {T.shape}")
-    T_base_optical = camera_info.T_base_optical_matrix()
-    T_map_base = T @ invert_transform(T_base_optical)
-    return depth_m.astype(np.float32, copy=False), K, T, T_map_base
+    return depth_m.astype(np.float32, copy=False), cam, T, T @ cam.T_optical_base
+
+
+def _check_inputs(depth_m, camera_info, T_map_optical) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The checked inputs ``(depth float32, K, T_map_optical, T_map_base)``, fresh arrays (for the shaft
+    localizer and the survey); ValueError naming what breaks the contract."""
+    depth, cam, T, T_map_base = _checked(depth_m, camera_info, T_map_optical)
+    return depth, cam.K.copy(), T, T_map_base
 
 
 def _gate_reference(K: np.ndarray, T: np.ndarray, params: DescentParams, up: bool = False) -> np.ndarray:
@@ -328,7 +386,8 @@ def _gate_reference(K: np.ndarray, T: np.ndarray, params: DescentParams, up: boo
 
 
 def _fill_invalid(depth: np.ndarray, valid: np.ndarray, dmin: float, params: DescentParams, ds: int = 1) -> np.ndarray:
-    """Depth (H, W) to assume for invalid pixels that are obstacles; +inf where they are free.
+    """Depth (H, W) float32 with each invalid pixel replaced by the depth to assume for it: that of an
+    obstacle, or +inf where it is free (``depth`` itself where ``valid``).
 
     A ToF camera returns no depth both for surfaces nearer than its minimum range and for those
     beyond its maximum (and drops single pixels). Each connected invalid region is judged by the
@@ -342,12 +401,13 @@ def _fill_invalid(depth: np.ndarray, valid: np.ndarray, dmin: float, params: Des
     """
     import cv2
 
-    out = np.full(depth.shape, np.inf, dtype=np.float32)
-    invalid = (~valid).astype(np.uint8)
-    n, labels = cv2.connectedComponents(invalid, connectivity=8)
+    n, labels, stats, _ = cv2.connectedComponentsWithStats((~valid).view(np.uint8), connectivity=8)
     if n <= 1:
-        return out
-    lab_d = cv2.dilate(labels.astype(np.float32), np.ones((3, 3), np.uint8))
+        return depth
+    # each valid pixel next to an invalid region (8-neighbourhood) is on that region's border; one
+    # next to several regions counts for the highest label
+    lab_small = labels.astype(np.uint16 if n <= 0xFFFF else np.float32)  # cv2.dilate takes no int32
+    lab_d = cv2.dilate(lab_small, None)
     ring = valid & (lab_d > 0)
     lab_ring = lab_d[ring].astype(np.int64)
     d_ring = depth[ring].astype(np.float64)
@@ -355,7 +415,7 @@ def _fill_invalid(depth: np.ndarray, valid: np.ndarray, dmin: float, params: Des
     counts = np.bincount(lab_ring, minlength=n)
     mins = np.full(n, np.inf)
     np.minimum.at(mins, lab_ring, d_ring)
-    area = np.bincount(labels.ravel(), minlength=n)
+    area = stats[:, cv2.CC_STAT_AREA]
     with np.errstate(invalid="ignore", divide="ignore"):
         mean_border = np.where(counts > 0, sums / np.maximum(counts, 1), np.inf)
     fill = np.full(n, np.inf)
@@ -364,14 +424,61 @@ def _fill_invalid(depth: np.ndarray, valid: np.ndarray, dmin: float, params: Des
     hole = ~too_near & ((area <= max_hole) | (mean_border < params.near_invalid_m)) & np.isfinite(mins)
     fill[too_near] = dmin
     fill[hole] = mins[hole]
-    fill[0] = np.inf  # label 0 is the valid pixels
-    return np.where(labels > 0, fill[labels], np.inf).astype(np.float32)
+    out = fill.astype(np.float32)[labels]  # label 0 (the valid pixels) is replaced next
+    np.copyto(out, depth, where=valid)
+    return out
+
+
+def _median(a: np.ndarray) -> float:
+    """``float(np.median(a))`` of a 1-D float64 array without NaN (the same value, without its overhead)."""
+    n = a.size
+    if n % 2:
+        return float(np.partition(a, n // 2)[n // 2])
+    p = np.partition(a, (n // 2 - 1, n // 2))
+    return float((p[n // 2 - 1] + p[n // 2]) / 2)
+
+
+def _percentile(a: np.ndarray, q: int):
+    """``np.percentile(a, q)`` (method linear, ``q`` a Python int) of a 1-D array without NaN: the same
+    value and dtype (NumPy's interpolation, written out), without its overhead."""
+    n = a.size
+    vi = (n - 1) * (q / 100)
+    if vi >= n - 1:
+        return np.partition(a, n - 1)[n - 1]
+    i = math.floor(vi)
+    p = np.partition(a, (i, i + 1))
+    lo, hi = p[i], p[i + 1]
+    g = vi - i
+    diff = hi - lo
+    return hi - diff * (1 - g) if g >= 0.5 else lo + diff * g
+
+
+def _quantiles(a: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """``np.quantile(a.astype(np.float64), q)`` (method linear) of a 1-D float array without NaN for ``q``
+    in [0, 1]: the same values (NumPy's interpolation, written out per level in float64), without its
+    overhead."""
+    n = a.size
+    s = np.sort(a)  # the order statistics (the same in a's dtype as in float64)
+    out = np.empty(len(q))
+    for j, qj in enumerate(q.tolist()):
+        vi = (n - 1) * qj
+        if vi >= n - 1:
+            out[j] = s[n - 1]
+            continue
+        i = math.floor(vi)
+        lo, hi = float(s[i]), float(s[i + 1])
+        g = vi - i
+        diff = hi - lo
+        out[j] = hi - diff * (1 - g) if g >= 0.5 else lo + diff * g
+    return out
 
 
 def _floor_distance(
-    depth: np.ndarray, valid: np.ndarray, K: np.ndarray, T: np.ndarray, ref_px: np.ndarray, params: DescentParams
+    depth: np.ndarray, valid: np.ndarray, K: np.ndarray, T: np.ndarray, ref_px: np.ndarray, params: DescentParams,
+    vals: np.ndarray,
 ) -> float | None:
-    """Camera height above a level surface seen around the image centre, or None."""
+    """Camera height above a level surface seen around the image centre, or None (``vals``: the valid
+    depths in raster order, ``depth[valid]``)."""
     h, w = depth.shape
     r = params.floor_window_px
     u0, v0 = int(round(ref_px[0])), int(round(ref_px[1]))
@@ -379,44 +486,50 @@ def _floor_distance(
     if ul >= ur or vt >= vb:
         return None
     patch_valid = valid[vt:vb, ul:ur]
-    if patch_valid.mean() < 0.6:
+    if int(np.count_nonzero(patch_valid)) / patch_valid.size < 0.6:
         return None
     vv, uu = np.nonzero(patch_valid)
     d = depth[vt:vb, ul:ur][patch_valid].astype(float)
     xy = np.column_stack(((uu + ul - K[0, 2]) / K[0, 0], (vv + vt - K[1, 2]) / K[1, 1]))
     p_opt = np.column_stack((xy * d[:, None], d))
     z_map = p_opt @ T[2, :3] + T[2, 3]
-    z_med = float(np.median(z_map))
-    mad = float(np.median(np.abs(z_map - z_med)))
+    z_med = _median(z_map)
+    mad = _median(np.abs(z_map - z_med))
     if mad > params.floor_flatness_m:
         return None  # a wall or the ladder, not a level floor
     # The floor must be the farthest thing in view, not a ledge or the ladder's top.
-    far = depth[valid][::7]
-    if np.percentile(far, 95) > float(np.median(d)) + 0.3:
+    far = vals[::7]
+    if _percentile(far, 95) > _median(d) + 0.3:
         return None
     return float(T[2, 3] - z_med)
 
 
-def _region_centre(free: np.ndarray, ref_px: np.ndarray, gate_px: float, params: DescentParams):
+def _region_centre(free: np.ndarray, ref_px: np.ndarray, gate_px: float, params: DescentParams, free_padded=None):
     """Per connected free region, the point farthest from any obstacle or the image border.
 
+    ``free_padded`` (optional): ``free`` inside a one-pixel border of obstacles, (H + 2, W + 2) uint8.
     Returns ``(center_uv, clearance_px, reason)``: the best centre within the gate, or NaN and why.
     """
     import cv2
 
     h, w = free.shape
-    padded = np.zeros((h + 2, w + 2), np.uint8)
-    padded[1:-1, 1:-1] = free
-    dt = cv2.distanceTransform(padded, cv2.DIST_L2, 5)[1:-1, 1:-1]
+    if free_padded is None:
+        free_padded = np.zeros((h + 2, w + 2), np.uint8)
+        free_padded[1:-1, 1:-1] = free
+    dt_padded = cv2.distanceTransform(free_padded, cv2.DIST_L2, 5)
+    dt = dt_padded[1:-1, 1:-1]
     # Fast path: the point farthest from all obstacles is its own region's centre and the best of
     # all; when it passes the gate (and its region is surely big enough) no labelling is needed.
-    idx = int(np.argmax(dt))
-    v0, u0 = divmod(idx, w)
-    peak = float(dt[v0, u0])
+    # (The first maximum in raster order; the border is 0, so with any free pixel it is inside.)
+    idx = int(np.argmax(dt_padded))
+    peak = float(dt_padded.flat[idx])
+    v0, u0 = divmod(idx, w + 2)
+    v0, u0 = v0 - 1, u0 - 1
     if peak >= 2.0 and math.isfinite(peak):
-        uv = np.array([u0, v0], dtype=float) + _subpixel_peak(dt, u0, v0)
-        if float(np.hypot(*(uv - ref_px))) <= gate_px:
-            return (float(uv[0]), float(uv[1])), peak, ""
+        du, dv = _subpixel_peak(dt, u0, v0)
+        uv = (u0 + du, v0 + dv)
+        if float(np.hypot(uv[0] - ref_px[0], uv[1] - ref_px[1])) <= gate_px:
+            return uv, peak, ""
     n, labels, stats, _ = cv2.connectedComponentsWithStats(free.view(np.uint8), connectivity=8)
     areas = stats[1:, cv2.CC_STAT_AREA]
     order = np.argsort(-areas)[:8] + 1
@@ -434,38 +547,40 @@ def _region_centre(free: np.ndarray, ref_px: np.ndarray, gate_px: float, params:
         sub = np.where(labels[y : y + bh, x : x + bw] == k, dt[y : y + bh, x : x + bw], -1.0)
         idx = int(np.argmax(sub))
         cv_, cu = divmod(idx, bw)
-        uv = np.array([cu + x, cv_ + y], dtype=float) + _subpixel_peak(dt, cu + x, cv_ + y)
+        du, dv = _subpixel_peak(dt, cu + x, cv_ + y)
+        uv = (float(cu + x) + du, float(cv_ + y) + dv)
         clear = float(sub.flat[idx])
-        dist = float(np.hypot(*(uv - ref_px)))
+        dist = float(np.hypot(uv[0] - ref_px[0], uv[1] - ref_px[1]))
         if dist > (max(gate_px, closed_gate) if closed else gate_px):
             rejected.append((dist, uv, clear))
             continue
         if best is None or clear > best[1]:
             best = (uv, clear)
     if best is not None:
-        return (float(best[0][0]), float(best[0][1])), best[1], ""
+        return best[0], best[1], ""
     dist, uv, clear = min(rejected, key=lambda r: r[0])
     s = params.downsample
     return (
-        (float(uv[0]), float(uv[1])),
+        uv,
         clear,
         f"centre ({uv[0] * s + (s - 1) / 2:.0f}, {uv[1] * s + (s - 1) / 2:.0f}) is {dist * s:.0f} px from the "
         f"image centre, beyond the {params.gate_px:.0f} px gate",
     )
 
 
-def _subpixel_peak(dt: np.ndarray, u: int, v: int) -> np.ndarray:
+def _subpixel_peak(dt: np.ndarray, u: int, v: int) -> tuple[float, float]:
     """Sub-pixel offset (du, dv) of a distance-transform maximum by a parabola through each axis."""
     h, w = dt.shape
-    out = np.zeros(2)
+    f0 = float(dt[v, u])
+    out = [0.0, 0.0]
     for k, (a, c) in enumerate((((v, u - 1), (v, u + 1)), ((v - 1, u), (v + 1, u)))):
         if not (0 <= a[0] < h and 0 <= a[1] < w and 0 <= c[0] < h and 0 <= c[1] < w):
             continue
-        fm, f0, fp = float(dt[a]), float(dt[v, u]), float(dt[c])
+        fm, fp = float(dt[a]), float(dt[c])
         den = fm - 2 * f0 + fp
         if den < -1e-9:
-            out[k] = float(np.clip(0.5 * (fm - fp) / den, -0.5, 0.5))
-    return out
+            out[k] = min(max(0.5 * (fm - fp) / den, -0.5), 0.5)
+    return out[0], out[1]
 
 
 def _fail(reason, *, drone_pos, invalid_fraction, stamp_ns, t0, intervals=(), floor=None, edges=None):
@@ -555,12 +670,12 @@ def _plan(depth_m, camera_info, T_map_optical, *, params: DescentParams, stamp_n
     t0 = time.perf_counter()
     import cv2
 
-    depth, K, T, T_map_base = _check_inputs(depth_m, camera_info, T_map_optical)
+    depth, cam, T, T_map_base = _checked(depth_m, camera_info, T_map_optical)
+    K = cam.K
     drone_pos = T_map_base[:3, 3].copy()
     h, w = depth.shape
     fx = float(K[0, 0])
-    dmin = float(camera_info.depth_min_m) if camera_info.depth_min_m > 0 else 0.0
-    dmax = float(camera_info.depth_max_m) if camera_info.depth_max_m > 0 else np.inf
+    dmin = cam.dmin
 
     if now_ns is not None and (now_ns - stamp_ns) > params.max_age_s * 1e9:
         return _fail(
@@ -568,11 +683,11 @@ def _plan(depth_m, camera_info, T_map_optical, *, params: DescentParams, stamp_n
             drone_pos=drone_pos, invalid_fraction=math.nan, stamp_ns=stamp_ns, t0=t0,
         )
 
-    with np.errstate(invalid="ignore"):
-        finite = np.isfinite(depth) & (depth > 0)
-        valid = finite & (depth >= dmin) & (depth <= dmax)
-        too_near = finite & (depth < dmin)
-    n_valid = int(valid.sum())
+    # valid: finite, positive and within the camera's range; too near: positive, below its minimum
+    # (float32 bounds: the tests NumPy makes comparing the float32 frame with the range, NaN failing both)
+    valid = depth >= cam.valid_lo
+    valid &= depth <= cam.valid_hi
+    n_valid = int(np.count_nonzero(valid))
     invalid_fraction = 1.0 - n_valid / depth.size
     if n_valid == 0:
         return _fail("no valid depth pixels in the frame", drone_pos=drone_pos, invalid_fraction=1.0, stamp_ns=stamp_ns, t0=t0)
@@ -582,9 +697,10 @@ def _plan(depth_m, camera_info, T_map_optical, *, params: DescentParams, stamp_n
             f"{params.max_invalid_fraction:.0%} and {params.min_valid_px} px)",
             drone_pos=drone_pos, invalid_fraction=invalid_fraction, stamp_ns=stamp_ns, t0=t0,
         )
+    vals = depth[valid]  # the valid depths in raster order
 
     ref_px = _gate_reference(K, T, params, up)
-    floor = None if up else _floor_distance(depth, valid, K, T, ref_px, params)
+    floor = None if up else _floor_distance(depth, valid, K, T, ref_px, params, vals)
     if floor is not None and floor <= params.bottom_height_m:
         return DescentResult(
             ok=True,
@@ -600,28 +716,30 @@ def _plan(depth_m, camera_info, T_map_optical, *, params: DescentParams, stamp_n
         )
 
     # Work on a min-pooled grid (nearest depth of each block, so no obstacle is lost): the distance
-    # transforms dominate the cost and a 2× grid makes them 4× cheaper.
+    # transforms dominate the cost and a 2× grid makes them 4× cheaper. Known depths: valid ones,
+    # too near ones at the nearest depth we plan with, +inf for the rest (judged by _fill_invalid).
     ds = params.downsample
     d_near_min = np.float32(max(dmin, 0.05))
-    known = np.where(valid, depth, np.where(too_near, d_near_min, np.float32(np.inf)))
+    known = np.full(depth.shape, np.inf, dtype=np.float32)
+    np.copyto(known, depth, where=valid)
+    if cam.near_hi is not None:
+        too_near = depth >= _F32_TINY
+        too_near &= depth <= cam.near_hi
+        known[too_near] = d_near_min
     if ds > 1:
         hp, wp = h // ds, w // ds
         known = _pool(known[: hp * ds, : wp * ds], ds, np.minimum)
-        Kp = K.copy()
-        Kp[0, 0], Kp[1, 1] = K[0, 0] / ds, K[1, 1] / ds
-        Kp[0, 2], Kp[1, 2] = (K[0, 2] - (ds - 1) / 2) / ds, (K[1, 2] - (ds - 1) / 2) / ds
+        Kp = _pooled_K(K, ds)
     else:
         hp, wp, Kp = h, w, K
-    known_ok = np.isfinite(known)
-    depth_v = np.where(known_ok, known, _fill_invalid(known, known_ok, float(d_near_min), params, ds))
+    depth_v = _fill_invalid(known, known != np.inf, float(d_near_min), params, ds)
     fxp = float(Kp[0, 0])
     ref_p = (ref_px - (ds - 1) / 2) / ds
     gate_p = params.gate_px / ds
 
     # Step 1: equal-count depth intervals (quantiles of the valid depths; a subsample is plenty).
-    vals = depth[valid]
     sub = vals[:: max(1, len(vals) // 4096)]
-    edges = np.quantile(sub.astype(np.float64), np.linspace(0.0, 1.0, params.n_intervals + 1))
+    edges = _quantiles(sub, _linspace01(params.n_intervals))
     edges[0] = float(vals.min())
     edges[-1] = float(vals.max())
     edges = np.maximum.accumulate(edges)
@@ -629,12 +747,21 @@ def _plan(depth_m, camera_info, T_map_optical, *, params: DescentParams, stamp_n
     # Step 2–3: dilate each depth's obstacles by the clearance in pixels *at that depth*; the
     # interval's own pixels are binned finer (depth ratio ≤ dilation_bin_ratio), each bin dilated at
     # its near edge (conservative within the ratio), and accumulated with everything nearer.
+    # A bin (b_lo, c] holds the pixels with b_lo < depth ≤ c, the comparisons made in float32 as
+    # NumPy makes them for the float32 depths; the bins follow each other, so "not in the bin" is
+    # "beyond c, or at most b_lo" (the previous bin's "at most c").
     r_m = params.clearance_radius_m
     d_floor = max(dmin, 0.05)
-    acc = np.zeros((hp, wp), dtype=bool)  # accumulated dilated occupancy
+    # accumulated dilated occupancy, inside a one-pixel border of obstacles (the image border, for
+    # the distance transform of the free area)
+    acc_pad = np.ones((hp + 2, wp + 2), dtype=bool)
+    acc = acc_pad[1:-1, 1:-1]
+    acc[...] = False
     acc_path = np.zeros((hp, wp), dtype=bool)  # accumulated occupancy dilated by path_clearance_m
-    free_masks = np.zeros((params.n_intervals, hp, wp), dtype=bool)
-    path_masks = np.zeros((params.n_intervals, hp, wp), dtype=bool)
+    free_masks = np.empty((params.n_intervals, hp, wp), dtype=bool)
+    path_masks = np.empty((params.n_intervals, hp, wp), dtype=bool)
+    at_most_lo = np.zeros((hp, wp), dtype=bool)  # depth_v ≤ the current bin's lower bound
+    n_at_most_lo = 0
     intervals: list[IntervalResult] = []
     lo_prev = -np.inf
     for i in range(params.n_intervals):
@@ -647,20 +774,33 @@ def _plan(depth_m, camera_info, T_map_optical, *, params: DescentParams, stamp_n
         cuts.append(hi)
         b_lo = lo_prev
         for c in cuts:
-            own = (depth_v > b_lo) & (depth_v <= c)
+            beyond = depth_v > c
+            n_own = depth_v.size - int(np.count_nonzero(beyond)) - n_at_most_lo
             d_near = max(b_lo if math.isfinite(b_lo) else lo, d_floor)
             b_lo = c
-            if not own.any():
-                continue
-            dt_own = cv2.distanceTransform((~own).view(np.uint8), cv2.DIST_L2, 5)
-            acc |= dt_own < fxp * r_m / d_near
-            acc_path |= dt_own < fxp * params.path_clearance_m / d_near + 0.5
+            if n_own:
+                not_own = beyond | at_most_lo
+                r_own = fxp * r_m / d_near
+                r_path = fxp * params.path_clearance_m / d_near + 0.5
+                # Only pixels nearer than the radii to the bin's pixels change: the transform runs
+                # on the bin's bounding box grown by them (its values there are those of the whole
+                # image: a chamfer distance is at least the L∞ one, and the shortest chamfer path
+                # between two pixels stays in the box they span).
+                bx, by, bw, bh = cv2.boundingRect(np.logical_not(not_own).view(np.uint8))
+                m = int(math.ceil(max(r_own, r_path))) + 1
+                y0, y1, x0, x1 = max(0, by - m), min(hp, by + bh + m), max(0, bx - m), min(wp, bx + bw + m)
+                dt_own = cv2.distanceTransform(not_own.view(np.uint8)[y0:y1, x0:x1], cv2.DIST_L2, 5)
+                acc[y0:y1, x0:x1] |= dt_own < r_own
+                acc_path[y0:y1, x0:x1] |= dt_own < r_path
+                np.logical_not(beyond, out=at_most_lo)
+                n_at_most_lo += n_own
         lo_prev = hi
         r_px = fx * r_m / max(lo, d_floor)
-        free = ~acc
+        free_pad = ~acc_pad
+        free = free_pad[1:-1, 1:-1]
         free_masks[i] = free
-        path_masks[i] = ~acc_path
-        free_fraction = float(free.mean())
+        np.logical_not(acc_path, out=path_masks[i])
+        free_fraction = int(np.count_nonzero(free)) / free.size
         d_mid = 0.5 * (lo + hi)
         if hi <= lo and i > 0:
             intervals.append(IntervalResult(lo, hi, r_px, free_fraction, (math.nan, math.nan), 0.0, 0.0, False,
@@ -670,7 +810,7 @@ def _plan(depth_m, camera_info, T_map_optical, *, params: DescentParams, stamp_n
             intervals.append(IntervalResult(lo, hi, r_px, 0.0, (math.nan, math.nan), 0.0, 0.0, False,
                                             f"no free area left after dilating obstacles by {r_px:.0f} px"))
             continue
-        uv_p, clear_p, why = _region_centre(free, ref_p, gate_p, params)
+        uv_p, clear_p, why = _region_centre(free_masks[i], ref_p, gate_p, params, free_pad.view(np.uint8))
         uv = (uv_p[0] * ds + (ds - 1) / 2, uv_p[1] * ds + (ds - 1) / 2)
         clear_px = clear_p * ds
         clear_m = clear_px * d_mid / fx + params.margin_m if math.isfinite(clear_px) else 0.0
@@ -687,7 +827,7 @@ def _plan(depth_m, camera_info, T_map_optical, *, params: DescentParams, stamp_n
 
     # Step 5: the path, in small z steps, each checked against the frame's seen surfaces.
     floor_z = None if floor is None else float(T[2, 3] - floor)
-    T_opt_map = invert_transform(T)
+    T_opt_map = None
     waypoints = [drone_pos.copy()]
     final: list[IntervalResult] = []
     for iv in intervals:
@@ -705,6 +845,8 @@ def _plan(depth_m, camera_info, T_map_optical, *, params: DescentParams, stamp_n
             continue
         steps = max(1, int(math.ceil(dz / params.z_step_m)))
         seg = prev[None, :] + (target - prev)[None, :] * (np.arange(1, steps + 1)[:, None] / steps)
+        if T_opt_map is None:
+            T_opt_map = invert_transform(T)
         why = _check_segment(seg, T_opt_map, Kp, edges, path_masks)
         if why:
             final.append(_replace(iv, accepted=False, reason=why))
@@ -744,6 +886,22 @@ def _plan(depth_m, camera_info, T_map_optical, *, params: DescentParams, stamp_n
     )
 
 
+@lru_cache(maxsize=8)
+def _linspace01(n: int) -> np.ndarray:
+    """The quantile levels of ``n`` equal-count intervals (read-only)."""
+    q = np.linspace(0.0, 1.0, n + 1)
+    q.setflags(write=False)
+    return q
+
+
+def _pooled_K(K: np.ndarray, ds: int) -> np.ndarray:
+    """The camera matrix of the grid min-pooled by ``ds`` (pixel centres of the blocks)."""
+    Kp = K.copy()
+    Kp[0, 0], Kp[1, 1] = K[0, 0] / ds, K[1, 1] / ds
+    Kp[0, 2], Kp[1, 2] = (K[0, 2] - (ds - 1) / 2) / ds, (K[1, 2] - (ds - 1) / 2) / ds
+    return Kp
+
+
 def _back_project_plane(uv, K: np.ndarray, T: np.ndarray, plane_z_m: float):
     """Thesis eqs. 4.1–4.6 for one pinhole pixel onto ``z = plane_z_m`` (as
     :func:`sewerdrone.geometry.back_project`, without its per-call checks: this runs per interval)."""
@@ -778,18 +936,19 @@ def _check_segment(seg: np.ndarray, T_opt_map: np.ndarray, K: np.ndarray, edges:
     """Why a path segment (M, 3) in ``map`` is unsafe, or "" when every step is clear in the frame."""
     h, w = path_masks.shape[1:]
     p = seg @ T_opt_map[:3, :3].T + T_opt_map[:3, 3]
-    d_first = float(edges[0])
-    for q in p:
-        if q[2] <= 1e-3:
+    edge_list = edges.tolist()
+    d_first = edge_list[0]
+    fx, cx, fy, cy = float(K[0, 0]), float(K[0, 2]), float(K[1, 1]), float(K[1, 2])
+    k_max = len(path_masks) - 1
+    for x, y, z in p.tolist():
+        if z <= 1e-3:
             continue  # at or above the camera: not seen by a downward camera
         # nearer than anything measured: check the same lateral position at the nearest depth
-        qz = max(float(q[2]), d_first)
-        u = K[0, 0] * q[0] / qz + K[0, 2]
-        v = K[1, 1] * q[1] / qz + K[1, 2]
-        ui, vi = int(round(u)), int(round(v))
+        qz = max(z, d_first)
+        ui, vi = round(fx * x / qz + cx), round(fy * y / qz + cy)
         if not (0 <= ui < w and 0 <= vi < h):
             return f"path leaves the field of view at {qz:.2f} m depth"
-        k = min(max(int(np.searchsorted(edges, q[2])) - 1, 0), len(path_masks) - 1)
+        k = min(max(bisect_left(edge_list, z) - 1, 0), k_max)
         if not path_masks[k, vi, ui]:
             return f"path to the centre crosses a surface seen at {qz:.2f} m depth"
     return ""
