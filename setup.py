@@ -12,5 +12,8 @@ setup(
         Extension("onboard.detection._aamed_c", ["onboard/detection/native/aamed.c"],
                   extra_compile_args=_FLAGS, optional=True),
         Extension("sim._render_c", ["sim/native/render.c"], extra_compile_args=_FLAGS, optional=True),
+        # the shaft fit: no contraction into FMA beyond the fma() it writes (its points are NumPy's bit for bit)
+        Extension("onboard.descent._shaft_c", ["onboard/descent/native/shaft.c"],
+                  extra_compile_args=_FLAGS + ["-ffp-contract=off"], optional=True),
     ]
 )

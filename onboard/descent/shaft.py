@@ -309,6 +309,159 @@ def _weighted_median(values: np.ndarray, weights: np.ndarray) -> float:
     return float(values[order][np.searchsorted(cw, 0.5 * cw[-1])])
 
 
+# ---------------------------------------------------------------------------------------------
+# The C kernel (onboard/descent/native/shaft.c), with the NumPy code above as the fallback
+# ---------------------------------------------------------------------------------------------
+
+_NATIVE = "onboard.descent._shaft_c"
+_NATIVE_FUNCS = ("sd_shaft_wall_points", "sd_shaft_fit_slabs", "sd_shaft_ladder")
+_NATIVE_ERRORS = {-1: "bad argument", -2: "out of memory"}
+_lib_state: dict = {}
+# sd_shaft_fit_slabs's output columns and statuses (O_* and ST_* in shaft.c)
+_ST_FEW, _ST_NO_CIRCLE, _ST_FITTED = 0, 1, 2
+_NO_CIRCLE = "no plausible three-point circle (radius or position out of range)"
+
+
+def _native_lib():
+    """The loaded kernel with its argument types declared, or None (see :func:`why_not_native`)."""
+    if "lib" not in _lib_state:
+        import ctypes
+
+        from sewerdrone import native
+
+        lib = native.load(_NATIVE)
+        if lib is not None and not all(hasattr(lib, f) for f in _NATIVE_FUNCS):
+            native._why[_NATIVE] = "_shaft_c lacks the shaft fit's entry points (stale build); reinstall"
+            lib = None
+        if lib is not None:
+            vp, lg, dbl = ctypes.c_void_p, ctypes.c_long, ctypes.c_double
+            lib.sd_shaft_wall_points.argtypes = [vp, lg, lg, lg, lg, dbl, dbl, dbl, dbl, vp, dbl, dbl, dbl, vp, vp]
+            lib.sd_shaft_wall_points.restype = lg
+            lib.sd_shaft_fit_slabs.argtypes = [vp, lg, vp, lg, lg, vp, lg, lg, vp, vp]
+            lib.sd_shaft_fit_slabs.restype = ctypes.c_int
+            lib.sd_shaft_ladder.argtypes = [vp, lg, vp, vp, lg, vp, vp, dbl, dbl, vp, vp, vp]
+            lib.sd_shaft_ladder.restype = lg
+        _lib_state["lib"] = lib
+    return _lib_state["lib"]
+
+
+def uses_native() -> bool:
+    """Whether :func:`estimate_shaft` runs its loops in the C kernel."""
+    return _native_lib() is not None
+
+
+def why_not_native() -> str:
+    """Why the C kernel is not used ('' when it is)."""
+    from sewerdrone import native
+
+    return "" if _native_lib() is not None else native.why_missing(_NATIVE)
+
+
+def _native_check(rc: int, fn: str) -> int:
+    if rc < 0:
+        if rc == -2:
+            raise MemoryError(f"shaft kernel {fn}: out of memory")
+        raise ValueError(f"shaft kernel {fn} refused its arguments ({_NATIVE_ERRORS.get(rc, rc)})")
+    return rc
+
+
+def _wall_points_native(lib, depth: np.ndarray, K: np.ndarray, T: np.ndarray, dmin: float, dmax: float, p: ShaftParams):
+    """:func:`_wall_points` in C: the same points (bit for bit where NumPy's matmul fuses its multiply-adds)."""
+    import ctypes
+
+    if depth.dtype != np.float32 or depth.strides[1] != 4 or depth.strides[0] % 4 or depth.strides[0] < 4 * depth.shape[1]:
+        depth = np.ascontiguousarray(depth, dtype=np.float32)
+    H, W = depth.shape
+    s = p.stride_px
+    h, w = -(-H // s), -(-W // s)
+    out = np.empty((max(h - 2, 0) * max(w - 2, 0), 3))
+    Tc = np.ascontiguousarray(T, dtype=np.float64)
+    n_surface = ctypes.c_long(0)
+    n = _native_check(lib.sd_shaft_wall_points(
+        depth.ctypes.data, H, W, depth.strides[0] // 4, s, float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]),
+        Tc.ctypes.data, float(dmin), float(dmax), float(p.max_normal_z), out.ctypes.data, ctypes.byref(n_surface),
+    ), "sd_shaft_wall_points")
+    return out[:n], int(n_surface.value)
+
+
+# ---------------------------------------------------------------------------------------------
+# The frame's fit
+# ---------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class _SlabCircle:
+    """One slab's circle as the fit left it (before the plausibility checks)."""
+
+    n_points: int
+    status: int  # _ST_FEW, _ST_NO_CIRCLE or _ST_FITTED
+    center_xy_m: np.ndarray | None = None
+    radius_m: float = math.nan
+    n_inliers: int = 0
+    coverage: float = 0.0
+
+
+def _slab_circles_numpy(pts, slab_of, n_slabs, drone_xy, p: ShaftParams, rng) -> list[_SlabCircle]:
+    out = []
+    for k in range(n_slabs):
+        xy = pts[slab_of == k, :2]
+        if len(xy) < p.min_slab_points:
+            out.append(_SlabCircle(len(xy), _ST_FEW))
+            continue
+        c, r, inl, why = _fit_circle(xy, drone_xy, p, rng)
+        if why:
+            out.append(_SlabCircle(len(xy), _ST_NO_CIRCLE))
+            continue
+        out.append(_SlabCircle(len(xy), _ST_FITTED, c, r, int(inl.sum()), _coverage(xy[inl], c)))
+    return out
+
+
+def _slab_circles_native(lib, pts, slab_of, n_slabs, drone_xy, p: ShaftParams, rng) -> list[_SlabCircle]:
+    """:func:`_slab_circles_numpy` in one C call: RANSAC's draws are made here, slab by slab, as there."""
+    counts = np.bincount(slab_of, minlength=n_slabs)
+    H = p.ransac_hypotheses
+    draws = [rng.integers(0, int(n), size=(H, 3)) for n in counts if n >= p.min_slab_points]
+    idx = np.ascontiguousarray(np.concatenate(draws) if draws else np.zeros((0, 3)), dtype=np.int64)
+    lo, hi = p.radius_range_m
+    prm = np.array([drone_xy[0], drone_xy[1], lo, hi, p.max_offset_m + hi, p.inlier_m, p.huber_m, 4 * p.inlier_m],
+                   dtype=np.float64)
+    pts = np.ascontiguousarray(pts, dtype=np.float64)
+    slab_of = np.ascontiguousarray(slab_of, dtype=np.int64)
+    o = np.empty((n_slabs, 7))
+    _native_check(lib.sd_shaft_fit_slabs(pts.ctypes.data, len(pts), slab_of.ctypes.data, n_slabs, p.min_slab_points,
+                                         idx.ctypes.data, len(draws), H, prm.ctypes.data, o.ctypes.data),
+                  "sd_shaft_fit_slabs")
+    return [
+        _SlabCircle(int(row[1]), _ST_FITTED, row[2:4].copy(), float(row[4]), int(row[5]), float(row[6]))
+        if int(row[0]) == _ST_FITTED else _SlabCircle(int(row[1]), int(row[0]))
+        for row in o
+    ]
+
+
+def _ladder_points_numpy(pts, slab_of, r_slab, axis, slope, z_ref, p: ShaftParams):
+    """The ladder's candidates: x, y from the axis and the inset of each wall-like point well inside its slab's circle."""
+    r_pt = r_slab[slab_of]
+    rel = pts[:, :2] - (axis + (pts[:, 2:3] - z_ref) * slope)  # from the axis at each point's height
+    dist = np.hypot(rel[:, 0], rel[:, 1])
+    with np.errstate(invalid="ignore"):
+        inside = np.isfinite(r_pt) & (dist < r_pt - p.ladder_min_inset_m) & (dist > 0.3 * r_pt)
+    return rel[inside, 0], rel[inside, 1], r_pt[inside] - dist[inside]
+
+
+def _ladder_points_native(lib, pts, slab_of, r_slab, axis, slope, z_ref, p: ShaftParams):
+    n = len(pts)
+    out = np.empty((3, n))
+    pts = np.ascontiguousarray(pts, dtype=np.float64)
+    slab_of = np.ascontiguousarray(slab_of, dtype=np.int64)
+    r_slab = np.ascontiguousarray(r_slab, dtype=np.float64)
+    axis = np.ascontiguousarray(axis, dtype=np.float64)
+    slope = np.ascontiguousarray(slope, dtype=np.float64)
+    m = _native_check(lib.sd_shaft_ladder(pts.ctypes.data, n, slab_of.ctypes.data, r_slab.ctypes.data, len(r_slab),
+                                          axis.ctypes.data, slope.ctypes.data, float(z_ref), float(p.ladder_min_inset_m),
+                                          out[0].ctypes.data, out[1].ctypes.data, out[2].ctypes.data), "sd_shaft_ladder")
+    return out[0, :m], out[1, :m], out[2, :m]
+
+
 def estimate_shaft(
     depth_m: np.ndarray,
     camera_info: messages.CameraInfo,
@@ -318,6 +471,10 @@ def estimate_shaft(
     stamp_ns: int = 0,
 ) -> ShaftFit:
     """Fit the shaft's wall in one downward ToF frame: axis, the drone's offset from it, ladder.
+
+    The per-point loops run in the C kernel (``onboard/descent/native/shaft.c``) when it is built and in
+    NumPy otherwise (:func:`uses_native`); both give the same fit (the refined circles agree to rounding,
+    every decision and RANSAC draw is the same).
 
     Parameters
     ----------
@@ -340,6 +497,11 @@ def estimate_shaft(
     ValueError
         When an argument breaks the contract, naming it.
     """
+    return _estimate_shaft(depth_m, camera_info, T_map_optical, params, stamp_ns, _native_lib())
+
+
+def _estimate_shaft(depth_m, camera_info, T_map_optical, params: ShaftParams, stamp_ns: int, lib) -> ShaftFit:
+    """:func:`estimate_shaft` with the C kernel ``lib``, or with NumPy alone when ``lib`` is None."""
     t0 = time.perf_counter()
     depth, K, T, T_map_base = _check_inputs(depth_m, camera_info, T_map_optical)
     drone_xy = T_map_base[:2, 3].copy()
@@ -350,7 +512,10 @@ def estimate_shaft(
         return ShaftFit(False, reason, _nan2(), _nan2(), math.nan, 0.0, drone_xy, slabs=tuple(slabs), n_points=n,
                         stamp_ns=int(stamp_ns), processing_ms=(time.perf_counter() - t0) * 1e3)
 
-    pts, n_surface = _wall_points(depth, K, T, dmin, dmax, params)
+    if lib is not None:
+        pts, n_surface = _wall_points_native(lib, depth, K, T, dmin, dmax, params)
+    else:
+        pts, n_surface = _wall_points(depth, K, T, dmin, dmax, params)
     if len(pts) < params.min_slab_points:
         return fail(f"too few points on vertical surfaces: {len(pts)} (need {params.min_slab_points})", n=len(pts))
 
@@ -358,23 +523,22 @@ def estimate_shaft(
     z_top = float(pts[:, 2].max())
     n_slabs = max(1, int(math.ceil((z_top - float(pts[:, 2].min())) / params.slab_m)))
     slab_of = np.minimum(((z_top - pts[:, 2]) / params.slab_m).astype(int), n_slabs - 1)
+    if lib is not None:
+        circles = _slab_circles_native(lib, pts, slab_of, n_slabs, drone_xy, params, rng)
+    else:
+        circles = _slab_circles_numpy(pts, slab_of, n_slabs, drone_xy, params, rng)
     slabs: list[SlabFit] = []
-    used: list[tuple[np.ndarray, float, int, int]] = []  # centre, radius, inliers, points
-    for k in range(n_slabs):
-        sel = slab_of == k
-        xy = pts[sel, :2]
+    used: list[tuple[np.ndarray, float, int, int, float]] = []  # centre, radius, inliers, points, height
+    lo, hi = params.radius_range_m
+    for k, sc in enumerate(circles):
+        n, c, r = sc.n_points, sc.center_xy_m, sc.radius_m
         z_hi, z_lo = z_top - k * params.slab_m, z_top - (k + 1) * params.slab_m
-        if len(xy) < params.min_slab_points:
-            slabs.append(SlabFit(z_lo, z_hi, len(xy), (math.nan, math.nan), math.nan, 0.0, 0.0, False,
-                                 f"{len(xy)} wall points, need {params.min_slab_points}"))
+        if sc.status != _ST_FITTED:
+            why = f"{n} wall points, need {params.min_slab_points}" if sc.status == _ST_FEW else _NO_CIRCLE
+            slabs.append(SlabFit(z_lo, z_hi, n, (math.nan, math.nan), math.nan, 0.0, 0.0, False, why))
             continue
-        c, r, inl, why = _fit_circle(xy, drone_xy, params, rng)
-        if why:
-            slabs.append(SlabFit(z_lo, z_hi, len(xy), (math.nan, math.nan), math.nan, 0.0, 0.0, False, why))
-            continue
-        frac = float(inl.mean())
-        cov = _coverage(xy[inl], c)
-        lo, hi = params.radius_range_m
+        frac = sc.n_inliers / n  # (the inlier mask's mean)
+        cov = sc.coverage
         reason = ""
         if not (lo <= r <= hi):
             reason = f"radius {r:.3f} m outside {lo}–{hi} m"
@@ -384,9 +548,9 @@ def estimate_shaft(
             reason = f"only {frac:.0%} inliers (need {params.min_inlier_fraction:.0%})"
         elif cov < params.min_coverage:
             reason = f"wall seen over {cov:.0%} of the circle (need {params.min_coverage:.0%})"
-        slabs.append(SlabFit(z_lo, z_hi, len(xy), (float(c[0]), float(c[1])), float(r), frac, cov, not reason, reason))
+        slabs.append(SlabFit(z_lo, z_hi, n, (float(c[0]), float(c[1])), float(r), frac, cov, not reason, reason))
         if not reason:
-            used.append((c, float(r), int(inl.sum()), len(xy), 0.5 * (z_lo + z_hi)))
+            used.append((c, float(r), sc.n_inliers, n, 0.5 * (z_lo + z_hi)))
     if not used:
         return fail("no slab gave a plausible circle: " + "; ".join(
             f"[{s.z_hi_m:.2f}…{s.z_lo_m:.2f} m] {s.reason}" for s in slabs), slabs, len(pts))
@@ -407,21 +571,18 @@ def estimate_shaft(
 
     # Ladder: wall-like points well inside the circle of their slab, on one side of the axis.
     r_slab = np.full(n_slabs, np.nan)
-    k_used = [k for k, s in enumerate(slabs) if s.ok]
-    for k in k_used:
-        r_slab[k] = slabs[k].radius_m
-    r_pt = r_slab[slab_of]
-    rel = pts[:, :2] - (axis + (pts[:, 2:3] - z_ref) * slope)  # from the axis at each point's height
-    dist = np.hypot(rel[:, 0], rel[:, 1])
-    with np.errstate(invalid="ignore"):
-        inside = np.isfinite(r_pt) & (dist < r_pt - params.ladder_min_inset_m) & (dist > 0.3 * r_pt)
+    for k, s in enumerate(slabs):
+        if s.ok:
+            r_slab[k] = s.radius_m
+    ladder = _ladder_points_native if lib is not None else _ladder_points_numpy
+    rx, ry, insets = ladder(*((lib,) if lib is not None else ()), pts, slab_of, r_slab, axis, slope, z_ref, params)
     bearing = inset = None
-    if inside.sum() >= params.ladder_min_points:
-        ang = np.arctan2(rel[inside, 1], rel[inside, 0])
+    if len(rx) >= params.ladder_min_points:
+        ang = np.arctan2(ry, rx)
         cm, sm = float(np.cos(ang).mean()), float(np.sin(ang).mean())
         if math.hypot(cm, sm) >= params.ladder_min_resultant:
             bearing = math.atan2(sm, cm)
-            inset = float(np.median(r_pt[inside] - dist[inside]))
+            inset = float(np.median(insets))
     return ShaftFit(
         ok=True,
         reason=f"{len(used)} of {len(slabs)} slabs fitted",

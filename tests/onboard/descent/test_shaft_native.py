@@ -1,0 +1,130 @@
+"""The shaft fit's C kernel (onboard/descent/native/shaft.c) fits what its NumPy path fits.
+
+Every frame is fitted twice, with the kernel and with NumPy alone (``_estimate_shaft(..., lib=None)``):
+the same decisions (ok, every reason, every slab's points, inliers and coverage, ladder or not) and the
+same numbers to rounding (1e-9 m; in practice 1e-15). Frames: the benchmark's randomized shafts
+(:func:`evaluation.bench_descent.random_frame`: radius 0.3–0.4 m, necks, ladders, any yaw, 4.5–8 m
+deep), the tests' shafts seen from the street, with holes punched into the depth image, and with other
+parameters.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from evaluation.scenes import ShaftScene
+from onboard.descent import ShaftParams
+from onboard.descent import shaft
+
+pytestmark = pytest.mark.skipif(not shaft.uses_native(), reason=f"C kernel onboard.descent._shaft_c is not built: {shaft.why_not_native()}")
+
+TOL_M = 1e-9
+
+
+def _close(a, b) -> bool:
+    a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
+    return a.shape == b.shape and np.array_equal(np.isnan(a), np.isnan(b)) and bool(np.all(np.abs(a - b)[~np.isnan(a)] <= TOL_M))
+
+
+def _assert_same_fit(a, b, what: str) -> None:
+    assert (a.ok, a.reason, a.n_points) == (b.ok, b.reason, b.n_points), what
+    assert _close(a.axis_xy_m, b.axis_xy_m) and _close(a.offset_m, b.offset_m), what
+    assert _close(a.radius_m, b.radius_m) and a.inlier_fraction == b.inlier_fraction, what
+    assert (a.ladder_bearing_rad is None) == (b.ladder_bearing_rad is None), what
+    if a.ladder_bearing_rad is not None:
+        assert _close(a.ladder_bearing_rad, b.ladder_bearing_rad) and _close(a.ladder_inset_m, b.ladder_inset_m), what
+    assert len(a.slabs) == len(b.slabs), what
+    for sa, sb in zip(a.slabs, b.slabs):
+        assert (sa.ok, sa.reason, sa.n_points, sa.inlier_fraction, sa.coverage) == (
+            sb.ok, sb.reason, sb.n_points, sb.inlier_fraction, sb.coverage), what
+        assert (sa.z_lo_m, sa.z_hi_m) == (sb.z_lo_m, sb.z_hi_m), what
+        assert _close(sa.center_xy_m, sb.center_xy_m) and _close(sa.radius_m, sb.radius_m), what
+
+
+def _both(depth, info, T, params=ShaftParams()):
+    lib = shaft._native_lib()
+    assert lib is not None
+    return (shaft._estimate_shaft(depth, info, T, params, 0, lib), shaft._estimate_shaft(depth, info, T, params, 0, None))
+
+
+@pytest.fixture(scope="module")
+def bench_frames(info):
+    from evaluation.bench_descent import random_frame
+
+    rng = np.random.default_rng(0)  # the first frames of `sewerdrone bench descent`
+    return [random_frame(rng, info)[3:] for _ in range(40)]
+
+
+def test_the_benchmarks_frames_fit_the_same(info, bench_frames):
+    fitted = 0
+    for i, (T, depth) in enumerate(bench_frames):
+        a, b = _both(depth, info, T)
+        _assert_same_fit(a, b, f"frame {i}")
+        fitted += bool(a)
+    assert fitted >= 30  # the comparison covered fits, not only refusals
+
+
+@pytest.mark.parametrize("kw", [dict(stride_px=1), dict(stride_px=3), dict(tilt_min_span_m=0.0), dict(seed=5),
+                                dict(max_normal_z=0.3, slab_m=0.3), dict(ransac_hypotheses=17, huber_m=0.005)])
+def test_other_parameters_fit_the_same(info, bench_frames, kw):
+    p = ShaftParams(**kw)
+    for i, (T, depth) in enumerate(bench_frames[::4]):
+        a, b = _both(depth, info, T, p)
+        _assert_same_fit(a, b, f"frame {4 * i}, {kw}")
+
+
+def test_holes_and_bad_pixels_fit_the_same(info, bench_frames):
+    g = np.random.default_rng(3)
+    for i, (T, depth) in enumerate(bench_frames[:10]):
+        d = depth.copy()
+        d[g.random(d.shape) < 0.1] = np.nan
+        d[g.random(d.shape) < 0.02] = 0.0
+        d[g.random(d.shape) < 0.01] = 9.0  # beyond the camera's range
+        a, b = _both(d, info, T)
+        _assert_same_fit(a, b, f"frame {i} with holes")
+        # a float64 and a non-contiguous image are the same frame
+        _assert_same_fit(_both(d.astype(np.float64), info, T)[0], b, f"frame {i} as float64")
+        wide = np.zeros((d.shape[0], d.shape[1] * 2), np.float32)
+        wide[:, ::2] = d
+        _assert_same_fit(_both(wide[:, ::2], info, T)[0], b, f"frame {i} strided")
+
+
+@pytest.mark.parametrize("z_m", [2.0, -1.2, -3.0])
+def test_the_tests_shafts_fit_the_same(info, render, z_m):
+    scene = ShaftScene(axis_xy_m=(1.5, -0.7), radius_nodes=((0.0, 0.3), (-1.0, 0.3), (-1.6, 0.5), (-6.0, 0.5)),
+                       depth_m=6.0, ladder_bearing_rad=0.4)
+    for seed in (11, 12):
+        depth, T = render(scene, (1.55, -0.72, z_m), seed=seed, yaw_rad=0.3 * seed)
+        a, b = _both(depth, info, T)
+        _assert_same_fit(a, b, f"z {z_m}, seed {seed}")
+
+
+def test_the_wall_points_are_numpys(info, bench_frames):
+    """The back-projected wall points themselves: the same points, to an ulp (bit for bit where NumPy's
+    matmul runs OpenBLAS's fused multiply-add kernel)."""
+    from onboard.descent.planner import _check_inputs
+
+    p = ShaftParams()
+    for T, depth in bench_frames[:10]:
+        d, K, Tm, _ = _check_inputs(depth, info, T)
+        pa, na = shaft._wall_points_native(shaft._native_lib(), d, K, Tm, info.depth_min_m, info.depth_max_m, p)
+        pb, nb = shaft._wall_points(d, K, Tm, info.depth_min_m, info.depth_max_m, p)
+        assert na == nb and pa.shape == pb.shape and len(pa) > 100
+        np.testing.assert_allclose(pa, pb, rtol=0, atol=1e-12)
+
+
+def test_the_kernel_refuses_a_slab_index_out_of_range():
+    pts = np.random.default_rng(0).normal(size=(100, 3))
+    slab_of = np.zeros(100, dtype=np.int64)
+    slab_of[7] = 2  # only slabs 0 and 1 exist
+    with pytest.raises(ValueError, match="refused"):
+        shaft._slab_circles_native(shaft._native_lib(), pts, slab_of, 2, np.zeros(2), ShaftParams(), np.random.default_rng(0))
+
+
+def test_an_empty_or_flat_frame_is_refused_alike(info, pose):
+    for depth in (np.full((172, 224), np.nan, np.float32), np.full((172, 224), 1.5, np.float32)):
+        a, b = _both(depth, info, pose((0, 0, 0)))
+        assert not a and a.reason == b.reason and not math.isfinite(a.radius_m)
