@@ -88,6 +88,62 @@ def depth_mm_into(depth: np.ndarray, out: np.ndarray, pool: PayloadPool) -> None
     np.copyto(out, mm, casting="unsafe")
 
 
+class HeadTemplate:
+    """``encode_head`` of a frame's :class:`~sewerdrone.messages.Image` for one camera, frame, size and
+    encoding, with only the stamp and the sequence number changing: the JSON body around those two
+    integers is taken from ``encode_head`` itself (JSON writes an int as ``str`` does) and kept, so a
+    frame's head is a join instead of building and encoding the message. It checks itself against
+    ``encode_head`` on its first use and every ``CHECK_EVERY`` frames after; a mismatch (or an
+    unexpected layout) makes :meth:`head` return None, and the caller encodes the message instead."""
+
+    CHECK_EVERY = 256
+    _STAMP, _SEQ = 918273645546372819, 192837465  # markers found once each in the body
+
+    def __init__(self, camera: str, frame: str, width: int, height: int, encoding: ImageEncoding, nbytes: int,
+                 head_size: int) -> None:
+        self._args = (camera, width, height, encoding, nbytes, frame)
+        self._head_size = head_size
+        self._n = 0
+        self._parts: tuple[bytes, bytes, bytes, bytes] | None = None
+        try:
+            ref = self._reference(self._STAMP, self._SEQ)
+        except ValueError:
+            return
+        s, q = str(self._STAMP).encode(), str(self._SEQ).encode()
+        if ref.count(s) != 1 or ref.count(q) != 1 or ref.index(s) > ref.index(q):
+            return
+        a, rest = ref.split(s)
+        b, c = rest.split(q)
+        self._parts = (a, b, c.rstrip(b" "), b" ")
+
+    def _reference(self, stamp: int, seq: int) -> bytes:
+        camera, w, h, enc, n, frame = self._args
+        msg = Image(Header(stamp_ns=stamp, frame_id=frame, seq=seq), camera, w, h, enc, BlobSpace(n))
+        return encode_head(msg, head_size=self._head_size)
+
+    def head(self, stamp: int, seq: int) -> bytes | None:
+        """The head of the frame with ``stamp`` (ns) and ``seq``, or None (encode the message)."""
+        if self._parts is None:
+            return None
+        a, b, c, space = self._parts
+        out = b"".join((a, str(stamp).encode(), b, str(seq).encode(), c))
+        pad = self._head_size - len(out)
+        if pad < 0:
+            return None
+        out += space * pad
+        if self._n % self.CHECK_EVERY == 0:
+            try:
+                ok = out == self._reference(stamp, seq)
+            except ValueError:
+                ok = False
+            if not ok:
+                log.warning("frame head template disagrees with encode_head; encoding frame heads as messages")
+                self._parts = None
+                return None
+        self._n += 1
+        return out
+
+
 class FramePublisher:
     """Publishes the frames of the simulator's cameras on ``link`` as payloads written in place."""
 
@@ -95,6 +151,7 @@ class FramePublisher:
         self._raw_video = raw_video_publisher(link)
         self._payloads = PayloadPool()
         self._into: dict[int, tuple[Any, bool]] = {}
+        self._heads: dict[tuple, HeadTemplate] = {}
 
     def _renders_into(self, renderer: Any) -> bool:
         hit = self._into.get(id(renderer))
@@ -130,11 +187,17 @@ class FramePublisher:
             return False
         h, w = arr.shape
         n = h * w * itemsize
-        msg = Image(Header(stamp_ns=int(stamp), frame_id=frame, seq=seq), camera, w, h, enc, BlobSpace(n))
-        try:
-            head = encode_head(msg, head_size=FRAME_HEAD_BYTES)
-        except ValueError:  # an unusually long camera or frame name: the message path
-            return False
+        tk = (camera, frame, w, h, enc, n)
+        tmpl = self._heads.get(tk)
+        if tmpl is None:
+            tmpl = self._heads[tk] = HeadTemplate(camera, frame, w, h, enc, n, FRAME_HEAD_BYTES)
+        head = tmpl.head(int(stamp), seq) if type(seq) is int else None
+        if head is None:
+            msg = Image(Header(stamp_ns=int(stamp), frame_id=frame, seq=seq), camera, w, h, enc, BlobSpace(n))
+            try:
+                head = encode_head(msg, head_size=FRAME_HEAD_BYTES)
+            except ValueError:  # an unusually long camera or frame name: the message path
+                return False
         buf = in_place if in_place is not None and len(in_place) == FRAME_HEAD_BYTES + n else self._payloads.get(cam, FRAME_HEAD_BYTES + n)
         buf[:FRAME_HEAD_BYTES] = head
         if buf is in_place:

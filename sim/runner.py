@@ -703,8 +703,7 @@ class SimRunner:
                 self._counts["tof_dropouts"] += 1
             return
         if cam == "tracking":
-            sub = arr[::4, ::4]
-            self._featureless = float(sub.std()) < 10.0  # VO needs texture (a shaft's wall is dark and smooth)
+            self._featureless = _low_texture(arr)  # VO needs texture (a shaft's wall is dark and smooth)
         self._seq[cam] += 1
         frame = info.header.frame_id or f"{cam}_optical"
         in_place = out_buf if out_buf is not None and arr is kw["out"] else None
@@ -757,6 +756,10 @@ class SimRunner:
         )
 
     def _check_contacts(self) -> None:
+        if self.vehicle is not None:  # the true state's own tuples (the contact check reads them as floats)
+            s = self.vehicle.true_state
+            self._contacts.check(self._t, s.position_m, s.orientation_wxyz, s.velocity_m_s)
+            return
         p, q, v = self.true_pose()
         self._contacts.check(self._t, p, q, v)
 
@@ -834,6 +837,26 @@ class SimRunner:
 
     def __exit__(self, *exc: Any) -> None:
         self.close()
+
+
+def _low_texture(frame: np.ndarray) -> bool:
+    """``float(frame[::4, ::4].std()) < 10.0``: too little texture for the VO.
+
+    For a mono8 frame from integer sums: the variance of n pixels is K / n² with K = n·Σx² − (Σx)² an
+    exact integer, so std < 10 ⇔ K < 100·n². Float rounding in NumPy's std is far smaller than the
+    step between such variances (1/n²), so the two agree except at K = 100·n² exactly, where NumPy's
+    own rounding decides: it is asked then (and for frames that are not mono8)."""
+    sub = frame[::4, ::4]
+    if frame.dtype != np.uint8 or sub.size == 0:
+        return float(sub.std()) < 10.0
+    n = sub.size
+    f = sub.astype(np.float64)  # integers: their sums and squares are exact in doubles (n·255² < 2⁵³)
+    s1 = int(f.sum())
+    s2 = int(np.multiply(f, f, out=f).sum())  # a ufunc, not BLAS (whose threads would wait on a busy core)
+    k = n * s2 - s1 * s1
+    if k == 100 * n * n:
+        return float(sub.std()) < 10.0
+    return k < 100 * n * n
 
 
 def _next_due(prev_due: float, period: float, now: float) -> float:

@@ -51,6 +51,8 @@ __all__ = [
 
 
 def _tup(v) -> tuple:
+    if type(v) is np.ndarray and v.dtype == np.float64:  # the state's own arrays: no conversion
+        return tuple(v.tolist())
     return tuple(np.asarray(v, dtype=float).tolist())
 
 

@@ -18,13 +18,16 @@ from sim.multicopter.params import GRAVITY_M_S2
 __all__ = ["body_orientation", "quat_wxyz"]
 
 
+_GRAVITY_UP = np.array([0.0, 0.0, GRAVITY_M_S2])
+
+
 def body_orientation(acc_ctrl_m_s2: np.ndarray, yaw_rad: float, *, level: bool) -> np.ndarray:
     """Rotation body FLU → map (3, 3): z along the thrust of ``acc_ctrl_m_s2`` (ENU, without gravity),
     x towards the heading ``yaw_rad``; ``level``: the body sits level (on the ground, disarmed)."""
     if level:
         return rot_z(yaw_rad)
-    f = acc_ctrl_m_s2 + np.array([0.0, 0.0, GRAVITY_M_S2])
-    n = float(np.linalg.norm(f))
+    f = acc_ctrl_m_s2 + _GRAVITY_UP
+    n = math.sqrt(f.dot(f))  # np.linalg.norm of a vector without its checks: sqrt(f · f)
     if n < 1e-6 or f[2] <= 0:
         return rot_z(yaw_rad)
     zx, zy, zz = (float(c) / n for c in f)
