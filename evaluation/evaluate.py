@@ -136,6 +136,7 @@ class EvalSettings:
     start_y_range_m: tuple[float, float] = (-3.0, 3.0)  # and sideways
     profile: str = "field"
     operator: OperatorParams = OperatorParams()
+    latency: str = "model"  # the nodes' work time: "model" (seeded draws, repeatable) or "measured"
 
     def __post_init__(self) -> None:
         from evaluation.profiles import profile
@@ -155,6 +156,10 @@ class EvalSettings:
         check_range("tof_rate_hz", self.tof_rate_hz, 1.0, 45.0)
         check_range("max_time_s", self.max_time_s, 10.0, 3600.0)
         profile(self.profile)  # ValueError naming the choices
+        from evaluation.profiles import LATENCIES
+
+        if self.latency not in LATENCIES:
+            raise ValueError(f"latency must be one of {', '.join(LATENCIES)}, got {self.latency!r}")
         if not isinstance(self.operator, OperatorParams):
             raise ValueError(f"operator must be OperatorParams, got {type(self.operator).__name__}")
 
@@ -453,18 +458,24 @@ class MissionHarness:
 
     def _begin(self) -> None:
         """Start the onboard process; put the nodes' work on the simulated clock."""
-        from evaluation.profiles import DelayedDescent, NodeLatency
+        from evaluation.profiles import DESCENT_CPU_MS_Q, DETECTION_CPU_MS_Q, DelayedDescent, LatencyModel, NodeLatency
 
         self.onboard.start()
         lat = self.profile.node_latency
-        self._det_gate = NodeLatency(self.onboard.detection, enabled=lat) if self.onboard.detection is not None else None
+        modelled = self.settings.latency == "model"
+
+        def model(q_ms: tuple[float, ...], stream: int) -> Any:
+            return LatencyModel(q_ms, np.random.default_rng([self.seed, stream])) if modelled else None
+
+        self._det_gate = (NodeLatency(self.onboard.detection, enabled=lat, model=model(DETECTION_CPU_MS_Q, 41))
+                          if self.onboard.detection is not None else None)
         self._desc_gate = None
         if self.onboard.descent is not None:
             delayed = DelayedDescent(self.onboard.descent)
             mission = self.onboard.mission
             if hasattr(mission, "descent"):
                 mission.descent = delayed
-            self._desc_gate = NodeLatency(self.onboard.descent, enabled=lat, descent=delayed)
+            self._desc_gate = NodeLatency(self.onboard.descent, enabled=lat, descent=delayed, model=model(DESCENT_CPU_MS_Q, 43))
 
     def _pump(self, detect: bool) -> None:
         """Lockstep: the bridge's MAVLink on the simulated clock, then the nodes' pending frames."""
@@ -472,6 +483,7 @@ class MissionHarness:
         onboard = self.onboard
         if onboard.bridge is not None:
             onboard.bridge.pump(now)
+            onboard.bridge.settle()  # the vehicle jobs act at this step, however the threads ran
         t = self.runner.sim_time_s
         if self._det_gate is not None:
             if detect:
@@ -536,6 +548,8 @@ class MissionHarness:
                 self._pump(detect)
                 if step % steps_per_tick == 0:
                     onboard.step(self.clock_s())
+                    if onboard.bridge is not None:
+                        onboard.bridge.settle()  # a job the tick started sends at this step
                     st = mission.state
                     self._after_tick(st)
                     if rec.tick(st, runner.sim_time_s):
@@ -1271,6 +1285,27 @@ def _finite(values: Any) -> np.ndarray:
     return np.asarray([float(v) for v in values if v is not None and v == v and math.isfinite(float(v))], dtype=float)
 
 
+def _node_cpu(rows: list[dict]) -> dict:
+    """The nodes' measured CPU time per frame (the median over missions of each mission's median, ms)
+    beside the latency model's median, and how the missions' work times were made."""
+    from evaluation.profiles import DESCENT_CPU_MS_Q, DETECTION_CPU_MS_Q, LATENCY_Q
+
+    lat = sorted({r.get("latency", "") for r in rows if r.get("latency")})
+    if not lat:
+        return {}
+    out: dict[str, Any] = {"latency": ",".join(lat), "node_cpu_ms": {}}
+    for node, q in (("detection", DETECTION_CPU_MS_Q), ("descent", DESCENT_CPU_MS_Q)):
+        med = _finite(r.get(f"{node}_cpu_ms", math.nan) for r in rows)
+        model = float(np.interp(0.5, LATENCY_Q, q))
+        measured = float(np.median(med)) if len(med) else math.nan
+        out["node_cpu_ms"][node] = {"measured_median": measured, "model_median": model}
+        if "model" in lat and measured > 1.1 * model:
+            log.warning("the %s node measured %.1f ms a frame (median), the latency model %.1f ms: the model is "
+                        "the faster; update evaluation.profiles.%s", node, measured, model,
+                        "DETECTION_CPU_MS_Q" if node == "detection" else "DESCENT_CPU_MS_Q")
+    return out
+
+
 def summarize(results: list) -> dict:
     """The totals over ``results`` (MissionResult or rows of the per-mission table; the JSON's top level)."""
     from sewerdrone.metrics import percentile, summary_metrics
@@ -1310,6 +1345,7 @@ def summarize(results: list) -> dict:
         "cpu_s_per_sim_s": _cpu_per_sim_s(rows),
         "cpu_model": cpu_model(),
         "drift": bool(rows[0]["drift"]) if n else False,
+        **_node_cpu(rows),
         "failures": [{"seed": int(r["seed"]), "index": int(r.get("index", 0)), "outcome": r.get("outcome", ""), "reason": r["reason"]}
                      for r in rows if not r["success"]],
     }
@@ -1453,6 +1489,10 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--profile", choices=("field", "ideal"), default="field",
                         help="the world: field (drift, prop wash, late plans, calibration error, sensor effects; the default) "
                              "or ideal (the gentle world of before)")
+    parser.add_argument("--latency", choices=("model", "measured"), default="model",
+                        help="the nodes' work time in the field profile: drawn per frame (seeded) from their measured "
+                             "CPU times (model, the default: a seed repeats exactly) or each frame's own CPU time "
+                             "(measured: exact, but no run repeats)")
     parser.add_argument("--drift", action="store_true", help="visual-odometry drift on (always on in the field profile)")
     parser.add_argument("--faults", action="store_true", help="inject one random fault of evaluation.faults.FAULTS per mission")
     parser.add_argument("--jobs", type=int, default=1, help="missions in parallel: Ray tasks on a local Ray (default 1)")
@@ -1591,7 +1631,7 @@ def run(args: argparse.Namespace) -> int:
                                 depth_range_m=tuple(getattr(args, "depth_range", (4.5, 8.0))),
                                 start_x_range_m=tuple(getattr(args, "start_x_range", (1.0, 6.0))),
                                 start_y_range_m=tuple(getattr(args, "start_y_range", (-3.0, 3.0))),
-                                profile=getattr(args, "profile", "field"))
+                                profile=getattr(args, "profile", "field"), latency=getattr(args, "latency", "model"))
     except Exception as exc:
         print(f"bad setting: {exc}", file=sys.stderr)
         return 2

@@ -63,6 +63,7 @@ class MissionResult:
     cpu_s: float = math.nan
     detection_cpu_ms: float = math.nan  # median per frame
     descent_cpu_ms: float = math.nan
+    latency: str = ""  # the nodes' work time: "model" (seeded draws) or "measured" (evaluation.profiles)
     ladder_width_m: float = math.nan
     ladder_protrusion_m: float = math.nan
     lateral_reference: str = "true axis"
@@ -228,6 +229,7 @@ class MissionRecord:
             cpu_s=time.process_time() - cpu0,
             detection_cpu_ms=med_ms(getattr(h, "_det_gate", None)),
             descent_cpu_ms=med_ms(getattr(h, "_desc_gate", None)),
+            latency=h.settings.latency if h.profile.node_latency else "",
             ladder_width_m=float(h.scene.ladder_width_m) if h.scene.ladder_bearing_rad is not None else math.nan,
             ladder_protrusion_m=float(h.scene.ladder_protrusion_m) if h.scene.ladder_bearing_rad is not None else math.nan,
             lateral_reference=stats.reference,

@@ -10,10 +10,14 @@ exposure steps, no multipath, the renderer's own ToF noise and water drops.
 * visual-odometry drift on (the vehicle's drift model);
 * prop wash in the shaft (:class:`sim.propwash.PropWash`: wall suction and recirculation turbulence,
   sized by momentum theory), on top of the vehicle's gusts;
-* late outputs (:class:`NodeLatency`): each node's work takes simulated time equal to the CPU time it
-  measured for that frame (``time.thread_time``), the node is busy meanwhile (frames that arrive are
-  kept newest-only, as the threaded node does) and its outputs (detections, plans, shaft estimates)
-  reach the mission only then;
+* late outputs (:class:`NodeLatency`): each node's work takes simulated time, the node is busy
+  meanwhile (frames that arrive are kept newest-only, as the threaded node does) and its outputs
+  (detections, plans, shaft estimates) reach the mission only then. The time of a frame is drawn
+  (seeded, per mission and node) from the node's measured per-frame CPU time (``latency="model"``,
+  the default: :data:`DETECTION_CPU_MS_Q`, :data:`DESCENT_CPU_MS_Q`), so a seed repeats exactly; or
+  it is the CPU time the node measured for that very frame (``latency="measured"``, ``time.thread_time``:
+  exact for the frame, but no run repeats). Every run reports the CPU times its nodes measured next
+  to the model's, and warns when the model is the faster;
 * calibration error drawn per mission (:func:`draw_calibration`): the onboard's camera infos differ
   from the rendering ones (focal ±2 %, principal point ±3 px, mount angles ±1°, ToF extrinsics ±5 mm);
 * tracking camera: motion blur from the body's rates (8 ms exposure) and auto-exposure steps;
@@ -40,6 +44,7 @@ __all__ = [
     "Calibration",
     "DelayedDescent",
     "FieldCameras",
+    "LatencyModel",
     "NodeLatency",
     "Profile",
     "draw_calibration",
@@ -67,6 +72,7 @@ class Profile:
     mount_error_rad: float = math.radians(1.0)
     tof_extrinsics_error_m: float = 0.005
     exposure_s: float = 0.008
+    latency: str = "model"
 
     def to_dict(self) -> dict:
         return dataclasses.asdict(self)
@@ -80,6 +86,39 @@ PROFILES = {
                      tof_effects=False, ladder_width_range_m=(0.14, 0.14), ladder_protrusion_range_m=(0.10, 0.10),
                      near_distractors=False),
 }
+
+
+# The nodes' CPU time per frame (ms) at the quantiles LATENCY_Q, as NodeLatency measured it
+# (``time.thread_time``) over field missions of seeds 1 and 4 (738 detection and 2952 descent-node frames,
+# 2026-12-18, 2-core AMD EPYC at load 3–5, before this round's speed-ups of the descent node). Re-measure
+# with ``evaluate --latency measured --json`` (its ``node_cpu_ms`` field).
+LATENCY_Q = (0.0, 0.05, 0.10, 0.25, 0.50, 0.75, 0.90, 0.95, 0.99, 1.0)
+DETECTION_CPU_MS_Q = (0.1, 4.8, 6.7, 9.3, 10.4, 11.2, 11.9, 12.9, 15.5, 16.6)
+DESCENT_CPU_MS_Q = (0.1, 0.3, 2.3, 2.9, 4.0, 4.5, 5.0, 5.7, 7.3, 8.1)
+LATENCIES = ("model", "measured")
+
+
+class LatencyModel:
+    """Seeded per-frame work times (s) with the quantiles ``q_ms`` at :data:`LATENCY_Q`
+    (piecewise linear between them)."""
+
+    def __init__(self, q_ms: tuple[float, ...], rng: np.random.Generator) -> None:
+        if len(q_ms) != len(LATENCY_Q) or any(b < a for a, b in zip(q_ms, q_ms[1:])) or q_ms[0] < 0:
+            raise ValueError(f"q_ms must be {len(LATENCY_Q)} non-decreasing times ≥ 0 (ms), got {q_ms!r}")
+        self.q_s = np.asarray(q_ms, dtype=float) / 1e3
+        self.rng = rng
+
+    def draw(self) -> float:
+        return float(np.interp(self.rng.random(), LATENCY_Q, self.q_s))
+
+
+def latency_summary(cpu_s: list[float], model_q_ms: tuple[float, ...]) -> dict:
+    """The measured per-frame CPU times (ms) at the median and p95, beside the model's."""
+    v = np.asarray(cpu_s, dtype=float) * 1e3
+    model = {"median": float(np.interp(0.5, LATENCY_Q, model_q_ms)), "p95": float(np.interp(0.95, LATENCY_Q, model_q_ms))}
+    if len(v) == 0:
+        return {"frames": 0, "median": math.nan, "p95": math.nan, "model": model}
+    return {"frames": int(len(v)), "median": float(np.median(v)), "p95": float(np.percentile(v, 95)), "model": model}
 
 
 def profile(name: str) -> Profile:
@@ -300,13 +339,16 @@ class DelayedDescent:
 
 class NodeLatency:
     """One node's work on the simulated clock: :meth:`run` does the node's pending frame when the
-    node is free, measures its CPU time (``time.thread_time``) and holds its outputs until
-    ``now + cpu``; :meth:`poll` releases them when due. ``enabled=False``: immediate (zero time)."""
+    node is free, measures its CPU time (``time.thread_time``) and holds its outputs until ``now +``
+    the frame's work time: ``model.draw()`` when a :class:`LatencyModel` is given (repeatable), else the
+    CPU time measured; :meth:`poll` releases them when due. ``enabled=False``: immediate (zero time)."""
 
-    def __init__(self, node: Any, *, enabled: bool, descent: DelayedDescent | None = None) -> None:
+    def __init__(self, node: Any, *, enabled: bool, descent: DelayedDescent | None = None,
+                 model: LatencyModel | None = None) -> None:
         self.node = node
         self.enabled = enabled
         self.descent = descent
+        self.model = model
         self.held: list = []
         self._thread = threading.get_ident()
         self._capturing = False
@@ -338,8 +380,9 @@ class NodeLatency:
         if not did and not self.held:
             return
         self.cpu_s.append(cpu)
-        self._busy_until = now_s + cpu
-        self._pending.append((now_s + cpu, self.held))
+        work_s = self.model.draw() if self.model is not None else cpu
+        self._busy_until = now_s + work_s
+        self._pending.append((now_s + work_s, self.held))
         self.held = []
         self.poll(now_s)
 

@@ -238,6 +238,21 @@ class MavlinkBridge:
         were handled. Harmless before :meth:`connect` opened the link (returns 0)."""
         return self._link.pump(self._setpoints if self._connected else None, now_s, max_messages=max_messages)
 
+    def spawn(self, target: Any, name: str) -> Any:
+        """A thread for blocking vehicle work (connect, arm, land): :meth:`MavlinkLink.spawn`; in
+        lockstep its waits follow :meth:`pump`, so seeded runs repeat exactly."""
+        return self._link.spawn(target, name)
+
+    def settle(self, timeout_s: float = 10.0) -> bool:
+        """Lockstep: wait until the threads of :meth:`spawn` have parked after the latest :meth:`pump`
+        (or ended). Threaded: True at once."""
+        return self._link.settle(timeout_s)
+
+    def sleep(self, seconds: float, stop: Any = None) -> None:
+        """Wait ``seconds`` of the bridge's clock (simulated in lockstep), or until ``stop`` is set or the
+        link closes."""
+        self._link.sleep(seconds, stop)
+
     # -- setpoints ----------------------------------------------------------------------------
 
     def set_streaming(self, enabled: bool) -> None:

@@ -142,8 +142,7 @@ class OnboardProcess:
         except BaseException:
             self.close()
             raise
-        self._connector = threading.Thread(target=self._connect_loop, name="onboard-connect", daemon=True)
-        self._connector.start()
+        self._connector = self.bridge.spawn(self._connect_loop, "onboard-connect")
         return self
 
     def _start_detection(self) -> Any:

@@ -10,7 +10,6 @@ reports it, confirmed from the HEARTBEAT within ``mode_confirm_timeout_s``. A re
 from __future__ import annotations
 
 import logging
-import time
 from collections import deque
 from typing import Any, Callable
 
@@ -78,15 +77,16 @@ class CommandClient:
 
     def _denial_reason(self, since: float) -> str:
         """The autopilot's STATUSTEXT explaining a refusal (PX4 sends it around the ack): wait briefly."""
-        deadline = self._link.clock() + 0.3
+        link = self._link
+        deadline = link.clock() + 0.3
         while True:
-            texts = self._telemetry.texts_since(since)
+            texts = self._telemetry.texts_since(since)  # takes the link's lock itself
             warn = [t for t in texts if t.severity <= 4] or texts
             if warn:
                 return warn[-1].text
-            if self._link.clock() >= deadline:
-                return ""
-            time.sleep(0.02)
+            with link.cond:
+                if not link.wait_step(deadline, 0.02):
+                    return ""
 
     def wait_for(self, pred: Callable[[], bool], what: str) -> None:
         """Wait until ``pred()`` holds (checked on every message); VehicleTimeout ``what`` after

@@ -66,6 +66,10 @@ class MavlinkLink:
         self._next_pump_hb = 0.0
         self._next_pump_sp = 0.0
         self._last_pump_sp: float | None = None
+        # lockstep: the caller's pumps so far, and each worker thread's last pump seen while parked
+        # (-1: running); see :meth:`spawn` and :meth:`settle`
+        self._tick = 0
+        self._workers: dict[threading.Thread, int] = {}
 
     # -- opening and closing ------------------------------------------------------------------
 
@@ -117,11 +121,71 @@ class MavlinkLink:
 
     def wait_step(self, deadline: float, step_s: float = 0.05) -> bool:
         """Hold :attr:`cond`; wait for a notification at most ``step_s`` (s). False, without waiting, once
-        ``deadline`` (by :attr:`clock`) has passed or the link is closed."""
+        ``deadline`` (by :attr:`clock`) has passed or the link is closed.
+
+        Lockstep, on a thread of :meth:`spawn`: park until the caller's next :meth:`pump` instead (the
+        simulated clock moves only there), so what the thread does next happens at a step of the
+        simulation that does not depend on how the threads were scheduled."""
         left = deadline - self.clock()
         if left <= 0 or self.closed.is_set():
             return False
+        me = threading.current_thread()
+        if not self.threaded and me in self._workers:
+            tick = self._tick
+            self._workers[me] = tick
+            self.cond.notify_all()  # wakes settle()
+            while self._tick == tick and not self.closed.is_set():
+                self.cond.wait(0.5)  # a guard only: the next pump ends the wait
+            return True
         self.cond.wait(min(left, step_s))
+        return True
+
+    def sleep(self, seconds: float, stop: threading.Event | None = None) -> None:
+        """Wait ``seconds`` of :attr:`clock` (the simulated clock in lockstep), or until the link closes
+        or ``stop`` is set."""
+        deadline = self.clock() + float(seconds)
+        with self.cond:
+            while not (stop is not None and stop.is_set()) and self.wait_step(deadline):
+                pass
+
+    # -- worker threads (blocking vehicle work) ---------------------------------------------------
+
+    def spawn(self, target: Callable[[], None], name: str) -> threading.Thread:
+        """Start ``target`` on a daemon thread: blocking work that waits on this link (connecting,
+        commands and their acks). Lockstep, the thread is one of the link's workers: every wait of it
+        in :meth:`wait_step` parks until the next :meth:`pump`, and :meth:`settle` waits for it to park,
+        so a seeded lockstep run repeats exactly whatever the machine's load."""
+        def run() -> None:
+            try:
+                target()
+            finally:
+                if not self.threaded:
+                    with self.cond:
+                        self._workers.pop(threading.current_thread(), None)
+                        self.cond.notify_all()
+
+        t = threading.Thread(target=run, name=name, daemon=True)
+        if not self.threaded:
+            with self.cond:
+                self._workers[t] = -1
+        t.start()
+        return t
+
+    def settle(self, timeout_s: float = 10.0) -> bool:
+        """Lockstep: return once every worker thread has ended or parked in :meth:`wait_step` after the
+        latest :meth:`pump` (True), or after ``timeout_s`` of wall time with a warning (False: a worker
+        is blocked outside the link). Threaded: True at once."""
+        if self.threaded:
+            return True
+        t_end = time.monotonic() + timeout_s
+        with self.cond:
+            while any(parked != self._tick and t.is_alive() for t, parked in self._workers.items()):
+                left = t_end - time.monotonic()
+                if left <= 0:
+                    log.warning("a MAVLink worker thread did not settle within %.0f s: %s", timeout_s,
+                                ", ".join(t.name for t, p in self._workers.items() if p != self._tick))
+                    return False
+                self.cond.wait(min(left, 0.05))
         return True
 
     # -- sending ------------------------------------------------------------------------------
@@ -189,7 +253,15 @@ class MavlinkLink:
     def pump(self, stream: Stream | None, now_s: float | None = None, *, max_messages: int = 1000) -> int:
         """Lockstep: hand every waiting message to ``on_message``; then, unless ``stream`` is None (not
         connected yet), send the heartbeat and ``stream`` when due by the clock. Returns how many
-        messages were handled (0 when the link is not open)."""
+        messages were handled (0 when the link is not open). Then the parked workers go on (:meth:`spawn`)."""
+        try:
+            return self._pump(stream, now_s, max_messages)
+        finally:
+            with self.cond:
+                self._tick += 1
+                self.cond.notify_all()
+
+    def _pump(self, stream: Stream | None, now_s: float | None, max_messages: int) -> int:
         conn = self.conn
         if conn is None or self.closed.is_set():
             return 0

@@ -108,7 +108,7 @@ class Mission:
         self._closing = threading.Event()
         self._now_s = 0.0
         self.io = MissionLink(link, drone_id, NODE, lambda: self._now_s, self._on_command, self._on_target, clock_ns=clock_ns)
-        self.jobs = VehicleJobs()
+        self.jobs = VehicleJobs(getattr(bridge, "spawn", None))
         self.shaft = ShaftAxis(settings)
         self.fly = Steering(bridge, settings, self._shaft_axis_xy, self._climb_lateral_xy)
         self.fly.ascent = AscentGuide(settings, lambda: self.descent, self._ascent_fallback) if settings.climb_by_top_tof else None

@@ -26,8 +26,9 @@ class Job:
 class VehicleJobs:
     """Runs one vehicle job at a time; :meth:`poll` hands back the finished one (once)."""
 
-    def __init__(self) -> None:
+    def __init__(self, spawn: Callable[[Callable[[], None], str], threading.Thread] | None = None) -> None:
         self.current: Job | None = None
+        self._spawn = spawn
 
     @property
     def busy(self) -> str:
@@ -36,7 +37,8 @@ class VehicleJobs:
         return job.name if job is not None and not job.done else ""
 
     def start(self, name: str, fn: Callable[[], None]) -> Job:
-        """Run ``fn`` on a new worker thread. A :class:`VehicleError` becomes the job's ``error``; any
+        """Run ``fn`` on a new worker thread (``spawn``'s, when given: the bridge's, whose lockstep
+        workers wait on the simulated clock). A :class:`VehicleError` becomes the job's ``error``; any
         other exception is logged with its traceback and becomes ``error`` too."""
         if self.busy:
             log.warning("vehicle job %s still running; %s waits", self.busy, name)
@@ -53,9 +55,13 @@ class VehicleJobs:
             job.error = err
             job.done = True
 
-        job = Job(name, threading.Thread(target=run, name=f"mission-{name}", daemon=True))
+        job = Job(name, None)  # type: ignore[arg-type]  # its thread is set below
         self.current = job
-        job.thread.start()
+        if self._spawn is not None:
+            job.thread = self._spawn(run, f"mission-{name}")
+        else:
+            job.thread = threading.Thread(target=run, name=f"mission-{name}", daemon=True)
+            job.thread.start()
         return job
 
     def poll(self) -> Job | None:
@@ -76,7 +82,8 @@ class VehicleJobs:
 def arm_sequence(bridge: Any, yaw_rad: float | None, clock: Callable[[], float], retry_s: float, closing: threading.Event) -> None:
     """OFFBOARD, then arm. PX4 refuses both "temporarily" while its estimator settles or before the
     setpoint stream has run for about a second: retry those for ``retry_s`` of ``clock`` (the mission's
-    own clock, so a lockstep or accelerated run retries for that much of its time, not of the wall clock)."""
+    own clock, so a lockstep or accelerated run retries for that much of its time, not of the wall clock),
+    half a second apart by the bridge's clock (``bridge.sleep``, where the bridge has one)."""
     vs = bridge.state()
     bridge.set_position_target(vs.position_m, yaw_rad)  # hold on the ground while arming
     deadline = clock() + retry_s
@@ -90,4 +97,8 @@ def arm_sequence(bridge: Any, yaw_rad: float | None, clock: Callable[[], float],
             if exc.result != "TEMPORARILY_REJECTED" or clock() >= deadline or closing.is_set():
                 raise
             log.info("%s; retrying", exc)
-            closing.wait(0.5)
+            sleep = getattr(bridge, "sleep", None)
+            if sleep is not None:
+                sleep(0.5, closing)
+            else:
+                closing.wait(0.5)

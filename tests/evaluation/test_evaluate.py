@@ -9,6 +9,7 @@ import math
 import socket
 import threading
 import time
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -429,6 +430,84 @@ def test_node_latency_holds_outputs_until_the_work_is_done():
     d2 = DelayedDescent(node2)
     NodeLatency(node2, enabled=False, descent=d2).run(0.0, node2.process_pending)
     assert published == [("k/plan", "plan")] and d2.latest_plan() == "plan"
+
+
+def test_latency_model_draws_the_measured_quantiles_and_the_gate_uses_it():
+    from evaluation.profiles import DESCENT_CPU_MS_Q, LATENCY_Q, LatencyModel, NodeLatency, latency_summary
+
+    m = LatencyModel(DESCENT_CPU_MS_Q, np.random.default_rng(5))
+    raw = [m.draw() for _ in range(4000)]
+    draws = np.array(raw) * 1e3
+    assert np.percentile(draws, 50) == pytest.approx(np.interp(0.5, LATENCY_Q, DESCENT_CPU_MS_Q), abs=0.15)
+    assert np.percentile(draws, 95) == pytest.approx(np.interp(0.95, LATENCY_Q, DESCENT_CPU_MS_Q), abs=0.3)
+    assert DESCENT_CPU_MS_Q[0] <= draws.min() and draws.max() <= DESCENT_CPU_MS_Q[-1]
+    again = LatencyModel(DESCENT_CPU_MS_Q, np.random.default_rng(5))
+    assert [again.draw() for _ in range(4000)] == raw  # seeded: the same draws
+    for bad in ((1.0, 2.0), (3.0, 2.0) + (4.0,) * 8, (-1.0,) + (1.0,) * 9):
+        with pytest.raises(ValueError, match="q_ms"):
+            LatencyModel(bad, np.random.default_rng(0))
+    summary = latency_summary([0.002, 0.004, 0.006], DESCENT_CPU_MS_Q)
+    assert summary["frames"] == 3 and summary["median"] == pytest.approx(4.0)
+
+    published = []
+
+    class Node:
+        link = SimpleNamespace(publish=lambda k, msg, **kw: published.append(msg))
+
+        def process_pending(self):
+            self.link.publish("k", "out")
+            return True
+
+    class Fixed:
+        def draw(self):
+            return 0.25
+
+    gate = NodeLatency(Node(), enabled=True, model=Fixed())
+    gate.run(1.0, gate.node.process_pending)
+    gate.poll(1.249)
+    assert published == []  # the model's 250 ms, not the few µs of CPU the frame took
+    gate.poll(1.25)
+    assert published == ["out"] and gate.cpu_s[0] < 0.25
+
+
+def test_a_seeded_field_mission_repeats_exactly_under_thread_contention():
+    """The vehicle jobs (arming, OFFBOARD) run on threads and the nodes' work takes simulated time:
+    neither may let the machine's load into a lockstep run. Two threads that hog the interpreter in
+    the second run must not change a single state time or position."""
+    class Recording(evaluate.MissionHarness):
+        def _after_tick(self, st):
+            super()._after_tick(st)
+            self.trace.append((st.value, *map(float, self.runner.true_pose()[0])))
+
+    def fly(hog: bool):
+        stop = threading.Event()
+
+        def burn():
+            x = 0
+            while not stop.is_set():
+                for i in range(5000):
+                    x += i * i
+                time.sleep(0.0003 * (int(time.perf_counter() * 1e6) % 3))
+
+        hogs = [threading.Thread(target=burn, daemon=True) for _ in range(2 if hog else 0)]
+        for t in hogs:
+            t.start()
+        try:
+            h = Recording(11, evaluate.EvalSettings(profile="field", max_time_s=32.0))
+            h.trace = []
+            r = h.run()
+        finally:
+            stop.set()
+        return h, r
+
+    h1, r1 = fly(False)
+    h2, r2 = fly(True)
+    states = [s for _, s in h1._state_log]
+    assert "ARMING" in states and "TAKEOFF" in states  # the jobs ran (arm, OFFBOARD)
+    assert h1._state_log == h2._state_log
+    assert h1.trace == h2.trace and len(h1.trace) > 500
+    assert r1.operator_clicks == r2.operator_clicks
+    assert r1.latency == "model" and h1._det_gate.model is not None
 
 
 def test_prop_wash_pulls_towards_the_near_wall_and_conserves_mass():

@@ -94,6 +94,61 @@ def test_wait_step_stops_at_the_deadline_and_when_closed():
         assert not link.wait_step(99.0)
 
 
+def test_lockstep_workers_act_only_at_the_pumps_whatever_the_scheduling():
+    # A vehicle job (here: a command nobody acknowledges) on a lockstep worker thread: it sends at the
+    # step it starts, then acts only after a pump, at the pump's simulated time; the wall clock moves
+    # nothing. That is what makes a seeded evaluation repeat exactly on a loaded machine.
+    t = [0.0]
+    link, mav = _link(clock=lambda: t[0], command_timeout_s=0.3, command_retries=2)
+    link.conn.recv_match = lambda **kw: None
+    cc = CommandClient(link, TelemetryTracker(link, lambda: 0))
+    sent_at: list[float] = []
+    mav.on["command_long_send"] = lambda *a: sent_at.append(t[0])
+    ended: list[tuple[float, str]] = []
+
+    def job():
+        try:
+            cc.command("arm", px4.MAV_CMD_COMPONENT_ARM_DISARM, 1.0)
+        except VehicleTimeout as exc:
+            ended.append((t[0], str(exc)))
+
+    link.spawn(job, "job")
+    assert link.settle(5.0)
+    assert sent_at == [0.0]
+    time.sleep(0.3)  # 0.3 s of wall time, none of the simulated clock
+    assert sent_at == [0.0] and not ended
+    for k in range(1, 80):
+        t[0] = round(k * 0.01, 2)
+        link.pump(None)
+        assert link.settle(5.0)
+        if k == 29:
+            assert sent_at == [0.0]  # the retry waits for the deadline of simulated time
+    assert sent_at == [0.0, 0.3]
+    assert [e[0] for e in ended] == [0.6] and "no COMMAND_ACK" in ended[0][1]
+    assert not link._workers  # the ended thread left the link's workers
+
+
+def test_lockstep_sleep_follows_the_simulated_clock_and_settle_reports_a_stuck_worker():
+    t = [0.0]
+    link, _ = _link(clock=lambda: t[0])
+    link.conn.recv_match = lambda **kw: None
+    woke: list[float] = []
+    link.spawn(lambda: (link.sleep(0.5), woke.append(t[0])), "sleeper")
+    for k in range(1, 60):
+        t[0] = round(k * 0.01, 2)
+        link.pump(None)
+        assert link.settle(5.0)
+    assert woke == [0.5]
+    stop = threading.Event()
+    link.spawn(stop.wait, "stuck")  # blocked outside the link
+    assert not link.settle(0.2)
+    stop.set()
+    assert link.settle(5.0)
+    # threaded links have no workers to wait for
+    threaded = MavlinkLink("udpin:127.0.0.1:1", BridgeSettings(), clock=time.monotonic, threaded=True, on_message=lambda m: None)
+    assert threaded.settle(0.0)
+
+
 def test_send_before_open_names_the_cause():
     link = MavlinkLink("udpin:127.0.0.1:1", BridgeSettings(), clock=time.monotonic, threaded=False, on_message=print)
     with pytest.raises(VehicleError, match="not open"):
