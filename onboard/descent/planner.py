@@ -401,13 +401,14 @@ def _fill_invalid(depth: np.ndarray, valid: np.ndarray, dmin: float, params: Des
     """
     import cv2
 
-    n, labels, stats, _ = cv2.connectedComponentsWithStats((~valid).view(np.uint8), connectivity=8)
+    small = depth.size <= 1 << 18  # fewer than 65 536 regions surely (8-connected: at most one per 4 px)
+    n, labels = cv2.connectedComponents((~valid).view(np.uint8), connectivity=8,
+                                        ltype=cv2.CV_16U if small else cv2.CV_32S)
     if n <= 1:
         return depth
     # each valid pixel next to an invalid region (8-neighbourhood) is on that region's border; one
     # next to several regions counts for the highest label
-    lab_small = labels.astype(np.uint16 if n <= 0xFFFF else np.float32)  # cv2.dilate takes no int32
-    lab_d = cv2.dilate(lab_small, None)
+    lab_d = cv2.dilate(labels if small else labels.astype(np.float32), None)  # cv2.dilate takes no int32
     ring = valid & (lab_d > 0)
     lab_ring = lab_d[ring].astype(np.int64)
     d_ring = depth[ring].astype(np.float64)
@@ -415,18 +416,31 @@ def _fill_invalid(depth: np.ndarray, valid: np.ndarray, dmin: float, params: Des
     counts = np.bincount(lab_ring, minlength=n)
     mins = np.full(n, np.inf)
     np.minimum.at(mins, lab_ring, d_ring)
-    area = stats[:, cv2.CC_STAT_AREA]
     with np.errstate(invalid="ignore", divide="ignore"):
         mean_border = np.where(counts > 0, sums / np.maximum(counts, 1), np.inf)
     fill = np.full(n, np.inf)
     too_near = mins <= dmin + params.near_band_m
     max_hole = max(1, params.max_hole_px // (ds * ds))  # on the pooled grid
-    hole = ~too_near & ((area <= max_hole) | (mean_border < params.near_invalid_m)) & np.isfinite(mins)
+    hole = ~too_near & (mean_border < params.near_invalid_m) & np.isfinite(mins)
+    # the rest is a hole when it is small: count the pixels of those regions only (usually few)
+    ask = np.flatnonzero(~too_near & ~hole & np.isfinite(mins))
+    if len(ask) > 8:
+        hole[ask] = np.bincount(labels.ravel(), minlength=n)[ask] <= max_hole
+    else:
+        for k in ask.tolist():
+            hole[k] = int(np.count_nonzero(labels == k)) <= max_hole
     fill[too_near] = dmin
     fill[hole] = mins[hole]
-    out = fill.astype(np.float32)[labels]  # label 0 (the valid pixels) is replaced next
-    np.copyto(out, depth, where=valid)
-    return out
+    fill[0] = np.inf  # label 0: the valid pixels, which keep their depth (the minimum below)
+    fill32 = fill.astype(np.float32)
+    if n <= 256:
+        lut = np.full(256, np.inf, dtype=np.float32)
+        lut[:n] = fill32
+        filled = cv2.LUT(labels.astype(np.uint8), lut)
+    else:
+        filled = fill32[labels]
+    # invalid pixels are +inf in depth, valid ones +inf in filled
+    return np.minimum(filled, depth, out=filled)
 
 
 def _median(a: np.ndarray) -> float:
@@ -721,14 +735,14 @@ def _plan(depth_m, camera_info, T_map_optical, *, params: DescentParams, stamp_n
     ds = params.downsample
     d_near_min = np.float32(max(dmin, 0.05))
     known = np.full(depth.shape, np.inf, dtype=np.float32)
-    np.copyto(known, depth, where=valid)
+    cv2.copyTo(depth, valid.view(np.uint8), known)
     if cam.near_hi is not None:
         too_near = depth >= _F32_TINY
         too_near &= depth <= cam.near_hi
         known[too_near] = d_near_min
     if ds > 1:
         hp, wp = h // ds, w // ds
-        known = _pool(known[: hp * ds, : wp * ds], ds, np.minimum)
+        known = _pool_min(known, ds, hp, wp)
         Kp = _pooled_K(K, ds)
     else:
         hp, wp, Kp = h, w, K
@@ -783,12 +797,18 @@ def _plan(depth_m, camera_info, T_map_optical, *, params: DescentParams, stamp_n
                 r_own = fxp * r_m / d_near
                 r_path = fxp * params.path_clearance_m / d_near + 0.5
                 # Only pixels nearer than the radii to the bin's pixels change: the transform runs
-                # on the bin's bounding box grown by them (its values there are those of the whole
-                # image: a chamfer distance is at least the L∞ one, and the shortest chamfer path
-                # between two pixels stays in the box they span).
-                bx, by, bw, bh = cv2.boundingRect(np.logical_not(not_own).view(np.uint8))
-                m = int(math.ceil(max(r_own, r_path))) + 1
-                y0, y1, x0, x1 = max(0, by - m), min(hp, by + bh + m), max(0, bx - m), min(wp, bx + bw + m)
+                # on the bin's bounding box grown by them (a chamfer distance is at least the L∞
+                # one, and the shortest chamfer path between two pixels stays in the box they
+                # span). OpenCV's transform (IPP's float chamfer) gives the whole image's values
+                # there below 32.75 px (checked on 40 000 random masks; larger values can differ
+                # in the last bit), so radii from 32 px on use the whole image.
+                r_max = max(r_own, r_path)
+                if r_max < 32.0:
+                    bx, by, bw, bh = cv2.boundingRect(np.logical_not(not_own).view(np.uint8))
+                    m = int(math.ceil(r_max)) + 1
+                    y0, y1, x0, x1 = max(0, by - m), min(hp, by + bh + m), max(0, bx - m), min(wp, bx + bw + m)
+                else:
+                    y0, y1, x0, x1 = 0, hp, 0, wp
                 dt_own = cv2.distanceTransform(not_own.view(np.uint8)[y0:y1, x0:x1], cv2.DIST_L2, 5)
                 acc[y0:y1, x0:x1] |= dt_own < r_own
                 acc_path[y0:y1, x0:x1] |= dt_own < r_path
@@ -916,13 +936,17 @@ def _back_project_plane(uv, K: np.ndarray, T: np.ndarray, plane_z_m: float):
     return (float(p[0]), float(p[1]), float(p[2])), ""
 
 
-def _pool(a: np.ndarray, ds: int, op) -> np.ndarray:
-    """Block-reduce (H, W) by ``ds`` with a binary ufunc (strided slices: much faster than reshape+min)."""
-    out = a[0::ds, 0::ds].copy()
-    for i in range(ds):
-        for j in range(ds):
-            if i or j:
-                op(out, a[i::ds, j::ds], out=out)
+def _pool_min(a: np.ndarray, ds: int, hp: int, wp: int) -> np.ndarray:
+    """The minimum of each ``ds`` × ``ds`` block of float32 ``a`` (no NaN), (hp, wp): rows first with cv2.min
+    on row-strided views, then columns with NumPy (cv2 takes no column stride)."""
+    import cv2
+
+    rows = a[0 : hp * ds : ds, : wp * ds]
+    for i in range(1, ds):
+        rows = cv2.min(rows, a[i : hp * ds : ds, : wp * ds])
+    out = rows[:, 0::ds].copy()
+    for j in range(1, ds):
+        np.minimum(out, rows[:, j::ds], out=out)
     return out
 
 
