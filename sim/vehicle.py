@@ -335,12 +335,17 @@ class Quadrotor:
     def _estimate(self, bias) -> ReportedState:
         """The true state seen with the position error ``bias`` (m) and the estimator's heading error."""
         yaw_bias = self._err.yaw_bias
-        R = rot_z(yaw_bias) @ self._orientation_matrix()
+        # the heading and attitude are the same for the VIO's pose and the estimator's: once per state
+        est = self._cache.get("est_attitude")
+        if est is None or est[0] != yaw_bias:
+            R = rot_z(yaw_bias) @ self._orientation_matrix()
+            est = self._cache["est_attitude"] = (yaw_bias, quat_wxyz(R.tolist()), float(wrap_angle(self._yaw + yaw_bias)))
+        b = bias.tolist() if type(bias) is np.ndarray else bias
         return ReportedState(
-            position_m=_tup(self._p + bias),
-            velocity_m_s=_tup(self._v + self._err.vel_noise),
-            orientation_wxyz=quat_wxyz(R.tolist()),
-            yaw_rad=float(wrap_angle(self._yaw + yaw_bias)),
+            position_m=tuple([p + d for p, d in zip(self._p.tolist(), b)]),  # the float sums NumPy's add makes
+            velocity_m_s=tuple([v + n for v, n in zip(self._v.tolist(), self._err.vel_noise)]),
+            orientation_wxyz=est[1],
+            yaw_rad=est[2],
             bias_m=_tup(bias),
             yaw_bias_rad=float(yaw_bias),
         )

@@ -28,9 +28,10 @@ def body_orientation(acc_ctrl_m_s2: np.ndarray, yaw_rad: float, *, level: bool) 
         return rot_z(yaw_rad)
     f = acc_ctrl_m_s2 + _GRAVITY_UP
     n = math.sqrt(f.dot(f))  # np.linalg.norm of a vector without its checks: sqrt(f · f)
-    if n < 1e-6 or f[2] <= 0:
+    fx, fy, fz = f.tolist()
+    if n < 1e-6 or fz <= 0:
         return rot_z(yaw_rad)
-    zx, zy, zz = (float(c) / n for c in f)
+    zx, zy, zz = fx / n, fy / n, fz / n
     cx, cy = math.cos(yaw_rad), math.sin(yaw_rad)
     # y_b = z_b × x_c (x_c = heading in the horizontal plane), x_b = y_b × z_b
     yx, yy, yz = -zz * cy, zz * cx, zx * cy - zy * cx

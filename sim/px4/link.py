@@ -13,6 +13,7 @@
 from __future__ import annotations
 
 import logging
+import struct
 from typing import Any, Callable
 
 from sim.px4.clock import Clock
@@ -24,6 +25,70 @@ __all__ = ["MavlinkEndpoint"]
 
 #: ``handler(msg_type, msg, (src_system, src_component))`` of every message but BAD_DATA and HEARTBEAT.
 Handler = Callable[[str, Any, "tuple[int, int]"], None]
+
+
+class FastPack:
+    """``mav.<name>_send(*args)`` of one MAVLink 2 message type without pymavlink's message and header
+    objects: the payload packed by the message class's own struct in its field order, trailing zero
+    bytes cut (at least one kept), the header, the CRC (pymavlink's ``x25crc`` with the crc extra), then
+    the connection's ``write`` and ``mav``'s sequence and counters advanced as ``MAVLink.send`` does:
+    the same bytes (tests/sim/test_autopilot_parts.py compares them). Only for argument lists of
+    scalars, unsigned, without a send callback; anything else goes to pymavlink (``send`` returns False)."""
+
+    #: the messages streamed at 50 Hz, by the name of their send function
+    MESSAGES = ("local_position_ned_send", "attitude_quaternion_send")
+
+    def __init__(self, ml: Any, msg_cls: Any, nargs: int, flat_extra: int) -> None:
+        self._header = struct.Struct("<BBBBBBBHB")
+        self._struct = msg_cls.unpacker
+        self._id = int(msg_cls.id)
+        self._extra = struct.pack("B", msg_cls.crc_extra)
+        self._crc = ml.x25crc
+        self._nargs = nargs  # scalars first, then (flat_extra > 0) one sequence of flat_extra floats last
+        self._flat_extra = flat_extra
+
+    @classmethod
+    def for_dialect(cls, ml: Any) -> dict[str, "FastPack"]:
+        """The packers of :data:`MESSAGES` for pymavlink's dialect module ``ml`` (none if it is not
+        MAVLink 2 or lacks what they use)."""
+        if getattr(ml, "WIRE_PROTOCOL_VERSION", "") != "2.0" or not hasattr(ml, "x25crc"):
+            return {}
+        try:
+            return {
+                "local_position_ned_send": cls(ml, ml.MAVLink_local_position_ned_message, 7, 0),
+                "attitude_quaternion_send": cls(ml, ml.MAVLink_attitude_quaternion_message, 8, 4),
+            }
+        except AttributeError:
+            return {}
+
+    def send(self, mav: Any, args: tuple) -> bool:
+        """Pack and write ``args`` (as given to ``mav.<name>_send``); False: not done, use pymavlink."""
+        if mav.send_callback is not None or mav.signing.sign_outgoing:
+            return False
+        n = len(args)
+        if self._flat_extra:
+            if n == self._nargs:
+                values = (*args, *(0,) * self._flat_extra)  # the default repr_offset_q (0, 0, 0, 0)
+            elif n == self._nargs + 1 and len(args[-1]) == self._flat_extra:
+                values = (*args[:-1], *args[-1])
+            else:
+                return False
+        elif n == self._nargs:
+            values = args
+        else:
+            return False
+        payload = self._struct.pack(*values)
+        body = payload.rstrip(b"\0") or payload[:1]
+        i = self._id
+        head = self._header.pack(253, len(body), 0, 0, mav.seq, mav.srcSystem, mav.srcComponent, i & 0xFFFF, i >> 16)
+        crc = self._crc(head[1:] + body)
+        crc.accumulate(self._extra)
+        buf = head + body + struct.pack("<H", crc.crc)
+        mav.file.write(buf)
+        mav.seq = (mav.seq + 1) % 256
+        mav.total_packets_sent += 1
+        mav.total_bytes_sent += len(buf)
+        return True
 
 
 class MavlinkEndpoint:
@@ -64,13 +129,19 @@ class MavlinkEndpoint:
         self._statustext_id = 0
         self._pending: list[tuple[float, tuple]] = []
         self._send_warned = False
+        self._fast = FastPack.for_dialect(self.ml)
 
     # ------------------------------------------------------------------------------- output
 
     def send(self, fn_name: str, *args: Any, **kwargs: Any) -> None:
-        """Call pymavlink's ``mav.<fn_name>(*args)``; a failing socket is logged once, not raised."""
+        """Call pymavlink's ``mav.<fn_name>(*args)``; a failing socket is logged once, not raised.
+
+        The streamed messages (:data:`FastPack.MESSAGES`) are packed by :class:`FastPack`: the bytes
+        pymavlink would send, without its message objects."""
         try:
-            getattr(self._conn.mav, fn_name)(*args, **kwargs)
+            fast = self._fast.get(fn_name) if not kwargs else None
+            if fast is None or not fast.send(self._conn.mav, args):
+                getattr(self._conn.mav, fn_name)(*args, **kwargs)
             self.messages_out += 1
         except OSError as exc:  # nobody listening yet, or the socket went away
             if not self._send_warned:

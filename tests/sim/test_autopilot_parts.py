@@ -143,3 +143,42 @@ def test_clock_never_goes_back_and_the_estimator_waits_its_init_time():
     assert clock.boot_ms() == 1500 and not est.valid()
     clock.advance(12.0)
     assert est.valid()
+
+
+class _Capture:
+    """A MAVLink connection's file: keeps what is written."""
+
+    def __init__(self) -> None:
+        self.out: list[bytes] = []
+
+    def write(self, buf) -> None:
+        self.out.append(bytes(buf))
+
+
+def test_fast_pack_writes_the_bytes_pymavlink_writes():
+    from sim.px4.link import FastPack
+
+    packers = FastPack.for_dialect(ml)
+    assert set(packers) == set(FastPack.MESSAGES)
+    ref_file, fast_file = _Capture(), _Capture()
+    ref, fast = ml.MAVLink(ref_file, srcSystem=1, srcComponent=1), ml.MAVLink(fast_file, srcSystem=1, srcComponent=1)
+    rng = np.random.default_rng(2)
+    for i in range(600):
+        scale = [0.0, 1e-3, 1.0, 1e4][i % 4]  # zeros: MAVLink 2 cuts the payload's trailing zero bytes
+        v = [float(x) for x in rng.normal(0.0, 1.0, 11) * scale]
+        if i % 7 == 0:
+            v[-1] = -0.0
+        boot = int(rng.integers(0, 2**32)) if i % 5 else 0
+        calls = [("local_position_ned_send", (boot, *v[:6])),
+                 ("attitude_quaternion_send", (boot, *v[:7])),
+                 ("attitude_quaternion_send", (boot, *v[:7], [0.0, 0.0, 0.0, 0.0])),
+                 ("attitude_quaternion_send", (boot, *v[:7], v[7:11]))]
+        for name, args in calls:
+            getattr(ref, name)(*args)
+            assert packers[name].send(fast, args)
+    assert fast_file.out == ref_file.out and len(ref_file.out) == 2400
+    assert (fast.seq, fast.total_packets_sent, fast.total_bytes_sent) == (ref.seq, ref.total_packets_sent, ref.total_bytes_sent)
+    # what it does not do itself, pymavlink does
+    assert not packers["attitude_quaternion_send"].send(fast, (0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, [0.0]))
+    fast.set_send_callback(lambda *a: None)
+    assert not packers["local_position_ned_send"].send(fast, (0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0))
