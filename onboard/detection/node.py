@@ -9,6 +9,8 @@ queryable and calls :meth:`DetectionNode.resolve_target`.
 
 from __future__ import annotations
 
+import dataclasses
+import itertools
 import logging
 import threading
 import time
@@ -17,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from onboard.detection.manhole import ManholeParams, detect_manholes
+from onboard.detection.manhole import ManholeParams, detect_manholes, filter_manholes
 from onboard.detection.target import resolve_target
 from onboard.detection.tracking import ManholeTracker, Track, TrackerParams
 from onboard.pose_buffer import PoseBuffer
@@ -87,7 +89,15 @@ class DetectionNode:
         self.drone_id = drone_id
         self.algorithm = algorithm
         self.params = params if params is not None else ManholeParams()
-        self.tracker = ManholeTracker(tracker_params if tracker_params is not None else TrackerParams())
+        tp = tracker_params if tracker_params is not None else TrackerParams()
+        ids = itertools.count(1)
+        self.tracker = ManholeTracker(tp, ids=ids)
+        # Manhole-sized circles on the ground that do not look dark inside like an open shaft (a far or
+        # sunlit opening, or a closed cover): tracked apart, never offered, but an operator's click on one
+        # chooses it (resolve_target); the ToF camera checks for an opening before the descent anyway.
+        self.light_tracker = ManholeTracker(tp, ids=ids)
+        self._light_params = dataclasses.replace(self.params, max_interior_ratio=None)
+        self._adopted: set[int] = set()  # light tracks the operator chose: in self.tracker since
         self.max_distance_m = float(max_distance_m)
         self.geofence_radius_m = float(geofence_radius_m)
         self.health_period_s = float(health_period_s)
@@ -228,7 +238,9 @@ class DetectionNode:
             return
         T_map_optical = pose.T_map_base @ info.T_base_optical_matrix()
         result = detect_manholes(gray, info, T_map_optical, algorithm=self.algorithm, undistorter=self._undistorter, params=self.params)
-        tracked = self.tracker.update(result.manholes, stamp)
+        light, chosen = self._light_manholes(result, T_map_optical)
+        tracked = self.tracker.update(tuple(result.manholes) + chosen, stamp)
+        self.light_tracker.update(light, stamp)
         with self._lock:  # what a click that hits no manhole is told about
             self._last_frame_fit = (tuple(result.candidates), T_map_optical, self._undistorter.K_undistorted)
         with self._lock:
@@ -244,6 +256,27 @@ class DetectionNode:
             selected_track_id=selected,
             reason=result.reason,
         ), stamp, result.reason)
+
+    def _light_manholes(self, result: Any, T_map_optical: np.ndarray) -> tuple[tuple, tuple]:
+        """The manhole-sized circles of ``result`` that only the darkness test rejected (none when the
+        test is off), away from every accepted manhole: (those for the light tracker, those near a
+        light track the operator chose, which feed that track in the main tracker)."""
+        if self.params.max_interior_ratio is None or not result.candidates:
+            return (), ()
+        sized, _ = filter_manholes(result.candidates, self._undistorter.K_undistorted, T_map_optical, params=self._light_params)
+
+        def near(m: Any, c: Any, r: float) -> bool:
+            return bool(np.hypot(m.center_map_m[0] - c[0], m.center_map_m[1] - c[1]) < r)
+
+        light = [m for m in sized if not any(near(m, a.center_map_m, (m.diameter_m + a.diameter_m) / 2) for a in result.manholes)]
+        gate = self.tracker.params.gate_m
+        with self._lock:
+            ids = tuple(self._adopted)
+        adopted = [t for t in (self.tracker.get(i) for i in ids) if t is not None]
+        with self._lock:  # forget the chosen tracks the tracker has dropped
+            self._adopted -= set(ids) - {t.track_id for t in adopted}
+        chosen = tuple(m for m in light if any(near(m, t.center_map_m, gate) for t in adopted))
+        return tuple(m for m in light if m not in chosen), chosen
 
     def _header(self, stamp: int) -> Header:
         self._seq += 1
@@ -308,20 +341,28 @@ class DetectionNode:
             return TargetReply(request.request_id, False, "no tracking frame processed yet")
         if position is None:
             return TargetReply(request.request_id, False, "no vehicle position yet")
-        reply = resolve_target(
-            request,
-            self.tracker.tracks(),
-            vehicle_position_m=position,
-            max_distance_m=self.max_distance_m,
-            geofence_radius_m=self.geofence_radius_m,
-            K_undistorted=und.K_undistorted,
-        )
+        def resolve(tracks: Any) -> TargetReply:
+            return resolve_target(request, tracks, vehicle_position_m=position, max_distance_m=self.max_distance_m,
+                                  geofence_radius_m=self.geofence_radius_m, K_undistorted=und.K_undistorted)
+
+        reply = resolve(self.tracker.tracks())
+        if not reply.accepted and (reply.reason == "no manhole at this pixel" or reply.reason.endswith("unknown")):
+            # the operator's word for a manhole-sized circle that does not look open
+            light = resolve(self.light_tracker.tracks())
+            track = self.light_tracker.take(light.track_id) if light.accepted else None
+            if track is not None:  # from now on one of the manholes, fed by its light detections
+                self.tracker.adopt(track)
+                with self._lock:
+                    self._adopted.add(track.track_id)
+                reply = dataclasses.replace(light, reason=(
+                    f"{light.reason}, on the operator's word: it does not look dark inside like an open shaft; "
+                    "the ToF camera checks for an opening before the descent"))
         if reply.accepted:
             self.set_selected(reply.track_id)
         elif request.track_id <= 0 and request.pixel_uv is not None and reply.reason == "no manhole at this pixel":
             with self._lock:
                 fit = getattr(self, "_last_frame_fit", None)
-            why = explain_miss(tuple(float(x) for x in request.pixel_uv), self.tracker.tracks(), fit, self.params)
+            why = explain_miss(tuple(float(x) for x in request.pixel_uv), self.tracker.tracks() + self.light_tracker.tracks(), fit, self.params)
             reply = TargetReply(request.request_id, False, why, reply.track_id)
         return reply
 

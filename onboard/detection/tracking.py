@@ -5,11 +5,12 @@ frames, and reports a smoothed centre."""
 
 from __future__ import annotations
 
+import itertools
 import math
 import threading
 from collections import deque
 from dataclasses import dataclass, replace
-from typing import Sequence
+from typing import Iterator, Sequence
 
 from sewerdrone.messages import Ellipse, Manhole
 
@@ -104,10 +105,12 @@ class ManholeTracker:
     different threads.
     """
 
-    def __init__(self, params: TrackerParams = TrackerParams()) -> None:
+    def __init__(self, params: TrackerParams = TrackerParams(), *, ids: Iterator[int] | None = None) -> None:
+        """``ids``: where new track ids come from (default 1, 2, …); trackers that share one never
+        give two tracks the same id."""
         self.params = params
         self._states: dict[int, _State] = {}
-        self._next_id = 1
+        self._ids = ids if ids is not None else itertools.count(1)
         self._lock = threading.Lock()
 
     def update(self, manholes: Sequence[Manhole], stamp_ns: int) -> tuple[Manhole, ...]:
@@ -136,8 +139,7 @@ class ManholeTracker:
             for di, m in enumerate(manholes):
                 tid = assigned.get(di)
                 if tid is None:
-                    tid = self._next_id
-                    self._next_id += 1
+                    tid = next(self._ids)
                     track = Track(tid, m.ellipse, _vec3(m.center_map_m), _vec2(m.center_px), float(m.diameter_m),
                                   float(m.confidence), p.confirm_hits <= 1, 1, 0, int(stamp_ns))
                     self._states[tid] = _State(track, p.window)
@@ -173,6 +175,19 @@ class ManholeTracker:
         with self._lock:
             st = self._states.get(int(track_id))
             return st.track if st is not None else None
+
+    def take(self, track_id: int) -> Track | None:
+        """Remove the track ``track_id`` and return it (None when there is none)."""
+        with self._lock:
+            st = self._states.pop(int(track_id), None)
+            return st.track if st is not None else None
+
+    def adopt(self, track: Track) -> None:
+        """Keep ``track`` (another tracker's, with its id) as one of these tracks from now on."""
+        with self._lock:
+            st = _State(track, self.params.window)
+            st.n = max(1, int(track.hits))
+            self._states[int(track.track_id)] = st
 
     def reset(self) -> None:
         with self._lock:

@@ -69,3 +69,69 @@ def test_node_end_to_end_over_the_in_memory_link():
         assert [t.track_id for t in node.tracks()] == [1]
     finally:
         node.close()
+
+
+def test_a_click_chooses_a_manhole_sized_circle_that_does_not_look_open():
+    # A light disc of a manhole's size (a far or sunlit opening looks like this, and so does a closed
+    # cover): never offered as a manhole, but the operator's click chooses it, and from then on it is
+    # one of the manholes, its id kept. (The ToF camera checks for an opening before any descent.)
+    ci = tracking_camera_info()
+    renderer = TrackingRenderer(marked_street((DiscMarking((0.0, 0.0), 0.7, 235.0),)), ci, seed=0)
+    position = (-2.0, 0.3, 2.0)
+    T = pose_T_map_optical(ci, position)
+    frame = renderer.render(T)
+    bus = InMemoryLink()
+    ground = bus.peer()
+    got: list[Detections] = []
+    ground.subscribe(key(DRONE, Keys.DETECTIONS), lambda k, m: got.append(m))
+    node = DetectionNode(bus, DRONE, threaded=False).start()
+
+    def frame_at(i):
+        stamp = T0 + i * 33_000_000
+        ground.publish(key(DRONE, Keys.VEHICLE_STATE), vehicle_state(stamp, position))
+        ground.publish(key(DRONE, Keys.TRACKING_IMAGE), image_from_array(frame, stamp_ns=stamp, camera="tracking"))
+        assert node.process_pending()
+        return got[-1]
+
+    try:
+        ground.publish(key(DRONE, Keys.TRACKING_INFO), ci)
+        for i in range(4):
+            last = frame_at(i)
+        assert last.manholes == ()  # not offered
+        (light,) = node.light_tracker.tracks(confirmed_only=True)
+        uv = (light.ellipse.cx_px, light.ellipse.cy_px)
+        reply = node.resolve_target(TargetRequest("q1", "op", pixel_uv=uv))
+        assert reply.accepted and "operator's word" in reply.reason and "dark inside" in reply.reason, reply.reason
+        assert math.hypot(*reply.goal_m[:2]) < 0.05
+        assert [t.track_id for t in node.tracks(confirmed_only=True)] == [reply.track_id]  # before any new frame
+        for i in range(4, 8):
+            last = frame_at(i)
+        assert [(m.track_id, m.confirmed) for m in last.manholes] == [(reply.track_id, True)]
+        assert last.selected_track_id == reply.track_id and node.light_tracker.tracks() == ()
+        # a click beside it is still told why
+        far = node.resolve_target(TargetRequest("q2", "op", pixel_uv=(600.0, 460.0)))
+        assert not far.accepted and far.reason.startswith("no ellipse here"), far.reason
+    finally:
+        node.close()
+
+
+def test_trackers_sharing_ids_never_repeat_one_and_a_track_moves_between_them():
+    import itertools
+
+    from onboard.detection.tracking import ManholeTracker, TrackerParams
+    from sewerdrone.messages import Ellipse, Manhole
+
+    def mh(x):
+        return Manhole(0, Ellipse(100.0 + x, 100.0, 20.0, 10.0, 0.0, 0.9), (x, 0.0, 0.0), (100.0 + x, 100.0), 0.7, 0.9)
+
+    ids = itertools.count(1)
+    a, b = ManholeTracker(TrackerParams(), ids=ids), ManholeTracker(TrackerParams(), ids=ids)
+    (ma,) = a.update([mh(0.0)], 1)
+    (mb,) = b.update([mh(5.0)], 1)
+    assert (ma.track_id, mb.track_id) == (1, 2)
+    t = b.take(2)
+    assert t is not None and b.tracks() == () and b.take(2) is None
+    a.adopt(t)
+    assert [x.track_id for x in a.tracks()] == [1, 2]
+    out = a.update([mh(0.01), mh(5.01)], 2)
+    assert [x.track_id for x in out] == [1, 2]  # the adopted track is fed by its detections
