@@ -27,6 +27,7 @@ without any drift, because every point is measured relative to the camera.
 from __future__ import annotations
 
 import functools
+import logging
 import math
 import time
 from dataclasses import dataclass
@@ -35,6 +36,8 @@ import numpy as np
 
 from onboard.descent.planner import _check_inputs
 from sewerdrone import messages
+
+log = logging.getLogger(__name__)
 
 __all__ = ["FusedLateral", "ShaftFit", "ShaftFusion", "ShaftParams", "SlabFit", "estimate_shaft"]
 
@@ -316,9 +319,11 @@ def _weighted_median(values: np.ndarray, weights: np.ndarray) -> float:
 _NATIVE = "onboard.descent._shaft_c"
 _NATIVE_FUNCS = ("sd_shaft_wall_points", "sd_shaft_fit_slabs", "sd_shaft_ladder")
 _NATIVE_ERRORS = {-1: "bad argument", -2: "out of memory"}
+_UNDECIDED = -3  # SD_UNDECIDED in shaft.c
+_EDGE_M = 1e-12  # SD_EDGE_M in shaft.c: a kernel's value this close to a threshold is NumPy's to judge
 _lib_state: dict = {}
 # sd_shaft_fit_slabs's output columns and statuses (O_* and ST_* in shaft.c)
-_ST_FEW, _ST_NO_CIRCLE, _ST_FITTED = 0, 1, 2
+_ST_FEW, _ST_NO_CIRCLE, _ST_FITTED, _ST_UNDECIDED = 0, 1, 2, 3
 _NO_CIRCLE = "no plausible three-point circle (radius or position out of range)"
 
 
@@ -358,7 +363,7 @@ def why_not_native() -> str:
 
 
 def _native_check(rc: int, fn: str) -> int:
-    if rc < 0:
+    if rc < 0 and rc != _UNDECIDED:
         if rc == -2:
             raise MemoryError(f"shaft kernel {fn}: out of memory")
         raise ValueError(f"shaft kernel {fn} refused its arguments ({_NATIVE_ERRORS.get(rc, rc)})")
@@ -416,8 +421,9 @@ def _slab_circles_numpy(pts, slab_of, n_slabs, drone_xy, p: ShaftParams, rng) ->
     return out
 
 
-def _slab_circles_native(lib, pts, slab_of, n_slabs, drone_xy, p: ShaftParams, rng) -> list[_SlabCircle]:
-    """:func:`_slab_circles_numpy` in one C call: RANSAC's draws are made here, slab by slab, as there."""
+def _slab_circles_native(lib, pts, slab_of, n_slabs, drone_xy, p: ShaftParams, rng) -> list[_SlabCircle] | None:
+    """:func:`_slab_circles_numpy` in one C call: RANSAC's draws are made here, slab by slab, as there.
+    None when the kernel leaves a decision to NumPy (see shaft.c)."""
     counts = np.bincount(slab_of, minlength=n_slabs)
     H = p.ransac_hypotheses
     draws = [rng.integers(0, int(n), size=(H, 3)) for n in counts if n >= p.min_slab_points]
@@ -431,6 +437,8 @@ def _slab_circles_native(lib, pts, slab_of, n_slabs, drone_xy, p: ShaftParams, r
     _native_check(lib.sd_shaft_fit_slabs(pts.ctypes.data, len(pts), slab_of.ctypes.data, n_slabs, p.min_slab_points,
                                          idx.ctypes.data, len(draws), H, prm.ctypes.data, o.ctypes.data),
                   "sd_shaft_fit_slabs")
+    if np.any(o[:, 0] == _ST_UNDECIDED):
+        return None
     return [
         _SlabCircle(int(row[1]), _ST_FITTED, row[2:4].copy(), float(row[4]), int(row[5]), float(row[6]))
         if int(row[0]) == _ST_FITTED else _SlabCircle(int(row[1]), int(row[0]))
@@ -449,6 +457,7 @@ def _ladder_points_numpy(pts, slab_of, r_slab, axis, slope, z_ref, p: ShaftParam
 
 
 def _ladder_points_native(lib, pts, slab_of, r_slab, axis, slope, z_ref, p: ShaftParams):
+    """:func:`_ladder_points_numpy` in C; None when a point lies within rounding of the inset band's edge."""
     n = len(pts)
     out = np.empty((3, n))
     pts = np.ascontiguousarray(pts, dtype=np.float64)
@@ -459,7 +468,7 @@ def _ladder_points_native(lib, pts, slab_of, r_slab, axis, slope, z_ref, p: Shaf
     m = _native_check(lib.sd_shaft_ladder(pts.ctypes.data, n, slab_of.ctypes.data, r_slab.ctypes.data, len(r_slab),
                                           axis.ctypes.data, slope.ctypes.data, float(z_ref), float(p.ladder_min_inset_m),
                                           out[0].ctypes.data, out[1].ctypes.data, out[2].ctypes.data), "sd_shaft_ladder")
-    return out[0, :m], out[1, :m], out[2, :m]
+    return None if m == _UNDECIDED else (out[0, :m], out[1, :m], out[2, :m])
 
 
 def estimate_shaft(
@@ -473,8 +482,10 @@ def estimate_shaft(
     """Fit the shaft's wall in one downward ToF frame: axis, the drone's offset from it, ladder.
 
     The per-point loops run in the C kernel (``onboard/descent/native/shaft.c``) when it is built and in
-    NumPy otherwise (:func:`uses_native`); both give the same fit (the refined circles agree to rounding,
-    every decision and RANSAC draw is the same).
+    NumPy otherwise (:func:`uses_native`); both give the same fit: the same RANSAC draws and decisions,
+    the refined circles equal to rounding (the kernel's sums run in another order than BLAS's). Where
+    that rounding could tip a decision (a value within 1e-12 of its threshold, an ill-conditioned
+    refinement) the kernel does not decide and the frame is fitted with NumPy.
 
     Parameters
     ----------
@@ -503,6 +514,20 @@ def estimate_shaft(
 def _estimate_shaft(depth_m, camera_info, T_map_optical, params: ShaftParams, stamp_ns: int, lib) -> ShaftFit:
     """:func:`estimate_shaft` with the C kernel ``lib``, or with NumPy alone when ``lib`` is None."""
     t0 = time.perf_counter()
+    fit = _fit_frame(depth_m, camera_info, T_map_optical, params, stamp_ns, lib, t0)
+    if fit is None:
+        log.debug("shaft fit: a decision within rounding of its threshold; NumPy fits this frame")
+        fit = _fit_frame(depth_m, camera_info, T_map_optical, params, stamp_ns, None, t0)
+    return fit
+
+
+def _close_call(lib, value: float, *thresholds: float) -> bool:
+    """Whether the kernel's ``value`` is too close to a threshold for its last bits to be trusted."""
+    return lib is not None and any(abs(value - t) <= _EDGE_M for t in thresholds)
+
+
+def _fit_frame(depth_m, camera_info, T_map_optical, params: ShaftParams, stamp_ns: int, lib, t0: float) -> ShaftFit | None:
+    """The fit (:func:`estimate_shaft`); None when the C kernel ``lib`` leaves a decision to NumPy."""
     depth, K, T, T_map_base = _check_inputs(depth_m, camera_info, T_map_optical)
     drone_xy = T_map_base[:2, 3].copy()
     dmin = camera_info.depth_min_m if camera_info.depth_min_m > 0 else 0.0
@@ -525,6 +550,8 @@ def _estimate_shaft(depth_m, camera_info, T_map_optical, params: ShaftParams, st
     slab_of = np.minimum(((z_top - pts[:, 2]) / params.slab_m).astype(int), n_slabs - 1)
     if lib is not None:
         circles = _slab_circles_native(lib, pts, slab_of, n_slabs, drone_xy, params, rng)
+        if circles is None:
+            return None
     else:
         circles = _slab_circles_numpy(pts, slab_of, n_slabs, drone_xy, params, rng)
     slabs: list[SlabFit] = []
@@ -539,6 +566,8 @@ def _estimate_shaft(depth_m, camera_info, T_map_optical, params: ShaftParams, st
             continue
         frac = sc.n_inliers / n  # (the inlier mask's mean)
         cov = sc.coverage
+        if _close_call(lib, r, lo, hi) or _close_call(lib, float(np.hypot(*(c - drone_xy))), params.max_offset_m):
+            return None
         reason = ""
         if not (lo <= r <= hi):
             reason = f"radius {r:.3f} m outside {lo}–{hi} m"
@@ -564,6 +593,8 @@ def _estimate_shaft(depth_m, camera_info, T_map_optical, params: ShaftParams, st
     if params.tilt_min_span_m > 0 and len(used) >= 2 and float(zs.max() - zs.min()) >= params.tilt_min_span_m:
         A = np.column_stack((np.ones(len(zs)), zs - z_ref)) * np.sqrt(wts)[:, None]
         coef, *_ = np.linalg.lstsq(A, cs * np.sqrt(wts)[:, None], rcond=None)  # rows: value at z_ref, slope
+        if _close_call(lib, float(np.hypot(*coef[1])), math.tan(params.max_tilt_rad)):
+            return None
         if float(np.hypot(*coef[1])) <= math.tan(params.max_tilt_rad):
             axis, slope = coef[0].copy(), coef[1].copy()
     radius = used[0][1]  # the slab nearest the drone
@@ -574,12 +605,19 @@ def _estimate_shaft(depth_m, camera_info, T_map_optical, params: ShaftParams, st
     for k, s in enumerate(slabs):
         if s.ok:
             r_slab[k] = s.radius_m
-    ladder = _ladder_points_native if lib is not None else _ladder_points_numpy
-    rx, ry, insets = ladder(*((lib,) if lib is not None else ()), pts, slab_of, r_slab, axis, slope, z_ref, params)
+    if lib is not None:
+        candidates = _ladder_points_native(lib, pts, slab_of, r_slab, axis, slope, z_ref, params)
+        if candidates is None:
+            return None
+    else:
+        candidates = _ladder_points_numpy(pts, slab_of, r_slab, axis, slope, z_ref, params)
+    rx, ry, insets = candidates
     bearing = inset = None
     if len(rx) >= params.ladder_min_points:
         ang = np.arctan2(ry, rx)
         cm, sm = float(np.cos(ang).mean()), float(np.sin(ang).mean())
+        if _close_call(lib, math.hypot(cm, sm), params.ladder_min_resultant):
+            return None
         if math.hypot(cm, sm) >= params.ladder_min_resultant:
             bearing = math.atan2(sm, cm)
             inset = float(np.median(insets))

@@ -64,16 +64,20 @@ def test_the_benchmarks_frames_fit_the_same(info, bench_frames):
         a, b = _both(depth, info, T)
         _assert_same_fit(a, b, f"frame {i}")
         fitted += bool(a)
+        # the kernel decided the frame itself (no hand-back to NumPy: that would cost the speed)
+        assert shaft._fit_frame(depth, info, T, ShaftParams(), 0, shaft._native_lib(), 0.0) is not None, f"frame {i}"
     assert fitted >= 30  # the comparison covered fits, not only refusals
 
 
 @pytest.mark.parametrize("kw", [dict(stride_px=1), dict(stride_px=3), dict(tilt_min_span_m=0.0), dict(seed=5),
-                                dict(max_normal_z=0.3, slab_m=0.3), dict(ransac_hypotheses=17, huber_m=0.005)])
+                                dict(max_normal_z=0.3, slab_m=0.3), dict(ransac_hypotheses=17, huber_m=0.005),
+                                # refinements that diverge (ill-conditioned): handed to NumPy
+                                dict(radius_range_m=(0.3, 0.5), inlier_m=0.03, ransac_hypotheses=17)])
 def test_other_parameters_fit_the_same(info, bench_frames, kw):
     p = ShaftParams(**kw)
-    for i, (T, depth) in enumerate(bench_frames[::4]):
+    for i, (T, depth) in enumerate(bench_frames[::2]):
         a, b = _both(depth, info, T, p)
-        _assert_same_fit(a, b, f"frame {4 * i}, {kw}")
+        _assert_same_fit(a, b, f"frame {2 * i}, {kw}")
 
 
 def test_holes_and_bad_pixels_fit_the_same(info, bench_frames):
@@ -114,6 +118,30 @@ def test_the_wall_points_are_numpys(info, bench_frames):
         pb, nb = shaft._wall_points(d, K, Tm, info.depth_min_m, info.depth_max_m, p)
         assert na == nb and pa.shape == pb.shape and len(pa) > 100
         np.testing.assert_allclose(pa, pb, rtol=0, atol=1e-12)
+
+
+def test_an_ill_conditioned_refinement_is_left_to_numpy():
+    """Points on a 3° arc: the circle's centre and radius are nearly one direction in the normal
+    equations (condition number far above 1e6), where the order of a sum moves the result."""
+    ang = np.linspace(0.0, math.radians(3.0), 80)
+    pts = np.column_stack((0.35 * np.cos(ang), 0.35 * np.sin(ang), np.full(80, -1.0)))
+    p = ShaftParams()
+    got = shaft._slab_circles_native(shaft._native_lib(), pts, np.zeros(80, np.int64), 1, np.zeros(2), p, np.random.default_rng(0))
+    assert got is None
+    ref = shaft._slab_circles_numpy(pts, np.zeros(80, np.int64), 1, np.zeros(2), p, np.random.default_rng(0))
+    assert ref[0].status == shaft._ST_FITTED  # NumPy fits it (and is then the answer)
+
+
+def test_a_ladder_point_on_the_inset_edge_is_left_to_numpy():
+    p = ShaftParams()
+    r = 0.3
+    edge = r - p.ladder_min_inset_m
+    pts = np.array([[edge, 0.0, -1.0], [0.0, 0.2, -1.0], [0.0, -0.05, -1.0]])
+    rest = (np.array([r]), np.zeros(2), np.zeros(2), -1.0, p)
+    assert shaft._ladder_points_native(shaft._native_lib(), pts, np.zeros(3, np.int64), *rest) is None
+    rx, ry, ins = shaft._ladder_points_native(shaft._native_lib(), pts[1:], np.zeros(2, np.int64), *rest)
+    ex, ey, eins = shaft._ladder_points_numpy(pts[1:], np.zeros(2, np.int64), *rest)
+    assert np.array_equal(rx, ex) and np.array_equal(ry, ey) and np.array_equal(ins, eins) and len(rx) == 1
 
 
 def test_the_kernel_refuses_a_slab_index_out_of_range():
