@@ -3,7 +3,8 @@
 The kernels are plain shared libraries (no Python API) called through ctypes; callers check shapes,
 dtypes and contiguity before every call, and keep a NumPy/OpenCV fallback for when the library is
 missing (an install without a compiler). ``SEWERDRONE_NO_NATIVE=1`` forces the fallbacks (tests
-compare both paths).
+compare both paths); a comma-separated list of module names (``SEWERDRONE_NO_NATIVE=onboard.descent._shaft_c``)
+forces only theirs, for A/B runs of one kernel.
 """
 from __future__ import annotations
 
@@ -21,8 +22,15 @@ _cache: dict[str, ctypes.CDLL | None] = {}
 _why: dict[str, str] = {}
 
 
-def disabled() -> bool:
-    return os.environ.get("SEWERDRONE_NO_NATIVE", "") not in ("", "0")
+def disabled(module: str | None = None) -> bool:
+    """Whether SEWERDRONE_NO_NATIVE forces the fallback of ``module`` (of every kernel when None)."""
+    value = os.environ.get("SEWERDRONE_NO_NATIVE", "").strip()
+    if value in ("", "0"):
+        return False
+    names = {name.strip() for name in value.split(",")}
+    if not all("." in name for name in names):  # "1" (or any other word): every kernel, as ever
+        return True
+    return module is None or module in names
 
 
 def load(module: str) -> ctypes.CDLL | None:
@@ -30,7 +38,7 @@ def load(module: str) -> ctypes.CDLL | None:
     if module in _cache:
         return _cache[module]
     lib = None
-    if disabled():
+    if disabled(module):
         _why[module] = "disabled by SEWERDRONE_NO_NATIVE"
     else:
         package, _, name = module.rpartition(".")

@@ -156,3 +156,18 @@ def test_an_empty_or_flat_frame_is_refused_alike(info, pose):
     for depth in (np.full((172, 224), np.nan, np.float32), np.full((172, 224), 1.5, np.float32)):
         a, b = _both(depth, info, pose((0, 0, 0)))
         assert not a and a.reason == b.reason and not math.isfinite(a.radius_m)
+
+
+def test_the_shaft_kernel_alone_can_be_switched_off():
+    """``SEWERDRONE_NO_NATIVE=onboard.descent._shaft_c`` forces only the shaft fit onto NumPy (A/B runs
+    of whole missions with the same rendered frames); ``1`` still forces every kernel."""
+    import os
+    import subprocess
+    import sys
+
+    code = ("from onboard.descent import shaft; from sim import cameras; "
+            "print(shaft.uses_native(), cameras.native_renderers(), shaft.why_not_native())")
+    for value, expect in (("onboard.descent._shaft_c", "False True"), ("1", "False False")):
+        env = dict(os.environ, SEWERDRONE_NO_NATIVE=value)
+        out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120, check=True).stdout
+        assert out.startswith(expect) and "SEWERDRONE_NO_NATIVE" in out, (value, out)
