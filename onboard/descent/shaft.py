@@ -22,6 +22,13 @@ without any drift, because every point is measured relative to the camera.
    ladder's bearing and how far it reaches in (so the free area is known before it is in view).
 
 :class:`ShaftFusion` combines the autopilot's (drifting) position with these drift-free offsets.
+
+Steps 1, 2 and the ladder's point selection run in a C kernel (``onboard/descent/native/shaft.c``, via
+:mod:`sewerdrone.native`) when it is built, the NumPy code below otherwise (``SEWERDRONE_NO_NATIVE``):
+the same RANSAC draws and decisions, the wall points bit for bit (x86-64, OpenBLAS), the refined
+circles to rounding (≤ 2.4e-15 m over the benchmark's frames); a decision the rounding could tip is
+left to NumPy (see :func:`estimate_shaft`). ``tests/onboard/descent/test_shaft_native.py`` compares
+both paths.
 """
 
 from __future__ import annotations
