@@ -42,8 +42,9 @@ int sd_abi_version(void) { return 1; }
 /* Each entry point is compiled twice from one body: for x86-64 with AVX2 and FMA (chosen at run time
  * where the CPU has both) and for the baseline. The same IEEE operations in the same order in both (no
  * contraction into FMA, no reassociation: vectorised loops compute lane by lane what the scalar ones
- * do), so the same results. */
-#if defined(__GNUC__) && !defined(__clang__) && defined(__x86_64__)
+ * do), so the same results (checked bit for bit on 300 frames; -DSD_NO_DISPATCH builds the baseline
+ * alone). */
+#if defined(__GNUC__) && !defined(__clang__) && defined(__x86_64__) && !defined(SD_NO_DISPATCH)
 #define SD_DISPATCH 1
 #define BODY static inline __attribute__((always_inline))
 #define AVX2_FN __attribute__((target("avx2,fma"), noinline))
