@@ -17,5 +17,8 @@ setup(
         Extension("onboard.descent._shaft_c", ["onboard/descent/native/shaft.c"],
                   extra_compile_args=_FLAGS + ["-ffp-contract=off", "-fno-math-errno", "-fno-trapping-math"],
                   optional=True),
+        # the descent planner's per-pixel loops between OpenCV's calls (its masks are NumPy's bit for bit)
+        Extension("onboard.descent._planner_c", ["onboard/descent/native/planner.c"],
+                  extra_compile_args=_FLAGS + ["-ffp-contract=off"], optional=True),
     ]
 )

@@ -381,6 +381,55 @@ def _gate_reference(K: np.ndarray, T: np.ndarray, params: DescentParams, up: boo
 
 
 # ---------------------------------------------------------------------------------------------
+# The C kernel (onboard/descent/native/planner.c): the per-pixel loops between OpenCV's calls, the
+# NumPy code as the fallback (the same results bit for bit; tests/onboard/descent/test_planner_native.py)
+# ---------------------------------------------------------------------------------------------
+
+_NATIVE = "onboard.descent._planner_c"
+_NATIVE_FUNCS = ("sd_plan_prep", "sd_plan_fill_invalid", "sd_plan_bin", "sd_plan_accumulate", "sd_plan_snapshot")
+_lib_state: dict = {}
+
+
+def _native_lib():
+    """The loaded kernel with its argument types declared, or None (see :func:`why_not_native`)."""
+    if "lib" not in _lib_state:
+        import ctypes
+
+        from sewerdrone import native
+
+        lib = native.load(_NATIVE)
+        if lib is not None and not all(hasattr(lib, f) for f in _NATIVE_FUNCS):
+            native._why[_NATIVE] = "_planner_c lacks the planner's entry points (stale build); reinstall"
+            lib = None
+        if lib is not None:
+            vp, i, lg, f, d = ctypes.c_void_p, ctypes.c_int, ctypes.c_long, ctypes.c_float, ctypes.c_double
+            lib.sd_plan_prep.argtypes = [vp, i, i, f, f, i, f, f, f, i, i, i, vp, vp, vp, vp]
+            lib.sd_plan_prep.restype = lg
+            lib.sd_plan_fill_invalid.argtypes = [vp, vp, i, i, i, d, d, lg, d, vp]
+            lib.sd_plan_fill_invalid.restype = i
+            lib.sd_plan_bin.argtypes = [vp, i, i, f, f, i, vp, vp]
+            lib.sd_plan_bin.restype = lg
+            lib.sd_plan_accumulate.argtypes = [vp, i, i, f, f, vp, lg, vp, lg]
+            lib.sd_plan_accumulate.restype = None
+            lib.sd_plan_snapshot.argtypes = [vp, vp, i, i, vp, vp, vp]
+            lib.sd_plan_snapshot.restype = lg
+        _lib_state["lib"] = lib
+    return _lib_state["lib"]
+
+
+def uses_native() -> bool:
+    """Whether :func:`plan_descent` / :func:`plan_ascent` run their per-pixel loops in the C kernel."""
+    return _native_lib() is not None
+
+
+def why_not_native() -> str:
+    """Why the C kernel is not used ('' when it is)."""
+    from sewerdrone import native
+
+    return "" if _native_lib() is not None else native.why_missing(_NATIVE)
+
+
+# ---------------------------------------------------------------------------------------------
 # Steps
 # ---------------------------------------------------------------------------------------------
 
@@ -441,6 +490,26 @@ def _fill_invalid(depth: np.ndarray, valid: np.ndarray, dmin: float, params: Des
         filled = fill32[labels]
     # invalid pixels are +inf in depth, valid ones +inf in filled
     return np.minimum(filled, depth, out=filled)
+
+
+def _fill_invalid_native(lib, known: np.ndarray, dmin: float, params: DescentParams, ds: int) -> np.ndarray:
+    """:func:`_fill_invalid` of the known depths (+inf = invalid) with its per-pixel loops in the C kernel
+    (the labelling stays OpenCV's): the same depths bit for bit."""
+    import cv2
+
+    invalid = (known == np.inf).view(np.uint8)
+    n, labels = cv2.connectedComponents(invalid, connectivity=8)
+    if n <= 1:
+        return known
+    out = np.empty_like(known)
+    rc = lib.sd_plan_fill_invalid(labels.ctypes.data, known.ctypes.data, known.shape[0], known.shape[1], n, dmin,
+                                  dmin + params.near_band_m, max(1, params.max_hole_px // (ds * ds)),
+                                  params.near_invalid_m, out.ctypes.data)
+    if rc == -2:
+        raise MemoryError("planner kernel sd_plan_fill_invalid: out of memory")
+    if rc != 0:
+        raise ValueError(f"planner kernel sd_plan_fill_invalid refused its labels (a label outside [0, {n}))")
+    return out
 
 
 def _median(a: np.ndarray) -> float:
@@ -699,9 +768,26 @@ def _plan(depth_m, camera_info, T_map_optical, *, params: DescentParams, stamp_n
 
     # valid: finite, positive and within the camera's range; too near: positive, below its minimum
     # (float32 bounds: the tests NumPy makes comparing the float32 frame with the range, NaN failing both)
-    valid = depth >= cam.valid_lo
-    valid &= depth <= cam.valid_hi
-    n_valid = int(np.count_nonzero(valid))
+    lib = _native_lib()
+    ds = params.downsample
+    hp, wp = (h // ds, w // ds) if ds > 1 else (h, w)
+    d_near_min = np.float32(max(dmin, 0.05))
+    if lib is not None:
+        depth = np.ascontiguousarray(depth)
+        valid = np.empty((h, w), dtype=bool)
+        known = np.empty((hp, wp), dtype=np.float32)
+        vals = np.empty(h * w, dtype=np.float32)
+        minmax = np.empty(2, dtype=np.float32)
+        n_valid = lib.sd_plan_prep(depth.ctypes.data, h, w, cam.valid_lo, cam.valid_hi, cam.near_hi is not None,
+                                   _F32_TINY, cam.near_hi if cam.near_hi is not None else 0.0, d_near_min, ds, hp, wp,
+                                   valid.ctypes.data, known.ctypes.data, vals.ctypes.data, minmax.ctypes.data)
+        if n_valid < 0:
+            raise MemoryError("planner kernel sd_plan_prep: out of memory")
+        vals = vals[:n_valid]
+    else:
+        valid = depth >= cam.valid_lo
+        valid &= depth <= cam.valid_hi
+        n_valid = int(np.count_nonzero(valid))
     invalid_fraction = 1.0 - n_valid / depth.size
     if n_valid == 0:
         return _fail("no valid depth pixels in the frame", drone_pos=drone_pos, invalid_fraction=1.0, stamp_ns=stamp_ns, t0=t0)
@@ -711,7 +797,9 @@ def _plan(depth_m, camera_info, T_map_optical, *, params: DescentParams, stamp_n
             f"{params.max_invalid_fraction:.0%} and {params.min_valid_px} px)",
             drone_pos=drone_pos, invalid_fraction=invalid_fraction, stamp_ns=stamp_ns, t0=t0,
         )
-    vals = depth[valid]  # the valid depths in raster order
+    if lib is None:
+        vals = depth[valid]  # the valid depths in raster order
+        minmax = (vals.min(), vals.max())
 
     ref_px = _gate_reference(K, T, params, up)
     floor = None if up else _floor_distance(depth, valid, K, T, ref_px, params, vals)
@@ -732,21 +820,19 @@ def _plan(depth_m, camera_info, T_map_optical, *, params: DescentParams, stamp_n
     # Work on a min-pooled grid (nearest depth of each block, so no obstacle is lost): the distance
     # transforms dominate the cost and a 2× grid makes them 4× cheaper. Known depths: valid ones,
     # too near ones at the nearest depth we plan with, +inf for the rest (judged by _fill_invalid).
-    ds = params.downsample
-    d_near_min = np.float32(max(dmin, 0.05))
-    known = np.full(depth.shape, np.inf, dtype=np.float32)
-    cv2.copyTo(depth, valid.view(np.uint8), known)
-    if cam.near_hi is not None:
-        too_near = depth >= _F32_TINY
-        too_near &= depth <= cam.near_hi
-        known[too_near] = d_near_min
-    if ds > 1:
-        hp, wp = h // ds, w // ds
-        known = _pool_min(known, ds, hp, wp)
-        Kp = _pooled_K(K, ds)
+    Kp = _pooled_K(K, ds) if ds > 1 else K
+    if lib is not None:  # known is pooled already
+        depth_v = _fill_invalid_native(lib, known, float(d_near_min), params, ds)
     else:
-        hp, wp, Kp = h, w, K
-    depth_v = _fill_invalid(known, known != np.inf, float(d_near_min), params, ds)
+        known = np.full(depth.shape, np.inf, dtype=np.float32)
+        cv2.copyTo(depth, valid.view(np.uint8), known)
+        if cam.near_hi is not None:
+            too_near = depth >= _F32_TINY
+            too_near &= depth <= cam.near_hi
+            known[too_near] = d_near_min
+        if ds > 1:
+            known = _pool_min(known, ds, hp, wp)
+        depth_v = _fill_invalid(known, known != np.inf, float(d_near_min), params, ds)
     fxp = float(Kp[0, 0])
     ref_p = (ref_px - (ds - 1) / 2) / ds
     gate_p = params.gate_px / ds
@@ -754,8 +840,8 @@ def _plan(depth_m, camera_info, T_map_optical, *, params: DescentParams, stamp_n
     # Step 1: equal-count depth intervals (quantiles of the valid depths; a subsample is plenty).
     sub = vals[:: max(1, len(vals) // 4096)]
     edges = _quantiles(sub, _linspace01(params.n_intervals))
-    edges[0] = float(vals.min())
-    edges[-1] = float(vals.max())
+    edges[0] = float(minmax[0])
+    edges[-1] = float(minmax[1])
     edges = np.maximum.accumulate(edges)
 
     # Step 2–3: dilate each depth's obstacles by the clearance in pixels *at that depth*; the
@@ -768,14 +854,23 @@ def _plan(depth_m, camera_info, T_map_optical, *, params: DescentParams, stamp_n
     d_floor = max(dmin, 0.05)
     # accumulated dilated occupancy, inside a one-pixel border of obstacles (the image border, for
     # the distance transform of the free area)
-    acc_pad = np.ones((hp + 2, wp + 2), dtype=bool)
-    acc = acc_pad[1:-1, 1:-1]
-    acc[...] = False
-    acc_path = np.zeros((hp, wp), dtype=bool)  # accumulated occupancy dilated by path_clearance_m
+    if lib is not None:
+        acc = np.zeros((hp, wp), dtype=np.uint8)
+        acc_path = np.zeros((hp, wp), dtype=np.uint8)
+        not_own = np.empty((hp, wp), dtype=np.uint8)
+        box = np.empty(4, dtype=np.int32)
+        free_pad = np.empty((hp + 2, wp + 2), dtype=np.uint8)
+        p_dv, p_acc, p_path, p_not_own, p_box, p_pad = (
+            a.ctypes.data for a in (depth_v, acc, acc_path, not_own, box, free_pad))
+    else:
+        acc_pad = np.ones((hp + 2, wp + 2), dtype=bool)
+        acc = acc_pad[1:-1, 1:-1]
+        acc[...] = False
+        acc_path = np.zeros((hp, wp), dtype=bool)  # accumulated occupancy dilated by path_clearance_m
+        at_most_lo = np.zeros((hp, wp), dtype=bool)  # depth_v ≤ the current bin's lower bound
+        n_at_most_lo = 0
     free_masks = np.empty((params.n_intervals, hp, wp), dtype=bool)
     path_masks = np.empty((params.n_intervals, hp, wp), dtype=bool)
-    at_most_lo = np.zeros((hp, wp), dtype=bool)  # depth_v ≤ the current bin's lower bound
-    n_at_most_lo = 0
     intervals: list[IntervalResult] = []
     lo_prev = -np.inf
     for i in range(params.n_intervals):
@@ -788,39 +883,54 @@ def _plan(depth_m, camera_info, T_map_optical, *, params: DescentParams, stamp_n
         cuts.append(hi)
         b_lo = lo_prev
         for c in cuts:
+            d_near = max(b_lo if math.isfinite(b_lo) else lo, d_floor)
+            r_own = fxp * r_m / d_near
+            r_path = fxp * params.path_clearance_m / d_near + 0.5
+            # Only pixels nearer than the radii to the bin's pixels change: the transform runs on
+            # the bin's bounding box grown by them (a chamfer distance is at least the L∞ one, and
+            # the shortest chamfer path between two pixels stays in the box they span). OpenCV's
+            # transform (IPP's float chamfer) gives the whole image's values there below 32.75 px
+            # (checked on 40 000 random masks, tests/onboard/descent/test_planner.py; larger values
+            # can differ in the last bit), so radii from 32 px on use the whole image.
+            r_max = max(r_own, r_path)
+            margin = int(math.ceil(r_max)) + 1 if r_max < 32.0 else -1
+            if lib is not None:
+                n_own = lib.sd_plan_bin(p_dv, hp, wp, np.float32(b_lo), np.float32(c), margin, p_not_own, p_box)
+                b_lo = c
+                if n_own:
+                    y0, y1, x0, x1 = box.tolist()
+                    dt_own = cv2.distanceTransform(not_own[y0:y1, x0:x1], cv2.DIST_L2, 5)
+                    lib.sd_plan_accumulate(dt_own.ctypes.data, y1 - y0, x1 - x0, np.float32(r_own), np.float32(r_path),
+                                           p_acc + y0 * wp + x0, wp, p_path + y0 * wp + x0, wp)
+                continue
             beyond = depth_v > c
             n_own = depth_v.size - int(np.count_nonzero(beyond)) - n_at_most_lo
-            d_near = max(b_lo if math.isfinite(b_lo) else lo, d_floor)
             b_lo = c
             if n_own:
-                not_own = beyond | at_most_lo
-                r_own = fxp * r_m / d_near
-                r_path = fxp * params.path_clearance_m / d_near + 0.5
-                # Only pixels nearer than the radii to the bin's pixels change: the transform runs
-                # on the bin's bounding box grown by them (a chamfer distance is at least the L∞
-                # one, and the shortest chamfer path between two pixels stays in the box they
-                # span). OpenCV's transform (IPP's float chamfer) gives the whole image's values
-                # there below 32.75 px (checked on 40 000 random masks; larger values can differ
-                # in the last bit), so radii from 32 px on use the whole image.
-                r_max = max(r_own, r_path)
-                if r_max < 32.0:
-                    bx, by, bw, bh = cv2.boundingRect(np.logical_not(not_own).view(np.uint8))
-                    m = int(math.ceil(r_max)) + 1
-                    y0, y1, x0, x1 = max(0, by - m), min(hp, by + bh + m), max(0, bx - m), min(wp, bx + bw + m)
+                not_own_b = beyond | at_most_lo
+                if margin >= 0:
+                    bx, by, bw, bh = cv2.boundingRect(np.logical_not(not_own_b).view(np.uint8))
+                    y0, y1 = max(0, by - margin), min(hp, by + bh + margin)
+                    x0, x1 = max(0, bx - margin), min(wp, bx + bw + margin)
                 else:
                     y0, y1, x0, x1 = 0, hp, 0, wp
-                dt_own = cv2.distanceTransform(not_own.view(np.uint8)[y0:y1, x0:x1], cv2.DIST_L2, 5)
+                dt_own = cv2.distanceTransform(not_own_b.view(np.uint8)[y0:y1, x0:x1], cv2.DIST_L2, 5)
                 acc[y0:y1, x0:x1] |= dt_own < r_own
                 acc_path[y0:y1, x0:x1] |= dt_own < r_path
                 np.logical_not(beyond, out=at_most_lo)
                 n_at_most_lo += n_own
         lo_prev = hi
         r_px = fx * r_m / max(lo, d_floor)
-        free_pad = ~acc_pad
-        free = free_pad[1:-1, 1:-1]
-        free_masks[i] = free
-        np.logical_not(acc_path, out=path_masks[i])
-        free_fraction = int(np.count_nonzero(free)) / free.size
+        if lib is not None:
+            n_free = lib.sd_plan_snapshot(p_acc, p_path, hp, wp, free_masks[i].ctypes.data, path_masks[i].ctypes.data, p_pad)
+            free_pad_u8 = free_pad
+        else:
+            free_pad = ~acc_pad
+            free_masks[i] = free_pad[1:-1, 1:-1]
+            np.logical_not(acc_path, out=path_masks[i])
+            n_free = int(np.count_nonzero(free_masks[i]))
+            free_pad_u8 = free_pad.view(np.uint8)
+        free_fraction = n_free / free_masks[i].size
         d_mid = 0.5 * (lo + hi)
         if hi <= lo and i > 0:
             intervals.append(IntervalResult(lo, hi, r_px, free_fraction, (math.nan, math.nan), 0.0, 0.0, False,
@@ -830,7 +940,7 @@ def _plan(depth_m, camera_info, T_map_optical, *, params: DescentParams, stamp_n
             intervals.append(IntervalResult(lo, hi, r_px, 0.0, (math.nan, math.nan), 0.0, 0.0, False,
                                             f"no free area left after dilating obstacles by {r_px:.0f} px"))
             continue
-        uv_p, clear_p, why = _region_centre(free_masks[i], ref_p, gate_p, params, free_pad.view(np.uint8))
+        uv_p, clear_p, why = _region_centre(free_masks[i], ref_p, gate_p, params, free_pad_u8)
         uv = (uv_p[0] * ds + (ds - 1) / 2, uv_p[1] * ds + (ds - 1) / 2)
         clear_px = clear_p * ds
         clear_m = clear_px * d_mid / fx + params.margin_m if math.isfinite(clear_px) else 0.0

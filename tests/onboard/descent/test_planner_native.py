@@ -1,0 +1,126 @@
+"""The planner's C kernel (onboard/descent/native/planner.c) plans what its NumPy path plans, bit for bit.
+
+Both paths run on frames the simulator renders (looking down and up, near the floor, with dropouts,
+blocked views and too-near blobs) and every DescentResult field is compared exactly. Fails (not skips)
+under CI=true when the kernel is not built (tests/conftest.py).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+
+from onboard.descent import DescentParams, planner
+from sewerdrone.cameras import tof_camera_info, top_tof_camera_info
+
+pytestmark = pytest.mark.skipif(
+    not planner.uses_native(), reason=f"C kernel onboard.descent._planner_c is not built: {planner.why_not_native()}"
+)
+
+
+def _same(a, b, path="result"):
+    """The fields where a and b differ (exactly; NaN equals NaN), ignoring processing_ms."""
+    if isinstance(a, np.ndarray) or isinstance(b, np.ndarray):
+        a, b = np.asarray(a), np.asarray(b)
+        ok = a.shape == b.shape and a.dtype == b.dtype and np.array_equal(a, b, equal_nan=a.dtype.kind == "f")
+        return [] if ok else [path]
+    if isinstance(a, (tuple, list)):
+        if type(a) is not type(b) or len(a) != len(b):
+            return [path]
+        return [d for k, (x, y) in enumerate(zip(a, b)) for d in _same(x, y, f"{path}[{k}]")]
+    if dataclasses.is_dataclass(a):
+        return [d for f in dataclasses.fields(a) if f.name != "processing_ms"
+                for d in _same(getattr(a, f.name), getattr(b, f.name), f"{path}.{f.name}")]
+    if isinstance(a, float) and isinstance(b, float) and math.isnan(a) and math.isnan(b):
+        return []
+    return [] if (type(a) is type(b) and a == b) else [f"{path}: {a!r} vs {b!r}"]
+
+
+def _both(fn, depth, info, T, params):
+    native = fn(depth, info, T, params=params, stamp_ns=7)
+    lib = planner._lib_state["lib"]
+    planner._lib_state["lib"] = None  # the NumPy path
+    try:
+        numpy_path = fn(depth, info, T, params=params, stamp_ns=7)
+    finally:
+        planner._lib_state["lib"] = lib
+    return native, numpy_path
+
+
+def _frames(seed, info, n):
+    from evaluation.bench_descent import random_frame
+
+    rng = np.random.default_rng(seed)
+    return [random_frame(rng, info)[3:] for _ in range(n)]
+
+
+@pytest.fixture(scope="module")
+def down_frames():
+    return _frames(11, tof_camera_info(), 24)
+
+
+@pytest.fixture(scope="module")
+def up_frames():
+    return _frames(12, top_tof_camera_info(), 16)
+
+
+def _degraded(depth, k, rng):
+    d = depth.copy()
+    if k % 4 == 0:
+        d[rng.random(d.shape) < 0.2] = np.nan  # dropouts everywhere: hundreds of invalid regions
+    elif k % 4 == 1:
+        d[40:90, 60:130] = 0.0  # a blocked patch
+    elif k % 4 == 2:
+        d[10:30, 10:40] = 0.2  # too near to measure
+        d[rng.random(d.shape) < 0.05] = np.inf
+    else:
+        d[:, :120] = np.nan
+    return d
+
+
+@pytest.mark.parametrize("params", [DescentParams(), DescentParams(downsample=1), DescentParams(downsample=4),
+                                    DescentParams(n_intervals=8, gate_reference="nadir")], ids=["ds2", "ds1", "ds4", "n8"])
+def test_descent_plans_are_numpys_bit_for_bit(down_frames, params):
+    info = tof_camera_info()
+    rng = np.random.default_rng(3)
+    n_ok = 0
+    for k, (T, depth) in enumerate(down_frames):
+        for d in (depth, _degraded(depth, k, rng), _degraded(depth, k, rng).astype(np.float64)):
+            native, numpy_path = _both(planner.plan_descent, d, info, T, params)
+            assert not _same(native, numpy_path), (k, _same(native, numpy_path)[:3])
+            n_ok += bool(native)
+    assert n_ok >= len(down_frames)  # the comparison covered successful plans, not only failures
+
+
+def test_ascent_plans_are_numpys_bit_for_bit(up_frames):
+    info = top_tof_camera_info()
+    n_ok = 0
+    for T, depth in up_frames:
+        native, numpy_path = _both(planner.plan_ascent, depth, info, T, DescentParams())
+        assert not _same(native, numpy_path), _same(native, numpy_path)[:3]
+        n_ok += bool(native)
+    assert n_ok >= len(up_frames) // 3
+
+
+def test_the_camera_range_bounds_without_a_minimum_range(down_frames):
+    """depth_min_m = 0: nothing is too near, zero depth is still invalid; depth_max_m = 0: no maximum."""
+    info = dataclasses.replace(tof_camera_info(), depth_min_m=0.0, depth_max_m=0.0)
+    T, depth = down_frames[0]
+    d = depth.copy()
+    d[:20] = 0.0
+    d[20:30] = np.inf
+    native, numpy_path = _both(planner.plan_descent, d, info, T, DescentParams())
+    assert not _same(native, numpy_path)
+
+
+def test_fill_kernel_refuses_labels_out_of_range():
+    lib = planner._native_lib()
+    known = np.full((4, 5), np.inf, np.float32)
+    labels = np.zeros((4, 5), np.int32)
+    labels[1, 1] = 7  # but n = 2
+    out = np.empty_like(known)
+    rc = lib.sd_plan_fill_invalid(labels.ctypes.data, known.ctypes.data, 4, 5, 2, 0.5, 0.6, 4, 1.0, out.ctypes.data)
+    assert rc == -1
