@@ -356,41 +356,87 @@ BODY long band_pass(const double *restrict X, const double *restrict Y, long n, 
     return in;
 }
 
-/* Decide the unsure points of band_pass with hypot; returns how many of them are in. *undecided (when
- * not NULL) when one is within SD_EDGE_M of the band's edge. */
+/* One unsure point decided with hypot; *undecided (when not NULL) if it is within SD_EDGE_M of the
+ * band's edge. */
+BODY int band_decide(const band_t *b, double dx, double dy, int *undecided)
+{
+    if (undecided && fabs(fabs(hypot(dx, dy) - b->r) - b->thr) <= SD_EDGE_M)
+        *undecided = 1;
+    return band_exact(b, dx, dy);
+}
+
+/* Decide the unsure points of band_pass (F = 2) with hypot; returns how many of them are in. */
 BODY long band_settle(const double *X, const double *Y, long n, double c0, double c1, const band_t *b, double *F,
                       int *undecided)
 {
     long in = 0;
     for (long i = 0; i < n; i++)
         if (F[i] == 2.0) {
-            const double dx = X[i] - c0, dy = Y[i] - c1;
-            if (undecided && fabs(fabs(hypot(dx, dy) - b->r) - b->thr) <= SD_EDGE_M)
-                *undecided = 1;
-            const int yes = band_exact(b, dx, dy);
+            const int yes = band_decide(b, X[i] - c0, Y[i] - c1, undecided);
             F[i] = yes ? 1.0 : 0.0;
             in += yes;
         }
     return in;
 }
 
-/* One Gauss-Newton step's per-point terms: weight (0 off the near band; 1 inside the Huber band, else
- * huber / |e|), the Jacobian's first two columns (the third is -1) and the residual e. NF, HF: the
- * near and Huber bands' decisions (band_pass, settled). */
-BODY void irls_terms(const double *restrict X, const double *restrict Y, long n, double c0, double c1, double r,
-                     double huber, const double *restrict NF, const double *restrict HF, double *restrict Wt,
-                     double *restrict J0, double *restrict J1, double *restrict E)
+/* A point's Gauss-Newton terms: the weight (0 off the near band; 1 inside the Huber band, else
+ * huber / |e|), the Jacobian's first two columns (the third is -1) and the residual e. nf, hf: the
+ * point's near and Huber decisions, 0 or 1: the weight is 1, wh or 0 exactly, without a branch. */
+#define IRLS_TERMS(dx, dy, q, r, huber, nf, hf, w, j0, j1, e)                                                    \
+    do {                                                                                                       \
+        const double dist_ = sqrt(q), ae_ = fabs(dist_ - (r));                                                 \
+        const double wh_ = (huber) / (ae_ > 1e-12 ? ae_ : 1e-12), safe_ = dist_ > 1e-9 ? dist_ : 1e-9;        \
+        (w) = (nf) * ((hf) + (1.0 - (hf)) * wh_);                                                              \
+        (j0) = -(dx) / safe_;                                                                                  \
+        (j1) = -(dy) / safe_;                                                                                  \
+        (e) = dist_ - (r);                                                                                     \
+    } while (0)
+
+/* One Gauss-Newton step's per-point terms in one pass: the near (bn) and Huber (bh) bands' decisions
+ * into NF, HF as band_pass makes them (2 = unsure: then the terms are redone by irls_settle), the
+ * count of points surely near, and in *unsure the count of points unsure in either band. */
+BODY long irls_pass(const double *restrict X, const double *restrict Y, long n, double c0, double c1, double r,
+                    double huber, const band_t *bn, const band_t *bh, double *restrict NF, double *restrict HF,
+                    double *restrict Wt, double *restrict J0, double *restrict J1, double *restrict E, long *unsure)
 {
+    const double nlo_out = bn->lo_out, nlo_in = bn->lo_in, nhi_in = bn->hi_in, nhi_out = bn->hi_out;
+    const double hlo_out = bh->lo_out, hlo_in = bh->lo_in, hhi_in = bh->hi_in, hhi_out = bh->hi_out;
+    long in = 0, un = 0;
     for (long i = 0; i < n; i++) {
-        const double dx = X[i] - c0, dy = Y[i] - c1, dist = sqrt(dx * dx + dy * dy);
-        const double e = dist - r, ae = fabs(e), wh = huber / (ae > 1e-12 ? ae : 1e-12);
-        const double safe = dist > 1e-9 ? dist : 1e-9;
-        /* NF, HF are 0 or 1 (settled): 1, wh or 0 exactly, without a branch */
-        Wt[i] = NF[i] * (HF[i] + (1.0 - HF[i]) * wh);
-        J0[i] = -dx / safe;
-        J1[i] = -dy / safe;
-        E[i] = e;
+        const double dx = X[i] - c0, dy = Y[i] - c1, q = dx * dx + dy * dy;
+        const int ny = (q > nlo_in) & (q < nhi_in), nu = !(ny | (q < nlo_out) | (q > nhi_out));
+        const int hy = (q > hlo_in) & (q < hhi_in), hu = !(hy | (q < hlo_out) | (q > hhi_out));
+        const double nf = ny ? 1.0 : (nu ? 2.0 : 0.0), hf = hy ? 1.0 : (hu ? 2.0 : 0.0);
+        in += ny;
+        un += nu | hu;
+        NF[i] = nf;
+        HF[i] = hf;
+        IRLS_TERMS(dx, dy, q, r, huber, nf, hf, Wt[i], J0[i], J1[i], E[i]);
     }
+    *unsure = un;
+    return in;
+}
+
+/* The unsure points of irls_pass decided with hypot (the Huber band's only with 'huber' set) and
+ * their terms redone; returns how many of them are near. */
+BODY long irls_settle(const double *X, const double *Y, long n, double c0, double c1, double r, double huber,
+                      const band_t *bn, const band_t *bh, int settle_huber, double *NF, double *HF, double *Wt,
+                      double *J0, double *J1, double *E, int *undecided)
+{
+    long in = 0;
+    for (long i = 0; i < n; i++) {
+        if (NF[i] != 2.0 && !(settle_huber && HF[i] == 2.0))
+            continue;
+        const double dx = X[i] - c0, dy = Y[i] - c1, q = dx * dx + dy * dy;
+        if (NF[i] == 2.0) {
+            NF[i] = band_decide(bn, dx, dy, undecided) ? 1.0 : 0.0;
+            in += NF[i] == 1.0;
+        }
+        if (settle_huber && HF[i] == 2.0)
+            HF[i] = band_decide(bh, dx, dy, undecided) ? 1.0 : 0.0;
+        IRLS_TERMS(dx, dy, q, r, huber, NF[i], HF[i], Wt[i], J0[i], J1[i], E[i]);
+    }
+    return in;
 }
 
 typedef double v4d __attribute__((vector_size(32)));
@@ -502,15 +548,14 @@ BODY int fit_circle(const double *X, const double *Y, long n, const int64_t *idx
     /* Gauss-Newton on the geometric residual with Huber weights (IRLS) over the points near the circle */
     for (int it = 0; it < 6; it++) {
         const band_t bn = band_make(r, near_thr, 0), bh = band_make(r, huber, 1);
-        long unsure, n_near = band_pass(X, Y, n, c0, c1, &bn, NF, &unsure);
-        if (unsure)
-            n_near += band_settle(X, Y, n, c0, c1, &bn, NF, &undecided);
+        long unsure, n_near = irls_pass(X, Y, n, c0, c1, r, huber, &bn, &bh, NF, HF, Wt, J0, J1, E, &unsure);
+        if (unsure) { /* the near band first: the Huber band matters only when there are enough points */
+            n_near += irls_settle(X, Y, n, c0, c1, r, huber, &bn, &bh, 0, NF, HF, Wt, J0, J1, E, &undecided);
+            if (n_near >= 3)
+                irls_settle(X, Y, n, c0, c1, r, huber, &bn, &bh, 1, NF, HF, Wt, J0, J1, E, &undecided);
+        }
         if (n_near < 3)
             break;
-        band_pass(X, Y, n, c0, c1, &bh, HF, &unsure);
-        if (unsure)
-            band_settle(X, Y, n, c0, c1, &bh, HF, &undecided);
-        irls_terms(X, Y, n, c0, c1, r, huber, NF, HF, Wt, J0, J1, E);
         double A[3][3], g[3], st[3];
         irls_normal(Wt, J0, J1, E, n, A, g);
         g[0] = -g[0];
