@@ -28,6 +28,8 @@ def _vec_or_nan(value, name: str) -> list[float]:
     """A 3-vector setpoint as floats; None → all NaN (no axis commanded)."""
     if value is None:
         return [math.nan] * 3
+    if type(value) is np.ndarray and value.dtype == np.float64 and value.shape == (3,):
+        return value.tolist()  # what the conversion below gives for it (the autopilot's setpoint arrays)
     v = np.asarray(value, dtype=float).reshape(-1)
     if v.shape != (3,):
         raise ValueError(f"{name} must have 3 elements, got shape {v.shape}")

@@ -179,6 +179,8 @@ class MavlinkEndpoint:
 
     def send_pending_acks(self) -> None:
         """The duplicate acks that are due."""
+        if not self._pending:
+            return
         now = self._clock.now_s
         for tm in [p for p in self._pending if p[0] <= now]:
             self.send("command_ack_send", *tm[1])
