@@ -12,6 +12,7 @@ from __future__ import annotations
 import dataclasses
 import itertools
 import logging
+import math
 import threading
 import time
 from collections import deque
@@ -365,6 +366,27 @@ class DetectionNode:
             why = explain_miss(tuple(float(x) for x in request.pixel_uv), self.tracker.tracks() + self.light_tracker.tracks(), fit, self.params)
             reply = TargetReply(request.request_id, False, why, reply.track_id)
         return reply
+
+    def ground_point(self, uv: tuple[float, float]) -> tuple[float, float, float] | None:
+        """Where the ray through ``uv`` (the undistorted image of the last frame analysed) meets the
+        ground plane, in ``map``; None before a frame, for a pixel off the image or at or above the horizon."""
+        with self._lock:
+            fit = getattr(self, "_last_frame_fit", None)
+        if fit is None:
+            return None
+        _, T, K = fit
+        u, v = float(uv[0]), float(uv[1])
+        if not (math.isfinite(u) and math.isfinite(v)) or not (0 <= u <= 2 * K[0, 2] + 1 and 0 <= v <= 2 * K[1, 2] + 1):
+            return None
+        ray = np.asarray(T, dtype=float)[:3, :3] @ np.linalg.solve(np.asarray(K, dtype=float), np.array([u, v, 1.0]))
+        origin = np.asarray(T, dtype=float)[:3, 3]
+        if ray[2] > -1e-3:  # level or upwards: the sky or the horizon
+            return None
+        t = (self.params.plane_z_m - origin[2]) / ray[2]
+        if t <= 0:
+            return None
+        p = origin + t * ray
+        return float(p[0]), float(p[1]), float(p[2])
 
     def set_selected(self, track_id: int) -> None:
         """The track the mission is flying to (0 for none), echoed in every Detections."""

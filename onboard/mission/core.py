@@ -226,7 +226,12 @@ class Mission:
         if not isinstance(reply, TargetReply):
             return TargetReply(request.request_id, False, "the detector gave no reply", request.track_id)
         if not reply.accepted or reply.goal_m is None:
-            return TargetReply(request.request_id, False, reply.reason or "the detector rejected the target", reply.track_id)
+            why = reply.reason or "the detector rejected the target"
+            with self._lock:
+                look = flight.look_closer(self, request, why)
+            if look:
+                self._log(LogLevel.INFO, "target", f"{why}: {look}")
+            return TargetReply(request.request_id, False, f"{why}; {look}" if look else why, reply.track_id)
         out = self.fly_to_goal(reply.goal_m, track_id=reply.track_id, request_id=request.request_id, why=reply.reason)
         if out.accepted and reply.track_id and hasattr(self.detection, "set_selected"):
             try:

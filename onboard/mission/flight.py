@@ -6,6 +6,7 @@ through its table-checked ``_transition``.
 
 from __future__ import annotations
 
+import logging
 import math
 from dataclasses import replace
 from typing import TYPE_CHECKING, Any
@@ -20,6 +21,8 @@ from onboard.mission.jobs import arm_sequence
 from onboard.mission.settings import MissionSettings
 from onboard.mission.states import TARGET_STATES
 from onboard.mission.steering import v3, vec3
+
+log = logging.getLogger(__name__)
 
 if TYPE_CHECKING:  # pragma: no cover
     from onboard.mission.core import Mission
@@ -52,6 +55,35 @@ def check_goal(state: S, held_state: S, below_street: bool, goal: np.ndarray, ho
             return (f"the goal is {d[i]:.2f} m from the nearest confirmed manhole (track {found[i].track_id}), "
                     f"farther than {s.max_goal_track_m:.2f} m: not a manhole")
     return ""
+
+
+def look_closer(m: "Mission", request: Any, why: str) -> str:
+    """A click in SEARCH or AWAIT_TARGET that found no manhole (``why``): where the click's ray meets
+    the ground (the detector's ``ground_point``) farther than ``look_standoff_m`` + 0.5 m, hold
+    ``look_standoff_m`` short of it at take-off altitude, within the geofence, so that a manhole too small
+    to be detected from here is seen. Returns what it does ("" when it does nothing)."""
+    s = m.settings
+    ground_point = getattr(m.detection, "ground_point", None)
+    if (s.look_standoff_m <= 0 or ground_point is None or request.pixel_uv is None or request.track_id > 0
+            or m.state not in (S.SEARCH, S.AWAIT_TARGET) or "not confirmed yet" in why or m._below_street()):
+        return ""
+    try:
+        spot = ground_point(tuple(float(x) for x in request.pixel_uv))
+    except Exception:  # the detector's failure must not take the mission down
+        log.exception("ground_point failed")
+        return ""
+    if spot is None:
+        return ""
+    pos = m._position()
+    d_xy = np.asarray(spot[:2], dtype=float) - pos[:2]
+    d = float(np.hypot(*d_xy))
+    if d <= s.look_standoff_m + 0.5 or d > s.max_target_distance_m:
+        return ""
+    stop = pos[:2] + d_xy * ((d - s.look_standoff_m) / d)
+    if float(np.hypot(*(stop - m._home[:2]))) > s.geofence_radius_m:
+        return ""
+    m.fly.hold_point = m.fly.above(np.array([stop[0], stop[1], 0.0]))
+    return f"flying {d - s.look_standoff_m:.1f} m closer to look (the spot is {d:.1f} m away): click again when it is marked"
 
 
 def on_enter(m: "Mission", new: S) -> None:

@@ -25,7 +25,10 @@ class MissionSettings:
     virtual street, with the bridge's ``map_z_offset_m``). ``vio_correction_m``: at the bottom and in the
     climb, a VIO drift (the goal minus the shaft's axis as the ToF sees it) of at least this much is
     corrected as an odometry reset, at most every ``vio_correction_interval_s`` (0: never). Never the
-    wrong shaft: a target farther than ``max_goal_track_m`` from every confirmed manhole is refused, and
+    wrong shaft: a target farther than ``max_goal_track_m`` from every confirmed manhole is refused (a click
+    that finds no manhole, on the ground farther than ``look_standoff_m`` + 0.5 m, moves the drone at
+    take-off altitude to ``look_standoff_m`` short of the spot, where a small far manhole becomes one the
+    detector can see: 0 never moves), and
     over the goal a ToF camera that finds no opening (no good descent plan) for ``no_opening_s`` sends the
     mission back to AWAIT_TARGET with the reason, asking the operator again (and the descent never starts
     without a good plan).
@@ -51,6 +54,7 @@ class MissionSettings:
     fallback_depth_m: float = 3.5
     geofence_radius_m: float = 30.0
     max_target_distance_m: float = 8.0
+    look_standoff_m: float = 2.5
     shaft_correction_gain: float = 0.2
     max_shaft_correction_m: float = 0.4
     track_update_max_m: float = 0.5
@@ -110,6 +114,7 @@ class MissionSettings:
             ("fallback_depth_m", 0.0, 50.0),
             ("geofence_radius_m", 1.0, 1000.0),
             ("max_target_distance_m", 0.5, 1000.0),
+            ("look_standoff_m", 0.0, 100.0),
             ("shaft_correction_gain", 0.0, 1.0),
             ("max_shaft_correction_m", 0.0, 2.0),
             ("track_update_max_m", 0.0, 5.0),

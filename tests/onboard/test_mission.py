@@ -304,6 +304,49 @@ def test_target_rejections():
     assert h.mission.state == S.SEARCH
 
 
+def test_a_click_on_a_far_spot_with_no_manhole_flies_closer_to_look():
+    class Far(FakeDetection):
+        spot = (6.0, 2.0, 0.0)
+
+        def ground_point(self, uv):
+            return self.spot
+
+    h = make(detection=Far(accept=False, reason="no ellipse here"))
+    h.cmd("takeoff")
+    h.run_until(S.SEARCH)
+
+    def click(uv=(320.0, 150.0)):
+        return h.op.request(key(DRONE, Keys.TARGET), TargetRequest("q1", "alice", pixel_uv=uv))
+
+    start = h.bridge.pos[:2].copy()
+    r = click()
+    d = math.hypot(6.0 - start[0], 2.0 - start[1])
+    assert not r.accepted and r.reason.startswith("no ellipse here; flying") and f"{d:.1f} m away" in r.reason, r.reason
+    assert h.mission.state == S.SEARCH  # still searching, not flying to a target
+    h.tick(int(12 / DT))
+    left = math.hypot(6.0 - h.bridge.pos[0], 2.0 - h.bridge.pos[1])
+    assert left == pytest.approx(h.mission.settings.look_standoff_m, abs=0.15)  # stopped short of the spot
+    assert h.bridge.pos[2] == pytest.approx(2.0, abs=0.16)  # at take-off altitude
+    assert any("closer to look" in e.message for e in h.logs if e.event == "target")
+    # close enough now: a miss here moves nothing
+    pos = h.bridge.pos.copy()
+    r = click()
+    assert not r.accepted and "closer" not in r.reason
+    h.tick(int(2 / DT))
+    assert h.bridge.pos[:2] == pytest.approx(pos[:2], abs=0.05)
+    # never outside the geofence, never for a manhole that is only not confirmed yet, nor past the limit
+    h.mission.detection.spot = (pos[0] + 7.9, pos[1], 0.0)
+    h.mission.detection.reason = "manhole #3 not confirmed yet (seen 1 times): wait a moment and click again"
+    assert "closer" not in click().reason
+    h.mission.detection.reason = "no ellipse here"
+    h.mission.detection.spot = (pos[0] + 9.0, pos[1], 0.0)
+    assert "closer" not in click().reason  # beyond max_target_distance_m
+    far = make(settings=MissionSettings(geofence_radius_m=3.0), detection=Far(accept=False, reason="no ellipse here"))
+    far.cmd("takeoff")
+    far.run_until(S.SEARCH)
+    assert "closer" not in far.op.request(key(DRONE, Keys.TARGET), TargetRequest("q2", "alice", pixel_uv=(1.0, 1.0))).reason
+
+
 def test_target_without_detection_node_is_rejected():
     h = make()
     h.cmd("takeoff")

@@ -100,6 +100,11 @@ def test_a_click_chooses_a_manhole_sized_circle_that_does_not_look_open():
         assert last.manholes == ()  # not offered
         (light,) = node.light_tracker.tracks(confirmed_only=True)
         uv = (light.ellipse.cx_px, light.ellipse.cy_px)
+        # where a click's ray meets the ground (the mission flies closer to look at a far miss)
+        x, y, z = node.ground_point(light.center_px)
+        assert math.hypot(x, y) < 0.05 and z == 0.0
+        assert node.ground_point((320.0, 2.0)) is None  # the sky
+        assert node.ground_point((-5.0, 100.0)) is None and node.ground_point((float("nan"), 1.0)) is None
         reply = node.resolve_target(TargetRequest("q1", "op", pixel_uv=uv))
         assert reply.accepted and "operator's word" in reply.reason and "dark inside" in reply.reason, reply.reason
         assert math.hypot(*reply.goal_m[:2]) < 0.05
