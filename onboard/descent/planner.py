@@ -852,16 +852,19 @@ def _plan(depth_m, camera_info, T_map_optical, *, params: DescentParams, stamp_n
     # "beyond c, or at most b_lo" (the previous bin's "at most c").
     r_m = params.clearance_radius_m
     d_floor = max(dmin, 0.05)
-    # accumulated dilated occupancy, inside a one-pixel border of obstacles (the image border, for
-    # the distance transform of the free area)
+    free_masks = np.empty((params.n_intervals, hp, wp), dtype=bool)
+    path_masks = np.empty((params.n_intervals, hp, wp), dtype=bool)
+    # accumulated dilated occupancy (NumPy: inside a one-pixel border of obstacles, the image border
+    # for the distance transform of the free area)
     if lib is not None:
         acc = np.zeros((hp, wp), dtype=np.uint8)
         acc_path = np.zeros((hp, wp), dtype=np.uint8)
         not_own = np.empty((hp, wp), dtype=np.uint8)
         box = np.empty(4, dtype=np.int32)
         free_pad = np.empty((hp + 2, wp + 2), dtype=np.uint8)
-        p_dv, p_acc, p_path, p_not_own, p_box, p_pad = (
-            a.ctypes.data for a in (depth_v, acc, acc_path, not_own, box, free_pad))
+        dt_buf = np.empty(hp * wp, dtype=np.float32)  # each bin's transform, written in place by OpenCV
+        p_dv, p_acc, p_path, p_not_own, p_box, p_pad, p_dt, p_free, p_pmask = (
+            a.ctypes.data for a in (depth_v, acc, acc_path, not_own, box, free_pad, dt_buf, free_masks, path_masks))
     else:
         acc_pad = np.ones((hp + 2, wp + 2), dtype=bool)
         acc = acc_pad[1:-1, 1:-1]
@@ -869,8 +872,6 @@ def _plan(depth_m, camera_info, T_map_optical, *, params: DescentParams, stamp_n
         acc_path = np.zeros((hp, wp), dtype=bool)  # accumulated occupancy dilated by path_clearance_m
         at_most_lo = np.zeros((hp, wp), dtype=bool)  # depth_v ≤ the current bin's lower bound
         n_at_most_lo = 0
-    free_masks = np.empty((params.n_intervals, hp, wp), dtype=bool)
-    path_masks = np.empty((params.n_intervals, hp, wp), dtype=bool)
     intervals: list[IntervalResult] = []
     lo_prev = -np.inf
     for i in range(params.n_intervals):
@@ -895,13 +896,15 @@ def _plan(depth_m, camera_info, T_map_optical, *, params: DescentParams, stamp_n
             r_max = max(r_own, r_path)
             margin = int(math.ceil(r_max)) + 1 if r_max < 32.0 else -1
             if lib is not None:
-                n_own = lib.sd_plan_bin(p_dv, hp, wp, np.float32(b_lo), np.float32(c), margin, p_not_own, p_box)
+                # (ctypes rounds the floats to float32 as NumPy's comparisons do: to nearest)
+                n_own = lib.sd_plan_bin(p_dv, hp, wp, b_lo, c, margin, p_not_own, p_box)
                 b_lo = c
                 if n_own:
                     y0, y1, x0, x1 = box.tolist()
-                    dt_own = cv2.distanceTransform(not_own[y0:y1, x0:x1], cv2.DIST_L2, 5)
-                    lib.sd_plan_accumulate(dt_own.ctypes.data, y1 - y0, x1 - x0, np.float32(r_own), np.float32(r_path),
-                                           p_acc + y0 * wp + x0, wp, p_path + y0 * wp + x0, wp)
+                    into = dt_buf[: (y1 - y0) * (x1 - x0)].reshape(y1 - y0, x1 - x0)
+                    dt_own = cv2.distanceTransform(not_own[y0:y1, x0:x1], cv2.DIST_L2, 5, dst=into)
+                    lib.sd_plan_accumulate(p_dt if dt_own is into else dt_own.ctypes.data, y1 - y0, x1 - x0, r_own,
+                                           r_path, p_acc + y0 * wp + x0, wp, p_path + y0 * wp + x0, wp)
                 continue
             beyond = depth_v > c
             n_own = depth_v.size - int(np.count_nonzero(beyond)) - n_at_most_lo
@@ -922,7 +925,7 @@ def _plan(depth_m, camera_info, T_map_optical, *, params: DescentParams, stamp_n
         lo_prev = hi
         r_px = fx * r_m / max(lo, d_floor)
         if lib is not None:
-            n_free = lib.sd_plan_snapshot(p_acc, p_path, hp, wp, free_masks[i].ctypes.data, path_masks[i].ctypes.data, p_pad)
+            n_free = lib.sd_plan_snapshot(p_acc, p_path, hp, wp, p_free + i * hp * wp, p_pmask + i * hp * wp, p_pad)
             free_pad_u8 = free_pad
         else:
             free_pad = ~acc_pad
@@ -975,8 +978,10 @@ def _plan(depth_m, camera_info, T_map_optical, *, params: DescentParams, stamp_n
             continue
         steps = max(1, int(math.ceil(dz / params.z_step_m)))
         seg = prev[None, :] + (target - prev)[None, :] * (np.arange(1, steps + 1)[:, None] / steps)
-        if T_opt_map is None:
-            T_opt_map = invert_transform(T)
+        if T_opt_map is None:  # sewerdrone.geometry.invert_transform's operations, T being checked already
+            T_opt_map = np.eye(4)
+            T_opt_map[:3, :3] = T[:3, :3].T
+            T_opt_map[:3, 3] = -T[:3, :3].T @ T[:3, 3]
         why = _check_segment(seg, T_opt_map, Kp, edges, path_masks)
         if why:
             final.append(_replace(iv, accepted=False, reason=why))

@@ -16,13 +16,21 @@
 
 int sd_abi_version(void) { return 1; }
 
+/* Each entry point is built for x86-64 with AVX2 (chosen at load time where the CPU has it) and for the
+ * baseline: wider vectors for the same comparisons, selects and minima, so the same results. */
+#if defined(__GNUC__) && !defined(__clang__) && defined(__x86_64__)
+#define SD_CLONES __attribute__((target_clones("avx2", "default")))
+#else
+#define SD_CLONES
+#endif
+
 /* The frame's validity, its valid depths in raster order, and the known depths min-pooled by ds.
  *
  * valid: valid_lo <= d <= valid_hi; too near (when have_near): near_lo <= d <= near_hi, known there
  * as d_near; any other pixel is +inf. known_out (hp x wp) holds each ds x ds block's minimum over
  * rows < hp*ds and columns < wp*ds. vals_out receives the valid depths (room for h*w), minmax_out
  * their minimum and maximum. Returns the number of valid pixels, or -2 when memory runs out. */
-long sd_plan_prep(const float *restrict depth, int h, int w, float valid_lo, float valid_hi, int have_near,
+SD_CLONES long sd_plan_prep(const float *restrict depth, int h, int w, float valid_lo, float valid_hi, int have_near,
                   float near_lo, float near_hi, float d_near, int ds, int hp, int wp,
                   uint8_t *restrict valid_out, float *restrict known_out, float *restrict vals_out,
                   float *restrict minmax_out)
@@ -94,7 +102,7 @@ long sd_plan_prep(const float *restrict depth, int h, int w, float valid_lo, flo
  * average), +inf otherwise (beyond range). out = min(fill of the pixel's region, known): known where
  * valid (fill[0] = +inf), the fill where invalid (known = +inf there).
  * Returns 0, -1 when a label is out of [0, n), -2 when memory runs out (out is then not written). */
-int sd_plan_fill_invalid(const int32_t *restrict labels, const float *restrict known, int hp, int wp, int n, double dmin,
+SD_CLONES int sd_plan_fill_invalid(const int32_t *restrict labels, const float *restrict known, int hp, int wp, int n, double dmin,
                          double near_limit, long max_hole, double near_invalid, float *restrict out)
 {
     double *sums = calloc((size_t)n, sizeof(double));
@@ -172,7 +180,7 @@ done:
 /* One depth bin (lo, hi] of the filled depths (float32 comparisons): not_own = 1 outside it, 0 in it;
  * box_out = the bin's bounding box grown by margin and clipped to the image (y0, y1, x0, x1, ends
  * exclusive), or the whole image when margin < 0. Returns the bin's pixel count. */
-long sd_plan_bin(const float *restrict depth_v, int hp, int wp, float lo, float hi, int margin,
+SD_CLONES long sd_plan_bin(const float *restrict depth_v, int hp, int wp, float lo, float hi, int margin,
                  uint8_t *restrict not_own, int32_t *restrict box_out)
 {
     long n = 0;
@@ -212,7 +220,7 @@ long sd_plan_bin(const float *restrict depth_v, int hp, int wp, float lo, float 
 
 /* acc |= dt < r_own and acc_path |= dt < r_path over a box (bh x bw; dt contiguous, the masks with
  * their row strides in bytes, pointing at the box's first pixel). */
-void sd_plan_accumulate(const float *restrict dt, int bh, int bw, float r_own, float r_path, uint8_t *restrict acc,
+SD_CLONES void sd_plan_accumulate(const float *restrict dt, int bh, int bw, float r_own, float r_path, uint8_t *restrict acc,
                         long acc_stride, uint8_t *restrict acc_path, long path_stride)
 {
     for (int y = 0; y < bh; y++) {
@@ -228,7 +236,7 @@ void sd_plan_accumulate(const float *restrict dt, int bh, int bw, float r_own, f
 /* An interval's masks from the accumulated occupancy (hp x wp each, 0/1): free_mask = !acc,
  * path_mask = !acc_path, free_pad ((hp + 2) x (wp + 2)) = free_mask inside a border of 0 (obstacle).
  * Returns the number of free pixels. */
-long sd_plan_snapshot(const uint8_t *restrict acc, const uint8_t *restrict acc_path, int hp, int wp,
+SD_CLONES long sd_plan_snapshot(const uint8_t *restrict acc, const uint8_t *restrict acc_path, int hp, int wp,
                       uint8_t *restrict free_mask, uint8_t *restrict path_mask, uint8_t *restrict free_pad)
 {
     long n = 0;
