@@ -13,6 +13,7 @@
 from __future__ import annotations
 
 import logging
+import select
 import struct
 from typing import Any, Callable
 
@@ -130,6 +131,10 @@ class MavlinkEndpoint:
         self._pending: list[tuple[float, tuple]] = []
         self._send_warned = False
         self._fast = FastPack.for_dialect(self.ml)
+        self._poller = None  # readiness of a UDP connection's socket (see _nothing_pending)
+        if isinstance(self._conn, getattr(self.mavutil, "mavudp", ())) and hasattr(select, "poll"):
+            self._poller = select.poll()
+            self._poller.register(self._conn.port, select.POLLIN | select.POLLERR)
 
     # ------------------------------------------------------------------------------- output
 
@@ -196,6 +201,8 @@ class MavlinkEndpoint:
         """Handle the pending input: every message but BAD_DATA and HEARTBEAT goes to ``handler``."""
         errors = 0
         for _ in range(self._max_messages):
+            if self._nothing_pending():
+                break
             try:
                 msg = self._conn.recv_match(blocking=False)
             except OSError as exc:  # the socket is gone (closing) or broken: try again next update
@@ -213,6 +220,25 @@ class MavlinkEndpoint:
                 self._handle(msg, handler)
             except Exception:
                 log.exception("handling %s failed", msg.get_type())
+
+    def _nothing_pending(self) -> bool:
+        """True when a poll would find nothing: a UDP socket with no datagram or error waiting and an
+        empty parse buffer. Then what an empty ``recv_match`` does (its ``recvfrom`` raising EAGAIN, an
+        empty parse that clears ``have_prefix_error``) is done here without the call; most physics steps
+        have no input. False (poll) for other connection types, when unsure, or with input waiting."""
+        poller = self._poller
+        if poller is None:
+            return False
+        mav = self._conn.mav
+        if mav.buf_len() != 0:
+            return False
+        try:
+            if poller.poll(0):
+                return False
+        except (OSError, ValueError):
+            return False
+        mav.have_prefix_error = False
+        return True
 
     def _handle(self, msg: Any, handler: Handler) -> None:
         mtype = msg.get_type()

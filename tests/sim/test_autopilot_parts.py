@@ -182,3 +182,43 @@ def test_fast_pack_writes_the_bytes_pymavlink_writes():
     assert not packers["attitude_quaternion_send"].send(fast, (0, 1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, [0.0]))
     fast.set_send_callback(lambda *a: None)
     assert not packers["local_position_ned_send"].send(fast, (0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0))
+
+
+def test_receive_skips_only_empty_polls_and_handles_what_pymavlink_would():
+    """The endpoint's shortcut for an empty UDP socket: the same messages handled, in the same updates,
+    as polling every time (two messages in one datagram, garbage, an ICMP error from a closed peer)."""
+    import socket
+
+    from sim.px4.link import MavlinkEndpoint
+
+    mavutil = mavlink_module()
+    got: dict[str, list] = {"fast": [], "poll": []}
+    eps, peers = {}, {}
+    for name in got:
+        rx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        rx.bind(("127.0.0.1", 0))
+        port = rx.getsockname()[1]
+        rx.close()
+        eps[name] = MavlinkEndpoint(f"udpin:127.0.0.1:{port}", sysid=1, compid=1, clock=Clock(),
+                                    duplicate_ack_delay_s=0.1, max_messages_per_update=50)
+        peers[name] = (mavutil.mavlink_connection(f"udpout:127.0.0.1:{port}", source_system=255, dialect="common"), port)
+    assert eps["fast"]._poller is not None
+    eps["poll"]._poller = None  # poll every update, as before the shortcut
+    mav = ml.MAVLink(None, srcSystem=255, srcComponent=190)
+    hb = mav.heartbeat_encode(ml.MAV_TYPE_GCS, ml.MAV_AUTOPILOT_INVALID, 0, 0, 0).pack(mav)
+    sp = mav.set_position_target_local_ned_encode(0, 1, 1, 1, 0, 1.0, 2.0, -3.0, 0, 0, 0, 0, 0, 0, 0, 0).pack(mav)
+    datagrams = [None, hb, None, hb + sp, b"\x01\x02garbage", None, sp, b"\xfe", None, None, sp + b"\x00" * 3, None]
+    for step, data in enumerate(datagrams):
+        for name, ep in eps.items():
+            conn, port = peers[name]
+            if data is not None:
+                conn.port.sendto(data, ("127.0.0.1", port))
+            ep.receive(lambda mtype, msg, src, name=name, step=step: got[name].append((step, mtype, src)))
+            got[name].append((step, "state", ep._conn.mav.have_prefix_error, ep._conn.mav.buf_len(), ep.messages_in))
+    assert got["fast"] == got["poll"]
+    # the third setpoint follows a lone 0xFE (a MAVLink 1 start byte): pymavlink waits on it, both alike
+    assert sum(1 for g in got["fast"] if g[1] == "SET_POSITION_TARGET_LOCAL_NED") == 2
+    assert got["fast"][-1][3] > 0  # ... with bytes left in the parse buffer (the poll path)
+    for name in eps:
+        eps[name].close()
+        peers[name][0].close()
