@@ -386,7 +386,8 @@ def _gate_reference(K: np.ndarray, T: np.ndarray, params: DescentParams, up: boo
 # ---------------------------------------------------------------------------------------------
 
 _NATIVE = "onboard.descent._planner_c"
-_NATIVE_FUNCS = ("sd_plan_prep", "sd_plan_fill_invalid", "sd_plan_bin", "sd_plan_accumulate", "sd_plan_snapshot")
+_NATIVE_FUNCS = ("sd_plan_prep", "sd_plan_fill_invalid", "sd_plan_bin", "sd_plan_accumulate", "sd_plan_snapshot",
+                 "sd_plan_dilate_bin", "sd_plan_chamfer")
 _lib_state: dict = {}
 
 
@@ -413,6 +414,10 @@ def _native_lib():
             lib.sd_plan_accumulate.restype = None
             lib.sd_plan_snapshot.argtypes = [vp, vp, i, i, vp, vp, vp]
             lib.sd_plan_snapshot.restype = lg
+            lib.sd_plan_dilate_bin.argtypes = [vp, i, i, f, f, i, f, f, vp, vp, vp, vp]
+            lib.sd_plan_dilate_bin.restype = lg
+            lib.sd_plan_chamfer.argtypes = [vp, i, i, vp, vp]
+            lib.sd_plan_chamfer.restype = None
         _lib_state["lib"] = lib
     return _lib_state["lib"]
 
@@ -863,8 +868,10 @@ def _plan(depth_m, camera_info, T_map_optical, *, params: DescentParams, stamp_n
         box = np.empty(4, dtype=np.int32)
         free_pad = np.empty((hp + 2, wp + 2), dtype=np.uint8)
         dt_buf = np.empty(hp * wp, dtype=np.float32)  # each bin's transform, written in place by OpenCV
-        p_dv, p_acc, p_path, p_not_own, p_box, p_pad, p_dt, p_free, p_pmask = (
-            a.ctypes.data for a in (depth_v, acc, acc_path, not_own, box, free_pad, dt_buf, free_masks, path_masks))
+        chamfer_pad = np.empty((hp + 4) * (wp + 4), dtype=np.float32)  # the kernel's transform
+        p_dv, p_acc, p_path, p_not_own, p_box, p_pad, p_dt, p_free, p_pmask, p_cpad = (
+            a.ctypes.data for a in (depth_v, acc, acc_path, not_own, box, free_pad, dt_buf, free_masks, path_masks,
+                                    chamfer_pad))
     else:
         acc_pad = np.ones((hp + 2, wp + 2), dtype=bool)
         acc = acc_pad[1:-1, 1:-1]
@@ -897,6 +904,10 @@ def _plan(depth_m, camera_info, T_map_optical, *, params: DescentParams, stamp_n
             margin = int(math.ceil(r_max)) + 1 if r_max < 32.0 else -1
             if lib is not None:
                 # (ctypes rounds the floats to float32 as NumPy's comparisons do: to nearest)
+                if margin >= 0:  # the kernel's own chamfer transform: OpenCV's values below 32.75 px
+                    lib.sd_plan_dilate_bin(p_dv, hp, wp, b_lo, c, margin, r_own, r_path, p_acc, p_path, p_not_own, p_cpad)
+                    b_lo = c
+                    continue
                 n_own = lib.sd_plan_bin(p_dv, hp, wp, b_lo, c, margin, p_not_own, p_box)
                 b_lo = c
                 if n_own:

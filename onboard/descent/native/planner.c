@@ -218,6 +218,154 @@ SD_CLONES long sd_plan_bin(const float *restrict depth_v, int hp, int wp, float 
     return n;
 }
 
+/* The 5x5 chamfer distance (weights 1, 1.4f, 2.1969f: cv2.DIST_L2 with mask 5) of every pixel of a
+ * (h x w) image to its nearest zero pixel of src, by the two raster passes (each pixel the minimum of
+ * its already visited neighbours' values plus the step's weight), into out (h x w). Those minima over
+ * float32 sums are OpenCV's values below 32.75 px (tests/onboard/descent/test_planner_native.py
+ * compares them on random masks; above, OpenCV's can differ in the last bit), so the planner uses
+ * this only where nothing beyond 32 px is compared. pad: room for (h + 4) x (w + 4) floats.
+ * An image without a zero pixel gets 1e30 everywhere. */
+#define SD_FAR 1e30f
+
+/* t[x] = min(t[x], t[x - 1] + 1) for x = 0 .. w - 1 in order (t[-1] is far), as four chains at once:
+ * each quarter but the first starts as if its left neighbour were far, then is corrected from the
+ * quarter before until a corrected value equals the first guess (from there on the two agree: the
+ * same recurrence from the same value). The same additions and minima as the plain loop, so the same
+ * values; four chains hide the latency of the addition. scan_right_to_left: the mirror image. */
+#define SD_LANES 4
+static inline __attribute__((always_inline)) void scan_left_to_right(float *restrict t, int w)
+{
+    int q = w / SD_LANES;
+    float p0 = SD_FAR, p1 = SD_FAR, p2 = SD_FAR, p3 = SD_FAR;
+    float *t0 = t, *t1 = t + q, *t2 = t + 2 * q, *t3 = t + 3 * q;
+    for (int x = 0; x < q; x++) {
+        float c0 = p0 + 1.0f, c1 = p1 + 1.0f, c2 = p2 + 1.0f, c3 = p3 + 1.0f;
+        float v0 = t0[x], v1 = t1[x], v2 = t2[x], v3 = t3[x];
+        v0 = c0 < v0 ? c0 : v0, v1 = c1 < v1 ? c1 : v1, v2 = c2 < v2 ? c2 : v2, v3 = c3 < v3 ? c3 : v3;
+        t0[x] = v0, t1[x] = v1, t2[x] = v2, t3[x] = v3;
+        p0 = v0, p1 = v1, p2 = v2, p3 = v3;
+    }
+    for (int x = SD_LANES * q; x < w; x++) { /* the last quarter's tail */
+        float c = p3 + 1.0f, v = t[x];
+        v = c < v ? c : v;
+        t[x] = v, p3 = v;
+    }
+    for (int k = 1; k < SD_LANES && q > 0; k++) { /* correct each quarter from the one before */
+        float p = t[k * q - 1];
+        for (int x = k * q; x < w; x++) {
+            float c = p + 1.0f;
+            if (!(c < t[x]))
+                break;
+            t[x] = c, p = c;
+        }
+    }
+}
+
+static inline __attribute__((always_inline)) void scan_right_to_left(float *restrict t, int w)
+{
+    int q = w / SD_LANES;
+    float p0 = SD_FAR, p1 = SD_FAR, p2 = SD_FAR, p3 = SD_FAR;
+    float *t0 = t + w - 1, *t1 = t0 - q, *t2 = t0 - 2 * q, *t3 = t0 - 3 * q; /* each quarter's right end */
+    for (int k = 0; k < q; k++) {
+        float c0 = p0 + 1.0f, c1 = p1 + 1.0f, c2 = p2 + 1.0f, c3 = p3 + 1.0f;
+        float v0 = t0[-k], v1 = t1[-k], v2 = t2[-k], v3 = t3[-k];
+        v0 = c0 < v0 ? c0 : v0, v1 = c1 < v1 ? c1 : v1, v2 = c2 < v2 ? c2 : v2, v3 = c3 < v3 ? c3 : v3;
+        t0[-k] = v0, t1[-k] = v1, t2[-k] = v2, t3[-k] = v3;
+        p0 = v0, p1 = v1, p2 = v2, p3 = v3;
+    }
+    for (int x = w - 1 - SD_LANES * q; x >= 0; x--) { /* the last (leftmost) quarter's tail */
+        float c = p3 + 1.0f, v = t[x];
+        v = c < v ? c : v;
+        t[x] = v, p3 = v;
+    }
+    for (int k = 1; k < SD_LANES && q > 0; k++) {
+        float p = t[w - k * q];
+        for (int x = w - k * q - 1; x >= 0; x--) {
+            float c = p + 1.0f;
+            if (!(c < t[x]))
+                break;
+            t[x] = c, p = c;
+        }
+    }
+}
+static inline __attribute__((always_inline)) void chamfer(const uint8_t *restrict src, long src_stride, int h, int w, float *restrict pad)
+{
+    const float A = 1.0f, B = 1.4f, C = 2.1969f;
+    const int pw = w + 4;
+    for (int x = 0; x < pw; x++) /* two rows of far above and below */
+        pad[x] = pad[pw + x] = pad[(long)(h + 2) * pw + x] = pad[(long)(h + 3) * pw + x] = SD_FAR;
+    for (int y = 0; y < h; y++) {
+        float *t = pad + (long)(y + 2) * pw + 2;
+        const float *p1 = t - pw, *p2 = t - 2 * pw;
+        const uint8_t *s = src + y * src_stride;
+        t[-2] = t[-1] = t[w] = t[w + 1] = SD_FAR;
+        for (int x = 0; x < w; x++) { /* the rows above (vectorised) */
+            float m = p2[x - 1] + C, c;
+            c = p2[x + 1] + C, m = c < m ? c : m;
+            c = p1[x - 2] + C, m = c < m ? c : m;
+            c = p1[x - 1] + B, m = c < m ? c : m;
+            c = p1[x] + A, m = c < m ? c : m;
+            c = p1[x + 1] + B, m = c < m ? c : m;
+            c = p1[x + 2] + C, m = c < m ? c : m;
+            t[x] = s[x] ? m : 0.0f;
+        }
+        scan_left_to_right(t, w);
+    }
+    for (int y = h - 1; y >= 0; y--) {
+        float *t = pad + (long)(y + 2) * pw + 2;
+        const float *n1 = t + pw, *n2 = t + 2 * pw;
+        for (int x = 0; x < w; x++) { /* the rows below (vectorised) */
+            float m = t[x], c;
+            c = n2[x + 1] + C, m = c < m ? c : m;
+            c = n2[x - 1] + C, m = c < m ? c : m;
+            c = n1[x + 2] + C, m = c < m ? c : m;
+            c = n1[x + 1] + B, m = c < m ? c : m;
+            c = n1[x] + A, m = c < m ? c : m;
+            c = n1[x - 1] + B, m = c < m ? c : m;
+            c = n1[x - 2] + C, m = c < m ? c : m;
+            t[x] = m;
+        }
+        scan_right_to_left(t, w);
+    }
+}
+
+/* chamfer() on its own (for the tests): src (h x w, rows contiguous), out (h x w), pad as above. */
+SD_CLONES void sd_plan_chamfer(const uint8_t *restrict src, int h, int w, float *restrict pad, float *restrict out)
+{
+    chamfer(src, w, h, w, pad);
+    for (int y = 0; y < h; y++)
+        for (int x = 0; x < w; x++)
+            out[(long)y * w + x] = pad[(long)(y + 2) * (w + 4) + x + 2];
+}
+
+/* One depth bin (lo, hi] of the filled depths dilated into the occupancy, all in one: the bin's
+ * pixels, their bounding box grown by margin (>= 0, with both radii below 32 px: see chamfer()), the
+ * chamfer distance to them over that box, then acc |= d < r_own and acc_path |= d < r_path there
+ * (hp x wp, rows contiguous). not_own: room for hp x wp bytes; pad: for (hp + 4) x (wp + 4) floats.
+ * Returns the bin's pixel count (nothing is accumulated when it is 0). */
+long sd_plan_bin(const float *restrict depth_v, int hp, int wp, float lo, float hi, int margin,
+                 uint8_t *restrict not_own, int32_t *restrict box_out);
+SD_CLONES long sd_plan_dilate_bin(const float *restrict depth_v, int hp, int wp, float lo, float hi, int margin,
+                                  float r_own, float r_path, uint8_t *restrict acc, uint8_t *restrict acc_path,
+                                  uint8_t *restrict not_own, float *restrict pad)
+{
+    int32_t box[4];
+    long n = sd_plan_bin(depth_v, hp, wp, lo, hi, margin, not_own, box);
+    if (n == 0)
+        return 0;
+    int y0 = box[0], bh = box[1] - box[0], x0 = box[2], bw = box[3] - box[2];
+    chamfer(not_own + (long)y0 * wp + x0, wp, bh, bw, pad);
+    for (int y = 0; y < bh; y++) {
+        const float *restrict d = pad + (long)(y + 2) * (bw + 4) + 2;
+        uint8_t *restrict a = acc + (long)(y0 + y) * wp + x0, *restrict p = acc_path + (long)(y0 + y) * wp + x0;
+        for (int x = 0; x < bw; x++) { /* vectorised */
+            a[x] |= (uint8_t)(d[x] < r_own);
+            p[x] |= (uint8_t)(d[x] < r_path);
+        }
+    }
+    return n;
+}
+
 /* acc |= dt < r_own and acc_path |= dt < r_path over a box (bh x bw; dt contiguous, the masks with
  * their row strides in bytes, pointing at the box's first pixel). */
 SD_CLONES void sd_plan_accumulate(const float *restrict dt, int bh, int bw, float r_own, float r_path, uint8_t *restrict acc,

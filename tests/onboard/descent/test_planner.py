@@ -241,3 +241,58 @@ def test_params_are_validated():
         DescentParams(n_intervals=0)
     with pytest.raises(ValueError, match="gate_reference"):
         DescentParams(gate_reference="middle")
+
+
+def test_bin_transform_on_its_box_is_the_whole_images_below_32_px():
+    """The NumPy path runs each bin's cv2.distanceTransform on the bin's box grown by the radius; the
+    thresholded masks (radius below 32 px) must be those of the whole image's transform."""
+    import cv2
+
+    rng = np.random.default_rng(22)
+    for t in range(1500):
+        h, w = int(rng.integers(10, 120)), int(rng.integers(10, 130))
+        own = np.zeros((h, w), bool)
+        if t % 2:
+            own = rng.random((h, w)) < rng.uniform(0.001, 0.05)
+        else:
+            yy, xx = np.mgrid[:h, :w]
+            r = np.hypot(yy - rng.uniform(0, h), xx - rng.uniform(0, w))
+            a = rng.uniform(3, 60)
+            own = (r > a) & (r < a + rng.uniform(0.5, 5))
+        if not own.any():
+            continue
+        not_own = (~own).view(np.uint8)
+        radius = float(rng.uniform(0.5, 31.99))
+        bx, by, bw, bh = cv2.boundingRect(own.view(np.uint8))
+        m = int(math.ceil(radius)) + 1
+        y0, y1, x0, x1 = max(0, by - m), min(h, by + bh + m), max(0, bx - m), min(w, bx + bw + m)
+        whole = cv2.distanceTransform(not_own, cv2.DIST_L2, 5) < radius
+        boxed = np.zeros_like(whole)
+        boxed[y0:y1, x0:x1] = cv2.distanceTransform(not_own[y0:y1, x0:x1], cv2.DIST_L2, 5) < radius
+        np.testing.assert_array_equal(boxed, whole)
+
+
+def test_written_out_statistics_are_numpys_bit_for_bit():
+    """The planner's quantiles, median, percentile and min-pooling (NumPy's own arithmetic, written out
+    to skip its per-call overhead) give NumPy's values and dtypes exactly, ties and odd sizes included."""
+    from onboard.descent import planner
+
+    rng = np.random.default_rng(23)
+    for t in range(400):
+        n = int(rng.integers(1, 600))
+        a32 = rng.uniform(0.5, 4.0, n).astype(np.float32)
+        if t % 3 == 0:
+            a32 = np.round(a32, 1)  # many ties
+        q = np.linspace(0.0, 1.0, int(rng.integers(2, 10)))
+        np.testing.assert_array_equal(planner._quantiles(a32, q), np.quantile(a32.astype(np.float64), q))
+        a64 = a32.astype(np.float64) * 1.37
+        assert planner._median(a64) == float(np.median(a64))
+        got, want = planner._percentile(a32, 95), np.percentile(a32, 95)
+        assert got == want and np.asarray(got).dtype == np.asarray(want).dtype
+    for ds in (2, 4):
+        h, w = int(rng.integers(8, 60)), int(rng.integers(8, 60))
+        a = rng.uniform(0.5, 4.0, (h, w)).astype(np.float32)
+        a[rng.random((h, w)) < 0.3] = np.inf
+        hp, wp = h // ds, w // ds
+        want = a[: hp * ds, : wp * ds].reshape(hp, ds, wp, ds).min(axis=(1, 3))
+        np.testing.assert_array_equal(planner._pool_min(a, ds, hp, wp), want)

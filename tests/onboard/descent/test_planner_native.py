@@ -124,3 +124,37 @@ def test_fill_kernel_refuses_labels_out_of_range():
     out = np.empty_like(known)
     rc = lib.sd_plan_fill_invalid(labels.ctypes.data, known.ctypes.data, 4, 5, 2, 0.5, 0.6, 4, 1.0, out.ctypes.data)
     assert rc == -1
+
+
+def test_kernel_chamfer_is_opencvs_below_32_75_px():
+    """The bins' dilation uses the kernel's chamfer transform where only values below 32 px are
+    compared (planner.py); it must be cv2.distanceTransform(DIST_L2, 5)'s there, on every kind of mask."""
+    import cv2
+
+    lib = planner._native_lib()
+    rng = np.random.default_rng(21)
+    n_large = 0
+    for t in range(1500):
+        h, w = int(rng.integers(1, 120)), int(rng.integers(1, 130))
+        kind = t % 3
+        if kind == 0:  # scattered obstacles
+            m = (rng.random((h, w)) > rng.uniform(0.0005, 0.3)).astype(np.uint8)
+        elif kind == 1:  # a ring (a wall seen at one depth)
+            yy, xx = np.mgrid[:h, :w]
+            r = np.hypot(yy - rng.uniform(0, h), xx - rng.uniform(0, w))
+            a = rng.uniform(1, 80)
+            m = (~((r > a) & (r < a + rng.uniform(0.5, 8)))).astype(np.uint8)
+        else:  # one obstacle pixel: the longest paths
+            m = np.ones((h, w), np.uint8)
+            m[rng.integers(0, h), rng.integers(0, w)] = 0
+        if m.all():
+            continue
+        pad = np.empty((h + 4) * (w + 4), np.float32)
+        got = np.empty((h, w), np.float32)
+        lib.sd_plan_chamfer(m.ctypes.data, h, w, pad.ctypes.data, got.ctypes.data)
+        want = cv2.distanceTransform(m, cv2.DIST_L2, 5)
+        below = (want < 32.75) | (got < 32.75)
+        np.testing.assert_array_equal(got[below], want[below])
+        n_large += bool((want > 20).any())
+    assert n_large > 100  # long chamfer paths were compared, not only short ones
+
