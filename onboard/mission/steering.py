@@ -175,9 +175,12 @@ class Steering:
         return False
 
     def hold_in_shaft(self, point: np.ndarray, pos: np.ndarray, now: float) -> None:
-        """Hover at ``point``'s height inside the shaft, laterally on the shaft's free centre when the ToF
-        sees it (the held point is in the drifting estimate), with the lateral lead."""
-        axis = self._shaft_axis(pos, now)
+        """Hover at ``point``'s height inside the shaft, laterally on the descent's own target when the
+        bottom ToF camera gives one (``climb_lateral``: the free centre of the newest plan blended with the
+        shaft's, clear of the ladder, as the descent and the climb steer), else on the shaft's centre when
+        the ToF sees it (the held point is in the drifting estimate), with the lateral lead."""
+        below = self.climb_lateral(pos, now) if self.climb_lateral is not None else None
+        axis = below if below is not None else self._shaft_axis(pos, now)
         lat = axis if axis is not None else np.asarray(point[:2], dtype=float)
         sp_xy = self.lead_xy(lat, pos[:2])
         self.bridge.set_position_target((float(sp_xy[0]), float(sp_xy[1]), float(point[2])), self.yaw)
