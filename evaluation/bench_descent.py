@@ -77,6 +77,7 @@ def run(args: argparse.Namespace) -> int:
     from evaluation.metrics import body_clearance_m, ladder_safe_zone_center
     from onboard.descent.planner import plan_descent
     from onboard.descent.shaft import estimate_shaft
+    from onboard.descent.shaft import uses_native as shaft_uses_native
     from sewerdrone.cameras import tof_camera_info
 
     if args.frames < 1:
@@ -154,6 +155,7 @@ def run(args: argparse.Namespace) -> int:
         "centre_err_p95_m": round(_pct(centre_err, 95), 4),
         "centre_side_clearance_min_m": round(min(clear), 4) if clear else None,
         "timing": "CPU time (time.thread_time) of one thread",
+        "shaft_native": bool(shaft_uses_native()),  # the shaft fit's C kernel (else its NumPy path)
         "pinning": pinning,
         "load_average_1min": round(os.getloadavg()[0], 2),
     }

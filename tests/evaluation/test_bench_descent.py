@@ -52,6 +52,9 @@ def test_bench_prints_one_json_object(capsys):
               "shaft_offset_err_median_m", "plan_success_rate", "split_plan_share"):
         assert k in out
     assert out["frames"] == 4 and "f=110" in out["camera"]
+    from onboard.descent.shaft import uses_native
+
+    assert out["shaft_native"] is uses_native()  # says which shaft fit it timed
     # the whole per-frame work is at least each of its parts
     assert out["frame_ms_median"] >= out["plan_ms_median"] * 0.9
     assert out["shaft_offset_err_median_m"] is None or math.isnan(out["shaft_offset_err_median_m"]) or out["shaft_offset_err_median_m"] < 0.02
