@@ -272,9 +272,9 @@ class DescentResult:
             header=header,
             ok=bool(self.ok),
             reason=self.reason,
-            waypoints_m=tuple(tuple(float(c) for c in w) for w in np.asarray(self.waypoints_m).reshape(-1, 3)),
+            waypoints_m=tuple(map(tuple, np.asarray(self.waypoints_m).reshape(-1, 3).astype(float).tolist())),
             intervals=tuple(iv.to_message() for iv in self.intervals),
-            drone_position_m=tuple(float(c) for c in np.asarray(pos).reshape(3)),
+            drone_position_m=tuple(np.asarray(pos).reshape(3).astype(float).tolist()),
             invalid_fraction=float(self.invalid_fraction),
             floor_distance_m=None if self.floor_distance_m is None else float(self.floor_distance_m),
             processing_ms=float(self.processing_ms),
@@ -954,6 +954,7 @@ def _plan(depth_m, camera_info, T_map_optical, *, params: DescentParams, stamp_n
             intervals.append(IntervalResult(lo, hi, r_px, 0.0, (math.nan, math.nan), 0.0, 0.0, False,
                                             f"no free area left after dilating obstacles by {r_px:.0f} px"))
             continue
+        # (OpenCV's transform here: faster than the kernel's on a mostly occupied mask, and exact at any distance)
         uv_p, clear_p, why = _region_centre(free_masks[i], ref_p, gate_p, params, free_pad_u8)
         uv = (uv_p[0] * ds + (ds - 1) / 2, uv_p[1] * ds + (ds - 1) / 2)
         clear_px = clear_p * ds

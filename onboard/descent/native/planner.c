@@ -299,6 +299,7 @@ static inline __attribute__((always_inline)) void chamfer(const uint8_t *restric
         const float *p1 = t - pw, *p2 = t - 2 * pw;
         const uint8_t *s = src + y * src_stride;
         t[-2] = t[-1] = t[w] = t[w + 1] = SD_FAR;
+#pragma GCC ivdep /* other rows only: no dependence between iterations */
         for (int x = 0; x < w; x++) { /* the rows above (vectorised) */
             float m = p2[x - 1] + C, c;
             c = p2[x + 1] + C, m = c < m ? c : m;
@@ -314,6 +315,7 @@ static inline __attribute__((always_inline)) void chamfer(const uint8_t *restric
     for (int y = h - 1; y >= 0; y--) {
         float *t = pad + (long)(y + 2) * pw + 2;
         const float *n1 = t + pw, *n2 = t + 2 * pw;
+#pragma GCC ivdep
         for (int x = 0; x < w; x++) { /* the rows below (vectorised) */
             float m = t[x], c;
             c = n2[x + 1] + C, m = c < m ? c : m;
