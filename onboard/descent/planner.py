@@ -40,6 +40,7 @@ area, the wall and the ladder beside and above the drone are obstacles.
 from __future__ import annotations
 
 import math
+import threading
 import time
 from bisect import bisect_left
 from dataclasses import dataclass, field
@@ -311,9 +312,18 @@ class _Camera:
     near_hi: np.float32 | None
 
 
+_last_camera: tuple = (None, None)  # the last CameraInfo object seen and its constants (frozen: same object, same camera)
+
+
 def _camera(camera_info: messages.CameraInfo) -> _Camera:
-    return _camera_cached(camera_info.K, camera_info.D, camera_info.distortion_model, camera_info.T_base_optical,
-                          camera_info.depth_min_m, camera_info.depth_max_m)
+    global _last_camera
+    info, cam = _last_camera  # one read: a consistent pair whatever other threads do
+    if info is camera_info:
+        return cam
+    cam = _camera_cached(camera_info.K, camera_info.D, camera_info.distortion_model, camera_info.T_base_optical,
+                         camera_info.depth_min_m, camera_info.depth_max_m)
+    _last_camera = (camera_info, cam)
+    return cam
 
 
 @lru_cache(maxsize=16)
@@ -495,6 +505,33 @@ def _fill_invalid(depth: np.ndarray, valid: np.ndarray, dmin: float, params: Des
         filled = fill32[labels]
     # invalid pixels are +inf in depth, valid ones +inf in filled
     return np.minimum(filled, depth, out=filled)
+
+
+_workspaces = threading.local()
+
+
+def _workspace(h: int, w: int, hp: int, wp: int) -> tuple[dict, dict]:
+    """This thread's kernel buffers for (h, w) frames pooled to (hp, wp), with their addresses: made once
+    per thread and size, rewritten by every frame (no result of a plan refers to them)."""
+    key = (h, w, hp, wp)
+    cached = getattr(_workspaces, "entry", None)
+    if cached is None or cached[0] != key:
+        arrays = {
+            "valid": np.empty((h, w), dtype=bool),
+            "known": np.empty((hp, wp), dtype=np.float32),
+            "vals": np.empty(h * w, dtype=np.float32),
+            "minmax": np.empty(2, dtype=np.float32),
+            "acc": np.empty((hp, wp), dtype=np.uint8),
+            "acc_path": np.empty((hp, wp), dtype=np.uint8),
+            "not_own": np.empty((hp, wp), dtype=np.uint8),
+            "box": np.empty(4, dtype=np.int32),
+            "free_pad": np.empty((hp + 2, wp + 2), dtype=np.uint8),
+            "dt_buf": np.empty(hp * wp, dtype=np.float32),
+            "chamfer_pad": np.empty((hp + 4) * (wp + 4), dtype=np.float32),
+        }
+        cached = (key, arrays, {k: a.ctypes.data for k, a in arrays.items()})
+        _workspaces.entry = cached
+    return cached[1], cached[2]
 
 
 def _fill_invalid_native(lib, known: np.ndarray, dmin: float, params: DescentParams, ds: int) -> np.ndarray:
@@ -779,13 +816,11 @@ def _plan(depth_m, camera_info, T_map_optical, *, params: DescentParams, stamp_n
     d_near_min = np.float32(max(dmin, 0.05))
     if lib is not None:
         depth = np.ascontiguousarray(depth)
-        valid = np.empty((h, w), dtype=bool)
-        known = np.empty((hp, wp), dtype=np.float32)
-        vals = np.empty(h * w, dtype=np.float32)
-        minmax = np.empty(2, dtype=np.float32)
+        ws, ptr = _workspace(h, w, hp, wp)  # this thread's buffers for a frame of this size (nothing escapes)
+        valid, known, vals, minmax = ws["valid"], ws["known"], ws["vals"], ws["minmax"]
         n_valid = lib.sd_plan_prep(depth.ctypes.data, h, w, cam.valid_lo, cam.valid_hi, cam.near_hi is not None,
                                    _F32_TINY, cam.near_hi if cam.near_hi is not None else 0.0, d_near_min, ds, hp, wp,
-                                   valid.ctypes.data, known.ctypes.data, vals.ctypes.data, minmax.ctypes.data)
+                                   ptr["valid"], ptr["known"], ptr["vals"], ptr["minmax"])
         if n_valid < 0:
             raise MemoryError("planner kernel sd_plan_prep: out of memory")
         vals = vals[:n_valid]
@@ -862,16 +897,13 @@ def _plan(depth_m, camera_info, T_map_optical, *, params: DescentParams, stamp_n
     # accumulated dilated occupancy (NumPy: inside a one-pixel border of obstacles, the image border
     # for the distance transform of the free area)
     if lib is not None:
-        acc = np.zeros((hp, wp), dtype=np.uint8)
-        acc_path = np.zeros((hp, wp), dtype=np.uint8)
-        not_own = np.empty((hp, wp), dtype=np.uint8)
-        box = np.empty(4, dtype=np.int32)
-        free_pad = np.empty((hp + 2, wp + 2), dtype=np.uint8)
-        dt_buf = np.empty(hp * wp, dtype=np.float32)  # each bin's transform, written in place by OpenCV
-        chamfer_pad = np.empty((hp + 4) * (wp + 4), dtype=np.float32)  # the kernel's transform
-        p_dv, p_acc, p_path, p_not_own, p_box, p_pad, p_dt, p_free, p_pmask, p_cpad = (
-            a.ctypes.data for a in (depth_v, acc, acc_path, not_own, box, free_pad, dt_buf, free_masks, path_masks,
-                                    chamfer_pad))
+        acc, acc_path, not_own, box = ws["acc"], ws["acc_path"], ws["not_own"], ws["box"]
+        free_pad, dt_buf = ws["free_pad"], ws["dt_buf"]  # dt_buf: each bin's transform, written in place by OpenCV
+        acc.fill(0)
+        acc_path.fill(0)
+        p_acc, p_path, p_not_own, p_box, p_pad, p_dt, p_cpad = (
+            ptr["acc"], ptr["acc_path"], ptr["not_own"], ptr["box"], ptr["free_pad"], ptr["dt_buf"], ptr["chamfer_pad"])
+        p_dv, p_free, p_pmask = depth_v.ctypes.data, free_masks.ctypes.data, path_masks.ctypes.data
     else:
         acc_pad = np.ones((hp + 2, wp + 2), dtype=bool)
         acc = acc_pad[1:-1, 1:-1]
