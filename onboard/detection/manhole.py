@@ -229,6 +229,7 @@ class ManholeResult:
     rejections: tuple[str, ...] = ()
     timings_ms: dict = field(default_factory=dict, compare=False)
     undistorted: np.ndarray | None = field(default=None, repr=False, compare=False)
+    light: tuple[Manhole, ...] = ()
 
     def __bool__(self) -> bool:
         return len(self.manholes) > 0
@@ -264,9 +265,11 @@ def filter_manholes(
     *,
     params: ManholeParams = ManholeParams(),
     image: np.ndarray | None = None,
+    light: list | None = None,
 ) -> tuple[tuple[Manhole, ...], tuple[str, ...]]:
     """Keep the ellipses that are manhole-sized circles on the ground (and, given the undistorted
-    ``image``, look open: dark inside); drop overlapping duplicates.
+    ``image``, look open: dark inside); drop overlapping duplicates. ``light``: a list that receives,
+    as Manholes, the manhole-sized circles only the darkness test rejected, away from every kept one.
 
     Returns
     -------
@@ -279,6 +282,7 @@ def filter_manholes(
     hi = params.diameter_m[1] + params.diameter_tol_m + params.frame_allowance_m
     nominal_hi = params.diameter_m[1] + params.diameter_tol_m
     accepted: list[tuple[Ellipse, GroundCircle]] = []
+    dim: list[tuple[Ellipse, GroundCircle]] = []
     rejections: list[str] = []
     H = plane_homography(K, T_map_optical, params.plane_z_m)
     for e in candidates:
@@ -301,6 +305,8 @@ def filter_manholes(
             ratio = interior_ratio(image, e)
             if not (ratio <= params.max_interior_ratio):
                 rejections.append(f"{where}: not dark inside like an open shaft (interior/outside grey {ratio:.2f})")
+                if light is not None:
+                    dim.append((e, g))
                 continue
         accepted.append((e, g))
     # Concentric rims (opening and frame) are one manhole: prefer the opening, then the best score.
@@ -321,17 +327,19 @@ def filter_manholes(
             )
             continue
         kept.append((e, g))
-    manholes = tuple(
-        Manhole(
-            track_id=0,
-            ellipse=e,
-            center_map_m=g.center_map_m,
-            center_px=g.center_px,
-            diameter_m=g.diameter_m,
-            confidence=float(e.score),
-        )
-        for e, g in kept
-    )
+    def manhole(e: Ellipse, g: GroundCircle) -> Manhole:
+        return Manhole(track_id=0, ellipse=e, center_map_m=g.center_map_m, center_px=g.center_px,
+                       diameter_m=g.diameter_m, confidence=float(e.score))
+
+    manholes = tuple(manhole(e, g) for e, g in kept)
+    if light is not None:  # the light ones, one per place (the opening before its frame), none on a kept one
+        dim.sort(key=lambda eg: (eg[1].diameter_m > nominal_hi, -eg[0].score))
+        placed = [kg for _, kg in kept]
+        for e, g in dim:
+            if all(math.hypot(g.center_map_m[0] - kg.center_map_m[0], g.center_map_m[1] - kg.center_map_m[1])
+                   >= (g.diameter_m + kg.diameter_m) / 2 for kg in placed):
+                placed.append(g)
+                light.append(manhole(e, g))
     return manholes, tuple(rejections)
 
 
@@ -401,9 +409,10 @@ def detect_manholes(
     timings = {"undistort": (t1 - t0) * 1e3, "detect": (t2 - t1) * 1e3}
     if not found:
         return ManholeResult((), (), K, f"no ellipse: {found.reason}", (), timings, img)
-    manholes, rejections = filter_manholes(found.ellipses, K, T, params=params, image=img)
+    light: list[Manhole] = []
+    manholes, rejections = filter_manholes(found.ellipses, K, T, params=params, image=img, light=light)
     timings["filter"] = (time.perf_counter() - t2) * 1e3
     reason = ""
     if not manholes:
         reason = f"none of {len(found.ellipses)} ellipses is a {params.diameter_m[0]:.1f}–{params.diameter_m[1]:.1f} m circle on the ground"
-    return ManholeResult(found.ellipses, manholes, K, reason, rejections, timings, img)
+    return ManholeResult(found.ellipses, manholes, K, reason, rejections, timings, img, tuple(light))

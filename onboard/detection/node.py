@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from onboard.detection.manhole import ManholeParams, detect_manholes, filter_manholes
+from onboard.detection.manhole import ManholeParams, detect_manholes
 from onboard.detection.target import resolve_target
 from onboard.detection.tracking import ManholeTracker, Track, TrackerParams
 from onboard.pose_buffer import PoseBuffer
@@ -97,7 +97,6 @@ class DetectionNode:
         # sunlit opening, or a closed cover): tracked apart, never offered, but an operator's click on one
         # chooses it (resolve_target); the ToF camera checks for an opening before the descent anyway.
         self.light_tracker = ManholeTracker(tp, ids=ids)
-        self._light_params = dataclasses.replace(self.params, max_interior_ratio=None)
         self._adopted: set[int] = set()  # light tracks the operator chose: in self.tracker since
         self.max_distance_m = float(max_distance_m)
         self.geofence_radius_m = float(geofence_radius_m)
@@ -259,17 +258,16 @@ class DetectionNode:
         ), stamp, result.reason)
 
     def _light_manholes(self, result: Any, T_map_optical: np.ndarray) -> tuple[tuple, tuple]:
-        """The manhole-sized circles of ``result`` that only the darkness test rejected (none when the
-        test is off), away from every accepted manhole: (those for the light tracker, those near a
-        light track the operator chose, which feed that track in the main tracker)."""
-        if self.params.max_interior_ratio is None or not result.candidates:
+        """The manhole-sized circles of ``result`` that only the darkness test rejected (``result.light``):
+        (those for the light tracker, those near a light track the operator chose, which feed that
+        track in the main tracker)."""
+        light = list(result.light)
+        if not light:
             return (), ()
-        sized, _ = filter_manholes(result.candidates, self._undistorter.K_undistorted, T_map_optical, params=self._light_params)
 
         def near(m: Any, c: Any, r: float) -> bool:
             return bool(np.hypot(m.center_map_m[0] - c[0], m.center_map_m[1] - c[1]) < r)
 
-        light = [m for m in sized if not any(near(m, a.center_map_m, (m.diameter_m + a.diameter_m) / 2) for a in result.manholes)]
         gate = self.tracker.params.gate_m
         with self._lock:
             ids = tuple(self._adopted)
