@@ -397,7 +397,7 @@ def _gate_reference(K: np.ndarray, T: np.ndarray, params: DescentParams, up: boo
 
 _NATIVE = "onboard.descent._planner_c"
 _NATIVE_FUNCS = ("sd_plan_prep", "sd_plan_fill_invalid", "sd_plan_bin", "sd_plan_accumulate", "sd_plan_snapshot",
-                 "sd_plan_dilate_bin", "sd_plan_chamfer")
+                 "sd_plan_dilate_bin", "sd_plan_chamfer", "sd_plan_peak")
 _lib_state: dict = {}
 
 
@@ -428,6 +428,8 @@ def _native_lib():
             lib.sd_plan_dilate_bin.restype = lg
             lib.sd_plan_chamfer.argtypes = [vp, i, i, vp, vp]
             lib.sd_plan_chamfer.restype = None
+            lib.sd_plan_peak.argtypes = [vp, i, i, vp]
+            lib.sd_plan_peak.restype = None
         _lib_state["lib"] = lib
     return _lib_state["lib"]
 
@@ -646,13 +648,22 @@ def _region_centre(free: np.ndarray, ref_px: np.ndarray, gate_px: float, params:
     # Fast path: the point farthest from all obstacles is its own region's centre and the best of
     # all; when it passes the gate (and its region is surely big enough) no labelling is needed.
     # (The first maximum in raster order; the border is 0, so with any free pixel it is inside.)
-    idx = int(np.argmax(dt_padded))
-    peak = float(dt_padded.flat[idx])
-    v0, u0 = divmod(idx, w + 2)
-    v0, u0 = v0 - 1, u0 - 1
+    lib = _native_lib()
+    if lib is not None:  # the same maximum and parabola in the kernel
+        peak_out = np.empty(5)
+        lib.sd_plan_peak(dt_padded.ctypes.data, h + 2, w + 2, peak_out.ctypes.data)
+        peak, u0, v0, pu, pv = peak_out.tolist()
+        u0, v0, uv = int(u0), int(v0), (pu, pv)
+    else:
+        idx = int(np.argmax(dt_padded))
+        peak = float(dt_padded.flat[idx])
+        v0, u0 = divmod(idx, w + 2)
+        v0, u0 = v0 - 1, u0 - 1
+        uv = None
     if peak >= 2.0 and math.isfinite(peak):
-        du, dv = _subpixel_peak(dt, u0, v0)
-        uv = (u0 + du, v0 + dv)
+        if uv is None:
+            du, dv = _subpixel_peak(dt, u0, v0)
+            uv = (u0 + du, v0 + dv)
         if float(np.hypot(uv[0] - ref_px[0], uv[1] - ref_px[1])) <= gate_px:
             return uv, peak, ""
     n, labels, stats, _ = cv2.connectedComponentsWithStats(free.view(np.uint8), connectivity=8)

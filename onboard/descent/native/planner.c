@@ -368,6 +368,40 @@ SD_CLONES long sd_plan_dilate_bin(const float *restrict depth_v, int hp, int wp,
     return n;
 }
 
+/* The free area's transform's first maximum in raster order (np.argmax of dt_pad, ph x pw: the
+ * transform of the free mask inside a one-pixel border) and, when it is at least 2 px, its sub-pixel
+ * position by a parabola through each axis (planner.py's _subpixel_peak, in the same double
+ * operations): out = {peak, u0, v0, u, v} in the unpadded image's pixels (u, v = u0, v0 below 2 px). */
+void sd_plan_peak(const float *restrict dt_pad, int ph, int pw, double *restrict out)
+{
+    long n = (long)ph * pw, idx = 0;
+    float best = dt_pad[0];
+    for (long i = 1; i < n; i++)
+        if (dt_pad[i] > best)
+            best = dt_pad[i], idx = i;
+    int v0 = (int)(idx / pw) - 1, u0 = (int)(idx % pw) - 1, h = ph - 2, w = pw - 2;
+    double off[2] = {0.0, 0.0}, f0 = (double)best;
+    if (f0 >= 2.0 && isfinite(f0)) {
+        for (int k = 0; k < 2; k++) {
+            int am = k ? v0 - 1 : v0, an = k ? u0 : u0 - 1, cm = k ? v0 + 1 : v0, cn = k ? u0 : u0 + 1;
+            if (!(0 <= am && am < h && 0 <= an && an < w && 0 <= cm && cm < h && 0 <= cn && cn < w))
+                continue;
+            double fm = (double)dt_pad[(long)(am + 1) * pw + an + 1], fp = (double)dt_pad[(long)(cm + 1) * pw + cn + 1];
+            double den = fm - 2 * f0 + fp;
+            if (den < -1e-9) {
+                double x = 0.5 * (fm - fp) / den;
+                x = -0.5 > x ? -0.5 : x;
+                off[k] = 0.5 < x ? 0.5 : x;
+            }
+        }
+    }
+    out[0] = f0;
+    out[1] = u0;
+    out[2] = v0;
+    out[3] = (double)u0 + off[0];
+    out[4] = (double)v0 + off[1];
+}
+
 /* acc |= dt < r_own and acc_path |= dt < r_path over a box (bh x bw; dt contiguous, the masks with
  * their row strides in bytes, pointing at the box's first pixel). */
 SD_CLONES void sd_plan_accumulate(const float *restrict dt, int bh, int bw, float r_own, float r_path, uint8_t *restrict acc,
