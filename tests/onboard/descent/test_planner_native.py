@@ -158,3 +158,28 @@ def test_kernel_chamfer_is_opencvs_below_32_75_px():
         n_large += bool((want > 20).any())
     assert n_large > 100  # long chamfer paths were compared, not only short ones
 
+
+
+def test_kernel_peak_is_argmax_and_the_parabola():
+    """sd_plan_peak: np.argmax's first maximum (ties included) and _subpixel_peak's offsets, at the
+    image's edges too."""
+    import cv2
+
+    lib = planner._native_lib()
+    rng = np.random.default_rng(24)
+    for t in range(300):
+        h, w = int(rng.integers(1, 40)), int(rng.integers(1, 40))
+        free = rng.random((h, w)) < rng.uniform(0.3, 1.0)
+        if t % 5 == 0:
+            free[:] = True  # ties everywhere along the centre line
+        pad = np.zeros((h + 2, w + 2), np.uint8)
+        pad[1:-1, 1:-1] = free
+        dt_pad = cv2.distanceTransform(pad, cv2.DIST_L2, 5)
+        out = np.empty(5)
+        lib.sd_plan_peak(dt_pad.ctypes.data, h + 2, w + 2, out.ctypes.data)
+        idx = int(np.argmax(dt_pad))
+        v0, u0 = divmod(idx, w + 2)
+        assert (out[0], out[1], out[2]) == (float(dt_pad.flat[idx]), u0 - 1, v0 - 1)
+        if out[0] >= 2.0:
+            du, dv = planner._subpixel_peak(dt_pad[1:-1, 1:-1], u0 - 1, v0 - 1)
+            assert (out[3], out[4]) == ((u0 - 1) + du, (v0 - 1) + dv)
