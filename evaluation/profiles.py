@@ -370,6 +370,10 @@ class NodeLatency:
             return
         if now_s < self._busy_until:
             return
+        pending = getattr(self.node, "has_pending", None)
+        if pending is not None and not pending() and not self.held:
+            work()  # no frame: the node's bookkeeping only (nothing to time: time.thread_time costs
+            return  # 0.4 ms a call in a mission's process here, called at every physics step)
         self._capturing = True
         c0 = time.thread_time()
         try:

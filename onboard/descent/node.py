@@ -233,6 +233,10 @@ class DescentNode:
             self._top_pending = msg
             self._wake.notify()
 
+    def has_pending(self) -> bool:
+        """Lockstep mode: whether a depth frame (bottom or top camera) waits for :meth:`process_pending`."""
+        return self._pending is not None or self._top_pending is not None
+
     def process_pending(self) -> messages.DescentPlan | None:
         """Lockstep mode: plan on the newest waiting frame now (on the caller's thread); None when no
         frame is waiting. The top ToF camera's newest frame (during the climb) is planned on too."""

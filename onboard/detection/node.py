@@ -187,6 +187,10 @@ class DetectionNode:
 
     # -- the worker ------------------------------------------------------------------------------
 
+    def has_pending(self) -> bool:
+        """Lockstep mode: whether a frame waits for :meth:`process_pending`."""
+        return self._frame is not None
+
     def process_pending(self) -> bool:
         """Lockstep mode: detect on the newest waiting frame now (on the caller's thread); False when
         no frame was waiting."""

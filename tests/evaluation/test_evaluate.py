@@ -469,6 +469,20 @@ def test_latency_model_draws_the_measured_quantiles_and_the_gate_uses_it():
     gate.poll(1.25)
     assert published == ["out"] and gate.cpu_s[0] < 0.25
 
+    class Idle(Node):  # no frame waiting: its bookkeeping runs, nothing is timed or held
+        calls = 0
+
+        def has_pending(self):
+            return False
+
+        def process_pending(self):
+            self.calls += 1
+            return False
+
+    idle = NodeLatency(Idle(), enabled=True, model=Fixed())
+    idle.run(2.0, idle.node.process_pending)
+    assert idle.node.calls == 1 and idle.cpu_s == [] and idle._busy_until < 2.0
+
 
 def test_a_seeded_field_mission_repeats_exactly_under_thread_contention():
     """The vehicle jobs (arming, OFFBOARD) run on threads and the nodes' work takes simulated time:
