@@ -24,13 +24,16 @@ def vehicle_state(stamp, position):
     return VehicleState(Header(stamp), tuple(position), (0.0, 0.0, 0.0), (1.0, 0.0, 0.0, 0.0), True, "OFFBOARD", False, True, 0.1, 90.0)
 
 
-def test_node_end_to_end_over_the_in_memory_link():
+def disc_seen_from(gray: float, position=(-2.0, 0.3, 2.0)):
+    """The camera info and the tracking frame of a 0.7 m disc of ``gray`` at the origin, seen from ``position``."""
     ci = tracking_camera_info()
-    renderer = TrackingRenderer(marked_street((DiscMarking((0.0, 0.0), 0.7, 60.0),)), ci, seed=0)
-    position = (-2.0, 0.3, 2.0)
-    T = pose_T_map_optical(ci, position)
-    frame = renderer.render(T)
+    renderer = TrackingRenderer(marked_street((DiscMarking((0.0, 0.0), 0.7, gray),)), ci, seed=0)
+    return ci, renderer.render(pose_T_map_optical(ci, position))
 
+
+def test_node_end_to_end_over_the_in_memory_link():
+    ci, frame = disc_seen_from(60.0)
+    position = (-2.0, 0.3, 2.0)
     bus = InMemoryLink()
     ground = bus.peer()
     got: list[Detections] = []
@@ -75,11 +78,8 @@ def test_a_click_chooses_a_manhole_sized_circle_that_does_not_look_open():
     # A light disc of a manhole's size (a far or sunlit opening looks like this, and so does a closed
     # cover): never offered as a manhole, but the operator's click chooses it, and from then on it is
     # one of the manholes, its id kept. (The ToF camera checks for an opening before any descent.)
-    ci = tracking_camera_info()
-    renderer = TrackingRenderer(marked_street((DiscMarking((0.0, 0.0), 0.7, 235.0),)), ci, seed=0)
+    ci, frame = disc_seen_from(235.0)
     position = (-2.0, 0.3, 2.0)
-    T = pose_T_map_optical(ci, position)
-    frame = renderer.render(T)
     bus = InMemoryLink()
     ground = bus.peer()
     got: list[Detections] = []
