@@ -107,6 +107,40 @@ def test_attitude_level_and_pitched_bodies():
     left = quat_wxyz_to_matrix(q) @ np.array([0.0, 1.0, 0.0])
     assert left[2] == pytest.approx(math.sin(0.2))
 
+def _attitude_quats() -> list[tuple[float, ...]]:
+    """Random, unnormalised and axis-aligned quaternions (exact and signed zeros: every branch of Shepperd's
+    method and the zero entries of the rotation matrix)."""
+    import itertools
+
+    out = [tuple(q) for q in _rng.normal(size=(400, 4)).tolist()]
+    vals = (0.0, -0.0, 1.0, -1.0, math.sqrt(0.5), -0.5, 1e-9)
+    out += [c for c in itertools.product(vals, repeat=4) if any(c)]
+    for t in _rng.uniform(-4.0, 4.0, 50).tolist():  # single-axis rotations, either sign of w
+        c, s = math.cos(t / 2), math.sin(t / 2)
+        out += [(c, 0.0, 0.0, s), (c, s, 0.0, 0.0), (c, 0.0, s, 0.0), (s, 0.0, 0.0, c), (c, -0.0, 0.0, s)]
+    return out
+
+
+def test_attitude_conversions_are_the_matrix_products_bit_for_bit():
+    # the fast conversion computes the same floats as the rotation-matrix path it stands for
+    for q in _attitude_quats():
+        want_ned = matrix_to_quat_wxyz(px4.R_ENU_NED.T @ quat_wxyz_to_matrix(q) @ px4.R_FRD_FLU.T)
+        want_enu = matrix_to_quat_wxyz(px4.R_ENU_NED @ quat_wxyz_to_matrix(q) @ px4.R_FRD_FLU)
+        for given in (q, np.array(q)):
+            got_ned, got_enu = px4.quat_enu_flu_to_ned_frd(given), px4.quat_ned_frd_to_enu_flu(given)
+            assert isinstance(got_ned, np.ndarray) and got_ned.shape == (4,) and got_ned.dtype == np.float64
+            assert got_ned.tobytes() == want_ned.tobytes(), q
+            assert got_enu.tobytes() == want_enu.tobytes(), q
+
+
+@pytest.mark.parametrize("bad", [(0.0, 0.0, 0.0, 0.0), (1.0, math.nan, 0.0, 0.0), (1.0, 0.0, 0.0), (math.inf, 0.0, 0.0, 0.0)])
+def test_attitude_of_a_bad_quaternion_is_refused(bad):
+    with pytest.raises(ValueError, match="wxyz"):
+        px4.quat_enu_flu_to_ned_frd(bad)
+    with pytest.raises(ValueError, match="wxyz"):
+        quat_wxyz_to_matrix(bad)  # as the matrix path refuses it
+
+
 
 # -- modes -------------------------------------------------------------------------------------
 
