@@ -31,8 +31,10 @@ Stages (the paper's section in brackets):
    ``m/(m² cos²φ + sin²φ)``, ``m = max(b/a, 0.4)`` (weight index); ellipses refused first by the
    shape index of the paper's code: ``a·b ≥ k·√(a² + b²)`` with ``k = 2·T_dp/(√2 − 1)`` ≈ 6.83 px
    (``T_dp = √2``) and ``b/a ≥ 0.2``. Accept when the weighted mean over the samples inside the image
-   exceeds ``T_val`` = 0.77. (Passes of 48, then 120 samples first drop the candidates more than 0.1,
-   then 0.05 below the threshold.)
+   exceeds ``T_val + k/√n`` for its ``n`` samples (ours; the paper's fixed ``T_val`` = 0.77 is ``k`` = 0, which
+   the manhole frames keep; photos: 0.65 + 1.6/√n, so 0.73 for the largest ellipses, 0.85 at r ≈ 10 px:
+   a mean of fewer samples passes by chance more easily). (Passes of 48, then 120 samples first drop the
+   candidates more than 0.1, then 0.05 below the threshold.)
 6. Duplicate suppression: by decreasing score, an accepted ellipse is dropped when it shares an arc
    with one kept before it (the paper's code lets an arc of an accepted ellipse start no further
    search), or when centre, axes and angle are within the clustering tolerances of the paper's code.
@@ -91,8 +93,15 @@ class AamedParams:
         Largest turn between two consecutive DP segments of one arc (θ_fsa).
     length_ratio : float
         Largest length ratio of two consecutive DP segments of one arc (λ).
-    t_val : float
-        Validation threshold on the score.
+    t_val, t_val_size_k : float
+        Validation threshold on the score of an ellipse with ``n`` samples (about its perimeter in px,
+        16 to ``max_samples``): ``t_val + t_val_size_k / √n``. The paper uses a fixed 0.77
+        (``t_val_size_k`` 0). The score is a mean over the samples, whose spread on edges that are not
+        an ellipse shrinks as 1/√n: a fixed threshold lets a small ellipse pass by chance more easily
+        than a large one, and refuses partly covered large ones whose visible part fits well. Defaults
+        0.65 and 1.6: 0.73 at 360 samples, 0.81 at 100 (r ≈ 16 px), 0.85 at 63 (r ≈ 10 px); on
+        prasad-dev F 0.511 → 0.519, P 0.728 → 0.765 at the same recall. The manhole frames keep 0.77 and 0
+        (``MANHOLE_AAMED_RULES``): their far rims are small and their clutter is the manhole filter's job.
     blur_ksize, blur_sigma : int, float
         Gaussian smoothing.
     canny_percentile, canny_low_ratio, canny_min_high : float
@@ -153,7 +162,8 @@ class AamedParams:
 
     theta_fsa_rad: float = math.pi / 3
     length_ratio: float = 3.4
-    t_val: float = 0.77
+    t_val: float = 0.65
+    t_val_size_k: float = 1.6
     blur_ksize: int = 7
     blur_sigma: float = 0.75
     canny_percentile: float = 0.7
@@ -190,6 +200,8 @@ class AamedParams:
             raise ValueError(f"length_ratio must be ≥ 1, got {self.length_ratio}")
         if not (0 < self.t_val < 1):
             raise ValueError(f"t_val must be in (0, 1), got {self.t_val}")
+        if not (self.t_val_size_k >= 0):
+            raise ValueError(f"t_val_size_k must be ≥ 0, got {self.t_val_size_k}")
         if self.blur_ksize < 1 or self.blur_ksize % 2 == 0:
             raise ValueError(f"blur_ksize must be odd and ≥ 1, got {self.blur_ksize}")
         if not (0 < self.canny_percentile < 1):
@@ -254,6 +266,16 @@ def _run(gray: np.ndarray, p: AamedParams, mask: np.ndarray | None = None, *, na
         raise ValueError(f"the AAMED C kernel takes max_arcs ≤ {_MAX_ARCS_NATIVE}, got {p.max_arcs}")
     d = _Detector(gray, p, mask)
     return d.run_native(lib) if native else d.run()
+
+
+def _thresholds(ell: dict[str, np.ndarray], idx: np.ndarray, p: AamedParams) -> np.ndarray:
+    """The acceptance threshold of each fitted ellipse ``idx``: ``t_val + t_val_size_k / √n``, ``n`` the
+    sample count of its full validation (its perimeter in px, 16 to ``max_samples``)."""
+    if not p.t_val_size_k > 0:
+        return np.full(len(idx), p.t_val)
+    a, b = ell["a"][idx], ell["b"][idx]
+    n = np.clip(np.rint(np.pi * (3 * (a + b) - np.sqrt((3 * a + b) * (a + 3 * b)))), 16, p.max_samples)
+    return p.t_val + p.t_val_size_k / np.sqrt(n)
 
 
 #: The stages whose surviving candidates :func:`candidates_by_stage` reports, in pipeline order.
@@ -368,12 +390,12 @@ class _Detector(ArcStage, GroupingStage, FittingStage, ValidationStage, KernelSt
         # candidates from texture fail them by far, and only the promising ones get every sample.
         if len(idx) > 8:
             coarse = self._validate(ell, idx, 48)
-            idx = idx[coarse > p.t_val - 0.1]
+            idx = idx[coarse > _thresholds(ell, idx, p) - 0.1]
         if len(idx) > 8 and p.max_samples > 120:
             coarse = self._validate(ell, idx, 120)
-            idx = idx[coarse > p.t_val - 0.05]
+            idx = idx[coarse > _thresholds(ell, idx, p) - 0.05]
         score = self._validate(ell, idx) if len(idx) else np.zeros(0)
-        good = score > p.t_val
+        good = score > _thresholds(ell, idx, p)
         t6 = time.perf_counter()
         tm["validation"] = (t6 - t5) * 1e3
         if not good.any():

@@ -40,7 +40,7 @@ enum {
     P_THETA_FSA, P_LENGTH_RATIO, P_T_VAL, P_DP_EPS, P_MIN_CHAIN, P_GAP, P_TANGENT_TOL, P_MAX_JOIN_TURN,
     P_MAX_ARCS, P_MAX_SUCC, P_MIN_ROOT_SEG, P_MIN_SINGLE_TURN, P_MAX_CAND, P_FIT_TOL, P_MIN_SEMI_MINOR,
     P_MAX_SEMI_MAJOR, P_MIN_AXIS_RATIO, P_MAX_SAMPLES, P_CL_CENTER, P_CL_AXIS, P_CL_ANGLE, P_REFINE,
-    P_SHAPE_INDEX, P_CL_MIN_CENTER, P_CL_MIN_AXIS, P_GAP_CHORD, P_COUNT
+    P_SHAPE_INDEX, P_CL_MIN_CENTER, P_CL_MIN_AXIS, P_GAP_CHORD, P_T_VAL_SIZE, P_COUNT
 };
 
 /* Statistics reported by sd_aamed_find (int64 vector). */
@@ -960,6 +960,16 @@ static inline int near_edge(const Image *im, int64_t x, int64_t y) { return im->
 
 static double ramanujan(double a, double b) { return PI * (3 * (a + b) - sqrt((3 * a + b) * (a + 3 * b))); }
 
+/* The acceptance threshold of an ellipse: T_val + k / sqrt(n), n its full validation's sample count
+ * (the perimeter in px, 16 to max_samples): the mean of fewer samples is noisier, so a small ellipse
+ * needs a higher score to be as unlikely by chance as a large one. */
+static double threshold_of(const Ell *e, const double *p) {
+    if (!(p[P_T_VAL_SIZE] > 0)) return p[P_T_VAL];
+    double per = rint(ramanujan(e->a, e->b)), mx = p[P_MAX_SAMPLES];
+    double n = !(per == per) ? mx : (per < 16 ? 16 : (per > mx ? mx : per));
+    return p[P_T_VAL] + p[P_T_VAL_SIZE] / sqrt(n);
+}
+
 static double validate_one(const Image *im, const Ell *e, int max_samples) {
     double per = rint(ramanujan(e->a, e->b));
     int64_t ns = !(per == per) ? max_samples : (per < 16 ? 16 : (per > max_samples ? max_samples : (int64_t)per));
@@ -1164,7 +1174,7 @@ int sd_aamed_find(const uint8_t *blur, const uint8_t *edges, const uint8_t *mask
     const double *p = params;
     if (!(p[P_MAX_ARCS] >= 1 && p[P_MAX_ARCS] <= MAX_ARCS_NATIVE) || !(p[P_DP_EPS] > 0) || !(p[P_MAX_SAMPLES] >= 8) ||
         !(p[P_MAX_SAMPLES] <= 1e6) || !(p[P_MAX_CAND] >= 1) || !(p[P_MAX_SUCC] >= 0) || !(p[P_GAP] >= 0) ||
-        !(p[P_SHAPE_INDEX] >= 0) || !(p[P_GAP_CHORD] >= 0))
+        !(p[P_SHAPE_INDEX] >= 0) || !(p[P_GAP_CHORD] >= 0) || !(p[P_T_VAL_SIZE] >= 0))
         return SD_EARG;
     init_tables();
     memset(stats, 0, ST_COUNT * sizeof(int64_t));
@@ -1301,25 +1311,24 @@ int sd_aamed_find(const uint8_t *blur, const uint8_t *edges, const uint8_t *mask
     /* Validation: coarse passes first (48, then 120 samples), then every sample. */
     score = WS(W_SCORE, nd, double);
     if (!score) { rc = SD_ENOMEM; goto done; }
-    double tv = p[P_T_VAL];
     int max_samples = (int)p[P_MAX_SAMPLES];
     if (nd > 8) {
         int64_t k2 = 0;
         for (int64_t k = 0; k < nd; k++)
-            if (validate_one(&im, &ell[sel[k]], 48) > tv - 0.1) sel[k2++] = sel[k];
+            if (validate_one(&im, &ell[sel[k]], 48) > threshold_of(&ell[sel[k]], p) - 0.1) sel[k2++] = sel[k];
         nd = k2;
     }
     if (nd > 8 && max_samples > 120) {
         int64_t k2 = 0;
         for (int64_t k = 0; k < nd; k++)
-            if (validate_one(&im, &ell[sel[k]], 120) > tv - 0.05) sel[k2++] = sel[k];
+            if (validate_one(&im, &ell[sel[k]], 120) > threshold_of(&ell[sel[k]], p) - 0.05) sel[k2++] = sel[k];
         nd = k2;
     }
     int64_t ngood = 0;
     for (int64_t k = 0; k < nd; k++) {
         double v = validate_one(&im, &ell[sel[k]], max_samples);
         if (v > *best_score) *best_score = v;
-        if (v > tv) { score[ngood] = v; sel[ngood] = sel[k]; ngood++; }
+        if (v > threshold_of(&ell[sel[k]], p)) { score[ngood] = v; sel[ngood] = sel[k]; ngood++; }
     }
     stats[ST_VALIDATED] = ngood;
     double t5 = now_ms();

@@ -178,3 +178,28 @@ def test_candidates_by_stage_narrow_down_to_the_result():
         assert abs(e.cx_px - f.cx_px) < 1e-3 and abs(e.a_px - f.a_px) < 1e-3
     for t in truth:  # every true ellipse has a validated candidate near it
         assert min(math.hypot(e.cx_px - t.cx_px, e.cy_px - t.cy_px) for e in sc.by_stage["validated"]) < 2.0
+
+
+def test_threshold_rises_as_the_ellipse_has_fewer_samples():
+    from onboard.detection.aamed import _thresholds
+
+    ell = {"a": np.array([200.0, 40.0, 12.0, 3.0]), "b": np.array([150.0, 30.0, 10.0, 2.0])}
+    idx = np.arange(4)
+    fixed = _thresholds(ell, idx, AamedParams(t_val=0.77, t_val_size_k=0.0))
+    assert np.all(fixed == 0.77)
+    p = AamedParams(t_val=0.65, t_val_size_k=1.6)
+    t = _thresholds(ell, idx, p)
+    n_small = np.pi * (3 * 22 - math.sqrt(46 * 42))  # the 12×10 ellipse's perimeter, ≈ 69 samples
+    assert t[0] == pytest.approx(0.65 + 1.6 / math.sqrt(360))  # samples capped at max_samples
+    assert t[2] == pytest.approx(0.65 + 1.6 / math.sqrt(round(n_small)))
+    assert t[3] == pytest.approx(0.65 + 1.6 / 4)  # at least 16 samples
+    assert np.all(np.diff(t) > 0)
+    with pytest.raises(ValueError, match="t_val_size_k"):
+        AamedParams(t_val_size_k=-1.0)
+
+
+def test_size_dependent_threshold_refuses_what_a_fixed_one_accepts():
+    truth = Ellipse(320.0, 240.0, 14.0, 12.0, 0.3)
+    img = draw_ellipse(blank(), truth, 40, thickness=3, start_deg=0, end_deg=250)  # 69 % of a small rim
+    assert detect_ellipses(img, t_val=0.65, t_val_size_k=0.0)
+    assert not detect_ellipses(img, t_val=0.65, t_val_size_k=3.0)  # 0.65 + 3/√79 ≈ 0.99

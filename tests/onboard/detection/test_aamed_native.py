@@ -72,6 +72,18 @@ def test_native_equals_the_python_stages_on_the_same_chains(seed):
         assert _dist(e, f) < 1e-4 and abs(e.score - f.score) < 1e-5, (e, f)
 
 
+@pytest.mark.parametrize("t_val, k", [(0.77, 0.0), (0.55, 2.5)])
+def test_native_and_python_stages_apply_the_same_validation_threshold(t_val, k):
+    q = AamedParams(t_val=t_val, t_val_size_k=k)
+    for seed in (0, 1):
+        img = _scene(seed)
+        nat = aamed._run(img, q, native=True).ellipses
+        py = aamed._Detector(img, q).run(native_front=True).ellipses
+        assert len(nat) == len(py) >= 1, (nat, py)
+        for e, f in zip(nat, py):
+            assert _dist(e, f) < 1e-4 and abs(e.score - f.score) < 1e-5, (e, f)
+
+
 def test_native_equals_the_python_stages_on_a_simulator_frame():
     img = _sim_frame()
     nat = aamed._run(img, P, native=True).ellipses

@@ -15,7 +15,7 @@ FIXTURE = Path(__file__).resolve().parents[2] / "data" / "prasad-subset"
 
 # F reached on the fixture (default parameters), by path: the C kernel and the NumPy/OpenCV fallback
 # trace different edge chains, so each has its own.
-F_REACHED = {"native": 0.510, "fallback": 0.557}
+F_REACHED = {"native": 0.582, "fallback": 0.615}
 
 
 def _score(native: bool):
