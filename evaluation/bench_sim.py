@@ -11,10 +11,15 @@ prints one JSON object on stdout.
 
 Only the simulator is measured: images are encoded as for Zenoh and published on an in-process link
 whose one raw subscriber only counts the bytes (no decoding). The MAVLink client stands in for the
-onboard bridge (another process on the drone); it runs in this process at its own 20 Hz cadence.
+onboard bridge (another process on the drone); it runs in this process at its own 20 Hz cadence and is
+not product code (:class:`OffboardClient`, not :mod:`onboard.mavlink_bridge`). Its time (wall and CPU,
+timed around each of its updates) is taken out of the real-time factors and reported apart
+(``client``: its CPU seconds per simulated second, and the factors with it, ``real_time_factor_with_client``
+and ``real_time_factor_cpu_with_client``); the simulator's own MAVLink work (packing, sending and
+parsing on its side of the UDP link) stays in.
 On a loaded machine the wall-clock factor depends on how much of the core the process gets, so the
-result also gives ``real_time_factor_cpu`` (simulated seconds per CPU second of this process, median
-over the windows) and the CPU time per rendered frame (``time.thread_time``). ``native`` says
+result also gives ``real_time_factor_cpu`` (simulated seconds per CPU second of this process less the
+client's, median over the windows) and the CPU time per rendered frame (``time.thread_time``). ``native`` says
 whether the renderers ran the C kernels of ``sim/native/render.c`` (false: the slower NumPy/OpenCV
 fallback, e.g. with ``SEWERDRONE_NO_NATIVE=1`` or without a compiler; ``native_missing`` says why).
 
@@ -268,13 +273,16 @@ def run(args: argparse.Namespace) -> int:
     runner = SimRunner(world, link, "bench", settings=settings, cameras=cameras)
     kernels = "native C kernels" if native_renderers() else f"NumPy/OpenCV fallback renderers ({native.why_missing('sim._render_c')})"
     print(f"bench sim: {pinning}; {kernels}; {args.duration:.0f} s simulated in windows of {args.window:.0f} s", file=sys.stderr)
-    windows: list[float] = []
+    windows: list[float] = []  # the simulator's own (the client's time taken out)
     windows_cpu: list[float] = []
+    windows_with_client: list[float] = []
+    windows_cpu_with_client: list[float] = []
     in_shaft: list[bool] = []  # per window: wholly below the street
     max_z, min_z = 0.0, 0.0
     load0 = _load_avg()
     try:
         on_step = None
+        client_time = [0.0, 0.0]  # the client's wall and CPU seconds (this thread), over the run
         if client is not None:
             due = [0.0]
 
@@ -282,7 +290,10 @@ def run(args: argparse.Namespace) -> int:
                 # the bridge's own cadence: it reads and streams at 20 Hz
                 if r.sim_time_s >= due[0] - 1e-6:
                     due[0] = r.sim_time_s + client.SETPOINT_PERIOD_S
+                    w0, c0 = time.perf_counter(), time.thread_time()
                     client.update(r.sim_time_s, r.vehicle.true_state.position_m)
+                    client_time[1] += time.thread_time() - c0
+                    client_time[0] += time.perf_counter() - w0
                     top[0] = max(top[0], float(r.vehicle.true_state.position_m[2]))
 
         top = [0.0]  # the highest the body was in this window
@@ -291,10 +302,14 @@ def run(args: argparse.Namespace) -> int:
         while elapsed < args.duration - 1e-9:
             w = min(args.window, args.duration - elapsed)
             top[0] = float(runner.vehicle.true_state.position_m[2])
+            cw0, cc0 = client_time
             wall0, cpu0 = time.perf_counter(), time.process_time()
             runner.run(w, realtime=False, on_step=on_step)
             wall, cpu = time.perf_counter() - wall0, time.process_time() - cpu0
             elapsed += w
+            windows_with_client.append(w / wall if wall > 0 else math.inf)
+            windows_cpu_with_client.append(w / cpu if cpu > 0 else math.inf)
+            wall, cpu = wall - (client_time[0] - cw0), cpu - (client_time[1] - cc0)  # the simulator alone
             windows.append(w / wall if wall > 0 else math.inf)
             windows_cpu.append(w / cpu if cpu > 0 else math.inf)
             z = runner.vehicle.true_state.position_m[2]
@@ -322,12 +337,23 @@ def run(args: argparse.Namespace) -> int:
     result = {
         "real_time_factor": round(statistics.median(windows), 2),
         "real_time_factor_min": round(min(windows), 2),
-        "real_time_factor_overall": round(stats.sim_time_s / wall_total, 2),
+        "real_time_factor_overall": round(stats.sim_time_s / (wall_total - client_time[0]), 2),
         "real_time_factor_cpu": round(statistics.median(windows_cpu), 2),
+        "real_time_factor_with_client": round(statistics.median(windows_with_client), 2),
+        "real_time_factor_cpu_with_client": round(statistics.median(windows_cpu_with_client), 2),
+        # the benchmark's stand-in for the onboard bridge, timed apart (not product code: see the docstring)
+        "client": {
+            "what": "evaluation.bench_sim.OffboardClient (benchmark stand-in for the onboard bridge, not product code), "
+                    "in this process; its time is not in real_time_factor*, only in *_with_client and cpu_s_per_sim_s",
+            "in_process": client is not None,
+            "cpu_s_per_sim_s": round(client_time[1] / stats.sim_time_s, 4) if stats.sim_time_s > 0 else None,
+            "wall_seconds": round(client_time[0], 3),
+        },
         "real_time_factor_in_shaft": round(statistics.median(shaft_w), 2) if shaft_w else None,
         "real_time_factor_cpu_in_shaft": round(statistics.median(shaft_c), 2) if shaft_c else None,
         "windows_in_shaft": len(shaft_w),
         "cpu_s_per_sim_s": round(cpu_total / stats.sim_time_s, 4) if stats.sim_time_s > 0 else None,
+        "sim_cpu_s_per_sim_s": round((cpu_total - client_time[1]) / stats.sim_time_s, 4) if stats.sim_time_s > 0 else None,
         "cpu_model": _cpu_model(),
         "cpu_count": os.cpu_count(),
         "load_avg": {"before": load0, "after": _load_avg()},

@@ -46,6 +46,12 @@ def test_reports_wall_and_cpu_real_time_factors_and_frame_cpu_times(capsys):
     assert r["cpu_model"] and r["cpu_count"] >= 1
     assert r["cpu_s_per_sim_s"] == pytest.approx(r["cpu_seconds"] / r["sim_seconds"], rel=0.02)
     assert r["load_avg"]["before"] is None or len(r["load_avg"]["before"]) == 3
+    # the benchmark's own MAVLink client (a stand-in for the bridge, not product code) is timed apart
+    c = r["client"]
+    assert c["in_process"] is True and "OffboardClient" in c["what"] and 0 < c["cpu_s_per_sim_s"] < r["cpu_s_per_sim_s"]
+    assert r["sim_cpu_s_per_sim_s"] + c["cpu_s_per_sim_s"] == pytest.approx(r["cpu_s_per_sim_s"], abs=2e-4)
+    assert r["real_time_factor"] >= r["real_time_factor_with_client"] > 0
+    assert r["real_time_factor_cpu"] >= r["real_time_factor_cpu_with_client"] > 0
 
 
 def test_the_flight_goes_down_the_first_shaft_and_back(capsys):
@@ -75,6 +81,9 @@ def test_reports_when_the_fallback_renderers_ran(capsys, monkeypatch):
     monkeypatch.setattr(cameras, "_native_lib", lambda: None)
     r = _run(capsys, "--duration", "1", "--window", "1", "--cores", "0", "--no-client")
     assert r["native"] is False and r["native_missing"]
+    # without a client nothing is taken out
+    assert r["client"]["in_process"] is False and r["client"]["cpu_s_per_sim_s"] == 0.0
+    assert r["real_time_factor"] == r["real_time_factor_with_client"]
 
 
 def test_bad_durations_are_refused(capsys):
