@@ -165,6 +165,10 @@ def ned_enu(v: Sequence[float] | np.ndarray) -> np.ndarray:
     numpy.ndarray, shape (3,)
         The same vector in the other frame: ``(x, y, z) → (y, x, −z)``.
     """
+    if type(v) is tuple and len(v) == 3:
+        x, y, z = v
+        if type(x) is float and type(y) is float and type(z) is float:  # as np.asarray would give them
+            return np.array([y, x, -z])
     x, y, z = _vec3(v, "v").tolist()  # Python floats: the same values, without NumPy's scalar indexing
     return np.array([y, x, -z])
 

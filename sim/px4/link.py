@@ -45,6 +45,9 @@ class FastPack:
         self._id = int(msg_cls.id)
         self._extra = struct.pack("B", msg_cls.crc_extra)
         self._crc = ml.x25crc
+        # pymavlink's fast x25crc is this function over its bytes (one call instead of an object and two)
+        self._crc16 = getattr(ml, "mcrf4xx", None) if ml.x25crc.__name__ == "_x25crc_fast" else None
+        self._crc_tail = struct.Struct("<H")
         self._nargs = nargs  # scalars first, then (flat_extra > 0) one sequence of flat_extra floats last
         self._flat_extra = flat_extra
 
@@ -82,9 +85,13 @@ class FastPack:
         body = payload.rstrip(b"\0") or payload[:1]
         i = self._id
         head = self._header.pack(253, len(body), 0, 0, mav.seq, mav.srcSystem, mav.srcComponent, i & 0xFFFF, i >> 16)
-        crc = self._crc(head[1:] + body)
-        crc.accumulate(self._extra)
-        buf = head + body + struct.pack("<H", crc.crc)
+        if self._crc16 is not None:
+            crc = self._crc16(head[1:] + body + self._extra, 0xFFFF)
+        else:
+            c = self._crc(head[1:] + body)
+            c.accumulate(self._extra)
+            crc = c.crc
+        buf = head + body + self._crc_tail.pack(crc)
         mav.file.write(buf)
         mav.seq = (mav.seq + 1) % 256
         mav.total_packets_sent += 1
