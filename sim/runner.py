@@ -533,6 +533,8 @@ class SimRunner:
         self._demand = CameraDemand(self.link, drone_id, has_top_tof=self.cameras.tof_top is not None)
         self._token = link.declare_token(key(drone_id, Keys.ALIVE + "/sim"))
         self._frames = FramePublisher(link)
+        self._pose_T: tuple[Any, np.ndarray] | None = None  # (the true state it is of, T_map_base)
+        self._optical_T: dict[str, tuple[Any, np.ndarray]] = {}  # camera → (its info, T_base_optical)
 
     # ------------------------------------------------------------------------------- clock
 
@@ -689,8 +691,7 @@ class SimRunner:
         info = c.tracking_info if cam == "tracking" else c.tof_top_info if cam == "tof_top" else c.tof_info
         renderer = c.tracking if cam == "tracking" else c.tof_top if cam == "tof_top" else c.tof
         stamp = self.stamp_ns()
-        p, q, _ = self.true_pose()
-        T_map_optical = T_map_base(p, q) @ info.T_base_optical_matrix()
+        T_map_optical = self._T_map_base() @ self._T_base_optical(cam, info)
         out_buf, kw = self._frames.target(cam, renderer, info)  # the renderer may draw into the payload
         try:
             arr = renderer.render(T_map_optical, **kw)
@@ -712,6 +713,27 @@ class SimRunner:
             self._publish(self._keys[cam], msg, video=True)
         self._counts[cam] += 1
         self._timed(f"{cam}_publish", t0)
+
+    def _T_map_base(self) -> np.ndarray:
+        """``T_map_base`` of the true pose; with a vehicle, computed once per state (the cameras due in the
+        same step share it: the same inputs, the same matrix)."""
+        if self.vehicle is None:
+            p, q, _ = self.true_pose()
+            return T_map_base(p, q)
+        s = self.vehicle.true_state  # a new object whenever the state changes (the vehicle's cache)
+        cached = self._pose_T
+        if cached is not None and cached[0] is s:
+            return cached[1]
+        T = T_map_base(np.array(s.position_m), np.array(s.orientation_wxyz))
+        self._pose_T = (s, T)
+        return T
+
+    def _T_base_optical(self, cam: str, info: Any) -> np.ndarray:
+        """``info.T_base_optical_matrix()``, kept while the camera's info is the same object."""
+        cached = self._optical_T.get(cam)
+        if cached is None or cached[0] is not info:
+            cached = self._optical_T[cam] = (info, info.T_base_optical_matrix())
+        return cached[1]
 
     def _publish_vio(self) -> None:
         """The tracking camera's visual odometry, as the VIO on the drone publishes it: the true pose plus
