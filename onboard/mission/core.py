@@ -124,6 +124,8 @@ class Mission:
         self._home = np.zeros(3)
         self._goal: np.ndarray | None = None  # map x, y, z of the manhole centre
         self._track_id = 0
+        self._goal_range_m: float | None = None  # how far the drone was from the goal when it was last estimated
+        self._goal_detections: Any = None  # the Detections the goal was last refined from (each is used once)
         self._descend_requested = False
         self._fixed_goal_used = False
         self._land_in_offboard = False
@@ -268,6 +270,7 @@ class Mission:
             ok = not reason
             if ok:
                 self._goal = g
+                self._goal_range_m = float(np.hypot(*(g[:2] - self._position()[:2])))
                 self._track_id = int(track_id)
                 self._descend_requested = self.settings.auto_descend
                 text = f"target {('track %d' % track_id) if track_id else 'goal'} at ({g[0]:.2f}, {g[1]:.2f})"

@@ -347,16 +347,34 @@ def _drift_seen_at_the_shaft(m: "Mission") -> np.ndarray:
 
 
 def _update_goal_from_track(m: "Mission") -> None:
+    """APPROACH: refine the goal from the chosen manhole's track as the drone comes nearer. Only a
+    sighting from nearer than the one the goal came from counts, at most 0.9 × that range: the
+    back-projection's error grows with the square of the range, and the worst sightings are the far
+    ones the drone takes as it pitches into its first acceleration. A chosen track the tracker dropped
+    (its centre jumped beyond the gate) is taken up again by the confirmed manhole nearest the goal,
+    within ``track_update_max_m``."""
     det = m.io.detections
-    if det is None or not m._track_id:
+    if det is None or not m._track_id or m._goal is None or det is m._goal_detections:
         return
-    for x in det.manholes:
-        if x.track_id == m._track_id and x.confirmed:
-            c = np.asarray(x.center_map_m, dtype=float)
-            if np.all(np.isfinite(c)) and float(np.hypot(*(c[:2] - m._goal[:2]))) <= m.settings.track_update_max_m:
-                m._goal[:2] = c[:2]
-                m.fly.route = [m.fly.above(m._goal)]
-            return
+    m._goal_detections = det  # each frame's sightings once, at the range the drone had when they came
+    pos = m._position()
+    d_now = float(np.hypot(*(m._goal[:2] - pos[:2])))
+    if m._goal_range_m is not None and d_now > 0.9 * m._goal_range_m:
+        return
+    found = [(float(np.hypot(*(np.asarray(x.center_map_m, dtype=float)[:2] - m._goal[:2]))), x) for x in det.manholes
+             if x.confirmed and np.all(np.isfinite(np.asarray(x.center_map_m, dtype=float)))]
+    found = [(d, x) for d, x in found if d <= m.settings.track_update_max_m]
+    chosen = next((x for _, x in found if x.track_id == m._track_id), None)
+    if chosen is None and found:
+        chosen = min(found, key=lambda dx: dx[0])[1]
+        m._track_id = int(chosen.track_id)
+        if hasattr(m.detection, "set_selected"):
+            m.detection.set_selected(m._track_id)
+    if chosen is None:
+        return
+    m._goal[:2] = np.asarray(chosen.center_map_m, dtype=float)[:2]
+    m._goal_range_m = d_now
+    m.fly.route = [m.fly.above(m._goal)]
 
 
 def correct_vio(m: "Mission", now: float) -> None:

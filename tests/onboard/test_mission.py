@@ -347,6 +347,34 @@ def test_a_click_on_a_far_spot_with_no_manhole_flies_closer_to_look():
     assert "closer" not in far.op.request(key(DRONE, Keys.TARGET), TargetRequest("q2", "alice", pixel_uv=(1.0, 1.0))).reason
 
 
+def test_the_goal_is_refined_only_by_nearer_sightings_and_a_dropped_track_is_taken_up_again():
+    h = make(detection=FakeDetection(goal=(4.0, 0.0, 0.0)))
+    h.cmd("takeoff")
+    h.run_until(S.SEARCH)
+    e = messages.Ellipse(320.0, 240.0, 40.0, 20.0, 0.0, 0.9)
+
+    def seen(track_id, x, y=0.0):
+        m = messages.Manhole(track_id, e, (x, y, 0.0), (320.0, 240.0), 0.7, 0.9, confirmed=True, hits=5)
+        h.op.publish(key(DRONE, Keys.DETECTIONS), messages.Detections(Header(1), "aamed", (e,), (m,)))
+        h.tick()
+
+    assert h.target().accepted and h.mission.state == S.APPROACH
+    seen(7, 4.2)  # from where the click's sighting came (4 m): no better, not taken
+    assert h.mission.goal_m[:2] == pytest.approx((4.0, 0.0))
+    while math.hypot(4.0 - h.bridge.pos[0], h.bridge.pos[1]) > 3.4:
+        h.tick()
+    seen(7, 4.1)  # nearer than 0.9 × 4 m: the goal follows the track
+    assert h.mission.goal_m[:2] == pytest.approx((4.1, 0.0))
+    while math.hypot(4.1 - h.bridge.pos[0], h.bridge.pos[1]) > 2.5:
+        h.tick()
+    seen(9, 4.15)  # track 7 was dropped; 9 lies within track_update_max_m of the goal: taken up
+    assert h.mission.goal_m[:2] == pytest.approx((4.15, 0.0)) and h.mission.detection.selected == 9
+    while math.hypot(4.15 - h.bridge.pos[0], h.bridge.pos[1]) > 2.0:
+        h.tick()
+    seen(11, 5.0)  # another manhole 0.85 m away: never the goal
+    assert h.mission.goal_m[:2] == pytest.approx((4.15, 0.0))
+
+
 def test_target_without_detection_node_is_rejected():
     h = make()
     h.cmd("takeoff")
