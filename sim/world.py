@@ -206,6 +206,8 @@ class Shaft:
         check_range("water_depth_m", self.water_depth_m, 0.0, min(1.0, 0.5 * float(self.depth_m)))
         object.__setattr__(self, "_depths", np.array([p[0] for p in pairs]))
         object.__setattr__(self, "_radii", np.array([p[1] for p in pairs]))
+        # the opening's and the widest radius, read by the contact checks every physics tick (not fields)
+        object.__setattr__(self, "_opening_max_r", (float(self._radii[0]), float(self._radii.max())))
         object.__setattr__(self, "_segs", tuple(tuple(float(v) for v in row) for row in self.segments()))
         # the ladder must leave the airframe a way down: from its face to the opposite wall at least the
         # drone's width + 0.1 m (a 600 mm shaft takes a ladder reaching 0.24 m in; field ladders reach 0.05–0.15 m)
@@ -223,7 +225,7 @@ class Shaft:
     @property
     def opening_radius_m(self) -> float:
         """Radius of the opening in the street (the wall's radius at depth 0)."""
-        return float(self._radii[0])
+        return self._opening_max_r[0]
 
     @property
     def min_radius_m(self) -> float:
@@ -231,7 +233,7 @@ class Shaft:
 
     @property
     def max_radius_m(self) -> float:
-        return float(self._radii.max())
+        return self._opening_max_r[1]
 
     def min_radius_between(self, depth_a_m: float, depth_b_m: float) -> float:
         """Narrowest wall radius over the depth range [a, b] (m)."""
