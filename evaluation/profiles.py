@@ -89,12 +89,13 @@ PROFILES = {
 
 
 # The nodes' CPU time per frame (ms) at the quantiles LATENCY_Q, as NodeLatency measured it
-# (``time.thread_time``) over field missions of seeds 1 and 4 (738 detection and 2952 descent-node frames,
-# 2026-12-18, 2-core AMD EPYC at load 3–5, before this round's speed-ups of the descent node). Re-measure
-# with ``evaluate --latency measured --json`` (its ``node_cpu_ms`` field).
+# (``time.thread_time``) over field missions of seeds 1 and 4 flown side by side (738 detection and 2855
+# descent-node frames; 2026-12-18, 2-core AMD EPYC at load ~3, at commit 99f7fbe: the descent node's C
+# kernels in, the detection node as it flies). Re-measure with ``evaluate --latency measured --json``
+# (its ``node_cpu_ms``); a run whose nodes measure slower than the model warns.
 LATENCY_Q = (0.0, 0.05, 0.10, 0.25, 0.50, 0.75, 0.90, 0.95, 0.99, 1.0)
-DETECTION_CPU_MS_Q = (0.1, 4.8, 6.7, 9.3, 10.4, 11.2, 11.9, 12.9, 15.5, 16.6)
-DESCENT_CPU_MS_Q = (0.1, 0.3, 2.3, 2.9, 4.0, 4.5, 5.0, 5.7, 7.3, 8.1)
+DETECTION_CPU_MS_Q = (0.1, 5.5, 7.3, 11.3, 12.4, 14.5, 16.9, 18.3, 19.5, 20.3)
+DESCENT_CPU_MS_Q = (0.1, 0.4, 1.6, 2.3, 2.7, 3.1, 4.1, 4.4, 6.6, 54.2)
 LATENCIES = ("model", "measured")
 
 
