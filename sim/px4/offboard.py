@@ -58,17 +58,14 @@ class OffboardSetpoints:
                 log.warning("ignoring SET_POSITION_TARGET_LOCAL_NED in frame %d: only MAV_FRAME_LOCAL_NED (1) is supported", msg.coordinate_frame)
             return
         m = int(msg.type_mask)
-        pos_ned = np.array([msg.x, msg.y, msg.z], dtype=float)
-        vel_ned = np.array([msg.vx, msg.vy, msg.vz], dtype=float)
-        acc_ned = np.array([msg.afx, msg.afy, msg.afz], dtype=float)
-        for i in range(3):
-            if m & (1 << i):
-                pos_ned[i] = np.nan
-            if m & (1 << (3 + i)):
-                vel_ned[i] = np.nan
-            if m & (1 << (6 + i)) or m & 512:  # 512: the afx..afz are forces, which PX4 does not support
-                acc_ned[i] = np.nan
-        if np.all(np.isnan(pos_ned)) and np.all(np.isnan(vel_ned)) and "accel" not in self._warned:
+        nan = math.nan
+        # plain floats (NaN where the mask ignores an axis), then the one NED → ENU conversion
+        pos_ned = (nan if m & 1 else float(msg.x), nan if m & 2 else float(msg.y), nan if m & 4 else float(msg.z))
+        vel_ned = (nan if m & 8 else float(msg.vx), nan if m & 16 else float(msg.vy), nan if m & 32 else float(msg.vz))
+        forces = m & 512  # 512: the afx..afz are forces, which PX4 does not support
+        acc_ned = (nan if m & 64 or forces else float(msg.afx), nan if m & 128 or forces else float(msg.afy),
+                   nan if m & 256 or forces else float(msg.afz))
+        if "accel" not in self._warned and all(map(math.isnan, pos_ned)) and all(map(math.isnan, vel_ned)):
             self._warned.add("accel")
             log.warning("SET_POSITION_TARGET_LOCAL_NED with neither position nor velocity (type_mask %#x): holding", m)
         self.pos = ned_enu(pos_ned)

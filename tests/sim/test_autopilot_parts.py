@@ -98,6 +98,19 @@ def test_offboard_setpoint_axes_follow_the_type_mask_in_enu():
     assert np.allclose(sp.pos, before), "a setpoint in another frame is ignored"
 
 
+@pytest.mark.parametrize("mask", [0, 1, 2, 4, 8, 16, 32, 64, 128, 256, 512, 0b101_010_101, 0b111_111_111, 0b1001_1111_1000])
+def test_offboard_setpoint_each_masked_axis_is_nan_and_the_others_exact(mask):
+    sp = OffboardSetpoints(Clock(), min_s=1.0, max_gap_s=0.5)
+    pos, vel, acc = (1.5, -2.25, -3.0), (0.125, 0.25, -0.5), (0.75, -1.0, 2.0)
+    sp.on_setpoint(_setpoint(mask, pos=pos, vel=vel, acc=acc), ml)
+    for got, ned, first_bit in ((sp.pos, pos, 0), (sp.vel, vel, 3), (sp.acc, acc, 6)):
+        assert isinstance(got, np.ndarray) and got.shape == (3,) and got.dtype == np.float64
+        for axis_ned, axis_enu in ((0, 1), (1, 0), (2, 2)):  # NED x is ENU y, NED z is −ENU z
+            ignored = mask & (1 << (first_bit + axis_ned)) or (first_bit == 6 and mask & 512)
+            want = -ned[2] if axis_ned == 2 else ned[axis_ned]
+            assert math.isnan(got[axis_enu]) if ignored else got[axis_enu] == want, (mask, first_bit, axis_ned)
+
+
 def test_offboard_stream_is_ok_after_min_s_without_gaps_and_lost_after_the_timeout():
     clock = Clock()
     sp = OffboardSetpoints(clock, min_s=1.0, max_gap_s=0.5)
