@@ -186,7 +186,7 @@ class Telemetry:
         est = self._vehicle.reported_state()
         p = ned_enu(est.position_m)
         vel = ned_enu(est.velocity_m_s)
-        self._link.send("local_position_ned_send", self._clock.boot_ms(), *map(float, p), *map(float, vel))
+        self._link.send("local_position_ned_send", self._clock.boot_ms(), *p.tolist(), *vel.tolist())  # float64 → float
 
     def _attitude(self) -> None:
         v = self._vehicle
@@ -194,7 +194,7 @@ class Telemetry:
         q = quat_enu_flu_to_ned_frd(est.orientation_wxyz)
         wz = v.true_state.angular_velocity_rad_s[2]
         # body rates in FRD: yaw rate about body z down = −(ENU yaw rate)
-        self._link.send("attitude_quaternion_send", self._clock.boot_ms(), *map(float, q), 0.0, 0.0, float(-wz), [0.0, 0.0, 0.0, 0.0])
+        self._link.send("attitude_quaternion_send", self._clock.boot_ms(), *q.tolist(), 0.0, 0.0, float(-wz), [0.0, 0.0, 0.0, 0.0])
 
     def _extended_sys_state(self) -> None:
         ml, mode = self._link.ml, self._commander.mode
