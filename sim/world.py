@@ -19,6 +19,7 @@ Validation: the dataclasses check their values in ``__post_init__`` and raise
 from __future__ import annotations
 
 import math
+import struct
 from dataclasses import dataclass, field
 from functools import lru_cache
 
@@ -389,6 +390,20 @@ class _BodyCheck:
 
 
 _CLEAR = _BodyCheck((), math.inf)
+#: the exact bits of a body's position and unit quaternion (the key of World's last ring test)
+_BODY_KEY = struct.Struct("<7d")
+
+
+def _rings_check(near: "Shaft | None", airframe: Airframe, p: tuple[float, float, float], q: tuple[float, float, float, float],
+                 levels: int, need_clearance: bool) -> _BodyCheck:
+    """The body's rings against the street and the shaft ``near`` (None: the street only)."""
+    rings = airframe.body_rings_map(p, q, levels=levels)
+    zmin, zmax = float(rings[..., 2].min()), float(rings[..., 2].max())
+    if zmin > 0:
+        return _CLEAR
+    if near is None:
+        return _BodyCheck(("ground",), math.inf)
+    return _shaft_contacts(near, rings, zmin, zmax, need_clearance)
 
 
 def _ring_levels(airframe: Airframe, q: tuple[float, float, float, float]) -> tuple[int, float, float]:
@@ -610,13 +625,15 @@ class World:
             return _CLEAR
         if near is not None and not need_clearance and _clear_by_reach(near, x, y, z, reach_xy, reach_z):
             return _CLEAR
-        rings = airframe.body_rings_map((x, y, z), q, levels=levels)
-        zmin, zmax = float(rings[..., 2].min()), float(rings[..., 2].max())
-        if zmin > 0:
-            return _CLEAR
-        if near is None:
-            return _BodyCheck(("ground",), math.inf)
-        return _shaft_contacts(near, rings, zmin, zmax, need_clearance)
+        # the ring test of the same body (bit for bit) as the last one gives the same answer: a drone resting
+        # on the ground is tested every tick at one pose. Kept as one entry outside the fields (not compared).
+        key = _BODY_KEY.pack(x, y, z, *q)
+        memo = self.__dict__.get("_rings_memo")
+        if memo is not None and memo[0] == key and memo[1] is airframe and memo[2] == need_clearance:
+            return memo[3]
+        out = _rings_check(near, airframe, (x, y, z), q, levels, need_clearance)
+        object.__setattr__(self, "_rings_memo", (key, airframe, need_clearance, out))
+        return out
 
     # -- ray casting ----------------------------------------------------------------------------
 

@@ -180,6 +180,29 @@ def test_varying_shaft_wider_part_is_clear_where_the_neck_is_not(world, varying)
     assert world.contacts((x, cy, -0.2)) == ("wall:varying",)
 
 
+def test_a_repeated_pose_gets_the_answer_a_fresh_world_gives(world, main):
+    """The last ring test is remembered: repeating a pose (a resting drone), alternating poses, or asking
+    for the clearance after the contacts of the same pose answers as a world that has seen nothing."""
+    import copy
+    import dataclasses
+
+    cx, cy = main.center_xy_m
+    tilt = (math.cos(0.1), math.sin(0.1), 0.0, 0.0)
+    poses = [((0.0, 0.0, HH - 0.001), (1.0, 0.0, 0.0, 0.0)), ((cx + 0.2, cy, -1.0), tilt), ((0.0, 0.0, HH - 0.001), tilt)]
+    for p, q in poses + poses[::-1] + [poses[0]] * 3:
+        fresh = copy.deepcopy(world)
+        fresh.__dict__.pop("_rings_memo", None)
+        assert world.contacts(p, q) == fresh.contacts(p, q)
+        assert world.body_clearance_m(p, q) == fresh.body_clearance_m(p, q)
+        assert world.contacts(p, q) == fresh.contacts(p, q)
+    # another airframe at the same pose is tested anew
+    big = dataclasses.replace(AIRFRAME, width_m=AIRFRAME.width_m * 1.5)
+    p = (cx + 0.30 - AIRFRAME.radius_m - 0.02, cy, -1.0)
+    assert world.contacts(p) == () and world.contacts(p, airframe=big) == ("wall:main",) and world.contacts(p) == ()
+    # the remembered test is no part of the scene: worlds compare by their fields
+    assert world == copy.deepcopy(world) and "_rings_memo" not in {f.name for f in dataclasses.fields(world)}
+
+
 def test_contacts_rejects_bad_position(world):
     with pytest.raises(ValueError, match="position_m"):
         world.contacts((0.0, math.nan, 1.0))
