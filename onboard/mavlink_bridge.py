@@ -348,6 +348,15 @@ class MavlinkBridge:
         """The EKF2 parameters as found and left on connect (``tune_ekf2``)."""
         return self._params.ekf2
 
+    @property
+    def fuses_vision_xy(self) -> bool:
+        """Whether the autopilot fuses the forwarded ODOMETRY's horizontal position (EKF2_EV_CTRL bit 0,
+        as left on connect): only then does a VIO correction (a reset) move its estimate. False when the
+        parameter was not read (before connect, another autopilot)."""
+        cfg = self._params.ekf2
+        value = cfg.read_back.get("EKF2_EV_CTRL") if cfg.requested else cfg.previous.get("EKF2_EV_CTRL")
+        return value is not None and int(value) & 1 == 1
+
     def read_param(self, name: str) -> float | None:
         """A parameter's value (integer parameters decoded), or None when the autopilot does not answer."""
         return self._params.read(name)

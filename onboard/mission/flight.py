@@ -336,7 +336,7 @@ def _drift_seen_at_the_shaft(m: "Mission") -> np.ndarray:
     drone lands where it took off and not where its drifted estimate says. Zero without fresh sightings,
     after the VIO's own correction (which moves the sightings onto the goal), or beyond ``drift_bound_m``."""
     hist = getattr(getattr(m, "shaft", None), "history", None)
-    if not hist or m._goal is None or getattr(m, "vio", None) is not None:
+    if not hist or m._goal is None or vio_corrects(m):
         return np.zeros(2)
     t_last = hist[-1][0]
     recent = np.array([a for t, a in hist if t_last - t <= 2.0], dtype=float)
@@ -377,6 +377,14 @@ def _update_goal_from_track(m: "Mission") -> None:
     m.fly.route = [m.fly.above(m._goal)]
 
 
+def vio_corrects(m: "Mission") -> bool:
+    """A VIO correction moves the autopilot's estimate: the odometry is forwarded and the autopilot fuses
+    its horizontal position (``bridge.fuses_vision_xy``; a bridge that does not say is taken at its word).
+    Otherwise a correction would shift the mission's route and held points but not the estimate, and so
+    move the drone by it: the way home is corrected by the drift the shaft shows instead."""
+    return getattr(m, "vio", None) is not None and bool(getattr(m.bridge, "fuses_vision_xy", True))
+
+
 def correct_vio(m: "Mission", now: float) -> None:
     """At the bottom and in the climb (where the descent controller no longer keeps map positions of its
     own), correct the VIO's drift as the shaft localizer sees it: the goal is where the shaft's axis is, so
@@ -384,7 +392,7 @@ def correct_vio(m: "Mission", now: float) -> None:
     (:meth:`onboard.vio.VioForwarder.correct`), and everything the mission keeps in ``map`` moves with the
     estimate: the shaft filter and its history, the flown path and its axes, the route, the held points."""
     s = m.settings
-    if m.vio is None or s.vio_correction_m <= 0 or m.state not in (S.AT_BOTTOM, S.ASCEND) or m._goal is None:
+    if not vio_corrects(m) or s.vio_correction_m <= 0 or m.state not in (S.AT_BOTTOM, S.ASCEND) or m._goal is None:
         return
     if now - m._last_vio_correction_s < s.vio_correction_interval_s or not m.shaft.fresh(now):
         return

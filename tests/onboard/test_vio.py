@@ -55,3 +55,39 @@ def test_every_odometry_is_forwarded_and_a_correction_is_a_reset():
         assert f.errors == 1
     finally:
         f.close()
+
+
+def test_the_vio_is_corrected_only_where_the_autopilot_fuses_it():
+    # A correction that the autopilot's estimate does not follow would move the mission's route and
+    # held points, and so the drone, by it (field seed 1021 landed 0.51 m from home that way): with
+    # EKF2_EV_CTRL off the mission corrects the way home by the drift the shaft shows instead.
+    import math
+    from types import SimpleNamespace
+
+    import numpy as np
+
+    from onboard.mission import flight
+    from onboard.mission.settings import MissionSettings
+    from sewerdrone.messages import MissionStateName as S
+
+    corrected = []
+
+    def mission(fuses):
+        return SimpleNamespace(
+            settings=MissionSettings(), vio=SimpleNamespace(correct=lambda d, why: corrected.append(d)), state=S.AT_BOTTOM,
+            _goal=np.array([1.0, 0.0, 0.0]), _last_vio_correction_s=-math.inf, _bottom_point=None, _log=lambda *a: None,
+            shaft=SimpleNamespace(fresh=lambda now: True, filtered=np.array([1.2, 0.0]), history=[]),
+            fly=SimpleNamespace(path=[], path_axis=[], route=[], hold_point=None, climb_xy=None),
+            bridge=SimpleNamespace(fuses_vision_xy=fuses))
+
+    m = mission(False)
+    flight.correct_vio(m, 10.0)
+    assert corrected == [] and not flight.vio_corrects(m)
+    m = mission(True)
+    flight.correct_vio(m, 10.0)
+    assert flight.vio_corrects(m) and corrected == [pytest.approx((-0.1, 0.0))]  # goal − axis, at most 0.1 m a step
+    assert m.shaft.filtered == pytest.approx([1.1, 0.0])  # the mission's map moved with the estimate
+    # the real bridge says False until it has read EKF2_EV_CTRL with bit 0 set
+    from onboard.mavlink_bridge import MavlinkBridge
+
+    assert MavlinkBridge("udpin:127.0.0.1:0").fuses_vision_xy is False
