@@ -52,6 +52,11 @@ from typing import Any, Callable, Protocol
 
 import numpy as np
 
+try:  # the renderers' library: its 8-bit sums are quicker than NumPy's over a strided view (see _low_texture)
+    import cv2 as _cv2
+except ImportError:  # pragma: no cover - without OpenCV the NumPy sums serve
+    _cv2 = None
+
 from sewerdrone.geometry import T_map_base
 from sewerdrone.errors import SettingsError
 from sewerdrone.messages import CameraInfo, Header, Keys, SimTruth, image_from_array, key
@@ -872,9 +877,16 @@ def _low_texture(frame: np.ndarray) -> bool:
     if frame.dtype != np.uint8 or sub.size == 0:
         return float(sub.std()) < 10.0
     n = sub.size
-    f = sub.astype(np.float64)  # integers: their sums and squares are exact in doubles (n·255² < 2⁵³)
-    s1 = int(f.sum())
-    s2 = int(np.multiply(f, f, out=f).sum())  # a ufunc, not BLAS (whose threads would wait on a busy core)
+    if _cv2 is not None:
+        c = np.ascontiguousarray(sub)
+        s1 = int(_cv2.sumElems(c)[0])  # OpenCV sums 8-bit pixels in integers: exact
+        # Σx² of 8-bit pixels is summed in integers too and returned as a double within far less than 0.5
+        # of it (tests/sim/test_runner.py compares both sums with NumPy's exact ones)
+        s2 = round(_cv2.norm(c, _cv2.NORM_L2SQR))
+    else:
+        f = sub.astype(np.float64)  # integers: their sums and squares are exact in doubles (n·255² < 2⁵³)
+        s1 = int(f.sum())
+        s2 = int(np.multiply(f, f, out=f).sum())  # a ufunc, not BLAS (whose threads would wait on a busy core)
     k = n * s2 - s1 * s1
     if k == 100 * n * n:
         return float(sub.std()) < 10.0

@@ -35,6 +35,23 @@ def test_low_texture_is_numpys_std_below_10():
     assert seen == {True, False}
 
 
+def test_low_texture_sums_are_exact_at_full_frame_size():
+    # the 8-bit sums behind the decision (OpenCV's when it is there) equal NumPy's exact integer sums,
+    # up to the largest a 640×480 frame gives (all 255); the decision then is NumPy's std's
+    import pytest
+
+    cv2 = pytest.importorskip("cv2")
+    rng = np.random.default_rng(7)
+    frames = [np.full((480, 640), v, np.uint8) for v in (0, 1, 254, 255)]
+    frames += [rng.integers(lo, hi + 1, (480, 640), dtype=np.uint8) for lo, hi in ((0, 255), (100, 130), (250, 255), (0, 3))]
+    for a in frames:
+        sub = np.ascontiguousarray(a[::4, ::4])
+        f = sub.astype(np.float64)
+        assert int(cv2.sumElems(sub)[0]) == int(f.sum())
+        assert round(cv2.norm(sub, cv2.NORM_L2SQR)) == int((f * f).sum())
+        assert _low_texture(a) == (float(a[::4, ::4].std()) < 10.0)
+
+
 def test_head_template_is_encode_head():
     r = random.Random(3)
     for camera, frame in (("tracking", "tracking_optical"), ("tof", "tof_optical"), ('od"d\\ü', "tab\tframe")):
