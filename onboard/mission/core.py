@@ -7,7 +7,6 @@ import logging
 import math
 import threading
 from dataclasses import dataclass, replace
-from types import SimpleNamespace
 from typing import Any, Protocol, Sequence
 
 import numpy as np
@@ -242,17 +241,6 @@ class Mission:
                 log.exception("set_selected failed")
         return out
 
-    def _detector_manholes(self) -> Any:
-        """The detector's newest manholes: its live tracks where it offers them (a track the operator
-        chose a moment ago is there before any Detections carries it), else its last Detections."""
-        tracks = getattr(self.detection, "tracks", None)
-        if callable(tracks):
-            try:
-                return SimpleNamespace(manholes=tuple(tracks(confirmed_only=True)))
-            except Exception:  # a detector's failure must not take the mission down: fall back
-                log.exception("the detector's tracks failed")
-        return self.io.detections
-
     def fly_to_goal(self, goal_m: Sequence[float], *, track_id: int = 0, request_id: str = "", why: str = "") -> TargetReply:
         """Validate a goal (the manhole centre in ``map``) against state, geofence, distance and the
         confirmed manholes, then APPROACH it at take-off altitude. ``goal_m`` may be (x, y) or (x, y, z)."""
@@ -263,7 +251,7 @@ class Mission:
             g = np.array([g[0], g[1], 0.0])
         with self._lock:
             reason = flight.check_goal(self.state, self._held_state, self._below_street(), g, self._home, self._position(), self.settings,
-                                       self._detector_manholes() if track_id and self.detection is not None else None)
+                                       flight.detector_manholes(self) if track_id and self.detection is not None else None)
             if reason and track_id:
                 self.incidents.append(Incident("not_a_manhole" if "manhole" in reason else "target_refused", self.state.value,
                                                self.state.value, reason))

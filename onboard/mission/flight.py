@@ -9,6 +9,7 @@ from __future__ import annotations
 import logging
 import math
 from dataclasses import replace
+from types import SimpleNamespace
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -55,6 +56,18 @@ def check_goal(state: S, held_state: S, below_street: bool, goal: np.ndarray, ho
             return (f"the goal is {d[i]:.2f} m from the nearest confirmed manhole (track {found[i].track_id}), "
                     f"farther than {s.max_goal_track_m:.2f} m: not a manhole")
     return ""
+
+
+def detector_manholes(m: "Mission") -> Any:
+    """The detector's newest manholes: its live tracks where it offers them (a track the operator chose a
+    moment ago is there before any Detections carries it), else its last Detections."""
+    tracks = getattr(m.detection, "tracks", None)
+    if callable(tracks):
+        try:
+            return SimpleNamespace(manholes=tuple(tracks(confirmed_only=True)))
+        except Exception:  # a detector's failure must not take the mission down: fall back
+            log.exception("the detector's tracks failed")
+    return m.io.detections
 
 
 def look_closer(m: "Mission", request: Any, why: str) -> str:
