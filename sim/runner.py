@@ -629,8 +629,10 @@ class SimRunner:
         if self.vehicle is not None:
             p = self.vehicle.true_state.position_m
             self._contacts.before_step()
-            in_shaft = p[2] - self._half_h < 0.0 and self.world.shaft_at(p[0], p[1]) is not None
-            ground_z = self.world.floor_z_at(p[0], p[1], z_m=p[2])
+            shaft = self.world.shaft_at(p[0], p[1])
+            in_shaft = p[2] - self._half_h < 0.0 and shaft is not None
+            # floor_z_at's answer (it asks shaft_at first: over an opening, that shaft's floor)
+            ground_z = -float(shaft.depth_m) if shaft is not None else self.world.floor_z_at(p[0], p[1], z_m=p[2])
             self.vehicle.step(dt, in_shaft=in_shaft, featureless=self._featureless or p[2] < 0.0, ground_z_m=ground_z)
             t0 = self._timed("vehicle", t0)
         self._t += dt
