@@ -90,10 +90,13 @@ def diagnose_image(gray, labels, params=None, *, name: str = "") -> tuple[ds.Ima
 
 
 def _diagnose_image(gray, labels, params, name):
-    from onboard.detection.aamed import STAGES, candidates_by_stage
+    from onboard.detection.aamed import STAGES, candidates_by_stage, detect_ellipses
 
     sc_all = candidates_by_stage(gray, params)
-    found = list(sc_all.result.ellipses)
+    # the detections scored are the detector's own, as the bench scores them (the C kernel where it is
+    # built); the stages that account for a miss are the Python stages' of the same image, whose
+    # validation can differ from the kernel's by a borderline score (one ellipse in the 8-photo fixture)
+    found = list(detect_ellipses(gray, params).ellipses)
     score = ds.score_image(name, found, labels)
     causes = []
     for j in score.missed_labels:
