@@ -395,7 +395,7 @@ def vio_corrects(m: "Mission") -> bool:
     its horizontal position (``bridge.fuses_vision_xy``; a bridge that does not say is taken at its word).
     Otherwise a correction would shift the mission's route and held points but not the estimate, and so
     move the drone by it: the way home is corrected by the drift the shaft shows instead."""
-    return getattr(m, "vio", None) is not None and bool(getattr(m.bridge, "fuses_vision_xy", True))
+    return getattr(m, "vio", None) is not None and bool(getattr(getattr(m, "bridge", None), "fuses_vision_xy", True))
 
 
 def correct_vio(m: "Mission", now: float) -> None:

@@ -662,6 +662,9 @@ def test_the_way_home_moves_by_the_drift_the_shaft_shows_on_the_way_out():
     assert _drift_seen_at_the_shaft(m) == pytest.approx([0.12, -0.06])  # the last 2 s of sightings
     m.vio = object()  # the VIO's own correction moves the sightings: nothing more to do
     assert not np.any(_drift_seen_at_the_shaft(m))
+    m.bridge = argparse.Namespace(fuses_vision_xy=False)  # an autopilot that does not fuse it: the drift again
+    assert _drift_seen_at_the_shaft(m) == pytest.approx([0.12, -0.06])
+    del m.bridge
     m.vio = None
     m.shaft.history = [(50.0, np.array([4.0, 1.0]))]  # beyond drift_bound_m: not the shaft's word
     assert not np.any(_drift_seen_at_the_shaft(m))
