@@ -411,7 +411,13 @@ class MissionHarness:
         if op is None:
             return
         had = len(op.clicks)
-        op.step(self.now_s, st == S.AWAIT_TARGET)
+        if st != S.SEARCH:
+            self._search_since = None
+        elif getattr(self, "_search_since", None) is None:
+            self._search_since = self.now_s
+        # the mission waits for a target, or it has searched so long that they click the one they came for
+        waiting = st == S.AWAIT_TARGET or (st == S.SEARCH and self.now_s - self._search_since >= op.params.search_patience_s)
+        op.step(self.now_s, waiting)
         if len(op.clicks) > had and self.recorder is not None:
             self._record_click(op.clicks[-1])
         if op.accepted is not None:

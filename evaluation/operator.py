@@ -31,13 +31,15 @@ __all__ = ["OperatorParams", "PersonOperator", "click_pixel"]
 @dataclass(frozen=True)
 class OperatorParams:
     """The person: click error σ (px), the share of slips and their size (px), reaction time (s),
-    clicks before giving up."""
+    clicks before giving up, and how long they wait in SEARCH for the drone to mark a manhole before
+    they click the one they came for themselves (the page takes clicks in SEARCH too)."""
 
     click_sigma_px: float = 4.0
     slip_prob: float = 0.1
     slip_range_px: tuple[float, float] = (10.0, 20.0)
     reaction_range_s: tuple[float, float] = (1.0, 3.0)
     max_clicks: int = 5
+    search_patience_s: float = 8.0
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.click_sigma_px) and self.click_sigma_px >= 0):
@@ -48,6 +50,8 @@ class OperatorParams:
             raise ValueError(f"slip_range_px must be (min, max) with 0 ≤ min ≤ max, got {self.slip_range_px!r}")
         if not 0 <= self.reaction_range_s[0] <= self.reaction_range_s[1]:
             raise ValueError(f"reaction_range_s must be (min, max) with 0 ≤ min ≤ max, got {self.reaction_range_s!r}")
+        if not (math.isfinite(self.search_patience_s) and self.search_patience_s >= 0):
+            raise ValueError(f"search_patience_s must be ≥ 0, got {self.search_patience_s!r}")
         if isinstance(self.max_clicks, bool) or not isinstance(self.max_clicks, int) or self.max_clicks < 1:
             raise ValueError(f"max_clicks must be a positive integer, got {self.max_clicks!r}")
 

@@ -298,6 +298,22 @@ def test_operator_clicks_the_pixel_after_a_reaction_time_and_gives_up_after_five
     assert not link3.requests
 
 
+def test_the_person_clicks_in_search_after_waiting_for_the_drone_to_mark_a_manhole():
+    from evaluation.operator import OperatorParams
+
+    with pytest.raises(ValueError, match="search_patience_s"):
+        OperatorParams(search_patience_s=-1.0)
+    seen = []
+    op = SimpleNamespace(clicks=[], accepted=None, gave_up=False, params=OperatorParams(search_patience_s=8.0),
+                         step=lambda now, waiting: seen.append((now, waiting)))
+    h = SimpleNamespace(_flown=True, operator=op, recorder=None, now_s=0.0, target_reply=None, _gave_up_sent=False)
+    for t, st in ((10.0, S.SEARCH), (17.9, S.SEARCH), (18.0, S.SEARCH), (19.0, S.AWAIT_TARGET), (20.0, S.SEARCH), (27.0, S.SEARCH)):
+        h.now_s = t
+        evaluate.MissionHarness._people(h, st)
+    # 8 s into SEARCH they look for the manhole they came for; AWAIT_TARGET at once; a new SEARCH waits again
+    assert [w for _, w in seen] == [False, False, True, True, False, False]
+
+
 def test_click_errors_have_the_hands_statistics():
     link = _FakeLink()
     errs, slips = [], 0
