@@ -157,8 +157,9 @@ def drift_reason(
 ) -> tuple[Cause, str]:
     """The shaft does not move: its axis, as the ToF sees it in the autopilot's ``map``, moves only by the
     autopilot's drift. Too far from the goal (``drift_bound_m``) or moving too fast
-    (``drift_rate_bound_m_s``: the mean of the fits of the last 0.5 s against those of 1.5–2 s earlier;
-    single fits jitter by centimetres) → the cause and why; else ``(Cause.NONE, "")``."""
+    (``drift_rate_bound_m_s``: the median of the fits of the last 0.5 s against that of 1.5–2 s earlier;
+    single fits jitter by centimetres, and at the rim one in a few is 10–15 cm off: a mean made a drift of
+    them, field seed 1050) → the cause and why; else ``(Cause.NONE, "")``."""
     s = settings
     if not drift_hist or now_s - drift_hist[-1][0] > s.tof_stale_s or goal_xy_m is None:
         return Cause.NONE, ""
@@ -169,7 +170,7 @@ def drift_reason(
     new_ = [a for t, a in drift_hist if now_s - t <= 0.5]
     old = [a for t, a in drift_hist if 1.5 <= now_s - t <= 2.0]
     if len(new_) >= 2 and len(old) >= 2:
-        rate = float(np.hypot(*(np.mean(new_, axis=0) - np.mean(old, axis=0)))) / 1.5
+        rate = float(np.hypot(*(np.median(new_, axis=0) - np.median(old, axis=0)))) / 1.5
         if rate > s.drift_rate_bound_m_s:
             return Cause.DRIFT_RATE, (f"drift: the autopilot's estimate moves {rate:.2f} m/s against the shaft "
                                       f"localizer (bound {s.drift_rate_bound_m_s:.2f} m/s)")

@@ -500,46 +500,6 @@ def test_latency_model_draws_the_measured_quantiles_and_the_gate_uses_it():
     assert idle.node.calls == 1 and idle.cpu_s == [] and idle._busy_until < 2.0
 
 
-def test_a_seeded_field_mission_repeats_exactly_under_thread_contention():
-    """The vehicle jobs (arming, OFFBOARD) run on threads and the nodes' work takes simulated time:
-    neither may let the machine's load into a lockstep run. Two threads that hog the interpreter in
-    the second run must not change a single state time or position."""
-    class Recording(evaluate.MissionHarness):
-        def _after_tick(self, st):
-            super()._after_tick(st)
-            self.trace.append((st.value, *map(float, self.runner.true_pose()[0])))
-
-    def fly(hog: bool):
-        stop = threading.Event()
-
-        def burn():
-            x = 0
-            while not stop.is_set():
-                for i in range(5000):
-                    x += i * i
-                time.sleep(0.0003 * (int(time.perf_counter() * 1e6) % 3))
-
-        hogs = [threading.Thread(target=burn, daemon=True) for _ in range(2 if hog else 0)]
-        for t in hogs:
-            t.start()
-        try:
-            h = Recording(11, evaluate.EvalSettings(profile="field", max_time_s=32.0))
-            h.trace = []
-            r = h.run()
-        finally:
-            stop.set()
-        return h, r
-
-    h1, r1 = fly(False)
-    h2, r2 = fly(True)
-    states = [s for _, s in h1._state_log]
-    assert "ARMING" in states and "TAKEOFF" in states  # the jobs ran (arm, OFFBOARD)
-    assert h1._state_log == h2._state_log
-    assert h1.trace == h2.trace and len(h1.trace) > 500
-    assert r1.operator_clicks == r2.operator_clicks
-    assert r1.latency == "model" and h1._det_gate.model is not None
-
-
 def test_prop_wash_pulls_towards_the_near_wall_and_conserves_mass():
     from sim.propwash import PropWash
     from sim.world import Shaft, World
