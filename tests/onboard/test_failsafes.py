@@ -699,9 +699,9 @@ def test_the_monitor_names_the_cause_of_each_reaction():
     v = check_failsafes(_inputs(drift_hist=far), mem, s)
     assert (v.reaction, v.cause) == (Reaction.ABORT, Cause.DRIFT_BOUND)
     # at the rim one fit in a few is 10-15 cm off (field seed 1050): the windows' medians, not their means
-    rim = tuple((100.0 - t, (2.0 + dx, 0.0)) for t, dx in ((2.0, 0.3), (1.9, 0.0), (1.8, 0.3), (1.7, 0.01), (1.6, 0.0),
+    rim = tuple((100.0 - t, (2.0 + dx, 0.0)) for t, dx in ((2.0, 0.35), (1.9, 0.0), (1.8, 0.35), (1.7, 0.01), (1.6, 0.0),
                                                              (0.4, 0.0), (0.3, -0.01), (0.2, 0.02), (0.0, 0.0)))
-    assert np.hypot(np.mean([0.3, 0.0, 0.3, 0.01, 0.0]) - np.mean([0.0, -0.01, 0.02, 0.0]), 0) / 1.5 > s.drift_rate_bound_m_s  # a mean would
+    assert np.hypot(np.mean([0.35, 0.0, 0.35, 0.01, 0.0]) - np.mean([0.0, -0.01, 0.02, 0.0]), 0) / 1.5 > s.drift_rate_bound_m_s  # a mean would
     v = check_failsafes(_inputs(drift_hist=rim), mem, s)
     assert v.cause != Cause.DRIFT_RATE, v.reason
     moving = tuple((100.0 - t, (2.0 + 0.2 * (2.0 - t), 0.0)) for t in (2.0, 1.8, 1.6, 0.4, 0.2, 0.0))
