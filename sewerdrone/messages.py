@@ -687,6 +687,14 @@ class _Invalid(Exception):
 _DECODERS: dict[type, Any] = {}
 
 
+def _float_tuple(value: list, blobs: memoryview) -> tuple:
+    """A JSON list as a tuple of floats: as it is when every item is one already, else each checked."""
+    for v in value:
+        if type(v) is not float:
+            return tuple(_float(v, blobs) for v in value)
+    return tuple(value)
+
+
 def _decoder(tp: Any) -> Any:
     """``conv(value, blobs)`` for the type hint ``tp``: what :func:`_from_json` returns for a value it
     accepts, with the same checks (a JSON value has exact types: dict, list, str, int, float, bool,
@@ -730,10 +738,7 @@ def _decoder(tp: Any) -> Any:
                 def floats(value: Any, blobs: memoryview) -> Any:
                     if type(value) is not list:
                         raise _Invalid(tp)
-                    for v in value:
-                        if type(v) is not float:
-                            return tuple(_float(v, blobs) for v in value)
-                    return tuple(value)
+                    return _float_tuple(value, blobs)
                 return floats
             each = _decoder(args[0])
 
@@ -748,10 +753,7 @@ def _decoder(tp: Any) -> Any:
             def float_tuple(value: Any, blobs: memoryview) -> Any:
                 if type(value) is not list or len(value) != n:
                     raise _Invalid(tp)
-                for v in value:
-                    if type(v) is not float:
-                        return tuple(_float(v, blobs) for v in value)
-                return tuple(value)
+                return _float_tuple(value, blobs)
             return float_tuple
 
         def fixed_tuple(value: Any, blobs: memoryview) -> Any:

@@ -66,3 +66,20 @@ def load(module: str) -> ctypes.CDLL | None:
 def why_missing(module: str) -> str:
     """Why ``load(module)`` returned None ('' when it did not)."""
     return _why.get(module, "")
+
+
+
+def bind(module: str, what: str, signatures: dict[str, tuple[list, object]]) -> ctypes.CDLL | None:
+    """:func:`load` ``module`` with each entry point of ``signatures`` (name → (argtypes, restype))
+    declared; None, with the reason for :func:`why_missing`, when it is not loaded or lacks one of them
+    (a stale build). ``what`` names the kernel's work in that reason. Callers keep the result."""
+    lib = load(module)
+    if lib is not None and not all(hasattr(lib, name) for name in signatures):
+        _why[module] = f"{module.rpartition('.')[2]} lacks {what}'s entry points (stale build); reinstall"
+        log.warning("native kernels unavailable, using the slower fallback: %s", _why[module])
+        return None
+    if lib is not None:
+        for name, (argtypes, restype) in signatures.items():
+            fn = getattr(lib, name)
+            fn.argtypes, fn.restype = argtypes, restype
+    return lib

@@ -396,41 +396,31 @@ def _gate_reference(K: np.ndarray, T: np.ndarray, params: DescentParams, up: boo
 # ---------------------------------------------------------------------------------------------
 
 _NATIVE = "onboard.descent._planner_c"
-_NATIVE_FUNCS = ("sd_plan_prep", "sd_plan_fill_invalid", "sd_plan_bin", "sd_plan_accumulate", "sd_plan_snapshot",
-                 "sd_plan_dilate_bin", "sd_plan_chamfer", "sd_plan_peak")
+
+
 _lib_state: dict = {}
 
 
 def _native_lib():
-    """The loaded kernel with its argument types declared, or None (see :func:`why_not_native`)."""
-    if "lib" not in _lib_state:
-        import ctypes
+    """The loaded kernel with its argument types declared, or None (see :func:`why_not_native`); kept
+    after the first call (every frame asks)."""
+    if "lib" in _lib_state:
+        return _lib_state["lib"]
+    import ctypes
 
-        from sewerdrone import native
+    from sewerdrone import native
 
-        lib = native.load(_NATIVE)
-        if lib is not None and not all(hasattr(lib, f) for f in _NATIVE_FUNCS):
-            native._why[_NATIVE] = "_planner_c lacks the planner's entry points (stale build); reinstall"
-            lib = None
-        if lib is not None:
-            vp, i, lg, f, d = ctypes.c_void_p, ctypes.c_int, ctypes.c_long, ctypes.c_float, ctypes.c_double
-            lib.sd_plan_prep.argtypes = [vp, i, i, f, f, i, f, f, f, i, i, i, vp, vp, vp, vp]
-            lib.sd_plan_prep.restype = lg
-            lib.sd_plan_fill_invalid.argtypes = [vp, vp, i, i, i, d, d, lg, d, vp]
-            lib.sd_plan_fill_invalid.restype = i
-            lib.sd_plan_bin.argtypes = [vp, i, i, f, f, i, vp, vp]
-            lib.sd_plan_bin.restype = lg
-            lib.sd_plan_accumulate.argtypes = [vp, i, i, f, f, vp, lg, vp, lg]
-            lib.sd_plan_accumulate.restype = None
-            lib.sd_plan_snapshot.argtypes = [vp, vp, i, i, vp, vp, vp]
-            lib.sd_plan_snapshot.restype = lg
-            lib.sd_plan_dilate_bin.argtypes = [vp, i, i, f, f, i, f, f, vp, vp, vp, vp]
-            lib.sd_plan_dilate_bin.restype = lg
-            lib.sd_plan_chamfer.argtypes = [vp, i, i, vp, vp]
-            lib.sd_plan_chamfer.restype = None
-            lib.sd_plan_peak.argtypes = [vp, i, i, vp]
-            lib.sd_plan_peak.restype = None
-        _lib_state["lib"] = lib
+    vp, i, lg, f, d = ctypes.c_void_p, ctypes.c_int, ctypes.c_long, ctypes.c_float, ctypes.c_double
+    _lib_state["lib"] = native.bind(_NATIVE, "the planner", {
+        "sd_plan_prep": ([vp, i, i, f, f, i, f, f, f, i, i, i, vp, vp, vp, vp], lg),
+        "sd_plan_fill_invalid": ([vp, vp, i, i, i, d, d, lg, d, vp], i),
+        "sd_plan_bin": ([vp, i, i, f, f, i, vp, vp], lg),
+        "sd_plan_accumulate": ([vp, i, i, f, f, vp, lg, vp, lg], None),
+        "sd_plan_snapshot": ([vp, vp, i, i, vp, vp, vp], lg),
+        "sd_plan_dilate_bin": ([vp, i, i, f, f, i, f, f, vp, vp, vp, vp], lg),
+        "sd_plan_chamfer": ([vp, i, i, vp, vp], None),
+        "sd_plan_peak": ([vp, i, i, vp], None),
+    })
     return _lib_state["lib"]
 
 

@@ -324,36 +324,32 @@ def _weighted_median(values: np.ndarray, weights: np.ndarray) -> float:
 # ---------------------------------------------------------------------------------------------
 
 _NATIVE = "onboard.descent._shaft_c"
-_NATIVE_FUNCS = ("sd_shaft_wall_points", "sd_shaft_fit_slabs", "sd_shaft_ladder")
 _NATIVE_ERRORS = {-1: "bad argument", -2: "out of memory"}
 _UNDECIDED = -3  # SD_UNDECIDED in shaft.c
 _EDGE_M = 1e-12  # SD_EDGE_M in shaft.c: a kernel's value this close to a threshold is NumPy's to judge
-_lib_state: dict = {}
 # sd_shaft_fit_slabs's output columns and statuses (O_* and ST_* in shaft.c)
 _ST_FEW, _ST_NO_CIRCLE, _ST_FITTED, _ST_UNDECIDED = 0, 1, 2, 3
 _NO_CIRCLE = "no plausible three-point circle (radius or position out of range)"
 
 
+_lib_state: dict = {}
+
+
 def _native_lib():
-    """The loaded kernel with its argument types declared, or None (see :func:`why_not_native`)."""
-    if "lib" not in _lib_state:
-        import ctypes
+    """The loaded kernel with its argument types declared, or None (see :func:`why_not_native`); kept
+    after the first call (every frame asks)."""
+    if "lib" in _lib_state:
+        return _lib_state["lib"]
+    import ctypes
 
-        from sewerdrone import native
+    from sewerdrone import native
 
-        lib = native.load(_NATIVE)
-        if lib is not None and not all(hasattr(lib, f) for f in _NATIVE_FUNCS):
-            native._why[_NATIVE] = "_shaft_c lacks the shaft fit's entry points (stale build); reinstall"
-            lib = None
-        if lib is not None:
-            vp, lg, dbl = ctypes.c_void_p, ctypes.c_long, ctypes.c_double
-            lib.sd_shaft_wall_points.argtypes = [vp, lg, lg, lg, lg, dbl, dbl, dbl, dbl, vp, dbl, dbl, dbl, vp, vp]
-            lib.sd_shaft_wall_points.restype = lg
-            lib.sd_shaft_fit_slabs.argtypes = [vp, lg, vp, lg, lg, vp, lg, lg, vp, vp]
-            lib.sd_shaft_fit_slabs.restype = ctypes.c_int
-            lib.sd_shaft_ladder.argtypes = [vp, lg, vp, vp, lg, vp, vp, dbl, dbl, vp, vp, vp]
-            lib.sd_shaft_ladder.restype = lg
-        _lib_state["lib"] = lib
+    vp, lg, dbl = ctypes.c_void_p, ctypes.c_long, ctypes.c_double
+    _lib_state["lib"] = native.bind(_NATIVE, "the shaft fit", {
+        "sd_shaft_wall_points": ([vp, lg, lg, lg, lg, dbl, dbl, dbl, dbl, vp, dbl, dbl, dbl, vp, vp], lg),
+        "sd_shaft_fit_slabs": ([vp, lg, vp, lg, lg, vp, lg, lg, vp, vp], ctypes.c_int),
+        "sd_shaft_ladder": ([vp, lg, vp, vp, lg, vp, vp, dbl, dbl, vp, vp, vp], lg),
+    })
     return _lib_state["lib"]
 
 
