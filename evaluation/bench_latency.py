@@ -188,6 +188,8 @@ def measure(*, seconds: float = 10.0, clicks: int = 30, three_d: bool = True, fl
                 page.click("#camera", position={"x": x, "y": y})
                 page.wait_for_function(f"window.gs.clicks.length >= {n0 + i + 1}", timeout=15000)
             click_data = page.evaluate(f"window.gs.clicks.slice({n0})")
+            timings = page.evaluate("performance.getEntriesByType('resource').filter((e) => e.name.includes('/targets'))"
+                                    ".map((e) => ({start: e.startTime, end: e.responseEnd}))")
             overlay = page.evaluate("window.gs.lastOverlay")
     finally:
         api.close()
@@ -195,6 +197,7 @@ def measure(*, seconds: float = 10.0, clicks: int = 30, three_d: bool = True, fl
         stop_processes(procs)
         tmp.cleanup()
     rtts = [c["rtt_ms"] for c in click_data]
+    split = _click_split(click_data, timings)
     reasons = sorted({str(c.get("reason")) for c in click_data})
     cam = (st1.get("streams") or {}).get("camera/tracking/image") or next(
         (v for k, v in (st1.get("streams") or {}).items() if k.endswith("tracking/image")), {})
@@ -209,6 +212,9 @@ def measure(*, seconds: float = 10.0, clicks: int = 30, three_d: bool = True, fl
         "click_rtt_p95_ms": _percentile(rtts, 95),
         "clicks": len(rtts),
         "click_replies": reasons[:4],
+        # where a click's time went (p95 of each part): the page (before the request left and after the
+        # reply came), the ground station (HTTP in and out, less the drone's part), the drone's answer
+        "click_split_p95_ms": {k: _percentile(v, 95) for k, v in split.items()},
         "three_d": three_d_open,
         "three_d_frames_per_s": round((b1 - b0) / seconds, 2),
         "mission_state": _mission(st1) or _mission(st0),
@@ -223,6 +229,32 @@ def measure(*, seconds: float = 10.0, clicks: int = 30, three_d: bool = True, fl
         out["capture_to_drawn_p95_ms"] is not None and out["capture_to_drawn_p95_ms"] <= TARGET_CAPTURE_TO_DRAWN_P95_MS
         and out["drawn_fps"] >= TARGET_DRAWN_FPS
         and out["click_rtt_p95_ms"] is not None and out["click_rtt_p95_ms"] <= TARGET_CLICK_RTT_P95_MS)
+    return out
+
+
+def _click_split(clicks: list[dict[str, Any]], timings: list[dict[str, float]]) -> dict[str, list[float]]:
+    """Each click's round trip cut in three with the page's resource timing of its request: the page's
+    own share, the ground station's (the HTTP exchange less the drone's part, which the ground station
+    reports as ``rtt_ms``) and the drone's. Clicks are sequential, so the k-th request entry at or after
+    a click's start is its own."""
+    out: dict[str, list[float]] = {"page": [], "ground_station": [], "drone": []}
+    entries = sorted(timings, key=lambda e: e["start"])
+    j = 0
+    for c in clicks:
+        start = c.get("start_ms")
+        if start is None:
+            continue
+        while j < len(entries) and entries[j]["start"] < start - 1.0:
+            j += 1
+        if j >= len(entries):
+            break
+        e = entries[j]
+        j += 1
+        http = e["end"] - e["start"]
+        drone = float(c.get("drone_ms") or 0.0)
+        out["page"].append(c["rtt_ms"] - http)
+        out["ground_station"].append(max(0.0, http - drone))
+        out["drone"].append(drone)
     return out
 
 

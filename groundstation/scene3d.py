@@ -51,6 +51,11 @@ class SceneParams:
     safe_zone_radius_m: float = 0.12
     reached_tolerance_m: float = 0.15
     pose_period_s: float = 0.4
+    # a hovering drone's pose is re-sent only when it moved by more than these (a pixel or two at the
+    # view's scale) or after pose_refresh_s: every update is a redraw in every browser
+    pose_deadband_m: float = 0.01
+    pose_deadband_deg: float = 1.0
+    pose_refresh_s: float = 2.0
     trail_period_s: float = 1.0
     trail_max_points: int = 400
     cloud_period_s: float = 1.0
@@ -190,6 +195,9 @@ class Scene3D:
         self._drones: dict[str, dict[str, Any]] = {}
         self.sent: dict[str, int] = {}  # scene messages sent, per kind (the budget's own count)
         self.server.scene.set_up_direction("+z")
+        # Shadows draw the scene again from the light for every frame (cascaded maps), for a scene of
+        # lines and points that casts none worth seeing: in software WebGL they cost ~20 % of the 3D view.
+        self.server.scene.configure_default_lights(enabled=True, cast_shadow=False)
         self.server.scene.add_grid("/ground", width=20.0, height=20.0, cell_size=1.0, position=(0.0, 0.0, 0.0))
         self.server.scene.add_frame("/map", axes_length=0.5, axes_radius=0.01)
         self.server.initial_camera.position = (-4.0, -4.0, 3.0)
@@ -211,6 +219,25 @@ class Scene3D:
         if now - self._last.get(k, -1e9) < period_s:
             return False
         self._last[k] = now
+        return True
+
+    def _pose_due(self, drone_id: str, d: dict[str, Any], pos: np.ndarray, wxyz: np.ndarray) -> bool:
+        """The pose at most every ``pose_period_s``, and then only when it moved past the deadband (or
+        ``pose_refresh_s`` passed)."""
+        p = self.params
+        now = time.monotonic()
+        k = (drone_id, "pose")
+        last_t = self._last.get(k, -1e9)
+        if now - last_t < p.pose_period_s:
+            return False
+        sent = d.get("sent_pose")
+        if sent is not None and now - last_t < p.pose_refresh_s:
+            q0, q1 = sent[1] / np.linalg.norm(sent[1]), wxyz / np.linalg.norm(wxyz)
+            turned_deg = math.degrees(2.0 * math.acos(min(1.0, abs(float(np.dot(q0, q1))))))
+            if float(np.linalg.norm(pos - sent[0])) < p.pose_deadband_m and turned_deg < p.pose_deadband_deg:
+                return False
+        self._last[k] = now
+        d["sent_pose"] = (pos.copy(), wxyz.copy())
         return True
 
     def _d(self, drone_id: str) -> dict[str, Any]:
@@ -264,7 +291,7 @@ class Scene3D:
         if not (np.all(np.isfinite(pos)) and np.all(np.isfinite(wxyz)) and np.linalg.norm(wxyz) > 0.5):
             return
         d = self._d(drone_id)
-        if self._due(drone_id, "pose", p.pose_period_s):
+        if self._pose_due(drone_id, d, pos, wxyz):
             body = d.get("body")
             if body is None:
                 d["body"] = body = self.server.scene.add_frame(f"{root}/base_link", axes_length=0.3, axes_radius=0.01)

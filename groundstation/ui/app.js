@@ -467,7 +467,9 @@ $("camera").addEventListener("click", async (ev) => {
   });
   const rtt = nowMs() - t0;
   const accepted = !!(res.ok && res.body.accepted);
-  gs.clicks.push({ rtt_ms: rtt, accepted, reason: res.body.reason || res.body.detail, status: res.status });
+  gs.clicks.push({ rtt_ms: rtt, accepted, reason: res.body.reason || res.body.detail, status: res.status,
+                  // for bench latency's split of the round trip (page, ground station, drone)
+                  start_ms: t0 - performance.timeOrigin, drone_ms: res.body.rtt_ms });
   if (lastClick !== click) return;   // a newer click, or the mission moved on meanwhile
   if (accepted) {
     click.settleUntil = nowMs() + 1500;  // the state change an accepted click causes is not "moving on"
@@ -689,6 +691,27 @@ async function scene3dSrc() {
     encodeURIComponent(proto + "//" + host + "/viser-ws?ticket=" + encodeURIComponent(r.body.ticket));
 }
 
+// Without a GPU (software WebGL: SwiftShader, llvmpipe) every 3D pixel is drawn by the CPU the camera
+// and the ground station need: the 3D view then renders at half resolution (a quarter of the pixels).
+const SOFTWARE_3D_DPR = 0.5;
+let softwareGL = null;
+function softwareWebGL() {
+  if (softwareGL !== null) return softwareGL;
+  softwareGL = false;
+  try {
+    const gl = document.createElement("canvas").getContext("webgl");
+    if (gl) {
+      const info = gl.getExtension("WEBGL_debug_renderer_info");
+      const name = String(gl.getParameter(info ? info.UNMASKED_RENDERER_WEBGL : gl.RENDERER));
+      softwareGL = /swiftshader|llvmpipe|softpipe|software/i.test(name);
+      gs.webglRenderer = name;
+      const lose = gl.getExtension("WEBGL_lose_context");
+      if (lose) lose.loseContext();
+    }
+  } catch (e) { /* no WebGL at all: the 3D view will say so itself */ }
+  return softwareGL;
+}
+
 let scene3dUrl = null;
 async function show3d(on) {
   const f = $("scene3d");
@@ -696,8 +719,9 @@ async function show3d(on) {
   gs.show3d = on;
   f.hidden = !on;
   $("scene-toggle").textContent = on ? "Hide 3D" : "Show 3D";
-  $("scene-info").textContent = on ? "viser " + (gs.session.viser_version || "") + " · renders on change" : "(hidden)";
-  if (on && !scene3dUrl) scene3dUrl = await scene3dSrc();
+  $("scene-info").textContent = on ? "viser " + (gs.session.viser_version || "") + " · renders on change" +
+    (softwareWebGL() ? " · software WebGL: half resolution" : "") : "(hidden)";
+  if (on && !scene3dUrl) scene3dUrl = (await scene3dSrc()) + (softwareWebGL() ? "&fixedDpr=" + SOFTWARE_3D_DPR : "");
   if (gs.show3d !== on) return;   // toggled again meanwhile
   const src = on ? scene3dUrl : "about:blank";
   if (f.getAttribute("src") !== src) f.src = src;

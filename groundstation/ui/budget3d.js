@@ -17,6 +17,17 @@
   let queue = new Map(), nextId = 1, scheduled = false, timer = null, lastFrame = 0;
   let dirtyUntil = performance.now() + 2000;   // loading
 
+  // The page asks for half resolution (viser's fixedDpr) when WebGL is software (no GPU): then
+  // multisampling goes too, its cost in software is per sample.
+  stats.software = new URLSearchParams(location.search).has("fixedDpr");
+  if (stats.software) {
+    const getContext = HTMLCanvasElement.prototype.getContext;
+    HTMLCanvasElement.prototype.getContext = function (type, attrs) {
+      if (type === "webgl" || type === "webgl2") attrs = Object.assign({}, attrs, { antialias: false });
+      return getContext.call(this, type, attrs);
+    };
+  }
+
   function run(t) {
     scheduled = false; timer = null;
     lastFrame = performance.now();

@@ -438,6 +438,12 @@ def test_the_3d_view_has_a_budget_and_is_remembered_and_can_be_off(browser):
             f1 = frame.evaluate(f"{budget}.frames")
             assert f1 - f0 <= 3 * frame.evaluate(f"{budget}.maxFps") + 2, (f0, f1)
             assert frame.evaluate(f"{budget}.messages") > 0
+            # software WebGL (no GPU here): half resolution and no multisampling
+            assert "fixedDpr=0.5" in frame.url and frame.evaluate(f"{budget}.software") is True
+            assert "software WebGL" in page.text_content("#scene-info")
+            sizes = frame.evaluate("[...document.querySelectorAll('canvas')].map((c) => [c.width, c.clientWidth])")
+            assert any(cw > 200 and 0.4 * cw <= w <= 0.6 * cw for w, cw in sizes), sizes
+            assert not any(w > 0.6 * cw for w, cw in sizes if cw > 200), sizes
             # scene updates: pose at 2.5 Hz (asserted ≤ 5 Hz), cloud and path at 1 Hz, decimated
             assert wait_for(lambda: scene.sent.get("cloud", 0) >= 2, 10.0)
             n0 = dict(scene.sent)

@@ -159,3 +159,37 @@ def test_the_3d_frame_opens_the_relay_with_an_operators_ticket_only(app3d):
         with c.websocket_connect(f"/viser-ws?ticket={ticket}", subprotocols=[proto]) as ws:  # no cookie, no header
             assert ws.accepted_subprotocol == proto
             assert len(ws.receive_bytes()) > 0
+
+
+def test_a_hovering_drone_is_not_redrawn_until_it_moves_past_the_deadband():
+    import contextlib
+    from dataclasses import replace
+
+    from groundstation.scene3d import SceneParams, Scene3D
+
+    class _State:  # the ground station's state, as far as a pose update reads it
+        def locked(self):
+            return contextlib.nullcontext()
+
+        def data(self, _drone_id):
+            return None
+
+    params = replace(SceneParams(), pose_period_s=0.0, pose_refresh_s=3600.0)
+    scene = Scene3D(port=0, params=params)
+    try:
+        def pose(x: float, yaw_deg: float = 0.0) -> m.VehicleState:
+            h = math.radians(yaw_deg) / 2.0
+            return m.VehicleState(m.Header(1), (x, 0.0, 1.5), (0.0, 0.0, 0.0), (math.cos(h), 0.0, 0.0, math.sin(h)),
+                                  True, "OFFBOARD", False, True, 0.1, 90.0)
+
+        scene.update("d1", "pose", pose(0.0), _State())
+        assert scene.sent.get("pose") == 1
+        for dx in (0.002, -0.004, 0.006):  # a hover's wobble: nothing to redraw
+            scene.update("d1", "pose", pose(dx, yaw_deg=0.3), _State())
+        assert scene.sent.get("pose") == 1
+        scene.update("d1", "pose", pose(0.015), _State())  # 15 mm: drawn
+        assert scene.sent.get("pose") == 2
+        scene.update("d1", "pose", pose(0.015, yaw_deg=2.0), _State())  # turned 2°: drawn
+        assert scene.sent.get("pose") == 3
+    finally:
+        scene.close()
