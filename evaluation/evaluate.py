@@ -349,6 +349,8 @@ class MissionHarness:
         self.gs_token = None
         self.declare_gs_token()
         self.target_reply: Any = None
+        self.goal_frame_offset = np.zeros(2)          # see _estimate_offset
+        self.descent_goal_frame_offset = np.zeros(2)
         self._takeoff_at = -math.inf
         self.takeoff_attempts = 0
         self._flown = False
@@ -395,6 +397,21 @@ class MissionHarness:
         self.gs_token = self.gs_link.declare_token(key(self.DRONE_ID, Keys.ALIVE + "/groundstation"))
         return self.gs_token
 
+    def _estimate_offset(self) -> np.ndarray:
+        """Where the drone's own frame puts the world now: its position estimate less its true position
+        (x, y; m). A goal is a point of the drone's frame, so it is scored against the true axis moved by
+        this (the drift of the estimate is the in-shaft deviation's to show, not the goal's). Zero when
+        either is unknown."""
+        try:
+            p, _, _ = self.runner.true_pose()
+            est = self.onboard.bridge.state().position_m if self.onboard.bridge is not None else None
+        except Exception:
+            return np.zeros(2)
+        if est is None:
+            return np.zeros(2)
+        d = np.asarray(est, dtype=float)[:2] - np.asarray(p, dtype=float)[:2]
+        return d if np.all(np.isfinite(d)) else np.zeros(2)
+
     # -- the person at the page ----------------------------------------------------------------------
 
     def _people(self, st: Any) -> None:
@@ -421,6 +438,8 @@ class MissionHarness:
         if len(op.clicks) > had and self.recorder is not None:
             self._record_click(op.clicks[-1])
         if op.accepted is not None:
+            if self.target_reply is None or self.target_reply is not op.accepted:
+                self.goal_frame_offset = self._estimate_offset()
             self.target_reply = op.accepted
         if op.gave_up and not self._gave_up_sent:
             self._gave_up_sent = True
@@ -563,6 +582,7 @@ class MissionHarness:
                     if st == S.DESCEND and not descent_started:
                         descent_started = True
                         self.descent_goal = getattr(mission, "goal_m", None)
+                        self.descent_goal_frame_offset = self._estimate_offset()
                     self._people(st)
                     p, _, _ = runner.true_pose()
                     est = onboard.bridge.state().position_m if onboard.bridge is not None else (math.nan,) * 3
@@ -1338,6 +1358,8 @@ def summarize(results: list) -> dict:
         "outcomes": outcomes,
         **summary_metrics(goal, rms, mx),
         "descent_goal_error_p95_m": percentile((r.get("descent_goal_error_m", math.nan) for r in rows), 95),
+        # the accepted goal against the true axis in the world's frame: adds the estimate's drift since take-off
+        "goal_error_world_p95_m": percentile((r.get("goal_error_world_m", math.nan) for r in rows), 95),
         "goal_error_median_m": float(np.median(goal)) if len(goal) else math.nan,
         "lateral_rms_m": float(np.sqrt(np.mean(rms**2))) if len(rms) else math.nan,
         "lateral_max_m": float(mx.max()) if len(mx) else math.nan,

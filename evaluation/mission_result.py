@@ -67,6 +67,7 @@ class MissionResult:
     ladder_width_m: float = math.nan
     ladder_protrusion_m: float = math.nan
     lateral_reference: str = "true axis"
+    goal_error_world_m: float = math.nan  # the goal against the true axis in the world's frame (includes the estimate's drift)
     descent_goal_error_m: float = math.nan  # the goal the mission held when the descent started (refined in APPROACH/ALIGN)
     contact_detail: str = ""  # each contact: surface, state, time, position, speed
     lateral_rms_descent_m: float = math.nan  # the in-shaft lateral RMS (sewerdrone.metrics) in DESCEND only
@@ -173,7 +174,9 @@ class MissionRecord:
         in_shaft = math.hypot(p[0] - axis[0], p[1] - axis[1]) < top_r + 0.3
         hovering_open = (not landed) and p[2] > 0.3 and not in_shaft
         goal = h.target_reply.goal_m if h.target_reply is not None else None
-        goal_err = goal_error_m(goal, axis)
+        # the goal is a point of the drone's frame: scored against the true axis as that frame had it then
+        goal_err = goal_error_m(goal, axis + getattr(h, "goal_frame_offset", np.zeros(2)))
+        goal_err_world = goal_error_m(goal, axis)
         landing_offset = float(math.hypot(p[0] - h._start_xy[0], p[1] - h._start_xy[1])) if landed else math.nan
         op = h.operator
         outcome, reason = classify(
@@ -233,7 +236,9 @@ class MissionRecord:
             ladder_width_m=float(h.scene.ladder_width_m) if h.scene.ladder_bearing_rad is not None else math.nan,
             ladder_protrusion_m=float(h.scene.ladder_protrusion_m) if h.scene.ladder_bearing_rad is not None else math.nan,
             lateral_reference=stats.reference,
-            descent_goal_error_m=goal_error_m(getattr(h, "descent_goal", None), axis),
+            descent_goal_error_m=goal_error_m(getattr(h, "descent_goal", None),
+                                              axis + getattr(h, "descent_goal_frame_offset", np.zeros(2))),
+            goal_error_world_m=goal_err_world,
             contact_detail=self.contact_detail(collisions),
             error=error,
             depth_deviation=np.asarray(depth_dev) if depth_dev else np.zeros((0, 2)),
