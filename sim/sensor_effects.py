@@ -128,10 +128,10 @@ def wet_floor(depth: np.ndarray, rng: np.random.Generator, *, drop: float = 0.3,
     if d.ndim != 2:
         raise ValueError(f"depth must be (H, W), got shape {d.shape}")
     valid = np.isfinite(d)
-    if valid.sum() < 50:
+    vals = d[valid]
+    if len(vals) < 50:
         return d
-    far = float(np.percentile(d[valid], 98))
-    near = float(np.percentile(d[valid], 5))
+    near, far = (float(x) for x in np.percentile(vals, [5, 98]))  # one partition for both
     if far - near < 4 * band_m:  # no distinct floor in view
         return d
     with np.errstate(invalid="ignore"):
