@@ -15,24 +15,29 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from sewerdrone.geometry import invert_transform
 from sewerdrone.messages import Ellipse
 
 
 def ellipse_to_conic(e: Ellipse) -> np.ndarray:
     """The conic (3, 3) of an ellipse, scaled so that ``F = -1`` at unit scale (``det`` sign fixed)."""
+    A, B, C, D, E, F = ellipse_coefficients(e)
+    return np.array([[A, B, D], [B, C, E], [D, E, F]])
+
+
+def ellipse_coefficients(e: Ellipse) -> tuple[float, float, float, float, float, float]:
+    """:func:`ellipse_to_conic`'s conic as its six coefficients ``(A, B, C, D, E, F)`` of the matrix
+    ``[[A, B, D], [B, C, E], [D, E, F]]``, in plain floats (a frame's candidates are a few: scalar
+    arithmetic is cheaper than NumPy's per-call overhead)."""
     a, b, t = float(e.a_px), float(e.b_px), float(e.angle_rad)
     if not (a > 0 and b > 0):
         raise ValueError(f"ellipse semi-axes must be positive, got a={a}, b={b}")
+    x0, y0 = float(e.cx_px), float(e.cy_px)
     c, s = math.cos(t), math.sin(t)
-    # (R^T (x - c))^T diag(1/a², 1/b²) (R^T (x - c)) = 1
-    M = np.array([[c, -s], [s, c]]) @ np.diag([1 / a**2, 1 / b**2]) @ np.array([[c, s], [-s, c]])
-    x0 = np.array([e.cx_px, e.cy_px], dtype=float)
-    C = np.empty((3, 3))
-    C[:2, :2] = M
-    C[:2, 2] = C[2, :2] = -M @ x0
-    C[2, 2] = x0 @ M @ x0 - 1.0
-    return C
+    ia, ib = 1.0 / (a * a), 1.0 / (b * b)
+    # M = R diag(1/a², 1/b²) R^T: (R^T (x - c))^T diag(1/a², 1/b²) (R^T (x - c)) = 1
+    m00, m01, m11 = c * c * ia + s * s * ib, c * s * (ia - ib), s * s * ia + c * c * ib
+    mx, my = m00 * x0 + m01 * y0, m01 * x0 + m11 * y0  # M x0
+    return m00, m01, m11, -mx, -my, x0 * mx + y0 * my - 1.0
 
 
 @dataclass(frozen=True)
@@ -56,31 +61,64 @@ def conic_to_ellipse(C: np.ndarray) -> ConicEllipse:
     C = np.asarray(C, dtype=float)
     if C.shape != (3, 3) or not np.all(np.isfinite(C)):
         raise ValueError(f"C must be a finite (3, 3) matrix, got shape {C.shape}")
-    C = (C + C.T) / 2
-    if np.trace(C[:2, :2]) < 0:
-        C = -C  # make the quadratic part positive so the smaller eigenvalue is the major axis
-    M = C[:2, :2]
-    det = float(np.linalg.det(M))
-    if det <= 1e-18 * max(float(np.abs(M).max()) ** 2, 1e-300):
+    (c00, c01, c02), (c10, c11, c12), (c20, c21, c22) = C.tolist()
+    return coefficients_to_ellipse((c00, (c01 + c10) / 2, c11, (c02 + c20) / 2, (c12 + c21) / 2, c22))
+
+
+def coefficients_to_ellipse(coefficients: tuple[float, float, float, float, float, float]) -> ConicEllipse:
+    """:func:`conic_to_ellipse` of a symmetric conic given by its six finite coefficients ``(A, B, C, D,
+    E, F)`` (see :func:`ellipse_coefficients`), in closed form: the quadratic part's eigenvalues are
+    ``(A + C)/2 ± hypot((A − C)/2, B)``, its larger one's eigenvector at ``atan2(2B, A − C)/2``."""
+    A, B, C, D, E, F = coefficients
+    if A + C < 0:  # make the quadratic part positive so the smaller eigenvalue is the major axis
+        A, B, C, D, E, F = -A, -B, -C, -D, -E, -F
+    det = A * C - B * B
+    m = max(abs(A), abs(B), abs(C))
+    if det <= 1e-18 * max(m * m, 1e-300):
         return ConicEllipse(math.nan, math.nan, math.nan, math.nan, math.nan, "conic is not an ellipse (hyperbola or parabola)")
-    center = np.linalg.solve(M, -C[:2, 2])
-    f0 = float(C[2, 2] + C[2, :2] @ center)
-    w, v = np.linalg.eigh(M)  # ascending
-    with np.errstate(all="ignore"):
-        ax = -f0 / w
-    if not np.all(ax > 0):
+    x0, y0 = (B * E - C * D) / det, (B * D - A * E) / det  # centre: −M⁻¹ (D, E)
+    # the conic's value at the centre, as the whole quadratic (stationary there: an error in the centre
+    # does not enter to first order, as it does in the shorter F + D·x0 + E·y0 of a flat conic)
+    f0 = x0 * (A * x0 + 2 * (B * y0 + D)) + y0 * (C * y0 + 2 * E) + F
+    w_large = (A + C) / 2 + math.hypot((A - C) / 2, B)
+    w_small = det / w_large  # from the product, not the difference: no cancellation for a flat conic
+    if not (-f0 / w_small > 0 and -f0 / w_large > 0):
         return ConicEllipse(math.nan, math.nan, math.nan, math.nan, math.nan, "conic is an imaginary ellipse")
-    a, b = math.sqrt(ax[0]), math.sqrt(ax[1])  # the smaller eigenvalue carries the major axis
-    ang = math.atan2(v[1, 0], v[0, 0])
+    ang = math.atan2(2 * B, A - C) / 2 + math.pi / 2  # the major axis: the smaller eigenvalue's direction
     ang = (ang + math.pi / 2) % math.pi - math.pi / 2
-    return ConicEllipse(float(center[0]), float(center[1]), a, b, ang)
+    return ConicEllipse(x0, y0, math.sqrt(-f0 / w_small), math.sqrt(-f0 / w_large), ang)
 
 
 def plane_homography(K: np.ndarray, T_map_optical: np.ndarray, plane_z_m: float = 0.0) -> np.ndarray:
-    """``H`` (3, 3) mapping plane points ``(X, Y, 1)`` of ``z = plane_z_m`` in ``map`` to pixels of ``K``."""
-    T = invert_transform(np.asarray(T_map_optical, dtype=float))
-    R, t = T[:3, :3], T[:3, 3]
-    return np.asarray(K, dtype=float) @ np.column_stack((R[:, 0], R[:, 1], plane_z_m * R[:, 2] + t))
+    """``H`` (3, 3) mapping plane points ``(X, Y, 1)`` of ``z = plane_z_m`` in ``map`` to pixels of ``K``:
+    ``K [r1 r2 z0·r3 + t]`` with ``R = R_map_opticalᵀ`` and ``t = −R t_map_optical`` (in plain floats:
+    per frame, NumPy's small-array calls cost more than the arithmetic)."""
+    T = np.asarray(T_map_optical, dtype=float)
+    if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+        raise ValueError(f"T_map_optical must be a finite (4, 4) homogeneous transform, got shape {T.shape}")
+    Km = np.asarray(K, dtype=float)
+    if Km.shape != (3, 3):
+        raise ValueError(f"K must be a (3, 3) camera matrix, got shape {Km.shape}")
+    (r00, r01, r02, tx), (r10, r11, r12, ty), (r20, r21, r22, tz), _ = T.tolist()
+    z = float(plane_z_m)
+    # the columns r1, r2 of T_optical_map's rotation are the rows of T_map_optical's; its translation −Rᵀ t
+    cols = ((r00, r01, r02), (r10, r11, r12),
+            (z * r20 - (r00 * tx + r10 * ty + r20 * tz), z * r21 - (r01 * tx + r11 * ty + r21 * tz),
+             z * r22 - (r02 * tx + r12 * ty + r22 * tz)))
+    return np.array([[k0 * c[0] + k1 * c[1] + k2 * c[2] for c in cols] for k0, k1, k2 in Km.tolist()])
+
+
+def conic_through(H: tuple, coefficients: tuple[float, float, float, float, float, float]) -> tuple[float, float, float, float, float, float]:
+    """The conic ``H^T C H`` (six coefficients, scaled so the largest magnitude is 1) of the conic ``C``
+    (six coefficients) through the homography ``H`` (3 rows of 3 floats): an image conic carried onto
+    the plane of :func:`plane_homography`."""
+    A, B, C, D, E, F = coefficients
+    rows = ((A, B, D), (B, C, E), (D, E, F))
+    # CH = C H, then Q_ij = Σ_k H_ki (CH)_kj for the upper triangle
+    ch = [[r[0] * H[0][j] + r[1] * H[1][j] + r[2] * H[2][j] for j in range(3)] for r in rows]
+    q = [sum(H[k][i] * ch[k][j] for k in range(3)) for i, j in ((0, 0), (0, 1), (1, 1), (0, 2), (1, 2), (2, 2))]
+    scale = max(max(abs(x) for x in q), 1e-300)
+    return tuple(x / scale for x in q)  # type: ignore[return-value]
 
 
 def ellipse_from_points(uv: np.ndarray) -> Ellipse:

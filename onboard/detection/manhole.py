@@ -9,6 +9,7 @@ centre; its image is the true centre in pixels (not the ellipse centre, which pe
 
 from __future__ import annotations
 
+import functools
 import math
 import time
 from dataclasses import dataclass, field
@@ -16,7 +17,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from onboard.detection.aamed import AamedParams
-from onboard.detection.conics import conic_to_ellipse, ellipse_to_conic, plane_homography
+from onboard.detection.conics import coefficients_to_ellipse, conic_through, ellipse_coefficients, ellipse_to_conic, plane_homography
 from onboard.detection.contour import ContourParams
 from onboard.detection.result import EllipseResult
 from onboard.detection.undistort import Undistorter
@@ -149,24 +150,30 @@ def ellipse_on_ground(
     return _ground_from_homography(ellipse, plane_homography(K, T_map_optical, plane_z_m), plane_z_m)
 
 
-def _ground_from_homography(ellipse: Ellipse, H: np.ndarray, plane_z_m: float) -> GroundCircle:
+def _ground_from_homography(ellipse: Ellipse, H: np.ndarray | list, plane_z_m: float) -> GroundCircle:
+    """:func:`ellipse_on_ground` through the plane homography ``H`` ((3, 3), or its rows as lists), in
+    plain floats: a frame's few candidates cost less so than in NumPy's small-array calls."""
     try:
-        C = ellipse_to_conic(ellipse)
+        C = ellipse_coefficients(ellipse)
     except ValueError as exc:
         return GroundCircle(_NAN3, (math.nan, math.nan), (math.nan, math.nan), str(exc))
-    Q = H.T @ C @ H
-    Q = Q / max(float(np.abs(Q).max()), 1e-300)
-    g = conic_to_ellipse(Q)
+    if isinstance(H, np.ndarray):
+        H = H.tolist()
+    Q = conic_through(H, C)
+    if not all(math.isfinite(x) for x in Q):
+        return GroundCircle(_NAN3, (math.nan, math.nan), (math.nan, math.nan), f"the ellipse's conic on the ground is not finite ({ellipse})")
+    g = coefficients_to_ellipse(Q)
     if not g:
         return GroundCircle(_NAN3, (math.nan, math.nan), (math.nan, math.nan), f"not an ellipse on the ground: {g.reason} (the ellipse reaches the horizon)")
-    c = H @ np.array([g.cx, g.cy, 1.0])
-    if c[2] <= 0:
+    (h00, h01, h02), (h10, h11, h12), (h20, h21, h22) = H
+    cw = h20 * g.cx + h21 * g.cy + h22  # H (X0, Y0, 1)
+    if cw <= 0:
         # Ground points behind the camera map to pixels above the horizon with negative depth.
         return GroundCircle(_NAN3, (math.nan, math.nan), (math.nan, math.nan), "the ellipse is above the horizon (ground behind the camera)")
     return GroundCircle(
-        (float(g.cx), float(g.cy), float(plane_z_m)),
-        (float(c[0] / c[2]), float(c[1] / c[2])),
-        (float(g.a), float(g.b)),
+        (g.cx, g.cy, float(plane_z_m)),
+        ((h00 * g.cx + h01 * g.cy + h02) / cw, (h10 * g.cx + h11 * g.cy + h12) / cw),
+        (g.a, g.b),
     )
 
 
@@ -238,27 +245,84 @@ class ManholeResult:
         return len(self.manholes) > 0
 
 
+# interior_ratio's sample pattern (built once): 64 directions on rings at radii 0–0.6 (area-uniform: the
+# square roots of 0–0.36), 0.8–0.95 and 1.05–1.25 of the ellipse's size, 512 + 256 + 256 samples.
+_RING_T = np.linspace(0, 2 * np.pi, 64, endpoint=False)[None, :]
+_RING_COS, _RING_SIN = np.cos(_RING_T), np.sin(_RING_T)
+_RING_RHO = np.concatenate((np.sqrt(np.linspace(0.0, 0.36, 8)), np.linspace(0.8, 0.95, 4), np.linspace(1.05, 1.25, 4)))[:, None]
+_RING_SIZES = (512, 256, 256)  # inside, the band just inside, the band just outside
+_GREYS = 257  # 0–255, and 256 for a sample off the image
+_MIDDLE = np.array([[-1, 0]])  # count + these, halved (floor): the middle sample(s) of a sorted count
+
+
+@functools.lru_cache(maxsize=16)
+def _ring_bins(n: int) -> tuple[np.ndarray, np.ndarray]:
+    """For ``n`` ellipses: each sample's first histogram bin (N, 1024) (one histogram of greys per
+    ellipse and region), and each histogram's least count (N·3,) for a median (half its samples)."""
+    region = np.repeat(np.arange(3), _RING_SIZES)
+    first = (np.arange(n)[:, None] * 3 + region) * _GREYS
+    least = 0.5 * np.tile(np.array(_RING_SIZES, dtype=float), n)
+    first.setflags(write=False)
+    least.setflags(write=False)
+    return first, least
+
+
 def interior_ratio(image: np.ndarray, e: Ellipse) -> float:
     """Median grey inside ``e`` (radii 0–0.6, area-uniform) over the brighter of the medians of the
     bands 0.8–0.95 (a frame seen from its outer edge) and 1.05–1.25 (a frame around the opening);
     NaN when a region has too few pixels in the image."""
+    return float(interior_ratios(image, (e,))[0])
+
+
+def interior_ratios(image: np.ndarray, ellipses: tuple[Ellipse, ...] | list[Ellipse]) -> np.ndarray:
+    """:func:`interior_ratio` (N,) of each of ``ellipses`` in the (H, W) uint8 ``image``, in one pass:
+    all samples rounded and read at once, each region's median from its histogram of greys (the samples
+    off the image not counted)."""
+    n = len(ellipses)
+    if n == 0:
+        return np.empty(0)
     h, w = image.shape
-    t = np.linspace(0, 2 * np.pi, 64, endpoint=False)[None, :]
-    c, s = math.cos(e.angle_rad), math.sin(e.angle_rad)
+    # Per ellipse: (cx, cy), (a, b) and the rotation's rows (c, −s), (s, c): u = cx + c·x − s·y, v = cy + s·x + c·y.
+    geo = np.array([(e.cx_px, e.cy_px, e.a_px, e.b_px, math.cos(e.angle_rad), math.sin(e.angle_rad)) for e in ellipses],
+                   dtype=float).reshape(n, 6)[:, :, None, None]
+    centre, cs, sc = geo[:, 0:2], geo[:, 4:6], np.concatenate((-geo[:, 5:6], geo[:, 4:5]), axis=1)
+    x = (_RING_RHO * geo[:, 2:3]) * _RING_COS  # (N, 1, 16, 64): ρ·a·cos t, as the per-ellipse form rounds it
+    y = (_RING_RHO * geo[:, 3:4]) * _RING_SIN
+    uv = centre + cs * x
+    uv += sc * y
+    uv = np.rint(uv, out=uv).astype(np.intp).reshape(n, 2, -1)  # (N, 2, 1024) pixels
+    on_image = uv.view(np.uintp) < np.array([[w], [h]], dtype=np.uintp)  # a negative index wraps to a huge one
+    ok = on_image[:, 0] & on_image[:, 1]
+    grey = image.reshape(-1)[np.where(ok, uv[:, 1] * w + uv[:, 0], 0)]
+    first, least = _ring_bins(n)
+    # One histogram per (ellipse, region); its median is where the cumulative count passes the middle.
+    hist = np.bincount((first + np.where(ok, grey, np.intp(_GREYS - 1))).ravel(), minlength=n * 3 * _GREYS)
+    cum = np.cumsum(hist.reshape(n * 3, _GREYS)[:, : _GREYS - 1], axis=1)
+    count = cum[:, -1]
+    # the median of the ``count`` samples in the image (the mean of the middle two for an even count)
+    twice = (cum[:, None, :] <= ((count[:, None] + _MIDDLE) // 2)[:, :, None]).sum(axis=(1, 2))
+    inside_m, band_in, band_out = np.where(count < least, np.nan, twice / 2).reshape(n, 3).T
+    # max() of the brighter band (and of 1 grey level) as Python's: a NaN first argument wins.
+    band = np.where(band_out > band_in, band_out, band_in)
+    return inside_m / np.where(1.0 > band, 1.0, band)
 
-    def median(rho: np.ndarray) -> float:
-        x = rho[:, None] * e.a_px * np.cos(t)
-        y = rho[:, None] * e.b_px * np.sin(t)
-        u = np.rint(e.cx_px + c * x - s * y).astype(np.intp).ravel()
-        v = np.rint(e.cy_px + s * x + c * y).astype(np.intp).ravel()
-        ok = (u >= 0) & (u < w) & (v >= 0) & (v < h)
-        if ok.sum() < 0.5 * len(u):
-            return math.nan
-        return float(np.median(image[v[ok], u[ok]]))
 
-    inside = median(np.sqrt(np.linspace(0.0, 0.36, 8)))
-    band = max(median(np.linspace(0.8, 0.95, 4)), median(np.linspace(1.05, 1.25, 4)))
-    return inside / max(band, 1.0)
+def _where(e: Ellipse) -> str:
+    return f"ellipse at ({e.cx_px:.0f}, {e.cy_px:.0f}) px"
+
+
+def _metric_rejection(g: GroundCircle, lo: float, hi: float, params: ManholeParams) -> str:
+    """Why the ground ellipse ``g`` is no manhole-sized circle (minor diameter ≥ ``lo``, major ≤ ``hi``);
+    empty when it is one."""
+    if not g:
+        return g.reason
+    d_major, d_minor = 2 * g.axes_m[0], 2 * g.axes_m[1]
+    if g.circularity < params.min_circularity:
+        return f"not a circle on the ground (axes {d_major:.2f} × {d_minor:.2f} m)"
+    if not (lo <= d_minor and d_major <= hi):
+        return (f"diameter {g.diameter_m:.2f} m outside {params.diameter_m[0]:.2f}–{params.diameter_m[1]:.2f} m "
+                f"(+{params.frame_allowance_m:.2f} m for a frame)")
+    return ""
 
 
 def filter_manholes(
@@ -286,32 +350,31 @@ def filter_manholes(
     nominal_hi = params.diameter_m[1] + params.diameter_tol_m
     accepted: list[tuple[Ellipse, GroundCircle]] = []
     dim: list[tuple[Ellipse, GroundCircle]] = []
-    rejections: list[str] = []
     H = plane_homography(K, T_map_optical, params.plane_z_m)
-    for e in candidates:
-        g = _ground_from_homography(e, H, params.plane_z_m)
-        where = f"ellipse at ({e.cx_px:.0f}, {e.cy_px:.0f}) px"
-        if not g:
-            rejections.append(f"{where}: {g.reason}")
+    # One line per rejected candidate, in the candidates' order: the metric tests first (in plain floats),
+    # then the darkness test on those of a manhole's size (all in one pass).
+    verdicts: list[str | None] = []
+    sized: list[int] = []
+    H_rows = H.tolist()
+    grounds = [_ground_from_homography(e, H_rows, params.plane_z_m) for e in candidates]
+    for i, (e, g) in enumerate(zip(candidates, grounds)):
+        why = _metric_rejection(g, lo, hi, params)
+        if why:
+            verdicts.append(f"{_where(e)}: {why}")
             continue
-        d_major, d_minor = 2 * g.axes_m[0], 2 * g.axes_m[1]
-        if g.circularity < params.min_circularity:
-            rejections.append(f"{where}: not a circle on the ground (axes {d_major:.2f} × {d_minor:.2f} m)")
+        verdicts.append(None)
+        sized.append(i)
+    dark_test = image is not None and params.max_interior_ratio is not None
+    ratios = interior_ratios(image, [candidates[i] for i in sized]).tolist() if dark_test and sized else []
+    for k, i in enumerate(sized):
+        e, g = candidates[i], grounds[i]
+        if dark_test and not (ratios[k] <= params.max_interior_ratio):
+            verdicts[i] = f"{_where(e)}: not dark inside like an open shaft (interior/outside grey {ratios[k]:.2f})"
+            if light is not None:
+                dim.append((e, g))
             continue
-        if not (lo <= d_minor and d_major <= hi):
-            rejections.append(
-                f"{where}: diameter {g.diameter_m:.2f} m outside {params.diameter_m[0]:.2f}–{params.diameter_m[1]:.2f} m "
-                f"(+{params.frame_allowance_m:.2f} m for a frame)"
-            )
-            continue
-        if image is not None and params.max_interior_ratio is not None:
-            ratio = interior_ratio(image, e)
-            if not (ratio <= params.max_interior_ratio):
-                rejections.append(f"{where}: not dark inside like an open shaft (interior/outside grey {ratio:.2f})")
-                if light is not None:
-                    dim.append((e, g))
-                continue
         accepted.append((e, g))
+    rejections: list[str] = [r for r in verdicts if r is not None]
     # Concentric rims (opening and frame) are one manhole: prefer the opening, then the best score.
     accepted.sort(key=lambda eg: (eg[1].diameter_m > nominal_hi, -eg[0].score))
     kept: list[tuple[Ellipse, GroundCircle]] = []
@@ -325,8 +388,7 @@ def filter_manholes(
                 break
         if clash is not None:
             rejections.append(
-                f"ellipse at ({e.cx_px:.0f}, {e.cy_px:.0f}) px: duplicate of the manhole at "
-                f"({clash.center_map_m[0]:.2f}, {clash.center_map_m[1]:.2f}) m"
+                f"{_where(e)}: duplicate of the manhole at ({clash.center_map_m[0]:.2f}, {clash.center_map_m[1]:.2f}) m"
             )
             continue
         kept.append((e, g))

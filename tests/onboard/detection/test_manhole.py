@@ -203,3 +203,86 @@ def test_ground_mask_and_aamed_mask(cam):
         detect_ellipses(img, mask=mask[:10])
     res = detect_manholes(frame, ci, T, undistorter=und, params=ManholeParams(max_range_m=6.0))
     assert len(res.manholes) == 1
+
+
+# -- the manhole filter's cheaper forms give the definitions' results (issue 18) ----------------------
+
+
+def _interior_ratio_by_definition(image, e):
+    """The darkness ratio as its docstring defines it, one region at a time with np.median."""
+    h, w = image.shape
+    t = np.linspace(0, 2 * np.pi, 64, endpoint=False)[None, :]
+    c, s = math.cos(e.angle_rad), math.sin(e.angle_rad)
+
+    def median(rho):
+        x = rho[:, None] * e.a_px * np.cos(t)
+        y = rho[:, None] * e.b_px * np.sin(t)
+        u = np.rint(e.cx_px + c * x - s * y).astype(np.intp).ravel()
+        v = np.rint(e.cy_px + s * x + c * y).astype(np.intp).ravel()
+        ok = (u >= 0) & (u < w) & (v >= 0) & (v < h)
+        return math.nan if ok.sum() < 0.5 * len(u) else float(np.median(image[v[ok], u[ok]]))
+
+    inside = median(np.sqrt(np.linspace(0.0, 0.36, 8)))
+    band = max(median(np.linspace(0.8, 0.95, 4)), median(np.linspace(1.05, 1.25, 4)))
+    return inside / max(band, 1.0)
+
+
+def test_interior_ratios_in_one_pass_equal_the_per_region_medians():
+    import cv2
+
+    from onboard.detection.manhole import interior_ratio, interior_ratios
+
+    rng = np.random.default_rng(7)
+    image = rng.integers(0, 256, (480, 640)).astype(np.uint8)
+    ellipses = []
+    for k in range(300):  # inside, across the border (some regions off the image: NaN), wholly outside
+        a = float(rng.uniform(2, 150))
+        e = Ellipse(float(rng.uniform(-100, 740)), float(rng.uniform(-100, 580)), a, a * float(rng.uniform(0.1, 1.0)),
+                    float(rng.uniform(-3.2, 3.2)), 0.5)
+        ellipses.append(e)
+        if k % 3 == 0:  # dark inside like a shaft: ratios well below 1 as well as near it
+            cv2.ellipse(image, (round(e.cx_px), round(e.cy_px)), (round(0.7 * e.a_px), round(0.7 * e.b_px)),
+                        math.degrees(e.angle_rad), 0, 360, int(rng.integers(0, 40)), -1)
+    ellipses.append(Ellipse(320.0, 240.0, 0.4, 0.3, 0.0, 0.5))  # sub-pixel: every sample on one pixel
+    want = np.array([_interior_ratio_by_definition(image, e) for e in ellipses])
+    got = interior_ratios(image, ellipses)
+    assert np.isnan(want).sum() > 10 and (want < 0.5).sum() > 10  # the set covers both cases
+    np.testing.assert_array_equal(got, want)  # bit for bit, NaN where the definition gives NaN
+    for e, r in zip(ellipses[:20], want[:20]):
+        assert interior_ratio(image, e) == r or (math.isnan(r) and math.isnan(interior_ratio(image, e)))
+    assert interior_ratios(image, []).shape == (0,)
+
+
+def test_closed_form_conic_parameters_match_an_eigendecomposition():
+    rng = np.random.default_rng(3)
+    for _ in range(500):
+        a = float(rng.uniform(0.5, 300))
+        e = Ellipse(float(rng.uniform(-500, 1000)), float(rng.uniform(-500, 1000)), a, a * float(rng.uniform(0.002, 1.0)),
+                    float(rng.uniform(-3, 3)), 1.0)
+        C = ellipse_to_conic(e)
+        C = C / np.abs(C).max() * float(rng.choice([-1.0, 1.0]))  # as the ground test scales it, either sign
+        g = conic_to_ellipse(C)
+        # the reference: LAPACK's solve and eigh
+        M = C[:2, :2] * np.sign(np.trace(C[:2, :2]))
+        d = C[:2, 2] * np.sign(np.trace(C[:2, :2]))
+        centre = np.linalg.solve(M, -d)
+        f0 = C[2, 2] * np.sign(np.trace(C[:2, :2])) + d @ centre
+        w = np.linalg.eigh(M)[0]
+        assert (g.cx, g.cy) == pytest.approx(tuple(centre), rel=1e-9, abs=1e-9)
+        assert (g.a, g.b) == pytest.approx((math.sqrt(-f0 / w[0]), math.sqrt(-f0 / w[1])), rel=1e-6)
+        assert (g.a, g.b) == pytest.approx((e.a_px, e.b_px), rel=1e-6)  # and the ellipse it came from
+        if e.b_px < 0.99 * e.a_px:
+            assert abs((g.angle_rad - e.angle_rad + math.pi / 2) % math.pi - math.pi / 2) < 1e-6
+
+
+def test_plane_homography_is_K_times_the_inverse_pose(cam):
+    from onboard.detection.conics import plane_homography
+
+    ci, und, _ = cam
+    for pos, yaw, z in (((-2.0, 0.3, 2.0), 0.0, 0.0), ((4.0, -1.0, 1.2), 2.5, 0.3)):
+        T = pose_T_map_optical(ci, pos, yaw)
+        Ti = invert_transform(T)
+        want = und.K_undistorted @ np.column_stack((Ti[:3, 0], Ti[:3, 1], z * Ti[:3, 2] + Ti[:3, 3]))
+        np.testing.assert_allclose(plane_homography(und.K_undistorted, T, z), want, rtol=1e-12, atol=1e-9)
+    with pytest.raises(ValueError, match="T_map_optical"):
+        plane_homography(und.K_undistorted, np.eye(3))
