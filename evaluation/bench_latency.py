@@ -189,7 +189,8 @@ def measure(*, seconds: float = 10.0, clicks: int = 30, three_d: bool = True, fl
                 page.wait_for_function(f"window.gs.clicks.length >= {n0 + i + 1}", timeout=15000)
             click_data = page.evaluate(f"window.gs.clicks.slice({n0})")
             timings = page.evaluate("performance.getEntriesByType('resource').filter((e) => e.name.includes('/targets'))"
-                                    ".map((e) => ({start: e.startTime, end: e.responseEnd}))")
+                                    ".map((e) => ({start: e.startTime, end: e.responseEnd,"
+                                    " app: (e.serverTiming.find((t) => t.name === 'app') || {}).duration}))")
             overlay = page.evaluate("window.gs.lastOverlay")
     finally:
         api.close()
@@ -213,7 +214,7 @@ def measure(*, seconds: float = 10.0, clicks: int = 30, three_d: bool = True, fl
         "clicks": len(rtts),
         "click_replies": reasons[:4],
         # where a click's time went (p95 of each part): the page (before the request left and after the
-        # reply came), the ground station (HTTP in and out, less the drone's part), the drone's answer
+        # reply came), the transport, the ground station (its Server-Timing less the drone's part), the drone
         "click_split_p95_ms": {k: _percentile(v, 95) for k, v in split.items()},
         "three_d": three_d_open,
         "three_d_frames_per_s": round((b1 - b0) / seconds, 2),
@@ -233,11 +234,12 @@ def measure(*, seconds: float = 10.0, clicks: int = 30, three_d: bool = True, fl
 
 
 def _click_split(clicks: list[dict[str, Any]], timings: list[dict[str, float]]) -> dict[str, list[float]]:
-    """Each click's round trip cut in three with the page's resource timing of its request: the page's
-    own share, the ground station's (the HTTP exchange less the drone's part, which the ground station
-    reports as ``rtt_ms``) and the drone's. Clicks are sequential, so the k-th request entry at or after
+    """Each click's round trip cut in four with the page's resource timing of its request: the page's
+    own share, the transport (the browser's network process and the sockets: the HTTP exchange less the
+    ground station's ``Server-Timing``), the ground station's (its ``Server-Timing`` less the drone's part,
+    which it reports as ``rtt_ms``) and the drone's. Clicks are sequential, so the k-th request entry at or after
     a click's start is its own."""
-    out: dict[str, list[float]] = {"page": [], "ground_station": [], "drone": []}
+    out: dict[str, list[float]] = {"page": [], "transport": [], "ground_station": [], "drone": []}
     entries = sorted(timings, key=lambda e: e["start"])
     j = 0
     for c in clicks:
@@ -252,8 +254,11 @@ def _click_split(clicks: list[dict[str, Any]], timings: list[dict[str, float]]) 
         j += 1
         http = e["end"] - e["start"]
         drone = float(c.get("drone_ms") or 0.0)
+        app = e.get("app")
+        app = http if app is None else min(float(app), http)  # no Server-Timing: all of it counts as the station's
         out["page"].append(c["rtt_ms"] - http)
-        out["ground_station"].append(max(0.0, http - drone))
+        out["transport"].append(http - app)
+        out["ground_station"].append(max(0.0, app - drone))
         out["drone"].append(drone)
     return out
 

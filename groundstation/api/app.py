@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import html
 import logging
+import time
 from contextlib import asynccontextmanager
 from pathlib import Path
 from typing import Any
@@ -112,6 +113,7 @@ def create_app(settings: GroundStationSettings, *, link: Any = None, replay: Any
                               "commands, health, 3D view. Operator token: `Authorization: Bearer <token>`.")
     app.state.gs = ctx
 
+    app.add_middleware(_ServerTiming)
     if settings.cors_origins:
         app.add_middleware(CORSMiddleware, allow_origins=list(settings.cors_origins), allow_credentials=True,
                            allow_methods=["GET", "POST"], allow_headers=["Authorization", "Content-Type"])
@@ -214,6 +216,31 @@ def create_app(settings: GroundStationSettings, *, link: Any = None, replay: Any
 
         app.mount("/viser", StaticFiles(directory=viser_client_dir(), html=True), name="viser")
     return app
+
+
+class _ServerTiming:
+    """``Server-Timing: app;dur=…`` on every HTTP response: the time from the request reaching the
+    application to its response starting (ms). The browser shows it in its network panel and in the
+    request's resource timing, which is how ``bench latency`` tells the ground station's own share of a
+    click from the transport's."""
+
+    def __init__(self, app: Any) -> None:
+        self.app = app
+
+    async def __call__(self, scope: Any, receive: Any, send: Any) -> None:
+        if scope.get("type") != "http":
+            await self.app(scope, receive, send)
+            return
+        t0 = time.perf_counter()
+
+        async def timed_send(message: Any) -> None:
+            if message.get("type") == "http.response.start":
+                dur = (time.perf_counter() - t0) * 1000.0
+                message = dict(message)
+                message["headers"] = [*message.get("headers", ()), (b"server-timing", f"app;dur={dur:.1f}".encode())]
+            await send(message)
+
+        await self.app(scope, receive, timed_send)
 
 
 def _log_clock(replay: Any) -> Any:

@@ -67,6 +67,9 @@ def test_click_on_the_manhole_is_accepted_with_its_goal(client):
     b = r.json()
     assert b["delivered"] and b["accepted"] and b["track_id"] == 1
     assert b["goal_m"] == pytest.approx(list(drone.goal))
+    # the station's own time, for the browser's network panel and bench latency: at least the drone's part
+    name, _, dur = r.headers["server-timing"].partition(";dur=")
+    assert name == "app" and float(dur) >= b["rtt_ms"] - 0.1
     req = drone.requests[-1]
     assert isinstance(req, m.TargetRequest) and req.pixel_uv == pytest.approx((e.cx_px, e.cy_px))
     s = c.get("/api/drones/drone1/state", headers=auth()).json()
