@@ -12,6 +12,9 @@ setup(
         Extension("onboard.detection._aamed_c", ["onboard/detection/native/aamed.c"],
                   extra_compile_args=_FLAGS, optional=True),
         Extension("sim._render_c", ["sim/native/render.c"], extra_compile_args=_FLAGS, optional=True),
+        # the manhole filter's darkness test (its pixels are NumPy's bit for bit)
+        Extension("onboard.detection._manhole_c", ["onboard/detection/native/manhole.c"],
+                  extra_compile_args=_FLAGS + ["-ffp-contract=off"], optional=True),
         # the shaft fit: no contraction into FMA beyond the fma() it writes (its points are NumPy's bit for
         # bit); no errno and no FP traps, so that its loops vectorise (the values are the same)
         Extension("onboard.descent._shaft_c", ["onboard/descent/native/shaft.c"],

@@ -17,7 +17,8 @@ labelled photographs with the AAMED paper's rule (:mod:`evaluation.ellipse_datas
 per photo at 640×480; ``--pictures OUT`` draws each photo's misses and false detections;
 ``--diagnose`` charges each missed label to the stage that lost it and sorts the false detections by
 kind (:mod:`evaluation.ellipse_diagnosis`).
-``aamed_native`` says whether AAMED ran its C kernel or the slower Python/OpenCV fallback.
+``aamed_native`` says whether AAMED ran its C kernel or the slower Python/OpenCV fallback,
+``filter_native`` the same of the manhole filter's darkness test (its NumPy fallback gives the same ratios).
 """
 
 from __future__ import annotations
@@ -613,6 +614,12 @@ def run(args: argparse.Namespace) -> int:
     if not native["aamed_native"]:
         native["aamed_native_reason"] = aamed.why_not_native()
         _progress(f"  AAMED runs its Python/OpenCV fallback: {native['aamed_native_reason']}")
+    from onboard.detection import manhole
+
+    native["filter_native"] = manhole.uses_native()  # the manhole filter's darkness test
+    if not native["filter_native"]:
+        native["filter_native_reason"] = manhole.why_not_native()
+        _progress(f"  the manhole filter's darkness test runs in NumPy: {native['filter_native_reason']}")
     out: dict[str, Any] = {}
     if args.dataset:
         sets = []

@@ -113,12 +113,15 @@ def conic_through(H: tuple, coefficients: tuple[float, float, float, float, floa
     (six coefficients) through the homography ``H`` (3 rows of 3 floats): an image conic carried onto
     the plane of :func:`plane_homography`."""
     A, B, C, D, E, F = coefficients
-    rows = ((A, B, D), (B, C, E), (D, E, F))
-    # CH = C H, then Q_ij = Σ_k H_ki (CH)_kj for the upper triangle
-    ch = [[r[0] * H[0][j] + r[1] * H[1][j] + r[2] * H[2][j] for j in range(3)] for r in rows]
-    q = [sum(H[k][i] * ch[k][j] for k in range(3)) for i, j in ((0, 0), (0, 1), (1, 1), (0, 2), (1, 2), (2, 2))]
-    scale = max(max(abs(x) for x in q), 1e-300)
-    return tuple(x / scale for x in q)  # type: ignore[return-value]
+    (h00, h01, h02), (h10, h11, h12), (h20, h21, h22) = H
+    # CH = C H (row by row), then Q_ij = Σ_k H_ki (CH)_kj for the upper triangle
+    a0, a1, a2 = A * h00 + B * h10 + D * h20, A * h01 + B * h11 + D * h21, A * h02 + B * h12 + D * h22
+    b0, b1, b2 = B * h00 + C * h10 + E * h20, B * h01 + C * h11 + E * h21, B * h02 + C * h12 + E * h22
+    d0, d1, d2 = D * h00 + E * h10 + F * h20, D * h01 + E * h11 + F * h21, D * h02 + E * h12 + F * h22
+    q = (h00 * a0 + h10 * b0 + h20 * d0, h00 * a1 + h10 * b1 + h20 * d1, h01 * a1 + h11 * b1 + h21 * d1,
+         h00 * a2 + h10 * b2 + h20 * d2, h01 * a2 + h11 * b2 + h21 * d2, h02 * a2 + h12 * b2 + h22 * d2)
+    scale = max(abs(q[0]), abs(q[1]), abs(q[2]), abs(q[3]), abs(q[4]), abs(q[5]), 1e-300)
+    return (q[0] / scale, q[1] / scale, q[2] / scale, q[3] / scale, q[4] / scale, q[5] / scale)
 
 
 def ellipse_from_points(uv: np.ndarray) -> Ellipse:

@@ -250,6 +250,7 @@ class ManholeResult:
 _RING_T = np.linspace(0, 2 * np.pi, 64, endpoint=False)[None, :]
 _RING_COS, _RING_SIN = np.cos(_RING_T), np.sin(_RING_T)
 _RING_RHO = np.concatenate((np.sqrt(np.linspace(0.0, 0.36, 8)), np.linspace(0.8, 0.95, 4), np.linspace(1.05, 1.25, 4)))[:, None]
+_RING_RADII = (8, 4)  # radii inside, in each band
 _RING_SIZES = (512, 256, 256)  # inside, the band just inside, the band just outside
 _GREYS = 257  # 0–255, and 256 for a sample off the image
 _MIDDLE = np.array([[-1, 0]])  # count + these, halved (floor): the middle sample(s) of a sorted count
@@ -275,16 +276,30 @@ def interior_ratio(image: np.ndarray, e: Ellipse) -> float:
 
 
 def interior_ratios(image: np.ndarray, ellipses: tuple[Ellipse, ...] | list[Ellipse]) -> np.ndarray:
-    """:func:`interior_ratio` (N,) of each of ``ellipses`` in the (H, W) uint8 ``image``, in one pass:
-    all samples rounded and read at once, each region's median from its histogram of greys (the samples
-    off the image not counted)."""
+    """:func:`interior_ratio` (N,) of each of ``ellipses`` in the (H, W) uint8 ``image``, in one pass.
+
+    In the C kernel ``onboard/detection/native/manhole.c`` when it is built (:func:`uses_native`),
+    in NumPy otherwise (all samples rounded and read at once, each region's median from its histogram
+    of greys); both read the same pixels and give the same ratios, bit for bit."""
+    if not isinstance(image, np.ndarray) or image.ndim != 2 or image.dtype != np.uint8:
+        raise ValueError(f"image must be a (H, W) uint8 array, got {getattr(image, 'dtype', type(image).__name__)} "
+                         f"of shape {getattr(image, 'shape', None)}")
     n = len(ellipses)
     if n == 0:
         return np.empty(0)
-    h, w = image.shape
     # Per ellipse: (cx, cy), (a, b) and the rotation's rows (c, −s), (s, c): u = cx + c·x − s·y, v = cy + s·x + c·y.
     geo = np.array([(e.cx_px, e.cy_px, e.a_px, e.b_px, math.cos(e.angle_rad), math.sin(e.angle_rad)) for e in ellipses],
-                   dtype=float).reshape(n, 6)[:, :, None, None]
+                   dtype=float).reshape(n, 6)
+    lib = _native_lib()
+    if lib is not None:
+        return _interior_ratios_native(lib, image, geo)
+    return _interior_ratios_numpy(image, geo)
+
+
+def _interior_ratios_numpy(image: np.ndarray, geo: np.ndarray) -> np.ndarray:
+    n = len(geo)
+    h, w = image.shape
+    geo = geo[:, :, None, None]
     centre, cs, sc = geo[:, 0:2], geo[:, 4:6], np.concatenate((-geo[:, 5:6], geo[:, 4:5]), axis=1)
     x = (_RING_RHO * geo[:, 2:3]) * _RING_COS  # (N, 1, 16, 64): ρ·a·cos t, as the per-ellipse form rounds it
     y = (_RING_RHO * geo[:, 3:4]) * _RING_SIN
@@ -305,6 +320,55 @@ def interior_ratios(image: np.ndarray, ellipses: tuple[Ellipse, ...] | list[Elli
     # max() of the brighter band (and of 1 grey level) as Python's: a NaN first argument wins.
     band = np.where(band_out > band_in, band_out, band_in)
     return inside_m / np.where(1.0 > band, 1.0, band)
+
+
+# The darkness test's C kernel (onboard/detection/native/manhole.c), with the NumPy code above as the fallback
+_NATIVE = "onboard.detection._manhole_c"
+_lib_state: dict = {}
+
+
+def _native_lib():
+    """The loaded kernel with its argument types declared, or None (see :func:`why_not_native`); kept
+    after the first call (every frame asks)."""
+    if "lib" in _lib_state:
+        return _lib_state["lib"]
+    import ctypes
+
+    from sewerdrone import native
+
+    vp, lg = ctypes.c_void_p, ctypes.c_long
+    _lib_state["lib"] = native.bind(_NATIVE, "the darkness test", {
+        "sd_interior_ratios": ([vp, lg, lg, lg, vp, lg, vp, lg, lg, vp, vp, vp], ctypes.c_int),
+    })
+    _lib_state["tables"] = tuple(np.ascontiguousarray(a.ravel(), dtype=float) for a in (_RING_RHO, _RING_COS, _RING_SIN))
+    return _lib_state["lib"]
+
+
+def uses_native() -> bool:
+    """Whether :func:`interior_ratios` runs in the C kernel."""
+    return _native_lib() is not None
+
+
+def why_not_native() -> str:
+    """Why the darkness test's C kernel is not used ('' when it is)."""
+    from sewerdrone import native
+
+    return "" if _native_lib() is not None else native.why_missing(_NATIVE)
+
+
+def _interior_ratios_native(lib, image: np.ndarray, geo: np.ndarray) -> np.ndarray:
+    if image.strides[1] != 1 or image.strides[0] < image.shape[1]:
+        image = np.ascontiguousarray(image)
+    geo = np.ascontiguousarray(geo, dtype=float)
+    rho, cos_t, sin_t = _lib_state["tables"]
+    out = np.empty(len(geo))
+    h, w = image.shape
+    rc = lib.sd_interior_ratios(image.ctypes.data, h, w, image.strides[0], geo.ctypes.data, len(geo),
+                                rho.ctypes.data, _RING_RADII[0], _RING_RADII[1], cos_t.ctypes.data, sin_t.ctypes.data,
+                                out.ctypes.data)
+    if rc != 0:
+        raise ValueError(f"the darkness test's kernel refused its arguments (code {rc})")
+    return out
 
 
 def _where(e: Ellipse) -> str:

@@ -227,12 +227,11 @@ def _interior_ratio_by_definition(image, e):
     return inside / max(band, 1.0)
 
 
-def test_interior_ratios_in_one_pass_equal_the_per_region_medians():
+def _ratio_cases(seed=7):
+    """A noisy image with dark-filled ellipses, and ellipses inside it, across its border and outside."""
     import cv2
 
-    from onboard.detection.manhole import interior_ratio, interior_ratios
-
-    rng = np.random.default_rng(7)
+    rng = np.random.default_rng(seed)
     image = rng.integers(0, 256, (480, 640)).astype(np.uint8)
     ellipses = []
     for k in range(300):  # inside, across the border (some regions off the image: NaN), wholly outside
@@ -244,13 +243,45 @@ def test_interior_ratios_in_one_pass_equal_the_per_region_medians():
             cv2.ellipse(image, (round(e.cx_px), round(e.cy_px)), (round(0.7 * e.a_px), round(0.7 * e.b_px)),
                         math.degrees(e.angle_rad), 0, 360, int(rng.integers(0, 40)), -1)
     ellipses.append(Ellipse(320.0, 240.0, 0.4, 0.3, 0.0, 0.5))  # sub-pixel: every sample on one pixel
+    return image, ellipses
+
+
+def _geo(ellipses):
+    return np.array([(e.cx_px, e.cy_px, e.a_px, e.b_px, math.cos(e.angle_rad), math.sin(e.angle_rad)) for e in ellipses])
+
+
+def test_interior_ratios_in_one_pass_equal_the_per_region_medians():
+    from onboard.detection import manhole
+    from onboard.detection.manhole import interior_ratio, interior_ratios
+
+    image, ellipses = _ratio_cases()
     want = np.array([_interior_ratio_by_definition(image, e) for e in ellipses])
-    got = interior_ratios(image, ellipses)
     assert np.isnan(want).sum() > 10 and (want < 0.5).sum() > 10  # the set covers both cases
-    np.testing.assert_array_equal(got, want)  # bit for bit, NaN where the definition gives NaN
+    # bit for bit, NaN where the definition gives NaN: as called (the kernel when built), and the NumPy path
+    np.testing.assert_array_equal(interior_ratios(image, ellipses), want)
+    np.testing.assert_array_equal(manhole._interior_ratios_numpy(image, _geo(ellipses)), want)
     for e, r in zip(ellipses[:20], want[:20]):
         assert interior_ratio(image, e) == r or (math.isnan(r) and math.isnan(interior_ratio(image, e)))
     assert interior_ratios(image, []).shape == (0,)
+    with pytest.raises(ValueError, match="image"):
+        interior_ratios(image.astype(float), ellipses[:1])
+
+
+def test_interior_ratios_kernel_reads_what_numpy_reads():
+    from onboard.detection import manhole
+
+    if not manhole.uses_native():
+        pytest.skip(f"C kernel onboard.detection._manhole_c is not built: {manhole.why_not_native()}")
+    lib = manhole._native_lib()
+    for seed in (1, 2):
+        image, ellipses = _ratio_cases(seed)
+        geo = _geo(ellipses)
+        want = manhole._interior_ratios_numpy(image, geo)
+        np.testing.assert_array_equal(manhole._interior_ratios_native(lib, image, geo), want)
+        # a view with a row stride (a crop) reads the crop's pixels
+        crop = image[40:400, 30:600]
+        np.testing.assert_array_equal(manhole._interior_ratios_native(lib, crop, geo),
+                                      manhole._interior_ratios_numpy(np.ascontiguousarray(crop), geo))
 
 
 def test_closed_form_conic_parameters_match_an_eigendecomposition():
