@@ -67,6 +67,12 @@ class SceneParams:
     label_gap_m: float = 0.22
 
 
+def _same_slot(t_s: float, last_s: float, period_s: float) -> bool:
+    """Whether ``t_s`` and ``last_s`` fall in one slot of the clock cut every ``period_s`` (never with a
+    period ≤ 0)."""
+    return period_s > 0 and math.floor(t_s / period_s) == math.floor(last_s / period_s)
+
+
 def viser_client_dir() -> Path:
     """The viser client build shipped in the wheel (``viser/client/build``)."""
     import viser
@@ -214,9 +220,11 @@ class Scene3D:
     # -- helpers ----------------------------------------------------------------------------
 
     def _due(self, drone_id: str, kind: str, period_s: float) -> bool:
+        """Once per ``period_s``, on the clock's boundaries (multiples of the period): kinds of one period
+        fall due together, so their messages reach the browser in one burst and cost it one redraw."""
         now = time.monotonic()
         k = (drone_id, kind)
-        if now - self._last.get(k, -1e9) < period_s:
+        if _same_slot(now, self._last.get(k, -1e9), period_s):
             return False
         self._last[k] = now
         return True
@@ -228,7 +236,7 @@ class Scene3D:
         now = time.monotonic()
         k = (drone_id, "pose")
         last_t = self._last.get(k, -1e9)
-        if now - last_t < p.pose_period_s:
+        if _same_slot(now, last_t, p.pose_period_s):
             return False
         sent = d.get("sent_pose")
         if sent is not None and now - last_t < p.pose_refresh_s:

@@ -12,6 +12,8 @@
   const IDLE_PERIOD_MS = 2000;
   const MESSAGE_HOLD_MS = 100;   // frames drawn after a scene message (lets transitions settle)
   const INPUT_HOLD_MS = 700;     // frames drawn after the operator's input (damped camera motion)
+  const COALESCE_MS = 60;        // messages this close together are one burst, drawn once
+  let burstStart = -1e9;
   const nativeRaf = window.requestAnimationFrame.bind(window);
   const stats = (window.__budget3d = { frames: 0, messages: 0, inputs: 0, maxFps: MAX_FPS });
   let queue = new Map(), nextId = 1, scheduled = false, timer = null, lastFrame = 0;
@@ -40,7 +42,9 @@
     if (scheduled || !queue.size) return;
     const now = performance.now();
     const period = now < dirtyUntil ? 1000 / MAX_FPS : IDLE_PERIOD_MS;
-    const wait = lastFrame + period - now;
+    // a burst of scene messages (the server sends what fell due together) is drawn once: the frame
+    // waits COALESCE_MS after the burst's first message (later ones do not push it further)
+    const wait = Math.max(lastFrame + period - now, burstStart + COALESCE_MS - now);
     scheduled = true;
     if (wait <= 1) nativeRaf(run);
     else timer = setTimeout(() => { timer = null; nativeRaf(run); }, wait);
@@ -58,7 +62,12 @@
   window.requestAnimationFrame = function (cb) { const id = nextId++; queue.set(id, cb); schedule(); return id; };
   window.cancelAnimationFrame = function (id) { queue.delete(id); };
 
-  const onMessage = () => { stats.messages++; markDirty(MESSAGE_HOLD_MS); };
+  const onMessage = () => {
+    stats.messages++;
+    const now = performance.now();
+    if (burstStart <= lastFrame) burstStart = now;   // the first message since the last frame
+    markDirty(MESSAGE_HOLD_MS);
+  };
   const NativeWS = window.WebSocket;
   window.WebSocket = class extends NativeWS {
     constructor(...args) { super(...args); this.addEventListener("message", onMessage); }

@@ -193,3 +193,19 @@ def test_a_hovering_drone_is_not_redrawn_until_it_moves_past_the_deadband():
         assert scene.sent.get("pose") == 3
     finally:
         scene.close()
+
+
+def test_kinds_of_one_period_fall_due_together_on_the_clocks_boundaries(monkeypatch):
+    from groundstation import scene3d
+
+    scene = scene3d.Scene3D.__new__(scene3d.Scene3D)  # only the clock's bookkeeping
+    scene._last = {}
+    now = [10.3]
+    monkeypatch.setattr(scene3d.time, "monotonic", lambda: now[0])
+    assert scene._due("d", "trail", 1.0)
+    now[0] = 10.95  # 0.65 s later but in the same slot: not yet
+    assert not scene._due("d", "trail", 1.0)
+    now[0] = 11.02
+    assert scene._due("d", "cloud", 1.0) and scene._due("d", "trail", 1.0)  # one burst, one redraw
+    now[0] = 11.5
+    assert not scene._due("d", "cloud", 1.0) and not scene._due("d", "trail", 1.0)
