@@ -18,7 +18,8 @@ per photo at 640×480; ``--pictures OUT`` draws each photo's misses and false de
 ``--diagnose`` charges each missed label to the stage that lost it and sorts the false detections by
 kind (:mod:`evaluation.ellipse_diagnosis`).
 ``aamed_native`` says whether AAMED ran its C kernel or the slower Python/OpenCV fallback,
-``filter_native`` the same of the manhole filter's darkness test (its NumPy fallback gives the same ratios).
+``manhole_native`` the same of the undistortion's remap and the manhole filter's darkness test (their
+OpenCV and NumPy fallbacks give the same pixels and ratios).
 """
 
 from __future__ import annotations
@@ -614,12 +615,12 @@ def run(args: argparse.Namespace) -> int:
     if not native["aamed_native"]:
         native["aamed_native_reason"] = aamed.why_not_native()
         _progress(f"  AAMED runs its Python/OpenCV fallback: {native['aamed_native_reason']}")
-    from onboard.detection import manhole
+    from onboard.detection import manhole_native
 
-    native["filter_native"] = manhole.uses_native()  # the manhole filter's darkness test
-    if not native["filter_native"]:
-        native["filter_native_reason"] = manhole.why_not_native()
-        _progress(f"  the manhole filter's darkness test runs in NumPy: {native['filter_native_reason']}")
+    native["manhole_native"] = manhole_native.uses_native()  # the undistortion's remap, the darkness test
+    if not native["manhole_native"]:
+        native["manhole_native_reason"] = manhole_native.why_not_native()
+        _progress(f"  undistortion and darkness test run in OpenCV and NumPy: {native['manhole_native_reason']}")
     out: dict[str, Any] = {}
     if args.dataset:
         sets = []

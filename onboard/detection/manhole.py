@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from onboard.detection import manhole_native
 from onboard.detection.aamed import AamedParams
 from onboard.detection.conics import coefficients_to_ellipse, conic_through, ellipse_coefficients, ellipse_to_conic, plane_homography
 from onboard.detection.contour import ContourParams
@@ -278,7 +279,7 @@ def interior_ratio(image: np.ndarray, e: Ellipse) -> float:
 def interior_ratios(image: np.ndarray, ellipses: tuple[Ellipse, ...] | list[Ellipse]) -> np.ndarray:
     """:func:`interior_ratio` (N,) of each of ``ellipses`` in the (H, W) uint8 ``image``, in one pass.
 
-    In the C kernel ``onboard/detection/native/manhole.c`` when it is built (:func:`uses_native`),
+    In the C kernel (:mod:`onboard.detection.manhole_native`) when it is built (:func:`uses_native`),
     in NumPy otherwise (all samples rounded and read at once, each region's median from its histogram
     of greys); both read the same pixels and give the same ratios, bit for bit."""
     if not isinstance(image, np.ndarray) or image.ndim != 2 or image.dtype != np.uint8:
@@ -290,9 +291,9 @@ def interior_ratios(image: np.ndarray, ellipses: tuple[Ellipse, ...] | list[Elli
     # Per ellipse: (cx, cy), (a, b) and the rotation's rows (c, −s), (s, c): u = cx + c·x − s·y, v = cy + s·x + c·y.
     geo = np.array([(e.cx_px, e.cy_px, e.a_px, e.b_px, math.cos(e.angle_rad), math.sin(e.angle_rad)) for e in ellipses],
                    dtype=float).reshape(n, 6)
-    lib = _native_lib()
+    lib = manhole_native.native_lib()
     if lib is not None:
-        return _interior_ratios_native(lib, image, geo)
+        return manhole_native.interior_ratios(lib, image, geo, _RING_RHO, _RING_RADII[0], _RING_RADII[1], _RING_COS, _RING_SIN)
     return _interior_ratios_numpy(image, geo)
 
 
@@ -322,53 +323,14 @@ def _interior_ratios_numpy(image: np.ndarray, geo: np.ndarray) -> np.ndarray:
     return inside_m / np.where(1.0 > band, 1.0, band)
 
 
-# The darkness test's C kernel (onboard/detection/native/manhole.c), with the NumPy code above as the fallback
-_NATIVE = "onboard.detection._manhole_c"
-_lib_state: dict = {}
-
-
-def _native_lib():
-    """The loaded kernel with its argument types declared, or None (see :func:`why_not_native`); kept
-    after the first call (every frame asks)."""
-    if "lib" in _lib_state:
-        return _lib_state["lib"]
-    import ctypes
-
-    from sewerdrone import native
-
-    vp, lg = ctypes.c_void_p, ctypes.c_long
-    _lib_state["lib"] = native.bind(_NATIVE, "the darkness test", {
-        "sd_interior_ratios": ([vp, lg, lg, lg, vp, lg, vp, lg, lg, vp, vp, vp], ctypes.c_int),
-    })
-    _lib_state["tables"] = tuple(np.ascontiguousarray(a.ravel(), dtype=float) for a in (_RING_RHO, _RING_COS, _RING_SIN))
-    return _lib_state["lib"]
-
-
 def uses_native() -> bool:
-    """Whether :func:`interior_ratios` runs in the C kernel."""
-    return _native_lib() is not None
+    """Whether :func:`interior_ratios` runs in the C kernel (:mod:`onboard.detection.manhole_native`)."""
+    return manhole_native.uses_native()
 
 
 def why_not_native() -> str:
     """Why the darkness test's C kernel is not used ('' when it is)."""
-    from sewerdrone import native
-
-    return "" if _native_lib() is not None else native.why_missing(_NATIVE)
-
-
-def _interior_ratios_native(lib, image: np.ndarray, geo: np.ndarray) -> np.ndarray:
-    if image.strides[1] != 1 or image.strides[0] < image.shape[1]:
-        image = np.ascontiguousarray(image)
-    geo = np.ascontiguousarray(geo, dtype=float)
-    rho, cos_t, sin_t = _lib_state["tables"]
-    out = np.empty(len(geo))
-    h, w = image.shape
-    rc = lib.sd_interior_ratios(image.ctypes.data, h, w, image.strides[0], geo.ctypes.data, len(geo),
-                                rho.ctypes.data, _RING_RADII[0], _RING_RADII[1], cos_t.ctypes.data, sin_t.ctypes.data,
-                                out.ctypes.data)
-    if rc != 0:
-        raise ValueError(f"the darkness test's kernel refused its arguments (code {rc})")
-    return out
+    return manhole_native.why_not_native()
 
 
 def _where(e: Ellipse) -> str:

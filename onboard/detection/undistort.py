@@ -6,6 +6,7 @@ import math
 
 import numpy as np
 
+from onboard.detection import manhole_native
 from sewerdrone.geometry import fisheye_rectify_maps, intrinsics_matrix
 from sewerdrone.messages import CameraInfo
 
@@ -56,8 +57,11 @@ class Undistorter:
         self.map_x, self.map_y = fisheye_rectify_maps(
             K, self.D if self.D is not None else np.zeros(4), (self.width, self.height), self.K_undistorted
         )
-        # Fixed-point maps remap about twice as fast as float maps, with 1/32-pixel precision.
+        # Fixed-point maps, with 1/32-pixel precision: what the detector was tuned on (OpenCV 5's remap of the
+        # float maps is as fast, but its pixels differ by up to 4 grey levels, and F and the centre error with
+        # them); remapped by the C kernel (manhole_native.remap) when it is built, else by OpenCV.
         self._m1, self._m2 = cv2.convertMaps(self.map_x, self.map_y, cv2.CV_16SC2)
+        self._plan = manhole_native.remap_plan(self._m1, self._m2, (self.raw_height, self.raw_width)) if manhole_native.uses_native() else None
 
     def matches(self, camera_info: CameraInfo) -> bool:
         """True when ``camera_info`` has the intrinsics these maps were built for."""
@@ -81,6 +85,9 @@ class Undistorter:
             raise ValueError(f"gray must have dtype uint8, got {gray.dtype}")
         if self._identity:
             return gray
+        lib = manhole_native.native_lib() if self._plan is not None else None
+        if lib is not None:  # the same pixels as OpenCV's, with about 2/3 of its CPU time, on this thread
+            return manhole_native.remap(lib, gray, self._plan)
         return cv2.remap(gray, self._m1, self._m2, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
 
     def valid_mask(self) -> np.ndarray:

@@ -27,10 +27,10 @@ def test_bench_cli_prints_one_json_object(capsys):
 
     assert out["aamed_native"] is aamed.uses_native()
     assert out["aamed_native"] or out["aamed_native_reason"]
-    from onboard.detection import manhole
+    from onboard.detection import manhole_native
 
-    assert out["filter_native"] is manhole.uses_native()
-    assert out["filter_native"] or out["filter_native_reason"]
+    assert out["manhole_native"] is manhole_native.uses_native()
+    assert out["manhole_native"] or out["manhole_native_reason"]
     assert out["aamed_ms_p50"] > 0
     assert out["synth_ellipses_images"] == 2 and 0 <= out["synth_ellipses_aamed_f1"] <= 1
 

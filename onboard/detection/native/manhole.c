@@ -1,10 +1,18 @@
-/* The manhole filter's darkness test (onboard/detection/manhole.py, interior_ratios), loaded with
- * ctypes (see sewerdrone/native.py). No Python API is used.
+/* Per-frame kernels of the manhole detection (onboard/detection), loaded with ctypes (see
+ * sewerdrone/native.py). No Python API is used.
  *
- * The Python wrapper checks the image (2-D uint8, C-contiguous), the ellipses' array ((N, 6) float64:
- * cx, cy, a, b, cos(angle), sin(angle)) and the sample pattern's tables before calling; this function
- * reads the image only at indices it has checked against its size.
+ * sd_remap_packed (sd_remap_fixed for the border): the undistortion (onboard/detection/undistort.py,
+ * Undistorter.apply), what OpenCV's cv2.remap computes for a uint8 image with fixed-point maps (CV_16SC2
+ * integer positions and CV_16UC1 1/32-pixel fractions from cv2.convertMaps), INTER_LINEAR,
+ * BORDER_CONSTANT 0, bit for bit: the
+ * bilinear weights at fractions (i/32, j/32) scaled by 2^15 are exact integers (multiples of 32), the
+ * sum is rounded by + 2^14 >> 15, a neighbour outside the image counts as 0, and a pixel whose
+ * neighbourhood lies wholly outside is 0. One thread (the caller runs it on its own).
  *
+ * sd_interior_ratios: the manhole filter's darkness test (onboard/detection/manhole.py,
+ * interior_ratios). The Python wrapper checks the image (2-D uint8, unit column stride), the
+ * ellipses' array ((N, 6) float64: cx, cy, a, b, cos(angle), sin(angle)) and the sample pattern's
+ * tables before calling; this function reads the image only at indices it has checked against its size.
  * What is computed is what the NumPy path computes, operation for operation, in double precision, built
  * with -ffp-contract=off (no fused multiply-add): each sample at x = (rho·a)·cos t, y = (rho·b)·sin t,
  * u = rint((cx + c·x) − s·y), v = rint((cy + s·x) + c·y) (rint: round half to even, as np.rint), with
@@ -70,6 +78,83 @@ int sd_interior_ratios(const uint8_t *image, long h, long w, long stride, const 
         double band = band_out > band_in ? band_out : band_in;
         band = 1.0 > band ? 1.0 : band;
         ratios[i] = inside / band;
+    }
+    return 0;
+}
+
+/* The bilinear weights of each 1/32-pixel fraction (fx + 32 fy), scaled by 2^15: exact integers. */
+static int32_t remap_weights[1024][4];
+static int remap_weights_ready = 0;
+
+static void init_remap_weights(void) {
+    for (int f = 0; f < 1024; f++) {
+        const int fx = f & 31, fy = f >> 5;
+        remap_weights[f][0] = (32 - fx) * (32 - fy) * 32;
+        remap_weights[f][1] = fx * (32 - fy) * 32;
+        remap_weights[f][2] = (32 - fx) * fy * 32;
+        remap_weights[f][3] = fx * fy * 32;
+    }
+    remap_weights_ready = 1;
+}
+
+/* dst (out_h × out_w, row stride dst_stride) = remap of src (h × w, row stride src_stride) through the
+ * fixed-point maps xy (out_h × out_w pairs of int16: integer x, y) and frac (out_h × out_w uint16:
+ * fraction x + 32 · fraction y, in 1/32 pixel). Returns 0, or -1 for bad sizes. */
+int sd_remap_fixed(const uint8_t *src, long h, long w, long src_stride, const int16_t *xy, const uint16_t *frac,
+                   long out_h, long out_w, uint8_t *dst, long dst_stride) {
+    if (!src || !xy || !frac || !dst) return -1;
+    if (h < 2 || w < 2 || src_stride < w || out_h <= 0 || out_w <= 0 || dst_stride < out_w) return -1;
+    if (!remap_weights_ready) init_remap_weights();
+    for (long r = 0; r < out_h; r++) {
+        const int16_t *m = xy + 2 * r * out_w;
+        const uint16_t *f = frac + r * out_w;
+        uint8_t *d = dst + r * dst_stride;
+        for (long c = 0; c < out_w; c++) {
+            const long x = m[2 * c], y = m[2 * c + 1];
+            const int32_t *wt = remap_weights[f[c] & 1023];
+            int32_t sum;
+            if ((unsigned long)x < (unsigned long)(w - 1) && (unsigned long)y < (unsigned long)(h - 1)) {
+                const uint8_t *p = src + y * src_stride + x;
+                sum = p[0] * wt[0] + p[1] * wt[1] + p[src_stride] * wt[2] + p[src_stride + 1] * wt[3];
+            } else if (x >= w || x + 1 < 0 || y >= h || y + 1 < 0) {
+                d[c] = 0;  /* the whole neighbourhood outside: the border value */
+                continue;
+            } else {  /* part of it outside: those neighbours are the border value 0 */
+                const int x_in = x >= 0 && x < w, x1_in = x + 1 >= 0 && x + 1 < w;
+                const int y_in = y >= 0 && y < h, y1_in = y + 1 >= 0 && y + 1 < h;
+                sum = 0;
+                if (y_in && x_in) sum += src[y * src_stride + x] * wt[0];
+                if (y_in && x1_in) sum += src[y * src_stride + x + 1] * wt[1];
+                if (y1_in && x_in) sum += src[(y + 1) * src_stride + x] * wt[2];
+                if (y1_in && x1_in) sum += src[(y + 1) * src_stride + x + 1] * wt[3];
+            }
+            d[c] = (uint8_t)((sum + (1 << 14)) >> 15);
+        }
+    }
+    return 0;
+}
+
+/* The same remap through a packed map: packed[i] = (y · w + x) << 10 | fraction for the output pixels
+ * whose 2x2 neighbourhood lies inside the (contiguous, h × w) src; the others (border[0 .. n_border))
+ * are remapped from xy and frac as sd_remap_fixed does. dst is contiguous, n = out_h · out_w. */
+int sd_remap_packed(const uint8_t *src, long h, long w, const uint32_t *packed, long n, const int32_t *border,
+                    long n_border, const int16_t *xy, const uint16_t *frac, long out_w, uint8_t *dst) {
+    if (!src || !packed || !dst || (n_border > 0 && (!border || !xy || !frac))) return -1;
+    if (h < 2 || w < 2 || n <= 0 || out_w <= 0 || h * w > (1L << 22)) return -1;
+    if (!remap_weights_ready) init_remap_weights();
+    const long last = (h - 1) * w - 2;  /* the largest offset whose 2x2 neighbourhood is in the image */
+    for (long i = 0; i < n; i++) {
+        const uint32_t v = packed[i];
+        const long off = (long)(v >> 10);
+        if (off > last) continue;  /* a border pixel (in the border list): guards the reads as well */
+        const int32_t *wt = remap_weights[v & 1023];
+        const uint8_t *p = src + off;
+        dst[i] = (uint8_t)((p[0] * wt[0] + p[1] * wt[1] + p[w] * wt[2] + p[w + 1] * wt[3] + (1 << 14)) >> 15);
+    }
+    for (long k = 0; k < n_border; k++) {
+        const long i = border[k];
+        if (i < 0 || i >= n) return -1;
+        sd_remap_fixed(src, h, w, w, xy + 2 * i, frac + i, 1, 1, dst + i, 1);
     }
     return 0;
 }

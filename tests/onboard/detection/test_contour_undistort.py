@@ -70,3 +70,34 @@ def test_undistorter_with_a_larger_output_keeps_the_field_of_view():
     assert uv_b[0, 0] / 914 == pytest.approx(uv_s[0, 0] / 640, abs=0.01)
     with pytest.raises(ValueError, match="size_wh"):
         Undistorter(ci, size_wh=(4, 4))
+
+
+def test_undistorter_kernel_gives_opencvs_fixed_point_pixels():
+    """The C kernel's remap (issue 18) is cv2.remap of the same fixed-point maps, bit for bit: on the
+    tracking camera's maps (also at a larger output size) and on random maps that reach past every edge."""
+    import cv2
+
+    from onboard.detection import manhole_native
+
+    if not manhole_native.uses_native():
+        pytest.skip(f"C kernel onboard.detection._manhole_c is not built: {manhole_native.why_not_native()}")
+    rng = np.random.default_rng(5)
+    ci = tracking_camera_info()
+    frame = rng.integers(0, 256, (ci.height, ci.width)).astype(np.uint8)
+    for und in (Undistorter(ci), Undistorter(ci, focal_scale=1.0, size_wh=(914, 686))):
+        assert und._plan is not None
+        want = cv2.remap(frame, und._m1, und._m2, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+        np.testing.assert_array_equal(und.apply(frame), want)
+    lib = manhole_native.native_lib()
+    src = rng.integers(0, 256, (50, 70)).astype(np.uint8)
+    mx = rng.uniform(-3, 73, (40, 90)).astype(np.float32)
+    my = rng.uniform(-3, 53, (40, 90)).astype(np.float32)
+    m1, m2 = cv2.convertMaps(mx, my, cv2.CV_16SC2)
+    plan = manhole_native.remap_plan(m1, m2, src.shape)
+    assert 0 < plan.border.size < m2.size  # some pixels at or past an edge, some inside
+    want = cv2.remap(src, m1, m2, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+    np.testing.assert_array_equal(manhole_native.remap(lib, src, plan), want)
+    np.testing.assert_array_equal(manhole_native.remap(lib, np.asfortranarray(src), plan), want)  # any layout
+    with pytest.raises(ValueError, match="src"):
+        manhole_native.remap(lib, src[:10], plan)
+    assert manhole_native.remap_plan(m1, m2, (4096, 2048)) is None  # past 22-bit offsets: OpenCV's

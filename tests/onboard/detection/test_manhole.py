@@ -268,20 +268,22 @@ def test_interior_ratios_in_one_pass_equal_the_per_region_medians():
 
 
 def test_interior_ratios_kernel_reads_what_numpy_reads():
-    from onboard.detection import manhole
+    from onboard.detection import manhole, manhole_native
 
     if not manhole.uses_native():
         pytest.skip(f"C kernel onboard.detection._manhole_c is not built: {manhole.why_not_native()}")
-    lib = manhole._native_lib()
+    lib = manhole_native.native_lib()
+
+    def kernel(image, geo):
+        return manhole_native.interior_ratios(lib, image, geo, manhole._RING_RHO, *manhole._RING_RADII, manhole._RING_COS, manhole._RING_SIN)
+
     for seed in (1, 2):
         image, ellipses = _ratio_cases(seed)
         geo = _geo(ellipses)
-        want = manhole._interior_ratios_numpy(image, geo)
-        np.testing.assert_array_equal(manhole._interior_ratios_native(lib, image, geo), want)
+        np.testing.assert_array_equal(kernel(image, geo), manhole._interior_ratios_numpy(image, geo))
         # a view with a row stride (a crop) reads the crop's pixels
         crop = image[40:400, 30:600]
-        np.testing.assert_array_equal(manhole._interior_ratios_native(lib, crop, geo),
-                                      manhole._interior_ratios_numpy(np.ascontiguousarray(crop), geo))
+        np.testing.assert_array_equal(kernel(crop, geo), manhole._interior_ratios_numpy(np.ascontiguousarray(crop), geo))
 
 
 def test_closed_form_conic_parameters_match_an_eigendecomposition():
