@@ -86,6 +86,9 @@ int sd_interior_ratios(const uint8_t *image, long h, long w, long stride, const 
 static int32_t remap_weights[1024][4];
 static int remap_weights_ready = 0;
 
+#if defined(__GNUC__)
+__attribute__((constructor))  /* filled when the library loads, before any thread can call the remap */
+#endif
 static void init_remap_weights(void) {
     for (int f = 0; f < 1024; f++) {
         const int fx = f & 31, fy = f >> 5;
