@@ -11,7 +11,9 @@ ground), then:
 * **drawn frames per second**: how many of the camera's frames the page drew, per second;
 * **click → reply**: clicks on the camera's image go the whole way: page → ground station → Zenoh →
   the mission's own target queryable (which asks the detector) → back to the page
-  (``window.gs.clicks``); clicks land on bare ground, so the mission is not sent anywhere.
+  (``window.gs.clicks``); clicks land on bare ground, so the mission is not sent anywhere. They come at
+  an operator's quick pace (``--click-interval``, 0.6 s), within the ground station's rate limit, so each
+  goes to the drone (``clicks_rate_limited`` counts any that did not).
 
 Targets on a 2-core machine with everything running: capture → drawn p95 ≤ 150 ms, ≥ 20 frames/s
 drawn with the 3D view open, click → reply p95 ≤ 100 ms. ``--json`` prints the figures
@@ -43,11 +45,15 @@ DRONE = "bench"
 #: Where the clicks land (CSS pixels of the 640 px wide camera canvas): the bottom corners, ground
 #: right below and beside the drone, never a manhole.
 CLICK_SPOTS = ((24.0, 462.0), (616.0, 462.0), (40.0, 440.0), (600.0, 440.0))
+CLICK_INTERVAL_S = 0.6
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seconds", type=float, default=10.0, help="how long to measure drawn frames (default 10)")
-    parser.add_argument("--clicks", type=int, default=30, help="number of clicks to time (default 30)")
+    parser.add_argument("--clicks", type=int, default=60, help="number of clicks to time (default 60)")
+    parser.add_argument("--click-interval", type=float, default=CLICK_INTERVAL_S,
+                        help=f"seconds from one click to the next (default {CLICK_INTERVAL_S}: a quick operator, "
+                             "within the ground station's 2 targets a second, so every click reaches the drone)")
     parser.add_argument("--no-3d", action="store_true", help="measure with the 3D view closed (for comparison)")
     parser.add_argument("--no-fly", action="store_true", help="measure on the ground (no take-off)")
     parser.add_argument("--timeout", type=float, default=240.0, help="give up after this many seconds (default 240)")
@@ -106,7 +112,8 @@ def _wait(pred: Any, limit_s: float, what: str, deadline: float) -> None:
     raise RuntimeError(f"timed out waiting for {what}")
 
 
-def measure(*, seconds: float = 10.0, clicks: int = 30, three_d: bool = True, fly: bool = True,
+def measure(*, seconds: float = 10.0, clicks: int = 60, click_interval_s: float = CLICK_INTERVAL_S,
+            three_d: bool = True, fly: bool = True,
             timeout_s: float = 240.0, chromium: str = CHROMIUM, browser: Any = None) -> dict[str, Any]:
     """Run the real stack and the page; returns the figures (see the module docstring).
 
@@ -170,8 +177,8 @@ def measure(*, seconds: float = 10.0, clicks: int = 30, three_d: bool = True, fl
             time.sleep(2.0)  # the page settles (first 3D frames, first detections)
             _say(f"measuring drawn frames for {seconds:.0f} s (3D view {'open' if three_d_open else 'closed'})…")
             page.evaluate("window.gs.draws = []")
-            frames_3d = lambda: next((f.evaluate("window.__budget3d ? window.__budget3d.frames : 0")  # noqa: E731
-                                      for f in page.frames if "/viser/" in f.url), 0)
+            frames_3d = lambda: next((f.evaluate("window.__budget3d ? [window.__budget3d.frames, window.__budget3d.messages]"  # noqa: E731
+                                                 " : [0, 0]") for f in page.frames if "/viser/" in f.url), [0, 0])
             b0 = frames_3d()
             st0 = api.state()
             t0_ms = time.time() * 1000.0
@@ -183,7 +190,10 @@ def measure(*, seconds: float = 10.0, clicks: int = 30, three_d: bool = True, fl
             lat = [d["drawn_ms"] - d["stamp_ms"] for d in draws if d["stamp_ms"] >= t0_ms and d["drawn_ms"] <= t1_ms]
             _say(f"timing {clicks} clicks through the mission's target queryable…")
             n0 = page.evaluate("window.gs.clicks.length")
+            next_click = time.monotonic()
             for i in range(clicks):
+                time.sleep(max(0.0, next_click - time.monotonic()))
+                next_click = time.monotonic() + click_interval_s
                 x, y = CLICK_SPOTS[i % len(CLICK_SPOTS)]
                 page.click("#camera", position={"x": x, "y": y})
                 page.wait_for_function(f"window.gs.clicks.length >= {n0 + i + 1}", timeout=15000)
@@ -212,12 +222,15 @@ def measure(*, seconds: float = 10.0, clicks: int = 30, three_d: bool = True, fl
         "click_rtt_p50_ms": _percentile(rtts, 50),
         "click_rtt_p95_ms": _percentile(rtts, 95),
         "clicks": len(rtts),
+        "click_interval_s": click_interval_s,
+        "clicks_rate_limited": sum(1 for c in click_data if c.get("status") == 429),  # answered without the drone
         "click_replies": reasons[:4],
         # where a click's time went (p95 of each part): the page (before the request left and after the
         # reply came), the transport, the ground station (its Server-Timing less the drone's part), the drone
         "click_split_p95_ms": {k: _percentile(v, 95) for k, v in split.items()},
         "three_d": three_d_open,
-        "three_d_frames_per_s": round((b1 - b0) / seconds, 2),
+        "three_d_frames_per_s": round((b1[0] - b0[0]) / seconds, 2),
+        "three_d_messages_per_s": round((b1[1] - b0[1]) / seconds, 2),  # scene messages the 3D view applied
         "mission_state": _mission(st1) or _mission(st0),
         "detector_overlay": overlay,
         "target_capture_to_drawn_p95_ms": TARGET_CAPTURE_TO_DRAWN_P95_MS,
@@ -264,11 +277,13 @@ def _click_split(clicks: list[dict[str, Any]], timings: list[dict[str, float]]) 
 
 
 def run(args: argparse.Namespace) -> int:
-    if args.seconds <= 0 or args.clicks < 1 or args.timeout <= 0:
-        print("bench latency: --seconds and --timeout must be positive, --clicks ≥ 1", file=sys.stderr)
+    if args.seconds <= 0 or args.clicks < 1 or args.timeout <= 0 or not 0 <= args.click_interval <= 10:
+        print("bench latency: --seconds and --timeout must be positive, --clicks ≥ 1, --click-interval within [0, 10] s",
+              file=sys.stderr)
         return 2
     try:
-        res = measure(seconds=args.seconds, clicks=args.clicks, three_d=not args.no_3d, fly=not args.no_fly,
+        res = measure(seconds=args.seconds, clicks=args.clicks, click_interval_s=args.click_interval,
+                      three_d=not args.no_3d, fly=not args.no_fly,
                       timeout_s=args.timeout, chromium=args.chromium)
     except (FileNotFoundError, RuntimeError) as exc:
         print(f"bench latency: {exc}", file=sys.stderr)

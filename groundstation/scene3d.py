@@ -11,8 +11,10 @@ All updates come from the ground station's processing thread (:class:`GroundStat
 from a Zenoh callback. The scene has a budget so the 3D view never costs the camera (each update is
 a message every browser must apply and redraw): the pose at 2.5 Hz, the flown path once a second as one
 line object of at most ``trail_max_points`` points, the ToF cloud once a second decimated to at most
-``cloud_max_points`` points, everything else only when it changed. The browser side of the budget
-(render on change) is ``groundstation/ui/budget3d.js``. Labels are placed so they do not overlap.
+``cloud_max_points`` points, a known manhole at most once a second, the plan twice, everything else
+only when it changed. Periods fall on the clock's boundaries, so what falls due together reaches the
+browser as one burst (one redraw); a hovering drone's pose and ToF cloud are re-sent only past a 2 cm / 2° deadband.
+The browser side of the budget (render on change) is ``groundstation/ui/budget3d.js``. Labels are placed so they do not overlap.
 """
 
 from __future__ import annotations
@@ -52,13 +54,17 @@ class SceneParams:
     reached_tolerance_m: float = 0.15
     pose_period_s: float = 0.4
     # a hovering drone's pose is re-sent only when it moved by more than these (a pixel or two at the
-    # view's scale) or after pose_refresh_s: every update is a redraw in every browser
-    pose_deadband_m: float = 0.01
-    pose_deadband_deg: float = 1.0
+    # 3D view's scale, ~1.5 cm a pixel across 10 m) or after pose_refresh_s: every update is a redraw
+    # in every browser
+    pose_deadband_m: float = 0.02
+    pose_deadband_deg: float = 2.0
     pose_refresh_s: float = 2.0
     trail_period_s: float = 1.0
     trail_max_points: int = 400
     cloud_period_s: float = 1.0
+    cloud_refresh_s: float = 3.0  # the cloud of a drone that stays within the pose deadband
+    plan_period_s: float = 0.5
+    manhole_period_s: float = 1.0  # a known manhole redrawn at most this often (a new one at once)
     survey_period_s: float = 0.2  # ToF frames fused into the live survey at most this often
     survey_draw_period_s: float = 1.0
     survey_max_points: int = 80_000
@@ -232,20 +238,27 @@ class Scene3D:
     def _pose_due(self, drone_id: str, d: dict[str, Any], pos: np.ndarray, wxyz: np.ndarray) -> bool:
         """The pose at most every ``pose_period_s``, and then only when it moved past the deadband (or
         ``pose_refresh_s`` passed)."""
+        return self._moved_due(drone_id, d, "pose", pos, wxyz, self.params.pose_period_s, self.params.pose_refresh_s)
+
+    def _moved_due(self, drone_id: str, d: dict[str, Any], kind: str, pos: np.ndarray, wxyz: np.ndarray,
+                   period_s: float, refresh_s: float) -> bool:
+        """Due once per ``period_s`` (on the clock's boundaries, as :meth:`_due`), and then only if the drone
+        moved past the pose deadband since ``kind`` was last sent, or ``refresh_s`` passed."""
         p = self.params
         now = time.monotonic()
-        k = (drone_id, "pose")
+        k = (drone_id, kind)
         last_t = self._last.get(k, -1e9)
-        if _same_slot(now, last_t, p.pose_period_s):
+        if _same_slot(now, last_t, period_s):
             return False
-        sent = d.get("sent_pose")
-        if sent is not None and now - last_t < p.pose_refresh_s:
+        pos, wxyz = np.asarray(pos, float), np.asarray(wxyz, float)
+        sent = d.get(f"sent_{kind}")
+        if sent is not None and now - last_t < refresh_s:
             q0, q1 = sent[1] / np.linalg.norm(sent[1]), wxyz / np.linalg.norm(wxyz)
             turned_deg = math.degrees(2.0 * math.acos(min(1.0, abs(float(np.dot(q0, q1))))))
             if float(np.linalg.norm(pos - sent[0])) < p.pose_deadband_m and turned_deg < p.pose_deadband_deg:
                 return False
         self._last[k] = now
-        d["sent_pose"] = (pos.copy(), wxyz.copy())
+        d[f"sent_{kind}"] = (pos.copy(), wxyz.copy())
         return True
 
     def _d(self, drone_id: str) -> dict[str, Any]:
@@ -369,6 +382,8 @@ class Scene3D:
             old = d["manholes"].get(mh.track_id)
             if old is not None and np.linalg.norm(old[0] - c) < 0.01 and abs(old[1] - mh.diameter_m) < 0.01:
                 continue
+            if old is not None and not self._due(drone_id, f"manhole{mh.track_id}", self.params.manhole_period_s):
+                continue  # a tracked manhole's estimate wanders by centimetres at the detector's rate
             d["manholes"][mh.track_id] = (c, mh.diameter_m)
             self.server.scene.add_line_segments(f"{root}/{mh.track_id}", circle_segments(c, mh.diameter_m / 2),
                                                 (255, 60, 200), thickness=0.015)
@@ -384,7 +399,7 @@ class Scene3D:
         if not msg.ok or len(wps) == 0:
             return
         key = tuple(np.round(wps, 2).ravel())
-        if key == d.get("drawn_plan") or not self._due(drone_id, "plan", 0.5):
+        if key == d.get("drawn_plan") or not self._due(drone_id, "plan", self.params.plan_period_s):
             return  # unchanged (the planner repeats itself at the ToF rate), or redrawn just now
         d["drawn_plan"] = key
         self._count("plan")
@@ -462,8 +477,9 @@ class Scene3D:
         if info is None or vehicle is None or (info.height, info.width) != depth.shape:
             return
         self._grow_survey(drone_id, depth, info, vehicle)
-        if not self._due(drone_id, "cloud", self.params.cloud_period_s):
-            return
+        if not self._moved_due(drone_id, self._d(drone_id), "cloud", vehicle.position_m, vehicle.orientation_wxyz,
+                               self.params.cloud_period_s, self.params.cloud_refresh_s):
+            return  # once a second, and a still drone's (a hover's) only every cloud_refresh_s
         pts = tof_points_map(depth, info, T_map_base(vehicle.position_m, vehicle.orientation_wxyz),
                              stride=self.params.cloud_stride_px)
         if len(pts) == 0:

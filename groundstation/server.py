@@ -133,6 +133,8 @@ def run_server(settings: GroundStationSettings, *, link: Any = None, replay: Any
     def _announce() -> None:
         while not server.started and not server.should_exit:
             time.sleep(0.02)
+        if server.started:
+            _freeze_startup_objects()
         if server.started and announce is not None:
             announce(url)
 
@@ -143,3 +145,14 @@ def run_server(settings: GroundStationSettings, *, link: Any = None, replay: Any
         app.state.gs.close()
         sock.close()
     return 0
+
+
+def _freeze_startup_objects() -> None:
+    """Everything built at start-up (FastAPI's routes, viser's client and scene, the imported modules) to
+    the collector's permanent generation: its full collections then scan only what came later. Without
+    it one of them took 55–210 ms in a running ground station, a click's answer held up as long."""
+    import gc
+
+    gc.collect()
+    gc.freeze()
+

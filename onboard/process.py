@@ -42,6 +42,10 @@ class OnboardSettings:
     forward_vio: bool = True
     tick_rate_hz: float = 20.0
     connect_retry_s: float = 2.0
+    # OpenCV's own thread pool (0: OpenCV's default, one thread a core). The nodes already run one frame
+    # each on their own threads; a pool under them spends CPU on hand-offs that the companion computer's
+    # other work needs (measured: cv2.remap 1.61 ms of CPU on 2 threads, 1.14 ms on one).
+    opencv_threads: int = 1
     mission: MissionSettings = field(default_factory=MissionSettings)
     bridge: BridgeSettings = field(default_factory=BridgeSettings)
 
@@ -52,6 +56,8 @@ class OnboardSettings:
             raise SettingsError("onboard.algorithm", f"must be 'aamed' or 'contour', got {self.algorithm!r}")
         check_range("onboard.tick_rate_hz", self.tick_rate_hz, 5.0, 100.0)
         check_range("onboard.connect_retry_s", self.connect_retry_s, 0.1, 60.0)
+        if isinstance(self.opencv_threads, bool) or not isinstance(self.opencv_threads, int) or not 0 <= self.opencv_threads <= 256:
+            raise SettingsError("onboard.opencv_threads", f"must be an integer in [0, 256] (0: OpenCV's default), got {self.opencv_threads!r}")
 
 
 class OnboardProcess:
@@ -83,6 +89,10 @@ class OnboardProcess:
         stamp_clock_ns: Any = None,
         lockstep: bool = False,
     ) -> None:
+        if settings.opencv_threads:
+            import cv2
+
+            cv2.setNumThreads(settings.opencv_threads)
         self._clock = clock
         self._stamp_clock_ns = stamp_clock_ns
         self.lockstep = bool(lockstep)
@@ -200,6 +210,10 @@ class OnboardProcess:
 
     def run(self, *, duration_s: float | None = None) -> None:
         """Tick the mission at ``tick_rate_hz`` until :attr:`stop_event` is set (or ``duration_s``)."""
+        import gc
+
+        gc.collect()
+        gc.freeze()  # the start-up's objects (modules, nodes, kernels) out of every later full collection
         period = 1.0 / self.settings.tick_rate_hz
         t_end = math.inf if duration_s is None else time.monotonic() + duration_s
         next_t = time.monotonic()

@@ -108,3 +108,8 @@ def test_latency_bench_measures_the_real_stack_with_the_3d_view_open():
     assert res["three_d"] is True and res["frames_drawn"] > 0 and res["drawn_fps"] > 0
     assert res["clicks"] == 3 and all(r and r != "None" for r in res["click_replies"]), res["click_replies"]
     assert {"capture_to_drawn_p95_ms", "drawn_fps", "click_rtt_p95_ms", "three_d", "load_avg_1min"} <= set(res)
+    # at an operator's pace every click reaches the drone, and its time is split into parts that add up
+    assert res["clicks_rate_limited"] == 0 and res["click_replies"] == ["no ellipse here"], res["click_replies"]
+    split = res["click_split_p95_ms"]
+    assert set(split) == {"page", "transport", "ground_station", "drone"} and all(v >= 0 for v in split.values())
+    assert split["drone"] > 0 and sum(split.values()) >= res["click_rtt_p50_ms"]

@@ -184,12 +184,12 @@ def test_a_hovering_drone_is_not_redrawn_until_it_moves_past_the_deadband():
 
         scene.update("d1", "pose", pose(0.0), _State())
         assert scene.sent.get("pose") == 1
-        for dx in (0.002, -0.004, 0.006):  # a hover's wobble: nothing to redraw
-            scene.update("d1", "pose", pose(dx, yaw_deg=0.3), _State())
+        for dx in (0.004, -0.008, 0.015):  # a hover's wobble: nothing to redraw
+            scene.update("d1", "pose", pose(dx, yaw_deg=0.8), _State())
         assert scene.sent.get("pose") == 1
-        scene.update("d1", "pose", pose(0.015), _State())  # 15 mm: drawn
+        scene.update("d1", "pose", pose(0.025), _State())  # 25 mm: drawn
         assert scene.sent.get("pose") == 2
-        scene.update("d1", "pose", pose(0.015, yaw_deg=2.0), _State())  # turned 2°: drawn
+        scene.update("d1", "pose", pose(0.025, yaw_deg=3.0), _State())  # turned 3°: drawn
         assert scene.sent.get("pose") == 3
     finally:
         scene.close()

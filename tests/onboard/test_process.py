@@ -75,6 +75,28 @@ def test_bad_mavlink_url_is_a_settings_error():
         OnboardSettings(mavlink_url="nonsense")
 
 
+def test_opencv_runs_on_the_threads_the_settings_give():
+    import cv2
+
+    from sewerdrone.link import InMemoryLink
+    from sewerdrone.settings import LinkSettings
+
+    for bad in (-1, 1.5, True, 1000):
+        with pytest.raises(SettingsError, match="opencv_threads"):
+            OnboardSettings(opencv_threads=bad)
+    before = cv2.getNumThreads()
+    try:
+        cv2.setNumThreads(0)
+        link = InMemoryLink()
+        OnboardProcess(LinkSettings(drone_id="t"), OnboardSettings(detection=False, descent=False), link=link)
+        assert cv2.getNumThreads() == 1
+        OnboardProcess(LinkSettings(drone_id="t"), OnboardSettings(detection=False, descent=False, opencv_threads=2), link=link)
+        assert cv2.getNumThreads() == 2
+        link.close()
+    finally:
+        cv2.setNumThreads(before)
+
+
 # ---------------------------------------------------------------------------------------------
 # A full mission over real UDP MAVLink and real Zenoh
 # ---------------------------------------------------------------------------------------------
