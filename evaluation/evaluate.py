@@ -252,6 +252,8 @@ def profile_scene(scene: Any, seed: int, prof: Any) -> Any:
 class MissionHarness:
     """One mission's simulator and onboard process on one loop (see the module docstring)."""
 
+    udp: Any = None  # the lockstep link's DatagramLedger (own autopilot only)
+
     DRONE_ID = "eval"
     # what the external-autopilot harness changes (see ExternalMissionHarness)
     autopilot_name = ""
@@ -327,6 +329,20 @@ class MissionHarness:
             clock=self.clock_s, stamp_clock_ns=self.runner.stamp_ns, lockstep=True,
         )
         self._setup_people(record)
+        from evaluation.lockstep_udp import DatagramLedger
+
+        self.udp = DatagramLedger()  # every datagram sent before a receive is read by it (repeatable seeds)
+
+    def _attach_udp(self) -> None:
+        """Once the bridge has opened its MAVLink socket, put the ledger between both ends' sockets."""
+        ap = getattr(self.runner, "autopilot", None)
+        endpoint = getattr(ap, "_link", None)
+        sim_conn = getattr(endpoint, "_conn", None)
+        bridge = self.onboard.bridge
+        bridge_conn = getattr(getattr(bridge, "_link", None), "conn", None) if bridge is not None else None
+        if sim_conn is None or bridge_conn is None or not hasattr(sim_conn, "port") or not hasattr(bridge_conn, "port"):
+            return
+        self.udp.attach(sim_conn, bridge_conn, endpoint)
 
     def _make_cameras(self, sim_settings: Any, fx_rng: np.random.Generator) -> None:
         p = self.profile
@@ -561,6 +577,8 @@ class MissionHarness:
                 if self.now_s >= s.max_time_s:
                     timed_out = True
                     break
+                if self.udp is not None and not self.udp.attached:
+                    self._attach_udp()
                 runner.step()
                 step += 1
                 p, q, _ = runner.true_pose()

@@ -67,6 +67,7 @@ class MissionResult:
     ladder_width_m: float = math.nan
     ladder_protrusion_m: float = math.nan
     lateral_reference: str = "true axis"
+    udp_late_reads: int = 0  # receives that waited for a late loopback datagram (evaluation.lockstep_udp)
     goal_error_world_m: float = math.nan  # the goal against the true axis in the world's frame (includes the estimate's drift)
     descent_goal_error_m: float = math.nan  # the goal the mission held when the descent started (refined in APPROACH/ALIGN)
     contact_detail: str = ""  # each contact: surface, state, time, position, speed
@@ -239,6 +240,7 @@ class MissionRecord:
             descent_goal_error_m=goal_error_m(getattr(h, "descent_goal", None),
                                               axis + getattr(h, "descent_goal_frame_offset", np.zeros(2))),
             goal_error_world_m=goal_err_world,
+            udp_late_reads=int(h.udp.waits) if getattr(h, "udp", None) is not None else 0,
             contact_detail=self.contact_detail(collisions),
             error=error,
             depth_deviation=np.asarray(depth_dev) if depth_dev else np.zeros((0, 2)),
