@@ -14,6 +14,7 @@ import importlib.util
 import logging
 import os
 from pathlib import Path
+from typing import Callable
 
 log = logging.getLogger(__name__)
 
@@ -67,6 +68,17 @@ def why_missing(module: str) -> str:
     """Why ``load(module)`` returned None ('' when it did not)."""
     return _why.get(module, "")
 
+
+
+_bound: dict[str, ctypes.CDLL | None] = {}
+
+
+def bound(module: str, what: str, signatures: Callable[[], dict[str, tuple[list, object]]]) -> ctypes.CDLL | None:
+    """:func:`bind` once per ``module`` and kept: what a kernel's callers ask for every frame.
+    ``signatures`` builds the entry points' declarations on the first call only."""
+    if module not in _bound:
+        _bound[module] = bind(module, what, signatures())
+    return _bound[module]
 
 
 def bind(module: str, what: str, signatures: dict[str, tuple[list, object]]) -> ctypes.CDLL | None:

@@ -398,20 +398,11 @@ def _gate_reference(K: np.ndarray, T: np.ndarray, params: DescentParams, up: boo
 _NATIVE = "onboard.descent._planner_c"
 
 
-_lib_state: dict = {}
-
-
-def _native_lib():
-    """The loaded kernel with its argument types declared, or None (see :func:`why_not_native`); kept
-    after the first call (every frame asks)."""
-    if "lib" in _lib_state:
-        return _lib_state["lib"]
+def _signatures() -> dict:
     import ctypes
 
-    from sewerdrone import native
-
     vp, i, lg, f, d = ctypes.c_void_p, ctypes.c_int, ctypes.c_long, ctypes.c_float, ctypes.c_double
-    _lib_state["lib"] = native.bind(_NATIVE, "the planner", {
+    return {
         "sd_plan_prep": ([vp, i, i, f, f, i, f, f, f, i, i, i, vp, vp, vp, vp], lg),
         "sd_plan_fill_invalid": ([vp, vp, i, i, i, d, d, lg, d, vp], i),
         "sd_plan_bin": ([vp, i, i, f, f, i, vp, vp], lg),
@@ -420,8 +411,15 @@ def _native_lib():
         "sd_plan_dilate_bin": ([vp, i, i, f, f, i, f, f, vp, vp, vp, vp], lg),
         "sd_plan_chamfer": ([vp, i, i, vp, vp], None),
         "sd_plan_peak": ([vp, i, i, vp], None),
-    })
-    return _lib_state["lib"]
+    }
+
+
+def _native_lib():
+    """The loaded kernel with its argument types declared, or None (see :func:`why_not_native`); kept
+    after the first call (every frame asks)."""
+    from sewerdrone import native
+
+    return native.bound(_NATIVE, "the planner", _signatures)
 
 
 def uses_native() -> bool:

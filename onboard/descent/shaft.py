@@ -332,25 +332,23 @@ _ST_FEW, _ST_NO_CIRCLE, _ST_FITTED, _ST_UNDECIDED = 0, 1, 2, 3
 _NO_CIRCLE = "no plausible three-point circle (radius or position out of range)"
 
 
-_lib_state: dict = {}
+def _signatures() -> dict:
+    import ctypes
+
+    vp, lg, dbl = ctypes.c_void_p, ctypes.c_long, ctypes.c_double
+    return {
+        "sd_shaft_wall_points": ([vp, lg, lg, lg, lg, dbl, dbl, dbl, dbl, vp, dbl, dbl, dbl, vp, vp], lg),
+        "sd_shaft_fit_slabs": ([vp, lg, vp, lg, lg, vp, lg, lg, vp, vp], ctypes.c_int),
+        "sd_shaft_ladder": ([vp, lg, vp, vp, lg, vp, vp, dbl, dbl, vp, vp, vp], lg),
+    }
 
 
 def _native_lib():
     """The loaded kernel with its argument types declared, or None (see :func:`why_not_native`); kept
     after the first call (every frame asks)."""
-    if "lib" in _lib_state:
-        return _lib_state["lib"]
-    import ctypes
-
     from sewerdrone import native
 
-    vp, lg, dbl = ctypes.c_void_p, ctypes.c_long, ctypes.c_double
-    _lib_state["lib"] = native.bind(_NATIVE, "the shaft fit", {
-        "sd_shaft_wall_points": ([vp, lg, lg, lg, lg, dbl, dbl, dbl, dbl, vp, dbl, dbl, dbl, vp, vp], lg),
-        "sd_shaft_fit_slabs": ([vp, lg, vp, lg, lg, vp, lg, lg, vp, vp], ctypes.c_int),
-        "sd_shaft_ladder": ([vp, lg, vp, vp, lg, vp, vp, dbl, dbl, vp, vp, vp], lg),
-    })
-    return _lib_state["lib"]
+    return native.bound(_NATIVE, "the shaft fit", _signatures)
 
 
 def uses_native() -> bool:

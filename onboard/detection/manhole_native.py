@@ -11,24 +11,24 @@ from dataclasses import dataclass
 import numpy as np
 
 _NATIVE = "onboard.detection._manhole_c"
-_lib_state: dict = {}
+
+
+def _signatures() -> dict:
+    import ctypes
+
+    vp, lg = ctypes.c_void_p, ctypes.c_long
+    return {
+        "sd_interior_ratios": ([vp, lg, lg, lg, vp, lg, vp, lg, lg, vp, vp, vp], ctypes.c_int),
+        "sd_remap_packed": ([vp, lg, lg, vp, lg, vp, lg, vp, vp, lg, vp], ctypes.c_int),
+    }
 
 
 def native_lib():
     """The loaded kernel with its argument types declared, or None (see :func:`why_not_native`); kept
     after the first call (every frame asks)."""
-    if "lib" in _lib_state:
-        return _lib_state["lib"]
-    import ctypes
-
     from sewerdrone import native
 
-    vp, lg = ctypes.c_void_p, ctypes.c_long
-    _lib_state["lib"] = native.bind(_NATIVE, "the manhole detection", {
-        "sd_interior_ratios": ([vp, lg, lg, lg, vp, lg, vp, lg, lg, vp, vp, vp], ctypes.c_int),
-        "sd_remap_packed": ([vp, lg, lg, vp, lg, vp, lg, vp, vp, lg, vp], ctypes.c_int),
-    })
-    return _lib_state["lib"]
+    return native.bound(_NATIVE, "the manhole detection", _signatures)
 
 
 def uses_native() -> bool:

@@ -41,3 +41,20 @@ def test_a_stale_kernel_is_refused(monkeypatch):
         pytest.skip("kernel not built")
     assert lib is None
     assert "stale" in native.why_missing("sim._render_c")
+
+
+def test_bound_declares_a_kernel_once_and_keeps_it(monkeypatch):
+    import ctypes
+
+    calls = []
+
+    def signatures():
+        calls.append(1)
+        return {"sd_abi_version": ([], ctypes.c_int)}
+
+    monkeypatch.setattr(native, "_bound", {})
+    first = native.bound("sim._render_c", "the renderer", signatures)
+    assert native.bound("sim._render_c", "the renderer", signatures) is first and calls == [1]
+    if first is not None:
+        assert first.sd_abi_version() == native.ABI_VERSION
+    assert native.bound("sim._no_such_kernel", "nothing", signatures) is None

@@ -41,12 +41,12 @@ def _same(a, b, path="result"):
 
 def _both(fn, depth, info, T, params):
     native = fn(depth, info, T, params=params, stamp_ns=7)
-    lib = planner._lib_state["lib"]
-    planner._lib_state["lib"] = None  # the NumPy path
+    kernel = planner._native_lib
+    planner._native_lib = lambda: None  # the NumPy path
     try:
         numpy_path = fn(depth, info, T, params=params, stamp_ns=7)
     finally:
-        planner._lib_state["lib"] = lib
+        planner._native_lib = kernel
     return native, numpy_path
 
 
