@@ -24,6 +24,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from sewerdrone import messages
+from sewerdrone.errors import VehicleError
 from sewerdrone.messages import Keys, key
 
 log = logging.getLogger(__name__)
@@ -57,6 +58,7 @@ class VioForwarder:
         self.forwarded = 0
         self.max_gap_s = 0.0  # the longest time between two forwarded messages (a starved VIO or link)
         self.errors = 0
+        self.before_link = 0  # odometry that came before the autopilot's link was open (not sent, not an error)
         self.last_error = ""
         self._times: list[float] = []
         self.corrections: list[tuple[float, tuple[float, float, float], str]] = []
@@ -66,8 +68,9 @@ class VioForwarder:
 
     def close(self) -> None:
         if self.forwarded:
-            log.info("odometry: %d forwarded (%.1f Hz lately), longest gap %.2f s, %d corrections, %d errors",
-                     self.forwarded, self.rate_hz(), self.max_gap_s, len(self.corrections), self.errors)
+            log.info("odometry: %d forwarded (%.1f Hz lately), longest gap %.2f s, %d corrections, %d errors"
+                     " (%d before the autopilot's link opened)", self.forwarded, self.rate_hz(), self.max_gap_s,
+                     len(self.corrections), self.errors, self.before_link)
         h, self._handle = self._handle, None
         if h is not None:
             try:
@@ -118,11 +121,14 @@ class VioForwarder:
             offset = self._offset.copy()
         try:
             self.bridge.send_odometry(msg, reset_counter=rc, offset_map_m=offset)
-        except Exception as exc:  # a link not yet open, a bad message: counted, never raised into the link
-            self.errors += 1
-            if str(exc) != self.last_error:
-                log.warning("forwarding odometry failed: %s", exc)
-            self.last_error = str(exc)
+        except VehicleError as exc:
+            if "not open" in str(exc):  # the VIO runs before the autopilot's link opens: nothing to send to yet
+                self.before_link += 1
+                return
+            self._failed(exc)
+            return
+        except Exception as exc:  # a bad message: counted, never raised into the link
+            self._failed(exc)
             return
         now = self._clock()
         with self._lock:
@@ -132,6 +138,12 @@ class VioForwarder:
             self._times.append(now)
             if len(self._times) > 400:
                 del self._times[:200]
+
+    def _failed(self, exc: Exception) -> None:
+        self.errors += 1
+        if str(exc) != self.last_error:
+            log.warning("forwarding odometry failed: %s", exc)
+        self.last_error = str(exc)
 
     def stat(self) -> messages.StreamStat:
         """The forwarding rate for a Health report."""

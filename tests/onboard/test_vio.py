@@ -6,6 +6,7 @@ import pytest
 
 from onboard.vio import VioForwarder
 from sewerdrone import messages as m
+from sewerdrone.errors import VehicleError
 from sewerdrone.link import InMemoryLink
 from sewerdrone.messages import Keys, key
 
@@ -16,8 +17,10 @@ class _Bridge:
         self.fail = False
 
     def send_odometry(self, odom, *, reset_counter=None, offset_map_m=(0.0, 0.0, 0.0)):
+        if self.fail == "closed":
+            raise VehicleError("the MAVLink link is not open (call connect())")
         if self.fail:
-            raise RuntimeError("the MAVLink link is not open")
+            raise RuntimeError("the socket broke")
         self.sent.append((odom, reset_counter, tuple(float(c) for c in offset_map_m)))
 
 
@@ -48,9 +51,12 @@ def test_every_odometry_is_forwarded_and_a_correction_is_a_reset():
         assert f.reset_counter == 2 and len(f.corrections) == 2 and f.corrections[0][2].startswith("test:")
         with pytest.raises(ValueError, match="delta_xy_m"):
             f.correct((float("nan"), 0.0), "bad")
-        b.fail = True  # the bridge not connected yet: counted, not raised into the link
+        b.fail = "closed"  # the autopilot's link not open yet (the VIO starts first): waits, not an error
         pub.publish(key("d1", Keys.ODOMETRY), _odom(1.04))
-        assert f.errors == 1 and "not open" in f.last_error
+        assert f.errors == 0 and f.before_link == 1
+        b.fail = True  # a real failure: counted, not raised into the link
+        pub.publish(key("d1", Keys.ODOMETRY), _odom(1.06))
+        assert f.errors == 1 and "broke" in f.last_error
         pub.publish(key("d1", Keys.ODOMETRY), m.LogEvent(m.Header(1), m.LogLevel.INFO, "x", "y", "z"))  # wrong type: ignored
         assert f.errors == 1
     finally:
