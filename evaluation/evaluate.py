@@ -454,7 +454,7 @@ class MissionHarness:
         if len(op.clicks) > had and self.recorder is not None:
             self._record_click(op.clicks[-1])
         if op.accepted is not None:
-            if self.target_reply is None or self.target_reply is not op.accepted:
+            if self.target_reply is not op.accepted:
                 self.goal_frame_offset = self._estimate_offset()
             self.target_reply = op.accepted
         if op.gave_up and not self._gave_up_sent:

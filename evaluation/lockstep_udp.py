@@ -115,7 +115,3 @@ class DatagramLedger:
             nothing = sim_endpoint._nothing_pending
             sim_endpoint._nothing_pending = lambda: (not self.behind("sim")) and nothing()
         self.attached = True
-
-    def summary(self) -> dict[str, int]:
-        return {"sent_sim": self.sent["sim"], "sent_bridge": self.sent["bridge"], "waits": self.waits,
-                "lost_bytes": self.lost_bytes}

@@ -13,8 +13,9 @@ a message every browser must apply and redraw): the pose at 2.5 Hz, the flown pa
 line object of at most ``trail_max_points`` points, the ToF cloud once a second decimated to at most
 ``cloud_max_points`` points, a known manhole at most once a second, the plan twice, everything else
 only when it changed. Periods fall on the clock's boundaries, so what falls due together reaches the
-browser as one burst (one redraw); a hovering drone's pose and ToF cloud are re-sent only past a 2 cm / 2° deadband.
-The browser side of the budget (render on change) is ``groundstation/ui/budget3d.js``. Labels are placed so they do not overlap.
+browser as one burst (one redraw); a hovering drone's pose and ToF cloud are re-sent only past a
+2 cm / 2° deadband. The browser side of the budget (render on change) is
+``groundstation/ui/budget3d.js``. Labels are placed so they do not overlap.
 """
 
 from __future__ import annotations
@@ -235,13 +236,7 @@ class Scene3D:
         self._last[k] = now
         return True
 
-    def _pose_due(self, drone_id: str, d: dict[str, Any], pos: np.ndarray, wxyz: np.ndarray) -> bool:
-        """The pose at most every ``pose_period_s``, and then only when it moved past the deadband (or
-        ``pose_refresh_s`` passed)."""
-        return self._moved_due(drone_id, d, "pose", pos, wxyz, self.params.pose_period_s, self.params.pose_refresh_s)
-
-    def _moved_due(self, drone_id: str, d: dict[str, Any], kind: str, pos: np.ndarray, wxyz: np.ndarray,
-                   period_s: float, refresh_s: float) -> bool:
+    def _moved_due(self, drone_id: str, kind: str, pos: Any, wxyz: Any, period_s: float, refresh_s: float) -> bool:
         """Due once per ``period_s`` (on the clock's boundaries, as :meth:`_due`), and then only if the drone
         moved past the pose deadband since ``kind`` was last sent, or ``refresh_s`` passed."""
         p = self.params
@@ -251,6 +246,7 @@ class Scene3D:
         if _same_slot(now, last_t, period_s):
             return False
         pos, wxyz = np.asarray(pos, float), np.asarray(wxyz, float)
+        d = self._d(drone_id)
         sent = d.get(f"sent_{kind}")
         if sent is not None and now - last_t < refresh_s:
             q0, q1 = sent[1] / np.linalg.norm(sent[1]), wxyz / np.linalg.norm(wxyz)
@@ -312,7 +308,7 @@ class Scene3D:
         if not (np.all(np.isfinite(pos)) and np.all(np.isfinite(wxyz)) and np.linalg.norm(wxyz) > 0.5):
             return
         d = self._d(drone_id)
-        if self._pose_due(drone_id, d, pos, wxyz):
+        if self._moved_due(drone_id, "pose", pos, wxyz, p.pose_period_s, p.pose_refresh_s):
             body = d.get("body")
             if body is None:
                 d["body"] = body = self.server.scene.add_frame(f"{root}/base_link", axes_length=0.3, axes_radius=0.01)
@@ -477,7 +473,7 @@ class Scene3D:
         if info is None or vehicle is None or (info.height, info.width) != depth.shape:
             return
         self._grow_survey(drone_id, depth, info, vehicle)
-        if not self._moved_due(drone_id, self._d(drone_id), "cloud", vehicle.position_m, vehicle.orientation_wxyz,
+        if not self._moved_due(drone_id, "cloud", vehicle.position_m, vehicle.orientation_wxyz,
                                self.params.cloud_period_s, self.params.cloud_refresh_s):
             return  # once a second, and a still drone's (a hover's) only every cloud_refresh_s
         pts = tof_points_map(depth, info, T_map_base(vehicle.position_m, vehicle.orientation_wxyz),

@@ -24,7 +24,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from sewerdrone import messages
-from sewerdrone.errors import VehicleError
+from sewerdrone.errors import LinkNotOpen
 from sewerdrone.messages import Keys, key
 
 log = logging.getLogger(__name__)
@@ -121,14 +121,14 @@ class VioForwarder:
             offset = self._offset.copy()
         try:
             self.bridge.send_odometry(msg, reset_counter=rc, offset_map_m=offset)
-        except VehicleError as exc:
-            if "not open" in str(exc):  # the VIO runs before the autopilot's link opens: nothing to send to yet
-                self.before_link += 1
-                return
-            self._failed(exc)
+        except LinkNotOpen:  # the VIO runs before the autopilot's link opens: nothing to send to yet
+            self.before_link += 1
             return
-        except Exception as exc:  # a bad message: counted, never raised into the link
-            self._failed(exc)
+        except Exception as exc:  # a bad message, a broken link: counted, never raised into the link
+            self.errors += 1
+            if str(exc) != self.last_error:
+                log.warning("forwarding odometry failed: %s", exc)
+            self.last_error = str(exc)
             return
         now = self._clock()
         with self._lock:
@@ -138,12 +138,6 @@ class VioForwarder:
             self._times.append(now)
             if len(self._times) > 400:
                 del self._times[:200]
-
-    def _failed(self, exc: Exception) -> None:
-        self.errors += 1
-        if str(exc) != self.last_error:
-            log.warning("forwarding odometry failed: %s", exc)
-        self.last_error = str(exc)
 
     def stat(self) -> messages.StreamStat:
         """The forwarding rate for a Health report."""

@@ -55,6 +55,10 @@ class VehicleError(SewerdroneError):
     """The autopilot did something unexpected."""
 
 
+class LinkNotOpen(VehicleError):
+    """The MAVLink link is not open yet (or no longer): nothing was sent."""
+
+
 class CommandDenied(VehicleError):
     """A MAVLink command was refused: ``CommandDenied(result, "arm", "reason")``."""
 

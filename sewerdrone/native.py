@@ -69,7 +69,6 @@ def why_missing(module: str) -> str:
     return _why.get(module, "")
 
 
-
 _bound: dict[str, ctypes.CDLL | None] = {}
 
 

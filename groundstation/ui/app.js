@@ -704,7 +704,6 @@ function softwareWebGL() {
       const info = gl.getExtension("WEBGL_debug_renderer_info");
       const name = String(gl.getParameter(info ? info.UNMASKED_RENDERER_WEBGL : gl.RENDERER));
       softwareGL = /swiftshader|llvmpipe|softpipe|software/i.test(name);
-      gs.webglRenderer = name;
       const lose = gl.getExtension("WEBGL_lose_context");
       if (lose) lose.loseContext();
     }

@@ -16,7 +16,7 @@ import threading
 import time
 from typing import Any, Callable, Protocol
 
-from sewerdrone.errors import VehicleError
+from sewerdrone.errors import LinkNotOpen, VehicleError
 from onboard.bridge.px4 import MAV_AUTOPILOT_INVALID, MAV_STATE_ACTIVE, MAV_TYPE_GCS, import_mavutil
 from onboard.bridge.settings import BridgeSettings
 
@@ -191,10 +191,10 @@ class MavlinkLink:
     # -- sending ------------------------------------------------------------------------------
 
     def send(self, fn_name: str, *args: Any) -> None:
-        """Call pymavlink's ``mav.<fn_name>(*args)`` (one sender at a time). VehicleError when not open."""
+        """Call pymavlink's ``mav.<fn_name>(*args)`` (one sender at a time). LinkNotOpen (a VehicleError) when not open."""
         conn = self.conn
         if conn is None:
-            raise VehicleError("the MAVLink link is not open (call connect())")
+            raise LinkNotOpen("the MAVLink link is not open (call connect())")
         with self._send_lock:
             getattr(conn.mav, fn_name)(*args)
 

@@ -6,7 +6,7 @@ import pytest
 
 from onboard.vio import VioForwarder
 from sewerdrone import messages as m
-from sewerdrone.errors import VehicleError
+from sewerdrone.errors import LinkNotOpen
 from sewerdrone.link import InMemoryLink
 from sewerdrone.messages import Keys, key
 
@@ -18,7 +18,7 @@ class _Bridge:
 
     def send_odometry(self, odom, *, reset_counter=None, offset_map_m=(0.0, 0.0, 0.0)):
         if self.fail == "closed":
-            raise VehicleError("the MAVLink link is not open (call connect())")
+            raise LinkNotOpen("the MAVLink link is not open (call connect())")
         if self.fail:
             raise RuntimeError("the socket broke")
         self.sent.append((odom, reset_counter, tuple(float(c) for c in offset_map_m)))
