@@ -823,7 +823,8 @@ class ExternalMissionHarness(MissionHarness):
     in the lockstep harness.
     """
 
-    def __init__(self, seed: int, settings: EvalSettings, ext: ExternalSettings, pose: Any, *, status: Any = None) -> None:
+    def __init__(self, seed: int, settings: EvalSettings, ext: ExternalSettings, pose: Any, *, status: Any = None,
+                 record: str = "") -> None:
         from onboard.mavlink_bridge import BridgeSettings
         from onboard.mission import MissionSettings
         from onboard.process import OnboardProcess, OnboardSettings
@@ -895,7 +896,7 @@ class ExternalMissionHarness(MissionHarness):
         )
         self.onboard = OnboardProcess(LinkSettings(drone_id=self.DRONE_ID), onboard_settings, link=self.link)
         self._t0 = time.monotonic()
-        self._setup_people("")
+        self._setup_people(record)
 
     # the clocks: the wall clock (PX4 runs on its own)
     def clock_s(self) -> float:
@@ -1125,18 +1126,21 @@ def _settle(pose: Any, ext: ExternalSettings, *, first: bool) -> None:
 
 def evaluate_external(
     n: int, seed: int = 0, settings: EvalSettings = EvalSettings(), ext: ExternalSettings = ExternalSettings(), *,
-    progress: Any = None, status: Any = None, results: list | None = None,
+    progress: Any = None, status: Any = None, results: list | None = None, record: str = "",
 ) -> list[MissionResult]:
     """``n`` missions (seeds as :func:`evaluate`) against the external autopilot of ``ext``, one after
     the other in real time, each starting where the previous one landed. ``results`` (optional) is
     filled as missions finish, so an interrupted run keeps what it has; ``status(text)`` gets a line
-    about the running mission every second."""
+    about the running mission every second. ``record`` (with ``n`` 1): the mission's log (MCAP), the
+    simulator's truth included, as the lockstep evaluation writes it."""
     from sim.runner import ExternalPose
 
     if isinstance(n, bool) or not isinstance(n, int) or n < 1:
         raise ValueError(f"n must be a positive integer, got {n!r}")
     if settings.faults:
         raise ValueError("faults are injected into the sim vehicle; against an external autopilot there is none")
+    if record and n != 1:
+        raise ValueError(f"record writes one mission's log: n must be 1, got {n}")
     seeds = mission_seeds(n, seed)
     results = [] if results is None else results
     try:
@@ -1149,7 +1153,7 @@ def evaluate_external(
                 status(f"mission {i + 1}/{n}: waiting for the vehicle landed and disarmed")
             _settle(pose, ext, first=(i == 0))
             say = (lambda text, i=i: status(f"mission {i + 1}/{n}: {text}")) if status else None
-            harness = ExternalMissionHarness(sd, settings, ext, pose, status=say)
+            harness = ExternalMissionHarness(sd, settings, ext, pose, status=say, record=record)
             try:
                 results.append(harness.run())
             except KeyboardInterrupt:
@@ -1694,14 +1698,15 @@ def run(args: argparse.Namespace) -> int:
     exit_code = None
     results: list[MissionResult] = []
     if ext is not None:
-        progress = _Progress(args.missions, enabled=not getattr(args, "no_progress", False))
+        n_ext, seed_ext = (1, int(mission_seed)) if mission_seed is not None else (args.missions, args.seed)
+        progress = _Progress(n_ext, enabled=not getattr(args, "no_progress", False))
 
         def status(text: str) -> None:
             if progress.bar is not None:
                 progress.bar.set_description_str(text[:60])
 
         try:
-            evaluate_external(args.missions, args.seed, settings, ext, progress=progress, status=status, results=results)
+            evaluate_external(n_ext, seed_ext, settings, ext, progress=progress, status=status, results=results, record=record)
         except ExternalAutopilotError as exc:
             print(f"\n--autopilot: {exc}", file=sys.stderr)
             exit_code = 1

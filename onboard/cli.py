@@ -39,7 +39,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
                         help="set PX4's EKF2 up for the VIO's ODOMETRY on connect (EKF2_EV_CTRL 15, EKF2_HGT_REF vision, "
                              "GPS/baro/range finder/mag off, noise floors); the values found are logged and restored on exit")
     parser.add_argument("--ekf2-ev-delay-ms", type=float, default=None, metavar="MS",
-                        help="EKF2_EV_DELAY to set with --tune-ekf2 (the VIO's latency, default 0)")
+                        help="EKF2_EV_DELAY to set with --tune-ekf2 (the VIO's mean latency on arrival, default 20)")
     parser.add_argument("--no-vio", action="store_true", help="do not forward the VIO's odometry to the autopilot")
     parser.add_argument("--config", default=None, metavar="TOML", help="settings file with [mission] and [bridge] tables")
 

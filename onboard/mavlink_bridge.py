@@ -290,6 +290,11 @@ class MavlinkBridge:
         """The commanded (kind, vector in map ENU), or None before the first one."""
         return self._setpoints.current_setpoint_map()
 
+    def streamed_setpoint_map(self) -> tuple[str, tuple[float, float, float], tuple[float, float, float]] | None:
+        """What the stream last sent (kind, position, velocity; map ENU): with a max speed, the trajectory's
+        point and feed-forward rather than its goal. None before the first send."""
+        return self._setpoints.last_sent_map()
+
     # -- visual odometry ----------------------------------------------------------------------
 
     def send_odometry(self, odom: messages.VisualOdometry, *, reset_counter: int | None = None,

@@ -38,6 +38,7 @@ BENCHES: dict[str, tuple[str, str]] = {
     "replay": ("evaluation.bench_replay", "log replay seek time"),
     "soak": ("evaluation.soak", "full system soak: memory growth and lost commands"),
     "survey": ("evaluation.bench_survey", "shaft survey accuracy (diameter, ladder) against the simulator's truth"),
+    "identify": ("evaluation.identify", "an external autopilot's step responses, fitted by our vehicle model"),
 }
 
 

@@ -291,11 +291,14 @@ class ExternalPose:
     """The pose of an external PX4 over MAVLink, in ``map`` (ENU; z = PX4 up − ``world_offset_z_m``).
 
     Prefers HIL_STATE_QUATERNION (PX4's simulated true state; position from lat/lon/alt relative to
-    the first fix) and falls back to LOCAL_POSITION_NED + ATTITUDE_QUATERNION when it has not seen one
+    the first fix, smoothed between the 1e-7° steps of its integers: :meth:`_smooth_fix`) and falls back to LOCAL_POSITION_NED + ATTITUDE_QUATERNION when it has not seen one
     for a second. Sends a heartbeat at 1 Hz and asks for the streams with SET_MESSAGE_INTERVAL.
     """
 
     _EARTH_R = 6378137.0
+    HIL_SMOOTH_TAU_S = 0.3
+    HIL_SMOOTH_MAX_GAP_S = 0.2
+    HIL_SMOOTH_MAX_JUMP_M = 0.1
 
     def __init__(self, url: str, *, world_offset_z_m: float = 0.0, sysid: int = 1) -> None:
         mavutil = mavlink_module()
@@ -325,6 +328,8 @@ class ExternalPose:
         self._last_hil_s = -math.inf
         self._next_hb_s = 0.0
         self._next_req_s = 0.0
+        self._smoothed: np.ndarray | None = None  # see _smooth_fix
+        self._smoothed_us = 0
 
     def poll(self, now_s: float) -> None:
         """Read everything pending; send the heartbeat and stream requests when due."""
@@ -387,12 +392,40 @@ class ExternalPose:
         lat0, lon0, alt0 = self._origin
         north = math.radians(lat - lat0) * self._EARTH_R
         east = math.radians(lon - lon0) * self._EARTH_R * math.cos(math.radians(lat0))
-        self.position_m = self._origin_local + np.array([east, north, alt - alt0]) - np.array([0.0, 0.0, self.offset_z])
+        fix = self._origin_local + np.array([east, north, alt - alt0])
         self.velocity_m_s = ned_enu((m.vx / 100.0, m.vy / 100.0, m.vz / 100.0))
+        # PX4 v1.16 leaves the message's time_usec at 0: then the receive clock times the fixes
+        stamp_us = int(getattr(m, "time_usec", 0) or 0) or int(round(now_s * 1e6))
+        self.position_m = self._smooth_fix(fix, self.velocity_m_s, stamp_us) - np.array([0.0, 0.0, self.offset_z])
         self.orientation_wxyz = quat_ned_frd_to_enu_flu(tuple(m.attitude_quaternion))
         self._last_hil_s = now_s
         self.last_pose_monotonic = time.monotonic()
         self.source = "hil_state"
+
+    def _smooth_fix(self, fix: np.ndarray, velocity: np.ndarray, time_usec: int) -> np.ndarray:
+        """The true position between HIL_STATE_QUATERNION's quantisation steps.
+
+        The message carries latitude and longitude as integers of 1e-7° (11 mm north, 11 mm × cos(lat)
+        east), so a drone moving at 0.1 m/s would jump 11 mm every ~0.1 s, and the cameras (and the VIO
+        the simulator makes from this pose) with it: steps no real camera sees. The fix is blended with
+        the integrated velocity (cm/s; a complementary filter of time constant ``HIL_SMOOTH_TAU_S``, on
+        the message's ``time_usec``, or the receive clock where PX4 leaves it 0): the estimate stays within the quantisation of the fixes and moves
+        smoothly. A gap of more than ``HIL_SMOOTH_MAX_GAP_S`` or a jump of more than
+        ``HIL_SMOOTH_MAX_JUMP_M`` (a teleport, a reset) takes the fix as it is.
+        """
+        prev, prev_us = self._smoothed, self._smoothed_us
+        self._smoothed_us = time_usec
+        dt = (time_usec - prev_us) * 1e-6 if prev is not None and time_usec > 0 else -1.0
+        if prev is None or not (0.0 < dt <= self.HIL_SMOOTH_MAX_GAP_S):
+            self._smoothed = fix.copy()
+            return self._smoothed
+        pred = prev + velocity * dt
+        if float(np.max(np.abs(fix - pred))) > self.HIL_SMOOTH_MAX_JUMP_M:
+            self._smoothed = fix.copy()
+            return self._smoothed
+        k = min(1.0, dt / self.HIL_SMOOTH_TAU_S)
+        self._smoothed = pred + k * (fix - pred)
+        return self._smoothed
 
     def reset_clock(self) -> None:
         """Forget the times of the ``now_s`` given so far (a new runner, or another clock, polls next);

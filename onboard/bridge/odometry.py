@@ -33,7 +33,7 @@ class OdometryForwarder:
         """Answer PX4's TIMESYNC request (``tc1`` 0) with the stamp clock: once PX4's estimate of the offset
         converges it places each ODOMETRY at its capture time instead of its arrival (EKF2's delay
         compensation then sees the true latency)."""
-        if int(msg.tc1) != 0:
+        if int(msg.tc1) != 0 or not self._link.settings.answer_timesync:
             return
         try:
             self._link.send("timesync_send", int(self._stamp_clock_ns()), int(msg.ts1))

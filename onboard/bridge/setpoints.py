@@ -56,6 +56,7 @@ class SetpointStreamer:
         self._traj: TrajectoryState | None = None  # the jerk-limited carrot (NED) while a max speed is given
         self.streaming = True
         self.sent = 0
+        self._last_sent: tuple[str, tuple, tuple] | None = None  # (kind, position NED, velocity NED) as sent
 
     # -- what to fly --------------------------------------------------------------------------
 
@@ -100,6 +101,17 @@ class SetpointStreamer:
             return (sp.kind, ned_to_map(sp.vector_ned, self._link.settings.map_z_offset_m))
         return (sp.kind, ned_to_enu(sp.vector_ned))
 
+    def last_sent_map(self) -> tuple[str, tuple[float, float, float], tuple[float, float, float]] | None:
+        """What the stream sent last (kind, position in map ENU — NaN for a velocity —, velocity in map
+        ENU: the trajectory's feed-forward, or the commanded velocity), or None before the first send."""
+        with self._link.lock:
+            last = self._last_sent
+        if last is None:
+            return None
+        kind, pos, vel = last
+        p = ned_to_map(pos, self._link.settings.map_z_offset_m) if kind == "position" else (float("nan"),) * 3
+        return kind, tuple(float(c) for c in p), tuple(float(c) for c in ned_to_enu(vel))
+
     # -- sending ------------------------------------------------------------------------------
 
     def send(self, dt_s: float) -> None:
@@ -137,6 +149,8 @@ class SetpointStreamer:
             x = y = z = 0.0
             ax = ay = az = 0.0
             vx, vy, vz = target
+        with link.lock:
+            self._last_sent = (sp.kind, (x, y, z), (vx, vy, vz))
         t_boot_ms = int(link.clock() * 1000) & 0xFFFFFFFF
         link.send(
             "set_position_target_local_ned_send",

@@ -43,6 +43,15 @@ EKF2_VIO_PARAMS: dict[str, tuple[float, bool]] = {
     "EKF2_EVP_NOISE": (0.02, False),
     "EKF2_EVV_NOISE": (0.05, False),
     "EKF2_EVA_NOISE": (0.05, False),
+    # the fusion horizon: EKF2 fuses every source EKF2_DELAY_MAX behind now and predicts the rest from the
+    # IMU; it is at least the largest EKF2_*_DELAY, of sources on or off (GPS 110 ms, airspeed 100 ms by
+    # default). A vision-only EKF2 needs only the VIO's latency (bridge.ekf2_delay_max_ms). Against SIH a
+    # 200 ms horizon let the estimate lag the (exact) odometry ~0.2 s and the hover wander 94 mm RMS;
+    # 30 ms: 62 mm (docs/px4.md). PX4 sizes its buffers at start: give these at start (README).
+    "EKF2_GPS_DELAY": (0.0, False),
+    "EKF2_ASP_DELAY": (0.0, False),
+    "EKF2_OF_DELAY": (0.0, False),
+    "EKF2_DELAY_MAX": (60.0, False),
 }
 
 
@@ -84,7 +93,17 @@ class BridgeSettings:
     mpc_xy_vel_d_acc: float = 0.2
     restore_xy_gains: bool = True
     tune_ekf2: bool = False
-    ekf2_ev_delay_ms: float = 0.0
+    # EKF2_EV_DELAY: the odometry's mean age when PX4 receives it (PX4 stamps it on arrival, see
+    # answer_timesync): 20 ms measured for the simulator's VIO against PX4 SITL (docs/px4.md); a VIO
+    # on the drone's computer: measure it (capture stamp against arrival) and set it
+    ekf2_ev_delay_ms: float = 20.0
+    # EKF2_DELAY_MAX, the fusion horizon: at least the VIO's capture→arrival latency and its jitter
+    ekf2_delay_max_ms: float = 60.0
+    # Answer PX4's TIMESYNC so it stamps each ODOMETRY at its capture time. Off by default: against PX4
+    # v1.16 SITL its filter of our answers wandered (observed offsets −71…+31 ms from its estimate, the
+    # estimate moving 1.1 s in a mission), odometry arrived stamped up to 70 ms in the future, EKF2's
+    # vision fusion kept stopping and one take-off ran away on dead reckoning (docs/px4.md).
+    answer_timesync: bool = False
     restore_params: bool = True
     trajectory: TrajectoryLimits = TrajectoryLimits()
 
@@ -102,6 +121,7 @@ class BridgeSettings:
         check_range("bridge.default_max_speed_m_s", self.default_max_speed_m_s, 0.05, 15.0)
         check_range("bridge.map_z_offset_m", self.map_z_offset_m, 0.0, 100.0)
         check_range("bridge.ekf2_ev_delay_ms", self.ekf2_ev_delay_ms, 0.0, 300.0)
+        check_range("bridge.ekf2_delay_max_ms", self.ekf2_delay_max_ms, max(1.0, self.ekf2_ev_delay_ms), 1000.0)
         for name in ("set_loss_action_hold", "tune_xy_gains", "restore_xy_gains", "tune_ekf2", "restore_params"):
             if not isinstance(getattr(self, name), bool):
                 raise SettingsError(f"bridge.{name}", f"must be true or false, got {getattr(self, name)!r}")
@@ -116,6 +136,7 @@ class BridgeSettings:
         """The EKF2 values to set on connect with ``tune_ekf2`` (name → (value, integer?))."""
         out = dict(EKF2_VIO_PARAMS)
         out["EKF2_EV_DELAY"] = (float(self.ekf2_ev_delay_ms), False)
+        out["EKF2_DELAY_MAX"] = (float(self.ekf2_delay_max_ms), False)
         return out
 
 

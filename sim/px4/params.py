@@ -55,6 +55,10 @@ DEFAULT_PX4_PARAMS: dict[str, tuple[float, int]] = {
     "EKF2_EVP_NOISE": (0.1, _REAL32),
     "EKF2_EVV_NOISE": (0.1, _REAL32),
     "EKF2_EVA_NOISE": (0.1, _REAL32),
+    "EKF2_GPS_DELAY": (110.0, _REAL32),
+    "EKF2_ASP_DELAY": (100.0, _REAL32),
+    "EKF2_OF_DELAY": (20.0, _REAL32),
+    "EKF2_DELAY_MAX": (200.0, _REAL32),
 }
 #: MPC_XY_* parameter → the Quadrotor.set_xy_gains keyword and VehicleParams field it drives
 _XY_GAIN_PARAMS = {
@@ -89,6 +93,10 @@ _PARAM_RANGES = {
     "EKF2_EVP_NOISE": (0.01, 10.0),
     "EKF2_EVV_NOISE": (0.01, 10.0),
     "EKF2_EVA_NOISE": (0.05, 10.0),
+    "EKF2_GPS_DELAY": (0.0, 300.0),
+    "EKF2_ASP_DELAY": (0.0, 300.0),
+    "EKF2_OF_DELAY": (0.0, 300.0),
+    "EKF2_DELAY_MAX": (0.0, 1000.0),
 }
 
 

@@ -206,7 +206,7 @@ def test_one_mission_against_the_px4_stand_in_in_another_process(tmp_path, capsy
             "--missions", "1", "--seed", "3", "--json", "--out", str(tmp_path), "--plots", "1",
             "--autopilot", f"udpin:127.0.0.1:{a}", "--autopilot-state", f"udpin:127.0.0.1:{b}",
             "--depth-range", "4.5", "4.5", "--start-x-range", "1.5", "1.5", "--start-y-range", "0", "0",
-            "--max-time", "240",
+            "--max-time", "240", "--record", str(tmp_path / "px4.mcap"),
         ))
         out = json.loads(capsys.readouterr().out)
     finally:
@@ -224,3 +224,12 @@ def test_one_mission_against_the_px4_stand_in_in_another_process(tmp_path, capsy
     assert list(out["autopilots"].values()) == [[run["seed"]]]
     assert 0 < out["lateral_max_m"] < 0.3
     assert run["time_s"] > 30.0  # real time: take-off from PX4's ground 5.5 m below the street and back
+    # --record: the mission's log against the external autopilot holds the simulator's truth, and the report opens it
+    from groundstation.logs.index import LogIndex
+    from groundstation.logs.report import build_report
+
+    with LogIndex(tmp_path / "px4.mcap") as idx:
+        topics = {ch.topic for ch in idx.channels.values()}
+    assert "sewerdrone/eval/sim/truth" in topics and "sewerdrone/eval/mission/state" in topics, sorted(topics)
+    rep = build_report(tmp_path / "px4.mcap", tmp_path / "px4.html")
+    assert rep, rep.reason

@@ -15,6 +15,7 @@ import pytest
 from hypothesis import given, settings as hsettings, strategies as st
 
 from onboard import mavlink_bridge as mb
+from sewerdrone.errors import SettingsError
 from sewerdrone.geometry import matrix_to_quat_wxyz, quat_wxyz_to_matrix, rot_z, yaw_from_quat_wxyz
 from sewerdrone.errors import CommandDenied, VehicleTimeout
 from sewerdrone.link import wait_for
@@ -150,7 +151,9 @@ class FakePX4:
                        # EKF2 with PX4 v1.16's defaults
                        "EKF2_EV_CTRL": (0, 6), "EKF2_HGT_REF": (1, 6), "EKF2_GPS_CTRL": (7, 6), "EKF2_BARO_CTRL": (1, 6),
                        "EKF2_RNG_CTRL": (1, 6), "EKF2_MAG_TYPE": (0, 6), "EKF2_EV_NOISE_MD": (0, 6), "EKF2_EV_DELAY": (0.0, 9),
-                       "EKF2_EVP_NOISE": (0.1, 9), "EKF2_EVV_NOISE": (0.1, 9), "EKF2_EVA_NOISE": (0.1, 9)}
+                       "EKF2_EVP_NOISE": (0.1, 9), "EKF2_EVV_NOISE": (0.1, 9), "EKF2_EVA_NOISE": (0.1, 9),
+                       "EKF2_GPS_DELAY": (110.0, 9), "EKF2_ASP_DELAY": (100.0, 9), "EKF2_OF_DELAY": (20.0, 9),
+                       "EKF2_DELAY_MAX": (200.0, 9)}
         self.param_delay_s = 0.0  # answer PARAM_SETs this late (a PX4 busy writing its parameter file)
         self.odometry: list = []
         self.timesyncs: list = []
@@ -631,6 +634,8 @@ def test_tune_ekf2_sets_the_vision_set_up_reads_it_back_and_restores_it():
         assert peer.params["EKF2_EV_CTRL"][0] == 15 and peer.params["EKF2_HGT_REF"][0] == 3
         assert peer.params["EKF2_GPS_CTRL"][0] == 0 and peer.params["EKF2_MAG_TYPE"][0] == 5
         assert peer.params["EKF2_EV_DELAY"][0] == pytest.approx(20.0) and peer.params["EKF2_EVP_NOISE"][0] == pytest.approx(0.02)
+        # the fusion horizon: no GPS or airspeed delay holds it at 200 ms; the VIO's latency sets it
+        assert peer.params["EKF2_GPS_DELAY"][0] == 0.0 and peer.params["EKF2_DELAY_MAX"][0] == pytest.approx(60.0)
         assert e.previous["EKF2_GPS_CTRL"] == 7 and e.previous["EKF2_EV_CTRL"] == 0
         # EKF2_EV_NOISE_MD already 0: not written
         assert "EKF2_EV_NOISE_MD" not in {n for n, _ in peer.param_sets}
@@ -638,7 +643,8 @@ def test_tune_ekf2_sets_the_vision_set_up_reads_it_back_and_restores_it():
         bridge.close()
     try:
         assert wait_for(lambda: peer.params["EKF2_EV_CTRL"][0] == 0 and peer.params["EKF2_GPS_CTRL"][0] == 7
-                        and peer.params["EKF2_HGT_REF"][0] == 1 and peer.params["EKF2_EVP_NOISE"][0] == pytest.approx(0.1), 2.0), peer.params
+                        and peer.params["EKF2_HGT_REF"][0] == 1 and peer.params["EKF2_EVP_NOISE"][0] == pytest.approx(0.1)
+                        and peer.params["EKF2_DELAY_MAX"][0] == pytest.approx(200.0), 2.0), peer.params
     finally:
         peer.close()
 
@@ -728,10 +734,39 @@ def test_sim_autopilot_flies_with_the_gains_the_bridge_set(sim_bridge):
     assert (p.pos_gain_xy, p.vel_gain_xy, p.vel_int_xy, p.vel_deriv_xy) == pytest.approx(tuple(_TUNED.values()))
 
 
-def test_px4s_time_sync_requests_are_answered_with_the_odometry_clock(fake):
-    peer, bridge = fake
-    before = time.time_ns()
-    peer.conn.mav.timesync_send(0, 123456789)  # PX4 asks: tc1 = 0, ts1 = its own time (ns)
-    assert wait_for(lambda: peer.timesyncs, 2.0)
-    r = peer.timesyncs[-1]
-    assert r.ts1 == 123456789 and before <= r.tc1 <= time.time_ns()  # our stamp clock (epoch ns, as the odometry's)
+def test_px4s_time_sync_requests_are_answered_with_the_odometry_clock():
+    port = free_udp_port()
+    peer = FakePX4(port)
+    bridge = mb.MavlinkBridge(f"udpin:127.0.0.1:{port}", settings=mb.BridgeSettings(answer_timesync=True))
+    try:
+        bridge.connect(timeout_s=5.0)
+        before = time.time_ns()
+        peer.conn.mav.timesync_send(0, 123456789)  # PX4 asks: tc1 = 0, ts1 = its own time (ns)
+        assert wait_for(lambda: peer.timesyncs, 2.0)
+        r = peer.timesyncs[-1]
+        assert r.ts1 == 123456789 and before <= r.tc1 <= time.time_ns()  # our stamp clock (epoch ns, as the odometry's)
+    finally:
+        bridge.close()
+        peer.close()
+
+
+def test_a_fusion_horizon_shorter_than_the_vision_delay_is_refused():
+    with pytest.raises(SettingsError, match="ekf2_delay_max_ms"):
+        mb.BridgeSettings(ekf2_ev_delay_ms=80.0, ekf2_delay_max_ms=60.0)
+    assert mb.BridgeSettings(ekf2_ev_delay_ms=50.0, ekf2_delay_max_ms=80.0).ekf2_params()["EKF2_DELAY_MAX"] == (80.0, False)
+
+
+def test_without_time_sync_answers_px4_stamps_the_odometry_on_arrival():
+    port = free_udp_port()
+    peer = FakePX4(port)
+    bridge = mb.MavlinkBridge(f"udpin:127.0.0.1:{port}")  # the default
+    try:
+        bridge.connect(timeout_s=5.0)
+        for _ in range(5):
+            peer.conn.mav.timesync_send(0, 123456789)
+        time.sleep(0.5)
+        assert peer.timesyncs == []  # never converges: PX4 keeps its arrival stamps (EKF2_EV_DELAY applies)
+        assert peer.heartbeats_from_gcs > 0  # the link itself is up
+    finally:
+        bridge.close()
+        peer.close()

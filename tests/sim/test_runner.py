@@ -434,3 +434,54 @@ def test_encode_head_pads_to_its_size_and_refuses_what_does_not_fit():
         encode(spaced)
     with pytest.raises(TypeError):
         encode_head(img)
+
+
+def test_external_hil_pose_moves_smoothly_between_the_integer_steps_of_lat_lon():
+    """HIL_STATE_QUATERNION's lat/lon are integers of 1e-7° (11 mm): the pose the cameras are rendered at
+    follows the true track within a few mm instead of jumping by the quantum; a teleport is taken at once."""
+    from types import SimpleNamespace
+
+    from sim.runner import ExternalPose
+
+    pose = ExternalPose(f"udpin:127.0.0.1:{free_udp_port()}")
+    lat0, lon0 = 47.397742, 8.545594
+    r_earth = ExternalPose._EARTH_R
+    err_raw, err_smooth = [], []
+
+    def hil(t_s, east_m, north_m, ve, vn):
+        lat = lat0 + math.degrees(north_m / r_earth)
+        lon = lon0 + math.degrees(east_m / (r_earth * math.cos(math.radians(lat0))))
+        return SimpleNamespace(lat=int(lat * 1e7), lon=int(lon * 1e7), alt=int(500_000), vx=int(vn * 100), vy=int(ve * 100), vz=0,
+                               attitude_quaternion=(1.0, 0.0, 0.0, 0.0), time_usec=0)  # as PX4 v1.16 sends it
+
+    try:
+        east = north = 0.0
+        for i in range(400):  # 8 s at 50 Hz: still, then 0.13 m/s east and 0.07 m/s north
+            t = i * 0.02
+            ve, vn = (0.13, 0.07) if t >= 2.0 else (0.0, 0.0)
+            east += ve * 0.02
+            north += vn * 0.02
+            m = hil(t, east, north, ve, vn)
+            pose._on_hil(m, t)
+            if pose._origin is None:
+                continue
+            if t == pytest.approx(1.2, abs=0.01):
+                ref = pose.position_m[:2] - (east, north)  # the frame's origin: the first fix
+            if t > 3.0:
+                lat_f, lon_f = pose._origin[:2]
+                fix_n = math.radians(m.lat * 1e-7 - lat_f) * r_earth
+                fix_e = math.radians(m.lon * 1e-7 - lon_f) * r_earth * math.cos(math.radians(lat_f))
+                err_raw.append((fix_e - east, fix_n - north))
+                err_smooth.append(tuple(pose.position_m[:2] - ref - (east, north)))
+        # the fixes are floored to the quantum: off by 0-11 mm, changing from message to message; the
+        # smoothed pose keeps a steady offset (within one quantum) and moves with the true track
+        err_raw, err_smooth = np.array(err_raw), np.array(err_smooth)
+        assert np.abs(err_raw).max() > 0.008 and err_raw.std(axis=0).max() > 0.002
+        assert np.abs(err_smooth).max() < 0.012
+        assert err_smooth.std(axis=0).max() < err_raw.std(axis=0).min() / 2
+        assert np.abs(np.diff(err_smooth, axis=0)).max() < 0.003  # no 11 mm jumps from one message to the next
+        # a teleport (a reset, a placement) is taken as it is
+        pose._on_hil(hil(8.02, east + 1.0, north, 0.0, 0.0), 8.02)
+        assert pose.position_m[0] - ref[0] == pytest.approx(east + 1.0, abs=0.012)
+    finally:
+        pose.close()

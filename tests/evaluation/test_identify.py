@@ -1,0 +1,120 @@
+"""bench identify: the sequence's figures, the fit recovering a known vehicle, recordings, and the flight
+itself against the PX4 stand-in (``sewerdrone sim --autopilot-only``) in another process."""
+
+from __future__ import annotations
+
+import argparse
+import socket
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from evaluation import identify as ident
+
+
+def _setpoint_recording() -> ident.Recording:
+    """The sequence's setpoints at 50 Hz, from a hover point, with the truth still to be filled in."""
+    hover = np.array([1.0, -2.0, 2.0])
+    rows, starts, t = [], [], 0.0
+    for i, seg in enumerate(ident.SEGMENTS):
+        starts.append(t)
+        for _ in range(int(seg.duration_s * ident.RATE_HZ)):
+            p = ident._segment_target(seg, hover) if seg.kind != "velocity" else (np.nan,) * 3
+            v = seg.value if seg.kind == "velocity" else (np.nan,) * 3
+            rows.append((t, *hover, *hover, *p, *v, 1.0 if seg.kind == "velocity" else 0.0, i))
+            t += 1.0 / ident.RATE_HZ
+    gains = {"MPC_XY_P": 1.8, "MPC_XY_VEL_P_ACC": 4.0, "MPC_XY_VEL_I_ACC": 2.0, "MPC_XY_VEL_D_ACC": 0.2}
+    return ident.Recording(np.array(rows, dtype=float), tuple(hover), starts, 1.5, gains, "synthetic")
+
+
+def _flown_by(rec: ident.Recording, **params: float) -> ident.Recording:
+    true = ident.simulate(rec, ident.model_params(rec, **params))
+    true[: np.argmax(np.isfinite(true[:, 0]))] = rec.rows[0, 1:4]
+    rows = rec.rows.copy()
+    rows[:, 1:4] = true
+    rows[:, 4:7] = true  # a perfect estimate
+    return ident.Recording(rows, rec.hover_m, rec.starts_s, rec.land_s, rec.gains, rec.autopilot)
+
+
+def test_the_fit_recovers_a_vehicle_slower_than_our_defaults():
+    truth = {"attitude_tau_s": 0.22, "drag_per_s": 0.5, "vel_gain_xy": 2.6}
+    rec = _flown_by(_setpoint_recording(), **truth)
+    f = ident.fit(rec)
+    for name, value in truth.items():
+        assert f["params"][name] == pytest.approx(value, rel=0.15), (name, f)
+    assert f["rms_after_m"] < f["rms_before_m"] / 5
+    # the responses' figures: the fitted model's are the vehicle's, our defaults' differ
+    slow = ident.response_figures(rec)
+    fitted = ident.response_figures(rec, ident.simulate(rec, ident.model_params(rec, **f["params"])))
+    ours = ident.response_figures(rec, ident.simulate(rec, ident.model_params(rec)))
+    for step in ("step 0.2 m", "step 1 m"):
+        assert fitted[step]["overshoot_pct"] == pytest.approx(slow[step]["overshoot_pct"], abs=1.5)
+        assert abs(ours[step]["overshoot_pct"] - slow[step]["overshoot_pct"]) > 3
+    assert slow["velocity 0.3 m/s"]["speed_end_m_s"] == pytest.approx(0.3, abs=0.05)
+    assert slow["hover"]["wander_rms_mm"] < 1.0  # no disturbance in the model flown
+
+
+def test_step_figures_of_a_first_order_response():
+    t = np.arange(0, 6, 0.02)
+    x = 1.0 - np.exp(-t / 0.5)  # rise 10→90 %: 0.5·ln 9 = 1.10 s; settles within 5 %: 0.5·ln 20 = 1.50 s
+    f = ident._step_figures(t, x, 0.0, 1.0)
+    assert f["rise_s"] == pytest.approx(1.10, abs=0.03)
+    assert f["settling_s"] == pytest.approx(1.50, abs=0.03)
+    assert f["overshoot_pct"] == 0.0
+    # underdamped: 1 − e^(−at)·cos(ωt) peaks where tan(ωt) = −a/ω, at t* = (π − atan(a/ω))/ω
+    a, w = 1 / 0.3, 4.0
+    t_peak = (np.pi - np.arctan(a / w)) / w
+    f = ident._step_figures(t, 1.0 - np.exp(-a * t) * np.cos(w * t), 0.0, 1.0)
+    assert f["overshoot_pct"] == pytest.approx(-100 * np.exp(-a * t_peak) * np.cos(w * t_peak), abs=0.3)
+
+
+def test_a_recording_round_trips_and_a_wrong_file_is_named(tmp_path):
+    rec = _setpoint_recording()
+    rec.save(tmp_path / "r.npz")
+    back = ident.Recording.load(tmp_path / "r.npz")
+    assert np.array_equal(back.rows, rec.rows, equal_nan=True) and back.gains == rec.gains and back.starts_s == rec.starts_s
+    (tmp_path / "bad.npz").write_bytes(b"not a recording")
+    with pytest.raises(ValueError, match="bad.npz"):
+        ident.Recording.load(tmp_path / "bad.npz")
+    p = argparse.ArgumentParser()
+    ident.configure(p)
+    assert ident.run(p.parse_args(["--recording", str(tmp_path / "bad.npz"), "--out", str(tmp_path)])) == 2
+
+
+def _free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.mark.timeout(240)
+def test_a_short_sequence_flown_against_the_px4_stand_in_and_fitted(tmp_path):
+    a, b = _free_udp_port(), _free_udp_port()
+    standin = subprocess.Popen(
+        [sys.executable, "-c", "import sys; from sewerdrone.cli import main; sys.exit(main())", "sim", "--autopilot-only",
+         "--mavlink", f"udpout:127.0.0.1:{a}", "--gcs-mavlink", f"udpout:127.0.0.1:{b}", "--duration", "200"],
+        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+    )
+    short = (ident.Segment("hover", "position", (0.0, 0.0, 0.0), 3.0),
+             ident.Segment("step 0.05 m", "position", (0.05, 0.0, 0.0), 3.0),
+             ident.Segment("step 0.2 m", "position", (0.25, 0.0, 0.0), 4.0))
+    try:
+        rec = ident.fly(f"udpin:127.0.0.1:{a}", f"udpin:127.0.0.1:{b}", segments=short)
+    finally:
+        standin.terminate()
+        try:
+            standin.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            standin.kill()
+    assert rec.autopilot.startswith("PX4 system 1")
+    assert rec.gains["MPC_XY_P"] == pytest.approx(1.8)  # what the bridge set and read back
+    seg = rec.col("segment")
+    assert {0, 1, 2} <= set(seg.tolist())
+    moved = rec.rows[seg == 2, 1] - rec.hover_m[0]
+    assert moved.max() == pytest.approx(0.25, abs=0.05)  # the step was flown
+    assert rec.land_s < 60
+    # the stand-in is our own model: fitted from its truth, the response is ours again
+    f = ident.fit(rec)
+    assert f["rms_after_m"] < 0.02
