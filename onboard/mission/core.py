@@ -25,6 +25,7 @@ from sewerdrone.messages import (
     TargetRequest,
     VehicleState,
 )
+from sewerdrone.airframe import AIRFRAME
 from sewerdrone.settings import check_name
 
 from onboard.mission.ascent import AscentGuide
@@ -135,6 +136,7 @@ class Mission:
         self._plan_stamp: int | None = None
         self._plan_seen_s: float | None = None
         self._stale_since: float | None = None
+        self._rim_clear_s: float | None = None  # since when the body is below the rim (the drift rate's sightings)
         self._last_state: VehicleState | None = None
         self._fs = FailsafeMemory()
         self._battery_hist: list[tuple[float, float]] = []
@@ -422,6 +424,11 @@ class Mission:
         s, st = self.settings, self.state
         pos = v3(vs.position_m)
         inside = self._below_street() or (self.fly.in_shaft and st in (S.DESCEND, S.AT_BOTTOM))
+        if self.fly.in_shaft and pos[2] < self.fly.street_z - AIRFRAME.height_m / 2:
+            if self._rim_clear_s is None:
+                self._rim_clear_s = now
+        else:
+            self._rim_clear_s = None
         if vs.connected and st in AIRBORNE and st not in (S.LAND, S.FAILSAFE, S.ABORT, S.RETURN, S.ASCEND) and 0.0 <= vs.battery_pct <= 100.0:
             self._battery_hist.append((now, float(vs.battery_pct)))
             while len(self._battery_hist) > 2 and now - self._battery_hist[0][0] > 60.0:
@@ -440,7 +447,7 @@ class Mission:
             vec3(self._home), self.fly.street_z, self.fly.in_shaft, inside, None if g is None else (float(g[0]), float(g[1])),
             tuple((t, (float(a[0]), float(a[1]))) for t, a in self.shaft.history), self._use_descent_node(), self._stale_since,
             fresh, age, self._entered_s, io.gs_seen, io.gs_alive, tr.seen, tr.ok_s, tr.bad, self.detection is not None,
-            io.detections_seen_s), self._fs, s)
+            io.detections_seen_s, math.inf if self._rim_clear_s is None else self._rim_clear_s), self._fs, s)
         self._fs = v.memory
         if v.note:
             self._log(LogLevel.INFO, "failsafe", v.note)

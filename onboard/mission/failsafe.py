@@ -97,6 +97,9 @@ class FailsafeInputs:
     tracking_bad: str
     detection_running: bool
     detections_seen_s: float | None
+    # the drift rate compares only sightings from this time on: those with the body below the rim (above
+    # it the ToF fits the rim's edge, whose fits scatter by ±10 cm from frame to frame)
+    drift_rate_from_s: float = -math.inf
 
 
 @dataclass(frozen=True)
@@ -154,12 +157,15 @@ def drift_reason(
     goal_xy_m: Sequence[float] | None,
     now_s: float,
     settings: MissionSettings,
+    rate_from_s: float = -math.inf,
 ) -> tuple[Cause, str]:
     """The shaft does not move: its axis, as the ToF sees it in the autopilot's ``map``, moves only by the
     autopilot's drift. Too far from the goal (``drift_bound_m``) or moving too fast
     (``drift_rate_bound_m_s``: the median of the fits of the last 0.5 s against that of 1.5–2 s earlier;
     single fits jitter by centimetres, and at the rim one in a few is 10–15 cm off: a mean made a drift of
-    them, field seed 1050) → the cause and why; else ``(Cause.NONE, "")``."""
+    them, field seed 1050) → the cause and why; else ``(Cause.NONE, "")``. The rate reads only sightings
+    from ``rate_from_s`` on (the body below the rim: above it, against PX4 SITL, runs of rim fits 5–13 cm
+    off aborted descents that had not begun, at 0.10 m/s)."""
     s = settings
     if not drift_hist or now_s - drift_hist[-1][0] > s.tof_stale_s or goal_xy_m is None:
         return Cause.NONE, ""
@@ -167,8 +173,8 @@ def drift_reason(
     off = float(np.hypot(*(axis - np.asarray(goal_xy_m, dtype=float))))
     if off > s.drift_bound_m:
         return Cause.DRIFT_BOUND, f"drift: the shaft localizer puts the axis {off:.2f} m from the goal (bound {s.drift_bound_m:.2f} m)"
-    new_ = [a for t, a in drift_hist if now_s - t <= 0.5]
-    old = [a for t, a in drift_hist if 1.5 <= now_s - t <= 2.0]
+    new_ = [a for t, a in drift_hist if now_s - t <= 0.5 and t >= rate_from_s]
+    old = [a for t, a in drift_hist if 1.5 <= now_s - t <= 2.0 and t >= rate_from_s]
     if len(new_) >= 2 and len(old) >= 2:
         rate = float(np.hypot(*(np.median(new_, axis=0) - np.median(old, axis=0)))) / 1.5
         if rate > s.drift_rate_bound_m_s:
@@ -255,7 +261,7 @@ def check_failsafes(inp: FailsafeInputs, mem: FailsafeMemory, settings: MissionS
         return out(Reaction.ABORT, Cause.BATTERY_RESERVE,
                    f"battery at {inp.battery_pct:.0f} %, below the {inp.battery_need_pct:.0f} % needed ({inp.battery_need_why})")
     if inp.inside:
-        cause, why = drift_reason(inp.drift_hist, inp.goal_xy_m, now, s)
+        cause, why = drift_reason(inp.drift_hist, inp.goal_xy_m, now, s, inp.drift_rate_from_s)
         if cause != Cause.NONE:
             if st == S.AT_BOTTOM:
                 return out(Reaction.ASCEND, cause, why + ": climbing out on the shaft's axis")

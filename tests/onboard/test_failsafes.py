@@ -707,6 +707,16 @@ def test_the_monitor_names_the_cause_of_each_reaction():
     moving = tuple((100.0 - t, (2.0 + 0.2 * (2.0 - t), 0.0)) for t in (2.0, 1.8, 1.6, 0.4, 0.2, 0.0))
     v = check_failsafes(_inputs(drift_hist=moving), mem, s)
     assert v.cause == Cause.DRIFT_RATE and "0.21 m/s against the shaft" in v.reason
+    # the rate reads only sightings with the body below the rim: a run of rim fits above it aborts nothing,
+    # the same motion once below it does; the bound still reads every sighting
+    v = check_failsafes(_inputs(drift_hist=moving, drift_rate_from_s=math.inf), mem, s)
+    assert v.cause == Cause.NONE, v.reason
+    v = check_failsafes(_inputs(drift_hist=moving, drift_rate_from_s=100.0 - 2.0), mem, s)
+    assert v.cause == Cause.DRIFT_RATE
+    v = check_failsafes(_inputs(drift_hist=moving, drift_rate_from_s=100.0 - 1.0), mem, s)  # no old window yet
+    assert v.cause == Cause.NONE, v.reason
+    v = check_failsafes(_inputs(drift_hist=far, drift_rate_from_s=math.inf), mem, s)
+    assert v.cause == Cause.DRIFT_BOUND
     v = check_failsafes(_inputs(state=S.AT_BOTTOM, drift_hist=moving), mem, s)
     assert v.reaction == Reaction.ASCEND
     v = check_failsafes(_inputs(state=S.AT_BOTTOM, depth_age_s=5.0), mem, s)
