@@ -137,6 +137,11 @@ class EvalSettings:
     profile: str = "field"
     operator: OperatorParams = OperatorParams()
     latency: str = "model"  # the nodes' work time: "model" (seeded draws, repeatable) or "measured"
+    # VehicleParams fields over the simulator's defaults, e.g. an identification's fit of PX4 SITL
+    # (evaluation.identify.vehicle_overrides; evaluate --vehicle-params identify.json)
+    vehicle: tuple[tuple[str, float], ...] = ()
+    # the profile's prop wash (sim.propwash); off only to compare with PX4 SITL, whose SIH has no shaft
+    prop_wash: bool = True
 
     def __post_init__(self) -> None:
         from evaluation.profiles import profile
@@ -162,6 +167,13 @@ class EvalSettings:
             raise ValueError(f"latency must be one of {', '.join(LATENCIES)}, got {self.latency!r}")
         if not isinstance(self.operator, OperatorParams):
             raise ValueError(f"operator must be OperatorParams, got {type(self.operator).__name__}")
+        from sim.vehicle import VehicleParams
+
+        fields = VehicleParams.__dataclass_fields__
+        for item in self.vehicle:
+            if len(item) != 2 or item[0] not in fields:
+                raise ValueError(f"vehicle must be (VehicleParams field, value) pairs, got {item!r}")
+        dataclasses.replace(VehicleParams(), **dict(self.vehicle))  # ValueError naming a bad value
 
     @property
     def drift_on(self) -> bool:
@@ -286,7 +298,7 @@ class MissionHarness:
         self.world = scene_world(self.scene, self.seed, near_distractors=self.profile.near_distractors)
         self.fault = fault
         port = _free_udp_port()
-        vp = dataclasses.replace(VehicleParams(), wind_sigma_shaft_m_s2=settings.wind_sigma_shaft_m_s2)
+        vp = dataclasses.replace(VehicleParams(), **{"wind_sigma_shaft_m_s2": settings.wind_sigma_shaft_m_s2, **dict(settings.vehicle)})
         if not settings.drift_on:
             vp = dataclasses.replace(
                 vp, drift_xy_m_per_sqrt_s=0.0, drift_xy_featureless_m_per_sqrt_s=0.0, drift_xy_m_per_sqrt_m=0.0,
@@ -311,7 +323,7 @@ class MissionHarness:
         self.runner = SimRunner(self.world, self.sim_link, self.DRONE_ID, settings=sim_settings,
                                 cameras=self._cams.cameras if self._cams is not None else None)
         self.runner.set_realtime(False)
-        if self.profile.prop_wash and self.runner.vehicle is not None:
+        if self.profile.prop_wash and settings.prop_wash and self.runner.vehicle is not None:
             from sim.propwash import PropWash
 
             self.propwash = PropWash(self.world, seed=(self.seed + 7) % (2**31))
@@ -1551,6 +1563,11 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--merge", nargs="+", default=None, metavar="CSV", help="sum the per-mission tables of shards into one summary, fly nothing")
     parser.add_argument("--table", default="", metavar="CSV", help="the per-mission table (default OUT/missions.csv)")
     parser.add_argument("--record", default="", metavar="FILE", help="with one mission: write its log (MCAP) for replay and report")
+    parser.add_argument("--vehicle-params", default="", metavar="JSON",
+                        help="the simulated vehicle as an identification fitted it (identify.json of sewerdrone bench identify): "
+                             "its dynamics, and its hover wander as the disturbance in the open and in the shaft")
+    parser.add_argument("--no-prop-wash", action="store_true",
+                        help="no prop wash in the shaft: only to compare with PX4 SITL, whose SIH has no shaft (not the field's world)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.add_argument("--wind", type=float, default=0.15, help="the vehicle's own gusts in the shaft, σ m/s² (default 0.15)")
     parser.add_argument("--dropout", type=float, default=0.05, help="ToF frame dropout probability (default 0.05)")
@@ -1668,6 +1685,9 @@ def run(args: argparse.Namespace) -> int:
         if args.drift:
             print("--autopilot: --drift is the sim vehicle's model; the external autopilot has its own estimator", file=sys.stderr)
             return 2
+        if getattr(args, "vehicle_params", ""):
+            print("--autopilot: --vehicle-params sets the sim vehicle; the external autopilot flies its own", file=sys.stderr)
+            return 2
         try:
             ext = ExternalSettings(autopilot_url=args.autopilot, state_url=args.autopilot_state,
                                    world_offset_z_m=args.world_offset_z, connect_timeout_s=args.connect_timeout,
@@ -1675,13 +1695,23 @@ def run(args: argparse.Namespace) -> int:
         except Exception as exc:
             print(f"--autopilot: {exc}", file=sys.stderr)
             return 2
+    vehicle: tuple[tuple[str, float], ...] = ()
+    if getattr(args, "vehicle_params", ""):
+        from evaluation.identify import vehicle_overrides
+
+        try:
+            vehicle = tuple(sorted(vehicle_overrides(args.vehicle_params).items()))
+        except ValueError as exc:
+            print(f"--vehicle-params: {exc}", file=sys.stderr)
+            return 2
     try:
         settings = EvalSettings(drift=args.drift, faults=args.faults, wind_sigma_shaft_m_s2=args.wind,
                                 dropout_prob=args.dropout, max_time_s=args.max_time, algorithm=args.algorithm,
                                 depth_range_m=tuple(getattr(args, "depth_range", (4.5, 8.0))),
                                 start_x_range_m=tuple(getattr(args, "start_x_range", (1.0, 6.0))),
                                 start_y_range_m=tuple(getattr(args, "start_y_range", (-3.0, 3.0))),
-                                profile=getattr(args, "profile", "field"), latency=getattr(args, "latency", "model"))
+                                profile=getattr(args, "profile", "field"), latency=getattr(args, "latency", "model"),
+                                vehicle=vehicle, prop_wash=not getattr(args, "no_prop_wash", False))
     except Exception as exc:
         print(f"bad setting: {exc}", file=sys.stderr)
         return 2
@@ -1737,6 +1767,8 @@ def run(args: argparse.Namespace) -> int:
     summary["seed"] = args.seed
     summary["shard"] = f"{shard[0]}/{shard[1]}"
     summary["jobs"] = args.jobs
+    summary["vehicle_params"] = dict(settings.vehicle)
+    summary["prop_wash"] = bool(settings.prop_wash)
     summary["wall_s_total"] = time.monotonic() - t0
     try:
         summary["table"] = write_table(results, getattr(args, "table", "") or Path(args.out) / "missions.csv")

@@ -333,13 +333,66 @@ def fit(rec: Recording, *, names: tuple[str, ...] = tuple(FIT_PARAMS)) -> dict[s
     hi = np.array([FIT_PARAMS[n][1] for n in names])
     r0 = residual(x0)
     sol = least_squares(residual, np.clip(x0, lo, hi), bounds=(lo, hi), diff_step=0.05, max_nfev=60)
+    fitted = {n: float(v) for n, v in zip(names, sol.x)}
+    wander = response_figures(rec).get("hover", {}).get("wander_rms_mm", math.nan) / 1000.0
+    sigma = equivalent_disturbance(model_params(rec, **fitted), wander) if math.isfinite(wander) else math.nan
     return {
-        "params": {n: float(v) for n, v in zip(names, sol.x)},
+        "params": fitted,
         "defaults": {n: float(v) for n, v in zip(names, x0)},
         "rms_before_m": float(np.sqrt(np.mean(r0**2))),
         "rms_after_m": float(np.sqrt(np.mean(sol.fun**2))),
         "evaluations": int(sol.nfev),
+        # the hover's wander in still air (the autopilot's own noise: its IMU, its estimator) as the
+        # model's random acceleration that gives the same wander, for a lockstep run that predicts it
+        "hover_wander_m": wander,
+        "equivalent_disturbance_m_s2": sigma,
     }
+
+
+def hover_wander(params: Any, sigma_m_s2: float, *, seconds: float = 120.0, seed: int = 0) -> float:
+    """The model's horizontal wander (RMS from the mean, m) hovering on a fixed setpoint with a random
+    acceleration of ``sigma_m_s2`` (the OU disturbance of the open air), no drift."""
+    from sim.vehicle import Quadrotor
+
+    q = Quadrotor(dataclasses.replace(params, wind_sigma_open_m_s2=float(sigma_m_s2)), seed=seed, position_m=(0.0, 0.0, 2.0))
+    q.place((0.0, 0.0, 2.0))
+    q.set_armed(True)
+    q.set_setpoint(position_m=(0.0, 0.0, 2.0))
+    xy = []
+    for i in range(int(seconds / 0.02)):
+        q.step(0.02)
+        if i * 0.02 > 10.0:
+            xy.append(q.true_state.position_m[:2])
+    a = np.asarray(xy) - np.mean(xy, axis=0)
+    return float(np.sqrt(np.mean(np.sum(a**2, axis=1))))
+
+
+def equivalent_disturbance(params: Any, wander_m: float) -> float:
+    """The open-air disturbance σ (m/s²) with which the model hovers with ``wander_m`` of RMS wander
+    (the wander is linear in σ: one run at 0.1 m/s² scales)."""
+    ref = hover_wander(params, 0.1)
+    return float(0.1 * wander_m / ref) if ref > 0 else math.nan
+
+
+def vehicle_overrides(path: str | Path) -> dict[str, float]:
+    """The VehicleParams fields an identification (``identify.json``) fitted: the dynamics and, as both
+    the open-air and the shaft disturbance, the equivalent of the autopilot's own hover wander.
+    ValueError naming the file and what is missing."""
+    try:
+        report = json.loads(Path(path).read_text())
+        f = report["fit"]
+        out = {k: float(v) for k, v in f["params"].items()}
+        sigma = float(f["equivalent_disturbance_m_s2"])
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise ValueError(f"{path}: not the identify.json of a fitted bench identify ({exc})") from exc
+    for k, v in out.items():
+        if k not in FIT_PARAMS or not math.isfinite(v):
+            raise ValueError(f"{path}: fitted {k} = {v} is not one of {sorted(FIT_PARAMS)} with a finite value")
+    if not math.isfinite(sigma) or sigma < 0:
+        raise ValueError(f"{path}: equivalent_disturbance_m_s2 must be finite and ≥ 0, got {sigma}")
+    out["wind_sigma_open_m_s2"] = sigma
+    out["wind_sigma_shaft_m_s2"] = sigma
+    return out
 
 
 # ---------------------------------------------------------------------------------------------

@@ -35,6 +35,8 @@ def test_autopilot_refuses_parallel_jobs_faults_and_drift(capsys):
     assert "--faults" in capsys.readouterr().err
     assert evaluate.run(_parse("--autopilot", "udpin:127.0.0.1:1", "--drift")) == 2
     assert "--drift" in capsys.readouterr().err
+    assert evaluate.run(_parse("--autopilot", "udpin:127.0.0.1:1", "--vehicle-params", "identify.json")) == 2
+    assert "--vehicle-params" in capsys.readouterr().err
 
 
 def test_autopilot_refuses_one_url_for_both_streams_and_a_shallow_offset(capsys):

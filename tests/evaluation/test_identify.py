@@ -118,3 +118,39 @@ def test_a_short_sequence_flown_against_the_px4_stand_in_and_fitted(tmp_path):
     # the stand-in is our own model: fitted from its truth, the response is ours again
     f = ident.fit(rec)
     assert f["rms_after_m"] < 0.02
+
+
+def test_the_hover_wander_maps_to_the_disturbance_that_makes_it():
+    p = ident.model_params(_setpoint_recording())
+    w = ident.hover_wander(p, 0.27, seconds=60.0, seed=5)
+    assert 0.01 < w < 0.1
+    assert ident.equivalent_disturbance(p, w) == pytest.approx(0.27, rel=0.2)
+
+
+def test_vehicle_params_from_an_identification_reach_the_lockstep_vehicle(tmp_path, capsys):
+    import json
+
+    from evaluation import evaluate
+
+    good = {"fit": {"params": {"attitude_tau_s": 0.12, "drag_per_s": 0.4, "vel_gain_xy": 3.0}, "equivalent_disturbance_m_s2": 0.27}}
+    (tmp_path / "identify.json").write_text(json.dumps(good))
+    over = ident.vehicle_overrides(tmp_path / "identify.json")
+    assert over == {"attitude_tau_s": 0.12, "drag_per_s": 0.4, "vel_gain_xy": 3.0,
+                    "wind_sigma_open_m_s2": 0.27, "wind_sigma_shaft_m_s2": 0.27}
+    s = evaluate.EvalSettings(vehicle=tuple(over.items()), prop_wash=False)
+    h = evaluate.MissionHarness(7, s)
+    try:
+        vp = h.runner.vehicle.params
+        assert (vp.attitude_tau_s, vp.drag_per_s, vp.wind_sigma_shaft_m_s2) == (0.12, 0.4, 0.27)
+        assert getattr(h, "propwash", None) is None
+    finally:
+        h._close()
+    with pytest.raises(ValueError, match="VehicleParams field"):
+        evaluate.EvalSettings(vehicle=(("no_such_field", 1.0),))
+    (tmp_path / "bad.json").write_text(json.dumps({"fit": {"params": {"attitude_tau_s": 0.1}}}))
+    with pytest.raises(ValueError, match="bad.json"):
+        ident.vehicle_overrides(tmp_path / "bad.json")
+    p = argparse.ArgumentParser()
+    evaluate.configure(p)
+    assert evaluate.run(p.parse_args(["--vehicle-params", str(tmp_path / "bad.json"), "--out", str(tmp_path)])) == 2
+    assert "--vehicle-params" in capsys.readouterr().err
