@@ -396,8 +396,11 @@ def test_odometry_in_ned_with_the_variances_on_the_diagonal():
         fwd.send("odom")  # type: ignore[arg-type]
 
 
-def test_timesync_answers_only_requests():
-    link, mav = _link()
+def test_timesync_answers_only_requests_and_only_when_asked_to():
+    link, mav = _link()  # the default: no answers (PX4 stamps the odometry on arrival)
+    OdometryForwarder(link, lambda: 5_000).on_timesync(_msg(tc1=0, ts1=76))
+    assert mav.named("timesync_send") == []
+    link, mav = _link(answer_timesync=True)
     fwd = OdometryForwarder(link, lambda: 5_000)
     fwd.on_timesync(_msg(tc1=0, ts1=77))
     fwd.on_timesync(_msg(tc1=9, ts1=78))  # an answer, not a request
