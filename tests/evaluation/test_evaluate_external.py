@@ -11,8 +11,6 @@ import argparse
 import json
 import math
 import socket
-import subprocess
-import sys
 import time
 
 import numpy as np
@@ -195,28 +193,16 @@ def test_a_refused_arming_names_px4s_reason():
 
 
 @pytest.mark.slow
-def test_one_mission_against_the_px4_stand_in_in_another_process(tmp_path, capsys):
+def test_one_mission_against_the_px4_stand_in_in_another_process(tmp_path, capsys, px4_stand_in):
     """A 4.5 m shaft 1.5 m ahead, flown in real time against ``sewerdrone sim --autopilot-only``."""
-    a, b = free_port(socket.SOCK_DGRAM), free_port(socket.SOCK_DGRAM)
-    standin = subprocess.Popen(
-        [sys.executable, "-c", "import sys; from sewerdrone.cli import main; sys.exit(main())", "sim", "--autopilot-only",
-         "--mavlink", f"udpout:127.0.0.1:{a}", "--gcs-mavlink", f"udpout:127.0.0.1:{b}", "--duration", "400"],
-        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
-    )
-    try:
-        rc = evaluate.run(_parse(
-            "--missions", "1", "--seed", "3", "--json", "--out", str(tmp_path), "--plots", "1",
-            "--autopilot", f"udpin:127.0.0.1:{a}", "--autopilot-state", f"udpin:127.0.0.1:{b}",
-            "--depth-range", "4.5", "4.5", "--start-x-range", "1.5", "1.5", "--start-y-range", "0", "0",
-            "--max-time", "240", "--record", str(tmp_path / "px4.mcap"),
-        ))
-        out = json.loads(capsys.readouterr().out)
-    finally:
-        standin.terminate()
-        try:
-            standin.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            standin.kill()
+    a, b = px4_stand_in
+    rc = evaluate.run(_parse(
+        "--missions", "1", "--seed", "3", "--json", "--out", str(tmp_path), "--plots", "1",
+        "--autopilot", f"udpin:127.0.0.1:{a}", "--autopilot-state", f"udpin:127.0.0.1:{b}",
+        "--depth-range", "4.5", "4.5", "--start-x-range", "1.5", "1.5", "--start-y-range", "0", "0",
+        "--max-time", "240", "--record", str(tmp_path / "px4.mcap"),
+    ))
+    out = json.loads(capsys.readouterr().out)
     run = out["runs"][0]
     assert rc == 0 and out["success_rate"] == 1.0, run["reason"]
     assert out["collisions"] == 0 and run["collision_surfaces"] == []

@@ -4,9 +4,6 @@ itself against the PX4 stand-in (``sewerdrone sim --autopilot-only``) in another
 from __future__ import annotations
 
 import argparse
-import socket
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -83,31 +80,13 @@ def test_a_recording_round_trips_and_a_wrong_file_is_named(tmp_path):
     assert ident.run(p.parse_args(["--recording", str(tmp_path / "bad.npz"), "--out", str(tmp_path)])) == 2
 
 
-def _free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
 @pytest.mark.timeout(240)
-def test_a_short_sequence_flown_against_the_px4_stand_in_and_fitted(tmp_path):
-    a, b = _free_udp_port(), _free_udp_port()
-    standin = subprocess.Popen(
-        [sys.executable, "-c", "import sys; from sewerdrone.cli import main; sys.exit(main())", "sim", "--autopilot-only",
-         "--mavlink", f"udpout:127.0.0.1:{a}", "--gcs-mavlink", f"udpout:127.0.0.1:{b}", "--duration", "200"],
-        stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
-    )
+def test_a_short_sequence_flown_against_the_px4_stand_in_and_fitted(px4_stand_in):
+    a, b = px4_stand_in
     short = (ident.Segment("hover", "position", (0.0, 0.0, 0.0), 3.0),
              ident.Segment("step 0.05 m", "position", (0.05, 0.0, 0.0), 3.0),
              ident.Segment("step 0.2 m", "position", (0.25, 0.0, 0.0), 4.0))
-    try:
-        rec = ident.fly(f"udpin:127.0.0.1:{a}", f"udpin:127.0.0.1:{b}", segments=short)
-    finally:
-        standin.terminate()
-        try:
-            standin.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            standin.kill()
+    rec = ident.fly(f"udpin:127.0.0.1:{a}", f"udpin:127.0.0.1:{b}", segments=short)
     assert rec.autopilot.startswith("PX4 system 1")
     assert rec.gains["MPC_XY_P"] == pytest.approx(1.8)  # what the bridge set and read back
     seg = rec.col("segment")
