@@ -233,6 +233,18 @@ def fly(autopilot_url: str, state_url: str, *, progress: Callable[[str, float], 
         xy = bridge.xy_gains
         gains = {k: float(v) for k, v in {**xy.previous, **xy.read_back}.items() if v is not None}
         autopilot = pose.describe()
+    except BaseException:
+        # an error or Ctrl-C while flying: bring the vehicle down before the link goes
+        if bridge.connected and bridge.armed:
+            try:
+                say("interrupted: landing")
+                bridge.land()
+                t_land = time.monotonic()
+                while bridge.armed and time.monotonic() - t_land < 60.0:
+                    time.sleep(0.2)
+            except Exception:
+                log.exception("landing after an interrupted identification failed")
+        raise
     finally:
         stop.set()
         feeder.join(2.0)

@@ -133,3 +133,22 @@ def test_vehicle_params_from_an_identification_reach_the_lockstep_vehicle(tmp_pa
     evaluate.configure(p)
     assert evaluate.run(p.parse_args(["--vehicle-params", str(tmp_path / "bad.json"), "--out", str(tmp_path)])) == 2
     assert "--vehicle-params" in capsys.readouterr().err
+
+
+@pytest.mark.timeout(240)
+def test_an_interrupted_sequence_lands_the_vehicle(px4_stand_in, monkeypatch):
+    a, b = px4_stand_in
+    from onboard.mavlink_bridge import MavlinkBridge
+
+    seen = {}
+    real_land = MavlinkBridge.land
+
+    def land(self):
+        seen["armed_at_land"] = self.armed
+        return real_land(self)
+
+    monkeypatch.setattr(MavlinkBridge, "land", land)
+    boom = (ident.Segment("hover", "position", (0.0, 0.0, 0.0), 2.0), ident.Segment("bad", "velocity", (float("nan"), 0.0, 0.0), 1.0))
+    with pytest.raises(ValueError, match="vel_map_m_s"):
+        ident.fly(f"udpin:127.0.0.1:{a}", f"udpin:127.0.0.1:{b}", segments=boom)
+    assert seen == {"armed_at_land": True}  # flying when the error came: landed before the link closed
