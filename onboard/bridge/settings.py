@@ -94,8 +94,9 @@ class BridgeSettings:
     restore_xy_gains: bool = True
     tune_ekf2: bool = False
     # EKF2_EV_DELAY: the odometry's mean age when PX4 receives it (PX4 stamps it on arrival, see
-    # answer_timesync): 20 ms measured for the simulator's VIO against PX4 SITL (docs/px4.md); a VIO
-    # on the drone's computer: measure it (capture stamp against arrival) and set it
+    # answer_timesync). 20 ms is an estimate for the simulator's VIO against PX4 SITL (the HIL stream, the
+    # simulator's poll, the forwarder; docs/px4.md), not a measurement; for a VIO on the drone's
+    # computer, measure it (capture stamp against arrival) and set it
     ekf2_ev_delay_ms: float = 20.0
     # EKF2_DELAY_MAX, the fusion horizon: at least the VIO's capture→arrival latency and its jitter
     ekf2_delay_max_ms: float = 60.0
