@@ -207,10 +207,7 @@ class _SimVehicle:
 
         params = dataclasses.replace(VehicleParams(), wind_sigma_shaft_m_s2=float(wind_sigma_shaft_m_s2))
         if not drift:
-            params = dataclasses.replace(
-                params, drift_xy_m_per_sqrt_s=0.0, drift_xy_featureless_m_per_sqrt_s=0.0, drift_xy_m_per_sqrt_m=0.0,
-                drift_z_m_per_sqrt_s=0.0, drift_yaw_rad_per_sqrt_s=0.0,
-            )
+            params = params.without_drift()
         self.params = params
         self.quad = Quadrotor(params, seed=int(seed) % (2**62), position_m=tuple(float(c) for c in p0))
         # the horizontal position-loop gains the onboard bridge sets on connect (BridgeSettings.tune_xy_gains)

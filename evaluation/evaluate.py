@@ -300,10 +300,7 @@ class MissionHarness:
         port = _free_udp_port()
         vp = dataclasses.replace(VehicleParams(), **{"wind_sigma_shaft_m_s2": settings.wind_sigma_shaft_m_s2, **dict(settings.vehicle)})
         if not settings.drift_on:
-            vp = dataclasses.replace(
-                vp, drift_xy_m_per_sqrt_s=0.0, drift_xy_featureless_m_per_sqrt_s=0.0, drift_xy_m_per_sqrt_m=0.0,
-                drift_z_m_per_sqrt_s=0.0, drift_yaw_rad_per_sqrt_s=0.0,
-            )
+            vp = vp.without_drift()
         self.link = InMemoryLink()
         self.gs_link = self.link.peer()
         self.sim_link = self.link.peer()

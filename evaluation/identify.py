@@ -123,6 +123,17 @@ def _segment_target(seg: Segment, hover: np.ndarray) -> np.ndarray:
     return hover + np.asarray(seg.value, dtype=float)
 
 
+def _land(bridge: Any, timeout_s: float = 60.0) -> float:
+    """Command LAND and wait for the autopilot to disarm; seconds it took (NaN after ``timeout_s``)."""
+    t_land = time.monotonic()
+    bridge.land()
+    while time.monotonic() - t_land < timeout_s:
+        if not bridge.armed:
+            return time.monotonic() - t_land
+        time.sleep(0.1)
+    return math.nan
+
+
 def fly(autopilot_url: str, state_url: str, *, progress: Callable[[str, float], None] | None = None,
         connect_timeout_s: float = 20.0, segments: tuple[Segment, ...] = SEGMENTS) -> Recording:
     """Fly ``segments`` against the autopilot (see the module's docstring) and return the recording.
@@ -203,9 +214,10 @@ def fly(autopilot_url: str, state_url: str, *, progress: Callable[[str, float], 
         hover = start + (0.0, 0.0, TAKEOFF_M)
         say("take-off")
         bridge.set_position_target(tuple(hover), None, max_speed_m_s=0.5)
-        time.sleep(8.0 + TAKEOFF_M / 0.5)
+        climb_s = 8.0 + TAKEOFF_M / 0.5
+        time.sleep(climb_s)
         if float(bridge.state().position_m[2]) < start[2] + 0.5 * TAKEOFF_M:
-            raise IdentifyError(f"the vehicle did not take off (at {bridge.state().position_m[2] - start[2]:.2f} m after 12 s)")
+            raise IdentifyError(f"the vehicle did not take off (at {bridge.state().position_m[2] - start[2]:.2f} m after {climb_s:.0f} s)")
         starts = []
         for i, seg in enumerate(segments):
             say(seg.name)
@@ -222,14 +234,7 @@ def fly(autopilot_url: str, state_url: str, *, progress: Callable[[str, float], 
         with lock:
             seg_index[0] = len(segments)
         say("landing")
-        t_land = time.monotonic()
-        bridge.land()
-        land_s = math.nan
-        while time.monotonic() - t_land < 60.0:
-            if not bridge.armed:
-                land_s = time.monotonic() - t_land
-                break
-            time.sleep(0.1)
+        land_s = _land(bridge)
         xy = bridge.xy_gains
         gains = {k: float(v) for k, v in {**xy.previous, **xy.read_back}.items() if v is not None}
         autopilot = pose.describe()
@@ -238,10 +243,7 @@ def fly(autopilot_url: str, state_url: str, *, progress: Callable[[str, float], 
         if bridge.connected and bridge.armed:
             try:
                 say("interrupted: landing")
-                bridge.land()
-                t_land = time.monotonic()
-                while bridge.armed and time.monotonic() - t_land < 60.0:
-                    time.sleep(0.2)
+                _land(bridge)
             except Exception:
                 log.exception("landing after an interrupted identification failed")
         raise
@@ -272,14 +274,13 @@ def model_params(rec: Recording, **overrides: float) -> Any:
     from sim.vehicle import VehicleParams
 
     g = rec.gains
-    base = dict(wind_sigma_open_m_s2=0.0, wind_sigma_shaft_m_s2=0.0, drift_xy_m_per_sqrt_s=0.0, drift_xy_featureless_m_per_sqrt_s=0.0,
-                drift_xy_m_per_sqrt_m=0.0, drift_z_m_per_sqrt_s=0.0, drift_yaw_rad_per_sqrt_s=0.0, velocity_noise_m_s=0.0)
+    base: dict[str, float] = dict(wind_sigma_open_m_s2=0.0, wind_sigma_shaft_m_s2=0.0, velocity_noise_m_s=0.0)
     for key, name in (("MPC_XY_P", "pos_gain_xy"), ("MPC_XY_VEL_P_ACC", "vel_gain_xy"), ("MPC_XY_VEL_I_ACC", "vel_int_xy"),
                       ("MPC_XY_VEL_D_ACC", "vel_deriv_xy")):
         if key in g and math.isfinite(g[key]):
             base[name] = g[key]
     base.update(overrides)
-    return dataclasses.replace(VehicleParams(), **base)
+    return dataclasses.replace(VehicleParams().without_drift(), **base)
 
 
 def simulate(rec: Recording, params: Any, *, t_from: float | None = None) -> np.ndarray:

@@ -291,8 +291,8 @@ class ExternalPose:
     """The pose of an external PX4 over MAVLink, in ``map`` (ENU; z = PX4 up − ``world_offset_z_m``).
 
     Prefers HIL_STATE_QUATERNION (PX4's simulated true state; position from lat/lon/alt relative to
-    the first fix, smoothed between the 1e-7° steps of its integers: :meth:`_smooth_fix`) and falls back to LOCAL_POSITION_NED + ATTITUDE_QUATERNION when it has not seen one
-    for a second. Sends a heartbeat at 1 Hz and asks for the streams with SET_MESSAGE_INTERVAL.
+    the first fix, smoothed between the 1e-7° steps of its integers: :meth:`_smooth_fix`) and falls
+    back to LOCAL_POSITION_NED + ATTITUDE_QUATERNION when it has not seen one for a second. Sends a heartbeat at 1 Hz and asks for the streams with SET_MESSAGE_INTERVAL.
     """
 
     _EARTH_R = 6378137.0
@@ -408,24 +408,20 @@ class ExternalPose:
         The message carries latitude and longitude as integers of 1e-7° (11 mm north, 11 mm × cos(lat)
         east), so a drone moving at 0.1 m/s would jump 11 mm every ~0.1 s, and the cameras (and the VIO
         the simulator makes from this pose) with it: steps no real camera sees. The fix is blended with
-        the integrated velocity (cm/s; a complementary filter of time constant ``HIL_SMOOTH_TAU_S``, on
-        the message's ``time_usec``, or the receive clock where PX4 leaves it 0): the estimate stays within the quantisation of the fixes and moves
-        smoothly. A gap of more than ``HIL_SMOOTH_MAX_GAP_S`` or a jump of more than
-        ``HIL_SMOOTH_MAX_JUMP_M`` (a teleport, a reset) takes the fix as it is.
+        the integrated velocity (cm/s): a complementary filter of time constant ``HIL_SMOOTH_TAU_S`` on
+        ``time_usec`` (µs). The estimate stays within the quantisation of the fixes and moves smoothly.
+        A gap of more than ``HIL_SMOOTH_MAX_GAP_S`` or a jump of more than ``HIL_SMOOTH_MAX_JUMP_M`` (a
+        teleport, a reset) takes the fix as it is.
         """
-        prev, prev_us = self._smoothed, self._smoothed_us
+        prev, dt = self._smoothed, (time_usec - self._smoothed_us) * 1e-6
         self._smoothed_us = time_usec
-        dt = (time_usec - prev_us) * 1e-6 if prev is not None and time_usec > 0 else -1.0
-        if prev is None or not (0.0 < dt <= self.HIL_SMOOTH_MAX_GAP_S):
-            self._smoothed = fix.copy()
-            return self._smoothed
-        pred = prev + velocity * dt
-        if float(np.max(np.abs(fix - pred))) > self.HIL_SMOOTH_MAX_JUMP_M:
-            self._smoothed = fix.copy()
-            return self._smoothed
-        k = min(1.0, dt / self.HIL_SMOOTH_TAU_S)
-        self._smoothed = pred + k * (fix - pred)
-        return self._smoothed
+        out = fix.copy()
+        if prev is not None and 0.0 < dt <= self.HIL_SMOOTH_MAX_GAP_S:
+            pred = prev + velocity * dt
+            if float(np.max(np.abs(fix - pred))) <= self.HIL_SMOOTH_MAX_JUMP_M:
+                out = pred + min(1.0, dt / self.HIL_SMOOTH_TAU_S) * (fix - pred)
+        self._smoothed = out
+        return out
 
     def reset_clock(self) -> None:
         """Forget the times of the ``now_s`` given so far (a new runner, or another clock, polls next);

@@ -39,7 +39,6 @@ EKF2_VIO_PARAMS: dict[str, tuple[float, bool]] = {
     "EKF2_RNG_CTRL": (0, True),
     "EKF2_MAG_TYPE": (5, True),
     "EKF2_EV_NOISE_MD": (0, True),
-    "EKF2_EV_DELAY": (0.0, False),
     "EKF2_EVP_NOISE": (0.02, False),
     "EKF2_EVV_NOISE": (0.05, False),
     "EKF2_EVA_NOISE": (0.05, False),
@@ -48,10 +47,10 @@ EKF2_VIO_PARAMS: dict[str, tuple[float, bool]] = {
     # default). A vision-only EKF2 needs only the VIO's latency (bridge.ekf2_delay_max_ms). Against SIH a
     # 200 ms horizon let the estimate lag the (exact) odometry ~0.2 s and the hover wander 94 mm RMS;
     # 30 ms: 62 mm (docs/px4.md). PX4 sizes its buffers at start: give these at start (README).
+    # EKF2_EV_DELAY and EKF2_DELAY_MAX come from BridgeSettings (ekf2_params).
     "EKF2_GPS_DELAY": (0.0, False),
     "EKF2_ASP_DELAY": (0.0, False),
     "EKF2_OF_DELAY": (0.0, False),
-    "EKF2_DELAY_MAX": (60.0, False),
 }
 
 
@@ -68,8 +67,9 @@ class BridgeSettings:
     ``mpc_xy_vel_i_acc``, ``mpc_xy_vel_d_acc`` on connect (each within PX4 v1.16's documented range,
     :data:`XY_GAIN_RANGES`): stiffer than PX4's defaults (0.95, 1.8, 0.4, 0.2) against the shaft's gusts;
     ``restore_xy_gains`` sets the values found on connect again on close. ``tune_ekf2``: set EKF2 up for
-    external vision (:data:`EKF2_VIO_PARAMS`, with ``ekf2_ev_delay_ms`` for EKF2_EV_DELAY) on connect;
-    ``restore_params`` sets every other parameter the bridge changed (EKF2, COM_OBL_RC_ACT) back on close.
+    external vision (:data:`EKF2_VIO_PARAMS`, with ``ekf2_ev_delay_ms`` for EKF2_EV_DELAY and
+    ``ekf2_delay_max_ms`` for EKF2_DELAY_MAX) on connect; ``restore_params`` sets every other parameter
+    the bridge changed (EKF2, COM_OBL_RC_ACT) back on close.
     """
 
     source_system: int = 245
@@ -123,7 +123,8 @@ class BridgeSettings:
         check_range("bridge.map_z_offset_m", self.map_z_offset_m, 0.0, 100.0)
         check_range("bridge.ekf2_ev_delay_ms", self.ekf2_ev_delay_ms, 0.0, 300.0)
         check_range("bridge.ekf2_delay_max_ms", self.ekf2_delay_max_ms, max(1.0, self.ekf2_ev_delay_ms), 1000.0)
-        for name in ("set_loss_action_hold", "tune_xy_gains", "restore_xy_gains", "tune_ekf2", "restore_params"):
+        for name in ("set_loss_action_hold", "tune_xy_gains", "restore_xy_gains", "tune_ekf2", "restore_params",
+                     "answer_timesync"):
             if not isinstance(getattr(self, name), bool):
                 raise SettingsError(f"bridge.{name}", f"must be true or false, got {getattr(self, name)!r}")
         for param, (lo, hi) in XY_GAIN_RANGES.items():

@@ -6,6 +6,7 @@ named after PX4's ``MPC_*`` parameters where one exists.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass
 from typing import Callable
@@ -81,6 +82,11 @@ class VehicleParams:
     velocity_noise_m_s: float = 0.01
     # integration
     max_substep_s: float = 0.01
+
+    def without_drift(self) -> "VehicleParams":
+        """The same vehicle with an exact estimate: no visual-odometry drift of any kind."""
+        return dataclasses.replace(self, drift_xy_m_per_sqrt_s=0.0, drift_xy_featureless_m_per_sqrt_s=0.0,
+                                   drift_xy_m_per_sqrt_m=0.0, drift_z_m_per_sqrt_s=0.0, drift_yaw_rad_per_sqrt_s=0.0)
 
     def __post_init__(self) -> None:
         for f in self.__dataclass_fields__:
