@@ -556,7 +556,6 @@ class MissionHarness:
 
     def run(self) -> MissionResult:
         """Fly the mission: the one loop of lockstep and external-autopilot runs."""
-        from sewerdrone.geometry import T_map_base
         from sewerdrone.messages import MissionStateName as S
 
         wall0 = time.perf_counter()
@@ -591,7 +590,7 @@ class MissionHarness:
                 runner.step()
                 step += 1
                 p, q, _ = runner.true_pose()
-                self.poses.add(runner.stamp_ns(), T_map_base(p, q))
+                self.poses.add(runner.stamp_ns(), (np.array(p, dtype=float), np.array(q, dtype=float)))  # T_map_base when asked
                 st = mission.state
                 detect = st in detect_states or (st == S.HOLD and not descent_started)
                 if detect != (runner.settings.tracking_rate_hz > 0):

@@ -204,21 +204,30 @@ class PersonOperator:
 
 
 class PoseHistory:
-    """The true body pose by capture stamp (ns), the last ``keep`` physics steps."""
+    """The true body pose by capture stamp (ns), the last ``keep`` physics steps. A pose is added as a
+    transform ``T`` (4, 4) or as ``(position_m, orientation_wxyz)``, which becomes ``T_map_base`` of
+    them only when :meth:`at` asks for it (most are never asked for: the operator looks at a few frames)."""
 
     def __init__(self, keep: int = 400) -> None:
-        self._d: OrderedDict[int, np.ndarray] = OrderedDict()
+        self._d: OrderedDict[int, Any] = OrderedDict()
         self.keep = keep
 
-    def add(self, stamp_ns: int, T: np.ndarray) -> None:
+    def add(self, stamp_ns: int, T: Any) -> None:
         self._d[int(stamp_ns)] = T
         while len(self._d) > self.keep:
             self._d.popitem(last=False)
 
     def at(self, stamp_ns: int) -> np.ndarray | None:
-        if stamp_ns in self._d:
-            return self._d[stamp_ns]
-        if not self._d:
-            return None
-        best = min(self._d, key=lambda s: abs(s - stamp_ns))
-        return self._d[best] if abs(best - stamp_ns) < 20_000_000 else None
+        if stamp_ns not in self._d:
+            if not self._d:
+                return None
+            best = min(self._d, key=lambda s: abs(s - stamp_ns))
+            if abs(best - stamp_ns) >= 20_000_000:
+                return None
+            stamp_ns = best
+        T = self._d[stamp_ns]
+        if isinstance(T, tuple):
+            from sewerdrone.geometry import T_map_base
+
+            T = self._d[stamp_ns] = T_map_base(*T)
+        return T

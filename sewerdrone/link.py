@@ -373,6 +373,12 @@ class InMemoryLink:
         return InMemoryLink(self._bus)
 
     def publish(self, key_expr: str, msg: Any, *, video: bool = False) -> None:
+        """Encode ``msg`` and deliver it; with nobody subscribed to ``key_expr`` only its type is checked
+        (as :func:`messages.encode` checks it) and nothing is encoded: no one would read the bytes."""
+        subs, raws = self._routes(key_expr)
+        if not subs and not raws:
+            messages.check_message_type(msg)
+            return
         self.publish_raw(key_expr, messages.encode(msg))
 
     def _routes(self, key_expr: str) -> tuple[tuple[tuple[Any, Any], ...], tuple[Any, ...]]:

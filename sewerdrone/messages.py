@@ -544,10 +544,17 @@ def encode(msg: Any) -> bytes:
     return _encode(msg)
 
 
-def _encode(msg: Any, *, head_only: bool = False, head_size: int = 0) -> bytes:
+def check_message_type(msg: Any) -> str:
+    """The contract's type name of ``msg``; TypeError when it is not an instance of a type in
+    :data:`MESSAGE_TYPES` (the check :func:`encode` makes first)."""
     name = getattr(type(msg), "TYPE", None)
     if name not in MESSAGE_TYPES or MESSAGE_TYPES[name] is not type(msg):
         raise TypeError(f"not a message type of the contract: {type(msg).__name__}")
+    return name
+
+
+def _encode(msg: Any, *, head_only: bool = False, head_size: int = 0) -> bytes:
+    name = check_message_type(msg)
     blobs: list[bytes] = []
     offset = [0]
 

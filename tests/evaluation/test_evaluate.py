@@ -270,6 +270,23 @@ def _operator(link, seed=0, **kw):
     return op
 
 
+def test_pose_history_gives_the_nearest_pose_as_a_transform_however_it_was_added():
+    from evaluation.operator import PoseHistory
+    from sewerdrone.geometry import T_map_base
+
+    h = PoseHistory(keep=3)
+    q = np.array([math.cos(0.3), 0.0, 0.0, math.sin(0.3)])
+    h.add(1_000_000_000, (np.array([1.0, 2.0, 3.0]), q))  # (position, orientation): made a transform when asked
+    h.add(1_010_000_000, T_map_base([4.0, 5.0, 6.0], q))
+    assert np.array_equal(h.at(1_000_000_000), T_map_base([1.0, 2.0, 3.0], q))
+    assert np.array_equal(h.at(1_004_000_000), T_map_base([1.0, 2.0, 3.0], q))  # the nearest stamp
+    assert np.array_equal(h.at(1_009_000_000), T_map_base([4.0, 5.0, 6.0], q))
+    assert h.at(1_100_000_000) is None  # 90 ms from every pose kept
+    for k in range(3):
+        h.add(2_000_000_000 + k, (np.zeros(3), q))
+    assert h.at(1_000_000_000) is None and len(h._d) == 3  # only the last ``keep``
+
+
 def test_operator_clicks_the_pixel_after_a_reaction_time_and_gives_up_after_five_rejections():
     link = _FakeLink()
     op = _operator(link)

@@ -50,6 +50,21 @@ def test_in_memory_link_semantics():
     assert alive == [("sewerdrone/d1/alive/onboard", True), ("sewerdrone/d1/alive/onboard", False)]
 
 
+def test_a_message_nobody_subscribed_to_is_type_checked_but_not_encoded(monkeypatch):
+    a = InMemoryLink()
+    encoded = []
+    real = m.encode
+    monkeypatch.setattr(m, "encode", lambda msg: encoded.append(msg) or real(msg))
+    a.publish("sewerdrone/d1/log", LOG)  # nobody listens: no bytes are made
+    assert encoded == []
+    with pytest.raises(TypeError, match="not a message type"):
+        a.publish("sewerdrone/d1/log", {"not": "a message"})
+    got = []
+    a.peer().subscribe("sewerdrone/d1/**", lambda k, msg: got.append(msg))
+    a.publish("sewerdrone/d1/log", LOG)  # a subscriber came: encoded and delivered
+    assert encoded == [LOG] and got == [LOG]
+
+
 def test_failing_callback_does_not_break_the_link():
     a = InMemoryLink()
     got = []
