@@ -117,26 +117,26 @@ int sd_canny(const int16_t *dx, const int16_t *dy, int h, int w, double low_thre
     if (high_thresh > 1e9) high_thresh = 1e9;
     int low = (int)floor(low_thresh), high = (int)floor(high_thresh);
     int64_t W2 = (int64_t)w + 2, H2 = (int64_t)h + 2;
-    int32_t *mag = WS(W_MAG, W2 * H2, int32_t);
+    int16_t *mag = WS(W_MAG, W2 * H2, int16_t); /* |dx| + |dy| ≤ 2040 */
     uint8_t *map = WS(W_MAP, W2 * H2, uint8_t);
     if (W2 * H2 >= INT32_MAX) return SD_EARG;
     int32_t *stack = WS(W_CSTACK, (int64_t)h * w + 1, int32_t); /* positions < 2^31 */
     if (!mag || !map || !stack) return SD_ENOMEM;
-    memset(mag, 0, (size_t)W2 * sizeof(int32_t));
-    memset(mag + (H2 - 1) * W2, 0, (size_t)W2 * sizeof(int32_t));
+    memset(mag, 0, (size_t)W2 * sizeof(int16_t));
+    memset(mag + (H2 - 1) * W2, 0, (size_t)W2 * sizeof(int16_t));
     memset(map, 1, (size_t)W2);
     memset(map + (H2 - 1) * W2, 1, (size_t)W2);
     for (int64_t y = 0; y < h; y++) {
-        int32_t *mr = mag + (y + 1) * W2 + 1;
+        int16_t *mr = mag + (y + 1) * W2 + 1;
         const int16_t *xr = dx + y * w, *yr = dy + y * w;
         mr[-1] = mr[w] = 0;
-        for (int64_t x = 0; x < w; x++) mr[x] = abs((int)xr[x]) + abs((int)yr[x]);
+        for (int64_t x = 0; x < w; x++) mr[x] = (int16_t)(abs((int)xr[x]) + abs((int)yr[x]));
         map[(y + 1) * W2] = map[(y + 1) * W2 + w + 1] = 1;
     }
     const int TG22 = (int)(0.4142135623730950488016887242097 * (1 << 15) + 0.5);
     int64_t sp = 0;
     for (int64_t y = 0; y < h; y++) {
-        const int32_t *restrict ma = mag + (y + 1) * W2 + 1, *restrict mp = ma - W2, *restrict mn = ma + W2;
+        const int16_t *restrict ma = mag + (y + 1) * W2 + 1, *restrict mp = ma - W2, *restrict mn = ma + W2;
         const int16_t *restrict xr = dx + y * w, *restrict yr = dy + y * w;
         uint8_t *restrict pm = map + (y + 1) * W2 + 1;
         /* Branch-free, so that the compiler vectorises it (texture makes every branch a coin toss);
@@ -155,9 +155,17 @@ int sd_canny(const int16_t *dx, const int16_t *dy, int h, int w, double low_thre
             int strong = keep & (m > high);
             pm[x] = (uint8_t)(1 - keep + 2 * strong);
         }
-        int64_t base = (y + 1) * W2 + 1;
-        for (int64_t x = 0; x < w; x++)
-            if (pm[x] == 2) stack[sp++] = (int32_t)(base + x);
+        int64_t base = (y + 1) * W2 + 1, x = 0;
+        /* The strong pixels onto the stack, branch-free, 8 at a time where a word holds one (SWAR
+         * zero-byte test of pm ^ 2): most words hold none. stack[sp] is written before it counts. */
+        for (; x + 8 <= w; x += 8) {
+            uint64_t v;
+            memcpy(&v, pm + x, 8);
+            v ^= 0x0202020202020202ULL;
+            if (!((v - 0x0101010101010101ULL) & ~v & 0x8080808080808080ULL)) continue;
+            for (int k = 0; k < 8; k++) { stack[sp] = (int32_t)(base + x + k); sp += pm[x + k] == 2; }
+        }
+        for (; x < w; x++) { stack[sp] = (int32_t)(base + x); sp += pm[x] == 2; }
     }
     const int64_t off[8] = {-W2 - 1, -W2, -W2 + 1, -1, 1, W2 - 1, W2, W2 + 1};
     while (sp > 0) { /* every pixel is pushed at most once (it is 2 from then on): sp ≤ h·w */
