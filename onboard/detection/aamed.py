@@ -40,6 +40,10 @@ Stages (the paper's section in brackets):
    search), or when centre, axes and angle are within the clustering tolerances of the paper's code.
 7. Sub-pixel refinement (ours, for metric use): each accepted ellipse is refitted to the gradient
    maxima along its normals, which removes Canny's half-pixel bias towards the bright side.
+8. Half-scale pass (ours, ``AamedParams.half_scale_pass``): stages 1–7 again on the image downscaled by 2
+   (pixel areas averaged); the rim of a large ellipse whose edges break into pieces at full resolution
+   (texture, highlights, low contrast) is often one arc there. Its ellipses, scaled back, are added where
+   no full-resolution ellipse covers them (filled-area overlap IoU ≤ 0.5).
 
 Coordinates: ``x`` = column (right), ``y`` = row (down), pixels; angles in radians from +x towards +y.
 
@@ -78,7 +82,7 @@ from onboard.detection.aamed_native import (  # noqa: F401  (the kernel's entry 
     uses_native, why_not_native,
 )
 from onboard.detection.aamed_validation import ValidationStage, _same_ellipse, _select  # noqa: F401
-from onboard.detection.result import EllipseResult, check_gray
+from onboard.detection.result import EllipseResult, check_gray, normalize_ellipse
 
 __all__ = ["AamedParams", "detect_ellipses"]
 
@@ -158,6 +162,16 @@ class AamedParams:
         Refit each accepted ellipse to sub-pixel edge points (the gradient maximum along the normal
         at each sample, parabolic interpolation): removes Canny's half-pixel bias towards the bright
         side. An addition to the paper, for metric accuracy.
+    half_scale_pass : bool
+        Also detect on the image downscaled by 2 (``cv2.INTER_AREA``; images of at least 32 px a side)
+        and add its ellipses, scaled back, that overlap no full-resolution one by more than
+        ``half_scale_merge_iou`` (filled-area IoU). Large rims broken at full resolution are often whole
+        there; small ellipses fall under the shape index at half scale, so it adds large ones only. On
+        prasad-dev F 0.519 → 0.532 (R 0.392 → 0.410, P 0.765 → 0.757) for about a quarter more time.
+        Off for the manhole frames (``MANHOLE_AAMED_RULES``): their rims are continuous and their time
+        budget is the camera's.
+    half_scale_merge_iou : float
+        See ``half_scale_pass``.
     """
 
     theta_fsa_rad: float = math.pi / 3
@@ -192,6 +206,8 @@ class AamedParams:
     cluster_min_center_px: float = 3.6
     cluster_min_axis_px: float = 5.0
     refine: bool = True
+    half_scale_pass: bool = True
+    half_scale_merge_iou: float = 0.5
 
     def __post_init__(self) -> None:
         if not (0 < self.theta_fsa_rad < math.pi / 2 + 1e-9):
@@ -216,6 +232,8 @@ class AamedParams:
             raise ValueError(f"gap_px and gap_chord_factor must be ≥ 0, not both 0, got {self.gap_px}, {self.gap_chord_factor}")
         if not (self.shape_index_px >= 0):
             raise ValueError(f"shape_index_px must be ≥ 0, got {self.shape_index_px}")
+        if not (0 <= self.half_scale_merge_iou <= 1):
+            raise ValueError(f"half_scale_merge_iou must be in [0, 1], got {self.half_scale_merge_iou}")
 
 def detect_ellipses(
     gray: np.ndarray, params: AamedParams | None = None, *, mask: np.ndarray | None = None, **overrides
@@ -266,6 +284,32 @@ def _run(gray: np.ndarray, p: AamedParams, mask: np.ndarray | None = None, *, na
         raise ValueError(f"the AAMED C kernel takes max_arcs ≤ {_MAX_ARCS_NATIVE}, got {p.max_arcs}")
     d = _Detector(gray, p, mask)
     return d.run_native(lib) if native else d.run()
+
+
+_POLY_COS, _POLY_SIN = np.cos(np.arange(72) * (2 * np.pi / 72)), np.sin(np.arange(72) * (2 * np.pi / 72))
+
+
+def _polygon(e) -> np.ndarray:
+    """The 72-gon inscribed in ellipse ``e`` (float32 (72, 2) x, y)."""
+    c, s = math.cos(e.angle_rad), math.sin(e.angle_rad)
+    x, y = e.a_px * _POLY_COS, e.b_px * _POLY_SIN
+    out = np.empty((72, 2), np.float32)
+    out[:, 0] = e.cx_px + c * x - s * y
+    out[:, 1] = e.cy_px + s * x + c * y
+    return out
+
+
+def _filled_iou(e, f) -> float:
+    """Intersection over union of two filled ellipses (their 72-gons; 0 when their bounding circles
+    are apart)."""
+    import cv2
+
+    if math.hypot(e.cx_px - f.cx_px, e.cy_px - f.cy_px) >= e.a_px + f.a_px:
+        return 0.0
+    inter, _ = cv2.intersectConvexConvex(_polygon(e), _polygon(f))
+    area = math.pi * (e.a_px * e.b_px + f.a_px * f.b_px) * (72 / (2 * math.pi)) * math.sin(2 * math.pi / 72)
+    union = area - inter
+    return float(inter / union) if union > 0 else 0.0
 
 
 def _thresholds(ell: dict[str, np.ndarray], idx: np.ndarray, p: AamedParams) -> np.ndarray:
@@ -338,6 +382,53 @@ class _Detector(ArcStage, GroupingStage, FittingStage, ValidationStage, KernelSt
         self.stages: dict[str, np.ndarray] = {}  # candidate indices into self.ell after each stage (run())
 
     def run(self, *, native_front: bool = False) -> EllipseResult:
+        """The Python stages (on the C tracer's chains with ``native_front``), and the half-scale pass."""
+        return self._with_half_scale(self._run_stages(native_front=native_front),
+                                     lambda d: d._run_stages(native_front=native_front))
+
+    def run_native(self, lib) -> EllipseResult:
+        """The C kernel (:meth:`KernelStage._run_kernel`), and the half-scale pass."""
+        return self._with_half_scale(self._run_kernel(lib), lambda d: d._run_kernel(lib))
+
+    def _with_half_scale(self, full: EllipseResult, detect) -> EllipseResult:
+        """``full`` with the ellipses of ``detect`` on a detector of the image downscaled by 2 added, scaled
+        back, where they overlap none of ``full``'s by more than ``half_scale_merge_iou`` (stage 8)."""
+        import cv2
+
+        p = self.p
+        if not p.half_scale_pass or min(self.h, self.w) < 32:
+            return full
+        t0 = time.perf_counter()
+        hw, hh = self.w // 2, self.h // 2
+        small = cv2.resize(self.gray, (hw, hh), interpolation=cv2.INTER_AREA)
+        mask = None
+        if self.mask is not None:
+            mask = cv2.resize(self.mask.astype(np.uint8), (hw, hh), interpolation=cv2.INTER_NEAREST).astype(bool)
+        half = detect(_Detector(small, p, mask))
+        sx, sy = self.w / hw, self.h / hh
+        found = list(full.ellipses)
+        added = []
+        iou = p.half_scale_merge_iou
+        for e in half.ellipses:
+            # pixel centres: x_full + 0.5 = (x_half + 0.5)·sx
+            f = normalize_ellipse((e.cx_px + 0.5) * sx - 0.5, (e.cy_px + 0.5) * sy - 0.5, e.a_px * sx, e.b_px * sy,
+                                  e.angle_rad, e.score)
+            af = f.a_px * f.b_px
+            # IoU ≤ the ratio of the areas, and 0 when the bounding circles are apart: most pairs need no polygons
+            near = [k for k in found if min(af, k.a_px * k.b_px) > iou * max(af, k.a_px * k.b_px)
+                    and math.hypot(f.cx_px - k.cx_px, f.cy_px - k.cy_px) < f.a_px + k.a_px]
+            if all(_filled_iou(f, k) <= iou for k in near):
+                added.append(f)
+        tm = dict(full.timings_ms)
+        tm["half_scale"] = (time.perf_counter() - t0) * 1e3
+        if "total" in tm:
+            tm["total"] += tm["half_scale"]
+        if not added:
+            return EllipseResult(full.ellipses, full.reason, tm)
+        out = sorted(found + added, key=lambda e: -e.score)
+        return EllipseResult(tuple(out), "", tm)
+
+    def _run_stages(self, *, native_front: bool = False) -> EllipseResult:
         p = self.p
         tm = self.timings
         t0 = time.perf_counter()

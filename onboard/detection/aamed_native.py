@@ -1,6 +1,6 @@
 """The AAMED C kernel (``onboard/detection/native/aamed.c``) behind ctypes: loading it, its entry
 points (Canny's suppression and hysteresis, the edge-chain tracer, the whole detection after Canny) and
-the stage that runs a detection through it (:meth:`KernelStage.run_native`)."""
+the stage that runs a detection through it (:meth:`KernelStage._run_kernel`)."""
 
 from __future__ import annotations
 
@@ -136,7 +136,7 @@ def trace_chains(edges: np.ndarray, min_len: float = 0.0, dp_epsilon_px: float =
 class KernelStage:
     """The whole detection after Canny in one call of the C kernel (a part of ``aamed._Detector``)."""
 
-    def run_native(self, lib) -> EllipseResult:
+    def _run_kernel(self, lib) -> EllipseResult:
         """Blur, derivatives and thresholds with OpenCV, Canny's suppression and hysteresis in C (the
         same edges as cv2.Canny), every later stage in one call of the C kernel (the same stages as
         :meth:`run`, with the C tracer's chains)."""

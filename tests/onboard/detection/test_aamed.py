@@ -203,3 +203,56 @@ def test_size_dependent_threshold_refuses_what_a_fixed_one_accepts():
     img = draw_ellipse(blank(), truth, 40, thickness=3, start_deg=0, end_deg=250)  # 69 % of a small rim
     assert detect_ellipses(img, t_val=0.65, t_val_size_k=0.0)
     assert not detect_ellipses(img, t_val=0.65, t_val_size_k=3.0)  # 0.65 + 3/√79 ≈ 0.99
+
+
+def _dotted_rim(truth: Ellipse, step_deg: float = 2.0, seed: int = 0) -> np.ndarray:
+    """A rim drawn as dark dots (radius 1.5 px) about 5 px apart: no edge chain at full resolution
+    is long enough to be an arc; averaged down by 2 the dots merge into one ring."""
+    import cv2
+
+    img = blank()
+    rng = np.random.default_rng(seed)
+    c, s = math.cos(truth.angle_rad), math.sin(truth.angle_rad)
+    for t in np.radians(np.arange(0.0, 360.0, step_deg)):
+        x, y = truth.a_px * math.cos(t), truth.b_px * math.sin(t)
+        u, v = truth.cx_px + c * x - s * y, truth.cy_px + s * x + c * y
+        cv2.circle(img, (int(round(u * 4)), int(round(v * 4))), 6, 60, -1, cv2.LINE_AA, shift=2)
+    return np.clip(img + rng.normal(0, 3, img.shape), 0, 255).astype(np.uint8)
+
+
+@pytest.mark.parametrize("native", [True, False])
+def test_half_scale_pass_finds_a_rim_broken_at_full_resolution(native):
+    from onboard.detection import aamed
+
+    if native and aamed._native_lib() is None:
+        pytest.skip("AAMED C kernel not built")
+    truth = Ellipse(320.4, 240.7, 150.0, 110.0, 0.4)
+    img = _dotted_rim(truth)
+    big = lambda res: [e for e in res.ellipses if e.a_px > 50]  # noqa: E731
+    assert not big(aamed._run(img, AamedParams(half_scale_pass=False), native=native))
+    found = big(aamed._run(img, AamedParams(), native=native))
+    assert len(found) == 1, found
+    e = found[0]  # in full-resolution pixels: the dots' inner or outer boundary
+    assert math.hypot(e.cx_px - truth.cx_px, e.cy_px - truth.cy_px) < 1.0
+    assert abs(e.a_px - truth.a_px) < 3.0 and abs(e.b_px - truth.b_px) < 3.0
+
+
+def test_half_scale_pass_adds_no_second_copy_of_an_ellipse_found_at_full_resolution():
+    truth = [Ellipse(220.0, 200.0, 90.0, 55.0, math.radians(20)), Ellipse(470.0, 260.0, 70.0, 60.0, math.radians(-40))]
+    img = blank()
+    for t in truth:
+        draw_ellipse(img, t, 60)
+    img = noisy(img, 3.0, seed=4)
+    with_half = detect_ellipses(img).ellipses
+    without = detect_ellipses(img, half_scale_pass=False).ellipses
+    assert len(with_half) == len(without) >= len(truth)
+    for t in truth:
+        assert sum(math.hypot(e.cx_px - t.cx_px, e.cy_px - t.cy_px) < 5 for e in with_half) == 1
+
+
+def test_manhole_frames_have_no_half_scale_pass():
+    from onboard.detection.manhole import ManholeParams
+
+    assert ManholeParams().aamed.half_scale_pass is False
+    with pytest.raises(ValueError, match="half_scale_merge_iou"):
+        AamedParams(half_scale_merge_iou=1.5)
