@@ -221,7 +221,7 @@ class FieldCameras:
     def __init__(self, world: Any, sim_settings: Any, p: Profile, cal: Calibration, rng: np.random.Generator, state: Any) -> None:
         from sim import cameras
         from sim.runner import SimCameras
-        from sim.sensor_effects import ExposureSteps
+        from sim.sensor_effects import ExposureSteps, TofEffects
 
         ti = cameras.tracking_camera_info()
         fi = cameras.tof_camera_info(rate_hz=sim_settings.tof_rate_hz if sim_settings.tof_rate_hz > 0 else 15.0)
@@ -242,6 +242,11 @@ class FieldCameras:
         pub_u = perturbed_info(ui, cal.tof_focal, cal.tof_pp_px, cal.tof_rot_rad, cal.tof_xyz_m)
         top = cameras.TofRenderer(world, ui, seed=sim_settings.seed + 2, dropout_prob=sim_settings.tof_dropout_prob,
                                   noise=sim_settings.tof_noise)
+        # the ToF effects in place on the renderers' frames (C kernels when built): the bottom camera's
+        # multipath, wet floor and range, the top one's multipath and range (both the same model)
+        valid_m = (fi.depth_min_m, fi.depth_max_m)
+        self._tof_fx = TofEffects((tof.height, tof.width), valid_m, wet=True)
+        self._top_fx = TofEffects((top.height, top.width), valid_m, wet=False)
         self.blur_px: list[float] = []
         self.cameras = SimCameras(
             tracking_info=pub_t, tof_info=pub_f,
@@ -265,26 +270,17 @@ class FieldCameras:
         return inner.render(T, exposure=self._exposure.factor(t_s), motion_blur_px=blur)
 
     def _tof_effect(self, inner: Any, T: np.ndarray) -> Any:
-        from sim.sensor_effects import multipath, wet_floor
-
+        """The bottom ToF's field effects: multipath, the wet floor, then its range
+        (:class:`sim.sensor_effects.TofEffects`, on the rendered frame)."""
         depth = inner.render(T)
         if depth is None:
             return None
-        return self._in_range(wet_floor(multipath(depth), self._rng))
+        return self._tof_fx.apply(depth, self._rng)
 
     def _top_tof_effect(self, inner: Any, T: np.ndarray) -> Any:
         """The top ToF's field effects: multipath (no wet floor above it), then its range."""
-        from sim.sensor_effects import multipath
-
         depth = inner.render(T)
-        return None if depth is None else self._in_range(multipath(depth))
-
-    def _in_range(self, out: np.ndarray) -> np.ndarray:
-        """The ToF camera's valid range after the effects (both cameras are the same model): NaN outside."""
-        lo, hi = self.true_tof_info.depth_min_m, self.true_tof_info.depth_max_m
-        with np.errstate(invalid="ignore"):
-            out[~((out >= lo) & (out <= hi))] = np.nan
-        return out
+        return None if depth is None else self._top_fx.apply(depth)
 
 
 # ---------------------------------------------------------------------------------------------

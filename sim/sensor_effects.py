@@ -16,15 +16,21 @@ ToF camera (depth in metres, NaN = invalid)
       give no return, and some read the mirror image of the shaft (deeper than the floor).
 
 Every function is pure given its generator; sizes and sources in ``docs/disturbances.md``.
+
+:class:`TofEffects` applies multipath, the wet floor and the camera's valid range to a frame in place
+through the C kernels of ``sim/native/render.c`` when they are built (the same float32 operations and
+the same random draws, so the same depths bit for bit as the functions here), else through them.
 """
 
 from __future__ import annotations
 
+import ctypes
 import math
+from functools import lru_cache
 
 import numpy as np
 
-__all__ = ["ExposureSteps", "motion_blur_px", "multipath", "wet_floor"]
+__all__ = ["ExposureSteps", "TofEffects", "motion_blur_px", "multipath", "wet_floor"]
 
 
 def motion_blur_px(focal_px: float, exposure_s: float, angular_rate_rad_s: float, speed_m_s: float, range_m: float) -> float:
@@ -145,3 +151,121 @@ def wet_floor(depth: np.ndarray, rng: np.random.Generator, *, drop: float = 0.3,
     m = idx[(u >= drop) & (u < drop + mirror)]
     flat[m] += rng.uniform(*mirror_extra_m, len(m)).astype(np.float32)
     return d
+
+
+# ---------------------------------------------------------------------------------------------
+# In place, through the C kernels (the functions above are the reference and the fallback)
+# ---------------------------------------------------------------------------------------------
+
+_WET_Q = np.true_divide([5, 98], 100)  # wet_floor's percentiles, as np.percentile takes them
+
+
+@lru_cache(maxsize=1)
+def _effects_lib():
+    """sim._render_c with the effects' entry points declared, or None (the NumPy fallback)."""
+    from sewerdrone import native
+
+    P, I, F = ctypes.c_void_p, ctypes.c_int, ctypes.c_float
+    return native.bind("sim._render_c", "the ToF field effects", {
+        "sd_multipath": ([P, I, I, I, F, F, F, I, F, F, P, P], I),
+        "sd_select_f32": ([P, I, P, I, P, P], I),
+        "sd_ge_index": ([P, I, F, P], I),
+        "sd_depth_range": ([P, I, F, F], None),
+    })
+
+
+def _percentile_lerp(below: np.ndarray, above: np.ndarray, gamma: np.ndarray) -> np.ndarray:
+    """np.percentile's linear interpolation (numpy's ``_lerp``) between the order statistics
+    ``below`` and ``above`` (float32) with weights ``gamma`` (float64): the same operations."""
+    diff = above - below
+    out = np.add(below, diff * gamma)
+    np.subtract(above, diff * (1 - gamma), out=out, where=gamma >= 0.5, casting="unsafe", dtype=type(out.dtype))
+    return out
+
+
+class TofEffects:
+    """The field profile's ToF effects on frames of ``shape``, in place: :func:`multipath`, then (with
+    ``wet``) :func:`wet_floor` drawing from the generator it is given, then NaN outside the camera's valid
+    range ``depth_range_m`` (min, max). :meth:`apply` returns the same values as
+    ``in_range(wet_floor(multipath(d), rng))`` with the functions' default parameters (and draws the same
+    numbers from ``rng``); ``native`` says whether the C kernels run (False: those functions, and copies)."""
+
+    def __init__(self, shape: tuple[int, int], depth_range_m: tuple[float, float], *, wet: bool) -> None:
+        h, w = (int(v) for v in shape)
+        lo, hi = (float(v) for v in depth_range_m)
+        if h < 1 or not 1 <= w <= 4096:
+            raise ValueError(f"shape must be (H, W) with H ≥ 1 and 1 ≤ W ≤ 4096, got {shape!r}")
+        if not (math.isfinite(lo) and math.isfinite(hi) and lo <= hi):
+            raise ValueError(f"depth_range_m must be finite (min, max) with min ≤ max, got {depth_range_m!r}")
+        self.shape, self.lo, self.hi, self.wet = (h, w), lo, hi, bool(wet)
+        self._lib = _effects_lib()
+        if self._lib is not None:
+            n = h * w
+            self._scratch = np.empty(2 * n, dtype=np.float32)
+            self._vals = np.empty(n, dtype=np.float32)
+            self._keys = np.empty(2 * n, dtype=np.uint32)
+            self._idx = np.empty(n, dtype=np.int32)
+            self._ks = np.empty(4, dtype=np.int64)
+            self._stats = np.empty(4, dtype=np.float32)
+
+    @property
+    def native(self) -> bool:
+        return self._lib is not None
+
+    def _in_range(self, out: np.ndarray) -> np.ndarray:
+        with np.errstate(invalid="ignore"):
+            out[~((out >= self.lo) & (out <= self.hi))] = np.nan
+        return out
+
+    def apply(self, depth: np.ndarray, rng: np.random.Generator | None = None) -> np.ndarray:
+        """The effects on ``depth`` ((H, W) float32, metres, NaN invalid): written into it when the
+        kernels run (and returned), else a new array. ``rng``: the wet floor's generator."""
+        if self.wet and rng is None:
+            raise ValueError("rng is required for the wet floor")
+        if self._lib is None:
+            d = multipath(depth)
+            if self.wet:
+                d = wet_floor(d, rng)
+            return self._in_range(d)
+        if not (isinstance(depth, np.ndarray) and depth.dtype == np.float32 and depth.shape == self.shape
+                and depth.flags.c_contiguous and depth.flags.writeable):
+            raise ValueError(f"depth must be a writable C-contiguous float32 array of shape {self.shape}, got "
+                             f"{getattr(depth, 'dtype', type(depth).__name__)} {getattr(depth, 'shape', '')}")
+        lib = self._lib
+        h, w = self.shape
+        # multipath's defaults: gain 0.05, max_bias_m 0.03, window_px 9; _local_min's fill 1e6
+        n_valid = lib.sd_multipath(depth.ctypes.data, h, w, 4, 1e6, 0.05, 0.03, 0 if self.wet else 1, self.lo, self.hi,
+                                   self._scratch.ctypes.data, self._vals.ctypes.data if self.wet else None)
+        if n_valid < 0:
+            raise ValueError("sd_multipath refused its arguments")
+        if not self.wet:
+            return depth
+        self._wet_floor(depth, n_valid, rng)
+        lib.sd_depth_range(depth.ctypes.data, h * w, self.lo, self.hi)
+        return depth
+
+    def _wet_floor(self, d: np.ndarray, n: int, rng: np.random.Generator, *, drop: float = 0.3, mirror: float = 0.03,
+                   mirror_extra_m: tuple[float, float] = (0.2, 1.0), band_m: float = 0.05) -> None:
+        """:func:`wet_floor` in place, its valid values (``n``) already in ``self._vals``."""
+        if n < 50:
+            return
+        virtual = (n - 1) * _WET_Q  # np.percentile's "linear" method: its indexes, weights, order statistics
+        below = np.floor(virtual)
+        gamma = virtual - below
+        ks = self._ks
+        ks[0::2] = below
+        ks[1::2] = below + 1
+        if self._lib.sd_select_f32(self._vals.ctypes.data, n, ks.ctypes.data, 4, self._keys.ctypes.data, self._stats.ctypes.data):
+            raise ValueError("sd_select_f32 refused its arguments")
+        near, far = (float(x) for x in _percentile_lerp(self._stats[0::2], self._stats[1::2], gamma))
+        if far - near < 4 * band_m:  # no distinct floor in view
+            return
+        flat = d.reshape(-1)
+        m_floor = self._lib.sd_ge_index(flat.ctypes.data, flat.size, far - band_m, self._idx.ctypes.data)
+        if not m_floor:
+            return
+        idx = self._idx[:m_floor]
+        u = rng.random(m_floor)
+        flat[idx[u < drop]] = np.nan
+        m = idx[(u >= drop) & (u < drop + mirror)]
+        flat[m] += rng.uniform(*mirror_extra_m, len(m)).astype(np.float32)

@@ -1001,3 +1001,203 @@ int sd_track_ground(const float *xs, const float *ys, int w, int h, int r0, int 
     }
     return 0;
 }
+
+/* ---------------------------------------------------------------------------------------------
+ * The field profile's ToF effects (sim/sensor_effects.py: multipath, wet_floor's percentiles),
+ * for evaluation.profiles.FieldCameras. The same float32 operations as the NumPy code, so the
+ * same depths bit for bit (tests/sim/test_sensor_effects_native.py).
+ * ------------------------------------------------------------------------------------------- */
+
+/* Running minimum over +-r of one row (the window clipped to [0, n)): the edges pixel by pixel, the
+ * interior as 2r passes of element-wise minima (vectorised). */
+VEC_FN static void min_row(const float *a, int n, int r, float *out) {
+    const int i0 = r < n ? r : n, i1 = n - r > i0 ? n - r : i0;
+    for (int j = 0; j < n; j++) {
+        if (j == i0) j = i1;
+        if (j >= n) break;
+        const int k0 = j - r < 0 ? 0 : j - r, k1 = j + r >= n ? n - 1 : j + r;
+        float m = a[k0];
+        for (int k = k0 + 1; k <= k1; k++) m = a[k] < m ? a[k] : m;
+        out[j] = m;
+    }
+    if (i1 <= i0) return;
+    memcpy(out + i0, a, (size_t)(i1 - i0) * sizeof(float));
+    for (int k = 1; k <= 2 * r; k++) {
+        const float *b = a + k - i0;
+        for (int j = i0; j < i1; j++) out[j] = b[j] < out[j] ? b[j] : out[j];
+    }
+}
+
+/* out[j] = min(out[j], a[j]) */
+VEC_FN static void min_into(float *out, const float *a, int n) {
+    for (int j = 0; j < n; j++) out[j] = a[j] < out[j] ? a[j] : out[j];
+}
+
+/* The filled depth of one row: non-finite pixels read as `fill` (multipath's _local_min). */
+VEC_FN static void fill_row(const float *d, int n, float fill, float *out) {
+    for (int j = 0; j < n; j++) out[j] = isfinite(d[j]) ? d[j] : fill;
+}
+
+/* d += clamp(gain * (d - near), 0, maxb): np.clip's bounds (NaN stays NaN: b is NaN only where d is,
+ * near being finite, and then d + b is NaN whatever b became); with `range`, NaN outside [lo, hi]
+ * afterwards (FieldCameras._in_range, as sd_depth_range). */
+VEC_FN static void bias_row(float *d, const float *near, int n, float gain, float maxb) {
+    for (int j = 0; j < n; j++) {
+        float b = gain * (d[j] - near[j]);
+        b = b > 0.0f ? b : 0.0f;
+        b = b < maxb ? b : maxb;
+        d[j] = d[j] + b;
+    }
+}
+
+/* Multipath in place on an (h, w) float32 depth: near = the minimum over the (2r + 1)^2 window
+ * (clipped at the image's edges, which is cv2.erode's result: its border never wins a minimum)
+ * of the depth with non-finite pixels read as `fill`, then d += clamp(gain * (d - near), 0, maxb).
+ * range != 0: then NaN outside [lo, hi]. `scratch`: 2 * h * w floats. With `vals` (h * w floats),
+ * the finite results are copied there in row-major order and their count is returned; else 0.
+ * -1 on bad arguments (nothing written). */
+int sd_multipath(float *d, int h, int w, int r, float fill, float gain, float maxb, int range, float lo, float hi,
+                 float *scratch, float *vals) {
+    if (h < 1 || w < 1 || w > 4096 || r < 1 || r >= 256) return -1;
+    const size_t n = (size_t)h * w;
+    float *rowmin = scratch, *near = scratch + n;
+    float filled[4096];
+    for (int i = 0; i < h; i++) {
+        fill_row(d + (size_t)i * w, w, fill, filled);
+        min_row(filled, w, r, rowmin + (size_t)i * w);
+    }
+    for (int i = 0; i < h; i++) {
+        const int k0 = i - r < 0 ? 0 : i - r, k1 = i + r >= h ? h - 1 : i + r;
+        float *out = near + (size_t)i * w;
+        memcpy(out, rowmin + (size_t)k0 * w, (size_t)w * sizeof(float));
+        for (int k = k0 + 1; k <= k1; k++) min_into(out, rowmin + (size_t)k * w, w);
+    }
+    int m = 0;
+    for (int i = 0; i < h; i++) {
+        float *row = d + (size_t)i * w;
+        bias_row(row, near + (size_t)i * w, w, gain, maxb);
+        if (range) sd_depth_range(row, w, lo, hi);
+        if (vals)
+            for (int j = 0; j < w; j++) { /* branch-free: every value stored, kept when finite */
+                vals[m] = row[j];
+                m += isfinite(row[j]) ? 1 : 0;
+            }
+    }
+    return m;
+}
+
+/* A float's bits as an unsigned key in the float's order (NaN excluded by the caller). */
+static inline uint32_t f32_key(float f) {
+    uint32_t u;
+    memcpy(&u, &f, 4);
+    return (u & 0x80000000u) ? ~u : (u | 0x80000000u);
+}
+
+static inline float f32_unkey(uint32_t k) {
+    uint32_t u = (k & 0x80000000u) ? (k & 0x7fffffffu) : ~k;
+    float f;
+    memcpy(&f, &u, 4);
+    return f;
+}
+
+/* The k-th smallest of a[0, n) (0 <= k < n; reorders a): quickselect, median-of-three pivots,
+ * Hoare partitions (runs of equal keys split evenly). */
+static uint32_t select_u32(uint32_t *a, int n, int k) {
+    int lo = 0, hi = n - 1;
+    while (hi > lo) {
+        const uint32_t x = a[lo], y = a[lo + (hi - lo) / 2], z = a[hi];
+        const uint32_t piv = x < y ? (y < z ? y : (x < z ? z : x)) : (x < z ? x : (y < z ? z : y));
+        int i = lo, j = hi;
+        while (i <= j) {
+            while (a[i] < piv) i++;
+            while (a[j] > piv) j--;
+            if (i <= j) {
+                const uint32_t t = a[i];
+                a[i++] = a[j];
+                a[j--] = t;
+            }
+        }
+        if (k <= j) hi = j;
+        else if (k >= i) lo = i;
+        else return piv; /* between the parts: equal to the pivot */
+    }
+    return a[k];
+}
+
+VEC_FN static void keys_minmax(const float *vals, int n, uint32_t *keys, uint32_t *kmin, uint32_t *kmax) {
+    uint32_t lo = 0xffffffffu, hi = 0;
+    for (int j = 0; j < n; j++) {
+        uint32_t u;
+        memcpy(&u, vals + j, 4);
+        const uint32_t k = (u & 0x80000000u) ? ~u : (u | 0x80000000u);
+        keys[j] = k;
+        lo = k < lo ? k : lo;
+        hi = k > hi ? k : hi;
+    }
+    *kmin = lo;
+    *kmax = hi;
+}
+
+#define SEL_BINS 4096
+
+/* The order statistics vals[ks[i]] of the sorted vals (n finite floats; 0 <= ks[i] < n, at most 8
+ * of them): the values np.partition puts at those places. One histogram of the floats' order keys
+ * (at most SEL_BINS bins over their range), then a quickselect among the few keys of the bins that
+ * hold the ranks. `scratch`: 2 n uint32. Returns 0, -1 on bad arguments. */
+int sd_select_f32(const float *vals, int n, const int64_t *ks, int nk, uint32_t *scratch, float *out) {
+    if (n < 1 || nk < 1 || nk > 8) return -1;
+    for (int i = 0; i < nk; i++)
+        if (ks[i] < 0 || ks[i] >= n) return -1;
+    uint32_t *keys = scratch, *cand = scratch + n;
+    uint32_t kmin, kmax;
+    keys_minmax(vals, n, keys, &kmin, &kmax);
+    int s = 0;
+    while (((kmax - kmin) >> s) >= SEL_BINS) s++;
+    const int nbins = (int)((kmax - kmin) >> s) + 1;
+    uint32_t hist[SEL_BINS];
+    memset(hist, 0, (size_t)nbins * sizeof(uint32_t));
+    for (int j = 0; j < n; j++) hist[(keys[j] - kmin) >> s]++;
+    /* each rank's bin and its rank among that bin's keys; the distinct bins' candidates */
+    int bin[8], rank[8], gbin[8], goff[8], gcnt[8], group[8], ng = 0, total = 0;
+    for (int i = 0; i < nk; i++) {
+        int64_t r = ks[i];
+        int b = 0;
+        while (r >= (int64_t)hist[b]) r -= hist[b++];
+        bin[i] = b;
+        rank[i] = (int)r;
+        int g = 0;
+        while (g < ng && gbin[g] != b) g++;
+        if (g == ng) {
+            gbin[ng] = b;
+            goff[ng] = total;
+            gcnt[ng] = 0;
+            total += (int)hist[b];
+            ng++;
+        }
+        group[i] = g;
+    }
+    for (int j = 0; j < n; j++) {
+        const int b = (int)((keys[j] - kmin) >> s);
+        for (int g = 0; g < ng; g++)
+            if (b == gbin[g]) {
+                cand[goff[g] + gcnt[g]++] = keys[j];
+                break;
+            }
+    }
+    for (int i = 0; i < nk; i++) {
+        const int g = group[i];
+        out[i] = f32_unkey(select_u32(cand + goff[g], gcnt[g], rank[i]));
+    }
+    (void)bin;
+    return 0;
+}
+
+/* The flat indices of the pixels with d >= thr (NaN never), in order; returns their count. */
+int sd_ge_index(const float *d, int n, float thr, int32_t *idx) {
+    int m = 0;
+    for (int j = 0; j < n; j++) { /* branch-free: every index stored, kept when it passes */
+        idx[m] = j;
+        m += d[j] >= thr ? 1 : 0;
+    }
+    return m;
+}
