@@ -39,6 +39,7 @@ area, the wall and the ladder beside and above the drone are obstacles.
 
 from __future__ import annotations
 
+import ctypes
 import math
 import threading
 import time
@@ -411,6 +412,9 @@ def _signatures() -> dict:
         "sd_plan_dilate_bin": ([vp, i, i, f, f, i, f, f, vp, vp, vp, vp], lg),
         "sd_plan_chamfer": ([vp, i, i, vp, vp], None),
         "sd_plan_peak": ([vp, i, i, vp], None),
+        "sd_plan_interval": ([vp, i, i, vp, d, d, d, d, d, d, d, vp, vp, vp, vp, vp, vp, vp, vp], lg),
+        "sd_plan_peak_rows": ([vp, i, i, i, i, vp], None),
+        "sd_plan_check_path": ([vp, lg, d, d, d, d, vp, i, vp, i, i, i, vp], lg),
     }
 
 
@@ -518,10 +522,37 @@ def _workspace(h: int, w: int, hp: int, wp: int) -> tuple[dict, dict]:
             "free_pad": np.empty((hp + 2, wp + 2), dtype=np.uint8),
             "dt_buf": np.empty(hp * wp, dtype=np.float32),
             "chamfer_pad": np.empty((hp + 4) * (wp + 4), dtype=np.float32),
+            "dt_full": np.empty((hp + 2, wp + 2), dtype=np.float32),  # the free area's transform (rows of it)
+            "peak": np.empty(5),
+            "state": np.empty(5),  # sd_plan_interval's
+            "rows": np.empty(2, dtype=np.int32),
+            "fail": np.empty(2),
         }
         cached = (key, arrays, {k: a.ctypes.data for k, a in arrays.items()})
         _workspaces.entry = cached
     return cached[1], cached[2]
+
+
+def _path_masks(ws: dict, ptr: dict, n: int, hp: int, wp: int) -> np.ndarray:
+    """This thread's (n, hp, wp) uint8 buffer for a frame's path masks (they do not leave the plan), its
+    address in ``ptr["path_masks"]``."""
+    a = ws.get("path_masks")
+    if a is None or a.shape[0] != n:
+        a = ws["path_masks"] = np.empty((n, hp, wp), dtype=np.uint8)
+        ptr["path_masks"] = a.ctypes.data
+    return a
+
+
+_c_char_from_buffer = ctypes.c_char.from_buffer
+_c_addressof = ctypes.addressof
+
+
+def _addr(a: np.ndarray) -> int:
+    """The address of a C-contiguous array's first element (``a.ctypes.data``, at a third of its cost)."""
+    try:
+        return _c_addressof(_c_char_from_buffer(a))
+    except (TypeError, ValueError, BufferError):  # read-only or empty
+        return a.ctypes.data
 
 
 def _fill_invalid_native(lib, known: np.ndarray, dmin: float, params: DescentParams, ds: int) -> np.ndarray:
@@ -619,10 +650,13 @@ def _floor_distance(
     return float(T[2, 3] - z_med)
 
 
-def _region_centre(free: np.ndarray, ref_px: np.ndarray, gate_px: float, params: DescentParams, free_padded=None):
+def _region_centre(free: np.ndarray, ref_px: np.ndarray, gate_px: float, params: DescentParams, free_padded=None,
+                   free_rows=None, lib=None, ws=None, ptr=None):
     """Per connected free region, the point farthest from any obstacle or the image border.
 
     ``free_padded`` (optional): ``free`` inside a one-pixel border of obstacles, (H + 2, W + 2) uint8.
+    With the kernel ``lib``, its workspace ``ws`` (addresses ``ptr``) and ``free_rows`` (the first and last
+    row holding a free pixel), the transform and its maximum are made on those rows only (see below).
     Returns ``(center_uv, clearance_px, reason)``: the best centre within the gate, or NaN and why.
     """
     import cv2
@@ -631,18 +665,34 @@ def _region_centre(free: np.ndarray, ref_px: np.ndarray, gate_px: float, params:
     if free_padded is None:
         free_padded = np.zeros((h + 2, w + 2), np.uint8)
         free_padded[1:-1, 1:-1] = free
-    dt_padded = cv2.distanceTransform(free_padded, cv2.DIST_L2, 5)
-    dt = dt_padded[1:-1, 1:-1]
     # Fast path: the point farthest from all obstacles is its own region's centre and the best of
     # all; when it passes the gate (and its region is surely big enough) no labelling is needed.
     # (The first maximum in raster order; the border is 0, so with any free pixel it is inside.)
-    lib = _native_lib()
-    if lib is not None:  # the same maximum and parabola in the kernel
+    dt_full = None
+    if lib is not None and free_rows is not None and free_rows[0] >= 0:
+        # The transform of the padded rows from the one above the first free row to the one below the
+        # last (all obstacle, like every row outside them, whose values are 0): a row's values come from
+        # the rows within two of it, and those rows are the same, so OpenCV's values are the whole
+        # image's there bit for bit (the rows keep their full width, and so their columns' positions in
+        # IPP's vectors: cropped columns can change the last bit above 32.75 px; checked on 20 000 masks,
+        # tests/onboard/descent/test_planner_native.py). The maximum and parabola in the kernel.
+        y0, y1 = free_rows[0], free_rows[1] + 3
+        dt_full = ws["dt_full"]
+        into = dt_full[y0:y1]
+        got = cv2.distanceTransform(free_padded[y0:y1], cv2.DIST_L2, 5, dst=into)
+        if got is not into:
+            into[...] = got
+        lib.sd_plan_peak_rows(ptr["dt_full"], h + 2, w + 2, y0, y1, ptr["peak"])
+        peak, u0, v0, pu, pv = ws["peak"].tolist()
+        u0, v0, uv = int(u0), int(v0), (pu, pv)
+    elif lib is not None:  # the same maximum and parabola in the kernel
+        dt_padded = cv2.distanceTransform(free_padded, cv2.DIST_L2, 5)
         peak_out = np.empty(5)
         lib.sd_plan_peak(dt_padded.ctypes.data, h + 2, w + 2, peak_out.ctypes.data)
         peak, u0, v0, pu, pv = peak_out.tolist()
         u0, v0, uv = int(u0), int(v0), (pu, pv)
     else:
+        dt_padded = cv2.distanceTransform(free_padded, cv2.DIST_L2, 5)
         idx = int(np.argmax(dt_padded))
         peak = float(dt_padded.flat[idx])
         v0, u0 = divmod(idx, w + 2)
@@ -650,10 +700,15 @@ def _region_centre(free: np.ndarray, ref_px: np.ndarray, gate_px: float, params:
         uv = None
     if peak >= 2.0 and math.isfinite(peak):
         if uv is None:
-            du, dv = _subpixel_peak(dt, u0, v0)
+            du, dv = _subpixel_peak(dt_padded[1:-1, 1:-1], u0, v0)
             uv = (u0 + du, v0 + dv)
         if float(np.hypot(uv[0] - ref_px[0], uv[1] - ref_px[1])) <= gate_px:
             return uv, peak, ""
+    if dt_full is not None:
+        dt_full[:y0] = 0.0  # (obstacles) the whole image's transform, for the labelling below
+        dt_full[y1:] = 0.0
+        dt_padded = dt_full
+    dt = dt_padded[1:-1, 1:-1]
     n, labels, stats, _ = cv2.connectedComponentsWithStats(free.view(np.uint8), connectivity=8)
     areas = stats[1:, cv2.CC_STAT_AREA]
     order = np.argsort(-areas)[:8] + 1
@@ -824,6 +879,7 @@ def _plan(depth_m, camera_info, T_map_optical, *, params: DescentParams, stamp_n
             raise MemoryError("planner kernel sd_plan_prep: out of memory")
         vals = vals[:n_valid]
     else:
+        ws = ptr = None
         valid = depth >= cam.valid_lo
         valid &= depth <= cam.valid_hi
         n_valid = int(np.count_nonzero(valid))
@@ -891,19 +947,24 @@ def _plan(depth_m, camera_info, T_map_optical, *, params: DescentParams, stamp_n
     # "beyond c, or at most b_lo" (the previous bin's "at most c").
     r_m = params.clearance_radius_m
     d_floor = max(dmin, 0.05)
+    ratio = params.dilation_bin_ratio
     free_masks = np.empty((params.n_intervals, hp, wp), dtype=bool)
-    path_masks = np.empty((params.n_intervals, hp, wp), dtype=bool)
     # accumulated dilated occupancy (NumPy: inside a one-pixel border of obstacles, the image border
     # for the distance transform of the free area)
     if lib is not None:
+        path_masks = _path_masks(ws, ptr, params.n_intervals, hp, wp)  # (not part of the result)
         acc, acc_path, not_own, box = ws["acc"], ws["acc_path"], ws["not_own"], ws["box"]
         free_pad, dt_buf = ws["free_pad"], ws["dt_buf"]  # dt_buf: each bin's transform, written in place by OpenCV
+        state, rows = ws["state"], ws["rows"]  # sd_plan_interval's
         acc.fill(0)
         acc_path.fill(0)
-        p_acc, p_path, p_not_own, p_box, p_pad, p_dt, p_cpad = (
-            ptr["acc"], ptr["acc_path"], ptr["not_own"], ptr["box"], ptr["free_pad"], ptr["dt_buf"], ptr["chamfer_pad"])
-        p_dv, p_free, p_pmask = depth_v.ctypes.data, free_masks.ctypes.data, path_masks.ctypes.data
+        p_acc, p_path, p_not_own, p_box, p_pad, p_dt, p_cpad, p_state, p_rows = (
+            ptr["acc"], ptr["acc_path"], ptr["not_own"], ptr["box"], ptr["free_pad"], ptr["dt_buf"], ptr["chamfer_pad"],
+            ptr["state"], ptr["rows"])
+        p_dv, p_free, p_pmask = _addr(depth_v), _addr(free_masks), ptr["path_masks"]
+        r_pc = params.path_clearance_m
     else:
+        path_masks = np.empty((params.n_intervals, hp, wp), dtype=bool)
         acc_pad = np.ones((hp + 2, wp + 2), dtype=bool)
         acc = acc_pad[1:-1, 1:-1]
         acc[...] = False
@@ -914,14 +975,35 @@ def _plan(depth_m, camera_info, T_map_optical, *, params: DescentParams, stamp_n
     lo_prev = -np.inf
     for i in range(params.n_intervals):
         lo, hi = float(edges[i]), float(edges[i + 1])
-        cuts = []  # sub-bins of the interval, each at most dilation_bin_ratio deep
-        c = max(lo, d_floor) * params.dilation_bin_ratio
-        while c < hi:
-            cuts.append(c)
-            c *= params.dilation_bin_ratio
-        cuts.append(hi)
+        free_rows = None
+        if lib is not None:
+            # the loop below over the interval's bins, and its snapshot, in the kernel (the same operations);
+            # a bin whose radii reach 32 px comes back here for OpenCV's transform of the whole image
+            state[0], state[1], state[2] = lo_prev, max(lo, d_floor) * ratio, 0.0
+            while True:
+                n_free = lib.sd_plan_interval(p_dv, hp, wp, p_state, lo, hi, d_floor, ratio, fxp, r_m, r_pc, p_acc, p_path,
+                                              p_not_own, p_cpad, p_free + i * hp * wp, p_pmask + i * hp * wp, p_pad, p_rows)
+                if n_free != -3:
+                    break
+                b_lo, c, r_own, r_path, last = state.tolist()
+                if lib.sd_plan_bin(p_dv, hp, wp, b_lo, c, -1, p_not_own, p_box):
+                    y0, y1, x0, x1 = box.tolist()
+                    into = dt_buf[: (y1 - y0) * (x1 - x0)].reshape(y1 - y0, x1 - x0)
+                    dt_own = cv2.distanceTransform(not_own[y0:y1, x0:x1], cv2.DIST_L2, 5, dst=into)
+                    lib.sd_plan_accumulate(p_dt if dt_own is into else dt_own.ctypes.data, y1 - y0, x1 - x0, r_own,
+                                           r_path, p_acc + y0 * wp + x0, wp, p_path + y0 * wp + x0, wp)
+                state[0], state[1], state[2] = c, c * ratio, last
+            free_rows = rows.tolist()
+            cuts = ()
+        else:
+            cuts = []  # sub-bins of the interval, each at most dilation_bin_ratio deep
+            c = max(lo, d_floor) * ratio
+            while c < hi:
+                cuts.append(c)
+                c *= ratio
+            cuts.append(hi)
         b_lo = lo_prev
-        for c in cuts:
+        for c in cuts:  # (NumPy)
             d_near = max(b_lo if math.isfinite(b_lo) else lo, d_floor)
             r_own = fxp * r_m / d_near
             r_path = fxp * params.path_clearance_m / d_near + 0.5
@@ -933,21 +1015,6 @@ def _plan(depth_m, camera_info, T_map_optical, *, params: DescentParams, stamp_n
             # can differ in the last bit), so radii from 32 px on use the whole image.
             r_max = max(r_own, r_path)
             margin = int(math.ceil(r_max)) + 1 if r_max < 32.0 else -1
-            if lib is not None:
-                # (ctypes rounds the floats to float32 as NumPy's comparisons do: to nearest)
-                if margin >= 0:  # the kernel's own chamfer transform: OpenCV's values below 32.75 px
-                    lib.sd_plan_dilate_bin(p_dv, hp, wp, b_lo, c, margin, r_own, r_path, p_acc, p_path, p_not_own, p_cpad)
-                    b_lo = c
-                    continue
-                n_own = lib.sd_plan_bin(p_dv, hp, wp, b_lo, c, margin, p_not_own, p_box)
-                b_lo = c
-                if n_own:
-                    y0, y1, x0, x1 = box.tolist()
-                    into = dt_buf[: (y1 - y0) * (x1 - x0)].reshape(y1 - y0, x1 - x0)
-                    dt_own = cv2.distanceTransform(not_own[y0:y1, x0:x1], cv2.DIST_L2, 5, dst=into)
-                    lib.sd_plan_accumulate(p_dt if dt_own is into else dt_own.ctypes.data, y1 - y0, x1 - x0, r_own,
-                                           r_path, p_acc + y0 * wp + x0, wp, p_path + y0 * wp + x0, wp)
-                continue
             beyond = depth_v > c
             n_own = depth_v.size - int(np.count_nonzero(beyond)) - n_at_most_lo
             b_lo = c
@@ -967,8 +1034,7 @@ def _plan(depth_m, camera_info, T_map_optical, *, params: DescentParams, stamp_n
         lo_prev = hi
         r_px = fx * r_m / max(lo, d_floor)
         if lib is not None:
-            n_free = lib.sd_plan_snapshot(p_acc, p_path, hp, wp, p_free + i * hp * wp, p_pmask + i * hp * wp, p_pad)
-            free_pad_u8 = free_pad
+            free_pad_u8 = free_pad  # (the kernel's snapshot)
         else:
             free_pad = ~acc_pad
             free_masks[i] = free_pad[1:-1, 1:-1]
@@ -986,7 +1052,7 @@ def _plan(depth_m, camera_info, T_map_optical, *, params: DescentParams, stamp_n
                                             f"no free area left after dilating obstacles by {r_px:.0f} px"))
             continue
         # (OpenCV's transform here: faster than the kernel's on a mostly occupied mask, and exact at any distance)
-        uv_p, clear_p, why = _region_centre(free_masks[i], ref_p, gate_p, params, free_pad_u8)
+        uv_p, clear_p, why = _region_centre(free_masks[i], ref_p, gate_p, params, free_pad_u8, free_rows, lib, ws, ptr)
         uv = (uv_p[0] * ds + (ds - 1) / 2, uv_p[1] * ds + (ds - 1) / 2)
         clear_px = clear_p * ds
         clear_m = clear_px * d_mid / fx + params.margin_m if math.isfinite(clear_px) else 0.0
@@ -1025,7 +1091,10 @@ def _plan(depth_m, camera_info, T_map_optical, *, params: DescentParams, stamp_n
             T_opt_map = np.eye(4)
             T_opt_map[:3, :3] = T[:3, :3].T
             T_opt_map[:3, 3] = -T[:3, :3].T @ T[:3, 3]
-        why = _check_segment(seg, T_opt_map, Kp, edges, path_masks)
+        if lib is not None:
+            why = _check_segment_native(lib, seg, T_opt_map, Kp, edges, path_masks, ws, ptr)
+        else:
+            why = _check_segment(seg, T_opt_map, Kp, edges, path_masks)
         if why:
             final.append(_replace(iv, accepted=False, reason=why))
             continue
@@ -1112,6 +1181,23 @@ def _replace(iv: IntervalResult, **changes) -> IntervalResult:
     import dataclasses
 
     return dataclasses.replace(iv, **changes)
+
+
+def _check_segment_native(lib, seg: np.ndarray, T_opt_map: np.ndarray, K: np.ndarray, edges: np.ndarray,
+                          path_masks: np.ndarray, ws: dict, ptr: dict) -> str:
+    """:func:`_check_segment` with its loop over the points in the kernel (sd_plan_check_path: the same
+    operations and lookups); ``path_masks`` is the workspace's (uint8, at ``ptr["path_masks"]``)."""
+    n, h, w = path_masks.shape
+    p = seg @ T_opt_map[:3, :3].T + T_opt_map[:3, 3]
+    edges = np.ascontiguousarray(edges, dtype=np.float64)
+    i = lib.sd_plan_check_path(_addr(p), len(p), float(K[0, 0]), float(K[0, 2]), float(K[1, 1]), float(K[1, 2]),
+                               _addr(edges), len(edges), ptr["path_masks"], n, h, w, ptr["fail"])
+    if i < 0:
+        return ""
+    kind, qz = ws["fail"].tolist()
+    if kind == 1.0:
+        return f"path leaves the field of view at {qz:.2f} m depth"
+    return f"path to the centre crosses a surface seen at {qz:.2f} m depth"
 
 
 def _check_segment(seg: np.ndarray, T_opt_map: np.ndarray, K: np.ndarray, edges: np.ndarray, path_masks: np.ndarray) -> str:

@@ -442,3 +442,165 @@ SD_CLONES long sd_plan_snapshot(const uint8_t *restrict acc, const uint8_t *rest
     }
     return n;
 }
+
+/* The first row (unpadded) of a free pixel and the last, from a snapshot's free mask: rows_out = {first,
+ * last}, {-1, -1} when nothing is free. */
+static void free_rows(const uint8_t *restrict free_mask, int hp, int wp, int32_t *restrict rows_out)
+{
+    int first = -1, last = -1;
+    for (int y = 0; y < hp; y++) {
+        const uint8_t *f = free_mask + (long)y * wp;
+        int any = 0;
+        for (int x = 0; x < wp; x++) /* vectorised */
+            any |= f[x];
+        if (any) {
+            if (first < 0)
+                first = y;
+            last = y;
+        }
+    }
+    rows_out[0] = first;
+    rows_out[1] = last;
+}
+
+/* One interval (lo, hi] of the planner's step 2 (planner.py's loop over the interval's sub-bins, then its
+ * snapshot), in the same double operations as the Python loop, each bin's bounds and radii rounded to
+ * float32 as ctypes rounds them for sd_plan_dilate_bin:
+ *
+ *   state = {b_lo, c, done}: the lower bound of the next bin, the next cut (the interval's first cut is
+ *   max(lo, d_floor) · ratio; a cut that is not below hi is hi, the last), done != 0 when every bin has
+ *   been dilated already. For each bin (b_lo, cut]: d_near = max(b_lo when finite else lo, d_floor),
+ *   r_own = fxp · r_m / d_near, r_path = fxp · r_pc / d_near + 0.5, margin = ceil(max(r_own, r_path)) + 1
+ *   below 32 px; the bin is dilated by sd_plan_dilate_bin, then b_lo = cut and c = c · ratio.
+ *
+ * A bin whose radii reach 32 px needs OpenCV's transform of the whole image (see chamfer()): the function
+ * then returns -3 with state = {b_lo, cut, r_own, r_path, last} for the caller to dilate it and call again
+ * (with {cut, c · ratio, last}). Otherwise the interval's snapshot (sd_plan_snapshot into free_mask,
+ * path_mask, free_pad; rows_out as free_rows()) is taken and the number of free pixels returned. */
+SD_CLONES long sd_plan_interval(const float *restrict depth_v, int hp, int wp, double *restrict state, double lo,
+                                double hi, double d_floor, double ratio, double fxp, double r_m, double r_pc,
+                                uint8_t *restrict acc, uint8_t *restrict acc_path, uint8_t *restrict not_own,
+                                float *restrict pad, uint8_t *restrict free_mask, uint8_t *restrict path_mask,
+                                uint8_t *restrict free_pad, int32_t *restrict rows_out)
+{
+    double b_lo = state[0], c = state[1];
+    int done = state[2] != 0.0;
+    while (!done) {
+        int last = !(c < hi);
+        double cut = last ? hi : c;
+        double d_near = isfinite(b_lo) ? b_lo : lo;
+        d_near = d_floor > d_near ? d_floor : d_near; /* Python's max(x, d_floor) */
+        double r_own = fxp * r_m / d_near;
+        double r_path = fxp * r_pc / d_near + 0.5;
+        double r_max = r_path > r_own ? r_path : r_own; /* max(r_own, r_path) */
+        if (!(r_max < 32.0)) {
+            state[0] = b_lo, state[1] = cut, state[2] = r_own, state[3] = r_path, state[4] = last;
+            return -3;
+        }
+        int margin = (int)ceil(r_max) + 1;
+        sd_plan_dilate_bin(depth_v, hp, wp, (float)b_lo, (float)cut, margin, (float)r_own, (float)r_path, acc,
+                           acc_path, not_own, pad);
+        b_lo = cut;
+        if (last)
+            done = 1;
+        else
+            c *= ratio;
+    }
+    long n = sd_plan_snapshot(acc, acc_path, hp, wp, free_mask, path_mask, free_pad);
+    free_rows(free_mask, hp, wp, rows_out);
+    return n;
+}
+
+/* sd_plan_peak over the padded rows [y0, y1) of dt_pad (ph x pw) only, every other row being 0 (and some
+ * value in them positive): the same first maximum in raster order and the same parabola (the neighbours'
+ * bounds are the whole image's). The maximum is searched in 8 lanes (each lane's first maximum, then the
+ * lowest index among the lanes holding the largest value): np.argmax's index. */
+void sd_plan_peak_rows(const float *restrict dt_pad, int ph, int pw, int y0, int y1, double *restrict out)
+{
+    const long start = (long)y0 * pw, end = (long)y1 * pw;
+    float lm[8];
+    long li[8];
+    for (int j = 0; j < 8; j++)
+        lm[j] = -INFINITY, li[j] = -1;
+    long i = start;
+    for (; i + 8 <= end; i += 8)
+        for (int j = 0; j < 8; j++) { /* vectorised: a compare and two blends */
+            float v = dt_pad[i + j];
+            int gt = v > lm[j];
+            lm[j] = gt ? v : lm[j];
+            li[j] = gt ? i + j : li[j];
+        }
+    float best = -INFINITY;
+    long idx = -1;
+    for (int j = 0; j < 8; j++)
+        if (li[j] >= 0 && (lm[j] > best || (lm[j] == best && li[j] < idx)))
+            best = lm[j], idx = li[j];
+    for (; i < end; i++)
+        if (dt_pad[i] > best)
+            best = dt_pad[i], idx = i;
+    if (idx < 0) { /* no row given: the whole image's first pixel, as sd_plan_peak */
+        sd_plan_peak(dt_pad, ph, pw, out);
+        return;
+    }
+    int v0 = (int)(idx / pw) - 1, u0 = (int)(idx % pw) - 1, h = ph - 2, w = pw - 2;
+    double off[2] = {0.0, 0.0}, f0 = (double)best;
+    if (f0 >= 2.0 && isfinite(f0)) {
+        for (int k = 0; k < 2; k++) {
+            int am = k ? v0 - 1 : v0, an = k ? u0 : u0 - 1, cm = k ? v0 + 1 : v0, cn = k ? u0 : u0 + 1;
+            if (!(0 <= am && am < h && 0 <= an && an < w && 0 <= cm && cm < h && 0 <= cn && cn < w))
+                continue;
+            double fm = (double)dt_pad[(long)(am + 1) * pw + an + 1], fp = (double)dt_pad[(long)(cm + 1) * pw + cn + 1];
+            double den = fm - 2 * f0 + fp;
+            if (den < -1e-9) {
+                double x = 0.5 * (fm - fp) / den;
+                x = -0.5 > x ? -0.5 : x;
+                off[k] = 0.5 < x ? 0.5 : x;
+            }
+        }
+    }
+    out[0] = f0;
+    out[1] = u0;
+    out[2] = v0;
+    out[3] = (double)u0 + off[0];
+    out[4] = (double)v0 + off[1];
+}
+
+/* planner.py's _check_segment after its matrix product: p (m x 3, the path's points in the optical frame,
+ * rows contiguous), each point nearer than 1 mm or above the camera skipped; the others projected at
+ * qz = max(z, d_first) (u = rint(fx · x / qz + cx), v likewise: Python's round, half to even) and looked up
+ * in path_masks[k] (n_masks x h x w bytes), k = bisect_left(edges, z) - 1 clamped to [0, n_masks - 1]
+ * (edges: n_edges non-decreasing). Returns -1 when every point is clear, else the first failing point's
+ * index, with fail_out = {1 for leaving the field of view, 2 for a surface, qz}. */
+long sd_plan_check_path(const double *restrict p, long m, double fx, double cx, double fy, double cy,
+                        const double *restrict edges, int n_edges, const uint8_t *restrict path_masks, int n_masks,
+                        int h, int w, double *restrict fail_out)
+{
+    double d_first = edges[0];
+    for (long i = 0; i < m; i++) {
+        double x = p[3 * i], y = p[3 * i + 1], z = p[3 * i + 2];
+        if (z <= 1e-3)
+            continue;
+        double qz = d_first > z ? d_first : z; /* max(z, d_first) */
+        double u = rint(fx * x / qz + cx), v = rint(fy * y / qz + cy);
+        if (!(0.0 <= u && u < (double)w && 0.0 <= v && v < (double)h)) {
+            fail_out[0] = 1.0, fail_out[1] = qz;
+            return i;
+        }
+        int lo = 0, hi = n_edges; /* bisect_left */
+        while (lo < hi) {
+            int mid = (lo + hi) / 2;
+            if (edges[mid] < z)
+                lo = mid + 1;
+            else
+                hi = mid;
+        }
+        int k = lo - 1;
+        k = k < 0 ? 0 : k;
+        k = k > n_masks - 1 ? n_masks - 1 : k;
+        if (!path_masks[((long)k * h + (long)v) * w + (long)u]) {
+            fail_out[0] = 2.0, fail_out[1] = qz;
+            return i;
+        }
+    }
+    return -1;
+}

@@ -183,3 +183,72 @@ def test_kernel_peak_is_argmax_and_the_parabola():
         if out[0] >= 2.0:
             du, dv = planner._subpixel_peak(dt_pad[1:-1, 1:-1], u0 - 1, v0 - 1)
             assert (out[3], out[4]) == ((u0 - 1) + du, (v0 - 1) + dv)
+
+
+def test_free_area_transform_of_its_rows_is_the_whole_images():
+    """_region_centre transforms only the padded rows from the one above the first free row to the one
+    below the last: OpenCV's values there must be the whole image's bit for bit, above 32.75 px too
+    (cropped columns would change the last bit there: IPP's vectors), and sd_plan_peak_rows must find
+    np.argmax's maximum of the whole image in them."""
+    import cv2
+
+    lib = planner._native_lib()
+    rng = np.random.default_rng(25)
+    n_large = 0
+    for t in range(1500):
+        h, w = (86, 112) if t % 2 else (int(rng.integers(8, 200)), int(rng.integers(8, 240)))
+        yy, xx = np.mgrid[:h, :w]
+        r = np.hypot((yy - rng.uniform(0, h)) * rng.uniform(0.7, 1.3), xx - rng.uniform(0, w))
+        free = r < rng.uniform(2, 120)
+        if t % 3 == 0:
+            free &= rng.random((h, w)) > rng.uniform(0, 0.01)
+        if t % 5 == 0:
+            free &= ~(np.hypot(yy - rng.uniform(0, h), xx - rng.uniform(0, w)) < rng.uniform(2, 30))
+        if not free.any():
+            continue
+        pad = np.zeros((h + 2, w + 2), np.uint8)
+        pad[1:-1, 1:-1] = free
+        full = cv2.distanceTransform(pad, cv2.DIST_L2, 5)
+        rows = np.flatnonzero(free.any(axis=1))
+        y0, y1 = int(rows[0]), int(rows[-1]) + 3
+        part = np.full_like(full, -1.0)  # whatever the other rows hold, they are not read
+        into = part[y0:y1]
+        got = cv2.distanceTransform(pad[y0:y1], cv2.DIST_L2, 5, dst=into)
+        assert got is into
+        np.testing.assert_array_equal(part[y0:y1], full[y0:y1])
+        out = np.empty(5)
+        lib.sd_plan_peak_rows(part.ctypes.data, h + 2, w + 2, y0, y1, out.ctypes.data)
+        want = np.empty(5)
+        lib.sd_plan_peak(full.ctypes.data, h + 2, w + 2, want.ctypes.data)
+        idx = int(np.argmax(full))
+        assert (out[1], out[2]) == (idx % (w + 2) - 1, idx // (w + 2) - 1)
+        assert out.tolist() == want.tolist()
+        n_large += bool(full.max() > 33)
+    assert n_large > 300  # values where IPP's last bits depend on the columns were compared
+
+
+def test_kernel_path_check_is_check_segments():
+    """sd_plan_check_path (in _check_segment_native) gives _check_segment's verdicts and messages."""
+    rng = np.random.default_rng(26)
+    lib = planner._native_lib()
+    n, h, w = 5, 43, 56
+    ws = {"fail": np.empty(2)}
+    K = np.array([[27.5, 0.0, 27.75], [0.0, 27.5, 21.25], [0.0, 0.0, 1.0]])
+    kinds = set()
+    for t in range(400):
+        masks = (rng.random((n, h, w)) > rng.uniform(0.0, 0.1)).astype(np.uint8)
+        edges = np.maximum.accumulate(np.sort(rng.uniform(0.2, 4.0, n + 1)))
+        if t % 7 == 0:
+            edges[2] = edges[1]  # a repeated edge
+        T_opt_map = np.eye(4)
+        T_opt_map[:3, 3] = rng.normal(0, 0.2, 3)
+        a, b = rng.normal(0, 0.3, 3), rng.normal(0, 0.3, 3)
+        a[2], b[2] = rng.uniform(-0.5, 1.0), rng.uniform(0.0, 5.0)
+        m = int(rng.integers(1, 40))
+        seg = a + (b - a) * (np.arange(1, m + 1)[:, None] / m)
+        want = planner._check_segment(seg, T_opt_map, K, edges, masks.astype(bool))
+        ptr = {"path_masks": masks.ctypes.data, "fail": ws["fail"].ctypes.data}
+        got = planner._check_segment_native(lib, seg, T_opt_map, K, edges, masks, ws, ptr)
+        assert got == want, (t, got, want)
+        kinds.add(want.split(" at ")[0])
+    assert len(kinds) == 3  # clear, out of view, and a surface crossed
