@@ -27,13 +27,16 @@ Stages (the paper's section in brackets):
 5. Validation [III-E]: up to 360 samples on each fitted ellipse; a sample scores 0.5 when no pixel of
    an edge chain is within 1 px (location index; edge fragments shorter than a chain give no credit,
    as in the paper's code, whose map holds only the kept contours), else
-   ``|1 − (2/π)·acos|cos ∠(gradient, ellipse normal)||`` (gradient index); samples are weighted by
+   ``|1 − (2/π)·acos|cos ∠(gradient, ellipse normal)||`` (gradient index) ``g``; on photos (ours,
+   ``location_radius_px``) the location credit is graded, ``0.5 + (g − 0.5)·max(0, 1 − d/1.5)`` with ``d``
+   the sample's distance from the nearest chain pixel's centre, so that a fit one pixel off its edge
+   earns a third of the credit of one on it; samples are weighted by
    ``m/(m² cos²φ + sin²φ)``, ``m = max(b/a, 0.4)`` (weight index); ellipses refused first by the
    shape index of the paper's code: ``a·b ≥ k·√(a² + b²)`` with ``k = 2·T_dp/(√2 − 1)`` ≈ 6.83 px
    (``T_dp = √2``) and ``b/a ≥ 0.2``. Accept when the weighted mean over the samples inside the image
    exceeds ``T_val + k/√n`` for its ``n`` samples (ours; the paper's fixed ``T_val`` = 0.77 is ``k`` = 0, which
-   the manhole frames keep; photos: 0.65 + 1.6/√n, so 0.73 for the largest ellipses, 0.85 at r ≈ 10 px:
-   a mean of fewer samples passes by chance more easily). (Passes of 48, then 120 samples first drop the
+   the manhole frames keep; photos: 0.545 + 1.6/√n, so 0.63 for the largest ellipses, 0.75 at r ≈ 10 px,
+   on the graded scores: a mean of fewer samples passes by chance more easily). (Passes of 48, then 120 samples first drop the
    candidates more than 0.1, then 0.05 below the threshold.)
 6. Duplicate suppression: by decreasing score, an accepted ellipse is dropped when it shares an arc
    with one kept before it (the paper's code lets an arc of an accepted ellipse start no further
@@ -103,9 +106,11 @@ class AamedParams:
         (``t_val_size_k`` 0). The score is a mean over the samples, whose spread on edges that are not
         an ellipse shrinks as 1/√n: a fixed threshold lets a small ellipse pass by chance more easily
         than a large one, and refuses partly covered large ones whose visible part fits well. Defaults
-        0.65 and 1.6: 0.73 at 360 samples, 0.81 at 100 (r ≈ 16 px), 0.85 at 63 (r ≈ 10 px); on
-        prasad-dev F 0.511 → 0.519, P 0.728 → 0.765 at the same recall. The manhole frames keep 0.77 and 0
-        (``MANHOLE_AAMED_RULES``): their far rims are small and their clutter is the manhole filter's job.
+        0.545 and 1.6 (for the graded location index, ``location_radius_px``; with the binary one it
+        was 0.65 and 1.6): 0.63 at 360 samples, 0.705 at 100 (r ≈ 16 px), 0.75 at 63 (r ≈ 10 px); on
+        prasad-dev the size term took F 0.511 → 0.519, P 0.728 → 0.765 at the same recall. The manhole
+        frames keep 0.77 and 0 (``MANHOLE_AAMED_RULES``): their far rims are small and their clutter is
+        the manhole filter's job.
     blur_ksize, blur_sigma : int, float
         Gaussian smoothing.
     canny_percentile, canny_low_ratio, canny_min_high : float
@@ -162,6 +167,15 @@ class AamedParams:
         Refit each accepted ellipse to sub-pixel edge points (the gradient maximum along the normal
         at each sample, parabolic interpolation): removes Canny's half-pixel bias towards the bright
         side. An addition to the paper, for metric accuracy.
+    location_radius_px : float
+        The location index graded by distance (ours): a sample with a chain pixel in its 3×3 earns
+        ``max(0, 1 − d / location_radius_px)`` of its gradient index's credit above 0.5, ``d`` the distance
+        (px) from the sample to the nearest chain pixel's centre (at most 1.5: the 3×3 around the rounded
+        sample holds every centre that near); 0 is the paper's binary index (full credit anywhere in the
+        3×3). The binary index scores a fit 1 px off its edge as one on it, so rough fits of an ellipse,
+        which miss the IoU > 0.8 rule, pass as easily as good ones. On prasad-dev, with ``t_val`` 0.545
+        for the lower scores: F 0.532 → 0.546 (P 0.757 → 0.764, R 0.410 → 0.425; with the half-scale
+        pass). The manhole frames keep the binary index (``MANHOLE_AAMED_RULES``).
     half_scale_pass : bool
         Also detect on the image downscaled by 2 (``cv2.INTER_AREA``; images of at least 32 px a side)
         and add its ellipses, scaled back, that overlap no full-resolution one by more than
@@ -176,7 +190,7 @@ class AamedParams:
 
     theta_fsa_rad: float = math.pi / 3
     length_ratio: float = 3.4
-    t_val: float = 0.65
+    t_val: float = 0.545
     t_val_size_k: float = 1.6
     blur_ksize: int = 7
     blur_sigma: float = 0.75
@@ -206,6 +220,7 @@ class AamedParams:
     cluster_min_center_px: float = 3.6
     cluster_min_axis_px: float = 5.0
     refine: bool = True
+    location_radius_px: float = 1.5
     half_scale_pass: bool = True
     half_scale_merge_iou: float = 0.5
 
@@ -232,6 +247,8 @@ class AamedParams:
             raise ValueError(f"gap_px and gap_chord_factor must be ≥ 0, not both 0, got {self.gap_px}, {self.gap_chord_factor}")
         if not (self.shape_index_px >= 0):
             raise ValueError(f"shape_index_px must be ≥ 0, got {self.shape_index_px}")
+        if not (0 <= self.location_radius_px <= 1.5):
+            raise ValueError(f"location_radius_px must be in [0, 1.5], got {self.location_radius_px}")
         if not (0 <= self.half_scale_merge_iou <= 1):
             raise ValueError(f"half_scale_merge_iou must be in [0, 1], got {self.half_scale_merge_iou}")
 

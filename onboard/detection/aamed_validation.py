@@ -63,7 +63,20 @@ class ValidationStage:
         gn = np.hypot(gx, gy) * np.hypot(nx, ny)
         cosang = np.abs(gx * nx + gy * ny) / np.maximum(gn, 1e-9)
         gi = (2 / np.pi) * np.arcsin(np.minimum(cosang, 1.0))  # gradient index |1 − (2/π)·acos|cos||
-        score_s = np.where(near_edge, gi, 0.5)
+        if p.location_radius_px > 0:
+            # graded location credit: 1 on a chain pixel's centre, 0 at location_radius_px (the 3×3
+            # around the rounded sample holds every centre that near)
+            raw = self._edge_raw.ravel()
+            d2 = np.full(len(lin), np.inf)
+            for oy in (-1, 0, 1):
+                for ox in (-1, 0, 1):
+                    q = (xi + ox - x) ** 2 + (yi + oy - y) ** 2
+                    hit = raw[lin + oy * w + ox] > 0
+                    d2 = np.where(hit & (q < d2), q, d2)
+            loc = np.maximum(1.0 - np.sqrt(d2) / p.location_radius_px, 0.0)
+            score_s = np.where(near_edge, 0.5 + (gi - 0.5) * loc, 0.5)
+        else:
+            score_s = np.where(near_edge, gi, 0.5)
         w_in = np.where(inside, wgt, 0.0)
         num = np.bincount(cand, weights=w_in * score_s, minlength=len(sel))
         den = np.bincount(cand, weights=w_in, minlength=len(sel))
@@ -80,6 +93,7 @@ class ValidationStage:
 
         em = np.zeros(self.edges.shape, np.uint8)
         em.ravel()[self.P_lin] = 1
+        self._edge_raw = em  # the chain pixels themselves (the graded location index)
         return cv2.dilate(em, np.ones((3, 3), np.uint8))
 
     def _refine_all(self, found: list[Ellipse]) -> list[Ellipse]:

@@ -40,7 +40,7 @@ enum {
     P_THETA_FSA, P_LENGTH_RATIO, P_T_VAL, P_DP_EPS, P_MIN_CHAIN, P_GAP, P_TANGENT_TOL, P_MAX_JOIN_TURN,
     P_MAX_ARCS, P_MAX_SUCC, P_MIN_ROOT_SEG, P_MIN_SINGLE_TURN, P_MAX_CAND, P_FIT_TOL, P_MIN_SEMI_MINOR,
     P_MAX_SEMI_MAJOR, P_MIN_AXIS_RATIO, P_MAX_SAMPLES, P_CL_CENTER, P_CL_AXIS, P_CL_ANGLE, P_REFINE,
-    P_SHAPE_INDEX, P_CL_MIN_CENTER, P_CL_MIN_AXIS, P_GAP_CHORD, P_T_VAL_SIZE, P_COUNT
+    P_SHAPE_INDEX, P_CL_MIN_CENTER, P_CL_MIN_AXIS, P_GAP_CHORD, P_T_VAL_SIZE, P_LOC_RADIUS, P_COUNT
 };
 
 /* Statistics reported by sd_aamed_find (int64 vector). */
@@ -67,7 +67,7 @@ enum {
     W_SX, W_SY, W_EX, W_EY, W_DSX, W_DSY, W_DEX, W_DEY, W_TURN, W_LO, W_HI, W_VLO, W_VHI, W_PHI,
     W_KDIDX, W_HITS, W_SUCCST, W_SUCC, W_GSTART, W_GLEN, W_GFLAT, W_SEENK, W_SEENU, W_SEENK2, W_SEENU2,
     W_DFS, W_PROF, W_GEO, W_ATSLOT, W_CUM, W_ELL, W_SEL, W_ERR, W_DK, W_SCORE, W_SV, W_KEPT, W_MAG, W_MAP,
-    W_CSTACK, W_CMAP, W_CDIL, W_USED, W_COUNT
+    W_CSTACK, W_CMAP, W_CDIL, W_CRAW, W_USED, W_COUNT
 };
 typedef struct { void *p; size_t cap; } WsSlot;
 static __thread WsSlot ws[W_COUNT];
@@ -961,7 +961,8 @@ static double ellipse_distance(double x, double y, const Ell *e, double c, doubl
  * 6. Validation: location, gradient and weight indexes on samples of each ellipse.
  * ------------------------------------------------------------------------------------------- */
 
-typedef struct { const uint8_t *blur, *edges, *dil, *mask; int h, w; } Image;
+/* dil: the chain pixels dilated by 3×3; raw: the chain pixels; loc_r: the location index's radius (0: dil). */
+typedef struct { const uint8_t *blur, *edges, *dil, *mask, *raw; int h, w; double loc_r; } Image;
 
 /* An edge pixel in the 3×3 neighbourhood (the dilated edge map; x, y inside the image). */
 static inline int near_edge(const Image *im, int64_t x, int64_t y) { return im->dil[y * im->w + x] != 0; }
@@ -1006,13 +1007,29 @@ static double validate_one(const Image *im, const Ell *e, int max_samples) {
         double wgt = m / (m * m * ct * ct + st * st);
         double sc = 0.5;
         if (near_edge(im, xi, yi)) {
+            /* Location credit: 1 (the paper's binary index: an edge pixel in the 3×3), or with loc_r > 0
+             * falling linearly from 1 on an edge pixel's centre to 0 at loc_r px (≤ 1.5: the 3×3 holds
+             * every pixel centre that near). */
+            double loc = 1.0;
+            if (im->loc_r > 0) {
+                double d2 = 1e9;
+                for (int oy = -1; oy <= 1; oy++)
+                    for (int ox = -1; ox <= 1; ox++)
+                        if (im->raw[(yi + oy) * w + xi + ox]) {
+                            double ex2 = (double)(xi + ox) - x, ey2 = (double)(yi + oy) - y, q = ex2 * ex2 + ey2 * ey2;
+                            if (q < d2) d2 = q;
+                        }
+                loc = 1.0 - sqrt(d2) / im->loc_r;
+                if (loc < 0) loc = 0;
+            }
             double nx0 = ct / A, ny0 = st / B, nx = c * nx0 - s * ny0, ny = s * nx0 + c * ny0;
             int64_t l = yi * w + xi;
             double gx = (double)im->blur[l + 1] - im->blur[l - 1];
             double gy = (double)im->blur[l + w] - im->blur[l - w];
             double gn = sqrt((gx * gx + gy * gy) * (nx * nx + ny * ny));
             double ca = fabs(gx * nx + gy * ny) / fmax(gn, 1e-9);
-            sc = (2 / PI) * (double)asinf((float)fmin(ca, 1.0)); /* float: ~1e-7, and twice as fast */
+            double gi = (2 / PI) * (double)asinf((float)fmin(ca, 1.0)); /* float: ~1e-7, and twice as fast */
+            sc = im->loc_r > 0 ? 0.5 + (gi - 0.5) * loc : gi;
         }
         num += wgt * sc;
         den += wgt;
@@ -1104,11 +1121,14 @@ static void refine_one(const Image *im, double max_samples, double e_in[6], doub
 
 /* The location index's map: the chain pixels (chains of at least min_chain_px), dilated by a 3×3
  * square, into out (h×w). Edge fragments too short to be a chain give no location credit. */
-static int chain_map(const Chains *c, int h, int w, uint8_t **out) {
+static int chain_map(const Chains *c, int h, int w, uint8_t **out, uint8_t **raw) {
     uint8_t *m = WS(W_CMAP, (int64_t)h * w, uint8_t), *d = WS(W_CDIL, (int64_t)h * w, uint8_t);
-    if (!m || !d) return SD_ENOMEM;
+    uint8_t *r0 = WS(W_CRAW, (int64_t)h * w, uint8_t);
+    if (!m || !d || !r0) return SD_ENOMEM;
     memset(m, 0, (size_t)h * (size_t)w);
     for (int64_t k = 0; k < c->npts; k++) m[(int64_t)c->pts[2 * k + 1] * w + c->pts[2 * k]] = 1;
+    memcpy(r0, m, (size_t)h * (size_t)w);
+    *raw = r0;
     /* Separable dilation: rows (into d), then columns (back into m is not possible in place: d → m). */
     for (int64_t y = 0; y < h; y++) {
         const uint8_t *r = m + y * w;
@@ -1182,13 +1202,14 @@ int sd_aamed_find(const uint8_t *blur, const uint8_t *edges, const uint8_t *mask
     const double *p = params;
     if (!(p[P_MAX_ARCS] >= 1 && p[P_MAX_ARCS] <= MAX_ARCS_NATIVE) || !(p[P_DP_EPS] > 0) || !(p[P_MAX_SAMPLES] >= 8) ||
         !(p[P_MAX_SAMPLES] <= 1e6) || !(p[P_MAX_CAND] >= 1) || !(p[P_MAX_SUCC] >= 0) || !(p[P_GAP] >= 0) ||
-        !(p[P_SHAPE_INDEX] >= 0) || !(p[P_GAP_CHORD] >= 0) || !(p[P_T_VAL_SIZE] >= 0))
+        !(p[P_SHAPE_INDEX] >= 0) || !(p[P_GAP_CHORD] >= 0) || !(p[P_T_VAL_SIZE] >= 0) || !(p[P_LOC_RADIUS] >= 0) ||
+        !(p[P_LOC_RADIUS] <= 1.5))
         return SD_EARG;
     init_tables();
     memset(stats, 0, ST_COUNT * sizeof(int64_t));
     for (int k = 0; k < T_COUNT; k++) timings[k] = 0;
     *best_score = -1;
-    Image im = {blur, edges, NULL, mask, h, w};
+    Image im = {blur, edges, NULL, mask, NULL, h, w, p[P_LOC_RADIUS]};
     Chains ch = {0};
     Arcs A = {0};
     Groups G = {0};
@@ -1211,10 +1232,11 @@ int sd_aamed_find(const uint8_t *blur, const uint8_t *edges, const uint8_t *mask
     timings[T_CHAINS] = t1 - t0;
     if (ch.nch == 0) { stats[ST_STATUS] = S_NO_CHAINS; goto done; }
     {
-        uint8_t *cm = NULL;
-        rc = chain_map(&ch, h, w, &cm);
+        uint8_t *cm = NULL, *raw = NULL;
+        rc = chain_map(&ch, h, w, &cm, &raw);
         if (rc < 0) goto done;
         im.dil = cm;
+        im.raw = raw;
     }
     rc = make_arcs(&ch, p, &A);
     if (rc < 0) goto done;

@@ -124,7 +124,7 @@ def test_threshold_controls_acceptance():
     truth = Ellipse(320.0, 240.0, 100.0, 60.0, 0.4)
     img = draw_ellipse(blank(), truth, 40, thickness=3, start_deg=0, end_deg=150)  # 42 %: too little
     assert not detect_ellipses(img)
-    assert detect_ellipses(img, t_val=0.6)
+    assert detect_ellipses(img, t_val=0.5)
 
 
 @pytest.mark.parametrize("fg, bg", [(60, 170), (170, 60)])
@@ -256,3 +256,23 @@ def test_manhole_frames_have_no_half_scale_pass():
     assert ManholeParams().aamed.half_scale_pass is False
     with pytest.raises(ValueError, match="half_scale_merge_iou"):
         AamedParams(half_scale_merge_iou=1.5)
+
+
+def test_graded_location_index_scores_a_fit_off_its_edge_lower():
+    from onboard.detection import aamed
+
+    from .helpers import render_exact
+
+    truth = Ellipse(320.3, 240.7, 100.0, 60.0, 0.5)
+    img = noisy(render_exact(truth, 60, 170), 2.0, seed=3)
+    scores = {}
+    for r in (0.0, 1.5):
+        d = aamed._Detector(img, AamedParams(location_radius_px=r))
+        e = d.run().ellipses[0]
+        ell = {k: np.array([v, v + (1.0 if k in "ab" else 0.0)]) for k, v in
+               dict(cx=e.cx_px, cy=e.cy_px, a=e.a_px, b=e.b_px, angle=e.angle_rad).items()}
+        scores[r] = d._validate(ell, np.array([0, 1]))  # the fit, and the fit with both axes 1 px longer
+    assert scores[0.0][1] > scores[0.0][0] - 0.01  # the paper's binary index cannot tell them apart
+    assert scores[1.5][1] < scores[1.5][0] - 0.12
+    with pytest.raises(ValueError, match="location_radius_px"):
+        AamedParams(location_radius_px=2.0)

@@ -110,8 +110,9 @@ def test_native_and_fallback_agree_on_a_simulator_frame():
     img = _sim_frame()
     nat = aamed._run(img, P, native=True).ellipses
     fb = aamed._run(img, P, native=False).ellipses
-    strong_nat = [e for e in nat if e.score >= 0.94]
-    strong_fb = [e for e in fb if e.score >= 0.94]
+    # (the photos' graded location index scores the clear rims 0.82-0.83 here, the binary one 0.94-0.96)
+    strong_nat = [e for e in nat if e.score >= 0.8]
+    strong_fb = [e for e in fb if e.score >= 0.8]
     assert len(strong_nat) >= 2 and len(strong_fb) >= 2
     _assert_same(strong_nat, fb, 0.3)
     _assert_same(strong_fb, nat, 0.3)

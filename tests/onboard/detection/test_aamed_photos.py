@@ -16,8 +16,8 @@ FIXTURE = Path(__file__).resolve().parents[2] / "data" / "prasad-subset"
 # F reached on the fixture (default parameters), by path: the C kernel and the NumPy/OpenCV fallback
 # trace different edge chains, so each has its own. The half-scale pass moved them from 0.582 and 0.615:
 # the kernel gained a true rim (218_0059), the fallback one false ellipse (097_0065) while it gained on
-# prasad-dev (F 0.513 -> 0.526).
-F_REACHED = {"native": 0.592, "fallback": 0.610}
+# prasad-dev (F 0.513 -> 0.526); the graded location index then raised both.
+F_REACHED = {"native": 0.656, "fallback": 0.630}
 
 
 def _score(native: bool):
