@@ -358,7 +358,7 @@ def _checked(depth_m, camera_info, T_map_optical) -> tuple[np.ndarray, _Camera, 
         raise ValueError(f"depth_m must be a numpy array (H, W) of float metres, got {type(depth_m).__name__}")
     if depth_m.ndim != 2:
         raise ValueError(f"depth_m must be 2-D (H, W), got shape {depth_m.shape}")
-    if not np.issubdtype(depth_m.dtype, np.floating):
+    if depth_m.dtype.kind != "f":  # np.issubdtype(depth_m.dtype, np.floating)
         raise ValueError(
             f"depth_m must be float metres (NaN or 0 = invalid), got dtype {depth_m.dtype}; "
             "convert 16UC1 millimetres with messages.image_to_array"
@@ -371,7 +371,7 @@ def _checked(depth_m, camera_info, T_map_optical) -> tuple[np.ndarray, _Camera, 
         )
     cam = _camera(camera_info)
     T = np.asarray(T_map_optical, dtype=float)
-    if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+    if T.shape != (4, 4) or not np.isfinite(T).all():
         raise ValueError(f"T_map_optical must be a finite (4, 4) transform, got shape {T.shape}")
     return depth_m.astype(np.float32, copy=False), cam, T, T @ cam.T_optical_base
 
@@ -527,6 +527,8 @@ def _workspace(h: int, w: int, hp: int, wp: int) -> tuple[dict, dict]:
             "state": np.empty(5),  # sd_plan_interval's
             "rows": np.empty(2, dtype=np.int32),
             "fail": np.empty(2),
+            "labels": np.empty((hp, wp), dtype=np.int32),  # the invalid regions' (_fill_invalid_native)
+            "filled": np.empty((hp, wp), dtype=np.float32),  # the filled depths (they do not leave the plan)
         }
         cached = (key, arrays, {k: a.ctypes.data for k, a in arrays.items()})
         _workspaces.entry = cached
@@ -555,19 +557,28 @@ def _addr(a: np.ndarray) -> int:
         return a.ctypes.data
 
 
-def _fill_invalid_native(lib, known: np.ndarray, dmin: float, params: DescentParams, ds: int) -> np.ndarray:
+def _fill_invalid_native(lib, known: np.ndarray, dmin: float, params: DescentParams, ds: int, ws=None, ptr=None) -> np.ndarray:
     """:func:`_fill_invalid` of the known depths (+inf = invalid) with its per-pixel loops in the C kernel
-    (the labelling stays OpenCV's): the same depths bit for bit."""
+    (the labelling stays OpenCV's): the same depths bit for bit. With the thread's workspace ``ws`` (addresses
+    ``ptr``, ``known`` being its own) the labels and the result are its buffers."""
     import cv2
 
     invalid = (known == np.inf).view(np.uint8)
-    n, labels = cv2.connectedComponents(invalid, connectivity=8)
-    if n <= 1:
-        return known
-    out = np.empty_like(known)
-    rc = lib.sd_plan_fill_invalid(labels.ctypes.data, known.ctypes.data, known.shape[0], known.shape[1], n, dmin,
+    if ws is not None:
+        n, labels = cv2.connectedComponents(invalid, ws["labels"], 8)
+        p_labels = ptr["labels"] if labels is ws["labels"] else labels.ctypes.data
+        if n <= 1:
+            return known
+        out, p_out, p_known = ws["filled"], ptr["filled"], ptr["known"]
+    else:
+        n, labels = cv2.connectedComponents(invalid, connectivity=8)
+        if n <= 1:
+            return known
+        out = np.empty_like(known)
+        p_labels, p_out, p_known = labels.ctypes.data, out.ctypes.data, known.ctypes.data
+    rc = lib.sd_plan_fill_invalid(p_labels, p_known, known.shape[0], known.shape[1], n, dmin,
                                   dmin + params.near_band_m, max(1, params.max_hole_px // (ds * ds)),
-                                  params.near_invalid_m, out.ctypes.data)
+                                  params.near_invalid_m, p_out)
     if rc == -2:
         raise MemoryError("planner kernel sd_plan_fill_invalid: out of memory")
     if rc != 0:
@@ -917,7 +928,7 @@ def _plan(depth_m, camera_info, T_map_optical, *, params: DescentParams, stamp_n
     # too near ones at the nearest depth we plan with, +inf for the rest (judged by _fill_invalid).
     Kp = _pooled_K(K, ds) if ds > 1 else K
     if lib is not None:  # known is pooled already
-        depth_v = _fill_invalid_native(lib, known, float(d_near_min), params, ds)
+        depth_v = _fill_invalid_native(lib, known, float(d_near_min), params, ds, ws, ptr)
     else:
         known = np.full(depth.shape, np.inf, dtype=np.float32)
         cv2.copyTo(depth, valid.view(np.uint8), known)
@@ -961,7 +972,8 @@ def _plan(depth_m, camera_info, T_map_optical, *, params: DescentParams, stamp_n
         p_acc, p_path, p_not_own, p_box, p_pad, p_dt, p_cpad, p_state, p_rows = (
             ptr["acc"], ptr["acc_path"], ptr["not_own"], ptr["box"], ptr["free_pad"], ptr["dt_buf"], ptr["chamfer_pad"],
             ptr["state"], ptr["rows"])
-        p_dv, p_free, p_pmask = _addr(depth_v), _addr(free_masks), ptr["path_masks"]
+        p_dv = ptr["filled"] if depth_v is ws["filled"] else ptr["known"] if depth_v is known else _addr(depth_v)
+        p_free, p_pmask = _addr(free_masks), ptr["path_masks"]
         r_pc = params.path_clearance_m
     else:
         path_masks = np.empty((params.n_intervals, hp, wp), dtype=bool)
@@ -1086,7 +1098,7 @@ def _plan(depth_m, camera_info, T_map_optical, *, params: DescentParams, stamp_n
                                   else "centre is not below the path's last waypoint (floor guard)"))
             continue
         steps = max(1, int(math.ceil(dz / params.z_step_m)))
-        seg = prev[None, :] + (target - prev)[None, :] * (np.arange(1, steps + 1)[:, None] / steps)
+        seg = prev + (target - prev) * _step_fractions(steps)  # (steps, 3)
         if T_opt_map is None:  # sewerdrone.geometry.invert_transform's operations, T being checked already
             T_opt_map = np.eye(4)
             T_opt_map[:3, :3] = T[:3, :3].T
@@ -1133,6 +1145,14 @@ def _plan(depth_m, camera_info, T_map_optical, *, params: DescentParams, stamp_n
     )
 
 
+@lru_cache(maxsize=64)
+def _step_fractions(steps: int) -> np.ndarray:
+    """``np.arange(1, steps + 1)[:, None] / steps`` (read-only): a path segment's steps."""
+    f = np.arange(1, steps + 1)[:, None] / steps
+    f.setflags(write=False)
+    return f
+
+
 @lru_cache(maxsize=8)
 def _linspace01(n: int) -> np.ndarray:
     """The quantile levels of ``n`` equal-count intervals (read-only)."""
@@ -1153,14 +1173,14 @@ def _back_project_plane(uv, K: np.ndarray, T: np.ndarray, plane_z_m: float):
     """Thesis eqs. 4.1–4.6 for one pinhole pixel onto ``z = plane_z_m`` (as
     :func:`sewerdrone.geometry.back_project`, without its per-call checks: this runs per interval)."""
     ray = np.array([(uv[0] - K[0, 2]) / K[0, 0], (uv[1] - K[1, 2]) / K[1, 1], 1.0])  # eqs. 4.1–4.2
-    dir_map = T[:3, :3] @ ray
-    if abs(dir_map[2]) < 1e-12:
+    dx, dy, dz = (T[:3, :3] @ ray).tolist()  # (NumPy's product; the rest in the same float operations)
+    if abs(dz) < 1e-12:
         return None, "ray is parallel to the plane"
-    lam = (plane_z_m - T[2, 3]) / dir_map[2]  # eq. 4.4
+    tx, ty, tz = T[0, 3], T[1, 3], T[2, 3]
+    lam = (plane_z_m - tz) / dz  # eq. 4.4
     if lam <= 0:
         return None, "plane is behind the camera along this ray"
-    p = T[:3, 3] + lam * dir_map  # eqs. 4.5–4.6
-    return (float(p[0]), float(p[1]), float(p[2])), ""
+    return (float(tx + lam * dx), float(ty + lam * dy), float(tz + lam * dz)), ""  # eqs. 4.5–4.6
 
 
 def _pool_min(a: np.ndarray, ds: int, hp: int, wp: int) -> np.ndarray:

@@ -36,12 +36,14 @@ from __future__ import annotations
 import functools
 import logging
 import math
+import threading
 import time
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
-from onboard.descent.planner import _check_inputs
+from onboard.descent.planner import _addr, _check_inputs, _median
 from sewerdrone import messages
 
 log = logging.getLogger(__name__)
@@ -313,10 +315,24 @@ def _coverage(xy: np.ndarray, c: np.ndarray) -> float:
     return float((counts >= max(2, len(xy) // 200)).mean())
 
 
-def _weighted_median(values: np.ndarray, weights: np.ndarray) -> float:
-    order = np.argsort(values)
-    cw = np.cumsum(weights[order])
-    return float(values[order][np.searchsorted(cw, 0.5 * cw[-1])])
+def _weighted_median(values, weights) -> float:
+    """The value where the cumulated weights (in the values' order) first reach half their sum.
+
+    (``values[order][np.searchsorted(np.cumsum(weights[order]), 0.5 * total)]`` with ``order`` the
+    values' argsort, in plain floats: the same value. Where tied values are ordered otherwise the
+    chosen value is the same, and the sums are the same for weights that are whole numbers, as the
+    fit's inlier counts are.)"""
+    pairs = sorted(zip(values, weights), key=lambda vw: vw[0])
+    total = 0.0
+    cw = []
+    for _, wt in pairs:
+        total += wt
+        cw.append(total)
+    half = 0.5 * total
+    for (v, _), c in zip(pairs, cw):
+        if c >= half:  # np.searchsorted (side "left"): the first sum not below half
+            return float(v)
+    return float(pairs[-1][0])  # (NaN sums only)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -384,8 +400,8 @@ def _wall_points_native(lib, depth: np.ndarray, K: np.ndarray, T: np.ndarray, dm
     Tc = np.ascontiguousarray(T, dtype=np.float64)
     n_surface = ctypes.c_long(0)
     n = _native_check(lib.sd_shaft_wall_points(
-        depth.ctypes.data, H, W, depth.strides[0] // 4, s, float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]),
-        Tc.ctypes.data, float(dmin), float(dmax), float(p.max_normal_z), out.ctypes.data, ctypes.byref(n_surface),
+        _addr(depth), H, W, depth.strides[0] // 4, s, float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]),
+        _addr(Tc), float(dmin), float(dmax), float(p.max_normal_z), _addr(out), ctypes.byref(n_surface),
     ), "sd_shaft_wall_points")
     return out[:n], int(n_surface.value)
 
@@ -395,8 +411,7 @@ def _wall_points_native(lib, depth: np.ndarray, K: np.ndarray, T: np.ndarray, dm
 # ---------------------------------------------------------------------------------------------
 
 
-@dataclass(frozen=True)
-class _SlabCircle:
+class _SlabCircle(NamedTuple):
     """One slab's circle as the fit left it (before the plausibility checks)."""
 
     n_points: int
@@ -425,9 +440,9 @@ def _slab_circles_numpy(pts, slab_of, n_slabs, drone_xy, p: ShaftParams, rng) ->
 def _slab_circles_native(lib, pts, slab_of, n_slabs, drone_xy, p: ShaftParams, rng) -> list[_SlabCircle] | None:
     """:func:`_slab_circles_numpy` in one C call: RANSAC's draws are made here, slab by slab, as there.
     None when the kernel leaves a decision to NumPy (see shaft.c)."""
-    counts = np.bincount(slab_of, minlength=n_slabs)
+    counts = np.bincount(slab_of, minlength=n_slabs).tolist()
     H = p.ransac_hypotheses
-    draws = [rng.integers(0, int(n), size=(H, 3)) for n in counts if n >= p.min_slab_points]
+    draws = [rng.integers(0, n, size=(H, 3)) for n in counts if n >= p.min_slab_points]
     idx = np.ascontiguousarray(np.concatenate(draws) if draws else np.zeros((0, 3)), dtype=np.int64)
     lo, hi = p.radius_range_m
     prm = np.array([drone_xy[0], drone_xy[1], lo, hi, p.max_offset_m + hi, p.inlier_m, p.huber_m, 4 * p.inlier_m],
@@ -435,15 +450,16 @@ def _slab_circles_native(lib, pts, slab_of, n_slabs, drone_xy, p: ShaftParams, r
     pts = np.ascontiguousarray(pts, dtype=np.float64)
     slab_of = np.ascontiguousarray(slab_of, dtype=np.int64)
     o = np.empty((n_slabs, 7))
-    _native_check(lib.sd_shaft_fit_slabs(pts.ctypes.data, len(pts), slab_of.ctypes.data, n_slabs, p.min_slab_points,
-                                         idx.ctypes.data, len(draws), H, prm.ctypes.data, o.ctypes.data),
+    _native_check(lib.sd_shaft_fit_slabs(_addr(pts), len(pts), _addr(slab_of), n_slabs, p.min_slab_points,
+                                         _addr(idx) if len(idx) else idx.ctypes.data, len(draws), H, _addr(prm), _addr(o)),
                   "sd_shaft_fit_slabs")
-    if np.any(o[:, 0] == _ST_UNDECIDED):
+    rows = o.tolist()
+    if any(row[0] == _ST_UNDECIDED for row in rows):
         return None
     return [
-        _SlabCircle(int(row[1]), _ST_FITTED, row[2:4].copy(), float(row[4]), int(row[5]), float(row[6]))
+        _SlabCircle(int(row[1]), _ST_FITTED, np.array(row[2:4]), row[4], int(row[5]), row[6])
         if int(row[0]) == _ST_FITTED else _SlabCircle(int(row[1]), int(row[0]))
-        for row in o
+        for row in rows
     ]
 
 
@@ -466,9 +482,10 @@ def _ladder_points_native(lib, pts, slab_of, r_slab, axis, slope, z_ref, p: Shaf
     r_slab = np.ascontiguousarray(r_slab, dtype=np.float64)
     axis = np.ascontiguousarray(axis, dtype=np.float64)
     slope = np.ascontiguousarray(slope, dtype=np.float64)
-    m = _native_check(lib.sd_shaft_ladder(pts.ctypes.data, n, slab_of.ctypes.data, r_slab.ctypes.data, len(r_slab),
-                                          axis.ctypes.data, slope.ctypes.data, float(z_ref), float(p.ladder_min_inset_m),
-                                          out[0].ctypes.data, out[1].ctypes.data, out[2].ctypes.data), "sd_shaft_ladder")
+    p_out = _addr(out) if n else out.ctypes.data
+    m = _native_check(lib.sd_shaft_ladder(_addr(pts) if n else pts.ctypes.data, n, _addr(slab_of) if n else slab_of.ctypes.data,
+                                          _addr(r_slab), len(r_slab), _addr(axis), _addr(slope), float(z_ref),
+                                          float(p.ladder_min_inset_m), p_out, p_out + 8 * n, p_out + 16 * n), "sd_shaft_ladder")
     return None if m == _UNDECIDED else (out[0, :m], out[1, :m], out[2, :m])
 
 
@@ -522,6 +539,21 @@ def _estimate_shaft(depth_m, camera_info, T_map_optical, params: ShaftParams, st
     return fit
 
 
+_rngs = threading.local()
+
+
+def _fresh_rng(seed: int) -> np.random.Generator:
+    """``np.random.default_rng(seed)`` as it is when made (its first draws the same): this thread's
+    generator for ``seed``, its state set back to the fresh one's (a tenth of making one)."""
+    cached = getattr(_rngs, "entry", None)
+    if cached is None or cached[0] != seed:
+        rng = np.random.default_rng(seed)
+        _rngs.entry = (seed, rng, rng.bit_generator.state)
+        return rng
+    cached[1].bit_generator.state = cached[2]
+    return cached[1]
+
+
 def _close_call(lib, value: float, *thresholds: float) -> bool:
     """Whether the kernel's ``value`` is too close to a threshold for its last bits to be trusted."""
     return lib is not None and any(abs(value - t) <= _EDGE_M for t in thresholds)
@@ -545,7 +577,7 @@ def _fit_frame(depth_m, camera_info, T_map_optical, params: ShaftParams, stamp_n
     if len(pts) < params.min_slab_points:
         return fail(f"too few points on vertical surfaces: {len(pts)} (need {params.min_slab_points})", n=len(pts))
 
-    rng = np.random.default_rng(params.seed)
+    rng = _fresh_rng(params.seed)
     z_top = float(pts[:, 2].max())
     n_slabs = max(1, int(math.ceil((z_top - float(pts[:, 2].min())) / params.slab_m)))
     slab_of = np.minimum(((z_top - pts[:, 2]) / params.slab_m).astype(int), n_slabs - 1)
@@ -567,13 +599,14 @@ def _fit_frame(depth_m, camera_info, T_map_optical, params: ShaftParams, stamp_n
             continue
         frac = sc.n_inliers / n  # (the inlier mask's mean)
         cov = sc.coverage
-        if _close_call(lib, r, lo, hi) or _close_call(lib, float(np.hypot(*(c - drone_xy))), params.max_offset_m):
+        off = float(np.hypot(*(c - drone_xy)))
+        if _close_call(lib, r, lo, hi) or _close_call(lib, off, params.max_offset_m):
             return None
         reason = ""
         if not (lo <= r <= hi):
             reason = f"radius {r:.3f} m outside {lo}–{hi} m"
-        elif np.hypot(*(c - drone_xy)) > params.max_offset_m:
-            reason = f"axis {np.hypot(*(c - drone_xy)):.2f} m from the drone (limit {params.max_offset_m} m)"
+        elif off > params.max_offset_m:
+            reason = f"axis {off:.2f} m from the drone (limit {params.max_offset_m} m)"
         elif frac < params.min_inlier_fraction:
             reason = f"only {frac:.0%} inliers (need {params.min_inlier_fraction:.0%})"
         elif cov < params.min_coverage:
@@ -587,7 +620,9 @@ def _fit_frame(depth_m, camera_info, T_map_optical, params: ShaftParams, stamp_n
 
     cs = np.array([u[0] for u in used])
     wts = np.array([u[2] for u in used], dtype=float)
-    axis = np.array([_weighted_median(cs[:, 0], wts), _weighted_median(cs[:, 1], wts)])
+    cxs, cys = cs[:, 0].tolist(), cs[:, 1].tolist()
+    wl = wts.tolist()
+    axis = np.array([_weighted_median(cxs, wl), _weighted_median(cys, wl)])
     slope = np.zeros(2)  # d centre / d z (m/m)
     z_ref = float(T_map_base[2, 3])  # the drone's height: the axis where it is
     zs = np.array([u[4] for u in used])
@@ -616,12 +651,13 @@ def _fit_frame(depth_m, camera_info, T_map_optical, params: ShaftParams, stamp_n
     bearing = inset = None
     if len(rx) >= params.ladder_min_points:
         ang = np.arctan2(ry, rx)
-        cm, sm = float(np.cos(ang).mean()), float(np.sin(ang).mean())
+        m = len(ang)  # (the means as ndarray.mean takes them: NumPy's sum over the count)
+        cm, sm = float(np.add.reduce(np.cos(ang))) / m, float(np.add.reduce(np.sin(ang))) / m
         if _close_call(lib, math.hypot(cm, sm), params.ladder_min_resultant):
             return None
         if math.hypot(cm, sm) >= params.ladder_min_resultant:
             bearing = math.atan2(sm, cm)
-            inset = float(np.median(insets))
+            inset = _median(insets)  # float(np.median(insets))
     return ShaftFit(
         ok=True,
         reason=f"{len(used)} of {len(slabs)} slabs fitted",

@@ -171,3 +171,19 @@ def test_the_shaft_kernel_alone_can_be_switched_off():
         env = dict(os.environ, SEWERDRONE_NO_NATIVE=value)
         out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120, check=True).stdout
         assert out.startswith(expect) and "SEWERDRONE_NO_NATIVE" in out, (value, out)
+
+
+def test_the_weighted_median_is_numpys():
+    """_weighted_median (plain floats) gives the NumPy expression's value, ties and all, for whole-number
+    weights (the slabs' inlier counts)."""
+    rng = np.random.default_rng(27)
+    for t in range(2000):
+        n = int(rng.integers(1, 9))
+        values = rng.choice(rng.normal(0, 0.1, 4), n) if t % 2 else rng.normal(0, 0.1, n)  # ties, or none
+        weights = rng.integers(0 if t % 3 == 0 else 1, 400, n).astype(float)
+        if weights.sum() == 0:
+            weights[0] = 1.0
+        order = np.argsort(values)
+        cw = np.cumsum(weights[order])
+        want = float(values[order][np.searchsorted(cw, 0.5 * cw[-1])])
+        assert shaft._weighted_median(values.tolist(), weights.tolist()) == want
