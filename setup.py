@@ -11,7 +11,9 @@ setup(
     ext_modules=[
         Extension("onboard.detection._aamed_c", ["onboard/detection/native/aamed.c"],
                   extra_compile_args=_FLAGS, optional=True),
-        Extension("sim._render_c", ["sim/native/render.c"], extra_compile_args=_FLAGS, optional=True),
+        # the renderers: without Python's -fwrapv (its loops' index arithmetic then optimises, ~15 % faster ray
+        # casting; no integer in them overflows, and floating point is untouched: the same images)
+        Extension("sim._render_c", ["sim/native/render.c"], extra_compile_args=_FLAGS + ["-fno-wrapv"], optional=True),
         # the manhole filter's darkness test (its pixels are NumPy's bit for bit)
         Extension("onboard.detection._manhole_c", ["onboard/detection/native/manhole.c"],
                   extra_compile_args=_FLAGS + ["-ffp-contract=off"], optional=True),

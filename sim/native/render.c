@@ -91,6 +91,24 @@ static double wall_radius_at_z(const shaft_t *s, double z) {
     return r;
 }
 
+/* Whether no ray from height oz going down (down != 0) or up (up != 0) can hit the wall or the ladder
+ * of the segment between depths d_top and d_bot: a hit needs t > EPS_T and
+ * -d_bot - 1e-6 <= oz + t dz <= -d_top + 1e-6, and oz + t dz (rounded) is <= oz going down, >= oz
+ * going up. Skipping such a segment leaves every result as it was, bit for bit. */
+static inline int seg_out_of_reach(int down, int up, double oz, double d_top, double d_bot) {
+    return (down && -d_bot - 1e-6 > oz) || (up && -d_top + 1e-6 < oz);
+}
+
+/* The segments [*k0, *k1) of s that rays from height oz going down or up may hit (the segments run
+ * from the street down: those out of reach are a prefix going down, a suffix going up). */
+static inline void seg_reach(const shaft_t *s, int down, int up, double oz, int *k0, int *k1) {
+    int a = 0, b = s->nseg;
+    while (a < b && seg_out_of_reach(down, up, oz, s->seg[4 * a], s->seg[4 * a + 1])) a++;
+    while (b > a && seg_out_of_reach(down, up, oz, s->seg[4 * (b - 1)], s->seg[4 * (b - 1) + 1])) b--;
+    *k0 = a;
+    *k1 = b;
+}
+
 /* First hit of the unit ray (dx, dy, dz) from (ox, oy, oz) (relative to the axis) with the inside
  * of the shaft: wall, water surface, ladder. *t = INFINITY and code S_NONE when nothing. */
 static void cast_shaft(const shaft_t *s, double ox, double oy, double oz, double dx, double dy, double dz,
@@ -104,6 +122,7 @@ static void cast_shaft(const shaft_t *s, double ox, double oy, double oz, double
     for (int k = 0; k < s->nseg; k++) {
         const double *g = s->seg + 4 * k;
         double d_top = g[0], d_bot = g[1], A = g[2], B = g[3];
+        if (seg_out_of_reach(dz < 0, dz > 0, oz, d_top, d_bot)) continue;
         double e = A + B * oz, qc = oo - e * e, qa, qb;
         if (B == 0.0) {
             qa = dxy2;
@@ -152,6 +171,7 @@ static void cast_shaft(const shaft_t *s, double ox, double oy, double oz, double
             for (int k = 0; k < s->nseg; k++) {
                 const double *g = s->seg + 4 * k;
                 double d_top = g[0], d_bot = g[1], A = g[2], B = g[3];
+                if (seg_out_of_reach(dz < 0, dz > 0, oz, d_top, d_bot)) continue;
                 double den = d_rho - B * dz;
                 if (den == 0.0) continue;
                 double t_in = (A + B * oz - L - o_rho) / den;
@@ -224,8 +244,10 @@ __attribute__((target("avx2"))) static __m256d wall_radius_at_z4(const shaft_t *
 #define VAND _mm256_and_pd
 #define VCMP _mm256_cmp_pd
 
+/* reach: the segment ranges [k0, k1) of rays going down (reach[0], reach[1]) and up (reach[2], reach[3]),
+ * from seg_reach (computed once per block of rays). */
 __attribute__((target("avx2"))) static void cast_shaft4(const shaft_t *s, double ox, double oy, double oz, __m256d dx, __m256d dy, __m256d dz,
-                                                         __m256d *t_out, __m256d *code_out) {
+                                                         const int *reach, __m256d *t_out, __m256d *code_out) {
     const double *h = s->h;
     const __m256d inf = V1(INFINITY), eps_t = V1(EPS_T), sign = V1(-0.0);
     __m256d t_best = inf, code = V1((double)S_NONE);
@@ -233,8 +255,17 @@ __attribute__((target("avx2"))) static void cast_shaft4(const shaft_t *s, double
     const __m256d odotd = _mm256_add_pd(_mm256_mul_pd(V1(ox), dx), _mm256_mul_pd(V1(oy), dy));
     const double oo = ox * ox + oy * oy;
     const __m256d voz = V1(oz);
+    /* all four rays going down (or up): segments beyond their reach are skipped (seg_out_of_reach) */
+    int k0 = 0, k1 = s->nseg;
+    if (_mm256_movemask_pd(VCMP(dz, _mm256_setzero_pd(), _CMP_LT_OQ)) == 15) {
+        k0 = reach[0];
+        k1 = reach[1];
+    } else if (_mm256_movemask_pd(VCMP(dz, _mm256_setzero_pd(), _CMP_GT_OQ)) == 15) {
+        k0 = reach[2];
+        k1 = reach[3];
+    }
     __m256d t_wall = inf;
-    for (int k = 0; k < s->nseg; k++) {
+    for (int k = k0; k < k1; k++) {
         const double *g = s->seg + 4 * k;
         const double d_top = g[0], d_bot = g[1], A = g[2], B = g[3];
         const double e = A + B * oz, qc = oo - e * e;
@@ -291,7 +322,7 @@ __attribute__((target("avx2"))) static void cast_shaft4(const shaft_t *s, double
         else if (o_tau < -hw) cand = VAND(cand, VCMP(tau_end, V1(-hw), _CMP_GE_OQ));
         if (_mm256_movemask_pd(cand)) {
             __m256d t_lad = inf;
-            for (int k = 0; k < s->nseg; k++) {
+            for (int k = k0; k < k1; k++) {
                 const double *g = s->seg + 4 * k;
                 const double d_top = g[0], d_bot = g[1], A = g[2], B = g[3];
                 const __m256d den = _mm256_sub_pd(d_rho, _mm256_mul_pd(V1(B), dz));
@@ -343,10 +374,12 @@ __attribute__((target("avx2"))) static void cast_shaft4(const shaft_t *s, double
 
 __attribute__((target("avx2"))) static void cast_shaft_block_avx2(const shaft_t *s, double ox, double oy, double oz, const double *dx,
                                                                     const double *dy, const double *dz, int n, double *t, int *code) {
-    int j = 0;
+    int j = 0, reach[4];
+    seg_reach(s, 1, 0, oz, &reach[0], &reach[1]);
+    seg_reach(s, 0, 1, oz, &reach[2], &reach[3]);
     for (; j + 4 <= n; j += 4) {
         __m256d tv, cv;
-        cast_shaft4(s, ox, oy, oz, _mm256_loadu_pd(dx + j), _mm256_loadu_pd(dy + j), _mm256_loadu_pd(dz + j), &tv, &cv);
+        cast_shaft4(s, ox, oy, oz, _mm256_loadu_pd(dx + j), _mm256_loadu_pd(dy + j), _mm256_loadu_pd(dz + j), reach, &tv, &cv);
         _mm256_storeu_pd(t + j, tv);
         _mm_storeu_si128((__m128i *)(code + j), _mm256_cvttpd_epi32(cv));
     }
