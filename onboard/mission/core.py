@@ -139,6 +139,8 @@ class Mission:
         self._rim_clear_s: float | None = None  # since when the body is below the rim (the drift rate's sightings)
         self._last_state: VehicleState | None = None
         self._fs = FailsafeMemory()
+        self._sightings_key: tuple = ()
+        self._sightings: tuple = ()  # the shaft's history as the failsafe monitor reads it (see _shaft_sightings)
         self._battery_hist: list[tuple[float, float]] = []
         # publishing
         self._last_state_pub = -math.inf
@@ -419,6 +421,17 @@ class Mission:
         pos = v3(vs.position_m) if vs is not None else self._position()
         return battery_reserve(pos, self._home, self.fly.street_z, self.fly.in_shaft, self._battery_hist, self.settings)
 
+    def _shaft_sightings(self) -> tuple:
+        """The shaft filter's history as plain ``(t, (x, y))`` tuples for the failsafe monitor, made again
+        only when the history changed (a sighting added, the old ones dropped, the list replaced by a
+        correction or cleared), not on every tick."""
+        h = self.shaft.history
+        key = (id(h), len(h), h[0][0], h[-1][0]) if h else (id(h), 0)
+        if key != self._sightings_key:
+            self._sightings = tuple((t, (float(a[0]), float(a[1]))) for t, a in h)
+            self._sightings_key = key
+        return self._sightings
+
     def _failsafes(self, vs: VehicleState, now: float) -> None:
         """Ask the failsafe monitor and apply its reaction (see docs/failsafes.md)."""
         s, st = self.settings, self.state
@@ -445,7 +458,7 @@ class Mission:
         v = check_failsafes(FailsafeInputs(
             now, st, self._held_state, bool(vs.connected), float(vs.heartbeat_age_s), vec3(pos), float(vs.battery_pct), need, why,
             vec3(self._home), self.fly.street_z, self.fly.in_shaft, inside, None if g is None else (float(g[0]), float(g[1])),
-            tuple((t, (float(a[0]), float(a[1]))) for t, a in self.shaft.history), self._use_descent_node(), self._stale_since,
+            self._shaft_sightings(), self._use_descent_node(), self._stale_since,
             fresh, age, self._entered_s, io.gs_seen, io.gs_alive, tr.seen, tr.ok_s, tr.bad, self.detection is not None,
             io.detections_seen_s, math.inf if self._rim_clear_s is None else self._rim_clear_s), self._fs, s)
         self._fs = v.memory

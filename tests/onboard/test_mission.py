@@ -878,3 +878,22 @@ def test_what_the_mission_publishes_is_stamped_by_the_process_clock():
     assert h.states and h.logs
     stamps = [m.header.stamp_ns for m in h.states] + [e.header.stamp_ns for e in h.logs]
     assert all(t0 <= s <= t0 + 60 * 10**9 for s in stamps), stamps[:5]
+
+
+def test_the_failsafes_see_the_shaft_history_as_it_is_now_whatever_changed_it():
+    # the plain tuples the failsafe monitor reads are made again only when the history changed
+    h = make()
+    m = h.mission
+    sh = m.shaft
+    assert m._shaft_sightings() == ()
+    sh.history.append((1.0, np.array([0.1, 0.2])))
+    first = m._shaft_sightings()
+    assert first == ((1.0, (0.1, 0.2)),) and m._shaft_sightings() is first  # unchanged: the same tuple
+    sh.history.append((1.1, np.array([0.3, 0.4])))
+    assert m._shaft_sightings() == ((1.0, (0.1, 0.2)), (1.1, (0.3, 0.4)))
+    del sh.history[:1]  # the old sightings dropped
+    assert m._shaft_sightings() == ((1.1, (0.3, 0.4)),)
+    sh.history = [(t, a + 1.0) for t, a in sh.history]  # a correction replaces the list, same times
+    assert m._shaft_sightings() == ((1.1, (1.3, 1.4)),)
+    sh.history = []
+    assert m._shaft_sightings() == ()
