@@ -26,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from onboard.descent.planner import DescentParams, DescentResult, plan_ascent, plan_descent
+from onboard.descent.planner import DescentParams, DescentResult, depth_from_mm, plan_ascent, plan_descent
 from onboard.descent.shaft import ShaftFit, ShaftParams, estimate_shaft
 from onboard.pose_buffer import PoseBuffer
 from sewerdrone import messages
@@ -106,6 +106,7 @@ class DescentNode:
         self._top_pending: messages.Image | None = None
         self._top_info: messages.CameraInfo | None = None
         self._ascent_plan: messages.DescentPlan | None = None
+        self._T_bo: dict[int, tuple] = {}  # id(camera info) -> (info, T_base_optical as a matrix)
 
     # -- lifecycle -------------------------------------------------------------------------------
 
@@ -278,10 +279,14 @@ class DescentNode:
         ``(why, depth, look)`` with ``why`` empty when both are good."""
         if info is None:
             return f"no {info_name} yet", None, None
-        try:
-            depth = messages.image_to_array(img)
-        except DecodeError as exc:
-            return f"bad {frame_name}: {exc}", None, None
+        depth = None
+        if img.encoding == messages.ImageEncoding.DEPTH_MM_U16:  # image_to_array's depths, in one pass
+            depth = depth_from_mm(img.data, img.height, img.width)
+        if depth is None:
+            try:
+                depth = messages.image_to_array(img)
+            except DecodeError as exc:
+                return f"bad {frame_name}: {exc}", None, None
         if img.encoding != messages.ImageEncoding.DEPTH_MM_U16:
             return f"{frame_name} encoding is {img.encoding.value}, expected 16UC1 depth", depth, None
         if depth.shape != (info.height, info.width):
@@ -304,7 +309,7 @@ class DescentNode:
                                             processing_ms=(time.perf_counter() - t0) * 1e3)
             shaft_msg = messages.ShaftEstimate(header, False, why, (float("nan"),) * 2, (float("nan"),) * 2, 0.0, 0.0)
         else:
-            T_map_optical = look.T_map_base @ info.T_base_optical_matrix()
+            T_map_optical = look.T_map_base @ self._T_base_optical(info)
             now = self._clock_ns() if self.params.check_age else None
             try:
                 result = plan_descent(depth, info, T_map_optical, params=self.params.planner, stamp_ns=stamp, now_ns=now)
@@ -344,7 +349,7 @@ class DescentNode:
         if not why:
             now = self._clock_ns() if self.params.check_age else None
             try:
-                result = plan_ascent(depth, info, look.T_map_base @ info.T_base_optical_matrix(), params=self.params.planner,
+                result = plan_ascent(depth, info, look.T_map_base @ self._T_base_optical(info), params=self.params.planner,
                                      stamp_ns=stamp, now_ns=now)
                 plan_msg = result.to_message(header)
             except ValueError as exc:
@@ -356,6 +361,17 @@ class DescentNode:
             self._ascent_plan = plan_msg
         self.link.publish(key(self.drone_id, Keys.ASCENT_PLAN), plan_msg)
         return plan_msg
+
+    def _T_base_optical(self, info: messages.CameraInfo) -> np.ndarray:
+        """``info.T_base_optical_matrix()``, made once per camera info (read-only)."""
+        cached = self._T_bo.get(id(info))
+        if cached is None or cached[0] is not info:
+            m = info.T_base_optical_matrix()
+            m.setflags(write=False)
+            if len(self._T_bo) > 8:
+                self._T_bo.clear()
+            cached = self._T_bo[id(info)] = (info, m)
+        return cached[1]
 
     def _next_seq(self) -> int:
         with self._lock:

@@ -415,6 +415,7 @@ def _signatures() -> dict:
         "sd_plan_interval": ([vp, i, i, vp, d, d, d, d, d, d, d, vp, vp, vp, vp, vp, vp, vp, vp], lg),
         "sd_plan_peak_rows": ([vp, i, i, i, i, vp], None),
         "sd_plan_check_path": ([vp, lg, d, d, d, d, vp, i, vp, i, i, i, vp], lg),
+        "sd_depth_mm_to_m": ([ctypes.c_char_p, lg, vp], None),
     }
 
 
@@ -424,6 +425,19 @@ def _native_lib():
     from sewerdrone import native
 
     return native.bound(_NATIVE, "the planner", _signatures)
+
+
+def depth_from_mm(data: bytes, height: int, width: int) -> np.ndarray | None:
+    """The (height, width) float32 metres of 16UC1 depth bytes (little-endian mm, 0 = invalid -> NaN), as
+    :func:`sewerdrone.messages.image_to_array` makes them, bit for bit, in one pass of the kernel; None
+    when the kernel is not built or the bytes are not ``height · width`` depths (ask image_to_array)."""
+    lib = _native_lib()
+    n = height * width
+    if lib is None or not isinstance(data, bytes) or height <= 0 or width <= 0 or len(data) != 2 * n:
+        return None
+    out = np.empty((height, width), dtype=np.float32)
+    lib.sd_depth_mm_to_m(data, n, _addr(out))
+    return out
 
 
 def uses_native() -> bool:

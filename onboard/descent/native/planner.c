@@ -13,6 +13,7 @@
 #include <math.h>
 #include <stdint.h>
 #include <stdlib.h>
+#include <string.h>
 
 int sd_abi_version(void) { return 1; }
 
@@ -603,4 +604,23 @@ long sd_plan_check_path(const double *restrict p, long m, double fx, double cx, 
         }
     }
     return -1;
+}
+
+/* A 16UC1 depth frame (n little-endian uint16 millimetres, any alignment) in float32 metres, 0 -> NaN:
+ * sewerdrone.messages.image_to_array's (float32(mm) / 1000 in float32, correctly rounded as NumPy's
+ * float32 division is; its NaN, float64 NaN cast to float32, is NAN's bits). */
+SD_CLONES void sd_depth_mm_to_m(const uint8_t *restrict data, long n, float *restrict out)
+{
+    const float nan = NAN;
+    uint32_t nan_bits;
+    memcpy(&nan_bits, &nan, sizeof nan_bits);
+    for (long i = 0; i < n; i++) { /* vectorised (x86-64: little-endian loads; the select on the bits) */
+        uint16_t mm;
+        memcpy(&mm, data + 2 * i, sizeof mm);
+        float m = (float)(int32_t)mm / 1000.0f;
+        uint32_t b, zero = -(uint32_t)(mm == 0);
+        memcpy(&b, &m, sizeof b);
+        b = (b & ~zero) | (nan_bits & zero);
+        memcpy(out + i, &b, sizeof b);
+    }
 }

@@ -252,3 +252,21 @@ def test_kernel_path_check_is_check_segments():
         assert got == want, (t, got, want)
         kinds.add(want.split(" at ")[0])
     assert len(kinds) == 3  # clear, out of view, and a surface crossed
+
+
+def test_depth_from_mm_is_image_to_arrays():
+    """The descent node's 16UC1 decoding (planner.depth_from_mm): image_to_array's float32 metres and
+    NaNs, bit for bit; the sizes it cannot decode are left to image_to_array (None)."""
+    from sewerdrone import messages
+
+    rng = np.random.default_rng(28)
+    for h, w in ((172, 224), (1, 1), (3, 5), (7, 1)):
+        mm = rng.integers(0, 65536, size=(h, w)).astype("<u2")
+        mm.flat[:: 3] = 0
+        mm.flat[0] = 65535
+        data = mm.tobytes()
+        img = messages.Image(messages.Header(stamp_ns=1), "tof", w, h, messages.ImageEncoding.DEPTH_MM_U16, data)
+        got, want = planner.depth_from_mm(data, h, w), messages.image_to_array(img)
+        assert got.dtype == want.dtype == np.float32 and got.shape == want.shape
+        assert got.tobytes() == want.tobytes()
+    assert planner.depth_from_mm(b"\x00" * 10, 2, 3) is None
