@@ -92,7 +92,7 @@ class PropWash:
         self.params = params
         self._rng = np.random.default_rng(seed)
         self._t: float | None = None
-        self._turb = np.zeros(2)
+        self._turb = (0.0, 0.0)  # the OU turbulence (m/s², x and y)
         self.last: dict[str, float] = {}
         if params.footprint_area_m2 > 0:
             self.footprint_area_m2 = float(params.footprint_area_m2)
@@ -125,29 +125,37 @@ class PropWash:
         return u_up, a_suction, sigma
 
     def __call__(self, position_m: np.ndarray, time_s: float) -> np.ndarray:
-        p = np.asarray(position_m, dtype=float).reshape(3)
+        x, y, z = np.asarray(position_m, dtype=float).reshape(3).tolist()
+        return np.array(self.accel(x, y, z, time_s))
+
+    def accel(self, x: float, y: float, z: float, time_s: float) -> tuple[float, float, float]:
+        """:meth:`__call__` of the position ``(x, y, z)`` (map, m) on plain floats: the same operations
+        in the same order (the physics step calls it every sub-step)."""
         dt = 0.0 if self._t is None else max(0.0, float(time_s) - self._t)
         self._t = float(time_s)
-        out = np.zeros(3)
-        bottom = p[2] - self.params.body_height_m / 2
-        shaft = self.world.shaft_at(p[0], p[1]) if bottom < 0.0 else None
+        bottom = z - self.params.body_height_m / 2
+        shaft = self.world.shaft_at(x, y) if bottom < 0.0 else None
         if shaft is None:
-            self._turb[:] = 0.0
+            self._turb = (0.0, 0.0)
             self.last = {}
-            return out
+            return (0.0, 0.0, 0.0)
         cx, cy = shaft.center_xy_m
-        d = np.array([p[0] - cx, p[1] - cy])
-        e = float(np.hypot(*d))
-        depth = max(0.0, -float(p[2]))
+        dx, dy = x - cx, y - cy
+        e = float(np.hypot(dx, dy))  # libm's hypot, as for arrays (math.hypot rounds differently)
+        depth = max(0.0, -float(z))
         radius = float(shaft.radius_at(min(depth, shaft.depth_m)))
         u_up, a_s, sigma = self.flow(radius, e)
+        ox = oy = 0.0
         if e > 1e-6:
-            out[:2] += a_s * d / e
+            ox, oy = 0.0 + a_s * dx / e, 0.0 + a_s * dy / e
         # OU turbulence, correlation time = the time the returning flow takes to pass the body
         tau = max(self.params.body_height_m / max(u_up, 1e-3), 0.02)
+        tx, ty = self._turb
         if dt > 0:
             alpha = math.exp(-dt / tau)
-            self._turb = alpha * self._turb + sigma * math.sqrt(1 - alpha * alpha) * self._rng.standard_normal(2)
-        out[:2] += self._turb
+            k = sigma * math.sqrt(1 - alpha * alpha)
+            nx, ny = self._rng.standard_normal(2).tolist()
+            tx, ty = alpha * tx + k * nx, alpha * ty + k * ny
+            self._turb = (tx, ty)
         self.last = {"u_up_m_s": u_up, "suction_m_s2": a_s, "turbulence_sigma_m_s2": sigma, "tau_s": tau}
-        return out
+        return (ox + tx, oy + ty, 0.0)

@@ -103,6 +103,7 @@ class Quadrotor:
         self._yaw = float(yaw_rad)
         self._yaw_rate = 0.0
         self._wind = wind
+        self._wind_accel = getattr(wind, "accel", None) if wind is not None else None
         self._dist_l = [0.0, 0.0, 0.0]  # the OU disturbance (m/s²)
         self._armed = False
         self._ground_z_m = 0.0 if position_m is not None else p0[2] - self._half_h
@@ -244,7 +245,10 @@ class Quadrotor:
         if not self._on_ground:
             for i in range(3):
                 a[i] += d[i] - P.drag_per_s * v[i]
-            if self._wind is not None:
+            if self._wind_accel is not None:  # a field with a float entry point (sim.propwash.PropWash)
+                w = self._wind_accel(p[0], p[1], p[2], self._t)
+                a = [a[i] + w[i] for i in range(3)]
+            elif self._wind is not None:
                 w = np.asarray(self._wind(np.array(p), self._t), dtype=float).reshape(3).tolist()
                 a = [a[i] + w[i] for i in range(3)]
         # ground contact: stay on the ground unless the thrust lifts the vehicle off
@@ -419,6 +423,7 @@ class Quadrotor:
         if wind is not None and not callable(wind):
             raise ValueError(f"wind must be a WindField (callable) or None, got {type(wind).__name__}")
         self._wind = wind
+        self._wind_accel = getattr(wind, "accel", None) if wind is not None else None
 
     def push(self, delta_velocity_m_s) -> None:
         """Add an impulse to the true velocity (a gust, a test pushing the vehicle)."""
