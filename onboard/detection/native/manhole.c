@@ -22,6 +22,7 @@
  */
 #include <math.h>
 #include <stdint.h>
+#include <stdlib.h>
 #include <string.h>
 
 int sd_abi_version(void) { return 1; }
@@ -140,20 +141,81 @@ int sd_remap_fixed(const uint8_t *src, long h, long w, long src_stride, const in
 /* The same remap through a packed map: packed[i] = (y · w + x) << 10 | fraction for the output pixels
  * whose 2x2 neighbourhood lies inside the (contiguous, h × w) src; the others (border[0 .. n_border))
  * are remapped from xy and frac as sd_remap_fixed does. dst is contiguous, n = out_h · out_w. */
+/* The inner pixels of sd_remap_packed: dst[i] for each packed[i] whose offset is at most last (the others
+ * are skipped, the border list has them). The weights (32 - fx)(32 - fy) · 32 ... of remap_weights are
+ * 32 times whole numbers, so (sum + 2^14) >> 15 is (sum / 32 + 2^9) >> 10, the same integer: the bilinear
+ * sum is taken with the weights / 32, as (p00 (32 - fx) + p01 fx)(32 - fy) + (p10 (32 - fx) + p11 fx) fy
+ * (integers: any grouping is exact). Neighbours are read two bytes at a time. */
+static void remap_inner(const uint8_t *restrict src, long w, long last, const uint32_t *restrict packed, long i0,
+                        long n, uint8_t *restrict dst) {
+    for (long i = i0; i < n; i++) {
+        const uint32_t v = packed[i];
+        const long off = (long)(v >> 10);
+        if (off > last) continue;  /* a border pixel (in the border list): guards the reads as well */
+        const int32_t fx = (int32_t)(v & 31), fy = (int32_t)((v >> 5) & 31), gx = 32 - fx, gy = 32 - fy;
+        const uint8_t *p = src + off;
+        const int32_t s = (p[0] * gx + p[1] * fx) * gy + (p[w] * gx + p[w + 1] * fx) * fy;
+        dst[i] = (uint8_t)((s + (1 << 9)) >> 10);
+    }
+}
+
+#if defined(__GNUC__) && !defined(__clang__) && defined(__x86_64__)
+#include <immintrin.h>
+/* remap_inner eight pixels at a time with AVX2's gathers (where the CPU has AVX2 and SEWERDRONE_REMAP_SCALAR is not
+ * set: the tests compare both with OpenCV) (the top pair of neighbours from the 4 bytes at the
+ * offset, the bottom pair from the 4 bytes ending at offset + w + 1, so no read passes the image's last
+ * byte); a border pixel's lane reads at the clamped offset last and its value is overwritten by the border
+ * list afterwards. The same integers as remap_inner. */
+__attribute__((target("avx2"))) static void remap_inner_avx2(const uint8_t *restrict src, long w, long last,
+                                                             const uint32_t *restrict packed, long n,
+                                                             uint8_t *restrict dst) {
+    const __m256i vlast = _mm256_set1_epi32((int)last), wm2 = _mm256_set1_epi32((int)(w - 2));
+    const __m256i m31 = _mm256_set1_epi32(31), v32 = _mm256_set1_epi32(32), mff = _mm256_set1_epi32(0xFF);
+    const __m256i half = _mm256_set1_epi32(1 << 9);
+    long i = 0;
+    for (; i + 8 <= n; i += 8) {
+        const __m256i v = _mm256_loadu_si256((const __m256i *)(packed + i));
+        const __m256i off = _mm256_min_epu32(_mm256_srli_epi32(v, 10), vlast);
+        const __m256i fx = _mm256_and_si256(v, m31), fy = _mm256_and_si256(_mm256_srli_epi32(v, 5), m31);
+        const __m256i gx = _mm256_sub_epi32(v32, fx), gy = _mm256_sub_epi32(v32, fy);
+        const __m256i top = _mm256_i32gather_epi32((const int *)src, off, 1);
+        const __m256i bot = _mm256_i32gather_epi32((const int *)src, _mm256_add_epi32(off, wm2), 1);
+        const __m256i p00 = _mm256_and_si256(top, mff), p01 = _mm256_and_si256(_mm256_srli_epi32(top, 8), mff);
+        const __m256i p10 = _mm256_and_si256(_mm256_srli_epi32(bot, 16), mff), p11 = _mm256_srli_epi32(bot, 24);
+        const __m256i a = _mm256_mullo_epi32(_mm256_add_epi32(_mm256_mullo_epi32(p00, gx), _mm256_mullo_epi32(p01, fx)), gy);
+        const __m256i b = _mm256_mullo_epi32(_mm256_add_epi32(_mm256_mullo_epi32(p10, gx), _mm256_mullo_epi32(p11, fx)), fy);
+        const __m256i r = _mm256_srli_epi32(_mm256_add_epi32(_mm256_add_epi32(a, b), half), 10);
+        const __m256i r16 = _mm256_packus_epi32(r, r);         /* per 128-bit lane: r0..r3 r0..r3 | r4..r7 ... */
+        const __m256i r8 = _mm256_packus_epi16(r16, r16);      /* bytes r0..r3 (x4) | r4..r7 (x4) */
+        const uint32_t lo = (uint32_t)_mm_cvtsi128_si32(_mm256_castsi256_si128(r8));
+        const uint32_t hi = (uint32_t)_mm_cvtsi128_si32(_mm256_extracti128_si256(r8, 1));
+        memcpy(dst + i, &lo, 4);
+        memcpy(dst + i + 4, &hi, 4);
+    }
+    remap_inner(src, w, last, packed, i, n, dst);
+}
+static int remap_avx2(void) {
+    static int have = -1;  /* an idempotent race at worst */
+    if (have < 0) {
+        __builtin_cpu_init();
+        have = __builtin_cpu_supports("avx2");
+    }
+    return have;
+}
+#endif
+
 int sd_remap_packed(const uint8_t *src, long h, long w, const uint32_t *packed, long n, const int32_t *border,
                     long n_border, const int16_t *xy, const uint16_t *frac, long out_w, uint8_t *dst) {
     if (!src || !packed || !dst || (n_border > 0 && (!border || !xy || !frac))) return -1;
     if (h < 2 || w < 2 || n <= 0 || out_w <= 0 || h * w > (1L << 22)) return -1;
     if (!remap_weights_ready) init_remap_weights();
     const long last = (h - 1) * w - 2;  /* the largest offset whose 2x2 neighbourhood is in the image */
-    for (long i = 0; i < n; i++) {
-        const uint32_t v = packed[i];
-        const long off = (long)(v >> 10);
-        if (off > last) continue;  /* a border pixel (in the border list): guards the reads as well */
-        const int32_t *wt = remap_weights[v & 1023];
-        const uint8_t *p = src + off;
-        dst[i] = (uint8_t)((p[0] * wt[0] + p[1] * wt[1] + p[w] * wt[2] + p[w + 1] * wt[3] + (1 << 14)) >> 15);
-    }
+#if defined(__GNUC__) && !defined(__clang__) && defined(__x86_64__)
+    if (remap_avx2() && !getenv("SEWERDRONE_REMAP_SCALAR"))
+        remap_inner_avx2(src, w, last, packed, n, dst);
+    else
+#endif
+        remap_inner(src, w, last, packed, 0, n, dst);
     for (long k = 0; k < n_border; k++) {
         const long i = border[k];
         if (i < 0 || i >= n) return -1;

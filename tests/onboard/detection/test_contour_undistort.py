@@ -72,10 +72,15 @@ def test_undistorter_with_a_larger_output_keeps_the_field_of_view():
         Undistorter(ci, size_wh=(4, 4))
 
 
-def test_undistorter_kernel_gives_opencvs_fixed_point_pixels():
+@pytest.mark.parametrize("scalar", [False, True], ids=["avx2", "scalar"])
+def test_undistorter_kernel_gives_opencvs_fixed_point_pixels(scalar, monkeypatch):
     """The C kernel's remap (issue 18) is cv2.remap of the same fixed-point maps, bit for bit: on the
-    tracking camera's maps (also at a larger output size) and on random maps that reach past every edge."""
+    tracking camera's maps (also at a larger output size) and on random maps that reach past every edge;
+    with its AVX2 gathers (where the CPU has them) and its scalar loop."""
     import cv2
+
+    if scalar:
+        monkeypatch.setenv("SEWERDRONE_REMAP_SCALAR", "1")
 
     from onboard.detection import manhole_native
 
