@@ -13,6 +13,9 @@ matching threshold (IoU 0.8):
 - ``selection``: a fit of it passed validation, yet the result holds none (duplicate suppression kept
   another ellipse, or the kept one is matched to another label).
 
+The stages are the full-resolution pass's; a label that only the half-scale pass finds
+(``AamedParams.half_scale_pass``) counts as found, not as a miss.
+
 A false detection is ``duplicate`` (IoU > 0.8 with a label another detection matched), ``near_duplicate``
 (0.5–0.8 with a matched label), ``imprecise`` (0.5–0.8 with an unmatched label: a fit of it, not close
 enough) or ``unlabelled`` (below 0.5 with every label: a non-ellipse, or an ellipse nobody labelled).
