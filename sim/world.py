@@ -395,15 +395,16 @@ _BODY_KEY = struct.Struct("<7d")
 
 
 def _rings_check(near: "Shaft | None", airframe: Airframe, p: tuple[float, float, float], q: tuple[float, float, float, float],
-                 levels: int, need_clearance: bool) -> _BodyCheck:
-    """The body's rings against the street and the shaft ``near`` (None: the street only)."""
+                 levels: int, need_clearance: bool, reach_xy: float = math.inf) -> _BodyCheck:
+    """The body's rings against the street and the shaft ``near`` (None: the street only); every point of
+    the body lies within ``reach_xy`` (m) horizontally of its centre ``p``."""
     rings = airframe.body_rings_map(p, q, levels=levels)
     zmin, zmax = float(rings[..., 2].min()), float(rings[..., 2].max())
     if zmin > 0:
         return _CLEAR
     if near is None:
         return _BodyCheck(("ground",), math.inf)
-    return _shaft_contacts(near, rings, zmin, zmax, need_clearance)
+    return _shaft_contacts(near, rings, zmin, zmax, need_clearance, centre_xy=(p[0], p[1]), reach_xy=reach_xy)
 
 
 def _ring_levels(airframe: Airframe, q: tuple[float, float, float, float]) -> tuple[int, float, float]:
@@ -442,8 +443,10 @@ def _clear_by_reach(s: Shaft, x: float, y: float, z: float, reach_xy: float, rea
     return True
 
 
-def _shaft_contacts(s: Shaft, rings: np.ndarray, zmin: float, zmax: float, need_clearance: bool) -> _BodyCheck:
-    """Contacts and side clearance of the body (rings (L, N, 3) in ``map``) by shaft ``s``.
+def _shaft_contacts(s: Shaft, rings: np.ndarray, zmin: float, zmax: float, need_clearance: bool, *,
+                    centre_xy: tuple[float, float] = (0.0, 0.0), reach_xy: float = math.inf) -> _BodyCheck:
+    """Contacts and side clearance of the body (rings (L, N, 3) in ``map``, every point of them within
+    ``reach_xy`` horizontally of ``centre_xy``) by shaft ``s``.
 
     Wall: every vertical edge of the body's prism is tested at its ends and where it crosses a node
     of the radius profile (between nodes the wall is a cone: the gap is convex along a straight edge,
@@ -485,13 +488,19 @@ def _shaft_contacts(s: Shaft, rings: np.ndarray, zmin: float, zmax: float, need_
         # the slab's inner face over the body's depths (the narrowest wall there), every ring at once
         d_lo, d_hi = max(0.0, -zmax), min(float(s.depth_m), -zmin)
         rho_in = s.min_radius_between(d_lo, d_hi) - s.ladder.depth_m
-        u = s.ladder.direction_xy
-        dx, dy = rings[..., 0] - cx, rings[..., 1] - cy
-        polys = np.stack((dx * u[0] + dy * u[1], -dx * u[1] + dy * u[0]), axis=-1)
-        lad_min = strip_gap_m(polys, rho_in, s.ladder.width_m / 2, distance=need_clearance)
-        if lad_min <= 0.0:
-            names.append(f"ladder:{s.name}")
-        clearance = min(clearance, lad_min)
+        # the body lies within reach_xy of its centre: it is at least this far from the slab (less a
+        # margin far above the coordinates' rounding). When that is clear of the slab and (for the
+        # clearance) no nearer than the wall, the slab's exact gap could change neither the names nor
+        # the minimum: it is not computed (the same answer).
+        lad_lb = _ladder_gap_bound(s, centre_xy[0], centre_xy[1], rho_in) - reach_xy - 1e-9
+        if not (lad_lb > 0.0 and (not need_clearance or lad_lb >= clearance)):
+            u = s.ladder.direction_xy
+            dx, dy = rings[..., 0] - cx, rings[..., 1] - cy
+            polys = np.stack((dx * u[0] + dy * u[1], -dx * u[1] + dy * u[0]), axis=-1)
+            lad_min = strip_gap_m(polys, rho_in, s.ladder.width_m / 2, distance=need_clearance)
+            if lad_min <= 0.0:
+                names.append(f"ladder:{s.name}")
+            clearance = min(clearance, lad_min)
     if zmin <= -s.depth_m:
         names.append(f"floor:{s.name}")
     return _BodyCheck(tuple(names), float(clearance))
@@ -631,7 +640,7 @@ class World:
         memo = self.__dict__.get("_rings_memo")
         if memo is not None and memo[0] == key and memo[1] is airframe and memo[2] == need_clearance:
             return memo[3]
-        out = _rings_check(near, airframe, (x, y, z), q, levels, need_clearance)
+        out = _rings_check(near, airframe, (x, y, z), q, levels, need_clearance, reach_xy)
         object.__setattr__(self, "_rings_memo", (key, airframe, need_clearance, out))
         return out
 
