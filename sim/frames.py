@@ -8,6 +8,7 @@ into the payload. The payload decodes as ``image_from_array``'s message.
 
 from __future__ import annotations
 
+import functools
 import logging
 from typing import Any, Callable
 
@@ -75,9 +76,27 @@ def renders_into(renderer: Any) -> bool:
         return False
 
 
+@functools.lru_cache(maxsize=1)
+def _depth_mm_kernel():
+    """sim._render_c's sd_depth_mm (float32 depth -> uint16 mm, as the NumPy code below), or None."""
+    import ctypes
+
+    from sewerdrone import native
+
+    P, I = ctypes.c_void_p, ctypes.c_int
+    lib = native.bind("sim._render_c", "the depth encoding", {"sd_depth_mm": ([P, I, P], None)})
+    return None if lib is None else lib.sd_depth_mm
+
+
 def depth_mm_into(depth: np.ndarray, out: np.ndarray, pool: PayloadPool) -> None:
     """``image_from_array``'s depth encoding written into ``out`` (uint16 mm): round(depth · 1000)
-    in the depth's own precision, 0 where not finite, not positive or beyond 65535 mm."""
+    in the depth's own precision, 0 where not finite, not positive or beyond 65535 mm (a float32
+    frame through the C kernel when built: the same values)."""
+    kernel = _depth_mm_kernel() if depth.dtype == np.float32 else None
+    if (kernel is not None and depth.flags.c_contiguous and out.flags.c_contiguous and out.flags.writeable
+            and out.dtype == np.dtype("<u2") and out.shape == depth.shape):
+        kernel(depth.ctypes.data, depth.size, out.ctypes.data)
+        return
     mm = pool.scratch.get((depth.shape, depth.dtype))
     if mm is None:
         mm = pool.scratch[(depth.shape, depth.dtype)] = np.empty(depth.shape, dtype=depth.dtype)

@@ -1234,3 +1234,12 @@ int sd_ge_index(const float *d, int n, float thr, int32_t *idx) {
     }
     return m;
 }
+
+/* The ToF frame's wire encoding (sim/frames.py depth_mm_into): round(depth * 1000) in float32 (half to
+ * even, as np.rint), 0 where that is not in (0, 65535] (NaN, inf, <= 0, too far), as uint16. */
+VEC_FN void sd_depth_mm(const float *depth, int n, uint16_t *out) {
+    for (int j = 0; j < n; j++) {
+        const float v = rintf(depth[j] * 1000.0f);
+        out[j] = (v > 0.0f && v <= 65535.0f) ? (uint16_t)v : 0;
+    }
+}
