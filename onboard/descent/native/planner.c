@@ -25,6 +25,58 @@ int sd_abi_version(void) { return 1; }
 #define SD_CLONES
 #endif
 
+/* A row's valid depths (valid_lo <= d <= valid_hi) appended to out in order; their number. Where the CPU
+ * has AVX2, eight at a time: the same comparisons (ordered: NaN fails), the valid lanes moved to the front
+ * by a permutation and stored (out has room for 8 beyond the row's valid depths: the caller's buffer
+ * holds h x w), then the rest one by one as in the plain loop (store always, advance if valid). */
+#if defined(__GNUC__) && !defined(__clang__) && defined(__x86_64__)
+#include <immintrin.h>
+static int32_t compress_perm[256][8]; /* for each 8-bit mask, the lanes of its set bits first */
+__attribute__((constructor)) static void init_compress_perm(void)
+{
+    for (int m = 0; m < 256; m++) {
+        int k = 0;
+        for (int j = 0; j < 8; j++)
+            if (m >> j & 1)
+                compress_perm[m][k++] = j;
+        for (; k < 8; k++)
+            compress_perm[m][k] = 0;
+    }
+}
+static int have_avx2(void)
+{
+    static int have = -1; /* an idempotent race at worst */
+    if (have < 0) {
+        __builtin_cpu_init();
+        have = __builtin_cpu_supports("avx2");
+    }
+    return have;
+}
+__attribute__((target("avx2"))) static long compact_row_avx2(const float *restrict row, int w, float valid_lo,
+                                                             float valid_hi, float *restrict out)
+{
+    const __m256 lo = _mm256_set1_ps(valid_lo), hi = _mm256_set1_ps(valid_hi);
+    long n = 0;
+    int x = 0;
+    for (; x + 8 <= w; x += 8) {
+        const __m256 d = _mm256_loadu_ps(row + x);
+        const __m256 v = _mm256_and_ps(_mm256_cmp_ps(d, lo, _CMP_GE_OQ), _mm256_cmp_ps(d, hi, _CMP_LE_OQ));
+        const int m = _mm256_movemask_ps(v);
+        const __m256i perm = _mm256_loadu_si256((const __m256i *)compress_perm[m]);
+        _mm256_storeu_ps(out + n, _mm256_permutevar8x32_ps(d, perm));
+        n += __builtin_popcount((unsigned)m);
+    }
+    for (; x < w; x++) {
+        const float d = row[x];
+        out[n] = d;
+        n += (d >= valid_lo) & (d <= valid_hi);
+    }
+    return n;
+}
+#else
+static int have_avx2(void) { return 0; }
+#endif
+
 /* The frame's validity, its valid depths in raster order, and the known depths min-pooled by ds.
  *
  * valid: valid_lo <= d <= valid_hi; too near (when have_near): near_lo <= d <= near_hi, known there
@@ -40,10 +92,11 @@ SD_CLONES long sd_plan_prep(const float *restrict depth, int h, int w, float val
     const float inf = INFINITY;
     /* kv: a row's known depths; cmin, cmax: per column minimum and maximum of the valid depths
      * (elementwise, so vectorised; minima are exact in any order, and no NaN reaches them) */
-    float *kv = malloc((size_t)w * 3 * sizeof(float));
+    float *kv = malloc((size_t)w * 4 * sizeof(float));
     if (!kv)
         return -2;
-    float *restrict cmin = kv + w, *restrict cmax = kv + 2 * w;
+    float *restrict cmin = kv + w, *restrict cmax = kv + 2 * w, *restrict rmin = kv + 3 * w;
+    const int avx2 = have_avx2();
     for (int x = 0; x < w; x++)
         cmin[x] = inf, cmax[x] = -inf;
     for (long i = 0; i < (long)hp * wp; i++)
@@ -62,18 +115,31 @@ SD_CLONES long sd_plan_prep(const float *restrict depth, int h, int w, float val
             cmin[x] = dmn < cmin[x] ? dmn : cmin[x];
             cmax[x] = dmx > cmax[x] ? dmx : cmax[x];
         }
-        for (int x = 0; x < w; x++) { /* the valid depths in raster order: store always, advance if valid */
-            vals_out[n] = row[x];
-            n += vrow[x];
-        }
+#if defined(__GNUC__) && !defined(__clang__) && defined(__x86_64__)
+        if (avx2)
+            n += compact_row_avx2(row, w, valid_lo, valid_hi, vals_out + n);
+        else
+#endif
+            for (int x = 0; x < w; x++) { /* the valid depths in raster order: store always, advance if valid */
+                vals_out[n] = row[x];
+                n += vrow[x];
+            }
         if (y >= hp * ds)
             continue;
         float *restrict krow = known_out + (long)(y / ds) * wp;
         if (ds == 2) {
+            /* a block's minimum as the minimum of its two rows' (no NaN: the same value in any order),
+             * the pairs of columns once per pooled row */
+            if (!(y & 1)) {
+                for (int x = 0; x < 2 * wp; x++) /* vectorised */
+                    rmin[x] = kv[x];
+                continue;
+            }
+            for (int x = 0; x < 2 * wp; x++) /* vectorised */
+                rmin[x] = kv[x] < rmin[x] ? kv[x] : rmin[x];
             for (int px = 0; px < wp; px++) {
-                float a = kv[2 * px], b = kv[2 * px + 1], k = krow[px];
-                float m = a < b ? a : b;
-                krow[px] = m < k ? m : k;
+                float a = rmin[2 * px], b = rmin[2 * px + 1];
+                krow[px] = a < b ? a : b;
             }
         } else {
             for (int px = 0, x = 0; px < wp; px++) {
