@@ -185,14 +185,24 @@ SD_CLONES int sd_plan_fill_invalid(const int32_t *restrict labels, const float *
     }
     for (int k = 0; k < n; k++)
         mins[k] = INFINITY;
-    for (long i = 0; i < (long)hp * wp; i++) {
-        int32_t l = labels[i];
-        if ((uint32_t)l >= (uint32_t)n) {
-            rc = -1;
-            goto done;
-        }
-        if (l)
-            area[l]++;
+    const long np_ = (long)hp * wp;
+    uint32_t lmax = 0; /* every label in [0, n): their (unsigned) maximum, in lanes */
+    for (long i = 0; i < np_; i++) /* vectorised */
+        lmax = (uint32_t)labels[i] > lmax ? (uint32_t)labels[i] : lmax;
+    if (lmax >= (uint32_t)n) {
+        rc = -1;
+        goto done;
+    }
+    for (long i = 0; i < np_; i += 8) { /* the regions' areas; runs of 8 valid pixels (label 0) skipped */
+        const long e = i + 8 < np_ ? i + 8 : np_;
+        uint32_t any = 0;
+        for (long j = i; j < e; j++)
+            any |= (uint32_t)labels[j];
+        if (!any)
+            continue;
+        for (long j = i; j < e; j++)
+            if (labels[j])
+                area[labels[j]]++;
     }
     /* the highest label in each pixel's 3x3 neighbourhood: the maximum over 3 columns (hmax), then
      * over 3 rows of it */
@@ -210,17 +220,29 @@ SD_CLONES int sd_plan_fill_invalid(const int32_t *restrict labels, const float *
         const int32_t *h0 = hmax + (long)(y > 0 ? y - 1 : y) * wp, *h1 = hmax + (long)y * wp;
         const int32_t *h2 = hmax + (long)(y + 1 < hp ? y + 1 : y) * wp;
         const float *kr = known + (long)y * wp;
-        for (int x = 0; x < wp; x++) {
-            int32_t m = h1[x];
-            m = h0[x] > m ? h0[x] : m;
-            m = h2[x] > m ? h2[x] : m;
-            if (m == 0 || lr[x] != 0)
-                continue; /* not a border pixel: no invalid pixel around, or invalid itself */
-            double d = (double)kr[x];
-            sums[m] += d;
-            counts[m]++;
-            if (d < mins[m])
-                mins[m] = d;
+        for (int x0 = 0; x0 < wp; x0 += 8) { /* in raster order; runs of 8 with no border pixel skipped */
+            const int e = x0 + 8 < wp ? x0 + 8 : wp;
+            int32_t any = 0;
+            for (int x = x0; x < e; x++) {
+                int32_t m = h1[x];
+                m = h0[x] > m ? h0[x] : m;
+                m = h2[x] > m ? h2[x] : m;
+                any |= m & -(int32_t)(lr[x] == 0);
+            }
+            if (!any)
+                continue;
+            for (int x = x0; x < e; x++) {
+                int32_t m = h1[x];
+                m = h0[x] > m ? h0[x] : m;
+                m = h2[x] > m ? h2[x] : m;
+                if (m == 0 || lr[x] != 0)
+                    continue; /* not a border pixel: no invalid pixel around, or invalid itself */
+                double d = (double)kr[x];
+                sums[m] += d;
+                counts[m]++;
+                if (d < mins[m])
+                    mins[m] = d;
+            }
         }
     }
     for (int k = 0; k < n; k++) {
@@ -230,9 +252,20 @@ SD_CLONES int sd_plan_fill_invalid(const int32_t *restrict labels, const float *
         double f = too_near ? dmin : hole ? mins[k] : INFINITY;
         fill32[k] = k == 0 ? INFINITY : (float)f;
     }
-    for (long i = 0; i < (long)hp * wp; i++) {
-        float f = fill32[labels[i]], k = known[i];
-        out[i] = f < k ? f : k;
+    /* out = min(fill32[label], known): known itself where the label is 0 (fill32[0] = +inf), so a copy and
+     * then the invalid pixels (runs of 8 valid ones skipped) */
+    memcpy(out, known, (size_t)np_ * sizeof(float));
+    for (long i = 0; i < np_; i += 8) {
+        const long e = i + 8 < np_ ? i + 8 : np_;
+        uint32_t any = 0;
+        for (long j = i; j < e; j++)
+            any |= (uint32_t)labels[j];
+        if (!any)
+            continue;
+        for (long j = i; j < e; j++) {
+            float f = fill32[labels[j]], k = known[j];
+            out[j] = f < k ? f : k;
+        }
     }
 done:
     free(sums);
