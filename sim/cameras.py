@@ -86,6 +86,27 @@ def _all_pixels(width: int, height: int) -> np.ndarray:
     return np.column_stack((u.ravel(), v.ravel()))
 
 
+@lru_cache(maxsize=8)
+def _cell_rays_cached(width: int, height: int, cell: int, K_bytes: bytes, D_bytes: bytes | None) -> np.ndarray:
+    K = np.frombuffer(K_bytes, dtype=np.float64).reshape(3, 3)
+    D = None if D_bytes is None else np.frombuffer(D_bytes, dtype=np.float64)
+    pts = _all_pixels(width // cell, height // cell)
+    if cell > 1:
+        pts = pts * cell + (cell - 1) / 2
+    rays = pixel_rays(pts, K, D)
+    rays.setflags(write=False)  # shared by every renderer of these intrinsics
+    return rays
+
+
+def _cell_rays(width: int, height: int, K: np.ndarray, D: np.ndarray | None, cell: int = 1) -> np.ndarray:
+    """``pixel_rays`` (N, 3) through the centres of the ``cell`` × ``cell`` cells of a ``width`` × ``height``
+    image (cell 1: every pixel), read-only: computed once per process for each camera's intrinsics (every
+    mission of an evaluation renders through the same true camera infos)."""
+    Kb = np.ascontiguousarray(K, dtype=np.float64).tobytes()
+    Db = None if D is None else np.ascontiguousarray(D, dtype=np.float64).reshape(-1).tobytes()
+    return _cell_rays_cached(int(width), int(height), int(cell), Kb, Db)
+
+
 def _shade_shaft(hits, dz_map: np.ndarray, origin: np.ndarray) -> np.ndarray:
     """Grey values (N,) float32 of shaft-interior hits: lit from above, darker with depth."""
     with np.errstate(invalid="ignore", over="ignore"):
@@ -436,14 +457,14 @@ class TrackingRenderer:
         self.D = camera_info.D_array()
         self.width, self.height = int(camera_info.width), int(camera_info.height)
         w, h = self.width, self.height
-        rays = pixel_rays(_all_pixels(w, h), self.K, self.D)
+        rays = _cell_rays(w, h, self.K, self.D)
         if np.any(rays[:, 2] <= 1e-3):
             raise ValueError("camera_info: some pixels look 90° or more off the axis; the ground homography needs z > 0")
         self._rays_3n = np.ascontiguousarray(rays.T, dtype=np.float32)  # (3, N) unit, optical
         # Rays through the centres of 2×2 and 4×4 cells, for large holes.
         self._coarse_rays = {}
         for f in (2, 4):
-            rays_f = pixel_rays(_all_pixels(w // f, h // f) * f + (f - 1) / 2, self.K, self.D)
+            rays_f = _cell_rays(w, h, self.K, self.D, f)
             self._coarse_rays[f] = np.ascontiguousarray(rays_f.T, dtype=np.float32)
         xy = (rays[:, :2] / rays[:, 2:3]).astype(np.float32).reshape(h, w, 2)
         # pinhole-normalised ray coordinates (H, W), read by every frame: on huge pages
@@ -803,7 +824,7 @@ class TofRenderer:
         self.info = camera_info
         self.width, self.height = int(camera_info.width), int(camera_info.height)
         self.K = camera_info.K_matrix()
-        rays = pixel_rays(_all_pixels(self.width, self.height), self.K, camera_info.D_array())
+        rays = _cell_rays(self.width, self.height, self.K, camera_info.D_array())
         self._rays = rays  # (N, 3) unit, optical
         self._rx, self._ry, self._rz = (np.ascontiguousarray(rays[:, k], dtype=np.float32) for k in range(3))
         self._ray_z = rays[:, 2].copy()
