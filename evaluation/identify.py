@@ -266,7 +266,12 @@ FIT_PARAMS: dict[str, tuple[float, float]] = {
     "attitude_tau_s": (0.02, 0.6),
     "drag_per_s": (0.0, 1.5),
     "vel_gain_xy": (0.3, 12.0),
+    "estimate_delay_s": (0.0, 0.4),  # the estimate's lag behind the truth that the controller acts on
 }
+#: the hover's first seconds left out of its wander's figures (the take-off's last transient)
+HOVER_SETTLE_S = 3.0
+#: the disturbance correlation times (s) :func:`fit_disturbance` tries
+DISTURBANCE_TAUS_S = (0.2, 0.3, 0.45, 0.65, 0.9, 1.3, 1.8, 2.6, 3.6, 5.0)
 
 
 def model_params(rec: Recording, **overrides: float) -> Any:
@@ -349,6 +354,9 @@ def fit(rec: Recording, *, names: tuple[str, ...] = tuple(FIT_PARAMS)) -> dict[s
     fitted = {n: float(v) for n, v in zip(names, sol.x)}
     wander = response_figures(rec).get("hover", {}).get("wander_rms_mm", math.nan) / 1000.0
     sigma = equivalent_disturbance(model_params(rec, **fitted), wander) if math.isfinite(wander) else math.nan
+    hover = recorded_hover(rec)
+    still = hover is None or not (hover.rms_m > 1e-4 and math.isfinite(hover.corr_s))
+    dist = None if still else fit_disturbance(model_params(rec, **fitted), hover)
     return {
         "params": fitted,
         "defaults": {n: float(v) for n, v in zip(names, x0)},
@@ -359,25 +367,103 @@ def fit(rec: Recording, *, names: tuple[str, ...] = tuple(FIT_PARAMS)) -> dict[s
         # model's random acceleration that gives the same wander, for a lockstep run that predicts it
         "hover_wander_m": wander,
         "equivalent_disturbance_m_s2": sigma,
+        # the same disturbance fitted to the settled hover's RMS and its autocorrelation time both
+        # (fit_disturbance); vehicle_overrides prefers it
+        "disturbance": dist,
     }
+
+
+def hover_track(params: Any, sigma_m_s2: float, *, seconds: float = 120.0, seed: int = 0, tau_s: float | None = None,
+                dt_s: float = 0.02) -> np.ndarray:
+    """The model's horizontal true position (N × 2, m, every ``dt_s``, after 10 s) hovering on a fixed
+    setpoint with a random acceleration of ``sigma_m_s2`` (the OU disturbance of the open air; its
+    correlation time ``tau_s``, default the params'), no drift."""
+    from sim.vehicle import Quadrotor
+
+    over: dict[str, float] = {"wind_sigma_open_m_s2": float(sigma_m_s2)}
+    if tau_s is not None:
+        over["wind_tau_s"] = float(tau_s)
+    q = Quadrotor(dataclasses.replace(params, **over), seed=seed, position_m=(0.0, 0.0, 2.0))
+    q.place((0.0, 0.0, 2.0))
+    q.set_armed(True)
+    q.set_setpoint(position_m=(0.0, 0.0, 2.0))
+    xy = []
+    for i in range(int(seconds / dt_s)):
+        q.step(dt_s)
+        if i * dt_s > 10.0:
+            xy.append(q.true_state.position_m[:2])
+    return np.asarray(xy, dtype=float).reshape(-1, 2)
 
 
 def hover_wander(params: Any, sigma_m_s2: float, *, seconds: float = 120.0, seed: int = 0) -> float:
     """The model's horizontal wander (RMS from the mean, m) hovering on a fixed setpoint with a random
     acceleration of ``sigma_m_s2`` (the OU disturbance of the open air), no drift."""
-    from sim.vehicle import Quadrotor
-
-    q = Quadrotor(dataclasses.replace(params, wind_sigma_open_m_s2=float(sigma_m_s2)), seed=seed, position_m=(0.0, 0.0, 2.0))
-    q.place((0.0, 0.0, 2.0))
-    q.set_armed(True)
-    q.set_setpoint(position_m=(0.0, 0.0, 2.0))
-    xy = []
-    for i in range(int(seconds / 0.02)):
-        q.step(0.02)
-        if i * 0.02 > 10.0:
-            xy.append(q.true_state.position_m[:2])
-    a = np.asarray(xy) - np.mean(xy, axis=0)
+    a = hover_track(params, sigma_m_s2, seconds=seconds, seed=seed)
+    a = a - np.mean(a, axis=0)
     return float(np.sqrt(np.mean(np.sum(a**2, axis=1))))
+
+
+def correlation_time(xy: np.ndarray, dt_s: float) -> float:
+    """Where the autocorrelation of each axis of ``xy`` (N × k, its mean removed) first falls below 1/e
+    (s), the mean over the axes; NaN for a track without motion."""
+    xy = np.asarray(xy, dtype=float)
+    xy = xy.reshape(len(xy), -1) - np.mean(xy.reshape(len(xy), -1), axis=0)
+    out = []
+    for y in xy.T:
+        e = float(y @ y)
+        if e <= 0:
+            continue
+        ac = np.correlate(y, y, "full")[len(y) - 1:] / e
+        below = np.nonzero(ac < math.exp(-1.0))[0]
+        out.append(below[0] * dt_s if len(below) else len(y) * dt_s)
+    return float(np.mean(out)) if out else math.nan
+
+
+@dataclass(frozen=True)
+class HoverStats:
+    """The settled hover of a recording: horizontal wander ``rms_m`` (RMS from the mean over both axes)
+    and ``corr_s`` (:func:`correlation_time`), from ``duration_s`` of samples every ``dt_s``."""
+
+    rms_m: float
+    corr_s: float
+    duration_s: float
+    dt_s: float
+
+
+def recorded_hover(rec: Recording, settle_s: float = HOVER_SETTLE_S) -> HoverStats | None:
+    """The recorded truth's hover after ``settle_s`` (None without 5 s of it)."""
+    t, seg = rec.col("t"), rec.col("segment")
+    sel = (seg == 0) & (t >= rec.starts_s[0] + settle_s) & np.all(np.isfinite(rec.rows[:, 1:3]), axis=1)
+    if sel.sum() < 10 or np.ptp(t[sel]) < 5.0:
+        return None
+    xy = rec.rows[sel, 1:3] - rec.rows[sel, 1:3].mean(axis=0)
+    dt = float(np.median(np.diff(t[sel])))
+    return HoverStats(float(np.sqrt(np.mean(np.sum(xy**2, axis=1)))), correlation_time(xy, dt), float(np.ptp(t[sel])), dt)
+
+
+def fit_disturbance(params: Any, hover: HoverStats, *, taus_s: tuple[float, ...] = DISTURBANCE_TAUS_S, seconds: float = 400.0,
+                    seed: int = 0) -> dict[str, Any]:
+    """The OU disturbance (correlation time ``tau_s`` and σ) with which the model hovers with the
+    recorded wander's RMS and autocorrelation time. The model's autocorrelation time is measured the way
+    the recording's is (windows of the recording's length, their median), for each of ``taus_s``; τ is
+    interpolated where it equals the recording's (clamped to the grid), σ then scales the wander (linear
+    in σ). Returns tau_s, sigma_m_s2, the model's correlation time per τ tried and the target's."""
+    if not (math.isfinite(hover.rms_m) and math.isfinite(hover.corr_s) and hover.rms_m > 0):
+        raise ValueError(f"hover must have a finite wander and correlation time, got {hover}")
+    n = max(10, int(round(hover.duration_s / hover.dt_s)))
+    corr = []
+    for tau in taus_s:
+        xy = hover_track(params, 0.1, seconds=seconds, seed=seed, tau_s=tau, dt_s=hover.dt_s)
+        corr.append(float(np.median([correlation_time(xy[i:i + n], hover.dt_s) for i in range(0, len(xy) - n + 1, n)])))
+    c = np.asarray(corr)
+    order = np.argsort(c)
+    tau = float(np.interp(hover.corr_s, c[order], np.asarray(taus_s)[order]))
+    xy = hover_track(params, 0.1, seconds=seconds, seed=seed, tau_s=tau, dt_s=hover.dt_s)
+    xy = xy - xy.mean(axis=0)
+    w01 = float(np.sqrt(np.mean(np.sum(xy**2, axis=1))))
+    sigma = float(0.1 * hover.rms_m / w01) if w01 > 0 else math.nan
+    return {"tau_s": tau, "sigma_m_s2": sigma, "target_rms_m": hover.rms_m, "target_corr_s": hover.corr_s,
+            "model_corr_s": dict(zip((f"{t:g}" for t in taus_s), corr))}
 
 
 def equivalent_disturbance(params: Any, wander_m: float) -> float:
@@ -389,22 +475,33 @@ def equivalent_disturbance(params: Any, wander_m: float) -> float:
 
 def vehicle_overrides(path: str | Path) -> dict[str, float]:
     """The VehicleParams fields an identification (``identify.json``) fitted: the dynamics and, as both
-    the open-air and the shaft disturbance, the equivalent of the autopilot's own hover wander.
-    ValueError naming the file and what is missing."""
+    the open-air and the shaft disturbance, the equivalent of the autopilot's own hover wander (σ and
+    correlation time of ``fit.disturbance`` when the file has it, else σ of
+    ``equivalent_disturbance_m_s2`` at the params' correlation time). ValueError naming the file and
+    what is missing."""
+    tau = None
     try:
         report = json.loads(Path(path).read_text())
         f = report["fit"]
         out = {k: float(v) for k, v in f["params"].items()}
-        sigma = float(f["equivalent_disturbance_m_s2"])
-    except (OSError, ValueError, KeyError, TypeError) as exc:
+        dist = f.get("disturbance")
+        if dist:
+            sigma, tau = float(dist["sigma_m_s2"]), float(dist["tau_s"])
+        else:
+            sigma = float(f["equivalent_disturbance_m_s2"])
+    except (OSError, ValueError, KeyError, TypeError, AttributeError) as exc:
         raise ValueError(f"{path}: not the identify.json of a fitted bench identify ({exc})") from exc
     for k, v in out.items():
         if k not in FIT_PARAMS or not math.isfinite(v):
             raise ValueError(f"{path}: fitted {k} = {v} is not one of {sorted(FIT_PARAMS)} with a finite value")
     if not math.isfinite(sigma) or sigma < 0:
         raise ValueError(f"{path}: equivalent_disturbance_m_s2 must be finite and ≥ 0, got {sigma}")
+    if tau is not None and not (math.isfinite(tau) and tau > 0):
+        raise ValueError(f"{path}: disturbance tau_s must be finite and > 0, got {tau}")
     out["wind_sigma_open_m_s2"] = sigma
     out["wind_sigma_shaft_m_s2"] = sigma
+    if tau is not None:
+        out["wind_tau_s"] = tau
     return out
 
 

@@ -15,8 +15,8 @@ disturbance (an Ornstein–Uhlenbeck acceleration, stronger in a shaft, plus an 
   the realised acceleration follows the setpoint with a first-order lag (``attitude_tau_s``), the
   body's z axis is the thrust direction (:mod:`~sim.multicopter.attitude`), and yaw follows its
   setpoint with a first-order lag and a rate limit;
-* the controller runs on the *estimated* state, as PX4 does: the estimate is the true state plus a
-  visual-odometry-like bias (:class:`~sim.multicopter.drift.EstimateError`: a random walk in time and in
+* the controller runs on the *estimated* state, as PX4 does (``estimate_delay_s`` ago, if that is set:
+  an estimator's lag): the estimate is the true state plus a visual-odometry-like bias (:class:`~sim.multicopter.drift.EstimateError`: a random walk in time and in
   distance flown, stronger over featureless ground), so the true position differs from the commanded
   one by the bias;
 * the battery (:class:`~sim.multicopter.battery.Battery`) drains with the thrust.
@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections import deque
 
 import numpy as np
 
@@ -111,6 +112,7 @@ class Quadrotor:
         self._ctl = PositionController(params.tilt_max_rad)
         self._battery = Battery()
         self._err = EstimateError()
+        self._hist: deque = deque()  # (time, p, v, a) of past sub-steps, kept only with an estimate_delay_s
         self._cache: dict[str, object] = {}
 
     # ----------------------------------------------------------------------------------- commands
@@ -125,6 +127,7 @@ class Quadrotor:
         self._cache.clear()
         if armed and not self._armed:
             self._ctl.reset_integrator()
+            self._hist.clear()
         self._armed = armed
 
     def set_setpoint(
@@ -222,7 +225,11 @@ class Quadrotor:
         d = [alpha * d[0] + kd * noise[0], alpha * d[1] + kd * noise[1], alpha * d[2] + 0.5 * kd * noise[2]]
         self._dist_l = d
 
-        if self._armed:
+        if self._armed and P.estimate_delay_s > 0.0:  # the controller acts on the state of estimate_delay_s ago
+            pd, vd, ad = self._delayed_state(P.estimate_delay_s, p, v)
+            acc_sp = self._ctl.acceleration_setpoint(P, h, pd, vd, err.bias, err.vel_noise, ad, self._on_ground)
+            yaw_sp = self._ctl.yaw_setpoint(self._yaw, err.yaw_bias)
+        elif self._armed:
             acc_sp = self._ctl.acceleration_setpoint(P, h, p, v, err.bias, err.vel_noise, self._a_total.tolist(), self._on_ground)
             yaw_sp = self._ctl.yaw_setpoint(self._yaw, err.yaw_bias)
         else:
@@ -278,6 +285,22 @@ class Quadrotor:
         self._v = np.array(v)
         self._a_ctrl = np.array(ac)
         self._a_total = np.array(a)
+
+    def _delayed_state(self, delay_s: float, p: list[float], v: list[float]) -> tuple[list[float], list[float], list[float]]:
+        """The true position, velocity and acceleration of ``delay_s`` ago (linear between sub-steps; the
+        oldest kept while the history is shorter), after recording the present ones."""
+        hist = self._hist
+        hist.append((self._t, p[:], v[:], self._a_total.tolist()))
+        t_d = self._t - delay_s
+        while len(hist) > 1 and hist[1][0] <= t_d:
+            hist.popleft()
+        t0, p0, v0, a0 = hist[0]
+        if len(hist) == 1 or t_d <= t0:
+            return p0, v0, a0
+        t1, p1, v1, a1 = hist[1]
+        w = (t_d - t0) / (t1 - t0)
+        return ([x + w * (y - x) for x, y in zip(p0, p1)], [x + w * (y - x) for x, y in zip(v0, v1)],
+                [x + w * (y - x) for x, y in zip(a0, a1)])
 
     # ----------------------------------------------------------------------------------- state
 
@@ -402,6 +425,7 @@ class Quadrotor:
         if not np.all(np.isfinite(p)):
             raise ValueError(f"position_m must be finite, got {p.tolist()}")
         self._cache.clear()
+        self._hist.clear()  # a delayed estimate starts from the new place
         self._p = p.copy()
         self._v = np.asarray(velocity_m_s, dtype=float).reshape(3).copy()
         self._on_ground = self._p[2] <= self._ground_z_m + self._half_h + 1e-9 and not np.any(self._v)

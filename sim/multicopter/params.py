@@ -54,6 +54,9 @@ class VehicleParams:
     tilt_max_rad: float = math.radians(35.0)
     # attitude response
     attitude_tau_s: float = 0.08
+    # the autopilot's estimate lag (s): its controller acts on the state of this long ago (PX4's EKF2 on
+    # SIH's noisy IMU lags the truth by ~0.15 s, docs/px4.md); 0 (our default) acts on the present state
+    estimate_delay_s: float = 0.0
     yaw_tau_s: float = 0.25
     yaw_rate_max_rad_s: float = math.radians(60.0)
     # linear aerodynamic drag (1/s)

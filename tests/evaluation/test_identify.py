@@ -36,7 +36,7 @@ def _flown_by(rec: ident.Recording, **params: float) -> ident.Recording:
 
 
 def test_the_fit_recovers_a_vehicle_slower_than_our_defaults():
-    truth = {"attitude_tau_s": 0.22, "drag_per_s": 0.5, "vel_gain_xy": 2.6}
+    truth = {"attitude_tau_s": 0.22, "drag_per_s": 0.5, "vel_gain_xy": 2.6, "estimate_delay_s": 0.12}
     rec = _flown_by(_setpoint_recording(), **truth)
     f = ident.fit(rec)
     for name, value in truth.items():
@@ -51,6 +51,45 @@ def test_the_fit_recovers_a_vehicle_slower_than_our_defaults():
         assert abs(ours[step]["overshoot_pct"] - slow[step]["overshoot_pct"]) > 3
     assert slow["velocity 0.3 m/s"]["speed_end_m_s"] == pytest.approx(0.3, abs=0.05)
     assert slow["hover"]["wander_rms_mm"] < 1.0  # no disturbance in the model flown
+    assert f["disturbance"] is None  # and none fitted to a still hover
+
+
+def test_an_estimate_delay_makes_the_steps_overshoot_and_zero_is_our_model():
+    rec = _setpoint_recording()
+    prompt = ident.response_figures(rec, ident.simulate(rec, ident.model_params(rec)))
+    late = ident.response_figures(rec, ident.simulate(rec, ident.model_params(rec, estimate_delay_s=0.15)))
+    for step in ("step 0.2 m", "step 1 m"):
+        assert late[step]["overshoot_pct"] > prompt[step]["overshoot_pct"] + 3, (step, prompt[step], late[step])
+    same = ident.simulate(rec, ident.model_params(rec, estimate_delay_s=0.0))
+    assert np.array_equal(same, ident.simulate(rec, ident.model_params(rec)), equal_nan=True)
+
+
+def test_the_disturbance_fit_recovers_its_correlation_time_and_sigma():
+    p = ident.model_params(_setpoint_recording(), estimate_delay_s=0.1)
+    taus = (0.3, 0.65, 1.3, 2.6, 5.0)
+    for tau, sigma in ((0.5, 0.3), (2.0, 0.15)):
+        xy = ident.hover_track(p, sigma, seconds=400.0, seed=11, tau_s=tau)
+        n = 850  # 17 s windows, as a recorded hover's
+        corr = float(np.median([ident.correlation_time(xy[i:i + n], 0.02) for i in range(0, len(xy) - n + 1, n)]))
+        rms = float(np.sqrt(np.mean(np.sum((xy - xy.mean(axis=0)) ** 2, axis=1))))
+        f = ident.fit_disturbance(p, ident.HoverStats(rms, corr, 17.0, 0.02), taus_s=taus, seconds=400.0, seed=3)
+        assert f["tau_s"] == pytest.approx(tau, rel=0.3), f
+        assert f["sigma_m_s2"] == pytest.approx(sigma, rel=0.15), f
+    with pytest.raises(ValueError, match="hover"):
+        ident.fit_disturbance(p, ident.HoverStats(0.0, float("nan"), 17.0, 0.02))
+
+
+def test_the_recorded_hover_leaves_out_the_settling_and_measures_a_known_oscillation():
+    rec = _setpoint_recording()
+    t = rec.col("t")
+    w = 2 * np.pi / 8.5  # two periods in the 17 s kept; cos(w·s) falls to 1/e at s = acos(1/e)/w
+    rows = rec.rows.copy()
+    rows[:, 1] = rec.hover_m[0] + np.where(t < 3.0, 1.0, 0.03 * np.cos(w * t))
+    rows[:, 2] = rec.hover_m[1] + np.where(t < 3.0, -1.0, 0.04 * np.sin(w * t))
+    h = ident.recorded_hover(ident.Recording(rows, rec.hover_m, rec.starts_s, rec.land_s, rec.gains, rec.autopilot))
+    assert h.rms_m == pytest.approx(0.05 / np.sqrt(2), rel=0.05)  # the first 3 s (1 m off) left out
+    assert h.corr_s == pytest.approx(np.arccos(np.exp(-1)) / w, abs=0.1)
+    assert h.duration_s == pytest.approx(17.0, abs=0.05)
 
 
 def test_step_figures_of_a_first_order_response():
@@ -116,6 +155,19 @@ def test_vehicle_params_from_an_identification_reach_the_lockstep_vehicle(tmp_pa
     over = ident.vehicle_overrides(tmp_path / "identify.json")
     assert over == {"attitude_tau_s": 0.12, "drag_per_s": 0.4, "vel_gain_xy": 3.0,
                     "wind_sigma_open_m_s2": 0.27, "wind_sigma_shaft_m_s2": 0.27}
+    # a fit with the delay and the disturbance's own correlation time: those reach the vehicle too
+    newer = {"fit": {"params": {**good["fit"]["params"], "estimate_delay_s": 0.15}, "equivalent_disturbance_m_s2": 0.27,
+                     "disturbance": {"tau_s": 0.6, "sigma_m_s2": 0.22}}}
+    (tmp_path / "newer.json").write_text(json.dumps(newer))
+    assert ident.vehicle_overrides(tmp_path / "newer.json") == {
+        "attitude_tau_s": 0.12, "drag_per_s": 0.4, "vel_gain_xy": 3.0, "estimate_delay_s": 0.15,
+        "wind_sigma_open_m_s2": 0.22, "wind_sigma_shaft_m_s2": 0.22, "wind_tau_s": 0.6}
+    h2 = evaluate.MissionHarness(7, evaluate.EvalSettings(vehicle=tuple(ident.vehicle_overrides(tmp_path / "newer.json").items()),
+                                                         prop_wash=False))
+    try:
+        assert (h2.runner.vehicle.params.estimate_delay_s, h2.runner.vehicle.params.wind_tau_s) == (0.15, 0.6)
+    finally:
+        h2._close()
     s = evaluate.EvalSettings(vehicle=tuple(over.items()), prop_wash=False)
     h = evaluate.MissionHarness(7, s)
     try:
