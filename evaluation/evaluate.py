@@ -342,6 +342,24 @@ class MissionHarness:
 
         self.udp = DatagramLedger()  # every datagram sent before a receive is read by it (repeatable seeds)
 
+    def _await_bridge_socket(self, timeout_s: float = 10.0) -> None:
+        """Lockstep: the simulation's first step waits (up to ``timeout_s`` of wall time) for the bridge's
+        connect thread to open its MAVLink socket. The simulated autopilot sends its first HEARTBEAT at
+        the first step; sent before the bridge listens, it was lost, the bridge connected a second of
+        simulated time later, and a seed's mission then depended on how fast the thread started (the
+        first mission in a process more often than the others)."""
+        if self.udp is None:
+            return
+        t_end = time.monotonic() + timeout_s
+        while not self.udp.attached:
+            self._attach_udp()
+            if self.udp.attached:
+                return
+            if time.monotonic() >= t_end:
+                log.warning("the bridge opened no MAVLink socket within %.0f s: the simulation starts without it", timeout_s)
+                return
+            time.sleep(0.002)
+
     def _attach_udp(self) -> None:
         """Once the bridge has opened its MAVLink socket, put the ledger between both ends' sockets."""
         ap = getattr(self.runner, "autopilot", None)
@@ -578,6 +596,7 @@ class MissionHarness:
         timed_out = False
         try:
             self._begin()
+            self._await_bridge_socket()
             mission = onboard.mission
             steps_per_tick = max(1, round(runner.settings.physics_hz / onboard.settings.tick_rate_hz))
             step = 0

@@ -150,6 +150,30 @@ def test_fault_starts_after_its_state_and_stops_after_its_duration():
     assert f.calls[0][1] == pytest.approx(6.0, abs=0.06) and f.calls[1][1] == pytest.approx(8.0, abs=0.06)
 
 
+def test_the_first_step_waits_for_the_bridge_socket_so_the_first_heartbeat_is_not_lost(caplog):
+    # the bridge's connect thread opens its socket some wall time after start; the simulated autopilot's
+    # first HEARTBEAT goes out at the first step, so the harness must not step before the socket is there
+    opened = threading.Event()
+    threading.Timer(0.15, opened.set).start()
+    h = evaluate.MissionHarness.__new__(evaluate.MissionHarness)
+    h.udp = SimpleNamespace(attached=False)
+
+    def attach():
+        if opened.is_set():
+            h.udp.attached = True
+
+    h._attach_udp = attach
+    t0 = time.monotonic()
+    h._await_bridge_socket(timeout_s=5.0)
+    assert h.udp.attached and time.monotonic() - t0 >= 0.14
+    h.udp = SimpleNamespace(attached=False)
+    h._attach_udp = lambda: None  # a socket that never opens: the wait ends, with a warning
+    h._await_bridge_socket(timeout_s=0.1)
+    assert not h.udp.attached and "opened no MAVLink socket" in caplog.text
+    h.udp = None  # no ledger (an external autopilot): nothing to wait for
+    h._await_bridge_socket(timeout_s=5.0)
+
+
 def test_cli_rejects_bad_counts():
     p = argparse.ArgumentParser()
     evaluate.configure(p)
