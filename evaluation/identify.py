@@ -267,6 +267,9 @@ FIT_PARAMS: dict[str, tuple[float, float]] = {
     "drag_per_s": (0.0, 1.5),
     "vel_gain_xy": (0.3, 12.0),
     "estimate_delay_s": (0.0, 0.4),  # the estimate's lag behind the truth that the controller acts on
+    # PX4's offboard position control limits the horizontal acceleration only by the tilt, not by
+    # MPC_ACC_HOR_MAX as our model's limit does: its effective value
+    "xy_acc_max_m_s2": (1.0, 10.0),
 }
 #: the hover's first seconds left out of its wander's figures (the take-off's last transient)
 HOVER_SETTLE_S = 3.0
@@ -422,12 +425,14 @@ def correlation_time(xy: np.ndarray, dt_s: float) -> float:
 @dataclass(frozen=True)
 class HoverStats:
     """The settled hover of a recording: horizontal wander ``rms_m`` (RMS from the mean over both axes)
-    and ``corr_s`` (:func:`correlation_time`), from ``duration_s`` of samples every ``dt_s``."""
+    and ``corr_s`` (:func:`correlation_time`), from ``duration_s`` of samples every ``dt_s``;
+    ``axis_ratio``: the wander's standard deviation along its minor principal axis over its major one."""
 
     rms_m: float
     corr_s: float
     duration_s: float
     dt_s: float
+    axis_ratio: float = 1.0
 
 
 def recorded_hover(rec: Recording, settle_s: float = HOVER_SETTLE_S) -> HoverStats | None:
@@ -438,7 +443,9 @@ def recorded_hover(rec: Recording, settle_s: float = HOVER_SETTLE_S) -> HoverSta
         return None
     xy = rec.rows[sel, 1:3] - rec.rows[sel, 1:3].mean(axis=0)
     dt = float(np.median(np.diff(t[sel])))
-    return HoverStats(float(np.sqrt(np.mean(np.sum(xy**2, axis=1)))), correlation_time(xy, dt), float(np.ptp(t[sel])), dt)
+    lam = np.linalg.eigvalsh(np.cov(xy.T))
+    ratio = float(math.sqrt(max(lam[0], 0.0) / lam[1])) if lam[1] > 0 else 1.0
+    return HoverStats(float(np.sqrt(np.mean(np.sum(xy**2, axis=1)))), correlation_time(xy, dt), float(np.ptp(t[sel])), dt, ratio)
 
 
 def fit_disturbance(params: Any, hover: HoverStats, *, taus_s: tuple[float, ...] = DISTURBANCE_TAUS_S, seconds: float = 400.0,
@@ -447,9 +454,13 @@ def fit_disturbance(params: Any, hover: HoverStats, *, taus_s: tuple[float, ...]
     recorded wander's RMS and autocorrelation time. The model's autocorrelation time is measured the way
     the recording's is (windows of the recording's length, their median), for each of ``taus_s``; τ is
     interpolated where it equals the recording's (clamped to the grid), σ then scales the wander (linear
-    in σ). Returns tau_s, sigma_m_s2, the model's correlation time per τ tried and the target's."""
+    in σ). The wander's principal axes' ratio is taken as the disturbance's along the body's axes
+    (``body_x_ratio``: SIH's noisier axis is the body's y, and PX4 hovers facing north, so the recorded
+    wander's major axis is the map's x; the recording has no heading to check it by). Returns tau_s,
+    sigma_m_s2, body_x_ratio, the model's correlation time per τ tried and the target's."""
     if not (math.isfinite(hover.rms_m) and math.isfinite(hover.corr_s) and hover.rms_m > 0):
         raise ValueError(f"hover must have a finite wander and correlation time, got {hover}")
+    params = dataclasses.replace(params, wind_body_x_ratio=float(hover.axis_ratio))
     n = max(10, int(round(hover.duration_s / hover.dt_s)))
     corr = []
     for tau in taus_s:
@@ -462,7 +473,8 @@ def fit_disturbance(params: Any, hover: HoverStats, *, taus_s: tuple[float, ...]
     xy = xy - xy.mean(axis=0)
     w01 = float(np.sqrt(np.mean(np.sum(xy**2, axis=1))))
     sigma = float(0.1 * hover.rms_m / w01) if w01 > 0 else math.nan
-    return {"tau_s": tau, "sigma_m_s2": sigma, "target_rms_m": hover.rms_m, "target_corr_s": hover.corr_s,
+    return {"tau_s": tau, "sigma_m_s2": sigma, "body_x_ratio": float(hover.axis_ratio), "target_rms_m": hover.rms_m,
+            "target_corr_s": hover.corr_s,
             "model_corr_s": dict(zip((f"{t:g}" for t in taus_s), corr))}
 
 
@@ -479,7 +491,7 @@ def vehicle_overrides(path: str | Path) -> dict[str, float]:
     correlation time of ``fit.disturbance`` when the file has it, else σ of
     ``equivalent_disturbance_m_s2`` at the params' correlation time). ValueError naming the file and
     what is missing."""
-    tau = None
+    tau = ratio = None
     try:
         report = json.loads(Path(path).read_text())
         f = report["fit"]
@@ -487,6 +499,7 @@ def vehicle_overrides(path: str | Path) -> dict[str, float]:
         dist = f.get("disturbance")
         if dist:
             sigma, tau = float(dist["sigma_m_s2"]), float(dist["tau_s"])
+            ratio = float(dist["body_x_ratio"]) if "body_x_ratio" in dist else None
         else:
             sigma = float(f["equivalent_disturbance_m_s2"])
     except (OSError, ValueError, KeyError, TypeError, AttributeError) as exc:
@@ -500,8 +513,12 @@ def vehicle_overrides(path: str | Path) -> dict[str, float]:
         raise ValueError(f"{path}: disturbance tau_s must be finite and > 0, got {tau}")
     out["wind_sigma_open_m_s2"] = sigma
     out["wind_sigma_shaft_m_s2"] = sigma
+    if ratio is not None and not (math.isfinite(ratio) and ratio >= 0):
+        raise ValueError(f"{path}: disturbance body_x_ratio must be finite and ≥ 0, got {ratio}")
     if tau is not None:
         out["wind_tau_s"] = tau
+    if ratio is not None:
+        out["wind_body_x_ratio"] = ratio
     return out
 
 

@@ -224,6 +224,12 @@ class Quadrotor:
         d = self._dist_l
         d = [alpha * d[0] + kd * noise[0], alpha * d[1] + kd * noise[1], alpha * d[2] + 0.5 * kd * noise[2]]
         self._dist_l = d
+        r = P.wind_body_x_ratio
+        if r != 1.0:  # the horizontal part along the body's axes, x's σ r times y's (mean square kept): to map
+            gy = math.sqrt(2.0 / (1.0 + r * r))
+            bx, by = r * gy * d[0], gy * d[1]
+            c, s = math.cos(self._yaw), math.sin(self._yaw)
+            d = [c * bx - s * by, s * bx + c * by, d[2]]
 
         if self._armed and P.estimate_delay_s > 0.0:  # the controller acts on the state of estimate_delay_s ago
             pd, vd, ad = self._delayed_state(P.estimate_delay_s, p, v)

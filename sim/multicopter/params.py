@@ -70,6 +70,10 @@ class VehicleParams:
     wind_sigma_open_m_s2: float = 0.05
     wind_sigma_shaft_m_s2: float = 0.1
     wind_tau_s: float = 0.8
+    # the horizontal disturbance's σ along the body's x axis over that along its y axis, their mean
+    # square kept at σ² (SIH's IMU noise moves the vehicle mostly along one body axis); 1 (our default):
+    # isotropic, in the map's axes
+    wind_body_x_ratio: float = 1.0
     # battery: 20 min at hover; 4S LiPo
     battery_hover_life_s: float = 1200.0
     battery_idle_power_ratio: float = 0.01

@@ -36,7 +36,7 @@ def _flown_by(rec: ident.Recording, **params: float) -> ident.Recording:
 
 
 def test_the_fit_recovers_a_vehicle_slower_than_our_defaults():
-    truth = {"attitude_tau_s": 0.22, "drag_per_s": 0.5, "vel_gain_xy": 2.6, "estimate_delay_s": 0.12}
+    truth = {"attitude_tau_s": 0.22, "drag_per_s": 0.5, "vel_gain_xy": 2.6, "estimate_delay_s": 0.12, "xy_acc_max_m_s2": 2.2}
     rec = _flown_by(_setpoint_recording(), **truth)
     f = ident.fit(rec)
     for name, value in truth.items():
@@ -60,8 +60,25 @@ def test_an_estimate_delay_makes_the_steps_overshoot_and_zero_is_our_model():
     late = ident.response_figures(rec, ident.simulate(rec, ident.model_params(rec, estimate_delay_s=0.15)))
     for step in ("step 0.2 m", "step 1 m"):
         assert late[step]["overshoot_pct"] > prompt[step]["overshoot_pct"] + 3, (step, prompt[step], late[step])
-    same = ident.simulate(rec, ident.model_params(rec, estimate_delay_s=0.0))
+    same = ident.simulate(rec, ident.model_params(rec, estimate_delay_s=0.0, wind_body_x_ratio=1.0))
     assert np.array_equal(same, ident.simulate(rec, ident.model_params(rec)), equal_nan=True)
+
+
+def test_the_disturbance_along_the_body_axes_follows_the_heading():
+    from sim.vehicle import Quadrotor
+
+    p = ident.model_params(_setpoint_recording(), wind_body_x_ratio=0.3, wind_sigma_open_m_s2=0.3)
+    for yaw, major in ((0.0, 1), (np.pi / 2, 0)):  # the body's y is the map's y at yaw 0, its x at 90°
+        q = Quadrotor(p, seed=4, position_m=(0.0, 0.0, 2.0), yaw_rad=yaw)
+        q.set_armed(True)
+        q.set_setpoint(position_m=(0.0, 0.0, 2.0), yaw_rad=yaw)
+        xy = []
+        for k in range(6000):
+            q.step(0.02)
+            if k > 500:
+                xy.append(q.true_state.position_m[:2])
+        sd = np.std(np.asarray(xy), axis=0)
+        assert sd[1 - major] / sd[major] == pytest.approx(0.3, rel=0.3), (yaw, sd)
 
 
 def test_the_disturbance_fit_recovers_its_correlation_time_and_sigma():
@@ -90,6 +107,7 @@ def test_the_recorded_hover_leaves_out_the_settling_and_measures_a_known_oscilla
     assert h.rms_m == pytest.approx(0.05 / np.sqrt(2), rel=0.05)  # the first 3 s (1 m off) left out
     assert h.corr_s == pytest.approx(np.arccos(np.exp(-1)) / w, abs=0.1)
     assert h.duration_s == pytest.approx(17.0, abs=0.05)
+    assert h.axis_ratio == pytest.approx(0.75, rel=0.05)  # 30 mm along x, 40 mm along y
 
 
 def test_step_figures_of_a_first_order_response():
@@ -157,11 +175,11 @@ def test_vehicle_params_from_an_identification_reach_the_lockstep_vehicle(tmp_pa
                     "wind_sigma_open_m_s2": 0.27, "wind_sigma_shaft_m_s2": 0.27}
     # a fit with the delay and the disturbance's own correlation time: those reach the vehicle too
     newer = {"fit": {"params": {**good["fit"]["params"], "estimate_delay_s": 0.15}, "equivalent_disturbance_m_s2": 0.27,
-                     "disturbance": {"tau_s": 0.6, "sigma_m_s2": 0.22}}}
+                     "disturbance": {"tau_s": 0.6, "sigma_m_s2": 0.22, "body_x_ratio": 0.4}}}
     (tmp_path / "newer.json").write_text(json.dumps(newer))
     assert ident.vehicle_overrides(tmp_path / "newer.json") == {
         "attitude_tau_s": 0.12, "drag_per_s": 0.4, "vel_gain_xy": 3.0, "estimate_delay_s": 0.15,
-        "wind_sigma_open_m_s2": 0.22, "wind_sigma_shaft_m_s2": 0.22, "wind_tau_s": 0.6}
+        "wind_sigma_open_m_s2": 0.22, "wind_sigma_shaft_m_s2": 0.22, "wind_tau_s": 0.6, "wind_body_x_ratio": 0.4}
     h2 = evaluate.MissionHarness(7, evaluate.EvalSettings(vehicle=tuple(ident.vehicle_overrides(tmp_path / "newer.json").items()),
                                                          prop_wash=False))
     try:
