@@ -468,17 +468,10 @@ SD_CLONES long sd_plan_dilate_bin(const float *restrict depth_v, int hp, int wp,
     return n;
 }
 
-/* The free area's transform's first maximum in raster order (np.argmax of dt_pad, ph x pw: the
- * transform of the free mask inside a one-pixel border) and, when it is at least 2 px, its sub-pixel
- * position by a parabola through each axis (planner.py's _subpixel_peak, in the same double
- * operations): out = {peak, u0, v0, u, v} in the unpadded image's pixels (u, v = u0, v0 below 2 px). */
-void sd_plan_peak(const float *restrict dt_pad, int ph, int pw, double *restrict out)
+/* The peak found at idx (value best) of dt_pad (ph x pw) into out = {peak, u0, v0, u, v}: in the unpadded
+ * image's pixels, with a parabola's sub-pixel offset on each axis when the peak is at least 2 px. */
+static void peak_subpixel(const float *restrict dt_pad, int ph, int pw, float best, long idx, double *restrict out)
 {
-    long n = (long)ph * pw, idx = 0;
-    float best = dt_pad[0];
-    for (long i = 1; i < n; i++)
-        if (dt_pad[i] > best)
-            best = dt_pad[i], idx = i;
     int v0 = (int)(idx / pw) - 1, u0 = (int)(idx % pw) - 1, h = ph - 2, w = pw - 2;
     double off[2] = {0.0, 0.0}, f0 = (double)best;
     if (f0 >= 2.0 && isfinite(f0)) {
@@ -500,6 +493,20 @@ void sd_plan_peak(const float *restrict dt_pad, int ph, int pw, double *restrict
     out[2] = v0;
     out[3] = (double)u0 + off[0];
     out[4] = (double)v0 + off[1];
+}
+
+/* The free area's transform's first maximum in raster order (np.argmax of dt_pad, ph x pw: the
+ * transform of the free mask inside a one-pixel border) and, when it is at least 2 px, its sub-pixel
+ * position by a parabola through each axis (planner.py's _subpixel_peak, in the same double
+ * operations): out = {peak, u0, v0, u, v} in the unpadded image's pixels (u, v = u0, v0 below 2 px). */
+void sd_plan_peak(const float *restrict dt_pad, int ph, int pw, double *restrict out)
+{
+    long n = (long)ph * pw, idx = 0;
+    float best = dt_pad[0];
+    for (long i = 1; i < n; i++)
+        if (dt_pad[i] > best)
+            best = dt_pad[i], idx = i;
+    peak_subpixel(dt_pad, ph, pw, best, idx, out);
 }
 
 /* acc |= dt < r_own and acc_path |= dt < r_path over a box (bh x bw; dt contiguous, the masks with
@@ -642,27 +649,7 @@ void sd_plan_peak_rows(const float *restrict dt_pad, int ph, int pw, int y0, int
         sd_plan_peak(dt_pad, ph, pw, out);
         return;
     }
-    int v0 = (int)(idx / pw) - 1, u0 = (int)(idx % pw) - 1, h = ph - 2, w = pw - 2;
-    double off[2] = {0.0, 0.0}, f0 = (double)best;
-    if (f0 >= 2.0 && isfinite(f0)) {
-        for (int k = 0; k < 2; k++) {
-            int am = k ? v0 - 1 : v0, an = k ? u0 : u0 - 1, cm = k ? v0 + 1 : v0, cn = k ? u0 : u0 + 1;
-            if (!(0 <= am && am < h && 0 <= an && an < w && 0 <= cm && cm < h && 0 <= cn && cn < w))
-                continue;
-            double fm = (double)dt_pad[(long)(am + 1) * pw + an + 1], fp = (double)dt_pad[(long)(cm + 1) * pw + cn + 1];
-            double den = fm - 2 * f0 + fp;
-            if (den < -1e-9) {
-                double x = 0.5 * (fm - fp) / den;
-                x = -0.5 > x ? -0.5 : x;
-                off[k] = 0.5 < x ? 0.5 : x;
-            }
-        }
-    }
-    out[0] = f0;
-    out[1] = u0;
-    out[2] = v0;
-    out[3] = (double)u0 + off[0];
-    out[4] = (double)v0 + off[1];
+    peak_subpixel(dt_pad, ph, pw, best, idx, out);
 }
 
 /* planner.py's _check_segment after its matrix product: p (m x 3, the path's points in the optical frame,
