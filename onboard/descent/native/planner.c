@@ -161,6 +161,22 @@ SD_CLONES long sd_plan_prep(const float *restrict depth, int h, int w, float val
     return n;
 }
 
+/* Whether any of labels[i..e) is not 0 (a run of valid pixels has none). */
+static inline uint32_t any_label(const int32_t *restrict labels, long i, long e)
+{
+    uint32_t any = 0;
+    for (long j = i; j < e; j++)
+        any |= (uint32_t)labels[j];
+    return any;
+}
+
+/* The largest of a pixel's three row maxima (the middle row's first, as the 3x3 maximum took them). */
+static inline int32_t max3(int32_t above, int32_t mid, int32_t below)
+{
+    int32_t m = above > mid ? above : mid;
+    return below > m ? below : m;
+}
+
 /* _fill_invalid after the labelling (labels: cv2.connectedComponents of the invalid pixels, 8-way;
  * label 0 = valid): each valid pixel next to an invalid region (3x3, the highest label around it) is
  * on that region's border; per region the border's sum (float64, raster order), count and minimum,
@@ -195,10 +211,7 @@ SD_CLONES int sd_plan_fill_invalid(const int32_t *restrict labels, const float *
     }
     for (long i = 0; i < np_; i += 8) { /* the regions' areas; runs of 8 valid pixels (label 0) skipped */
         const long e = i + 8 < np_ ? i + 8 : np_;
-        uint32_t any = 0;
-        for (long j = i; j < e; j++)
-            any |= (uint32_t)labels[j];
-        if (!any)
+        if (!any_label(labels, i, e))
             continue;
         for (long j = i; j < e; j++)
             if (labels[j])
@@ -224,17 +237,13 @@ SD_CLONES int sd_plan_fill_invalid(const int32_t *restrict labels, const float *
             const int e = x0 + 8 < wp ? x0 + 8 : wp;
             int32_t any = 0;
             for (int x = x0; x < e; x++) {
-                int32_t m = h1[x];
-                m = h0[x] > m ? h0[x] : m;
-                m = h2[x] > m ? h2[x] : m;
+                int32_t m = max3(h0[x], h1[x], h2[x]);
                 any |= m & -(int32_t)(lr[x] == 0);
             }
             if (!any)
                 continue;
             for (int x = x0; x < e; x++) {
-                int32_t m = h1[x];
-                m = h0[x] > m ? h0[x] : m;
-                m = h2[x] > m ? h2[x] : m;
+                int32_t m = max3(h0[x], h1[x], h2[x]);
                 if (m == 0 || lr[x] != 0)
                     continue; /* not a border pixel: no invalid pixel around, or invalid itself */
                 double d = (double)kr[x];
@@ -257,10 +266,7 @@ SD_CLONES int sd_plan_fill_invalid(const int32_t *restrict labels, const float *
     memcpy(out, known, (size_t)np_ * sizeof(float));
     for (long i = 0; i < np_; i += 8) {
         const long e = i + 8 < np_ ? i + 8 : np_;
-        uint32_t any = 0;
-        for (long j = i; j < e; j++)
-            any |= (uint32_t)labels[j];
-        if (!any)
+        if (!any_label(labels, i, e))
             continue;
         for (long j = i; j < e; j++) {
             float f = fill32[labels[j]], k = known[j];
