@@ -333,7 +333,9 @@ class ShaftEstimate:
     """The shaft's axis relative to the drone, fitted to the wall seen by the ToF camera.
 
     ``offset_m`` is the axis position minus the drone's position in ``map`` x, y (what to fly to be on
-    the axis); ``ladder_bearing_rad`` is the ladder's direction from the axis in ``map`` (None if unseen).
+    the axis); ``ladder_bearing_rad`` is the ladder's direction from the axis in ``map`` (None if unseen) and
+    ``ladder_inset_m`` how far it reaches in from the wall (None if unseen or unmeasured; logs written before
+    it existed decode with None): the free area's centre is the axis moved half the inset away from it.
     """
 
     TYPE: ClassVar[str] = "ShaftEstimate"
@@ -345,6 +347,7 @@ class ShaftEstimate:
     radius_m: float
     inlier_fraction: float
     ladder_bearing_rad: float | None = None
+    ladder_inset_m: float | None = None
 
 
 @dataclass(frozen=True)

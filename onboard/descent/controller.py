@@ -2,17 +2,26 @@
 
 Rules (issue 5, thesis §4.3):
 
-* Lateral setpoint: the plan's waypoint ``lookahead_m`` below the drone, blended towards the free
-  area's centre seen by the shaft localizer (``shaft_weight``, the correction clipped to
-  ``max_shaft_correction_m``), and led by ``lateral_lead_gain`` × the lateral error (clipped to
-  ``max_lead_m``) to stiffen the autopilot's soft position loop against gusts in the shaft.
+* Lateral setpoint: the plan's nearest accepted free-area centre below the drone (``steer_on_centres``;
+  else the path's waypoint ``lookahead_m`` below the drone, which starts at the drone and so follows
+  it part of the way wherever a gust has pushed it), blended towards the free area's centre seen by the
+  shaft localizer (``shaft_weight``, the correction clipped to ``max_shaft_correction_m``), and led by
+  ``lateral_lead_gain`` × the lateral error (clipped to ``max_lead_m``) to stiffen the autopilot's soft
+  position loop against gusts in the shaft.
 * Vertical: full descent speed within ``lateral_tolerance_m`` of the lateral target, slower farther
   off, none beyond ``lateral_stop_m`` (align first); the allowed speed also shrinks near the floor
   and near obstacles.
 * Never descend blind: no plan, a failed plan or a stale one (no new plan — a new capture stamp —
-  for ``plan_timeout_s`` of ``now_s``, which may be any monotonic clock) is a hold at the position where the hold began; after ``climb_out_after_s`` of holding, climb back out
-  along the flown path (latched until :meth:`DescentController.reset`).
+  for ``plan_timeout_s`` of ``now_s``, which may be any monotonic clock) is a hold at the height where the
+  hold began, laterally on the shaft's free centre while the shaft fit is fresh (``hold_on_shaft``), else
+  where the hold began; after ``climb_out_after_s`` of holding, climb back out along the flown path
+  (latched until :meth:`DescentController.reset`).
 * ``done`` when the plan says AT_BOTTOM: hover there.
+* Heading: once the shaft localizer has confirmed a ladder (``face_ladder``), the drone turns so that a
+  body axis points at it, by the smaller of the turns that do (at most 45°; the footprint is square). The
+  footprint reaches 128.9 mm along a body axis and 161.3 mm across its diagonals, so facing the ladder
+  squarely gains up to 32 mm on its side and on the far wall, where a tight shaft has least room. It
+  descends only within ``yaw_tolerance_rad`` of that heading (the turn happens where the drone is).
 
 Positions are in the autopilot's ``map``. A :class:`ShaftFusion` runs inside: hold points and the
 flown path are stored drift-corrected (relative to the shaft's axis), so a hold or the climb out
@@ -56,6 +65,11 @@ class ControllerParams:
     breadcrumb_dz_m: float = 0.1
     lateral_lead_gain: float = 2.0
     max_lead_m: float = 0.1
+    face_ladder: bool = True
+    steer_on_centres: bool = True
+    hold_on_shaft: bool = True
+    yaw_tolerance_rad: float = math.radians(10.0)
+    yaw_update_rad: float = math.radians(3.0)
 
     def __post_init__(self) -> None:
         for name in ("max_descent_speed_m_s", "lookahead_m", "lateral_tolerance_m", "plan_timeout_s",
@@ -71,6 +85,10 @@ class ControllerParams:
             raise ValueError("lateral_lead_gain and max_lead_m must be ≥ 0")
         if not (0.0 <= self.shaft_weight <= 1.0):
             raise ValueError(f"shaft_weight must be in [0, 1], got {self.shaft_weight}")
+        for name in ("yaw_tolerance_rad", "yaw_update_rad"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and 0 < v <= math.pi / 4):
+                raise ValueError(f"{name} must be in (0, π/4], got {v}")
 
 
 @dataclass(frozen=True)
@@ -111,6 +129,7 @@ class _Plan:
     at_bottom: bool
     floor_distance_m: float | None
     min_clearance_m: float | None
+    centre_xy: np.ndarray | None = None  # the nearest accepted free-area centre below (map x, y)
 
 
 def _normalise_plan(plan) -> _Plan | None:
@@ -118,15 +137,21 @@ def _normalise_plan(plan) -> _Plan | None:
         return None
     if isinstance(plan, DescentResult):
         stamp = plan.stamp_ns
-        clear = [iv.clearance_m for iv in plan.intervals if iv.accepted]
     elif isinstance(plan, messages.DescentPlan):
         stamp = plan.header.stamp_ns
-        clear = [iv.clearance_m for iv in plan.intervals if iv.accepted]
     else:
         raise ValueError(f"plan must be a DescentResult or messages.DescentPlan, got {type(plan).__name__}")
+    accepted = [iv for iv in plan.intervals if iv.accepted]
+    clear = [iv.clearance_m for iv in accepted]
+    centre = None
+    for iv in accepted:  # (in depth order: the first is the nearest)
+        c = np.asarray(iv.point_m if iv.point_m is not None else (math.nan,) * 3, dtype=float).reshape(-1)
+        if c.shape == (3,) and np.all(np.isfinite(c[:2])):
+            centre = c[:2].copy()
+            break
     wp = np.asarray(plan.waypoints_m, dtype=float).reshape(-1, 3)
     return _Plan(bool(plan.ok), plan.reason, stamp / 1e9, wp, bool(plan.at_bottom), plan.floor_distance_m,
-                 min(clear) if clear else None)
+                 min(clear) if clear else None, centre)
 
 
 def _shaft_stamp_s(shaft) -> float:
@@ -195,6 +220,9 @@ class DescentController:
         yaw = self._yaw
 
         shaft_fresh, drift = self._fuse(pos, shaft, now_s)
+        if shaft_fresh:
+            self._see_ladder(shaft)
+        yaw = self._face_ladder(yaw)
         corrected = pos - drift
         if not self._crumbs or corrected[2] < self._crumbs[-1][2] - p.breadcrumb_dz_m:
             self._crumbs.append(corrected.copy())
@@ -213,7 +241,7 @@ class DescentController:
         elif len(pl.waypoints) == 0:
             why = "plan has no waypoints"
         if why:
-            return self._hold(corrected, drift, yaw, now_s, why)
+            return self._hold(corrected, drift, yaw, now_s, why, shaft if shaft_fresh else None)
 
         if pl.at_bottom:
             self._hold_since = None
@@ -241,6 +269,10 @@ class DescentController:
         if lat_err >= p.lateral_stop_m:
             return DescentSetpoint(np.array([sp_xy[0], sp_xy[1], pos[2]]), yaw, 0.0, False, False, False,
                                    f"aligning: {lat_err * 100:.1f} cm from the path{note}")
+        yaw_err = abs(math.remainder(yaw - yaw_from_quat_wxyz(vehicle_state.orientation_wxyz), 2 * math.pi))
+        if yaw_err > p.yaw_tolerance_rad:
+            return DescentSetpoint(np.array([sp_xy[0], sp_xy[1], pos[2]]), yaw, 0.0, False, False, False,
+                                   f"turning to face the ladder: {math.degrees(yaw_err):.0f}° to go{note}")
         if lat_err > p.lateral_tolerance_m:
             # gusts push the drone about: descend slower the farther it is off the path
             v *= (p.lateral_stop_m - lat_err) / (p.lateral_stop_m - p.lateral_tolerance_m)
@@ -249,13 +281,14 @@ class DescentController:
                                f"descending at ≤ {v:.2f} m/s{note}")
 
     def _lateral(self, pl: "_Plan", shaft, pos: np.ndarray) -> tuple[np.ndarray, np.ndarray, str]:
-        """The lateral target: the plan's waypoint ``lookahead_m`` below the drone (or its last one), blended
-        towards the shaft's free centre (``shaft`` fresh, else None). Returns (waypoint, target xy, note)."""
+        """The lateral target: the plan's nearest accepted centre (``steer_on_centres``; else its waypoint
+        ``lookahead_m`` below the drone), blended towards the shaft's free centre (``shaft`` fresh, else
+        None). Returns (the waypoint ``lookahead_m`` below the drone or the last one, target xy, note)."""
         p = self.params
         wp = pl.waypoints
         below = np.nonzero(wp[:, 2] <= pos[2] - p.lookahead_m)[0]
         target = wp[below[0]] if len(below) else wp[-1]
-        target_xy = target[:2].copy()
+        target_xy = pl.centre_xy.copy() if p.steer_on_centres and pl.centre_xy is not None else target[:2].copy()
         note = ""
         if shaft is not None and p.shaft_weight > 0:
             shaft_xy = self._shaft_safe_center(shaft, pos[:2])
@@ -305,14 +338,30 @@ class DescentController:
         self._climbing = True
         return self._climb(pos - drift, drift, self._yaw)
 
+    def _see_ladder(self, shaft) -> None:
+        """Feed a fresh shaft fit's ladder sighting to the track, once per frame."""
+        stamp = _shaft_stamp_s(shaft)
+        if stamp != self._ladder_stamp:
+            self._ladder_stamp = stamp
+            self._ladder.update(getattr(shaft, "ladder_bearing_rad", None), getattr(shaft, "ladder_inset_m", None))
+
+    def _face_ladder(self, yaw: float) -> float:
+        """The heading to hold: ``yaw`` turned (by at most 45°) so that a body axis points at the confirmed
+        ladder; changed only when the ladder's bearing estimate has moved by ``yaw_update_rad``."""
+        lb = self._ladder.bearing_rad
+        if not self.params.face_ladder or lb is None:
+            return yaw
+        quarter = math.pi / 2
+        want = math.remainder(lb + quarter * round(math.remainder(yaw - lb, 2 * math.pi) / quarter), 2 * math.pi)
+        if abs(math.remainder(want - yaw, 2 * math.pi)) > self.params.yaw_update_rad:
+            self._yaw = yaw = want
+        return yaw
+
     def _shaft_safe_center(self, shaft, pos_xy: np.ndarray) -> np.ndarray:
         """The free area's centre by the shaft fit: its axis moved away from the ladder by half the
         ladder's inset. The ladder counts once confirmed by repeated sightings and is then kept through
         frames that miss it (:class:`onboard.ladder.LadderTrack`)."""
-        stamp = _shaft_stamp_s(shaft)
-        if stamp != self._ladder_stamp:  # once per frame
-            self._ladder_stamp = stamp
-            self._ladder.update(getattr(shaft, "ladder_bearing_rad", None), getattr(shaft, "ladder_inset_m", None))
+        self._see_ladder(shaft)
         axis = _shaft_axis_xy(shaft, pos_xy)
         lb = self._ladder.bearing_rad
         if lb is None:
@@ -339,7 +388,10 @@ class DescentController:
         fused = self._fusion.update(now_s, pos[:2], shaft if fresh else None)
         return fresh, np.append(fused.drift_xy_m, 0.0)
 
-    def _hold(self, corrected, drift, yaw, now_s, why) -> DescentSetpoint:
+    def _hold(self, corrected, drift, yaw, now_s, why, shaft=None) -> DescentSetpoint:
+        """Hover at the height where the hold began; laterally on the shaft's free centre while the ToF
+        still fits the shaft (``shaft``: fresh; a tight shaft fails the plan's clearance, not the fit), so
+        that the hover follows the shaft and not the estimate's drift; else on the drift-corrected point."""
         p = self.params
         if self._hold_since is None:
             self._hold_since = now_s
@@ -349,7 +401,10 @@ class DescentController:
             self._climbing = True
             return self._climb(corrected, drift, yaw, f"held {held:.1f} s ({why}): climbing out")
         hp = self._hold_point + drift
-        hp[:2] = self._lead(hp[:2], corrected[:2] + drift[:2])
+        pos_xy = corrected[:2] + drift[:2]
+        if shaft is not None and p.hold_on_shaft:
+            hp[:2] = self._shaft_safe_center(shaft, pos_xy)
+        hp[:2] = self._lead(hp[:2], pos_xy)
         return DescentSetpoint(hp, yaw, 0.0, True, False, False, f"hold: {why}")
 
     def _climb(self, corrected, drift, yaw, why: str = "climbing out") -> DescentSetpoint:

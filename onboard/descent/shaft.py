@@ -193,6 +193,7 @@ class ShaftFit:
             radius_m=float(self.radius_m),
             inlier_fraction=float(self.inlier_fraction),
             ladder_bearing_rad=None if self.ladder_bearing_rad is None else float(self.ladder_bearing_rad),
+            ladder_inset_m=None if self.ladder_bearing_rad is None or self.ladder_inset_m is None else float(self.ladder_inset_m),
         )
 
 

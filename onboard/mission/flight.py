@@ -321,8 +321,9 @@ def _descend(m: "Mission", vs: VehicleState, now: float) -> None:
     v = max(0.0, float(getattr(sp, "max_descent_speed_m_s", 0.0) or 0.0))
     t[2] = max(t[2], pos[2] - v * s.descent_lead_s) if t[2] < pos[2] else t[2]
     yaw = getattr(sp, "yaw_rad", None)
-    yaw = m.fly.yaw if yaw is None or not math.isfinite(float(yaw)) else float(yaw)
-    m.bridge.set_position_target(vec3(t), yaw)
+    if yaw is not None and math.isfinite(float(yaw)):
+        m.fly.yaw = float(yaw)  # (facing the ladder: a hold, the bottom and the climb keep the heading)
+    m.bridge.set_position_target(vec3(t), m.fly.yaw)
 
 
 def _correct_goal_from_shaft(m: "Mission", pos: np.ndarray) -> None:

@@ -18,8 +18,9 @@ class MissionSettings:
     ``fixed_goal_xy`` flies to that goal when SEARCH is reached (no detection needed).
     ``fallback_depth_m`` is how far below the street the descent goes when there is no descent node
     (straight down the target's vertical axis). Inside the shaft routes fly at most
-    ``shaft_speed_m_s`` and, with a fresh ShaftEstimate, laterally on the free area's centre (the axis,
-    ``ladder_offset_m`` away from a seen ladder). ``descent_lead_s`` bounds how far below the drone the
+    ``shaft_speed_m_s`` and, with a fresh ShaftEstimate, laterally on the free area's centre (the axis
+    moved away from a seen ladder by half the inset the ToF measures, ``ladder_offset_m`` when it reports
+    none). ``descent_lead_s`` bounds how far below the drone the
     descent setpoint may be (speed × lead). ``street_z_m``: the street's ``map`` z, which altitudes
     refer to (None: the take-off height; 0 against an external PX4 whose ground lies below the
     virtual street, with the bridge's ``map_z_offset_m``). ``vio_correction_m``: at the bottom and in the

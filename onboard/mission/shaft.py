@@ -18,7 +18,8 @@ class ShaftAxis:
     The estimate's ``axis_xy_m`` was computed with the pose at its frame's time (no latency error); new
     frames are averaged (exponentially, ``shaft_smoothing``) because single fits jitter by centimetres
     while the autopilot's drift against the shaft changes slowly. A ladder confirmed by repeated
-    sightings moves the centre ``ladder_offset_m`` away from it. ``history`` keeps (time, raw axis) for
+    sightings moves the centre away from it by half its measured inset (``ladder_offset_m`` when the
+    estimates carry none), as the descent controller steers. ``history`` keeps (time, raw axis) for
     the drift check.
     """
 
@@ -68,11 +69,14 @@ class ShaftAxis:
                 del self.history[:100]
             # circular average of the sightings, counted once confirmed by repeated ones (a single frame's
             # false ladder must not shift the target for the rest of the shaft)
-            b = self.ladder.update(getattr(sh, "ladder_bearing_rad", None))
+            b = self.ladder.update(getattr(sh, "ladder_bearing_rad", None), getattr(sh, "ladder_inset_m", None))
             if b is not None:
                 # the ladder narrows the shaft on its side: keep the free area's centre, not the axis (a frame
-                # that does not see the ladder does not move it: it is still there)
-                axis = axis - s.ladder_offset_m * np.array([math.cos(b), math.sin(b)])
+                # that does not see the ladder does not move it: it is still there). The free span reaches
+                # from the far wall to the ladder's face: its centre lies half the inset from the axis.
+                inset = self.ladder.inset_m
+                off = 0.5 * inset if inset is not None else s.ladder_offset_m
+                axis = axis - off * np.array([math.cos(b), math.sin(b)])
             if self.filtered is None or now_s - self.seen_s > s.tof_stale_s:
                 self.filtered = axis
             else:

@@ -36,7 +36,7 @@ def examples() -> dict[str, object]:
              m.IntervalCenter(0.9, 1.4, (10.0, 3.0), 2.0, 0.01, False, "centre 80 px from the image centre", None)),
             (1.0, 2.0, 2.0), 0.12, 3.9, 2.5,
         ),
-        "ShaftEstimate": m.ShaftEstimate(H, True, "", (4.0, 0.0), (0.02, -0.01), 0.3, 0.85, 1.57),
+        "ShaftEstimate": m.ShaftEstimate(H, True, "", (4.0, 0.0), (0.02, -0.01), 0.3, 0.85, 1.57, 0.12),
         "MissionState": m.MissionState(H, m.MissionStateName.DESCEND, m.MissionStateName.ALIGN, "operator started descent", (4.0, 0.0, 0.0), 3),
         "Health": m.Health(H, "detection", True, "ok", (m.StreamStat("tracking", 29.8, 12.0, 1),), 0),
         "TargetRequest": m.TargetRequest("req-1", "operator", 0, (320.0, 250.0), 123),
@@ -102,6 +102,14 @@ def test_malformed_payloads_raise_decode_error(name):
         m.decode(_rebody(payload, lambda body: body.pop(first)))
     with pytest.raises(DecodeError, match="unknown field"):
         m.decode(_rebody(payload, lambda body: body.update(surprise=1)))
+
+
+def test_a_shaft_estimate_logged_before_the_ladder_inset_existed_decodes_without_it():
+    payload = m.encode(examples()["ShaftEstimate"])
+    old = _rebody(payload, lambda body: body.pop("ladder_inset_m"))
+    assert b"ladder_inset_m" not in old
+    back = m.decode(old, m.ShaftEstimate)
+    assert back.ladder_inset_m is None and back.ladder_bearing_rad == pytest.approx(1.57)
 
 
 def test_decode_error_messages_name_the_problem():

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 
@@ -140,10 +142,10 @@ def test_bad_arguments_raise():
         ControllerParams(shaft_weight=2.0)
 
 
-def _shaft_msg(t_s, axis, offset, bearing=None):
+def _shaft_msg(t_s, axis, offset, bearing=None, inset=None):
     return messages.ShaftEstimate(
         header=messages.Header(stamp_ns=int(t_s * 1e9)), ok=True, reason="ok", axis_xy_m=tuple(axis),
-        offset_m=tuple(offset), radius_m=0.35, inlier_fraction=0.9, ladder_bearing_rad=bearing,
+        offset_m=tuple(offset), radius_m=0.35, inlier_fraction=0.9, ladder_bearing_rad=bearing, ladder_inset_m=inset,
     )
 
 
@@ -203,3 +205,74 @@ def test_lateral_target_is_the_descents_target_without_the_lead_and_none_when_th
     assert c2.lateral_target(_plan(t_s=1.1, waypoints=wps), None, (0.0, 0.0, -1.0), 1.15 + 0.6) is None
     assert c2.lateral_target(_plan(ok=False, t_s=3.0), None, (0.0, 0.0, -1.0), 3.05) is None
     assert c2.lateral_target(None, None, (0.0, 0.0, -1.0), 3.1) is None
+
+
+def _quat_yaw(yaw):
+    return (math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2))
+
+
+def _state_yaw(pos, yaw, t_s=0.0):
+    import dataclasses
+
+    return dataclasses.replace(_state(pos, t_s), orientation_wxyz=_quat_yaw(yaw))
+
+
+def _centre(point, lo=0.5, hi=0.7):
+    return messages.IntervalCenter(lo, hi, (100.0, 80.0), 20.0, 0.1, True, "", tuple(float(c) for c in point))
+
+
+def test_faces_a_confirmed_ladder_squarely_by_the_smaller_turn_and_descends_only_once_turned():
+    c = DescentController(ControllerParams(lateral_lead_gain=0.0))
+    wps = ((0.0, 0.0, -1.0), (0.0, 0.0, -1.4), (0.0, 0.0, -1.8))
+    yaw0 = 0.2
+    b = math.radians(61.5)  # a body axis at 61.5° or at 61.5° − 90° = −28.5° faces it: the nearer turn is to −28.5°
+    sp = None
+    for k in range(6):
+        t = 1.0 + 0.1 * k
+        sp = c.update(_plan(t_s=t, waypoints=wps), _shaft_msg(t, (0.0, 0.0), (0.0, 0.0), bearing=b), _state_yaw((0, 0, -1.0), yaw0), t + 0.05)
+    assert sp.yaw_rad == pytest.approx(b - math.pi / 2)
+    assert sp.max_descent_speed_m_s == 0 and "turning" in sp.reason
+    assert sp.position_m[2] == pytest.approx(-1.0)
+    # turned (within the tolerance): descends again, and the heading is kept when the bearing jitters a little
+    t = 2.0
+    sp = c.update(_plan(t_s=t, waypoints=wps), _shaft_msg(t, (0.0, 0.0), (0.0, 0.0), bearing=b + 0.01),
+                  _state_yaw((0, 0, -1.0), b - math.pi / 2 + 0.05), t + 0.05)
+    assert sp.max_descent_speed_m_s > 0 and sp.yaw_rad == pytest.approx(b - math.pi / 2)
+    # off: the heading is left as it was
+    c2 = DescentController(ControllerParams(face_ladder=False, lateral_lead_gain=0.0))
+    for k in range(6):
+        t = 1.0 + 0.1 * k
+        sp2 = c2.update(_plan(t_s=t, waypoints=wps), _shaft_msg(t, (0.0, 0.0), (0.0, 0.0), bearing=b), _state_yaw((0, 0, -1.0), yaw0), t + 0.05)
+    assert sp2.yaw_rad == pytest.approx(yaw0) and sp2.max_descent_speed_m_s > 0
+
+
+def test_steers_on_the_nearest_accepted_centre_not_on_the_path_that_starts_at_the_drone():
+    import dataclasses
+
+    # pushed 6 cm off: the path runs from the drone to the centre below; its waypoint 0.3 m down is half-way
+    wps = ((0.06, 0.0, -1.0), (0.045, 0.0, -1.1), (0.03, 0.0, -1.2), (0.015, 0.0, -1.3), (0.0, 0.0, -1.4))
+    plan = dataclasses.replace(_plan(t_s=1.0, waypoints=wps), intervals=(_centre((0.0, 0.0, -1.6)), _centre((0.01, 0.0, -2.2), 0.7, 1.3)))
+    on = DescentController(ControllerParams(lateral_lead_gain=0.0)).update(plan, None, _state((0.06, 0.0, -1.0)), 1.05)
+    assert on.position_m[0] == pytest.approx(0.0)
+    path = DescentController(ControllerParams(lateral_lead_gain=0.0, steer_on_centres=False)).update(plan, None, _state((0.06, 0.0, -1.0)), 1.05)
+    assert path.position_m[0] == pytest.approx(0.015)
+
+
+def test_a_failed_plan_holds_on_the_shafts_free_centre_while_the_tof_still_fits_the_shaft():
+    p = ControllerParams(lateral_lead_gain=0.0)
+    c = DescentController(p)
+    wps = ((0.0, 0.0, -1.0), (0.0, 0.0, -1.4), (0.0, 0.0, -1.8))
+    for k in range(6):  # confirm a ladder on +x (inset 0.15 m: the free centre 7.5 cm towards −x)
+        t = 1.0 + 0.1 * k
+        c.update(_plan(t_s=t, waypoints=wps), _shaft_msg(t, (0.0, 0.0), (0.0, 0.0), bearing=0.0, inset=0.15), _state((-0.07, 0, -1.0)), t + 0.05)
+    # the plan fails (a tight shaft: no free area after dilating); a gust has pushed the drone 4 cm towards the wall
+    t = 2.0
+    sp = c.update(_plan(ok=False, t_s=t, reason="no free area"), _shaft_msg(t, (0.0, 0.0), (0.04, 0.0), bearing=0.0, inset=0.15),
+                  _state((-0.04, 0.0, -1.05)), t + 0.05)
+    assert sp.hold and sp.max_descent_speed_m_s == 0
+    assert sp.position_m[0] == pytest.approx(-0.075, abs=1e-6) and sp.position_m[2] == pytest.approx(-1.05)
+    # without the shaft (or with hold_on_shaft off) the hold stays where it began
+    c2 = DescentController(ControllerParams(lateral_lead_gain=0.0, hold_on_shaft=False))
+    sp2 = c2.update(_plan(ok=False, t_s=t, reason="no free area"), _shaft_msg(t, (0.0, 0.0), (0.04, 0.0), bearing=0.0, inset=0.15),
+                    _state((-0.04, 0.0, -1.05)), t + 0.05)
+    assert sp2.hold and sp2.position_m[0] == pytest.approx(-0.04)

@@ -88,6 +88,7 @@ def test_message_round_trip(info, render):
     msg = fit.to_message(messages.Header(stamp_ns=5, frame_id="map"))
     assert messages.decode(messages.encode(msg), messages.ShaftEstimate) == msg
     assert msg.ok and msg.ladder_bearing_rad is not None
+    assert msg.ladder_inset_m == pytest.approx(fit.ladder_inset_m) and msg.ladder_inset_m > 0
 
 
 def test_flat_floor_only_is_falsy(info, pose):
