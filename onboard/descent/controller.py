@@ -21,7 +21,8 @@ Rules (issue 5, thesis §4.3):
   body axis points at it, by the smaller of the turns that do (at most 45°; the footprint is square). The
   footprint reaches 128.9 mm along a body axis and 161.3 mm across its diagonals, so facing the ladder
   squarely gains up to 32 mm on its side and on the far wall, where a tight shaft has least room. It
-  descends only within ``yaw_tolerance_rad`` of that heading (the turn happens where the drone is).
+  descends only within ``yaw_tolerance_rad`` of that heading (the turn happens where the drone is); an
+  autopilot that has not turned within ``yaw_turn_timeout_s`` keeps its heading for the rest of the descent.
 
 Positions are in the autopilot's ``map``. A :class:`ShaftFusion` runs inside: hold points and the
 flown path are stored drift-corrected (relative to the shaft's axis), so a hold or the climb out
@@ -70,10 +71,11 @@ class ControllerParams:
     hold_on_shaft: bool = True
     yaw_tolerance_rad: float = math.radians(10.0)
     yaw_update_rad: float = math.radians(3.0)
+    yaw_turn_timeout_s: float = 5.0
 
     def __post_init__(self) -> None:
         for name in ("max_descent_speed_m_s", "lookahead_m", "lateral_tolerance_m", "plan_timeout_s",
-                     "shaft_timeout_s", "climb_out_after_s", "slow_zone_m", "breadcrumb_dz_m"):
+                     "shaft_timeout_s", "climb_out_after_s", "slow_zone_m", "breadcrumb_dz_m", "yaw_turn_timeout_s"):
             v = getattr(self, name)
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"{name} must be positive and finite, got {v}")
@@ -190,6 +192,8 @@ class DescentController:
         self._shaft_seen = -math.inf
         self._ladder_stamp: float | None = None
         self._ladder = LadderTrack()  # confirmed by sightings, then kept through frames that miss it
+        self._turn_since: float | None = None  # turning to face the ladder since (None: not turning)
+        self._face = self.params.face_ladder  # off for the rest of the descent after a turn timed out
 
     @property
     def flown_path_m(self) -> np.ndarray:
@@ -269,10 +273,16 @@ class DescentController:
         if lat_err >= p.lateral_stop_m:
             return DescentSetpoint(np.array([sp_xy[0], sp_xy[1], pos[2]]), yaw, 0.0, False, False, False,
                                    f"aligning: {lat_err * 100:.1f} cm from the path{note}")
-        yaw_err = abs(math.remainder(yaw - yaw_from_quat_wxyz(vehicle_state.orientation_wxyz), 2 * math.pi))
-        if yaw_err > p.yaw_tolerance_rad:
-            return DescentSetpoint(np.array([sp_xy[0], sp_xy[1], pos[2]]), yaw, 0.0, False, False, False,
-                                   f"turning to face the ladder: {math.degrees(yaw_err):.0f}° to go{note}")
+        now_yaw = yaw_from_quat_wxyz(vehicle_state.orientation_wxyz)
+        yaw_err = abs(math.remainder(yaw - now_yaw, 2 * math.pi))
+        if yaw_err > p.yaw_tolerance_rad and self._face:
+            self._turn_since = now_s if self._turn_since is None else self._turn_since
+            if now_s - self._turn_since <= p.yaw_turn_timeout_s:
+                return DescentSetpoint(np.array([sp_xy[0], sp_xy[1], pos[2]]), yaw, 0.0, False, False, False,
+                                       f"turning to face the ladder: {math.degrees(yaw_err):.0f}° to go{note}")
+            self._face, self._yaw, yaw = False, now_yaw, now_yaw  # the autopilot does not turn: keep its heading
+            note += f", not turned to the ladder within {p.yaw_turn_timeout_s:.0f} s: heading kept"
+        self._turn_since = None
         if lat_err > p.lateral_tolerance_m:
             # gusts push the drone about: descend slower the farther it is off the path
             v *= (p.lateral_stop_m - lat_err) / (p.lateral_stop_m - p.lateral_tolerance_m)
@@ -349,7 +359,7 @@ class DescentController:
         """The heading to hold: ``yaw`` turned (by at most 45°) so that a body axis points at the confirmed
         ladder; changed only when the ladder's bearing estimate has moved by ``yaw_update_rad``."""
         lb = self._ladder.bearing_rad
-        if not self.params.face_ladder or lb is None:
+        if not self._face or lb is None:
             return yaw
         quarter = math.pi / 2
         want = math.remainder(lb + quarter * round(math.remainder(yaw - lb, 2 * math.pi) / quarter), 2 * math.pi)

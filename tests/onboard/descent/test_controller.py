@@ -276,3 +276,15 @@ def test_a_failed_plan_holds_on_the_shafts_free_centre_while_the_tof_still_fits_
     sp2 = c2.update(_plan(ok=False, t_s=t, reason="no free area"), _shaft_msg(t, (0.0, 0.0), (0.04, 0.0), bearing=0.0, inset=0.15),
                     _state((-0.04, 0.0, -1.05)), t + 0.05)
     assert sp2.hold and sp2.position_m[0] == pytest.approx(-0.04)
+
+
+def test_an_autopilot_that_does_not_turn_keeps_its_heading_after_the_timeout():
+    c = DescentController(ControllerParams(lateral_lead_gain=0.0, yaw_turn_timeout_s=2.0))
+    wps = ((0.0, 0.0, -1.0), (0.0, 0.0, -1.4), (0.0, 0.0, -1.8))
+    b = 0.6
+    for k in range(40):  # 4 s of frames; the vehicle stays at yaw 0
+        t = 1.0 + 0.1 * k
+        sp = c.update(_plan(t_s=t, waypoints=wps), _shaft_msg(t, (0.0, 0.0), (0.0, 0.0), bearing=b), _state_yaw((0, 0, -1.0), 0.0), t + 0.05)
+        if k == 10:
+            assert sp.max_descent_speed_m_s == 0 and sp.yaw_rad == pytest.approx(b)
+    assert sp.max_descent_speed_m_s > 0 and sp.yaw_rad == pytest.approx(0.0)
