@@ -447,7 +447,10 @@ class Scene3D:
             axis, top = (float(shaft.axis_xy_m[0]), float(shaft.axis_xy_m[1])), 0.0
         radius = shaft.radius_m if shaft is not None and 0.1 < shaft.radius_m < 3.0 else p.shaft_radius_m
         bearing = shaft.ladder_bearing_rad if shaft is not None and shaft.ladder_bearing_rad is not None else 0.0
-        key = (round(axis[0], 3), round(axis[1], 3), round(top, 3), round(radius, 3), round(bearing, 3))
+        # the ladder as far in from the wall as the ToF measured it (a plausible value), else the default
+        inset = getattr(shaft, "ladder_inset_m", None) if shaft is not None else None
+        standoff = float(inset) if inset is not None and 0.01 <= inset <= 0.5 * radius else p.ladder_depth_m
+        key = (round(axis[0], 3), round(axis[1], 3), round(top, 3), round(radius, 3), round(bearing, 3), round(standoff, 2))
         if d["drawn_shaft"] == key:
             return
         d["drawn_shaft"] = key
@@ -457,7 +460,7 @@ class Scene3D:
                                             (70, 70, 90), thickness=0.01)
         self.server.scene.add_line_segments(
             f"{root}/ladder", ladder_segments(axis, radius, bearing, top, bottom, width_m=p.ladder_width_m,
-                                              standoff_m=p.ladder_depth_m), (200, 200, 60), thickness=0.01)
+                                              standoff_m=standoff), (200, 200, 60), thickness=0.01)
         self.server.scene.add_line_segments(
             f"{root}/safe_zone", cylinder_wireframe(axis, top + 2.0, bottom, p.safe_zone_radius_m, rings=8,
                                                     verticals=6), (60, 220, 90), thickness=0.004)

@@ -209,3 +209,19 @@ def test_kinds_of_one_period_fall_due_together_on_the_clocks_boundaries(monkeypa
     assert scene._due("d", "cloud", 1.0) and scene._due("d", "trail", 1.0)  # one burst, one redraw
     now[0] = 11.5
     assert not scene._due("d", "cloud", 1.0) and not scene._due("d", "trail", 1.0)
+
+
+def test_the_ladder_is_drawn_as_far_in_as_the_tof_measured_it(app3d):
+    scene = app3d.state.gs.scene
+    d = scene._d("drone9")
+    d["target"] = np.array([2.0, 1.0, 0.0])
+
+    def drawn(inset):
+        d["shaft"] = m.ShaftEstimate(m.Header(1), True, "", (2.0, 1.0), (0.0, 0.0), 0.3, 0.9, ladder_bearing_rad=0.5, ladder_inset_m=inset)
+        d["drawn_shaft"] = None
+        scene._draw_shaft("drone9")
+        return d["drawn_shaft"][-1]
+
+    assert drawn(0.13) == pytest.approx(0.13)
+    assert drawn(None) == pytest.approx(round(scene.params.ladder_depth_m, 2))
+    assert drawn(0.9) == pytest.approx(round(scene.params.ladder_depth_m, 2))  # implausible (beyond half the radius)
