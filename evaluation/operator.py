@@ -8,7 +8,9 @@ through the page's undistortion (the drone's calibration, which may be wrong), p
 (σ ≈ 4 px; one click in ten lands 10–20 px off). Each click comes 1–3 s after they started looking
 (reaction time). The request is the page's: a pixel :class:`~sewerdrone.messages.TargetRequest` with
 the frame's stamp, to the mission's ``Keys.TARGET`` queryable. Rejected → they look again and click a
-later frame, up to ``max_clicks`` times; then they give up (and land the drone).
+later frame, up to ``max_clicks`` times; then they give up (and land the drone). Accepted, and the
+mission later waits for a target again (it found no opening under the goal and asks to choose again) →
+they look again too, the clicks counting on towards ``max_clicks``.
 
 Nothing here reads the tracks: the onboard alone decides which manhole the pixel hits.
 """
@@ -121,6 +123,8 @@ class PersonOperator:
         self.clicks: list[dict] = []
         self.accepted: Any = None
         self.gave_up = False
+        self.asked_again = 0  # times the mission came back for a target after accepting one
+        self._left_wait = False  # the mission has left the waiting state since the last accepted click
         self._click_at: float | None = None
         self._handles = [
             gs_link.subscribe(key(drone_id, Keys.TRACKING_INFO), self._on_info),
@@ -154,6 +158,17 @@ class PersonOperator:
     def step(self, now_s: float, awaiting_target: bool) -> None:
         """Called every tick with the simulated time (s) and whether the page shows the mission
         waiting for a target."""
+        if self.accepted is not None and not self.gave_up:
+            if not awaiting_target:
+                self._left_wait = True
+            elif self._left_wait:  # the mission asks again (no opening under the goal): they look again
+                self.accepted, self._left_wait = None, False
+                self.asked_again += 1
+                if len(self.clicks) >= self.params.max_clicks:
+                    self.gave_up = True
+                    log.info("operator gave up: asked for a target again after %d clicks", len(self.clicks))
+                    return
+                log.info("the mission asks for a target again: the operator looks again")
         if self.done or not awaiting_target:
             self._click_at = None if not awaiting_target else self._click_at
             return
@@ -183,7 +198,7 @@ class PersonOperator:
         self.clicks.append({"t_s": now_s, "pixel_uv": (u, v), "aim_uv": uv, "slip": slip, "image_stamp_ns": stamp,
                             "accepted": bool(getattr(reply, "accepted", False)), "reason": getattr(reply, "reason", "no reply")})
         if getattr(reply, "accepted", False):
-            self.accepted = reply
+            self.accepted, self._left_wait = reply, False
             return
         if len(self.clicks) >= P.max_clicks:
             self.gave_up = True

@@ -131,6 +131,7 @@ class Mission:
         self._land_in_offboard = False
         self._aligned_since: float | None = None
         self._no_opening_since: float | None = None
+        self._vantage: np.ndarray | None = None  # where the drone was when the operator chose the target
         self._bottom_point: np.ndarray | None = None
         # inputs
         self._plan_stamp: int | None = None
@@ -314,12 +315,20 @@ class Mission:
 
     def _refuse_goal(self, cause: str, reason: str) -> None:
         """The goal is not (or no longer) a manhole to descend into: say so and ask the operator again,
-        hovering where the drone is."""
+        from where they chose it (the tracking camera looks ahead: over the wrong spot the manhole they
+        want may be out of its view), else hovering where the drone is."""
         self._goal = None
         self._track_id = 0
         self._descend_requested = False
-        self.fly.hold_point = self._position()
-        self._transition(S.AWAIT_TARGET, f"{reason}: choose the target again", cause=cause)
+        back = self._vantage
+        self._vantage = None
+        pos = self._position()
+        if back is not None and float(np.hypot(*(back[:2] - self._home[:2]))) <= self.settings.geofence_radius_m:
+            where = f"back at ({back[0]:.2f}, {back[1]:.2f}), where it was chosen"
+        else:
+            back, where = pos, "from here"
+        self._transition(S.AWAIT_TARGET, f"{reason}: choose the target again ({where})", cause=cause)
+        self.fly.hold_point = np.asarray(back, dtype=float).copy()
 
     # -- the step -----------------------------------------------------------------------------
 

@@ -117,6 +117,8 @@ def on_enter(m: "Mission", new: S) -> None:
     elif new == S.TAKEOFF:
         m.fly.set_route([np.array([m._home[0], m._home[1], m.fly.street_z + s.takeoff_altitude_m])], s.climb_speed_m_s)
     elif new == S.APPROACH and m._goal is not None:
+        if m.previous in (S.SEARCH, S.AWAIT_TARGET, S.HOLD):
+            m._vantage = m.fly.above(m._position())  # where the operator chose from: back there to choose again
         m.fly.set_route([m.fly.above(m._goal)], s.cruise_speed_m_s)
     elif new == S.DESCEND:
         m.fly.descent_start_index = len(m.fly.path)

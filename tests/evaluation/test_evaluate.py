@@ -689,3 +689,33 @@ def test_the_way_home_moves_by_the_drift_the_shaft_shows_on_the_way_out():
     assert not np.any(_drift_seen_at_the_shaft(m))
     m.shaft.history = []
     assert not np.any(_drift_seen_at_the_shaft(m))
+
+
+def test_the_person_clicks_again_when_the_mission_comes_back_for_a_target():
+    link = _FakeLink(accept_after=0)  # every click accepted
+    op = _operator(link, seed=2)
+    t = 0.0
+    while op.accepted is None and t < 10:
+        op.step(t, True)
+        t += 0.05
+    assert op.accepted is not None and len(link.requests) == 1
+    for _ in range(10):  # still shown waiting for a moment after the reply: no second click
+        op.step(t, True)
+        t += 0.05
+    assert len(link.requests) == 1
+    for _ in range(100):  # approach, then no opening under the goal: the mission waits again
+        op.step(t, False)
+        t += 0.05
+    while len(link.requests) < 2 and t < 30:
+        op.step(t, True)
+        t += 0.05
+    assert len(link.requests) == 2 and op.asked_again == 1 and op.accepted is not None
+    # the clicks count on: asked again and again, they give up once asked after the fifth
+    for _ in range(6):
+        for _ in range(20):
+            op.step(t, False)
+            t += 0.05
+        for _ in range(80):
+            op.step(t, True)
+            t += 0.05
+    assert len(link.requests) == 5 and op.gave_up and op.asked_again == 5

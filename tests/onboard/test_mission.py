@@ -858,8 +858,13 @@ def test_no_opening_under_the_goal_goes_back_to_await_target_instead_of_descendi
     assert "finds no opening under the goal for 2 s (no valid centre in any depth interval: beyond the gate)" in h.mission.reason
     assert "choose the target again" in h.mission.reason
     assert h.mission.goal_m is None and h.mission.incidents[-1].cause == "no_opening"
-    h.tick(int(2.0 / DT))
+    # back where the goal was chosen (the take-off spot here, at take-off altitude), so that the tracking
+    # camera shows the operator the scene they chose from, then hovering there
+    assert "where it was chosen" in h.mission.reason
+    assert h.bridge.pos[0] > 0.8
+    h.tick(int(8.0 / DT))
     assert h.mission.state == S.AWAIT_TARGET  # hovering, waiting for the operator
+    assert abs(h.bridge.pos[0]) < 0.1 and abs(h.bridge.pos[1]) < 0.1 and h.bridge.pos[2] > 1.5
     desc.ok = True  # the operator's next goal is over an opening: the descent starts
     assert h.mission.fly_to_goal((1.0, 0.0)).accepted
     h.run_until(S.DESCEND, max_s=20.0)
