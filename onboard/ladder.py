@@ -12,6 +12,8 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
+
 __all__ = ["LadderTrack"]
 
 
@@ -61,3 +63,14 @@ class LadderTrack:
         if self.score >= self.confirm - 1e-12:
             self.confirmed = True
         return self.bearing_rad
+
+    def free_centre(self, axis_xy, default_inset_m: float):
+        """The free area's centre for a shaft axis ``axis_xy`` (x, y): the axis moved away from the
+        confirmed ladder by half its inset (the free span runs from the far wall to the ladder's face),
+        ``default_inset_m`` when no inset was measured; the axis itself before a ladder is confirmed."""
+        axis = np.asarray(axis_xy, dtype=float)
+        b = self.bearing_rad
+        if b is None:
+            return axis
+        inset = self.inset_m if self.inset_m is not None else default_inset_m
+        return axis - 0.5 * inset * np.array([math.cos(b), math.sin(b)])

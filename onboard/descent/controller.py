@@ -146,8 +146,8 @@ def _normalise_plan(plan) -> _Plan | None:
     accepted = [iv for iv in plan.intervals if iv.accepted]
     clear = [iv.clearance_m for iv in accepted]
     centre = None
-    for iv in accepted:  # (in depth order: the first is the nearest)
-        c = np.asarray(iv.point_m if iv.point_m is not None else (math.nan,) * 3, dtype=float).reshape(-1)
+    for iv in (iv for iv in accepted if iv.point_m is not None):  # (in depth order: the first is the nearest)
+        c = np.asarray(iv.point_m, dtype=float).reshape(-1)
         if c.shape == (3,) and np.all(np.isfinite(c[:2])):
             centre = c[:2].copy()
             break
@@ -372,12 +372,7 @@ class DescentController:
         ladder's inset. The ladder counts once confirmed by repeated sightings and is then kept through
         frames that miss it (:class:`onboard.ladder.LadderTrack`)."""
         self._see_ladder(shaft)
-        axis = _shaft_axis_xy(shaft, pos_xy)
-        lb = self._ladder.bearing_rad
-        if lb is None:
-            return axis
-        inset_m = self._ladder.inset_m if self._ladder.inset_m is not None else self.params.ladder_inset_default_m
-        return axis - 0.5 * inset_m * np.array([math.cos(lb), math.sin(lb)])
+        return self._ladder.free_centre(_shaft_axis_xy(shaft, pos_xy), self.params.ladder_inset_default_m)
 
     def _lead(self, target_xy: np.ndarray, pos_xy: np.ndarray) -> np.ndarray:
         """Lateral setpoint leading the target by ``lateral_lead_gain`` × the error (clamped): the

@@ -69,14 +69,10 @@ class ShaftAxis:
                 del self.history[:100]
             # circular average of the sightings, counted once confirmed by repeated ones (a single frame's
             # false ladder must not shift the target for the rest of the shaft)
-            b = self.ladder.update(getattr(sh, "ladder_bearing_rad", None), getattr(sh, "ladder_inset_m", None))
-            if b is not None:
-                # the ladder narrows the shaft on its side: keep the free area's centre, not the axis (a frame
-                # that does not see the ladder does not move it: it is still there). The free span reaches
-                # from the far wall to the ladder's face: its centre lies half the inset from the axis.
-                inset = self.ladder.inset_m
-                off = 0.5 * inset if inset is not None else s.ladder_offset_m
-                axis = axis - off * np.array([math.cos(b), math.sin(b)])
+            self.ladder.update(getattr(sh, "ladder_bearing_rad", None), getattr(sh, "ladder_inset_m", None))
+            # the ladder narrows the shaft on its side: keep the free area's centre, not the axis (a frame
+            # that does not see the ladder does not move it: it is still there)
+            axis = self.ladder.free_centre(axis, 2.0 * s.ladder_offset_m)
             if self.filtered is None or now_s - self.seen_s > s.tof_stale_s:
                 self.filtered = axis
             else:
