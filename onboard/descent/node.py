@@ -27,6 +27,7 @@ from typing import Any
 import numpy as np
 
 from onboard.descent.planner import DescentParams, DescentResult, depth_from_mm, plan_ascent, plan_descent
+from onboard.descent.opening import OpeningParams, estimate_opening
 from onboard.descent.shaft import ShaftFit, ShaftParams, estimate_shaft
 from onboard.pose_buffer import PoseBuffer
 from sewerdrone import messages
@@ -53,6 +54,8 @@ class DescentNodeParams:
 
     planner: DescentParams = field(default_factory=DescentParams)
     shaft: ShaftParams = field(default_factory=ShaftParams)
+    # the axis from the wall seen through the opening when the shaft fit finds none (None: off)
+    opening: OpeningParams | None = field(default_factory=OpeningParams)
     max_pose_gap_s: float = 0.2
     health_period_s: float = 1.0
     check_age: bool = True  # reject frames older than planner.max_age_s on arrival (wall clock)
@@ -296,6 +299,30 @@ class DescentNode:
             return f"no vehicle pose at the {frame_name}'s time: {look.reason}", depth, look
         return "", depth, look
 
+    def _fit_shaft(self, depth: np.ndarray, info: messages.CameraInfo, T_map_optical: np.ndarray, stamp: int) -> ShaftFit:
+        """The shaft's axis in one frame: over the opening (the mission approaching or aligning) from its
+        edge in the street first, the wall's slabs when that fails; elsewhere the slabs first, the
+        opening when they find no circle (the drone above the street, e.g. at the top of the descent).
+        One estimator in ALIGN keeps its sightings from different heights comparable (the mission reads
+        the camera's tilt from them)."""
+        def opening() -> ShaftFit | None:
+            if self.params.opening is None:
+                return None
+            return estimate_opening(depth, info, T_map_optical, params=self.params.opening,
+                                    shaft_params=self.params.shaft, stamp_ns=stamp)
+
+        if self._mission_state in ("APPROACH", "ALIGN"):
+            seen = opening()
+            if seen is not None and seen.ok:
+                return seen
+            return estimate_shaft(depth, info, T_map_optical, params=self.params.shaft, stamp_ns=stamp)
+        fit = estimate_shaft(depth, info, T_map_optical, params=self.params.shaft, stamp_ns=stamp)
+        if not fit.ok:
+            seen = opening()
+            if seen is not None and seen.ok:
+                return seen
+        return fit
+
     def process(self, img: messages.Image, info: messages.CameraInfo | None, position=None) -> messages.DescentPlan:
         """Plan on one frame and publish; also usable synchronously (tests, replay)."""
         t0 = time.perf_counter()
@@ -313,7 +340,7 @@ class DescentNode:
             now = self._clock_ns() if self.params.check_age else None
             try:
                 result = plan_descent(depth, info, T_map_optical, params=self.params.planner, stamp_ns=stamp, now_ns=now)
-                fit = estimate_shaft(depth, info, T_map_optical, params=self.params.shaft, stamp_ns=stamp)
+                fit = self._fit_shaft(depth, info, T_map_optical, stamp)
             except ValueError as exc:  # e.g. a camera info the planner cannot use
                 why = f"bad input: {exc}"
             if why:

@@ -130,6 +130,9 @@ class Mission:
         self._fixed_goal_used = False
         self._land_in_offboard = False
         self._aligned_since: float | None = None
+        self._goal_sighting: Any = None  # the ShaftEstimate ALIGN last corrected the goal from (each is used once)
+        self._goal_sightings = 0  # how many corrected it since ALIGN began
+        self._align_obs: list[tuple[float, float, float]] = []  # ALIGN's sightings: (height above the street, axis x, y)
         self._no_opening_since: float | None = None
         self._vantage: np.ndarray | None = None  # where the drone was when the operator chose the target
         self._bottom_point: np.ndarray | None = None
@@ -283,6 +286,9 @@ class Mission:
         self.previous, self.state, self.reason = old, new, reason
         self._entered_s = self._now_s
         self._aligned_since = None
+        if new == S.ALIGN and not resume:
+            self._goal_sightings = 0
+            self._align_obs = []
         self._stale_since = None
         if new != S.HOLD:
             self._fs = replace(self._fs, sensor_hold="")

@@ -238,10 +238,11 @@ def _align(m: "Mission", vs: VehicleState, now: float) -> None:
     s = m.settings
     pos = v3(vs.position_m)
     _correct_goal_from_shaft(m, pos)
-    goal = m.fly.above(m._goal)
+    goal = _align_point(m)
     m.bridge.set_position_target(vec3(goal), m.fly.yaw, max_speed_m_s=s.cruise_speed_m_s)
     err = float(np.hypot(*(pos[:2] - goal[:2])))
-    if err <= s.align_tolerance_m and speed(vs) < s.settle_speed_m_s:
+    level = abs(float(pos[2]) - float(goal[2])) <= s.arrive_tolerance_m
+    if err <= s.align_tolerance_m and level and speed(vs) < s.settle_speed_m_s:
         if m._aligned_since is None:
             m._aligned_since = now
     else:
@@ -253,6 +254,18 @@ def _align(m: "Mission", vs: VehicleState, now: float) -> None:
     if aligned and opening and (m._descend_requested or s.auto_descend):
         why = "start_descent" if m._descend_requested and not s.auto_descend else "auto descent"
         m._transition(S.DESCEND, f"aligned within {err * 1000:.0f} mm ({why})")
+
+
+def _align_point(m: "Mission") -> np.ndarray:
+    """Where ALIGN holds: over the goal at the approach altitude until the ToF camera has sighted the
+    shaft's axis ``align_sightings`` times (the goal corrected by them), then ``align_height_m`` above the
+    street, where a tilt of the camera's calibration or of the attitude estimate moves a sighting less
+    (17 mm per degree and metre of height)."""
+    s = m.settings
+    goal = m.fly.above(m._goal)
+    if m._goal_sightings >= s.align_sightings and s.align_height_m < s.takeoff_altitude_m:
+        goal[2] = m.fly.street_z + s.align_height_m
+    return goal
 
 
 def _opening_under(m: "Mission", err: float, now: float) -> bool | None:
@@ -329,20 +342,63 @@ def _descend(m: "Mission", vs: VehicleState, now: float) -> None:
 
 
 def _correct_goal_from_shaft(m: "Mission", pos: np.ndarray) -> None:
-    """Over the manhole the ToF camera sees the shaft: nudge the goal towards its axis (the visual odometry
-    drifts; the shaft does not)."""
+    """Over the manhole the ToF camera sees the shaft: move the goal towards the axis it sights (the
+    visual odometry drifts; the shaft does not), by ``shaft_correction_gain`` of the difference for each
+    new sighting. The sighting's axis is taken in ``map`` as the frame's pose put it (not the drone's
+    position now plus the frame's offset: the drone has moved since the frame was taken). Once the
+    sightings' heights span ``align_tilt_span_m``, the goal is their line read at the street
+    (:func:`_tilt_free_axis`)."""
     s = m.settings
     if m.descent is None or not hasattr(m.descent, "latest_shaft") or s.shaft_correction_gain <= 0:
         return
     shaft = m.descent.latest_shaft()
-    if shaft is None or not getattr(shaft, "ok", False):
+    if shaft is None or not getattr(shaft, "ok", False) or shaft is m._goal_sighting:
         return
-    axis = pos[:2] + np.asarray(shaft.offset_m, dtype=float)
+    m._goal_sighting = shaft
+    axis = np.asarray(getattr(shaft, "axis_xy_m", (math.nan, math.nan)), dtype=float)
+    if not np.all(np.isfinite(axis)):
+        axis = pos[:2] + np.asarray(shaft.offset_m, dtype=float)
     delta = axis - m._goal[:2]
     dist = float(np.hypot(*delta))
-    if dist > s.max_shaft_correction_m or dist < 1e-4:
+    if not math.isfinite(dist) or dist > s.max_shaft_correction_m:
         return
-    m._goal[:2] += s.shaft_correction_gain * delta
+    m._goal_sightings += 1
+    height = float(pos[2]) - m.fly.street_z
+    if height > 0:
+        m._align_obs.append((height, float(axis[0]), float(axis[1])))
+    line = _tilt_free_axis(m._align_obs, s)
+    if line is not None:
+        m._goal[:2] = line
+    else:
+        m._goal[:2] += s.shaft_correction_gain * delta
+
+
+def _tilt_free_axis(obs: list[tuple[float, float, float]], s: Any) -> np.ndarray | None:
+    """The axis where a tilt of the camera moves nothing: a line fitted to the sightings (axis x, y
+    against the camera's height above the street) read at height 0. A camera tilted by an angle a (its
+    mount or principal point off, the attitude estimate) sees the rim h·tan(a) off at height h, so
+    sightings from different heights measure the tilt as parallax. None until the heights span
+    ``align_tilt_span_m`` (with two sightings at least in each third of the span), or when the line is
+    steeper than ``align_max_tilt_rad``. One pass drops sightings over 3 median deviations off the
+    line (a frame whose pose was off) and fits again."""
+    if len(obs) < 6:
+        return None
+    a = np.asarray(obs, dtype=float)
+    h = a[:, 0]
+    lo, hi = float(h.min()), float(h.max())
+    span = hi - lo
+    if span < s.align_tilt_span_m or np.sum(h <= lo + span / 3) < 2 or np.sum(h >= hi - span / 3) < 2:
+        return None
+    A = np.column_stack((np.ones(len(h)), h))
+    coef, *_ = np.linalg.lstsq(A, a[:, 1:], rcond=None)
+    res = np.hypot(*(a[:, 1:] - A @ coef).T)
+    mad = float(np.median(res))
+    keep = res <= max(3.0 * mad, 0.005)
+    if keep.sum() >= 6 and not keep.all():
+        coef, *_ = np.linalg.lstsq(A[keep], a[keep, 1:], rcond=None)
+    if float(np.hypot(*coef[1])) > math.tan(s.align_max_tilt_rad):
+        return None
+    return coef[0].copy()
 
 
 def _drift_seen_at_the_shaft(m: "Mission") -> np.ndarray:

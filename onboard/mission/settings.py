@@ -32,7 +32,14 @@ class MissionSettings:
     detector can see: 0 never moves), and
     over the goal a ToF camera that finds no opening (no good descent plan) for ``no_opening_s`` sends the
     mission back to AWAIT_TARGET with the reason, asking the operator again (and the descent never starts
-    without a good plan).
+    without a good plan). ALIGN corrects the goal from the ToF camera's sightings of the shaft's axis
+    (:func:`onboard.descent.opening.estimate_opening` from above the street) and, after
+    ``align_sightings`` of them, comes down to ``align_height_m`` above the street over it (a tilt error of
+    the camera moves the sighting by the height times the angle); at or above ``takeoff_altitude_m`` it
+    stays at the approach altitude. The sightings taken on the way down are a parallax measurement of
+    that tilt: once their heights span ``align_tilt_span_m``, the goal is the line through them (axis
+    against height) read at the street, where the tilt moves nothing; a line steeper than
+    ``align_max_tilt_rad`` is not believed (the filtered goal stays).
     """
 
     takeoff_altitude_m: float = 2.0
@@ -46,6 +53,10 @@ class MissionSettings:
     arrive_tolerance_m: float = 0.15
     align_tolerance_m: float = 0.08
     align_dwell_s: float = 2.0
+    align_height_m: float = 0.8
+    align_sightings: int = 3
+    align_tilt_span_m: float = 0.6
+    align_max_tilt_rad: float = math.radians(5.0)
     settle_speed_m_s: float = 0.15
     bottom_dwell_s: float = 5.0
     auto_descend: bool = False
@@ -110,6 +121,10 @@ class MissionSettings:
             ("arrive_tolerance_m", 0.01, 2.0),
             ("align_tolerance_m", 0.01, 1.0),
             ("align_dwell_s", 0.0, 60.0),
+            ("align_height_m", 0.5, 20.0),
+            ("align_sightings", 0, 1000),
+            ("align_tilt_span_m", 0.05, 20.0),
+            ("align_max_tilt_rad", 0.0, 0.5),
             ("settle_speed_m_s", 0.01, 2.0),
             ("bottom_dwell_s", 0.0, 600.0),
             ("fallback_depth_m", 0.0, 50.0),

@@ -635,6 +635,72 @@ def test_shaft_estimate_corrects_the_goal_in_align():
     assert h.mission.goal_m[0] == pytest.approx(1.2, abs=0.03)
 
 
+def test_align_uses_each_sighting_once_and_comes_down_over_the_opening():
+    """A sighting moves the goal once (by the gain), however many ticks it stays the newest; after
+    ``align_sightings`` of them ALIGN holds ``align_height_m`` above the street."""
+    h, desc, ctl = _descent_harness()
+    h.mission.settings = MissionSettings(fixed_goal_xy=(1.0, 0.0), align_dwell_s=30.0, shaft_correction_gain=0.5, align_sightings=3)
+    h.cmd("takeoff")
+    h.run_until(S.ALIGN)
+    desc.shaft = messages.ShaftEstimate(Header(1), True, "opening: test", (1.1, 0.0), (0.1, 0.0), 0.3, 0.9)
+    h.tick(20)
+    assert h.mission.goal_m[0] == pytest.approx(1.05, abs=1e-9)  # half the 0.1 m, once
+    assert h.bridge.pos[2] == pytest.approx(2.0, abs=0.1)  # one sighting: still at the approach altitude
+    for k in range(2, 4):
+        desc.shaft = messages.ShaftEstimate(Header(k), True, "opening: test", (1.1, 0.0), (0.1, 0.0), 0.3, 0.9)
+        h.tick()
+    h.tick(int(6 / DT))
+    assert h.bridge.pos[2] == pytest.approx(0.8, abs=0.05)
+    assert h.mission.state == S.ALIGN
+
+
+def test_align_without_sightings_stays_at_the_approach_altitude_and_descends_from_there():
+    h, desc, ctl = _descent_harness()
+    h.cmd("takeoff")
+    h.run_until(S.DESCEND)
+    assert h.bridge.pos[2] == pytest.approx(2.0, abs=0.1)
+    assert h.mission._goal_sightings == 0
+
+
+def test_align_measures_the_cameras_tilt_from_two_heights():
+    """A camera tilted by 2° (its calibration) sees the axis 2 m × tan 2° = 70 mm off from the approach
+    altitude and 28 mm off from 0.8 m; the sightings on the way down measure the tilt as parallax and
+    the goal becomes the line's value at the street: the true axis."""
+    h, desc, ctl = _descent_harness()
+    h.mission.settings = MissionSettings(fixed_goal_xy=(1.0, 0.0), align_dwell_s=30.0)
+    true_axis = np.array([1.1, -0.05])
+    tilt = math.tan(math.radians(2.0))
+    h.cmd("takeoff")
+    h.run_until(S.ALIGN)
+    raw = None
+    for k in range(int(12 / DT)):
+        pos = h.bridge.pos
+        if k % 3 == 0:  # a ToF frame every third tick
+            raw = true_axis + np.array([tilt, 0.0]) * (pos[2] - 0.0)
+            desc.shaft = messages.ShaftEstimate(Header(k + 1), True, "opening: test", tuple(raw), tuple(raw - pos[:2]), 0.3, 0.9)
+        h.tick()
+    assert h.bridge.pos[2] == pytest.approx(0.8, abs=0.05)
+    assert np.hypot(*(raw - true_axis)) == pytest.approx(0.8 * tilt, abs=0.005)
+    np.testing.assert_allclose(h.mission.goal_m[:2], true_axis, atol=0.005)
+
+
+def test_the_tilt_line_needs_its_span_and_believes_no_steep_line():
+    from onboard.mission.flight import _tilt_free_axis
+
+    s = MissionSettings()
+    flat = [(2.0 - 0.01 * k, 1.0 + 0.001 * k, 0.0) for k in range(10)]  # 0.09 m of heights
+    assert _tilt_free_axis(flat, s) is None
+    tilt = math.tan(math.radians(1.5))
+    obs = [(h, 1.0 + h * tilt, -0.5) for h in np.linspace(2.0, 0.8, 13)]
+    obs[4] = (obs[4][0], obs[4][1] + 0.2, obs[4][2])  # one frame whose pose was off
+    np.testing.assert_allclose(_tilt_free_axis(obs, s), (1.0, -0.5), atol=1e-6)
+    steep = [(h, 1.0 + h * math.tan(math.radians(8.0)), 0.0) for h in np.linspace(2.0, 0.8, 13)]
+    assert _tilt_free_axis(steep, s) is None
+    # all from the top and one from below: no line through a single low sighting
+    lopsided = [(2.0, 1.0, 0.0)] * 9 + [(0.8, 1.05, 0.0)]
+    assert _tilt_free_axis(lopsided, s) is None
+
+
 class AxisPlans:
     """Plans as the descent node would publish them for a straight shaft under (1, 0), floor at −4 m."""
 

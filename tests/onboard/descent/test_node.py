@@ -94,3 +94,35 @@ def test_old_frames_are_stale(bus, info, render):
     other.publish(key(DRONE, Keys.TOF_DEPTH), messages.image_from_array(depth, stamp_ns=stamp, camera="tof"))
     assert wait_for(lambda: len(got["plan"]) >= 1, 10.0)
     assert not got["plan"][-1].ok and "stale" in got["plan"][-1].reason
+
+
+def _mission(state: str) -> messages.MissionState:
+    return messages.MissionState(messages.Header(messages.now_ns()), messages.MissionStateName(state),
+                                 messages.MissionStateName.APPROACH, "test")
+
+
+@pytest.mark.parametrize("state, opening", [("ALIGN", True), ("DESCEND", True), ("DESCEND", False)])
+def test_over_the_opening_the_axis_comes_from_its_edge(bus, info, render, state, opening):
+    """From 2 m above the street the slabs find no wall: the node's sighting comes from the opening's
+    edge (first in ALIGN, as the fallback elsewhere), unless that estimator is switched off."""
+    node, other, got = bus
+    if not opening:
+        node.params = DescentNodeParams(opening=None)
+    other.publish(key(DRONE, Keys.MISSION_STATE), _mission(state))
+    assert wait_for(lambda: node._mission_state == state, 5.0)
+    scene = ShaftScene(axis_xy_m=(0.3, 0.1), radius_nodes=((0.0, 0.3),), depth_m=6.0, ladder_bearing_rad=0.0)
+    pos = (0.36, 0.05, 2.0)
+    other.publish(key(DRONE, Keys.TOF_INFO), info)
+    stamp = messages.now_ns()
+    other.publish(key(DRONE, Keys.VEHICLE_STATE), _state(pos, stamp - 10_000_000))
+    other.publish(key(DRONE, Keys.VEHICLE_STATE), _state(pos, stamp + 10_000_000))
+    depth, _ = render(scene, pos, seed=3)
+    other.publish(key(DRONE, Keys.TOF_DEPTH), messages.image_from_array(depth, stamp_ns=stamp, camera="tof"))
+    assert wait_for(lambda: len(got["shaft"]) >= 1, 10.0)
+    shaft = node.latest_shaft()
+    if not opening:
+        assert not shaft.ok and "slab" in shaft.reason
+        return
+    assert shaft.ok, shaft.reason
+    assert shaft.reason.startswith("opening:")
+    np.testing.assert_allclose(shaft.axis_xy_m, (0.3, 0.1), atol=0.01)
