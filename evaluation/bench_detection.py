@@ -14,7 +14,8 @@ ellipse-centre back-projection from the true centre. ``--goal-accuracy`` adds th
 a grid of start positions; ``--photos DIR`` runs AAMED on photographs (timed at their own size and
 resized to 640×480) and writes overlays (not scored). ``--dataset DIR`` (repeatable) scores AAMED on
 labelled photographs with the AAMED paper's rule (:mod:`evaluation.ellipse_dataset`) and times it
-per photo at 640×480; ``--pictures OUT`` draws each photo's misses and false detections;
+per photo at 640×480, and also scores the even- and odd-indexed photos apart (``halves``: a change
+tuned on the set should help both, a guard against overfitting); ``--pictures OUT`` draws each photo's misses and false detections;
 ``--diagnose`` charges each missed label to the stage that lost it and sorts the false detections by
 kind (:mod:`evaluation.ellipse_diagnosis`).
 ``aamed_native`` says whether AAMED ran its C kernel or the slower Python/OpenCV fallback,
@@ -530,8 +531,9 @@ def _diagnosis_tags() -> dict:
 def _dataset(directory: str, *, one_based: bool, pictures: str | None, reps: int) -> dict:
     """AAMED (default parameters) on a labelled photo set: P, R and F with the AAMED paper's rule
     (:mod:`evaluation.ellipse_dataset`), each photo detected at its own size; the time per photo
-    resized to 640×480 (the tracking camera's size; median of ``reps`` runs after a warm-up);
-    with ``pictures`` an image per photo with its misses and false detections drawn."""
+    resized to 640×480 (the tracking camera's size; median of ``reps`` runs after a warm-up); the
+    same totals of the even- and of the odd-indexed photos (``halves``, indices in the set's order by
+    name); with ``pictures`` an image per photo with its misses and false detections drawn."""
     import cv2
     import numpy as np
 
@@ -544,7 +546,7 @@ def _dataset(directory: str, *, one_based: bool, pictures: str | None, reps: int
     if pictures is not None:
         out_dir = Path(pictures) / name
         out_dir.mkdir(parents=True, exist_ok=True)
-    scores = []
+    scores, parity = [], []  # parity: the photo's index in the set (sorted by name) mod 2
     wall, cpu, native_ms = [], [], []
     unreadable = []
     t_start = time.perf_counter()
@@ -559,6 +561,7 @@ def _dataset(directory: str, *, one_based: bool, pictures: str | None, reps: int
         native_ms.append((time.perf_counter() - t0) * 1e3)
         score = ds.score_image(item.name, found, item.labels)
         scores.append(score)
+        parity.append(k % 2)
         g640 = gray if gray.shape == (480, 640) else cv2.resize(gray, (640, 480), interpolation=cv2.INTER_LINEAR)
         detect_ellipses(g640)  # warm-up (buffers sized for this image)
         ts, cs = [], []
@@ -576,7 +579,8 @@ def _dataset(directory: str, *, one_based: bool, pictures: str | None, reps: int
             _progress(f"  {name}: {k + 1}/{len(items)} photos, F {t.f_measure:.3f} (P {t.precision:.3f}, R {t.recall:.3f}), "
                       f"{np.median(wall):.2f} ms median at 640×480, {time.perf_counter() - t_start:.0f} s")
     t = ds.totals(scores)
-    out = {"dataset": str(directory), **t.as_dict(),
+    halves = {half: ds.totals(s for s, q in zip(scores, parity) if q == r).as_dict() for half, r in (("even", 0), ("odd", 1))}
+    out = {"dataset": str(directory), **t.as_dict(), "halves": halves,
            "ms_640_median": _pct(wall, 50), "ms_640_p95": _pct(wall, 95), "ms_640_max": float(max(wall)) if wall else math.nan,
            "cpu_ms_640_median": _pct(cpu, 50), "ms_own_size_median": _pct(native_ms, 50)}
     if unreadable:
@@ -668,6 +672,8 @@ def run(args: argparse.Namespace) -> int:
     for d in out.pop("datasets", []):
         print(f"dataset {d['dataset']}: {d['images']} photos, {d['labels']} labelled ellipses, {d['detections']} detections")
         print(f"  F {d['f_measure']:.3f}  P {d['precision']:.3f}  R {d['recall']:.3f}  (TP {d['true_positives']})")
+        print("  halves: " + ", ".join(f"{h} photos F {v['f_measure']:.3f} (P {v['precision']:.3f}, R {v['recall']:.3f}, {v['images']} photos)"
+                                       for h, v in d["halves"].items()))
         print(f"  time per photo at 640×480: median {d['ms_640_median']:.2f} ms (CPU {d['cpu_ms_640_median']:.2f} ms), "
               f"p95 {d['ms_640_p95']:.2f} ms, max {d['ms_640_max']:.2f} ms")
         if "pictures" in d:

@@ -122,6 +122,12 @@ def test_bench_dataset_scores_times_and_draws(tmp_path, capsys):
     assert 0 < d["true_positives"] <= min(d["detections"], d["labels"])
     assert d["precision"] == pytest.approx(d["true_positives"] / d["detections"])
     assert d["ms_640_median"] > 0 and d["cpu_ms_640_median"] > 0
+    # the even- and odd-indexed photos scored apart (the overfitting guard): they partition the set
+    even, odd = d["halves"]["even"], d["halves"]["odd"]
+    assert even["images"] == odd["images"] == 4
+    for key in ("labels", "detections", "true_positives"):
+        assert even[key] + odd[key] == d[key]
+    assert even["precision"] == pytest.approx(even["true_positives"] / even["detections"])
     assert "frames" not in out  # no simulator frames unless --frames is given
     assert len(list((tmp_path / "prasad-subset").glob("*.png"))) == 8
 
