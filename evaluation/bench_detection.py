@@ -684,6 +684,8 @@ def run(args: argparse.Namespace) -> int:
                 print(f"  diagnosis pictures (tags: {' '.join(f'{v}={k}' for k, v in _diagnosis_tags().items())}): {d['diagnosis_pictures']}")
             print("  missed labels by cause: " + ", ".join(f"{k} {v}" for k, v in g["misses"].items()))
             print("  false detections by kind: " + ", ".join(f"{k} {v}" for k, v in g["false_detections"].items()))
+            print("  outline support of labels with b >= 10 px (median fraction near edges / chains / arcs): " + "; ".join(
+                f"{kind} {v['labels']}: {v['edges']:.2f} / {v['chains']:.2f} / {v['arcs']:.2f}" for kind, v in g["outline_support"].items()))
             for k, n in g["labels_by_size"].items():
                 m = ", ".join(f"{c} {v}" for c, v in g["misses_by_size"][k].items() if v)
                 print(f"    semi-minor {k:>8} px: {n:4d} labels, {g['found_by_size'][k]:4d} found; missed: {m or '-'}")

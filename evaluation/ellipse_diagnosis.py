@@ -20,6 +20,14 @@ A false detection is ``duplicate`` (IoU > 0.8 with a label another detection mat
 (0.5–0.8 with a matched label), ``imprecise`` (0.5–0.8 with an unmatched label: a fit of it, not close
 enough) or ``unlabelled`` (below 0.5 with every label: a non-ellipse, or an ellipse nobody labelled).
 
+Outline support (where the evidence of a label is lost before any candidate): for every label of
+semi-minor axis at least :data:`SUPPORT_MIN_B_PX` (smaller ones the shape index refuses anyway), the
+fraction of its outline (one sample a pixel of perimeter, inside the image) with a pixel of the
+full-resolution pass's Canny edges, edge chains or arcs in the sample's 3×3
+(:attr:`onboard.detection.aamed.StageCandidates.pixels`); the medians over the found and over the
+missed labels. On prasad-dev at 7dd4113 the missed ones keep 0.83 of their outline in edges, 0.67 in
+chains and 0.52 in arcs (found: 0.94, 0.87, 0.82): the edges are there more often than the arcs.
+
 ``python -m evaluation.ellipse_diagnosis DIR [--json] [--pictures OUT]`` prints the counts, also by the
 label's semi-minor axis; with ``--pictures`` each photo is drawn as by ``bench detection --pictures``
 with a tag beside every miss (its cause) and every false detection (its kind): :data:`TAGS`.
@@ -38,7 +46,8 @@ from evaluation import ellipse_dataset as ds
 
 log = logging.getLogger(__name__)
 
-__all__ = ["Diagnosis", "MISS_CAUSES", "FALSE_KINDS", "TAGS", "diagnose", "diagnose_image", "draw_diagnosis", "main"]
+__all__ = ["Diagnosis", "MISS_CAUSES", "FALSE_KINDS", "TAGS", "SUPPORT_MIN_B_PX", "diagnose", "diagnose_image",
+           "draw_diagnosis", "outline_support", "main"]
 
 MISS_CAUSES = ("no_candidate", "shape", "fit_tol", "deduped", "validation", "selection")
 FALSE_KINDS = ("duplicate", "near_duplicate", "imprecise", "unlabelled")
@@ -47,6 +56,8 @@ SIZE_BINS = (0.0, 7.0, 10.0, 15.0, 25.0, 40.0, 70.0, 120.0, float("inf"))
 #: The one-letter tags of the pictures: causes of misses (upper case), kinds of false detections (lower).
 TAGS = {"no_candidate": "N", "shape": "S", "fit_tol": "T", "deduped": "D", "validation": "V", "selection": "X",
         "duplicate": "d", "near_duplicate": "n", "imprecise": "i", "unlabelled": "u"}
+#: Labels with a smaller semi-minor axis (px) are left out of the outline support medians.
+SUPPORT_MIN_B_PX = 10.0
 _NEXT_LOSS = {None: "no_candidate", "fitted": "shape", "shape": "fit_tol", "fit_tol": "deduped", "deduped": "validation",
               "validated": "selection"}
 
@@ -55,7 +66,9 @@ _NEXT_LOSS = {None: "no_candidate", "fitted": "shape", "shape": "fit_tol", "fit_
 class Diagnosis:
     """Counts over a set: misses by cause, false detections by kind, and both by size.
 
-    ``labels_by_size`` / ``found_by_size`` / ``misses_by_size`` are keyed ``"lo-hi"`` (semi-minor px)."""
+    ``labels_by_size`` / ``found_by_size`` / ``misses_by_size`` are keyed ``"lo-hi"`` (semi-minor px);
+    ``outline_support`` is ``{"found" | "missed": {"labels": n, "edges" | "chains" | "arcs": median}}``
+    (:func:`outline_support`, labels of semi-minor axis ≥ :data:`SUPPORT_MIN_B_PX`; NaN when n is 0)."""
 
     totals: ds.Totals
     misses: dict
@@ -64,11 +77,13 @@ class Diagnosis:
     found_by_size: dict
     misses_by_size: dict
     stage_counts: dict
+    outline_support: dict
 
     def as_dict(self) -> dict:
         return {**self.totals.as_dict(), "misses": self.misses, "false_detections": self.false_detections,
                 "labels_by_size": self.labels_by_size, "found_by_size": self.found_by_size,
-                "misses_by_size": self.misses_by_size, "stage_counts": self.stage_counts}
+                "misses_by_size": self.misses_by_size, "stage_counts": self.stage_counts,
+                "outline_support": self.outline_support}
 
 
 def _size_key(b: float) -> str:
@@ -76,6 +91,35 @@ def _size_key(b: float) -> str:
         if lo <= b < hi:
             return f"{lo:g}-{hi:g}"
     return f"{SIZE_BINS[-2]:g}-inf"
+
+
+def outline_support(pixels, e) -> float:
+    """The fraction of ellipse ``e``'s outline (one sample a pixel of perimeter, at least 16; those
+    inside the image) with a True pixel of ``pixels`` ((H, W) bool) in the sample's 3×3; 0 when no
+    sample is inside."""
+    import math
+
+    import numpy as np
+
+    pixels = np.asarray(pixels, dtype=bool)
+    h, w = pixels.shape
+    a, b = e.a_px, e.b_px
+    n = max(16, int(round(math.pi * (3 * (a + b) - math.sqrt((3 * a + b) * (a + 3 * b))))))
+    t = np.arange(n) * (2 * math.pi / n)
+    c, s = math.cos(e.angle_rad), math.sin(e.angle_rad)
+    x = np.rint(e.cx_px + c * a * np.cos(t) - s * b * np.sin(t)).astype(np.intp)
+    y = np.rint(e.cy_px + s * a * np.cos(t) + c * b * np.sin(t)).astype(np.intp)
+    inside = (x >= 0) & (x < w) & (y >= 0) & (y < h)
+    if not inside.any():
+        return 0.0
+    x, y = x[inside], y[inside]
+    near = np.zeros(len(x), dtype=bool)
+    for dy in (-1, 0, 1):
+        for dx in (-1, 0, 1):
+            xx, yy = x + dx, y + dy
+            ok = (xx >= 0) & (xx < w) & (yy >= 0) & (yy < h)
+            near[ok] |= pixels[yy[ok], xx[ok]]
+    return float(near.mean())
 
 
 def _best_iou(cands, g) -> float:
@@ -124,7 +168,8 @@ def _diagnose_image(gray, labels, params, name):
         else:
             kinds.append("unlabelled")
     counts = dict(sc_all.counts, **{k: len(v) for k, v in sc_all.by_stage.items()})
-    return score, causes, kinds, counts, found
+    support = [{k: outline_support(m, g) for k, m in sc_all.pixels.items()} for g in labels]
+    return score, causes, kinds, counts, found, support
 
 
 def draw_diagnosis(image_bgr, detections, labels, score: ds.ImageScore, causes, kinds):
@@ -161,13 +206,14 @@ def diagnose(items, params=None, *, progress=None, pictures=None) -> Diagnosis:
     scores, misses, false_kinds = [], Counter(), Counter()
     labels_by, found_by, misses_by = Counter(), Counter(), {}
     stage_counts: Counter = Counter()
+    supports: dict = {"found": [], "missed": []}
     for k, it in enumerate(items):
         colour = cv2.imread(str(it.image_path), cv2.IMREAD_COLOR)
         if colour is None:
             log.warning("unreadable photograph %s", it.image_path)
             continue
         gray = cv2.cvtColor(colour, cv2.COLOR_BGR2GRAY)
-        score, causes, kinds, counts, found = _diagnose_image(gray, it.labels, params, it.name)
+        score, causes, kinds, counts, found, support = _diagnose_image(gray, it.labels, params, it.name)
         if pictures is not None:
             cv2.imwrite(str(Path(pictures) / f"{Path(it.name).stem}.png"), draw_diagnosis(colour, found, it.labels, score, causes, kinds))
         scores.append(score)
@@ -182,12 +228,26 @@ def diagnose(items, params=None, *, progress=None, pictures=None) -> Diagnosis:
                 misses_by.setdefault(key, Counter())[missed[j]] += 1
             else:
                 found_by[key] += 1
+            if g.b_px >= SUPPORT_MIN_B_PX:
+                supports["missed" if j in missed else "found"].append(support[j])
         if progress is not None and ((k + 1) % 25 == 0 or k + 1 == len(items)):
             progress(f"  {k + 1}/{len(items)} photos")
     order = [_size_key(lo) for lo in SIZE_BINS[:-1]]
     return Diagnosis(ds.totals(scores), {c: misses[c] for c in MISS_CAUSES}, {c: false_kinds[c] for c in FALSE_KINDS},
                      {k: labels_by[k] for k in order}, {k: found_by[k] for k in order},
-                     {k: {c: misses_by.get(k, Counter())[c] for c in MISS_CAUSES} for k in order}, dict(stage_counts))
+                     {k: {c: misses_by.get(k, Counter())[c] for c in MISS_CAUSES} for k in order}, dict(stage_counts),
+                     {kind: _support_medians(rows) for kind, rows in supports.items()})
+
+
+def _support_medians(rows: list) -> dict:
+    import math
+
+    import numpy as np
+
+    out: dict = {"labels": len(rows)}
+    for key in ("edges", "chains", "arcs"):
+        out[key] = float(np.median([r[key] for r in rows])) if rows else math.nan
+    return out
 
 
 def main(argv=None) -> int:
@@ -216,6 +276,8 @@ def main(argv=None) -> int:
         m = d.misses_by_size[k]
         print(f"  {k:>8}: {d.labels_by_size[k]:4d} / {d.found_by_size[k]:4d} / " + ", ".join(f"{c} {m[c]}" for c in MISS_CAUSES if m[c]))
     print("candidates summed over the photos:", ", ".join(f"{k} {v}" for k, v in d.stage_counts.items()))
+    print(f"outline support (median, labels of b >= {SUPPORT_MIN_B_PX:g} px): " + "; ".join(
+        f"{kind} {v['labels']}: edges {v['edges']:.2f}, chains {v['chains']:.2f}, arcs {v['arcs']:.2f}" for kind, v in d.outline_support.items()))
     return 0
 
 

@@ -359,11 +359,16 @@ class StageCandidates:
     result : EllipseResult
         The detection itself (the Python stages on the C tracer's chains when the kernel is built,
         which give the kernel's result to rounding, else the fallback).
+    pixels : dict[str, (H, W) bool]
+        The full-resolution pass's evidence, each a subset of the one before: ``edges`` (the Canny
+        map), ``chains`` (the pixels of the edge chains kept, at least ``min_chain_px`` long) and
+        ``arcs`` (the pixels of the arcs cut from them); all False where a stage found nothing.
     """
 
     by_stage: dict
     counts: dict
     result: EllipseResult
+    pixels: dict
 
 
 def candidates_by_stage(gray: np.ndarray, params: AamedParams | None = None) -> StageCandidates:
@@ -383,7 +388,26 @@ def candidates_by_stage(gray: np.ndarray, params: AamedParams | None = None) -> 
                                                  float(ell["angle"][i]), 1.0) for i in idx)
     counts = {"chains": len(getattr(d, "chain_lo", ())), "arcs": len(getattr(d, "turn", ())),
               "adjacent": int(getattr(d, "n_adjacent", 0)), "combinations": len(ell["a"]) if ell is not None else 0}
-    return StageCandidates(by_stage, counts, result)
+    return StageCandidates(by_stage, counts, result, _stage_pixels(d))
+
+
+def _stage_pixels(d: _Detector) -> dict:
+    """The edge, chain and arc pixels of a run of ``d`` (:attr:`StageCandidates.pixels`)."""
+    edges = np.asarray(d.edges) > 0
+    chains = np.zeros_like(edges)
+    arcs = np.zeros_like(edges)
+    P = getattr(d, "P", None)
+    if P is not None and len(P):
+        chains[P[:, 1], P[:, 0]] = True
+        lo, hi = getattr(d, "arc_lo", ()), getattr(d, "arc_hi", ())
+        if len(lo):
+            # an arc is the run P[lo..hi] of one chain: mark the runs with a difference array
+            run = np.zeros(len(P) + 1, np.int64)
+            np.add.at(run, np.minimum(lo, hi), 1)
+            np.add.at(run, np.maximum(lo, hi) + 1, -1)
+            on = np.cumsum(run[:-1]) > 0
+            arcs[P[on, 1], P[on, 0]] = True
+    return {"edges": edges, "chains": chains, "arcs": arcs}
 
 
 class _Detector(ArcStage, GroupingStage, FittingStage, ValidationStage, KernelStage):

@@ -164,7 +164,35 @@ def test_bench_dataset_diagnosis_accounts_for_every_miss_and_false_detection(tmp
         assert g["found_by_size"][k] + sum(g["misses_by_size"][k].values()) == n
     sc = g["stage_counts"]
     assert sc["fitted"] >= sc["shape"] >= sc["fit_tol"] >= sc["deduped"] >= sc["validated"] >= d["detections"]
+    sup = g["outline_support"]
+    assert sup["found"]["labels"] > 0 and sup["found"]["labels"] + sup["missed"]["labels"] <= d["labels"]
+    for kind in ("found", "missed"):
+        assert 0 <= sup[kind]["arcs"] <= sup[kind]["chains"] <= sup[kind]["edges"] <= 1  # arcs ⊂ chains ⊂ edges
     assert main(["bench", "detection", "--diagnose"]) == 2  # needs --dataset
+
+
+def test_outline_support_counts_the_samples_near_the_pixels():
+    import math
+
+    import cv2
+    import numpy as np
+
+    from evaluation.ellipse_diagnosis import outline_support
+
+    e = Ellipse(100.0, 80.0, 40.0, 25.0, 0.3)
+    full = np.zeros((160, 200), np.uint8)
+    cv2.ellipse(full, ((e.cx_px, e.cy_px), (2 * e.a_px, 2 * e.b_px), math.degrees(e.angle_rad)), 1, 1)
+    assert outline_support(full > 0, e) == 1.0
+    half = full.copy()
+    # the half of the outline on one side of the major axis' normal through the centre
+    yy, xx = np.mgrid[:160, :200]
+    half[(xx - e.cx_px) * math.cos(e.angle_rad) + (yy - e.cy_px) * math.sin(e.angle_rad) < 0] = 0
+    assert outline_support(half > 0, e) == pytest.approx(0.5, abs=0.05)
+    assert outline_support(np.zeros((160, 200), bool), e) == 0.0
+    grown = Ellipse(100.0, 80.0, 44.0, 29.0, 0.3)  # about 4 px outside the drawn outline everywhere
+    assert outline_support(full > 0, grown) == 0.0
+    assert outline_support(cv2.dilate(full, np.ones((7, 7), np.uint8)) > 0, grown) == 1.0
+    assert outline_support(full > 0, Ellipse(500.0, 500.0, 10.0, 10.0, 0.0)) == 0.0  # outside the image
 
 
 def test_diagnosis_charges_misses_and_sorts_false_detections():

@@ -178,6 +178,15 @@ def test_candidates_by_stage_narrow_down_to_the_result():
         assert abs(e.cx_px - f.cx_px) < 1e-3 and abs(e.a_px - f.a_px) < 1e-3
     for t in truth:  # every true ellipse has a validated candidate near it
         assert min(math.hypot(e.cx_px - t.cx_px, e.cy_px - t.cy_px) for e in sc.by_stage["validated"]) < 2.0
+    # the evidence maps: each stage's pixels a subset of the one before, the rims' pixels in arcs
+    edges, chains, arcs = (sc.pixels[k] for k in ("edges", "chains", "arcs"))
+    assert edges.shape == chains.shape == arcs.shape == img.shape and edges.dtype == bool
+    assert not (chains & ~edges).any() and not (arcs & ~chains).any()
+    assert 0 < arcs.sum() < chains.sum() <= edges.sum()
+    for t in truth:  # a rim pixel: on the major axis' end, where Canny marks the step
+        x = round(t.cx_px + t.a_px * math.cos(t.angle_rad))
+        y = round(t.cy_px + t.a_px * math.sin(t.angle_rad))
+        assert arcs[y - 1:y + 2, x - 1:x + 2].any()
 
 
 def test_threshold_rises_as_the_ellipse_has_fewer_samples():
