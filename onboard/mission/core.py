@@ -133,6 +133,7 @@ class Mission:
         self._goal_sighting: Any = None  # the ShaftEstimate ALIGN last corrected the goal from (each is used once)
         self._goal_sightings = 0  # how many corrected it since ALIGN began
         self._align_obs: list[tuple[float, float, float]] = []  # ALIGN's sightings: (height above the street, axis x, y)
+        self._tof_tilt_rad: float | None = None  # the ToF camera's tilt as ALIGN's sightings measured it (None: not yet)
         self._no_opening_since: float | None = None
         self._vantage: np.ndarray | None = None  # where the drone was when the operator chose the target
         self._bottom_point: np.ndarray | None = None
@@ -289,6 +290,7 @@ class Mission:
         if new == S.ALIGN and not resume:
             self._goal_sightings = 0
             self._align_obs = []
+            self._tof_tilt_rad = None
         self._stale_since = None
         if new != S.HOLD:
             self._fs = replace(self._fs, sensor_hold="")

@@ -367,15 +367,23 @@ def _correct_goal_from_shaft(m: "Mission", pos: np.ndarray) -> None:
     if height > 0:
         m._align_obs.append((height, float(axis[0]), float(axis[1])))
     line = _tilt_free_axis(m._align_obs, s)
-    if line is not None:
-        m._goal[:2] = line
-    else:
+    if line is None:
         m._goal[:2] += s.shaft_correction_gain * delta
+        return
+    axis0, slope = line
+    if m._tof_tilt_rad is None:  # the first line of this ALIGN: say what the camera's tilt is
+        h = [o[0] for o in m._align_obs]
+        m._log(LogLevel.INFO, "tof_tilt",
+               f"the ToF camera sees the shaft's axis move {math.degrees(math.atan(float(np.hypot(*slope)))):.2f}° with height "
+               f"({len(h)} sightings from {max(h):.2f} to {min(h):.2f} m above the street): the goal is the line at the street, "
+               f"{float(np.hypot(*(axis0 - m._goal[:2]))) * 1000:.0f} mm from the filtered sightings")
+    m._tof_tilt_rad = math.atan(float(np.hypot(*slope)))
+    m._goal[:2] = axis0
 
 
-def _tilt_free_axis(obs: list[tuple[float, float, float]], s: Any) -> np.ndarray | None:
-    """The axis where a tilt of the camera moves nothing: a line fitted to the sightings (axis x, y
-    against the camera's height above the street) read at height 0. A camera tilted by an angle a (its
+def _tilt_free_axis(obs: list[tuple[float, float, float]], s: Any) -> tuple[np.ndarray, np.ndarray] | None:
+    """The axis where a tilt of the camera moves nothing, and the tilt: a line fitted to the sightings
+    (axis x, y against the camera's height above the street), its value at height 0 and its slope (m/m). A camera tilted by an angle a (its
     mount or principal point off, the attitude estimate) sees the rim h·tan(a) off at height h, so
     sightings from different heights measure the tilt as parallax. None until the heights span
     ``align_tilt_span_m`` (with two sightings at least in each third of the span), or when the line is
@@ -398,7 +406,7 @@ def _tilt_free_axis(obs: list[tuple[float, float, float]], s: Any) -> np.ndarray
         coef, *_ = np.linalg.lstsq(A[keep], a[keep, 1:], rcond=None)
     if float(np.hypot(*coef[1])) > math.tan(s.align_max_tilt_rad):
         return None
-    return coef[0].copy()
+    return coef[0].copy(), coef[1].copy()
 
 
 def _drift_seen_at_the_shaft(m: "Mission") -> np.ndarray:

@@ -205,6 +205,8 @@ def test_one_full_field_mission_lands_back_home_and_its_log_opens(tmp_path, caps
     assert 1 <= run["operator_clicks"] <= 5 and not run["operator_gave_up"]
     assert run["detection_cpu_ms"] > 0 and run["descent_cpu_ms"] > 0  # the nodes' work took simulated time
     assert out["goal_error_p95_m"] < 0.3
+    # over the opening the ToF camera's sightings took the goal onto the axis, its tilt measured away
+    assert run["descent_goal_error_m"] < 0.04
     # scored in the drone's frame; the world's figure adds the estimate's drift since take-off (field: on)
     assert math.isfinite(run["goal_error_world_m"]) and run["goal_error_world_m"] != run["goal_error_m"]
     assert 0 < out["lateral_max_p99_m"] < 0.3

@@ -682,6 +682,9 @@ def test_align_measures_the_cameras_tilt_from_two_heights():
     assert h.bridge.pos[2] == pytest.approx(0.8, abs=0.05)
     assert np.hypot(*(raw - true_axis)) == pytest.approx(0.8 * tilt, abs=0.005)
     np.testing.assert_allclose(h.mission.goal_m[:2], true_axis, atol=0.005)
+    assert h.mission._tof_tilt_rad == pytest.approx(math.radians(2.0), abs=math.radians(0.2))
+    said = [g for g in h.logs if getattr(g, "event", "") == "tof_tilt"]
+    assert len(said) == 1 and "2.0" in said[0].message, [g.message for g in said]
 
 
 def test_the_tilt_line_needs_its_span_and_believes_no_steep_line():
@@ -693,7 +696,9 @@ def test_the_tilt_line_needs_its_span_and_believes_no_steep_line():
     tilt = math.tan(math.radians(1.5))
     obs = [(h, 1.0 + h * tilt, -0.5) for h in np.linspace(2.0, 0.8, 13)]
     obs[4] = (obs[4][0], obs[4][1] + 0.2, obs[4][2])  # one frame whose pose was off
-    np.testing.assert_allclose(_tilt_free_axis(obs, s), (1.0, -0.5), atol=1e-6)
+    axis, slope = _tilt_free_axis(obs, s)
+    np.testing.assert_allclose(axis, (1.0, -0.5), atol=1e-6)
+    np.testing.assert_allclose(slope, (tilt, 0.0), atol=1e-6)
     steep = [(h, 1.0 + h * math.tan(math.radians(8.0)), 0.0) for h in np.linspace(2.0, 0.8, 13)]
     assert _tilt_free_axis(steep, s) is None
     # all from the top and one from below: no line through a single low sighting
