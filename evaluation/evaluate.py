@@ -1512,14 +1512,26 @@ def read_table(path: str | Path) -> list[dict]:
     return rows
 
 
-def merge_tables(paths: list[str | Path]) -> dict:
-    """One summary over the per-mission tables of several shards (a mission counted once, by index and seed)."""
+def _num(v: Any) -> float:
+    """A table cell as a float (NaN for an empty or unreadable one)."""
+    try:
+        return float(v)
+    except (TypeError, ValueError):
+        return math.nan
+
+
+def merged_rows(paths: list[str | Path]) -> list[dict]:
+    """The per-mission rows of several shards' tables, a mission once (by index and seed), in order."""
     seen: dict[tuple[int, int], dict] = {}
     for p in paths:
         for r in read_table(p):
             seen[(int(r.get("index", 0)), int(r["seed"]))] = r
-    rows = [seen[k] for k in sorted(seen)]
-    return summarize(rows)
+    return [seen[k] for k in sorted(seen)]
+
+
+def merge_tables(paths: list[str | Path]) -> dict:
+    """One summary over the per-mission tables of several shards (a mission counted once, by index and seed)."""
+    return summarize(merged_rows(paths))
 
 
 def _as_run_result(r: MissionResult) -> Any:
@@ -1546,6 +1558,8 @@ def write_figures(results: list[MissionResult], out_dir: str | Path, *, plot_run
     if results:
         out.append(plots.outcomes_figure(summarize(results)["outcomes"], Path(out_dir) / "outcomes.png",
                                          title=f"{len(results)} missions, profile {results[0].profile or '?'}"))
+        out.append(plots.goal_error_figure([r.goal_error_m for r in results], [r.descent_goal_error_m for r in results],
+                                           Path(out_dir) / "goal_error.png", title=f"{len(results)} missions"))
         dd = [r.depth_deviation for r in results if r.depth_deviation is not None and len(r.depth_deviation)]
         if dd:
             out.append(plots.deviation_vs_depth_figure(dd, Path(out_dir) / "lateral_vs_depth.png", reference="true axis"))
@@ -1669,6 +1683,13 @@ def run(args: argparse.Namespace) -> int:
         except (OSError, ValueError) as exc:
             print(f"--merge: {exc}", file=sys.stderr)
             return 2
+        if getattr(args, "out", None):  # the figures a table holds enough for
+            from evaluation import plots
+
+            rows = merged_rows(args.merge)
+            plots.outcomes_figure(summary["outcomes"], Path(args.out) / "outcomes.png", title=f"{summary['missions']} missions (merged)")
+            plots.goal_error_figure([_num(r.get("goal_error_m")) for r in rows], [_num(r.get("descent_goal_error_m")) for r in rows],
+                                    Path(args.out) / "goal_error.png", title=f"{summary['missions']} missions (merged)")
         _print_summary(summary, getattr(args, "json", False))
         return 0 if summary["success_rate"] == 1.0 else 1
     if args.missions < 1:

@@ -195,6 +195,34 @@ def outcomes_figure(counts: dict, path: Path, *, title: str = "") -> str:
     return str(path)
 
 
+def goal_error_figure(click_m, descent_m, path: Path, *, title: str = "") -> str:
+    """The goal's error against the true axis over missions, as cumulative distributions: the goal the
+    operator's click gave (the tracking camera's back-projection) and the goal the descent started
+    from (refined on the approach and by the ToF camera over the opening), their p95 marked."""
+    plt = _plt()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for vals, name, color in ((click_m, "at the click", "#fd8d3c"), (descent_m, "at the descent's start", "#3182bd")):
+        v = np.sort(np.asarray([x for x in vals if x is not None and math.isfinite(float(x))], dtype=float)) * 1000
+        if not len(v):
+            continue
+        p95 = float(np.percentile(v, 95))
+        ax.step(v, np.arange(1, len(v) + 1) / len(v), where="post", color=color, label=f"{name}: median {np.median(v):.0f} mm, p95 {p95:.0f} mm")
+        ax.axvline(p95, color=color, ls=":", lw=1)
+    ax.axhline(0.95, color="0.6", lw=0.6)
+    ax.set_xscale("symlog", linthresh=10)
+    ax.set_xlabel("goal's horizontal distance from the true axis (mm, the drone's frame)")
+    ax.set_ylabel("fraction of missions")
+    ax.set_ylim(0, 1.02)
+    ax.legend(loc="lower right", fontsize=8)
+    ax.set_title(("Goal error — " + title) if title else "Goal error")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return str(path)
+
+
 def deviation_vs_depth_figure(samples, path: Path, *, reference: str = "true axis", bin_m: float = 0.25) -> str:
     """Lateral deviation (mm) of the true body against depth below the street (m) in the shaft: every
     mission's samples (light) and, per depth bin, the median and the 99th percentile over missions.

@@ -210,7 +210,7 @@ def test_one_full_field_mission_lands_back_home_and_its_log_opens(tmp_path, caps
     # scored in the drone's frame; the world's figure adds the estimate's drift since take-off (field: on)
     assert math.isfinite(run["goal_error_world_m"]) and run["goal_error_world_m"] != run["goal_error_m"]
     assert 0 < out["lateral_max_p99_m"] < 0.3
-    for f in ("descent_path_0.png", "outcomes.png", "lateral_vs_depth.png", "missions.csv"):
+    for f in ("descent_path_0.png", "outcomes.png", "lateral_vs_depth.png", "goal_error.png", "missions.csv"):
         assert (tmp_path / f).exists(), f
     assert evaluate.read_table(tmp_path / "missions.csv")[0]["seed"] == run["seed"]
     # the mission's log: the replay's index and the report open it
@@ -620,6 +620,22 @@ def test_shards_partition_the_missions_and_tables_merge_into_one_summary(tmp_pat
     with pytest.raises(ValueError, match="not a per-mission table"):
         (tmp_path / "x.csv").write_text("a,b\n1,2\n")
         evaluate.read_table(tmp_path / "x.csv")
+
+
+def test_merge_on_the_command_line_writes_the_outcomes_and_goal_figures(tmp_path, capsys):
+    rs = [_result(seed=s, index=i, outcome="success", profile="field", goal_error_m=0.01 * (i + 1), descent_goal_error_m=0.002 * (i + 1))
+          for i, s in enumerate(evaluate.mission_seeds(6, 9))]
+    a = evaluate.write_table(rs[:3], tmp_path / "a.csv")
+    b = evaluate.write_table(rs[3:], tmp_path / "b.csv")
+    p = argparse.ArgumentParser()
+    evaluate.configure(p)
+    out = tmp_path / "figs"
+    assert evaluate.run(p.parse_args(["--merge", str(a), str(b), str(a), "--out", str(out), "--json"])) == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["missions"] == 6
+    assert summary["descent_goal_error_p95_m"] == pytest.approx(np.percentile([0.002 * k for k in range(1, 7)], 95))
+    for f in ("outcomes.png", "goal_error.png"):
+        assert (out / f).stat().st_size > 5_000, f
 
 
 def _square(job):
