@@ -41,6 +41,8 @@ Stages (the paper's section in brackets):
 6. Duplicate suppression: by decreasing score, an accepted ellipse is dropped when it shares an arc
    with one kept before it (the paper's code lets an arc of an accepted ellipse start no further
    search), or when centre, axes and angle are within the clustering tolerances of the paper's code.
+   Ours (``AamedParams.superset_margin``): one in conflict with a single kept ellipse that holds all of
+   its arcs and more, scoring at most the margin below it, replaces it.
 7. Sub-pixel refinement (ours, for metric use): each accepted ellipse is refitted to the gradient
    maxima along its normals, which removes Canny's half-pixel bias towards the bright side.
 8. Half-scale pass (ours, ``AamedParams.half_scale_pass``): stages 1–7 again on the image downscaled by 2
@@ -186,6 +188,15 @@ class AamedParams:
         budget is the camera's.
     half_scale_merge_iou : float
         See ``half_scale_pass``.
+    superset_margin : float
+        Duplicate suppression (ours): an accepted ellipse in conflict with a single kept one (sharing
+        arcs with it, or the same by the clustering tolerances) that holds every arc of the kept one and
+        more replaces it when it scores at least this much below it; the ellipses stay by decreasing
+        score. The kept one was the better score on less of the outline: among the selection misses on
+        prasad-dev, the ellipse kept instead of a label's fit was nearly always a rougher fit of the same
+        label (IoU 0.57–0.89 with it). On prasad-dev F 0.546 → 0.550 (P 0.764 → 0.771, R 0.425 → 0.427;
+        both halves: even 0.506 → 0.511, odd 0.579 → 0.582); 0.05 and 0.1 give the same. Negative turns
+        it off, as the manhole frames do (``MANHOLE_AAMED_RULES``: it cost one rim on the simulator frames).
     """
 
     theta_fsa_rad: float = math.pi / 3
@@ -223,6 +234,7 @@ class AamedParams:
     location_radius_px: float = 1.5
     half_scale_pass: bool = True
     half_scale_merge_iou: float = 0.5
+    superset_margin: float = 0.05
 
     def __post_init__(self) -> None:
         if not (0 < self.theta_fsa_rad < math.pi / 2 + 1e-9):
@@ -249,6 +261,8 @@ class AamedParams:
             raise ValueError(f"shape_index_px must be ≥ 0, got {self.shape_index_px}")
         if not (0 <= self.location_radius_px <= 1.5):
             raise ValueError(f"location_radius_px must be in [0, 1.5], got {self.location_radius_px}")
+        if not math.isfinite(self.superset_margin):
+            raise ValueError(f"superset_margin must be finite, got {self.superset_margin}")
         if not (0 <= self.half_scale_merge_iou <= 1):
             raise ValueError(f"half_scale_merge_iou must be in [0, 1], got {self.half_scale_merge_iou}")
 

@@ -18,7 +18,7 @@ _NATIVE_PARAMS = (
     "max_join_turn_rad", "max_arcs", "max_successors", "min_root_segments", "min_single_turn_rad",
     "max_candidates", "fit_tol_px", "min_semi_minor_px", "max_semi_major_px", "min_axis_ratio", "max_samples",
     "cluster_center_frac", "cluster_axis_frac", "cluster_angle_rad", "refine", "shape_index_px",
-    "cluster_min_center_px", "cluster_min_axis_px", "gap_chord_factor", "t_val_size_k", "location_radius_px",
+    "cluster_min_center_px", "cluster_min_axis_px", "gap_chord_factor", "t_val_size_k", "location_radius_px", "superset_margin",
 )
 _NATIVE_STATUS = ("status", "chains", "points", "arcs", "adjacent", "groups", "fitted", "validated", "found")
 _NATIVE_TIMINGS = ("chains", "arcs", "grouping", "fitting", "validation", "clustering")

@@ -195,19 +195,36 @@ def _same_ellipse(e: tuple, k: tuple, p: AamedParams) -> bool:
 def _select(ell: dict[str, np.ndarray], idx: np.ndarray, score: np.ndarray, p: AamedParams) -> list[Ellipse]:
     """Duplicate suppression (best first): by decreasing score, an accepted ellipse is dropped when it
     shares an arc with one kept before it (its edge pixels are already explained) or is the same
-    ellipse by the clustering tolerances (:func:`_same_ellipse`)."""
+    ellipse by the clustering tolerances (:func:`_same_ellipse`); except that one which conflicts with
+    a single kept ellipse, holds every arc of it and more, and scores at least
+    ``p.superset_margin`` below it replaces it (more of the outline behind the same ellipse: the
+    better fit; off when the margin is negative). The result is by decreasing score (stable)."""
     order = np.argsort(-score, kind="stable")
     flat, starts, lens = ell["flat"], ell["starts"], ell["group_len"]
-    used: set[int] = set()
+    owner: dict[int, int] = {}  # arc -> position in kept of the ellipse that holds it
     kept: list[tuple[float, float, float, float, float, float]] = []
+    kept_len: list[int] = []
+    margin = p.superset_margin
     for o in order.tolist():
         i = int(idx[o])
         arcs = flat[starts[i]: starts[i] + lens[i]].tolist()
-        if any(a in used for a in arcs):
-            continue
         e = (float(ell["cx"][i]), float(ell["cy"][i]), float(ell["a"][i]), float(ell["b"][i]), float(ell["angle"][i]), float(score[o]))
-        if any(_same_ellipse(e, k, p) for k in kept):
+        held = [owner[a] for a in arcs if a in owner]
+        blockers = set(held) | {q for q, k in enumerate(kept) if _same_ellipse(e, k, p)}
+        if not blockers:
+            for a in arcs:
+                owner[a] = len(kept)
+            kept.append(e)
+            kept_len.append(len(arcs))
             continue
-        used.update(arcs)
-        kept.append(e)
+        if margin < 0 or len(blockers) != 1:
+            continue
+        q = blockers.pop()
+        # a kept ellipse's arcs are exactly those it owns: holding all of them is len(held) == its count
+        if len(arcs) > kept_len[q] and len(held) == kept_len[q] and e[5] >= kept[q][5] - margin:
+            for a in arcs:
+                owner[a] = q
+            kept[q] = e
+            kept_len[q] = len(arcs)
+    kept.sort(key=lambda k: -k[5])
     return [normalize_ellipse(*k) for k in kept]

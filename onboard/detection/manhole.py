@@ -38,10 +38,12 @@ MANHOLE_CANNY_MIN_HIGH = 80.0
 #: Validation keeps the paper's fixed T_val 0.77: a far rim has few samples, and the photos' size-dependent
 #: threshold would ask it for 0.82–0.9 (the manhole filter, not the score, removes the frames' clutter).
 #: No half-scale pass (the rims are continuous and the frame's time is the camera's), and the paper's binary
-#: location index (the 0.77 above is a threshold on its scores).
+#: location index (the 0.77 above is a threshold on its scores). Duplicate suppression keeps the higher score
+#: (no superset replacement: on the simulator frames it cost one rim, F 0.930 -> 0.926).
 MANHOLE_AAMED_RULES = dict(shape_index_px=0.0, min_axis_ratio=0.1, gap_px=30.0, cluster_center_frac=0.1, cluster_axis_frac=0.1,
                            cluster_angle_rad=0.2, cluster_min_center_px=2.0, cluster_min_axis_px=2.0, dp_epsilon_px=1.0,
-                           t_val=0.77, t_val_size_k=0.0, location_radius_px=0.0, half_scale_pass=False)
+                           t_val=0.77, t_val_size_k=0.0, location_radius_px=0.0, half_scale_pass=False,
+                           superset_margin=-1.0)
 
 
 @dataclass(frozen=True)

@@ -35,12 +35,12 @@ __attribute__((constructor)) static void init_at_load(void) {
 #define PI 3.14159265358979323846
 #define MAX_ARCS_NATIVE 8
 
-/* Parameter vector (the order of AAMED_PARAM_NAMES in aamed.py). */
+/* Parameter vector (the order of _NATIVE_PARAMS in aamed_native.py). */
 enum {
     P_THETA_FSA, P_LENGTH_RATIO, P_T_VAL, P_DP_EPS, P_MIN_CHAIN, P_GAP, P_TANGENT_TOL, P_MAX_JOIN_TURN,
     P_MAX_ARCS, P_MAX_SUCC, P_MIN_ROOT_SEG, P_MIN_SINGLE_TURN, P_MAX_CAND, P_FIT_TOL, P_MIN_SEMI_MINOR,
     P_MAX_SEMI_MAJOR, P_MIN_AXIS_RATIO, P_MAX_SAMPLES, P_CL_CENTER, P_CL_AXIS, P_CL_ANGLE, P_REFINE,
-    P_SHAPE_INDEX, P_CL_MIN_CENTER, P_CL_MIN_AXIS, P_GAP_CHORD, P_T_VAL_SIZE, P_LOC_RADIUS, P_COUNT
+    P_SHAPE_INDEX, P_CL_MIN_CENTER, P_CL_MIN_AXIS, P_GAP_CHORD, P_T_VAL_SIZE, P_LOC_RADIUS, P_SUPERSET, P_COUNT
 };
 
 /* Statistics reported by sd_aamed_find (int64 vector). */
@@ -67,7 +67,7 @@ enum {
     W_SX, W_SY, W_EX, W_EY, W_DSX, W_DSY, W_DEX, W_DEY, W_TURN, W_LO, W_HI, W_VLO, W_VHI, W_PHI,
     W_KDIDX, W_HITS, W_SUCCST, W_SUCC, W_GSTART, W_GLEN, W_GFLAT, W_SEENK, W_SEENU, W_SEENK2, W_SEENU2,
     W_DFS, W_PROF, W_GEO, W_ATSLOT, W_CUM, W_ELL, W_SEL, W_ERR, W_DK, W_SCORE, W_SV, W_KEPT, W_MAG, W_MAP,
-    W_CSTACK, W_CMAP, W_CDIL, W_CRAW, W_USED, W_COUNT
+    W_CSTACK, W_CMAP, W_CDIL, W_CRAW, W_USED, W_KEPTG, W_COUNT
 };
 typedef struct { void *p; size_t cap; } WsSlot;
 static __thread WsSlot ws[W_COUNT];
@@ -1383,25 +1383,58 @@ int sd_aamed_find(const uint8_t *blur, const uint8_t *edges, const uint8_t *mask
     if (ngood == 0) { stats[ST_STATUS] = S_NO_VALID; goto done; }
 
     /* Duplicate suppression, best score first: an ellipse sharing an arc with one kept before it, or
-     * the same ellipse by the clustering tolerances, is dropped. */
+     * the same ellipse by the clustering tolerances, is dropped; except that one in conflict with a
+     * single kept ellipse, holding all of its arcs and more, within P_SUPERSET of its score, replaces
+     * it (negative: off). Then the kept ones by decreasing score, stable. */
     sv = WS(W_SV, ngood, Scored);
     kept = WS(W_KEPT, ngood * 6, double);
-    uint8_t *used = WS(W_USED, A.n, uint8_t);
-    if (!sv || !kept || !used) { rc = SD_ENOMEM; goto done; }
-    memset(used, 0, (size_t)A.n);
+    int32_t *owner = WS(W_USED, A.n, int32_t); /* arc -> 1 + the kept ellipse holding it, 0: free */
+    int64_t *kept_g = WS(W_KEPTG, ngood, int64_t);
+    if (!sv || !kept || !owner || !kept_g) { rc = SD_ENOMEM; goto done; }
+    memset(owner, 0, (size_t)A.n * sizeof(int32_t));
     for (int64_t k = 0; k < ngood; k++) { sv[k].score = score[k]; sv[k].idx = k; }
     qsort(sv, (size_t)ngood, sizeof(Scored), scored_cmp);
     for (int64_t o = 0; o < ngood; o++) {
         int64_t g = sel[sv[o].idx];
         const Ell *e = &ell[g];
-        int dup = 0;
-        for (int k = 0; k < G.len[g] && !dup; k++) dup = used[G.flat[G.start[g] + k]];
+        const int32_t *arcs = G.flat + G.start[g];
         double ev[6] = {e->cx, e->cy, e->a, e->b, e->ang, sv[o].score};
-        for (int64_t q = 0; q < nfound && !dup; q++) dup = same_ellipse(ev, kept + 6 * q, p);
-        if (dup) continue;
-        for (int k = 0; k < G.len[g]; k++) used[G.flat[G.start[g] + k]] = 1;
-        memcpy(kept + 6 * nfound, ev, sizeof(ev));
-        nfound++;
+        int64_t blocker = -1;
+        int multi = 0, held = 0;
+        for (int k = 0; k < G.len[g]; k++) {
+            int32_t q1 = owner[arcs[k]];
+            if (!q1) continue;
+            held++;
+            if (blocker < 0) blocker = q1 - 1;
+            else if (blocker != q1 - 1) multi = 1;
+        }
+        for (int64_t q = 0; q < nfound && !multi; q++) {
+            if (q == blocker || !same_ellipse(ev, kept + 6 * q, p)) continue;
+            if (blocker < 0) blocker = q;
+            else multi = 1;
+        }
+        if (blocker < 0) {
+            for (int k = 0; k < G.len[g]; k++) owner[arcs[k]] = (int32_t)(nfound + 1);
+            memcpy(kept + 6 * nfound, ev, sizeof(ev));
+            kept_g[nfound] = g;
+            nfound++;
+            continue;
+        }
+        if (multi || p[P_SUPERSET] < 0) continue;
+        /* a kept ellipse's arcs are exactly those it holds: holding all of them is held == its count */
+        int32_t len_q = G.len[kept_g[blocker]];
+        if (G.len[g] > len_q && held == len_q && ev[5] >= kept[6 * blocker + 5] - p[P_SUPERSET]) {
+            for (int k = 0; k < G.len[g]; k++) owner[arcs[k]] = (int32_t)(blocker + 1);
+            memcpy(kept + 6 * blocker, ev, sizeof(ev));
+            kept_g[blocker] = g;
+        }
+    }
+    for (int64_t q = 1; q < nfound; q++) { /* insertion sort by score, stable (replacements score lower) */
+        double row[6];
+        memcpy(row, kept + 6 * q, sizeof(row));
+        int64_t r = q;
+        while (r > 0 && kept[6 * (r - 1) + 5] < row[5]) { memcpy(kept + 6 * r, kept + 6 * (r - 1), sizeof(row)); r--; }
+        memcpy(kept + 6 * r, row, sizeof(row));
     }
     for (int64_t q = 0; q < nfound; q++) {
         double *k = kept + 6 * q;

@@ -285,3 +285,54 @@ def test_graded_location_index_scores_a_fit_off_its_edge_lower():
     assert scores[1.5][1] < scores[1.5][0] - 0.12
     with pytest.raises(ValueError, match="location_radius_px"):
         AamedParams(location_radius_px=2.0)
+
+
+def _fits(rows):
+    """A fitted-candidate table as ``aamed_validation._select`` takes it: rows of
+    ``(cx, cy, a, b, angle, arcs)``."""
+    lens = np.array([len(r[5]) for r in rows])
+    ell = {k: np.array([r[n] for r in rows], float) for n, k in enumerate(("cx", "cy", "a", "b", "angle"))}
+    ell["flat"] = np.array([a for r in rows for a in r[5]], np.intp)
+    ell["group_len"] = lens
+    ell["starts"] = np.r_[0, np.cumsum(lens)[:-1]]
+    return ell
+
+
+@pytest.mark.parametrize("margin, drop, kept_b", [
+    (0.05, 0.03, 40.8),   # the fit on arcs {0, 1, 2} replaces the one on {0, 1}: it holds all of them and more
+    (0.05, 0.08, 40.0),   # scores more than the margin below it: the first stays
+    (-1.0, 0.03, 40.0),   # replacement off (the manhole frames' rule)
+])
+def test_a_fit_on_a_superset_of_arcs_replaces_a_kept_one_scoring_within_the_margin(margin, drop, kept_b):
+    from onboard.detection.aamed_validation import _select
+
+    ell = _fits([(100.0, 80.0, 50.0, 40.0, 0.3, (0, 1)),        # the best score, two arcs
+                 (100.5, 80.2, 50.9, 40.8, 0.3, (0, 1, 2)),     # the same ellipse on three arcs
+                 (300.0, 80.0, 30.0, 20.0, 0.0, (5,))])         # another ellipse, last
+    score = np.array([0.80, 0.80 - drop, 0.70])
+    out = _select(ell, np.arange(3), score, AamedParams(superset_margin=margin))
+    assert [round(e.b_px, 1) for e in out] == [kept_b, 20.0]
+    assert [e.score for e in out] == sorted((e.score for e in out), reverse=True)
+
+
+def test_a_superset_fit_in_conflict_with_two_kept_ones_or_sharing_no_arc_replaces_none():
+    from onboard.detection.aamed_validation import _select
+
+    p = AamedParams()
+    # arcs {0, 1, 2, 3} hold both kept fits' arcs: two conflicts, dropped
+    ell = _fits([(100.0, 80.0, 50.0, 40.0, 0.3, (0, 1)), (160.0, 80.0, 20.0, 15.0, 0.0, (2, 3)),
+                 (100.5, 80.2, 50.9, 40.8, 0.3, (0, 1, 2, 3))])
+    out = _select(ell, np.arange(3), np.array([0.80, 0.79, 0.78]), p)
+    assert sorted(round(e.b_px, 1) for e in out) == [15.0, 40.0]
+    # the same ellipse by the clustering rule on other arcs (4, 5, 6) is not a superset: dropped
+    ell = _fits([(100.0, 80.0, 50.0, 40.0, 0.3, (0, 1)), (100.5, 80.2, 50.9, 40.8, 0.3, (4, 5, 6))])
+    out = _select(ell, np.arange(2), np.array([0.80, 0.79]), p)
+    assert [round(e.b_px, 1) for e in out] == [40.0]
+    with pytest.raises(ValueError, match="superset_margin"):
+        AamedParams(superset_margin=math.nan)
+
+
+def test_manhole_frames_keep_the_higher_score_among_duplicates():
+    from onboard.detection.manhole import ManholeParams
+
+    assert ManholeParams().aamed.superset_margin < 0

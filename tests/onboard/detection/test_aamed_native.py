@@ -382,3 +382,27 @@ def test_detection_on_random_edge_like_images_never_fails():
         img = (rng.random((h, w)) < [0.1, 0.5, 0.9][k % 3]).astype(np.uint8) * 255
         res = detect_ellipses(img)
         assert res.reason or res.ellipses
+
+
+@pytest.mark.parametrize("name", ["061_0043.jpg", "097_0065.jpg"])
+def test_native_equals_the_python_stages_where_a_superset_fit_replaces_a_kept_one(name):
+    # on these two fixture photos duplicate suppression replaces a kept fit by one on more of its arcs
+    # (AamedParams.superset_margin): the kernel does as the Python stages, with and without the rule
+    from pathlib import Path
+
+    import cv2
+
+    path = Path(__file__).resolve().parents[2] / "data" / "prasad-subset" / "images" / name
+    img = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+    assert img is not None, path
+    found = {}
+    for margin in (0.05, -1.0):
+        q = AamedParams(superset_margin=margin)
+        nat = aamed._run(img, q, native=True).ellipses
+        py = aamed._Detector(img, q).run(native_front=True).ellipses
+        assert len(nat) == len(py) >= 2, (nat, py)
+        for e, f in zip(nat, py):
+            assert _dist(e, f) < 1e-4 and abs(e.score - f.score) < 1e-5, (e, f)
+        assert [e.score for e in nat] == sorted((e.score for e in nat), reverse=True)
+        found[margin] = nat
+    assert found[0.05] != found[-1.0]
