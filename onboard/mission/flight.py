@@ -413,17 +413,28 @@ def _drift_seen_at_the_shaft(m: "Mission") -> np.ndarray:
     """How far the position estimate has drifted since the goal was set over the shaft, as the shaft (a
     landmark that does not move) says on the way out: the newest raw axis sightings (the last 2 s) minus
     the goal, which ALIGN pulled onto the axis. Home (recorded before the drift) is moved by it, so the
-    drone lands where it took off and not where its drifted estimate says. Zero without fresh sightings,
-    after the VIO's own correction (which moves the sightings onto the goal), or beyond ``drift_bound_m``."""
+    drone lands where it took off and not where its drifted estimate says. Zero without fresh sightings
+    or after the VIO's own correction (which moves the sightings onto the goal). Beyond ``drift_bound_m``
+    the sightings must agree (at least three, all within 5 cm of their mean: a drift, not a stray fit)
+    and the correction stops at the bound: a long dark shaft drifts the estimate more than half a metre
+    (field seed 3134: 0.53 m by the top of the climb), and dropping the correction there landed the drone
+    0.50 m from its take-off point."""
     hist = getattr(getattr(m, "shaft", None), "history", None)
     if not hist or m._goal is None or vio_corrects(m):
         return np.zeros(2)
     t_last = hist[-1][0]
     recent = np.array([a for t, a in hist if t_last - t <= 2.0], dtype=float)
-    d = recent.mean(axis=0) - np.asarray(m._goal[:2], dtype=float)
-    if not np.all(np.isfinite(d)) or float(np.hypot(*d)) > m.settings.drift_bound_m:
+    mean = recent.mean(axis=0)
+    d = mean - np.asarray(m._goal[:2], dtype=float)
+    n = float(np.hypot(*d))
+    if not math.isfinite(n):
         return np.zeros(2)
-    return d
+    bound = m.settings.drift_bound_m
+    if n <= bound:
+        return d
+    if len(recent) < 3 or float(np.max(np.hypot(*(recent - mean).T))) > 0.05:
+        return np.zeros(2)
+    return d * (bound / n)
 
 
 def _update_goal_from_track(m: "Mission") -> None:

@@ -703,7 +703,14 @@ def test_the_way_home_moves_by_the_drift_the_shaft_shows_on_the_way_out():
     assert _drift_seen_at_the_shaft(m) == pytest.approx([0.12, -0.06])
     del m.bridge
     m.vio = None
-    m.shaft.history = [(50.0, np.array([4.0, 1.0]))]  # beyond drift_bound_m: not the shaft's word
+    m.shaft.history = [(50.0, np.array([4.0, 1.0]))]  # beyond drift_bound_m, alone: not the shaft's word
+    assert not np.any(_drift_seen_at_the_shaft(m))
+    # beyond it but told again and again (a long dark shaft): corrected up to the bound, in its direction
+    m.shaft.history = [(49.0 + 0.2 * k, np.array([3.0 + 0.48 + 0.004 * (k % 3), 1.0 - 0.36])) for k in range(8)]
+    d = _drift_seen_at_the_shaft(m)
+    assert float(np.hypot(*d)) == pytest.approx(m.settings.drift_bound_m)
+    assert d[0] / d[1] == pytest.approx((0.48 + 0.004) / -0.36, rel=0.02)
+    m.shaft.history[-1] = (50.6, np.array([3.6, 0.64]))  # but not when they disagree
     assert not np.any(_drift_seen_at_the_shaft(m))
     m.shaft.history = []
     assert not np.any(_drift_seen_at_the_shaft(m))
