@@ -383,9 +383,9 @@ def _correct_goal_from_shaft(m: "Mission", pos: np.ndarray) -> None:
 
 def _tilt_free_axis(obs: list[tuple[float, float, float]], s: Any) -> tuple[np.ndarray, np.ndarray] | None:
     """The axis where a tilt of the camera moves nothing, and the tilt: a line fitted to the sightings
-    (axis x, y against the camera's height above the street), its value at height 0 and its slope (m/m). A camera tilted by an angle a (its
-    mount or principal point off, the attitude estimate) sees the rim h·tan(a) off at height h, so
-    sightings from different heights measure the tilt as parallax. None until the heights span
+    (axis x, y against the camera's height above the street), its value at height 0 and its slope
+    (m/m). A camera tilted by an angle a (its mount or principal point off, the attitude estimate) sees
+    the rim h·tan(a) off at height h, so sightings from different heights measure the tilt as parallax. None until the heights span
     ``align_tilt_span_m`` (with two sightings at least in each third of the span), or when the line is
     steeper than ``align_max_tilt_rad``. One pass drops sightings over 3 median deviations off the
     line (a frame whose pose was off) and fits again."""
