@@ -1679,14 +1679,14 @@ def _print_summary(summary: dict, as_json: bool) -> None:
 def run(args: argparse.Namespace) -> int:
     if getattr(args, "merge", None):
         try:
-            summary = merge_tables(args.merge)
+            rows = merged_rows(args.merge)
         except (OSError, ValueError) as exc:
             print(f"--merge: {exc}", file=sys.stderr)
             return 2
+        summary = summarize(rows)
         if getattr(args, "out", None):  # the figures a table holds enough for
             from evaluation import plots
 
-            rows = merged_rows(args.merge)
             plots.outcomes_figure(summary["outcomes"], Path(args.out) / "outcomes.png", title=f"{summary['missions']} missions (merged)")
             plots.goal_error_figure([_num(r.get("goal_error_m")) for r in rows], [_num(r.get("descent_goal_error_m")) for r in rows],
                                     Path(args.out) / "goal_error.png", title=f"{summary['missions']} missions (merged)")

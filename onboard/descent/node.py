@@ -311,17 +311,15 @@ class DescentNode:
             return estimate_opening(depth, info, T_map_optical, params=self.params.opening,
                                     shaft_params=self.params.shaft, stamp_ns=stamp)
 
-        if self._mission_state in ("APPROACH", "ALIGN"):
-            seen = opening()
-            if seen is not None and seen.ok:
-                return seen
-            return estimate_shaft(depth, info, T_map_optical, params=self.params.shaft, stamp_ns=stamp)
+        over_the_opening = self._mission_state in ("APPROACH", "ALIGN")
+        seen = opening() if over_the_opening else None
+        if seen is not None and seen.ok:
+            return seen
         fit = estimate_shaft(depth, info, T_map_optical, params=self.params.shaft, stamp_ns=stamp)
-        if not fit.ok:
-            seen = opening()
-            if seen is not None and seen.ok:
-                return seen
-        return fit
+        if fit.ok or over_the_opening:
+            return fit  # (when both fail, the slabs' reason)
+        seen = opening()
+        return seen if seen is not None and seen.ok else fit
 
     def process(self, img: messages.Image, info: messages.CameraInfo | None, position=None) -> messages.DescentPlan:
         """Plan on one frame and publish; also usable synchronously (tests, replay)."""

@@ -141,8 +141,10 @@ def estimate_opening(
     # each pixel's ray on the street plane (m, map x-y); rays that do not reach it are NaN
     with np.errstate(invalid="ignore", divide="ignore"):
         t_plane = np.where(ray_z < -1e-3, (street - cam_z) / ray_z, np.nan)
-    gx = T[0, 3] + (R[0, 0] * x + R[0, 1] * y + R[0, 2]) * t_plane
-    gy = T[1, 3] + (R[1, 0] * x + R[1, 1] * y + R[1, 2]) * t_plane
+    ray_x = R[0, 0] * x + R[0, 1] * y + R[0, 2]
+    ray_y = R[1, 0] * x + R[1, 1] * y + R[1, 2]
+    gx = T[0, 3] + ray_x * t_plane
+    gy = T[1, 3] + ray_y * t_plane
     best = None
     for k in range(1, n_cc):
         if stats[k, cv2.CC_STAT_AREA] < params.min_opening_pixels:
@@ -171,8 +173,7 @@ def estimate_opening(
     seen = edge & valid
     if int(seen.sum()) >= params.min_edge_points:
         dd = d[seen]
-        xy = np.column_stack((T[0, 3] + (R[0, 0] * x[seen] + R[0, 1] * y[seen] + R[0, 2]) * dd,
-                              T[1, 3] + (R[1, 0] * x[seen] + R[1, 1] * y[seen] + R[1, 2]) * dd))
+        xy = np.column_stack((T[0, 3] + ray_x[seen] * dd, T[1, 3] + ray_y[seen] * dd))
     else:
         xy = np.column_stack((gx[edge], gy[edge]))
     xy = xy[np.all(np.isfinite(xy), axis=1)]

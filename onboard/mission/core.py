@@ -131,7 +131,6 @@ class Mission:
         self._land_in_offboard = False
         self._aligned_since: float | None = None
         self._goal_sighting: Any = None  # the ShaftEstimate ALIGN last corrected the goal from (each is used once)
-        self._goal_sightings = 0  # how many corrected it since ALIGN began
         self._align_obs: list[tuple[float, float, float]] = []  # ALIGN's sightings: (height above the street, axis x, y)
         self._tof_tilt_rad: float | None = None  # the ToF camera's tilt as ALIGN's sightings measured it (None: not yet)
         self._no_opening_since: float | None = None
@@ -276,6 +275,11 @@ class Mission:
         self._log(LogLevel.INFO if ok else LogLevel.WARNING, "target", f"{'accepted' if ok else 'rejected'}: {reason}")
         return TargetReply(request_id, ok, reason, int(track_id), vec3(g) if ok else None)
 
+    @property
+    def _goal_sightings(self) -> int:
+        """How many of the ToF camera's sightings corrected the goal since ALIGN began."""
+        return len(self._align_obs)
+
     # -- transitions --------------------------------------------------------------------------
 
     def _transition(self, new: S, reason: str, *, resume: bool = False, cause: str = "") -> None:
@@ -288,7 +292,6 @@ class Mission:
         self._entered_s = self._now_s
         self._aligned_since = None
         if new == S.ALIGN and not resume:
-            self._goal_sightings = 0
             self._align_obs = []
             self._tof_tilt_rad = None
         self._stale_since = None

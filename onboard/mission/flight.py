@@ -355,17 +355,12 @@ def _correct_goal_from_shaft(m: "Mission", pos: np.ndarray) -> None:
     if shaft is None or not getattr(shaft, "ok", False) or shaft is m._goal_sighting:
         return
     m._goal_sighting = shaft
-    axis = np.asarray(getattr(shaft, "axis_xy_m", (math.nan, math.nan)), dtype=float)
-    if not np.all(np.isfinite(axis)):
-        axis = pos[:2] + np.asarray(shaft.offset_m, dtype=float)
+    axis = np.asarray(shaft.axis_xy_m, dtype=float)
     delta = axis - m._goal[:2]
     dist = float(np.hypot(*delta))
     if not math.isfinite(dist) or dist > s.max_shaft_correction_m:
         return
-    m._goal_sightings += 1
-    height = float(pos[2]) - m.fly.street_z
-    if height > 0:
-        m._align_obs.append((height, float(axis[0]), float(axis[1])))
+    m._align_obs.append((float(pos[2]) - m.fly.street_z, float(axis[0]), float(axis[1])))
     line = _tilt_free_axis(m._align_obs, s)
     if line is None:
         m._goal[:2] += s.shaft_correction_gain * delta
